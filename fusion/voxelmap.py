@@ -242,7 +242,7 @@ class VoxelMap:
             if n == 0:
                 return 0
 
-        ijk = np.floor(pts * (1.0 / self.voxel_m))
+        ijk = np.floor(pts / self.voxel_m)
         lo, hi = ijk.min(), ijk.max()
         if lo < -MAX_VOXEL_INDEX or hi > MAX_VOXEL_INDEX:
             lim = MAX_VOXEL_INDEX * self.voxel_m
