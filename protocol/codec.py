@@ -1,0 +1,445 @@
+"""The wire format: :func:`encode` a message to bytes, :func:`decode` bytes to a message.
+
+Little-endian, versioned, no padding except where stated; ``docs/protocol.md`` gives the byte
+layout. Every message starts with a 12-byte header::
+
+    offset 0  magic      4 bytes  b"TSCN"
+    offset 4  version    u8       1
+    offset 5  type       u8       1 Profile, 2 SweepDone, 3 RobotStatus, 4 ObstacleSummary,
+                                  5 FusionStatus
+    offset 6  flags      u16      0 (reserved)
+    offset 8  body_len   u32      bytes after the header
+
+A Profile has a fixed 380-byte part (so a C struct can map it) followed by its arrays, which
+:func:`decode` returns as read-only numpy views of the input (zero-copy), then its two strings.
+The other messages are sequences of fields in declaration order (see ``_SCHEMAS``).
+
+:func:`decode` raises nothing but :class:`~triscan.protocol.errors.DecodeError`, whose
+``field`` names the part that was wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Callable
+from typing import Any, Final
+
+import numpy as np
+from triscan.protocol.errors import DecodeError, FieldError
+from triscan.protocol.messages import (
+    MAX_POINTS,
+    SCANNERS,
+    AnyMessage,
+    FusionStatus,
+    Message,
+    Obstacle,
+    ObstacleSummary,
+    Profile,
+    RobotStatus,
+    SweepDone,
+    profile_from_wire,
+)
+
+MAGIC: Final = b"TSCN"
+VERSION: Final = 1
+HEADER: Final = struct.Struct("<4sBBHI")
+HEADER_SIZE: Final = HEADER.size  # 12
+
+# Profile: header + sweep_id, boot_id, seq, capture_time_ns, joint_rad, pose[6]  (bytes 0-95)
+_PROFILE_A: Final = struct.Struct("<4sBBHIIQQQd6d")
+# covariance f64[36] (bytes 96-383), then n_points, scanner, robot_id_len, calibration_id_len,
+# reserved (bytes 384-391)
+_PROFILE_B: Final = struct.Struct("<IBBBB")
+_COV_OFFSET: Final = _PROFILE_A.size  # 96
+_B_OFFSET: Final = _COV_OFFSET + 36 * 8  # 384
+PROFILE_FIXED_SIZE: Final = _B_OFFSET + _PROFILE_B.size  # 392, points start here (8-aligned)
+#: the whole fixed part in one go (decode): header, scalars, pose, covariance, tail
+_PROFILE_ALL: Final = struct.Struct("<4sBBHIIQQQd6d36dIBBBB")
+_SCANNER_CODE: Final = {name: i for i, name in enumerate(SCANNERS)}
+_F32 = np.dtype("<f4")
+_F64 = np.dtype("<f8")
+
+
+def profile_size(n_points: int, robot_id: str, calibration_id: str = "") -> int:
+    """Encoded size in bytes of a Profile with ``n_points`` points and these strings."""
+    return PROFILE_FIXED_SIZE + 14 * n_points + len(robot_id.encode("utf-8")) + len(calibration_id.encode("utf-8"))
+
+
+# ----------------------------------------------------------------------------- Profile
+def _encode_profile(p: Profile) -> bytes:
+    rid = p.robot_id.encode("ascii")
+    cid = p.calibration_id.encode("utf-8")
+    n = p.points.shape[0]
+    body_len = PROFILE_FIXED_SIZE - HEADER_SIZE + 14 * n + len(rid) + len(cid)
+    head = _PROFILE_A.pack(
+        MAGIC, VERSION, Profile.TYPE, 0, body_len,
+        p.sweep_id, p.boot_id, p.seq, p.capture_time_ns, p.joint_rad,
+        *p.pose.as_tuple(),
+    )  # fmt: skip
+    tail = _PROFILE_B.pack(n, _SCANNER_CODE[p.scanner], len(rid), len(cid), 0)
+    return b"".join(
+        (
+            head,
+            np.ascontiguousarray(p.pose_covariance, _F64).data,
+            tail,
+            np.ascontiguousarray(p.points, _F32).data,
+            np.ascontiguousarray(p.intensity).data,
+            np.ascontiguousarray(p.quality).data,
+            rid,
+            cid,
+        )
+    )
+
+
+def _decode_profile(data: bytes) -> Profile:
+    size = len(data)
+    if size < PROFILE_FIXED_SIZE:
+        raise DecodeError("length", f"truncated: a Profile needs >= {PROFILE_FIXED_SIZE} bytes, got {size}")
+    v = _PROFILE_ALL.unpack_from(data, 0)
+    n, scanner_code, rid_len, cid_len, reserved = v[52:]
+    if n > MAX_POINTS:
+        raise DecodeError("n_points", f"expected at most {MAX_POINTS}, got {n}")
+    expected = PROFILE_FIXED_SIZE + 14 * n + rid_len + cid_len
+    if expected != size:
+        raise DecodeError(
+            "n_points",
+            f"sizes disagree: {n} points with ids of {rid_len}+{cid_len} bytes need "
+            f"{expected} bytes, message has {size}",
+        )
+    if reserved:
+        raise DecodeError("reserved", f"expected 0, got {reserved}")
+    if scanner_code >= len(SCANNERS):
+        raise DecodeError("scanner", f"expected 0 (front) or 1 (rear), got {scanner_code}")
+    off = PROFILE_FIXED_SIZE
+    end = off + 12 * n
+    return profile_from_wire(
+        robot_id=_text(data, end + 2 * n, rid_len, "robot_id"),
+        boot_id=v[6],
+        seq=v[7],
+        sweep_id=v[5],
+        capture_time_ns=v[8],
+        floats=v[9:16],
+        covariance=v[16:52],
+        covariance_array=np.frombuffer(data, _F64, 36, _COV_OFFSET).reshape(6, 6),
+        scanner=SCANNERS[scanner_code],
+        points=np.frombuffer(data, _F32, 3 * n, off).reshape(n, 3),
+        intensity=np.frombuffer(data, np.uint8, n, end),
+        quality=np.frombuffer(data, np.uint8, n, end + n),
+        calibration_id=_text(data, end + 2 * n + rid_len, cid_len, "calibration_id"),
+    )
+
+
+def _text(data: bytes, offset: int, length: int, field: str) -> str:
+    try:
+        return str(data[offset : offset + length], "utf-8")
+    except UnicodeDecodeError as exc:
+        raise DecodeError(field, f"expected UTF-8 text, {exc.reason} at byte {exc.start}") from None
+
+
+# ----------------------------------------------------------------------------- field codecs
+class _Reader:
+    """Reads fields from ``data`` at ``pos``, raising DecodeError(field) when it runs out."""
+
+    __slots__ = ("data", "pos")
+
+    def __init__(self, data: bytes, pos: int) -> None:
+        self.data = data
+        self.pos = pos
+
+    def take(self, n: int, field: str) -> bytes:
+        end = self.pos + n
+        if end > len(self.data):
+            raise DecodeError(
+                field,
+                f"truncated: needs {n} bytes at offset {self.pos}, message has {len(self.data)}",
+            )
+        out = self.data[self.pos : end]
+        self.pos = end
+        return out
+
+    def unpack(self, st: struct.Struct, field: str) -> Any:
+        (value,) = st.unpack(self.take(st.size, field))
+        return value
+
+
+_U8 = struct.Struct("<B")
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_F64S = struct.Struct("<d")
+_OPT_U32 = struct.Struct("<BI")
+
+
+def _w_scalar(st: struct.Struct) -> Callable[[bytearray, Any], None]:
+    return lambda out, v: out.extend(st.pack(v))
+
+
+def _r_scalar(st: struct.Struct) -> Callable[[_Reader, str], Any]:
+    return lambda r, f: r.unpack(st, f)
+
+
+def _w_bool(out: bytearray, v: bool) -> None:
+    out.append(1 if v else 0)
+
+
+def _r_bool(r: _Reader, f: str) -> bool:
+    b = r.unpack(_U8, f)
+    if b > 1:
+        raise DecodeError(f, f"expected 0 or 1, got {b}")
+    return bool(b)
+
+
+def _w_str(st: struct.Struct) -> Callable[[bytearray, str], None]:
+    def write(out: bytearray, v: str) -> None:
+        raw = v.encode("utf-8")
+        out.extend(st.pack(len(raw)))
+        out.extend(raw)
+
+    return write
+
+
+def _r_str(st: struct.Struct) -> Callable[[_Reader, str], str]:
+    def read(r: _Reader, f: str) -> str:
+        n = r.unpack(st, f)
+        start = r.pos
+        r.take(n, f)
+        return _text(r.data, start, n, f)
+
+    return read
+
+
+def _w_list(item: Callable[[bytearray, Any], None]) -> Callable[[bytearray, Any], None]:
+    def write(out: bytearray, values: Any) -> None:
+        out.extend(_U16.pack(len(values)))
+        for v in values:
+            item(out, v)
+
+    return write
+
+
+def _r_list(item: Callable[[_Reader, str], Any]) -> Callable[[_Reader, str], tuple[Any, ...]]:
+    def read(r: _Reader, f: str) -> tuple[Any, ...]:
+        n = r.unpack(_U16, f)
+        return tuple(item(r, f"{f}[{i}]") for i in range(n))
+
+    return read
+
+
+def _w_scanner(out: bytearray, v: str) -> None:
+    out.append(_SCANNER_CODE[v])
+
+
+def _r_scanner(r: _Reader, f: str) -> str:
+    code = r.unpack(_U8, f)
+    if code >= len(SCANNERS):
+        raise DecodeError(f, f"expected 0 (front) or 1 (rear), got {code}")
+    return SCANNERS[code]
+
+
+def _w_opt_u32(out: bytearray, v: int | None) -> None:
+    out.extend(_OPT_U32.pack(0, 0) if v is None else _OPT_U32.pack(1, v))
+
+
+def _r_opt_u32(r: _Reader, f: str) -> int | None:
+    (flag, value) = _OPT_U32.unpack(r.take(_OPT_U32.size, f))
+    if flag > 1 or (flag == 0 and value != 0):
+        raise DecodeError(f, f"expected presence 0 (with value 0) or 1, got {flag}, {value}")
+    return value if flag else None
+
+
+def _w_opt_bool(out: bytearray, v: bool | None) -> None:
+    out.append(255 if v is None else int(bool(v)))
+
+
+def _r_opt_bool(r: _Reader, f: str) -> bool | None:
+    b = r.unpack(_U8, f)
+    if b == 255:
+        return None
+    if b > 1:
+        raise DecodeError(f, f"expected 0, 1 or 255 (null), got {b}")
+    return bool(b)
+
+
+def _no_constant(name: str) -> None:
+    raise ValueError(f"non-finite number {name}")
+
+
+def _w_json(out: bytearray, v: dict[str, Any]) -> None:
+    raw = json.dumps(v, allow_nan=False, separators=(",", ":"), sort_keys=True).encode("utf-8")
+    out.extend(_U32.pack(len(raw)))
+    out.extend(raw)
+
+
+def _r_json(r: _Reader, f: str) -> dict[str, Any]:
+    text = _r_str(_U32)(r, f)
+    try:
+        value = json.loads(text, parse_constant=_no_constant)
+    except (ValueError, RecursionError) as exc:
+        raise DecodeError(f, f"expected a JSON object, {exc}") from None
+    if not isinstance(value, dict):
+        raise DecodeError(f, f"expected a JSON object, got {type(value).__name__}")
+    return value
+
+
+_Writer = Callable[[bytearray, Any], None]
+_ReaderFn = Callable[[_Reader, str], Any]
+_KINDS: Final[dict[str, tuple[_Writer, _ReaderFn]]] = {
+    "u8": (_w_scalar(_U8), _r_scalar(_U8)),
+    "u16": (_w_scalar(_U16), _r_scalar(_U16)),
+    "u32": (_w_scalar(_U32), _r_scalar(_U32)),
+    "u64": (_w_scalar(_U64), _r_scalar(_U64)),
+    "f64": (_w_scalar(_F64S), _r_scalar(_F64S)),
+    "bool": (_w_bool, _r_bool),
+    "str8": (_w_str(_U8), _r_str(_U8)),
+    "str16": (_w_str(_U16), _r_str(_U16)),
+    "str8_list": (_w_list(_w_str(_U8)), _r_list(_r_str(_U8))),
+    "str16_list": (_w_list(_w_str(_U16)), _r_list(_r_str(_U16))),
+    "scanner": (_w_scanner, _r_scanner),
+    "opt_u32": (_w_opt_u32, _r_opt_u32),
+    "opt_bool": (_w_opt_bool, _r_opt_bool),
+    "json": (_w_json, _r_json),
+}
+
+#: wire order and kind of each field of the schema-encoded messages (docs/protocol.md)
+_SCHEMAS: Final[dict[type, tuple[tuple[str, str], ...]]] = {
+    SweepDone: (
+        ("robot_id", "str8"), ("boot_id", "u64"), ("sweep_id", "u32"), ("scanner", "scanner"),
+        ("first_seq", "u64"), ("last_seq", "u64"), ("profiles", "u32"), ("points", "u64"),
+        ("frames_dropped", "u32"), ("start_time_ns", "u64"), ("duration_s", "f64"),
+        ("joint_start_rad", "f64"), ("joint_end_rad", "f64"),
+    ),
+    RobotStatus: (
+        ("robot_id", "str8"), ("boot_id", "u64"), ("time_ns", "u64"), ("frame_rate_hz", "f64"),
+        ("frames_dropped", "u64"), ("profiles_sent", "u64"), ("laser_on", "bool"),
+        ("joint_rad", "f64"), ("battery_v", "f64"), ("battery_fraction", "f64"),
+        ("temperature_c", "f64"), ("last_errors", "str16_list"),
+    ),
+    Obstacle: (
+        ("id", "u32"), ("kind", "str8"), ("x_m", "f64"), ("y_m", "f64"), ("height_mm", "f64"),
+        ("width_mm", "f64"), ("length_mm", "f64"), ("robots_needed", "opt_u32"),
+        ("feasible", "bool"), ("rule", "str16"), ("bridge_robots", "opt_u32"),
+        ("top_depth_known", "opt_bool"), ("observed_by", "str8_list"), ("points", "u32"),
+        ("confidence", "f64"), ("extra", "json"),
+    ),
+    ObstacleSummary: (
+        ("fleet", "str8"), ("seq", "u64"), ("time_ns", "u64"), ("obstacles", "obstacle_list"),
+    ),
+    FusionStatus: (
+        ("fleet", "str8"), ("time_ns", "u64"), ("uptime_s", "f64"),
+        ("robots_alive", "str8_list"), ("profiles_accepted", "u64"),
+        ("profiles_rejected", "u64"), ("profiles_duplicate", "u64"),
+        ("points_received", "u64"), ("voxels", "u64"), ("obstacles", "u32"),
+    ),
+}  # fmt: skip
+
+
+def _write_record(out: bytearray, msg: object) -> None:
+    for name, kind in _SCHEMAS[type(msg)]:
+        _KINDS[kind][0](out, getattr(msg, name))
+
+
+def _read_record(r: _Reader, cls: type, prefix: str = "") -> Any:
+    values = {name: _KINDS[kind][1](r, prefix + name) for name, kind in _SCHEMAS[cls]}
+    try:
+        return cls(**values)
+    except FieldError as exc:
+        raise DecodeError(prefix + exc.field, exc.reason) from None
+
+
+def _r_obstacles(r: _Reader, f: str) -> tuple[Obstacle, ...]:
+    n = r.unpack(_U16, f)
+    return tuple(_read_record(r, Obstacle, f"{f}[{i}].") for i in range(n))
+
+
+_KINDS["obstacle_list"] = (_w_list(_write_record), _r_obstacles)
+
+
+# ----------------------------------------------------------------------------- public API
+def encode(msg: Message) -> bytes:
+    """Encode a message to its wire bytes.
+
+    Parameters
+    ----------
+    msg : Profile, SweepDone, RobotStatus, ObstacleSummary or FusionStatus
+        A message; its constructor has validated it.
+
+    Returns
+    -------
+    bytes
+        Header and body, little-endian (``docs/protocol.md``).
+
+    Raises
+    ------
+    TypeError
+        If ``msg`` is not a triscan message.
+    """
+    if type(msg) is Profile:
+        return _encode_profile(msg)
+    if type(msg) not in _SCHEMAS or not isinstance(msg, Message):
+        raise TypeError(f"expected a triscan message, got {type(msg).__name__}")
+    out = bytearray(HEADER.pack(MAGIC, VERSION, msg.TYPE, 0, 0))
+    _write_record(out, msg)
+    struct.pack_into("<I", out, 8, len(out) - HEADER_SIZE)
+    return bytes(out)
+
+
+def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
+    """Decode wire bytes into a message, validating every field.
+
+    Parameters
+    ----------
+    data : bytes, bytearray or memoryview
+        One encoded message, exactly (no trailing bytes). A Profile's arrays are read-only
+        views of ``data`` when it is ``bytes`` (zero-copy); a mutable buffer is copied to
+        ``bytes`` once first, so the arrays can never change under the caller.
+
+    Returns
+    -------
+    Profile, SweepDone, RobotStatus, ObstacleSummary or FusionStatus
+
+    Raises
+    ------
+    DecodeError
+        For anything but a valid message; ``.field`` names what was wrong (``magic``,
+        ``version``, ``type``, ``length``, ``n_points``, ``points``, ``robot_id``,
+        ``obstacles[2].kind``...) and ``.reason`` says what was expected and what came.
+    """
+    if isinstance(data, memoryview | bytearray):
+        data = bytes(data)
+    elif not isinstance(data, bytes):
+        raise DecodeError("data", f"expected bytes, got {type(data).__name__}")
+    size = len(data)
+    if size < HEADER_SIZE:
+        raise DecodeError("length", f"truncated: header needs {HEADER_SIZE} bytes, got {size}")
+    magic, version, msg_type, flags, body_len = HEADER.unpack_from(data, 0)
+    if magic != MAGIC:
+        raise DecodeError("magic", f"expected {MAGIC!r}, got {bytes(magic)!r}")
+    if version != VERSION:
+        raise DecodeError("version", f"expected {VERSION}, got {version}")
+    if flags:
+        raise DecodeError("flags", f"expected 0 in version {VERSION}, got {flags:#06x}")
+    if body_len != size - HEADER_SIZE:
+        what = "truncated" if body_len > size - HEADER_SIZE else "sizes disagree"
+        raise DecodeError("length", f"{what}: header says {body_len} body bytes, got {size - HEADER_SIZE}")
+    try:
+        if msg_type == Profile.TYPE:
+            return _decode_profile(data)
+        cls = _TYPES.get(msg_type)
+        if cls is None:
+            raise DecodeError("type", f"expected one of {sorted(_ALL_TYPES)}, got {msg_type}")
+        reader = _Reader(data, HEADER_SIZE)
+        msg = _read_record(reader, cls)
+        if reader.pos != size:
+            raise DecodeError("length", f"sizes disagree: {size - reader.pos} bytes left over")
+        return msg
+    except DecodeError:
+        raise
+    except FieldError as exc:
+        raise DecodeError(exc.field, exc.reason) from None
+    except (ValueError, struct.error, OverflowError, RecursionError) as exc:  # safety net
+        raise DecodeError("data", f"malformed message: {exc}") from None
+
+
+_TYPES: Final[dict[int, type]] = {cls.TYPE: cls for cls in (SweepDone, RobotStatus, ObstacleSummary, FusionStatus)}
+_ALL_TYPES: Final = {Profile.TYPE, *_TYPES}

@@ -1,0 +1,190 @@
+"""Key expressions of triscan on Zenoh: builders that validate names, and a parser.
+
+Layout (``ARCHITECTURE.md``)::
+
+    triscan/<fleet>/robot/<robot>/profile     Profile messages
+    triscan/<fleet>/robot/<robot>/status      RobotStatus
+    triscan/<fleet>/robot/<robot>/sweep       SweepDone
+    triscan/<fleet>/robot/<robot>/alive       liveliness token (presence)
+    triscan/<fleet>/robot/<robot>/cmd/**      commands to the robot
+    triscan/<fleet>/fusion/obstacles          ObstacleSummary
+    triscan/<fleet>/fusion/cloud              fused cloud (queryable)
+    triscan/<fleet>/fusion/status             FusionStatus
+
+Fleet and robot names are one key chunk each: 1 to 64 characters of ``A-Z a-z 0-9 _ - .``,
+starting with a letter or digit, so no name can smuggle a wildcard (``*``, ``**``), a separator
+(``/``), Zenoh's reserved ``$``, ``?``, ``#``, ``@`` or white space into a key.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Final, Literal
+
+from triscan.protocol.errors import KeyExprError
+
+ROOT: Final = "triscan"
+#: the topics a robot publishes (``cmd`` is a sub-tree, see :func:`cmd_key`)
+ROBOT_TOPICS: Final = ("profile", "status", "sweep", "alive")
+#: the topics the fusion service publishes or answers
+FUSION_TOPICS: Final = ("obstacles", "cloud", "status")
+NAME_MAX_LEN: Final = 64
+
+RobotTopic = Literal["profile", "status", "sweep", "alive"]
+FusionTopic = Literal["obstacles", "cloud", "status"]
+
+_NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
+
+
+def check_name(name: object, what: str = "name") -> str:
+    """Return ``name`` if it is a valid fleet/robot/command chunk, else raise.
+
+    Parameters
+    ----------
+    name : object
+        The candidate name.
+    what : str
+        What the name is (``"robot_id"``, ``"fleet"``), for the error message.
+
+    Raises
+    ------
+    KeyExprError
+        If ``name`` is not a str of 1–64 characters from ``A-Z a-z 0-9 _ - .`` starting with
+        a letter or digit.
+    """
+    if not isinstance(name, str):
+        raise KeyExprError(f"{what}: expected str, got {type(name).__name__}")
+    if _NAME_RE.fullmatch(name) is None:
+        raise KeyExprError(
+            f"{what}: expected 1-{NAME_MAX_LEN} characters of A-Z a-z 0-9 _ - . starting with a "
+            f"letter or digit (no wildcard, separator or space), got {name!r}"
+        )
+    return name
+
+
+def is_valid_name(name: object) -> bool:
+    """Whether :func:`check_name` would accept ``name``."""
+    return isinstance(name, str) and _NAME_RE.fullmatch(name) is not None
+
+
+def robot_key(fleet: str, robot: str, topic: RobotTopic) -> str:
+    """``triscan/<fleet>/robot/<robot>/<topic>`` for one robot's ``topic``."""
+    if topic not in ROBOT_TOPICS:
+        raise KeyExprError(f"topic: expected one of {ROBOT_TOPICS}, got {topic!r}")
+    return f"{ROOT}/{check_name(fleet, 'fleet')}/robot/{check_name(robot, 'robot')}/{topic}"
+
+
+def profile_key(fleet: str, robot: str) -> str:
+    """Key of the robot's Profile messages."""
+    return robot_key(fleet, robot, "profile")
+
+
+def status_key(fleet: str, robot: str) -> str:
+    """Key of the robot's RobotStatus messages."""
+    return robot_key(fleet, robot, "status")
+
+
+def sweep_key(fleet: str, robot: str) -> str:
+    """Key of the robot's SweepDone messages."""
+    return robot_key(fleet, robot, "sweep")
+
+
+def alive_key(fleet: str, robot: str) -> str:
+    """Key of the robot's liveliness token."""
+    return robot_key(fleet, robot, "alive")
+
+
+def cmd_key(fleet: str, robot: str, *path: str) -> str:
+    """``triscan/<fleet>/robot/<robot>/cmd/<path...>``; without ``path`` the ``cmd/**`` wildcard.
+
+    Each element of ``path`` is validated like a name (one chunk, no wildcard).
+    """
+    base = f"{ROOT}/{check_name(fleet, 'fleet')}/robot/{check_name(robot, 'robot')}/cmd"
+    if not path:
+        return base + "/**"
+    return base + "/" + "/".join(check_name(p, "cmd path") for p in path)
+
+
+def fusion_key(fleet: str, topic: FusionTopic) -> str:
+    """``triscan/<fleet>/fusion/<topic>``."""
+    if topic not in FUSION_TOPICS:
+        raise KeyExprError(f"topic: expected one of {FUSION_TOPICS}, got {topic!r}")
+    return f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/{topic}"
+
+
+def all_robots_key(fleet: str, topic: RobotTopic | None = None) -> str:
+    """Wildcard over every robot of ``fleet``: ``.../robot/*/<topic>``, or ``.../robot/**``.
+
+    Parameters
+    ----------
+    fleet : str
+        The fleet name.
+    topic : str, optional
+        One of :data:`ROBOT_TOPICS`; ``None`` subscribes to everything robots publish.
+    """
+    fleet = check_name(fleet, "fleet")
+    if topic is None:
+        return f"{ROOT}/{fleet}/robot/**"
+    if topic not in ROBOT_TOPICS:
+        raise KeyExprError(f"topic: expected one of {ROBOT_TOPICS}, got {topic!r}")
+    return f"{ROOT}/{fleet}/robot/*/{topic}"
+
+
+@dataclass(frozen=True, slots=True)
+class KeyParts:
+    """A parsed concrete triscan key.
+
+    Attributes
+    ----------
+    fleet : str
+        Fleet name.
+    kind : {"robot", "fusion"}
+        Which side published under the key.
+    topic : str
+        ``profile``/``status``/``sweep``/``alive``/``cmd`` for robots,
+        ``obstacles``/``cloud``/``status`` for fusion.
+    robot : str or None
+        Robot id for robot keys, ``None`` for fusion keys.
+    rest : tuple of str
+        The chunks after ``cmd`` (empty for other topics).
+    """
+
+    fleet: str
+    kind: Literal["robot", "fusion"]
+    topic: str
+    robot: str | None = None
+    rest: tuple[str, ...] = ()
+
+
+def parse_key(key: object) -> KeyParts:
+    """Split a concrete triscan key into its parts, validating every name.
+
+    Parameters
+    ----------
+    key : str or zenoh.KeyExpr
+        E.g. ``"triscan/lab/robot/r1/profile"``; ``str(key)`` is parsed.
+
+    Raises
+    ------
+    KeyExprError
+        If the key is not one of the layouts in this module's docstring.
+    """
+    text = str(key)
+    chunks = text.split("/")
+    if len(chunks) < 4 or chunks[0] != ROOT:
+        raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot|fusion/...', got {text!r}")
+    fleet = check_name(chunks[1], "fleet")
+    if chunks[2] == "fusion":
+        if len(chunks) != 4 or chunks[3] not in FUSION_TOPICS:
+            raise KeyExprError(f"key: expected '{ROOT}/<fleet>/fusion/<one of {FUSION_TOPICS}>', got {text!r}")
+        return KeyParts(fleet=fleet, kind="fusion", topic=chunks[3])
+    if chunks[2] == "robot" and len(chunks) >= 5:
+        robot = check_name(chunks[3], "robot")
+        topic = chunks[4]
+        if topic == "cmd" and len(chunks) >= 6:
+            rest = tuple(check_name(c, "cmd path") for c in chunks[5:])
+            return KeyParts(fleet=fleet, kind="robot", topic="cmd", robot=robot, rest=rest)
+        if topic in ROBOT_TOPICS and len(chunks) == 5:
+            return KeyParts(fleet=fleet, kind="robot", topic=topic, robot=robot)
+    raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot/<robot>/<one of {ROBOT_TOPICS} or cmd/...>', got {text!r}")
