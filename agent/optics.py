@@ -139,7 +139,7 @@ class CameraModel:
         """
         uv = check_uv(uv)
         if self._has_dist:
-            xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+            xy = _undistort(uv, self.K, self.dist)
         else:
             xy = np.empty_like(uv)
             xy[:, 0] = (uv[:, 0] - self.cx) / self.fx
@@ -200,6 +200,33 @@ def _distort(x: np.ndarray, y: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
     return xd, yd
+
+
+def _undistort(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Normalised undistorted coordinates (N, 2) of pixels ``uv`` (N, 2), to ~1e-12.
+
+    OpenCV's ``undistortPoints`` iterates a fixed number of times (~1e-6 residual); two Newton
+    steps on the distortion model polish its answer so triangulation is exact.
+    """
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist).reshape(-1, 2).astype(np.float64)
+    target = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
+    h = 1e-7
+    for _ in range(3):
+        x, y = xy[:, 0], xy[:, 1]
+        fx, fy = _distort(x, y, dist)
+        rx, ry = fx - target[:, 0], fy - target[:, 1]
+        ax, ay = _distort(x + h, y, dist)
+        bx, by = _distort(x, y + h, dist)
+        j11, j21 = (ax - fx) / h, (ay - fy) / h
+        j12, j22 = (bx - fx) / h, (by - fy) / h
+        det = j11 * j22 - j12 * j21
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dx = (j22 * rx - j12 * ry) / det
+            dy = (-j21 * rx + j11 * ry) / det
+        good = np.isfinite(dx) & np.isfinite(dy)
+        xy[good, 0] -= dx[good]
+        xy[good, 1] -= dy[good]
+    return xy
 
 
 @dataclass(frozen=True, eq=False)
