@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import Any, Final
 
 import numpy as np
+
 from triscan.protocol.errors import DecodeError, FieldError
 from triscan.protocol.messages import (
     MAX_POINTS,

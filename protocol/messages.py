@@ -23,6 +23,7 @@ from typing import Any, ClassVar, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
+
 from triscan.protocol.errors import FieldError
 from triscan.protocol.keys import NAME_MAX_LEN, is_valid_name
 
