@@ -1,0 +1,185 @@
+"""Per-robot alignment on synthetic scenes: odometry errors of a robot's view are undone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from triscan.fusion.align import (
+    AlignSettings,
+    check_transform,
+    estimate_correction,
+    floor_to_z,
+    se2_transform,
+)
+
+# boxes: centre x, y (m), size x, y, z (m), yaw (rad)
+BOXES = [
+    (0.30, 0.20, 0.20, 0.10, 0.08, 0.0),
+    (-0.25, 0.35, 0.12, 0.30, 0.15, 0.5),
+    (0.05, -0.40, 0.40, 0.06, 0.05, -0.3),
+    (-0.40, -0.15, 0.10, 0.10, 0.20, 0.9),
+]
+
+
+def sample_scene(rng: np.random.Generator, density_per_m2: float, half_m: float = 0.7) -> np.ndarray:
+    """Points on a floor square of side 2 * half_m and on the visible faces of BOXES, m."""
+    parts = []
+    n_floor = int(density_per_m2 * (2 * half_m) ** 2)
+    floor = np.column_stack([rng.uniform(-half_m, half_m, (n_floor, 2)), np.zeros(n_floor)])
+    parts.append(floor)
+    for cx, cy, sx, sy, sz, yaw in BOXES:
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, -s], [s, c]])
+        faces = [  # (axis fixed, value) for the 4 sides and the top, in box coordinates
+            ("x", +sx / 2), ("x", -sx / 2), ("y", +sy / 2), ("y", -sy / 2), ("z", sz),
+        ]
+        for axis, val in faces:
+            if axis == "z":
+                area = sx * sy
+                n = int(density_per_m2 * area)
+                u = np.column_stack([rng.uniform(-sx / 2, sx / 2, n), rng.uniform(-sy / 2, sy / 2, n)])
+                z = np.full(n, sz)
+            else:
+                extent = sy if axis == "x" else sx
+                area = extent * sz
+                n = int(density_per_m2 * area)
+                along = rng.uniform(-extent / 2, extent / 2, n)
+                u = (np.column_stack([np.full(n, val), along]) if axis == "x"
+                     else np.column_stack([along, np.full(n, val)]))
+                z = rng.uniform(0, sz, n)
+            xy = u @ rot.T + [cx, cy]
+            parts.append(np.column_stack([xy, z]))
+    return np.concatenate(parts)
+
+
+def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    reference = sample_scene(rng, 40_000)
+    view = sample_scene(rng, 15_000)
+    view = view[view[:, 0] > -0.5]  # the robot sees most, not all, of the scene
+    view = view + rng.normal(0.0, 0.001, view.shape)  # 1 mm scanner noise
+    return reference, view
+
+
+@pytest.mark.parametrize(
+    ("dx_m", "dy_m", "dyaw_deg"),
+    [(0.015, 0.0, 2.0), (-0.010, 0.012, -2.0), (0.0, -0.015, 1.0), (0.02, 0.02, 0.0)],
+)
+def test_odometry_error_is_undone(scene, dx_m, dy_m, dyaw_deg):
+    reference, view = scene
+    error = se2_transform(dx_m, dy_m, np.radians(dyaw_deg))
+    corr = estimate_correction(apply(error, view), reference, max_dist_m=0.05)
+    assert corr.converged, corr.reason
+    residual = corr.transform @ error  # identity if the error is fully undone
+    assert np.linalg.norm(residual[:3, 3]) < 0.002
+    yaw_err = np.degrees(np.arctan2(residual[1, 0], residual[0, 0]))
+    assert abs(yaw_err) < 0.3
+    # height, roll and pitch untouched
+    np.testing.assert_allclose(corr.transform[2], [0, 0, 1, 0], atol=1e-12)
+    assert corr.rmse_m < 0.003
+    assert corr.fitness > 0.8
+    check_transform(corr.transform)
+
+
+def test_initial_guess_is_composed_and_its_height_kept(scene):
+    reference, view = scene
+    error = se2_transform(0.012, -0.008, np.radians(1.5))
+    guess = se2_transform(-0.010, 0.006, np.radians(-1.0))  # most of the way back
+    corr = estimate_correction(apply(error, view), reference, initial=guess)
+    assert corr.converged, corr.reason
+    residual = corr.transform @ error
+    assert np.linalg.norm(residual[:3, 3]) < 0.002
+    # a height in the initial guess is the floor fit's business: kept as it came
+    lifted = guess.copy()
+    lifted[2, 3] = 0.004
+    corr_z = estimate_correction(apply(error, view), reference, initial=lifted, max_dist_m=0.05)
+    assert corr_z.transform[2, 3] == pytest.approx(0.004)
+
+
+def test_tilted_floor_normal_rotates_about_that_normal(scene):
+    reference, view = scene
+    tilt = np.eye(4)
+    tilt[:3, :3] = floor_to_z([0.0, 0.2, 1.0]).T  # map whose floor normal is (0, .2, 1)
+    normal = tilt[:3, :3] @ [0.0, 0.0, 1.0]
+    error = tilt @ se2_transform(0.01, -0.01, np.radians(1.5)) @ tilt.T
+    ref_t = apply(tilt, reference)
+    corr = estimate_correction(apply(error @ tilt, view), ref_t, floor_normal=normal)
+    assert corr.converged, corr.reason
+    residual = corr.transform @ error
+    assert np.linalg.norm(residual[:3, 3]) < 0.002
+    # the correction moves nothing along the floor normal
+    assert abs(normal @ corr.transform[:3, 3]) < 1e-9
+
+
+def test_refuses_without_overlap(scene):
+    reference, view = scene
+    far = apply(se2_transform(3.0, 0.0, 0.0), view)
+    corr = estimate_correction(far, reference)
+    assert not corr.converged
+    assert "overlap" in corr.reason
+    np.testing.assert_array_equal(corr.transform, np.eye(4))
+
+
+def test_refuses_small_overlap(scene):
+    reference, view = scene
+    part = view[view[:, 0] > 0.15]  # a part of the scene ...
+    other = part + np.array([1.6, 0.0, 0.0])  # ... plus much the reference never saw
+    mixed = np.concatenate([part, other, other + np.array([0.5, 0, 0]), other + np.array([1.0, 0, 0])])
+    corr = estimate_correction(mixed, reference, settings=AlignSettings(min_fitness=0.5))
+    assert not corr.converged
+    assert "fitness" in corr.reason, corr.reason
+
+
+def test_refuses_floor_only_view():
+    rng = np.random.default_rng(8)
+    floor = np.column_stack([rng.uniform(-1, 1, (20_000, 2)), rng.normal(0, 5e-4, 20_000)])
+    view = floor[:5000] + np.array([0.01, 0.0, 0.0])
+    corr = estimate_correction(view, floor)
+    assert not corr.converged
+    assert "degenerate" in corr.reason
+
+
+def test_validation_errors():
+    pts = np.zeros((200, 3))
+    with pytest.raises(ValueError, match=r"expected robot_points_map of shape \(N, 3\), got \(3,\)"):
+        estimate_correction(np.zeros(3), pts)
+    with pytest.raises(ValueError, match=r"expected initial of shape \(4, 4\), got \(3, 3\)"):
+        estimate_correction(pts, pts, initial=np.eye(3))
+    with pytest.raises(ValueError, match=r"orthonormal"):
+        estimate_correction(pts, pts, initial=np.diag([2.0, 1, 1, 1]))
+    with pytest.raises(ValueError, match=r"max_dist_m > 0"):
+        estimate_correction(pts, pts, max_dist_m=0.0)
+    with pytest.raises(ValueError, match=r"non-zero floor_normal"):
+        floor_to_z([0, 0, 0])
+    corr = estimate_correction(pts[:10], pts)
+    assert not corr.converged and "too few points" in corr.reason
+
+
+def test_floor_to_z_maps_normal_to_z():
+    for n in ([0, 0, 1], [0, 0, -1], [1, 2, 3], [1, 0, 0]):
+        r = floor_to_z(n)
+        np.testing.assert_allclose(r @ (np.array(n) / np.linalg.norm(n)), [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+
+
+def test_against_voxel_map_centroids(scene):
+    """The service aligns to the fused map's 5 mm voxel centroids, not to raw points."""
+    from triscan.fusion.voxelmap import VoxelMap
+
+    reference, view = scene
+    rng = np.random.default_rng(9)
+    vmap = VoxelMap(0.005)
+    vmap.insert(reference + rng.normal(0.0, 0.001, reference.shape), 0)
+    error = se2_transform(0.03, -0.02, np.radians(3.0))
+    corr = estimate_correction(apply(error, view), vmap.centroids())
+    assert corr.converged, corr.reason
+    residual = corr.transform @ error
+    assert np.linalg.norm(residual[:3, 3]) < 0.002
+    assert abs(np.degrees(np.arctan2(residual[1, 0], residual[0, 0]))) < 0.3
