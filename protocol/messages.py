@@ -307,8 +307,7 @@ class Profile(Message):
         n = pts.shape[0]
         if n > MAX_POINTS:
             raise FieldError("points", f"expected at most {MAX_POINTS} points, got {n}")
-        # A float64 sum of float32 values cannot overflow, so it is finite iff every value is.
-        if not math.isfinite(float(np.add.reduce(pts, axis=None, dtype=np.float64))):
+        if not np.isfinite(pts).all():
             raise FieldError("points", "expected finite coordinates, got NaN or infinity")
         _set(self, "points", pts)
         _set(self, "intensity", _check_u8_array("intensity", self.intensity, n))
@@ -376,8 +375,7 @@ def profile_from_wire(
         raise FieldError("pose_covariance", "expected finite values with a non-negative diagonal")
     if calibration_id and not calibration_id.isprintable():
         check_text("calibration_id", calibration_id)
-    # float32 sum: NaN/inf propagate; a finite overflow (|x| ~ 1e35) falls back to the exact test
-    if not math.isfinite(float(np.add.reduce(points, axis=None))) and not np.isfinite(points).all():
+    if not np.isfinite(points).all():
         raise FieldError("points", "expected finite coordinates, got NaN or infinity")
     pose = object.__new__(Pose)
     for name, value in zip(_POSE_FIELDS, (x, y, z, yaw, pitch, roll), strict=True):

@@ -1,0 +1,146 @@
+"""Deterministic example messages: golden files, tests, benchmarks and docs use the same ones.
+
+:func:`example_messages` returns one valid message of each type, fixed forever for version 1
+of the wire format (``tests/data/protocol/<type>.bin`` are their encodings; change them only
+with a version bump). :func:`random_profile` makes seeded Profiles of any size.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from triscan.protocol.codec import encode
+from triscan.protocol.messages import (
+    AnyMessage,
+    FusionStatus,
+    Obstacle,
+    ObstacleSummary,
+    Pose,
+    Profile,
+    RobotStatus,
+    Scanner,
+    SweepDone,
+)
+
+#: capture time of the examples: 2026-12-13T12:00:00Z, ns since the Unix epoch
+EXAMPLE_TIME_NS = 1_797_163_200_000_000_000
+
+
+def random_profile(
+    rng: np.random.Generator,
+    n_points: int = 640,
+    *,
+    robot_id: str = "r1",
+    boot_id: int = 0x1234_5678_9ABC_DEF0,
+    seq: int = 0,
+    sweep_id: int = 0,
+    scanner: Scanner = "rear",
+) -> Profile:
+    """A plausible Profile: points on a 0.1–0.6 m arc in front of the robot.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Seeded generator (``np.random.default_rng(seed)``).
+    n_points : int
+        Number of points N.
+
+    Returns
+    -------
+    Profile
+        ``points`` shape (N, 3) float32 metres in ``base_link``; random intensity/quality.
+    """
+    u = np.linspace(-0.4, 0.4, n_points)
+    r = rng.uniform(0.1, 0.6, n_points)
+    points = np.stack([r * np.cos(u), r * np.sin(u), rng.uniform(0.0, 0.2, n_points)], axis=1)
+    cov = np.diag([1e-4, 1e-4, 1e-6, 1e-3, 1e-5, 1e-5])
+    return Profile(
+        robot_id=robot_id,
+        boot_id=boot_id,
+        seq=seq,
+        sweep_id=sweep_id,
+        capture_time_ns=EXAMPLE_TIME_NS + seq * 33_333_333,
+        joint_rad=float(rng.uniform(-math.pi / 6, math.pi / 6)),
+        scanner=scanner,
+        points=points.astype(np.float32),
+        intensity=rng.integers(0, 256, n_points, dtype=np.uint8),
+        quality=rng.integers(0, 256, n_points, dtype=np.uint8),
+        pose=Pose(
+            float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2)), 0.0, float(rng.uniform(-math.pi, math.pi)), 0.0, 0.0
+        ),
+        pose_covariance=cov,
+        calibration_id="cal-r1-2026-12-01",
+    )
+
+
+def example_messages() -> dict[str, AnyMessage]:
+    """One valid message of each type, keyed by the golden file stem (``profile``...)."""
+    n = 8
+    points = np.array([[0.10 + 0.01 * i, -0.02 + 0.005 * i, 0.001 * i] for i in range(n)], dtype=np.float32)
+    cov = np.diag([1e-4, 2e-4, 1e-6, 3e-3, 1e-5, 1e-5]).astype(np.float64)
+    cov[0, 1] = cov[1, 0] = 5e-5
+    profile = Profile(
+        robot_id="r1", boot_id=0x0123_4567_89AB_CDEF, seq=42, sweep_id=3,
+        capture_time_ns=EXAMPLE_TIME_NS, joint_rad=-0.5, scanner="rear",
+        points=points, intensity=np.arange(0, 8 * 30, 30, dtype=np.uint8),
+        quality=np.arange(255, 255 - 8, -1, dtype=np.uint8),
+        pose=Pose(1.25, -0.5, 0.0, math.pi / 4, 0.01, -0.02), pose_covariance=cov,
+        calibration_id="cal-r1-2026-12-01",
+    )  # fmt: skip
+    sweep = SweepDone(
+        robot_id="r1", boot_id=0x0123_4567_89AB_CDEF, sweep_id=3, scanner="rear",
+        first_seq=0, last_seq=60, profiles=61, points=39_040, frames_dropped=1,
+        start_time_ns=EXAMPLE_TIME_NS - 3_050_000_000, duration_s=3.05,
+        joint_start_rad=-math.pi / 6, joint_end_rad=math.pi / 6,
+    )  # fmt: skip
+    status = RobotStatus(
+        robot_id="r1", boot_id=0x0123_4567_89AB_CDEF, time_ns=EXAMPLE_TIME_NS,
+        frame_rate_hz=29.5, frames_dropped=2, profiles_sent=61, laser_on=True,
+        joint_rad=0.25, battery_v=7.4, battery_fraction=0.8, temperature_c=41.5,
+        last_errors=("mcu: timeout after 0.2 s", "camera: frame 17 dropped"),
+    )  # fmt: skip
+    gate = Obstacle(
+        id=1, kind="gateway", x_m=1.5, y_m=0.25, height_mm=120.0, width_mm=85.0,
+        length_mm=40.0, robots_needed=1, feasible=True,
+        rule="gateway 85 mm >= robot width 60 mm: one robot passes",
+        observed_by=("r1", "r2"), points=812, confidence=0.9,
+    )  # fmt: skip
+    trench = Obstacle(
+        id=2, kind="trench", x_m=-0.75, y_m=1.0, height_mm=35.5, width_mm=150.0,
+        length_mm=900.0, robots_needed=3, feasible=True,
+        rule="trench 150 mm wide: a chain of 3 robots bridges it", bridge_robots=3,
+        observed_by=("r2",), points=2048, confidence=0.75, extra={"floor_seen": True},
+    )  # fmt: skip
+    step = Obstacle(
+        id=3, kind="step", x_m=0.0, y_m=-1.5, height_mm=260.0, width_mm=600.0,
+        length_mm=300.0, robots_needed=None, feasible=False,
+        rule="step 260 mm > 4 robots' reach: infeasible", top_depth_known=False,
+        observed_by=("r1", "r2", "r3"), points=4096, confidence=0.6,
+    )  # fmt: skip
+    summary = ObstacleSummary(fleet="lab", seq=7, time_ns=EXAMPLE_TIME_NS, obstacles=(gate, trench, step))
+    fusion = FusionStatus(
+        fleet="lab", time_ns=EXAMPLE_TIME_NS, uptime_s=93.5, robots_alive=("r1", "r2", "r3"),
+        profiles_accepted=10_000, profiles_rejected=3, profiles_duplicate=12,
+        points_received=6_400_000, voxels=250_000, obstacles=3,
+    )  # fmt: skip
+    return {
+        "profile": profile,
+        "sweep_done": sweep,
+        "robot_status": status,
+        "obstacle_summary": summary,
+        "fusion_status": fusion,
+    }
+
+
+def write_golden(directory: Path) -> list[Path]:
+    """Write ``<stem>.bin`` for each of :func:`example_messages` into ``directory``."""
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    for stem, msg in example_messages().items():
+        path = directory / f"{stem}.bin"
+        path.write_bytes(encode(msg))
+        written.append(path)
+    return written
