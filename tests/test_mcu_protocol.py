@@ -245,12 +245,12 @@ def test_decoders_reject_wrong_payloads() -> None:
 
 def test_command_validation() -> None:
     with pytest.raises(ValueError, match="expected scanner 'front' or 'rear', got 'side'"):
-        mp.SetLaser("side", True)  # type: ignore[arg-type]
+        mp.SetLaser("side", True)
     with pytest.raises(ValueError, match=r"expected power_mw in 0..65.534 mW, got 70.0"):
         mp.SetLaser(mp.Scanner.REAR, True, 70.0)
     with pytest.raises(ValueError, match="expected a finite angle_rad, got nan"):
         mp.SetJoint(math.nan)
-    assert mp.SetLaser("front", True).scanner is mp.Scanner.FRONT  # type: ignore[arg-type]
+    assert mp.SetLaser("front", True).scanner is mp.Scanner.FRONT
 
 
 def test_worked_example_of_the_docs() -> None:
