@@ -1,0 +1,665 @@
+"""``triscan-agent``: the robot node.
+
+It captures laser-ON / laser-OFF frame pairs, extracts the line, sweeps the rear scanner with
+the bending joint (the front scanner gives single shots), turns every pair into a
+:class:`~triscan.protocol.Profile` in ``base_link`` and publishes it on Zenoh; it declares a
+liveliness token, publishes :class:`~triscan.protocol.RobotStatus` at 1 Hz and answers command
+queryables under ``triscan/<fleet>/robot/<robot>/cmd/``:
+
+=====================  ==========================================  ============================
+key (after ``cmd/``)   parameters                                  reply (JSON)
+=====================  ==========================================  ============================
+``sweep/start``        ``sweep=FROM:TO:STEP`` (deg), ``scanner=``  ``{"queued": true, ...}``
+``sweep/stop``                                                     ``{"stopping": true}``
+``shot``               ``scanner=``                                ``{"queued": true}``
+``laser``              ``scanner=``, ``power_mw=``                 ``{"power_mw": ...}``
+``drive``              ``v_m_s=``, ``omega_rad_s=`` (0, 0 = stop)  ``{"ok": true}``
+``status``                                                         the RobotStatus fields
+=====================  ==========================================  ============================
+
+Nothing scanned is lost: while no subscriber matches the profile key, profiles go to a
+bounded on-disk spool, sent in order once one appears (:mod:`triscan.agent.outbox`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import tomllib
+from collections import deque
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from triscan.agent.camera import CameraError, CameraSource, OpenCvCamera
+from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
+from triscan.agent.kinematics import RobotBody, cam2base
+from triscan.agent.mcu import LinkError, McuLink, SerialMcuLink
+from triscan.agent.measure import points_from_stripe
+from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
+from triscan.agent.outbox import Outbox
+from triscan.agent.spool import Spool
+from triscan.agent.stripe import Stripe, StripeConfig, extract_stripe
+from triscan.agent.sweep import SweepPlan
+from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
+from triscan.protocol.errors import TriscanError
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- settings
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    """What an agent does (``agent.toml`` ``[agent]`` table; CLI flags override it).
+
+    Parameters
+    ----------
+    robot_id, fleet : str
+        Names in the key expressions ``triscan/<fleet>/robot/<robot>/...``.
+    scanners : tuple of str
+        Scanners this robot runs ("rear" sweeps with the joint, "front" takes single shots).
+    sweep : SweepPlan
+    spool_dir : Path
+        Where unsent messages wait (bounded by ``spool_max_bytes``).
+    status_period_s : float
+        RobotStatus period.
+    flush_frames : int
+        Frames discarded after each laser change (stale frames still show the old state).
+    laser_power_mw : float or None
+        Laser power set at start (None: the MCU's default).
+    """
+
+    robot_id: str
+    fleet: str = "default"
+    scanners: tuple[str, ...] = ("rear",)
+    sweep: SweepPlan = field(default_factory=SweepPlan)
+    spool_dir: Path = Path("spool")
+    spool_max_bytes: int = 64 * 1024 * 1024
+    status_period_s: float = 1.0
+    flush_frames: int = 1
+    laser_power_mw: float | None = None
+    stripe: StripeConfig = field(default_factory=StripeConfig)
+
+
+@dataclass
+class ScanHead:
+    """One scanner of the robot: its camera and the model that turns pixels into points."""
+
+    scanner: str
+    camera: CameraSource
+    geometry: ScannerGeometry
+    camera_model: CameraModel
+    plane_cam: LaserPlane
+    joint_offset_rad: float = 0.0
+    calibration_id: str = "nominal"
+
+
+@dataclass
+class Counters:
+    """Counters for RobotStatus."""
+
+    frames: int = 0
+    frames_dropped: int = 0
+    profiles: int = 0
+    sweeps: int = 0
+    capture_errors: int = 0
+    pair_times: deque[float] = field(default_factory=lambda: deque(maxlen=64))
+    last_errors: deque[str] = field(default_factory=lambda: deque(maxlen=5))
+
+
+# ----------------------------------------------------------------------------- the pure part
+
+
+def profile_arrays(
+    stripe: Stripe, head: ScanHead, joint_rad: float, body: RobotBody
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points in base_link (N, 3) float32, intensity (N,) uint8 and quality (N,) uint8 of a stripe.
+
+    Quality is 255 for a clean sub-pixel centre, lower for saturated peaks (the centre is
+    biased where the sensor clipped) and for widths far from the median.
+    """
+    T = cam2base(head.geometry, joint_rad, body)
+    index, _, P_base = points_from_stripe(stripe, head.camera_model, head.plane_cam, T)
+    peak = np.asarray(stripe.peak, dtype=np.float64)[index]
+    intensity = np.clip(np.nan_to_num(peak), 0, 255).astype(np.uint8)
+    quality = np.full(len(index), 255, dtype=np.uint8)
+    quality[np.asarray(stripe.saturated, dtype=bool)[index]] = 128
+    width = np.asarray(stripe.width_px, dtype=np.float64)[index]
+    if len(width) and np.isfinite(width).any():
+        med = float(np.nanmedian(width))
+        odd = np.isfinite(width) & (np.abs(width - med) > max(2.0, 0.75 * med))
+        quality[odd] = np.minimum(quality[odd], 96)
+    return P_base.astype(np.float32), intensity, quality
+
+
+def covariance6(cov3: tuple[float, ...]) -> np.ndarray:
+    """The 6x6 pose covariance (x, y, z, yaw, pitch, roll) from odometry's 3x3 (x, y, yaw)."""
+    c3 = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
+    c6 = np.zeros((6, 6))
+    idx = [0, 1, 3]
+    c6[np.ix_(idx, idx)] = c3
+    return c6
+
+
+def wrap_angle(a: float) -> float:
+    """Angle in [-π, π]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+# ----------------------------------------------------------------------------- the node
+
+
+class Agent:
+    """The robot node: owns the MCU link, the scan heads, the Zenoh session and the outbox."""
+
+    def __init__(
+        self,
+        settings: AgentSettings,
+        session: Any,
+        mcu: McuLink,
+        heads: dict[str, ScanHead],
+        body: RobotBody | None = None,
+    ) -> None:
+        import zenoh
+
+        from triscan.protocol.session import data_publisher, declare_alive
+
+        self.settings = settings
+        self.session = session
+        self.mcu = mcu
+        self.heads = heads
+        self.body = body or RobotBody()
+        self.boot_id = int.from_bytes(os.urandom(8), "little") >> 1
+        self.counters = Counters()
+        self._seq = 0
+        self._sweep_id = 0
+        self._jobs: queue.Queue[tuple[str, dict[str, str]]] = queue.Queue()
+        self._stop = threading.Event()
+        self._abort_sweep = threading.Event()
+        self._laser_on = False
+        self._joint_rad = 0.0
+        self._mcu_lock = threading.RLock()
+        s = settings
+        self._profile_key = keys.profile_key(s.fleet, s.robot_id)
+        self._sweep_key = keys.sweep_key(s.fleet, s.robot_id)
+        self._pubs = {
+            self._profile_key: data_publisher(session, self._profile_key),
+            self._sweep_key: data_publisher(session, self._sweep_key),
+        }
+        self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
+        self._token = declare_alive(session, s.fleet, s.robot_id)
+        spool_dir = Path(s.spool_dir) / s.robot_id
+        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes))
+        self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id, "**"), self._on_query)
+        self._zenoh = zenoh
+        self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
+        self._status_thread.start()
+        log.info("agent %s (fleet %s, boot %x) up: scanners %s", s.robot_id, s.fleet, self.boot_id,
+                 ", ".join(heads))
+
+    # -- publishing
+
+    def _put(self, key: str, payload: bytes) -> None:
+        self._pubs[key].put(payload)
+
+    def _listening(self) -> bool:
+        try:
+            return bool(self._pubs[self._profile_key].matching_status.matching)
+        except Exception:  # session closing
+            return False
+
+    # -- capture
+
+    def _laser(self, scanner: str, on: bool) -> None:
+        with self._mcu_lock:
+            self.mcu.set_laser(scanner, on)
+        self._laser_on = on
+
+    def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int]:
+        """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON)."""
+        cam = head.camera
+        self._laser(head.scanner, True)
+        cam.flush(self.settings.flush_frames)
+        on = cam.grab()
+        t_on_ns = time.time_ns()
+        self._laser(head.scanner, False)
+        cam.flush(self.settings.flush_frames)
+        off = cam.grab()
+        gap = off.index - on.index - 1 - self.settings.flush_frames
+        if gap > 0:
+            self.counters.frames_dropped += gap
+        self.counters.frames += 2 + 2 * self.settings.flush_frames
+        return on.image, off.image, t_on_ns
+
+    def capture_profile(self, head: ScanHead, joint_rad: float, sweep_id: int) -> Profile:
+        """One frame pair → one Profile at the measured joint angle and odometry pose."""
+        t0 = time.perf_counter()
+        on, off, t_ns = self.capture_pair(head)
+        with self._mcu_lock:
+            odo = self.mcu.read_odometry()
+        stripe = extract_stripe(on, off, self.settings.stripe)
+        points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body)
+        profile = Profile(
+            robot_id=self.settings.robot_id,
+            boot_id=self.boot_id,
+            seq=self._seq,
+            sweep_id=sweep_id,
+            capture_time_ns=t_ns,
+            joint_rad=joint_rad,
+            scanner=head.scanner,  # type: ignore[arg-type]
+            points=points,
+            intensity=intensity,
+            quality=quality,
+            pose=Pose(x_m=odo.x_m, y_m=odo.y_m, yaw_rad=wrap_angle(odo.yaw_rad)),
+            pose_covariance=covariance6(odo.covariance),
+            calibration_id=head.calibration_id,
+        )
+        self._seq += 1
+        self.counters.pair_times.append(time.perf_counter() - t0)
+        return profile
+
+    def publish_profile(self, profile: Profile) -> None:
+        self.outbox.send(self._profile_key, encode(profile))
+        self.counters.profiles += 1
+
+    def run_sweep(self, scanner: str, plan: SweepPlan | None = None) -> SweepDone:
+        """Sweep ``scanner`` (rear: the joint plan; front: a single shot), publishing as captured."""
+        head = self.heads[scanner]
+        plan = plan or self.settings.sweep
+        angles = plan.angles_rad(self.body) if scanner == "rear" else np.array([0.0])
+        self._sweep_id += 1
+        sweep_id = self._sweep_id
+        first_seq, n_points, n = self._seq, 0, 0
+        start_ns, t0 = time.time_ns(), time.monotonic()
+        dropped0 = self.counters.frames_dropped
+        joint_start = joint_end = 0.0
+        self._abort_sweep.clear()
+        log.info("sweep %d on %s: %s (%d steps)", sweep_id, scanner,
+                 plan if scanner == "rear" else "single shot", len(angles))
+        for i, q in enumerate(angles):
+            if self._stop.is_set() or self._abort_sweep.is_set():
+                log.info("sweep %d stopped after %d of %d steps", sweep_id, i, len(angles))
+                break
+            if scanner == "rear":
+                with self._mcu_lock:
+                    measured = self.mcu.move_joint(float(q) + head.joint_offset_rad, plan.settle_s)
+                joint = measured - head.joint_offset_rad
+                self._joint_rad = joint
+            else:
+                joint = 0.0
+            if i == 0:
+                joint_start = joint
+            joint_end = joint
+            try:
+                profile = self.capture_profile(head, float(np.clip(joint, self.body.joint_min_rad,
+                                                                    self.body.joint_max_rad)), sweep_id)
+            except CameraError as exc:
+                self._error(f"capture failed at step {i}: {exc}")
+                raise
+            self.publish_profile(profile)
+            n += 1
+            n_points += profile.n_points
+            if (i + 1) % 10 == 0 or i + 1 == len(angles):
+                log.info("sweep %d: %d/%d profiles (%d points)", sweep_id, i + 1, len(angles), n_points)
+        done = SweepDone(
+            robot_id=self.settings.robot_id, boot_id=self.boot_id, sweep_id=sweep_id,
+            scanner=scanner,  # type: ignore[arg-type]
+            first_seq=first_seq, last_seq=max(first_seq, self._seq - 1), profiles=n, points=n_points,
+            frames_dropped=self.counters.frames_dropped - dropped0, start_time_ns=start_ns,
+            duration_s=time.monotonic() - t0, joint_start_rad=joint_start, joint_end_rad=joint_end,
+        )
+        self.outbox.send(self._sweep_key, encode(done))
+        self.counters.sweeps += 1
+        return done
+
+    def park(self) -> None:
+        """Laser off and joint to zero (best effort: errors are logged)."""
+        for scanner in self.heads:
+            try:
+                self._laser(scanner, False)
+            except (LinkError, OSError) as exc:
+                log.warning("could not switch the %s laser off: %s", scanner, exc)
+        if "rear" in self.heads:
+            try:
+                with self._mcu_lock:
+                    self.mcu.move_joint(self.heads["rear"].joint_offset_rad, 0.0)
+                self._joint_rad = 0.0
+            except (LinkError, OSError) as exc:
+                log.warning("could not park the joint: %s", exc)
+
+    # -- status and commands
+
+    def status(self) -> RobotStatus:
+        times = list(self.counters.pair_times)
+        rate = len(times) / sum(times) if times and sum(times) > 0 else 0.0
+        battery_v, temperature_c = 0.0, 25.0
+        try:
+            with self._mcu_lock:
+                st = self.mcu.read_status()
+            battery_v, temperature_c = st.battery_v, st.temperature_c
+        except (LinkError, OSError) as exc:
+            self._error(f"status read failed: {exc}")
+        return RobotStatus(
+            robot_id=self.settings.robot_id, boot_id=self.boot_id, time_ns=time.time_ns(),
+            frame_rate_hz=rate, frames_dropped=self.counters.frames_dropped,
+            profiles_sent=self.counters.profiles, laser_on=self._laser_on,
+            joint_rad=float(np.clip(self._joint_rad, -math.pi / 2, math.pi / 2)),
+            battery_v=max(0.0, battery_v), battery_fraction=float(np.clip((battery_v - 6.0) / 2.4, 0, 1)),
+            temperature_c=temperature_c, last_errors=tuple(self.counters.last_errors),
+        )
+
+    def _error(self, text: str) -> None:
+        log.error("%s", text)
+        self.counters.capture_errors += 1
+        self.counters.last_errors.append(text[:500])
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(self.settings.status_period_s):
+            try:
+                self._status_pub.put(encode(self.status()))
+            except Exception as exc:
+                log.warning("status not published: %s", exc)
+
+    def _on_query(self, query: Any) -> None:
+        key = str(query.key_expr)
+        prefix = keys.cmd_key(self.settings.fleet, self.settings.robot_id, "")
+        command = key[len(prefix):].strip("/") if key.startswith(prefix) else key
+        params = {k: v for k, v in query.parameters.items()} if hasattr(query.parameters, "items") else {}
+        try:
+            reply = self.command(command, params)
+            query.reply(key, json.dumps(reply))
+        except (ValueError, TriscanError, KeyError) as exc:
+            log.warning("command %s rejected: %s", command, exc)
+            query.reply_err(json.dumps({"error": str(exc)}))
+
+    def command(self, command: str, params: dict[str, str]) -> dict[str, Any]:
+        """Execute a command (from a queryable); raises ValueError for bad ones."""
+        if command == "sweep/start":
+            scanner = params.get("scanner", next(iter(self.heads)))
+            self._check_scanner(scanner)
+            plan = SweepPlan.parse(params["sweep"], self.settings.sweep.settle_s) if "sweep" in params else None
+            if plan is not None:
+                plan.angles_rad(self.body)
+            self._jobs.put(("sweep", {"scanner": scanner, "sweep": params.get("sweep", "")}))
+            return {"queued": True, "scanner": scanner, "sweep": str(plan or self.settings.sweep)}
+        if command == "sweep/stop":
+            self._abort_sweep.set()
+            return {"stopping": True}
+        if command == "shot":
+            scanner = params.get("scanner", next(iter(self.heads)))
+            self._check_scanner(scanner)
+            self._jobs.put(("shot", {"scanner": scanner}))
+            return {"queued": True, "scanner": scanner}
+        if command == "laser":
+            scanner = params.get("scanner", next(iter(self.heads)))
+            self._check_scanner(scanner)
+            power = float(params["power_mw"])
+            if not (math.isfinite(power) and 0 <= power <= 5):
+                raise ValueError(f"power_mw: expected 0..5 mW, got {params['power_mw']}")
+            with self._mcu_lock:
+                self.mcu.set_laser(scanner, False, power)
+            return {"scanner": scanner, "power_mw": power}
+        if command == "drive":
+            v, w = float(params.get("v_m_s", 0)), float(params.get("omega_rad_s", 0))
+            if not (math.isfinite(v) and math.isfinite(w)):
+                raise ValueError(f"drive: expected finite v_m_s and omega_rad_s, got {v}, {w}")
+            with self._mcu_lock:
+                if v == 0 and w == 0:
+                    self.mcu.stop()
+                else:
+                    self.mcu.drive(v, w)
+            return {"ok": True, "v_m_s": v, "omega_rad_s": w}
+        if command == "status":
+            st = self.status()
+            return {f.name: getattr(st, f.name) if f.name != "last_errors" else list(st.last_errors)
+                    for f in fields(st)}
+        raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status")
+
+    def _check_scanner(self, scanner: str) -> None:
+        if scanner not in self.heads:
+            raise ValueError(f"scanner: expected one of {sorted(self.heads)}, got {scanner!r}")
+
+    # -- main loop
+
+    def run(self, once: bool) -> int:
+        """Serve commands; with ``once``, run one sweep of every scanner and return."""
+        if once:
+            for scanner in self.heads:
+                if self._stop.is_set():
+                    break
+                self.run_sweep(scanner)
+            return 0
+        while not self._stop.is_set():
+            try:
+                job, params = self._jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                if job == "sweep":
+                    plan = SweepPlan.parse(params["sweep"], self.settings.sweep.settle_s) if params["sweep"] else None
+                    self.run_sweep(params["scanner"], plan)
+                elif job == "shot":
+                    head = self.heads[params["scanner"]]
+                    self.publish_profile(self.capture_profile(head, self._joint_rad if head.scanner == "rear"
+                                                              else 0.0, 0))
+            except (LinkError, ValueError) as exc:
+                self._error(f"{job} failed: {exc}")
+        return 0
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._abort_sweep.set()
+
+    def close(self, drain_s: float = 5.0) -> None:
+        """Park, deliver what can be delivered, keep the rest on disk, undeclare everything."""
+        self._stop.set()
+        self.park()
+        if len(self.outbox.spool) and self._listening():
+            self.outbox.drain(drain_s)
+        self.outbox.close()
+        if len(self.outbox.spool):
+            log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
+                     self.outbox.spool.directory)
+        self._status_thread.join(timeout=2.0)
+        for entity in (self._queryable, self._status_pub, *self._pubs.values(), self._token):
+            try:
+                entity.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from triscan.protocol.session import add_zenoh_args
+
+    p = argparse.ArgumentParser(prog="triscan-agent", description="The triscan robot node.")
+    p.add_argument("--robot", required=True, help="robot id (a key chunk: letters, digits, - and _)")
+    p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
+    p.add_argument("--sim", metavar="SCENE", help="simulated hardware: a scene path or a shipped scene name")
+    p.add_argument("--seed", type=int, default=None, help="simulator seed (default: from the robot id)")
+    p.add_argument("--serial", metavar="PORT", help="the MCU's serial port (device, pty path or pyserial URL)")
+    p.add_argument("--camera", metavar="DEV", help="rear camera: device index, path, video file or GStreamer pipeline")
+    p.add_argument("--camera-front", metavar="DEV", help="front camera, if the robot runs the front scanner")
+    p.add_argument("--scanner", choices=["rear", "front", "both"], default=None,
+                   help="which scanners to run (default: what the robot carries, else rear)")
+    p.add_argument("--calibration", type=Path, metavar="FILE", help="calibration TOML from triscan-calibrate")
+    p.add_argument("--config", dest="agent_config", type=Path, metavar="agent.toml", help="agent settings file")
+    p.add_argument("--sweep", metavar="FROM:TO:STEP", help="sweep plan in degrees (default -30:30:1)")
+    p.add_argument("--settle-ms", type=float, default=None, help="joint settling per step in ms (default 50)")
+    p.add_argument("--spool-dir", type=Path, default=None, help="where unsent profiles wait (default ./spool)")
+    p.add_argument("--spool-max-mb", type=float, default=None, help="spool bound in MB (default 64)")
+    p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
+    p.add_argument("--wait-subscriber-s", type=float, default=0.0,
+                   help="with --once: wait up to this long for a subscriber before scanning into the spool")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
+    add_zenoh_args(p, default_mode="client")
+    return p
+
+
+_AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
+               "flush_frames", "laser_power_mw"}
+
+
+def load_agent_config(path: Path | None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``[agent]`` and ``[stripe]`` tables of an agent.toml (unknown keys are errors)."""
+    if path is None:
+        return {}, {}
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    unknown_tables = set(data) - {"agent", "stripe"}
+    if unknown_tables:
+        raise ValueError(f"{path}: unknown table(s) {sorted(unknown_tables)}: expected [agent] and [stripe]")
+    agent, stripe = dict(data.get("agent", {})), dict(data.get("stripe", {}))
+    bad = set(agent) - _AGENT_KEYS
+    if bad:
+        raise ValueError(f"{path}: unknown key(s) in [agent]: {sorted(bad)}; expected {sorted(_AGENT_KEYS)}")
+    stripe_fields = {f.name for f in fields(StripeConfig)}
+    bad = set(stripe) - stripe_fields
+    if bad:
+        raise ValueError(f"{path}: unknown key(s) in [stripe]: {sorted(bad)}; expected {sorted(stripe_fields)}")
+    return agent, stripe
+
+
+def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSettings:
+    """Merge agent.toml and the flags (flags win)."""
+    agent, stripe = load_agent_config(args.agent_config)
+    settle_s = (args.settle_ms if args.settle_ms is not None else agent.get("settle_ms", 50.0)) / 1e3
+    sweep_text = args.sweep or agent.get("sweep")
+    plan = SweepPlan.parse(sweep_text, settle_s) if sweep_text else replace(SweepPlan(), settle_s=settle_s)
+    if args.scanner == "both":
+        scanners: tuple[str, ...] = ("rear", "front")
+    elif args.scanner:
+        scanners = (args.scanner,)
+    elif "scanners" in agent:
+        scanners = tuple(agent["scanners"])
+    else:
+        scanners = carried
+    spool_mb = args.spool_max_mb if args.spool_max_mb is not None else agent.get("spool_max_mb", 64.0)
+    return AgentSettings(
+        robot_id=keys.check_name(args.robot, "robot id"),
+        fleet=keys.check_name(args.fleet or agent.get("fleet", "default"), "fleet"),
+        scanners=scanners,
+        sweep=plan,
+        spool_dir=Path(args.spool_dir or agent.get("spool_dir", "spool")),
+        spool_max_bytes=int(spool_mb * 1024 * 1024),
+        status_period_s=float(agent.get("status_period_s", 1.0)),
+        flush_frames=int(agent.get("flush_frames", 1)),
+        laser_power_mw=agent.get("laser_power_mw"),
+        stripe=StripeConfig(**stripe),
+    )
+
+
+def make_heads(
+    scanners: tuple[str, ...], cameras: dict[str, CameraSource], geometries: dict[str, ScannerGeometry],
+    calibration_path: Path | None,
+) -> dict[str, ScanHead]:
+    """Scan heads with the nominal model, or the calibrated one for the calibrated scanner."""
+    cal = None
+    if calibration_path is not None:
+        from triscan.agent.calibration import load_calibration
+
+        cal = load_calibration(calibration_path)
+    heads = {}
+    for s in scanners:
+        g = geometries[s]
+        head = ScanHead(s, cameras[s], g, g.camera, g.laser_plane_cam())
+        if cal is not None and getattr(cal, "mount", s) == s:
+            head.camera_model, head.plane_cam = cal.camera, cal.plane_cam
+            head.joint_offset_rad = float(getattr(cal, "joint_offset_rad", 0.0))
+            head.calibration_id = str(cal.id)
+        heads[s] = head
+    return heads
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``triscan-agent``."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format=f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
+    from triscan.protocol.session import open_session
+
+    sim: SimulatedRobot | None = None
+    mcu: SerialMcuLink | None = None
+    cameras: dict[str, CameraSource] = {}
+    agent: Agent | None = None
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+        if agent is not None:
+            agent.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        if args.sim:
+            seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
+            sim = load_sim_factory()(args.sim, args.robot, seed=seed)
+            port, carried = sim.serial_port, sim.scanners
+            settings = settings_from(args, carried)
+            cameras = {s: sim.camera(s) for s in settings.scanners}
+            geometries = {s: sim.geometry(s) for s in settings.scanners}
+        else:
+            if not args.serial or not args.camera:
+                print("triscan-agent: give --sim SCENE, or --serial PORT and --camera DEV", file=sys.stderr)
+                return 2
+            port = args.serial
+            settings = settings_from(args, ("rear",))
+            devs = {"rear": args.camera, "front": args.camera_front}
+            for s in settings.scanners:
+                if not devs[s]:
+                    print(f"triscan-agent: the {s} scanner needs --camera{'-front' if s == 'front' else ''}",
+                          file=sys.stderr)
+                    return 2
+                cameras[s] = OpenCvCamera(str(devs[s]))
+            geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}  # type: ignore[arg-type]
+        heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
+        mcu = SerialMcuLink(port)
+        if settings.laser_power_mw is not None:
+            for s in settings.scanners:
+                mcu.set_laser(s, False, settings.laser_power_mw)
+        with open_session(args) as session:
+            agent = Agent(settings, session, mcu, heads)
+            try:
+                if stop.is_set():
+                    agent.stop()
+                deadline = time.monotonic() + args.wait_subscriber_s
+                while args.once and not agent._listening() and time.monotonic() < deadline and not stop.is_set():
+                    time.sleep(0.05)
+                rc = agent.run(args.once)
+            finally:
+                agent.close()
+        return rc
+    except (ValueError, TriscanError, OSError) as exc:
+        log.error("%s", exc)
+        print(f"triscan-agent: {exc}", file=sys.stderr)
+        return 1 if isinstance(exc, (LinkError, CameraError, PluginError)) else 2
+    finally:
+        if mcu is not None:
+            mcu.close()
+        for cam in cameras.values():
+            cam.close()
+        if sim is not None:
+            sim.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

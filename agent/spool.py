@@ -1,0 +1,119 @@
+"""A bounded on-disk spool: what the agent scanned while nobody listened, kept in order.
+
+Each entry is one encoded message in its own file, named by a monotonically increasing
+number, written to a temporary name and renamed (a crash never leaves half an entry under a
+real name). When the spool exceeds ``max_bytes`` the oldest entries are dropped and counted.
+Entries survive a restart of the agent and are sent first, in order, when a subscriber appears.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+_SUFFIX = ".msg"
+
+
+@dataclass
+class SpoolStats:
+    """Counters of a spool."""
+
+    entries: int = 0
+    bytes: int = 0
+    spooled: int = 0
+    sent: int = 0
+    dropped_oldest: int = 0
+    corrupt: int = 0
+
+
+class Spool:
+    """A directory of pending messages, oldest first.
+
+    Parameters
+    ----------
+    directory : Path
+        Created if missing; entries already there (from an earlier run) are kept.
+    max_bytes : int
+        Bound on the payload bytes held; the oldest entries go first.
+    """
+
+    def __init__(self, directory: Path, max_bytes: int = 64 * 1024 * 1024) -> None:
+        if max_bytes <= 0:
+            raise ValueError(f"spool size: expected > 0 bytes, got {max_bytes}")
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = int(max_bytes)
+        self._lock = threading.Lock()
+        self._entries: list[tuple[int, int]] = []  # (number, size), oldest first
+        for tmp in self.directory.glob("*.tmp"):
+            tmp.unlink(missing_ok=True)  # a write interrupted by a crash
+        for path in sorted(self.directory.glob("*" + _SUFFIX)):
+            try:
+                self._entries.append((int(path.stem), path.stat().st_size))
+            except ValueError:
+                log.warning("spool %s: ignoring a file that is not an entry: %s", self.directory, path.name)
+        self._entries.sort()
+        self._next = self._entries[-1][0] + 1 if self._entries else 0
+        self.stats = SpoolStats(entries=len(self._entries), bytes=sum(s for _, s in self._entries))
+        if self._entries:
+            log.info("spool %s: %d entries (%d bytes) from an earlier run", self.directory,
+                     len(self._entries), self.stats.bytes)
+
+    def _path(self, number: int) -> Path:
+        return self.directory / f"{number:016d}{_SUFFIX}"
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def append(self, payload: bytes) -> None:
+        """Keep ``payload`` (one encoded message) after the entries already held."""
+        with self._lock:
+            number = self._next
+            self._next += 1
+            tmp = self.directory / f"{number:016d}.tmp"
+            tmp.write_bytes(payload)
+            os.replace(tmp, self._path(number))
+            self._entries.append((number, len(payload)))
+            self.stats.bytes += len(payload)
+            self.stats.spooled += 1
+            while self.stats.bytes > self.max_bytes and len(self._entries) > 1:
+                old, size = self._entries.pop(0)
+                self._path(old).unlink(missing_ok=True)
+                self.stats.bytes -= size
+                self.stats.dropped_oldest += 1
+                log.warning("spool %s full (%d bytes): dropped the oldest entry", self.directory, self.max_bytes)
+            self.stats.entries = len(self._entries)
+
+    def peek(self) -> bytes | None:
+        """The oldest entry's payload, or None when empty (unreadable entries are skipped)."""
+        while True:
+            with self._lock:
+                if not self._entries:
+                    return None
+                number, _ = self._entries[0]
+            try:
+                return self._path(number).read_bytes()
+            except OSError as exc:
+                log.error("spool %s: entry %d unreadable (%s): skipped", self.directory, number, exc)
+                with self._lock:
+                    self.stats.corrupt += 1
+                    self._drop_first()
+
+    def pop(self) -> None:
+        """Remove the oldest entry (after it was sent)."""
+        with self._lock:
+            if self._entries:
+                self._drop_first()
+                self.stats.sent += 1
+
+    def _drop_first(self) -> None:
+        number, size = self._entries.pop(0)
+        self._path(number).unlink(missing_ok=True)
+        self.stats.bytes -= size
+        self.stats.entries = len(self._entries)

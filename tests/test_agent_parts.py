@@ -1,0 +1,95 @@
+"""The agent's sweep plans, spool and outbox."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from triscan.agent.kinematics import RobotBody
+from triscan.agent.outbox import Outbox, pack_entry, unpack_entry
+from triscan.agent.spool import Spool
+from triscan.agent.sweep import SweepPlan
+
+
+def test_default_sweep_is_minus30_to_30_in_1deg_with_50ms() -> None:
+    plan = SweepPlan()
+    a = np.degrees(plan.angles_rad(RobotBody()))
+    assert len(a) == 61 and a[0] == pytest.approx(-30) and a[-1] == pytest.approx(30)
+    assert plan.settle_s == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [("-30:30:1", 61), ("10:-10:-5", 5), ("0:7:3", 4), ("5", 1), ("-2.5:2.5:0.5", 11)],
+)
+def test_sweep_parse(text: str, expected: int) -> None:
+    a = np.degrees(SweepPlan.parse(text).angles_rad())
+    assert len(a) == expected
+    assert a[-1] == pytest.approx(float(text.split(":")[1]) if ":" in text else float(text))
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [("a:b:c", "FROM:TO:STEP"), ("0:10:-1", "leading from"), ("0:10:0", "leading from"), ("1:2", "FROM:TO:STEP"),
+     ("nan:1:1", "finite")],
+)
+def test_bad_sweeps(text: str, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        SweepPlan.parse(text)
+
+
+def test_sweep_outside_the_joint_range_is_refused() -> None:
+    with pytest.raises(ValueError, match="joint angle"):
+        SweepPlan.parse("-40:0:5").angles_rad(RobotBody())
+    assert math.degrees(SweepPlan.parse("0:30:30").angles_rad(RobotBody())[-1]) == pytest.approx(30)
+
+
+def test_spool_keeps_order_drops_oldest_and_survives_restart(tmp_path: Path) -> None:
+    spool = Spool(tmp_path / "s", max_bytes=1000)
+    for i in range(30):
+        spool.append(bytes([i]) * 100)
+    assert len(spool) == 10  # 1000 bytes hold ten 100-byte entries
+    assert spool.stats.dropped_oldest == 20
+    (tmp_path / "s" / "0000000000000099.tmp").write_bytes(b"half")  # an interrupted write
+    again = Spool(tmp_path / "s", max_bytes=1000)
+    assert len(again) == 10 and not list((tmp_path / "s").glob("*.tmp"))
+    seen = []
+    while (entry := again.peek()) is not None:
+        seen.append(entry[0])
+        again.pop()
+    assert seen == list(range(20, 30))
+    again.append(b"x")
+    assert Spool(tmp_path / "s").peek() == b"x"
+
+
+def test_entry_packing_and_damage() -> None:
+    assert unpack_entry(pack_entry("triscan/f/robot/r1/profile", b"\x00\x01")) == ("triscan/f/robot/r1/profile",
+                                                                                     b"\x00\x01")
+    with pytest.raises(ValueError, match="truncated"):
+        unpack_entry(b"\x10\x00abc")
+
+
+def test_outbox_spools_while_nobody_listens_then_sends_in_order(tmp_path: Path) -> None:
+    sent: list[tuple[str, bytes]] = []
+    listening = threading.Event()
+    box = Outbox(lambda k, p: sent.append((k, p)), listening.is_set, Spool(tmp_path / "o"))
+    try:
+        for i in range(50):
+            box.send("k", i.to_bytes(2, "little"))
+        assert sent == [] and len(box.spool) == 50
+        listening.set()
+        for i in range(50, 60):  # live messages queue behind the spool, never overtake it
+            box.send("k", i.to_bytes(2, "little"))
+        assert box.drain(5.0)
+        box.send("k", (60).to_bytes(2, "little"))
+        deadline = time.monotonic() + 5
+        while len(sent) < 61 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [int.from_bytes(p, "little") for _, p in sent] == list(range(61))
+    finally:
+        box.close()
