@@ -1,0 +1,74 @@
+"""Key expressions: builders validate names, the parser inverts them."""
+
+from __future__ import annotations
+
+import pytest
+
+from triscan.protocol import KeyExprError, KeyParts, keys
+
+
+def test_builders() -> None:
+    assert keys.profile_key("lab", "r1") == "triscan/lab/robot/r1/profile"
+    assert keys.status_key("lab", "r1") == "triscan/lab/robot/r1/status"
+    assert keys.sweep_key("lab", "r-2.b") == "triscan/lab/robot/r-2.b/sweep"
+    assert keys.alive_key("lab", "r1") == "triscan/lab/robot/r1/alive"
+    assert keys.cmd_key("lab", "r1") == "triscan/lab/robot/r1/cmd/**"
+    assert keys.cmd_key("lab", "r1", "sweep", "start") == "triscan/lab/robot/r1/cmd/sweep/start"
+    assert keys.fusion_key("lab", "obstacles") == "triscan/lab/fusion/obstacles"
+    assert keys.fusion_key("lab", "cloud") == "triscan/lab/fusion/cloud"
+    assert keys.all_robots_key("lab", "profile") == "triscan/lab/robot/*/profile"
+    assert keys.all_robots_key("lab") == "triscan/lab/robot/**"
+
+
+@pytest.mark.parametrize(
+    "bad", ["", "r*", "**", "a/b", "$x", "r?", "r#1", "r 1", " r", "@r", "-r", ".r", "é", "r\n",
+            "x" * 65, None, 3],
+)  # fmt: skip
+def test_names_with_wildcards_separators_or_spaces_are_refused(bad: object) -> None:
+    with pytest.raises(KeyExprError):
+        keys.profile_key("lab", bad)
+    with pytest.raises(KeyExprError):
+        keys.fusion_key(bad, "status")
+    assert not keys.is_valid_name(bad)
+
+
+def test_unknown_topics_are_refused() -> None:
+    with pytest.raises(KeyExprError, match="topic"):
+        keys.robot_key("lab", "r1", "cloud")
+    with pytest.raises(KeyExprError, match="topic"):
+        keys.fusion_key("lab", "profile")
+    with pytest.raises(KeyExprError, match="cmd path"):
+        keys.cmd_key("lab", "r1", "*")
+
+
+@pytest.mark.parametrize(
+    ("key", "parts"),
+    [
+        ("triscan/lab/robot/r1/profile", KeyParts("lab", "robot", "profile", "r1")),
+        ("triscan/f-2/robot/R_9/alive", KeyParts("f-2", "robot", "alive", "R_9")),
+        ("triscan/lab/robot/r1/cmd/sweep/start",
+         KeyParts("lab", "robot", "cmd", "r1", ("sweep", "start"))),
+        ("triscan/lab/fusion/obstacles", KeyParts("lab", "fusion", "obstacles")),
+    ],
+)  # fmt: skip
+def test_parse(key: str, parts: KeyParts) -> None:
+    assert keys.parse_key(key) == parts
+
+
+@pytest.mark.parametrize(
+    "key",
+    ["", "triscan", "other/lab/robot/r1/profile", "triscan/lab/robot/r1", "triscan/lab/robot/*/profile",
+     "triscan/lab/robot/r1/profile/x", "triscan/lab/robot/r1/cmd", "triscan/lab/fusion/profile",
+     "triscan/lab/fusion/status/x", "triscan/l*b/fusion/status", "triscan/lab/robots/r1/profile"],
+)  # fmt: skip
+def test_parse_refuses(key: str) -> None:
+    with pytest.raises(KeyExprError):
+        keys.parse_key(key)
+
+
+def test_builders_and_parser_agree() -> None:
+    for topic in keys.ROBOT_TOPICS:
+        parts = keys.parse_key(keys.robot_key("lab", "r7", topic))
+        assert (parts.fleet, parts.robot, parts.topic) == ("lab", "r7", topic)
+    for topic in keys.FUSION_TOPICS:
+        assert keys.parse_key(keys.fusion_key("lab", topic)).topic == topic
