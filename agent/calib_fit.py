@@ -273,7 +273,7 @@ def fit_intrinsics(
         assert size is not None
         img_pts = [found[n].reshape(-1, 1, 2) for n in names]
         rms, K, dist, rvecs, tvecs, std_int, _, _ = cv2.calibrateCameraExtended(
-            [obj] * len(names), img_pts, size, None, None
+            [obj] * len(names), img_pts, size, None, None  # type: ignore[call-overload]
         )
         res = {}
         for n, r, t in zip(names, rvecs, tvecs, strict=True):
@@ -403,7 +403,7 @@ def plane_to_baseline_tilt(plane_cam: LaserPlane) -> tuple[float, float, float]:
         o = plane_cam.offset_m
     if n[1] < 1e-6:
         raise ValueError(f"laser plane: expected a normal with a y component, got {n.tolist()}")
-    return o / n[1], math.atan2(n[2], n[1]), math.asin(float(np.clip(n[0], -1.0, 1.0)))
+    return float(o / n[1]), math.atan2(n[2], n[1]), math.asin(float(np.clip(n[0], -1.0, 1.0)))
 
 
 # --- two-distance fit (paper equation (4)) ------------------------------------------------------
