@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 import socket
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,6 +194,20 @@ def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
         reliability=zenoh.Reliability.RELIABLE,
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
+
+
+def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
+    """Wait until a subscriber matches ``publisher``; return whether one did in time.
+
+    Samples put before any subscriber matches reach nobody; a publisher that must not lose
+    its first samples (tests, benchmarks, the first Profile of a run) waits here first.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def declare_alive(session: zenoh.Session, fleet: str, robot: str) -> zenoh.LivelinessToken:
