@@ -1,0 +1,338 @@
+"""``triscan-bench stripe``: stripe extraction speed and sub-pixel accuracy.
+
+Measures, in the same run and on one core (``cv2.setNumThreads(1)``, single-threaded BLAS
+asked for through the environment before numpy loads):
+
+- profiles/s of :func:`triscan.agent.stripe.extract_stripe` on single-channel 640x480 uint8
+  ON/OFF pairs, against a naive baseline written here (per column: argmax, then centre of
+  mass over the whole thresholded column — the paper's approach);
+- the sub-pixel RMS error of both against the known centres of synthetic stripes at a
+  realistic noise level (and a few harder conditions);
+- the real Ciclop pair (960x1280 BGR, vertical line): extraction time, with the colour
+  channel extraction timed apart;
+- the paper's pipeline (``tools/paper_pipeline.py``) on the same pairs, for reference.
+
+The synthetic renderer :func:`render_pair` is also used by the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from triscan.agent.stripe import StripeConfig, extract_stripe, select_channel  # noqa: E402
+
+#: the real pair from the Ciclop scanner (vertical line)
+CICLOP_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ciclop" / "laser"
+
+
+@dataclass(frozen=True)
+class SyntheticStripe:
+    """Settings of a synthetic ON/OFF pair with a horizontal Gaussian laser line.
+
+    Attributes
+    ----------
+    width, height : int
+        Frame size, px.
+    amplitude : float
+        Peak of the laser's added light, grey levels (before pixel integration).
+    sigma_px : float
+        Gaussian sigma of the line profile, px (FWHM = 2.355 sigma).
+    noise : float
+        Sigma of the independent Gaussian noise of EACH frame, grey levels.
+    ambient : float
+        Mean ambient level, grey levels; a texture of ±``ambient / 3`` is added.
+    curve_px : float
+        Amplitude of the line's sinusoidal bend across the frame, px.
+    """
+
+    width: int = 640
+    height: int = 480
+    amplitude: float = 120.0
+    sigma_px: float = 1.5
+    noise: float = 2.0
+    ambient: float = 60.0
+    curve_px: float = 40.0
+
+
+def _erf(x: np.ndarray) -> np.ndarray:
+    """Error function of an array (``math.erf`` per element; the band is small)."""
+    return np.vectorize(math.erf, otypes=[np.float64])(x)
+
+
+def render_pair(
+    spec: SyntheticStripe, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render an ON/OFF pair with a known sub-pixel line centre in every column.
+
+    The line profile is a Gaussian integrated over each pixel (pixel ``r`` covers rows
+    ``[r-0.5, r+0.5]``), added to a textured ambient; each frame gets its own noise and is
+    clipped to [0, 255] and rounded, so bright lines saturate as a real sensor does.
+
+    Parameters
+    ----------
+    spec : SyntheticStripe
+        What to render.
+    rng : numpy.random.Generator
+        Source of the random centre offset, texture and noise.
+
+    Returns
+    -------
+    on, off : np.ndarray
+        (H, W) uint8 frames, grey levels.
+    centers : np.ndarray
+        (W,) float64 true line row per column, px.
+    """
+    w, h = spec.width, spec.height
+    x = np.arange(w)
+    phase = rng.uniform(0, 2 * np.pi)
+    centers = (
+        h * 0.5
+        + rng.uniform(-0.5, 0.5)
+        + spec.curve_px * np.sin(2 * np.pi * x / w * 1.3 + phase)
+        + 0.01 * (x - w / 2)
+    )
+    rows = np.arange(h, dtype=np.float64)[:, None]
+    band = np.abs(rows - centers[None, :]) < 8 * spec.sigma_px + 2
+    s2 = math.sqrt(2.0) * spec.sigma_px
+    laser = np.zeros((h, w))
+    r, c = np.nonzero(band)
+    lo = (r - 0.5 - centers[c]) / s2
+    hi = (r + 0.5 - centers[c]) / s2
+    # integral over the pixel of amplitude * exp(-(y - c)^2 / (2 sigma^2))
+    laser[r, c] = spec.amplitude * spec.sigma_px * math.sqrt(math.pi / 2) * (_erf(hi) - _erf(lo))
+    yy, xx = np.mgrid[0:h, 0:w]
+    texture = spec.ambient * (
+        1.0 + (np.sin(xx / 17.0) * np.cos(yy / 23.0) + 0.5 * np.sin((xx + yy) / 7.0)) / 4.5
+    )
+    off = texture + rng.normal(0.0, spec.noise, (h, w))
+    on = texture + laser + rng.normal(0.0, spec.noise, (h, w))
+    to8 = lambda a: np.clip(np.rint(a), 0, 255).astype(np.uint8)  # noqa: E731
+    return to8(on), to8(off), centers
+
+
+def naive_stripe(on: np.ndarray, off: np.ndarray, threshold: float = 10.0) -> np.ndarray:
+    """The naive baseline: per column argmax, then centre of mass over the whole column.
+
+    Parameters
+    ----------
+    on, off : np.ndarray
+        (H, W) uint8 frames, grey levels.
+    threshold : float
+        Grey level below which difference pixels are ignored (and a column with a smaller
+        maximum has no line).
+
+    Returns
+    -------
+    np.ndarray
+        (W,) float64 row of the line per column, px, NaN where no line.
+    """
+    diff = on.astype(np.float32) - off.astype(np.float32)
+    peak = diff.max(axis=0)
+    diff[diff < threshold] = 0.0
+    rows = np.arange(diff.shape[0], dtype=np.float32)[:, None]
+    mass = diff.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = (diff * rows).sum(axis=0) / mass
+    return np.where(peak >= threshold, c, np.nan).astype(np.float64)
+
+
+def rms_error(found: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """RMS of the found-minus-true centres where found, and the fraction found.
+
+    Parameters
+    ----------
+    found, truth : np.ndarray
+        (W,) float64, px; ``found`` NaN where no line.
+
+    Returns
+    -------
+    rms_px : float
+        Root mean square error, px (NaN if nothing was found).
+    found_fraction : float
+        Fraction of columns with a centre.
+    """
+    ok = np.isfinite(found)
+    if not ok.any():
+        return math.nan, 0.0
+    return float(np.sqrt(np.mean((found[ok] - truth[ok]) ** 2))), float(ok.mean())
+
+
+def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.4, repeat: int = 5) -> float:
+    """Best-of-``repeat`` mean time of one call, s (each repeat runs >= min_total_s/repeat)."""
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    one = max(time.perf_counter() - t0, 1e-6)
+    number = max(1, int(min_total_s / repeat / one))
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / number)
+    return best
+
+
+#: accuracy conditions: name -> spec; "realistic" is the headline figure
+CONDITIONS: dict[str, SyntheticStripe] = {
+    "realistic": SyntheticStripe(),
+    "narrow": SyntheticStripe(sigma_px=0.8),
+    "wide": SyntheticStripe(sigma_px=3.0),
+    "noisy": SyntheticStripe(noise=5.0, amplitude=80.0),
+    "dim": SyntheticStripe(amplitude=30.0),
+    "saturated": SyntheticStripe(amplitude=400.0, ambient=80.0),
+}
+
+
+def accuracy(
+    extractor: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    spec: SyntheticStripe,
+    n_pairs: int = 8,
+    seed: int = 1,
+) -> tuple[float, float]:
+    """RMS error, px, and found fraction of an extractor over ``n_pairs`` synthetic pairs."""
+    rng = np.random.default_rng(seed)
+    errs: list[np.ndarray] = []
+    found = 0
+    total = 0
+    for _ in range(n_pairs):
+        on, off, truth = render_pair(spec, rng)
+        c = extractor(on, off)
+        ok = np.isfinite(c)
+        errs.append(c[ok] - truth[ok])
+        found += int(ok.sum())
+        total += c.size
+    e = np.concatenate(errs)
+    return (float(np.sqrt(np.mean(e**2))) if e.size else math.nan), found / total
+
+
+def run(n_pairs: int = 8) -> dict[str, object]:
+    """Run the whole benchmark and return its figures (see the module docstring)."""
+    from triscan.tools.paper_pipeline import paper_stripe
+
+    cv2.setNumThreads(1)
+    cfg = StripeConfig()
+    ours = lambda a, b: extract_stripe(a, b, cfg).centers  # noqa: E731
+    paper = lambda a, b: paper_stripe(a, b).centers  # noqa: E731
+    rng = np.random.default_rng(0)
+    on, off, _ = render_pair(SyntheticStripe(), rng)
+    t_ours = _best_time_s(lambda: extract_stripe(on, off, cfg))
+    t_naive = _best_time_s(lambda: naive_stripe(on, off))
+    t_paper = _best_time_s(lambda: paper_stripe(on, off))
+
+    acc: dict[str, dict[str, float]] = {}
+    for name, spec in CONDITIONS.items():
+        row: dict[str, float] = {}
+        for label, fn in (("ours", ours), ("baseline", naive_stripe), ("paper", paper)):
+            rms, frac = accuracy(fn, spec, n_pairs=n_pairs)
+            row[f"{label}_rms_px"] = rms
+            row[f"{label}_found"] = frac
+        acc[name] = row
+    methods: dict[str, float] = {}
+    for method in ("gauss", "parabola", "com"):
+        mcfg = StripeConfig(method=method)
+        fn = lambda a, b, c=mcfg: extract_stripe(a, b, c).centers  # noqa: E731
+        methods[method] = accuracy(fn, CONDITIONS["realistic"], n_pairs=n_pairs)[0]
+
+    result: dict[str, object] = {
+        "frame": "640x480 uint8 single channel",
+        "pair_us": t_ours * 1e6,
+        "profiles_per_s": 1.0 / t_ours,
+        "baseline_pair_us": t_naive * 1e6,
+        "baseline_profiles_per_s": 1.0 / t_naive,
+        "speedup": t_naive / t_ours,
+        "paper_profiles_per_s": 1.0 / t_paper,
+        "rms_px": acc["realistic"]["ours_rms_px"],
+        "baseline_rms_px": acc["realistic"]["baseline_rms_px"],
+        "paper_rms_px": acc["realistic"]["paper_rms_px"],
+        "realistic": CONDITIONS["realistic"].__dict__,
+        "conditions": acc,
+        "methods_rms_px": methods,
+    }
+    on_path, off_path = CICLOP_DIR / "laser_on.png", CICLOP_DIR / "laser_off.png"
+    if on_path.exists() and off_path.exists():
+        con, coff = cv2.imread(str(on_path)), cv2.imread(str(off_path))
+        vcfg = StripeConfig(vertical=True)
+        ron, roff = select_channel(con, "red"), select_channel(coff, "red")
+        result["real_pair_ms"] = _best_time_s(lambda: extract_stripe(ron, roff, vcfg)) * 1e3
+        result["real_colour_split_ms"] = _best_time_s(
+            lambda: (select_channel(con, "red"), select_channel(coff, "red"))
+        ) * 1e3
+        result["real_pair_bgr_ms"] = _best_time_s(lambda: extract_stripe(con, coff, vcfg)) * 1e3
+        rb_on, rb_off = cv2.transpose(ron), cv2.transpose(roff)
+        result["real_baseline_ms"] = _best_time_s(lambda: naive_stripe(rb_on, rb_off)) * 1e3
+        result["real_found_rows"] = int(np.isfinite(extract_stripe(ron, roff, vcfg).centers).sum())
+    return result
+
+
+def _print_human(r: dict[str, object]) -> None:
+    print(f"stripe extraction, {r['frame']}, one core")
+    print(
+        f"  ours     {r['pair_us']:8.1f} us/pair  {r['profiles_per_s']:8.0f} profiles/s  "
+        f"RMS {r['rms_px']:.4f} px"
+    )
+    print(
+        f"  baseline {r['baseline_pair_us']:8.1f} us/pair  "
+        f"{r['baseline_profiles_per_s']:8.0f} profiles/s  RMS {r['baseline_rms_px']:.4f} px"
+        "  (argmax + centre of mass over the column)"
+    )
+    print(f"  speed-up {r['speedup']:.1f}x; paper pipeline {r['paper_profiles_per_s']:.0f} profiles/s,"
+          f" RMS {r['paper_rms_px']:.4f} px")
+    print("  RMS px (found fraction) per condition:   ours          baseline       paper")
+    conds = r["conditions"]
+    assert isinstance(conds, dict)
+    for name, row in conds.items():
+        print(
+            f"    {name:<10} {row['ours_rms_px']:10.4f} ({row['ours_found']:.2f})"
+            f" {row['baseline_rms_px']:10.4f} ({row['baseline_found']:.2f})"
+            f" {row['paper_rms_px']:10.4f} ({row['paper_found']:.2f})"
+        )
+    methods = r["methods_rms_px"]
+    assert isinstance(methods, dict)
+    print("  sub-pixel method at realistic noise: "
+          + ", ".join(f"{k} {v:.4f} px" for k, v in methods.items()))
+    if "real_pair_ms" in r:
+        print(
+            f"  real Ciclop pair 960x1280: {r['real_pair_ms']:.2f} ms red channel, "
+            f"+{r['real_colour_split_ms']:.2f} ms channel split (BGR in: "
+            f"{r['real_pair_bgr_ms']:.2f} ms); baseline {r['real_baseline_ms']:.2f} ms; "
+            f"{r['real_found_rows']} rows with a line"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``triscan-bench stripe``."""
+    parser = argparse.ArgumentParser(
+        prog="triscan-bench stripe",
+        description="Stripe extraction: profiles/s (one core) and sub-pixel RMS (px) against "
+        "a naive argmax + centre-of-mass baseline measured in the same run.",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--pairs", type=int, default=8, help="synthetic pairs per accuracy condition (default 8)"
+    )
+    args = parser.parse_args(argv)
+    result = run(n_pairs=args.pairs)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        _print_human(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
