@@ -1,0 +1,566 @@
+"""The renderer: what a robot's camera sees with its laser ON and OFF, and the ground truth.
+
+Physics (numbers and why in ``docs/sim.md``):
+
+- **Camera**: the agent's :class:`~triscan.agent.optics.CameraModel` (intrinsics, distortion)
+  at ``base2map(robot pose) @ cam2base(geometry, joint)``; the robot's own cube is left out.
+- **Ambient** (the OFF image, also under the ON image): one ray per pixel, Lambertian shading
+  of a diffuse light ``ambient · ρ · shade(n)``, normalised so a white surface facing the camera
+  shows the scene's ambient grey level; cached per camera pose (it is the expensive part).
+- **Laser**: a fan of ``fan_deg`` from the mounted laser exit, cast as ``n_rays`` rays (not one
+  per pixel); a Gaussian beam across the sheet, thinnest at its focus (1/e² full width
+  ``thickness_m`` at ``focus_m``) widening with Rayleigh length ``rayleigh_m``; irradiance
+  ``P / (fan · r) · √(2/π) / w(r) · cos i``, radiance ``ρ E / π``, grey level
+  ``dn_per_radiance · L``. The first surface a fan ray hits is lit (the laser's shadow
+  follows); a second ray from the camera checks that the camera sees the lit point. Each fan
+  sample is splatted into the image as an anisotropic Gaussian (across the line: the beam's
+  width projected through the surface's slant; along it: the sample spacing), blurred by the
+  lens PSF and pixel area.
+- **Sensor**: :func:`triscan.sim_scenes.sensor.expose` (shot + read noise, 8 bit, saturation).
+- **Motion**: with ``speed_m_s`` the OFF frame is taken one frame period later, the robot
+  having driven along its x axis (its heading).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from triscan.agent.kinematics import RobotBody, base2map, cam2base, invert_transform
+from triscan.agent.optics import CameraModel, ScannerGeometry
+from triscan.sim_scenes.scene import Scene
+from triscan.sim_scenes.sensor import SensorConfig, expose
+from triscan.sim_scenes.world import World
+
+log = logging.getLogger(__name__)
+
+FRAME_PERIOD_S = 1.0 / 30.0
+BACKGROUND_FRACTION = 0.2
+"""Where no surface is hit (beyond the floor) the camera sees a far room at this fraction of the ambient level."""
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    """The line laser (a ``[laser]`` table of a scene overrides any of them).
+
+    Attributes
+    ----------
+    power_mw : float
+        Optical power, mW (1 mW: the paper's class-2 module).
+    fan_deg : float
+        Full fan angle, degrees.
+    focus_m : float
+        Distance of the beam waist from the laser exit, metres.
+    thickness_m : float
+        1/e² full width of the line at the focus, metres (the paper's ≈ 4 mm at 200 mm).
+    rayleigh_m : float
+        Rayleigh length of the (multimode, M² ≈ 100) beam across the sheet, metres.
+    n_rays : float
+        Rays cast along the fan (≈ 3 per image column).
+    dn_per_radiance : float
+        Grey levels at exposure 1 per W m⁻² sr⁻¹ of surface radiance (sensor responsivity at
+        650 nm times exposure time, tuned: ``docs/sim.md``).
+    """
+
+    power_mw: float = 1.0
+    fan_deg: float = 58.0
+    focus_m: float = 0.200
+    thickness_m: float = 0.004
+    rayleigh_m: float = 0.150
+    n_rays: float = 2048
+    dn_per_radiance: float = 110.0
+
+    def __post_init__(self) -> None:
+        for name in ("fan_deg", "focus_m", "thickness_m", "rayleigh_m", "n_rays", "dn_per_radiance"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a number > 0, got {v!r}")
+        if not (isinstance(self.power_mw, int | float) and 0 <= self.power_mw <= 5):
+            raise ValueError(f"power_mw: expected 0 .. 5 mW, got {self.power_mw!r}")
+        if not 1 <= self.fan_deg < 180:
+            raise ValueError(f"fan_deg: expected 1 .. 180 deg, got {self.fan_deg}")
+        if not 16 <= self.n_rays <= 65536:
+            raise ValueError(f"n_rays: expected 16 .. 65536, got {self.n_rays}")
+
+    def beam_radius_m(self, r_m: np.ndarray) -> np.ndarray:
+        """1/e² half width of the line at distance ``r_m`` (N,) from the laser exit, metres."""
+        w0 = self.thickness_m / 2.0
+        return w0 * np.sqrt(1.0 + ((np.asarray(r_m) - self.focus_m) / self.rayleigh_m) ** 2)
+
+
+@dataclass(frozen=True, eq=False)
+class Truth:
+    """Ground truth of one laser-ON frame (one entry per image column).
+
+    Attributes
+    ----------
+    rows_px : ndarray, shape (W,)
+        True sub-pixel row of the line's centre in each column; NaN where no line is seen.
+    points_cam, points_base, points_map : ndarray, shape (W, 3)
+        The true 3-D point of the line in each column: camera optical frame, base_link, map;
+        metres; NaN where no line.
+    object_id : ndarray, shape (W,)
+        Index into ``labels`` of the object hit in each column, -1 where no line.
+    triangle : ndarray, shape (W,)
+        World-mesh triangle (the face) hit in each column, -1 where no line.
+    amplitude_dn : ndarray, shape (W,)
+        Expected peak of the line above ambient, grey levels before noise and clipping.
+    labels : tuple of str
+        Object names (``World.labels``).
+    cam2base, base2map : ndarray, shape (4, 4)
+        The camera pose of the frame.
+    joint_rad : float
+    samples_map : ndarray, shape (M, 3)
+        Every lit point the camera sees (fan samples), map frame, metres.
+    """
+
+    rows_px: np.ndarray
+    points_cam: np.ndarray
+    points_base: np.ndarray
+    points_map: np.ndarray
+    object_id: np.ndarray
+    triangle: np.ndarray
+    amplitude_dn: np.ndarray
+    labels: tuple[str, ...]
+    cam2base: np.ndarray
+    base2map: np.ndarray
+    joint_rad: float
+    samples_map: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(W,) bool, columns with a line."""
+        return np.isfinite(self.rows_px)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """JSON form: mm and px, ``null`` where no line."""
+
+        def col(a: np.ndarray, scale: float, nd: int) -> list[Any]:
+            return [None if not math.isfinite(x) else round(float(x) * scale, nd) for x in a]
+
+        return {
+            "rows_px": col(self.rows_px, 1.0, 4),
+            "points_cam_mm": [col(self.points_cam[:, i], 1000.0, 3) for i in range(3)],
+            "points_base_mm": [col(self.points_base[:, i], 1000.0, 3) for i in range(3)],
+            "object": [self.labels[i] if i >= 0 else None for i in self.object_id.tolist()],
+            "triangle": self.triangle.tolist(),
+            "amplitude_dn": col(self.amplitude_dn, 1.0, 2),
+            "cam2base": np.round(self.cam2base, 6).tolist(),
+            "base2map": np.round(self.base2map, 6).tolist(),
+            "joint_deg": round(math.degrees(self.joint_rad), 4),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class FramePair:
+    """A laser-ON and a laser-OFF frame and the truth of the ON frame.
+
+    ``on`` and ``off`` are uint8 (H, W) grey (the red channel the agent uses) or (H, W, 3) BGR.
+    """
+
+    on: np.ndarray
+    off: np.ndarray
+    truth: Truth
+
+
+def _empty_truth(W: int, labels: tuple[str, ...], c2b: np.ndarray, b2m: np.ndarray, q: float) -> Truth:
+    nan3 = np.full((W, 3), np.nan)
+    return Truth(np.full(W, np.nan), nan3, nan3.copy(), nan3.copy(), np.full(W, -1), np.full(W, -1),
+                 np.zeros(W), labels, c2b, b2m, q)
+
+
+class Renderer:
+    """Renders one robot's scanner in a scene.
+
+    Parameters
+    ----------
+    scene : Scene
+    robot_id : str
+    scanner : "front", "rear" or None
+        None: the robot's default scanner.
+    seed : int
+        Seeds the sensor noise: the same seed and calls give the same frames.
+    camera : CameraModel, optional
+        Replace the default OV7670 model (e.g. a calibrated one with distortion).
+    sensor, laser : settings, optional
+        Replace the scene's ``[sensor]`` / ``[laser]`` settings.
+    world : World, optional
+        Share one world between renderers of the same scene.
+    ambient_step : int
+        The ambient (OFF) image is ray cast on a grid of every ``ambient_step`` pixels and
+        interpolated (2: a quarter of the rays; the ambient is smooth and cancels in ON − OFF).
+    """
+
+    def __init__(
+        self, scene: Scene, robot_id: str, scanner: str | None = None, seed: int = 0, *,
+        camera: CameraModel | None = None, sensor: SensorConfig | None = None,
+        laser: LaserConfig | None = None, world: World | None = None, body: RobotBody = RobotBody(),
+        cache_size: int = 8, ambient_step: int = 2,
+    ) -> None:
+        self.scene = scene
+        self.robot = scene.robot(robot_id)
+        self.scanner = self.robot.scanner if scanner is None else scanner
+        if self.scanner not in self.robot.scanners:
+            raise ValueError(f"robot {robot_id}: expected a scanner in {list(self.robot.scanners)}, got {scanner!r}")
+        geometry = self.robot.geometry(self.scanner)
+        self.geometry: ScannerGeometry = geometry if camera is None else replace(geometry, camera=camera)
+        self.body = body
+        self.sensor = sensor if sensor is not None else SensorConfig(**scene.sensor)
+        if laser is None:
+            laser = LaserConfig(**scene.laser)
+            if self.robot.laser_power_mw is not None and self.scanner == self.robot.scanner:
+                laser = replace(laser, power_mw=self.robot.laser_power_mw)
+        self.laser = laser
+        self.world = world if world is not None else World(scene, body)
+        self._caster = self.world.caster(exclude_robot=self.robot.id)
+        self.rng = np.random.default_rng(seed)
+        cam = self.geometry.camera
+        self.width_px, self.height_px = cam.width_px, cam.height_px
+        if ambient_step not in (1, 2, 4) or cam.width_px % ambient_step or cam.height_px % ambient_step:
+            raise ValueError(f"ambient_step: expected 1, 2 or 4 dividing the image size, got {ambient_step}")
+        self._amb_step = ambient_step
+        k = ambient_step
+        vv, uu = np.mgrid[0 : cam.height_px // k, 0 : cam.width_px // k]
+        uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64) * k + (k - 1) / 2.0
+        rays = cam.pixels_to_rays(uv)
+        self._pixel_rays_cam = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
+        self._ambient_cache: OrderedDict[tuple[float, ...], np.ndarray] = OrderedDict()
+        self._cache_size = cache_size
+        n = int(self.laser.n_rays)
+        half = math.radians(self.laser.fan_deg) / 2.0
+        self._fan_phi = np.linspace(-half, half, n)
+        d = self.geometry.laser_direction_cam
+        self._fan_dirs_cam = (np.cos(self._fan_phi)[:, None] * d[None, :]
+                              + np.sin(self._fan_phi)[:, None] * np.array([1.0, 0.0, 0.0])[None, :])
+        self._plane_normal_cam = self.geometry.laser_plane_cam().normal
+
+    # --- poses -----------------------------------------------------------------------------
+
+    def base2map(self, pose: tuple[float, float, float] | None = None) -> np.ndarray:
+        """base_link to map at ``pose = (x_m, y_m, yaw_rad)``; None: the scene's pose."""
+        if pose is None:
+            pose = (self.robot.x_m, self.robot.y_m, self.robot.yaw_rad)
+        return base2map(*pose)
+
+    def cam2base(self, joint_rad: float = 0.0) -> np.ndarray:
+        return cam2base(self.geometry, joint_rad if self.geometry.mount == "rear" else 0.0, self.body)
+
+    # --- ambient ---------------------------------------------------------------------------
+
+    def ambient_dn(self, cam2map: np.ndarray) -> np.ndarray:
+        """Expected ambient image (H, W) float32 in grey levels at ``cam2map`` (cached per pose)."""
+        key = tuple(np.round(cam2map[:3, :].ravel(), 9).tolist())
+        img = self._ambient_cache.get(key)
+        if img is not None:
+            self._ambient_cache.move_to_end(key)
+            return img
+        R, t = cam2map[:3, :3].astype(np.float32), cam2map[:3, 3]
+        dirs = self._pixel_rays_cam @ R.T
+        hits = self._caster.cast(t, dirs)
+        cos_view = np.clip(-np.einsum("ij,ij->i", hits.normal, dirs), 0.0, 1.0)
+        shade = (0.25 * (1.0 + hits.normal[:, 2]) + 0.5 * cos_view) / 0.75
+        level = np.float32(self.scene.ambient)
+        img = np.where(hits.hit, level * hits.reflectivity * shade, level * BACKGROUND_FRACTION)
+        k = self._amb_step
+        img = img.reshape(self.height_px // k, self.width_px // k).astype(np.float32)
+        if k > 1:
+            img = cv2.resize(img, (self.width_px, self.height_px), interpolation=cv2.INTER_LINEAR)
+        if self.sensor.psf_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.sensor.psf_sigma_px)
+        self._ambient_cache[key] = img
+        if len(self._ambient_cache) > self._cache_size:
+            self._ambient_cache.popitem(last=False)
+        return img
+
+    # --- laser -----------------------------------------------------------------------------
+
+    def laser_dn(
+        self, cam2map: np.ndarray, power_mw: float | None = None, c2b: np.ndarray | None = None,
+        b2m: np.ndarray | None = None, joint_rad: float = 0.0,
+    ) -> tuple[np.ndarray, Truth]:
+        """Expected laser image (H, W) float32 in grey levels above ambient, and its truth."""
+        W, H = self.width_px, self.height_px
+        c2b = np.eye(4) if c2b is None else c2b
+        b2m = cam2map if b2m is None else b2m
+        power_w = (self.laser.power_mw if power_mw is None else power_mw) * 1e-3
+        img = np.zeros(H * W, dtype=np.float32)
+        truth = _empty_truth(W, tuple(self.world.labels), c2b, b2m, joint_rad)
+        if power_w <= 0:
+            return img.reshape(H, W), truth
+        R, t = cam2map[:3, :3], cam2map[:3, 3]
+        origin = R @ self.geometry.laser_origin_cam + t
+        dirs = self._fan_dirs_cam @ R.T
+        hits = self._caster.cast(origin, dirs)
+        P = origin + np.where(hits.hit, hits.t_m, 1.0)[:, None] * dirs
+        # camera visibility: the lit point must be the first thing on the camera's ray
+        v = P - t
+        dist = np.linalg.norm(v, axis=1)
+        ok = hits.hit & (dist > 1e-4)
+        u_dirs = np.where(ok[:, None], v / np.where(ok, dist, 1.0)[:, None], dirs)
+        seen = self._caster.cast(t, u_dirs)
+        ok &= seen.t_m >= dist - 5e-4
+        P_cam = (P - t) @ R
+        ok &= P_cam[:, 2] > 1e-4
+        cam = self.geometry.camera
+        uv = np.full((len(P), 2), np.nan)
+        if ok.any():
+            uv[ok] = cam.project(P_cam[ok])
+        ok &= np.isfinite(uv[:, 0]) & (uv[:, 0] > -3) & (uv[:, 0] < W + 2) & (uv[:, 1] > -20) & (uv[:, 1] < H + 19)
+        # physics of the lit spot
+        r = hits.t_m
+        w = self.laser.beam_radius_m(np.where(ok, r, self.laser.focus_m))
+        cos_i = np.clip(-np.einsum("ij,ij->i", hits.normal, dirs), 0.0, 1.0)
+        fan = math.radians(self.laser.fan_deg)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            E = power_w / (fan * r) * math.sqrt(2.0 / math.pi) / w * cos_i
+        amp = np.where(ok, self.laser.dn_per_radiance * hits.reflectivity * E / math.pi, 0.0)
+        ok &= amp > 1e-3
+        # across the line: the beam's sigma (w/2) on the slanted surface, projected
+        nL = R @ self._plane_normal_cam
+        ndot = hits.normal @ nL
+        tang = nL[None, :] - ndot[:, None] * hits.normal
+        tnorm = np.maximum(np.linalg.norm(tang, axis=1), 0.05)
+        sig_surf = (w / 2.0) / tnorm
+        P2_cam = ((P + tang / tnorm[:, None] * sig_surf[:, None]) - t) @ R
+        e = np.full_like(uv, np.nan)
+        if ok.any():
+            e[ok] = cam.project(P2_cam[ok]) - uv[ok]
+        ok &= np.isfinite(e[:, 0])
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return img.reshape(H, W), truth
+        # segments: neighbouring fan samples on the same surface
+        Pk, nk = P[idx], hits.normal[idx]
+        step = np.linalg.norm(np.diff(Pk, axis=0), axis=1)
+        dphi = float(self._fan_phi[1] - self._fan_phi[0]) if len(self._fan_phi) > 1 else 1.0
+        same = (
+            (np.diff(idx) == 1)
+            & (hits.object_id[idx][1:] == hits.object_id[idx][:-1])
+            & (np.einsum("ij,ij->i", nk[1:], nk[:-1]) > 0.995)
+            & (step < np.maximum(3e-3, 6.0 * r[idx][1:] * dphi))
+        )
+        seg = np.concatenate([[0], np.cumsum(~same)])
+        uvk = uv[idx]
+        prev_same = np.concatenate([[False], same])
+        next_same = np.concatenate([same, [False]])
+        i_prev = np.where(prev_same, np.arange(len(idx)) - 1, np.arange(len(idx)))
+        i_next = np.where(next_same, np.arange(len(idx)) + 1, np.arange(len(idx)))
+        chord = uvk[i_next] - uvk[i_prev]
+        span = np.maximum(i_next - i_prev, 1)
+        ds = np.linalg.norm(chord, axis=1) / span
+        alone = (i_next == i_prev)
+        ds = np.where(alone, 1.0, ds)
+        a = np.where(alone[:, None], np.array([1.0, 0.0]),
+                     chord / np.maximum(np.linalg.norm(chord, axis=1), 1e-12)[:, None])
+        b = np.column_stack([-a[:, 1], a[:, 0]])
+        ek = e[idx]
+        sig_perp = np.maximum(np.abs(ek[:, 0] * a[:, 1] - ek[:, 1] * a[:, 0]), 0.05)
+        blur2 = self.sensor.psf_sigma_px**2 + 1.0 / 12.0
+        sp = np.sqrt(sig_perp**2 + blur2)
+        sa = np.sqrt(np.maximum(ds, 0.3) ** 2 + blur2)
+        peak = amp[idx] * sig_perp / sp  # the blur spreads the same energy wider
+        steep = self._columns(img, seg, uvk, a, sp, peak)
+        if steep.any():  # near-vertical pieces of line and lone samples: 2-D splats
+            weight = peak * ds / (math.sqrt(2.0 * math.pi) * sa)
+            k = np.flatnonzero(steep)
+            self._splat(img, uvk[k], a[k], b[k], sp[k], sa[k], weight[k])
+        self._fill_truth(truth, idx, seg, uvk, P_cam, P, hits, peak, c2b)
+        object.__setattr__(truth, "samples_map", P[idx])
+        return img.reshape(H, W), truth
+
+    def _columns(self, img: np.ndarray, seg: np.ndarray, uvk: np.ndarray, a: np.ndarray,
+                 sp: np.ndarray, peak: np.ndarray) -> np.ndarray:
+        """Add the line column by column where it is not steep; return the samples left to splat.
+
+        Between neighbouring samples of a segment, each image column crossed gets a vertical
+        Gaussian (sigma ``sp / |a_x|``, the ridge's cross-section seen along the column).
+        """
+        W, H = self.width_px, self.height_px
+        n = len(uvk)
+        pair = np.flatnonzero(seg[1:] == seg[:-1])
+        chord = uvk[pair + 1] - uvk[pair]
+        lat = np.abs(chord[:, 0]) / np.maximum(np.linalg.norm(chord, axis=1), 1e-12)
+        flat_pair = lat >= 0.3
+        covered = np.zeros(n, dtype=bool)
+        covered[pair[flat_pair]] = True
+        covered[pair[flat_pair] + 1] = True
+        pair = pair[flat_pair]
+        if pair.size:
+            ua, ub = uvk[pair, 0], uvk[pair + 1, 0]
+            lo = np.maximum(np.ceil(np.minimum(ua, ub)).astype(np.int64), 0)
+            hi = np.minimum(np.floor(np.maximum(ua, ub) - 1e-9).astype(np.int64), W - 1)
+            cnt = np.maximum(hi - lo + 1, 0)
+            rep = np.repeat(np.arange(pair.size), cnt)
+            if rep.size:
+                cols = lo[rep] + (np.arange(rep.size) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+                i0, i1 = pair[rep], pair[rep] + 1
+                s = (cols - ua[rep]) / (ub[rep] - ua[rep])
+                v = uvk[i0, 1] + s * (uvk[i1, 1] - uvk[i0, 1])
+                ax = np.maximum(np.abs(a[i0, 0] + s * (a[i1, 0] - a[i0, 0])), 0.3)
+                sv = (sp[i0] + s * (sp[i1] - sp[i0])) / ax
+                pk = peak[i0] + s * (peak[i1] - peak[i0])
+                rv = int(min(math.ceil(3.5 * float(sv.max())), 80))
+                dv = np.arange(-rv, rv + 1)
+                rows = np.rint(v).astype(np.int64)[:, None] + dv[None, :]
+                g = np.exp(-0.5 * ((rows - v[:, None]) / sv[:, None]) ** 2) * pk[:, None]
+                inside = (rows >= 0) & (rows < H)
+                img += np.bincount((rows * W + cols[:, None])[inside], weights=g[inside],
+                                   minlength=H * W).astype(np.float32)
+        return ~covered
+
+    def _splat(self, img: np.ndarray, uv: np.ndarray, a: np.ndarray, b: np.ndarray,
+               sp: np.ndarray, sa: np.ndarray, weight: np.ndarray) -> None:
+        """Add anisotropic Gaussians (centres uv (N, 2), along a / across b) into img (H*W,)."""
+        W, H = self.width_px, self.height_px
+        ext_v = 3.5 * np.sqrt((sp * b[:, 1]) ** 2 + (sa * a[:, 1]) ** 2)
+        ext_u = 3.5 * np.sqrt((sp * b[:, 0]) ** 2 + (sa * a[:, 0]) ** 2)
+        rv = int(min(math.ceil(float(ext_v.max())), 60))
+        ru = int(min(math.ceil(float(ext_u.max())), 60))
+        u0 = np.rint(uv[:, 0]).astype(np.int64)
+        v0 = np.rint(uv[:, 1]).astype(np.int64)
+        dv, du = np.mgrid[-rv : rv + 1, -ru : ru + 1]
+        dv = dv.ravel().astype(np.float32)
+        du = du.ravel().astype(np.float32)
+        chunk = max(1, 600_000 // dv.size)
+        for s in range(0, len(uv), chunk):
+            sl = slice(s, s + chunk)
+            cu = (u0[sl, None] + du[None, :].astype(np.int64))
+            cv = (v0[sl, None] + dv[None, :].astype(np.int64))
+            xu = cu - uv[sl, 0:1]
+            xv = cv - uv[sl, 1:2]
+            along = xu * a[sl, 0:1] + xv * a[sl, 1:2]
+            across = xu * b[sl, 0:1] + xv * b[sl, 1:2]
+            g = np.exp(-0.5 * ((along / sa[sl, None]) ** 2 + (across / sp[sl, None]) ** 2)) * weight[sl, None]
+            inside = (cu >= 0) & (cu < W) & (cv >= 0) & (cv < H) & (g > 1e-4)
+            img += np.bincount((cv * W + cu)[inside], weights=g[inside], minlength=H * W).astype(np.float32)
+
+    def _fill_truth(self, truth: Truth, idx: np.ndarray, seg: np.ndarray, uvk: np.ndarray,
+                    P_cam: np.ndarray, P_map: np.ndarray, hits: Any, peak: np.ndarray, c2b: np.ndarray) -> None:
+        """Per column: interpolate the brightest segment crossing it (fan samples ~3 per column)."""
+        W = self.width_px
+        pair = np.flatnonzero(seg[1:] == seg[:-1])
+        best = np.full(W, -np.inf)
+        if pair.size:
+            i0, i1 = pair, pair + 1
+            ua, ub = uvk[i0, 0], uvk[i1, 0]
+            lo = np.ceil(np.minimum(ua, ub)).astype(np.int64)
+            hi = np.floor(np.maximum(ua, ub) - 1e-9).astype(np.int64)
+            # a column exactly on a sample belongs to the pair starting there
+            lo = np.maximum(lo, 0)
+            hi = np.minimum(hi, W - 1)
+            n = np.maximum(hi - lo + 1, 0)
+            rep = np.repeat(np.arange(pair.size), n)
+            if rep.size:
+                cols = lo[rep] + (np.arange(rep.size) - np.repeat(np.cumsum(n) - n, n))
+                du = ub[rep] - ua[rep]
+                s = np.where(np.abs(du) > 1e-12, (cols - ua[rep]) / np.where(np.abs(du) > 1e-12, du, 1.0), 0.0)
+                g0, g1 = idx[i0[rep]], idx[i1[rep]]
+                Pc = P_cam[g0] + s[:, None] * (P_cam[g1] - P_cam[g0])
+                Pm = P_map[g0] + s[:, None] * (P_map[g1] - P_map[g0])
+                amp = peak[i0[rep]] + s * (peak[i1[rep]] - peak[i0[rep]])
+                order = np.argsort(amp, kind="stable")  # brightest written last wins
+                cols, Pc, Pm, amp, g0 = cols[order], Pc[order], Pm[order], amp[order], g0[order]
+                truth.points_cam[cols] = Pc
+                truth.points_map[cols] = Pm
+                truth.amplitude_dn[cols] = amp
+                truth.object_id[cols] = hits.object_id[g0]
+                truth.triangle[cols] = hits.triangle[g0]
+                best[cols] = amp
+        v = np.isfinite(truth.points_cam[:, 0])
+        if v.any():
+            uv = self.geometry.camera.project(truth.points_cam[v])
+            rows = uv[:, 1]
+            inside = (rows >= -0.5) & (rows <= self.height_px - 0.5)
+            cols_v = np.flatnonzero(v)
+            truth.rows_px[cols_v[inside]] = rows[inside]
+            out = cols_v[~inside]
+            truth.points_cam[out] = np.nan
+            truth.points_map[out] = np.nan
+            truth.object_id[out] = -1
+            truth.triangle[out] = -1
+            truth.amplitude_dn[out] = 0.0
+            vv = np.isfinite(truth.points_cam[:, 0])
+            truth.points_base[vv] = truth.points_cam[vv] @ c2b[:3, :3].T + c2b[:3, 3]
+
+    # --- frames ----------------------------------------------------------------------------
+
+    def expected_dn(
+        self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
+        power_mw: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, Truth]:
+        """Noise-free ambient and laser images (H, W) float32 in grey levels, and the truth."""
+        c2b = self.cam2base(joint_rad)
+        b2m = self.base2map(pose)
+        c2m = b2m @ c2b
+        amb = self.ambient_dn(c2m)
+        if laser_on:
+            las, truth = self.laser_dn(c2m, power_mw, c2b, b2m, joint_rad)
+        else:
+            las = np.zeros_like(amb)
+            truth = _empty_truth(self.width_px, tuple(self.world.labels), c2b, b2m, joint_rad)
+        return amb, las, truth
+
+    def _expose(self, amb: np.ndarray, las: np.ndarray, color: str) -> np.ndarray:
+        if color == "grey":
+            return expose(amb + las, self.rng, self.sensor)
+        stack = np.stack([amb, amb, amb + las], axis=-1)  # BGR: the 650 nm line is red only
+        return expose(stack, self.rng, self.sensor)
+
+    def render_frame(
+        self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
+        power_mw: float | None = None, color: str = "grey",
+    ) -> tuple[np.ndarray, Truth]:
+        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth."""
+        _check_color(color)
+        amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
+        return self._expose(amb, las, color), truth
+
+    def render_pair(
+        self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
+        speed_m_s: float = 0.0, frame_dt_s: float = FRAME_PERIOD_S, power_mw: float | None = None,
+        color: str = "grey",
+    ) -> FramePair:
+        """A laser-ON frame then a laser-OFF frame (``laser_on=False``: both OFF).
+
+        Parameters
+        ----------
+        joint_rad : float
+            Bending-joint angle (rear scanner), radians.
+        pose : (x_m, y_m, yaw_rad), optional
+            Robot pose in map; None: the scene's.
+        speed_m_s : float
+            Robot speed along its heading; the OFF frame is ``frame_dt_s`` later.
+        color : "grey" or "bgr"
+        """
+        _check_color(color)
+        if pose is None:
+            pose = (self.robot.x_m, self.robot.y_m, self.robot.yaw_rad)
+        amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
+        on = self._expose(amb, las, color)
+        if speed_m_s != 0.0:
+            x, y, yaw = pose
+            step = speed_m_s * frame_dt_s
+            pose_off = (x + step * math.cos(yaw), y + step * math.sin(yaw), yaw)
+            amb_off = self.ambient_dn(self.base2map(pose_off) @ self.cam2base(joint_rad))
+        else:
+            amb_off = amb
+        off = self._expose(amb_off, np.zeros_like(amb_off), color)
+        return FramePair(on, off, truth)
+
+    def cam2map(self, joint_rad: float = 0.0, pose: tuple[float, float, float] | None = None) -> np.ndarray:
+        """Camera optical frame to map."""
+        return self.base2map(pose) @ self.cam2base(joint_rad)
+
+    def map2cam(self, joint_rad: float = 0.0, pose: tuple[float, float, float] | None = None) -> np.ndarray:
+        return invert_transform(self.cam2map(joint_rad, pose))
+
+
+def _check_color(color: str) -> None:
+    if color not in ("grey", "bgr"):
+        raise ValueError(f"color: expected 'grey' or 'bgr', got {color!r}")
