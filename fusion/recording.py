@@ -1,0 +1,304 @@
+"""Recording of the incoming Profile stream to an MCAP file, and reading it back.
+
+MCAP (https://mcap.dev) is the robotics log container: ``mcap`` CLI, Foxglove and the ``mcap``
+Python readers open our files. Each Zenoh key expression is one MCAP channel (topic = the key);
+each message is the encoded Profile exactly as received (opaque bytes), ``log_time`` = the
+receive time in ns since the Unix epoch.
+
+Crash safety: messages go into chunks (zstd-compressed, CRC-checked) that are written out when
+they reach ``chunk_size`` bytes, when ``flush_interval_s`` has passed since the last write, and
+on :meth:`Recorder.flush`. Whatever was written survives the process dying; only the chunk being
+filled is lost. A file that was not closed has no MCAP footer: :func:`iter_recording` still
+yields every message before the end and then says where the file stops.
+
+The recorder is thread-safe (one lock around each append), so Zenoh callbacks may call it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from types import TracebackType
+
+from triscan.protocol.errors import TriscanError
+
+log = logging.getLogger(__name__)
+
+#: MCAP profile field of our files
+MCAP_PROFILE = "triscan"
+#: default channel message encoding: the protocol package's Profile encoding, opaque here
+DEFAULT_MESSAGE_ENCODING = "triscan.profile"
+#: the largest single record the reader accepts before calling the file corrupt, bytes
+MAX_RECORD_BYTES = 256 * 1024 * 1024
+
+
+class RecordingError(TriscanError):
+    """A recording is damaged or truncated.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The file.
+    offset : int
+        Byte offset where the damage starts (the end of the last good record).
+    messages_read : int
+        Messages yielded before the damage.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], offset: int, messages_read: int, reason: str):
+        self.path = Path(path)
+        self.offset = int(offset)
+        self.messages_read = int(messages_read)
+        super().__init__(
+            f"recording {self.path}: {reason} at byte offset {self.offset} "
+            f"(after {self.messages_read} good messages)"
+        )
+
+
+class Recorder:
+    """Append received messages to an MCAP recording.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The ``.mcap`` file to create.
+    overwrite : bool
+        Replace an existing file; otherwise an existing file raises ``FileExistsError``.
+    chunk_size : int
+        Uncompressed chunk size that triggers a write, bytes.
+    flush_interval_s : float
+        Longest time a message waits in the open chunk before being written, s (checked on
+        each append; call :meth:`flush` when the stream stops).
+    compression : {"zstd", "lz4", "none"}
+        Chunk compression.
+    message_encoding : str
+        MCAP message encoding of the channels (the Profile encoding's name).
+    metadata : mapping of str to str, optional
+        Stored as an MCAP metadata record named ``triscan`` (e.g. fleet, software version).
+    fsync : bool
+        Also ``fsync`` on every flush (survives a power cut, not only a process crash).
+
+    Examples
+    --------
+    >>> with Recorder("run.mcap") as rec:          # doctest: +SKIP
+    ...     rec.append("triscan/f/robot/r1/profile", payload, time.time_ns())
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        overwrite: bool = False,
+        chunk_size: int = 256 * 1024,
+        flush_interval_s: float = 1.0,
+        compression: str = "zstd",
+        message_encoding: str = DEFAULT_MESSAGE_ENCODING,
+        metadata: Mapping[str, str] | None = None,
+        fsync: bool = False,
+    ) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                 "none": CompressionType.NONE}
+        if compression not in kinds:
+            raise ValueError(f"expected compression in {sorted(kinds)}, got {compression!r}")
+        if chunk_size <= 0:
+            raise ValueError(f"expected chunk_size > 0 (bytes), got {chunk_size}")
+        if not flush_interval_s > 0:
+            raise ValueError(f"expected flush_interval_s > 0 (s), got {flush_interval_s}")
+        self.path = Path(path)
+        self._file = open(self.path, "wb" if overwrite else "xb")  # closed by close()
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=kinds[compression])
+        self._writer.start(profile=MCAP_PROFILE, library="triscan")
+        if metadata:
+            self._writer.add_metadata("triscan", {str(k): str(v) for k, v in metadata.items()})
+        self._encoding = message_encoding
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._lock = threading.Lock()
+        self._flush_interval_ns = int(flush_interval_s * 1e9)
+        self._last_flush_ns = time.monotonic_ns()
+        self._fsync = fsync
+        self._closed = False
+        self.messages = 0
+        self.bytes_in = 0
+
+    def append(self, key: str, data: bytes, time_ns: int | None = None) -> None:
+        """Record one message.
+
+        Parameters
+        ----------
+        key : str
+            The Zenoh key expression it arrived on (the MCAP topic).
+        data : bytes
+            The encoded message, as received.
+        time_ns : int, optional
+            Receive time, ns since the Unix epoch (now when omitted).
+        """
+        if not key:
+            raise ValueError("expected a non-empty key expression, got ''")
+        stamp = time.time_ns() if time_ns is None else int(time_ns)
+        if stamp < 0:
+            raise ValueError(f"expected time_ns >= 0, got {stamp}")
+        payload = bytes(data)
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"recording {self.path} is closed")
+            channel = self._channels.get(key)
+            if channel is None:
+                channel = self._writer.register_channel(key, self._encoding, schema_id=0)
+                self._channels[key] = channel
+                self._sequence[channel] = 0
+            seq = self._sequence[channel]
+            self._sequence[channel] = seq + 1
+            self._writer.add_message(channel, log_time=stamp, data=payload,
+                                     publish_time=stamp, sequence=seq & 0xFFFFFFFF)
+            self.messages += 1
+            self.bytes_in += len(payload)
+            now = time.monotonic_ns()
+            if now - self._last_flush_ns >= self._flush_interval_ns:
+                self._flush_locked(now)
+
+    def _flush_locked(self, now_ns: int) -> None:
+        self._writer.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+        self._last_flush_ns = now_ns
+
+    def flush(self) -> None:
+        """Write the open chunk and everything buffered to the file."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked(time.monotonic_ns())
+
+    def close(self) -> None:
+        """Write the MCAP summary and footer and close the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+                self._file.flush()
+                if self._fsync:
+                    os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+        log.info("recording %s closed: %d messages, %d B of payload",
+                 self.path, self.messages, self.bytes_in)
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def iter_recording(
+    path: str | os.PathLike[str], strict: bool = True
+) -> Iterator[tuple[str, int, bytes]]:
+    """Yield the messages of a recording in file order.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        An MCAP file (ours, or any MCAP file: channel topics are the keys).
+    strict : bool
+        On damage or truncation, raise :class:`RecordingError` after yielding every message
+        before it (True), or log a warning and stop (False: replaying a crashed recording).
+
+    Yields
+    ------
+    tuple of (str, int, bytes)
+        ``(key, time_ns, data)``: the key expression, the receive time (ns since the Unix
+        epoch) and the message bytes.
+
+    Raises
+    ------
+    RecordingError
+        (strict) If the file is not MCAP, is truncated (no footer: the recorder was not
+        closed) or a record is corrupt (bad CRC, bad length), naming the file and the offset.
+    FileNotFoundError
+        If there is no such file.
+    """
+    from mcap.records import Channel, Chunk, Footer, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    path = Path(path)
+    count = 0
+    topics: dict[int, str] = {}
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        good_end = 0
+        reader = StreamReader(f, validate_crcs=True, emit_chunks=True,
+                              record_size_limit=MAX_RECORD_BYTES)
+        records = reader.records
+        footer = False
+        while True:
+            try:
+                record = next(records)
+                inner = (breakup_chunk(record, validate_crc=True)
+                         if isinstance(record, Chunk) else [record])
+            except StopIteration:
+                break
+            except Exception as exc:  # any parse failure means the file is damaged here
+                reason = _damage_reason(exc, f.fileno(), good_end, size)
+                if strict:
+                    raise RecordingError(path, good_end, count, reason) from exc
+                log.warning("recording %s: %s at byte offset %d; replaying the %d messages before",
+                            path, reason, good_end, count)
+                return
+            for rec in inner:
+                if isinstance(rec, Channel):
+                    topics[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    topic = topics.get(rec.channel_id)
+                    if topic is None:
+                        reason = f"message on unknown channel {rec.channel_id}"
+                        if strict:
+                            raise RecordingError(path, good_end, count, reason)
+                        log.warning("recording %s: %s at byte offset %d", path, reason, good_end)
+                        return
+                    count += 1
+                    yield topic, int(rec.log_time), bytes(rec.data)
+                elif isinstance(rec, Footer):
+                    footer = True
+            good_end = f.tell()
+    if not footer:  # pragma: no cover - the stream reader raises before this
+        raise RecordingError(path, good_end, count, "no footer")
+
+
+def _damage_reason(exc: Exception, fd: int, offset: int, size: int) -> str:
+    """Words for what went wrong at ``offset`` of a file of ``size`` bytes."""
+    import struct
+
+    from mcap.exceptions import InvalidMagic, RecordLengthLimitExceeded
+
+    if size == 0:
+        return "empty file"
+    if isinstance(exc, InvalidMagic):
+        if offset == 0:
+            return "not an MCAP file (bad magic)"
+        return "bad closing magic" if size - offset >= 8 else "truncated closing magic"
+    if offset >= size:
+        return "ends without an MCAP footer (the recorder was not closed: a crash?)"
+    left = size - offset
+    if offset == 0:
+        return "truncated magic" if left < 8 else f"corrupt start ({type(exc).__name__}: {exc})"
+    if left < 9:
+        return f"truncated inside a record header ({left} B left)"
+    (length,) = struct.unpack("<Q", os.pread(fd, 8, offset + 1))
+    if isinstance(exc, RecordLengthLimitExceeded):
+        return f"corrupt record length ({length} B)"
+    if 9 + length > left:
+        return f"truncated inside a record (it needs {9 + length} B, {left} B left)"
+    return f"corrupt record ({type(exc).__name__}: {exc})"

@@ -1,0 +1,219 @@
+"""MCAP recording of the Profile stream: round trips, other readers, crashes, damage."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from triscan.fusion.recording import Recorder, RecordingError, iter_recording
+
+
+def messages(n: int, robots: int = 3, seed: int = 0) -> list[tuple[str, int, bytes]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    t0 = 1_765_000_000_000_000_000
+    for i in range(n):
+        key = f"triscan/test/robot/r{i % robots}/profile"
+        payload = rng.integers(0, 256, int(rng.integers(0, 3000)), dtype=np.uint8).tobytes()
+        out.append((key, t0 + i * 1_000_000, payload))
+    return out
+
+
+def record(path: Path, msgs, **kwargs) -> None:
+    with Recorder(path, **kwargs) as rec:
+        for key, t, data in msgs:
+            rec.append(key, data, t)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_round_trip(tmp_path, compression):
+    msgs = messages(500)
+    path = tmp_path / "run.mcap"
+    record(path, msgs, compression=compression, chunk_size=16 * 1024)
+    assert list(iter_recording(path)) == msgs
+
+
+def test_mcap_library_reads_our_files(tmp_path):
+    """Users' tools: the mcap package's indexed reader sees the same topics, times and bytes."""
+    from mcap.reader import make_reader
+
+    msgs = messages(200)
+    path = tmp_path / "run.mcap"
+    record(path, msgs, metadata={"fleet": "test"})
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 200
+        assert sorted(c.topic for c in summary.channels.values()) == sorted({k for k, _, _ in msgs})
+        got = [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages(log_time_order=False)]
+        assert got == msgs
+        assert [m.metadata for m in reader.iter_metadata()] == [{"fleet": "test"}]
+        assert reader.get_header().profile == "triscan"
+
+
+def test_empty_recording(tmp_path):
+    path = tmp_path / "empty.mcap"
+    Recorder(path).close()
+    assert list(iter_recording(path)) == []
+
+
+def test_existing_file_is_not_overwritten_unless_asked(tmp_path):
+    path = tmp_path / "run.mcap"
+    record(path, messages(3))
+    with pytest.raises(FileExistsError):
+        Recorder(path)
+    record(path, messages(5, seed=1), overwrite=True)
+    assert len(list(iter_recording(path))) == 5
+
+
+def test_append_validation_and_closed(tmp_path):
+    rec = Recorder(tmp_path / "r.mcap")
+    with pytest.raises(ValueError, match="non-empty key"):
+        rec.append("", b"x", 1)
+    with pytest.raises(ValueError, match=r"time_ns >= 0, got -1"):
+        rec.append("k", b"x", -1)
+    rec.append("k", memoryview(b"abc"), 5)  # any bytes-like
+    rec.close()
+    rec.close()  # idempotent
+    with pytest.raises(ValueError, match="is closed"):
+        rec.append("k", b"x", 1)
+    assert list(iter_recording(tmp_path / "r.mcap")) == [("k", 5, b"abc")]
+    with pytest.raises(ValueError, match="compression"):
+        Recorder(tmp_path / "x.mcap", compression="gzip")
+    with pytest.raises(ValueError, match="chunk_size > 0"):
+        Recorder(tmp_path / "y.mcap", chunk_size=0)
+
+
+def test_threads_append_concurrently(tmp_path):
+    path = tmp_path / "threads.mcap"
+    per_thread = 300
+    with Recorder(path, chunk_size=8 * 1024) as rec:
+        def work(r: int) -> None:
+            for i in range(per_thread):
+                rec.append(f"triscan/t/robot/r{r}/profile", r.to_bytes(1, "little") * 50, i)
+
+        threads = [threading.Thread(target=work, args=(r,)) for r in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    got = list(iter_recording(path))
+    assert len(got) == 4 * per_thread
+    for r in range(4):
+        mine = [(t, d) for k, t, d in got if k == f"triscan/t/robot/r{r}/profile"]
+        assert [t for t, _ in mine] == list(range(per_thread))  # per-key order kept
+        assert all(d == bytes([r]) * 50 for _, d in mine)
+
+
+CRASHER = """
+import os, sys
+from triscan.fusion.recording import Recorder
+rec = Recorder(sys.argv[1], chunk_size=1 << 30, flush_interval_s=3600)
+for i in range(100):
+    rec.append("triscan/c/robot/r0/profile", i.to_bytes(4, "little") * 100, i)
+rec.flush()
+for i in range(100, 150):  # never flushed: lost with the open chunk
+    rec.append("triscan/c/robot/r0/profile", i.to_bytes(4, "little") * 100, i)
+print("ready", flush=True)
+os.kill(os.getpid(), 9)
+"""
+
+
+def test_data_flushed_before_a_crash_survives(tmp_path):
+    path = tmp_path / "crash.mcap"
+    proc = subprocess.run([sys.executable, "-c", CRASHER, str(path)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert proc.stdout.strip() == "ready"
+    got = []
+    with pytest.raises(RecordingError, match="without an MCAP footer") as info:
+        for item in iter_recording(path):
+            got.append(item)
+    assert [t for _, t, _ in got] == list(range(100))
+    assert info.value.messages_read == 100
+    assert info.value.offset == path.stat().st_size
+    assert str(path) in str(info.value)
+    # lenient mode replays the same and stops quietly
+    assert len(list(iter_recording(path, strict=False))) == 100
+
+
+def test_flush_interval_writes_chunks_while_recording(tmp_path):
+    path = tmp_path / "live.mcap"
+    rec = Recorder(path, chunk_size=1 << 30, flush_interval_s=1e-9)
+    for i in range(20):
+        rec.append("k", b"x" * 10, i)
+    # not closed, not flushed by hand: the interval wrote every message already
+    got = list(iter_recording(path, strict=False))
+    assert [t for _, t, _ in got] == list(range(20))
+    rec.close()
+
+
+def test_truncation_anywhere_yields_the_prefix_and_names_the_offset(tmp_path):
+    msgs = messages(120, seed=2)
+    path = tmp_path / "full.mcap"
+    record(path, msgs, chunk_size=4 * 1024)
+    data = path.read_bytes()
+    rng = np.random.default_rng(3)
+    cuts = sorted({0, 1, 7, 8, 20, len(data) - 1, len(data) - 9, *rng.integers(9, len(data), 40)})
+    for cut in cuts:
+        bad = tmp_path / "cut.mcap"
+        bad.write_bytes(data[:cut])
+        got = []
+        with pytest.raises(RecordingError) as info:
+            for item in iter_recording(bad):
+                got.append(item)
+        assert got == msgs[: len(got)]  # a prefix, in order, intact
+        assert 0 <= info.value.offset <= cut
+        assert info.value.messages_read == len(got)
+        assert "cut.mcap" in str(info.value)
+
+
+def test_corrupt_byte_is_caught_by_the_chunk_crc(tmp_path):
+    msgs = messages(200, seed=4)
+    path = tmp_path / "full.mcap"
+    record(path, msgs, chunk_size=4 * 1024, compression="none")
+    data = bytearray(path.read_bytes())
+    # flip a byte inside a message payload in the middle of the data section
+    _, _, payload = msgs[100]
+    at = bytes(data).find(payload[:64]) if len(payload) >= 64 else -1
+    assert at > 0
+    data[at + 10] ^= 0xFF
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    got = []
+    with pytest.raises(RecordingError, match=r"corrupt record \(CRCValidationError") as info:
+        for item in iter_recording(bad):
+            got.append(item)
+    assert got == msgs[: len(got)] and len(got) <= 100  # nothing from the damaged chunk
+    assert info.value.offset < at
+
+
+def test_not_mcap_and_missing(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"PLY? no, just junk bytes here")
+    with pytest.raises(RecordingError, match="not an MCAP file") as info:
+        list(iter_recording(junk))
+    assert info.value.offset == 0
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(RecordingError, match="empty file"):
+        list(iter_recording(empty))
+    with pytest.raises(FileNotFoundError):
+        list(iter_recording(tmp_path / "missing.mcap"))
+
+
+def test_fsync_option(tmp_path):
+    path = tmp_path / "sync.mcap"
+    with Recorder(path, fsync=True) as rec:
+        rec.append("k", b"abc", 1)
+        rec.flush()
+        assert os.path.getsize(path) > 0
+    assert list(iter_recording(path)) == [("k", 1, b"abc")]
