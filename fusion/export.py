@@ -511,6 +511,23 @@ def _label(ob: Mapping[str, Any]) -> str:
     return "\n".join(parts)
 
 
+def _heading_rad(ob: Mapping[str, Any]) -> float:
+    """Direction along which ``width_mm`` is measured: ``heading_rad``, or ``heading_deg``."""
+    if ob.get("heading_rad") is not None:
+        return float(ob["heading_rad"])
+    if ob.get("heading_deg") is not None:
+        return math.radians(float(ob["heading_deg"]))
+    return 0.0
+
+
+def _footprint(x_m: float, y_m: float, width_m: float, length_m: float,
+               heading_rad: float) -> npt.NDArray[np.float64]:
+    """Corners, shape (4, 2), m, of a rectangle: ``width_m`` along the heading, ``length_m`` across."""
+    u = np.array([math.cos(heading_rad), math.sin(heading_rad)]) * width_m / 2.0
+    v = np.array([-math.sin(heading_rad), math.cos(heading_rad)]) * length_m / 2.0
+    return np.array([-u - v, u - v, u + v, -u + v]) + np.array([x_m, y_m])
+
+
 def write_topview(
     path: str | os.PathLike[str],
     centroids: npt.ArrayLike,
@@ -533,9 +550,9 @@ def write_topview(
     heights : array_like, shape (M,), float, or None
         Height above the floor per point, m; ``centroids[:, 2] - floor_z`` when None.
     obstacles : iterable of mapping or object with ``to_dict()``
-        Obstacle summaries: each drawn at ``(x_m, y_m)``, as a ``width_mm`` x ``length_mm``
-        rectangle (length along ``x`` rotated by ``yaw_rad`` when the summary has it; width
-        along ``y``), or as the polygon
+        Obstacle summaries: each drawn at ``(x_m, y_m)``, as a rectangle with ``width_mm``
+        along the summary's heading (``heading_rad`` or ``heading_deg``, the direction a robot
+        crosses it; ``x`` when absent) and ``length_mm`` across, or as the polygon
         ``footprint_m`` [[x, y], ...] when it has that), labelled with its height (depth for
         holes and trenches), width and robots needed.
     floor_z : float
@@ -596,10 +613,7 @@ def write_topview(
         else:
             w = float(ob.get("width_mm") or 0.0) / 1000.0
             ln = float(ob.get("length_mm") or 0.0) / 1000.0
-            yaw = float(ob.get("yaw_rad") or 0.0)
-            c, s = math.cos(yaw), math.sin(yaw)
-            local = np.array([[-ln, -w], [ln, -w], [ln, w], [-ln, w]]) / 2.0
-            corners = local @ np.array([[c, s], [-s, c]]) + [x, y]
+            corners = _footprint(float(x), float(y), w, ln, _heading_rad(ob))
         kind = str(ob.get("kind", "obstacle"))
         colour = "tab:purple" if kind in ("hole", "trench") else (
             "tab:green" if kind == "gateway" else "black")

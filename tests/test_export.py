@@ -212,7 +212,7 @@ OBSTACLES = [
     FakeObstacle("o2", "trench", -0.4, 0.6, 40.0, 120.0, 800.0, None,
                  {"feasible": False, "bridge_robots": None, "confidence": float("nan")}),
     {"id": "g1", "kind": "gateway", "x_m": 0.0, "y_m": -0.5, "height_mm": 200.0,
-     "width_mm": 90.0, "length_mm": 30.0, "robots_needed": 1, "yaw_rad": 0.3},
+     "width_mm": 90.0, "length_mm": 30.0, "robots_needed": 1, "heading_deg": 30.0},
 ]
 
 
@@ -225,7 +225,7 @@ def test_obstacles_json(tmp_path):
     assert obs[0]["points"] == 812 and obs[0]["observed_by"] == ["r00", "r01"]
     assert obs[0]["confidence"] == pytest.approx(0.9)
     assert obs[1]["robots_needed"] is None and obs[1]["confidence"] is None  # NaN -> null
-    assert obs[2]["yaw_rad"] == 0.3
+    assert obs[2]["heading_deg"] == 30.0
     assert obstacles_document([]) == {"obstacles": []}
     with pytest.raises(ValueError, match=r"mapping or an object with .to_dict\(\), got int"):
         write_obstacles_json(tmp_path / "bad.json", [3])
@@ -250,5 +250,10 @@ def test_topview_png(tmp_path):
     assert empty.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match=r"expected heights of shape \(4500,\), got \(3,\)"):
         write_topview(tmp_path / "bad.png", cents, np.zeros(3))
+    from triscan.fusion.export import _footprint
+
+    corners = _footprint(1.0, 2.0, 0.2, 0.1, np.pi / 2)  # width along +y, length along x
+    np.testing.assert_allclose(np.ptp(corners, axis=0), [0.1, 0.2], atol=1e-12)
+    np.testing.assert_allclose(corners.mean(axis=0), [1.0, 2.0])
     with pytest.raises(ValueError, match=r"robot_positions of shape \(R, 2\) or \(R, 3\)"):
         write_topview(tmp_path / "bad.png", cents, None, robot_positions=[1.0, 2.0])
