@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)

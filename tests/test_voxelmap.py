@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from triscan.fusion.voxelmap import (
     MAX_VOXEL_INDEX,
     CheckpointError,
