@@ -1,0 +1,451 @@
+"""``triscan-fusion``: the base station's fusion service, its export and its replay.
+
+``triscan-fusion [--fleet NAME] [--listen tcp/0.0.0.0:7447] [--config fusion.toml] [--state DIR]``
+opens its own Zenoh router on the listen endpoint (agents connect to it), subscribes to every
+robot of the fleet, tracks presence by liveliness, drops duplicates, counts and logs rejected
+messages, fuses the profiles (:class:`~triscan.fusion.fuser.Fuser`), publishes obstacle
+summaries on ``triscan/<fleet>/fusion/obstacles`` when they change and a FusionStatus each
+second, answers ``triscan/<fleet>/fusion/cloud`` (the fused cloud as binary PLY bytes) and
+``triscan/<fleet>/fusion/export`` (``?out=DIR``: writes the export there), checkpoints the map to
+``--state`` and restores it on restart, records the incoming stream to MCAP (``--record``),
+and on shutdown exports ``fused.ply``, ``obstacles.json`` and ``topview.png`` to ``--out``.
+
+``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint;
+``triscan-fusion replay FILE [--out DIR]`` runs a recording through the same fusion.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from triscan.fusion.fuser import Fuser, FusionSettings
+from triscan.fusion.obstacles import Obstacle
+from triscan.fusion.voxelmap import CheckpointError
+from triscan.protocol import FusionStatus, ObstacleSummary, Profile, SweepDone, encode, keys
+from triscan.protocol import Obstacle as WireObstacle
+from triscan.protocol.errors import TriscanError
+from triscan.protocol.receiver import Receiver
+
+log = logging.getLogger(__name__)
+
+
+def wire_obstacles(obstacles: Iterable[Obstacle]) -> tuple[WireObstacle, ...]:
+    """The protocol's obstacle entries (ObstacleSummary) from the fusion's summaries."""
+    out = []
+    for ob in obstacles:
+        d = ob.to_dict()
+        core = {k: d[k] for k in ("id", "kind", "x_m", "y_m", "height_mm", "width_mm", "length_mm",
+                                  "robots_needed", "feasible", "rule", "bridge_robots", "top_depth_known",
+                                  "points", "confidence")}
+        extra = {k: v for k, v in d.items() if k not in core and k != "observed_by"}
+        out.append(WireObstacle(observed_by=tuple(d["observed_by"]), extra=extra, **core))
+    return tuple(out)
+
+
+@dataclass
+class LatencyStats:
+    """Arrival → updated summary latencies, seconds (the last 10,000)."""
+
+    samples: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
+
+    def percentile_ms(self, q: float) -> float:
+        if not self.samples:
+            return float("nan")
+        s = sorted(self.samples)
+        return 1e3 * s[min(len(s) - 1, round(q / 100 * (len(s) - 1)))]
+
+
+class FusionEngine:
+    """Ordered ingest of encoded messages into a Fuser, plus summary upkeep; no Zenoh.
+
+    ``submit(key, payload)`` may be called from any thread (a Zenoh callback); a single worker
+    decodes and applies messages in arrival order. The replay and the service share it.
+    """
+
+    def __init__(self, fuser: Fuser, recorder: Any | None = None) -> None:
+        self.fuser = fuser
+        self.recorder = recorder
+        self.receiver = Receiver(None, "triscan/**", self._on_message)
+        self.latency = LatencyStats()
+        self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=100_000)
+        self._pending_arrivals: list[float] = []
+        self._lock = threading.Lock()
+        self._arrival = 0.0
+        self._worker = threading.Thread(target=self._work, name="fusion-ingest", daemon=True)
+        self._idle = threading.Event()
+        self._idle.set()
+        self._worker.start()
+
+    def submit(self, key: str, payload: bytes) -> None:
+        self._idle.clear()
+        self._queue.put((key, payload, time.monotonic()))
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            key, payload, arrival = item
+            if self.recorder is not None:
+                try:
+                    self.recorder.append(key, payload)
+                except Exception as exc:
+                    log.error("recording failed: %s", exc)
+            self._arrival = arrival
+            self.receiver.handle(key, payload)
+            if self._queue.empty():
+                self._idle.set()
+
+    def _on_message(self, parts: Any, msg: Any) -> None:
+        if isinstance(msg, Profile):
+            if self.fuser.ingest(msg):
+                with self._lock:
+                    self._pending_arrivals.append(self._arrival)
+        elif isinstance(msg, SweepDone):
+            self.fuser.end_sweep(msg)
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait until every submitted message has been applied."""
+        return self._idle.wait(timeout_s)
+
+    def update_summary(self) -> list[Obstacle]:
+        """Recompute the summary if the map changed; records arrival → summary latencies."""
+        with self._lock:
+            arrivals, self._pending_arrivals = self._pending_arrivals, []
+        obstacles = self.fuser.obstacles()
+        now = time.monotonic()
+        self.latency.samples.extend(now - a for a in arrivals)
+        return obstacles
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._worker.join(timeout=10)
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+class FusionService:
+    """The Zenoh side: router session, subscriptions, liveliness, queryables, publications."""
+
+    def __init__(self, engine: FusionEngine, session: Any, settings: FusionSettings,
+                 state_dir: Path | None = None, out_dir: Path | None = None) -> None:
+        from triscan.protocol.session import data_publisher, watch_alive
+
+        self.engine = engine
+        self.fuser = engine.fuser
+        self.session = session
+        self.settings = settings
+        self.state_dir = state_dir
+        self.out_dir = out_dir
+        fleet = settings.fleet
+        self._stop = threading.Event()
+        self._started = time.monotonic()
+        self._alive: set[str] = set()
+        self._summary_seq = 0
+        self._last_published: list[dict[str, Any]] | None = None
+        self._subs = [
+            session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
+            session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
+        ]
+        self._alive_sub = watch_alive(session, fleet, self._on_alive)
+        self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
+        self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
+        self._queryables = [
+            session.declare_queryable(keys.fusion_key(fleet, "cloud"), self._on_cloud_query),
+            session.declare_queryable(keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export",
+                                      self._on_export_query),
+        ]
+        self._threads = [threading.Thread(target=self._summary_loop, name="summary", daemon=True),
+                         threading.Thread(target=self._status_loop, name="fusion-status", daemon=True)]
+        for t in self._threads:
+            t.start()
+        log.info("fusion service for fleet %r up", fleet)
+
+    def _on_sample(self, sample: Any) -> None:
+        self.engine.submit(str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_alive(self, robot: str, alive: bool) -> None:
+        (self._alive.add if alive else self._alive.discard)(robot)
+
+    def _summary_loop(self) -> None:
+        last_checkpoint = time.monotonic()
+        while not self._stop.wait(self.settings.summary_period_s):
+            try:
+                self.publish_summary()
+            except Exception:
+                log.exception("summary failed")
+            if self.state_dir and time.monotonic() - last_checkpoint > self.settings.checkpoint_period_s:
+                last_checkpoint = time.monotonic()
+                try:
+                    self.fuser.checkpoint(self.state_dir)
+                except OSError as exc:
+                    log.error("checkpoint to %s failed: %s", self.state_dir, exc)
+
+    def publish_summary(self) -> None:
+        obstacles = self.engine.update_summary()
+        dicts = [o.to_dict() for o in obstacles]
+        if dicts != self._last_published:
+            self._last_published = dicts
+            self._summary_seq += 1
+            msg = ObstacleSummary(fleet=self.settings.fleet, seq=self._summary_seq, time_ns=time.time_ns(),
+                                  obstacles=wire_obstacles(obstacles))
+            self._obstacles_pub.put(encode(msg))
+            log.info("obstacles: %d (summary %d)", len(obstacles), self._summary_seq)
+
+    def status(self) -> FusionStatus:
+        c, st = self.fuser.counters, self.engine.receiver.stats()
+        return FusionStatus(
+            fleet=self.settings.fleet, time_ns=time.time_ns(), uptime_s=time.monotonic() - self._started,
+            robots_alive=tuple(sorted(self._alive)), profiles_accepted=c.profiles,
+            profiles_rejected=st.rejected, profiles_duplicate=c.duplicates, points_received=c.points,
+            voxels=len(self.fuser.fused()[0]), obstacles=len(self.fuser.obstacles()),
+        )
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(1.0):
+            try:
+                self._status_pub.put(encode(self.status()))
+            except Exception as exc:
+                log.warning("status not published: %s", exc)
+
+    def _on_cloud_query(self, query: Any) -> None:
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                from triscan.fusion.export import write_ply
+
+                c, n, m = self.fuser.fused()
+                from triscan.fusion.fuser import first_robot
+
+                path = write_ply(Path(tmp) / "cloud.ply", c, None, first_robot(m), self.fuser.robot_ids,
+                                 extra={"count": n})
+                query.reply(str(query.key_expr), path.read_bytes())
+        except Exception as exc:
+            log.exception("cloud query failed")
+            query.reply_err(str(exc))
+
+    def _on_export_query(self, query: Any) -> None:
+        try:
+            params = dict(query.parameters.items()) if hasattr(query.parameters, "items") else {}
+            out = Path(params.get("out") or self.out_dir or "triscan-out")
+            self.engine.wait_idle(10.0)
+            paths = self.fuser.export(out, params.get("color_by", "robot"))
+            query.reply(str(query.key_expr), json.dumps({k: str(v) for k, v in paths.items()}))
+        except Exception as exc:
+            log.exception("export query failed")
+            query.reply_err(str(exc))
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5)
+        for entity in (*self._subs, self._alive_sub, *self._queryables, self._obstacles_pub, self._status_pub):
+            try:
+                entity.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, metavar="fusion.toml", help="fusion settings ([fusion], [obstacles], "
+                   "[crossing] tables)")
+    p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
+    p.add_argument("--voxel-mm", type=float, default=None, help="voxel edge in mm (default 5)")
+    p.add_argument("--log-level", default="INFO")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from triscan.protocol.session import DEFAULT_ROUTER_ENDPOINT, add_zenoh_args
+
+    p = argparse.ArgumentParser(prog="triscan-fusion", description="The triscan fusion service.")
+    _common(p)
+    p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
+    p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
+    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record the incoming stream (MCAP)")
+    p.add_argument("--no-align", action="store_true", help="trust the robots' odometry (no per-robot correction)")
+    add_zenoh_args(p, default_mode="router")
+    p.set_defaults(listen_default=DEFAULT_ROUTER_ENDPOINT)
+    return p
+
+
+def settings_from(args: argparse.Namespace) -> FusionSettings:
+    return FusionSettings.from_toml(
+        args.config, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
+        align=False if getattr(args, "no_align", False) else None,
+    )
+
+
+def serve(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    _logging(args)
+    from triscan.protocol.session import open_session, settings_from_args
+
+    try:
+        settings = settings_from(args)
+        zs = settings_from_args(args)
+        if not zs.listen:
+            from dataclasses import replace
+
+            zs = replace(zs, listen=(args.listen_default,))
+        if (args.state / "state.json").exists() if args.state else False:
+            fuser = Fuser.restore(args.state, settings)
+        else:
+            fuser = Fuser(settings)
+        recorder = None
+        if args.record:
+            from triscan.fusion.recording import Recorder
+
+            recorder = Recorder(args.record, overwrite=True)
+    except (ValueError, TriscanError, OSError) as exc:
+        print(f"triscan-fusion: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    engine = FusionEngine(fuser, recorder)
+    out = args.out or args.state
+    try:
+        with open_session(zs) as session:
+            service = FusionService(engine, session, settings, args.state, out)
+            print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet})", flush=True)
+            try:
+                while not stop.wait(0.2):
+                    pass
+            finally:
+                service.close()
+                engine.wait_idle(10.0)
+    finally:
+        engine.close()
+    if args.state:
+        fuser.checkpoint(args.state)
+    if out:
+        paths = fuser.export(out)
+        print(f"triscan-fusion: exported {', '.join(str(p) for p in paths.values())}", flush=True)
+    return 0
+
+
+def export_cmd(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="triscan-fusion export", description="Export a checkpointed map.")
+    _common(p)
+    p.add_argument("--state", type=Path, required=True, metavar="DIR", help="checkpoint directory")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--color-by", choices=["robot", "obstacle"], default="robot")
+    args = p.parse_args(argv)
+    _logging(args)
+    try:
+        fuser = Fuser.restore(args.state, settings_from(args))
+        paths = fuser.export(args.out, args.color_by)
+    except (ValueError, TriscanError, OSError) as exc:
+        print(f"triscan-fusion export: {exc}", file=sys.stderr)
+        return 2
+    for kind, path in paths.items():
+        print(f"{kind}: {path}")
+    return 0
+
+
+def replay(path: Path, settings: FusionSettings, *, strict: bool = False) -> tuple[Fuser, FusionEngine, int]:
+    """Run a recording through a fresh Fuser; returns (fuser, engine, messages)."""
+    from triscan.fusion.recording import iter_recording
+
+    fuser = Fuser(settings)
+    engine = FusionEngine(fuser)
+    n = 0
+    for key, _t_ns, payload in iter_recording(path, strict=strict):
+        engine.submit(key, payload)
+        n += 1
+    engine.wait_idle(600.0)
+    return fuser, engine, n
+
+
+def replay_cmd(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="triscan-fusion replay", description="Fuse a recorded Profile stream.")
+    _common(p)
+    p.add_argument("file", type=Path, help="a recording made with triscan-fusion --record")
+    p.add_argument("--out", type=Path, metavar="DIR", help="export the result here")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    args = p.parse_args(argv)
+    _logging(args)
+    try:
+        t0 = time.perf_counter()
+        fuser, engine, n = replay(args.file, settings_from(args))
+        obstacles = engine.update_summary()
+        engine.close()
+        dt = time.perf_counter() - t0
+        if args.out:
+            fuser.export(args.out)
+    except (ValueError, TriscanError, OSError) as exc:
+        print(f"triscan-fusion replay: {exc}", file=sys.stderr)
+        return 2
+    summary = {"messages": n, "profiles": fuser.counters.profiles, "points": fuser.counters.points,
+               "duplicates": fuser.counters.duplicates, "rejected": engine.receiver.stats().rejected,
+               "obstacles": [o.to_dict() for o in obstacles], "seconds": round(dt, 3)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"replayed {n} messages ({summary['profiles']} profiles, {summary['points']} points) in {dt:.2f} s; "
+              f"{len(obstacles)} obstacles")
+        print(format_obstacles(obstacles))
+    return 0
+
+
+def format_obstacles(obstacles: Iterable[Obstacle | dict[str, Any]]) -> str:
+    """The obstacle table people read."""
+    rows = [o.to_dict() if isinstance(o, Obstacle) else o for o in obstacles]
+    head = f"{'id':>3} {'kind':<9} {'x_m':>7} {'y_m':>7} {'height_mm':>9} {'width_mm':>8} {'length_mm':>9} " \
+           f"{'robots':>6}  {'seen by':<12} rule"
+    lines = [head, "-" * len(head)]
+    for d in rows:
+        need = "-" if d["robots_needed"] is None else str(d["robots_needed"])
+        lines.append(f"{d['id']:>3} {d['kind']:<9} {d['x_m']:>7.3f} {d['y_m']:>7.3f} {d['height_mm']:>9.1f} "
+                     f"{d['width_mm']:>8.1f} {d['length_mm']:>9.1f} {need:>6}  "
+                     f"{','.join(d['observed_by']):<12} {d['rule']}")
+    return "\n".join(lines)
+
+
+def _logging(args: argparse.Namespace) -> None:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s fusion %(levelname)s %(name)s: %(message)s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``triscan-fusion``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] == "export":
+        return export_cmd(args[1:])
+    if args and args[0] == "replay":
+        return replay_cmd(args[1:])
+    if args and args[0] == "serve":
+        args = args[1:]
+    try:
+        return serve(args)
+    except CheckpointError as exc:
+        print(f"triscan-fusion: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
