@@ -1,0 +1,787 @@
+"""Obstacle segmentation and summaries from the voxelised map.
+
+Input is the fused map as voxel centroids in ``map`` (up to ~1e6 of them), the raw point count
+behind each voxel and which robots saw it. The pipeline is pure array maths:
+
+1. fit the floor (:func:`triscan.fusion.floor.fit_floor`) and express every voxel in a
+   floor-aligned frame: horizontal coordinates ``(a, b)`` on the floor, height ``h`` above it;
+2. rasterise onto a 2-D grid of ``cell_m`` cells: per cell whether it holds raised voxels
+   (``h > raised_min_m``), below-floor voxels (``h < -pit_min_m``), floor voxels, or nothing
+   (unobserved);
+3. raised regions = connected components of raised cells (after a 1-cell closing); each is an
+   **obstacle**, a **wall** (long and thin) or a **step** (a flat top wide and deep enough for a
+   robot to stand on), sized by a minimum-area rectangle of its voxels;
+4. pits = below-floor cells plus the *enclosed* unobserved cells next to them (the near rim's
+   shadow); a pit is only ever seeded by voxels seen below the floor, so an area nobody observed
+   is never a hole. Widths are measured between the floor rims, row by row. A pit is a **hole**
+   or, when elongated, a **trench**;
+5. **gateways** = the free width between two raised regions, where it is narrower than
+   ``gateway_max_m``, the two sides overlap across the gap and nothing else stands in it;
+6. each gets its :class:`~triscan.fusion.crossing.CrossingResult`: the step rule for raised
+   regions, the gap rule for pits, the gateway rule for gateways.
+
+Partial views (scanners see fronts and tops, never backs) are expected: a raised region's
+footprint comes from its top and the faces seen; a step's top depth counts as known only where
+both of its far edges were seen to drop (else its measured depth is a lower bound).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from triscan.fusion.crossing import (
+    CrossingResult,
+    CrossingSettings,
+    cross_gap,
+    cross_step,
+    pass_gateway,
+)
+from triscan.fusion.floor import FloorPlane, FloorSettings, check_points, fit_floor
+
+log = logging.getLogger(__name__)
+
+KINDS = ("obstacle", "wall", "step", "hole", "trench", "gateway")
+
+#: Keys of one obstacles.json entry (issue 6), in order.
+JSON_KEYS = (
+    "id", "kind", "x_m", "y_m", "height_mm", "width_mm", "length_mm", "robots_needed",
+    "feasible", "rule", "bridge_robots", "top_depth_known", "observed_by", "points", "confidence",
+)
+
+_MAX_CELLS = 40_000_000
+
+
+@dataclass(frozen=True)
+class ObstacleSettings:
+    """How obstacles are segmented and classified. Lengths in metres.
+
+    Attributes
+    ----------
+    crossing : CrossingSettings
+        The crossing model's parameters.
+    floor : FloorSettings
+        The floor fit's parameters.
+    voxel_m : float
+        Edge of the map's voxels (m); extents are corrected by the centroids' inset.
+    cell_m : float
+        Edge of the height-map cells (m), at least the voxel edge.
+    raised_min_m : float
+        Height above the floor from which a voxel is raised (m).
+    pit_min_m : float
+        Depth below the floor from which a voxel is evidence of a pit (m).
+    min_voxels : int
+        Fewest voxels of a raised region or (below the floor) of a pit.
+    wall_aspect : float
+        A raised region at least this many times longer than wide, and narrower than
+        ``step_min_side_m``, is a wall.
+    step_min_side_m : float
+        A raised region whose shorter side is at least this long and whose top is flat is a step
+        (default 1.5 robot widths: an organism's front robot stands on it with margin).
+    step_flat_fraction : float
+        Fraction of a step's cells whose top lies within ``flat_tol_m`` of the step's height.
+    flat_tol_m : float
+        Height tolerance of a flat top (m).
+    trench_aspect : float
+        A pit at least this many times longer than wide is a trench, else a hole.
+    gateway_max_m : float
+        Widest free gap between two raised regions reported as a gateway (m).
+    gateway_facing_fraction : float
+        The two sides of a gateway must face each other over at least this fraction of the
+        smaller side's extent across the gap (else robots pass round a corner, not through).
+    edge_search_m : float
+        How far beyond a step's edge a drop is looked for (m).
+    max_fill_m2 : float
+        Largest enclosed unobserved area joined to a pit (m²).
+    """
+
+    crossing: CrossingSettings = field(default_factory=CrossingSettings)
+    floor: FloorSettings = field(default_factory=FloorSettings)
+    voxel_m: float = 0.005
+    cell_m: float = 0.010
+    raised_min_m: float = 0.012
+    pit_min_m: float = 0.012
+    min_voxels: int = 8
+    wall_aspect: float = 3.0
+    step_min_side_m: float = 0.150
+    step_flat_fraction: float = 0.5
+    flat_tol_m: float = 0.010
+    trench_aspect: float = 3.0
+    gateway_max_m: float = 0.400
+    gateway_facing_fraction: float = 0.75
+    edge_search_m: float = 0.050
+    max_fill_m2: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_m", "cell_m", "raised_min_m", "pit_min_m", "flat_tol_m",
+                     "gateway_max_m", "edge_search_m", "step_min_side_m", "max_fill_m2"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+        if self.cell_m < self.voxel_m:
+            raise ValueError(
+                f"cell_m: expected >= voxel_m ({self.voxel_m} m), got {self.cell_m!r}"
+            )
+        for name in ("wall_aspect", "trench_aspect"):
+            if not getattr(self, name) >= 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)!r}")
+        if not 0 <= self.step_flat_fraction <= 1:
+            raise ValueError(
+                f"step_flat_fraction: expected in [0, 1], got {self.step_flat_fraction!r}"
+            )
+        if self.min_voxels < 1:
+            raise ValueError(f"min_voxels: expected >= 1, got {self.min_voxels!r}")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One summarised obstacle, floor-relative, in the ``map`` frame.
+
+    Attributes
+    ----------
+    id : int
+        Index in the summary (1-based, ordered by x then y).
+    kind : str
+        One of :data:`KINDS`.
+    x_m, y_m : float
+        Centre on the floor in ``map`` (m); a gateway's is the centre of its gap.
+    height_mm : float
+        Top above the floor (mm); for holes and trenches the deepest point seen below it.
+    width_mm : float
+        Extent across which a robot crosses (mm): the shorter side; a gateway's free gap.
+    length_mm : float
+        The other horizontal extent (mm).
+    heading_rad : float
+        Direction in ``map`` (angle from x about z, rad) along which ``width_mm`` is measured.
+    crossing : CrossingResult
+        Robots needed and the rule that decided.
+    observed_by : tuple[str, ...]
+        Sorted ids of the robots that saw it.
+    points : int
+        Raw points behind its voxels.
+    voxels : int
+        Its voxels.
+    confidence : float
+        0..1, grows with the voxels seen and the robots that saw them.
+    top_depth_mm : float | None
+        Steps: measured depth of the top along the climb (mm); a lower bound unless
+        ``crossing.top_depth_known``.
+    """
+
+    id: int
+    kind: str
+    x_m: float
+    y_m: float
+    height_mm: float
+    width_mm: float
+    length_mm: float
+    heading_rad: float
+    crossing: CrossingResult
+    observed_by: tuple[str, ...]
+    points: int
+    voxels: int
+    confidence: float
+    top_depth_mm: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The obstacles.json entry: the keys of :data:`JSON_KEYS`, then extras."""
+        c = self.crossing
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "x_m": round(self.x_m, 4),
+            "y_m": round(self.y_m, 4),
+            "height_mm": round(self.height_mm, 1),
+            "width_mm": round(self.width_mm, 1),
+            "length_mm": round(self.length_mm, 1),
+            "robots_needed": c.robots_needed,
+            "feasible": c.feasible,
+            "rule": c.rule,
+            "bridge_robots": c.bridge_robots if self.kind in ("hole", "trench") else None,
+            "top_depth_known": c.top_depth_known if self.kind == "step" else None,
+            "observed_by": list(self.observed_by),
+            "points": self.points,
+            "confidence": round(self.confidence, 3),
+            "heading_deg": round(math.degrees(self.heading_rad), 1),
+            "voxels": self.voxels,
+            "top_depth_mm": None if self.top_depth_mm is None else round(self.top_depth_mm, 1),
+            "organism_width": c.organism_width if self.kind == "gateway" else None,
+        }
+
+
+# ---------------------------------------------------------------------------- input checks
+
+
+def _robot_masks(
+    robot_mask: ArrayLike | Sequence[Iterable[str]], robot_ids: Sequence[str], m: int
+) -> NDArray[np.uint64]:
+    """Normalise per-voxel robots to a ``uint64`` bit mask (bit r = ``robot_ids[r]``)."""
+    if isinstance(robot_mask, np.ndarray) and np.issubdtype(robot_mask.dtype, np.integer):
+        if robot_mask.shape != (m,):
+            raise ValueError(f"robot_mask: expected shape ({m},), got {robot_mask.shape}")
+        return robot_mask.astype(np.uint64)
+    sets = list(robot_mask)  # type: ignore[arg-type]
+    if len(sets) != m:
+        raise ValueError(f"robot_mask: expected {m} robot sets, got {len(sets)}")
+    if len(robot_ids) > 64:
+        raise ValueError(f"robot_ids: expected at most 64 robots, got {len(robot_ids)}")
+    index = {r: i for i, r in enumerate(robot_ids)}
+    out = np.zeros(m, dtype=np.uint64)
+    for k, robots in enumerate(sets):
+        bits = 0
+        for r in robots:
+            if r not in index:
+                raise ValueError(f"robot_mask[{k}]: robot {r!r} not in robot_ids")
+            bits |= 1 << index[r]
+        out[k] = bits
+    return out
+
+
+def _robots_of(masks: NDArray[np.uint64], robot_ids: Sequence[str]) -> tuple[str, ...]:
+    bits = int(np.bitwise_or.reduce(masks)) if masks.size else 0
+    return tuple(sorted(r for i, r in enumerate(robot_ids) if bits >> i & 1))
+
+
+def _confidence(voxels: int, robots: int) -> float:
+    """0..1: saturates with the voxels seen (scale 50), and counts a second robot's view."""
+    return float((1.0 - math.exp(-voxels / 50.0)) * (0.6 + 0.4 * min(1.0, robots / 2.0)))
+
+
+# ---------------------------------------------------------------------------- geometry helpers
+
+
+@dataclass(frozen=True)
+class _Rect:
+    """An oriented rectangle on the floor: centre, unit axes, extents (m)."""
+
+    centre: NDArray[np.float64]  # (2,)
+    u: NDArray[np.float64]  # (2,) short axis
+    v: NDArray[np.float64]  # (2,) long axis
+    lo: NDArray[np.float64]  # (2,) min (along u, along v) relative to centre
+    hi: NDArray[np.float64]  # (2,)
+
+    @property
+    def extent(self) -> NDArray[np.float64]:
+        return self.hi - self.lo
+
+    def local(self, ab: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Floor points (K, 2) → rectangle coordinates (K, 2) (along u, along v)."""
+        d = ab - self.centre
+        return np.stack([d @ self.u, d @ self.v], axis=1)
+
+
+def _rect_of(ab: NDArray[np.float64], trim: float = 0.0) -> _Rect:
+    """Minimum-area rectangle of floor points (K, 2), short axis first.
+
+    The orientation is the minimum-area rectangle's; the extents are the ``trim`` and
+    ``1 - trim`` quantiles of the points along its axes (robust to the noise of a few voxels).
+    """
+    (_cx, _cy), _, angle = cv2.minAreaRect(ab.astype(np.float32))
+    t = math.radians(angle)
+    e1 = np.array([math.cos(t), math.sin(t)])
+    e2 = np.array([-math.sin(t), math.cos(t)])
+    c0 = ab.mean(axis=0)
+    p = np.stack([(ab - c0) @ e1, (ab - c0) @ e2], axis=1)
+    lo, hi = np.quantile(p, [trim, 1.0 - trim], axis=0)
+    if hi[0] - lo[0] > hi[1] - lo[1]:
+        e1, e2 = e2, -e1
+        lo, hi = np.array([lo[1], -hi[0]]), np.array([hi[1], -lo[0]])
+    if e1[0] < 0 or (e1[0] == 0 and e1[1] < 0):  # a canonical heading in (-90°, 90°]
+        e1, e2 = -e1, -e2
+        lo, hi = -hi, -lo
+    mid = (lo + hi) / 2
+    centre = c0 + mid[0] * e1 + mid[1] * e2
+    half = (hi - lo) / 2
+    return _Rect(centre=centre, u=e1, v=e2, lo=-half, hi=half)
+
+
+def _heading(u: NDArray[np.float64], floor2map: NDArray[np.float64]) -> float:
+    d = floor2map @ np.array([u[0], u[1], 0.0])
+    return float(math.atan2(d[1], d[0]))
+
+
+# ---------------------------------------------------------------------------- the map
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """Voxels in the floor frame and their height-map cells."""
+
+    ab: NDArray[np.float64]  # (M, 2) floor coordinates (m)
+    h: NDArray[np.float64]  # (M,) height above the floor (m)
+    ij: NDArray[np.int64]  # (M, 2) cell of each voxel
+    counts: NDArray[np.float64]  # (M,) raw points per voxel
+    origin: NDArray[np.float64]  # (2,) floor coordinates of cell (0, 0)'s corner
+    shape: tuple[int, int]
+    cell_m: float
+
+    def centres(self, ij: NDArray[np.int64]) -> NDArray[np.float64]:
+        return self.origin + (ij + 0.5) * self.cell_m
+
+    def cells_of(self, ab: NDArray[np.float64]) -> NDArray[np.int64]:
+        return np.floor((ab - self.origin) / self.cell_m).astype(np.int64)
+
+
+def _dense(idx: NDArray[np.int64], counts: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Drop sparse voxels: those with fewer than a quarter of the median count of ``idx``.
+
+    At a surface's edge a voxel may catch only the tail of the noise (a few points pushed
+    past the edge); its centroid then lies beyond the edge. Edges are measured without them.
+    """
+    if len(idx) == 0:
+        return idx
+    c = counts[idx]
+    return idx[c >= 0.25 * float(np.median(c))]
+
+
+def _grid(
+    p: NDArray[np.float64], counts: NDArray[np.float64], plane: FloorPlane, cell_m: float
+) -> _Grid:
+    r = plane.floor2map()
+    ab = p @ r[:, :2]
+    h = p @ plane.normal + plane.offset_m
+    origin = ab.min(axis=0) - cell_m
+    ij = np.floor((ab - origin) / cell_m).astype(np.int64)
+    shape = (int(ij[:, 0].max()) + 2, int(ij[:, 1].max()) + 2)
+    if shape[0] * shape[1] > _MAX_CELLS:
+        raise ValueError(
+            f"map too large for cell_m {cell_m} m: expected at most {_MAX_CELLS} cells, "
+            f"got {shape[0]}x{shape[1]}"
+        )
+    return _Grid(ab=ab, h=h, ij=ij, counts=counts, origin=origin, shape=shape, cell_m=cell_m)
+
+
+def _occupancy(g: _Grid, sel: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    img = np.zeros(g.shape, dtype=np.uint8)
+    img[g.ij[sel, 0], g.ij[sel, 1]] = 1
+    return img
+
+
+def _components(img: NDArray[np.uint8], connectivity: int = 8) -> tuple[int, NDArray[np.int32]]:
+    n, lab = cv2.connectedComponents(img, connectivity=connectivity, ltype=cv2.CV_32S)
+    return int(n), lab
+
+
+def _groups(labels: NDArray[np.int64], n: int) -> list[NDArray[np.int64]]:
+    """Indices of each label 1..n-1 (label 0 dropped), one array per label."""
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(n + 1))
+    return [order[bounds[k]:bounds[k + 1]] for k in range(1, n)]
+
+
+# ---------------------------------------------------------------------------- segments
+
+
+@dataclass
+class _Segment:
+    kind: str
+    centre_ab: NDArray[np.float64]
+    height_m: float
+    width_m: float
+    length_m: float
+    u: NDArray[np.float64]
+    crossing: CrossingResult
+    voxels: NDArray[np.int64]  # indices into the input
+    top_depth_m: float | None = None
+    rect: _Rect | None = None
+    cells: NDArray[np.int64] | None = None  # (K, 2) for raised regions
+    extra_voxels: NDArray[np.int64] | None = None
+
+
+def _drop_seen(
+    g: _Grid, near: NDArray[np.int64], rect: _Rect, axis: int, sign: int, top_m: float,
+    s: ObstacleSettings,
+) -> bool:
+    """Whether, past one edge of a raised region, voxels were seen lower than its top."""
+    loc = rect.local(g.ab[near])
+    other = 1 - axis
+    edge = rect.hi[axis] if sign > 0 else rect.lo[axis]
+    along = (loc[:, axis] - edge) * sign
+    across = np.abs(loc[:, other] - (rect.lo[other] + rect.hi[other]) / 2)
+    band = (along >= -s.cell_m) & (along <= s.edge_search_m)
+    band &= across <= 0.4 * rect.extent[other] + s.cell_m
+    band &= g.h[near] < top_m - max(s.flat_tol_m, s.raised_min_m)
+    return int(band.sum()) >= 3
+
+
+def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
+    raised = g.h > s.raised_min_m
+    img = _occupancy(g, raised)
+    img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    n, lab = _components(img)
+    idx = np.flatnonzero(raised)
+    vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
+    out: list[_Segment] = []
+    pad = s.voxel_m / 4  # centroids of an edge voxel sit on average a quarter voxel inside
+    for members in _groups(vlab, n):
+        vox = idx[members]
+        if len(vox) < s.min_voxels:
+            continue
+        ab, h = g.ab[vox], g.h[vox]
+        rect = _rect_of(g.ab[_dense(vox, g.counts)], trim=0.005)
+        width, length = rect.extent + pad
+        top = float(np.percentile(h, 98))
+        cells = np.unique(g.ij[vox], axis=0)
+        cell_top = np.full(g.shape, -np.inf)
+        np.maximum.at(cell_top, (g.ij[vox, 0], g.ij[vox, 1]), h)
+        flat = float(np.mean(cell_top[cells[:, 0], cells[:, 1]] >= top - s.flat_tol_m))
+        if width >= s.step_min_side_m and flat >= s.step_flat_fraction:
+            kind = "step"
+        elif length >= s.wall_aspect * width:
+            kind = "wall"
+        else:
+            kind = "obstacle"
+        depth: float | None = None
+        if kind == "step":
+            lo = ab.min(axis=0) - s.edge_search_m - s.cell_m
+            hi = ab.max(axis=0) + s.edge_search_m + s.cell_m
+            near = np.flatnonzero(np.all((g.ab >= lo) & (g.ab <= hi), axis=1))
+            seen = [
+                all(_drop_seen(g, near, rect, axis, sign, top, s) for sign in (-1, 1))
+                for axis in (0, 1)
+            ]
+            extent = rect.extent + pad
+            longest = float(extent.max())
+            if cross_step(top, longest, s.crossing).feasible or all(seen):
+                # a measured depth is a lower bound: known enough when it suffices, or when
+                # both edges were seen to drop
+                crossing = cross_step(top, longest, s.crossing)
+            else:
+                crossing = cross_step(top, None, s.crossing)
+            depth = longest
+        else:
+            crossing = cross_step(top, None, s.crossing)
+        out.append(_Segment(
+            kind=kind, centre_ab=rect.centre, height_m=top, width_m=float(width),
+            length_m=float(length), u=rect.u, crossing=crossing, voxels=vox, top_depth_m=depth,
+            rect=rect, cells=cells,
+        ))
+    return out
+
+
+def _rim_gap(
+    ab_floor: NDArray[np.float64], rect: _Rect, axis: int, s: ObstacleSettings
+) -> tuple[float, float] | None:
+    """Median free width and centre between the floor rims of a pit, row by row, along ``axis``.
+
+    Parameters
+    ----------
+    ab_floor : NDArray[np.float64]
+        Floor voxels near the pit in rectangle coordinates, shape (K, 2) (m).
+    """
+    other = 1 - axis
+    lo_o, hi_o = rect.lo[other], rect.hi[other]
+    margin = 0.15 * (hi_o - lo_o)
+    sel = (ab_floor[:, other] >= lo_o + margin) & (ab_floor[:, other] <= hi_o - margin)
+    band = s.edge_search_m + s.cell_m
+    sel &= (ab_floor[:, axis] >= rect.lo[axis] - band) & (ab_floor[:, axis] <= rect.hi[axis] + band)
+    pts = ab_floor[sel]
+    if len(pts) == 0:
+        return None
+    rows = np.floor((pts[:, other] - lo_o) / s.cell_m).astype(np.int64)
+    nrow = int(rows.max()) + 1
+    mid = (rect.lo[axis] + rect.hi[axis]) / 2
+    a = pts[:, axis]
+    near = np.full(nrow, -np.inf)
+    far = np.full(nrow, np.inf)
+    below = a < mid
+    np.maximum.at(near, rows[below], a[below])
+    np.minimum.at(far, rows[~below], a[~below])
+    ok = np.isfinite(near) & np.isfinite(far)
+    if ok.sum() < 2:
+        return None
+    widths = far[ok] - near[ok]
+    centres = (far[ok] + near[ok]) / 2
+    return float(np.median(widths)), float(np.median(centres))
+
+
+def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
+    below = g.h < -s.pit_min_m
+    if int(below.sum()) < s.min_voxels:
+        return []
+    floorish = ~below & (g.h <= s.raised_min_m)
+    observed = _occupancy(g, np.ones(len(g.h), dtype=bool))
+    bimg = _occupancy(g, below)
+    fimg = _occupancy(g, floorish) & (1 - bimg)
+    # enclosed unobserved areas next to below-floor evidence: the shadow of a pit's near rim
+    n_u, lab_u = _components((1 - observed).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([lab_u[0], lab_u[-1], lab_u[:, 0], lab_u[:, -1]]))
+    area = np.bincount(lab_u.ravel(), minlength=n_u) * g.cell_m**2
+    grown = cv2.dilate(bimg, np.ones((3, 3), np.uint8))
+    touching = np.unique(lab_u[(grown > 0) & (observed == 0)])
+    fill_ids = [k for k in touching if k != 0 and k not in set(border.tolist())
+                and area[k] <= s.max_fill_m2]
+    pit = bimg.copy()
+    if fill_ids:
+        pit |= np.isin(lab_u, fill_ids).astype(np.uint8)
+    pit = cv2.morphologyEx(pit, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & (1 - fimg)
+    pit |= bimg
+    n, lab = _components(pit)
+    idx = np.flatnonzero(below)
+    vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
+    fl_idx = np.flatnonzero(floorish)
+    out: list[_Segment] = []
+    for k, members in enumerate(_groups(vlab, n), start=1):
+        vox = idx[members]
+        if len(vox) < s.min_voxels:
+            continue
+        cells = np.argwhere(lab == k)
+        rect = _rect_of(g.centres(cells))
+        rect = _Rect(rect.centre, rect.u, rect.v, rect.lo - g.cell_m / 2, rect.hi + g.cell_m / 2)
+        lo = rect.centre - np.linalg.norm(rect.extent) / 2 - s.edge_search_m - 2 * s.cell_m
+        hi = rect.centre + np.linalg.norm(rect.extent) / 2 + s.edge_search_m + 2 * s.cell_m
+        fl = _dense(fl_idx[np.all((g.ab[fl_idx] >= lo) & (g.ab[fl_idx] <= hi), axis=1)], g.counts)
+        loc = rect.local(g.ab[fl])
+        sizes = [float(x) for x in rect.extent]
+        centre = np.zeros(2)
+        for axis in (0, 1):
+            gap = _rim_gap(loc, rect, axis, s)
+            if gap is not None:
+                sizes[axis], centre[axis] = gap
+            else:
+                centre[axis] = (rect.lo[axis] + rect.hi[axis]) / 2
+        width, length = min(sizes), max(sizes)
+        u = rect.u if sizes[0] <= sizes[1] else rect.v
+        centre_ab = rect.centre + centre[0] * rect.u + centre[1] * rect.v
+        depth = float(-np.percentile(g.h[vox], 2))
+        kind = "trench" if length >= s.trench_aspect * width else "hole"
+        out.append(_Segment(
+            kind=kind, centre_ab=centre_ab, height_m=depth, width_m=width, length_m=length,
+            u=u, crossing=cross_gap(width, s.crossing), voxels=vox, rect=rect,
+        ))
+    return out
+
+
+def _boundary(cells: NDArray[np.int64], shape: tuple[int, int]) -> NDArray[np.int64]:
+    img = np.zeros(shape, dtype=np.uint8)
+    img[cells[:, 0], cells[:, 1]] = 1
+    inner = cv2.erode(img, np.ones((3, 3), np.uint8))
+    return np.argwhere((img > 0) & (inner == 0))
+
+
+def _closest(
+    a: NDArray[np.float64], b: NDArray[np.float64], chunk: int = 2048
+) -> tuple[float, int, int]:
+    """Closest pair between point sets (Ka, 2) and (Kb, 2): distance, index in a, index in b."""
+    best = (math.inf, 0, 0)
+    for start in range(0, len(a), chunk):
+        d2 = ((a[start:start + chunk, None, :] - b[None, :, :]) ** 2).sum(axis=2)
+        k = int(np.argmin(d2))
+        i, j = divmod(k, d2.shape[1])
+        if d2[i, j] < best[0] ** 2:
+            best = (float(math.sqrt(d2[i, j])), start + i, j)
+    return best
+
+
+def _directions(
+    closest: NDArray[np.float64], a: _Segment, b: _Segment, towards: NDArray[np.float64]
+) -> list[NDArray[np.float64]]:
+    """Candidate directions across a gap: the closest pair's and both sides' rectangle axes."""
+    cands = [closest]
+    for seg in (a, b):
+        if seg.rect is not None:
+            cands += [seg.rect.u, seg.rect.v]
+    out = []
+    for c in cands:
+        n = float(np.linalg.norm(c))
+        if n < 1e-9:
+            continue
+        c = c / n
+        out.append(c if c @ towards >= 0 else -c)
+    return out
+
+
+def _profile(
+    ab_i: NDArray[np.float64], ab_j: NDArray[np.float64], d: NDArray[np.float64],
+    s: ObstacleSettings,
+) -> tuple[float, float, NDArray[np.float64]] | None:
+    """Free width between two sides facing each other across direction ``d``.
+
+    Slices the overlap of the sides (along ``t``, perpendicular to ``d``) into bins and takes
+    side i's nearest face and side j's nearest face in each. The sides face each other when at
+    least half the bins are within tolerance of the narrowest one (parallel faces), not only
+    near one corner.
+
+    Parameters
+    ----------
+    ab_i, ab_j : NDArray[np.float64]
+        Floor coordinates of the two sides' voxels, shapes (Ki, 2) and (Kj, 2) (m).
+    d : NDArray[np.float64]
+        Unit direction from side i to side j, shape (2,).
+
+    Returns
+    -------
+    tuple | None
+        (free width m, length of the facing part m, centre of the gap (2,) m), or None.
+    """
+    t = np.array([-d[1], d[0]])
+    ti, di = ab_i @ t, ab_i @ d
+    tj, dj = ab_j @ t, ab_j @ d
+    t0, t1 = max(ti.min(), tj.min()), min(ti.max(), tj.max())
+    if t1 - t0 < s.cell_m:
+        return None
+    nb = max(4, int((t1 - t0) / s.cell_m))
+    bw = (t1 - t0) / nb
+    near = np.full(nb, -np.inf)
+    far = np.full(nb, np.inf)
+    si = (ti >= t0) & (ti <= t1)
+    sj = (tj >= t0) & (tj <= t1)
+    np.maximum.at(near, np.minimum(((ti[si] - t0) / bw).astype(np.int64), nb - 1), di[si])
+    np.minimum.at(far, np.minimum(((tj[sj] - t0) / bw).astype(np.int64), nb - 1), dj[sj])
+    ok = np.isfinite(near) & np.isfinite(far)
+    if ok.sum() < 2:
+        return None
+    w = far - near
+    wmin = float(w[ok].min())
+    if wmin <= 0:
+        return None
+    face = ok & (w <= wmin + max(2 * s.cell_m, 0.1 * wmin))
+    if face.sum() < 0.5 * ok.sum():
+        return None
+    bins = np.flatnonzero(face)
+    width = float(np.median(w[face]))
+    length = float((bins.max() - bins.min() + 1) * bw)
+    smaller = min(float(np.ptp(ti)), float(np.ptp(tj)))
+    if length < s.gateway_facing_fraction * smaller:
+        return None
+    along = float(np.median((near[face] + far[face]) / 2))
+    across = t0 + (bins.min() + bins.max() + 1) / 2 * bw
+    return width, length, along * d + across * t
+
+
+def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Segment]:
+    if len(raised) < 2:
+        return []
+    lab = np.zeros(g.shape, dtype=np.int32)
+    bounds: list[NDArray[np.float64]] = []
+    for k, seg in enumerate(raised, start=1):
+        assert seg.cells is not None
+        lab[seg.cells[:, 0], seg.cells[:, 1]] = k
+        bounds.append(g.centres(_boundary(seg.cells, g.shape)))
+    boxes = [(g.ab[seg.voxels].min(axis=0), g.ab[seg.voxels].max(axis=0)) for seg in raised]
+    out: list[_Segment] = []
+    reach = s.gateway_max_m + 2 * s.cell_m
+    for i in range(len(raised)):
+        for j in range(i + 1, len(raised)):
+            (lo_i, hi_i), (lo_j, hi_j) = boxes[i], boxes[j]
+            sep = np.maximum(0.0, np.maximum(lo_i - hi_j, lo_j - hi_i))
+            if float(np.hypot(*sep)) > reach:
+                continue
+            d_cell, ci, cj = _closest(bounds[i], bounds[j])
+            if d_cell > reach:
+                continue
+            p_i, p_j = bounds[i][ci], bounds[j][cj]
+            ab_i = g.ab[_dense(raised[i].voxels, g.counts)]
+            ab_j = g.ab[_dense(raised[j].voxels, g.counts)]
+            towards = ab_j.mean(axis=0) - ab_i.mean(axis=0)
+            best: tuple[float, float, NDArray[np.float64], NDArray[np.float64]] | None = None
+            for d in _directions(p_j - p_i, raised[i], raised[j], towards):
+                prof = _profile(ab_i, ab_j, d, s)
+                if prof is not None and (best is None or prof[0] < best[0]):
+                    best = (prof[0], prof[1], prof[2], d)
+            if best is None:
+                continue
+            gap, length, centre, d = best
+            if not 0 < gap <= s.gateway_max_m:
+                continue
+            # nothing else may stand in the gap
+            steps = np.linspace(-0.5, 0.5, max(3, int(gap / (s.cell_m / 2)) + 2))[1:-1]
+            line = centre[None, :] + steps[:, None] * gap * d[None, :]
+            cij = g.cells_of(line)
+            inside = (cij >= 0).all(axis=1) & (cij < np.array(g.shape)).all(axis=1)
+            hit = lab[cij[inside, 0], cij[inside, 1]]
+            if np.any((hit != 0) & (hit != i + 1) & (hit != j + 1)):
+                continue
+            out.append(_Segment(
+                kind="gateway", centre_ab=centre,
+                height_m=min(raised[i].height_m, raised[j].height_m), width_m=gap,
+                length_m=length, u=d, crossing=pass_gateway(gap, s.crossing),
+                voxels=raised[i].voxels, extra_voxels=raised[j].voxels,
+            ))
+    return out
+
+
+def summarise(
+    points_map: ArrayLike,
+    robot_mask: ArrayLike | Sequence[Iterable[str]],
+    counts: ArrayLike,
+    robot_ids: Sequence[str],
+    settings: ObstacleSettings | None = None,
+    floor: FloorPlane | None = None,
+) -> list[Obstacle]:
+    """Segment the voxelised map into floor-relative obstacles and summarise each.
+
+    Parameters
+    ----------
+    points_map : ArrayLike
+        Voxel centroids in ``map``, shape (M, 3), metres.
+    robot_mask : ArrayLike or sequence of sets
+        Which robots saw each voxel: a ``uint64`` bit mask of shape (M,) (bit r for
+        ``robot_ids[r]``, as :class:`~triscan.fusion.voxelmap.VoxelMap` keeps it), or M sets
+        of robot ids.
+    counts : ArrayLike
+        Raw points behind each voxel, shape (M,).
+    robot_ids : Sequence[str]
+        Robot ids in bit order.
+    settings : ObstacleSettings | None
+        Segmentation and crossing parameters (defaults when None).
+    floor : FloorPlane | None
+        A floor already fitted to these points; fitted here when None.
+
+    Returns
+    -------
+    list[Obstacle]
+        Ordered by x then y, ids from 1.
+
+    Raises
+    ------
+    ValueError
+        On malformed input, or when no floor is found.
+    """
+    s = settings or ObstacleSettings()
+    p = check_points(points_map)
+    m = len(p)
+    cnt = np.asarray(counts)
+    if cnt.shape != (m,):
+        raise ValueError(f"counts: expected shape ({m},), got {cnt.shape}")
+    masks = _robot_masks(robot_mask, robot_ids, m)
+    if m == 0:
+        raise ValueError("no floor: expected map points, got none")
+    plane = floor if floor is not None else fit_floor(p, cnt, s.floor)
+    g = _grid(p, cnt.astype(np.float64), plane, s.cell_m)
+    raised = _raised(g, s)
+    segments = raised + _pits(g, s) + _gateways(g, raised, s)
+    floor2map = plane.floor2map()
+    rows = []
+    for seg in segments:
+        vox = seg.voxels if seg.extra_voxels is None else np.concatenate(
+            [seg.voxels, seg.extra_voxels])
+        robots = _robots_of(masks[vox], robot_ids)
+        xyz = floor2map @ np.array([seg.centre_ab[0], seg.centre_ab[1], 0.0])
+        xyz = xyz - plane.offset_m * plane.normal
+        rows.append((float(xyz[0]), float(xyz[1]), seg, robots, vox))
+    rows.sort(key=lambda r: (round(r[0], 4), round(r[1], 4), r[2].kind))
+    out = []
+    for k, (x, y, seg, robots, vox) in enumerate(rows, start=1):
+        out.append(Obstacle(
+            id=k, kind=seg.kind, x_m=x, y_m=y, height_mm=seg.height_m * 1e3,
+            width_mm=seg.width_m * 1e3, length_mm=seg.length_m * 1e3,
+            heading_rad=_heading(seg.u, floor2map), crossing=seg.crossing, observed_by=robots,
+            points=int(cnt[vox].sum()), voxels=len(vox),
+            confidence=_confidence(len(vox), len(robots)),
+            top_depth_mm=None if seg.top_depth_m is None else seg.top_depth_m * 1e3,
+        ))
+    log.debug("summarise: %d voxels -> %d obstacles", m, len(out))
+    return out
+
+
+def to_json_dict(obstacles: Sequence[Obstacle]) -> dict[str, Any]:
+    """The obstacles.json document ``{"obstacles": [...]}``."""
+    return {"obstacles": [o.to_dict() for o in obstacles]}
