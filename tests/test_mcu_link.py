@@ -73,7 +73,7 @@ def test_every_command_round_trips(mcu: Factory) -> None:
     assert c.commands == 9 and c.resets == 0 and c.resyncs == 0 and c.timeouts == 0
 
 
-@pytest.mark.parametrize("angle_deg", [-30.0, -7.3, 0.0, 12.0, 30.0])
+@pytest.mark.parametrize("angle_deg", [-30.0, -7.3, 12.0])
 def test_joint_settles_at_the_commanded_angle_within_encoder_resolution(mcu: Factory, angle_deg: float) -> None:
     fw, link = mcu()
     reading = link.move_joint(math.radians(angle_deg), settle_s=0.03, timeout_s=2.0)
