@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import threading
 import time
@@ -201,3 +202,15 @@ def test_settings_validate() -> None:
     with pytest.raises(ValueError, match="connect"):
         ZenohSettings(connect="tcp/127.0.0.1:7447")
     assert router_config("tcp/127.0.0.1:7000").listen == ("tcp/127.0.0.1:7000",)
+
+
+def test_benchmark_runs_and_reports_json(capsys: pytest.CaptureFixture[str]) -> None:
+    from triscan.tools import bench_protocol
+
+    argv = ["--json", "--count", "300", "--latency-count", "30", "--seconds", "0.05"]
+    assert bench_protocol.main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("encode_per_s", "decode_per_s", "zenoh_profiles_per_s", "latency_p99_ms"):
+        assert result[key] > 0
+    assert result["lost"] == 0
+    assert result["message_bytes"] <= 10_000
