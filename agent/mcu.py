@@ -22,6 +22,7 @@ from types import TracebackType
 from typing import Protocol, runtime_checkable
 
 import serial
+
 from triscan.agent import mcu_protocol as mp
 from triscan.agent.mcu_protocol import McuStatus, OdometryPose, Scanner
 from triscan.protocol.errors import TriscanError
@@ -43,6 +44,8 @@ __all__ = [
 
 #: default tolerance of :meth:`McuLink.move_joint`: one encoder count (0.1°, SCANNER.md), rad
 JOINT_TOLERANCE_RAD = math.radians(0.1)
+#: longest a read blocks while waiting for a reply, s
+_POLL_S = 0.005
 
 
 class LinkError(TriscanError):
@@ -225,8 +228,10 @@ class SerialMcuLink:
         #: the last BOOT notice received, if any
         self.last_boot: mp.Boot | None = None
         try:
+            # reads wake at least every _POLL_S so a wait ends close to its deadline; a byte that
+            # arrives ends a read at once, so this costs no latency
             self._serial = serial.serial_for_url(
-                port, baudrate=baudrate, timeout=self.timeout_s, write_timeout=max(1.0, self.timeout_s)
+                port, baudrate=baudrate, timeout=min(_POLL_S, self.timeout_s), write_timeout=max(1.0, self.timeout_s)
             )
             self._serial.reset_input_buffer()
         except (serial.SerialException, OSError, ValueError) as exc:
@@ -416,11 +421,9 @@ class SerialMcuLink:
         """
         ser = self._serial
         while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if time.monotonic() >= deadline:
                 return None
             try:
-                ser.timeout = remaining
                 data = ser.read(max(1, ser.in_waiting))
             except (serial.SerialException, OSError) as exc:
                 raise LinkError(f"read failed: {exc}", port=self.port, command=name) from exc

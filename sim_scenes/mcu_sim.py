@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from types import TracebackType
 
 import numpy as np
+
 from triscan.agent import mcu_protocol as mp
 
 log = logging.getLogger(__name__)
@@ -587,6 +588,8 @@ class SimFirmware:
         angle = self._joint_angle(self._joint[-1], now)
         self._append(self._joint, _JointMove(now, angle, angle))
         for history in self._lasers.values():
+            while len(history) > 1 and history[-1].effective_ns > now:  # pending changes die with it
+                history.pop()
             self._append(history, LaserChange(now, now, False, self.settings.laser_power_mw))
         self._set_drive(now, 0.0, 0.0)
         done = now + round(self.settings.boot_time_s * 1e9)
@@ -683,7 +686,12 @@ class PtyFirmware:
                     time.sleep(0.01)
                     continue
                 raise
-            for item in fw.receive(data):
+            try:
+                outgoing = fw.receive(data)
+            except Exception:  # a firmware bug must not silently kill the port
+                log.exception("sim firmware: error handling %d bytes", len(data))
+                continue
+            for item in outgoing:
                 heapq.heappush(pending, (item.send_at_ns, order, item.data))
                 order += 1
 
