@@ -33,7 +33,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from collections import deque
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -54,6 +53,7 @@ from triscan.agent.stripe import Stripe, StripeConfig, extract_stripe
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.settings_file import split_config
 
 log = logging.getLogger(__name__)
 
@@ -498,7 +498,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scanner", choices=["rear", "front", "both"], default=None,
                    help="which scanners to run (default: what the robot carries, else rear)")
     p.add_argument("--calibration", type=Path, metavar="FILE", help="calibration TOML from triscan-calibrate")
-    p.add_argument("--config", dest="agent_config", type=Path, metavar="agent.toml", help="agent settings file")
     p.add_argument("--sweep", metavar="FROM:TO:STEP", help="sweep plan in degrees (default -30:30:1)")
     p.add_argument("--settle-ms", type=float, default=None, help="joint settling per step in ms (default 50)")
     p.add_argument("--spool-dir", type=Path, default=None, help="where unsent profiles wait (default ./spool)")
@@ -508,6 +507,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --once: wait up to this long for a subscriber before scanning into the spool")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
     add_zenoh_args(p, default_mode="client")
+    for action in p._actions:
+        if "--config" in action.option_strings:
+            action.help = "agent settings (agent.toml: [agent], [stripe], [zenoh] tables) or a Zenoh JSON5 file"
     return p
 
 
@@ -515,14 +517,10 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "flush_frames", "laser_power_mw"}
 
 
-def load_agent_config(path: Path | None) -> tuple[dict[str, Any], dict[str, Any]]:
+def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The ``[agent]`` and ``[stripe]`` tables of an agent.toml (unknown keys are errors)."""
     if path is None:
         return {}, {}
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ValueError(f"{path}: {exc}") from None
     unknown_tables = set(data) - {"agent", "stripe"}
     if unknown_tables:
         raise ValueError(f"{path}: unknown table(s) {sorted(unknown_tables)}: expected [agent] and [stripe]")
@@ -539,7 +537,7 @@ def load_agent_config(path: Path | None) -> tuple[dict[str, Any], dict[str, Any]
 
 def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSettings:
     """Merge agent.toml and the flags (flags win)."""
-    agent, stripe = load_agent_config(args.agent_config)
+    agent, stripe = load_agent_config(*split_config(args))
     settle_s = (args.settle_ms if args.settle_ms is not None else agent.get("settle_ms", 50.0)) / 1e3
     sweep_text = args.sweep or agent.get("sweep")
     plan = SweepPlan.parse(sweep_text, settle_s) if sweep_text else replace(SweepPlan(), settle_s=settle_s)

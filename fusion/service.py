@@ -39,6 +39,7 @@ from triscan.protocol import FusionStatus, ObstacleSummary, Profile, SweepDone, 
 from triscan.protocol import Obstacle as WireObstacle
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.receiver import Receiver
+from triscan.protocol.settings_file import split_config
 
 log = logging.getLogger(__name__)
 
@@ -265,9 +266,10 @@ class FusionService:
 # ----------------------------------------------------------------------------- CLI
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, metavar="fusion.toml", help="fusion settings ([fusion], [obstacles], "
-                   "[crossing] tables)")
+def _common(p: argparse.ArgumentParser, zenoh_flags: bool = False) -> None:
+    if not zenoh_flags:
+        p.add_argument("--config", type=Path, metavar="fusion.toml", help="fusion settings ([fusion], [obstacles], "
+                       "[crossing] tables)")
     p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
     p.add_argument("--voxel-mm", type=float, default=None, help="voxel edge in mm (default 5)")
     p.add_argument("--log-level", default="INFO")
@@ -277,19 +279,24 @@ def build_parser() -> argparse.ArgumentParser:
     from triscan.protocol.session import DEFAULT_ROUTER_ENDPOINT, add_zenoh_args
 
     p = argparse.ArgumentParser(prog="triscan-fusion", description="The triscan fusion service.")
-    _common(p)
+    _common(p, zenoh_flags=True)
     p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
     p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record the incoming stream (MCAP)")
     p.add_argument("--no-align", action="store_true", help="trust the robots' odometry (no per-robot correction)")
     add_zenoh_args(p, default_mode="router")
+    for action in p._actions:
+        if "--config" in action.option_strings:
+            action.help = ("fusion settings (fusion.toml: [fusion], [obstacles], [crossing], [zenoh]) "
+                           "or a Zenoh JSON5 file")
     p.set_defaults(listen_default=DEFAULT_ROUTER_ENDPOINT)
     return p
 
 
 def settings_from(args: argparse.Namespace) -> FusionSettings:
+    path, _ = split_config(args)
     return FusionSettings.from_toml(
-        args.config, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
+        path, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
         align=False if getattr(args, "no_align", False) else None,
     )
 
