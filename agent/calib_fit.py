@@ -860,6 +860,9 @@ class JointFitSettings:
         Largest RMS residual accepted, metres.
     max_correlation : float
         Largest |correlation| between fitted parameters before refusing as inseparable.
+    gate_m : float
+        Points farther than this from their wall with the nominal joint are dropped before the
+        fit (the stripe on the floor or another object), metres.
     """
 
     fit_hinge: bool = False
@@ -868,6 +871,7 @@ class JointFitSettings:
     huber_m: float = 1.0e-3
     max_rms_m: float = 2.0e-3
     max_correlation: float = 0.995
+    gate_m: float = 0.015
 
 
 @dataclass(frozen=True, eq=False)
@@ -944,9 +948,18 @@ def fit_joint(
     """
     if geometry.mount != "rear":
         raise ValueError(f"joint calibration: expected the rear scanner (it has the joint), got {geometry.mount!r}")
-    samples = [s for s in samples if len(check_points(s.points_cam)) > 0]
-    samples = [replace(s, points_cam=s.points_cam[np.isfinite(s.points_cam).all(axis=1)]) for s in samples]
-    samples = [s for s in samples if len(s.points_cam)]
+    kept = []
+    for s in samples:
+        P = check_points(s.points_cam, "points_cam")
+        P = P[np.isfinite(P).all(axis=1)]
+        if len(P):
+            d = s.wall_base.signed_distance(transform_points(cam2base_corrected(geometry, s.joint_rad, body=body), P))
+            P = P[np.abs(d) <= settings.gate_m]
+        if len(P) >= 3:
+            kept.append(replace(s, points_cam=P))
+    if len(kept) < len(samples):
+        log.info("joint fit: %d of %d sweep steps have the stripe on the wall", len(kept), len(samples))
+    samples = kept
     q = np.array([s.joint_rad for s in samples])
     if len(samples) < settings.min_samples or np.ptp(q) < settings.min_span_rad:
         span = math.degrees(float(np.ptp(q))) if len(q) else 0.0
