@@ -11,6 +11,8 @@ import open3d as o3d
 import plyfile
 import pytest
 import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from triscan.fusion.export import (
     PlyError,
@@ -257,3 +259,29 @@ def test_topview_png(tmp_path):
     np.testing.assert_allclose(corners.mean(axis=0), [1.0, 2.0])
     with pytest.raises(ValueError, match=r"robot_positions of shape \(R, 2\) or \(R, 3\)"):
         write_topview(tmp_path / "bad.png", cents, None, robot_positions=[1.0, 2.0])
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    n=st.integers(0, 50),
+    ids=st.lists(st.text(min_size=1, max_size=8).filter(lambda s: "\n" not in s and "\r" not in s),
+                 min_size=1, max_size=5),
+    dtypes=st.lists(st.sampled_from(["u1", "i1", "i2", "u2", "i4", "f4", "f8"]), max_size=4),
+    seed=st.integers(0, 2**16),
+)
+def test_property_ply_round_trip(tmp_path, n, ids, dtypes, seed):
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-100, 100, (n, 3))
+    robot = rng.integers(-1, len(ids), n)
+    extra = {f"p{i}": (rng.uniform(-100, 100, n) if dt.startswith("f")
+                       else rng.integers(0, 100, n)).astype(dt) for i, dt in enumerate(dtypes)}
+    path = write_ply(tmp_path / "p.ply", pts, robot_index=robot, robot_ids=ids, extra=extra)
+    back = read_ply(path)
+    np.testing.assert_array_equal(back.points, pts.astype(np.float32))
+    np.testing.assert_array_equal(back.robot_index, robot)
+    assert back.robot_ids == ids
+    for name, arr in extra.items():
+        assert back.extras[name].dtype == arr.dtype
+        np.testing.assert_array_equal(back.extras[name], arr)
+    v = plyfile.PlyData.read(str(path))["vertex"].data
+    assert len(v) == n

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from triscan.fusion.recording import Recorder, RecordingError, iter_recording
 
@@ -217,3 +219,33 @@ def test_fsync_option(tmp_path):
         rec.flush()
         assert os.path.getsize(path) > 0
     assert list(iter_recording(path)) == [("k", 1, b"abc")]
+
+
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory):
+    msgs = messages(60, seed=5)
+    path = tmp_path_factory.mktemp("rec") / "small.mcap"
+    record(path, msgs, chunk_size=2 * 1024)
+    return msgs, path.read_bytes()
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_fuzzed_bytes_never_yield_wrong_messages(small_recording, tmp_path, data):
+    """Any damaged byte: the reader yields a correct prefix and stops with RecordingError
+    (or, where the byte is outside what messages depend on, yields everything)."""
+    msgs, good = small_recording
+    buf = bytearray(good)
+    for _ in range(data.draw(st.integers(1, 3))):
+        at = data.draw(st.integers(0, len(buf) - 1))
+        buf[at] ^= data.draw(st.integers(1, 255))
+    path = tmp_path / "fuzz.mcap"
+    path.write_bytes(bytes(buf))
+    got = []
+    try:
+        for item in iter_recording(path):
+            got.append(item)
+    except RecordingError as exc:
+        assert exc.messages_read == len(got)
+        assert 0 <= exc.offset <= len(buf)
+    assert got == msgs[: len(got)]
