@@ -343,6 +343,16 @@ class SimFirmware:
         """The firmware clock, ns."""
         return self._clock()
 
+    @property
+    def frame_epoch_ns(self) -> int:
+        """One frame boundary, ns of the firmware clock: frames start at epoch + k · period."""
+        return self._epoch_ns
+
+    @property
+    def frame_period_ns(self) -> int:
+        """Camera frame period, ns."""
+        return self._period_ns
+
     def next_frame_ns(self, t_ns: int) -> int:
         """The first frame boundary strictly after ``t_ns``, ns."""
         k = (t_ns - self._epoch_ns) // self._period_ns + 1

@@ -114,7 +114,8 @@ def test_laser_state_changes_at_frame_boundaries(mcu: Factory) -> None:
         time.sleep(1.5 * period_s)  # one change per frame, so each is visible on its own
     changes = fw.laser_history("rear")[1:]
     assert [c.on for c in changes] == [True, False, True, False, True, False]
-    epoch = fw.laser_history("rear")[0].effective_ns  # the firmware's frame epoch (its start)
+    epoch = fw.frame_epoch_ns
+    assert fw.frame_period_ns == period_ns
     for c in changes:
         assert (c.effective_ns - epoch) % period_ns == 0
         assert 0 < c.effective_ns - c.command_ns <= period_ns
