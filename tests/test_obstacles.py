@@ -9,6 +9,7 @@ with counts and robot bit masks, as the fusion map keeps them.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -73,8 +74,8 @@ def scene_mesh(boxes: list[Box], pits: list[Pit], extent: float = 1.6) -> trimes
         ys |= {p.y - p.sy / 2, p.y + p.sy / 2}
     gx, gy = sorted(xs), sorted(ys)
     parts = []
-    for x0, x1 in zip(gx[:-1], gx[1:], strict=True):
-        for y0, y1 in zip(gy[:-1], gy[1:], strict=True):
+    for x0, x1 in itertools.pairwise(gx):
+        for y0, y1 in itertools.pairwise(gy):
             cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
             inside = any(abs(cx - p.x) < p.sx / 2 and abs(cy - p.y) < p.sy / 2 for p in pits)
             if not inside:
@@ -135,11 +136,11 @@ def scan(
         x0, x1, y0, y1 = drop
         keep = ~((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1))
         p, robot = p[keep], robot[keep]
-    keys = np.floor(p / VOXEL_M).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    k = np.floor(p / VOXEL_M).astype(np.int64) + (1 << 20)
+    keys = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
     inv = inv.ravel()
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inv, p)
+    sums = np.stack([np.bincount(inv, p[:, a], len(counts)) for a in range(3)], axis=1)
     masks = np.zeros(len(counts), np.uint64)
     np.bitwise_or.at(masks, inv, np.left_shift(np.uint64(1), robot.astype(np.uint64)))
     return sums / counts[:, None], masks, counts, ids
