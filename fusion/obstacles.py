@@ -227,7 +227,7 @@ def _robot_masks(
         if robot_mask.shape != (m,):
             raise ValueError(f"robot_mask: expected shape ({m},), got {robot_mask.shape}")
         return robot_mask.astype(np.uint64)
-    sets = list(robot_mask)  # type: ignore[arg-type]
+    sets: list[Iterable[str]] = list(robot_mask)  # type: ignore[arg-type]
     if len(sets) != m:
         raise ValueError(f"robot_mask: expected {m} robot sets, got {len(sets)}")
     if len(robot_ids) > 64:
@@ -364,9 +364,15 @@ def _occupancy(g: _Grid, sel: NDArray[np.bool_]) -> NDArray[np.uint8]:
     return img
 
 
+def _close(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Morphological closing with a 3×3 square: joins parts one cell apart."""
+    out = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    return np.asarray(out, dtype=np.uint8)
+
+
 def _components(img: NDArray[np.uint8], connectivity: int = 8) -> tuple[int, NDArray[np.int32]]:
     n, lab = cv2.connectedComponents(img, connectivity=connectivity, ltype=cv2.CV_32S)
-    return int(n), lab
+    return int(n), np.asarray(lab, dtype=np.int32)
 
 
 def _groups(labels: NDArray[np.int64], n: int) -> list[NDArray[np.int64]]:
@@ -413,8 +419,7 @@ def _drop_seen(
 
 def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
     raised = g.h > s.raised_min_m
-    img = _occupancy(g, raised)
-    img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    img = _close(_occupancy(g, raised))
     n, lab = _components(img)
     idx = np.flatnonzero(raised)
     vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
@@ -521,7 +526,7 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
     pit = bimg.copy()
     if fill_ids:
         pit |= np.isin(lab_u, fill_ids).astype(np.uint8)
-    pit = cv2.morphologyEx(pit, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & (1 - fimg)
+    pit = _close(pit) & (1 - fimg)
     pit |= bimg
     n, lab = _components(pit)
     idx = np.flatnonzero(below)

@@ -84,7 +84,9 @@ def scene_mesh(boxes: list[Box], pits: list[Pit], extent: float = 1.6) -> trimes
         parts.append(_box(p.x, p.y, p.sx, p.sy, -0.2, -p.depth))
     for b in boxes:
         parts.append(_box(b.x, b.y, b.sx, b.sy, 0.0, b.h))
-    return trimesh.util.concatenate(parts)
+    mesh = trimesh.util.concatenate(parts)
+    assert isinstance(mesh, trimesh.Trimesh)
+    return mesh
 
 
 def _box(cx: float, cy: float, sx: float, sy: float, z0: float, z1: float) -> trimesh.Trimesh:
@@ -105,8 +107,8 @@ def scan(
     rng = np.random.default_rng(seed)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
+        o3d.core.Tensor.from_numpy(np.asarray(mesh.vertices, np.float32)),
+        o3d.core.Tensor.from_numpy(np.asarray(mesh.faces, np.uint32)),
     )
     pts, bots = [], []
     ids = [sc.robot for sc in scanners]
@@ -118,14 +120,14 @@ def scan(
         d = target - origin
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         rays = np.hstack([np.repeat(origin[None], len(d), 0), d]).astype(np.float32)
-        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
         ok = np.isfinite(t)
         hit = origin + d[ok] * t[ok, None]
         laser = origin + np.array([0.0, 0.06, 0.0])  # triangulation: the laser must reach it too
         dl = hit - laser
         dist = np.linalg.norm(dl, axis=1)
         lrays = np.hstack([np.repeat(laser[None], len(hit), 0), dl / dist[:, None]])
-        tl = scene.cast_rays(o3d.core.Tensor(lrays.astype(np.float32)))["t_hit"].numpy()
+        tl = scene.cast_rays(o3d.core.Tensor.from_numpy(lrays.astype(np.float32)))["t_hit"].numpy()
         hit = hit[tl >= dist - 1e-3]
         hit = hit + rng.normal(0.0, 0.001, hit.shape)
         pts.append(hit)
