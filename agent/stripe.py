@@ -58,7 +58,7 @@ _HALF_NORMAL_Q75 = 1.1503493803760079
 #: rows of the coarse argmax block
 _BLOCK = 16
 #: every how many lines the noise estimate samples
-_NOISE_STEP = 24
+_NOISE_STEP = 32
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ class StripeConfig:
     min_threshold: float = 8.0
     method: str = "gauss"
     window_px: int = 7
-    min_width_px: float = 0.8
+    min_width_px: float = 1.5
     max_width_px: float = 16.0
     min_segment_px: int = 8
     max_jump_px: float = 2.5
@@ -400,7 +400,7 @@ def _window_reach(config: StripeConfig) -> int:
     """Half length of the window gathered around each raw peak, px."""
     return max(
         math.ceil(config.max_width_px / 2.0) + 2,  # width test and area
-        3 + config.smooth_radius_px,  # 5 smoothed samples around the peak
+        1 + config.smooth_radius_px,  # 3 smoothed samples around the peak
         config.window_px // 2 + 1,  # centre of mass, one px of slack
     )
 
@@ -434,14 +434,19 @@ def _gather_windows(diff: np.ndarray, row: np.ndarray, reach: int) -> np.ndarray
 
 
 def _subpixel_offset(
-    smooth5: np.ndarray, method: str, raw: np.ndarray, reach: int, half_window: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel peak offset from the raw peak and the smoothed peak value.
+    smooth3: np.ndarray, method: str, raw: np.ndarray, reach: int, half_window: int
+) -> np.ndarray:
+    """Sub-pixel peak position relative to the raw peak.
+
+    The 3-point fits use the smoothed samples at offsets -1, 0, 1 of the raw peak. The
+    log-parabola is exact for a Gaussian through ANY three samples, so when noise put the
+    raw argmax one pixel off the smoothed peak it still lands on the true centre; the
+    offset is clipped to ±1.5 px.
 
     Parameters
     ----------
-    smooth5 : np.ndarray
-        (5, L) float32, smoothed profile at offsets -2..2 from the raw peak.
+    smooth3 : np.ndarray
+        (3, L) float32, smoothed profile at offsets -1, 0, 1 from the raw peak.
     method : str
         One of :data:`METHODS`.
     raw : np.ndarray
@@ -451,16 +456,9 @@ def _subpixel_offset(
 
     Returns
     -------
-    offset : np.ndarray
+    np.ndarray
         (L,) float64 peak position relative to the raw peak, px.
-    peak : np.ndarray
-        (L,) float32 smoothed peak value, grey levels.
     """
-    n_lines = smooth5.shape[1]
-    lines = np.arange(n_lines)
-    k = smooth5[1:4].argmax(axis=0)  # smoothed peak at offset k-1: within ±1 of the raw one
-    at = k * n_lines + lines
-    y0 = smooth5[1:4].ravel()[at]
     if method == "com":
         part = raw[reach - half_window : reach + half_window + 1]
         ped = np.minimum(part[0], part[-1])  # a pedestal must not pull towards the middle
@@ -469,18 +467,17 @@ def _subpixel_offset(
         offs = np.arange(-half_window, half_window + 1, dtype=np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
             off = (offs @ wts) / total
-        return np.where(total > 0, off, 0.0).astype(np.float64), y0
-    y = np.log(np.maximum(smooth5, np.float32(1e-2))) if method == "gauss" else smooth5
-    num = y[0:3] - y[2:5]  # (3, L): the three candidate centres at once
-    den = y[0:3] - 2.0 * y[1:4] + y[2:5]
-    num, den = num.ravel()[at], den.ravel()[at]
+        return np.where(total > 0, off, 0.0).astype(np.float64)
+    y = np.log(np.maximum(smooth3, np.float32(1e-2))) if method == "gauss" else smooth3
+    num = y[0] - y[2]
+    den = y[0] - 2.0 * y[1] + y[2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        off = 0.5 * num / den
-    off = np.where(den < 0, np.clip(off, -0.5, 0.5), 0.0)
-    return (k - 1) + off.astype(np.float64), y0
+        off = np.float32(0.5) * num / den
+    off = np.where(den < 0, np.minimum(np.maximum(off, -1.5), 1.5), 0.0)
+    return off.astype(np.float64)
 
 
-def _area_width(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _area_width(raw: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
     """Stripe width from the area above 10 % of the peak, and whether it is contained.
 
     For a Gaussian of peak P, the area above 0.1·P is 1.9955·sigma·P, so
@@ -491,50 +488,80 @@ def _area_width(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ----------
     raw : np.ndarray
         (n, L) float32 unsmoothed windows centred on the peak.
+    reach : int
+        Index of the peak (the maximum of each column) in the window.
 
     Returns
     -------
     width_px : np.ndarray
         (L,) float32, px.
     contained : np.ndarray
-        (L,) bool, the profile falls below half maximum before at least one window end
-        (else the stripe is wider than the window, or there is no stripe).
+        (L,) bool, the profile is below half maximum at both window ends (else the
+        stripe is wider than the window, or it is an edge of a bright patch, not a line).
     """
-    top = raw.max(axis=0)
+    top = raw[reach]
     area = np.maximum(raw - np.float32(0.1) * top, 0.0).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         width = np.float32(1.1801) * area / top
-    contained = np.minimum(raw[0], raw[-1]) < np.float32(0.5) * top
+    contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * top
     return width.astype(np.float32), contained
 
 
 def _saturated_centre(raw: np.ndarray, reach: int) -> np.ndarray:
-    """Centre of mass of the part above half maximum, offset from the window centre, px.
+    """Midpoint of the half-maximum crossings, offset from the window centre, px.
 
-    A saturated stripe has a flat top, so a 3-point fit is meaningless there; the part
-    above half maximum is symmetric about the centre whatever the plateau's length.
+    A saturated stripe has a flat top, so a 3-point fit means nothing there; its two flanks
+    still cross half maximum symmetrically about the centre, whatever the plateau's length
+    and tilt. The crossings are interpolated linearly between samples.
 
     Parameters
     ----------
     raw : np.ndarray
-        (n, S) float32 unsmoothed windows.
+        (n, S) float32 unsmoothed windows, the peak at row ``reach``.
 
     Returns
     -------
     np.ndarray
-        (S,) float64, px.
+        (S,) float64, px; 0 where a flank does not cross inside the window.
     """
-    wts = np.maximum(raw - np.float32(0.5) * raw.max(axis=0), 0.0)
-    offs = np.arange(raw.shape[0], dtype=np.float32) - reach
+    n, m = raw.shape
+    half = np.float32(0.5) * raw[reach]
+    below = raw < half
+    cols = np.arange(m)
+    # first sample below half on each side of the peak (index 0 = none, since the peak is above)
+    r = below[reach:].argmax(axis=0)
+    l_ = below[reach::-1].argmax(axis=0)
+    ok = (r > 0) & (l_ > 0)
+    ri, li = reach + r, reach - l_
+    v_out, v_in = raw[ri, cols], raw[np.maximum(ri - 1, 0), cols]
     with np.errstate(invalid="ignore", divide="ignore"):
-        off = (offs @ wts) / wts.sum(axis=0)
-    return np.nan_to_num(off, nan=0.0).astype(np.float64)
+        right = (ri - 1) + (v_in - half) / (v_in - v_out)
+        v_out, v_in = raw[li, cols], raw[np.minimum(li + 1, n - 1), cols]
+        left = (li + 1) - (v_in - half) / (v_in - v_out)
+        mid = 0.5 * (left + right) - reach
+    return np.where(ok & np.isfinite(mid), mid, 0.0).astype(np.float64)
+
+
+def _chain(
+    idx: np.ndarray, c: np.ndarray, max_jump_px: float, max_gap_px: int, min_segment_px: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Segment index of each valid entry and which segments are long enough."""
+    step = idx[1:] - idx[:-1]
+    split = (step > max_gap_px + 1) | (np.abs(c[1:] - c[:-1]) > max_jump_px * step)
+    seg_of = np.empty(idx.size, dtype=np.intp)
+    seg_of[0] = 0
+    np.cumsum(split, out=seg_of[1:])
+    return seg_of, np.bincount(seg_of) >= min_segment_px
 
 
 def split_segments(
     centers: np.ndarray, max_jump_px: float, max_gap_px: int, min_segment_px: int
 ) -> np.ndarray:
     """Chain valid centres into segments and drop the short ones.
+
+    Two passes: the first finds the pieces and drops those shorter than ``min_segment_px``
+    (glints, speckle, a second line crossing); the second chains what is left again, so an
+    isolated outlier leaves a bridgeable gap instead of cutting a line in two.
 
     Parameters
     ----------
@@ -544,7 +571,7 @@ def split_segments(
         Largest centre step between neighbouring valid entries, px (times the number of
         steps across a gap).
     max_gap_px : int
-        Largest run of NaN entries bridged inside one segment.
+        Largest run of missing entries bridged inside one segment.
     min_segment_px : int
         Segments with fewer valid entries are dropped.
 
@@ -557,12 +584,14 @@ def split_segments(
     idx = np.flatnonzero(~np.isnan(centers))
     if idx.size == 0:
         return labels
-    step = np.diff(idx)
-    split = (step > max_gap_px + 1) | (np.abs(np.diff(centers[idx])) > max_jump_px * step)
-    seg_of = np.empty(idx.size, dtype=np.intp)
-    seg_of[0] = 0
-    np.cumsum(split, out=seg_of[1:])
-    keep = np.bincount(seg_of) >= min_segment_px
+    c = centers[idx]
+    seg_of, keep = _chain(idx, c, max_jump_px, max_gap_px, min_segment_px)
+    if not keep.all():
+        kept = keep[seg_of]
+        idx, c = idx[kept], c[kept]
+        if idx.size == 0:
+            return labels
+        seg_of, keep = _chain(idx, c, max_jump_px, max_gap_px, min_segment_px)
     new_label = (np.cumsum(keep) - 1).astype(np.int32)
     kept = keep[seg_of]
     labels[idx[kept]] = new_label[seg_of[kept]]
@@ -614,20 +643,23 @@ def extract_stripe(
     reach = _window_reach(config)
     raw = _gather_windows(diff, row, reach)  # (2R+1, L)
     r_s = config.smooth_radius_px
-    mat = _smoothing_matrix(config.smooth_sigma_px, r_s, 5)
-    smooth5 = mat @ raw[reach - 2 - r_s : reach + 3 + r_s]  # (5, L) at offsets -2..2
-    offset, peak = _subpixel_offset(smooth5, config.method, raw, reach, config.window_px // 2)
+    mat = _smoothing_matrix(config.smooth_sigma_px, r_s, 3)
+    smooth3 = mat @ raw[reach - 1 - r_s : reach + 2 + r_s]  # (3, L) at offsets -1, 0, 1
+    peak = smooth3[1]
+    offset = _subpixel_offset(smooth3, config.method, raw, reach, config.window_px // 2)
 
+    # saturated: the ON frame clips at the peak or next to it (a flat top spans pixels)
+    near = np.minimum(np.maximum(row + np.arange(-1, 2)[:, None], 0), n_prof - 1)  # (3, L)
     if config.vertical:
-        on_at_peak = on1.ravel()[lines * n_prof + row]
+        on_near = on1.ravel()[lines * n_prof + near]
     else:
-        on_at_peak = on1.ravel()[row * n_lines + lines]
-    saturated = on_at_peak >= config.saturation_level
+        on_near = on1.ravel()[near * n_lines + lines]
+    saturated = on_near.max(axis=0) >= config.saturation_level
     if saturated.any():
         offset[saturated] = _saturated_centre(raw[:, saturated], reach)
-    centers = np.clip(row + offset, 0.0, n_prof - 1.0)
+    centers = np.minimum(np.maximum(row + offset, 0.0), n_prof - 1.0)
 
-    width_px, contained = _area_width(raw)
+    width_px, contained = _area_width(raw, reach)
     good = (
         (peak >= threshold)
         & contained
