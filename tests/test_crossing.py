@@ -7,6 +7,7 @@ import math
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from triscan.fusion.crossing import (
     CrossingSettings,
     cross_gap,
