@@ -549,7 +549,7 @@ class PlaneFitSettings:
 
     min_distances: int = 3
     min_span_m: float = 0.150
-    ransac_threshold_m: float = 1.0e-3
+    ransac_threshold_m: float = 2.0e-3
     ransac_iterations: int = 300
     max_rms_m: float = 0.5e-3
     min_inlier_fraction: float = 0.6
