@@ -213,7 +213,7 @@ def test_plane_fit_refuses_a_large_residual() -> None:
     true = perturbed("rear")
     Ds = [0.1, 0.2, 0.3, 0.4]
     uvs = target_stripes(true, Ds, np.random.default_rng(0), noise_px=2.0)
-    with pytest.raises(CalibrationError, match="residual RMS|lie within"):
+    with pytest.raises(CalibrationError, match=r"residual RMS|lie within"):
         fit_laser_plane(true.camera, [TargetView.facing(d, uv) for d, uv in zip(Ds, uvs, strict=True)],
                         PlaneFitSettings(ransac_threshold_m=5e-3))
 
@@ -331,7 +331,8 @@ def test_intrinsics_on_rendered_boards_recovers_the_camera() -> None:
         # The board texture spans w x h texels of 1 mm; its centre at the board frame's origin.
         corners = np.array([[-w / 2, -h / 2, 0], [w / 2, -h / 2, 0], [w / 2, h / 2, 0], [-w / 2, h / 2, 0]]) * 1e-3
         img_c, _ = cv2.projectPoints(corners, rvec, tvec, K, None)
-        H = cv2.getPerspectiveTransform(np.float32([[0, 0], [w, 0], [w, h], [0, h]]), img_c.reshape(4, 2).astype(np.float32))
+        src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+        H = cv2.getPerspectiveTransform(src, img_c.reshape(4, 2).astype(np.float32))
         img = cv2.warpPerspective(board, H, (640, 480), flags=cv2.INTER_AREA, borderValue=200)
         views.append((f"v{i}", cv2.GaussianBlur(img, (3, 3), 0.6)))
     fit = fit_intrinsics(views, (cols, rows), sq * 1e-3)
