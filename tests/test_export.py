@@ -285,3 +285,19 @@ def test_property_ply_round_trip(tmp_path, n, ids, dtypes, seed):
         np.testing.assert_array_equal(back.extras[name], arr)
     v = plyfile.PlyData.read(str(path))["vertex"].data
     assert len(v) == n
+
+
+def test_read_ply_of_files_open3d_and_trimesh_wrote(tmp_path):
+    rng = np.random.default_rng(14)
+    pts = rng.uniform(-1, 1, (100, 3))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.colors = o3d.utility.Vector3dVector(rng.uniform(0, 1, (100, 3)))
+    pcd.estimate_normals()
+    o3d_path = tmp_path / "o3d.ply"
+    assert o3d.io.write_point_cloud(str(o3d_path), pcd, write_ascii=False)
+    back = read_ply(o3d_path)
+    np.testing.assert_allclose(back.points, pts, rtol=1e-12)
+    assert back.colors is not None and {"nx", "ny", "nz"} <= set(back.extras)
+    tm_path = tmp_path / "trimesh.ply"
+    trimesh.PointCloud(pts).export(tm_path)
+    np.testing.assert_allclose(read_ply(tm_path).points, pts, rtol=1e-6)
