@@ -123,10 +123,11 @@ def check_points(points: ArrayLike, name: str = "points_map") -> NDArray[np.floa
 
 def _refit(p: NDArray[np.float64], w: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
     """Weighted least-squares plane through points (M, 3) with weights (M,)."""
-    c = (p * w[:, None]).sum(axis=0) / w.sum()
-    q = (p - c) * np.sqrt(w)[:, None]
-    _, _, vt = np.linalg.svd(q, full_matrices=False)
-    n = vt[2]
+    c = np.dot(w, p) / w.sum()
+    q = p - c
+    cov = np.dot((q * w[:, None]).T, q)  # (3, 3) weighted scatter
+    _, vecs = np.linalg.eigh(cov)
+    n = vecs[:, 0]  # the direction of least spread
     if n[2] < 0:
         n = -n
     return n, float(-n @ c)
@@ -193,7 +194,7 @@ def fit_floor(
             f"{math.degrees(s.max_tilt_rad):.0f} deg of level and {s.max_offset_m * 1e3:.0f} mm of z = 0"
         )
     n, d = n[ok], d[ok]
-    dist = np.abs(ps @ n.T + d)  # (S, K)
+    dist = np.abs(np.dot(ps, np.ascontiguousarray(n.T)) + d)  # (S, K)
     score = ((dist <= s.inlier_m) * ws[:, None]).sum(axis=0)
     best = int(np.argmax(score))
     normal, offset = n[best], float(d[best])

@@ -345,7 +345,7 @@ def _grid(
     p: NDArray[np.float64], counts: NDArray[np.float64], plane: FloorPlane, cell_m: float
 ) -> _Grid:
     r = plane.floor2map()
-    ab = p @ r[:, :2]
+    ab = np.dot(p, np.ascontiguousarray(r[:, :2]))  # np.dot: BLAS; `@` is slow for (M,3)@(3,2)
     h = p @ plane.normal + plane.offset_m
     origin = ab.min(axis=0) - cell_m
     ij = np.floor((ab - origin) / cell_m).astype(np.int64)
