@@ -8,7 +8,9 @@ every key name; see ``docs/calibration.md`` for the format.
 
 The ``id`` is a content hash (``cal-`` + 16 hex digits of SHA-256 over the file's text without
 the ``id`` line), so two files with the same content share an id and any edit shows up as a
-mismatch (logged as a warning on load; the id written in the file is kept).
+mismatch (logged as a warning on load; the id written in the file is kept). Numbers are written
+with 12 significant digits; a calibration loaded and saved again keeps its id, and its values
+agree with the original's to about 1e-12 (the laser normal is renormalised on load).
 
 Frames: the laser plane is in the camera optical frame (x right, y down, z forward); the hinge
 offset is in base_link (REP 103).
@@ -258,6 +260,11 @@ def _num(x: float) -> str:
     return s if any(c in s for c in ".en") else s + ".0"
 
 
+def _num9(x: float) -> str:
+    """A derived, informational value: 9 significant digits."""
+    return _num(float(format(float(x), ".9g"))) if math.isfinite(x) else _num(x)
+
+
 def _arr(xs: Any) -> str:
     return "[" + ", ".join(_num(x) for x in np.asarray(xs, dtype=np.float64).ravel()) + "]"
 
@@ -307,10 +314,10 @@ def _body_text(cal: Calibration) -> str:
         f"normal = {_arr(cal.plane_cam.normal)}",
         f"offset_mm = {_num(cal.plane_cam.offset_m * 1e3)}",
         "# derived from the plane (ignored on load): laser exit offset (+ below the camera), d, tilt (+ up)",
-        f"laser_offset_mm = {_num(y_l * 1e3)}",
-        f"baseline_mm = {_num(abs(y_l) * 1e3)}",
-        f"tilt_deg = {_num(math.degrees(tilt))}",
-        f"roll_deg = {_num(math.degrees(roll))}",
+        f"laser_offset_mm = {_num9(y_l * 1e3)}",
+        f"baseline_mm = {_num9(abs(y_l) * 1e3)}",
+        f"tilt_deg = {_num9(math.degrees(tilt))}",
+        f"roll_deg = {_num9(math.degrees(roll))}",
         f"rms_mm = {_num(cal.laser_rms_m * 1e3)}",
         f"baseline_std_mm = {_num(u.baseline_m * 1e3)}",
         f"tilt_std_deg = {_num(math.degrees(u.tilt_rad))}",
