@@ -435,8 +435,8 @@ def _gather_windows(diff: np.ndarray, row: np.ndarray, reach: int) -> np.ndarray
 
 def _subpixel_offset(
     smooth3: np.ndarray, method: str, raw: np.ndarray, reach: int, half_window: int
-) -> np.ndarray:
-    """Sub-pixel peak position relative to the raw peak.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel peak position relative to the raw peak, and the log-profile's curvature.
 
     The 3-point fits use the smoothed samples at offsets -1, 0, 1 of the raw peak. The
     log-parabola is exact for a Gaussian through ANY three samples, so when noise put the
@@ -446,7 +446,7 @@ def _subpixel_offset(
     Parameters
     ----------
     smooth3 : np.ndarray
-        (3, L) float32, smoothed profile at offsets -1, 0, 1 from the raw peak.
+        (3, L) float32, smoothed profile at offsets -1, 0, 1 from the raw peak, grey levels.
     method : str
         One of :data:`METHODS`.
     raw : np.ndarray
@@ -456,9 +456,14 @@ def _subpixel_offset(
 
     Returns
     -------
-    np.ndarray
+    offset : np.ndarray
         (L,) float64 peak position relative to the raw peak, px.
+    curvature : np.ndarray
+        (L,) float32 second difference of the log profile, 1/px² (= -1/sigma² of a
+        Gaussian; >= 0 where the samples are no peak).
     """
+    y = np.log(np.maximum(smooth3, np.float32(1e-2)))
+    curvature = y[0] - 2.0 * y[1] + y[2]
     if method == "com":
         part = raw[reach - half_window : reach + half_window + 1]
         ped = np.minimum(part[0], part[-1])  # a pedestal must not pull towards the middle
@@ -467,44 +472,60 @@ def _subpixel_offset(
         offs = np.arange(-half_window, half_window + 1, dtype=np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
             off = (offs @ wts) / total
-        return np.where(total > 0, off, 0.0).astype(np.float64)
-    y = np.log(np.maximum(smooth3, np.float32(1e-2))) if method == "gauss" else smooth3
-    num = y[0] - y[2]
-    den = y[0] - 2.0 * y[1] + y[2]
+        return np.where(total > 0, off, 0.0).astype(np.float64), curvature
+    if method == "parabola":
+        y = smooth3
+        den = y[0] - 2.0 * y[1] + y[2]
+    else:
+        den = curvature
     with np.errstate(invalid="ignore", divide="ignore"):
-        off = np.float32(0.5) * num / den
+        off = np.float32(0.5) * (y[0] - y[2]) / den
     off = np.where(den < 0, np.minimum(np.maximum(off, -1.5), 1.5), 0.0)
-    return off.astype(np.float64)
+    return off.astype(np.float64), curvature
 
 
-def _area_width(raw: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
-    """Stripe width from the area above 10 % of the peak, and whether it is contained.
+def _curvature_width(curvature: np.ndarray, smooth_sigma_px: float) -> np.ndarray:
+    """FWHM of the Gaussian whose log-curvature the smoothed peak has, smoothing removed.
+
+    Parameters
+    ----------
+    curvature : np.ndarray
+        (L,) float32, second difference of the log profile, 1/px².
+
+    Returns
+    -------
+    np.ndarray
+        (L,) float32 FWHM, px; +inf where the samples are no peak.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.float32(-1.0) / curvature - np.float32(smooth_sigma_px**2)
+    var = np.where(curvature < 0, np.maximum(var, 0.0), np.inf)
+    return (np.float32(_FWHM_PER_SIGMA) * np.sqrt(var)).astype(np.float32)
+
+
+def _area_width(raw: np.ndarray, reach: int) -> np.ndarray:
+    """Stripe width from the area above 10 % of the peak (for flat-topped, saturated peaks).
 
     For a Gaussian of peak P, the area above 0.1·P is 1.9955·sigma·P, so
-    FWHM = 2.3548·sigma = 1.1801·area / P. Unlike half-maximum crossings this needs no
-    search, and noise below 10 % of the peak does not count.
+    FWHM = 2.3548·sigma = 1.1801·area / P; a clipped top only widens the area.
 
     Parameters
     ----------
     raw : np.ndarray
-        (n, L) float32 unsmoothed windows centred on the peak.
+        (n, S) float32 unsmoothed windows centred on the peak, grey levels.
     reach : int
         Index of the peak (the maximum of each column) in the window.
 
     Returns
     -------
-    width_px : np.ndarray
-        (L,) float32, px.
-    contained : np.ndarray
-        (L,) bool, the profile is below half maximum at both window ends (else the
-        stripe is wider than the window, or it is an edge of a bright patch, not a line).
+    np.ndarray
+        (S,) float32 width, px.
     """
     top = raw[reach]
     area = np.maximum(raw - np.float32(0.1) * top, 0.0).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         width = np.float32(1.1801) * area / top
-    contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * top
-    return width.astype(np.float32), contained
+    return np.nan_to_num(width, nan=np.inf).astype(np.float32)
 
 
 def _saturated_centre(raw: np.ndarray, reach: int) -> np.ndarray:
@@ -646,20 +667,28 @@ def extract_stripe(
     mat = _smoothing_matrix(config.smooth_sigma_px, r_s, 3)
     smooth3 = mat @ raw[reach - 1 - r_s : reach + 2 + r_s]  # (3, L) at offsets -1, 0, 1
     peak = smooth3[1]
-    offset = _subpixel_offset(smooth3, config.method, raw, reach, config.window_px // 2)
+    offset, curvature = _subpixel_offset(
+        smooth3, config.method, raw, reach, config.window_px // 2
+    )
+    width_px = _curvature_width(curvature, config.smooth_sigma_px)
+    contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * raw[reach]
 
     # saturated: the ON frame clips at the peak or next to it (a flat top spans pixels)
-    near = np.minimum(np.maximum(row + np.arange(-1, 2)[:, None], 0), n_prof - 1)  # (3, L)
     if config.vertical:
-        on_near = on1.ravel()[lines * n_prof + near]
+        at, step = lines * n_prof + np.minimum(np.maximum(row, 1), n_prof - 2), 1
     else:
-        on_near = on1.ravel()[near * n_lines + lines]
-    saturated = on_near.max(axis=0) >= config.saturation_level
-    if saturated.any():
-        offset[saturated] = _saturated_centre(raw[:, saturated], reach)
+        at, step = np.minimum(np.maximum(row, 1), n_prof - 2) * n_lines + lines, n_lines
+    on_flat = on1.ravel()
+    saturated = (
+        np.maximum(np.maximum(on_flat[at - step], on_flat[at]), on_flat[at + step])
+        >= config.saturation_level
+    )
+    if saturated.any():  # flat tops: centre between the flanks, width from the area
+        sat_raw = raw[:, saturated]
+        offset[saturated] = _saturated_centre(sat_raw, reach)
+        width_px[saturated] = _area_width(sat_raw, reach)
     centers = np.minimum(np.maximum(row + offset, 0.0), n_prof - 1.0)
 
-    width_px, contained = _area_width(raw, reach)
     good = (
         (peak >= threshold)
         & contained
