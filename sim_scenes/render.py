@@ -74,7 +74,7 @@ class LaserConfig:
     thickness_m: float = 0.004
     rayleigh_m: float = 0.150
     n_rays: float = 2048
-    dn_per_radiance: float = 110.0
+    dn_per_radiance: float = 360.0
 
     def __post_init__(self) -> None:
         for name in ("fan_deg", "focus_m", "thickness_m", "rayleigh_m", "n_rays", "dn_per_radiance"):

@@ -5,9 +5,9 @@ The renderer hands over the *expected* signal in grey levels at the nominal expo
 sensor delivers. Starting point the OV7670 datasheet (3.6 µm pixel, S/N 46 dB, dynamic range
 52 dB), tuned so the paper's baseline pipeline shows the paper's limits (``docs/sim.md``):
 
-- full well 10 000 e⁻ mapped onto 255 DN (39 e⁻/DN at gain 1): shot noise of a mid-grey
-  pixel (128 DN) is 1.8 DN, S/N at full well 40 dB (small-pixel CMOS);
-- read noise 25 e⁻ (0.64 DN), so the dark floor is 52 dB below full well (the datasheet's
+- full well 40 000 e⁻ mapped onto 255 DN (157 e⁻/DN at gain 1): S/N at full well
+  √40 000 = 200 = 46 dB, the datasheet's S/N; shot noise of a mid-grey pixel (128 DN) 0.9 DN;
+- read noise 100 e⁻ (0.64 DN), so the dark floor is 52 dB below full well (the datasheet's
   dynamic range);
 - a black level of 2 DN (dark pixels are not clipped to 0 before noise).
 """
@@ -44,8 +44,8 @@ class SensorConfig:
 
     exposure: float = 1.0
     gain: float = 1.0
-    full_well_e: float = 10000.0
-    read_noise_e: float = 25.0
+    full_well_e: float = 40000.0
+    read_noise_e: float = 100.0
     black_level_dn: float = 2.0
     psf_sigma_px: float = 0.7
 
