@@ -324,6 +324,23 @@ def estimate_noise(diff: np.ndarray, step: int = _NOISE_STEP) -> float:
     return float(q / _HALF_NORMAL_Q75)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@functools.lru_cache(maxsize=64)
+def _reversed_index(n: int) -> tuple[int, np.ndarray]:
+    """Bits of an index below ``n`` and the (n, 1) uint16 reversed index n-1..0."""
+    return max(1, (n - 1).bit_length()), _frozen(np.arange(n - 1, -1, -1, dtype=np.uint16)[:, None])
+
+
+@functools.lru_cache(maxsize=64)
+def _arange(n: int, step: int = 1) -> np.ndarray:
+    """Cached read-only ``np.arange(n) * step`` (intp)."""
+    return _frozen(np.arange(n) * step)
+
+
 def _first_argmax_small(a: np.ndarray) -> np.ndarray:
     """Argmax along axis 0 of a short (n <= 256, W) uint8 array, first index on ties.
 
@@ -341,8 +358,7 @@ def _first_argmax_small(a: np.ndarray) -> np.ndarray:
         (W,) intp.
     """
     n = a.shape[0]
-    bits = max(1, (n - 1).bit_length())
-    rev = np.arange(n - 1, -1, -1, dtype=np.uint16)[:, None]
+    bits, rev = _reversed_index(n)
     key = (a.astype(np.uint16) << bits) | rev
     return (n - 1) - (key.max(axis=0) & ((1 << bits) - 1)).astype(np.intp)
 
@@ -375,7 +391,7 @@ def _coarse_to_fine_argmax(s: np.ndarray) -> np.ndarray:
         blocks = np.vstack([blocks, s[nb * _BLOCK :].max(axis=0, keepdims=True)])
     start = argmax0(blocks) * _BLOCK
     np.minimum(start, h - _BLOCK, out=start)  # the last, short block: overlap the one before
-    flat = (np.arange(_BLOCK) * w)[:, None] + (start * w + np.arange(w))
+    flat = _arange(_BLOCK, w)[:, None] + (start * w + _arange(w))
     return np.asarray(start + argmax0(s.ravel()[flat]))
 
 
@@ -424,8 +440,10 @@ def _gather_windows(diff: np.ndarray, row: np.ndarray, reach: int) -> np.ndarray
         along axis 0 so that reductions over a window are SIMD across columns.
     """
     n_prof, n_lines = diff.shape
-    offs = np.arange(-reach, reach + 1)
-    flat = (offs * n_lines)[:, None] + (row * n_lines + np.arange(n_lines))
+    offs = _arange(2 * reach + 1) - reach
+    flat = (_arange(2 * reach + 1, n_lines) - reach * n_lines)[:, None] + (
+        row * n_lines + _arange(n_lines)
+    )
     edge = np.flatnonzero((row < reach) | (row > n_prof - 1 - reach))
     if edge.size:  # only the few columns near the frame's top or bottom pay for clipping
         rows = np.clip(row[edge] + offs[:, None], 0, n_prof - 1)
@@ -658,7 +676,7 @@ def extract_stripe(
     if config.vertical:  # profiles run along axis 0 from here on
         diff = cv2.transpose(diff)
     n_prof, n_lines = diff.shape
-    lines = np.arange(n_lines)
+    lines = _arange(n_lines)
 
     row = _coarse_to_fine_argmax(diff)  # (L,) integer peak of the raw difference
     reach = _window_reach(config)
