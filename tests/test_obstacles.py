@@ -408,3 +408,35 @@ def test_no_floor_raises() -> None:
     with pytest.raises(ValueError, match="no floor"):
         fit_floor(np.column_stack([rng.uniform(-1, 1, (500, 2)), rng.uniform(-0.04, 0.04, 500)]),
                   settings=FloorSettings(min_inlier_fraction=0.5))
+
+
+def test_heights_are_floor_relative_on_a_tilted_offset_floor() -> None:
+    mesh = scene_mesh([Box(0.5, 0.0, 0.06, 0.06, 0.04)], [])
+    tilt = trimesh.transformations.rotation_matrix(math.radians(1.5), [0, 1, 0])
+    tilt[2, 3] = 0.008
+    mesh.apply_transform(tilt)
+    pts, masks, counts, ids = scan(mesh, three_robots())
+    (o,) = summarise(pts, masks, counts, ids)
+    assert o.kind == "obstacle"
+    assert o.height_mm == pytest.approx(40, abs=5)
+    centre = tilt[:3, :3] @ np.array([0.5, 0.0, 0.0]) + tilt[:3, 3]
+    assert (o.x_m, o.y_m) == pytest.approx((centre[0], centre[1]), abs=0.01)
+
+
+def test_observed_by_names_only_the_robots_that_saw_it() -> None:
+    boxes = [Box(0.5, -0.5, 0.06, 0.06, 0.04), Box(0.5, 0.5, 0.06, 0.06, 0.04)]
+    scanners = [Scanner("left", -0.1, 0.5, 0.25, (0.1, 1.2, 0.2, 0.8)),
+                Scanner("right", -0.1, -0.5, 0.25, (0.1, 1.2, -0.8, -0.2))]
+    obs = run(boxes, [], scanners)
+    assert [(o.kind, o.observed_by) for o in sorted(obs, key=lambda o: o.y_m)] == [
+        ("obstacle", ("right",)), ("obstacle", ("left",))]
+    assert all(0 < o.confidence < 1 for o in obs)
+
+
+def test_a_floor_fitted_once_can_be_passed_in() -> None:
+    mesh = scene_mesh([Box(0.5, 0.0, 0.06, 0.06, 0.04)], [])
+    pts, masks, counts, ids = scan(mesh, three_robots(), spacing_m=0.004)
+    plane = fit_floor(pts, counts)
+    a = summarise(pts, masks, counts, ids, floor=plane)
+    b = summarise(pts, masks, counts, ids)
+    assert [o.to_dict() for o in a] == [o.to_dict() for o in b]
