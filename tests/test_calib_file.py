@@ -181,4 +181,4 @@ def test_calibration_validates_its_fields() -> None:
     with pytest.raises(ValueError, match=r"hinge_offset_m: expected \(dx, dz\)"):
         Calibration.from_geometry(nom, hinge_offset_m=np.zeros(3))
     with pytest.raises(ValueError, match="mount: expected 'front' or 'rear'"):
-        Calibration(nom.camera, nom.laser_plane_cam(), "side")  # type: ignore[arg-type]
+        Calibration(nom.camera, nom.laser_plane_cam(), "side")

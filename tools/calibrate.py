@@ -603,10 +603,10 @@ def _run_laser(args: argparse.Namespace) -> int:
     else:
         if not args.images or not args.distances_mm:
             raise SystemExit("triscan-calibrate laser: give --sim SCENE --robot ID, or IMAGES with --distances-mm")
-        pairs = _load_pairs(args.images, "laser")
-        if len(pairs) != len(args.distances_mm):
+        if len(args.images) != 2 * len(args.distances_mm):
             raise SystemExit(f"triscan-calibrate laser: expected one --distances-mm per image pair "
-                             f"({len(pairs)}), got {len(args.distances_mm)}")
+                             f"({len(args.images) / 2:g} pairs), got {len(args.distances_mm)}")
+        pairs = _load_pairs(args.images, "laser")
         cfg = replace(CALIBRATION_STRIPE, channel=args.channel)
         uvs = []
         for (on, off), d in zip(pairs, args.distances_mm, strict=True):
@@ -643,10 +643,10 @@ def _run_joint(args: argparse.Namespace) -> int:
         if not args.images or not args.joint_deg or not args.wall_mm:
             raise SystemExit("triscan-calibrate joint: give --sim SCENE --robot ID, or IMAGES with --joint-deg "
                              "and --wall-mm")
+        if len(args.images) != 2 * len(args.joint_deg):
+            raise SystemExit(f"triscan-calibrate joint: expected one --joint-deg per image pair "
+                             f"({len(args.images) / 2:g} pairs), got {len(args.joint_deg)}")
         pairs = _load_pairs(args.images, "joint")
-        if len(pairs) != len(args.joint_deg):
-            raise SystemExit(f"triscan-calibrate joint: expected one --joint-deg per image pair ({len(pairs)}), "
-                             f"got {len(args.joint_deg)}")
         walls_mm = args.wall_mm * len(pairs) if len(args.wall_mm) == 1 else args.wall_mm
         if len(walls_mm) != len(pairs):
             raise SystemExit("triscan-calibrate joint: expected one --wall-mm, or one per image pair")

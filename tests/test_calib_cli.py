@@ -1,0 +1,141 @@
+"""triscan-calibrate end to end: the real Ciclop chessboard views, and a perturbed simulated robot."""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from triscan.agent.calibration import load_calibration
+from triscan.tools.calibrate import Perturbation, SimRig, main
+
+CICLOP = Path(__file__).resolve().parents[2] / "shared" / "data" / "ciclop" / "chessboard"
+if not CICLOP.is_dir():  # the checkout may live elsewhere; the data stays in /work/shared
+    CICLOP = Path("/work/shared/data/ciclop/chessboard")
+VIEWS = sorted(glob.glob(str(CICLOP / "frame*.jpg")))
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def run_json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, Any]:
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
+def test_intrinsics_on_the_real_ciclop_views(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, plot = tmp_path / "cam.toml", tmp_path / "res.png"
+    r = run_json(capsys, ["intrinsics", *VIEWS, "--board", "11x6", "--square-mm", "13", "--json", "--quiet",
+                          "--out", str(out), "--plot", str(plot)])
+    # Measured: fx 1429.7, fy 1430.4, cx 478.0, cy 642.6 px, RMS 0.24 px, 16 of 16 views.
+    assert 1400 < r["fx"] < 1500 and 1400 < r["fy"] < 1500
+    assert abs(r["fx"] / r["fy"] - 1.0) < 0.01  # square pixels
+    assert 430 < r["cx"] < 530 and 590 < r["cy"] < 690  # near the centre of 960 x 1280
+    assert r["rms_px"] < 0.5
+    assert r["views_used"] >= 10
+    assert len(r["dist"]) == 5
+    assert (r["width_px"], r["height_px"]) == (960, 1280)
+    cal = load_calibration(out)
+    assert cal.id == r["id"] and cal.intrinsics_method == "chessboard"
+    assert cal.camera.fx == pytest.approx(r["fx"], rel=1e-9)
+    assert cal.uncertainty.fx_px == pytest.approx(r["std_px"]["fx"], rel=1e-9) and cal.uncertainty.fx_px < 5
+    assert plot.read_bytes()[:8] == PNG_MAGIC
+
+
+@pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
+def test_intrinsics_rejects_a_view_without_the_board(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((1280, 960), 90, np.uint8))
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.full((480, 640), 90, np.uint8))
+    r = run_json(capsys, ["intrinsics", *VIEWS[:6], str(blank), str(small), "--board", "11x6",
+                          "--square-mm", "13", "--json", "-q"])
+    reasons = {x["view"]: x["reason"] for x in r["rejected"]}
+    assert "no 11x6 chessboard found" in reasons["blank.png"]
+    assert "differs from the first view's 960x1280" in reasons["small.png"]
+    assert r["views_used"] == 6
+
+
+@pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
+def test_intrinsics_with_the_wrong_board_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["intrinsics", *VIEWS[:3], "--board", "12x6", "--square-mm", "13", "-q"]) == 3
+    err = capsys.readouterr().err
+    assert "board found in 0 of 3 views" in err and "INNER corners" in err
+
+
+def test_laser_plane_in_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "laser.toml"
+    r = run_json(capsys, ["laser", "--sim", "paper_table1", "--robot", "r1", "--json", "-q", "--out", str(out)])
+    # Truth: nominal 40 mm, -7 deg perturbed by +1.2 mm, -0.4 deg.
+    assert r["baseline_mm"]["truth"] == pytest.approx(41.2) and r["tilt_deg"]["truth"] == pytest.approx(-7.4)
+    assert abs(r["baseline_mm"]["error"]) < 0.5
+    assert abs(r["tilt_deg"]["error"]) < 0.1
+    assert abs(r["baseline_mm"]["nominal"] - r["baseline_mm"]["truth"]) > 1.0  # the calibration had work to do
+    cal = load_calibration(out)
+    assert cal.laser_method == "plane" and cal.id == r["id"]
+    assert abs(cal.baseline_m - 0.0412) < 0.5e-3
+    assert (tmp_path / "laser_laser.png").read_bytes()[:8] == PNG_MAGIC  # plot next to --out
+
+
+def test_two_distance_in_the_simulator(capsys: pytest.CaptureFixture[str]) -> None:
+    r = run_json(capsys, ["laser", "--method", "two-distance", "--sim", "paper_table1", "--robot", "r1",
+                          "--json", "-q", "--seed", "3"])
+    assert r["method"] == "two-distance"
+    assert abs(r["baseline_mm"]["error"]) < 0.5
+    assert abs(r["tilt_deg"]["error"]) < 0.1
+
+
+def test_laser_refuses_targets_too_close_together(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["laser", "--sim", "paper_table1", "--robot", "r1", "--distances-mm", "150", "170", "190", "-q"])
+    assert code == 3
+    assert "move the far target farther" in capsys.readouterr().err
+
+
+def test_joint_in_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    laser = tmp_path / "laser.toml"
+    assert main(["laser", "--sim", "paper_table1", "--robot", "r1", "-q", "--out", str(laser)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "cal.toml"
+    r = run_json(capsys, ["joint", "--sim", "paper_table1", "--robot", "r1", "--calibration", str(laser),
+                          "--step-deg", "4", "--json", "-q", "--out", str(out)])
+    assert r["joint_offset_deg"]["truth"] == pytest.approx(0.7)
+    assert abs(r["joint_offset_deg"]["error"]) < 0.2
+    assert r["rms_mm"] < r["rms_before_mm"]
+    cal = load_calibration(out)
+    assert cal.joint_method == "sweep" and cal.laser_method == "plane"  # the laser step is kept
+    assert math.degrees(cal.joint_offset_rad) == pytest.approx(r["joint_offset_deg"]["fit"])
+    assert abs(cal.baseline_m - 0.0412) < 0.5e-3
+
+
+def test_laser_from_image_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The IMAGES path: rendered pairs written as PNG files, read back like a camera's."""
+    from triscan.sim_scenes.scene import load_scene
+
+    rig = SimRig(load_scene("paper_table1"), "r1", Perturbation(-0.8e-3, math.radians(0.3)), seed=5)
+    files, dists = [], ["120", "200", "300", "400"]
+    for d in dists:
+        fp = rig.target_pair(float(d) * 1e-3)
+        for tag, img in (("on", fp.on), ("off", fp.off)):
+            p = tmp_path / f"t{d}_{tag}.png"
+            cv2.imwrite(str(p), img)
+            files.append(str(p))
+    r = run_json(capsys, ["laser", *files, "--distances-mm", *dists, "--mount", "rear", "--json", "-q"])
+    assert abs(r["baseline_mm"]["fit"] - 39.2) < 0.5
+    assert abs(r["tilt_deg"]["fit"] - (-6.7)) < 0.1
+    assert r["baseline_mm"]["truth"] is None  # real images: no truth to compare with
+
+
+def test_laser_images_need_one_distance_per_pair(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="expected one --distances-mm per image pair"):
+        main(["laser", "a.png", "b.png", "--distances-mm", "100", "200", "-q"])
+
+
+def test_random_perturbation_is_seeded() -> None:
+    a, b = Perturbation.random(4), Perturbation.random(4)
+    assert a == b and a != Perturbation.random(5)
+    assert abs(a.baseline_m) <= 1.5e-3 and abs(math.degrees(a.joint_offset_rad)) <= 1.0
