@@ -203,7 +203,7 @@ class Agent:
         self._token = declare_alive(session, s.fleet, s.robot_id)
         spool_dir = Path(s.spool_dir) / s.robot_id
         self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes))
-        self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id, "**"), self._on_query)
+        self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
         self._zenoh = zenoh
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
@@ -375,7 +375,7 @@ class Agent:
 
     def _on_query(self, query: Any) -> None:
         key = str(query.key_expr)
-        prefix = keys.cmd_key(self.settings.fleet, self.settings.robot_id, "")
+        prefix = keys.cmd_key(self.settings.fleet, self.settings.robot_id)[: -len("**")]
         command = key[len(prefix):].strip("/") if key.startswith(prefix) else key
         params = {k: v for k, v in query.parameters.items()} if hasattr(query.parameters, "items") else {}
         try:
@@ -505,6 +505,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
     p.add_argument("--wait-subscriber-s", type=float, default=0.0,
                    help="with --once: wait up to this long for a subscriber before scanning into the spool")
+    p.add_argument("--connect-timeout-s", type=float, default=60.0,
+                   help="keep trying to reach the router this long at start (default 60 s)")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
     add_zenoh_args(p, default_mode="client")
     for action in p._actions:
@@ -586,6 +588,24 @@ def make_heads(
     return heads
 
 
+def _open_with_retry(open_session: Any, args: argparse.Namespace, timeout_s: float, stop: threading.Event) -> Any:
+    """Open the Zenoh session, retrying while the router is not up yet (a client needs one)."""
+    import zenoh
+
+    deadline = time.monotonic() + timeout_s
+    delay = 0.2
+    while True:
+        try:
+            return open_session(args)
+        except zenoh.ZError as exc:
+            if time.monotonic() + delay > deadline or stop.is_set():
+                raise LinkError(f"no Zenoh router reachable for {timeout_s:.0f} s ({exc})",
+                                port=",".join(args.connect) or "zenoh", command="open session") from None
+            log.warning("zenoh router not reachable yet (%s); retrying in %.1f s", exc, delay)
+            time.sleep(delay)
+            delay = min(2.0, delay * 2)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-agent``."""
     args = build_parser().parse_args(argv)
@@ -634,7 +654,7 @@ def main(argv: list[str] | None = None) -> int:
         if settings.laser_power_mw is not None:
             for s in settings.scanners:
                 mcu.set_laser(s, False, settings.laser_power_mw)
-        with open_session(args) as session:
+        with _open_with_retry(open_session, args, args.connect_timeout_s, stop) as session:
             agent = Agent(settings, session, mcu, heads)
             try:
                 if stop.is_set():

@@ -1,0 +1,130 @@
+"""The simulator as the agent's hardware: ``triscan-agent --sim SCENE`` loads :func:`open_sim`.
+
+For one robot of a scene it starts the simulated microcontroller on a pseudo-terminal (the
+agent speaks to it through pyserial, as to a UART) and gives one rendered camera per scanner.
+The cameras run on the firmware's clock at 30 frames/s in real time: a frame is exposed at a
+frame boundary, and what it shows (laser on or off, joint angle) is what the firmware says at
+that instant, so the agent's laser switching and frame flushing are exercised as on hardware.
+
+The robot does not know its pose exactly: the firmware's odometry starts from the scene's pose
+plus a seeded error (``odometry_error`` = σ of x and y in metres, σ of yaw in radians), which
+the fusion service's per-robot alignment is there to remove.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from triscan.agent.camera import Frame
+from triscan.agent.optics import ScannerGeometry
+from triscan.sim_scenes.camera import SimCamera
+from triscan.sim_scenes.mcu_sim import FirmwareSettings, PtyFirmware, SimFirmware
+from triscan.sim_scenes.render import Renderer
+from triscan.sim_scenes.scene import load_scene
+from triscan.sim_scenes.world import World
+
+log = logging.getLogger(__name__)
+
+#: default odometry error at start: 10 mm in x and y, 1 degree in yaw (1 σ)
+DEFAULT_ODOMETRY_ERROR = (0.010, 0.010, math.radians(1.0))
+
+
+class FirmwareClockCamera:
+    """A :class:`~triscan.agent.camera.CameraSource` exposing frames on the firmware's clock.
+
+    Each grab waits for the next frame boundary of the firmware (``realtime``) and renders
+    the world as the firmware has it then; ``flush(n)`` lets ``n`` frames pass unseen.
+    """
+
+    def __init__(self, camera: SimCamera, firmware: SimFirmware, realtime: bool = True) -> None:
+        self.camera = camera
+        self.firmware = firmware
+        self.realtime = realtime
+        self._next_ns = firmware.next_frame_ns(firmware.now_ns())
+
+    @property
+    def width_px(self) -> int:
+        return self.camera.width_px
+
+    @property
+    def height_px(self) -> int:
+        return self.camera.height_px
+
+    def _advance(self) -> int:
+        fw = self.firmware
+        t = max(self._next_ns, fw.next_frame_ns(fw.now_ns()))
+        if self.realtime:
+            wait = (t - fw.now_ns()) / 1e9
+            if wait > 0:
+                time.sleep(wait)
+        self._next_ns = t + fw.frame_period_ns
+        return t
+
+    def grab(self) -> Frame:
+        self.camera.t_ns = self._advance()
+        return self.camera.grab()
+
+    def flush(self, n: int = 1) -> None:
+        for _ in range(max(0, int(n))):
+            self._advance()
+            self.camera.index += 1
+
+    def close(self) -> None:
+        self.camera.close()
+
+
+class SimRobot:
+    """One simulated robot: its MCU on a pty and its rendered cameras."""
+
+    def __init__(self, scene: str, robot_id: str, *, seed: int = 0, realtime: bool = True,
+                 odometry_error: tuple[float, float, float] = DEFAULT_ODOMETRY_ERROR) -> None:
+        self.scene = load_scene(scene)
+        self.robot = self.scene.robot(robot_id)
+        rng = np.random.default_rng([seed, 17])
+        ex, ey, eyaw = (float(e) * float(rng.standard_normal()) for e in odometry_error)
+        self.odometry_offset = (ex, ey, eyaw)
+        r = self.robot
+        self.firmware = SimFirmware(FirmwareSettings(
+            initial_x_m=r.x_m + ex, initial_y_m=r.y_m + ey,
+            initial_yaw_rad=math.atan2(math.sin(r.yaw_rad + eyaw), math.cos(r.yaw_rad + eyaw)), seed=seed,
+        ))
+        self._pty = PtyFirmware(self.firmware).start()
+        self._world = World(self.scene)
+        self._seed = seed
+        self._realtime = realtime
+        self._cameras: dict[str, FirmwareClockCamera] = {}
+        log.info("simulated %s in %s: MCU on %s, odometry off by (%.1f mm, %.1f mm, %.2f deg)", r.id,
+                 self.scene.name, self._pty.port, ex * 1e3, ey * 1e3, math.degrees(eyaw))
+
+    @property
+    def serial_port(self) -> str:
+        return self._pty.port
+
+    @property
+    def scanners(self) -> tuple[str, ...]:
+        return tuple(self.robot.scanners)
+
+    def geometry(self, scanner: str) -> ScannerGeometry:
+        return self.robot.geometry(scanner)
+
+    def camera(self, scanner: str) -> FirmwareClockCamera:
+        if scanner not in self._cameras:
+            renderer = Renderer(self.scene, self.robot.id, scanner, seed=self._seed + (0 if scanner == "rear" else 1),
+                                world=self._world)
+            sim = SimCamera(renderer, self.firmware, t0_ns=self.firmware.now_ns())
+            self._cameras[scanner] = FirmwareClockCamera(sim, self.firmware, self._realtime)
+        return self._cameras[scanner]
+
+    def close(self) -> None:
+        for cam in self._cameras.values():
+            cam.close()
+        self._pty.close()
+
+
+def open_sim(scene: str, robot_id: str, **options: object) -> SimRobot:
+    """Entry point ``triscan.agent.sim:sim``: the simulated hardware of ``robot_id`` in ``scene``."""
+    return SimRobot(scene, robot_id, **options)  # type: ignore[arg-type]

@@ -1,0 +1,203 @@
+"""``triscan-demo``: a simulated fleet scans a scene, the fusion service merges it, PLY out.
+
+It starts ``triscan-fusion`` (its own Zenoh router on a free 127.0.0.1 port), then every robot
+of the scene as its own OS process (``triscan-agent --sim SCENE --once``, each with its
+simulated MCU on a pseudo-terminal), all talking only over Zenoh with multicast scouting off;
+it shows the sweeps' progress, lets the fusion service export ``fused.ply``,
+``obstacles.json`` and ``topview.png`` into ``--out``, prints the obstacle table and the error
+against the scene's truth, and shuts everything down cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("triscan.demo")
+
+
+class Monitor:
+    """Counts the profiles and sweeps each robot publishes (a Zenoh client of the demo's router)."""
+
+    def __init__(self, endpoint: str, fleet: str) -> None:
+        from triscan.protocol import decode, keys
+        from triscan.protocol.session import client_config, open_session
+
+        self._decode = decode
+        self.profiles: dict[str, int] = {}
+        self.sweeps: dict[str, int] = {}
+        self.obstacles: list[Any] = []
+        self._lock = threading.Lock()
+        self.session = open_session(client_config([endpoint], multicast=False))
+        self._subs = [
+            self.session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._count("profiles")),
+            self.session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._count("sweeps")),
+        ]
+
+    def _count(self, what: str) -> Any:
+        def cb(sample: Any) -> None:
+            parts = str(sample.key_expr).split("/")
+            robot = parts[3] if len(parts) > 3 else "?"
+            with self._lock:
+                d = getattr(self, what)
+                d[robot] = d.get(robot, 0) + 1
+        return cb
+
+    def export(self, fleet: str, out: Path, timeout_s: float = 120.0) -> dict[str, str]:
+        """Ask the fusion service to export into ``out``; returns the files it wrote."""
+        from triscan.protocol import keys
+
+        key = keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export"
+        for reply in self.session.get(key, parameters=f"out={out}", timeout=timeout_s):
+            if reply.ok is not None:
+                return dict(json.loads(reply.ok.payload.to_bytes()))
+            raise RuntimeError(f"export failed: {reply.err.payload.to_bytes().decode(errors='replace')}")
+        raise RuntimeError("export: the fusion service did not answer")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    fh = log_path.open("wb")
+    return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+
+def _wait_for_line(path: Path, needle: str, proc: subprocess.Popen[bytes], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and needle in path.read_text(errors="replace"):
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.1)
+    return False
+
+
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return int(proc.returncode)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``triscan-demo``."""
+    from triscan.protocol.session import free_tcp_port
+    from triscan.sim_scenes.scene import SceneError, load_scene
+
+    p = argparse.ArgumentParser(prog="triscan-demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", default="arena", help="a scene path or a shipped scene name (default arena)")
+    p.add_argument("--robots", type=int, default=None, help="how many of the scene's robots take part (default all)")
+    p.add_argument("--out", type=Path, default=Path("triscan-out"), help="output directory (default ./triscan-out)")
+    p.add_argument("--sweep", default=None, help="sweep plan FROM:TO:STEP in degrees (default the agents' -30:30:1)")
+    p.add_argument("--fleet", default="demo", help="fleet name (default demo)")
+    p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s demo: %(message)s", datefmt="%H:%M:%S")
+    try:
+        scene = load_scene(args.scene)
+    except SceneError as exc:
+        print(f"triscan-demo: {exc}", file=sys.stderr)
+        return 2
+    robots = [r.id for r in scene.robots][: args.robots] if args.robots else [r.id for r in scene.robots]
+    if not robots:
+        print(f"triscan-demo: scene {scene.name} has no robots", file=sys.stderr)
+        return 2
+    out = args.out.resolve()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    for stale in ("fused.ply", "obstacles.json", "topview.png"):
+        (out / stale).unlink(missing_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    py = sys.executable
+    t0 = time.monotonic()
+    log.info("scene %s: %d robots (%s); fusion on %s; output in %s", scene.name, len(robots), ", ".join(robots),
+             endpoint, out)
+    fusion = _spawn([py, "-m", "triscan.fusion.service", "--listen", endpoint, "--no-multicast",
+                     "--fleet", args.fleet, "--record", str(out / "profiles.mcap"), "--log-level", "INFO"],
+                    logs / "fusion.log")
+    agents: dict[str, subprocess.Popen[bytes]] = {}
+    monitor: Monitor | None = None
+    try:
+        if not _wait_for_line(logs / "fusion.log", "listening on", fusion, 60):
+            print(f"triscan-demo: the fusion service did not start; see {logs / 'fusion.log'}", file=sys.stderr)
+            return 1
+        monitor = Monitor(endpoint, args.fleet)
+        for rid in robots:
+            cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--sim", args.scene, "--connect", endpoint,
+                   "--no-multicast", "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
+                   "--spool-dir", str(out / "spool")]
+            if args.sweep:
+                cmd += ["--sweep", args.sweep]
+            agents[rid] = _spawn(cmd, logs / f"agent-{rid}.log")
+        steps = _expected_steps(args.sweep)
+        last = 0.0
+        while any(a.poll() is None for a in agents.values()):
+            if time.monotonic() - t0 > args.timeout_s:
+                print("triscan-demo: timed out", file=sys.stderr)
+                return 1
+            if time.monotonic() - last > 2.0:
+                last = time.monotonic()
+                parts = [f"{rid} {monitor.profiles.get(rid, 0):3d}/{steps}" for rid in robots]
+                log.info("sweeping: %s", "  ".join(parts))
+            time.sleep(0.1)
+        failed = {rid: a.returncode for rid, a in agents.items() if a.returncode != 0}
+        if failed:
+            for rid, rc in failed.items():
+                print(f"triscan-demo: agent {rid} exited {rc}; see {logs / f'agent-{rid}.log'}", file=sys.stderr)
+            return 1
+        total = sum(monitor.profiles.values())
+        log.info("all sweeps done: %d profiles from %d robots in %.0f s", total, len(robots), time.monotonic() - t0)
+        time.sleep(0.5)
+        files = monitor.export(args.fleet, out)
+        log.info("exported: %s", ", ".join(Path(f).name for f in files.values()))
+    finally:
+        if monitor is not None:
+            monitor.close()
+        for a in agents.values():
+            _stop(a)
+        rc = _stop(fusion, 60)
+        if rc not in (0, -signal.SIGTERM):
+            log.warning("fusion service exited %d; see %s", rc, logs / "fusion.log")
+    report(scene, out)
+    log.info("done in %.0f s: open %s in any point-cloud viewer", time.monotonic() - t0, out / "fused.ply")
+    return 0
+
+
+def _expected_steps(sweep: str | None) -> int:
+    from triscan.agent.sweep import SweepPlan
+
+    return len(SweepPlan.parse(sweep).angles_rad()) if sweep else len(SweepPlan().angles_rad())
+
+
+def report(scene: Any, out: Path) -> None:
+    """Print the obstacle table and the errors against the scene's truth."""
+    from triscan.fusion.service import format_obstacles
+    from triscan.tools.truth import compare_to_truth, format_comparison
+
+    obstacles = json.loads((out / "obstacles.json").read_text())["obstacles"]
+    print()
+    print(format_obstacles(obstacles))
+    print()
+    print(format_comparison(compare_to_truth(scene, out / "fused.ply", obstacles)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
