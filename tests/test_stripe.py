@@ -177,7 +177,7 @@ def test_wide_blob_is_rejected_by_width():
 
 
 def test_gap_splits_and_short_pieces_are_dropped():
-    on, off, truth = _pair(seed=12)
+    on, off, _ = _pair(seed=12)
     on[:, 300:310] = off[:, 300:310]  # the line is hidden over 10 columns
     on[:, 400:404] = off[:, 400:404]
     on[:, 398:400] = off[:, 398:400]  # a 2-column gap at 398..403 minus nothing: 6 columns

@@ -124,7 +124,14 @@ def render_pair(
     return to8(on), to8(off), centers
 
 
-def naive_stripe(on: np.ndarray, off: np.ndarray, threshold: float = 10.0) -> np.ndarray:
+#: the naive baseline's fixed threshold, grey levels: ~7 sigma of the realistic difference
+#: noise (a lower one lets noise pixels into the column's centre of mass)
+NAIVE_THRESHOLD = 20.0
+
+
+def naive_stripe(
+    on: np.ndarray, off: np.ndarray, threshold: float = NAIVE_THRESHOLD
+) -> np.ndarray:
     """The naive baseline: per column argmax, then centre of mass over the whole column.
 
     Parameters
@@ -171,8 +178,12 @@ def rms_error(found: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean((found[ok] - truth[ok]) ** 2))), float(ok.mean())
 
 
-def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.4, repeat: int = 5) -> float:
-    """Best-of-``repeat`` mean time of one call, s (each repeat runs >= min_total_s/repeat)."""
+def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.5, repeat: int = 7) -> float:
+    """Best-of-``repeat`` mean time of one call, s.
+
+    The best repeat is the figure least disturbed by other processes on the machine; each
+    repeat runs enough calls to last about ``min_total_s / repeat``.
+    """
     fn()
     t0 = time.perf_counter()
     fn()
@@ -220,8 +231,17 @@ def accuracy(
     return (float(np.sqrt(np.mean(e**2))) if e.size else math.nan), found / total
 
 
-def run(n_pairs: int = 8) -> dict[str, object]:
-    """Run the whole benchmark and return its figures (see the module docstring)."""
+def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
+    """Run the whole benchmark and return its figures (see the module docstring).
+
+    Parameters
+    ----------
+    n_pairs : int
+        Synthetic pairs per accuracy condition.
+    time_s : float
+        Seconds spent on each timing (best of 7 repeats).
+    """
+    timed = lambda fn: _best_time_s(fn, time_s)  # noqa: E731
     from triscan.tools.paper_pipeline import paper_stripe
 
     cv2.setNumThreads(1)
@@ -230,9 +250,9 @@ def run(n_pairs: int = 8) -> dict[str, object]:
     paper = lambda a, b: paper_stripe(a, b).centers  # noqa: E731
     rng = np.random.default_rng(0)
     on, off, _ = render_pair(SyntheticStripe(), rng)
-    t_ours = _best_time_s(lambda: extract_stripe(on, off, cfg))
-    t_naive = _best_time_s(lambda: naive_stripe(on, off))
-    t_paper = _best_time_s(lambda: paper_stripe(on, off))
+    t_ours = timed(lambda: extract_stripe(on, off, cfg))
+    t_naive = timed(lambda: naive_stripe(on, off))
+    t_paper = timed(lambda: paper_stripe(on, off))
 
     acc: dict[str, dict[str, float]] = {}
     for name, spec in CONDITIONS.items():
@@ -268,13 +288,13 @@ def run(n_pairs: int = 8) -> dict[str, object]:
         con, coff = cv2.imread(str(on_path)), cv2.imread(str(off_path))
         vcfg = StripeConfig(vertical=True)
         ron, roff = select_channel(con, "red"), select_channel(coff, "red")
-        result["real_pair_ms"] = _best_time_s(lambda: extract_stripe(ron, roff, vcfg)) * 1e3
-        result["real_colour_split_ms"] = _best_time_s(
+        result["real_pair_ms"] = timed(lambda: extract_stripe(ron, roff, vcfg)) * 1e3
+        result["real_colour_split_ms"] = timed(
             lambda: (select_channel(con, "red"), select_channel(coff, "red"))
         ) * 1e3
-        result["real_pair_bgr_ms"] = _best_time_s(lambda: extract_stripe(con, coff, vcfg)) * 1e3
+        result["real_pair_bgr_ms"] = timed(lambda: extract_stripe(con, coff, vcfg)) * 1e3
         rb_on, rb_off = cv2.transpose(ron), cv2.transpose(roff)
-        result["real_baseline_ms"] = _best_time_s(lambda: naive_stripe(rb_on, rb_off)) * 1e3
+        result["real_baseline_ms"] = timed(lambda: naive_stripe(rb_on, rb_off)) * 1e3
         result["real_found_rows"] = int(np.isfinite(extract_stripe(ron, roff, vcfg).centers).sum())
     return result
 
@@ -325,8 +345,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--pairs", type=int, default=8, help="synthetic pairs per accuracy condition (default 8)"
     )
+    parser.add_argument(
+        "--time-s", type=float, default=0.5,
+        help="seconds spent on each timing, best of 7 repeats (default 0.5)",
+    )
     args = parser.parse_args(argv)
-    result = run(n_pairs=args.pairs)
+    result = run(n_pairs=args.pairs, time_s=args.time_s)
     if args.json:
         print(json.dumps(result))
     else:

@@ -1,0 +1,129 @@
+"""``triscan-stripe`` and ``triscan-bench stripe`` through their ``main(argv)``, on real files."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from triscan.agent.stripe import extract_stripe
+from triscan.tools import bench_stripe, stripe_cli
+from triscan.tools.bench_stripe import SyntheticStripe, render_pair
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ciclop" / "laser"
+if not DATA.is_dir():
+    DATA = Path("/work/shared/data/ciclop/laser")
+
+
+@pytest.fixture()
+def synthetic_pngs(tmp_path):
+    on, off, truth = render_pair(SyntheticStripe(), np.random.default_rng(0))
+    on_p, off_p = tmp_path / "on.png", tmp_path / "off.png"
+    assert cv2.imwrite(str(on_p), on) and cv2.imwrite(str(off_p), off)
+    return on_p, off_p, truth
+
+
+def test_json_gives_one_centre_per_column(synthetic_pngs, capsys):
+    on_p, off_p, truth = synthetic_pngs
+    assert stripe_cli.main([str(on_p), str(off_p), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["width"] == 640 and out["height"] == 480 and out["axis"] == "columns"
+    c = np.array([np.nan if v is None else v for v in out["centers"]])
+    assert c.shape == (640,)
+    assert np.sqrt(np.nanmean((c - truth) ** 2)) < 0.06
+
+
+def test_json_on_the_real_vertical_pair_has_nulls_and_rows(capsys):
+    on, off = DATA / "laser_on.png", DATA / "laser_off.png"
+    if not on.exists():
+        pytest.skip("real Ciclop pair not available")
+    assert stripe_cli.main([str(on), str(off), "--vertical", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["axis"] == "rows" and out["width"] == 960 and out["height"] == 1280
+    centers = out["centers"]
+    assert len(centers) == 1280
+    assert centers[0] is None  # nothing above the object
+    found = [v for v in centers if v is not None]
+    assert len(found) > 700 and all(0 <= v <= 959 for v in found)
+    # the same numbers as the library
+    lib = extract_stripe(cv2.imread(str(on)), cv2.imread(str(off)),
+                         stripe_cli.StripeConfig(vertical=True)).centers
+    for a, b in zip(centers, lib, strict=True):
+        assert (a is None) == math.isnan(b)
+        if a is not None:
+            assert a == pytest.approx(b, abs=1e-4)
+
+
+def test_overlay_is_written_and_marks_the_line(synthetic_pngs, tmp_path, capsys):
+    on_p, off_p, truth = synthetic_pngs
+    out_p = tmp_path / "overlay.png"
+    assert stripe_cli.main([str(on_p), str(off_p), "--overlay", str(out_p)]) == 0
+    text = capsys.readouterr().out
+    assert "line found in 640/640 columns" in text and str(out_p) in text
+    img = cv2.imread(str(out_p))
+    assert img.shape == (480, 640, 3)
+    x = 100
+    y = round(truth[x])
+    assert tuple(img[y, x]) == (0, 255, 0)  # first segment drawn in green
+    assert img[y, x, 0] != img[y, x, 1]  # a colour mark on a grey image
+
+
+def test_channel_option(tmp_path, capsys):
+    on, off, _ = render_pair(SyntheticStripe(), np.random.default_rng(1))
+    z = np.zeros_like(on)
+    # the line is in the green channel only
+    on3, off3 = np.dstack([z, on, z]), np.dstack([z, off, z])
+    cv2.imwrite(str(tmp_path / "on.png"), on3)
+    cv2.imwrite(str(tmp_path / "off.png"), off3)
+    args = [str(tmp_path / "on.png"), str(tmp_path / "off.png"), "--json"]
+    assert stripe_cli.main([*args, "--channel", "green"]) == 0
+    green = json.loads(capsys.readouterr().out)["centers"]
+    assert sum(v is not None for v in green) == 640
+    assert stripe_cli.main(args) == 0  # red: no line there
+    red = json.loads(capsys.readouterr().out)["centers"]
+    assert all(v is None for v in red)
+
+
+def test_missing_file_exits_2_with_a_message(synthetic_pngs, tmp_path, capsys):
+    on_p, _, _ = synthetic_pngs
+    assert stripe_cli.main([str(on_p), str(tmp_path / "nope.png")]) == 2
+    err = capsys.readouterr().err
+    assert "no such file" in err and "nope.png" in err
+
+
+def test_unreadable_image_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"this is not a png")
+    assert stripe_cli.main([str(bad), str(bad)]) == 2
+    assert "cannot read an image" in capsys.readouterr().err
+
+
+def test_size_mismatch_exits_2(synthetic_pngs, tmp_path, capsys):
+    on_p, _, _ = synthetic_pngs
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((10, 10), np.uint8))
+    assert stripe_cli.main([str(on_p), str(small)]) == 2
+    assert "expected off of the same shape" in capsys.readouterr().err
+
+
+def test_unwritable_overlay_exits_2(synthetic_pngs, tmp_path, capsys):
+    on_p, off_p, _ = synthetic_pngs
+    target = tmp_path / "no" / "such" / "dir" / "o.png"
+    assert stripe_cli.main([str(on_p), str(off_p), "--overlay", str(target)]) == 2
+    assert "cannot write the overlay" in capsys.readouterr().err
+
+
+def test_bench_json_has_the_agreed_keys(capsys):
+    # a short run: the figures are not checked against wall time, only their consistency
+    assert bench_stripe.main(["--json", "--pairs", "1", "--time-s", "0.02"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for key in ("profiles_per_s", "baseline_profiles_per_s", "rms_px", "baseline_rms_px"):
+        assert isinstance(r[key], float) and r[key] > 0
+    assert r["rms_px"] < 0.1 < r["baseline_rms_px"]
+    assert r["profiles_per_s"] == pytest.approx(1e6 / r["pair_us"])
+    if (DATA / "laser_on.png").exists():
+        assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
