@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -240,9 +241,14 @@ def load_scene(name_or_path: str | Path) -> Scene:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        lineno = getattr(exc, "lineno", None)
+        text_msg = str(exc)
+        found = re.search(r"\(at line (\d+), column (\d+)\)", text_msg)
+        lineno = getattr(exc, "lineno", None) or (int(found.group(1)) if found else None)
         where = f"line {lineno}" if lineno else "syntax"
-        raise SceneError(source, where, f"invalid TOML: {getattr(exc, 'msg', str(exc))}") from None
+        reason = re.sub(r"\s*\(at line \d+, column \d+\)", "", getattr(exc, "msg", text_msg))
+        if found:
+            reason += f" (column {found.group(2)})"
+        raise SceneError(source, where, f"invalid TOML: {reason}") from None
     return _parse(data, source)
 
 
