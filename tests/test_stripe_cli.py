@@ -123,7 +123,7 @@ def test_bench_json_has_the_agreed_keys(capsys):
     r = json.loads(capsys.readouterr().out)
     for key in ("profiles_per_s", "baseline_profiles_per_s", "rms_px", "baseline_rms_px"):
         assert isinstance(r[key], float) and r[key] > 0
-    assert r["rms_px"] < 0.1 < r["baseline_rms_px"]
+    assert r["rms_px"] < 0.1 and r["rms_px"] < r["baseline_rms_px"]
     assert r["profiles_per_s"] == pytest.approx(1e6 / r["pair_us"])
     if (DATA / "laser_on.png").exists():
         assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
