@@ -377,7 +377,7 @@ class Agent:
         key = str(query.key_expr)
         prefix = keys.cmd_key(self.settings.fleet, self.settings.robot_id)[: -len("**")]
         command = key[len(prefix):].strip("/") if key.startswith(prefix) else key
-        params = {k: v for k, v in query.parameters.items()} if hasattr(query.parameters, "items") else {}
+        params = {str(k): str(v) for k, v in dict(query.parameters).items()}
         try:
             reply = self.command(command, params)
             query.reply(key, json.dumps(reply))

@@ -240,7 +240,7 @@ class FusionService:
 
     def _on_export_query(self, query: Any) -> None:
         try:
-            params = dict(query.parameters.items()) if hasattr(query.parameters, "items") else {}
+            params = {str(k): str(v) for k, v in dict(query.parameters).items()}
             out = Path(params.get("out") or self.out_dir or "triscan-out")
             self.engine.wait_idle(10.0)
             paths = self.fuser.export(out, params.get("color_by", "robot"))

@@ -57,7 +57,7 @@ class Monitor:
         from triscan.protocol import keys
 
         key = keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export"
-        for reply in self.session.get(key, parameters=f"out={out}", timeout=timeout_s):
+        for reply in self.session.get(f"{key}?out={out}", timeout=timeout_s):
             if reply.ok is not None:
                 return dict(json.loads(reply.ok.payload.to_bytes()))
             raise RuntimeError(f"export failed: {reply.err.payload.to_bytes().decode(errors='replace')}")
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                    "--no-multicast", "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
                    "--spool-dir", str(out / "spool")]
             if args.sweep:
-                cmd += ["--sweep", args.sweep]
+                cmd.append(f"--sweep={args.sweep}")
             agents[rid] = _spawn(cmd, logs / f"agent-{rid}.log")
         steps = _expected_steps(args.sweep)
         last = 0.0
