@@ -797,14 +797,15 @@ def cam2base_corrected(
 ) -> np.ndarray:
     """Rear camera to base_link with a calibrated joint: (4, 4).
 
-    The true joint angle is ``joint_rad + joint_offset_rad`` (the encoder reads the true angle
-    minus the offset); the hinge axis sits ``hinge_offset_m = (Δx, Δz)`` (base_link, metres) from
+    The true joint angle is ``joint_rad - joint_offset_rad``: the offset is the encoder's zero
+    error, what it reads when the joint is truly at zero (the agent's convention: it commands
+    ``q + offset`` to reach ``q``); the hinge axis sits ``hinge_offset_m = (Δx, Δz)`` (base_link, metres) from
     the nominal ``body.hinge_base`` while the camera's mounting at zero angle is unchanged. The
-    joint range is not checked (a reading at the end stop plus an offset may pass it).
+    joint range is not checked (a reading at the end stop corrected by an offset may pass it).
     """
     dx, dz = _hinge2(hinge_offset_m)
     b = replace(body, hinge_inset_m=body.hinge_inset_m + dx, hinge_height_m=body.hinge_height_m + dz)
-    q = check_finite("joint_rad", joint_rad) + check_finite("joint_offset_rad", joint_offset_rad)
+    q = check_finite("joint_rad", joint_rad) - check_finite("joint_offset_rad", joint_offset_rad)
     return make_transform(rot_y(q), b.hinge_base) @ cam2joint(geometry, b)
 
 
@@ -881,7 +882,7 @@ class JointFit:
     Attributes
     ----------
     joint_offset_rad : float
-        Add to the encoder reading to get the true angle.
+        Encoder zero error: the true angle is the reading minus this.
     hinge_offset_m : ndarray, shape (2,)
         (Δx, Δz) of the hinge axis in base_link, metres (zeros unless fitted).
     joint_offset_std_rad : float

@@ -120,7 +120,8 @@ class Calibration:
         The laser plane in the camera optical frame.
     mount : "front" or "rear"
     joint_offset_rad : float
-        Encoder zero error of the bending joint: the true angle is the reading plus this.
+        Encoder zero error of the bending joint (what the encoder reads at a true zero): the true
+        angle is the reading minus this, and the agent commands ``q + offset`` to reach ``q``.
     hinge_offset_m : ndarray, shape (2,)
         (Δx, Δz) in base_link, metres: where the hinge axis really is relative to the nominal
         :class:`RobotBody`'s, the camera's mounting at zero angle unchanged (equivalently
@@ -225,7 +226,7 @@ class Calibration:
 
     def joint_true_rad(self, encoder_rad: float | np.ndarray) -> float | np.ndarray:
         """The true joint angle from the encoder's reading (radians)."""
-        return encoder_rad + self.joint_offset_rad
+        return encoder_rad - self.joint_offset_rad
 
     def body(self, body: RobotBody = RobotBody()) -> RobotBody:
         """``body`` with the calibrated hinge position."""
@@ -324,7 +325,7 @@ def _body_text(cal: Calibration) -> str:
         f"offset_std_mm = {_num(u.plane_offset_m * 1e3)}",
         "",
         "[joint]",
-        "# true joint angle = encoder reading + offset; hinge axis offset (dx, dz) in base_link",
+        "# true joint angle = encoder reading - offset; hinge axis offset (dx, dz) in base_link",
         f"method = {_str(cal.joint_method)}",
         f"offset_deg = {_num(math.degrees(cal.joint_offset_rad))}",
         f"hinge_offset_mm = {_arr(np.asarray(cal.hinge_offset_m) * 1e3)}",

@@ -182,3 +182,12 @@ def test_calibration_validates_its_fields() -> None:
         Calibration.from_geometry(nom, hinge_offset_m=np.zeros(3))
     with pytest.raises(ValueError, match="mount: expected 'front' or 'rear'"):
         Calibration(nom.camera, nom.laser_plane_cam(), "side")
+
+
+def test_joint_offset_is_the_encoder_zero_error() -> None:
+    """The agent commands q + offset to reach q: the true angle is the reading minus the offset."""
+    nom = ScannerGeometry.default("rear")
+    cal = Calibration.from_geometry(nom, joint_offset_rad=math.radians(0.7))
+    reading = math.radians(10.0)
+    assert cal.joint_true_rad(reading) == pytest.approx(math.radians(9.3))
+    np.testing.assert_allclose(cal.cam2base(reading), cam2base(nom, math.radians(9.3)), atol=1e-12)

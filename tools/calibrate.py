@@ -76,7 +76,7 @@ class Perturbation:
     baseline_m, tilt_rad : float
         Added to the nominal baseline d and tilt θ.
     joint_offset_rad : float
-        The encoder reads the true angle minus this.
+        The encoder's zero error: it reads the true angle plus this.
     hinge_offset_m : tuple of float
         (Δx, Δz) of the true hinge axis in base_link.
     """
@@ -163,8 +163,8 @@ class SimRig:
         return self._renderer(distance_m).render_pair(0.0)
 
     def sweep_pair(self, distance_m: float, encoder_rad: float) -> Any:
-        """ON/OFF pair at an encoder reading (the true angle is reading + joint offset)."""
-        return self._renderer(distance_m).render_pair(encoder_rad + self.perturbation.joint_offset_rad)
+        """ON/OFF pair at an encoder reading (the true angle is the reading − the joint offset)."""
+        return self._renderer(distance_m).render_pair(encoder_rad - self.perturbation.joint_offset_rad)
 
     def sweep_readings_rad(self, step_deg: float) -> np.ndarray:
         """Encoder readings of a sweep that keeps the true angle inside the joint's range."""
@@ -391,7 +391,8 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
                    help="draw the true geometry's error from --seed instead of the fixed defaults")
     g.add_argument("--perturb-baseline-mm", type=float, default=1.2, help="true baseline − nominal, mm")
     g.add_argument("--perturb-tilt-deg", type=float, default=-0.4, help="true tilt − nominal, degrees")
-    g.add_argument("--perturb-joint-deg", type=float, default=0.7, help="joint offset (true − encoder), degrees")
+    g.add_argument("--perturb-joint-deg", type=float, default=0.7,
+                   help="encoder zero error (reading − true angle), degrees")
     g.add_argument("--perturb-hinge-mm", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DZ"),
                    help="true hinge axis − nominal in base_link, mm")
 
