@@ -35,7 +35,7 @@ NOISE_PX = 0.2
 
 
 def perturbed(mount: str, d_mm: float = 1.2, tilt_deg: float = -0.4) -> ScannerGeometry:
-    nom = ScannerGeometry.default(mount)  # type: ignore[arg-type]
+    nom = ScannerGeometry.default(mount)
     return replace(nom, baseline_m=nom.baseline_m + d_mm * 1e-3, tilt_rad=nom.tilt_rad + math.radians(tilt_deg))
 
 
@@ -73,7 +73,7 @@ def test_stripe_on_target_with_distortion() -> None:
 
 @pytest.mark.parametrize("mount", ["front", "rear"])
 def test_plane_to_baseline_tilt_of_default_geometries(mount: str) -> None:
-    g = ScannerGeometry.default(mount)  # type: ignore[arg-type]
+    g = ScannerGeometry.default(mount)
     y, tilt, roll = plane_to_baseline_tilt(g.laser_plane_cam())
     assert y == pytest.approx(g.laser_offset_m, abs=1e-12)
     assert tilt == pytest.approx(g.tilt_rad, abs=1e-12)
@@ -331,7 +331,7 @@ def test_intrinsics_on_rendered_boards_recovers_the_camera() -> None:
         # The board texture spans w x h texels of 1 mm; its centre at the board frame's origin.
         corners = np.array([[-w / 2, -h / 2, 0], [w / 2, -h / 2, 0], [w / 2, h / 2, 0], [-w / 2, h / 2, 0]]) * 1e-3
         img_c, _ = cv2.projectPoints(corners, rvec, tvec, K, None)
-        src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+        src = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float32)
         H = cv2.getPerspectiveTransform(src, img_c.reshape(4, 2).astype(np.float32))
         img = cv2.warpPerspective(board, H, (640, 480), flags=cv2.INTER_AREA, borderValue=200)
         views.append((f"v{i}", cv2.GaussianBlur(img, (3, 3), 0.6)))
