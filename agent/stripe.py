@@ -105,7 +105,7 @@ class StripeConfig:
 
     channel: str = "red"
     vertical: bool = False
-    smooth_sigma_px: float = 1.0
+    smooth_sigma_px: float = 1.5
     threshold: float | None = None
     threshold_sigmas: float = 5.0
     min_threshold: float = 8.0
