@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "CalibrationError",
+    "CharucoSpec",
     "IntrinsicsFit",
     "JointFit",
     "JointFitSettings",
@@ -52,6 +53,7 @@ __all__ = [
     "TwoDistanceFit",
     "cam2base_corrected",
     "find_board_corners",
+    "find_charuco_corners",
     "fit_intrinsics",
     "fit_joint",
     "fit_laser_plane",
@@ -154,6 +156,72 @@ def board_object_points(board: tuple[int, int], square_m: float) -> np.ndarray:
     return np.column_stack([grid, np.zeros(len(grid))]).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class CharucoSpec:
+    """A ChArUco board (chessboard with ArUco markers in its white squares).
+
+    Corners are identified by the markers, so partly hidden or cropped boards still count.
+
+    Attributes
+    ----------
+    squares : (int, int)
+        Squares ``(columns, rows)`` (not inner corners).
+    square_m, marker_m : float
+        Square and marker edges, metres.
+    dictionary : str
+        OpenCV ArUco dictionary name, e.g. ``"DICT_5X5_100"``.
+    min_corners : int
+        Fewest identified corners for a view to count.
+    """
+
+    squares: tuple[int, int]
+    square_m: float
+    marker_m: float
+    dictionary: str = "DICT_5X5_100"
+    min_corners: int = 8
+
+    def __post_init__(self) -> None:
+        cols, rows = _check_board(self.squares)
+        check_finite("square_m", self.square_m, positive=True)
+        check_finite("marker_m", self.marker_m, positive=True)
+        if not self.marker_m < self.square_m:
+            raise ValueError(f"marker_m: expected < square_m ({self.square_m}), got {self.marker_m}")
+        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
+            raise ValueError(f"dictionary: expected an OpenCV ArUco dictionary like 'DICT_5X5_100', "
+                             f"got {self.dictionary!r}")
+        if (cols - 1) * (rows - 1) < self.min_corners:
+            raise ValueError(f"squares: expected a board with >= {self.min_corners} inner corners, got {cols}x{rows}")
+
+    def board(self) -> cv2.aruco.CharucoBoard:
+        """The OpenCV board object."""
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard(tuple(self.squares), self.square_m, self.marker_m, d)
+
+
+def find_charuco_corners(gray: np.ndarray, spec: CharucoSpec) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """Identify a ChArUco board's corners in a grey image (OpenCV refines them to sub-pixel).
+
+    Returns
+    -------
+    object_points : ndarray, shape (M, 3), float32, or None
+        The identified corners in the board's frame, metres.
+    image_points : ndarray, shape (M, 2), float32, or None
+        Their pixels ``(column, row)``.
+    how : str
+        ``"charuco"`` or why the view does not count.
+    """
+    g = np.asarray(gray)
+    if g.ndim != 2 or g.dtype != np.uint8:
+        raise ValueError(f"gray: expected a (H, W) uint8 image, got shape {g.shape} dtype {g.dtype}")
+    board = spec.board()
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(g)
+    n = 0 if ids is None else len(ids)
+    if corners is None or ids is None or n < spec.min_corners:
+        return None, None, f"{n} ChArUco corners identified, need >= {spec.min_corners} ({spec.dictionary})"
+    obj, img = board.matchImagePoints(corners, ids)  # type: ignore[call-overload]
+    return obj.reshape(-1, 3).astype(np.float32), img.reshape(-1, 2).astype(np.float32), "charuco"
+
+
 @dataclass(frozen=True, eq=False)
 class IntrinsicsFit:
     """Result of :func:`fit_intrinsics`.
@@ -205,14 +273,14 @@ class IntrinsicsFit:
 
 def fit_intrinsics(
     views: Sequence[tuple[str, np.ndarray]],
-    board: tuple[int, int],
-    square_m: float,
+    board: tuple[int, int] | CharucoSpec,
+    square_m: float | None = None,
     *,
     pixel_pitch_m: float | None = None,
     outlier_factor: float = 3.0,
     min_views: int = 3,
 ) -> IntrinsicsFit:
-    """Calibrate a camera from chessboard views (``cv2.calibrateCamera``).
+    """Calibrate a camera from chessboard or ChArUco views (``cv2.calibrateCamera``).
 
     A view is rejected when the board is not found, its size differs from the first view's, or
     its RMS reprojection error exceeds ``outlier_factor`` × the median (and 1 px) after a first
@@ -222,10 +290,11 @@ def fit_intrinsics(
     ----------
     views : sequence of (str, ndarray)
         ``(name, image)``; images (H, W) grey or (H, W, 3) BGR, uint8.
-    board : (int, int)
-        Inner corners ``(columns, rows)``.
+    board : (int, int) or CharucoSpec
+        A chessboard's inner corners ``(columns, rows)``, or a ChArUco board.
     square_m : float
-        Square edge, metres (it scales the extrinsics only, not the intrinsics).
+        The chessboard's square edge, metres (it scales the extrinsics only, not the
+        intrinsics); a ChArUco board carries its own.
     pixel_pitch_m : float, optional
         Sensor pixel pitch; when given the camera's ``focal_m`` is ``fy · pitch``.
     outlier_factor : float
@@ -238,10 +307,20 @@ def fit_intrinsics(
     CalibrationError
         Fewer than ``min_views`` usable views.
     """
-    cols, rows = _check_board(board)
-    obj = board_object_points((cols, rows), square_m)
+    if isinstance(board, CharucoSpec):
+        cols, rows = board.squares
+        what = f"{cols}x{rows}-square ChArUco board ({board.dictionary})"
+        check = "check --charuco counts SQUARES (columns x rows) and the dictionary"
+    else:
+        cols, rows = _check_board(board)
+        if square_m is None:
+            raise ValueError("square_m: expected the chessboard's square edge in metres, got None")
+        obj = board_object_points((cols, rows), square_m)
+        what = f"{cols}x{rows}-corner board"
+        check = "check --board counts INNER corners (columns x rows)"
     rejected: list[tuple[str, str]] = []
     found: dict[str, np.ndarray] = {}
+    found_obj: dict[str, np.ndarray] = {}
     size: tuple[int, int] | None = None
     for name, image in views:
         img = np.asarray(image)
@@ -255,17 +334,19 @@ def fit_intrinsics(
         elif wh != size:
             rejected.append((name, f"image size {wh[0]}x{wh[1]} differs from the first view's {size[0]}x{size[1]}"))
             continue
-        corners, how = find_board_corners(gray, (cols, rows))
-        if corners is None:
+        if isinstance(board, CharucoSpec):
+            obj_v, corners, how = find_charuco_corners(gray, board)
+        else:
+            corners, how = find_board_corners(gray, (cols, rows))
+            obj_v = obj
+        if corners is None or obj_v is None:
             rejected.append((name, how))
             log.info("view %s rejected: %s", name, how)
             continue
         log.info("view %s: %d corners (%s detector)", name, len(corners), how)
         found[name] = corners
-    advice = (
-        f"take >= {min_views} sharp views of the whole {cols}x{rows}-corner board at varied tilts, "
-        "check --board counts INNER corners (columns x rows)"
-    )
+        found_obj[name] = obj_v
+    advice = f"take >= {min_views} sharp views of the whole {what} at varied tilts, {check}"
     if size is None or len(found) < min_views:
         raise CalibrationError("intrinsics", f"board found in {len(found)} of {len(views)} views", advice)
 
@@ -273,11 +354,11 @@ def fit_intrinsics(
         assert size is not None
         img_pts = [found[n].reshape(-1, 1, 2) for n in names]
         rms, K, dist, rvecs, tvecs, std_int, _, _ = cv2.calibrateCameraExtended(
-            [obj] * len(names), img_pts, size, None, None  # type: ignore[call-overload]
+            [found_obj[n] for n in names], img_pts, size, None, None  # type: ignore[call-overload]
         )
         res = {}
         for n, r, t in zip(names, rvecs, tvecs, strict=True):
-            proj, _ = cv2.projectPoints(obj, r, t, K, dist)
+            proj, _ = cv2.projectPoints(found_obj[n], r, t, K, dist)
             res[n] = found[n] - proj.reshape(-1, 2)
         return float(rms), K, dist.ravel(), np.asarray(std_int).ravel(), res
 

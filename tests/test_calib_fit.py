@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 
 from triscan.agent.calib_fit import (
     CalibrationError,
+    CharucoSpec,
+    IntrinsicsFit,
     JointFitSettings,
     PlaneFitSettings,
     SweepSample,
@@ -313,19 +315,16 @@ def test_intrinsics_refuses_views_without_a_board() -> None:
         fit_intrinsics([("blank", blank), ("noise", noise)], (11, 6), 0.013)
 
 
-def test_intrinsics_on_rendered_boards_recovers_the_camera() -> None:
-    """Boards rendered through a known camera (cv2.projectPoints + warp): fx, fy, cx, cy come back."""
-    cols, rows, sq = 9, 6, 40
-    board = np.full(((rows + 3) * sq, (cols + 3) * sq), 255, np.uint8)
-    for r in range(rows + 1):
-        for c in range(cols + 1):
-            if (r + c) % 2 == 0:
-                board[(r + 1) * sq:(r + 2) * sq, (c + 1) * sq:(c + 2) * sq] = 0
-    K = np.array([[600.0, 0, 322.0], [0, 600.0, 238.0], [0, 0, 1]])
+K_TRUE = np.array([[600.0, 0, 322.0], [0, 600.0, 238.0], [0, 0, 1]])
+
+
+def rendered_views(board: np.ndarray, n: int = 8, seed: int = 4) -> list[tuple[str, np.ndarray]]:
+    """A board texture (1 texel = 1 mm) seen through K_TRUE from random poses, 640 x 480."""
+    K = K_TRUE
     h, w = board.shape
     views = []
-    rng = np.random.default_rng(4)
-    for i in range(8):
+    rng = np.random.default_rng(seed)
+    for i in range(n):
         rvec = rng.uniform(-0.35, 0.35, 3)
         tvec = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.55])
         # The board texture spans w x h texels of 1 mm; its centre at the board frame's origin.
@@ -335,10 +334,39 @@ def test_intrinsics_on_rendered_boards_recovers_the_camera() -> None:
         H = cv2.getPerspectiveTransform(src, img_c.reshape(4, 2).astype(np.float32))
         img = cv2.warpPerspective(board, H, (640, 480), flags=cv2.INTER_AREA, borderValue=200)
         views.append((f"v{i}", cv2.GaussianBlur(img, (3, 3), 0.6)))
-    fit = fit_intrinsics(views, (cols, rows), sq * 1e-3)
+    return views
+
+
+def check_recovered(fit: object) -> None:
+    assert isinstance(fit, IntrinsicsFit)
     assert fit.rms_px < 0.5
     assert fit.camera.fx == pytest.approx(600.0, rel=0.02)
     assert fit.camera.fy == pytest.approx(600.0, rel=0.02)
     assert fit.camera.cx == pytest.approx(322.0, abs=8.0)
     assert fit.camera.cy == pytest.approx(238.0, abs=8.0)
     assert len(fit.views_used) >= 6
+
+
+def test_intrinsics_on_rendered_chessboards_recovers_the_camera() -> None:
+    """Boards rendered through a known camera (cv2.projectPoints + warp): fx, fy, cx, cy come back."""
+    cols, rows, sq = 9, 6, 40
+    board = np.full(((rows + 3) * sq, (cols + 3) * sq), 255, np.uint8)
+    for r in range(rows + 1):
+        for c in range(cols + 1):
+            if (r + c) % 2 == 0:
+                board[(r + 1) * sq:(r + 2) * sq, (c + 1) * sq:(c + 2) * sq] = 0
+    check_recovered(fit_intrinsics(rendered_views(board), (cols, rows), sq * 1e-3))
+
+
+def test_intrinsics_on_rendered_charuco_boards_recovers_the_camera() -> None:
+    spec = CharucoSpec((7, 5), 0.040, 0.030, "DICT_5X5_100")
+    board = spec.board().generateImage((7 * 40 + 40, 5 * 40 + 40), marginSize=20)
+    fit = fit_intrinsics(rendered_views(board, seed=8), spec)
+    check_recovered(fit)
+
+
+def test_charuco_spec_validates() -> None:
+    with pytest.raises(ValueError, match="expected an OpenCV ArUco dictionary"):
+        CharucoSpec((7, 5), 0.04, 0.03, "DICT_NOPE")
+    with pytest.raises(ValueError, match="marker_m: expected < square_m"):
+        CharucoSpec((7, 5), 0.04, 0.05)

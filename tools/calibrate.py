@@ -2,9 +2,9 @@
 
 Subcommands (each logs its progress to stderr and can draw a residual plot, PNG):
 
-``intrinsics IMAGES... --board COLSxROWS --square-mm S``
-    Camera matrix and distortion from chessboard views (OpenCV, sub-pixel corners); the RMS
-    reprojection error and the views rejected and why.
+``intrinsics IMAGES... (--board COLSxROWS | --charuco COLSxROWS --marker-mm M) --square-mm S``
+    Camera matrix and distortion from chessboard or ChArUco views (OpenCV, sub-pixel corners);
+    the RMS reprojection error and the views rejected and why.
 ``laser [--method two-distance|plane] (--sim SCENE --robot ID | IMAGES... --distances-mm D...)``
     The laser plane: the paper's two-distance fit of equation (4), or the general RANSAC plane
     fit over >= 3 target distances. IMAGES are laser ON / OFF pairs, one pair per distance.
@@ -34,6 +34,7 @@ import numpy as np
 
 from triscan.agent.calib_fit import (
     CalibrationError,
+    CharucoSpec,
     IntrinsicsFit,
     JointFit,
     JointFitSettings,
@@ -405,11 +406,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("intrinsics", help="camera matrix and distortion from chessboard views")
-    p.add_argument("images", nargs="+", metavar="IMAGE", help="chessboard views (any OpenCV format)")
-    p.add_argument("--board", type=_parse_board, required=True, metavar="COLSxROWS",
-                   help="inner corners, columns x rows (e.g. 11x6)")
-    p.add_argument("--square-mm", type=float, required=True, help="chessboard square edge, mm")
+    p = sub.add_parser("intrinsics", help="camera matrix and distortion from chessboard or ChArUco views")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="board views (any OpenCV format)")
+    kind = p.add_mutually_exclusive_group(required=True)
+    kind.add_argument("--board", type=_parse_board, metavar="COLSxROWS",
+                      help="chessboard inner corners, columns x rows (e.g. 11x6)")
+    kind.add_argument("--charuco", type=_parse_board, metavar="COLSxROWS",
+                      help="ChArUco board squares, columns x rows (e.g. 7x5)")
+    p.add_argument("--square-mm", type=float, required=True, help="square edge, mm")
+    p.add_argument("--marker-mm", type=float, help="ChArUco marker edge, mm (default 0.75 x square)")
+    p.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco ArUco dictionary (default DICT_5X5_100)")
     p.add_argument("--pixel-pitch-um", type=float, help="sensor pixel pitch, µm (gives the focal length in mm)")
     _common(p)
 
@@ -566,7 +572,11 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
             continue
         views.append((Path(path).name, img))
     pitch = args.pixel_pitch_um * 1e-6 if args.pixel_pitch_um else None
-    fit = fit_intrinsics(views, args.board, args.square_mm * 1e-3, pixel_pitch_m=pitch)
+    board: tuple[int, int] | CharucoSpec = args.board
+    if args.charuco:
+        marker_mm = args.marker_mm if args.marker_mm else 0.75 * args.square_mm
+        board = CharucoSpec(args.charuco, args.square_mm * 1e-3, marker_mm * 1e-3, args.dictionary)
+    fit = fit_intrinsics(views, board, args.square_mm * 1e-3, pixel_pitch_m=pitch)
     for name, reason in fit.rejected:
         log.info("rejected %s: %s", name, reason)
         if not args.json:
