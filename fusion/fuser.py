@@ -21,7 +21,7 @@ import os
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,11 @@ def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float6
     """Apply a (4, 4) transform to points (N, 3)."""
     pts = np.asarray(P, dtype=np.float64)
     return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def raised_points(points: npt.NDArray[np.float64], min_height_m: float) -> npt.NDArray[np.float64]:
+    """The points (K, 3) at least ``min_height_m`` above the floor plane z = 0 (of (N, 3))."""
+    return points[points[:, 2] >= min_height_m]
 
 
 def merge_voxels(
@@ -103,6 +108,11 @@ class FusionSettings:
     max_robots: int = 64
     align: bool = True
     align_max_dist_m: float = 0.05
+    align_min_height_m: float = 0.010
+    align_max_shift_m: float = 0.060
+    align_max_yaw_rad: float = math.radians(6.0)
+    align_max_rmse_m: float = 0.004
+    align_min_fitness: float = 0.5
     min_reference_voxels: int = 300
     summary_period_s: float = 0.1
     checkpoint_period_s: float = 10.0
@@ -221,6 +231,7 @@ class Fuser:
         self._summary_version = -1
         self._summary: list[Obstacle] = []
         self.summary_error: str = ""
+        self.align_wanted = False
 
     # -- ingest
 
@@ -253,44 +264,81 @@ class Fuser:
             return True
 
     def end_sweep(self, done: SweepDone) -> None:
-        """A robot finished a sweep: align it (and any robot still waiting for a reference)."""
+        """A robot finished a sweep: its view is complete enough to be aligned (see :meth:`realign`)."""
         with self._lock:
             tr = self._track(done.robot_id)
             tr.sweeps += 1
-            self._align(tr)
-            for other in self.robots.values():
-                if other is not tr and not other.settled and other.profiles:
-                    self._align(other)
+            self.align_wanted = True
 
-    def _align(self, tr: RobotTrack) -> None:
-        if len(tr.voxmap) == 0:
+    def realign(self) -> None:
+        """Estimate every robot's correction against the others' surfaces (x, y, yaw on the floor).
+
+        The anchor is the robot that saw the most raised surface (its odometry defines the map);
+        each other robot is aligned, in order of how much it saw, against the raised voxels of
+        the robots already placed, twice round. Only raised voxels take part: the floor pins
+        height, roll and pitch but says nothing about x, y and yaw, and would swamp the fit.
+        """
+        with self._lock:
+            self.align_wanted = False
+            if not self.settings.align:
+                for r in self.robots.values():
+                    r.settled = True
+                return
+            views = {r.robot_id: raised_points(r.voxmap.centroids(), self.settings.align_min_height_m)
+                     for r in self.robots.values() if len(r.voxmap)}
+            corrections = {rid: self.robots[rid].correction.copy() for rid in views}
+        if not views:
             return
-        if not self.settings.align:
-            tr.settled = True
-            return
-        refs = [r for r in self.robots.values() if r.settled and r is not tr and len(r.voxmap)]
-        if not refs:
-            if not any(r.settled for r in self.robots.values()):
-                tr.settled = True
-                log.info("robot %s is the map's anchor (first sweep done)", tr.robot_id)
-            return
-        ref = np.concatenate([apply(r.correction, r.voxmap.centroids()) for r in refs])
-        if len(ref) < self.settings.min_reference_voxels:
-            return
-        src = tr.voxmap.centroids()
-        corr = estimate_correction(src, ref, initial=tr.correction, max_dist_m=self.settings.align_max_dist_m)
-        tr.last_alignment = corr
-        self.counters.alignments += 1
-        if corr.converged:
-            moved = np.linalg.norm(corr.transform[:3, 3] - tr.correction[:3, 3])
-            tr.correction = corr.transform
-            tr.settled = True
+        order = sorted(views, key=lambda rid: (-len(views[rid]), rid))
+        anchor = order[0]
+        corrections[anchor] = np.eye(4)
+        placed = [anchor]
+        results: dict[str, Correction] = {}
+        for _round in range(2):
+            for rid in order[1:]:
+                ref_ids = [o for o in placed if o != rid]
+                ref = [apply(corrections[o], views[o]) for o in ref_ids if len(views[o])]
+                if not ref or sum(len(r) for r in ref) < self.settings.min_reference_voxels or len(views[rid]) < 50:
+                    continue
+                corr = estimate_correction(views[rid], np.concatenate(ref), initial=corrections[rid],
+                                           max_dist_m=self.settings.align_max_dist_m)
+                corr = self._plausible(corr)
+                results[rid] = corr
+                self.counters.alignments += 1
+                if corr.converged:
+                    corrections[rid] = corr.transform
+                    if rid not in placed:
+                        placed.append(rid)
+        with self._lock:
+            for rid, T in corrections.items():
+                tr = self.robots[rid]
+                tr.correction = T
+                tr.settled = rid in placed
+                tr.last_alignment = results.get(rid)
             self._version += 1
-            log.info("robot %s aligned: shift %.1f mm, yaw %.2f deg (moved %.1f mm), rmse %.1f mm, fitness %.2f",
-                     tr.robot_id, 1e3 * corr.transform[0, 3], math.degrees(corr.yaw_rad), 1e3 * moved,
-                     1e3 * corr.rmse_m, corr.fitness)
-        else:
-            log.info("robot %s not aligned yet: %s", tr.robot_id, corr.reason)
+        for rid in order:
+            c = corrections[rid]
+            reason = results[rid].reason if rid in results else "no overlap"
+            why = "anchor" if rid == anchor else ("aligned" if rid in placed else f"not aligned ({reason})")
+            log.info("robot %s %s: correction x %+.1f mm, y %+.1f mm, yaw %+.2f deg (%d raised voxels)", rid, why,
+                     1e3 * c[0, 3], 1e3 * c[1, 3], math.degrees(math.atan2(c[1, 0], c[0, 0])), len(views[rid]))
+
+    def _plausible(self, corr: Correction) -> Correction:
+        """Refuse a correction larger than odometry errs, or one that fits poorly."""
+        s = self.settings
+        T = corr.transform
+        why = ""
+        if not corr.converged:
+            return corr
+        if np.hypot(T[0, 3], T[1, 3]) > s.align_max_shift_m:
+            why = f"shift {1e3 * np.hypot(T[0, 3], T[1, 3]):.0f} mm > {1e3 * s.align_max_shift_m:.0f} mm"
+        elif abs(corr.yaw_rad) > s.align_max_yaw_rad:
+            why = f"yaw {math.degrees(corr.yaw_rad):.1f} deg > {math.degrees(s.align_max_yaw_rad):.1f} deg"
+        elif corr.rmse_m > s.align_max_rmse_m:
+            why = f"rmse {1e3 * corr.rmse_m:.1f} mm > {1e3 * s.align_max_rmse_m:.1f} mm"
+        elif corr.fitness < s.align_min_fitness:
+            why = f"fitness {corr.fitness:.2f} < {s.align_min_fitness:.2f}"
+        return replace(corr, converged=False, reason=f"implausible: {why}") if why else corr
 
     # -- the fused map
 

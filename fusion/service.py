@@ -86,6 +86,10 @@ class FusionEngine:
         self._pending_arrivals: list[float] = []
         self._lock = threading.Lock()
         self._arrival = 0.0
+        self._align_event = threading.Event()
+        self._closing = threading.Event()
+        self._aligner = threading.Thread(target=self._align_loop, name="fusion-align", daemon=True)
+        self._aligner.start()
         self._worker = threading.Thread(target=self._work, name="fusion-ingest", daemon=True)
         self._idle = threading.Event()
         self._idle.set()
@@ -118,6 +122,22 @@ class FusionEngine:
                     self._pending_arrivals.append(self._arrival)
         elif isinstance(msg, SweepDone):
             self.fuser.end_sweep(msg)
+            self._align_event.set()
+
+    def _align_loop(self) -> None:
+        while not self._closing.is_set():
+            if not self._align_event.wait(0.2):
+                continue
+            self._align_event.clear()
+            try:
+                self.fuser.realign()
+            except Exception:
+                log.exception("alignment failed")
+
+    def align_now(self) -> None:
+        """Run the alignment in the caller's thread (replays, exports)."""
+        if self.fuser.align_wanted:
+            self.fuser.realign()
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Wait until every submitted message has been applied."""
@@ -135,6 +155,8 @@ class FusionEngine:
     def close(self) -> None:
         self._queue.put(None)
         self._worker.join(timeout=10)
+        self._closing.set()
+        self._aligner.join(timeout=30)
         if self.recorder is not None:
             self.recorder.close()
 
@@ -243,6 +265,7 @@ class FusionService:
             params = {str(k): str(v) for k, v in dict(query.parameters).items()}
             out = Path(params.get("out") or self.out_dir or "triscan-out")
             self.engine.wait_idle(10.0)
+            self.engine.align_now()
             paths = self.fuser.export(out, params.get("color_by", "robot"))
             query.reply(str(query.key_expr), json.dumps({k: str(v) for k, v in paths.items()}))
         except Exception as exc:
@@ -272,6 +295,7 @@ def _common(p: argparse.ArgumentParser, zenoh_flags: bool = False) -> None:
                        "[crossing] tables)")
     p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
     p.add_argument("--voxel-mm", type=float, default=None, help="voxel edge in mm (default 5)")
+    p.add_argument("--no-align", action="store_true", help="trust the robots' odometry (no per-robot correction)")
     p.add_argument("--log-level", default="INFO")
 
 
@@ -283,7 +307,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
     p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record the incoming stream (MCAP)")
-    p.add_argument("--no-align", action="store_true", help="trust the robots' odometry (no per-robot correction)")
     add_zenoh_args(p, default_mode="router")
     for action in p._actions:
         if "--config" in action.option_strings:
@@ -385,6 +408,7 @@ def replay(path: Path, settings: FusionSettings, *, strict: bool = False) -> tup
         engine.submit(key, payload)
         n += 1
     engine.wait_idle(600.0)
+    engine.align_now()
     return fuser, engine, n
 
 
