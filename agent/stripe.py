@@ -718,9 +718,10 @@ def extract_stripe(
     lost = labels < 0
     centers[lost] = np.nan
     width_px[lost] = np.nan
-    log.debug(
-        "stripe: %d/%d profiles, threshold %.1f", n_lines - int(lost.sum()), n_lines, threshold
-    )
+    if log.isEnabledFor(logging.DEBUG):
+        log.debug(
+            "stripe: %d/%d profiles, threshold %.1f", n_lines - int(lost.sum()), n_lines, threshold
+        )
     return Stripe(
         centers=centers,
         peak=peak,

@@ -336,4 +336,4 @@ def test_bad_config_raises_valueerror(kwargs, match):
 
 def test_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
-        StripeConfig().channel = "green"  # type: ignore[misc]
+        setattr(StripeConfig(), "channel", "green")  # noqa: B010

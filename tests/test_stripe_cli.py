@@ -65,7 +65,7 @@ def test_overlay_is_written_and_marks_the_line(synthetic_pngs, tmp_path, capsys)
     text = capsys.readouterr().out
     assert "line found in 640/640 columns" in text and str(out_p) in text
     img = cv2.imread(str(out_p))
-    assert img.shape == (480, 640, 3)
+    assert img is not None and img.shape == (480, 640, 3)
     x = 100
     y = round(truth[x])
     assert tuple(img[y, x]) == (0, 255, 0)  # first segment drawn in green
