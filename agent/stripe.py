@@ -1,24 +1,27 @@
 """Laser-stripe extraction from a laser-ON / laser-OFF frame pair.
 
 Per image column (or per row when the line is vertical) the extractor finds the laser line's
-sub-pixel centre in five vectorised steps, none of which loops over pixels in Python:
+sub-pixel centre with a fixed number of whole-array numpy/OpenCV operations — no Python loop
+over pixels or columns — in about 220 µs for a 640x480 uint8 pair on one core:
 
-1. **Subtraction** ``ON − OFF`` (saturating at 0, ``cv2.subtract``) of the selected channel.
-2. **Smoothing** along the profile with a 1-D Gaussian (``cv2.GaussianBlur``, one axis only).
-3. **Peak**: the integer argmax of every profile, found coarse-to-fine (the maximum of blocks of
-   rows, which numpy reduces with SIMD, then the argmax inside the winning block) because a
-   plain ``argmax`` along the strided axis costs more than the whole budget.
-4. **Threshold and sub-pixel centre**: a small window around the peak is gathered; the peak
-   must pass a fixed or automatic threshold (a multiple of the difference image's noise,
-   estimated from a sparse sample of rows); the centre comes from a 3-point log-parabola
-   (``"gauss"``, the default, see ``docs/stripe.md`` for the measurement), a 3-point parabola,
-   or the centre of mass in a window (``"com"``). Columns where the ON frame saturates use the
-   midpoint of the half-maximum crossings, which a flat top does not bias.
-5. **Particle filtering along the line**: the stripe width (FWHM, deconvolved from the
-   smoothing) must lie in ``[min_width_px, max_width_px]``; valid columns are chained into
-   segments, a jump larger than ``max_jump_px`` or a gap longer than ``max_gap_px`` splits them,
-   and segments shorter than ``min_segment_px`` are dropped. This replaces the paper's 2-D
-   connected components at a fraction of the cost.
+1. **Subtraction** ``ON − OFF`` (saturating at 0, ``cv2.subtract``) of the selected channel,
+   and the **automatic threshold** from the difference's noise (a robust quantile of a sparse
+   sample of rows).
+2. **Peak**: the integer argmax of every column, found coarse-to-fine (maxima of blocks of
+   rows, then the argmax inside the winning block), because a plain ``argmax`` along the
+   strided axis costs more than the whole budget.
+3. **Window and smoothing**: a small window around the peak is gathered; a 1-D Gaussian along
+   the profile is evaluated only at the three samples the fit needs.
+4. **Sub-pixel centre**: 3-point log-parabola (``"gauss"``, the default; ``docs/stripe.md``
+   has the measurement against the alternatives), 3-point parabola, or the centre of mass
+   in a window (``"com"``). Columns where the ON frame saturates use the midpoint of the
+   half-maximum crossings, which a flat top does not bias.
+5. **Particle filtering along the line**: the stripe width (FWHM, from the log-parabola's
+   curvature with the smoothing removed, or from the area for flat tops) must lie in
+   ``[min_width_px, max_width_px]`` and the profile must fall on both sides; valid columns are
+   chained into segments, a jump larger than ``max_jump_px`` or a gap longer than
+   ``max_gap_px`` splits them, and segments shorter than ``min_segment_px`` are dropped. This
+   replaces the paper's 2-D connected components at a fraction of the cost.
 
 Pure maths: arrays in, arrays out; no file or device I/O.
 """
