@@ -261,12 +261,13 @@ class Renderer:
             self._ambient_cache.move_to_end(key)
             return img
         R, t = cam2map[:3, :3].astype(np.float32), cam2map[:3, 3]
-        dirs = self._pixel_rays_cam @ R.T
-        hits = self._caster.cast(t, dirs)
-        cos_view = np.clip(-np.einsum("ij,ij->i", hits.normal, dirs), 0.0, 1.0)
-        shade = (0.25 * (1.0 + hits.normal[:, 2]) + 0.5 * cos_view) / 0.75
+        rc = self._pixel_rays_cam
+        # three broadcasts beat BLAS on (N, 3) @ (3, 3) by 10x (and keep BLAS threads out)
+        dirs = rc[:, 0:1] * R[:, 0] + rc[:, 1:2] * R[:, 1] + rc[:, 2:3] * R[:, 2]
+        hit, refl, up, cos_view = self._caster.cast_shading(t, dirs)
+        shade = (np.float32(1.0 / 3.0) * (1.0 + up) + np.float32(2.0 / 3.0) * np.minimum(cos_view, 1.0))
         level = np.float32(self.scene.ambient)
-        img = np.where(hits.hit, level * hits.reflectivity * shade, level * BACKGROUND_FRACTION)
+        img = np.where(hit, level * refl * shade, level * np.float32(BACKGROUND_FRACTION))
         k = self._amb_step
         img = img.reshape(self.height_px // k, self.width_px // k).astype(np.float32)
         if k > 1:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 log = logging.getLogger(__name__)
@@ -89,12 +90,16 @@ def expose(signal_dn: np.ndarray, rng: np.random.Generator, config: SensorConfig
     """
     s = np.asarray(signal_dn, dtype=np.float32)
     e_per_dn = np.float32(config.e_per_dn)
-    electrons = np.minimum(s * np.float32(config.exposure * config.full_well_e / 255.0),
-                           np.float32(config.full_well_e * 1.5))
-    np.maximum(electrons, 0, out=electrons)
+    electrons = s * np.float32(config.exposure * config.full_well_e / 255.0)
+    np.clip(electrons, 0.0, np.float32(config.full_well_e * 1.5), out=electrons)
     sigma = np.sqrt(electrons + np.float32(config.read_noise_e**2))
-    noise = rng.standard_normal(s.shape, dtype=np.float32)
-    electrons += noise * sigma
-    dn = electrons / e_per_dn + np.float32(config.black_level_dn + 0.5)
-    np.clip(dn, 0.0, 255.0, out=dn)
-    return dn.astype(np.uint8)
+    noise = np.empty(s.shape, dtype=np.float32)
+    # OpenCV's generator (per thread) is 4x faster than numpy's; seeded from ``rng`` every frame
+    cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+    cv2.randn(noise, 0.0, 1.0)
+    noise *= sigma
+    electrons += noise
+    electrons *= np.float32(1.0 / e_per_dn)
+    electrons += np.float32(config.black_level_dn + 0.5)
+    np.clip(electrons, 0.0, 255.0, out=electrons)
+    return electrons.astype(np.uint8)

@@ -172,6 +172,31 @@ class RayCaster:
         self._refl = world.reflectivity[self._tri].astype(np.float32)
         self._obj = world.object_index[self._tri]
 
+    def cast_shading(self, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The lean cast of the ambient image: from one ``origin`` (3,) along unit ``directions`` (N, 3).
+
+        Returns
+        -------
+        hit : ndarray, shape (N,), bool
+        reflectivity : ndarray, shape (N,), float32
+        up : ndarray, shape (N,), float32
+            z of the hit normal turned towards the ray's origin.
+        cos_view : ndarray, shape (N,), float32
+            |cos| of the angle between the ray and the normal.
+        """
+        d = np.asarray(directions, dtype=np.float32)
+        rays = np.empty((len(d), 6), dtype=np.float32)
+        rays[:, :3] = np.asarray(origin, dtype=np.float32)
+        rays[:, 3:] = d
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+        prim = ans["primitive_ids"].numpy()
+        hit = prim != o3d.t.geometry.RaycastingScene.INVALID_ID
+        local = np.where(hit, prim, 0).astype(np.int64)
+        n = self._normals[local]
+        dot = np.einsum("ij,ij->i", n, d)
+        up = np.where(dot > 0, -n[:, 2], n[:, 2])
+        return hit, np.where(hit, self._refl[local], 0.0), up, np.abs(dot)
+
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """Cast rays from ``origins`` (N, 3) or (3,) along unit ``directions`` (N, 3), map frame, metres."""
         d = np.asarray(directions, dtype=np.float32)
