@@ -284,8 +284,8 @@ def _check_frames(on_in: object, off_in: object) -> tuple[np.ndarray, np.ndarray
             raise ValueError(f"expected {name} dtype uint8 or uint16, got {frame.dtype}")
         if not (frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] == 3)):
             raise ValueError(f"expected {name} shape (H, W) or (H, W, 3), got {frame.shape}")
-        if frame.shape[0] < 2 or frame.shape[1] < 1:
-            raise ValueError(f"expected {name} at least 2 x 1 pixels, got shape {frame.shape}")
+        if frame.shape[0] < 2 or frame.shape[1] < 2:
+            raise ValueError(f"expected {name} at least 2 x 2 pixels, got shape {frame.shape}")
     if on.shape != off.shape:
         raise ValueError(f"expected off of the same shape as on {on.shape}, got {off.shape}")
     if on.dtype != off.dtype:

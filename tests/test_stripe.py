@@ -218,7 +218,7 @@ def test_centres_stay_inside_the_image_at_the_borders():
 @settings(max_examples=40, deadline=None)
 @given(
     h=st.integers(2, 40),
-    w=st.integers(1, 40),
+    w=st.integers(2, 40),
     seed=st.integers(0, 2**31),
     vertical=st.booleans(),
     method=st.sampled_from(["gauss", "parabola", "com"]),
@@ -299,9 +299,10 @@ def test_stripe_helpers():
         (np.zeros((4, 5), np.uint8), np.zeros((4, 6), np.uint8), r"same shape.*got \(4, 6\)"),
         (np.zeros((4, 5), np.uint8), np.zeros((4, 5), np.uint16), "same dtype"),
         (np.zeros((4, 5), np.float32), np.zeros((4, 5), np.float32), "uint8 or uint16, got float32"),
-        (np.zeros((0, 5), np.uint8), np.zeros((0, 5), np.uint8), r"at least 2 x 1.*\(0, 5\)"),
+        (np.zeros((0, 5), np.uint8), np.zeros((0, 5), np.uint8), r"at least 2 x 2.*\(0, 5\)"),
         (np.zeros((4, 5, 4), np.uint8), np.zeros((4, 5, 4), np.uint8), r"\(H, W, 3\).*\(4, 5, 4\)"),
         (np.zeros(5, np.uint8), np.zeros(5, np.uint8), r"got \(5,\)"),
+        (np.zeros((9, 1), np.uint8), np.zeros((9, 1), np.uint8), r"2 x 2 pixels.*\(9, 1\)"),
         ([[1, 2]], np.zeros((1, 2), np.uint8), "numpy array, got list"),
     ],
 )
