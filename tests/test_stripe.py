@@ -60,6 +60,15 @@ def test_harder_conditions_stay_sub_pixel(name, bound_px):
     assert rms < bound_px, (name, rms)
 
 
+@pytest.mark.parametrize("ambient", [0.0, 20.0, 100.0])
+def test_ambient_level_does_not_matter(ambient):
+    # ambient 0: the OFF frame's noise clips at 0, so the difference is not symmetric there
+    spec = dataclasses.replace(REALISTIC, ambient=ambient)
+    on, off, truth = _pair(spec, seed=16)
+    rms, found = rms_error(extract_stripe(on, off).centers, truth)
+    assert found == 1.0 and rms < 0.06, (ambient, rms)
+
+
 def test_beats_the_naive_baseline_and_the_paper_pipeline():
     on, off, truth = _pair(seed=5)
     ours = rms_error(extract_stripe(on, off).centers, truth)[0]

@@ -253,6 +253,8 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
     t_ours = timed(lambda: extract_stripe(on, off, cfg))
     t_naive = timed(lambda: naive_stripe(on, off))
     t_paper = timed(lambda: paper_stripe(on, off))
+    on_bgr, off_bgr = cv2.merge([on, on, on]), cv2.merge([off, off, off])
+    t_split = timed(lambda: (select_channel(on_bgr, "red"), select_channel(off_bgr, "red")))
 
     acc: dict[str, dict[str, float]] = {}
     for name, spec in CONDITIONS.items():
@@ -276,6 +278,7 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
         "baseline_profiles_per_s": 1.0 / t_naive,
         "speedup": t_naive / t_ours,
         "paper_profiles_per_s": 1.0 / t_paper,
+        "colour_split_us": t_split * 1e6,
         "rms_px": acc["realistic"]["ours_rms_px"],
         "baseline_rms_px": acc["realistic"]["baseline_rms_px"],
         "paper_rms_px": acc["realistic"]["paper_rms_px"],
@@ -312,6 +315,8 @@ def _print_human(r: dict[str, object]) -> None:
     )
     print(f"  speed-up {r['speedup']:.1f}x; paper pipeline {r['paper_profiles_per_s']:.0f} profiles/s,"
           f" RMS {r['paper_rms_px']:.4f} px")
+    print(f"  a BGR camera adds {r['colour_split_us']:.1f} us/pair for the red channel split"
+          " (timed apart)")
     print("  RMS px (found fraction) per condition:   ours          baseline       paper")
     conds = r["conditions"]
     assert isinstance(conds, dict)
