@@ -80,17 +80,23 @@ class ObstacleSettings:
     min_voxels : int
         Fewest voxels of a raised region or (below the floor) of a pit.
     wall_aspect : float
-        A raised region at least this many times longer than wide, and narrower than
-        ``step_min_side_m``, is a wall.
+        A raised region that is not a step, at least ``step_min_side_m`` long and at least this
+        many times longer than wide, is a wall.
     step_min_side_m : float
         A raised region whose shorter side is at least this long and whose top is flat is a step
         (default 1.5 robot widths: an organism's front robot stands on it with margin).
     step_flat_fraction : float
         Fraction of a step's cells whose top lies within ``flat_tol_m`` of the step's height.
+    step_min_top_m : float
+        A flat-topped region whose shorter side was not seen to end (no drop seen behind it) is
+        still a step when its top was seen this deep and its longer side is a step's (m).
     flat_tol_m : float
         Height tolerance of a flat top (m).
     trench_aspect : float
         A pit at least this many times longer than wide is a trench, else a hole.
+    gateway_min_m : float
+        Narrowest free gap reported as a gateway (m): narrower ones (half a robot) are cracks
+        between obstacles, not passages.
     gateway_max_m : float
         Widest free gap between two raised regions reported as a gateway (m).
     gateway_facing_fraction : float
@@ -100,6 +106,8 @@ class ObstacleSettings:
         How far beyond a step's edge a drop is looked for (m).
     max_fill_m2 : float
         Largest enclosed unobserved area joined to a pit (m²).
+    robot_margin_m : float
+        Margin around a robot's cube within which voxels are its body, not obstacles (m).
     """
 
     crossing: CrossingSettings = field(default_factory=CrossingSettings)
@@ -107,21 +115,25 @@ class ObstacleSettings:
     voxel_m: float = 0.005
     cell_m: float = 0.010
     raised_min_m: float = 0.012
-    pit_min_m: float = 0.012
+    pit_min_m: float = 0.008
     min_voxels: int = 8
-    wall_aspect: float = 3.0
+    wall_aspect: float = 4.0
     step_min_side_m: float = 0.150
     step_flat_fraction: float = 0.5
+    step_min_top_m: float = 0.040
     flat_tol_m: float = 0.010
     trench_aspect: float = 3.0
+    gateway_min_m: float = 0.050
     gateway_max_m: float = 0.400
     gateway_facing_fraction: float = 0.75
     edge_search_m: float = 0.050
     max_fill_m2: float = 0.25
+    robot_margin_m: float = 0.015
 
     def __post_init__(self) -> None:
         for name in ("voxel_m", "cell_m", "raised_min_m", "pit_min_m", "flat_tol_m",
-                     "gateway_max_m", "edge_search_m", "step_min_side_m", "max_fill_m2"):
+                     "gateway_min_m", "gateway_max_m", "edge_search_m", "step_min_side_m",
+                     "step_min_top_m", "max_fill_m2", "robot_margin_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
@@ -433,25 +445,30 @@ def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
         rect = _rect_of(g.ab[_dense(vox, g.counts)], trim=0.005)
         width, length = rect.extent + pad
         top = float(np.percentile(h, 98))
-        cells = np.unique(g.ij[vox], axis=0)
-        cell_top = np.full(g.shape, -np.inf)
-        np.maximum.at(cell_top, (g.ij[vox, 0], g.ij[vox, 1]), h)
-        flat = float(np.mean(cell_top[cells[:, 0], cells[:, 1]] >= top - s.flat_tol_m))
-        if width >= s.step_min_side_m and flat >= s.step_flat_fraction:
+        cells, inv = np.unique(g.ij[vox], axis=0, return_inverse=True)
+        cell_top = np.full(len(cells), -np.inf)
+        np.maximum.at(cell_top, inv.ravel(), h)
+        flat = float(np.mean(cell_top >= top - s.flat_tol_m)) >= s.step_flat_fraction
+        lo = ab.min(axis=0) - s.edge_search_m - s.cell_m
+        hi = ab.max(axis=0) + s.edge_search_m + s.cell_m
+        near = np.flatnonzero(np.all((g.ab >= lo) & (g.ab <= hi), axis=1))
+        seen = [
+            all(_drop_seen(g, near, rect, axis, sign, top, s) for sign in (-1, 1))
+            for axis in (0, 1)
+        ]
+        top_vox = vox[h >= top - s.flat_tol_m]
+        top_depth = float(np.ptp(rect.local(g.ab[top_vox])[:, 0])) if len(top_vox) else 0.0
+        # a flat top running into the unseen (no drop seen behind it) may be a partly seen step
+        partial_step = (not seen[0] and length >= s.step_min_side_m
+                        and top_depth >= s.step_min_top_m)
+        if flat and (width >= s.step_min_side_m or partial_step):
             kind = "step"
-        elif length >= s.wall_aspect * width:
+        elif length >= s.step_min_side_m and length >= s.wall_aspect * width:
             kind = "wall"
         else:
             kind = "obstacle"
         depth: float | None = None
         if kind == "step":
-            lo = ab.min(axis=0) - s.edge_search_m - s.cell_m
-            hi = ab.max(axis=0) + s.edge_search_m + s.cell_m
-            near = np.flatnonzero(np.all((g.ab >= lo) & (g.ab <= hi), axis=1))
-            seen = [
-                all(_drop_seen(g, near, rect, axis, sign, top, s) for sign in (-1, 1))
-                for axis in (0, 1)
-            ]
             extent = rect.extent + pad
             longest = float(extent.max())
             if cross_step(top, longest, s.crossing).feasible or all(seen):
@@ -553,6 +570,11 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
             else:
                 centre[axis] = (rect.lo[axis] + rect.hi[axis]) / 2
         width, length = min(sizes), max(sizes)
+        if width < 2 * s.cell_m:
+            # floor seen on both sides within two cells: below-floor voxels amid seen floor are
+            # noise or a misregistered patch, not a pit
+            log.debug("pit at %s dropped: floor seen across it (%.1f mm)", rect.centre, width * 1e3)
+            continue
         u = rect.u if sizes[0] <= sizes[1] else rect.v
         centre_ab = rect.centre + centre[0] * rect.u + centre[1] * rect.v
         depth = float(-np.percentile(g.h[vox], 2))
@@ -694,7 +716,7 @@ def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Se
             if best is None:
                 continue
             gap, length, centre, d = best
-            if not 0 < gap <= s.gateway_max_m:
+            if not s.gateway_min_m <= gap <= s.gateway_max_m:
                 continue
             # nothing else may stand in the gap
             steps = np.linspace(-0.5, 0.5, max(3, int(gap / (s.cell_m / 2)) + 2))[1:-1]
@@ -713,6 +735,19 @@ def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Se
     return out
 
 
+def _on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArray[np.bool_]:
+    """Which points (M, 3) lie within ``half_m`` of a robot's centre in its own x and y."""
+    q = np.asarray(poses, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
+        raise ValueError(f"robot_poses: expected finite shape (R, 3) (x_m, y_m, yaw_rad), got {q.shape}")
+    out = np.zeros(len(p), dtype=bool)
+    for x, y, yaw in q:
+        dx, dy = p[:, 0] - x, p[:, 1] - y
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        out |= (np.abs(c * dx + s_ * dy) <= half_m) & (np.abs(-s_ * dx + c * dy) <= half_m)
+    return out
+
+
 def summarise(
     points_map: ArrayLike,
     robot_mask: ArrayLike | Sequence[Iterable[str]],
@@ -720,6 +755,7 @@ def summarise(
     robot_ids: Sequence[str],
     settings: ObstacleSettings | None = None,
     floor: FloorPlane | None = None,
+    robot_poses: ArrayLike | None = None,
 ) -> list[Obstacle]:
     """Segment the voxelised map into floor-relative obstacles and summarise each.
 
@@ -739,6 +775,10 @@ def summarise(
         Segmentation and crossing parameters (defaults when None).
     floor : FloorPlane | None
         A floor already fitted to these points; fitted here when None.
+    robot_poses : ArrayLike | None
+        Poses of the fleet's robots in ``map``, shape (R, 3): x_m, y_m, yaw_rad. Voxels on a
+        robot's body (its cube footprint, edge ``crossing.cube_m``, plus ``robot_margin_m``)
+        are left out, so robots that see each other do not report each other as obstacles.
 
     Returns
     -------
@@ -757,6 +797,10 @@ def summarise(
     if cnt.shape != (m,):
         raise ValueError(f"counts: expected shape ({m},), got {cnt.shape}")
     masks = _robot_masks(robot_mask, robot_ids, m)
+    if robot_poses is not None:
+        keep = ~_on_robots(p, robot_poses, s.crossing.cube_m / 2 + s.robot_margin_m)
+        p, cnt, masks = p[keep], cnt[keep], masks[keep]
+        m = len(p)
     if m == 0:
         raise ValueError("no floor: expected map points, got none")
     plane = floor if floor is not None else fit_floor(p, cnt, s.floor)

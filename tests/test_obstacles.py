@@ -440,3 +440,16 @@ def test_a_floor_fitted_once_can_be_passed_in() -> None:
     a = summarise(pts, masks, counts, ids, floor=plane)
     b = summarise(pts, masks, counts, ids)
     assert [o.to_dict() for o in a] == [o.to_dict() for o in b]
+
+
+def test_robot_bodies_are_left_out_when_their_poses_are_given() -> None:
+    mesh = scene_mesh([Box(0.5, 0.0, 0.1, 0.1, 0.1), Box(0.5, 0.4, 0.06, 0.06, 0.04)], [])
+    pts, masks, counts, ids = scan(mesh, three_robots())
+    assert len(of_kind(summarise(pts, masks, counts, ids), "obstacle")) == 2
+    (o,) = summarise(pts, masks, counts, ids, robot_poses=[[0.5, 0.0, 0.0]])
+    assert o.y_m == pytest.approx(0.4, abs=0.01)
+    # a robot turned by 30 degrees is another footprint: the box's corners stick out of it
+    turned = summarise(pts, masks, counts, ids, robot_poses=[[0.5, 0.0, math.radians(30.0)]])
+    assert len(of_kind(turned, "obstacle")) >= 2
+    with pytest.raises(ValueError, match=r"robot_poses: expected finite shape \(R, 3\)"):
+        summarise(pts, masks, counts, ids, robot_poses=[0.5, 0.0])
