@@ -945,6 +945,10 @@ class JointFitSettings:
     gate_m : float
         Points farther than this from their wall with the nominal joint are dropped before the
         fit (the stripe on the floor or another object), metres.
+    floor_margin_m : float
+        Points lower than this above the floor (base_link z, nominal joint) are dropped: where
+        the beam meets the floor near the wall's foot, the floor's stripe lies as close to the
+        wall plane as the wall's own, metres.
     """
 
     fit_hinge: bool = False
@@ -954,6 +958,7 @@ class JointFitSettings:
     max_rms_m: float = 2.0e-3
     max_correlation: float = 0.995
     gate_m: float = 0.015
+    floor_margin_m: float = 0.008
 
 
 @dataclass(frozen=True, eq=False)
@@ -1035,8 +1040,9 @@ def fit_joint(
         P = check_points(s.points_cam, "points_cam")
         P = P[np.isfinite(P).all(axis=1)]
         if len(P):
-            d = s.wall_base.signed_distance(transform_points(cam2base_corrected(geometry, s.joint_rad, body=body), P))
-            P = P[np.abs(d) <= settings.gate_m]
+            P_base = transform_points(cam2base_corrected(geometry, s.joint_rad, body=body), P)
+            d = s.wall_base.signed_distance(P_base)
+            P = P[(np.abs(d) <= settings.gate_m) & (P_base[:, 2] >= settings.floor_margin_m)]
         if len(P) >= 3:
             kept.append(replace(s, points_cam=P))
     if len(kept) < len(samples):

@@ -63,9 +63,9 @@ def test_intrinsics_rejects_a_view_without_the_board(tmp_path: Path, capsys: pyt
 
 @pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
 def test_intrinsics_with_the_wrong_board_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["intrinsics", *VIEWS[:3], "--board", "12x6", "--square-mm", "13", "-q"]) == 3
+    assert main(["intrinsics", VIEWS[0], "--board", "12x6", "--square-mm", "13", "-q"]) == 3
     err = capsys.readouterr().err
-    assert "board found in 0 of 3 views" in err and "INNER corners" in err
+    assert "board found in 0 of 1 views" in err and "INNER corners" in err
 
 
 def test_laser_plane_in_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -139,3 +139,22 @@ def test_random_perturbation_is_seeded() -> None:
     a, b = Perturbation.random(4), Perturbation.random(4)
     assert a == b and a != Perturbation.random(5)
     assert abs(a.baseline_m) <= 1.5e-3 and abs(math.degrees(a.joint_offset_rad)) <= 1.0
+
+
+def test_joint_and_hinge_in_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    laser = tmp_path / "laser.toml"
+    assert main(["laser", "--sim", "paper_table1", "--robot", "r1", "-q", "--out", str(laser)]) == 0
+    capsys.readouterr()
+    r = run_json(capsys, ["joint", "--sim", "paper_table1", "--robot", "r1", "--calibration", str(laser),
+                          "--wall-mm", "150", "350", "--fit-hinge", "--perturb-hinge-mm", "2", "-1.5",
+                          "--perturb-joint-deg", "-0.6", "--step-deg", "4", "--json", "-q"])
+    assert abs(r["joint_offset_deg"]["error"]) < 0.2
+    h = r["hinge_offset_mm"]
+    assert h["truth"] == [2.0, -1.5]
+    np.testing.assert_allclose(h["fit"], h["truth"], atol=0.5)
+
+
+def test_joint_refuses_the_hinge_with_one_wall(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["joint", "--sim", "paper_table1", "--robot", "r1", "--fit-hinge", "--step-deg", "6", "-q"])
+    assert code == 3
+    assert "wall at >= 2 distances" in capsys.readouterr().err

@@ -585,7 +585,8 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
     base = _base(args, None)
     unc = replace(base.uncertainty, fx_px=fit.std_px["fx"], fy_px=fit.std_px["fy"], cx_px=fit.std_px["cx"],
                   cy_px=fit.std_px["cy"])
-    cal = base.updated(camera=fit.camera, intrinsics_method="chessboard", intrinsics_rms_px=fit.rms_px,
+    cal = base.updated(camera=fit.camera, intrinsics_method="charuco" if args.charuco else "chessboard",
+                       intrinsics_rms_px=fit.rms_px,
                        uncertainty=unc, source=base.source or str(Path(args.images[0]).parent))
     _write(cal, args)
     summary["id"] = cal.id
