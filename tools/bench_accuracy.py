@@ -30,15 +30,15 @@ import numpy as np
 
 from triscan.agent.measure import measure_profile
 from triscan.agent.optics import ScannerGeometry, distance_eq4, spot_height_eq6
-from triscan.agent.stripe import Stripe, StripeConfig, extract_stripe
+from triscan.agent.stripe import Stripe, extract_stripe
 from triscan.sim_scenes.render import FramePair, Renderer
 from triscan.sim_scenes.scene import Scene, load_scene
 from triscan.sim_scenes.world import World
 from triscan.tools.paper_pipeline import paper_stripe
+from triscan.tools.sim_scan import STRIPE_CONFIG
 
-#: The project's extractor, with the widest accepted line raised to the paper pipeline's 48 px:
-#: the 4 mm line is ~20 px FWHM at 100 mm (wider where it saturates).
-PROJECT_STRIPE = StripeConfig(max_width_px=48.0)
+#: The project's extractor as ``triscan-sim scan`` runs it (widest line 48 px, as the paper pipeline).
+PROJECT_STRIPE = STRIPE_CONFIG
 
 #: SCANNER.md, Table I: published errors (mm, deg).
 PAPER_ERRORS: dict[str, float] = {

@@ -15,9 +15,13 @@ from pathlib import Path
 from typing import Any
 
 from triscan.agent.measure import measure_profile
-from triscan.agent.stripe import extract_stripe
+from triscan.agent.stripe import StripeConfig, extract_stripe
 from triscan.sim_scenes.scene import SceneError
 from triscan.tools.sim_render import open_renderer
+
+#: The agent's extractor with the widest accepted line raised to 48 px (the paper pipeline's
+#: limit): the simulated 4 mm line is ~20 px FWHM at 100 mm and wider where it saturates.
+STRIPE_CONFIG = StripeConfig(max_width_px=48.0)
 
 
 def build_parser(prog: str = "triscan-sim scan") -> argparse.ArgumentParser:
@@ -27,6 +31,8 @@ def build_parser(prog: str = "triscan-sim scan") -> argparse.ArgumentParser:
     p.add_argument("--scanner", choices=("front", "rear"), default=None, help="default: the robot's scanner")
     p.add_argument("--joint-deg", type=float, default=0.0, help="bending-joint angle, degrees (rear scanner)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--max-width-px", type=float, default=STRIPE_CONFIG.max_width_px,
+                   help="widest stripe accepted, px FWHM (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--save", type=Path, default=None, help="also write on.png / off.png here")
     return p
@@ -66,7 +72,9 @@ def main(argv: list[str] | None = None) -> int:
         args.save.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(args.save / "on.png"), pair.on)
         cv2.imwrite(str(args.save / "off.png"), pair.off)
-    stripe = extract_stripe(pair.on, pair.off)
+    import dataclasses
+
+    stripe = extract_stripe(pair.on, pair.off, dataclasses.replace(STRIPE_CONFIG, max_width_px=args.max_width_px))
     result = measure_profile(stripe, renderer.geometry, joint_rad=joint).to_json_dict()
     if args.json:
         print(json.dumps(result))
