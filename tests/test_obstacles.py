@@ -17,6 +17,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from triscan.fusion.crossing import CrossingSettings, cross_gap, cross_step, pass_gateway
 from triscan.fusion.floor import FloorSettings, fit_floor
@@ -453,3 +455,32 @@ def test_robot_bodies_are_left_out_when_their_poses_are_given() -> None:
     assert len(of_kind(turned, "obstacle")) >= 2
     with pytest.raises(ValueError, match=r"robot_poses: expected finite shape \(R, 3\)"):
         summarise(pts, masks, counts, ids, robot_poses=[0.5, 0.0])
+
+
+def test_stray_voxels_make_no_obstacle_and_no_hole() -> None:
+    mesh = scene_mesh([Box(0.5, 0.0, 0.06, 0.06, 0.04)], [])
+    pts, masks, counts, ids = scan(mesh, three_robots())
+    rng = np.random.default_rng(7)
+    stray = np.column_stack([rng.uniform(0.2, 1.8, (60, 2)) * [1, 0.6] + [0, -0.3],
+                             rng.choice([-0.03, -0.015, 0.03, 0.08], 60)])
+    obs = summarise(np.vstack([pts, stray]), np.concatenate([masks, np.ones(60, np.uint64)]),
+                    np.concatenate([counts, np.ones(60, np.int64)]), ids)
+    assert [o.kind for o in obs] == ["obstacle"]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 8.0), st.floats(0.0, 2 * math.pi), st.floats(-0.03, 0.03),
+       st.integers(0, 2**31))
+def test_floor_fit_recovers_any_plane_within_its_limits(
+    tilt_deg: float, azimuth: float, offset_m: float, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    n = np.array([math.sin(math.radians(tilt_deg)) * math.cos(azimuth),
+                  math.sin(math.radians(tilt_deg)) * math.sin(azimuth),
+                  math.cos(math.radians(tilt_deg))])
+    xy = rng.uniform(-0.5, 0.5, (4000, 2))
+    z = (-offset_m - n[0] * xy[:, 0] - n[1] * xy[:, 1]) / n[2] + rng.normal(0, 0.001, len(xy))
+    clutter = np.column_stack([rng.uniform(-0.5, 0.5, (1500, 2)), rng.uniform(-0.05, 0.15, 1500)])
+    plane = fit_floor(np.vstack([np.column_stack([xy, z]), clutter]))
+    assert math.degrees(math.acos(min(1.0, float(plane.normal @ n)))) < 0.3
+    assert plane.offset_m == pytest.approx(offset_m, abs=0.0015)
