@@ -127,7 +127,7 @@ class RobotSpec:
         mount = self.scanner if scanner is None else scanner
         if mount not in SCANNERS:
             raise ValueError(f"scanner: expected 'front' or 'rear', got {mount!r}")
-        base = ScannerGeometry.default(mount)  # type: ignore[arg-type]
+        base = ScannerGeometry.default(mount)
         if mount != self.scanner:
             return base
         overrides: dict[str, Any] = {}

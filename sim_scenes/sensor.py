@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -93,10 +94,10 @@ def expose(signal_dn: np.ndarray, rng: np.random.Generator, config: SensorConfig
     electrons = s * np.float32(config.exposure * config.full_well_e / 255.0)
     np.clip(electrons, 0.0, np.float32(config.full_well_e * 1.5), out=electrons)
     sigma = np.sqrt(electrons + np.float32(config.read_noise_e**2))
-    noise = np.empty(s.shape, dtype=np.float32)
+    noise: Any = np.empty(s.shape, dtype=np.float32)
     # OpenCV's generator (per thread) is 4x faster than numpy's; seeded from ``rng`` every frame
     cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
-    cv2.randn(noise, 0.0, 1.0)
+    cv2.randn(noise, 0.0, 1.0)  # type: ignore[call-overload]
     noise *= sigma
     electrons += noise
     electrons *= np.float32(1.0 / e_per_dn)

@@ -14,6 +14,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import open3d as o3d
@@ -23,6 +24,12 @@ from triscan.agent.kinematics import RobotBody
 from triscan.sim_scenes.scene import ObjectSpec, Scene
 
 log = logging.getLogger(__name__)
+
+_Tensor: Any = o3d.core.Tensor  # its stubs do not accept numpy arrays
+
+
+def _concat(parts: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    return cast(trimesh.Trimesh, trimesh.util.concatenate(parts))
 
 FLOOR_LABEL = "floor"
 
@@ -97,7 +104,7 @@ def _pit(obj: ObjectSpec) -> trimesh.Trimesh:
         a, b = fp[i], fp[(i + 1) % 4]
         # counter-clockwise footprint: the inside is on the left; order so the normal points inwards
         parts.append(_quad(np.r_[a, 0.0], np.r_[b, 0.0], np.r_[b, -depth], np.r_[a, -depth]))
-    return trimesh.util.concatenate(parts)
+    return _concat(parts)
 
 
 def _ramp(sx: float, sy: float, sz: float) -> trimesh.Trimesh:
@@ -165,8 +172,8 @@ class RayCaster:
         faces = world.mesh.faces[self._tri]
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(world.mesh.vertices, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+            _Tensor(np.ascontiguousarray(world.mesh.vertices, dtype=np.float32)),
+            _Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
         )
         self._normals = np.ascontiguousarray(world.mesh.face_normals[self._tri], dtype=np.float32)
         self._refl = world.reflectivity[self._tri].astype(np.float32)
@@ -188,7 +195,7 @@ class RayCaster:
         rays = np.empty((len(d), 6), dtype=np.float32)
         rays[:, :3] = np.asarray(origin, dtype=np.float32)
         rays[:, 3:] = d
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+        ans = self.scene.cast_rays(_Tensor(rays), nthreads=0)
         prim = ans["primitive_ids"].numpy()
         hit = prim != o3d.t.geometry.RaycastingScene.INVALID_ID
         local = np.where(hit, prim, 0).astype(np.int64)
@@ -201,7 +208,7 @@ class RayCaster:
         """Cast rays from ``origins`` (N, 3) or (3,) along unit ``directions`` (N, 3), map frame, metres."""
         d = np.asarray(directions, dtype=np.float32)
         o = np.broadcast_to(np.asarray(origins, dtype=np.float32), d.shape)
-        rays = o3d.core.Tensor(np.ascontiguousarray(np.concatenate([o, d], axis=1)))
+        rays = _Tensor(np.ascontiguousarray(np.concatenate([o, d], axis=1)))
         ans = self.scene.cast_rays(rays, nthreads=0)
         t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
@@ -241,7 +248,7 @@ class World:
         for p in pits:
             hole = _footprint(p.x_m, p.y_m, p.yaw_rad, p.size_m[0], p.size_m[1])
             pieces = [q for piece in pieces for q in _subtract_convex(piece, hole)]
-        floor = trimesh.util.concatenate([_fan(q, 0.0) for q in pieces])
+        floor = _concat([_fan(q, 0.0) for q in pieces])
         parts.append((floor, scene.floor_reflectivity, FLOOR_LABEL))
         for o in scene.objects:
             refl = scene.floor_reflectivity if o.kind == "hole" else o.reflectivity
@@ -254,7 +261,7 @@ class World:
             )
             parts.append((cube, 0.5, f"robot:{r.id}"))
         self.labels = [label for _, _, label in parts]
-        self.mesh = trimesh.util.concatenate([m for m, _, _ in parts])
+        self.mesh: trimesh.Trimesh = _concat([m for m, _, _ in parts])
         counts = [len(m.faces) for m, _, _ in parts]
         self.reflectivity = np.repeat([refl for _, refl, _ in parts], counts).astype(np.float64)
         self.object_index = np.repeat(np.arange(len(parts)), counts).astype(np.int64)
@@ -268,7 +275,7 @@ class World:
     def caster(self, exclude_robot: str | None = None) -> RayCaster:
         """A ray caster over the world, without the cube of ``exclude_robot`` (its own body)."""
         if exclude_robot not in self._casters:
-            keep = np.ones(len(self.mesh.faces), dtype=bool)
+            keep = np.ones(len(self.mesh.faces), dtype=np.bool_)
             if exclude_robot is not None:
                 keep &= self.object_index != self.label_id(f"robot:{exclude_robot}")
             self._casters[exclude_robot] = RayCaster(self, keep)
@@ -283,7 +290,8 @@ class World:
         path = Path(path)
         mesh = self.mesh.copy()
         grey = np.clip(self.reflectivity * 255.0, 0, 255).astype(np.uint8)
-        mesh.visual.face_colors = np.column_stack([grey, grey, grey, np.full_like(grey, 255)])
+        rgba = np.column_stack([grey, grey, grey, np.full_like(grey, 255)])
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=rgba)
         if path.suffix.lower() == ".ply":
             mesh.face_attributes["reflectivity"] = self.reflectivity.astype(np.float32)
             mesh.face_attributes["object_id"] = self.object_index.astype(np.int32)

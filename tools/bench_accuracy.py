@@ -208,7 +208,8 @@ def range_sweep(distances_mm: list[float], repeats: int = 20) -> list[dict[str, 
     for D_mm in distances_mm:
         scene = wall_at(base, D_mm / 1000)
         world = World(scene)
-        pe, be = [], []
+        pe: list[float] = []
+        be: list[float] = []
         for seed in range(repeats):
             r = Renderer(scene, "r1", seed=seed, world=world)
             pair = r.render_pair()

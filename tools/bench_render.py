@@ -23,17 +23,17 @@ import time
 import numpy as np
 
 from triscan.sim_scenes.render import Renderer
-from triscan.sim_scenes.scene import load_scene
+from triscan.sim_scenes.scene import Scene, load_scene
 from triscan.sim_scenes.world import World
 
 
 class _NaiveRenderer(Renderer):
     """Every pixel ray cast twice per pair: no ambient cache, full resolution."""
 
-    def __init__(self, *args: object, **kwargs: object) -> None:
-        super().__init__(*args, ambient_step=1, cache_size=0, **kwargs)  # type: ignore[arg-type]
+    def __init__(self, scene: Scene, robot_id: str, world: World) -> None:
+        super().__init__(scene, robot_id, seed=0, world=world, ambient_step=1, cache_size=0)
 
-    def render_pair(self, joint_rad: float = 0.0, laser_on: bool = True, **kw: object):  # type: ignore[override]
+    def naive_pair(self, joint_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         c2m = self.cam2map(joint_rad)
         amb_on = self.ambient_dn(c2m)
         self._ambient_cache.clear()
@@ -54,13 +54,13 @@ def run(pairs: int = 60, baseline_pairs: int = 10) -> dict[str, object]:
     scene = load_scene("arena")
     world = World(scene)
     r = Renderer(scene, "r1", seed=0, world=world)
-    naive = _NaiveRenderer(scene, "r1", seed=0, world=world)
+    naive = _NaiveRenderer(scene, "r1", world)
     angles = np.radians(np.linspace(-30.0, 30.0, 61))
     r.render_pair(0.0)  # warm up (Open3D BVH, caches of the code path)
-    naive.render_pair(0.0)
+    naive.naive_pair(0.0)
     sweep = _rate(lambda i: r.render_pair(float(angles[i % len(angles)] + 1e-6 * (i // len(angles)))), pairs)
     fixed = _rate(lambda i: r.render_pair(0.0), pairs)
-    base = _rate(lambda i: naive.render_pair(float(angles[i % len(angles)])), baseline_pairs)
+    base = _rate(lambda i: naive.naive_pair(float(angles[i % len(angles)])), baseline_pairs)
     return {
         "scene": "arena", "robot": "r1", "width_px": r.width_px, "height_px": r.height_px,
         "cpus": os.cpu_count(), "pairs": pairs,
