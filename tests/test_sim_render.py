@@ -210,3 +210,23 @@ def test_cli_render_and_scan(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "unknown_key.toml" in err and "yaw_degrees" in err and "Traceback" not in err
     assert sim_render.main(["paper_table1", "--robot", "r9"]) == 2
     assert "r9" in capsys.readouterr().err
+
+
+def test_sim_camera_follows_pose_fn() -> None:
+    scene = wall_scene(0.300)
+    speed = 0.3  # m/s towards the wall
+
+    def pose(t_ns: int) -> tuple[float, float, float]:
+        return (speed * t_ns * 1e-9, 0.0, 0.0)
+
+    cam = SimCamera(Renderer(scene, "r1", seed=13), _Blink(round(1e9 / 30)), pose_fn=pose)
+    cam.grab()
+    first = cam.last_truth
+    cam.flush(1)
+    cam.grab()
+    second = cam.last_truth
+    assert first is not None and second is not None
+    moved = speed * 2 * cam.period_ns * 1e-9
+    closer = np.nanmedian(first.points_cam[:, 2]) - np.nanmedian(second.points_cam[:, 2])
+    assert closer == pytest.approx(moved, abs=1e-6)
+    assert second.base2map[0, 3] == pytest.approx(moved)
