@@ -436,14 +436,15 @@ def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
     idx = np.flatnonzero(raised)
     vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
     out: list[_Segment] = []
-    pad = s.voxel_m / 4  # centroids of an edge voxel sit on average a quarter voxel inside
     for members in _groups(vlab, n):
         vox = idx[members]
         if len(vox) < s.min_voxels:
             continue
         ab, h = g.ab[vox], g.h[vox]
         rect = _rect_of(g.ab[_dense(vox, g.counts)], trim=0.005)
-        width, length = rect.extent + pad
+        # no inset correction: an edge voxel's centroid sits inside the edge (a quarter voxel
+        # on average) about as much as the noise pushes the outermost dense voxels out
+        width, length = rect.extent
         top = float(np.percentile(h, 98))
         cells, inv = np.unique(g.ij[vox], axis=0, return_inverse=True)
         cell_top = np.full(len(cells), -np.inf)
@@ -469,7 +470,7 @@ def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
             kind = "obstacle"
         depth: float | None = None
         if kind == "step":
-            extent = rect.extent + pad
+            extent = rect.extent
             longest = float(extent.max())
             if cross_step(top, longest, s.crossing).feasible or all(seen):
                 # a measured depth is a lower bound: known enough when it suffices, or when

@@ -199,7 +199,7 @@ def test_wall_is_long_and_thin() -> None:
 
 @pytest.mark.parametrize("height_m", [0.03, 0.08, 0.15])
 def test_wide_platform_is_a_step(height_m: float) -> None:
-    obs = run([Box(0.6, 0.0, 0.3, 0.4, height_m)], [])
+    obs = run([Box(0.6, 0.0, 0.3, 0.4, height_m)], [], three_robots(z=0.3))  # tops in view
     assert [o.kind for o in obs] == ["step"]
     o = obs[0]
     assert o.height_mm == pytest.approx(height_m * 1e3, abs=5)
