@@ -51,14 +51,17 @@ __all__ = [
     "SweepSample",
     "TargetView",
     "TwoDistanceFit",
+    "board_plane_cam",
     "cam2base_corrected",
     "find_board_corners",
+    "find_board_in_color",
     "find_charuco_corners",
     "fit_intrinsics",
     "fit_joint",
     "fit_laser_plane",
     "fit_plane_ransac",
     "fit_two_distance",
+    "inside_polygon",
     "plane_to_baseline_tilt",
     "stripe_image_offset",
     "stripe_on_target",
@@ -124,8 +127,12 @@ def find_board_corners(gray: np.ndarray, board: tuple[int, int]) -> tuple[np.nda
     if not ok:
         ok, corners = cv2.findChessboardCornersSB(g, (cols, rows), flags=cv2.CALIB_CB_EXHAUSTIVE)
         how = "sb"
+    if not ok:  # dark or low-contrast views (laser exposures): equalise locally and retry
+        g = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g)
+        ok, corners = cv2.findChessboardCornersSB(g, (cols, rows), flags=cv2.CALIB_CB_EXHAUSTIVE)
+        how = "sb-clahe"
     if not ok or corners is None:
-        return None, f"no {cols}x{rows} chessboard found (classic and SB detectors)"
+        return None, f"no {cols}x{rows} chessboard found (classic, SB and SB after CLAHE)"
     # Window half-size from the corner spacing: big enough to converge, small enough not to reach
     # the neighbouring corner.
     c = corners.reshape(-1, 2).astype(np.float32)
@@ -383,6 +390,92 @@ def fit_intrinsics(
              camera.fx, camera.fy, camera.cx, camera.cy, rms, len(names))
     return IntrinsicsFit(camera, rms, std, tuple(names), tuple(rejected), view_rms, res,
                          {n: found[n] for n in names})
+
+
+def find_board_in_color(image: np.ndarray, board: tuple[int, int]) -> tuple[np.ndarray | None, str]:
+    """:func:`find_board_corners` on a grey or BGR image, trying luma then each colour channel.
+
+    A laser exposure is often dark except in one channel; the board may only show there.
+
+    Returns
+    -------
+    corners : ndarray, shape (columns·rows, 2), float32, or None
+    how : str
+        ``"<channel>/<detector>"`` or why none was found.
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        return find_board_corners(img, board)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image: expected (H, W) or (H, W, 3), got shape {img.shape}")
+    tries = [("grey", cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)), ("red", img[:, :, 2]), ("green", img[:, :, 1]),
+             ("blue", img[:, :, 0])]
+    for name, g in tries:
+        corners, how = find_board_corners(np.ascontiguousarray(g), board)
+        if corners is not None:
+            return corners, f"{name}/{how}"
+    return None, f"no {board[0]}x{board[1]} chessboard found in the grey, red, green or blue channel"
+
+
+def board_plane_cam(
+    camera: CameraModel, corners_px: np.ndarray, board: tuple[int, int], square_m: float
+) -> tuple[LaserPlane, float]:
+    """The plane of a chessboard in the camera optical frame, from its corners (``cv2.solvePnP``).
+
+    Parameters
+    ----------
+    camera : CameraModel
+        Calibrated intrinsics.
+    corners_px : ndarray, shape (columns·rows, 2)
+        The board's corners as :func:`find_board_corners` returns them, px.
+    board : (int, int)
+        Inner corners ``(columns, rows)``.
+    square_m : float
+
+    Returns
+    -------
+    plane : LaserPlane
+        The board plane ``n · X = o`` with ``o > 0`` (normal pointing away from the camera), m.
+    rms_px : float
+        Reprojection RMS of the pose, px.
+    """
+    obj = board_object_points(board, square_m)
+    img = np.asarray(corners_px, dtype=np.float64).reshape(-1, 2)
+    if len(img) != len(obj):
+        raise ValueError(f"corners_px: expected {len(obj)} corners for a {board[0]}x{board[1]} board, got {len(img)}")
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist)
+    if not ok:
+        raise CalibrationError("laser", "the board's pose could not be solved", "check the camera intrinsics")
+    R = cv2.Rodrigues(rvec)[0]
+    n, t = R[:, 2], tvec.ravel()
+    o = float(n @ t)
+    if o < 0:
+        n, o = -n, -o
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+    return LaserPlane(n, o), rms
+
+
+def inside_polygon(uv: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Which pixels lie inside the convex hull of ``polygon``.
+
+    Parameters
+    ----------
+    uv : ndarray, shape (N, 2)
+        Pixels ``(column, row)``.
+    polygon : ndarray, shape (K, 2)
+        Points whose convex hull bounds the region (e.g. a board's corners), px.
+
+    Returns
+    -------
+    ndarray, shape (N,), bool
+    """
+    pts = check_uv(uv)
+    hull = cv2.convexHull(np.asarray(polygon, dtype=np.float32).reshape(-1, 1, 2)).reshape(-1, 2).astype(np.float64)
+    a, b = hull, np.roll(hull, -1, axis=0)
+    cross = (b[:, 0] - a[:, 0])[None, :] * (pts[:, 1:2] - a[:, 1][None, :]) - (b[:, 1] - a[:, 1])[None, :] * (
+        pts[:, 0:1] - a[:, 0][None, :])
+    return np.asarray((cross >= 0).all(axis=1) | (cross <= 0).all(axis=1))
 
 
 # --- stripe geometry helpers ------------------------------------------------------------------

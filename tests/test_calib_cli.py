@@ -20,6 +20,15 @@ if not CICLOP.is_dir():  # the checkout may live elsewhere; the data stays in /w
     CICLOP = Path("/work/shared/data/ciclop/chessboard")
 VIEWS = sorted(glob.glob(str(CICLOP / "frame*.jpg")))
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+LASER = CICLOP.parent / "laser"
+
+
+@pytest.fixture(scope="module")
+def ciclop_camera(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The Ciclop camera calibrated from its 16 real chessboard views (a calibration file)."""
+    out = tmp_path_factory.mktemp("ciclop") / "cam.toml"
+    assert main(["intrinsics", *VIEWS, "--board", "11x6", "--square-mm", "13", "-q", "--out", str(out)]) == 0
+    return out
 
 
 def run_json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, Any]:
@@ -158,3 +167,24 @@ def test_joint_refuses_the_hinge_with_one_wall(capsys: pytest.CaptureFixture[str
     code = main(["joint", "--sim", "paper_table1", "--robot", "r1", "--fit-hinge", "--step-deg", "6", "-q"])
     assert code == 3
     assert "wall at >= 2 distances" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(len(VIEWS) < 16 or not (LASER / "pattern_laser_on.png").is_file(),
+                    reason="the real Ciclop images are not available")
+def test_board_target_on_the_real_ciclop_pair(ciclop_camera: Path, capsys: pytest.CaptureFixture[str],
+                                              caplog: pytest.LogCaptureFixture) -> None:
+    """A real laser exposure of the board: the board's pose is found (in the dark frame's red channel),
+    the stripe kept on it, and one pose is refused as too few target distances."""
+    import logging
+
+    with caplog.at_level(logging.INFO):
+        code = main(["laser", str(LASER / "pattern_laser_on.png"), str(LASER / "pattern_laser_off.png"),
+                     "--target-board", "11x6", "--square-mm", "13", "--vertical", "--calibration",
+                     str(ciclop_camera)])
+    assert code == 3
+    assert "need >= 3 target distances" in capsys.readouterr().err
+    note = next(r.getMessage() for r in caplog.records if "board (" in r.getMessage())
+    distance_mm = float(note.split(" at ")[1].split(" mm")[0])
+    assert 200 < distance_mm < 350  # the Ciclop board stands ~26 cm from the camera
+    n_on_board = int(note.split(", ")[-1].split(" stripe")[0])
+    assert n_on_board > 100

@@ -19,12 +19,15 @@ from triscan.agent.calib_fit import (
     PlaneFitSettings,
     SweepSample,
     TargetView,
+    board_object_points,
+    board_plane_cam,
     cam2base_corrected,
     fit_intrinsics,
     fit_joint,
     fit_laser_plane,
     fit_plane_ransac,
     fit_two_distance,
+    inside_polygon,
     plane_to_baseline_tilt,
     stripe_image_offset,
     stripe_on_target,
@@ -370,3 +373,24 @@ def test_charuco_spec_validates() -> None:
         CharucoSpec((7, 5), 0.04, 0.03, "DICT_NOPE")
     with pytest.raises(ValueError, match="marker_m: expected < square_m"):
         CharucoSpec((7, 5), 0.04, 0.05)
+
+
+def test_board_plane_from_its_pose() -> None:
+    cam = CameraModel(K_TRUE, np.array([-0.1, 0.02, 0.0, 0.0, 0.0]), 640, 480)
+    rvec, tvec = np.array([0.3, -0.2, 0.1]), np.array([-0.05, -0.03, 0.35])
+    obj = board_object_points((11, 6), 0.013)
+    img, _ = cv2.projectPoints(obj, rvec, tvec, cam.K, cam.dist)
+    plane, rms = board_plane_cam(cam, img.reshape(-1, 2), (11, 6), 0.013)
+    R = cv2.Rodrigues(rvec)[0]
+    n = R[:, 2] if R[:, 2] @ tvec > 0 else -R[:, 2]
+    np.testing.assert_allclose(plane.normal, n, atol=1e-6)
+    assert plane.offset_m == pytest.approx(float(n @ tvec), abs=1e-7)
+    assert rms < 1e-3
+    with pytest.raises(ValueError, match="expected 66 corners"):
+        board_plane_cam(cam, img.reshape(-1, 2)[:10], (11, 6), 0.013)
+
+
+def test_inside_polygon() -> None:
+    square = np.array([[10, 10], [20, 10], [20, 20], [10, 20], [15, 15]])  # an interior point too
+    uv = np.array([[15.0, 15.0], [5.0, 15.0], [19.9, 10.1], [25.0, 25.0]])
+    np.testing.assert_array_equal(inside_polygon(uv, square), [True, False, True, False])

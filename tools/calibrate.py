@@ -43,10 +43,13 @@ from triscan.agent.calib_fit import (
     SweepSample,
     TargetView,
     TwoDistanceFit,
+    board_plane_cam,
+    find_board_in_color,
     fit_intrinsics,
     fit_joint,
     fit_laser_plane,
     fit_two_distance,
+    inside_polygon,
     stripe_image_offset,
     wall_plane_base,
 )
@@ -220,14 +223,45 @@ def laser_step(base: Calibration, method: str, distances_m: Sequence[float], uvs
                            uncertainty=unc, source=source or base.source)
         return LaserResult(method, tf, cal)
     if method == "plane":
-        pf = fit_laser_plane(cam, [TargetView.facing(d, uv) for d, uv in zip(distances_m, uvs, strict=True)],
-                             settings)
-        unc = replace(base.uncertainty, baseline_m=pf.baseline_std_m, tilt_rad=pf.tilt_std_rad,
-                      plane_offset_m=pf.offset_std_m)
-        cal = base.updated(plane_cam=pf.plane_cam, laser_method="plane", laser_rms_m=pf.rms_m, uncertainty=unc,
-                           source=source or base.source)
-        return LaserResult(method, pf, cal)
+        views = [TargetView.facing(d, uv) for d, uv in zip(distances_m, uvs, strict=True)]
+        return laser_plane_step(base, views, settings, source)
     raise ValueError(f"method: expected 'two-distance' or 'plane', got {method!r}")
+
+
+def laser_plane_step(base: Calibration, views: Sequence[TargetView],
+                     settings: PlaneFitSettings = PlaneFitSettings(), source: str = "") -> LaserResult:
+    """The plane method on target views of any known plane (facing targets, boards from their pose)."""
+    pf = fit_laser_plane(base.camera, views, settings)
+    unc = replace(base.uncertainty, baseline_m=pf.baseline_std_m, tilt_rad=pf.tilt_std_rad,
+                  plane_offset_m=pf.offset_std_m)
+    cal = base.updated(plane_cam=pf.plane_cam, laser_method="plane", laser_rms_m=pf.rms_m, uncertainty=unc,
+                       source=source or base.source)
+    return LaserResult("plane", pf, cal)
+
+
+def board_target_view(camera: Any, on: np.ndarray, off: np.ndarray, board: tuple[int, int], square_m: float,
+                      config: StripeConfig = CALIBRATION_STRIPE) -> tuple[TargetView, str]:
+    """A target view from a laser ON / OFF pair of a chessboard: its plane from its pose, the stripe on it.
+
+    The board is looked for in the OFF frame (then the ON frame); only stripe pixels inside the
+    board's corners are kept.
+
+    Returns
+    -------
+    view : TargetView
+    note : str
+        Where the board was found, its distance and pose RMS (for the log).
+    """
+    corners, how = find_board_in_color(off, board)
+    if corners is None:
+        corners, how = find_board_in_color(on, board)
+    if corners is None:
+        raise CalibrationError("laser", how, "make the board visible in the laser-OFF frame (more light or "
+                               "exposure), or check --target-board counts INNER corners")
+    plane, rms_px = board_plane_cam(camera, corners, board, square_m)
+    uv = stripe_uv(on, off, config)
+    uv = uv[inside_polygon(uv, corners)] if len(uv) else uv
+    return TargetView(plane, uv), f"board ({how}) at {plane.offset_m * 1e3:.1f} mm, pose RMS {rms_px:.2f} px"
 
 
 def joint_step(base: Calibration, readings_rad: Sequence[float], uvs: Sequence[np.ndarray],
@@ -423,7 +457,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", nargs="*", metavar="IMAGE", help="laser ON / OFF image pairs, one pair per distance")
     p.add_argument("--method", choices=("two-distance", "plane"), default="plane",
                    help="two-distance: the paper's fit of eq. (4); plane: RANSAC plane (default)")
-    p.add_argument("--distances-mm", type=float, nargs="+",
+    p.add_argument("--target-board", type=_parse_board, metavar="COLSxROWS",
+                   help="the target is a chessboard (inner corners): its plane comes from its pose in each pair, "
+                        "no distances needed (needs --square-mm and calibrated intrinsics)")
+    p.add_argument("--square-mm", type=float, help="--target-board square edge, mm")
+    p.add_argument("--vertical", action="store_true", help="the laser line runs vertically in the images")
+    p.add_argument("--distances-mm", type=float, nargs="+", metavar="MM",
                    help="target distance of each pair along the optical axis, mm "
                         f"(sim defaults: {DEFAULT_TWO_DISTANCES_MM} / {DEFAULT_PLANE_DISTANCES_MM})")
     p.add_argument("--channel", default="red", help="stripe colour channel of colour images (red, green, blue, grey)")
@@ -432,8 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("joint", help="bending-joint zero (and hinge offset) from a sweep against a flat wall")
     p.add_argument("images", nargs="*", metavar="IMAGE", help="laser ON / OFF image pairs, one pair per joint angle")
-    p.add_argument("--joint-deg", type=float, nargs="+", help="encoder reading of each pair, degrees")
-    p.add_argument("--wall-mm", type=float, nargs="+",
+    p.add_argument("--joint-deg", type=float, nargs="+", metavar="DEG", help="encoder reading of each pair, degrees")
+    p.add_argument("--vertical", action="store_true", help="the laser line runs vertically in the images")
+    p.add_argument("--wall-mm", type=float, nargs="+", metavar="MM",
                    help=f"wall distance(s) from the scanner face, mm: one, or one per pair (sim default "
                         f"{DEFAULT_WALL_MM:.0f}; sim sweeps each)")
     p.add_argument("--fit-hinge", action="store_true", help="also fit the hinge offset (needs >= 2 wall distances)")
@@ -446,12 +486,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _setup_logging(quiet: bool) -> None:
     root = logging.getLogger()
-    if not any(getattr(h, "_triscan_calibrate", False) for h in root.handlers):
-        h = logging.StreamHandler(sys.stderr)
+    if not any(isinstance(h, _StderrHandler) for h in root.handlers):
+        h = _StderrHandler()
         h.setFormatter(logging.Formatter("triscan-calibrate: %(message)s"))
-        h._triscan_calibrate = True  # type: ignore[attr-defined]
         root.addHandler(h)
     root.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is now (``main`` may run many times in one process)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
 
 
 def _rig(args: argparse.Namespace) -> SimRig:
@@ -608,10 +655,24 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
 def _run_laser(args: argparse.Namespace) -> int:
     rig = _rig(args) if args.sim else None
     base = _base(args, rig)
+    cfg = replace(CALIBRATION_STRIPE, channel=args.channel, vertical=args.vertical)
     if rig is not None:
         default = DEFAULT_TWO_DISTANCES_MM if args.method == "two-distance" else DEFAULT_PLANE_DISTANCES_MM
         dist = [d * 1e-3 for d in (args.distances_mm or default)]
         res = sim_laser(rig, base, args.method, dist)
+    elif args.target_board:
+        if args.method != "plane":
+            raise SystemExit("triscan-calibrate laser: --target-board needs --method plane (a board at a pose "
+                             "does not face the camera as equation (4) assumes)")
+        if args.square_mm is None:
+            raise SystemExit("triscan-calibrate laser: --target-board needs --square-mm")
+        pairs = _load_pairs(args.images, "laser")
+        views = []
+        for i, (on, off) in enumerate(pairs):
+            view, note = board_target_view(base.camera, on, off, args.target_board, args.square_mm * 1e-3, cfg)
+            log.info("pair %d: %s, %d stripe pixels on it", i + 1, note, len(view.uv))
+            views.append(view)
+        res = laser_plane_step(base, views, source=str(Path(args.images[0]).parent))
     else:
         if not args.images or not args.distances_mm:
             raise SystemExit("triscan-calibrate laser: give --sim SCENE --robot ID, or IMAGES with --distances-mm")
@@ -619,7 +680,6 @@ def _run_laser(args: argparse.Namespace) -> int:
             raise SystemExit(f"triscan-calibrate laser: expected one --distances-mm per image pair "
                              f"({len(args.images) / 2:g} pairs), got {len(args.distances_mm)}")
         pairs = _load_pairs(args.images, "laser")
-        cfg = replace(CALIBRATION_STRIPE, channel=args.channel)
         uvs = []
         for (on, off), d in zip(pairs, args.distances_mm, strict=True):
             uvs.append(stripe_uv(on, off, cfg))
@@ -662,7 +722,7 @@ def _run_joint(args: argparse.Namespace) -> int:
         walls_mm = args.wall_mm * len(pairs) if len(args.wall_mm) == 1 else args.wall_mm
         if len(walls_mm) != len(pairs):
             raise SystemExit("triscan-calibrate joint: expected one --wall-mm, or one per image pair")
-        cfg = replace(CALIBRATION_STRIPE, channel=args.channel)
+        cfg = replace(CALIBRATION_STRIPE, channel=args.channel, vertical=args.vertical)
         uvs = [stripe_uv(on, off, cfg) for on, off in pairs]
         jf, cal = joint_step(base, [math.radians(q) for q in args.joint_deg], uvs, [w * 1e-3 for w in walls_mm],
                              settings, source=str(Path(args.images[0]).parent))
