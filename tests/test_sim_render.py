@@ -230,3 +230,14 @@ def test_sim_camera_follows_pose_fn() -> None:
     closer = np.nanmedian(first.points_cam[:, 2]) - np.nanmedian(second.points_cam[:, 2])
     assert closer == pytest.approx(moved, abs=1e-6)
     assert second.base2map[0, 3] == pytest.approx(moved)
+
+
+def test_pipeline_finds_the_floor_hole_with_the_joint_down() -> None:
+    scene = load_scene("floor_hole")
+    r = Renderer(scene, "r1", seed=14)
+    joint = math.radians(-10.0)
+    pair = r.render_pair(joint)
+    assert "pit" in {pair.truth.labels[i] for i in pair.truth.object_id[pair.truth.valid]}
+    m = measure_profile(extract_stripe(pair.on, pair.off, StripeConfig(max_width_px=48.0)), r.geometry, joint)
+    assert len(m.holes) == 1
+    assert m.holes[0].width_m * 1000 == pytest.approx(scene.truth["hole_width_mm"], abs=1.5)
