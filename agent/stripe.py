@@ -90,7 +90,11 @@ class StripeConfig:
         Sub-pixel estimator: ``"gauss"`` (3-point log-parabola, default), ``"parabola"``
         (3-point parabola) or ``"com"`` (centre of mass in ``window_px``).
     window_px : int
-        Odd window of the centre of mass, px (also used by ``"gauss"`` on saturated peaks).
+        Odd window of the centre of mass (``"com"``), px.
+    wide_width_px : float
+        Lines wider than this (FWHM, px) take the centre of mass of the part above 20 % of
+        the peak over the whole window instead of a 3-point fit (``"gauss"``/``"parabola"``):
+        a 3-point fit on a wide line sees mostly noise; measured better from FWHM ≈ 6 px.
     min_width_px, max_width_px : float
         Accepted stripe width (FWHM of the unsmoothed profile), px. Narrower peaks are
         hot pixels or noise; wider ones are reflections or ambient light changes.
@@ -114,6 +118,7 @@ class StripeConfig:
     min_threshold: float = 8.0
     method: str = "gauss"
     window_px: int = 7
+    wide_width_px: float = 6.0
     min_width_px: float = 1.5
     max_width_px: float = 16.0
     min_segment_px: int = 8
@@ -134,6 +139,7 @@ class StripeConfig:
         _check_int("window_px", self.window_px, low=3)
         if self.window_px % 2 != 1:
             raise ValueError(f"expected an odd window_px, got {self.window_px}")
+        _check_number("wide_width_px", self.wide_width_px, low=0.0)
         _check_number("min_width_px", self.min_width_px, low=0.0)
         _check_number("max_width_px", self.max_width_px, low=0.0, high=256.0)
         if self.max_width_px < self.min_width_px:
@@ -293,18 +299,29 @@ def _check_frames(on_in: object, off_in: object) -> tuple[np.ndarray, np.ndarray
     return on, off
 
 
-def estimate_noise(diff: np.ndarray, step: int = _NOISE_STEP) -> float:
+def estimate_noise(
+    diff: np.ndarray,
+    peak_row: np.ndarray | None = None,
+    exclude_px: int = 0,
+    step: int = _NOISE_STEP,
+) -> float:
     """Robust noise sigma of a laser difference image, from every ``step``-th row.
 
     ``diff`` is ``ON − OFF`` saturated at 0 (``cv2.subtract``). For noise symmetric about 0
-    the clipping leaves the 0.875 quantile alone, and that quantile is 1.1503 sigma; a laser
-    line covers a few percent of the pixels and barely moves it. Integer grey levels are
-    treated as bins of width 1 and interpolated.
+    the clipping leaves the 0.875 quantile alone, and that quantile is 1.1503 sigma. Pixels
+    within ``exclude_px`` of each column's peak row are left out, so even a line covering a
+    large part of the column does not count as noise; what remains also holds slow scene
+    changes between the two frames (flicker, a shifted edge), which a threshold must clear
+    too. Integer grey levels are treated as bins of width 1 and interpolated.
 
     Parameters
     ----------
     diff : np.ndarray
-        (H, W) uint8 or uint16 difference image, grey levels.
+        (H, W) uint8 or uint16 difference image, grey levels, profiles along axis 0.
+    peak_row : np.ndarray, optional
+        (W,) intp, the row of each column's peak.
+    exclude_px : int
+        Half height of the band left out around ``peak_row``, px.
     step : int
         Row subsampling.
 
@@ -314,10 +331,17 @@ def estimate_noise(diff: np.ndarray, step: int = _NOISE_STEP) -> float:
         Sigma of the difference (not of one frame), grey levels.
     """
     sample = diff[::step]
+    mask = None
+    if peak_row is not None and exclude_px > 0:
+        rows = _arange(sample.shape[0], step)[:, None]
+        far = np.abs(rows - peak_row) > exclude_px
+        mask = far.view(np.uint8)
     top = 256 if diff.dtype == np.uint8 else 4096
-    hist = cv2.calcHist([sample], [0], None, [top], [0, top]).ravel()
+    hist = cv2.calcHist([sample], [0], mask, [top], [0, top]).ravel()
     cdf = np.cumsum(hist)
-    target = 0.875 * sample.size
+    if cdf[-1] <= 0:
+        return 0.0
+    target = 0.875 * cdf[-1]
     k = int(np.searchsorted(cdf, target, side="left"))
     if k >= top:
         return float(top)
@@ -549,6 +573,31 @@ def _area_width(raw: np.ndarray, reach: int) -> np.ndarray:
     return np.nan_to_num(width, nan=np.inf).astype(np.float32)
 
 
+def _thresholded_centre(raw: np.ndarray, reach: int, peak: np.ndarray) -> np.ndarray:
+    """Centre of mass of the part above 20 % of the peak, offset from the window centre, px.
+
+    For wide lines (FWHM above ~6 px) this averages over many pixels where a 3-point fit sees
+    three nearly equal, noisy samples (measured: 0.08 px against 0.64 px at FWHM 28 px).
+
+    Parameters
+    ----------
+    raw : np.ndarray
+        (n, S) float32 unsmoothed windows, the peak at row ``reach``, grey levels.
+    peak : np.ndarray
+        (S,) float32 smoothed peak, grey levels.
+
+    Returns
+    -------
+    np.ndarray
+        (S,) float64, px.
+    """
+    wts = np.maximum(raw - np.float32(0.2) * peak, 0.0)
+    offs = _arange(raw.shape[0]).astype(np.float32) - reach
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = (offs @ wts) / wts.sum(axis=0)
+    return np.nan_to_num(off, nan=0.0).astype(np.float64)
+
+
 def _saturated_centre(raw: np.ndarray, reach: int) -> np.ndarray:
     """Midpoint of the half-maximum crossings, offset from the window centre, px.
 
@@ -670,12 +719,6 @@ def extract_stripe(
     off1 = select_channel(off, config.channel)
 
     diff = cv2.subtract(on1, off1)
-    noise = math.nan
-    if config.threshold is None:
-        noise = estimate_noise(diff)
-        threshold = max(config.min_threshold, config.threshold_sigmas * noise)
-    else:
-        threshold = float(config.threshold)
     if config.vertical:  # profiles run along axis 0 from here on
         diff = cv2.transpose(diff)
     n_prof, n_lines = diff.shape
@@ -683,6 +726,12 @@ def extract_stripe(
 
     row = _coarse_to_fine_argmax(diff)  # (L,) integer peak of the raw difference
     reach = _window_reach(config)
+    noise = math.nan
+    if config.threshold is None:
+        noise = estimate_noise(diff, row, 3 * reach)
+        threshold = max(config.min_threshold, config.threshold_sigmas * noise)
+    else:
+        threshold = float(config.threshold)
     raw = _gather_windows(diff, row, reach)  # (2R+1, L)
     r_s = config.smooth_radius_px
     mat = _smoothing_matrix(config.smooth_sigma_px, r_s, 3)
@@ -704,6 +753,14 @@ def extract_stripe(
         np.maximum(np.maximum(on_flat[at - step], on_flat[at]), on_flat[at + step])
         >= config.saturation_level
     )
+    # the 3-point curvature is too noisy for wide lines: measure those by their area, and
+    # centre them by their mass above 20 % of the peak
+    wide = ~(width_px <= config.wide_width_px) & (peak >= threshold)
+    if wide.any():
+        wide_raw = raw[:, wide]
+        width_px[wide] = _area_width(wide_raw, reach)
+        if config.method != "com":
+            offset[wide] = _thresholded_centre(wide_raw, reach, peak[wide])
     if saturated.any():  # flat tops: centre between the flanks, width from the area
         sat_raw = raw[:, saturated]
         offset[saturated] = _saturated_centre(sat_raw, reach)
