@@ -179,11 +179,14 @@ def rms_error(found: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 
 def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.5, repeat: int = 7) -> float:
-    """Best-of-``repeat`` mean time of one call, s.
+    """Best-of-``repeat`` mean CPU time of one call, s.
 
-    The best repeat is the figure least disturbed by other processes on the machine; each
+    CPU time of this process (``time.process_time``: all its threads, so a multi-threaded
+    kernel is not flattered), not wall time: on a shared machine the wall clock also counts
+    the time other processes held the core. The best repeat is the least disturbed one; each
     repeat runs enough calls to last about ``min_total_s / repeat``.
     """
+    clock = time.process_time
     fn()
     t0 = time.perf_counter()
     fn()
@@ -191,10 +194,10 @@ def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.5, repeat: int
     number = max(1, int(min_total_s / repeat / one))
     best = math.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(number):
             fn()
-        best = min(best, (time.perf_counter() - t0) / number)
+        best = min(best, (clock() - t0) / number)
     return best
 
 
@@ -272,6 +275,7 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
 
     result: dict[str, object] = {
         "frame": "640x480 uint8 single channel",
+        "clock": "process CPU time, best of 7, cv2 threads 1",
         "pair_us": t_ours * 1e6,
         "profiles_per_s": 1.0 / t_ours,
         "baseline_pair_us": t_naive * 1e6,
