@@ -123,3 +123,21 @@ def test_floor_has_the_pit_cut_into_it() -> None:
     area = trimesh.Trimesh(world.mesh.vertices, floor, process=False).area
     fx, fy = scene.floor_size_m
     assert math.isclose(area, fx * fy - pit.size_m[0] * pit.size_m[1], rel_tol=1e-9)
+
+
+def test_arena_every_obstacle_is_seen_by_two_robots() -> None:
+    from triscan.sim_scenes.render import Renderer
+
+    scene = load_scene("arena")
+    assert len(scene.robots) >= 3
+    world = World(scene)
+    seen: dict[str, set[str]] = {}
+    for robot in scene.robots:
+        r = Renderer(scene, robot.id, world=world)
+        assert r.scanner == "rear"
+        for q in np.radians(np.arange(-30.0, 30.1, 2.0)):
+            _, truth = r.laser_dn(r.cam2map(float(q)))
+            for i in np.unique(truth.object_id[truth.valid]):
+                seen.setdefault(world.labels[i], set()).add(robot.id)
+    for obj in scene.objects:
+        assert len(seen.get(obj.name, set())) >= 2, (obj.name, seen.get(obj.name))
