@@ -2,18 +2,23 @@
 
 Each robot's profiles are placed in ``map`` with the pose the robot reported (its odometry)
 and accumulated in that robot's own sparse :class:`~triscan.fusion.voxelmap.VoxelMap`; memory
-follows occupied voxels, not points received. At the end of each sweep the robot's map is
-aligned (point-to-plane ICP on the floor plane: x, y, yaw) against the robots already settled
-— the first robot to finish is the anchor — so the fused cloud is more accurate than the
-robots' odometry where their views overlap. The fused map is the merge of every robot's map
-under its correction; obstacles are summarised from it (:mod:`triscan.fusion.obstacles`).
+follows occupied voxels, not points received. After sweeps end, :meth:`Fuser.realign` estimates
+a correction per robot (point-to-plane ICP in the floor plane: x, y, yaw) of its raised,
+near-vertical surfaces against the other robots' — the robot that saw the most raised surface is
+the anchor — so the fused cloud is more accurate than the robots' odometry where their views
+overlap. The fused map is the merge of every robot's map under its correction (cached per robot:
+only robots whose map or correction changed are re-placed); obstacles are summarised from it
+(:mod:`triscan.fusion.obstacles`) with a floor plane that is refitted only when the map grew or
+moved.
 
 Duplicates (the same robot, boot and sequence number: a spool re-sent after a crash) are
-dropped and counted.
+dropped and counted; Profiles that cannot be placed (too many robots, points beyond the map's
+range) are rejected and counted.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -28,9 +33,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.align import Correction, estimate_correction
+from triscan.fusion.align import Correction, estimate_correction, reference_normals
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
+from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.obstacles import Obstacle, ObstacleSettings, summarise
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap, pack_keys
 from triscan.protocol import Pose, Profile, SweepDone
@@ -73,26 +79,41 @@ def merge_voxels(
     masks: list[npt.NDArray[np.uint64]],
     voxel_m: float,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-    """Merge voxel sets (centroid (M_i, 3), count (M_i,), robot mask (M_i,)) into one voxel grid.
+    """Merge voxel sets (centroid (M_i, 3) m, count (M_i,), robot mask (M_i,)) into one voxel grid.
 
-    Centroids are count-weighted means, counts add, masks OR. Returns (M, 3), (M,), (M,).
+    Centroids are count-weighted means, counts add, masks OR. Returns centroids (M, 3) m, counts
+    (M,) and masks (M,), in key order (one sort and ``reduceat``, no ``ufunc.at``).
     """
-    if not centroids:
+    if not centroids or sum(len(c) for c in centroids) == 0:
         return np.empty((0, 3)), np.empty(0, np.uint32), np.empty(0, np.uint64)
     c = np.concatenate(centroids)
     n = np.concatenate(counts).astype(np.float64)
     m = np.concatenate(masks).astype(np.uint64)
-    if len(c) == 0:
-        return np.empty((0, 3)), np.empty(0, np.uint32), np.empty(0, np.uint64)
     keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
-    uniq, inv = np.unique(keys, return_inverse=True)
-    k = len(uniq)
-    sums = np.zeros((k, 3))
-    np.add.at(sums, inv, c * n[:, None])
-    tot = np.bincount(inv, weights=n, minlength=k)
-    out_m = np.zeros(k, dtype=np.uint64)
-    np.bitwise_or.at(out_m, inv, m)
+    order = np.argsort(keys)
+    sk = keys[order]
+    first = np.empty(len(sk), dtype=bool)
+    first[0] = True
+    np.not_equal(sk[1:], sk[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    n_sorted = n[order]
+    sums = np.add.reduceat(c[order] * n_sorted[:, None], starts, axis=0)
+    tot = np.add.reduceat(n_sorted, starts)
+    out_m = np.bitwise_or.reduceat(m[order], starts)
     return sums / tot[:, None], tot.astype(np.uint32), out_m
+
+
+def vertical_surfaces(points: npt.NDArray[np.float64], neighbours: int = 12,
+                      max_abs_nz: float = 0.7) -> npt.NDArray[np.float64]:
+    """The points (K, 3) of (N, 3) on near-vertical surfaces: local normal ``|n_z| <= max_abs_nz``.
+
+    Only such surfaces constrain x, y and yaw; box tops and the floor (normals along z) add
+    nothing to a floor-plane alignment but weight.
+    """
+    if len(points) < max(neighbours, 3):
+        return points[:0]
+    nz = np.abs(reference_normals(points, neighbours)[:, 2])
+    return points[nz <= max_abs_nz]
 
 
 # ----------------------------------------------------------------------------- settings
@@ -101,21 +122,58 @@ def merge_voxels(
 @dataclass(frozen=True)
 class FusionSettings:
     """Settings of the fusion service (``fusion.toml``: tables ``[fusion]``, ``[obstacles]``,
-    ``[crossing]``; lengths in metres as the key names say)."""
+    ``[crossing]``; lengths in metres, angles in radians, times in seconds as the names say).
+
+    Attributes
+    ----------
+    fleet : str
+        Fleet name (key expressions ``triscan/<fleet>/...``).
+    voxel_m : float
+        Voxel edge of the map, m.
+    max_robots : int
+        Robots the map takes at most (1..64: one bit each in a voxel's robot mask).
+    align : bool
+        Estimate a per-robot correction (False: trust odometry).
+    align_max_dist_m : float
+        Correspondence distance of the coarse alignment pass, m (above the odometry error).
+    align_refine_dist_m : float
+        Correspondence distance of the fine pass, m; its RMS residual is gated.
+    align_min_height_m : float
+        Voxels at least this high above z = 0 take part in the alignment, m.
+    align_max_shift_m, align_max_yaw_rad : float
+        Largest plausible correction: shift of the robot's view centre (m) and yaw (rad).
+    align_max_rmse_m : float
+        Largest RMS point-to-plane residual of the fine pass, m.
+    align_min_fitness : float
+        Smallest fraction of the robot's surfaces within ``align_max_dist_m`` of the others'.
+    min_reference_voxels : int
+        Reference surface voxels needed to align a robot against.
+    summary_period_s : float
+        Shortest time between two obstacle summaries, s (they are recomputed when the map changed).
+    checkpoint_period_s : float
+        Time between checkpoints to ``--state``, s.
+    floor_refit_growth : float
+        The summary's floor plane is refitted when the map grew (or shrank) by this fraction of
+        its voxels since the last fit, or when corrections changed.
+    obstacles : ObstacleSettings
+        Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
+    """
 
     fleet: str = "default"
     voxel_m: float = 0.005
     max_robots: int = 64
     align: bool = True
     align_max_dist_m: float = 0.05
+    align_refine_dist_m: float = 0.010
     align_min_height_m: float = 0.010
     align_max_shift_m: float = 0.060
     align_max_yaw_rad: float = math.radians(6.0)
     align_max_rmse_m: float = 0.004
     align_min_fitness: float = 0.5
     min_reference_voxels: int = 300
-    summary_period_s: float = 0.1
+    summary_period_s: float = 0.05
     checkpoint_period_s: float = 10.0
+    floor_refit_growth: float = 0.2
     obstacles: ObstacleSettings = field(default_factory=ObstacleSettings)
 
     @classmethod
@@ -152,11 +210,17 @@ class FusionSettings:
 
 
 class SeqTracker:
-    """Which (boot, seq) of one robot were seen: a contiguous high-water mark plus stragglers."""
+    """Which (boot, seq) of one robot were seen: a contiguous high-water mark plus stragglers.
 
-    def __init__(self) -> None:
+    Memory is bounded: at most ``max_stragglers`` out-of-order sequence numbers are kept per
+    boot; beyond that the high-water mark jumps to the oldest straggler, and anything older that
+    arrives later counts as seen (a gap of that many profiles is a loss, not a reordering).
+    """
+
+    def __init__(self, max_stragglers: int = 4096) -> None:
         self.upto: dict[int, int] = {}  # boot -> every seq < upto was seen
         self.extra: dict[int, set[int]] = {}
+        self.max_stragglers = max_stragglers
 
     def seen(self, boot: int, seq: int) -> bool:
         """Record (boot, seq); True if it had been seen before (a duplicate)."""
@@ -165,6 +229,8 @@ class SeqTracker:
         if seq < upto or seq in extra:
             return True
         extra.add(seq)
+        if len(extra) > self.max_stragglers:
+            upto = min(extra)
         while upto in extra:
             extra.remove(upto)
             upto += 1
@@ -185,7 +251,11 @@ class SeqTracker:
 
 @dataclass
 class RobotTrack:
-    """One robot as the fusion service knows it."""
+    """One robot as the fusion service knows it.
+
+    ``correction`` (4, 4) is ``odom_map2map``: it maps the robot's points as its odometry placed
+    them onto the fused map.
+    """
 
     robot_id: str
     index: int
@@ -199,6 +269,18 @@ class RobotTrack:
     sweeps: int = 0
     last_pose: Pose | None = None
     alive: bool = False
+    map_version: int = 0
+    placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts, masks)
+
+    def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
+        """The robot's voxels under its correction: centroids (M, 3) m, counts (M,), masks (M,); cached."""
+        tag = (self.map_version, self.correction.tobytes())
+        if self.placed is None or self.placed[:2] != tag:
+            c = apply(self.correction, self.voxmap.centroids())
+            n = self.voxmap.counts()
+            m = np.full(len(n), np.uint64(1) << np.uint64(self.index), dtype=np.uint64)
+            self.placed = (*tag, c, n, m)
+        return self.placed[2], self.placed[3], self.placed[4]
 
 
 @dataclass
@@ -213,11 +295,15 @@ class FusionCounters:
     alignments: int = 0
 
 
+#: layout version of ``state.json``
+STATE_VERSION = 2
+
+
 class Fuser:
     """Accumulates Profiles from many robots into one map and summarises its obstacles.
 
-    Thread-safe: ``ingest`` may be called from Zenoh callbacks while another thread asks for
-    the summary.
+    Thread-safe: ``ingest`` may be called from one thread while others ask for the fused map,
+    the summary, an alignment or a checkpoint.
     """
 
     def __init__(self, settings: FusionSettings | None = None) -> None:
@@ -225,13 +311,20 @@ class Fuser:
         self.robots: dict[str, RobotTrack] = {}
         self.counters = FusionCounters()
         self._lock = threading.RLock()
+        self._checkpoint_lock = threading.Lock()
         self._version = 0
+        self._corrections_version = 0
         self._merged_version = -1
         self._merged: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._summary_version = -1
         self._summary: list[Obstacle] = []
+        self._floor: FloorPlane | None = None
+        self._floor_key: tuple[int, int] = (-1, 0)  # (corrections version, voxels) of the fit
+        self._generation = 0
         self.summary_error: str = ""
         self.align_wanted = False
+        self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
+        self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
 
     # -- ingest
 
@@ -239,22 +332,45 @@ class Fuser:
         tr = self.robots.get(robot_id)
         if tr is None:
             if len(self.robots) >= self.settings.max_robots:
-                raise ValueError(f"robot {robot_id!r}: expected at most {self.settings.max_robots} robots")
+                raise ValueError(f"robot {robot_id!r}: expected at most {self.settings.max_robots} robots, "
+                                 f"got a new one")
             tr = RobotTrack(robot_id, len(self.robots), VoxelMap(self.settings.voxel_m, 1))
             self.robots[robot_id] = tr
             log.info("new robot %s (index %d)", robot_id, tr.index)
         return tr
 
+    def _reject(self, what: str, exc: Exception) -> None:
+        self.counters.rejected += 1
+        n = self.counters.rejected
+        if n <= 10 or n % 1000 == 0:
+            log.warning("rejected %s: %s (%d rejected so far)", what, exc, n)
+
     def ingest(self, profile: Profile) -> bool:
-        """Add a Profile's points to its robot's map. Returns False for a duplicate."""
+        """Add a Profile's points to its robot's map.
+
+        Returns
+        -------
+        bool
+            True if accepted; False for a duplicate (counted in ``counters.duplicates``) or a
+            Profile that cannot be placed (counted in ``counters.rejected`` and logged).
+        """
         with self._lock:
-            tr = self._track(profile.robot_id)
+            try:
+                tr = self._track(profile.robot_id)
+            except ValueError as exc:
+                self._reject(f"profile {profile.robot_id}/{profile.seq}", exc)
+                return False
             if tr.seqs.seen(profile.boot_id, profile.seq):
                 self.counters.duplicates += 1
                 return False
             pts = apply(pose2map(profile.pose), profile.points)
             if len(pts):
-                tr.voxmap.insert(pts, 0, profile.intensity)
+                try:
+                    tr.voxmap.insert(pts, 0, profile.intensity)
+                except ValueError as exc:
+                    self._reject(f"profile {profile.robot_id}/{profile.seq}", exc)
+                    return False
+                tr.map_version += 1
             tr.profiles += 1
             tr.points += profile.n_points
             tr.last_pose = profile.pose
@@ -266,43 +382,58 @@ class Fuser:
     def end_sweep(self, done: SweepDone) -> None:
         """A robot finished a sweep: its view is complete enough to be aligned (see :meth:`realign`)."""
         with self._lock:
-            tr = self._track(done.robot_id)
+            try:
+                tr = self._track(done.robot_id)
+            except ValueError as exc:
+                self._reject(f"sweep end of {done.robot_id}", exc)
+                return
             tr.sweeps += 1
             self.align_wanted = True
+
+    def set_alive(self, robot_id: str, alive: bool) -> None:
+        """Record a robot's presence (liveliness); unknown robots are remembered when they publish."""
+        with self._lock:
+            tr = self.robots.get(robot_id)
+            if tr is not None:
+                tr.alive = alive
+
+    # -- alignment
 
     def realign(self) -> None:
         """Estimate every robot's correction against the others' surfaces (x, y, yaw on the floor).
 
-        The anchor is the robot that saw the most raised surface (its odometry defines the map);
-        each other robot is aligned, in order of how much it saw, against the raised voxels of
-        the robots already placed, twice round. Only raised voxels take part: the floor pins
-        height, roll and pitch but says nothing about x, y and yaw, and would swamp the fit.
+        The anchor is the robot that saw the most raised surface (its odometry defines the map;
+        ties go to the smaller id, so the choice is deterministic); each other robot is aligned,
+        in order of how much it saw, against the robots already placed, twice round. Only raised
+        voxels on near-vertical surfaces take part (:func:`vertical_surfaces`): the floor and
+        box tops pin height, roll and pitch but say nothing about x, y and yaw, and would swamp
+        the fit. Each alignment runs coarse (``align_max_dist_m``) then fine
+        (``align_refine_dist_m``) and must pass :meth:`_plausible`.
         """
+        s = self.settings
         with self._lock:
             self.align_wanted = False
-            if not self.settings.align:
+            if not s.align:
                 for r in self.robots.values():
                     r.settled = True
                 return
-            views = {r.robot_id: raised_points(r.voxmap.centroids(), self.settings.align_min_height_m)
-                     for r in self.robots.values() if len(r.voxmap)}
-            corrections = {rid: self.robots[rid].correction.copy() for rid in views}
-        if not views:
+            raised = {r.robot_id: raised_points(r.voxmap.centroids(), s.align_min_height_m)
+                      for r in self.robots.values() if len(r.voxmap)}
+            corrections = {rid: self.robots[rid].correction.copy() for rid in raised}
+        if not raised:
             return
-        order = sorted(views, key=lambda rid: (-len(views[rid]), rid))
+        order = sorted(raised, key=lambda rid: (-len(raised[rid]), rid))
         anchor = order[0]
+        views = {rid: vertical_surfaces(raised[rid]) for rid in order}
         corrections[anchor] = np.eye(4)
         placed = [anchor]
         results: dict[str, Correction] = {}
         for _round in range(2):
             for rid in order[1:]:
-                ref_ids = [o for o in placed if o != rid]
-                ref = [apply(corrections[o], views[o]) for o in ref_ids if len(views[o])]
-                if not ref or sum(len(r) for r in ref) < self.settings.min_reference_voxels or len(views[rid]) < 50:
+                ref = [apply(corrections[o], views[o]) for o in placed if o != rid and len(views[o])]
+                if not ref or sum(len(r) for r in ref) < s.min_reference_voxels or len(views[rid]) < 50:
                     continue
-                corr = estimate_correction(views[rid], np.concatenate(ref), initial=corrections[rid],
-                                           max_dist_m=self.settings.align_max_dist_m)
-                corr = self._plausible(corr)
+                corr = self._align_one(views[rid], np.concatenate(ref), corrections[rid])
                 results[rid] = corr
                 self.counters.alignments += 1
                 if corr.converged:
@@ -310,28 +441,52 @@ class Fuser:
                     if rid not in placed:
                         placed.append(rid)
         with self._lock:
+            changed = False
             for rid, T in corrections.items():
                 tr = self.robots[rid]
+                changed |= not np.array_equal(tr.correction, T)
                 tr.correction = T
                 tr.settled = rid in placed
                 tr.last_alignment = results.get(rid)
-            self._version += 1
+            if changed:
+                self._corrections_version += 1
+                self._version += 1
         for rid in order:
             c = corrections[rid]
             reason = results[rid].reason if rid in results else "no overlap"
             why = "anchor" if rid == anchor else ("aligned" if rid in placed else f"not aligned ({reason})")
-            log.info("robot %s %s: correction x %+.1f mm, y %+.1f mm, yaw %+.2f deg (%d raised voxels)", rid, why,
-                     1e3 * c[0, 3], 1e3 * c[1, 3], math.degrees(math.atan2(c[1, 0], c[0, 0])), len(views[rid]))
+            log.info("robot %s %s: correction x %+.1f mm, y %+.1f mm, yaw %+.2f deg (%d raised, %d vertical voxels)",
+                     rid, why, 1e3 * c[0, 3], 1e3 * c[1, 3], math.degrees(math.atan2(c[1, 0], c[0, 0])),
+                     len(raised[rid]), len(views[rid]))
 
-    def _plausible(self, corr: Correction) -> Correction:
-        """Refuse a correction larger than odometry errs, or one that fits poorly."""
+    def _align_one(self, view: npt.NDArray[np.float64], reference: npt.NDArray[np.float64],
+                   initial: npt.NDArray[np.float64]) -> Correction:
+        """Coarse then fine alignment of one robot's view (K, 3) against the reference (R, 3), gated."""
         s = self.settings
-        T = corr.transform
-        why = ""
+        coarse = estimate_correction(view, reference, initial=initial, max_dist_m=s.align_max_dist_m)
+        if not coarse.converged:
+            return coarse
+        fine = estimate_correction(view, reference, initial=coarse.transform, max_dist_m=s.align_refine_dist_m)
+        if not fine.converged:
+            return replace(fine, reason=f"fine pass: {fine.reason}")
+        # overlap from the coarse pass (the whole view), fit quality from the fine one
+        result = replace(fine, fitness=coarse.fitness)
+        return self._plausible(result, view.mean(axis=0))
+
+    def _plausible(self, corr: Correction, centre: npt.NDArray[np.float64]) -> Correction:
+        """Refuse a correction larger than odometry errs, or one that fits poorly.
+
+        The shift is that of the robot's view centre ``centre`` (3,) m, not of the map origin,
+        so a small yaw of a robot far from the origin is not mistaken for a large shift.
+        """
+        s = self.settings
         if not corr.converged:
             return corr
-        if np.hypot(T[0, 3], T[1, 3]) > s.align_max_shift_m:
-            why = f"shift {1e3 * np.hypot(T[0, 3], T[1, 3]):.0f} mm > {1e3 * s.align_max_shift_m:.0f} mm"
+        moved = apply(corr.transform, centre[None, :])[0] - centre
+        shift = float(np.hypot(moved[0], moved[1]))
+        why = ""
+        if shift > s.align_max_shift_m:
+            why = f"shift {1e3 * shift:.0f} mm > {1e3 * s.align_max_shift_m:.0f} mm"
         elif abs(corr.yaw_rad) > s.align_max_yaw_rad:
             why = f"yaw {math.degrees(corr.yaw_rad):.1f} deg > {math.degrees(s.align_max_yaw_rad):.1f} deg"
         elif corr.rmse_m > s.align_max_rmse_m:
@@ -345,24 +500,47 @@ class Fuser:
     @property
     def robot_ids(self) -> list[str]:
         """Robot ids in index order (bit r of a mask is robot_ids[r])."""
-        return [r.robot_id for r in sorted(self.robots.values(), key=lambda r: r.index)]
+        with self._lock:
+            return [r.robot_id for r in sorted(self.robots.values(), key=lambda r: r.index)]
 
     def fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-        """The fused map: voxel centroids (M, 3), counts (M,), robot masks (M,), cached."""
+        """The fused map: voxel centroids (M, 3) m in ``map``, counts (M,), robot masks (M,); cached.
+
+        Only robots whose map or correction changed since the last call are re-placed; the
+        merge of all robots is one sort.
+        """
         with self._lock:
             if self._merged is not None and self._merged_version == self._version:
                 return self._merged
+            t0 = time.perf_counter()
             cs, ns, ms = [], [], []
             for r in self.robots.values():
                 if len(r.voxmap):
-                    cs.append(apply(r.correction, r.voxmap.centroids()))
-                    ns.append(r.voxmap.counts())
-                    ms.append(np.full(len(r.voxmap), np.uint64(1) << np.uint64(r.index), dtype=np.uint64))
+                    c, n, m = r.placed_voxels()
+                    cs.append(c)
+                    ns.append(n)
+                    ms.append(m)
             version = self._version
         merged = merge_voxels(cs, ns, ms, self.settings.voxel_m)
         with self._lock:
-            self._merged, self._merged_version = merged, version
+            if version >= self._merged_version:
+                self._merged, self._merged_version = merged, version
+            self.merge_seconds = time.perf_counter() - t0
         return merged
+
+    def floor(self) -> FloorPlane | None:
+        """The floor plane the last summary used (None before one was found)."""
+        return self._floor
+
+    def _floor_for(self, c: npt.NDArray[np.float64], n: npt.NDArray[np.uint32]) -> FloorPlane:
+        """The cached floor plane, refitted when the map grew or shrank enough or corrections changed."""
+        cv, voxels = self._floor_key
+        g = self.settings.floor_refit_growth
+        if (self._floor is None or cv != self._corrections_version
+                or not (1 - g) * voxels <= len(c) <= (1 + g) * voxels):
+            self._floor = fit_floor(c, n, self.settings.obstacles.floor)
+            self._floor_key = (self._corrections_version, len(c))
+        return self._floor
 
     def obstacles(self) -> list[Obstacle]:
         """The obstacle summary of the fused map (recomputed only when the map changed)."""
@@ -371,89 +549,140 @@ class Fuser:
                 return self._summary
             version = self._version
         c, n, m = self.fused()
+        t0 = time.perf_counter()
         try:
-            result = summarise(c, m, n, self.robot_ids, self.settings.obstacles) if len(c) else []
+            if not len(c):
+                raise ValueError("no floor: the map is empty")
+            result = summarise(c, m, n, self.robot_ids, self.settings.obstacles, floor=self._floor_for(c, n))
             self.summary_error = ""
         except ValueError as exc:  # e.g. no floor seen yet
             result, self.summary_error = [], str(exc)
         with self._lock:
-            self._summary, self._summary_version = result, version
+            self.summary_seconds = time.perf_counter() - t0
+            if version >= self._summary_version:
+                self._summary, self._summary_version = result, version
             self.counters.summaries += 1
         return result
 
     @property
     def version(self) -> int:
+        """Increases whenever the fused map changes (a Profile added, a correction changed)."""
         return self._version
 
     def memory_bytes(self) -> int:
         """Bytes held by the robots' voxel maps."""
-        return sum(r.voxmap.nbytes for r in self.robots.values())
+        with self._lock:
+            return sum(r.voxmap.nbytes for r in self.robots.values())
 
     # -- checkpoints
 
     def checkpoint(self, state_dir: Path) -> Path:
-        """Write every robot's map and the bookkeeping to ``state_dir`` (atomic per file)."""
+        """Write every robot's map and the bookkeeping to ``state_dir``; returns ``state.json``'s path.
+
+        The maps are copied under the lock and written outside it, so ingest waits only for the
+        copy. Each checkpoint writes its own generation of map files (``robot-<id>-<gen>.npz``)
+        and then replaces ``state.json``, which names them, atomically; the previous generation is
+        removed afterwards. A crash at any point leaves a consistent checkpoint: the old one or
+        the new one.
+        """
         state_dir = Path(state_dir)
         state_dir.mkdir(parents=True, exist_ok=True)
-        with self._lock:
-            meta: dict[str, Any] = {"version": 1, "voxel_m": self.settings.voxel_m, "robots": []}
-            for r in sorted(self.robots.values(), key=lambda r: r.index):
-                r.voxmap.to_npz(state_dir / f"robot-{r.robot_id}.npz")
-                meta["robots"].append({
-                    "id": r.robot_id, "index": r.index, "correction": r.correction.tolist(),
-                    "settled": r.settled, "seqs": r.seqs.to_json(), "profiles": r.profiles,
-                    "points": r.points, "sweeps": r.sweeps,
-                })
-            meta["counters"] = vars(self.counters).copy()
-        tmp = state_dir / "state.json.tmp"
-        tmp.write_text(json.dumps(meta))
-        os.replace(tmp, state_dir / "state.json")
+        with self._checkpoint_lock:
+            with self._lock:
+                self._generation += 1
+                gen = self._generation
+                robots = [(r, copy.deepcopy(r.voxmap)) for r in sorted(self.robots.values(), key=lambda r: r.index)]
+                meta: dict[str, Any] = {"version": STATE_VERSION, "generation": gen,
+                                        "voxel_m": self.settings.voxel_m, "robots": []}
+                for r, _ in robots:
+                    meta["robots"].append({
+                        "id": r.robot_id, "index": r.index, "file": f"robot-{r.robot_id}-{gen:06d}.npz",
+                        "correction": r.correction.tolist(), "settled": r.settled, "seqs": r.seqs.to_json(),
+                        "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
+                        "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
+                    })
+                meta["counters"] = vars(self.counters).copy()
+            for (_, vm), entry in zip(robots, meta["robots"], strict=True):
+                vm.to_npz(state_dir / entry["file"])
+            tmp = state_dir / "state.json.tmp"
+            with open(tmp, "w") as f:
+                f.write(json.dumps(meta))
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, state_dir / "state.json")
+            keep = {e["file"] for e in meta["robots"]}
+            for old in state_dir.glob("robot-*.npz"):
+                if old.name not in keep:
+                    old.unlink(missing_ok=True)
+        log.debug("checkpoint %d: %d robots to %s", gen, len(robots), state_dir)
         return state_dir / "state.json"
 
     @classmethod
     def restore(cls, state_dir: Path, settings: FusionSettings | None = None) -> Fuser:
-        """A Fuser from a checkpoint; raises CheckpointError naming the file on damage."""
+        """A Fuser from a checkpoint.
+
+        Raises
+        ------
+        CheckpointError
+            Naming the file, when ``state.json`` or a map file is missing, damaged, of another
+            layout version or voxel size.
+        """
         fuser = cls(settings)
         path = Path(state_dir) / "state.json"
         try:
             meta = json.loads(path.read_text())
+            if not isinstance(meta, dict):
+                raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
+            if int(meta.get("version", 0)) != STATE_VERSION:
+                raise CheckpointError(path, f"expected layout version {STATE_VERSION}, got {meta.get('version')!r}")
             if abs(float(meta["voxel_m"]) - fuser.settings.voxel_m) > 1e-12:
-                raise CheckpointError(f"{path}: voxel size {meta['voxel_m']} m differs from the settings' "
-                                      f"{fuser.settings.voxel_m} m")
+                raise CheckpointError(path, f"voxel size {meta['voxel_m']} m differs from the settings' "
+                                            f"{fuser.settings.voxel_m} m")
             for r in sorted(meta["robots"], key=lambda r: r["index"]):
+                pose = r.get("last_pose")
                 tr = RobotTrack(str(r["id"]), int(r["index"]),
-                                VoxelMap.from_npz(Path(state_dir) / f"robot-{r['id']}.npz"),
-                                np.asarray(r["correction"], dtype=np.float64), bool(r["settled"]),
+                                VoxelMap.from_npz(Path(state_dir) / str(r["file"])),
+                                np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
                                 None, SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]),
-                                int(r["sweeps"]))
+                                int(r["sweeps"]), None if pose is None else Pose(*map(float, pose)))
                 fuser.robots[tr.robot_id] = tr
             for k, v in meta.get("counters", {}).items():
                 if hasattr(fuser.counters, k):
                     setattr(fuser.counters, k, int(v))
+            fuser._generation = int(meta.get("generation", 0))
         except CheckpointError:
             raise
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise CheckpointError(f"{path}: unreadable checkpoint ({exc})") from None
+        except FileNotFoundError as exc:
+            raise CheckpointError(exc.filename or path, "no such file") from None
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise CheckpointError(path, f"unreadable ({type(exc).__name__}: {exc})") from None
         fuser._version = 1
         log.info("restored %d robots (%d profiles) from %s", len(fuser.robots), fuser.counters.profiles, state_dir)
         return fuser
 
     # -- export
 
+    def robot_positions(self) -> tuple[npt.NDArray[np.float64], list[str]]:
+        """Last known (corrected) robot positions (R, 2) m in ``map`` and their ids."""
+        with self._lock:
+            rows = [(r.robot_id, apply(r.correction, [[r.last_pose.x_m, r.last_pose.y_m, r.last_pose.z_m]])[0, :2])
+                    for r in sorted(self.robots.values(), key=lambda r: r.index) if r.last_pose is not None]
+        return (np.array([p for _, p in rows]).reshape(-1, 2), [rid for rid, _ in rows])
+
     def export(self, out_dir: Path, color_by: str = "robot") -> dict[str, Path]:
-        """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``."""
+        """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``.
+
+        Returns the paths by kind (``ply``, ``obstacles``, ``topview``).
+        """
+        if color_by not in ("robot", "obstacle"):
+            raise ValueError(f"color_by: expected 'robot' or 'obstacle', got {color_by!r}")
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         c, n, m = self.fused()
         obstacles = self.obstacles()
         robot_index = first_robot(m)
         obstacle_id = label_points(c, obstacles)
-        if color_by == "obstacle":
-            colors = colors_by_label(obstacle_id)
-        elif color_by == "robot":
-            colors = colors_by_label(robot_index)
-        else:
-            raise ValueError(f"color_by: expected 'robot' or 'obstacle', got {color_by!r}")
+        colors = colors_by_label(obstacle_id if color_by == "obstacle" else robot_index)
         ids = self.robot_ids
         paths = {
             "ply": write_ply(out_dir / "fused.ply", c, colors, robot_index, ids,
@@ -461,11 +690,11 @@ class Fuser:
                              comments=[f"triscan fused map, voxel {self.settings.voxel_m * 1e3:g} mm, frame map"]),
             "obstacles": write_obstacles_json(out_dir / "obstacles.json", obstacles),
         }
-        positions = [(r.last_pose.x_m, r.last_pose.y_m) for r in self.robots.values() if r.last_pose]
-        floor_z = 0.0
+        floor = self._floor
+        floor_z = 0.0 if floor is None else float(-floor.offset_m / floor.normal[2])
+        positions, pos_ids = self.robot_positions()
         paths["topview"] = write_topview(out_dir / "topview.png", c, None, obstacles, floor_z,
-                                         np.array(positions) if positions else None,
-                                         [r.robot_id for r in self.robots.values() if r.last_pose])
+                                         positions if len(positions) else None, pos_ids)
         log.info("exported %d points, %d obstacles to %s", len(c), len(obstacles), out_dir)
         return paths
 
