@@ -241,3 +241,22 @@ def test_pipeline_finds_the_floor_hole_with_the_joint_down() -> None:
     m = measure_profile(extract_stripe(pair.on, pair.off, StripeConfig(max_width_px=48.0)), r.geometry, joint)
     assert len(m.holes) == 1
     assert m.holes[0].width_m * 1000 == pytest.approx(scene.truth["hole_width_mm"], abs=1.5)
+
+
+def test_distorted_camera_bends_the_line_and_truth_follows() -> None:
+    from triscan.agent.optics import CameraModel
+
+    base = CameraModel.from_sensor()
+    cam = CameraModel.from_matrix(base.K, np.array([-0.25, 0.08, 0.0, 0.0, 0.0]), 640, 480)
+    scene = wall_scene(0.150)
+    straight = Renderer(scene, "r1", seed=15).render_pair().truth
+    r = Renderer(scene, "r1", seed=15, camera=cam)
+    pair = r.render_pair()
+    t = pair.truth
+    assert np.ptp(straight.rows_px[straight.valid]) < 0.01
+    assert np.nanmax(t.rows_px) - np.nanmin(t.rows_px) > 3.0  # barrel distortion bends the line
+    uv = cam.project(t.points_cam[t.valid])
+    assert np.allclose(uv[:, 0], np.flatnonzero(t.valid), atol=0.02)
+    stripe = extract_stripe(pair.on, pair.off)
+    ok = stripe.valid & t.valid
+    assert ok.sum() > 500 and np.median(np.abs(stripe.centers[ok] - t.rows_px[ok])) < 0.1
