@@ -56,7 +56,7 @@ JSON_KEYS = (
     "feasible", "rule", "bridge_robots", "top_depth_known", "observed_by", "points", "confidence",
 )
 
-_MAX_CELLS = 40_000_000
+_MAX_CELLS = 16_000_000  # 40 m x 40 m at 10 mm
 
 
 @dataclass(frozen=True)
@@ -333,6 +333,22 @@ class _Grid:
     origin: NDArray[np.float64]  # (2,) floor coordinates of cell (0, 0)'s corner
     shape: tuple[int, int]
     cell_m: float
+    order: NDArray[np.int64]  # (M,) voxels sorted by flat cell index
+    sorted_flat: NDArray[np.int64]  # (M,) their flat cell indices, ascending
+
+    def within(self, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Voxels whose floor coordinates lie in the box [lo, hi] (2,) m, by cell rows."""
+        (i0, j0), (i1, j1) = self.cells_of(np.stack([lo, hi]))
+        i0, j0 = max(int(i0), 0), max(int(j0), 0)
+        i1, j1 = min(int(i1), self.shape[0] - 1), min(int(j1), self.shape[1] - 1)
+        if i1 < i0 or j1 < j0:
+            return np.zeros(0, dtype=np.int64)
+        rows = np.arange(i0, i1 + 1) * self.shape[1]
+        a = np.searchsorted(self.sorted_flat, rows + j0, side="left")
+        b = np.searchsorted(self.sorted_flat, rows + j1, side="right")
+        idx = np.concatenate([self.order[x:y] for x, y in zip(a, b, strict=True)])
+        inside = np.all((self.ab[idx] >= lo) & (self.ab[idx] <= hi), axis=1)
+        return idx[inside]
 
     def centres(self, ij: NDArray[np.int64]) -> NDArray[np.float64]:
         return self.origin + (ij + 0.5) * self.cell_m
@@ -367,7 +383,10 @@ def _grid(
             f"map too large for cell_m {cell_m} m: expected at most {_MAX_CELLS} cells, "
             f"got {shape[0]}x{shape[1]}"
         )
-    return _Grid(ab=ab, h=h, ij=ij, counts=counts, origin=origin, shape=shape, cell_m=cell_m)
+    flat = ij[:, 0] * shape[1] + ij[:, 1]
+    order = np.argsort(flat, kind="stable")
+    return _Grid(ab=ab, h=h, ij=ij, counts=counts, origin=origin, shape=shape, cell_m=cell_m,
+                 order=order, sorted_flat=flat[order])
 
 
 def _occupancy(g: _Grid, sel: NDArray[np.bool_]) -> NDArray[np.uint8]:
@@ -452,7 +471,7 @@ def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
         flat = float(np.mean(cell_top >= top - s.flat_tol_m)) >= s.step_flat_fraction
         lo = ab.min(axis=0) - s.edge_search_m - s.cell_m
         hi = ab.max(axis=0) + s.edge_search_m + s.cell_m
-        near = np.flatnonzero(np.all((g.ab >= lo) & (g.ab <= hi), axis=1))
+        near = g.within(lo, hi)
         seen = [
             all(_drop_seen(g, near, rect, axis, sign, top, s) for sign in (-1, 1))
             for axis in (0, 1)
@@ -549,7 +568,6 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
     n, lab = _components(pit)
     idx = np.flatnonzero(below)
     vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
-    fl_idx = np.flatnonzero(floorish)
     out: list[_Segment] = []
     for k, members in enumerate(_groups(vlab, n), start=1):
         vox = idx[members]
@@ -560,7 +578,8 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
         rect = _Rect(rect.centre, rect.u, rect.v, rect.lo - g.cell_m / 2, rect.hi + g.cell_m / 2)
         lo = rect.centre - np.linalg.norm(rect.extent) / 2 - s.edge_search_m - 2 * s.cell_m
         hi = rect.centre + np.linalg.norm(rect.extent) / 2 + s.edge_search_m + 2 * s.cell_m
-        fl = _dense(fl_idx[np.all((g.ab[fl_idx] >= lo) & (g.ab[fl_idx] <= hi), axis=1)], g.counts)
+        box = g.within(lo, hi)
+        fl = _dense(box[floorish[box]], g.counts)
         loc = rect.local(g.ab[fl])
         sizes = [float(x) for x in rect.extent]
         centre = np.zeros(2)
