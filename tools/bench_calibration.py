@@ -29,6 +29,7 @@ from triscan.agent.calibration import Calibration
 from triscan.agent.kinematics import transform_points
 from triscan.tools.calibrate import (
     DEFAULT_PLANE_DISTANCES_MM,
+    DEFAULT_TWO_DISTANCES_MM,
     Perturbation,
     SimRig,
     sim_joint,
@@ -105,8 +106,12 @@ def run(scene: str = "paper_table1", robot: str = "r1", seed: int = 0, random_pe
         joint = {"fit_deg": math.degrees(jf.joint_offset_rad), "truth_deg": math.degrees(pert.joint_offset_rad),
                  "std_deg": math.degrees(jf.joint_offset_std_rad)}
     t_cal = time.perf_counter() - t0
+    # The paper's method (near and far target, equation (4)) for comparison, with the same joint.
+    paper = sim_laser(rig, base, "two-distance", [d * 1e-3 for d in DEFAULT_TWO_DISTANCES_MM]).calibration
+    paper = paper.updated(joint_offset_rad=cal.joint_offset_rad)
     cals = {
         "nominal": base,
+        "two-distance": paper,
         "calibrated": cal,
         "true": Calibration.from_geometry(rig.truth, joint_offset_rad=rig.perturbation.joint_offset_rad,
                                           hinge_offset_m=np.array(rig.perturbation.hinge_offset_m)),
@@ -118,12 +123,13 @@ def run(scene: str = "paper_table1", robot: str = "r1", seed: int = 0, random_pe
     ratios = {
         "fixture_calibrated_over_true": o["calibrated"] / o["true"],
         "fixture_nominal_over_calibrated": o["nominal"] / o["calibrated"],
+        "fixture_two_distance_over_true": o["two-distance"] / o["true"],
     }
     if sweep:
         s = sweep["rms_mm"]
         ratios["sweep_calibrated_over_true"] = s["calibrated"] / s["true"]
         ratios["sweep_nominal_over_calibrated"] = s["nominal"] / s["calibrated"]
-    goal = all(v <= GOAL_RATIO for k, v in ratios.items() if k.endswith("_over_true"))
+    goal = all(v <= GOAL_RATIO for k, v in ratios.items() if k.endswith("calibrated_over_true"))
     return {
         "benchmark": "calibration", "scene": scene, "robot": robot, "mount": rig.mount, "seed": seed,
         "perturbation": {"baseline_mm": pert.baseline_m * 1e3, "tilt_deg": math.degrees(pert.tilt_rad),
@@ -156,18 +162,20 @@ def _print(r: dict[str, Any]) -> None:
     print()
     f = r["fixture"]
     print("  distance error along the optical axis, RMS (mm), target facing the scanner:")
-    print(f"  {'D (mm)':>8} {'nominal':>10} {'calibrated':>11} {'true':>8}")
+    print(f"  {'D (mm)':>8} {'nominal':>10} {'two-distance':>13} {'calibrated':>11} {'true':>8}")
     for i, d in enumerate(f["distances_mm"]):
-        print(f"  {d:>8.0f} {f['rms_mm']['nominal'][i]:>10.3f} {f['rms_mm']['calibrated'][i]:>11.3f} "
-              f"{f['rms_mm']['true'][i]:>8.3f}")
+        print(f"  {d:>8.0f} {f['rms_mm']['nominal'][i]:>10.3f} {f['rms_mm']['two-distance'][i]:>13.3f} "
+              f"{f['rms_mm']['calibrated'][i]:>11.3f} {f['rms_mm']['true'][i]:>8.3f}")
     o = f["overall_rms_mm"]
-    print(f"  {'all':>8} {o['nominal']:>10.3f} {o['calibrated']:>11.3f} {o['true']:>8.3f}")
+    print(f"  {'all':>8} {o['nominal']:>10.3f} {o['two-distance']:>13.3f} {o['calibrated']:>11.3f} "
+          f"{o['true']:>8.3f}")
+    print("  (calibrated = the plane method over 5 distances; two-distance = the paper's, 100 and 400 mm)")
     if r["sweep"]:
         s = r["sweep"]
         print(f"  joint sweep against the wall at {s['wall_mm']:.0f} mm ({s['steps']} steps), error of the wall "
               f"distance in base_link, RMS (mm):")
-        print(f"  {'sweep':>8} {s['rms_mm']['nominal']:>10.3f} {s['rms_mm']['calibrated']:>11.3f} "
-              f"{s['rms_mm']['true']:>8.3f}")
+        print(f"  {'sweep':>8} {s['rms_mm']['nominal']:>10.3f} {s['rms_mm']['two-distance']:>13.3f} "
+              f"{s['rms_mm']['calibrated']:>11.3f} {s['rms_mm']['true']:>8.3f}")
     print()
     for k, v in r["ratios"].items():
         print(f"  {k:<34} {v:6.3f}")
