@@ -61,7 +61,7 @@ _HALF_NORMAL_Q75 = 1.1503493803760079
 #: rows of the coarse argmax block
 _BLOCK = 16
 #: every how many lines the noise estimate samples
-_NOISE_STEP = 32
+_NOISE_STEP = 40
 
 
 @dataclass(frozen=True)
@@ -333,8 +333,8 @@ def estimate_noise(
     sample = diff[::step]
     mask = None
     if peak_row is not None and exclude_px > 0:
-        rows = _arange(sample.shape[0], step)[:, None]
-        far = np.abs(rows - peak_row) > exclude_px
+        rows = _arange(sample.shape[0], step).astype(np.int16)[:, None]
+        far = np.abs(rows - peak_row.astype(np.int16)) > exclude_px
         mask = far.view(np.uint8)
     top = 256 if diff.dtype == np.uint8 else 4096
     hist = cv2.calcHist([sample], [0], mask, [top], [0, top]).ravel()
@@ -417,7 +417,8 @@ def _coarse_to_fine_argmax(s: np.ndarray) -> np.ndarray:
     if nb * _BLOCK < h:
         blocks = np.vstack([blocks, s[nb * _BLOCK :].max(axis=0, keepdims=True)])
     start = argmax0(blocks) * _BLOCK
-    np.minimum(start, h - _BLOCK, out=start)  # the last, short block: overlap the one before
+    if nb * _BLOCK < h:  # the last, short block: overlap the one before
+        np.minimum(start, h - _BLOCK, out=start)
     flat = _arange(_BLOCK, w)[:, None] + (start * w + _arange(w))
     return np.asarray(start + argmax0(s.ravel()[flat]))
 
