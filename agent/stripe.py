@@ -672,8 +672,21 @@ def split_segments(
     np.ndarray
         (W,) int32 labels 0..K-1 in scan order, -1 where no line or dropped.
     """
+    return _label_segments(
+        centers, ~np.isnan(centers), max_jump_px, max_gap_px, min_segment_px
+    )
+
+
+def _label_segments(
+    centers: np.ndarray,
+    valid: np.ndarray,
+    max_jump_px: float,
+    max_gap_px: int,
+    min_segment_px: int,
+) -> np.ndarray:
+    """:func:`split_segments` on the entries where ``valid`` (W,) bool is set."""
     labels = np.full(centers.shape, -1, dtype=np.int32)
-    idx = np.flatnonzero(~np.isnan(centers))
+    idx = np.flatnonzero(valid)
     if idx.size == 0:
         return labels
     c = centers[idx]
@@ -756,7 +769,9 @@ def extract_stripe(
     )
     # the 3-point curvature is too noisy for wide lines: measure those by their area, and
     # centre them by their mass above 20 % of the peak
-    wide = ~(width_px <= config.wide_width_px) & (peak >= threshold)
+    good = peak >= threshold
+    wide = ~(width_px <= config.wide_width_px)
+    wide &= good
     if wide.any():
         wide_raw = raw[:, wide]
         width_px[wide] = _area_width(wide_raw, reach)
@@ -768,20 +783,18 @@ def extract_stripe(
         width_px[saturated] = _area_width(sat_raw, reach)
     centers = np.minimum(np.maximum(row + offset, 0.0), n_prof - 1.0)
 
-    good = (
-        (peak >= threshold)
-        & contained
-        & (width_px >= config.min_width_px)
-        & (width_px <= config.max_width_px)
+    good &= contained
+    good &= width_px >= config.min_width_px
+    good &= width_px <= config.max_width_px
+    labels = _label_segments(
+        centers, good, config.max_jump_px, config.max_gap_px, config.min_segment_px
     )
-    centers[~good] = np.nan
-    labels = split_segments(centers, config.max_jump_px, config.max_gap_px, config.min_segment_px)
-    lost = labels < 0
-    centers[lost] = np.nan
-    width_px[lost] = np.nan
+    found = labels >= 0
+    centers = np.where(found, centers, np.nan)
+    width_px = np.where(found, width_px, np.float32(np.nan))
     if log.isEnabledFor(logging.DEBUG):
         log.debug(
-            "stripe: %d/%d profiles, threshold %.1f", n_lines - int(lost.sum()), n_lines, threshold
+            "stripe: %d/%d profiles, threshold %.1f", int(found.sum()), n_lines, threshold
         )
     return Stripe(
         centers=centers,
