@@ -937,7 +937,8 @@ def fit_laser_plane(
     if rms > settings.max_rms_m:
         raise CalibrationError(
             "laser", f"plane residual RMS {rms * 1e3:.3f} mm > {settings.max_rms_m * 1e3:.3f} mm",
-            "check the target distances and flatness and the camera intrinsics (--camera)",
+            "check the target distances and flatness, and the camera intrinsics (--calibration from the "
+            "intrinsics step)",
         )
     y_l, tilt, roll = plane_to_baseline_tilt(plane)
     # Covariance of (roll, tilt, offset) with n = (sin a, cos a cos t, cos a sin t).
@@ -950,8 +951,9 @@ def fit_laser_plane(
     ])
     dof = max(len(Pi) - 3, 1)
     cov = float(residual[inliers] @ residual[inliers]) / dof * np.linalg.pinv(J.T @ J)
-    # y_L = o / (cos a cos t): propagate through (t, o) at the fitted values.
-    g = np.array([0.0, plane.offset_m * st / (ca * ct**2), 1.0 / (ca * ct)])
+    # y_L = o / (cos a cos t): propagate through (a, t, o) at the fitted values.
+    o = plane.offset_m
+    g = np.array([o * sa / (ca**2 * ct), o * st / (ca * ct**2), 1.0 / (ca * ct)])
     y_std = math.sqrt(max(float(g @ cov @ g), 0.0))
     log.info("plane fit: d %.3f mm, tilt %+.3f deg, roll %+.3f deg, RMS %.3f mm, %.0f%% inliers",
              abs(y_l) * 1e3, math.degrees(tilt), math.degrees(roll), rms * 1e3, 100 * frac)
@@ -973,8 +975,9 @@ def cam2base_corrected(
 
     The true joint angle is ``joint_rad - joint_offset_rad``: the offset is the encoder's zero
     error, what it reads when the joint is truly at zero (the agent's convention: it commands
-    ``q + offset`` to reach ``q``); the hinge axis sits ``hinge_offset_m = (Δx, Δz)`` (base_link, metres) from
-    the nominal ``body.hinge_base`` while the camera's mounting at zero angle is unchanged. The
+    ``q + offset`` to reach ``q``); the hinge axis sits ``hinge_offset_m = (Δx, Δz)`` (base_link,
+    metres) from the nominal ``body.hinge_base`` while the camera's mounting at zero angle is
+    unchanged. The
     joint range is not checked (a reading at the end stop corrected by an offset may pass it).
     """
     dx, dz = _hinge2(hinge_offset_m)

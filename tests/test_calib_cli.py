@@ -188,3 +188,21 @@ def test_board_target_on_the_real_ciclop_pair(ciclop_camera: Path, capsys: pytes
     assert 200 < distance_mm < 350  # the Ciclop board stands ~26 cm from the camera
     n_on_board = int(note.split(", ")[-1].split(" stripe")[0])
     assert n_on_board > 100
+
+
+def test_laser_through_a_distorted_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--calibration supplies the intrinsics; with --sim the robot is rendered through that camera,
+    and the stripe is undistorted before either fit (ignoring distortion costs ~2 mm of baseline)."""
+    from triscan.agent.calibration import Calibration, save_calibration
+    from triscan.agent.optics import CameraModel, ScannerGeometry
+
+    K = np.array([[680.0, 0.0, 316.0], [0.0, 682.0, 243.0], [0.0, 0.0, 1.0]])
+    cam = CameraModel(K, np.array([-0.25, 0.08, 0.001, -0.0005, 0.0]), 640, 480)
+    start = tmp_path / "cam.toml"
+    save_calibration(Calibration.from_geometry(ScannerGeometry.default("rear"), camera=cam,
+                                               intrinsics_method="chessboard"), start)
+    for method in ("plane", "two-distance"):
+        r = run_json(capsys, ["laser", "--sim", "paper_table1", "--robot", "r1", "--calibration", str(start),
+                              "--method", method, "--json", "-q"])
+        assert abs(r["baseline_mm"]["error"]) < 0.5, method
+        assert abs(r["tilt_deg"]["error"]) < 0.1, method

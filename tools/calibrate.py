@@ -55,7 +55,7 @@ from triscan.agent.calib_fit import (
 )
 from triscan.agent.calibration import Calibration, CalibrationFileError, load_calibration, save_calibration
 from triscan.agent.kinematics import RobotBody, base2map, transform_points
-from triscan.agent.optics import ScannerGeometry, triangulate
+from triscan.agent.optics import CameraModel, ScannerGeometry, triangulate
 from triscan.agent.stripe import StripeConfig, extract_stripe
 
 log = logging.getLogger("triscan.tools.calibrate")
@@ -116,14 +116,22 @@ class SimRig:
         Seeds the sensor noise.
     scanner : "front", "rear" or None
         None: the robot's default scanner.
+    body : RobotBody
+        The nominal body (the hinge perturbation moves the true one's).
+    camera : CameraModel, optional
+        Render through this camera (e.g. a calibrated one with distortion) instead of the
+        ideal OV7670; the calibration is then given the same camera.
     """
 
     def __init__(self, scene: Any, robot_id: str, perturbation: Perturbation = Perturbation(), seed: int = 0,
-                 scanner: str | None = None, body: RobotBody = RobotBody()) -> None:
+                 scanner: str | None = None, body: RobotBody = RobotBody(), camera: CameraModel | None = None) -> None:
         spec = scene.robot(robot_id)
         mount = spec.scanner if scanner is None else scanner
         self.scene = scene
+        self.camera = camera
         self.nominal: ScannerGeometry = spec.geometry(mount)
+        if camera is not None:
+            self.nominal = replace(self.nominal, camera=camera)
         self.perturbation = p = perturbation if mount == "rear" else replace(
             perturbation, joint_offset_rad=0.0, hinge_offset_m=(0.0, 0.0))
         nom = self.nominal
@@ -135,6 +143,8 @@ class SimRig:
             laser_height_mm=(nom.camera_height_m - y_true) * 1e3,
         )
         self.truth: ScannerGeometry = self.true_spec.geometry(mount)
+        if camera is not None:
+            self.truth = replace(self.truth, camera=camera)
         self.body = body
         dx, dz = p.hinge_offset_m
         self.true_body = replace(body, hinge_inset_m=body.hinge_inset_m + dx, hinge_height_m=body.hinge_height_m + dz)
@@ -159,7 +169,7 @@ class SimRig:
             wall = ObjectSpec("wall", float(c[0]), float(c[1]), spec.yaw_deg, (thick, 1.2, 0.5), 0.8, "target")
             scene = replace(self.scene, robots=(spec,), objects=(wall,))
             self._renderers[key] = Renderer(scene, spec.id, scanner=self.mount, seed=self.seed + len(self._renderers),
-                                            body=self.true_body)
+                                            body=self.true_body, camera=self.camera)
         return self._renderers[key]
 
     def target_pair(self, distance_m: float) -> Any:
@@ -501,7 +511,7 @@ class _StderrHandler(logging.StreamHandler):
         super().emit(record)
 
 
-def _rig(args: argparse.Namespace) -> SimRig:
+def _rig(args: argparse.Namespace, camera: CameraModel | None = None) -> SimRig:
     from triscan.sim_scenes.scene import load_scene
 
     if not args.robot:
@@ -513,7 +523,7 @@ def _rig(args: argparse.Namespace) -> SimRig:
         pert = Perturbation(args.perturb_baseline_mm * 1e-3, math.radians(args.perturb_tilt_deg),
                             math.radians(args.perturb_joint_deg),
                             (args.perturb_hinge_mm[0] * 1e-3, args.perturb_hinge_mm[1] * 1e-3))
-    rig = SimRig(scene, args.robot, pert, args.seed, args.scanner)
+    rig = SimRig(scene, args.robot, pert, args.seed, args.scanner, camera=camera)
     log.info("sim %s robot %s (%s): true baseline %.3f mm, tilt %+.3f deg, joint offset %+.3f deg "
              "(the calibration knows only the nominal %.3f mm, %+.3f deg)", scene.name, args.robot, rig.mount,
              rig.truth.baseline_m * 1e3, math.degrees(rig.truth.tilt_rad),
@@ -522,11 +532,19 @@ def _rig(args: argparse.Namespace) -> SimRig:
     return rig
 
 
+def _rig_and_base(args: argparse.Namespace) -> tuple[SimRig | None, Calibration]:
+    """The simulated rig (with ``--sim``) and the calibration to start from.
+
+    With ``--sim`` and ``--calibration``, the rig renders through the file's camera.
+    """
+    start = load_calibration(args.calibration) if args.calibration else None
+    if start is not None:
+        log.info("starting from %s (%s)", args.calibration, start.id)
+    rig = _rig(args, start.camera if start is not None else None) if getattr(args, "sim", None) else None
+    return rig, start if start is not None else _base(args, rig)
+
+
 def _base(args: argparse.Namespace, rig: SimRig | None) -> Calibration:
-    if args.calibration:
-        cal = load_calibration(args.calibration)
-        log.info("starting from %s (%s)", args.calibration, cal.id)
-        return cal
     if rig is not None:
         return Calibration.from_geometry(rig.nominal, source=_sim_source(rig))
     return Calibration.from_geometry(ScannerGeometry.default(args.mount or "rear"))
@@ -629,7 +647,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"rejected {name}: {reason}")
     summary = fit.summary()
-    base = _base(args, None)
+    _, base = _rig_and_base(args)
     unc = replace(base.uncertainty, fx_px=fit.std_px["fx"], fy_px=fit.std_px["fy"], cx_px=fit.std_px["cx"],
                   cy_px=fit.std_px["cy"])
     cal = base.updated(camera=fit.camera, intrinsics_method="charuco" if args.charuco else "chessboard",
@@ -653,8 +671,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
 
 
 def _run_laser(args: argparse.Namespace) -> int:
-    rig = _rig(args) if args.sim else None
-    base = _base(args, rig)
+    rig, base = _rig_and_base(args)
     cfg = replace(CALIBRATION_STRIPE, channel=args.channel, vertical=args.vertical)
     if rig is not None:
         default = DEFAULT_TWO_DISTANCES_MM if args.method == "two-distance" else DEFAULT_PLANE_DISTANCES_MM
@@ -700,8 +717,7 @@ def _run_laser(args: argparse.Namespace) -> int:
 
 
 def _run_joint(args: argparse.Namespace) -> int:
-    rig = _rig(args) if args.sim else None
-    base = _base(args, rig)
+    rig, base = _rig_and_base(args)
     if base.mount != "rear":
         raise SystemExit("triscan-calibrate joint: only the rear scanner has a bending joint")
     settings = JointFitSettings(fit_hinge=args.fit_hinge)
