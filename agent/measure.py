@@ -43,6 +43,10 @@ class MeasureConfig:
         A depth step larger than this (relative to the distance) splits a face.
     min_gap_m : float
         Narrowest gateway or hole reported.
+    min_front_angle_rad : float
+        Faces at least this steep to the optical axis bound gateways (sides seen past a front do not).
+    gateway_edge_margin_m : float
+        Raised points this close to a gateway's edges belong to its sides, not inside it.
     """
 
     floor_tolerance_m: float = 0.006
@@ -50,6 +54,8 @@ class MeasureConfig:
     max_depth_jump_m: float = 0.010
     max_depth_jump_rel: float = 0.04
     min_gap_m: float = 0.002
+    min_front_angle_rad: float = math.radians(45.0)
+    gateway_edge_margin_m: float = 0.002
 
 
 @dataclass(frozen=True)
@@ -207,7 +213,7 @@ def measure_profile(
     runs = _runs(index, kind, labels, P_cam[:, 2], config)
     faces = [_face(P_cam, P_base, s, e, index) for (k, s, e) in runs if k == 1 and e - s >= config.min_face_points]
     faces.sort(key=lambda f: -f.left_m)
-    gateways = _gateways(faces, P_base, kind, config)
+    gateways = _gateways(faces, P_base, P_cam, kind, config)
     holes = _holes(runs, P_base, P_cam, kind, config)
     return Measurement(index, P_cam, P_base, kind, faces, gateways, holes)
 
@@ -252,17 +258,27 @@ def _face(P_cam: np.ndarray, P_base: np.ndarray, s: int, e: int, index: np.ndarr
     )
 
 
-def _gateways(faces: list[Face], P_base: np.ndarray, kind: np.ndarray, config: MeasureConfig) -> list[Gap]:
-    """Gaps between laterally neighbouring faces (faces sorted left to right), equation (5)."""
+def _gateways(faces: list[Face], P_base: np.ndarray, P_cam: np.ndarray, kind: np.ndarray,
+              config: MeasureConfig) -> list[Gap]:
+    """Openings between two faces that face the camera: the lateral gap of equation (5).
+
+    Two faces ``a`` (left) and ``b`` (right) bound a gateway when they do not overlap laterally
+    and everything raised seen between them is farther than both (the view passes through the
+    opening), as the paper's objects A and B with C seen behind them. Faces nearly parallel to
+    the optical axis (an object's side seen past its front) bound no gateway.
+    """
     out = []
-    y = P_base[:, 1]
-    for a, b in itertools.pairwise(faces):
+    fronts = sorted((f for f in faces if f.angle_rad >= config.min_front_angle_rad), key=lambda f: -f.left_m)
+    y, z = P_base[:, 1], P_cam[:, 2]
+    raised = kind == 1
+    margin = config.gateway_edge_margin_m
+    for a, b in itertools.combinations(fronts, 2):
         gap_left, gap_right = a.right_m, b.left_m
         if gap_left - gap_right < config.min_gap_m:
             continue
-        # A real opening: no raised point seen inside the gap (the view goes past the faces).
-        inside = (y < gap_left - 1e-4) & (y > gap_right + 1e-4) & (kind == 1)
-        if np.any(inside):
+        far = max(a.distance_m, b.distance_m)
+        inside = raised & (y < gap_left - margin) & (y > gap_right + margin)
+        if np.any(z[inside] < far - config.max_depth_jump_m):
             continue
         out.append(Gap(gap_left, gap_right, 0.5 * (a.distance_m + b.distance_m)))
     return out

@@ -123,3 +123,18 @@ def test_no_line_measures_nothing() -> None:
                    np.full(W, -1, np.int32), np.zeros(W, bool), "columns", (W, H))
     m = measure_profile(empty, g)
     assert m.faces == [] and m.gateways == [] and m.holes == [] and m.P_base.shape == (0, 3)
+
+
+def test_gateway_with_a_farther_object_seen_through_it() -> None:
+    """The paper's A and B with C behind them: A-B is a gateway; A-D is not (C stands nearer than D)."""
+    g = ScannerGeometry.default("rear")
+    # Rear camera: camera x right is base +y (left). Faces as (x0, x1, depth) in the camera frame.
+    faces = {"A": (0.0175, 0.045, 0.101), "B": (-0.050, -0.0175, 0.122), "C": (-0.005, 0.030, 0.196),
+             "D": (-0.055, -0.015, 0.390)}
+    pts = [dense_face(g, x0, x1, z) for (x0, x1, z) in faces.values()]
+    seg = np.concatenate([np.full(len(p), i) for i, p in enumerate(pts)])
+    m = measure_profile(stripe_of(g, np.concatenate(pts), seg), g)
+    widths = sorted(round(1e3 * gw.width_m) for gw in m.gateways)
+    assert 35 in widths or 34 in widths or 36 in widths  # A-B, with C seen between them
+    assert any(abs(1e3 * gw.width_m - 10.0) <= 1.5 for gw in m.gateways)  # C-D
+    assert all(1e3 * gw.width_m < 40 for gw in m.gateways)  # not A-D (C stands nearer than D)
