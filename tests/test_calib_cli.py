@@ -206,3 +206,19 @@ def test_laser_through_a_distorted_camera(tmp_path: Path, capsys: pytest.Capture
                               "--method", method, "--json", "-q"])
         assert abs(r["baseline_mm"]["error"]) < 0.5, method
         assert abs(r["tilt_deg"]["error"]) < 0.1, method
+
+
+def test_laser_refuses_the_wrong_mounting(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Images of the rear scanner calibrated as a front one: the laser is above the camera, refused."""
+    from triscan.sim_scenes.scene import load_scene
+
+    rig = SimRig(load_scene("paper_table1"), "r1", seed=2)
+    files, dists = [], ["120", "200", "300"]
+    for d in dists:
+        fp = rig.target_pair(float(d) * 1e-3)
+        for tag, img in (("on", fp.on), ("off", fp.off)):
+            p = tmp_path / f"t{d}_{tag}.png"
+            cv2.imwrite(str(p), img)
+            files.append(str(p))
+    assert main(["laser", *files, "--distances-mm", *dists, "--mount", "front", "-q"]) == 3
+    assert "which is the rear mounting" in capsys.readouterr().err

@@ -231,6 +231,7 @@ def laser_step(base: Calibration, method: str, distances_m: Sequence[float], uvs
         rms = float(np.sqrt(np.mean(tf.residual_m**2))) / focal * float(np.mean(distances_m))
         cal = base.updated(plane_cam=tf.plane_cam(), laser_method="two-distance", laser_rms_m=rms,
                            uncertainty=unc, source=source or base.source)
+        _check_mount(cal)
         return LaserResult(method, tf, cal)
     if method == "plane":
         views = [TargetView.facing(d, uv) for d, uv in zip(distances_m, uvs, strict=True)]
@@ -246,7 +247,20 @@ def laser_plane_step(base: Calibration, views: Sequence[TargetView],
                   plane_offset_m=pf.offset_std_m)
     cal = base.updated(plane_cam=pf.plane_cam, laser_method="plane", laser_rms_m=pf.rms_m, uncertainty=unc,
                        source=source or base.source)
+    _check_mount(cal)
     return LaserResult("plane", pf, cal)
+
+
+def _check_mount(cal: Calibration) -> None:
+    """Refuse a laser found on the wrong side of the camera for the calibration's mounting."""
+    side = "below" if cal.laser_offset_m > 0 else "above"
+    if (cal.laser_offset_m > 0) != (cal.mount == "front"):
+        other = "front" if cal.mount == "rear" else "rear"
+        raise CalibrationError(
+            "laser", f"the fitted laser exit is {abs(cal.laser_offset_m) * 1e3:.1f} mm {side} the camera, "
+            f"which is the {other} mounting, but the calibration is for the {cal.mount} scanner",
+            f"pass --mount {other} (or a --calibration of that scanner), or check the distances' order",
+        )
 
 
 def board_target_view(camera: Any, on: np.ndarray, off: np.ndarray, board: tuple[int, int], square_m: float,
