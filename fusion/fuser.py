@@ -312,6 +312,9 @@ class Fuser:
         self.counters = FusionCounters()
         self._lock = threading.RLock()
         self._checkpoint_lock = threading.Lock()
+        self._align_lock = threading.Lock()
+        self._aligned_tag: tuple[int, ...] = ()
+        self._swept = False
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
@@ -389,6 +392,7 @@ class Fuser:
                 return
             tr.sweeps += 1
             self.align_wanted = True
+            self._swept = True
 
     def set_alive(self, robot_id: str, alive: bool) -> None:
         """Record a robot's presence (liveliness); unknown robots are remembered when they publish."""
@@ -404,22 +408,38 @@ class Fuser:
 
         The anchor is the robot that saw the most raised surface (its odometry defines the map;
         ties go to the smaller id, so the choice is deterministic); each other robot is aligned,
-        in order of how much it saw, against the robots already placed, twice round. Only raised
+        in order of how much it saw, against the robots already placed, twice round, each from its
+        odometry (so the result depends on the maps alone, not on when it ran). Only raised
         voxels on near-vertical surfaces take part (:func:`vertical_surfaces`): the floor and
         box tops pin height, roll and pitch but say nothing about x, y and yaw, and would swamp
         the fit. Each alignment runs coarse (``align_max_dist_m``) then fine
         (``align_refine_dist_m``) and must pass :meth:`_plausible`.
         """
+        with self._align_lock:
+            self._realign()
+
+    def alignment_stale(self) -> bool:
+        """Whether a sweep ended, or a map changed after a sweep ended, since the last alignment."""
+        with self._lock:
+            return self.align_wanted or (self._swept and self._maps_tag() != self._aligned_tag)
+
+    def _maps_tag(self) -> tuple[int, ...]:
+        return tuple(r.map_version for r in sorted(self.robots.values(), key=lambda r: r.index))
+
+    def _realign(self) -> None:
         s = self.settings
         with self._lock:
             self.align_wanted = False
+            self._aligned_tag = self._maps_tag()
             if not s.align:
                 for r in self.robots.values():
                     r.settled = True
                 return
             raised = {r.robot_id: raised_points(r.voxmap.centroids(), s.align_min_height_m)
                       for r in self.robots.values() if len(r.voxmap)}
-            corrections = {rid: self.robots[rid].correction.copy() for rid in raised}
+            # from odometry each time: the corrections are a function of the maps alone, so a replay
+            # of a recording gives the live service's map
+            corrections = {rid: np.eye(4) for rid in raised}
         if not raised:
             return
         order = sorted(raised, key=lambda rid: (-len(raised[rid]), rid))
@@ -650,6 +670,7 @@ class Fuser:
                 if hasattr(fuser.counters, k):
                     setattr(fuser.counters, k, int(v))
             fuser._generation = int(meta.get("generation", 0))
+            fuser._swept = any(r.sweeps for r in fuser.robots.values())
         except CheckpointError:
             raise
         except FileNotFoundError as exc:

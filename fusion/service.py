@@ -26,7 +26,7 @@ import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -59,45 +59,65 @@ def wire_obstacles(obstacles: Iterable[Obstacle]) -> tuple[WireObstacle, ...]:
 
 @dataclass
 class LatencyStats:
-    """Arrival → updated summary latencies, seconds (the last 10,000)."""
+    """Arrival → updated summary latencies, seconds (the last 100,000)."""
 
-    samples: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
+    samples: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def percentile_ms(self, q: float) -> float:
+        """The ``q``-th percentile (0..100) of the latencies, ms; NaN without samples."""
         if not self.samples:
             return float("nan")
         s = sorted(self.samples)
         return 1e3 * s[min(len(s) - 1, round(q / 100 * (len(s) - 1)))]
 
 
+SummaryCallback = Callable[[list[Obstacle]], None]
+
+
 class FusionEngine:
-    """Ordered ingest of encoded messages into a Fuser, plus summary upkeep; no Zenoh.
+    """Ordered ingest of encoded messages into a Fuser, alignment and summary upkeep; no Zenoh.
 
     ``submit(key, payload)`` may be called from any thread (a Zenoh callback); a single worker
-    decodes and applies messages in arrival order. The replay and the service share it.
+    thread decodes, checks (:class:`~triscan.protocol.receiver.Receiver`: malformed messages are
+    counted and logged, never raised), records (``recorder``) and applies messages in arrival
+    order. An align thread runs :meth:`Fuser.realign` after sweeps end. With ``on_summary`` a
+    summary thread recomputes the obstacle summary whenever the map changed (at most every
+    ``summary_period_s``) and hands it to ``on_summary``; it also records the latency from each
+    Profile's arrival to the summary that includes it. The replay, the benchmark and the service
+    share this class.
     """
 
-    def __init__(self, fuser: Fuser, recorder: Any | None = None) -> None:
+    def __init__(self, fuser: Fuser, recorder: Any | None = None, *, on_summary: SummaryCallback | None = None,
+                 align_in_background: bool = True, queue_size: int = 100_000) -> None:
         self.fuser = fuser
         self.recorder = recorder
         self.receiver = Receiver(None, "triscan/**", self._on_message)
         self.latency = LatencyStats()
-        self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=100_000)
+        self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=queue_size)
         self._pending_arrivals: list[float] = []
         self._lock = threading.Lock()
+        self._idle = threading.Condition()
+        self._in_flight = 0
         self._arrival = 0.0
         self._align_event = threading.Event()
         self._closing = threading.Event()
-        self._aligner = threading.Thread(target=self._align_loop, name="fusion-align", daemon=True)
-        self._aligner.start()
-        self._worker = threading.Thread(target=self._work, name="fusion-ingest", daemon=True)
-        self._idle = threading.Event()
-        self._idle.set()
-        self._worker.start()
+        self._on_summary = on_summary
+        self._threads = [threading.Thread(target=self._work, name="fusion-ingest", daemon=True)]
+        if align_in_background:
+            self._threads.append(threading.Thread(target=self._align_loop, name="fusion-align", daemon=True))
+        if on_summary is not None:
+            self._threads.append(threading.Thread(target=self._summary_loop, name="fusion-summary", daemon=True))
+        for t in self._threads:
+            t.start()
 
-    def submit(self, key: str, payload: bytes) -> None:
-        self._idle.clear()
-        self._queue.put((key, payload, time.monotonic()))
+    def submit(self, key: str, payload: bytes, arrival: float | None = None) -> None:
+        """Queue one encoded message received on ``key`` (blocks while the queue is full).
+
+        ``arrival`` is its arrival time on the ``time.monotonic()`` clock (now by default).
+        """
+        with self._idle:
+            self._in_flight += 1
+        self._queue.put((key, payload, time.monotonic() if arrival is None else arrival))
 
     def _work(self) -> None:
         while True:
@@ -105,15 +125,19 @@ class FusionEngine:
             if item is None:
                 return
             key, payload, arrival = item
-            if self.recorder is not None:
-                try:
-                    self.recorder.append(key, payload)
-                except Exception as exc:
-                    log.error("recording failed: %s", exc)
-            self._arrival = arrival
-            self.receiver.handle(key, payload)
-            if self._queue.empty():
-                self._idle.set()
+            try:
+                if self.recorder is not None:
+                    try:
+                        self.recorder.append(key, payload)
+                    except Exception as exc:
+                        log.error("recording failed: %s", exc)
+                self._arrival = arrival
+                self.receiver.handle(key, payload)
+            finally:
+                with self._idle:
+                    self._in_flight -= 1
+                    if self._in_flight == 0:
+                        self._idle.notify_all()
 
     def _on_message(self, parts: Any, msg: Any) -> None:
         if isinstance(msg, Profile):
@@ -134,14 +158,28 @@ class FusionEngine:
             except Exception:
                 log.exception("alignment failed")
 
+    def _summary_loop(self) -> None:
+        assert self._on_summary is not None
+        period = self.fuser.settings.summary_period_s
+        last = -1
+        while not self._closing.wait(period):
+            if self.fuser.version == last:
+                continue
+            last = self.fuser.version
+            try:
+                self._on_summary(self.update_summary())
+            except Exception:
+                log.exception("summary failed")
+
     def align_now(self) -> None:
-        """Run the alignment in the caller's thread (replays, exports)."""
-        if self.fuser.align_wanted:
+        """Run the alignment in the caller's thread if it is out of date (replays, exports)."""
+        if self.fuser.alignment_stale():
             self.fuser.realign()
 
     def wait_idle(self, timeout_s: float) -> bool:
-        """Wait until every submitted message has been applied."""
-        return self._idle.wait(timeout_s)
+        """Wait until every submitted message has been applied; False on timeout."""
+        with self._idle:
+            return self._idle.wait_for(lambda: self._in_flight == 0, timeout_s)
 
     def update_summary(self) -> list[Obstacle]:
         """Recompute the summary if the map changed; records arrival → summary latencies."""
@@ -152,24 +190,45 @@ class FusionEngine:
         self.latency.samples.extend(now - a for a in arrivals)
         return obstacles
 
+    def rejected(self) -> int:
+        """Messages refused: undecodable or off-key (Receiver), failing in the handler, or unplaceable."""
+        st = self.receiver.stats()
+        return st.rejected + st.handler_errors + self.fuser.counters.rejected
+
     def close(self) -> None:
+        """Apply what is queued, stop the threads and close the recorder."""
         self._queue.put(None)
-        self._worker.join(timeout=10)
         self._closing.set()
-        self._aligner.join(timeout=30)
+        for t in self._threads:
+            t.join(timeout=60)
         if self.recorder is not None:
             self.recorder.close()
 
 
 class FusionService:
-    """The Zenoh side: router session, subscriptions, liveliness, queryables, publications."""
+    """The Zenoh side: subscriptions, liveliness, queryables, publications, checkpoints.
 
-    def __init__(self, engine: FusionEngine, session: Any, settings: FusionSettings,
-                 state_dir: Path | None = None, out_dir: Path | None = None) -> None:
+    Parameters
+    ----------
+    fuser : Fuser
+        The map (fresh or restored).
+    session : zenoh.Session
+        An open session (the service's router); closed by the caller.
+    settings : FusionSettings
+        Fleet, periods.
+    state_dir : pathlib.Path, optional
+        Checkpoint here every ``checkpoint_period_s`` and on :meth:`close`.
+    out_dir : pathlib.Path, optional
+        Default directory of the ``fusion/export`` queryable.
+    recorder : Recorder, optional
+        Records every incoming message (MCAP).
+    """
+
+    def __init__(self, fuser: Fuser, session: Any, settings: FusionSettings, state_dir: Path | None = None,
+                 out_dir: Path | None = None, recorder: Any | None = None) -> None:
         from triscan.protocol.session import data_publisher, watch_alive
 
-        self.engine = engine
-        self.fuser = engine.fuser
+        self.fuser = fuser
         self.session = session
         self.settings = settings
         self.state_dir = state_dir
@@ -178,22 +237,25 @@ class FusionService:
         self._stop = threading.Event()
         self._started = time.monotonic()
         self._alive: set[str] = set()
+        self._alive_lock = threading.Lock()
         self._summary_seq = 0
         self._last_published: list[dict[str, Any]] | None = None
+        self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
+        self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
+        self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary)
         self._subs = [
             session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
             session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
         ]
         self._alive_sub = watch_alive(session, fleet, self._on_alive)
-        self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
-        self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
         self._queryables = [
             session.declare_queryable(keys.fusion_key(fleet, "cloud"), self._on_cloud_query),
-            session.declare_queryable(keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export",
-                                      self._on_export_query),
+            session.declare_queryable(export_key(fleet), self._on_export_query),
         ]
-        self._threads = [threading.Thread(target=self._summary_loop, name="summary", daemon=True),
-                         threading.Thread(target=self._status_loop, name="fusion-status", daemon=True)]
+        self._threads = [threading.Thread(target=self._status_loop, name="fusion-status", daemon=True)]
+        if state_dir is not None:
+            self._threads.append(threading.Thread(target=self._checkpoint_loop, name="fusion-checkpoint",
+                                                  daemon=True))
         for t in self._threads:
             t.start()
         log.info("fusion service for fleet %r up", fleet)
@@ -202,39 +264,34 @@ class FusionService:
         self.engine.submit(str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_alive(self, robot: str, alive: bool) -> None:
-        (self._alive.add if alive else self._alive.discard)(robot)
+        with self._alive_lock:
+            (self._alive.add if alive else self._alive.discard)(robot)
+        self.fuser.set_alive(robot, alive)
 
-    def _summary_loop(self) -> None:
-        last_checkpoint = time.monotonic()
-        while not self._stop.wait(self.settings.summary_period_s):
-            try:
-                self.publish_summary()
-            except Exception:
-                log.exception("summary failed")
-            if self.state_dir and time.monotonic() - last_checkpoint > self.settings.checkpoint_period_s:
-                last_checkpoint = time.monotonic()
-                try:
-                    self.fuser.checkpoint(self.state_dir)
-                except OSError as exc:
-                    log.error("checkpoint to %s failed: %s", self.state_dir, exc)
+    @property
+    def robots_alive(self) -> tuple[str, ...]:
+        """Robots whose liveliness token is present, sorted."""
+        with self._alive_lock:
+            return tuple(sorted(self._alive))
 
-    def publish_summary(self) -> None:
-        obstacles = self.engine.update_summary()
+    def _publish_summary(self, obstacles: list[Obstacle]) -> None:
         dicts = [o.to_dict() for o in obstacles]
-        if dicts != self._last_published:
-            self._last_published = dicts
-            self._summary_seq += 1
-            msg = ObstacleSummary(fleet=self.settings.fleet, seq=self._summary_seq, time_ns=time.time_ns(),
-                                  obstacles=wire_obstacles(obstacles))
-            self._obstacles_pub.put(encode(msg))
-            log.info("obstacles: %d (summary %d)", len(obstacles), self._summary_seq)
+        if dicts == self._last_published:
+            return
+        self._last_published = dicts
+        self._summary_seq += 1
+        msg = ObstacleSummary(fleet=self.settings.fleet, seq=self._summary_seq, time_ns=time.time_ns(),
+                              obstacles=wire_obstacles(obstacles))
+        self._obstacles_pub.put(encode(msg))
+        log.info("obstacles: %d (summary %d)", len(obstacles), self._summary_seq)
 
     def status(self) -> FusionStatus:
-        c, st = self.fuser.counters, self.engine.receiver.stats()
+        """The service's FusionStatus now."""
+        c = self.fuser.counters
         return FusionStatus(
             fleet=self.settings.fleet, time_ns=time.time_ns(), uptime_s=time.monotonic() - self._started,
-            robots_alive=tuple(sorted(self._alive)), profiles_accepted=c.profiles,
-            profiles_rejected=st.rejected, profiles_duplicate=c.duplicates, points_received=c.points,
+            robots_alive=self.robots_alive, profiles_accepted=c.profiles,
+            profiles_rejected=self.engine.rejected(), profiles_duplicate=c.duplicates, points_received=c.points,
             voxels=len(self.fuser.fused()[0]), obstacles=len(self.fuser.obstacles()),
         )
 
@@ -245,17 +302,17 @@ class FusionService:
             except Exception as exc:
                 log.warning("status not published: %s", exc)
 
+    def _checkpoint_loop(self) -> None:
+        assert self.state_dir is not None
+        while not self._stop.wait(self.settings.checkpoint_period_s):
+            try:
+                self.fuser.checkpoint(self.state_dir)
+            except OSError as exc:
+                log.error("checkpoint to %s failed: %s", self.state_dir, exc)
+
     def _on_cloud_query(self, query: Any) -> None:
         try:
-            with tempfile.TemporaryDirectory() as tmp:
-                from triscan.fusion.export import write_ply
-
-                c, n, m = self.fuser.fused()
-                from triscan.fusion.fuser import first_robot
-
-                path = write_ply(Path(tmp) / "cloud.ply", c, None, first_robot(m), self.fuser.robot_ids,
-                                 extra={"count": n})
-                query.reply(str(query.key_expr), path.read_bytes())
+            query.reply(str(query.key_expr), cloud_ply_bytes(self.fuser))
         except Exception as exc:
             log.exception("cloud query failed")
             query.reply_err(str(exc))
@@ -272,18 +329,41 @@ class FusionService:
             log.exception("export query failed")
             query.reply_err(str(exc))
 
-    def stop(self) -> None:
-        self._stop.set()
-
     def close(self) -> None:
+        """Undeclare everything, apply what is queued, stop the engine, checkpoint once more."""
         self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5)
-        for entity in (*self._subs, self._alive_sub, *self._queryables, self._obstacles_pub, self._status_pub):
+        for entity in (*self._subs, self._alive_sub, *self._queryables):
             try:
                 entity.undeclare()
             except Exception as exc:
                 log.debug("undeclare: %s", exc)
+        for t in self._threads:
+            t.join(timeout=30)
+        self.engine.wait_idle(30.0)
+        self.engine.close()
+        for entity in (self._obstacles_pub, self._status_pub):
+            try:
+                entity.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        if self.state_dir is not None:
+            self.fuser.checkpoint(self.state_dir)
+
+
+def export_key(fleet: str) -> str:
+    """``triscan/<fleet>/fusion/export``: the export queryable (``?out=DIR[;color_by=robot|obstacle]``)."""
+    return keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export"
+
+
+def cloud_ply_bytes(fuser: Fuser) -> bytes:
+    """The fused cloud as binary PLY bytes: x, y, z, colour and ``robot`` (index) per voxel, ``count``."""
+    from triscan.fusion.export import write_ply
+    from triscan.fusion.fuser import first_robot
+
+    c, n, m = fuser.fused()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_ply(Path(tmp) / "cloud.ply", c, None, first_robot(m), fuser.robot_ids, extra={"count": n})
+        return path.read_bytes()
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -325,8 +405,11 @@ def settings_from(args: argparse.Namespace) -> FusionSettings:
 
 
 def serve(argv: list[str]) -> int:
+    """``triscan-fusion [serve]``: run the service until SIGINT/SIGTERM; 0 on a clean stop, 2 on bad input."""
     args = build_parser().parse_args(argv)
     _logging(args)
+    import zenoh
+
     from triscan.protocol.session import open_session, settings_from_args
 
     try:
@@ -336,7 +419,7 @@ def serve(argv: list[str]) -> int:
             from dataclasses import replace
 
             zs = replace(zs, listen=(args.listen_default,))
-        if (args.state / "state.json").exists() if args.state else False:
+        if args.state and (args.state / "state.json").exists():
             fuser = Fuser.restore(args.state, settings)
         else:
             fuser = Fuser(settings)
@@ -344,9 +427,17 @@ def serve(argv: list[str]) -> int:
         if args.record:
             from triscan.fusion.recording import Recorder
 
-            recorder = Recorder(args.record, overwrite=True)
+            recorder = Recorder(args.record, overwrite=True, metadata={"fleet": settings.fleet})
     except (ValueError, TriscanError, OSError) as exc:
         print(f"triscan-fusion: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or args.state
+    try:
+        session = open_session(zs)
+    except zenoh.ZError as exc:
+        print(f"triscan-fusion: cannot open the Zenoh router on {', '.join(zs.listen)}: {exc}", file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
         return 2
     stop = threading.Event()
 
@@ -354,25 +445,22 @@ def serve(argv: list[str]) -> int:
         log.info("signal %d: shutting down", signum)
         stop.set()
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    engine = FusionEngine(fuser, recorder)
-    out = args.out or args.state
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(zs) as session:
-            service = FusionService(engine, session, settings, args.state, out)
-            print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet})", flush=True)
-            try:
-                while not stop.wait(0.2):
-                    pass
-            finally:
-                service.close()
-                engine.wait_idle(10.0)
+        service = FusionService(fuser, session, settings, args.state, out, recorder)
+        print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet})", flush=True)
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            service.close()
     finally:
-        engine.close()
-    if args.state:
-        fuser.checkpoint(args.state)
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if out:
+        if fuser.alignment_stale():
+            fuser.realign()
         paths = fuser.export(out)
         print(f"triscan-fusion: exported {', '.join(str(p) for p in paths.values())}", flush=True)
     return 0
@@ -398,11 +486,14 @@ def export_cmd(argv: list[str]) -> int:
 
 
 def replay(path: Path, settings: FusionSettings, *, strict: bool = False) -> tuple[Fuser, FusionEngine, int]:
-    """Run a recording through a fresh Fuser; returns (fuser, engine, messages)."""
+    """Run a recording through a fresh Fuser, in order, then align; returns (fuser, engine, messages).
+
+    The engine is left open (its counters are read afterwards); close it.
+    """
     from triscan.fusion.recording import iter_recording
 
     fuser = Fuser(settings)
-    engine = FusionEngine(fuser)
+    engine = FusionEngine(fuser, align_in_background=False)
     n = 0
     for key, _t_ns, payload in iter_recording(path, strict=strict):
         engine.submit(key, payload)
@@ -425,6 +516,7 @@ def replay_cmd(argv: list[str]) -> int:
         fuser, engine, n = replay(args.file, settings_from(args))
         obstacles = engine.update_summary()
         engine.close()
+        rejected = engine.rejected()
         dt = time.perf_counter() - t0
         if args.out:
             fuser.export(args.out)
@@ -432,7 +524,7 @@ def replay_cmd(argv: list[str]) -> int:
         print(f"triscan-fusion replay: {exc}", file=sys.stderr)
         return 2
     summary = {"messages": n, "profiles": fuser.counters.profiles, "points": fuser.counters.points,
-               "duplicates": fuser.counters.duplicates, "rejected": engine.receiver.stats().rejected,
+               "duplicates": fuser.counters.duplicates, "rejected": rejected,
                "obstacles": [o.to_dict() for o in obstacles], "seconds": round(dt, 3)}
     if args.json:
         print(json.dumps(summary))

@@ -1,0 +1,370 @@
+"""triscan-fusion over real Zenoh: an embedded router on 127.0.0.1 (multicast off), real clients.
+
+In-process: one service with its router, a client that publishes two synthetic robots' sweeps
+(boxes on a floor), duplicates and malformed messages, holds liveliness tokens, queries the cloud
+and the export, and listens to the summaries and the status. As subprocesses (``python -m
+triscan.fusion.service``): SIGTERM exports and exits 0, a restart on the same ``--state`` restores
+the same voxels and keeps dropping duplicates, ``--record`` + ``triscan-fusion replay`` gives the
+live map, a corrupt checkpoint exits 2 with a message.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from triscan.fusion.export import read_ply
+from triscan.fusion.fuser import Fuser, FusionSettings
+from triscan.fusion.obstacles import JSON_KEYS
+from triscan.fusion.service import FusionService, export_key, main
+from triscan.protocol import FusionStatus, ObstacleSummary, decode, encode, keys
+from triscan.protocol.session import (
+    client_config,
+    data_publisher,
+    declare_alive,
+    local_endpoint,
+    open_session,
+    router_config,
+    wait_for_subscribers,
+)
+from triscan.tools.bench_fusion import Box, ScanSettings, SweepOf, SyntheticRobot, SyntheticScene, sweep
+
+FLEET = "t"
+SCENE = SyntheticScene((Box(0.35, 0.05, 0.08, 0.12, 0.08, 0.3), Box(0.45, -0.15, 0.10, 0.06, 0.12, -0.5),
+                        Box(0.22, -0.06, 0.07, 0.07, 0.06, 0.9)))
+SCAN = ScanSettings(profiles=30, points=400)
+
+
+def _wait(predicate: Callable[[], object], timeout_s: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return bool(predicate())
+
+
+@pytest.fixture(scope="module")
+def sweeps() -> list[SweepOf]:
+    rng = np.random.default_rng(11)
+    robots = [SyntheticRobot("r1", 0.0, 0.0, 0.0, boot_id=1),
+              SyntheticRobot("r2", 0.03, 0.10, -0.2, (0.012, -0.009, math.radians(1.5)), boot_id=2)]
+    return [sweep(SCENE, r, rng, SCAN) for r in robots]
+
+
+class Client:
+    """A robot-side Zenoh client: publishes what a robot would, and what a broken one might."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.session = open_session(client_config([endpoint]))
+        self._pubs: dict[str, Any] = {}
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = data_publisher(self.session, key)
+            assert wait_for_subscribers(pub, 10.0), f"no subscriber on {key}"
+        pub.put(payload)
+
+    def publish(self, sw: SweepOf, profiles: slice = slice(None), done: bool = True) -> None:
+        rid = sw.robot.robot_id
+        for p in sw.profiles[profiles]:
+            self.put(keys.profile_key(FLEET, rid), encode(p))
+        if done and sw.done is not None:
+            self.put(keys.sweep_key(FLEET, rid), encode(sw.done))
+
+    def get(self, selector: str, timeout_s: float = 60.0) -> bytes:
+        for reply in self.session.get(selector, timeout=timeout_s):
+            if reply.ok is not None:
+                return bytes(reply.ok.payload.to_bytes())
+            raise AssertionError(reply.err.payload.to_bytes().decode(errors="replace"))
+        raise AssertionError(f"no reply to {selector}")
+
+    def close(self) -> None:
+        for p in self._pubs.values():
+            p.undeclare()
+        self.session.close()
+
+
+# ----------------------------------------------------------------------------- in-process service
+
+
+class Live:
+    """The in-process service after the client published everything."""
+
+    def __init__(self, service: FusionService, client: Client, summaries: list[ObstacleSummary],
+                 statuses: list[FusionStatus], n_profiles: int, endpoint: str) -> None:
+        self.service, self.client, self.summaries, self.statuses = service, client, summaries, statuses
+        self.n_profiles, self.endpoint = n_profiles, endpoint
+
+
+@pytest.fixture(scope="module")
+def live(sweeps: list[SweepOf]) -> Iterator[Live]:
+    ep = local_endpoint()
+    settings = FusionSettings(fleet=FLEET)
+    with open_session(router_config([ep])) as router:
+        service = FusionService(Fuser(settings), router, settings)
+        client = Client(ep)
+        summaries: list[ObstacleSummary] = []
+        statuses: list[FusionStatus] = []
+        lock = threading.Lock()
+
+        def collect(into: list[Any]) -> Callable[[Any], None]:
+            def cb(sample: Any) -> None:
+                with lock:
+                    into.append(decode(sample.payload.to_bytes()))
+            return cb
+
+        subs = [client.session.declare_subscriber(keys.fusion_key(FLEET, "obstacles"), collect(summaries)),
+                client.session.declare_subscriber(keys.fusion_key(FLEET, "status"), collect(statuses))]
+        tokens = [declare_alive(client.session, FLEET, "r1"), declare_alive(client.session, FLEET, "r2")]
+        assert _wait(lambda: service.robots_alive == ("r1", "r2"))
+        tokens[1].undeclare()
+        assert _wait(lambda: service.robots_alive == ("r1",))
+        for sw in sweeps:
+            client.publish(sw)
+        n = sum(len(sw.profiles) for sw in sweeps)
+        # duplicates: a spool re-sent after a crash
+        client.publish(sweeps[0], slice(0, 5), done=False)
+        # malformed: garbage bytes, and a Profile of r1 on r2's key
+        client.put(keys.profile_key(FLEET, "r1"), b"\x00garbage")
+        client.put(keys.profile_key(FLEET, "r2"), encode(sweeps[0].profiles[0]))
+        assert _wait(lambda: service.fuser.counters.duplicates == 5 and service.engine.rejected() == 2)
+        assert service.engine.wait_idle(30)
+        try:
+            yield Live(service, client, summaries, statuses, n, ep)
+        finally:
+            for s in subs:
+                s.undeclare()
+            tokens[0].undeclare()
+            client.close()
+            service.close()
+
+
+def test_map_fills_and_duplicates_and_malformed_are_counted(live: Live) -> None:
+    c = live.service.fuser.counters
+    assert c.profiles == live.n_profiles
+    assert c.duplicates == 5
+    assert live.service.engine.receiver.stats().rejected == 2
+    assert live.service.fuser.counters.points == sum(
+        r.points for r in live.service.fuser.robots.values())
+    voxels = len(live.service.fuser.fused()[0])
+    assert 1000 < voxels < c.points
+    assert set(live.service.fuser.robot_ids) == {"r1", "r2"}
+
+
+def test_status_is_published_with_the_counters(live: Live) -> None:
+    def latest() -> FusionStatus | None:
+        return live.statuses[-1] if live.statuses else None
+
+    assert _wait(lambda: (s := latest()) is not None and s.profiles_accepted == live.n_profiles, 10)
+    s = latest()
+    assert s is not None
+    assert s.fleet == FLEET and s.robots_alive == ("r1",)
+    assert s.profiles_duplicate == 5 and s.profiles_rejected == 2
+    assert s.voxels == len(live.service.fuser.fused()[0])
+    assert s.obstacles == len(live.service.fuser.obstacles())
+
+
+def test_summary_is_published_when_it_changes(live: Live) -> None:
+    assert _wait(lambda: live.summaries and len(live.summaries[-1].obstacles) >= 3, 20)
+    seqs = [s.seq for s in live.summaries]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    for a, b in zip(live.summaries, live.summaries[1:], strict=False):  # only changes are sent
+        assert [o.to_json() for o in a.obstacles] != [o.to_json() for o in b.obstacles]
+    last = live.summaries[-1]
+    raised = [o for o in last.obstacles if o.kind != "gateway"]
+    assert len(raised) >= 3
+    heights = sorted(o.height_mm for o in raised)[-3:]
+    assert np.allclose(heights, [60, 80, 120], atol=8), heights
+    # nothing changes while nothing arrives: no new summary
+    n = len(live.summaries)
+    time.sleep(0.5)
+    assert len(live.summaries) == n
+
+
+def test_cloud_query_returns_ply_every_reader_opens(live: Live, tmp_path: Path) -> None:
+    import open3d as o3d
+    import plyfile
+    import trimesh
+
+    data = live.client.get(keys.fusion_key(FLEET, "cloud"))
+    assert data.startswith(b"ply\nformat binary_little_endian 1.0")
+    path = tmp_path / "cloud.ply"
+    path.write_bytes(data)
+    c, n, _m = live.service.fuser.fused()
+    assert len(o3d.io.read_point_cloud(str(path)).points) == len(c)
+    assert len(trimesh.load(path).vertices) == len(c)
+    ply = plyfile.PlyData.read(str(path))
+    assert ply["vertex"].count == len(c)
+    assert set(np.unique(ply["vertex"]["robot"])) == {0, 1}
+    ours = read_ply(path)
+    assert ours.robot_ids == ["r1", "r2"]
+    assert np.allclose(ours.points, c, atol=1e-6)
+    assert np.array_equal(ours.extras["count"], n)
+
+
+def test_export_query_writes_the_three_files(live: Live, tmp_path: Path) -> None:
+    out = tmp_path / "export"
+    reply = json.loads(live.client.get(f"{export_key(FLEET)}?out={out}"))
+    assert set(reply) == {"ply", "obstacles", "topview"}
+    doc = json.loads((out / "obstacles.json").read_text())
+    assert len(doc["obstacles"]) >= 3
+    for ob in doc["obstacles"]:
+        assert set(JSON_KEYS) <= set(ob)
+    assert (out / "topview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cloud = read_ply(out / "fused.ply")
+    assert len(cloud.points) == len(live.service.fuser.fused()[0])
+    # r2's odometry was off by 15 mm / 1.5 deg; the export aligned it
+    corr = live.service.fuser.robots["r2"].correction
+    assert live.service.fuser.robots["r2"].settled
+    assert abs(math.degrees(math.atan2(corr[1, 0], corr[0, 0])) + 1.5) < 0.2
+
+
+def test_export_query_error_is_a_reply_not_a_crash(live: Live, tmp_path: Path) -> None:
+    with pytest.raises(AssertionError, match="color_by"):
+        live.client.get(f"{export_key(FLEET)}?out={tmp_path};color_by=height")
+    assert live.service.fuser.counters.profiles == live.n_profiles
+
+
+# ----------------------------------------------------------------------------- the CLI as a process
+
+
+class Proc:
+    """``python -m triscan.fusion.service ARGS`` with its output in a file."""
+
+    def __init__(self, args: list[str], log: Path) -> None:
+        self.log = log
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self._fh = log.open("wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "triscan.fusion.service", *args],
+                                     stdout=self._fh, stderr=subprocess.STDOUT, env=env)
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait_for(self, needle: str, timeout_s: float = 60.0) -> None:
+        ok = _wait(lambda: needle in self.text() or self.proc.poll() is not None, timeout_s)
+        assert ok and needle in self.text(), self.text()
+
+    def terminate(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(60)
+        self._fh.close()
+        return rc
+
+
+def _status_of(client: Client) -> Callable[[], FusionStatus | None]:
+    box: list[FusionStatus] = []
+    client.session.declare_subscriber(keys.fusion_key(FLEET, "status"),
+                                      lambda s: box.append(decode(s.payload.to_bytes())))
+    return lambda: box[-1] if box else None
+
+
+def _voxels(state: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    f = Fuser.restore(state, FusionSettings(fleet=FLEET))
+    return {rid: (r.voxmap.keys(), r.voxmap.counts()) for rid, r in f.robots.items()}
+
+
+def test_sigterm_exports_restart_restores_and_replay_matches(sweeps: list[SweepOf], tmp_path: Path) -> None:
+    ep = local_endpoint()
+    state, rec = tmp_path / "state", tmp_path / "live.mcap"
+    base = ["--listen", ep, "--no-multicast", "--fleet", FLEET, "--state", str(state), "--log-level", "WARNING"]
+    n = sum(len(sw.profiles) for sw in sweeps)
+
+    first = Proc([*base, "--record", str(rec)], tmp_path / "first.log")
+    first.wait_for("listening on")
+    client = Client(ep)
+    status = _status_of(client)
+    for sw in sweeps:
+        client.publish(sw)
+    assert _wait(lambda: (s := status()) is not None and s.profiles_accepted == n, 30), status()
+    client.close()
+    assert first.terminate() == 0, first.text()
+    assert "exported" in first.text()
+    for name in ("fused.ply", "obstacles.json", "topview.png", "state.json"):
+        assert (state / name).exists(), name
+    before = _voxels(state)
+    live_cloud = read_ply(state / "fused.ply")
+
+    # restart on the same state: same voxels, and the re-sent sweeps are duplicates
+    second = Proc(base, tmp_path / "second.log")
+    second.wait_for("listening on")
+    client = Client(ep)
+    status = _status_of(client)
+    assert _wait(lambda: status() is not None, 10)
+    s = status()
+    assert s is not None and s.profiles_accepted == n and s.voxels == len(live_cloud.points)
+    for sw in sweeps:
+        client.publish(sw, done=False)
+    assert _wait(lambda: (s := status()) is not None and s.profiles_duplicate == n, 30), status()
+    assert status().profiles_accepted == n  # type: ignore[union-attr]
+    client.close()
+    assert second.terminate() == 0, second.text()
+    after = _voxels(state)
+    assert before.keys() == after.keys()
+    for rid in before:
+        assert np.array_equal(before[rid][0], after[rid][0]) and np.array_equal(before[rid][1], after[rid][1])
+
+    # the recording replays to the live map
+    out = tmp_path / "replayed"
+    assert main(["replay", str(rec), "--out", str(out), "--fleet", FLEET, "--log-level", "WARNING"]) == 0
+    replayed = read_ply(out / "fused.ply")
+    assert len(replayed.points) == len(live_cloud.points)
+    assert np.allclose(replayed.points, live_cloud.points, atol=1e-6)
+    assert np.array_equal(replayed.extras["count"], live_cloud.extras["count"])
+
+
+def _checkpoint(tmp_path: Path, sweeps: list[SweepOf]) -> Path:
+    f = Fuser(FusionSettings(fleet=FLEET))
+    for p in sweeps[0].profiles:
+        f.ingest(p)
+    state = tmp_path / "state"
+    f.checkpoint(state)
+    return state
+
+
+@pytest.mark.parametrize("damage", ["state_json", "robot_npz", "voxel_size"])
+def test_corrupt_checkpoint_is_a_clear_error(damage: str, sweeps: list[SweepOf], tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    state = _checkpoint(tmp_path, sweeps)
+    extra: list[str] = []
+    if damage == "state_json":
+        (state / "state.json").write_text('{"version": 2, "robots": [')
+        needle = "state.json"
+    elif damage == "robot_npz":
+        npz = next(state.glob("robot-r1-*.npz"))
+        npz.write_bytes(npz.read_bytes()[:100])
+        needle = npz.name
+    else:
+        extra = ["--voxel-mm", "10"]
+        needle = "voxel size"
+    rc = main(["--state", str(state), "--listen", local_endpoint(), "--no-multicast", *extra])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert needle in err and "checkpoint" in err and "Traceback" not in err
+    assert main(["export", "--state", str(state), "--out", str(tmp_path / "o"), *extra]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_bad_config_and_busy_port_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "fusion.toml"
+    cfg.write_text("[fusion]\nvoxel_mm = 5\n")
+    assert main(["--config", str(cfg), "--listen", local_endpoint(), "--no-multicast"]) == 2
+    assert "voxel_mm" in capsys.readouterr().err
+    ep = local_endpoint()
+    with open_session(router_config([ep])):
+        assert main(["--listen", ep, "--no-multicast", "--fleet", FLEET]) == 2
+    assert "cannot open the Zenoh router" in capsys.readouterr().err
