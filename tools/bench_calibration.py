@@ -32,6 +32,7 @@ from triscan.tools.calibrate import (
     DEFAULT_TWO_DISTANCES_MM,
     Perturbation,
     SimRig,
+    json_safe,
     sim_joint,
     sim_laser,
     stripe_uv,
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     r = run(args.scene, args.robot, args.seed, args.random_perturbation, args.step_deg)
     if args.json:
-        print(json.dumps(r))
+        print(json.dumps(json_safe(r)))
     else:
         _print(r)
     return 0 if r["goal_met"] else 1

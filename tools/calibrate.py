@@ -593,6 +593,17 @@ def _plot_path(args: argparse.Namespace, step: str) -> str | None:
     return None
 
 
+def json_safe(obj: Any) -> Any:
+    """``obj`` with NaN and infinities replaced by None (strict JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def _compare(fit: float, truth: float | None, nominal: float | None, std: float) -> dict[str, float | None]:
     return {"fit": fit, "std": std, "truth": truth, "nominal": nominal,
             "error": None if truth is None else fit - truth}
@@ -674,7 +685,7 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
         plot_intrinsics(fit, plot)
         log.info("residual plot %s", plot)
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(json_safe(summary)))
     else:
         print(f"fx {fit.camera.fx:.2f} ± {fit.std_px['fx']:.2f} px, fy {fit.camera.fy:.2f} ± {fit.std_px['fy']:.2f} px")
         print(f"cx {fit.camera.cx:.2f} ± {fit.std_px['cx']:.2f} px, cy {fit.camera.cy:.2f} ± {fit.std_px['cy']:.2f} px")
@@ -724,7 +735,7 @@ def _run_laser(args: argparse.Namespace) -> int:
         plot_laser(res, plot)
         log.info("residual plot %s", plot)
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(json_safe(report)))
     else:
         _print_table(report)
     return 0
@@ -763,7 +774,7 @@ def _run_joint(args: argparse.Namespace) -> int:
         plot_joint(jf, plot)
         log.info("residual plot %s", plot)
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(json_safe(report)))
     else:
         _print_table(report)
         h = report["hinge_offset_mm"]
