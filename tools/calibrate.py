@@ -386,13 +386,14 @@ def plot_laser(result: LaserResult, path: str | Path) -> None:
         a2.scatter(D * 1e3, fit.residual_m * (1e6 if fit.focal_m != 1.0 else 1.0), s=3)
         a2.set_ylabel("u residual (µm on the sensor)" if fit.focal_m != 1.0 else "u/f residual")
     else:
-        a1.scatter(fit.points_cam[:, 2] * 1e3, -fit.points_cam[:, 1] * 1e3, s=2, c=fit.inliers, cmap="coolwarm_r")
+        colors = np.where(fit.inliers, "tab:blue", "tab:red")
+        a1.scatter(fit.points_cam[:, 2] * 1e3, -fit.points_cam[:, 1] * 1e3, s=2, c=colors)
         a1.set_xlabel("z, along the optical axis (mm)")
         a1.set_ylabel("−y, up (mm)")
         a1.set_title(f"plane: d {fit.baseline_m * 1e3:.3f} mm, θ {math.degrees(fit.tilt_rad):+.3f}°")
-        a2.scatter(fit.distance_m * 1e3, fit.residual_m * 1e3, s=2, c=fit.inliers, cmap="coolwarm_r")
+        a2.scatter(fit.distance_m * 1e3, fit.residual_m * 1e3, s=2, c=colors)
         a2.set_ylabel("distance from the plane (mm)")
-        a2.set_title(f"RMS {fit.rms_m * 1e3:.3f} mm, {fit.inlier_fraction:.0%} inliers")
+        a2.set_title(f"RMS {fit.rms_m * 1e3:.3f} mm, {fit.inlier_fraction:.1%} inliers (outliers red)")
     a2.set_xlabel("target distance (mm)")
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
