@@ -1,0 +1,185 @@
+"""The fusion core without Zenoh: per-robot corrections, duplicates, bounded memory, checkpoints, settings."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from triscan.fusion.fuser import Fuser, FusionSettings, SeqTracker, merge_voxels, pose2map
+from triscan.fusion.voxelmap import CheckpointError
+from triscan.protocol import Pose
+from triscan.tools.bench_fusion import Box, ScanSettings, SweepOf, SyntheticRobot, SyntheticScene, sweep
+
+SCENE = SyntheticScene((Box(0.35, 0.05, 0.08, 0.12, 0.08, 0.3), Box(0.45, -0.15, 0.10, 0.06, 0.12, -0.5),
+                        Box(0.22, -0.06, 0.07, 0.07, 0.06, 0.9), Box(0.55, 0.10, 0.12, 0.05, 0.10, 0.1)))
+#: robot "b" is off by 15 mm / 1.5 deg and sees a little less than "a" (the anchor)
+ERROR = (0.012, -0.009, math.radians(1.5))
+
+
+def _sweeps(error: tuple[float, float, float] = ERROR, seed: int = 3) -> list[SweepOf]:
+    rng = np.random.default_rng(seed)
+    a = SyntheticRobot("a", 0.0, 0.0, 0.0, boot_id=1)
+    b = SyntheticRobot("b", 0.03, 0.10, -0.2, odom_error=error, boot_id=2)
+    return [sweep(SCENE, a, rng), sweep(SCENE, b, rng, ScanSettings(half_fov_rad=math.radians(22)))]
+
+
+@pytest.fixture(scope="module")
+def sweeps() -> list[SweepOf]:
+    return _sweeps()
+
+
+def _fuse(sweeps: list[SweepOf], **settings: object) -> Fuser:
+    f = Fuser(FusionSettings(**settings))  # type: ignore[arg-type]
+    for sw in sweeps:
+        for p in sw.profiles:
+            assert f.ingest(p)
+        assert sw.done is not None
+        f.end_sweep(sw.done)
+    f.realign()
+    return f
+
+
+def _rms_mm(f: Fuser, raised_only: bool = False) -> float:
+    c = f.fused()[0]
+    if raised_only:
+        c = c[c[:, 2] > 0.01]
+    return 1e3 * float(np.sqrt(np.mean(SCENE.distance(c) ** 2)))
+
+
+def test_alignment_lowers_the_rms_distance_to_the_true_surfaces(sweeps: list[SweepOf]) -> None:
+    off, on = _fuse(sweeps, align=False), _fuse(sweeps)
+    assert on.robots["a"].settled and on.robots["b"].settled
+    # raised surfaces: 15 mm / 1.5 deg of odometry error shows; the correction removes it
+    assert _rms_mm(off, True) > 3.0
+    assert _rms_mm(on, True) < 0.5 * _rms_mm(off, True)
+    assert _rms_mm(on) < _rms_mm(off)
+    # the correction is the inverse of b's odometry error (a, the anchor, is exact)
+    b = next(sw.robot for sw in sweeps if sw.robot.robot_id == "b")
+    true2map = pose2map(Pose(b.x_m, b.y_m, 0.0, b.yaw_rad))
+    expected = true2map @ np.linalg.inv(pose2map(b.reported_pose))
+    got = on.robots["b"].correction
+    assert np.allclose(got[:2, 3], expected[:2, 3], atol=0.002)
+    assert abs(math.atan2(got[1, 0], got[0, 0]) - math.atan2(expected[1, 0], expected[0, 0])) < math.radians(0.1)
+    assert np.array_equal(on.robots["a"].correction, np.eye(4))
+
+
+def test_anchor_and_result_do_not_depend_on_arrival_order(sweeps: list[SweepOf]) -> None:
+    forward, backward = _fuse(sweeps), _fuse(sweeps[::-1])
+    for rid in ("a", "b"):
+        assert np.allclose(forward.robots[rid].correction, backward.robots[rid].correction, atol=1e-9)
+    assert np.array_equal(forward.robots["a"].correction, np.eye(4))  # most raised voxels: the anchor
+
+
+def test_implausible_correction_is_refused() -> None:
+    # 55 mm off but only 20 mm allowed: the fit may find it, the gate refuses it
+    f = _fuse(_sweeps((0.045, -0.03, math.radians(1.0))), align_max_shift_m=0.020)
+    b = f.robots["b"]
+    assert not b.settled
+    assert b.last_alignment is not None and "implausible" in b.last_alignment.reason
+    assert np.array_equal(b.correction, np.eye(4))
+
+
+def test_only_floor_is_degenerate_and_keeps_odometry() -> None:
+    flat = SyntheticScene(())
+    rng = np.random.default_rng(5)
+    sws = [sweep(flat, SyntheticRobot("a", 0, 0, 0), rng),
+           sweep(flat, SyntheticRobot("b", 0.05, 0.0, 0.0, ERROR, boot_id=2), rng)]
+    f = _fuse(sws)
+    assert all(np.array_equal(r.correction, np.eye(4)) for r in f.robots.values())
+    assert len(f.fused()[0]) > 1000
+
+
+def test_duplicates_are_dropped_and_rescans_grow_counts_not_voxels(sweeps: list[SweepOf]) -> None:
+    f = Fuser(FusionSettings(align=False))
+    for p in sweeps[0].profiles:
+        f.ingest(p)
+    voxels, nbytes, points = len(f.fused()[0]), f.memory_bytes(), f.counters.points
+    for p in sweeps[0].profiles[:10]:
+        assert not f.ingest(p)
+    assert f.counters.duplicates == 10 and f.counters.points == points
+    # the robot keeps scanning the same surfaces (new sequence numbers): points grow, voxels barely
+    rng = np.random.default_rng(9)
+    for k in range(1, 5):
+        again = sweep(SCENE, sweeps[0].robot, rng, first_seq=1000 * k)
+        for p in again.profiles:
+            assert f.ingest(p)
+    assert f.counters.points > 4.5 * points
+    assert len(f.fused()[0]) < 1.3 * voxels
+    assert f.memory_bytes() < 1.4 * nbytes
+
+
+def test_unplaceable_profiles_are_rejected(sweeps: list[SweepOf]) -> None:
+    f = Fuser(FusionSettings(max_robots=1))
+    assert f.ingest(sweeps[0].profiles[0])
+    assert not f.ingest(sweeps[1].profiles[0])  # a second robot beyond max_robots
+    far = replace(sweeps[0].profiles[1], pose=Pose(1e4, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert not f.ingest(far)  # beyond the map's key range
+    assert f.counters.rejected == 2 and f.counters.profiles == 1
+
+
+def test_seq_tracker_handles_reordering_and_stays_bounded() -> None:
+    t = SeqTracker(max_stragglers=8)
+    assert [t.seen(1, s) for s in (0, 2, 1, 2, 0)] == [False, False, False, True, True]
+    assert t.upto[1] == 3 and not t.extra[1]
+    assert not t.seen(2, 0)  # another boot has its own numbers
+    for s in range(100, 120):  # a gap: at most 8 stragglers kept
+        t.seen(1, s)
+    assert len(t.extra[1]) <= 8
+    assert t.seen(1, 50)  # older than the window: treated as seen
+    restored = SeqTracker.from_json(t.to_json())
+    assert restored.upto == t.upto and restored.extra == t.extra
+
+
+def test_checkpoint_roundtrip_keeps_voxels_corrections_and_seqs(sweeps: list[SweepOf], tmp_path: Path) -> None:
+    f = _fuse(sweeps)
+    f.checkpoint(tmp_path)
+    f.checkpoint(tmp_path)  # a second generation replaces the first
+    assert len(list(tmp_path.glob("robot-*.npz"))) == 2
+    g = Fuser.restore(tmp_path, FusionSettings())
+    c1, n1, m1 = f.fused()
+    c2, n2, m2 = g.fused()
+    assert np.allclose(c1, c2) and np.array_equal(n1, n2) and np.array_equal(m1, m2)
+    assert np.array_equal(g.robots["b"].correction, f.robots["b"].correction)
+    assert not g.ingest(sweeps[1].profiles[3])
+    assert g.counters.duplicates == 1
+    assert g.robot_positions()[1] == ["a", "b"]
+
+
+def test_restore_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match=r"state\.json"):
+        Fuser.restore(tmp_path)
+    (tmp_path / "state.json").write_text("[1, 2]")
+    with pytest.raises(CheckpointError, match=r"state\.json.*JSON object"):
+        Fuser.restore(tmp_path)
+    (tmp_path / "state.json").write_text('{"version": 1, "voxel_m": 0.005, "robots": []}')
+    with pytest.raises(CheckpointError, match="layout version 2, got 1"):
+        Fuser.restore(tmp_path)
+
+
+def test_settings_from_toml(tmp_path: Path) -> None:
+    cfg = tmp_path / "fusion.toml"
+    cfg.write_text('[fusion]\nfleet = "lab"\nvoxel_m = 0.01\nalign = false\n[obstacles]\nraised_min_m = 0.02\n'
+                   "[crossing]\n")
+    s = FusionSettings.from_toml(cfg)
+    assert (s.fleet, s.voxel_m, s.align, s.obstacles.raised_min_m, s.obstacles.voxel_m) == ("lab", 0.01, False,
+                                                                                           0.02, 0.01)
+    assert FusionSettings.from_toml(cfg, fleet="x").fleet == "x"
+    cfg.write_text("[fusion]\nvoxel = 1\n")
+    with pytest.raises(ValueError, match=r"fusion.toml: unknown key\(s\) in \[fusion\]: \['voxel'\]"):
+        FusionSettings.from_toml(cfg)
+    cfg.write_text("[fuse]\n")
+    with pytest.raises(ValueError, match="unknown table"):
+        FusionSettings.from_toml(cfg)
+
+
+def test_merge_voxels_weights_centroids_by_count() -> None:
+    c, n, m = merge_voxels([np.array([[0.001, 0.001, 0.001]]), np.array([[0.004, 0.001, 0.001], [0.02, 0, 0]])],
+                           [np.array([1], np.uint32), np.array([3, 1], np.uint32)],
+                           [np.array([1], np.uint64), np.array([2, 2], np.uint64)], 0.005)
+    assert len(c) == 2
+    assert np.allclose(c[0], [0.00325, 0.001, 0.001]) and n[0] == 4 and m[0] == 3
+    assert n[1] == 1 and m[1] == 2
