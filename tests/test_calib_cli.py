@@ -222,3 +222,26 @@ def test_laser_refuses_the_wrong_mounting(tmp_path: Path, capsys: pytest.Capture
             files.append(str(p))
     assert main(["laser", *files, "--distances-mm", *dists, "--mount", "front", "-q"]) == 3
     assert "which is the rear mounting" in capsys.readouterr().err
+
+
+def test_joint_from_image_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The IMAGES path of the joint step: a rendered sweep written as PNG pairs with its readings."""
+    from triscan.sim_scenes.scene import load_scene
+
+    rig = SimRig(load_scene("paper_table1"), "r1", Perturbation(joint_offset_rad=math.radians(-0.5)), seed=6)
+    laser = tmp_path / "laser.toml"
+    assert main(["laser", "--sim", "paper_table1", "--robot", "r1", "-q", "--out", str(laser),
+                 "--perturb-joint-deg", "-0.5"]) == 0
+    files, readings = [], []
+    for q in rig.sweep_readings_rad(6.0):
+        fp = rig.sweep_pair(0.25, float(q))
+        for tag, img in (("on", fp.on), ("off", fp.off)):
+            p = tmp_path / f"q{len(readings)}_{tag}.png"
+            cv2.imwrite(str(p), img)
+            files.append(str(p))
+        readings.append(f"{math.degrees(q):.4f}")
+    capsys.readouterr()
+    r = run_json(capsys, ["joint", *files, "--joint-deg", *readings, "--wall-mm", "250",
+                          "--calibration", str(laser), "--json", "-q"])
+    assert abs(r["joint_offset_deg"]["fit"] - (-0.5)) < 0.2
+    assert r["joint_offset_deg"]["truth"] is None
