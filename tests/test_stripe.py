@@ -347,3 +347,24 @@ def test_bad_config_raises_valueerror(kwargs, match):
 def test_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         setattr(StripeConfig(), "channel", "green")  # noqa: B010
+
+
+# --- the paper's pipeline, the benchmarks' baseline ---------------------------------------
+
+
+def test_paper_pipeline_removes_small_particles_and_finds_the_line():
+    on, off, truth = _pair(seed=17)
+    rng = np.random.default_rng(2)
+    for _ in range(40):  # 3x3 speckles away from the line
+        c = int(rng.integers(5, 635))
+        r = int(truth[c] + rng.choice([-1, 1]) * rng.uniform(30, 150))
+        on[max(r - 1, 0) : r + 2, c - 1 : c + 2] = 255
+    s = paper_stripe(on, off)
+    assert s.valid.mean() > 0.99
+    assert np.nanmax(np.abs(s.centers - truth)) < 1.0  # no speckle pulled a centroid away
+    assert s.n_segments == 1
+
+
+def test_paper_pipeline_rejects_bad_frames():
+    with pytest.raises(ValueError, match="same shape and dtype"):
+        paper_stripe(np.zeros((4, 5), np.uint8), np.zeros((4, 6), np.uint8))
