@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)

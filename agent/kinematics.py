@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from triscan.agent.checks import check_finite, check_points, check_transform
 from triscan.agent.optics import ScannerGeometry
 

@@ -22,6 +22,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+
 from triscan.agent.checks import check_finite, check_points, check_uv
 
 Mount = Literal["front", "rear"]

@@ -112,11 +112,12 @@ def cloud_distance_m(scene: Any, points: np.ndarray) -> np.ndarray:
     world = World(scene)
     rs = o3d.t.geometry.RaycastingScene()
     mesh = o3d.t.geometry.TriangleMesh(
-        o3d.core.Tensor(np.asarray(world.mesh.vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.asarray(world.mesh.faces, dtype=np.int32)),
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(world.mesh.vertices, dtype=np.float32)),
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(world.mesh.faces, dtype=np.int32)),
     )
     rs.add_triangles(mesh)
-    return rs.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
+    query = o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, dtype=np.float32))
+    return np.asarray(rs.compute_distance(query).numpy(), dtype=np.float64)
 
 
 def compare_to_truth(scene: Any, ply_path: Path, obstacles: list[dict[str, Any]],
@@ -124,7 +125,7 @@ def compare_to_truth(scene: Any, ply_path: Path, obstacles: list[dict[str, Any]]
     """Match reported obstacles to the expected ones (nearest of the same kind family)."""
     import open3d as o3d
 
-    pcd = o3d.io.read_point_cloud(str(ply_path))
+    pcd = o3d.io.read_point_cloud(Path(ply_path))
     pts = np.asarray(pcd.points, dtype=np.float64)
     d = cloud_distance_m(scene, pts) if len(pts) else np.zeros(0)
     comp = Comparison(cloud_rms_mm=float(np.sqrt(np.mean(d**2)) * 1e3) if len(d) else math.nan,
