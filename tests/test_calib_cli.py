@@ -151,13 +151,16 @@ def test_random_perturbation_is_seeded() -> None:
 
 
 def test_joint_and_hinge_in_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    laser = tmp_path / "laser.toml"
-    assert main(["laser", "--sim", "paper_table1", "--robot", "r1", "-q", "--out", str(laser)]) == 0
-    capsys.readouterr()
-    r = run_json(capsys, ["joint", "--sim", "paper_table1", "--robot", "r1", "--calibration", str(laser),
+    """Without --calibration the laser plane and the joint (with the hinge) are fitted in turn."""
+    out = tmp_path / "cal.toml"
+    r = run_json(capsys, ["joint", "--sim", "paper_table1", "--robot", "r1", "--out", str(out),
                           "--wall-mm", "150", "350", "--fit-hinge", "--perturb-hinge-mm", "2", "-1.5",
                           "--perturb-joint-deg", "-0.6", "--step-deg", "4", "--json", "-q"])
     assert abs(r["joint_offset_deg"]["error"]) < 0.2
+    assert abs(r["baseline_mm"] - 41.2) < 0.5 and abs(r["tilt_deg"] - (-7.4)) < 0.1
+    cal = load_calibration(out)
+    assert cal.laser_method == "plane" and cal.joint_method == "sweep"
+    np.testing.assert_allclose(cal.hinge_offset_m * 1e3, [2.0, -1.5], atol=0.5)
     h = r["hinge_offset_mm"]
     assert h["truth"] == [2.0, -1.5]
     np.testing.assert_allclose(h["fit"], h["truth"], atol=0.5)
@@ -232,7 +235,8 @@ def test_joint_from_image_files(tmp_path: Path, capsys: pytest.CaptureFixture[st
     laser = tmp_path / "laser.toml"
     assert main(["laser", "--sim", "paper_table1", "--robot", "r1", "-q", "--out", str(laser),
                  "--perturb-joint-deg", "-0.5"]) == 0
-    files, readings = [], []
+    files: list[str] = []
+    readings: list[str] = []
     for q in rig.sweep_readings_rad(6.0):
         fp = rig.sweep_pair(0.25, float(q))
         for tag, img in (("on", fp.on), ("off", fp.off)):

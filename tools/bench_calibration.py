@@ -33,8 +33,8 @@ from triscan.tools.calibrate import (
     Perturbation,
     SimRig,
     json_safe,
-    sim_joint,
     sim_laser,
+    sim_laser_and_joint,
     stripe_uv,
 )
 
@@ -51,7 +51,7 @@ def _fixture_errors(rig: SimRig, cals: dict[str, Calibration], distances_mm: tup
     per: dict[str, list[float]] = {k: [] for k in cals}
     allerr: dict[str, list[np.ndarray]] = {k: [] for k in cals}
     for d in distances_mm:
-        fp = rig.target_pair(d * 1e-3)
+        fp = rig.fixture_pair(d * 1e-3)
         uv = stripe_uv(fp.on, fp.off)
         cols = uv[:, 0].astype(int)
         z_true = fp.truth.points_cam[cols, 2]
@@ -99,13 +99,14 @@ def run(scene: str = "paper_table1", robot: str = "r1", seed: int = 0, random_pe
     rig = SimRig(sc, robot, pert, seed)
     t0 = time.perf_counter()
     base = Calibration.from_geometry(rig.nominal)
-    laser = sim_laser(rig, base, "plane", [d * 1e-3 for d in DEFAULT_PLANE_DISTANCES_MM])
-    cal = laser.calibration
+    distances = [d * 1e-3 for d in DEFAULT_PLANE_DISTANCES_MM]
     joint: dict[str, Any] = {}
     if rig.mount == "rear":
-        jf, cal = sim_joint(rig, cal, [0.25], step_deg)
+        _, jf, cal = sim_laser_and_joint(rig, base, distances, [0.25], step_deg)
         joint = {"fit_deg": math.degrees(jf.joint_offset_rad), "truth_deg": math.degrees(pert.joint_offset_rad),
                  "std_deg": math.degrees(jf.joint_offset_std_rad)}
+    else:
+        cal = sim_laser(rig, base, "plane", distances).calibration
     t_cal = time.perf_counter() - t0
     # The paper's method (near and far target, equation (4)) for comparison, with the same joint.
     paper = sim_laser(rig, base, "two-distance", [d * 1e-3 for d in DEFAULT_TWO_DISTANCES_MM]).calibration

@@ -54,8 +54,8 @@ from triscan.agent.calib_fit import (
     wall_plane_base,
 )
 from triscan.agent.calibration import Calibration, CalibrationFileError, load_calibration, save_calibration
-from triscan.agent.kinematics import RobotBody, base2map, transform_points
-from triscan.agent.optics import CameraModel, ScannerGeometry, triangulate
+from triscan.agent.kinematics import RobotBody, base2map, invert_transform, transform_points
+from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry, triangulate
 from triscan.agent.stripe import StripeConfig, extract_stripe
 
 log = logging.getLogger("triscan.tools.calibrate")
@@ -173,7 +173,16 @@ class SimRig:
         return self._renderers[key]
 
     def target_pair(self, distance_m: float) -> Any:
-        """ON/OFF pair of the wall at ``distance_m`` with the joint at its true zero (a fixture)."""
+        """ON/OFF pair of the wall at ``distance_m`` from the face, the encoder reading zero.
+
+        The joint then sits at minus its (unknown) offset, so the target does not quite face the
+        camera, as on a real robot; the laser step assumes it does (docs/calibration.md measures
+        what that costs).
+        """
+        return self.sweep_pair(distance_m, 0.0)
+
+    def fixture_pair(self, distance_m: float) -> Any:
+        """ON/OFF pair of the wall at ``distance_m`` with the joint at its TRUE zero (for measuring)."""
         return self._renderer(distance_m).render_pair(0.0)
 
     def sweep_pair(self, distance_m: float, encoder_rad: float) -> Any:
@@ -234,9 +243,20 @@ def laser_step(base: Calibration, method: str, distances_m: Sequence[float], uvs
         _check_mount(cal)
         return LaserResult(method, tf, cal)
     if method == "plane":
-        views = [TargetView.facing(d, uv) for d, uv in zip(distances_m, uvs, strict=True)]
+        views = [TargetView(target_plane_cam(base, d), uv) for d, uv in zip(distances_m, uvs, strict=True)]
         return laser_plane_step(base, views, settings, source)
     raise ValueError(f"method: expected 'two-distance' or 'plane', got {method!r}")
+
+
+def target_plane_cam(base: Calibration, distance_m: float, body: RobotBody = RobotBody()) -> LaserPlane:
+    """A flat target ``distance_m`` in front of the scanner's face, in the camera frame at encoder zero.
+
+    With the joint at its true zero (or the front scanner) this is ``z = distance_m``; a rear
+    calibration that knows its joint offset tilts it by that offset (the encoder's zero is not
+    the true one), which is how a second laser pass after the joint step removes the bias.
+    """
+    wall = wall_plane_base(distance_m, base.to_geometry(), body)
+    return wall.transformed(invert_transform(base.cam2base(0.0, body)))
 
 
 def laser_plane_step(base: Calibration, views: Sequence[TargetView],
@@ -329,6 +349,38 @@ def sim_joint(rig: SimRig, base: Calibration, walls_m: Sequence[float], step_deg
             ws.append(w)
         log.info("swept the joint against the wall at %.0f mm: %d steps", w * 1e3, len(qs))
     return joint_step(base, qs, uvs, ws, settings, rig.body, source=_sim_source(rig))
+
+
+def sim_laser_and_joint(rig: SimRig, base: Calibration, distances_m: Sequence[float], walls_m: Sequence[float],
+                        step_deg: float, settings: JointFitSettings = JointFitSettings(),
+                        rounds: int = 3) -> tuple[LaserResult, JointFit, Calibration]:
+    """The rear scanner's laser plane and joint, alternated ``rounds`` times on the same frames.
+
+    The laser targets are placed with the joint offset of the previous round (none at first),
+    the joint is fitted with the laser plane of this round; the rounds remove the bias a joint
+    offset leaves in a laser plane fitted as if the target faced the camera (each round shrinks
+    it about eightfold).
+    """
+    target_uvs = []
+    for d in distances_m:
+        fp = rig.target_pair(d)
+        target_uvs.append(stripe_uv(fp.on, fp.off))
+        log.info("rendered the target at %.0f mm: stripe in %d columns", d * 1e3, len(target_uvs[-1]))
+    qs, sweep_uvs, ws = [], [], []
+    for w in walls_m:
+        for q in rig.sweep_readings_rad(step_deg):
+            fp = rig.sweep_pair(w, float(q))
+            qs.append(float(q))
+            sweep_uvs.append(stripe_uv(fp.on, fp.off))
+            ws.append(w)
+        log.info("swept the joint against the wall at %.0f mm: %d steps", w * 1e3, len(qs))
+    cal = base
+    for k in range(max(1, rounds)):
+        laser = laser_step(cal, "plane", distances_m, target_uvs, source=_sim_source(rig))
+        jf, cal = joint_step(laser.calibration, qs, sweep_uvs, ws, settings, rig.body, source=_sim_source(rig))
+        log.info("round %d: d %.3f mm, tilt %+.4f deg, joint offset %+.4f deg", k + 1, cal.baseline_m * 1e3,
+                 math.degrees(cal.tilt_rad), math.degrees(cal.joint_offset_rad))
+    return LaserResult("plane", laser.fit, cal), jf, cal
 
 
 def _sim_source(rig: SimRig) -> str:
@@ -748,11 +800,13 @@ def _run_joint(args: argparse.Namespace) -> int:
         raise SystemExit("triscan-calibrate joint: only the rear scanner has a bending joint")
     settings = JointFitSettings(fit_hinge=args.fit_hinge)
     if rig is not None:
-        if not args.calibration:
-            log.info("no --calibration: calibrating the laser plane first (plane method)")
-            base = sim_laser(rig, base, "plane", [d * 1e-3 for d in DEFAULT_PLANE_DISTANCES_MM]).calibration
         walls = [w * 1e-3 for w in (args.wall_mm or [DEFAULT_WALL_MM])]
-        jf, cal = sim_joint(rig, base, walls, args.step_deg, settings)
+        if not args.calibration:
+            log.info("no --calibration: calibrating the laser plane and the joint in turn (plane method, 3 rounds)")
+            _, jf, cal = sim_laser_and_joint(rig, base, [d * 1e-3 for d in DEFAULT_PLANE_DISTANCES_MM], walls,
+                                             args.step_deg, settings)
+        else:
+            jf, cal = sim_joint(rig, base, walls, args.step_deg, settings)
     else:
         if not args.images or not args.joint_deg or not args.wall_mm:
             raise SystemExit("triscan-calibrate joint: give --sim SCENE --robot ID, or IMAGES with --joint-deg "
