@@ -249,3 +249,18 @@ def test_joint_from_image_files(tmp_path: Path, capsys: pytest.CaptureFixture[st
                           "--calibration", str(laser), "--json", "-q"])
     assert abs(r["joint_offset_deg"]["fit"] - (-0.5)) < 0.2
     assert r["joint_offset_deg"]["truth"] is None
+
+
+def test_target_plane_follows_the_known_joint_offset() -> None:
+    from triscan.agent.calibration import Calibration
+    from triscan.agent.optics import ScannerGeometry
+    from triscan.tools.calibrate import target_plane_cam
+
+    nominal = Calibration.from_geometry(ScannerGeometry.default("rear"))
+    facing = target_plane_cam(nominal, 0.3)
+    np.testing.assert_allclose(facing.normal, [0.0, 0.0, 1.0], atol=1e-12)
+    assert facing.offset_m == pytest.approx(0.3)
+    tilted = target_plane_cam(nominal.updated(joint_offset_rad=math.radians(0.7)), 0.3)
+    # At the encoder's zero the camera is pitched by -0.7 deg: the wall's normal tilts by 0.7 deg.
+    assert math.degrees(math.acos(tilted.normal[2])) == pytest.approx(0.7, abs=1e-9)
+    assert abs(tilted.offset_m - 0.3) < 2e-3

@@ -231,6 +231,10 @@ def laser_step(base: Calibration, method: str, distances_m: Sequence[float], uvs
     if len(distances_m) != len(uvs):
         raise ValueError(f"expected one distance per view, got {len(distances_m)} for {len(uvs)} views")
     if method == "two-distance":
+        if base.mount == "rear" and base.joint_offset_rad != 0.0:
+            log.warning("two-distance assumes targets facing the camera, but the joint offset %+.3f deg tilts them "
+                        "at the encoder's zero: --method plane takes the tilt into account",
+                        math.degrees(base.joint_offset_rad))
         focal = cam.focal_m if cam.focal_m is not None else 1.0
         D = np.concatenate([np.full(len(uv), d) for d, uv in zip(distances_m, uvs, strict=True)])
         u = np.concatenate([stripe_image_offset(cam, uv) * focal for uv in uvs]) if uvs else np.zeros(0)
