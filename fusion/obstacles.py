@@ -79,6 +79,13 @@ class ObstacleSettings:
         Depth below the floor from which a voxel is evidence of a pit (m).
     min_voxels : int
         Fewest voxels of a raised region or (below the floor) of a pit.
+    merge_gap_m : float
+        Raised voxels closer than this (m) belong to one region (a sparse scan's gaps); two
+        obstacles closer than this are one.
+    fragment_gap_m : float
+        Raised parts closer than this (m) with no floor seen between them are one object seen
+        from different sides (0 = off, the default: in a cluttered scene the floor between two
+        close obstacles is often in shadow, and they would merge).
     wall_aspect : float
         A raised region that is not a step, at least ``step_min_side_m`` long and at least this
         many times longer than wide, is a wall.
@@ -106,6 +113,9 @@ class ObstacleSettings:
         How far beyond a step's edge a drop is looked for (m).
     max_fill_m2 : float
         Largest enclosed unobserved area joined to a pit (m²).
+    pit_fill_m : float
+        How far from the cells seen below the floor unobserved cells are joined to a pit (m):
+        the reach of a near rim's shadow.
     robot_margin_m : float
         Margin around a robot's cube within which voxels are its body, not obstacles (m).
     """
@@ -117,6 +127,8 @@ class ObstacleSettings:
     raised_min_m: float = 0.012
     pit_min_m: float = 0.008
     min_voxels: int = 8
+    merge_gap_m: float = 0.015
+    fragment_gap_m: float = 0.0
     wall_aspect: float = 4.0
     step_min_side_m: float = 0.150
     step_flat_fraction: float = 0.5
@@ -128,12 +140,14 @@ class ObstacleSettings:
     gateway_facing_fraction: float = 0.75
     edge_search_m: float = 0.050
     max_fill_m2: float = 0.25
+    pit_fill_m: float = 0.15
     robot_margin_m: float = 0.015
 
     def __post_init__(self) -> None:
         for name in ("voxel_m", "cell_m", "raised_min_m", "pit_min_m", "flat_tol_m",
                      "gateway_min_m", "gateway_max_m", "edge_search_m", "step_min_side_m",
-                     "step_min_top_m", "max_fill_m2", "robot_margin_m"):
+                     "step_min_top_m", "max_fill_m2", "pit_fill_m", "robot_margin_m",
+                     "merge_gap_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
@@ -148,6 +162,8 @@ class ObstacleSettings:
             raise ValueError(
                 f"step_flat_fraction: expected in [0, 1], got {self.step_flat_fraction!r}"
             )
+        if not (math.isfinite(self.fragment_gap_m) and self.fragment_gap_m >= 0):
+            raise ValueError(f"fragment_gap_m: expected a finite number >= 0, got {self.fragment_gap_m!r}")
         if self.min_voxels < 1:
             raise ValueError(f"min_voxels: expected >= 1, got {self.min_voxels!r}")
 
@@ -314,6 +330,22 @@ def _rect_of(ab: NDArray[np.float64], trim: float = 0.0) -> _Rect:
     return _Rect(centre=centre, u=e1, v=e2, lo=-half, hi=half)
 
 
+def _reframe(rect: _Rect, ab: NDArray[np.float64], pad: float) -> _Rect:
+    """``rect``'s axes, re-fitted to enclose floor points (K, 2) plus ``pad`` (m), short first."""
+    u, v = rect.u, rect.v
+    loc = np.stack([ab @ u, ab @ v], axis=1)
+    lo, hi = loc.min(axis=0) - pad, loc.max(axis=0) + pad
+    if hi[0] - lo[0] > hi[1] - lo[1]:
+        u, v = v, -u
+        lo, hi = np.array([lo[1], -hi[0]]), np.array([hi[1], -lo[0]])
+    if u[0] < 0 or (u[0] == 0 and u[1] < 0):
+        u, v = -u, -v
+        lo, hi = -hi, -lo
+    mid = (lo + hi) / 2
+    half = (hi - lo) / 2
+    return _Rect(centre=mid[0] * u + mid[1] * v, u=u, v=v, lo=-half, hi=half)
+
+
 def _heading(u: NDArray[np.float64], floor2map: NDArray[np.float64]) -> float:
     d = floor2map @ np.array([u[0], u[1], 0.0])
     return float(math.atan2(d[1], d[0]))
@@ -396,9 +428,71 @@ def _occupancy(g: _Grid, sel: NDArray[np.bool_]) -> NDArray[np.uint8]:
 
 
 def _close(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """Morphological closing with a 3×3 square: joins parts one cell apart."""
+    """Morphological closing with a 3×3 square (joins parts up to two cells apart)."""
     out = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     return np.asarray(out, dtype=np.uint8)
+
+
+def _floor_cells(g: _Grid, s: ObstacleSettings) -> NDArray[np.uint8]:
+    """Cells holding voxels on the floor (neither raised nor below it), shape of the grid."""
+    return _occupancy(g, (g.h <= s.raised_min_m) & (g.h >= -s.pit_min_m))
+
+
+def _floor_between(
+    g: _Grid, floor_img: NDArray[np.uint8], lab: NDArray[np.int32], p: NDArray[np.float64],
+    q: NDArray[np.float64], keep: tuple[int, int],
+) -> bool:
+    """Whether floor was seen on the segment p → q (floor points (2,)), outside regions ``keep``."""
+    n = max(2, int(np.linalg.norm(q - p) / (g.cell_m / 2)) + 2)
+    line = p[None, :] + np.linspace(0.0, 1.0, n)[:, None] * (q - p)[None, :]
+    cij = g.cells_of(line)
+    inside = (cij >= 0).all(axis=1) & (cij < np.array(g.shape)).all(axis=1)
+    cij = cij[inside]
+    own = np.isin(lab[cij[:, 0], cij[:, 1]], keep)
+    return bool(np.any(floor_img[cij[:, 0], cij[:, 1]][~own] > 0))
+
+
+def _components_bridging(
+    img: NDArray[np.uint8], g: _Grid, idx: NDArray[np.int64], s: ObstacleSettings
+) -> tuple[int, NDArray[np.int32]]:
+    """8-connected components of ``img``, with the parts of one partly seen object merged.
+
+    Two components are one region when their voxels ``idx`` lie within ``merge_gap_m`` (the gaps
+    of a sparse scan), or within ``fragment_gap_m`` with no floor seen between them (faces of
+    one object seen from different sides, its unseen inside between them). A closing would join
+    obstacles 25 mm apart on 10 mm cells.
+    """
+    n, lab = _components(img)
+    if n <= 2:
+        return n, lab
+    vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
+    members = [g.ab[idx[m]] for m in _groups(vlab, n)]
+    boxes = np.array([[*m.min(axis=0), *m.max(axis=0)] for m in members])
+    floor_img = _floor_cells(g, s)
+    root = np.arange(n)
+
+    def find(k: int) -> int:
+        while root[k] != k:
+            root[k] = root[root[k]]
+            k = int(root[k])
+        return k
+
+    for a_ in range(1, n):
+        sep = np.maximum(0.0, np.maximum(boxes[a_ - 1, :2] - boxes[a_:, 2:],
+                                         boxes[a_:, :2] - boxes[a_ - 1, 2:]))
+        reach = max(s.merge_gap_m, s.fragment_gap_m)
+        for off in np.flatnonzero(np.hypot(sep[:, 0], sep[:, 1]) <= reach):
+            b_ = a_ + 1 + int(off)
+            if find(a_) == find(b_):
+                continue
+            d, ia, ib = _closest(members[a_ - 1], members[b_ - 1])
+            if d <= s.merge_gap_m or (d <= s.fragment_gap_m and not _floor_between(
+                    g, floor_img, lab, members[a_ - 1][ia], members[b_ - 1][ib], (a_, b_))):
+                ra, rb = find(a_), find(b_)
+                root[max(ra, rb)] = min(ra, rb)
+    final = np.array([find(k) for k in range(n)])
+    _, dense = np.unique(final, return_inverse=True)
+    return int(dense.max()) + 1, dense.ravel()[lab].astype(np.int32)
 
 
 def _components(img: NDArray[np.uint8], connectivity: int = 8) -> tuple[int, NDArray[np.int32]]:
@@ -450,9 +544,9 @@ def _drop_seen(
 
 def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
     raised = g.h > s.raised_min_m
-    img = _close(_occupancy(g, raised))
-    n, lab = _components(img)
     idx = np.flatnonzero(raised)
+    # parts of a sparse scan within merge_gap_m of each other are one region
+    n, lab = _components_bridging(_occupancy(g, raised), g, idx, s)
     vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
     out: list[_Segment] = []
     for members in _groups(vlab, n):
@@ -509,33 +603,54 @@ def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
 
 
 def _rim_gap(
-    ab_floor: NDArray[np.float64], rect: _Rect, axis: int, s: ObstacleSettings
+    ab_floor: NDArray[np.float64], ab_below: NDArray[np.float64], ab_pit: NDArray[np.float64],
+    rect: _Rect, axis: int, s: ObstacleSettings,
 ) -> tuple[float, float] | None:
     """Median free width and centre between the floor rims of a pit, row by row, along ``axis``.
+
+    Rows are ``cell_m`` slices across ``axis``; only rows holding voxels seen below the floor
+    cross the pit. In each, the pit's span (its cells and below-floor voxels) splits the floor
+    voxels into the near and the far rim.
 
     Parameters
     ----------
     ab_floor : NDArray[np.float64]
         Floor voxels near the pit in rectangle coordinates, shape (K, 2) (m).
+    ab_below : NDArray[np.float64]
+        The pit's below-floor voxels in rectangle coordinates, shape (B, 2) (m).
+    ab_pit : NDArray[np.float64]
+        Below-floor voxels and the centres of the pit's cells, shape (P, 2) (m).
     """
     other = 1 - axis
-    lo_o, hi_o = rect.lo[other], rect.hi[other]
-    margin = 0.15 * (hi_o - lo_o)
-    sel = (ab_floor[:, other] >= lo_o + margin) & (ab_floor[:, other] <= hi_o - margin)
+    lo_o = rect.lo[other]
+    nrow = math.ceil((rect.hi[other] - lo_o) / s.cell_m) + 1
+
+    def row_of(ab: NDArray[np.float64]) -> NDArray[np.int64]:
+        return np.floor((ab[:, other] - lo_o) / s.cell_m).astype(np.int64)
+
+    has_below = np.zeros(nrow, dtype=bool)
+    rb = row_of(ab_below)
+    has_below[rb[(rb >= 0) & (rb < nrow)]] = True
+    rp = row_of(ab_pit)
+    okp = (rp >= 0) & (rp < nrow)
+    span_lo = np.full(nrow, np.inf)
+    span_hi = np.full(nrow, -np.inf)
+    np.minimum.at(span_lo, rp[okp], ab_pit[okp, axis])
+    np.maximum.at(span_hi, rp[okp], ab_pit[okp, axis])
     band = s.edge_search_m + s.cell_m
-    sel &= (ab_floor[:, axis] >= rect.lo[axis] - band) & (ab_floor[:, axis] <= rect.hi[axis] + band)
-    pts = ab_floor[sel]
-    if len(pts) == 0:
+    rf = row_of(ab_floor)
+    okf = (rf >= 0) & (rf < nrow)
+    rf, a = rf[okf], ab_floor[okf, axis]
+    keep = has_below[rf] & (a >= span_lo[rf] - band) & (a <= span_hi[rf] + band)
+    rf, a = rf[keep], a[keep]
+    if len(a) == 0:
         return None
-    rows = np.floor((pts[:, other] - lo_o) / s.cell_m).astype(np.int64)
-    nrow = int(rows.max()) + 1
-    mid = (rect.lo[axis] + rect.hi[axis]) / 2
-    a = pts[:, axis]
+    mid = (span_lo[rf] + span_hi[rf]) / 2
     near = np.full(nrow, -np.inf)
     far = np.full(nrow, np.inf)
-    below = a < mid
-    np.maximum.at(near, rows[below], a[below])
-    np.minimum.at(far, rows[~below], a[~below])
+    side = a < mid
+    np.maximum.at(near, rf[side], a[side])
+    np.minimum.at(far, rf[~side], a[~side])
     ok = np.isfinite(near) & np.isfinite(far)
     if ok.sum() < 2:
         return None
@@ -562,7 +677,9 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
                 and area[k] <= s.max_fill_m2]
     pit = bimg.copy()
     if fill_ids:
-        pit |= np.isin(lab_u, fill_ids).astype(np.uint8)
+        reach = 2 * math.ceil(s.pit_fill_m / g.cell_m) + 1  # only as far as a rim's shadow
+        near_b = cv2.dilate(bimg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach)))
+        pit |= (np.isin(lab_u, fill_ids) & (near_b > 0)).astype(np.uint8)
     pit = _close(pit) & (1 - fimg)
     pit |= bimg
     n, lab = _components(pit)
@@ -574,17 +691,19 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
         if len(vox) < s.min_voxels:
             continue
         cells = np.argwhere(lab == k)
-        rect = _rect_of(g.centres(cells))
-        rect = _Rect(rect.centre, rect.u, rect.v, rect.lo - g.cell_m / 2, rect.hi + g.cell_m / 2)
+        # oriented by what was seen below the floor, sized by the pit's cells
+        rect = _reframe(_rect_of(g.ab[vox]), g.centres(cells), g.cell_m / 2)
         lo = rect.centre - np.linalg.norm(rect.extent) / 2 - s.edge_search_m - 2 * s.cell_m
         hi = rect.centre + np.linalg.norm(rect.extent) / 2 + s.edge_search_m + 2 * s.cell_m
         box = g.within(lo, hi)
         fl = _dense(box[floorish[box]], g.counts)
         loc = rect.local(g.ab[fl])
+        loc_below = rect.local(g.ab[vox])
+        loc_pit = np.vstack([loc_below, rect.local(g.centres(cells))])
         sizes = [float(x) for x in rect.extent]
         centre = np.zeros(2)
         for axis in (0, 1):
-            gap = _rim_gap(loc, rect, axis, s)
+            gap = _rim_gap(loc, loc_below, loc_pit, rect, axis, s)
             if gap is not None:
                 sizes[axis], centre[axis] = gap
             else:
@@ -707,6 +826,7 @@ def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Se
     if len(raised) < 2:
         return []
     lab = np.zeros(g.shape, dtype=np.int32)
+    seen_img = _occupancy(g, g.h <= s.raised_min_m)
     bounds: list[NDArray[np.float64]] = []
     for k, seg in enumerate(raised, start=1):
         assert seg.cells is not None
@@ -745,6 +865,12 @@ def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Se
             inside = (cij >= 0).all(axis=1) & (cij < np.array(g.shape)).all(axis=1)
             hit = lab[cij[inside, 0], cij[inside, 1]]
             if np.any((hit != 0) & (hit != i + 1) & (hit != j + 1)):
+                continue
+            # a passage is ground seen between the sides (floor, or a pit in it), not the
+            # unseen inside of one object
+            free = hit == 0
+            seen = seen_img[cij[inside, 0], cij[inside, 1]][free] > 0
+            if seen.size == 0 or seen.mean() < 0.5:
                 continue
             out.append(_Segment(
                 kind="gateway", centre_ab=centre,

@@ -484,3 +484,18 @@ def test_floor_fit_recovers_any_plane_within_its_limits(
     plane = fit_floor(np.vstack([np.column_stack([xy, z]), clutter]))
     assert math.degrees(math.acos(min(1.0, float(plane.normal @ n)))) < 0.3
     assert plane.offset_m == pytest.approx(offset_m, abs=0.0015)
+
+
+def test_no_gateway_over_ground_nobody_saw() -> None:
+    boxes = [Box(0.5, -0.125, 0.1, 0.1, 0.08), Box(0.5, 0.125, 0.1, 0.1, 0.08)]
+    obs = run(boxes, [], drop=(0.3, 0.7, -0.074, 0.074))  # only the gap's floor is unseen
+    assert of_kind(obs, "gateway") == [] and len(of_kind(obs, "obstacle")) == 2
+
+
+def test_fragments_with_unseen_ground_between_merge_only_when_asked() -> None:
+    mesh = scene_mesh([Box(0.5, -0.05, 0.06, 0.06, 0.05), Box(0.5, 0.05, 0.06, 0.06, 0.05)], [])
+    pts, masks, counts, ids = scan(mesh, three_robots(), drop=(0.3, 0.7, -0.021, 0.021))
+    assert len(of_kind(summarise(pts, masks, counts, ids), "obstacle")) == 2
+    merged = summarise(pts, masks, counts, ids, ObstacleSettings(fragment_gap_m=0.06))
+    (o,) = of_kind(merged, "obstacle")
+    assert o.length_mm == pytest.approx(160, abs=5)

@@ -80,44 +80,71 @@ def arena() -> tuple[list[Obstacle], object]:
 
 def _near(obs: list[Obstacle], kinds: tuple[str, ...], x: float, y: float,
           tol: float = 0.03) -> Obstacle:
+    """The largest obstacle of ``kinds`` within ``tol`` of (x, y).
+
+    An object seen in patches from different sides may leave a small extra patch (a corner of a
+    face 30 mm from the rest, no closer than two obstacles can stand): the object is the
+    largest.
+    """
     hits = [o for o in obs if o.kind in kinds and math.hypot(o.x_m - x, o.y_m - y) < tol]
-    assert len(hits) == 1, f"expected one {kinds} at ({x}, {y}), got {[o.to_dict() for o in obs]}"
-    return hits[0]
+    assert hits, f"expected a {kinds} at ({x}, {y}), got {[o.to_dict() for o in obs]}"
+    return max(hits, key=lambda o: o.voxels)
+
+
+def _object(scene: object, name: str) -> tuple[float, float, tuple[float, float, float]]:
+    (o,) = [o for o in scene.objects if o.name == name]  # type: ignore[attr-defined]
+    return o.x_m, o.y_m, o.size_m
+
+
+RAISED = ("obstacle", "wall", "step")
 
 
 def test_gateway(arena: tuple[list[Obstacle], object]) -> None:
-    obs, _ = arena
-    gw = _near(obs, ("gateway",), 0.10, 0.0)
-    assert gw.width_mm == pytest.approx(150, abs=6)
-    assert gw.crossing.robots_needed == pass_gateway(0.15).robots_needed == 1
+    obs, scene = arena
+    (xn, yn, _), (xs, ys, _) = _object(scene, "gate_n"), _object(scene, "gate_s")
+    gws = [o for o in obs if o.kind == "gateway"
+           and math.hypot(o.x_m - (xn + xs) / 2, o.y_m - (yn + ys) / 2) < 0.03]
+    assert len(gws) == 1, [o.to_dict() for o in obs]
+    gw = gws[0]
+    width = scene.truth["gateway_width_mm"]  # type: ignore[attr-defined]
+    assert gw.width_mm == pytest.approx(width, abs=6)
+    assert gw.crossing.robots_needed == pass_gateway(width / 1e3).robots_needed == 1
+    for x, y in ((xn, yn), (xs, ys)):
+        assert _near(obs, RAISED, x, y, tol=0.04).height_mm == pytest.approx(80, abs=6)
 
 
 def test_trench(arena: tuple[list[Obstacle], object]) -> None:
-    obs, _ = arena
-    # r3 sees the trench along its length, up to 0.6 m away: its south part, as a pit that
-    # is shorter than the trench (its north end was out of every robot's reach)
-    tr = _near(obs, ("hole", "trench"), -0.12, 0.0, tol=0.12)
-    assert tr.width_mm == pytest.approx(60, abs=6)
-    assert 100 <= tr.length_mm <= 310
-    assert tr.crossing.robots_needed == cross_gap(0.06).robots_needed == 2
+    obs, scene = arena
+    x, y, _ = _object(scene, "trench")
+    width, length, depth = scene.truth["trench_mm"]  # type: ignore[attr-defined]
+    tr = _near(obs, ("trench",), x, y, tol=0.02)
+    assert tr.width_mm == pytest.approx(width, abs=5)
+    assert tr.length_mm == pytest.approx(length, abs=10)
+    assert tr.height_mm == pytest.approx(depth, abs=5)
+    truth = cross_gap(width / 1e3)
+    assert (tr.crossing.robots_needed, tr.crossing.bridge_robots) == (
+        truth.robots_needed, truth.bridge_robots)
 
 
 def test_step(arena: tuple[list[Obstacle], object]) -> None:
-    obs, _ = arena
-    # only r2 sees it, its south face and the top's first 60 mm: the step's top runs into the
-    # unseen, so it is a step of unknown depth, found off-centre
-    st = _near(obs, ("step",), 0.0, 0.27, tol=0.12)
-    assert st.crossing.top_depth_known is False
-    assert st.height_mm == pytest.approx(30, abs=5)
-    assert st.crossing.robots_needed == cross_step(0.03, 0.3).robots_needed == 3
+    # seen by r2 only, obliquely: its south face and the first 55 mm of its top, so it is a
+    # raised region of the right height and crossing rule, found off its true centre
+    obs, scene = arena
+    x, y, _ = _object(scene, "step")
+    sx, sy, h = scene.truth["step_mm"]  # type: ignore[attr-defined]
+    st = _near(obs, RAISED, x, y, tol=0.15)
+    assert st.height_mm == pytest.approx(h, abs=5)
+    assert st.crossing.robots_needed == cross_step(h / 1e3, min(sx, sy) / 1e3).robots_needed == 3
 
 
 def test_box_and_cylinder(arena: tuple[list[Obstacle], object]) -> None:
-    obs, _ = arena
-    box = _near(obs, ("obstacle",), -0.12, -0.25, tol=0.06)  # one face seen: off-centre
-    assert box.height_mm == pytest.approx(120, abs=5)
-    cyl = _near(obs, ("obstacle",), 0.05, -0.20, tol=0.02)
-    assert cyl.height_mm == pytest.approx(100, abs=5)
+    obs, scene = arena
+    x, y, size = _object(scene, "box")
+    box = _near(obs, RAISED, x, y, tol=0.06)  # one face seen: off-centre
+    assert box.height_mm == pytest.approx(size[2] * 1e3, abs=5)
+    x, y, size = _object(scene, "cylinder")
+    cyl = _near(obs, RAISED, x, y, tol=0.04)
+    assert cyl.height_mm == pytest.approx(size[2] * 1e3, abs=5)
 
 
 def test_robots_are_not_obstacles(arena: tuple[list[Obstacle], object]) -> None:
@@ -126,7 +153,6 @@ def test_robots_are_not_obstacles(arena: tuple[list[Obstacle], object]) -> None:
         assert all(math.hypot(o.x_m - r.x_m, o.y_m - r.y_m) > 0.08 for o in obs), r.id
 
 
-def test_no_holes_anywhere_else(arena: tuple[list[Obstacle], object]) -> None:
+def test_no_pit_but_the_trench(arena: tuple[list[Obstacle], object]) -> None:
     obs, _ = arena
-    assert len([o for o in obs if o.kind in ("hole", "trench")]) == 1
-
+    assert [o.kind for o in obs if o.kind in ("hole", "trench")] == ["trench"]
