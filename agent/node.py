@@ -19,6 +19,11 @@ key (after ``cmd/``)   parameters                                  reply (JSON)
 
 Nothing scanned is lost: while no subscriber matches the profile key, profiles go to a
 bounded on-disk spool, sent in order once one appears (:mod:`triscan.agent.outbox`).
+
+The MCU link retries every command (:class:`~triscan.agent.mcu.SerialMcuLink`); when the
+firmware restarts under it (the link counts the BOOT notice in ``counters.resets``) the node
+re-applies what the firmware forgot — laser powers and states, the joint target — and captures
+the interrupted frame pair again, so a reset costs time, never a wrong or missing profile.
 """
 
 from __future__ import annotations
@@ -116,7 +121,11 @@ class Counters:
     profiles: int = 0
     sweeps: int = 0
     capture_errors: int = 0
+    mcu_resets: int = 0
+    recaptures: int = 0
     pair_times: deque[float] = field(default_factory=lambda: deque(maxlen=64))
+    #: OFF frame captured → profile handed to Zenoh (or the spool), s
+    publish_latency_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     last_errors: deque[str] = field(default_factory=lambda: deque(maxlen=5))
 
 
@@ -189,9 +198,18 @@ class Agent:
         self._jobs: queue.Queue[tuple[str, dict[str, str]]] = queue.Queue()
         self._stop = threading.Event()
         self._abort_sweep = threading.Event()
-        self._laser_on = False
+        self._laser_state: dict[str, bool] = dict.fromkeys(heads, False)
+        self._laser_power_mw: dict[str, float] = {}
+        if settings.laser_power_mw is not None:
+            self._laser_power_mw = dict.fromkeys(heads, float(settings.laser_power_mw))
         self._joint_rad = 0.0
+        self._joint_target_rad: float | None = None
         self._mcu_lock = threading.RLock()
+        self._resets_seen = mcu.counters.resets
+        self._reset_epoch = 0
+        self._odom_offset = (0.0, 0.0, 0.0)  # keeps the pose continuous across MCU resets
+        self._last_pose: tuple[float, float, float] | None = None
+        self._captured_at = 0.0
         s = settings
         self._profile_key = keys.profile_key(s.fleet, s.robot_id)
         self._sweep_key = keys.sweep_key(s.fleet, s.robot_id)
@@ -221,12 +239,77 @@ class Agent:
         except Exception:  # session closing
             return False
 
+    # -- the MCU, with recovery from firmware resets
+
+    def _mcu_call(self, fn: Any, *args: Any) -> Any:
+        """Call ``fn(*args)`` on the link; after a firmware reset, re-apply state (and retry once)."""
+        with self._mcu_lock:
+            for attempt in range(2):
+                try:
+                    result = fn(*args)
+                except LinkError:
+                    if attempt or not self._check_reset():
+                        raise
+                    continue
+                self._check_reset()
+                return result
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _check_reset(self) -> bool:
+        """Re-apply the state a restarted firmware forgot; True if it had restarted."""
+        resets = self.mcu.counters.resets
+        if resets == self._resets_seen:
+            return False
+        while resets != self._resets_seen:
+            self._resets_seen = resets
+            self.counters.mcu_resets += 1
+            self._reset_epoch += 1
+            boot = getattr(self.mcu, "last_boot", None)
+            self._error(f"MCU restarted ({getattr(getattr(boot, 'reason', None), 'name', 'unknown reason')}): "
+                        "re-applying laser and joint state")
+            with self._mcu_lock:
+                for scanner, power in self._laser_power_mw.items():
+                    self.mcu.set_laser(scanner, self._laser_state.get(scanner, False), power)
+                for scanner, on in self._laser_state.items():
+                    if scanner not in self._laser_power_mw:
+                        self.mcu.set_laser(scanner, on)
+                if self._joint_target_rad is not None:
+                    self.mcu.set_joint(self._joint_target_rad)
+                if self._last_pose is not None:
+                    self._rebase_odometry(self.mcu.read_odometry())
+            resets = self.mcu.counters.resets
+        return True
+
+    def _rebase_odometry(self, odo: Any) -> None:
+        """Choose the offset so the first pose after a reset equals the last one before it."""
+        assert self._last_pose is not None
+        x0, y0, yaw0 = self._last_pose
+        c, s = math.cos(yaw0 - odo.yaw_rad), math.sin(yaw0 - odo.yaw_rad)
+        self._odom_offset = (x0 - (c * odo.x_m - s * odo.y_m), y0 - (s * odo.x_m + c * odo.y_m),
+                             yaw0 - odo.yaw_rad)
+
+    def _pose(self, odo: Any) -> tuple[float, float, float]:
+        """Odometry in the agent's continuous odom frame (offset ∘ firmware odometry)."""
+        ox, oy, oyaw = self._odom_offset
+        c, s = math.cos(oyaw), math.sin(oyaw)
+        pose = (ox + c * odo.x_m - s * odo.y_m, oy + s * odo.x_m + c * odo.y_m, wrap_angle(oyaw + odo.yaw_rad))
+        self._last_pose = pose
+        return pose
+
+    def _move_joint(self, target_rad: float, settle_s: float) -> float:
+        self._joint_target_rad = target_rad
+        measured: float = self._mcu_call(self.mcu.move_joint, target_rad, settle_s)
+        return measured
+
     # -- capture
 
     def _laser(self, scanner: str, on: bool) -> None:
-        with self._mcu_lock:
-            self.mcu.set_laser(scanner, on)
-        self._laser_on = on
+        self._laser_state[scanner] = on
+        power = self._laser_power_mw.get(scanner)
+        if power is None:
+            self._mcu_call(self.mcu.set_laser, scanner, on)
+        else:
+            self._mcu_call(self.mcu.set_laser, scanner, on, power)
 
     def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int]:
         """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON)."""
@@ -242,14 +325,27 @@ class Agent:
         if gap > 0:
             self.counters.frames_dropped += gap
         self.counters.frames += 2 + 2 * self.settings.flush_frames
+        self._captured_at = time.perf_counter()
         return on.image, off.image, t_on_ns
 
     def capture_profile(self, head: ScanHead, joint_rad: float, sweep_id: int) -> Profile:
-        """One frame pair → one Profile at the measured joint angle and odometry pose."""
+        """One frame pair → one Profile at the measured joint angle and odometry pose.
+
+        A pair during which the MCU restarted (its lasers went off) is captured again, after
+        the state was re-applied.
+        """
         t0 = time.perf_counter()
-        on, off, t_ns = self.capture_pair(head)
-        with self._mcu_lock:
-            odo = self.mcu.read_odometry()
+        for attempt in range(3):
+            epoch = self._reset_epoch
+            on, off, t_ns = self.capture_pair(head)
+            odo = self._mcu_call(self.mcu.read_odometry)
+            if epoch == self._reset_epoch:
+                break
+            self.counters.recaptures += 1
+            log.warning("the MCU restarted during a frame pair: capturing it again (attempt %d)", attempt + 2)
+            if head.scanner == "rear" and self._joint_target_rad is not None:
+                self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
+        x_m, y_m, yaw_rad = self._pose(odo)
         stripe = extract_stripe(on, off, self.settings.stripe)
         points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body)
         profile = Profile(
@@ -259,11 +355,11 @@ class Agent:
             sweep_id=sweep_id,
             capture_time_ns=t_ns,
             joint_rad=joint_rad,
-            scanner=head.scanner,  # type: ignore[arg-type]
+            scanner=head.scanner,
             points=points,
             intensity=intensity,
             quality=quality,
-            pose=Pose(x_m=odo.x_m, y_m=odo.y_m, yaw_rad=wrap_angle(odo.yaw_rad)),
+            pose=Pose(x_m=x_m, y_m=y_m, yaw_rad=yaw_rad),
             pose_covariance=covariance6(odo.covariance),
             calibration_id=head.calibration_id,
         )
@@ -272,8 +368,11 @@ class Agent:
         return profile
 
     def publish_profile(self, profile: Profile) -> None:
+        """Hand a Profile to the outbox (published now, or spooled while nobody listens)."""
         self.outbox.send(self._profile_key, encode(profile))
         self.counters.profiles += 1
+        if self._captured_at:
+            self.counters.publish_latency_s.append(time.perf_counter() - self._captured_at)
 
     def run_sweep(self, scanner: str, plan: SweepPlan | None = None) -> SweepDone:
         """Sweep ``scanner`` (rear: the joint plan; front: a single shot), publishing as captured."""
@@ -294,8 +393,7 @@ class Agent:
                 log.info("sweep %d stopped after %d of %d steps", sweep_id, i, len(angles))
                 break
             if scanner == "rear":
-                with self._mcu_lock:
-                    measured = self.mcu.move_joint(float(q) + head.joint_offset_rad, plan.settle_s)
+                measured = self._move_joint(float(q) + head.joint_offset_rad, plan.settle_s)
                 joint = measured - head.joint_offset_rad
                 self._joint_rad = joint
             else:
@@ -316,7 +414,7 @@ class Agent:
                 log.info("sweep %d: %d/%d profiles (%d points)", sweep_id, i + 1, len(angles), n_points)
         done = SweepDone(
             robot_id=self.settings.robot_id, boot_id=self.boot_id, sweep_id=sweep_id,
-            scanner=scanner,  # type: ignore[arg-type]
+            scanner=scanner,
             first_seq=first_seq, last_seq=max(first_seq, self._seq - 1), profiles=n, points=n_points,
             frames_dropped=self.counters.frames_dropped - dropped0, start_time_ns=start_ns,
             duration_s=time.monotonic() - t0, joint_start_rad=joint_start, joint_end_rad=joint_end,
@@ -334,8 +432,7 @@ class Agent:
                 log.warning("could not switch the %s laser off: %s", scanner, exc)
         if "rear" in self.heads:
             try:
-                with self._mcu_lock:
-                    self.mcu.move_joint(self.heads["rear"].joint_offset_rad, 0.0)
+                self._move_joint(self.heads["rear"].joint_offset_rad, 0.0)
                 self._joint_rad = 0.0
             except (LinkError, OSError) as exc:
                 log.warning("could not park the joint: %s", exc)
@@ -347,19 +444,44 @@ class Agent:
         rate = len(times) / sum(times) if times and sum(times) > 0 else 0.0
         battery_v, temperature_c = 0.0, 25.0
         try:
-            with self._mcu_lock:
-                st = self.mcu.read_status()
+            st = self._mcu_call(self.mcu.read_status)
             battery_v, temperature_c = st.battery_v, st.temperature_c
         except (LinkError, OSError) as exc:
             self._error(f"status read failed: {exc}")
+        errors = tuple(self.counters.last_errors)
+        link = self.link_summary()
+        if link:
+            errors = (*errors, link)
         return RobotStatus(
             robot_id=self.settings.robot_id, boot_id=self.boot_id, time_ns=time.time_ns(),
             frame_rate_hz=rate, frames_dropped=self.counters.frames_dropped,
-            profiles_sent=self.counters.profiles, laser_on=self._laser_on,
+            profiles_sent=self.counters.profiles, laser_on=any(self._laser_state.values()),
             joint_rad=float(np.clip(self._joint_rad, -math.pi / 2, math.pi / 2)),
             battery_v=max(0.0, battery_v), battery_fraction=float(np.clip((battery_v - 6.0) / 2.4, 0, 1)),
-            temperature_c=temperature_c, last_errors=tuple(self.counters.last_errors),
+            temperature_c=temperature_c, last_errors=errors,
         )
+
+    def link_counters(self) -> dict[str, int]:
+        """The MCU link's counters (retries, timeouts, crc_errors, resyncs, resets ...) and the spool's."""
+        c = self.mcu.counters
+        out = {f.name: int(getattr(c, f.name)) for f in fields(c)}
+        sp = self.outbox.spool.stats
+        out.update(spool_entries=len(self.outbox.spool), spool_dropped_oldest=sp.dropped_oldest,
+                   recaptures=self.counters.recaptures)
+        return out
+
+    def link_summary(self) -> str:
+        """``"link PORT: retries 2, timeouts 2, crc_errors 1, resyncs 3, resets 1, ..."``, or ``""`` if clean.
+
+        RobotStatus has no fields for link health, so it travels as the last ``last_errors`` entry.
+        """
+        c = self.link_counters()
+        shown = ("retries", "timeouts", "nacks", "crc_errors", "resyncs", "bytes_skipped", "stale_replies",
+                 "resets", "spool_dropped_oldest")
+        if not any(c[k] for k in shown):
+            return ""
+        port = getattr(self.mcu, "port", "mcu")
+        return f"link {port}: " + ", ".join(f"{k} {c[k]}" for k in shown)
 
     def _error(self, text: str) -> None:
         log.error("%s", text)
@@ -409,23 +531,25 @@ class Agent:
             power = float(params["power_mw"])
             if not (math.isfinite(power) and 0 <= power <= 5):
                 raise ValueError(f"power_mw: expected 0..5 mW, got {params['power_mw']}")
-            with self._mcu_lock:
-                self.mcu.set_laser(scanner, False, power)
+            self._laser_power_mw[scanner] = power
+            self._mcu_call(self.mcu.set_laser, scanner, self._laser_state.get(scanner, False), power)
             return {"scanner": scanner, "power_mw": power}
         if command == "drive":
             v, w = float(params.get("v_m_s", 0)), float(params.get("omega_rad_s", 0))
             if not (math.isfinite(v) and math.isfinite(w)):
                 raise ValueError(f"drive: expected finite v_m_s and omega_rad_s, got {v}, {w}")
-            with self._mcu_lock:
-                if v == 0 and w == 0:
-                    self.mcu.stop()
-                else:
-                    self.mcu.drive(v, w)
+            if v == 0 and w == 0:
+                self._mcu_call(self.mcu.stop)
+            else:
+                self._mcu_call(self.mcu.drive, v, w)
             return {"ok": True, "v_m_s": v, "omega_rad_s": w}
         if command == "status":
             st = self.status()
-            return {f.name: getattr(st, f.name) if f.name != "last_errors" else list(st.last_errors)
-                    for f in fields(st)}
+            reply = {f.name: getattr(st, f.name) if f.name != "last_errors" else list(st.last_errors)
+                     for f in fields(st)}
+            reply["link"] = self.link_counters()
+            reply["spooled"] = len(self.outbox.spool)
+            return reply
         raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status")
 
     def _check_scanner(self, scanner: str) -> None:
@@ -630,7 +754,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.sim:
             seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
-            sim = load_sim_factory()(args.sim, args.robot, seed=seed)
+            try:
+                sim = load_sim_factory()(args.sim, args.robot, seed=seed)
+            except KeyError as exc:  # no such robot in the scene
+                raise ValueError(str(exc).strip("\"'")) from None
             port, carried = sim.serial_port, sim.scanners
             settings = settings_from(args, carried)
             cameras = {s: sim.camera(s) for s in settings.scanners}
@@ -648,12 +775,9 @@ def main(argv: list[str] | None = None) -> int:
                           file=sys.stderr)
                     return 2
                 cameras[s] = OpenCvCamera(str(devs[s]))
-            geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}  # type: ignore[arg-type]
+            geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}
         heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
         mcu = SerialMcuLink(port)
-        if settings.laser_power_mw is not None:
-            for s in settings.scanners:
-                mcu.set_laser(s, False, settings.laser_power_mw)
         with _open_with_retry(open_session, args, args.connect_timeout_s, stop) as session:
             agent = Agent(settings, session, mcu, heads)
             try:

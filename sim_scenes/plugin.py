@@ -9,6 +9,11 @@ that instant, so the agent's laser switching and frame flushing are exercised as
 The robot does not know its pose exactly: the firmware's odometry starts from the scene's pose
 plus a seeded error (``odometry_error`` = σ of x and y in metres, σ of yaw in radians), which
 the fusion service's per-robot alignment is there to remove.
+
+Tests and benchmarks shape the firmware through ``firmware_settings`` (any
+:class:`~triscan.sim_scenes.mcu_sim.FirmwareSettings`; its pose and seed are replaced by the
+scene's) and ``faults`` (a :class:`~triscan.sim_scenes.mcu_sim.FaultSettings`, or a dict of
+its fields, e.g. ``{"noise_rate": 0.05, "reset_at": {40}}``).
 """
 
 from __future__ import annotations
@@ -16,13 +21,16 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
 from triscan.agent.camera import Frame
 from triscan.agent.optics import ScannerGeometry
 from triscan.sim_scenes.camera import SimCamera
-from triscan.sim_scenes.mcu_sim import FirmwareSettings, PtyFirmware, SimFirmware
+from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
 from triscan.sim_scenes.render import Renderer
 from triscan.sim_scenes.scene import load_scene
 from triscan.sim_scenes.world import World
@@ -77,21 +85,63 @@ class FirmwareClockCamera:
         self.camera.close()
 
 
+def fault_settings(faults: FaultSettings | Mapping[str, Any] | None) -> FaultSettings:
+    """A :class:`FaultSettings` from itself, a dict of its fields, or None (no faults).
+
+    Raises
+    ------
+    ValueError
+        For an unknown field name, naming the known ones.
+    """
+    if faults is None:
+        return FaultSettings()
+    if isinstance(faults, FaultSettings):
+        return faults
+    known = set(FaultSettings.__dataclass_fields__)
+    bad = set(faults) - known
+    if bad:
+        raise ValueError(f"faults: unknown field(s) {sorted(bad)}; expected some of {sorted(known)}")
+    return FaultSettings(**dict(faults))
+
+
 class SimRobot:
-    """One simulated robot: its MCU on a pty and its rendered cameras."""
+    """One simulated robot: its MCU on a pty and its rendered cameras.
+
+    Parameters
+    ----------
+    scene : str
+        A scene path or a shipped scene name.
+    robot_id : str
+        The robot of the scene.
+    seed : int
+        Seeds the odometry error, the firmware (noise, faults) and the renderer.
+    realtime : bool
+        Cameras wait for the firmware's frame boundaries (30 frames/s); False renders at once.
+    odometry_error : (float, float, float)
+        σ of the start pose's error: x, y in m, yaw in rad.
+    firmware_settings : FirmwareSettings, optional
+        Firmware behaviour (joint speed, boot time, ...); pose and seed come from the scene.
+    faults : FaultSettings or dict, optional
+        Faults to inject; overrides ``firmware_settings.faults``.
+    """
 
     def __init__(self, scene: str, robot_id: str, *, seed: int = 0, realtime: bool = True,
-                 odometry_error: tuple[float, float, float] = DEFAULT_ODOMETRY_ERROR) -> None:
+                 odometry_error: tuple[float, float, float] = DEFAULT_ODOMETRY_ERROR,
+                 firmware_settings: FirmwareSettings | None = None,
+                 faults: FaultSettings | Mapping[str, Any] | None = None) -> None:
         self.scene = load_scene(scene)
         self.robot = self.scene.robot(robot_id)
         rng = np.random.default_rng([seed, 17])
         ex, ey, eyaw = (float(e) * float(rng.standard_normal()) for e in odometry_error)
         self.odometry_offset = (ex, ey, eyaw)
         r = self.robot
-        self.firmware = SimFirmware(FirmwareSettings(
-            initial_x_m=r.x_m + ex, initial_y_m=r.y_m + ey,
+        base = firmware_settings or FirmwareSettings()
+        settings = replace(
+            base, initial_x_m=r.x_m + ex, initial_y_m=r.y_m + ey,
             initial_yaw_rad=math.atan2(math.sin(r.yaw_rad + eyaw), math.cos(r.yaw_rad + eyaw)), seed=seed,
-        ))
+            faults=fault_settings(faults) if faults is not None else base.faults,
+        )  # fmt: skip
+        self.firmware = SimFirmware(settings)
         self._pty = PtyFirmware(self.firmware).start()
         self._world = World(self.scene)
         self._seed = seed
@@ -111,11 +161,19 @@ class SimRobot:
     def geometry(self, scanner: str) -> ScannerGeometry:
         return self.robot.geometry(scanner)
 
+    @property
+    def pty(self) -> PtyFirmware:
+        """The pseudo-terminal serving the firmware (its thread, its overrun count)."""
+        return self._pty
+
+    def renderer(self, scanner: str) -> Renderer:
+        """A renderer of ``scanner``'s camera in this robot's world (seeded like the camera's)."""
+        return Renderer(self.scene, self.robot.id, scanner, seed=self._seed + (0 if scanner == "rear" else 1),
+                        world=self._world)
+
     def camera(self, scanner: str) -> FirmwareClockCamera:
         if scanner not in self._cameras:
-            renderer = Renderer(self.scene, self.robot.id, scanner, seed=self._seed + (0 if scanner == "rear" else 1),
-                                world=self._world)
-            sim = SimCamera(renderer, self.firmware, t0_ns=self.firmware.now_ns())
+            sim = SimCamera(self.renderer(scanner), self.firmware, t0_ns=self.firmware.now_ns())
             self._cameras[scanner] = FirmwareClockCamera(sim, self.firmware, self._realtime)
         return self._cameras[scanner]
 
