@@ -11,14 +11,17 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from shared_data import CICLOP as CICLOP_DATA
 
 from triscan.agent.calibration import load_calibration
 from triscan.tools.calibrate import Perturbation, SimRig, main
 
-CICLOP = Path(__file__).resolve().parents[2] / "shared" / "data" / "ciclop" / "chessboard"
-if not CICLOP.is_dir():  # the checkout may live elsewhere; the data stays in /work/shared
-    CICLOP = Path("/work/shared/data/ciclop/chessboard")
+CICLOP = CICLOP_DATA / "chessboard"
 VIEWS = sorted(glob.glob(str(CICLOP / "frame*.jpg")))
+
+
+def test_the_real_ciclop_views_are_there() -> None:
+    assert len(VIEWS) == 16, f"expected 16 chessboard views in {CICLOP}: shared/ must lie beside the repository"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 LASER = CICLOP.parent / "laser"
 
@@ -36,7 +39,6 @@ def run_json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, A
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
 def test_intrinsics_on_the_real_ciclop_views(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, plot = tmp_path / "cam.toml", tmp_path / "res.png"
     r = run_json(capsys, ["intrinsics", *VIEWS, "--board", "11x6", "--square-mm", "13", "--json", "--quiet",
@@ -56,7 +58,6 @@ def test_intrinsics_on_the_real_ciclop_views(tmp_path: Path, capsys: pytest.Capt
     assert plot.read_bytes()[:8] == PNG_MAGIC
 
 
-@pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
 def test_intrinsics_rejects_a_view_without_the_board(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((1280, 960), 90, np.uint8))
@@ -70,7 +71,6 @@ def test_intrinsics_rejects_a_view_without_the_board(tmp_path: Path, capsys: pyt
     assert r["views_used"] == 6
 
 
-@pytest.mark.skipif(len(VIEWS) < 16, reason="the real Ciclop views are not available")
 def test_intrinsics_with_the_wrong_board_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["intrinsics", VIEWS[0], "--board", "12x6", "--square-mm", "13", "-q"]) == 3
     err = capsys.readouterr().err
@@ -172,8 +172,6 @@ def test_joint_refuses_the_hinge_with_one_wall(capsys: pytest.CaptureFixture[str
     assert "wall at >= 2 distances" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(len(VIEWS) < 16 or not (LASER / "pattern_laser_on.png").is_file(),
-                    reason="the real Ciclop images are not available")
 def test_board_target_on_the_real_ciclop_pair(ciclop_camera: Path, capsys: pytest.CaptureFixture[str],
                                               caplog: pytest.LogCaptureFixture) -> None:
     """A real laser exposure of the board: the board's pose is found (in the dark frame's red channel),

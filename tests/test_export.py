@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -13,6 +12,7 @@ import pytest
 import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from shared_data import CICLOP
 
 from triscan.fusion.export import (
     PlyError,
@@ -26,9 +26,7 @@ from triscan.fusion.export import (
     write_topview,
 )
 
-HORUS_PLY = Path(__file__).resolve().parents[2] / "shared" / "data" / "ciclop" / "laser-pc.ply"
-if not HORUS_PLY.exists():  # CI lays shared/ beside the clone, the work tree has it at /work/shared
-    HORUS_PLY = Path("/work/shared/data/ciclop/laser-pc.ply")
+HORUS_PLY = CICLOP / "laser-pc.ply"
 
 
 @pytest.fixture(scope="module")

@@ -4,19 +4,17 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from shared_data import CICLOP
 
 from triscan.agent.stripe import extract_stripe
 from triscan.tools import bench_stripe, stripe_cli
 from triscan.tools.bench_stripe import SyntheticStripe, render_pair
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ciclop" / "laser"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data/ciclop/laser")
+DATA = CICLOP / "laser"
 
 
 @pytest.fixture()

@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
+from shared_data import CICLOP as CICLOP_DATA
 
 from triscan.agent.stripe import StripeConfig, extract_stripe
 from triscan.tools.paper_pipeline import PaperConfig, paper_stripe
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ciclop" / "laser"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data/ciclop/laser")
+DATA = CICLOP_DATA / "laser"
 # the Ciclop line is ~10-13 px wide at this resolution, wider than the OV7670 default allows
 CICLOP = StripeConfig(vertical=True, max_width_px=24.0)
 
@@ -22,7 +19,7 @@ def _load(name: str) -> tuple[np.ndarray, np.ndarray]:
     on = cv2.imread(str(DATA / f"{name}_on.png"))
     off = cv2.imread(str(DATA / f"{name}_off.png"))
     if on is None or off is None:
-        pytest.skip(f"real pair {name} not found in {DATA}")
+        pytest.fail(f"real pair {name} not found in {DATA}: shared/ must lie beside the repository")
     return on, off
 
 
