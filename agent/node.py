@@ -49,7 +49,7 @@ import numpy as np
 from triscan.agent.camera import CameraError, CameraSource, OpenCvCamera
 from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
 from triscan.agent.kinematics import RobotBody, cam2base
-from triscan.agent.mcu import LinkError, McuLink, SerialMcuLink
+from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
 from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.outbox import Outbox
@@ -61,6 +61,9 @@ from triscan.protocol.errors import TriscanError
 from triscan.protocol.settings_file import split_config
 
 log = logging.getLogger(__name__)
+
+#: the joint's settling is awaited in slices this long, so a firmware reset is noticed, s
+_JOINT_WAIT_SLICE_S = 0.25
 
 
 # ----------------------------------------------------------------------------- settings
@@ -261,8 +264,8 @@ class Agent:
         if resets == self._resets_seen:
             return False
         while resets != self._resets_seen:
+            self.counters.mcu_resets += resets - self._resets_seen
             self._resets_seen = resets
-            self.counters.mcu_resets += 1
             self._reset_epoch += 1
             boot = getattr(self.mcu, "last_boot", None)
             self._error(f"MCU restarted ({getattr(getattr(boot, 'reason', None), 'name', 'unknown reason')}): "
@@ -296,10 +299,23 @@ class Agent:
         self._last_pose = pose
         return pose
 
-    def _move_joint(self, target_rad: float, settle_s: float) -> float:
+    def _move_joint(self, target_rad: float, settle_s: float, timeout_s: float = 2.0) -> float:
+        """Move the joint and wait until it settled; returns the encoder reading, rad.
+
+        The wait runs in slices of :data:`_JOINT_WAIT_SLICE_S` so that a firmware reset (the
+        joint then holds where it was) is noticed and the target re-commanded within a slice.
+        """
         self._joint_target_rad = target_rad
-        measured: float = self._mcu_call(self.mcu.move_joint, target_rad, settle_s)
-        return measured
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            try:
+                measured: float = self._mcu_call(self.mcu.move_joint, target_rad, settle_s,
+                                                 max(0.01, min(_JOINT_WAIT_SLICE_S, remaining)))
+                return measured
+            except LinkTimeout as exc:
+                if exc.command != "MOVE_JOINT" or time.monotonic() >= deadline:
+                    raise
 
     # -- capture
 

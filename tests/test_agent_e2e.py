@@ -1,0 +1,304 @@
+"""The robot node with real parts: the simulated MCU on a real pty, rendered cameras on the
+firmware's clock, a real Zenoh router on 127.0.0.1 (multicast off), real spool files.
+
+Scene ``paper_table1``: objects A–D with faces at D = 101, 122, 196, 390 mm from the rear
+camera, which sits at x = −50 mm looking along −x, so the faces are at x = −(50 + D) mm.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from triscan.agent.mcu import SerialMcuLink
+from triscan.agent.node import Agent, AgentSettings, make_heads
+from triscan.agent.sweep import SweepPlan
+from triscan.protocol import Profile, RobotStatus, SweepDone, decode, keys
+from triscan.protocol.session import client_config, local_endpoint, open_session, router_config
+from triscan.sim_scenes.plugin import SimRobot
+
+FLEET = "t"
+ROBOT = "r1"
+CAMERA_X_M = -0.050
+#: object name → (D mm, y range where the line lands on its face within joint -10..5 deg, m).
+#: A (D = 101 mm) stays below the camera's view at these joint angles: the simulator renders
+#: no line on it there, so it is not asked for.
+FACES = {"B": (122.0, (0.044, 0.049)), "C": (196.0, (-0.025, 0.004)), "D": (390.0, (0.017, 0.043))}
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+@pytest.fixture(scope="module")
+def endpoint() -> Iterator[str]:
+    ep = local_endpoint()
+    with open_session(router_config([ep])):
+        yield ep
+
+
+@dataclass
+class Collector:
+    """A subscriber on the robot's profile and sweep keys that decodes what arrives."""
+
+    profiles: list[Profile] = field(default_factory=list)
+    sweeps: list[SweepDone] = field(default_factory=list)
+    statuses: list[RobotStatus] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes())
+        with self.lock:
+            if isinstance(msg, Profile):
+                self.profiles.append(msg)
+            elif isinstance(msg, SweepDone):
+                self.sweeps.append(msg)
+            elif isinstance(msg, RobotStatus):
+                self.statuses.append(msg)
+
+
+@pytest.fixture
+def client(endpoint: str) -> Iterator[zenoh.Session]:
+    with open_session(client_config([endpoint])) as session:
+        yield session
+
+
+def subscribe(session: zenoh.Session) -> tuple[Collector, list[Any]]:
+    c = Collector()
+    subs = [session.declare_subscriber(keys.robot_key(FLEET, ROBOT, topic), c.on_sample)  # type: ignore[arg-type]
+            for topic in ("profile", "sweep", "status")]
+    return c, subs
+
+
+class Rig:
+    """A simulated robot, its MCU link and an Agent on a Zenoh client session."""
+
+    def __init__(self, endpoint: str, spool: Path, *, sweep: str = "-10:5:5", status_period_s: float = 60.0,
+                 sim: SimRobot | None = None, **sim_options: Any) -> None:
+        self.sim = sim or SimRobot("paper_table1", ROBOT, seed=3, **sim_options)
+        self.mcu = SerialMcuLink(self.sim.serial_port)
+        self.settings = AgentSettings(robot_id=ROBOT, fleet=FLEET, sweep=SweepPlan.parse(sweep), spool_dir=spool,
+                                      status_period_s=status_period_s)
+        heads = make_heads(("rear",), {"rear": self.sim.camera("rear")}, {"rear": self.sim.geometry("rear")}, None)
+        self.session = open_session(client_config([endpoint]))
+        self.agent = Agent(self.settings, self.session, self.mcu, heads)
+
+    def close(self, keep_sim: bool = False) -> None:
+        self.agent.close(drain_s=5.0)
+        self.session.close()
+        self.mcu.close()
+        if not keep_sim:
+            self.sim.close()
+
+
+@pytest.fixture
+def rig_factory(endpoint: str, tmp_path: Path) -> Iterator[Callable[..., Rig]]:
+    rigs: list[Rig] = []
+
+    def make(**kw: Any) -> Rig:
+        rig = Rig(endpoint, kw.pop("spool", tmp_path / "spool"), **kw)
+        rigs.append(rig)
+        return rig
+
+    yield make
+    for rig in rigs:
+        if not rig.session.is_closed():
+            rig.close()
+
+
+def distances_to_truth_m(sim: SimRobot, profiles: list[Profile]) -> np.ndarray:
+    from triscan.tools.truth import cloud_distance_m
+
+    points = np.concatenate([p.points for p in profiles]).astype(np.float64)
+    return cloud_distance_m(sim.scene, points)  # the robot stands at the map origin: base_link = map
+
+
+def face_points_x_mm(profiles: list[Profile], y_range: tuple[float, float], face_x_mm: float) -> np.ndarray:
+    """x (mm) of the raised points (z > 5 mm) in ``y_range`` within 5 mm of a face's plane."""
+    P = np.concatenate([p.points for p in profiles]).astype(np.float64)
+    sel = (P[:, 1] > y_range[0]) & (P[:, 1] < y_range[1]) & (P[:, 2] > 0.005)
+    x_mm = P[sel, 0] * 1e3
+    return x_mm[np.abs(x_mm - face_x_mm) < 5.0]
+
+
+def check_sweep(c: Collector, n: int, boot_id: int) -> None:
+    """Exactly ``n`` profiles of ``boot_id``, each once, in order, and their SweepDone."""
+    mine = [p for p in c.profiles if p.boot_id == boot_id]
+    assert [p.seq for p in mine] == list(range(mine[0].seq, mine[0].seq + n))
+    done = [d for d in c.sweeps if d.boot_id == boot_id]
+    assert len(done) == 1 and done[0].profiles == n and done[0].first_seq == mine[0].seq
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def test_sweep_on_paper_table1_finds_the_faces(rig_factory: Callable[..., Rig], client: zenoh.Session) -> None:
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="-10:5:5")
+    assert wait_until(rig.agent._listening, 5)
+    done = rig.agent.run_sweep("rear")
+    assert wait_until(lambda: len(c.profiles) == 4 and len(c.sweeps) == 1)
+    check_sweep(c, 4, rig.agent.boot_id)
+    assert done.profiles == 4 and done.points == sum(p.n_points for p in c.profiles) > 400
+    joints = np.degrees([p.joint_rad for p in c.profiles])
+    np.testing.assert_allclose(joints, [-10, -5, 0, 5], atol=0.1)  # encoder reading, 0.1 deg steps
+    d = distances_to_truth_m(rig.sim, c.profiles)
+    assert np.median(d) < 0.001 and np.percentile(d, 95) < 0.004
+    for name, (D_mm, y_range) in FACES.items():
+        face_x = CAMERA_X_M * 1e3 - D_mm
+        x_mm = face_points_x_mm(c.profiles, y_range, face_x)
+        assert len(x_mm) >= 10, name
+        assert np.median(x_mm) == pytest.approx(face_x, abs=1.0 if D_mm < 300 else 2.0), name
+    # the pose is the firmware's odometry: the scene pose plus the seeded start error
+    ex, ey, _ = rig.sim.odometry_offset
+    assert c.profiles[0].pose.x_m == pytest.approx(ex, abs=1e-6) and c.profiles[0].pose.y_m == pytest.approx(ey)
+    assert not rig.sim.firmware.laser_on("rear", rig.sim.firmware.now_ns())
+
+
+def test_noise_truncation_and_a_reset_on_the_pty_are_survived(
+    rig_factory: Callable[..., Rig], client: zenoh.Session
+) -> None:
+    # command #3 is a joint poll while the joint travels to -10 deg: the reset leaves it held
+    # part way and the lasers off; #40 lands later in the sweep
+    faults = {"noise_rate": 0.08, "truncate_rate": 0.05, "reset_at": {3, 40}}
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="-10:10:5", faults=faults)
+    assert wait_until(rig.agent._listening, 5)
+    done = rig.agent.run_sweep("rear")
+    assert wait_until(lambda: len(c.profiles) == 5 and len(c.sweeps) == 1)
+    check_sweep(c, 5, rig.agent.boot_id)
+    assert done.profiles == 5
+    fw = rig.sim.firmware.counters
+    assert fw.injected["reset"] == 2 and fw.injected["noise"] > 0 and fw.injected["truncate"] > 0
+    link = rig.mcu.counters
+    assert link.resets == 2 and rig.agent.counters.mcu_resets == 2 and link.resyncs > 0 and link.retries > 0
+    assert rig.mcu.last_boot is not None
+    # every profile is where the agent said: joint re-commanded, laser lit again
+    np.testing.assert_allclose(np.degrees([p.joint_rad for p in c.profiles]), [-10, -5, 0, 5, 10], atol=0.1)
+    by_joint = {round(math.degrees(p.joint_rad)): p for p in c.profiles}
+    assert all(by_joint[j].n_points > 100 for j in (-10, -5, 0, 5))
+    d = distances_to_truth_m(rig.sim, c.profiles)
+    assert np.percentile(d, 95) < 0.004
+    summary = rig.agent.status().last_errors[-1]
+    assert summary.startswith(f"link {rig.sim.serial_port}:") and "resets 2" in summary
+    assert any("MCU restarted" in e for e in rig.agent.status().last_errors)
+    now = rig.sim.firmware.now_ns()
+    assert not rig.sim.firmware.laser_on("rear", now)
+
+
+def test_reset_between_sweeps_reapplies_laser_power(rig_factory: Callable[..., Rig]) -> None:
+    rig = rig_factory(sweep="0", faults={"reset_at": {2}})
+    assert rig.agent.command("laser", {"power_mw": "2.5"}) == {"scanner": "rear", "power_mw": 2.5}  # command #0
+    rig.agent.run_sweep("rear")  # SET_JOINT #1, READ_JOINT #2 resets, ...
+    fw = rig.sim.firmware
+    assert fw.counters.resets == 1
+    ons = [ch for ch in fw.laser_history("rear") if ch.on]
+    assert ons and ons[-1].power_mw == pytest.approx(2.5)  # the power came back after the reset
+
+
+# ----------------------------------------------------------------------------- spool
+
+
+def test_profiles_spool_without_subscriber_and_arrive_once_in_order_across_a_restart(
+    rig_factory: Callable[..., Rig], client: zenoh.Session, tmp_path: Path
+) -> None:
+    spool = tmp_path / "spool"
+    first = rig_factory(sweep="-5:5:5", spool=spool)
+    assert not first.agent._listening()
+    first.agent.run_sweep("rear")
+    assert len(first.agent.outbox.spool) == 4  # 3 profiles and the SweepDone
+    boot1 = first.agent.boot_id
+    first.close(keep_sim=True)
+    assert len(list((spool / ROBOT).glob("*.msg"))) == 4  # on disk for the next run
+
+    second = rig_factory(sweep="-5:5:5", spool=spool, sim=first.sim)  # the agent restarts
+    assert len(second.agent.outbox.spool) == 4
+    second.agent.run_sweep("rear")
+    assert len(second.agent.outbox.spool) == 8
+    c, _ = subscribe(client)  # a subscriber appears
+    assert wait_until(lambda: len(c.profiles) == 6 and len(c.sweeps) == 2)
+    assert second.agent.outbox.drain(5.0)
+    head = second.agent.heads["rear"]
+    second.agent.publish_profile(second.agent.capture_profile(head, 0.0, 0))  # a live one, after the spool
+    assert wait_until(lambda: len(c.profiles) == 7)
+    time.sleep(0.2)
+    assert [(p.boot_id, p.seq) for p in c.profiles] == [(boot1, 0), (boot1, 1), (boot1, 2),
+                                                        (second.agent.boot_id, 0), (second.agent.boot_id, 1),
+                                                        (second.agent.boot_id, 2), (second.agent.boot_id, 3)]
+    assert [d.boot_id for d in c.sweeps] == [boot1, second.agent.boot_id]
+    assert not list((spool / ROBOT).glob("*.msg"))
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def _get(session: zenoh.Session, command: str, params: str = "") -> tuple[bool, dict[str, Any]]:
+    key = keys.cmd_key(FLEET, ROBOT, *command.split("/"))
+    for reply in session.get(f"{key}?{params}" if params else key, timeout=10.0):
+        if reply.ok is not None:
+            return True, json.loads(reply.ok.payload.to_bytes())
+        return False, json.loads(reply.err.payload.to_bytes())
+    raise AssertionError(f"no reply to {command}")
+
+
+def test_command_queryables_answer_over_zenoh(rig_factory: Callable[..., Rig], client: zenoh.Session) -> None:
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="0:4:2", status_period_s=0.2)
+    runner = threading.Thread(target=rig.agent.run, args=(False,))
+    runner.start()
+    fw = rig.sim.firmware
+    try:
+        ok, st = _get(client, "status")
+        assert ok and st["robot_id"] == ROBOT and st["boot_id"] == rig.agent.boot_id and "retries" in st["link"]
+        assert wait_until(lambda: len(c.statuses) >= 2)  # RobotStatus published periodically
+        ok, r = _get(client, "laser", "power_mw=3.5")
+        assert ok and r["power_mw"] == 3.5 and fw.laser_history("rear")[-1].power_mw == pytest.approx(3.5)
+        ok, r = _get(client, "laser", "power_mw=9")
+        assert not ok and "0..5 mW" in r["error"]
+        ok, r = _get(client, "laser", "scanner=front;power_mw=1")
+        assert not ok and "scanner" in r["error"]
+        ok, _ = _get(client, "drive", "v_m_s=0.05;omega_rad_s=0")
+        assert ok
+        x0 = fw.true_pose(fw.now_ns())[0]
+        time.sleep(0.2)
+        ok, _ = _get(client, "drive", "v_m_s=0;omega_rad_s=0")
+        x1 = fw.true_pose(fw.now_ns())[0]
+        time.sleep(0.1)
+        assert ok and x1 > x0 + 0.005 and fw.true_pose(fw.now_ns())[0] == pytest.approx(x1, abs=1e-4)
+        ok, r = _get(client, "shot")
+        assert ok and r["queued"]
+        assert wait_until(lambda: len(c.profiles) == 1)
+        ok, r = _get(client, "sweep/start", "sweep=0:4:2")
+        assert ok and r["queued"] and r["sweep"].startswith("0:4:2")
+        assert wait_until(lambda: len(c.sweeps) == 1 and len(c.profiles) == 4)
+        assert c.sweeps[0].profiles == 3
+        ok, r = _get(client, "sweep/start", "sweep=-30:30:1")
+        assert ok
+        assert wait_until(lambda: len(c.profiles) >= 6)
+        ok, r = _get(client, "sweep/stop")
+        assert ok and r == {"stopping": True}
+        assert wait_until(lambda: len(c.sweeps) == 2)
+        assert 2 <= c.sweeps[1].profiles < 61
+        ok, r = _get(client, "sweep/start", "sweep=0:40:1")
+        assert not ok and "joint angle" in r["error"]
+        ok, r = _get(client, "selfdestruct")
+        assert not ok and "unknown command" in r["error"]
+    finally:
+        rig.agent.stop()
+        runner.join(10)
+    assert [p.seq for p in c.profiles] == list(range(len(c.profiles)))
