@@ -116,6 +116,13 @@ class ObstacleSettings:
     pit_fill_m : float
         How far from the cells seen below the floor unobserved cells are joined to a pit (m):
         the reach of a near rim's shadow.
+    pit_join_m : float
+        Farthest apart (centre to centre, m) two pit walls may be joined into one pit when the
+        ground between them is unobserved (a trench seen along its length: its end walls).
+    pit_join_floor_fraction : float
+        Largest fraction of floor cells on the line between two pit walls that are joined
+        (seen floor from sweeps of laser lines covers about half the cells; a trench's unseen
+        inside shows a few cells of misregistered floor from the rims).
     robot_margin_m : float
         Margin around a robot's cube within which voxels are its body, not obstacles (m).
     """
@@ -141,12 +148,14 @@ class ObstacleSettings:
     edge_search_m: float = 0.050
     max_fill_m2: float = 0.25
     pit_fill_m: float = 0.15
+    pit_join_m: float = 0.50
+    pit_join_floor_fraction: float = 0.25
     robot_margin_m: float = 0.015
 
     def __post_init__(self) -> None:
         for name in ("voxel_m", "cell_m", "raised_min_m", "pit_min_m", "flat_tol_m",
                      "gateway_min_m", "gateway_max_m", "edge_search_m", "step_min_side_m",
-                     "step_min_top_m", "max_fill_m2", "pit_fill_m", "robot_margin_m",
+                     "step_min_top_m", "max_fill_m2", "pit_fill_m", "pit_join_m", "robot_margin_m",
                      "merge_gap_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -608,9 +617,9 @@ def _rim_gap(
 ) -> tuple[float, float] | None:
     """Median free width and centre between the floor rims of a pit, row by row, along ``axis``.
 
-    Rows are ``cell_m`` slices across ``axis``; only rows holding voxels seen below the floor
-    cross the pit. In each, the pit's span (its cells and below-floor voxels) splits the floor
-    voxels into the near and the far rim.
+    Rows are ``cell_m`` slices across ``axis``; the rows holding below-floor voxels (or, when
+    fewer than three do, the pit's cells) cross it. In each, the pit's span (its cells and
+    below-floor voxels) splits the floor voxels into the near and the far rim.
 
     Parameters
     ----------
@@ -628,11 +637,24 @@ def _rim_gap(
     def row_of(ab: NDArray[np.float64]) -> NDArray[np.int64]:
         return np.floor((ab[:, other] - lo_o) / s.cell_m).astype(np.int64)
 
-    has_below = np.zeros(nrow, dtype=bool)
-    rb = row_of(ab_below)
-    has_below[rb[(rb >= 0) & (rb < nrow)]] = True
     rp = row_of(ab_pit)
     okp = (rp >= 0) & (rp < nrow)
+
+    def interior(r: NDArray[np.int64]) -> NDArray[np.bool_]:
+        # rows holding r, less the first and last: they straddle the pit's ends, where the
+        # floor beyond an end lies across the row
+        has = np.zeros(nrow, dtype=bool)
+        has[r[(r >= 0) & (r < nrow)]] = True
+        rows = np.flatnonzero(has)
+        if len(rows) > 2:
+            has[rows.min()] = has[rows.max()] = False
+        return has
+
+    # rows through the pit: those holding voxels seen below the floor; if only its end walls
+    # were seen (a trench seen along its length), those holding its cells
+    has_pit = interior(row_of(ab_below))
+    if has_pit.sum() < 3:
+        has_pit = interior(rp)
     span_lo = np.full(nrow, np.inf)
     span_hi = np.full(nrow, -np.inf)
     np.minimum.at(span_lo, rp[okp], ab_pit[okp, axis])
@@ -641,7 +663,7 @@ def _rim_gap(
     rf = row_of(ab_floor)
     okf = (rf >= 0) & (rf < nrow)
     rf, a = rf[okf], ab_floor[okf, axis]
-    keep = has_below[rf] & (a >= span_lo[rf] - band) & (a <= span_hi[rf] + band)
+    keep = has_pit[rf] & (a >= span_lo[rf] - band) & (a <= span_hi[rf] + band)
     rf, a = rf[keep], a[keep]
     if len(a) == 0:
         return None
@@ -657,6 +679,47 @@ def _rim_gap(
     widths = far[ok] - near[ok]
     centres = (far[ok] + near[ok]) / 2
     return float(np.median(widths)), float(np.median(centres))
+
+
+def _join_facing_pits(
+    pit: NDArray[np.uint8], bimg: NDArray[np.uint8], fimg: NDArray[np.uint8], s: ObstacleSettings
+) -> NDArray[np.uint8]:
+    """Join pit parts whose convex hull holds (almost) no floor seen: one pit's walls.
+
+    A trench seen only along its length shows its two end walls going down, with nothing seen
+    between them (the bottom in the rims' shadow). Both walls are evidence that the floor is
+    missing; when the ground between them is unobserved — never seen floor — they bound one pit.
+    """
+    n, lab = _components(pit)
+    if n <= 2:
+        return pit
+    cells = [np.argwhere(lab == k) for k in range(1, n)]
+    walls = [int(bimg[c[:, 0], c[:, 1]].sum()) >= 2 for c in cells]
+    centres = np.array([c.mean(axis=0) for c in cells]) * 1.0
+    reach = s.pit_join_m / s.cell_m
+    out = pit.copy()
+    for a in range(len(cells)):
+        for b in range(a + 1, len(cells)):
+            if not (walls[a] and walls[b]) or np.linalg.norm(centres[a] - centres[b]) > reach:
+                continue
+            both = np.vstack([cells[a], cells[b]])
+            lo, hi = both.min(axis=0), both.max(axis=0) + 1
+            hull = cv2.convexHull((both - lo)[:, ::-1].astype(np.int32))
+            mask = np.zeros(tuple(hi - lo), dtype=np.uint8)
+            cv2.fillConvexPoly(mask, hull, 1)
+            sub = (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
+            # judge the ground on the line between the walls' centres (the hull's edge rows are
+            # the pit's rims, where floor is seen)
+            k = max(2, int(np.linalg.norm(centres[b] - centres[a]) * 2) + 2)
+            line = np.rint(centres[a][None, :] + np.linspace(0, 1, k)[:, None]
+                           * (centres[b] - centres[a])[None, :]).astype(np.int64)
+            between = out[line[:, 0], line[:, 1]] == 0
+            if not between.any():
+                continue
+            if float((fimg[line[between, 0], line[between, 1]] > 0).mean()) <= (
+                    s.pit_join_floor_fraction):
+                out[sub] |= (mask & (1 - fimg[sub])).astype(np.uint8)
+    return out
 
 
 def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
@@ -682,6 +745,7 @@ def _pits(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
         pit |= (np.isin(lab_u, fill_ids) & (near_b > 0)).astype(np.uint8)
     pit = _close(pit) & (1 - fimg)
     pit |= bimg
+    pit = _join_facing_pits(pit, bimg, fimg, s)
     n, lab = _components(pit)
     idx = np.flatnonzero(below)
     vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,11 +101,13 @@ def _box(cx: float, cy: float, sx: float, sy: float, z0: float, z1: float) -> tr
 def scan(
     mesh: trimesh.Trimesh, scanners: list[Scanner], seed: int = 0, spacing_m: float = 0.0025,
     drop: tuple[float, float, float, float] | None = None,
+    keep_fn: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """Ray-cast every scanner, add 1 mm noise, voxelise at 5 mm.
 
     Returns voxel centroids (M, 3) m, robot bit masks (M,) uint64, counts (M,), robot ids.
-    ``drop`` = (x0, x1, y0, y1) removes every point there (an area nobody observed).
+    ``drop`` = (x0, x1, y0, y1) removes every point there (an area nobody observed); ``keep_fn``
+    maps points (N, 3) to the mask of those kept.
     """
     rng = np.random.default_rng(seed)
     scene = o3d.t.geometry.RaycastingScene()
@@ -140,6 +143,9 @@ def scan(
         x0, x1, y0, y1 = drop
         keep = ~((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1))
         p, robot = p[keep], robot[keep]
+    if keep_fn is not None:
+        mask = keep_fn(p)
+        p, robot = p[mask], robot[mask]
     k = np.floor(p / VOXEL_M).astype(np.int64) + (1 << 20)
     keys = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
     _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
@@ -499,3 +505,25 @@ def test_fragments_with_unseen_ground_between_merge_only_when_asked() -> None:
     merged = summarise(pts, masks, counts, ids, ObstacleSettings(fragment_gap_m=0.06))
     (o,) = of_kind(merged, "obstacle")
     assert o.length_mm == pytest.approx(160, abs=5)
+
+
+@pytest.mark.parametrize("fill_m", [0.15, 0.01])
+def test_trench_seen_only_by_its_end_walls(fill_m: float) -> None:
+    # two robots look along a trench from both ends, low, so its bottom and side walls are in
+    # the rims' shadow: only the two end walls are seen going down, 300 mm apart. The unseen
+    # inside is joined by the rims' shadow fill, or (fill_m 0.01) by joining the facing walls
+    pit = Pit(0.8, 0.0, 0.3, 0.06, 0.04)
+
+    def end_walls_only(p: np.ndarray) -> np.ndarray:
+        inside = (np.abs(p[:, 0] - pit.x) < pit.sx / 2 - 0.006) & (np.abs(p[:, 1]) < 0.032)
+        return ~(inside & (p[:, 2] < -0.002))
+
+    window = (0.3, 1.3, -0.3, 0.3)
+    scanners = [Scanner("east", 1.45, 0.0, 0.2, window), Scanner("west", 0.15, 0.0, 0.2, window)]
+    mesh = scene_mesh([], [pit])
+    pts, masks, counts, ids = scan(mesh, scanners, keep_fn=end_walls_only)
+    (o,) = summarise(pts, masks, counts, ids, ObstacleSettings(pit_fill_m=fill_m))
+    assert o.kind == "trench"
+    assert (o.x_m, o.y_m) == pytest.approx((0.8, 0.0), abs=0.01)
+    assert o.width_mm == pytest.approx(60, abs=5) and o.length_mm == pytest.approx(300, abs=10)
+    assert o.crossing.robots_needed == 2
