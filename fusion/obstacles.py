@@ -150,7 +150,7 @@ class ObstacleSettings:
     pit_fill_m: float = 0.15
     pit_join_m: float = 0.50
     pit_join_floor_fraction: float = 0.25
-    robot_margin_m: float = 0.015
+    robot_margin_m: float = 0.025
 
     def __post_init__(self) -> None:
         for name in ("voxel_m", "cell_m", "raised_min_m", "pit_min_m", "flat_tol_m",

@@ -456,9 +456,9 @@ def test_robot_bodies_are_left_out_when_their_poses_are_given() -> None:
     assert len(of_kind(summarise(pts, masks, counts, ids), "obstacle")) == 2
     (o,) = summarise(pts, masks, counts, ids, robot_poses=[[0.5, 0.0, 0.0]])
     assert o.y_m == pytest.approx(0.4, abs=0.01)
-    # a robot turned by 30 degrees is another footprint: the box's corners stick out of it
-    turned = summarise(pts, masks, counts, ids, robot_poses=[[0.5, 0.0, math.radians(30.0)]])
-    assert len(of_kind(turned, "obstacle")) >= 2
+    # a robot elsewhere leaves the box's far part: only its own footprint is left out
+    shifted = summarise(pts, masks, counts, ids, robot_poses=[[0.5, 0.09, math.radians(30.0)]])
+    assert len(of_kind(shifted, "obstacle")) == 2
     with pytest.raises(ValueError, match=r"robot_poses: expected finite shape \(R, 3\)"):
         summarise(pts, masks, counts, ids, robot_poses=[0.5, 0.0])
 
