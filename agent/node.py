@@ -746,9 +746,25 @@ def _open_with_retry(open_session: Any, args: argparse.Namespace, timeout_s: flo
             delay = min(2.0, delay * 2)
 
 
+def join_negative_values(argv: list[str], options: tuple[str, ...] = ("--sweep",)) -> list[str]:
+    """``["--sweep", "-30:30:1"]`` → ``["--sweep=-30:30:1"]``: argparse takes a value that starts
+    with ``-`` and is no plain number for an option, so ``--sweep -30:30:1`` would fail."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        nxt = argv[i + 1] if i + 1 < len(argv) else ""
+        if argv[i] in options and nxt[:1] == "-" and nxt[1:2] in set("0123456789."):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-agent``."""
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format=f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
     from triscan.protocol.session import open_session
@@ -768,6 +784,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
+        keys.check_name(args.robot, "robot id")  # before anything starts
         if args.sim:
             seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
             try:

@@ -80,8 +80,8 @@ def client(endpoint: str) -> Iterator[zenoh.Session]:
 
 def subscribe(session: zenoh.Session) -> tuple[Collector, list[Any]]:
     c = Collector()
-    subs = [session.declare_subscriber(keys.robot_key(FLEET, ROBOT, topic), c.on_sample)  # type: ignore[arg-type]
-            for topic in ("profile", "sweep", "status")]
+    subs = [session.declare_subscriber(key, c.on_sample)
+            for key in (keys.profile_key(FLEET, ROBOT), keys.sweep_key(FLEET, ROBOT), keys.status_key(FLEET, ROBOT))]
     return c, subs
 
 
@@ -252,6 +252,7 @@ def _get(session: zenoh.Session, command: str, params: str = "") -> tuple[bool, 
     for reply in session.get(f"{key}?{params}" if params else key, timeout=10.0):
         if reply.ok is not None:
             return True, json.loads(reply.ok.payload.to_bytes())
+        assert reply.err is not None
         return False, json.loads(reply.err.payload.to_bytes())
     raise AssertionError(f"no reply to {command}")
 
