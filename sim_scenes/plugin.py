@@ -72,6 +72,14 @@ class FirmwareClockCamera:
         self._next_ns = t + fw.frame_period_ns
         return t
 
+    def resync(self) -> None:
+        """Realign to the firmware's clock: the next frame is the next boundary from now.
+
+        A camera run with ``realtime=False`` gets ahead of the wall clock; call this before
+        switching it back to real time.
+        """
+        self._next_ns = self.firmware.next_frame_ns(self.firmware.now_ns())
+
     def grab(self) -> Frame:
         self.camera.t_ns = self._advance()
         return self.camera.grab()

@@ -303,3 +303,19 @@ def test_command_queryables_answer_over_zenoh(rig_factory: Callable[..., Rig], c
         rig.agent.stop()
         runner.join(10)
     assert [p.seq for p in c.profiles] == list(range(len(c.profiles)))
+
+
+# ----------------------------------------------------------------------------- benchmark
+
+
+def test_bench_agent_json_reports_the_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    from triscan.tools.bench_agent import main as bench
+
+    assert bench(["--json", "--seconds", "0.4", "--shots", "4", "--sweep", "0:1:1"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["render_ms_per_pair"] > 0 and res["max_pairs_per_s"] > 0 and res["ratio"] > 0
+    for key in ("paced_30fps", "paced_30_pairs_s"):
+        assert res[key]["received"] == res[key]["pairs"] > 0 and res[key]["in_order"]
+        assert 0 < res[key]["cpu_share"] < 2.0 and res[key]["publish_latency_ms_p50"] > 0
+    assert res["paced_30fps"]["pairs_per_s"] == pytest.approx(7.5, rel=0.1)  # 4 frames per pair at 30 frames/s
+    assert res["sweep_received"] == 2 and res["unpaced_received"] == 4
