@@ -824,6 +824,9 @@ def main(argv: list[str] | None = None) -> int:
                 agent.close()
         return rc
     except (ValueError, TriscanError, OSError) as exc:
+        if stop.is_set() and isinstance(exc, LinkError) and agent is None:
+            log.info("stopped before the router was reached")
+            return 0
         log.error("%s", exc)
         print(f"triscan-agent: {exc}", file=sys.stderr)
         return 1 if isinstance(exc, (LinkError, CameraError, PluginError)) else 2

@@ -108,7 +108,9 @@ class Outbox:
                     self.spool.pop()
 
     def close(self) -> None:
-        """Stop the drain thread; spooled entries stay on disk for the next run."""
+        """Stop the drain thread; spooled entries stay on disk (synced) for the next run."""
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=2.0)
+        with self._lock:
+            self.spool.sync()

@@ -1,8 +1,10 @@
 """A bounded on-disk spool: what the agent scanned while nobody listened, kept in order.
 
 Each entry is one encoded message in its own file, named by a monotonically increasing
-number, written to a temporary name and renamed (a crash never leaves half an entry under a
-real name). When the spool exceeds ``max_bytes`` the oldest entries are dropped and counted.
+number, written to a temporary name, flushed to the device (``fsync``) and renamed (a crash or
+a power cut never leaves half an entry under a real name); :meth:`Spool.sync` makes the
+directory's renames durable too (the agent calls it when it stops). When the spool exceeds
+``max_bytes`` the oldest entries are dropped and counted.
 Entries survive a restart of the agent and are sent first, in order, when a subscriber appears.
 """
 
@@ -40,14 +42,18 @@ class Spool:
         Created if missing; entries already there (from an earlier run) are kept.
     max_bytes : int
         Bound on the payload bytes held; the oldest entries go first.
+    fsync : bool
+        Flush every entry to the device before it counts as written (a robot's battery can
+        die at any moment); False trades that for speed.
     """
 
-    def __init__(self, directory: Path, max_bytes: int = 64 * 1024 * 1024) -> None:
+    def __init__(self, directory: Path, max_bytes: int = 64 * 1024 * 1024, *, fsync: bool = True) -> None:
         if max_bytes <= 0:
             raise ValueError(f"spool size: expected > 0 bytes, got {max_bytes}")
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.max_bytes = int(max_bytes)
+        self.fsync = bool(fsync)
         self._lock = threading.Lock()
         self._entries: list[tuple[int, int]] = []  # (number, size), oldest first
         for tmp in self.directory.glob("*.tmp"):
@@ -77,7 +83,11 @@ class Spool:
             number = self._next
             self._next += 1
             tmp = self.directory / f"{number:016d}.tmp"
-            tmp.write_bytes(payload)
+            with open(tmp, "wb") as fh:
+                fh.write(payload)
+                if self.fsync:
+                    fh.flush()
+                    os.fsync(fh.fileno())
             os.replace(tmp, self._path(number))
             self._entries.append((number, len(payload)))
             self.stats.bytes += len(payload)
@@ -89,6 +99,20 @@ class Spool:
                 self.stats.dropped_oldest += 1
                 log.warning("spool %s full (%d bytes): dropped the oldest entry", self.directory, self.max_bytes)
             self.stats.entries = len(self._entries)
+
+    def sync(self) -> None:
+        """Make the directory's entries (their names) durable: fsync the directory."""
+        try:
+            fd = os.open(self.directory, os.O_RDONLY)
+        except OSError as exc:
+            log.warning("spool %s: cannot sync (%s)", self.directory, exc)
+            return
+        try:
+            os.fsync(fd)
+        except OSError as exc:  # some file systems refuse fsync on a directory
+            log.debug("spool %s: directory fsync: %s", self.directory, exc)
+        finally:
+            os.close(fd)
 
     def peek(self) -> bytes | None:
         """The oldest entry's payload, or None when empty (unreadable entries are skipped)."""

@@ -319,3 +319,28 @@ def test_bench_agent_json_reports_the_figures(capsys: pytest.CaptureFixture[str]
         assert 0 < res[key]["cpu_share"] < 2.0 and res[key]["publish_latency_ms_p50"] > 0
     assert res["paced_30fps"]["pairs_per_s"] == pytest.approx(7.5, rel=0.1)  # 4 frames per pair at 30 frames/s
     assert res["sweep_received"] == 2 and res["unpaced_received"] == 4
+
+
+def test_profiles_scanned_while_the_router_is_down_arrive_once_in_order_when_it_returns(tmp_path: Path) -> None:
+    ep = local_endpoint()
+    router = open_session(router_config([ep]))
+    rig = Rig(ep, tmp_path / "spool", sweep="-5:5:5")
+    try:
+        with open_session(client_config([ep])) as sub_session:
+            c, _ = subscribe(sub_session)
+            assert wait_until(rig.agent._listening, 5)
+            head = rig.agent.heads["rear"]
+            rig.agent.publish_profile(rig.agent.capture_profile(head, 0.0, 0))  # live
+            assert wait_until(lambda: len(c.profiles) == 1)
+            router.close()  # the link goes away
+            assert wait_until(lambda: not rig.agent._listening(), 5)
+            rig.agent.run_sweep("rear")
+            assert len(rig.agent.outbox.spool) == 4 and len(c.profiles) == 1
+            router = open_session(router_config([ep]))  # and returns: both clients reconnect
+            assert wait_until(lambda: len(c.profiles) == 4 and len(c.sweeps) == 1, 20)
+            time.sleep(0.2)
+            assert [p.seq for p in c.profiles] == [0, 1, 2, 3] and c.sweeps[0].first_seq == 1
+            assert len(rig.agent.outbox.spool) == 0
+    finally:
+        rig.close()
+        router.close()
