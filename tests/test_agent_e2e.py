@@ -344,3 +344,33 @@ def test_profiles_scanned_while_the_router_is_down_arrive_once_in_order_when_it_
     finally:
         rig.close()
         router.close()
+
+
+def test_a_robot_with_both_scanners_sweeps_the_rear_and_shoots_the_front(
+    endpoint: str, client: zenoh.Session, tmp_path: Path
+) -> None:
+    shipped = Path(__file__).parents[1] / "sim_scenes" / "scenes" / "paper_table1.toml"
+    scene = tmp_path / "two_scanners.toml"
+    scene.write_text(shipped.read_text().replace('scanner = "rear"', 'scanner = "rear"\nscanners = ["rear", "front"]'))
+    sim = SimRobot(str(scene), ROBOT, seed=3)
+    assert sim.scanners == ("rear", "front")
+    mcu = SerialMcuLink(sim.serial_port)
+    c, _ = subscribe(client)
+    settings = AgentSettings(robot_id=ROBOT, fleet=FLEET, scanners=sim.scanners, sweep=SweepPlan.parse("0:5:5"),
+                             spool_dir=tmp_path / "spool", status_period_s=60.0)
+    heads = make_heads(sim.scanners, {s: sim.camera(s) for s in sim.scanners},
+                       {s: sim.geometry(s) for s in sim.scanners}, None)
+    with open_session(client_config([endpoint])) as session:
+        agent = Agent(settings, session, mcu, heads)
+        try:
+            assert wait_until(agent._listening, 5)
+            assert agent.run(once=True) == 0
+            assert wait_until(lambda: len(c.profiles) == 3 and len(c.sweeps) == 2)
+        finally:
+            agent.close()
+            mcu.close()
+            sim.close()
+    assert [(p.scanner, round(math.degrees(p.joint_rad))) for p in c.profiles] == [("rear", 0), ("rear", 5),
+                                                                                 ("front", 0)]
+    assert [(d.scanner, d.profiles) for d in c.sweeps] == [("rear", 2), ("front", 1)]
+    assert [p.seq for p in c.profiles] == [0, 1, 2]
