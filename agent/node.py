@@ -88,6 +88,11 @@ class AgentSettings:
         Frames discarded after each laser change (stale frames still show the old state).
     laser_power_mw : float or None
         Laser power set at start (None: the MCU's default).
+    camera_width_px, camera_height_px : int or None
+        Frame size asked of a real camera (None: the device's).
+    camera_exposure, camera_gain : float or None
+        Manual exposure and gain in the driver's units; an exposure locks auto exposure off
+        (auto white balance is always switched off where the device allows).
     """
 
     robot_id: str
@@ -100,6 +105,10 @@ class AgentSettings:
     flush_frames: int = 1
     laser_power_mw: float | None = None
     stripe: StripeConfig = field(default_factory=StripeConfig)
+    camera_width_px: int | None = None
+    camera_height_px: int | None = None
+    camera_exposure: float | None = None
+    camera_gain: float | None = None
 
 
 @dataclass
@@ -656,7 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
-               "flush_frames", "laser_power_mw"}
+               "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
+               "camera_gain"}
 
 
 def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -703,6 +713,8 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         flush_frames=int(agent.get("flush_frames", 1)),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),
+        **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain")
+           if k in agent},
     )
 
 
@@ -807,7 +819,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"triscan-agent: the {s} scanner needs --camera{'-front' if s == 'front' else ''}",
                           file=sys.stderr)
                     return 2
-                cameras[s] = OpenCvCamera(str(devs[s]))
+                cameras[s] = OpenCvCamera(str(devs[s]), settings.camera_width_px, settings.camera_height_px,
+                                          settings.camera_exposure, settings.camera_gain)
             geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}
         heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
         mcu = SerialMcuLink(port)

@@ -211,11 +211,13 @@ def test_a_missing_camera_exits_1(keep_signals: None, capsys: pytest.CaptureFixt
 def test_agent_toml_sets_the_agent_and_flags_win(tmp_path: Path) -> None:
     toml = tmp_path / "agent.toml"
     toml.write_text('[agent]\nfleet = "lab"\nsweep = "-20:20:2"\nsettle_ms = 80\nspool_dir = "/tmp/sp"\n'
-                    'spool_max_mb = 2\nflush_frames = 2\nlaser_power_mw = 1.5\n[stripe]\nsmooth_sigma_px = 2.0\n')
+                    'spool_max_mb = 2\nflush_frames = 2\nlaser_power_mw = 1.5\ncamera_exposure = 120\n'
+                    '[stripe]\nsmooth_sigma_px = 2.0\n')
     s = settings_from(build_parser().parse_args(["--robot", "r1", "--config", str(toml)]), ("rear",))
     assert (s.fleet, s.spool_dir, s.spool_max_bytes, s.flush_frames, s.laser_power_mw) == (
         "lab", Path("/tmp/sp"), 2 * 1024 * 1024, 2, 1.5)
     assert str(s.sweep) == "-20:20:2 deg, 80 ms settling" and s.stripe.smooth_sigma_px == 2.0
+    assert (s.camera_exposure, s.camera_gain) == (120, None)
     s = settings_from(build_parser().parse_args(["--robot", "r1", "--config", str(toml), "--sweep", "0:4:2",
                                                  "--fleet", "f2", "--settle-ms", "10"]), ("rear",))
     assert (str(s.sweep), s.fleet) == ("0:4:2 deg, 10 ms settling", "f2")
