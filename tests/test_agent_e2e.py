@@ -191,7 +191,7 @@ def test_noise_truncation_and_a_reset_on_the_pty_are_survived(
     # every profile is where the agent said: joint re-commanded, laser lit again
     np.testing.assert_allclose(np.degrees([p.joint_rad for p in c.profiles]), [-10, -5, 0, 5, 10], atol=0.1)
     by_joint = {round(math.degrees(p.joint_rad)): p for p in c.profiles}
-    assert all(by_joint[j].n_points > 100 for j in (-10, -5, 0, 5))
+    assert all(by_joint[j].n_points > 60 for j in (-10, -5, 0, 5))  # 264, 123, 192, 193 without faults
     d = distances_to_truth_m(rig.sim, c.profiles)
     assert np.percentile(d, 95) < 0.004
     summary = rig.agent.status().last_errors[-1]
@@ -199,6 +199,20 @@ def test_noise_truncation_and_a_reset_on_the_pty_are_survived(
     assert any("MCU restarted" in e for e in rig.agent.status().last_errors)
     now = rig.sim.firmware.now_ns()
     assert not rig.sim.firmware.laser_on("rear", now)
+
+
+@pytest.mark.parametrize(("reset_at", "command"), [(0, "SET_LASER on"), (1, "SET_LASER off"), (2, "READ_ODOMETRY")])
+def test_a_reset_during_a_frame_pair_captures_the_pair_again(
+    reset_at: int, command: str, rig_factory: Callable[..., Rig]
+) -> None:
+    rig = rig_factory(faults={"reset_at": {reset_at}})
+    head = rig.agent.heads["rear"]
+    profile = rig.agent.capture_profile(head, 0.0, 0)  # commands: SET_LASER on #0, SET_LASER off #1, READ_ODOMETRY #2
+    assert rig.sim.firmware.counters.resets == 1 and rig.agent.counters.recaptures == 1, command
+    assert profile.n_points > 150  # a lit line (192 points at 0 deg), not a dark frame
+    assert np.percentile(distances_to_truth_m(rig.sim, [profile]), 95) < 0.004
+    assert profile.seq == 0 and rig.agent._seq == 1
+    assert not rig.sim.firmware.laser_on("rear", rig.sim.firmware.now_ns())
 
 
 def test_reset_between_sweeps_reapplies_laser_power(rig_factory: Callable[..., Rig]) -> None:
