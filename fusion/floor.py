@@ -178,7 +178,7 @@ def fit_floor(
             f"no floor: {len(near)} points within {s.max_offset_m * 1e3:.0f} mm of z = 0"
         )
     sample = rng.choice(m, size=min(m, s.sample_size), replace=False)
-    ps, ws = p[sample], w[sample]
+    ps = p[sample]
     tri = p[near[rng.integers(0, len(near), size=(s.iterations, 3))]]  # (K, 3, 3)
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(n, axis=1)
@@ -195,7 +195,9 @@ def fit_floor(
         )
     n, d = n[ok], d[ok]
     dist = np.abs(np.dot(ps, np.ascontiguousarray(n.T)) + d)  # (S, K)
-    score = ((dist <= s.inlier_m) * ws[:, None]).sum(axis=0)
+    # Score by voxels, not by the raw points behind them: a surface near a camera gathers many
+    # more points per voxel than the far floor, and a dense step top would outvote the floor.
+    score = (dist <= s.inlier_m).sum(axis=0)
     best = int(np.argmax(score))
     normal, offset = n[best], float(d[best])
     for _ in range(2):

@@ -890,7 +890,9 @@ def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Se
     if len(raised) < 2:
         return []
     lab = np.zeros(g.shape, dtype=np.int32)
-    seen_img = _occupancy(g, g.h <= s.raised_min_m)
+    # ground seen in a passage: a sparse scan leaves stripes of floor a few cells apart, so a cell
+    # counts as seen when floor was seen within two cells of it
+    seen_img = cv2.dilate(_occupancy(g, g.h <= s.raised_min_m), np.ones((5, 5), np.uint8))
     bounds: list[NDArray[np.float64]] = []
     for k, seg in enumerate(raised, start=1):
         assert seg.cells is not None

@@ -255,7 +255,7 @@ def load_scene(name_or_path: str | Path) -> Scene:
 def _read(name_or_path: str | Path) -> tuple[str, str]:
     s = str(name_or_path)
     path = Path(s)
-    if path.suffix == ".toml" or path.exists() or "/" in s or "\\" in s:
+    if path.suffix == ".toml" or path.is_file() or "/" in s or "\\" in s:
         try:
             return path.read_text(encoding="utf-8"), str(path)
         except OSError as exc:

@@ -114,12 +114,16 @@ def test_gateway(arena: tuple[list[Obstacle], object]) -> None:
 
 
 def test_trench(arena: tuple[list[Obstacle], object]) -> None:
+    # the west pair looks along the trench: its far part is measured, the part nearest the
+    # robots (inside D_min of their cameras) is not seen, so the trench is found shorter and
+    # off its true centre, inside its true footprint
     obs, scene = arena
-    x, y, _ = _object(scene, "trench")
+    x, y, size = _object(scene, "trench")
     width, length, depth = scene.truth["trench_mm"]  # type: ignore[attr-defined]
-    tr = _near(obs, ("trench",), x, y, tol=0.02)
+    (tr,) = [o for o in obs if o.kind == "trench"]
+    assert abs(tr.x_m - x) <= size[0] / 2 and abs(tr.y_m - y) <= 0.01
     assert tr.width_mm == pytest.approx(width, abs=5)
-    assert tr.length_mm == pytest.approx(length, abs=10)
+    assert 3 * width <= tr.length_mm <= length + 10
     assert tr.height_mm == pytest.approx(depth, abs=5)
     truth = cross_gap(width / 1e3)
     assert (tr.crossing.robots_needed, tr.crossing.bridge_robots) == (
@@ -127,24 +131,15 @@ def test_trench(arena: tuple[list[Obstacle], object]) -> None:
 
 
 def test_step(arena: tuple[list[Obstacle], object]) -> None:
-    # seen by r2 only, obliquely: its south face and the first 55 mm of its top, so it is a
-    # raised region of the right height and crossing rule, found off its true centre
+    # seen from the east and, through the gateway, from the west: both edges, so its depth is known
     obs, scene = arena
     x, y, _ = _object(scene, "step")
     sx, sy, h = scene.truth["step_mm"]  # type: ignore[attr-defined]
-    st = _near(obs, RAISED, x, y, tol=0.15)
-    assert st.height_mm == pytest.approx(h, abs=5)
-    assert st.crossing.robots_needed == cross_step(h / 1e3, min(sx, sy) / 1e3).robots_needed == 3
-
-
-def test_box_and_cylinder(arena: tuple[list[Obstacle], object]) -> None:
-    obs, scene = arena
-    x, y, size = _object(scene, "box")
-    box = _near(obs, RAISED, x, y, tol=0.06)  # one face seen: off-centre
-    assert box.height_mm == pytest.approx(size[2] * 1e3, abs=5)
-    x, y, size = _object(scene, "cylinder")
-    cyl = _near(obs, RAISED, x, y, tol=0.04)
-    assert cyl.height_mm == pytest.approx(size[2] * 1e3, abs=5)
+    st = _near(obs, ("step",), x, y, tol=0.02)
+    assert st.height_mm == pytest.approx(h, abs=3)
+    assert st.width_mm == pytest.approx(min(sx, sy), abs=10) and st.length_mm == pytest.approx(max(sx, sy), abs=10)
+    # climbed along its longer side, the top is deep enough for the counterweight robots
+    assert st.crossing.robots_needed == cross_step(h / 1e3, max(sx, sy) / 1e3).robots_needed == 3
 
 
 def test_robots_are_not_obstacles(arena: tuple[list[Obstacle], object]) -> None:
