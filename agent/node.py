@@ -230,10 +230,11 @@ class Agent:
             self._sweep_key: data_publisher(session, self._sweep_key),
         }
         self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
-        self._token = declare_alive(session, s.fleet, s.robot_id)
         spool_dir = Path(s.spool_dir) / s.robot_id
         self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes))
         self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
+        # the liveliness token last: whoever sees the robot alive can command it at once
+        self._token = declare_alive(session, s.fleet, s.robot_id)
         self._zenoh = zenoh
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
@@ -623,7 +624,7 @@ class Agent:
             log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
                      self.outbox.spool.directory)
         self._status_thread.join(timeout=2.0)
-        for entity in (self._queryable, self._status_pub, *self._pubs.values(), self._token):
+        for entity in (self._token, self._queryable, self._status_pub, *self._pubs.values()):
             try:
                 entity.undeclare()
             except Exception as exc:
