@@ -215,6 +215,21 @@ def test_a_reset_during_a_frame_pair_captures_the_pair_again(
     assert not rig.sim.firmware.laser_on("rear", rig.sim.firmware.now_ns())
 
 
+def test_the_published_pose_stays_continuous_across_an_mcu_reset(rig_factory: Callable[..., Rig]) -> None:
+    rig = rig_factory(faults={"reset_at": {5}})
+    agent, head = rig.agent, rig.agent.heads["rear"]
+    assert agent.command("drive", {"v_m_s": "0.1"})["ok"]  # DRIVE #0
+    time.sleep(0.3)
+    agent.command("drive", {})  # STOP #1
+    before = agent.capture_profile(head, 0.0, 0).pose  # SET_LASER #2, #3, READ_ODOMETRY #4
+    assert before.x_m > rig.sim.odometry_offset[0] + 0.02  # it drove ~30 mm
+    after = agent.capture_profile(head, 0.0, 0).pose  # #5 resets: the firmware's odometry restarts at boot
+    fw_x = rig.mcu.read_odometry().x_m
+    assert fw_x == pytest.approx(rig.sim.firmware.settings.initial_x_m, abs=1e-9)
+    assert rig.agent.counters.mcu_resets == 1
+    assert (after.x_m, after.y_m, after.yaw_rad) == pytest.approx((before.x_m, before.y_m, before.yaw_rad), abs=1e-6)
+
+
 def test_reset_between_sweeps_reapplies_laser_power(rig_factory: Callable[..., Rig]) -> None:
     rig = rig_factory(sweep="0", faults={"reset_at": {2}})
     assert rig.agent.command("laser", {"power_mw": "2.5"}) == {"scanner": "rear", "power_mw": 2.5}  # command #0
