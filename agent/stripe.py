@@ -97,7 +97,13 @@ class StripeConfig:
         a 3-point fit on a wide line sees mostly noise; measured better from FWHM ≈ 6 px.
     min_width_px, max_width_px : float
         Accepted stripe width (FWHM of the unsmoothed profile), px. Narrower peaks are
-        hot pixels or noise; wider ones are reflections or ambient light changes.
+        hot pixels or noise; wider ones are reflections or ambient light changes. The default
+        48 px covers the OV7670 with the 4 mm line: about 14 px at the 200 mm focus, 30–35 px
+        near D_min.
+    first_pass_width_px : float
+        Every column is first measured in a window for lines up to this width; only the lines
+        that do not fall off inside it are measured again in the window for ``max_width_px``
+        (wide windows cost time on every column; wide lines are few).
     min_segment_px : int
         Segments with fewer valid columns are dropped (the paper's particle filter).
     max_jump_px : float
@@ -120,7 +126,8 @@ class StripeConfig:
     window_px: int = 7
     wide_width_px: float = 6.0
     min_width_px: float = 1.5
-    max_width_px: float = 16.0
+    max_width_px: float = 48.0
+    first_pass_width_px: float = 16.0
     min_segment_px: int = 8
     max_jump_px: float = 2.5
     max_gap_px: int = 2
@@ -142,6 +149,7 @@ class StripeConfig:
         _check_number("wide_width_px", self.wide_width_px, low=0.0)
         _check_number("min_width_px", self.min_width_px, low=0.0)
         _check_number("max_width_px", self.max_width_px, low=0.0, high=256.0)
+        _check_number("first_pass_width_px", self.first_pass_width_px, low=0.0, high=256.0)
         if self.max_width_px < self.min_width_px:
             raise ValueError(
                 f"expected max_width_px >= min_width_px ({self.min_width_px}), "
@@ -440,10 +448,10 @@ def _smoothing_matrix(sigma_px: float, radius: int, n_out: int) -> np.ndarray:
     return mat
 
 
-def _window_reach(config: StripeConfig) -> int:
-    """Half length of the window gathered around each raw peak, px."""
+def _window_reach(config: StripeConfig, width_px: float | None = None) -> int:
+    """Half length of the window gathered around each raw peak, px (for lines up to ``width_px``)."""
     return max(
-        math.ceil(config.max_width_px / 2.0) + 2,  # width test and area
+        math.ceil((config.max_width_px if width_px is None else width_px) / 2.0) + 2,  # width test and area
         1 + config.smooth_radius_px,  # 3 smoothed samples around the peak
         config.window_px // 2 + 1,  # centre of mass, one px of slack
     )
@@ -746,16 +754,20 @@ def extract_stripe(
         threshold = max(config.min_threshold, config.threshold_sigmas * noise)
     else:
         threshold = float(config.threshold)
-    raw = _gather_windows(diff, row, reach)  # (2R+1, L)
+    # Two passes: every column in a window for lines up to first_pass_width_px, then only the
+    # columns whose line does not fall off inside it (near the camera, the line is wide) again
+    # in the full window for max_width_px. Most lines are narrow, so the wide window costs little.
+    reach_1 = min(reach, _window_reach(config, config.first_pass_width_px))
+    raw = _gather_windows(diff, row, reach_1)  # (2R+1, L)
     r_s = config.smooth_radius_px
     mat = _smoothing_matrix(config.smooth_sigma_px, r_s, 3)
-    smooth3 = mat @ raw[reach - 1 - r_s : reach + 2 + r_s]  # (3, L) at offsets -1, 0, 1
+    smooth3 = mat @ raw[reach_1 - 1 - r_s : reach_1 + 2 + r_s]  # (3, L) at offsets -1, 0, 1
     peak = smooth3[1]
     offset, curvature = _subpixel_offset(
-        smooth3, config.method, raw, reach, config.window_px // 2
+        smooth3, config.method, raw, reach_1, config.window_px // 2
     )
     width_px = _curvature_width(curvature, config.smooth_sigma_px)
-    contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * raw[reach]
+    contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * raw[reach_1]
 
     # saturated: the ON frame clips at the peak or next to it (a flat top spans pixels)
     if config.vertical:
@@ -772,15 +784,30 @@ def extract_stripe(
     good = peak >= threshold
     wide = ~(width_px <= config.wide_width_px)
     wide &= good
+    redo = np.zeros_like(good)
+    if reach_1 < reach:
+        redo = good & ~contained
+        if redo.any():  # second pass: the wide lines in the full window
+            raw_2 = _gather_windows(np.ascontiguousarray(diff[:, redo]), row[redo], reach)
+            contained[redo] = np.maximum(raw_2[0], raw_2[-1]) < np.float32(0.5) * raw_2[reach]
+            width_px[redo] = _area_width(raw_2, reach)
+            sat_2 = saturated[redo]
+            if config.method != "com":
+                offset[redo] = _thresholded_centre(raw_2, reach, peak[redo])
+            if sat_2.any():
+                sub = np.flatnonzero(redo)[sat_2]
+                offset[sub] = _saturated_centre(raw_2[:, sat_2], reach)
+    wide &= ~redo
     if wide.any():
         wide_raw = raw[:, wide]
-        width_px[wide] = _area_width(wide_raw, reach)
+        width_px[wide] = _area_width(wide_raw, reach_1)
         if config.method != "com":
-            offset[wide] = _thresholded_centre(wide_raw, reach, peak[wide])
-    if saturated.any():  # flat tops: centre between the flanks, width from the area
-        sat_raw = raw[:, saturated]
-        offset[saturated] = _saturated_centre(sat_raw, reach)
-        width_px[saturated] = _area_width(sat_raw, reach)
+            offset[wide] = _thresholded_centre(wide_raw, reach_1, peak[wide])
+    sat_1 = saturated & ~redo
+    if sat_1.any():  # flat tops: centre between the flanks, width from the area
+        sat_raw = raw[:, sat_1]
+        offset[sat_1] = _saturated_centre(sat_raw, reach_1)
+        width_px[sat_1] = _area_width(sat_raw, reach_1)
     centers = np.minimum(np.maximum(row + offset, 0.0), n_prof - 1.0)
 
     good &= contained
