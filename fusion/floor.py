@@ -186,6 +186,12 @@ def fit_floor(
     n[ok] /= norm[ok, None]
     n *= np.where(n[:, 2] < 0, -1.0, 1.0)[:, None]
     d = -np.einsum("kj,kj->k", n, tri[:, 0])
+    # Level candidates through single points as well: with a tight tilt limit (robots on a level
+    # floor) few random triples of a sparse scan pass it, and a level plane is the floor's prior.
+    lev = p[near[rng.integers(0, len(near), size=max(32, s.iterations // 4))]]
+    n = np.vstack([n, np.tile([0.0, 0.0, 1.0], (len(lev), 1))])
+    d = np.concatenate([d, -lev[:, 2]])
+    ok = np.concatenate([ok, np.ones(len(lev), dtype=bool)])
     ok &= n[:, 2] >= math.cos(s.max_tilt_rad)
     ok &= np.abs(d) <= s.max_offset_m
     if not ok.any():
@@ -204,7 +210,7 @@ def fit_floor(
         inl = np.abs(p @ normal + offset) <= s.inlier_m
         if inl.sum() < 3:
             break
-        normal, offset = _refit(p[inl], np.maximum(w[inl], 1e-12))
+        normal, offset = _refit(p[inl], np.ones(int(inl.sum())))  # voxels, not raw points: see the score
     inl = np.abs(p @ normal + offset) <= s.inlier_m
     n_in, w_in = int(inl.sum()), float(w[inl].sum())
     need = max(float(s.min_inliers), s.min_inlier_fraction * float(w.sum()))
