@@ -26,6 +26,7 @@ import os
 import threading
 import time
 import tomllib
+from concurrent.futures import Executor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -148,6 +149,9 @@ class FusionSettings:
         Smallest fraction of the robot's surfaces within ``align_max_dist_m`` of the others'.
     min_reference_voxels : int
         Reference surface voxels needed to align a robot against.
+    align_min_period_s : float
+        Shortest time between two background alignments, s (sweeps that end meanwhile are
+        aligned together at the next one; exports and replays align at once).
     summary_period_s : float
         Shortest time between two obstacle summaries, s (they are recomputed when the map changed).
     checkpoint_period_s : float
@@ -155,6 +159,8 @@ class FusionSettings:
     floor_refit_growth : float
         The summary's floor plane is refitted when the map grew (or shrank) by this fraction of
         its voxels since the last fit, or when corrections changed.
+    floor_fit_voxels : int
+        The floor is fitted to at most this many voxels (an even subsample of the map).
     obstacles : ObstacleSettings
         Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
     """
@@ -171,9 +177,11 @@ class FusionSettings:
     align_max_rmse_m: float = 0.004
     align_min_fitness: float = 0.5
     min_reference_voxels: int = 300
+    align_min_period_s: float = 5.0
     summary_period_s: float = 0.05
     checkpoint_period_s: float = 10.0
-    floor_refit_growth: float = 0.2
+    floor_refit_growth: float = 0.5
+    floor_fit_voxels: int = 10_000
     obstacles: ObstacleSettings = field(default_factory=ObstacleSettings)
 
     @classmethod
@@ -204,6 +212,102 @@ class FusionSettings:
             return cls(obstacles=obstacles, **fus)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path or 'settings'}: {exc}") from None
+
+
+# ----------------------------------------------------------------------------- alignment
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """What :func:`align_views` decided.
+
+    Attributes
+    ----------
+    corrections : dict of str to numpy.ndarray, each (4, 4)
+        ``odom_map2map`` per robot (identity for the anchor and for robots not aligned).
+    results : dict of str to Correction
+        The last alignment attempt per robot (absent where none was tried).
+    placed : tuple of str
+        The anchor and every robot aligned, in the order they were placed.
+    anchor : str
+        The robot whose odometry defines the map.
+    vertical : dict of str to int
+        Near-vertical surface voxels per robot (what took part).
+    attempts : int
+        Alignments run.
+    """
+
+    corrections: dict[str, npt.NDArray[np.float64]]
+    results: dict[str, Correction]
+    placed: tuple[str, ...]
+    anchor: str
+    vertical: dict[str, int]
+    attempts: int
+
+
+def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSettings) -> AlignResult:
+    """Corrections of every robot from its raised voxels (K_r, 3) m in ``map`` as odometry placed them.
+
+    Pure (no state; picklable arguments), so it can run in a worker process: Open3D's normal
+    estimation and nearest-neighbour search hold the GIL, and would stall ingest and summaries
+    for the whole alignment if run in a thread of the service. See :meth:`Fuser.realign`.
+    """
+    s = settings
+    order = sorted(raised, key=lambda rid: (-len(raised[rid]), rid))
+    anchor = order[0]
+    views = {rid: vertical_surfaces(raised[rid]) for rid in order}
+    corrections = {rid: np.eye(4) for rid in order}
+    placed = [anchor]
+    results: dict[str, Correction] = {}
+    attempts = 0
+    for _round in range(2):
+        for rid in order[1:]:
+            ref = [apply(corrections[o], views[o]) for o in placed if o != rid and len(views[o])]
+            if not ref or sum(len(r) for r in ref) < s.min_reference_voxels or len(views[rid]) < 50:
+                continue
+            corr = _align_one(views[rid], np.concatenate(ref), corrections[rid], s)
+            results[rid] = corr
+            attempts += 1
+            if corr.converged:
+                corrections[rid] = corr.transform
+                if rid not in placed:
+                    placed.append(rid)
+    return AlignResult(corrections, results, tuple(placed), anchor, {r: len(v) for r, v in views.items()}, attempts)
+
+
+def _align_one(view: npt.NDArray[np.float64], reference: npt.NDArray[np.float64],
+               initial: npt.NDArray[np.float64], s: FusionSettings) -> Correction:
+    """Coarse then fine alignment of one robot's view (K, 3) against the reference (R, 3), gated."""
+    coarse = estimate_correction(view, reference, initial=initial, max_dist_m=s.align_max_dist_m)
+    if not coarse.converged:
+        return coarse
+    fine = estimate_correction(view, reference, initial=coarse.transform, max_dist_m=s.align_refine_dist_m)
+    if not fine.converged:
+        return replace(fine, reason=f"fine pass: {fine.reason}")
+    # overlap from the coarse pass (the whole view), fit quality from the fine one
+    return plausible(replace(fine, fitness=coarse.fitness), view.mean(axis=0), s)
+
+
+def plausible(corr: Correction, centre: npt.NDArray[np.float64], s: FusionSettings) -> Correction:
+    """Refuse a correction larger than odometry errs, or one that fits poorly.
+
+    The shift is that of the robot's view centre ``centre`` (3,) m, not of the map origin, so a
+    small yaw of a robot far from the origin is not mistaken for a large shift.
+    """
+    if not corr.converged:
+        return corr
+    moved = apply(corr.transform, centre[None, :])[0] - centre
+    shift = float(np.hypot(moved[0], moved[1]))
+    why = ""
+    if shift > s.align_max_shift_m:
+        why = f"shift {1e3 * shift:.0f} mm > {1e3 * s.align_max_shift_m:.0f} mm"
+    elif abs(corr.yaw_rad) > s.align_max_yaw_rad:
+        why = f"yaw {math.degrees(corr.yaw_rad):.1f} deg > {math.degrees(s.align_max_yaw_rad):.1f} deg"
+    elif corr.rmse_m > s.align_max_rmse_m:
+        why = f"rmse {1e3 * corr.rmse_m:.1f} mm > {1e3 * s.align_max_rmse_m:.1f} mm"
+    elif corr.fitness < s.align_min_fitness:
+        why = f"fitness {corr.fitness:.2f} < {s.align_min_fitness:.2f}"
+    return replace(corr, converged=False, reason=f"implausible: {why}") if why else corr
 
 
 # ----------------------------------------------------------------------------- state
@@ -326,6 +430,8 @@ class Fuser:
         self._generation = 0
         self.summary_error: str = ""
         self.align_wanted = False
+        #: runs :func:`align_views` when set (a one-worker process pool: see there why)
+        self.align_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
 
@@ -413,7 +519,10 @@ class Fuser:
         voxels on near-vertical surfaces take part (:func:`vertical_surfaces`): the floor and
         box tops pin height, roll and pitch but say nothing about x, y and yaw, and would swamp
         the fit. Each alignment runs coarse (``align_max_dist_m``) then fine
-        (``align_refine_dist_m``) and must pass :meth:`_plausible`.
+        (``align_refine_dist_m``) and must pass :func:`plausible`. Each robot is aligned from its
+        odometry every time (the corrections are a function of the maps alone, so a replay of a
+        recording gives the live service's map). The work is :func:`align_views`, in
+        ``align_executor`` when one is set.
         """
         with self._align_lock:
             self._realign()
@@ -437,83 +546,37 @@ class Fuser:
                 return
             raised = {r.robot_id: raised_points(r.voxmap.centroids(), s.align_min_height_m)
                       for r in self.robots.values() if len(r.voxmap)}
-            # from odometry each time: the corrections are a function of the maps alone, so a replay
-            # of a recording gives the live service's map
-            corrections = {rid: np.eye(4) for rid in raised}
         if not raised:
             return
-        order = sorted(raised, key=lambda rid: (-len(raised[rid]), rid))
-        anchor = order[0]
-        views = {rid: vertical_surfaces(raised[rid]) for rid in order}
-        corrections[anchor] = np.eye(4)
-        placed = [anchor]
-        results: dict[str, Correction] = {}
-        for _round in range(2):
-            for rid in order[1:]:
-                ref = [apply(corrections[o], views[o]) for o in placed if o != rid and len(views[o])]
-                if not ref or sum(len(r) for r in ref) < s.min_reference_voxels or len(views[rid]) < 50:
-                    continue
-                corr = self._align_one(views[rid], np.concatenate(ref), corrections[rid])
-                results[rid] = corr
-                self.counters.alignments += 1
-                if corr.converged:
-                    corrections[rid] = corr.transform
-                    if rid not in placed:
-                        placed.append(rid)
+        result = None
+        executor = self.align_executor
+        if executor is not None:
+            try:
+                result = executor.submit(align_views, raised, s).result()
+            except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
+                log.warning("alignment worker unavailable (%s); aligning in this process from now on", exc)
+                self.align_executor = None
+        if result is None:
+            result = align_views(raised, s)
         with self._lock:
+            self.counters.alignments += result.attempts
             changed = False
-            for rid, T in corrections.items():
+            for rid, T in result.corrections.items():
                 tr = self.robots[rid]
                 changed |= not np.array_equal(tr.correction, T)
                 tr.correction = T
-                tr.settled = rid in placed
-                tr.last_alignment = results.get(rid)
+                tr.settled = rid in result.placed
+                tr.last_alignment = result.results.get(rid)
             if changed:
                 self._corrections_version += 1
                 self._version += 1
-        for rid in order:
-            c = corrections[rid]
-            reason = results[rid].reason if rid in results else "no overlap"
-            why = "anchor" if rid == anchor else ("aligned" if rid in placed else f"not aligned ({reason})")
+        for rid, c in result.corrections.items():
+            reason = result.results[rid].reason if rid in result.results else "no overlap"
+            why = "anchor" if rid == result.anchor else (
+                "aligned" if rid in result.placed else f"not aligned ({reason})")
             log.info("robot %s %s: correction x %+.1f mm, y %+.1f mm, yaw %+.2f deg (%d raised, %d vertical voxels)",
                      rid, why, 1e3 * c[0, 3], 1e3 * c[1, 3], math.degrees(math.atan2(c[1, 0], c[0, 0])),
-                     len(raised[rid]), len(views[rid]))
-
-    def _align_one(self, view: npt.NDArray[np.float64], reference: npt.NDArray[np.float64],
-                   initial: npt.NDArray[np.float64]) -> Correction:
-        """Coarse then fine alignment of one robot's view (K, 3) against the reference (R, 3), gated."""
-        s = self.settings
-        coarse = estimate_correction(view, reference, initial=initial, max_dist_m=s.align_max_dist_m)
-        if not coarse.converged:
-            return coarse
-        fine = estimate_correction(view, reference, initial=coarse.transform, max_dist_m=s.align_refine_dist_m)
-        if not fine.converged:
-            return replace(fine, reason=f"fine pass: {fine.reason}")
-        # overlap from the coarse pass (the whole view), fit quality from the fine one
-        result = replace(fine, fitness=coarse.fitness)
-        return self._plausible(result, view.mean(axis=0))
-
-    def _plausible(self, corr: Correction, centre: npt.NDArray[np.float64]) -> Correction:
-        """Refuse a correction larger than odometry errs, or one that fits poorly.
-
-        The shift is that of the robot's view centre ``centre`` (3,) m, not of the map origin,
-        so a small yaw of a robot far from the origin is not mistaken for a large shift.
-        """
-        s = self.settings
-        if not corr.converged:
-            return corr
-        moved = apply(corr.transform, centre[None, :])[0] - centre
-        shift = float(np.hypot(moved[0], moved[1]))
-        why = ""
-        if shift > s.align_max_shift_m:
-            why = f"shift {1e3 * shift:.0f} mm > {1e3 * s.align_max_shift_m:.0f} mm"
-        elif abs(corr.yaw_rad) > s.align_max_yaw_rad:
-            why = f"yaw {math.degrees(corr.yaw_rad):.1f} deg > {math.degrees(s.align_max_yaw_rad):.1f} deg"
-        elif corr.rmse_m > s.align_max_rmse_m:
-            why = f"rmse {1e3 * corr.rmse_m:.1f} mm > {1e3 * s.align_max_rmse_m:.1f} mm"
-        elif corr.fitness < s.align_min_fitness:
-            why = f"fitness {corr.fitness:.2f} < {s.align_min_fitness:.2f}"
-        return replace(corr, converged=False, reason=f"implausible: {why}") if why else corr
+                     len(raised[rid]), result.vertical[rid])
 
     # -- the fused map
 
@@ -558,7 +621,8 @@ class Fuser:
         g = self.settings.floor_refit_growth
         if (self._floor is None or cv != self._corrections_version
                 or not (1 - g) * voxels <= len(c) <= (1 + g) * voxels):
-            self._floor = fit_floor(c, n, self.settings.obstacles.floor)
+            step = max(1, len(c) // self.settings.floor_fit_voxels)
+            self._floor = fit_floor(c[::step], n[::step], self.settings.obstacles.floor)
             self._floor_key = (self._corrections_version, len(c))
         return self._floor
 
@@ -757,4 +821,5 @@ def wait_until(predicate: Any, timeout_s: float, period_s: float = 0.05) -> bool
     return bool(predicate())
 
 
-__all__ = ["Fuser", "FusionSettings", "SeqTracker", "merge_voxels", "pose2map"]
+__all__ = ["AlignResult", "Fuser", "FusionSettings", "SeqTracker", "align_views", "merge_voxels", "plausible",
+           "pose2map", "vertical_surfaces"]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import multiprocessing
 import queue
 import signal
 import sys
@@ -27,6 +28,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -80,7 +82,8 @@ class FusionEngine:
     ``submit(key, payload)`` may be called from any thread (a Zenoh callback); a single worker
     thread decodes, checks (:class:`~triscan.protocol.receiver.Receiver`: malformed messages are
     counted and logged, never raised), records (``recorder``) and applies messages in arrival
-    order. An align thread runs :meth:`Fuser.realign` after sweeps end. With ``on_summary`` a
+    order. An align thread runs :meth:`Fuser.realign` when sweeps ended or maps changed after
+    one did, at most every ``align_min_period_s``, its work in a one-worker process pool. With ``on_summary`` a
     summary thread recomputes the obstacle summary whenever the map changed (at most every
     ``summary_period_s``) and hands it to ``on_summary``; it also records the latency from each
     Profile's arrival to the summary that includes it. The replay, the benchmark and the service
@@ -103,7 +106,11 @@ class FusionEngine:
         self._closing = threading.Event()
         self._on_summary = on_summary
         self._threads = [threading.Thread(target=self._work, name="fusion-ingest", daemon=True)]
+        self._align_pool: ProcessPoolExecutor | None = None
         if align_in_background:
+            # Open3D holds the GIL: alignment in a thread would stall ingest and summaries for seconds
+            self._align_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            fuser.align_executor = self._align_pool
             self._threads.append(threading.Thread(target=self._align_loop, name="fusion-align", daemon=True))
         if on_summary is not None:
             self._threads.append(threading.Thread(target=self._summary_loop, name="fusion-summary", daemon=True))
@@ -150,13 +157,18 @@ class FusionEngine:
 
     def _align_loop(self) -> None:
         while not self._closing.is_set():
-            if not self._align_event.wait(0.2):
+            # a sweep ended, or maps changed after one did (a SweepDone may overtake its robot's last
+            # Profiles: they travel on another key)
+            if not (self._align_event.wait(0.2) or self.fuser.alignment_stale()):
                 continue
             self._align_event.clear()
+            t0 = time.monotonic()
             try:
                 self.fuser.realign()
             except Exception:
                 log.exception("alignment failed")
+            # sweeps that end meanwhile wait for the next round: alignment is costly, odometry slow to drift
+            self._closing.wait(max(0.0, self.fuser.settings.align_min_period_s - (time.monotonic() - t0)))
 
     def _summary_loop(self) -> None:
         assert self._on_summary is not None
@@ -201,6 +213,9 @@ class FusionEngine:
         self._closing.set()
         for t in self._threads:
             t.join(timeout=60)
+        if self._align_pool is not None:
+            self.fuser.align_executor = None
+            self._align_pool.shutdown(wait=True, cancel_futures=True)
         if self.recorder is not None:
             self.recorder.close()
 
@@ -330,7 +345,7 @@ class FusionService:
             query.reply_err(str(exc))
 
     def close(self) -> None:
-        """Undeclare everything, apply what is queued, stop the engine, checkpoint once more."""
+        """Undeclare everything, apply what is queued, stop the engine, align if out of date, checkpoint."""
         self._stop.set()
         for entity in (*self._subs, self._alive_sub, *self._queryables):
             try:
@@ -346,6 +361,8 @@ class FusionService:
                 entity.undeclare()
             except Exception as exc:
                 log.debug("undeclare: %s", exc)
+        if self.fuser.alignment_stale():  # the checkpoint and the shutdown export hold the final corrections
+            self.fuser.realign()
         if self.state_dir is not None:
             self.fuser.checkpoint(self.state_dir)
 

@@ -143,6 +143,8 @@ def live(sweeps: list[SweepOf]) -> Iterator[Live]:
         client.put(keys.profile_key(FLEET, "r2"), encode(sweeps[0].profiles[0]))
         assert _wait(lambda: service.fuser.counters.duplicates == 5 and service.engine.rejected() == 2)
         assert service.engine.wait_idle(30)
+        # the background alignment (a worker process) settles r2 after the SweepDones
+        assert _wait(lambda: all(r.settled for r in service.fuser.robots.values()), 60)
         try:
             yield Live(service, client, summaries, statuses, n, ep)
         finally:
@@ -169,12 +171,13 @@ def test_status_is_published_with_the_counters(live: Live) -> None:
     def latest() -> FusionStatus | None:
         return live.statuses[-1] if live.statuses else None
 
-    assert _wait(lambda: (s := latest()) is not None and s.profiles_accepted == live.n_profiles, 10)
+    voxels = len(live.service.fuser.fused()[0])
+    assert _wait(lambda: (s := latest()) is not None and s.profiles_accepted == live.n_profiles
+                 and s.voxels == voxels, 10), latest()
     s = latest()
     assert s is not None
     assert s.fleet == FLEET and s.robots_alive == ("r1",)
     assert s.profiles_duplicate == 5 and s.profiles_rejected == 2
-    assert s.voxels == len(live.service.fuser.fused()[0])
     assert s.obstacles == len(live.service.fuser.obstacles())
 
 
@@ -190,6 +193,7 @@ def test_summary_is_published_when_it_changes(live: Live) -> None:
     heights = sorted(o.height_mm for o in raised)[-3:]
     assert np.allclose(heights, [60, 80, 120], atol=8), heights
     # nothing changes while nothing arrives: no new summary
+    time.sleep(0.3)
     n = len(live.summaries)
     time.sleep(0.5)
     assert len(live.summaries) == n

@@ -1,0 +1,574 @@
+"""``triscan-bench fusion``: ingest rate, arrival → summary latency and memory of the fusion service.
+
+Measured in the same run, on a synthetic fleet (:func:`synthetic_fleet`: robots on a floor with
+boxes, each sweeping its laser line over the surfaces in front of it, 640 points per Profile):
+
+- **ingest**: encoded Profiles of ``--robots`` robots (default 50) submitted to a
+  :class:`~triscan.fusion.service.FusionEngine` (decode, key check, duplicate check, placement,
+  voxel insert: everything the service does per message but Zenoh) as fast as it takes them;
+  points/s on one core (the engine runs one ingest thread). Baselines on the same points: a naive
+  per-point Python ``dict`` accumulation of voxel sums and counts, and Open3D's
+  ``voxel_down_sample`` of every point received so far (what a service without a voxel map would
+  redo for each summary);
+- **latency** from a Profile's arrival (``submit``) to the published summary that includes it,
+  p50/p99, with ``--latency-robots`` robots (default 8) at 30 Profiles/s each, paced in real
+  time, the engine's summary loop running as in the service; the summary's own cost (the
+  obstacle segmentation, :func:`triscan.fusion.obstacles.summarise`) is reported apart;
+- **memory**: peak resident set size (``ru_maxrss``) and RSS at several points of a long run in
+  which the robots keep re-scanning the same scene: flat once the scene is covered.
+
+Goals (issue 6): >= 1,000,000 points/s on one core; p99 < 200 ms with 8 robots; memory flat.
+``--json`` prints one object with at least ``points_per_s``, ``latency_p50_ms``,
+``latency_p99_ms`` and ``peak_rss_mb``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from triscan.protocol import Pose, Profile, SweepDone, encode, keys
+
+FLEET = "bench"
+
+# ----------------------------------------------------------------------------- synthetic scenes
+
+
+@dataclass(frozen=True)
+class Box:
+    """An upright box on the floor: centre ``(x_m, y_m)``, sides ``size_x_m`` × ``size_y_m`` in its
+    own frame (rotated ``yaw_rad`` about z), top at ``height_m`` above the floor z = 0."""
+
+    x_m: float
+    y_m: float
+    size_x_m: float
+    size_y_m: float
+    height_m: float
+    yaw_rad: float = 0.0
+
+    def to_local(self, points_map: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Points (N, 3), m, from ``map`` into the box frame (origin at its floor centre)."""
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        d = points_map[:, :2] - (self.x_m, self.y_m)
+        return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], points_map[:, 2]])
+
+    def to_map(self, points_local: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Inverse of :meth:`to_local`, (N, 3) m."""
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        p = points_local
+        return np.column_stack([c * p[:, 0] - s * p[:, 1] + self.x_m, s * p[:, 0] + c * p[:, 1] + self.y_m, p[:, 2]])
+
+    def distance(self, points_map: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Distance of points (N, 3) to the box's surface (faces and top), m, shape (N,)."""
+        q = self.to_local(points_map)
+        half = np.array([self.size_x_m / 2, self.size_y_m / 2, self.height_m / 2])
+        d = np.abs(q - (0.0, 0.0, self.height_m / 2)) - half
+        outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
+        inside = np.minimum(d.max(axis=1), 0.0)
+        return np.abs(outside + inside)
+
+
+@dataclass(frozen=True)
+class SyntheticScene:
+    """A flat floor (z = 0 in ``map``) with boxes on it."""
+
+    boxes: tuple[Box, ...] = ()
+
+    def distance(self, points_map: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Distance of points (N, 3), m, to the nearest true surface (floor outside boxes, box faces), (N,)."""
+        p = np.asarray(points_map, dtype=np.float64)
+        d = np.abs(p[:, 2])
+        for b in self.boxes:
+            q = b.to_local(p)
+            under = (np.abs(q[:, 0]) < b.size_x_m / 2) & (np.abs(q[:, 1]) < b.size_y_m / 2)
+            d = np.where(under, np.inf, d)  # the floor under a box is not a surface
+            d = np.minimum(d, b.distance(p))
+        return d
+
+    def surface(self, rng: np.random.Generator, pose_xy_yaw: Sequence[float], near_m: float, far_m: float,
+                half_fov_rad: float, density_per_m2: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Random points on the surfaces in a robot's field of view, and their outward normals.
+
+        Parameters
+        ----------
+        pose_xy_yaw : (x_m, y_m, yaw_rad)
+            The robot's true pose in ``map``.
+        near_m, far_m, half_fov_rad : float
+            The view: forward distances (m) and half angle (rad) either side of the heading.
+        density_per_m2 : float
+            Points per m² of surface.
+
+        Returns
+        -------
+        points (N, 3) m and unit normals (N, 3), ``map`` frame; floor under boxes left out.
+        """
+        x0, y0, yaw = pose_xy_yaw
+        c, s = math.cos(yaw), math.sin(yaw)
+        half_w = far_m * math.tan(half_fov_rad)
+        n_floor = int(density_per_m2 * (far_m - near_m) * 2 * half_w)
+        f = rng.uniform(near_m, far_m, n_floor)
+        lat = rng.uniform(-half_w, half_w, n_floor)
+        floor = np.column_stack([x0 + c * f - s * lat, y0 + s * f + c * lat, np.zeros(n_floor)])
+        keep = np.ones(n_floor, dtype=bool)
+        pts, nrm = [], []
+        near = [b for b in self.boxes
+                if math.hypot(b.x_m - x0, b.y_m - y0) < far_m + b.size_x_m + b.size_y_m]
+        for b in near:
+            q = b.to_local(floor)
+            keep &= ~((np.abs(q[:, 0]) < b.size_x_m / 2) & (np.abs(q[:, 1]) < b.size_y_m / 2))
+        pts.append(floor[keep])
+        nrm.append(np.tile([0.0, 0.0, 1.0], (int(keep.sum()), 1)))
+        for b in near:
+            hx, hy, h = b.size_x_m / 2, b.size_y_m / 2, b.height_m
+            faces = [  # (outward normal in the box frame, direction along the face, half length, offset)
+                ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), hy, hx), ((-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), hy, hx),
+                ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), hx, hy), ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), hx, hy),
+            ]
+            cb, sb = math.cos(b.yaw_rad), math.sin(b.yaw_rad)
+            for normal, u, half_u, offset in faces:
+                k = max(1, int(density_per_m2 * 2 * half_u * h))
+                local = np.outer(rng.uniform(-half_u, half_u, k), u) + np.outer(np.full(k, offset), normal)
+                local[:, 2] = rng.uniform(0.0, h, k)
+                pts.append(b.to_map(local))
+                nx, ny = cb * normal[0] - sb * normal[1], sb * normal[0] + cb * normal[1]
+                nrm.append(np.tile([nx, ny, 0.0], (k, 1)))
+            k = max(1, int(density_per_m2 * 4 * hx * hy))
+            top = np.column_stack([rng.uniform(-hx, hx, k), rng.uniform(-hy, hy, k), np.full(k, h)])
+            pts.append(b.to_map(top))
+            nrm.append(np.tile([0.0, 0.0, 1.0], (k, 1)))
+        return np.concatenate(pts), np.concatenate(nrm)
+
+
+def arena_scene() -> SyntheticScene:
+    """The benchmark's scene: boxes of several sizes and headings in a 3 m × 3 m field."""
+    rng = np.random.default_rng(7)
+    boxes = []
+    for i in range(5):
+        for j in range(5):
+            boxes.append(Box(-1.2 + 0.6 * i + rng.uniform(-0.1, 0.1), -1.2 + 0.6 * j + rng.uniform(-0.1, 0.1),
+                             rng.uniform(0.06, 0.2), rng.uniform(0.06, 0.2), rng.uniform(0.03, 0.15),
+                             rng.uniform(0, math.pi)))
+    return SyntheticScene(tuple(boxes))
+
+
+@dataclass(frozen=True)
+class SyntheticRobot:
+    """A robot of a synthetic fleet: its true pose and the error of the pose it reports.
+
+    ``odom_error`` = ``(dx_m, dy_m, dyaw_rad)`` added to the true pose in what the robot publishes.
+    """
+
+    robot_id: str
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    odom_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    boot_id: int = 1
+
+    @property
+    def reported_pose(self) -> Pose:
+        dx, dy, dyaw = self.odom_error
+        return Pose(self.x_m + dx, self.y_m + dy, 0.0, self.yaw_rad + dyaw, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ScanSettings:
+    """How a synthetic robot sweeps: ``profiles`` laser lines from ``near_m`` to ``far_m`` in front of
+    it, each ``points`` points across ±``half_fov_rad``, with ``noise_m`` Gaussian noise (m)."""
+
+    profiles: int = 60
+    points: int = 640
+    near_m: float = 0.10
+    far_m: float = 0.60
+    half_fov_rad: float = math.radians(28.0)
+    noise_m: float = 0.0003
+    density_per_m2: float = 250_000.0
+
+
+@dataclass
+class SweepOf:
+    """One robot's sweep: its Profiles in order and the SweepDone that ends it."""
+
+    robot: SyntheticRobot
+    profiles: list[Profile] = field(default_factory=list)
+    done: SweepDone | None = None
+
+
+def sweep(scene: SyntheticScene, robot: SyntheticRobot, rng: np.random.Generator,
+          scan: ScanSettings | None = None, first_seq: int = 0, sweep_id: int = 0,
+          time_ns: int = 1_797_163_200_000_000_000) -> SweepOf:
+    """Simulate one sweep of ``robot``: Profiles of the surfaces in front of it, in ``base_link``.
+
+    Each Profile holds the surface points in one band of forward distance (the laser line at one
+    joint angle), facing the robot, inside the field of view; occlusion is ignored. The points are
+    expressed in ``base_link`` of the TRUE pose; the Profiles carry the REPORTED pose, so fusing
+    them with odometry misplaces them by ``odom_error``.
+    """
+    s = scan or ScanSettings()
+    c, si = math.cos(robot.yaw_rad), math.sin(robot.yaw_rad)
+    pts, nrm = scene.surface(rng, (robot.x_m, robot.y_m, robot.yaw_rad), s.near_m, s.far_m, s.half_fov_rad,
+                             s.density_per_m2)
+    d = pts[:, :2] - (robot.x_m, robot.y_m)
+    fwd = c * d[:, 0] + si * d[:, 1]
+    lat = -si * d[:, 0] + c * d[:, 1]
+    facing = (nrm[:, 0] * -d[:, 0] + nrm[:, 1] * -d[:, 1] + nrm[:, 2] * 0.2) > 0
+    inside = (fwd > s.near_m) & (fwd < s.far_m) & (np.abs(np.arctan2(lat, fwd)) < s.half_fov_rad) & facing
+    pts, fwd, lat = pts[inside], fwd[inside], lat[inside]
+    base = np.column_stack([fwd, lat, pts[:, 2]]) + rng.normal(0.0, s.noise_m, (len(pts), 3))
+    edges = np.linspace(s.near_m, s.far_m, s.profiles + 1)
+    band = np.digitize(fwd, edges) - 1
+    out = SweepOf(robot)
+    pose = robot.reported_pose
+    n_points = 0
+    for k in range(s.profiles):
+        idx = np.flatnonzero(band == k)
+        if len(idx) > s.points:
+            idx = np.sort(rng.choice(idx, s.points, replace=False))
+        n = len(idx)
+        out.profiles.append(Profile(
+            robot_id=robot.robot_id, boot_id=robot.boot_id, seq=first_seq + k, sweep_id=sweep_id,
+            capture_time_ns=time_ns + k * 33_333_333, joint_rad=0.0, scanner="rear",
+            points=base[idx].astype(np.float32), intensity=np.full(n, 200, np.uint8),
+            quality=np.full(n, 255, np.uint8), pose=pose))
+        n_points += n
+    out.done = SweepDone(robot_id=robot.robot_id, boot_id=robot.boot_id, sweep_id=sweep_id, scanner="rear",
+                         first_seq=first_seq, last_seq=first_seq + s.profiles - 1, profiles=s.profiles,
+                         points=n_points, frames_dropped=0, start_time_ns=time_ns,
+                         duration_s=s.profiles / 30.0)
+    return out
+
+
+def fleet_robots(n: int, rng: np.random.Generator, extent_m: float = 1.4) -> list[SyntheticRobot]:
+    """``n`` robots at random poses in ±``extent_m``, seeded."""
+    return [SyntheticRobot(f"r{i + 1}", float(rng.uniform(-extent_m, extent_m)),
+                           float(rng.uniform(-extent_m, extent_m)), float(rng.uniform(-math.pi, math.pi)))
+            for i in range(n)]
+
+
+def encoded(sweeps: Sequence[SweepOf], fleet: str = FLEET, interleave: bool = True) -> list[tuple[str, bytes]]:
+    """The sweeps as (key, payload) messages, robots interleaved profile by profile, SweepDones last."""
+    msgs: list[tuple[str, bytes]] = []
+    longest = max((len(sw.profiles) for sw in sweeps), default=0)
+    order: Iterator[tuple[int, int]] = ((k, i) for k in range(longest) for i in range(len(sweeps))) if interleave \
+        else ((k, i) for i in range(len(sweeps)) for k in range(len(sweeps[i].profiles)))
+    for k, i in order:
+        sw = sweeps[i]
+        if k < len(sw.profiles):
+            msgs.append((keys.profile_key(fleet, sw.robot.robot_id), encode(sw.profiles[k])))
+    for sw in sweeps:
+        if sw.done is not None:
+            msgs.append((keys.sweep_key(fleet, sw.robot.robot_id), encode(sw.done)))
+    return msgs
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def rss_mb() -> float:
+    """Resident set size of this process now, MB (``VmRSS``)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, MB (``ru_maxrss``, KiB on Linux)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def rescan(sw: SweepOf, k: int) -> SweepOf:
+    """The same sweep taken again ``k`` sweeps later: new sequence numbers and sweep id, same surfaces."""
+    from dataclasses import replace
+
+    n = len(sw.profiles)
+    out = SweepOf(sw.robot, [replace(p, seq=p.seq + k * n, sweep_id=p.sweep_id + k) for p in sw.profiles])
+    if sw.done is not None:
+        out.done = replace(sw.done, sweep_id=sw.done.sweep_id + k, first_seq=sw.done.first_seq + k * n,
+                           last_seq=sw.done.last_seq + k * n)
+    return out
+
+
+def _one_core() -> set[int] | None:
+    """Pin this process to one CPU (Linux); returns the previous affinity to restore."""
+    import os
+
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(before)})
+    return before
+
+
+def _restore_cores(before: set[int] | None) -> None:
+    import os
+
+    if before is not None:
+        os.sched_setaffinity(0, before)
+
+
+def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int) -> dict[str, object]:
+    """Ingest the sweeps ``rounds`` times through one engine (round 1 fills a new map, later rounds
+    re-scan it): points/s per round on one core, voxels, map bytes and RSS after each."""
+    from triscan.fusion.fuser import Fuser, FusionSettings
+    from triscan.fusion.service import FusionEngine
+
+    fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
+    engine = FusionEngine(fuser, align_in_background=False)
+    rates, voxels, map_mb, rss = [], [], [], []
+    try:
+        for k in range(rounds):
+            msgs = encoded([rescan(sw, k) for sw in sweeps])
+            points = fuser.counters.points
+            before = _one_core()
+            try:
+                t0 = time.perf_counter()
+                for key, payload in msgs:
+                    engine.submit(key, payload)
+                engine.wait_idle(600.0)
+                dt = time.perf_counter() - t0
+            finally:
+                _restore_cores(before)
+            rates.append((fuser.counters.points - points) / dt)
+            voxels.append(len(fuser.fused()[0]))
+            map_mb.append(fuser.memory_bytes() / 1e6)
+            rss.append(rss_mb())
+    finally:
+        engine.close()
+    return {"fuser": fuser, "rates": rates, "voxels": voxels, "map_mb": map_mb, "rss_mb": rss,
+            "points": fuser.counters.points}
+
+
+def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 100_000) -> float:
+    """Naive per-point Python ``dict`` accumulation (voxel key -> [sum x, y, z, count]); points/s."""
+    from triscan.fusion.fuser import apply, pose2map
+    from triscan.protocol import decode
+
+    msgs = [payload for _k, payload in encoded(sweeps) if _k.endswith("/profile")]
+    grid: dict[tuple[int, int, int], list[float]] = {}
+    n = 0
+    t0 = time.perf_counter()
+    for payload in msgs:
+        p = decode(payload)
+        assert isinstance(p, Profile)
+        for x, y, z in apply(pose2map(p.pose), p.points).tolist():
+            key = (math.floor(x / voxel_m), math.floor(y / voxel_m), math.floor(z / voxel_m))
+            acc = grid.get(key)
+            if acc is None:
+                grid[key] = [x, y, z, 1.0]
+            else:
+                acc[0] += x
+                acc[1] += y
+                acc[2] += z
+                acc[3] += 1.0
+        n += p.n_points
+        if n >= max_points:
+            break
+    return n / (time.perf_counter() - t0)
+
+
+def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, int]:
+    """Open3D ``voxel_down_sample`` of every point received (placed in ``map``): seconds per call, voxels."""
+    import open3d as o3d
+
+    from triscan.fusion.fuser import apply, pose2map
+
+    pts = np.concatenate([apply(pose2map(p.pose), p.points) for sw in sweeps for p in sw.profiles])
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        down = pcd.voxel_down_sample(voxel_m)
+        best = min(best, time.perf_counter() - t0)
+    return best, len(down.points)
+
+
+def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> dict[str, object]:
+    """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
+    summary and align threads, as in the service; latencies from arrival to summary."""
+    from triscan.fusion.fuser import Fuser, FusionSettings
+    from triscan.fusion.service import FusionEngine
+
+    per_robot = max(1, int(rate_hz * seconds))
+    n_sweep = len(sweeps[0].profiles)
+    schedule: list[tuple[float, str, bytes]] = []
+    for i, sw in enumerate(sweeps):
+        offset = i / (rate_hz * len(sweeps))  # robots spread over one period
+        rid = sw.robot.robot_id
+        for k in range(math.ceil(per_robot / n_sweep)):
+            again = rescan(sw, k)
+            for m, prof in enumerate(again.profiles):
+                j = k * n_sweep + m
+                if j >= per_robot:
+                    break
+                schedule.append((offset + j / rate_hz, keys.profile_key(FLEET, rid), encode(prof)))
+                if m == n_sweep - 1 and again.done is not None:
+                    schedule.append((offset + j / rate_hz + 1e-4, keys.sweep_key(FLEET, rid), encode(again.done)))
+    schedule.sort(key=lambda e: e[0])
+    summary_ms: list[float] = []
+    merge_ms: list[float] = []
+    fuser = Fuser(FusionSettings(fleet=FLEET))
+
+    def on_summary(_obstacles: object) -> None:
+        summary_ms.append(1e3 * fuser.summary_seconds)
+        merge_ms.append(1e3 * fuser.merge_seconds)
+
+    engine = FusionEngine(fuser, on_summary=on_summary)
+    t0 = time.monotonic()
+    late = 0.0
+    try:
+        for at, key, payload in schedule:
+            delay = t0 + at - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                late = max(late, -delay)
+            engine.submit(key, payload)
+        engine.wait_idle(60.0)
+        time.sleep(3 * fuser.settings.summary_period_s + 0.5)  # the last summary
+    finally:
+        engine.close()
+    return {"p50_ms": engine.latency.percentile_ms(50), "p99_ms": engine.latency.percentile_ms(99),
+            "max_ms": engine.latency.percentile_ms(100), "samples": len(engine.latency.samples),
+            "profiles": fuser.counters.profiles, "summaries": len(summary_ms),
+            "summary_p50_ms": float(np.median(summary_ms)) if summary_ms else math.nan,
+            "summary_p99_ms": float(np.percentile(summary_ms, 99)) if summary_ms else math.nan,
+            "merge_p50_ms": float(np.median(merge_ms)) if merge_ms else math.nan,
+            "voxels": len(fuser.fused()[0]), "alignments": fuser.counters.alignments,
+            "feeder_late_ms": 1e3 * late, "fuser": fuser}
+
+
+def summarise_cost(fuser: object) -> dict[str, float]:
+    """What the obstacle module costs on a fuser's merged map: the floor fit and the segmentation, ms."""
+    from triscan.fusion.floor import fit_floor
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.obstacles import summarise
+
+    assert isinstance(fuser, Fuser)
+    c, n, m = fuser.fused()
+    s = fuser.settings.obstacles
+
+    def best(fn: Callable[[], object]) -> float:
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return 1e3 * min(times)
+
+    floor = fit_floor(c, n, s.floor)
+    return {"voxels": float(len(c)),
+            "merge_ms": best(lambda: _merge_again(fuser)),
+            "floor_fit_ms": best(lambda: fit_floor(c, n, s.floor)),
+            "segment_ms": best(lambda: summarise(c, m, n, fuser.robot_ids, s, floor=floor)),
+            "summarise_with_fit_ms": best(lambda: summarise(c, m, n, fuser.robot_ids, s))}
+
+
+def _merge_again(fuser: object) -> object:
+    """Merge the robots' maps once more (as after a change), without the cache."""
+    from triscan.fusion.fuser import Fuser, merge_voxels
+
+    assert isinstance(fuser, Fuser)
+    parts = [r.placed_voxels() for r in fuser.robots.values() if len(r.voxmap)]
+    return merge_voxels([p[0] for p in parts], [p[1] for p in parts], [p[2] for p in parts], fuser.settings.voxel_m)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``triscan-bench fusion``."""
+    p = argparse.ArgumentParser(prog="triscan-bench fusion", description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", type=int, default=50, help="robots in the ingest and memory runs (default 50)")
+    p.add_argument("--profiles", type=int, default=60, help="profiles per sweep (default 60)")
+    p.add_argument("--points", type=int, default=640, help="points per profile (default 640)")
+    p.add_argument("--rounds", type=int, default=8,
+                   help="ingest rounds: 1 fills the map, the rest re-scan it (memory; default 8)")
+    p.add_argument("--latency-robots", type=int, default=8, help="robots in the latency run (default 8)")
+    p.add_argument("--rate-hz", type=float, default=30.0, help="profiles/s per robot in the latency run (default 30)")
+    p.add_argument("--latency-s", type=float, default=20.0, help="length of the latency run, s (default 20)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    rng = np.random.default_rng(args.seed)
+    scene = arena_scene()
+    scan = ScanSettings(profiles=args.profiles, points=args.points)
+    robots = fleet_robots(args.robots, rng)
+    sweeps = [sweep(scene, r, rng, scan) for r in robots]
+    say = (lambda *a: None) if args.json else print
+    say(f"fusion benchmark: {args.robots} robots x {args.profiles} profiles x <= {args.points} points, "
+        f"{args.rounds} rounds; latency {args.latency_robots} robots x {args.rate_hz:g} profiles/s for "
+        f"{args.latency_s:g} s")
+
+    ing = ingest_rounds(sweeps, args.rounds)
+    rates: list[float] = ing["rates"]  # type: ignore[assignment]
+    voxel_m = 0.005
+    dict_rate = baseline_dict(sweeps, voxel_m)
+    o3d_s, o3d_voxels = baseline_open3d(sweeps, voxel_m)
+    first_points = sum(pr.n_points for sw in sweeps for pr in sw.profiles)
+    cost50 = summarise_cost(ing["fuser"])
+
+    lat_sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(args.latency_robots, rng)]
+    lat = latency_run(lat_sweeps, args.rate_hz, args.latency_s)
+    cost8 = summarise_cost(lat["fuser"])
+
+    rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
+    result = {
+        "points_per_s": rates[0],
+        "points_per_s_covered": float(np.median(rates[1:])) if len(rates) > 1 else rates[0],
+        "baseline_dict_points_per_s": dict_rate,
+        "ratio_vs_dict": rates[0] / dict_rate,
+        "baseline_open3d_downsample_s": o3d_s,
+        "baseline_open3d_points_per_s": first_points / o3d_s,
+        "baseline_open3d_voxels": o3d_voxels,
+        "latency_p50_ms": lat["p50_ms"], "latency_p99_ms": lat["p99_ms"], "latency_max_ms": lat["max_ms"],
+        "latency_samples": lat["samples"], "latency_summaries": lat["summaries"],
+        "latency_voxels": lat["voxels"], "latency_alignments": lat["alignments"],
+        "summary_p50_ms": lat["summary_p50_ms"], "summary_p99_ms": lat["summary_p99_ms"],
+        "feeder_late_ms": lat["feeder_late_ms"],
+        "obstacles_cost_8_robots": cost8, "obstacles_cost_ingest_map": cost50,
+        "rss_mb_by_round": rss, "voxels_by_round": ing["voxels"], "map_mb_by_round": ing["map_mb"],
+        "points_by_round": [first_points * (k + 1) for k in range(args.rounds)],
+        "rss_growth_after_round_2_mb": rss[-1] - rss[1] if len(rss) > 2 else 0.0,
+        "peak_rss_mb": peak_rss_mb(),
+    }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"ingest (one core, decode + check + place + voxel insert), new map: {rates[0] / 1e6:.2f} M points/s; "
+          f"covered map: {result['points_per_s_covered'] / 1e6:.2f} M points/s")
+    print(f"  baseline per-point Python dict: {dict_rate / 1e6:.3f} M points/s  -> engine {rates[0] / dict_rate:.1f}x")
+    print(f"  baseline Open3D voxel_down_sample of all {first_points:,} points: {1e3 * o3d_s:.0f} ms per call "
+          f"({first_points / o3d_s / 1e6:.2f} M points/s, redone at every summary)")
+    print(f"latency arrival -> summary, {args.latency_robots} robots x {args.rate_hz:g}/s: p50 {lat['p50_ms']:.0f} ms, "
+          f"p99 {lat['p99_ms']:.0f} ms, max {lat['max_ms']:.0f} ms ({lat['samples']} profiles, "
+          f"{lat['summaries']} summaries, {lat['voxels']:,} voxels, {lat['alignments']} alignments)")
+    print(f"  summary cost in that run: p50 {lat['summary_p50_ms']:.0f} ms, p99 {lat['summary_p99_ms']:.0f} ms")
+    for name, cost in (("8-robot map", cost8), (f"{args.robots}-robot map", cost50)):
+        print(f"  obstacles module on the {name} ({cost['voxels']:,.0f} voxels): "
+              f"floor fit {cost['floor_fit_ms']:.0f} ms, segmentation {cost['segment_ms']:.0f} ms "
+              f"(summarise with its own fit "
+              f"{cost['summarise_with_fit_ms']:.0f} ms); merge of the robots' maps {cost['merge_ms']:.0f} ms")
+    print("memory over the rounds (round 1 fills the map, later rounds re-scan it):")
+    for k in range(args.rounds):
+        print(f"  round {k + 1}: {result['points_by_round'][k]:>10,} points  {ing['voxels'][k]:>8,} voxels  "  # type: ignore[index]
+              f"map {ing['map_mb'][k]:6.1f} MB  RSS {rss[k]:7.1f} MB")  # type: ignore[index]
+    print(f"peak RSS {result['peak_rss_mb']:.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
