@@ -14,8 +14,10 @@ boxes, each sweeping its laser line over the surfaces in front of it, 640 points
   p50/p99, with ``--latency-robots`` robots (default 8) at 30 Profiles/s each, paced in real
   time, the engine's summary loop running as in the service; the summary's own cost (the
   obstacle segmentation, :func:`triscan.fusion.obstacles.summarise`) is reported apart;
-- **memory**: peak resident set size (``ru_maxrss``) and RSS at several points of a long run in
-  which the robots keep re-scanning the same scene: flat once the scene is covered.
+- **memory**: RSS after each round of a long run in which the robots keep re-scanning the same
+  scene (flat once the scene is covered: voxels and map bytes do not grow with the points), and
+  the peak resident set size (``ru_maxrss``) through that run (``peak_rss_mb``; it includes the
+  synthetic scene and its encoded messages) and after the baselines.
 
 Goals (issue 6): >= 1,000,000 points/s on one core; p99 < 200 ms with 8 robots; memory flat.
 ``--json`` prints one object with at least ``points_per_s``, ``latency_p50_ms``,
@@ -514,6 +516,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.latency_s:g} s")
 
     ing = ingest_rounds(sweeps, args.rounds)
+    peak_service = peak_rss_mb()  # the scene, its messages and the engine: before the baselines' own memory
     rates: list[float] = ing["rates"]  # type: ignore[assignment]
     voxel_m = 0.005
     dict_rate = baseline_dict(sweeps, voxel_m)
@@ -543,7 +546,8 @@ def main(argv: list[str] | None = None) -> int:
         "rss_mb_by_round": rss, "voxels_by_round": ing["voxels"], "map_mb_by_round": ing["map_mb"],
         "points_by_round": [first_points * (k + 1) for k in range(args.rounds)],
         "rss_growth_after_round_2_mb": rss[-1] - rss[1] if len(rss) > 2 else 0.0,
-        "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb": peak_service,
+        "peak_rss_mb_with_baselines": peak_rss_mb(),
     }
     if args.json:
         print(json.dumps(result))
@@ -566,7 +570,9 @@ def main(argv: list[str] | None = None) -> int:
     for k in range(args.rounds):
         print(f"  round {k + 1}: {result['points_by_round'][k]:>10,} points  {ing['voxels'][k]:>8,} voxels  "  # type: ignore[index]
               f"map {ing['map_mb'][k]:6.1f} MB  RSS {rss[k]:7.1f} MB")  # type: ignore[index]
-    print(f"peak RSS {result['peak_rss_mb']:.0f} MB")
+    print(f"peak RSS through the ingest and memory runs {result['peak_rss_mb']:.0f} MB "
+          f"(with the synthetic scene and its "
+          f"encoded messages); {result['peak_rss_mb_with_baselines']:.0f} MB after the baselines and the latency run")
     return 0
 
 
