@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,8 +33,8 @@ def sweeps() -> list[SweepOf]:
     return _sweeps()
 
 
-def _fuse(sweeps: list[SweepOf], **settings: object) -> Fuser:
-    f = Fuser(FusionSettings(**settings))  # type: ignore[arg-type]
+def _fuse(sweeps: list[SweepOf], **settings: Any) -> Fuser:
+    f = Fuser(FusionSettings(**settings))
     for sw in sweeps:
         for p in sw.profiles:
             assert f.ingest(p)

@@ -209,8 +209,9 @@ def test_cloud_query_returns_ply_every_reader_opens(live: Live, tmp_path: Path) 
     path = tmp_path / "cloud.ply"
     path.write_bytes(data)
     c, n, _m = live.service.fuser.fused()
-    assert len(o3d.io.read_point_cloud(str(path)).points) == len(c)
-    assert len(trimesh.load(path).vertices) == len(c)
+    assert len(o3d.io.read_point_cloud(path).points) == len(c)
+    tm = trimesh.load(path)
+    assert isinstance(tm, trimesh.PointCloud) and len(tm.vertices) == len(c)
     ply = plyfile.PlyData.read(str(path))
     assert ply["vertex"].count == len(c)
     assert set(np.unique(ply["vertex"]["robot"])) == {0, 1}
