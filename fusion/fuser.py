@@ -637,7 +637,10 @@ class Fuser:
         try:
             if not len(c):
                 raise ValueError("no floor: the map is empty")
-            result = summarise(c, m, n, self.robot_ids, self.settings.obstacles, floor=self._floor_for(c, n))
+            poses = self.robot_poses()[0]
+            # voxels on the robots' own bodies (robots that see each other) are not obstacles
+            result = summarise(c, m, n, self.robot_ids, self.settings.obstacles, floor=self._floor_for(c, n),
+                               robot_poses=poses if len(poses) else None)
             self.summary_error = ""
         except ValueError as exc:  # e.g. no floor seen yet
             result, self.summary_error = [], str(exc)
@@ -747,12 +750,21 @@ class Fuser:
 
     # -- export
 
+    def robot_poses(self) -> tuple[npt.NDArray[np.float64], list[str]]:
+        """Last known robot poses in ``map`` under their corrections, (R, 3): x_m, y_m, yaw_rad; and their ids."""
+        with self._lock:
+            rows = []
+            for r in sorted(self.robots.values(), key=lambda r: r.index):
+                if r.last_pose is None:
+                    continue
+                T = r.correction @ pose2map(r.last_pose)
+                rows.append((r.robot_id, (T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0]))))
+        return np.array([p for _, p in rows], dtype=np.float64).reshape(-1, 3), [rid for rid, _ in rows]
+
     def robot_positions(self) -> tuple[npt.NDArray[np.float64], list[str]]:
         """Last known (corrected) robot positions (R, 2) m in ``map`` and their ids."""
-        with self._lock:
-            rows = [(r.robot_id, apply(r.correction, [[r.last_pose.x_m, r.last_pose.y_m, r.last_pose.z_m]])[0, :2])
-                    for r in sorted(self.robots.values(), key=lambda r: r.index) if r.last_pose is not None]
-        return (np.array([p for _, p in rows]).reshape(-1, 2), [rid for rid, _ in rows])
+        poses, ids = self.robot_poses()
+        return poses[:, :2], ids
 
     def export(self, out_dir: Path, color_by: str = "robot") -> dict[str, Path]:
         """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``.
