@@ -373,3 +373,37 @@ def test_bad_config_and_busy_port_exit_2(tmp_path: Path, capsys: pytest.CaptureF
     with open_session(router_config([ep])):
         assert main(["--listen", ep, "--no-multicast", "--fleet", FLEET]) == 2
     assert "cannot open the Zenoh router" in capsys.readouterr().err
+
+
+def test_killed_service_restarts_from_its_periodic_checkpoint(sweeps: list[SweepOf], tmp_path: Path) -> None:
+    ep = local_endpoint()
+    state, cfg = tmp_path / "state", tmp_path / "fusion.toml"
+    cfg.write_text(f'[fusion]\nfleet = "{FLEET}"\ncheckpoint_period_s = 0.3\n')
+    base = ["--listen", ep, "--no-multicast", "--config", str(cfg), "--state", str(state), "--log-level", "WARNING"]
+    n = len(sweeps[0].profiles)
+    first = Proc(base, tmp_path / "first.log")
+    first.wait_for("listening on")
+    client = Client(ep)
+    client.publish(sweeps[0])
+
+    def checkpointed() -> bool:
+        try:
+            return bool(json.loads((state / "state.json").read_text())["counters"]["profiles"] == n)
+        except (OSError, ValueError, KeyError):
+            return False
+
+    assert _wait(checkpointed, 30)
+    client.close()
+    first.proc.kill()  # a crash: no shutdown export, no final checkpoint
+    first.proc.wait(30)
+    assert not (state / "fused.ply").exists()
+    second = Proc(base, tmp_path / "second.log")
+    second.wait_for("listening on")
+    client = Client(ep)
+    status = _status_of(client)
+    client.publish(sweeps[0], slice(0, 10), done=False)  # the agent's spool, re-sent
+    assert _wait(lambda: (s := status()) is not None and s.profiles_duplicate == 10, 30), status()
+    assert status().profiles_accepted == n  # type: ignore[union-attr]
+    client.close()
+    assert second.terminate() == 0, second.text()
+    assert (state / "fused.ply").exists()
