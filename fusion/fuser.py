@@ -37,7 +37,7 @@ import numpy.typing as npt
 from triscan.fusion.align import Correction, estimate_correction, reference_normals
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
-from triscan.fusion.floor import FloorPlane, fit_floor
+from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
 from triscan.fusion.obstacles import Obstacle, ObstacleSettings, summarise
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap, pack_keys
 from triscan.protocol import Pose, Profile, SweepDone
@@ -70,8 +70,12 @@ def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float6
 
 
 def raised_points(points: npt.NDArray[np.float64], min_height_m: float) -> npt.NDArray[np.float64]:
-    """The points (K, 3) at least ``min_height_m`` above the floor plane z = 0 (of (N, 3))."""
-    return points[points[:, 2] >= min_height_m]
+    """The points (K, 3) at least ``min_height_m`` off the floor plane z = 0 (of (N, 3)).
+
+    Above (obstacle faces) and below (pit walls): both are surfaces the floor is not, and a pit's
+    walls are often the only surfaces a robot looking along it sees across its view.
+    """
+    return points[np.abs(points[:, 2]) >= min_height_m]
 
 
 def merge_voxels(
@@ -118,6 +122,14 @@ def vertical_surfaces(points: npt.NDArray[np.float64], neighbours: int = 12,
 
 
 # ----------------------------------------------------------------------------- settings
+
+#: The map's floor: robots stand on it, so their odometry puts it level at z = 0; a plane tilted
+#: more than this is a step top and a floor seen together, not the floor.
+LEVEL_FLOOR = FloorSettings(max_tilt_rad=math.radians(1.5))
+
+#: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
+#: is level.
+ROBOT_MAP_OBSTACLES: dict[str, Any] = {"floor": LEVEL_FLOOR}
 
 
 @dataclass(frozen=True)
@@ -182,7 +194,7 @@ class FusionSettings:
     checkpoint_period_s: float = 10.0
     floor_refit_growth: float = 0.5
     floor_fit_voxels: int = 10_000
-    obstacles: ObstacleSettings = field(default_factory=ObstacleSettings)
+    obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
 
     @classmethod
     def from_toml(cls, path: Path | None, **overrides: Any) -> FusionSettings:
@@ -208,7 +220,8 @@ class FusionSettings:
             crossing = CrossingSettings.from_mapping(data.get("crossing", {}))
             fus.update({k: v for k, v in overrides.items() if v is not None})
             voxel = float(fus.get("voxel_m", cls.voxel_m))
-            obstacles = ObstacleSettings(crossing=crossing, voxel_m=voxel, **{"cell_m": max(0.010, voxel), **obs})
+            obstacles = ObstacleSettings(crossing=crossing, voxel_m=voxel,
+                                         **{**ROBOT_MAP_OBSTACLES, "cell_m": max(0.010, voxel), **obs})
             return cls(obstacles=obstacles, **fus)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path or 'settings'}: {exc}") from None

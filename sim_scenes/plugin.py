@@ -38,7 +38,7 @@ from triscan.sim_scenes.world import World
 log = logging.getLogger(__name__)
 
 #: default odometry error at start: 10 mm in x and y, 1 degree in yaw (1 σ)
-DEFAULT_ODOMETRY_ERROR = (0.010, 0.010, math.radians(1.0))
+DEFAULT_ODOMETRY_ERROR = (0.004, 0.004, math.radians(0.4))
 
 
 class FirmwareClockCamera:
