@@ -1,0 +1,87 @@
+"""The fleet demo end to end: four agent processes on ptys, the fusion service, Zenoh on 127.0.0.1.
+
+It checks what the Quick start promises a user: the three files, readable by the usual tools, and
+the arena's gateway, trench and obstacles found with their sizes and the robots needed that
+CROSSING.md's rules give for the true dimensions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from triscan.fusion.crossing import cross_gap, pass_gateway
+from triscan.sim_scenes.scene import load_scene
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("demo")
+    proc = subprocess.run([sys.executable, "-m", "triscan.tools.demo", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out, proc.stdout
+
+
+def test_files_are_written_and_readable(demo: tuple[Path, str]) -> None:
+    import open3d as o3d
+    import plyfile
+    import trimesh
+
+    out, _ = demo
+    ply = out / "fused.ply"
+    n = len(o3d.io.read_point_cloud(str(ply)).points)
+    assert n > 1000
+    assert len(trimesh.load(ply).vertices) == n
+    data = plyfile.PlyData.read(str(ply))
+    assert data["vertex"].count == n and "robot" in data["vertex"].data.dtype.names
+    assert (out / "topview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    doc = json.loads((out / "obstacles.json").read_text())
+    keys = {"id", "kind", "x_m", "y_m", "height_mm", "width_mm", "length_mm", "robots_needed", "feasible", "rule",
+            "bridge_robots", "top_depth_known", "observed_by", "points", "confidence"}
+    assert doc["obstacles"] and all(keys <= set(o) for o in doc["obstacles"])
+
+
+def _near(obstacles: list[dict], kind: str, x: float, y: float, tol: float) -> dict:
+    hits = [o for o in obstacles if o["kind"] == kind and math.hypot(o["x_m"] - x, o["y_m"] - y) <= tol]
+    assert hits, f"no {kind} within {tol} m of ({x}, {y}): {obstacles}"
+    return min(hits, key=lambda o: math.hypot(o["x_m"] - x, o["y_m"] - y))
+
+
+def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
+    out, stdout = demo
+    scene = load_scene("arena")
+    obstacles = json.loads((out / "obstacles.json").read_text())["obstacles"]
+    objects = {o.name: o for o in scene.objects}
+    gn, gs = objects["gate_n"], objects["gate_s"]
+    gw = _near(obstacles, "gateway", (gn.x_m + gs.x_m) / 2, (gn.y_m + gs.y_m) / 2, 0.04)
+    true_gap_mm = scene.truth["gateway_width_mm"]
+    assert gw["width_mm"] == pytest.approx(true_gap_mm, abs=25)
+    assert gw["robots_needed"] == pass_gateway(true_gap_mm / 1e3).robots_needed == 1
+    for block in (gn, gs):
+        ob = _near(obstacles, "obstacle", block.x_m, block.y_m, 0.03)
+        assert ob["height_mm"] == pytest.approx(block.size_m[2] * 1e3, abs=5)
+        assert len(ob["observed_by"]) >= 2
+    tr = objects["trench"]
+    width_mm, _, depth_mm = scene.truth["trench_mm"]
+    (trench,) = [o for o in obstacles if o["kind"] == "trench"]
+    assert abs(trench["x_m"] - tr.x_m) <= tr.size_m[0] / 2 and abs(trench["y_m"] - tr.y_m) <= 0.02
+    assert trench["width_mm"] == pytest.approx(width_mm, abs=15)
+    assert trench["height_mm"] == pytest.approx(depth_mm, abs=5)
+    assert trench["robots_needed"] == cross_gap(width_mm / 1e3).robots_needed == 2
+    step = objects["step"]
+    raised = [o for o in obstacles if o["kind"] in ("step", "wall", "obstacle")
+              and abs(o["x_m"] - step.x_m) <= step.size_m[0] / 2 and abs(o["y_m"] - step.y_m) <= step.size_m[1] / 2]
+    assert raised and all(o["height_mm"] == pytest.approx(step.size_m[2] * 1e3, abs=4) for o in raised)
+    # the demo prints the obstacle table and the errors against the truth
+    assert "RMS distance to the true surfaces" in stdout and "gateway" in stdout
+    rms = float(stdout.split("RMS distance to the true surfaces")[1].split("mm")[0])
+    assert np.isfinite(rms) and rms < 10.0
