@@ -54,9 +54,9 @@ class Monitor:
 
     def export(self, fleet: str, out: Path, timeout_s: float = 120.0) -> dict[str, str]:
         """Ask the fusion service to export into ``out``; returns the files it wrote."""
-        from triscan.protocol import keys
+        from triscan.fusion.service import export_key
 
-        key = keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export"
+        key = export_key(fleet)
         for reply in self.session.get(f"{key}?out={out}", timeout=timeout_s):
             if reply.ok is not None:
                 return dict(json.loads(reply.ok.payload.to_bytes()))
