@@ -8,8 +8,9 @@ the same run (a ratio); ``--json`` prints one JSON object.
 
 from __future__ import annotations
 
-import importlib
 import sys
+
+from triscan.tools.dispatch import dispatch
 
 #: benchmark name -> (module, one-line description)
 BENCHMARKS: dict[str, tuple[str, str]] = {
@@ -23,31 +24,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
-def _usage() -> str:
-    lines = ["usage: triscan-bench NAME [--json] [options]", "", "benchmarks:"]
-    lines += [f"  {name:<12} {desc}" for name, (_, desc) in BENCHMARKS.items()]
-    return "\n".join(lines)
-
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark named by ``argv[0]`` with the remaining arguments."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in {"-h", "--help"}:
-        print(_usage())
-        return 0 if args else 2
-    name, rest = args[0], args[1:]
-    if name not in BENCHMARKS:
-        print(f"triscan-bench: unknown benchmark {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
-    module_name = BENCHMARKS[name][0]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name != module_name:
-            raise
-        print(f"triscan-bench: benchmark {name!r} is not built yet ({module_name})", file=sys.stderr)
-        return 2
-    return int(module.main(rest))
+    return dispatch("triscan-bench", "benchmark", BENCHMARKS, argv)
 
 
 if __name__ == "__main__":
