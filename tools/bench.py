@@ -24,7 +24,6 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
-
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark named by ``argv[0]`` with the remaining arguments."""
     return dispatch("triscan-bench", "benchmark", BENCHMARKS, argv)

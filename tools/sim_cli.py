@@ -16,7 +16,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-
 def main(argv: list[str] | None = None) -> int:
     """Run the command named by ``argv[0]`` with the remaining arguments."""
     return dispatch("triscan-sim", "command", SUBCOMMANDS, argv)
