@@ -122,6 +122,15 @@ class ScanHead:
     plane_cam: LaserPlane
     joint_offset_rad: float = 0.0
     calibration_id: str = "nominal"
+    #: the calibration, when one refines this scanner (its hinge offset moves the joint's axis)
+    calibration: Any = None
+
+    def cam2base(self, joint_rad: float, body: RobotBody) -> np.ndarray:
+        """Camera optical frame to base_link (4, 4) at the true joint angle, calibration applied."""
+        if self.calibration is not None:
+            return np.asarray(self.calibration.cam2base(joint_rad + self.joint_offset_rad if self.scanner == "rear"
+                                                        else 0.0, body))
+        return cam2base(self.geometry, joint_rad, body)
 
 
 @dataclass
@@ -152,7 +161,7 @@ def profile_arrays(
     Quality is 255 for a clean sub-pixel centre, lower for saturated peaks (the centre is
     biased where the sensor clipped) and for widths far from the median.
     """
-    T = cam2base(head.geometry, joint_rad, body)
+    T = head.cam2base(joint_rad, body)
     index, _, P_base = points_from_stripe(stripe, head.camera_model, head.plane_cam, T)
     peak = np.asarray(stripe.peak, dtype=np.float64)[index]
     intensity = np.clip(np.nan_to_num(peak), 0, 255).astype(np.uint8)
@@ -737,6 +746,7 @@ def make_heads(
             head.camera_model, head.plane_cam = cal.camera, cal.plane_cam
             head.joint_offset_rad = float(getattr(cal, "joint_offset_rad", 0.0))
             head.calibration_id = str(cal.id)
+            head.calibration = cal
         heads[s] = head
     return heads
 

@@ -93,3 +93,25 @@ def test_outbox_spools_while_nobody_listens_then_sends_in_order(tmp_path: Path) 
         assert [int.from_bytes(p, "little") for _, p in sent] == list(range(61))
     finally:
         box.close()
+
+
+def test_calibration_file_refines_the_scan_head(tmp_path: Path) -> None:
+    """--calibration: the calibrated camera, laser plane, joint zero and hinge are what the agent uses."""
+    from triscan.agent.calibration import Calibration, load_calibration, save_calibration
+    from triscan.agent.kinematics import cam2base
+    from triscan.agent.node import make_heads
+    from triscan.agent.optics import ScannerGeometry
+
+    nominal = ScannerGeometry.default("rear")
+    cal = Calibration.from_geometry(nominal, joint_offset_rad=math.radians(0.7),
+                                    hinge_offset_m=np.array([0.002, -0.0015]))
+    path = save_calibration(cal, tmp_path / "r1.toml")
+    saved = load_calibration(path)
+    heads = make_heads(("rear",), {"rear": None}, {"rear": nominal}, path)  # type: ignore[dict-item]
+    head = heads["rear"]
+    assert head.calibration_id == saved.id and head.joint_offset_rad == pytest.approx(math.radians(0.7))
+    body = RobotBody()
+    q = math.radians(12.0)
+    np.testing.assert_allclose(head.cam2base(q, body), saved.cam2base(q + math.radians(0.7), body), atol=1e-12)
+    # the hinge offset moves the camera away from the nominal kinematics at a non-zero angle
+    assert not np.allclose(head.cam2base(q, body), cam2base(nominal, q, body), atol=1e-4)
