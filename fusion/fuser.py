@@ -184,8 +184,8 @@ class FusionSettings:
     align_max_dist_m: float = 0.05
     align_refine_dist_m: float = 0.010
     align_min_height_m: float = 0.010
-    align_max_shift_m: float = 0.060
-    align_max_yaw_rad: float = math.radians(6.0)
+    align_max_shift_m: float = 0.025
+    align_max_yaw_rad: float = math.radians(3.0)
     align_max_rmse_m: float = 0.004
     align_min_fitness: float = 0.5
     min_reference_voxels: int = 300

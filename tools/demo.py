@@ -197,6 +197,24 @@ def report(scene: Any, out: Path) -> None:
     print(format_obstacles(obstacles))
     print()
     print(format_comparison(compare_to_truth(scene, out / "fused.ply", obstacles)))
+    recording = out / "profiles.mcap"
+    if recording.exists():
+        print(f"without the per-robot correction (odometry only): {odometry_only_rms_mm(scene, recording):.2f} mm RMS")
+
+
+def odometry_only_rms_mm(scene: Any, recording: Path) -> float:
+    """RMS distance (mm) to the true surfaces of the same recording fused on odometry alone."""
+    import numpy as np
+
+    from triscan.fusion.fuser import FusionSettings
+    from triscan.fusion.service import replay
+    from triscan.tools.truth import cloud_distance_m
+
+    fuser, engine, _ = replay(recording, FusionSettings(align=False))
+    engine.close()
+    centroids = fuser.fused()[0]
+    d = cloud_distance_m(scene, centroids)
+    return float(np.sqrt(np.mean(d**2)) * 1e3) if len(d) else float("nan")
 
 
 if __name__ == "__main__":
