@@ -96,17 +96,20 @@ def test_10000_profiles_from_4_robots_through_a_router(endpoint: str) -> None:
 
 
 def test_receiver_counts_and_logs_rejects_and_carries_on(endpoint: str, caplog: pytest.LogCaptureFixture) -> None:
+    # A fleet of its own: a publisher can match the previous test's subscriber on the same keys while
+    # the router still undeclares it, and its first puts then go to a subscriber already gone.
+    fleet = "rejects"
     good = random_profile(np.random.default_rng(0), 64, robot_id="r1")
     accepted: list[Profile] = []
     caplog.set_level(logging.WARNING, logger="triscan.protocol.receiver")
     with (
         open_session(client_config([endpoint])) as a,
         open_session(client_config([endpoint])) as b,
-        Receiver(b, keys.all_robots_key(FLEET), lambda _p, m: accepted.append(m)) as rx,
+        Receiver(b, keys.all_robots_key(fleet), lambda _p, m: accepted.append(m)) as rx,
     ):
-        pub = data_publisher(a, keys.profile_key(FLEET, "r1"))
-        impostor = data_publisher(a, keys.profile_key(FLEET, "r2"))
-        status = data_publisher(a, keys.status_key(FLEET, "r1"))
+        pub = data_publisher(a, keys.profile_key(fleet, "r1"))
+        impostor = data_publisher(a, keys.profile_key(fleet, "r2"))
+        status = data_publisher(a, keys.status_key(fleet, "r1"))
         assert all(wait_for_subscribers(p) for p in (pub, impostor, status))
         pub.put(b"garbage, not a message")
         impostor.put(encode(good))  # r1's profile under r2's key
@@ -122,7 +125,7 @@ def test_receiver_counts_and_logs_rejects_and_carries_on(endpoint: str, caplog: 
     assert stats.rejected == 4
     assert stats.by_field == {"magic": 1, "robot_id": 1, "type": 1, "length": 1}
     text = caplog.text
-    assert f"triscan/{FLEET}/robot/r2/profile" in text and "expected 'r2'" in text
+    assert f"triscan/{fleet}/robot/r2/profile" in text and "expected 'r2'" in text
     assert "magic" in text and "truncated" in text
 
 
