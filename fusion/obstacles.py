@@ -101,6 +101,8 @@ class ObstacleSettings:
         Height tolerance of a flat top (m).
     trench_aspect : float
         A pit at least this many times longer than wide is a trench, else a hole.
+    gateway_min_seen : float
+        Fraction of a gateway's middle half over which ground (floor or pit) must have been seen.
     gateway_min_m : float
         Narrowest free gap reported as a gateway (m): narrower ones (half a robot) are cracks
         between obstacles, not passages.
@@ -143,6 +145,7 @@ class ObstacleSettings:
     flat_tol_m: float = 0.010
     trench_aspect: float = 3.0
     gateway_min_m: float = 0.050
+    gateway_min_seen: float = 0.15
     gateway_max_m: float = 0.400
     gateway_facing_fraction: float = 0.75
     edge_search_m: float = 0.050
@@ -886,7 +889,28 @@ def _profile(
     return width, length, along * d + across * t
 
 
-def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Segment]:
+def _sight_crosses(
+    eye_ab: NDArray[np.float64], seen_ab: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
+) -> bool:
+    """Whether any line of sight from ``eye_ab`` (2,) to the points ``seen_ab`` (K, 2) crosses the
+    segment ``a``-``b`` (2,): a robot saw something through that opening, so it is open."""
+    if len(seen_ab) == 0:
+        return False
+
+    def cross(o: NDArray[np.float64], p: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+        return (p[..., 0] - o[..., 0]) * (q[..., 1] - o[..., 1]) - (p[..., 1] - o[..., 1]) * (q[..., 0] - o[..., 0])
+
+    d1 = cross(a, b, eye_ab)
+    d2 = cross(a, b, seen_ab)
+    d3 = cross(eye_ab, seen_ab, a)
+    d4 = cross(eye_ab, seen_ab, b)
+    return bool(np.any((d1 * d2 < 0) & (d3 * d4 < 0)))
+
+
+def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings,
+              sight: list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None) -> list[_Segment]:
+    """Gateways between raised regions; ``sight`` lists (eye (2,), points it saw (K, 2)) in floor
+    coordinates, the robots' lines of sight, which prove a passage open where its floor was not seen."""
     if len(raised) < 2:
         return []
     lab = np.zeros(g.shape, dtype=np.int32)
@@ -933,11 +957,16 @@ def _gateways(g: _Grid, raised: list[_Segment], s: ObstacleSettings) -> list[_Se
             if np.any((hit != 0) & (hit != i + 1) & (hit != j + 1)):
                 continue
             # a passage is ground seen between the sides (floor, or a pit in it), not the
-            # unseen inside of one object
-            free = hit == 0
+            # unseen inside of one object: some of its middle half must have been seen (a low
+            # robot sees a far passage's floor in a few sparse stripes)
+            middle = np.abs(steps[inside]) <= 0.25
+            free = (hit == 0) & middle
             seen = seen_img[cij[inside, 0], cij[inside, 1]][free] > 0
-            if seen.size == 0 or seen.mean() < 0.5:
-                continue
+            if seen.size == 0 or seen.mean() < s.gateway_min_seen:
+                # ...or a robot saw something beyond it through its middle half
+                half = 0.25 * gap * d
+                if not sight or not any(_sight_crosses(eye, pts, centre - half, centre + half) for eye, pts in sight):
+                    continue
             out.append(_Segment(
                 kind="gateway", centre_ab=centre,
                 height_m=min(raised[i].height_m, raised[j].height_m), width_m=gap,
@@ -1018,7 +1047,18 @@ def summarise(
     plane = floor if floor is not None else fit_floor(p, cnt, s.floor)
     g = _grid(p, cnt.astype(np.float64), plane, s.cell_m)
     raised = _raised(g, s)
-    segments = raised + _pits(g, s) + _gateways(g, raised, s)
+    sight = None
+    if robot_poses is not None and len(np.asarray(robot_poses)) == len(robot_ids):
+        poses = np.asarray(robot_poses, dtype=np.float64)
+        ab_of = plane.floor2map()[:, :2]
+        sight = []
+        for k in range(min(len(poses), len(robot_ids))):
+            saw = np.flatnonzero((masks >> np.uint64(k)) & np.uint64(1))
+            if len(saw) > 4000:
+                saw = saw[:: len(saw) // 4000 + 1]
+            eye = np.array([poses[k, 0], poses[k, 1], 0.0]) @ ab_of
+            sight.append((eye, g.ab[saw]))
+    segments = raised + _pits(g, s) + _gateways(g, raised, s, sight)
     floor2map = plane.floor2map()
     rows = []
     for seg in segments:

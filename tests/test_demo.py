@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from triscan.fusion.crossing import cross_gap, pass_gateway
+from triscan.fusion.crossing import cross_gap, cross_step, pass_gateway
 from triscan.sim_scenes.scene import load_scene
 
 pytestmark = pytest.mark.slow
@@ -80,7 +80,11 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     step = objects["step"]
     raised = [o for o in obstacles if o["kind"] in ("step", "wall", "obstacle")
               and abs(o["x_m"] - step.x_m) <= step.size_m[0] / 2 and abs(o["y_m"] - step.y_m) <= step.size_m[1] / 2]
-    assert raised and all(o["height_mm"] == pytest.approx(step.size_m[2] * 1e3, abs=4) for o in raised)
+    assert raised, f"nothing raised found on the step: {obstacles}"
+    top = max(raised, key=lambda o: o["points"])  # the part seen best: its top, from the east
+    assert top["height_mm"] == pytest.approx(step.size_m[2] * 1e3, abs=4)
+    sx, sy, _ = scene.truth["step_mm"]
+    assert top["robots_needed"] == cross_step(step.size_m[2], max(sx, sy) / 1e3).robots_needed == 3
     # the demo prints the obstacle table and the errors against the truth
     assert "RMS distance to the true surfaces" in stdout and "gateway" in stdout
     rms = float(stdout.split("RMS distance to the true surfaces")[1].split("mm")[0])
