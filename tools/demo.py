@@ -210,8 +210,14 @@ def odometry_only_rms_mm(scene: Any, recording: Path) -> float:
     from triscan.fusion.service import replay
     from triscan.tools.truth import cloud_distance_m
 
-    fuser, engine, _ = replay(recording, FusionSettings(align=False))
-    engine.close()
+    quiet = logging.getLogger("triscan.fusion")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)  # the replay's own progress is not the demo's
+    try:
+        fuser, engine, _ = replay(recording, FusionSettings(align=False))
+        engine.close()
+    finally:
+        quiet.setLevel(level)
     centroids = fuser.fused()[0]
     d = cloud_distance_m(scene, centroids)
     return float(np.sqrt(np.mean(d**2)) * 1e3) if len(d) else float("nan")
