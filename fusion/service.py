@@ -484,17 +484,47 @@ def serve(argv: list[str]) -> int:
 
 
 def export_cmd(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="triscan-fusion export", description="Export a checkpointed map.")
-    _common(p)
-    p.add_argument("--state", type=Path, required=True, metavar="DIR", help="checkpoint directory")
+    """``triscan-fusion export --out DIR``: ask the running service to export (over Zenoh), or,
+    with ``--state DIR``, export a checkpoint without any service."""
+    from triscan.protocol.session import add_zenoh_args, open_session, settings_from_args
+
+    p = argparse.ArgumentParser(
+        prog="triscan-fusion export",
+        description="Export fused.ply, obstacles.json and topview.png: from the running service "
+                    "(it writes DIR on its host), or from a checkpoint with --state.")
+    _common(p, zenoh_flags=True)
+    p.add_argument("--state", type=Path, default=None, metavar="DIR", help="export this checkpoint instead")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     p.add_argument("--color-by", choices=["robot", "obstacle"], default="robot")
+    p.add_argument("--timeout-s", type=float, default=120.0, help="wait this long for the service (default 120 s)")
+    add_zenoh_args(p, default_mode="client")
     args = p.parse_args(argv)
     _logging(args)
     try:
-        fuser = Fuser.restore(args.state, settings_from(args))
-        paths = fuser.export(args.out, args.color_by)
+        settings = settings_from(args)
+        if args.state is not None:
+            paths = {k: str(v) for k, v in Fuser.restore(args.state, settings).export(args.out, args.color_by).items()}
+        else:
+            zs = settings_from_args(args)
+            if not zs.connect:
+                from dataclasses import replace
+
+                zs = replace(zs, connect=("tcp/127.0.0.1:7447",))
+            selector = f"{export_key(settings.fleet)}?out={args.out.resolve()};color_by={args.color_by}"
+            paths = {}
+            with open_session(zs) as session:
+                for reply in session.get(selector, timeout=args.timeout_s):
+                    if reply.ok is None:
+                        why = reply.err.payload.to_bytes().decode(errors="replace")
+                        raise ValueError(f"the service refused: {why}")
+                    paths = dict(json.loads(reply.ok.payload.to_bytes()))
+                    break
+            if not paths:
+                raise ValueError(f"no fusion service of fleet {settings.fleet!r} answered on {', '.join(zs.connect)}")
     except (ValueError, TriscanError, OSError) as exc:
+        print(f"triscan-fusion export: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # zenoh errors (no router) are not TriscanErrors
         print(f"triscan-fusion export: {exc}", file=sys.stderr)
         return 2
     for kind, path in paths.items():

@@ -407,3 +407,17 @@ def test_killed_service_restarts_from_its_periodic_checkpoint(sweeps: list[Sweep
     client.close()
     assert second.terminate() == 0, second.text()
     assert (state / "fused.ply").exists()
+
+
+def test_export_command_asks_the_running_service(
+    live: Live, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``triscan-fusion export --out DIR`` with no --state: the running service writes the files."""
+    out = tmp_path / "cli-export"
+    assert main(["export", "--out", str(out), "--fleet", FLEET, "--connect", live.endpoint, "--no-multicast"]) == 0
+    assert {"ply", "obstacles", "topview"} <= {line.split(":")[0] for line in capsys.readouterr().out.splitlines()}
+    assert read_ply(out / "fused.ply").points.shape[1] == 3
+    # no service of that fleet: a clear error, exit 2
+    assert main(["export", "--out", str(out), "--fleet", "nobody", "--connect", live.endpoint, "--no-multicast",
+                 "--timeout-s", "2"]) == 2
+    assert "no fusion service of fleet 'nobody'" in capsys.readouterr().err
