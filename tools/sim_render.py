@@ -20,13 +20,18 @@ from triscan.sim_scenes.scene import SceneError, load_scene
 from triscan.sim_scenes.world import World
 
 
-def build_parser(prog: str = "triscan-sim render") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+def add_view_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The flags that pick what is rendered: scene, robot, scanner, joint angle, seed."""
     p.add_argument("scene", help="a scene file (TOML) or the name of a shipped scene")
     p.add_argument("--robot", default=None, help="robot id (default: the scene's first robot)")
     p.add_argument("--scanner", choices=("front", "rear"), default=None, help="default: the robot's scanner")
     p.add_argument("--joint-deg", type=float, default=0.0, help="bending-joint angle, degrees (rear scanner)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    return p
+
+
+def build_parser(prog: str = "triscan-sim render") -> argparse.ArgumentParser:
+    p = add_view_args(argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0]))
     p.add_argument("--speed-mm-s", type=float, default=0.0, help="robot speed between the ON and OFF frames, mm/s")
     p.add_argument("--out", type=Path, default=Path("."), help="output directory (created)")
     p.add_argument("--bgr", action="store_true", help="write colour (BGR) PNGs instead of the red channel")

@@ -17,20 +17,15 @@ from typing import Any
 from triscan.agent.measure import measure_profile
 from triscan.agent.stripe import StripeConfig, extract_stripe
 from triscan.sim_scenes.scene import SceneError
-from triscan.tools.sim_render import open_renderer
+from triscan.tools.sim_render import add_view_args, open_renderer
 
-#: The agent's extractor with the widest accepted line raised to 48 px (the paper pipeline's
-#: limit): the simulated 4 mm line is ~20 px FWHM at 100 mm and wider where it saturates.
-STRIPE_CONFIG = StripeConfig(max_width_px=48.0)
+#: The agent's extractor as the robot runs it (its default accepts lines up to 48 px: the
+#: simulated 4 mm line is ~20 px FWHM at 100 mm and wider where it saturates).
+STRIPE_CONFIG = StripeConfig()
 
 
 def build_parser(prog: str = "triscan-sim scan") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    p.add_argument("scene", help="a scene file (TOML) or the name of a shipped scene")
-    p.add_argument("--robot", default=None, help="robot id (default: the scene's first robot)")
-    p.add_argument("--scanner", choices=("front", "rear"), default=None, help="default: the robot's scanner")
-    p.add_argument("--joint-deg", type=float, default=0.0, help="bending-joint angle, degrees (rear scanner)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p = add_view_args(argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0]))
     p.add_argument("--max-width-px", type=float, default=STRIPE_CONFIG.max_width_px,
                    help="widest stripe accepted, px FWHM (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
