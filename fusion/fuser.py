@@ -836,15 +836,5 @@ def label_points(points: npt.NDArray[np.float64], obstacles: list[Obstacle]) -> 
     return out
 
 
-def wait_until(predicate: Any, timeout_s: float, period_s: float = 0.05) -> bool:
-    """Poll ``predicate()`` until true or ``timeout_s`` passes."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period_s)
-    return bool(predicate())
-
-
 __all__ = ["AlignResult", "Fuser", "FusionSettings", "SeqTracker", "align_views", "merge_voxels", "plausible",
            "pose2map", "vertical_surfaces"]

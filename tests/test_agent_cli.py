@@ -12,37 +12,22 @@ import math
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import zenoh
+from waiting import wait_until
 
 from triscan.agent.node import build_parser, main, settings_from
 from triscan.protocol import Profile, SweepDone, decode, keys
-from triscan.protocol.session import client_config, local_endpoint, open_session, router_config
+from triscan.protocol.session import client_config, open_session
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
 
 FLEET = "cli"
 
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = local_endpoint()
-    with open_session(router_config([ep])):
-        yield ep
 
 
 @pytest.fixture

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from waiting import wait_until
 
 from triscan.agent.mcu import SerialMcuLink
 from triscan.agent.node import Agent, AgentSettings, make_heads
@@ -35,21 +36,6 @@ CAMERA_X_M = -0.050
 #: no line on it there, so it is not asked for.
 FACES = {"B": (122.0, (0.044, 0.049)), "C": (196.0, (-0.025, 0.004)), "D": (390.0, (0.017, 0.043))}
 
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = local_endpoint()
-    with open_session(router_config([ep])):
-        yield ep
 
 
 @dataclass

@@ -9,7 +9,6 @@ import logging
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,6 @@ from triscan.protocol.session import (
     client_config,
     data_publisher,
     declare_alive,
-    local_endpoint,
     open_session,
     router_config,
     settings_from_args,
@@ -45,13 +43,6 @@ def _wait(predicate: object, timeout_s: float = 60.0) -> bool:
             return True
         time.sleep(0.01)
     return bool(predicate())  # type: ignore[operator]
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = local_endpoint()
-    with open_session(router_config([ep])):
-        yield ep
 
 
 def _expected(robot: str, seq: int, bases: dict[str, Profile]) -> Profile:
