@@ -174,9 +174,14 @@ class FusionEngine:
         assert self._on_summary is not None
         period = self.fuser.settings.summary_period_s
         last = -1
-        while not self._closing.wait(period):
+        started = time.monotonic()
+        # One summary per period, counted from the start of the last one (not from its end): a
+        # profile then waits at most for the summary in progress and the next one.
+        while not self._closing.wait(max(0.0, period - (time.monotonic() - started))):
             if self.fuser.version == last:
+                started = time.monotonic()
                 continue
+            started = time.monotonic()
             last = self.fuser.version
             try:
                 self._on_summary(self.update_summary())
