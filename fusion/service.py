@@ -542,14 +542,20 @@ def replay(path: Path, settings: FusionSettings, *, strict: bool = False) -> tup
 
     The engine is left open (its counters are read afterwards); close it.
     """
-    from triscan.fusion.recording import iter_recording
+    from triscan.fusion.recording import RecordingError, iter_recording
 
     fuser = Fuser(settings)
     engine = FusionEngine(fuser, align_in_background=False)
     n = 0
-    for key, _t_ns, payload in iter_recording(path, strict=strict):
-        engine.submit(key, payload)
-        n += 1
+    try:
+        for key, _t_ns, payload in iter_recording(path, strict=True):
+            engine.submit(key, payload)
+            n += 1
+    except RecordingError as exc:
+        if strict or n == 0:  # nothing to replay: not a recording, or damaged from its start
+            engine.close()
+            raise
+        log.warning("%s; replaying the %d messages before the damage", exc, n)
     engine.wait_idle(600.0)
     engine.align_now()
     return fuser, engine, n

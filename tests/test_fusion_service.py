@@ -421,3 +421,27 @@ def test_export_command_asks_the_running_service(
     assert main(["export", "--out", str(out), "--fleet", "nobody", "--connect", live.endpoint, "--no-multicast",
                  "--timeout-s", "2"]) == 2
     assert "no fusion service of fleet 'nobody'" in capsys.readouterr().err
+
+
+def test_replay_of_a_damaged_or_foreign_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A file that is no recording is a clear error (exit 2); a truncated one replays what it holds."""
+    from triscan.fusion.recording import Recorder
+    from triscan.protocol import encode, keys
+    from triscan.protocol.samples import random_profile
+
+    foreign = tmp_path / "scene.toml"
+    foreign.write_text('[scene]\nname = "x"\n')
+    assert main(["replay", str(foreign), "--log-level", "WARNING"]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+    rec = tmp_path / "run.mcap"
+    rng = np.random.default_rng(5)
+    with Recorder(rec, overwrite=True, chunk_size=16 * 1024) as recorder:  # many chunks to cut between
+        for seq in range(40):
+            profile = random_profile(rng, 640, robot_id="r1", seq=seq)
+            recorder.append(keys.profile_key("default", "r1"), encode(profile))
+    data = rec.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    assert main(["replay", str(cut), "--json", "--log-level", "WARNING"]) == 0
+    done = json.loads(capsys.readouterr().out)
+    assert 0 < done["profiles"] < 40
