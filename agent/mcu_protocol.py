@@ -501,54 +501,48 @@ class Drive:
         return _F32X2.pack(self.v_m_s, self.omega_rad_s)
 
 
+class _NoPayload:
+    """A command that is its header alone."""
+
+    __slots__ = ()
+
+    def payload(self) -> bytes:
+        return b""
+
+
 @dataclass(frozen=True, slots=True)
-class ReadJoint:
+class ReadJoint(_NoPayload):
     """Ask for the joint encoder (reply body :class:`JointState`)."""
 
     msg_type = MsgType.READ_JOINT
 
-    def payload(self) -> bytes:
-        return b""
-
 
 @dataclass(frozen=True, slots=True)
-class Stop:
+class Stop(_NoPayload):
     """Stop the tracks at once (v = 0, omega = 0)."""
 
     msg_type = MsgType.STOP
 
-    def payload(self) -> bytes:
-        return b""
-
 
 @dataclass(frozen=True, slots=True)
-class ReadOdometry:
+class ReadOdometry(_NoPayload):
     """Ask for the odometry pose (reply body :class:`OdometryPose`)."""
 
     msg_type = MsgType.READ_ODOMETRY
 
-    def payload(self) -> bytes:
-        return b""
-
 
 @dataclass(frozen=True, slots=True)
-class ReadStatus:
+class ReadStatus(_NoPayload):
     """Ask for battery, temperature and faults (reply body :class:`McuStatus`)."""
 
     msg_type = MsgType.READ_STATUS
 
-    def payload(self) -> bytes:
-        return b""
-
 
 @dataclass(frozen=True, slots=True)
-class Reset:
+class Reset(_NoPayload):
     """Restart the firmware: it ACKs, restarts, then sends a BOOT notice."""
 
     msg_type = MsgType.RESET
-
-    def payload(self) -> bytes:
-        return b""
 
 
 Command = SetLaser | SetJoint | ReadJoint | Drive | Stop | ReadOdometry | ReadStatus | Reset
