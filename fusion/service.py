@@ -491,7 +491,7 @@ def serve(argv: list[str]) -> int:
 def export_cmd(argv: list[str]) -> int:
     """``triscan-fusion export --out DIR``: ask the running service to export (over Zenoh), or,
     with ``--state DIR``, export a checkpoint without any service."""
-    from triscan.protocol.session import add_zenoh_args, open_session, settings_from_args
+    from triscan.protocol.session import add_zenoh_args, first_reply, open_session, settings_from_args
 
     p = argparse.ArgumentParser(
         prog="triscan-fusion export",
@@ -516,16 +516,14 @@ def export_cmd(argv: list[str]) -> int:
 
                 zs = replace(zs, connect=("tcp/127.0.0.1:7447",))
             selector = f"{export_key(settings.fleet)}?out={args.out.resolve()};color_by={args.color_by}"
-            paths = {}
             with open_session(zs) as session:
-                for reply in session.get(selector, timeout=args.timeout_s):
-                    if reply.ok is None:
-                        why = reply.err.payload.to_bytes().decode(errors="replace")
-                        raise ValueError(f"the service refused: {why}")
-                    paths = dict(json.loads(reply.ok.payload.to_bytes()))
-                    break
-            if not paths:
-                raise ValueError(f"no fusion service of fleet {settings.fleet!r} answered on {', '.join(zs.connect)}")
+                reply = first_reply(session, selector, args.timeout_s)
+            if reply is None:
+                raise ValueError(f"no fusion service of fleet {settings.fleet!r} answered on {', '.join(zs.connect)} "
+                                 f"within {args.timeout_s:g} s")
+            if reply.ok is None:
+                raise ValueError(f"the service refused: {reply.err.payload.to_bytes().decode(errors='replace')}")
+            paths = dict(json.loads(reply.ok.payload.to_bytes()))
     except (ValueError, TriscanError, OSError) as exc:
         print(f"triscan-fusion export: {exc}", file=sys.stderr)
         return 2

@@ -210,6 +210,40 @@ def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> 
     return True
 
 
+def first_reply(session: zenoh.Session, selector: str, timeout_s: float, retry_s: float = 0.1) -> zenoh.Reply | None:
+    """The first reply to ``selector`` within ``timeout_s``, or ``None`` if nobody answered.
+
+    A queryable declared on another session reaches the router a moment after its
+    ``declare_queryable`` returns, and a get that finds no queryable ends at once with no
+    reply; so a get that ends empty is repeated every ``retry_s`` until the deadline. Safe for
+    commands that are not idempotent: an empty get reached nobody.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The session to query from.
+    selector : str
+        Key expression with optional ``?parameters``.
+    timeout_s : float
+        Overall deadline, seconds (an answer that is slow to compute counts against it too).
+    retry_s : float
+        Pause between empty attempts, seconds.
+
+    Returns
+    -------
+    zenoh.Reply or None
+        The first reply (``ok`` or ``err``), or ``None`` when no queryable answered in time.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return None
+        for reply in session.get(selector, timeout=remaining):
+            return reply
+        time.sleep(min(retry_s, max(0.0, deadline - time.monotonic())))
+
+
 def declare_alive(session: zenoh.Session, fleet: str, robot: str) -> zenoh.LivelinessToken:
     """Declare the robot's liveliness token ``triscan/<fleet>/robot/<robot>/alive``.
 

@@ -23,7 +23,7 @@ from waiting import wait_until
 
 from triscan.agent.node import build_parser, main, settings_from
 from triscan.protocol import Profile, SweepDone, decode, keys
-from triscan.protocol.session import client_config, open_session
+from triscan.protocol.session import client_config, first_reply, open_session
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
 
 FLEET = "cli"
@@ -117,8 +117,8 @@ def test_a_signal_parks_the_joint_switches_the_laser_off_keeps_the_spool_and_exi
     )  # fmt: skip
     try:
         assert wait_until(lambda: bool(list(client.liveliness().get(keys.alive_key(FLEET, "r2"), timeout=1.0))), 20)
-        replies = list(client.get(keys.cmd_key(FLEET, "r2", "sweep", "start") + "?sweep=-20:20:1", timeout=5.0))
-        assert replies and replies[0].ok is not None
+        reply = first_reply(client, keys.cmd_key(FLEET, "r2", "sweep", "start") + "?sweep=-20:20:1", 5.0)
+        assert reply is not None and reply.ok is not None
         fw = firmware.firmware
         assert wait_until(lambda: len(list(spool.glob("*.msg"))) >= 3, 20)  # nobody subscribes: it spools
         assert abs(fw.joint_rad(fw.now_ns())) > math.radians(1)  # mid-sweep

@@ -25,7 +25,7 @@ from triscan.agent.mcu import SerialMcuLink
 from triscan.agent.node import Agent, AgentSettings, make_heads
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, RobotStatus, SweepDone, decode, keys
-from triscan.protocol.session import client_config, local_endpoint, open_session, router_config
+from triscan.protocol.session import client_config, first_reply, local_endpoint, open_session, router_config
 from triscan.sim_scenes.plugin import SimRobot
 
 FLEET = "t"
@@ -264,12 +264,12 @@ def test_profiles_spool_without_subscriber_and_arrive_once_in_order_across_a_res
 
 def _get(session: zenoh.Session, command: str, params: str = "") -> tuple[bool, dict[str, Any]]:
     key = keys.cmd_key(FLEET, ROBOT, *command.split("/"))
-    for reply in session.get(f"{key}?{params}" if params else key, timeout=10.0):
-        if reply.ok is not None:
-            return True, json.loads(reply.ok.payload.to_bytes())
-        assert reply.err is not None
-        return False, json.loads(reply.err.payload.to_bytes())
-    raise AssertionError(f"no reply to {command}")
+    reply = first_reply(session, f"{key}?{params}" if params else key, 10.0)
+    assert reply is not None, f"no reply to {command}"
+    if reply.ok is not None:
+        return True, json.loads(reply.ok.payload.to_bytes())
+    assert reply.err is not None
+    return False, json.loads(reply.err.payload.to_bytes())
 
 
 def test_command_queryables_answer_over_zenoh(rig_factory: Callable[..., Rig], client: zenoh.Session) -> None:

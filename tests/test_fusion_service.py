@@ -34,6 +34,7 @@ from triscan.protocol.session import (
     client_config,
     data_publisher,
     declare_alive,
+    first_reply,
     local_endpoint,
     open_session,
     router_config,
@@ -86,11 +87,11 @@ class Client:
             self.put(keys.sweep_key(FLEET, rid), encode(sw.done))
 
     def get(self, selector: str, timeout_s: float = 60.0) -> bytes:
-        for reply in self.session.get(selector, timeout=timeout_s):
-            if reply.ok is not None:
-                return bytes(reply.ok.payload.to_bytes())
+        reply = first_reply(self.session, selector, timeout_s)
+        assert reply is not None, f"no reply to {selector}"
+        if reply.ok is None:
             raise AssertionError(reply.err.payload.to_bytes().decode(errors="replace"))
-        raise AssertionError(f"no reply to {selector}")
+        return bytes(reply.ok.payload.to_bytes())
 
     def close(self) -> None:
         for p in self._pubs.values():

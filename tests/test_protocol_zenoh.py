@@ -24,6 +24,7 @@ from triscan.protocol.session import (
     client_config,
     data_publisher,
     declare_alive,
+    first_reply,
     open_session,
     router_config,
     settings_from_args,
@@ -154,6 +155,30 @@ def test_liveliness_tracks_presence(endpoint: str) -> None:
         late.undeclare()
         assert _wait(lambda: ("r10", False) in events, 10.0)
         sub.undeclare()
+
+
+def test_first_reply_waits_for_a_queryable_declared_later(endpoint: str) -> None:
+    key = keys.cmd_key(FLEET, "r7", "status")
+    asked: list[str] = []
+    with (
+        open_session(client_config([endpoint])) as robot,
+        open_session(client_config([endpoint])) as base,
+    ):
+        assert not list(base.get(key, timeout=5.0))  # nobody there: a plain get ends empty
+        assert first_reply(base, key, 0.3) is None  # and so does first_reply, at its deadline
+
+        def declare() -> None:
+            asked.append("declared")
+            robot.declare_queryable(key, lambda q: (asked.append("asked"), q.reply(q.key_expr, b"pong")))
+
+        timer = threading.Timer(0.5, declare)
+        timer.start()
+        try:
+            reply = first_reply(base, key, 20.0)
+        finally:
+            timer.join()
+        assert reply is not None and reply.ok is not None and reply.ok.payload.to_bytes() == b"pong"
+        assert asked == ["declared", "asked"]  # answered once, by the queryable declared after the first attempt
 
 
 def test_cli_flags_and_json5_config(endpoint: str, tmp_path: Path) -> None:

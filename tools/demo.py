@@ -55,13 +55,14 @@ class Monitor:
     def export(self, fleet: str, out: Path, timeout_s: float = 120.0) -> dict[str, str]:
         """Ask the fusion service to export into ``out``; returns the files it wrote."""
         from triscan.fusion.service import export_key
+        from triscan.protocol.session import first_reply
 
-        key = export_key(fleet)
-        for reply in self.session.get(f"{key}?out={out}", timeout=timeout_s):
-            if reply.ok is not None:
-                return dict(json.loads(reply.ok.payload.to_bytes()))
+        reply = first_reply(self.session, f"{export_key(fleet)}?out={out}", timeout_s)
+        if reply is None:
+            raise RuntimeError("export: the fusion service did not answer")
+        if reply.ok is None:
             raise RuntimeError(f"export failed: {reply.err.payload.to_bytes().decode(errors='replace')}")
-        raise RuntimeError("export: the fusion service did not answer")
+        return dict(json.loads(reply.ok.payload.to_bytes()))
 
     def close(self) -> None:
         for s in self._subs:
