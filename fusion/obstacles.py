@@ -84,8 +84,10 @@ class ObstacleSettings:
         obstacles closer than this are one.
     fragment_gap_m : float
         Raised parts closer than this (m) with no floor seen between them are one object seen
-        from different sides (0 = off, the default: in a cluttered scene the floor between two
-        close obstacles is often in shadow, and they would merge).
+        from different sides: a low step's near top and its far face, its middle never seen
+        (0 = off). Two real obstacles this close, the floor between them in shadow, are merged
+        too; the default (60 mm) is narrower than anything a robot passes through (L + 2e), so
+        no gateway is lost.
     wall_aspect : float
         A raised region that is not a step, at least ``step_min_side_m`` long and at least this
         many times longer than wide, is a wall.
@@ -137,7 +139,7 @@ class ObstacleSettings:
     pit_min_m: float = 0.008
     min_voxels: int = 8
     merge_gap_m: float = 0.015
-    fragment_gap_m: float = 0.0
+    fragment_gap_m: float = 0.06
     wall_aspect: float = 4.0
     step_min_side_m: float = 0.150
     step_flat_fraction: float = 0.5
@@ -604,6 +606,10 @@ def _raised(g: _Grid, s: ObstacleSettings) -> list[_Segment]:
             else:
                 crossing = cross_step(top, None, s.crossing)
             depth = longest
+        elif seen[0]:
+            # not a step, but seen to drop on both sides across it: its top is known to be no
+            # deeper than its width (the truth's rule too), too shallow to hold the counterweight
+            crossing = cross_step(top, float(width), s.crossing)
         else:
             crossing = cross_step(top, None, s.crossing)
         out.append(_Segment(

@@ -18,6 +18,7 @@ import pytest
 
 from triscan.fusion.crossing import cross_gap, cross_step, pass_gateway
 from triscan.sim_scenes.scene import load_scene
+from triscan.tools.truth import compare_to_truth
 
 pytestmark = pytest.mark.slow
 
@@ -70,6 +71,9 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
         ob = _near(obstacles, "obstacle", block.x_m, block.y_m, 0.03)
         assert ob["height_mm"] == pytest.approx(block.size_m[2] * 1e3, abs=5)
         assert len(ob["observed_by"]) >= 2
+        # seen all round: its 60 mm top is known too shallow to climb (CROSSING.md), as the truth says
+        assert ob["robots_needed"] is None and not ob["feasible"]
+        assert cross_step(block.size_m[2], min(block.size_m[:2])).robots_needed is None
     tr = objects["trench"]
     width_mm, _, depth_mm = scene.truth["trench_mm"]
     (trench,) = [o for o in obstacles if o["kind"] == "trench"]
@@ -80,11 +84,22 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     step = objects["step"]
     raised = [o for o in obstacles if o["kind"] in ("step", "wall", "obstacle")
               and abs(o["x_m"] - step.x_m) <= step.size_m[0] / 2 and abs(o["y_m"] - step.y_m) <= step.size_m[1] / 2]
-    assert raised, f"nothing raised found on the step: {obstacles}"
-    top = max(raised, key=lambda o: o["points"])  # the part seen best: its top, from the east
-    assert top["height_mm"] == pytest.approx(step.size_m[2] * 1e3, abs=4)
+    # its near top (seen from the east) and its far face (from the west, through the gateway)
+    # are one step: the unseen middle between them joins them
+    assert [o["kind"] for o in raised] == ["step"], raised
+    (top,) = raised
     sx, sy, _ = scene.truth["step_mm"]
+    assert top["height_mm"] == pytest.approx(step.size_m[2] * 1e3, abs=4)
+    assert top["width_mm"] == pytest.approx(min(sx, sy), abs=15)
+    assert top["length_mm"] == pytest.approx(max(sx, sy), abs=15)
     assert top["robots_needed"] == cross_step(step.size_m[2], max(sx, sy) / 1e3).robots_needed == 3
+    assert top["top_depth_known"] is True
+    # every object of the scene is matched, with the robots needed that the truth gives
+    comparison = compare_to_truth(scene, out / "fused.ply", obstacles)
+    matched = {r["truth"]: r for r in comparison.rows}
+    assert set(matched) >= {"gate_n", "gate_s", "step", "trench"} and not comparison.missed
+    for name, row in matched.items():
+        assert row["robots_needed"] == row["true_robots_needed"], (name, row)
     # the demo prints the obstacle table and the errors against the truth
     assert "RMS distance to the true surfaces" in stdout and "gateway" in stdout
     rms = float(stdout.split("RMS distance to the true surfaces")[1].split("mm")[0])

@@ -187,7 +187,11 @@ def test_box_60x60x40() -> None:
     assert o.x_m == pytest.approx(0.5, abs=0.01) and o.y_m == pytest.approx(0.05, abs=0.01)
     assert o.height_mm == pytest.approx(40, abs=5)
     assert o.width_mm == pytest.approx(60, abs=5) and o.length_mm == pytest.approx(60, abs=5)
-    assert o.crossing.robots_needed == cross_step(0.04, None, CrossingSettings()).robots_needed == 3
+    # seen to drop on both sides: its top is known to be 60 mm deep, too shallow for the
+    # counterweight of CROSSING.md's step rule (n_b*L = 200 mm): nobody climbs it, go round
+    assert o.crossing.robots_needed is None and not o.crossing.feasible
+    assert cross_step(0.04, 0.06, CrossingSettings()).robots_needed is None
+    assert "top depth" in o.crossing.rule
     assert o.observed_by == ("r1", "r2", "r3")
 
 
@@ -498,13 +502,21 @@ def test_no_gateway_over_ground_nobody_saw() -> None:
     assert of_kind(obs, "gateway") == [] and len(of_kind(obs, "obstacle")) == 2
 
 
-def test_fragments_with_unseen_ground_between_merge_only_when_asked() -> None:
+def test_fragments_with_unseen_ground_between_merge_unless_told_not_to() -> None:
+    # two boxes 40 mm apart, the floor between them never seen: by default one object seen
+    # from two sides (no robot fits through 40 mm anyway), two with fragment_gap_m = 0
     mesh = scene_mesh([Box(0.5, -0.05, 0.06, 0.06, 0.05), Box(0.5, 0.05, 0.06, 0.06, 0.05)], [])
     pts, masks, counts, ids = scan(mesh, three_robots(), drop=(0.3, 0.7, -0.021, 0.021))
-    assert len(of_kind(summarise(pts, masks, counts, ids), "obstacle")) == 2
-    merged = summarise(pts, masks, counts, ids, ObstacleSettings(fragment_gap_m=0.06))
-    (o,) = of_kind(merged, "obstacle")
+    assert len(of_kind(summarise(pts, masks, counts, ids, ObstacleSettings(fragment_gap_m=0.0)), "obstacle")) == 2
+    (o,) = of_kind(summarise(pts, masks, counts, ids), "obstacle")
     assert o.length_mm == pytest.approx(160, abs=5)
+
+
+def test_fragments_with_floor_seen_between_stay_apart() -> None:
+    # the same boxes with the floor between them seen: two obstacles whatever fragment_gap_m
+    mesh = scene_mesh([Box(0.5, -0.05, 0.06, 0.06, 0.05), Box(0.5, 0.05, 0.06, 0.06, 0.05)], [])
+    pts, masks, counts, ids = scan(mesh, three_robots())
+    assert len(of_kind(summarise(pts, masks, counts, ids, ObstacleSettings(fragment_gap_m=0.2)), "obstacle")) == 2
 
 
 @pytest.mark.parametrize("fill_m", [0.15, 0.01])

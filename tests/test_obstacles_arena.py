@@ -110,7 +110,10 @@ def test_gateway(arena: tuple[list[Obstacle], object]) -> None:
     assert gw.width_mm == pytest.approx(width, abs=6)
     assert gw.crossing.robots_needed == pass_gateway(width / 1e3).robots_needed == 1
     for x, y in ((xn, yn), (xs, ys)):
-        assert _near(obs, RAISED, x, y, tol=0.04).height_mm == pytest.approx(80, abs=6)
+        block = _near(obs, RAISED, x, y, tol=0.04)
+        assert block.height_mm == pytest.approx(80, abs=6)
+        # seen all round: the 60 mm top is known too shallow to climb, as the truth's rule says
+        assert block.crossing.robots_needed is None is cross_step(0.08, 0.06).robots_needed
 
 
 def test_trench(arena: tuple[list[Obstacle], object]) -> None:
