@@ -22,6 +22,7 @@ legacy ``estimate_normals``); everything else is numpy.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -348,3 +349,292 @@ def estimate_correction(
     conj[:3, :3] = rot_f
     transform = conj.T @ delta @ conj @ init
     return Correction(transform, rmse, fitness, True, it, n_match)
+
+
+# ----------------------------------------------------------------------------- the whole fleet at once
+
+
+@dataclass(frozen=True)
+class FleetAlignSettings:
+    """Settings of :func:`align_fleet`.
+
+    Attributes
+    ----------
+    max_dist_m : tuple of float
+        Correspondence distance of each pass, coarse to fine, m (the first above the odometry error).
+    iterations : int
+        Gauss-Newton iterations per pass at most.
+    prior_xy_m, prior_yaw_rad : float
+        1-σ odometry error of a robot's position (m) and heading (rad): the prior that holds a
+        robot where its odometry put it in directions its overlaps do not constrain.
+    noise_m : float
+        Smallest 1-σ point-to-plane noise assumed for the data, m (the robust scale is used when larger).
+    min_correspondences : int
+        Matched points a pair of robots needs for its overlap to count.
+    normal_neighbours : int
+        Neighbours of each point used to estimate its surface normal.
+    min_normal_dot : float
+        Least ``n_i · n_j`` of matched points' normals, each oriented towards the robot that saw it:
+        a block's front face never matches its back face.
+    min_constraint : float
+        Smallest eigenvalue of a robot's data information per matched point (unit noise; yaw
+        scaled by the fleet's radius) for a direction to count as constrained by its overlaps.
+        Noisy normals on one straight wall give its along-wall direction a few 0.001: a robot
+        moves only in its constrained directions (the others stay at odometry).
+    tol_m : float
+        Convergence: largest increment of any robot (translation, or yaw times the fleet's radius), m.
+    """
+
+    max_dist_m: tuple[float, ...] = (0.05, 0.010)
+    iterations: int = 30
+    prior_xy_m: float = 0.01
+    prior_yaw_rad: float = np.radians(1.0)
+    noise_m: float = 0.001
+    min_correspondences: int = 50
+    normal_neighbours: int = 12
+    min_normal_dot: float = 0.7
+    min_constraint: float = 0.01
+    tol_m: float = 1e-5
+
+
+@dataclass(frozen=True)
+class FleetAlignment:
+    """Result of :func:`align_fleet`.
+
+    Attributes
+    ----------
+    corrections : dict of str to numpy.ndarray, each (4, 4)
+        ``odom_map2map`` of every robot (identity for a robot no overlap constrained).
+    results : dict of str to Correction
+        Per robot: its transform, the point-to-plane RMS of its matched points (m), the fraction
+        of its points matched, ``converged`` when some overlap constrained it, and a reason.
+    constrained : dict of str to tuple of str
+        Which of ``"x"``, ``"y"``, ``"yaw"`` (in the robot's own frame of the map axes) its
+        overlaps constrained; the rest stayed at its odometry (the prior).
+    pairs : dict of tuple of str to int
+        Matched points of each overlapping pair in the last pass.
+    iterations : int
+        Iterations run over all passes.
+    """
+
+    corrections: dict[str, npt.NDArray[np.float64]]
+    results: dict[str, Correction]
+    constrained: dict[str, tuple[str, ...]]
+    pairs: dict[tuple[str, str], int]
+    iterations: int
+
+
+def _oriented_normals(points: npt.NDArray[np.float64], origin: npt.NDArray[np.float64],
+                      neighbours: int) -> npt.NDArray[np.float64]:
+    """Unit normals (N, 3) of ``points`` (N, 3) turned to face ``origin`` (3,), the robot that saw them."""
+    n = reference_normals(points, neighbours)
+    flip = ((origin[None, :] - points) * n).sum(axis=1) < 0
+    n[flip] *= -1.0
+    return n
+
+
+def align_fleet(
+    views: Mapping[str, npt.ArrayLike],
+    origins: Mapping[str, npt.ArrayLike],
+    settings: FleetAlignSettings | None = None,
+    priors: Mapping[str, npt.ArrayLike] | None = None,
+) -> FleetAlignment:
+    """Corrections (x, y, yaw on the floor) of every robot at once, from the overlaps of their views.
+
+    One least-squares problem for the whole fleet: for each pair of robots whose views overlap,
+    point-to-plane residuals between matched points of the two (each robot's correction moves its
+    own points), and for each robot a prior that its odometry is right within ``prior_xy_m`` and
+    ``prior_yaw_rad``. Solved by Gauss-Newton with Tukey weights, coarse to fine. No robot is
+    the anchor: where overlaps tie robots together their corrections come out as the consensus
+    of their odometries (independent errors average out); a direction no overlap constrains (a
+    pair that sees only faces across x cannot tell y) stays at odometry, and a robot whose view
+    overlaps nobody's is not moved.
+
+    Parameters
+    ----------
+    views : dict of str to array_like, each (K_r, 3)
+        Each robot's points on near-vertical surfaces in ``map`` as its odometry placed them, m.
+    origins : dict of str to array_like, each (3,) or (2,)
+        Where each robot saw them from (its camera, or its base), ``map``, m: orients the normals
+        and centres the prior. ``z`` defaults to 0.
+    settings : FleetAlignSettings, optional
+    priors : dict of str to array_like, each (3, 3), optional
+        Covariance of each robot's odometry (x m, y m, yaw rad), as the robot reports it with its
+        pose; a robot without one, or with one that is not positive definite (a firmware that
+        reports zeros), gets ``prior_xy_m`` and ``prior_yaw_rad``.
+
+    Returns
+    -------
+    FleetAlignment
+
+    Raises
+    ------
+    ValueError
+        On a view that is not (K, 3) finite, or a robot without an origin.
+    """
+    cfg = settings or FleetAlignSettings()
+    ids = sorted(views)
+    pts: dict[str, npt.NDArray[np.float64]] = {}
+    org: dict[str, npt.NDArray[np.float64]] = {}
+    for rid in ids:
+        pts[rid] = check_points(views[rid], f"views[{rid!r}]")
+        if rid not in origins:
+            raise ValueError(f"no origin for robot {rid!r}")
+        o = np.asarray(origins[rid], dtype=np.float64).reshape(-1)
+        if o.shape not in ((2,), (3,)) or not np.isfinite(o).all():
+            raise ValueError(f"expected origins[{rid!r}] of shape (2,) or (3,), got {o}")
+        org[rid] = np.append(o, 0.0) if o.shape == (2,) else o
+    default_w = np.diag([cfg.prior_xy_m**-2, cfg.prior_xy_m**-2, cfg.prior_yaw_rad**-2])
+    prior_w = {rid: default_w for rid in ids}
+    for rid, cov in (priors or {}).items():
+        c = np.asarray(cov, dtype=np.float64)
+        if rid in prior_w and c.shape == (3, 3) and np.isfinite(c).all() and np.allclose(c, c.T):
+            if np.linalg.eigvalsh(c)[0] > 0:
+                prior_w[rid] = np.linalg.inv(c)
+    usable = [rid for rid in ids if len(pts[rid]) >= cfg.normal_neighbours]
+    nrm = {rid: _oriented_normals(pts[rid], org[rid], cfg.normal_neighbours) for rid in usable}
+    idx = {rid: k for k, rid in enumerate(usable)}
+    n_rob = len(usable)
+    # work about the fleet's centroid, yaw scaled by its radius: unknowns in metres alike
+    allp = np.concatenate([pts[r] for r in usable]) if usable else np.zeros((0, 3))
+    centre = allp.mean(axis=0) if len(allp) else np.zeros(3)
+    radius = float(np.sqrt(((allp[:, :2] - centre[:2]) ** 2).sum(axis=1).mean())) if len(allp) else 1.0
+    radius = radius or 1.0
+    # state: each robot's SE(2) correction about the origin of map, as (4, 4)
+    corr = {rid: np.eye(4) for rid in ids}
+    boxes = {r: (pts[r].min(axis=0)[:2], pts[r].max(axis=0)[:2]) for r in usable}
+    iterations = 0
+    pair_counts: dict[tuple[str, str], int] = {}
+    geo: dict[str, npt.NDArray[np.float64]] = {}  # per robot: Σ t·J Jᵀ of its matches (Tukey weights t)
+    geo_w: dict[str, float] = {}
+    stats: dict[str, list[float]] = {}
+    for max_dist in cfg.max_dist_m:
+        for _it in range(cfg.iterations):
+            iterations += 1
+            cur = {r: apply_se2(corr[r], pts[r]) for r in usable}
+            cur_n = {r: nrm[r] @ corr[r][:3, :3].T for r in usable}
+            h = np.zeros((3 * n_rob, 3 * n_rob))
+            g = np.zeros(3 * n_rob)
+            geo = {r: np.zeros((3, 3)) for r in usable}
+            geo_w = dict.fromkeys(usable, 0.0)
+            pair_counts = {}
+            stats = {r: [] for r in usable}
+            matched_of = {r: np.zeros(len(pts[r]), dtype=bool) for r in usable}
+            for a_k, a in enumerate(usable):
+                tree = None
+                for b in usable[a_k + 1:]:
+                    lo = np.maximum(boxes[a][0], boxes[b][0]) - max_dist - 0.05
+                    hi = np.minimum(boxes[a][1], boxes[b][1]) + max_dist + 0.05
+                    if (lo > hi).any():
+                        continue
+                    if tree is None:
+                        tree = _NearestNeighbours(cur[a])
+                    j, dist = tree.query(cur[b])
+                    ok = dist < max_dist
+                    ok &= (cur_n[a][j] * cur_n[b]).sum(axis=1) >= cfg.min_normal_dot
+                    if int(ok.sum()) < cfg.min_correspondences:
+                        continue
+                    p, q = cur[b][ok], cur[a][j[ok]]
+                    n = cur_n[a][j[ok]]
+                    r = ((p - q) * n).sum(axis=1)
+                    arm = (p + q) / 2 - centre
+                    row = np.column_stack([n[:, 0], n[:, 1], (n[:, 1] * arm[:, 0] - n[:, 0] * arm[:, 1]) / radius])
+                    scale = max(1.4826 * float(np.median(np.abs(r))), cfg.noise_m)
+                    u = r / (4.685 * scale)
+                    tukey = np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+                    w = tukey / scale**2
+                    jw = row * w[:, None]
+                    blk = jw.T @ row
+                    shape = (row * tukey[:, None]).T @ row
+                    for rid in (a, b):
+                        geo[rid] += shape
+                        geo_w[rid] += float(tukey.sum())
+                    ia, ib = 3 * idx[a], 3 * idx[b]
+                    # r depends on +δ_b (moves p) and −δ_a (moves q)
+                    for (i1, s1), (i2, s2) in (((ib, 1), (ib, 1)), ((ia, -1), (ia, -1)),
+                                               ((ib, 1), (ia, -1)), ((ia, -1), (ib, 1))):
+                        h[i1:i1 + 3, i2:i2 + 3] += s1 * s2 * blk
+                    g[ib:ib + 3] += jw.T @ r
+                    g[ia:ia + 3] -= jw.T @ r
+                    pair_counts[(a, b)] = int(ok.sum())
+                    for rid in (a, b):
+                        stats[rid].extend((r[w > 0] ** 2).tolist())
+                    matched_of[b][ok] = True
+                    matched_of[a][j[ok]] = True
+            # the odometry prior of each robot: its position and heading moved as little as can be
+            hp = np.zeros_like(h)
+            gp = np.zeros_like(g)
+            for rid in usable:
+                k = 3 * idx[rid]
+                pos = org[rid][:2]
+                moved = apply_se2(corr[rid], np.append(pos, 0.0)[None, :])[0, :2] - pos
+                yaw = float(np.arctan2(corr[rid][1, 0], corr[rid][0, 0]))
+                arm = pos - centre[:2]
+                jp = np.array([[1.0, 0.0, -arm[1] / radius], [0.0, 1.0, arm[0] / radius], [0.0, 0.0, 1.0 / radius]])
+                wp = prior_w[rid]
+                e = np.array([moved[0], moved[1], yaw])
+                hp[k:k + 3, k:k + 3] += jp.T @ wp @ jp
+                gp[k:k + 3] += jp.T @ wp @ e
+            if n_rob == 0:
+                break
+            step = -np.linalg.solve(h + hp, g + gp)
+            # move each robot only in the directions its overlaps constrain (noise in the normals
+            # must not steer an unconstrained one)
+            for rid in usable:
+                k = 3 * idx[rid]
+                proj = _constrained_projector(geo[rid], geo_w[rid], cfg)
+                step[k:k + 3] = proj @ step[k:k + 3]
+            for rid in usable:
+                k = 3 * idx[rid]
+                tx, ty, yaw = step[k], step[k + 1], step[k + 2] / radius
+                inc = se2_transform(tx, ty, yaw)
+                inc[:2, 3] += centre[:2] - inc[:2, :2] @ centre[:2]  # rotate about the centre
+                corr[rid] = inc @ corr[rid]
+            if float(np.abs(step).max()) < cfg.tol_m:
+                break
+    results: dict[str, Correction] = {}
+    constrained: dict[str, tuple[str, ...]] = {}
+    for rid in ids:
+        if rid not in idx:
+            results[rid] = Correction(corr[rid], float("nan"), 0.0, False, iterations, 0,
+                                      f"too few points: {len(pts[rid])}")
+            constrained[rid] = ()
+            continue
+        n_pts = _pair_points(pair_counts, rid)
+        proj = _constrained_projector(geo.get(rid, np.zeros((3, 3))), geo_w.get(rid, 0.0), cfg)
+        dirs = tuple(name for name, d in zip(("x", "y", "yaw"), np.diag(proj), strict=True) if d > 0.5)
+        constrained[rid] = dirs
+        sq = stats.get(rid, [])
+        rmse = float(np.sqrt(np.mean(sq))) if sq else float("nan")
+        fit = float(matched_of[rid].mean()) if n_pts else 0.0
+        if not dirs:
+            results[rid] = Correction(corr[rid], rmse, fit, False, iterations, n_pts,
+                                      "no overlap with another robot's view" if not n_pts
+                                      else "overlaps constrain nothing")
+        else:
+            results[rid] = Correction(corr[rid], rmse, fit, True, iterations, n_pts)
+    return FleetAlignment(corr, results, constrained, pair_counts, iterations)
+
+
+def _pair_points(pair_counts: dict[tuple[str, str], int], rid: str) -> int:
+    """Matched points of the pairs ``rid`` is part of."""
+    return sum(c for pair, c in pair_counts.items() if rid in pair)
+
+
+def _constrained_projector(shape: npt.NDArray[np.float64], weight: float,
+                           cfg: FleetAlignSettings) -> npt.NDArray[np.float64]:
+    """Projector (3, 3) onto the directions a robot's matches constrain.
+
+    ``shape`` (3, 3) is the sum of its matches' ``t · J Jᵀ`` (Tukey weights t, yaw scaled by the
+    fleet's radius), ``weight`` the sum of their t: per weighted match, unit-free.
+    """
+    if weight <= 0:
+        return np.zeros((3, 3))
+    ev, vec = np.linalg.eigh(shape / weight)
+    strong = vec[:, ev >= cfg.min_constraint]
+    return np.asarray(strong @ strong.T, dtype=np.float64)
+
+
+def apply_se2(transform: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """``transform`` (4, 4) applied to ``points`` (N, 3)."""
+    return points @ transform[:3, :3].T + transform[:3, 3]

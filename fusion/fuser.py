@@ -3,10 +3,11 @@
 Each robot's profiles are placed in ``map`` with the pose the robot reported (its odometry)
 and accumulated in that robot's own sparse :class:`~triscan.fusion.voxelmap.VoxelMap`; memory
 follows occupied voxels, not points received. After sweeps end, :meth:`Fuser.realign` estimates
-a correction per robot (point-to-plane ICP in the floor plane: x, y, yaw) of its raised,
-near-vertical surfaces against the other robots' — the robot that saw the most raised surface is
-the anchor — so the fused cloud is more accurate than the robots' odometry where their views
-overlap. The fused map is the merge of every robot's map under its correction (cached per robot:
+a correction per robot (x, y, yaw in the floor plane) for the whole fleet at once: point-to-plane
+matches between the raised, near-vertical surfaces of every pair of robots whose views overlap,
+each robot held to its odometry by the covariance it reported — so where views overlap, the
+robots' independent odometry errors average out and the fused cloud is more accurate than any
+robot's odometry. The fused map is the merge of every robot's map under its correction (cached per robot:
 only robots whose map or correction changed are re-placed); obstacles are summarised from it
 (:mod:`triscan.fusion.obstacles`) with a floor plane that is refitted only when the map grew or
 moved.
@@ -26,6 +27,7 @@ import os
 import threading
 import time
 import tomllib
+from collections.abc import Mapping
 from concurrent.futures import Executor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -34,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.align import Correction, estimate_correction, reference_normals
+from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, reference_normals
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
 from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
@@ -61,6 +63,20 @@ def pose2map(pose: Pose) -> npt.NDArray[np.float64]:
     ]
     T[:3, 3] = [pose.x_m, pose.y_m, pose.z_m]
     return T
+
+
+def odometry_covariance(pose_covariance: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """The (3, 3) covariance of x (m), y (m), yaw (rad) out of a Profile's (6, 6) pose covariance.
+
+    The Profile's rows and columns follow :meth:`Pose.as_tuple`: x, y, z, yaw, pitch, roll.
+    """
+    c6 = np.asarray(pose_covariance, dtype=np.float64).reshape(6, 6)
+    idx = [0, 1, 3]
+    return c6[np.ix_(idx, idx)].copy()
+
+
+#: how far above its base a robot's cameras look from, m (orients the normals of what it saw)
+ORIGIN_HEIGHT_M = 0.04
 
 
 def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -157,10 +173,11 @@ class FusionSettings:
         Largest plausible correction: shift of the robot's view centre (m) and yaw (rad).
     align_max_rmse_m : float
         Largest RMS point-to-plane residual of the fine pass, m.
-    align_min_fitness : float
-        Smallest fraction of the robot's surfaces within ``align_max_dist_m`` of the others'.
-    min_reference_voxels : int
-        Reference surface voxels needed to align a robot against.
+    align_min_overlap : int
+        Matched surface voxels two robots' views need for their overlap to count.
+    align_prior_xy_m, align_prior_yaw_rad : float
+        1-σ odometry error assumed for a robot whose poses carry no covariance (all zeros), m and
+        rad; a robot that reports one is held by its own.
     align_min_period_s : float
         Shortest time between two background alignments, s (sweeps that end meanwhile are
         aligned together at the next one; exports and replays align at once).
@@ -187,8 +204,9 @@ class FusionSettings:
     align_max_shift_m: float = 0.025
     align_max_yaw_rad: float = math.radians(3.0)
     align_max_rmse_m: float = 0.004
-    align_min_fitness: float = 0.5
-    min_reference_voxels: int = 300
+    align_min_overlap: int = 50
+    align_prior_xy_m: float = 0.01
+    align_prior_yaw_rad: float = math.radians(1.0)
     align_min_period_s: float = 5.0
     summary_period_s: float = 0.05
     checkpoint_period_s: float = 10.0
@@ -237,72 +255,86 @@ class AlignResult:
     Attributes
     ----------
     corrections : dict of str to numpy.ndarray, each (4, 4)
-        ``odom_map2map`` per robot (identity for the anchor and for robots not aligned).
+        ``odom_map2map`` per robot (identity for robots not aligned).
     results : dict of str to Correction
-        The last alignment attempt per robot (absent where none was tried).
+        Per robot: its correction's quality, and why it was refused when it was.
     placed : tuple of str
-        The anchor and every robot aligned, in the order they were placed.
-    anchor : str
-        The robot whose odometry defines the map.
+        The robots whose correction was accepted.
+    constrained : dict of str to tuple of str
+        Which of ``x``, ``y``, ``yaw`` each robot's overlaps constrained (the rest is odometry).
     vertical : dict of str to int
         Near-vertical surface voxels per robot (what took part).
     attempts : int
-        Alignments run.
+        Fleet solves run (one, plus one per robot refused and left out).
     """
 
     corrections: dict[str, npt.NDArray[np.float64]]
     results: dict[str, Correction]
     placed: tuple[str, ...]
-    anchor: str
+    constrained: dict[str, tuple[str, ...]]
     vertical: dict[str, int]
     attempts: int
 
 
-def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSettings) -> AlignResult:
+def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSettings,
+                origins: Mapping[str, npt.ArrayLike] | None = None,
+                priors: Mapping[str, npt.ArrayLike] | None = None) -> AlignResult:
     """Corrections of every robot from its raised voxels (K_r, 3) m in ``map`` as odometry placed them.
+
+    All robots at once (:func:`~triscan.fusion.align.align_fleet`): their near-vertical
+    surfaces are matched pairwise where views overlap, each robot held to its odometry by a
+    prior, so overlapping robots come out at the consensus of their odometries and directions
+    no overlap constrains stay at odometry. A robot whose correction fails :func:`plausible`
+    (shift, yaw, fit) is left at odometry and the rest solved again without it.
+
+    ``origins`` (robot id to (x, y[, z]) m in ``map``) says where each robot looked from (its
+    last pose); a robot without one is taken to have looked from its view's centre. ``priors``
+    (robot id to the (3, 3) covariance of x, y, yaw it reported) holds each robot to its odometry;
+    robots without one get ``align_prior_xy_m`` and ``align_prior_yaw_rad``.
 
     Pure (no state; picklable arguments), so it can run in a worker process: Open3D's normal
     estimation and nearest-neighbour search hold the GIL, and would stall ingest and summaries
     for the whole alignment if run in a thread of the service. See :meth:`Fuser.realign`.
     """
     s = settings
-    order = sorted(raised, key=lambda rid: (-len(raised[rid]), rid))
-    anchor = order[0]
-    views = {rid: vertical_surfaces(raised[rid]) for rid in order}
-    corrections = {rid: np.eye(4) for rid in order}
-    placed = [anchor]
-    results: dict[str, Correction] = {}
+    views = {rid: vertical_surfaces(pts) for rid, pts in raised.items()}
+    priors = dict(priors or {})
+    origins = dict(origins or {})
+    for rid, v in views.items():
+        if rid not in origins:
+            origins[rid] = v.mean(axis=0) if len(v) else np.zeros(3)
+    cfg = FleetAlignSettings(max_dist_m=(s.align_max_dist_m, s.align_refine_dist_m),
+                             prior_xy_m=s.align_prior_xy_m, prior_yaw_rad=s.align_prior_yaw_rad,
+                             min_correspondences=s.align_min_overlap)
+    refused: dict[str, Correction] = {}
     attempts = 0
-    for _round in range(2):
-        for rid in order[1:]:
-            ref = [apply(corrections[o], views[o]) for o in placed if o != rid and len(views[o])]
-            if not ref or sum(len(r) for r in ref) < s.min_reference_voxels or len(views[rid]) < 50:
-                continue
-            corr = _align_one(views[rid], np.concatenate(ref), corrections[rid], s)
-            results[rid] = corr
-            attempts += 1
-            if corr.converged:
-                corrections[rid] = corr.transform
-                if rid not in placed:
-                    placed.append(rid)
-    return AlignResult(corrections, results, tuple(placed), anchor, {r: len(v) for r, v in views.items()}, attempts)
-
-
-def _align_one(view: npt.NDArray[np.float64], reference: npt.NDArray[np.float64],
-               initial: npt.NDArray[np.float64], s: FusionSettings) -> Correction:
-    """Coarse then fine alignment of one robot's view (K, 3) against the reference (R, 3), gated."""
-    coarse = estimate_correction(view, reference, initial=initial, max_dist_m=s.align_max_dist_m)
-    if not coarse.converged:
-        return coarse
-    fine = estimate_correction(view, reference, initial=coarse.transform, max_dist_m=s.align_refine_dist_m)
-    if not fine.converged:
-        return replace(fine, reason=f"fine pass: {fine.reason}")
-    # overlap from the coarse pass (the whole view), fit quality from the fine one
-    return plausible(replace(fine, fitness=coarse.fitness), view.mean(axis=0), s)
+    while True:
+        live = {rid: v for rid, v in views.items() if rid not in refused and len(v) >= 50}
+        fleet = align_fleet(live, {rid: origins[rid] for rid in live}, cfg,
+                            {rid: priors[rid] for rid in live if rid in priors})
+        attempts += 1
+        checks = {rid: plausible(c, live[rid].mean(axis=0), s) for rid, c in fleet.results.items() if c.converged}
+        bad = {rid: c for rid, c in checks.items() if not c.converged}
+        if not bad:
+            break
+        worst = max(bad, key=lambda rid: float(np.abs(fleet.corrections[rid][:2, 3]).max()))
+        refused[worst] = bad[worst]
+    results: dict[str, Correction] = {**refused}
+    corrections = {rid: np.eye(4) for rid in views}
+    for rid, c in fleet.results.items():
+        results[rid] = c
+        if c.converged:
+            corrections[rid] = c.transform
+    for rid, v in views.items():
+        results.setdefault(rid, Correction(np.eye(4), float("nan"), 0.0, False,
+                                           reason=f"too few vertical surface voxels ({len(v)})"))
+    placed = tuple(sorted(rid for rid, c in results.items() if c.converged and rid not in refused))
+    return AlignResult(corrections, results, placed, {rid: fleet.constrained.get(rid, ()) for rid in views},
+                       {r: len(v) for r, v in views.items()}, attempts)
 
 
 def plausible(corr: Correction, centre: npt.NDArray[np.float64], s: FusionSettings) -> Correction:
-    """Refuse a correction larger than odometry errs, or one that fits poorly.
+    """Refuse a correction larger than odometry errs, or one whose matches fit poorly.
 
     The shift is that of the robot's view centre ``centre`` (3,) m, not of the map origin, so a
     small yaw of a robot far from the origin is not mistaken for a large shift.
@@ -318,8 +350,6 @@ def plausible(corr: Correction, centre: npt.NDArray[np.float64], s: FusionSettin
         why = f"yaw {math.degrees(corr.yaw_rad):.1f} deg > {math.degrees(s.align_max_yaw_rad):.1f} deg"
     elif corr.rmse_m > s.align_max_rmse_m:
         why = f"rmse {1e3 * corr.rmse_m:.1f} mm > {1e3 * s.align_max_rmse_m:.1f} mm"
-    elif corr.fitness < s.align_min_fitness:
-        why = f"fitness {corr.fitness:.2f} < {s.align_min_fitness:.2f}"
     return replace(corr, converged=False, reason=f"implausible: {why}") if why else corr
 
 
@@ -385,6 +415,7 @@ class RobotTrack:
     points: int = 0
     sweeps: int = 0
     last_pose: Pose | None = None
+    last_pose_cov: npt.NDArray[np.float64] | None = None  # (3, 3): x m, y m, yaw rad
     alive: bool = False
     map_version: int = 0
     placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts, masks)
@@ -496,6 +527,7 @@ class Fuser:
             tr.profiles += 1
             tr.points += profile.n_points
             tr.last_pose = profile.pose
+            tr.last_pose_cov = odometry_covariance(profile.pose_covariance)
             self.counters.profiles += 1
             self.counters.points += profile.n_points
             self._version += 1
@@ -523,19 +555,18 @@ class Fuser:
     # -- alignment
 
     def realign(self) -> None:
-        """Estimate every robot's correction against the others' surfaces (x, y, yaw on the floor).
+        """Estimate every robot's correction from the overlaps of all views (x, y, yaw on the floor).
 
-        The anchor is the robot that saw the most raised surface (its odometry defines the map;
-        ties go to the smaller id, so the choice is deterministic); each other robot is aligned,
-        in order of how much it saw, against the robots already placed, twice round, each from its
-        odometry (so the result depends on the maps alone, not on when it ran). Only raised
-        voxels on near-vertical surfaces take part (:func:`vertical_surfaces`): the floor and
-        box tops pin height, roll and pitch but say nothing about x, y and yaw, and would swamp
-        the fit. Each alignment runs coarse (``align_max_dist_m``) then fine
-        (``align_refine_dist_m``) and must pass :func:`plausible`. Each robot is aligned from its
-        odometry every time (the corrections are a function of the maps alone, so a replay of a
-        recording gives the live service's map). The work is :func:`align_views`, in
-        ``align_executor`` when one is set.
+        One problem for the whole fleet (:func:`align_views`): no robot is the anchor; each is
+        held to its odometry by the pose covariance it last reported (or the
+        ``align_prior_*`` settings), so robots tied by overlaps come out at the consensus of
+        their odometries. Only raised voxels on near-vertical surfaces take part
+        (:func:`vertical_surfaces`): the floor and box tops pin height, roll and pitch but say
+        nothing about x, y and yaw, and would swamp the fit. The solve runs coarse
+        (``align_max_dist_m``) then fine (``align_refine_dist_m``); a robot whose correction fails
+        :func:`plausible` is left at odometry. Every solve starts from odometry (the corrections
+        are a function of the maps alone, so a replay of a recording gives the live service's
+        map). The work runs in ``align_executor`` when one is set.
         """
         with self._align_lock:
             self._realign()
@@ -559,18 +590,23 @@ class Fuser:
                 return
             raised = {r.robot_id: raised_points(r.voxmap.centroids(), s.align_min_height_m)
                       for r in self.robots.values() if len(r.voxmap)}
+            # each robot looked from about its last pose, its camera a few cm up
+            origins = {r.robot_id: (r.last_pose.x_m, r.last_pose.y_m, r.last_pose.z_m + ORIGIN_HEIGHT_M)
+                       for r in self.robots.values() if r.robot_id in raised and r.last_pose is not None}
+            priors = {r.robot_id: r.last_pose_cov for r in self.robots.values()
+                      if r.robot_id in raised and r.last_pose_cov is not None}
         if not raised:
             return
         result = None
         executor = self.align_executor
         if executor is not None:
             try:
-                result = executor.submit(align_views, raised, s).result()
+                result = executor.submit(align_views, raised, s, origins, priors).result()
             except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
                 log.warning("alignment worker unavailable (%s); aligning in this process from now on", exc)
                 self.align_executor = None
         if result is None:
-            result = align_views(raised, s)
+            result = align_views(raised, s, origins, priors)
         with self._lock:
             self.counters.alignments += result.attempts
             changed = False
@@ -584,12 +620,16 @@ class Fuser:
                 self._corrections_version += 1
                 self._version += 1
         for rid, c in result.corrections.items():
-            reason = result.results[rid].reason if rid in result.results else "no overlap"
-            why = "anchor" if rid == result.anchor else (
-                "aligned" if rid in result.placed else f"not aligned ({reason})")
-            log.info("robot %s %s: correction x %+.1f mm, y %+.1f mm, yaw %+.2f deg (%d raised, %d vertical voxels)",
-                     rid, why, 1e3 * c[0, 3], 1e3 * c[1, 3], math.degrees(math.atan2(c[1, 0], c[0, 0])),
-                     len(raised[rid]), result.vertical[rid])
+            res = result.results[rid]
+            if rid in result.placed:
+                free = sorted({"x", "y", "yaw"} - set(result.constrained.get(rid, ())))
+                why = "aligned" + (f" ({', '.join(free)} from odometry)" if free else "")
+            else:
+                why = f"not aligned ({res.reason})"
+            log.info("robot %s %s: correction x %+.1f mm, y %+.1f mm, yaw %+.2f deg (%d raised, %d vertical voxels, "
+                     "%d matched, rms %.2f mm)", rid, why, 1e3 * c[0, 3], 1e3 * c[1, 3],
+                     math.degrees(math.atan2(c[1, 0], c[0, 0])), len(raised[rid]), result.vertical[rid],
+                     res.correspondences, 1e3 * res.rmse_m)
 
     # -- the fused map
 
@@ -700,6 +740,7 @@ class Fuser:
                         "correction": r.correction.tolist(), "settled": r.settled, "seqs": r.seqs.to_json(),
                         "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
                         "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
+                        "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
                     })
                 meta["counters"] = vars(self.counters).copy()
             for (_, vm), entry in zip(robots, meta["robots"], strict=True):
@@ -745,6 +786,8 @@ class Fuser:
                                 np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
                                 None, SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]),
                                 int(r["sweeps"]), None if pose is None else Pose(*map(float, pose)))
+                cov = r.get("last_pose_cov")  # absent from checkpoints older than the fleet alignment
+                tr.last_pose_cov = None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3)
                 fuser.robots[tr.robot_id] = tr
             for k, v in meta.get("counters", {}).items():
                 if hasattr(fuser.counters, k):

@@ -180,6 +180,9 @@ class FirmwareSettings:
         Time of one frame boundary, ns of the firmware clock; None: the firmware's creation time.
     initial_x_m, initial_y_m, initial_yaw_rad : float
         Pose of ``base_link`` in ``odom`` at power-on (and after every reset), m and rad.
+    initial_sigma : tuple of 3 floats
+        1-σ uncertainty of that pose (x m, y m, yaw rad): the odometry covariance starts from it
+        (a robot is placed, or localised, only so well) and grows with driving.
     seed : int
         Seed of the generator behind odometry noise, fault rates and boot ids.
     boot_time_s : float
@@ -199,6 +202,7 @@ class FirmwareSettings:
     initial_x_m: float = 0.0
     initial_y_m: float = 0.0
     initial_yaw_rad: float = 0.0
+    initial_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
     boot_time_s: float = 0.05
     battery_v: float = 8.2
@@ -217,6 +221,8 @@ class FirmwareSettings:
             raise ValueError(f"expected frame_period_s > 0, got {self.frame_period_s}")
         if self.boot_time_s < 0:
             raise ValueError(f"expected boot_time_s >= 0, got {self.boot_time_s}")
+        if len(self.initial_sigma) != 3 or not all(math.isfinite(e) and e >= 0 for e in self.initial_sigma):
+            raise ValueError(f"expected initial_sigma of 3 finite numbers >= 0, got {self.initial_sigma!r}")
         if not 0 < self.laser_power_mw <= self.laser_max_power_mw:
             raise ValueError(
                 f"expected 0 < laser_power_mw <= laser_max_power_mw, got {self.laser_power_mw}"
@@ -589,7 +595,7 @@ class SimFirmware:
         self._last_key = None
         self._last_reply = None
         self._odom = (s.initial_x_m, s.initial_y_m, s.initial_yaw_rad)
-        self._odom_cov = np.zeros((3, 3))
+        self._odom_cov = np.diag(np.square(np.asarray(s.initial_sigma, dtype=np.float64)))
         self._odom_ns = now
 
     def _reset(self, now: int, reason: mp.BootReason) -> list[Outgoing]:

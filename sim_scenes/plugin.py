@@ -146,6 +146,7 @@ class SimRobot:
         base = firmware_settings or FirmwareSettings()
         settings = replace(
             base, initial_x_m=r.x_m + ex, initial_y_m=r.y_m + ey,
+            initial_sigma=(float(odometry_error[0]), float(odometry_error[1]), float(odometry_error[2])),
             initial_yaw_rad=math.atan2(math.sin(r.yaw_rad + eyaw), math.cos(r.yaw_rad + eyaw)), seed=seed,
             faults=fault_settings(faults) if faults is not None else base.faults,
         )  # fmt: skip

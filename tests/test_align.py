@@ -7,6 +7,7 @@ import pytest
 
 from triscan.fusion.align import (
     AlignSettings,
+    align_fleet,
     check_transform,
     estimate_correction,
     floor_to_z,
@@ -183,3 +184,73 @@ def test_against_voxel_map_centroids(scene):
     residual = corr.transform @ error
     assert np.linalg.norm(residual[:3, 3]) < 0.002
     assert abs(np.degrees(np.arctan2(residual[1, 0], residual[0, 0]))) < 0.3
+
+
+# -- the whole fleet at once -----------------------------------------------------------------
+
+
+def wall_points(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float, height_m: float,
+                n: int, noise_m: float = 0.0005) -> np.ndarray:
+    """Points on a vertical wall segment (x0, y0)-(x1, y1), 0..height_m high, m."""
+    t = rng.uniform(0, 1, n)
+    z = rng.uniform(0.0, height_m, n)
+    p = np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0), z])
+    return p + rng.normal(0.0, noise_m, p.shape)
+
+
+def corner_view(rng: np.random.Generator) -> np.ndarray:
+    """A corner of two walls facing +x and +y: constrains x, y and yaw."""
+    return np.concatenate([wall_points(rng, 0.0, 0.0, 0.0, 0.4, 0.1, 1500),
+                           wall_points(rng, 0.0, 0.0, 0.4, 0.0, 0.1, 1500)])
+
+
+SURE_COV = np.diag([1e-8, 1e-8, 1e-8])
+UNSURE_COV = np.diag([1e-4, 1e-4, np.radians(1.0) ** 2])
+
+
+def test_fleet_undoes_the_unsure_robots_error_against_the_sure_one() -> None:
+    rng = np.random.default_rng(1)
+    error = se2_transform(0.006, -0.004, np.radians(0.8))
+    views = {"a": corner_view(rng), "b": apply(error, corner_view(rng))}
+    origins = {"a": (0.3, 0.3, 0.04), "b": (0.3, 0.3, 0.04)}
+    fleet = align_fleet(views, origins, priors={"a": SURE_COV, "b": UNSURE_COV})
+    assert fleet.results["b"].converged and fleet.constrained["b"] == ("x", "y", "yaw")
+    assert np.allclose(fleet.corrections["b"] @ error, np.eye(4), atol=5e-4)
+    assert np.allclose(fleet.corrections["a"], np.eye(4), atol=1e-4)
+    assert fleet.pairs[("a", "b")] > 1000 and fleet.results["b"].rmse_m < 0.002
+
+
+def test_fleet_corrects_only_what_the_overlap_constrains() -> None:
+    # both see one straight wall facing +x, b a stretch in the middle of what a sees: b's error
+    # across it (x) is undone, its error along it (y) cannot be seen and stays at odometry
+    rng = np.random.default_rng(2)
+    error = se2_transform(0.006, 0.008, 0.0)
+    views = {"a": wall_points(rng, 0.0, 0.0, 0.0, 0.4, 0.1, 2000),
+             "b": apply(error, wall_points(rng, 0.0, 0.1, 0.0, 0.3, 0.1, 1000))}
+    origins = {"a": (0.3, 0.2, 0.04), "b": (0.3, 0.2, 0.04)}
+    fleet = align_fleet(views, origins, priors={"a": SURE_COV, "b": UNSURE_COV})
+    t = fleet.corrections["b"][:2, 3]
+    assert "x" in fleet.constrained["b"] and "y" not in fleet.constrained["b"]
+    assert t[0] == pytest.approx(-0.006, abs=5e-4) and abs(t[1]) < 5e-4
+
+
+def test_fleet_never_matches_a_face_to_the_back_of_its_wall() -> None:
+    # a and b stand on either side of a 20 mm thick wall: each sees its own face; the faces are
+    # 20 mm apart with parallel normals, but they face opposite robots, so they do not match
+    rng = np.random.default_rng(3)
+    views = {"a": wall_points(rng, 0.0, 0.0, 0.0, 0.4, 0.1, 2000),
+             "b": wall_points(rng, 0.02, 0.0, 0.02, 0.4, 0.1, 2000)}
+    origins = {"a": (-0.3, 0.2, 0.04), "b": (0.3, 0.2, 0.04)}
+    fleet = align_fleet(views, origins)
+    assert not fleet.pairs
+    assert not fleet.results["a"].converged and "no overlap" in fleet.results["a"].reason
+    assert all(np.array_equal(c, np.eye(4)) for c in fleet.corrections.values())
+
+
+def test_fleet_rejects_bad_views() -> None:
+    with pytest.raises(ValueError, match="views"):
+        align_fleet({"a": np.zeros((5, 2))}, {"a": (0, 0)})
+    with pytest.raises(ValueError, match="no origin"):
+        align_fleet({"a": np.zeros((5, 3))}, {})
+    with pytest.raises(ValueError, match="origins"):
+        align_fleet({"a": np.zeros((5, 3))}, {"a": (0, 0, 0, 0)})

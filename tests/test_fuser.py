@@ -17,15 +17,29 @@ from triscan.tools.bench_fusion import Box, ScanSettings, SweepOf, SyntheticRobo
 
 SCENE = SyntheticScene((Box(0.35, 0.05, 0.08, 0.12, 0.08, 0.3), Box(0.45, -0.15, 0.10, 0.06, 0.12, -0.5),
                         Box(0.22, -0.06, 0.07, 0.07, 0.06, 0.9), Box(0.55, 0.10, 0.12, 0.05, 0.10, 0.1)))
-#: robot "b" is off by 15 mm / 1.5 deg and sees a little less than "a" (the anchor)
+#: robot "b" is off by 15 mm / 1.5 deg and sees a little less than "a"
 ERROR = (0.012, -0.009, math.radians(1.5))
+#: "a" knows where it is (it reports 0.3 mm / 0.03 deg), "b" does not (10 mm / 1 deg)
+SURE, UNSURE = (0.0003, 0.0003, math.radians(0.03)), (0.01, 0.01, math.radians(1.0))
 
 
-def _sweeps(error: tuple[float, float, float] = ERROR, seed: int = 3) -> list[SweepOf]:
+def _sweeps(error: tuple[float, float, float] = ERROR, seed: int = 3, error_a: tuple[float, float, float] = (0, 0, 0),
+            sigma_a: tuple[float, float, float] | None = SURE,
+            sigma_b: tuple[float, float, float] | None = UNSURE) -> list[SweepOf]:
     rng = np.random.default_rng(seed)
-    a = SyntheticRobot("a", 0.0, 0.0, 0.0, boot_id=1)
-    b = SyntheticRobot("b", 0.03, 0.10, -0.2, odom_error=error, boot_id=2)
+    a = SyntheticRobot("a", 0.0, 0.0, 0.0, odom_error=error_a, boot_id=1, odom_sigma=sigma_a)
+    b = SyntheticRobot("b", 0.03, 0.10, -0.2, odom_error=error, boot_id=2, odom_sigma=sigma_b)
     return [sweep(SCENE, a, rng), sweep(SCENE, b, rng, ScanSettings(half_fov_rad=math.radians(22)))]
+
+
+def _true_correction(robot: SyntheticRobot) -> np.ndarray:
+    """The ``odom_map2map`` that undoes the robot's odometry error."""
+    return pose2map(Pose(robot.x_m, robot.y_m, 0.0, robot.yaw_rad)) @ np.linalg.inv(pose2map(robot.reported_pose))
+
+
+def _close_to(got: np.ndarray, expected: np.ndarray, tol_m: float, tol_rad: float) -> bool:
+    dyaw = math.atan2(got[1, 0], got[0, 0]) - math.atan2(expected[1, 0], expected[0, 0])
+    return bool(np.allclose(got[:2, 3], expected[:2, 3], atol=tol_m)) and abs(dyaw) < tol_rad
 
 
 @pytest.fixture(scope="module")
@@ -58,21 +72,41 @@ def test_alignment_lowers_the_rms_distance_to_the_true_surfaces(sweeps: list[Swe
     assert _rms_mm(off, True) > 3.0
     assert _rms_mm(on, True) < 0.5 * _rms_mm(off, True)
     assert _rms_mm(on) < _rms_mm(off)
-    # the correction is the inverse of b's odometry error (a, the anchor, is exact)
+    # each robot is held by the covariance it reported: a, sure of itself, stays; b's correction
+    # is the inverse of its odometry error
     b = next(sw.robot for sw in sweeps if sw.robot.robot_id == "b")
-    true2map = pose2map(Pose(b.x_m, b.y_m, 0.0, b.yaw_rad))
-    expected = true2map @ np.linalg.inv(pose2map(b.reported_pose))
-    got = on.robots["b"].correction
-    assert np.allclose(got[:2, 3], expected[:2, 3], atol=0.002)
-    assert abs(math.atan2(got[1, 0], got[0, 0]) - math.atan2(expected[1, 0], expected[0, 0])) < math.radians(0.1)
-    assert np.array_equal(on.robots["a"].correction, np.eye(4))
+    assert _close_to(on.robots["b"].correction, _true_correction(b), 0.002, math.radians(0.1))
+    assert _close_to(on.robots["a"].correction, np.eye(4), 0.0005, math.radians(0.03))
 
 
-def test_anchor_and_result_do_not_depend_on_arrival_order(sweeps: list[SweepOf]) -> None:
+def test_result_does_not_depend_on_arrival_order(sweeps: list[SweepOf]) -> None:
     forward, backward = _fuse(sweeps), _fuse(sweeps[::-1])
     for rid in ("a", "b"):
         assert np.allclose(forward.robots[rid].correction, backward.robots[rid].correction, atol=1e-9)
-    assert np.array_equal(forward.robots["a"].correction, np.eye(4))  # most raised voxels: the anchor
+
+
+def test_equally_unsure_robots_meet_at_the_consensus_of_their_odometries() -> None:
+    # a and b err by opposite amounts and say they are equally unsure: no robot is the anchor,
+    # the consensus of the two is the truth, and both are corrected (an anchored fit would
+    # have left a's whole error in the map and doubled b's correction)
+    half = (0.006, -0.004, math.radians(0.6))
+    sws = _sweeps(error=tuple(-e for e in half), error_a=half, sigma_a=UNSURE)  # type: ignore[arg-type]
+    off, on = _fuse(sws, align=False), _fuse(sws)
+    a, b = (sw.robot for sw in sws)
+    assert on.robots["a"].settled and on.robots["b"].settled
+    for r in (a, b):
+        assert _close_to(on.robots[r.robot_id].correction, _true_correction(r), 0.003, math.radians(0.2))
+    assert _rms_mm(on, True) < 0.5 * _rms_mm(off, True)
+
+
+def test_robots_without_a_covariance_get_the_settings_prior() -> None:
+    # a firmware that reports a zero covariance: both get align_prior_*; a far tighter prior
+    # on both (they "know" their poses) leaves the odometry nearly as it is
+    sws = _sweeps(sigma_a=None, sigma_b=None)
+    loose = _fuse(sws)
+    tight = _fuse(sws, align_prior_xy_m=1e-5, align_prior_yaw_rad=1e-6)
+    assert np.abs(loose.robots["b"].correction[:2, 3]).max() > 0.003
+    assert all(np.abs(r.correction[:2, 3]).max() < 2e-4 for r in tight.robots.values())
 
 
 def test_implausible_correction_is_refused() -> None:

@@ -60,8 +60,10 @@ def _wait(predicate: Callable[[], object], timeout_s: float = 30.0) -> bool:
 @pytest.fixture(scope="module")
 def sweeps() -> list[SweepOf]:
     rng = np.random.default_rng(11)
-    robots = [SyntheticRobot("r1", 0.0, 0.0, 0.0, boot_id=1),
-              SyntheticRobot("r2", 0.03, 0.10, -0.2, (0.012, -0.009, math.radians(1.5)), boot_id=2)]
+    # r1 reports that it knows its pose (0.3 mm, 0.03 deg), r2 that it is unsure (10 mm, 1 deg)
+    robots = [SyntheticRobot("r1", 0.0, 0.0, 0.0, boot_id=1, odom_sigma=(3e-4, 3e-4, math.radians(0.03))),
+              SyntheticRobot("r2", 0.03, 0.10, -0.2, (0.012, -0.009, math.radians(1.5)), boot_id=2,
+                             odom_sigma=(0.01, 0.01, math.radians(1.0)))]
     return [sweep(SCENE, r, rng, SCAN) for r in robots]
 
 

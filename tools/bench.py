@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "protocol": ("triscan.tools.bench_protocol", "message encode/decode rates and Zenoh loopback throughput/latency"),
     "agent": ("triscan.tools.bench_agent", "robot node: profiles/s, capture->publish latency, CPU share"),
     "fusion": ("triscan.tools.bench_fusion", "fusion service: ingest points/s, summary latency, peak memory"),
+    "align": ("triscan.tools.bench_align", "fleet alignment: fused RMS to the truth vs odometry alone, solve time"),
     "calibration": ("triscan.tools.bench_calibration", "distance errors with nominal vs calibrated vs true parameters"),
 }
 

@@ -166,7 +166,9 @@ def arena_scene() -> SyntheticScene:
 class SyntheticRobot:
     """A robot of a synthetic fleet: its true pose and the error of the pose it reports.
 
-    ``odom_error`` = ``(dx_m, dy_m, dyaw_rad)`` added to the true pose in what the robot publishes.
+    ``odom_error`` = ``(dx_m, dy_m, dyaw_rad)`` added to the true pose in what the robot publishes;
+    ``odom_sigma`` = the 1-σ uncertainty ``(x_m, y_m, yaw_rad)`` it publishes with it (None: a
+    zero covariance, as from a firmware that reports none).
     """
 
     robot_id: str
@@ -175,11 +177,20 @@ class SyntheticRobot:
     yaw_rad: float
     odom_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     boot_id: int = 1
+    odom_sigma: tuple[float, float, float] | None = None
 
     @property
     def reported_pose(self) -> Pose:
         dx, dy, dyaw = self.odom_error
         return Pose(self.x_m + dx, self.y_m + dy, 0.0, self.yaw_rad + dyaw, 0.0, 0.0)
+
+    @property
+    def reported_covariance(self) -> np.ndarray:
+        """The (6, 6) pose covariance it publishes (order of :meth:`Pose.as_tuple`)."""
+        cov = np.zeros((6, 6))
+        if self.odom_sigma is not None:
+            cov[[0, 1, 3], [0, 1, 3]] = np.square(self.odom_sigma)
+        return cov
 
 
 @dataclass(frozen=True)
@@ -229,7 +240,7 @@ def sweep(scene: SyntheticScene, robot: SyntheticRobot, rng: np.random.Generator
     edges = np.linspace(s.near_m, s.far_m, s.profiles + 1)
     band = np.digitize(fwd, edges) - 1
     out = SweepOf(robot)
-    pose = robot.reported_pose
+    pose, cov = robot.reported_pose, robot.reported_covariance
     n_points = 0
     for k in range(s.profiles):
         idx = np.flatnonzero(band == k)
@@ -240,7 +251,7 @@ def sweep(scene: SyntheticScene, robot: SyntheticRobot, rng: np.random.Generator
             robot_id=robot.robot_id, boot_id=robot.boot_id, seq=first_seq + k, sweep_id=sweep_id,
             capture_time_ns=time_ns + k * 33_333_333, joint_rad=0.0, scanner="rear",
             points=base[idx].astype(np.float32), intensity=np.full(n, 200, np.uint8),
-            quality=np.full(n, 255, np.uint8), pose=pose))
+            quality=np.full(n, 255, np.uint8), pose=pose, pose_covariance=cov))
         n_points += n
     out.done = SweepDone(robot_id=robot.robot_id, boot_id=robot.boot_id, sweep_id=sweep_id, scanner="rear",
                          first_seq=first_seq, last_seq=first_seq + s.profiles - 1, profiles=s.profiles,
