@@ -1,9 +1,15 @@
-"""Per-robot alignment: correct a robot's odometry against the fused map, the floor as a constraint.
+"""Odometry corrections from overlapping views, the floor as a constraint.
 
 On a flat floor a robot's odometry drifts in ``x``, ``y`` and yaw; its height, roll and pitch are
-fixed by its wheels standing on the floor (and the floor plane is measured directly). So the
+fixed by its wheels standing on the floor (and the floor plane is measured directly). So a
 correction here has three degrees of freedom: a translation in the floor plane and a rotation
-about the floor normal, found by point-to-plane ICP with a 3-DOF least-squares step:
+about the floor normal. Two solvers share the maths:
+
+* :func:`align_fleet` (what the fusion service runs): every robot's correction at once, from
+  point-to-plane matches between every pair of overlapping views and a prior per robot from the
+  covariance of its odometry — no anchor, each robot moved only where its overlaps constrain it;
+* :func:`estimate_correction`: one view against a fixed reference (a map known to be right),
+  point-to-plane ICP with a 3-DOF least-squares step:
 
 for source point ``p`` (current estimate) matched to reference point ``q`` with normal ``n``,
 the residual ``r = n · (p - q)`` is linearised in ``(t_x, t_y, θ)`` about the source centroid
@@ -195,6 +201,28 @@ def reference_normals(reference: npt.NDArray[np.float64], neighbours: int) -> np
     return np.asarray(pcd.normals, dtype=np.float64)
 
 
+def se2_rows(normals: npt.NDArray[np.float64], arm: npt.NDArray[np.float64],
+             radius: float) -> npt.NDArray[np.float64]:
+    """Jacobian rows (N, 3) of point-to-plane residuals in (t_x, t_y, θ · radius).
+
+    ``normals`` (N, 3) unit, ``arm`` (N, 3) m from the point the rotation is about; the yaw column
+    is scaled by ``radius`` (m) so translation and rotation are comparable.
+    """
+    n = normals
+    return np.column_stack([n[:, 0], n[:, 1], (n[:, 1] * arm[:, 0] - n[:, 0] * arm[:, 1]) / radius])
+
+
+def tukey_weights(residuals: npt.NDArray[np.float64], min_scale_m: float) -> tuple[npt.NDArray[np.float64], float]:
+    """Tukey biweights (N,) in [0, 1] of ``residuals`` (N,) m, and the robust scale used (m).
+
+    The scale is 1.4826 × the median absolute residual, at least ``min_scale_m``; residuals
+    beyond 4.685 scales weigh nothing.
+    """
+    scale = max(1.4826 * float(np.median(np.abs(residuals))), min_scale_m)
+    u = residuals / (4.685 * scale)
+    return np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0), scale
+
+
 class _NearestNeighbours:
     """Nearest reference point of each query point (Open3D tensor KNN on the CPU)."""
 
@@ -300,11 +328,8 @@ def estimate_correction(
         centre = p.mean(axis=0)
         radius = float(np.sqrt(((p[:, :2] - centre[:2]) ** 2).sum(axis=1).mean())) or 1.0
         arm = p - centre
-        # columns: t_x, t_y, θ · radius
-        jac = np.column_stack([n[:, 0], n[:, 1], (n[:, 1] * arm[:, 0] - n[:, 0] * arm[:, 1]) / radius])
-        scale = max(1.4826 * float(np.median(np.abs(r))), 1e-4)
-        u = r / (4.685 * scale)
-        w = np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+        jac = se2_rows(n, arm, radius)
+        w, _ = tukey_weights(r, 1e-4)
         jw = jac * w[:, None]
         h = jw.T @ jac / max(float(w.sum()), 1e-12)
         g = jw.T @ r / max(float(w.sum()), 1e-12)
@@ -538,10 +563,8 @@ def align_fleet(
                     n = cur_n[a][j[ok]]
                     r = ((p - q) * n).sum(axis=1)
                     arm = (p + q) / 2 - centre
-                    row = np.column_stack([n[:, 0], n[:, 1], (n[:, 1] * arm[:, 0] - n[:, 0] * arm[:, 1]) / radius])
-                    scale = max(1.4826 * float(np.median(np.abs(r))), cfg.noise_m)
-                    u = r / (4.685 * scale)
-                    tukey = np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+                    row = se2_rows(n, arm, radius)
+                    tukey, scale = tukey_weights(r, cfg.noise_m)
                     w = tukey / scale**2
                     jw = row * w[:, None]
                     blk = jw.T @ row

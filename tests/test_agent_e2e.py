@@ -26,7 +26,7 @@ from triscan.agent.node import Agent, AgentSettings, make_heads
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, RobotStatus, SweepDone, decode, keys
 from triscan.protocol.session import client_config, first_reply, local_endpoint, open_session, router_config
-from triscan.sim_scenes.plugin import SimRobot
+from triscan.sim_scenes.plugin import DEFAULT_ODOMETRY_ERROR, SimRobot
 
 FLEET = "t"
 ROBOT = "r1"
@@ -153,6 +153,10 @@ def test_sweep_on_paper_table1_finds_the_faces(rig_factory: Callable[..., Rig], 
     # the pose is the firmware's odometry: the scene pose plus the seeded start error
     ex, ey, _ = rig.sim.odometry_offset
     assert c.profiles[0].pose.x_m == pytest.approx(ex, abs=1e-6) and c.profiles[0].pose.y_m == pytest.approx(ey)
+    # with the firmware's covariance of it (x, y, yaw at rows 0, 1, 3: the order of Pose.as_tuple)
+    sx, sy, syaw = DEFAULT_ODOMETRY_ERROR
+    cov = c.profiles[0].pose_covariance
+    assert np.diag(cov)[[0, 1, 3]] == pytest.approx([sx**2, sy**2, syaw**2], rel=1e-3)
     assert not rig.sim.firmware.laser_on("rear", rig.sim.firmware.now_ns())
 
 

@@ -65,7 +65,7 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     gn, gs = objects["gate_n"], objects["gate_s"]
     gw = _near(obstacles, "gateway", (gn.x_m + gs.x_m) / 2, (gn.y_m + gs.y_m) / 2, 0.04)
     true_gap_mm = scene.truth["gateway_width_mm"]
-    assert gw["width_mm"] == pytest.approx(true_gap_mm, abs=25)
+    assert gw["width_mm"] == pytest.approx(true_gap_mm, abs=10)
     assert gw["robots_needed"] == pass_gateway(true_gap_mm / 1e3).robots_needed == 1
     for block in (gn, gs):
         ob = _near(obstacles, "obstacle", block.x_m, block.y_m, 0.03)
@@ -78,7 +78,7 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     width_mm, _, depth_mm = scene.truth["trench_mm"]
     (trench,) = [o for o in obstacles if o["kind"] == "trench"]
     assert abs(trench["x_m"] - tr.x_m) <= tr.size_m[0] / 2 and abs(trench["y_m"] - tr.y_m) <= 0.02
-    assert trench["width_mm"] == pytest.approx(width_mm, abs=15)
+    assert trench["width_mm"] == pytest.approx(width_mm, abs=10)
     assert trench["height_mm"] == pytest.approx(depth_mm, abs=5)
     assert trench["robots_needed"] == cross_gap(width_mm / 1e3).robots_needed == 2
     step = objects["step"]
@@ -104,3 +104,6 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     assert "RMS distance to the true surfaces" in stdout and "gateway" in stdout
     rms = float(stdout.split("RMS distance to the true surfaces")[1].split("mm")[0])
     assert np.isfinite(rms) and rms < 10.0
+    # and the same recording fused on odometry alone: the fleet's correction must beat it clearly
+    odometry = float(stdout.split("without the per-robot correction (odometry only):")[1].split("mm")[0])
+    assert rms < 0.7 * odometry, (rms, odometry)

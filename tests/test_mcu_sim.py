@@ -234,6 +234,20 @@ def test_fault_rates_are_deterministic_for_a_seed() -> None:
     assert run(1) != run(2)
 
 
+def test_odometry_covariance_starts_from_the_initial_uncertainty() -> None:
+    # a robot placed to within 4 mm / 0.4 deg says so, and is less sure after driving
+    sigma = (0.004, 0.004, math.radians(0.4))
+    fw = SimFirmware(FirmwareSettings(initial_sigma=sigma), clock=Clock())
+    still = ack(fw, mp.ReadOdometry(), 1, 10 * MS).body
+    assert isinstance(still, mp.OdometryPose)
+    np.testing.assert_allclose(np.reshape(still.covariance, (3, 3)), np.diag(np.square(sigma)), rtol=1e-6)
+    ack(fw, mp.Drive(0.1, 0.2), 2, 20 * MS)
+    moved = ack(fw, mp.ReadOdometry(), 3, 2000 * MS).body
+    assert isinstance(moved, mp.OdometryPose)
+    assert np.all(np.diag(np.reshape(moved.covariance, (3, 3))) > np.square(sigma) * (1 - 1e-6))
+    assert np.trace(np.reshape(moved.covariance, (3, 3))) > np.trace(np.diag(np.square(sigma)))
+
+
 def test_settings_validation() -> None:
     with pytest.raises(ValueError, match=r"expected noise_rate in 0\.\.1, got 1\.5"):
         FaultSettings(noise_rate=1.5)
@@ -241,3 +255,5 @@ def test_settings_validation() -> None:
         JointSettings(min_rad=0.5, max_rad=0.1)
     with pytest.raises(ValueError, match="expected frame_period_s > 0, got 0"):
         FirmwareSettings(frame_period_s=0)
+    with pytest.raises(ValueError, match="initial_sigma"):
+        FirmwareSettings(initial_sigma=(0.01, -0.01, 0.0))
