@@ -507,7 +507,11 @@ def _label(ob: Mapping[str, Any]) -> str:
         dims.append(f"w {float(w):.0f} mm")
     if dims:
         parts.append(", ".join(dims))
-    parts.append(f"robots {n}" if n is not None else "robots: impassable")
+    if n is not None:
+        parts.append(f"robots {n}")
+    else:  # what no organism can do here: pass a gateway, span a pit, or climb the rest
+        parts.append({"gateway": "impassable", "hole": "too wide to cross", "trench": "too wide to cross"}.get(
+            kind, "cannot be climbed: go round"))
     return "\n".join(parts)
 
 

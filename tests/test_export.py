@@ -299,3 +299,13 @@ def test_read_ply_of_files_open3d_and_trimesh_wrote(tmp_path):
     tm_path = tmp_path / "trimesh.ply"
     trimesh.PointCloud(pts).export(tm_path)
     np.testing.assert_allclose(read_ply(tm_path).points, pts, rtol=1e-6)
+
+
+def test_topview_labels_say_what_cannot_be_done() -> None:
+    from triscan.fusion.export import _label
+
+    base = {"id": 1, "height_mm": 80.0, "width_mm": 60.0, "robots_needed": None}
+    assert _label({**base, "kind": "obstacle"}).endswith("cannot be climbed: go round")
+    assert _label({**base, "kind": "gateway"}).endswith("impassable")
+    assert _label({**base, "kind": "trench"}).splitlines()[1:] == ["depth 80 mm, w 60 mm", "too wide to cross"]
+    assert _label({**base, "kind": "step", "robots_needed": 3}).endswith("robots 3")
