@@ -20,6 +20,7 @@ import numpy as np
 
 from triscan.agent.checks import check_finite, check_points, check_transform
 from triscan.agent.optics import ScannerGeometry
+from triscan.protocol.messages import pose_matrix
 
 
 @dataclass(frozen=True)
@@ -155,8 +156,6 @@ def cam2base(geometry: ScannerGeometry, joint_rad: float = 0.0, body: RobotBody 
 def base2map(
     x_m: float, y_m: float, yaw_rad: float, z_m: float = 0.0, pitch_rad: float = 0.0, roll_rad: float = 0.0
 ) -> np.ndarray:
-    """base_link to map from a pose (REP 103 yaw–pitch–roll, Z-Y-X intrinsic)."""
-    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    R_x = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    R = rot_z(yaw_rad) @ rot_y(pitch_rad) @ R_x
-    return make_transform(R, np.array([x_m, y_m, z_m]))
+    """base_link to map from a pose (REP 103 yaw–pitch–roll, Z-Y-X intrinsic); see
+    :func:`triscan.protocol.messages.pose_matrix`, which the fusion service uses too."""
+    return pose_matrix(x_m, y_m, yaw_rad, z_m, pitch_rad, roll_rad)

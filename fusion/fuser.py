@@ -50,21 +50,6 @@ log = logging.getLogger(__name__)
 # ----------------------------------------------------------------------------- maths
 
 
-def pose2map(pose: Pose) -> npt.NDArray[np.float64]:
-    """``base_link`` to ``map`` (4, 4) from a REP 103 pose (yaw, pitch, roll: Z-Y-X)."""
-    cy, sy = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
-    cp, sp = math.cos(pose.pitch_rad), math.sin(pose.pitch_rad)
-    cr, sr = math.cos(pose.roll_rad), math.sin(pose.roll_rad)
-    T = np.eye(4)
-    T[:3, :3] = [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
-    T[:3, 3] = [pose.x_m, pose.y_m, pose.z_m]
-    return T
-
-
 def odometry_covariance(pose_covariance: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """The (3, 3) covariance of x (m), y (m), yaw (rad) out of a Profile's (6, 6) pose covariance.
 
@@ -516,7 +501,7 @@ class Fuser:
             if tr.seqs.seen(profile.boot_id, profile.seq):
                 self.counters.duplicates += 1
                 return False
-            pts = apply(pose2map(profile.pose), profile.points)
+            pts = apply(profile.pose.to_matrix(), profile.points)
             if len(pts):
                 try:
                     tr.voxmap.insert(pts, 0, profile.intensity)
@@ -813,7 +798,7 @@ class Fuser:
             for r in sorted(self.robots.values(), key=lambda r: r.index):
                 if r.last_pose is None:
                     continue
-                T = r.correction @ pose2map(r.last_pose)
+                T = r.correction @ r.last_pose.to_matrix()
                 rows.append((r.robot_id, (T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0]))))
         return np.array([p for _, p in rows], dtype=np.float64).reshape(-1, 3), [rid for rid, _ in rows]
 
@@ -880,4 +865,4 @@ def label_points(points: npt.NDArray[np.float64], obstacles: list[Obstacle]) -> 
 
 
 __all__ = ["AlignResult", "Fuser", "FusionSettings", "SeqTracker", "align_views", "merge_voxels", "plausible",
-           "pose2map", "vertical_surfaces"]
+           "vertical_surfaces"]

@@ -213,6 +213,31 @@ class Pose:
         """``(x_m, y_m, z_m, yaw_rad, pitch_rad, roll_rad)``, the wire order."""
         return (self.x_m, self.y_m, self.z_m, self.yaw_rad, self.pitch_rad, self.roll_rad)
 
+    def to_matrix(self) -> npt.NDArray[np.float64]:
+        """``base_link`` to ``map`` as a (4, 4) homogeneous transform (:func:`pose_matrix`)."""
+        return pose_matrix(self.x_m, self.y_m, self.yaw_rad, self.z_m, self.pitch_rad, self.roll_rad)
+
+
+def pose_matrix(x_m: float, y_m: float, yaw_rad: float, z_m: float = 0.0, pitch_rad: float = 0.0,
+                roll_rad: float = 0.0) -> npt.NDArray[np.float64]:
+    """The (4, 4) transform of a pose: rotation z-y'-x'' (yaw, pitch, roll), then the translation.
+
+    The one place this is written: the agent places its points with it (``base2map``), the
+    fusion service places every Profile with :meth:`Pose.to_matrix`. Angles are not range-checked
+    here (a :class:`Pose` checks its own).
+    """
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    T = np.eye(4)
+    T[:3, :3] = [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+    T[:3, 3] = [x_m, y_m, z_m]
+    return T
+
 
 def _zero_covariance() -> npt.NDArray[np.float64]:
     return np.zeros((6, 6), dtype=np.float64)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from triscan.fusion.fuser import Fuser, FusionSettings, SeqTracker, merge_voxels, pose2map
+from triscan.fusion.fuser import Fuser, FusionSettings, SeqTracker, merge_voxels
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import Pose
 from triscan.tools.bench_fusion import Box, ScanSettings, SweepOf, SyntheticRobot, SyntheticScene, sweep
@@ -34,7 +34,7 @@ def _sweeps(error: tuple[float, float, float] = ERROR, seed: int = 3, error_a: t
 
 def _true_correction(robot: SyntheticRobot) -> np.ndarray:
     """The ``odom_map2map`` that undoes the robot's odometry error."""
-    return pose2map(Pose(robot.x_m, robot.y_m, 0.0, robot.yaw_rad)) @ np.linalg.inv(pose2map(robot.reported_pose))
+    return Pose(robot.x_m, robot.y_m, 0.0, robot.yaw_rad).to_matrix() @ np.linalg.inv(robot.reported_pose.to_matrix())
 
 
 def _close_to(got: np.ndarray, expected: np.ndarray, tol_m: float, tol_rad: float) -> bool:

@@ -324,3 +324,22 @@ def test_sweep_done_non_finite_duration() -> None:
     assert err.field == "duration_s" and "finite" in err.reason
     assert _decode_error(data[:-3] + b"\0\0\0\0")
     assert _decode_error(_patch(data, 8, "<I", len(data) - 13)[:-1]).field == "joint_end_rad"
+
+
+def test_pose_matrix_is_yaw_then_pitch_then_roll() -> None:
+    # the one implementation both sides use: z-y'-x'' against the elementary rotations
+    def rot(axis: int, a: float) -> np.ndarray:
+        c, s = math.cos(a), math.sin(a)
+        i, j = [k for k in range(3) if k != axis]
+        r = np.eye(3)
+        r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+        return r if axis != 1 else r.T  # about y the signs of sin swap
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x, y, z = rng.uniform(-5, 5, 3)
+        yaw, pitch, roll = rng.uniform(-math.pi, math.pi), rng.uniform(-1.5, 1.5), rng.uniform(-math.pi, math.pi)
+        T = Pose(x, y, z, yaw, pitch, roll).to_matrix()
+        np.testing.assert_allclose(T[:3, :3], rot(2, yaw) @ rot(1, pitch) @ rot(0, roll), atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], [x, y, z])
+        np.testing.assert_allclose(T[3], [0, 0, 0, 1])

@@ -367,7 +367,7 @@ def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int) -> dict[str, object]:
 
 def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 100_000) -> float:
     """Naive per-point Python ``dict`` accumulation (voxel key -> [sum x, y, z, count]); points/s."""
-    from triscan.fusion.fuser import apply, pose2map
+    from triscan.fusion.fuser import apply
     from triscan.protocol import decode
 
     msgs = [payload for _k, payload in encoded(sweeps) if _k.endswith("/profile")]
@@ -377,7 +377,7 @@ def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 1
     for payload in msgs:
         p = decode(payload)
         assert isinstance(p, Profile)
-        for x, y, z in apply(pose2map(p.pose), p.points).tolist():
+        for x, y, z in apply(p.pose.to_matrix(), p.points).tolist():
             key = (math.floor(x / voxel_m), math.floor(y / voxel_m), math.floor(z / voxel_m))
             acc = grid.get(key)
             if acc is None:
@@ -397,9 +397,9 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     """Open3D ``voxel_down_sample`` of every point received (placed in ``map``): seconds per call, voxels."""
     import open3d as o3d
 
-    from triscan.fusion.fuser import apply, pose2map
+    from triscan.fusion.fuser import apply
 
-    pts = np.concatenate([apply(pose2map(p.pose), p.points) for sw in sweeps for p in sw.profiles])
+    pts = np.concatenate([apply(p.pose.to_matrix(), p.points) for sw in sweeps for p in sw.profiles])
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     best = math.inf
     for _ in range(3):
