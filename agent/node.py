@@ -82,6 +82,8 @@ class AgentSettings:
     sweep : SweepPlan
     spool_dir : Path
         Where unsent messages wait (bounded by ``spool_max_bytes``).
+    resend_keep : int
+        Profiles kept in memory after they were sent, for the fusion service's ``cmd/resend``.
     status_period_s : float
         RobotStatus period.
     flush_frames : int
@@ -101,6 +103,7 @@ class AgentSettings:
     sweep: SweepPlan = field(default_factory=SweepPlan)
     spool_dir: Path = Path("spool")
     spool_max_bytes: int = 64 * 1024 * 1024
+    resend_keep: int = 1024
     status_period_s: float = 1.0
     flush_frames: int = 1
     laser_power_mw: float | None = None
@@ -240,7 +243,7 @@ class Agent:
         }
         self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
         spool_dir = Path(s.spool_dir) / s.robot_id
-        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes))
+        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes), keep=s.resend_keep)
         self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
         # the liveliness token last: whoever sees the robot alive can command it at once
         self._token = declare_alive(session, s.fleet, s.robot_id)
@@ -404,7 +407,7 @@ class Agent:
 
     def publish_profile(self, profile: Profile) -> None:
         """Hand a Profile to the outbox (published now, or spooled while nobody listens)."""
-        self.outbox.send(self._profile_key, encode(profile))
+        self.outbox.send(self._profile_key, encode(profile), tag=profile.seq)
         self.counters.profiles += 1
         if self._captured_at:
             self.counters.publish_latency_s.append(time.perf_counter() - self._captured_at)
@@ -584,8 +587,18 @@ class Agent:
                      for f in fields(st)}
             reply["link"] = self.link_counters()
             reply["spooled"] = len(self.outbox.spool)
+            reply["resent"] = self.outbox.resent
             return reply
-        raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status")
+        if command == "resend":
+            if "boot" in params and int(params["boot"], 0) != self.boot_id:
+                raise ValueError(f"boot: {params['boot']} is not this run's ({self.boot_id:#x}): its profiles are gone")
+            seqs = keys.parse_seqs(params.get("seqs", ""))
+            resent, missing = self.outbox.resend(seqs)
+            if resent:
+                log.info("resent %d profiles on request (%d no longer kept)", len(resent), len(missing))
+            return {"boot_id": self.boot_id, "resent": len(resent), "missing": keys.format_seqs(missing)}
+        raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status, "
+                         "resend")
 
     def _check_scanner(self, scanner: str) -> None:
         if scanner not in self.heads:
@@ -676,7 +689,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
-               "camera_gain"}
+               "camera_gain", "resend_keep"}
 
 
 def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -720,6 +733,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         spool_dir=Path(args.spool_dir or agent.get("spool_dir", "spool")),
         spool_max_bytes=int(spool_mb * 1024 * 1024),
         status_period_s=float(agent.get("status_period_s", 1.0)),
+        resend_keep=int(agent.get("resend_keep", 1024)),
         flush_frames=int(agent.get("flush_frames", 1)),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),

@@ -5,6 +5,11 @@ profile publisher has no matching subscriber (Zenoh matching status) — or whil
 still wait in the spool — messages are appended to the bounded on-disk :class:`Spool`; a drain
 thread sends the spool in order as soon as a subscriber appears. The fusion service drops
 duplicates by (robot, boot, seq), so a message sent twice across a crash is harmless.
+
+The last ``keep`` tagged messages (the Profiles, tagged with their sequence numbers) are kept in
+memory after they went out, so that the fusion service can ask for any it did not get
+(:meth:`Outbox.resend`): Zenoh's matching status can still report a subscriber that is closing,
+and what was put meanwhile reached nobody.
 """
 
 from __future__ import annotations
@@ -13,7 +18,8 @@ import logging
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
 
 from triscan.agent.spool import Spool
 
@@ -48,12 +54,18 @@ class Outbox:
     listening : callable() -> bool
         True while a subscriber for the data is present.
     spool : Spool
+    keep : int
+        Tagged messages kept after sending, for :meth:`resend` (0: none).
     """
 
-    def __init__(self, put: Callable[[str, bytes], None], listening: Callable[[], bool], spool: Spool) -> None:
+    def __init__(self, put: Callable[[str, bytes], None], listening: Callable[[], bool], spool: Spool,
+                 keep: int = 1024) -> None:
         self._put = put
         self._listening = listening
         self.spool = spool
+        self.keep = max(0, int(keep))
+        self._recent: OrderedDict[int, tuple[str, bytes]] = OrderedDict()
+        self.resent = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -61,9 +73,17 @@ class Outbox:
         self._thread = threading.Thread(target=self._drain_loop, name="outbox-drain", daemon=True)
         self._thread.start()
 
-    def send(self, key: str, payload: bytes) -> None:
-        """Publish now if a subscriber listens and nothing older waits; else spool."""
+    def send(self, key: str, payload: bytes, tag: int | None = None) -> None:
+        """Publish now if a subscriber listens and nothing older waits; else spool.
+
+        A ``tag`` (a Profile's sequence number) keeps the message for :meth:`resend`.
+        """
         with self._lock:
+            if tag is not None and self.keep:
+                self._recent[tag] = (key, payload)
+                self._recent.move_to_end(tag)
+                while len(self._recent) > self.keep:
+                    self._recent.popitem(last=False)
             if len(self.spool) == 0 and self._listening():
                 try:
                     self._put(key, payload)
@@ -73,6 +93,18 @@ class Outbox:
                     log.warning("publish on %s failed (%s): spooled", key, exc)
             self.spool.append(pack_entry(key, payload))
         self._wake.set()
+
+    def resend(self, tags: Iterable[int]) -> tuple[list[int], list[int]]:
+        """Send the kept messages of ``tags`` again, in tag order; returns (resent, no longer kept)."""
+        with self._lock:
+            wanted = sorted(set(tags))
+            found = [(t, self._recent[t]) for t in wanted if t in self._recent]
+        have = {t for t, _ in found}
+        missing = [t for t in wanted if t not in have]
+        for _, (key, payload) in found:
+            self.send(key, payload)
+        self.resent += len(found)
+        return [t for t, _ in found], missing
 
     def drain(self, timeout_s: float) -> bool:
         """Wait until the spool is empty (True) or ``timeout_s`` passes (False)."""

@@ -42,7 +42,7 @@ from triscan.fusion.export import colors_by_label, write_obstacles_json, write_p
 from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
 from triscan.fusion.obstacles import Obstacle, ObstacleSettings, summarise
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap, pack_keys
-from triscan.protocol import Pose, Profile, SweepDone
+from triscan.protocol import Pose, Profile, SweepDone, keys
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +166,11 @@ class FusionSettings:
     align_min_period_s : float
         Shortest time between two background alignments, s (sweeps that end meanwhile are
         aligned together at the next one; exports and replays align at once).
+    resend_after_s : float
+        How long after a SweepDone its Profiles are checked for gaps, and between two requests to the
+        robot (``cmd/resend``) for the missing ones, s.
+    resend_attempts : int
+        Requests for a sweep's missing Profiles before they are counted lost.
     summary_period_s : float
         Shortest time between two obstacle summaries, s (they are recomputed when the map changed).
     checkpoint_period_s : float
@@ -193,6 +198,8 @@ class FusionSettings:
     align_prior_xy_m: float = 0.01
     align_prior_yaw_rad: float = math.radians(1.0)
     align_min_period_s: float = 5.0
+    resend_after_s: float = 1.0
+    resend_attempts: int = 3
     summary_period_s: float = 0.05
     checkpoint_period_s: float = 10.0
     floor_refit_growth: float = 0.5
@@ -369,6 +376,12 @@ class SeqTracker:
         self.upto[boot] = upto
         return False
 
+    def missing(self, boot: int, first: int, last: int) -> list[int]:
+        """The sequence numbers in ``first..last`` of ``boot`` not seen (without recording any)."""
+        upto = self.upto.get(boot, 0)
+        extra = self.extra.get(boot, set())
+        return [s for s in range(max(first, upto), last + 1) if s not in extra]
+
     def to_json(self) -> dict[str, Any]:
         return {str(b): [u, sorted(self.extra.get(b, ()))] for b, u in self.upto.items()}
 
@@ -426,6 +439,23 @@ class FusionCounters:
     rejected: int = 0
     summaries: int = 0
     alignments: int = 0
+    resend_requests: int = 0
+    profiles_missed: int = 0  # missing from a finished sweep when first checked
+    profiles_lost: int = 0  # still missing after every resend request
+
+
+#: finished sweeps waiting to be checked for missing Profiles, at most
+MAX_SWEEP_CHECKS = 1000
+
+
+@dataclass
+class _SweepCheck:
+    robot_id: str
+    boot_id: int
+    first_seq: int
+    last_seq: int
+    since: float  # monotonic time the SweepDone arrived
+    attempts: int = 0
 
 
 #: layout version of ``state.json``
@@ -448,6 +478,7 @@ class Fuser:
         self._align_lock = threading.Lock()
         self._aligned_tag: tuple[int, ...] = ()
         self._swept = False
+        self._sweep_checks: list[_SweepCheck] = []
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
@@ -529,6 +560,44 @@ class Fuser:
             tr.sweeps += 1
             self.align_wanted = True
             self._swept = True
+            if done.profiles > 0:
+                self._sweep_checks.append(_SweepCheck(done.robot_id, done.boot_id, done.first_seq, done.last_seq,
+                                                      time.monotonic()))
+
+    def missing_profiles(self, now: float | None = None) -> list[tuple[str, int, list[int]]]:
+        """Profiles of finished sweeps not received: (robot, boot, seqs) to ask the robots for again.
+
+        A sweep is checked ``resend_after_s`` after its SweepDone arrived (its last Profiles may
+        still be on the way) and then every ``resend_after_s``, at most ``resend_attempts`` times;
+        what is still missing after that is counted in ``counters.profiles_lost`` and logged.
+        Complete sweeps are forgotten. ``now`` is ``time.monotonic()`` by default.
+        """
+        s = self.settings
+        now = time.monotonic() if now is None else now
+        out: list[tuple[str, int, list[int]]] = []
+        keep: list[_SweepCheck] = []
+        with self._lock:
+            for chk in self._sweep_checks:
+                if now - chk.since < s.resend_after_s * (chk.attempts + 1):
+                    keep.append(chk)
+                    continue
+                tr = self.robots.get(chk.robot_id)
+                gone = tr.seqs.missing(chk.boot_id, chk.first_seq, chk.last_seq) if tr is not None else []
+                if not gone:
+                    continue
+                if chk.attempts == 0:
+                    self.counters.profiles_missed += len(gone)
+                if chk.attempts >= s.resend_attempts:
+                    self.counters.profiles_lost += len(gone)
+                    log.error("robot %s boot %x: %d profiles of a finished sweep never arrived (seqs %s)",
+                              chk.robot_id, chk.boot_id, len(gone), keys.format_seqs(gone))
+                    continue
+                chk.attempts += 1
+                self.counters.resend_requests += 1
+                out.append((chk.robot_id, chk.boot_id, gone))
+                keep.append(chk)
+            self._sweep_checks = keep[-MAX_SWEEP_CHECKS:]
+        return out
 
     def set_alive(self, robot_id: str, alive: bool) -> None:
         """Record a robot's presence (liveliness); unknown robots are remembered when they publish."""

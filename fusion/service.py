@@ -272,7 +272,8 @@ class FusionService:
             session.declare_queryable(keys.fusion_key(fleet, "cloud"), self._on_cloud_query),
             session.declare_queryable(export_key(fleet), self._on_export_query),
         ]
-        self._threads = [threading.Thread(target=self._status_loop, name="fusion-status", daemon=True)]
+        self._threads = [threading.Thread(target=self._status_loop, name="fusion-status", daemon=True),
+                         threading.Thread(target=self._resend_loop, name="fusion-resend", daemon=True)]
         if state_dir is not None:
             self._threads.append(threading.Thread(target=self._checkpoint_loop, name="fusion-checkpoint",
                                                   daemon=True))
@@ -321,6 +322,32 @@ class FusionService:
                 self._status_pub.put(encode(self.status()))
             except Exception as exc:
                 log.warning("status not published: %s", exc)
+
+    def _resend_loop(self) -> None:
+        """Ask robots again for the Profiles of finished sweeps that never arrived."""
+        period = max(0.05, min(1.0, self.settings.resend_after_s / 2))
+        while not self._stop.wait(period):
+            for robot, boot, seqs in self.fuser.missing_profiles():
+                self.request_resend(robot, boot, seqs)
+
+    def request_resend(self, robot: str, boot: int, seqs: list[int], timeout_s: float = 5.0) -> dict[str, Any] | None:
+        """Ask ``robot`` (``cmd/resend``) to publish ``seqs`` of ``boot`` again; its reply, or None."""
+        selector = f"{keys.cmd_key(self.settings.fleet, robot, 'resend')}?boot={boot};seqs={keys.format_seqs(seqs)}"
+        log.warning("robot %s boot %x: %d profiles of a finished sweep missing (seqs %s): asking again",
+                    robot, boot, len(seqs), keys.format_seqs(seqs))
+        try:
+            for reply in self.session.get(selector, timeout=timeout_s):
+                if reply.ok is None:
+                    log.warning("robot %s refused to resend: %s", robot,
+                                reply.err.payload.to_bytes().decode(errors="replace"))
+                    return None
+                answer = dict(json.loads(reply.ok.payload.to_bytes()))
+                if answer.get("missing"):
+                    log.warning("robot %s no longer holds seqs %s", robot, answer["missing"])
+                return answer
+        except Exception as exc:  # a closing session, a malformed reply
+            log.warning("resend request to %s failed: %s", robot, exc)
+        return None
 
     def _checkpoint_loop(self) -> None:
         assert self.state_dir is not None

@@ -19,6 +19,7 @@ starting with a letter or digit, so no name can smuggle a wildcard (``*``, ``**`
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Final, Literal
 
@@ -188,3 +189,44 @@ def parse_key(key: object) -> KeyParts:
         if topic in ROBOT_TOPICS and len(chunks) == 5:
             return KeyParts(fleet=fleet, kind="robot", topic=topic, robot=robot)
     raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot/<robot>/<one of {ROBOT_TOPICS} or cmd/...>', got {text!r}")
+
+
+#: most sequence numbers one ``seqs`` selector parameter may name
+MAX_SEQS = 100_000
+
+
+def format_seqs(seqs: Iterable[int]) -> str:
+    """Sequence numbers as ranges for a selector parameter: ``[1, 2, 3, 7]`` → ``"1-3,7"``."""
+    out: list[str] = []
+    run: list[int] = []
+    for s in sorted(set(int(x) for x in seqs)):
+        if run and s == run[-1] + 1:
+            run.append(s)
+            continue
+        if run:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+        run = [s]
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ",".join(out)
+
+
+def parse_seqs(text: str) -> list[int]:
+    """Inverse of :func:`format_seqs`; ``ValueError`` naming what is wrong (negative, reversed, too many)."""
+    seqs: set[int] = set()
+    for part in (p.strip() for p in str(text).split(",")):
+        if not part:
+            continue
+        lo_s, sep, hi_s = part.partition("-")
+        try:
+            lo, hi = int(lo_s), int(hi_s) if sep else int(lo_s)
+        except ValueError:
+            raise ValueError(f"seqs: expected numbers or ranges like 3-7, got {part!r}") from None
+        if lo < 0 or hi < lo:
+            raise ValueError(f"seqs: expected 0 <= first <= last, got {part!r}")
+        if len(seqs) + hi - lo + 1 > MAX_SEQS:
+            raise ValueError(f"seqs: at most {MAX_SEQS} sequence numbers at once")
+        seqs.update(range(lo, hi + 1))
+    if not seqs:
+        raise ValueError("seqs: expected at least one sequence number, e.g. seqs=3-7,9")
+    return sorted(seqs)

@@ -318,10 +318,24 @@ def test_command_queryables_answer_over_zenoh(rig_factory: Callable[..., Rig], c
         assert not ok and "joint angle" in r["error"]
         ok, r = _get(client, "selfdestruct")
         assert not ok and "unknown command" in r["error"]
+        # the fusion service's resend: the kept profiles go out again, equal to the first time
+        n = len(c.profiles)
+        first = {p.seq: p for p in c.profiles}
+        ok, r = _get(client, "resend", f"boot={rig.agent.boot_id};seqs=1-2,999")
+        assert ok and r["resent"] == 2 and r["missing"] == "999"
+        assert wait_until(lambda: len(c.profiles) == n + 2)
+        again = c.profiles[n:]
+        assert [p.seq for p in again] == [1, 2]
+        assert all(np.array_equal(p.points, first[p.seq].points) and p.boot_id == rig.agent.boot_id for p in again)
+        ok, r = _get(client, "resend", f"boot={rig.agent.boot_id + 1};seqs=1")
+        assert not ok and "not this run's" in r["error"]
+        ok, r = _get(client, "resend", "seqs=3-1")
+        assert not ok and "first <= last" in r["error"]
     finally:
         rig.agent.stop()
         runner.join(10)
-    assert [p.seq for p in c.profiles] == list(range(len(c.profiles)))
+    seqs = [p.seq for p in c.profiles]
+    assert seqs[:-2] == list(range(len(seqs) - 2)) and seqs[-2:] == [1, 2]
 
 
 # ----------------------------------------------------------------------------- benchmark

@@ -95,6 +95,22 @@ def test_outbox_spools_while_nobody_listens_then_sends_in_order(tmp_path: Path) 
         box.close()
 
 
+def test_outbox_resends_the_kept_messages_in_order(tmp_path: Path) -> None:
+    sent: list[tuple[str, bytes]] = []
+    box = Outbox(lambda k, p: sent.append((k, p)), lambda: True, Spool(tmp_path / "o"), keep=5)
+    try:
+        for seq in range(8):
+            box.send("k", seq.to_bytes(2, "little"), tag=seq)
+        box.send("done", b"sweep")  # untagged: not kept
+        del sent[:]
+        resent, missing = box.resend([7, 1, 4, 3, 4])
+        assert resent == [3, 4, 7] and missing == [1]  # only the last 5 are kept
+        assert [int.from_bytes(p, "little") for _, p in sent] == [3, 4, 7] and box.resent == 3
+        assert box.resend([99]) == ([], [99])
+    finally:
+        box.close()
+
+
 def test_calibration_file_refines_the_scan_head(tmp_path: Path) -> None:
     """--calibration: the calibrated camera, laser plane, joint zero and hinge are what the agent uses."""
     from triscan.agent.calibration import Calibration, load_calibration, save_calibration

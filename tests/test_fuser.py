@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -218,3 +219,30 @@ def test_merge_voxels_weights_centroids_by_count() -> None:
     assert len(c) == 2
     assert np.allclose(c[0], [0.00325, 0.001, 0.001]) and n[0] == 4 and m[0] == 3
     assert n[1] == 1 and m[1] == 2
+
+
+def test_missing_profiles_of_a_finished_sweep_are_asked_for_then_counted_lost(sweeps: list[SweepOf]) -> None:
+    f = Fuser(FusionSettings(align=False, resend_after_s=1.0, resend_attempts=2))
+    sw = sweeps[0]
+    lost = {5, 6, 20}
+    for p in sw.profiles:
+        if p.seq not in lost:
+            f.ingest(p)
+    assert sw.done is not None
+    f.end_sweep(sw.done)
+    t0 = time.monotonic()
+    assert f.missing_profiles(t0 + 0.5) == []  # its last profiles may still be on the way
+    rid, boot = sw.robot.robot_id, sw.robot.boot_id
+    assert f.missing_profiles(t0 + 1.1) == [(rid, boot, [5, 6, 20])]
+    assert f.missing_profiles(t0 + 1.5) == []  # not asked again before another resend_after_s
+    f.ingest(next(p for p in sw.profiles if p.seq == 5))  # one comes back
+    assert f.missing_profiles(t0 + 2.1) == [(rid, boot, [6, 20])]
+    assert f.counters.profiles_missed == 3 and f.counters.resend_requests == 2
+    assert f.missing_profiles(t0 + 3.1) == [] and f.counters.profiles_lost == 2  # after 2 requests: lost
+    assert f.missing_profiles(t0 + 10.0) == []  # and forgotten
+
+
+def test_a_complete_sweep_is_not_asked_for(sweeps: list[SweepOf]) -> None:
+    f = _fuse(sweeps, align=False)
+    assert f.missing_profiles(time.monotonic() + 100.0) == []
+    assert f.counters.profiles_missed == f.counters.resend_requests == 0

@@ -247,6 +247,46 @@ def test_export_query_error_is_a_reply_not_a_crash(live: Live, tmp_path: Path) -
     assert live.service.fuser.counters.profiles == live.n_profiles
 
 
+def test_profiles_lost_on_the_way_are_asked_for_and_arrive(tmp_path: Path) -> None:
+    # a robot whose sweep lost three profiles on the way (what Zenoh's matching status can let
+    # happen while a subscriber closes): the service sees the gap from the SweepDone, asks the
+    # robot's cmd/resend for exactly those, and the map ends up complete
+    rng = np.random.default_rng(5)
+    sw = sweep(SCENE, SyntheticRobot("r7", 0.0, 0.0, 0.0, boot_id=77), rng, SCAN)
+    withheld = {3, 4, 17}
+    asked: list[str] = []
+    ep = local_endpoint()
+    settings = FusionSettings(fleet=FLEET, align=False, resend_after_s=0.3)
+    with open_session(router_config([ep])) as router:
+        service = FusionService(Fuser(settings), router, settings)
+        client = Client(ep)
+        try:
+            def on_resend(query: Any) -> None:  # the robot's side of cmd/resend
+                params = dict(query.parameters)
+                asked.append(str(params["seqs"]))
+                assert int(params["boot"]) == 77
+                for p in sw.profiles:
+                    if p.seq in keys.parse_seqs(str(params["seqs"])):
+                        client.put(keys.profile_key(FLEET, "r7"), encode(p))
+                query.reply(query.key_expr, json.dumps({"resent": 3, "missing": ""}))
+
+            client.session.declare_queryable(keys.cmd_key(FLEET, "r7", "resend"), on_resend)
+            for p in sw.profiles:
+                if p.seq not in withheld:
+                    client.put(keys.profile_key(FLEET, "r7"), encode(p))
+            assert sw.done is not None
+            client.put(keys.sweep_key(FLEET, "r7"), encode(sw.done))
+            fuser = service.fuser
+            assert _wait(lambda: fuser.counters.profiles == len(sw.profiles), 30.0), fuser.counters
+            assert asked == ["3-4,17"]
+            assert fuser.counters.profiles_missed == 3 and fuser.counters.resend_requests == 1
+            time.sleep(1.0)  # nothing more is asked for, nothing is counted lost
+            assert asked == ["3-4,17"] and fuser.counters.profiles_lost == 0
+        finally:
+            client.close()
+            service.close()
+
+
 # ----------------------------------------------------------------------------- the CLI as a process
 
 

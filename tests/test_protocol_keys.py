@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from triscan.protocol import KeyExprError, KeyParts, keys
@@ -72,3 +73,19 @@ def test_builders_and_parser_agree() -> None:
         assert (parts.fleet, parts.robot, parts.topic) == ("lab", "r7", topic)
     for topic in keys.FUSION_TOPICS:
         assert keys.parse_key(keys.fusion_key("lab", topic)).topic == topic
+
+
+def test_seqs_round_trip_as_ranges() -> None:
+    assert keys.format_seqs([7, 1, 2, 3, 3, 9, 10]) == "1-3,7,9-10"
+    assert keys.parse_seqs("1-3,7,9-10") == [1, 2, 3, 7, 9, 10]
+    assert keys.parse_seqs(" 4 ") == [4]
+    seqs = sorted({int(x) for x in np.random.default_rng(2).integers(0, 500, 120)})
+    assert keys.parse_seqs(keys.format_seqs(seqs)) == seqs
+
+
+@pytest.mark.parametrize(("text", "match"), [("", "at least one"), ("5-3", "first <= last"),
+                                             ("-2", "numbers or ranges"), ("a-b", "numbers or ranges"),
+                                             ("0-100000", "at most")])
+def test_bad_seqs_are_named(text: str, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        keys.parse_seqs(text)
