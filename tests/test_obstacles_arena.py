@@ -117,9 +117,10 @@ def test_gateway(arena: tuple[list[Obstacle], object]) -> None:
 
 
 def test_trench(arena: tuple[list[Obstacle], object]) -> None:
-    # the west pair looks along the trench: its far part is measured, the part nearest the
-    # robots (inside D_min of their cameras) is not seen, so the trench is found shorter and
-    # off its true centre, inside its true footprint
+    # the west pair looks along the trench from either side of its axis (y = +-60 mm): a 58 deg
+    # laser fan reaches the far wall (90 mm across) only from 160 mm ahead, so the trench's near
+    # part shows no wall going down; it is found shorter and off its true centre, inside its
+    # true footprint
     obs, scene = arena
     x, y, size = _object(scene, "trench")
     width, length, depth = scene.truth["trench_mm"]  # type: ignore[attr-defined]
