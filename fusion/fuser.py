@@ -376,6 +376,13 @@ class SeqTracker:
         self.upto[boot] = upto
         return False
 
+    def highest(self, boot: int) -> int | None:
+        """The highest sequence number of ``boot`` seen, or None for a boot not seen yet."""
+        if boot not in self.upto and not self.extra.get(boot):
+            return None
+        extra = self.extra.get(boot)
+        return max(self.upto.get(boot, 0) - 1, max(extra) if extra else -1)
+
     def missing(self, boot: int, first: int, last: int) -> list[int]:
         """The sequence numbers in ``first..last`` of ``boot`` not seen (without recording any)."""
         upto = self.upto.get(boot, 0)
@@ -444,7 +451,7 @@ class FusionCounters:
     profiles_lost: int = 0  # still missing after every resend request
 
 
-#: finished sweeps waiting to be checked for missing Profiles, at most
+#: ranges of sequence numbers (finished sweeps, jumps) waiting to be checked for missing Profiles, at most
 MAX_SWEEP_CHECKS = 1000
 
 
@@ -529,9 +536,14 @@ class Fuser:
             except ValueError as exc:
                 self._reject(f"profile {profile.robot_id}/{profile.seq}", exc)
                 return False
+            top = tr.seqs.highest(profile.boot_id)
             if tr.seqs.seen(profile.boot_id, profile.seq):
                 self.counters.duplicates += 1
                 return False
+            if top is not None and profile.seq > top + 1:
+                # a robot's Profiles arrive in order: a jump is a loss (or a restart of this
+                # service from a checkpoint older than what the robot sent): ask for the gap
+                self._add_check(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
             pts = apply(profile.pose.to_matrix(), profile.points)
             if len(pts):
                 try:
@@ -561,14 +573,29 @@ class Fuser:
             self.align_wanted = True
             self._swept = True
             if done.profiles > 0:
-                self._sweep_checks.append(_SweepCheck(done.robot_id, done.boot_id, done.first_seq, done.last_seq,
-                                                      time.monotonic()))
+                self._add_check(done.robot_id, done.boot_id, done.first_seq, done.last_seq)
+
+    def _add_check(self, robot_id: str, boot_id: int, first: int, last: int) -> None:
+        """Schedule ``first..last`` of a robot's boot for a check, merged with the ranges it overlaps."""
+        new = _SweepCheck(robot_id, boot_id, first, last, time.monotonic())
+        keep: list[_SweepCheck] = []
+        for chk in self._sweep_checks:
+            if (chk.robot_id, chk.boot_id) == (robot_id, boot_id) and chk.first_seq <= new.last_seq + 1 \
+                    and new.first_seq <= chk.last_seq + 1:
+                new = _SweepCheck(robot_id, boot_id, min(chk.first_seq, new.first_seq),
+                                  max(chk.last_seq, new.last_seq), min(chk.since, new.since), chk.attempts)
+            else:
+                keep.append(chk)
+        keep.append(new)
+        self._sweep_checks = keep[-MAX_SWEEP_CHECKS:]
 
     def missing_profiles(self, now: float | None = None) -> list[tuple[str, int, list[int]]]:
-        """Profiles of finished sweeps not received: (robot, boot, seqs) to ask the robots for again.
+        """Profiles known to be missing: (robot, boot, seqs) to ask the robots for again.
 
-        A sweep is checked ``resend_after_s`` after its SweepDone arrived (its last Profiles may
-        still be on the way) and then every ``resend_after_s``, at most ``resend_attempts`` times;
+        Known from a SweepDone (its sweep's range of sequence numbers) and from a jump in a
+        robot's sequence numbers (they arrive in order). A range is checked ``resend_after_s``
+        after it became known (its last Profiles may still be on the way) and then every
+        ``resend_after_s``, at most ``resend_attempts`` times;
         what is still missing after that is counted in ``counters.profiles_lost`` and logged.
         Complete sweeps are forgotten. ``now`` is ``time.monotonic()`` by default.
         """
@@ -589,7 +616,7 @@ class Fuser:
                     self.counters.profiles_missed += len(gone)
                 if chk.attempts >= s.resend_attempts:
                     self.counters.profiles_lost += len(gone)
-                    log.error("robot %s boot %x: %d profiles of a finished sweep never arrived (seqs %s)",
+                    log.error("robot %s boot %x: %d profiles never arrived (seqs %s)",
                               chk.robot_id, chk.boot_id, len(gone), keys.format_seqs(gone))
                     continue
                 chk.attempts += 1

@@ -333,7 +333,7 @@ class FusionService:
     def request_resend(self, robot: str, boot: int, seqs: list[int], timeout_s: float = 5.0) -> dict[str, Any] | None:
         """Ask ``robot`` (``cmd/resend``) to publish ``seqs`` of ``boot`` again; its reply, or None."""
         selector = f"{keys.cmd_key(self.settings.fleet, robot, 'resend')}?boot={boot};seqs={keys.format_seqs(seqs)}"
-        log.warning("robot %s boot %x: %d profiles of a finished sweep missing (seqs %s): asking again",
+        log.warning("robot %s boot %x: %d profiles missing (seqs %s): asking again",
                     robot, boot, len(seqs), keys.format_seqs(seqs))
         try:
             for reply in self.session.get(selector, timeout=timeout_s):

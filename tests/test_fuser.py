@@ -246,3 +246,18 @@ def test_a_complete_sweep_is_not_asked_for(sweeps: list[SweepOf]) -> None:
     f = _fuse(sweeps, align=False)
     assert f.missing_profiles(time.monotonic() + 100.0) == []
     assert f.counters.profiles_missed == f.counters.resend_requests == 0
+
+
+def test_a_jump_in_sequence_numbers_is_asked_for_too(sweeps: list[SweepOf]) -> None:
+    # a service restarted from an older checkpoint sees the robot's next Profile skip ahead
+    f = Fuser(FusionSettings(align=False, resend_after_s=1.0))
+    profiles = sweeps[0].profiles
+    for p in profiles[:5]:
+        f.ingest(p)
+    f.ingest(profiles[9])
+    t0 = time.monotonic()
+    rid, boot = sweeps[0].robot.robot_id, sweeps[0].robot.boot_id
+    assert f.missing_profiles(t0 + 1.1) == [(rid, boot, [5, 6, 7, 8])]
+    for p in profiles[5:9]:  # the robot resent them
+        f.ingest(p)
+    assert f.missing_profiles(t0 + 10.0) == [] and f.counters.profiles_lost == 0
