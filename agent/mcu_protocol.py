@@ -426,9 +426,13 @@ def _f32(name: str, value: float) -> float:
     value = float(value)
     if not math.isfinite(value):
         raise ValueError(f"expected a finite {name}, got {value}")
-    if abs(value) > 3.4e38:
-        raise ValueError(f"expected {name} within float32 range, got {value}")
+    if abs(value) > _F32_MAX:
+        raise ValueError(f"expected {name} within float32 range (|x| <= {_F32_MAX:.7g}), got {value}")
     return value
+
+
+#: the largest finite float32, 3.4028235e38 (not 3.4e38: that refused the top of the range)
+_F32_MAX: float = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 
 
 def _check_len(frame: Frame, size: int, what: str) -> None:

@@ -210,7 +210,8 @@ def cross_step(
             1, True, f"step {_mm(h)} <= single-robot step h_solo {_mm(s.solo_step_m)}: one robot",
             top_depth_known=known, cantilever_m=lc,
         )
-    n_up = _ceil((h + s.step_clearance_m) / L)
+    # above h_solo at least one robot is lifted, however little (h + c)/L rounds up to
+    n_up = max(1, _ceil((h + s.step_clearance_m) / L))
     n_tip = _ceil(math.sqrt(s.safety) * n_up)
     n_trac = _ceil(n_up / s.friction)
     n_b = max(n_tip, n_trac)

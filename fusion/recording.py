@@ -23,6 +23,7 @@ import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from triscan.protocol.errors import TriscanError
 
@@ -230,7 +231,7 @@ def iter_recording(
     FileNotFoundError
         If there is no such file.
     """
-    from mcap.records import Channel, Chunk, Footer, Message
+    from mcap.records import Channel, Chunk, DataEnd, Footer, Message
     from mcap.stream_reader import StreamReader, breakup_chunk
 
     path = Path(path)
@@ -238,11 +239,16 @@ def iter_recording(
     topics: dict[int, str] = {}
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
+        # the stream reader skips records of unknown type, as MCAP allows; in our own files
+        # there are none, so one is a damaged opcode, and what it held must not silently vanish
+        unknown = _first_unknown_record(f, size)
+        f.seek(0)
         good_end = 0
         reader = StreamReader(f, validate_crcs=True, emit_chunks=True,
                               record_size_limit=MAX_RECORD_BYTES)
         records = reader.records
         footer = False
+        data_ended = False
         while True:
             try:
                 record = next(records)
@@ -257,13 +263,24 @@ def iter_recording(
                 log.warning("recording %s: %s at byte offset %d; replaying the %d messages before",
                             path, reason, good_end, count)
                 return
+            if unknown is not None and f.tell() > unknown[0]:
+                reason = f"unknown record type {unknown[1]:#04x} (a damaged opcode?)"
+                if strict:
+                    raise RecordingError(path, unknown[0], count, reason)
+                log.warning("recording %s: %s at byte offset %d; replaying the %d messages before",
+                            path, reason, unknown[0], count)
+                return
             for rec in inner:
                 if isinstance(rec, Channel):
                     topics[rec.id] = rec.topic
+                elif isinstance(rec, DataEnd):
+                    data_ended = True
                 elif isinstance(rec, Message):
                     topic = topics.get(rec.channel_id)
-                    if topic is None:
-                        reason = f"message on unknown channel {rec.channel_id}"
+                    if topic is None or data_ended:
+                        # (the summary section holds no messages: one there is a damaged opcode)
+                        reason = (f"message on unknown channel {rec.channel_id}" if topic is None
+                                  else "a message after the data section (a damaged opcode?)")
                         if strict:
                             raise RecordingError(path, good_end, count, reason)
                         log.warning("recording %s: %s at byte offset %d", path, reason, good_end)
@@ -275,6 +292,40 @@ def iter_recording(
             good_end = f.tell()
     if not footer:  # pragma: no cover - the stream reader raises before this
         raise RecordingError(path, good_end, count, "no footer")
+
+
+def _first_unknown_record(f: Any, size: int) -> tuple[int, int] | None:
+    """(offset, opcode) of the first record in the data section of a type :class:`Recorder` never
+    writes there, in a file it wrote (its header names our profile); None otherwise.
+
+    Walks the record headers only (opcode u8, length u64), from the magic to DATA_END.
+    """
+    import struct
+
+    from mcap.opcode import Opcode
+
+    # what our data section holds; anything else before DATA_END is a damaged opcode
+    # (messages, channels and schemas only ever inside chunks, which carry a CRC)
+    known = {int(op) for op in (Opcode.HEADER, Opcode.CHUNK, Opcode.MESSAGE_INDEX, Opcode.DATA_END)}
+    f.seek(8)
+    head = f.read(9)
+    if len(head) < 9 or head[0] != int(Opcode.HEADER):
+        return None
+    (length,) = struct.unpack_from("<Q", head, 1)
+    body = f.read(min(length, 1 << 16))
+    if MCAP_PROFILE.encode() not in body[:4 + len(MCAP_PROFILE)]:
+        return None  # another writer's file: private record types are its right
+    offset = 8 + 9 + length
+    while offset + 9 <= size:
+        f.seek(offset)
+        head = f.read(9)
+        if head[0] not in known:
+            return offset, head[0]
+        if head[0] == int(Opcode.DATA_END):
+            return None
+        (length,) = struct.unpack_from("<Q", head, 1)
+        offset += 9 + length
+    return None
 
 
 def _damage_reason(exc: Exception, fd: int, offset: int, size: int) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from triscan.fusion.crossing import (
@@ -94,7 +94,15 @@ def test_known_shallow_top_is_infeasible_and_deep_top_feasible() -> None:
 # -- properties -------------------------------------------------------------------------------
 
 
+def _n_up(h: float, s: CrossingSettings) -> int:
+    """CROSSING.md's n_up = ceil((h + c)/L), computed apart: at least 1 above h_solo (the model's
+    ceil forgives 1e-9 of float noise, which must not round a tiny step down to no robot)."""
+    return max(1, math.ceil((h + s.step_clearance_m) / s.cube_m - 1e-9))
+
+
 @given(settings_st, lengths, lengths)
+@example(CrossingSettings(cube_m=0.125, solo_step_m=0.0, moment_limit_nm=1.0, friction=1.0, safety=1.0,
+                          step_clearance_m=0.0), 0.0, 1.3e-49)  # a step just above h_solo lifts one robot
 def test_step_monotone(s: CrossingSettings, h1: float, h2: float) -> None:
     lo, hi = sorted((h1, h2))
     a, b = cross_step(lo, None, s), cross_step(hi, None, s)
@@ -135,7 +143,7 @@ def test_step_infeasible_exactly_where_overhang_exceeds_cantilever(
     if h <= s.solo_step_m:
         assert r.feasible
         return
-    n_up = math.ceil((h + s.step_clearance_m) / s.cube_m - 1e-9)
+    n_up = _n_up(h, s)
     assert r.feasible is (n_up * s.cube_m <= s.cantilever_m)
     assert r.overhang_m == pytest.approx(n_up * s.cube_m)
 
@@ -148,7 +156,7 @@ def test_step_infeasible_exactly_where_known_top_too_shallow(
     if not unknown.feasible or h <= s.solo_step_m:
         assert known.feasible is unknown.feasible
         return
-    n_up = math.ceil((h + s.step_clearance_m) / s.cube_m - 1e-9)
+    n_up = _n_up(h, s)
     assert unknown.robots_needed is not None
     n_b = unknown.robots_needed - n_up
     assert known.feasible is (depth >= n_b * s.cube_m - 1e-9)
@@ -185,7 +193,7 @@ def test_step_with_unit_safety_and_grip_counterweight_equals_lifted(
     s1 = CrossingSettings(**{**s.__dict__, "safety": 1.0, "friction": mu})
     r = cross_step(h, None, s1)
     if r.feasible and h > s1.solo_step_m:
-        n_up = math.ceil((h + s1.step_clearance_m) / s1.cube_m - 1e-9)
+        n_up = _n_up(h, s1)
         assert r.robots_needed == 2 * n_up
 
 

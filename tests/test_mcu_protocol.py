@@ -7,7 +7,7 @@ import math
 import struct
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from triscan.agent import mcu_protocol as mp
@@ -176,6 +176,7 @@ commands = st.one_of(
 
 
 @given(commands, st.integers(0, mp.SEQ_MODULO - 1))
+@example(mp.Drive(3.4000001549684603e38, 3.4028234663852886e38), 0)  # float32 values at the top of the range
 def test_command_round_trip(command: mp.Command, seq: int) -> None:
     (frame,) = feed_all([mp.encode_command(command, seq)])[0]
     assert frame.seq == seq and frame.msg_type == command.msg_type

@@ -249,3 +249,29 @@ def test_fuzzed_bytes_never_yield_wrong_messages(small_recording, tmp_path, data
         assert exc.messages_read == len(got)
         assert 0 <= exc.offset <= len(buf)
     assert got == msgs[: len(got)]
+
+
+def test_a_damaged_record_type_never_drops_or_invents_messages(small_recording, tmp_path):
+    """Every top-level record's opcode flipped: an unknown type is not skipped in silence (what
+    the chunk held would vanish) and no record turns into a message."""
+    import struct
+
+    msgs, good = small_recording
+    heads, off = [], 8
+    while off + 9 <= len(good) - 8:
+        heads.append(off)
+        off += 9 + struct.unpack_from("<Q", good, off + 1)[0]
+    assert len(heads) > 20
+    path = tmp_path / "op.mcap"
+    for at in heads:
+        for flip in (0x01, 0x02, 0x04, 0x0F, 0xF0, 0xFF):
+            buf = bytearray(good)
+            buf[at] ^= flip
+            path.write_bytes(bytes(buf))
+            got = []
+            try:
+                for item in iter_recording(path):
+                    got.append(item)
+            except RecordingError as exc:
+                assert exc.messages_read == len(got)
+            assert got == msgs[: len(got)], (at, flip)
