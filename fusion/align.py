@@ -28,6 +28,7 @@ legacy ``estimate_normals``); everything else is numpy.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -413,7 +414,7 @@ class FleetAlignSettings:
     max_dist_m: tuple[float, ...] = (0.05, 0.010)
     iterations: int = 30
     prior_xy_m: float = 0.01
-    prior_yaw_rad: float = np.radians(1.0)
+    prior_yaw_rad: float = math.radians(1.0)
     noise_m: float = 0.001
     min_correspondences: int = 50
     normal_neighbours: int = 12

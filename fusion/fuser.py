@@ -194,9 +194,9 @@ class FusionSettings:
     align_max_shift_m: float = 0.025
     align_max_yaw_rad: float = math.radians(3.0)
     align_max_rmse_m: float = 0.004
-    align_min_overlap: int = 50
-    align_prior_xy_m: float = 0.01
-    align_prior_yaw_rad: float = math.radians(1.0)
+    align_min_overlap: int = FleetAlignSettings.min_correspondences
+    align_prior_xy_m: float = FleetAlignSettings.prior_xy_m
+    align_prior_yaw_rad: float = FleetAlignSettings.prior_yaw_rad
     align_min_period_s: float = 5.0
     resend_after_s: float = 1.0
     resend_attempts: int = 3

@@ -241,14 +241,20 @@ def test_fuzzed_bytes_never_yield_wrong_messages(small_recording, tmp_path, data
         buf[at] ^= data.draw(st.integers(1, 255))
     path = tmp_path / "fuzz.mcap"
     path.write_bytes(bytes(buf))
+    got = _read_what_can_be_read(path)
+    assert got == msgs[: len(got)]
+
+
+def _read_what_can_be_read(path):
+    """The messages a damaged recording yields before its RecordingError (which must agree)."""
     got = []
     try:
         for item in iter_recording(path):
             got.append(item)
     except RecordingError as exc:
         assert exc.messages_read == len(got)
-        assert 0 <= exc.offset <= len(buf)
-    assert got == msgs[: len(got)]
+        assert 0 <= exc.offset <= path.stat().st_size
+    return got
 
 
 def test_a_damaged_record_type_never_drops_or_invents_messages(small_recording, tmp_path):
@@ -268,10 +274,5 @@ def test_a_damaged_record_type_never_drops_or_invents_messages(small_recording, 
             buf = bytearray(good)
             buf[at] ^= flip
             path.write_bytes(bytes(buf))
-            got = []
-            try:
-                for item in iter_recording(path):
-                    got.append(item)
-            except RecordingError as exc:
-                assert exc.messages_read == len(got)
+            got = _read_what_can_be_read(path)
             assert got == msgs[: len(got)], (at, flip)
