@@ -305,8 +305,10 @@ def _first_unknown_record(f: Any, size: int) -> tuple[int, int] | None:
     from mcap.opcode import Opcode
 
     # what our data section holds; anything else before DATA_END is a damaged opcode
-    # (messages, channels and schemas only ever inside chunks, which carry a CRC)
-    known = {int(op) for op in (Opcode.HEADER, Opcode.CHUNK, Opcode.MESSAGE_INDEX, Opcode.DATA_END)}
+    # (messages, channels and schemas only ever inside chunks, which carry a CRC; the metadata
+    # the service records, e.g. its fleet, stands on its own)
+    known = {int(op) for op in (Opcode.HEADER, Opcode.METADATA, Opcode.CHUNK, Opcode.MESSAGE_INDEX,
+                                Opcode.DATA_END)}
     f.seek(8)
     head = f.read(9)
     if len(head) < 9 or head[0] != int(Opcode.HEADER):

@@ -59,6 +59,7 @@ def test_mcap_library_reads_our_files(tmp_path):
         assert got == msgs
         assert [m.metadata for m in reader.iter_metadata()] == [{"fleet": "test"}]
         assert reader.get_header().profile == "triscan"
+    assert list(iter_recording(path)) == msgs  # and our own reader, metadata record and all
 
 
 def test_empty_recording(tmp_path):
@@ -225,7 +226,7 @@ def test_fsync_option(tmp_path):
 def small_recording(tmp_path_factory):
     msgs = messages(60, seed=5)
     path = tmp_path_factory.mktemp("rec") / "small.mcap"
-    record(path, msgs, chunk_size=2 * 1024)
+    record(path, msgs, chunk_size=2 * 1024, metadata={"fleet": "test"})  # as the service records
     return msgs, path.read_bytes()
 
 
