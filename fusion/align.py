@@ -534,7 +534,8 @@ def align_fleet(
     geo: dict[str, npt.NDArray[np.float64]] = {}  # per robot: Σ t·J Jᵀ of its matches (Tukey weights t)
     geo_w: dict[str, float] = {}
     stats: dict[str, list[float]] = {}
-    for max_dist in cfg.max_dist_m:
+    matched_of = {r: np.zeros(len(pts[r]), dtype=bool) for r in usable}
+    for max_dist in cfg.max_dist_m if n_rob else ():
         for _it in range(cfg.iterations):
             iterations += 1
             cur = {r: apply_se2(corr[r], pts[r]) for r in usable}
@@ -573,13 +574,14 @@ def align_fleet(
                     for rid in (a, b):
                         geo[rid] += shape
                         geo_w[rid] += float(tukey.sum())
-                    ia, ib = 3 * idx[a], 3 * idx[b]
+                    ia, ib = slice(3 * idx[a], 3 * idx[a] + 3), slice(3 * idx[b], 3 * idx[b] + 3)
                     # r depends on +δ_b (moves p) and −δ_a (moves q)
-                    for (i1, s1), (i2, s2) in (((ib, 1), (ib, 1)), ((ia, -1), (ia, -1)),
-                                               ((ib, 1), (ia, -1)), ((ia, -1), (ib, 1))):
-                        h[i1:i1 + 3, i2:i2 + 3] += s1 * s2 * blk
-                    g[ib:ib + 3] += jw.T @ r
-                    g[ia:ia + 3] -= jw.T @ r
+                    h[ib, ib] += blk
+                    h[ia, ia] += blk
+                    h[ib, ia] -= blk
+                    h[ia, ib] -= blk
+                    g[ib] += jw.T @ r
+                    g[ia] -= jw.T @ r
                     pair_counts[(a, b)] = int(ok.sum())
                     for rid in (a, b):
                         stats[rid].extend((r[w > 0] ** 2).tolist())
@@ -599,8 +601,6 @@ def align_fleet(
                 e = np.array([moved[0], moved[1], yaw])
                 hp[k:k + 3, k:k + 3] += jp.T @ wp @ jp
                 gp[k:k + 3] += jp.T @ wp @ e
-            if n_rob == 0:
-                break
             step = -np.linalg.solve(h + hp, g + gp)
             # move each robot only in the directions its overlaps constrain (noise in the normals
             # must not steer an unconstrained one)
