@@ -278,10 +278,13 @@ def test_profiles_lost_on_the_way_are_asked_for_and_arrive(tmp_path: Path) -> No
             client.put(keys.sweep_key(FLEET, "r7"), encode(sw.done))
             fuser = service.fuser
             assert _wait(lambda: fuser.counters.profiles == len(sw.profiles), 30.0), fuser.counters
-            assert asked == ["3-4,17"]
-            assert fuser.counters.profiles_missed == 3 and fuser.counters.resend_requests == 1
-            time.sleep(1.0)  # nothing more is asked for, nothing is counted lost
-            assert asked == ["3-4,17"] and fuser.counters.profiles_lost == 0
+            # asked for exactly the gap (again, if the answer took longer than resend_after_s)
+            assert asked[0] == "3-4,17" and all(set(keys.parse_seqs(a)) <= withheld for a in asked)
+            assert fuser.counters.profiles_missed == 3 and fuser.counters.resend_requests >= 1
+            time.sleep(1.0)  # once complete, nothing more is asked for and nothing is counted lost
+            n_asked = len(asked)
+            time.sleep(1.0)
+            assert len(asked) == n_asked and fuser.counters.profiles_lost == 0
         finally:
             client.close()
             service.close()
