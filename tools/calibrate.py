@@ -24,7 +24,7 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -642,6 +642,15 @@ def _write(cal: Calibration, args: argparse.Namespace) -> None:
         log.info("wrote %s (id %s)", args.out, cal.id)
 
 
+def _save_and_plot(args: argparse.Namespace, step: str, cal: Calibration, draw: Callable[[str], None]) -> None:
+    """Write the calibration (``--out``) and the step's residual plot (``--plot``, or beside ``--out``)."""
+    _write(cal, args)
+    plot = _plot_path(args, step)
+    if plot:
+        draw(plot)
+        log.info("residual plot %s", plot)
+
+
 def _plot_path(args: argparse.Namespace, step: str) -> str | None:
     if args.plot:
         return str(args.plot)
@@ -735,12 +744,8 @@ def _run_intrinsics(args: argparse.Namespace) -> int:
     cal = base.updated(camera=fit.camera, intrinsics_method="charuco" if args.charuco else "chessboard",
                        intrinsics_rms_px=fit.rms_px,
                        uncertainty=unc, source=base.source or str(Path(args.images[0]).parent))
-    _write(cal, args)
+    _save_and_plot(args, "intrinsics", cal, lambda path: plot_intrinsics(fit, path))
     summary["id"] = cal.id
-    plot = _plot_path(args, "intrinsics")
-    if plot:
-        plot_intrinsics(fit, plot)
-        log.info("residual plot %s", plot)
     if args.json:
         print(json.dumps(json_safe(summary)))
     else:
@@ -785,12 +790,8 @@ def _run_laser(args: argparse.Namespace) -> int:
             log.info("target at %.0f mm: stripe in %d columns", d, len(uvs[-1]))
         res = laser_step(base, args.method, [d * 1e-3 for d in args.distances_mm], uvs,
                          source=str(Path(args.images[0]).parent))
-    _write(res.calibration, args)
+    _save_and_plot(args, "laser", res.calibration, lambda path: plot_laser(res, path))
     report = _laser_report(res, rig, base)
-    plot = _plot_path(args, "laser")
-    if plot:
-        plot_laser(res, plot)
-        log.info("residual plot %s", plot)
     if args.json:
         print(json.dumps(json_safe(report)))
     else:
@@ -826,12 +827,8 @@ def _run_joint(args: argparse.Namespace) -> int:
         uvs = [stripe_uv(on, off, cfg) for on, off in pairs]
         jf, cal = joint_step(base, [math.radians(q) for q in args.joint_deg], uvs, [w * 1e-3 for w in walls_mm],
                              settings, source=str(Path(args.images[0]).parent))
-    _write(cal, args)
+    _save_and_plot(args, "joint", cal, lambda path: plot_joint(jf, path))
     report = _joint_report(jf, cal, rig)
-    plot = _plot_path(args, "joint")
-    if plot:
-        plot_joint(jf, plot)
-        log.info("residual plot %s", plot)
     if args.json:
         print(json.dumps(json_safe(report)))
     else:
