@@ -4,15 +4,16 @@ Little-endian, versioned, no padding except where stated; ``docs/protocol.md`` g
 layout. Every message starts with a 12-byte header::
 
     offset 0  magic      4 bytes  b"TSCN"
-    offset 4  version    u8       1
+    offset 4  version    u8       2 (encode writes 2; decode reads 1 and 2)
     offset 5  type       u8       1 Profile, 2 SweepDone, 3 RobotStatus, 4 ObstacleSummary,
                                   5 FusionStatus
     offset 6  flags      u16      0 (reserved)
     offset 8  body_len   u32      bytes after the header
 
-A Profile has a fixed 380-byte part (so a C struct can map it) followed by its arrays, which
-:func:`decode` returns as read-only numpy views of the input (zero-copy), then its two strings.
-The other messages are sequences of fields in declaration order (see ``_SCHEMAS``).
+A Profile has a fixed part (440 bytes in version 2, 392 in version 1, header included, so a C
+struct can map it) followed by its arrays, which :func:`decode` returns as read-only numpy views
+of the input (zero-copy), then its two strings. The other messages are sequences of fields in
+a fixed order, one schema per version (see ``_SCHEMAS``).
 
 :func:`decode` raises nothing but :class:`~triscan.protocol.errors.DecodeError`, whose
 ``field`` names the part that was wrong.
@@ -32,8 +33,10 @@ from triscan.protocol.messages import (
     MAX_POINTS,
     SCANNERS,
     AnyMessage,
+    Dimension,
     FusionStatus,
     Message,
+    Need,
     Obstacle,
     ObstacleSummary,
     Profile,
@@ -43,28 +46,44 @@ from triscan.protocol.messages import (
 )
 
 MAGIC: Final = b"TSCN"
-VERSION: Final = 1
+#: the version :func:`encode` writes
+VERSION: Final = 2
+#: the versions :func:`decode` reads
+VERSIONS: Final = (1, 2)
 HEADER: Final = struct.Struct("<4sBBHI")
 HEADER_SIZE: Final = HEADER.size  # 12
 
 # Profile: header + sweep_id, boot_id, seq, capture_time_ns, joint_rad, pose[6]  (bytes 0-95)
 _PROFILE_A: Final = struct.Struct("<4sBBHIIQQQd6d")
-# covariance f64[36] (bytes 96-383), then n_points, scanner, robot_id_len, calibration_id_len,
-# reserved (bytes 384-391)
-_PROFILE_B: Final = struct.Struct("<IBBBB")
+# covariance f64[36] (bytes 96-383); version 2: camera_origin_m, laser_origin_m f64[6] (bytes
+# 384-431), then n_points, scanner, robot_id_len, calibration_id_len, flags (bytes 432-439)
+_PROFILE_B: Final = struct.Struct("<6dIBBBB")
 _COV_OFFSET: Final = _PROFILE_A.size  # 96
-_B_OFFSET: Final = _COV_OFFSET + 36 * 8  # 384
-PROFILE_FIXED_SIZE: Final = _B_OFFSET + _PROFILE_B.size  # 392, points start here (8-aligned)
-#: the whole fixed part in one go (decode): header, scalars, pose, covariance, tail
-_PROFILE_ALL: Final = struct.Struct("<4sBBHIIQQQd6d36dIBBBB")
+_ORIGINS_OFFSET: Final = _COV_OFFSET + 36 * 8  # 384
+_ORIGINS_END: Final = _ORIGINS_OFFSET + 6 * 8  # 432
+#: bytes before the points of a version-2 Profile (header included); 8-aligned
+PROFILE_FIXED_SIZE: Final = _ORIGINS_OFFSET + _PROFILE_B.size  # 440
+#: the same for version 1, which had no origins: n_points... reserved at bytes 384-391
+PROFILE_FIXED_SIZE_V1: Final = 392
+#: bit 0 of a version-2 Profile's flags byte: the ray origins are present
+PROFILE_FLAG_ORIGINS: Final = 0x01
+#: the whole fixed part in one go (decode): header, scalars, pose, covariance, origins, tail
+_PROFILE_ALL: Final = struct.Struct("<4sBBHIIQQQd6d36d6dIBBBB")
+_PROFILE_ALL_V1: Final = struct.Struct("<4sBBHIIQQQd6d36dIBBBB")
+_NO_ORIGINS: Final = bytes(_ORIGINS_END - _ORIGINS_OFFSET)
 _SCANNER_CODE: Final = {name: i for i, name in enumerate(SCANNERS)}
 _F32 = np.dtype("<f4")
 _F64 = np.dtype("<f8")
 
 
-def profile_size(n_points: int, robot_id: str, calibration_id: str = "") -> int:
-    """Encoded size in bytes of a Profile with ``n_points`` points and these strings."""
-    return PROFILE_FIXED_SIZE + 14 * n_points + len(robot_id.encode("utf-8")) + len(calibration_id.encode("utf-8"))
+def profile_size(n_points: int, robot_id: str, calibration_id: str = "", version: int = VERSION) -> int:
+    """Encoded size in bytes of a Profile with ``n_points`` points and these strings.
+
+    ``version`` 2 (what :func:`encode` writes): 440 + 14·N + the two strings' UTF-8 bytes
+    (whether or not the origins are present); version 1: 392 + the same.
+    """
+    fixed = PROFILE_FIXED_SIZE if version == VERSION else PROFILE_FIXED_SIZE_V1
+    return fixed + 14 * n_points + len(robot_id.encode("utf-8")) + len(calibration_id.encode("utf-8"))
 
 
 # ----------------------------------------------------------------------------- Profile
@@ -78,7 +97,11 @@ def _encode_profile(p: Profile) -> bytes:
         p.sweep_id, p.boot_id, p.seq, p.capture_time_ns, p.joint_rad,
         *p.pose.as_tuple(),
     )  # fmt: skip
-    tail = _PROFILE_B.pack(n, _SCANNER_CODE[p.scanner], len(rid), len(cid), 0)
+    camera, laser = p.camera_origin_m, p.laser_origin_m
+    if camera is None or laser is None:
+        tail = _PROFILE_B.pack(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, _SCANNER_CODE[p.scanner], len(rid), len(cid), 0)
+    else:
+        tail = _PROFILE_B.pack(*camera, *laser, n, _SCANNER_CODE[p.scanner], len(rid), len(cid), PROFILE_FLAG_ORIGINS)
     return b"".join(
         (
             head,
@@ -93,26 +116,44 @@ def _encode_profile(p: Profile) -> bytes:
     )
 
 
-def _decode_profile(data: bytes) -> Profile:
+def _decode_profile(data: bytes, version: int) -> Profile:
     size = len(data)
-    if size < PROFILE_FIXED_SIZE:
-        raise DecodeError("length", f"truncated: a Profile needs >= {PROFILE_FIXED_SIZE} bytes, got {size}")
-    v = _PROFILE_ALL.unpack_from(data, 0)
-    n, scanner_code, rid_len, cid_len, reserved = v[52:]
+    if version == 1:
+        off = PROFILE_FIXED_SIZE_V1
+        if size < off:
+            raise DecodeError("length", f"truncated: a version-1 Profile needs >= {off} bytes, got {size}")
+        v = _PROFILE_ALL_V1.unpack_from(data, 0)
+        n, scanner_code, rid_len, cid_len, flags = v[52:]
+    else:
+        off = PROFILE_FIXED_SIZE
+        if size < off:
+            raise DecodeError("length", f"truncated: a Profile needs >= {off} bytes, got {size}")
+        v = _PROFILE_ALL.unpack_from(data, 0)
+        n, scanner_code, rid_len, cid_len, flags = v[58:]
     if n > MAX_POINTS:
         raise DecodeError("n_points", f"expected at most {MAX_POINTS}, got {n}")
-    expected = PROFILE_FIXED_SIZE + 14 * n + rid_len + cid_len
+    expected = off + 14 * n + rid_len + cid_len
     if expected != size:
         raise DecodeError(
             "n_points",
             f"sizes disagree: {n} points with ids of {rid_len}+{cid_len} bytes need "
             f"{expected} bytes, message has {size}",
         )
-    if reserved:
-        raise DecodeError("reserved", f"expected 0, got {reserved}")
+    origins = None
+    if version == 1:
+        if flags:
+            raise DecodeError("reserved", f"expected 0, got {flags}")
+    elif flags == PROFILE_FLAG_ORIGINS:
+        origins = v[52:58]
+    elif flags:
+        raise DecodeError(
+            "flags", f"expected the Profile flags byte (offset 439) to have bit 0 only (origins), got {flags:#04x}"
+        )
+    elif data[_ORIGINS_OFFSET:_ORIGINS_END] != _NO_ORIGINS:
+        name = "camera_origin_m" if any(data[_ORIGINS_OFFSET : _ORIGINS_OFFSET + 24]) else "laser_origin_m"
+        raise DecodeError(name, "expected zero bytes while flags bit 0 (origins present) is clear, got nonzero")
     if scanner_code >= len(SCANNERS):
         raise DecodeError("scanner", f"expected 0 (front) or 1 (rear), got {scanner_code}")
-    off = PROFILE_FIXED_SIZE
     end = off + 12 * n
     return profile_from_wire(
         robot_id=_text(data, end + 2 * n, rid_len, "robot_id"),
@@ -128,6 +169,7 @@ def _decode_profile(data: bytes) -> Profile:
         intensity=np.frombuffer(data, np.uint8, n, end),
         quality=np.frombuffer(data, np.uint8, n, end + n),
         calibration_id=_text(data, end + 2 * n + rid_len, cid_len, "calibration_id"),
+        origins=origins,
     )
 
 
@@ -140,13 +182,17 @@ def _text(data: bytes, offset: int, length: int, field: str) -> str:
 
 # ----------------------------------------------------------------------------- field codecs
 class _Reader:
-    """Reads fields from ``data`` at ``pos``, raising DecodeError(field) when it runs out."""
+    """Reads fields from ``data`` at ``pos``, raising DecodeError(field) when it runs out.
 
-    __slots__ = ("data", "pos")
+    ``version`` is the message's wire version: it picks the schema of nested records.
+    """
 
-    def __init__(self, data: bytes, pos: int) -> None:
+    __slots__ = ("data", "pos", "version")
+
+    def __init__(self, data: bytes, pos: int, version: int = VERSION) -> None:
         self.data = data
         self.pos = pos
+        self.version = version
 
     def take(self, n: int, field: str) -> bytes:
         end = self.pos + n
@@ -170,6 +216,7 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _F64S = struct.Struct("<d")
 _OPT_U32 = struct.Struct("<BI")
+_OPT_F64 = struct.Struct("<Bd")
 
 
 def _w_scalar(st: struct.Struct) -> Callable[[bytearray, Any], None]:
@@ -249,6 +296,20 @@ def _r_opt_u32(r: _Reader, f: str) -> int | None:
     return value if flag else None
 
 
+def _w_opt_f64(out: bytearray, v: float | None) -> None:
+    out.extend(_OPT_F64.pack(0, 0.0) if v is None else _OPT_F64.pack(1, v))
+
+
+def _r_opt_f64(r: _Reader, f: str) -> float | None:
+    raw = r.take(_OPT_F64.size, f)
+    (flag, value) = _OPT_F64.unpack(raw)
+    if flag == 1:
+        return float(value)
+    if flag == 0 and not any(raw):
+        return None
+    raise DecodeError(f, f"expected presence 0 (with 8 zero bytes) or 1, got {flag}, {raw[1:].hex()}")
+
+
 def _w_opt_bool(out: bytearray, v: bool | None) -> None:
     out.append(255 if v is None else int(bool(v)))
 
@@ -299,11 +360,13 @@ _KINDS: Final[dict[str, tuple[_Writer, _ReaderFn]]] = {
     "scanner": (_w_scanner, _r_scanner),
     "opt_u32": (_w_opt_u32, _r_opt_u32),
     "opt_bool": (_w_opt_bool, _r_opt_bool),
+    "opt_f64": (_w_opt_f64, _r_opt_f64),
     "json": (_w_json, _r_json),
 }
 
-#: wire order and kind of each field of the schema-encoded messages (docs/protocol.md)
-_SCHEMAS: Final[dict[type, tuple[tuple[str, str], ...]]] = {
+_Schema = tuple[tuple[str, str], ...]
+#: version 1 (decode only): wire order and kind of each field of the schema-encoded messages
+_SCHEMAS_V1: Final[dict[type, _Schema]] = {
     SweepDone: (
         ("robot_id", "str8"), ("boot_id", "u64"), ("sweep_id", "u32"), ("scanner", "scanner"),
         ("first_seq", "u64"), ("last_seq", "u64"), ("profiles", "u32"), ("points", "u64"),
@@ -334,26 +397,77 @@ _SCHEMAS: Final[dict[type, tuple[tuple[str, str], ...]]] = {
     ),
 }  # fmt: skip
 
+#: version 2 (encode and decode): SweepDone, RobotStatus and FusionStatus as in version 1
+_SCHEMAS_V2: Final[dict[type, _Schema]] = {
+    SweepDone: _SCHEMAS_V1[SweepDone],
+    RobotStatus: _SCHEMAS_V1[RobotStatus],
+    Dimension: (
+        ("name", "str8"), ("known", "str8"), ("value_mm", "opt_f64"), ("uncertainty_mm", "f64"),
+    ),
+    Need: (
+        ("what", "str8"), ("x_m", "f64"), ("y_m", "f64"), ("yaw_rad", "f64"),
+        ("joint_lo_deg", "f64"), ("joint_hi_deg", "f64"),
+    ),
+    Obstacle: (
+        ("id", "u32"), ("kind", "str8"), ("x_m", "f64"), ("y_m", "f64"), ("height_mm", "f64"),
+        ("width_mm", "f64"), ("length_mm", "f64"), ("robots_needed", "opt_u32"),
+        ("feasible", "opt_bool"), ("rule", "str16"), ("bridge_robots", "opt_u32"),
+        ("top_depth_known", "opt_bool"), ("observed_by", "str8_list"), ("points", "u32"),
+        ("confidence", "f64"), ("verdict", "str8"), ("robots_needed_min", "opt_u32"),
+        ("heading_deg", "f64"), ("voxels", "u32"), ("top_depth_mm", "opt_f64"),
+        ("organism_width", "opt_u32"), ("open_confirmed", "opt_bool"),
+        ("dimensions", "dimension_list"), ("needs", "need_list"), ("extra", "json"),
+    ),
+    ObstacleSummary: (
+        ("fleet", "str8"), ("seq", "u64"), ("time_ns", "u64"), ("frame_id", "str8"),
+        ("obstacles", "obstacle_list"),
+    ),
+    FusionStatus: _SCHEMAS_V1[FusionStatus],
+}  # fmt: skip
+
+#: wire order and kind of each field of the schema-encoded messages, by version (docs/protocol.md)
+_SCHEMAS: Final[dict[int, dict[type, _Schema]]] = {1: _SCHEMAS_V1, 2: _SCHEMAS_V2}
+
 
 def _write_record(out: bytearray, msg: object) -> None:
-    for name, kind in _SCHEMAS[type(msg)]:
+    for name, kind in _SCHEMAS_V2[type(msg)]:
         _KINDS[kind][0](out, getattr(msg, name))
 
 
+def _obstacle_from_v1(values: dict[str, Any]) -> Obstacle:
+    """A version-1 Obstacle record as version 2 has it (the rule of :meth:`Obstacle.from_json`).
+
+    ``extra`` keys that version 2 names (``heading_deg``, ``voxels``, ``top_depth_mm``,
+    ``organism_width``...) fill those fields; the verdict is derived by ``v1_verdict``.
+    """
+    extra = values.pop("extra")
+    clash = [k for k in extra if k in values]
+    if clash:
+        raise FieldError("extra", f"expected keys other than the named fields, got {clash}")
+    return Obstacle.from_json({**values, **extra})
+
+
 def _read_record(r: _Reader, cls: type, prefix: str = "") -> Any:
-    values = {name: _KINDS[kind][1](r, prefix + name) for name, kind in _SCHEMAS[cls]}
+    values = {name: _KINDS[kind][1](r, prefix + name) for name, kind in _SCHEMAS[r.version][cls]}
     try:
+        if cls is Obstacle and r.version == 1:
+            return _obstacle_from_v1(values)
         return cls(**values)
     except FieldError as exc:
         raise DecodeError(prefix + exc.field, exc.reason) from None
 
 
-def _r_obstacles(r: _Reader, f: str) -> tuple[Obstacle, ...]:
-    n = r.unpack(_U16, f)
-    return tuple(_read_record(r, Obstacle, f"{f}[{i}].") for i in range(n))
+def _r_records(cls: type) -> Callable[[_Reader, str], tuple[Any, ...]]:
+    def read(r: _Reader, f: str) -> tuple[Any, ...]:
+        n = r.unpack(_U16, f)
+        return tuple(_read_record(r, cls, f"{f}[{i}].") for i in range(n))
+
+    return read
 
 
-_KINDS["obstacle_list"] = (_w_list(_write_record), _r_obstacles)
+_KINDS["obstacle_list"] = (_w_list(_write_record), _r_records(Obstacle))
+_KINDS["dimension_list"] = (_w_list(_write_record), _r_records(Dimension))
+_KINDS["need_list"] = (_w_list(_write_record), _r_records(Need))
 
 
 # ----------------------------------------------------------------------------- public API
@@ -368,7 +482,8 @@ def encode(msg: Message) -> bytes:
     Returns
     -------
     bytes
-        Header and body, little-endian (``docs/protocol.md``).
+        Header and body, little-endian, wire version :data:`VERSION` (2) for every message
+        (``docs/protocol.md``).
 
     Raises
     ------
@@ -377,7 +492,7 @@ def encode(msg: Message) -> bytes:
     """
     if type(msg) is Profile:
         return _encode_profile(msg)
-    if type(msg) not in _SCHEMAS or not isinstance(msg, Message):
+    if type(msg) not in _SCHEMAS_V2 or not isinstance(msg, Message):
         raise TypeError(f"expected a triscan message, got {type(msg).__name__}")
     out = bytearray(HEADER.pack(MAGIC, VERSION, msg.TYPE, 0, 0))
     _write_record(out, msg)
@@ -391,7 +506,10 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
     Parameters
     ----------
     data : bytes, bytearray or memoryview
-        One encoded message, exactly (no trailing bytes). A Profile's arrays are read-only
+        One encoded message of wire version 1 or 2 (:data:`VERSIONS`), exactly (no trailing
+        bytes). Version 1 is read as version 2 would carry it: a Profile without ray origins, an
+        ObstacleSummary in frame ``"map"`` whose obstacles get the verdict
+        :func:`~triscan.protocol.messages.v1_verdict` derives. A Profile's arrays are read-only
         views of ``data`` when it is ``bytes`` (zero-copy); a mutable buffer is copied to
         ``bytes`` once first, so the arrays can never change under the caller.
 
@@ -416,20 +534,20 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
     magic, version, msg_type, flags, body_len = HEADER.unpack_from(data, 0)
     if magic != MAGIC:
         raise DecodeError("magic", f"expected {MAGIC!r}, got {bytes(magic)!r}")
-    if version != VERSION:
-        raise DecodeError("version", f"expected {VERSION}, got {version}")
+    if version != VERSION and version not in VERSIONS:
+        raise DecodeError("version", f"expected one of {VERSIONS}, got {version}")
     if flags:
-        raise DecodeError("flags", f"expected 0 in version {VERSION}, got {flags:#06x}")
+        raise DecodeError("flags", f"expected 0 in the header of version {version}, got {flags:#06x}")
     if body_len != size - HEADER_SIZE:
         what = "truncated" if body_len > size - HEADER_SIZE else "sizes disagree"
         raise DecodeError("length", f"{what}: header says {body_len} body bytes, got {size - HEADER_SIZE}")
     try:
         if msg_type == Profile.TYPE:
-            return _decode_profile(data)
+            return _decode_profile(data, version)
         cls = _TYPES.get(msg_type)
         if cls is None:
             raise DecodeError("type", f"expected one of {sorted(_ALL_TYPES)}, got {msg_type}")
-        reader = _Reader(data, HEADER_SIZE)
+        reader = _Reader(data, HEADER_SIZE, version)
         msg = _read_record(reader, cls)
         if reader.pos != size:
             raise DecodeError("length", f"sizes disagree: {size - reader.pos} bytes left over")

@@ -29,11 +29,15 @@ from triscan.protocol.keys import NAME_MAX_LEN, is_valid_name
 
 Scanner = Literal["front", "rear"]
 SCANNERS: Final[tuple[Scanner, ...]] = ("front", "rear")
+#: a point or vector (x, y, z)
+Vec3 = tuple[float, float, float]
 
 #: largest point count a Profile may carry (a 640-px camera line gives at most 640 per laser line)
 MAX_POINTS: Final = 1 << 20
 #: the bending joint is ±30° on the reference robot (SCANNER.md); the wire accepts ±90°
 JOINT_LIMIT_RAD: Final = math.pi / 2
+#: largest |coordinate| of a Profile's ray origins (camera centre, laser exit) in base_link, m
+ORIGIN_LIMIT_M: Final = 10.0
 #: obstacle kinds the fusion service reports today; new lowercase kinds decode too
 OBSTACLE_KINDS: Final = ("obstacle", "wall", "step", "hole", "trench", "gateway")
 #: longest free text (calibration id: 255 bytes; rule and error strings: 65535 bytes, UTF-8)
@@ -112,6 +116,28 @@ def check_scanner(name: str, value: object) -> Scanner:
     if value not in SCANNERS:
         raise FieldError(name, f"expected one of {SCANNERS}, got {value!r}")
     return value
+
+
+def check_origin(name: str, value: object) -> Vec3 | None:
+    """Return ``value`` as a tuple of 3 finite floats within ±:data:`ORIGIN_LIMIT_M`, or None.
+
+    Accepts any sequence or (3,) array of numbers; the coordinate at fault is named
+    ``name[i]``.
+    """
+    if value is None:
+        return None
+    if isinstance(value, np.ndarray):
+        if value.shape != (3,):
+            raise FieldError(name, f"expected 3 coordinates (x, y, z), got an array of shape {value.shape}")
+        items: Sequence[object] = value.tolist()
+    elif isinstance(value, str | bytes) or not isinstance(value, Sequence):
+        raise FieldError(name, f"expected 3 coordinates (x, y, z) in metres or None, got {type(value).__name__}")
+    else:
+        items = value
+    if len(items) != 3:
+        raise FieldError(name, f"expected 3 coordinates (x, y, z), got {len(items)}")
+    x, y, z = (check_float(f"{name}[{i}]", v, -ORIGIN_LIMIT_M, ORIGIN_LIMIT_M) for i, v in enumerate(items))
+    return (x, y, z)
 
 
 def _check_list(name: str, value: object, item: Any) -> tuple[Any, ...]:
@@ -279,6 +305,14 @@ class Profile(Message):
         Laser line brightness per point.
     quality : numpy.ndarray, shape (N,), uint8
         Stripe-extraction quality per point (255 best).
+    camera_origin_m : tuple of 3 float, or None
+        The camera's optical centre in ``base_link`` at capture time, metres (every point's
+        camera ray starts here); ``None`` when unknown. Wire version 2 and later.
+    laser_origin_m : tuple of 3 float, or None
+        The laser's exit point in ``base_link`` at capture time, metres (every point's laser ray
+        starts here). Both origins are given or neither (FieldError otherwise); each coordinate
+        finite, within ±10 m (:data:`ORIGIN_LIMIT_M`). The fusion service carves free space along
+        both rays of every point.
     """
 
     TYPE: ClassVar[int] = 1
@@ -296,6 +330,8 @@ class Profile(Message):
     pose: Pose = field(default_factory=Pose)
     pose_covariance: npt.NDArray[np.float64] = field(default_factory=_zero_covariance)
     calibration_id: str = ""
+    camera_origin_m: Vec3 | None = None
+    laser_origin_m: Vec3 | None = None
 
     def __post_init__(self) -> None:
         check_robot_id("robot_id", self.robot_id)
@@ -337,6 +373,19 @@ class Profile(Message):
         _set(self, "points", pts)
         _set(self, "intensity", _check_u8_array("intensity", self.intensity, n))
         _set(self, "quality", _check_u8_array("quality", self.quality, n))
+        camera = check_origin("camera_origin_m", self.camera_origin_m)
+        laser = check_origin("laser_origin_m", self.laser_origin_m)
+        if (camera is None) != (laser is None):
+            given, missing = ("camera_origin_m", "laser_origin_m") if laser is None else (
+                "laser_origin_m", "camera_origin_m")
+            raise FieldError(missing, f"expected both ray origins or neither: {given} is given, {missing} is None")
+        _set(self, "camera_origin_m", camera)
+        _set(self, "laser_origin_m", laser)
+
+    @property
+    def has_origins(self) -> bool:
+        """Whether the ray origins (``camera_origin_m``, ``laser_origin_m``) are known."""
+        return self.camera_origin_m is not None
 
     @property
     def n_points(self) -> int:
@@ -366,6 +415,7 @@ def profile_from_wire(
     intensity: npt.NDArray[np.uint8],
     quality: npt.NDArray[np.uint8],
     calibration_id: str,
+    origins: tuple[float, ...] | None = None,
 ) -> Profile:
     """Build a Profile from decoded wire values, with the checks of ``Profile.__post_init__``.
 
@@ -385,6 +435,8 @@ def profile_from_wire(
     points : numpy.ndarray, shape (N, 3), float32
         Metres, in ``base_link``.
     intensity, quality : numpy.ndarray, shape (N,), uint8
+    origins : tuple of 6 float, or None
+        ``camera_origin_m`` then ``laser_origin_m`` (metres, ``base_link``); None when absent.
     """
     if _NAME_FAST(robot_id) is None:
         check_robot_id("robot_id", robot_id)
@@ -402,6 +454,14 @@ def profile_from_wire(
         check_text("calibration_id", calibration_id)
     if not np.isfinite(points).all():
         raise FieldError("points", "expected finite coordinates, got NaN or infinity")
+    camera: Vec3 | None = None
+    laser: Vec3 | None = None
+    if origins is not None:
+        cx, cy, cz, lx, ly, lz = origins
+        if not (-ORIGIN_LIMIT_M <= min(origins) and max(origins) <= ORIGIN_LIMIT_M and math.isfinite(sum(origins))):
+            check_origin("camera_origin_m", (cx, cy, cz))
+            check_origin("laser_origin_m", (lx, ly, lz))
+        camera, laser = (cx, cy, cz), (lx, ly, lz)
     pose = object.__new__(Pose)
     for name, value in zip(_POSE_FIELDS, (x, y, z, yaw, pitch, roll), strict=True):
         _set(pose, name, value)
@@ -411,6 +471,7 @@ def profile_from_wire(
         ("capture_time_ns", capture_time_ns), ("joint_rad", joint), ("scanner", scanner),
         ("points", points), ("intensity", intensity), ("quality", quality), ("pose", pose),
         ("pose_covariance", covariance_array), ("calibration_id", calibration_id),
+        ("camera_origin_m", camera), ("laser_origin_m", laser),
     )  # fmt: skip
     for attr, item in attrs:
         _set(msg, attr, item)
@@ -560,21 +621,240 @@ class RobotStatus(Message):
 
 
 # ----------------------------------------------------------------------------- fusion side
-#: the keys of one entry of obstacles.json, in order (issue 6)
+#: the keys of one entry of obstacles.json format 1, in order (issue 6); format 2 starts with them
 OBSTACLE_JSON_KEYS: Final = (
     "id", "kind", "x_m", "y_m", "height_mm", "width_mm", "length_mm", "robots_needed",
     "feasible", "rule", "bridge_robots", "top_depth_known", "observed_by", "points",
     "confidence",
 )  # fmt: skip
+#: the keys format 2 adds after :data:`OBSTACLE_JSON_KEYS`, in order (the ``extra`` keys follow)
+OBSTACLE_JSON_KEYS_V2: Final = (
+    "verdict", "robots_needed_min", "needs", "dimensions", "heading_deg", "voxels", "top_depth_mm",
+    "organism_width", "open_confirmed",
+)  # fmt: skip
+#: every named field of an Obstacle (``extra`` may use none of them)
+OBSTACLE_FIELDS: Final = (*OBSTACLE_JSON_KEYS, *OBSTACLE_JSON_KEYS_V2)
+#: the ``obstacles.json`` format :meth:`ObstacleSummary.to_json` writes (format 1 had no ``format`` key)
+OBSTACLES_FORMAT: Final = 2
+
+Verdict = Literal["drive", "climb", "bridge", "pass", "impassable", "unknown"]
+#: how the fleet can get past an obstacle: one robot drives over or across it, an organism climbs
+#: it (steps, walls), bridges it (holes, trenches) or passes through it (gateways); nothing can
+#: (impassable); or not decided yet (unknown: the evidence is not enough)
+VERDICTS: Final[tuple[Verdict, ...]] = ("drive", "climb", "bridge", "pass", "impassable", "unknown")
+
+DimensionKnown = Literal["measured", "min", "max", "unknown"]
+#: how well a :class:`Dimension` is known: measured (value ± uncertainty), a lower bound (the
+#: obstacle is at least ``value_mm``), an upper bound (at most ``value_mm``), or not at all
+DIMENSION_KNOWN: Final[tuple[DimensionKnown, ...]] = ("measured", "min", "max", "unknown")
+
+#: joint range a :class:`Need` may ask for, degrees (the wire's ±90° joint limit)
+NEED_JOINT_LIMIT_DEG: Final = 90.0
+_FRAME_MAX: Final = 255
+_FRAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 
 
 def _opt_count(name: str, value: object) -> int | None:
     return None if value is None else check_uint(name, value, _I32)
 
 
+def _opt_bool(name: str, value: object) -> bool | None:
+    return None if value is None else check_bool(name, value)
+
+
+def _prefixed(prefix: str, exc: FieldError) -> FieldError:
+    return FieldError(prefix + exc.field, exc.reason)
+
+
+def _json_object(name: str, value: object, keys: tuple[str, ...], required: tuple[str, ...]) -> Mapping[str, Any]:
+    """``value`` as a JSON object with only ``keys`` and every one of ``required``, else FieldError."""
+    if not isinstance(value, Mapping):
+        raise FieldError(name, f"expected a JSON object, got {type(value).__name__}")
+    unknown = [k for k in value if k not in keys]
+    if unknown:
+        raise FieldError(f"{name}.{unknown[0]}", f"expected only the keys {keys}, got {unknown[0]!r}")
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise FieldError(f"{name}.{missing[0]}", f"expected key {missing[0]!r}, got none")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Dimension:
+    """One dimension of an obstacle and how well the map knows it.
+
+    Attributes
+    ----------
+    name : str
+        A lowercase identifier ``[a-z][a-z0-9_]{0,31}``: ``"height"``, ``"width"``, ``"length"``,
+        ``"top_depth"``, ``"depth"``...; unique within an obstacle.
+    known : {"measured", "min", "max", "unknown"}
+        ``"measured"``: ``value_mm`` ± ``uncertainty_mm``; ``"min"``: at least ``value_mm`` (a
+        lower bound, e.g. the part of a top that was seen); ``"max"``: at most ``value_mm`` (an
+        upper bound); ``"unknown"``: no value (see :data:`DIMENSION_KNOWN`).
+    value_mm : float or None
+        The value or the bound, mm, finite; ``None`` exactly when ``known`` is ``"unknown"``.
+    uncertainty_mm : float
+        1-σ-ish half-width of a measured value, mm, ≥ 0; 0 for bounds and unknowns.
+    """
+
+    name: str
+    known: DimensionKnown
+    value_mm: float | None = None
+    uncertainty_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or _KIND_RE.fullmatch(self.name) is None:
+            raise FieldError("name", f"expected a lowercase identifier ('height', 'top_depth'...), got {self.name!r}")
+        if not isinstance(self.known, str) or self.known not in DIMENSION_KNOWN:
+            raise FieldError("known", f"expected one of {DIMENSION_KNOWN}, got {self.known!r}")
+        if self.known == "unknown":
+            if self.value_mm is not None:
+                raise FieldError("value_mm", f"expected None when known is 'unknown', got {self.value_mm!r}")
+        elif self.value_mm is None:
+            raise FieldError("value_mm", f"expected a value when known is {self.known!r}, got None")
+        else:
+            _set(self, "value_mm", check_float("value_mm", self.value_mm))
+        uncertainty = check_float("uncertainty_mm", self.uncertainty_mm, 0.0)
+        if uncertainty and self.known != "measured":
+            raise FieldError(
+                "uncertainty_mm",
+                f"expected 0 when known is {self.known!r} (only a measured value has one), got {uncertainty:g}",
+            )
+        _set(self, "uncertainty_mm", uncertainty)
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"known": ..., "value_mm": ..., "uncertainty_mm": ...}`` (the name is its key)."""
+        return {"known": self.known, "value_mm": self.value_mm, "uncertainty_mm": self.uncertainty_mm}
+
+    @classmethod
+    def from_json(cls, name: str, entry: Mapping[str, Any]) -> Dimension:
+        """Build from the JSON value under key ``name`` of an obstacle's ``"dimensions"``."""
+        d = _json_object(f"dimensions.{name}", entry, ("known", "value_mm", "uncertainty_mm"), ("known",))
+        try:
+            return cls(name, d["known"], d.get("value_mm"), d.get("uncertainty_mm", 0.0))
+        except FieldError as exc:
+            raise _prefixed(f"dimensions.{name}.", exc) from None
+
+
+@dataclass(frozen=True, slots=True)
+class Need:
+    """A view that would settle what the map does not know yet about an obstacle.
+
+    A robot standing at (``x_m``, ``y_m``) with heading ``yaw_rad`` and sweeping its bending joint
+    over [``joint_lo_deg``, ``joint_hi_deg``] would see what is missing.
+
+    Attributes
+    ----------
+    what : str
+        What is missing, printable, 1–255 UTF-8 bytes: ``"top depth"``, ``"far edge"``,
+        ``"floor in the gap"``, ``"top height"``...
+    x_m, y_m : float
+        Where to stand, ``map``, metres, finite.
+    yaw_rad : float
+        Heading there, radians, in [-π, π].
+    joint_lo_deg, joint_hi_deg : float
+        Joint range to sweep, degrees, within ±90, ``joint_lo_deg <= joint_hi_deg``.
+    """
+
+    what: str
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    joint_lo_deg: float
+    joint_hi_deg: float
+
+    def __post_init__(self) -> None:
+        check_text("what", self.what)
+        if not self.what:
+            raise FieldError("what", "expected 1-255 bytes of text saying what is missing, got ''")
+        _set(self, "x_m", check_float("x_m", self.x_m))
+        _set(self, "y_m", check_float("y_m", self.y_m))
+        _set(self, "yaw_rad", check_float("yaw_rad", self.yaw_rad, -math.pi, math.pi))
+        top = NEED_JOINT_LIMIT_DEG
+        _set(self, "joint_lo_deg", check_float("joint_lo_deg", self.joint_lo_deg, -top, top))
+        _set(self, "joint_hi_deg", check_float("joint_hi_deg", self.joint_hi_deg, -top, top))
+        if self.joint_lo_deg > self.joint_hi_deg:
+            raise FieldError(
+                "joint_hi_deg",
+                f"expected >= joint_lo_deg {self.joint_lo_deg:g}, got {self.joint_hi_deg:g}",
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"what": ..., "view": {"x_m", "y_m", "yaw_rad", "joint_deg": [lo, hi]}}``."""
+        view = {"x_m": self.x_m, "y_m": self.y_m, "yaw_rad": self.yaw_rad,
+                "joint_deg": [self.joint_lo_deg, self.joint_hi_deg]}  # fmt: skip
+        return {"what": self.what, "view": view}
+
+    @classmethod
+    def from_json(cls, entry: Mapping[str, Any], name: str = "need") -> Need:
+        """Build from the JSON form; ``name`` is its path in errors (``needs[0]``)."""
+        d = _json_object(name, entry, ("what", "view"), ("what", "view"))
+        view = _json_object(f"{name}.view", d["view"], ("x_m", "y_m", "yaw_rad", "joint_deg"),
+                            ("x_m", "y_m", "yaw_rad", "joint_deg"))  # fmt: skip
+        joints = view["joint_deg"]
+        if isinstance(joints, str) or not isinstance(joints, Sequence) or len(joints) != 2:
+            raise FieldError(f"{name}.view.joint_deg", f"expected [lo, hi] in degrees, got {joints!r}")
+        try:
+            return cls(d["what"], view["x_m"], view["y_m"], view["yaw_rad"], joints[0], joints[1])
+        except FieldError as exc:
+            raise _prefixed(f"{name}.", exc) from None
+
+
+def _check_dimension(name: str, value: object) -> Dimension:
+    if not isinstance(value, Dimension):
+        raise FieldError(name, f"expected Dimension, got {type(value).__name__}")
+    return value
+
+
+def _check_need(name: str, value: object) -> Need:
+    if not isinstance(value, Need):
+        raise FieldError(name, f"expected Need, got {type(value).__name__}")
+    return value
+
+
+def v1_verdict(kind: object, robots_needed: object, feasible: object) -> Verdict:
+    """The verdict of an obstacle from version 1 (wire) or format 1 (``obstacles.json``), which had none.
+
+    Version 1 gave only ``robots_needed`` and ``feasible``; a verdict is read off them: a gateway
+    with ``robots_needed`` set is ``"pass"``; a hole or trench with 1 (or 0) robots is
+    ``"drive"``, with more ``"bridge"``; any other kind with 1 (or 0) is ``"drive"``, with more
+    ``"climb"``; ``robots_needed`` None with ``feasible`` False is ``"impassable"``; ``feasible``
+    None (never written by version 1) is ``"unknown"``. Version 1 did not rest these on evidence
+    (its service decided every obstacle it reported), so a derived verdict says what the old
+    service concluded, not how sure it was.
+
+    Values of the wrong type are left to the :class:`Obstacle` constructor to report.
+
+    Raises
+    ------
+    FieldError
+        ``feasible`` True with ``robots_needed`` None: version 1 has no verdict for that.
+    """
+    if robots_needed is not None:
+        few = isinstance(robots_needed, int | np.integer) and robots_needed <= 1
+        if kind == "gateway":
+            return "pass"
+        if kind in ("hole", "trench"):
+            return "drive" if few else "bridge"
+        return "drive" if few else "climb"
+    if not isinstance(feasible, bool | np.bool_):
+        return "unknown"  # None; anything else the constructor reports
+    if feasible:
+        raise FieldError(
+            "feasible",
+            "expected false with robots_needed null in a version-1 obstacle (impassable), got true: "
+            "version 1 has no verdict for a feasible obstacle without a robot count",
+        )
+    return "impassable"
+
+
 @dataclass(frozen=True, slots=True)
 class Obstacle:
-    """One obstacle the fusion service found: an entry of ``obstacles.json``.
+    """One obstacle the fusion service found: an entry of ``obstacles.json`` and of the wire summary.
+
+    The one obstacle record of the project: the fusion service builds it, :func:`encode` puts it
+    on the wire (ObstacleSummary), :meth:`to_json` writes the ``obstacles.json`` entry.
 
     Attributes
     ----------
@@ -588,13 +868,15 @@ class Obstacle:
         Top above the floor, mm; for a hole or trench its depth below the floor.
     width_mm : float
         Horizontal extent across the way a robot would cross it, mm, ≥ 0 (trench: its short
-        side; gateway: the gap).
+        side; gateway: the gap); measured along ``heading_deg``.
     length_mm : float
         The other horizontal extent, mm, ≥ 0.
     robots_needed : int or None
-        Robots that must assemble to cross it; ``None`` where infeasible or impassable.
-    feasible : bool
-        Whether the fleet can cross it.
+        Robots that must assemble to cross it; set only with a decided ``verdict`` (not
+        ``"unknown"``), ``None`` where infeasible or impassable.
+    feasible : bool or None
+        Whether the fleet can cross it; ``None`` (only) while ``verdict`` is ``"unknown"``;
+        False when ``"impassable"``.
     rule : str
         Which CROSSING.md rule decided, in words a user can check.
     bridge_robots : int or None
@@ -604,11 +886,32 @@ class Obstacle:
     observed_by : tuple of str
         Robot ids that saw it.
     points : int
-        u32, map points (voxels) that make it up.
+        u32, map points that make it up.
     confidence : float
         In [0, 1].
+    verdict : str
+        One of :data:`VERDICTS`: ``"drive"``, ``"climb"``, ``"bridge"``, ``"pass"``,
+        ``"impassable"`` or ``"unknown"`` (default).
+    robots_needed_min : int or None
+        A lower bound on the robots needed (e.g. while the verdict is unknown); ≤
+        ``robots_needed`` when both are set.
+    heading_deg : float
+        Direction in ``map`` along which ``width_mm`` is measured, degrees, finite.
+    voxels : int
+        u32, occupied voxels that make it up.
+    top_depth_mm : float or None
+        Depth of a step's top along the climb, mm, ≥ 0; ``None`` when not seen or not a step.
+    organism_width : int or None
+        Gateways: the widest organism (in robots) that passes.
+    open_confirmed : bool or None
+        Gateways: whether the gap was seen open all the way through (``None``: not a gateway).
+    dimensions : tuple of Dimension
+        How well each dimension is known (names unique).
+    needs : tuple of Need
+        Views that would settle what is still unknown.
     extra : dict
-        Further JSON keys a newer fusion service adds (kept, and written to obstacles.json).
+        Further JSON keys a newer fusion service adds (kept, and written to obstacles.json); no
+        key may be a named field (:data:`OBSTACLE_FIELDS`).
     """
 
     id: int
@@ -619,13 +922,22 @@ class Obstacle:
     width_mm: float
     length_mm: float
     robots_needed: int | None
-    feasible: bool
+    feasible: bool | None
     rule: str
     bridge_robots: int | None = None
     top_depth_known: bool | None = None
     observed_by: tuple[str, ...] = ()
     points: int = 0
     confidence: float = 1.0
+    verdict: Verdict = "unknown"
+    robots_needed_min: int | None = None
+    heading_deg: float = 0.0
+    voxels: int = 0
+    top_depth_mm: float | None = None
+    organism_width: int | None = None
+    open_confirmed: bool | None = None
+    dimensions: tuple[Dimension, ...] = ()
+    needs: tuple[Need, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -637,38 +949,116 @@ class Obstacle:
         for name in ("width_mm", "length_mm"):
             _set(self, name, check_float(name, getattr(self, name), 0.0))
         _set(self, "robots_needed", _opt_count("robots_needed", self.robots_needed))
-        _set(self, "feasible", check_bool("feasible", self.feasible))
+        _set(self, "feasible", _opt_bool("feasible", self.feasible))
         check_text("rule", self.rule, LONG_TEXT_MAX)
         _set(self, "bridge_robots", _opt_count("bridge_robots", self.bridge_robots))
-        if self.top_depth_known is not None:
-            _set(self, "top_depth_known", check_bool("top_depth_known", self.top_depth_known))
+        _set(self, "top_depth_known", _opt_bool("top_depth_known", self.top_depth_known))
         _set(self, "observed_by", _check_list("observed_by", self.observed_by, check_robot_id))
         _set(self, "points", check_uint("points", self.points, _U32))
         _set(self, "confidence", check_float("confidence", self.confidence, 0.0, 1.0))
+        if not isinstance(self.verdict, str) or self.verdict not in VERDICTS:
+            raise FieldError("verdict", f"expected one of {VERDICTS}, got {self.verdict!r}")
+        _set(self, "robots_needed_min", _opt_count("robots_needed_min", self.robots_needed_min))
+        _set(self, "heading_deg", check_float("heading_deg", self.heading_deg))
+        _set(self, "voxels", check_uint("voxels", self.voxels, _U32))
+        if self.top_depth_mm is not None:
+            _set(self, "top_depth_mm", check_float("top_depth_mm", self.top_depth_mm, 0.0))
+        _set(self, "organism_width", _opt_count("organism_width", self.organism_width))
+        _set(self, "open_confirmed", _opt_bool("open_confirmed", self.open_confirmed))
+        dims = _check_list("dimensions", self.dimensions, _check_dimension)
+        first: dict[str, int] = {}
+        for i, d in enumerate(dims):
+            if d.name in first:
+                raise FieldError(
+                    f"dimensions[{i}].name",
+                    f"expected unique names, got {d.name!r} again (first at dimensions[{first[d.name]}])",
+                )
+            first[d.name] = i
+        _set(self, "dimensions", dims)
+        _set(self, "needs", _check_list("needs", self.needs, _check_need))
         extra = check_extra("extra", self.extra)
-        clash = sorted(set(extra) & set(OBSTACLE_JSON_KEYS))
+        clash = [k for k in extra if k in OBSTACLE_FIELDS]
         if clash:
             raise FieldError("extra", f"expected keys other than the named fields, got {clash}")
         _set(self, "extra", extra)
+        self._check_verdict()
+
+    def _check_verdict(self) -> None:
+        verdict, needed, feasible = self.verdict, self.robots_needed, self.feasible
+        if verdict == "unknown":
+            if needed is not None:
+                raise FieldError(
+                    "robots_needed",
+                    f"expected None while verdict is 'unknown' (robots_needed_min holds a lower bound), got {needed}",
+                )
+            if feasible is not None:
+                raise FieldError("feasible", f"expected None while verdict is 'unknown', got {feasible}")
+        elif verdict == "impassable":
+            if needed is not None:
+                raise FieldError("robots_needed", f"expected None when verdict is 'impassable', got {needed}")
+            if feasible is not False:
+                raise FieldError("feasible", f"expected False when verdict is 'impassable', got {feasible}")
+        elif feasible is None:
+            raise FieldError(
+                "feasible", f"expected True or False with verdict {verdict!r} (None only while 'unknown'), got None"
+            )
+        low = self.robots_needed_min
+        if low is not None and needed is not None and low > needed:
+            raise FieldError("robots_needed_min", f"expected <= robots_needed {needed}, got {low}")
 
     def to_json(self) -> dict[str, Any]:
-        """The ``obstacles.json`` entry: the named keys in order, then ``extra``."""
+        """The ``obstacles.json`` entry (format 2).
+
+        The keys of :data:`OBSTACLE_JSON_KEYS` in order, then those of
+        :data:`OBSTACLE_JSON_KEYS_V2` (``needs`` as a list of ``{"what", "view"}`` objects,
+        ``dimensions`` as an object keyed by name), then ``extra``. Floats as they are.
+        """
         out: dict[str, Any] = {k: getattr(self, k) for k in OBSTACLE_JSON_KEYS}
         out["observed_by"] = list(self.observed_by)
+        out["verdict"] = self.verdict
+        out["robots_needed_min"] = self.robots_needed_min
+        out["needs"] = [n.to_json() for n in self.needs]
+        out["dimensions"] = {d.name: d.to_json() for d in self.dimensions}
+        for k in ("heading_deg", "voxels", "top_depth_mm", "organism_width", "open_confirmed"):
+            out[k] = getattr(self, k)
         out.update(self.extra)
         return out
 
     @classmethod
     def from_json(cls, entry: Mapping[str, Any]) -> Obstacle:
-        """Build from an ``obstacles.json`` entry; unknown keys go to ``extra``."""
-        missing = [k for k in ("id", "kind", "x_m", "y_m", "height_mm", "width_mm",
-                               "length_mm", "robots_needed", "feasible", "rule") if k not in entry]  # fmt: skip
+        """Build from an ``obstacles.json`` entry of format 2 or format 1.
+
+        Keys that name a field fill it, any others go to ``extra``. Format 1 carried
+        ``heading_deg``, ``voxels``, ``top_depth_mm`` and ``organism_width`` as extra keys: they
+        fill their fields the same way. An entry without ``verdict`` (format 1) gets the verdict
+        :func:`v1_verdict` derives from ``kind``, ``robots_needed`` and ``feasible``.
+
+        Raises
+        ------
+        FieldError
+            Naming the key (``needs[0].view.joint_deg``, ``dimensions.height.known``...).
+        """
+        if not isinstance(entry, Mapping):
+            raise FieldError("entry", f"expected a JSON object, got {type(entry).__name__}")
+        missing = [k for k in OBSTACLE_JSON_KEYS[:10] if k not in entry]
         if missing:
             raise FieldError(missing[0], f"expected key {missing[0]!r} in the entry, got none")
-        known = {k: entry[k] for k in OBSTACLE_JSON_KEYS if k in entry}
-        if "observed_by" in known:
+        known: dict[str, Any] = {k: entry[k] for k in OBSTACLE_FIELDS if k in entry}
+        if isinstance(known.get("observed_by"), list):
             known["observed_by"] = tuple(known["observed_by"])
-        extra = {k: v for k, v in entry.items() if k not in OBSTACLE_JSON_KEYS}
+        if "needs" in known:
+            needs = known["needs"]
+            if not isinstance(needs, list):
+                raise FieldError("needs", f"expected a list, got {type(needs).__name__}")
+            known["needs"] = tuple(Need.from_json(n, f"needs[{i}]") for i, n in enumerate(needs))
+        if "dimensions" in known:
+            dims = known["dimensions"]
+            if not isinstance(dims, Mapping):
+                raise FieldError("dimensions", f"expected an object keyed by name, got {type(dims).__name__}")
+            known["dimensions"] = tuple(Dimension.from_json(k, v) for k, v in dims.items())
+        if "verdict" not in known:
+            known["verdict"] = v1_verdict(entry["kind"], entry["robots_needed"], entry["feasible"])
+        extra = {k: v for k, v in entry.items() if k not in OBSTACLE_FIELDS}
         return cls(**known, extra=extra)
 
 
@@ -692,6 +1082,10 @@ class ObstacleSummary(Message):
         u64, when the summary was made, ns since the Unix epoch.
     obstacles : tuple of Obstacle
         The obstacles (at most 65535).
+    frame_id : str
+        The frame the obstacles' positions and headings are in, ``"map"`` by default: 1–255
+        characters of ``A-Z a-z 0-9 _ - .`` starting with a letter or digit (a key chunk's
+        characters). Wire version 2 and later.
     """
 
     TYPE: ClassVar[int] = 4
@@ -700,16 +1094,71 @@ class ObstacleSummary(Message):
     seq: int
     time_ns: int
     obstacles: tuple[Obstacle, ...] = ()
+    frame_id: str = "map"
 
     def __post_init__(self) -> None:
         check_robot_id("fleet", self.fleet)
         _set(self, "seq", check_uint("seq", self.seq))
         _set(self, "time_ns", check_uint("time_ns", self.time_ns))
         _set(self, "obstacles", _check_list("obstacles", self.obstacles, _check_obstacle))
+        frame = self.frame_id
+        if not isinstance(frame, str) or len(frame) > _FRAME_MAX or _FRAME_RE.fullmatch(frame) is None:
+            raise FieldError(
+                "frame_id",
+                f"expected 1-{_FRAME_MAX} characters of A-Z a-z 0-9 _ - . starting with a letter or digit, "
+                f"got {frame!r}",
+            )
 
     def to_json(self) -> dict[str, Any]:
-        """``{"obstacles": [...]}`` as ``obstacles.json`` holds it."""
-        return {"obstacles": [o.to_json() for o in self.obstacles]}
+        """The ``obstacles.json`` document, format 2.
+
+        ``{"format": 2, "fleet": ..., "frame_id": ..., "stamp_ns": time_ns, "seq": seq,
+        "obstacles": [...]}`` with the entries of :meth:`Obstacle.to_json`.
+        """
+        return {
+            "format": OBSTACLES_FORMAT,
+            "fleet": self.fleet,
+            "frame_id": self.frame_id,
+            "stamp_ns": self.time_ns,
+            "seq": self.seq,
+            "obstacles": [o.to_json() for o in self.obstacles],
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> ObstacleSummary:
+        """Read an ``obstacles.json`` document of format 2, or of format 1.
+
+        Format 1 is ``{"obstacles": [...]}`` (no ``format`` key): fleet ``"default"``, seq 0,
+        time 0 and frame ``"map"``, entries as :meth:`Obstacle.from_json` reads them (verdict
+        derived by :func:`v1_verdict`). Other top-level keys are ignored.
+
+        Raises
+        ------
+        FieldError
+            Naming the key (``format``, ``stamp_ns``, ``obstacles[2].verdict``...).
+        """
+        if not isinstance(doc, Mapping):
+            raise FieldError("document", f"expected a JSON object, got {type(doc).__name__}")
+        fmt = doc.get("format", 1)
+        if type(fmt) is not int or fmt not in (1, OBSTACLES_FORMAT):
+            raise FieldError("format", f"expected {OBSTACLES_FORMAT} (or no key, format 1), got {fmt!r}")
+        required = ("obstacles",) if fmt == 1 else ("fleet", "frame_id", "stamp_ns", "seq", "obstacles")
+        missing = [k for k in required if k not in doc]
+        if missing:
+            raise FieldError(missing[0], f"expected key {missing[0]!r} in a format-{fmt} document, got none")
+        entries = doc["obstacles"]
+        if not isinstance(entries, list):
+            raise FieldError("obstacles", f"expected a list, got {type(entries).__name__}")
+        obstacles = []
+        for i, entry in enumerate(entries):
+            try:
+                obstacles.append(Obstacle.from_json(entry))
+            except FieldError as exc:
+                raise _prefixed(f"obstacles[{i}].", exc) from None
+        if fmt == 1:
+            return cls(fleet="default", seq=0, time_ns=0, obstacles=tuple(obstacles))
+        return cls(fleet=doc["fleet"], seq=doc["seq"], time_ns=doc["stamp_ns"], obstacles=tuple(obstacles),
+                   frame_id=doc["frame_id"])  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True, eq=False)

@@ -1,8 +1,11 @@
-"""Golden files: one encoded message of each type, decoded and re-encoded byte for byte.
+"""Golden files: one encoded message of each type per wire version.
 
-Regenerate (only with a wire-format version bump):
-``.venv/bin/python -c "from pathlib import Path; from triscan.protocol.samples import
-write_golden; write_golden(Path('tests/data/protocol'))"``
+``tests/data/protocol/*.bin`` are version 1: frozen (``encode`` no longer writes version 1), they
+must decode to ``example_messages(1)`` forever. ``tests/data/protocol/v2/*.bin`` are version 2:
+``encode(example_messages(2)[stem])`` must give them byte for byte, and they decode back.
+
+Regenerate the version-2 files (only with a wire-format version bump, under a new directory):
+``.venv/bin/python -m triscan.protocol.samples tests/data/protocol/v2``
 """
 
 from __future__ import annotations
@@ -12,29 +15,49 @@ from pathlib import Path
 
 import pytest
 
-from triscan.protocol import MESSAGE_TYPES, decode, encode
+from triscan.protocol import MESSAGE_TYPES, ObstacleSummary, Profile, decode, encode
 from triscan.protocol.samples import example_messages
 
-GOLDEN = Path(__file__).parent / "data" / "protocol"
-EXPECTED = example_messages()
+GOLDEN_V1 = Path(__file__).parent / "data" / "protocol"
+GOLDEN_V2 = GOLDEN_V1 / "v2"
+EXPECTED_V1 = example_messages(1)
+EXPECTED_V2 = example_messages(2)
 
 
-def test_one_golden_file_per_message_type() -> None:
-    assert sorted(p.stem for p in GOLDEN.glob("*.bin")) == sorted(EXPECTED)
-    assert {m.TYPE for m in EXPECTED.values()} == set(MESSAGE_TYPES)
+@pytest.mark.parametrize(("directory", "expected"), [(GOLDEN_V1, EXPECTED_V1), (GOLDEN_V2, EXPECTED_V2)])
+def test_one_golden_file_per_message_type(directory: Path, expected: dict[str, object]) -> None:
+    assert sorted(p.stem for p in directory.glob("*.bin")) == sorted(expected)
+    assert {m.TYPE for m in expected.values()} == set(MESSAGE_TYPES)  # type: ignore[attr-defined]
 
 
-@pytest.mark.parametrize("stem", sorted(EXPECTED))
-def test_golden_decodes_to_the_expected_message(stem: str) -> None:
-    data = (GOLDEN / f"{stem}.bin").read_bytes()
+@pytest.mark.parametrize("stem", sorted(EXPECTED_V1))
+def test_golden_v1_still_decodes_to_the_expected_message(stem: str) -> None:
+    data = (GOLDEN_V1 / f"{stem}.bin").read_bytes()
+    assert data[4] == 1
     msg = decode(data)
-    assert msg == EXPECTED[stem]
-    assert encode(EXPECTED[stem]) == data
+    assert msg == EXPECTED_V1[stem]
+    assert decode(encode(msg)) == msg  # and re-encodes as version 2 without loss
+    assert encode(msg)[4] == 2
 
 
-def test_golden_profile_layout_by_offset() -> None:
-    """A few fields read at the documented offsets, as a C decoder would."""
-    data = (GOLDEN / "profile.bin").read_bytes()
+@pytest.mark.parametrize("stem", sorted(EXPECTED_V2))
+def test_golden_v2_encodes_byte_for_byte_and_decodes(stem: str) -> None:
+    data = (GOLDEN_V2 / f"{stem}.bin").read_bytes()
+    assert data[4] == 2
+    assert encode(EXPECTED_V2[stem]) == data
+    assert decode(data) == EXPECTED_V2[stem]
+
+
+@pytest.mark.parametrize("stem", ["sweep_done", "robot_status", "fusion_status"])
+def test_unchanged_bodies_differ_only_in_the_version_byte(stem: str) -> None:
+    v1 = (GOLDEN_V1 / f"{stem}.bin").read_bytes()
+    v2 = (GOLDEN_V2 / f"{stem}.bin").read_bytes()
+    assert v1[:4] + v1[5:] == v2[:4] + v2[5:]
+
+
+def test_golden_v1_profile_layout_by_offset() -> None:
+    """A few fields read at the documented version-1 offsets, as a C decoder would."""
+    data = (GOLDEN_V1 / "profile.bin").read_bytes()
     assert data[:4] == b"TSCN" and data[4] == 1 and data[5] == 1
     (sweep_id, boot_id, seq, t_ns, joint) = struct.unpack_from("<IQQQd", data, 12)
     assert (sweep_id, boot_id, seq, t_ns, joint) == (
@@ -46,3 +69,37 @@ def test_golden_profile_layout_by_offset() -> None:
     end = 392 + 14 * n
     assert data[end : end + 2] == b"r1"
     assert len(data) == end + rid_len + cid_len
+
+
+def test_golden_v2_profile_layout_by_offset() -> None:
+    """The version-2 fixed part: origins at 384, the tail at 432, flags at 439, points at 440."""
+    data = (GOLDEN_V2 / "profile.bin").read_bytes()
+    msg = EXPECTED_V2["profile"]
+    assert isinstance(msg, Profile)
+    assert data[:4] == b"TSCN" and data[4] == 2 and data[5] == 1
+    assert struct.unpack_from("<I", data, 8)[0] == len(data) - 12
+    (sweep_id, boot_id, seq, t_ns, joint) = struct.unpack_from("<IQQQd", data, 12)
+    assert (sweep_id, boot_id, seq, t_ns, joint) == (3, 0x0123_4567_89AB_CDEF, 42, 1_797_163_200_000_000_000, -0.5)
+    assert struct.unpack_from("<6d", data, 48) == msg.pose.as_tuple()
+    assert struct.unpack_from("<36d", data, 96) == tuple(msg.pose_covariance.ravel())
+    origins = struct.unpack_from("<6d", data, 384)
+    assert origins == (*msg.camera_origin_m, *msg.laser_origin_m)  # type: ignore[misc]
+    n, scanner, rid_len, cid_len, flags = struct.unpack_from("<IBBBB", data, 432)
+    assert (n, scanner, rid_len, cid_len, flags) == (8, 1, 2, len("cal-r1-2026-12-01"), 0x01)
+    assert struct.unpack_from("<3f", data, 440) == pytest.approx((0.10, -0.02, 0.0))
+    end = 440 + 14 * n
+    assert data[440 + 12 * n : end] == bytes(msg.intensity) + bytes(msg.quality)
+    assert data[end : end + 2] == b"r1"
+    assert data[end + 2 :] == b"cal-r1-2026-12-01"
+
+
+def test_golden_v2_summary_uses_every_new_obstacle_field() -> None:
+    summary = EXPECTED_V2["obstacle_summary"]
+    assert isinstance(summary, ObstacleSummary)
+    obs = summary.obstacles
+    assert {o.verdict for o in obs} >= {"pass", "bridge", "unknown", "impassable"}
+    assert any(o.open_confirmed for o in obs) and any(o.needs for o in obs)
+    assert any(o.robots_needed_min is not None and o.verdict == "unknown" for o in obs)
+    assert {d.known for o in obs for d in o.dimensions} == {"measured", "min", "max", "unknown"}
+    assert any(o.top_depth_mm is not None for o in obs) and any(o.organism_width for o in obs)
+    assert any(o.feasible is None for o in obs) and any(o.extra for o in obs)

@@ -174,12 +174,13 @@ def test_obstacle_json_has_the_fusion_keys_and_round_trips() -> None:
     summary = EXAMPLES["obstacle_summary"]
     assert isinstance(summary, ObstacleSummary)
     doc = json.loads(json.dumps(summary.to_json()))
-    assert list(doc) == ["obstacles"]
+    assert list(doc) == ["format", "fleet", "frame_id", "stamp_ns", "seq", "obstacles"]
     for entry, obstacle in zip(doc["obstacles"], summary.obstacles, strict=True):
         assert list(entry)[: len(OBSTACLE_JSON_KEYS)] == list(OBSTACLE_JSON_KEYS)
         assert Obstacle.from_json(entry) == obstacle
     assert doc["obstacles"][1]["floor_seen"] is True  # extra keys survive
     assert doc["obstacles"][2]["robots_needed"] is None
+    assert ObstacleSummary.from_json(doc) == summary
 
 
 def _gate() -> Obstacle:
@@ -231,8 +232,9 @@ def _decode_error(data: bytes) -> DecodeError:
 def test_envelope_errors_name_the_part(profile: Profile) -> None:
     data = encode(profile)
     assert _decode_error(b"XXXX" + data[4:]).field == "magic"
-    err = _decode_error(_patch(data, 4, "<B", 2))
-    assert (err.field, err.reason) == ("version", "expected 1, got 2")
+    err = _decode_error(_patch(data, 4, "<B", 3))
+    assert (err.field, err.reason) == ("version", "expected one of (1, 2), got 3")
+    assert _decode_error(_patch(data, 4, "<B", 0)).field == "version"
     assert _decode_error(_patch(data, 5, "<B", 99)).field == "type"
     assert _decode_error(_patch(data, 6, "<H", 1)).field == "flags"
     assert "truncated" in _decode_error(data[:-1]).reason
@@ -244,10 +246,10 @@ def test_envelope_errors_name_the_part(profile: Profile) -> None:
 
 def test_profile_sizes_that_disagree(profile: Profile) -> None:
     data = encode(profile)
-    err = _decode_error(_patch(data, 384, "<I", 641))
+    err = _decode_error(_patch(data, 432, "<I", 641))
     assert err.field == "n_points" and "disagree" in err.reason
-    assert _decode_error(_patch(data, 384, "<I", 1 << 30)).field == "n_points"
-    assert _decode_error(_patch(data, 389, "<B", 200)).field == "n_points"  # robot_id length
+    assert _decode_error(_patch(data, 432, "<I", 1 << 30)).field == "n_points"
+    assert _decode_error(_patch(data, 437, "<B", 200)).field == "n_points"  # robot_id length
     # a consistent header around a short body: truncated Profile
     short = _patch(data[:100], 8, "<I", 88)
     assert _decode_error(short).field == "length"
@@ -266,8 +268,11 @@ def test_profile_sizes_that_disagree(profile: Profile) -> None:
         (88, "<d", 4.0, "pose.roll_rad"),
         (96 + 8 * 14, "<d", math.nan, "pose_covariance"),
         (96 + 8 * 7, "<d", -1.0, "pose_covariance"),
-        (388, "<B", 2, "scanner"),
-        (391, "<B", 1, "reserved"),
+        (384, "<d", math.nan, "camera_origin_m[0]"),
+        (424, "<d", 10.5, "laser_origin_m[2]"),
+        (436, "<B", 2, "scanner"),
+        (439, "<B", 3, "flags"),
+        (439, "<B", 0x80, "flags"),
     ],
 )
 def test_profile_field_errors(profile: Profile, offset: int, fmt: str, value: float, field: str) -> None:
@@ -286,7 +291,7 @@ def test_robot_ids_with_wildcards_or_separators_are_rejected(profile: Profile, b
     start = data.rindex(b"robot1")
     raw = bad.encode("utf-8")
     forged = data[: start + 2] + raw + data[start + 3 :]
-    forged = _patch(forged, 389, "<B", 6 - 1 + len(raw))
+    forged = _patch(forged, 437, "<B", 6 - 1 + len(raw))
     forged = _patch(forged, 8, "<I", len(forged) - 12)
     assert _decode_error(forged).field == "robot_id"
     sweep = encode(dataclasses.replace(EXAMPLES["sweep_done"], robot_id="robot1"))
