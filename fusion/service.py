@@ -47,16 +47,12 @@ log = logging.getLogger(__name__)
 
 
 def wire_obstacles(obstacles: Iterable[Obstacle]) -> tuple[WireObstacle, ...]:
-    """The protocol's obstacle entries (ObstacleSummary) from the fusion's summaries."""
-    out = []
-    for ob in obstacles:
-        d = ob.to_dict()
-        core = {k: d[k] for k in ("id", "kind", "x_m", "y_m", "height_mm", "width_mm", "length_mm",
-                                  "robots_needed", "feasible", "rule", "bridge_robots", "top_depth_known",
-                                  "points", "confidence")}
-        extra = {k: v for k, v in d.items() if k not in core and k != "observed_by"}
-        out.append(WireObstacle(observed_by=tuple(d["observed_by"]), extra=extra, **core))
-    return tuple(out)
+    """The protocol's obstacle entries (ObstacleSummary) from the fusion's summaries.
+
+    The fusion's entries are obstacles.json format 1: ``from_json`` maps them (the keys version 2
+    names fill those fields, the verdict is derived from robots_needed and feasible).
+    """
+    return tuple(WireObstacle.from_json(ob.to_dict()) for ob in obstacles)
 
 
 @dataclass

@@ -3,8 +3,11 @@
 Public API
 ----------
 - messages: :class:`Profile`, :class:`Pose`, :class:`SweepDone`, :class:`RobotStatus`,
-  :class:`Obstacle`, :class:`ObstacleSummary`, :class:`FusionStatus`
-- wire format: :func:`encode`, :func:`decode`, :class:`DecodeError` (``docs/protocol.md``)
+  :class:`Obstacle` (with :class:`Dimension`, :class:`Need`, :data:`VERDICTS`,
+  :data:`DIMENSION_KNOWN`), :class:`ObstacleSummary` (``obstacles.json`` format
+  :data:`OBSTACLES_FORMAT`), :class:`FusionStatus`
+- wire format: :func:`encode` (writes version :data:`VERSION`, 2), :func:`decode` (reads
+  :data:`VERSIONS`, 1 and 2), :class:`DecodeError` (``docs/protocol.md``)
 - key expressions: :mod:`triscan.protocol.keys` (``profile_key``, ``parse_key``...)
 - Zenoh sessions, publishers, receivers: :mod:`triscan.protocol.session`,
   :mod:`triscan.protocol.receiver` (imported on use, so the codec needs no Zenoh)
@@ -13,7 +16,7 @@ Public API
 from __future__ import annotations
 
 from triscan.protocol import keys
-from triscan.protocol.codec import MAGIC, VERSION, decode, encode, profile_size
+from triscan.protocol.codec import MAGIC, VERSION, VERSIONS, decode, encode, profile_size
 from triscan.protocol.errors import DecodeError, FieldError, KeyExprError, TriscanError
 from triscan.protocol.keys import (
     KeyParts,
@@ -28,11 +31,16 @@ from triscan.protocol.keys import (
     sweep_key,
 )
 from triscan.protocol.messages import (
+    DIMENSION_KNOWN,
     MESSAGE_TYPES,
     OBSTACLE_KINDS,
+    OBSTACLES_FORMAT,
+    VERDICTS,
     AnyMessage,
+    Dimension,
     FusionStatus,
     Message,
+    Need,
     Obstacle,
     ObstacleSummary,
     Pose,
@@ -43,17 +51,23 @@ from triscan.protocol.messages import (
 )
 
 __all__ = [
+    "DIMENSION_KNOWN",
     "MAGIC",
     "MESSAGE_TYPES",
+    "OBSTACLES_FORMAT",
     "OBSTACLE_KINDS",
+    "VERDICTS",
     "VERSION",
+    "VERSIONS",
     "AnyMessage",
     "DecodeError",
+    "Dimension",
     "FieldError",
     "FusionStatus",
     "KeyExprError",
     "KeyParts",
     "Message",
+    "Need",
     "Obstacle",
     "ObstacleSummary",
     "Pose",
