@@ -157,14 +157,15 @@ class Counters:
 
 
 def profile_arrays(
-    stripe: Stripe, head: ScanHead, joint_rad: float, body: RobotBody
+    stripe: Stripe, head: ScanHead, joint_rad: float, body: RobotBody, cam2base: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points in base_link (N, 3) float32, intensity (N,) uint8 and quality (N,) uint8 of a stripe.
 
     Quality is 255 for a clean sub-pixel centre, lower for saturated peaks (the centre is
-    biased where the sensor clipped) and for widths far from the median.
+    biased where the sensor clipped) and for widths far from the median. ``cam2base`` (4, 4) is
+    ``head.cam2base(joint_rad, body)`` when the caller has it already.
     """
-    T = head.cam2base(joint_rad, body)
+    T = head.cam2base(joint_rad, body) if cam2base is None else cam2base
     index, _, P_base = points_from_stripe(stripe, head.camera_model, head.plane_cam, T)
     peak = np.asarray(stripe.peak, dtype=np.float64)[index]
     intensity = np.clip(np.nan_to_num(peak), 0, 255).astype(np.uint8)
@@ -176,6 +177,39 @@ def profile_arrays(
         odd = np.isfinite(width) & (np.abs(width - med) > max(2.0, 0.75 * med))
         quality[odd] = np.minimum(quality[odd], 96)
     return P_base.astype(np.float32), intensity, quality
+
+
+def ray_origins(
+    head: ScanHead, joint_rad: float, body: RobotBody, cam2base: np.ndarray | None = None
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Where a Profile's rays start: the camera's optical centre and the laser's exit, base_link, m.
+
+    Parameters
+    ----------
+    head : ScanHead
+        The scanner (its calibration applies, as for the points).
+    joint_rad : float
+        The true joint angle, radians (0 for the front scanner).
+    body : RobotBody
+    cam2base : numpy.ndarray, shape (4, 4), optional
+        ``head.cam2base(joint_rad, body)`` when the caller has it already (the transform
+        :func:`profile_arrays` places the points with).
+
+    Returns
+    -------
+    camera_origin_m, laser_origin_m : tuple of 3 float
+        The camera origin is the translation of cam2base. The laser origin is the nominal laser
+        exit (``head.geometry.laser_origin_cam``) moved to the closest point of the laser plane
+        the points were triangulated with (``head.plane_cam``; the nominal exit lies on the
+        nominal plane already), then mapped by cam2base; it moves with the joint as the points do.
+    """
+    T = head.cam2base(joint_rad, body) if cam2base is None else np.asarray(cam2base, dtype=np.float64)
+    plane = head.plane_cam
+    o = np.asarray(head.geometry.laser_origin_cam, dtype=np.float64)
+    o = o - (float(plane.normal @ o) - plane.offset_m) * plane.normal
+    c = T[:3, 3]
+    laser = T[:3, :3] @ o + c
+    return (float(c[0]), float(c[1]), float(c[2])), (float(laser[0]), float(laser[1]), float(laser[2]))
 
 
 def covariance6(cov3: tuple[float, ...]) -> np.ndarray:
@@ -367,7 +401,7 @@ class Agent:
         return on.image, off.image, t_on_ns
 
     def capture_profile(self, head: ScanHead, joint_rad: float, sweep_id: int) -> Profile:
-        """One frame pair → one Profile at the measured joint angle and odometry pose.
+        """One frame pair → one Profile at the measured joint angle and odometry pose, with its ray origins.
 
         A pair during which the MCU restarted (its lasers went off) is captured again, after
         the state was re-applied.
@@ -385,7 +419,9 @@ class Agent:
                 self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
         x_m, y_m, yaw_rad = self._pose(odo)
         stripe = extract_stripe(on, off, self.settings.stripe)
-        points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body)
+        T = head.cam2base(joint_rad, self.body)
+        points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body, T)
+        camera_origin, laser_origin = ray_origins(head, joint_rad, self.body, T)
         profile = Profile(
             robot_id=self.settings.robot_id,
             boot_id=self.boot_id,
@@ -400,6 +436,8 @@ class Agent:
             pose=Pose(x_m=x_m, y_m=y_m, yaw_rad=yaw_rad),
             pose_covariance=covariance6(odo.covariance),
             calibration_id=head.calibration_id,
+            camera_origin_m=camera_origin,
+            laser_origin_m=laser_origin,
         )
         self._seq += 1
         self.counters.pair_times.append(time.perf_counter() - t0)

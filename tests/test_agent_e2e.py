@@ -22,7 +22,7 @@ import zenoh
 from waiting import wait_until
 
 from triscan.agent.mcu import SerialMcuLink
-from triscan.agent.node import Agent, AgentSettings, make_heads
+from triscan.agent.node import Agent, AgentSettings, make_heads, ray_origins
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, RobotStatus, SweepDone, decode, keys
 from triscan.protocol.session import client_config, first_reply, local_endpoint, open_session, router_config
@@ -407,3 +407,8 @@ def test_a_robot_with_both_scanners_sweeps_the_rear_and_shoots_the_front(
                                                                                  ("front", 0)]
     assert [(d.scanner, d.profiles) for d in c.sweeps] == [("rear", 2), ("front", 1)]
     assert [p.seq for p in c.profiles] == [0, 1, 2]
+    for p in c.profiles:  # each carries where its rays started, as the agent's kinematics put them
+        assert p.camera_origin_m is not None and p.laser_origin_m is not None
+        np.testing.assert_allclose((p.camera_origin_m, p.laser_origin_m),
+                                   ray_origins(heads[p.scanner], p.joint_rad, agent.body), atol=1e-12)
+    assert c.profiles[2].camera_origin_m[0] > 0 > c.profiles[0].camera_origin_m[0]  # front face, rear face
