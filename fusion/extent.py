@@ -1,0 +1,213 @@
+"""How big something is, from what was seen of it and what was seen not to be it.
+
+Every dimension of a summary is an :class:`Interval`: a lower end that the evidence guarantees
+(the object's own hits, or the cells proven to be a pit) and an upper end beyond which something
+else was seen (floor, free space under its height, another surface) — or infinity where nothing
+was. When the two ends lie within a tolerance the dimension is *measured* (value ± uncertainty);
+otherwise it is a bound, and a verdict that needs more says so.
+
+:func:`row_extents` measures an extent along one axis, row by row across the other axis (rows of
+``row_m``): in each row the span of the member points, and the nearest bounding point before and
+after it. Rows are combined by medians, which a few rows clipped by an object's corner do not move.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A length (m) known to lie in ``[lo, hi]``; ``measured`` when the evidence pins it.
+
+    Attributes
+    ----------
+    lo, hi : float
+        Guaranteed ends, m (``hi`` may be ``inf``; ``lo`` ≥ 0 for lengths).
+    measured : bool
+        Whether the value is measured: ``value`` ± ``sigma`` then spans ``[lo, hi]``.
+    value : float
+        Best estimate, m (the lower end for a bound).
+    sigma : float
+        Uncertainty of a measured value, m (0 for bounds).
+    """
+
+    lo: float
+    hi: float
+    measured: bool = False
+    value: float = math.nan
+    sigma: float = 0.0
+
+    @classmethod
+    def measure(cls, value: float, sigma: float) -> Interval:
+        """A measured length ``value`` ± ``sigma`` (m)."""
+        return cls(max(0.0, value - sigma), value + sigma, True, value, sigma)
+
+    @classmethod
+    def bound(cls, lo: float, hi: float = math.inf) -> Interval:
+        """A length known only to lie in ``[lo, hi]`` (m)."""
+        return cls(max(0.0, lo), max(hi, lo), False, max(0.0, lo), 0.0)
+
+    @property
+    def known(self) -> str:
+        """``"measured"``, ``"min"`` (a lower bound), ``"max"`` (an upper bound only) or ``"unknown"``."""
+        if self.measured:
+            return "measured"
+        if self.lo > 0:
+            return "min"
+        if math.isfinite(self.hi):
+            return "max"
+        return "unknown"
+
+    @property
+    def headline(self) -> float:
+        """The number a table shows: the value, the lower bound, or the upper bound when only that is known."""
+        if self.measured:
+            return self.value
+        if self.lo > 0 or not math.isfinite(self.hi):
+            return self.lo
+        return self.hi
+
+    def to_dimension(self, name: str) -> dict[str, object]:
+        """Fields of a ``protocol.Dimension`` (mm)."""
+        known = self.known
+        value = None if known == "unknown" else round(1e3 * (self.hi if known == "max" else self.headline), 1)
+        return {"name": name, "known": known, "value_mm": value,
+                "uncertainty_mm": round(1e3 * self.sigma, 1) if self.measured else 0.0}
+
+    def bounds_mm(self) -> list[float | None]:
+        """``[lo, hi]`` in mm, ``None`` for an infinite end."""
+        return [round(1e3 * self.lo, 1), round(1e3 * self.hi, 1) if math.isfinite(self.hi) else None]
+
+
+def tighten(lo: float, hi: float, tight_m: float, sigma_floor_m: float) -> Interval:
+    """The interval ``[lo, hi]`` m, measured (midpoint ± half-width, at least ``sigma_floor_m``)
+    when ``hi - lo <= tight_m``, else a bound."""
+    if math.isfinite(hi) and hi - lo <= tight_m:
+        mid = (lo + hi) / 2
+        return Interval.measure(mid, max((hi - lo) / 2, sigma_floor_m))
+    return Interval.bound(lo, hi)
+
+
+def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
+                bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
+                chord_quantile: float = 0.75, bounded_fraction: float = 0.5) -> tuple[float, float]:
+    """How far the member points extend along ``u``: at least, and at most.
+
+    At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
+    object is one solid. At most: in each row across ``v`` (``row_m`` wide) that holds members,
+    the object's chord ends before the nearest bounding point beyond the row's members on each
+    side (within ``reach_m``); the extent is at most the ``chord_quantile`` of those chords (a
+    rectangle's chords are all equal, a convex object's shortest at its sides), provided at least
+    ``bounded_fraction`` of the rows are bounded on both sides — else unbounded.
+
+    Parameters
+    ----------
+    member_u, member_v : NDArray[np.float64]
+        Member points (N,) along the measured axis and across it, m.
+    bound_u, bound_v : NDArray[np.float64]
+        Points (B,) proven not to belong, m.
+
+    Returns
+    -------
+    tuple of float
+        ``(at_least, at_most)``, m; ``at_most`` is ``inf`` where unbounded.
+    """
+    if len(member_u) == 0:
+        return 0.0, math.inf
+    seen_lo, seen_hi = (float(x) for x in np.quantile(member_u, [trim, 1.0 - trim]))
+    v0 = float(member_v.min())
+    rows = Rows.of(member_u, member_v, bound_u, bound_v, v0, float(member_v.max()) + row_m / 2, row_m, reach_m)
+    v = rows.valid
+    both = v & np.isfinite(rows.before) & np.isfinite(rows.after)
+    at_most = math.inf
+    if v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
+        chords = rows.after[both] - rows.before[both]
+        at_most = float(np.quantile(chords, chord_quantile))
+    return max(0.0, seen_hi - seen_lo), max(at_most, seen_hi - seen_lo)
+
+
+@dataclass(frozen=True)
+class Rows:
+    """Per-row extent of members along an axis (each array (K,), m, NaN/inf where none).
+
+    ``span_lo``/``span_hi``: the members' span in the row; ``before``/``after``: the nearest
+    bounding point below ``span_lo`` and above ``span_hi`` (``-inf``/``inf`` if none within reach).
+    """
+
+    span_lo: NDArray[np.float64]
+    span_hi: NDArray[np.float64]
+    before: NDArray[np.float64]
+    after: NDArray[np.float64]
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.span_lo)
+
+    @classmethod
+    def of(cls, member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
+           bound_v: NDArray[np.float64], v_lo: float, v_hi: float, row_m: float, reach_m: float) -> Rows:
+        """See :func:`row_extents`."""
+        return row_extents(member_u, member_v, bound_u, bound_v, v_lo, v_hi, row_m, reach_m)
+
+
+def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
+                bound_v: NDArray[np.float64], v_lo: float, v_hi: float, row_m: float,
+                reach_m: float) -> Rows:
+    """Member spans and nearest bounds along ``u``, in rows of ``row_m`` across ``v`` in ``[v_lo, v_hi]``.
+
+    Parameters
+    ----------
+    member_u, member_v : NDArray[np.float64]
+        Coordinates (N,) of the member points along the measured axis and across it, m.
+    bound_u, bound_v : NDArray[np.float64]
+        The same (B,) for the points proven not to belong (they stop the extent), m.
+    reach_m : float
+        Bounds farther than this beyond a span do not count (the extent is open there).
+    """
+    n_rows = max(1, int(math.ceil((v_hi - v_lo) / row_m)))
+    span_lo = np.full(n_rows, np.inf)
+    span_hi = np.full(n_rows, -np.inf)
+    rm = np.floor((member_v - v_lo) / row_m).astype(np.int64)
+    ok = (rm >= 0) & (rm < n_rows)
+    np.minimum.at(span_lo, rm[ok], member_u[ok])
+    np.maximum.at(span_hi, rm[ok], member_u[ok])
+    has = np.isfinite(span_lo)
+    span_lo[~has] = np.nan
+    span_hi[~has] = np.nan
+    before = np.full(n_rows, -np.inf)
+    after = np.full(n_rows, np.inf)
+    rb = np.floor((bound_v - v_lo) / row_m).astype(np.int64)
+    okb = (rb >= 0) & (rb < n_rows)
+    rb, bu = rb[okb], bound_u[okb]
+    if len(rb):
+        lo_r, hi_r = span_lo[rb], span_hi[rb]
+        valid = np.isfinite(lo_r)
+        left = valid & (bu < lo_r) & (bu >= lo_r - reach_m)
+        right = valid & (bu > hi_r) & (bu <= hi_r + reach_m)
+        np.maximum.at(before, rb[left], bu[left])
+        np.minimum.at(after, rb[right], bu[right])
+    return Rows(span_lo, span_hi, before, after)
+
+
+def combine_rows(rows: Rows, min_fraction: float = 0.5) -> tuple[float, float, float, float]:
+    """Medians over the rows holding members: (span_lo, span_hi, before, after), m.
+
+    An end counts as bounded (finite) only when at least ``min_fraction`` of the rows are
+    bounded there; its median is over those rows.
+    """
+    v = rows.valid
+    if not v.any():
+        return math.nan, math.nan, -math.inf, math.inf
+    lo = float(np.median(rows.span_lo[v]))
+    hi = float(np.median(rows.span_hi[v]))
+    b = rows.before[v]
+    a = rows.after[v]
+    fb, fa = np.isfinite(b), np.isfinite(a)
+    before = float(np.median(b[fb])) if fb.mean() >= min_fraction else -math.inf
+    after = float(np.median(a[fa])) if fa.mean() >= min_fraction else math.inf
+    return lo, hi, before, after

@@ -1,0 +1,180 @@
+"""Gateways: the free width between two raised obstacles, and whether the passage was seen open.
+
+For every pair of raised regions within ``gateway_max_m`` the passage runs across the line joining
+their closest points (direction ``d``). It is cut into rows along the passage (across ``d``),
+over the part where both sides face each other. In each row:
+
+- the **hit width** is the distance from one side's nearest hit to the other's: the free width
+  there is at most that (a seen surface bounds it);
+- the row is **proven open** when the cells between the two faces are clear — floor seen, or a
+  ray passed lower than a robot (``open_height_m``): nothing a robot would hit stands there — with
+  at most one unseen cell: the free width is then the hit width (the issue's rule: rays through
+  the gap at robot height, or floor seen in it).
+
+The width is measured (median hit width over the proven rows ± their spread and a voxel) when
+at least ``min_proven`` of the facing rows are proven open; otherwise it is ``≤`` the narrowest
+hit width. ``open_confirmed`` is true when rays or floor were seen in the middle of the passage.
+The verdict (:func:`triscan.fusion.rules.gateway_verdict`): ``pass`` only when the measured
+width less its uncertainty lets one robot through and the passage was confirmed open;
+``impassable`` when even the widest it could be does not; else ``unknown``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from triscan.fusion.extent import Interval
+from triscan.fusion.heightgrid import CellState, HeightGrid
+from triscan.fusion.regions import closest, dense
+from triscan.fusion.steps import RaisedRegion
+
+
+@dataclass(frozen=True)
+class GatewaySettings:
+    """Lengths in metres.
+
+    Attributes
+    ----------
+    gateway_min_m, gateway_max_m : float
+        Free gaps outside this range are not gateways (a crack; open ground).
+    facing_fraction : float
+        The sides must face each other over at least this fraction of the smaller one's extent.
+    min_proven : float
+        Fraction of the facing rows that must be proven open for the width to be measured.
+    open_fraction : float
+        Fraction of the passage's middle cells seen clear for ``open_confirmed``.
+    voxel_m : float
+        The map's voxel edge.
+    open_height_m : float
+        A ray that passed lower than this (a robot's height) shows the passage open there.
+    """
+
+    gateway_min_m: float = 0.050
+    gateway_max_m: float = 0.400
+    facing_fraction: float = 0.5
+    min_proven: float = 0.5
+    open_fraction: float = 0.5
+    voxel_m: float = 0.005
+    open_height_m: float = 0.100
+
+
+@dataclass
+class Gateway:
+    """One gateway between raised regions ``a`` and ``b`` (indices into the raised list)."""
+
+    a: int
+    b: int
+    centre: NDArray[np.float64]  # (2,) floor coordinates of the middle of the gap
+    d: NDArray[np.float64]  # (2,) unit direction across the gap (a to b)
+    width: Interval
+    length_m: float  # the facing part, along the passage
+    open_confirmed: bool
+    proven_rows: int
+    rows: int
+
+
+def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> list[Gateway]:
+    """Gateways between every pair of raised regions close enough."""
+    if len(raised) < 2:
+        return []
+    lab = np.zeros(g.shape, dtype=np.int32)
+    for k, r in enumerate(raised, start=1):
+        lab[r.cells[:, 0], r.cells[:, 1]] = k
+    # nothing of robot height stands there: floor seen, or a ray passed lower than a robot
+    clear = g.mask(CellState.FLOOR, CellState.CLEAR) | (
+        (g.state == CellState.UNKNOWN) & (g.pass_min < s.open_height_m))
+    pts = [g.ab[dense(r.voxels, g.counts)] for r in raised]
+    boxes = [(p.min(axis=0), p.max(axis=0)) for p in pts]
+    out = []
+    for i in range(len(raised)):
+        for j in range(i + 1, len(raised)):
+            sep = np.maximum(0.0, np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1]))
+            if float(np.hypot(*sep)) > s.gateway_max_m:
+                continue
+            dist, ia, ib = closest(pts[i], pts[j])
+            if not s.gateway_min_m <= dist <= s.gateway_max_m + 0.02 or dist < 1e-6:
+                continue
+            gw = _measure(g, lab, clear, pts[i], pts[j], i, j, (pts[j][ib] - pts[i][ia]) / dist, s)
+            if gw is not None:
+                out.append(gw)
+    return out
+
+
+def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa: NDArray[np.float64],
+             pb: NDArray[np.float64], i: int, j: int, d: NDArray[np.float64], s: GatewaySettings) -> Gateway | None:
+    t = np.array([-d[1], d[0]])
+    ta, da = pa @ t, pa @ d
+    tb, db = pb @ t, pb @ d
+    t0, t1 = max(ta.min(), tb.min()), min(ta.max(), tb.max())
+    smaller = min(float(np.ptp(ta)), float(np.ptp(tb)))
+    if t1 - t0 < max(g.cell_m, s.facing_fraction * smaller):
+        return None
+    nb = max(2, int((t1 - t0) / g.cell_m))
+    edges = np.linspace(t0, t1, nb + 1)
+    ra = np.clip(np.searchsorted(edges, ta, side="right") - 1, 0, nb - 1)
+    rb = np.clip(np.searchsorted(edges, tb, side="right") - 1, 0, nb - 1)
+    ina, inb = (ta >= t0) & (ta <= t1), (tb >= t0) & (tb <= t1)
+    face_a = np.full(nb, -np.inf)
+    face_b = np.full(nb, np.inf)
+    np.maximum.at(face_a, ra[ina], da[ina])
+    np.minimum.at(face_b, rb[inb], db[inb])
+    ok = np.isfinite(face_a) & np.isfinite(face_b) & (face_b > face_a)
+    if ok.sum() < 2:
+        return None
+    width_row = face_b - face_a
+    proven = np.zeros(nb, dtype=bool)
+    blocked = np.zeros(nb, dtype=bool)
+    mid_clear = []
+    tc = (edges[:-1] + edges[1:]) / 2
+    for k in np.flatnonzero(ok):
+        n = max(3, int(width_row[k] / (g.cell_m / 2)))
+        f = np.linspace(0.0, 1.0, n + 2)[1:-1]
+        along = face_a[k] + f * width_row[k]
+        ab = along[:, None] * d[None, :] + tc[k] * t[None, :]
+        cij = g.cells_of(ab)
+        inside = g.inside(cij)
+        cij = cij[inside]
+        other = lab[cij[:, 0], cij[:, 1]]
+        if np.any((other != 0) & (other != i + 1) & (other != j + 1)):
+            blocked[k] = True
+            continue
+        free = clear[cij[:, 0], cij[:, 1]] | (other != 0)
+        own = other != 0
+        gaps = _longest_false_run(free[~own])
+        proven[k] = bool(inside.all()) and gaps <= 2  # two half-cell samples: one unseen cell
+        middle = np.abs(f[inside] - 0.5) <= 0.25
+        if middle.any():
+            mid_clear.append(float(clear[cij[middle, 0], cij[middle, 1]].mean()))
+    facing = ok & ~blocked
+    if blocked.sum() > 0.25 * ok.sum() or facing.sum() < 2:
+        return None  # something else stands in the gap: it is two gaps, or none
+    narrowest = float(width_row[facing].min())
+    if narrowest > s.gateway_max_m or float(np.median(width_row[facing])) < s.gateway_min_m:
+        return None
+    pr = proven & facing
+    if pr.sum() >= max(2, s.min_proven * facing.sum()):
+        w = width_row[pr]
+        spread = float(np.percentile(w, 75) - np.percentile(w, 25)) / 2
+        width = Interval.measure(float(np.median(w)), math.hypot(s.voxel_m, spread))
+        width = Interval(width.lo, min(width.hi, narrowest + s.voxel_m), True, width.value, width.sigma)
+    else:
+        width = Interval.bound(0.0, narrowest + s.voxel_m)
+    open_confirmed = bool(mid_clear) and float(np.mean(mid_clear)) >= s.open_fraction
+    rows = np.flatnonzero(facing)
+    kc = rows[len(rows) // 2]
+    centre = (face_a[kc] + face_b[kc]) / 2 * d + float(np.median(tc[facing])) * t
+    length = float((rows.max() - rows.min() + 1) * (t1 - t0) / nb)
+    return Gateway(i, j, centre, d, width, length, open_confirmed, int(pr.sum()), int(facing.sum()))
+
+
+def _longest_false_run(x: NDArray[np.bool_]) -> int:
+    """Length of the longest run of False in a 1-D bool array."""
+    if len(x) == 0 or x.all():
+        return 0
+    padded = np.concatenate([[True], x, [True]])
+    idx = np.flatnonzero(padded)
+    return int((np.diff(idx) - 1).max())

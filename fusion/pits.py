@@ -1,0 +1,166 @@
+"""Holes and trenches: where the floor was proven absent, and how wide that is.
+
+A pit exists only where the floor was seen missing: cells in state ``PIT`` (a surface hit below
+the floor — its far wall, its bottom — or rays that passed under the floor plane: a ray that goes
+below the floor proves the floor absent where it went). Unobserved ground is never a hole. Parts
+of one pit with only unobserved ground between them (``join_m``) are one pit: a larger pit needs
+more robots, never fewer, and its width is still measured between floors seen.
+
+Sizes (:mod:`triscan.fusion.extent`), along the pit rectangle's axes, row by row across:
+
+- lower bound: the span of the cells and below-floor voxels proven to be pit;
+- upper bound: between the floor voxels seen nearest before and after that span (a pit cannot
+  extend under floor that was hit), or a raised surface that bounds it;
+- measured when the two agree within ``tight_m``: the rims were seen where the pit was proven to
+  begin. The near rim is typically sharp (the floor line ends at it, and the first rays that go
+  under the floor cross the plane just past it); the far rim needs its wall or the floor beyond.
+
+The crossing width is the short side (a trench's width); a pit at least ``trench_aspect`` times
+longer (by its lower bound) than wide (by its upper bound) is a trench, else a hole. The depth is
+the deepest point seen: measured when the bottom was seen over several cells, else ``≥`` it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from triscan.fusion.extent import Interval, axis_extent, tighten
+from triscan.fusion.heightgrid import CellState, HeightGrid
+from triscan.fusion.regions import Rect, components, groups, join_parts, rect_of
+
+
+#: noise of a floor voxel's centroid across a rim, m
+_NOISE_M = 0.001
+
+
+@dataclass(frozen=True)
+class PitSettings:
+    """How pits are formed and measured. Lengths in metres.
+
+    Attributes
+    ----------
+    min_cells : int
+        Fewest proven cells of a pit.
+    join_m : float
+        Pit parts closer than this with no floor seen between them are one pit.
+    tight_m : float
+        A width whose bounds lie within this of each other is measured.
+    reach_m : float
+        How far beyond a span a rim is looked for.
+    trench_aspect : float
+        A pit this many times longer than wide is a trench.
+    bottom_tol_m : float
+        Below-floor voxels within this of the deepest make up its bottom.
+    voxel_m : float
+        The map's voxel edge.
+    """
+
+    min_cells: int = 3
+    join_m: float = 0.04
+    tight_m: float = 0.025
+    reach_m: float = 0.5
+    trench_aspect: float = 3.0
+    bottom_tol_m: float = 0.005
+    voxel_m: float = 0.005
+
+
+@dataclass
+class Pit:
+    """One hole or trench, measured. Lengths in metres, in the floor frame."""
+
+    kind: str
+    cells: NDArray[np.int64]
+    voxels: NDArray[np.int64]
+    rect: Rect
+    width: Interval  # along rect.u, the crossing
+    length: Interval
+    depth: Interval
+    u: NDArray[np.float64]
+    centre: NDArray[np.float64]
+
+
+def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
+    """Every pit of the grid, measured."""
+    img = (g.state == CellState.PIT).astype(np.uint8)
+    if int(img.sum()) < s.min_cells:
+        return []
+    n, lab = components(img)
+    cells_all = np.argwhere(lab > 0)
+    parts = groups(lab[cells_all[:, 0], cells_all[:, 1]].astype(np.int64), n)
+    members = [g.centres(cells_all[m]) for m in parts]
+    joined = join_parts(lab, n, members, s.join_m, g.state == CellState.FLOOR, g)
+    final = np.where(lab > 0, joined[lab] + 1, 0).astype(np.int32)
+    below = np.flatnonzero(g.h < -g.settings.pit_min_m)
+    floorish = np.flatnonzero((g.h >= -g.settings.pit_min_m) & (g.h <= g.settings.raised_min_m))
+    floorish = floorish[g.n_raised[g.ij[floorish, 0], g.ij[floorish, 1]] == 0]
+    raised = np.flatnonzero(g.h > g.settings.raised_min_m)
+    out = []
+    for k in range(1, int(final.max()) + 1):
+        cells = np.argwhere(final == k)
+        if len(cells) < s.min_cells:
+            continue
+        vox = below[final[g.ij[below, 0], g.ij[below, 1]] == k]
+        out.append(_measure(g, cells, vox, floorish, raised, s))
+    return out
+
+
+def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], floorish: NDArray[np.int64],
+             raised: NDArray[np.int64], s: PitSettings) -> Pit:
+    # a cell that holds floor hits and rays under the floor is a rim: its floor bounds the pit, it is no member
+    pure = cells[g.n_floor[cells[:, 0], cells[:, 1]] == 0]
+    members = np.vstack([g.centres(cells), g.ab[vox]])
+    rect = rect_of(members)
+    lo = members.min(axis=0) - s.reach_m
+    hi = members.max(axis=0) + s.reach_m
+    near = np.concatenate([floorish, raised])
+    near = near[np.all((g.ab[near] >= lo) & (g.ab[near] <= hi), axis=1)]
+    bounds = g.ab[near]
+    sizes = [_extent(rect, g.centres(pure), g.ab[vox], bounds, axis, g.cell_m, s) for axis in (0, 1)]
+    # the crossing is across the narrower side (by what is guaranteed at its unsafe end)
+    cross = 0 if _narrow(sizes[0]) <= _narrow(sizes[1]) else 1
+    width, length = sizes[cross], sizes[1 - cross]
+    u = rect.u if cross == 0 else rect.v
+    kind = "trench" if length.lo >= s.trench_aspect * width.hi else "hole"
+    depth = _depth(g, vox, s)
+    loc = rect.local(members)
+    mid = (loc.min(axis=0) + loc.max(axis=0)) / 2
+    centre = rect.centre + mid[0] * rect.u + mid[1] * rect.v
+    return Pit(kind, cells, vox, rect, width, length, depth, u, centre)
+
+
+def _narrow(x: Interval) -> float:
+    return x.value + x.sigma if x.measured else x.hi if np.isfinite(x.hi) else 1e9 + x.lo
+
+
+def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64], bound_ab: NDArray[np.float64],
+            axis: int, cell_m: float, s: PitSettings) -> Interval:
+    """Width of the pit along the rectangle's ``axis``: proven span, bounded by the floor seen beyond."""
+    members = np.vstack([cell_ab, vox_ab])
+    loc = rect.local(members)
+    bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
+    other = 1 - axis
+    span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
+                              trim=0.01, chord_quantile=0.5)
+    # a proven cell may hold the pit in any part of it: its centre-to-centre span less a cell is
+    # guaranteed. Floor centroids lie on the floor, so the pit is no wider than the chord between
+    # them (plus the floor's noise); a rim voxel's centroid sits up to half a voxel back from the rim
+    seen = max(0.0, span - cell_m / 2)
+    upper = chord + _NOISE_M
+    iv = tighten(seen, upper, s.tight_m, s.voxel_m)
+    if iv.measured:  # the floor-to-floor chord is the precise end
+        return Interval.measure(chord - s.voxel_m / 4, s.voxel_m / 4 + _NOISE_M)
+    return iv
+
+
+def _depth(g: HeightGrid, vox: NDArray[np.int64], s: PitSettings) -> Interval:
+    if len(vox) == 0:  # proven by rays alone: deeper than the lowest ray went
+        return Interval.bound(g.settings.pit_min_m)
+    deepest = float(-np.percentile(g.h[vox], 2))
+    bottom = g.h[vox] <= -deepest + s.bottom_tol_m
+    cells = np.unique(g.ij[vox[bottom]], axis=0)
+    if len(cells) >= 4:
+        return Interval.measure(deepest, s.voxel_m)
+    return Interval.bound(deepest)

@@ -1,0 +1,198 @@
+"""Raised obstacles — steps, platforms, walls, blocks — measured from what was seen of them.
+
+A raised region is a set of ``RAISED`` cells (hits above the floor) joined with its neighbours
+within ``merge_gap_m``, and with parts within ``fragment_gap_m`` that have nothing proven between
+them (no floor, no free space, no pit: one object seen from two sides, its inside unseen). Each
+region is measured, never guessed:
+
+- **height**: the highest hit (98th percentile of its voxels) is a lower bound; a ray that passed
+  over the top cells just above their highest hit closes it (the top was seen, or the sheet's
+  next line went over it) — then the height is measured, the uncertainty half the gap; otherwise
+  the height is ``≥`` the highest hit (or within ``[hit, lowest pass]``);
+- **width** (the rectangle's short axis) and **length** (its long axis): per row across the axis,
+  the span of the region's voxels is a lower bound, and the nearest point beyond each end that is
+  proven not to be the object — floor hit there, a ray passed below its top, a pit — an upper
+  bound (:mod:`triscan.fusion.extent`). A face seen from one side only has a thickness ``≥`` a
+  voxel and an unknown depth: the unseen-top rule holds whatever the region is called;
+- **top depth** along the climb: the long side when the top is proven at least ``step_min_side_m``
+  wide (an organism climbs along a step), the short side when proven narrower (crossing over it),
+  otherwise anything between the two.
+
+Kinds are descriptive: ``step`` when proven wide, ``wall`` when proven long and thin, else
+``obstacle``. The verdict comes from :func:`triscan.fusion.rules.step_verdict`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from triscan.fusion.extent import Interval, axis_extent, tighten
+from triscan.fusion.heightgrid import CellState, HeightGrid
+from triscan.fusion.regions import Rect, components, dense, groups, join_parts, rect_of
+
+
+@dataclass(frozen=True)
+class RaisedSettings:
+    """How raised regions are formed and measured. Lengths in metres.
+
+    Attributes
+    ----------
+    min_voxels : int
+        Fewest voxels of a region.
+    merge_gap_m : float
+        Parts closer than this are one region (a sparse scan's gaps).
+    fragment_gap_m : float
+        Parts closer than this with nothing proven between them are one object seen from two sides.
+    flat_tol_m : float
+        Height tolerance of a top.
+    bracket_m : float
+        A ray passing at most this far above a top cell's highest hit brackets the top there.
+    tight_m : float
+        An extent whose bounds lie within this of each other is measured.
+    reach_m : float
+        How far beyond an end a bounding observation is looked for.
+    step_min_side_m : float
+        A top proven this wide is a step (an organism climbs along its longer side).
+    wall_aspect : float
+        A region proven this many times longer than wide, and at least ``step_min_side_m`` long, is a wall.
+    voxel_m : float
+        The map's voxel edge (uncertainty floor of a measured size).
+    """
+
+    min_voxels: int = 8
+    merge_gap_m: float = 0.015
+    fragment_gap_m: float = 0.06
+    flat_tol_m: float = 0.010
+    bracket_m: float = 0.015
+    tight_m: float = 0.025
+    reach_m: float = 0.5
+    step_min_side_m: float = 0.150
+    wall_aspect: float = 4.0
+    voxel_m: float = 0.005
+
+
+@dataclass
+class RaisedRegion:
+    """One raised obstacle, measured. Lengths in metres, in the floor frame."""
+
+    voxels: NDArray[np.int64]
+    cells: NDArray[np.int64]
+    rect: Rect
+    height: Interval
+    width: Interval
+    length: Interval
+    top_depth: Interval
+    kind: str
+
+    @property
+    def centre(self) -> NDArray[np.float64]:
+        return self.rect.centre
+
+
+def raised_regions(g: HeightGrid, s: RaisedSettings) -> list[RaisedRegion]:
+    """Every raised region of the grid, measured."""
+    raised = g.h > g.settings.raised_min_m
+    idx = np.flatnonzero(raised)
+    if len(idx) < s.min_voxels:
+        return []
+    img = (g.state == CellState.RAISED).astype(np.uint8)
+    n, lab = components(img)
+    vlab = lab[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64)
+    parts = groups(vlab, n)
+    members = [g.ab[idx[m]] for m in parts]
+    # parts of a sparse scan within merge_gap_m are one region; within fragment_gap_m too when
+    # nothing is proven between them (floor, free space, a pit)
+    proven = g.mask(CellState.FLOOR, CellState.CLEAR, CellState.PIT)
+    near = join_parts(lab, n, members, s.merge_gap_m, np.zeros_like(proven), g)
+    lab2 = np.where(lab > 0, near[lab] + 1, 0).astype(np.int32)
+    n2 = int(lab2.max()) + 1
+    parts2 = groups(lab2[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64), n2)
+    members2 = [g.ab[idx[m]] for m in parts2]
+    far = join_parts(lab2, n2, members2, s.fragment_gap_m, proven, g)
+    final = np.where(lab2 > 0, far[lab2] + 1, 0).astype(np.int32)
+    nf = int(final.max()) + 1
+    out = []
+    for m in groups(final[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64), nf):
+        vox = idx[m]
+        if len(vox) >= s.min_voxels:
+            out.append(measure_raised(g, vox, s))
+    return out
+
+
+def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> RaisedRegion:
+    """Measure one raised region from its voxels ``vox`` (indices into the grid's voxels)."""
+    dv = dense(vox, g.counts)
+    rect = rect_of(g.ab[dv], trim=0.005)
+    h = g.h[vox]
+    top = float(np.percentile(h, 98))
+    cells = np.unique(g.ij[vox], axis=0)
+    height = _height(g, cells, top, s)
+    # points proven not to be this object at its height: floor hits, rays below its top, pits
+    not_it = (g.state == CellState.FLOOR) | (g.state == CellState.PIT) | (
+        (g.state != CellState.RAISED) & (g.pass_min < top - s.flat_tol_m))
+    own = np.zeros(g.shape, dtype=bool)
+    own[cells[:, 0], cells[:, 1]] = True
+    not_it &= ~own
+    lo = g.ab[vox].min(axis=0) - s.reach_m
+    hi = g.ab[vox].max(axis=0) + s.reach_m
+    bij = _cells_in_box(g, lo, hi)
+    bij = bij[not_it[bij[:, 0], bij[:, 1]]]
+    bounds = g.centres(bij)
+    slack = g.cell_m / 2
+    width = _extent(rect, g.ab[dv], bounds, 0, slack, s)
+    length = _extent(rect, g.ab[dv], bounds, 1, slack, s)
+    short_lo, short_hi = min(width.lo, length.lo), min(width.hi, length.hi)
+    long_hi = max(width.hi, length.hi)
+    long_lo = max(width.lo, length.lo)
+    if short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
+        top_depth = length if length.lo >= width.lo else width
+    elif short_hi < s.step_min_side_m:  # proven narrow: crossed over its shorter side
+        top_depth = width if width.hi <= length.hi else length
+    else:
+        top_depth = Interval.bound(short_lo, long_hi)
+    if short_lo >= s.step_min_side_m:
+        kind = "step"
+    elif long_lo >= s.step_min_side_m and long_lo >= s.wall_aspect * short_hi:
+        kind = "wall"
+    else:
+        kind = "obstacle"
+    return RaisedRegion(vox, cells, rect, height, width, length, top_depth, kind)
+
+
+def _cells_in_box(g: HeightGrid, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
+    (i0, j0), (i1, j1) = g.cells_of(np.stack([lo, hi]))
+    i0, j0 = max(int(i0), 0), max(int(j0), 0)
+    i1, j1 = min(int(i1), g.shape[0] - 1), min(int(j1), g.shape[1] - 1)
+    if i1 < i0 or j1 < j0:
+        return np.zeros((0, 2), dtype=np.int64)
+    ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
+    return np.stack([ii.ravel(), jj.ravel()], axis=1)
+
+
+def _height(g: HeightGrid, cells: NDArray[np.int64], top: float, s: RaisedSettings) -> Interval:
+    """The height of a region whose highest hits reach ``top`` (m), bracketed by rays over it."""
+    cmax = g.hit_max[cells[:, 0], cells[:, 1]].astype(np.float64)
+    pmin = g.pass_min[cells[:, 0], cells[:, 1]].astype(np.float64)
+    at_top = np.isfinite(cmax) & (cmax >= top - s.flat_tol_m)
+    gap = pmin[at_top] - cmax[at_top]
+    over = np.isfinite(gap) & (gap >= -0.002)
+    bracketed = over & (gap <= s.bracket_m)
+    if bracketed.sum() >= max(2, 0.2 * at_top.sum()):
+        half = float(np.median(np.maximum(gap[bracketed], 0.0))) / 2
+        return Interval.measure(top + half, max(half, s.voxel_m / 2))
+    ceiling = pmin[at_top][over]
+    return Interval.bound(top, float(ceiling.min()) if len(ceiling) else math.inf)
+
+
+def _extent(rect: Rect, member_ab: NDArray[np.float64], bound_ab: NDArray[np.float64], axis: int,
+            slack: float, s: RaisedSettings) -> Interval:
+    """Extent of the members along the rectangle's ``axis`` (0: u, 1: v), bounded by ``bound_ab`` (B, 2)."""
+    loc = rect.local(member_ab)
+    bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
+    other = 1 - axis
+    seen, upper = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], 0.010, s.reach_m)
+    return tighten(seen, upper + 2 * slack, s.tight_m, s.voxel_m)
