@@ -111,7 +111,9 @@ def step_verdict(height: Interval, top_depth: Interval, s: CrossingSettings) -> 
         undecided = ["height"] if not height.measured else ["top_depth"]
     rule = (f"{facts}: unknown; at best {best.rule}; at worst {worst.rule}; "
             f"needs {' and '.join(u.replace('_', ' ') for u in undecided)}")
-    return Verdict("unknown", None, best.robots_needed if best.feasible else None, None, rule, best,
+    # the fewest robots the evidence allows: measured sizes at their favourable end too
+    least = cross_step(_unsafe_lo(height), t_best if math.isfinite(t_best) else None, s)
+    return Verdict("unknown", None, least.robots_needed if least.feasible else None, None, rule, best,
                    tuple(undecided))
 
 
@@ -132,7 +134,8 @@ def gap_verdict(width: Interval, s: CrossingSettings) -> Verdict:
         verdict = "drive" if c.robots_needed == 1 else "bridge"
         return Verdict(verdict, c.robots_needed, c.robots_needed, True, f"{facts}: {c.rule}", c)
     rule = f"{facts}: unknown; at best {best.rule}; at worst {worst.rule}; needs far edge"
-    return Verdict("unknown", None, best.robots_needed if best.feasible else None, None, rule, best, ("width",))
+    least = cross_gap(_unsafe_lo(width), s)
+    return Verdict("unknown", None, least.robots_needed if least.feasible else None, None, rule, best, ("width",))
 
 
 def gateway_verdict(width: Interval, open_confirmed: bool, s: CrossingSettings) -> Verdict:

@@ -1,0 +1,149 @@
+"""Free space carved along rays: the sparse cells, the sampling, and what it may never claim."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from triscan.fusion.carving import (
+    CLEARANCE_FIELDS,
+    CarveSettings,
+    ClearanceGrid,
+    carve_cells,
+    merge_clearance,
+    ray_ends,
+)
+from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
+
+
+def reference_samples(starts: np.ndarray, ends: np.ndarray, s: CarveSettings) -> np.ndarray:
+    """The samples of :func:`ray_samples`, one ray at a time in plain Python."""
+    out = []
+    for o, e in zip(starts, ends, strict=True):
+        d = e - o
+        length = float(np.linalg.norm(d))
+        if length > s.max_ray_m:
+            continue
+        usable = length * (1 - s.margin_fraction) - s.margin_m
+        for k in range(1, int(math.floor(usable / s.step_m)) + 1):
+            out.append(o + d * (k * s.step_m / length))
+    return np.array(out).reshape(-1, 3)
+
+
+def test_pack_cells_round_trip_and_order() -> None:
+    rng = np.random.default_rng(0)
+    ij = rng.integers(-100_000, 100_000, (500, 2))
+    keys = pack_cells(ij)
+    assert (keys > 0).all()
+    assert np.array_equal(unpack_cells(keys), ij)
+    order = np.lexsort((ij[:, 1], ij[:, 0]))
+    assert np.array_equal(np.argsort(keys, kind="stable"), order)
+    with pytest.raises(ValueError, match="shape"):
+        pack_cells(np.zeros(3))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(-5, 5), st.floats(-1, 1)), min_size=1, max_size=200), st.integers(1, 4))
+def test_sparse_cells_match_a_dict(samples: list[tuple[int, float]], batches: int) -> None:
+    table = SparseCells({"lo": Field(np.float64, "min", math.inf), "hi": Field(np.float64, "max", -math.inf),
+                         "n": Field(np.int64, "sum")})
+    ref: dict[int, list[float]] = {}
+    for part in np.array_split(np.arange(len(samples)), batches):
+        keys = np.array([samples[i][0] for i in part], dtype=np.int64)
+        vals = np.array([samples[i][1] for i in part])
+        table.insert(keys, {"lo": vals, "hi": vals, "n": np.ones(len(part))})
+        for k, v in zip(keys.tolist(), vals.tolist(), strict=True):
+            ref.setdefault(k, []).append(v)
+    assert table.keys().tolist() == sorted(ref)
+    assert table.values("lo").tolist() == [min(ref[k]) for k in sorted(ref)]
+    assert table.values("hi").tolist() == [max(ref[k]) for k in sorted(ref)]
+    assert table.values("n").tolist() == [len(ref[k]) for k in sorted(ref)]
+
+
+def test_carve_cells_equal_the_plain_sampling() -> None:
+    s = CarveSettings()
+    rng = np.random.default_rng(1)
+    starts = rng.uniform(-1, 1, (400, 3))
+    starts[:, 2] = rng.uniform(0.02, 0.08, 400)
+    ends = starts + rng.normal(0, 0.3, (400, 3))
+    ends[:, 2] = rng.uniform(-0.05, 0.1, 400)
+    keys, vals = carve_cells(starts, ends, s)
+    smp = reference_samples(starts, ends, s)
+    ref = SparseCells(CLEARANCE_FIELDS)
+    ref.insert(pack_cells(np.floor(smp[:, :2] / s.cell_m).astype(np.int64)),
+               {"zmin": smp[:, 2], "n": np.ones(len(smp)), "n_below": smp[:, 2] < -s.below_floor_m})
+    assert np.array_equal(keys, ref.keys())
+    assert np.array_equal(vals["n"], ref.values("n"))
+    # heights are rounded up to 0.5 mm (float32 arithmetic may land a hair below)
+    dz = vals["zmin"] - ref.values("zmin")
+    assert dz.min() > -3e-4 and dz.max() < 6e-4
+    assert np.abs(vals["n_below"].astype(int) - ref.values("n_below")).max() <= 1
+
+
+def test_rays_stop_short_of_their_point_and_never_carve_below_a_floor_hit() -> None:
+    # a camera 30 mm up sees the floor 100..600 mm away: no sample may go below the floor
+    s = CarveSettings()
+    far = np.linspace(0.1, 0.6, 200)
+    ends = np.stack([far, np.zeros_like(far), np.zeros_like(far)], axis=1)
+    starts = np.tile([0.0, 0.0, 0.03], (len(ends), 1))
+    keys, vals = carve_cells(starts, ends, s)
+    assert vals["n_below"].sum() == 0
+    assert vals["zmin"].min() > 0
+    ij = unpack_cells(keys)
+    assert ((ij[:, 0] + 1) * s.cell_m).max() < 0.6  # not up to the farthest point itself
+
+
+def test_a_ray_into_a_pit_proves_the_floor_absent_past_the_rim() -> None:
+    # camera 30 mm up, a point on a pit's far wall 300 mm away, 20 mm down: the ray crosses the
+    # floor 180 mm out; beyond that (less the margin) it is below the floor
+    s = CarveSettings()
+    keys, vals = carve_cells(np.array([[0.0, 0.0, 0.03]]), np.array([[0.3, 0.0, -0.02]]), s)
+    x = (unpack_cells(keys)[:, 0] + 0.5) * s.cell_m
+    below = x[vals["n_below"] > 0]
+    assert len(below) and below.min() > 0.18 and below.max() < 0.3
+
+
+def test_long_rays_are_not_carved() -> None:
+    s = CarveSettings(max_ray_m=0.5)
+    keys, _ = carve_cells(np.zeros((1, 3)), np.array([[0.8, 0, 0]]), s)
+    assert len(keys) == 0
+
+
+def test_ray_ends_keep_one_ray_per_spacing() -> None:
+    line = np.stack([np.linspace(0, 0.3, 601), np.zeros(601), np.zeros(601)], axis=1)
+    idx = ray_ends(line, 0.01)
+    assert idx[0] == 0 and idx[-1] == 600
+    assert 29 <= len(idx) <= 32
+    assert np.diff(line[idx, 0]).max() <= 0.01 + 0.0005 + 1e-9  # a spacing, plus one point of rounding
+
+
+def test_grid_batches_carve_the_same_as_one_call() -> None:
+    s = CarveSettings()
+    rng = np.random.default_rng(2)
+    g1, g2 = ClearanceGrid(s, batch_rays=1), ClearanceGrid(s, batch_rays=10_000)
+    origins = np.array([[0.0, 0.0, 0.03], [0.0, 0.0, 0.07]])
+    for _ in range(20):
+        pts = rng.uniform(-0.4, 0.4, (64, 3))
+        pts[:, 2] = 0.0
+        g1.carve(origins, pts)
+        g2.carve(origins, pts)
+    c1, v1 = g1.placed()
+    c2, v2 = g2.placed()
+    assert np.array_equal(c1, c2) and all(np.array_equal(v1[k], v2[k]) for k in v1)
+    assert g1.rays == g2.rays > 0
+
+
+def test_merge_places_each_robot_under_its_correction() -> None:
+    s = CarveSettings()
+    g = ClearanceGrid(s)
+    g.carve(np.array([[0.0, 0.0, 0.05]]), np.array([[0.3, 0.0, 0.0]]))
+    shift = np.eye(4)
+    shift[1, 3] = 0.1
+    c, v = merge_clearance([g.placed(), g.placed(shift)], s.cell_m)
+    ys = np.unique(np.round(c[:, 1], 3))
+    assert ys.tolist() == [0.005, 0.105]
+    assert v["n"].sum() == 2 * g.placed()[1]["n"].sum()
