@@ -22,6 +22,7 @@ import math
 import os
 import re
 import tempfile
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ from typing import IO, Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from triscan.protocol import OBSTACLES_FORMAT
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)
@@ -450,9 +452,10 @@ def obstacle_dict(obstacle: ObstacleLike) -> dict[str, Any]:
     """The obstacles.json entry of one obstacle: a mapping as it is, or ``obstacle.to_dict()``."""
     if isinstance(obstacle, Mapping):
         return dict(obstacle)
-    to_dict: Callable[[], dict[str, Any]] | None = getattr(obstacle, "to_dict", None)
+    to_dict: Callable[[], dict[str, Any]] | None = getattr(obstacle, "to_json", None) or getattr(
+        obstacle, "to_dict", None)
     if to_dict is None:
-        raise ValueError(f"expected a mapping or an object with .to_dict(), got {type(obstacle).__name__}")
+        raise ValueError(f"expected a mapping or an object with .to_json(), got {type(obstacle).__name__}")
     return dict(to_dict())
 
 
@@ -471,27 +474,125 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def obstacles_document(obstacles: Iterable[ObstacleLike]) -> dict[str, Any]:
-    """``{"obstacles": [...]}`` with plain JSON values, ready for ``json.dumps``."""
-    return {"obstacles": [_jsonable(obstacle_dict(o)) for o in obstacles]}
+def obstacles_document(obstacles: Iterable[ObstacleLike], fleet: str = "default", stamp_ns: int | None = None,
+                       seq: int = 0, frame_id: str = "map") -> dict[str, Any]:
+    """The ``obstacles.json`` document (format 2) with plain JSON values, ready for ``json.dumps``:
+    ``{"format": 2, "fleet", "frame_id", "stamp_ns", "seq", "obstacles": [...]}`` (the wire
+    ``ObstacleSummary``'s JSON form)."""
+    return {"format": OBSTACLES_FORMAT, "fleet": fleet, "frame_id": frame_id,
+            "stamp_ns": time.time_ns() if stamp_ns is None else int(stamp_ns), "seq": int(seq),
+            "obstacles": [_jsonable(obstacle_dict(o)) for o in obstacles]}
 
 
-def write_obstacles_json(path: str | os.PathLike[str], obstacles: Iterable[ObstacleLike]) -> Path:
-    """Write ``obstacles.json`` = ``{"obstacles": [...]}`` atomically.
+def write_obstacles_json(path: str | os.PathLike[str], obstacles: Iterable[ObstacleLike], fleet: str = "default",
+                         stamp_ns: int | None = None, seq: int = 0) -> Path:
+    """Write ``obstacles.json`` (:func:`obstacles_document`) atomically.
 
     Parameters
     ----------
     path : str or os.PathLike
         Output file.
-    obstacles : iterable of mapping or object with ``to_dict()``
-        Obstacle summaries (``triscan.fusion.obstacles.Obstacle`` or their dicts). numpy values
-        become plain JSON, NaN and inf become ``null``.
+    obstacles : iterable of ``triscan.protocol.Obstacle`` or mappings
+        Obstacle summaries. numpy values become plain JSON, NaN and inf become ``null``.
+    fleet, stamp_ns, seq : str, int, int
+        The summary's fleet, time (ns since the Unix epoch; now when None) and sequence number.
     """
     path = Path(path)
-    text = json.dumps(obstacles_document(obstacles), indent=2, allow_nan=False) + "\n"
+    text = json.dumps(obstacles_document(obstacles, fleet, stamp_ns, seq), indent=2, allow_nan=False) + "\n"
     with _atomic_write(path) as f:
         f.write(text.encode("utf-8"))
     return path
+
+
+# ---------------------------------------------------------------------- occupancy grid
+#: PGM grey of each ROS occupancy value (map_server, trinary mode)
+PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN = 254, 0, 205
+
+
+def write_occupancy(path: str | os.PathLike[str], occupancy: npt.ArrayLike, origin_xy_m: Sequence[float],
+                    resolution_m: float) -> tuple[Path, Path]:
+    """Write an occupancy grid as ``<path>.pgm`` + ``<path>.yaml`` in the ROS map_server convention.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The PGM file (``occupancy.pgm``); the YAML beside it takes the same stem.
+    occupancy : array_like, shape (nx, ny), int
+        Per cell 0 (free), 100 (occupied) or -1 (unknown); cell (i, j) spans
+        ``origin + [i, i + 1) * resolution`` in x and ``[j, j + 1)`` in y.
+    origin_xy_m : sequence of 2 floats
+        ``map`` position of cell (0, 0)'s lower-left corner, m.
+    resolution_m : float
+        Cell edge, m.
+
+    Returns
+    -------
+    tuple of pathlib.Path
+        The PGM and the YAML written (atomically). The PGM's first row is the grid's highest y,
+        as map_server reads it; the YAML says ``mode: trinary``, ``negate: 0``.
+    """
+    occ = np.asarray(occupancy)
+    if occ.ndim != 2:
+        raise ValueError(f"expected occupancy of shape (nx, ny), got {occ.shape}")
+    if not (math.isfinite(resolution_m) and resolution_m > 0):
+        raise ValueError(f"expected resolution_m > 0, got {resolution_m!r}")
+    img = np.full(occ.shape, PGM_UNKNOWN, dtype=np.uint8)
+    img[occ == 0] = PGM_FREE
+    img[occ >= 50] = PGM_OCCUPIED
+    rows = np.ascontiguousarray(img.T[::-1])  # row 0 = highest y, column 0 = lowest x
+    pgm = Path(path)
+    header = f"P5\n# triscan floor occupancy, {resolution_m:g} m cells\n{rows.shape[1]} {rows.shape[0]}\n255\n"
+    with _atomic_write(pgm) as f:
+        f.write(header.encode("ascii"))
+        f.write(rows.tobytes())
+    yaml = pgm.with_suffix(".yaml")
+    text = (f"image: {pgm.name}\nmode: trinary\nresolution: {resolution_m:g}\n"
+            f"origin: [{float(origin_xy_m[0]):.6f}, {float(origin_xy_m[1]):.6f}, 0.0]\n"
+            "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    with _atomic_write(yaml) as f:
+        f.write(text.encode("utf-8"))
+    return pgm, yaml
+
+
+def read_occupancy(path: str | os.PathLike[str]) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
+    """Read what :func:`write_occupancy` wrote: occupancy (nx, ny), origin (x, y) m, resolution m.
+
+    Raises
+    ------
+    ValueError
+        Naming the file, when the PGM or its YAML is missing or malformed.
+    """
+    pgm = Path(path)
+    try:
+        data = pgm.read_bytes()
+        meta = dict(line.split(":", 1) for line in pgm.with_suffix(".yaml").read_text().splitlines() if ":" in line)
+    except OSError as exc:
+        raise ValueError(f"{pgm}: {exc}") from None
+    fields_: list[bytes] = []
+    pos = 0
+    while len(fields_) < 4:
+        while pos < len(data) and data[pos:pos + 1].isspace():
+            pos += 1
+        if data[pos:pos + 1] == b"#":
+            pos = data.index(b"\n", pos) + 1
+            continue
+        end = pos
+        while end < len(data) and not data[end:end + 1].isspace():
+            end += 1
+        fields_.append(data[pos:end])
+        pos = end
+    if fields_[0] != b"P5":
+        raise ValueError(f"{pgm}: expected a binary PGM (P5), got {fields_[0]!r}")
+    w, h = int(fields_[1]), int(fields_[2])
+    body = data[pos + 1:pos + 1 + w * h]
+    if len(body) != w * h:
+        raise ValueError(f"{pgm}: truncated: expected {w * h} pixels, got {len(body)}")
+    img = np.frombuffer(body, np.uint8).reshape(h, w)[::-1].T
+    occ = np.full(img.shape, -1, dtype=np.int8)
+    occ[img == PGM_FREE] = 0
+    occ[img == PGM_OCCUPIED] = 100
+    origin = [float(v) for v in meta["origin"].strip().strip("[]").split(",")[:2]]
+    return occ, (origin[0], origin[1]), float(meta["resolution"])
 
 
 # ---------------------------------------------------------------------- top view
@@ -500,15 +601,23 @@ def _label(ob: Mapping[str, Any]) -> str:
     h, w, n = ob.get("height_mm"), ob.get("width_mm"), ob.get("robots_needed")
     h_word = "depth" if kind in ("hole", "trench") else "h"
     parts = [f"{ob.get('id', '?')} {kind}"]
+    dims_known = ob.get("dimensions") or {}
     dims = []
+    sign = {"min": ">=", "max": "<=", "unknown": "?"}
     if h is not None:
-        dims.append(f"{h_word} {float(h):.0f} mm")
+        k = (dims_known.get("depth" if kind in ("hole", "trench") else "height") or {}).get("known", "measured")
+        dims.append(f"{h_word} {sign.get(k, '')}{float(h):.0f} mm")
     if w is not None:
-        dims.append(f"w {float(w):.0f} mm")
+        k = (dims_known.get("width") or {}).get("known", "measured")
+        dims.append(f"w {sign.get(k, '')}{float(w):.0f} mm")
     if dims:
         parts.append(", ".join(dims))
-    if n is not None:
-        parts.append(f"robots {n}")
+    verdict = ob.get("verdict")
+    if verdict == "unknown":
+        least = ob.get("robots_needed_min")
+        parts.append("unknown" + (f" (>= {least} robots)" if least else ""))
+    elif n is not None:
+        parts.append(f"{verdict or 'robots'} {n}" if verdict else f"robots {n}")
     else:  # what no organism can do here: pass a gateway, span a pit, or climb the rest
         parts.append({"gateway": "impassable", "hole": "too wide to cross", "trench": "too wide to cross"}.get(
             kind, "cannot be climbed: go round"))
@@ -542,6 +651,7 @@ def write_topview(
     robot_ids: Sequence[str] = (),
     title: str = "triscan fused map (top view)",
     dpi: int = 150,
+    ground: tuple[npt.ArrayLike, Sequence[float], float] | None = None,
 ) -> Path:
     """Draw the map from above as a PNG: height colour-coded, obstacles outlined and labelled.
 
@@ -569,6 +679,9 @@ def write_topview(
         Figure title.
     dpi : int
         Resolution.
+    ground : tuple, optional
+        ``(occupancy (nx, ny), origin_xy_m, resolution_m)`` as :func:`write_occupancy` takes them:
+        ground never seen is shaded grey, floor seen white, occupied cells (raised or pit) pale red.
 
     Returns
     -------
@@ -597,6 +710,15 @@ def write_topview(
     fig = Figure(figsize=(9, 8), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
+    if ground is not None:
+        occ = np.asarray(ground[0])
+        (gx, gy), res = ground[1], float(ground[2])
+        shade = np.full(occ.shape + (4,), (0.55, 0.55, 0.55, 0.45))  # unknown
+        shade[occ == 0] = (1.0, 1.0, 1.0, 0.0)
+        shade[occ >= 50] = (0.95, 0.6, 0.6, 0.5)
+        ax.imshow(np.transpose(shade, (1, 0, 2)), origin="lower", interpolation="nearest",
+                  extent=(gx, gx + occ.shape[0] * res, gy, gy + occ.shape[1] * res), zorder=0)
+        ax.plot([], [], "s", color=(0.55, 0.55, 0.55), alpha=0.6, label="never seen")
     if pts.shape[0]:
         order = np.argsort(h)  # highest on top
         h_mm = h[order] * 1000.0
@@ -633,6 +755,7 @@ def write_topview(
             if i < len(robot_ids):
                 ax.annotate(robot_ids[i], (rx, ry), xytext=(4, -10), textcoords="offset points",
                             fontsize=7, color="tab:red")
+    if robots is not None or ground is not None:
         ax.legend(loc="upper right", fontsize=8)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
