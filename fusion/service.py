@@ -34,8 +34,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from triscan.fusion.fuser import Fuser, FusionSettings
+from triscan.fusion.fuser import Fuser
 from triscan.fusion.obstacles import Obstacle
+from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import FusionStatus, ObstacleSummary, Profile, SweepDone, encode, keys
 from triscan.protocol import Obstacle as WireObstacle

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from triscan.fusion.fuser import Fuser, FusionSettings
+from triscan.fusion.fuser import Fuser
+from triscan.fusion.settings import FusionSettings
 from triscan.tools.bench_fusion import Box, ScanSettings, SyntheticRobot, SyntheticScene, sweep
 
 log = logging.getLogger(__name__)

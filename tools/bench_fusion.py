@@ -336,8 +336,9 @@ def _restore_cores(before: set[int] | None) -> None:
 def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int) -> dict[str, object]:
     """Ingest the sweeps ``rounds`` times through one engine (round 1 fills a new map, later rounds
     re-scan it): points/s per round on one core, voxels, map bytes and RSS after each."""
-    from triscan.fusion.fuser import Fuser, FusionSettings
+    from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
+    from triscan.fusion.settings import FusionSettings
 
     fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
     engine = FusionEngine(fuser, align_in_background=False)
@@ -412,8 +413,9 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
 def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
     summary and align threads, as in the service; latencies from arrival to summary."""
-    from triscan.fusion.fuser import Fuser, FusionSettings
+    from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
+    from triscan.fusion.settings import FusionSettings
 
     per_robot = max(1, int(rate_hz * seconds))
     n_sweep = len(sweeps[0].profiles)

@@ -207,8 +207,8 @@ def odometry_only_rms_mm(scene: Any, recording: Path) -> float:
     """RMS distance (mm) to the true surfaces of the same recording fused on odometry alone."""
     import numpy as np
 
-    from triscan.fusion.fuser import FusionSettings
     from triscan.fusion.service import replay
+    from triscan.fusion.settings import FusionSettings
     from triscan.tools.truth import cloud_distance_m
 
     quiet = logging.getLogger("triscan.fusion")

@@ -1,0 +1,131 @@
+"""Settings of the fusion service (``fusion.toml``) and the obstacle defaults of a robot-scanned map.
+
+:class:`FusionSettings` is what a :class:`~triscan.fusion.fuser.Fuser`, the service and the
+replay are configured with; :meth:`FusionSettings.from_toml` reads ``fusion.toml`` (tables
+``[fusion]``, ``[obstacles]``, ``[crossing]``) and refuses unknown tables and keys.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from triscan.fusion.align import FleetAlignSettings
+from triscan.fusion.crossing import CrossingSettings
+from triscan.fusion.floor import FloorSettings
+from triscan.fusion.obstacles import ObstacleSettings
+
+#: The map's floor: robots stand on it, so their odometry puts it level at z = 0; a plane tilted
+#: more than this is a step top and a floor seen together, not the floor.
+LEVEL_FLOOR = FloorSettings(max_tilt_rad=math.radians(1.5))
+
+#: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
+#: is level.
+ROBOT_MAP_OBSTACLES: dict[str, Any] = {"floor": LEVEL_FLOOR}
+
+
+@dataclass(frozen=True)
+class FusionSettings:
+    """Settings of the fusion service (``fusion.toml``: tables ``[fusion]``, ``[obstacles]``,
+    ``[crossing]``; lengths in metres, angles in radians, times in seconds as the names say).
+
+    Attributes
+    ----------
+    fleet : str
+        Fleet name (key expressions ``triscan/<fleet>/...``).
+    voxel_m : float
+        Voxel edge of the map, m.
+    max_robots : int
+        Robots the map takes at most (1..64: one bit each in a voxel's robot mask).
+    align : bool
+        Estimate a per-robot correction (False: trust odometry).
+    align_max_dist_m : float
+        Correspondence distance of the coarse alignment pass, m (above the odometry error).
+    align_refine_dist_m : float
+        Correspondence distance of the fine pass, m; its RMS residual is gated.
+    align_min_height_m : float
+        Voxels at least this high above z = 0 take part in the alignment, m.
+    align_max_shift_m, align_max_yaw_rad : float
+        Largest plausible correction: shift of the robot's view centre (m) and yaw (rad).
+    align_max_rmse_m : float
+        Largest RMS point-to-plane residual of the fine pass, m.
+    align_min_overlap : int
+        Matched surface voxels two robots' views need for their overlap to count.
+    align_prior_xy_m, align_prior_yaw_rad : float
+        1-σ odometry error assumed for a robot whose poses carry no covariance (all zeros), m and
+        rad; a robot that reports one is held by its own.
+    align_min_period_s : float
+        Shortest time between two background alignments, s (sweeps that end meanwhile are
+        aligned together at the next one; exports and replays align at once).
+    resend_after_s : float
+        How long after a SweepDone its Profiles are checked for gaps, and between two requests to the
+        robot (``cmd/resend``) for the missing ones, s.
+    resend_attempts : int
+        Requests for a sweep's missing Profiles before they are counted lost.
+    summary_period_s : float
+        Shortest time between two obstacle summaries, s (they are recomputed when the map changed).
+    checkpoint_period_s : float
+        Time between checkpoints to ``--state``, s.
+    floor_refit_growth : float
+        The summary's floor plane is refitted when the map grew (or shrank) by this fraction of
+        its voxels since the last fit, or when corrections changed.
+    floor_fit_voxels : int
+        The floor is fitted to at most this many voxels (an even subsample of the map).
+    obstacles : ObstacleSettings
+        Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
+    """
+
+    fleet: str = "default"
+    voxel_m: float = 0.005
+    max_robots: int = 64
+    align: bool = True
+    align_max_dist_m: float = 0.05
+    align_refine_dist_m: float = 0.010
+    align_min_height_m: float = 0.010
+    align_max_shift_m: float = 0.025
+    align_max_yaw_rad: float = math.radians(3.0)
+    align_max_rmse_m: float = 0.004
+    align_min_overlap: int = FleetAlignSettings.min_correspondences
+    align_prior_xy_m: float = FleetAlignSettings.prior_xy_m
+    align_prior_yaw_rad: float = FleetAlignSettings.prior_yaw_rad
+    align_min_period_s: float = 5.0
+    resend_after_s: float = 1.0
+    resend_attempts: int = 3
+    summary_period_s: float = 0.05
+    checkpoint_period_s: float = 10.0
+    floor_refit_growth: float = 0.5
+    floor_fit_voxels: int = 10_000
+    obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
+
+    @classmethod
+    def from_toml(cls, path: Path | None, **overrides: Any) -> FusionSettings:
+        """Load ``fusion.toml``; unknown tables or keys are errors naming the file and key."""
+        data: dict[str, Any] = {}
+        if path is not None:
+            try:
+                data = tomllib.loads(Path(path).read_text())
+            except (OSError, tomllib.TOMLDecodeError) as exc:
+                raise ValueError(f"{path}: {exc}") from None
+        bad = set(data) - {"fusion", "obstacles", "crossing"}
+        if bad:
+            raise ValueError(f"{path}: unknown table(s) {sorted(bad)}: expected [fusion], [obstacles], [crossing]")
+        top = {f.name for f in fields(cls)} - {"obstacles"}
+        fus = dict(data.get("fusion", {}))
+        if set(fus) - top:
+            raise ValueError(f"{path}: unknown key(s) in [fusion]: {sorted(set(fus) - top)}; expected {sorted(top)}")
+        obs_names = {f.name for f in fields(ObstacleSettings)} - {"crossing", "floor"}
+        obs = dict(data.get("obstacles", {}))
+        if set(obs) - obs_names:
+            raise ValueError(f"{path}: unknown key(s) in [obstacles]: {sorted(set(obs) - obs_names)}")
+        try:
+            crossing = CrossingSettings.from_mapping(data.get("crossing", {}))
+            fus.update({k: v for k, v in overrides.items() if v is not None})
+            voxel = float(fus.get("voxel_m", cls.voxel_m))
+            obstacles = ObstacleSettings(crossing=crossing, voxel_m=voxel,
+                                         **{**ROBOT_MAP_OBSTACLES, "cell_m": max(0.010, voxel), **obs})
+            return cls(obstacles=obstacles, **fus)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path or 'settings'}: {exc}") from None
