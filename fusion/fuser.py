@@ -39,9 +39,10 @@ from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, re
 from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
 from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.obstacles import Obstacle, summarise
+from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap, pack_keys
-from triscan.protocol import Pose, Profile, SweepDone, keys
+from triscan.protocol import Pose, Profile, SweepDone
 
 log = logging.getLogger(__name__)
 
@@ -232,59 +233,6 @@ def plausible(corr: Correction, centre: npt.NDArray[np.float64], s: FusionSettin
 # ----------------------------------------------------------------------------- state
 
 
-class SeqTracker:
-    """Which (boot, seq) of one robot were seen: a contiguous high-water mark plus stragglers.
-
-    Memory is bounded: at most ``max_stragglers`` out-of-order sequence numbers are kept per
-    boot; beyond that the high-water mark jumps to the oldest straggler, and anything older that
-    arrives later counts as seen (a gap of that many profiles is a loss, not a reordering).
-    """
-
-    def __init__(self, max_stragglers: int = 4096) -> None:
-        self.upto: dict[int, int] = {}  # boot -> every seq < upto was seen
-        self.extra: dict[int, set[int]] = {}
-        self.max_stragglers = max_stragglers
-
-    def seen(self, boot: int, seq: int) -> bool:
-        """Record (boot, seq); True if it had been seen before (a duplicate)."""
-        upto = self.upto.get(boot, 0)
-        extra = self.extra.setdefault(boot, set())
-        if seq < upto or seq in extra:
-            return True
-        extra.add(seq)
-        if len(extra) > self.max_stragglers:
-            upto = min(extra)
-        while upto in extra:
-            extra.remove(upto)
-            upto += 1
-        self.upto[boot] = upto
-        return False
-
-    def highest(self, boot: int) -> int | None:
-        """The highest sequence number of ``boot`` seen, or None for a boot not seen yet."""
-        if boot not in self.upto and not self.extra.get(boot):
-            return None
-        extra = self.extra.get(boot)
-        return max(self.upto.get(boot, 0) - 1, max(extra) if extra else -1)
-
-    def missing(self, boot: int, first: int, last: int) -> list[int]:
-        """The sequence numbers in ``first..last`` of ``boot`` not seen (without recording any)."""
-        upto = self.upto.get(boot, 0)
-        extra = self.extra.get(boot, set())
-        return [s for s in range(max(first, upto), last + 1) if s not in extra]
-
-    def to_json(self) -> dict[str, Any]:
-        return {str(b): [u, sorted(self.extra.get(b, ()))] for b, u in self.upto.items()}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> SeqTracker:
-        t = cls()
-        for b, (u, extra) in d.items():
-            t.upto[int(b)] = int(u)
-            t.extra[int(b)] = {int(x) for x in extra}
-        return t
-
-
 @dataclass
 class RobotTrack:
     """One robot as the fusion service knows it.
@@ -335,20 +283,6 @@ class FusionCounters:
     profiles_lost: int = 0  # still missing after every resend request
 
 
-#: ranges of sequence numbers (finished sweeps, jumps) waiting to be checked for missing Profiles, at most
-MAX_SWEEP_CHECKS = 1000
-
-
-@dataclass
-class _SweepCheck:
-    robot_id: str
-    boot_id: int
-    first_seq: int
-    last_seq: int
-    since: float  # monotonic time the SweepDone arrived
-    attempts: int = 0
-
-
 #: layout version of ``state.json``
 STATE_VERSION = 2
 
@@ -369,7 +303,7 @@ class Fuser:
         self._align_lock = threading.Lock()
         self._aligned_tag: tuple[int, ...] = ()
         self._swept = False
-        self._sweep_checks: list[_SweepCheck] = []
+        self._resend = ResendBook(self.settings.resend_after_s, self.settings.resend_attempts)
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
@@ -427,7 +361,7 @@ class Fuser:
             if top is not None and profile.seq > top + 1:
                 # a robot's Profiles arrive in order: a jump is a loss (or a restart of this
                 # service from a checkpoint older than what the robot sent): ask for the gap
-                self._add_check(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
+                self._resend.add(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
             pts = apply(profile.pose.to_matrix(), profile.points)
             if len(pts):
                 try:
@@ -457,21 +391,7 @@ class Fuser:
             self.align_wanted = True
             self._swept = True
             if done.profiles > 0:
-                self._add_check(done.robot_id, done.boot_id, done.first_seq, done.last_seq)
-
-    def _add_check(self, robot_id: str, boot_id: int, first: int, last: int) -> None:
-        """Schedule ``first..last`` of a robot's boot for a check, merged with the ranges it overlaps."""
-        new = _SweepCheck(robot_id, boot_id, first, last, time.monotonic())
-        keep: list[_SweepCheck] = []
-        for chk in self._sweep_checks:
-            if (chk.robot_id, chk.boot_id) == (robot_id, boot_id) and chk.first_seq <= new.last_seq + 1 \
-                    and new.first_seq <= chk.last_seq + 1:
-                new = _SweepCheck(robot_id, boot_id, min(chk.first_seq, new.first_seq),
-                                  max(chk.last_seq, new.last_seq), min(chk.since, new.since), chk.attempts)
-            else:
-                keep.append(chk)
-        keep.append(new)
-        self._sweep_checks = keep[-MAX_SWEEP_CHECKS:]
+                self._resend.add(done.robot_id, done.boot_id, done.first_seq, done.last_seq)
 
     def missing_profiles(self, now: float | None = None) -> list[tuple[str, int, list[int]]]:
         """Profiles known to be missing: (robot, boot, seqs) to ask the robots for again.
@@ -481,34 +401,20 @@ class Fuser:
         after it became known (its last Profiles may still be on the way) and then every
         ``resend_after_s``, at most ``resend_attempts`` times;
         what is still missing after that is counted in ``counters.profiles_lost`` and logged.
-        Complete sweeps are forgotten. ``now`` is ``time.monotonic()`` by default.
+        Complete sweeps are forgotten. ``now`` is ``time.monotonic()`` by default. The
+        bookkeeping is :class:`~triscan.fusion.resend.ResendBook`'s.
         """
-        s = self.settings
         now = time.monotonic() if now is None else now
-        out: list[tuple[str, int, list[int]]] = []
-        keep: list[_SweepCheck] = []
         with self._lock:
-            for chk in self._sweep_checks:
-                if now - chk.since < s.resend_after_s * (chk.attempts + 1):
-                    keep.append(chk)
-                    continue
-                tr = self.robots.get(chk.robot_id)
-                gone = tr.seqs.missing(chk.boot_id, chk.first_seq, chk.last_seq) if tr is not None else []
-                if not gone:
-                    continue
-                if chk.attempts == 0:
-                    self.counters.profiles_missed += len(gone)
-                if chk.attempts >= s.resend_attempts:
-                    self.counters.profiles_lost += len(gone)
-                    log.error("robot %s boot %x: %d profiles never arrived (seqs %s)",
-                              chk.robot_id, chk.boot_id, len(gone), keys.format_seqs(gone))
-                    continue
-                chk.attempts += 1
-                self.counters.resend_requests += 1
-                out.append((chk.robot_id, chk.boot_id, gone))
-                keep.append(chk)
-            self._sweep_checks = keep[-MAX_SWEEP_CHECKS:]
-        return out
+            found = self._resend.due(now, self._missing_seqs)
+            self.counters.profiles_missed += found.missed
+            self.counters.profiles_lost += found.lost
+            self.counters.resend_requests += len(found.requests)
+        return found.requests
+
+    def _missing_seqs(self, robot_id: str, boot_id: int, first: int, last: int) -> list[int]:
+        tr = self.robots.get(robot_id)
+        return tr.seqs.missing(boot_id, first, last) if tr is not None else []
 
     def set_alive(self, robot_id: str, alive: bool) -> None:
         """Record a robot's presence (liveliness); unknown robots are remembered when they publish."""

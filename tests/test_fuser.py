@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from triscan.fusion.fuser import Fuser, SeqTracker, merge_voxels
+from triscan.fusion.fuser import Fuser, merge_voxels
+from triscan.fusion.resend import SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import Pose
