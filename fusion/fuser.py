@@ -20,10 +20,8 @@ range) are rejected and counted.
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import math
-import os
 import threading
 import time
 from concurrent.futures import Executor
@@ -35,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.fusion.align import Correction
+from triscan.fusion.checkpoint import SavedRobot, SavedState, read_checkpoint, write_checkpoint
 from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
 from triscan.fusion.fleet_align import (
     ORIGIN_HEIGHT_M,
@@ -49,7 +48,7 @@ from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.obstacles import Obstacle, summarise
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
-from triscan.fusion.voxelmap import CheckpointError, VoxelMap, pack_keys
+from triscan.fusion.voxelmap import VoxelMap, pack_keys
 from triscan.protocol import Pose, Profile, SweepDone
 
 log = logging.getLogger(__name__)
@@ -121,6 +120,18 @@ class RobotTrack:
     map_version: int = 0
     placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts, masks)
 
+    def saved(self) -> SavedRobot:
+        """What a checkpoint keeps of this robot; copies, so they can be written outside the Fuser's lock."""
+        return SavedRobot(self.robot_id, self.index, copy.deepcopy(self.voxmap), self.correction.copy(), self.settled,
+                          copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
+                          None if self.last_pose_cov is None else self.last_pose_cov.copy())
+
+    @classmethod
+    def from_saved(cls, saved: SavedRobot) -> RobotTrack:
+        """The track of a robot a checkpoint kept (not aligned since, not alive until it says so)."""
+        return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
+                   saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov)
+
     def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
         """The robot's voxels under its correction: centroids (M, 3) m, counts (M,), masks (M,); cached."""
         tag = (self.map_version, self.correction.tobytes())
@@ -145,10 +156,6 @@ class FusionCounters:
     resend_requests: int = 0
     profiles_missed: int = 0  # missing from a finished sweep when first checked
     profiles_lost: int = 0  # still missing after every resend request
-
-
-#: layout version of ``state.json``
-STATE_VERSION = 2
 
 
 class Fuser:
@@ -459,44 +466,19 @@ class Fuser:
         copy. Each checkpoint writes its own generation of map files (``robot-<id>-<gen>.npz``)
         and then replaces ``state.json``, which names them, atomically; the previous generation is
         removed afterwards. A crash at any point leaves a consistent checkpoint: the old one or
-        the new one.
+        the new one. The files are :mod:`triscan.fusion.checkpoint`'s.
         """
-        state_dir = Path(state_dir)
-        state_dir.mkdir(parents=True, exist_ok=True)
         with self._checkpoint_lock:
             with self._lock:
                 self._generation += 1
-                gen = self._generation
-                robots = [(r, copy.deepcopy(r.voxmap)) for r in sorted(self.robots.values(), key=lambda r: r.index)]
-                meta: dict[str, Any] = {"version": STATE_VERSION, "generation": gen,
-                                        "voxel_m": self.settings.voxel_m, "robots": []}
-                for r, _ in robots:
-                    meta["robots"].append({
-                        "id": r.robot_id, "index": r.index, "file": f"robot-{r.robot_id}-{gen:06d}.npz",
-                        "correction": r.correction.tolist(), "settled": r.settled, "seqs": r.seqs.to_json(),
-                        "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
-                        "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
-                        "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
-                    })
-                meta["counters"] = vars(self.counters).copy()
-            for (_, vm), entry in zip(robots, meta["robots"], strict=True):
-                vm.to_npz(state_dir / entry["file"])
-            tmp = state_dir / "state.json.tmp"
-            with open(tmp, "w") as f:
-                f.write(json.dumps(meta))
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, state_dir / "state.json")
-            keep = {e["file"] for e in meta["robots"]}
-            for old in state_dir.glob("robot-*.npz"):
-                if old.name not in keep:
-                    old.unlink(missing_ok=True)
-        log.debug("checkpoint %d: %d robots to %s", gen, len(robots), state_dir)
-        return state_dir / "state.json"
+                state = SavedState(self._generation, self.settings.voxel_m,
+                                   [r.saved() for r in sorted(self.robots.values(), key=lambda r: r.index)],
+                                   vars(self.counters).copy())
+            return write_checkpoint(Path(state_dir), state)
 
     @classmethod
     def restore(cls, state_dir: Path, settings: FusionSettings | None = None) -> Fuser:
-        """A Fuser from a checkpoint.
+        """A Fuser from a checkpoint (:func:`~triscan.fusion.checkpoint.read_checkpoint`).
 
         Raises
         ------
@@ -505,37 +487,14 @@ class Fuser:
             layout version or voxel size.
         """
         fuser = cls(settings)
-        path = Path(state_dir) / "state.json"
-        try:
-            meta = json.loads(path.read_text())
-            if not isinstance(meta, dict):
-                raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
-            if int(meta.get("version", 0)) != STATE_VERSION:
-                raise CheckpointError(path, f"expected layout version {STATE_VERSION}, got {meta.get('version')!r}")
-            if abs(float(meta["voxel_m"]) - fuser.settings.voxel_m) > 1e-12:
-                raise CheckpointError(path, f"voxel size {meta['voxel_m']} m differs from the settings' "
-                                            f"{fuser.settings.voxel_m} m")
-            for r in sorted(meta["robots"], key=lambda r: r["index"]):
-                pose = r.get("last_pose")
-                tr = RobotTrack(str(r["id"]), int(r["index"]),
-                                VoxelMap.from_npz(Path(state_dir) / str(r["file"])),
-                                np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
-                                None, SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]),
-                                int(r["sweeps"]), None if pose is None else Pose(*map(float, pose)))
-                cov = r.get("last_pose_cov")  # absent from checkpoints older than the fleet alignment
-                tr.last_pose_cov = None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3)
-                fuser.robots[tr.robot_id] = tr
-            for k, v in meta.get("counters", {}).items():
-                if hasattr(fuser.counters, k):
-                    setattr(fuser.counters, k, int(v))
-            fuser._generation = int(meta.get("generation", 0))
-            fuser._swept = any(r.sweeps for r in fuser.robots.values())
-        except CheckpointError:
-            raise
-        except FileNotFoundError as exc:
-            raise CheckpointError(exc.filename or path, "no such file") from None
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-            raise CheckpointError(path, f"unreadable ({type(exc).__name__}: {exc})") from None
+        state = read_checkpoint(Path(state_dir), fuser.settings.voxel_m)
+        for saved in state.robots:
+            fuser.robots[saved.robot_id] = RobotTrack.from_saved(saved)
+        for k, v in state.counters.items():
+            if hasattr(fuser.counters, k):
+                setattr(fuser.counters, k, v)
+        fuser._generation = state.generation
+        fuser._swept = any(r.sweeps for r in fuser.robots.values())
         fuser._version = 1
         log.info("restored %d robots (%d profiles) from %s", len(fuser.robots), fuser.counters.profiles, state_dir)
         return fuser

@@ -1,0 +1,160 @@
+"""Checkpoints of a Fuser's state: ``state.json`` plus one generation of per-robot ``.npz`` maps.
+
+Layout of a state directory (version :data:`STATE_VERSION`)::
+
+    state.json                     generation, voxel size, counters; per robot: its map file,
+                                   correction (4x4), settled, seen (boot, seq), profiles, points,
+                                   sweeps, last pose and its (3, 3) covariance
+    robot-<id>-<generation>.npz    that robot's voxel map (VoxelMap.to_npz)
+
+Each checkpoint writes its own generation of map files and then replaces ``state.json``, which
+names them, atomically (fsync + rename); the previous generation is removed afterwards. A crash at
+any point leaves a consistent checkpoint: the old one or the new one.
+
+This module knows the files; :meth:`triscan.fusion.fuser.Fuser.checkpoint` and
+:meth:`~triscan.fusion.fuser.Fuser.restore` take the copies under the Fuser's lock and turn them
+back into robot tracks.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from triscan.fusion.resend import SeqTracker
+from triscan.fusion.voxelmap import CheckpointError, VoxelMap
+from triscan.protocol import Pose
+
+log = logging.getLogger(__name__)
+
+#: layout version of ``state.json``
+STATE_VERSION = 2
+
+
+@dataclass
+class SavedRobot:
+    """What a checkpoint keeps of one robot (the lasting part of a :class:`~triscan.fusion.fuser.RobotTrack`).
+
+    Attributes
+    ----------
+    robot_id : str
+        The robot.
+    index : int
+        Its index in the fused map (``Fuser.robot_ids`` order).
+    voxmap : VoxelMap
+        Its own map, in the frame its odometry gives.
+    correction : numpy.ndarray, (4, 4)
+        ``odom_map2map``.
+    settled : bool
+        Whether its last alignment was accepted.
+    seqs : SeqTracker
+        The (boot, seq) pairs seen.
+    profiles, points, sweeps : int
+        Profiles and points accepted, sweeps ended.
+    last_pose : Pose or None
+        Its last reported pose.
+    last_pose_cov : numpy.ndarray, (3, 3), or None
+        Covariance of x (m), y (m), yaw (rad) it last reported.
+    """
+
+    robot_id: str
+    index: int
+    voxmap: VoxelMap
+    correction: npt.NDArray[np.float64]
+    settled: bool
+    seqs: SeqTracker
+    profiles: int
+    points: int
+    sweeps: int
+    last_pose: Pose | None
+    last_pose_cov: npt.NDArray[np.float64] | None
+
+
+@dataclass
+class SavedState:
+    """A Fuser's state as a checkpoint holds it: robots in index order, counters by name."""
+
+    generation: int
+    voxel_m: float
+    robots: list[SavedRobot] = field(default_factory=list)
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
+    """Write ``state`` to ``state_dir`` (created if needed), atomically; returns ``state.json``'s path.
+
+    The caller serialises checkpoints of one directory (two writers would remove each other's
+    generation).
+    """
+    state_dir = Path(state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    gen = state.generation
+    meta: dict[str, Any] = {"version": STATE_VERSION, "generation": gen, "voxel_m": state.voxel_m, "robots": []}
+    for r in state.robots:
+        meta["robots"].append({
+            "id": r.robot_id, "index": r.index, "file": f"robot-{r.robot_id}-{gen:06d}.npz",
+            "correction": r.correction.tolist(), "settled": r.settled, "seqs": r.seqs.to_json(),
+            "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
+            "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
+            "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
+        })
+    meta["counters"] = dict(state.counters)
+    for r, entry in zip(state.robots, meta["robots"], strict=True):
+        r.voxmap.to_npz(state_dir / entry["file"])
+    tmp = state_dir / "state.json.tmp"
+    with open(tmp, "w") as f:
+        f.write(json.dumps(meta))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, state_dir / "state.json")
+    keep = {e["file"] for e in meta["robots"]}
+    for old in state_dir.glob("robot-*.npz"):
+        if old.name not in keep:
+            old.unlink(missing_ok=True)
+    log.debug("checkpoint %d: %d robots to %s", gen, len(state.robots), state_dir)
+    return state_dir / "state.json"
+
+
+def read_checkpoint(state_dir: Path, voxel_m: float) -> SavedState:
+    """The state a checkpoint in ``state_dir`` holds, for a map of ``voxel_m`` (m) voxels.
+
+    Raises
+    ------
+    CheckpointError
+        Naming the file, when ``state.json`` or a map file is missing, damaged, of another
+        layout version or voxel size.
+    """
+    path = Path(state_dir) / "state.json"
+    try:
+        meta = json.loads(path.read_text())
+        if not isinstance(meta, dict):
+            raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
+        if int(meta.get("version", 0)) != STATE_VERSION:
+            raise CheckpointError(path, f"expected layout version {STATE_VERSION}, got {meta.get('version')!r}")
+        if abs(float(meta["voxel_m"]) - voxel_m) > 1e-12:
+            raise CheckpointError(path, f"voxel size {meta['voxel_m']} m differs from the settings' {voxel_m} m")
+        state = SavedState(int(meta.get("generation", 0)), float(meta["voxel_m"]))
+        for r in sorted(meta["robots"], key=lambda r: r["index"]):
+            pose = r.get("last_pose")
+            cov = r.get("last_pose_cov")  # absent from checkpoints older than the fleet alignment
+            state.robots.append(SavedRobot(
+                str(r["id"]), int(r["index"]), VoxelMap.from_npz(Path(state_dir) / str(r["file"])),
+                np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
+                SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]), int(r["sweeps"]),
+                None if pose is None else Pose(*map(float, pose)),
+                None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3)))
+        state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
+    except CheckpointError:
+        raise
+    except FileNotFoundError as exc:
+        raise CheckpointError(exc.filename or path, "no such file") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise CheckpointError(path, f"unreadable ({type(exc).__name__}: {exc})") from None
+    return state
