@@ -15,6 +15,13 @@ moved.
 Duplicates (the same robot, boot and sequence number: a spool re-sent after a crash) are
 dropped and counted; Profiles that cannot be placed (too many robots, points beyond the map's
 range) are rejected and counted.
+
+Here: ingest, the per-robot maps, the fused map, the floor cache and the summaries. Beside it,
+one concern per module: :mod:`~triscan.fusion.settings` (``FusionSettings``),
+:mod:`~triscan.fusion.resend` (seen sequence numbers, missing Profiles to ask for),
+:mod:`~triscan.fusion.fleet_align` (what takes part in an alignment, which corrections are kept),
+:mod:`~triscan.fusion.checkpoint` (the state directory) and :mod:`~triscan.fusion.exporter`
+(``fused.ply``, ``obstacles.json``, ``topview.png``).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ import numpy.typing as npt
 
 from triscan.fusion.align import Correction
 from triscan.fusion.checkpoint import SavedRobot, SavedState, read_checkpoint, write_checkpoint
-from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
+from triscan.fusion.exporter import export_fused
 from triscan.fusion.fleet_align import (
     ORIGIN_HEIGHT_M,
     AlignResult,
@@ -499,7 +506,7 @@ class Fuser:
         log.info("restored %d robots (%d profiles) from %s", len(fuser.robots), fuser.counters.profiles, state_dir)
         return fuser
 
-    # -- export
+    # -- the robots' poses
 
     def robot_poses(self) -> tuple[npt.NDArray[np.float64], list[str]]:
         """Last known robot poses in ``map`` under their corrections, (R, 3): x_m, y_m, yaw_rad; and their ids."""
@@ -517,62 +524,18 @@ class Fuser:
         poses, ids = self.robot_poses()
         return poses[:, :2], ids
 
+    # -- export
+
     def export(self, out_dir: Path, color_by: str = "robot") -> dict[str, Path]:
-        """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``.
+        """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``
+        (:func:`~triscan.fusion.exporter.export_fused`).
 
         Returns the paths by kind (``ply``, ``obstacles``, ``topview``).
         """
-        if color_by not in ("robot", "obstacle"):
-            raise ValueError(f"color_by: expected 'robot' or 'obstacle', got {color_by!r}")
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        c, n, m = self.fused()
-        obstacles = self.obstacles()
-        robot_index = first_robot(m)
-        obstacle_id = label_points(c, obstacles)
-        colors = colors_by_label(obstacle_id if color_by == "obstacle" else robot_index)
-        ids = self.robot_ids
-        paths = {
-            "ply": write_ply(out_dir / "fused.ply", c, colors, robot_index, ids,
-                             extra={"count": n.astype(np.uint32), "obstacle": obstacle_id.astype(np.int32)},
-                             comments=[f"triscan fused map, voxel {self.settings.voxel_m * 1e3:g} mm, frame map"]),
-            "obstacles": write_obstacles_json(out_dir / "obstacles.json", obstacles),
-        }
-        floor = self._floor
-        floor_z = 0.0 if floor is None else float(-floor.offset_m / floor.normal[2])
-        positions, pos_ids = self.robot_positions()
-        paths["topview"] = write_topview(out_dir / "topview.png", c, None, obstacles, floor_z,
-                                         positions if len(positions) else None, pos_ids)
-        log.info("exported %d points, %d obstacles to %s", len(c), len(obstacles), out_dir)
-        return paths
+        return export_fused(self, out_dir, color_by)
 
 
-def first_robot(masks: npt.NDArray[np.uint64]) -> npt.NDArray[np.int32]:
-    """Index of the lowest robot bit of each mask (-1 for none), shape (M,)."""
-    out = np.full(len(masks), -1, dtype=np.int32)
-    m = masks.copy()
-    for bit in range(64):
-        hit = (out < 0) & ((m >> np.uint64(bit)) & np.uint64(1)).astype(bool)
-        out[hit] = bit
-        if (out >= 0).all():
-            break
-    return out
-
-
-def label_points(points: npt.NDArray[np.float64], obstacles: list[Obstacle]) -> npt.NDArray[np.int32]:
-    """Obstacle id of each point inside an obstacle's footprint rectangle (0 for none), shape (N,)."""
-    out = np.zeros(len(points), dtype=np.int32)
-    for ob in obstacles:
-        if ob.kind == "gateway":
-            continue
-        c, s = math.cos(ob.heading_rad), math.sin(ob.heading_rad)
-        dx, dy = points[:, 0] - ob.x_m, points[:, 1] - ob.y_m
-        across = dx * c + dy * s  # along the width direction
-        along = -dx * s + dy * c
-        inside = (np.abs(across) <= ob.width_mm / 2e3 + 0.005) & (np.abs(along) <= ob.length_mm / 2e3 + 0.005)
-        out[inside & (out == 0)] = ob.id
-    return out
-
-
-__all__ = ["AlignResult", "Fuser", "FusionSettings", "SeqTracker", "align_views", "merge_voxels", "plausible",
-           "vertical_surfaces"]
+#: AlignResult, FusionSettings, SeqTracker, align_views, plausible and vertical_surfaces moved to
+#: fleet_align, settings and resend; they stay importable from here, where they were documented.
+__all__ = ["AlignResult", "Fuser", "FusionCounters", "FusionSettings", "RobotTrack", "SeqTracker", "align_views",
+           "apply", "merge_voxels", "plausible", "vertical_surfaces"]

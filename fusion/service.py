@@ -408,7 +408,7 @@ def export_key(fleet: str) -> str:
 def cloud_ply_bytes(fuser: Fuser) -> bytes:
     """The fused cloud as binary PLY bytes: x, y, z, colour and ``robot`` (index) per voxel, ``count``."""
     from triscan.fusion.export import write_ply
-    from triscan.fusion.fuser import first_robot
+    from triscan.fusion.exporter import first_robot
 
     c, n, m = fuser.fused()
     with tempfile.TemporaryDirectory() as tmp:
