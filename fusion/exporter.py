@@ -3,7 +3,7 @@
 :func:`export_fused` draws on a :class:`~triscan.fusion.fuser.Fuser`'s public view of its map
 (the fused voxels, the obstacle summary, the floor, the robots' corrected positions) and writes
 the three files with :mod:`triscan.fusion.export` (the file formats). Every PLY vertex is a voxel
-centroid with its ``robot`` (the first robot that saw it), ``count`` and ``obstacle``
+centroid with its ``robot`` (the lowest index of the robots that saw it), ``count`` and ``obstacle``
 (:func:`label_points`).
 """
 
@@ -52,7 +52,7 @@ def export_fused(fuser: Fuser, out_dir: Path, color_by: str = "robot") -> dict[s
     out_dir.mkdir(parents=True, exist_ok=True)
     c, n, m = fuser.fused()
     obstacles = fuser.obstacles()
-    robot_index = first_robot(m)
+    robot_index = m.first()
     obstacle_id = label_points(c, obstacles)
     colors = colors_by_label(obstacle_id if color_by == "obstacle" else robot_index)
     ids = fuser.robot_ids
@@ -69,18 +69,6 @@ def export_fused(fuser: Fuser, out_dir: Path, color_by: str = "robot") -> dict[s
                                      positions if len(positions) else None, pos_ids)
     log.info("exported %d points, %d obstacles to %s", len(c), len(obstacles), out_dir)
     return paths
-
-
-def first_robot(masks: npt.NDArray[np.uint64]) -> npt.NDArray[np.int32]:
-    """Index of the lowest robot bit of each mask (-1 for none), shape (M,)."""
-    out = np.full(len(masks), -1, dtype=np.int32)
-    m = masks.copy()
-    for bit in range(64):
-        hit = (out < 0) & ((m >> np.uint64(bit)) & np.uint64(1)).astype(bool)
-        out[hit] = bit
-        if (out >= 0).all():
-            break
-    return out
 
 
 def label_points(points: npt.NDArray[np.float64], obstacles: list[Obstacle]) -> npt.NDArray[np.int32]:

@@ -31,6 +31,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,7 @@ from triscan.fusion.fleet_align import (
     vertical_surfaces,
 )
 from triscan.fusion.floor import FloorPlane, fit_floor
+from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.obstacles import Obstacle, summarise
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
@@ -71,24 +73,31 @@ def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float6
 
 
 def merge_voxels(
-    centroids: list[npt.NDArray[np.float64]],
-    counts: list[npt.NDArray[np.uint32]],
-    masks: list[npt.NDArray[np.uint64]],
+    centroids: Sequence[npt.NDArray[np.float64]],
+    counts: Sequence[npt.NDArray[np.uint32]],
+    robots: Sequence[int],
     voxel_m: float,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-    """Merge voxel sets (centroid (M_i, 3) m, count (M_i,), robot mask (M_i,)) into one voxel grid.
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]:
+    """Merge robots' voxel sets (centroids (M_i, 3) m, counts (M_i,), robot index) into one voxel grid.
 
-    Centroids are count-weighted means, counts add, masks OR. Returns centroids (M, 3) m, counts
-    (M,) and masks (M,), in key order (one sort and ``reduceat``, no ``ufunc.at``).
+    Set ``i`` was seen by robot index ``robots[i]``. Centroids are count-weighted means, counts
+    add, and each voxel's robots are those of the sets that had it. Returns centroids (M, 3) m,
+    counts (M,) and the robots of each voxel (:class:`~triscan.fusion.membership.VoxelRobots`),
+    in key order. One stable sort of all rows (the sets taken in robot order, so each voxel's
+    rows come out by robot) and ``reduceat``, no ``ufunc.at``.
     """
-    if not centroids or sum(len(c) for c in centroids) == 0:
-        return np.empty((0, 3)), np.empty(0, np.uint32), np.empty(0, np.uint64)
-    c = np.concatenate(centroids)
-    n = np.concatenate(counts).astype(np.float64)
-    m = np.concatenate(masks).astype(np.uint64)
-    keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
-    order = np.argsort(keys)
-    sk = keys[order]
+    if not len(centroids) == len(counts) == len(robots):
+        raise ValueError(f"expected as many counts and robots as centroid sets ({len(centroids)}), "
+                         f"got {len(counts)} and {len(robots)}")
+    parts = [i for i in sorted(range(len(robots)), key=lambda i: robots[i]) if len(centroids[i])]
+    if not parts:
+        return np.empty((0, 3)), np.empty(0, np.uint32), VoxelRobots.empty()
+    c = np.concatenate([centroids[i] for i in parts])
+    n = np.concatenate([counts[i] for i in parts]).astype(np.float64)
+    row_robot = np.repeat(np.array([robots[i] for i in parts], dtype=np.int32), [len(centroids[i]) for i in parts])
+    voxel_keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
+    order = np.argsort(voxel_keys, kind="stable")
+    sk = voxel_keys[order]
     first = np.empty(len(sk), dtype=bool)
     first[0] = True
     np.not_equal(sk[1:], sk[:-1], out=first[1:])
@@ -96,8 +105,7 @@ def merge_voxels(
     n_sorted = n[order]
     sums = np.add.reduceat(c[order] * n_sorted[:, None], starts, axis=0)
     tot = np.add.reduceat(n_sorted, starts)
-    out_m = np.bitwise_or.reduceat(m[order], starts)
-    return sums / tot[:, None], tot.astype(np.uint32), out_m
+    return sums / tot[:, None], tot.astype(np.uint32), VoxelRobots.from_sorted_rows(starts, row_robot[order])
 
 
 # ----------------------------------------------------------------------------- state
@@ -125,7 +133,7 @@ class RobotTrack:
     last_pose_cov: npt.NDArray[np.float64] | None = None  # (3, 3): x m, y m, yaw rad
     alive: bool = False
     map_version: int = 0
-    placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts, masks)
+    placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts)
 
     def saved(self) -> SavedRobot:
         """What a checkpoint keeps of this robot; copies, so they can be written outside the Fuser's lock."""
@@ -139,15 +147,12 @@ class RobotTrack:
         return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
                    saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov)
 
-    def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-        """The robot's voxels under its correction: centroids (M, 3) m, counts (M,), masks (M,); cached."""
+    def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
+        """The robot's voxels under its correction: centroids (M, 3) m and counts (M,); cached."""
         tag = (self.map_version, self.correction.tobytes())
         if self.placed is None or self.placed[:2] != tag:
-            c = apply(self.correction, self.voxmap.centroids())
-            n = self.voxmap.counts()
-            m = np.full(len(n), np.uint64(1) << np.uint64(self.index), dtype=np.uint64)
-            self.placed = (*tag, c, n, m)
-        return self.placed[2], self.placed[3], self.placed[4]
+            self.placed = (*tag, apply(self.correction, self.voxmap.centroids()), self.voxmap.counts())
+        return self.placed[2], self.placed[3]
 
 
 @dataclass
@@ -185,7 +190,7 @@ class Fuser:
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
-        self._merged: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._merged: tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots] | None = None
         self._summary_version = -1
         self._summary: list[Obstacle] = []
         self._floor: FloorPlane | None = None
@@ -385,29 +390,29 @@ class Fuser:
 
     @property
     def robot_ids(self) -> list[str]:
-        """Robot ids in index order (bit r of a mask is robot_ids[r])."""
+        """Robot ids in index order (robot index r of the fused map is ``robot_ids[r]``)."""
         with self._lock:
             return [r.robot_id for r in sorted(self.robots.values(), key=lambda r: r.index)]
 
-    def fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-        """The fused map: voxel centroids (M, 3) m in ``map``, counts (M,), robot masks (M,); cached.
+    def fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]:
+        """The fused map: voxel centroids (M, 3) m in ``map``, counts (M,), the robots that saw each voxel; cached.
 
         Only robots whose map or correction changed since the last call are re-placed; the
-        merge of all robots is one sort.
+        merge of all robots is one sort (:func:`merge_voxels`).
         """
         with self._lock:
             if self._merged is not None and self._merged_version == self._version:
                 return self._merged
             t0 = time.perf_counter()
-            cs, ns, ms = [], [], []
+            cs, ns, rs = [], [], []
             for r in self.robots.values():
                 if len(r.voxmap):
-                    c, n, m = r.placed_voxels()
+                    c, n = r.placed_voxels()
                     cs.append(c)
                     ns.append(n)
-                    ms.append(m)
+                    rs.append(r.index)
             version = self._version
-        merged = merge_voxels(cs, ns, ms, self.settings.voxel_m)
+        merged = merge_voxels(cs, ns, rs, self.settings.voxel_m)
         with self._lock:
             if version >= self._merged_version:
                 self._merged, self._merged_version = merged, version

@@ -45,6 +45,7 @@ from triscan.fusion.crossing import (
     pass_gateway,
 )
 from triscan.fusion.floor import FloorPlane, FloorSettings, check_points, fit_floor
+from triscan.fusion.membership import VoxelRobots
 
 log = logging.getLogger(__name__)
 
@@ -261,34 +262,26 @@ class Obstacle:
 # ---------------------------------------------------------------------------- input checks
 
 
-def _robot_masks(
-    robot_mask: ArrayLike | Sequence[Iterable[str]], robot_ids: Sequence[str], m: int
-) -> NDArray[np.uint64]:
-    """Normalise per-voxel robots to a ``uint64`` bit mask (bit r = ``robot_ids[r]``)."""
+def _robot_membership(
+    robot_mask: VoxelRobots | ArrayLike | Sequence[Iterable[str]], robot_ids: Sequence[str], m: int
+) -> VoxelRobots:
+    """Normalise per-voxel robots to a :class:`VoxelRobots` (robot index r = ``robot_ids[r]``)."""
+    if isinstance(robot_mask, VoxelRobots):
+        if len(robot_mask) != m:
+            raise ValueError(f"robot_mask: expected {m} voxels, got {len(robot_mask)}")
+        return robot_mask
     if isinstance(robot_mask, np.ndarray) and np.issubdtype(robot_mask.dtype, np.integer):
         if robot_mask.shape != (m,):
             raise ValueError(f"robot_mask: expected shape ({m},), got {robot_mask.shape}")
-        return robot_mask.astype(np.uint64)
+        return VoxelRobots.from_masks(robot_mask)
     sets: list[Iterable[str]] = list(robot_mask)  # type: ignore[arg-type]
     if len(sets) != m:
         raise ValueError(f"robot_mask: expected {m} robot sets, got {len(sets)}")
-    if len(robot_ids) > 64:
-        raise ValueError(f"robot_ids: expected at most 64 robots, got {len(robot_ids)}")
-    index = {r: i for i, r in enumerate(robot_ids)}
-    out = np.zeros(m, dtype=np.uint64)
-    for k, robots in enumerate(sets):
-        bits = 0
-        for r in robots:
-            if r not in index:
-                raise ValueError(f"robot_mask[{k}]: robot {r!r} not in robot_ids")
-            bits |= 1 << index[r]
-        out[k] = bits
-    return out
+    return VoxelRobots.from_sets(sets, robot_ids, name="robot_mask")
 
 
-def _robots_of(masks: NDArray[np.uint64], robot_ids: Sequence[str]) -> tuple[str, ...]:
-    bits = int(np.bitwise_or.reduce(masks)) if masks.size else 0
-    return tuple(sorted(r for i, r in enumerate(robot_ids) if bits >> i & 1))
+def _robots_of(members: VoxelRobots, voxels: NDArray[np.intp], robot_ids: Sequence[str]) -> tuple[str, ...]:
+    return tuple(sorted(robot_ids[i] for i in members.union(voxels) if i < len(robot_ids)))
 
 
 def _confidence(voxels: int, robots: int) -> float:
@@ -997,7 +990,7 @@ def _on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArr
 
 def summarise(
     points_map: ArrayLike,
-    robot_mask: ArrayLike | Sequence[Iterable[str]],
+    robot_mask: VoxelRobots | ArrayLike | Sequence[Iterable[str]],
     counts: ArrayLike,
     robot_ids: Sequence[str],
     settings: ObstacleSettings | None = None,
@@ -1010,14 +1003,15 @@ def summarise(
     ----------
     points_map : ArrayLike
         Voxel centroids in ``map``, shape (M, 3), metres.
-    robot_mask : ArrayLike or sequence of sets
-        Which robots saw each voxel: a ``uint64`` bit mask of shape (M,) (bit r for
-        ``robot_ids[r]``, as :class:`~triscan.fusion.voxelmap.VoxelMap` keeps it), or M sets
-        of robot ids.
+    robot_mask : VoxelRobots, ArrayLike or sequence of sets
+        Which robots saw each voxel: a :class:`~triscan.fusion.membership.VoxelRobots` of M
+        voxels (robot index r for ``robot_ids[r]``, as the fused map keeps it), a ``uint64``
+        bit mask of shape (M,) (bit r for ``robot_ids[r]``, as
+        :class:`~triscan.fusion.voxelmap.VoxelMap` keeps it), or M sets of robot ids.
     counts : ArrayLike
         Raw points behind each voxel, shape (M,).
     robot_ids : Sequence[str]
-        Robot ids in bit order.
+        Robot ids in index (bit) order.
     settings : ObstacleSettings | None
         Segmentation and crossing parameters (defaults when None).
     floor : FloorPlane | None
@@ -1043,10 +1037,10 @@ def summarise(
     cnt = np.asarray(counts)
     if cnt.shape != (m,):
         raise ValueError(f"counts: expected shape ({m},), got {cnt.shape}")
-    masks = _robot_masks(robot_mask, robot_ids, m)
+    members = _robot_membership(robot_mask, robot_ids, m)
     if robot_poses is not None:
         keep = ~_on_robots(p, robot_poses, s.crossing.cube_m / 2 + s.robot_margin_m)
-        p, cnt, masks = p[keep], cnt[keep], masks[keep]
+        p, cnt, members = p[keep], cnt[keep], members.subset(keep)
         m = len(p)
     if m == 0:
         raise ValueError("no floor: expected map points, got none")
@@ -1059,7 +1053,7 @@ def summarise(
         ab_of = plane.floor2map()[:, :2]
         sight = []
         for k in range(min(len(poses), len(robot_ids))):
-            saw = np.flatnonzero((masks >> np.uint64(k)) & np.uint64(1))
+            saw = members.voxels_of(k)
             if len(saw) > 4000:
                 saw = saw[:: len(saw) // 4000 + 1]
             eye = np.array([poses[k, 0], poses[k, 1], 0.0]) @ ab_of
@@ -1070,7 +1064,7 @@ def summarise(
     for seg in segments:
         vox = seg.voxels if seg.extra_voxels is None else np.concatenate(
             [seg.voxels, seg.extra_voxels])
-        robots = _robots_of(masks[vox], robot_ids)
+        robots = _robots_of(members, vox, robot_ids)
         xyz = floor2map @ np.array([seg.centre_ab[0], seg.centre_ab[1], 0.0])
         xyz = xyz - plane.offset_m * plane.normal
         rows.append((float(xyz[0]), float(xyz[1]), seg, robots, vox))

@@ -406,13 +406,13 @@ def export_key(fleet: str) -> str:
 
 
 def cloud_ply_bytes(fuser: Fuser) -> bytes:
-    """The fused cloud as binary PLY bytes: x, y, z, colour and ``robot`` (index) per voxel, ``count``."""
+    """The fused cloud as binary PLY bytes: x, y, z, colour, ``robot`` (the lowest robot index that
+    saw the voxel) and ``count`` per voxel."""
     from triscan.fusion.export import write_ply
-    from triscan.fusion.exporter import first_robot
 
-    c, n, m = fuser.fused()
+    c, n, robots = fuser.fused()
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_ply(Path(tmp) / "cloud.ply", c, None, first_robot(m), fuser.robot_ids, extra={"count": n})
+        path = write_ply(Path(tmp) / "cloud.ply", c, None, robots.first(), fuser.robot_ids, extra={"count": n})
         return path.read_bytes()
 
 

@@ -39,7 +39,8 @@ class FusionSettings:
     voxel_m : float
         Voxel edge of the map, m.
     max_robots : int
-        Robots the map takes at most (1..64: one bit each in a voxel's robot mask).
+        Robots the map takes at most: a sanity cap against runaway robot ids, not a technical
+        limit (a voxel's robots are a sparse list, :class:`~triscan.fusion.membership.VoxelRobots`).
     align : bool
         Estimate a per-robot correction (False: trust odometry).
     align_max_dist_m : float
@@ -80,7 +81,7 @@ class FusionSettings:
 
     fleet: str = "default"
     voxel_m: float = 0.005
-    max_robots: int = 64
+    max_robots: int = 1000
     align: bool = True
     align_max_dist_m: float = 0.05
     align_refine_dist_m: float = 0.010

@@ -11,10 +11,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from triscan.fusion.export import read_ply
 from triscan.fusion.fuser import Fuser, merge_voxels
 from triscan.fusion.resend import SeqTracker
 from triscan.fusion.settings import FusionSettings
-from triscan.fusion.voxelmap import CheckpointError
+from triscan.fusion.voxelmap import CheckpointError, pack_keys
 from triscan.protocol import Pose
 from triscan.tools.bench_fusion import Box, ScanSettings, SweepOf, SyntheticRobot, SyntheticScene, sweep
 
@@ -215,12 +216,12 @@ def test_settings_from_toml(tmp_path: Path) -> None:
 
 
 def test_merge_voxels_weights_centroids_by_count() -> None:
+    # the first set is robot 0's, the second robot 1's (what were the bit masks 1 and 2)
     c, n, m = merge_voxels([np.array([[0.001, 0.001, 0.001]]), np.array([[0.004, 0.001, 0.001], [0.02, 0, 0]])],
-                           [np.array([1], np.uint32), np.array([3, 1], np.uint32)],
-                           [np.array([1], np.uint64), np.array([2, 2], np.uint64)], 0.005)
+                           [np.array([1], np.uint32), np.array([3, 1], np.uint32)], [0, 1], 0.005)
     assert len(c) == 2
-    assert np.allclose(c[0], [0.00325, 0.001, 0.001]) and n[0] == 4 and m[0] == 3
-    assert n[1] == 1 and m[1] == 2
+    assert np.allclose(c[0], [0.00325, 0.001, 0.001]) and n[0] == 4 and m.of(0).tolist() == [0, 1]  # mask 3
+    assert n[1] == 1 and m.of(1).tolist() == [1]  # mask 2
 
 
 def test_missing_profiles_of_a_finished_sweep_are_asked_for_then_counted_lost(sweeps: list[SweepOf]) -> None:
@@ -263,3 +264,49 @@ def test_a_jump_in_sequence_numbers_is_asked_for_too(sweeps: list[SweepOf]) -> N
     for p in profiles[5:9]:  # the robot resent them
         f.ingest(p)
     assert f.missing_profiles(t0 + 10.0) == [] and f.counters.profiles_lost == 0
+
+
+def test_130_robots_each_show_up_in_observed_by_and_the_ply(tmp_path: Path) -> None:
+    # more robots than a 64-bit mask holds: five around one box (three of them beyond index 64),
+    # the rest alone, some of them before a box of their own
+    ring = (2, 65, 127, 128, 129)
+    robots, boxes, owner = [], [Box(0.0, 0.0, 0.08, 0.08, 0.06)], [tuple(f"r{i:03d}" for i in ring)]
+    slots = iter((0.5 * (k % 13) - 3.0, 1.0 + 0.5 * (k // 13)) for k in range(130))
+    for i in range(130):
+        rid = f"r{i:03d}"
+        if i in ring:
+            a = 2 * math.pi * ring.index(i) / len(ring)
+            robots.append(SyntheticRobot(rid, 0.25 * math.cos(a), 0.25 * math.sin(a),
+                                         math.remainder(a + math.pi, 2 * math.pi), boot_id=i + 1))
+            continue
+        x, y = next(slots)
+        robots.append(SyntheticRobot(rid, x, y, 0.0, boot_id=i + 1))
+        if i % 9 == 0 or i in (63, 64, 126):
+            boxes.append(Box(x + 0.25, y, 0.08, 0.08, 0.06))
+            owner.append((rid,))
+    scene = SyntheticScene(tuple(boxes))
+    scan = ScanSettings(profiles=12, points=200, near_m=0.15, far_m=0.32, half_fov_rad=math.radians(12),
+                        density_per_m2=60_000)
+    rng = np.random.default_rng(11)
+    f = Fuser(FusionSettings(align=False))
+    for r in robots:
+        for p in sweep(scene, r, rng, scan).profiles:
+            assert f.ingest(p)
+    assert f.robot_ids == [r.robot_id for r in robots] and f.counters.rejected == 0
+
+    obstacles = [o for o in f.obstacles() if o.kind != "gateway"]
+    for box, seen in zip(boxes, owner, strict=True):
+        at = [o for o in obstacles if math.hypot(o.x_m - box.x_m, o.y_m - box.y_m) < 0.05]
+        assert [o.observed_by for o in at] == [seen], (box, at)
+
+    # each vertex's robot is the lowest index of the robots whose own map holds that voxel
+    lowest: dict[int, int] = {}
+    for tr in f.robots.values():
+        for key in pack_keys(np.floor(tr.placed_voxels()[0] / f.settings.voxel_m).astype(np.int64)).tolist():
+            lowest[key] = min(lowest.get(key, tr.index), tr.index)
+    c = f.fused()[0]
+    expected = [lowest[k] for k in pack_keys(np.floor(c / f.settings.voxel_m).astype(np.int64)).tolist()]
+    ply = read_ply(f.export(tmp_path)["ply"])
+    assert ply.robot_ids == f.robot_ids
+    assert ply.robot_index is not None and ply.robot_index.tolist() == expected
+    assert {127, 128, 129} <= set(expected)

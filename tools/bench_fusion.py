@@ -497,8 +497,9 @@ def _merge_again(fuser: object) -> object:
     from triscan.fusion.fuser import Fuser, merge_voxels
 
     assert isinstance(fuser, Fuser)
-    parts = [r.placed_voxels() for r in fuser.robots.values() if len(r.voxmap)]
-    return merge_voxels([p[0] for p in parts], [p[1] for p in parts], [p[2] for p in parts], fuser.settings.voxel_m)
+    robots = [r for r in fuser.robots.values() if len(r.voxmap)]
+    parts = [r.placed_voxels() for r in robots]
+    return merge_voxels([p[0] for p in parts], [p[1] for p in parts], [r.index for r in robots], fuser.settings.voxel_m)
 
 
 def main(argv: list[str] | None = None) -> int:
