@@ -15,53 +15,55 @@ moved.
 Duplicates (the same robot, boot and sequence number: a spool re-sent after a crash) are
 dropped and counted; Profiles that cannot be placed (too many robots, points beyond the map's
 range) are rejected and counted.
+
+Here: ingest, the per-robot maps, the fused map, the floor cache and the summaries. Beside it,
+one concern per module: :mod:`~triscan.fusion.settings` (``FusionSettings``),
+:mod:`~triscan.fusion.resend` (seen sequence numbers, missing Profiles to ask for),
+:mod:`~triscan.fusion.fleet_align` (what takes part in an alignment, which corrections are kept),
+:mod:`~triscan.fusion.checkpoint` (the state directory) and :mod:`~triscan.fusion.exporter`
+(``fused.ply``, ``obstacles.json``, ``topview.png``).
 """
 
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import math
-import os
 import threading
 import time
-import tomllib
-from collections.abc import Mapping
+from collections.abc import Sequence
 from concurrent.futures import Executor
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, reference_normals
-from triscan.fusion.crossing import CrossingSettings
-from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
-from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
-from triscan.fusion.obstacles import Obstacle, ObstacleSettings, summarise
-from triscan.fusion.voxelmap import CheckpointError, VoxelMap, pack_keys
-from triscan.protocol import Pose, Profile, SweepDone, keys
+from triscan.fusion.align import Correction
+from triscan.fusion.checkpoint import SavedRobot, SavedState, read_checkpoint, write_checkpoint
+from triscan.fusion.exporter import export_fused
+from triscan.fusion.fleet_align import (
+    ORIGIN_HEIGHT_M,
+    AlignResult,
+    align_views,
+    odometry_covariance,
+    plausible,
+    raised_points,
+    vertical_surfaces,
+)
+from triscan.fusion.floor import FloorPlane, fit_floor
+from triscan.fusion.membership import VoxelRobots
+from triscan.fusion.obstacles import Obstacle, summarise
+from triscan.fusion.resend import ResendBook, SeqTracker
+from triscan.fusion.settings import FusionSettings
+from triscan.fusion.voxelmap import VoxelMap, pack_keys
+from triscan.protocol import Pose, Profile, SweepDone
 
 log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- maths
-
-
-def odometry_covariance(pose_covariance: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """The (3, 3) covariance of x (m), y (m), yaw (rad) out of a Profile's (6, 6) pose covariance.
-
-    The Profile's rows and columns follow :meth:`Pose.as_tuple`: x, y, z, yaw, pitch, roll.
-    """
-    c6 = np.asarray(pose_covariance, dtype=np.float64).reshape(6, 6)
-    idx = [0, 1, 3]
-    return c6[np.ix_(idx, idx)].copy()
-
-
-#: how far above its base a robot's cameras look from, m (orients the normals of what it saw)
-ORIGIN_HEIGHT_M = 0.04
 
 
 def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -70,34 +72,32 @@ def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float6
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def raised_points(points: npt.NDArray[np.float64], min_height_m: float) -> npt.NDArray[np.float64]:
-    """The points (K, 3) at least ``min_height_m`` off the floor plane z = 0 (of (N, 3)).
-
-    Above (obstacle faces) and below (pit walls): both are surfaces the floor is not, and a pit's
-    walls are often the only surfaces a robot looking along it sees across its view.
-    """
-    return points[np.abs(points[:, 2]) >= min_height_m]
-
-
 def merge_voxels(
-    centroids: list[npt.NDArray[np.float64]],
-    counts: list[npt.NDArray[np.uint32]],
-    masks: list[npt.NDArray[np.uint64]],
+    centroids: Sequence[npt.NDArray[np.float64]],
+    counts: Sequence[npt.NDArray[np.uint32]],
+    robots: Sequence[int],
     voxel_m: float,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-    """Merge voxel sets (centroid (M_i, 3) m, count (M_i,), robot mask (M_i,)) into one voxel grid.
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]:
+    """Merge robots' voxel sets (centroids (M_i, 3) m, counts (M_i,), robot index) into one voxel grid.
 
-    Centroids are count-weighted means, counts add, masks OR. Returns centroids (M, 3) m, counts
-    (M,) and masks (M,), in key order (one sort and ``reduceat``, no ``ufunc.at``).
+    Set ``i`` was seen by robot index ``robots[i]``. Centroids are count-weighted means, counts
+    add, and each voxel's robots are those of the sets that had it. Returns centroids (M, 3) m,
+    counts (M,) and the robots of each voxel (:class:`~triscan.fusion.membership.VoxelRobots`),
+    in key order. One stable sort of all rows (the sets taken in robot order, so each voxel's
+    rows come out by robot) and ``reduceat``, no ``ufunc.at``.
     """
-    if not centroids or sum(len(c) for c in centroids) == 0:
-        return np.empty((0, 3)), np.empty(0, np.uint32), np.empty(0, np.uint64)
-    c = np.concatenate(centroids)
-    n = np.concatenate(counts).astype(np.float64)
-    m = np.concatenate(masks).astype(np.uint64)
-    keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
-    order = np.argsort(keys)
-    sk = keys[order]
+    if not len(centroids) == len(counts) == len(robots):
+        raise ValueError(f"expected as many counts and robots as centroid sets ({len(centroids)}), "
+                         f"got {len(counts)} and {len(robots)}")
+    parts = [i for i in sorted(range(len(robots)), key=lambda i: robots[i]) if len(centroids[i])]
+    if not parts:
+        return np.empty((0, 3)), np.empty(0, np.uint32), VoxelRobots.empty()
+    c = np.concatenate([centroids[i] for i in parts])
+    n = np.concatenate([counts[i] for i in parts]).astype(np.float64)
+    row_robot = np.repeat(np.array([robots[i] for i in parts], dtype=np.int32), [len(centroids[i]) for i in parts])
+    voxel_keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
+    order = np.argsort(voxel_keys, kind="stable")
+    sk = voxel_keys[order]
     first = np.empty(len(sk), dtype=bool)
     first[0] = True
     np.not_equal(sk[1:], sk[:-1], out=first[1:])
@@ -105,300 +105,10 @@ def merge_voxels(
     n_sorted = n[order]
     sums = np.add.reduceat(c[order] * n_sorted[:, None], starts, axis=0)
     tot = np.add.reduceat(n_sorted, starts)
-    out_m = np.bitwise_or.reduceat(m[order], starts)
-    return sums / tot[:, None], tot.astype(np.uint32), out_m
-
-
-def vertical_surfaces(points: npt.NDArray[np.float64], neighbours: int = 12,
-                      max_abs_nz: float = 0.7) -> npt.NDArray[np.float64]:
-    """The points (K, 3) of (N, 3) on near-vertical surfaces: local normal ``|n_z| <= max_abs_nz``.
-
-    Only such surfaces constrain x, y and yaw; box tops and the floor (normals along z) add
-    nothing to a floor-plane alignment but weight.
-    """
-    if len(points) < max(neighbours, 3):
-        return points[:0]
-    nz = np.abs(reference_normals(points, neighbours)[:, 2])
-    return points[nz <= max_abs_nz]
-
-
-# ----------------------------------------------------------------------------- settings
-
-#: The map's floor: robots stand on it, so their odometry puts it level at z = 0; a plane tilted
-#: more than this is a step top and a floor seen together, not the floor.
-LEVEL_FLOOR = FloorSettings(max_tilt_rad=math.radians(1.5))
-
-#: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
-#: is level.
-ROBOT_MAP_OBSTACLES: dict[str, Any] = {"floor": LEVEL_FLOOR}
-
-
-@dataclass(frozen=True)
-class FusionSettings:
-    """Settings of the fusion service (``fusion.toml``: tables ``[fusion]``, ``[obstacles]``,
-    ``[crossing]``; lengths in metres, angles in radians, times in seconds as the names say).
-
-    Attributes
-    ----------
-    fleet : str
-        Fleet name (key expressions ``triscan/<fleet>/...``).
-    voxel_m : float
-        Voxel edge of the map, m.
-    max_robots : int
-        Robots the map takes at most (1..64: one bit each in a voxel's robot mask).
-    align : bool
-        Estimate a per-robot correction (False: trust odometry).
-    align_max_dist_m : float
-        Correspondence distance of the coarse alignment pass, m (above the odometry error).
-    align_refine_dist_m : float
-        Correspondence distance of the fine pass, m; its RMS residual is gated.
-    align_min_height_m : float
-        Voxels at least this high above z = 0 take part in the alignment, m.
-    align_max_shift_m, align_max_yaw_rad : float
-        Largest plausible correction: shift of the robot's view centre (m) and yaw (rad).
-    align_max_rmse_m : float
-        Largest RMS point-to-plane residual of the fine pass, m.
-    align_min_overlap : int
-        Matched surface voxels two robots' views need for their overlap to count.
-    align_prior_xy_m, align_prior_yaw_rad : float
-        1-σ odometry error assumed for a robot whose poses carry no covariance (all zeros), m and
-        rad; a robot that reports one is held by its own.
-    align_min_period_s : float
-        Shortest time between two background alignments, s (sweeps that end meanwhile are
-        aligned together at the next one; exports and replays align at once).
-    resend_after_s : float
-        How long after a SweepDone its Profiles are checked for gaps, and between two requests to the
-        robot (``cmd/resend``) for the missing ones, s.
-    resend_attempts : int
-        Requests for a sweep's missing Profiles before they are counted lost.
-    summary_period_s : float
-        Shortest time between two obstacle summaries, s (they are recomputed when the map changed).
-    checkpoint_period_s : float
-        Time between checkpoints to ``--state``, s.
-    floor_refit_growth : float
-        The summary's floor plane is refitted when the map grew (or shrank) by this fraction of
-        its voxels since the last fit, or when corrections changed.
-    floor_fit_voxels : int
-        The floor is fitted to at most this many voxels (an even subsample of the map).
-    obstacles : ObstacleSettings
-        Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
-    """
-
-    fleet: str = "default"
-    voxel_m: float = 0.005
-    max_robots: int = 64
-    align: bool = True
-    align_max_dist_m: float = 0.05
-    align_refine_dist_m: float = 0.010
-    align_min_height_m: float = 0.010
-    align_max_shift_m: float = 0.025
-    align_max_yaw_rad: float = math.radians(3.0)
-    align_max_rmse_m: float = 0.004
-    align_min_overlap: int = FleetAlignSettings.min_correspondences
-    align_prior_xy_m: float = FleetAlignSettings.prior_xy_m
-    align_prior_yaw_rad: float = FleetAlignSettings.prior_yaw_rad
-    align_min_period_s: float = 5.0
-    resend_after_s: float = 1.0
-    resend_attempts: int = 3
-    summary_period_s: float = 0.05
-    checkpoint_period_s: float = 10.0
-    floor_refit_growth: float = 0.5
-    floor_fit_voxels: int = 10_000
-    obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
-
-    @classmethod
-    def from_toml(cls, path: Path | None, **overrides: Any) -> FusionSettings:
-        """Load ``fusion.toml``; unknown tables or keys are errors naming the file and key."""
-        data: dict[str, Any] = {}
-        if path is not None:
-            try:
-                data = tomllib.loads(Path(path).read_text())
-            except (OSError, tomllib.TOMLDecodeError) as exc:
-                raise ValueError(f"{path}: {exc}") from None
-        bad = set(data) - {"fusion", "obstacles", "crossing"}
-        if bad:
-            raise ValueError(f"{path}: unknown table(s) {sorted(bad)}: expected [fusion], [obstacles], [crossing]")
-        top = {f.name for f in fields(cls)} - {"obstacles"}
-        fus = dict(data.get("fusion", {}))
-        if set(fus) - top:
-            raise ValueError(f"{path}: unknown key(s) in [fusion]: {sorted(set(fus) - top)}; expected {sorted(top)}")
-        obs_names = {f.name for f in fields(ObstacleSettings)} - {"crossing", "floor"}
-        obs = dict(data.get("obstacles", {}))
-        if set(obs) - obs_names:
-            raise ValueError(f"{path}: unknown key(s) in [obstacles]: {sorted(set(obs) - obs_names)}")
-        try:
-            crossing = CrossingSettings.from_mapping(data.get("crossing", {}))
-            fus.update({k: v for k, v in overrides.items() if v is not None})
-            voxel = float(fus.get("voxel_m", cls.voxel_m))
-            obstacles = ObstacleSettings(crossing=crossing, voxel_m=voxel,
-                                         **{**ROBOT_MAP_OBSTACLES, "cell_m": max(0.010, voxel), **obs})
-            return cls(obstacles=obstacles, **fus)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path or 'settings'}: {exc}") from None
-
-
-# ----------------------------------------------------------------------------- alignment
-
-
-@dataclass(frozen=True)
-class AlignResult:
-    """What :func:`align_views` decided.
-
-    Attributes
-    ----------
-    corrections : dict of str to numpy.ndarray, each (4, 4)
-        ``odom_map2map`` per robot (identity for robots not aligned).
-    results : dict of str to Correction
-        Per robot: its correction's quality, and why it was refused when it was.
-    placed : tuple of str
-        The robots whose correction was accepted.
-    constrained : dict of str to tuple of str
-        Which of ``x``, ``y``, ``yaw`` each robot's overlaps constrained (the rest is odometry).
-    vertical : dict of str to int
-        Near-vertical surface voxels per robot (what took part).
-    attempts : int
-        Fleet solves run (one, plus one per robot refused and left out).
-    """
-
-    corrections: dict[str, npt.NDArray[np.float64]]
-    results: dict[str, Correction]
-    placed: tuple[str, ...]
-    constrained: dict[str, tuple[str, ...]]
-    vertical: dict[str, int]
-    attempts: int
-
-
-def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSettings,
-                origins: Mapping[str, npt.ArrayLike] | None = None,
-                priors: Mapping[str, npt.ArrayLike] | None = None) -> AlignResult:
-    """Corrections of every robot from its raised voxels (K_r, 3) m in ``map`` as odometry placed them.
-
-    All robots at once (:func:`~triscan.fusion.align.align_fleet`): their near-vertical
-    surfaces are matched pairwise where views overlap, each robot held to its odometry by a
-    prior, so overlapping robots come out at the consensus of their odometries and directions
-    no overlap constrains stay at odometry. A robot whose correction fails :func:`plausible`
-    (shift, yaw, fit) is left at odometry and the rest solved again without it.
-
-    ``origins`` (robot id to (x, y[, z]) m in ``map``) says where each robot looked from (its
-    last pose); a robot without one is taken to have looked from its view's centre. ``priors``
-    (robot id to the (3, 3) covariance of x, y, yaw it reported) holds each robot to its odometry;
-    robots without one get ``align_prior_xy_m`` and ``align_prior_yaw_rad``.
-
-    Pure (no state; picklable arguments), so it can run in a worker process: Open3D's normal
-    estimation and nearest-neighbour search hold the GIL, and would stall ingest and summaries
-    for the whole alignment if run in a thread of the service. See :meth:`Fuser.realign`.
-    """
-    s = settings
-    views = {rid: vertical_surfaces(pts) for rid, pts in raised.items()}
-    priors = dict(priors or {})
-    origins = dict(origins or {})
-    for rid, v in views.items():
-        if rid not in origins:
-            origins[rid] = v.mean(axis=0) if len(v) else np.zeros(3)
-    cfg = FleetAlignSettings(max_dist_m=(s.align_max_dist_m, s.align_refine_dist_m),
-                             prior_xy_m=s.align_prior_xy_m, prior_yaw_rad=s.align_prior_yaw_rad,
-                             min_correspondences=s.align_min_overlap)
-    refused: dict[str, Correction] = {}
-    attempts = 0
-    while True:
-        live = {rid: v for rid, v in views.items() if rid not in refused and len(v) >= 50}
-        fleet = align_fleet(live, {rid: origins[rid] for rid in live}, cfg,
-                            {rid: priors[rid] for rid in live if rid in priors})
-        attempts += 1
-        checks = {rid: plausible(c, live[rid].mean(axis=0), s) for rid, c in fleet.results.items() if c.converged}
-        bad = {rid: c for rid, c in checks.items() if not c.converged}
-        if not bad:
-            break
-        worst = max(bad, key=lambda rid: float(np.abs(fleet.corrections[rid][:2, 3]).max()))
-        refused[worst] = bad[worst]
-    results: dict[str, Correction] = {**refused}
-    corrections = {rid: np.eye(4) for rid in views}
-    for rid, c in fleet.results.items():
-        results[rid] = c
-        if c.converged:
-            corrections[rid] = c.transform
-    for rid, v in views.items():
-        results.setdefault(rid, Correction(np.eye(4), float("nan"), 0.0, False,
-                                           reason=f"too few vertical surface voxels ({len(v)})"))
-    placed = tuple(sorted(rid for rid, c in results.items() if c.converged and rid not in refused))
-    return AlignResult(corrections, results, placed, {rid: fleet.constrained.get(rid, ()) for rid in views},
-                       {r: len(v) for r, v in views.items()}, attempts)
-
-
-def plausible(corr: Correction, centre: npt.NDArray[np.float64], s: FusionSettings) -> Correction:
-    """Refuse a correction larger than odometry errs, or one whose matches fit poorly.
-
-    The shift is that of the robot's view centre ``centre`` (3,) m, not of the map origin, so a
-    small yaw of a robot far from the origin is not mistaken for a large shift.
-    """
-    if not corr.converged:
-        return corr
-    moved = apply(corr.transform, centre[None, :])[0] - centre
-    shift = float(np.hypot(moved[0], moved[1]))
-    why = ""
-    if shift > s.align_max_shift_m:
-        why = f"shift {1e3 * shift:.0f} mm > {1e3 * s.align_max_shift_m:.0f} mm"
-    elif abs(corr.yaw_rad) > s.align_max_yaw_rad:
-        why = f"yaw {math.degrees(corr.yaw_rad):.1f} deg > {math.degrees(s.align_max_yaw_rad):.1f} deg"
-    elif corr.rmse_m > s.align_max_rmse_m:
-        why = f"rmse {1e3 * corr.rmse_m:.1f} mm > {1e3 * s.align_max_rmse_m:.1f} mm"
-    return replace(corr, converged=False, reason=f"implausible: {why}") if why else corr
+    return sums / tot[:, None], tot.astype(np.uint32), VoxelRobots.from_sorted_rows(starts, row_robot[order])
 
 
 # ----------------------------------------------------------------------------- state
-
-
-class SeqTracker:
-    """Which (boot, seq) of one robot were seen: a contiguous high-water mark plus stragglers.
-
-    Memory is bounded: at most ``max_stragglers`` out-of-order sequence numbers are kept per
-    boot; beyond that the high-water mark jumps to the oldest straggler, and anything older that
-    arrives later counts as seen (a gap of that many profiles is a loss, not a reordering).
-    """
-
-    def __init__(self, max_stragglers: int = 4096) -> None:
-        self.upto: dict[int, int] = {}  # boot -> every seq < upto was seen
-        self.extra: dict[int, set[int]] = {}
-        self.max_stragglers = max_stragglers
-
-    def seen(self, boot: int, seq: int) -> bool:
-        """Record (boot, seq); True if it had been seen before (a duplicate)."""
-        upto = self.upto.get(boot, 0)
-        extra = self.extra.setdefault(boot, set())
-        if seq < upto or seq in extra:
-            return True
-        extra.add(seq)
-        if len(extra) > self.max_stragglers:
-            upto = min(extra)
-        while upto in extra:
-            extra.remove(upto)
-            upto += 1
-        self.upto[boot] = upto
-        return False
-
-    def highest(self, boot: int) -> int | None:
-        """The highest sequence number of ``boot`` seen, or None for a boot not seen yet."""
-        if boot not in self.upto and not self.extra.get(boot):
-            return None
-        extra = self.extra.get(boot)
-        return max(self.upto.get(boot, 0) - 1, max(extra) if extra else -1)
-
-    def missing(self, boot: int, first: int, last: int) -> list[int]:
-        """The sequence numbers in ``first..last`` of ``boot`` not seen (without recording any)."""
-        upto = self.upto.get(boot, 0)
-        extra = self.extra.get(boot, set())
-        return [s for s in range(max(first, upto), last + 1) if s not in extra]
-
-    def to_json(self) -> dict[str, Any]:
-        return {str(b): [u, sorted(self.extra.get(b, ()))] for b, u in self.upto.items()}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> SeqTracker:
-        t = cls()
-        for b, (u, extra) in d.items():
-            t.upto[int(b)] = int(u)
-            t.extra[int(b)] = {int(x) for x in extra}
-        return t
 
 
 @dataclass
@@ -423,17 +133,26 @@ class RobotTrack:
     last_pose_cov: npt.NDArray[np.float64] | None = None  # (3, 3): x m, y m, yaw rad
     alive: bool = False
     map_version: int = 0
-    placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts, masks)
+    placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts)
 
-    def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-        """The robot's voxels under its correction: centroids (M, 3) m, counts (M,), masks (M,); cached."""
+    def saved(self) -> SavedRobot:
+        """What a checkpoint keeps of this robot; copies, so they can be written outside the Fuser's lock."""
+        return SavedRobot(self.robot_id, self.index, copy.deepcopy(self.voxmap), self.correction.copy(), self.settled,
+                          copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
+                          None if self.last_pose_cov is None else self.last_pose_cov.copy())
+
+    @classmethod
+    def from_saved(cls, saved: SavedRobot) -> RobotTrack:
+        """The track of a robot a checkpoint kept (not aligned since, not alive until it says so)."""
+        return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
+                   saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov)
+
+    def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
+        """The robot's voxels under its correction: centroids (M, 3) m and counts (M,); cached."""
         tag = (self.map_version, self.correction.tobytes())
         if self.placed is None or self.placed[:2] != tag:
-            c = apply(self.correction, self.voxmap.centroids())
-            n = self.voxmap.counts()
-            m = np.full(len(n), np.uint64(1) << np.uint64(self.index), dtype=np.uint64)
-            self.placed = (*tag, c, n, m)
-        return self.placed[2], self.placed[3], self.placed[4]
+            self.placed = (*tag, apply(self.correction, self.voxmap.centroids()), self.voxmap.counts())
+        return self.placed[2], self.placed[3]
 
 
 @dataclass
@@ -449,24 +168,6 @@ class FusionCounters:
     resend_requests: int = 0
     profiles_missed: int = 0  # missing from a finished sweep when first checked
     profiles_lost: int = 0  # still missing after every resend request
-
-
-#: ranges of sequence numbers (finished sweeps, jumps) waiting to be checked for missing Profiles, at most
-MAX_SWEEP_CHECKS = 1000
-
-
-@dataclass
-class _SweepCheck:
-    robot_id: str
-    boot_id: int
-    first_seq: int
-    last_seq: int
-    since: float  # monotonic time the SweepDone arrived
-    attempts: int = 0
-
-
-#: layout version of ``state.json``
-STATE_VERSION = 2
 
 
 class Fuser:
@@ -485,11 +186,11 @@ class Fuser:
         self._align_lock = threading.Lock()
         self._aligned_tag: tuple[int, ...] = ()
         self._swept = False
-        self._sweep_checks: list[_SweepCheck] = []
+        self._resend = ResendBook(self.settings.resend_after_s, self.settings.resend_attempts)
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
-        self._merged: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._merged: tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots] | None = None
         self._summary_version = -1
         self._summary: list[Obstacle] = []
         self._floor: FloorPlane | None = None
@@ -497,7 +198,7 @@ class Fuser:
         self._generation = 0
         self.summary_error: str = ""
         self.align_wanted = False
-        #: runs :func:`align_views` when set (a one-worker process pool: see there why)
+        #: runs :func:`~triscan.fusion.fleet_align.align_views` when set (a one-worker process pool: see there why)
         self.align_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
@@ -543,7 +244,7 @@ class Fuser:
             if top is not None and profile.seq > top + 1:
                 # a robot's Profiles arrive in order: a jump is a loss (or a restart of this
                 # service from a checkpoint older than what the robot sent): ask for the gap
-                self._add_check(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
+                self._resend.add(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
             pts = apply(profile.pose.to_matrix(), profile.points)
             if len(pts):
                 try:
@@ -573,21 +274,7 @@ class Fuser:
             self.align_wanted = True
             self._swept = True
             if done.profiles > 0:
-                self._add_check(done.robot_id, done.boot_id, done.first_seq, done.last_seq)
-
-    def _add_check(self, robot_id: str, boot_id: int, first: int, last: int) -> None:
-        """Schedule ``first..last`` of a robot's boot for a check, merged with the ranges it overlaps."""
-        new = _SweepCheck(robot_id, boot_id, first, last, time.monotonic())
-        keep: list[_SweepCheck] = []
-        for chk in self._sweep_checks:
-            if (chk.robot_id, chk.boot_id) == (robot_id, boot_id) and chk.first_seq <= new.last_seq + 1 \
-                    and new.first_seq <= chk.last_seq + 1:
-                new = _SweepCheck(robot_id, boot_id, min(chk.first_seq, new.first_seq),
-                                  max(chk.last_seq, new.last_seq), min(chk.since, new.since), chk.attempts)
-            else:
-                keep.append(chk)
-        keep.append(new)
-        self._sweep_checks = keep[-MAX_SWEEP_CHECKS:]
+                self._resend.add(done.robot_id, done.boot_id, done.first_seq, done.last_seq)
 
     def missing_profiles(self, now: float | None = None) -> list[tuple[str, int, list[int]]]:
         """Profiles known to be missing: (robot, boot, seqs) to ask the robots for again.
@@ -597,34 +284,20 @@ class Fuser:
         after it became known (its last Profiles may still be on the way) and then every
         ``resend_after_s``, at most ``resend_attempts`` times;
         what is still missing after that is counted in ``counters.profiles_lost`` and logged.
-        Complete sweeps are forgotten. ``now`` is ``time.monotonic()`` by default.
+        Complete sweeps are forgotten. ``now`` is ``time.monotonic()`` by default. The
+        bookkeeping is :class:`~triscan.fusion.resend.ResendBook`'s.
         """
-        s = self.settings
         now = time.monotonic() if now is None else now
-        out: list[tuple[str, int, list[int]]] = []
-        keep: list[_SweepCheck] = []
         with self._lock:
-            for chk in self._sweep_checks:
-                if now - chk.since < s.resend_after_s * (chk.attempts + 1):
-                    keep.append(chk)
-                    continue
-                tr = self.robots.get(chk.robot_id)
-                gone = tr.seqs.missing(chk.boot_id, chk.first_seq, chk.last_seq) if tr is not None else []
-                if not gone:
-                    continue
-                if chk.attempts == 0:
-                    self.counters.profiles_missed += len(gone)
-                if chk.attempts >= s.resend_attempts:
-                    self.counters.profiles_lost += len(gone)
-                    log.error("robot %s boot %x: %d profiles never arrived (seqs %s)",
-                              chk.robot_id, chk.boot_id, len(gone), keys.format_seqs(gone))
-                    continue
-                chk.attempts += 1
-                self.counters.resend_requests += 1
-                out.append((chk.robot_id, chk.boot_id, gone))
-                keep.append(chk)
-            self._sweep_checks = keep[-MAX_SWEEP_CHECKS:]
-        return out
+            found = self._resend.due(now, self._missing_seqs)
+            self.counters.profiles_missed += found.missed
+            self.counters.profiles_lost += found.lost
+            self.counters.resend_requests += len(found.requests)
+        return found.requests
+
+    def _missing_seqs(self, robot_id: str, boot_id: int, first: int, last: int) -> list[int]:
+        tr = self.robots.get(robot_id)
+        return tr.seqs.missing(boot_id, first, last) if tr is not None else []
 
     def set_alive(self, robot_id: str, alive: bool) -> None:
         """Record a robot's presence (liveliness); unknown robots are remembered when they publish."""
@@ -638,16 +311,17 @@ class Fuser:
     def realign(self) -> None:
         """Estimate every robot's correction from the overlaps of all views (x, y, yaw on the floor).
 
-        One problem for the whole fleet (:func:`align_views`): no robot is the anchor; each is
-        held to its odometry by the pose covariance it last reported (or the
-        ``align_prior_*`` settings), so robots tied by overlaps come out at the consensus of
-        their odometries. Only raised voxels on near-vertical surfaces take part
-        (:func:`vertical_surfaces`): the floor and box tops pin height, roll and pitch but say
-        nothing about x, y and yaw, and would swamp the fit. The solve runs coarse
-        (``align_max_dist_m``) then fine (``align_refine_dist_m``); a robot whose correction fails
-        :func:`plausible` is left at odometry. Every solve starts from odometry (the corrections
-        are a function of the maps alone, so a replay of a recording gives the live service's
-        map). The work runs in ``align_executor`` when one is set.
+        One problem for the whole fleet (:func:`~triscan.fusion.fleet_align.align_views`): no
+        robot is the anchor; each is held to its odometry by the pose covariance it last reported
+        (or the ``align_prior_*`` settings), so robots tied by overlaps come out at the consensus
+        of their odometries. Only raised voxels on near-vertical surfaces take part
+        (:func:`~triscan.fusion.fleet_align.vertical_surfaces`): the floor and box tops pin
+        height, roll and pitch but say nothing about x, y and yaw, and would swamp the fit. The
+        solve runs coarse (``align_max_dist_m``) then fine (``align_refine_dist_m``); a robot
+        whose correction fails :func:`~triscan.fusion.fleet_align.plausible` is left at odometry.
+        Every solve starts from odometry (the corrections are a function of the maps alone, so a
+        replay of a recording gives the live service's map). The work runs in
+        ``align_executor`` when one is set.
         """
         with self._align_lock:
             self._realign()
@@ -716,29 +390,29 @@ class Fuser:
 
     @property
     def robot_ids(self) -> list[str]:
-        """Robot ids in index order (bit r of a mask is robot_ids[r])."""
+        """Robot ids in index order (robot index r of the fused map is ``robot_ids[r]``)."""
         with self._lock:
             return [r.robot_id for r in sorted(self.robots.values(), key=lambda r: r.index)]
 
-    def fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], npt.NDArray[np.uint64]]:
-        """The fused map: voxel centroids (M, 3) m in ``map``, counts (M,), robot masks (M,); cached.
+    def fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]:
+        """The fused map: voxel centroids (M, 3) m in ``map``, counts (M,), the robots that saw each voxel; cached.
 
         Only robots whose map or correction changed since the last call are re-placed; the
-        merge of all robots is one sort.
+        merge of all robots is one sort (:func:`merge_voxels`).
         """
         with self._lock:
             if self._merged is not None and self._merged_version == self._version:
                 return self._merged
             t0 = time.perf_counter()
-            cs, ns, ms = [], [], []
+            cs, ns, rs = [], [], []
             for r in self.robots.values():
                 if len(r.voxmap):
-                    c, n, m = r.placed_voxels()
+                    c, n = r.placed_voxels()
                     cs.append(c)
                     ns.append(n)
-                    ms.append(m)
+                    rs.append(r.index)
             version = self._version
-        merged = merge_voxels(cs, ns, ms, self.settings.voxel_m)
+        merged = merge_voxels(cs, ns, rs, self.settings.voxel_m)
         with self._lock:
             if version >= self._merged_version:
                 self._merged, self._merged_version = merged, version
@@ -804,44 +478,19 @@ class Fuser:
         copy. Each checkpoint writes its own generation of map files (``robot-<id>-<gen>.npz``)
         and then replaces ``state.json``, which names them, atomically; the previous generation is
         removed afterwards. A crash at any point leaves a consistent checkpoint: the old one or
-        the new one.
+        the new one. The files are :mod:`triscan.fusion.checkpoint`'s.
         """
-        state_dir = Path(state_dir)
-        state_dir.mkdir(parents=True, exist_ok=True)
         with self._checkpoint_lock:
             with self._lock:
                 self._generation += 1
-                gen = self._generation
-                robots = [(r, copy.deepcopy(r.voxmap)) for r in sorted(self.robots.values(), key=lambda r: r.index)]
-                meta: dict[str, Any] = {"version": STATE_VERSION, "generation": gen,
-                                        "voxel_m": self.settings.voxel_m, "robots": []}
-                for r, _ in robots:
-                    meta["robots"].append({
-                        "id": r.robot_id, "index": r.index, "file": f"robot-{r.robot_id}-{gen:06d}.npz",
-                        "correction": r.correction.tolist(), "settled": r.settled, "seqs": r.seqs.to_json(),
-                        "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
-                        "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
-                        "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
-                    })
-                meta["counters"] = vars(self.counters).copy()
-            for (_, vm), entry in zip(robots, meta["robots"], strict=True):
-                vm.to_npz(state_dir / entry["file"])
-            tmp = state_dir / "state.json.tmp"
-            with open(tmp, "w") as f:
-                f.write(json.dumps(meta))
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, state_dir / "state.json")
-            keep = {e["file"] for e in meta["robots"]}
-            for old in state_dir.glob("robot-*.npz"):
-                if old.name not in keep:
-                    old.unlink(missing_ok=True)
-        log.debug("checkpoint %d: %d robots to %s", gen, len(robots), state_dir)
-        return state_dir / "state.json"
+                state = SavedState(self._generation, self.settings.voxel_m,
+                                   [r.saved() for r in sorted(self.robots.values(), key=lambda r: r.index)],
+                                   vars(self.counters).copy())
+            return write_checkpoint(Path(state_dir), state)
 
     @classmethod
     def restore(cls, state_dir: Path, settings: FusionSettings | None = None) -> Fuser:
-        """A Fuser from a checkpoint.
+        """A Fuser from a checkpoint (:func:`~triscan.fusion.checkpoint.read_checkpoint`).
 
         Raises
         ------
@@ -850,42 +499,19 @@ class Fuser:
             layout version or voxel size.
         """
         fuser = cls(settings)
-        path = Path(state_dir) / "state.json"
-        try:
-            meta = json.loads(path.read_text())
-            if not isinstance(meta, dict):
-                raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
-            if int(meta.get("version", 0)) != STATE_VERSION:
-                raise CheckpointError(path, f"expected layout version {STATE_VERSION}, got {meta.get('version')!r}")
-            if abs(float(meta["voxel_m"]) - fuser.settings.voxel_m) > 1e-12:
-                raise CheckpointError(path, f"voxel size {meta['voxel_m']} m differs from the settings' "
-                                            f"{fuser.settings.voxel_m} m")
-            for r in sorted(meta["robots"], key=lambda r: r["index"]):
-                pose = r.get("last_pose")
-                tr = RobotTrack(str(r["id"]), int(r["index"]),
-                                VoxelMap.from_npz(Path(state_dir) / str(r["file"])),
-                                np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
-                                None, SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]),
-                                int(r["sweeps"]), None if pose is None else Pose(*map(float, pose)))
-                cov = r.get("last_pose_cov")  # absent from checkpoints older than the fleet alignment
-                tr.last_pose_cov = None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3)
-                fuser.robots[tr.robot_id] = tr
-            for k, v in meta.get("counters", {}).items():
-                if hasattr(fuser.counters, k):
-                    setattr(fuser.counters, k, int(v))
-            fuser._generation = int(meta.get("generation", 0))
-            fuser._swept = any(r.sweeps for r in fuser.robots.values())
-        except CheckpointError:
-            raise
-        except FileNotFoundError as exc:
-            raise CheckpointError(exc.filename or path, "no such file") from None
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-            raise CheckpointError(path, f"unreadable ({type(exc).__name__}: {exc})") from None
+        state = read_checkpoint(Path(state_dir), fuser.settings.voxel_m)
+        for saved in state.robots:
+            fuser.robots[saved.robot_id] = RobotTrack.from_saved(saved)
+        for k, v in state.counters.items():
+            if hasattr(fuser.counters, k):
+                setattr(fuser.counters, k, v)
+        fuser._generation = state.generation
+        fuser._swept = any(r.sweeps for r in fuser.robots.values())
         fuser._version = 1
         log.info("restored %d robots (%d profiles) from %s", len(fuser.robots), fuser.counters.profiles, state_dir)
         return fuser
 
-    # -- export
+    # -- the robots' poses
 
     def robot_poses(self) -> tuple[npt.NDArray[np.float64], list[str]]:
         """Last known robot poses in ``map`` under their corrections, (R, 3): x_m, y_m, yaw_rad; and their ids."""
@@ -903,62 +529,18 @@ class Fuser:
         poses, ids = self.robot_poses()
         return poses[:, :2], ids
 
+    # -- export
+
     def export(self, out_dir: Path, color_by: str = "robot") -> dict[str, Path]:
-        """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``.
+        """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` into ``out_dir``
+        (:func:`~triscan.fusion.exporter.export_fused`).
 
         Returns the paths by kind (``ply``, ``obstacles``, ``topview``).
         """
-        if color_by not in ("robot", "obstacle"):
-            raise ValueError(f"color_by: expected 'robot' or 'obstacle', got {color_by!r}")
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        c, n, m = self.fused()
-        obstacles = self.obstacles()
-        robot_index = first_robot(m)
-        obstacle_id = label_points(c, obstacles)
-        colors = colors_by_label(obstacle_id if color_by == "obstacle" else robot_index)
-        ids = self.robot_ids
-        paths = {
-            "ply": write_ply(out_dir / "fused.ply", c, colors, robot_index, ids,
-                             extra={"count": n.astype(np.uint32), "obstacle": obstacle_id.astype(np.int32)},
-                             comments=[f"triscan fused map, voxel {self.settings.voxel_m * 1e3:g} mm, frame map"]),
-            "obstacles": write_obstacles_json(out_dir / "obstacles.json", obstacles),
-        }
-        floor = self._floor
-        floor_z = 0.0 if floor is None else float(-floor.offset_m / floor.normal[2])
-        positions, pos_ids = self.robot_positions()
-        paths["topview"] = write_topview(out_dir / "topview.png", c, None, obstacles, floor_z,
-                                         positions if len(positions) else None, pos_ids)
-        log.info("exported %d points, %d obstacles to %s", len(c), len(obstacles), out_dir)
-        return paths
+        return export_fused(self, out_dir, color_by)
 
 
-def first_robot(masks: npt.NDArray[np.uint64]) -> npt.NDArray[np.int32]:
-    """Index of the lowest robot bit of each mask (-1 for none), shape (M,)."""
-    out = np.full(len(masks), -1, dtype=np.int32)
-    m = masks.copy()
-    for bit in range(64):
-        hit = (out < 0) & ((m >> np.uint64(bit)) & np.uint64(1)).astype(bool)
-        out[hit] = bit
-        if (out >= 0).all():
-            break
-    return out
-
-
-def label_points(points: npt.NDArray[np.float64], obstacles: list[Obstacle]) -> npt.NDArray[np.int32]:
-    """Obstacle id of each point inside an obstacle's footprint rectangle (0 for none), shape (N,)."""
-    out = np.zeros(len(points), dtype=np.int32)
-    for ob in obstacles:
-        if ob.kind == "gateway":
-            continue
-        c, s = math.cos(ob.heading_rad), math.sin(ob.heading_rad)
-        dx, dy = points[:, 0] - ob.x_m, points[:, 1] - ob.y_m
-        across = dx * c + dy * s  # along the width direction
-        along = -dx * s + dy * c
-        inside = (np.abs(across) <= ob.width_mm / 2e3 + 0.005) & (np.abs(along) <= ob.length_mm / 2e3 + 0.005)
-        out[inside & (out == 0)] = ob.id
-    return out
-
-
-__all__ = ["AlignResult", "Fuser", "FusionSettings", "SeqTracker", "align_views", "merge_voxels", "plausible",
-           "vertical_surfaces"]
+#: AlignResult, FusionSettings, SeqTracker, align_views, plausible and vertical_surfaces moved to
+#: fleet_align, settings and resend; they stay importable from here, where they were documented.
+__all__ = ["AlignResult", "Fuser", "FusionCounters", "FusionSettings", "RobotTrack", "SeqTracker", "align_views",
+           "apply", "merge_voxels", "plausible", "vertical_surfaces"]

@@ -34,6 +34,7 @@ from triscan.fusion.extent import Interval
 from triscan.fusion.floor import FloorPlane, FloorSettings, check_points, fit_floor
 from triscan.fusion.gateways import Gateway, GatewaySettings, gateways
 from triscan.fusion.heightgrid import GridSettings, HeightGrid, build_grid
+from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.pits import Pit, PitSettings, pits
 from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_verdict
 from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions
@@ -177,28 +178,25 @@ class ObstacleSettings:
 
 
 class _Observers:
-    """Which robots saw a set of voxels, from a uint64 bit mask, per-voxel sets, or a membership
-    object with ``union(indices) -> robot indices``."""
+    """Which robots saw a set of voxels: the fused map's :class:`VoxelRobots`, a ``uint64`` bit
+    mask (M,) or M sets of robot ids, normalised to a :class:`VoxelRobots`."""
 
     def __init__(self, robots: Any, robot_ids: Sequence[str], m: int) -> None:
         self.ids = list(robot_ids)
-        self.kind = "union"
-        if hasattr(robots, "union"):
+        if isinstance(robots, VoxelRobots):
+            if len(robots) != m:
+                raise ValueError(f"robot_mask: expected {m} voxels, got {len(robots)}")
             self.robots = robots
         elif isinstance(robots, np.ndarray) and np.issubdtype(robots.dtype, np.integer):
             if robots.shape != (m,):
                 raise ValueError(f"robot_mask: expected shape ({m},), got {robots.shape}")
-            self.kind, self.robots = "mask", robots.astype(np.uint64)
+            self.robots = VoxelRobots.from_masks(robots)
         else:
             sets = list(robots)
             if len(sets) != m:
                 raise ValueError(f"robot_mask: expected {m} robot sets, got {len(sets)}")
-            index = {r: i for i, r in enumerate(self.ids)}
-            for k, rs in enumerate(sets):
-                for r in rs:
-                    if r not in index:
-                        raise ValueError(f"robot_mask[{k}]: robot {r!r} not in robot_ids")
-            self.kind, self.robots = "sets", [frozenset(s) for s in sets]
+            self.robots = VoxelRobots.from_sets(sets, self.ids, name="robot_mask")
+        self.keep = np.arange(m)
 
     def select(self, keep: NDArray[np.bool_]) -> None:
         """Keep only the voxels ``keep`` (M,) (the rest were robot bodies)."""
@@ -206,16 +204,7 @@ class _Observers:
 
     def of(self, vox: NDArray[np.int64]) -> tuple[str, ...]:
         """Sorted ids of the robots that saw voxels ``vox`` (indices after :meth:`select`)."""
-        idx = self.keep[vox] if hasattr(self, "keep") else vox
-        if self.kind == "mask":
-            bits = int(np.bitwise_or.reduce(self.robots[idx])) if len(idx) else 0
-            return tuple(sorted(r for i, r in enumerate(self.ids) if bits >> i & 1))
-        if self.kind == "sets":
-            out: set[str] = set()
-            for i in idx:
-                out |= self.robots[int(i)]
-            return tuple(sorted(out))
-        return tuple(sorted(self.ids[int(r)] for r in self.robots.union(idx)))
+        return tuple(sorted(self.ids[int(r)] for r in self.robots.union(self.keep[vox]) if r < len(self.ids)))
 
 
 def _confidence(voxels: int, robots: int) -> float:
@@ -272,8 +261,8 @@ def summarise(
     ----------
     points_map : ArrayLike
         Voxel centroids in ``map``, shape (M, 3), metres.
-    robot_mask : uint64 array (M,), M sets of robot ids, or a membership with ``union(indices)``
-        Which robots saw each voxel (bit r / index r for ``robot_ids[r]``).
+    robot_mask : VoxelRobots, uint64 array (M,) or M sets of robot ids
+        Which robots saw each voxel (index r / bit r for ``robot_ids[r]``).
     counts : ArrayLike
         Raw points behind each voxel, shape (M,).
     robot_ids : Sequence[str]

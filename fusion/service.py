@@ -34,8 +34,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from triscan.fusion.fuser import Fuser, FusionSettings
+from triscan.fusion.fuser import Fuser
 from triscan.fusion.obstacles import Obstacle
+from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import FusionStatus, ObstacleSummary, Profile, SweepDone, encode, keys
 from triscan.protocol import Obstacle as WireObstacle
@@ -401,13 +402,13 @@ def export_key(fleet: str) -> str:
 
 
 def cloud_ply_bytes(fuser: Fuser) -> bytes:
-    """The fused cloud as binary PLY bytes: x, y, z, colour and ``robot`` (index) per voxel, ``count``."""
+    """The fused cloud as binary PLY bytes: x, y, z, colour, ``robot`` (the lowest robot index that
+    saw the voxel) and ``count`` per voxel."""
     from triscan.fusion.export import write_ply
-    from triscan.fusion.fuser import first_robot
 
-    c, n, m = fuser.fused()
+    c, n, robots = fuser.fused()
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_ply(Path(tmp) / "cloud.ply", c, None, first_robot(m), fuser.robot_ids, extra={"count": n})
+        path = write_ply(Path(tmp) / "cloud.ply", c, None, robots.first(), fuser.robot_ids, extra={"count": n})
         return path.read_bytes()
 
 

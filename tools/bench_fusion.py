@@ -336,8 +336,9 @@ def _restore_cores(before: set[int] | None) -> None:
 def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int) -> dict[str, object]:
     """Ingest the sweeps ``rounds`` times through one engine (round 1 fills a new map, later rounds
     re-scan it): points/s per round on one core, voxels, map bytes and RSS after each."""
-    from triscan.fusion.fuser import Fuser, FusionSettings
+    from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
+    from triscan.fusion.settings import FusionSettings
 
     fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
     engine = FusionEngine(fuser, align_in_background=False)
@@ -412,8 +413,9 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
 def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
     summary and align threads, as in the service; latencies from arrival to summary."""
-    from triscan.fusion.fuser import Fuser, FusionSettings
+    from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
+    from triscan.fusion.settings import FusionSettings
 
     per_robot = max(1, int(rate_hz * seconds))
     n_sweep = len(sweeps[0].profiles)
@@ -495,8 +497,9 @@ def _merge_again(fuser: object) -> object:
     from triscan.fusion.fuser import Fuser, merge_voxels
 
     assert isinstance(fuser, Fuser)
-    parts = [r.placed_voxels() for r in fuser.robots.values() if len(r.voxmap)]
-    return merge_voxels([p[0] for p in parts], [p[1] for p in parts], [p[2] for p in parts], fuser.settings.voxel_m)
+    robots = [r for r in fuser.robots.values() if len(r.voxmap)]
+    parts = [r.placed_voxels() for r in robots]
+    return merge_voxels([p[0] for p in parts], [p[1] for p in parts], [r.index for r in robots], fuser.settings.voxel_m)
 
 
 def main(argv: list[str] | None = None) -> int:
