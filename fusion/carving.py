@@ -28,12 +28,20 @@ floor is level at z = 0; the summary measures them from the fitted floor plane).
 from __future__ import annotations
 
 import math
+import os
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.atomic import atomic_write
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
+from triscan.fusion.voxelmap import CheckpointError
+
+#: version of the clearance checkpoint layout
+CHECKPOINT_VERSION = 1
 
 #: the per-cell fields of the clearance evidence
 CLEARANCE_FIELDS = {
@@ -250,6 +258,42 @@ class ClearanceGrid:
     def nbytes(self) -> int:
         """Bytes held (queued rays included)."""
         return self.cells.nbytes + sum(o.nbytes + e.nbytes for o, e in self._queue)
+
+    def to_npz(self, path: str | os.PathLike[str]) -> Path:
+        """Write the cells to a checkpoint file atomically (uncompressed ``.npz``)."""
+        self.flush()
+        arrays = {**self.cells.arrays(), "version": np.array(CHECKPOINT_VERSION), "cell_m": np.array(
+            self.settings.cell_m), "rays": np.array(self.rays), "samples": np.array(self.samples)}
+        with atomic_write(path) as f:
+            np.savez(f, allow_pickle=False, **arrays)
+        return Path(path)
+
+    @classmethod
+    def from_npz(cls, path: str | os.PathLike[str], settings: CarveSettings | None = None) -> ClearanceGrid:
+        """Read what :meth:`to_npz` wrote.
+
+        Raises
+        ------
+        CheckpointError
+            Naming the file, when it is missing, damaged, of another version or cell size.
+        """
+        grid = cls(settings)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+            if int(data["version"]) != CHECKPOINT_VERSION:
+                raise CheckpointError(path, f"expected clearance version {CHECKPOINT_VERSION}, got {int(data['version'])}")
+            if abs(float(data["cell_m"]) - grid.settings.cell_m) > 1e-12:
+                raise CheckpointError(path, f"cell size {float(data['cell_m'])} m differs from {grid.settings.cell_m} m")
+            grid.cells.load(data)
+            grid.rays, grid.samples = int(data["rays"]), int(data["samples"])
+        except CheckpointError:
+            raise
+        except FileNotFoundError:
+            raise CheckpointError(path, "no such file") from None
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            raise CheckpointError(path, f"not a readable clearance checkpoint ({exc})") from None
+        return grid
 
     def placed(self, T: npt.NDArray[np.float64] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The cells under the transform ``T`` (4, 4): centres (M, 3) m (x, y, zmin) and the fields.

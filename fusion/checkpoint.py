@@ -6,6 +6,8 @@ Layout of a state directory (version :data:`STATE_VERSION`)::
                                    correction (4x4), settled, seen (boot, seq), profiles, points,
                                    sweeps, last pose and its (3, 3) covariance
     robot-<id>-<generation>.npz    that robot's voxel map (VoxelMap.to_npz)
+    robot-<id>-<generation>-clear.npz   its free-space evidence (ClearanceGrid.to_npz; optional:
+                                   a checkpoint older than the evidence map has none)
 
 Each checkpoint writes its own generation of map files and then replaces ``state.json``, which
 names them, atomically (fsync + rename); the previous generation is removed afterwards. A crash at
@@ -20,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.atomic import atomic_write
+from triscan.fusion.carving import CarveSettings, ClearanceGrid
 from triscan.fusion.resend import SeqTracker
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap
 from triscan.protocol import Pose
@@ -62,6 +65,8 @@ class SavedRobot:
         Its last reported pose.
     last_pose_cov : numpy.ndarray, (3, 3), or None
         Covariance of x (m), y (m), yaw (rad) it last reported.
+    clearance : ClearanceGrid or None
+        Its free-space evidence (None in checkpoints written before the evidence map).
     """
 
     robot_id: str
@@ -75,6 +80,7 @@ class SavedRobot:
     sweeps: int
     last_pose: Pose | None
     last_pose_cov: npt.NDArray[np.float64] | None
+    clearance: ClearanceGrid | None = None
 
 
 @dataclass
@@ -104,17 +110,16 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
             "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
             "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
             "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
+            "clearance_file": None if r.clearance is None else f"robot-{r.robot_id}-{gen:06d}-clear.npz",
         })
     meta["counters"] = dict(state.counters)
     for r, entry in zip(state.robots, meta["robots"], strict=True):
         r.voxmap.to_npz(state_dir / entry["file"])
-    tmp = state_dir / "state.json.tmp"
-    with open(tmp, "w") as f:
-        f.write(json.dumps(meta))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, state_dir / "state.json")
-    keep = {e["file"] for e in meta["robots"]}
+        if r.clearance is not None:
+            r.clearance.to_npz(state_dir / entry["clearance_file"])
+    with atomic_write(state_dir / "state.json") as f:
+        f.write(json.dumps(meta).encode("utf-8"))
+    keep = {e["file"] for e in meta["robots"]} | {e["clearance_file"] for e in meta["robots"]}
     for old in state_dir.glob("robot-*.npz"):
         if old.name not in keep:
             old.unlink(missing_ok=True)
@@ -122,7 +127,7 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
     return state_dir / "state.json"
 
 
-def read_checkpoint(state_dir: Path, voxel_m: float) -> SavedState:
+def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None = None) -> SavedState:
     """The state a checkpoint in ``state_dir`` holds, for a map of ``voxel_m`` (m) voxels.
 
     Raises
@@ -144,12 +149,14 @@ def read_checkpoint(state_dir: Path, voxel_m: float) -> SavedState:
         for r in sorted(meta["robots"], key=lambda r: r["index"]):
             pose = r.get("last_pose")
             cov = r.get("last_pose_cov")  # absent from checkpoints older than the fleet alignment
+            clear = r.get("clearance_file")  # absent from checkpoints older than the evidence map
             state.robots.append(SavedRobot(
                 str(r["id"]), int(r["index"]), VoxelMap.from_npz(Path(state_dir) / str(r["file"])),
                 np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
                 SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]), int(r["sweeps"]),
                 None if pose is None else Pose(*map(float, pose)),
-                None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3)))
+                None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
+                None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve)))
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
     except CheckpointError:
         raise

@@ -21,17 +21,16 @@ import logging
 import math
 import os
 import re
-import tempfile
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.atomic import atomic_write
 from triscan.protocol import OBSTACLES_FORMAT
 from triscan.protocol.errors import TriscanError
 
@@ -83,22 +82,6 @@ class HasToDict(Protocol):
 
 
 ObstacleLike = Mapping[str, Any] | HasToDict
-
-
-@contextmanager
-def _atomic_write(path: Path) -> Iterator[IO[bytes]]:
-    """Open a temporary file beside ``path``; rename it onto ``path`` if the block succeeds."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------- colours
@@ -322,7 +305,7 @@ def write_ply(
         lines.append(f"property {_NUMPY_TO_PLY[dt.newbyteorder('=')]} {name}")
     lines.append("end_header")
     header = ("\n".join(lines) + "\n").encode("utf-8")
-    with _atomic_write(path) as f:
+    with atomic_write(path) as f:
         f.write(header)
         f.write(vertex.tobytes())
     log.debug("wrote %s: %d vertices, %d B", path, n, len(header) + vertex.nbytes)
@@ -499,7 +482,7 @@ def write_obstacles_json(path: str | os.PathLike[str], obstacles: Iterable[Obsta
     """
     path = Path(path)
     text = json.dumps(obstacles_document(obstacles, fleet, stamp_ns, seq), indent=2, allow_nan=False) + "\n"
-    with _atomic_write(path) as f:
+    with atomic_write(path) as f:
         f.write(text.encode("utf-8"))
     return path
 
@@ -542,14 +525,14 @@ def write_occupancy(path: str | os.PathLike[str], occupancy: npt.ArrayLike, orig
     rows = np.ascontiguousarray(img.T[::-1])  # row 0 = highest y, column 0 = lowest x
     pgm = Path(path)
     header = f"P5\n# triscan floor occupancy, {resolution_m:g} m cells\n{rows.shape[1]} {rows.shape[0]}\n255\n"
-    with _atomic_write(pgm) as f:
+    with atomic_write(pgm) as f:
         f.write(header.encode("ascii"))
         f.write(rows.tobytes())
     yaml = pgm.with_suffix(".yaml")
     text = (f"image: {pgm.name}\nmode: trinary\nresolution: {resolution_m:g}\n"
             f"origin: [{float(origin_xy_m[0]):.6f}, {float(origin_xy_m[1]):.6f}, 0.0]\n"
             "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
-    with _atomic_write(yaml) as f:
+    with atomic_write(yaml) as f:
         f.write(text.encode("utf-8"))
     return pgm, yaml
 
@@ -713,7 +696,7 @@ def write_topview(
     if ground is not None:
         occ = np.asarray(ground[0])
         (gx, gy), res = ground[1], float(ground[2])
-        shade = np.full(occ.shape + (4,), (0.55, 0.55, 0.55, 0.45))  # unknown
+        shade = np.full((*occ.shape, 4), (0.55, 0.55, 0.55, 0.45))  # unknown
         shade[occ == 0] = (1.0, 1.0, 1.0, 0.0)
         shade[occ >= 50] = (0.95, 0.6, 0.6, 0.5)
         ax.imshow(np.transpose(shade, (1, 0, 2)), origin="lower", interpolation="nearest",
@@ -762,6 +745,6 @@ def write_topview(
     ax.set_ylabel("y (m)")
     ax.set_title(title)
     ax.grid(True, linewidth=0.3, alpha=0.5)
-    with _atomic_write(path) as f:
+    with atomic_write(path) as f:
         fig.savefig(f, format="png", dpi=dpi)
     return path

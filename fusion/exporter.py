@@ -1,4 +1,5 @@
-"""What the fusion service exports: the fused map as ``fused.ply``, ``obstacles.json`` and ``topview.png``.
+"""What the fusion service exports: ``fused.ply``, ``obstacles.json``, ``topview.png`` and the floor's
+occupancy grid (``occupancy.pgm`` + ``occupancy.yaml``, the ROS map_server convention).
 
 :func:`export_fused` draws on a :class:`~triscan.fusion.fuser.Fuser`'s public view of its map
 (the fused voxels, the obstacle summary, the floor, the robots' corrected positions) and writes
@@ -17,8 +18,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.export import colors_by_label, write_obstacles_json, write_ply, write_topview
-from triscan.fusion.obstacles import Obstacle
+from triscan.fusion.export import colors_by_label, write_obstacles_json, write_occupancy, write_ply, write_topview
+from triscan.protocol import Obstacle
 
 if TYPE_CHECKING:
     from triscan.fusion.fuser import Fuser
@@ -30,7 +31,7 @@ COLOR_BY = ("robot", "obstacle")
 
 
 def export_fused(fuser: Fuser, out_dir: Path, color_by: str = "robot") -> dict[str, Path]:
-    """Write ``fused.ply``, ``obstacles.json`` and ``topview.png`` of ``fuser``'s map into ``out_dir``.
+    """Write ``fused.ply``, ``obstacles.json``, ``topview.png`` and ``occupancy.pgm``/``.yaml`` into ``out_dir``.
 
     Parameters
     ----------
@@ -44,7 +45,13 @@ def export_fused(fuser: Fuser, out_dir: Path, color_by: str = "robot") -> dict[s
     Returns
     -------
     dict of str to pathlib.Path
-        The paths by kind (``ply``, ``obstacles``, ``topview``).
+        The paths by kind (``ply``, ``obstacles``, ``topview``, and ``occupancy``, ``occupancy_yaml``
+        once a summary has a height grid).
+
+    The occupancy grid is the floor as the evidence map knows it: free where the floor was seen
+    (and nothing on it), occupied where something stands or the floor is missing, unknown
+    elsewhere — including where rays passed but the floor itself was never seen. Its cells are the
+    floor frame's; on a robot map the floor is level (within 1.5°), so they are ``map`` x, y.
     """
     if color_by not in COLOR_BY:
         raise ValueError(f"color_by: expected 'robot' or 'obstacle', got {color_by!r}")
@@ -60,13 +67,19 @@ def export_fused(fuser: Fuser, out_dir: Path, color_by: str = "robot") -> dict[s
         "ply": write_ply(out_dir / "fused.ply", c, colors, robot_index, ids,
                          extra={"count": n.astype(np.uint32), "obstacle": obstacle_id.astype(np.int32)},
                          comments=[f"triscan fused map, voxel {fuser.settings.voxel_m * 1e3:g} mm, frame map"]),
-        "obstacles": write_obstacles_json(out_dir / "obstacles.json", obstacles),
+        "obstacles": write_obstacles_json(out_dir / "obstacles.json", obstacles, fuser.settings.fleet),
     }
     floor = fuser.floor()
     floor_z = 0.0 if floor is None else float(-floor.offset_m / floor.normal[2])
     positions, pos_ids = fuser.robot_positions()
+    grid = fuser.grid()
+    ground = None
+    if grid is not None:
+        origin = grid.map_xy(grid.origin[None, :])[0]
+        ground = (grid.occupancy(), (float(origin[0]), float(origin[1])), grid.cell_m)
+        paths["occupancy"], paths["occupancy_yaml"] = write_occupancy(out_dir / "occupancy.pgm", *ground)
     paths["topview"] = write_topview(out_dir / "topview.png", c, None, obstacles, floor_z,
-                                     positions if len(positions) else None, pos_ids)
+                                     positions if len(positions) else None, pos_ids, ground=ground)
     log.info("exported %d points, %d obstacles to %s", len(c), len(obstacles), out_dir)
     return paths
 
@@ -80,7 +93,8 @@ def label_points(points: npt.NDArray[np.float64], obstacles: list[Obstacle]) -> 
     for ob in obstacles:
         if ob.kind == "gateway":
             continue
-        c, s = math.cos(ob.heading_rad), math.sin(ob.heading_rad)
+        heading = math.radians(ob.heading_deg)
+        c, s = math.cos(heading), math.sin(heading)
         dx, dy = points[:, 0] - ob.x_m, points[:, 1] - ob.y_m
         across = dx * c + dy * s  # along the width direction
         along = -dx * s + dy * c

@@ -54,7 +54,10 @@ from triscan.fusion.fleet_align import (
 )
 from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.obstacles import Obstacle, summarise
+from triscan.fusion.carving import CLEARANCE_FIELDS, ClearanceGrid, merge_clearance
+from triscan.fusion.heightgrid import HeightGrid
+from triscan.fusion.obstacles import summarise_map
+from triscan.protocol import Obstacle
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
@@ -134,18 +137,30 @@ class RobotTrack:
     alive: bool = False
     map_version: int = 0
     placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts)
+    clearance: ClearanceGrid = field(default_factory=ClearanceGrid)
+    placed_clear: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, cells, fields)
 
     def saved(self) -> SavedRobot:
         """What a checkpoint keeps of this robot; copies, so they can be written outside the Fuser's lock."""
+        self.clearance.flush()
         return SavedRobot(self.robot_id, self.index, copy.deepcopy(self.voxmap), self.correction.copy(), self.settled,
                           copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
-                          None if self.last_pose_cov is None else self.last_pose_cov.copy())
+                          None if self.last_pose_cov is None else self.last_pose_cov.copy(),
+                          copy.deepcopy(self.clearance))
 
     @classmethod
-    def from_saved(cls, saved: SavedRobot) -> RobotTrack:
+    def from_saved(cls, saved: SavedRobot, carve: Any = None) -> RobotTrack:
         """The track of a robot a checkpoint kept (not aligned since, not alive until it says so)."""
         return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
-                   saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov)
+                   saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov,
+                   clearance=saved.clearance if saved.clearance is not None else ClearanceGrid(carve))
+
+    def placed_clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
+        """The robot's free-space cells under its correction (:meth:`ClearanceGrid.placed`); cached."""
+        tag = (self.map_version, self.correction.tobytes())
+        if self.placed_clear is None or self.placed_clear[:2] != tag:
+            self.placed_clear = (*tag, *self.clearance.placed(self.correction))
+        return self.placed_clear[2], self.placed_clear[3]
 
     def placed_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
         """The robot's voxels under its correction: centroids (M, 3) m and counts (M,); cached."""
@@ -202,6 +217,9 @@ class Fuser:
         self.align_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
+        self.carve_seconds = 0.0  # ingest time spent carving rays, s (all Profiles)
+        self._clear_merged: tuple[int, tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]] | None = None
+        self._grid: HeightGrid | None = None
 
     # -- ingest
 
@@ -211,7 +229,8 @@ class Fuser:
             if len(self.robots) >= self.settings.max_robots:
                 raise ValueError(f"robot {robot_id!r}: expected at most {self.settings.max_robots} robots, "
                                  f"got a new one")
-            tr = RobotTrack(robot_id, len(self.robots), VoxelMap(self.settings.voxel_m, 1))
+            tr = RobotTrack(robot_id, len(self.robots), VoxelMap(self.settings.voxel_m, 1),
+                            clearance=ClearanceGrid(self.settings.carve))
             self.robots[robot_id] = tr
             log.info("new robot %s (index %d)", robot_id, tr.index)
         return tr
@@ -245,13 +264,19 @@ class Fuser:
                 # a robot's Profiles arrive in order: a jump is a loss (or a restart of this
                 # service from a checkpoint older than what the robot sent): ask for the gap
                 self._resend.add(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
-            pts = apply(profile.pose.to_matrix(), profile.points)
+            T = profile.pose.to_matrix()
+            pts = apply(T, profile.points)
             if len(pts):
                 try:
                     tr.voxmap.insert(pts, 0, profile.intensity)
                 except ValueError as exc:
                     self._reject(f"profile {profile.robot_id}/{profile.seq}", exc)
                     return False
+                if profile.camera_origin_m is not None and self.settings.carve_rays:
+                    # the camera ray and the laser ray of every point crossed free space
+                    t0 = time.perf_counter()
+                    tr.clearance.carve(apply(T, np.array([profile.camera_origin_m, profile.laser_origin_m])), pts)
+                    self.carve_seconds += time.perf_counter() - t0
                 tr.map_version += 1
             tr.profiles += 1
             tr.points += profile.n_points
@@ -419,9 +444,27 @@ class Fuser:
             self.merge_seconds = time.perf_counter() - t0
         return merged
 
+    def clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
+        """The fused free-space evidence: every robot's carved cells under its correction, merged
+        (:func:`~triscan.fusion.carving.merge_clearance`); cached."""
+        with self._lock:
+            if self._clear_merged is not None and self._clear_merged[0] == self._version:
+                return self._clear_merged[1]
+            parts = [r.placed_clearance() for r in self.robots.values()]
+            version = self._version
+        merged = merge_clearance(parts, self.settings.carve.cell_m) if parts else (
+            np.zeros((0, 3)), {k: np.zeros(0, f.dtype) for k, f in CLEARANCE_FIELDS.items()})
+        with self._lock:
+            self._clear_merged = (version, merged)
+        return merged
+
     def floor(self) -> FloorPlane | None:
         """The floor plane the last summary used (None before one was found)."""
         return self._floor
+
+    def grid(self) -> HeightGrid | None:
+        """The height grid of the last summary (cell states, the floor occupancy), None before one."""
+        return self._grid
 
     def _floor_for(self, c: npt.NDArray[np.float64], n: npt.NDArray[np.uint32]) -> FloorPlane:
         """The cached floor plane, refitted when the map grew or shrank enough or corrections changed."""
@@ -447,8 +490,9 @@ class Fuser:
                 raise ValueError("no floor: the map is empty")
             poses = self.robot_poses()[0]
             # voxels on the robots' own bodies (robots that see each other) are not obstacles
-            result = summarise(c, m, n, self.robot_ids, self.settings.obstacles, floor=self._floor_for(c, n),
-                               robot_poses=poses if len(poses) else None)
+            result, self._grid = summarise_map(c, m, n, self.robot_ids, self.settings.obstacles,
+                                               floor=self._floor_for(c, n), robot_poses=poses if len(poses) else None,
+                                               clearance=self.clearance())
             self.summary_error = ""
         except ValueError as exc:  # e.g. no floor seen yet
             result, self.summary_error = [], str(exc)
@@ -465,9 +509,11 @@ class Fuser:
         return self._version
 
     def memory_bytes(self) -> int:
-        """Bytes held by the robots' voxel maps."""
+        """Bytes held by the robots' evidence: voxel maps and free-space cells (rays still queued are carved first)."""
         with self._lock:
-            return sum(r.voxmap.nbytes for r in self.robots.values())
+            for r in self.robots.values():
+                r.clearance.flush()
+            return sum(r.voxmap.nbytes + r.clearance.nbytes for r in self.robots.values())
 
     # -- checkpoints
 
@@ -499,9 +545,9 @@ class Fuser:
             layout version or voxel size.
         """
         fuser = cls(settings)
-        state = read_checkpoint(Path(state_dir), fuser.settings.voxel_m)
+        state = read_checkpoint(Path(state_dir), fuser.settings.voxel_m, fuser.settings.carve)
         for saved in state.robots:
-            fuser.robots[saved.robot_id] = RobotTrack.from_saved(saved)
+            fuser.robots[saved.robot_id] = RobotTrack.from_saved(saved, fuser.settings.carve)
         for k, v in state.counters.items():
             if hasattr(fuser.counters, k):
                 setattr(fuser.counters, k, v)

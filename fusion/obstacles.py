@@ -245,7 +245,12 @@ class _Entry:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def summarise(
+def summarise(*args: Any, **kwargs: Any) -> list[Obstacle]:
+    """The obstacles of :func:`summarise_map` (same arguments), without the height grid."""
+    return summarise_map(*args, **kwargs)[0]
+
+
+def summarise_map(
     points_map: ArrayLike,
     robot_mask: Any,
     counts: ArrayLike,
@@ -254,7 +259,7 @@ def summarise(
     floor: FloorPlane | None = None,
     robot_poses: ArrayLike | None = None,
     clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None = None,
-) -> list[Obstacle]:
+) -> tuple[list[Obstacle], HeightGrid]:
     """Segment the evidence map into obstacles, measure each and decide what it takes to cross.
 
     Parameters
@@ -280,6 +285,8 @@ def summarise(
     -------
     list[triscan.protocol.Obstacle]
         Ordered by x then y, ids from 1.
+    HeightGrid
+        The cells the summary was made from (their states give the floor occupancy grid).
 
     Raises
     ------
@@ -309,7 +316,7 @@ def summarise(
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
     entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, s.gateway)]
-    return _records(g, entries, who, cnt)
+    return _records(g, entries, who, cnt), g
 
 
 def _raised_entry(g: HeightGrid, r: RaisedRegion, s: ObstacleSettings, obs_ab: NDArray[np.float64]) -> _Entry:
@@ -402,5 +409,5 @@ def heading_rad(ob: Obstacle) -> float:
     return math.radians(ob.heading_deg)
 
 
-__all__ = ["KINDS", "ObstacleSettings", "heading_rad", "summarise"]
+__all__ = ["KINDS", "ObstacleSettings", "heading_rad", "summarise", "summarise_map"]
 

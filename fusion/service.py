@@ -35,25 +35,14 @@ from types import FrameType
 from typing import Any
 
 from triscan.fusion.fuser import Fuser
-from triscan.fusion.obstacles import Obstacle
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
-from triscan.protocol import FusionStatus, ObstacleSummary, Profile, SweepDone, encode, keys
-from triscan.protocol import Obstacle as WireObstacle
+from triscan.protocol import FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.receiver import Receiver
 from triscan.protocol.settings_file import split_config
 
 log = logging.getLogger(__name__)
-
-
-def wire_obstacles(obstacles: Iterable[Obstacle]) -> tuple[WireObstacle, ...]:
-    """The protocol's obstacle entries (ObstacleSummary) from the fusion's summaries.
-
-    The fusion's entries are obstacles.json format 1: ``from_json`` maps them (the keys version 2
-    names fill those fields, the verdict is derived from robots_needed and feasible).
-    """
-    return tuple(WireObstacle.from_json(ob.to_dict()) for ob in obstacles)
 
 
 @dataclass
@@ -293,13 +282,13 @@ class FusionService:
             return tuple(sorted(self._alive))
 
     def _publish_summary(self, obstacles: list[Obstacle]) -> None:
-        dicts = [o.to_dict() for o in obstacles]
+        dicts = [o.to_json() for o in obstacles]
         if dicts == self._last_published:
             return
         self._last_published = dicts
         self._summary_seq += 1
         msg = ObstacleSummary(fleet=self.settings.fleet, seq=self._summary_seq, time_ns=time.time_ns(),
-                              obstacles=wire_obstacles(obstacles))
+                              obstacles=tuple(obstacles))
         self._obstacles_pub.put(encode(msg))
         log.info("obstacles: %d (summary %d)", len(obstacles), self._summary_seq)
 
@@ -605,7 +594,7 @@ def replay_cmd(argv: list[str]) -> int:
         return 2
     summary = {"messages": n, "profiles": fuser.counters.profiles, "points": fuser.counters.points,
                "duplicates": fuser.counters.duplicates, "rejected": rejected,
-               "obstacles": [o.to_dict() for o in obstacles], "seconds": round(dt, 3)}
+               "obstacles": [o.to_json() for o in obstacles], "seconds": round(dt, 3)}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -616,17 +605,29 @@ def replay_cmd(argv: list[str]) -> int:
 
 
 def format_obstacles(obstacles: Iterable[Obstacle | dict[str, Any]]) -> str:
-    """The obstacle table people read."""
-    rows = [o.to_dict() if isinstance(o, Obstacle) else o for o in obstacles]
-    head = f"{'id':>3} {'kind':<9} {'x_m':>7} {'y_m':>7} {'height_mm':>9} {'width_mm':>8} {'length_mm':>9} " \
-           f"{'robots':>6}  {'seen by':<12} rule"
+    """The obstacle table people read: sizes marked ``>=``/``<=`` where they are bounds, the verdict."""
+    rows = [o.to_json() if isinstance(o, Obstacle) else o for o in obstacles]
+    head = f"{'id':>3} {'kind':<9} {'x_m':>7} {'y_m':>7} {'height_mm':>10} {'width_mm':>9} {'length_mm':>10} " \
+           f"{'verdict':<10} {'robots':>6}  {'seen by':<12} rule"
     lines = [head, "-" * len(head)]
     for d in rows:
+        dims = d.get("dimensions") or {}
         need = "-" if d["robots_needed"] is None else str(d["robots_needed"])
-        lines.append(f"{d['id']:>3} {d['kind']:<9} {d['x_m']:>7.3f} {d['y_m']:>7.3f} {d['height_mm']:>9.1f} "
-                     f"{d['width_mm']:>8.1f} {d['length_mm']:>9.1f} {need:>6}  "
+        if d.get("verdict") == "unknown" and d.get("robots_needed_min"):
+            need = f">={d['robots_needed_min']}"
+        cols = [_dimension_text(d, key, dims) for key in ("height_mm", "width_mm", "length_mm")]
+        lines.append(f"{d['id']:>3} {d['kind']:<9} {d['x_m']:>7.3f} {d['y_m']:>7.3f} {cols[0]:>10} "
+                     f"{cols[1]:>9} {cols[2]:>10} {d.get('verdict', '?'):<10} {need:>6}  "
                      f"{','.join(d['observed_by']):<12} {d['rule']}")
     return "\n".join(lines)
+
+
+def _dimension_text(d: dict[str, Any], key: str, dims: dict[str, Any]) -> str:
+    name = {"height_mm": "depth" if d["kind"] in ("hole", "trench") else "height", "width_mm": "width",
+            "length_mm": "length"}[key]
+    known = (dims.get(name) or {}).get("known", "measured")
+    mark = {"min": ">=", "max": "<=", "unknown": "?"}.get(known, "")
+    return f"{mark}{float(d[key]):.1f}"
 
 
 def _logging(args: argparse.Namespace) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 from triscan.fusion.align import FleetAlignSettings
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.floor import FloorSettings
+from triscan.fusion.carving import CarveSettings
 from triscan.fusion.obstacles import ObstacleSettings
 
 #: The map's floor: robots stand on it, so their odometry puts it level at z = 0; a plane tilted
@@ -75,6 +76,9 @@ class FusionSettings:
         its voxels since the last fit, or when corrections changed.
     floor_fit_voxels : int
         The floor is fitted to at most this many voxels (an even subsample of the map).
+    carve_rays : bool
+        Carve free space along every Profile's camera and laser rays (False: hits only, nothing is
+        ever known free — every verdict that needs free space stays unknown).
     obstacles : ObstacleSettings
         Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
     """
@@ -99,7 +103,14 @@ class FusionSettings:
     checkpoint_period_s: float = 10.0
     floor_refit_growth: float = 0.5
     floor_fit_voxels: int = 10_000
+    carve_rays: bool = True
     obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
+
+    @property
+    def carve(self) -> CarveSettings:
+        """How rays are carved: on the height grid's cells (``[obstacles] cell_m``)."""
+        c = self.obstacles.cell_m
+        return CarveSettings(cell_m=c, step_m=c, ray_spacing_m=c)
 
     @classmethod
     def from_toml(cls, path: Path | None, **overrides: Any) -> FusionSettings:

@@ -26,7 +26,7 @@ _CELL_MASK = (1 << CELL_BITS) - 1
 #: largest 2-D cell index magnitude a key holds
 MAX_CELL_INDEX = _CELL_BIAS - 1
 #: pending rows below this are never merged early
-_MERGE_MIN = 1 << 16
+_MERGE_MIN = 1 << 13
 REDUCERS = ("sum", "min", "max")
 
 

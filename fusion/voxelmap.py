@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.atomic import atomic_write
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)
@@ -450,16 +450,8 @@ class VoxelMap:
         if self._isums is not None and self._icounts is not None:
             arrays["isums"] = self._isums
             arrays["icounts"] = self._icounts
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, allow_pickle=False, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_write(path) as f:
+            np.savez(f, allow_pickle=False, **arrays)
         log.debug("checkpoint %s: %d voxels, %d B", path, self._keys.size, path.stat().st_size)
         return path
 

@@ -219,15 +219,17 @@ OBSTACLES = [
 def test_obstacles_json(tmp_path):
     path = write_obstacles_json(tmp_path / "obstacles.json", OBSTACLES)
     doc = json.loads(path.read_text())
-    assert list(doc) == ["obstacles"]
+    assert list(doc) == ["format", "fleet", "frame_id", "stamp_ns", "seq", "obstacles"]
+    assert (doc["format"], doc["frame_id"]) == (2, "map")
     obs = doc["obstacles"]
     assert [o["id"] for o in obs] == ["o1", "o2", "g1"]
     assert obs[0]["points"] == 812 and obs[0]["observed_by"] == ["r00", "r01"]
     assert obs[0]["confidence"] == pytest.approx(0.9)
     assert obs[1]["robots_needed"] is None and obs[1]["confidence"] is None  # NaN -> null
     assert obs[2]["heading_deg"] == 30.0
-    assert obstacles_document([]) == {"obstacles": []}
-    with pytest.raises(ValueError, match=r"mapping or an object with .to_dict\(\), got int"):
+    empty = obstacles_document([], fleet="f1", stamp_ns=5, seq=2)
+    assert empty == {"format": 2, "fleet": "f1", "frame_id": "map", "stamp_ns": 5, "seq": 2, "obstacles": []}
+    with pytest.raises(ValueError, match=r"mapping or an object with .to_json\(\), got int"):
         write_obstacles_json(tmp_path / "bad.json", [3])
 
 

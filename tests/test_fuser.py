@@ -177,11 +177,14 @@ def test_checkpoint_roundtrip_keeps_voxels_corrections_and_seqs(sweeps: list[Swe
     f = _fuse(sweeps)
     f.checkpoint(tmp_path)
     f.checkpoint(tmp_path)  # a second generation replaces the first
-    assert len(list(tmp_path.glob("robot-*.npz"))) == 2
+    assert len(list(tmp_path.glob("robot-*-[0-9][0-9][0-9][0-9][0-9][0-9].npz"))) == 2  # one map per robot
+    assert len(list(tmp_path.glob("robot-*-clear.npz"))) == 2  # and its free-space cells
     g = Fuser.restore(tmp_path, FusionSettings())
     c1, n1, m1 = f.fused()
     c2, n2, m2 = g.fused()
     assert np.allclose(c1, c2) and np.array_equal(n1, n2) and np.array_equal(m1, m2)
+    (k1, v1), (k2, v2) = f.clearance(), g.clearance()
+    assert len(k1) > 0 and np.array_equal(k1, k2) and all(np.array_equal(v1[k], v2[k]) for k in v1)
     assert np.array_equal(g.robots["b"].correction, f.robots["b"].correction)
     assert not g.ingest(sweeps[1].profiles[3])
     assert g.counters.duplicates == 1

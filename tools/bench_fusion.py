@@ -193,6 +193,11 @@ class SyntheticRobot:
         return cov
 
 
+#: where the synthetic robots' rays start, base_link (m): a scanner on the front face looking +x
+CAMERA_ORIGIN_M = (0.05, 0.0, 0.05)
+LASER_ORIGIN_M = (0.05, 0.0, 0.01)
+
+
 @dataclass(frozen=True)
 class ScanSettings:
     """How a synthetic robot sweeps: ``profiles`` laser lines from ``near_m`` to ``far_m`` in front of
@@ -246,12 +251,14 @@ def sweep(scene: SyntheticScene, robot: SyntheticRobot, rng: np.random.Generator
         idx = np.flatnonzero(band == k)
         if len(idx) > s.points:
             idx = np.sort(rng.choice(idx, s.points, replace=False))
+        idx = idx[np.argsort(lat[idx] / fwd[idx])]  # column order along the line, as a camera gives them
         n = len(idx)
         out.profiles.append(Profile(
             robot_id=robot.robot_id, boot_id=robot.boot_id, seq=first_seq + k, sweep_id=sweep_id,
             capture_time_ns=time_ns + k * 33_333_333, joint_rad=0.0, scanner="rear",
             points=base[idx].astype(np.float32), intensity=np.full(n, 200, np.uint8),
-            quality=np.full(n, 255, np.uint8), pose=pose, pose_covariance=cov))
+            quality=np.full(n, 255, np.uint8), pose=pose, pose_covariance=cov,
+            camera_origin_m=CAMERA_ORIGIN_M, laser_origin_m=LASER_ORIGIN_M))
         n_points += n
     out.done = SweepDone(robot_id=robot.robot_id, boot_id=robot.boot_id, sweep_id=sweep_id, scanner="rear",
                          first_seq=first_seq, last_seq=first_seq + s.profiles - 1, profiles=s.profiles,
