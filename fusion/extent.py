@@ -95,7 +95,8 @@ def tighten(lo: float, hi: float, tight_m: float, sigma_floor_m: float) -> Inter
 
 def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
                 bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
-                chord_quantile: float = 0.75, bounded_fraction: float = 0.5) -> tuple[float, float]:
+                chord_quantile: float = 0.75, bounded_fraction: float = 0.5,
+                overlap_m: float = 0.0) -> tuple[float, float]:
     """How far the member points extend along ``u``: at least, and at most.
 
     At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
@@ -121,7 +122,8 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         return 0.0, math.inf
     seen_lo, seen_hi = (float(x) for x in np.quantile(member_u, [trim, 1.0 - trim]))
     v0 = float(member_v.min())
-    rows = Rows.of(member_u, member_v, bound_u, bound_v, v0, float(member_v.max()) + row_m / 2, row_m, reach_m)
+    rows = row_extents(member_u, member_v, bound_u, bound_v, v0, float(member_v.max()) + row_m / 2, row_m, reach_m,
+                       overlap_m)
     v = rows.valid
     both = v & np.isfinite(rows.before) & np.isfinite(rows.after)
     at_most = math.inf
@@ -157,7 +159,7 @@ class Rows:
 
 def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
                 bound_v: NDArray[np.float64], v_lo: float, v_hi: float, row_m: float,
-                reach_m: float) -> Rows:
+                reach_m: float, overlap_m: float = 0.0) -> Rows:
     """Member spans and nearest bounds along ``u``, in rows of ``row_m`` across ``v`` in ``[v_lo, v_hi]``.
 
     Parameters
@@ -168,6 +170,9 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         The same (B,) for the points proven not to belong (they stop the extent), m.
     reach_m : float
         Bounds farther than this beyond a span do not count (the extent is open there).
+    overlap_m : float
+        Bounds up to this far inside a span's end count for that end (a pit's wall-top hits lie on
+        its rim, level with the wall's own deeper hits).
     """
     n_rows = max(1, int(math.ceil((v_hi - v_lo) / row_m)))
     span_lo = np.full(n_rows, np.inf)
@@ -187,8 +192,8 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     if len(rb):
         lo_r, hi_r = span_lo[rb], span_hi[rb]
         valid = np.isfinite(lo_r)
-        left = valid & (bu < lo_r) & (bu >= lo_r - reach_m)
-        right = valid & (bu > hi_r) & (bu <= hi_r + reach_m)
+        left = valid & (bu < lo_r + overlap_m) & (bu >= lo_r - reach_m) & (bu <= (lo_r + hi_r) / 2)
+        right = valid & (bu > hi_r - overlap_m) & (bu <= hi_r + reach_m) & (bu >= (lo_r + hi_r) / 2)
         np.maximum.at(before, rb[left], bu[left])
         np.minimum.at(after, rb[right], bu[right])
     return Rows(span_lo, span_hi, before, after)

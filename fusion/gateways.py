@@ -7,7 +7,7 @@ over the part where both sides face each other. In each row:
 - the **hit width** is the distance from one side's nearest hit to the other's: the free width
   there is at most that (a seen surface bounds it);
 - the row is **proven open** when the cells between the two faces are clear — floor seen, or a
-  ray passed lower than a robot (``open_height_m``): nothing a robot would hit stands there — with
+  ray passed lower than a robot and than both sides: nothing a robot would hit stands there — with
   at most one unseen cell: the free width is then the hit width (the issue's rule: rays through
   the gap at robot height, or floor seen in it).
 
@@ -50,7 +50,8 @@ class GatewaySettings:
     voxel_m : float
         The map's voxel edge.
     open_height_m : float
-        A ray that passed lower than this (a robot's height) shows the passage open there.
+        A ray that passed lower than this (a robot's height) and lower than both sides (less
+        ``side_tol_m``) shows the passage open there.
     """
 
     gateway_min_m: float = 0.050
@@ -60,6 +61,7 @@ class GatewaySettings:
     open_fraction: float = 0.5
     voxel_m: float = 0.005
     open_height_m: float = 0.100
+    side_tol_m: float = 0.005
 
 
 @dataclass
@@ -84,9 +86,8 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
     lab = np.zeros(g.shape, dtype=np.int32)
     for k, r in enumerate(raised, start=1):
         lab[r.cells[:, 0], r.cells[:, 1]] = k
-    # nothing of robot height stands there: floor seen, or a ray passed lower than a robot
-    clear = g.mask(CellState.FLOOR, CellState.CLEAR) | (
-        (g.state == CellState.UNKNOWN) & (g.pass_min < s.open_height_m))
+    ground = g.mask(CellState.FLOOR, CellState.CLEAR)
+    unknown = g.state == CellState.UNKNOWN
     pts = [g.ab[dense(r.voxels, g.counts)] for r in raised]
     boxes = [(p.min(axis=0), p.max(axis=0)) for p in pts]
     out = []
@@ -98,6 +99,10 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             dist, ia, ib = closest(pts[i], pts[j])
             if not s.gateway_min_m <= dist <= s.gateway_max_m + 0.02 or dist < 1e-6:
                 continue
+            # open where the floor was seen, or a ray passed lower than both sides (and than a robot):
+            # nothing as tall as the sides stands there
+            low = min(raised[i].height.lo, raised[j].height.lo, s.open_height_m)
+            clear = ground | (unknown & (g.pass_min < low - s.side_tol_m))
             gw = _measure(g, lab, clear, pts[i], pts[j], i, j, (pts[j][ib] - pts[i][ia]) / dist, s)
             if gw is not None:
                 out.append(gw)
@@ -156,6 +161,8 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     if narrowest > s.gateway_max_m or float(np.median(width_row[facing])) < s.gateway_min_m:
         return None
     pr = proven & facing
+    if not pr.any() and not any(c > 0 for c in mid_clear):
+        return None  # nothing seen between them: parts of one object, or a passage nobody looked into
     if pr.sum() >= max(2, s.min_proven * facing.sum()):
         w = width_row[pr]
         spread = float(np.percentile(w, 75) - np.percentile(w, 25)) / 2

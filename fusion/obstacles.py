@@ -324,9 +324,11 @@ def _raised_entry(g: HeightGrid, r: RaisedRegion, s: ObstacleSettings, obs_ab: N
     views = []
     top = r.height.headline
     if "top_depth" in v.undecided:
-        axis = r.rect.v if r.length.lo >= r.width.lo else r.rect.u
+        # look along the axis the evidence leaves most open (a face seen from one side: into it)
+        open_u, open_v = r.width.hi - r.width.lo, r.length.hi - r.length.lo
+        axis, extent = (r.rect.u, r.width.lo) if open_u >= open_v else (r.rect.v, r.length.lo)
         side = far_side(r.centre, axis, obs_ab)
-        half = max(r.length.lo, r.width.lo) / 2
+        half = extent / 2
         target = r.centre + side * axis * half
         views.append(view_of(g, "top depth", target, -side * axis, top, s.views))
     if "height" in v.undecided:

@@ -22,6 +22,7 @@ the deepest point seen: measured when the bottom was seen over several cells, el
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,9 +119,17 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     near = np.concatenate([floorish, raised])
     near = near[np.all((g.ab[near] >= lo) & (g.ab[near] <= hi), axis=1)]
     bounds = g.ab[near]
-    sizes = [_extent(rect, g.centres(pure), g.ab[vox], bounds, axis, g.cell_m, s) for axis in (0, 1)]
-    # the crossing is across the narrower side (by what is guaranteed at its unsafe end)
-    cross = 0 if _narrow(sizes[0]) <= _narrow(sizes[1]) else 1
+    # the crossing is across the narrower side: of the directions near the rectangle's axes, the one
+    # whose width is least at its unsafe end (every direction's upper bound bounds the pit's width)
+    best: tuple[float, Rect, int, list[Interval]] | None = None
+    for turn in np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG)):
+        r = _turned(rect, float(turn))
+        sizes = [_extent(r, g.centres(pure), g.ab[vox], bounds, axis, g.cell_m, s) for axis in (0, 1)]
+        cross = 0 if _narrow(sizes[0]) <= _narrow(sizes[1]) else 1
+        if best is None or _narrow(sizes[cross]) < best[0] - 1e-9:
+            best = (_narrow(sizes[cross]), r, cross, sizes)
+    assert best is not None
+    _, rect, cross, sizes = best
     width, length = sizes[cross], sizes[1 - cross]
     u = rect.u if cross == 0 else rect.v
     kind = "trench" if length.lo >= s.trench_aspect * width.hi else "hole"
@@ -129,6 +138,17 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     mid = (loc.min(axis=0) + loc.max(axis=0)) / 2
     centre = rect.centre + mid[0] * rect.u + mid[1] * rect.v
     return Pit(kind, cells, vox, rect, width, length, depth, u, centre)
+
+
+#: directions tried across a pit: its rectangle's axes turned by up to this much, in steps of this
+_TURN_DEG = 30.0
+_TURN_STEP_DEG = 5.0
+
+
+def _turned(rect: Rect, angle: float) -> Rect:
+    c, si = math.cos(angle), math.sin(angle)
+    u = np.array([c * rect.u[0] - si * rect.u[1], si * rect.u[0] + c * rect.u[1]])
+    return Rect(rect.centre, u, np.array([-u[1], u[0]]), rect.half)
 
 
 def _narrow(x: Interval) -> float:
@@ -143,15 +163,15 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
     span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                              trim=0.01, chord_quantile=0.5)
+                              trim=0.01, chord_quantile=0.5, overlap_m=s.voxel_m)
     # a proven cell may hold the pit in any part of it: its centre-to-centre span less a cell is
-    # guaranteed. Floor centroids lie on the floor, so the pit is no wider than the chord between
-    # them (plus the floor's noise); a rim voxel's centroid sits up to half a voxel back from the rim
+    # guaranteed. The floor (and the wall tops at the rims) bound it: the pit is no wider than the
+    # chord between them, give or take the half voxel a rim voxel's centroid may sit inside the rim
     seen = max(0.0, span - cell_m / 2)
-    upper = chord + _NOISE_M
+    upper = chord + s.voxel_m + _NOISE_M
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
     if iv.measured:  # the floor-to-floor chord is the precise end
-        return Interval.measure(chord - s.voxel_m / 4, s.voxel_m / 4 + _NOISE_M)
+        return Interval.measure(chord + s.voxel_m / 2, s.voxel_m / 2 + _NOISE_M)
     return iv
 
 

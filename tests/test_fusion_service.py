@@ -27,10 +27,10 @@ import pytest
 
 from triscan.fusion.export import read_ply
 from triscan.fusion.fuser import Fuser
-from triscan.fusion.obstacles import JSON_KEYS
 from triscan.fusion.service import FusionService, export_key, main
 from triscan.fusion.settings import FusionSettings
 from triscan.protocol import FusionStatus, ObstacleSummary, decode, encode, keys
+from triscan.protocol.messages import OBSTACLE_JSON_KEYS as JSON_KEYS
 from triscan.protocol.session import (
     client_config,
     data_publisher,

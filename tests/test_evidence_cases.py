@@ -1,0 +1,118 @@
+"""The cases the evidence map must get right, each on a scene that makes it (issue 10).
+
+Scenes are written in the documented scene format, swept by the ideal ray-cast scanner and fused
+through the wire by the Fuser (``tests/evidence.py``). Every verdict is checked against the
+truth's rule: a decided verdict never needs fewer robots than the truth, never says ``drive`` or
+``pass`` where the truth does not; where the evidence cannot decide it says ``unknown``, with a
+minimum no larger than the truth and a view to go and look from.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evidence import facing, fuse, near, scene_toml
+from triscan.fusion.crossing import cross_gap, cross_step, pass_gateway
+from triscan.fusion.heightgrid import CellState
+from triscan.protocol import Obstacle
+
+
+def assert_safe(ob: Obstacle, truth_robots: int | None) -> None:
+    """A decided verdict needs at least the truth's robots (None: cannot be crossed)."""
+    if ob.verdict == "unknown":
+        assert ob.robots_needed is None and ob.feasible is None
+        assert ob.needs, f"an unknown verdict says what to observe: {ob.to_json()}"
+        if ob.robots_needed_min is not None and truth_robots is not None:
+            assert ob.robots_needed_min <= truth_robots
+        return
+    if ob.verdict == "impassable":
+        assert ob.robots_needed is None and ob.feasible is False
+        return
+    assert truth_robots is not None, f"{ob.verdict} where the truth cannot be crossed: {ob.rule}"
+    assert ob.robots_needed is not None and ob.robots_needed >= truth_robots, ob.rule
+
+
+def test_a_trench_seen_from_one_side_is_never_driven_across(tmp_path: Path) -> None:
+    # 110 mm wide, 60 deep, one robot 200 mm from its near rim: the far rim is out of sight
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="hole", x_m=0.0, y_m=0.0, size_m=[0.11, 0.4, 0.06])],
+                       [facing(-0.30, 0.0, (0, 0))])
+    obs, _ = fuse(scene)
+    (pit,) = near(obs, 0.0, 0.0, ("hole", "trench"), 0.1)
+    truth = cross_gap(0.11).robots_needed
+    assert pit.verdict != "drive" and pit.robots_needed != 1
+    assert_safe(pit, truth)
+
+
+def test_a_trench_seen_from_both_sides_is_measured(tmp_path: Path) -> None:
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="hole", x_m=0.0, y_m=0.0, size_m=[0.15, 0.4, 0.10])],
+                       [facing(-0.32, 0.05, (0, 0)), facing(0.40, -0.05, (0, 0))])
+    obs, _ = fuse(scene)
+    (pit,) = near(obs, 0.0, 0.0, ("hole", "trench"), 0.05)
+    dims = pit.to_json()["dimensions"]
+    assert dims["width"]["known"] == "measured"
+    assert pit.width_mm == pytest.approx(150, abs=8)
+    assert (pit.verdict, pit.robots_needed) == ("bridge", cross_gap(0.15).robots_needed)
+    assert pit.bridge_robots == cross_gap(0.15).bridge_robots
+
+
+def test_a_low_step_seen_from_both_sides_is_never_called_too_shallow(tmp_path: Path) -> None:
+    # 25 mm high, 220 mm deep: 30 mm cameras see its near top from each side, never the middle
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="box", x_m=0.0, y_m=0.0, size_m=[0.22, 0.30, 0.025])],
+                       [facing(-0.30, 0.0, (0, 0)), facing(0.30, 0.0, (0, 0))])
+    obs, _ = fuse(scene)
+    truth = cross_step(0.025, 0.30).robots_needed
+    parts = [o for o in obs if o.kind in ("step", "obstacle", "wall")]
+    assert parts and all(abs(o.x_m) <= 0.12 and abs(o.y_m) <= 0.16 for o in parts)
+    for o in parts:
+        assert o.verdict != "impassable", o.rule  # its top was never seen to end
+        assert_safe(o, truth)
+        assert o.to_json()["dimensions"]["height"]["known"] == "measured"
+        assert o.height_mm == pytest.approx(25, abs=3)
+    assert not [o for o in obs if o.kind == "gateway"]  # nothing seen between its two halves
+
+
+def test_a_face_never_seen_from_above_keeps_its_top_unknown(tmp_path: Path) -> None:
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="box", x_m=0.0, y_m=0.0, size_m=[0.2, 0.2, 0.06])],
+                       [facing(-0.35, 0.0, (0, 0))])
+    obs, _ = fuse(scene)
+    (face,) = near(obs, -0.1, 0.0, ("step", "obstacle", "wall"), 0.05)
+    assert face.verdict == "unknown" and face.feasible is None and face.top_depth_known is False
+    assert "infeasible" not in face.rule.split("at best")[0]
+    assert face.robots_needed_min == cross_step(0.057, None).robots_needed
+    (need,) = [n for n in face.needs if n.what == "top depth"]
+    assert need.x_m > 0.1  # from behind it, the side nobody saw
+    assert math.cos(need.yaw_rad) > 0.9  # the rear camera (its -x) turned back towards it
+
+
+@pytest.mark.parametrize(("gap_m", "expect"), [(0.110, "impassable"), (0.150, "pass")])
+def test_two_blocks_make_a_gateway_measured_between_their_faces(tmp_path: Path, gap_m: float, expect: str) -> None:
+    y = gap_m / 2 + 0.03
+    blocks = [dict(kind="box", x_m=0.0, y_m=s * y, size_m=[0.06, 0.06, 0.08]) for s in (1, -1)]
+    scene = scene_toml(tmp_path / "s.toml", blocks, [facing(-0.35, 0.05, (0, 0)), facing(0.35, -0.05, (0, 0))])
+    obs, _ = fuse(scene)
+    (gw,) = near(obs, 0.0, 0.0, ("gateway",), 0.03)
+    assert gw.width_mm == pytest.approx(gap_m * 1e3, abs=6)
+    assert gw.verdict == expect
+    assert_safe(gw, pass_gateway(gap_m).robots_needed)
+    if expect == "pass":
+        assert gw.open_confirmed
+    for block in near(obs, 0.0, y, ("obstacle", "step", "wall"), 0.03) + near(obs, 0.0, -y, ("obstacle",), 0.03):
+        assert block.verdict == "impassable"  # seen on both sides: a 60 mm top holds no counterweight
+        assert block.to_json()["dimensions"]["height"]["known"] == "min"  # never seen from above
+
+
+def test_ground_nobody_saw_is_unknown_and_no_obstacle(tmp_path: Path) -> None:
+    scene = scene_toml(tmp_path / "s.toml", [], [facing(-0.35, 0.05, (0, 0))])
+    obs, f = fuse(scene)
+    assert obs == []
+    grid = f.grid()
+    assert grid is not None
+    occ = grid.occupancy()
+    assert (occ == 0).sum() > 100 and (occ == 100).sum() == 0  # floor seen, nothing on it
+    assert (occ == -1).sum() > (occ == 0).sum()  # most of the map was never seen
+    # a cell is free only where the floor itself was hit
+    assert np.all(grid.n_floor[grid.state == CellState.FLOOR] > 0)
