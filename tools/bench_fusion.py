@@ -19,9 +19,10 @@ boxes, each sweeping its laser line over the surfaces in front of it, 640 points
   the peak resident set size (``ru_maxrss``) through that run (``peak_rss_mb``; it includes the
   synthetic scene and its encoded messages) and after the baselines.
 
-Goals (issue 6): >= 1,000,000 points/s on one core; p99 < 200 ms with 8 robots; memory flat.
-``--json`` prints one object with at least ``points_per_s``, ``latency_p50_ms``,
-``latency_p99_ms`` and ``peak_rss_mb``.
+Goals (issues 6 and 10): >= 1,000,000 points/s on one core **with** the ray carving of the evidence
+map; p99 < 200 ms with 8 robots; memory flat. ``--json`` prints one object with at least
+``points_per_s``, ``carving_share`` (fraction of the ingest time spent carving),
+``baseline_no_carving_points_per_s``, ``latency_p50_ms``, ``latency_p99_ms`` and ``peak_rss_mb``.
 """
 
 from __future__ import annotations
@@ -340,37 +341,44 @@ def _restore_cores(before: set[int] | None) -> None:
         os.sched_setaffinity(0, before)
 
 
-def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int) -> dict[str, object]:
+def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True) -> dict[str, object]:
     """Ingest the sweeps ``rounds`` times through one engine (round 1 fills a new map, later rounds
-    re-scan it): points/s per round on one core, voxels, map bytes and RSS after each."""
+    re-scan it): points/s per round on one core, voxels, map bytes and RSS after each, and the share
+    of the ingest time spent carving the rays (``carve`` False: hits only, the baseline)."""
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
     from triscan.fusion.settings import FusionSettings
 
-    fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
+    fuser = Fuser(FusionSettings(fleet=FLEET, align=False, carve_rays=carve))
     engine = FusionEngine(fuser, align_in_background=False)
-    rates, voxels, map_mb, rss = [], [], [], []
+    rates, voxels, map_mb, rss, carving = [], [], [], [], []
     try:
         for k in range(rounds):
             msgs = encoded([rescan(sw, k) for sw in sweeps])
             points = fuser.counters.points
             before = _one_core()
+            carved = fuser.carve_seconds
             try:
                 t0 = time.perf_counter()
                 for key, payload in msgs:
                     engine.submit(key, payload)
                 engine.wait_idle(600.0)
+                for r in fuser.robots.values():  # rays still queued are part of the ingest
+                    t1 = time.perf_counter()
+                    r.clearance.flush()
+                    fuser.carve_seconds += time.perf_counter() - t1
                 dt = time.perf_counter() - t0
             finally:
                 _restore_cores(before)
             rates.append((fuser.counters.points - points) / dt)
+            carving.append((fuser.carve_seconds - carved) / dt)
             voxels.append(len(fuser.fused()[0]))
             map_mb.append(fuser.memory_bytes() / 1e6)
             rss.append(rss_mb())
     finally:
         engine.close()
     return {"fuser": fuser, "rates": rates, "voxels": voxels, "map_mb": map_mb, "rss_mb": rss,
-            "points": fuser.counters.points}
+            "points": fuser.counters.points, "carving_share": carving}
 
 
 def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 100_000) -> float:
@@ -492,11 +500,12 @@ def summarise_cost(fuser: object) -> dict[str, float]:
         return 1e3 * min(times)
 
     floor = fit_floor(c, n, s.floor)
-    return {"voxels": float(len(c)),
+    clear = fuser.clearance()
+    return {"voxels": float(len(c)), "clearance_cells": float(len(clear[0])),
             "merge_ms": best(lambda: _merge_again(fuser)),
             "floor_fit_ms": best(lambda: fit_floor(c, n, s.floor)),
-            "segment_ms": best(lambda: summarise(c, m, n, fuser.robot_ids, s, floor=floor)),
-            "summarise_with_fit_ms": best(lambda: summarise(c, m, n, fuser.robot_ids, s))}
+            "segment_ms": best(lambda: summarise(c, m, n, fuser.robot_ids, s, floor=floor, clearance=clear)),
+            "summarise_with_fit_ms": best(lambda: summarise(c, m, n, fuser.robot_ids, s, clearance=clear))}
 
 
 def _merge_again(fuser: object) -> object:
@@ -538,6 +547,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ing = ingest_rounds(sweeps, args.rounds)
     peak_service = peak_rss_mb()  # the scene, its messages and the engine: before the baselines' own memory
+    hits_only = ingest_rounds(sweeps, 1, carve=False)["rates"][0]  # type: ignore[index]
     rates: list[float] = ing["rates"]  # type: ignore[assignment]
     voxel_m = 0.005
     dict_rate = baseline_dict(sweeps, voxel_m)
@@ -550,8 +560,13 @@ def main(argv: list[str] | None = None) -> int:
     cost8 = summarise_cost(lat["fuser"])
 
     rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
+    carving: list[float] = ing["carving_share"]  # type: ignore[assignment]
     result = {
         "points_per_s": rates[0],
+        "carving_share": carving[0],
+        "carving_share_covered": float(np.median(carving[1:])) if len(carving) > 1 else carving[0],
+        "baseline_no_carving_points_per_s": hits_only,
+        "ratio_vs_no_carving": rates[0] / hits_only,
         "points_per_s_covered": float(np.median(rates[1:])) if len(rates) > 1 else rates[0],
         "baseline_dict_points_per_s": dict_rate,
         "ratio_vs_dict": rates[0] / dict_rate,
@@ -573,8 +588,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"ingest (one core, decode + check + place + voxel insert), new map: {rates[0] / 1e6:.2f} M points/s; "
-          f"covered map: {result['points_per_s_covered'] / 1e6:.2f} M points/s")
+    print(f"ingest (one core, decode + check + place + voxel insert + ray carving), new map: "
+          f"{rates[0] / 1e6:.2f} M points/s; covered map: {result['points_per_s_covered'] / 1e6:.2f} M points/s; "
+          f"carving {100 * carving[0]:.0f} % of it")
+    print(f"  baseline hits only (no carving): {hits_only / 1e6:.2f} M points/s -> with carving "
+          f"{rates[0] / hits_only:.2f}x of it")
     print(f"  baseline per-point Python dict: {dict_rate / 1e6:.3f} M points/s  -> engine {rates[0] / dict_rate:.1f}x")
     print(f"  baseline Open3D voxel_down_sample of all {first_points:,} points: {1e3 * o3d_s:.0f} ms per call "
           f"({first_points / o3d_s / 1e6:.2f} M points/s, redone at every summary)")
