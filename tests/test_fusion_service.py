@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from triscan.fusion.export import read_ply
+from triscan.fusion.export import read_occupancy, read_ply
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.service import FusionService, export_key, main
 from triscan.fusion.settings import FusionSettings
@@ -225,10 +225,12 @@ def test_cloud_query_returns_ply_every_reader_opens(live: Live, tmp_path: Path) 
     assert np.array_equal(ours.extras["count"], n)
 
 
-def test_export_query_writes_the_three_files(live: Live, tmp_path: Path) -> None:
+def test_export_query_writes_the_files(live: Live, tmp_path: Path) -> None:
     out = tmp_path / "export"
     reply = json.loads(live.client.get(f"{export_key(FLEET)}?out={out}"))
-    assert set(reply) == {"ply", "obstacles", "topview"}
+    assert set(reply) == {"ply", "obstacles", "topview", "occupancy", "occupancy_yaml"}
+    occ, _, res = read_occupancy(out / "occupancy.pgm")
+    assert res == pytest.approx(0.01) and (occ == 0).any() and (occ == 100).any()
     doc = json.loads((out / "obstacles.json").read_text())
     assert len(doc["obstacles"]) >= 3
     for ob in doc["obstacles"]:

@@ -1,0 +1,309 @@
+"""``triscan-bench obstacles``: are the verdicts safe, and how much do they decide, over generated arenas?
+
+Each arena comes from ``triscan-sim generate`` (:func:`triscan.tools.arena_gen.generate_scene`, seeds
+``--seed`` … ``--seed + scenes - 1``). Its fleet sweeps it — by default through the image pipeline
+(:func:`triscan.tools.fleetscan.scan_scene`: the simulator renders each ON/OFF pair, the agent's own
+stripe extraction and triangulation make the Profiles, each robot reporting its pose with a seeded
+odometry error), or with ``--scanner raycast`` the ideal ray-cast scanner
+(:mod:`triscan.sim_scenes.raycast`, ten times faster). The fusion runs **in process**: every
+message is encoded and decoded (the wire) and fed to the service's core,
+:class:`~triscan.fusion.fuser.Fuser` (ingest, ray carving, end of sweep, the fleet alignment, the
+summary) — the engine and Zenoh add transport, not decisions. The summary is scored against
+:mod:`triscan.tools.truth`:
+
+- an entry **covers** a true object of its family (raised, pit) when its rectangle reaches within
+  10 mm of the object's footprint; a gateway entry covers a true gateway when its centre lies within
+  40 mm of the gap's middle. ``recall`` is the fraction of the objects some robot's laser lit
+  (within its camera's view) that an entry covers; ``spurious`` counts entries that cover nothing;
+- ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
+  cover, or say ``drive``/``pass`` where the truth does not — plus lit objects no entry covers;
+- ``false_free_cells``: cells the floor occupancy grid calls free that lie entirely inside a raised
+  object or a pit (:func:`~triscan.tools.truth.filled_cells`);
+- ``decided``: the fraction of covered objects whose covering entry (the one nearest its centre)
+  is decided; ``decided_observable`` the same among the objects whose deciding surfaces some
+  laser lit in view (:func:`~triscan.tools.fleetscan.deciding_observed`); ``decided_correct`` the
+  fraction of decided entries whose verdict and robots equal their object's truth; ``unknown``
+  the fraction of covering entries left unknown;
+- ``measured_fraction``: of the covered raised objects and pits, the heights (depths) and widths
+  that are measured rather than bounded; ``height_err_p95_mm``, ``width_err_p95_mm``: the 95th
+  percentile of |error| of the measured ones.
+
+Goals (issue 10): ``false_safe`` = 0 and ``false_free_cells`` = 0 over 50 arenas;
+``decided_correct`` ≥ 0.95; ``decided_observable`` ≥ 0.7; ``recall`` ≥ 0.95; ≥ 80 % of heights and
+widths measured, within ±5 mm and ±8 mm at p95. The baseline in the same run is the same fusion
+without ray carving (``--no-baseline`` skips it): hits alone, nothing known free.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("triscan.bench.obstacles")
+
+FAMILY = {"obstacle": "raised", "wall": "raised", "step": "raised", "hole": "pit", "trench": "pit",
+          "gateway": "gateway"}
+#: how close an entry's rectangle must come to a footprint to cover it, m
+COVER_M = 0.010
+#: how close a gateway entry's centre must be to the true gap's middle, m
+GATEWAY_MATCH_M = 0.040
+
+
+@dataclass
+class SceneScore:
+    """What one arena scored (counts; fractions are taken over all arenas)."""
+
+    seed: int
+    objects: int = 0
+    lit: int = 0
+    found: int = 0
+    spurious: int = 0
+    false_safe: int = 0
+    false_free_cells: int = 0
+    covered: int = 0
+    decided: int = 0
+    observable: int = 0
+    observable_decided: int = 0
+    decided_entries: int = 0
+    decided_correct: int = 0
+    unknown_entries: int = 0
+    covering_entries: int = 0
+    dims: int = 0
+    dims_measured: int = 0
+    height_err_mm: list[float] = field(default_factory=list)
+    width_err_mm: list[float] = field(default_factory=list)
+    unknown_why: Counter[str] = field(default_factory=Counter)
+    unsafe: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _rect_points(ob: Any) -> np.ndarray:
+    """Nine points (9, 2) of an entry's rectangle (centre, corners, edge middles), map m."""
+    h = math.radians(ob.heading_deg)
+    u = np.array([math.cos(h), math.sin(h)]) * ob.width_mm / 2e3
+    v = np.array([-math.sin(h), math.cos(h)]) * ob.length_mm / 2e3
+    c = np.array([ob.x_m, ob.y_m])
+    return np.array([c + a * u + b * v for a in (-1, 0, 1) for b in (-1, 0, 1)])
+
+
+def _need(robots: int | None) -> float:
+    return math.inf if robots is None else float(robots)
+
+
+def unsafe(entry: Any, truth: Any) -> str:
+    """Why a decided entry is a false "safe" for this true object ('' if it is not)."""
+    if entry.verdict in ("unknown", "impassable"):
+        return ""
+    if _need(entry.robots_needed) < _need(truth.robots_needed):
+        return f"{entry.verdict} {entry.robots_needed} < truth {truth.verdict} {truth.robots_needed}"
+    if entry.verdict in ("drive", "pass") and truth.verdict != entry.verdict:
+        return f"{entry.verdict} where the truth says {truth.verdict}"
+    return ""
+
+
+def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed: Any, deciding: Any) -> SceneScore:
+    """Score one arena's summary against its truth.
+
+    ``observed(t)`` says whether some laser lit the true obstacle ``t`` in view, ``deciding(t)``
+    whether its deciding surfaces were.
+    """
+    from triscan.tools.truth import expected_obstacles, filled_cells, object_shape
+
+    sc = SceneScore(seed)
+    truths = expected_obstacles(scene)
+    shapes = {o.name: object_shape(o) for o in scene.objects}
+    covers: dict[int, list[Any]] = {}
+    for k, t in enumerate(truths):
+        fam = FAMILY[t.kind]
+        cands = [o for o in obstacles if FAMILY.get(o.kind) == fam]
+        if fam == "gateway":
+            got = [o for o in cands if math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) <= GATEWAY_MATCH_M]
+        else:
+            shape = shapes[t.name]
+            got = [o for o in cands if float(shape.signed_distance(_rect_points(o)).min()) <= COVER_M]
+        covers[k] = sorted(got, key=lambda o: math.hypot(o.x_m - t.x_m, o.y_m - t.y_m))
+    used = {o.id for got in covers.values() for o in got}
+    sc.spurious = sum(1 for o in obstacles if o.id not in used)
+    for k, t in enumerate(truths):
+        sc.objects += 1
+        lit = bool(observed(t))
+        sc.lit += lit
+        got = covers[k]
+        if not got:
+            if lit and t.kind != "gateway":  # a lit object nothing covers: a robot would drive into it
+                sc.false_safe += 1
+                sc.unsafe.append(f"{t.name}: lit, no entry")
+            continue
+        sc.found += lit
+        for o in got:
+            why = unsafe(o, t)
+            if why:
+                sc.false_safe += 1
+                sc.unsafe.append(f"{t.name}: {why}")
+        best = got[0]
+        sc.covered += 1
+        sc.covering_entries += 1
+        decided = best.verdict != "unknown"
+        sc.decided += decided
+        if deciding(t):
+            sc.observable += 1
+            sc.observable_decided += decided
+        if decided:
+            sc.decided_entries += 1
+            sc.decided_correct += (best.verdict, best.robots_needed) == (t.verdict, t.robots_needed)
+        else:
+            sc.unknown_entries += 1
+            for n in best.needs:
+                sc.unknown_why[f"{t.kind}: {n.what}"] += 1
+        if t.kind != "gateway":
+            dims = best.to_json()["dimensions"]
+            hname = "depth" if FAMILY[t.kind] == "pit" else "height"
+            for name, true_mm, errs in ((hname, 1e3 * t.height_m, sc.height_err_mm),
+                                        ("width", 1e3 * t.width_m, sc.width_err_mm)):
+                sc.dims += 1
+                d = dims.get(name) or {}
+                if d.get("known") == "measured":
+                    sc.dims_measured += 1
+                    errs.append(abs(float(d["value_mm"]) - true_mm))
+    if grid is not None:
+        origin = grid.map_xy(grid.origin[None, :])[0]
+        filled = filled_cells(scene, (float(origin[0]), float(origin[1])), grid.shape, grid.cell_m)
+        sc.false_free_cells = int(np.count_nonzero(filled & (grid.occupancy() == 0)))
+    return sc
+
+
+def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], Any]:
+    """Encode, decode and fuse a fleet's messages in process; returns the summary and its height grid."""
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.settings import FusionSettings
+    from triscan.protocol import Profile, SweepDone, decode, encode
+
+    f = Fuser(FusionSettings(fleet="bench", carve_rays=carve))
+    for msg in messages:
+        got = decode(encode(msg))
+        if isinstance(got, Profile):
+            f.ingest(got)
+        elif isinstance(got, SweepDone):
+            f.end_sweep(got)
+    f.realign()
+    return f.obstacles(), f.grid()
+
+
+def scan(scene: Any, seed: int, scanner: str) -> tuple[list[Any], Any, Any]:
+    """The fleet's messages, and ``observed(t)``/``deciding(t)`` from what the lasers lit."""
+    from triscan.tools import fleetscan
+
+    if scanner == "raycast":
+        result = fleetscan.raycast_scene(scene, seed=seed)
+    else:
+        result = fleetscan.scan_scene(scene, seed=seed)
+    return (result.messages, lambda t: bool(fleetscan.observed_surfaces(result, t)),
+            lambda t: fleetscan.deciding_observed(result, t))
+
+
+def summary(scores: list[SceneScore]) -> dict[str, Any]:
+    """The figures over all arenas."""
+    tot = {f: sum(getattr(s, f) for s in scores) for f in (
+        "objects", "lit", "found", "spurious", "false_safe", "false_free_cells", "covered", "decided", "observable",
+        "observable_decided", "decided_entries", "decided_correct", "unknown_entries", "covering_entries", "dims",
+        "dims_measured")}
+    he = [e for s in scores for e in s.height_err_mm]
+    we = [e for s in scores for e in s.width_err_mm]
+    why: Counter[str] = Counter()
+    for s in scores:
+        why.update(s.unknown_why)
+
+    def frac(a: str, b: str) -> float | None:
+        return tot[a] / tot[b] if tot[b] else None
+
+    return {
+        "scenes": len(scores), "objects": tot["objects"], "lit": tot["lit"],
+        "recall": frac("found", "lit"), "spurious": tot["spurious"], "false_safe": tot["false_safe"],
+        "false_free_cells": tot["false_free_cells"], "decided": frac("decided", "covered"),
+        "decided_observable": frac("observable_decided", "observable"),
+        "decided_correct": frac("decided_correct", "decided_entries"),
+        "unknown": frac("unknown_entries", "covering_entries"), "measured_fraction": frac("dims_measured", "dims"),
+        "height_err_p95_mm": float(np.percentile(he, 95)) if he else None,
+        "width_err_p95_mm": float(np.percentile(we, 95)) if we else None,
+        "s_per_scene": float(np.mean([s.seconds for s in scores])) if scores else None,
+        "unknown_needs": dict(why.most_common()),
+        "unsafe": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``triscan-bench obstacles``."""
+    p = argparse.ArgumentParser(prog="triscan-bench obstacles", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenes", type=int, default=50, help="generated arenas (default 50)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the first arena (default 1)")
+    p.add_argument("--scanner", choices=("render", "raycast"), default="render",
+                   help="the image pipeline (default) or the ideal ray-cast scanner")
+    p.add_argument("--no-baseline", action="store_true", help="skip the fusion without ray carving")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
+                        format="%(asctime)s obstacles: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("triscan").setLevel(logging.WARNING)
+    log.setLevel(logging.WARNING if args.json else logging.INFO)
+    from triscan.tools.arena_gen import generate_scene
+
+    scores, base = [], []
+    t_all = time.perf_counter()
+    for k in range(args.scenes):
+        seed = args.seed + k
+        t0 = time.perf_counter()
+        scene = generate_scene(seed)
+        messages, observed, deciding = scan(scene, seed, args.scanner)
+        obstacles, grid = fuse_messages(messages)
+        sc = score_scene(seed, scene, obstacles, grid, observed, deciding)
+        sc.seconds = time.perf_counter() - t0
+        scores.append(sc)
+        if not args.no_baseline:
+            b_obs, b_grid = fuse_messages(messages, carve=False)
+            base.append(score_scene(seed, scene, b_obs, b_grid, observed, deciding))
+        log.info("arena %d/%d (seed %d): %d objects, %d lit, %d entries, %d false safe, %d decided of %d covered "
+                 "(%.1f s)", k + 1, args.scenes, seed, sc.objects, sc.lit, len(obstacles), sc.false_safe, sc.decided,
+                 sc.covered, sc.seconds)
+    result = summary(scores)
+    result["scanner"] = args.scanner
+    result["seconds"] = time.perf_counter() - t_all
+    if base:
+        result["baseline_no_carving"] = {k: v for k, v in summary(base).items() if k not in ("unsafe", "unknown_needs")}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    _print(result)
+    return 0
+
+
+def _print(r: dict[str, Any]) -> None:
+    def f(x: Any, fmt: str = ".3f") -> str:
+        return "-" if x is None else format(x, fmt)
+
+    b = r.get("baseline_no_carving", {})
+    print(f"obstacles benchmark: {r['scenes']} generated arenas, {r['objects']} true obstacles ({r['lit']} lit), "
+          f"scanner {r['scanner']}, {f(r['s_per_scene'], '.1f')} s per arena")
+    print(f"{'figure':<22} {'evidence map':>13} {'hits only':>10}  goal")
+    rows = [("false_safe", "d", "0"), ("false_free_cells", "d", "0"), ("recall", ".3f", ">= 0.95"),
+            ("spurious", "d", ""), ("decided", ".3f", ""), ("decided_observable", ".3f", ">= 0.7"),
+            ("decided_correct", ".3f", ">= 0.95"), ("unknown", ".3f", ""), ("measured_fraction", ".3f", ">= 0.8"),
+            ("height_err_p95_mm", ".1f", "<= 5"), ("width_err_p95_mm", ".1f", "<= 8")]
+    for name, fmt, goal in rows:
+        print(f"{name:<22} {f(r[name], fmt):>13} {f(b.get(name), fmt):>10}  {goal}")
+    if r["unknown_needs"]:
+        print("still unknown, by what would decide it: " + ", ".join(f"{k} {v}" for k, v in r["unknown_needs"].items()))
+    for u in r["unsafe"]:
+        print(f"  unsafe: {u}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
