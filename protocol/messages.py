@@ -458,13 +458,16 @@ def profile_from_wire(
     laser: Vec3 | None = None
     if origins is not None:
         cx, cy, cz, lx, ly, lz = origins
-        if not (-ORIGIN_LIMIT_M <= min(origins) and max(origins) <= ORIGIN_LIMIT_M and math.isfinite(sum(origins))):
+        lim = ORIGIN_LIMIT_M  # chained comparisons are False for NaN too
+        if not (-lim <= cx <= lim and -lim <= cy <= lim and -lim <= cz <= lim
+                and -lim <= lx <= lim and -lim <= ly <= lim and -lim <= lz <= lim):  # fmt: skip
             check_origin("camera_origin_m", (cx, cy, cz))
             check_origin("laser_origin_m", (lx, ly, lz))
         camera, laser = (cx, cy, cz), (lx, ly, lz)
+    setattr_ = object.__setattr__  # frozen slots: set them as the dataclass __init__ would, without a call per field
     pose = object.__new__(Pose)
     for name, value in zip(_POSE_FIELDS, (x, y, z, yaw, pitch, roll), strict=True):
-        _set(pose, name, value)
+        setattr_(pose, name, value)
     msg = object.__new__(Profile)
     attrs: tuple[tuple[str, object], ...] = (
         ("robot_id", robot_id), ("boot_id", boot_id), ("seq", seq), ("sweep_id", sweep_id),
@@ -474,7 +477,7 @@ def profile_from_wire(
         ("camera_origin_m", camera), ("laser_origin_m", laser),
     )  # fmt: skip
     for attr, item in attrs:
-        _set(msg, attr, item)
+        setattr_(msg, attr, item)
     return msg
 
 
