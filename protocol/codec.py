@@ -82,7 +82,9 @@ def profile_size(n_points: int, robot_id: str, calibration_id: str = "", version
     ``version`` 2 (what :func:`encode` writes): 440 + 14·N + the two strings' UTF-8 bytes
     (whether or not the origins are present); version 1: 392 + the same.
     """
-    fixed = PROFILE_FIXED_SIZE if version == VERSION else PROFILE_FIXED_SIZE_V1
+    if version not in VERSIONS:
+        raise ValueError(f"version: expected one of {VERSIONS}, got {version!r}")
+    fixed = PROFILE_FIXED_SIZE if version == 2 else PROFILE_FIXED_SIZE_V1
     return fixed + 14 * n_points + len(robot_id.encode("utf-8")) + len(calibration_id.encode("utf-8"))
 
 
