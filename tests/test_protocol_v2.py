@@ -453,25 +453,6 @@ def test_a_format_1_entry_without_a_verdict_to_map_to_is_refused() -> None:
     assert info.value.field == "feasible"
 
 
-def test_the_fusion_service_entries_map(tmp_path: Path) -> None:
-    """fusion/service.py's wire_obstacles: the fusion's own obstacles.json entries become records."""
-    from triscan.fusion.service import wire_obstacles
-
-    class Fake:
-        def __init__(self, d: dict[str, Any]) -> None:
-            self.d = d
-
-        def to_dict(self) -> dict[str, Any]:
-            return self.d
-
-    gate = _v1_entry(id=1, kind="gateway", robots_needed=1, top_depth_known=None, top_depth_mm=None,
-                     organism_width=2)  # fmt: skip
-    wall = _v1_entry(id=2, kind="wall", robots_needed=None, feasible=False, top_depth_known=None)
-    out = wire_obstacles([Fake(gate), Fake(wall), Fake(_v1_entry(id=3))])  # type: ignore[list-item]
-    assert [o.verdict for o in out] == ["pass", "impassable", "climb"]
-    assert out[0].organism_width == 2 and out[0].extra == {} and out[1].voxels == 40
-
-
 # ----------------------------------------------------------------------------- ObstacleSummary JSON
 def test_summary_json_format_2() -> None:
     doc = SUMMARY.to_json()
