@@ -282,9 +282,11 @@ class ClearanceGrid:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
             if int(data["version"]) != CHECKPOINT_VERSION:
-                raise CheckpointError(path, f"expected clearance version {CHECKPOINT_VERSION}, got {int(data['version'])}")
+                raise CheckpointError(path, f"expected clearance version {CHECKPOINT_VERSION}, "
+                                            f"got {int(data['version'])}")
             if abs(float(data["cell_m"]) - grid.settings.cell_m) > 1e-12:
-                raise CheckpointError(path, f"cell size {float(data['cell_m'])} m differs from {grid.settings.cell_m} m")
+                raise CheckpointError(path, f"cell size {float(data['cell_m'])} m differs from "
+                                            f"{grid.settings.cell_m} m")
             grid.cells.load(data)
             grid.rays, grid.samples = int(data["rays"]), int(data["samples"])
         except CheckpointError:
@@ -295,7 +297,8 @@ class ClearanceGrid:
             raise CheckpointError(path, f"not a readable clearance checkpoint ({exc})") from None
         return grid
 
-    def placed(self, T: npt.NDArray[np.float64] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
+    def placed(self, T: npt.NDArray[np.float64] | None = None
+               ) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The cells under the transform ``T`` (4, 4): centres (M, 3) m (x, y, zmin) and the fields.
 
         ``T`` is a robot's correction (``odom_map2map``); its rotation is applied to the cell

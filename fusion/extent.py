@@ -150,11 +150,6 @@ class Rows:
     def valid(self) -> NDArray[np.bool_]:
         return np.isfinite(self.span_lo)
 
-    @classmethod
-    def of(cls, member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
-           bound_v: NDArray[np.float64], v_lo: float, v_hi: float, row_m: float, reach_m: float) -> Rows:
-        """See :func:`row_extents`."""
-        return row_extents(member_u, member_v, bound_u, bound_v, v_lo, v_hi, row_m, reach_m)
 
 
 def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
@@ -174,7 +169,7 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         Bounds up to this far inside a span's end count for that end (a pit's wall-top hits lie on
         its rim, level with the wall's own deeper hits).
     """
-    n_rows = max(1, int(math.ceil((v_hi - v_lo) / row_m)))
+    n_rows = max(1, math.ceil((v_hi - v_lo) / row_m))
     span_lo = np.full(n_rows, np.inf)
     span_hi = np.full(n_rows, -np.inf)
     rm = np.floor((member_v - v_lo) / row_m).astype(np.int64)
@@ -197,22 +192,3 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         np.maximum.at(before, rb[left], bu[left])
         np.minimum.at(after, rb[right], bu[right])
     return Rows(span_lo, span_hi, before, after)
-
-
-def combine_rows(rows: Rows, min_fraction: float = 0.5) -> tuple[float, float, float, float]:
-    """Medians over the rows holding members: (span_lo, span_hi, before, after), m.
-
-    An end counts as bounded (finite) only when at least ``min_fraction`` of the rows are
-    bounded there; its median is over those rows.
-    """
-    v = rows.valid
-    if not v.any():
-        return math.nan, math.nan, -math.inf, math.inf
-    lo = float(np.median(rows.span_lo[v]))
-    hi = float(np.median(rows.span_hi[v]))
-    b = rows.before[v]
-    a = rows.after[v]
-    fb, fa = np.isfinite(b), np.isfinite(a)
-    before = float(np.median(b[fb])) if fb.mean() >= min_fraction else -math.inf
-    after = float(np.median(a[fa])) if fa.mean() >= min_fraction else math.inf
-    return lo, hi, before, after

@@ -41,6 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.fusion.align import Correction
+from triscan.fusion.carving import CLEARANCE_FIELDS, ClearanceGrid, merge_clearance
 from triscan.fusion.checkpoint import SavedRobot, SavedState, read_checkpoint, write_checkpoint
 from triscan.fusion.exporter import export_fused
 from triscan.fusion.fleet_align import (
@@ -53,15 +54,13 @@ from triscan.fusion.fleet_align import (
     vertical_surfaces,
 )
 from triscan.fusion.floor import FloorPlane, fit_floor
-from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.carving import CLEARANCE_FIELDS, ClearanceGrid, merge_clearance
 from triscan.fusion.heightgrid import HeightGrid
+from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.obstacles import summarise_map
-from triscan.protocol import Obstacle
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
-from triscan.protocol import Pose, Profile, SweepDone
+from triscan.protocol import Obstacle, Pose, Profile, SweepDone
 
 log = logging.getLogger(__name__)
 

@@ -269,7 +269,7 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     pass_min = np.full(size, np.inf, dtype=np.float32)
     n_pass = np.zeros(size, dtype=np.int32)
     n_pass_below = np.zeros(size, dtype=np.int32)
-    if len(cab):
+    if clearance is not None and len(cab):
         cij = np.floor((cab - origin) / cell).astype(np.int64)
         cflat = cij[:, 0] * shape[1] + cij[:, 1]
         np.minimum.at(pass_min, cflat, ch.astype(np.float32))

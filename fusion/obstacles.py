@@ -146,7 +146,8 @@ class ObstacleSettings:
         if self.min_voxels < 1 or self.below_samples < 1:
             raise ValueError("min_voxels and below_samples: expected >= 1")
         if self.gateway_min_m >= self.gateway_max_m:
-            raise ValueError(f"gateway_min_m: expected < gateway_max_m ({self.gateway_max_m}), got {self.gateway_min_m}")
+            raise ValueError(f"gateway_min_m: expected < gateway_max_m ({self.gateway_max_m}), "
+                             f"got {self.gateway_min_m}")
 
     # the parts' own settings, from the one flat table
     @property

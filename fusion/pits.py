@@ -32,7 +32,6 @@ from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.regions import Rect, components, groups, join_parts, rect_of
 
-
 #: noise of a floor voxel's centroid across a rim, m
 _NOISE_M = 0.001
 

@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from triscan.fusion.align import FleetAlignSettings
+from triscan.fusion.carving import CarveSettings
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.floor import FloorSettings
-from triscan.fusion.carving import CarveSettings
 from triscan.fusion.obstacles import ObstacleSettings
 
 #: The map's floor: robots stand on it, so their odometry puts it level at z = 0; a plane tilted

@@ -7,7 +7,8 @@ appends new cells to a pending list that is folded into the sorted arrays lazily
 outgrows half the table or 65,536 rows, or when the table is read), so the copy cost of merging
 is amortised over many inserts. Memory follows the cells observed, never the samples received.
 
-Keys are ``int64``; :func:`pack_cells` packs 2-D cell indices into them (31 bits per axis: keys stay positive, so they sort by ``i`` then ``j``).
+Keys are ``int64``; :func:`pack_cells` packs 2-D cell indices into them (31 bits per axis: keys
+stay positive, so they sort by ``i`` then ``j``).
 The class is not thread-safe: hold one lock around inserts and reads.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -115,7 +117,7 @@ class SparseCells:
             raise ValueError("expected at least one field")
         self.fields = dict(fields)
         self._keys = np.empty(0, dtype=np.int64)
-        self._vals = {n: np.empty(0, dtype=f.dtype) for n, f in self.fields.items()}
+        self._vals: dict[str, npt.NDArray[Any]] = {n: np.empty(0, dtype=f.dtype) for n, f in self.fields.items()}
         self._pending: list[tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]] = []
         self._pending_n = 0
 
@@ -133,9 +135,9 @@ class SparseCells:
         missing = set(self.fields) - set(values)
         if missing:
             raise ValueError(f"expected values for fields {sorted(missing)}")
-        vals = {}
+        vals: dict[str, npt.NDArray[Any]] = {}
         for name, f in self.fields.items():
-            v = np.asarray(values[name], dtype=f.dtype).reshape(-1)
+            v: npt.NDArray[Any] = np.asarray(values[name], dtype=f.dtype).reshape(-1)
             if v.size != n:
                 raise ValueError(f"{name}: expected {n} values, got {v.size}")
             vals[name] = v
@@ -217,11 +219,11 @@ class SparseCells:
         k = np.asarray(arrays["keys"], dtype=np.int64).reshape(-1)
         if k.size > 1 and not (k[1:] > k[:-1]).all():
             raise ValueError("cell keys are not strictly increasing")
-        vals = {}
+        vals: dict[str, npt.NDArray[Any]] = {}
         for name, f in self.fields.items():
             if name not in arrays:
                 raise ValueError(f"missing field {name!r}")
-            v = np.asarray(arrays[name], dtype=f.dtype).reshape(-1)
+            v: npt.NDArray[Any] = np.asarray(arrays[name], dtype=f.dtype).reshape(-1)
             if v.size != k.size:
                 raise ValueError(f"{name}: expected {k.size} values, got {v.size}")
             vals[name] = v

@@ -26,7 +26,8 @@ def scene_toml(path: Path, objects: Sequence[dict[str, Any]], robots: Sequence[d
     lines = ["[scene]", 'name = "test"', 'ambient = "office"', "floor_reflectivity = 0.5",
              f"floor_size_m = [{floor_m}, {floor_m}]", ""]
     for k, r in enumerate(robots, start=1):
-        lines += ["[[robots]]", f'id = "r{k}"', 'scanner = "rear"'] + [f"{key} = {_v(v)}" for key, v in r.items()] + [""]
+        lines += ["[[robots]]", f'id = "r{k}"', 'scanner = "rear"']
+        lines += [f"{key} = {_v(v)}" for key, v in r.items()] + [""]
     for o in objects:
         lines += ["[[objects]]"] + [f"{key} = {_v(v)}" for key, v in o.items()] + [""]
     path.write_text("\n".join(lines))

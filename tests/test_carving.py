@@ -29,7 +29,7 @@ def reference_samples(starts: np.ndarray, ends: np.ndarray, s: CarveSettings) ->
         if length > s.max_ray_m:
             continue
         usable = length * (1 - s.margin_fraction) - s.margin_m
-        for k in range(1, int(math.floor(usable / s.step_m)) + 1):
+        for k in range(1, math.floor(usable / s.step_m) + 1):
             out.append(o + d * (k * s.step_m / length))
     return np.array(out).reshape(-1, 3)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from evidence import facing, fuse, near, scene_toml
+
 from triscan.fusion.crossing import cross_gap, cross_step, pass_gateway
 from triscan.fusion.heightgrid import CellState
 from triscan.protocol import Obstacle

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 import pytest
-
 from evidence import fuse, near
+
 from triscan.fusion.crossing import cross_gap, cross_step, pass_gateway
 from triscan.fusion.obstacles import ObstacleSettings, summarise
 from triscan.protocol import Obstacle

@@ -22,7 +22,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "fusion": ("triscan.tools.bench_fusion", "fusion service: ingest points/s, summary latency, peak memory"),
     "align": ("triscan.tools.bench_align", "fleet alignment: fused RMS to the truth vs odometry alone, solve time"),
     "calibration": ("triscan.tools.bench_calibration", "distance errors with nominal vs calibrated vs true parameters"),
-    "obstacles": ("triscan.tools.bench_obstacles", "verdicts over generated arenas: false safe, decided, measured, errors"),
+    "obstacles": ("triscan.tools.bench_obstacles", "verdicts over generated arenas: false safe, decided, errors"),
 }
 
 
