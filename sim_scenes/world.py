@@ -108,10 +108,15 @@ def _pit(obj: ObjectSpec) -> trimesh.Trimesh:
 
 
 def _ramp(sx: float, sy: float, sz: float) -> trimesh.Trimesh:
-    """A wedge centred on its footprint, rising along local +x from 0 to ``sz``."""
+    """A wedge centred on its footprint, rising along local +x from 0 to ``sz``.
+
+    Built face by face, wound outwards (a convex hull would need SciPy, which triscan does not
+    depend on): bottom, the vertical face at +x, the slope, the two triangular sides.
+    """
     x0, x1, y0, y1 = -sx / 2, sx / 2, -sy / 2, sy / 2
     v = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x1, y0, sz], [x1, y1, sz]])
-    return trimesh.convex.convex_hull(v)
+    f = np.array([[0, 2, 1], [0, 3, 2], [1, 2, 5], [1, 5, 4], [0, 4, 5], [0, 5, 3], [0, 1, 4], [3, 5, 2]])
+    return trimesh.Trimesh(v, f, process=False)
 
 
 def object_mesh(obj: ObjectSpec) -> trimesh.Trimesh:
