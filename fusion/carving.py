@@ -74,9 +74,9 @@ class CarveSettings:
     cell_m: float = 0.010
     step_m: float = 0.010
     ray_spacing_m: float = 0.010
-    margin_m: float = 0.010
-    margin_fraction: float = 0.03
-    below_floor_m: float = 0.004
+    margin_m: float = 0.005
+    margin_fraction: float = 0.01
+    below_floor_m: float = 0.002
     max_ray_m: float = 1.5
 
     def __post_init__(self) -> None:

@@ -96,7 +96,7 @@ def tighten(lo: float, hi: float, tight_m: float, sigma_floor_m: float) -> Inter
 def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
                 bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
                 chord_quantile: float = 0.75, bounded_fraction: float = 0.5,
-                overlap_m: float = 0.0) -> tuple[float, float]:
+                overlap_m: float = 0.0, central_trim: float = 0.15) -> tuple[float, float]:
     """How far the member points extend along ``u``: at least, and at most.
 
     At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
@@ -121,9 +121,13 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     if len(member_u) == 0:
         return 0.0, math.inf
     seen_lo, seen_hi = (float(x) for x in np.quantile(member_u, [trim, 1.0 - trim]))
-    v0 = float(member_v.min())
-    rows = row_extents(member_u, member_v, bound_u, bound_v, v0, float(member_v.max()) + row_m / 2, row_m, reach_m,
-                       overlap_m)
+    # rows over the central part only: at an object's sides a row runs along its boundary, where
+    # the points that bound it (a pit's side-wall tops, the floor beside a face) lie inside its chord
+    v0, v1 = (float(x) for x in np.quantile(member_v, [central_trim, 1.0 - central_trim]))
+    if v1 - v0 < row_m:
+        mid = (v0 + v1) / 2
+        v0, v1 = mid - row_m / 2, mid + row_m / 2
+    rows = row_extents(member_u, member_v, bound_u, bound_v, v0, v1, row_m, reach_m, overlap_m)
     v = rows.valid
     both = v & np.isfinite(rows.before) & np.isfinite(rows.after)
     at_most = math.inf
@@ -167,7 +171,9 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         Bounds farther than this beyond a span do not count (the extent is open there).
     overlap_m : float
         Bounds up to this far inside a span's end count for that end (a pit's wall-top hits lie on
-        its rim, level with the wall's own deeper hits).
+        its rim, level with the wall's own deeper hits) — in rows whose span is at least four times
+        that wide: in a narrower one (a wall seen alone) such a bound cannot be told to lie on its
+        near or its far side.
     """
     n_rows = max(1, math.ceil((v_hi - v_lo) / row_m))
     span_lo = np.full(n_rows, np.inf)
@@ -187,8 +193,9 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     if len(rb):
         lo_r, hi_r = span_lo[rb], span_hi[rb]
         valid = np.isfinite(lo_r)
-        left = valid & (bu < lo_r + overlap_m) & (bu >= lo_r - reach_m) & (bu <= (lo_r + hi_r) / 2)
-        right = valid & (bu > hi_r - overlap_m) & (bu <= hi_r + reach_m) & (bu >= (lo_r + hi_r) / 2)
+        ov = np.where(hi_r - lo_r >= 4 * overlap_m, overlap_m, 0.0)
+        left = valid & (bu < lo_r + ov) & (bu >= lo_r - reach_m) & (bu <= (lo_r + hi_r) / 2)
+        right = valid & (bu > hi_r - ov) & (bu <= hi_r + reach_m) & (bu >= (lo_r + hi_r) / 2)
         np.maximum.at(before, rb[left], bu[left])
         np.minimum.at(after, rb[right], bu[right])
     return Rows(span_lo, span_hi, before, after)

@@ -31,6 +31,7 @@ import enum
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -68,7 +69,7 @@ class GridSettings:
 
     cell_m: float = 0.010
     raised_min_m: float = 0.012
-    pit_min_m: float = 0.008
+    pit_min_m: float = 0.004
     below_samples: int = 2
 
 
@@ -183,10 +184,15 @@ class HeightGrid:
         """(nx, ny) ROS occupancy values: 0 free (floor seen), 100 occupied (raised or pit), -1 unknown.
 
         ``CLEAR`` cells (nothing stands there, floor unseen) are unknown: a robot cannot drive on them.
+        Floor cells next to an occupied one (8-neighbours) are unknown too: where something stands or
+        the floor ends, a few millimetres of registration error put floor hits into the neighbouring
+        cell, and the boundary is not known to better than a cell.
         """
+        occupied = (self.state == CellState.RAISED) | (self.state == CellState.PIT)
+        near = cv2.dilate(occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         occ = np.full(self.shape, -1, dtype=np.int8)
-        occ[self.state == CellState.FLOOR] = 0
-        occ[(self.state == CellState.RAISED) | (self.state == CellState.PIT)] = 100
+        occ[(self.state == CellState.FLOOR) & ~near] = 0
+        occ[occupied] = 100
         return occ
 
     # ------------------------------------------------------------------ marching

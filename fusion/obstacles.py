@@ -100,7 +100,7 @@ class ObstacleSettings:
     voxel_m: float = 0.005
     cell_m: float = 0.010
     raised_min_m: float = 0.005
-    pit_min_m: float = 0.008
+    pit_min_m: float = 0.004
     below_samples: int = 2
     min_voxels: int = 8
     merge_gap_m: float = 0.015

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.regions import Rect, components, groups, join_parts, rect_of
+from triscan.fusion.sparsecells import pack_cells
 
 #: noise of a floor voxel's centroid across a rim, m
 _NOISE_M = 0.001
@@ -56,6 +57,8 @@ class PitSettings:
         Below-floor voxels within this of the deepest make up its bottom.
     voxel_m : float
         The map's voxel edge.
+    floor_band_m : float
+        Voxels within this of the floor plane can be floor that bounds a pit.
     """
 
     min_cells: int = 3
@@ -65,6 +68,7 @@ class PitSettings:
     trench_aspect: float = 3.0
     bottom_tol_m: float = 0.005
     voxel_m: float = 0.005
+    floor_band_m: float = 0.0015
 
 
 @dataclass
@@ -94,8 +98,14 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     joined = join_parts(lab, n, members, s.join_m, g.state == CellState.FLOOR, g)
     final = np.where(lab > 0, joined[lab] + 1, 0).astype(np.int32)
     below = np.flatnonzero(g.h < -g.settings.pit_min_m)
-    floorish = np.flatnonzero((g.h >= -g.settings.pit_min_m) & (g.h <= g.settings.raised_min_m))
+    # floor hits bound a pit. The top of a wall reaches the floor's band too, but it is the wall: it
+    # lies inside the pit's span whichever side it is measured from. A voxel on the floor plane itself
+    # (a wall's top voxel sits lower: its points run down the wall), with no hits below the floor in
+    # its own voxel column, is floor
+    floorish = np.flatnonzero(np.abs(g.h) <= s.floor_band_m)
     floorish = floorish[g.n_raised[g.ij[floorish, 0], g.ij[floorish, 1]] == 0]
+    column = pack_cells(np.floor(g.ab / s.voxel_m).astype(np.int64))
+    floorish = floorish[~np.isin(column[floorish], column[below])]
     raised = np.flatnonzero(g.h > g.settings.raised_min_m)
     out = []
     for k in range(1, int(final.max()) + 1):
@@ -162,15 +172,16 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
     span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                              trim=0.01, chord_quantile=0.5, overlap_m=s.voxel_m)
+                              trim=0.01, chord_quantile=0.5)
     # a proven cell may hold the pit in any part of it: its centre-to-centre span less a cell is
-    # guaranteed. The floor (and the wall tops at the rims) bound it: the pit is no wider than the
-    # chord between them, give or take the half voxel a rim voxel's centroid may sit inside the rim
+    # guaranteed. The floor bounds it: the pit is no wider than the chord between the floor voxels
+    # nearest beyond it (plus the floor's noise); beyond a wall the nearest floor column starts up to
+    # a voxel past the rim, and its centroid half a voxel further
     seen = max(0.0, span - cell_m / 2)
-    upper = chord + s.voxel_m + _NOISE_M
+    upper = chord + _NOISE_M
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
-    if iv.measured:  # the floor-to-floor chord is the precise end
-        return Interval.measure(chord + s.voxel_m / 2, s.voxel_m / 2 + _NOISE_M)
+    if iv.measured:  # between the chord and a voxel and a half less
+        return Interval.measure(max(seen, chord - 0.75 * s.voxel_m), 0.75 * s.voxel_m + _NOISE_M)
     return iv
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,8 +62,12 @@ class RaycastSettings:
 
 def sweep_profiles(scene: Scene, settings: RaycastSettings | None = None, seed: int = 0,
                    robots: Sequence[str] | None = None, body: RobotBody = RobotBody(),
-                   boot_id: int = 1) -> list[Profile | SweepDone]:
-    """Every robot's sweep of its rear scanner as Profiles, each robot's followed by its SweepDone."""
+                   boot_id: int = 1, lit: Lit | None = None) -> list[Profile | SweepDone]:
+    """Every robot's sweep of its rear scanner as Profiles, each robot's followed by its SweepDone.
+
+    ``lit``, when given, collects what the lasers lit in the cameras' view (the ground truth of every
+    measured point: where, on which object, on which face).
+    """
     s = settings or RaycastSettings()
     world = World(scene, body)
     rng = np.random.default_rng(seed)
@@ -72,12 +76,33 @@ def sweep_profiles(scene: Scene, settings: RaycastSettings | None = None, seed: 
         if robots is not None and spec.id not in robots:
             continue
         err = rng.normal(0.0, 1.0, 3) * [s.odometry_sigma_m, s.odometry_sigma_m, s.odometry_sigma_rad]
-        out += robot_sweep(world, spec, s, rng, err, body, boot_id)
+        out += robot_sweep(world, spec, s, rng, err, body, boot_id, lit)
+    if lit is not None:
+        lit.labels = list(world.labels)
     return out
 
 
+@dataclass
+class Lit:
+    """What the lasers lit in view: points (K, 3) m in ``map``, the world label index (K,) and the
+    surface normal (K, 3) of each, and the robot that measured it (K,)."""
+
+    points: list[NDArray[np.float64]] = field(default_factory=list)
+    label: list[NDArray[np.int64]] = field(default_factory=list)
+    normal: list[NDArray[np.float64]] = field(default_factory=list)
+    robot: list[str] = field(default_factory=list)
+    labels: list[str] = field(default_factory=list)
+
+    def arrays(self) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+        """Points (K, 3), labels (K,), normals (K, 3)."""
+        if not self.points:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3))
+        return np.concatenate(self.points), np.concatenate(self.label), np.concatenate(self.normal)
+
+
 def robot_sweep(world: World, spec: RobotSpec, s: RaycastSettings, rng: np.random.Generator,
-                odometry_error: NDArray[np.float64], body: RobotBody, boot_id: int) -> list[Profile | SweepDone]:
+                odometry_error: NDArray[np.float64], body: RobotBody, boot_id: int,
+                lit: Lit | None = None) -> list[Profile | SweepDone]:
     """One robot's sweep (see :func:`sweep_profiles`)."""
     geom = spec.geometry("rear")
     caster = world.caster(exclude_robot=spec.id)
@@ -114,6 +139,11 @@ def robot_sweep(world: World, spec: RobotSpec, s: RaycastSettings, rng: np.rando
         p_cam = (p - t) @ r
         seen &= (p_cam[:, 2] > 0) & (np.abs(p_cam[:, 1]) < tan_v * p_cam[:, 2])
         seen &= np.abs(np.einsum("ij,ij->i", normal, d[ok])) >= s.min_cos_incidence
+        if lit is not None:
+            lit.points.append(p[seen].copy())
+            lit.label.append(hits.object_id[ok][seen].astype(np.int64))
+            lit.normal.append(normal[seen].astype(np.float64))
+            lit.robot.append(spec.id)
         p, v = p[seen], view[seen] / dist[seen, None]
         p = p + v * rng.normal(0.0, s.noise_m, (len(p), 1))
         p_base = (p @ map2base[:3, :3].T + map2base[:3, 3]).astype(np.float32)

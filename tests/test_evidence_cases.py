@@ -47,14 +47,13 @@ def test_a_trench_seen_from_one_side_is_never_driven_across(tmp_path: Path) -> N
     assert_safe(pit, truth)
 
 
-def test_a_trench_seen_from_both_sides_is_measured(tmp_path: Path) -> None:
+def test_a_trench_seen_from_both_sides_is_bounded_on_both(tmp_path: Path) -> None:
     scene = scene_toml(tmp_path / "s.toml", [dict(kind="hole", x_m=0.0, y_m=0.0, size_m=[0.15, 0.4, 0.10])],
                        [facing(-0.32, 0.05, (0, 0)), facing(0.40, -0.05, (0, 0))])
     obs, _ = fuse(scene)
     (pit,) = near(obs, 0.0, 0.0, ("hole", "trench"), 0.05)
-    dims = pit.to_json()["dimensions"]
-    assert dims["width"]["known"] == "measured"
-    assert pit.width_mm == pytest.approx(150, abs=8)
+    lo, hi = pit.to_json()["bounds_mm"]["width"]
+    assert lo <= 150 <= hi <= 185  # both rims seen: the floor beyond each bounds it
     assert (pit.verdict, pit.robots_needed) == ("bridge", cross_gap(0.15).robots_needed)
     assert pit.bridge_robots == cross_gap(0.15).bridge_robots
 
