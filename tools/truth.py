@@ -36,8 +36,11 @@ Surfaces are named per obstacle, in the object's own frame (its yaw):
   ``"+y"``, ``"-y"`` (a ramp rises towards ``+x``; its slope is its ``"top"``); a cylinder's
   mantle ``"side"``, and ``"side+x"`` … ``"side-y"`` for the part whose outward normal points
   mostly that way;
-- ``"top@+x"`` … ``"top@-y"``: the top within a band (20 mm) of that edge (the top seen to
-  its edge bounds the depth as well as the face below the edge does);
+- edges (within a band, 10 mm by default, of the edge): ``"top@+x"`` … ``"top@-y"``, the top
+  at that edge (the top seen to its edge bounds the depth as well as the face below the edge
+  does); ``"+x@top"`` … ``"-y@top"`` and ``"side@top"``, a face just below the top edge (the
+  laser passing over an object taller than itself lights its face up to the edge, which gives
+  the height where no camera sees the top: a rear camera 30 mm high sees no top above it);
 - pits: ``"bottom"``, a wall by the side of the pit it stands on, ``"wall+x"`` … ``"wall-y"``
   (its outward direction, away from the pit's inside), and the rims ``"rim+x"`` … ``"rim-y"``:
   the floor within a band (25 mm) outside that edge, along the edge;
@@ -45,13 +48,14 @@ Surfaces are named per obstacle, in the object's own frame (its yaw):
   ``"<object>:<surface>"`` for the faces of its two objects.
 
 :attr:`TrueObstacle.deciding` lists alternatives: the verdict is decidable when *every* surface
-of *one* alternative was observed. Raised: ``{"top"}`` when the height alone decides (at most
-h_solo, or too high for any organism); otherwise the top (for the height) and both ends along
-the depth axis, each its face or the top at that edge (four combinations). Ramps: the top at the
-high end (or the ``+x`` face) and at the low end. Pits: both rims across the width and something
-below the floor (the wall on either side across the width, or the bottom). Gateways: the floor in
-the gap and both facing faces. :mod:`triscan.tools.fleetscan` checks them against what the
-lasers lit (``observed_surfaces``, ``deciding_observed``).
+of *one* alternative was observed. Raised: the height (the top, or a face at its top edge) alone
+when it decides by itself (at most h_solo, or too high for any organism); otherwise the height and
+both ends along the depth axis, each its face or the top at that edge (cylinders: along either
+axis). Ramps: their high end (the top there, or the ``+x`` face at its top edge), and where the
+depth decides, the top at the low end. Pits: both rims across the width and something below the
+floor (the wall on either side across the width, or the bottom). Gateways: the floor in the gap
+and both facing faces. :mod:`triscan.tools.fleetscan` checks them against what the lasers lit
+(``observed_surfaces``, ``deciding_observed``).
 
 :func:`filled_cells` rasterises the truth for scoring a map: the cells of a grid that lie
 entirely inside a raised object's or a pit's footprint.
@@ -352,30 +356,28 @@ def reported_verdict(kind: str, robots_needed: int | None) -> str:
     return "climb" if family == "raised" else "bridge"
 
 
-def _ends(axis: str, faces: bool = True) -> list[tuple[str, ...]]:
-    """The ways each end along ``axis`` can be bounded: its face or the top at that edge."""
-    return [(f"+{axis}", f"top@+{axis}") if faces else (f"top@+{axis}",),
-            (f"-{axis}", f"top@-{axis}") if faces else (f"top@-{axis}",)]
-
-
 def _raised_deciding(o: Any, h: float, axis: str, cs: CrossingSettings) -> tuple[frozenset[str], ...]:
+    """Alternatives for a raised object: the height, and where the depth decides, both its ends."""
     no_depth = cross_step(h, None, cs)
     depth_matters = h > cs.solo_step_m and no_depth.feasible
-    if o.kind == "ramp":
-        high = ("top@+x", "+x")
-        if not depth_matters:
-            return tuple(frozenset({e}) for e in high)
-        return tuple(frozenset({e, "top@-x"}) for e in high)
+    if o.kind == "ramp":  # rises towards +x: the height is at its high end, the low end on the floor
+        heights: tuple[str, ...] = ("top@+x", "+x@top")
+        ends: list[list[tuple[str, ...]]] = [[("top@-x",)]]
+    elif o.kind == "cylinder":
+        heights = ("top", "side@top")
+        ends = [[(f"side+{ax}", f"top@+{ax}"), (f"side-{ax}", f"top@-{ax}")] for ax in ("x", "y")]
+    else:
+        heights = ("top", *(f"{d}@top" for d in DIRECTIONS))
+        ends = [[(f"+{axis}", f"top@+{axis}"), (f"-{axis}", f"top@-{axis}")]]
     if not depth_matters:
-        return (frozenset({"top"}),)
-    if o.kind == "cylinder":
-        alts = []
-        for ax in ("x", "y"):
-            for a, b in itertools.product((f"side+{ax}", f"top@+{ax}"), (f"side-{ax}", f"top@-{ax}")):
-                alts.append(frozenset({"top", a, b}))
-        return tuple(alts)
-    plus, minus = _ends(axis)
-    return tuple(frozenset({"top", a, b}) for a, b in itertools.product(plus, minus))
+        return tuple(frozenset({hh}) for hh in heights)
+    alts: list[frozenset[str]] = []
+    for pair in ends:
+        for combo in itertools.product(heights, *pair):
+            alt = frozenset(combo)
+            if alt not in alts:
+                alts.append(alt)
+    return tuple(alts)
 
 
 def _pit_deciding(axis: str) -> tuple[frozenset[str], ...]:
@@ -440,23 +442,28 @@ def expected_obstacles(scene: Any, settings: ObstacleSettings | None = None) -> 
     for a, b in itertools.combinations(raised, 2):
         gap, pa, pb = shape_gap(object_shape(a), object_shape(b))
         if 0 < gap <= s.gateway_max_m:
-            mid = (pa + pb) / 2
+            length, mid = _facing(a, b, pa, pb)
             res = pass_gateway(gap, cs)
             faces = frozenset({"floor", f"{a.name}:{_facing_face(a, pa, pb)}", f"{b.name}:{_facing_face(b, pb, pa)}"})
             out.append(TrueObstacle(
                 f"{a.name}|{b.name}", "gateway", float(mid[0]), float(mid[1]), 0.0, gap,
-                _facing_length(a, b, pa, pb), res, gateway_verdict(res), res.robots_needed, (faces,),
+                length, res, gateway_verdict(res), res.robots_needed, (faces,),
                 (a.name, b.name), "gateway",
             ))
     return out
 
 
-def _facing_length(a: Any, b: Any, pa: np.ndarray, pb: np.ndarray) -> float:
-    """Length over which two footprints face each other across the gap (perpendicular to it), m."""
+def _facing(a: Any, b: Any, pa: np.ndarray, pb: np.ndarray) -> tuple[float, np.ndarray]:
+    """Length over which two footprints face each other across the gap, and the middle of the gap there.
+
+    ``pa``, ``pb`` are the closest points; the facing part is the overlap of both footprints'
+    extents perpendicular to ``pb − pa``; its middle, halfway across the gap, is the gateway's centre.
+    """
     v = pb - pa
     n = float(np.linalg.norm(v))
+    mid = (pa + pb) / 2
     if n == 0:
-        return 0.0
+        return 0.0, mid
     t = np.array([-v[1], v[0]]) / n
     spans = []
     for o in (a, b):
@@ -467,7 +474,10 @@ def _facing_length(a: Any, b: Any, pa: np.ndarray, pb: np.ndarray) -> float:
         else:
             proj = sh.corners @ t
             spans.append((float(proj.min()), float(proj.max())))
-    return max(0.0, min(spans[0][1], spans[1][1]) - max(spans[0][0], spans[1][0]))
+    lo, hi = max(spans[0][0], spans[1][0]), min(spans[0][1], spans[1][1])
+    if hi <= lo:  # diagonal neighbours: no facing part, the closest points' middle
+        return 0.0, mid
+    return hi - lo, mid + t * ((lo + hi) / 2 - float(mid @ t))
 
 
 # ----------------------------------------------------------------------------- the filled grid
