@@ -168,10 +168,11 @@ def test_deciding_surfaces() -> None:
     ramp = one(box("r", 0.25, 0.16, 0.02, kind="ramp"))
     assert set(ramp.deciding) == {frozenset({"top@+x", "top@-x"}), frozenset({"+x@top", "top@-x"})}
     cyl = one(ObjectSpec("cylinder", 0.0, 0.0, 0.0, (0.1, 0.1, 0.05), name="c"))
-    assert frozenset({"top", "side+x", "side-x"}) in cyl.deciding
-    assert frozenset({"side@top", "side+y", "top@-y"}) in cyl.deciding
-    pit = one(box("h", 0.30, 0.06, 0.04, kind="hole"))  # crossed along y
-    assert set(pit.deciding) == {frozenset({"rim+y", "rim-y", below}) for below in ("wall+y", "wall-y", "bottom")}
+    assert frozenset({"top", "opposite sides"}) in cyl.deciding
+    assert frozenset({"side@top", "top@+y", "top@-y"}) in cyl.deciding
+    pit = one(box("h", 0.30, 0.06, 0.04, kind="hole"))  # crossed along y: both rims, and below the floor
+    assert set(pit.deciding) == {frozenset({"rim+y", "rim-y", below})
+                                 for below in ("wall+x", "wall-x", "wall+y", "wall-y", "bottom")}
 
 
 def inside_brute(o: ObjectSpec, p: np.ndarray) -> np.ndarray:

@@ -34,8 +34,9 @@ Surfaces are named per obstacle, in the object's own frame (its yaw):
 
 - ``"top"``, ``"bottom"``; a box, wall or ramp face by its outward direction ``"+x"``, ``"-x"``,
   ``"+y"``, ``"-y"`` (a ramp rises towards ``+x``; its slope is its ``"top"``); a cylinder's
-  mantle ``"side"``, and ``"side+x"`` … ``"side-y"`` for the part whose outward normal points
-  mostly that way;
+  mantle ``"side"``, ``"side+x"`` … ``"side-y"`` for the part whose outward normal points
+  mostly that way, and ``"opposite sides"`` when parts of it facing opposite ways were seen
+  (normals in opposite 30° sectors: more than a half-turn apart, which one viewpoint never sees);
 - edges (within a band, 10 mm by default, of the edge): ``"top@+x"`` … ``"top@-y"``, the top
   at that edge (the top seen to its edge bounds the depth as well as the face below the edge
   does); ``"+x@top"`` … ``"-y@top"`` and ``"side@top"``, a face just below the top edge (the
@@ -50,11 +51,11 @@ Surfaces are named per obstacle, in the object's own frame (its yaw):
 :attr:`TrueObstacle.deciding` lists alternatives: the verdict is decidable when *every* surface
 of *one* alternative was observed. Raised: the height (the top, or a face at its top edge) alone
 when it decides by itself (at most h_solo, or too high for any organism); otherwise the height and
-both ends along the depth axis, each its face or the top at that edge (cylinders: along either
-axis). Ramps: their high end (the top there, or the ``+x`` face at its top edge), and where the
-depth decides, the top at the low end. Pits: both rims across the width and something below the
-floor (the wall on either side across the width, or the bottom). Gateways: the floor in the gap
-and both facing faces. :mod:`triscan.tools.fleetscan` checks them against what the lasers lit
+both ends along the depth axis, each its face or the top at that edge (cylinders: opposite sides
+of the mantle, or the top at two opposite edges). Ramps: their high end (the top there, or the
+``+x`` face at its top edge), and where the depth decides, the top at the low end. Pits: both
+rims across the width and something below the floor (any wall, or the bottom). Gateways: the
+floor in the gap and both facing faces. :mod:`triscan.tools.fleetscan` checks them against what the lasers lit
 (``observed_surfaces``, ``deciding_observed``).
 
 :func:`filled_cells` rasterises the truth for scoring a map: the cells of a grid that lie
@@ -364,8 +365,10 @@ def _raised_deciding(o: Any, h: float, axis: str, cs: CrossingSettings) -> tuple
         heights: tuple[str, ...] = ("top@+x", "+x@top")
         ends: list[list[tuple[str, ...]]] = [[("top@-x",)]]
     elif o.kind == "cylinder":
+        # a disc has no faces to bound it: its mantle seen from opposite sides, or its top at two
+        # opposite edges (from one side a camera sees less than half the mantle)
         heights = ("top", "side@top")
-        ends = [[(f"side+{ax}", f"top@+{ax}"), (f"side-{ax}", f"top@-{ax}")] for ax in ("x", "y")]
+        ends = [[("opposite sides",)], [("top@+x",), ("top@-x",)], [("top@+y",), ("top@-y",)]]
     else:
         heights = ("top", *(f"{d}@top" for d in DIRECTIONS))
         ends = [[(f"+{axis}", f"top@+{axis}"), (f"-{axis}", f"top@-{axis}")]]
@@ -382,7 +385,8 @@ def _raised_deciding(o: Any, h: float, axis: str, cs: CrossingSettings) -> tuple
 
 def _pit_deciding(axis: str) -> tuple[frozenset[str], ...]:
     rims = {f"rim+{axis}", f"rim-{axis}"}
-    return tuple(frozenset(rims | {below}) for below in (f"wall+{axis}", f"wall-{axis}", "bottom"))
+    below = (*(f"wall{d}" for d in DIRECTIONS), "bottom")
+    return tuple(frozenset(rims | {b}) for b in below)
 
 
 def _facing_face(obj: Any, on_obj: np.ndarray, towards: np.ndarray) -> str:

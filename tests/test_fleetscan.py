@@ -1,0 +1,187 @@
+"""The in-process fleet scan: Profiles as the agent builds them (wire round trip, reported poses off
+by the drawn odometry error, points on the true surfaces), the scanner origins, and what the light
+showed (faces facing a robot lit, faces turned away not)."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from triscan.agent.kinematics import RobotBody, base2map, cam2base
+from triscan.agent.node import make_heads
+from triscan.agent.optics import ScannerGeometry
+from triscan.agent.sweep import SweepPlan
+from triscan.protocol import Profile, SweepDone, decode, encode
+from triscan.sim_scenes.scene import ObjectSpec, RobotSpec, Scene
+from triscan.sim_scenes.world import World
+from triscan.tools import fleetscan
+from triscan.tools.arena_gen import generate_scene
+from triscan.tools.fleetscan import (
+    FleetScan,
+    deciding_observed,
+    observed_surfaces,
+    scan_scene,
+    scanner_origins_m,
+    surface_classes,
+)
+from triscan.tools.truth import cloud_distance_m, expected_obstacles
+
+COARSE = SweepPlan.parse("-30:30:3")
+
+
+@pytest.fixture(scope="module")
+def generated() -> FleetScan:
+    return scan_scene(generate_scene(2, robots=2), seed=5, sweep=COARSE)
+
+
+def robot(rid: str, x: float, y: float, yaw_deg: float) -> RobotSpec:
+    return RobotSpec(rid, x, y, yaw_deg, "rear", ("rear",))
+
+
+@pytest.fixture(scope="module")
+def handmade() -> FleetScan:
+    """A box seen from +x (r1) and -x (r3), a pit and a ramp each from +x, a cylinder from +x."""
+    objects = (
+        ObjectSpec("box", 0.05, 0.3, 0.0, (0.06, 0.10, 0.05), 0.6, "A"),
+        ObjectSpec("hole", 0.10, -0.3, 0.0, (0.06, 0.15, 0.04), 0.0, "H"),
+        ObjectSpec("ramp", 0.05, -0.8, 0.0, (0.20, 0.12, 0.03), 0.6, "R"),
+        ObjectSpec("cylinder", 0.05, 0.8, 0.0, (0.08, 0.08, 0.06), 0.6, "C"),
+    )
+    robots = (robot("r1", 0.35, 0.3, 0.0), robot("r2", 0.35, -0.3, 0.0), robot("r3", -0.25, 0.3, 180.0),
+              robot("r4", 0.35, -0.8, 0.0), robot("r5", 0.35, 0.8, 0.0))
+    return scan_scene(Scene("handmade", 60.0, 0.5, robots, objects), seed=1, sweep=COARSE)
+
+
+def test_profiles_round_trip_the_wire_and_sweeps_are_complete(generated: FleetScan) -> None:
+    n = len(COARSE.angles_rad())
+    ids = [r.id for r in generated.scene.robots]
+    assert len(generated.profiles) == n * len(ids) and generated.pairs == n * len(ids)
+    assert [s.robot_id for s in generated.sweeps] == ids
+    for rid, done in zip(ids, generated.sweeps, strict=True):
+        mine = [p for p in generated.profiles if p.robot_id == rid]
+        assert [p.seq for p in mine] == list(range(n)) and {p.sweep_id for p in mine} == {1}
+        assert len({p.boot_id for p in mine}) == 1 and done.boot_id == mine[0].boot_id
+        assert (done.first_seq, done.last_seq, done.profiles) == (0, n - 1, n)
+        assert done.points == sum(p.n_points for p in mine) > 0
+        assert done.joint_start_rad == pytest.approx(math.radians(-30)) and done.joint_end_rad == pytest.approx(
+            math.radians(30))
+        assert all(b.capture_time_ns > a.capture_time_ns for a, b in itertools.pairwise(mine))
+        assert isinstance(decode(encode(done)), SweepDone)
+    for p in generated.profiles[:: max(1, n // 4)]:
+        back = decode(encode(p))
+        assert isinstance(back, Profile)
+        for f in dataclasses.fields(Profile):
+            a, b = getattr(p, f.name), getattr(back, f.name)
+            if isinstance(a, np.ndarray):
+                assert np.array_equal(a, b), f.name
+            else:
+                assert a == b, f.name
+        assert p.scanner == "rear" and p.calibration_id == "nominal"
+        assert p.joint_rad == pytest.approx(round(p.joint_rad / math.radians(0.1)) * math.radians(0.1), abs=1e-12)
+
+
+def test_poses_are_off_by_the_drawn_error_with_its_covariance(generated: FleetScan) -> None:
+    sigma, sigma_yaw = 0.004, math.radians(0.4)
+    errors = []
+    for p in generated.profiles:
+        r = generated.scene.robot(p.robot_id)
+        ex, ey, eyaw = generated.odometry_error[p.robot_id]
+        assert p.pose.x_m == pytest.approx(r.x_m + ex, abs=1e-12)
+        assert p.pose.y_m == pytest.approx(r.y_m + ey, abs=1e-12)
+        assert math.remainder(p.pose.yaw_rad - r.yaw_rad - eyaw, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+        assert np.allclose(np.diag(p.pose_covariance), [sigma**2, sigma**2, 0, sigma_yaw**2, 0, 0])
+        assert generated.reported_poses[p.robot_id] == pytest.approx((p.pose.x_m, p.pose.y_m, p.pose.yaw_rad))
+        errors.append((ex, ey, eyaw))
+    e = np.array(sorted(set(errors)))
+    assert len(e) == len(generated.scene.robots)  # drawn once per robot
+    assert (np.abs(e[:, :2]) < 5 * sigma).all() and (np.abs(e[:, :2]) > 0).all()
+    # another seed, another error; the same seed, the same profiles
+    a = scan_scene(generated.scene, seed=5, sweep=SweepPlan.parse("0:0:0"), robots=["r1"])
+    b = scan_scene(generated.scene, seed=6, sweep=SweepPlan.parse("0:0:0"), robots=["r1"])
+    assert a.odometry_error["r1"] == generated.odometry_error["r1"] != b.odometry_error["r1"]
+    assert np.array_equal(a.profiles[0].points, scan_scene(generated.scene, seed=5, sweep=SweepPlan.parse("0:0:0"),
+                                                           robots=["r1"]).profiles[0].points)
+
+
+def test_points_lie_on_the_true_surfaces(generated: FleetScan) -> None:
+    pts = []
+    for p in generated.profiles:
+        T = base2map(*generated.true_poses[p.robot_id])
+        pts.append(p.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3])
+    d = cloud_distance_m(generated.scene, np.concatenate(pts))
+    assert len(d) > 1000
+    assert np.median(d) < 0.001 and np.percentile(d, 95) < 0.003
+    # the lit truth lies on them exactly
+    lit = generated.lit_points()
+    assert len(lit) > len(d) / 2
+    assert np.percentile(cloud_distance_m(generated.scene, lit.points_map), 99) < 1e-4
+
+
+def test_scanner_origins() -> None:
+    body = RobotBody()
+    g = ScannerGeometry.default("rear")
+    head = make_heads(("rear",), {"rear": fleetscan._NoCamera()}, {"rear": g}, None)["rear"]
+    cam, laser = scanner_origins_m(head, 0.0, body)
+    assert cam == pytest.approx((-0.05, 0.0, 0.03)) and laser == pytest.approx((-0.05, 0.0, 0.07))
+    q = math.radians(20.0)
+    cam, laser = scanner_origins_m(head, q, body)
+    T = cam2base(g, q, body)
+    assert cam == pytest.approx(tuple(T[:3, 3]))
+    assert laser == pytest.approx(tuple(T[:3, :3] @ g.laser_origin_cam + T[:3, 3]))
+    plane = head.plane_cam.transformed(T)
+    assert abs(float(plane.normal @ np.array(laser)) - plane.offset_m) < 1e-12
+
+
+def test_origins_go_into_profiles_that_have_the_fields(monkeypatch: pytest.MonkeyPatch, generated: FleetScan) -> None:
+    @dataclasses.dataclass(frozen=True, slots=True, eq=False)
+    class ProfileV2(Profile):
+        camera_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        laser_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    monkeypatch.setattr(fleetscan, "Profile", ProfileV2)
+    scan = scan_scene(generated.scene, sweep=SweepPlan.parse("12:12:0"), robots=["r1"])
+    (p,) = scan.profiles
+    head = make_heads(("rear",), {"rear": fleetscan._NoCamera()}, {"rear": ScannerGeometry.default("rear")},
+                      None)["rear"]
+    assert (p.camera_origin_m, p.laser_origin_m) == scanner_origins_m(head, p.joint_rad, RobotBody())
+    assert p.camera_origin_m != (0.0, 0.0, 0.0)
+
+
+def test_surface_classes_of_the_world(handmade: FleetScan) -> None:
+    world = World(handmade.scene)
+    classes = surface_classes(world)
+    by = {label: set(classes[world.object_index == k]) for k, label in enumerate(world.labels)}
+    assert by["floor"] == {"floor"}
+    assert by["A"] == {"top", "bottom", "+x", "-x", "+y", "-y"}
+    assert by["H"] == {"bottom", "wall+x", "wall-x", "wall+y", "wall-y"}
+    assert by["R"] == {"top", "bottom", "+x", "+y", "-y"}  # a wedge: its slope is its top
+    assert by["C"] == {"top", "bottom", "side"}
+    assert by["robot:r1"] == {"top", "bottom", "+x", "-x", "+y", "-y"}
+
+
+def test_lit_faces_facing_a_robot_and_not_those_turned_away(handmade: FleetScan) -> None:
+    true = {t.name: t for t in expected_obstacles(handmade.scene) if t.kind != "gateway"}
+    a = true["A"]
+    east, west = observed_surfaces(handmade, a, robots=["r1"]), observed_surfaces(handmade, a, robots=["r3"])
+    assert "+x" in east and "-x" not in east and "top" not in east  # 50 mm high: above a 30 mm camera
+    assert "-x" in west and "+x" not in west
+    # its 60 mm depth is bounded only when both faces were seen (and its height at a face's top edge)
+    assert not deciding_observed(handmade, a, robots=["r1"]) and not deciding_observed(handmade, a, robots=["r3"])
+    assert deciding_observed(handmade, a)
+    pit = observed_surfaces(handmade, true["H"])
+    assert {"rim+x", "rim-x"} <= pit and "wall+x" not in pit  # the near wall is never seen
+    assert deciding_observed(handmade, true["H"])
+    ramp = observed_surfaces(handmade, true["R"])
+    assert "+x" in ramp and "top" not in ramp  # its slope faces away from r4
+    assert not deciding_observed(handmade, true["R"])  # its low end is out of sight
+    cyl = observed_surfaces(handmade, true["C"])
+    assert "side+x" in cyl and "side-x" not in cyl and "opposite sides" not in cyl
+    # nothing of an object another robot's view did not reach
+    assert observed_surfaces(handmade, a, robots=["r2"]) == set()
+    lit = handmade.lit["r1"]
+    assert len(lit) > 0 and set(np.unique(lit.label)) <= {"A", "floor", "robot:r3", "C", "H", "robot:r5", "robot:r2"}
+    assert np.allclose(np.linalg.norm(lit.normals_map, axis=1), 1.0)

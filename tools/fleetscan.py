@@ -1,0 +1,436 @@
+"""An in-process fleet scan of a scene: the Profiles its robots would publish, and what the light showed.
+
+:func:`scan_scene` sweeps every robot's rear scanner as ``triscan-agent --sim`` would, without
+Zenoh, pseudo-terminals or processes — for benchmarks and tests that need many arenas quickly:
+
+- the simulator's :class:`~triscan.sim_scenes.render.Renderer` renders the laser ON/OFF pair at
+  each joint angle of the sweep, at the robot's *true* pose (the same physics, noise and seeds
+  as the simulated camera);
+- the agent's own pure code turns each pair into points:
+  :func:`~triscan.agent.stripe.extract_stripe` with the agent's default
+  :class:`~triscan.agent.stripe.StripeConfig`, then :func:`triscan.agent.node.profile_arrays`
+  with the nominal scan head :func:`~triscan.agent.node.make_heads` builds;
+- a :class:`~triscan.protocol.Profile` is built as ``Agent.capture_profile`` builds it, with the
+  pose the robot would *report*: its true pose plus an odometry error drawn once per robot (σ
+  as given, as the simulated firmware draws it at power-on) and that covariance
+  (:func:`~triscan.agent.node.covariance6`); the joint angle is the encoder's reading (0.1°
+  steps); then a :class:`~triscan.protocol.SweepDone` per sweep.
+
+The service's ingest path is exercised by feeding these Profiles, encoded and decoded
+(:func:`~triscan.protocol.encode` / :func:`~triscan.protocol.decode`), to the fusion core.
+
+From the renderer's per-column :class:`~triscan.sim_scenes.render.Truth` of every frame the scan
+also keeps what light showed: the lit points the camera saw (map frame), the object each lies on
+and its surface class (:func:`surface_classes`), per robot (:class:`LitSurfaces`).
+:func:`observed_surfaces` and :func:`deciding_observed` compare them with the surfaces that
+decide a true obstacle's verdict (:mod:`triscan.tools.truth`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from triscan.agent.camera import CameraError, Frame
+from triscan.agent.kinematics import RobotBody
+from triscan.agent.node import ScanHead, covariance6, make_heads, profile_arrays, wrap_angle
+from triscan.agent.stripe import StripeConfig, extract_stripe
+from triscan.agent.sweep import SweepPlan
+from triscan.protocol import Pose, Profile, SweepDone
+from triscan.sim_scenes.mcu_sim import JointSettings
+from triscan.sim_scenes.render import FRAME_PERIOD_S, Renderer
+from triscan.sim_scenes.scene import Scene
+from triscan.sim_scenes.world import FLOOR_LABEL, World
+from triscan.tools.truth import TrueObstacle, object_shape
+
+log = logging.getLogger(__name__)
+
+#: how often the scan logs its progress, s
+PROGRESS_PERIOD_S = 2.0
+#: the epoch of the simulated clock when none is given (2024-01-01 UTC), ns
+DEFAULT_START_NS = 1_704_067_200 * 1_000_000_000
+
+
+@dataclass(frozen=True, eq=False)
+class LitSurfaces:
+    """The lit points one robot's camera saw over a scan (one per image column with a line).
+
+    Attributes
+    ----------
+    points_map : ndarray, shape (K, 3)
+        True 3-D points, map frame, m.
+    normals_map : ndarray, shape (K, 3)
+        The hit triangle's unit normal as the world mesh has it: out of a solid, up from the
+        floor, into the pit for a pit's walls and bottom.
+    label : ndarray of str, shape (K,)
+        The object hit: its name, ``"floor"`` or ``"robot:<id>"``.
+    surface : ndarray of str, shape (K,)
+        Its surface class (:func:`surface_classes`).
+    amplitude_dn : ndarray, shape (K,)
+        Expected peak of the line above ambient, grey levels (before noise and clipping).
+    joint_rad : ndarray, shape (K,)
+        The joint angle of the frame, rad.
+    """
+
+    points_map: np.ndarray
+    normals_map: np.ndarray
+    label: np.ndarray
+    surface: np.ndarray
+    amplitude_dn: np.ndarray
+    joint_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points_map)
+
+    @classmethod
+    def concat(cls, parts: list[LitSurfaces]) -> LitSurfaces:
+        """All of ``parts`` as one."""
+        if not parts:
+            e = np.zeros((0, 3))
+            return cls(e, e.copy(), np.zeros(0, dtype=str), np.zeros(0, dtype=str), np.zeros(0), np.zeros(0))
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
+
+
+@dataclass(frozen=True, eq=False)
+class FleetScan:
+    """Everything one :func:`scan_scene` produced.
+
+    Attributes
+    ----------
+    scene : Scene
+    profiles : tuple of Profile
+        In capture order, robot by robot.
+    sweeps : tuple of SweepDone
+        One per robot.
+    true_poses, reported_poses : dict
+        Robot id → (x_m, y_m, yaw_rad) in map: where it stands, and what its odometry says.
+    odometry_error : dict
+        Robot id → (dx_m, dy_m, dyaw_rad), reported minus true.
+    lit : dict
+        Robot id → :class:`LitSurfaces`.
+    pairs : int
+        Frame pairs rendered.
+    elapsed_s : float
+        Wall time of the scan, s.
+    """
+
+    scene: Scene
+    profiles: tuple[Profile, ...]
+    sweeps: tuple[SweepDone, ...]
+    true_poses: dict[str, tuple[float, float, float]]
+    reported_poses: dict[str, tuple[float, float, float]]
+    odometry_error: dict[str, tuple[float, float, float]]
+    lit: dict[str, LitSurfaces] = field(default_factory=dict)
+    pairs: int = 0
+    elapsed_s: float = 0.0
+
+    @property
+    def pairs_per_s(self) -> float:
+        return self.pairs / self.elapsed_s if self.elapsed_s > 0 else math.nan
+
+    def lit_points(self, robots: list[str] | None = None) -> LitSurfaces:
+        """The lit points of ``robots`` (None: all) as one :class:`LitSurfaces`."""
+        ids = list(self.lit) if robots is None else robots
+        return LitSurfaces.concat([self.lit[r] for r in ids if r in self.lit])
+
+
+class _NoCamera:
+    """The scan head's camera slot: the scan renders its frames itself."""
+
+    width_px = 640
+    height_px = 480
+
+    def grab(self) -> Frame:
+        raise CameraError("fleetscan renders its frames with the simulator; this head has no camera")
+
+    def flush(self, n: int = 1) -> None:
+        del n
+
+    def close(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------- surfaces
+
+
+def _direction(local_xy: np.ndarray) -> np.ndarray:
+    along_x = np.abs(local_xy[:, 0]) >= np.abs(local_xy[:, 1])
+    return np.where(along_x, np.where(local_xy[:, 0] >= 0, "+x", "-x"), np.where(local_xy[:, 1] >= 0, "+y", "-y"))
+
+
+def _rotate(yaw_rad: float, vec_xy: np.ndarray) -> np.ndarray:
+    """Map-frame vectors (N, 2) into a frame turned by ``yaw_rad``."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.column_stack([c * vec_xy[:, 0] + s * vec_xy[:, 1], -s * vec_xy[:, 0] + c * vec_xy[:, 1]])
+
+
+def surface_classes(world: World) -> np.ndarray:
+    """The surface class (F,) of every triangle of the world mesh.
+
+    ``"floor"``; ``"top"`` / ``"bottom"`` where the normal points up / down (a ramp's slope is its
+    top); a vertical face by its outward direction in the object's frame, ``"+x"``, ``"-x"``,
+    ``"+y"``, ``"-y"`` (robots' cubes too, in their base_link); a cylinder's mantle ``"side"``; a
+    pit's bottom ``"bottom"`` and its walls ``"wall+x"`` … ``"wall-y"`` by the side of the pit
+    they stand on (their outward direction, away from the pit's inside).
+    """
+    n = world.mesh.face_normals
+    out = np.full(len(n), "", dtype="<U8")
+    objects = {o.name: o for o in world.scene.objects}
+    robots = {f"robot:{r.id}": r for r in world.scene.robots}
+    for part, label in enumerate(world.labels):
+        idx = np.flatnonzero(world.object_index == part)
+        if label == FLOOR_LABEL:
+            out[idx] = "floor"
+            continue
+        nz = n[idx, 2]
+        obj = objects.get(label)
+        yaw = obj.yaw_rad if obj is not None else robots[label].yaw_rad
+        kind = obj.kind if obj is not None else "box"
+        if kind == "hole":
+            walls = np.char.add("wall", _direction(_rotate(yaw, -n[idx, :2])))
+            out[idx] = np.where(nz > 0.5, "bottom", walls)
+            continue
+        side = np.full(len(idx), "side") if kind == "cylinder" else _direction(_rotate(yaw, n[idx, :2]))
+        out[idx] = np.where(nz > 0.1, "top", np.where(nz < -0.1, "bottom", side))
+    return out
+
+
+def _object_names(obj: Any, pts: np.ndarray, nrm: np.ndarray, surf: np.ndarray, edge_band_m: float,
+                  min_points: int) -> set[str]:
+    """The surface names (truth's vocabulary) of one object's lit points seen at least ``min_points`` times."""
+    names: list[str] = [str(x) for x in surf]
+    faces = np.isin(surf, ("+x", "-x", "+y", "-y", "side"))
+    if obj.kind == "cylinder":
+        side = surf == "side"
+        local = _rotate(obj.yaw_rad, nrm[side, :2])
+        names += [f"side{d}" for d in _direction(local)]
+        # 30-degree sectors of the outward normal: two opposite ones are never seen from one place
+        sector = np.floor(np.degrees(np.arctan2(local[:, 1], local[:, 0])) % 360.0 / 30.0).astype(int) % 12
+        n_sec = np.bincount(sector, minlength=12)
+        if ((n_sec >= min_points) & (np.roll(n_sec, 6) >= min_points)).any():
+            names += ["opposite sides"] * min_points
+    if obj.kind != "hole":
+        # a face just below its top edge: the ramp's high face ends at its full height too
+        top_z = obj.z_m + obj.size_m[2]
+        names += [f"{x}@top" for x in surf[faces & (pts[:, 2] >= top_z - edge_band_m)]]
+        top = surf == "top"
+        local = _rotate(obj.yaw_rad, pts[top, :2] - [obj.x_m, obj.y_m])
+        for ax, col in (("x", 0), ("y", 1)):
+            h = obj.size_m[0] / 2 if obj.kind == "cylinder" else obj.size_m[col] / 2
+            names += [f"top@+{ax}"] * int((local[:, col] >= h - edge_band_m).sum())
+            names += [f"top@-{ax}"] * int((local[:, col] <= -(h - edge_band_m)).sum())
+    counts: dict[str, int] = {}
+    for name in names:
+        counts[name] = counts.get(name, 0) + 1
+    return {k for k, c in counts.items() if c >= min_points}
+
+
+def observed_surfaces(scan: FleetScan, obstacle: TrueObstacle, *, robots: list[str] | None = None,
+                      min_points: int = 3, min_amplitude_dn: float = 0.0, edge_band_m: float = 0.01,
+                      rim_band_m: float = 0.025, gap_tolerance_m: float = 0.01) -> set[str]:
+    """The surfaces of a true obstacle that the scan lit within some camera's view.
+
+    Names follow :mod:`triscan.tools.truth`: a raised object's ``"top"``, faces ``"+x"`` …
+    (cylinders ``"side"``, ``"side+x"`` … and ``"opposite sides"``), ``"top@+x"`` … (its top within ``edge_band_m`` of
+    that edge), ``"+x@top"`` … and ``"side@top"`` (a face within ``edge_band_m`` below the top
+    edge); a pit's ``"bottom"``, ``"wall+x"`` … and ``"rim+x"`` … (floor within
+    ``rim_band_m`` outside that edge, along it); a gateway's ``"floor"`` (floor whose distances to
+    the two footprints add up to at most the gap plus ``gap_tolerance_m``: between them) and
+    ``"<object>:<surface>"`` of its two objects.
+
+    Parameters
+    ----------
+    scan : FleetScan
+    obstacle : TrueObstacle
+    robots : list of str, optional
+        Count only these robots' views (None: all).
+    min_points : int
+        A surface counts as observed with at least this many lit points (columns).
+    min_amplitude_dn : float
+        Ignore lit points dimmer than this (expected peak above ambient, grey levels).
+    """
+    lit = scan.lit_points(robots)
+    keep = lit.amplitude_dn >= min_amplitude_dn
+    pts, nrm, label, surf = lit.points_map[keep], lit.normals_map[keep], lit.label[keep], lit.surface[keep]
+    objects = {o.name: o for o in scan.scene.objects}
+    if obstacle.kind == "gateway":
+        a, b = (objects[n] for n in obstacle.parts)
+        out: set[str] = set()
+        for o in (a, b):
+            m = label == o.name
+            out |= {f"{o.name}:{n}" for n in _object_names(o, pts[m], nrm[m], surf[m], edge_band_m, min_points)}
+        floor = label == FLOOR_LABEL
+        if floor.any():
+            xy = pts[floor, :2]
+            da, db = object_shape(a).signed_distance(xy), object_shape(b).signed_distance(xy)
+            between = (da > 0) & (db > 0) & (da + db <= obstacle.width_m + gap_tolerance_m)
+            if int(between.sum()) >= min_points:
+                out.add("floor")
+        return out
+    obj = objects[obstacle.parts[0] if obstacle.parts else obstacle.name]
+    m = label == obj.name
+    out = _object_names(obj, pts[m], nrm[m], surf[m], edge_band_m, min_points)
+    if obj.kind == "hole":
+        floor = label == FLOOR_LABEL
+        local = _rotate(obj.yaw_rad, pts[floor, :2] - [obj.x_m, obj.y_m])
+        for ax, col in (("x", 0), ("y", 1)):
+            h, other = obj.size_m[col] / 2, obj.size_m[1 - col] / 2
+            along = np.abs(local[:, 1 - col]) <= other
+            for sign, name in ((1.0, f"rim+{ax}"), (-1.0, f"rim-{ax}")):
+                v = sign * local[:, col]
+                if int((along & (v > h) & (v <= h + rim_band_m)).sum()) >= min_points:
+                    out.add(name)
+    return out
+
+
+def deciding_observed(scan: FleetScan, obstacle: TrueObstacle, **options: Any) -> bool:
+    """Whether every surface of one of the obstacle's deciding alternatives was observed.
+
+    ``options`` go to :func:`observed_surfaces`.
+    """
+    seen = observed_surfaces(scan, obstacle, **options)
+    return any(alt <= seen for alt in obstacle.deciding)
+
+
+# ----------------------------------------------------------------------------- the scan
+
+
+def scanner_origins_m(head: ScanHead, joint_rad: float, body: RobotBody) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The camera's optical centre and the laser's exit in base_link at ``joint_rad``, m.
+
+    The camera: the translation of the cam2base transform :func:`profile_arrays` uses. The laser:
+    ``geometry.laser_origin_cam`` projected onto the head's laser plane (a calibrated plane need
+    not pass through the nominal exit), mapped by the same cam2base.
+
+    Returns
+    -------
+    camera_origin_m, laser_origin_m : tuple of 3 floats
+    """
+    T = head.cam2base(joint_rad, body)
+    n, d = head.plane_cam.normal, head.plane_cam.offset_m
+    o = np.asarray(head.geometry.laser_origin_cam, dtype=np.float64)
+    o = o - (float(n @ o) - d) * n
+    laser = T[:3, :3] @ o + T[:3, 3]
+    return tuple(float(v) for v in T[:3, 3]), tuple(float(v) for v in laser)
+
+
+def _robot_seed(seed: int, k: int, what: int) -> int:
+    return int(np.random.SeedSequence([int(seed), int(k), int(what)]).generate_state(1, np.uint64)[0] >> 1)
+
+
+def scan_scene(
+    scene: Scene, seed: int = 0, sweep: SweepPlan = SweepPlan(), odometry_sigma_m: float = 0.004,
+    odometry_sigma_rad: float = math.radians(0.4), robots: list[str] | None = None, *,
+    stripe: StripeConfig = StripeConfig(), start_time_ns: int = DEFAULT_START_NS,
+) -> FleetScan:
+    """Sweep every robot's rear scanner (module docstring) and collect Profiles, SweepDones and light.
+
+    Parameters
+    ----------
+    scene : Scene
+    seed : int
+        Seeds the sensor noise (per robot) and the odometry errors: the same seed, scene and
+        plan give the same Profiles.
+    sweep : SweepPlan
+        The joint plan (default −30° … +30° in 1° steps: 61 pairs per robot).
+    odometry_sigma_m, odometry_sigma_rad : float
+        σ of the reported pose's error in x and y (m) and in yaw (rad), drawn once per robot.
+    robots : list of str, optional
+        The robots that scan (None: all). A robot without a rear scanner takes one shot with
+        its default scanner, as ``run_sweep`` does.
+    stripe : StripeConfig
+        The extractor's settings (the agent's default).
+    start_time_ns : int
+        Epoch of the simulated clock (capture times advance by the agent's pair timing).
+
+    Returns
+    -------
+    FleetScan
+    """
+    ids = [r.id for r in scene.robots] if robots is None else list(robots)
+    for rid in ids:
+        scene.robot(rid)  # KeyError naming the scene's robots
+    body = RobotBody()
+    joint = JointSettings()
+    world = World(scene, body)
+    classes = surface_classes(world)
+    normals = np.asarray(world.mesh.face_normals)
+    labels = np.asarray(world.labels)
+    has_origins = {"camera_origin_m", "laser_origin_m"} <= {f.name for f in dataclasses.fields(Profile)}
+    profiles: list[Profile] = []
+    sweeps: list[SweepDone] = []
+    true_poses, reported, errors, lit = {}, {}, {}, {}
+    total = sum(len(sweep.angles_rad(body)) if "rear" in scene.robot(r).scanners else 1 for r in ids)
+    t0 = last_log = time.perf_counter()
+    pairs = 0
+    for k, rid in enumerate(ids):
+        spec = scene.robot(rid)
+        scanner = "rear" if "rear" in spec.scanners else spec.scanner
+        geometry = spec.geometry(scanner)
+        head = make_heads((scanner,), {scanner: _NoCamera()}, {scanner: geometry}, None)[scanner]
+        renderer = Renderer(scene, rid, scanner, seed=_robot_seed(seed, k, 0), world=world, body=body)
+        # the odometry error, drawn once per robot as the simulated firmware does at power-on
+        err_rng = np.random.default_rng(_robot_seed(seed, k, 17))
+        ex, ey, eyaw = (s * float(err_rng.standard_normal()) for s in
+                        (odometry_sigma_m, odometry_sigma_m, odometry_sigma_rad))
+        true_pose = (spec.x_m, spec.y_m, spec.yaw_rad)
+        pose = (spec.x_m + ex, spec.y_m + ey, wrap_angle(spec.yaw_rad + eyaw))
+        cov = covariance6(tuple(np.diag([odometry_sigma_m**2, odometry_sigma_m**2, odometry_sigma_rad**2]).ravel()))
+        true_poses[rid], reported[rid], errors[rid] = true_pose, pose, (ex, ey, eyaw)
+        boot_id = _robot_seed(seed, k, 1)
+        angles = sweep.angles_rad(body) if scanner == "rear" else np.array([0.0])
+        t_ns = start_time_ns
+        start_ns, first_seq, n_points = t_ns, 0, 0
+        parts: list[LitSurfaces] = []
+        measured = 0.0
+        for seq, q in enumerate(angles):
+            q = float(q)
+            # the agent's timing: move and settle, then ON (one frame flushed) and OFF (one flushed)
+            move_s = abs(q - measured) / joint.speed_rad_s + sweep.settle_s if scanner == "rear" else 0.0
+            t_ns += round((move_s + 2 * FRAME_PERIOD_S) * 1e9)
+            capture_ns = t_ns
+            t_ns += round(2 * FRAME_PERIOD_S * 1e9)
+            pair = renderer.render_pair(q if scanner == "rear" else 0.0)
+            pairs += 1
+            # what the encoder reads (0.1 deg steps), as the agent records it
+            measured = (round(q / joint.encoder_rad) * joint.encoder_rad) if scanner == "rear" else 0.0
+            measured = float(np.clip(measured, body.joint_min_rad, body.joint_max_rad))
+            st = extract_stripe(pair.on, pair.off, stripe)
+            points, intensity, quality = profile_arrays(st, head, measured, body)
+            extra: dict[str, Any] = {}
+            if has_origins:  # origins: remove the check once Profile v2 lands
+                extra["camera_origin_m"], extra["laser_origin_m"] = scanner_origins_m(head, measured, body)
+            profiles.append(Profile(
+                robot_id=rid, boot_id=boot_id, seq=seq, sweep_id=1, capture_time_ns=capture_ns,
+                joint_rad=measured, scanner=scanner, points=points, intensity=intensity, quality=quality,
+                pose=Pose(x_m=pose[0], y_m=pose[1], yaw_rad=pose[2]), pose_covariance=cov,
+                calibration_id=head.calibration_id, **extra,
+            ))
+            n_points += len(points)
+            tr = pair.truth
+            v = np.flatnonzero(tr.valid & (tr.triangle >= 0))
+            tri = tr.triangle[v]
+            parts.append(LitSurfaces(tr.points_map[v].astype(np.float64), normals[tri], labels[tr.object_id[v]],
+                                     classes[tri], tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q)))
+            now = time.perf_counter()
+            if now - last_log >= PROGRESS_PERIOD_S:
+                log.info("fleet scan %s: robot %s (%d/%d), %d/%d pairs, %.1f pairs/s", scene.name, rid, k + 1,
+                         len(ids), pairs, total, pairs / (now - t0))
+                last_log = now
+        lit[rid] = LitSurfaces.concat(parts)
+        sweeps.append(SweepDone(
+            robot_id=rid, boot_id=boot_id, sweep_id=1, scanner=scanner, first_seq=first_seq,
+            last_seq=max(first_seq, len(angles) - 1), profiles=len(angles), points=n_points, frames_dropped=0,
+            start_time_ns=start_ns, duration_s=(t_ns - start_ns) * 1e-9,
+            joint_start_rad=profiles[-len(angles)].joint_rad, joint_end_rad=profiles[-1].joint_rad,
+        ))
+    elapsed = time.perf_counter() - t0
+    log.info("fleet scan %s: %d robots, %d pairs in %.1f s (%.1f pairs/s)", scene.name, len(ids), pairs, elapsed,
+             pairs / elapsed if elapsed > 0 else math.nan)
+    return FleetScan(scene, tuple(profiles), tuple(sweeps), true_poses, reported, errors, lit, pairs, elapsed)
