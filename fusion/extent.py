@@ -96,7 +96,8 @@ def tighten(lo: float, hi: float, tight_m: float, sigma_floor_m: float) -> Inter
 def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bound_u: NDArray[np.float64],
                 bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
                 chord_quantile: float = 0.75, bounded_fraction: float = 0.5,
-                overlap_m: float = 0.0, central_trim: float = 0.15) -> tuple[float, float]:
+                overlap_m: float = 0.0, central_trim: float = 0.15,
+                consistent_m: float = math.inf) -> tuple[float, float]:
     """How far the member points extend along ``u``: at least, and at most.
 
     At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
@@ -133,7 +134,11 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     at_most = math.inf
     if v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
-        at_most = float(np.quantile(chords, chord_quantile))
+        # a line that cuts an object's corner has a short chord; chords that agree over several
+        # rows come from lines crossing two parallel sides (each at least the width across them)
+        spread = float(np.quantile(chords, 0.9) - np.quantile(chords, 0.1)) if len(chords) > 1 else 0.0
+        if math.isinf(consistent_m) or (len(chords) >= 3 and spread <= consistent_m):
+            at_most = float(np.quantile(chords, chord_quantile))
     return max(0.0, seen_hi - seen_lo), max(at_most, seen_hi - seen_lo)
 
 

@@ -128,21 +128,26 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     near = np.concatenate([floorish, raised])
     near = near[np.all((g.ab[near] >= lo) & (g.ab[near] <= hi), axis=1)]
     bounds = g.ab[near]
-    # the crossing is across the narrower side: of the directions near the rectangle's axes, the one
-    # whose width is least at its unsafe end (every direction's upper bound bounds the pit's width)
-    best: tuple[float, Rect, int, list[Interval]] | None = None
+    # the width is the pit's least extent: at least the least extent of what was proven pit over all
+    # directions, at most the least upper bound any direction gives. The crossing runs along the
+    # direction of that least upper bound (the rectangle's short axis while none is bounded)
+    tried: list[tuple[Rect, int, list[Interval]]] = []
     for turn in np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG)):
         r = _turned(rect, float(turn))
         sizes = [_extent(r, g.centres(pure), g.ab[vox], bounds, axis, g.cell_m, s) for axis in (0, 1)]
-        cross = 0 if _narrow(sizes[0]) <= _narrow(sizes[1]) else 1
-        if best is None or _narrow(sizes[cross]) < best[0] - 1e-9:
-            best = (_narrow(sizes[cross]), r, cross, sizes)
-    assert best is not None
-    _, rect, cross, sizes = best
-    width, length = sizes[cross], sizes[1 - cross]
+        tried += [(r, axis, sizes) for axis in (0, 1)]
+    least_lo = min(sz[axis].lo for _, axis, sz in tried)
+    r0, cross, sizes = min(tried, key=lambda t: (_narrow(t[2][t[1]]), t[2][t[1]].lo))
+    rect = r0
+    best_w = sizes[cross]
+    if best_w.measured and best_w.lo <= least_lo + 1e-9:
+        width = best_w
+    else:
+        width = tighten(least_lo, best_w.hi, s.tight_m, s.voxel_m)
+    length = sizes[1 - cross]
     u = rect.u if cross == 0 else rect.v
     kind = "trench" if length.lo >= s.trench_aspect * width.hi else "hole"
-    depth = _depth(g, vox, s)
+    depth = _depth(g, vox, u, s)
     loc = rect.local(members)
     mid = (loc.min(axis=0) + loc.max(axis=0)) / 2
     centre = rect.centre + mid[0] * rect.u + mid[1] * rect.v
@@ -172,7 +177,7 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
     span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                              trim=0.01, chord_quantile=0.5)
+                              trim=0.01, chord_quantile=0.9, consistent_m=s.tight_m)
     # a proven cell may hold the pit in any part of it: its centre-to-centre span less a cell is
     # guaranteed. The floor bounds it: the pit is no wider than the chord between the floor voxels
     # nearest beyond it (plus the floor's noise); beyond a wall the nearest floor column starts up to
@@ -185,12 +190,18 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
     return iv
 
 
-def _depth(g: HeightGrid, vox: NDArray[np.int64], s: PitSettings) -> Interval:
+def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: PitSettings) -> Interval:
+    """The deepest point seen; measured only where the bottom was seen as a floor (its deepest hits
+    spread over two cells or more along both of the pit's axes: a wall's lowest hits are a line)."""
     if len(vox) == 0:  # proven by rays alone: deeper than the lowest ray went
         return Interval.bound(g.settings.pit_min_m)
     deepest = float(-np.percentile(g.h[vox], 2))
-    bottom = g.h[vox] <= -deepest + s.bottom_tol_m
-    cells = np.unique(g.ij[vox[bottom]], axis=0)
-    if len(cells) >= 4:
-        return Interval.measure(deepest, s.voxel_m)
+    # a bottom cell holds only hits near the deepest level (a wall's cell holds its whole height)
+    cij = g.ij[vox]
+    flat = g.hit_max[cij[:, 0], cij[:, 1]] <= -deepest + s.bottom_tol_m
+    bottom = g.ab[vox[flat & (g.h[vox] <= -deepest + s.bottom_tol_m)]]
+    if len(bottom) >= 4:
+        v = np.array([-u[1], u[0]])
+        if min(float(np.ptp(bottom @ u)), float(np.ptp(bottom @ v))) >= 2 * g.cell_m:
+            return Interval.measure(deepest, s.voxel_m)
     return Interval.bound(deepest)

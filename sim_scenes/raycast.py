@@ -84,12 +84,15 @@ def sweep_profiles(scene: Scene, settings: RaycastSettings | None = None, seed: 
 
 @dataclass
 class Lit:
-    """What the lasers lit in view: points (K, 3) m in ``map``, the world label index (K,) and the
-    surface normal (K, 3) of each, and the robot that measured it (K,)."""
+    """What the lasers lit in view, one entry per Profile: points (K, 3) m in ``map``, the world label
+    index (K,), the surface normal facing the ray (K, 3) and the world triangle (K,) of each; the joint
+    angle and the robot."""
 
     points: list[NDArray[np.float64]] = field(default_factory=list)
     label: list[NDArray[np.int64]] = field(default_factory=list)
     normal: list[NDArray[np.float64]] = field(default_factory=list)
+    triangle: list[NDArray[np.int64]] = field(default_factory=list)
+    joint_rad: list[float] = field(default_factory=list)
     robot: list[str] = field(default_factory=list)
     labels: list[str] = field(default_factory=list)
 
@@ -143,6 +146,8 @@ def robot_sweep(world: World, spec: RobotSpec, s: RaycastSettings, rng: np.rando
             lit.points.append(p[seen].copy())
             lit.label.append(hits.object_id[ok][seen].astype(np.int64))
             lit.normal.append(normal[seen].astype(np.float64))
+            lit.triangle.append(hits.triangle[ok][seen].astype(np.int64))
+            lit.joint_rad.append(joint)
             lit.robot.append(spec.id)
         p, v = p[seen], view[seen] / dist[seen, None]
         p = p + v * rng.normal(0.0, s.noise_m, (len(p), 1))

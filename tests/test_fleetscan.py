@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from triscan.agent.kinematics import RobotBody, base2map, cam2base
-from triscan.agent.node import make_heads
+from triscan.agent.kinematics import RobotBody, base2map
+from triscan.agent.node import make_heads, ray_origins
 from triscan.agent.optics import ScannerGeometry
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, SweepDone, decode, encode
@@ -25,7 +25,6 @@ from triscan.tools.fleetscan import (
     deciding_observed,
     observed_surfaces,
     scan_scene,
-    scanner_origins_m,
     surface_classes,
 )
 from triscan.tools.truth import cloud_distance_m, expected_obstacles
@@ -121,34 +120,22 @@ def test_points_lie_on_the_true_surfaces(generated: FleetScan) -> None:
     assert np.percentile(cloud_distance_m(generated.scene, lit.points_map), 99) < 1e-4
 
 
-def test_scanner_origins() -> None:
-    body = RobotBody()
-    g = ScannerGeometry.default("rear")
-    head = make_heads(("rear",), {"rear": fleetscan._NoCamera()}, {"rear": g}, None)["rear"]
-    cam, laser = scanner_origins_m(head, 0.0, body)
-    assert cam == pytest.approx((-0.05, 0.0, 0.03)) and laser == pytest.approx((-0.05, 0.0, 0.07))
-    q = math.radians(20.0)
-    cam, laser = scanner_origins_m(head, q, body)
-    T = cam2base(g, q, body)
-    assert cam == pytest.approx(tuple(T[:3, 3]))
-    assert laser == pytest.approx(tuple(T[:3, :3] @ g.laser_origin_cam + T[:3, 3]))
-    plane = head.plane_cam.transformed(T)
-    assert abs(float(plane.normal @ np.array(laser)) - plane.offset_m) < 1e-12
-
-
-def test_origins_go_into_profiles_that_have_the_fields(monkeypatch: pytest.MonkeyPatch, generated: FleetScan) -> None:
-    @dataclasses.dataclass(frozen=True, slots=True, eq=False)
-    class ProfileV2(Profile):
-        camera_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        laser_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    monkeypatch.setattr(fleetscan, "Profile", ProfileV2)
+def test_profiles_carry_the_agents_ray_origins(generated: FleetScan) -> None:
     scan = scan_scene(generated.scene, sweep=SweepPlan.parse("12:12:0"), robots=["r1"])
     (p,) = scan.profiles
     head = make_heads(("rear",), {"rear": fleetscan._NoCamera()}, {"rear": ScannerGeometry.default("rear")},
                       None)["rear"]
-    assert (p.camera_origin_m, p.laser_origin_m) == scanner_origins_m(head, p.joint_rad, RobotBody())
-    assert p.camera_origin_m != (0.0, 0.0, 0.0)
+    assert (p.camera_origin_m, p.laser_origin_m) == ray_origins(head, p.joint_rad, RobotBody())
+    assert p.camera_origin_m[2] == pytest.approx(0.03, abs=0.02)
+
+
+def test_the_raycast_scan_reports_what_it_lit(generated: FleetScan) -> None:
+    fast = fleetscan.raycast_scene(generated.scene, seed=3)
+    assert {p.robot_id for p in fast.profiles} == {p.robot_id for p in generated.profiles}
+    assert [m.robot_id for m in fast.messages if isinstance(m, SweepDone)] == [r.id for r in generated.scene.robots]
+    lit = fast.lit_points()
+    assert len(lit) > 100 and set(lit.label) <= set(World(generated.scene).labels)
+    assert np.percentile(cloud_distance_m(generated.scene, lit.points_map), 99) < 1e-4
 
 
 def test_surface_classes_of_the_world(handmade: FleetScan) -> None:

@@ -13,8 +13,11 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
 
 - an entry **covers** a true object of its family (raised, pit) when its rectangle reaches within
   10 mm of the object's footprint; a gateway entry covers a true gateway when its centre lies within
-  40 mm of the gap's middle. ``recall`` is the fraction of the objects some robot's laser lit
-  (within its camera's view) that an entry covers; ``spurious`` counts entries that cover nothing;
+  40 mm of the gap's middle. An object is **lit** when some robot's laser lit at least 3 points of
+  it in its camera's view where it differs from the floor (a pit's walls or bottom more than 4 mm
+  down, a raised object more than 5 mm up: a pit's wall lit only at its top millimetres looks like
+  floor to any scanner); a gateway when both sides are. ``recall`` is the fraction of the lit
+  objects an entry covers; ``spurious`` counts entries that cover nothing;
 - ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
   cover, or say ``drive``/``pass`` where the truth does not — plus lit objects no entry covers;
 - ``false_free_cells``: cells the floor occupancy grid calls free that lie entirely inside a raised
@@ -174,6 +177,8 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
                 if d.get("known") == "measured":
                     sc.dims_measured += 1
                     errs.append(abs(float(d["value_mm"]) - true_mm))
+                    if abs(float(d["value_mm"]) - true_mm) > 10:
+                        log.debug("seed %d %s %s: measured %s, true %.1f mm", seed, t.name, name, d, true_mm)
     if grid is not None:
         origin = grid.map_xy(grid.origin[None, :])[0]
         filled = filled_cells(scene, (float(origin[0]), float(origin[1])), grid.shape, grid.cell_m)
@@ -198,6 +203,30 @@ def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], A
     return f.obstacles(), f.grid()
 
 
+#: lit points on an object, away from the floor's level, that make it lit for recall and false safe
+LIT_POINTS = 3
+#: how far from the floor's level a lit point must be to show an object (m): below for pits, above else
+LIT_BELOW_M, LIT_ABOVE_M = 0.004, 0.005
+
+
+def lit_object(result: Any, t: Any) -> bool:
+    """Whether some robot's laser lit true obstacle ``t`` in its camera's view, where it differs from floor.
+
+    A pit counts when at least :data:`LIT_POINTS` lit points lie on its walls or bottom more than
+    4 mm below the floor, a raised object when they lie on it more than 5 mm above (the thresholds
+    at which the map tells either from the floor); a gateway when both its sides do.
+    """
+    lit = result.lit_points()
+    z = lit.points_map[:, 2]
+    for part in t.parts:
+        on = lit.label == part
+        kind = next(o.kind for o in result.scene.objects if o.name == part)
+        away = (z < -LIT_BELOW_M) if kind == "hole" else (z > LIT_ABOVE_M)
+        if int((on & away).sum()) < LIT_POINTS:
+            return False
+    return True
+
+
 def scan(scene: Any, seed: int, scanner: str) -> tuple[list[Any], Any, Any]:
     """The fleet's messages, and ``observed(t)``/``deciding(t)`` from what the lasers lit."""
     from triscan.tools import fleetscan
@@ -206,8 +235,7 @@ def scan(scene: Any, seed: int, scanner: str) -> tuple[list[Any], Any, Any]:
         result = fleetscan.raycast_scene(scene, seed=seed)
     else:
         result = fleetscan.scan_scene(scene, seed=seed)
-    return (result.messages, lambda t: bool(fleetscan.observed_surfaces(result, t)),
-            lambda t: fleetscan.deciding_observed(result, t))
+    return (result.messages, lambda t: lit_object(result, t), lambda t: fleetscan.deciding_observed(result, t))
 
 
 def summary(scores: list[SceneScore]) -> dict[str, Any]:

@@ -39,7 +39,7 @@ import numpy as np
 
 from triscan.agent.camera import CameraError, Frame
 from triscan.agent.kinematics import RobotBody
-from triscan.agent.node import ScanHead, covariance6, make_heads, profile_arrays, wrap_angle
+from triscan.agent.node import covariance6, make_heads, profile_arrays, ray_origins, wrap_angle
 from triscan.agent.stripe import StripeConfig, extract_stripe
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, SweepDone
@@ -133,6 +133,15 @@ class FleetScan:
     @property
     def pairs_per_s(self) -> float:
         return self.pairs / self.elapsed_s if self.elapsed_s > 0 else math.nan
+
+    @property
+    def messages(self) -> list[Profile | SweepDone]:
+        """Every robot's Profiles followed by its SweepDone, robot by robot (as the robots publish them)."""
+        out: list[Profile | SweepDone] = []
+        for done in self.sweeps:
+            out += [p for p in self.profiles if p.robot_id == done.robot_id]
+            out.append(done)
+        return out
 
     def lit_points(self, robots: list[str] | None = None) -> LitSurfaces:
         """The lit points of ``robots`` (None: all) as one :class:`LitSurfaces`."""
@@ -301,25 +310,6 @@ def deciding_observed(scan: FleetScan, obstacle: TrueObstacle, **options: Any) -
 # ----------------------------------------------------------------------------- the scan
 
 
-def scanner_origins_m(head: ScanHead, joint_rad: float, body: RobotBody) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """The camera's optical centre and the laser's exit in base_link at ``joint_rad``, m.
-
-    The camera: the translation of the cam2base transform :func:`profile_arrays` uses. The laser:
-    ``geometry.laser_origin_cam`` projected onto the head's laser plane (a calibrated plane need
-    not pass through the nominal exit), mapped by the same cam2base.
-
-    Returns
-    -------
-    camera_origin_m, laser_origin_m : tuple of 3 floats
-    """
-    T = head.cam2base(joint_rad, body)
-    n, d = head.plane_cam.normal, head.plane_cam.offset_m
-    o = np.asarray(head.geometry.laser_origin_cam, dtype=np.float64)
-    o = o - (float(n @ o) - d) * n
-    laser = T[:3, :3] @ o + T[:3, 3]
-    return tuple(float(v) for v in T[:3, 3]), tuple(float(v) for v in laser)
-
-
 def _robot_seed(seed: int, k: int, what: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(k), int(what)]).generate_state(1, np.uint64)[0] >> 1)
 
@@ -362,7 +352,6 @@ def scan_scene(
     classes = surface_classes(world)
     normals = np.asarray(world.mesh.face_normals)
     labels = np.asarray(world.labels)
-    has_origins = {"camera_origin_m", "laser_origin_m"} <= {f.name for f in dataclasses.fields(Profile)}
     profiles: list[Profile] = []
     sweeps: list[SweepDone] = []
     true_poses, reported, errors, lit = {}, {}, {}, {}
@@ -402,15 +391,14 @@ def scan_scene(
             measured = (round(q / joint.encoder_rad) * joint.encoder_rad) if scanner == "rear" else 0.0
             measured = float(np.clip(measured, body.joint_min_rad, body.joint_max_rad))
             st = extract_stripe(pair.on, pair.off, stripe)
-            points, intensity, quality = profile_arrays(st, head, measured, body)
-            extra: dict[str, Any] = {}
-            if has_origins:  # origins: remove the check once Profile v2 lands
-                extra["camera_origin_m"], extra["laser_origin_m"] = scanner_origins_m(head, measured, body)
+            c2b = head.cam2base(measured, body)
+            points, intensity, quality = profile_arrays(st, head, measured, body, c2b)
+            camera_origin, laser_origin = ray_origins(head, measured, body, c2b)
             profiles.append(Profile(
                 robot_id=rid, boot_id=boot_id, seq=seq, sweep_id=1, capture_time_ns=capture_ns,
                 joint_rad=measured, scanner=scanner, points=points, intensity=intensity, quality=quality,
                 pose=Pose(x_m=pose[0], y_m=pose[1], yaw_rad=pose[2]), pose_covariance=cov,
-                calibration_id=head.calibration_id, **extra,
+                calibration_id=head.calibration_id, camera_origin_m=camera_origin, laser_origin_m=laser_origin,
             ))
             n_points += len(points)
             tr = pair.truth
@@ -434,3 +422,35 @@ def scan_scene(
     log.info("fleet scan %s: %d robots, %d pairs in %.1f s (%.1f pairs/s)", scene.name, len(ids), pairs, elapsed,
              pairs / elapsed if elapsed > 0 else math.nan)
     return FleetScan(scene, tuple(profiles), tuple(sweeps), true_poses, reported, errors, lit, pairs, elapsed)
+
+
+def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
+                  odometry_sigma_rad: float = math.radians(0.4), settings: Any = None) -> FleetScan:
+    """The same as :func:`scan_scene` with the ideal ray-cast scanner (:mod:`triscan.sim_scenes.raycast`)
+    instead of the renderer and the stripe extractor: ten times faster, for benchmarks and tests over
+    many arenas. What its lasers lit in view is collected as :func:`scan_scene` collects it.
+    """
+    from triscan.sim_scenes.raycast import Lit, RaycastSettings, sweep_profiles
+
+    s = settings or RaycastSettings(odometry_sigma_m=odometry_sigma_m, odometry_sigma_rad=odometry_sigma_rad)
+    world = World(scene, RobotBody())
+    classes = surface_classes(world)
+    normals = np.asarray(world.mesh.face_normals)
+    labels = np.asarray(world.labels)
+    lit = Lit()
+    t0 = time.perf_counter()
+    msgs = sweep_profiles(scene, s, seed=seed, lit=lit)
+    elapsed = time.perf_counter() - t0
+    profiles = tuple(m for m in msgs if isinstance(m, Profile))
+    sweeps = tuple(m for m in msgs if isinstance(m, SweepDone))
+    by_robot: dict[str, list[LitSurfaces]] = {}
+    for rid, pts, tri, joint in zip(lit.robot, lit.points, lit.triangle, lit.joint_rad, strict=True):
+        by_robot.setdefault(rid, []).append(LitSurfaces(
+            pts, normals[tri], labels[world.object_index[tri]], classes[tri], np.full(len(pts), 100.0),
+            np.full(len(pts), joint)))
+    true_poses = {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in scene.robots}
+    reported = {p.robot_id: (p.pose.x_m, p.pose.y_m, p.pose.yaw_rad) for p in profiles}
+    errors = {rid: tuple(float(a - b) for a, b in zip(reported[rid], true_poses[rid], strict=True))
+              for rid in reported}
+    return FleetScan(scene, profiles, sweeps, true_poses, reported, errors,  # type: ignore[arg-type]
+                     {rid: LitSurfaces.concat(parts) for rid, parts in by_robot.items()}, len(profiles), elapsed)
