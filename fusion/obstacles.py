@@ -156,13 +156,14 @@ class ObstacleSettings:
 
     @property
     def raised(self) -> RaisedSettings:
-        return RaisedSettings(self.min_voxels, self.merge_gap_m, self.fragment_gap_m, self.flat_tol_m,
-                              self.bracket_m, self.tight_m, self.reach_m, self.step_min_side_m, self.wall_aspect,
-                              self.voxel_m)
+        return RaisedSettings(min_voxels=self.min_voxels, merge_gap_m=self.merge_gap_m,
+                              fragment_gap_m=self.fragment_gap_m, flat_tol_m=self.flat_tol_m, bracket_m=self.bracket_m,
+                              tight_m=self.tight_m, reach_m=self.reach_m, step_min_side_m=self.step_min_side_m,
+                              wall_aspect=self.wall_aspect, voxel_m=self.voxel_m)
 
     @property
     def pit(self) -> PitSettings:
-        return PitSettings(3, self.pit_join_m, self.tight_m, self.reach_m, self.trench_aspect, 0.005, self.voxel_m)
+        return PitSettings(1, self.pit_join_m, self.tight_m, self.reach_m, self.trench_aspect, 0.005, self.voxel_m)
 
     @property
     def gateway(self) -> GatewaySettings:

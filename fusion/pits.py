@@ -61,7 +61,7 @@ class PitSettings:
         Voxels within this of the floor plane can be floor that bounds a pit.
     """
 
-    min_cells: int = 3
+    min_cells: int = 1
     join_m: float = 0.04
     tight_m: float = 0.025
     reach_m: float = 0.5
@@ -100,12 +100,13 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     below = np.flatnonzero(g.h < -g.settings.pit_min_m)
     # floor hits bound a pit. The top of a wall reaches the floor's band too, but it is the wall: it
     # lies inside the pit's span whichever side it is measured from. A voxel on the floor plane itself
-    # (a wall's top voxel sits lower: its points run down the wall), with no hits below the floor in
-    # its own voxel column, is floor
+    # (a wall's top voxel sits lower: its points run down the wall) is floor when nothing was hit
+    # below the floor in its voxel column, or when it lies on the plane within the noise (a wall's points
+    # pull its top voxel lower)
     floorish = np.flatnonzero(np.abs(g.h) <= s.floor_band_m)
     floorish = floorish[g.n_raised[g.ij[floorish, 0], g.ij[floorish, 1]] == 0]
     column = pack_cells(np.floor(g.ab / s.voxel_m).astype(np.int64))
-    floorish = floorish[~np.isin(column[floorish], column[below])]
+    floorish = floorish[(g.h[floorish] >= -_NOISE_M / 2) | ~np.isin(column[floorish], column[below])]
     raised = np.flatnonzero(g.h > g.settings.raised_min_m)
     out = []
     for k in range(1, int(final.max()) + 1):
@@ -177,12 +178,11 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
     span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                              trim=0.01, chord_quantile=0.9, consistent_m=s.tight_m)
-    # a proven cell may hold the pit in any part of it: its centre-to-centre span less a cell is
-    # guaranteed. The floor bounds it: the pit is no wider than the chord between the floor voxels
-    # nearest beyond it (plus the floor's noise); beyond a wall the nearest floor column starts up to
-    # a voxel past the rim, and its centroid half a voxel further
-    seen = max(0.0, span - cell_m / 2)
+                              trim=0.01, chord_quantile=0.5, consistent_m=s.tight_m, overlap_m=cell_m / 2)
+    # a proven cell may hold the pit in any part of it: the span of their centres less a cell (half a
+    # cell at each end) is guaranteed. The floor bounds it: the pit is no wider than the chord
+    # between the floor voxels nearest beyond it (plus the floor's noise)
+    seen = max(0.0, span - cell_m)
     upper = chord + _NOISE_M
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
     if iv.measured:  # between the chord and a voxel and a half less

@@ -49,6 +49,9 @@ class RaisedSettings:
         Parts closer than this with nothing proven between them are one object seen from two sides.
     flat_tol_m : float
         Height tolerance of a top.
+    flat_fraction : float
+        A top is flat when at least this fraction of the region's cells reach within ``flat_tol_m``
+        of it; a sloped one (a ramp) is climbed along whichever side, so only its shorter is sure.
     bracket_m : float
         A ray passing at most this far above a top cell's highest hit brackets the top there.
     tight_m : float
@@ -67,6 +70,7 @@ class RaisedSettings:
     merge_gap_m: float = 0.015
     fragment_gap_m: float = 0.06
     flat_tol_m: float = 0.010
+    flat_fraction: float = 0.5
     bracket_m: float = 0.015
     tight_m: float = 0.025
     reach_m: float = 0.5
@@ -148,13 +152,17 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     short_lo, short_hi = min(width.lo, length.lo), min(width.hi, length.hi)
     long_hi = max(width.hi, length.hi)
     long_lo = max(width.lo, length.lo)
-    if short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
+    cmax = g.hit_max[cells[:, 0], cells[:, 1]]
+    flat = float(np.mean(cmax >= top - s.flat_tol_m)) >= s.flat_fraction
+    if not flat:  # a sloped top (a ramp) may rise along either side: the shorter is all it surely has
+        top_depth = Interval.bound(short_lo, short_hi)
+    elif short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
         top_depth = length if length.lo >= width.lo else width
     elif short_hi < s.step_min_side_m:  # proven narrow: crossed over its shorter side
         top_depth = width if width.hi <= length.hi else length
     else:
         top_depth = Interval.bound(short_lo, long_hi)
-    if short_lo >= s.step_min_side_m:
+    if short_lo >= s.step_min_side_m and flat:
         kind = "step"
     elif long_lo >= s.step_min_side_m and long_lo >= s.wall_aspect * short_hi:
         kind = "wall"
@@ -184,8 +192,8 @@ def _height(g: HeightGrid, cells: NDArray[np.int64], top: float, s: RaisedSettin
     if bracketed.sum() >= max(2, 0.2 * at_top.sum()):
         half = float(np.median(np.maximum(gap[bracketed], 0.0))) / 2
         return Interval.measure(top + half, max(half, s.voxel_m / 2))
-    ceiling = pmin[at_top][over]
-    return Interval.bound(top, float(ceiling.min()) if len(ceiling) else math.inf)
+    # a ray over one cell bounds that cell only: the top may rise where no ray passed
+    return Interval.bound(top)
 
 
 def _extent(rect: Rect, member_ab: NDArray[np.float64], bound_ab: NDArray[np.float64], axis: int,
