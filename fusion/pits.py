@@ -178,15 +178,17 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
     span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                              trim=0.01, chord_quantile=0.5, consistent_m=s.tight_m, overlap_m=cell_m / 2)
+                              trim=0.01, chord_quantile=0.5, consistent_m=s.tight_m, overlap_m=cell_m / 2,
+                              bounded_fraction=0.0)
     # a proven cell may hold the pit in any part of it: the span of their centres less a cell (half a
     # cell at each end) is guaranteed. The floor bounds it: the pit is no wider than the chord
-    # between the floor voxels nearest beyond it (plus the floor's noise)
+    # between the floor voxels nearest beyond it, plus a voxel: a rim's floor voxel may sit a little
+    # inside the rim (where the laser line crosses a rim its centre is pulled over the edge)
     seen = max(0.0, span - cell_m)
-    upper = chord + _NOISE_M
+    upper = chord + s.voxel_m
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
-    if iv.measured:  # between the chord and a voxel and a half less
-        return Interval.measure(max(seen, chord - 0.75 * s.voxel_m), 0.75 * s.voxel_m + _NOISE_M)
+    if iv.measured:
+        return Interval.measure(max(seen, chord + s.voxel_m / 4), 0.75 * s.voxel_m)
     return iv
 
 

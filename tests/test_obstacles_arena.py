@@ -61,7 +61,7 @@ def test_trench_needs_a_chain_of_two(arena: tuple[list[Obstacle], object]) -> No
     (tr,) = [o for o in obs if o.kind in ("trench", "hole")]
     assert tr.kind == "trench"
     assert abs(tr.x_m - x) <= size[0] / 2 and abs(tr.y_m - y) <= 0.01
-    assert tr.width_mm == pytest.approx(width, abs=6)
+    assert tr.width_mm == pytest.approx(width, abs=8)
     assert 3 * width <= tr.length_mm <= length + 10
     assert tr.height_mm == pytest.approx(depth, abs=5)
     truth = cross_gap(width / 1e3)

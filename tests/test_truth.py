@@ -19,7 +19,6 @@ from triscan.tools.truth import (
     filled_cells,
     format_comparison,
     object_shape,
-    reported_verdict,
     shape_gap,
 )
 
@@ -214,11 +213,6 @@ def test_filled_cells_against_brute_force_sampling() -> None:
 
 
 def test_verdicts_of_fused_obstacles_and_the_comparison_table(tmp_path: Path) -> None:
-    assert reported_verdict("step", 3) == "climb" and reported_verdict("obstacle", 1) == "drive"
-    assert reported_verdict("trench", 2) == "bridge" and reported_verdict("hole", None) == "impassable"
-    assert reported_verdict("gateway", 1) == "pass" and reported_verdict("gateway", None) == "impassable"
-    with pytest.raises(ValueError, match="kind"):
-        reported_verdict("ramp", 1)
     import open3d as o3d
 
     scene = scene_of(box("p", 0.30, 0.40, 0.05), box("h", 0.06, 0.30, 0.04, x=0.5, kind="hole"))
@@ -229,7 +223,7 @@ def test_verdicts_of_fused_obstacles_and_the_comparison_table(tmp_path: Path) ->
         {"id": 1, "kind": "step", "x_m": 0.01, "y_m": 0.0, "height_mm": 51.0, "width_mm": 298.0, "robots_needed": 3},
         {"id": 2, "kind": "trench", "x_m": 0.5, "y_m": 0.02, "height_mm": 38.0, "width_mm": 58.0, "robots_needed": 2},
         {"id": 3, "kind": "obstacle", "x_m": 2.0, "y_m": 2.0, "height_mm": 20.0, "width_mm": 50.0,
-         "robots_needed": None},
+         "robots_needed": None, "feasible": None, "verdict": "unknown"},
     ]
     comp = compare_to_truth(scene, tmp_path / "fused.ply", fused)
     assert isinstance(comp, Comparison) and comp.cloud_points == 3 and comp.spurious == [3] and not comp.missed

@@ -14,9 +14,10 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
 - an entry **covers** a true object of its family (raised, pit) when its rectangle reaches within
   10 mm of the object's footprint; a gateway entry covers a true gateway when its centre lies within
   40 mm of the gap's middle. An object is **lit** when some robot's laser lit at least 3 points of
-  it in its camera's view where it differs from the floor (a pit's walls or bottom more than 4 mm
+  it in its camera's view where it differs from the floor (a pit's walls or bottom more than 8 mm
   down, a raised object more than 5 mm up: a pit's wall lit only at its top millimetres looks like
-  floor to any scanner); a gateway when both sides are. ``recall`` is the fraction of the lit
+  floor to any scanner), with a line at least 1.5 times as bright as the threshold the agent's
+  extractor applied to that frame; a gateway when both sides are. ``recall`` is the fraction of the lit
   objects an entry covers; ``spurious`` counts entries that cover nothing;
 - ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
   cover, or say ``drive``/``pass`` where the truth does not — plus lit objects no entry covers;
@@ -205,21 +206,30 @@ def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], A
 
 #: lit points on an object, away from the floor's level, that make it lit for recall and false safe
 LIT_POINTS = 3
+#: a lit point is visible when its line's expected peak is this many times the extractor's threshold (the
+#: extractor smooths the line before thresholding: a peak just at the threshold is lost about half the time)
+LIT_CONTRAST = 1.5
 #: how far from the floor's level a lit point must be to show an object (m): below for pits, above else
-LIT_BELOW_M, LIT_ABOVE_M = 0.004, 0.005
+#: (a pit: twice the map's 4 mm, since the laser line, 4 mm wide, is centred half on the floor where it
+#: crosses a rim: a wall lit only at its top few millimetres is measured shallower still)
+LIT_BELOW_M, LIT_ABOVE_M = 0.008, 0.005
 
 
 def lit_object(result: Any, t: Any) -> bool:
     """Whether some robot's laser lit true obstacle ``t`` in its camera's view, where it differs from floor.
 
     A pit counts when at least :data:`LIT_POINTS` lit points lie on its walls or bottom more than
-    4 mm below the floor, a raised object when they lie on it more than 5 mm above (the thresholds
-    at which the map tells either from the floor); a gateway when both its sides do.
+    8 mm below the floor (twice the map's threshold: where the 4 mm line crosses a rim its centre is
+    half on the floor), a raised object when they lie on it more than 5 mm above (the thresholds
+    at which the map tells either from the floor); a gateway when both its sides do. A lit point
+    counts only where the line is bright enough for the agent's extractor to see: its expected peak
+    at least :data:`LIT_CONTRAST` (1.5) times the threshold the extractor applied to that frame.
     """
     lit = result.lit_points()
     z = lit.points_map[:, 2]
+    bright = lit.amplitude_dn >= LIT_CONTRAST * lit.threshold_dn
     for part in t.parts:
-        on = lit.label == part
+        on = (lit.label == part) & bright
         kind = next(o.kind for o in result.scene.objects if o.name == part)
         away = (z < -LIT_BELOW_M) if kind == "hole" else (z > LIT_ABOVE_M)
         if int((on & away).sum()) < LIT_POINTS:

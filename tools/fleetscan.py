@@ -76,6 +76,9 @@ class LitSurfaces:
         Expected peak of the line above ambient, grey levels (before noise and clipping).
     joint_rad : ndarray, shape (K,)
         The joint angle of the frame, rad.
+    threshold_dn : ndarray, shape (K,)
+        The peak threshold the agent's stripe extractor applied to that frame, grey levels: a line
+        dimmer than it cannot have been seen (0 for the ray-cast scanner, which sees every lit point).
     """
 
     points_map: np.ndarray
@@ -84,6 +87,7 @@ class LitSurfaces:
     surface: np.ndarray
     amplitude_dn: np.ndarray
     joint_rad: np.ndarray
+    threshold_dn: np.ndarray
 
     def __len__(self) -> int:
         return len(self.points_map)
@@ -93,7 +97,8 @@ class LitSurfaces:
         """All of ``parts`` as one."""
         if not parts:
             e = np.zeros((0, 3))
-            return cls(e, e.copy(), np.zeros(0, dtype=str), np.zeros(0, dtype=str), np.zeros(0), np.zeros(0))
+            return cls(e, e.copy(), np.zeros(0, dtype=str), np.zeros(0, dtype=str), np.zeros(0), np.zeros(0),
+                       np.zeros(0))
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
 
 
@@ -405,7 +410,8 @@ def scan_scene(
             v = np.flatnonzero(tr.valid & (tr.triangle >= 0))
             tri = tr.triangle[v]
             parts.append(LitSurfaces(tr.points_map[v].astype(np.float64), normals[tri], labels[tr.object_id[v]],
-                                     classes[tri], tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q)))
+                                     classes[tri], tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q),
+                                     np.full(len(v), float(st.threshold))))
             now = time.perf_counter()
             if now - last_log >= PROGRESS_PERIOD_S:
                 log.info("fleet scan %s: robot %s (%d/%d), %d/%d pairs, %.1f pairs/s", scene.name, rid, k + 1,
@@ -447,7 +453,7 @@ def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
     for rid, pts, tri, joint in zip(lit.robot, lit.points, lit.triangle, lit.joint_rad, strict=True):
         by_robot.setdefault(rid, []).append(LitSurfaces(
             pts, normals[tri], labels[world.object_index[tri]], classes[tri], np.full(len(pts), 100.0),
-            np.full(len(pts), joint)))
+            np.full(len(pts), joint), np.zeros(len(pts))))
     true_poses = {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in scene.robots}
     reported = {p.robot_id: (p.pose.x_m, p.pose.y_m, p.pose.yaw_rad) for p in profiles}
     errors = {rid: tuple(float(a - b) for a, b in zip(reported[rid], true_poses[rid], strict=True))

@@ -77,6 +77,7 @@ import numpy as np
 
 from triscan.fusion.crossing import CrossingResult, CrossingSettings, cross_gap, cross_step, pass_gateway
 from triscan.fusion.obstacles import ObstacleSettings
+from triscan.protocol.messages import v1_verdict
 
 log = logging.getLogger(__name__)
 
@@ -343,20 +344,6 @@ def gateway_verdict(result: CrossingResult) -> str:
     return "impassable" if result.robots_needed is None else "pass"
 
 
-def reported_verdict(kind: str, robots_needed: int | None) -> str:
-    """The verdict of a fused obstacle (``obstacles.json``: its ``kind`` and ``robots_needed``)."""
-    family = FAMILY.get(kind)
-    if family is None:
-        raise ValueError(f"kind: expected one of {sorted(FAMILY)}, got {kind!r}")
-    if robots_needed is None:
-        return "impassable"
-    if family == "gateway":
-        return "pass"
-    if robots_needed == 1:
-        return "drive"
-    return "climb" if family == "raised" else "bridge"
-
-
 def _raised_deciding(o: Any, h: float, axis: str, cs: CrossingSettings) -> tuple[frozenset[str], ...]:
     """Alternatives for a raised object: the height, and where the depth decides, both its ends."""
     no_depth = cross_step(h, None, cs)
@@ -607,7 +594,8 @@ def compare_to_truth(scene: Any, ply_path: Path, obstacles: list[dict[str, Any]]
             "height_error_mm": None if t.kind == "gateway" else o["height_mm"] - t.height_m * 1e3,
             "width_error_mm": o["width_mm"] - t.width_m * 1e3,
             "robots_needed": o["robots_needed"], "true_robots_needed": t.robots_needed,
-            "verdict": reported_verdict(o["kind"], o["robots_needed"]), "true_verdict": t.verdict,
+            "verdict": o.get("verdict") or v1_verdict(o["kind"], o["robots_needed"], o.get("feasible")),
+            "true_verdict": t.verdict,
         })
     comp.spurious = [o["id"] for o in obstacles if o["id"] not in used]
     return comp
