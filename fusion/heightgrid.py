@@ -184,14 +184,18 @@ class HeightGrid:
         """(nx, ny) ROS occupancy values: 0 free (floor seen), 100 occupied (raised or pit), -1 unknown.
 
         ``CLEAR`` cells (nothing stands there, floor unseen) are unknown: a robot cannot drive on them.
-        Floor cells next to an occupied one (8-neighbours) are unknown too: where something stands or
-        the floor ends, a few millimetres of registration error put floor hits into the neighbouring
-        cell, and the boundary is not known to better than a cell.
+        Floor cells next to an occupied one (8-neighbours), and those at the end of a run of floor
+        (fewer than two floor cells among their four neighbours: where a laser line on the floor ends,
+        at an edge nobody proved), are unknown too: a few millimetres of registration error put floor
+        hits across an edge into the neighbouring cell, and an edge is not known to better than a cell.
         """
         occupied = (self.state == CellState.RAISED) | (self.state == CellState.PIT)
         near = cv2.dilate(occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        floor = (self.state == CellState.FLOOR).astype(np.uint8)
+        cross = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
+        support = cv2.filter2D(floor, cv2.CV_16S, cross, borderType=cv2.BORDER_CONSTANT)
         occ = np.full(self.shape, -1, dtype=np.int8)
-        occ[(self.state == CellState.FLOOR) & ~near] = 0
+        occ[(floor > 0) & (support >= 2) & ~near] = 0
         occ[occupied] = 100
         return occ
 

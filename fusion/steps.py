@@ -24,7 +24,6 @@ Kinds are descriptive: ``step`` when proven wide, ``wall`` when proven long and 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
