@@ -1,0 +1,51 @@
+"""Generated arenas fused the service's way, scored against their truth (a few fixed seeds).
+
+Each arena of ``triscan-sim generate`` is swept by its fleet with the ideal ray-cast scanner
+(``triscan.tools.fleetscan.raycast_scene``: 4 mm / 0.4° odometry errors), fused in process through
+the wire, and scored as ``triscan-bench obstacles`` scores it: no decided verdict may need fewer
+robots than the truth or say drive/pass wrongly, every lit object is covered, and every decided
+verdict equals the truth's.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from triscan.tools.arena_gen import generate_scene
+from triscan.tools.bench_obstacles import fuse_messages, scan, score_scene, summary
+
+SEEDS = (1, 2, 3, 4, 5, 6)
+
+
+@pytest.fixture(scope="module")
+def scores() -> list:
+    out = []
+    for seed in SEEDS:
+        scene = generate_scene(seed)
+        messages, observed, deciding = scan(scene, seed, "raycast")
+        obstacles, grid = fuse_messages(messages)
+        out.append(score_scene(seed, scene, obstacles, grid, observed, deciding))
+    return out
+
+
+def test_no_decided_verdict_is_a_false_safe(scores: list) -> None:
+    for sc in scores:
+        assert sc.false_safe == 0, (sc.seed, sc.unsafe)
+
+
+def test_decided_verdicts_equal_the_truth(scores: list) -> None:
+    r = summary(scores)
+    assert r["decided_correct"] == 1.0
+    assert r["decided"] > 0.2  # the evidence decides a part of them (the rest: docs/crossing.md)
+    assert r["recall"] >= 0.75
+
+
+def test_evidence_beats_hits_alone(scores: list) -> None:
+    # the same arenas without ray carving: nothing is ever known free, fewer verdicts are decided
+    base = []
+    for seed in SEEDS:
+        scene = generate_scene(seed)
+        messages, observed, deciding = scan(scene, seed, "raycast")
+        obstacles, grid = fuse_messages(messages, carve=False)
+        base.append(score_scene(seed, scene, obstacles, grid, observed, deciding))
+    assert summary(scores)["decided"] > summary(base)["decided"]
