@@ -91,22 +91,19 @@ class CarveSettings:
 
 
 def ray_ends(points: npt.NDArray[np.float64], spacing_m: float) -> npt.NDArray[np.int64]:
-    """Indices (R,) of the points (N, 3) to carve rays to: one per ``spacing_m`` of path along them.
+    """Indices (R,) of the points (N, 3) to carve rays to: one per ``spacing_m`` cube they fall in, ascending.
 
-    A Profile's points run along its laser line, column by column; neighbours a millimetre apart
-    cross the same cells, so one ray per ``spacing_m`` of arc length (and the last point) carves
-    the same free space.
+    A Profile's points run along its laser line, a millimetre apart: neighbours cross the same cells,
+    and one ray per cube of the cell's size carves the same free space.
     """
-    n = len(points)
-    if n <= 2:
-        return np.arange(n, dtype=np.int64)
-    d = np.diff(points, axis=0)
-    step = np.sqrt(np.einsum("ij,ij->i", d, d))
-    arc = np.floor(np.concatenate([[0.0], np.cumsum(step)]) / spacing_m).astype(np.int64)
-    keep = np.empty(n, dtype=bool)
-    keep[0] = keep[-1] = True
-    np.not_equal(arc[1:-1], arc[:-2], out=keep[1:-1])
-    return np.flatnonzero(keep)
+    if len(points) <= 2:
+        return np.arange(len(points), dtype=np.int64)
+    q = np.floor(points / spacing_m).astype(np.int64)
+    q -= q.min(axis=0)
+    span = q.max(axis=0) + 1
+    key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    _, first = np.unique(key, return_index=True)
+    return np.sort(first)
 
 
 def ray_samples(origins: npt.ArrayLike, ends: npt.NDArray[np.float64],
@@ -141,8 +138,37 @@ _Z_MASK = (1 << _Z_BITS) - 1
 _LOCAL_MAX = 1 << (62 - _Z_BITS)
 
 
+def fan_begins(origins: npt.NDArray[np.float64], ends: npt.NDArray[np.float64], cell_m: float) -> npt.NDArray[np.float64]:
+    """Where each ray of the fans from ``origins`` (O, 3) to ``ends`` (R, 3) (in line order) starts to add cells, m.
+
+    Near its origin the rays of one Profile lie closer together than a cell: they cross the same
+    cells, and carving all of them there only repeats samples. Ray ``j`` whose index is divisible by
+    ``m`` (a power of two) is carved from the distance where rays ``m`` apart are a cell apart,
+    ``cell_m / (α·m)`` (α: the fan's mean angle between neighbouring rays); ray 0 from the origin. At
+    any distance the rays carved there are about a cell apart, so the fan covers the same cells.
+
+    Returns
+    -------
+    numpy.ndarray, shape (O·R,)
+        Origin by origin, ray by ray (the order :class:`ClearanceGrid` flattens the rays in).
+    """
+    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    n = len(ends)
+    if n < 3:
+        return np.zeros(len(o) * n)
+    a, b = ends[0] - o, ends[-1] - o
+    cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    alpha = np.arccos(np.clip(cos, -1.0, 1.0)) / (n - 1)  # (O,)
+    j = np.arange(n)
+    m = np.where(j == 0, 1 << 30, j & -j).astype(np.float64)  # the largest power of two dividing j
+    with np.errstate(divide="ignore"):
+        begin = cell_m / (np.maximum(alpha, 1e-9)[:, None] * m[None, :])
+    return begin.ravel()
+
+
 def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
-                s: CarveSettings) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
+                s: CarveSettings, begins: npt.NDArray[np.float64] | None = None
+                ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
     """Per-cell evidence of the rays from ``starts`` (R, 3) to ``ends`` (R, 3), all in metres.
 
     The rays are sampled as :func:`ray_samples` says. Returns cell keys (C,) (:func:`pack_cells`
@@ -150,7 +176,8 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     never below a sample's true height), ``n`` (samples) and ``n_below`` (samples below
     ``-below_floor_m``). One ``np.sort`` of int64 values that hold the cell (relative to the
     batch's corner) in the high bits and the quantised height in the low bits: each cell's run
-    starts with its lowest sample.
+    starts with its lowest sample. ``begins`` (R,) m: where each ray starts to be carved
+    (:func:`fan_begins`; from the origin when None).
     """
     o = np.asarray(starts, dtype=np.float64)
     d = np.asarray(ends, dtype=np.float64) - o
@@ -158,11 +185,13 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     usable = length * (1.0 - s.margin_fraction) - s.margin_m
     usable[(length > s.max_ray_m) | ~np.isfinite(length)] = 0.0
     n = np.floor(usable / s.step_m).astype(np.int64)
-    keep = n > 0
+    first = np.zeros(len(n), dtype=np.int64) if begins is None else np.maximum(
+        0, np.ceil(np.asarray(begins) / s.step_m).astype(np.int64) - 1)
+    keep = n > first
     empty = np.zeros(0, dtype=np.int64), {n: np.zeros(0, f.dtype) for n, f in CLEARANCE_FIELDS.items()}
     if not keep.any():
         return empty
-    o, d, length, n = o[keep], d[keep], length[keep], n[keep]
+    o, d, length, n, first = o[keep], d[keep], length[keep], n[keep], first[keep]
     # cell bounds of the batch from the rays' ends (the samples lie between them)
     lo = np.floor(np.minimum(o[:, :2], o[:, :2] + d[:, :2]).min(axis=0) / s.cell_m).astype(np.int64)
     hi = np.floor(np.maximum(o[:, :2], o[:, :2] + d[:, :2]).max(axis=0) / s.cell_m).astype(np.int64)
@@ -172,8 +201,9 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     scale = np.array([1.0 / s.cell_m, 1.0 / s.cell_m, 1.0 / _Z_QUANTUM_M])
     unit = (d * (scale * s.step_m / length[:, None])).astype(np.float32)  # per step, in cells and z quanta
     base = ((o * scale) - [lo[0], lo[1], -_Z_BIAS]).astype(np.float32)
-    k = np.arange(1, int(n.max()) + 1, dtype=np.float32)
-    valid = k[None, :] <= n[:, None]
+    # samples first+1 .. n of each ray: the grid is as wide as the longest carved part
+    k = first[:, None].astype(np.float32) + np.arange(1, int((n - first).max()) + 1, dtype=np.float32)[None, :]
+    valid = k <= n[:, None]
     fx = np.floor(base[:, 0:1] + unit[:, 0:1] * k)
     fy = np.floor(base[:, 1:2] + unit[:, 1:2] * k)
     fz = np.ceil(base[:, 2:3] + unit[:, 2:3] * k)
@@ -192,6 +222,45 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     cij = np.stack([uc // spany + lo[0], uc % spany + lo[1]], axis=1)
     return pack_cells(cij), {"zmin": zmin.astype(np.float32), "n": counts.astype(np.uint32),
                              "n_below": below.astype(np.uint32)}
+
+
+def batch_rays(origins: list[npt.NDArray[np.float64]], points: list[npt.NDArray[np.float64]],
+               s: CarveSettings) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The rays to carve for a batch of Profiles: starts (R, 3), ends (R, 3) and where each begins (R,), m.
+
+    ``origins[i]`` (O, 3) are Profile i's ray origins (the same O for the batch), ``points[i]`` (N_i, 3)
+    its points in line order. Per Profile, one ray end per ``ray_spacing_m`` cube (:func:`ray_ends`),
+    and each origin's fan thinned near the origin (:func:`fan_begins`) — for the whole batch in a few
+    array operations (numpy's cost per call outweighs a single Profile's work).
+    """
+    counts = np.array([len(p) for p in points])
+    pts = np.concatenate(points)
+    pid = np.repeat(np.arange(len(points)), counts)
+    q = np.floor(pts / s.ray_spacing_m).astype(np.int64)
+    q -= q.min(axis=0)
+    span = q.max(axis=0) + 1
+    key = ((pid * span[0] + q[:, 0]) * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    _, first = np.unique(key, return_index=True)
+    first.sort()  # by Profile, then in line order
+    ends, rpid = pts[first], pid[first]
+    n_rays = np.bincount(rpid, minlength=len(points))
+    start = np.cumsum(n_rays) - n_rays
+    j = np.arange(len(ends)) - start[rpid]  # rank of each ray in its Profile's line
+    m = np.where(j == 0, 1 << 30, j & -j).astype(np.float64)  # the largest power of two dividing j
+    o_all = np.stack(origins)  # (B, O, 3)
+    last = start + np.maximum(n_rays - 1, 0)
+    out_s, out_b = [], []
+    for k in range(o_all.shape[1]):
+        o = o_all[:, k, :]  # (B, 3)
+        a, b = ends[start] - o, ends[last] - o
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+        alpha = np.arccos(np.clip(cos, -1.0, 1.0)) / np.maximum(n_rays - 1, 1)
+        alpha[n_rays < 3] = 0.0  # too few rays to thin: carve them whole
+        with np.errstate(divide="ignore"):
+            begin = np.where(alpha[rpid] > 1e-9, s.cell_m / (np.maximum(alpha[rpid], 1e-12) * m), 0.0)
+        out_s.append(o[rpid])
+        out_b.append(begin)
+    return np.concatenate(out_s), np.tile(ends, (o_all.shape[1], 1)), np.concatenate(out_b)
 
 
 class ClearanceGrid:
@@ -218,37 +287,38 @@ class ClearanceGrid:
         self.samples = 0
 
     def carve(self, origins_map: npt.ArrayLike, points_map: npt.NDArray[np.float64]) -> int:
-        """Queue the rays from each origin (O, 3) m to a decimated subset of ``points_map`` (N, 3) m.
+        """Queue the rays from each origin (O, 3) m to the points (N, 3) m of one Profile (in line order).
 
         Returns
         -------
         int
-            Rays queued.
+            Points queued (their rays are decimated and carved at the next :meth:`flush`).
         """
         pts = np.asarray(points_map, dtype=np.float64)
         o = np.asarray(origins_map, dtype=np.float64).reshape(-1, 3)
         if len(pts) == 0 or len(o) == 0:
             return 0
-        ends = pts[ray_ends(pts, self.settings.ray_spacing_m)]
-        self._queue.append((o, ends))
-        n = len(o) * len(ends)
-        self._queued += n
+        self._queue.append((o, pts))
+        self._queued += len(pts) * len(o) // 8  # about one ray per eight points survives decimation
         if self._queued >= self.batch_rays:
             self.flush()
-        return n
+        return len(pts)
 
     def flush(self) -> None:
-        """Carve every queued ray."""
+        """Carve every queued Profile's rays: all Profiles of the batch decimated and carved in one go."""
         if not self._queue:
             return
-        starts = np.concatenate([np.repeat(o, len(e), axis=0) for o, e in self._queue])
-        ends = np.concatenate([np.tile(e, (len(o), 1)) for o, e in self._queue])
-        self._queue, self._queued = [], 0
-        keys, vals = carve_cells(starts, ends, self.settings)
-        self.rays += len(ends)
-        if len(keys):
-            self.cells.insert(keys, vals)
-            self.samples += int(vals["n"].sum())
+        queue, self._queue, self._queued = self._queue, [], 0
+        by_origins: dict[int, list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]]] = {}
+        for o, pts in queue:
+            by_origins.setdefault(len(o), []).append((o, pts))
+        for group in by_origins.values():
+            starts, ends, begins = batch_rays([g[0] for g in group], [g[1] for g in group], self.settings)
+            keys, vals = carve_cells(starts, ends, self.settings, begins)
+            self.rays += len(ends)
+            if len(keys):
+                self.cells.insert(keys, vals)
+                self.samples += int(vals["n"].sum())
 
     def __len__(self) -> int:
         self.flush()
@@ -257,7 +327,7 @@ class ClearanceGrid:
     @property
     def nbytes(self) -> int:
         """Bytes held (queued rays included)."""
-        return self.cells.nbytes + sum(o.nbytes + e.nbytes for o, e in self._queue)
+        return self.cells.nbytes + sum(o.nbytes + p.nbytes for o, p in self._queue)
 
     def to_npz(self, path: str | os.PathLike[str]) -> Path:
         """Write the cells to a checkpoint file atomically (uncompressed ``.npz``)."""

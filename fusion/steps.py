@@ -153,8 +153,9 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     long_lo = max(width.lo, length.lo)
     cmax = g.hit_max[cells[:, 0], cells[:, 1]]
     flat = float(np.mean(cmax >= top - s.flat_tol_m)) >= s.flat_fraction
-    if not flat:  # a sloped top (a ramp) may rise along either side: the shorter is all it surely has
-        top_depth = Interval.bound(short_lo, short_hi)
+    if not flat:  # a sloped top (a ramp) may rise along either side: the shorter is all it surely has,
+        top_depth = Interval.bound(short_lo, short_hi)  # and it may rise higher where nobody saw it
+        height = Interval.bound(height.lo)
     elif short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
         top_depth = length if length.lo >= width.lo else width
     elif short_hi < s.step_min_side_m:  # proven narrow: crossed over its shorter side

@@ -288,10 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-baseline", action="store_true", help="skip the fusion without ray carving")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
-                        format="%(asctime)s obstacles: %(message)s", datefmt="%H:%M:%S")
+    # progress goes to stderr in both modes (--json keeps stdout for the one JSON object)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s obstacles: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("triscan").setLevel(logging.WARNING)
-    log.setLevel(logging.WARNING if args.json else logging.INFO)
+    log.setLevel(logging.INFO)
     from triscan.tools.arena_gen import generate_scene
 
     scores, base = [], []
