@@ -33,6 +33,10 @@ from triscan.fusion.regions import closest, dense
 from triscan.fusion.steps import RaisedRegion
 
 
+#: points of each side searched for the closest pair
+_CLOSEST_POINTS = 1500
+
+
 @dataclass(frozen=True)
 class GatewaySettings:
     """Lengths in metres.
@@ -96,14 +100,16 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             sep = np.maximum(0.0, np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1]))
             if float(np.hypot(*sep)) > s.gateway_max_m:
                 continue
-            dist, ia, ib = closest(pts[i], pts[j])
+            # the direction across the gap from the closest pair (a thinned set: the rows measure it)
+            si, sj = pts[i][:: len(pts[i]) // _CLOSEST_POINTS + 1], pts[j][:: len(pts[j]) // _CLOSEST_POINTS + 1]
+            dist, ia, ib = closest(si, sj)
             if not s.gateway_min_m <= dist <= s.gateway_max_m + 0.02 or dist < 1e-6:
                 continue
             # open where the floor was seen, or a ray passed lower than both sides (and than a robot):
             # nothing as tall as the sides stands there
             low = min(raised[i].height.lo, raised[j].height.lo, s.open_height_m)
             clear = ground | (unknown & (g.pass_min < low - s.side_tol_m))
-            gw = _measure(g, lab, clear, pts[i], pts[j], i, j, (pts[j][ib] - pts[i][ia]) / dist, s)
+            gw = _measure(g, lab, clear, pts[i], pts[j], i, j, (sj[ib] - si[ia]) / dist, s)
             if gw is not None:
                 out.append(gw)
     return out
