@@ -29,12 +29,8 @@ from numpy.typing import NDArray
 
 from triscan.fusion.extent import Interval
 from triscan.fusion.heightgrid import CellState, HeightGrid
-from triscan.fusion.regions import closest, dense
+from triscan.fusion.regions import closest, dense, thinned
 from triscan.fusion.steps import RaisedRegion
-
-
-#: points of each side searched for the closest pair
-_CLOSEST_POINTS = 1500
 
 
 @dataclass(frozen=True)
@@ -101,7 +97,7 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             if float(np.hypot(*sep)) > s.gateway_max_m:
                 continue
             # the direction across the gap from the closest pair (a thinned set: the rows measure it)
-            si, sj = pts[i][:: len(pts[i]) // _CLOSEST_POINTS + 1], pts[j][:: len(pts[j]) // _CLOSEST_POINTS + 1]
+            si, sj = thinned(pts[i]), thinned(pts[j])
             dist, ia, ib = closest(si, sj)
             if not s.gateway_min_m <= dist <= s.gateway_max_m + 0.02 or dist < 1e-6:
                 continue
@@ -136,30 +132,29 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     ok = np.isfinite(face_a) & np.isfinite(face_b) & (face_b > face_a)
     if ok.sum() < 2:
         return None
-    width_row = face_b - face_a
+    width_row = np.where(ok, face_b - face_a, 0.0)
     proven = np.zeros(nb, dtype=bool)
     blocked = np.zeros(nb, dtype=bool)
-    mid_clear = []
     tc = (edges[:-1] + edges[1:]) / 2
-    for k in np.flatnonzero(ok):
-        n = max(3, int(width_row[k] / (g.cell_m / 2)))
-        f = np.linspace(0.0, 1.0, n + 2)[1:-1]
-        along = face_a[k] + f * width_row[k]
-        ab = along[:, None] * d[None, :] + tc[k] * t[None, :]
-        cij = g.cells_of(ab)
-        inside = g.inside(cij)
-        cij = cij[inside]
-        other = lab[cij[:, 0], cij[:, 1]]
-        if np.any((other != 0) & (other != i + 1) & (other != j + 1)):
-            blocked[k] = True
-            continue
-        free = clear[cij[:, 0], cij[:, 1]] | (other != 0)
-        own = other != 0
-        gaps = _longest_false_run(free[~own])
-        proven[k] = bool(inside.all()) and gaps <= 2  # two half-cell samples: one unseen cell
-        middle = np.abs(f[inside] - 0.5) <= 0.25
-        if middle.any():
-            mid_clear.append(float(clear[cij[middle, 0], cij[middle, 1]].mean()))
+    rows = np.flatnonzero(ok)
+    # every row's samples at once: n_s along each row from face to face (half-cell spacing or finer)
+    n_s = max(3, int(float(width_row[rows].max()) / (g.cell_m / 2)))
+    f = np.linspace(0.0, 1.0, n_s + 2)[1:-1]
+    along = face_a[rows, None] + f[None, :] * width_row[rows, None]  # (R, n_s)
+    ab = along[..., None] * d + tc[rows, None, None] * t
+    cij = g.cells_of(ab.reshape(-1, 2))
+    inside = g.inside(cij).reshape(len(rows), n_s)
+    other = g.lookup(lab, cij, 0).reshape(len(rows), n_s)
+    is_clear = g.lookup(clear, cij, False).reshape(len(rows), n_s)
+    blocked[rows] = ((other != 0) & (other != i + 1) & (other != j + 1)).any(axis=1)
+    bad = ~(is_clear | (other != 0))
+    idx = np.arange(n_s)
+    last_good = np.maximum.accumulate(np.where(~bad, idx, -1), axis=1)
+    longest = (idx - last_good).max(axis=1)  # the longest run of unseen samples in each row
+    proven[rows] = inside.all(axis=1) & (longest <= 2) & ~blocked[rows]  # two half-cell samples: one cell
+    middle = (np.abs(f - 0.5) <= 0.25)[None, :] & inside & ~blocked[rows, None]
+    has_mid = middle.any(axis=1)
+    mid_clear = list(np.where(middle, is_clear, False).sum(axis=1)[has_mid] / middle.sum(axis=1)[has_mid])
     facing = ok & ~blocked
     if blocked.sum() > 0.25 * ok.sum() or facing.sum() < 2:
         return None  # something else stands in the gap: it is two gaps, or none
@@ -182,12 +177,3 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     centre = (face_a[kc] + face_b[kc]) / 2 * d + float(np.median(tc[facing])) * t
     length = float((rows.max() - rows.min() + 1) * (t1 - t0) / nb)
     return Gateway(i, j, centre, d, width, length, open_confirmed, int(pr.sum()), int(facing.sum()))
-
-
-def _longest_false_run(x: NDArray[np.bool_]) -> int:
-    """Length of the longest run of False in a 1-D bool array."""
-    if len(x) == 0 or x.all():
-        return 0
-    padded = np.concatenate([[True], x, [True]])
-    idx = np.flatnonzero(padded)
-    return int((np.diff(idx) - 1).max())

@@ -94,6 +94,11 @@ def closest(a: NDArray[np.float64], b: NDArray[np.float64], chunk: int = 2048) -
     return best
 
 
+def thinned(points: NDArray[np.float64], most: int = 1500) -> NDArray[np.float64]:
+    """At most about ``most`` of ``points`` (K, 2), evenly taken (a closest pair to within a few mm)."""
+    return points[:: len(points) // most + 1]
+
+
 def dense(idx: NDArray[np.int64], counts: NDArray[np.float64]) -> NDArray[np.int64]:
     """Drop voxels holding under a quarter of the median count of ``idx`` (the noise tail past an edge)."""
     if len(idx) == 0:
@@ -133,10 +138,11 @@ def join_parts(lab: NDArray[np.int32], n: int, members: list[NDArray[np.float64]
                 b = a + 1 + int(off)
                 if find(a) == find(b):
                     continue
-                d, ia, ib = closest(members[a - 1], members[b - 1])
+                ma, mb = thinned(members[a - 1]), thinned(members[b - 1])
+                d, ia, ib = closest(ma, mb)
                 if d > gap_m:
                     continue
-                cells = line_cells(g, members[a - 1][ia], members[b - 1][ib])
+                cells = line_cells(g, ma[ia], mb[ib])
                 own = np.isin(lab[cells[:, 0], cells[:, 1]], (a, b))
                 if not proven_other[cells[~own, 0], cells[~own, 1]].any():
                     ra, rb = find(a), find(b)
