@@ -138,34 +138,6 @@ _Z_MASK = (1 << _Z_BITS) - 1
 _LOCAL_MAX = 1 << (62 - _Z_BITS)
 
 
-def fan_begins(origins: npt.NDArray[np.float64], ends: npt.NDArray[np.float64], cell_m: float) -> npt.NDArray[np.float64]:
-    """Where each ray of the fans from ``origins`` (O, 3) to ``ends`` (R, 3) (in line order) starts to add cells, m.
-
-    Near its origin the rays of one Profile lie closer together than a cell: they cross the same
-    cells, and carving all of them there only repeats samples. Ray ``j`` whose index is divisible by
-    ``m`` (a power of two) is carved from the distance where rays ``m`` apart are a cell apart,
-    ``cell_m / (α·m)`` (α: the fan's mean angle between neighbouring rays); ray 0 from the origin. At
-    any distance the rays carved there are about a cell apart, so the fan covers the same cells.
-
-    Returns
-    -------
-    numpy.ndarray, shape (O·R,)
-        Origin by origin, ray by ray (the order :class:`ClearanceGrid` flattens the rays in).
-    """
-    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-    n = len(ends)
-    if n < 3:
-        return np.zeros(len(o) * n)
-    a, b = ends[0] - o, ends[-1] - o
-    cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
-    alpha = np.arccos(np.clip(cos, -1.0, 1.0)) / (n - 1)  # (O,)
-    j = np.arange(n)
-    m = np.where(j == 0, 1 << 30, j & -j).astype(np.float64)  # the largest power of two dividing j
-    with np.errstate(divide="ignore"):
-        begin = cell_m / (np.maximum(alpha, 1e-9)[:, None] * m[None, :])
-    return begin.ravel()
-
-
 def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
                 s: CarveSettings, begins: npt.NDArray[np.float64] | None = None
                 ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
@@ -229,9 +201,16 @@ def batch_rays(origins: list[npt.NDArray[np.float64]], points: list[npt.NDArray[
     """The rays to carve for a batch of Profiles: starts (R, 3), ends (R, 3) and where each begins (R,), m.
 
     ``origins[i]`` (O, 3) are Profile i's ray origins (the same O for the batch), ``points[i]`` (N_i, 3)
-    its points in line order. Per Profile, one ray end per ``ray_spacing_m`` cube (:func:`ray_ends`),
-    and each origin's fan thinned near the origin (:func:`fan_begins`) — for the whole batch in a few
-    array operations (numpy's cost per call outweighs a single Profile's work).
+    its points in line order. Per Profile, one ray end per ``ray_spacing_m`` cube (as :func:`ray_ends`),
+    and each origin's fan thinned near the origin — for the whole batch in a few array operations
+    (numpy's cost per call outweighs a single Profile's work).
+
+    Near its origin a Profile's rays lie closer together than a cell: they cross the same cells, and
+    carving all of them there only repeats samples. Ray ``j`` of a fan (in line order) whose index is
+    divisible by ``m`` (a power of two) is carved from the distance where rays ``m`` apart are a cell
+    apart, ``cell_m / (α·m)`` (α: the fan's mean angle between neighbouring rays); ray 0 from the
+    origin. At any distance the rays carved there are about a cell apart, so the fan covers the same
+    cells with about a third of the samples.
     """
     counts = np.array([len(p) for p in points])
     pts = np.concatenate(points)
