@@ -400,12 +400,19 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
             organism_width=c.organism_width if e.kind == "gateway" else None,
             open_confirmed=e.open_confirmed,
             dimensions=tuple(Dimension(**iv.to_dimension(name)) for name, iv in e.dims),
-            needs=tuple(Need(v.what, round(v.x_m, 4), round(v.y_m, 4), round(v.yaw_rad, 4), v.joint_lo_deg,
+            needs=tuple(Need(v.what, round(v.x_m, 4), round(v.y_m, 4), _round_angle(v.yaw_rad), v.joint_lo_deg,
                              v.joint_hi_deg) for v in e.views),
             extra=extra,
         ))
     log.debug("summarise: %d obstacles", len(out))
     return out
+
+
+def _round_angle(a: float) -> float:
+    """An angle wrapped into [-π, π] and rounded to 4 decimals without leaving it (π rounds to 3.1416 > π)."""
+    a = math.atan2(math.sin(a), math.cos(a))
+    r = round(a, 4)
+    return math.copysign(math.floor(abs(a) * 1e4) / 1e4, a) if abs(r) > math.pi else r
 
 
 def heading_rad(ob: Obstacle) -> float:

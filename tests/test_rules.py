@@ -115,3 +115,14 @@ def test_tighten_measures_only_close_bounds() -> None:
     assert tighten(0.058, INF, 0.025, 0.005).known == "min"
     assert Interval.bound(0.0, 0.13).known == "max"
     assert Interval.bound(0.0).known == "unknown"
+
+
+def test_view_angles_round_inside_their_range() -> None:
+    # a need's yaw of exactly pi once rounded to 3.1416 and the whole summary was refused
+    from triscan.fusion.obstacles import _round_angle
+    from triscan.protocol import Need
+
+    for a in (math.pi, -math.pi, math.pi - 1e-9, 3 * math.pi, -2.5 * math.pi, 0.0, 1.23456789):
+        r = _round_angle(a)
+        assert -math.pi <= r <= math.pi and abs(math.remainder(r - a, 2 * math.pi)) < 2e-4
+        Need("far edge", 0.0, 0.0, r, -10.0, 0.0)
