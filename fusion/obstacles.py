@@ -385,25 +385,29 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
         pit = e.kind in ("hole", "trench")
         raised = e.kind in ("obstacle", "wall", "step")
         extra = {"bounds_mm": {name: iv.bounds_mm() for name, iv in e.dims}, **e.extra}
-        out.append(Obstacle(
-            id=k, kind=e.kind, x_m=round(x, 4), y_m=round(y, 4),
-            height_mm=round(1e3 * e.height.headline, 1), width_mm=round(1e3 * e.width.headline, 1),
-            length_mm=round(1e3 * e.length.headline, 1), robots_needed=e.verdict.robots_needed,
-            feasible=e.verdict.feasible, rule=e.verdict.rule,
-            bridge_robots=c.bridge_robots if pit else None,
-            top_depth_known=(e.top_depth is not None and "top_depth" not in e.verdict.undecided) if raised else None,
-            observed_by=robots, points=int(cnt[e.voxels].sum()) if len(e.voxels) else 0,
-            confidence=round(_confidence(len(e.voxels), len(robots)), 3), verdict=e.verdict.verdict,
-            robots_needed_min=e.verdict.robots_needed_min,
-            heading_deg=round(math.degrees(g.direction_map(e.u)), 1), voxels=len(e.voxels),
-            top_depth_mm=None if e.top_depth is None else round(1e3 * e.top_depth.headline, 1),
-            organism_width=c.organism_width if e.kind == "gateway" else None,
-            open_confirmed=e.open_confirmed,
-            dimensions=tuple(Dimension(**iv.to_dimension(name)) for name, iv in e.dims),
-            needs=tuple(Need(v.what, round(v.x_m, 4), round(v.y_m, 4), _round_angle(v.yaw_rad), v.joint_lo_deg,
-                             v.joint_hi_deg) for v in e.views),
-            extra=extra,
-        ))
+        try:
+            out.append(Obstacle(
+                id=k, kind=e.kind, x_m=round(x, 4), y_m=round(y, 4),
+                height_mm=round(1e3 * e.height.headline, 1), width_mm=round(1e3 * e.width.headline, 1),
+                length_mm=round(1e3 * e.length.headline, 1), robots_needed=e.verdict.robots_needed,
+                feasible=e.verdict.feasible, rule=e.verdict.rule,
+                bridge_robots=c.bridge_robots if pit else None,
+                top_depth_known=(e.top_depth is not None and "top_depth" not in e.verdict.undecided) if raised
+                else None,
+                observed_by=robots, points=int(cnt[e.voxels].sum()) if len(e.voxels) else 0,
+                confidence=round(_confidence(len(e.voxels), len(robots)), 3), verdict=e.verdict.verdict,
+                robots_needed_min=e.verdict.robots_needed_min,
+                heading_deg=round(math.degrees(g.direction_map(e.u)), 1), voxels=len(e.voxels),
+                top_depth_mm=None if e.top_depth is None else round(1e3 * e.top_depth.headline, 1),
+                organism_width=c.organism_width if e.kind == "gateway" else None,
+                open_confirmed=e.open_confirmed,
+                dimensions=tuple(Dimension(**iv.to_dimension(name)) for name, iv in e.dims),
+                needs=tuple(Need(v.what, round(v.x_m, 4), round(v.y_m, 4), _round_angle(v.yaw_rad), v.joint_lo_deg,
+                                 v.joint_hi_deg) for v in e.views),
+                extra=extra,
+            ))
+        except ValueError as exc:  # a record the protocol refuses: say which, keep the others
+            log.error("summary entry %d (%s at %.3f, %.3f m) dropped: %s", k, e.kind, x, y, exc)
     log.debug("summarise: %d obstacles", len(out))
     return out
 
