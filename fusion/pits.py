@@ -201,8 +201,10 @@ def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: Pit
     # a bottom cell holds only hits near the deepest level (a wall's cell holds its whole height)
     cij = g.ij[vox]
     flat = g.hit_max[cij[:, 0], cij[:, 1]] <= -deepest + s.bottom_tol_m
-    bottom = g.ab[vox[flat & (g.h[vox] <= -deepest + s.bottom_tol_m)]]
-    if len(bottom) >= 4:
+    at_bottom = flat & (g.h[vox] <= -deepest + s.bottom_tol_m)
+    bottom = g.ab[vox[at_bottom]]
+    # a bottom seen covers a good part of the pit: a wall's lowest hits make a line along it
+    if len(bottom) >= 4 and len(np.unique(cij[at_bottom], axis=0)) >= 0.25 * len(np.unique(cij, axis=0)):
         v = np.array([-u[1], u[0]])
         if min(float(np.ptp(bottom @ u)), float(np.ptp(bottom @ v))) >= 2 * g.cell_m:
             return Interval.measure(deepest, s.voxel_m)
