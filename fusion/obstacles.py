@@ -38,7 +38,7 @@ from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.pits import Pit, PitSettings, pits
 from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_verdict
 from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions
-from triscan.fusion.views import View, ViewSettings, far_side, view_of
+from triscan.fusion.views import ViewSettings, far_side, view_of
 from triscan.protocol import Dimension, Need, Obstacle
 
 log = logging.getLogger(__name__)
@@ -241,7 +241,7 @@ class _Entry:
     verdict: Verdict
     voxels: NDArray[np.int64]
     dims: list[tuple[str, Interval]]
-    views: list[View]
+    views: list[Need]
     top_depth: Interval | None = None
     open_confirmed: bool | None = None
     extra: dict[str, Any] = field(default_factory=dict)
@@ -402,21 +402,13 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
                 organism_width=c.organism_width if e.kind == "gateway" else None,
                 open_confirmed=e.open_confirmed,
                 dimensions=tuple(Dimension(**iv.to_dimension(name)) for name, iv in e.dims),
-                needs=tuple(Need(v.what, round(v.x_m, 4), round(v.y_m, 4), _round_angle(v.yaw_rad), v.joint_lo_deg,
-                                 v.joint_hi_deg) for v in e.views),
+                needs=tuple(e.views),
                 extra=extra,
             ))
         except ValueError as exc:  # a record the protocol refuses: say which, keep the others
             log.error("summary entry %d (%s at %.3f, %.3f m) dropped: %s", k, e.kind, x, y, exc)
     log.debug("summarise: %d obstacles", len(out))
     return out
-
-
-def _round_angle(a: float) -> float:
-    """An angle wrapped into [-π, π] and rounded to 4 decimals without leaving it (π rounds to 3.1416 > π)."""
-    a = math.atan2(math.sin(a), math.cos(a))
-    r = round(a, 4)
-    return math.copysign(math.floor(abs(a) * 1e4) / 1e4, a) if abs(r) > math.pi else r
 
 
 def heading_rad(ob: Obstacle) -> float:

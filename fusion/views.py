@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.heightgrid import CellState, HeightGrid
+from triscan.protocol import Need
 
 
 @dataclass(frozen=True)
@@ -34,18 +35,6 @@ class ViewSettings:
     joint_margin_deg: float = 6.0
 
 
-@dataclass(frozen=True)
-class View:
-    """One need: what to observe, and from where (``map`` frame)."""
-
-    what: str
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    joint_lo_deg: float
-    joint_hi_deg: float
-
-
 def aim_joint(distance_m: float, target_height_m: float, s: ViewSettings) -> tuple[float, float]:
     """Joint range (deg) that points the laser sheet at a target ``distance_m`` ahead, ``target_height_m`` high."""
     pitch = math.degrees(math.atan2(target_height_m - s.laser_height_m, max(distance_m, 1e-3)))
@@ -58,8 +47,9 @@ def aim_joint(distance_m: float, target_height_m: float, s: ViewSettings) -> tup
 
 
 def view_of(g: HeightGrid, what: str, target_ab: NDArray[np.float64], towards: NDArray[np.float64],
-            target_height_m: float, s: ViewSettings) -> View:
-    """A view of ``target_ab`` (floor (2,)) looking along ``towards`` (unit (2,), from the robot to the target).
+            target_height_m: float, s: ViewSettings) -> Need:
+    """The need to observe ``what`` at ``target_ab`` (floor (2,)), looking along ``towards`` (unit (2,), from
+    the robot to the target): a ``protocol.Need`` with the robot's pose in ``map`` and the joint range.
 
     When the robot would stand on something seen (raised or pit cells), the viewpoint is pulled
     closer, then pushed farther, in 50 mm steps.
@@ -80,7 +70,14 @@ def view_of(g: HeightGrid, what: str, target_ab: NDArray[np.float64], towards: N
     look = g.direction_map(towards)  # the rear camera looks along -x of base_link
     yaw = math.atan2(math.sin(look + math.pi), math.cos(look + math.pi))
     lo, hi = aim_joint(dist, target_height_m, s)
-    return View(what, float(xy[0]), float(xy[1]), yaw, lo, hi)
+    return Need(what, round(float(xy[0]), 4), round(float(xy[1]), 4), round_angle(yaw), lo, hi)
+
+
+def round_angle(a: float) -> float:
+    """An angle wrapped into [-π, π] and rounded to 4 decimals without leaving it (π rounds to 3.1416 > π)."""
+    a = math.atan2(math.sin(a), math.cos(a))
+    r = round(a, 4)
+    return math.copysign(math.floor(abs(a) * 1e4) / 1e4, a) if abs(r) > math.pi else r
 
 
 def far_side(centre: NDArray[np.float64], axis: NDArray[np.float64], observers_ab: NDArray[np.float64]) -> float:

@@ -119,7 +119,7 @@ def test_tighten_measures_only_close_bounds() -> None:
 
 def test_view_angles_round_inside_their_range() -> None:
     # a need's yaw of exactly pi once rounded to 3.1416 and the whole summary was refused
-    from triscan.fusion.obstacles import _round_angle
+    from triscan.fusion.views import round_angle as _round_angle
     from triscan.protocol import Need
 
     for a in (math.pi, -math.pi, math.pi - 1e-9, 3 * math.pi, -2.5 * math.pi, 0.0, 1.23456789):
