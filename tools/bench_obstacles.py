@@ -17,8 +17,9 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   it in its camera's view where it differs from the floor (a pit's walls or bottom more than 8 mm
   down, a raised object more than 5 mm up: a pit's wall lit only at its top millimetres looks like
   floor to any scanner), with a line at least 1.5 times as bright as the threshold the agent's
-  extractor applied to that frame; a gateway when both sides are. ``recall`` is the fraction of the lit
-  objects an entry covers; ``spurious`` counts entries that cover nothing;
+  extractor applied to that frame and at least 3 px inside the image; a gateway when both sides are.
+  ``recall`` is the fraction of the lit objects an entry covers; ``spurious`` counts entries that
+  cover nothing;
 - ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
   cover, or say ``drive``/``pass`` where the truth does not — plus lit objects no entry covers;
 - ``false_free_cells``: cells the floor occupancy grid calls free that lie entirely inside a raised
@@ -209,6 +210,9 @@ LIT_POINTS = 3
 #: a lit point is visible when its line's expected peak is this many times the extractor's threshold (the
 #: extractor smooths the line before thresholding: a peak just at the threshold is lost about half the time)
 LIT_CONTRAST = 1.5
+#: a lit point is in view when its line lies at least this far inside the image's top and bottom rows, px
+#: (a line centred on the edge row is half outside the image: the extractor cannot centre it)
+LIT_BORDER_PX = 3.0
 #: how far from the floor's level a lit point must be to show an object (m): below for pits, above else
 #: (a pit: twice the map's 4 mm, since the laser line, 4 mm wide, is centred half on the floor where it
 #: crosses a rim: a wall lit only at its top few millimetres is measured shallower still)
@@ -223,11 +227,12 @@ def lit_object(result: Any, t: Any) -> bool:
     half on the floor), a raised object when they lie on it more than 5 mm above (the thresholds
     at which the map tells either from the floor); a gateway when both its sides do. A lit point
     counts only where the line is bright enough for the agent's extractor to see: its expected peak
-    at least :data:`LIT_CONTRAST` (1.5) times the threshold the extractor applied to that frame.
+    at least :data:`LIT_CONTRAST` (1.5) times the threshold the extractor applied to that frame, and
+    its row at least :data:`LIT_BORDER_PX` (3 px) inside the image's top and bottom edges.
     """
     lit = result.lit_points()
     z = lit.points_map[:, 2]
-    bright = lit.amplitude_dn >= LIT_CONTRAST * lit.threshold_dn
+    bright = (lit.amplitude_dn >= LIT_CONTRAST * lit.threshold_dn) & (lit.border_px >= LIT_BORDER_PX)
     for part in t.parts:
         on = (lit.label == part) & bright
         kind = next(o.kind for o in result.scene.objects if o.name == part)

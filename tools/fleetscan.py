@@ -79,6 +79,9 @@ class LitSurfaces:
     threshold_dn : ndarray, shape (K,)
         The peak threshold the agent's stripe extractor applied to that frame, grey levels: a line
         dimmer than it cannot have been seen (0 for the ray-cast scanner, which sees every lit point).
+    border_px : ndarray, shape (K,)
+        How far the line's true row lies from the image's top or bottom edge, px (a line centred on
+        the edge is half outside the image; inf for the ray-cast scanner, which has no image).
     """
 
     points_map: np.ndarray
@@ -88,6 +91,7 @@ class LitSurfaces:
     amplitude_dn: np.ndarray
     joint_rad: np.ndarray
     threshold_dn: np.ndarray
+    border_px: np.ndarray
 
     def __len__(self) -> int:
         return len(self.points_map)
@@ -98,7 +102,7 @@ class LitSurfaces:
         if not parts:
             e = np.zeros((0, 3))
             return cls(e, e.copy(), np.zeros(0, dtype=str), np.zeros(0, dtype=str), np.zeros(0), np.zeros(0),
-                       np.zeros(0))
+                       np.zeros(0), np.zeros(0))
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
 
 
@@ -411,7 +415,8 @@ def scan_scene(
             tri = tr.triangle[v]
             parts.append(LitSurfaces(tr.points_map[v].astype(np.float64), normals[tri], labels[tr.object_id[v]],
                                      classes[tri], tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q),
-                                     np.full(len(v), float(st.threshold))))
+                                     np.full(len(v), float(st.threshold)),
+                                     np.minimum(tr.rows_px[v], pair.on.shape[0] - 1 - tr.rows_px[v])))
             now = time.perf_counter()
             if now - last_log >= PROGRESS_PERIOD_S:
                 log.info("fleet scan %s: robot %s (%d/%d), %d/%d pairs, %.1f pairs/s", scene.name, rid, k + 1,
@@ -453,7 +458,7 @@ def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
     for rid, pts, tri, joint in zip(lit.robot, lit.points, lit.triangle, lit.joint_rad, strict=True):
         by_robot.setdefault(rid, []).append(LitSurfaces(
             pts, normals[tri], labels[world.object_index[tri]], classes[tri], np.full(len(pts), 100.0),
-            np.full(len(pts), joint), np.zeros(len(pts))))
+            np.full(len(pts), joint), np.zeros(len(pts)), np.full(len(pts), np.inf)))
     true_poses = {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in scene.robots}
     reported = {p.robot_id: (p.pose.x_m, p.pose.y_m, p.pose.yaw_rad) for p in profiles}
     errors = {rid: tuple(float(a - b) for a, b in zip(reported[rid], true_poses[rid], strict=True))
