@@ -224,7 +224,7 @@ def tukey_weights(residuals: npt.NDArray[np.float64], min_scale_m: float) -> tup
     return np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0), scale
 
 
-class _NearestNeighbours:
+class NearestNeighbours:
     """Nearest reference point of each query point (Open3D tensor KNN on the CPU)."""
 
     def __init__(self, reference: npt.NDArray[np.float64]) -> None:
@@ -310,7 +310,7 @@ def estimate_correction(
     src_f = (src @ init[:3, :3].T + init[:3, 3]) @ rot_f.T
     ref_f = ref @ rot_f.T
     nrm_f = normals @ rot_f.T
-    nns = _NearestNeighbours(ref_f)
+    nns = NearestNeighbours(ref_f)
 
     delta = np.eye(4)  # accumulated correction in the floor frame
     cur = src_f
@@ -555,7 +555,7 @@ def align_fleet(
                     if (lo > hi).any():
                         continue
                     if tree is None:
-                        tree = _NearestNeighbours(cur[a])
+                        tree = NearestNeighbours(cur[a])
                     j, dist = tree.query(cur[b])
                     ok = dist < max_dist
                     ok &= (cur_n[a][j] * cur_n[b]).sum(axis=1) >= cfg.min_normal_dot

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from triscan.fusion.extent import Interval
 from triscan.fusion.heightgrid import CellState, HeightGrid
-from triscan.fusion.regions import closest, dense, thinned
+from triscan.fusion.regions import closest, dense
 from triscan.fusion.steps import RaisedRegion
 
 
@@ -96,8 +96,8 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             sep = np.maximum(0.0, np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1]))
             if float(np.hypot(*sep)) > s.gateway_max_m:
                 continue
-            # the direction across the gap from the closest pair (a thinned set: the rows measure it)
-            si, sj = thinned(pts[i]), thinned(pts[j])
+            # the direction across the gap from the closest pair (the rows measure the width)
+            si, sj = pts[i], pts[j]
             dist, ia, ib = closest(si, sj)
             if not s.gateway_min_m <= dist <= s.gateway_max_m + 0.02 or dist < 1e-6:
                 continue

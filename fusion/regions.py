@@ -16,7 +16,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.align import NearestNeighbours
 from triscan.fusion.heightgrid import HeightGrid
+
+#: point pairs above which a closest pair is found through a nearest-neighbour index
+_BRUTE_PAIRS = 250_000
 
 
 @dataclass(frozen=True)
@@ -83,7 +87,15 @@ def groups(labels: NDArray[np.int64], n: int) -> list[NDArray[np.int64]]:
 
 
 def closest(a: NDArray[np.float64], b: NDArray[np.float64], chunk: int = 2048) -> tuple[float, int, int]:
-    """Closest pair between point sets (Ka, 2) and (Kb, 2): distance, index in a, index in b."""
+    """Closest pair between point sets (Ka, 2) and (Kb, 2): distance, index in a, index in b.
+
+    Large sets go through a nearest-neighbour index (Open3D's KNN); small ones are compared all pairs.
+    """
+    if len(a) * len(b) > _BRUTE_PAIRS:
+        nn = NearestNeighbours(np.column_stack([b, np.zeros(len(b))]))
+        idx, dist = nn.query(np.column_stack([a, np.zeros(len(a))]))
+        k = int(np.argmin(dist))
+        return float(dist[k]), k, int(idx[k])
     best = (math.inf, 0, 0)
     for start in range(0, len(a), chunk):
         d2 = ((a[start:start + chunk, None, :] - b[None, :, :]) ** 2).sum(axis=2)
@@ -92,11 +104,6 @@ def closest(a: NDArray[np.float64], b: NDArray[np.float64], chunk: int = 2048) -
         if d2[i, j] < best[0] ** 2:
             best = (float(math.sqrt(d2[i, j])), start + i, j)
     return best
-
-
-def thinned(points: NDArray[np.float64], most: int = 1500) -> NDArray[np.float64]:
-    """At most about ``most`` of ``points`` (K, 2), evenly taken (a closest pair to within a few mm)."""
-    return points[:: len(points) // most + 1]
 
 
 def dense(idx: NDArray[np.int64], counts: NDArray[np.float64]) -> NDArray[np.int64]:
@@ -138,7 +145,7 @@ def join_parts(lab: NDArray[np.int32], n: int, members: list[NDArray[np.float64]
                 b = a + 1 + int(off)
                 if find(a) == find(b):
                     continue
-                ma, mb = thinned(members[a - 1]), thinned(members[b - 1])
+                ma, mb = members[a - 1], members[b - 1]
                 d, ia, ib = closest(ma, mb)
                 if d > gap_m:
                     continue
