@@ -6,9 +6,10 @@ else was seen (floor, free space under its height, another surface) — or infin
 was. When the two ends lie within a tolerance the dimension is *measured* (value ± uncertainty);
 otherwise it is a bound, and a verdict that needs more says so.
 
-:func:`row_extents` measures an extent along one axis, row by row across the other axis (rows of
-``row_m``): in each row the span of the member points, and the nearest bounding point before and
-after it. Rows are combined by medians, which a few rows clipped by an object's corner do not move.
+:func:`axis_extent` measures an extent along one axis: at least the members' own extent (the object
+is one solid); at most, row by row across the axis (:func:`row_extents`), the chord between the
+nearest bounding points beyond the row's members on either side — a quantile of the chords, and only
+when enough rows agree (a line that cuts a corner gives a short chord).
 """
 
 from __future__ import annotations

@@ -122,8 +122,6 @@ class HeightGrid:
     counts: NDArray[np.float64]
     plane: FloorPlane
     settings: GridSettings
-    order: NDArray[np.int64]
-    sorted_flat: NDArray[np.int64]
 
     # ------------------------------------------------------------------ geometry
     def cells_of(self, ab: NDArray[np.float64]) -> NDArray[np.int64]:
@@ -144,20 +142,6 @@ class HeightGrid:
         out = np.full(len(ij), fill, dtype=arr.dtype)
         out[ok] = arr[ij[ok, 0], ij[ok, 1]]
         return out
-
-    def within(self, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
-        """Voxels whose floor coordinates lie in the box [lo, hi] (2,) m."""
-        (i0, j0), (i1, j1) = self.cells_of(np.stack([lo, hi]))
-        i0, j0 = max(int(i0), 0), max(int(j0), 0)
-        i1, j1 = min(int(i1), self.shape[0] - 1), min(int(j1), self.shape[1] - 1)
-        if i1 < i0 or j1 < j0:
-            return np.zeros(0, dtype=np.int64)
-        rows = np.arange(i0, i1 + 1) * self.shape[1]
-        a = np.searchsorted(self.sorted_flat, rows + j0, side="left")
-        b = np.searchsorted(self.sorted_flat, rows + j1, side="right")
-        idx = np.concatenate([self.order[x:y] for x, y in zip(a, b, strict=True)])
-        ok = np.all((self.ab[idx] >= lo) & (self.ab[idx] <= hi), axis=1)
-        return idx[ok]
 
     def mask(self, *states: CellState) -> NDArray[np.bool_]:
         """(nx, ny) cells in any of ``states``."""
@@ -202,24 +186,6 @@ class HeightGrid:
         occ[(floor > 0) & (support >= 2) & ~near] = 0
         occ[occupied] = 100
         return occ
-
-    # ------------------------------------------------------------------ marching
-    def march(self, start_ab: NDArray[np.float64], direction: NDArray[np.float64], max_m: float,
-              stop: NDArray[np.bool_]) -> NDArray[np.float64]:
-        """Distance (K,) m from each start (K, 2) along ``direction`` (2,) to the first cell in ``stop``.
-
-        Cells are sampled every half cell from the start (excluded) to ``max_m``; inf where none
-        is met (cells outside the grid never stop a march).
-        """
-        n = max(1, int(max_m / (self.cell_m / 2)))
-        t = (np.arange(1, n + 1) * (self.cell_m / 2))
-        pts = start_ab[:, None, :] + t[None, :, None] * direction[None, None, :]
-        ij = self.cells_of(pts.reshape(-1, 2))
-        hit = self.lookup(stop, ij, False).reshape(len(start_ab), n)
-        first = np.argmax(hit, axis=1)
-        out = t[first].astype(np.float64)
-        out[~hit.any(axis=1)] = math.inf
-        return out
 
 
 def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], plane: FloorPlane,
@@ -298,7 +264,6 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     state[is_floor] = CellState.FLOOR
     state[is_pit] = CellState.PIT
     state[is_raised] = CellState.RAISED
-    order = np.argsort(flat, kind="stable")
 
     def grid(a: NDArray) -> NDArray:
         return a.reshape(shape)
@@ -307,6 +272,5 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
         origin=origin, cell_m=cell, shape=shape, hit_max=grid(hit_max), hit_min=grid(hit_min),
         n_floor=grid(n_floor), n_raised=grid(n_raised), n_below=grid(n_below), pass_min=grid(pass_min),
         n_pass=grid(n_pass), n_pass_below=grid(n_pass_below), state=grid(state), ab=ab, h=h, ij=ij,
-        counts=np.asarray(counts, dtype=np.float64), plane=plane, settings=s, order=order,
-        sorted_flat=flat[order],
+        counts=np.asarray(counts, dtype=np.float64), plane=plane, settings=s,
     )

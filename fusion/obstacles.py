@@ -411,10 +411,5 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
     return out
 
 
-def heading_rad(ob: Obstacle) -> float:
-    """The direction (rad in ``map``) along which an obstacle's ``width_mm`` is measured."""
-    return math.radians(ob.heading_deg)
-
-
-__all__ = ["KINDS", "ObstacleSettings", "heading_rad", "summarise", "summarise_map"]
+__all__ = ["KINDS", "ObstacleSettings", "summarise", "summarise_map"]
 
