@@ -23,7 +23,8 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
 - ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
   cover, or say ``drive``/``pass`` where the truth does not — plus lit objects no entry covers;
 - ``false_free_cells``: cells the floor occupancy grid calls free that lie entirely inside a raised
-  object or a pit (:func:`~triscan.tools.truth.filled_cells`);
+  object or a pit (:func:`~triscan.tools.truth.filled_cells`); ``free_cells``: all it calls free
+  (the hits-only baseline calls almost nothing free: every cell beside its floor lines is unknown);
 - ``decided``: the fraction of covered objects whose covering entry (the one nearest its centre)
   is decided; ``decided_observable`` the same among the objects whose deciding surfaces some
   laser lit in view (:func:`~triscan.tools.fleetscan.deciding_observed`); ``decided_correct`` the
@@ -74,6 +75,7 @@ class SceneScore:
     spurious: int = 0
     false_safe: int = 0
     false_free_cells: int = 0
+    free_cells: int = 0
     covered: int = 0
     decided: int = 0
     observable: int = 0
@@ -184,7 +186,9 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
     if grid is not None:
         origin = grid.map_xy(grid.origin[None, :])[0]
         filled = filled_cells(scene, (float(origin[0]), float(origin[1])), grid.shape, grid.cell_m)
-        sc.false_free_cells = int(np.count_nonzero(filled & (grid.occupancy() == 0)))
+        free = grid.occupancy() == 0
+        sc.false_free_cells = int(np.count_nonzero(filled & free))
+        sc.free_cells = int(np.count_nonzero(free))
     return sc
 
 
@@ -256,7 +260,8 @@ def scan(scene: Any, seed: int, scanner: str) -> tuple[list[Any], Any, Any]:
 def summary(scores: list[SceneScore]) -> dict[str, Any]:
     """The figures over all arenas."""
     tot = {f: sum(getattr(s, f) for s in scores) for f in (
-        "objects", "lit", "found", "spurious", "false_safe", "false_free_cells", "covered", "decided", "observable",
+        "objects", "lit", "found", "spurious", "false_safe", "false_free_cells", "free_cells", "covered", "decided",
+        "observable",
         "observable_decided", "decided_entries", "decided_correct", "unknown_entries", "covering_entries", "dims",
         "dims_measured")}
     he = [e for s in scores for e in s.height_err_mm]
@@ -271,7 +276,8 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
     return {
         "scenes": len(scores), "objects": tot["objects"], "lit": tot["lit"],
         "recall": frac("found", "lit"), "spurious": tot["spurious"], "false_safe": tot["false_safe"],
-        "false_free_cells": tot["false_free_cells"], "decided": frac("decided", "covered"),
+        "false_free_cells": tot["false_free_cells"], "free_cells": tot["free_cells"],
+        "decided": frac("decided", "covered"),
         "decided_observable": frac("observable_decided", "observable"),
         "decided_correct": frac("decided_correct", "decided_entries"),
         "unknown": frac("unknown_entries", "covering_entries"), "measured_fraction": frac("dims_measured", "dims"),
@@ -336,7 +342,7 @@ def _print(r: dict[str, Any]) -> None:
     print(f"obstacles benchmark: {r['scenes']} generated arenas, {r['objects']} true obstacles ({r['lit']} lit), "
           f"scanner {r['scanner']}, {f(r['s_per_scene'], '.1f')} s per arena")
     print(f"{'figure':<22} {'evidence map':>13} {'hits only':>10}  goal")
-    rows = [("false_safe", "d", "0"), ("false_free_cells", "d", "0"), ("recall", ".3f", ">= 0.95"),
+    rows = [("false_safe", "d", "0"), ("false_free_cells", "d", "0"), ("free_cells", "d", ""), ("recall", ".3f", ">= 0.95"),
             ("spurious", "d", ""), ("decided", ".3f", ""), ("decided_observable", ".3f", ">= 0.7"),
             ("decided_correct", ".3f", ">= 0.95"), ("unknown", ".3f", ""), ("measured_fraction", ".3f", ">= 0.8"),
             ("height_err_p95_mm", ".1f", "<= 5"), ("width_err_p95_mm", ".1f", "<= 8")]
