@@ -342,8 +342,9 @@ def _print(r: dict[str, Any]) -> None:
     print(f"obstacles benchmark: {r['scenes']} generated arenas, {r['objects']} true obstacles ({r['lit']} lit), "
           f"scanner {r['scanner']}, {f(r['s_per_scene'], '.1f')} s per arena")
     print(f"{'figure':<22} {'evidence map':>13} {'hits only':>10}  goal")
-    rows = [("false_safe", "d", "0"), ("false_free_cells", "d", "0"), ("free_cells", "d", ""), ("recall", ".3f", ">= 0.95"),
-            ("spurious", "d", ""), ("decided", ".3f", ""), ("decided_observable", ".3f", ">= 0.7"),
+    rows = [("false_safe", "d", "0"), ("false_free_cells", "d", "0"), ("free_cells", "d", ""),
+            ("recall", ".3f", ">= 0.95"), ("spurious", "d", ""), ("decided", ".3f", ""),
+            ("decided_observable", ".3f", ">= 0.7"),
             ("decided_correct", ".3f", ">= 0.95"), ("unknown", ".3f", ""), ("measured_fraction", ".3f", ">= 0.8"),
             ("height_err_p95_mm", ".1f", "<= 5"), ("width_err_p95_mm", ".1f", "<= 8")]
     for name, fmt, goal in rows:
