@@ -168,16 +168,19 @@ class HeightGrid:
         """(nx, ny) ROS occupancy values: 0 free (floor seen), 100 occupied (raised or pit), -1 unknown.
 
         ``CLEAR`` cells (nothing stands there, floor unseen) are unknown: a robot cannot drive on them.
-        Floor cells next to an occupied or an unknown one (8-neighbours), and those at the end of a run
-        of floor (fewer than two floor cells among their four neighbours: where a laser line on the floor
-        ends), are unknown too: a few millimetres of registration error put floor hits across an edge —
-        proven or not — into the neighbouring cell, and an edge is not known to better than a cell.
-        Measured on 30 generated arenas (ray cast): floor cells called free inside true objects from 16
-        to 4, keeping 69 % of the free cells.
+        Floor cells next to any cell that is not floor (8-neighbours: occupied, unknown or clear), and
+        those at the end of a run of floor (fewer than two floor cells among their four neighbours:
+        where a laser line on the floor ends), are unknown too: a few millimetres of registration error
+        put floor hits across an edge — proven or not — into the neighbouring cell, and an edge is not
+        known to better than a cell. A clear neighbour counts: light crossing a pit's mouth at floor
+        level makes its cells clear, and floor hits registered a cell into the mouth were called free
+        while only occupied and unknown neighbours withheld them (``triscan-bench obstacles``, 50
+        arenas: 23 such cells through the renderer, 8 ray cast; none since).
         """
         occupied = (self.state == CellState.RAISED) | (self.state == CellState.PIT)
-        # an edge nobody saw is as uncertain as one that was: unknown neighbours withhold a floor cell too
-        edge = occupied | (self.state == CellState.UNKNOWN)
+        # an edge nobody saw is as uncertain as one that was: unknown neighbours withhold a floor cell too,
+        # and so do clear ones (light crossed them, but above a floor nobody saw: the mouth of a pit looks so)
+        edge = self.state != CellState.FLOOR
         near = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         floor = (self.state == CellState.FLOOR).astype(np.uint8)
         cross = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)

@@ -115,3 +115,30 @@ def test_ground_nobody_saw_is_unknown_and_no_obstacle(tmp_path: Path) -> None:
     assert (occ == -1).sum() > (occ == 0).sum()  # most of the map was never seen
     # a cell is free only where the floor itself was hit
     assert np.all(grid.n_floor[grid.state == CellState.FLOOR] > 0)
+
+
+def test_floor_hits_strayed_into_a_pit_mouth_that_light_only_crossed_are_not_free() -> None:
+    # floor hits on a 200 x 200 mm patch with a 60 mm square mouth no hit reached, only rays crossing
+    # it at floor level (CLEAR cells: the mouth of a pit looks so); a row of floor hits strays a cell
+    # into the mouth along its edge, as registration error puts them there. Their cells must not be
+    # free: a clear neighbour is an edge nobody saw, as uncertain as an unknown one.
+    from triscan.fusion.floor import FloorPlane
+    from triscan.fusion.heightgrid import GridSettings, build_grid
+
+    s = GridSettings()
+    g = np.arange(-0.1, 0.1, 0.0025)
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    pts = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    mouth = (np.abs(pts[:, 0]) < 0.03) & (np.abs(pts[:, 1]) < 0.03)
+    stray = mouth & (pts[:, 0] < -0.02) & (np.abs(pts[:, 1]) < 0.02)
+    floor = pts[~mouth | stray]
+    crossed = pts[mouth & ~stray] + [0.0, 0.0, 0.005]  # lowest passage 5 mm above the floor
+    fields = {"zmin": crossed[:, 2], "n": np.full(len(crossed), 3.0), "n_below": np.zeros(len(crossed))}
+    plane = FloorPlane(np.array([0.0, 0.0, 1.0]), 0.0, np.ones(len(floor), dtype=bool), 0.0)
+    grid = build_grid(floor, np.ones(len(floor)), plane, s, clearance=(crossed, fields))
+    ij = np.unique(np.floor((floor[stray[~mouth | stray]][:, :2] - grid.origin) / s.cell_m).astype(int), axis=0)
+    assert np.all(grid.state[ij[:, 0], ij[:, 1]] == CellState.FLOOR)  # the strayed hits make their cells floor...
+    occ = grid.occupancy()
+    assert np.all(occ[ij[:, 0], ij[:, 1]] == -1)  # ...but not free
+    assert (grid.state == CellState.CLEAR).sum() >= 16 and np.all(occ[grid.state == CellState.CLEAR] == -1)
+    assert (occ == 0).sum() > 200  # the floor away from the mouth is still free
