@@ -14,6 +14,7 @@ import pytest
 from triscan.agent.kinematics import RobotBody, base2map
 from triscan.agent.node import make_heads, ray_origins
 from triscan.agent.optics import ScannerGeometry
+from triscan.agent.stripe import StripeConfig, split_segments
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, SweepDone, decode, encode
 from triscan.sim_scenes.scene import ObjectSpec, RobotSpec, Scene
@@ -172,3 +173,30 @@ def test_lit_faces_facing_a_robot_and_not_those_turned_away(handmade: FleetScan)
     lit = handmade.lit["r1"]
     assert len(lit) > 0 and set(np.unique(lit.label)) <= {"A", "floor", "robot:r3", "C", "H", "robot:r5", "robot:r2"}
     assert np.allclose(np.linalg.norm(lit.normals_map, axis=1), 1.0)
+
+
+def test_segment_columns_chain_as_the_extractor_does() -> None:
+    cfg = StripeConfig()
+    rows = np.full(40, np.nan)
+    rows[2:12] = 100.0 + 0.5 * np.arange(10)  # 10 columns of one line
+    rows[12:19] = 150.0  # 7 columns after a jump: a short piece (a post's top)
+    rows[25:35] = 60.0
+    rows[29] = np.nan  # a one-column gap inside a segment does not split it
+    seen = np.ones(40, dtype=bool)
+    seen[33:35] = False  # too dim: not part of what the extractor chains
+    got = fleetscan.segment_columns(rows, seen, cfg)
+    assert np.all(got[2:12] == 10) and np.all(got[12:19] == 7)
+    assert np.all(got[[25, 26, 27, 28, 30, 31, 32]] == 7) and got[29] == 0 and np.all(got[33:] == 0)
+    assert np.all(got[:2] == 0) and np.all(got[19:25] == 0)
+    # and the extractor itself keeps the long piece, drops the short one
+    labels = split_segments(rows, cfg.max_jump_px, cfg.max_gap_px, cfg.min_segment_px)
+    assert np.all(labels[2:12] >= 0) and np.all(labels[12:19] == -1)
+
+
+def test_extractable_points_are_bright_inside_the_image_and_on_long_segments(generated: FleetScan) -> None:
+    lit = generated.lit_points()
+    ok = lit.extractable()
+    assert 0 < ok.sum() < len(lit)
+    assert np.all(lit.segment_px[ok] >= StripeConfig().min_segment_px)
+    assert np.all(lit.amplitude_dn[ok] >= fleetscan.VISIBLE_CONTRAST * lit.threshold_dn[ok])
+    assert fleetscan.raycast_scene(generated.scene, seed=3).lit_points().extractable().all()

@@ -16,20 +16,23 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   40 mm of the gap's middle. An object is **lit** when some robot's laser lit at least 3 points of
   it in its camera's view where it differs from the floor (a pit's walls or bottom more than 8 mm
   down, a raised object more than 5 mm up: a pit's wall lit only at its top millimetres looks like
-  floor to any scanner), with a line at least 1.5 times as bright as the threshold the agent's
-  extractor applied to that frame and at least 3 px inside the image; a gateway when both sides are.
+  floor to any scanner), points the agent's extractor can have found (a line at least 1.5 times
+  as bright as the threshold it applied to that frame, at least 3 px inside the image, on a segment
+  of at least its 8 columns: :meth:`~triscan.tools.fleetscan.LitSurfaces.extractable`); a gateway
+  when both sides are.
   ``recall`` is the fraction of the lit objects an entry covers; ``spurious`` counts entries that
   cover nothing;
 - ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
   cover, or say ``drive``/``pass`` where the truth does not — plus lit objects no entry covers;
 - ``false_free_cells``: cells the floor occupancy grid calls free that lie entirely inside a raised
   object or a pit (:func:`~triscan.tools.truth.filled_cells`); ``free_cells``: all it calls free
-  (the hits-only baseline calls almost nothing free: every cell beside its floor lines is unknown);
+  (the hits-only baseline calls free only floor it hit);
 - ``decided``: the fraction of covered objects whose covering entry (the one nearest its centre)
   is decided; ``decided_observable`` the same among the objects whose deciding surfaces some
-  laser lit in view (:func:`~triscan.tools.fleetscan.deciding_observed`); ``decided_correct`` the
-  fraction of decided entries whose verdict and robots equal their object's truth; ``unknown``
-  the fraction of covering entries left unknown;
+  laser lit where the extractor can have found them
+  (:func:`~triscan.tools.fleetscan.deciding_observed`); ``decided_correct`` the fraction of
+  decided entries whose verdict and robots equal their object's truth; ``unknown`` the fraction
+  of covering entries left unknown;
 - ``measured_fraction``: of the covered raised objects and pits, the heights (depths) and widths
   that are measured rather than bounded; ``height_err_p95_mm``, ``width_err_p95_mm``: the 95th
   percentile of |error| of the measured ones.
@@ -211,12 +214,6 @@ def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], A
 
 #: lit points on an object, away from the floor's level, that make it lit for recall and false safe
 LIT_POINTS = 3
-#: a lit point is visible when its line's expected peak is this many times the extractor's threshold (the
-#: extractor smooths the line before thresholding: a peak just at the threshold is lost about half the time)
-LIT_CONTRAST = 1.5
-#: a lit point is in view when its line lies at least this far inside the image's top and bottom rows, px
-#: (a line centred on the edge row is half outside the image: the extractor cannot centre it)
-LIT_BORDER_PX = 3.0
 #: how far from the floor's level a lit point must be to show an object (m): below for pits, above else
 #: (a pit: twice the map's 4 mm, since the laser line, 4 mm wide, is centred half on the floor where it
 #: crosses a rim: a wall lit only at its top few millimetres is measured shallower still)
@@ -230,13 +227,13 @@ def lit_object(result: Any, t: Any) -> bool:
     8 mm below the floor (twice the map's threshold: where the 4 mm line crosses a rim its centre is
     half on the floor), a raised object when they lie on it more than 5 mm above (the thresholds
     at which the map tells either from the floor); a gateway when both its sides do. A lit point
-    counts only where the line is bright enough for the agent's extractor to see: its expected peak
-    at least :data:`LIT_CONTRAST` (1.5) times the threshold the extractor applied to that frame, and
-    its row at least :data:`LIT_BORDER_PX` (3 px) inside the image's top and bottom edges.
+    counts only where the agent's extractor can have found it
+    (:meth:`~triscan.tools.fleetscan.LitSurfaces.extractable`: bright enough, inside the image,
+    on a segment long enough).
     """
     lit = result.lit_points()
     z = lit.points_map[:, 2]
-    bright = (lit.amplitude_dn >= LIT_CONTRAST * lit.threshold_dn) & (lit.border_px >= LIT_BORDER_PX)
+    bright = lit.extractable()
     for part in t.parts:
         on = (lit.label == part) & bright
         kind = next(o.kind for o in result.scene.objects if o.name == part)
@@ -254,7 +251,8 @@ def scan(scene: Any, seed: int, scanner: str) -> tuple[list[Any], Any, Any]:
         result = fleetscan.raycast_scene(scene, seed=seed)
     else:
         result = fleetscan.scan_scene(scene, seed=seed)
-    return (result.messages, lambda t: lit_object(result, t), lambda t: fleetscan.deciding_observed(result, t))
+    return (result.messages, lambda t: lit_object(result, t),
+            lambda t: fleetscan.deciding_observed(result, t, extractable_only=True))
 
 
 def summary(scores: list[SceneScore]) -> dict[str, Any]:

@@ -40,7 +40,7 @@ import numpy as np
 from triscan.agent.camera import CameraError, Frame
 from triscan.agent.kinematics import RobotBody
 from triscan.agent.node import covariance6, make_heads, profile_arrays, ray_origins, wrap_angle
-from triscan.agent.stripe import StripeConfig, extract_stripe
+from triscan.agent.stripe import StripeConfig, extract_stripe, split_segments
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, SweepDone
 from triscan.sim_scenes.mcu_sim import JointSettings
@@ -55,6 +55,14 @@ log = logging.getLogger(__name__)
 PROGRESS_PERIOD_S = 2.0
 #: the epoch of the simulated clock when none is given (2024-01-01 UTC), ns
 DEFAULT_START_NS = 1_704_067_200 * 1_000_000_000
+
+
+#: a lit point is extractable when its line's expected peak is this many times the extractor's threshold
+#: (the extractor smooths the line before thresholding: a peak just at the threshold is lost about half the time)
+VISIBLE_CONTRAST = 1.5
+#: ... and its line lies at least this far inside the image's top and bottom rows, px (a line centred on
+#: the edge row is half outside the image: the extractor cannot centre it)
+VISIBLE_BORDER_PX = 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,6 +90,11 @@ class LitSurfaces:
     border_px : ndarray, shape (K,)
         How far the line's true row lies from the image's top or bottom edge, px (a line centred on
         the edge is half outside the image; inf for the ray-cast scanner, which has no image).
+    segment_px : ndarray, shape (K,)
+        Columns in the segment of the line this column belongs to, chained over the columns whose
+        expected peak reaches the extractor's threshold as the extractor chains its centres
+        (:func:`~triscan.agent.stripe.split_segments`): the extractor drops segments shorter than its
+        ``min_segment_px`` (inf for the ray-cast scanner).
     """
 
     points_map: np.ndarray
@@ -92,9 +105,22 @@ class LitSurfaces:
     joint_rad: np.ndarray
     threshold_dn: np.ndarray
     border_px: np.ndarray
+    segment_px: np.ndarray
 
     def __len__(self) -> int:
         return len(self.points_map)
+
+    def extractable(self, min_segment_px: int = StripeConfig.min_segment_px) -> np.ndarray:
+        """(K,) bool: the lit points the agent's stripe extractor can have found.
+
+        Its line's expected peak is at least :data:`VISIBLE_CONTRAST` (1.5) times the threshold the
+        extractor applied to the frame, its row at least :data:`VISIBLE_BORDER_PX` (3 px) inside the
+        image's top and bottom edges, and it lies on a segment of at least ``min_segment_px`` columns
+        (the extractor drops shorter ones as specks: the lit top of a post 7 columns wide is lost).
+        Every point of the ray-cast scanner is.
+        """
+        return ((self.amplitude_dn >= VISIBLE_CONTRAST * self.threshold_dn) & (self.border_px >= VISIBLE_BORDER_PX)
+                & (self.segment_px >= min_segment_px))
 
     @classmethod
     def concat(cls, parts: list[LitSurfaces]) -> LitSurfaces:
@@ -102,8 +128,26 @@ class LitSurfaces:
         if not parts:
             e = np.zeros((0, 3))
             return cls(e, e.copy(), np.zeros(0, dtype=str), np.zeros(0, dtype=str), np.zeros(0), np.zeros(0),
-                       np.zeros(0), np.zeros(0))
+                       np.zeros(0), np.zeros(0), np.zeros(0))
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
+
+
+def segment_columns(rows_px: np.ndarray, seen: np.ndarray, config: StripeConfig) -> np.ndarray:
+    """Columns (W,) in the line segment each image column's true line belongs to (0 where none).
+
+    Parameters
+    ----------
+    rows_px : ndarray, shape (W,)
+        The line's true row in each column, px, NaN where none.
+    seen : ndarray of bool, shape (W,)
+        Columns bright enough for the extractor.
+    config : StripeConfig
+        The extractor's chaining: ``max_jump_px``, ``max_gap_px`` (segments are not dropped here).
+    """
+    rows = np.where(seen & np.isfinite(rows_px), rows_px, np.nan)
+    labels = split_segments(rows, config.max_jump_px, config.max_gap_px, 1)
+    size = np.bincount(labels[labels >= 0], minlength=1)
+    return np.where(labels >= 0, size[np.maximum(labels, 0)], 0).astype(np.float64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -251,7 +295,8 @@ def _object_names(obj: Any, pts: np.ndarray, nrm: np.ndarray, surf: np.ndarray, 
 
 def observed_surfaces(scan: FleetScan, obstacle: TrueObstacle, *, robots: list[str] | None = None,
                       min_points: int = 3, min_amplitude_dn: float = 0.0, edge_band_m: float = 0.01,
-                      rim_band_m: float = 0.025, gap_tolerance_m: float = 0.01) -> set[str]:
+                      rim_band_m: float = 0.025, gap_tolerance_m: float = 0.01,
+                      extractable_only: bool = False) -> set[str]:
     """The surfaces of a true obstacle that the scan lit within some camera's view.
 
     Names follow :mod:`triscan.tools.truth`: a raised object's ``"top"``, faces ``"+x"`` …
@@ -272,9 +317,13 @@ def observed_surfaces(scan: FleetScan, obstacle: TrueObstacle, *, robots: list[s
         A surface counts as observed with at least this many lit points (columns).
     min_amplitude_dn : float
         Ignore lit points dimmer than this (expected peak above ambient, grey levels).
+    extractable_only : bool
+        Count only the lit points the extractor can have found (:meth:`LitSurfaces.extractable`).
     """
     lit = scan.lit_points(robots)
     keep = lit.amplitude_dn >= min_amplitude_dn
+    if extractable_only:
+        keep &= lit.extractable()
     pts, nrm, label, surf = lit.points_map[keep], lit.normals_map[keep], lit.label[keep], lit.surface[keep]
     objects = {o.name: o for o in scan.scene.objects}
     if obstacle.kind == "gateway":
@@ -416,7 +465,8 @@ def scan_scene(
             parts.append(LitSurfaces(tr.points_map[v].astype(np.float64), normals[tri], labels[tr.object_id[v]],
                                      classes[tri], tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q),
                                      np.full(len(v), float(st.threshold)),
-                                     np.minimum(tr.rows_px[v], pair.on.shape[0] - 1 - tr.rows_px[v])))
+                                     np.minimum(tr.rows_px[v], pair.on.shape[0] - 1 - tr.rows_px[v]),
+                                     segment_columns(tr.rows_px, tr.amplitude_dn >= st.threshold, stripe)[v]))
             now = time.perf_counter()
             if now - last_log >= PROGRESS_PERIOD_S:
                 log.info("fleet scan %s: robot %s (%d/%d), %d/%d pairs, %.1f pairs/s", scene.name, rid, k + 1,
@@ -458,7 +508,7 @@ def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
     for rid, pts, tri, joint in zip(lit.robot, lit.points, lit.triangle, lit.joint_rad, strict=True):
         by_robot.setdefault(rid, []).append(LitSurfaces(
             pts, normals[tri], labels[world.object_index[tri]], classes[tri], np.full(len(pts), 100.0),
-            np.full(len(pts), joint), np.zeros(len(pts)), np.full(len(pts), np.inf)))
+            np.full(len(pts), joint), np.zeros(len(pts)), np.full(len(pts), np.inf), np.full(len(pts), np.inf)))
     true_poses = {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in scene.robots}
     reported = {p.robot_id: (p.pose.x_m, p.pose.y_m, p.pose.yaw_rad) for p in profiles}
     errors = {rid: tuple(float(a - b) for a, b in zip(reported[rid], true_poses[rid], strict=True))
