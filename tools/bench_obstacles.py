@@ -35,7 +35,10 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   of covering entries left unknown;
 - ``measured_fraction``: of the covered raised objects and pits, the heights (depths) and widths
   that are measured rather than bounded; ``height_err_p95_mm``, ``width_err_p95_mm``: the 95th
-  percentile of |error| of the measured ones.
+  percentile of |error| of the measured ones;
+- ``unknown_needs``: what the unknown covering entries say would decide them, counted by the true
+  object's kind; ``unknown_observable_needs`` the same for the objects whose deciding surfaces were
+  lit (where the map had the evidence and did not use it).
 
 Goals (issue 10): ``false_safe`` = 0 and ``false_free_cells`` = 0 over 50 arenas;
 ``decided_correct`` ≥ 0.95; ``decided_observable`` ≥ 0.7; ``recall`` ≥ 0.95; ≥ 80 % of heights and
@@ -92,6 +95,7 @@ class SceneScore:
     height_err_mm: list[float] = field(default_factory=list)
     width_err_mm: list[float] = field(default_factory=list)
     unknown_why: Counter[str] = field(default_factory=Counter)
+    unknown_observable_why: Counter[str] = field(default_factory=Counter)
     unsafe: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
@@ -174,6 +178,8 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
             sc.unknown_entries += 1
             for n in best.needs:
                 sc.unknown_why[f"{t.kind}: {n.what}"] += 1
+                if deciding(t):
+                    sc.unknown_observable_why[f"{t.kind}: {n.what}"] += 1
         if t.kind != "gateway":
             dims = best.to_json()["dimensions"]
             hname = "depth" if FAMILY[t.kind] == "pit" else "height"
@@ -265,8 +271,10 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
     he = [e for s in scores for e in s.height_err_mm]
     we = [e for s in scores for e in s.width_err_mm]
     why: Counter[str] = Counter()
+    why_observable: Counter[str] = Counter()
     for s in scores:
         why.update(s.unknown_why)
+        why_observable.update(s.unknown_observable_why)
 
     def frac(a: str, b: str) -> float | None:
         return tot[a] / tot[b] if tot[b] else None
@@ -283,6 +291,7 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "width_err_p95_mm": float(np.percentile(we, 95)) if we else None,
         "s_per_scene": float(np.mean([s.seconds for s in scores])) if scores else None,
         "unknown_needs": dict(why.most_common()),
+        "unknown_observable_needs": dict(why_observable.most_common()),
         "unsafe": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe],
     }
 
@@ -324,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     result["scanner"] = args.scanner
     result["seconds"] = time.perf_counter() - t_all
     if base:
-        result["baseline_no_carving"] = {k: v for k, v in summary(base).items() if k not in ("unsafe", "unknown_needs")}
+        result["baseline_no_carving"] = {k: v for k, v in summary(base).items()
+                                         if k not in ("unsafe", "unknown_needs", "unknown_observable_needs")}
     if args.json:
         print(json.dumps(result))
         return 0
@@ -349,6 +359,9 @@ def _print(r: dict[str, Any]) -> None:
         print(f"{name:<22} {f(r[name], fmt):>13} {f(b.get(name), fmt):>10}  {goal}")
     if r["unknown_needs"]:
         print("still unknown, by what would decide it: " + ", ".join(f"{k} {v}" for k, v in r["unknown_needs"].items()))
+    if r["unknown_observable_needs"]:
+        print("unknown although the deciding surfaces were lit: "
+              + ", ".join(f"{k} {v}" for k, v in r["unknown_observable_needs"].items()))
     for u in r["unsafe"]:
         print(f"  unsafe: {u}")
 
