@@ -15,9 +15,10 @@ from typing import Any
 
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
-from triscan.protocol import Obstacle, Profile, SweepDone, decode, encode
+from triscan.protocol import Obstacle
 from triscan.sim_scenes.raycast import RaycastSettings, sweep_profiles
 from triscan.sim_scenes.scene import Scene, load_scene
+from triscan.tools.fleetscan import fuse_through_wire
 
 
 def scene_toml(path: Path, objects: Sequence[dict[str, Any]], robots: Sequence[dict[str, Any]],
@@ -51,14 +52,7 @@ def facing(x_m: float, y_m: float, target: tuple[float, float]) -> dict[str, flo
 def fuse(scene: Scene, settings: FusionSettings | None = None, raycast: RaycastSettings | None = None,
          seed: int = 0) -> tuple[list[Obstacle], Fuser]:
     """Scan ``scene`` with every robot, fuse it through the wire, align, summarise."""
-    f = Fuser(settings or FusionSettings())
-    for msg in sweep_profiles(scene, raycast or RaycastSettings(), seed=seed):
-        got = decode(encode(msg))
-        if isinstance(got, Profile):
-            f.ingest(got)
-        elif isinstance(got, SweepDone):
-            f.end_sweep(got)
-    f.realign()
+    f = fuse_through_wire(sweep_profiles(scene, raycast or RaycastSettings(), seed=seed), settings)
     return f.obstacles(), f
 
 

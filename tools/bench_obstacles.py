@@ -203,18 +203,10 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
 
 def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], Any]:
     """Encode, decode and fuse a fleet's messages in process; returns the summary and its height grid."""
-    from triscan.fusion.fuser import Fuser
     from triscan.fusion.settings import FusionSettings
-    from triscan.protocol import Profile, SweepDone, decode, encode
+    from triscan.tools.fleetscan import fuse_through_wire
 
-    f = Fuser(FusionSettings(fleet="bench", carve_rays=carve))
-    for msg in messages:
-        got = decode(encode(msg))
-        if isinstance(got, Profile):
-            f.ingest(got)
-        elif isinstance(got, SweepDone):
-            f.end_sweep(got)
-    f.realign()
+    f = fuse_through_wire(messages, FusionSettings(fleet="bench", carve_rays=carve))
     return f.obstacles(), f.grid()
 
 

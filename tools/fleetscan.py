@@ -515,3 +515,25 @@ def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
               for rid in reported}
     return FleetScan(scene, profiles, sweeps, true_poses, reported, errors,  # type: ignore[arg-type]
                      {rid: LitSurfaces.concat(parts) for rid, parts in by_robot.items()}, len(profiles), elapsed)
+
+
+def fuse_through_wire(messages: Any, settings: Any = None) -> Any:
+    """A :class:`~triscan.fusion.fuser.Fuser` fed ``messages`` as the fusion service receives them.
+
+    Each Profile and SweepDone is encoded and decoded (the wire's codec) before the Fuser takes
+    it; the fleet is aligned at the end (:meth:`~triscan.fusion.fuser.Fuser.realign`). ``settings``
+    is a :class:`~triscan.fusion.settings.FusionSettings` (None: the defaults).
+    """
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.settings import FusionSettings
+    from triscan.protocol import decode, encode
+
+    f = Fuser(settings or FusionSettings())
+    for msg in messages:
+        got = decode(encode(msg))
+        if isinstance(got, Profile):
+            f.ingest(got)
+        elif isinstance(got, SweepDone):
+            f.end_sweep(got)
+    f.realign()
+    return f
