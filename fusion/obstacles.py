@@ -317,7 +317,13 @@ def summarise_map(
     raised = raised_regions(g, s.raised)
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
-    entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, s.gateway)]
+    for gw in gateways(g, raised, s.gateway):
+        e = _gateway_entry(g, gw, raised, s, obs_ab)
+        # nothing seen between the two sides and too narrow to pass: they may be one object whose top
+        # nobody saw (a low step seen from both sides), and a robot loses nothing: no way through
+        # either way. A wide one stays, unknown, with the floor in the gap as what to look at
+        if gw.seen_between or e.verdict.verdict != "impassable":
+            entries.append(e)
     return _records(g, entries, who, cnt), g
 
 

@@ -71,7 +71,8 @@ def test_a_low_step_seen_from_both_sides_is_never_called_too_shallow(tmp_path: P
         assert_safe(o, truth)
         assert o.to_json()["dimensions"]["height"]["known"] == "measured"
         assert o.height_mm == pytest.approx(25, abs=3)
-    assert not [o for o in obs if o.kind == "gateway"]  # nothing seen between its two halves
+    # nothing seen between its two halves, 98 mm apart: too narrow to pass, so no gateway entry
+    assert not [o for o in obs if o.kind == "gateway"]
 
 
 def test_a_face_never_seen_from_above_keeps_its_top_unknown(tmp_path: Path) -> None:
@@ -102,6 +103,24 @@ def test_two_blocks_make_a_gateway_measured_between_their_faces(tmp_path: Path, 
     for block in near(obs, 0.0, y, ("obstacle", "step", "wall"), 0.03) + near(obs, 0.0, -y, ("obstacle",), 0.03):
         assert block.verdict == "impassable"  # seen on both sides: a 60 mm top holds no counterweight
         assert block.to_json()["dimensions"]["height"]["known"] == "min"  # never seen from above
+
+
+def test_a_wide_gap_nobody_looked_into_is_an_unknown_gateway_with_a_place_to_look(tmp_path: Path) -> None:
+    # two 80 mm blocks 200 mm apart along x, each seen only from outside: the gap lies behind both
+    blocks = [dict(kind="box", x_m=s * 0.13, y_m=0.0, size_m=[0.06, 0.06, 0.08]) for s in (1, -1)]
+    scene = scene_toml(tmp_path / "s.toml", blocks, [facing(-0.45, 0.0, (-0.13, 0)), facing(0.45, 0.0, (0.13, 0))])
+    obs, f = fuse(scene)
+    (gw,) = near(obs, 0.0, 0.0, ("gateway",), 0.05)
+    assert gw.verdict == "unknown" and gw.robots_needed is None and gw.feasible is None
+    assert not gw.open_confirmed
+    lo, hi = gw.to_json()["bounds_mm"]["width"]
+    assert lo == 0 and hi >= 200  # at most the distance between the faces it saw
+    assert [n.what for n in gw.needs] == ["floor in the gap"]
+    assert gw.robots_needed_min == 1
+    grid = f.grid()
+    assert grid is not None
+    ((i, j),) = grid.cells_of(grid.floor_ab(np.zeros((1, 2))))
+    assert grid.occupancy()[i, j] == -1  # and the gap's floor is unknown in the map
 
 
 def test_ground_nobody_saw_is_unknown_and_no_obstacle(tmp_path: Path) -> None:

@@ -13,13 +13,15 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
 
 - an entry **covers** a true object of its family (raised, pit) when its rectangle reaches within
   10 mm of the object's footprint; a gateway entry covers a true gateway when its centre lies within
-  40 mm of the gap's middle. An object is **lit** when some robot's laser lit at least 3 points of
-  it in its camera's view where it differs from the floor (a pit's walls or bottom more than 8 mm
-  down, a raised object more than 5 mm up: a pit's wall lit only at its top millimetres looks like
-  floor to any scanner), points the agent's extractor can have found (a line at least 1.5 times
-  as bright as the threshold it applied to that frame, at least 3 px inside the image, on a segment
-  of at least its 8 columns: :meth:`~triscan.tools.fleetscan.LitSurfaces.extractable`); a gateway
-  when both sides are.
+  40 mm of the gap's middle, or between the two objects (outside both footprints, its distances to them
+  adding up to at most the gap plus 30 mm: the entry describes a passage between those two where the
+  map saw only part of their facing sides). An object is **lit** when some robot's laser lit at
+  least 3 points of it in its camera's view where it differs from the floor (a pit's walls or bottom
+  more than 8 mm down, a raised object more than 5 mm up: a pit's wall lit only at its top
+  millimetres looks like floor to any scanner), points the agent's extractor can have found (a line
+  at least 1.5 times as bright as the threshold it applied to that frame, at least 3 px inside the
+  image, on a segment of at least its 8 columns:
+  :meth:`~triscan.tools.fleetscan.LitSurfaces.extractable`); a gateway when both sides are.
   ``recall`` is the fraction of the lit objects an entry covers; ``spurious`` counts entries that
   cover nothing;
 - ``false_safe`` counts decided verdicts that need fewer robots than the truth of an object they
@@ -68,6 +70,8 @@ FAMILY = {"obstacle": "raised", "wall": "raised", "step": "raised", "hole": "pit
 COVER_M = 0.010
 #: how close a gateway entry's centre must be to the true gap's middle, m
 GATEWAY_MATCH_M = 0.040
+#: ... or how little longer than the gap the way from its centre to the two objects' footprints may be, m
+GATEWAY_BETWEEN_M = 0.030
 
 
 @dataclass
@@ -98,6 +102,13 @@ class SceneScore:
     unknown_observable_why: Counter[str] = field(default_factory=Counter)
     unsafe: list[str] = field(default_factory=list)
     seconds: float = 0.0
+
+
+def _between(ob: Any, t: Any, shapes: dict[str, Any]) -> bool:
+    """Whether gateway entry ``ob``'s centre lies in the passage between true gateway ``t``'s objects."""
+    xy = np.array([[ob.x_m, ob.y_m]])
+    da, db = (float(shapes[n].signed_distance(xy)[0]) for n in t.parts)
+    return da > 0 and db > 0 and da + db <= t.width_m + GATEWAY_BETWEEN_M
 
 
 def _rect_points(ob: Any) -> np.ndarray:
@@ -140,7 +151,8 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
         fam = FAMILY[t.kind]
         cands = [o for o in obstacles if FAMILY.get(o.kind) == fam]
         if fam == "gateway":
-            got = [o for o in cands if math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) <= GATEWAY_MATCH_M]
+            got = [o for o in cands if math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) <= GATEWAY_MATCH_M
+                   or _between(o, t, shapes)]
         else:
             shape = shapes[t.name]
             got = [o for o in cands if float(shape.signed_distance(_rect_points(o)).min()) <= COVER_M]
