@@ -77,7 +77,6 @@ class Gateway:
     open_confirmed: bool
     proven_rows: int
     rows: int
-    seen_between: bool = True  # some floor or ray was seen between the faces
 
 
 def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> list[Gateway]:
@@ -163,7 +162,7 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     if narrowest > s.gateway_max_m or float(np.median(width_row[facing])) < s.gateway_min_m:
         return None
     # a passage nobody looked into is still a gateway (every pair within gateway_max_m): its width is
-    # at most the narrowest hit width, and the summary decides whether to report it (seen_between)
+    # at most the narrowest hit width
     pr = proven & facing
     if pr.sum() >= max(2, s.min_proven * facing.sum()):
         w = width_row[pr]
@@ -177,5 +176,4 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     kc = rows[len(rows) // 2]
     centre = (face_a[kc] + face_b[kc]) / 2 * d + float(np.median(tc[facing])) * t
     length = float((rows.max() - rows.min() + 1) * (t1 - t0) / nb)
-    seen = bool(pr.any()) or any(c > 0 for c in mid_clear)
-    return Gateway(i, j, centre, d, width, length, open_confirmed, int(pr.sum()), int(facing.sum()), seen)
+    return Gateway(i, j, centre, d, width, length, open_confirmed, int(pr.sum()), int(facing.sum()))

@@ -317,13 +317,10 @@ def summarise_map(
     raised = raised_regions(g, s.raised)
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
-    for gw in gateways(g, raised, s.gateway):
-        e = _gateway_entry(g, gw, raised, s, obs_ab)
-        # nothing seen between the two sides and too narrow to pass: they may be one object whose top
-        # nobody saw (a low step seen from both sides), and a robot loses nothing: no way through
-        # either way. A wide one stays, unknown, with the floor in the gap as what to look at
-        if gw.seen_between or e.verdict.verdict != "impassable":
-            entries.append(e)
+    # every pair within gateway_max_m, seen between or not (issue 10): a narrow one is impassable
+    # without more evidence (two parts of one object whose top nobody saw get one too, and it sends
+    # no robot through a solid), a wide one unknown with the floor in the gap to look at
+    entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, s.gateway)]
     return _records(g, entries, who, cnt), g
 
 

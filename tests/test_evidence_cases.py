@@ -71,8 +71,8 @@ def test_a_low_step_seen_from_both_sides_is_never_called_too_shallow(tmp_path: P
         assert_safe(o, truth)
         assert o.to_json()["dimensions"]["height"]["known"] == "measured"
         assert o.height_mm == pytest.approx(25, abs=3)
-    # nothing seen between its two halves, 98 mm apart: too narrow to pass, so no gateway entry
-    assert not [o for o in obs if o.kind == "gateway"]
+    # nothing seen between its two halves: at most a gateway too narrow to pass, never a way through
+    assert all(o.verdict == "impassable" for o in obs if o.kind == "gateway")
 
 
 def test_a_face_never_seen_from_above_keeps_its_top_unknown(tmp_path: Path) -> None:
