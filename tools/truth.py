@@ -617,12 +617,12 @@ def format_comparison(c: Comparison) -> str:
     """The error table people read."""
     lines = [f"fused cloud: {c.cloud_points} points, RMS distance to the true surfaces {c.cloud_rms_mm:.2f} mm",
              f"{'truth':<18} {'id':>3} {'kind':<9} {'true kind':<9} {'pos_mm':>7} {'height_err_mm':>13} "
-             f"{'width_err_mm':>12} {'robots':>6} {'true':>5} {'verdict':<10} {'true':<10}"]
+             f"{'width_err_mm':>12} {'robots':>6} {'true':>5} {'verdict':<10} true"]
     for r in c.rows:
         he = "-" if r["height_error_mm"] is None else f"{r['height_error_mm']:+.1f}"
         lines.append(f"{r['truth']:<18} {r['id']:>3} {r['kind']:<9} {r['true_kind']:<9} {r['position_error_mm']:>7.1f} "
                      f"{he:>13} {r['width_error_mm']:>+12.1f} {r['robots_needed']!s:>6} "
-                     f"{r['true_robots_needed']!s:>5} {r['verdict']:<10} {r['true_verdict']:<10}")
+                     f"{r['true_robots_needed']!s:>5} {r['verdict']:<10} {r['true_verdict']}")
     if c.missed:
         lines.append(f"not found: {', '.join(c.missed)}")
     if c.spurious:
