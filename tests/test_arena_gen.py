@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from triscan.sim_scenes.render import Renderer
-from triscan.sim_scenes.scene import list_scenes, load_scene
+from triscan.sim_scenes.scene import Scene, list_scenes, load_scene
 from triscan.sim_scenes.world import World
 from triscan.tools import arena_gen, sim_cli
 from triscan.tools.arena_gen import ArenaSettings, audit, generate_scene, scene_to_toml, thresholds
@@ -22,7 +22,7 @@ SEEDS = range(24)
 
 
 @pytest.fixture(scope="module")
-def scenes() -> dict[int, object]:
+def scenes() -> dict[int, Scene]:
     return {seed: generate_scene(seed) for seed in SEEDS}
 
 
@@ -36,7 +36,7 @@ def test_same_seed_same_scene_other_seed_other_scene() -> None:
     assert len(other.robots) != len(a.robots)
 
 
-def test_every_size_keeps_its_distance_from_every_threshold(scenes: dict[int, object]) -> None:
+def test_every_size_keeps_its_distance_from_every_threshold(scenes: dict[int, Scene]) -> None:
     ths = thresholds(S)
     by_dim: dict[str, list[float]] = {}
     for t in ths:
@@ -102,7 +102,7 @@ def test_straddled_sizes_over_many_draws() -> None:
         assert {(name, "below"), (name, "above")} <= sides, name
 
 
-def test_placement_rules(scenes: dict[int, object]) -> None:
+def test_placement_rules(scenes: dict[int, Scene]) -> None:
     cube, margin = 0.1, 0.03
     n_robots, views = set(), set()
     for seed, scene in scenes.items():
@@ -160,7 +160,7 @@ def test_robots_override_and_bad_arguments() -> None:
         generate_scene(1, robots=0)
 
 
-def test_scene_files_round_trip_through_load_scene(tmp_path: Path, scenes: dict[int, object]) -> None:
+def test_scene_files_round_trip_through_load_scene(tmp_path: Path, scenes: dict[int, Scene]) -> None:
     for name in [*list(SEEDS)[:6], *list_scenes()]:
         scene = scenes[name] if isinstance(name, int) else load_scene(name)
         path = tmp_path / f"{name}.toml"
@@ -170,7 +170,7 @@ def test_scene_files_round_trip_through_load_scene(tmp_path: Path, scenes: dict[
         assert scene_to_toml(back) == scene_to_toml(scene)
 
 
-def test_truth_table_says_why_each_size_was_chosen(scenes: dict[int, object]) -> None:
+def test_truth_table_says_why_each_size_was_chosen(scenes: dict[int, Scene]) -> None:
     scene = scenes[3]
     assert scene.truth["generator_seed"] == 3 and scene.truth["generator"] == "triscan.tools.arena_gen"
     true = {t.name: t for t in expected_obstacles(scene)}
@@ -201,7 +201,7 @@ def test_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "generate" in sim_cli.SUBCOMMANDS
 
 
-def test_generated_scenes_render(scenes: dict[int, object]) -> None:
+def test_generated_scenes_render(scenes: dict[int, Scene]) -> None:
     for seed in (0, 1, 2):
         scene = scenes[seed]
         world = World(scene)

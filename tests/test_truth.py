@@ -224,7 +224,7 @@ def test_verdicts_of_fused_obstacles_and_the_comparison_table(tmp_path: Path) ->
     scene = scene_of(box("p", 0.30, 0.40, 0.05), box("h", 0.06, 0.30, 0.04, x=0.5, kind="hole"))
     pcd = o3d.geometry.PointCloud()
     pcd.points = o3d.utility.Vector3dVector(np.array([[0.0, 0.0, 0.05], [0.1, 0.1, 0.05], [0.8, 0.8, 0.0]]))
-    o3d.io.write_point_cloud(str(tmp_path / "fused.ply"), pcd)
+    o3d.io.write_point_cloud(tmp_path / "fused.ply", pcd)
     fused = [
         {"id": 1, "kind": "step", "x_m": 0.01, "y_m": 0.0, "height_mm": 51.0, "width_mm": 298.0, "robots_needed": 3},
         {"id": 2, "kind": "trench", "x_m": 0.5, "y_m": 0.02, "height_mm": 38.0, "width_mm": 58.0, "robots_needed": 2},

@@ -586,7 +586,7 @@ def compare_to_truth(scene: Any, ply_path: Path, obstacles: list[dict[str, Any]]
     """Match reported obstacles (``obstacles.json`` entries) to the true ones (nearest of the same family)."""
     import open3d as o3d
 
-    pcd = o3d.io.read_point_cloud(str(Path(ply_path)))
+    pcd = o3d.io.read_point_cloud(Path(ply_path))
     pts = np.asarray(pcd.points, dtype=np.float64)
     d = cloud_distance_m(scene, pts) if len(pts) else np.zeros(0)
     comp = Comparison(cloud_rms_mm=float(np.sqrt(np.mean(d**2)) * 1e3) if len(d) else math.nan,
