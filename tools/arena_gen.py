@@ -38,9 +38,15 @@ The generator's intent goes into the scene's ``[truth]`` table: ``generator_seed
 :mod:`triscan.tools.truth`), the robots that see each of its objects and whether from one side or
 two; so a reader sees why each size was chosen.
 
-Drawing is rejection sampling over whole layouts (seeded, so deterministic): a layout whose robots
-cannot see everything within the rules is drawn again; :func:`audit` checks a finished scene
-against every rule and the generator returns only scenes it passes.
+Robots are placed first, each for an *anchor* item it looks at (some look at an anchor from its
+far side); the other items go into a robot's view, in front of its anchor — a 50° view holds no
+more, so an arena has at most two items per robot (2 robots: 3–4 items) and only small ones
+(blocks, cylinders, short ramps, narrow holes) are put beside an anchor. Drawing is rejection
+sampling over whole layouts (seeded, so deterministic): a layout whose robots cannot see
+everything within the rules is drawn again; the first half of the attempts also insist on objects
+seen from one side and objects seen from two. :func:`audit` checks a finished scene against every
+rule and the generator returns only scenes it passes. The sampling leans towards the layouts that
+fit (fewer items with two robots; platforms and gateways always anchors).
 """
 
 from __future__ import annotations
