@@ -51,6 +51,17 @@ class ZenohSettings:
         A Zenoh JSON5 configuration file, applied first; the other fields override it.
     multicast : bool, optional
         Multicast scouting on/off; ``None`` keeps the config file's (Zenoh's default: on).
+    shared_memory : bool, optional
+        Zenoh's shared-memory transport between sessions on one host: off by default, over a
+        config file's setting too (``None`` keeps the file's; Zenoh's own default is on; the CLIs'
+        ``--shared-memory`` turns it on). Zenoh 1.10.2 copies every put over 3 KiB into a shared
+        pool when both ends are on one host, and under CPU load (its watchdog logs "timer
+        overrun") it delivered corrupt and misrouted payloads and lost others: 10,000 Profiles
+        from 4 publishers through a router, on a 2-core machine with three busy loops beside it,
+        failed in 7 of 70 runs — a Profile of robot r1 arriving on r3's key, frames zeroed, up to
+        34 % missing — all with RELIABLE and BLOCK; with it off, 0 of 40. Robots and the base
+        station are different hosts in the field, where it is never used; on one machine (the
+        simulated fleet, the tests) loopback TCP is as fast as the codec needs.
     """
 
     mode: Mode | None = None
@@ -58,6 +69,7 @@ class ZenohSettings:
     listen: tuple[str, ...] = ()
     config_path: Path | None = None
     multicast: bool | None = None
+    shared_memory: bool | None = False
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -79,6 +91,8 @@ class ZenohSettings:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.multicast is not None:
             config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        if self.shared_memory is not None:
+            config.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
         return config
 
 
@@ -86,7 +100,8 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None
     """Add the shared Zenoh flags to ``parser`` (in their own argument group).
 
     ``--mode``, ``--connect ENDPOINT`` (repeatable), ``--listen ENDPOINT`` (repeatable),
-    ``--config FILE`` (Zenoh JSON5) and ``--multicast/--no-multicast`` (scouting).
+    ``--config FILE`` (Zenoh JSON5), ``--multicast/--no-multicast`` (scouting) and
+    ``--shared-memory``.
 
     Parameters
     ----------
@@ -113,6 +128,11 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None
         help="zenoh JSON5 configuration file; the flags above override it",
     )  # fmt: skip
     group.add_argument(
+        "--shared-memory", action="store_true",
+        help="zenoh's shared-memory transport between processes on one host (default: off: "
+        "zenoh 1.10 corrupted payloads through it under CPU load)",
+    )  # fmt: skip
+    group.add_argument(
         "--multicast", action=argparse.BooleanOptionalAction, default=None,
         help="multicast scouting (default: on, as zenoh); --no-multicast keeps discovery "
         "to the --connect/--listen endpoints",
@@ -128,6 +148,7 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         listen=tuple(args.listen or ()),
         config_path=args.config,
         multicast=args.multicast,
+        shared_memory=bool(getattr(args, "shared_memory", False)),
     )
 
 

@@ -75,7 +75,11 @@ def test_10000_profiles_from_4_robots_through_a_router(endpoint: str) -> None:
         for seq in range(PER_ROBOT):
             for r in ROBOTS:
                 pubs[r].put(encode(_expected(r, seq, bases)))
-        assert _wait(lambda: rx.stats().accepted >= len(ROBOTS) * PER_ROBOT)
+        arrived = _wait(lambda: rx.stats().accepted >= len(ROBOTS) * PER_ROBOT)
+        with lock:
+            missing = {r: sorted(set(range(PER_ROBOT)) - set(got[r])) for r in ROBOTS}
+        assert arrived, f"{rx.stats()}; missing per robot (count, first, last): " + str(
+            {r: (len(m), m[:3], m[-3:]) for r, m in missing.items() if m})
         time.sleep(0.2)  # anything extra (duplicates) would arrive now
         for p in pubs.values():
             p.undeclare()
@@ -193,6 +197,10 @@ def test_cli_flags_and_json5_config(endpoint: str, tmp_path: Path) -> None:
     cfg = settings.to_config()
     assert cfg.get_json("mode") == '"client"'
     assert cfg.get_json("scouting/multicast/enabled") == "false"
+    assert cfg.get_json("transport/shared_memory/enabled") == "false"  # off unless asked for
+    assert json.loads(settings_from_args(parser.parse_args(["--shared-memory"])).to_config().get_json(
+        "transport/shared_memory/enabled")) is True
+    assert json.loads(zenoh.Config().get_json("transport/shared_memory/enabled")) is True  # zenoh's own default
     flags = parser.parse_args(["--mode", "peer", "--connect", "tcp/127.0.0.1:1",
                                "--connect", "tcp/127.0.0.1:2", "--listen", "tcp/127.0.0.1:3"])  # fmt: skip
     s2 = settings_from_args(flags)
