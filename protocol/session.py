@@ -180,8 +180,8 @@ def open_session(
     Parameters
     ----------
     settings : argparse.Namespace, ZenohSettings or zenoh.Config, optional
-        Parsed :func:`add_zenoh_args` flags, settings, or a ready config; ``None`` opens
-        with Zenoh's defaults.
+        Parsed :func:`add_zenoh_args` flags, settings, or a ready config (used as it is);
+        ``None`` opens with Zenoh's defaults but shared memory off (:class:`ZenohSettings`).
 
     Returns
     -------
@@ -198,7 +198,7 @@ def open_session(
         )  # fmt: skip
         config = settings.to_config()
     elif settings is None:
-        config = zenoh.Config()
+        config = ZenohSettings().to_config()  # Zenoh's defaults, shared memory off
     else:
         config = settings
     return zenoh.open(config)
