@@ -718,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect-timeout-s", type=float, default=60.0,
                    help="keep trying to reach the router this long at start (default 60 s)")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
-    add_zenoh_args(p, default_mode="client")
+    add_zenoh_args(p, default_mode="client", roles=("robot",))
     for action in p._actions:
         if "--config" in action.option_strings:
             action.help = "agent settings (agent.toml: [agent], [stripe], [zenoh] tables) or a Zenoh JSON5 file"
@@ -803,7 +803,7 @@ def make_heads(
     return heads
 
 
-def _open_with_retry(open_session: Any, args: argparse.Namespace, timeout_s: float, stop: threading.Event) -> Any:
+def _open_with_retry(open_session: Any, args: Any, timeout_s: float, stop: threading.Event) -> Any:
     """Open the Zenoh session, retrying while the router is not up yet (a client needs one)."""
     import zenoh
 
@@ -842,7 +842,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format=f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
-    from triscan.protocol.session import open_session
+    from triscan.protocol.session import INSECURE_WARNING, open_session, settings_from_args
 
     sim: SimulatedRobot | None = None
     mcu: SerialMcuLink | None = None
@@ -860,6 +860,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         keys.check_name(args.robot, "robot id")  # before anything starts
+        zenoh_settings = settings_from_args(args)  # the key folder, checked; --fleet from it
+        if zenoh_settings.identity is None and args.insecure:
+            print(f"triscan-agent: {INSECURE_WARNING}", file=sys.stderr)
+        elif zenoh_settings.identity is not None and zenoh_settings.identity.name != args.robot:
+            raise ValueError(f"--robot {args.robot} but {zenoh_settings.identity.dir} holds the certificate of "
+                             f"{zenoh_settings.identity.name}: a robot speaks only as itself")
         if args.sim:
             seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
             try:
@@ -887,7 +893,7 @@ def main(argv: list[str] | None = None) -> int:
             geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}
         heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
         mcu = SerialMcuLink(port)
-        with _open_with_retry(open_session, args, args.connect_timeout_s, stop) as session:
+        with _open_with_retry(open_session, zenoh_settings, args.connect_timeout_s, stop) as session:
             agent = Agent(settings, session, mcu, heads)
             try:
                 if stop.is_set():

@@ -77,10 +77,11 @@ class FusionEngine:
     """
 
     def __init__(self, fuser: Fuser, recorder: Any | None = None, *, on_summary: SummaryCallback | None = None,
-                 align_in_background: bool = True, queue_size: int = 100_000) -> None:
+                 align_in_background: bool = True, queue_size: int = 100_000,
+                 admit: Callable[[str], bool] | None = None) -> None:
         self.fuser = fuser
         self.recorder = recorder
-        self.receiver = Receiver(None, "triscan/**", self._on_message)
+        self.receiver = Receiver(None, "triscan/**", self._on_message, admit=admit)
         self.latency = LatencyStats()
         self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=queue_size)
         self._pending_arrivals: list[float] = []
@@ -228,10 +229,13 @@ class FusionService:
         Default directory of the ``fusion/export`` queryable.
     recorder : Recorder, optional
         Records every incoming message (MCAP).
+    roster : RosterWatch, optional
+        The fleet's roster (secured service): messages of robots off it are refused and counted
+        in ``profiles_rejected``, and no command is sent to them, from the moment it changes.
     """
 
     def __init__(self, fuser: Fuser, session: Any, settings: FusionSettings, state_dir: Path | None = None,
-                 out_dir: Path | None = None, recorder: Any | None = None) -> None:
+                 out_dir: Path | None = None, recorder: Any | None = None, roster: Any | None = None) -> None:
         from triscan.protocol.session import data_publisher, watch_alive
 
         self.fuser = fuser
@@ -248,7 +252,9 @@ class FusionService:
         self._last_published: list[dict[str, Any]] | None = None
         self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
         self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
-        self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary)
+        self.roster = roster
+        self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary,
+                                   admit=None if roster is None else roster.admits)
         self._subs = [
             session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
             session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
@@ -314,7 +320,8 @@ class FusionService:
         period = max(0.05, min(1.0, self.settings.resend_after_s / 2))
         while not self._stop.wait(period):
             for robot, boot, seqs in self.fuser.missing_profiles():
-                self.request_resend(robot, boot, seqs)
+                if self.roster is None or self.roster.admits(robot):
+                    self.request_resend(robot, boot, seqs)
 
     def request_resend(self, robot: str, boot: int, seqs: list[int], timeout_s: float = 5.0) -> dict[str, Any] | None:
         """Ask ``robot`` (``cmd/resend``) to publish ``seqs`` of ``boot`` again; its reply, or None."""
@@ -422,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
     p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record the incoming stream (MCAP)")
-    add_zenoh_args(p, default_mode="router")
+    add_zenoh_args(p, default_mode="router", roles=("base",))
     for action in p._actions:
         if "--config" in action.option_strings:
             action.help = ("fusion settings (fusion.toml: [fusion], [obstacles], [crossing], [zenoh]) "
@@ -445,11 +452,19 @@ def serve(argv: list[str]) -> int:
     _logging(args)
     import zenoh
 
-    from triscan.protocol.session import open_session, settings_from_args
+    from triscan.protocol.pki import RosterWatch
+    from triscan.protocol.session import INSECURE_WARNING, open_session, settings_from_args
 
     try:
+        zs = settings_from_args(args)  # the key folder, checked; --fleet from it
         settings = settings_from(args)
-        zs = settings_from_args(args)
+        roster = None
+        if zs.identity is not None:
+            roster = RosterWatch(zs.identity.roster_path)
+            log.info("roster: %d robots, %d viewers, %d operators, %d base stations", len(roster.roster.robots),
+                     len(roster.roster.viewers), len(roster.roster.operators), len(roster.roster.bases))
+        else:
+            print(f"triscan-fusion: {INSECURE_WARNING}", file=sys.stderr)
         if not zs.listen:
             from dataclasses import replace
 
@@ -482,8 +497,9 @@ def serve(argv: list[str]) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        service = FusionService(fuser, session, settings, args.state, out, recorder)
-        print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet})", flush=True)
+        service = FusionService(fuser, session, settings, args.state, out, recorder, roster)
+        how = f"mTLS as {zs.identity.name}, access control for the roster" if zs.identity else "plain TCP, INSECURE"
+        print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet}; {how})", flush=True)
         try:
             while not stop.wait(0.2):
                 pass
@@ -515,15 +531,15 @@ def export_cmd(argv: list[str]) -> int:
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     p.add_argument("--color-by", choices=["robot", "obstacle"], default="robot")
     p.add_argument("--timeout-s", type=float, default=120.0, help="wait this long for the service (default 120 s)")
-    add_zenoh_args(p, default_mode="client")
+    add_zenoh_args(p, default_mode="client", roles=("base", "operator"))
     args = p.parse_args(argv)
     _logging(args)
     try:
+        zs = None if args.state is not None else settings_from_args(args)  # a checkpoint needs no keys
         settings = settings_from(args)
-        if args.state is not None:
+        if zs is None:
             paths = {k: str(v) for k, v in Fuser.restore(args.state, settings).export(args.out, args.color_by).items()}
         else:
-            zs = settings_from_args(args)
             if not zs.connect:
                 from dataclasses import replace
 

@@ -116,6 +116,9 @@ class Receiver:
         Rejects logged one by one before only every ``log_every``-th is.
     log_every : int
         After ``log_first``, log one reject in this many (with the running count).
+    admit : callable, optional
+        ``admit(robot_id) -> bool``: robots whose messages are accepted (the fleet's roster);
+        a message of any other robot is rejected with field ``"roster"``. ``None`` admits all.
 
     Examples
     --------
@@ -132,8 +135,10 @@ class Receiver:
         *,
         log_first: int = 10,
         log_every: int = 1000,
+        admit: Callable[[str], bool] | None = None,
     ) -> None:
         self.key_expr = key_expr
+        self._admit = admit
         self._on_message = on_message
         self._log_first = log_first
         self._log_every = max(1, log_every)
@@ -162,6 +167,9 @@ class Receiver:
             parts = parse_key(key)
             msg = decode(payload)
             check_message_key(parts, msg)
+            if self._admit is not None and parts.kind == "robot" and not self._admit(str(parts.robot)):
+                raise DecodeError("roster", f"robot {parts.robot!r} is not on the fleet's roster (never issued, or "
+                                            f"revoked)")
         except (DecodeError, KeyExprError) as exc:
             self._reject(key, getattr(exc, "field", "key"), getattr(exc, "reason", str(exc)))
             return None

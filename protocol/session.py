@@ -5,9 +5,15 @@ arguments; the fusion service opens its embedded router with :func:`router_confi
 Sessions are context managers (``with open_session(args) as session:``) and must be closed:
 an open Zenoh session keeps the process from exiting.
 
+Secured by default (``docs/security.md``): a CLI loads its key folder (``--keys DIR/ID``, else
+:func:`~triscan.protocol.pki.default_keys_dir`) and its links are mutual TLS (``tls/`` endpoints,
+certificates of the fleet CA); the fusion service's router adds access control generated from
+its roster (:mod:`triscan.protocol.acl`). ``--insecure`` is plain TCP that anyone can join, and
+says so at start.
+
 Multicast scouting is Zenoh's default and finds peers on a robot LAN; ``--no-multicast``
 turns it off (tests and the demo do: scouting packets leave the machine), and the explicit
-``--connect``/``--listen`` endpoints are then the only way sessions meet.
+``--connect``/``--listen`` endpoints are then the only way sessions meet. With keys it is off.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import zenoh
 
 from triscan.protocol.errors import KeyExprError
 from triscan.protocol.keys import alive_key, all_robots_key, parse_key
+from triscan.protocol.pki import KeyFolder, KeyFolderError, Role, default_keys_dir
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +40,10 @@ Mode = Literal["peer", "client", "router"]
 MODES: Final[tuple[Mode, ...]] = ("peer", "client", "router")
 #: the fusion service's default listen endpoint (Zenoh's well-known port)
 DEFAULT_ROUTER_ENDPOINT: Final = "tcp/0.0.0.0:7447"
+#: the port of the fleet's router when an endpoint is made from a host name
+DEFAULT_PORT: Final = 7447
+INSECURE_WARNING: Final = ("INSECURE: plain TCP without keys: anyone who can reach these endpoints can join the fleet, "
+                           "forge any robot's data, command the robots and read the map (docs/security.md)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +73,12 @@ class ZenohSettings:
         34 % missing — all with RELIABLE and BLOCK; with it off, 0 of 40. Robots and the base
         station are different hosts in the field, where it is never used; on one machine (the
         simulated fleet, the tests) loopback TCP is as fast as the codec needs.
+    identity : KeyFolder, optional
+        Mutual TLS with this identity's certificate and key, trusting only its fleet CA; a
+        listener requires clients to present a certificate of that CA and closes links whose
+        certificate expires. ``None``: whatever the config file says (plain TCP by default).
+    access_control : dict, optional
+        Zenoh's ``access_control`` section (:func:`triscan.protocol.acl.access_control`).
     """
 
     mode: Mode | None = None
@@ -70,6 +87,8 @@ class ZenohSettings:
     config_path: Path | None = None
     multicast: bool | None = None
     shared_memory: bool | None = False
+    identity: KeyFolder | None = None
+    access_control: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -93,15 +112,26 @@ class ZenohSettings:
             config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
         if self.shared_memory is not None:
             config.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
+        if self.identity is not None:
+            kf = self.identity
+            tls = {"root_ca_certificate": str(kf.ca), "enable_mtls": True, "verify_name_on_connect": True,
+                   "close_link_on_expiration": True,
+                   "connect_certificate": str(kf.cert), "connect_private_key": str(kf.key)}
+            if self.listen or self.mode == "router":
+                tls |= {"listen_certificate": str(kf.cert), "listen_private_key": str(kf.key)}
+            config.insert_json5("transport/link/tls", json.dumps(tls))
+        if self.access_control is not None:
+            config.insert_json5("access_control", json.dumps(self.access_control))
         return config
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None = None) -> argparse.ArgumentParser:
+def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None = None,
+                   roles: tuple[Role, ...] = ()) -> argparse.ArgumentParser:
     """Add the shared Zenoh flags to ``parser`` (in their own argument group).
 
     ``--mode``, ``--connect ENDPOINT`` (repeatable), ``--listen ENDPOINT`` (repeatable),
-    ``--config FILE`` (Zenoh JSON5), ``--multicast/--no-multicast`` (scouting) and
-    ``--shared-memory``.
+    ``--config FILE`` (Zenoh JSON5), ``--multicast/--no-multicast`` (scouting),
+    ``--shared-memory``, and, when ``roles`` is given, ``--keys DIR`` and ``--insecure``.
 
     Parameters
     ----------
@@ -109,8 +139,22 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None
         The CLI's parser.
     default_mode : {"peer", "client", "router"}, optional
         The CLI's mode when ``--mode`` is not given (``None``: the config file's or peer).
+    roles : tuple of str
+        The identities this CLI runs as (``("robot",)`` for the agent); empty: no security
+        flags (the session is what the flags and config file say).
     """
     group = parser.add_argument_group("zenoh")
+    if roles:
+        group.add_argument(
+            "--keys", type=Path, default=None, metavar="DIR",
+            help=f"this {'/'.join(roles)}'s key folder from triscan-keys (default: $TRISCAN_KEYS, else "
+            "~/.config/triscan/keys); links are then mutual TLS (tls/ endpoints)",
+        )  # fmt: skip
+        group.add_argument(
+            "--insecure", action="store_true",
+            help="plain TCP without keys: anyone who can reach the endpoints joins the fleet (a first try on a LAN)",
+        )  # fmt: skip
+        parser.set_defaults(zenoh_roles=tuple(roles))
     group.add_argument(
         "--mode", choices=MODES, default=default_mode,
         help=f"zenoh mode (default: {default_mode or 'from --config, else peer'})",
@@ -141,8 +185,17 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None
 
 
 def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
-    """The :class:`ZenohSettings` of arguments parsed with :func:`add_zenoh_args`."""
-    return ZenohSettings(
+    """The :class:`ZenohSettings` of arguments parsed with :func:`add_zenoh_args`.
+
+    For a CLI with roles, the key folder is loaded and checked (:func:`secure`), unless
+    ``--insecure``; ``args.fleet`` (when the CLI has it and it is unset) becomes the folder's fleet.
+
+    Raises
+    ------
+    KeyFolderError
+        No usable key folder (and no ``--insecure``), or flags that contradict it.
+    """
+    plain = ZenohSettings(
         mode=args.mode,
         connect=tuple(args.connect or ()),
         listen=tuple(args.listen or ()),
@@ -150,6 +203,88 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         multicast=args.multicast,
         shared_memory=bool(getattr(args, "shared_memory", False)),
     )
+    roles = getattr(args, "zenoh_roles", ())
+    if not roles:
+        return plain
+    if args.insecure:
+        if getattr(args, "keys", None) is not None:
+            raise KeyFolderError("--keys and --insecure contradict each other: give one")
+        log.warning("%s", INSECURE_WARNING)
+        return plain
+    folder = args.keys if args.keys is not None else default_keys_dir()
+    if args.keys is None and not (Path(folder) / "cert.pem").exists():
+        raise KeyFolderError(
+            f"no key folder given and none at {folder} (the default; $TRISCAN_KEYS moves it): pass --keys DIR/ID "
+            f"(made by triscan-keys issue), or --insecure for plain TCP that anyone can join")
+    kf = KeyFolder.load(Path(folder))
+    if hasattr(args, "fleet"):
+        if args.fleet is None:
+            args.fleet = kf.fleet
+        elif args.fleet != kf.fleet:
+            raise KeyFolderError(f"--fleet {args.fleet} but {kf.dir} is an identity of fleet {kf.fleet}")
+    return secure(plain, kf, roles)
+
+
+def _tls_endpoint(endpoint: str, what: str) -> str:
+    scheme, sep, rest = endpoint.partition("/")
+    if not sep or scheme not in ("tcp", "tls"):
+        raise KeyFolderError(f"{what} {endpoint}: with keys every link is TLS: give tls/HOST:PORT (or tcp/, "
+                             f"which becomes tls/)")
+    return f"tls/{rest}"
+
+
+def secure(settings: ZenohSettings, identity: KeyFolder, roles: tuple[Role, ...] = ()) -> ZenohSettings:
+    """``settings`` made mutual TLS with ``identity``: the rules of a secured fleet applied.
+
+    Endpoints become ``tls/`` (``tcp/`` is rewritten, other schemes refused); a router listens
+    by default on the base station's first host (never 0.0.0.0) with access control from its
+    roster; a client connects by default to the first base host its folder knows; peer mode
+    is refused (a peer would bypass the router's access control); multicast scouting is off.
+
+    Raises
+    ------
+    KeyFolderError
+        The identity's role is not one of ``roles``, a peer mode, an endpoint that cannot be TLS,
+        or no endpoint to connect to.
+    """
+    from dataclasses import replace
+
+    if roles and identity.role not in roles:
+        raise KeyFolderError(f"{identity.dir} is a {identity.role}'s key folder; this program runs as "
+                             f"{' or '.join(roles)}")
+    mode = settings.mode or "client"
+    if mode == "peer":
+        raise KeyFolderError("peer mode would bypass the router's access control: secured sessions are clients of "
+                             "the base station's router (use --insecure for peer mode)")
+    if settings.multicast:
+        raise KeyFolderError("multicast scouting stays off with keys: give --connect/--listen endpoints")
+    connect = tuple(_tls_endpoint(e, "--connect") for e in settings.connect)
+    listen = tuple(_tls_endpoint(e, "--listen") for e in settings.listen)
+    acl = None
+    if mode == "router":
+        if not listen:
+            if not identity.hosts:
+                raise KeyFolderError(f"{identity.dir}: no host to listen on (issue-base --host) and no --listen")
+            listen = (f"tls/{_host_port(identity.hosts[0])}",)
+        from triscan.protocol.acl import access_control
+
+        try:
+            acl = access_control(identity.roster())
+        except KeyFolderError as exc:
+            raise KeyFolderError(f"{exc}: a router's key folder is a base station's (issue-base)") from None
+    elif not connect:
+        if not identity.base_hosts:
+            raise KeyFolderError(f"{identity.dir} knows no base station (issued before any issue-base): give "
+                                 f"--connect tls/HOST:{DEFAULT_PORT}")
+        connect = (f"tls/{_host_port(identity.base_hosts[0])}",)
+    log.info("secured: %s %s of fleet %s, certificate valid until %s", identity.role, identity.name, identity.fleet,
+             f"{identity.not_after:%Y-%m-%d}")
+    return replace(settings, mode=mode, connect=connect, listen=listen, multicast=False, identity=identity,
+                   access_control=acl)
+
+
+def _host_port(host: str) -> str:
+    return f"[{host}]:{DEFAULT_PORT}" if ":" in host else f"{host}:{DEFAULT_PORT}"
 
 
 def router_config(
@@ -165,11 +300,21 @@ def router_config(
     return ZenohSettings(mode="router", listen=tuple(listen_endpoints), multicast=multicast)
 
 
-def client_config(connect_endpoints: Sequence[str], *, multicast: bool = False) -> ZenohSettings:
-    """Settings of a client connecting to ``connect_endpoints`` (multicast off by default)."""
+def client_config(connect_endpoints: Sequence[str], *, multicast: bool = False,
+                  identity: KeyFolder | None = None) -> ZenohSettings:
+    """Settings of a client connecting to ``connect_endpoints`` (multicast off by default);
+    with ``identity``, mutual TLS as that identity (:func:`secure`)."""
     if isinstance(connect_endpoints, str):
         connect_endpoints = (connect_endpoints,)
-    return ZenohSettings(mode="client", connect=tuple(connect_endpoints), multicast=multicast)
+    plain = ZenohSettings(mode="client", connect=tuple(connect_endpoints), multicast=multicast)
+    return plain if identity is None else secure(plain, identity)
+
+
+def secure_router_config(identity: KeyFolder, listen_endpoints: Sequence[str] = ()) -> ZenohSettings:
+    """Settings of a fleet's router as base station ``identity``: mTLS, access control from its roster."""
+    if isinstance(listen_endpoints, str):
+        listen_endpoints = (listen_endpoints,)
+    return secure(ZenohSettings(mode="router", listen=tuple(listen_endpoints), multicast=False), identity, ("base",))
 
 
 def open_session(
