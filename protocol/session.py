@@ -195,6 +195,9 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
     KeyFolderError
         No usable key folder (and no ``--insecure``), or flags that contradict it.
     """
+    from triscan.protocol.settings_file import split_config
+
+    split_config(args)  # a program's settings.toml given as --config names its Zenoh file (or none)
     plain = ZenohSettings(
         mode=args.mode,
         connect=tuple(args.connect or ()),

@@ -21,12 +21,23 @@ def split_config(args: argparse.Namespace) -> tuple[Path | None, dict[str, Any]]
     Returns the TOML path (or None) and its parsed tables without ``[zenoh]``; on return
     ``args.config`` is the Zenoh JSON5 path (or None), as ``open_session`` expects.
 
+    Calling it again on the same ``args`` returns the first answer.
+
     Raises
     ------
     ValueError
         A TOML file that cannot be read or parsed, or a ``[zenoh]`` table with unknown keys,
         naming the file.
     """
+    done = getattr(args, "_split_config", None)
+    if done is not None:
+        return done
+    result = _split(args)
+    args._split_config = result
+    return result
+
+
+def _split(args: argparse.Namespace) -> tuple[Path | None, dict[str, Any]]:
     path = getattr(args, "config", None)
     if path is None or Path(path).suffix.lower() != ".toml":
         return None, {}

@@ -71,7 +71,7 @@ def agent_cmd(*args: str) -> list[str]:
 
 
 def zenoh_flags(endpoint: str) -> list[str]:
-    return ["--connect", endpoint, "--no-multicast", "--fleet", FLEET]
+    return ["--connect", endpoint, "--no-multicast", "--insecure", "--fleet", FLEET]
 
 
 # ----------------------------------------------------------------------------- --once

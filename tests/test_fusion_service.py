@@ -335,7 +335,8 @@ def _voxels(state: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 def test_sigterm_exports_restart_restores_and_replay_matches(sweeps: list[SweepOf], tmp_path: Path) -> None:
     ep = local_endpoint()
     state, rec = tmp_path / "state", tmp_path / "live.mcap"
-    base = ["--listen", ep, "--no-multicast", "--fleet", FLEET, "--state", str(state), "--log-level", "WARNING"]
+    base = ["--listen", ep, "--no-multicast", "--insecure", "--fleet", FLEET, "--state", str(state),
+            "--log-level", "WARNING"]
     n = sum(len(sw.profiles) for sw in sweeps)
 
     first = Proc([*base, "--record", str(rec)], tmp_path / "first.log")
@@ -405,7 +406,7 @@ def test_corrupt_checkpoint_is_a_clear_error(damage: str, sweeps: list[SweepOf],
     else:
         extra = ["--voxel-mm", "10"]
         needle = "voxel size"
-    rc = main(["--state", str(state), "--listen", local_endpoint(), "--no-multicast", *extra])
+    rc = main(["--state", str(state), "--listen", local_endpoint(), "--no-multicast", "--insecure", *extra])
     err = capsys.readouterr().err
     assert rc == 2
     assert needle in err and "checkpoint" in err and "Traceback" not in err
@@ -416,11 +417,11 @@ def test_corrupt_checkpoint_is_a_clear_error(damage: str, sweeps: list[SweepOf],
 def test_bad_config_and_busy_port_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "fusion.toml"
     cfg.write_text("[fusion]\nvoxel_mm = 5\n")
-    assert main(["--config", str(cfg), "--listen", local_endpoint(), "--no-multicast"]) == 2
+    assert main(["--config", str(cfg), "--listen", local_endpoint(), "--no-multicast", "--insecure"]) == 2
     assert "voxel_mm" in capsys.readouterr().err
     ep = local_endpoint()
     with open_session(router_config([ep])):
-        assert main(["--listen", ep, "--no-multicast", "--fleet", FLEET]) == 2
+        assert main(["--listen", ep, "--no-multicast", "--insecure", "--fleet", FLEET]) == 2
     assert "cannot open the Zenoh router" in capsys.readouterr().err
 
 
@@ -428,7 +429,8 @@ def test_killed_service_restarts_from_its_periodic_checkpoint(sweeps: list[Sweep
     ep = local_endpoint()
     state, cfg = tmp_path / "state", tmp_path / "fusion.toml"
     cfg.write_text(f'[fusion]\nfleet = "{FLEET}"\ncheckpoint_period_s = 0.3\n')
-    base = ["--listen", ep, "--no-multicast", "--config", str(cfg), "--state", str(state), "--log-level", "WARNING"]
+    base = ["--listen", ep, "--no-multicast", "--insecure", "--config", str(cfg), "--state", str(state),
+            "--log-level", "WARNING"]
     n = len(sweeps[0].profiles)
     first = Proc(base, tmp_path / "first.log")
     first.wait_for("listening on")
@@ -463,11 +465,13 @@ def test_export_command_asks_the_running_service(
 ) -> None:
     """``triscan-fusion export --out DIR`` with no --state: the running service writes the files."""
     out = tmp_path / "cli-export"
-    assert main(["export", "--out", str(out), "--fleet", FLEET, "--connect", live.endpoint, "--no-multicast"]) == 0
+    assert main(["export", "--out", str(out), "--fleet", FLEET, "--connect", live.endpoint, "--no-multicast",
+                 "--insecure"]) == 0
     assert {"ply", "obstacles", "topview"} <= {line.split(":")[0] for line in capsys.readouterr().out.splitlines()}
     assert read_ply(out / "fused.ply").points.shape[1] == 3
     # no service of that fleet: a clear error, exit 2
     assert main(["export", "--out", str(out), "--fleet", "nobody", "--connect", live.endpoint, "--no-multicast",
+                 "--insecure",
                  "--timeout-s", "2"]) == 2
     assert "no fusion service of fleet 'nobody'" in capsys.readouterr().err
 

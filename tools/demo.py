@@ -2,8 +2,10 @@
 
 It starts ``triscan-fusion`` (its own Zenoh router on a free 127.0.0.1 port), then every robot
 of the scene as its own OS process (``triscan-agent --sim SCENE --once``, each with its
-simulated MCU on a pseudo-terminal), all talking only over Zenoh with multicast scouting off;
-it shows the sweeps' progress, lets the fusion service export ``fused.ply``,
+simulated MCU on a pseudo-terminal), all talking only over Zenoh with multicast scouting off,
+secured: it makes a throw-away fleet CA and certificates in ``--out``/``keys`` (mutual TLS,
+access control per robot; ``--insecure`` runs plain TCP instead); it shows the sweeps'
+progress, lets the fusion service export ``fused.ply``,
 ``obstacles.json`` and ``topview.png`` into ``--out``, prints the obstacle table and the error
 against the scene's truth, and shuts everything down cleanly.
 """
@@ -28,7 +30,7 @@ log = logging.getLogger("triscan.demo")
 class Monitor:
     """Counts the profiles and sweeps each robot publishes (a Zenoh client of the demo's router)."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
+    def __init__(self, endpoint: str, fleet: str, identity: Any | None = None) -> None:
         from triscan.protocol import decode, keys
         from triscan.protocol.session import client_config, open_session
 
@@ -37,7 +39,7 @@ class Monitor:
         self.sweeps: dict[str, int] = {}
         self.obstacles: list[Any] = []
         self._lock = threading.Lock()
-        self.session = open_session(client_config([endpoint], multicast=False))
+        self.session = open_session(client_config([endpoint], multicast=False, identity=identity))
         self._subs = [
             self.session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._count("profiles")),
             self.session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._count("sweeps")),
@@ -98,6 +100,21 @@ def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> int:
     return int(proc.returncode)
 
 
+def make_demo_keys(directory: Path, fleet: str, robots: list[str]) -> Path:
+    """A throw-away fleet CA in ``directory`` (replacing an older one): a base station ``base`` on
+    127.0.0.1 and every robot; returns the CA folder."""
+    import shutil
+
+    from triscan.protocol.pki import FleetCA
+
+    shutil.rmtree(directory, ignore_errors=True)
+    ca = FleetCA.init(directory, fleet, days=2)
+    ca.issue("base", "base", ("127.0.0.1",), days=2)
+    for rid in robots:
+        ca.issue(rid, "robot", days=2)
+    return directory
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-demo``."""
     from triscan.protocol.session import free_tcp_port
@@ -110,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep", default=None, help="sweep plan FROM:TO:STEP in degrees (default the agents' -30:30:1)")
     p.add_argument("--fleet", default="demo", help="fleet name (default demo)")
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
+    p.add_argument("--insecure", action="store_true", help="plain TCP without keys (default: mutual TLS with a "
+                   "throw-away CA in OUT/keys)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s demo: %(message)s", datefmt="%H:%M:%S")
     try:
@@ -126,12 +145,25 @@ def main(argv: list[str] | None = None) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     for stale in ("fused.ply", "obstacles.json", "topview.png"):
         (out / stale).unlink(missing_ok=True)
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    py = sys.executable
     t0 = time.monotonic()
-    log.info("scene %s: %d robots (%s); fusion on %s; output in %s", scene.name, len(robots), ", ".join(robots),
-             endpoint, out)
-    fusion = _spawn([py, "-m", "triscan.fusion.service", "--listen", endpoint, "--no-multicast",
+    port = free_tcp_port()
+    if args.insecure:
+        endpoint, keydir = f"tcp/127.0.0.1:{port}", None
+        security = ["--insecure"]
+    else:
+        from triscan.protocol.errors import TriscanError
+
+        endpoint = f"tls/127.0.0.1:{port}"
+        try:
+            keydir = make_demo_keys(out / "keys", args.fleet, robots)
+        except (TriscanError, ValueError, OSError) as exc:
+            print(f"triscan-demo: cannot make the demo's keys: {exc}", file=sys.stderr)
+            return 2
+        security = ["--keys", str(keydir / "base")]
+    py = sys.executable
+    log.info("scene %s: %d robots (%s); fusion on %s (%s); output in %s", scene.name, len(robots), ", ".join(robots),
+             endpoint, "plain TCP, insecure" if keydir is None else f"mutual TLS, keys in {keydir}", out)
+    fusion = _spawn([py, "-m", "triscan.fusion.service", "--listen", endpoint, "--no-multicast", *security,
                      "--fleet", args.fleet, "--record", str(out / "profiles.mcap"), "--log-level", "INFO"],
                     logs / "fusion.log")
     agents: dict[str, subprocess.Popen[bytes]] = {}
@@ -140,10 +172,16 @@ def main(argv: list[str] | None = None) -> int:
         if not _wait_for_line(logs / "fusion.log", "listening on", fusion, 60):
             print(f"triscan-demo: the fusion service did not start; see {logs / 'fusion.log'}", file=sys.stderr)
             return 1
-        monitor = Monitor(endpoint, args.fleet)
+        if keydir is None:
+            monitor = Monitor(endpoint, args.fleet)
+        else:
+            from triscan.protocol.pki import KeyFolder
+
+            monitor = Monitor(endpoint, args.fleet, KeyFolder.load(keydir / "base"))  # the base station's own tool
         for rid in robots:
+            own = ["--insecure"] if keydir is None else ["--keys", str(keydir / rid)]
             cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--sim", args.scene, "--connect", endpoint,
-                   "--no-multicast", "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
+                   "--no-multicast", *own, "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
                    "--spool-dir", str(out / "spool")]
             if args.sweep:
                 cmd.append(f"--sweep={args.sweep}")
