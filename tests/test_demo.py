@@ -107,3 +107,17 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     # and the same recording fused on odometry alone: the fleet's correction must beat it clearly
     odometry = float(stdout.split("without the per-robot correction (odometry only):")[1].split("mm")[0])
     assert rms < 0.7 * odometry, (rms, odometry)
+
+
+def test_the_demo_ran_secured(demo: tuple[Path, str]) -> None:
+    """Mutual TLS with access control per robot: its throw-away CA, and every link on tls/."""
+    from triscan.protocol.pki import KeyFolder
+
+    out, _ = demo
+    roster = KeyFolder.load(out / "keys" / "base").roster()
+    assert set(roster.robots) == {r.id for r in load_scene("arena").robots}
+    fusion_log = (out / "logs" / "fusion.log").read_text()
+    assert "listening on tls/127.0.0.1:" in fusion_log and "mTLS as base" in fusion_log
+    assert "INSECURE" not in fusion_log
+    for rid in roster.robots:
+        assert "connect=['tls/127.0.0.1:" in (out / "logs" / f"agent-{rid}.log").read_text()

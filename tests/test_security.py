@@ -397,3 +397,25 @@ def test_roster_watch_keeps_the_last_good_roster(tmp_path: Path, caplog: pytest.
     assert "keeping the roster" in caplog.text
     ca.issue("r2")
     assert watch.admits("r2")
+
+
+def test_agent_and_export_clis_over_mtls(ca: FleetCA, svc: tuple[Service, str], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """``triscan-agent --keys DIR/r1`` sweeps into the secured service; ``triscan-fusion export --keys``
+    as an operator makes it export; as a viewer it is refused (no answer)."""
+    s, ep = svc
+    port = ep.rsplit(":", 1)[1]
+    p = subprocess.run([sys.executable, "-m", "triscan.agent.node", "--robot", "r1", "--keys", str(ca.dir / "r1"),
+                        "--connect", f"tcp/127.0.0.1:{port}", "--sim", "paper_table1", "--sweep", "0:5:5", "--once",
+                        "--wait-subscriber-s", "10", "--spool-dir", str(tmp_path / "spool")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "tls/127.0.0.1:" in p.stderr and "INSECURE" not in p.stderr  # tcp/ became tls/
+    assert _wait(lambda: s.service.fuser.counters.profiles == 2, 20)
+    assert s.service.fuser.robot_ids == ["r1"]
+    out = tmp_path / "exported"
+    assert fusion_main(["export", "--keys", str(ca.dir / "op1"), "--connect", ep, "--out", str(out)]) == 0
+    assert (out / "fused.ply").exists()
+    capsys.readouterr()
+    assert fusion_main(["export", "--keys", str(ca.dir / "v1"), "--connect", ep, "--out", str(out)]) == 2
+    assert "runs as base or operator" in capsys.readouterr().err
