@@ -237,7 +237,8 @@ def test_benchmark_runs_and_reports_json(capsys: pytest.CaptureFixture[str]) -> 
     argv = ["--json", "--count", "300", "--latency-count", "30", "--seconds", "0.05"]
     assert bench_protocol.main(argv) == 0
     result = json.loads(capsys.readouterr().out)
-    for key in ("encode_per_s", "decode_per_s", "zenoh_profiles_per_s", "latency_p99_ms"):
+    for key in ("encode_per_s", "decode_per_s", "zenoh_profiles_per_s", "latency_p99_ms", "tls_profiles_per_s",
+                "tcp_profiles_per_s", "tls_p99_ms", "tls_connect_ms"):
         assert result[key] > 0
-    assert result["lost"] == 0
+    assert result["lost"] == 0 and result["tls_lost"] == 0
     assert result["message_bytes"] <= 10_000

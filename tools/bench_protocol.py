@@ -13,9 +13,13 @@ Measured in the same run:
   to show what it loses;
 - latency from the publisher's stamp just before ``put`` to the decoded Profile on the
   subscriber (one machine, one system clock), p50/p99, of Profiles paced at
-  ``--latency-rate`` per second.
+  ``--latency-rate`` per second;
+- the same stream and latency over mutual TLS with access control (a throw-away fleet CA: the
+  router as base station, the publisher as robot r1, the subscriber as the base's own client),
+  beside plain TCP, and the time to open a session over each.
 
-Goals (issue 4): encode+decode >= 50,000 profiles/s; Zenoh >= 20,000 profiles/s, 0 lost.
+Goals (issue 4): encode+decode >= 50,000 profiles/s; Zenoh >= 20,000 profiles/s, 0 lost;
+(issue 12) TLS >= 0.8x TCP's profiles/s in the same run, 0 lost.
 """
 
 from __future__ import annotations
@@ -27,15 +31,18 @@ import pickle
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
 from triscan.protocol import Profile, decode, encode, keys
+from triscan.protocol.pki import KeyFolder
 from triscan.protocol.samples import random_profile
 from triscan.protocol.session import (
     client_config,
@@ -152,16 +159,18 @@ class _Sink:
             self.done.set()
 
 
-def _publish(endpoint: str, count: int, points: int, block: bool, rate_hz: float) -> int:
+def _publish(endpoint: str, count: int, points: int, block: bool, rate_hz: float, keys_dir: str | None = None) -> int:
     """The publishing side, run in its own process (a robot): put ``count`` Profiles.
 
     Each Profile is encoded beforehand; its ``capture_time_ns`` is stamped in place just
-    before ``put`` (``rate_hz`` 0: as fast as possible).
+    before ``put`` (``rate_hz`` 0: as fast as possible). With ``keys_dir``, over mutual TLS as
+    that robot.
     """
     profile = random_profile(np.random.default_rng(0), points)
     base = bytearray(encode(profile))
     key = keys.profile_key(FLEET, profile.robot_id)
-    with open_session(client_config([endpoint])) as session:
+    identity = None if keys_dir is None else KeyFolder.load(Path(keys_dir))
+    with open_session(client_config([endpoint], identity=identity)) as session:
         pub = data_publisher(session, key) if block else session.declare_publisher(key)
         if not wait_for_subscribers(pub, 20.0):
             return 1
@@ -183,7 +192,7 @@ _SEQ_OFFSET = 24  # seq u64 then capture_time_ns u64 (docs/protocol.md)
 
 def _stream(
     endpoint: str, sub_session: zenoh.Session, count: int, points: int, *, block: bool,
-    rate_hz: float = 0.0,
+    rate_hz: float = 0.0, keys_dir: Path | None = None,
 ) -> _Sink:  # fmt: skip
     """Run a publisher process against a subscriber here; return the sink once it is done."""
     sink = _Sink(count)
@@ -192,6 +201,8 @@ def _stream(
            "--count", str(count), "--points", str(points), "--latency-rate", str(rate_hz)]  # fmt: skip
     if not block:
         cmd.append("--drop")
+    if keys_dir is not None:
+        cmd += ["--keys", str(keys_dir)]
     try:
         proc = subprocess.run(cmd, check=False, timeout=300, capture_output=True, text=True)
         if proc.returncode != 0:
@@ -236,6 +247,57 @@ def zenoh_figures(points: int, count: int, latency_count: int, latency_rate: flo
     return out
 
 
+def _latency(sink: _Sink, sent: int, prefix: str) -> dict[str, float | int]:
+    ms = np.asarray(sink.latencies_ns, dtype=np.float64) / 1e6
+    nan = float("nan")
+    return {f"{prefix}p50_ms": float(np.percentile(ms, 50)) if ms.size else nan,
+            f"{prefix}p99_ms": float(np.percentile(ms, 99)) if ms.size else nan,
+            f"{prefix}max_ms": float(ms.max()) if ms.size else nan, f"{prefix}lost": sent - sink.count}
+
+
+def _connect_ms(endpoint: str, identity: KeyFolder | None, n: int = 10) -> float:
+    """Median time to open (and see connected) a client session on ``endpoint``, ms."""
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        with open_session(client_config([endpoint], identity=identity)):
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def tls_figures(points: int, count: int, latency_count: int, latency_rate: float) -> dict[str, float | int]:
+    """The stream and the latency of :func:`zenoh_figures` over mutual TLS with access control,
+    then over plain TCP in the same run (the baseline), and the session opening times."""
+    from triscan.protocol.pki import FleetCA
+    from triscan.protocol.session import secure_router_config
+
+    out: dict[str, float | int] = {}
+    with tempfile.TemporaryDirectory(prefix="triscan-bench-keys-") as tmp:
+        ca = FleetCA.init(Path(tmp) / "ca", FLEET)
+        ca.issue("base", "base", ("127.0.0.1",))
+        ca.issue("r1")
+        base = KeyFolder.load(ca.dir / "base")
+        for proto in ("tls", "tcp"):
+            if proto == "tls":
+                endpoint = "tls/" + local_endpoint().split("/", 1)[1]
+                router_settings, identity, keys_dir = secure_router_config(base, [endpoint]), base, ca.dir / "r1"
+            else:
+                endpoint = local_endpoint()
+                router_settings, identity, keys_dir = router_config([endpoint]), None, None
+            with (open_session(router_settings),
+                  open_session(client_config([endpoint], identity=identity)) as sub_session):
+                sink = _stream(endpoint, sub_session, count, points, block=True, keys_dir=keys_dir)
+                out[f"{proto}_profiles_per_s"] = (sink.count - 1) / max(sink.t_last - sink.t_first, 1e-9)
+                out[f"{proto}_stream_lost"] = count - sink.count
+                lat = _stream(endpoint, sub_session, latency_count, points, block=True, rate_hz=latency_rate,
+                              keys_dir=keys_dir)
+                out |= _latency(lat, latency_count, f"{proto}_")
+                out[f"{proto}_connect_ms"] = _connect_ms(endpoint, identity)
+    out["tls_vs_tcp"] = float(out["tls_profiles_per_s"]) / max(float(out["tcp_profiles_per_s"]), 1e-9)
+    out["tls_lost"] = int(out["tls_stream_lost"]) + int(out["tls_lost"])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the protocol benchmark; print figures (or one JSON object with ``--json``)."""
     parser = argparse.ArgumentParser(prog="triscan-bench protocol", description=__doc__,
@@ -252,9 +314,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="time spent on each codec rate, s (default 2)")  # fmt: skip
     parser.add_argument("--publish", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--drop", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--keys", help=argparse.SUPPRESS)
+    parser.add_argument("--no-tls", action="store_true", help="skip the TLS figures")
     args = parser.parse_args(argv)
     if args.publish:  # the publisher process of zenoh_figures
-        return _publish(args.publish, args.count, args.points, not args.drop, args.latency_rate)
+        return _publish(args.publish, args.count, args.points, not args.drop, args.latency_rate, args.keys)
 
     profile = random_profile(np.random.default_rng(0), args.points)
     result: dict[str, Any] = {"points_per_profile": args.points}
@@ -262,6 +326,9 @@ def main(argv: list[str] | None = None) -> int:
     result.update(zenoh_figures(args.points, args.count, args.latency_count, args.latency_rate))
     result["goal_codec_met"] = result["encode_decode_per_s"] >= 50_000
     result["goal_zenoh_met"] = result["zenoh_profiles_per_s"] >= 20_000 and result["lost"] == 0
+    if not args.no_tls:
+        result.update(tls_figures(args.points, args.count, args.latency_count, args.latency_rate))
+        result["goal_tls_met"] = result["tls_vs_tcp"] >= 0.8 and result["tls_lost"] == 0
     if args.json:
         print(json.dumps(result))
         return 0
@@ -294,6 +361,17 @@ def main(argv: list[str] | None = None) -> int:
         f"latency at {r['latency_rate_hz']:.0f}/s: p50 {r['latency_p50_ms']:.3f} ms  "
         f"p99 {r['latency_p99_ms']:.3f} ms  max {r['latency_max_ms']:.3f} ms"
     )
+    if not args.no_tls:
+        print(
+            f"mutual TLS + ACL {r['tls_profiles_per_s']:>10,.0f} profiles/s  vs plain TCP "
+            f"{r['tcp_profiles_per_s']:,.0f} in the same run: x{r['tls_vs_tcp']:.2f}  lost {r['tls_lost']}  "
+            f"(goal >= x0.8, 0 lost)"
+        )
+        print(
+            f"  latency at {r['latency_rate_hz']:.0f}/s: TLS p50 {r['tls_p50_ms']:.3f} ms p99 {r['tls_p99_ms']:.3f} ms"
+            f"  TCP p50 {r['tcp_p50_ms']:.3f} ms p99 {r['tcp_p99_ms']:.3f} ms"
+        )
+        print(f"  session open: TLS {r['tls_connect_ms']:.1f} ms  TCP {r['tcp_connect_ms']:.1f} ms (median of 10)")
     return 0
 
 
