@@ -842,8 +842,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format=f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
-    from triscan.protocol.session import INSECURE_WARNING, open_session, settings_from_args
+    from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
 
+    init_zenoh_log()
     sim: SimulatedRobot | None = None
     mcu: SerialMcuLink | None = None
     cameras: dict[str, CameraSource] = {}

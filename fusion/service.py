@@ -453,8 +453,9 @@ def serve(argv: list[str]) -> int:
     import zenoh
 
     from triscan.protocol.pki import RosterWatch
-    from triscan.protocol.session import INSECURE_WARNING, open_session, settings_from_args
+    from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
 
+    init_zenoh_log()
     try:
         zs = settings_from_args(args)  # the key folder, checked; --fleet from it
         settings = settings_from(args)

@@ -320,6 +320,20 @@ def secure_router_config(identity: KeyFolder, listen_endpoints: Sequence[str] = 
     return secure(ZenohSettings(mode="router", listen=tuple(listen_endpoints), multicast=False), identity, ("base",))
 
 
+def init_zenoh_log(default: str = "error") -> None:
+    """Let Zenoh's own log through to stderr: ``RUST_LOG`` if set, else ``default`` (CLIs only).
+
+    ``RUST_LOG=info`` shows a link whose certificate names no identity of the roster ("did not
+    match any configured ACL subject"), ``warn`` refused TLS handshakes, and
+    ``zenoh::net::routing::interceptor::access_control=trace`` every message access control
+    denies (``docs/security.md``).
+    """
+    try:
+        zenoh.init_log_from_env_or(default)
+    except Exception as exc:  # already initialised in this process
+        log.debug("zenoh log: %s", exc)
+
+
 def open_session(
     settings: argparse.Namespace | ZenohSettings | zenoh.Config | None = None,
 ) -> zenoh.Session:

@@ -15,8 +15,9 @@ Measured in the same run:
   subscriber (one machine, one system clock), p50/p99, of Profiles paced at
   ``--latency-rate`` per second;
 - the same stream and latency over mutual TLS with access control (a throw-away fleet CA: the
-  router as base station, the publisher as robot r1, the subscriber as the base's own client),
-  beside plain TCP, and the time to open a session over each.
+  router as base station, the publisher as robot r1), beside plain TCP, both received on the
+  router's own session as the fusion service receives them (one link, robot to base), and the
+  time to open a session over each.
 
 Goals (issue 4): encode+decode >= 50,000 profiles/s; Zenoh >= 20,000 profiles/s, 0 lost;
 (issue 12) TLS >= 0.8x TCP's profiles/s in the same run, 0 lost.
@@ -265,9 +266,15 @@ def _connect_ms(endpoint: str, identity: KeyFolder | None, n: int = 10) -> float
     return float(np.median(times) * 1e3)
 
 
-def tls_figures(points: int, count: int, latency_count: int, latency_rate: float) -> dict[str, float | int]:
+def tls_figures(points: int, count: int, latency_count: int, latency_rate: float,
+                rounds: int = 2) -> dict[str, float | int]:
     """The stream and the latency of :func:`zenoh_figures` over mutual TLS with access control,
-    then over plain TCP in the same run (the baseline), and the session opening times."""
+    then over plain TCP in the same run (the baseline), and the session opening times.
+
+    The subscriber is the router's own session, as in the fusion service: each Profile crosses
+    one link, robot to base station, encrypted once. The streams alternate TLS, TCP for
+    ``rounds`` rounds; the best rate of each is kept and every loss counted.
+    """
     from triscan.protocol.pki import FleetCA
     from triscan.protocol.session import secure_router_config
 
@@ -277,24 +284,28 @@ def tls_figures(points: int, count: int, latency_count: int, latency_rate: float
         ca.issue("base", "base", ("127.0.0.1",))
         ca.issue("r1")
         base = KeyFolder.load(ca.dir / "base")
-        for proto in ("tls", "tcp"):
-            if proto == "tls":
-                endpoint = "tls/" + local_endpoint().split("/", 1)[1]
-                router_settings, identity, keys_dir = secure_router_config(base, [endpoint]), base, ca.dir / "r1"
-            else:
-                endpoint = local_endpoint()
-                router_settings, identity, keys_dir = router_config([endpoint]), None, None
-            with (open_session(router_settings),
-                  open_session(client_config([endpoint], identity=identity)) as sub_session):
-                sink = _stream(endpoint, sub_session, count, points, block=True, keys_dir=keys_dir)
-                out[f"{proto}_profiles_per_s"] = (sink.count - 1) / max(sink.t_last - sink.t_first, 1e-9)
-                out[f"{proto}_stream_lost"] = count - sink.count
-                lat = _stream(endpoint, sub_session, latency_count, points, block=True, rate_hz=latency_rate,
-                              keys_dir=keys_dir)
-                out |= _latency(lat, latency_count, f"{proto}_")
-                out[f"{proto}_connect_ms"] = _connect_ms(endpoint, identity)
+        for round_ in range(rounds):  # alternated, so a slow moment of the machine does not pick the winner
+            for proto in ("tls", "tcp"):
+                if proto == "tls":
+                    endpoint = "tls/" + local_endpoint().split("/", 1)[1]
+                    robot = KeyFolder.load(ca.dir / "r1")
+                    router_settings, identity, keys_dir = secure_router_config(base, [endpoint]), robot, robot.dir
+                else:
+                    endpoint = local_endpoint()
+                    router_settings, identity, keys_dir = router_config([endpoint]), None, None
+                with open_session(router_settings) as sub_session:
+                    sink = _stream(endpoint, sub_session, count, points, block=True, keys_dir=keys_dir)
+                    rate = (sink.count - 1) / max(sink.t_last - sink.t_first, 1e-9)
+                    out[f"{proto}_profiles_per_s"] = max(rate, float(out.get(f"{proto}_profiles_per_s", 0.0)))
+                    out[f"{proto}_stream_lost"] = int(out.get(f"{proto}_stream_lost", 0)) + count - sink.count
+                    if round_ == 0:
+                        lat = _stream(endpoint, sub_session, latency_count, points, block=True, rate_hz=latency_rate,
+                                      keys_dir=keys_dir)
+                        out |= _latency(lat, latency_count, f"{proto}_")
+                        out[f"{proto}_connect_ms"] = _connect_ms(endpoint, identity)
     out["tls_vs_tcp"] = float(out["tls_profiles_per_s"]) / max(float(out["tcp_profiles_per_s"]), 1e-9)
-    out["tls_lost"] = int(out["tls_stream_lost"]) + int(out["tls_lost"])
+    for proto in ("tls", "tcp"):
+        out[f"{proto}_lost"] = int(out[f"{proto}_stream_lost"]) + int(out[f"{proto}_lost"])
     return out
 
 
