@@ -20,6 +20,7 @@ import argparse
 import json
 import logging
 import multiprocessing
+import os
 import queue
 import signal
 import sys
@@ -62,6 +63,22 @@ class LatencyStats:
 SummaryCallback = Callable[[list[Obstacle]], None]
 
 
+def exit_with_parent(parent_pid: int, period_s: float = 0.5) -> None:
+    """In a worker process: exit as soon as ``parent_pid`` is gone (a kill -9 of the service).
+
+    A spawned pool worker holds both ends of its task pipe, so it never sees the parent's end
+    close and would live on, re-parented to PID 1 (≈ 300 MB with Open3D loaded); a daemon
+    thread polls the parent's id instead (a dead parent's children get a new one).
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(period_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 class FusionEngine:
     """Ordered ingest of encoded messages into a Fuser, alignment and summary upkeep; no Zenoh.
 
@@ -96,7 +113,8 @@ class FusionEngine:
         self._align_pool: ProcessPoolExecutor | None = None
         if align_in_background:
             # Open3D holds the GIL: alignment in a thread would stall ingest and summaries for seconds
-            self._align_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._align_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                   initializer=exit_with_parent, initargs=(os.getpid(),))
             fuser.align_executor = self._align_pool
             self._threads.append(threading.Thread(target=self._align_loop, name="fusion-align", daemon=True))
         if on_summary is not None:
@@ -450,12 +468,12 @@ def serve(argv: list[str]) -> int:
     """``triscan-fusion [serve]``: run the service until SIGINT/SIGTERM; 0 on a clean stop, 2 on bad input."""
     args = build_parser().parse_args(argv)
     _logging(args)
-    import zenoh
 
     from triscan.protocol.pki import RosterWatch
-    from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
+    from triscan.protocol.session import INSECURE_WARNING, file_sets, init_zenoh_log, settings_from_args
 
     init_zenoh_log()
+    state_lock = None
     try:
         zs = settings_from_args(args)  # the key folder, checked; --fleet from it
         settings = settings_from(args)
@@ -466,10 +484,15 @@ def serve(argv: list[str]) -> int:
                      len(roster.roster.viewers), len(roster.roster.operators), len(roster.roster.bases))
         else:
             print(f"triscan-fusion: {INSECURE_WARNING}", file=sys.stderr)
-        if not zs.listen:
+        if not zs.listen and not file_sets(zs.config_path, "listen/endpoints"):  # the file's endpoints win
             from dataclasses import replace
 
             zs = replace(zs, listen=(args.listen_default,))
+        if args.state:
+            from triscan.fusion.statelock import StateLock, check_writable
+
+            state_lock = StateLock(args.state).acquire()  # released by the kernel however this process ends
+            check_writable(args.state)
         if args.state and (args.state / "state.json").exists():
             fuser = Fuser.restore(args.state, settings)
         else:
@@ -481,7 +504,22 @@ def serve(argv: list[str]) -> int:
             recorder = Recorder(args.record, overwrite=True, metadata={"fleet": settings.fleet})
     except (ValueError, TriscanError, OSError) as exc:
         print(f"triscan-fusion: {exc}", file=sys.stderr)
+        if state_lock is not None:
+            state_lock.release()
         return 2
+    try:
+        return _serve(args, zs, settings, fuser, recorder, roster)
+    finally:
+        if state_lock is not None:
+            state_lock.release()
+
+
+def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: Fuser, recorder: Any,
+           roster: Any) -> int:
+    import zenoh
+
+    from triscan.protocol.session import open_session
+
     out = args.out or args.state
     try:
         session = open_session(zs)
@@ -521,7 +559,7 @@ def serve(argv: list[str]) -> int:
 def export_cmd(argv: list[str]) -> int:
     """``triscan-fusion export --out DIR``: ask the running service to export (over Zenoh), or,
     with ``--state DIR``, export a checkpoint without any service."""
-    from triscan.protocol.session import add_zenoh_args, first_reply, open_session, settings_from_args
+    from triscan.protocol.session import add_zenoh_args, file_sets, first_reply, open_session, settings_from_args
 
     p = argparse.ArgumentParser(
         prog="triscan-fusion export",
@@ -541,7 +579,7 @@ def export_cmd(argv: list[str]) -> int:
         if zs is None:
             paths = {k: str(v) for k, v in Fuser.restore(args.state, settings).export(args.out, args.color_by).items()}
         else:
-            if not zs.connect:
+            if not zs.connect and not file_sets(zs.config_path, "connect/endpoints"):
                 from dataclasses import replace
 
                 zs = replace(zs, connect=("tcp/127.0.0.1:7447",))

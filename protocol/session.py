@@ -156,9 +156,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: Mode | None
         )  # fmt: skip
         parser.set_defaults(zenoh_roles=tuple(roles))
     group.add_argument(
-        "--mode", choices=MODES, default=default_mode,
-        help=f"zenoh mode (default: {default_mode or 'from --config, else peer'})",
+        "--mode", choices=MODES, default=None,
+        help=f"zenoh mode (default: from --config, else {default_mode or 'peer'})",
     )  # fmt: skip
+    parser.set_defaults(zenoh_default_mode=default_mode)
     group.add_argument(
         "--connect", action="append", default=[], metavar="ENDPOINT",
         help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
@@ -198,8 +199,11 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
     from triscan.protocol.settings_file import split_config
 
     split_config(args)  # a program's settings.toml given as --config names its Zenoh file (or none)
+    mode = args.mode
+    if mode is None and not file_sets(args.config, "mode"):
+        mode = getattr(args, "zenoh_default_mode", None)
     plain = ZenohSettings(
-        mode=args.mode,
+        mode=mode,
         connect=tuple(args.connect or ()),
         listen=tuple(args.listen or ()),
         config_path=args.config,
@@ -226,6 +230,17 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         elif args.fleet != kf.fleet:
             raise KeyFolderError(f"--fleet {args.fleet} but {kf.dir} is an identity of fleet {kf.fleet}")
     return secure(plain, kf, roles)
+
+
+def file_sets(config_path: Path | None, key: str) -> bool:
+    """Whether the Zenoh config file at ``config_path`` sets ``key`` (``"mode"``, ``"listen/endpoints"``)
+    to something else than Zenoh's default: a CLI's own default then gives way to the file's."""
+    if config_path is None:
+        return False
+    try:
+        return bool(zenoh.Config.from_file(str(config_path)).get_json(key) != zenoh.Config().get_json(key))
+    except zenoh.ZError:
+        return False  # an unreadable file is reported when the session opens
 
 
 def _tls_endpoint(endpoint: str, what: str) -> str:

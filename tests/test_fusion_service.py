@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import procs
 import pytest
 
 from triscan.fusion.export import read_occupancy, read_ply
@@ -445,9 +446,13 @@ def test_killed_service_restarts_from_its_periodic_checkpoint(sweeps: list[Sweep
 
     assert _wait(checkpointed, 30)
     client.close()
+    assert _wait(lambda: len(procs.descendants(first.proc.pid)) >= 1, 30)  # the alignment worker
+    children = procs.descendants(first.proc.pid)
     first.proc.kill()  # a crash: no shutdown export, no final checkpoint
     first.proc.wait(30)
     assert not (state / "fused.ply").exists()
+    # its children die with it (the alignment worker, its resource tracker), none left to PID 1
+    assert _wait(lambda: not [c for c in children if procs.alive(c)], 15), [procs.cmdline(c) for c in children]
     second = Proc(base, tmp_path / "second.log")
     second.wait_for("listening on")
     client = Client(ep)
@@ -498,3 +503,48 @@ def test_replay_of_a_damaged_or_foreign_file(tmp_path: Path, capsys: pytest.Capt
     assert main(["replay", str(cut), "--json", "--log-level", "WARNING"]) == 0
     done = json.loads(capsys.readouterr().out)
     assert 0 < done["profiles"] < 40
+
+
+def test_one_service_per_state_folder_and_an_unwritable_one_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    state = tmp_path / "state"
+    first = Proc(["--listen", local_endpoint(), "--no-multicast", "--insecure", "--fleet", FLEET, "--state", str(state),
+                  "--log-level", "WARNING"], tmp_path / "first.log")
+    first.wait_for("listening on")
+    assert main(["--listen", local_endpoint(), "--no-multicast", "--insecure", "--state", str(state)]) == 2
+    err = capsys.readouterr().err
+    assert f"is held by pid {first.proc.pid}" in err and "one fusion service per state folder" in err
+    assert first.terminate() == 0, first.text()
+    assert (state / "fused.ply").exists()  # the second one touched nothing
+    # a state folder that cannot be written is refused at start, not at the first checkpoint
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert main(["--listen", local_endpoint(), "--no-multicast", "--insecure", "--state", str(blocker / "s")]) == 2
+    assert "cannot use as the state folder" in capsys.readouterr().err
+
+
+def test_a_json5_config_is_honoured_where_flags_are_silent(tmp_path: Path) -> None:
+    """The service's default listen and mode give way to the Zenoh file's."""
+    from triscan.protocol.session import file_sets, settings_from_args
+
+    ep = local_endpoint()
+    cfg = tmp_path / "zenoh.json5"
+    cfg.write_text(f'{{ mode: "router", listen: {{ endpoints: ["{ep}"] }} }}')
+    assert file_sets(cfg, "listen/endpoints") and file_sets(cfg, "mode") and not file_sets(cfg, "connect/endpoints")
+    proc = Proc(["--config", str(cfg), "--no-multicast", "--insecure", "--fleet", FLEET, "--log-level", "WARNING"],
+                tmp_path / "svc.log")
+    try:
+        proc.wait_for("listening on")
+        client = Client(ep)  # reachable on the file's endpoint, not on tcp/0.0.0.0:7447
+        assert client.get(keys.fusion_key(FLEET, "cloud"), 30).startswith(b"ply")
+        client.close()
+    finally:
+        assert proc.terminate() == 0, proc.text()
+    client_cfg = tmp_path / "client.json5"
+    client_cfg.write_text('{ mode: "peer" }')
+    from triscan.fusion.service import build_parser
+
+    args = build_parser().parse_args(["--config", str(client_cfg), "--insecure"])
+    assert settings_from_args(args).to_config().get_json("mode") == '"peer"'  # the file's, not the default router
+    assert settings_from_args(build_parser().parse_args(["--insecure"])).mode == "router"

@@ -58,8 +58,17 @@ def test_10000_profiles_from_4_robots_through_a_router(endpoint: str) -> None:
     unequal: list[tuple[str, int]] = []
     lock = threading.Lock()
 
+    warmed: set[str] = set()
+    warm_count = [0]
+    warm_boot = 0xBEEF
+
     def on_message(parts: keys.KeyParts, msg: object) -> None:
         assert isinstance(msg, Profile)
+        if msg.boot_id == warm_boot:
+            with lock:
+                warmed.add(msg.robot_id)
+                warm_count[0] += 1
+            return
         if msg != _expected(msg.robot_id, msg.seq, bases):
             unequal.append((msg.robot_id, msg.seq))
         with lock:
@@ -72,10 +81,21 @@ def test_10000_profiles_from_4_robots_through_a_router(endpoint: str) -> None:
     ):
         pubs = {r: data_publisher(pub_session, keys.profile_key(FLEET, r)) for r in ROBOTS}
         assert all(wait_for_subscribers(p, 10.0) for p in pubs.values())
+        # Matching status can turn true a moment before the router delivers on the new route:
+        # under CPU load (a fresh-clone CI rehearsal) the first 16 Profiles of every publisher
+        # vanished once. The service recovers such a loss by resend; this test measures the
+        # stream, so it first puts a warm-up Profile (another boot) until each has arrived.
+        warm = {r: encode(dataclasses.replace(bases[r], boot_id=warm_boot)) for r in ROBOTS}
+        deadline = time.monotonic() + 20
+        while len(warmed) < len(ROBOTS) and time.monotonic() < deadline:
+            for r in set(ROBOTS) - warmed:
+                pubs[r].put(warm[r])
+            time.sleep(0.05)
+        assert len(warmed) == len(ROBOTS), f"no warm-up Profile arrived from {set(ROBOTS) - warmed}"
         for seq in range(PER_ROBOT):
             for r in ROBOTS:
                 pubs[r].put(encode(_expected(r, seq, bases)))
-        arrived = _wait(lambda: rx.stats().accepted >= len(ROBOTS) * PER_ROBOT)
+        arrived = _wait(lambda: sum(len(v) for v in got.values()) >= len(ROBOTS) * PER_ROBOT)
         with lock:
             missing = {r: sorted(set(range(PER_ROBOT)) - set(got[r])) for r in ROBOTS}
         assert arrived, f"{rx.stats()}; missing per robot (count, first, last): " + str(
@@ -85,7 +105,7 @@ def test_10000_profiles_from_4_robots_through_a_router(endpoint: str) -> None:
             p.undeclare()
         stats = rx.stats()
     assert stats.rejected == 0 and stats.handler_errors == 0
-    assert stats.accepted == len(ROBOTS) * PER_ROBOT
+    assert stats.accepted - warm_count[0] == len(ROBOTS) * PER_ROBOT
     for r in ROBOTS:
         assert got[r] == list(range(PER_ROBOT)), f"{r}: lost or reordered"
     assert unequal == []
