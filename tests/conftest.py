@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 
+import procs
 import pytest
 from hypothesis import settings
 
@@ -23,3 +25,26 @@ def endpoint() -> Iterator[str]:
     ep = local_endpoint()
     with open_session(router_config([ep])):
         yield ep
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_left_behind() -> Iterator[None]:
+    """The suite leaves no process behind: every triscan or multiprocessing process started during
+    it (services, agents, pool workers, resource trackers, orphans of a kill -9) has ended."""
+    before = procs.all_pids()
+    yield
+    me = os.getpid()
+
+    def leftovers() -> list[str]:
+        out = []
+        for pid in procs.all_pids() - before - {me}:
+            cmd = procs.cmdline(pid)
+            if procs.alive(pid) and ("triscan" in cmd or "multiprocessing" in cmd):
+                out.append(f"{pid}: {cmd[:200]}")
+        return out
+
+    deadline = time.monotonic() + 15
+    while leftovers() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = leftovers()
+    assert not left, "processes left behind by the tests:\n" + "\n".join(left)
