@@ -40,6 +40,7 @@ from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.limits import Limits
 from triscan.protocol.receiver import Receiver
 from triscan.protocol.settings_file import split_config
 
@@ -98,7 +99,7 @@ class FusionEngine:
                  admit: Callable[[str], bool] | None = None) -> None:
         self.fuser = fuser
         self.recorder = recorder
-        self.receiver = Receiver(None, "triscan/**", self._on_message, admit=admit)
+        self.receiver = Receiver(None, "triscan/**", self._on_message, admit=admit, limits=Limits())
         self.latency = LatencyStats()
         self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=queue_size)
         self._pending_arrivals: list[float] = []
@@ -339,7 +340,8 @@ class FusionService:
         while not self._stop.wait(period):
             for robot, boot, seqs in self.fuser.missing_profiles():
                 if self.roster is None or self.roster.admits(robot):
-                    self.request_resend(robot, boot, seqs)
+                    for i in range(0, len(seqs), keys.MAX_SEQS):  # a robot answers at most MAX_SEQS at once
+                        self.request_resend(robot, boot, seqs[i:i + keys.MAX_SEQS])
 
     def request_resend(self, robot: str, boot: int, seqs: list[int], timeout_s: float = 5.0) -> dict[str, Any] | None:
         """Ask ``robot`` (``cmd/resend``) to publish ``seqs`` of ``boot`` again; its reply, or None."""

@@ -191,8 +191,8 @@ def parse_key(key: object) -> KeyParts:
     raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot/<robot>/<one of {ROBOT_TOPICS} or cmd/...>', got {text!r}")
 
 
-#: most sequence numbers one ``seqs`` selector parameter may name
-MAX_SEQS = 100_000
+#: most sequence numbers one ``seqs`` selector parameter may name (``cmd/resend``; protocol/limits.py)
+MAX_SEQS = 10_000
 
 
 def format_seqs(seqs: Iterable[int]) -> str:

@@ -22,6 +22,7 @@ import zenoh
 from triscan.protocol.codec import decode
 from triscan.protocol.errors import DecodeError, KeyExprError
 from triscan.protocol.keys import KeyParts, parse_key
+from triscan.protocol.limits import Limits
 from triscan.protocol.messages import (
     AnyMessage,
     FusionStatus,
@@ -119,6 +120,9 @@ class Receiver:
     admit : callable, optional
         ``admit(robot_id) -> bool``: robots whose messages are accepted (the fleet's roster);
         a message of any other robot is rejected with field ``"roster"``. ``None`` admits all.
+    limits : Limits, optional
+        What one message may ask (:mod:`triscan.protocol.limits`): size, points, ranges; past
+        them it is rejected with the field named. ``None``: only the wire format's own bounds.
 
     Examples
     --------
@@ -136,9 +140,11 @@ class Receiver:
         log_first: int = 10,
         log_every: int = 1000,
         admit: Callable[[str], bool] | None = None,
+        limits: Limits | None = None,
     ) -> None:
         self.key_expr = key_expr
         self._admit = admit
+        self._limits = limits
         self._on_message = on_message
         self._log_first = log_first
         self._log_every = max(1, log_every)
@@ -165,8 +171,12 @@ class Receiver:
         """
         try:
             parts = parse_key(key)
+            if self._limits is not None:
+                self._limits.check_size(len(payload))
             msg = decode(payload)
             check_message_key(parts, msg)
+            if self._limits is not None:
+                self._limits.check(msg)
             if self._admit is not None and parts.kind == "robot" and not self._admit(str(parts.robot)):
                 raise DecodeError("roster", f"robot {parts.robot!r} is not on the fleet's roster (never issued, or "
                                             f"revoked)")

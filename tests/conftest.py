@@ -29,19 +29,18 @@ def endpoint() -> Iterator[str]:
 
 @pytest.fixture(scope="session", autouse=True)
 def no_process_left_behind() -> Iterator[None]:
-    """The suite leaves no process behind: every triscan or multiprocessing process started during
-    it (services, agents, pool workers, resource trackers, orphans of a kill -9) has ended."""
-    before = procs.all_pids()
+    """The suite leaves no process behind: every process started during it (services, agents,
+    pool workers, resource trackers, orphans of a kill -9) has ended. They are told apart from
+    other programs' (another test run beside this one) by a marker in the environment they inherit."""
+    marker = f"TRISCAN_TEST_SESSION={os.getpid()}-{time.time_ns()}"
+    name, value = marker.split("=", 1)
+    os.environ[name] = value
     yield
     me = os.getpid()
 
     def leftovers() -> list[str]:
-        out = []
-        for pid in procs.all_pids() - before - {me}:
-            cmd = procs.cmdline(pid)
-            if procs.alive(pid) and ("triscan" in cmd or "multiprocessing" in cmd):
-                out.append(f"{pid}: {cmd[:200]}")
-        return out
+        return [f"{pid}: {procs.cmdline(pid)[:200]}" for pid in procs.all_pids() - {me}
+                if procs.has_env(pid, marker) and procs.alive(pid)]
 
     deadline = time.monotonic() + 15
     while leftovers() and time.monotonic() < deadline:

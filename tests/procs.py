@@ -43,3 +43,11 @@ def cmdline(pid: int) -> str:
 
 def all_pids() -> set[int]:
     return {int(d) for d in os.listdir("/proc") if d.isdigit()}
+
+
+def has_env(pid: int, entry: str) -> bool:
+    """Whether ``entry`` (``NAME=value``) is in the environment ``pid`` started with."""
+    try:
+        return entry.encode() in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    except OSError:
+        return False
