@@ -38,9 +38,12 @@ def no_process_left_behind() -> Iterator[None]:
     yield
     me = os.getpid()
 
+    def ours_until_exit(pid: int) -> bool:  # this process's own resource tracker ends when it does
+        return procs.parent_of(pid) == me and "resource_tracker" in procs.cmdline(pid)
+
     def leftovers() -> list[str]:
         return [f"{pid}: {procs.cmdline(pid)[:200]}" for pid in procs.all_pids() - {me}
-                if procs.has_env(pid, marker) and procs.alive(pid)]
+                if procs.has_env(pid, marker) and procs.alive(pid) and not ours_until_exit(pid)]
 
     deadline = time.monotonic() + 15
     while leftovers() and time.monotonic() < deadline:
