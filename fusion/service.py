@@ -6,7 +6,7 @@ robot of the fleet, tracks presence by liveliness, drops duplicates, counts and 
 messages, fuses the profiles (:class:`~triscan.fusion.fuser.Fuser`), publishes obstacle
 summaries on ``triscan/<fleet>/fusion/obstacles`` when they change and a FusionStatus each
 second, answers ``triscan/<fleet>/fusion/cloud`` (the fused cloud as binary PLY bytes) and
-``triscan/<fleet>/fusion/export`` (``?out=DIR``: writes the export there), checkpoints the map to
+``triscan/<fleet>/fusion/export`` (the export's files as one zip archive), checkpoints the map to
 ``--state`` and restores it on restart, records the incoming stream to MCAP (``--record``),
 and on shutdown exports ``fused.ply``, ``obstacles.json`` and ``topview.png`` to ``--out``.
 
@@ -378,13 +378,20 @@ class FusionService:
             query.reply_err(str(exc))
 
     def _on_export_query(self, query: Any) -> None:
+        """``fusion/export[?color_by=robot|obstacle]``: the export's files as one zip archive
+        (:mod:`~triscan.fusion.bundle`); the caller writes them where it runs."""
+        from triscan.fusion.bundle import pack
+
         try:
             params = {str(k): str(v) for k, v in dict(query.parameters).items()}
-            out = Path(params.get("out") or self.out_dir or "triscan-out")
+            if "out" in params:
+                raise ValueError("out= is not accepted: the export returns its files, and triscan-fusion export "
+                                 "writes them where it runs (--out)")
             self.engine.wait_idle(10.0)
             self.engine.align_now()
-            paths = self.fuser.export(out, params.get("color_by", "robot"))
-            query.reply(str(query.key_expr), json.dumps({k: str(v) for k, v in paths.items()}))
+            with tempfile.TemporaryDirectory(prefix="triscan-export-") as tmp:
+                data = pack(self.fuser.export(Path(tmp), params.get("color_by", "robot")))
+            query.reply(str(query.key_expr), data)
         except Exception as exc:
             log.exception("export query failed")
             query.reply_err(str(exc))
@@ -413,7 +420,8 @@ class FusionService:
 
 
 def export_key(fleet: str) -> str:
-    """``triscan/<fleet>/fusion/export``: the export queryable (``?out=DIR[;color_by=robot|obstacle]``)."""
+    """``triscan/<fleet>/fusion/export``: the export queryable (``[?color_by=robot|obstacle]``; it
+    replies with the files as a zip archive, :mod:`~triscan.fusion.bundle`)."""
     return keys.fusion_key(fleet, "cloud").rsplit("/", 1)[0] + "/export"
 
 
@@ -559,14 +567,14 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
 
 
 def export_cmd(argv: list[str]) -> int:
-    """``triscan-fusion export --out DIR``: ask the running service to export (over Zenoh), or,
-    with ``--state DIR``, export a checkpoint without any service."""
+    """``triscan-fusion export --out DIR``: ask the running service for its export (over Zenoh) and
+    write the files into DIR here, or, with ``--state DIR``, export a checkpoint without any service."""
     from triscan.protocol.session import add_zenoh_args, file_sets, first_reply, open_session, settings_from_args
 
     p = argparse.ArgumentParser(
         prog="triscan-fusion export",
-        description="Export fused.ply, obstacles.json and topview.png: from the running service "
-                    "(it writes DIR on its host), or from a checkpoint with --state.")
+        description="Export fused.ply, obstacles.json, topview.png and the occupancy grid into DIR: from the "
+                    "running service (its files, written here), or from a checkpoint with --state.")
     _common(p, zenoh_flags=True)
     p.add_argument("--state", type=Path, default=None, metavar="DIR", help="export this checkpoint instead")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
@@ -585,15 +593,18 @@ def export_cmd(argv: list[str]) -> int:
                 from dataclasses import replace
 
                 zs = replace(zs, connect=("tcp/127.0.0.1:7447",))
-            selector = f"{export_key(settings.fleet)}?out={args.out.resolve()};color_by={args.color_by}"
+            from triscan.fusion.bundle import unpack
+
+            selector = f"{export_key(settings.fleet)}?color_by={args.color_by}"
             with open_session(zs) as session:
                 reply = first_reply(session, selector, args.timeout_s)
             if reply is None:
-                raise ValueError(f"no fusion service of fleet {settings.fleet!r} answered on {', '.join(zs.connect)} "
+                where = ", ".join(zs.connect) or "the --config file's endpoints"
+                raise ValueError(f"no fusion service of fleet {settings.fleet!r} answered on {where} "
                                  f"within {args.timeout_s:g} s")
             if reply.ok is None:
                 raise ValueError(f"the service refused: {reply.err.payload.to_bytes().decode(errors='replace')}")
-            paths = dict(json.loads(reply.ok.payload.to_bytes()))
+            paths = {k: str(v) for k, v in unpack(reply.ok.payload.to_bytes(), args.out).items()}
     except (ValueError, TriscanError, OSError) as exc:
         print(f"triscan-fusion export: {exc}", file=sys.stderr)
         return 2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -311,3 +312,26 @@ def test_topview_labels_say_what_cannot_be_done() -> None:
     assert _label({**base, "kind": "gateway"}).endswith("impassable")
     assert _label({**base, "kind": "trench"}).splitlines()[1:] == ["depth 80 mm, w 60 mm", "too wide to cross"]
     assert _label({**base, "kind": "step", "robots_needed": 3}).endswith("robots 3")
+
+
+def test_an_export_archive_cannot_write_outside_its_folder(tmp_path: pathlib.Path) -> None:
+    import io
+    import zipfile
+
+    from triscan.fusion.bundle import BundleError, pack, unpack
+
+    (tmp_path / "a.json").write_text("{}")
+    (tmp_path / "b.png").write_bytes(b"\x89PNG")
+    paths = unpack(pack({"obstacles": tmp_path / "a.json", "topview": tmp_path / "b.png"}), tmp_path / "out")
+    assert paths == {"obstacles": tmp_path / "out" / "a.json", "topview": tmp_path / "out" / "b.png"}
+    assert (tmp_path / "out" / "b.png").read_bytes() == b"\x89PNG"
+    for evil in ("../escape.txt", "/etc/escape.txt", "sub/dir.txt"):
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as z:
+            z.writestr(evil, "x")
+            z.writestr("index.txt", f"ply\t{evil}\n")
+        with pytest.raises(BundleError, match="plain file names"):
+            unpack(buf.getvalue(), tmp_path / "out2")
+    with pytest.raises(BundleError, match="not a zip"):
+        unpack(b"PLY garbage", tmp_path / "out3")
+    assert not (tmp_path / "escape.txt").exists() and not (tmp_path / "out2").exists()

@@ -226,10 +226,13 @@ def test_cloud_query_returns_ply_every_reader_opens(live: Live, tmp_path: Path) 
     assert np.array_equal(ours.extras["count"], n)
 
 
-def test_export_query_writes_the_files(live: Live, tmp_path: Path) -> None:
+def test_export_query_returns_the_files(live: Live, tmp_path: Path) -> None:
+    from triscan.fusion.bundle import unpack
+
     out = tmp_path / "export"
-    reply = json.loads(live.client.get(f"{export_key(FLEET)}?out={out}"))
-    assert set(reply) == {"ply", "obstacles", "topview", "occupancy", "occupancy_yaml"}
+    paths = unpack(live.client.get(export_key(FLEET)), out)  # the caller writes them; the service wrote nothing
+    assert set(paths) == {"ply", "obstacles", "topview", "occupancy", "occupancy_yaml"}
+    assert {p.parent for p in paths.values()} == {out}
     occ, _, res = read_occupancy(out / "occupancy.pgm")
     assert res == pytest.approx(0.01) and (occ == 0).any() and (occ == 100).any()
     doc = json.loads((out / "obstacles.json").read_text())
@@ -247,7 +250,11 @@ def test_export_query_writes_the_files(live: Live, tmp_path: Path) -> None:
 
 def test_export_query_error_is_a_reply_not_a_crash(live: Live, tmp_path: Path) -> None:
     with pytest.raises(AssertionError, match="color_by"):
-        live.client.get(f"{export_key(FLEET)}?out={tmp_path};color_by=height")
+        live.client.get(f"{export_key(FLEET)}?color_by=height")
+    # no request names a path the service writes to
+    with pytest.raises(AssertionError, match="out= is not accepted"):
+        live.client.get(f"{export_key(FLEET)}?out={tmp_path / 'elsewhere'}")
+    assert not (tmp_path / "elsewhere").exists()
     assert live.service.fuser.counters.profiles == live.n_profiles
 
 

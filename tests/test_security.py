@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from triscan.fusion.bundle import unpack
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.service import FusionService, export_key
 from triscan.fusion.service import main as fusion_main
@@ -298,10 +299,11 @@ def test_queries_resend_and_cloud_under_acl(ca: FleetCA, svc: tuple[Service, str
         # the viewer reads the cloud; export (it writes files on the base) is the operator's
         reply = first_reply(viewer, keys.fusion_key(FLEET, "cloud"), 10)
         assert reply is not None and reply.ok is not None and reply.ok.payload.to_bytes().startswith(b"ply")
-        assert first_reply(viewer, f"{export_key(FLEET)}?out={tmp_path / 'v'}", 1.5) is None
-        assert not (tmp_path / "v").exists()
-        reply = first_reply(operator, f"{export_key(FLEET)}?out={tmp_path / 'op'}", 60)
-        assert reply is not None and reply.ok is not None and (tmp_path / "op" / "fused.ply").exists()
+        assert first_reply(viewer, export_key(FLEET), 1.5) is None
+        reply = first_reply(operator, export_key(FLEET), 60)
+        assert reply is not None and reply.ok is not None
+        assert "ply" in unpack(reply.ok.payload.to_bytes(), tmp_path / "op")
+        assert (tmp_path / "op" / "fused.ply").exists()
         # a viewer cannot publish a summary, nor read a robot's data
         got: list[str] = []
         viewer.declare_subscriber(f"triscan/{FLEET}/robot/**", lambda x: got.append(str(x.key_expr)))

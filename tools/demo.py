@@ -56,15 +56,16 @@ class Monitor:
 
     def export(self, fleet: str, out: Path, timeout_s: float = 120.0) -> dict[str, str]:
         """Ask the fusion service to export into ``out``; returns the files it wrote."""
+        from triscan.fusion.bundle import unpack
         from triscan.fusion.service import export_key
         from triscan.protocol.session import first_reply
 
-        reply = first_reply(self.session, f"{export_key(fleet)}?out={out}", timeout_s)
+        reply = first_reply(self.session, export_key(fleet), timeout_s)
         if reply is None:
             raise RuntimeError("export: the fusion service did not answer")
         if reply.ok is None:
             raise RuntimeError(f"export failed: {reply.err.payload.to_bytes().decode(errors='replace')}")
-        return dict(json.loads(reply.ok.payload.to_bytes()))
+        return {k: str(v) for k, v in unpack(reply.ok.payload.to_bytes(), out).items()}
 
     def close(self) -> None:
         for s in self._subs:
