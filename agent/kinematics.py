@@ -64,6 +64,15 @@ class RobotBody:
         """Hinge axis point in base_link, shape (3,), metres."""
         return np.array([-self.cube_m / 2 + self.hinge_inset_m, 0.0, self.hinge_height_m])
 
+    def clip_joint(self, joint_rad: float, tolerance_rad: float = math.radians(0.2)) -> float:
+        """A measured joint angle, clipped into the joint's range if it is within ``tolerance_rad``
+        of it (an encoder of 0.1° reads a joint parked at its +30° stop as 30.0x°); farther out it
+        is an error (``ValueError``, as :meth:`check_joint`)."""
+        q = check_finite("joint_rad", joint_rad)
+        if self.joint_min_rad - tolerance_rad <= q <= self.joint_max_rad + tolerance_rad:
+            return min(max(q, self.joint_min_rad), self.joint_max_rad)
+        return self.check_joint(q)
+
     def check_joint(self, joint_rad: float) -> float:
         """Return ``joint_rad`` if within the joint's range, else raise ``ValueError``."""
         q = check_finite("joint_rad", joint_rad)

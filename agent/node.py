@@ -419,6 +419,7 @@ class Agent:
                 self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
         x_m, y_m, yaw_rad = self._pose(odo)
         stripe = extract_stripe(on, off, self.settings.stripe)
+        joint_rad = self.body.clip_joint(joint_rad)  # a reading at the stop may be a hair past it
         T = head.cam2base(joint_rad, self.body)
         points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body, T)
         camera_origin, laser_origin = ray_origins(head, joint_rad, self.body, T)

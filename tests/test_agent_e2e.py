@@ -318,6 +318,14 @@ def test_command_queryables_answer_over_zenoh(rig_factory: Callable[..., Rig], c
         assert not ok and "joint angle" in r["error"]
         ok, r = _get(client, "selfdestruct")
         assert not ok and "unknown command" in r["error"]
+        # a shot where a sweep left the joint, at its +30 deg stop (the encoder reads a hair past it)
+        ok, _ = _get(client, "sweep/start", "sweep=28:30:2")
+        assert ok and wait_until(lambda: len(c.sweeps) == 3)
+        n = len(c.profiles)
+        ok, _ = _get(client, "shot")
+        assert ok and wait_until(lambda: len(c.profiles) == n + 1)
+        assert c.profiles[-1].joint_rad == pytest.approx(math.radians(30), abs=math.radians(0.2))
+        assert not [e for e in rig.agent.status().last_errors if "shot failed" in e]
         # the fusion service's resend: the kept profiles go out again, equal to the first time
         n = len(c.profiles)
         first = {p.seq: p for p in c.profiles}

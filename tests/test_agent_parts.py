@@ -131,3 +131,17 @@ def test_calibration_file_refines_the_scan_head(tmp_path: Path) -> None:
     np.testing.assert_allclose(head.cam2base(q, body), saved.cam2base(q + math.radians(0.7), body), atol=1e-12)
     # the hinge offset moves the camera away from the nominal kinematics at a non-zero angle
     assert not np.allclose(head.cam2base(q, body), cam2base(nominal, q, body), atol=1e-4)
+
+
+def test_a_joint_reading_a_hair_past_its_stop_is_clipped_not_refused() -> None:
+    import math
+
+    from triscan.agent.kinematics import RobotBody
+
+    body = RobotBody()
+    top = body.joint_max_rad
+    assert body.clip_joint(top + math.radians(0.05)) == top  # 30.05 deg from a 0.1 deg encoder
+    assert body.clip_joint(-top - math.radians(0.1)) == -top
+    assert body.clip_joint(0.1) == 0.1
+    with pytest.raises(ValueError, match="joint angle"):
+        body.clip_joint(top + math.radians(1.0))
