@@ -731,6 +731,21 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "camera_gain", "resend_keep"}
 
 
+#: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
+AGENT_RANGES: dict[str, tuple[float, float]] = {
+    "settle_ms": (0.0, 5000.0),
+    "spool_max_mb": (1.0, 1_000_000.0),
+    "status_period_s": (0.05, 3600.0),
+    "resend_keep": (0, 1_000_000),
+    "flush_frames": (0, 100),
+    "laser_power_mw": (0.0, 5.0),
+    "camera_width_px": (16, 8192),
+    "camera_height_px": (16, 8192),
+    "camera_exposure": (-20.0, 100_000.0),
+    "camera_gain": (0.0, 1000.0),
+}
+
+
 def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The ``[agent]`` and ``[stripe]`` tables of an agent.toml (unknown keys are errors)."""
     if path is None:
@@ -742,6 +757,15 @@ def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str
     bad = set(agent) - _AGENT_KEYS
     if bad:
         raise ValueError(f"{path}: unknown key(s) in [agent]: {sorted(bad)}; expected {sorted(_AGENT_KEYS)}")
+    for key, (lo, hi) in AGENT_RANGES.items():
+        if key in agent:
+            value = agent[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+                raise ValueError(f"{path}: [agent] {key}: expected a number in [{lo:g}, {hi:g}], got {value!r}")
+    if "scanners" in agent and (not isinstance(agent["scanners"], list)
+                                or not set(agent["scanners"]) <= {"rear", "front"} or not agent["scanners"]):
+        raise ValueError(f"{path}: [agent] scanners: expected a non-empty list of 'rear' and 'front', "
+                         f"got {agent['scanners']!r}")
     stripe_fields = {f.name for f in fields(StripeConfig)}
     bad = set(stripe) - stripe_fields
     if bad:

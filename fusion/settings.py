@@ -18,10 +18,38 @@ from triscan.fusion.carving import CarveSettings
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.floor import FloorSettings
 from triscan.fusion.obstacles import ObstacleSettings
+from triscan.protocol.errors import TriscanError
 
 #: The map's floor: robots stand on it, so their odometry puts it level at z = 0; a plane tilted
 #: more than this is a step top and a floor seen together, not the floor.
 LEVEL_FLOOR = FloorSettings(max_tilt_rad=math.radians(1.5))
+
+#: The range of every number in ``[fusion]`` (inclusive): what the service accepts. A value out
+#: of its range is an error naming the key, the range and the file (issue 11: ``max_robots=1000``
+#: was once accepted though the map held 64, ``checkpoint_period_s=0`` wrote 16,483 checkpoints in
+#: 10 s, ``resend_attempts=-1`` was taken).
+FUSION_RANGES: dict[str, tuple[float, float]] = {
+    "voxel_m": (0.001, 0.05),
+    "max_robots": (1, 100_000),
+    "align_max_dist_m": (0.001, 1.0),
+    "align_refine_dist_m": (0.0005, 0.5),
+    "align_min_height_m": (0.0, 0.5),
+    "align_max_shift_m": (0.0, 1.0),
+    "align_max_yaw_rad": (0.0, math.pi / 4),
+    "align_max_rmse_m": (1e-5, 0.1),
+    "align_min_overlap": (1, 10_000_000),
+    "align_prior_xy_m": (1e-6, 1.0),
+    "align_prior_yaw_rad": (1e-6, 1.0),
+    "align_min_period_s": (0.0, 3600.0),
+    "resend_after_s": (0.05, 600.0),
+    "resend_attempts": (0, 100),
+    "summary_period_s": (0.01, 60.0),
+    "checkpoint_period_s": (0.1, 86_400.0),
+    "floor_refit_growth": (0.0, 100.0),
+    "floor_fit_voxels": (100, 100_000_000),
+}
+_INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels"}
+_BOOLS = {"align", "carve_rays"}
 
 #: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
 #: is level.
@@ -106,6 +134,21 @@ class FusionSettings:
     carve_rays: bool = True
     obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
 
+    def __post_init__(self) -> None:
+        from triscan.protocol.keys import check_name
+
+        check_name(self.fleet, "fleet")
+        for name in _BOOLS:
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        for name, (lo, hi) in FUSION_RANGES.items():
+            value = getattr(self, name)
+            want_int = name in _INTS
+            if isinstance(value, bool) or not isinstance(value, int if want_int else (int, float)) \
+                    or not lo <= value <= hi:  # NaN fails the comparison too
+                kind = "an integer" if want_int else "a number"
+                raise ValueError(f"{name}: expected {kind} in [{lo:g}, {hi:g}], got {value!r}")
+
     @property
     def carve(self) -> CarveSettings:
         """How rays are carved: on the height grid's cells (``[obstacles] cell_m``)."""
@@ -141,3 +184,5 @@ class FusionSettings:
             return cls(obstacles=obstacles, **fus)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path or 'settings'}: {exc}") from None
+        except TriscanError as exc:  # a fleet name that is no key chunk
+            raise ValueError(f"{path or 'settings'}: [fusion] {exc}") from None

@@ -216,3 +216,25 @@ def test_help_names_units() -> None:
     for needle in ("FROM:TO:STEP", "degrees", "ms", "MB", "--once", "--sim SCENE", "--serial PORT"):
         assert needle in text
 
+
+
+@pytest.mark.parametrize(("line", "needle"), [
+    ("settle_ms = -5", "[agent] settle_ms: expected a number in [0, 5000], got -5"),
+    ("laser_power_mw = 9", "[agent] laser_power_mw: expected a number in [0, 5], got 9"),
+    ("spool_max_mb = 0", "[agent] spool_max_mb"),
+    ('scanners = ["top"]', "[agent] scanners"),
+    ('status_period_s = "fast"', "[agent] status_period_s"),
+])
+def test_every_agent_setting_has_a_checked_range(tmp_path: Path, line: str, needle: str) -> None:
+    from triscan.agent.node import load_agent_config
+
+    cfg = tmp_path / "agent.toml"
+    with pytest.raises(ValueError) as err:
+        load_agent_config(cfg, _toml(f"[agent]\n{line}\n"))
+    assert str(err.value).startswith(str(cfg)) and needle in str(err.value)
+
+
+def _toml(text: str) -> dict:
+    import tomllib
+
+    return tomllib.loads(text)

@@ -555,3 +555,20 @@ def test_a_json5_config_is_honoured_where_flags_are_silent(tmp_path: Path) -> No
     args = build_parser().parse_args(["--config", str(client_cfg), "--insecure"])
     assert settings_from_args(args).to_config().get_json("mode") == '"peer"'  # the file's, not the default router
     assert settings_from_args(build_parser().parse_args(["--insecure"])).mode == "router"
+
+
+@pytest.mark.parametrize(("line", "needle"), [
+    ("checkpoint_period_s = 0", "checkpoint_period_s: expected a number in [0.1, 86400], got 0"),
+    ("resend_attempts = -1", "resend_attempts: expected an integer in [0, 100], got -1"),
+    ("max_robots = 1000000", "max_robots: expected an integer in [1, 100000]"),
+    ("voxel_mm = 5", "unknown key(s) in [fusion]"),
+    ("align = 1", "align: expected true or false"),
+    ('fleet = "a/b"', "fleet"),
+    ("summary_period_s = nan", "summary_period_s"),
+])
+def test_every_fusion_setting_has_a_checked_range(tmp_path: Path, line: str, needle: str) -> None:
+    cfg = tmp_path / "fusion.toml"
+    cfg.write_text(f"[fusion]\n{line}\n")
+    with pytest.raises(ValueError) as err:
+        FusionSettings.from_toml(cfg)
+    assert str(err.value).startswith(str(cfg)) and needle in str(err.value)
