@@ -544,6 +544,7 @@ class Agent:
         out = {f.name: int(getattr(c, f.name)) for f in fields(c)}
         sp = self.outbox.spool.stats
         out.update(spool_entries=len(self.outbox.spool), spool_dropped_oldest=sp.dropped_oldest,
+                   spool_dropped_unwritable=sp.dropped_unwritable, spool_write_errors=sp.write_errors,
                    recaptures=self.counters.recaptures)
         return out
 
@@ -554,7 +555,7 @@ class Agent:
         """
         c = self.link_counters()
         shown = ("retries", "timeouts", "nacks", "crc_errors", "resyncs", "bytes_skipped", "stale_replies",
-                 "resets", "spool_dropped_oldest")
+                 "resets", "spool_dropped_oldest", "spool_dropped_unwritable", "spool_write_errors")
         if not any(c[k] for k in shown):
             return ""
         port = getattr(self.mcu, "port", "mcu")

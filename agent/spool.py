@@ -4,12 +4,17 @@ Each entry is one encoded message in its own file, named by a monotonically incr
 number, written to a temporary name, flushed to the device (``fsync``) and renamed (a crash or
 a power cut never leaves half an entry under a real name); :meth:`Spool.sync` makes the
 directory's renames durable too (the agent calls it when it stops). When the spool exceeds
-``max_bytes`` the oldest entries are dropped and counted.
+``max_bytes`` the oldest entries are dropped and counted; when the disk is full (or any write
+fails) before that, the oldest entries are dropped one by one to make room and counted the same
+way (for ``ENOSPC``/``EDQUOT`` only: another error would not be cured by deleting data), and a
+message that still cannot be written is counted as ``dropped_unwritable``: the spool never raises
+on a full or failing disk and never leaves a ``.tmp`` behind.
 Entries survive a restart of the agent and are sent first, in order, when a subscriber appears.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import threading
@@ -30,7 +35,9 @@ class SpoolStats:
     spooled: int = 0
     sent: int = 0
     dropped_oldest: int = 0
+    dropped_unwritable: int = 0
     corrupt: int = 0
+    write_errors: int = 0
 
 
 class Spool:
@@ -77,28 +84,57 @@ class Spool:
         with self._lock:
             return len(self._entries)
 
-    def append(self, payload: bytes) -> None:
-        """Keep ``payload`` (one encoded message) after the entries already held."""
+    def append(self, payload: bytes) -> bool:
+        """Keep ``payload`` (one encoded message) after the entries already held.
+
+        Returns whether it was kept: ``False`` only when it could not be written even with every
+        older entry dropped (a full or failing disk; counted in ``dropped_unwritable``).
+        """
         with self._lock:
             number = self._next
             self._next += 1
-            tmp = self.directory / f"{number:016d}.tmp"
+            while True:
+                try:
+                    self._write(number, payload)
+                    break
+                except OSError as exc:
+                    self.stats.write_errors += 1
+                    if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or not self._entries:  # no room to make
+                        self.stats.dropped_unwritable += 1
+                        log.error("spool %s: cannot write a message (%s); dropped it (%d so far)", self.directory,
+                                  exc.strerror or exc, self.stats.dropped_unwritable)
+                        return False
+                    self._drop_oldest(f"no room to write ({exc.strerror or exc})")
+            self._entries.append((number, len(payload)))
+            self.stats.bytes += len(payload)
+            self.stats.spooled += 1
+            while self.stats.bytes > self.max_bytes and len(self._entries) > 1:
+                self._drop_oldest(f"full ({self.max_bytes} bytes)")
+            self.stats.entries = len(self._entries)
+            return True
+
+    def _write(self, number: int, payload: bytes) -> None:
+        tmp = self.directory / f"{number:016d}.tmp"
+        try:
             with open(tmp, "wb") as fh:
                 fh.write(payload)
                 if self.fsync:
                     fh.flush()
                     os.fsync(fh.fileno())
             os.replace(tmp, self._path(number))
-            self._entries.append((number, len(payload)))
-            self.stats.bytes += len(payload)
-            self.stats.spooled += 1
-            while self.stats.bytes > self.max_bytes and len(self._entries) > 1:
-                old, size = self._entries.pop(0)
-                self._path(old).unlink(missing_ok=True)
-                self.stats.bytes -= size
-                self.stats.dropped_oldest += 1
-                log.warning("spool %s full (%d bytes): dropped the oldest entry", self.directory, self.max_bytes)
-            self.stats.entries = len(self._entries)
+        except OSError:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def _drop_oldest(self, why: str) -> None:
+        old, size = self._entries.pop(0)
+        self._path(old).unlink(missing_ok=True)
+        self.stats.bytes -= size
+        self.stats.dropped_oldest += 1
+        self.stats.entries = len(self._entries)
+        n = self.stats.dropped_oldest
+        if n <= 10 or n % 1000 == 0:
+            log.warning("spool %s %s: dropped the oldest entry (%d dropped so far)", self.directory, why, n)
 
     def sync(self) -> None:
         """Make the directory's entries (their names) durable: fsync the directory."""

@@ -272,6 +272,8 @@ class FusionService:
         self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
         self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
         self.roster = roster
+        #: why the last checkpoint failed, or None
+        self.checkpoint_error: str | None = None
         self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary,
                                    admit=None if roster is None else roster.admits)
         self._subs = [
@@ -367,8 +369,14 @@ class FusionService:
         while not self._stop.wait(self.settings.checkpoint_period_s):
             try:
                 self.fuser.checkpoint(self.state_dir)
+                if self.checkpoint_error is not None:
+                    log.warning("checkpoints to %s work again", self.state_dir)
+                self.checkpoint_error = None
             except OSError as exc:
-                log.error("checkpoint to %s failed: %s", self.state_dir, exc)
+                first = self.checkpoint_error is None
+                self.checkpoint_error = f"checkpoint to {self.state_dir} failed: {exc.strerror or exc}"
+                if first:
+                    log.error("%s (the map is kept in memory; it is exported on shutdown)", self.checkpoint_error)
 
     def _on_cloud_query(self, query: Any) -> None:
         try:
@@ -416,7 +424,11 @@ class FusionService:
         if self.fuser.alignment_stale():  # the checkpoint and the shutdown export hold the final corrections
             self.fuser.realign()
         if self.state_dir is not None:
-            self.fuser.checkpoint(self.state_dir)
+            try:
+                self.fuser.checkpoint(self.state_dir)
+            except OSError as exc:  # a full or read-only disk: say so; the caller still exports
+                self.checkpoint_error = f"the final checkpoint to {self.state_dir} failed: {exc.strerror or exc}"
+                log.error("%s", self.checkpoint_error)
 
 
 def export_key(fleet: str) -> str:
@@ -475,7 +487,8 @@ def settings_from(args: argparse.Namespace) -> FusionSettings:
 
 
 def serve(argv: list[str]) -> int:
-    """``triscan-fusion [serve]``: run the service until SIGINT/SIGTERM; 0 on a clean stop, 2 on bad input."""
+    """``triscan-fusion [serve]``: run the service until SIGINT/SIGTERM; 0 on a clean stop, 1 when the final
+    checkpoint or the shutdown export failed (stderr says what, and where the files went instead), 2 on bad input."""
     args = build_parser().parse_args(argv)
     _logging(args)
 
@@ -503,6 +516,10 @@ def serve(argv: list[str]) -> int:
 
             state_lock = StateLock(args.state).acquire()  # released by the kernel however this process ends
             check_writable(args.state)
+        if args.out:
+            from triscan.fusion.statelock import check_writable
+
+            check_writable(args.out)
         if args.state and (args.state / "state.json").exists():
             fuser = Fuser.restore(args.state, settings)
         else:
@@ -558,12 +575,34 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
         session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    failed = [service.checkpoint_error] if service.checkpoint_error else []
     if out:
-        if fuser.alignment_stale():
-            fuser.realign()
-        paths = fuser.export(out)
+        failed += shutdown_export(fuser, Path(out), args.state)
+    for what in failed:
+        print(f"triscan-fusion: {what}", file=sys.stderr, flush=True)
+    return 1 if failed else 0
+
+
+def shutdown_export(fuser: Fuser, out: Path, fallback: Path | None) -> list[str]:
+    """Export into ``out``, else into ``fallback`` (the state folder); returns what failed (empty: nothing).
+
+    A full or read-only disk must not cost the map: the files go wherever they can, and the
+    messages say where they could not.
+    """
+    if fuser.alignment_stale():
+        fuser.realign()
+    failed = []
+    for target in dict.fromkeys(t for t in (out, fallback) if t is not None):  # each once, in order
+        try:
+            paths = fuser.export(target)
+        except OSError as exc:
+            failed.append(f"export to {target} failed: {exc.strerror or exc}")
+            log.error("%s", failed[-1])
+            continue
         print(f"triscan-fusion: exported {', '.join(str(p) for p in paths.values())}", flush=True)
-    return 0
+        return failed
+    failed.append("nothing was exported: the map is lost unless a checkpoint holds it")
+    return failed
 
 
 def export_cmd(argv: list[str]) -> int:

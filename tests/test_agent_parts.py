@@ -145,3 +145,29 @@ def test_a_joint_reading_a_hair_past_its_stop_is_clipped_not_refused() -> None:
     assert body.clip_joint(0.1) == 0.1
     with pytest.raises(ValueError, match="joint angle"):
         body.clip_joint(top + math.radians(1.0))
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full (a device that is always full)")
+def test_a_full_disk_drops_the_oldest_entries_and_never_raises(tmp_path: Path) -> None:
+    """The kernel's own ENOSPC: the next entry's temporary file is a link to /dev/full."""
+    spool = Spool(tmp_path / "spool", max_bytes=10_000)
+    for i in range(3):
+        assert spool.append(b"old-%d" % i)
+    (tmp_path / "spool" / f"{3:016d}.tmp").symlink_to("/dev/full")
+    assert spool.append(b"newest")  # no room: the oldest goes, the newest is kept
+    assert spool.stats.dropped_oldest == 1 and spool.stats.write_errors == 1
+    kept = []
+    while (p := spool.peek()) is not None:
+        kept.append(p)
+        spool.pop()
+    assert kept == [b"old-1", b"old-2", b"newest"]
+    assert not list((tmp_path / "spool").glob("*.tmp"))
+    # a disk that fails otherwise (here the folder became a file): the message is counted, nothing raised,
+    # and nothing older was deleted to cure what deleting cannot cure
+    assert spool.append(b"keep me")
+    import shutil
+
+    shutil.rmtree(tmp_path / "spool")
+    (tmp_path / "spool").write_text("")
+    assert not spool.append(b"lost")
+    assert spool.stats.dropped_unwritable == 1 and spool.stats.dropped_oldest == 1

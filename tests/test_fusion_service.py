@@ -572,3 +572,30 @@ def test_every_fusion_setting_has_a_checked_range(tmp_path: Path, line: str, nee
     with pytest.raises(ValueError) as err:
         FusionSettings.from_toml(cfg)
     assert str(err.value).startswith(str(cfg)) and needle in str(err.value)
+
+
+def test_an_export_that_cannot_be_written_goes_to_the_state_folder_and_the_exit_says_so(
+    sweeps: list[SweepOf], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    # an --out that cannot be written is refused at start
+    assert main(["--listen", local_endpoint(), "--no-multicast", "--insecure", "--out", str(blocker / "o")]) == 2
+    assert "cannot write there" in capsys.readouterr().err
+    # one that stops being writable while the service runs: the export goes to the state folder
+    ep = local_endpoint()
+    state, out = tmp_path / "state", tmp_path / "out"
+    svc = Proc(["--listen", ep, "--no-multicast", "--insecure", "--fleet", FLEET, "--state", str(state),
+                "--out", str(out), "--log-level", "WARNING"], tmp_path / "svc.log")
+    svc.wait_for("listening on")
+    client = Client(ep)
+    status = _status_of(client)
+    client.publish(sweeps[0])
+    assert _wait(lambda: (s := status()) is not None and s.profiles_accepted == len(sweeps[0].profiles), 30)
+    client.close()
+    out.rmdir()
+    out.write_text("")  # the folder is gone, a file in its place
+    assert svc.terminate() == 1, svc.text()  # something failed, and it says what
+    text = svc.text()
+    assert f"export to {out} failed" in text and "Traceback" not in text
+    assert (state / "fused.ply").exists() and (state / "obstacles.json").exists()  # the map is not lost
