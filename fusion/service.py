@@ -96,9 +96,15 @@ class FusionEngine:
 
     def __init__(self, fuser: Fuser, recorder: Any | None = None, *, on_summary: SummaryCallback | None = None,
                  align_in_background: bool = True, queue_size: int = 100_000,
-                 admit: Callable[[str], bool] | None = None) -> None:
+                 admit: Callable[[str], bool] | None = None, wal: Any | None = None) -> None:
         self.fuser = fuser
         self.recorder = recorder
+        #: the write-ahead log (:class:`~triscan.fusion.wal.WriteAheadLog`): every accepted message
+        #: is written there before it is applied; None: accepted means in memory only
+        self.wal = wal
+        self.wal_errors = 0
+        self._apply_lock = threading.Lock()
+        self._current: tuple[str, bytes] = ("", b"")
         self.receiver = Receiver(None, "triscan/**", self._on_message, admit=admit, limits=Limits())
         self.latency = LatencyStats()
         self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=queue_size)
@@ -145,7 +151,9 @@ class FusionEngine:
                     except Exception as exc:
                         log.error("recording failed: %s", exc)
                 self._arrival = arrival
-                self.receiver.handle(key, payload)
+                with self._apply_lock:
+                    self._current = (key, payload)
+                    self.receiver.handle(key, payload)
             finally:
                 with self._idle:
                     self._in_flight -= 1
@@ -153,6 +161,15 @@ class FusionEngine:
                         self._idle.notify_all()
 
     def _on_message(self, parts: Any, msg: Any) -> None:
+        if self.wal is not None and isinstance(msg, (Profile, SweepDone)):
+            try:
+                self.wal.append(*self._current)  # durable (a kill -9 keeps it) before it changes the map
+            except OSError as exc:
+                self.wal_errors += 1
+                if self.wal_errors <= 10 or self.wal_errors % 1000 == 0:
+                    log.error("write-ahead log: %s; message on %s refused (%d so far)", exc.strerror or exc,
+                              self._current[0], self.wal_errors)
+                return
         if isinstance(msg, Profile):
             if self.fuser.ingest(msg):
                 with self._lock:
@@ -194,6 +211,20 @@ class FusionEngine:
             except Exception:
                 log.exception("summary failed")
 
+    def checkpoint(self, state_dir: Path) -> Path:
+        """Checkpoint the map, then delete the write-ahead log it holds; returns ``state.json``'s path.
+
+        The log is rotated while no message is being applied, so the closed segments hold only
+        applied messages, all of them in the checkpoint taken next.
+        """
+        if self.wal is None:
+            return self.fuser.checkpoint(state_dir)
+        with self._apply_lock:
+            closed = self.wal.rotate()
+        path = self.fuser.checkpoint(state_dir)
+        self.wal.drop_through(closed)
+        return path
+
     def align_now(self) -> None:
         """Run the alignment in the caller's thread if it is out of date (replays, exports)."""
         if self.fuser.alignment_stale():
@@ -214,9 +245,10 @@ class FusionEngine:
         return obstacles
 
     def rejected(self) -> int:
-        """Messages refused: undecodable or off-key (Receiver), failing in the handler, or unplaceable."""
+        """Messages refused: undecodable, off-key or past a limit (Receiver), failing in the handler,
+        unplaceable, or not written to the write-ahead log (a full disk)."""
         st = self.receiver.stats()
-        return st.rejected + st.handler_errors + self.fuser.counters.rejected
+        return st.rejected + st.handler_errors + self.fuser.counters.rejected + self.wal_errors
 
     def close(self) -> None:
         """Apply what is queued, stop the threads and close the recorder."""
@@ -274,8 +306,14 @@ class FusionService:
         self.roster = roster
         #: why the last checkpoint failed, or None
         self.checkpoint_error: str | None = None
+        wal = None
+        if state_dir is not None:
+            from triscan.fusion.wal import WriteAheadLog
+
+            recover(fuser, Path(state_dir))
+            wal = WriteAheadLog(Path(state_dir) / WAL_DIR)
         self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary,
-                                   admit=None if roster is None else roster.admits)
+                                   admit=None if roster is None else roster.admits, wal=wal)
         self._subs = [
             session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
             session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
@@ -368,7 +406,7 @@ class FusionService:
         assert self.state_dir is not None
         while not self._stop.wait(self.settings.checkpoint_period_s):
             try:
-                self.fuser.checkpoint(self.state_dir)
+                self.engine.checkpoint(self.state_dir)
                 if self.checkpoint_error is not None:
                     log.warning("checkpoints to %s work again", self.state_dir)
                 self.checkpoint_error = None
@@ -425,10 +463,39 @@ class FusionService:
             self.fuser.realign()
         if self.state_dir is not None:
             try:
-                self.fuser.checkpoint(self.state_dir)
+                self.engine.checkpoint(self.state_dir)
             except OSError as exc:  # a full or read-only disk: say so; the caller still exports
                 self.checkpoint_error = f"the final checkpoint to {self.state_dir} failed: {exc.strerror or exc}"
-                log.error("%s", self.checkpoint_error)
+                log.error("%s (the write-ahead log keeps what came after the last one)", self.checkpoint_error)
+        if self.engine.wal is not None:
+            self.engine.wal.close()
+
+
+WAL_DIR = "wal"
+
+
+def recover(fuser: Fuser, state_dir: Path) -> int:
+    """Replay ``state_dir``'s write-ahead log into ``fuser`` (restored from the checkpoint there, or
+    fresh): what arrived after the last checkpoint. Returns the messages replayed."""
+    from triscan.fusion.wal import read_segments, segment_numbers
+
+    wal_dir = Path(state_dir) / WAL_DIR
+    if not wal_dir.is_dir() or not segment_numbers(wal_dir):
+        return 0
+    before = fuser.counters.profiles
+    engine = FusionEngine(fuser, align_in_background=False)
+    n = 0
+    try:
+        for key, payload in read_segments(wal_dir):
+            engine.submit(key, payload)
+            n += 1
+        engine.wait_idle(600.0)
+    finally:
+        engine.close()
+    if n:
+        log.warning("recovered %d messages from the write-ahead log in %s (%d profiles new since the checkpoint)",
+                    n, wal_dir, fuser.counters.profiles - before)
+    return n
 
 
 def export_key(fleet: str) -> str:

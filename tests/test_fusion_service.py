@@ -599,3 +599,41 @@ def test_an_export_that_cannot_be_written_goes_to_the_state_folder_and_the_exit_
     text = svc.text()
     assert f"export to {out} failed" in text and "Traceback" not in text
     assert (state / "fused.ply").exists() and (state / "obstacles.json").exists()  # the map is not lost
+
+
+def test_accepted_means_durable_a_kill_9_before_any_checkpoint_loses_nothing(
+    sweeps: list[SweepOf], tmp_path: Path
+) -> None:
+    ep = local_endpoint()
+    state, cfg = tmp_path / "state", tmp_path / "fusion.toml"
+    cfg.write_text(f'[fusion]\nfleet = "{FLEET}"\ncheckpoint_period_s = 3600\n')  # no checkpoint before the kill
+    base = ["--listen", ep, "--no-multicast", "--insecure", "--config", str(cfg), "--state", str(state),
+            "--log-level", "WARNING"]
+    n = sum(len(sw.profiles) for sw in sweeps)
+    first = Proc(base, tmp_path / "first.log")
+    first.wait_for("listening on")
+    client = Client(ep)
+    status = _status_of(client)
+    for sw in sweeps:
+        client.publish(sw)
+    assert _wait(lambda: (s := status()) is not None and s.profiles_accepted == n, 30), status()
+    client.close()
+    first.proc.kill()
+    first.proc.wait(30)
+    assert not (state / "state.json").exists()  # nothing but the log holds them
+    second = Proc(base, tmp_path / "second.log")
+    second.wait_for("listening on")
+    assert "recovered" in second.text()
+    client = Client(ep)
+    status = _status_of(client)
+    assert _wait(lambda: (s := status()) is not None, 30)
+    assert status().profiles_accepted == n  # type: ignore[union-attr]
+    client.publish(sweeps[0], slice(0, 5), done=False)  # re-sent: still duplicates, the seen seqs came back
+    assert _wait(lambda: (s := status()) is not None and s.profiles_duplicate == 5, 30), status()
+    client.close()
+    assert second.terminate() == 0, second.text()
+    restored = Fuser.restore(state, FusionSettings(fleet=FLEET))
+    assert restored.counters.profiles == n and sum(r.sweeps for r in restored.robots.values()) == len(sweeps)
+    from triscan.fusion.wal import read_segments
+
+    assert list(read_segments(state / "wal")) == []  # the final checkpoint holds everything
