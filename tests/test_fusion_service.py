@@ -626,7 +626,7 @@ def test_accepted_means_durable_a_kill_9_before_any_checkpoint_loses_nothing(
     assert "recovered" in second.text()
     client = Client(ep)
     status = _status_of(client)
-    assert _wait(lambda: (s := status()) is not None, 30)
+    assert _wait(lambda: status() is not None, 30)
     assert status().profiles_accepted == n  # type: ignore[union-attr]
     client.publish(sweeps[0], slice(0, 5), done=False)  # re-sent: still duplicates, the seen seqs came back
     assert _wait(lambda: (s := status()) is not None and s.profiles_duplicate == 5, 30), status()
