@@ -37,8 +37,11 @@ from triscan.protocol import Pose
 
 log = logging.getLogger(__name__)
 
-#: layout version of ``state.json``
-STATE_VERSION = 2
+#: layout version of ``state.json``: 3 adds the ranges waiting for a resend check and the
+#: service's reject counters; a version-2 folder is read as version 3 with neither (migrated on
+#: its next checkpoint), anything else is refused naming the file
+STATE_VERSION = 3
+READABLE_VERSIONS = (2, 3)
 
 
 @dataclass
@@ -91,6 +94,10 @@ class SavedState:
     voxel_m: float
     robots: list[SavedRobot] = field(default_factory=list)
     counters: dict[str, int] = field(default_factory=dict)
+    #: ranges of sequence numbers still to be checked for missing Profiles (``ResendBook.to_json``)
+    resend: list[list[Any]] = field(default_factory=list)
+    #: the service's rejects by field (decode, key, limit, roster) up to the checkpoint
+    rejects: dict[str, int] = field(default_factory=dict)
 
 
 def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
@@ -113,6 +120,8 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
             "clearance_file": None if r.clearance is None else f"robot-{r.robot_id}-{gen:06d}-clear.npz",
         })
     meta["counters"] = dict(state.counters)
+    meta["resend"] = list(state.resend)
+    meta["rejects"] = dict(state.rejects)
     for r, entry in zip(state.robots, meta["robots"], strict=True):
         r.voxmap.to_npz(state_dir / entry["file"])
         if r.clearance is not None:
@@ -141,8 +150,9 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
         meta = json.loads(path.read_text())
         if not isinstance(meta, dict):
             raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
-        if int(meta.get("version", 0)) != STATE_VERSION:
-            raise CheckpointError(path, f"expected layout version {STATE_VERSION}, got {meta.get('version')!r}")
+        if int(meta.get("version", 0)) not in READABLE_VERSIONS:
+            raise CheckpointError(path, f"expected layout version {' or '.join(map(str, READABLE_VERSIONS))}, got "
+                                        f"{meta.get('version')!r} (a state folder of another triscan version)")
         if abs(float(meta["voxel_m"]) - voxel_m) > 1e-12:
             raise CheckpointError(path, f"voxel size {meta['voxel_m']} m differs from the settings' {voxel_m} m")
         state = SavedState(int(meta.get("generation", 0)), float(meta["voxel_m"]))
@@ -158,6 +168,8 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
                 None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve)))
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
+        state.resend = [list(r) for r in meta.get("resend", [])]
+        state.rejects = {str(k): int(v) for k, v in meta.get("rejects", {}).items()}
     except CheckpointError:
         raise
     except FileNotFoundError as exc:

@@ -201,6 +201,8 @@ class Fuser:
         self._aligned_tag: tuple[int, ...] = ()
         self._swept = False
         self._resend = ResendBook(self.settings.resend_after_s, self.settings.resend_attempts)
+        #: the service's rejects by field as the restored checkpoint counted them (0 for a new map)
+        self.restored_rejects: dict[str, int] = {}
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
@@ -516,7 +518,7 @@ class Fuser:
 
     # -- checkpoints
 
-    def checkpoint(self, state_dir: Path) -> Path:
+    def checkpoint(self, state_dir: Path, rejects: dict[str, int] | None = None) -> Path:
         """Write every robot's map and the bookkeeping to ``state_dir``; returns ``state.json``'s path.
 
         The maps are copied under the lock and written outside it, so ingest waits only for the
@@ -530,7 +532,7 @@ class Fuser:
                 self._generation += 1
                 state = SavedState(self._generation, self.settings.voxel_m,
                                    [r.saved() for r in sorted(self.robots.values(), key=lambda r: r.index)],
-                                   vars(self.counters).copy())
+                                   vars(self.counters).copy(), self._resend.to_json(), dict(rejects or {}))
             return write_checkpoint(Path(state_dir), state)
 
     @classmethod
@@ -551,6 +553,8 @@ class Fuser:
             if hasattr(fuser.counters, k):
                 setattr(fuser.counters, k, v)
         fuser._generation = state.generation
+        fuser._resend.load_json(state.resend)
+        fuser.restored_rejects = dict(state.rejects)
         fuser._swept = any(r.sweeps for r in fuser.robots.values())
         fuser._version = 1
         log.info("restored %d robots (%d profiles) from %s", len(fuser.robots), fuser.counters.profiles, state_dir)

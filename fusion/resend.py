@@ -165,6 +165,17 @@ class ResendBook:
         keep.append(new)
         self._checks = keep[-self.max_checks:]
 
+    def to_json(self) -> list[list[Any]]:
+        """The ranges waiting, for a checkpoint: ``[robot, boot, first, last, attempts]`` each."""
+        return [[c.robot_id, c.boot_id, c.first_seq, c.last_seq, c.attempts] for c in self._checks]
+
+    def load_json(self, rows: list[list[Any]], now: float | None = None) -> None:
+        """Take back ranges saved by :meth:`to_json` (each is checked ``resend_after_s`` from ``now``)."""
+        now = time.monotonic() if now is None else now
+        for robot, boot, first, last, attempts in rows:
+            self._checks.append(SweepCheck(str(robot), int(boot), int(first), int(last), now, int(attempts)))
+        self._checks = self._checks[-self.max_checks:]
+
     def due(self, now: float, missing: MissingSeqs) -> ResendRound:
         """Check the ranges that are due at ``now`` (``time.monotonic()`` clock).
 

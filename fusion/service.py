@@ -218,10 +218,10 @@ class FusionEngine:
         applied messages, all of them in the checkpoint taken next.
         """
         if self.wal is None:
-            return self.fuser.checkpoint(state_dir)
+            return self.fuser.checkpoint(state_dir, self.rejects_by_field())
         with self._apply_lock:
             closed = self.wal.rotate()
-        path = self.fuser.checkpoint(state_dir)
+        path = self.fuser.checkpoint(state_dir, self.rejects_by_field())
         self.wal.drop_through(closed)
         return path
 
@@ -244,11 +244,20 @@ class FusionEngine:
         self.latency.samples.extend(now - a for a in arrivals)
         return obstacles
 
+    def rejects_by_field(self) -> dict[str, int]:
+        """Every reject since the map began (the restored checkpoint's and this run's), by field."""
+        out = dict(self.fuser.restored_rejects)  # (unplaceable Profiles are the fuser's own counter)
+        st = self.receiver.stats()
+        for k, v in {**st.by_field, "handler": st.handler_errors, "write_ahead_log": self.wal_errors}.items():
+            out[k] = out.get(k, 0) + v
+        return {k: v for k, v in out.items() if v}
+
     def rejected(self) -> int:
         """Messages refused: undecodable, off-key or past a limit (Receiver), failing in the handler,
         unplaceable, or not written to the write-ahead log (a full disk)."""
         st = self.receiver.stats()
-        return st.rejected + st.handler_errors + self.fuser.counters.rejected + self.wal_errors
+        before = sum(self.fuser.restored_rejects.values())  # counted before the restart
+        return before + st.rejected + st.handler_errors + self.fuser.counters.rejected + self.wal_errors
 
     def close(self) -> None:
         """Apply what is queued, stop the threads and close the recorder."""

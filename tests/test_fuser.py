@@ -198,7 +198,7 @@ def test_restore_errors_name_the_file(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match=r"state\.json.*JSON object"):
         Fuser.restore(tmp_path)
     (tmp_path / "state.json").write_text('{"version": 1, "voxel_m": 0.005, "robots": []}')
-    with pytest.raises(CheckpointError, match="layout version 2, got 1"):
+    with pytest.raises(CheckpointError, match="layout version 2 or 3, got 1"):
         Fuser.restore(tmp_path)
 
 

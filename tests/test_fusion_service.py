@@ -637,3 +637,36 @@ def test_accepted_means_durable_a_kill_9_before_any_checkpoint_loses_nothing(
     from triscan.fusion.wal import read_segments
 
     assert list(read_segments(state / "wal")) == []  # the final checkpoint holds everything
+
+
+def test_the_checkpoint_keeps_the_resend_bookkeeping_and_the_rejects(sweeps: list[SweepOf], tmp_path: Path) -> None:
+    """A sweep whose gap was not filled yet, and the rejects, come back with a restart."""
+    from triscan.fusion.service import FusionEngine
+
+    sw = sweeps[0]
+    settings = FusionSettings(fleet=FLEET, align=False, resend_after_s=0.05)
+    engine = FusionEngine(Fuser(settings), align_in_background=False)
+    rid = sw.robot.robot_id
+    for p in sw.profiles[:-3]:  # the last three never arrive
+        engine.submit(keys.profile_key(FLEET, rid), encode(p))
+    engine.submit(keys.sweep_key(FLEET, rid), encode(sw.done))
+    engine.submit(keys.profile_key(FLEET, rid), b"garbage")
+    assert engine.wait_idle(60)
+    engine.checkpoint(tmp_path / "state")
+    engine.close()
+    doc = json.loads((tmp_path / "state" / "state.json").read_text())
+    assert doc["version"] == 3 and sum(doc["rejects"].values()) == 1 and doc["resend"]
+    restored = Fuser.restore(tmp_path / "state", settings)
+    again = FusionEngine(restored, align_in_background=False)
+    try:
+        assert again.rejected() == 1
+        missing = restored.missing_profiles(now=time.monotonic() + 1.0)
+        assert missing == [(rid, sw.robot.boot_id, [p.seq for p in sw.profiles[-3:]])]
+    finally:
+        again.close()
+    # a state folder of layout version 2 (before this bookkeeping) is read, with none of it
+    doc["version"] = 2
+    del doc["resend"], doc["rejects"]
+    (tmp_path / "state" / "state.json").write_text(json.dumps(doc))
+    old = Fuser.restore(tmp_path / "state", settings)
+    assert old.counters.profiles == len(sw.profiles) - 3 and old.restored_rejects == {}

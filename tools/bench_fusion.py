@@ -32,9 +32,11 @@ import json
 import math
 import resource
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -341,16 +343,21 @@ def _restore_cores(before: set[int] | None) -> None:
         os.sched_setaffinity(0, before)
 
 
-def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True) -> dict[str, object]:
+def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True,
+                  wal_dir: Path | None = None) -> dict[str, object]:
     """Ingest the sweeps ``rounds`` times through one engine (round 1 fills a new map, later rounds
     re-scan it): points/s per round on one core, voxels, map bytes and RSS after each, and the share
-    of the ingest time spent carving the rays (``carve`` False: hits only, the baseline)."""
+    of the ingest time spent carving the rays (``carve`` False: hits only, the baseline). With
+    ``wal_dir``, every accepted message is written to a write-ahead log there first, as the
+    service does with ``--state``."""
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
     from triscan.fusion.settings import FusionSettings
+    from triscan.fusion.wal import WriteAheadLog
 
     fuser = Fuser(FusionSettings(fleet=FLEET, align=False, carve_rays=carve))
-    engine = FusionEngine(fuser, align_in_background=False)
+    wal = WriteAheadLog(wal_dir) if wal_dir is not None else None
+    engine = FusionEngine(fuser, align_in_background=False, wal=wal)
     rates, voxels, map_mb, rss, carving = [], [], [], [], []
     try:
         for k in range(rounds):
@@ -377,6 +384,8 @@ def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True) ->
             rss.append(rss_mb())
     finally:
         engine.close()
+        if wal is not None:
+            wal.close()
     return {"fuser": fuser, "rates": rates, "voxels": voxels, "map_mb": map_mb, "rss_mb": rss,
             "points": fuser.counters.points, "carving_share": carving}
 
@@ -548,6 +557,9 @@ def main(argv: list[str] | None = None) -> int:
     ing = ingest_rounds(sweeps, args.rounds)
     peak_service = peak_rss_mb()  # the scene, its messages and the engine: before the baselines' own memory
     hits_only = ingest_rounds(sweeps, 1, carve=False)["rates"][0]  # type: ignore[index]
+    with tempfile.TemporaryDirectory(prefix="triscan-bench-wal-") as tmp:
+        with_wal = ingest_rounds(sweeps, 1, wal_dir=Path(tmp))["rates"][0]  # type: ignore[index]
+        plain = ingest_rounds(sweeps, 1)["rates"][0]  # type: ignore[index]  # the same run, just before or after
     rates: list[float] = ing["rates"]  # type: ignore[assignment]
     voxel_m = 0.005
     dict_rate = baseline_dict(sweeps, voxel_m)
@@ -566,6 +578,7 @@ def main(argv: list[str] | None = None) -> int:
         "carving_share": carving[0],
         "carving_share_covered": float(np.median(carving[1:])) if len(carving) > 1 else carving[0],
         "baseline_no_carving_points_per_s": hits_only,
+        "wal_points_per_s": with_wal, "no_wal_points_per_s": plain, "ratio_wal_vs_no_wal": with_wal / plain,
         "ratio_vs_no_carving": rates[0] / hits_only,
         "points_per_s_covered": float(np.median(rates[1:])) if len(rates) > 1 else rates[0],
         "baseline_dict_points_per_s": dict_rate,
@@ -593,6 +606,8 @@ def main(argv: list[str] | None = None) -> int:
           f"carving {100 * carving[0]:.0f} % of it")
     print(f"  baseline hits only (no carving): {hits_only / 1e6:.2f} M points/s -> with carving "
           f"{rates[0] / hits_only:.2f}x of it")
+    print(f"  with the write-ahead log (--state): {with_wal / 1e6:.2f} M points/s vs {plain / 1e6:.2f} without, "
+          f"in the same run: x{with_wal / plain:.2f}")
     print(f"  baseline per-point Python dict: {dict_rate / 1e6:.3f} M points/s  -> engine {rates[0] / dict_rate:.1f}x")
     print(f"  baseline Open3D voxel_down_sample of all {first_points:,} points: {1e3 * o3d_s:.0f} ms per call "
           f"({first_points / o3d_s / 1e6:.2f} M points/s, redone at every summary)")
