@@ -23,16 +23,36 @@ from waiting import wait_until
 
 from triscan.agent.node import build_parser, main, settings_from
 from triscan.protocol import Profile, SweepDone, decode, keys
-from triscan.protocol.session import client_config, first_reply, open_session
+from triscan.protocol.pki import FleetCA, KeyFolder
+from triscan.protocol.session import client_config, first_reply, free_tcp_port, open_session, secure_router_config
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
 
 FLEET = "cli"
 
 
 
+@pytest.fixture(scope="module")
+def keys_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The module's fleet: a base station on 127.0.0.1 and the robots the tests run."""
+    ca = FleetCA.init(tmp_path_factory.mktemp("keys") / "ca", FLEET)
+    ca.issue("base", "base", ("127.0.0.1",))
+    for rid in ("r1", "r2", "r3", "r4", "r9"):
+        ca.issue(rid)
+    return ca.dir
+
+
+@pytest.fixture(scope="module")
+def endpoint(keys_dir: Path) -> Iterator[str]:
+    """This module's agents run secured: the router is the base station's (mTLS, access control)."""
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    with open_session(secure_router_config(KeyFolder.load(keys_dir / "base"), [ep])):
+        yield ep
+
+
 @pytest.fixture
-def client(endpoint: str) -> Iterator[zenoh.Session]:
-    with open_session(client_config([endpoint])) as session:
+def client(endpoint: str, keys_dir: Path) -> Iterator[zenoh.Session]:
+    """The base station's own client: reads the robots, commands them."""
+    with open_session(client_config([endpoint], identity=KeyFolder.load(keys_dir / "base"))) as session:
         yield session
 
 
@@ -70,15 +90,15 @@ def agent_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "triscan.agent.node", *args]
 
 
-def zenoh_flags(endpoint: str) -> list[str]:
-    return ["--connect", endpoint, "--no-multicast", "--insecure", "--fleet", FLEET]
+def zenoh_flags(endpoint: str, keys_dir: Path, robot: str = "r1") -> list[str]:
+    return ["--connect", endpoint, "--keys", str(keys_dir / robot)]
 
 
 # ----------------------------------------------------------------------------- --once
 
 
 def test_once_with_the_simulator_publishes_one_sweep_and_exits_0(
-    endpoint: str, client: zenoh.Session, tmp_path: Path
+    endpoint: str, client: zenoh.Session, tmp_path: Path, keys_dir: Path
 ) -> None:
     got: list[object] = []
     subs = [client.declare_subscriber(key, lambda s: got.append(decode(s.payload.to_bytes())))
@@ -87,7 +107,7 @@ def test_once_with_the_simulator_publishes_one_sweep_and_exits_0(
     client.liveliness().declare_subscriber(keys.alive_key(FLEET, "r1"), lambda s: alive.append(s.kind))
     proc = subprocess.run(
         agent_cmd("--robot", "r1", "--sim", "paper_table1", "--sweep", "0:5:5", "--once", "--wait-subscriber-s", "10",
-                  "--spool-dir", str(tmp_path / "spool"), *zenoh_flags(endpoint)),
+                  "--spool-dir", str(tmp_path / "spool"), *zenoh_flags(endpoint, keys_dir, "r1")),
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -107,12 +127,13 @@ def test_once_with_the_simulator_publishes_one_sweep_and_exits_0(
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_parks_the_joint_switches_the_laser_off_keeps_the_spool_and_exits_0(
-    signum: int, endpoint: str, client: zenoh.Session, firmware: PtyFirmware, video: Path, tmp_path: Path
+    signum: int, endpoint: str, client: zenoh.Session, firmware: PtyFirmware, video: Path, tmp_path: Path,
+    keys_dir: Path,
 ) -> None:
     spool = tmp_path / "spool" / "r2"
     proc = subprocess.Popen(
         agent_cmd("--robot", "r2", "--serial", firmware.port, "--camera", str(video),
-                  "--spool-dir", str(tmp_path / "spool"), *zenoh_flags(endpoint)),
+                  "--spool-dir", str(tmp_path / "spool"), *zenoh_flags(endpoint, keys_dir, "r2")),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -165,28 +186,31 @@ def test_an_unknown_flag_exits_2() -> None:
     ],
 )
 def test_bad_settings_say_what_is_wrong_and_exit_2(
-    args: list[str], message: str, keep_signals: None, capsys: pytest.CaptureFixture[str], endpoint: str
+    args: list[str], message: str, keep_signals: None, capsys: pytest.CaptureFixture[str], endpoint: str,
+    keys_dir: Path,
 ) -> None:
-    assert main([*args, *zenoh_flags(endpoint), "--once"]) == 2
+    robot = args[1] if args[1] in ("r1", "r9") else "r1"
+    assert main([*args, *zenoh_flags(endpoint, keys_dir, robot), "--once"]) == 2
     assert message in capsys.readouterr().err
 
 
 def test_serial_faults_beyond_retries_name_the_port_and_command_and_exit_1(
-    keep_signals: None, capsys: pytest.CaptureFixture[str], endpoint: str, video: Path, tmp_path: Path
+    keep_signals: None, capsys: pytest.CaptureFixture[str], endpoint: str, video: Path, tmp_path: Path,
+    keys_dir: Path,
 ) -> None:
     dead = SimFirmware(FirmwareSettings(faults=FaultSettings(drop_rate=1.0)))  # executes, never answers
     with PtyFirmware(dead) as pty:
         rc = main(["--robot", "r3", "--serial", pty.port, "--camera", str(video), "--once",
-                   "--spool-dir", str(tmp_path), *zenoh_flags(endpoint)])
+                   "--spool-dir", str(tmp_path), *zenoh_flags(endpoint, keys_dir, "r3")])
     err = capsys.readouterr().err
     assert rc == 1
     assert f"triscan-agent: {pty.port}: SET_JOINT: no valid reply after 4 attempts" in err
 
 
 def test_a_missing_camera_exits_1(keep_signals: None, capsys: pytest.CaptureFixture[str], firmware: PtyFirmware,
-                                  tmp_path: Path, endpoint: str) -> None:
+                                  tmp_path: Path, endpoint: str, keys_dir: Path) -> None:
     rc = main(["--robot", "r4", "--serial", firmware.port, "--camera", str(tmp_path / "none.avi"), "--once",
-               *zenoh_flags(endpoint)])
+               *zenoh_flags(endpoint, keys_dir, "r4")])
     assert rc == 1 and "none.avi" in capsys.readouterr().err
 
 
