@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "align": ("triscan.tools.bench_align", "fleet alignment: fused RMS to the truth vs odometry alone, solve time"),
     "calibration": ("triscan.tools.bench_calibration", "distance errors with nominal vs calibrated vs true parameters"),
     "obstacles": ("triscan.tools.bench_obstacles", "verdicts over generated arenas: false safe, decided, errors"),
+    "faults": ("triscan.tools.bench_faults", "a fault matrix on the real processes: sent, accepted, lost, leaked"),
 }
 
 

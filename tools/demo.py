@@ -109,10 +109,10 @@ def make_demo_keys(directory: Path, fleet: str, robots: list[str]) -> Path:
     from triscan.protocol.pki import FleetCA
 
     shutil.rmtree(directory, ignore_errors=True)
-    ca = FleetCA.init(directory, fleet, days=2)
-    ca.issue("base", "base", ("127.0.0.1",), days=2)
+    ca = FleetCA.init(directory, fleet, days=90)  # remade at every run; past the 30-day expiry warning
+    ca.issue("base", "base", ("127.0.0.1",), days=90)
     for rid in robots:
-        ca.issue(rid, "robot", days=2)
+        ca.issue(rid, "robot", days=90)
     return directory
 
 
