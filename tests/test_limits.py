@@ -58,3 +58,13 @@ def test_the_limits_are_documented_figures() -> None:
     from triscan.protocol.codec import profile_size
 
     assert profile_size(lim.profile_points, "r" * 64, "c" * 255) < lim.message_bytes  # the largest admitted fits
+
+
+def test_the_worst_admitted_messages_are_measured() -> None:
+    """The benchmark's figures exist and are sane (their size is the benchmark's business, not a test's)."""
+    from triscan.tools.bench_fusion import worst_message_cost
+
+    cost = worst_message_cost(repeats=1)
+    assert set(cost) == {"typical_profile_ms", "worst_profile_ms", "worst_profile_peak_mb", "worst_sweep_done_ms",
+                         "worst_vs_typical"}
+    assert all(v > 0 for v in cost.values())

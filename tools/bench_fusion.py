@@ -390,6 +390,67 @@ def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True,
             "points": fuser.counters.points, "carving_share": carving}
 
 
+def worst_message_cost(repeats: int = 5) -> dict[str, float]:
+    """What the largest messages the service admits cost (protocol/limits.py): a 4,096-point Profile
+    with its points spread round the robot at 0.5, 1.5 and 2.9 m (its rays carved), and a SweepDone
+    of 10,000 sequence numbers with its gap check; beside a typical 640-point Profile (the baseline).
+    Best of ``repeats`` each, ms, and the peak memory traced while ingesting the worst, MB."""
+    import dataclasses
+    import tracemalloc
+
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.service import FusionEngine
+    from triscan.fusion.settings import FusionSettings
+    from triscan.protocol import SweepDone, encode, keys
+    from triscan.protocol.limits import MAX_PROFILE_POINTS, MAX_SWEEP_SEQS
+    from triscan.protocol.samples import random_profile
+
+    rng = np.random.default_rng(0)
+    fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
+    engine = FusionEngine(fuser, align_in_background=False)
+    key = keys.profile_key(FLEET, "r1")
+    seq = iter(range(10**9))
+
+    def ingest(payload: bytes, k: str = key) -> float:
+        t0 = time.perf_counter()
+        engine.submit(k, payload)
+        engine.wait_idle(60.0)
+        for r in fuser.robots.values():
+            r.clearance.flush()
+        return (time.perf_counter() - t0) * 1e3
+
+    def spread(radius_m: float) -> bytes:
+        base = random_profile(rng, MAX_PROFILE_POINTS, boot_id=1, seq=next(seq))
+        ang = rng.uniform(-np.pi, np.pi, MAX_PROFILE_POINTS)
+        pts = np.stack([radius_m * np.cos(ang), radius_m * np.sin(ang), rng.uniform(0, 0.3, MAX_PROFILE_POINTS)], 1)
+        return encode(dataclasses.replace(base, points=pts.astype(np.float32)))
+
+    out: dict[str, float] = {}
+    try:
+        ingest(encode(random_profile(rng, 640, boot_id=1, seq=next(seq))))  # warm
+        out["typical_profile_ms"] = min(ingest(encode(random_profile(rng, 640, boot_id=1, seq=next(seq))))
+                                        for _ in range(repeats))
+        worst = 0.0
+        for radius in (0.5, 1.5, 2.9):
+            worst = max(worst, min(ingest(spread(radius)) for _ in range(repeats)))
+        out["worst_profile_ms"] = worst
+        tracemalloc.start()
+        ingest(spread(1.5))
+        out["worst_profile_peak_mb"] = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+        done = SweepDone(robot_id="r1", boot_id=1, sweep_id=9, scanner="rear", first_seq=10**6,
+                         last_seq=10**6 + MAX_SWEEP_SEQS - 1, profiles=MAX_SWEEP_SEQS, points=0, frames_dropped=0,
+                         start_time_ns=1, duration_s=1.0, joint_start_rad=0.0, joint_end_rad=0.0)
+        t0 = time.perf_counter()
+        ingest(encode(done), keys.sweep_key(FLEET, "r1"))
+        fuser.missing_profiles(now=time.monotonic() + 1e6)
+        out["worst_sweep_done_ms"] = (time.perf_counter() - t0) * 1e3
+    finally:
+        engine.close()
+    out["worst_vs_typical"] = out["worst_profile_ms"] / out["typical_profile_ms"]
+    return out
+
+
 def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 100_000) -> float:
     """Naive per-point Python ``dict`` accumulation (voxel key -> [sum x, y, z, count]); points/s."""
     from triscan.fusion.fuser import apply
@@ -566,6 +627,7 @@ def main(argv: list[str] | None = None) -> int:
     o3d_s, o3d_voxels = baseline_open3d(sweeps, voxel_m)
     first_points = sum(pr.n_points for sw in sweeps for pr in sw.profiles)
     cost50 = summarise_cost(ing["fuser"])
+    worst = worst_message_cost()
 
     lat_sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(args.latency_robots, rng)]
     lat = latency_run(lat_sweeps, args.rate_hz, args.latency_s)
@@ -592,6 +654,7 @@ def main(argv: list[str] | None = None) -> int:
         "summary_p50_ms": lat["summary_p50_ms"], "summary_p99_ms": lat["summary_p99_ms"],
         "feeder_late_ms": lat["feeder_late_ms"],
         "obstacles_cost_8_robots": cost8, "obstacles_cost_ingest_map": cost50,
+        "worst_message": worst,
         "rss_mb_by_round": rss, "voxels_by_round": ing["voxels"], "map_mb_by_round": ing["map_mb"],
         "points_by_round": [first_points * (k + 1) for k in range(args.rounds)],
         "rss_growth_after_round_2_mb": rss[-1] - rss[1] if len(rss) > 2 else 0.0,
@@ -608,6 +671,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{rates[0] / hits_only:.2f}x of it")
     print(f"  with the write-ahead log (--state): {with_wal / 1e6:.2f} M points/s vs {plain / 1e6:.2f} without, "
           f"in the same run: x{with_wal / plain:.2f}")
+    print(f"largest admitted messages: a 4,096-point Profile {worst['worst_profile_ms']:.1f} ms "
+          f"(x{worst['worst_vs_typical']:.1f} a 640-point one, {worst['typical_profile_ms']:.1f} ms), peak "
+          f"{worst['worst_profile_peak_mb']:.1f} MB traced; a 10,000-seq SweepDone "
+          f"{worst['worst_sweep_done_ms']:.1f} ms (goal <= 50 ms and 32 MB each)")
     print(f"  baseline per-point Python dict: {dict_rate / 1e6:.3f} M points/s  -> engine {rates[0] / dict_rate:.1f}x")
     print(f"  baseline Open3D voxel_down_sample of all {first_points:,} points: {1e3 * o3d_s:.0f} ms per call "
           f"({first_points / o3d_s / 1e6:.2f} M points/s, redone at every summary)")
