@@ -34,6 +34,7 @@ from triscan.protocol.messages import (
     SCANNERS,
     AnyMessage,
     Dimension,
+    FusionAck,
     FusionStatus,
     Message,
     Need,
@@ -46,10 +47,10 @@ from triscan.protocol.messages import (
 )
 
 MAGIC: Final = b"TSCN"
-#: the version :func:`encode` writes
-VERSION: Final = 2
+#: the version :func:`encode` writes (3: version 2 and the FusionAck message)
+VERSION: Final = 3
 #: the versions :func:`decode` reads
-VERSIONS: Final = (1, 2)
+VERSIONS: Final = (1, 2, 3)
 HEADER: Final = struct.Struct("<4sBBHI")
 HEADER_SIZE: Final = HEADER.size  # 12
 
@@ -84,7 +85,7 @@ def profile_size(n_points: int, robot_id: str, calibration_id: str = "", version
     """
     if version not in VERSIONS:
         raise ValueError(f"version: expected one of {VERSIONS}, got {version!r}")
-    fixed = PROFILE_FIXED_SIZE if version == 2 else PROFILE_FIXED_SIZE_V1
+    fixed = PROFILE_FIXED_SIZE if version >= 2 else PROFILE_FIXED_SIZE_V1
     return fixed + 14 * n_points + len(robot_id.encode("utf-8")) + len(calibration_id.encode("utf-8"))
 
 
@@ -427,12 +428,21 @@ _SCHEMAS_V2: Final[dict[type, _Schema]] = {
     FusionStatus: _SCHEMAS_V1[FusionStatus],
 }  # fmt: skip
 
+#: version 3 (encode and decode): version 2 and FusionAck (type 6)
+_SCHEMAS_V3: Final[dict[type, _Schema]] = {
+    **_SCHEMAS_V2,
+    FusionAck: (
+        ("fleet", "str8"), ("robot_id", "str8"), ("boot_id", "u64"), ("time_ns", "u64"),
+        ("profiles_through", "u64"), ("sweeps_through", "u32"),
+    ),
+}  # fmt: skip
+
 #: wire order and kind of each field of the schema-encoded messages, by version (docs/protocol.md)
-_SCHEMAS: Final[dict[int, dict[type, _Schema]]] = {1: _SCHEMAS_V1, 2: _SCHEMAS_V2}
+_SCHEMAS: Final[dict[int, dict[type, _Schema]]] = {1: _SCHEMAS_V1, 2: _SCHEMAS_V2, 3: _SCHEMAS_V3}
 
 
 def _write_record(out: bytearray, msg: object) -> None:
-    for name, kind in _SCHEMAS_V2[type(msg)]:
+    for name, kind in _SCHEMAS_V3[type(msg)]:
         _KINDS[kind][0](out, getattr(msg, name))
 
 
@@ -484,7 +494,7 @@ def encode(msg: Message) -> bytes:
     Returns
     -------
     bytes
-        Header and body, little-endian, wire version :data:`VERSION` (2) for every message
+        Header and body, little-endian, wire version :data:`VERSION` (3) for every message
         (``docs/protocol.md``).
 
     Raises
@@ -494,7 +504,7 @@ def encode(msg: Message) -> bytes:
     """
     if type(msg) is Profile:
         return _encode_profile(msg)
-    if type(msg) not in _SCHEMAS_V2 or not isinstance(msg, Message):
+    if type(msg) not in _SCHEMAS_V3 or not isinstance(msg, Message):
         raise TypeError(f"expected a triscan message, got {type(msg).__name__}")
     out = bytearray(HEADER.pack(MAGIC, VERSION, msg.TYPE, 0, 0))
     _write_record(out, msg)
@@ -508,8 +518,8 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
     Parameters
     ----------
     data : bytes, bytearray or memoryview
-        One encoded message of wire version 1 or 2 (:data:`VERSIONS`), exactly (no trailing
-        bytes). Version 1 is read as version 2 would carry it: a Profile without ray origins, an
+        One encoded message of wire version 1, 2 or 3 (:data:`VERSIONS`), exactly (no trailing
+        bytes); version 3 is version 2 with the FusionAck message added. Version 1 is read as version 2 would carry it: a Profile without ray origins, an
         ObstacleSummary in frame ``"map"`` whose obstacles get the verdict
         :func:`~triscan.protocol.messages.v1_verdict` derives. A Profile's arrays are read-only
         views of ``data`` when it is ``bytes`` (zero-copy); a mutable buffer is copied to
@@ -547,8 +557,9 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
         if msg_type == Profile.TYPE:
             return _decode_profile(data, version)
         cls = _TYPES.get(msg_type)
-        if cls is None:
-            raise DecodeError("type", f"expected one of {sorted(_ALL_TYPES)}, got {msg_type}")
+        if cls is None or cls not in _SCHEMAS[version]:
+            want = sorted(t for t in _ALL_TYPES if t == Profile.TYPE or _TYPES[t] in _SCHEMAS[version])
+            raise DecodeError("type", f"expected one of {want} in version {version}, got {msg_type}")
         reader = _Reader(data, HEADER_SIZE, version)
         msg = _read_record(reader, cls)
         if reader.pos != size:
@@ -562,5 +573,6 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
         raise DecodeError("data", f"malformed message: {exc}") from None
 
 
-_TYPES: Final[dict[int, type]] = {cls.TYPE: cls for cls in (SweepDone, RobotStatus, ObstacleSummary, FusionStatus)}
+_TYPES: Final[dict[int, type]] = {cls.TYPE: cls for cls in (SweepDone, RobotStatus, ObstacleSummary, FusionStatus,
+                                                             FusionAck)}
 _ALL_TYPES: Final = {Profile.TYPE, *_TYPES}

@@ -1215,8 +1215,46 @@ class FusionStatus(Message):
         _set(self, "obstacles", check_uint("obstacles", self.obstacles, _U32))
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class FusionAck(Message):
+    """What the fusion service holds durably of one robot's boot (wire version 3).
+
+    Published on ``triscan/<fleet>/fusion/ack/<robot>`` when it changes, at most every 200 ms;
+    the agent forgets what it covers and offers the rest again.
+
+    Attributes
+    ----------
+    fleet, robot_id : str
+        The fleet and the robot acknowledged.
+    boot_id : int
+        u64, the robot's boot the counts are of.
+    time_ns : int
+        u64, ns since the Unix epoch.
+    profiles_through : int
+        u64: every Profile of the boot with ``seq < profiles_through`` is durable (0: none yet).
+    sweeps_through : int
+        u32: every SweepDone of the boot with ``1 <= sweep_id <= sweeps_through`` is durable.
+    """
+
+    TYPE: ClassVar[int] = 6
+
+    fleet: str
+    robot_id: str
+    boot_id: int
+    time_ns: int
+    profiles_through: int = 0
+    sweeps_through: int = 0
+
+    def __post_init__(self) -> None:
+        check_robot_id("fleet", self.fleet)
+        check_robot_id("robot_id", self.robot_id)
+        for name in ("boot_id", "time_ns", "profiles_through"):
+            _set(self, name, check_uint(name, getattr(self, name)))
+        _set(self, "sweeps_through", check_uint("sweeps_through", self.sweeps_through, _U32))
+
+
 #: every top-level message type, by wire type byte
 MESSAGE_TYPES: Final[dict[int, type[Message]]] = {
-    cls.TYPE: cls for cls in (Profile, SweepDone, RobotStatus, ObstacleSummary, FusionStatus)
+    cls.TYPE: cls for cls in (Profile, SweepDone, RobotStatus, ObstacleSummary, FusionStatus, FusionAck)
 }
-AnyMessage = Profile | SweepDone | RobotStatus | ObstacleSummary | FusionStatus
+AnyMessage = Profile | SweepDone | RobotStatus | ObstacleSummary | FusionStatus | FusionAck

@@ -24,6 +24,7 @@ from triscan.protocol.codec import VERSION, VERSIONS, encode
 from triscan.protocol.messages import (
     AnyMessage,
     Dimension,
+    FusionAck,
     FusionStatus,
     Need,
     Obstacle,
@@ -107,11 +108,12 @@ def example_messages(version: int = VERSION) -> dict[str, AnyMessage]:
 
     Parameters
     ----------
-    version : {1, 2}
+    version : {1, 2, 3}
         The wire version whose golden files hold them: 1, the messages version-1 files decode
-        to (a Profile without origins, obstacles with the verdicts version 1 maps to); 2 (the
-        default), the messages :func:`~triscan.protocol.encode` writes to the version-2 files,
-        with ray origins and obstacles that use every field of version 2.
+        to (a Profile without origins, obstacles with the verdicts version 1 maps to); 2, the
+        messages of the version-2 files, with ray origins and obstacles that use every field of
+        version 2; 3 (the default, what :func:`~triscan.protocol.encode` writes), version 2's and
+        a FusionAck.
     """
     if version not in VERSIONS:
         raise ValueError(f"version: expected one of {VERSIONS}, got {version!r}")
@@ -147,13 +149,17 @@ def example_messages(version: int = VERSION) -> dict[str, AnyMessage]:
         profiles_accepted=10_000, profiles_rejected=3, profiles_duplicate=12,
         points_received=6_400_000, voxels=250_000, obstacles=3,
     )  # fmt: skip
-    return {
+    out: dict[str, AnyMessage] = {
         "profile": profile,
         "sweep_done": sweep,
         "robot_status": status,
         "obstacle_summary": summary,
         "fusion_status": fusion,
     }
+    if version >= 3:
+        out["fusion_ack"] = FusionAck(fleet="lab", robot_id="r1", boot_id=0x0123_4567_89AB_CDEF,
+                                      time_ns=EXAMPLE_TIME_NS, profiles_through=61, sweeps_through=3)
+    return out
 
 
 def _summary_v1() -> ObstacleSummary:

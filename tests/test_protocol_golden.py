@@ -1,11 +1,12 @@
 """Golden files: one encoded message of each type per wire version.
 
-``tests/data/protocol/*.bin`` are version 1: frozen (``encode`` no longer writes version 1), they
-must decode to ``example_messages(1)`` forever. ``tests/data/protocol/v2/*.bin`` are version 2:
-``encode(example_messages(2)[stem])`` must give them byte for byte, and they decode back.
+``tests/data/protocol/*.bin`` are version 1 and ``tests/data/protocol/v2/*.bin`` version 2: frozen
+(``encode`` writes neither any more), they must decode to ``example_messages(1)`` and
+``example_messages(2)`` forever. ``tests/data/protocol/v3/*.bin`` are version 3:
+``encode(example_messages(3)[stem])`` must give them byte for byte, and they decode back.
 
-Regenerate the version-2 files (only with a wire-format version bump, under a new directory):
-``.venv/bin/python -m triscan.protocol.samples tests/data/protocol/v2``
+Regenerate the version-3 files (only with a wire-format version bump, under a new directory):
+``.venv/bin/python -m triscan.protocol.samples tests/data/protocol/v3``
 """
 
 from __future__ import annotations
@@ -20,14 +21,18 @@ from triscan.protocol.samples import example_messages
 
 GOLDEN_V1 = Path(__file__).parent / "data" / "protocol"
 GOLDEN_V2 = GOLDEN_V1 / "v2"
+GOLDEN_V3 = GOLDEN_V1 / "v3"
 EXPECTED_V1 = example_messages(1)
 EXPECTED_V2 = example_messages(2)
+EXPECTED_V3 = example_messages(3)
 
 
-@pytest.mark.parametrize(("directory", "expected"), [(GOLDEN_V1, EXPECTED_V1), (GOLDEN_V2, EXPECTED_V2)])
+@pytest.mark.parametrize(("directory", "expected"),
+                         [(GOLDEN_V1, EXPECTED_V1), (GOLDEN_V2, EXPECTED_V2), (GOLDEN_V3, EXPECTED_V3)])
 def test_one_golden_file_per_message_type(directory: Path, expected: dict[str, object]) -> None:
     assert sorted(p.stem for p in directory.glob("*.bin")) == sorted(expected)
-    assert {m.TYPE for m in expected.values()} == set(MESSAGE_TYPES)  # type: ignore[attr-defined]
+    types = set(MESSAGE_TYPES) if directory == GOLDEN_V3 else set(MESSAGE_TYPES) - {6}  # FusionAck: version 3
+    assert {m.TYPE for m in expected.values()} == types  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize("stem", sorted(EXPECTED_V1))
@@ -36,16 +41,34 @@ def test_golden_v1_still_decodes_to_the_expected_message(stem: str) -> None:
     assert data[4] == 1
     msg = decode(data)
     assert msg == EXPECTED_V1[stem]
-    assert decode(encode(msg)) == msg  # and re-encodes as version 2 without loss
-    assert encode(msg)[4] == 2
+    assert decode(encode(msg)) == msg  # and re-encodes as version 3 without loss
+    assert encode(msg)[4] == 3
 
 
 @pytest.mark.parametrize("stem", sorted(EXPECTED_V2))
-def test_golden_v2_encodes_byte_for_byte_and_decodes(stem: str) -> None:
+def test_golden_v2_still_decodes_and_differs_from_v3_only_in_the_version_byte(stem: str) -> None:
     data = (GOLDEN_V2 / f"{stem}.bin").read_bytes()
     assert data[4] == 2
-    assert encode(EXPECTED_V2[stem]) == data
     assert decode(data) == EXPECTED_V2[stem]
+    v3 = (GOLDEN_V3 / f"{stem}.bin").read_bytes()
+    assert v3[:4] + v3[5:] == data[:4] + data[5:] and v3[4] == 3
+
+
+@pytest.mark.parametrize("stem", sorted(EXPECTED_V3))
+def test_golden_v3_encodes_byte_for_byte_and_decodes(stem: str) -> None:
+    data = (GOLDEN_V3 / f"{stem}.bin").read_bytes()
+    assert data[4] == 3
+    assert encode(EXPECTED_V3[stem]) == data
+    assert decode(data) == EXPECTED_V3[stem]
+
+
+def test_a_fusion_ack_is_refused_in_an_older_version() -> None:
+    from triscan.protocol import DecodeError
+
+    data = bytearray((GOLDEN_V3 / "fusion_ack.bin").read_bytes())
+    data[4] = 2
+    with pytest.raises(DecodeError, match="type"):
+        decode(bytes(data))
 
 
 @pytest.mark.parametrize("stem", ["sweep_done", "robot_status", "fusion_status"])

@@ -232,8 +232,8 @@ def _decode_error(data: bytes) -> DecodeError:
 def test_envelope_errors_name_the_part(profile: Profile) -> None:
     data = encode(profile)
     assert _decode_error(b"XXXX" + data[4:]).field == "magic"
-    err = _decode_error(_patch(data, 4, "<B", 3))
-    assert (err.field, err.reason) == ("version", "expected one of (1, 2), got 3")
+    err = _decode_error(_patch(data, 4, "<B", 4))
+    assert (err.field, err.reason) == ("version", "expected one of (1, 2, 3), got 4")
     assert _decode_error(_patch(data, 4, "<B", 0)).field == "version"
     assert _decode_error(_patch(data, 5, "<B", 99)).field == "type"
     assert _decode_error(_patch(data, 6, "<H", 1)).field == "flags"

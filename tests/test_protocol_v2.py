@@ -151,7 +151,7 @@ def test_origins_at_the_limit_are_accepted(profile: Profile) -> None:
 
 def test_v2_profile_bytes_with_and_without_origins(profile: Profile) -> None:
     data = encode(profile)
-    assert data[4] == 2 and PROFILE_FIXED_SIZE == 440 and PROFILE_FIXED_SIZE % 8 == 0
+    assert data[4] == 3 and PROFILE_FIXED_SIZE == 440 and PROFILE_FIXED_SIZE % 8 == 0  # version 3: v2's layout
     assert struct.unpack_from("<6d", data, 384) == (*profile.camera_origin_m, *profile.laser_origin_m)  # type: ignore[misc]
     assert data[439] == 0x01
     bare = dataclasses.replace(profile, camera_origin_m=None, laser_origin_m=None)
@@ -203,7 +203,7 @@ def test_v1_profiles_still_decode_without_origins(profile: Profile) -> None:
     assert out == dataclasses.replace(profile, camera_origin_m=None, laser_origin_m=None)
     raw = np.frombuffer(v1, np.uint8)
     assert np.shares_memory(out.points, raw) and not out.points.flags.writeable  # zero-copy in v1 too
-    assert encode(out)[4] == 2
+    assert encode(out)[4] == 3
 
 
 @pytest.mark.parametrize(
@@ -223,10 +223,10 @@ def test_truncated_profiles_per_version(profile: Profile) -> None:
         assert err.field == "length" and f">= {size} bytes" in err.reason
 
 
-def test_encode_writes_version_2_for_every_type() -> None:
-    assert VERSION == 2
+def test_encode_writes_version_3_for_every_type() -> None:
+    assert VERSION == 3
     for msg in EXAMPLES.values():
-        assert encode(msg)[4] == 2
+        assert encode(msg)[4] == 3
 
 
 # ============================================================================= Dimension and Need
