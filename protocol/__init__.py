@@ -20,6 +20,7 @@ from triscan.protocol.codec import MAGIC, VERSION, VERSIONS, decode, encode, pro
 from triscan.protocol.errors import DecodeError, FieldError, KeyExprError, TriscanError
 from triscan.protocol.keys import (
     KeyParts,
+    ack_key,
     alive_key,
     all_robots_key,
     check_name,
@@ -38,6 +39,7 @@ from triscan.protocol.messages import (
     VERDICTS,
     AnyMessage,
     Dimension,
+    FusionAck,
     FusionStatus,
     Message,
     Need,
@@ -63,6 +65,7 @@ __all__ = [
     "DecodeError",
     "Dimension",
     "FieldError",
+    "FusionAck",
     "FusionStatus",
     "KeyExprError",
     "KeyParts",
@@ -76,6 +79,7 @@ __all__ = [
     "Scanner",
     "SweepDone",
     "TriscanError",
+    "ack_key",
     "alive_key",
     "all_robots_key",
     "check_name",

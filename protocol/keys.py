@@ -10,6 +10,7 @@ Layout (``ARCHITECTURE.md``)::
     triscan/<fleet>/fusion/obstacles          ObstacleSummary
     triscan/<fleet>/fusion/cloud              fused cloud (queryable)
     triscan/<fleet>/fusion/status             FusionStatus
+    triscan/<fleet>/fusion/ack/<robot>        FusionAck: what the service holds durably of that robot
 
 Fleet and robot names are one key chunk each: 1 to 64 characters of ``A-Z a-z 0-9 _ - .``,
 starting with a letter or digit, so no name can smuggle a wildcard (``*``, ``**``), a separator
@@ -114,6 +115,11 @@ def fusion_key(fleet: str, topic: FusionTopic) -> str:
     return f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/{topic}"
 
 
+def ack_key(fleet: str, robot: str) -> str:
+    """``triscan/<fleet>/fusion/ack/<robot>``: the service's FusionAcks for one robot."""
+    return f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/ack/{check_name(robot, 'robot')}"
+
+
 def all_robots_key(fleet: str, topic: RobotTopic | None = None) -> str:
     """Wildcard over every robot of ``fleet``: ``.../robot/*/<topic>``, or ``.../robot/**``.
 
@@ -146,7 +152,7 @@ class KeyParts:
         ``profile``/``status``/``sweep``/``alive``/``cmd`` for robots,
         ``obstacles``/``cloud``/``status`` for fusion.
     robot : str or None
-        Robot id for robot keys, ``None`` for fusion keys.
+        Robot id for robot keys and ``fusion/ack/<robot>``, ``None`` for other fusion keys.
     rest : tuple of str
         The chunks after ``cmd`` (empty for other topics).
     """
@@ -177,6 +183,8 @@ def parse_key(key: object) -> KeyParts:
         raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot|fusion/...', got {text!r}")
     fleet = check_name(chunks[1], "fleet")
     if chunks[2] == "fusion":
+        if len(chunks) == 5 and chunks[3] == "ack":
+            return KeyParts(fleet=fleet, kind="fusion", topic="ack", robot=check_name(chunks[4], "robot"))
         if len(chunks) != 4 or chunks[3] not in FUSION_TOPICS:
             raise KeyExprError(f"key: expected '{ROOT}/<fleet>/fusion/<one of {FUSION_TOPICS}>', got {text!r}")
         return KeyParts(fleet=fleet, kind="fusion", topic=chunks[3])

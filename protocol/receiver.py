@@ -25,6 +25,7 @@ from triscan.protocol.keys import KeyParts, parse_key
 from triscan.protocol.limits import Limits
 from triscan.protocol.messages import (
     AnyMessage,
+    FusionAck,
     FusionStatus,
     ObstacleSummary,
     Profile,
@@ -41,6 +42,7 @@ TOPIC_TYPES: Final[dict[tuple[str, str], type]] = {
     ("robot", "sweep"): SweepDone,
     ("fusion", "obstacles"): ObstacleSummary,
     ("fusion", "status"): FusionStatus,
+    ("fusion", "ack"): FusionAck,
 }
 
 Handler = Callable[[KeyParts, AnyMessage], Any]
@@ -99,6 +101,9 @@ def check_message_key(parts: KeyParts, msg: AnyMessage) -> None:
         fleet = getattr(msg, "fleet", None)
         if fleet != parts.fleet:
             raise DecodeError("fleet", f"expected {parts.fleet!r} (from the key), got {fleet!r}")
+        if parts.robot is not None and getattr(msg, "robot_id", None) != parts.robot:
+            raise DecodeError("robot_id", f"expected {parts.robot!r} (from the key), got "
+                                          f"{getattr(msg, 'robot_id', None)!r}")
 
 
 class Receiver:
