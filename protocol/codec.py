@@ -520,8 +520,9 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
     data : bytes, bytearray or memoryview
         One encoded message of wire version 1, 2 or 3 (:data:`VERSIONS`), exactly (no trailing
         bytes); version 3 is version 2 with the FusionAck message added. Version 1 is read as
-        version 2 would carry it: a Profile without ray origins, an ObstacleSummary in frame ``"map"`` whose obstacles get the verdict
-        :func:`~triscan.protocol.messages.v1_verdict` derives. A Profile's arrays are read-only
+        version 2 would carry it: a Profile without ray origins, an ObstacleSummary in frame
+        ``"map"`` whose obstacles get the verdict :func:`~triscan.protocol.messages.v1_verdict`
+        derives. A Profile's arrays are read-only
         views of ``data`` when it is ``bytes`` (zero-copy); a mutable buffer is copied to
         ``bytes`` once first, so the arrays can never change under the caller.
 
