@@ -53,6 +53,7 @@ from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
 from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.outbox import Outbox
+from triscan.agent.pending import Pending
 from triscan.agent.spool import Spool
 from triscan.agent.stripe import Stripe, StripeConfig, extract_stripe
 from triscan.agent.sweep import SweepPlan
@@ -84,6 +85,12 @@ class AgentSettings:
         Where unsent messages wait (bounded by ``spool_max_bytes``).
     resend_keep : int
         Profiles kept in memory after they were sent, for the fusion service's ``cmd/resend``.
+    reoffer_s : float
+        A message the fusion service has not acknowledged this long after it was sent is offered
+        again, s (``SPOOL_DIR/<robot>/unacked`` holds them until acknowledged).
+    ack_wait_s : float
+        On stopping, wait this long for the acknowledgement of what was sent (when the service
+        acknowledges), s; what stays unacknowledged is offered first at the next start.
     status_period_s : float
         RobotStatus period.
     flush_frames : int
@@ -104,6 +111,8 @@ class AgentSettings:
     spool_dir: Path = Path("spool")
     spool_max_bytes: int = 64 * 1024 * 1024
     resend_keep: int = 1024
+    reoffer_s: float = 5.0
+    ack_wait_s: float = 30.0
     status_period_s: float = 1.0
     flush_frames: int = 1
     laser_power_mw: float | None = None
@@ -277,7 +286,11 @@ class Agent:
         }
         self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
         spool_dir = Path(s.spool_dir) / s.robot_id
-        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes), keep=s.resend_keep)
+        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes), keep=s.resend_keep,
+                             pending=Pending(spool_dir / "unacked", s.spool_max_bytes), reoffer_s=s.reoffer_s)
+        self._ack_sub = session.declare_subscriber(keys.ack_key(s.fleet, s.robot_id), self._on_ack)
+        self._service_sub = session.liveliness().declare_subscriber(
+            keys.fusion_key(s.fleet, "alive"), self._on_service, history=True)
         self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
         # the liveliness token last: whoever sees the robot alive can command it at once
         self._token = declare_alive(session, s.fleet, s.robot_id)
@@ -288,6 +301,29 @@ class Agent:
                  ", ".join(heads))
 
     # -- publishing
+
+    def _on_service(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.outbox.service_seen = True
+
+    def _on_ack(self, sample: Any) -> None:
+        """The fusion service's FusionAck: what of ours it holds durably."""
+        from triscan.protocol import FusionAck, decode
+        from triscan.protocol.receiver import check_message_key
+
+        try:
+            msg = decode(sample.payload.to_bytes())
+            check_message_key(keys.parse_key(str(sample.key_expr)), msg)
+            if not isinstance(msg, FusionAck):
+                raise TriscanError(f"expected a FusionAck, got {type(msg).__name__}")
+        except TriscanError as exc:
+            log.warning("acknowledgement on %s ignored: %s", sample.key_expr, exc)
+            return
+        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through)
+        if gone:
+            log.debug("acknowledged: %d messages of boot %x", gone, msg.boot_id)
 
     def _put(self, key: str, payload: bytes) -> None:
         self._pubs[key].put(payload)
@@ -676,17 +712,23 @@ class Agent:
         self._abort_sweep.set()
 
     def close(self, drain_s: float = 5.0) -> None:
-        """Park, deliver what can be delivered, keep the rest on disk, undeclare everything."""
+        """Park, deliver what can be delivered, wait for the service's acknowledgements (up to
+        ``ack_wait_s``), keep the rest on disk, undeclare everything."""
         self._stop.set()
         self.park()
         if len(self.outbox.spool) and self._listening():
             self.outbox.drain(drain_s)
+        if self.outbox.pending is not None and len(self.outbox.pending) and self.outbox.acks_expected:
+            if not self.outbox.wait_acked(self.settings.ack_wait_s):
+                log.warning("%d messages not acknowledged within %.0f s: kept for the next run",
+                            len(self.outbox.pending), self.settings.ack_wait_s)
         self.outbox.close()
         if len(self.outbox.spool):
             log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
                      self.outbox.spool.directory)
         self._status_thread.join(timeout=2.0)
-        for entity in (self._token, self._queryable, self._status_pub, *self._pubs.values()):
+        for entity in (self._token, self._queryable, self._ack_sub, self._service_sub, self._status_pub,
+                       *self._pubs.values()):
             try:
                 entity.undeclare()
             except Exception as exc:
@@ -728,6 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
+               "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
                "camera_gain", "resend_keep"}
 
@@ -738,6 +781,8 @@ AGENT_RANGES: dict[str, tuple[float, float]] = {
     "spool_max_mb": (1.0, 1_000_000.0),
     "status_period_s": (0.05, 3600.0),
     "resend_keep": (0, 1_000_000),
+    "reoffer_s": (0.5, 3600.0),
+    "ack_wait_s": (0.0, 3600.0),
     "flush_frames": (0, 100),
     "laser_power_mw": (0.0, 5.0),
     "camera_width_px": (16, 8192),
@@ -798,6 +843,8 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         spool_max_bytes=int(spool_mb * 1024 * 1024),
         status_period_s=float(agent.get("status_period_s", 1.0)),
         resend_keep=int(agent.get("resend_keep", 1024)),
+        reoffer_s=float(agent.get("reoffer_s", 5.0)),
+        ack_wait_s=float(agent.get("ack_wait_s", 30.0)),
         flush_frames=int(agent.get("flush_frames", 1)),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),

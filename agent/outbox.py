@@ -10,6 +10,11 @@ The last ``keep`` tagged messages (the Profiles, tagged with their sequence numb
 memory after they went out, so that the fusion service can ask for any it did not get
 (:meth:`Outbox.resend`): Zenoh's matching status can still report a subscriber that is closing,
 and what was put meanwhile reached nobody.
+
+With a :class:`~triscan.agent.pending.Pending` store, every Profile and SweepDone sent is also
+kept on disk until the fusion service acknowledges it durable (:meth:`Outbox.on_ack`); once the
+service is known to acknowledge, what stays unacknowledged for ``reoffer_s`` is offered again,
+and what an earlier run left unacknowledged is sent first.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 
+from triscan.agent.pending import Pending
 from triscan.agent.spool import Spool
 
 log = logging.getLogger(__name__)
@@ -56,13 +62,30 @@ class Outbox:
     spool : Spool
     keep : int
         Tagged messages kept after sending, for :meth:`resend` (0: none).
+    pending : Pending, optional
+        The unacknowledged store (None: no end-to-end acknowledgement).
+    reoffer_s : float
+        Offer a message again when no acknowledgement covered it this long after it was sent, s.
     """
 
     def __init__(self, put: Callable[[str, bytes], None], listening: Callable[[], bool], spool: Spool,
-                 keep: int = 1024) -> None:
+                 keep: int = 1024, pending: Pending | None = None, reoffer_s: float = 5.0) -> None:
         self._put = put
         self._listening = listening
         self.spool = spool
+        self.pending = pending
+        self.reoffer_s = float(reoffer_s)
+        #: whether an acknowledgement arrived in this run, or a fusion service's liveliness token was
+        #: seen (either way a service that acknowledges is there: worth waiting for)
+        self.acks_seen = False
+        self.service_seen = False
+        self._last_reoffer = 0.0
+        if pending is not None:
+            earlier = pending.take_all()
+            for key, payload in earlier:  # an earlier run's unacknowledged messages go out first
+                spool.append(pack_entry(key, payload))
+            if earlier:
+                log.info("%d messages not acknowledged in an earlier run: offered again first", len(earlier))
         self.keep = max(0, int(keep))
         self._recent: OrderedDict[int, tuple[str, bytes]] = OrderedDict()
         self.resent = 0
@@ -88,6 +111,8 @@ class Outbox:
                 try:
                     self._put(key, payload)
                     self.sent_live += 1
+                    if self.pending is not None:
+                        self.pending.add(key, payload)
                     return
                 except Exception as exc:  # the link went away between the check and the put
                     log.warning("publish on %s failed (%s): spooled", key, exc)
@@ -138,6 +163,52 @@ class Outbox:
                         log.warning("sending spooled message on %s failed (%s): will retry", key, exc)
                         break
                     self.spool.pop()
+                    if self.pending is not None:
+                        self.pending.add(key, payload)
+            self._reoffer()
+
+    def _reoffer(self) -> None:
+        """Offer again what no acknowledgement covered within ``reoffer_s`` (once the service is
+        known to acknowledge, while it listens and nothing waits in the spool)."""
+        now = time.monotonic()
+        if self.pending is None or not self.acks_expected or now - self._last_reoffer < min(1.0, self.reoffer_s):
+            return
+        self._last_reoffer = now
+        if len(self.spool) or not self._listening():
+            return
+        due = self.pending.due(now, self.reoffer_s)
+        if due:
+            log.info("%d messages not acknowledged after %.0f s: offered again", len(due), self.reoffer_s)
+        for key, payload in due:
+            with self._lock:
+                try:
+                    self._put(key, payload)
+                except Exception as exc:
+                    log.warning("offering %s again failed (%s): will retry", key, exc)
+                    return
+
+    @property
+    def acks_expected(self) -> bool:
+        """Whether a service that acknowledges was seen in this run."""
+        return self.acks_seen or self.service_seen
+
+    def on_ack(self, boot_id: int, profiles_through: int, sweeps_through: int) -> int:
+        """A FusionAck arrived: forget what it covers; returns how many messages went."""
+        self.acks_seen = True
+        return 0 if self.pending is None else self.pending.ack(boot_id, profiles_through, sweeps_through)
+
+    def wait_acked(self, timeout_s: float) -> bool:
+        """Wait until nothing is unacknowledged (True) or ``timeout_s`` passes (False); without a
+        service that acknowledges (none seen in this run) at once (False if anything is pending)."""
+        if self.pending is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        while len(self.pending):
+            if not self.acks_expected or time.monotonic() > deadline:
+                return False
+            self._wake.set()
+            time.sleep(0.05)
+        return True
 
     def close(self) -> None:
         """Stop the drain thread; spooled entries stay on disk (synced) for the next run."""

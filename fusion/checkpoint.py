@@ -84,6 +84,7 @@ class SavedRobot:
     last_pose: Pose | None
     last_pose_cov: npt.NDArray[np.float64] | None
     clearance: ClearanceGrid | None = None
+    sweep_ids: SeqTracker | None = None
 
 
 @dataclass
@@ -114,6 +115,7 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
         meta["robots"].append({
             "id": r.robot_id, "index": r.index, "file": f"robot-{r.robot_id}-{gen:06d}.npz",
             "correction": r.correction.tolist(), "settled": r.settled, "seqs": r.seqs.to_json(),
+            "sweep_ids": (r.sweep_ids or SeqTracker()).to_json(),
             "profiles": r.profiles, "points": r.points, "sweeps": r.sweeps,
             "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
             "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
@@ -166,7 +168,8 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]), int(r["sweeps"]),
                 None if pose is None else Pose(*map(float, pose)),
                 None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
-                None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve)))
+                None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve),
+                SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None))
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
         state.resend = [list(r) for r in meta.get("resend", [])]
         state.rejects = {str(k): int(v) for k, v in meta.get("rejects", {}).items()}

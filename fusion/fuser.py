@@ -138,6 +138,9 @@ class RobotTrack:
     placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts)
     clearance: ClearanceGrid = field(default_factory=ClearanceGrid)
     placed_clear: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, cells, fields)
+    #: SweepDones seen, by (boot, sweep_id - 1): duplicates are dropped, and ``upto`` is what an
+    #: acknowledgement covers (every sweep 1..upto of the boot)
+    sweep_ids: SeqTracker = field(default_factory=SeqTracker)
 
     def saved(self) -> SavedRobot:
         """What a checkpoint keeps of this robot; copies, so they can be written outside the Fuser's lock."""
@@ -145,14 +148,15 @@ class RobotTrack:
         return SavedRobot(self.robot_id, self.index, copy.deepcopy(self.voxmap), self.correction.copy(), self.settled,
                           copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
                           None if self.last_pose_cov is None else self.last_pose_cov.copy(),
-                          copy.deepcopy(self.clearance))
+                          copy.deepcopy(self.clearance), copy.deepcopy(self.sweep_ids))
 
     @classmethod
     def from_saved(cls, saved: SavedRobot, carve: Any = None) -> RobotTrack:
         """The track of a robot a checkpoint kept (not aligned since, not alive until it says so)."""
         return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
                    saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov,
-                   clearance=saved.clearance if saved.clearance is not None else ClearanceGrid(carve))
+                   clearance=saved.clearance if saved.clearance is not None else ClearanceGrid(carve),
+                   sweep_ids=saved.sweep_ids if saved.sweep_ids is not None else SeqTracker())
 
     def placed_clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The robot's free-space cells under its correction (:meth:`ClearanceGrid.placed`); cached."""
@@ -296,11 +300,26 @@ class Fuser:
             except ValueError as exc:
                 self._reject(f"sweep end of {done.robot_id}", exc)
                 return
+            if done.sweep_id >= 1 and tr.sweep_ids.seen(done.boot_id, done.sweep_id - 1):
+                self.counters.duplicates += 1  # offered again: its Profiles were checked the first time
+                return
             tr.sweeps += 1
             self.align_wanted = True
             self._swept = True
             if done.profiles > 0:
                 self._resend.add(done.robot_id, done.boot_id, done.first_seq, done.last_seq)
+
+    def ack_marks(self) -> list[tuple[str, int, int, int]]:
+        """What the map holds of each robot's boots: ``(robot, boot, profiles_through,
+        sweeps_through)`` — every Profile with ``seq < profiles_through`` and every SweepDone with
+        ``sweep_id <= sweeps_through`` of that boot was applied (and, with a write-ahead log,
+        written to it before)."""
+        with self._lock:
+            out = []
+            for rid, tr in self.robots.items():
+                for boot in sorted(set(tr.seqs.upto) | set(tr.sweep_ids.upto)):
+                    out.append((rid, boot, tr.seqs.upto.get(boot, 0), tr.sweep_ids.upto.get(boot, 0)))
+            return out
 
     def missing_profiles(self, now: float | None = None) -> list[tuple[str, int, list[int]]]:
         """Profiles known to be missing: (robot, boot, seqs) to ask the robots for again.

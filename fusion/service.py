@@ -38,7 +38,7 @@ from typing import Any
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
-from triscan.protocol import FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
+from triscan.protocol import FusionAck, FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.limits import Limits
 from triscan.protocol.receiver import Receiver
@@ -328,12 +328,17 @@ class FusionService:
             session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
         ]
         self._alive_sub = watch_alive(session, fleet, self._on_alive)
+        # agents that see it wait for this service's acknowledgements before they let go of their data
+        self._token = session.liveliness().declare_token(keys.fusion_key(fleet, "alive"))
         self._queryables = [
             session.declare_queryable(keys.fusion_key(fleet, "cloud"), self._on_cloud_query),
             session.declare_queryable(export_key(fleet), self._on_export_query),
         ]
+        self._acked: dict[tuple[str, int], tuple[int, int]] = {}
+        self._ack_pubs: dict[str, Any] = {}
         self._threads = [threading.Thread(target=self._status_loop, name="fusion-status", daemon=True),
-                         threading.Thread(target=self._resend_loop, name="fusion-resend", daemon=True)]
+                         threading.Thread(target=self._resend_loop, name="fusion-resend", daemon=True),
+                         threading.Thread(target=self._ack_loop, name="fusion-ack", daemon=True)]
         if state_dir is not None:
             self._threads.append(threading.Thread(target=self._checkpoint_loop, name="fusion-checkpoint",
                                                   daemon=True))
@@ -382,6 +387,34 @@ class FusionService:
                 self._status_pub.put(encode(self.status()))
             except Exception as exc:
                 log.warning("status not published: %s", exc)
+
+    def _ack_loop(self, period_s: float = 0.2, repeat_s: float = 1.0) -> None:
+        """Acknowledge what the map holds (written to the log first, with ``--state``): a FusionAck
+        per robot and boot when it changed, at most every ``period_s``, and again every ``repeat_s``
+        (an acknowledgement lost on the way, or a robot that came back, is answered all the same)."""
+        last_all = 0.0
+        while not self._stop.wait(period_s):
+            now = time.monotonic()
+            repeat = now - last_all >= repeat_s
+            if repeat:
+                last_all = now
+            try:
+                for robot, boot, through, sweeps in self.fuser.ack_marks():
+                    mark = (through, sweeps)
+                    if not repeat and self._acked.get((robot, boot)) == mark:
+                        continue
+                    if self.roster is not None and not self.roster.admits(robot):
+                        continue
+                    self._acked[(robot, boot)] = mark
+                    pub = self._ack_pubs.get(robot)
+                    if pub is None:
+                        pub = self._ack_pubs[robot] = self.session.declare_publisher(keys.ack_key(self.settings.fleet,
+                                                                                                  robot))
+                    pub.put(encode(FusionAck(fleet=self.settings.fleet, robot_id=robot, boot_id=boot,
+                                             time_ns=time.time_ns(), profiles_through=through,
+                                             sweeps_through=sweeps)))
+            except Exception as exc:  # a closing session
+                log.debug("acknowledgements not published: %s", exc)
 
     def _resend_loop(self) -> None:
         """Ask robots again for the Profiles of finished sweeps that never arrived."""
@@ -454,7 +487,7 @@ class FusionService:
     def close(self) -> None:
         """Undeclare everything, apply what is queued, stop the engine, align if out of date, checkpoint."""
         self._stop.set()
-        for entity in (*self._subs, self._alive_sub, *self._queryables):
+        for entity in (*self._subs, self._alive_sub, *self._queryables, self._token):
             try:
                 entity.undeclare()
             except Exception as exc:
@@ -463,7 +496,7 @@ class FusionService:
             t.join(timeout=30)
         self.engine.wait_idle(30.0)
         self.engine.close()
-        for entity in (self._obstacles_pub, self._status_pub):
+        for entity in (self._obstacles_pub, self._status_pub, *self._ack_pubs.values()):
             try:
                 entity.undeclare()
             except Exception as exc:

@@ -13,7 +13,9 @@ What each role may do (``docs/security.md`` has the threat model):
 robot ``<id>``
     put, declare its liveliness token and its queryables, and reply, only under
     ``triscan/<fleet>/robot/<id>/**``; receive queries on its own ``cmd/**``; see the service's
-    subscriptions on ``robot/*/profile|sweep|status`` (so its publishers' matching status turns true).
+    subscriptions on ``robot/*/profile|sweep|status`` (so its publishers' matching status turns true);
+    subscribe to and receive its own acknowledgements, ``fusion/ack/<id>``, and see the service's
+    liveliness token ``fusion/alive``.
 base ``<name>`` (a fusion service's identity when it is a *client*: ``triscan-fusion export``, a mesh)
     read every robot (subscribe, liveliness), query their ``cmd/**``; publish, declare
     queryables, reply and query under ``triscan/<fleet>/fusion/**``.
@@ -51,9 +53,14 @@ def identity_rules(fleet: str, name: str, role: str) -> list[dict[str, Any]]:
     readable = [f"{fusion}/{t}" for t in VIEWER_TOPICS]
     specs: list[tuple[str, tuple[str, ...], list[str]]]
     if role == "robot":
+        ack = f"{fusion}/ack/{name}"
         specs = [
             ("ingress", ("put", "liveliness_token", "declare_queryable", "reply"), [f"{own}/**"]),
             ("egress", ("query",), [f"{own}/cmd/**"]),
+            ("ingress", ("declare_subscriber",), [ack]),  # the service's acknowledgements of its data
+            ("egress", ("put",), [ack]),
+            ("ingress", ("declare_liveliness_subscriber", "liveliness_query"), [f"{fusion}/alive"]),
+            ("egress", ("liveliness_token",), [f"{fusion}/alive"]),
             ("egress", ("declare_subscriber",),
              [f"{own}/**", f"{f}/robot/*/profile", f"{f}/robot/*/sweep", f"{f}/robot/*/status"]),
         ]

@@ -11,6 +11,7 @@ Layout (``ARCHITECTURE.md``)::
     triscan/<fleet>/fusion/cloud              fused cloud (queryable)
     triscan/<fleet>/fusion/status             FusionStatus
     triscan/<fleet>/fusion/ack/<robot>        FusionAck: what the service holds durably of that robot
+    triscan/<fleet>/fusion/alive              the service's liveliness token (it acknowledges)
 
 Fleet and robot names are one key chunk each: 1 to 64 characters of ``A-Z a-z 0-9 _ - .``,
 starting with a letter or digit, so no name can smuggle a wildcard (``*``, ``**``), a separator
@@ -30,11 +31,11 @@ ROOT: Final = "triscan"
 #: the topics a robot publishes (``cmd`` is a sub-tree, see :func:`cmd_key`)
 ROBOT_TOPICS: Final = ("profile", "status", "sweep", "alive")
 #: the topics the fusion service publishes or answers
-FUSION_TOPICS: Final = ("obstacles", "cloud", "status")
+FUSION_TOPICS: Final = ("obstacles", "cloud", "status", "alive")
 NAME_MAX_LEN: Final = 64
 
 RobotTopic = Literal["profile", "status", "sweep", "alive"]
-FusionTopic = Literal["obstacles", "cloud", "status"]
+FusionTopic = Literal["obstacles", "cloud", "status", "alive"]
 
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 

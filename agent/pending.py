@@ -1,0 +1,197 @@
+"""What the agent sent and the fusion service has not acknowledged yet, on disk until it has.
+
+Delivery is at-least-once from the agent to the service's durable state: every Profile and
+SweepDone that goes out is also kept here, and the service's FusionAck
+(``triscan/<fleet>/fusion/ack/<robot>``: every Profile of a boot with ``seq <
+profiles_through``, every SweepDone with ``sweep_id <= sweeps_through``, durable) removes what it
+covers. What stays unacknowledged for ``reoffer_s`` is offered again (the service drops
+duplicates); what is still here when the agent stops is offered first at its next start.
+
+Layout: ``SPOOL_DIR/<robot>/unacked/<boot:016x>-<p|s>-<seq or sweep:016d>.unacked``, each the
+spool's entry format (u16 key length, key, payload), written under a temporary name and renamed
+(no fsync: an entry must survive the agent's process, which the page cache does; the spool, not
+this, is what survives a power cut). Bounded: past ``max_bytes`` the oldest entries are dropped
+and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+SUFFIX = ".unacked"
+#: Profile header: sweep_id u32 at 12, boot_id u64 at 16, seq u64 at 24 (docs/protocol.md)
+_PROFILE_IDS = struct.Struct("<QQ")
+
+
+def message_ident(key: str, payload: bytes) -> tuple[int, str, int] | None:
+    """``(boot_id, "p", seq)`` of a Profile, ``(boot_id, "s", sweep_id)`` of a SweepDone, else None."""
+    topic = key.rsplit("/", 1)[-1]
+    try:
+        if topic == "profile" and len(payload) >= 32:
+            boot, seq = _PROFILE_IDS.unpack_from(payload, 16)
+            return int(boot), "p", int(seq)
+        if topic == "sweep":
+            from triscan.protocol import SweepDone, decode
+
+            msg = decode(payload)
+            if isinstance(msg, SweepDone):
+                return msg.boot_id, "s", msg.sweep_id
+    except Exception as exc:  # not ours to judge here: the service will reject it
+        log.debug("unacked: cannot identify a message on %s: %s", key, exc)
+    return None
+
+
+@dataclass
+class _Entry:
+    boot: int
+    kind: str
+    number: int
+    size: int
+    sent_at: float
+
+
+@dataclass
+class PendingStats:
+    """Counters of the unacknowledged store."""
+
+    entries: int = 0
+    bytes: int = 0
+    acked: int = 0
+    reoffered: int = 0
+    dropped_oldest: int = 0
+    write_errors: int = 0
+
+
+class Pending:
+    """The unacknowledged messages (thread-safe).
+
+    Parameters
+    ----------
+    directory : pathlib.Path
+        ``SPOOL_DIR/<robot>/unacked``, created if needed; entries found there are from an
+        earlier run (see :meth:`take_all`).
+    max_bytes : int
+        Bound on the bytes held; the oldest entries go first.
+    """
+
+    def __init__(self, directory: Path, max_bytes: int = 64 * 1024 * 1024) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = int(max_bytes)
+        self._lock = threading.Lock()
+        self._entries: dict[str, _Entry] = {}
+        self.stats = PendingStats()
+        for tmp in self.directory.glob("*.tmp"):
+            tmp.unlink(missing_ok=True)
+        for path in sorted(self.directory.glob("*" + SUFFIX)):
+            try:
+                boot_s, kind, num_s = path.stem.split("-")
+                self._entries[path.name] = _Entry(int(boot_s, 16), kind, int(num_s), path.stat().st_size, 0.0)
+            except (ValueError, OSError):
+                log.warning("unacked %s: ignoring %s", self.directory, path.name)
+        self._count()
+
+    def _count(self) -> None:
+        self.stats.entries = len(self._entries)
+        self.stats.bytes = sum(e.size for e in self._entries.values())
+
+    @staticmethod
+    def _name(boot: int, kind: str, number: int) -> str:
+        return f"{boot:016x}-{kind}-{number:016d}{SUFFIX}"
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def add(self, key: str, payload: bytes, now: float | None = None) -> bool:
+        """Keep a message that was just sent; False when it is not one the service acknowledges."""
+        from triscan.agent.outbox import pack_entry
+
+        ident = message_ident(key, payload)
+        if ident is None:
+            return False
+        name = self._name(*ident)
+        entry = pack_entry(key, payload)
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if name in self._entries:  # offered again: only the clock restarts
+                self._entries[name].sent_at = now
+                return True
+            tmp = self.directory / (name + ".tmp")
+            try:
+                tmp.write_bytes(entry)
+                os.replace(tmp, self.directory / name)
+            except OSError as exc:
+                tmp.unlink(missing_ok=True)
+                self.stats.write_errors += 1
+                log.warning("unacked %s: cannot keep %s (%s)", self.directory, name, exc.strerror or exc)
+                return False
+            self._entries[name] = _Entry(*ident, len(entry), now)
+            while sum(e.size for e in self._entries.values()) > self.max_bytes and len(self._entries) > 1:
+                oldest = min(self._entries, key=lambda n: self._entries[n].sent_at)
+                self._remove(oldest)
+                self.stats.dropped_oldest += 1
+            self._count()
+        return True
+
+    def _remove(self, name: str) -> None:
+        self._entries.pop(name, None)
+        (self.directory / name).unlink(missing_ok=True)
+
+    def ack(self, boot: int, profiles_through: int, sweeps_through: int) -> int:
+        """Forget what a FusionAck covers; returns how many entries went."""
+        with self._lock:
+            gone = [n for n, e in self._entries.items() if e.boot == boot and
+                    ((e.kind == "p" and e.number < profiles_through) or
+                     (e.kind == "s" and 1 <= e.number <= sweeps_through))]
+            for n in gone:
+                self._remove(n)
+            self.stats.acked += len(gone)
+            self._count()
+            return len(gone)
+
+    def due(self, now: float, after_s: float, limit: int = 256) -> list[tuple[str, bytes]]:
+        """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload);
+        their clocks restart (they are about to be offered again)."""
+        from triscan.agent.outbox import unpack_entry
+
+        out: list[tuple[str, bytes]] = []
+        with self._lock:
+            names = sorted((n for n, e in self._entries.items() if now - e.sent_at >= after_s),
+                           key=lambda n: (self._entries[n].sent_at, n))[:limit]
+            for n in names:
+                try:
+                    out.append(unpack_entry((self.directory / n).read_bytes()))
+                except (OSError, ValueError, UnicodeDecodeError) as exc:
+                    log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, n, exc)
+                    self._remove(n)
+                    continue
+                self._entries[n].sent_at = now
+            self.stats.reoffered += len(out)
+            self._count()
+        return out
+
+    def take_all(self) -> list[tuple[str, bytes]]:
+        """Every entry, in (boot, Profiles before SweepDones, number) order, removed from here: an
+        earlier run's, to be sent again first (they come back here once sent)."""
+        from triscan.agent.outbox import unpack_entry
+
+        out: list[tuple[str, bytes]] = []
+        with self._lock:
+            for n in sorted(self._entries, key=lambda n: (self._entries[n].boot, self._entries[n].kind != "p",
+                                                          self._entries[n].number)):
+                try:
+                    out.append(unpack_entry((self.directory / n).read_bytes()))
+                except (OSError, ValueError, UnicodeDecodeError) as exc:
+                    log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, n, exc)
+                self._remove(n)
+            self._count()
+        return out
