@@ -171,3 +171,96 @@ def test_a_full_disk_drops_the_oldest_entries_and_never_raises(tmp_path: Path) -
     (tmp_path / "spool").write_text("")
     assert not spool.append(b"lost")
     assert spool.stats.dropped_unwritable == 1 and spool.stats.dropped_oldest == 1
+
+
+def _profile_bytes(boot: int, seq: int) -> bytes:
+    from triscan.protocol import encode
+    from triscan.protocol.samples import random_profile
+
+    return encode(random_profile(np.random.default_rng(seq), 8, boot_id=boot, seq=seq))
+
+
+def _sweep_bytes(boot: int, sweep_id: int) -> bytes:
+    from triscan.protocol import SweepDone, encode
+
+    return encode(SweepDone(robot_id="r1", boot_id=boot, sweep_id=sweep_id, scanner="rear", first_seq=0,
+                            last_seq=1, profiles=2, points=16, frames_dropped=0, start_time_ns=1, duration_s=1.0,
+                            joint_start_rad=0.0, joint_end_rad=0.1))
+
+
+def test_unacknowledged_messages_stay_on_disk_until_acknowledged(tmp_path: Path) -> None:
+    from triscan.agent.pending import Pending, message_ident
+
+    pk, sk = "triscan/f/robot/r1/profile", "triscan/f/robot/r1/sweep"
+    assert message_ident(pk, _profile_bytes(7, 3)) == (7, "p", 3)
+    assert message_ident(sk, _sweep_bytes(7, 2)) == (7, "s", 2)
+    assert message_ident("triscan/f/robot/r1/status", b"x") is None
+    pending = Pending(tmp_path / "unacked")
+    for seq in range(4):
+        assert pending.add(pk, _profile_bytes(7, seq), now=100.0)
+    assert pending.add(sk, _sweep_bytes(7, 1), now=100.0)
+    assert pending.add(pk, _profile_bytes(8, 0), now=100.0)  # another boot
+    assert len(pending) == 6
+    assert pending.ack(7, profiles_through=2, sweeps_through=0) == 2  # seqs 0 and 1 of boot 7
+    assert pending.due(now=101.0, after_s=5.0) == []
+    due = pending.due(now=106.0, after_s=5.0)
+    assert len(due) == 4 and all(k in (pk, sk) for k, _ in due)
+    assert pending.due(now=107.0, after_s=5.0) == []  # their clocks restarted
+    assert pending.ack(7, profiles_through=4, sweeps_through=1) == 3
+    # what is left survives the process: a new store finds it, and hands it back to be sent first
+    again = Pending(tmp_path / "unacked")
+    assert len(again) == 1
+    (key, payload), = again.take_all()
+    assert key == pk and message_ident(key, payload) == (8, "p", 0) and len(again) == 0
+    assert not list((tmp_path / "unacked").iterdir())
+
+
+def test_the_outbox_offers_again_what_is_not_acknowledged_and_an_earlier_run_first(tmp_path: Path) -> None:
+    from triscan.agent.pending import Pending
+
+    sent: list[tuple[str, bytes]] = []
+    pk = "triscan/f/robot/r1/profile"
+    box = Outbox(lambda k, p: sent.append((k, p)), lambda: True, Spool(tmp_path / "spool"),
+                 pending=Pending(tmp_path / "spool" / "unacked"), reoffer_s=0.5)
+    try:
+        for seq in range(3):
+            box.send(pk, _profile_bytes(1, seq), tag=seq)
+        assert len(sent) == 3 and len(box.pending) == 3  # type: ignore[arg-type]
+        assert not box.wait_acked(0.1)  # no service seen: nothing to wait for
+        box.on_ack(1, 1, 0)  # the service holds seq 0
+        assert len(box.pending) == 2  # type: ignore[arg-type]
+        assert wait_until_(lambda: len(sent) >= 5, 5.0)  # seqs 1 and 2 offered again
+        assert sorted(message_seq(p) for _, p in sent[3:5]) == [1, 2]
+        box.on_ack(1, 3, 0)
+        assert box.wait_acked(1.0)
+    finally:
+        box.close()
+    # an earlier run's unacknowledged messages go out first in the next
+    box1 = Outbox(lambda k, p: None, lambda: True, Spool(tmp_path / "s2"), pending=Pending(tmp_path / "s2" / "u"))
+    box1.send(pk, _profile_bytes(2, 0), tag=0)
+    box1.close()
+    sent.clear()
+    box2 = Outbox(lambda k, p: sent.append((k, p)), lambda: True, Spool(tmp_path / "s2"),
+                  pending=Pending(tmp_path / "s2" / "u"))
+    try:
+        box2.send(pk, _profile_bytes(3, 0), tag=0)
+        assert wait_until_(lambda: len(sent) == 2, 5.0)
+        assert [message_seq(p, boot=True) for _, p in sent] == [2, 3]
+    finally:
+        box2.close()
+
+
+def message_seq(payload: bytes, boot: bool = False) -> int:
+    import struct
+
+    b, s = struct.unpack_from("<QQ", payload, 16)
+    return int(b if boot else s)
+
+
+def wait_until_(cond: object, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():  # type: ignore[operator]
+            return True
+        time.sleep(0.02)
+    return False

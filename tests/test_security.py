@@ -28,7 +28,7 @@ from triscan.fusion.fuser import Fuser
 from triscan.fusion.service import FusionService, export_key
 from triscan.fusion.service import main as fusion_main
 from triscan.fusion.settings import FusionSettings
-from triscan.protocol import Pose, Profile, encode, keys
+from triscan.protocol import Pose, Profile, decode, encode, keys
 from triscan.protocol.acl import access_control
 from triscan.protocol.pki import FleetCA, KeyFolder, KeyFolderError, RosterWatch
 from triscan.protocol.session import (
@@ -99,7 +99,8 @@ class Service:
         payload = sample.payload.to_bytes()
         self.payloads.append(payload)
         key = str(sample.key_expr)
-        if key not in (keys.fusion_key(FLEET, "status"), keys.fusion_key(FLEET, "obstacles")) or FORGED in payload:
+        own = (keys.fusion_key(FLEET, "status"), keys.fusion_key(FLEET, "obstacles"))  # the service's publications
+        if (key not in own and "/fusion/ack/" not in key) or FORGED in payload:
             self.seen.append(key)
 
     def close(self) -> None:
@@ -202,8 +203,10 @@ def test_acl_has_one_subject_per_identity_and_no_wildcard(ca: FleetCA) -> None:
     assert all(len(s["cert_common_names"]) == 1 for s in acl["subjects"])
     assert {s["cert_common_names"][0] for s in acl["subjects"]} == {"base", "r1", "r2", "r3", "v1", "op1"}
     robot_rules = [r for r in acl["rules"] if r["id"].startswith("robot-r1-")]
-    puts = [r for r in robot_rules if "put" in r["messages"]]
+    puts = [r for r in robot_rules if "put" in r["messages"] and r["flows"] == ["ingress"]]
     assert puts and all(k == f"triscan/{FLEET}/robot/r1/**" for r in puts for k in r["key_exprs"])
+    outgoing = [k for r in robot_rules if "put" in r["messages"] and r["flows"] == ["egress"] for k in r["key_exprs"]]
+    assert outgoing == [f"triscan/{FLEET}/fusion/ack/r1"]  # what reaches r1: its own acknowledgements only
     assert all(r["permission"] == "allow" for r in acl["rules"])
 
 
@@ -255,6 +258,7 @@ def test_a_robot_puts_only_under_its_own_keys(ca: FleetCA, svc: tuple[Service, s
     with (open_session(client_config([ep], identity=kf(ca, "base"))) as base_client,
           open_session(client_config([ep], identity=kf(ca, "r1"))) as r1):
         base_client.declare_subscriber(f"triscan/{FLEET}/robot/**", lambda x: seen_by_base.append(str(x.key_expr)))
+        time.sleep(0.5)  # the declaration reaches the router (nothing tells r1's publisher of this one)
         pub = data_publisher(r1, keys.profile_key(FLEET, "r1"))
         assert wait_for_subscribers(pub, 10)  # the service's subscription is visible under ACL
         for key in (keys.profile_key(FLEET, "r2"), keys.fusion_key(FLEET, "obstacles"), keys.status_key(FLEET, "r2")):
@@ -269,6 +273,18 @@ def test_a_robot_puts_only_under_its_own_keys(ca: FleetCA, svc: tuple[Service, s
         assert sorted(set(seen_by_base)) == [keys.profile_key(FLEET, "r1")]
         assert s.service.status().profiles_accepted == 1 and s.service.status().profiles_rejected == 1
         assert s.service.fuser.robot_ids == ["r1"]
+        # r1 hears its own acknowledgements, not r2's
+        acks: dict[str, list[bytes]] = {"r1": [], "r2": []}
+        subs = [r1.declare_subscriber(keys.ack_key(FLEET, r), lambda x, r=r: acks[r].append(x.payload.to_bytes()))
+                for r in ("r1", "r2")]
+        assert _wait(lambda: bool(acks["r1"]), 10)
+        ack = decode(acks["r1"][-1])
+        assert ack.robot_id == "r1" and ack.profiles_through == 1  # type: ignore[union-attr]
+        s.service.fuser.ingest(profile("r2", 0))  # the service knows r2 too now: it acknowledges r2
+        time.sleep(1.5)
+        assert acks["r2"] == []
+        for sub in subs:
+            sub.undeclare()
         pub.undeclare()
 
 

@@ -26,12 +26,15 @@ arrival at the subscriber (includes the OFF frame's wait).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -144,8 +147,9 @@ def run(seconds: float = 4.0, shots_n: int = 60, sweep: str = "-10:10:1") -> dic
         return out
 
     plan = SweepPlan.parse(sweep)
-    spool_dir = Path(os.environ.get("TMPDIR", "/tmp")) / "triscan-bench-agent-spool"
-    settings = AgentSettings(robot_id=ROBOT, fleet=FLEET, sweep=plan, spool_dir=spool_dir)
+    spool_root = Path(tempfile.mkdtemp(prefix="triscan-bench-agent-"))  # each node its own spool
+    settings = AgentSettings(robot_id=ROBOT, fleet=FLEET, sweep=plan, spool_dir=spool_root / "n0")
+    nodes = iter(range(1, 10**6))
     session = open_session(client_config([endpoint]))
     cache: CachedRenderer | None = None
     res: dict[str, Any] = {"scene": SCENE, "robot": ROBOT, "cpus": os.cpu_count()}
@@ -160,7 +164,8 @@ def run(seconds: float = 4.0, shots_n: int = 60, sweep: str = "-10:10:1") -> dic
         sim_cam = SimCamera(cache, sim.firmware, t0_ns=sim.firmware.now_ns())
         camera = FirmwareClockCamera(sim_cam, sim.firmware, realtime=True)
         heads = make_heads(("rear",), {"rear": camera}, {"rear": sim.geometry("rear")}, None)
-        agent = Agent(settings, session, SerialMcuLink(sim.serial_port), heads)
+        agent = Agent(dataclasses.replace(settings, spool_dir=spool_root / f"n{next(nodes)}"), session,
+                      SerialMcuLink(sim.serial_port), heads)
         deadline = time.monotonic() + 10
         while not agent._listening() and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -250,6 +255,7 @@ def run(seconds: float = 4.0, shots_n: int = 60, sweep: str = "-10:10:1") -> dic
         for agent in agents:
             agent.close(drain_s=0.5)
         session.close()
+        shutil.rmtree(spool_root, ignore_errors=True)
         for sim in sims:
             sim.close()
         if child.stdin is not None:
