@@ -288,8 +288,8 @@ def service_frozen(run: Run, seconds: float = 10.0) -> Row:
     run.wait_agents()
     row = _finish(run, Row(f"service frozen {seconds:g} s (SIGSTOP) mid-sweep"), end)
     if row.lost:
-        row.note = ("the agents' puts waited in Zenoh's queues and the agents (--once) exited before the frozen "
-                    "router read them: end-to-end acknowledgements would keep them (not built yet)")
+        row.note = ("lost although the agents keep what is unacknowledged: see their logs for "
+                    "'not acknowledged within'")
     return row
 
 
