@@ -142,16 +142,19 @@ class Run:
         return changed
 
     def sent(self) -> int:
+        """Profiles published, from the agents' logs: per run of an agent (a restart appends to its
+        log, with a new boot), per sweep, the last progress line's count."""
         import re
 
         total = 0
         for rid in ROBOTS:
-            text = (self.root / f"agent-{rid}.log").read_text(errors="replace") if \
-                (self.root / f"agent-{rid}.log").exists() else ""
-            done: dict[int, int] = {}  # sweep -> profiles published (the progress lines count up)
-            for m in re.finditer(r"sweep (\d+): (\d+)/\d+ profiles", text):
-                done[int(m.group(1))] = max(done.get(int(m.group(1)), 0), int(m.group(2)))
-            total += sum(done.values())
+            path = self.root / f"agent-{rid}.log"
+            text = path.read_text(errors="replace") if path.exists() else ""
+            for run in re.split(r"(?m)^.*\bup: scanners\b.*$", text)[1:]:
+                done: dict[int, int] = {}  # sweep -> profiles published (the progress lines count up)
+                for m in re.finditer(r"sweep (\d+): (\d+)/\d+ profiles", run):
+                    done[int(m.group(1))] = max(done.get(int(m.group(1)), 0), int(m.group(2)))
+                total += sum(done.values())
         return total
 
     def stop_service(self) -> int:
@@ -293,6 +296,57 @@ def service_frozen(run: Run, seconds: float = 10.0) -> Row:
     return row
 
 
+def agent_kill9_mid_sweep(run: Run) -> Row:
+    """An agent killed mid-sweep and started again: the Profiles it had sent come from its
+    unacknowledged store (or were already held), and it sweeps anew under a new boot."""
+    run.start_service()
+    run.start_agents()
+    run.wait_log("agent-r1.log", "sweep 1: 10/", 60)
+    run.agents["r1"].kill()
+    run.agents["r1"].wait()
+    time.sleep(1.0)
+    run.agents["r1"] = run._spawn(
+        ["triscan.agent.node", "--robot", "r1", "--keys", str(run.keys / "r1"), "--connect", run.endpoint,
+         "--sim", SCENE, "--once", "--wait-subscriber-s", "30", f"--sweep={run.sweep}",
+         "--spool-dir", str(run.root / "spool"), "--log-level", "INFO"], "agent-r1.log")
+    end = time.monotonic()
+    run.wait_agents()
+    return _finish(run, Row("agent kill -9 mid-sweep, started again"), end)
+
+
+def oversized_messages(run: Run) -> Row:
+    """Well-formed messages past the service's limits (protocol/limits.py), then the sweeps."""
+    import dataclasses
+
+    import numpy as np
+
+    from triscan.protocol import SweepDone, encode, keys
+    from triscan.protocol.pki import KeyFolder
+    from triscan.protocol.samples import random_profile
+    from triscan.protocol.session import client_config, open_session
+
+    run.start_service()
+    rng = np.random.default_rng(1)
+    huge = random_profile(rng, 20_000, robot_id="r1", boot_id=99, seq=0)
+    far = dataclasses.replace(random_profile(rng, 64, robot_id="r1", boot_id=99, seq=1),
+                              points=np.full((64, 3), 5.0, dtype=np.float32))
+    endless = SweepDone(robot_id="r1", boot_id=99, sweep_id=1, scanner="rear", first_seq=0, last_seq=20_000_000,
+                        profiles=1, points=1, frames_dropped=0, start_time_ns=1, duration_s=1.0,
+                        joint_start_rad=0.0, joint_end_rad=0.0)
+    with open_session(client_config([run.endpoint], identity=KeyFolder.load(run.keys / "r1"))) as r1:
+        for key, msg in ((keys.profile_key(FLEET, "r1"), huge), (keys.profile_key(FLEET, "r1"), far),
+                         (keys.sweep_key(FLEET, "r1"), endless)):
+            r1.put(key, encode(msg))
+        time.sleep(1.0)
+    run.start_agents()
+    run.wait_agents()
+    row = _finish(run, Row("oversized: 20,000 points, points 5 m away, a 2e7-seq SweepDone; then the sweeps"),
+                  None)
+    s = run.status()
+    row.extra["rejected"] = int(s.profiles_rejected) if s is not None else -1
+    return row
+
+
 def garbage_and_forgery(run: Run) -> Row:
     import numpy as np
 
@@ -337,7 +391,9 @@ FAULTS: dict[str, Callable[[Run], Row]] = {
     "kill9-mid": service_kill9_mid_sweep,
     "agents-first": agents_before_service,
     "frozen": service_frozen,
+    "agent-kill9": agent_kill9_mid_sweep,
     "garbage": garbage_and_forgery,
+    "oversized": oversized_messages,
     "two-services": second_service_same_state,
 }
 
