@@ -711,6 +711,24 @@ class Agent:
         self._stop.set()
         self._abort_sweep.set()
 
+    def _wait_delivered(self, timeout_s: float) -> None:
+        """With a service that acknowledges seen in this run: wait up to ``timeout_s`` until the
+        spool is sent and everything acknowledged — through an outage too (the link comes back)."""
+        box = self.outbox
+        pending = box.pending
+        if pending is None or not box.acks_expected:
+            return
+        deadline = time.monotonic() + timeout_s
+        while (len(box.spool) or len(pending)) and time.monotonic() < deadline:
+            if self._listening():
+                box.drain(max(0.0, deadline - time.monotonic()))
+                box.wait_acked(min(1.0, max(0.0, deadline - time.monotonic())))
+            else:
+                time.sleep(0.1)
+        if len(box.spool) or len(pending):
+            log.warning("%d messages unsent and %d not acknowledged after %.0f s: kept for the next run",
+                        len(box.spool), len(pending), timeout_s)
+
     def close(self, drain_s: float = 5.0) -> None:
         """Park, deliver what can be delivered, wait for the service's acknowledgements (up to
         ``ack_wait_s``), keep the rest on disk, undeclare everything."""
@@ -718,10 +736,7 @@ class Agent:
         self.park()
         if len(self.outbox.spool) and self._listening():
             self.outbox.drain(drain_s)
-        if self.outbox.pending is not None and len(self.outbox.pending) and self.outbox.acks_expected:
-            if not self.outbox.wait_acked(self.settings.ack_wait_s):
-                log.warning("%d messages not acknowledged within %.0f s: kept for the next run",
-                            len(self.outbox.pending), self.settings.ack_wait_s)
+        self._wait_delivered(self.settings.ack_wait_s)
         self.outbox.close()
         if len(self.outbox.spool):
             log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
@@ -778,7 +793,7 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
 AGENT_RANGES: dict[str, tuple[float, float]] = {
     "settle_ms": (0.0, 5000.0),
-    "spool_max_mb": (1.0, 1_000_000.0),
+    "spool_max_mb": (0.01, 1_000_000.0),
     "status_period_s": (0.05, 3600.0),
     "resend_keep": (0, 1_000_000),
     "reoffer_s": (0.5, 3600.0),
@@ -834,6 +849,9 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
     else:
         scanners = carried
     spool_mb = args.spool_max_mb if args.spool_max_mb is not None else agent.get("spool_max_mb", 64.0)
+    lo, hi = AGENT_RANGES["spool_max_mb"]
+    if not lo <= spool_mb <= hi:
+        raise ValueError(f"--spool-max-mb: expected a number in [{lo:g}, {hi:g}], got {spool_mb!r}")
     return AgentSettings(
         robot_id=keys.check_name(args.robot, "robot id"),
         fleet=keys.check_name(args.fleet or agent.get("fleet", "default"), "fleet"),

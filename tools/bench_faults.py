@@ -12,7 +12,8 @@ Each row starts a fusion service (``triscan-fusion --state``) and two simulated 
   worker, a service that did not stop).
 
 The baseline is the first row: the same run with no fault. Goal (issue 11): lost 0 and leaked 0
-in every row, recovery within 15 s.
+in every row (in the full-spool row only the oldest entries the agents dropped and counted are
+missing), recovery within 15 s.
 """
 
 from __future__ import annotations
@@ -100,12 +101,24 @@ class Run:
             self._watch()
         return self.service
 
-    def start_agents(self) -> None:
+    def start_agents(self, *extra: str) -> None:
         for rid in ROBOTS:
             self.agents[rid] = self._spawn(
                 ["triscan.agent.node", "--robot", rid, "--keys", str(self.keys / rid), "--connect", self.endpoint,
                  "--sim", SCENE, "--once", "--wait-subscriber-s", "30", f"--sweep={self.sweep}",
-                 "--spool-dir", str(self.root / "spool"), "--log-level", "INFO"], f"agent-{rid}.log")
+                 "--spool-dir", str(self.root / "spool"), "--log-level", "INFO", *extra], f"agent-{rid}.log")
+
+    def spool_drops(self) -> int:
+        """Spool entries the agents dropped (oldest first), as their logs count them."""
+        import re
+
+        total = 0
+        for rid in ROBOTS:
+            path = self.root / f"agent-{rid}.log"
+            counts = [int(n) for n in re.findall(r"dropped the oldest entry \((\d+) dropped so far\)",
+                                                 path.read_text(errors="replace"))] if path.exists() else []
+            total += max(counts, default=0)
+        return total
 
     def wait_agents(self, timeout_s: float = 180.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -278,6 +291,37 @@ def agents_before_service(run: Run) -> Row:
     return _finish(run, Row("agents started 3 s before the service"), end)
 
 
+def full_spool_outage(run: Run) -> Row:
+    """The service goes down as the agents start sweeping, with spools of 50 kB (about 8 Profiles): the
+    oldest entries go, counted; the service comes back once the sweeps are done."""
+    import re
+
+    run.start_service()
+    run.start_agents("--spool-max-mb", "0.05")
+    run.wait_log("agent-r1.log", "sweep 1 on", 60)
+    assert run.service is not None
+    run.service.kill()  # the outage: the agents sweep on into their spools
+    run.service.wait()
+    deadline = time.monotonic() + 120
+
+    def swept(rid: str) -> bool:  # "sweep 1: 21/21 profiles": the whole sweep went into the spool
+        path = run.root / f"agent-{rid}.log"
+        return path.exists() and re.search(r"sweep 1: (\d+)/\1 profiles", path.read_text(errors="replace")) is not None
+
+    while not all(swept(rid) for rid in ROBOTS) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    run.start_service()
+    end = time.monotonic()
+    run.wait_agents()
+    row = _finish(run, Row("agents' spools full (50 kB) during an outage of the service"), end)
+    row.extra["spool_dropped"] = run.spool_drops()
+    dropped = row.extra["spool_dropped"]
+    row.note = (f"{dropped} dropped from the spools (counted); {dropped - row.lost} of them came back by resend "
+                f"(the agents still held them in memory)" if row.lost <= dropped else
+                f"{row.lost} lost but only {dropped} dropped and counted")
+    return row
+
+
 def service_frozen(run: Run, seconds: float = 10.0) -> Row:
     run.start_service()
     run.start_agents()
@@ -391,6 +435,7 @@ FAULTS: dict[str, Callable[[Run], Row]] = {
     "kill9-mid": service_kill9_mid_sweep,
     "agents-first": agents_before_service,
     "frozen": service_frozen,
+    "full-spool": full_spool_outage,
     "agent-kill9": agent_kill9_mid_sweep,
     "garbage": garbage_and_forgery,
     "oversized": oversized_messages,
@@ -436,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:
     base = rows[0] if rows and rows[0].fault.startswith("none") else None
     if base is not None:
         print(f"baseline (no fault): {base.sent} sent, {base.accepted} accepted")
-    bad = [r.fault for r in rows if r.lost or r.leaked or r.recover_s > 15]
+    bad = [r.fault for r in rows if r.lost > r.extra.get("spool_dropped", 0) or r.leaked or r.recover_s > 15]
     print("goal lost 0, leaked 0, recovery <= 15 s: " + ("met in every row" if not bad else f"not met: {bad}"))
     return 0
 
