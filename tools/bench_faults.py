@@ -125,6 +125,11 @@ class Run:
         for a in self.agents.values():
             a.wait(max(1.0, deadline - time.monotonic()))
 
+    def wait_sweeping(self, timeout_s: float = 60.0) -> None:
+        """Until every agent is connected and sweeping."""
+        for rid in ROBOTS:
+            self.wait_log(f"agent-{rid}.log", "sweep 1 on", timeout_s)
+
     def wait_log(self, log: str, needle: str, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -270,7 +275,7 @@ def service_kill9_after_agents(run: Run) -> Row:
 def service_kill9_mid_sweep(run: Run) -> Row:
     run.start_service()
     run.start_agents()
-    run.wait_log("agent-r1.log", "sweep 1 on", 60)
+    run.wait_sweeping()
     time.sleep(1.5)
     assert run.service is not None
     run.service.kill()
@@ -298,7 +303,7 @@ def full_spool_outage(run: Run) -> Row:
 
     run.start_service()
     run.start_agents("--spool-max-mb", "0.05")
-    run.wait_log("agent-r1.log", "sweep 1 on", 60)
+    run.wait_sweeping()
     assert run.service is not None
     run.service.kill()  # the outage: the agents sweep on into their spools
     run.service.wait()
@@ -325,7 +330,7 @@ def full_spool_outage(run: Run) -> Row:
 def service_frozen(run: Run, seconds: float = 10.0) -> Row:
     run.start_service()
     run.start_agents()
-    run.wait_log("agent-r1.log", "sweep 1 on", 60)
+    run.wait_sweeping()
     time.sleep(0.5)
     assert run.service is not None
     run.service.send_signal(signal.SIGSTOP)
