@@ -313,8 +313,9 @@ class FusionService:
         self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
         self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
         self.roster = roster
-        #: why the last checkpoint failed, or None
+        #: why the last checkpoint failed, or None; and how many failed since start
         self.checkpoint_error: str | None = None
+        self.checkpoint_failures = 0
         wal = None
         if state_dir is not None:
             from triscan.fusion.wal import WriteAheadLog
@@ -379,6 +380,7 @@ class FusionService:
             robots_alive=self.robots_alive, profiles_accepted=c.profiles,
             profiles_rejected=self.engine.rejected(), profiles_duplicate=c.duplicates, points_received=c.points,
             voxels=len(self.fuser.fused()[0]), obstacles=len(self.fuser.obstacles()),
+            state_errors=min(0xFFFF_FFFF, self.checkpoint_failures + self.engine.wal_errors),
         )
 
     def _status_loop(self) -> None:
@@ -453,6 +455,7 @@ class FusionService:
                     log.warning("checkpoints to %s work again", self.state_dir)
                 self.checkpoint_error = None
             except OSError as exc:
+                self.checkpoint_failures += 1
                 first = self.checkpoint_error is None
                 self.checkpoint_error = f"checkpoint to {self.state_dir} failed: {exc.strerror or exc}"
                 if first:
@@ -507,6 +510,7 @@ class FusionService:
             try:
                 self.engine.checkpoint(self.state_dir)
             except OSError as exc:  # a full or read-only disk: say so; the caller still exports
+                self.checkpoint_failures += 1
                 self.checkpoint_error = f"the final checkpoint to {self.state_dir} failed: {exc.strerror or exc}"
                 log.error("%s (the write-ahead log keeps what came after the last one)", self.checkpoint_error)
         if self.engine.wal is not None:

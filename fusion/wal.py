@@ -88,10 +88,11 @@ class WriteAheadLog:
         """Close (and fsync) the open segment, open the next; returns the closed segment's number."""
         with self._lock:
             os.fsync(self._fd)
+            fd = self._open(self.segment + 1)  # first: if the disk refuses it, the open segment goes on
             os.close(self._fd)
             closed = self.segment
             self.segment += 1
-            self._fd = self._open(self.segment)
+            self._fd = fd
             self._dirty = False
             return closed
 

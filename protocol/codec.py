@@ -428,9 +428,10 @@ _SCHEMAS_V2: Final[dict[type, _Schema]] = {
     FusionStatus: _SCHEMAS_V1[FusionStatus],
 }  # fmt: skip
 
-#: version 3 (encode and decode): version 2 and FusionAck (type 6)
+#: version 3 (encode and decode): version 2, FusionAck (type 6) and FusionStatus.state_errors
 _SCHEMAS_V3: Final[dict[type, _Schema]] = {
     **_SCHEMAS_V2,
+    FusionStatus: (*_SCHEMAS_V2[FusionStatus], ("state_errors", "u32")),
     FusionAck: (
         ("fleet", "str8"), ("robot_id", "str8"), ("boot_id", "u64"), ("time_ns", "u64"),
         ("profiles_through", "u64"), ("sweeps_through", "u32"),

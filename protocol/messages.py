@@ -1187,6 +1187,10 @@ class FusionStatus(Message):
         u64, occupied voxels in the map.
     obstacles : int
         u32, obstacles in the latest summary.
+    state_errors : int
+        u32, checkpoints and write-ahead-log writes that failed since start (a full or read-only
+        state disk: the map is kept in memory, nothing is acknowledged meanwhile). Wire version 3
+        (0 when decoded from older versions).
     """
 
     TYPE: ClassVar[int] = 5
@@ -1201,6 +1205,7 @@ class FusionStatus(Message):
     points_received: int = 0
     voxels: int = 0
     obstacles: int = 0
+    state_errors: int = 0
 
     def __post_init__(self) -> None:
         check_robot_id("fleet", self.fleet)
@@ -1213,6 +1218,7 @@ class FusionStatus(Message):
         ):  # fmt: skip
             _set(self, name, check_uint(name, getattr(self, name)))
         _set(self, "obstacles", check_uint("obstacles", self.obstacles, _U32))
+        _set(self, "state_errors", check_uint("state_errors", self.state_errors, _U32))
 
 
 @dataclass(frozen=True, slots=True, eq=False)

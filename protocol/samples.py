@@ -157,6 +157,7 @@ def example_messages(version: int = VERSION) -> dict[str, AnyMessage]:
         "fusion_status": fusion,
     }
     if version >= 3:
+        out["fusion_status"] = replace(fusion, state_errors=2)
         out["fusion_ack"] = FusionAck(fleet="lab", robot_id="r1", boot_id=0x0123_4567_89AB_CDEF,
                                       time_ns=EXAMPLE_TIME_NS, profiles_through=61, sweeps_through=3)
     return out

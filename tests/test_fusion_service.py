@@ -670,3 +670,21 @@ def test_the_checkpoint_keeps_the_resend_bookkeeping_and_the_rejects(sweeps: lis
     (tmp_path / "state" / "state.json").write_text(json.dumps(doc))
     old = Fuser.restore(tmp_path / "state", settings)
     assert old.counters.profiles == len(sw.profiles) - 3 and old.restored_rejects == {}
+
+
+def test_a_state_folder_that_stops_being_writable_shows_in_the_status(tmp_path: Path) -> None:
+    ep = local_endpoint()
+    state = tmp_path / "state"
+    settings = FusionSettings(fleet=FLEET, align=False, checkpoint_period_s=0.1)
+    with open_session(router_config([ep])) as router:
+        service = FusionService(Fuser(settings), router, settings, state)
+        try:
+            state.rename(tmp_path / "moved")  # the folder is gone, a file in its place
+            state.write_text("")
+            assert _wait(lambda: service.status().state_errors >= 1, 10)
+            assert service.checkpoint_error is not None and str(state) in service.checkpoint_error
+            assert decode(encode(service.status())).state_errors >= 1  # type: ignore[union-attr]
+        finally:
+            state.unlink()
+            (tmp_path / "moved").rename(state)
+            service.close()

@@ -51,7 +51,10 @@ def test_golden_v2_still_decodes_and_differs_from_v3_only_in_the_version_byte(st
     assert data[4] == 2
     assert decode(data) == EXPECTED_V2[stem]
     v3 = (GOLDEN_V3 / f"{stem}.bin").read_bytes()
-    assert v3[:4] + v3[5:] == data[:4] + data[5:] and v3[4] == 3
+    if stem == "fusion_status":  # version 3 appends state_errors (u32)
+        assert v3[12:-4] == data[12:] and struct.unpack_from("<I", v3, len(v3) - 4)[0] == 2
+    else:
+        assert v3[:4] + v3[5:] == data[:4] + data[5:] and v3[4] == 3
 
 
 @pytest.mark.parametrize("stem", sorted(EXPECTED_V3))
