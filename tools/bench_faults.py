@@ -396,6 +396,72 @@ def oversized_messages(run: Run) -> Row:
     return row
 
 
+def _mount_small(path: Path, size: str, *options: str) -> str | None:
+    """Mount a tmpfs of ``size`` on ``path``; None when done, else why it could not (not root)."""
+    path.mkdir(parents=True, exist_ok=True)
+    opts = ",".join((f"size={size}", *options))
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True, text=True)
+    return None if proc.returncode == 0 else (proc.stderr.strip() or f"mount exited {proc.returncode}")
+
+
+def _umount(path: Path) -> None:
+    subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+def state_read_only(run: Run) -> Row:
+    """A read-only state folder: the service refuses it at start, naming it; started on a good one, it
+    takes the sweeps."""
+    why = _mount_small(run.state, "4m", "ro")
+    if why:
+        return Row("read-only --state", note=f"not run: a read-only filesystem needs mount ({why})")
+    try:
+        first = run.start_service(wait=False)
+        rc = first.wait(60)
+        refused = rc == 2 and str(run.state) in (run.root / "fusion.log").read_text(errors="replace")
+    finally:
+        _umount(run.state)
+    run.start_service()
+    run.start_agents()
+    run.wait_agents()
+    row = _finish(run, Row("read-only --state: refused at start, then a writable one"), None)
+    row.extra["first_exit"] = rc
+    row.note = "refused at start (exit 2), naming the folder" if refused else f"first service exit {rc}"
+    return row
+
+
+def state_fills_up(run: Run) -> Row:
+    """The state disk fills in mid-sweep (a 1.2 MiB tmpfs: the 1 MiB start probe passes) and is
+    grown again 5 s later: log writes fail meanwhile (counted in state_errors, nothing acknowledged),
+    the agents keep and offer again, and everything arrives once there is room."""
+    why = _mount_small(run.state, "1200k")
+    if why:
+        return Row("--state fills up", note=f"not run: a small filesystem needs mount ({why})")
+    try:
+        run.start_service()
+        run.start_agents()
+        run.wait_sweeping()
+        filler = run.state / "filler"
+        with filler.open("wb") as f:  # what else fills the disk
+            try:
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+            except OSError:
+                pass
+        time.sleep(5.0)
+        s = run.status()
+        errors = int(s.state_errors) if s is not None else 0
+        subprocess.run(["mount", "-o", "remount,size=64m", str(run.state)], capture_output=True)
+        filler.unlink()
+        end = time.monotonic()
+        run.wait_agents()
+        row = _finish(run, Row("--state fills up mid-sweep for 5 s, then room again"), end)
+    finally:
+        _umount(run.state)
+    row.extra["state_errors_while_full"] = errors
+    return row
+
+
 def garbage_and_forgery(run: Run) -> Row:
     import numpy as np
 
@@ -442,6 +508,8 @@ FAULTS: dict[str, Callable[[Run], Row]] = {
     "frozen": service_frozen,
     "full-spool": full_spool_outage,
     "agent-kill9": agent_kill9_mid_sweep,
+    "state-read-only": state_read_only,
+    "state-full": state_fills_up,
     "garbage": garbage_and_forgery,
     "oversized": oversized_messages,
     "two-services": second_service_same_state,
