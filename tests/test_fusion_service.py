@@ -69,17 +69,68 @@ def sweeps() -> list[SweepOf]:
     return [sweep(SCENE, r, rng, SCAN) for r in robots]
 
 
-class Client:
-    """A robot-side Zenoh client: publishes what a robot would, and what a broken one might."""
+#: the module's fleet (robots r1, r2, r7, the base station on 127.0.0.1): set by the ``fleet_keys`` fixture
+KEYS: Path = Path()
 
-    def __init__(self, endpoint: str) -> None:
-        self.session = open_session(client_config([endpoint]))
+
+@pytest.fixture(scope="module", autouse=True)
+def fleet_keys(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The services here run secured: a throw-away fleet CA for the module."""
+    global KEYS
+    from triscan.protocol.pki import FleetCA
+
+    ca = FleetCA.init(tmp_path_factory.mktemp("keys") / "ca", FLEET)
+    ca.issue("base", "base", ("127.0.0.1",))
+    for rid in ("r1", "r2", "r7"):
+        ca.issue(rid)
+    KEYS = ca.dir
+    return ca.dir
+
+
+def secured(*args: str) -> list[str]:
+    """A service's CLI flags as the base station of the module's fleet."""
+    return [*args, "--keys", str(KEYS / "base")]
+
+
+def secure_router(ep: str) -> Any:
+    from triscan.protocol.pki import KeyFolder
+    from triscan.protocol.session import secure_router_config
+
+    return secure_router_config(KeyFolder.load(KEYS / "base"), [ep])
+
+
+class Client:
+    """Robot-side Zenoh clients: publish what robots would, and what a broken one might.
+
+    Secured (the default), each robot publishes from its own session with its own certificate (the
+    router's access control lets it put under its own keys only), and :attr:`session` is the base
+    station's own client (status, summaries, queries).
+    """
+
+    def __init__(self, endpoint: str, secure: bool = True) -> None:
+        from triscan.protocol.pki import KeyFolder
+
+        self.endpoint, self.secure = endpoint, secure
+        identity = KeyFolder.load(KEYS / "base") if secure else None
+        self.session = open_session(client_config([endpoint], identity=identity))
+        self._robots: dict[str, Any] = {}
         self._pubs: dict[str, Any] = {}
+
+    def robot(self, rid: str) -> Any:
+        """The session robot ``rid`` publishes from."""
+        from triscan.protocol.pki import KeyFolder
+
+        if not self.secure:
+            return self.session
+        if rid not in self._robots:
+            self._robots[rid] = open_session(client_config([self.endpoint], identity=KeyFolder.load(KEYS / rid)))
+        return self._robots[rid]
 
     def put(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = data_publisher(self.session, key)
+            rid = keys.parse_key(key).robot
+            pub = self._pubs[key] = data_publisher(self.robot(rid) if rid else self.session, key)
             assert wait_for_subscribers(pub, 10.0), f"no subscriber on {key}"
         pub.put(payload)
 
@@ -100,6 +151,8 @@ class Client:
     def close(self) -> None:
         for p in self._pubs.values():
             p.undeclare()
+        for sess in self._robots.values():
+            sess.close()
         self.session.close()
 
 
@@ -119,7 +172,7 @@ class Live:
 def live(sweeps: list[SweepOf]) -> Iterator[Live]:
     ep = local_endpoint()
     settings = FusionSettings(fleet=FLEET)
-    with open_session(router_config([ep])) as router:
+    with open_session(secure_router(ep)) as router:
         service = FusionService(Fuser(settings), router, settings)
         client = Client(ep)
         summaries: list[ObstacleSummary] = []
@@ -134,7 +187,7 @@ def live(sweeps: list[SweepOf]) -> Iterator[Live]:
 
         subs = [client.session.declare_subscriber(keys.fusion_key(FLEET, "obstacles"), collect(summaries)),
                 client.session.declare_subscriber(keys.fusion_key(FLEET, "status"), collect(statuses))]
-        tokens = [declare_alive(client.session, FLEET, "r1"), declare_alive(client.session, FLEET, "r2")]
+        tokens = [declare_alive(client.robot("r1"), FLEET, "r1"), declare_alive(client.robot("r2"), FLEET, "r2")]
         assert _wait(lambda: service.robots_alive == ("r1", "r2"))
         tokens[1].undeclare()
         assert _wait(lambda: service.robots_alive == ("r1",))
@@ -268,7 +321,7 @@ def test_profiles_lost_on_the_way_are_asked_for_and_arrive(tmp_path: Path) -> No
     asked: list[str] = []
     ep = local_endpoint()
     settings = FusionSettings(fleet=FLEET, align=False, resend_after_s=0.3)
-    with open_session(router_config([ep])) as router:
+    with open_session(secure_router(ep)) as router:
         service = FusionService(Fuser(settings), router, settings)
         client = Client(ep)
         try:
@@ -281,7 +334,7 @@ def test_profiles_lost_on_the_way_are_asked_for_and_arrive(tmp_path: Path) -> No
                         client.put(keys.profile_key(FLEET, "r7"), encode(p))
                 query.reply(query.key_expr, json.dumps({"resent": 3, "missing": ""}))
 
-            client.session.declare_queryable(keys.cmd_key(FLEET, "r7", "resend"), on_resend)
+            client.robot("r7").declare_queryable(keys.cmd_key(FLEET, "r7", "resend"), on_resend)
             for p in sw.profiles:
                 if p.seq not in withheld:
                     client.put(keys.profile_key(FLEET, "r7"), encode(p))
@@ -343,8 +396,7 @@ def _voxels(state: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 def test_sigterm_exports_restart_restores_and_replay_matches(sweeps: list[SweepOf], tmp_path: Path) -> None:
     ep = local_endpoint()
     state, rec = tmp_path / "state", tmp_path / "live.mcap"
-    base = ["--listen", ep, "--no-multicast", "--insecure", "--fleet", FLEET, "--state", str(state),
-            "--log-level", "WARNING"]
+    base = secured("--listen", ep, "--fleet", FLEET, "--state", str(state), "--log-level", "WARNING")
     n = sum(len(sw.profiles) for sw in sweeps)
 
     first = Proc([*base, "--record", str(rec)], tmp_path / "first.log")
@@ -437,8 +489,7 @@ def test_killed_service_restarts_from_its_periodic_checkpoint(sweeps: list[Sweep
     ep = local_endpoint()
     state, cfg = tmp_path / "state", tmp_path / "fusion.toml"
     cfg.write_text(f'[fusion]\nfleet = "{FLEET}"\ncheckpoint_period_s = 0.3\n')
-    base = ["--listen", ep, "--no-multicast", "--insecure", "--config", str(cfg), "--state", str(state),
-            "--log-level", "WARNING"]
+    base = secured("--listen", ep, "--config", str(cfg), "--state", str(state), "--log-level", "WARNING")
     n = len(sweeps[0].profiles)
     first = Proc(base, tmp_path / "first.log")
     first.wait_for("listening on")
@@ -477,15 +528,17 @@ def test_export_command_asks_the_running_service(
 ) -> None:
     """``triscan-fusion export --out DIR`` with no --state: the running service writes the files."""
     out = tmp_path / "cli-export"
-    assert main(["export", "--out", str(out), "--fleet", FLEET, "--connect", live.endpoint, "--no-multicast",
-                 "--insecure"]) == 0
+    assert main(["export", "--out", str(out), "--connect", live.endpoint, "--keys", str(KEYS / "base")]) == 0
     assert {"ply", "obstacles", "topview"} <= {line.split(":")[0] for line in capsys.readouterr().out.splitlines()}
     assert read_ply(out / "fused.ply").points.shape[1] == 3
-    # no service of that fleet: a clear error, exit 2
-    assert main(["export", "--out", str(out), "--fleet", "nobody", "--connect", live.endpoint, "--no-multicast",
-                 "--insecure",
+    # keys of one fleet cannot ask for another's: a clear error, exit 2
+    assert main(["export", "--out", str(out), "--fleet", "nobody", "--connect", live.endpoint,
+                 "--keys", str(KEYS / "base"), "--timeout-s", "2"]) == 2
+    assert "--fleet nobody but" in capsys.readouterr().err
+    # no service answering (plain TCP to a router that speaks only TLS): a clear error, exit 2
+    assert main(["export", "--out", str(out), "--connect", live.endpoint, "--no-multicast", "--insecure",
                  "--timeout-s", "2"]) == 2
-    assert "no fusion service of fleet 'nobody'" in capsys.readouterr().err
+    assert "triscan-fusion export:" in capsys.readouterr().err
 
 
 def test_replay_of_a_damaged_or_foreign_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -543,7 +596,7 @@ def test_a_json5_config_is_honoured_where_flags_are_silent(tmp_path: Path) -> No
                 tmp_path / "svc.log")
     try:
         proc.wait_for("listening on")
-        client = Client(ep)  # reachable on the file's endpoint, not on tcp/0.0.0.0:7447
+        client = Client(ep, secure=False)  # reachable on the file's endpoint, not on tcp/0.0.0.0:7447
         assert client.get(keys.fusion_key(FLEET, "cloud"), 30).startswith(b"ply")
         client.close()
     finally:
@@ -585,8 +638,8 @@ def test_an_export_that_cannot_be_written_goes_to_the_state_folder_and_the_exit_
     # one that stops being writable while the service runs: the export goes to the state folder
     ep = local_endpoint()
     state, out = tmp_path / "state", tmp_path / "out"
-    svc = Proc(["--listen", ep, "--no-multicast", "--insecure", "--fleet", FLEET, "--state", str(state),
-                "--out", str(out), "--log-level", "WARNING"], tmp_path / "svc.log")
+    svc = Proc(secured("--listen", ep, "--fleet", FLEET, "--state", str(state), "--out", str(out),
+                       "--log-level", "WARNING"), tmp_path / "svc.log")
     svc.wait_for("listening on")
     client = Client(ep)
     status = _status_of(client)
@@ -607,8 +660,7 @@ def test_accepted_means_durable_a_kill_9_before_any_checkpoint_loses_nothing(
     ep = local_endpoint()
     state, cfg = tmp_path / "state", tmp_path / "fusion.toml"
     cfg.write_text(f'[fusion]\nfleet = "{FLEET}"\ncheckpoint_period_s = 3600\n')  # no checkpoint before the kill
-    base = ["--listen", ep, "--no-multicast", "--insecure", "--config", str(cfg), "--state", str(state),
-            "--log-level", "WARNING"]
+    base = secured("--listen", ep, "--config", str(cfg), "--state", str(state), "--log-level", "WARNING")
     n = sum(len(sw.profiles) for sw in sweeps)
     first = Proc(base, tmp_path / "first.log")
     first.wait_for("listening on")
