@@ -88,6 +88,7 @@ class Pending:
         self.max_bytes = int(max_bytes)
         self._lock = threading.Lock()
         self._entries: dict[str, _Entry] = {}
+        self._bytes = 0
         self.stats = PendingStats()
         for tmp in self.directory.glob("*.tmp"):
             tmp.unlink(missing_ok=True)
@@ -95,13 +96,14 @@ class Pending:
             try:
                 boot_s, kind, num_s = path.stem.split("-")
                 self._entries[path.name] = _Entry(int(boot_s, 16), kind, int(num_s), path.stat().st_size, 0.0)
+                self._bytes += self._entries[path.name].size
             except (ValueError, OSError):
                 log.warning("unacked %s: ignoring %s", self.directory, path.name)
         self._count()
 
     def _count(self) -> None:
         self.stats.entries = len(self._entries)
-        self.stats.bytes = sum(e.size for e in self._entries.values())
+        self.stats.bytes = self._bytes
 
     @staticmethod
     def _name(boot: int, kind: str, number: int) -> str:
@@ -135,7 +137,8 @@ class Pending:
                 log.warning("unacked %s: cannot keep %s (%s)", self.directory, name, exc.strerror or exc)
                 return False
             self._entries[name] = _Entry(*ident, len(entry), now)
-            while sum(e.size for e in self._entries.values()) > self.max_bytes and len(self._entries) > 1:
+            self._bytes += len(entry)
+            while self._bytes > self.max_bytes and len(self._entries) > 1:
                 oldest = min(self._entries, key=lambda n: self._entries[n].sent_at)
                 self._remove(oldest)
                 self.stats.dropped_oldest += 1
@@ -143,7 +146,9 @@ class Pending:
         return True
 
     def _remove(self, name: str) -> None:
-        self._entries.pop(name, None)
+        entry = self._entries.pop(name, None)
+        if entry is not None:
+            self._bytes -= entry.size
         (self.directory / name).unlink(missing_ok=True)
 
     def ack(self, boot: int, profiles_through: int, sweeps_through: int) -> int:

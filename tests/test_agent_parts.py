@@ -264,3 +264,15 @@ def wait_until_(cond: object, timeout_s: float) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def test_the_unacknowledged_store_is_bounded(tmp_path: Path) -> None:
+    from triscan.agent.pending import Pending
+
+    pk = "triscan/f/robot/r1/profile"
+    one = len(_profile_bytes(1, 0)) + 2 + len(pk)
+    pending = Pending(tmp_path / "u", max_bytes=3 * one)
+    for seq in range(5):
+        pending.add(pk, _profile_bytes(1, seq), now=float(seq))
+    assert len(pending) == 3 and pending.stats.dropped_oldest == 2 and pending.stats.bytes == 3 * one
+    assert Pending(tmp_path / "u").stats.bytes == 3 * one  # counted the same from disk
