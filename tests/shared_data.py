@@ -1,13 +1,21 @@
 """Where the real inputs no simulator made live: ``shared/`` beside the repository.
 
-CI lays a copy of ``shared/`` beside its clone; a developer's work tree has it at ``/work/shared``.
-Tests that need these files fail (never skip) when they are missing.
+CI lays a copy of ``shared/`` beside its clone (``$TRISCAN_SHARED`` points elsewhere). A user's
+clone has none: the tests that need these files skip there, saying where they looked
+(:data:`needs_ciclop`), and run wherever the files are.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-_CANDIDATES = (Path(__file__).resolve().parents[2] / "shared", Path("/work/shared"))
-SHARED = next((p for p in _CANDIDATES if (p / "data" / "ciclop").is_dir()), _CANDIDATES[0])
+import pytest
+
+SHARED = Path(os.environ.get("TRISCAN_SHARED") or Path(__file__).resolve().parents[2] / "shared")
 CICLOP = SHARED / "data" / "ciclop"
+#: skips a test when the real Ciclop frames, views and PLY are not beside the repository
+needs_ciclop = pytest.mark.skipif(
+    not CICLOP.is_dir(),
+    reason=f"the real Ciclop data is not at {CICLOP} (shared/ beside the repository, or $TRISCAN_SHARED; CI has it)",
+)

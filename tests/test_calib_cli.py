@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 from shared_data import CICLOP as CICLOP_DATA
+from shared_data import needs_ciclop
 
 from triscan.agent.calibration import load_calibration
 from triscan.tools.calibrate import Perturbation, SimRig, main
@@ -20,6 +21,7 @@ CICLOP = CICLOP_DATA / "chessboard"
 VIEWS = sorted(glob.glob(str(CICLOP / "frame*.jpg")))
 
 
+@needs_ciclop
 def test_the_real_ciclop_views_are_there() -> None:
     assert len(VIEWS) == 16, f"expected 16 chessboard views in {CICLOP}: shared/ must lie beside the repository"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -39,6 +41,7 @@ def run_json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, A
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+@needs_ciclop
 def test_intrinsics_on_the_real_ciclop_views(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, plot = tmp_path / "cam.toml", tmp_path / "res.png"
     r = run_json(capsys, ["intrinsics", *VIEWS, "--board", "11x6", "--square-mm", "13", "--json", "--quiet",
@@ -58,6 +61,7 @@ def test_intrinsics_on_the_real_ciclop_views(tmp_path: Path, capsys: pytest.Capt
     assert plot.read_bytes()[:8] == PNG_MAGIC
 
 
+@needs_ciclop
 def test_intrinsics_rejects_a_view_without_the_board(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((1280, 960), 90, np.uint8))
@@ -71,6 +75,7 @@ def test_intrinsics_rejects_a_view_without_the_board(tmp_path: Path, capsys: pyt
     assert r["views_used"] == 6
 
 
+@needs_ciclop
 def test_intrinsics_with_the_wrong_board_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["intrinsics", VIEWS[0], "--board", "12x6", "--square-mm", "13", "-q"]) == 3
     err = capsys.readouterr().err
@@ -172,6 +177,7 @@ def test_joint_refuses_the_hinge_with_one_wall(capsys: pytest.CaptureFixture[str
     assert "wall at >= 2 distances" in capsys.readouterr().err
 
 
+@needs_ciclop
 def test_board_target_on_the_real_ciclop_pair(ciclop_camera: Path, capsys: pytest.CaptureFixture[str],
                                               caplog: pytest.LogCaptureFixture) -> None:
     """A real laser exposure of the board: the board's pose is found (in the dark frame's red channel),

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from shared_data import CICLOP
+from shared_data import CICLOP, needs_ciclop
 
 from triscan.fusion.export import (
     PlyError,
@@ -120,6 +120,7 @@ def test_write_ply_validation(tmp_path, kwargs, match):
     assert not list(tmp_path.iterdir())  # nothing half-written left behind
 
 
+@needs_ciclop
 def test_real_horus_ply_through_every_reader():
     """A PLY another program wrote: binary little-endian, RGB, an empty face list."""
     ours = read_ply(HORUS_PLY)

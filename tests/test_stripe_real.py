@@ -6,10 +6,12 @@ import cv2
 import numpy as np
 import pytest
 from shared_data import CICLOP as CICLOP_DATA
+from shared_data import needs_ciclop
 
 from triscan.agent.stripe import StripeConfig, extract_stripe
 from triscan.tools.paper_pipeline import PaperConfig, paper_stripe
 
+pytestmark = needs_ciclop
 DATA = CICLOP_DATA / "laser"
 # the Ciclop line is ~10-13 px wide at this resolution, wider than the OV7670 default allows
 CICLOP = StripeConfig(vertical=True, max_width_px=24.0)
