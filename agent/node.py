@@ -59,7 +59,7 @@ from triscan.agent.stripe import Stripe, StripeConfig, extract_stripe
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
-from triscan.protocol.settings_file import split_config
+from triscan.protocol.settings_file import check_range, split_config
 
 log = logging.getLogger(__name__)
 
@@ -820,9 +820,10 @@ def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str
         raise ValueError(f"{path}: unknown key(s) in [agent]: {sorted(bad)}; expected {sorted(_AGENT_KEYS)}")
     for key, (lo, hi) in AGENT_RANGES.items():
         if key in agent:
-            value = agent[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
-                raise ValueError(f"{path}: [agent] {key}: expected a number in [{lo:g}, {hi:g}], got {value!r}")
+            try:
+                check_range(f"[agent] {key}", agent[key], lo, hi)
+            except ValueError as exc:
+                raise ValueError(f"{path}: {exc}") from None
     if "scanners" in agent and (not isinstance(agent["scanners"], list)
                                 or not set(agent["scanners"]) <= {"rear", "front"} or not agent["scanners"]):
         raise ValueError(f"{path}: [agent] scanners: expected a non-empty list of 'rear' and 'front', "
@@ -849,9 +850,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
     else:
         scanners = carried
     spool_mb = args.spool_max_mb if args.spool_max_mb is not None else agent.get("spool_max_mb", 64.0)
-    lo, hi = AGENT_RANGES["spool_max_mb"]
-    if not lo <= spool_mb <= hi:
-        raise ValueError(f"--spool-max-mb: expected a number in [{lo:g}, {hi:g}], got {spool_mb!r}")
+    check_range("--spool-max-mb", spool_mb, *AGENT_RANGES["spool_max_mb"])
     return AgentSettings(
         robot_id=keys.check_name(args.robot, "robot id"),
         fleet=keys.check_name(args.fleet or agent.get("fleet", "default"), "fleet"),

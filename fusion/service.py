@@ -624,14 +624,12 @@ def serve(argv: list[str]) -> int:
             from dataclasses import replace
 
             zs = replace(zs, listen=(args.listen_default,))
-        if args.state:
-            from triscan.fusion.statelock import StateLock, check_writable
+        from triscan.fusion.statelock import StateLock, check_writable
 
+        if args.state:
             state_lock = StateLock(args.state).acquire()  # released by the kernel however this process ends
             check_writable(args.state)
         if args.out:
-            from triscan.fusion.statelock import check_writable
-
             check_writable(args.out)
         if args.state and (args.state / "state.json").exists():
             fuser = Fuser.restore(args.state, settings)

@@ -136,18 +136,14 @@ class FusionSettings:
 
     def __post_init__(self) -> None:
         from triscan.protocol.keys import check_name
+        from triscan.protocol.settings_file import check_range
 
         check_name(self.fleet, "fleet")
         for name in _BOOLS:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         for name, (lo, hi) in FUSION_RANGES.items():
-            value = getattr(self, name)
-            want_int = name in _INTS
-            if isinstance(value, bool) or not isinstance(value, int if want_int else (int, float)) \
-                    or not lo <= value <= hi:  # NaN fails the comparison too
-                kind = "an integer" if want_int else "a number"
-                raise ValueError(f"{name}: expected {kind} in [{lo:g}, {hi:g}], got {value!r}")
+            check_range(name, getattr(self, name), lo, hi, integer=name in _INTS)
 
     @property
     def carve(self) -> CarveSettings:

@@ -26,6 +26,8 @@ import ipaddress
 import json
 import logging
 import os
+import threading
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -208,9 +210,11 @@ def common_name(cert: Any) -> str:
 
 def signed_by(cert: Any, ca_cert: Any) -> bool:
     """Whether ``cert`` carries a valid signature of ``ca_cert``'s key."""
+    from cryptography.exceptions import InvalidSignature
+
     try:
         cert.verify_directly_issued_by(ca_cert)
-    except (ValueError, TypeError, Exception):  # InvalidSignature is not a ValueError
+    except (InvalidSignature, ValueError, TypeError):  # a bad signature, another issuer, another key type
         return False
     return True
 
@@ -498,9 +502,6 @@ class RosterWatch:
     """
 
     def __init__(self, path: Path, period_s: float = 1.0) -> None:
-        import threading
-        import time
-
         self.path = Path(path)
         self.period_s = period_s
         self._clock = time.monotonic

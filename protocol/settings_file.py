@@ -54,3 +54,14 @@ def _split(args: argparse.Namespace) -> tuple[Path | None, dict[str, Any]]:
     zcfg = zenoh_table.get("config")
     args.config = None if zcfg is None else (path.parent / str(zcfg))
     return path, data
+
+
+def check_range(name: str, value: object, lo: float, hi: float, *, integer: bool = False) -> None:
+    """Raise ValueError naming ``name`` and the range unless ``value`` is a number in ``[lo, hi]``
+    (an integer with ``integer``; never a bool; NaN fails the comparison too). The one range check
+    of the settings files (``fusion.toml``, ``agent.toml``) and their flags."""
+    kinds = int if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kinds) or not lo <= value <= hi:
+        kind = "an integer" if integer else "a number"
+        raise ValueError(f"{name}: expected {kind} in [{lo:g}, {hi:g}], got {value!r}")
+
