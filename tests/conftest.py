@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import time
 from collections.abc import Iterator
 
@@ -49,4 +50,9 @@ def no_process_left_behind() -> Iterator[None]:
     while leftovers() and time.monotonic() < deadline:
         time.sleep(0.2)
     left = leftovers()
+    for entry in left:  # said below; not left running after this run either
+        try:
+            os.kill(int(entry.split(":", 1)[0]), signal.SIGKILL)
+        except OSError:
+            pass
     assert not left, "processes left behind by the tests:\n" + "\n".join(left)
