@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -43,6 +44,7 @@ __all__ = [
     "METHODS",
     "Stripe",
     "StripeConfig",
+    "StripeTracker",
     "estimate_noise",
     "extract_stripe",
     "select_channel",
@@ -104,6 +106,17 @@ class StripeConfig:
         Every column is first measured in a window for lines up to this width; only the lines
         that do not fall off inside it are measured again in the window for ``max_width_px``
         (wide windows cost time on every column; wide lines are few).
+    candidates : int
+        Peaks looked at in a column whose first peak is doubtful (it fails the line tests, or
+        something else in the column is bright): 1 keeps only the brightest peak of each
+        column; 3 (default) lets the line be found under a speck, a glint or a second line.
+    competing_px : float
+        Two line-like peaks whose centres lie within this distance of each other, or equally
+        consistent with the line's neighbours, make the column *competing*: it gives no point
+        (``Stripe.competing``), px.
+    reference_reach_px : int
+        How far (columns) a doubtful column looks for reliable neighbours of the line to
+        choose among its peaks by continuity.
     min_segment_px : int
         Segments with fewer valid columns are dropped (the paper's particle filter).
     max_jump_px : float
@@ -128,6 +141,9 @@ class StripeConfig:
     min_width_px: float = 1.5
     max_width_px: float = 48.0
     first_pass_width_px: float = 16.0
+    candidates: int = 3
+    competing_px: float = 3.0
+    reference_reach_px: int = 16
     min_segment_px: int = 8
     max_jump_px: float = 2.5
     max_gap_px: int = 2
@@ -150,6 +166,11 @@ class StripeConfig:
         _check_number("min_width_px", self.min_width_px, low=0.0)
         _check_number("max_width_px", self.max_width_px, low=0.0, high=256.0)
         _check_number("first_pass_width_px", self.first_pass_width_px, low=0.0, high=256.0)
+        _check_int("candidates", self.candidates, low=1)
+        if self.candidates > 8:
+            raise ValueError(f"expected candidates <= 8, got {self.candidates}")
+        _check_number("competing_px", self.competing_px, low=0.0, high=64.0)
+        _check_int("reference_reach_px", self.reference_reach_px, low=1)
         if self.max_width_px < self.min_width_px:
             raise ValueError(
                 f"expected max_width_px >= min_width_px ({self.min_width_px}), "
@@ -207,6 +228,11 @@ class Stripe:
         Peak threshold that was applied, grey levels.
     noise_sigma : float
         Estimated noise sigma of the ON−OFF difference, grey levels (NaN if not estimated).
+    competing : np.ndarray
+        (W,) bool, two line-like peaks competed in the column and neither was chosen (no
+        point there); all False when not given.
+    reexamined : int
+        Columns whose first peak was doubtful and where further candidates were measured.
     """
 
     centers: np.ndarray
@@ -218,6 +244,23 @@ class Stripe:
     image_size: tuple[int, int]
     threshold: float = math.nan
     noise_sigma: float = math.nan
+    competing: np.ndarray | None = None
+    reexamined: int = 0
+
+    def __post_init__(self) -> None:
+        if self.competing is None:
+            object.__setattr__(self, "competing", np.zeros(self.labels.shape, dtype=bool))
+
+    @functools.cached_property
+    def n_found(self) -> int:
+        """Number of columns with a centre."""
+        return int(np.count_nonzero(self.labels >= 0))
+
+    @property
+    def n_competing(self) -> int:
+        """Number of columns where two line-like peaks competed (they give no point)."""
+        assert self.competing is not None
+        return int(np.count_nonzero(self.competing))
 
     @property
     def valid(self) -> np.ndarray:
@@ -312,6 +355,7 @@ def estimate_noise(
     peak_row: np.ndarray | None = None,
     exclude_px: int = 0,
     step: int = _NOISE_STEP,
+    sampled: bool = False,
 ) -> float:
     """Robust noise sigma of a laser difference image, from every ``step``-th row.
 
@@ -332,13 +376,16 @@ def estimate_noise(
         Half height of the band left out around ``peak_row``, px.
     step : int
         Row subsampling.
+    sampled : bool
+        ``diff`` holds only every ``step``-th row of the difference already (row ``i`` of it
+        is row ``i·step`` of the frame).
 
     Returns
     -------
     float
         Sigma of the difference (not of one frame), grey levels.
     """
-    sample = diff[::step]
+    sample = diff if sampled else diff[::step]
     mask = None
     if peak_row is not None and exclude_px > 0:
         rows = _arange(sample.shape[0], step).astype(np.int16)[:, None]
@@ -398,7 +445,34 @@ def _first_argmax_small(a: np.ndarray) -> np.ndarray:
     return (n - 1) - (key.max(axis=0) & ((1 << bits) - 1)).astype(np.intp)
 
 
-def _coarse_to_fine_argmax(s: np.ndarray) -> np.ndarray:
+def _block_maxima(s: np.ndarray, block: int = _BLOCK) -> np.ndarray:
+    """Maxima of blocks of ``block`` rows of a C-contiguous (H, W) image.
+
+    Returns
+    -------
+    np.ndarray
+        (ceil(H / B), W), same dtype; block ``b`` covers rows ``[b·B, min((b+1)·B, H))``.
+    """
+    h, w = s.shape
+    nb = h // block
+    if nb < 1:
+        return s.max(axis=0, keepdims=True)
+    blocks = s[: nb * block].reshape(nb, block, w).max(axis=1)
+    if nb * block < h:
+        blocks = np.vstack([blocks, s[nb * block :].max(axis=0, keepdims=True)])
+    return blocks
+
+
+def _pair_maxima(fine: np.ndarray) -> np.ndarray:
+    """Blocks of :data:`_BLOCK` rows from blocks of half that, (ceil(n/2), W)."""
+    n = fine.shape[0]
+    out = np.maximum(fine[0 : n - 1 : 2], fine[1:n:2])
+    if n % 2:
+        out = np.vstack([out, fine[-1:]])
+    return out
+
+
+def _coarse_to_fine_argmax(s: np.ndarray, blocks: np.ndarray | None = None) -> np.ndarray:
     """Argmax along axis 0 of a C-contiguous (H, W) image, fast.
 
     ``np.argmax(axis=0)`` walks the strided axis and costs ~330 µs on 640x480; the maximum
@@ -409,6 +483,8 @@ def _coarse_to_fine_argmax(s: np.ndarray) -> np.ndarray:
     ----------
     s : np.ndarray
         (H, W) uint8 or uint16.
+    blocks : np.ndarray, optional
+        ``_block_maxima(s)`` when the caller has it already.
 
     Returns
     -------
@@ -417,13 +493,11 @@ def _coarse_to_fine_argmax(s: np.ndarray) -> np.ndarray:
     """
     h, w = s.shape
     nb = h // _BLOCK
-    small = s.dtype == np.uint8 and nb <= 256
-    argmax0 = _first_argmax_small if small else (lambda a: np.asarray(a.argmax(axis=0)))
     if nb < 2:
         return np.asarray(s.argmax(axis=0))
-    blocks = s[: nb * _BLOCK].reshape(nb, _BLOCK, w).max(axis=1)
-    if nb * _BLOCK < h:
-        blocks = np.vstack([blocks, s[nb * _BLOCK :].max(axis=0, keepdims=True)])
+    blocks = _block_maxima(s) if blocks is None else blocks
+    small = s.dtype == np.uint8 and blocks.shape[0] <= 256
+    argmax0 = _first_argmax_small if small else (lambda a: np.asarray(a.argmax(axis=0)))
     start = argmax0(blocks) * _BLOCK
     if nb * _BLOCK < h:  # the last, short block: overlap the one before
         np.minimum(start, h - _BLOCK, out=start)
@@ -579,7 +653,7 @@ def _area_width(raw: np.ndarray, reach: int) -> np.ndarray:
     area = np.maximum(raw - np.float32(0.1) * top, 0.0).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         width = np.float32(1.1801) * area / top
-    return np.nan_to_num(width, nan=np.inf).astype(np.float32)
+    return np.where(np.isnan(width), np.float32(np.inf), width).astype(np.float32)
 
 
 def _thresholded_centre(raw: np.ndarray, reach: int, peak: np.ndarray) -> np.ndarray:
@@ -604,7 +678,7 @@ def _thresholded_centre(raw: np.ndarray, reach: int, peak: np.ndarray) -> np.nda
     offs = _arange(raw.shape[0]).astype(np.float32) - reach
     with np.errstate(invalid="ignore", divide="ignore"):
         off = (offs @ wts) / wts.sum(axis=0)
-    return np.nan_to_num(off, nan=0.0).astype(np.float64)
+    return np.where(np.isnan(off), 0.0, off).astype(np.float64)
 
 
 def _saturated_centre(raw: np.ndarray, reach: int) -> np.ndarray:
@@ -711,49 +785,86 @@ def _label_segments(
     return labels
 
 
-def extract_stripe(
-    on: np.ndarray, off: np.ndarray, config: StripeConfig | None = None
-) -> Stripe:
-    """Find the laser line in a laser-ON / laser-OFF frame pair.
+class _OnChannel:
+    """Saturation lookups in the ON frame's selected channel, in profile coordinates.
 
     Parameters
     ----------
-    on, off : np.ndarray
-        (H, W) grey or (H, W, 3) BGR frames, uint8 or uint16, grey levels; same shape and
-        dtype. ``on`` has the laser switched on.
-    config : StripeConfig, optional
-        Settings; the defaults suit 8-bit 640x480 frames of a red line.
-
-    Returns
-    -------
-    Stripe
-        One entry per column (per row if ``config.vertical``).
-
-    Raises
-    ------
-    ValueError
-        On frames of the wrong type, dtype, shape or size.
+    on1 : np.ndarray
+        (H, W) the ON frame's channel, image layout.
+    vertical : bool
+        Profiles run along image rows (one centre per row) when True.
+    level : int
+        Saturation level, grey levels.
     """
-    config = StripeConfig() if config is None else config
-    on, off = _check_frames(on, off)
-    height, width = on.shape[:2]
-    on1 = select_channel(on, config.channel)
-    off1 = select_channel(off, config.channel)
 
-    diff = cv2.subtract(on1, off1)
-    if config.vertical:  # profiles run along axis 0 from here on
-        diff = cv2.transpose(diff)
-    n_prof, n_lines = diff.shape
-    lines = _arange(n_lines)
+    def __init__(self, on1: np.ndarray, vertical: bool, level: int) -> None:
+        self.flat = on1.ravel()
+        self.vertical = vertical
+        self.level = level
+        h, w = on1.shape
+        self.n_prof, self.n_lines = (w, h) if vertical else (h, w)
 
-    row = _coarse_to_fine_argmax(diff)  # (L,) integer peak of the raw difference
+    def saturated(self, row: np.ndarray, lines: np.ndarray) -> np.ndarray:
+        """(L,) bool: the ON frame clips at ``row`` or next to it (a flat top spans pixels).
+
+        Parameters
+        ----------
+        row : np.ndarray
+            (L,) intp, profile coordinate (image row, or column if vertical).
+        lines : np.ndarray
+            (L,) intp, line index (image column, or row if vertical).
+        """
+        r = np.minimum(np.maximum(row, 1), self.n_prof - 2)
+        if self.vertical:
+            at, step = lines * self.n_prof + r, 1
+        else:
+            at, step = r * self.n_lines + lines, self.n_lines
+        f = self.flat
+        return np.maximum(np.maximum(f[at - step], f[at]), f[at + step]) >= self.level
+
+
+@dataclass(frozen=True, eq=False)
+class _Peaks:
+    """One candidate peak per column, measured (all (L,), in the profile coordinates of the diff)."""
+
+    centers: np.ndarray  # float64, px
+    peak: np.ndarray  # float32, smoothed peak, grey levels
+    width_px: np.ndarray  # float32, FWHM, px
+    good: np.ndarray  # bool, passes the line tests
+    saturated: np.ndarray  # bool
+    is_peak: np.ndarray  # bool, a local maximum of the smoothed profile
+    raw: np.ndarray  # (2·reach_1+1, L) float32, the first-pass windows
+
+
+def _measure(
+    diff: np.ndarray,
+    row: np.ndarray,
+    lines: np.ndarray,
+    config: StripeConfig,
+    threshold: float,
+    sat: _OnChannel,
+    row0: np.ndarray | int = 0,
+) -> _Peaks:
+    """Sub-pixel centre, width and the line tests of the peak at ``row`` of every column.
+
+    Parameters
+    ----------
+    diff : np.ndarray
+        (n, L) uint8 or uint16, C-contiguous, profiles along axis 0.
+    row : np.ndarray
+        (L,) intp, the integer peak of each column in ``diff``.
+    lines : np.ndarray
+        (L,) intp, the frame's line index of each column of ``diff`` (for the ON lookup).
+    threshold : float
+        Minimum smoothed peak, grey levels.
+    sat : _OnChannel
+        The ON frame, for the saturation test.
+    row0 : int or np.ndarray
+        Profile coordinate of ``diff``'s row 0 in the frame (a band), scalar or (L,).
+    """
+    n_prof = diff.shape[0]
     reach = _window_reach(config)
-    noise = math.nan
-    if config.threshold is None:
-        noise = estimate_noise(diff, row, 3 * reach)
-        threshold = max(config.min_threshold, config.threshold_sigmas * noise)
-    else:
-        threshold = float(config.threshold)
     # Two passes: every column in a window for lines up to first_pass_width_px, then only the
     # columns whose line does not fall off inside it (near the camera, the line is wide) again
     # in the full window for max_width_px. Most lines are narrow, so the wide window costs little.
@@ -763,22 +874,13 @@ def extract_stripe(
     mat = _smoothing_matrix(config.smooth_sigma_px, r_s, 3)
     smooth3 = mat @ raw[reach_1 - 1 - r_s : reach_1 + 2 + r_s]  # (3, L) at offsets -1, 0, 1
     peak = smooth3[1]
+    is_peak = (peak >= smooth3[0]) & (peak >= smooth3[2])
     offset, curvature = _subpixel_offset(
         smooth3, config.method, raw, reach_1, config.window_px // 2
     )
     width_px = _curvature_width(curvature, config.smooth_sigma_px)
     contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * raw[reach_1]
-
-    # saturated: the ON frame clips at the peak or next to it (a flat top spans pixels)
-    if config.vertical:
-        at, step = lines * n_prof + np.minimum(np.maximum(row, 1), n_prof - 2), 1
-    else:
-        at, step = np.minimum(np.maximum(row, 1), n_prof - 2) * n_lines + lines, n_lines
-    on_flat = on1.ravel()
-    saturated = (
-        np.maximum(np.maximum(on_flat[at - step], on_flat[at]), on_flat[at + step])
-        >= config.saturation_level
-    )
+    saturated = sat.saturated(row + row0, lines)
     # the 3-point curvature is too noisy for wide lines: measure those by their area, and
     # centre them by their mass above 20 % of the peak
     good = peak >= threshold
@@ -809,19 +911,547 @@ def extract_stripe(
         offset[sat_1] = _saturated_centre(sat_raw, reach_1)
         width_px[sat_1] = _area_width(sat_raw, reach_1)
     centers = np.minimum(np.maximum(row + offset, 0.0), n_prof - 1.0)
-
     good &= contained
     good &= width_px >= config.min_width_px
     good &= width_px <= config.max_width_px
+    return _Peaks(centers, peak, width_px, good, saturated, is_peak, raw)
+
+
+def _exclusion_px(width_px: np.ndarray, config: StripeConfig) -> np.ndarray:
+    """(L,) intp half height around a peak that further candidates must lie beyond, px.
+
+    Half the peak's width plus one pixel (its own flanks are no second line), at least
+    ``competing_px − 1`` so that two lines ``competing_px`` apart are both looked at.
+    """
+    w = np.where(np.isfinite(width_px), np.minimum(width_px, 1024.0), 0.0)
+    floor = max(1, math.ceil(config.competing_px) - 1)
+    return np.maximum(np.ceil(0.5 * w).astype(np.intp) + 1, floor)
+
+
+#: rows of the blocks of the doubt test (half a coarse-argmax block)
+_DOUBT_BLOCK = _BLOCK // 2
+#: a peak elsewhere in the column counts from this fraction of the first peak
+_OTHER_FRACTION = 0.3
+
+
+def _doubtful(
+    first: _Peaks, row: np.ndarray, fine_blocks: np.ndarray, threshold: float, config: StripeConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The columns where further candidates must be looked at.
+
+    A column is doubtful when its brightest peak is bright but fails the line tests (a speck,
+    a glint, a crossing); when its first-pass window holds a second peak beyond the first's
+    flanks; or when an 8-row block clear of the first peak's flanks reaches the threshold and
+    :data:`_OTHER_FRACTION` of that peak (a second line, a glint elsewhere in the column).
+
+    Returns
+    -------
+    doubtful : np.ndarray
+        (L,) bool.
+    crowded : np.ndarray
+        (L,) bool, a second peak lies inside the first-pass window: a width or centre
+        measured over the whole window (wide and saturated lines) took both in.
+    """
+    doubt = (first.peak >= threshold) & ~first.good
+    raw = first.raw
+    reach_1 = (raw.shape[0] - 1) // 2
+    e = _exclusion_px(first.width_px, config)
+    cols = _arange(raw.shape[1])
+    bar = np.maximum(np.float32(threshold), np.float32(_OTHER_FRACTION) * raw[reach_1])
+    offs = np.abs(_arange(2 * reach_1 + 1) - reach_1)[:, None]
+    outer = np.where(offs > e, raw, np.float32(0.0)).max(axis=0)
+    # (narrow lines only: a wide line fills its window, and a real one is lumpy with speckle)
+    crowded = (outer >= np.maximum(bar, np.float32(0.5) * raw[reach_1])) & (first.width_px <= config.wide_width_px)
+    doubt |= crowded
+    nb = fine_blocks.shape[0]
+    if nb > 1:  # (a band passes no blocks: nothing outside it is looked for)
+        b_lo = np.maximum((row - e) // _DOUBT_BLOCK, 0)
+        b_hi = np.minimum((row + e) // _DOUBT_BLOCK, nb - 1)
+        clear = fine_blocks.copy()
+        for k in range(int((2 * e.max()) // _DOUBT_BLOCK) + 2):  # the blocks the flanks touch
+            clear[np.minimum(b_lo + k, b_hi), cols] = 0
+        doubt |= clear.max(axis=0) >= bar
+    return doubt, crowded
+
+
+def _more_candidates(
+    diff: np.ndarray,
+    cols: np.ndarray,
+    first_row: np.ndarray,
+    first_width: np.ndarray,
+    config: StripeConfig,
+    threshold: float,
+    sat: _OnChannel,
+    lines: np.ndarray,
+    row0: np.ndarray | int,
+) -> list[_Peaks]:
+    """Candidates 2..K of the doubtful columns: the brightest peaks clear of those before.
+
+    Parameters
+    ----------
+    diff : np.ndarray
+        (n, L) the difference, profiles along axis 0.
+    cols : np.ndarray
+        (S,) intp, the doubtful columns of ``diff``.
+    first_row, first_width : np.ndarray
+        (S,) the first candidate's integer row and width, px.
+
+    Returns
+    -------
+    list of _Peaks
+        One per further candidate, each over the S columns; a candidate that is not a local
+        maximum above the threshold is marked not good.
+    """
+    sub = np.ascontiguousarray(diff[:, cols])
+    masked = sub.copy()
+    rows = _arange(sub.shape[0])[:, None]
+    prev_row, prev_e = first_row, _exclusion_px(first_width, config)
+    out: list[_Peaks] = []
+    for _ in range(config.candidates - 1):
+        masked[np.abs(rows - prev_row[None, :]) <= prev_e[None, :]] = 0
+        r = _coarse_to_fine_argmax(masked)
+        here = masked[r, _arange(cols.size)] >= threshold
+        if not here.any():
+            break
+        r0 = row0 if np.isscalar(row0) else np.asarray(row0)[cols]
+        pk = _measure(sub, r, lines[cols], config, threshold, sat, r0)
+        good = pk.good & pk.is_peak & here
+        out.append(_Peaks(pk.centers, pk.peak, pk.width_px, good, pk.saturated, pk.is_peak, pk.raw))
+        prev_row, prev_e = r, _exclusion_px(pk.width_px, config)
+    return out
+
+
+def _reference(
+    centers: np.ndarray, reliable: np.ndarray, at: np.ndarray, config: StripeConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the line is expected in columns ``at`` from its reliable neighbours.
+
+    Parameters
+    ----------
+    centers : np.ndarray
+        (L,) float64 centres, px (used where ``reliable``).
+    reliable : np.ndarray
+        (L,) bool, columns whose line is beyond doubt.
+    at : np.ndarray
+        (M,) intp, the columns to predict.
+
+    Returns
+    -------
+    ref : np.ndarray
+        (M,) float64 expected centre, px; NaN where no reliable neighbour lies within
+        ``reference_reach_px``.
+    tol : np.ndarray
+        (M,) float64, how far from ``ref`` the line may lie, px (``max_jump_px`` per column
+        to the nearest neighbour).
+    """
+    ref = np.full(at.size, np.nan)
+    tol = np.full(at.size, np.nan)
     labels = _label_segments(
-        centers, good, config.max_jump_px, config.max_gap_px, config.min_segment_px
+        centers, reliable, config.max_jump_px, config.max_gap_px, config.min_segment_px
     )
+    idx = np.flatnonzero(labels >= 0)
+    if idx.size == 0:
+        return ref, tol
+    c = centers[idx]
+    left = np.searchsorted(idx, at, side="right") - 1
+    right = np.searchsorted(idx, at, side="left")
+    has_l = left >= 0
+    has_r = right < idx.size
+    li, ri = np.maximum(left, 0), np.minimum(right, idx.size - 1)
+    dl = np.where(has_l, at - idx[li], np.iinfo(np.intp).max)
+    dr = np.where(has_r, idx[ri] - at, np.iinfo(np.intp).max)
+    reach = config.reference_reach_px
+    ok_l, ok_r = dl <= reach, dr <= reach
+    both = ok_l & ok_r
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(both, dl / np.maximum(dl + dr, 1), 0.0)
+    ref = np.where(both, c[li] + w * (c[ri] - c[li]), np.where(ok_l, c[li], np.where(ok_r, c[ri], np.nan)))
+    d = np.minimum(np.where(ok_l, dl, reach + 1), np.where(ok_r, dr, reach + 1))
+    tol = np.where(ok_l | ok_r, config.max_jump_px * np.maximum(d, 1), np.nan)
+    return ref, tol
+
+
+def _choose(
+    cands: list[_Peaks],
+    cols: np.ndarray,
+    n_lines: int,
+    config: StripeConfig,
+    prior: np.ndarray | None,
+    prior_tol_px: float,
+    strict: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which candidate is the line in each column.
+
+    Parameters
+    ----------
+    cands : list of _Peaks
+        ``cands[0]`` over all L columns, the others over the doubtful columns ``cols``.
+    prior : np.ndarray or None
+        (L,) float64 expected centre (NaN: unknown), px, e.g. from the previous frame.
+    strict : bool
+        No candidate farther than ``prior_tol_px`` from a known prior is the line (a band:
+        a line that jumped is searched for in the whole frame).
+
+    Returns
+    -------
+    choice : np.ndarray
+        (L,) intp candidate index, -1 for none.
+    competing : np.ndarray
+        (L,) bool, two candidates competed and neither was chosen.
+    doubtful : np.ndarray
+        (L,) bool.
+    """
+    first = cands[0]
+    doubtful = np.zeros(n_lines, dtype=bool)
+    doubtful[cols] = True
+    good0 = first.good
+    if strict and prior is not None:
+        with np.errstate(invalid="ignore"):
+            good0 = good0 & ~(np.abs(first.centers - prior) > prior_tol_px)
+    choice = np.where(good0, 0, -1).astype(np.intp)
+    competing = np.zeros(n_lines, dtype=bool)
+    if len(cands) == 1 or cols.size == 0:
+        return choice, competing, doubtful
+    k = len(cands)
+    c = np.full((k, cols.size), np.nan)
+    c[0] = np.where(good0[cols], first.centers[cols], np.nan)
+    for i, pk in enumerate(cands[1:], start=1):
+        c[i] = np.where(pk.good, pk.centers, np.nan)
+    if strict and prior is not None:
+        with np.errstate(invalid="ignore"):
+            c[np.abs(c - prior[cols][None, :]) > prior_tol_px] = np.nan
+    ok = np.isfinite(c)
+    n_ok = ok.sum(axis=0)
+    sub_choice = np.where(n_ok == 1, ok.argmax(axis=0), -1)
+    if prior is not None:
+        # a doubtful column's only line far from where the line was: ours hidden beside
+        # another, or ours moved — the evidence does not decide
+        single = np.flatnonzero(n_ok == 1)
+        c1 = c[sub_choice[single], single]
+        with np.errstate(invalid="ignore"):
+            off_track = np.abs(c1 - prior[cols[single]]) > prior_tol_px
+        sub_choice[single[off_track]] = -1
+        competing[cols[single[off_track]]] = True
+    multi = np.flatnonzero(n_ok >= 2)
+    if multi.size:
+        at = cols[multi]
+        ref = np.full(multi.size, np.nan)
+        tol = np.full(multi.size, np.nan)
+        if prior is not None:
+            ref = prior[at].astype(np.float64)
+            tol = np.where(np.isfinite(ref), prior_tol_px, np.nan)
+        need = ~np.isfinite(ref)
+        if need.any():
+            reliable = first.good & ~doubtful
+            r2, t2 = _reference(first.centers, reliable, at[need], config)
+            ref[need], tol[need] = r2, t2
+        cm = c[:, multi]
+        dist = np.where(np.isfinite(cm), np.abs(cm - ref[None, :]), np.inf)
+        order = np.argsort(dist, axis=0)
+        near, second = order[0], order[1]
+        j = _arange(multi.size)
+        d_near, d_second = dist[near, j], dist[second, j]
+        gap = np.abs(cm[near, j] - cm[second, j])
+        decided = (
+            np.isfinite(ref)
+            & (d_near <= tol)
+            & (d_second - d_near > config.competing_px)
+            & (gap > config.competing_px)
+        )
+        sub_choice[multi] = np.where(decided, near, -1)
+        competing[at[~decided]] = True
+    choice[cols] = sub_choice
+    return choice, competing, doubtful
+
+
+def _merge_candidates(
+    cands: list[_Peaks], cols: np.ndarray, more: list[_Peaks], extra: np.ndarray
+) -> tuple[np.ndarray, list[_Peaks]]:
+    """The candidates of two disjoint sets of columns as one list over ``cols ∪ extra``.
+
+    Parameters
+    ----------
+    cands : list of _Peaks
+        ``cands[0]`` over all columns, ``cands[1:]`` over ``cols`` (S,).
+    more : list of _Peaks
+        Further candidates over ``extra`` (E,), disjoint from ``cols``.
+
+    Returns
+    -------
+    cols : np.ndarray
+        (S + E,) intp, sorted.
+    cands : list of _Peaks
+        ``cands[0]`` unchanged, then ``max(len(cands) - 1, len(more))`` candidates over the
+        new ``cols``; a candidate one set lacks is not good there.
+    """
+    both = np.concatenate([cols, extra])
+    order = np.argsort(both, kind="stable")
+    n = max(len(cands) - 1, len(more))
+
+    def pad(group: list[_Peaks], k: int, size: int) -> _Peaks:
+        if k < len(group):
+            return group[k]
+        z = np.zeros(size, dtype=bool)
+        f = np.full(size, np.nan)
+        return _Peaks(f, f.astype(np.float32), f.astype(np.float32), z, z, z, np.zeros((1, size), np.float32))
+
+    merged: list[_Peaks] = [cands[0]]
+    for k in range(n):
+        a, b = pad(cands[1:], k, cols.size), pad(more, k, extra.size)
+        merged.append(_Peaks(
+            np.concatenate([a.centers, b.centers])[order],
+            np.concatenate([a.peak, b.peak])[order],
+            np.concatenate([a.width_px, b.width_px])[order],
+            np.concatenate([a.good, b.good])[order],
+            np.concatenate([a.saturated, b.saturated])[order],
+            np.concatenate([a.is_peak, b.is_peak])[order],
+            np.zeros((1, both.size), np.float32),
+        ))
+    return both[order], merged
+
+
+def _chosen(
+    cands: list[_Peaks], cols: np.ndarray, choice: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Centres (NaN where none), peaks, widths and saturation of the chosen candidates, (L,) each."""
+    first = cands[0]
+    centers = np.where(choice == 0, first.centers, np.nan)
+    peak, width_px, saturated = first.peak.copy(), first.width_px.copy(), first.saturated.copy()
+    for i, pk in enumerate(cands[1:], start=1):
+        pick = choice[cols] == i
+        if pick.any():
+            at = cols[pick]
+            centers[at] = pk.centers[pick]
+            peak[at], width_px[at], saturated[at] = pk.peak[pick], pk.width_px[pick], pk.saturated[pick]
+    return centers, peak, width_px, saturated
+
+
+def _find_line(
+    diff: np.ndarray,
+    config: StripeConfig,
+    sat: _OnChannel,
+    lines: np.ndarray,
+    threshold_fn: Callable[[np.ndarray], tuple[float, float]],
+    prior: np.ndarray | None = None,
+    prior_tol_px: float = math.inf,
+    row0: np.ndarray | int = 0,
+    band: bool = False,
+    chain: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, float, float]:
+    """The line in a difference image with profiles along axis 0: candidates, choice, chaining.
+
+    Parameters
+    ----------
+    band : bool
+        ``diff`` is a band of rows around the expected line (:class:`StripeTracker`):
+        nothing outside it is looked for.
+    chain : bool
+        Chain the chosen centres into segments (False: ``diff`` holds scattered columns;
+        every chosen centre gets label 0 and the caller chains).
+
+    Returns
+    -------
+    centers, peak, width_px, labels, saturated, competing, reexamined, threshold, noise
+        As in :class:`Stripe`, centres in ``diff``'s row coordinates.
+    """
+    if band and diff.dtype == np.uint8 and diff.shape[0] <= 256:
+        fine = diff[:0]
+        row = _first_argmax_small(diff)
+    else:
+        fine = _block_maxima(diff, _DOUBT_BLOCK)
+        row = _coarse_to_fine_argmax(diff, _pair_maxima(fine))  # (L,) integer peak of the raw difference
+    threshold, noise = threshold_fn(row)
+    first = _measure(diff, row, lines, config, threshold, sat, row0)
+    cols = np.zeros(0, dtype=np.intp)
+    crowded = np.zeros(diff.shape[1], dtype=bool)
+    cands: list[_Peaks] = [first]
+    if config.candidates > 1:
+        doubt, crowded = _doubtful(first, row, fine, threshold, config)
+        cols = np.flatnonzero(doubt)
+        if cols.size:
+            cands += _more_candidates(
+                diff, cols, row[cols], first.width_px[cols], config, threshold, sat, lines, row0
+            )
+    choice, competing, _ = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
+    centers, peak, width_px, saturated = _chosen(cands, cols, choice)
+    if not chain:
+        labels = np.where(choice >= 0, 0, -1).astype(np.int32)
+        return centers, peak, width_px, labels, saturated, competing | crowded, int(cols.size), threshold, noise
+    labels = _label_segments(
+        centers, choice >= 0, config.max_jump_px, config.max_gap_px, config.min_segment_px
+    )
+    if config.candidates > 1:
+        # second round: a first peak that passed the tests but is no part of a line (a
+        # glint brighter than the line), or lies off the prior, hides the line beneath it
+        again = (choice == 0) & (labels < 0)
+        if prior is not None:
+            with np.errstate(invalid="ignore"):
+                again |= (choice == 0) & (np.abs(first.centers - prior) > prior_tol_px)
+        again[cols] = False
+        if again.any():
+            extra = np.flatnonzero(again)
+            more = _more_candidates(
+                diff, extra, row[extra], first.width_px[extra], config, threshold, sat, lines, row0
+            )
+            cols, cands = _merge_candidates(cands, cols, more, extra)
+            choice, competing, _ = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
+            centers, peak, width_px, saturated = _chosen(cands, cols, choice)
+            labels = _label_segments(
+                centers, choice >= 0, config.max_jump_px, config.max_gap_px, config.min_segment_px
+            )
+    if config.candidates > 1:
+        labels, competing = _settle_competition(centers, width_px, labels, competing | crowded, config)
     found = labels >= 0
     centers = np.where(found, centers, np.nan)
     width_px = np.where(found, width_px, np.float32(np.nan))
+    return centers, peak, width_px, labels, saturated, competing, int(cols.size), threshold, noise
+
+
+def _settle_competition(
+    centers: np.ndarray, width_px: np.ndarray, labels: np.ndarray, competing: np.ndarray,
+    config: StripeConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Columns where two lines are too close to part give no point; labels and flags after.
+
+    Two peaks within one window (``competing`` in), or one peak much wider than the line
+    around it (two merged lines), bias each other's centres: neither is known; nor are the
+    few columns between such columns, where the two lines cross.
+
+    Returns
+    -------
+    labels : np.ndarray
+        (L,) int32, chained again without the competing columns.
+    competing : np.ndarray
+        (L,) bool.
+    """
+    merged = (competing & (labels >= 0)) | _merged(width_px, labels)
+    if not (merged.any() or competing.any()):
+        return labels, competing
+    merged |= _between(competing | merged, _WIDTH_REACH) & (labels >= 0)
+    labels = _label_segments(
+        centers, (labels >= 0) & ~merged, config.max_jump_px, config.max_gap_px, config.min_segment_px
+    )
+    return labels, competing | merged
+
+
+#: a column whose line is this much wider than along its segment holds two merged lines
+_MERGED_WIDTH_RATIO = 1.3
+#: half length of the run of columns a width is compared with
+_WIDTH_REACH = 12
+
+
+def _distance_to(mask: np.ndarray) -> np.ndarray:
+    """(L,) intp distance in columns to the nearest ``mask`` column (L + 1 if there is none)."""
+    idx = np.flatnonzero(mask)
+    n = mask.size
+    if idx.size == 0:
+        return np.full(n, n + 1, dtype=np.intp)
+    at = _arange(n)
+    left = np.searchsorted(idx, at, side="right") - 1
+    right = np.searchsorted(idx, at, side="left")
+    dl = np.where(left >= 0, at - idx[np.maximum(left, 0)], n + 1)
+    dr = np.where(right < idx.size, idx[np.minimum(right, idx.size - 1)] - at, n + 1)
+    return np.minimum(dl, dr)
+
+
+def _between(mask: np.ndarray, reach: int) -> np.ndarray:
+    """(L,) bool, columns with a ``mask`` column within ``reach`` on each side (or on it).
+
+    Where another line crosses ours, the columns either side of the crossing compete; the
+    few between them, where the two lines are too close to part, do too.
+    """
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return np.zeros(mask.shape, dtype=bool)
+    at = _arange(mask.size)
+    left = np.searchsorted(idx, at, side="right") - 1
+    right = np.searchsorted(idx, at, side="left")
+    dl = np.where(left >= 0, at - idx[np.maximum(left, 0)], reach + 1)
+    dr = np.where(right < idx.size, idx[np.minimum(right, idx.size - 1)] - at, reach + 1)
+    return (dl <= reach) & (dr <= reach)
+
+
+def _merged(width_px: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(L,) bool, columns whose line is much wider than the line around it.
+
+    Two lines closer than their widths (another robot's line crossing ours) make one peak
+    that is wider than either: the centre of such a peak lies between the two lines. The
+    width is compared with the mean width of the found columns within ±``_WIDTH_REACH``
+    (the line's width changes slowly along it, with distance).
+    """
+    ok = (labels >= 0) & np.isfinite(width_px)
+    wz = np.where(ok, width_px, 0.0).astype(np.float64)
+    cs = np.concatenate([[0.0], np.cumsum(wz)])
+    cn = np.concatenate([[0], np.cumsum(ok)])
+    at = _arange(labels.size)
+    lo = np.maximum(at - _WIDTH_REACH, 0)
+    hi = np.minimum(at + _WIDTH_REACH + 1, labels.size)
+    total, count = cs[hi] - cs[lo] - wz, cn[hi] - cn[lo] - ok
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = total / count
+    return ok & (count >= 3) & (wz > _MERGED_WIDTH_RATIO * mean)
+
+
+def extract_stripe(
+    on: np.ndarray,
+    off: np.ndarray,
+    config: StripeConfig | None = None,
+    prior: np.ndarray | None = None,
+    prior_tol_px: float = 6.0,
+) -> Stripe:
+    """Find the laser line in a laser-ON / laser-OFF frame pair.
+
+    Parameters
+    ----------
+    on, off : np.ndarray
+        (H, W) grey or (H, W, 3) BGR frames, uint8 or uint16, grey levels; same shape and
+        dtype. ``on`` has the laser switched on.
+    config : StripeConfig, optional
+        Settings; the defaults suit 8-bit 640x480 frames of a red line.
+    prior : np.ndarray, optional
+        (W,) float64 where the line is expected in each column (row per column; column per
+        row if vertical), px, NaN where unknown — e.g. the previous frame of a sweep. Used
+        only to choose among competing peaks of a column.
+    prior_tol_px : float
+        How far from ``prior`` the line may lie, px.
+
+    Returns
+    -------
+    Stripe
+        One entry per column (per row if ``config.vertical``).
+
+    Raises
+    ------
+    ValueError
+        On frames of the wrong type, dtype, shape or size, or a prior of the wrong shape.
+    """
+    config = StripeConfig() if config is None else config
+    on, off = _check_frames(on, off)
+    height, width = on.shape[:2]
+    on1 = select_channel(on, config.channel)
+    off1 = select_channel(off, config.channel)
+
+    diff = cv2.subtract(on1, off1)
+    if config.vertical:  # profiles run along axis 0 from here on
+        diff = cv2.transpose(diff)
+    n_lines = diff.shape[1]
+    prior = _check_prior(prior, n_lines)
+    reach = _window_reach(config)
+
+    def threshold_of(row: np.ndarray) -> tuple[float, float]:
+        if config.threshold is not None:
+            return float(config.threshold), math.nan
+        noise = estimate_noise(diff, row, 3 * reach)
+        return max(config.min_threshold, config.threshold_sigmas * noise), noise
+
+    sat = _OnChannel(on1, config.vertical, config.saturation_level)
+    centers, peak, width_px, labels, saturated, competing, reexamined, threshold, noise = _find_line(
+        diff, config, sat, _arange(n_lines), threshold_of, prior, prior_tol_px
+    )
     if log.isEnabledFor(logging.DEBUG):
         log.debug(
-            "stripe: %d/%d profiles, threshold %.1f", int(found.sum()), n_lines, threshold
+            "stripe: %d/%d profiles, threshold %.1f, %d reexamined, %d competing",
+            int((labels >= 0).sum()), n_lines, threshold, reexamined, int(competing.sum()),
         )
     return Stripe(
         centers=centers,
@@ -833,4 +1463,315 @@ def extract_stripe(
         image_size=(width, height),
         threshold=float(threshold),
         noise_sigma=noise,
+        competing=competing,
+        reexamined=reexamined,
     )
+
+
+def _check_prior(prior: object, n_lines: int) -> np.ndarray | None:
+    if prior is None:
+        return None
+    a = np.asarray(prior, dtype=np.float64)
+    if a.shape != (n_lines,):
+        raise ValueError(f"expected prior of shape ({n_lines},), got {a.shape}")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class _Fast:
+    """The fast path's answer per column of a band (all (L,), band row coordinates)."""
+
+    centers: np.ndarray  # float64 px, NaN where not answered
+    peak: np.ndarray  # float32 grey levels
+    width_px: np.ndarray  # float32 px
+    saturated: np.ndarray  # bool
+    good: np.ndarray  # bool, answered
+    bright: np.ndarray  # bool, something above the threshold near the prior
+
+
+@functools.lru_cache(maxsize=16)
+def _column_kernel(sigma_px: float) -> np.ndarray:
+    """(2r+1, 1) float32 unit-sum Gaussian kernel, r = 3 sigma (one sample if sigma is 0)."""
+    if sigma_px <= 0:
+        return _frozen(np.ones((1, 1), dtype=np.float32))
+    r = math.ceil(3.0 * sigma_px)
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma_px) ** 2)
+    return _frozen((k / k.sum()).astype(np.float32)[:, None])
+
+
+_ONE = _frozen(np.ones((1, 1), dtype=np.float32))
+
+
+def _fast_peaks(
+    diff: np.ndarray, on_b: np.ndarray, prior: np.ndarray, prior_width: np.ndarray,
+    config: StripeConfig, threshold: float, band_px: float,
+) -> _Fast:
+    """The line in a band where it is expected, in a few whole-band operations.
+
+    The band is smoothed along its columns (one separable filter), the smoothed maximum is
+    taken in the rows where the prior allows the centre, and a 3-point log-parabola gives
+    the sub-pixel centre and the width. A column is answered only when its line is narrow
+    (FWHM up to ``wide_width_px``) and not much wider than in the previous pair (two merged
+    lines are wider), unsaturated, falls off within the window, and lies within
+    ``competing_px`` of the prior; everything else (a speck, a glint, a second line, a
+    saturated or wide line, a jump) is left to the full candidate machinery.
+
+    Parameters
+    ----------
+    diff, on_b : np.ndarray
+        (n, L) uint8/uint16 band of the difference and of the ON channel, rows along axis 0;
+        the prior lies within ``band_px`` of the middle row and the band reaches at least
+        ``band_px + wide_width_px / 2 + 3`` rows beyond it on each side.
+    prior, prior_width : np.ndarray
+        (L,) float64 expected centre in band rows and the previous width (NaN: unknown), px.
+    threshold : float
+        Minimum smoothed peak, grey levels.
+    band_px : float
+        Half height of the rows where the centre may lie, px.
+    """
+    n, L = diff.shape
+    cols = _arange(L)
+    sm = cv2.sepFilter2D(diff, cv2.CV_32F, _ONE, _column_kernel(config.smooth_sigma_px),
+                         borderType=cv2.BORDER_REPLICATE)
+    mid = (n - 1) // 2
+    lo = max(1, mid - math.ceil(band_px))
+    hi = min(n - 1, mid + math.ceil(band_px) + 1)
+    at = (cv2.reduceArgMax(sm[lo:hi], 0).ravel() + lo) * L + cols
+    s3 = np.take(sm.ravel(), at + _offsets3(L))
+    peak = s3[1]
+    y = np.log(np.maximum(s3, np.float32(1e-2)))
+    curv = y[0] - 2.0 * y[1] + y[2]
+    peaked = curv < np.float32(-1e-6)
+    c = np.minimum(curv, np.float32(-1e-6))
+    off = np.minimum(np.maximum(np.float32(0.5) * (y[0] - y[2]) / c, -1.5), 1.5)
+    width_px = np.float32(_FWHM_PER_SIGMA) * np.sqrt(
+        np.maximum(np.float32(-1.0) / c - np.float32(config.smooth_sigma_px**2), 0.0)
+    )
+    e = (math.ceil(config.wide_width_px / 2.0) + 2) * L
+    raw = diff.ravel()
+    contained = np.maximum(np.take(raw, at - e), np.take(raw, at + e)) < np.float32(0.5) * np.take(raw, at)
+    saturated = np.take(on_b.ravel(), at) >= config.saturation_level
+    centers = at // L + off
+    bright = peak >= threshold
+    good = bright & peaked & contained & ~saturated
+    good &= (width_px >= config.min_width_px) & (width_px <= config.wide_width_px)
+    good &= np.abs(centers - prior) <= config.competing_px
+    good &= ~(width_px > _MERGED_WIDTH_RATIO * prior_width)
+    return _Fast(np.where(good, centers, np.nan), peak, width_px, saturated, good, bright)
+
+
+@functools.lru_cache(maxsize=16)
+def _offsets3(n_lines: int) -> np.ndarray:
+    """(3, 1) intp flat offsets of the rows above, at and below a pixel of an (n, L) array."""
+    return _frozen(np.array([[-n_lines], [0], [n_lines]], dtype=np.intp))
+
+
+@functools.lru_cache(maxsize=16)
+def _band_index(n_band: int, n_lines: int) -> np.ndarray:
+    """(n, L) intp flat index of an (n, L) band whose top row is row 0."""
+    return _frozen(_arange(n_band, n_lines)[:, None] + _arange(n_lines))
+
+
+class StripeTracker:
+    """Follows the laser line through the frame pairs of a sweep.
+
+    From one joint step to the next the line moves predictably, so each pair after the first
+    two is searched only in a band of rows around where the line is expected (its previous
+    centre plus its last per-column motion); the band's candidates are chosen with that
+    prediction as the prior. When the band holds less of the line than the last pair did
+    (``min_found_fraction``), or there is no prediction yet, the whole frame is searched,
+    with the prediction still the prior. Pure maths: it holds arrays between calls, no I/O.
+
+    Parameters
+    ----------
+    config : StripeConfig, optional
+        Extraction settings (the band also honours ``vertical``).
+    band_px : float
+        Half height of the band around the prediction where the line's centre may lie, px.
+    min_found_fraction : float
+        The band's result is kept when it found at least this fraction of the most columns
+        any pair of the sweep found; otherwise the pair is searched in full.
+    full_every : int
+        Search every this many pairs in full even when the band would do (0: never), so
+        parts of the line that appear where the band does not reach are found.
+
+    Attributes
+    ----------
+    pairs, tracked, fallbacks, refreshes : int
+        Pairs extracted, pairs answered from the band, pairs the band could not answer
+        (searched in full although a prediction existed), pairs searched in full by
+        ``full_every``.
+    """
+
+    def __init__(
+        self,
+        config: StripeConfig | None = None,
+        band_px: float = 8.0,
+        min_found_fraction: float = 0.9,
+        full_every: int = 12,
+    ) -> None:
+        self.config = StripeConfig() if config is None else config
+        _check_number("band_px", band_px, low=1.0, high=256.0)
+        _check_number("min_found_fraction", min_found_fraction, low=0.0, high=1.0)
+        self.band_px = float(band_px)
+        self.noise_every = 8
+        _check_int("full_every", full_every, low=0)
+        self.full_every = int(full_every)
+        self.min_found_fraction = float(min_found_fraction)
+        self.pairs = 0
+        self.tracked = 0
+        self.fallbacks = 0
+        self.refreshes = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the line (a new sweep, another scanner, a moved robot)."""
+        self._last: np.ndarray | None = None
+        self._before: np.ndarray | None = None
+        self._wide = False
+        self._since_full = 0
+        self._most_found = 0
+        self._last_competing = 0
+        self._last_widths = np.zeros(0, dtype=np.float32)
+        self._noise = math.nan
+        self._noise_age = 0
+
+    def prediction(self) -> np.ndarray | None:
+        """(L,) float64 where the line is expected in the next pair, px; None without a track.
+
+        The last centres moved on by their last per-column step (clipped to ``band_px``;
+        0 where a column has no step); columns without a centre take the interpolation of
+        their neighbours'.
+        """
+        last = self._last
+        if last is None:
+            return None
+        ok = np.isfinite(last)
+        if np.count_nonzero(ok) < self.config.min_segment_px:
+            return None
+        pred = last
+        if self._before is not None:
+            step = np.nan_to_num(last - self._before, nan=0.0)
+            pred = last + np.minimum(np.maximum(step, -self.band_px), self.band_px)
+        if ok.all():
+            return pred
+        idx = np.flatnonzero(ok)
+        pred = np.interp(_arange(last.size), idx, pred[idx])
+        # only short gaps are bridged: across a long one the line may be anywhere (another
+        # robot's line, where ours competed, must not be taken for ours)
+        reach = self.config.max_gap_px + 1
+        near = _between(ok, reach) | (_distance_to(ok) <= reach)
+        return np.where(near, pred, np.nan)
+
+    def extract(self, on: np.ndarray, off: np.ndarray) -> Stripe:
+        """The line of one pair of the sweep (see :func:`extract_stripe` for the frames)."""
+        config = self.config
+        self.pairs += 1
+        pred = self.prediction()
+        stripe = None
+        self._since_full += 1
+        if pred is not None and self.full_every and self._since_full >= self.full_every:
+            self.refreshes += 1  # the whole frame now and then: parts of the line the band cannot see
+        elif pred is not None and self._last_competing >= config.min_segment_px:
+            self.fallbacks += 1  # another line competed: the track has holes only a full search fills
+        elif pred is not None:
+            stripe = self._band(on, off, pred)
+            if stripe is not None and stripe.n_found >= self.min_found_fraction * self._most_found:
+                self.tracked += 1
+            else:
+                self.fallbacks += 1
+                stripe = None
+        if stripe is None:
+            stripe = extract_stripe(on, off, config, prior=pred, prior_tol_px=self.band_px)
+            self._noise, self._noise_age, self._since_full = stripe.noise_sigma, 0, 0
+            # wide lines (near the camera) need wider bands
+            n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
+            self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
+        self._before, self._last = self._last, stripe.centers
+        self._last_widths = stripe.width_px
+        self._most_found = max(self._most_found, stripe.n_found)
+        self._last_competing = stripe.n_competing
+        return stripe
+
+    def _band(self, on_in: np.ndarray, off_in: np.ndarray, pred: np.ndarray) -> Stripe | None:
+        """The line searched in the band around ``pred``; None when the band cannot be cut."""
+        config = self.config
+        on, off = _check_frames(on_in, off_in)
+        height, width = on.shape[:2]
+        on1 = select_channel(on, config.channel)
+        off1 = select_channel(off, config.channel)
+        if config.vertical:
+            on1, off1 = cv2.transpose(on1), cv2.transpose(off1)
+        n_prof, n_lines = on1.shape
+        if pred.shape != (n_lines,):
+            return None
+        reach = _window_reach(config)
+        reach_1 = min(reach, _window_reach(config, config.first_pass_width_px))
+        half = math.ceil(self.band_px) + (reach if self._wide else reach_1)
+        n_band = 2 * half + 1
+        if n_band > n_prof // 2:
+            return None
+        lines = _arange(n_lines)
+        known = np.isfinite(pred)
+        top = np.clip(np.rint(np.where(known, pred, 0.0)).astype(np.intp) - half, 0, n_prof - n_band)
+        flat = _band_index(n_band, n_lines) + top * n_lines
+        on_b = np.take(on1.ravel(), flat)
+        diff = cv2.subtract(on_b, np.take(off1.ravel(), flat))
+        prior = pred - top
+
+        def threshold_of(row: np.ndarray) -> tuple[float, float]:
+            if config.threshold is not None:
+                return float(config.threshold), math.nan
+            if self._noise_age < self.noise_every and math.isfinite(self._noise):
+                self._noise_age += 1
+                noise = self._noise
+            else:  # every few pairs (and after every full search): the sparse rows again
+                sample = cv2.subtract(on1[::_NOISE_STEP], off1[::_NOISE_STEP])
+                noise = estimate_noise(sample, row + top, 3 * reach, sampled=True)
+                self._noise, self._noise_age = noise, 0
+            return max(config.min_threshold, config.threshold_sigmas * noise), noise
+
+        threshold, noise = threshold_of(np.rint(np.nan_to_num(prior)).astype(np.intp))
+        fast = _fast_peaks(diff, on_b, prior, self._last_widths, config, threshold, self.band_px)
+        centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
+        competing = np.zeros(n_lines, dtype=bool)
+        # the columns the fast path could not answer: the whole candidate machinery, on them only
+        rest = np.flatnonzero(~fast.good & fast.bright & known)
+        if rest.size:
+            sat = _OnChannel(on1, False, config.saturation_level)
+            sub = np.ascontiguousarray(diff[:, rest])
+            c2, p2, w2, l2, s2, k2, _, _, _ = _find_line(
+                sub, config, sat, lines[rest], lambda _r: (threshold, noise), prior[rest],
+                self.band_px, top[rest], band=True, chain=False,
+            )
+            centers, peak, width_px, saturated = centers.copy(), peak.copy(), width_px.copy(), saturated.copy()
+            centers[rest] = np.where(l2 >= 0, c2, np.nan)
+            peak[rest], width_px[rest], saturated[rest], competing[rest] = p2, w2, s2, k2
+        valid = np.isfinite(centers)
+        if rest.size:  # the fast answers follow the track already; the others are chained
+            labels = _label_segments(
+                centers, valid, config.max_jump_px, config.max_gap_px, config.min_segment_px
+            )
+            if config.candidates > 1:
+                labels, competing = _settle_competition(centers, width_px, labels, competing, config)
+            found = labels >= 0
+            centers = np.where(found, centers, np.nan)
+        else:
+            found = valid
+            labels = np.where(valid, 0, -1).astype(np.int32)
+        width_px = np.where(found, width_px, np.float32(np.nan))
+        reexamined = int(rest.size)
+        return Stripe(
+            centers=centers + top,
+            peak=peak,
+            width_px=width_px,
+            labels=labels,
+            saturated=saturated,
+            axis="rows" if config.vertical else "columns",
+            image_size=(width, height),
+            threshold=float(threshold),
+            noise_sigma=noise,
+            competing=competing,
+            reexamined=reexamined,
+        )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -74,20 +76,29 @@ def test_default_config_finds_most_of_the_line_too():
     _assert_smooth_segments(s, StripeConfig().max_jump_px)
 
 
-def test_chessboard_pair_two_lines_each_segment_on_one_of_them():
+def test_chessboard_pair_two_lines_compete_and_a_prior_decides():
     on, off = _load("pattern_laser")
+    # two laser lines cross the board, near columns ~275 and ~590, in the same rows: without
+    # anything to tell them apart, the rows where both are seen compete and give no point
     s = extract_stripe(on, off, CICLOP)
-    # two laser lines cross the board, near columns ~275 and ~590; per row the stronger wins
-    assert s.n_segments >= 2
+    assert s.n_competing > 100
+    assert not np.isfinite(s.centers[s.competing]).any()
     _assert_smooth_segments(s, CICLOP.max_jump_px)
-    lines_seen = set()
-    for seg in s.segments():
+    for seg in s.segments():  # what is given lies on one of the two lines, never between
         c = s.centers[seg]
         mid = np.nanmedian(c)
         assert abs(mid - 275) < 15 or abs(mid - 590) < 30, mid
         assert np.nanmax(c) - np.nanmin(c) < 12  # a straight line over the flat board
-        lines_seen.add(round(mid, -2))
-    assert len(lines_seen) == 2
+    # the brightest peak per row (one candidate) jumps between the lines
+    one = extract_stripe(on, off, replace(CICLOP, candidates=1))
+    mids = {round(float(np.nanmedian(one.centers[g])), -2) for g in one.segments()}
+    assert mids == {300.0, 600.0}
+    # where the line at 275 was expected, only that line is given
+    prior = np.full(on.shape[0], 275.0)
+    p = extract_stripe(on, off, CICLOP, prior=prior, prior_tol_px=15.0)
+    found = p.centers[np.isfinite(p.centers)]
+    assert found.size > 50
+    assert np.all(np.abs(found - 275) < 15)
 
 
 def test_paper_pipeline_runs_on_the_real_pair():
