@@ -16,6 +16,11 @@ Physics (numbers and why in ``docs/sim.md``):
   sample is splatted into the image as an anisotropic Gaussian (across the line: the beam's
   width projected through the surface's slant; along it: the sample spacing), blurred by the
   lens PSF and pixel area.
+- **Other lasers**: any other robot's laser (all are 650 nm), a :class:`LaserSource` from its pose,
+  joint and power, lights the scene and is seen by this camera through the same code path
+  (:meth:`Renderer.lasers_dn`); its fan is cast without its own robot's cube, the camera's check
+  without this robot's. The frame's :class:`Truth` stays the own line's; ``Truth.others`` says
+  where the others' lines fell.
 - **Sensor**: :func:`triscan.sim_scenes.sensor.expose` (shot + read noise, 8 bit, saturation).
 - **Motion**: with ``speed_m_s`` the OFF frame is taken one frame period later, the robot
   having driven along its x axis (its heading).
@@ -26,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -34,7 +40,7 @@ import numpy as np
 
 from triscan.agent.kinematics import RobotBody, base2map, cam2base, invert_transform
 from triscan.agent.optics import CameraModel, ScannerGeometry
-from triscan.sim_scenes.scene import Scene
+from triscan.sim_scenes.scene import RobotSpec, Scene
 from triscan.sim_scenes.sensor import SensorConfig, expose
 from triscan.sim_scenes.world import World
 
@@ -94,6 +100,92 @@ class LaserConfig:
         return w0 * np.sqrt(1.0 + ((np.asarray(r_m) - self.focus_m) / self.rayleigh_m) ** 2)
 
 
+def laser_config(scene: Scene, robot: RobotSpec, scanner: str) -> LaserConfig:
+    """The laser of ``robot``'s ``scanner``: the scene's ``[laser]`` table, with the robot's
+    ``laser_power_mw`` override on its default scanner."""
+    laser = LaserConfig(**scene.laser)
+    if robot.laser_power_mw is not None and scanner == robot.scanner:
+        laser = replace(laser, power_mw=robot.laser_power_mw)
+    return laser
+
+
+@dataclass(frozen=True, eq=False)
+class LaserSource:
+    """A line laser at one instant, in the map frame: where its fan starts, how it opens, its beam.
+
+    Any robot's laser (:meth:`Renderer.laser_source`, :func:`laser_source`); a renderer lights the
+    scene with it and shows what its own camera sees (:meth:`Renderer.lasers_dn`).
+
+    Attributes
+    ----------
+    origin_map : ndarray, shape (3,)
+        The laser exit, map frame, metres.
+    direction_map : ndarray, shape (3,)
+        Unit direction of the fan's central ray, map frame.
+    spread_map : ndarray, shape (3,)
+        Unit vector in the fan's plane, perpendicular to ``direction_map``: the fan opens along it
+        (±``fan_deg``/2); map frame.
+    laser : LaserConfig
+        Power, fan, beam and ``n_rays`` of this laser. Its ``dn_per_radiance`` is not used: how
+        bright a lit surface looks is the *viewing* camera's responsivity.
+    robot_id : str or None
+        The robot carrying the laser: its cube is left out of the fan's rays (the laser exit sits
+        on its face, which the bending joint moves into the static cube). None: nothing left out.
+    name : str
+        A label, ``"<robot>/<scanner>"`` for a robot's laser (the :class:`Truth` of its line says it).
+    power_mw : float or None
+        Optical power now, mW (on/off timing, modulation); None: ``laser.power_mw``.
+    """
+
+    origin_map: np.ndarray
+    direction_map: np.ndarray
+    spread_map: np.ndarray
+    laser: LaserConfig = LaserConfig()
+    robot_id: str | None = None
+    name: str = ""
+    power_mw: float | None = None
+
+    def __post_init__(self) -> None:
+        for fname in ("origin_map", "direction_map", "spread_map"):
+            v = np.asarray(getattr(self, fname), dtype=np.float64)
+            if v.shape != (3,) or not np.isfinite(v).all():
+                raise ValueError(f"{fname}: expected a finite array of shape (3,), got {v!r}")
+            object.__setattr__(self, fname, v)
+        d, e = self.direction_map, self.spread_map
+        if abs(float(np.linalg.norm(d)) - 1.0) > 1e-6 or abs(float(np.linalg.norm(e)) - 1.0) > 1e-6:
+            raise ValueError("direction_map, spread_map: expected unit vectors")
+        if abs(float(d @ e)) > 1e-6:
+            raise ValueError(f"spread_map: expected perpendicular to direction_map, got d·e = {float(d @ e):.3g}")
+        if self.power_mw is not None and not (math.isfinite(self.power_mw) and 0 <= self.power_mw <= 5):
+            raise ValueError(f"power_mw: expected 0 .. 5 mW, got {self.power_mw!r}")
+
+    @property
+    def normal_map(self) -> np.ndarray:
+        """(3,) unit normal of the laser plane, map frame (``direction × spread``)."""
+        return np.cross(self.direction_map, self.spread_map)
+
+    @property
+    def power_w(self) -> float:
+        """Optical power now, W."""
+        return (self.laser.power_mw if self.power_mw is None else self.power_mw) * 1e-3
+
+    def with_power(self, power_mw: float | None) -> LaserSource:
+        """The same laser at another power (0: off)."""
+        return replace(self, power_mw=power_mw)
+
+
+def laser_source(geometry: ScannerGeometry, cam2map: np.ndarray, laser: LaserConfig, *,
+                 robot_id: str | None = None, name: str = "", power_mw: float | None = None) -> LaserSource:
+    """The laser of a scanner whose camera optical frame is at ``cam2map`` (4, 4).
+
+    The fan's central ray is ``geometry.laser_direction_cam`` and it opens along the camera's x
+    axis (the laser plane contains it), from ``geometry.laser_origin_cam``.
+    """
+    R, t = cam2map[:3, :3], cam2map[:3, 3]
+    return LaserSource(R @ geometry.laser_origin_cam + t, R @ geometry.laser_direction_cam, R[:, 0].copy(),
+                       laser, robot_id, name, power_mw)
+
+
 @dataclass(frozen=True, eq=False)
 class Truth:
     """Ground truth of one laser-ON frame (one entry per image column).
@@ -118,6 +210,11 @@ class Truth:
     joint_rad : float
     samples_map : ndarray, shape (M, 3)
         Every lit point the camera sees (fan samples), map frame, metres.
+    laser : str
+        The laser whose line this is (:attr:`LaserSource.name`, ``"<robot>/<scanner>"``).
+    others : tuple of Truth
+        In the truth of a frame: where the other lasers' lines fell in it (one per
+        :class:`LaserSource` given, same layout, their ``laser`` names them); empty otherwise.
     """
 
     rows_px: np.ndarray
@@ -132,6 +229,8 @@ class Truth:
     base2map: np.ndarray
     joint_rad: float
     samples_map: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    laser: str = ""
+    others: tuple[Truth, ...] = ()
 
     @property
     def valid(self) -> np.ndarray:
@@ -154,7 +253,8 @@ class Truth:
             "cam2base": np.round(self.cam2base, 6).tolist(),
             "base2map": np.round(self.base2map, 6).tolist(),
             "joint_deg": round(math.degrees(self.joint_rad), 4),
-        }
+        } | ({"others": [{"laser": o.laser, "rows_px": col(o.rows_px, 1.0, 4)} for o in self.others]}
+             if self.others else {})
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,17 +262,21 @@ class FramePair:
     """A laser-ON and a laser-OFF frame and the truth of the ON frame.
 
     ``on`` and ``off`` are uint8 (H, W) grey (the red channel the agent uses) or (H, W, 3) BGR.
+    ``truth.others`` says where other lasers' lines fell in the ON frame, ``others_off`` in the
+    OFF frame.
     """
 
     on: np.ndarray
     off: np.ndarray
     truth: Truth
+    others_off: tuple[Truth, ...] = ()
 
 
-def _empty_truth(W: int, labels: tuple[str, ...], c2b: np.ndarray, b2m: np.ndarray, q: float) -> Truth:
+def _empty_truth(W: int, labels: tuple[str, ...], c2b: np.ndarray, b2m: np.ndarray, q: float,
+                 laser: str = "") -> Truth:
     nan3 = np.full((W, 3), np.nan)
     return Truth(np.full(W, np.nan), nan3, nan3.copy(), nan3.copy(), np.full(W, -1), np.full(W, -1),
-                 np.zeros(W), labels, c2b, b2m, q)
+                 np.zeros(W), labels, c2b, b2m, q, laser=laser)
 
 
 class Renderer:
@@ -212,13 +316,10 @@ class Renderer:
         self.geometry: ScannerGeometry = geometry if camera is None else replace(geometry, camera=camera)
         self.body = body
         self.sensor = sensor if sensor is not None else SensorConfig(**scene.sensor)
-        if laser is None:
-            laser = LaserConfig(**scene.laser)
-            if self.robot.laser_power_mw is not None and self.scanner == self.robot.scanner:
-                laser = replace(laser, power_mw=self.robot.laser_power_mw)
-        self.laser = laser
+        self.laser = laser if laser is not None else laser_config(scene, self.robot, self.scanner)
         self.world = world if world is not None else World(scene, body)
         self._caster = self.world.caster(exclude_robot=self.robot.id)
+        self._own_label = self.world.label_id(f"robot:{self.robot.id}")
         self.rng = np.random.default_rng(seed)
         cam = self.geometry.camera
         self.width_px, self.height_px = cam.width_px, cam.height_px
@@ -232,13 +333,7 @@ class Renderer:
         self._pixel_rays_cam = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
         self._ambient_cache: OrderedDict[tuple[float, ...], np.ndarray] = OrderedDict()
         self._cache_size = cache_size
-        n = int(self.laser.n_rays)
-        half = math.radians(self.laser.fan_deg) / 2.0
-        self._fan_phi = np.linspace(-half, half, n)
-        d = self.geometry.laser_direction_cam
-        self._fan_dirs_cam = (np.cos(self._fan_phi)[:, None] * d[None, :]
-                              + np.sin(self._fan_phi)[:, None] * np.array([1.0, 0.0, 0.0])[None, :])
-        self._plane_normal_cam = self.geometry.laser_plane_cam().normal
+        self._fans: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     # --- poses -----------------------------------------------------------------------------
 
@@ -279,25 +374,96 @@ class Renderer:
             self._ambient_cache.popitem(last=False)
         return img
 
-    # --- laser -----------------------------------------------------------------------------
+    # --- lasers ----------------------------------------------------------------------------
+
+    def _fan(self, laser: LaserConfig) -> tuple[np.ndarray, np.ndarray]:
+        """Fan angles (N,) rad and their (cos, sin) (N, 2) of a laser's ``n_rays`` (cached)."""
+        key = (float(laser.n_rays), float(laser.fan_deg))
+        fan = self._fans.get(key)
+        if fan is None:
+            half = math.radians(laser.fan_deg) / 2.0
+            phi = np.linspace(-half, half, int(laser.n_rays))
+            fan = self._fans[key] = (phi, np.column_stack([np.cos(phi), np.sin(phi)]))
+        return fan
+
+    def laser_source(self, joint_rad: float = 0.0, pose: tuple[float, float, float] | None = None,
+                     power_mw: float | None = None) -> LaserSource:
+        """This renderer's own laser at a joint angle (rad) and pose (None: the scene's), as a
+        :class:`LaserSource` another robot's renderer can be lit by."""
+        return self._own_source(self.cam2map(joint_rad, pose), power_mw)
+
+    def _own_source(self, cam2map: np.ndarray, power_mw: float | None) -> LaserSource:
+        return laser_source(self.geometry, cam2map, self.laser, robot_id=self.robot.id,
+                            name=f"{self.robot.id}/{self.scanner}", power_mw=power_mw)
 
     def laser_dn(
         self, cam2map: np.ndarray, power_mw: float | None = None, c2b: np.ndarray | None = None,
         b2m: np.ndarray | None = None, joint_rad: float = 0.0,
     ) -> tuple[np.ndarray, Truth]:
-        """Expected laser image (H, W) float32 in grey levels above ambient, and its truth."""
+        """Expected image (H, W) float32 of the own laser in grey levels above ambient, and its truth."""
+        c2b = np.eye(4) if c2b is None else c2b
+        b2m = cam2map if b2m is None else b2m
+        return self._light(self._own_source(cam2map, power_mw), cam2map, c2b, b2m, joint_rad)
+
+    def lasers_dn(
+        self, cam2map: np.ndarray, sources: Sequence[LaserSource], c2b: np.ndarray | None = None,
+        b2m: np.ndarray | None = None, joint_rad: float = 0.0,
+    ) -> tuple[np.ndarray, tuple[Truth, ...]]:
+        """Expected image (H, W) float32 of other lasers lighting the scene as this camera sees them.
+
+        Parameters
+        ----------
+        cam2map : ndarray, shape (4, 4)
+            This camera's optical frame in map.
+        sources : sequence of LaserSource
+            The lasers, each at its power now (0: off, nothing is cast).
+        c2b, b2m : ndarray, shape (4, 4), optional
+            This camera's pose split into camera→base_link and base_link→map (for the truths).
+        joint_rad : float
+            This camera's joint angle (recorded in the truths).
+
+        Returns
+        -------
+        image : ndarray, shape (H, W), float32
+            Their light summed, grey levels above ambient at exposure 1.
+        truths : tuple of Truth
+            Per source, where its line fell in this image (``laser`` = its name).
+        """
         W, H = self.width_px, self.height_px
         c2b = np.eye(4) if c2b is None else c2b
         b2m = cam2map if b2m is None else b2m
-        power_w = (self.laser.power_mw if power_mw is None else power_mw) * 1e-3
+        img = np.zeros((H, W), dtype=np.float32)
+        truths: list[Truth] = []
+        for src in sources:
+            part, tr = self._light(src, cam2map, c2b, b2m, joint_rad)
+            img += part
+            truths.append(tr)
+        return img, tuple(truths)
+
+    def _light(self, source: LaserSource, cam2map: np.ndarray, c2b: np.ndarray, b2m: np.ndarray,
+               joint_rad: float) -> tuple[np.ndarray, Truth]:
+        """One laser lights the scene and this camera sees it: the image (H, W) float32 in grey
+        levels above ambient, and the truth of its line in this camera.
+
+        The fan is cast without the laser's robot's cube; the camera's check (the lit point is the
+        first thing on its ray) and the projection are this camera's, without this robot's cube. The
+        surface radiance becomes grey levels by this camera's ``dn_per_radiance``.
+        """
+        W, H = self.width_px, self.height_px
+        power_w = source.power_w
         img = np.zeros(H * W, dtype=np.float32)
-        truth = _empty_truth(W, tuple(self.world.labels), c2b, b2m, joint_rad)
+        truth = _empty_truth(W, tuple(self.world.labels), c2b, b2m, joint_rad, source.name)
         if power_w <= 0:
             return img.reshape(H, W), truth
         R, t = cam2map[:3, :3], cam2map[:3, 3]
-        origin = R @ self.geometry.laser_origin_cam + t
-        dirs = self._fan_dirs_cam @ R.T
-        hits = self._caster.cast(origin, dirs)
+        origin = source.origin_map
+        fan_phi, cos_sin = self._fan(source.laser)
+        dirs = cos_sin[:, :1] * source.direction_map + cos_sin[:, 1:] * source.spread_map
+        own = source.robot_id == self.robot.id
+        fan_caster = self._caster if own else self.world.caster(exclude_robot=source.robot_id)
+        hits = fan_caster.cast(origin, dirs)
+        if not own:  # this camera never sees its own robot's cube (its casts leave it out)
+            hits.triangle[hits.object_id == self._own_label] = -1
         P = origin + np.where(hits.hit, hits.t_m, 1.0)[:, None] * dirs
         # camera visibility: the lit point must be the first thing on the camera's ray
         v = P - t
@@ -315,15 +481,16 @@ class Renderer:
         ok &= np.isfinite(uv[:, 0]) & (uv[:, 0] > -3) & (uv[:, 0] < W + 2) & (uv[:, 1] > -20) & (uv[:, 1] < H + 19)
         # physics of the lit spot
         r = hits.t_m
-        w = self.laser.beam_radius_m(np.where(ok, r, self.laser.focus_m))
+        beam = source.laser
+        w = beam.beam_radius_m(np.where(ok, r, beam.focus_m))
         cos_i = np.clip(-np.einsum("ij,ij->i", hits.normal, dirs), 0.0, 1.0)
-        fan = math.radians(self.laser.fan_deg)
+        fan = math.radians(beam.fan_deg)
         with np.errstate(divide="ignore", invalid="ignore"):
             E = power_w / (fan * r) * math.sqrt(2.0 / math.pi) / w * cos_i
         amp = np.where(ok, self.laser.dn_per_radiance * hits.reflectivity * E / math.pi, 0.0)
         ok &= amp > 1e-3
         # across the line: the beam's sigma (w/2) on the slanted surface, projected
-        nL = R @ self._plane_normal_cam
+        nL = source.normal_map
         ndot = hits.normal @ nL
         tang = nL[None, :] - ndot[:, None] * hits.normal
         tnorm = np.maximum(np.linalg.norm(tang, axis=1), 0.05)
@@ -339,7 +506,7 @@ class Renderer:
         # segments: neighbouring fan samples on the same surface
         Pk, nk = P[idx], hits.normal[idx]
         step = np.linalg.norm(np.diff(Pk, axis=0), axis=1)
-        dphi = float(self._fan_phi[1] - self._fan_phi[0]) if len(self._fan_phi) > 1 else 1.0
+        dphi = float(fan_phi[1] - fan_phi[0]) if len(fan_phi) > 1 else 1.0
         same = (
             (np.diff(idx) == 1)
             & (hits.object_id[idx][1:] == hits.object_id[idx][:-1])
@@ -493,9 +660,13 @@ class Renderer:
 
     def expected_dn(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
-        power_mw: float | None = None,
+        power_mw: float | None = None, others: Sequence[LaserSource] = (),
     ) -> tuple[np.ndarray, np.ndarray, Truth]:
-        """Noise-free ambient and laser images (H, W) float32 in grey levels, and the truth."""
+        """Noise-free ambient and laser images (H, W) float32 in grey levels, and the truth.
+
+        ``others``: other lasers lighting the scene now (:class:`LaserSource`); their light is in
+        the laser image and ``truth.others`` says where their lines fell; the truth is the own line's.
+        """
         c2b = self.cam2base(joint_rad)
         b2m = self.base2map(pose)
         c2m = b2m @ c2b
@@ -504,7 +675,12 @@ class Renderer:
             las, truth = self.laser_dn(c2m, power_mw, c2b, b2m, joint_rad)
         else:
             las = np.zeros_like(amb)
-            truth = _empty_truth(self.width_px, tuple(self.world.labels), c2b, b2m, joint_rad)
+            truth = _empty_truth(self.width_px, tuple(self.world.labels), c2b, b2m, joint_rad,
+                                 f"{self.robot.id}/{self.scanner}")
+        if others:
+            other_img, other_truths = self.lasers_dn(c2m, others, c2b, b2m, joint_rad)
+            las = las + other_img
+            object.__setattr__(truth, "others", other_truths)
         return amb, las, truth
 
     def _expose(self, amb: np.ndarray, las: np.ndarray, color: str) -> np.ndarray:
@@ -515,17 +691,18 @@ class Renderer:
 
     def render_frame(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
-        power_mw: float | None = None, color: str = "grey",
+        power_mw: float | None = None, color: str = "grey", others: Sequence[LaserSource] = (),
     ) -> tuple[np.ndarray, Truth]:
-        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth."""
+        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth (``others``: other
+        lasers lighting the scene now, see :meth:`expected_dn`)."""
         _check_color(color)
-        amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
+        amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw, others=others)
         return self._expose(amb, las, color), truth
 
     def render_pair(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
         speed_m_s: float = 0.0, frame_dt_s: float = FRAME_PERIOD_S, power_mw: float | None = None,
-        color: str = "grey",
+        color: str = "grey", others: Sequence[LaserSource] = (), others_off: Sequence[LaserSource] | None = None,
     ) -> FramePair:
         """A laser-ON frame then a laser-OFF frame (``laser_on=False``: both OFF).
 
@@ -538,21 +715,38 @@ class Renderer:
         speed_m_s : float
             Robot speed along its heading; the OFF frame is ``frame_dt_s`` later.
         color : "grey" or "bgr"
+        others : sequence of LaserSource
+            Other robots' lasers lighting the scene during the ON frame (each at its power then).
+        others_off : sequence of LaserSource, optional
+            ... during the OFF frame; None: the same as ``others`` (a laser on in both frames
+            cancels in ON − OFF, as far as the noise lets it).
         """
         _check_color(color)
         if pose is None:
             pose = (self.robot.x_m, self.robot.y_m, self.robot.yaw_rad)
         amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
+        c2b, b2m = truth.cam2base, truth.base2map
+        others_img = np.zeros_like(amb)
+        if others:
+            others_img, truths_on = self.lasers_dn(b2m @ c2b, others, c2b, b2m, joint_rad)
+            las = las + others_img
+            object.__setattr__(truth, "others", truths_on)
         on = self._expose(amb, las, color)
-        if speed_m_s != 0.0:
+        b2m_off, moved = b2m, speed_m_s != 0.0
+        if moved:
             x, y, yaw = pose
             step = speed_m_s * frame_dt_s
-            pose_off = (x + step * math.cos(yaw), y + step * math.sin(yaw), yaw)
-            amb_off = self.ambient_dn(self.base2map(pose_off) @ self.cam2base(joint_rad))
+            b2m_off = self.base2map((x + step * math.cos(yaw), y + step * math.sin(yaw), yaw))
+            amb_off = self.ambient_dn(b2m_off @ c2b)
         else:
             amb_off = amb
-        off = self._expose(amb_off, np.zeros_like(amb_off), color)
-        return FramePair(on, off, truth)
+        if others_off is None and not moved:  # the same light in the OFF frame, from the same place
+            las_off, truths_off = others_img, truth.others
+        else:
+            off_sources = others if others_off is None else others_off
+            las_off, truths_off = self.lasers_dn(b2m_off @ c2b, off_sources, c2b, b2m_off, joint_rad)
+        off = self._expose(amb_off, las_off, color)
+        return FramePair(on, off, truth, truths_off)
 
     def cam2map(self, joint_rad: float = 0.0, pose: tuple[float, float, float] | None = None) -> np.ndarray:
         """Camera optical frame to map."""
