@@ -3,17 +3,19 @@
 Frames come at a simulated 30 fps clock: each :meth:`SimCamera.grab` advances ``t_ns`` by one
 frame period and renders what the camera sees at that instant, asking the world state (the
 simulated MCU) whether the laser is on and where the bending joint is. With ``realtime=True``
-grabs are paced to the wall clock as a real camera would be.
+grabs are paced to the wall clock as a real camera would be. Other robots' lasers
+(``other_lasers``, :mod:`triscan.sim_scenes.other_lasers`) light the frame as they are at its time.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 from triscan.agent.camera import Frame
+from triscan.sim_scenes.other_lasers import LaserAt, sources_at
 from triscan.sim_scenes.render import FRAME_PERIOD_S, Renderer, Truth
 
 log = logging.getLogger(__name__)
@@ -47,12 +49,16 @@ class SimCamera:
     t0_ns : int
         Time of the first frame.
     color : "grey" or "bgr"
+    other_lasers : sequence of LaserAt
+        Other robots' lasers (e.g. :class:`~triscan.sim_scenes.other_lasers.RobotLaser`), each asked
+        ``source_at(t_ns)`` at every frame; ``last_others`` holds where their lines fell.
     """
 
     def __init__(
         self, renderer: Renderer, world_state: WorldState, *,
         pose_fn: Callable[[int], tuple[float, float, float]] | None = None,
         fps: float = 1.0 / FRAME_PERIOD_S, realtime: bool = False, t0_ns: int = 0, color: str = "grey",
+        other_lasers: Sequence[LaserAt] = (),
     ) -> None:
         if not fps > 0:
             raise ValueError(f"fps: expected > 0, got {fps}")
@@ -65,6 +71,8 @@ class SimCamera:
         self.t_ns = int(t0_ns)
         self.index = 0
         self.last_truth: Truth | None = None
+        self.other_lasers: list[LaserAt] = list(other_lasers)
+        self.last_others: tuple[Truth, ...] = ()
         self._wall_next: float | None = None
         self._closed = False
 
@@ -100,8 +108,10 @@ class SimCamera:
             power = float(power_fn(scanner, t))
         joint = float(self.world_state.joint_rad(t)) if scanner == "rear" else 0.0
         pose = self.pose_fn(t) if self.pose_fn is not None else None
-        image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color)
+        image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color,
+                                                  others=sources_at(self.other_lasers, t))
         self.last_truth = truth if on else None
+        self.last_others = truth.others
         self.index += 1
         self.t_ns += self.period_ns
         return Frame(image, t, self.index)

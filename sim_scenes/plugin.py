@@ -31,6 +31,7 @@ from triscan.agent.camera import Frame
 from triscan.agent.optics import ScannerGeometry
 from triscan.sim_scenes.camera import SimCamera
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
+from triscan.sim_scenes.other_lasers import LaserAt, RobotLaser
 from triscan.sim_scenes.render import Renderer
 from triscan.sim_scenes.scene import load_scene
 from triscan.sim_scenes.world import World
@@ -156,6 +157,7 @@ class SimRobot:
         self._seed = seed
         self._realtime = realtime
         self._cameras: dict[str, FirmwareClockCamera] = {}
+        self._other_lasers: list[LaserAt] = []
         log.info("simulated %s in %s: MCU on %s, odometry off by (%.1f mm, %.1f mm, %.2f deg)", r.id,
                  self.scene.name, self._pty.port, ex * 1e3, ey * 1e3, math.degrees(eyaw))
 
@@ -182,9 +184,23 @@ class SimRobot:
 
     def camera(self, scanner: str) -> FirmwareClockCamera:
         if scanner not in self._cameras:
-            sim = SimCamera(self.renderer(scanner), self.firmware, t0_ns=self.firmware.now_ns())
+            sim = SimCamera(self.renderer(scanner), self.firmware, t0_ns=self.firmware.now_ns(),
+                            other_lasers=self._other_lasers)
             self._cameras[scanner] = FirmwareClockCamera(sim, self.firmware, self._realtime)
         return self._cameras[scanner]
+
+    def see_lasers_of(self, *robots: SimRobot) -> None:
+        """Let this robot's cameras see the lasers of other simulated robots of the same scene in
+        this process: every scanner's laser as that robot's MCU switches it and moves its joint (the
+        MCUs share the process's monotonic clock), at its scene pose."""
+        for other in robots:
+            if other is self:
+                continue
+            for scanner in other.scanners:
+                self._other_lasers.append(
+                    RobotLaser.from_world_state(self.scene, other.robot.id, other.firmware, scanner))
+        for cam in self._cameras.values():
+            cam.camera.other_lasers = list(self._other_lasers)
 
     def close(self) -> None:
         for cam in self._cameras.values():
