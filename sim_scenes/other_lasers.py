@@ -73,9 +73,9 @@ class Blink:
                frame_period_s: float = FRAME_PERIOD_S, t0_ns: int = 0) -> Blink:
         """On for ``on_frames`` camera frames, off for ``off_frames``, switched on at ``t0_ns``
         plus ``phase_frames`` frames (a fraction shifts it within a frame)."""
-        period = frame_period_s * 1e9
-        return cls(round((on_frames + off_frames) * period), round(on_frames * period),
-                   t0_ns + round(phase_frames * period))
+        frame_ns = round(frame_period_s * 1e9)  # the simulated camera's integer frame period
+        return cls(round((on_frames + off_frames) * frame_ns), round(on_frames * frame_ns),
+                   t0_ns + round(phase_frames * frame_ns))
 
     def __call__(self, t_ns: int) -> bool:
         return (int(t_ns) - self.phase_ns) % self.period_ns < self.on_ns
