@@ -458,7 +458,7 @@ class Renderer:
         R, t = cam2map[:3, :3], cam2map[:3, 3]
         origin = source.origin_map
         fan_phi, cos_sin = self._fan(source.laser)
-        dirs = cos_sin[:, :1] * source.direction_map + cos_sin[:, 1:] * source.spread_map
+        dirs = cos_sin @ np.stack([source.direction_map, source.spread_map])
         own = source.robot_id == self.robot.id
         fan_caster = self._caster if own else self.world.caster(exclude_robot=source.robot_id)
         hits = fan_caster.cast(origin, dirs)
