@@ -33,7 +33,8 @@ ROBOT_A, ROBOT_B = "r1", "r2"
 #: the agent's pair timing in frames: the ON frame, then the OFF frame this many frames later
 #: (the agent flushes one frame after each laser switch), and a pair every so many frames
 OFF_AFTER_FRAMES, PAIR_FRAMES = 2, 4
-#: A's joint angles of the default sweep, degrees (its line on the floor 150-330 mm out)
+#: A's joint angles of the default sweep, degrees (its line on the floor 103-217 mm from its face; at the
+#: default 450 mm B's line, joint -12°, lies 260 mm from A's face)
 DEFAULT_A_JOINTS_DEG = (-24.0, -22.0, -20.0, -18.0, -16.0, -14.0, -12.0, -10.0)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from triscan.sim_scenes.camera import SimCamera
 from triscan.sim_scenes.facing import facing_pairs, facing_scene
 from triscan.sim_scenes.other_lasers import Blink, RobotLaser, scene_lasers
 from triscan.sim_scenes.render import LaserSource, Renderer
-from triscan.sim_scenes.scene import ObjectSpec, Scene
+from triscan.sim_scenes.scene import ObjectSpec, Scene, load_scene
 from triscan.sim_scenes.world import World
 
 QA = math.radians(-10.0)  # A's joint: its camera looks down at the floor between the robots
@@ -237,3 +238,19 @@ def test_facing_pairs_scenario() -> None:
     apart = np.isfinite(b_rows) & (np.abs(b_rows - a_rows) > 3)
     np.testing.assert_array_equal(false, apart | (np.isfinite(b_rows) & ~np.isfinite(a_rows)))
     assert not fp.false_line_points(i, a_rows).any()
+
+
+def test_facing_scene_as_a_file_lights_its_robots(tmp_path: Path) -> None:
+    from triscan.tools.arena_gen import scene_to_toml
+
+    scene = facing_scene(3, distance_m=0.5, yaw_offset_deg=10.0, lateral_m=0.05)
+    path = tmp_path / "facing.toml"
+    path.write_text(scene_to_toml(scene), encoding="utf-8")
+    back = load_scene(path)
+    assert back.robots == scene.robots and back.objects == scene.objects
+    (b,) = scene_lasers(back, "r1", joint_rad=QB)
+    a = Renderer(back, "r1", seed=1)
+    _amb, _las, truth = a.expected_dn(QA, laser_on=False, others=[s for s in [b.source_at(0)] if s])
+    assert np.isfinite(truth.others[0].rows_px).sum() > 200
+    with pytest.raises(ValueError, match="distance_m"):
+        facing_scene(0, distance_m=2.0)
