@@ -153,14 +153,14 @@ class RobotLaser:
         return f
 
     def source_at(self, t_ns: int) -> LaserSource | None:
-        """The laser lighting the scene at ``t_ns`` (None when it is off)."""
+        """The laser lighting the scene at ``t_ns`` (None when it is off or at no power)."""
         f = self.on_fraction(t_ns)
-        if f <= 0.0:
+        power = 0.0 if f <= 0.0 else self.laser.power_mw if self.power_mw is None else _at(self.power_mw, t_ns)
+        if power <= 0.0:
             return None
         pose = self.pose(t_ns) if callable(self.pose) else self.pose
         joint = _at(self.joint, t_ns) if self.geometry.mount == "rear" else 0.0
         cam2map = base2map(*pose) @ cam2base(self.geometry, joint, self.body)
-        power = self.laser.power_mw if self.power_mw is None else _at(self.power_mw, t_ns)
         return laser_source(self.geometry, cam2map, self.laser, robot_id=self.robot.id, name=self.name,
                             power_mw=power * f)
 

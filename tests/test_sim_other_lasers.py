@@ -254,3 +254,33 @@ def test_facing_scene_as_a_file_lights_its_robots(tmp_path: Path) -> None:
     assert np.isfinite(truth.others[0].rows_px).sum() > 200
     with pytest.raises(ValueError, match="distance_m"):
         facing_scene(0, distance_m=2.0)
+
+
+def test_sim_robots_in_one_process_see_each_others_lasers(tmp_path: Path) -> None:
+    from triscan.sim_scenes.plugin import SimRobot
+    from triscan.tools.arena_gen import scene_to_toml
+
+    path = tmp_path / "facing.toml"
+    path.write_text(scene_to_toml(facing_scene(0, distance_m=0.3, objects=0)), encoding="utf-8")
+    a = SimRobot(str(path), "r1", realtime=False, odometry_error=(0.0, 0.0, 0.0))
+    b = SimRobot(str(path), "r2", realtime=False, odometry_error=(0.0, 0.0, 0.0))
+    try:
+        # B's MCU as a stub of its views: laser on in every other frame, joint down 15°
+        period = b.firmware.frame_period_ns
+        b.firmware.laser_on = lambda scanner, t: (t // period) % 2 == 0  # type: ignore[method-assign]
+        b.firmware.joint_rad = lambda t: math.radians(-15.0)  # type: ignore[method-assign]
+        b.firmware.laser_power_mw = lambda scanner, t: 1.0  # type: ignore[method-assign]
+        cam = a.camera("rear")
+        a.see_lasers_of(a, b)
+        lit = []
+        for _ in range(4):
+            cam.grab()
+            t = cam.camera.t_ns - cam.camera.period_ns
+            seen = cam.camera.last_others
+            lit.append((b.firmware.laser_on("rear", t), bool(seen) and int(np.isfinite(seen[0].rows_px).sum())))
+        assert any(on for on, _ in lit) and any(not on for on, _ in lit)
+        for on, n in lit:
+            assert (n > 300) if on else not n, lit
+    finally:
+        a.close()
+        b.close()
