@@ -267,9 +267,9 @@ def test_sim_robots_in_one_process_see_each_others_lasers(tmp_path: Path) -> Non
     try:
         # B's MCU as a stub of its views: laser on in every other frame, joint down 15°
         period = b.firmware.frame_period_ns
-        b.firmware.laser_on = lambda scanner, t: (t // period) % 2 == 0  # type: ignore[method-assign]
-        b.firmware.joint_rad = lambda t: math.radians(-15.0)  # type: ignore[method-assign]
-        b.firmware.laser_power_mw = lambda scanner, t: 1.0  # type: ignore[method-assign]
+        b.firmware.laser_on = lambda scanner, t: (t // period) % 2 == 0
+        b.firmware.joint_rad = lambda t: math.radians(-15.0)
+        b.firmware.laser_power_mw = lambda scanner, t: 1.0
         cam = a.camera("rear")
         a.see_lasers_of(a, b)
         lit = []
