@@ -111,7 +111,7 @@ class SimCamera:
         image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color,
                                                   others=sources_at(self.other_lasers, t))
         self.last_truth = truth if on else None
-        self.last_others = truth.others
+        self.last_others = getattr(truth, "others", ())  # a stand-in renderer may give no truth
         self.index += 1
         self.t_ns += self.period_ns
         return Frame(image, t, self.index)
