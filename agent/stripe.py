@@ -1123,15 +1123,6 @@ def _choose(
     ok = np.isfinite(c)
     n_ok = ok.sum(axis=0)
     sub_choice = np.where(n_ok == 1, ok.argmax(axis=0), -1)
-    if prior is not None:
-        # a doubtful column's only line far from where the line was: ours hidden beside
-        # another, or ours moved — the evidence does not decide
-        single = np.flatnonzero(n_ok == 1)
-        c1 = c[sub_choice[single], single]
-        with np.errstate(invalid="ignore"):
-            off_track = np.abs(c1 - prior[cols[single]]) > prior_tol_px
-        sub_choice[single[off_track]] = -1
-        competing[cols[single[off_track]]] = True
     multi = np.flatnonzero(n_ok >= 2)
     if multi.size:
         at = cols[multi]
@@ -1640,9 +1631,9 @@ class StripeTracker:
     def prediction(self) -> np.ndarray | None:
         """(L,) float64 where the line is expected in the next pair, px; None without a track.
 
-        The last centres moved on by their last per-column step (clipped to ``band_px``;
-        0 where a column has no step); columns without a centre take the interpolation of
-        their neighbours'.
+        The last centres moved on by their last per-column step (the mean step where a
+        column has none); columns without a centre take the interpolation of their
+        neighbours' across gaps up to ``max_gap_px + 1`` columns, NaN elsewhere.
         """
         last = self._last
         if last is None:
@@ -1652,8 +1643,10 @@ class StripeTracker:
             return None
         pred = last
         if self._before is not None:
-            step = np.nan_to_num(last - self._before, nan=0.0)
-            pred = last + np.minimum(np.maximum(step, -self.band_px), self.band_px)
+            step = last - self._before
+            both = np.isfinite(step)
+            if both.any():  # constant velocity; a column without a step moves as the others
+                pred = last + np.where(both, step, float(np.mean(step[both])))
         if ok.all():
             return pred
         idx = np.flatnonzero(ok)
