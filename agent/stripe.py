@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, line_signal
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -114,6 +116,21 @@ class StripeConfig:
     saturation_level : int
         ON-frame value at or above which a pixel counts as saturated (255 for 8-bit; set
         e.g. 4095 or 65535 for 16-bit frames).
+    signal : str
+        The image searched for the line (:mod:`triscan.agent.stripe_signal`):
+        ``"difference"`` (ON − OFF of ``channel``), ``"contrast"`` (ON only: ``channel``
+        minus the mean of the other two, a saturated white core inside a laser-coloured
+        halo counted as line) or ``"auto"`` (default): ``"contrast"`` when OFF is ``None``
+        or all black, else ``"difference"``.
+    background : str
+        ``"opening"``: subtract the grey opening along the profile (element
+        ``2·max_width_px + 1`` px), which takes away ambient light and a broad glow pedestal
+        and keeps lines up to ``max_width_px``; ``"none"``; ``"auto"`` (default):
+        ``"opening"`` for ``"contrast"``, ``"none"`` for ``"difference"``.
+    along_sigma_px : float
+        Sigma of a Gaussian along the line (across profiles) applied to ``"contrast"``
+        signals, px; 0 = off. An ON-only frame's texture and chroma noise are its noise;
+        averaging a few neighbouring profiles lifts the line above them.
     """
 
     channel: str = "red"
@@ -132,6 +149,9 @@ class StripeConfig:
     max_jump_px: float = 2.5
     max_gap_px: int = 2
     saturation_level: int = 255
+    signal: str = "auto"
+    background: str = "auto"
+    along_sigma_px: float = 2.0
 
     def __post_init__(self) -> None:
         if self.channel not in CHANNELS:
@@ -159,6 +179,11 @@ class StripeConfig:
         _check_number("max_jump_px", self.max_jump_px, low=0.0)
         _check_int("max_gap_px", self.max_gap_px, low=0)
         _check_int("saturation_level", self.saturation_level, low=1)
+        if self.signal not in SIGNALS:
+            raise ValueError(f"expected signal in {list(SIGNALS)}, got {self.signal!r}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"expected background in {list(BACKGROUNDS)}, got {self.background!r}")
+        _check_number("along_sigma_px", self.along_sigma_px, low=0.0, high=10.0)
 
     @property
     def smooth_radius_px(self) -> int:
@@ -712,7 +737,7 @@ def _label_segments(
 
 
 def extract_stripe(
-    on: np.ndarray, off: np.ndarray, config: StripeConfig | None = None
+    on: np.ndarray, off: np.ndarray | None, config: StripeConfig | None = None
 ) -> Stripe:
     """Find the laser line in a laser-ON / laser-OFF frame pair.
 
@@ -720,7 +745,9 @@ def extract_stripe(
     ----------
     on, off : np.ndarray
         (H, W) grey or (H, W, 3) BGR frames, uint8 or uint16, grey levels; same shape and
-        dtype. ``on`` has the laser switched on.
+        dtype. ``on`` has the laser switched on. ``off`` may be ``None`` or all black (an
+        ON-only frame: ``config.signal`` and :mod:`triscan.agent.stripe_signal` say how the
+        line signal is then made).
     config : StripeConfig, optional
         Settings; the defaults suit 8-bit 640x480 frames of a red line.
 
@@ -735,12 +762,15 @@ def extract_stripe(
         On frames of the wrong type, dtype, shape or size.
     """
     config = StripeConfig() if config is None else config
-    on, off = _check_frames(on, off)
+    on, off_in = _check_frames(on, on if off is None else off)
     height, width = on.shape[:2]
-    on1 = select_channel(on, config.channel)
-    off1 = select_channel(off, config.channel)
-
-    diff = cv2.subtract(on1, off1)
+    sig = line_signal(
+        on, None if off is None else off_in, channel=config.channel, signal=config.signal,
+        background=config.background, max_width_px=config.max_width_px,
+        saturation_level=config.saturation_level, vertical=config.vertical,
+        along_sigma_px=config.along_sigma_px,
+    )
+    on1, diff = sig.on1, sig.signal
     if config.vertical:  # profiles run along axis 0 from here on
         diff = cv2.transpose(diff)
     n_prof, n_lines = diff.shape

@@ -1,0 +1,289 @@
+"""The line signal image the stripe extractor searches: from an ON/OFF pair, or from ON alone.
+
+:func:`extract_stripe <triscan.agent.stripe.extract_stripe>` finds, per profile, the peak of
+one single-channel image, the *line signal*. This module makes that image:
+
+``"difference"``
+    ``ON − OFF`` of the selected channel, saturating at 0 — the classic pair, where the OFF
+    frame takes away the scene.
+``"contrast"``
+    ON alone (no OFF frame, or an all-black one: a robot that moves sees its floor in
+    daylight without a clean OFF frame). The laser channel minus the mean of the other two
+    (``R − (G+B)/2`` for a red laser) separates the laser from white and grey things that are
+    as bright in the laser channel; where the laser channel saturates the line's core turns
+    white (the other two channels saturate too), so a saturated pixel with laser-coloured
+    pixels on both sides along the profile counts as line: ``R + (G+B)/2`` there, above
+    anything a merely red surface gives. Grey frames have no colour: their signal is the
+    frame itself.
+
+and, optionally, a **local background removal along the profile** (``"opening"``): the
+signal minus its grey opening with a flat 1-D element of ``2·max_width_px + 1`` px along
+the profile (a top-hat). It takes away ambient light and a broad glow pedestal — light the
+laser scatters inside an object, wider than the line — and keeps a line up to
+``max_width_px`` FWHM: a flat element of twice the FWHM reaches 6 % of a Gaussian's peak on
+both sides, so the opening under the line is the pedestal, not the line.
+
+``signal="auto"`` takes ``"contrast"`` when OFF is ``None`` or all black and
+``"difference"`` otherwise; ``background="auto"`` removes the background for ``"contrast"``
+(a single frame carries the whole scene) and not for ``"difference"`` (the OFF frame already
+took it away), so ordinary pairs give exactly the classic difference.
+
+Pure maths: arrays in, arrays out; whole-array OpenCV/numpy operations.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "BACKGROUNDS",
+    "SIGNALS",
+    "LineSignal",
+    "background_element_px",
+    "is_black",
+    "line_signal",
+    "remove_background",
+]
+
+#: line-signal modes (``StripeConfig.signal``)
+SIGNALS: tuple[str, ...] = ("auto", "difference", "contrast")
+#: background removals along the profile (``StripeConfig.background``)
+BACKGROUNDS: tuple[str, ...] = ("auto", "none", "opening")
+
+#: a saturated pixel counts as the line's white core when a pixel within this fraction of
+#: ``max_width_px`` on each side along the profile is laser-coloured
+_CORE_REACH = 0.5
+#: laser-coloured: the laser channel exceeds the mean of the other two by this fraction of
+#: the saturation level
+_COLOUR_LEVEL = 1.0 / 8.0
+#: saturated, for the white core: within this fraction of the saturation level (JPEG rings)
+_SATURATED = 0.99
+#: a pixel stride for the cheap first look at whether an OFF frame is black
+_BLACK_STRIDE = 61
+#: every how many lines the background level (median of the top-hat) samples
+_MEDIAN_STRIDE = 8
+
+
+@dataclass(frozen=True, eq=False)
+class LineSignal:
+    """The image the extractor searches, and how it was made.
+
+    Attributes
+    ----------
+    on1 : np.ndarray
+        (H, W) the selected channel of the ON frame, same dtype as ON, grey levels (the
+        saturation test reads it).
+    signal : np.ndarray
+        (H, W) uint8 or uint16 line signal, grey levels of the laser channel; C-contiguous,
+        image layout (not transposed for vertical lines).
+    mode : str
+        ``"difference"`` or ``"contrast"``, what ``"auto"`` resolved to.
+    background : str
+        ``"none"`` or ``"opening"``, what ``"auto"`` resolved to.
+    """
+
+    on1: np.ndarray
+    signal: np.ndarray
+    mode: str
+    background: str
+
+
+def is_black(frame: np.ndarray | None) -> bool:
+    """Whether a frame is absent or holds no light at all (every pixel 0).
+
+    Real OFF frames hold ambient light almost everywhere, so a sparse sample decides them
+    in a few µs; only a frame whose sample is all 0 is checked in full.
+
+    Parameters
+    ----------
+    frame : np.ndarray or None
+        (H, W) or (H, W, 3) uint8/uint16 frame.
+    """
+    if frame is None:
+        return True
+    flat = frame.reshape(-1)
+    if flat[::_BLACK_STRIDE].any():
+        return False
+    return not flat.any()
+
+
+def background_element_px(max_width_px: float) -> int:
+    """Length of the flat element of the background opening, px (odd).
+
+    ``2·max_width_px + 1``: the widest accepted line (FWHM ``max_width_px``) falls to 6 % of
+    its peak within half of it on each side, so the opening passes under the line.
+    """
+    return 2 * math.ceil(max_width_px) + 1
+
+
+def remove_background(signal: np.ndarray, element_px: int, vertical: bool) -> np.ndarray:
+    """Signal minus its grey opening along the profile (a 1-D white top-hat).
+
+    Parameters
+    ----------
+    signal : np.ndarray
+        (H, W) uint8 or uint16, grey levels.
+    element_px : int
+        Length of the flat structuring element along the profile, px; structures narrower
+        than it survive, broader ones (ambient, glow) are removed.
+    vertical : bool
+        ``False``: profiles run along image columns (axis 0); ``True``: along rows.
+
+    Returns
+    -------
+    np.ndarray
+        (H, W) same dtype, ``signal − opening(signal)`` (>= 0).
+    """
+    shape = (1, element_px) if vertical else (element_px, 1)
+    kernel = np.ones(shape, dtype=np.uint8)
+    hat = cv2.morphologyEx(signal, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+    level = int(np.median(hat[::_MEDIAN_STRIDE]))
+    return cv2.subtract(hat, level) if level > 0 else hat
+
+
+def _colour_contrast(
+    on: np.ndarray, index: int, max_width_px: float, saturation_level: int, vertical: bool
+) -> np.ndarray:
+    """Laser-channel excess over the stronger other channel, the white saturated core as line.
+
+    Parameters
+    ----------
+    on : np.ndarray
+        (H, W, 3) BGR uint8/uint16 ON frame, grey levels.
+    index : int
+        Channel of the laser (2 = red).
+    max_width_px : float
+        Widest accepted line, px: a saturated pixel is core if laser-coloured pixels lie within
+        ``max_width_px / 2`` of it on both sides along the profile.
+    saturation_level : int
+        Saturated value of the laser channel, grey levels.
+    vertical : bool
+        Profiles run along image rows.
+
+    Returns
+    -------
+    np.ndarray
+        (H, W) ``L − max(A, B)`` (0 where negative), grey levels; ``L + (A+B)/2`` on the white
+        core. Same dtype as ``on`` when no core exists, else uint16 (clipped at 65535).
+    """
+    planes = cv2.split(on)
+    lc = planes[index]
+    a, b = (planes[i] for i in range(3) if i != index)
+    excess = cv2.subtract(lc, cv2.max(a, b))  # saturates at 0
+    core_at = math.ceil(_SATURATED * saturation_level)
+    saturated = cv2.compare(lc, core_at, cv2.CMP_GE)
+    if not cv2.countNonZero(saturated):
+        return excess
+    coloured = cv2.compare(excess, math.ceil(_COLOUR_LEVEL * saturation_level), cv2.CMP_GE)
+    reach = max(1, math.ceil(_CORE_REACH * max_width_px))
+    # laser-coloured somewhere in [x - reach, x] and somewhere in [x, x + reach] (profile axis)
+    if vertical:
+        k, before = np.ones((1, reach + 1), np.uint8), (reach, 0)
+    else:
+        k, before = np.ones((reach + 1, 1), np.uint8), (0, reach)
+    left = cv2.dilate(coloured, k, anchor=before, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    right = cv2.dilate(coloured, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    core = cv2.bitwise_and(cv2.bitwise_and(saturated, left), right)
+    out = excess.astype(np.uint16)
+    ys, xs = np.nonzero(core)
+    if ys.size:
+        value = lc[ys, xs].astype(np.float32) + 0.5 * (
+            a[ys, xs].astype(np.float32) + b[ys, xs].astype(np.float32)
+        )
+        out[ys, xs] = np.minimum(value, 65535.0).astype(np.uint16)
+    return out
+
+
+def _smooth_along_line(signal: np.ndarray, sigma_px: float, vertical: bool) -> np.ndarray:
+    """1-D Gaussian across the profiles (along the line), 3-sigma kernel, same dtype."""
+    size = 2 * math.ceil(3.0 * sigma_px) + 1
+    if vertical:  # profiles along rows: the line runs down the image
+        return cv2.GaussianBlur(signal, (1, size), sigmaX=0.1, sigmaY=sigma_px)
+    return cv2.GaussianBlur(signal, (size, 1), sigmaX=sigma_px, sigmaY=0.1)
+
+
+def line_signal(
+    on: np.ndarray,
+    off: np.ndarray | None,
+    *,
+    channel: str = "red",
+    signal: str = "auto",
+    background: str = "auto",
+    max_width_px: float = 48.0,
+    saturation_level: int = 255,
+    vertical: bool = False,
+    along_sigma_px: float = 2.0,
+) -> LineSignal:
+    """The image in which the extractor looks for the line, from ON and (maybe) OFF.
+
+    Parameters
+    ----------
+    on : np.ndarray
+        (H, W) grey or (H, W, 3) BGR ON frame, uint8 or uint16, grey levels (checked by the
+        caller).
+    off : np.ndarray or None
+        OFF frame of the same shape and dtype, or ``None`` (ON-only).
+    channel : str
+        Laser channel, a key of :data:`triscan.agent.stripe.CHANNELS`; ``"grey"`` (luma)
+        has no colour contrast: ``"contrast"`` then uses luma with the background removal.
+    signal : str
+        One of :data:`SIGNALS`.
+    background : str
+        One of :data:`BACKGROUNDS`.
+    max_width_px : float
+        Widest accepted line (FWHM), px: sets the background element and the core's reach.
+    saturation_level : int
+        ON value at which a pixel is saturated, grey levels.
+    vertical : bool
+        The line is vertical: profiles run along image rows.
+    along_sigma_px : float
+        Sigma of the Gaussian along the line (across profiles) applied to a ``"contrast"``
+        signal, px; 0 = off. A single frame's texture and chroma noise are its noise, and
+        a few neighbouring profiles averaged raise the line above them.
+
+    Returns
+    -------
+    LineSignal
+        The ON channel, the signal and the modes ``"auto"`` resolved to.
+
+    Raises
+    ------
+    ValueError
+        On an unknown mode, or ``signal="difference"`` without an OFF frame.
+    """
+    from triscan.agent.stripe import CHANNELS, select_channel  # stripe imports this module
+
+    if signal not in SIGNALS:
+        raise ValueError(f"expected signal in {list(SIGNALS)}, got {signal!r}")
+    if background not in BACKGROUNDS:
+        raise ValueError(f"expected background in {list(BACKGROUNDS)}, got {background!r}")
+    mode = signal
+    if mode == "auto":
+        mode = "contrast" if is_black(off) else "difference"
+    bg = background
+    if bg == "auto":
+        bg = "opening" if mode == "contrast" else "none"
+    on1 = select_channel(on, channel)
+    index = CHANNELS[channel] if on.ndim == 3 else None
+    if mode == "difference":
+        if off is None:
+            raise ValueError("expected an OFF frame for signal 'difference', got None")
+        out = cv2.subtract(on1, select_channel(off, channel))
+    elif index is None:
+        out = on1
+    else:
+        out = _colour_contrast(on, index, max_width_px, saturation_level, vertical)
+    if mode == "contrast" and along_sigma_px > 0:
+        out = _smooth_along_line(out, along_sigma_px, vertical)
+    if bg == "opening":
+        out = remove_background(out, background_element_px(max_width_px), vertical)
+    if log.isEnabledFor(logging.DEBUG):
+        log.debug("line signal: %s, background %s, %s", mode, bg, out.dtype)
+    return LineSignal(on1=on1, signal=np.ascontiguousarray(out), mode=mode, background=bg)
