@@ -5,36 +5,44 @@ one single-channel image, the *line signal*. This module makes that image:
 
 ``"difference"``
     ``ON − OFF`` of the selected channel, saturating at 0 — the classic pair, where the OFF
-    frame takes away the scene.
+    frame takes the scene away.
 ``"contrast"``
     ON alone (no OFF frame, or an all-black one: a robot that moves sees its floor in
-    daylight without a clean OFF frame). The laser channel minus the mean of the other two
-    (``R − (G+B)/2`` for a red laser) separates the laser from white and grey things that are
-    as bright in the laser channel; where the laser channel saturates the line's core turns
-    white (the other two channels saturate too), so a saturated pixel with laser-coloured
-    pixels on both sides along the profile counts as line: ``R + (G+B)/2`` there, above
-    anything a merely red surface gives. Grey frames have no colour: their signal is the
-    frame itself.
+    daylight without a clean OFF frame). The laser channel minus the stronger of the other
+    two (``R − max(G, B)`` for a red laser) is 0 on white and grey things however bright
+    they are in the laser channel, and small on warm surfaces. Where the laser channel
+    saturates, the line's core turns white (the other channels clip too) and its contrast
+    drops to 0, so a saturated pixel with laser-coloured pixels on both sides along the
+    profile counts as line: ``R + (G+B)/2`` there, above anything a merely red surface
+    gives. The signal is then smoothed along the line (a Gaussian across the profiles,
+    ``along_sigma_px``): a single frame's texture and JPEG chroma noise are its noise, and
+    averaging a few neighbouring profiles lifts the line above them. Grey frames have no
+    colour: their signal is the frame itself.
 
 and, optionally, a **local background removal along the profile** (``"opening"``): the
 signal minus its grey opening with a flat 1-D element of ``2·max_width_px + 1`` px along
-the profile (a top-hat). It takes away ambient light and a broad glow pedestal — light the
-laser scatters inside an object, wider than the line — and keeps a line up to
-``max_width_px`` FWHM: a flat element of twice the FWHM reaches 6 % of a Gaussian's peak on
-both sides, so the opening under the line is the pedestal, not the line.
+the profile (a top-hat), then minus the median of what is left. It takes away ambient light,
+texture broader than a line and a broad glow pedestal — light the laser scatters inside an
+object — and keeps a line up to ``max_width_px`` FWHM: a flat element of twice the FWHM
+reaches 6 % of a Gaussian's peak on both sides, so the opening under the line is the
+pedestal, not the line. The opening runs on blocks of ``element/8`` samples (the minima of
+each block, opened, interpolated back): a pedestal has no detail finer than that, and it
+costs a third of the exact opening.
 
 ``signal="auto"`` takes ``"contrast"`` when OFF is ``None`` or all black and
 ``"difference"`` otherwise; ``background="auto"`` removes the background for ``"contrast"``
 (a single frame carries the whole scene) and not for ``"difference"`` (the OFF frame already
 took it away), so ordinary pairs give exactly the classic difference.
+``docs/stripe.md`` ("Real data") has the measurements behind these choices.
 
-Pure maths: arrays in, arrays out; whole-array OpenCV/numpy operations.
+Pure maths: arrays in, arrays out; whole-array OpenCV/numpy operations, no loop over pixels.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -123,8 +131,51 @@ def background_element_px(max_width_px: float) -> int:
     return 2 * math.ceil(max_width_px) + 1
 
 
+def _median_level(image: np.ndarray) -> int:
+    """Median of every :data:`_MEDIAN_STRIDE`-th line of a uint8/uint16 image (histogram)."""
+    counts = np.bincount(image[::_MEDIAN_STRIDE].reshape(-1))
+    return int(np.searchsorted(np.cumsum(counts), 0.5 * counts.sum()))
+
+
+def _opening_exact(signal: np.ndarray, element_px: int, vertical: bool) -> np.ndarray:
+    """Grey opening along the profile with a flat element of ``element_px`` samples."""
+    shape = (1, element_px) if vertical else (element_px, 1)
+    kernel = np.ones(shape, dtype=np.uint8)
+    return cv2.morphologyEx(signal, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
+
+
+def _opening_blocks(signal: np.ndarray, element_px: int, vertical: bool) -> np.ndarray:
+    """Grey opening along the profile on blocks of ``element_px // 8`` samples.
+
+    The minima of blocks of ``B`` samples along the profile, opened with ``ceil(element_px /
+    B)`` blocks and interpolated back linearly: the same broad background at an eighth of
+    the cost of the exact opening (a broad pedestal has no detail finer than a block).
+    """
+    block = max(1, element_px // 8)
+    if block == 1:
+        return _opening_exact(signal, element_px, vertical)
+    x = signal.T if vertical else signal  # profiles along axis 0 (a view)
+    n_prof, n_lines = x.shape
+    nb = -(-n_prof // block)
+    if nb * block != n_prof:  # pad the last block with its last sample
+        x = np.concatenate([x, np.repeat(x[-1:], nb * block - n_prof, axis=0)])
+    mins = x.reshape(nb, block, n_lines).min(axis=1)
+    k = np.ones((-(-element_px // block), 1), dtype=np.uint8)
+    small = cv2.morphologyEx(mins, cv2.MORPH_OPEN, k, borderType=cv2.BORDER_REPLICATE)
+    # block k's value belongs to its centre, sample k·B + (B−1)/2
+    up = cv2.resize(small, (n_lines, nb * block), interpolation=cv2.INTER_LINEAR)[:n_prof]
+    return np.ascontiguousarray(up.T) if vertical else up
+
+
 def remove_background(signal: np.ndarray, element_px: int, vertical: bool) -> np.ndarray:
-    """Signal minus its grey opening along the profile (a 1-D white top-hat).
+    """Signal minus its grey opening along the profile, minus the median that leaves.
+
+    The opening (erosion then dilation with a flat 1-D element) passes under every structure
+    narrower than the element and follows everything broader — ambient light, texture
+    wider than a line, a glow pedestal — so ``signal − opening`` keeps the line on a floor
+    of noise. Since the opening runs along the lower envelope of the noise, that floor
+    sits a few sigma above 0; its median (a sparse sample) is subtracted too, so the noise
+    is centred on 0 as in an ON−OFF difference and the automatic threshold reads it the same.
 
     Parameters
     ----------
@@ -139,26 +190,28 @@ def remove_background(signal: np.ndarray, element_px: int, vertical: bool) -> np
     Returns
     -------
     np.ndarray
-        (H, W) same dtype, ``signal − opening(signal)`` (>= 0).
+        (H, W) same dtype, ``max(signal − opening(signal) − median, 0)``.
     """
-    shape = (1, element_px) if vertical else (element_px, 1)
-    kernel = np.ones(shape, dtype=np.uint8)
-    hat = cv2.morphologyEx(signal, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
-    level = int(np.median(hat[::_MEDIAN_STRIDE]))
-    return cv2.subtract(hat, level) if level > 0 else hat
+    hat = cv2.subtract(signal, _opening_blocks(signal, element_px, vertical))
+    level = _median_level(hat)
+    return hat - np.minimum(hat, level) if level > 0 else hat
 
 
 def _colour_contrast(
-    on: np.ndarray, index: int, max_width_px: float, saturation_level: int, vertical: bool
+    planes: Sequence[np.ndarray],
+    index: int,
+    max_width_px: float,
+    saturation_level: int,
+    vertical: bool,
 ) -> np.ndarray:
     """Laser-channel excess over the stronger other channel, the white saturated core as line.
 
     Parameters
     ----------
-    on : np.ndarray
-        (H, W, 3) BGR uint8/uint16 ON frame, grey levels.
+    planes : tuple of np.ndarray
+        The three (H, W) uint8/uint16 planes of the BGR ON frame, grey levels.
     index : int
-        Channel of the laser (2 = red).
+        Plane of the laser (2 = red).
     max_width_px : float
         Widest accepted line, px: a saturated pixel is core if laser-coloured pixels lie within
         ``max_width_px / 2`` of it on both sides along the profile.
@@ -171,17 +224,15 @@ def _colour_contrast(
     -------
     np.ndarray
         (H, W) ``L − max(A, B)`` (0 where negative), grey levels; ``L + (A+B)/2`` on the white
-        core. Same dtype as ``on`` when no core exists, else uint16 (clipped at 65535).
+        core. The planes' dtype when there is no core, else uint16 (clipped at 65535).
     """
-    planes = cv2.split(on)
     lc = planes[index]
     a, b = (planes[i] for i in range(3) if i != index)
     excess = cv2.subtract(lc, cv2.max(a, b))  # saturates at 0
-    core_at = math.ceil(_SATURATED * saturation_level)
-    saturated = cv2.compare(lc, core_at, cv2.CMP_GE)
-    if not cv2.countNonZero(saturated):
+    saturated = (lc >= math.ceil(_SATURATED * saturation_level)).view(np.uint8)
+    if not saturated.any():
         return excess
-    coloured = cv2.compare(excess, math.ceil(_COLOUR_LEVEL * saturation_level), cv2.CMP_GE)
+    coloured = (excess >= math.ceil(_COLOUR_LEVEL * saturation_level)).view(np.uint8)
     reach = max(1, math.ceil(_CORE_REACH * max_width_px))
     # laser-coloured somewhere in [x - reach, x] and somewhere in [x, x + reach] (profile axis)
     if vertical:
@@ -190,14 +241,15 @@ def _colour_contrast(
         k, before = np.ones((reach + 1, 1), np.uint8), (0, reach)
     left = cv2.dilate(coloured, k, anchor=before, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     right = cv2.dilate(coloured, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    core = cv2.bitwise_and(cv2.bitwise_and(saturated, left), right)
+    core = cv2.findNonZero(cv2.bitwise_and(cv2.bitwise_and(saturated, left), right))
+    if core is None:
+        return excess
+    xs, ys = core.reshape(-1, 2).T  # (N, 1, 2) or (N, 2) by OpenCV version
+    value = lc[ys, xs].astype(np.float32) + 0.5 * (
+        a[ys, xs].astype(np.float32) + b[ys, xs].astype(np.float32)
+    )
     out = excess.astype(np.uint16)
-    ys, xs = np.nonzero(core)
-    if ys.size:
-        value = lc[ys, xs].astype(np.float32) + 0.5 * (
-            a[ys, xs].astype(np.float32) + b[ys, xs].astype(np.float32)
-        )
-        out[ys, xs] = np.minimum(value, 65535.0).astype(np.uint16)
+    out[ys, xs] = np.minimum(value, 65535.0).astype(np.uint16)
     return out
 
 
@@ -270,16 +322,18 @@ def line_signal(
     bg = background
     if bg == "auto":
         bg = "opening" if mode == "contrast" else "none"
-    on1 = select_channel(on, channel)
     index = CHANNELS[channel] if on.ndim == 3 else None
     if mode == "difference":
         if off is None:
             raise ValueError("expected an OFF frame for signal 'difference', got None")
+        on1 = select_channel(on, channel)
         out = cv2.subtract(on1, select_channel(off, channel))
-    elif index is None:
-        out = on1
+    elif index is None:  # grey frames, or luma: no colour to contrast
+        on1 = out = select_channel(on, channel)
     else:
-        out = _colour_contrast(on, index, max_width_px, saturation_level, vertical)
+        planes = [np.asarray(p) for p in cv2.split(on)]
+        on1 = planes[index]
+        out = _colour_contrast(planes, index, max_width_px, saturation_level, vertical)
     if mode == "contrast" and along_sigma_px > 0:
         out = _smooth_along_line(out, along_sigma_px, vertical)
     if bg == "opening":
