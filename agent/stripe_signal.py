@@ -58,6 +58,7 @@ __all__ = [
     "is_black",
     "line_signal",
     "remove_background",
+    "resolve_modes",
 ]
 
 #: line-signal modes (``StripeConfig.signal``)
@@ -120,6 +121,35 @@ def is_black(frame: np.ndarray | None) -> bool:
     if flat[::_BLACK_STRIDE].any():
         return False
     return not flat.any()
+
+
+def resolve_modes(signal: str, background: str, off: np.ndarray | None) -> tuple[str, str]:
+    """What ``"auto"`` means for this OFF frame.
+
+    Parameters
+    ----------
+    signal, background : str
+        One of :data:`SIGNALS`, one of :data:`BACKGROUNDS`.
+    off : np.ndarray or None
+        The OFF frame, or ``None``.
+
+    Returns
+    -------
+    tuple of str
+        ``(mode, background)``: ``"contrast"`` when OFF is absent or black, else
+        ``"difference"``; ``"opening"`` for ``"contrast"``, else ``"none"``, unless forced.
+    """
+    if signal not in SIGNALS:
+        raise ValueError(f"expected signal in {list(SIGNALS)}, got {signal!r}")
+    if background not in BACKGROUNDS:
+        raise ValueError(f"expected background in {list(BACKGROUNDS)}, got {background!r}")
+    mode = signal
+    if mode == "auto":
+        mode = "contrast" if is_black(off) else "difference"
+    bg = background
+    if bg == "auto":
+        bg = "opening" if mode == "contrast" else "none"
+    return mode, bg
 
 
 def background_element_px(max_width_px: float) -> int:
@@ -312,16 +342,7 @@ def line_signal(
     """
     from triscan.agent.stripe import CHANNELS, select_channel  # stripe imports this module
 
-    if signal not in SIGNALS:
-        raise ValueError(f"expected signal in {list(SIGNALS)}, got {signal!r}")
-    if background not in BACKGROUNDS:
-        raise ValueError(f"expected background in {list(BACKGROUNDS)}, got {background!r}")
-    mode = signal
-    if mode == "auto":
-        mode = "contrast" if is_black(off) else "difference"
-    bg = background
-    if bg == "auto":
-        bg = "opening" if mode == "contrast" else "none"
+    mode, bg = resolve_modes(signal, background, off)
     index = CHANNELS[channel] if on.ndim == 3 else None
     if mode == "difference":
         if off is None:

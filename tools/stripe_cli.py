@@ -1,8 +1,9 @@
-"""``triscan-stripe``: run the stripe extractor on a real ON/OFF image pair.
+"""``triscan-stripe``: run the stripe extractor on a real ON/OFF image pair, or on ON alone.
 
 Users debug their cameras with it: it prints what the extractor found (or, with ``--json``,
 one sub-pixel centre per column, or per row for a vertical line, ``null`` where no line),
-and ``--overlay`` draws the centres on the ON image.
+and ``--overlay`` draws the centres on the ON image. Without an OFF image (or with an
+all-black one) the line is found in the ON frame alone (``--signal``, :mod:`triscan.agent.stripe_signal`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import cv2
 import numpy as np
 
 from triscan.agent.stripe import CHANNELS, METHODS, Stripe, StripeConfig, extract_stripe
+from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, resolve_modes
 
 log = logging.getLogger(__name__)
 
@@ -70,14 +72,17 @@ def draw_overlay(on: np.ndarray, stripe: Stripe) -> np.ndarray:
     return out
 
 
-def _summary(stripe: Stripe, config: StripeConfig) -> str:
+def _summary(stripe: Stripe, config: StripeConfig, off: np.ndarray | None) -> str:
     w, h = stripe.image_size
     n = stripe.centers.size
     found = int(stripe.valid.sum())
     widths = stripe.width_px[stripe.valid]
+    mode, background = resolve_modes(config.signal, config.background, off)
     lines = [
         f"image {w}x{h} px, one centre per {'row' if config.vertical else 'column'} "
         f"({stripe.axis})",
+        f"signal {mode}" + (" (ON only)" if mode == "contrast" else " (ON - OFF)")
+        + f", background {background}",
         f"line found in {found}/{n} {stripe.axis} in {stripe.n_segments} segments",
         f"threshold {stripe.threshold:.1f} grey levels"
         + (f" (auto, noise sigma {stripe.noise_sigma:.2f})" if config.threshold is None else ""),
@@ -100,11 +105,14 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-stripe``; returns the exit status (2 on a user error)."""
     parser = argparse.ArgumentParser(
         prog="triscan-stripe",
-        description="Find the laser line in a laser-ON / laser-OFF image pair: one sub-pixel "
-        "centre (px) per image column, or per row with --vertical.",
+        description="Find the laser line in a laser-ON / laser-OFF image pair, or in the ON "
+        "image alone: one sub-pixel centre (px) per image column, or per row with --vertical.",
     )
     parser.add_argument("on", help="image with the laser ON (PNG, JPEG, ...)")
-    parser.add_argument("off", help="image with the laser OFF, same size")
+    parser.add_argument(
+        "off", nargs="?", default=None,
+        help="image with the laser OFF, same size; omitted or all black: ON only",
+    )
     parser.add_argument("--vertical", action="store_true", help="the line runs vertically")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--overlay", metavar="OUT.png", help="write the ON image with the centres")
@@ -124,14 +132,32 @@ def main(argv: list[str] | None = None) -> int:
         "--max-width-px", type=float, default=StripeConfig.max_width_px,
         help=f"widest accepted stripe, px (default {StripeConfig.max_width_px:g})",
     )
+    parser.add_argument(
+        "--signal", choices=SIGNALS, default=StripeConfig.signal,
+        help="line signal: difference = ON - OFF, contrast = ON only (laser colour against the "
+        "other channels, white saturated core inside a laser-coloured halo); auto (default) "
+        "= contrast when OFF is omitted or all black",
+    )
+    parser.add_argument(
+        "--background", choices=BACKGROUNDS, default=StripeConfig.background,
+        help="opening = remove ambient light and glow broader than the line along the profile; "
+        "auto (default) = opening for the contrast signal only",
+    )
+    parser.add_argument(
+        "--along-sigma-px", type=float, default=StripeConfig.along_sigma_px,
+        help="smoothing along the line of the contrast signal, px "
+        f"(default {StripeConfig.along_sigma_px:g}; 0 = off)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         config = StripeConfig(
             channel=args.channel, vertical=args.vertical, method=args.method,
             threshold=args.threshold, max_width_px=args.max_width_px,
+            signal=args.signal, background=args.background, along_sigma_px=args.along_sigma_px,
         )
-        on, off = _read(args.on), _read(args.off)
+        on = _read(args.on)
+        off = None if args.off is None else _read(args.off)
         stripe = extract_stripe(on, off, config)
         if args.overlay:
             if not cv2.imwrite(args.overlay, draw_overlay(on, stripe)):
@@ -144,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         centers = [None if math.isnan(c) else round(float(c), 4) for c in stripe.centers]
         print(json.dumps({"width": w, "height": h, "axis": stripe.axis, "centers": centers}))
     else:
-        print(_summary(stripe, config))
+        print(_summary(stripe, config, off))
         if args.overlay:
             print(f"overlay written to {args.overlay}")
     return 0
