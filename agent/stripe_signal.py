@@ -72,6 +72,10 @@ _CORE_REACH = 0.5
 #: laser-coloured: the laser channel exceeds the mean of the other two by this fraction of
 #: the saturation level
 _COLOUR_LEVEL = 1.0 / 8.0
+#: where the laser channel clips, each grey level the other channels rose counts this many in
+#: the laser channel: a red line reaches G and B at about 0.1–0.25 of its R response (the
+#: unclipped flanks of the real frames), so 4 is the low end (closest to continuity)
+_CROSSTALK_GAIN = 4.0
 #: saturated, for the white core: within this fraction of the saturation level (JPEG rings)
 _SATURATED = 0.99
 #: a pixel stride for the cheap first look at whether an OFF frame is black
@@ -258,7 +262,8 @@ def _colour_contrast(
     """
     lc = planes[index]
     a, b = (planes[i] for i in range(3) if i != index)
-    excess = cv2.subtract(lc, cv2.max(a, b))  # saturates at 0
+    other = cv2.max(a, b)
+    excess = cv2.subtract(lc, other)  # saturates at 0
     saturated = (lc >= math.ceil(_SATURATED * saturation_level)).view(np.uint8)
     if not saturated.any():
         return excess
@@ -266,18 +271,21 @@ def _colour_contrast(
     reach = max(1, math.ceil(_CORE_REACH * max_width_px))
     # laser-coloured somewhere in [x - reach, x] and somewhere in [x, x + reach] (profile axis)
     if vertical:
-        k, before = np.ones((1, reach + 1), np.uint8), (reach, 0)
+        k, before, both = np.ones((1, reach + 1), np.uint8), (reach, 0), np.ones((1, 2 * reach + 1), np.uint8)
     else:
-        k, before = np.ones((reach + 1, 1), np.uint8), (0, reach)
+        k, before, both = np.ones((reach + 1, 1), np.uint8), (0, reach), np.ones((2 * reach + 1, 1), np.uint8)
     left = cv2.dilate(coloured, k, anchor=before, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     right = cv2.dilate(coloured, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     core = cv2.findNonZero(cv2.bitwise_and(cv2.bitwise_and(saturated, left), right))
     if core is None:
         return excess
     xs, ys = core.reshape(-1, 2).T  # (N, 1, 2) or (N, 2) by OpenCV version
-    value = lc[ys, xs].astype(np.float32) + 0.5 * (
-        a[ys, xs].astype(np.float32) + b[ys, xs].astype(np.float32)
-    )
+    # the halo's contrast where the laser channel clips, plus how far the other channels rose
+    # above their floor nearby, scaled to the laser channel (the light it no longer shows)
+    halo = cv2.dilate(excess, both, borderType=cv2.BORDER_REPLICATE)
+    floor = cv2.erode(other, both, borderType=cv2.BORDER_REPLICATE)
+    rise = (other[ys, xs] - floor[ys, xs]).astype(np.float32)
+    value = halo[ys, xs].astype(np.float32) + np.float32(_CROSSTALK_GAIN) * rise
     out = excess.astype(np.uint16)
     out[ys, xs] = np.minimum(value, 65535.0).astype(np.uint16)
     return out

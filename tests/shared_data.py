@@ -19,3 +19,10 @@ needs_ciclop = pytest.mark.skipif(
     not CICLOP.is_dir(),
     reason=f"the real Ciclop data is not at {CICLOP} (shared/ beside the repository, or $TRISCAN_SHARED; CI has it)",
 )
+REALSTRIPE = SHARED / "data" / "realstripe"
+#: skips a test when the eight real frames of other scanners (with their references) are absent
+needs_realstripe = pytest.mark.skipif(
+    not REALSTRIPE.is_dir(),
+    reason=f"the real frames of other scanners are not at {REALSTRIPE} "
+    "(shared/ beside the repository, or $TRISCAN_SHARED; CI has it)",
+)
