@@ -40,10 +40,12 @@ Pure maths: arrays in, arrays out; whole-array OpenCV/numpy operations, no loop 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from types import ModuleType
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -78,15 +80,12 @@ _COLOUR_LEVEL = 1.0 / 8.0
 _CROSSTALK_GAIN = 4.0
 #: saturated, for the white core: within this fraction of the saturation level (JPEG rings)
 _SATURATED = 0.99
-#: a pixel stride for the cheap first look at whether an OFF frame is black
-_BLACK_STRIDE = 61
 #: every how many lines the background level (median of the top-hat) samples
 _MEDIAN_STRIDE = 8
 
 
-@dataclass(frozen=True, eq=False)
-class LineSignal:
-    """The image the extractor searches, and how it was made.
+class LineSignal(NamedTuple):
+    """The image the extractor searches, and how it was made (a tuple: cheap to make per pair).
 
     Attributes
     ----------
@@ -111,8 +110,8 @@ class LineSignal:
 def is_black(frame: np.ndarray | None) -> bool:
     """Whether a frame is absent or holds no light at all (every pixel 0).
 
-    Real OFF frames hold ambient light almost everywhere, so a sparse sample decides them
-    in a few µs; only a frame whose sample is all 0 is checked in full.
+    Real OFF frames hold ambient light almost everywhere, so their middle line decides them
+    in about a µs; only a frame whose middle line is all 0 is checked in full.
 
     Parameters
     ----------
@@ -121,10 +120,9 @@ def is_black(frame: np.ndarray | None) -> bool:
     """
     if frame is None:
         return True
-    flat = frame.reshape(-1)
-    if flat[::_BLACK_STRIDE].any():
+    if np.count_nonzero(frame[frame.shape[0] // 2]):
         return False
-    return not flat.any()
+    return not np.count_nonzero(frame)
 
 
 def resolve_modes(signal: str, background: str, off: np.ndarray | None) -> tuple[str, str]:
@@ -299,6 +297,15 @@ def _smooth_along_line(signal: np.ndarray, sigma_px: float, vertical: bool) -> n
     return cv2.GaussianBlur(signal, (size, 1), sigmaX=sigma_px, sigmaY=0.1)
 
 
+@functools.cache
+def _stripe_module() -> ModuleType:
+    """:mod:`triscan.agent.stripe` (its channel names and selection), imported on first use:
+    it imports this module."""
+    from triscan.agent import stripe
+
+    return stripe
+
+
 def line_signal(
     on: np.ndarray,
     off: np.ndarray | None,
@@ -348,10 +355,14 @@ def line_signal(
     ValueError
         On an unknown mode, or ``signal="difference"`` without an OFF frame.
     """
-    from triscan.agent.stripe import CHANNELS, select_channel  # stripe imports this module
-
+    stripe = _stripe_module()
+    if signal == "auto" and background == "auto" and not is_black(off):
+        # the common case, a real pair: the classic difference and nothing more
+        on1 = stripe.select_channel(on, channel)
+        return LineSignal(on1, cv2.subtract(on1, stripe.select_channel(off, channel)), "difference", "none")
+    select_channel = stripe.select_channel
     mode, bg = resolve_modes(signal, background, off)
-    index = CHANNELS[channel] if on.ndim == 3 else None
+    index = stripe.CHANNELS[channel] if on.ndim == 3 else None
     if mode == "difference":
         if off is None:
             raise ValueError("expected an OFF frame for signal 'difference', got None")

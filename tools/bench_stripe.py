@@ -34,6 +34,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from triscan.agent.stripe import StripeConfig, extract_stripe, select_channel  # noqa: E402
+from triscan.tools.realstripe import REALSTRIPE_DIR  # noqa: E402
 
 #: the real pair from the Ciclop scanner (vertical line)
 CICLOP_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ciclop" / "laser"
@@ -303,7 +304,24 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
         rb_on, rb_off = cv2.transpose(ron), cv2.transpose(roff)
         result["real_baseline_ms"] = timed(lambda: naive_stripe(rb_on, rb_off)) * 1e3
         result["real_found_rows"] = int(np.isfinite(extract_stripe(ron, roff, vcfg).centers).sum())
+    if REALSTRIPE_DIR.is_dir():  # the eight real frames of other scanners, and the ON-only cost
+        result["realstripe"] = _realstripe(timed)
     return result
+
+
+def _realstripe(timed: Callable[[Callable[[], object]], float]) -> dict[str, object]:
+    """The real frames scored now and before, and the cost of an ON-only 640x480 frame."""
+    from triscan.agent.stripe_signal import line_signal
+    from triscan.tools.realstripe import CASES, MAX_WIDTH_PX, evaluate
+
+    floor = next(c for c in CASES if c.name.endswith("img0040"))  # a 640x480 BGR robot frame
+    on = cv2.imread(str(floor.on_path(REALSTRIPE_DIR)), cv2.IMREAD_COLOR)
+    cfg = StripeConfig(max_width_px=MAX_WIDTH_PX)
+    return {
+        "frames": evaluate(REALSTRIPE_DIR),
+        "on_only_signal_us": timed(lambda: line_signal(on, None, max_width_px=MAX_WIDTH_PX)) * 1e6,
+        "on_only_frame_us": timed(lambda: extract_stripe(on, None, cfg)) * 1e6,
+    }
 
 
 def _print_human(r: dict[str, object]) -> None:
@@ -341,6 +359,14 @@ def _print_human(r: dict[str, object]) -> None:
             f"{r['real_pair_bgr_ms']:.2f} ms); baseline {r['real_baseline_ms']:.2f} ms; "
             f"{r['real_found_rows']} rows with a line"
         )
+    real = r.get("realstripe")
+    if isinstance(real, dict):
+        print(f"  real frames of other scanners (ON only: {real['on_only_frame_us']:.0f} us per 640x480 "
+              f"BGR frame, {real['on_only_signal_us']:.0f} us of it the signal); coverage, median, p90 px:")
+        for f in real["frames"]:
+            now, old = f["now"], f["before"]
+            print(f"    {f['name']:<30} {now['coverage']:.3f} {now['median_px']:.2f} {now['p90_px']:.2f}"
+                  f"   (before {old['coverage']:.3f} {old['median_px']:.2f} {old['p90_px']:.2f})")
 
 
 def main(argv: list[str] | None = None) -> int:
