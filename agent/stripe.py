@@ -119,7 +119,7 @@ class StripeConfig:
     signal : str
         The image searched for the line (:mod:`triscan.agent.stripe_signal`):
         ``"difference"`` (ON − OFF of ``channel``), ``"contrast"`` (ON only: ``channel``
-        minus the mean of the other two, a saturated white core inside a laser-coloured
+        minus the stronger other channel, a saturated white core inside a laser-coloured
         halo counted as line) or ``"auto"`` (default): ``"contrast"`` when OFF is ``None``
         or all black, else ``"difference"``.
     background : str

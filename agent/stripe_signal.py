@@ -13,11 +13,12 @@ one single-channel image, the *line signal*. This module makes that image:
     they are in the laser channel, and small on warm surfaces. Where the laser channel
     saturates, the line's core turns white (the other channels clip too) and its contrast
     drops to 0, so a saturated pixel with laser-coloured pixels on both sides along the
-    profile counts as line: ``R + (G+B)/2`` there, above anything a merely red surface
-    gives. The signal is then smoothed along the line (a Gaussian across the profiles,
-    ``along_sigma_px``): a single frame's texture and JPEG chroma noise are its noise, and
-    averaging a few neighbouring profiles lifts the line above them. Grey frames have no
-    colour: their signal is the frame itself.
+    profile counts as line: the halo's contrast nearby plus 4× how far ``max(G, B)`` rose
+    above its nearby floor — continuous where only R clips, and above a saturated halo or
+    glow, where only the white core marks the line. The signal is then smoothed along the
+    line (a Gaussian across the profiles, ``along_sigma_px``): a single frame's texture and
+    JPEG chroma noise are its noise, and averaging a few neighbouring profiles lifts the
+    line above them. Grey frames have no colour: their signal is the frame itself.
 
 and, optionally, a **local background removal along the profile** (``"opening"``): the
 signal minus its grey opening with a flat 1-D element of ``2·max_width_px + 1`` px along
@@ -71,8 +72,8 @@ BACKGROUNDS: tuple[str, ...] = ("auto", "none", "opening")
 #: a saturated pixel counts as the line's white core when a pixel within this fraction of
 #: ``max_width_px`` on each side along the profile is laser-coloured
 _CORE_REACH = 0.5
-#: laser-coloured: the laser channel exceeds the mean of the other two by this fraction of
-#: the saturation level
+#: laser-coloured: the laser channel exceeds the stronger other one by this fraction of the
+#: saturation level
 _COLOUR_LEVEL = 1.0 / 8.0
 #: where the laser channel clips, each grey level the other channels rose counts this many in
 #: the laser channel: a red line reaches G and B at about 0.1–0.25 of its R response (the
@@ -255,8 +256,10 @@ def _colour_contrast(
     Returns
     -------
     np.ndarray
-        (H, W) ``L − max(A, B)`` (0 where negative), grey levels; ``L + (A+B)/2`` on the white
-        core. The planes' dtype when there is no core, else uint16 (clipped at 65535).
+        (H, W) ``L − max(A, B)`` (0 where negative), grey levels; on the white core the
+        halo's contrast plus :data:`_CROSSTALK_GAIN` × the rise of ``max(A, B)`` above its
+        floor within the reach. The planes' dtype when there is no core, else uint16
+        (clipped at 65535).
     """
     lc = planes[index]
     a, b = (planes[i] for i in range(3) if i != index)
