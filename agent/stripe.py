@@ -28,6 +28,7 @@ Pure maths: arrays in, arrays out; no file or device I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -36,6 +37,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, line_signal, resolve_modes
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +130,21 @@ class StripeConfig:
     saturation_level : int
         ON-frame value at or above which a pixel counts as saturated (255 for 8-bit; set
         e.g. 4095 or 65535 for 16-bit frames).
+    signal : str
+        The image searched for the line (:mod:`triscan.agent.stripe_signal`):
+        ``"difference"`` (ON − OFF of ``channel``), ``"contrast"`` (ON only: ``channel``
+        minus the stronger other channel, a saturated white core inside a laser-coloured
+        halo counted as line) or ``"auto"`` (default): ``"contrast"`` when OFF is ``None``
+        or all black, else ``"difference"``.
+    background : str
+        ``"opening"``: subtract the grey opening along the profile (element
+        ``2·max_width_px + 1`` px), which takes away ambient light and a broad glow pedestal
+        and keeps lines up to ``max_width_px``; ``"none"``; ``"auto"`` (default):
+        ``"opening"`` for ``"contrast"``, ``"none"`` for ``"difference"``.
+    along_sigma_px : float
+        Sigma of a Gaussian along the line (across profiles) applied to ``"contrast"``
+        signals, px; 0 = off. An ON-only frame's texture and chroma noise are its noise;
+        averaging a few neighbouring profiles lifts the line above them.
     """
 
     channel: str = "red"
@@ -148,6 +166,9 @@ class StripeConfig:
     max_jump_px: float = 2.5
     max_gap_px: int = 2
     saturation_level: int = 255
+    signal: str = "auto"
+    background: str = "auto"
+    along_sigma_px: float = 2.0
 
     def __post_init__(self) -> None:
         if self.channel not in CHANNELS:
@@ -180,6 +201,11 @@ class StripeConfig:
         _check_number("max_jump_px", self.max_jump_px, low=0.0)
         _check_int("max_gap_px", self.max_gap_px, low=0)
         _check_int("saturation_level", self.saturation_level, low=1)
+        if self.signal not in SIGNALS:
+            raise ValueError(f"expected signal in {list(SIGNALS)}, got {self.signal!r}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"expected background in {list(BACKGROUNDS)}, got {self.background!r}")
+        _check_number("along_sigma_px", self.along_sigma_px, low=0.0, high=10.0)
 
     @property
     def smooth_radius_px(self) -> int:
@@ -1013,7 +1039,7 @@ def _more_candidates(
         here = masked[r, _arange(cols.size)] >= threshold
         if not here.any():
             break
-        r0 = row0 if np.isscalar(row0) else np.asarray(row0)[cols]
+        r0: np.ndarray | int = row0 if isinstance(row0, int) else row0[cols]
         pk = _measure(sub, r, lines[cols], config, threshold, sat, r0)
         good = pk.good & pk.is_peak & here
         out.append(_Peaks(pk.centers, pk.peak, pk.width_px, good, pk.saturated, pk.is_peak, pk.raw))
@@ -1098,8 +1124,8 @@ def _choose(
         (L,) intp candidate index, -1 for none.
     competing : np.ndarray
         (L,) bool, two candidates competed and neither was chosen.
-    doubtful : np.ndarray
-        (L,) bool.
+    two_lines : np.ndarray
+        (L,) bool, two or more line-like candidates were seen (chosen between or not).
     """
     first = cands[0]
     doubtful = np.zeros(n_lines, dtype=bool)
@@ -1110,8 +1136,9 @@ def _choose(
             good0 = good0 & ~(np.abs(first.centers - prior) > prior_tol_px)
     choice = np.where(good0, 0, -1).astype(np.intp)
     competing = np.zeros(n_lines, dtype=bool)
+    two_lines = np.zeros(n_lines, dtype=bool)
     if len(cands) == 1 or cols.size == 0:
-        return choice, competing, doubtful
+        return choice, competing, two_lines
     k = len(cands)
     c = np.full((k, cols.size), np.nan)
     c[0] = np.where(good0[cols], first.centers[cols], np.nan)
@@ -1126,6 +1153,7 @@ def _choose(
     multi = np.flatnonzero(n_ok >= 2)
     if multi.size:
         at = cols[multi]
+        two_lines[at] = True
         ref = np.full(multi.size, np.nan)
         tol = np.full(multi.size, np.nan)
         if prior is not None:
@@ -1152,7 +1180,7 @@ def _choose(
         sub_choice[multi] = np.where(decided, near, -1)
         competing[at[~decided]] = True
     choice[cols] = sub_choice
-    return choice, competing, doubtful
+    return choice, competing, two_lines
 
 
 def _merge_candidates(
@@ -1263,11 +1291,11 @@ def _find_line(
             cands += _more_candidates(
                 diff, cols, row[cols], first.width_px[cols], config, threshold, sat, lines, row0
             )
-    choice, competing, _ = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
+    choice, competing, two_lines = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
     centers, peak, width_px, saturated = _chosen(cands, cols, choice)
     if not chain:
         labels = np.where(choice >= 0, 0, -1).astype(np.int32)
-        return centers, peak, width_px, labels, saturated, competing | crowded, int(cols.size), threshold, noise
+        return centers, peak, width_px, labels, saturated, competing | two_lines, int(cols.size), threshold, noise
     labels = _label_segments(
         centers, choice >= 0, config.max_jump_px, config.max_gap_px, config.min_segment_px
     )
@@ -1285,13 +1313,15 @@ def _find_line(
                 diff, extra, row[extra], first.width_px[extra], config, threshold, sat, lines, row0
             )
             cols, cands = _merge_candidates(cands, cols, more, extra)
-            choice, competing, _ = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
+            choice, competing, two_lines = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
             centers, peak, width_px, saturated = _chosen(cands, cols, choice)
             labels = _label_segments(
                 centers, choice >= 0, config.max_jump_px, config.max_gap_px, config.min_segment_px
             )
     if config.candidates > 1:
-        labels, competing = _settle_competition(centers, width_px, labels, competing | crowded, config)
+        labels, competing = _settle_competition(
+            centers, width_px, labels, competing, two_lines, crowded, config
+        )
     found = labels >= 0
     centers = np.where(found, centers, np.nan)
     width_px = np.where(found, width_px, np.float32(np.nan))
@@ -1300,13 +1330,16 @@ def _find_line(
 
 def _settle_competition(
     centers: np.ndarray, width_px: np.ndarray, labels: np.ndarray, competing: np.ndarray,
-    config: StripeConfig,
+    two_lines: np.ndarray, crowded: np.ndarray, config: StripeConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Columns where two lines are too close to part give no point; labels and flags after.
 
-    Two peaks within one window (``competing`` in), or one peak much wider than the line
-    around it (two merged lines), bias each other's centres: neither is known; nor are the
-    few columns between such columns, where the two lines cross.
+    Where a second line was seen (``two_lines``: two line-like candidates in a column), the
+    columns around it whose peak is much wider than the line beside it hold the two lines
+    merged, as do those whose window holds a second peak (``crowded``), and the few columns
+    between such evidence — where the two lines cross — are flagged too. Two candidates
+    over fewer than ``min_segment_px`` columns are a glint, and a crowded or wide column
+    far from a second line is a real line's lumps (speckle, glow): neither is evidence.
 
     Returns
     -------
@@ -1315,14 +1348,29 @@ def _settle_competition(
     competing : np.ndarray
         (L,) bool.
     """
-    merged = (competing & (labels >= 0)) | _merged(width_px, labels)
-    if not (merged.any() or competing.any()):
+    found = labels >= 0
+    flagged = competing.copy()
+    # a second LINE: two line-like candidates over a run of columns (a glint or a speck is
+    # a few columns wide)
+    strong = _label_segments(
+        np.zeros(labels.shape), competing | two_lines, 0.0, config.max_gap_px, config.min_segment_px
+    ) >= 0
+    if strong.any():
+        # crowded or too-wide columns joined to a second line by runs of such columns, each
+        # within _WIDTH_REACH of the next: where two lines converge, they merge
+        weak = _merged(width_px, labels) | crowded
+        runs = _label_segments(
+            np.zeros(labels.shape), strong | weak, 0.0, _WIDTH_REACH, 1
+        )
+        joined = np.isin(runs, np.unique(runs[strong])) & (runs >= 0)
+        flagged |= joined & found
+        flagged |= _between(joined, _WIDTH_REACH) & found
+    if not flagged.any():
         return labels, competing
-    merged |= _between(competing | merged, _WIDTH_REACH) & (labels >= 0)
     labels = _label_segments(
-        centers, (labels >= 0) & ~merged, config.max_jump_px, config.max_gap_px, config.min_segment_px
+        centers, found & ~flagged, config.max_jump_px, config.max_gap_px, config.min_segment_px
     )
-    return labels, competing | merged
+    return labels, competing | flagged
 
 
 #: a column whose line is this much wider than along its segment holds two merged lines
@@ -1385,7 +1433,7 @@ def _merged(width_px: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
 def extract_stripe(
     on: np.ndarray,
-    off: np.ndarray,
+    off: np.ndarray | None,
     config: StripeConfig | None = None,
     prior: np.ndarray | None = None,
     prior_tol_px: float = 6.0,
@@ -1396,7 +1444,9 @@ def extract_stripe(
     ----------
     on, off : np.ndarray
         (H, W) grey or (H, W, 3) BGR frames, uint8 or uint16, grey levels; same shape and
-        dtype. ``on`` has the laser switched on.
+        dtype. ``on`` has the laser switched on. ``off`` may be ``None`` or all black (an
+        ON-only frame: ``config.signal`` and :mod:`triscan.agent.stripe_signal` say how the
+        line signal is then made).
     config : StripeConfig, optional
         Settings; the defaults suit 8-bit 640x480 frames of a red line.
     prior : np.ndarray, optional
@@ -1417,12 +1467,15 @@ def extract_stripe(
         On frames of the wrong type, dtype, shape or size, or a prior of the wrong shape.
     """
     config = StripeConfig() if config is None else config
-    on, off = _check_frames(on, off)
+    on, off_in = _check_frames(on, on if off is None else off)
     height, width = on.shape[:2]
-    on1 = select_channel(on, config.channel)
-    off1 = select_channel(off, config.channel)
-
-    diff = cv2.subtract(on1, off1)
+    sig = line_signal(
+        on, None if off is None else off_in, channel=config.channel, signal=config.signal,
+        background=config.background, max_width_px=config.max_width_px,
+        saturation_level=config.saturation_level, vertical=config.vertical,
+        along_sigma_px=config.along_sigma_px,
+    )
+    on1, diff = sig.on1, sig.signal
     if config.vertical:  # profiles run along axis 0 from here on
         diff = cv2.transpose(diff)
     n_lines = diff.shape[1]
@@ -1624,6 +1677,7 @@ class StripeTracker:
         self._since_full = 0
         self._most_found = 0
         self._last_competing = 0
+        self._near_competing: np.ndarray | None = None
         self._last_widths = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
         self._noise_age = 0
@@ -1657,11 +1711,20 @@ class StripeTracker:
         near = _between(ok, reach) | (_distance_to(ok) <= reach)
         return np.where(near, pred, np.nan)
 
-    def extract(self, on: np.ndarray, off: np.ndarray) -> Stripe:
-        """The line of one pair of the sweep (see :func:`extract_stripe` for the frames)."""
+    def extract(self, on: np.ndarray, off: np.ndarray | None) -> Stripe:
+        """The line of one pair of the sweep (see :func:`extract_stripe` for the frames).
+
+        The band serves the plain ON − OFF difference; an ON-only frame (the colour
+        contrast of :mod:`triscan.agent.stripe_signal`) is searched in full, with the prior.
+        """
         config = self.config
         self.pairs += 1
         pred = self.prediction()
+        if resolve_modes(config.signal, config.background, off) != ("difference", "none"):
+            pred_full = pred
+            pred = None
+        else:
+            pred_full = None
         stripe = None
         self._since_full += 1
         if pred is not None and self.full_every and self._since_full >= self.full_every:
@@ -1676,7 +1739,8 @@ class StripeTracker:
                 self.fallbacks += 1
                 stripe = None
         if stripe is None:
-            stripe = extract_stripe(on, off, config, prior=pred, prior_tol_px=self.band_px)
+            prior = pred if pred is not None else pred_full
+            stripe = extract_stripe(on, off, config, prior=prior, prior_tol_px=self.band_px)
             self._noise, self._noise_age, self._since_full = stripe.noise_sigma, 0, 0
             # wide lines (near the camera) need wider bands
             n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
@@ -1685,9 +1749,13 @@ class StripeTracker:
         self._last_widths = stripe.width_px
         self._most_found = max(self._most_found, stripe.n_found)
         self._last_competing = stripe.n_competing
+        self._near_competing = None
+        if stripe.n_competing:
+            assert stripe.competing is not None
+            self._near_competing = _distance_to(stripe.competing) <= _WIDTH_REACH
         return stripe
 
-    def _band(self, on_in: np.ndarray, off_in: np.ndarray, pred: np.ndarray) -> Stripe | None:
+    def _band(self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray) -> Stripe | None:
         """The line searched in the band around ``pred``; None when the band cannot be cut."""
         config = self.config
         on, off = _check_frames(on_in, off_in)
@@ -1727,7 +1795,10 @@ class StripeTracker:
 
         threshold, noise = threshold_of(np.rint(np.nan_to_num(prior)).astype(np.intp))
         fast = _fast_peaks(diff, on_b, prior, self._last_widths, config, threshold, self.band_px)
-        centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
+        if self._near_competing is not None:  # where a second line was, the full machinery
+            fast = dataclasses.replace(fast, good=fast.good & ~self._near_competing)
+        centers = np.where(fast.good, fast.centers, np.nan)
+        peak, width_px, saturated = fast.peak, fast.width_px, fast.saturated
         competing = np.zeros(n_lines, dtype=bool)
         # the columns the fast path could not answer: the whole candidate machinery, on them only
         rest = np.flatnonzero(~fast.good & fast.bright & known)
@@ -1747,7 +1818,9 @@ class StripeTracker:
                 centers, valid, config.max_jump_px, config.max_gap_px, config.min_segment_px
             )
             if config.candidates > 1:
-                labels, competing = _settle_competition(centers, width_px, labels, competing, config)
+                labels, competing = _settle_competition(
+                centers, width_px, labels, competing, competing, np.zeros_like(competing), config
+            )
             found = labels >= 0
             centers = np.where(found, centers, np.nan)
         else:

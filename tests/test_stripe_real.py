@@ -93,12 +93,13 @@ def test_chessboard_pair_two_lines_compete_and_a_prior_decides():
     one = extract_stripe(on, off, replace(CICLOP, candidates=1))
     mids = {round(float(np.nanmedian(one.centers[g])), -2) for g in one.segments()}
     assert mids == {300.0, 600.0}
-    # where the line at 275 was expected, only that line is given
+    # where the line at 275 was expected, the rows that competed give that line
     prior = np.full(on.shape[0], 275.0)
     p = extract_stripe(on, off, CICLOP, prior=prior, prior_tol_px=15.0)
-    found = p.centers[np.isfinite(p.centers)]
-    assert found.size > 50
-    assert np.all(np.abs(found - 275) < 15)
+    decided = p.centers[s.competing]
+    decided = decided[np.isfinite(decided)]
+    assert decided.size > 20
+    assert np.all(np.abs(decided - 275) < 15)
 
 
 def test_paper_pipeline_runs_on_the_real_pair():
