@@ -1041,7 +1041,9 @@ def _more_candidates(
             break
         r0: np.ndarray | int = row0 if isinstance(row0, int) else row0[cols]
         pk = _measure(sub, r, lines[cols], config, threshold, sat, r0)
-        good = pk.good & pk.is_peak & here
+        # a flank of the peak before, at the mask's edge, rises towards it: its centre
+        # lands a pixel or more off; a peak that noise moved by one pixel does not
+        good = pk.good & here & (pk.is_peak | (np.abs(pk.centers - r) < 1.0))
         out.append(_Peaks(pk.centers, pk.peak, pk.width_px, good, pk.saturated, pk.is_peak, pk.raw))
         prev_row, prev_e = r, _exclusion_px(pk.width_px, config)
     return out
@@ -1350,6 +1352,13 @@ def _settle_competition(
     """
     found = labels >= 0
     flagged = competing.copy()
+    # a column whose window holds a second peak and whose centre leaves the line its clear
+    # neighbours draw: the brighter of two lines there may be the other one
+    odd = np.flatnonzero(crowded & found)
+    if odd.size:
+        ref, _ = _reference(centers, found & ~crowded, odd, config)
+        with np.errstate(invalid="ignore"):
+            flagged[odd[np.abs(centers[odd] - ref) > config.competing_px]] = True
     # a second LINE: two line-like candidates over a run of columns (a glint or a speck is
     # a few columns wide)
     strong = _label_segments(
@@ -1363,8 +1372,8 @@ def _settle_competition(
             np.zeros(labels.shape), strong | weak, 0.0, _WIDTH_REACH, 1
         )
         joined = np.isin(runs, np.unique(runs[strong])) & (runs >= 0)
-        flagged |= joined & found
-        flagged |= _between(joined, _WIDTH_REACH) & found
+        decided = two_lines & ~competing  # two lines far enough apart, one chosen: kept
+        flagged |= (joined | _between(joined, _WIDTH_REACH)) & found & ~decided
     if not flagged.any():
         return labels, competing
     labels = _label_segments(
@@ -1807,7 +1816,7 @@ class StripeTracker:
             sub = np.ascontiguousarray(diff[:, rest])
             c2, p2, w2, l2, s2, k2, _, _, _ = _find_line(
                 sub, config, sat, lines[rest], lambda _r: (threshold, noise), prior[rest],
-                self.band_px, top[rest], band=True, chain=False,
+                config.competing_px, top[rest], band=True, chain=False,
             )
             centers, peak, width_px, saturated = centers.copy(), peak.copy(), width_px.copy(), saturated.copy()
             centers[rest] = np.where(l2 >= 0, c2, np.nan)

@@ -1,0 +1,181 @@
+"""The extractor against what fools a per-column argmax: specks, glints, another robot's line.
+
+The cases are generated over the ranges of issue 14 (``triscan.tools.stripe_cases``), each
+seed a different frame; the simulator's two facing robots add a second laser line rendered
+from the other robot's pose, joint and on/off clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe
+from triscan.sim_scenes.facing import facing_pairs
+from triscan.tools.stripe_cases import StripeCase, draw_case, render_case, score, sweep_sequence
+
+ONE = StripeConfig(candidates=1)  # the brightest peak per column only: what the extractor was
+
+
+def _totals(kind: str, config: StripeConfig, seed: int, n: int = 6) -> dict[str, float]:
+    rng = np.random.default_rng(seed)
+    tot: dict[str, float] = {}
+    for _ in range(n):
+        on, off, truth, other = render_case(draw_case(rng, second=kind), rng)
+        s = extract_stripe(on, off, config)
+        for k, v in score(s.centers, truth, other, s.competing).items():
+            tot[k] = tot.get(k, 0.0) + v
+    return tot
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_specks_and_glints_cost_no_column(seed):
+    tot = _totals("none", StripeConfig(), seed)
+    before = _totals("none", ONE, seed)
+    assert tot["false_points"] == 0
+    assert tot["found"] / tot["columns"] >= 0.985
+    rms = math.sqrt(tot["sq_err_px2"] / tot["true_points"])
+    assert rms < 0.09  # noise 2-4 grey levels, sigma 1-2 px, amplitude 80-160
+    # the brightest peak alone loses the columns a speck or a glint outshines
+    assert before["found"] < tot["found"]
+
+
+def test_a_speck_brighter_than_the_line_in_every_tenth_column():
+    rng = np.random.default_rng(4)
+    case = StripeCase(noise=3.0, specks_per_column=0.0, glints=0, amplitude=90.0)
+    on, off, truth, _ = render_case(case, rng)
+    cols = np.arange(5, 640, 10)
+    rows = (truth[cols] + rng.choice([-1, 1], cols.size) * rng.uniform(30, 150, cols.size)).astype(int)
+    rows = np.clip(rows, 0, 479)
+    on[rows, cols] = 255  # a hot pixel far brighter than the line's 90
+    s = extract_stripe(on, off)
+    assert np.isfinite(s.centers[cols]).all()
+    assert np.abs(s.centers - truth)[np.isfinite(s.centers)].max() < 0.5
+    assert s.reexamined >= cols.size
+    one = extract_stripe(on, off, ONE)
+    assert np.isnan(one.centers[cols]).sum() > 0.9 * cols.size
+
+
+@pytest.mark.parametrize("kind", ["crossing", "parallel"])
+def test_a_second_line_gives_almost_no_false_point(kind):
+    for seed in (21, 22):
+        tot = _totals(kind, StripeConfig(), seed, n=5)
+        before = _totals(kind, ONE, seed, n=5)
+        assert before["false_points"] > 50  # the brightest peak per column takes the other line
+        # a parallel line never; where two lines diverge from a crossing, a short run of the
+        # brighter one can pass for ours when no clear neighbour says otherwise (measured:
+        # 9 columns in 10 frames; docs/stripe.md)
+        assert tot["false_points"] <= (0 if kind == "parallel" else 0.005 * tot["columns"])
+
+
+def test_parallel_lines_without_a_prior_compete():
+    rng = np.random.default_rng(8)
+    case = draw_case(rng, second="parallel", second_offset_px=40.0, glints=0, specks_per_column=0.0)
+    on, off, truth, other = render_case(case, rng)
+    s = extract_stripe(on, off)
+    both = np.isfinite(other)
+    assert s.competing[both].mean() > 0.8  # nothing tells the two apart: unknown, not a guess
+    assert not np.isfinite(s.centers[s.competing]).any()
+    # a prior (where the line was in the previous frame) decides
+    p = extract_stripe(on, off, prior=truth + 0.7, prior_tol_px=6.0)
+    assert np.isfinite(p.centers[both]).mean() > 0.85
+    assert np.abs(p.centers - truth)[np.isfinite(p.centers)].max() < 1.0
+
+
+def test_lines_within_three_pixels_are_flagged_not_measured():
+    tot = _totals("crossing", StripeConfig(), 31, n=8)
+    assert tot["close_columns"] > 20
+    assert tot["close_flagged"] >= 0.6 * tot["close_columns"]
+
+
+@pytest.mark.parametrize("kind", ["none", "crossing", "parallel"])
+def test_the_tracker_follows_the_line_through_a_sweep(kind):
+    rng = np.random.default_rng({"none": 41, "crossing": 42, "parallel": 43}[kind])
+    tot: dict[str, float] = {}
+    full: dict[str, float] = {}
+    tracker = StripeTracker()
+    for _ in range(2):
+        tracker.reset()
+        for on, off, truth, other in sweep_sequence(draw_case(rng, second=kind, noise=3.0), rng, 16):
+            s = tracker.extract(on, off)
+            f = extract_stripe(on, off)
+            for k, v in score(s.centers, truth, other, s.competing).items():
+                tot[k] = tot.get(k, 0.0) + v
+            for k, v in score(f.centers, truth, other, f.competing).items():
+                full[k] = full.get(k, 0.0) + v
+    assert tracker.tracked > 0.5 * tracker.pairs
+    assert tracker.tracked + tracker.fallbacks + tracker.refreshes + 2 <= tracker.pairs
+    assert tot["false_points"] <= 8
+    cov = tot["found"] / tot["columns"]
+    assert cov >= (0.99 if kind == "none" else 0.9)
+    assert cov >= full["found"] / full["columns"] - 0.005  # the prior decides where one pair cannot
+    rms = math.sqrt(tot["sq_err_px2"] / tot["true_points"])
+    full_rms = math.sqrt(full["sq_err_px2"] / full["true_points"])
+    assert rms < full_rms * 2.0 + 0.02  # it keeps more of the columns near a crossing
+
+
+def test_the_tracker_falls_back_when_the_line_jumps():
+    rng = np.random.default_rng(5)
+    case = StripeCase(noise=3.0, specks_per_column=0.0, glints=0)
+    seq = sweep_sequence(case, rng, n_pairs=6, step_px=1.0)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _, _ in seq[:4]:
+        tracker.extract(on, off)
+    assert tracker.fallbacks == 0
+    jump = 60.0 + seq[0][2]  # the line 60 px away: a new surface
+    on, off, truth, _ = render_case(case, rng, np.clip(jump, 5, 470))
+    s = tracker.extract(on, off)
+    assert tracker.fallbacks == 1
+    assert np.isfinite(s.centers).mean() > 0.95
+    assert np.abs(s.centers - truth)[np.isfinite(s.centers)].max() < 0.5
+
+
+def test_the_tracker_reads_vertical_lines():
+    rng = np.random.default_rng(6)
+    seq = sweep_sequence(StripeCase(noise=3.0, width=480, height=640), rng, n_pairs=8)
+    tracker = StripeTracker(StripeConfig(vertical=True))
+    for on, off, truth, _ in seq:
+        s = tracker.extract(np.ascontiguousarray(on.T), np.ascontiguousarray(off.T))
+        assert s.axis == "rows"
+        ok = np.isfinite(s.centers)
+        assert ok.mean() > 0.97
+        assert np.abs(s.centers[ok] - truth[ok]).max() < 3.0
+    assert tracker.tracked >= 4
+
+
+def test_facing_robots_the_tracker_keeps_our_line_where_one_pair_cannot_tell():
+    fp = facing_pairs(seed=0)
+    tracker = StripeTracker()
+    seen_other = 0
+    for i, pair in enumerate(fp.pairs):
+        single = extract_stripe(pair.on, pair.off)
+        tracked = tracker.extract(pair.on, pair.off)
+        assert fp.false_line_points(i, single.centers).sum() == 0
+        assert fp.false_line_points(i, tracked.centers).sum() == 0
+        on_in_on, on_in_off = fp.b_on[i]
+        if on_in_on and not on_in_off and np.isfinite(fp.b_rows_px(i)).sum() > 100:
+            seen_other += 1
+            truth = pair.truth.rows_px
+            ok = np.isfinite(truth)
+            # one pair: the other robot's line competes with ours; the sweep's track decides
+            assert single.competing[ok].mean() > 0.5
+            assert np.isfinite(tracked.centers[ok]).mean() > 0.95
+            assert np.abs(tracked.centers - truth)[np.isfinite(tracked.centers) & ok].max() < 1.0
+    assert seen_other >= 2
+
+
+def test_bad_prior_and_settings_are_refused():
+    rng = np.random.default_rng(0)
+    on, off, _, _ = render_case(StripeCase(), rng)
+    with pytest.raises(ValueError, match="prior of shape"):
+        extract_stripe(on, off, prior=np.zeros(10))
+    with pytest.raises(ValueError, match="candidates"):
+        StripeConfig(candidates=0)
+    with pytest.raises(ValueError, match="competing_px"):
+        StripeConfig(competing_px=-1.0)
+    with pytest.raises(ValueError, match="band_px"):
+        StripeTracker(band_px=0.0)
+    assert replace(StripeConfig(), candidates=1).candidates == 1
