@@ -1005,6 +1005,7 @@ def _more_candidates(
     cols: np.ndarray,
     first_row: np.ndarray,
     first_width: np.ndarray,
+    first_good: np.ndarray,
     config: StripeConfig,
     threshold: float,
     sat: _OnChannel,
@@ -1019,8 +1020,9 @@ def _more_candidates(
         (n, L) the difference, profiles along axis 0.
     cols : np.ndarray
         (S,) intp, the doubtful columns of ``diff``.
-    first_row, first_width : np.ndarray
-        (S,) the first candidate's integer row and width, px.
+    first_row, first_width, first_good : np.ndarray
+        (S,) the first candidate's integer row, width (px) and whether it is a line; a
+        third candidate is looked for only where the first two did not give exactly one.
 
     Returns
     -------
@@ -1031,20 +1033,42 @@ def _more_candidates(
     sub = np.ascontiguousarray(diff[:, cols])
     masked = sub.copy()
     rows = _arange(sub.shape[0])[:, None]
+    n = cols.size
+    active = _arange(n)  # the columns still looked at, indices into cols
     prev_row, prev_e = first_row, _exclusion_px(first_width, config)
+    n_good = first_good.astype(np.intp)
     out: list[_Peaks] = []
-    for _ in range(config.candidates - 1):
-        masked[np.abs(rows - prev_row[None, :]) <= prev_e[None, :]] = 0
-        r = _coarse_to_fine_argmax(masked)
-        here = masked[r, _arange(cols.size)] >= threshold
+    for k in range(config.candidates - 1):
+        if k > 0:  # a further peak only where the ones so far did not give exactly one line
+            keep = n_good[active] != 1
+            active, prev_row, prev_e = active[keep], prev_row[keep], prev_e[keep]
+            if active.size == 0:
+                break
+            masked_a = np.ascontiguousarray(masked[:, active])
+            sub_a = np.ascontiguousarray(sub[:, active])
+        else:
+            masked_a, sub_a = masked, sub
+        masked_a[np.abs(rows - prev_row[None, :]) <= prev_e[None, :]] = 0
+        r = _coarse_to_fine_argmax(masked_a)
+        here = masked_a[r, _arange(active.size)] >= threshold
         if not here.any():
             break
-        r0: np.ndarray | int = row0 if isinstance(row0, int) else row0[cols]
-        pk = _measure(sub, r, lines[cols], config, threshold, sat, r0)
+        at = cols[active]
+        r0: np.ndarray | int = row0 if isinstance(row0, int) else row0[at]
+        pk = _measure(sub_a, r, lines[at], config, threshold, sat, r0)
         # a flank of the peak before, at the mask's edge, rises towards it: its centre
         # lands a pixel or more off; a peak that noise moved by one pixel does not
         good = pk.good & here & (pk.is_peak | (np.abs(pk.centers - r) < 1.0))
-        out.append(_Peaks(pk.centers, pk.peak, pk.width_px, good, pk.saturated, pk.is_peak, pk.raw))
+        full = _Peaks(
+            np.full(n, np.nan), np.zeros(n, np.float32), np.full(n, np.nan, np.float32),
+            np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros((1, n), np.float32),
+        )
+        full.centers[active], full.peak[active], full.width_px[active] = pk.centers, pk.peak, pk.width_px
+        full.good[active], full.saturated[active], full.is_peak[active] = good, pk.saturated, pk.is_peak
+        out.append(full)
+        n_good[active] += good
+        if k > 0:  # the masks so far, for the next round
+            masked[:, active] = masked_a
         prev_row, prev_e = r, _exclusion_px(pk.width_px, config)
     return out
 
@@ -1291,7 +1315,8 @@ def _find_line(
         cols = np.flatnonzero(doubt)
         if cols.size:
             cands += _more_candidates(
-                diff, cols, row[cols], first.width_px[cols], config, threshold, sat, lines, row0
+                diff, cols, row[cols], first.width_px[cols], first.good[cols], config, threshold, sat,
+                lines, row0,
             )
     choice, competing, two_lines = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
     centers, peak, width_px, saturated = _chosen(cands, cols, choice)
@@ -1312,7 +1337,8 @@ def _find_line(
         if again.any():
             extra = np.flatnonzero(again)
             more = _more_candidates(
-                diff, extra, row[extra], first.width_px[extra], config, threshold, sat, lines, row0
+                diff, extra, row[extra], first.width_px[extra], first.good[extra], config, threshold,
+                sat, lines, row0,
             )
             cols, cands = _merge_candidates(cands, cols, more, extra)
             choice, competing, two_lines = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
@@ -1648,13 +1674,17 @@ class StripeTracker:
     full_every : int
         Search every this many pairs in full even when the band would do (0: never), so
         parts of the line that appear where the band does not reach are found.
+    max_dropped : int
+        Up to this many columns of a band that the fast path cannot answer (a speck or a
+        glint on the line) give no point instead of paying for the full candidate search;
+        more go through it.
 
     Attributes
     ----------
-    pairs, tracked, fallbacks, refreshes : int
+    pairs, tracked, fallbacks, refreshes, dropped : int
         Pairs extracted, pairs answered from the band, pairs the band could not answer
         (searched in full although a prediction existed), pairs searched in full by
-        ``full_every``.
+        ``full_every``, and band columns given up under ``max_dropped``.
     """
 
     def __init__(
@@ -1663,12 +1693,15 @@ class StripeTracker:
         band_px: float = 8.0,
         min_found_fraction: float = 0.9,
         full_every: int = 12,
+        max_dropped: int = 6,
     ) -> None:
         self.config = StripeConfig() if config is None else config
         _check_number("band_px", band_px, low=1.0, high=256.0)
         _check_number("min_found_fraction", min_found_fraction, low=0.0, high=1.0)
         self.band_px = float(band_px)
         self.noise_every = 8
+        _check_int("max_dropped", max_dropped, low=0)
+        self.max_dropped = int(max_dropped)
         _check_int("full_every", full_every, low=0)
         self.full_every = int(full_every)
         self.min_found_fraction = float(min_found_fraction)
@@ -1676,6 +1709,7 @@ class StripeTracker:
         self.tracked = 0
         self.fallbacks = 0
         self.refreshes = 0
+        self.dropped = 0
         self.reset()
 
     def reset(self) -> None:
@@ -1811,6 +1845,9 @@ class StripeTracker:
         competing = np.zeros(n_lines, dtype=bool)
         # the columns the fast path could not answer: the whole candidate machinery, on them only
         rest = np.flatnonzero(~fast.good & fast.bright & known)
+        if rest.size <= self.max_dropped:  # a speck or two in the band: those columns give no point
+            self.dropped += int(rest.size)
+            rest = rest[:0]
         if rest.size:
             sat = _OnChannel(on1, False, config.saturation_level)
             sub = np.ascontiguousarray(diff[:, rest])

@@ -33,8 +33,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from triscan.agent.stripe import StripeConfig, extract_stripe, select_channel  # noqa: E402
+from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe, select_channel  # noqa: E402
+from triscan.sim_scenes.facing import facing_pairs  # noqa: E402
 from triscan.tools.realstripe import REALSTRIPE_DIR  # noqa: E402
+from triscan.tools.stripe_cases import draw_case, render_case, score, sweep_sequence  # noqa: E402
 
 #: the real pair from the Ciclop scanner (vertical line)
 CICLOP_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ciclop" / "laser"
@@ -306,7 +308,156 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
         result["real_found_rows"] = int(np.isfinite(extract_stripe(ron, roff, vcfg).centers).sum())
     if REALSTRIPE_DIR.is_dir():  # the eight real frames of other scanners, and the ON-only cost
         result["realstripe"] = _realstripe(timed)
+    result["robust"] = robust(n_cases=max(4, n_pairs))
+    tracked = tracking(time_s=time_s)
+    result["tracking"] = tracked
+    result["tracked_profiles_per_s"] = tracked["tracked_profiles_per_s"]
+    result["tracked_rms_px"] = tracked["tracked_rms_px"]
+    result["tracked_speedup"] = tracked["tracked_profiles_per_s"] / tracked["baseline_profiles_per_s"]
+    result["facing"] = facing()
     return result
+
+
+#: the hard cases' noise for the headline figures, grey levels per frame (the issue's goal)
+ROBUST_NOISE = 3.0
+
+
+def _add(tot: dict[str, float], sc: dict[str, float]) -> None:
+    for k, v in sc.items():
+        tot[k] = tot.get(k, 0.0) + v
+
+
+def _figures(tot: dict[str, float], competing: float, pairs: int) -> dict[str, float]:
+    return {
+        "coverage": tot["found"] / max(tot["columns"], 1.0),
+        "rms_px": math.sqrt(tot["sq_err_px2"] / tot["true_points"]) if tot["true_points"] else math.nan,
+        "false_points": tot["false_points"],
+        "competing_per_pair": competing / pairs,
+        "close_columns": tot["close_columns"],
+        "close_flagged": tot["close_flagged"],
+    }
+
+
+def robust(n_cases: int = 8, seed: int = 7) -> dict[str, dict[str, dict[str, float]]]:
+    """Specks, glints and a second line (``tools/stripe_cases.py``), before and after.
+
+    "before" is one candidate per column (``candidates=1``: the brightest peak, what the
+    extractor did until issue 14); "after" the default. Noise sigma 3 grey levels per frame,
+    the rest drawn from the issue's ranges; every kind sees the same frames in both.
+
+    Returns
+    -------
+    dict
+        kind (``none``, ``crossing``, ``parallel``) -> ``before``/``after`` -> coverage of
+        the columns where our line is (and no other within 3 px), RMS px of the true
+        points, false points (> 3 px from our line), competing columns per pair, and the
+        columns with two lines within 3 px and how many of them gave no point.
+    """
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for kind in ("none", "crossing", "parallel"):
+        rng = np.random.default_rng(seed)
+        frames = [render_case(draw_case(rng, second=kind, noise=ROBUST_NOISE), rng) for _ in range(n_cases)]
+        row: dict[str, dict[str, float]] = {}
+        for label, cfg in (("before", StripeConfig(candidates=1)), ("after", StripeConfig())):
+            tot: dict[str, float] = {}
+            competing = 0.0
+            for on, off, truth, other in frames:
+                s = extract_stripe(on, off, cfg)
+                _add(tot, score(s.centers, truth, other, s.competing))
+                competing += s.n_competing
+            row[label] = _figures(tot, competing, len(frames))
+        out[kind] = row
+    return out
+
+
+def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str, object]:
+    """Sweep sequences: the tracker against the full-frame search and the naive baseline.
+
+    Three sweeps of ``n_pairs`` pairs at noise sigma 3: specks and glints only, and with
+    another robot's crossing or parallel line in about half of the pairs. Speed is timed
+    on the first (the usual sweep), accuracy summed over all three; the tracker's counts of
+    pairs it answered from the band, fell back on, and refreshed in full are reported.
+    """
+    rng = np.random.default_rng(seed)
+    seqs = {
+        kind: sweep_sequence(draw_case(rng, second=kind, noise=ROBUST_NOISE), rng, n_pairs=n_pairs)
+        for kind in ("none", "crossing", "parallel")
+    }
+    clean = seqs["none"]
+    tracker = StripeTracker()
+
+    def run_tracker() -> None:
+        tracker.reset()
+        for on, off, _, _ in clean:
+            tracker.extract(on, off)
+
+    def run_full() -> None:
+        for on, off, _, _ in clean:
+            extract_stripe(on, off)
+
+    def run_naive() -> None:
+        for on, off, _, _ in clean:
+            naive_stripe(on, off)
+
+    t_tracked = _best_time_s(run_tracker, time_s) / n_pairs
+    t_full = _best_time_s(run_full, time_s) / n_pairs
+    t_naive = _best_time_s(run_naive, time_s) / n_pairs
+    per_kind: dict[str, dict[str, object]] = {}
+    for kind, seq in seqs.items():
+        tr = StripeTracker()
+        tot_t: dict[str, float] = {}
+        tot_f: dict[str, float] = {}
+        comp_t = comp_f = 0.0
+        for on, off, truth, other in seq:
+            st = tr.extract(on, off)
+            sf = extract_stripe(on, off)
+            _add(tot_t, score(st.centers, truth, other, st.competing))
+            _add(tot_f, score(sf.centers, truth, other, sf.competing))
+            comp_t += st.n_competing
+            comp_f += sf.n_competing
+        per_kind[kind] = {
+            "tracked": _figures(tot_t, comp_t, len(seq)),
+            "full": _figures(tot_f, comp_f, len(seq)),
+            "pairs": tr.pairs, "band": tr.tracked, "fallbacks": tr.fallbacks, "refreshes": tr.refreshes,
+        }
+    none_t = per_kind["none"]["tracked"]
+    assert isinstance(none_t, dict)
+    return {
+        "tracked_profiles_per_s": 1.0 / t_tracked,
+        "full_profiles_per_s": 1.0 / t_full,
+        "baseline_profiles_per_s": 1.0 / t_naive,
+        "tracked_rms_px": none_t["rms_px"],
+        "kinds": per_kind,
+    }
+
+
+def facing(seed: int = 0) -> dict[str, float]:
+    """The simulator's two facing robots: false points and coverage of robot A's line.
+
+    Summed over the pairs where B's line survives A's subtraction (B on in A's ON frame and
+    off in its OFF frame), single pairs against the tracker through the sweep.
+    """
+    fp = facing_pairs(seed=seed)
+    tracker = StripeTracker()
+    out = {"pairs_with_other_line": 0.0, "single_false_points": 0.0, "tracked_false_points": 0.0,
+           "single_coverage": 0.0, "tracked_coverage": 0.0}
+    cols = 0.0
+    for i, pair in enumerate(fp.pairs):
+        single = extract_stripe(pair.on, pair.off)
+        tracked = tracker.extract(pair.on, pair.off)
+        on_on, on_off = fp.b_on[i]
+        if not (on_on and not on_off):
+            continue
+        ok = np.isfinite(pair.truth.rows_px)
+        out["pairs_with_other_line"] += 1
+        out["single_false_points"] += float(fp.false_line_points(i, single.centers).sum())
+        out["tracked_false_points"] += float(fp.false_line_points(i, tracked.centers).sum())
+        out["single_coverage"] += float(np.isfinite(single.centers[ok]).sum())
+        out["tracked_coverage"] += float(np.isfinite(tracked.centers[ok]).sum())
+        cols += float(ok.sum())
+    for k in ("single_coverage", "tracked_coverage"):
+        out[k] = out[k] / cols if cols else math.nan
+    return out
 
 
 def _realstripe(timed: Callable[[Callable[[], object]], float]) -> dict[str, object]:
@@ -359,6 +510,31 @@ def _print_human(r: dict[str, object]) -> None:
             f"{r['real_pair_bgr_ms']:.2f} ms); baseline {r['real_baseline_ms']:.2f} ms; "
             f"{r['real_found_rows']} rows with a line"
         )
+    rob = r["robust"]
+    assert isinstance(rob, dict)
+    print(f"  hard cases (noise {ROBUST_NOISE:g} grey, specks, glints; tools/stripe_cases.py), "
+          "one candidate per column -> default:")
+    for kind, row in rob.items():
+        b, a = row["before"], row["after"]
+        print(f"    {kind:<9} coverage {b['coverage']:.3f} -> {a['coverage']:.3f}   RMS {b['rms_px']:.3f} -> "
+              f"{a['rms_px']:.3f} px   false points {b['false_points']:.0f} -> {a['false_points']:.0f}   "
+              f"competing {a['competing_per_pair']:.0f}/pair   lines within 3 px: "
+              f"{a['close_flagged']:.0f}/{a['close_columns']:.0f} columns without a point")
+    tr = r["tracking"]
+    assert isinstance(tr, dict)
+    print(f"  sweep tracking: {tr['tracked_profiles_per_s']:.0f} profiles/s tracked, "
+          f"{tr['full_profiles_per_s']:.0f} full frame, {tr['baseline_profiles_per_s']:.0f} baseline "
+          f"(x{r['tracked_speedup']:.2f} of the baseline); RMS {tr['tracked_rms_px']:.4f} px")
+    for kind, row in tr["kinds"].items():
+        t, f = row["tracked"], row["full"]
+        print(f"    {kind:<9} band {row['band']}/{row['pairs']} pairs, fallbacks {row['fallbacks']}, "
+              f"refreshes {row['refreshes']}; coverage {t['coverage']:.3f} (full {f['coverage']:.3f}), "
+              f"false {t['false_points']:.0f} (full {f['false_points']:.0f}), RMS {t['rms_px']:.3f} px")
+    fc = r["facing"]
+    assert isinstance(fc, dict)
+    print(f"  facing robots ({fc['pairs_with_other_line']:.0f} pairs with B's line): coverage single "
+          f"{fc['single_coverage']:.3f}, tracked {fc['tracked_coverage']:.3f}; false points single "
+          f"{fc['single_false_points']:.0f}, tracked {fc['tracked_false_points']:.0f}")
     real = r.get("realstripe")
     if isinstance(real, dict):
         print(f"  real frames of other scanners (ON only: {real['on_only_frame_us']:.0f} us per 640x480 "
