@@ -6,8 +6,8 @@ Public API
   :class:`Obstacle` (with :class:`Dimension`, :class:`Need`, :data:`VERDICTS`,
   :data:`DIMENSION_KNOWN`), :class:`ObstacleSummary` (``obstacles.json`` format
   :data:`OBSTACLES_FORMAT`), :class:`FusionStatus`
-- wire format: :func:`encode` (writes version :data:`VERSION`, 2), :func:`decode` (reads
-  :data:`VERSIONS`, 1 and 2), :class:`DecodeError` (``docs/protocol.md``)
+- wire format: :func:`encode` (writes version :data:`VERSION`, 4), :func:`decode` (reads
+  :data:`VERSIONS`, 1 to 4), :class:`DecodeError` (``docs/protocol.md``)
 - key expressions: :mod:`triscan.protocol.keys` (``profile_key``, ``parse_key``...)
 - Zenoh sessions, publishers, receivers: :mod:`triscan.protocol.session`,
   :mod:`triscan.protocol.receiver` (imported on use, so the codec needs no Zenoh)

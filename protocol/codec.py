@@ -4,14 +4,14 @@ Little-endian, versioned, no padding except where stated; ``docs/protocol.md`` g
 layout. Every message starts with a 12-byte header::
 
     offset 0  magic      4 bytes  b"TSCN"
-    offset 4  version    u8       2 (encode writes 2; decode reads 1 and 2)
+    offset 4  version    u8       4 (encode writes 4; decode reads 1 to 4)
     offset 5  type       u8       1 Profile, 2 SweepDone, 3 RobotStatus, 4 ObstacleSummary,
-                                  5 FusionStatus
+                                  5 FusionStatus, 6 FusionAck (version 3 and later)
     offset 6  flags      u16      0 (reserved)
     offset 8  body_len   u32      bytes after the header
 
-A Profile has a fixed part (440 bytes in version 2, 392 in version 1, header included, so a C
-struct can map it) followed by its arrays, which :func:`decode` returns as read-only numpy views
+A Profile has a fixed part (456 bytes in version 4 — version 3's 440 and the frames' exposure —,
+440 in versions 2 and 3, 392 in version 1, header included, so a C struct can map it) followed by its arrays, which :func:`decode` returns as read-only numpy views
 of the input (zero-copy), then its two strings. The other messages are sequences of fields in
 a fixed order, one schema per version (see ``_SCHEMAS``).
 
@@ -47,10 +47,10 @@ from triscan.protocol.messages import (
 )
 
 MAGIC: Final = b"TSCN"
-#: the version :func:`encode` writes (3: version 2 and the FusionAck message)
-VERSION: Final = 3
+#: the version :func:`encode` writes (4: version 3 and the Profile's exposure)
+VERSION: Final = 4
 #: the versions :func:`decode` reads
-VERSIONS: Final = (1, 2, 3)
+VERSIONS: Final = (1, 2, 3, 4)
 HEADER: Final = struct.Struct("<4sBBHI")
 HEADER_SIZE: Final = HEADER.size  # 12
 
@@ -62,16 +62,24 @@ _PROFILE_B: Final = struct.Struct("<6dIBBBB")
 _COV_OFFSET: Final = _PROFILE_A.size  # 96
 _ORIGINS_OFFSET: Final = _COV_OFFSET + 36 * 8  # 384
 _ORIGINS_END: Final = _ORIGINS_OFFSET + 6 * 8  # 432
-#: bytes before the points of a version-2 Profile (header included); 8-aligned
-PROFILE_FIXED_SIZE: Final = _ORIGINS_OFFSET + _PROFILE_B.size  # 440
+#: bytes before the points of a version-2 or -3 Profile (header included); 8-aligned
+PROFILE_FIXED_SIZE_V2: Final = _ORIGINS_OFFSET + _PROFILE_B.size  # 440
+#: version 4: exposure_us f64 and gain f64 (bytes 440-455) after the tail
+_EXPOSURE: Final = struct.Struct("<2d")
+_EXPOSURE_OFFSET: Final = PROFILE_FIXED_SIZE_V2  # 440
+#: bytes before the points of a version-4 Profile (header included); 8-aligned
+PROFILE_FIXED_SIZE: Final = _EXPOSURE_OFFSET + _EXPOSURE.size  # 456
 #: the same for version 1, which had no origins: n_points... reserved at bytes 384-391
 PROFILE_FIXED_SIZE_V1: Final = 392
 #: bit 0 of a version-2 Profile's flags byte: the ray origins are present
 PROFILE_FLAG_ORIGINS: Final = 0x01
+#: bit 1 of a version-4 Profile's flags byte: the exposure (exposure_us, gain) is present
+PROFILE_FLAG_EXPOSURE: Final = 0x02
 #: the whole fixed part in one go (decode): header, scalars, pose, covariance, origins, tail
 _PROFILE_ALL: Final = struct.Struct("<4sBBHIIQQQd6d36d6dIBBBB")
 _PROFILE_ALL_V1: Final = struct.Struct("<4sBBHIIQQQd6d36dIBBBB")
 _NO_ORIGINS: Final = bytes(_ORIGINS_END - _ORIGINS_OFFSET)
+_NO_EXPOSURE: Final = bytes(_EXPOSURE.size)
 _SCANNER_CODE: Final = {name: i for i, name in enumerate(SCANNERS)}
 _F32 = np.dtype("<f4")
 _F64 = np.dtype("<f8")
@@ -80,12 +88,14 @@ _F64 = np.dtype("<f8")
 def profile_size(n_points: int, robot_id: str, calibration_id: str = "", version: int = VERSION) -> int:
     """Encoded size in bytes of a Profile with ``n_points`` points and these strings.
 
-    ``version`` 2 (what :func:`encode` writes): 440 + 14·N + the two strings' UTF-8 bytes
-    (whether or not the origins are present); version 1: 392 + the same.
+    ``version`` 4 (what :func:`encode` writes): 456 + 14·N + the two strings' UTF-8 bytes
+    (whether or not the origins and the exposure are present); versions 2 and 3: 440 + the
+    same; version 1: 392 + the same.
     """
     if version not in VERSIONS:
         raise ValueError(f"version: expected one of {VERSIONS}, got {version!r}")
-    fixed = PROFILE_FIXED_SIZE if version >= 2 else PROFILE_FIXED_SIZE_V1
+    fixed = {1: PROFILE_FIXED_SIZE_V1, 2: PROFILE_FIXED_SIZE_V2, 3: PROFILE_FIXED_SIZE_V2}.get(version,
+                                                                                          PROFILE_FIXED_SIZE)
     return fixed + 14 * n_points + len(robot_id.encode("utf-8")) + len(calibration_id.encode("utf-8"))
 
 
@@ -101,15 +111,23 @@ def _encode_profile(p: Profile) -> bytes:
         *p.pose.as_tuple(),
     )  # fmt: skip
     camera, laser = p.camera_origin_m, p.laser_origin_m
+    flags = 0
     if camera is None or laser is None:
-        tail = _PROFILE_B.pack(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n, _SCANNER_CODE[p.scanner], len(rid), len(cid), 0)
+        camera = laser = (0.0, 0.0, 0.0)
     else:
-        tail = _PROFILE_B.pack(*camera, *laser, n, _SCANNER_CODE[p.scanner], len(rid), len(cid), PROFILE_FLAG_ORIGINS)
+        flags |= PROFILE_FLAG_ORIGINS
+    if p.exposure_us is None or p.gain is None:
+        exposure = _NO_EXPOSURE
+    else:
+        flags |= PROFILE_FLAG_EXPOSURE
+        exposure = _EXPOSURE.pack(p.exposure_us, p.gain)
+    tail = _PROFILE_B.pack(*camera, *laser, n, _SCANNER_CODE[p.scanner], len(rid), len(cid), flags)
     return b"".join(
         (
             head,
             np.ascontiguousarray(p.pose_covariance, _F64).data,
             tail,
+            exposure,
             np.ascontiguousarray(p.points, _F32).data,
             np.ascontiguousarray(p.intensity).data,
             np.ascontiguousarray(p.quality).data,
@@ -128,9 +146,9 @@ def _decode_profile(data: bytes, version: int) -> Profile:
         v = _PROFILE_ALL_V1.unpack_from(data, 0)
         n, scanner_code, rid_len, cid_len, flags = v[52:]
     else:
-        off = PROFILE_FIXED_SIZE
+        off = PROFILE_FIXED_SIZE if version >= 4 else PROFILE_FIXED_SIZE_V2
         if size < off:
-            raise DecodeError("length", f"truncated: a Profile needs >= {off} bytes, got {size}")
+            raise DecodeError("length", f"truncated: a version-{version} Profile needs >= {off} bytes, got {size}")
         v = _PROFILE_ALL.unpack_from(data, 0)
         n, scanner_code, rid_len, cid_len, flags = v[58:]
     if n > MAX_POINTS:
@@ -143,16 +161,23 @@ def _decode_profile(data: bytes, version: int) -> Profile:
             f"{expected} bytes, message has {size}",
         )
     origins = None
+    exposure: tuple[float, float] | None = None
+    known = PROFILE_FLAG_ORIGINS | PROFILE_FLAG_EXPOSURE if version >= 4 else PROFILE_FLAG_ORIGINS
     if version == 1:
         if flags:
             raise DecodeError("reserved", f"expected 0, got {flags}")
-    elif flags == PROFILE_FLAG_ORIGINS:
+    elif flags & ~known:
+        allowed = "bits 0 (origins) and 1 (exposure)" if version >= 4 else "bit 0 only (origins)"
+        raise DecodeError("flags", f"expected the Profile flags byte (offset 439) to have {allowed}, got {flags:#04x}")
+    if version >= 4:
+        if flags & PROFILE_FLAG_EXPOSURE:
+            exposure = _EXPOSURE.unpack_from(data, _EXPOSURE_OFFSET)
+        elif data[_EXPOSURE_OFFSET:PROFILE_FIXED_SIZE] != _NO_EXPOSURE:
+            raise DecodeError("exposure_us", "expected zero bytes while flags bit 1 (exposure present) is clear, "
+                              "got nonzero")
+    if version >= 2 and flags & PROFILE_FLAG_ORIGINS:
         origins = v[52:58]
-    elif flags:
-        raise DecodeError(
-            "flags", f"expected the Profile flags byte (offset 439) to have bit 0 only (origins), got {flags:#04x}"
-        )
-    elif data[_ORIGINS_OFFSET:_ORIGINS_END] != _NO_ORIGINS:
+    elif version >= 2 and data[_ORIGINS_OFFSET:_ORIGINS_END] != _NO_ORIGINS:
         name = "camera_origin_m" if any(data[_ORIGINS_OFFSET : _ORIGINS_OFFSET + 24]) else "laser_origin_m"
         raise DecodeError(name, "expected zero bytes while flags bit 0 (origins present) is clear, got nonzero")
     if scanner_code >= len(SCANNERS):
@@ -173,6 +198,7 @@ def _decode_profile(data: bytes, version: int) -> Profile:
         quality=np.frombuffer(data, np.uint8, n, end + n),
         calibration_id=_text(data, end + 2 * n + rid_len, cid_len, "calibration_id"),
         origins=origins,
+        exposure=exposure,
     )
 
 
@@ -438,12 +464,15 @@ _SCHEMAS_V3: Final[dict[type, _Schema]] = {
     ),
 }  # fmt: skip
 
+#: version 4 (encode and decode): version 3's schemas; only the Profile changed (its exposure)
+_SCHEMAS_V4: Final[dict[type, _Schema]] = dict(_SCHEMAS_V3)
+
 #: wire order and kind of each field of the schema-encoded messages, by version (docs/protocol.md)
-_SCHEMAS: Final[dict[int, dict[type, _Schema]]] = {1: _SCHEMAS_V1, 2: _SCHEMAS_V2, 3: _SCHEMAS_V3}
+_SCHEMAS: Final[dict[int, dict[type, _Schema]]] = {1: _SCHEMAS_V1, 2: _SCHEMAS_V2, 3: _SCHEMAS_V3, 4: _SCHEMAS_V4}
 
 
 def _write_record(out: bytearray, msg: object) -> None:
-    for name, kind in _SCHEMAS_V3[type(msg)]:
+    for name, kind in _SCHEMAS[VERSION][type(msg)]:
         _KINDS[kind][0](out, getattr(msg, name))
 
 
@@ -495,7 +524,7 @@ def encode(msg: Message) -> bytes:
     Returns
     -------
     bytes
-        Header and body, little-endian, wire version :data:`VERSION` (3) for every message
+        Header and body, little-endian, wire version :data:`VERSION` (4) for every message
         (``docs/protocol.md``).
 
     Raises
@@ -505,7 +534,7 @@ def encode(msg: Message) -> bytes:
     """
     if type(msg) is Profile:
         return _encode_profile(msg)
-    if type(msg) not in _SCHEMAS_V3 or not isinstance(msg, Message):
+    if type(msg) not in _SCHEMAS[VERSION] or not isinstance(msg, Message):
         raise TypeError(f"expected a triscan message, got {type(msg).__name__}")
     out = bytearray(HEADER.pack(MAGIC, VERSION, msg.TYPE, 0, 0))
     _write_record(out, msg)
@@ -519,8 +548,9 @@ def decode(data: bytes | bytearray | memoryview) -> AnyMessage:
     Parameters
     ----------
     data : bytes, bytearray or memoryview
-        One encoded message of wire version 1, 2 or 3 (:data:`VERSIONS`), exactly (no trailing
-        bytes); version 3 is version 2 with the FusionAck message added. Version 1 is read as
+        One encoded message of wire version 1, 2, 3 or 4 (:data:`VERSIONS`), exactly (no trailing
+        bytes); version 3 is version 2 with the FusionAck message added, version 4 is version 3
+        with the Profile's exposure (``exposure_us``, ``gain``; None from older versions). Version 1 is read as
         version 2 would carry it: a Profile without ray origins, an ObstacleSummary in frame
         ``"map"`` whose obstacles get the verdict :func:`~triscan.protocol.messages.v1_verdict`
         derives. A Profile's arrays are read-only

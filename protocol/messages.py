@@ -38,6 +38,10 @@ MAX_POINTS: Final = 1 << 20
 JOINT_LIMIT_RAD: Final = math.pi / 2
 #: largest |coordinate| of a Profile's ray origins (camera centre, laser exit) in base_link, m
 ORIGIN_LIMIT_M: Final = 10.0
+#: longest exposure a Profile may carry, µs (10 s; the OV7670 at 30 frames/s exposes up to 33 333 µs)
+EXPOSURE_LIMIT_US: Final = 1e7
+#: largest analog gain a Profile may carry (a factor; 1 = unity)
+GAIN_LIMIT: Final = 1000.0
 #: obstacle kinds the fusion service reports today; new lowercase kinds decode too
 OBSTACLE_KINDS: Final = ("obstacle", "wall", "step", "hole", "trench", "gateway")
 #: longest free text (calibration id: 255 bytes; rule and error strings: 65535 bytes, UTF-8)
@@ -138,6 +142,22 @@ def check_origin(name: str, value: object) -> Vec3 | None:
         raise FieldError(name, f"expected 3 coordinates (x, y, z), got {len(items)}")
     x, y, z = (check_float(f"{name}[{i}]", v, -ORIGIN_LIMIT_M, ORIGIN_LIMIT_M) for i, v in enumerate(items))
     return (x, y, z)
+
+
+def check_exposure_us(name: str, value: object) -> float:
+    """An exposure time in (0, :data:`EXPOSURE_LIMIT_US`] µs, as float."""
+    v = check_float(name, value, 0.0, EXPOSURE_LIMIT_US)
+    if v <= 0.0:
+        raise FieldError(name, f"expected an exposure > 0 µs, got {v!r}")
+    return v
+
+
+def check_gain(name: str, value: object) -> float:
+    """An analog gain in (0, :data:`GAIN_LIMIT`], as float."""
+    v = check_float(name, value, 0.0, GAIN_LIMIT)
+    if v <= 0.0:
+        raise FieldError(name, f"expected a gain > 0, got {v!r}")
+    return v
 
 
 def _check_list(name: str, value: object, item: Any) -> tuple[Any, ...]:
@@ -313,6 +333,13 @@ class Profile(Message):
         starts here). Both origins are given or neither (FieldError otherwise); each coordinate
         finite, within ±10 m (:data:`ORIGIN_LIMIT_M`). The fusion service carves free space along
         both rays of every point.
+    exposure_us : float or None
+        Exposure time of the laser-ON frame (and of its OFF frame), microseconds, in
+        (0, 10⁷] (:data:`EXPOSURE_LIMIT_US`); ``None`` when unknown (a camera without exposure
+        control, or decoded from wire versions 1–3). Wire version 4 and later.
+    gain : float or None
+        Analog gain of the same frames, a factor (1 = unity), in (0, 1000]
+        (:data:`GAIN_LIMIT`). Both of ``exposure_us`` and ``gain`` are given or neither.
     """
 
     TYPE: ClassVar[int] = 1
@@ -332,6 +359,8 @@ class Profile(Message):
     calibration_id: str = ""
     camera_origin_m: Vec3 | None = None
     laser_origin_m: Vec3 | None = None
+    exposure_us: float | None = None
+    gain: float | None = None
 
     def __post_init__(self) -> None:
         check_robot_id("robot_id", self.robot_id)
@@ -381,6 +410,18 @@ class Profile(Message):
             raise FieldError(missing, f"expected both ray origins or neither: {given} is given, {missing} is None")
         _set(self, "camera_origin_m", camera)
         _set(self, "laser_origin_m", laser)
+        if (self.exposure_us is None) != (self.gain is None):
+            given, missing = ("exposure_us", "gain") if self.gain is None else ("gain", "exposure_us")
+            raise FieldError(missing, f"expected both exposure_us and gain or neither: {given} is given, "
+                             f"{missing} is None")
+        if self.exposure_us is not None:
+            _set(self, "exposure_us", check_exposure_us("exposure_us", self.exposure_us))
+            _set(self, "gain", check_gain("gain", self.gain))
+
+    @property
+    def has_exposure(self) -> bool:
+        """Whether the exposure (``exposure_us``, ``gain``) of the frames is known."""
+        return self.exposure_us is not None
 
     @property
     def has_origins(self) -> bool:
@@ -416,6 +457,7 @@ def profile_from_wire(
     quality: npt.NDArray[np.uint8],
     calibration_id: str,
     origins: tuple[float, ...] | None = None,
+    exposure: tuple[float, float] | None = None,
 ) -> Profile:
     """Build a Profile from decoded wire values, with the checks of ``Profile.__post_init__``.
 
@@ -437,6 +479,8 @@ def profile_from_wire(
     intensity, quality : numpy.ndarray, shape (N,), uint8
     origins : tuple of 6 float, or None
         ``camera_origin_m`` then ``laser_origin_m`` (metres, ``base_link``); None when absent.
+    exposure : (exposure_us, gain), or None
+        The frames' exposure, µs, and analog gain; None when absent.
     """
     if _NAME_FAST(robot_id) is None:
         check_robot_id("robot_id", robot_id)
@@ -464,6 +508,11 @@ def profile_from_wire(
             check_origin("camera_origin_m", (cx, cy, cz))
             check_origin("laser_origin_m", (lx, ly, lz))
         camera, laser = (cx, cy, cz), (lx, ly, lz)
+    exposure_us: float | None = None
+    gain: float | None = None
+    if exposure is not None:
+        exposure_us = check_exposure_us("exposure_us", exposure[0])
+        gain = check_gain("gain", exposure[1])
     setattr_ = object.__setattr__  # frozen slots: set them as the dataclass __init__ would, without a call per field
     pose = object.__new__(Pose)
     for name, value in zip(_POSE_FIELDS, (x, y, z, yaw, pitch, roll), strict=True):
@@ -475,6 +524,7 @@ def profile_from_wire(
         ("points", points), ("intensity", intensity), ("quality", quality), ("pose", pose),
         ("pose_covariance", covariance_array), ("calibration_id", calibration_id),
         ("camera_origin_m", camera), ("laser_origin_m", laser),
+        ("exposure_us", exposure_us), ("gain", gain),
     )  # fmt: skip
     for attr, item in attrs:
         setattr_(msg, attr, item)

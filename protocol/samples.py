@@ -3,12 +3,13 @@
 :func:`example_messages` returns one valid message of each type, fixed forever for each
 version of the wire format: ``example_messages(1)`` are what ``tests/data/protocol/<type>.bin``
 decode to (version 1, frozen: :func:`~triscan.protocol.encode` no longer writes it),
-``example_messages(2)`` the messages ``tests/data/protocol/v2/<type>.bin`` hold. Change them
+``example_messages(2)`` the messages ``tests/data/protocol/v2/<type>.bin`` hold, and so on for
+``v3`` and ``v4`` (the version :func:`~triscan.protocol.encode` writes). Change them
 only with a version bump. :func:`random_profile` makes seeded Profiles of any size.
 
-Regenerate the version-2 golden files (only with a version bump)::
+Write the golden files of the current version (only with a version bump, into a new directory)::
 
-    .venv/bin/python -m triscan.protocol.samples tests/data/protocol/v2
+    .venv/bin/python -m triscan.protocol.samples tests/data/protocol/v4
 """
 
 from __future__ import annotations
@@ -108,12 +109,13 @@ def example_messages(version: int = VERSION) -> dict[str, AnyMessage]:
 
     Parameters
     ----------
-    version : {1, 2, 3}
+    version : {1, 2, 3, 4}
         The wire version whose golden files hold them: 1, the messages version-1 files decode
         to (a Profile without origins, obstacles with the verdicts version 1 maps to); 2, the
         messages of the version-2 files, with ray origins and obstacles that use every field of
-        version 2; 3 (the default, what :func:`~triscan.protocol.encode` writes), version 2's and
-        a FusionAck.
+        version 2; 3, version 2's and a FusionAck; 4 (the default, what
+        :func:`~triscan.protocol.encode` writes), version 3's with the Profile's exposure
+        (8 333.25 µs at gain 1.5).
     """
     if version not in VERSIONS:
         raise ValueError(f"version: expected one of {VERSIONS}, got {version!r}")
@@ -160,6 +162,8 @@ def example_messages(version: int = VERSION) -> dict[str, AnyMessage]:
         out["fusion_status"] = replace(fusion, state_errors=2)
         out["fusion_ack"] = FusionAck(fleet="lab", robot_id="r1", boot_id=0x0123_4567_89AB_CDEF,
                                       time_ns=EXAMPLE_TIME_NS, profiles_through=61, sweeps_through=3)
+    if version >= 4:
+        out["profile"] = replace(profile, exposure_us=8333.25, gain=1.5)
     return out
 
 

@@ -36,11 +36,12 @@ GOLDEN_V1 = Path(__file__).parent / "data" / "protocol"
 VALID = (
     [p.read_bytes() for p in sorted(GOLDEN_V1.glob("*.bin"))]  # version 1
     + [p.read_bytes() for p in sorted((GOLDEN_V1 / "v2").glob("*.bin"))]  # version 2
-    + [encode(m) for m in example_messages(3).values()]
+    + [p.read_bytes() for p in sorted((GOLDEN_V1 / "v3").glob("*.bin"))]  # version 3
+    + [encode(m) for m in example_messages(4).values()]
     + [encode(random_profile(np.random.default_rng(1), 40))]
     + [encode(random_profile(np.random.default_rng(2), 20, origins=False))]
 )
-assert {data[4] for data in VALID} == {1, 2, 3}
+assert {data[4] for data in VALID} == {1, 2, 3, 4}
 FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 #: for the obstacle strategies, slow to draw: fewer examples, several checks each
 _SLOW_TO_DRAW = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -52,7 +53,7 @@ def _decode_or_reject(data: bytes) -> None:
     except DecodeError as exc:
         assert exc.field and exc.reason
         return
-    # whatever decodes is a valid message that survives its own round trip (as version 3)
+    # whatever decodes is a valid message that survives its own round trip (as version 4)
     assert decode(encode(msg)) == msg
 
 

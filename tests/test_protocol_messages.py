@@ -232,8 +232,8 @@ def _decode_error(data: bytes) -> DecodeError:
 def test_envelope_errors_name_the_part(profile: Profile) -> None:
     data = encode(profile)
     assert _decode_error(b"XXXX" + data[4:]).field == "magic"
-    err = _decode_error(_patch(data, 4, "<B", 4))
-    assert (err.field, err.reason) == ("version", "expected one of (1, 2, 3), got 4")
+    err = _decode_error(_patch(data, 4, "<B", 5))
+    assert (err.field, err.reason) == ("version", "expected one of (1, 2, 3, 4), got 5")
     assert _decode_error(_patch(data, 4, "<B", 0)).field == "version"
     assert _decode_error(_patch(data, 5, "<B", 99)).field == "type"
     assert _decode_error(_patch(data, 6, "<H", 1)).field == "flags"
@@ -271,7 +271,7 @@ def test_profile_sizes_that_disagree(profile: Profile) -> None:
         (384, "<d", math.nan, "camera_origin_m[0]"),
         (424, "<d", 10.5, "laser_origin_m[2]"),
         (436, "<B", 2, "scanner"),
-        (439, "<B", 3, "flags"),
+        (439, "<B", 7, "flags"),
         (439, "<B", 0x80, "flags"),
     ],
 )

@@ -29,7 +29,15 @@ from triscan.protocol import (
     encode,
     profile_size,
 )
-from triscan.protocol.codec import _KINDS, _SCHEMAS_V1, HEADER, MAGIC, PROFILE_FIXED_SIZE, PROFILE_FIXED_SIZE_V1
+from triscan.protocol.codec import (
+    _KINDS,
+    _SCHEMAS_V1,
+    HEADER,
+    MAGIC,
+    PROFILE_FIXED_SIZE,
+    PROFILE_FIXED_SIZE_V1,
+    PROFILE_FIXED_SIZE_V2,
+)
 from triscan.protocol.messages import OBSTACLE_FIELDS, OBSTACLE_JSON_KEYS, OBSTACLE_JSON_KEYS_V2, v1_verdict
 from triscan.protocol.samples import NOMINAL_ORIGINS_M, example_messages, random_profile
 
@@ -53,8 +61,10 @@ def _patch(data: bytes, offset: int, fmt: str, *values: object) -> bytes:
 
 
 def as_v1_profile(data: bytes) -> bytes:
-    """A version-2 Profile's bytes as version 1 wrote them: no origins, ``reserved`` for flags."""
-    buf = bytearray(data[:384] + data[432:])
+    """A version-2..4 Profile's bytes as version 1 wrote them: no origins (and no version-4
+    exposure), ``reserved`` for flags."""
+    tail = data[432:440] + data[456:] if data[4] >= 4 else data[432:]
+    buf = bytearray(data[:384] + tail)
     buf[4] = 1
     buf[391] = 0
     struct.pack_into("<I", buf, 8, len(buf) - 12)
@@ -151,7 +161,8 @@ def test_origins_at_the_limit_are_accepted(profile: Profile) -> None:
 
 def test_v2_profile_bytes_with_and_without_origins(profile: Profile) -> None:
     data = encode(profile)
-    assert data[4] == 3 and PROFILE_FIXED_SIZE == 440 and PROFILE_FIXED_SIZE % 8 == 0  # version 3: v2's layout
+    assert data[4] == 4 and PROFILE_FIXED_SIZE == 456 and PROFILE_FIXED_SIZE % 8 == 0  # version 4: v2's + exposure
+    assert PROFILE_FIXED_SIZE_V2 == 440
     assert struct.unpack_from("<6d", data, 384) == (*profile.camera_origin_m, *profile.laser_origin_m)  # type: ignore[misc]
     assert data[439] == 0x01
     bare = dataclasses.replace(profile, camera_origin_m=None, laser_origin_m=None)
@@ -163,15 +174,17 @@ def test_v2_profile_bytes_with_and_without_origins(profile: Profile) -> None:
 
 
 def test_profile_sizes_per_version() -> None:
-    assert profile_size(640, "r1", "cal-r1-2026-12-01") == 9_419  # README: a 640-point Profile
+    assert profile_size(640, "r1", "cal-r1-2026-12-01") == 9_435  # a 640-point Profile, version 4
+    assert profile_size(640, "r1", "cal-r1-2026-12-01", version=3) == 9_419
+    assert profile_size(640, "r1", "cal-r1-2026-12-01", version=2) == 9_419
     assert profile_size(640, "r1", "cal-r1-2026-12-01", version=1) == 9_371
-    assert PROFILE_FIXED_SIZE - PROFILE_FIXED_SIZE_V1 == 48
+    assert PROFILE_FIXED_SIZE - PROFILE_FIXED_SIZE_V1 == 64
 
 
-@pytest.mark.parametrize(("flags", "field"), [(0x02, "flags"), (0x03, "flags"), (0x81, "flags"), (0xFF, "flags")])
+@pytest.mark.parametrize(("flags", "field"), [(0x04, "flags"), (0x05, "flags"), (0x81, "flags"), (0xFF, "flags")])
 def test_unknown_profile_flag_bits_are_rejected(profile: Profile, flags: int, field: str) -> None:
     err = _decode_error(_patch(encode(profile), 439, "<B", flags))
-    assert err.field == field and "bit 0 only" in err.reason and "439" in err.reason
+    assert err.field == field and "bits 0 (origins) and 1 (exposure)" in err.reason and "439" in err.reason
 
 
 @pytest.mark.parametrize(
@@ -203,7 +216,7 @@ def test_v1_profiles_still_decode_without_origins(profile: Profile) -> None:
     assert out == dataclasses.replace(profile, camera_origin_m=None, laser_origin_m=None)
     raw = np.frombuffer(v1, np.uint8)
     assert np.shares_memory(out.points, raw) and not out.points.flags.writeable  # zero-copy in v1 too
-    assert encode(out)[4] == 3
+    assert encode(out)[4] == 4
 
 
 @pytest.mark.parametrize(
@@ -217,16 +230,16 @@ def test_v1_profile_errors_at_the_v1_offsets(offset: int, fmt: str, value: objec
 
 
 def test_truncated_profiles_per_version(profile: Profile) -> None:
-    for data, size in ((encode(profile), 440), (as_v1_profile(encode(profile)), 392)):
+    for data, size in ((encode(profile), 456), (as_v1_profile(encode(profile)), 392)):
         short = _patch(data[: size - 1], 8, "<I", size - 13)
         err = _decode_error(short)
         assert err.field == "length" and f">= {size} bytes" in err.reason
 
 
-def test_encode_writes_version_3_for_every_type() -> None:
-    assert VERSION == 3
+def test_encode_writes_version_4_for_every_type() -> None:
+    assert VERSION == 4
     for msg in EXAMPLES.values():
-        assert encode(msg)[4] == 3
+        assert encode(msg)[4] == 4
 
 
 # ============================================================================= Dimension and Need
