@@ -4,19 +4,33 @@ Frames come at a simulated 30 fps clock: each :meth:`SimCamera.grab` advances ``
 frame period and renders what the camera sees at that instant, asking the world state (the
 simulated MCU) whether the laser is on and where the bending joint is. With ``realtime=True``
 grabs are paced to the wall clock as a real camera would be.
+
+Exposure, as an OV7670 does it (``docs/sim.md``): :meth:`SimCamera.set_exposure` takes effect
+``exposure_latency_frames`` frames late (1 by default: the frame already integrating keeps the
+old setting); an exposure longer than the frame period stretches the frame to whole periods
+(dummy lines: the frame rate falls), so a long exposure costs time; exposure and gain are
+clamped to :data:`EXPOSURE_RANGE_US` and :data:`GAIN_RANGE`. Every frame carries the exposure
+it was taken with.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from typing import Protocol
 
-from triscan.agent.camera import Frame
+from triscan.agent.camera import NOMINAL_EXPOSURE_US, Exposure, Frame
 from triscan.sim_scenes.render import FRAME_PERIOD_S, Renderer, Truth
 
 log = logging.getLogger(__name__)
+
+#: the simulated sensor's exposure range, µs: one row time of the OV7670 at 30 frames/s
+#: (≈ 65 µs) to 16 nominal frames (the frame is stretched to fit)
+EXPOSURE_RANGE_US = (65.0, 16 * NOMINAL_EXPOSURE_US)
+#: the simulated sensor's analog gain range (the OV7670's AGC: 1x .. 16x)
+GAIN_RANGE = (1.0, 16.0)
 
 
 class WorldState(Protocol):
@@ -47,15 +61,20 @@ class SimCamera:
     t0_ns : int
         Time of the first frame.
     color : "grey" or "bgr"
+    exposure_latency_frames : int
+        Frames that still come with the old exposure after :meth:`set_exposure` (0 .. 4).
     """
 
     def __init__(
         self, renderer: Renderer, world_state: WorldState, *,
         pose_fn: Callable[[int], tuple[float, float, float]] | None = None,
         fps: float = 1.0 / FRAME_PERIOD_S, realtime: bool = False, t0_ns: int = 0, color: str = "grey",
+        exposure_latency_frames: int = 1,
     ) -> None:
         if not fps > 0:
             raise ValueError(f"fps: expected > 0, got {fps}")
+        if not 0 <= exposure_latency_frames <= 4:
+            raise ValueError(f"exposure_latency_frames: expected 0 .. 4, got {exposure_latency_frames}")
         self.renderer = renderer
         self.world_state = world_state
         self.pose_fn = pose_fn
@@ -67,6 +86,52 @@ class SimCamera:
         self.last_truth: Truth | None = None
         self._wall_next: float | None = None
         self._closed = False
+        self._latency = int(exposure_latency_frames)
+        sensor = renderer.sensor
+        self._exposure = Exposure(sensor.exposure * NOMINAL_EXPOSURE_US, sensor.gain)
+        self._requested = self._exposure
+        #: frames the sensor has read out (grabbed, flushed, or passed unseen)
+        self.frames_elapsed = 0
+        #: (first frame number, exposure) of settings not yet in force, oldest first
+        self._pending: list[tuple[int, Exposure]] = []
+        #: total time the frames took, in nominal frame periods (long exposures stretch frames)
+        self.frame_periods = 0
+
+    # --- exposure --------------------------------------------------------------------------
+
+    @property
+    def exposure(self) -> Exposure:
+        """The exposure last asked for (in force after the latency)."""
+        return self._requested
+
+    @property
+    def exposure_latency_frames(self) -> int:
+        return self._latency
+
+    def set_exposure(self, exposure: Exposure) -> Exposure:
+        """Ask for ``exposure`` from the frame ``exposure_latency_frames`` after the next; clamped."""
+        lo, hi = EXPOSURE_RANGE_US
+        glo, ghi = GAIN_RANGE
+        applied = Exposure(min(max(exposure.exposure_us, lo), hi), min(max(exposure.gain, glo), ghi))
+        self._pending.append((self.frames_elapsed + self._latency, applied))
+        self._requested = applied
+        return applied
+
+    def next_exposure(self) -> Exposure:
+        """The exposure the next frame is taken with (settings whose latency has passed are in force)."""
+        while self._pending and self._pending[0][0] <= self.frames_elapsed:
+            self._exposure = self._pending.pop(0)[1]
+        return self._exposure
+
+    def frame_periods_of(self, exposure: Exposure) -> int:
+        """Whole frame periods a frame of ``exposure`` takes (1 up to the frame period)."""
+        return max(1, math.ceil(exposure.exposure_us * 1e3 / self.period_ns - 1e-9))
+
+    def pass_frames(self, n: int) -> None:
+        """``n`` frames went by unseen (a camera on a wall clock calls this for frames it skipped)."""
+        for _ in range(max(0, int(n))):
+            self.frame_periods += self.frame_periods_of(self.next_exposure())
+            self.frames_elapsed += 1
 
     @property
     def width_px(self) -> int:
@@ -100,16 +165,26 @@ class SimCamera:
             power = float(power_fn(scanner, t))
         joint = float(self.world_state.joint_rad(t)) if scanner == "rear" else 0.0
         pose = self.pose_fn(t) if self.pose_fn is not None else None
-        image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color)
+        exposure = self.next_exposure()
+        image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color,
+                                                  exposure=exposure.exposure_us / NOMINAL_EXPOSURE_US,
+                                                  gain=exposure.gain)
         self.last_truth = truth if on else None
         self.index += 1
-        self.t_ns += self.period_ns
-        return Frame(image, t, self.index)
+        periods = self.frame_periods_of(exposure)
+        self.frame_periods += periods
+        self.frames_elapsed += 1
+        self.t_ns += periods * self.period_ns
+        return Frame(image, t, self.index, exposure)
 
     def flush(self, n: int = 1) -> None:
         """Skip ``n`` frames (the simulated clock advances; nothing is rendered)."""
-        self.t_ns += max(0, int(n)) * self.period_ns
-        self.index += max(0, int(n))
+        for _ in range(max(0, int(n))):
+            periods = self.frame_periods_of(self.next_exposure())
+            self.frame_periods += periods
+            self.frames_elapsed += 1
+            self.t_ns += periods * self.period_ns
+            self.index += 1
 
     def close(self) -> None:
         self._closed = True

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from triscan.agent.camera import Frame
+from triscan.agent.camera import Exposure, Frame
 from triscan.agent.optics import ScannerGeometry
 from triscan.sim_scenes.camera import SimCamera
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
@@ -45,7 +45,9 @@ class FirmwareClockCamera:
     """A :class:`~triscan.agent.camera.CameraSource` exposing frames on the firmware's clock.
 
     Each grab waits for the next frame boundary of the firmware (``realtime``) and renders
-    the world as the firmware has it then; ``flush(n)`` lets ``n`` frames pass unseen.
+    the world as the firmware has it then; ``flush(n)`` lets ``n`` frames pass unseen. A frame
+    of an exposure longer than the period takes whole periods; frames that went by while nobody
+    grabbed count towards the exposure latency (the sensor streams on).
     """
 
     def __init__(self, camera: SimCamera, firmware: SimFirmware, realtime: bool = True) -> None:
@@ -65,11 +67,14 @@ class FirmwareClockCamera:
     def _advance(self) -> int:
         fw = self.firmware
         t = max(self._next_ns, fw.next_frame_ns(fw.now_ns()))
+        skipped = (t - self._next_ns) // fw.frame_period_ns
+        if skipped > 0:
+            self.camera.pass_frames(int(skipped))
         if self.realtime:
             wait = (t - fw.now_ns()) / 1e9
             if wait > 0:
                 time.sleep(wait)
-        self._next_ns = t + fw.frame_period_ns
+        self._next_ns = t + self.camera.frame_periods_of(self.camera.next_exposure()) * fw.frame_period_ns
         return t
 
     def resync(self) -> None:
@@ -87,7 +92,19 @@ class FirmwareClockCamera:
     def flush(self, n: int = 1) -> None:
         for _ in range(max(0, int(n))):
             self._advance()
+            self.camera.pass_frames(1)
             self.camera.index += 1
+
+    @property
+    def exposure(self) -> Exposure:
+        return self.camera.exposure
+
+    @property
+    def exposure_latency_frames(self) -> int:
+        return self.camera.exposure_latency_frames
+
+    def set_exposure(self, exposure: Exposure) -> Exposure:
+        return self.camera.set_exposure(exposure)
 
     def close(self) -> None:
         self.camera.close()

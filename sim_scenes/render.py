@@ -507,25 +507,38 @@ class Renderer:
             truth = _empty_truth(self.width_px, tuple(self.world.labels), c2b, b2m, joint_rad)
         return amb, las, truth
 
-    def _expose(self, amb: np.ndarray, las: np.ndarray, color: str) -> np.ndarray:
+    def sensor_at(self, exposure: float | None = None, gain: float | None = None) -> SensorConfig:
+        """The sensor settings with ``exposure`` (relative to nominal) and ``gain`` replaced where given."""
+        if exposure is None and gain is None:
+            return self.sensor
+        return replace(self.sensor, exposure=self.sensor.exposure if exposure is None else float(exposure),
+                       gain=self.sensor.gain if gain is None else float(gain))
+
+    def _expose(self, amb: np.ndarray, las: np.ndarray, color: str, sensor: SensorConfig | None = None) -> np.ndarray:
+        sensor = self.sensor if sensor is None else sensor
         if color == "grey":
-            return expose(amb + las, self.rng, self.sensor)
+            return expose(amb + las, self.rng, sensor)
         stack = np.stack([amb, amb, amb + las], axis=-1)  # BGR: the 650 nm line is red only
-        return expose(stack, self.rng, self.sensor)
+        return expose(stack, self.rng, sensor)
 
     def render_frame(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
-        power_mw: float | None = None, color: str = "grey",
+        power_mw: float | None = None, color: str = "grey", exposure: float | None = None,
+        gain: float | None = None,
     ) -> tuple[np.ndarray, Truth]:
-        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth."""
+        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth.
+
+        ``exposure`` (relative to nominal, 1 = 1/30 s) and ``gain`` replace the sensor's for
+        this frame (None: the sensor's).
+        """
         _check_color(color)
         amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
-        return self._expose(amb, las, color), truth
+        return self._expose(amb, las, color, self.sensor_at(exposure, gain)), truth
 
     def render_pair(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
         speed_m_s: float = 0.0, frame_dt_s: float = FRAME_PERIOD_S, power_mw: float | None = None,
-        color: str = "grey",
+        color: str = "grey", exposure: float | None = None, gain: float | None = None,
     ) -> FramePair:
         """A laser-ON frame then a laser-OFF frame (``laser_on=False``: both OFF).
 
@@ -538,12 +551,15 @@ class Renderer:
         speed_m_s : float
             Robot speed along its heading; the OFF frame is ``frame_dt_s`` later.
         color : "grey" or "bgr"
+        exposure, gain : float, optional
+            Both frames' exposure (relative to nominal) and gain, replacing the sensor's.
         """
         _check_color(color)
+        sensor = self.sensor_at(exposure, gain)
         if pose is None:
             pose = (self.robot.x_m, self.robot.y_m, self.robot.yaw_rad)
         amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
-        on = self._expose(amb, las, color)
+        on = self._expose(amb, las, color, sensor)
         if speed_m_s != 0.0:
             x, y, yaw = pose
             step = speed_m_s * frame_dt_s
@@ -551,7 +567,7 @@ class Renderer:
             amb_off = self.ambient_dn(self.base2map(pose_off) @ self.cam2base(joint_rad))
         else:
             amb_off = amb
-        off = self._expose(amb_off, np.zeros_like(amb_off), color)
+        off = self._expose(amb_off, np.zeros_like(amb_off), color, sensor)
         return FramePair(on, off, truth)
 
     def cam2map(self, joint_rad: float = 0.0, pose: tuple[float, float, float] | None = None) -> np.ndarray:

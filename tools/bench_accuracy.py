@@ -12,6 +12,12 @@ Table I: 20 repeats (seeds 0..19) of ``paper_table1`` (D_A..D_D, ΔW_AB, ΔW_CD,
 nothing counts as an error equal to the true value). Range: the wall of ``range_wall`` (front
 scanner) moved 100..1200 mm; the range is the farthest distance, reached without a gap from the
 nearest, measured within 2 % in at least 19 of 20 repeats. The plot is the paper's Fig. 7.
+
+Exposure (``triscan.tools.bench_exposure``), fixed against controlled in the same run: the floor
+range (rear scanner, bare grey floor, office light and sunlight: the distance to which >= 90 % of
+the floor columns are found, over the agent's default sweep, with its duration in frame periods
+and seconds) and the white range (the range above with the wall swept to 1500 mm, the front
+scanner's controller running from shot to shot).
 """
 
 from __future__ import annotations
@@ -46,6 +52,8 @@ PAPER_ERRORS: dict[str, float] = {
     "h2_A": 2.0, "h2_B": 2.5, "h2_C": 2.5, "h2_D": 3.0, "theta_1": 2.0, "theta_2": 3.0,
 }
 PAPER_RANGE_MM = 600.0
+#: the range wall is swept to this distance, mm
+WALL_MAX_MM = 1500.0
 OBJECTS = ("A", "B", "C", "D")
 
 
@@ -270,18 +278,38 @@ def plot(path: Path, sweep: list[dict[str, Any]], items: list[dict[str, Any]], r
     plt.close(fig)
 
 
-def run(repeats: int = 20, step_mm: float = 50.0) -> dict[str, Any]:
+def run(repeats: int = 20, step_mm: float = 50.0, floor_repeats: int = 2) -> dict[str, Any]:
+    from triscan.tools.bench_exposure import floor_ranges, white_sweep
+
     items = table1(repeats)
-    distances = [float(x) for x in np.arange(100.0, 1200.0 + 1e-9, step_mm)]
+    distances = [float(x) for x in np.arange(100.0, WALL_MAX_MM + 1e-9, step_mm)]
     sweep = range_sweep(distances, repeats)
     need = math.ceil(0.95 * repeats)
+    white = white_sweep(distances, repeats)
+    floor = floor_ranges(floor_repeats)
+    office, office_fixed = floor["office_control"], floor["office_fixed"]
+    sun, sun_fixed = floor["sunlight_control"], floor["sunlight_fixed"]
+    white_range = reach_mm(white, "within_2pct", need)
     return {
         "repeats": repeats, "items": items,
         "range_mm": reach_mm(sweep, "within_2pct", need),
         "baseline_range_mm": reach_mm(sweep, "baseline_within_2pct", need),
         "paper_range_mm": PAPER_RANGE_MM, "range_sweep": sweep,
+        "white_range_mm": white_range, "fixed_white_range_mm": reach_mm(sweep, "within_2pct", need),
+        "white_sweep": white,
+        "floor_range_mm": office["floor_range_mm"], "fixed_floor_range_mm": office_fixed["floor_range_mm"],
+        "floor_range_sunlight_mm": sun["floor_range_mm"], "fixed_floor_range_sunlight_mm": sun_fixed["floor_range_mm"],
+        "sweep_frame_periods": office["sweep_frame_periods"], "fixed_sweep_frame_periods":
+            office_fixed["sweep_frame_periods"],
+        "sweep_s": office["sweep_s"], "fixed_sweep_s": office_fixed["sweep_s"],
+        "sweep_sunlight_s": sun["sweep_s"], "fixed_sweep_sunlight_s": sun_fixed["sweep_s"],
+        "exposure_wait_frames": office["exposure_wait_frames"] + sun["exposure_wait_frames"],
+        "floor": floor, "floor_repeats": floor_repeats,
         "goals": {"items_half_paper": all(i["goal_met"] for i in items),
-                  "range_900": (reach_mm(sweep, "within_2pct", need) or 0) >= 900},
+                  "range_900": (reach_mm(sweep, "within_2pct", need) or 0) >= 900,
+                  "floor_400": (office["floor_range_mm"] or 0) >= 400,
+                  "white_1200": (white_range or 0) >= 1200,
+                  "sweep_no_longer": office["sweep_s"] <= office_fixed["sweep_s"]},
     }
 
 
@@ -291,11 +319,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=Path, default=None, help="write the error-vs-distance plot (PNG)")
     ap.add_argument("--repeats", type=int, default=20, help="repeats per item and distance (default 20)")
     ap.add_argument("--step-mm", type=float, default=50.0, help="range sweep step, mm (default 50)")
+    ap.add_argument("--floor-repeats", type=int, default=2, help="floor sweeps per light and mode (default 2)")
+    ap.add_argument("--quick", action="store_true", help="5 repeats, 100 mm steps, 1 floor sweep (about 20 s)")
     args = ap.parse_args(argv)
-    if args.repeats < 1 or not args.step_mm > 0:
-        print("triscan-bench accuracy: expected --repeats >= 1 and --step-mm > 0", file=sys.stderr)
+    if args.quick:
+        args.repeats, args.step_mm, args.floor_repeats = 5, 100.0, 1
+    if args.repeats < 1 or not args.step_mm > 0 or args.floor_repeats < 1:
+        print("triscan-bench accuracy: expected --repeats >= 1, --step-mm > 0 and --floor-repeats >= 1", file=sys.stderr)
         return 2
-    res = run(args.repeats, args.step_mm)
+    res = run(args.repeats, args.step_mm, args.floor_repeats)
     if args.plot is not None:
         plot(args.plot, res["range_sweep"], res["items"], res["repeats"])
     if args.json:
@@ -312,6 +344,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  D {row['distance_mm']:6.0f} mm: project {row['error_mm']:8.2f} mm ({row['within_2pct']:2d}/"
               f"{res['repeats']}), paper's pipeline {row['baseline_error_mm']:8.2f} mm "
               f"({row['baseline_within_2pct']:2d}/{res['repeats']})")
+    print(f"white range (wall to {WALL_MAX_MM:.0f} mm, within 2 %): fixed exposure {res['fixed_white_range_mm']} mm, "
+          f"exposure control {res['white_range_mm']} mm")
+    print(f"floor range (grey floor, >= 90 % of its columns): office {res['fixed_floor_range_mm']} -> "
+          f"{res['floor_range_mm']} mm, sunlight {res['fixed_floor_range_sunlight_mm']} -> "
+          f"{res['floor_range_sunlight_mm']} mm (fixed -> control)")
+    print(f"sweep -30:30:1 (office): {res['fixed_sweep_frame_periods']} -> {res['sweep_frame_periods']} frame periods, "
+          f"{res['fixed_sweep_s']} -> {res['sweep_s']} s with 50 ms settling per step; "
+          f"{res['exposure_wait_frames']} frames waited for exposure changes")
     if args.plot is not None:
         print(f"plot: {args.plot}")
     return 0

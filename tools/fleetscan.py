@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from triscan.agent.camera import CameraError, Frame
+from triscan.agent.camera import CameraError, Exposure, Frame
 from triscan.agent.kinematics import RobotBody
 from triscan.agent.node import covariance6, make_heads, profile_arrays, ray_origins, wrap_angle
 from triscan.agent.stripe import StripeConfig, extract_stripe, split_segments
@@ -213,6 +213,18 @@ class _NoCamera:
 
     def flush(self, n: int = 1) -> None:
         del n
+
+    @property
+    def exposure(self) -> None:
+        """No exposure control: the scan renders at the scene's exposure."""
+        return None
+
+    @property
+    def exposure_latency_frames(self) -> int:
+        return 0
+
+    def set_exposure(self, exposure: Exposure) -> Exposure:
+        raise CameraError("fleetscan", "this head has no camera, hence no exposure control")
 
     def close(self) -> None:
         pass
