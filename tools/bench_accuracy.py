@@ -325,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.repeats, args.step_mm, args.floor_repeats = 5, 100.0, 1
     if args.repeats < 1 or not args.step_mm > 0 or args.floor_repeats < 1:
-        print("triscan-bench accuracy: expected --repeats >= 1, --step-mm > 0 and --floor-repeats >= 1", file=sys.stderr)
+        print("triscan-bench accuracy: expected --repeats >= 1, --step-mm > 0 and --floor-repeats >= 1",
+              file=sys.stderr)
         return 2
     res = run(args.repeats, args.step_mm, args.floor_repeats)
     if args.plot is not None:

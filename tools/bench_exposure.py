@@ -147,6 +147,15 @@ def floor_ranges(repeats: int = 2, settings: ExposureSettings | None = None) -> 
     return out
 
 
+def _shot(r: Renderer, ctl: ExposureController) -> tuple[Any, Exposure]:
+    """One front-scanner shot at the controller's exposure; the controller learns from it."""
+    e = ctl.current
+    pair = r.render_pair(exposure=e.exposure_us / NOMINAL_EXPOSURE_US, gain=e.gain)
+    stripe = extract_stripe(pair.on, pair.off, StripeConfig())
+    ctl.update(pair_levels(pair.on, pair.off, stripe.centers, stripe.peak, stripe.threshold))
+    return pair, e
+
+
 def white_sweep(distances_mm: list[float], repeats: int, settle_pairs: int = 3,
                 settings: ExposureSettings | None = None) -> list[dict[str, Any]]:
     """``range_wall`` per distance with the controller running from shot to shot (front scanner)."""
@@ -161,22 +170,13 @@ def white_sweep(distances_mm: list[float], repeats: int, settle_pairs: int = 3,
         r0 = Renderer(scene, "r1", seed=10_000, world=world)
         ctl = ExposureController(settings or ExposureSettings(),
                                  Exposure(r0.sensor.exposure * NOMINAL_EXPOSURE_US, r0.sensor.gain))
-        cfg = StripeConfig()
-
-        def shot(r: Renderer) -> Any:
-            e = ctl.current
-            pair = r.render_pair(exposure=e.exposure_us / NOMINAL_EXPOSURE_US, gain=e.gain)
-            stripe = extract_stripe(pair.on, pair.off, cfg)
-            ctl.update(pair_levels(pair.on, pair.off, stripe.centers, stripe.peak, stripe.threshold))
-            return pair, e
-
         for _ in range(settle_pairs):
-            shot(r0)
+            _shot(r0, ctl)
         found: list[float] = []
         used: list[Exposure] = []
         for seed in range(repeats):
             r = Renderer(scene, "r1", seed=seed, world=world)
-            pair, e = shot(r)
+            pair, e = _shot(r, ctl)
             used.append(e)
             q = _front_part(project_parts(pair, r.geometry).get("wall", []))
             found.append(q.distance_m * 1000 if q else math.nan)
