@@ -12,7 +12,8 @@ layout. Every message starts with a 12-byte header::
 
 A Profile has a fixed part (456 bytes in version 4: version 3's 440 and the frames' exposure;
 440 in versions 2 and 3, 392 in version 1; header included, so a C struct can map it) followed
-by its arrays, which :func:`decode` returns as read-only numpy views of the input (zero-copy), then its two strings. The other messages are sequences of fields in
+by its arrays, which :func:`decode` returns as read-only numpy views of the input (zero-copy),
+then its two strings. The other messages are sequences of fields in
 a fixed order, one schema per version (see ``_SCHEMAS``).
 
 :func:`decode` raises nothing but :class:`~triscan.protocol.errors.DecodeError`, whose
