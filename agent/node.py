@@ -46,7 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from triscan.agent.camera import CameraError, CameraSource, OpenCvCamera
+from triscan.agent.camera import CameraError, CameraSource, Exposure, Frame, OpenCvCamera
+from triscan.agent.exposure import ExposureController, ExposureSettings, pair_levels
 from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
 from triscan.agent.kinematics import RobotBody, cam2base
 from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
@@ -102,6 +103,14 @@ class AgentSettings:
     camera_exposure, camera_gain : float or None
         Manual exposure and gain in the driver's units; an exposure locks auto exposure off
         (auto white balance is always switched off where the device allows).
+    exposure_control : bool
+        Choose the exposure pair by pair (:mod:`triscan.agent.exposure`) where the camera has
+        exposure control; False: the exposure stays as set at start.
+    exposure_max_us : float or None
+        Longest exposure the control may choose, µs (None: 4 frames at 30 frames/s, 133 333 µs;
+        one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).
+    exposure_max_gain : float or None
+        Largest analog gain the control may choose (None: 2).
     """
 
     robot_id: str
@@ -121,6 +130,15 @@ class AgentSettings:
     camera_height_px: int | None = None
     camera_exposure: float | None = None
     camera_gain: float | None = None
+    exposure_control: bool = True
+    exposure_max_us: float | None = None
+    exposure_max_gain: float | None = None
+
+    def exposure_settings(self) -> ExposureSettings:
+        """The exposure control's settings with this agent's limits."""
+        base = ExposureSettings()
+        return replace(base, max_us=base.max_us if self.exposure_max_us is None else float(self.exposure_max_us),
+                       max_gain=base.max_gain if self.exposure_max_gain is None else float(self.exposure_max_gain))
 
 
 @dataclass
@@ -156,6 +174,11 @@ class Counters:
     capture_errors: int = 0
     mcu_resets: int = 0
     recaptures: int = 0
+    #: exposure changes asked of the cameras, frames flushed beyond ``flush_frames`` to wait for
+    #: them, and pairs taken again because their two frames had different exposures
+    exposure_changes: int = 0
+    exposure_wait_frames: int = 0
+    exposure_recaptures: int = 0
     pair_times: deque[float] = field(default_factory=lambda: deque(maxlen=64))
     #: OFF frame captured → profile handed to Zenoh (or the spool), s
     publish_latency_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
@@ -277,6 +300,14 @@ class Agent:
         self._odom_offset = (0.0, 0.0, 0.0)  # keeps the pose continuous across MCU resets
         self._last_pose: tuple[float, float, float] | None = None
         self._captured_at = 0.0
+        #: per scanner: the exposure control (cameras with exposure control only), the last pair's exposure
+        self._exposure_ctl: dict[str, ExposureController] = {}
+        self._pair_exposure: dict[str, Exposure | None] = {}
+        if settings.exposure_control:
+            for name, head in heads.items():
+                start = getattr(head.camera, "exposure", None)
+                if isinstance(start, Exposure):
+                    self._exposure_ctl[name] = ExposureController(settings.exposure_settings(), start)
         s = settings
         self._profile_key = keys.profile_key(s.fleet, s.robot_id)
         self._sweep_key = keys.sweep_key(s.fleet, s.robot_id)
@@ -419,22 +450,60 @@ class Agent:
         else:
             self._mcu_call(self.mcu.set_laser, scanner, on, power)
 
-    def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int]:
-        """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON)."""
+    def _apply_exposure(self, head: ScanHead) -> int:
+        """Set the exposure the control chose for this pair; returns the frames to flush after laser ON."""
+        flush = self.settings.flush_frames
+        ctl = self._exposure_ctl.get(head.scanner)
         cam = head.camera
-        self._laser(head.scanner, True)
-        cam.flush(self.settings.flush_frames)
-        on = cam.grab()
-        t_on_ns = time.time_ns()
-        self._laser(head.scanner, False)
-        cam.flush(self.settings.flush_frames)
-        off = cam.grab()
-        gap = off.index - on.index - 1 - self.settings.flush_frames
-        if gap > 0:
-            self.counters.frames_dropped += gap
-        self.counters.frames += 2 + 2 * self.settings.flush_frames
+        if ctl is None or cam.exposure == ctl.current:
+            return flush
+        ctl.current = cam.set_exposure(ctl.current)
+        self.counters.exposure_changes += 1
+        wait = max(0, cam.exposure_latency_frames - flush)  # the flush after laser ON hides the latency
+        self.counters.exposure_wait_frames += wait
+        return flush + wait
+
+    def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int]:
+        """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON).
+
+        With exposure control the exposure chosen for the pair is set first; a pair whose two
+        frames came with different exposures (a camera later than it says) is taken again.
+        """
+        cam = head.camera
+        for attempt in range(3):
+            flush_on = self._apply_exposure(head)
+            self._laser(head.scanner, True)
+            cam.flush(flush_on)
+            on = cam.grab()
+            t_on_ns = time.time_ns()
+            self._laser(head.scanner, False)
+            cam.flush(self.settings.flush_frames)
+            off = cam.grab()
+            gap = off.index - on.index - 1 - self.settings.flush_frames
+            if gap > 0:
+                self.counters.frames_dropped += gap
+            self.counters.frames += 2 + flush_on + self.settings.flush_frames
+            if on.exposure == off.exposure or attempt == 2:
+                break
+            self.counters.exposure_recaptures += 1
+            log.warning("frame pair with two exposures (%s, %s): capturing it again", on.exposure, off.exposure)
+        self._pair_exposure[head.scanner] = self._frame_exposure(head, on)
         self._captured_at = time.perf_counter()
         return on.image, off.image, t_on_ns
+
+    def _frame_exposure(self, head: ScanHead, frame: Frame) -> Exposure | None:
+        """What the ON frame was exposed with: the frame's word, else the camera's setting (if controllable)."""
+        if isinstance(frame.exposure, Exposure):
+            return frame.exposure
+        setting = getattr(head.camera, "exposure", None)
+        return setting if isinstance(setting, Exposure) else None
+
+    def _feed_exposure(self, head: ScanHead, on: np.ndarray, off: np.ndarray, stripe: Stripe) -> None:
+        """Tell the exposure control what this pair showed (it chooses the next pair's exposure)."""
+        ctl = self._exposure_ctl.get(head.scanner)
+        if ctl is not None:
+            ctl.update(pair_levels(on, off, stripe.centers, stripe.peak, stripe.threshold,
+                                   ctl.settings.ambient_quantile))
 
     def capture_profile(self, head: ScanHead, joint_rad: float, sweep_id: int) -> Profile:
         """One frame pair → one Profile at the measured joint angle and odometry pose, with its ray origins.
@@ -455,6 +524,8 @@ class Agent:
                 self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
         x_m, y_m, yaw_rad = self._pose(odo)
         stripe = extract_stripe(on, off, self.settings.stripe)
+        exposure = self._pair_exposure.get(head.scanner)
+        self._feed_exposure(head, on, off, stripe)
         joint_rad = self.body.clip_joint(joint_rad)  # a reading at the stop may be a hair past it
         T = head.cam2base(joint_rad, self.body)
         points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body, T)
@@ -475,6 +546,8 @@ class Agent:
             calibration_id=head.calibration_id,
             camera_origin_m=camera_origin,
             laser_origin_m=laser_origin,
+            exposure_us=None if exposure is None else exposure.exposure_us,
+            gain=None if exposure is None else exposure.gain,
         )
         self._seq += 1
         self.counters.pair_times.append(time.perf_counter() - t0)
@@ -499,6 +572,9 @@ class Agent:
         dropped0 = self.counters.frames_dropped
         joint_start = joint_end = 0.0
         self._abort_sweep.clear()
+        ctl = self._exposure_ctl.get(scanner)
+        if ctl is not None and scanner == "rear":  # a sweep starts near: a full frame at unity gain
+            ctl.reset(Exposure(ctl.settings.free_signal, 1.0))
         log.info("sweep %d on %s: %s (%d steps)", sweep_id, scanner,
                  plan if scanner == "rear" else "single shot", len(angles))
         for i, q in enumerate(angles):
@@ -787,7 +863,7 @@ def build_parser() -> argparse.ArgumentParser:
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
-               "camera_gain", "resend_keep"}
+               "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -804,6 +880,8 @@ AGENT_RANGES: dict[str, tuple[float, float]] = {
     "camera_height_px": (16, 8192),
     "camera_exposure": (-20.0, 100_000.0),
     "camera_gain": (0.0, 1000.0),
+    "exposure_max_us": (100.0, 1e7),
+    "exposure_max_gain": (1.0, 16.0),
 }
 
 
@@ -865,9 +943,16 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         flush_frames=int(agent.get("flush_frames", 1)),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),
-        **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain")
-           if k in agent},
+        **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
+                                 "exposure_max_us", "exposure_max_gain") if k in agent},
+        exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", True)),
     )
+
+
+def _check_bool(name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name}: expected true or false, got {value!r}")
+    return value
 
 
 def make_heads(

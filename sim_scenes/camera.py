@@ -87,8 +87,10 @@ class SimCamera:
         self._wall_next: float | None = None
         self._closed = False
         self._latency = int(exposure_latency_frames)
-        sensor = renderer.sensor
-        self._exposure = Exposure(sensor.exposure * NOMINAL_EXPOSURE_US, sensor.gain)
+        sensor = getattr(renderer, "sensor", None)  # a stand-in replaying frames has none: no control
+        self._controllable = sensor is not None
+        self._exposure = Exposure(sensor.exposure * NOMINAL_EXPOSURE_US, sensor.gain) if sensor is not None else \
+            Exposure(NOMINAL_EXPOSURE_US)
         self._requested = self._exposure
         #: frames the sensor has read out (grabbed, flushed, or passed unseen)
         self.frames_elapsed = 0
@@ -100,9 +102,9 @@ class SimCamera:
     # --- exposure --------------------------------------------------------------------------
 
     @property
-    def exposure(self) -> Exposure:
-        """The exposure last asked for (in force after the latency)."""
-        return self._requested
+    def exposure(self) -> Exposure | None:
+        """The exposure last asked for (in force after the latency); None for a renderer without a sensor."""
+        return self._requested if self._controllable else None
 
     @property
     def exposure_latency_frames(self) -> int:
@@ -110,6 +112,10 @@ class SimCamera:
 
     def set_exposure(self, exposure: Exposure) -> Exposure:
         """Ask for ``exposure`` from the frame ``exposure_latency_frames`` after the next; clamped."""
+        if not self._controllable:
+            from triscan.agent.camera import CameraError
+
+            raise CameraError("sim", "this renderer replays frames: no exposure control")
         lo, hi = EXPOSURE_RANGE_US
         glo, ghi = GAIN_RANGE
         applied = Exposure(min(max(exposure.exposure_us, lo), hi), min(max(exposure.gain, glo), ghi))
@@ -125,7 +131,7 @@ class SimCamera:
 
     def frame_periods_of(self, exposure: Exposure) -> int:
         """Whole frame periods a frame of ``exposure`` takes (1 up to the frame period)."""
-        return max(1, math.ceil(exposure.exposure_us * 1e3 / self.period_ns - 1e-9))
+        return max(1, math.ceil(exposure.exposure_us * 1e3 / self.period_ns - 1e-6))  # ns rounding of the period
 
     def pass_frames(self, n: int) -> None:
         """``n`` frames went by unseen (a camera on a wall clock calls this for frames it skipped)."""
@@ -166,16 +172,19 @@ class SimCamera:
         joint = float(self.world_state.joint_rad(t)) if scanner == "rear" else 0.0
         pose = self.pose_fn(t) if self.pose_fn is not None else None
         exposure = self.next_exposure()
-        image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color,
-                                                  exposure=exposure.exposure_us / NOMINAL_EXPOSURE_US,
-                                                  gain=exposure.gain)
+        if self._controllable:
+            image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color,
+                                                      exposure=exposure.exposure_us / NOMINAL_EXPOSURE_US,
+                                                      gain=exposure.gain)
+        else:
+            image, truth = self.renderer.render_frame(joint, on, pose=pose, power_mw=power, color=self.color)
         self.last_truth = truth if on else None
         self.index += 1
         periods = self.frame_periods_of(exposure)
         self.frame_periods += periods
         self.frames_elapsed += 1
         self.t_ns += periods * self.period_ns
-        return Frame(image, t, self.index, exposure)
+        return Frame(image, t, self.index, exposure if self._controllable else None)
 
     def flush(self, n: int = 1) -> None:
         """Skip ``n`` frames (the simulated clock advances; nothing is rendered)."""

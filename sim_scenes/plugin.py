@@ -64,12 +64,18 @@ class FirmwareClockCamera:
     def height_px(self) -> int:
         return self.camera.height_px
 
-    def _advance(self) -> int:
+    def _catch_up(self) -> None:
+        """Count the frames the sensor read out while nobody grabbed (they age an exposure change)."""
         fw = self.firmware
-        t = max(self._next_ns, fw.next_frame_ns(fw.now_ns()))
-        skipped = (t - self._next_ns) // fw.frame_period_ns
+        skipped = (fw.next_frame_ns(fw.now_ns()) - self._next_ns) // fw.frame_period_ns
         if skipped > 0:
             self.camera.pass_frames(int(skipped))
+            self._next_ns += int(skipped) * fw.frame_period_ns
+
+    def _advance(self) -> int:
+        fw = self.firmware
+        self._catch_up()
+        t = max(self._next_ns, fw.next_frame_ns(fw.now_ns()))
         if self.realtime:
             wait = (t - fw.now_ns()) / 1e9
             if wait > 0:
@@ -96,7 +102,7 @@ class FirmwareClockCamera:
             self.camera.index += 1
 
     @property
-    def exposure(self) -> Exposure:
+    def exposure(self) -> Exposure | None:
         return self.camera.exposure
 
     @property
@@ -104,6 +110,7 @@ class FirmwareClockCamera:
         return self.camera.exposure_latency_frames
 
     def set_exposure(self, exposure: Exposure) -> Exposure:
+        self._catch_up()  # the frames before the change do not count towards its latency
         return self.camera.set_exposure(exposure)
 
     def close(self) -> None:
