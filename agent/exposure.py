@@ -13,6 +13,9 @@ signal scale ``s = exposure_us · gain`` is chosen first, then split into time a
 - **no line**: the exposure rises by ``max_step`` per pair for ``probe_pairs`` pairs (the line
   faded as the sweep reached farther floor), then falls back to a full frame at unity gain
   until a line is found again (what is not there does not cost long frames);
+- **out of reach**: a line that still wants more at the cap is given up — a full frame at
+  unity gain, no probing — until a line is found that the cap can serve (farther floor in the
+  same sweep would only be fainter);
 - **split**: exposure time up to one frame period (free), then gain up to ``max_gain`` (free in
   time, but it amplifies the noise with the signal), then time up to ``max_us`` (a frame longer
   than the period stretches it: this is what costs sweep time).
@@ -75,7 +78,7 @@ class ExposureSettings:
     ambient_limit_dn: float = 200.0
     ambient_quantile: float = 0.995
     line_limit_dn: float = 230.0
-    faint_margin: float = 3.0
+    faint_margin: float = 2.0
     max_step: float = 2.0
     probe_pairs: int = 3
     min_found: int = 16
@@ -217,11 +220,13 @@ class ExposureController:
         self.current = start
         self.misses = 0
         self.conflicts = 0
+        self.out_of_reach = False
 
     def reset(self, start: Exposure) -> None:
         """Start again from ``start`` (a new sweep)."""
         self.current = start
         self.misses = 0
+        self.out_of_reach = False
 
     def update(self, levels: PairLevels) -> Exposure:
         """The exposure for the next pair, given what the pair at ``self.current`` showed."""
@@ -239,7 +244,10 @@ class ExposureController:
             if line_cap < 0.5 * want:
                 self.conflicts += 1
             cap = min(cap, line_cap)
-            target = max(want, cfg.free_signal)
+            self.out_of_reach = want > 2.0 * cap and s >= 0.95 * cap  # at the cap, faint part < margin/2
+            target = cfg.free_signal if self.out_of_reach else max(want, cfg.free_signal)
+        elif self.out_of_reach:
+            target = cfg.free_signal
         elif self.misses < cfg.probe_pairs:
             self.misses += 1
             target = s * cfg.max_step
