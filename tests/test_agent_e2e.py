@@ -75,11 +75,12 @@ class Rig:
     """A simulated robot, its MCU link and an Agent on a Zenoh client session."""
 
     def __init__(self, endpoint: str, spool: Path, *, sweep: str = "-10:5:5", status_period_s: float = 60.0,
-                 sim: SimRobot | None = None, **sim_options: Any) -> None:
+                 sim: SimRobot | None = None, agent_options: dict[str, Any] | None = None,
+                 **sim_options: Any) -> None:
         self.sim = sim or SimRobot("paper_table1", ROBOT, seed=3, **sim_options)
         self.mcu = SerialMcuLink(self.sim.serial_port)
         self.settings = AgentSettings(robot_id=ROBOT, fleet=FLEET, sweep=SweepPlan.parse(sweep), spool_dir=spool,
-                                      status_period_s=status_period_s)
+                                      status_period_s=status_period_s, **(agent_options or {}))
         heads = make_heads(("rear",), {"rear": self.sim.camera("rear")}, {"rear": self.sim.geometry("rear")}, None)
         self.session = open_session(client_config([endpoint]))
         self.agent = Agent(self.settings, self.session, self.mcu, heads)
@@ -420,3 +421,36 @@ def test_a_robot_with_both_scanners_sweeps_the_rear_and_shoots_the_front(
         np.testing.assert_allclose((p.camera_origin_m, p.laser_origin_m),
                                    ray_origins(heads[p.scanner], p.joint_rad, agent.body), atol=1e-12)
     assert c.profiles[2].camera_origin_m[0] > 0 > c.profiles[0].camera_origin_m[0]  # front face, rear face
+
+
+def test_profiles_carry_the_exposure_the_control_chose(rig_factory: Callable[..., Rig], client: zenoh.Session) -> None:
+    """The rear sweep over paper_table1: near bright faces, farther floor; every Profile says its exposure."""
+    from triscan.agent.camera import NOMINAL_EXPOSURE_US
+
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="-12:0:3")
+    assert wait_until(rig.agent._listening, 5)
+    rig.agent.run_sweep("rear")
+    assert wait_until(lambda: len(c.profiles) == 5 and len(c.sweeps) == 1)
+    assert all(p.has_exposure for p in c.profiles)
+    first = c.profiles[0]
+    assert (first.exposure_us, first.gain) == pytest.approx((NOMINAL_EXPOSURE_US, 1.0))  # a sweep starts at one frame
+    signals = [p.exposure_us * p.gain for p in c.profiles]  # type: ignore[operator]
+    assert len(set(signals)) > 1 and rig.agent.counters.exposure_changes >= 1
+    assert rig.agent.counters.exposure_wait_frames == 0  # the flush after laser ON hides the 1-frame latency
+    assert rig.agent.counters.exposure_recaptures == 0
+    cam = rig.sim.camera("rear").camera
+    assert cam.exposure is not None and rig.agent._pair_exposure["rear"] is not None
+
+
+def test_without_exposure_control_profiles_keep_the_start_exposure(rig_factory: Callable[..., Rig],
+                                                                    client: zenoh.Session) -> None:
+    from triscan.agent.camera import NOMINAL_EXPOSURE_US
+
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="-12:0:6", agent_options={"exposure_control": False})
+    assert wait_until(rig.agent._listening, 5)
+    rig.agent.run_sweep("rear")
+    assert wait_until(lambda: len(c.profiles) == 3)
+    assert {(p.exposure_us, p.gain) for p in c.profiles} == {(NOMINAL_EXPOSURE_US, 1.0)}
+    assert rig.agent.counters.exposure_changes == 0
