@@ -11,7 +11,7 @@ signal scale ``s = exposure_us · gain`` is chosen first, then split into time a
   below ``line_limit_dn`` (both scale linearly with ``s`` above the black level), and
   ``max_us · max_gain``;
 - **no line**: the exposure rises by ``max_step`` per pair for ``probe_pairs`` pairs (the line
-  faded as the sweep reached farther floor), then falls back to a full frame at unity gain
+  faded as the sweep reached farther floor; no line at the cap ends it at once), then falls back to a full frame at unity gain
   until a line is found again (what is not there does not cost long frames);
 - **out of reach**: a line that still wants more at the cap is given up — a full frame at
   unity gain, no probing — until a line is found that the cap can serve (farther floor in the
@@ -246,7 +246,8 @@ class ExposureController:
             cap = min(cap, line_cap)
             self.out_of_reach = want > 2.0 * cap and s >= 0.95 * cap  # at the cap, faint part < margin/2
             target = cfg.free_signal if self.out_of_reach else max(want, cfg.free_signal)
-        elif self.out_of_reach:
+        elif self.out_of_reach or s >= 0.95 * cap:  # no line even at the cap: nothing to probe for
+            self.out_of_reach = True
             target = cfg.free_signal
         elif self.misses < cfg.probe_pairs:
             self.misses += 1
