@@ -11,8 +11,9 @@ signal scale ``s = exposure_us · gain`` is chosen first, then split into time a
   below ``line_limit_dn`` (both scale linearly with ``s`` above the black level), and
   ``max_us · max_gain``;
 - **no line**: the exposure rises by ``max_step`` per pair for ``probe_pairs`` pairs (the line
-  faded as the sweep reached farther floor; no line at the cap ends it at once), then falls back to a full frame at unity gain
-  until a line is found again (what is not there does not cost long frames);
+  faded as the sweep reached farther floor; no line at the cap ends it at once), then falls back
+  to a full frame at unity gain until a line is found again (what is not there does not cost
+  long frames);
 - **out of reach**: a line that still wants more at the cap is given up — a full frame at
   unity gain, no probing — until a line is found that the cap can serve (farther floor in the
   same sweep would only be fainter);
