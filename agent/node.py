@@ -105,7 +105,9 @@ class AgentSettings:
         (auto white balance is always switched off where the device allows).
     exposure_control : bool
         Choose the exposure pair by pair (:mod:`triscan.agent.exposure`) where the camera has
-        exposure control; False: the exposure stays as set at start.
+        exposure control; False (the default for now: with it on, the arena demo's gateway
+        comes out 127 mm wide instead of 150 mm, not yet understood): the exposure stays as set
+        at start. Profiles carry the exposure either way.
     exposure_max_us : float or None
         Longest exposure the control may choose, µs (None: 4 frames at 30 frames/s, 133 333 µs;
         one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).
@@ -130,7 +132,7 @@ class AgentSettings:
     camera_height_px: int | None = None
     camera_exposure: float | None = None
     camera_gain: float | None = None
-    exposure_control: bool = True
+    exposure_control: bool = False
     exposure_max_us: float | None = None
     exposure_max_gain: float | None = None
 
@@ -945,7 +947,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         stripe=StripeConfig(**stripe),
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
                                  "exposure_max_us", "exposure_max_gain") if k in agent},
-        exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", True)),
+        exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
     )
 
 

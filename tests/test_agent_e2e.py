@@ -428,7 +428,7 @@ def test_profiles_carry_the_exposure_the_control_chose(rig_factory: Callable[...
     from triscan.agent.camera import NOMINAL_EXPOSURE_US
 
     c, _ = subscribe(client)
-    rig = rig_factory(sweep="-12:0:3")
+    rig = rig_factory(sweep="-12:0:3", agent_options={"exposure_control": True})
     assert wait_until(rig.agent._listening, 5)
     rig.agent.run_sweep("rear")
     assert wait_until(lambda: len(c.profiles) == 5 and len(c.sweeps) == 1)
@@ -448,7 +448,7 @@ def test_without_exposure_control_profiles_keep_the_start_exposure(rig_factory: 
     from triscan.agent.camera import NOMINAL_EXPOSURE_US
 
     c, _ = subscribe(client)
-    rig = rig_factory(sweep="-12:0:6", agent_options={"exposure_control": False})
+    rig = rig_factory(sweep="-12:0:6")  # the default: no exposure control
     assert wait_until(rig.agent._listening, 5)
     rig.agent.run_sweep("rear")
     assert wait_until(lambda: len(c.profiles) == 3)
