@@ -683,26 +683,40 @@ class Renderer:
             object.__setattr__(truth, "others", other_truths)
         return amb, las, truth
 
-    def _expose(self, amb: np.ndarray, las: np.ndarray, color: str) -> np.ndarray:
+    def sensor_at(self, exposure: float | None = None, gain: float | None = None) -> SensorConfig:
+        """The sensor settings with ``exposure`` (relative to nominal) and ``gain`` replaced where given."""
+        if exposure is None and gain is None:
+            return self.sensor
+        return replace(self.sensor, exposure=self.sensor.exposure if exposure is None else float(exposure),
+                       gain=self.sensor.gain if gain is None else float(gain))
+
+    def _expose(self, amb: np.ndarray, las: np.ndarray, color: str, sensor: SensorConfig | None = None) -> np.ndarray:
+        sensor = self.sensor if sensor is None else sensor
         if color == "grey":
-            return expose(amb + las, self.rng, self.sensor)
+            return expose(amb + las, self.rng, sensor)
         stack = np.stack([amb, amb, amb + las], axis=-1)  # BGR: the 650 nm line is red only
-        return expose(stack, self.rng, self.sensor)
+        return expose(stack, self.rng, sensor)
 
     def render_frame(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
         power_mw: float | None = None, color: str = "grey", others: Sequence[LaserSource] = (),
+        exposure: float | None = None, gain: float | None = None,
     ) -> tuple[np.ndarray, Truth]:
-        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth (``others``: other
-        lasers lighting the scene now, see :meth:`expected_dn`)."""
+        """One exposed frame, uint8 (H, W) grey or (H, W, 3) BGR, and its truth.
+
+        ``others``: other lasers lighting the scene now (see :meth:`expected_dn`). ``exposure``
+        (relative to nominal, 1 = 1/30 s) and ``gain`` replace the sensor's for this frame
+        (None: the sensor's).
+        """
         _check_color(color)
         amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw, others=others)
-        return self._expose(amb, las, color), truth
+        return self._expose(amb, las, color, self.sensor_at(exposure, gain)), truth
 
     def render_pair(
         self, joint_rad: float = 0.0, laser_on: bool = True, *, pose: tuple[float, float, float] | None = None,
         speed_m_s: float = 0.0, frame_dt_s: float = FRAME_PERIOD_S, power_mw: float | None = None,
         color: str = "grey", others: Sequence[LaserSource] = (), others_off: Sequence[LaserSource] | None = None,
+        exposure: float | None = None, gain: float | None = None,
     ) -> FramePair:
         """A laser-ON frame then a laser-OFF frame (``laser_on=False``: both OFF).
 
@@ -720,8 +734,11 @@ class Renderer:
         others_off : sequence of LaserSource, optional
             ... during the OFF frame; None: the same as ``others`` (a laser on in both frames
             cancels in ON − OFF, as far as the noise lets it).
+        exposure, gain : float, optional
+            Both frames' exposure (relative to nominal) and gain, replacing the sensor's.
         """
         _check_color(color)
+        sensor = self.sensor_at(exposure, gain)
         if pose is None:
             pose = (self.robot.x_m, self.robot.y_m, self.robot.yaw_rad)
         amb, las, truth = self.expected_dn(joint_rad, laser_on, pose=pose, power_mw=power_mw)
@@ -731,7 +748,7 @@ class Renderer:
             others_img, truths_on = self.lasers_dn(b2m @ c2b, others, c2b, b2m, joint_rad)
             las = las + others_img
             object.__setattr__(truth, "others", truths_on)
-        on = self._expose(amb, las, color)
+        on = self._expose(amb, las, color, sensor)
         b2m_off, moved = b2m, speed_m_s != 0.0
         if moved:
             x, y, yaw = pose
@@ -745,7 +762,7 @@ class Renderer:
         else:
             off_sources = others if others_off is None else others_off
             las_off, truths_off = self.lasers_dn(b2m_off @ c2b, off_sources, c2b, b2m_off, joint_rad)
-        off = self._expose(amb_off, las_off, color)
+        off = self._expose(amb_off, las_off, color, sensor)
         return FramePair(on, off, truth, truths_off)
 
     def cam2map(self, joint_rad: float = 0.0, pose: tuple[float, float, float] | None = None) -> np.ndarray:

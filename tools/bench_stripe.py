@@ -313,7 +313,9 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
     result["tracking"] = tracked
     result["tracked_profiles_per_s"] = tracked["tracked_profiles_per_s"]
     result["tracked_rms_px"] = tracked["tracked_rms_px"]
-    result["tracked_speedup"] = tracked["tracked_profiles_per_s"] / tracked["baseline_profiles_per_s"]
+    result["tracked_speedup"] = float(tracked["tracked_profiles_per_s"]) / float(  # type: ignore[arg-type]
+        tracked["baseline_profiles_per_s"]  # type: ignore[arg-type]
+    )
     result["facing"] = facing()
     return result
 
