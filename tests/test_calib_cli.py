@@ -194,7 +194,9 @@ def test_board_target_on_the_real_ciclop_pair(ciclop_camera: Path, capsys: pytes
     distance_mm = float(note.split(" at ")[1].split(" mm")[0])
     assert 200 < distance_mm < 350  # the Ciclop board stands ~26 cm from the camera
     n_on_board = int(note.split(", ")[-1].split(" stripe")[0])
-    assert n_on_board > 100
+    # both Ciclop lasers lie on the board; the rows where both are seen compete and give no
+    # point (a plane fit must not mix the two lasers): 64 rows remain
+    assert n_on_board > 50
 
 
 def test_laser_through_a_distorted_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
