@@ -56,7 +56,7 @@ from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.outbox import Outbox
 from triscan.agent.pending import Pending
 from triscan.agent.spool import Spool
-from triscan.agent.stripe import Stripe, StripeConfig, extract_stripe
+from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
@@ -181,6 +181,11 @@ class Counters:
     exposure_changes: int = 0
     exposure_wait_frames: int = 0
     exposure_recaptures: int = 0
+    #: pairs whose line was found in the band around the tracked line, pairs searched in full
+    #: although a track existed, and columns where two lines competed (no point there)
+    stripe_tracked: int = 0
+    stripe_full: int = 0
+    competing_columns: int = 0
     pair_times: deque[float] = field(default_factory=lambda: deque(maxlen=64))
     #: OFF frame captured → profile handed to Zenoh (or the spool), s
     publish_latency_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
@@ -304,6 +309,8 @@ class Agent:
         self._captured_at = 0.0
         #: per scanner: the exposure control (cameras with exposure control only), the last pair's exposure
         self._exposure_ctl: dict[str, ExposureController] = {}
+        self._trackers: dict[str, StripeTracker] = {}
+        self._tracked_exposure: dict[str, object] = {}
         self._pair_exposure: dict[str, Exposure | None] = {}
         if settings.exposure_control:
             for name, head in heads.items():
@@ -507,6 +514,13 @@ class Agent:
             ctl.update(pair_levels(on, off, stripe.centers, stripe.peak, stripe.threshold,
                                    ctl.settings.ambient_quantile))
 
+    def _tracker(self, scanner: str) -> StripeTracker:
+        """The scanner's line tracker (one per scanner; a sweep starts it afresh)."""
+        tracker = self._trackers.get(scanner)
+        if tracker is None:
+            tracker = self._trackers[scanner] = StripeTracker(self.settings.stripe)
+        return tracker
+
     def capture_profile(self, head: ScanHead, joint_rad: float, sweep_id: int) -> Profile:
         """One frame pair → one Profile at the measured joint angle and odometry pose, with its ray origins.
 
@@ -525,8 +539,13 @@ class Agent:
             if head.scanner == "rear" and self._joint_target_rad is not None:
                 self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
         x_m, y_m, yaw_rad = self._pose(odo)
-        stripe = extract_stripe(on, off, self.settings.stripe)
         exposure = self._pair_exposure.get(head.scanner)
+        tracker = self._tracker(head.scanner)
+        if exposure != self._tracked_exposure.get(head.scanner):  # a new exposure: a new noise level
+            tracker.forget_noise()
+            self._tracked_exposure[head.scanner] = exposure
+        stripe = tracker.extract(on, off)
+        self.counters.competing_columns += stripe.n_competing
         self._feed_exposure(head, on, off, stripe)
         joint_rad = self.body.clip_joint(joint_rad)  # a reading at the stop may be a hair past it
         T = head.cam2base(joint_rad, self.body)
@@ -574,6 +593,9 @@ class Agent:
         dropped0 = self.counters.frames_dropped
         joint_start = joint_end = 0.0
         self._abort_sweep.clear()
+        tracker = self._tracker(scanner)
+        tracker.reset()  # the line of the last sweep says nothing of this one's first pair
+        tracked0, fallbacks0 = tracker.tracked, tracker.fallbacks + tracker.refreshes
         ctl = self._exposure_ctl.get(scanner)
         if ctl is not None and scanner == "rear":  # a sweep starts near: a full frame at unity gain
             ctl.reset(Exposure(ctl.settings.free_signal, 1.0))
@@ -603,6 +625,8 @@ class Agent:
             n_points += profile.n_points
             if (i + 1) % 10 == 0 or i + 1 == len(angles):
                 log.info("sweep %d: %d/%d profiles (%d points)", sweep_id, i + 1, len(angles), n_points)
+        self.counters.stripe_tracked += tracker.tracked - tracked0
+        self.counters.stripe_full += tracker.fallbacks + tracker.refreshes - fallbacks0
         done = SweepDone(
             robot_id=self.settings.robot_id, boot_id=self.boot_id, sweep_id=sweep_id,
             scanner=scanner,
@@ -779,6 +803,7 @@ class Agent:
                     self.run_sweep(params["scanner"], plan)
                 elif job == "shot":
                     head = self.heads[params["scanner"]]
+                    self._tracker(head.scanner).reset()  # a single shot: no track to follow
                     self.publish_profile(self.capture_profile(head, self._joint_rad if head.scanner == "rear"
                                                               else 0.0, 0))
             except (LinkError, ValueError) as exc:

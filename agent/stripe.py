@@ -1669,8 +1669,8 @@ class StripeTracker:
     band_px : float
         Half height of the band around the prediction where the line's centre may lie, px.
     min_found_fraction : float
-        The band's result is kept when it found at least this fraction of the most columns
-        any pair of the sweep found; otherwise the pair is searched in full.
+        The band's result is kept when it found the line in at least this fraction of the
+        columns where it was expected; otherwise the pair is searched in full.
     full_every : int
         Search every this many pairs in full even when the band would do (0: never), so
         parts of the line that appear where the band does not reach are found.
@@ -1725,6 +1725,10 @@ class StripeTracker:
         self._noise = math.nan
         self._noise_age = 0
 
+    def forget_noise(self) -> None:
+        """Estimate the noise again at the next pair (the exposure or gain changed)."""
+        self._noise = math.nan
+
     def prediction(self) -> np.ndarray | None:
         """(L,) float64 where the line is expected in the next pair, px; None without a track.
 
@@ -1776,7 +1780,8 @@ class StripeTracker:
             self.fallbacks += 1  # another line competed: the track has holes only a full search fills
         elif pred is not None:
             stripe = self._band(on, off, pred)
-            if stripe is not None and stripe.n_found >= self.min_found_fraction * self._most_found:
+            expected = int(np.count_nonzero(np.isfinite(pred)))
+            if stripe is not None and stripe.n_found >= self.min_found_fraction * expected:
                 self.tracked += 1
             else:
                 self.fallbacks += 1

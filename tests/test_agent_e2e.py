@@ -161,6 +161,20 @@ def test_sweep_on_paper_table1_finds_the_faces(rig_factory: Callable[..., Rig], 
     assert not rig.sim.firmware.laser_on("rear", rig.sim.firmware.now_ns())
 
 
+def test_a_sweep_follows_the_line_from_pair_to_pair(rig_factory: Callable[..., Rig], client: zenoh.Session) -> None:
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="-8:8:1")
+    assert wait_until(rig.agent._listening, 5)
+    done = rig.agent.run_sweep("rear")
+    assert wait_until(lambda: len(c.profiles) == 17 and len(c.sweeps) == 1)
+    counters = rig.agent.counters
+    # the first two pairs start the track; most of the rest are searched in a band around it
+    assert counters.stripe_tracked >= 10, (counters.stripe_tracked, counters.stripe_full)
+    assert counters.stripe_tracked + counters.stripe_full <= done.profiles - 1
+    d = distances_to_truth_m(rig.sim, c.profiles)
+    assert np.median(d) < 0.001 and np.percentile(d, 95) < 0.004
+
+
 def test_noise_truncation_and_a_reset_on_the_pty_are_survived(
     rig_factory: Callable[..., Rig], client: zenoh.Session
 ) -> None:
