@@ -1640,6 +1640,12 @@ def _fast_peaks(
     return _Fast(np.where(good, centers, np.nan), peak, width_px, saturated, good, bright)
 
 
+@functools.lru_cache(maxsize=8)
+def _dilation_kernel(reach: int) -> np.ndarray:
+    """(1, 2·reach + 1) uint8 ones: a column within ``reach`` of a set one is set."""
+    return _frozen(np.ones((1, 2 * reach + 1), dtype=np.uint8))
+
+
 @functools.lru_cache(maxsize=16)
 def _offsets3(n_lines: int) -> np.ndarray:
     """(3, 1) intp flat offsets of the rows above, at and below a pixel of an (n, L) array."""
@@ -1693,7 +1699,7 @@ class StripeTracker:
         band_px: float = 8.0,
         min_found_fraction: float = 0.9,
         full_every: int = 12,
-        max_dropped: int = 6,
+        max_dropped: int = 12,
     ) -> None:
         self.config = StripeConfig() if config is None else config
         _check_number("band_px", band_px, low=1.0, high=256.0)
@@ -1746,7 +1752,10 @@ class StripeTracker:
         if self._before is not None:
             step = last - self._before
             both = np.isfinite(step)
-            if both.any():  # constant velocity; a column without a step moves as the others
+            n_both = int(np.count_nonzero(both))
+            if n_both == step.size:
+                pred = last + step
+            elif n_both:  # constant velocity; a column without a step moves as the others
                 pred = last + np.where(both, step, float(np.mean(step[both])))
         if ok.all():
             return pred
@@ -1755,7 +1764,7 @@ class StripeTracker:
         # only short gaps are bridged: across a long one the line may be anywhere (another
         # robot's line, where ours competed, must not be taken for ours)
         reach = self.config.max_gap_px + 1
-        near = _between(ok, reach) | (_distance_to(ok) <= reach)
+        near = cv2.dilate(ok.view(np.uint8)[None, :], _dilation_kernel(reach)).ravel().view(bool)
         return np.where(near, pred, np.nan)
 
     def extract(self, on: np.ndarray, off: np.ndarray | None) -> Stripe:
