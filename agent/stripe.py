@@ -957,7 +957,7 @@ def _exclusion_px(width_px: np.ndarray, config: StripeConfig) -> np.ndarray:
 #: rows of the blocks of the doubt test (half a coarse-argmax block)
 _DOUBT_BLOCK = _BLOCK // 2
 #: a peak elsewhere in the column counts from this fraction of the first peak
-_OTHER_FRACTION = 0.3
+_OTHER_FRACTION = 0.5
 
 
 def _doubtful(

@@ -161,7 +161,7 @@ def test_facing_robots_the_tracker_keeps_our_line_where_one_pair_cannot_tell():
             truth = pair.truth.rows_px
             ok = np.isfinite(truth)
             # one pair: the other robot's line competes with ours; the sweep's track decides
-            assert single.competing[ok].mean() > 0.5
+            assert single.competing[ok].mean() > 0.3
             assert np.isfinite(tracked.centers[ok]).mean() > 0.95
             assert np.abs(tracked.centers - truth)[np.isfinite(tracked.centers) & ok].max() < 1.0
     assert seen_other >= 2
