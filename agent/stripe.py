@@ -1658,6 +1658,43 @@ def _band_index(n_band: int, n_lines: int) -> np.ndarray:
     return _frozen(_arange(n_band, n_lines)[:, None] + _arange(n_lines))
 
 
+def _line_outside(
+    on1: np.ndarray, off1: np.ndarray, top: np.ndarray, n_band: int, threshold: float,
+    config: StripeConfig, known: np.ndarray, look: np.ndarray,
+) -> bool:
+    """Whether something line-like lies outside a band: bright over a run of columns.
+
+    The difference with single-pixel specks removed (the smaller of each two vertical
+    neighbours), its maxima over 8-row blocks wholly outside each column's band, and the
+    columns where one reaches the threshold: a run of ``min_segment_px`` of them (a glint is
+    a few columns wide) is a part of the line that moved off the track (a new surface, a
+    jump), or another line.
+
+    Parameters
+    ----------
+    on1, off1 : np.ndarray
+        (n, L) the channels, profiles along axis 0.
+    top : np.ndarray
+        (L,) intp first band row per column; the band is ``n_band`` rows.
+    known : np.ndarray
+        (L,) bool, the columns where the line was expected (elsewhere the whole column is
+        outside the band).
+    look : np.ndarray
+        (L,) bool, the columns to look at.
+    """
+    d = cv2.subtract(on1, off1)
+    d = np.minimum(d[:-1], d[1:])
+    blocks = _block_maxima(np.ascontiguousarray(d), _DOUBT_BLOCK)
+    b = _arange(blocks.shape[0])[:, None] * _DOUBT_BLOCK
+    outside = (b + _DOUBT_BLOCK <= top[None, :]) | (b >= (top + n_band)[None, :])
+    outside |= ~known[None, :]  # where the line was not expected, anywhere
+    bright = (np.where(outside, blocks, 0).max(axis=0) >= threshold) & look
+    if np.count_nonzero(bright) < config.min_segment_px:
+        return False
+    runs = _label_segments(np.zeros(bright.shape), bright, 0.0, config.max_gap_px, config.min_segment_px)
+    return bool((runs >= 0).any())
+
+
 class StripeTracker:
     """Follows the laser line through the frame pairs of a sweep.
 
@@ -1726,6 +1763,8 @@ class StripeTracker:
         self._since_full = 0
         self._most_found = 0
         self._last_competing = 0
+        self._off_track = False
+        self._lineless = np.zeros(0, dtype=bool)
         self._near_competing: np.ndarray | None = None
         self._last_widths = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
@@ -1787,10 +1826,17 @@ class StripeTracker:
             self.refreshes += 1  # the whole frame now and then: parts of the line the band cannot see
         elif pred is not None and self._last_competing >= config.min_segment_px:
             self.fallbacks += 1  # another line competed: the track has holes only a full search fills
+        elif pred is not None and self._off_track:
+            self.fallbacks += 1  # the last prediction missed: the line does not move as predicted
         elif pred is not None:
             stripe = self._band(on, off, pred)
-            expected = int(np.count_nonzero(np.isfinite(pred)))
-            if stripe is not None and stripe.n_found >= self.min_found_fraction * expected:
+            expected = int(np.count_nonzero(np.isfinite(self._last))) if self._last is not None else 0
+            missing = expected - (stripe.n_found if stripe is not None else 0)
+            if (
+                stripe is not None
+                and stripe.n_found >= self.min_found_fraction * expected
+                and missing <= self.max_dropped + config.min_segment_px
+            ):
                 self.tracked += 1
             else:
                 self.fallbacks += 1
@@ -1805,7 +1851,13 @@ class StripeTracker:
         self._before, self._last = self._last, stripe.centers
         self._last_widths = stripe.width_px
         self._most_found = max(self._most_found, stripe.n_found)
+        self._lineless = (stripe.peak >= stripe.threshold) & ~stripe.valid
         self._last_competing = stripe.n_competing
+        self._off_track = False
+        if pred is not None and stripe.n_found:
+            with np.errstate(invalid="ignore"):
+                far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
+            self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
         self._near_competing = None
         if stripe.n_competing:
             assert stripe.competing is not None
@@ -1851,6 +1903,11 @@ class StripeTracker:
             return max(config.min_threshold, config.threshold_sigmas * noise), noise
 
         threshold, noise = threshold_of(np.rint(np.nan_to_num(prior)).astype(np.intp))
+        # where the line was not expected, only what the last search did not already judge
+        # no line (bright but not line-like, e.g. a lit patch) counts
+        look = known | ~self._lineless if self._lineless.shape == known.shape else known | True
+        if _line_outside(on1, off1, top, n_band, threshold, config, known, look):
+            return None  # a part of the line (or another line) the band does not hold: search in full
         fast = _fast_peaks(diff, on_b, prior, self._last_widths, config, threshold, self.band_px)
         if self._near_competing is not None:  # where a second line was, the full machinery
             fast = dataclasses.replace(fast, good=fast.good & ~self._near_competing)

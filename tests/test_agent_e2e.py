@@ -168,8 +168,10 @@ def test_a_sweep_follows_the_line_from_pair_to_pair(rig_factory: Callable[..., R
     done = rig.agent.run_sweep("rear")
     assert wait_until(lambda: len(c.profiles) == 17 and len(c.sweeps) == 1)
     counters = rig.agent.counters
-    # the first two pairs start the track; most of the rest are searched in a band around it
-    assert counters.stripe_tracked >= 10, (counters.stripe_tracked, counters.stripe_full)
+    # the first two pairs start the track; of the rest, those where the line moved as predicted
+    # and showed nowhere else are searched in a band around it (about half here: the faces at
+    # several depths shorten and lengthen the line from step to step)
+    assert counters.stripe_tracked >= 5, (counters.stripe_tracked, counters.stripe_full)
     assert counters.stripe_tracked + counters.stripe_full <= done.profiles - 1
     d = distances_to_truth_m(rig.sim, c.profiles)
     assert np.median(d) < 0.001 and np.percentile(d, 95) < 0.004

@@ -127,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("triscan-out"), help="output directory (default ./triscan-out)")
     p.add_argument("--sweep", default=None, help="sweep plan FROM:TO:STEP in degrees (default the agents' -30:30:1)")
     p.add_argument("--fleet", default="demo", help="fleet name (default demo)")
+    p.add_argument("--agent-config", type=Path, default=None, metavar="AGENT.TOML",
+                   help="settings every agent reads (docs/examples/agent.toml), e.g. exposure_control = true")
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
     p.add_argument("--insecure", action="store_true", help="plain TCP without keys (default: mutual TLS with a "
                    "throw-away CA in OUT/keys)")
@@ -186,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
                    "--spool-dir", str(out / "spool")]
             if args.sweep:
                 cmd.append(f"--sweep={args.sweep}")
+            if args.agent_config is not None:
+                cmd += ["--config", str(args.agent_config.resolve())]
             agents[rid] = _spawn(cmd, logs / f"agent-{rid}.log")
         steps = _expected_steps(args.sweep)
         last = 0.0
