@@ -121,3 +121,18 @@ def test_the_demo_ran_secured(demo: tuple[Path, str]) -> None:
     assert "INSECURE" not in fusion_log
     for rid in roster.robots:
         assert "connect=['tls/127.0.0.1:" in (out / "logs" / f"agent-{rid}.log").read_text()
+
+
+def test_every_agent_reads_the_agent_config(tmp_path: Path) -> None:
+    """`--agent-config` reaches every agent: a wrong setting stops each, saying what and where."""
+    bad = tmp_path / "agent.toml"
+    bad.write_text('[agent]\nexposure_control = "yes"\n')
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "triscan.tools.demo", "--out", str(out), "--insecure",
+                           "--agent-config", str(bad), "--timeout-s", "120"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    logs = sorted((out / "logs").glob("agent-*.log"))
+    assert len(logs) >= 2 and f"agent {logs[0].stem.split('-', 1)[1]} exited 2" in proc.stderr
+    for log_file in logs:
+        assert "exposure_control: expected true or false, got 'yes'" in log_file.read_text()
