@@ -262,3 +262,19 @@ def _toml(text: str) -> dict:
     import tomllib
 
     return tomllib.loads(text)
+
+
+def test_the_shipped_example_agent_toml_loads() -> None:
+    """docs/examples/agent.toml is what users copy: every key in it is one the agent takes."""
+    import tomllib
+
+    from triscan.agent.node import load_agent_config
+    from triscan.agent.stripe import StripeConfig
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "examples" / "agent.toml"
+    data = tomllib.loads(path.read_text())
+    data.pop("zenoh", None)  # the Zenoh file it names is the session's business
+    agent, stripe = load_agent_config(path, data)
+    assert agent["exposure_control"] in (True, False)
+    cfg = StripeConfig(**stripe)
+    assert cfg.candidates == 3 and cfg.competing_px == 3.0
