@@ -1698,12 +1698,17 @@ def _line_outside(
 class StripeTracker:
     """Follows the laser line through the frame pairs of a sweep.
 
-    From one joint step to the next the line moves predictably, so each pair after the first
-    two is searched only in a band of rows around where the line is expected (its previous
-    centre plus its last per-column motion); the band's candidates are chosen with that
-    prediction as the prior. When the band holds less of the line than the last pair did
-    (``min_found_fraction``), or there is no prediction yet, the whole frame is searched,
-    with the prediction still the prior. Pure maths: it holds arrays between calls, no I/O.
+    From one joint step to the next the line moves predictably, so a pair is searched only in
+    a band of rows around where the line is expected (its previous centre plus its last
+    per-column motion), answered by a fast whole-band path where the line is plainly there and
+    by the full candidate machinery, with the prediction as a strict prior, where it is not.
+    The whole frame is searched instead, with the prediction as the prior, when the band
+    cannot hold the whole line: no prediction yet; something line-like outside the band (a
+    part of the line on a new surface, another line); the last prediction missed; the last
+    pair had competing columns; the band found the line in fewer than
+    ``min_found_fraction`` of the columns the last pair did, or lost more than
+    ``max_dropped + min_segment_px`` of them; and every ``full_every`` pairs. Pure maths: it
+    holds arrays between calls, no I/O.
 
     Parameters
     ----------
@@ -1713,7 +1718,7 @@ class StripeTracker:
         Half height of the band around the prediction where the line's centre may lie, px.
     min_found_fraction : float
         The band's result is kept when it found the line in at least this fraction of the
-        columns where it was expected; otherwise the pair is searched in full.
+        columns the last pair found it in; otherwise the pair is searched in full.
     full_every : int
         Search every this many pairs in full even when the band would do (0: never), so
         parts of the line that appear where the band does not reach are found.
@@ -1761,7 +1766,6 @@ class StripeTracker:
         self._before: np.ndarray | None = None
         self._wide = False
         self._since_full = 0
-        self._most_found = 0
         self._last_competing = 0
         self._off_track = False
         self._lineless = np.zeros(0, dtype=bool)
@@ -1850,7 +1854,6 @@ class StripeTracker:
             self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
         self._before, self._last = self._last, stripe.centers
         self._last_widths = stripe.width_px
-        self._most_found = max(self._most_found, stripe.n_found)
         self._lineless = (stripe.peak >= stripe.threshold) & ~stripe.valid
         self._last_competing = stripe.n_competing
         self._off_track = False
