@@ -1659,36 +1659,31 @@ def _band_index(n_band: int, n_lines: int) -> np.ndarray:
 
 
 def _line_outside(
-    on1: np.ndarray, off1: np.ndarray, top: np.ndarray, n_band: int, threshold: float,
-    config: StripeConfig, known: np.ndarray, look: np.ndarray,
+    on1: np.ndarray, off1: np.ndarray, flat: np.ndarray, threshold: float, config: StripeConfig,
+    look: np.ndarray,
 ) -> bool:
     """Whether something line-like lies outside a band: bright over a run of columns.
 
-    The difference with single-pixel specks removed (the smaller of each two vertical
-    neighbours), its maxima over 8-row blocks wholly outside each column's band, and the
-    columns where one reaches the threshold: a run of ``min_segment_px`` of them (a glint is
-    a few columns wide) is a part of the line that moved off the track (a new surface, a
-    jump), or another line.
+    The whole difference with the band's pixels set to 0 and single-pixel specks removed
+    (the smaller of each two vertical neighbours), its maximum per column, and the columns
+    where it reaches the threshold: a run of ``min_segment_px`` of them (a glint is a few
+    columns wide) is a part of the line that moved off the track (a new surface, a jump),
+    or another line.
 
     Parameters
     ----------
     on1, off1 : np.ndarray
         (n, L) the channels, profiles along axis 0.
-    top : np.ndarray
-        (L,) intp first band row per column; the band is ``n_band`` rows.
-    known : np.ndarray
-        (L,) bool, the columns where the line was expected (elsewhere the whole column is
-        outside the band).
+    flat : np.ndarray
+        (m, K) intp flat indices of the band's pixels in the K columns where the line was
+        expected (elsewhere the whole column is outside).
     look : np.ndarray
         (L,) bool, the columns to look at.
     """
     d = cv2.subtract(on1, off1)
-    d = np.minimum(d[:-1], d[1:])
-    blocks = _block_maxima(np.ascontiguousarray(d), _DOUBT_BLOCK)
-    b = _arange(blocks.shape[0])[:, None] * _DOUBT_BLOCK
-    outside = (b + _DOUBT_BLOCK <= top[None, :]) | (b >= (top + n_band)[None, :])
-    outside |= ~known[None, :]  # where the line was not expected, anywhere
-    bright = (np.where(outside, blocks, 0).max(axis=0) >= threshold) & look
+    d.ravel()[flat] = 0
+    column_max = np.minimum(d[:-1], d[1:]).max(axis=0)
+    bright = (column_max >= threshold) & look
     if np.count_nonzero(bright) < config.min_segment_px:
         return False
     runs = _label_segments(np.zeros(bright.shape), bright, 0.0, config.max_gap_px, config.min_segment_px)
@@ -1909,7 +1904,7 @@ class StripeTracker:
         # where the line was not expected, only what the last search did not already judge
         # no line (bright but not line-like, e.g. a lit patch) counts
         look = known | ~self._lineless if self._lineless.shape == known.shape else known | True
-        if _line_outside(on1, off1, top, n_band, threshold, config, known, look):
+        if _line_outside(on1, off1, flat if known.all() else flat[:, known], threshold, config, look):
             return None  # a part of the line (or another line) the band does not hold: search in full
         fast = _fast_peaks(diff, on_b, prior, self._last_widths, config, threshold, self.band_px)
         if self._near_competing is not None:  # where a second line was, the full machinery
