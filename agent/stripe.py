@@ -381,7 +381,6 @@ def estimate_noise(
     peak_row: np.ndarray | None = None,
     exclude_px: int = 0,
     step: int = _NOISE_STEP,
-    sampled: bool = False,
 ) -> float:
     """Robust noise sigma of a laser difference image, from every ``step``-th row.
 
@@ -402,16 +401,13 @@ def estimate_noise(
         Half height of the band left out around ``peak_row``, px.
     step : int
         Row subsampling.
-    sampled : bool
-        ``diff`` holds only every ``step``-th row of the difference already (row ``i`` of it
-        is row ``i·step`` of the frame).
 
     Returns
     -------
     float
         Sigma of the difference (not of one frame), grey levels.
     """
-    sample = diff if sampled else diff[::step]
+    sample = diff[::step]
     mask = None
     if peak_row is not None and exclude_px > 0:
         rows = _arange(sample.shape[0], step).astype(np.int16)[:, None]
@@ -1659,8 +1655,7 @@ def _band_index(n_band: int, n_lines: int) -> np.ndarray:
 
 
 def _line_outside(
-    on1: np.ndarray, off1: np.ndarray, flat: np.ndarray, threshold: float, config: StripeConfig,
-    look: np.ndarray,
+    diff: np.ndarray, flat: np.ndarray, threshold: float, config: StripeConfig, look: np.ndarray
 ) -> bool:
     """Whether something line-like lies outside a band: bright over a run of columns.
 
@@ -1672,17 +1667,17 @@ def _line_outside(
 
     Parameters
     ----------
-    on1, off1 : np.ndarray
-        (n, L) the channels, profiles along axis 0.
+    diff : np.ndarray
+        (n, L) the whole difference, profiles along axis 0; its band pixels are set to 0
+        (the caller has read the band).
     flat : np.ndarray
         (m, K) intp flat indices of the band's pixels in the K columns where the line was
         expected (elsewhere the whole column is outside).
     look : np.ndarray
         (L,) bool, the columns to look at.
     """
-    d = cv2.subtract(on1, off1)
-    d.ravel()[flat] = 0
-    column_max = np.minimum(d[:-1], d[1:]).max(axis=0)
+    diff.ravel()[flat] = 0
+    column_max = np.minimum(diff[:-1], diff[1:]).max(axis=0)
     bright = (column_max >= threshold) & look
     if np.count_nonzero(bright) < config.min_segment_px:
         return False
@@ -1884,8 +1879,9 @@ class StripeTracker:
         known = np.isfinite(pred)
         top = np.clip(np.rint(np.where(known, pred, 0.0)).astype(np.intp) - half, 0, n_prof - n_band)
         flat = _band_index(n_band, n_lines) + top * n_lines
+        whole = cv2.subtract(on1, off1)  # once: the band, the noise rows and the outside check read it
         on_b = np.take(on1.ravel(), flat)
-        diff = cv2.subtract(on_b, np.take(off1.ravel(), flat))
+        diff = np.take(whole.ravel(), flat)
         prior = pred - top
 
         def threshold_of(row: np.ndarray) -> tuple[float, float]:
@@ -1895,16 +1891,15 @@ class StripeTracker:
                 self._noise_age += 1
                 noise = self._noise
             else:  # every few pairs (and after every full search): the sparse rows again
-                sample = cv2.subtract(on1[::_NOISE_STEP], off1[::_NOISE_STEP])
-                noise = estimate_noise(sample, row + top, 3 * reach, sampled=True)
+                noise = estimate_noise(whole, row + top, 3 * reach)
                 self._noise, self._noise_age = noise, 0
             return max(config.min_threshold, config.threshold_sigmas * noise), noise
 
         threshold, noise = threshold_of(np.rint(np.nan_to_num(prior)).astype(np.intp))
         # where the line was not expected, only what the last search did not already judge
         # no line (bright but not line-like, e.g. a lit patch) counts
-        look = known | ~self._lineless if self._lineless.shape == known.shape else known | True
-        if _line_outside(on1, off1, flat if known.all() else flat[:, known], threshold, config, look):
+        look = known | ~self._lineless if self._lineless.shape == known.shape else np.ones_like(known)
+        if _line_outside(whole, flat if known.all() else flat[:, known], threshold, config, look):
             return None  # a part of the line (or another line) the band does not hold: search in full
         fast = _fast_peaks(diff, on_b, prior, self._last_widths, config, threshold, self.band_px)
         if self._near_competing is not None:  # where a second line was, the full machinery
@@ -1934,8 +1929,8 @@ class StripeTracker:
             )
             if config.candidates > 1:
                 labels, competing = _settle_competition(
-                centers, width_px, labels, competing, competing, np.zeros_like(competing), config
-            )
+                    centers, width_px, labels, competing, competing, np.zeros_like(competing), config
+                )
             found = labels >= 0
             centers = np.where(found, centers, np.nan)
         else:
