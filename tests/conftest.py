@@ -10,6 +10,7 @@ from collections.abc import Iterator
 import procs
 import pytest
 from hypothesis import settings
+from system_tools import _missing_system_program  # noqa: F401  (autouse: fails what needs_program marks missing under CI)
 
 from triscan.protocol.session import local_endpoint, open_session, router_config
 
