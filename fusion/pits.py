@@ -59,6 +59,12 @@ class PitSettings:
         The map's voxel edge.
     floor_band_m : float
         Voxels within this of the floor plane can be floor that bounds a pit.
+    bottom_min_m : float
+        A bottom this shallow is never measured, only a bound: where the laser line (≈ 4 mm wide)
+        crosses a rim, its centre falls up to its half-width below the floor, and a camera that
+        sees only the top of a pit's far wall sees it over an area as the sweep moves the line —
+        hits this close to the floor cannot tell a bottom from a rim (seen: a 64.5 mm deep trench
+        "measured" 7.6 ± 5 mm deep from such hits).
     """
 
     min_cells: int = 1
@@ -69,6 +75,7 @@ class PitSettings:
     bottom_tol_m: float = 0.005
     voxel_m: float = 0.005
     floor_band_m: float = 0.0015
+    bottom_min_m: float = 0.008
 
 
 @dataclass
@@ -194,7 +201,8 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
 
 def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: PitSettings) -> Interval:
     """The deepest point seen; measured only where the bottom was seen as a floor (its deepest hits
-    spread over two cells or more along both of the pit's axes: a wall's lowest hits are a line)."""
+    spread over two cells or more along both of the pit's axes: a wall's lowest hits are a line)
+    at least ``bottom_min_m`` deep (shallower hits may be a rim's)."""
     if len(vox) == 0:  # proven by rays alone: deeper than the lowest ray went
         return Interval.bound(g.settings.pit_min_m)
     deepest = float(-np.percentile(g.h[vox], 2))
@@ -204,7 +212,8 @@ def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: Pit
     at_bottom = flat & (g.h[vox] <= -deepest + s.bottom_tol_m)
     bottom = g.ab[vox[at_bottom]]
     # a bottom seen covers a good part of the pit: a wall's lowest hits make a line along it
-    if len(bottom) >= 4 and len(np.unique(cij[at_bottom], axis=0)) >= 0.25 * len(np.unique(cij, axis=0)):
+    spread = len(np.unique(cij[at_bottom], axis=0)) >= 0.25 * len(np.unique(cij, axis=0))
+    if deepest >= s.bottom_min_m and len(bottom) >= 4 and spread:
         v = np.array([-u[1], u[0]])
         if min(float(np.ptp(bottom @ u)), float(np.ptp(bottom @ v))) >= 2 * g.cell_m:
             return Interval.measure(deepest, s.voxel_m)

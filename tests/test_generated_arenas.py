@@ -9,6 +9,8 @@ verdict equals the truth's.
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from triscan.tools.arena_gen import generate_scene
@@ -49,3 +51,29 @@ def test_evidence_beats_hits_alone(scores: list) -> None:
         obstacles, grid = fuse_messages(messages, carve=False)
         base.append(score_scene(seed, scene, obstacles, grid, observed, deciding))
     assert summary(scores)["decided"] > summary(base)["decided"]
+
+
+def test_measured_sizes_hold_the_truth(scores: list) -> None:
+    # a verdict takes the unsafe end of a measured interval: a size measured outside its
+    # uncertainty (by more than a voxel) could decide wrongly
+    for sc in scores:
+        assert not sc.wrong_measured, (sc.seed, sc.wrong_measured)
+
+
+def test_a_trench_seen_only_at_its_far_walls_top_gets_no_measured_depth() -> None:
+    # seed 1 through the image pipeline: the rear cameras see only the top few mm of trench1's far
+    # wall (64.5 mm deep), over an area as the sweep moves the line; those hits, 4-8 mm below the
+    # floor, once "measured" its depth 7.6 ± 5 mm. Hits that shallow cannot tell a bottom from a rim.
+    seed = 1
+    scene = generate_scene(seed)
+    messages, observed, deciding = scan(scene, seed, "render")
+    obstacles, grid = fuse_messages(messages)
+    sc = score_scene(seed, scene, obstacles, grid, observed, deciding)
+    assert sc.false_safe == 0, sc.unsafe
+    assert not sc.wrong_measured, sc.wrong_measured
+    (t,) = [o for o in scene.objects if o.name == "trench1"]
+    trench = [o for o in obstacles if o.kind in ("hole", "trench") and math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) < 0.2]
+    assert trench, "trench1 is lit and must be covered"
+    for o in trench:
+        depth = o.to_json()["dimensions"]["depth"]
+        assert depth["known"] != "measured" or depth["value_mm"] + depth["uncertainty_mm"] >= 59.5, depth

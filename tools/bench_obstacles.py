@@ -37,7 +37,8 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   of covering entries left unknown;
 - ``measured_fraction``: of the covered raised objects and pits, the heights (depths) and widths
   that are measured rather than bounded; ``height_err_p95_mm``, ``width_err_p95_mm``: the 95th
-  percentile of |error| of the measured ones;
+  percentile of |error| of the measured ones; ``wrong_measured``: the measured ones whose error
+  exceeds their uncertainty by more than a voxel (a verdict trusts the measured interval);
 - ``unknown_needs``: what the unknown covering entries say would decide them, counted by the true
   object's kind; ``unknown_observable_needs`` the same for the objects whose deciding surfaces were
   lit (where the map had the evidence and did not use it).
@@ -101,6 +102,7 @@ class SceneScore:
     unknown_why: Counter[str] = field(default_factory=Counter)
     unknown_observable_why: Counter[str] = field(default_factory=Counter)
     unsafe: list[str] = field(default_factory=list)
+    wrong_measured: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -201,9 +203,12 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
                 d = dims.get(name) or {}
                 if d.get("known") == "measured":
                     sc.dims_measured += 1
-                    errs.append(abs(float(d["value_mm"]) - true_mm))
-                    if abs(float(d["value_mm"]) - true_mm) > 10:
-                        log.debug("seed %d %s %s: measured %s, true %.1f mm", seed, t.name, name, d, true_mm)
+                    err = abs(float(d["value_mm"]) - true_mm)
+                    errs.append(err)
+                    if err > float(d.get("uncertainty_mm") or 0.0) + MEASURED_SLACK_MM:
+                        sc.wrong_measured.append(f"{t.name} {name}: measured {d['value_mm']} ± "
+                                                 f"{d.get('uncertainty_mm')} mm, true {true_mm:.1f} mm")
+                        log.debug("seed %d %s", seed, sc.wrong_measured[-1])
     if grid is not None:
         origin = grid.map_xy(grid.origin[None, :])[0]
         filled = filled_cells(scene, (float(origin[0]), float(origin[1])), grid.shape, grid.cell_m)
@@ -221,6 +226,11 @@ def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], A
     f = fuse_through_wire(messages, FusionSettings(fleet="bench", carve_rays=carve))
     return f.obstacles(), f.grid()
 
+
+#: a measured size may miss the truth by its uncertainty and this much (a voxel) before it counts as
+#: wrong (``wrong_measured``): a verdict takes the unsafe end of the measured interval, so a size
+#: measured outside it can decide wrongly
+MEASURED_SLACK_MM = 5.0
 
 #: lit points on an object, away from the floor's level, that make it lit for recall and false safe
 LIT_POINTS = 3
@@ -297,6 +307,7 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "unknown_needs": dict(why.most_common()),
         "unknown_observable_needs": dict(why_observable.most_common()),
         "unsafe": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe],
+        "wrong_measured": [f"seed {s.seed}: {u}" for s in scores for u in s.wrong_measured],
     }
 
 
@@ -338,7 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = time.perf_counter() - t_all
     if base:
         result["baseline_no_carving"] = {k: v for k, v in summary(base).items()
-                                         if k not in ("unsafe", "unknown_needs", "unknown_observable_needs")}
+                                         if k not in ("unsafe", "wrong_measured", "unknown_needs",
+                                                      "unknown_observable_needs")}
     if args.json:
         print(json.dumps(result))
         return 0
@@ -368,6 +380,8 @@ def _print(r: dict[str, Any]) -> None:
               + ", ".join(f"{k} {v}" for k, v in r["unknown_observable_needs"].items()))
     for u in r["unsafe"]:
         print(f"  unsafe: {u}")
+    for u in r["wrong_measured"]:
+        print(f"  measured outside its uncertainty: {u}")
 
 
 if __name__ == "__main__":
