@@ -2,8 +2,12 @@
 
 MCAP (https://mcap.dev) is the robotics log container: ``mcap`` CLI, Foxglove and the ``mcap``
 Python readers open our files. Each Zenoh key expression is one MCAP channel (topic = the key);
-each message is the encoded Profile exactly as received (opaque bytes), ``log_time`` = the
-receive time in ns since the Unix epoch.
+each message is the encoded message exactly as received, ``log_time`` = the receive time in ns
+since the Unix epoch. Every channel declares message encoding ``triscan/1`` and a schema per
+message type (``triscan.Profile``, ``triscan.SweepDone``...; :mod:`triscan.protocol.recordings`)
+whose data is the byte layout; the ``triscan`` metadata record names the wire version
+(``wire_version``). :meth:`Recorder.add_channel` and :meth:`Recorder.write` add channels of other
+encodings (the viewers' schemas of :mod:`triscan.fusion.runexport`).
 
 Crash safety: messages go into chunks (zstd-compressed, CRC-checked) that are written out when
 they reach ``chunk_size`` bytes, when ``flush_interval_s`` has passed since the last write, and
@@ -20,19 +24,21 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from triscan.protocol.codec import VERSION
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.recordings import MESSAGE_ENCODING, TRISCAN_ENCODINGS, schema_for_key
 
 log = logging.getLogger(__name__)
 
 #: MCAP profile field of our files
 MCAP_PROFILE = "triscan"
-#: default channel message encoding: the protocol package's Profile encoding, opaque here
-DEFAULT_MESSAGE_ENCODING = "triscan.profile"
+#: default channel message encoding: the triscan wire family (triscan.protocol.recordings)
+DEFAULT_MESSAGE_ENCODING = MESSAGE_ENCODING
 #: the largest single record the reader accepts before calling the file corrupt, bytes
 MAX_RECORD_BYTES = 256 * 1024 * 1024
 
@@ -77,9 +83,10 @@ class Recorder:
     compression : {"zstd", "lz4", "none"}
         Chunk compression.
     message_encoding : str
-        MCAP message encoding of the channels (the Profile encoding's name).
+        MCAP message encoding of the channels :meth:`append` opens (``triscan/1``).
     metadata : mapping of str to str, optional
-        Stored as an MCAP metadata record named ``triscan`` (e.g. fleet, software version).
+        Stored in the MCAP metadata record named ``triscan`` (e.g. fleet), with ``wire_version``
+        (the wire version this package writes) added.
     fsync : bool
         Also ``fsync`` on every flush (survives a power cut, not only a process crash).
 
@@ -115,10 +122,11 @@ class Recorder:
         self._file = open(self.path, "wb" if overwrite else "xb")  # closed by close()
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=kinds[compression])
         self._writer.start(profile=MCAP_PROFILE, library="triscan")
-        if metadata:
-            self._writer.add_metadata("triscan", {str(k): str(v) for k, v in metadata.items()})
+        self._writer.add_metadata("triscan", {"wire_version": str(VERSION),
+                                              **{str(k): str(v) for k, v in (metadata or {}).items()}})
         self._encoding = message_encoding
         self._channels: dict[str, int] = {}
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._sequence: dict[int, int] = {}
         self._lock = threading.Lock()
         self._flush_interval_ns = int(flush_interval_s * 1e9)
@@ -151,18 +159,67 @@ class Recorder:
                 raise ValueError(f"recording {self.path} is closed")
             channel = self._channels.get(key)
             if channel is None:
-                channel = self._writer.register_channel(key, self._encoding, schema_id=0)
+                channel = self._add_channel_locked(key, self._encoding, schema_for_key(key))
                 self._channels[key] = channel
-                self._sequence[channel] = 0
-            seq = self._sequence[channel]
-            self._sequence[channel] = seq + 1
-            self._writer.add_message(channel, log_time=stamp, data=payload,
-                                     publish_time=stamp, sequence=seq & 0xFFFFFFFF)
-            self.messages += 1
-            self.bytes_in += len(payload)
-            now = time.monotonic_ns()
-            if now - self._last_flush_ns >= self._flush_interval_ns:
-                self._flush_locked(now)
+            self._write_locked(channel, payload, stamp, stamp)
+
+    def add_channel(self, topic: str, message_encoding: str, schema: tuple[str, str, bytes] | None,
+                    metadata: Mapping[str, str] | None = None) -> int:
+        """Open a channel of any encoding; returns its id for :meth:`write`.
+
+        Parameters
+        ----------
+        topic : str
+            The MCAP topic.
+        message_encoding : str
+            E.g. ``protobuf``.
+        schema : tuple of (str, str, bytes), optional
+            ``(name, encoding, data)``; a schema already written is reused.
+        metadata : mapping of str to str, optional
+            The channel's metadata.
+        """
+        if not topic:
+            raise ValueError("expected a non-empty topic, got ''")
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"recording {self.path} is closed")
+            return self._add_channel_locked(topic, message_encoding, schema, metadata)
+
+    def write(self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Write one message on a channel of :meth:`add_channel` (times in ns since the Unix epoch)."""
+        if log_time_ns < 0:
+            raise ValueError(f"expected log_time_ns >= 0, got {log_time_ns}")
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"recording {self.path} is closed")
+            if channel not in self._sequence:
+                raise ValueError(f"recording {self.path}: no channel {channel}")
+            self._write_locked(channel, bytes(data), int(log_time_ns),
+                               int(log_time_ns if publish_time_ns is None else publish_time_ns))
+
+    def _add_channel_locked(self, topic: str, encoding: str, schema: tuple[str, str, bytes] | None,
+                            metadata: Mapping[str, str] | None = None) -> int:
+        schema_id = 0
+        if schema is not None:
+            schema_id = self._schemas.get(schema, 0)
+            if not schema_id:
+                name, schema_encoding, data = schema
+                schema_id = self._schemas[schema] = self._writer.register_schema(name, schema_encoding, data)
+        channel: int = self._writer.register_channel(topic, encoding, schema_id=schema_id,
+                                                     metadata=dict(metadata or {}))
+        self._sequence[channel] = 0
+        return channel
+
+    def _write_locked(self, channel: int, payload: bytes, log_ns: int, publish_ns: int) -> None:
+        seq = self._sequence[channel]
+        self._sequence[channel] = seq + 1
+        self._writer.add_message(channel, log_time=log_ns, data=payload,
+                                 publish_time=publish_ns, sequence=seq & 0xFFFFFFFF)
+        self.messages += 1
+        self.bytes_in += len(payload)
+        now = time.monotonic_ns()
+        if now - self._last_flush_ns >= self._flush_interval_ns:
+            self._flush_locked(now)
 
     def _flush_locked(self, now_ns: int) -> None:
         self._writer.flush()
@@ -205,7 +262,8 @@ class Recorder:
 
 
 def iter_recording(
-    path: str | os.PathLike[str], strict: bool = True
+    path: str | os.PathLike[str], strict: bool = True,
+    encodings: Collection[str] | None = TRISCAN_ENCODINGS,
 ) -> Iterator[tuple[str, int, bytes]]:
     """Yield the messages of a recording in file order.
 
@@ -216,6 +274,10 @@ def iter_recording(
     strict : bool
         On damage or truncation, raise :class:`RecordingError` after yielding every message
         before it (True), or log a warning and stop (False: replaying a crashed recording).
+    encodings : collection of str, optional
+        Yield only the messages of channels with these message encodings (default: the triscan
+        wire messages, ``triscan/1`` and the older ``triscan.profile``, not the viewers' channels
+        of a run recording); None: every message.
 
     Yields
     ------
@@ -237,6 +299,7 @@ def iter_recording(
     path = Path(path)
     count = 0
     topics: dict[int, str] = {}
+    skipped: set[int] = set()
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         # the stream reader skips records of unknown type, as MCAP allows; in our own files
@@ -273,6 +336,8 @@ def iter_recording(
             for rec in inner:
                 if isinstance(rec, Channel):
                     topics[rec.id] = rec.topic
+                    if encodings is not None and rec.message_encoding not in encodings:
+                        skipped.add(rec.id)
                 elif isinstance(rec, DataEnd):
                     data_ended = True
                 elif isinstance(rec, Message):
@@ -285,6 +350,8 @@ def iter_recording(
                             raise RecordingError(path, good_end, count, reason)
                         log.warning("recording %s: %s at byte offset %d", path, reason, good_end)
                         return
+                    if rec.channel_id in skipped:
+                        continue
                     count += 1
                     yield topic, int(rec.log_time), bytes(rec.data)
                 elif isinstance(rec, Footer):

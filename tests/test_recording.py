@@ -57,7 +57,7 @@ def test_mcap_library_reads_our_files(tmp_path):
         assert sorted(c.topic for c in summary.channels.values()) == sorted({k for k, _, _ in msgs})
         got = [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages(log_time_order=False)]
         assert got == msgs
-        assert [m.metadata for m in reader.iter_metadata()] == [{"fleet": "test"}]
+        assert [m.metadata for m in reader.iter_metadata()] == [{"wire_version": "4", "fleet": "test"}]
         assert reader.get_header().profile == "triscan"
     assert list(iter_recording(path)) == msgs  # and our own reader, metadata record and all
 
@@ -277,3 +277,96 @@ def test_a_damaged_record_type_never_drops_or_invents_messages(small_recording, 
             path.write_bytes(bytes(buf))
             got = _read_what_can_be_read(path)
             assert got == msgs[: len(got)], (at, flip)
+
+
+def test_every_channel_declares_its_schema_and_decodes(tmp_path):
+    """Each message type on its own key: encoding triscan/1, a schema per type whose text is the layout,
+    and mcap's reader with triscan.protocol's decoder factory gives back the messages that went in."""
+    from mcap.reader import make_reader
+
+    from triscan.protocol import encode, keys
+    from triscan.protocol.codec import VERSION
+    from triscan.protocol.recordings import MESSAGE_ENCODING, decoder_factory
+    from triscan.protocol.samples import example_messages
+
+    sent = {type(m).__name__: m for m in example_messages(4).values()}
+    on_key = {
+        "Profile": keys.profile_key("lab", "r1"), "SweepDone": keys.sweep_key("lab", "r1"),
+        "RobotStatus": keys.status_key("lab", "r1"), "ObstacleSummary": keys.fusion_key("lab", "obstacles"),
+        "FusionStatus": keys.fusion_key("lab", "status"), "FusionAck": keys.ack_key("lab", "r1"),
+    }
+    path = tmp_path / "all.mcap"
+    with Recorder(path) as rec:
+        for i, (name, msg) in enumerate(sent.items()):
+            rec.append(on_key[name], encode(msg), 1_000 + i)
+            rec.append(on_key[name], encode(msg), 2_000 + i)  # a second message reuses channel and schema
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[decoder_factory()])
+        summary = reader.get_summary()
+        assert summary is not None
+        assert len(summary.channels) == 6 and len(summary.schemas) == 6
+        for ch in summary.channels.values():
+            schema = summary.schemas[ch.schema_id]
+            name = next(n for n, k in on_key.items() if k == ch.topic)
+            assert ch.message_encoding == MESSAGE_ENCODING == "triscan/1"
+            assert schema.name == f"triscan.{name}" and schema.encoding == "triscan/1"
+            text = schema.data.decode()
+            assert text.startswith(f"# triscan.{name}, wire version {VERSION}")
+        profile_text = summary.schemas[next(c.schema_id for c in summary.channels.values()
+                                            if c.topic == on_key["Profile"])].data.decode()
+        assert "| 456 | f32[N][3] | points |" in profile_text and "capture_time_ns" in profile_text
+        sweep_text = summary.schemas[next(c.schema_id for c in summary.channels.values()
+                                          if c.topic == on_key["SweepDone"])].data.decode()
+        assert "| last_seq | u64 |" in sweep_text and "| duration_s | f64 |" in sweep_text
+        got = [(ch.topic, m.log_time, type(d).__name__, d) for _, ch, m, d in reader.iter_decoded_messages()]
+    assert [(t, n) for t, _, n, _ in got] == [(on_key[n], n) for _ in range(2) for n in sent]  # log-time order
+    for _, _, name, msg in got:
+        assert encode(msg) == encode(sent[name])  # decoded to the same message, every field
+
+
+def test_schema_text_follows_the_codec_and_the_docs():
+    """The field tables come from the codec's own schemas; every field is in docs/protocol.md too."""
+    from triscan.protocol.codec import _SCHEMAS, VERSION
+    from triscan.protocol.messages import MESSAGE_TYPES
+    from triscan.protocol.recordings import schema_name_for_key, schema_text
+
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    for cls in MESSAGE_TYPES.values():
+        text = schema_text(cls.__name__)
+        if cls.__name__ != "Profile":
+            for name, kind in _SCHEMAS[VERSION][cls]:
+                assert f"| {name} | {kind} |" in text
+                assert f"| {name} | {kind}" in docs, (cls.__name__, name)
+    assert schema_name_for_key("triscan/lab/robot/r1/profile") == "triscan.Profile"
+    assert schema_name_for_key("triscan/lab/fusion/ack/r2") == "triscan.FusionAck"
+    assert schema_name_for_key("k") == schema_name_for_key("triscan/lab/robot/r1/cmd/x") == "triscan.Message"
+    with pytest.raises(ValueError, match="expected a triscan message type"):
+        schema_text("Nope")
+
+
+def test_a_bad_message_in_a_recording_is_named_by_the_decoder(tmp_path):
+    """Damaged bytes on a triscan channel: the decoder raises DecodeError with the field, and
+    another reader's channels are left to their own decoders."""
+    from mcap.reader import make_reader
+
+    from triscan.protocol import DecodeError, encode
+    from triscan.protocol.recordings import decoder_factory
+    from triscan.protocol.samples import example_messages
+
+    good = encode(example_messages(4)["sweep_done"])
+    path = tmp_path / "bad.mcap"
+    with Recorder(path) as rec:
+        rec.append("triscan/lab/robot/r1/sweep", good, 1)
+        rec.append("triscan/lab/robot/r1/sweep", b"TSCN" + good[4:-1], 2)
+        other = rec.add_channel("/other", "json", ("x", "jsonschema", b"{}"))
+        rec.write(other, b"{}", 3)
+    with open(path, "rb") as f:
+        it = make_reader(f, decoder_factories=[decoder_factory()]).iter_decoded_messages(topics=[
+            "triscan/lab/robot/r1/sweep"])
+        assert type(next(it)[3]).__name__ == "SweepDone"
+        with pytest.raises(DecodeError) as err:
+            next(it)
+    assert err.value.field == "length"
+    # iter_recording (the replay) yields only the triscan channels
+    assert [k for k, _, _ in iter_recording(path)] == ["triscan/lab/robot/r1/sweep"] * 2
+    assert [k for k, _, _ in iter_recording(path, encodings=None)][-1] == "/other"
