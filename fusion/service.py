@@ -11,6 +11,7 @@ second, answers ``triscan/<fleet>/fusion/cloud`` (the fused cloud as binary PLY 
 and on shutdown exports ``fused.ply``, ``obstacles.json`` and ``topview.png`` to ``--out``.
 
 ``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint;
+``triscan-fusion export --recording FILE --mcap FILE --rosbag DIR`` writes a run for Foxglove and ROS 2;
 ``triscan-fusion replay FILE [--out DIR]`` runs a recording through the same fusion.
 """
 
@@ -724,15 +725,32 @@ def export_cmd(argv: list[str]) -> int:
     p = argparse.ArgumentParser(
         prog="triscan-fusion export",
         description="Export fused.ply, obstacles.json, topview.png and the occupancy grid into DIR: from the "
-                    "running service (its files, written here), or from a checkpoint with --state.")
+                    "running service (its files, written here), or from a checkpoint with --state. --mcap and "
+                    "--rosbag write the run for Foxglove and ROS 2 from a recording (--recording) or a "
+                    "checkpoint (--state).")
     _common(p, zenoh_flags=True)
     p.add_argument("--state", type=Path, default=None, metavar="DIR", help="export this checkpoint instead")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write the files here (required "
+                   "unless --mcap or --rosbag is given)")
     p.add_argument("--color-by", choices=["robot", "obstacle"], default="robot")
     p.add_argument("--timeout-s", type=float, default=120.0, help="wait this long for the service (default 120 s)")
+    p.add_argument("--recording", type=Path, default=None, metavar="FILE.mcap",
+                   help="replay this recording (triscan-fusion --record) for --mcap/--rosbag (and --out)")
+    p.add_argument("--mcap", type=Path, default=None, metavar="FILE",
+                   help="write the run as MCAP: the triscan messages and Foxglove channels (docs/recordings.md)")
+    p.add_argument("--rosbag", type=Path, default=None, metavar="DIR",
+                   help="write the run as a ROS 2 bag (MCAP storage) into DIR, which must not exist")
     add_zenoh_args(p, default_mode="client", roles=("base", "operator"))
     args = p.parse_args(argv)
     _logging(args)
+    if args.out is None and args.mcap is None and args.rosbag is None:
+        p.error("expected --out DIR, --mcap FILE or --rosbag DIR")
+    if args.recording is not None and args.state is not None:
+        p.error("--recording and --state are two sources: give one")
+    if (args.mcap or args.rosbag) and args.recording is None and args.state is None:
+        p.error("--mcap and --rosbag need a source: --recording FILE.mcap (the service's --record) or --state DIR")
+    if args.recording is not None or (args.state is not None and (args.mcap or args.rosbag)):
+        return _export_run_cmd(args)
     try:
         zs = None if args.state is not None else settings_from_args(args)  # a checkpoint needs no keys
         settings = settings_from(args)
@@ -763,6 +781,37 @@ def export_cmd(argv: list[str]) -> int:
         return 2
     for kind, path in paths.items():
         print(f"{kind}: {path}")
+    return 0
+
+
+def _export_run_cmd(args: argparse.Namespace) -> int:
+    """``export --recording FILE`` or ``export --state DIR --mcap/--rosbag``: the run for the viewers."""
+    from triscan.fusion.runexport import export_run, export_state
+
+    try:
+        settings = settings_from(args)
+        paths: dict[str, str] = {}
+        if args.recording is not None:
+            stats = export_run(args.recording, settings, mcap=args.mcap, rosbag=args.rosbag)
+            if args.out is not None:
+                fuser, engine, _ = replay(args.recording, settings)
+                engine.close()
+                paths.update({k: str(v) for k, v in fuser.export(args.out, args.color_by).items()})
+        else:
+            fuser = Fuser.restore(args.state, settings)
+            stats = export_state(fuser, mcap=args.mcap, rosbag=args.rosbag)
+            if args.out is not None:
+                paths.update({k: str(v) for k, v in fuser.export(args.out, args.color_by).items()})
+    except (ValueError, TriscanError, OSError) as exc:
+        print(f"triscan-fusion export: {exc}", file=sys.stderr)
+        return 2
+    for kind in ("mcap", "rosbag"):
+        if stats.get(kind):
+            paths[kind] = stats[kind]
+    for kind, path in paths.items():
+        print(f"{kind}: {path}")
+    print(f"{stats['messages']} messages, {stats['profiles']} profiles, {stats['summaries']} summaries"
+          + (f", {stats['undecodable']} undecodable (kept in the MCAP only)" if stats["undecodable"] else ""))
     return 0
 
 
