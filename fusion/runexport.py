@@ -211,13 +211,20 @@ def obstacle_box(ob: Obstacle, floor_z_m: float) -> tuple[Vec3, Vec3, float]:
     return (ob.x_m, ob.y_m, zc), (size[0], size[1], size[2]), math.radians(ob.heading_deg)
 
 
-def fused_cloud_bytes(snap: Snapshot) -> npt.NDArray[np.void]:
-    """The fused cloud as packed records of 20 bytes: x, y, z float32 (m), robot, count uint32."""
-    rec = np.zeros(len(snap.centroids), dtype=FUSED_DTYPE)
-    rec["x"], rec["y"], rec["z"] = (snap.centroids[:, i].astype(np.float32) for i in range(3))
-    rec["robot"] = snap.robot_index.astype(np.uint32)
-    rec["count"] = snap.counts
+def fused_records(centroids: npt.NDArray[np.float64], robot_index: npt.ArrayLike,
+                  counts: npt.ArrayLike) -> npt.NDArray[np.void]:
+    """Fused voxels (N, 3) m, their robot index and point count (N,) as packed records of 20 bytes:
+    x, y, z float32 (m), robot, count uint32."""
+    rec = np.zeros(len(centroids), dtype=FUSED_DTYPE)
+    rec["x"], rec["y"], rec["z"] = (np.asarray(centroids)[:, i].astype(np.float32) for i in range(3))
+    rec["robot"] = np.asarray(robot_index, dtype=np.uint32)
+    rec["count"] = np.asarray(counts, dtype=np.uint32)
     return rec
+
+
+def fused_cloud_bytes(snap: Snapshot) -> npt.NDArray[np.void]:
+    """A snapshot's fused cloud as :func:`fused_records`."""
+    return fused_records(snap.centroids, snap.robot_index, snap.counts)
 
 
 FUSED_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("robot", "<u4"), ("count", "<u4")])
@@ -383,10 +390,12 @@ def pointcloud2(ts: Any, stamp_ns: int, records: npt.NDArray[Any], frame: str = 
                                                    row_step=step * len(records), data=data, is_dense=True)
 
 
-def fused_cloud_cdr(snap: Snapshot, ts: Any | None = None) -> bytes:
-    """The fused cloud as a CDR-serialized ``sensor_msgs/msg/PointCloud2`` (:data:`ROS_DISTRO`)."""
+def fused_cloud_cdr(fuser: Fuser, stamp_ns: int, ts: Any | None = None) -> bytes:
+    """The fused cloud of ``fuser`` as a CDR-serialized ``sensor_msgs/msg/PointCloud2``
+    (:data:`ROS_DISTRO`'s definition, frame ``map``, fields as :func:`fused_records`)."""
     ts = typestore() if ts is None else ts
-    msg = pointcloud2(ts, snap.time_ns, fused_cloud_bytes(snap))
+    c, n, m = fuser.fused()
+    msg = pointcloud2(ts, stamp_ns, fused_records(c, m.first(), n))
     return bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
 
 

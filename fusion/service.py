@@ -5,10 +5,12 @@ opens its own Zenoh router on the listen endpoint (agents connect to it), subscr
 robot of the fleet, tracks presence by liveliness, drops duplicates, counts and logs rejected
 messages, fuses the profiles (:class:`~triscan.fusion.fuser.Fuser`), publishes obstacle
 summaries on ``triscan/<fleet>/fusion/obstacles`` when they change and a FusionStatus each
-second, answers ``triscan/<fleet>/fusion/cloud`` (the fused cloud as binary PLY bytes) and
-``triscan/<fleet>/fusion/export`` (the export's files as one zip archive), checkpoints the map to
-``--state`` and restores it on restart, records the incoming stream to MCAP (``--record``),
-and on shutdown exports ``fused.ply``, ``obstacles.json`` and ``topview.png`` to ``--out``.
+second, with it the fused cloud as ROS 2 ``sensor_msgs/msg/PointCloud2`` (CDR) on
+``triscan/<fleet>/fusion/points`` when the map changed, answers ``triscan/<fleet>/fusion/cloud``
+(the fused cloud as binary PLY bytes) and ``triscan/<fleet>/fusion/export`` (the export's files
+as one zip archive), checkpoints the map to ``--state`` and restores it on restart, records the
+incoming stream to MCAP (``--record``), and on shutdown exports ``fused.ply``, ``obstacles.json``
+and ``topview.png`` to ``--out``.
 
 ``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint;
 ``triscan-fusion export --recording FILE --mcap FILE --rosbag DIR`` writes a run for Foxglove and ROS 2;
@@ -63,6 +65,9 @@ class LatencyStats:
 
 
 SummaryCallback = Callable[[list[Obstacle]], None]
+#: how often the status is published, and the fused cloud as PointCloud2 (``fusion/points``) when the map
+#: changed, s
+ROS_CLOUD_PERIOD_S = 1.0
 
 
 def exit_with_parent(parent_pid: int, period_s: float = 0.5) -> None:
@@ -313,6 +318,11 @@ class FusionService:
         self._last_published: list[dict[str, Any]] | None = None
         self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
         self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
+        #: the fused cloud as ROS 2 PointCloud2 (CDR) for zenoh-bridge-ros2dds: key = the ROS topic without
+        #: its leading slash (docs/recordings.md)
+        self._points_pub = session.declare_publisher(keys.fusion_key(fleet, "points"))
+        self._points_version = -1
+        self._points_ts: Any = None
         self.roster = roster
         #: why the last checkpoint failed, or None; and how many failed since start
         self.checkpoint_error: str | None = None
@@ -373,6 +383,22 @@ class FusionService:
         self._obstacles_pub.put(encode(msg))
         log.info("obstacles: %d (summary %d)", len(obstacles), self._summary_seq)
 
+    def _publish_points(self) -> None:
+        """The fused cloud as ``sensor_msgs/msg/PointCloud2`` CDR on ``fusion/points`` if the map changed
+        since the last time (called each second)."""
+        version = self.fuser.version
+        if version == self._points_version:
+            return
+        self._points_version = version
+        try:
+            from triscan.fusion.runexport import fused_cloud_cdr, typestore
+
+            if self._points_ts is None:
+                self._points_ts = typestore()
+            self._points_pub.put(fused_cloud_cdr(self.fuser, time.time_ns(), self._points_ts))
+        except Exception as exc:  # a closing session; rosbags missing
+            log.warning("fused cloud not published on %s: %s", keys.fusion_key(self.settings.fleet, "points"), exc)
+
     def status(self) -> FusionStatus:
         """The service's FusionStatus now."""
         c = self.fuser.counters
@@ -385,11 +411,12 @@ class FusionService:
         )
 
     def _status_loop(self) -> None:
-        while not self._stop.wait(1.0):
+        while not self._stop.wait(ROS_CLOUD_PERIOD_S):
             try:
                 self._status_pub.put(encode(self.status()))
             except Exception as exc:
                 log.warning("status not published: %s", exc)
+            self._publish_points()
 
     def _ack_loop(self, period_s: float = 0.2, repeat_s: float = 1.0) -> None:
         """Acknowledge what the map holds (written to the log first, with ``--state``): a FusionAck

@@ -20,7 +20,8 @@ base ``<name>`` (a fusion service's identity when it is a *client*: ``triscan-fu
     read every robot (subscribe, liveliness), query their ``cmd/**``; publish, declare
     queryables, reply and query under ``triscan/<fleet>/fusion/**``.
 viewer ``<name>``
-    subscribe to and query ``fusion/obstacles``, ``fusion/status`` and ``fusion/cloud``; nothing else
+    subscribe to and query ``fusion/obstacles``, ``fusion/status``, ``fusion/cloud`` and ``fusion/points``
+    (the fused cloud as ROS 2 PointCloud2, for a zenoh-bridge-ros2dds); nothing else
     (``fusion/export`` writes files on the base station: an operator's).
 operator ``<name>``
     a viewer's rights, ``fusion/export``, and query any robot's ``cmd/**``.
@@ -37,7 +38,7 @@ from triscan.protocol.pki import Roster
 MESSAGES: Final = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                    "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 FLOWS: Final = ("ingress", "egress")
-VIEWER_TOPICS: Final = ("obstacles", "status", "cloud")
+VIEWER_TOPICS: Final = ("obstacles", "status", "cloud", "points")
 
 
 def _rule(rid: str, flow: str, messages: tuple[str, ...], key_exprs: list[str]) -> dict[str, Any]:

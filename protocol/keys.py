@@ -10,6 +10,7 @@ Layout (``ARCHITECTURE.md``)::
     triscan/<fleet>/fusion/obstacles          ObstacleSummary
     triscan/<fleet>/fusion/cloud              fused cloud (queryable)
     triscan/<fleet>/fusion/status             FusionStatus
+    triscan/<fleet>/fusion/points             the fused cloud, ROS 2 sensor_msgs/msg/PointCloud2 (CDR)
     triscan/<fleet>/fusion/ack/<robot>        FusionAck: what the service holds durably of that robot
     triscan/<fleet>/fusion/alive              the service's liveliness token (it acknowledges)
 
@@ -31,11 +32,11 @@ ROOT: Final = "triscan"
 #: the topics a robot publishes (``cmd`` is a sub-tree, see :func:`cmd_key`)
 ROBOT_TOPICS: Final = ("profile", "status", "sweep", "alive")
 #: the topics the fusion service publishes or answers
-FUSION_TOPICS: Final = ("obstacles", "cloud", "status", "alive")
+FUSION_TOPICS: Final = ("obstacles", "cloud", "status", "alive", "points")
 NAME_MAX_LEN: Final = 64
 
 RobotTopic = Literal["profile", "status", "sweep", "alive"]
-FusionTopic = Literal["obstacles", "cloud", "status", "alive"]
+FusionTopic = Literal["obstacles", "cloud", "status", "alive", "points"]
 
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 

@@ -136,3 +136,53 @@ def test_every_agent_reads_the_agent_config(tmp_path: Path) -> None:
     assert len(logs) >= 2 and f"agent {logs[0].stem.split('-', 1)[1]} exited 2" in proc.stderr
     for log_file in logs:
         assert "exposure_control: expected true or false, got 'yes'" in log_file.read_text()
+
+
+def test_the_run_is_left_as_mcap_and_rosbag_with_schemas(demo: tuple[Path, str]) -> None:
+    """``run.mcap``: every channel with a schema, every message decoded by it (triscan's decoder for the
+    triscan messages, mcap-protobuf-support's for the Foxglove ones); ``rosbag/``: a ROS 2 bag."""
+    from collections import Counter
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+    from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
+
+    from triscan.protocol import Profile
+    from triscan.protocol.recordings import decoder_factory
+
+    out, _ = demo
+    robots = [r.id for r in load_scene("arena").robots]
+    assert not (out / "profiles.mcap").exists()
+    schemas: Counter[tuple[str, str]] = Counter()
+    captures: dict[str, set[int]] = {r: set() for r in robots}
+    with open(out / "run.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[decoder_factory(), ProtobufDecoders()])
+        for schema, ch, _, decoded in reader.iter_decoded_messages(log_time_order=False):
+            assert schema is not None and decoded is not None, ch.topic
+            schemas[(ch.topic if not ch.topic.startswith("triscan/") else ch.topic.rsplit("/", 1)[1],
+                     schema.name)] += 1
+            if isinstance(decoded, Profile):
+                captures[decoded.robot_id].add(decoded.capture_time_ns)
+            elif schema.name == "foxglove.FrameTransform":
+                assert decoded.child_frame_id.split("/")[0] in robots and decoded.parent_frame_id == "map"
+                # each pose is that of a Profile of the robot, at its capture time
+                assert decoded.timestamp.seconds * 10**9 + decoded.timestamp.nanos in captures[
+                    decoded.child_frame_id.split("/")[0]]
+    assert schemas[("profile", "triscan.Profile")] == sum(len(c) for c in captures.values()) > 0
+    assert schemas[("sweep", "triscan.SweepDone")] == len(robots)
+    assert schemas[("/tf", "foxglove.FrameTransform")] == schemas[("profile", "triscan.Profile")]
+    for rid in robots:
+        assert schemas[(f"/triscan/{rid}/points", "foxglove.PointCloud")] == len(captures[rid])
+    assert schemas[("/triscan/fused_cloud", "foxglove.PointCloud")] >= 1
+    assert schemas[("/triscan/obstacles", "foxglove.SceneUpdate")] >= 1
+    (bag,) = (out / "rosbag").glob("*.mcap")
+    topics: Counter[str] = Counter()
+    with open(bag, "rb") as f:
+        for schema, ch, _, decoded in make_reader(f, decoder_factories=[Ros2Decoders()]).iter_decoded_messages():
+            assert decoded is not None
+            topics[f"{ch.topic} {schema.name}"] += 1
+    assert topics["/triscan/fused_cloud sensor_msgs/msg/PointCloud2"] >= 1
+    assert topics["/tf tf2_msgs/msg/TFMessage"] == schemas[("profile", "triscan.Profile")]
+    assert topics["/triscan/obstacles visualization_msgs/msg/MarkerArray"] >= 1
+    assert topics["/map nav_msgs/msg/OccupancyGrid"] >= 1
+    assert (out / "rosbag" / "metadata.yaml").exists()

@@ -7,7 +7,10 @@ secured: it makes a throw-away fleet CA and certificates in ``--out``/``keys`` (
 access control per robot; ``--insecure`` runs plain TCP instead); it shows the sweeps'
 progress, lets the fusion service export ``fused.ply``,
 ``obstacles.json`` and ``topview.png`` into ``--out``, prints the obstacle table and the error
-against the scene's truth, and shuts everything down cleanly.
+against the scene's truth, and shuts everything down cleanly. The run itself is left as
+``run.mcap`` (the triscan messages with their schemas and the Foxglove channels: points, poses,
+obstacles, the fused cloud) and ``rosbag/`` (a ROS 2 bag), both from the service's recording
+(``logs/fusion.mcap``) by :func:`triscan.fusion.runexport.export_run`.
 """
 
 from __future__ import annotations
@@ -146,8 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out.resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    for stale in ("fused.ply", "obstacles.json", "topview.png"):
+    for stale in ("fused.ply", "obstacles.json", "topview.png", "run.mcap", "profiles.mcap"):
         (out / stale).unlink(missing_ok=True)
+    import shutil
+
+    shutil.rmtree(out / "rosbag", ignore_errors=True)  # a bag is written new, never over an old one
     t0 = time.monotonic()
     port = free_tcp_port()
     if args.insecure:
@@ -167,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("scene %s: %d robots (%s); fusion on %s (%s); output in %s", scene.name, len(robots), ", ".join(robots),
              endpoint, "plain TCP, insecure" if keydir is None else f"mutual TLS, keys in {keydir}", out)
     fusion = _spawn([py, "-m", "triscan.fusion.service", "--listen", endpoint, "--no-multicast", *security,
-                     "--fleet", args.fleet, "--record", str(out / "profiles.mcap"), "--log-level", "INFO"],
+                     "--fleet", args.fleet, "--record", str(logs / "fusion.mcap"), "--log-level", "INFO"],
                     logs / "fusion.log")
     agents: dict[str, subprocess.Popen[bytes]] = {}
     monitor: Monitor | None = None
@@ -220,9 +226,33 @@ def main(argv: list[str] | None = None) -> int:
         rc = _stop(fusion, 60)
         if rc not in (0, -signal.SIGTERM):
             log.warning("fusion service exited %d; see %s", rc, logs / "fusion.log")
+    from triscan.protocol.errors import TriscanError
+
+    try:
+        write_run(logs / "fusion.mcap", out, args.fleet)
+    except (OSError, ValueError, TriscanError) as exc:  # a damaged recording, a full disk
+        print(f"triscan-demo: the run's recording could not be written: {exc}", file=sys.stderr)
+        return 1
     report(scene, out)
-    log.info("done in %.0f s: open %s in any point-cloud viewer", time.monotonic() - t0, out / "fused.ply")
+    log.info("done in %.0f s: open %s in any point-cloud viewer, %s in Foxglove, %s with ROS 2",
+             time.monotonic() - t0, out / "fused.ply", out / "run.mcap", out / "rosbag")
     return 0
+
+
+def write_run(recording: Path, out: Path, fleet: str) -> None:
+    """``out/run.mcap`` and ``out/rosbag/`` from the service's recording (the fusion replayed)."""
+    from triscan.fusion.runexport import export_run
+    from triscan.fusion.settings import FusionSettings
+
+    quiet = logging.getLogger("triscan.fusion")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)  # the replay's own progress is not the demo's
+    try:
+        stats = export_run(recording, FusionSettings(fleet=fleet), mcap=out / "run.mcap", rosbag=out / "rosbag")
+    finally:
+        quiet.setLevel(level)
+    log.info("run: %s (%d messages, %d profiles, %d summaries) and %s", out / "run.mcap", stats["messages"],
+             stats["profiles"], stats["summaries"], out / "rosbag")
 
 
 def _expected_steps(sweep: str | None) -> int:
@@ -241,7 +271,7 @@ def report(scene: Any, out: Path) -> None:
     print(format_obstacles(obstacles))
     print()
     print(format_comparison(compare_to_truth(scene, out / "fused.ply", obstacles)))
-    recording = out / "profiles.mcap"
+    recording = out / "run.mcap"
     if recording.exists():
         print(f"without the per-robot correction (odometry only): {odometry_only_rms_mm(scene, recording):.2f} mm RMS")
 
