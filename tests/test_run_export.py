@@ -272,3 +272,69 @@ def test_a_checkpoint_exports_one_summary_and_bad_requests_are_refused(run: dict
         main(["export", "--mcap", str(tmp_path / "x.mcap")])
     assert ex.value.code == 2
     assert main(["export", "--recording", str(tmp_path / "nope.mcap"), "--mcap", str(tmp_path / "y.mcap")]) == 2
+
+
+def test_the_service_publishes_the_fused_cloud_as_pointcloud2_on_zenoh() -> None:
+    """A real router on 127.0.0.1 (multicast off): the service's ``fusion/points`` samples deserialize
+    with rosbags as sensor_msgs/msg/PointCloud2 and hold the service's fused voxels."""
+    import threading
+    import time
+
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.runexport import typestore
+    from triscan.fusion.service import FusionService
+    from triscan.protocol.session import (
+        client_config,
+        data_publisher,
+        local_endpoint,
+        open_session,
+        router_config,
+        wait_for_subscribers,
+    )
+
+    rng = np.random.default_rng(8)
+    sw = sweep(SCENE, SyntheticRobot("r1", 0.0, 0.0, 0.0, boot_id=3), rng, ScanSettings(profiles=12, points=200))
+    ts = typestore()
+    got: list[Any] = []
+    lock = threading.Lock()
+
+    def on_points(sample: Any) -> None:
+        msg = ts.deserialize_cdr(sample.payload.to_bytes(), "sensor_msgs/msg/PointCloud2")
+        with lock:
+            got.append(msg)
+
+    ep = local_endpoint()
+    settings = FusionSettings(fleet=FLEET, align=False)
+    with open_session(router_config([ep])) as router:
+        service = FusionService(Fuser(settings), router, settings)
+        try:
+            with open_session(client_config([ep])) as client:
+                sub = client.declare_subscriber(keys.fusion_key(FLEET, "points"), on_points)
+                pub = data_publisher(client, keys.profile_key(FLEET, "r1"))
+                assert wait_for_subscribers(pub, 10.0)
+                for p in sw.profiles:
+                    pub.put(encode(p))
+                assert service.engine.wait_idle(30)
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:  # the map the last sample showed is the map now
+                    c, n, _ = service.fuser.fused()
+                    with lock:
+                        if len(c) and got and got[-1].width == len(c):
+                            break
+                    time.sleep(0.05)
+                sub.undeclare()
+                pub.undeclare()
+        finally:
+            service.close()
+    assert keys.fusion_key(FLEET, "points") == "triscan/t/fusion/points"  # ROS topic /triscan/t/fusion/points
+    cloud = got[-1]
+    assert cloud.header.frame_id == "map" and cloud.width == len(c) > 0 and not cloud.is_bigendian
+    rec = _records(bytes(cloud.data), [(f.name, f.offset, _ROS_TYPES[f.datatype]) for f in cloud.fields],
+                   cloud.point_step)
+    order_got = np.lexsort((rec["z"], rec["y"], rec["x"]))
+    order_want = np.lexsort(tuple(c.astype(np.float32).T[::-1]))
+    np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], 1)[order_got],
+                                  c.astype(np.float32)[order_want])
+    assert np.array_equal(rec["count"][order_got], n[order_want])
+    stamp = cloud.header.stamp.sec * 10**9 + cloud.header.stamp.nanosec
+    assert abs(stamp - time.time_ns()) < 120 * 10**9  # stamped when published (wall clock)
