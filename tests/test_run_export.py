@@ -338,3 +338,27 @@ def test_the_service_publishes_the_fused_cloud_as_pointcloud2_on_zenoh() -> None
     assert np.array_equal(rec["count"][order_got], n[order_want])
     stamp = cloud.header.stamp.sec * 10**9 + cloud.header.stamp.nanosec
     assert abs(stamp - time.time_ns()) < 120 * 10**9  # stamped when published (wall clock)
+
+
+def test_an_undecodable_message_is_counted_kept_and_left_out_of_the_derived_channels(tmp_path: Path) -> None:
+    from triscan.fusion.recording import iter_recording
+    from triscan.fusion.runexport import export_run
+
+    rng = np.random.default_rng(2)
+    sw = sweep(SCENE, SyntheticRobot("r1", 0.0, 0.0, 0.0, boot_id=4), rng, ScanSettings(profiles=6, points=100))
+    rec_path = tmp_path / "in.mcap"
+    with Recorder(rec_path) as rec:
+        rec.append(keys.profile_key(FLEET, "r1"), encode(sw.profiles[0]), 10)
+        rec.append(keys.profile_key(FLEET, "r1"), b"TSCN\x04\x01garbage", 11)
+        rec.append(keys.profile_key(FLEET, "r1"), encode(sw.profiles[1]), 12)
+    out = tmp_path / "run.mcap"
+    stats = export_run(rec_path, FusionSettings(fleet=FLEET, align=False), mcap=out)
+    assert (stats["messages"], stats["profiles"], stats["undecodable"], stats["summaries"]) == (3, 2, 1, 1)
+    assert [d for _, _, d in iter_recording(out)][1] == b"TSCN\x04\x01garbage"  # kept as received
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        topics = [ch.topic for _, ch, _ in make_reader(f).iter_messages()]
+    assert topics.count("/triscan/r1/points") == topics.count("/tf") == 2
+    with pytest.raises(ValueError, match="is the recording being read"):
+        export_run(rec_path, FusionSettings(fleet=FLEET), mcap=rec_path)
