@@ -99,7 +99,8 @@ class Service:
         payload = sample.payload.to_bytes()
         self.payloads.append(payload)
         key = str(sample.key_expr)
-        own = (keys.fusion_key(FLEET, "status"), keys.fusion_key(FLEET, "obstacles"))  # the service's publications
+        own = (keys.fusion_key(FLEET, "status"), keys.fusion_key(FLEET, "obstacles"),  # the service's publications
+               keys.fusion_key(FLEET, "points"))
         if (key not in own and "/fusion/ack/" not in key) or FORGED in payload:
             self.seen.append(key)
 
@@ -323,6 +324,8 @@ def test_queries_resend_and_cloud_under_acl(ca: FleetCA, svc: tuple[Service, str
         # a viewer cannot publish a summary, nor read a robot's data
         got: list[str] = []
         viewer.declare_subscriber(f"triscan/{FLEET}/robot/**", lambda x: got.append(str(x.key_expr)))
+        points: list[bytes] = []  # ... but it reads the fused cloud as ROS 2 PointCloud2 (a ROS bridge's rights)
+        viewer.declare_subscriber(keys.fusion_key(FLEET, "points"), lambda x: points.append(x.payload.to_bytes()))
         viewer.put(keys.fusion_key(FLEET, "obstacles"), FORGED)
         pub = data_publisher(r1, keys.profile_key(FLEET, "r1"))
         assert wait_for_subscribers(pub, 10)
@@ -330,6 +333,11 @@ def test_queries_resend_and_cloud_under_acl(ca: FleetCA, svc: tuple[Service, str
         assert _wait(lambda: keys.profile_key(FLEET, "r1") in s.seen, 10)
         time.sleep(0.3)
         assert got == [] and keys.fusion_key(FLEET, "obstacles") not in s.seen
+        assert _wait(lambda: bool(points), 10)
+        from triscan.fusion.runexport import typestore
+
+        cloud = typestore().deserialize_cdr(points[-1], "sensor_msgs/msg/PointCloud2")
+        assert cloud.header.frame_id == "map" and cloud.width == len(s.service.fuser.fused()[0])
         for e in (q1, q2, pub):
             e.undeclare()
 
