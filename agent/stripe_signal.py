@@ -280,7 +280,7 @@ def _colour_contrast(
     core = cv2.findNonZero(cv2.bitwise_and(cv2.bitwise_and(saturated, left), right))
     if core is None:
         return excess
-    xs, ys = core.reshape(-1, 2).T  # (N, 1, 2) or (N, 2) by OpenCV version
+    xs, ys = np.asarray(core, dtype=np.intp).reshape(-1, 2).T  # (N, 1, 2) or (N, 2) by OpenCV version
     # the halo's contrast where the laser channel clips, plus how far the other channels rose
     # above their floor nearby, scaled to the laser channel (the light it no longer shows)
     halo = cv2.dilate(excess, both, borderType=cv2.BORDER_REPLICATE)
