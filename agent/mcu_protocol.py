@@ -36,6 +36,7 @@ power, a uint16 in microwatts.
 
 from __future__ import annotations
 
+import binascii
 import enum
 import logging
 import math
@@ -155,21 +156,11 @@ class BootReason(enum.IntEnum):
 # --------------------------------------------------------------------------- CRC and COBS
 
 
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, unreflected, xorout 0).
+
+    The standard library's :func:`binascii.crc_hqx` is this polynomial, unreflected, with the
+    start value as a parameter: started at 0xFFFF it is CCITT-FALSE (and runs in C).
 
     Parameters
     ----------
@@ -183,10 +174,7 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -
     int
         The CRC, 0..0xFFFF; ``crc16_ccitt_false(b"123456789") == 0x29B1``.
     """
-    table = _CRC_TABLE
-    for byte in bytes(data):
-        crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ byte) & 0xFF]
-    return crc
+    return binascii.crc_hqx(data, crc)
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:

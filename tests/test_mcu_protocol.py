@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import binascii
 import math
 import struct
 
@@ -267,7 +266,47 @@ def test_worked_example_of_the_docs() -> None:
     assert nack.hex(" ") == "00 06 01 81 03 01 02 05 20 03 29 da 00"
 
 
-@given(st.binary(max_size=300))
-def test_crc_matches_an_independent_implementation(data: bytes) -> None:
+def _crc_table() -> list[int]:
+    """The lookup table the protocol module used before it called binascii.crc_hqx."""
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return table
+
+
+_OLD_TABLE = _crc_table()
+
+
+def crc_by_table(data: bytes, crc: int = 0xFFFF) -> int:
+    """The former table-driven CRC-16/CCITT-FALSE, kept here as the reference."""
+    for byte in data:
+        crc = ((crc << 8) & 0xFFFF) ^ _OLD_TABLE[((crc >> 8) ^ byte) & 0xFF]
+    return crc
+
+
+def crc_by_bits(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE one bit at a time, straight from its definition (poly 0x1021)."""
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+@given(st.binary(max_size=300), st.integers(0, 0xFFFF))
+@example(b"123456789", 0xFFFF)
+def test_crc_matches_the_former_table_and_the_bitwise_definition(data: bytes, start: int) -> None:
     """binascii.crc_hqx is the same polynomial, unreflected; started at 0xFFFF it is CCITT-FALSE."""
-    assert mp.crc16_ccitt_false(data) == binascii.crc_hqx(data, 0xFFFF)
+    assert mp.crc16_ccitt_false(data, start) == crc_by_table(data, start) == crc_by_bits(data, start)
+    assert mp.crc16_ccitt_false(data) == crc_by_table(data)
+    assert crc_by_bits(b"123456789") == 0x29B1  # the reference itself meets the standard check value
+
+
+@given(st.binary(max_size=64))
+def test_crc_takes_every_bytes_like(data: bytes) -> None:
+    expected = crc_by_table(data)
+    assert mp.crc16_ccitt_false(bytearray(data)) == expected
+    assert mp.crc16_ccitt_false(memoryview(b"xx" + data)[2:]) == expected
