@@ -23,7 +23,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -36,6 +35,7 @@ import numpy as np
 from triscan.agent.calib_fit import cam2base_corrected, plane_to_baseline_tilt
 from triscan.agent.kinematics import RobotBody, cam2base_level
 from triscan.agent.optics import CameraModel, LaserPlane, Mount, ScannerGeometry, triangulate
+from triscan.protocol.atomic import write_text
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)
@@ -366,19 +366,7 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> Path:
     Path
         The file written.
     """
-    target = Path(path)
-    text = calibration_text(cal)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    target = write_text(path, calibration_text(cal))
     log.info("calibration %s written to %s", cal.id, target)
     return target
 

@@ -17,12 +17,13 @@ and counted.
 from __future__ import annotations
 
 import logging
-import os
 import struct
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from triscan.protocol.atomic import write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -127,12 +128,9 @@ class Pending:
             if name in self._entries:  # offered again: only the clock restarts
                 self._entries[name].sent_at = now
                 return True
-            tmp = self.directory / (name + ".tmp")
             try:
-                tmp.write_bytes(entry)
-                os.replace(tmp, self.directory / name)
+                write_bytes(self.directory / name, entry, fsync=False)
             except OSError as exc:
-                tmp.unlink(missing_ok=True)
                 self.stats.write_errors += 1
                 log.warning("unacked %s: cannot keep %s (%s)", self.directory, name, exc.strerror or exc)
                 return False

@@ -21,6 +21,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from triscan.protocol.atomic import write_bytes
+
 log = logging.getLogger(__name__)
 
 _SUFFIX = ".msg"
@@ -114,17 +116,7 @@ class Spool:
             return True
 
     def _write(self, number: int, payload: bytes) -> None:
-        tmp = self.directory / f"{number:016d}.tmp"
-        try:
-            with open(tmp, "wb") as fh:
-                fh.write(payload)
-                if self.fsync:
-                    fh.flush()
-                    os.fsync(fh.fileno())
-            os.replace(tmp, self._path(number))
-        except OSError:
-            tmp.unlink(missing_ok=True)
-            raise
+        write_bytes(self._path(number), payload, fsync=self.fsync, temporary=f"{number:016d}.tmp")
 
     def _drop_oldest(self, why: str) -> None:
         old, size = self._entries.pop(0)

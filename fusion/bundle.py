@@ -14,7 +14,7 @@ import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
-from triscan.fusion.atomic import atomic_write
+from triscan.protocol.atomic import atomic_write
 from triscan.protocol.errors import TriscanError
 
 #: the archive's own index: kind → file name (``ply`` → ``fused.ply``)

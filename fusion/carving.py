@@ -36,9 +36,9 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.atomic import atomic_write
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
 from triscan.fusion.voxelmap import CheckpointError
+from triscan.protocol.atomic import atomic_write
 
 #: version of the clearance checkpoint layout
 CHECKPOINT_VERSION = 1

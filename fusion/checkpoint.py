@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.atomic import atomic_write
 from triscan.fusion.carving import CarveSettings, ClearanceGrid
 from triscan.fusion.resend import SeqTracker
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap
 from triscan.protocol import Pose
+from triscan.protocol.atomic import atomic_write
 
 log = logging.getLogger(__name__)
 

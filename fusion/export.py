@@ -30,8 +30,8 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.atomic import atomic_write
 from triscan.protocol import OBSTACLES_FORMAT
+from triscan.protocol.atomic import atomic_write
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.atomic import atomic_write
+from triscan.protocol.atomic import atomic_write
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)
