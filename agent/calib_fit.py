@@ -33,10 +33,11 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from triscan.agent.checks import check_finite, check_points, check_uv
-from triscan.agent.kinematics import RobotBody, cam2joint, make_transform, rot_y, transform_points
+from triscan.agent.kinematics import RobotBody, cam2joint, make_transform, rot_y
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
+from triscan.protocol.checks import check_finite, check_points, check_uv
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.geometry import transform_points
 
 log = logging.getLogger(__name__)
 
@@ -838,7 +839,7 @@ def fit_plane_ransac(
         Normal with ``n_y >= 0``.
     inliers : ndarray, shape (N,), bool
     """
-    P = check_points(points)
+    P = check_points(points, finite=False)
     P = P[np.isfinite(P).all(axis=1)] if not np.isfinite(P).all() else P
     if len(P) < 3:
         raise ValueError(f"points: expected >= 3 finite points, got {len(P)}")
@@ -1133,7 +1134,7 @@ def fit_joint(
         raise ValueError(f"joint calibration: expected the rear scanner (it has the joint), got {geometry.mount!r}")
     kept = []
     for s in samples:
-        P = check_points(s.points_cam, "points_cam")
+        P = check_points(s.points_cam, "points_cam", finite=False)
         P = P[np.isfinite(P).all(axis=1)]
         if len(P):
             P_base = transform_points(cam2base_corrected(geometry, s.joint_rad, body=body), P)

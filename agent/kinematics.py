@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from triscan.agent.checks import check_finite, check_points, check_transform
 from triscan.agent.optics import ScannerGeometry
+from triscan.protocol.checks import check_finite, check_transform
 from triscan.protocol.messages import pose_matrix
 
 
@@ -117,12 +117,6 @@ def invert_transform(A2B: np.ndarray) -> np.ndarray:
     T = check_transform(A2B, "A2B")
     R, t = T[:3, :3], T[:3, 3]
     return make_transform(R.T, -R.T @ t)
-
-
-def transform_points(A2B: np.ndarray, P_A: np.ndarray) -> np.ndarray:
-    """Apply ``A2B`` (4, 4) to points ``P_A`` (N, 3); returns ``P_B`` (N, 3)."""
-    P = check_points(P_A, "P_A")
-    return P @ A2B[:3, :3].T + A2B[:3, 3]
 
 
 def cam2base_level(geometry: ScannerGeometry, body: RobotBody = RobotBody()) -> np.ndarray:

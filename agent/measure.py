@@ -22,8 +22,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from triscan.agent.kinematics import RobotBody, cam2base, transform_points
+from triscan.agent.kinematics import RobotBody, cam2base
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry, triangulate
+from triscan.protocol.geometry import transform_points
 
 if TYPE_CHECKING:
     from triscan.agent.stripe import Stripe

@@ -23,7 +23,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from triscan.agent.checks import check_finite, check_points, check_uv
+from triscan.protocol.checks import check_finite, check_points, check_uv
 
 Mount = Literal["front", "rear"]
 
@@ -160,7 +160,7 @@ class CameraModel:
         ndarray, shape (N, 2)
             Pixel coordinates ``(column, row)``; NaN for points at or behind the camera.
         """
-        P_cam = check_points(P_cam, "P_cam")
+        P_cam = check_points(P_cam, "P_cam", finite=False)
         z = P_cam[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             x = np.where(z > 0, P_cam[:, 0] / z, np.nan)
@@ -264,7 +264,7 @@ class LaserPlane:
 
     def signed_distance(self, P: np.ndarray) -> np.ndarray:
         """Signed distance in metres of points ``P`` (N, 3) from the plane, shape (N,)."""
-        return check_points(P) @ self.normal - self.offset_m
+        return check_points(P, finite=False) @ self.normal - self.offset_m
 
 
 def triangulate(camera: CameraModel, plane_cam: LaserPlane, uv: np.ndarray) -> np.ndarray:
@@ -374,7 +374,7 @@ class ScannerGeometry:
 
     def height_above_floor(self, P_cam: np.ndarray) -> np.ndarray:
         """Height above the floor (m) of points in the (level) camera optical frame, shape (N,)."""
-        return self.camera_height_m - check_points(P_cam)[:, 1]
+        return self.camera_height_m - check_points(P_cam, "P_cam", finite=False)[:, 1]
 
 
 # --- the paper's equations ------------------------------------------------------------------

@@ -35,6 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from triscan.protocol.checks import check_points, check_transform
+from triscan.protocol.geometry import transform_points
+
 log = logging.getLogger(__name__)
 
 
@@ -113,41 +116,6 @@ class Correction:
     def yaw_rad(self) -> float:
         """Rotation of :attr:`transform` about the map ``z`` axis, rad."""
         return float(np.arctan2(self.transform[1, 0], self.transform[0, 0]))
-
-
-def check_points(points: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
-    """Return ``points`` as a finite float64 array of shape (N, 3).
-
-    Raises
-    ------
-    ValueError
-        ``"expected {name} of shape (N, 3), got ..."`` or on non-finite values.
-    """
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"expected {name} of shape (N, 3), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"expected finite {name}, got {int((~np.isfinite(arr)).sum())} non-finite")
-    return arr
-
-
-def check_transform(transform: npt.ArrayLike, name: str = "transform") -> npt.NDArray[np.float64]:
-    """Return ``transform`` as a (4, 4) rigid transform, checking its rotation is orthonormal.
-
-    Raises
-    ------
-    ValueError
-        On a wrong shape, a non-orthonormal rotation or a bottom row other than ``(0, 0, 0, 1)``.
-    """
-    t = np.asarray(transform, dtype=np.float64)
-    if t.shape != (4, 4):
-        raise ValueError(f"expected {name} of shape (4, 4), got {t.shape}")
-    r = t[:3, :3]
-    if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
-        raise ValueError(f"expected {name} with an orthonormal right-handed rotation, got {r}")
-    if not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f"expected {name} bottom row (0, 0, 0, 1), got {t[3]}")
-    return t
 
 
 def floor_to_z(floor_normal: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -307,7 +275,7 @@ def estimate_correction(
     if src.shape[0] > cfg.max_points:
         pick = np.random.default_rng(0).choice(src.shape[0], cfg.max_points, replace=False)
         src = src[pick]
-    src_f = (src @ init[:3, :3].T + init[:3, 3]) @ rot_f.T
+    src_f = transform_points(init, src) @ rot_f.T
     ref_f = ref @ rot_f.T
     nrm_f = normals @ rot_f.T
     nns = NearestNeighbours(ref_f)
@@ -346,7 +314,7 @@ def estimate_correction(
         # rotate about the centroid: p' = R (p - c) + c + t
         step[:2, 3] += centre[:2] - step[:2, :2] @ centre[:2]
         delta = step @ delta
-        cur = src_f @ delta[:3, :3].T + delta[:3, 3]
+        cur = transform_points(delta, src_f)
         if np.hypot(tx, ty) < cfg.tol_translation_m and abs(yaw) < cfg.tol_rotation_rad:
             converged = True
             break
@@ -538,7 +506,7 @@ def align_fleet(
     for max_dist in cfg.max_dist_m if n_rob else ():
         for _it in range(cfg.iterations):
             iterations += 1
-            cur = {r: apply_se2(corr[r], pts[r]) for r in usable}
+            cur = {r: transform_points(corr[r], pts[r]) for r in usable}
             cur_n = {r: nrm[r] @ corr[r][:3, :3].T for r in usable}
             h = np.zeros((3 * n_rob, 3 * n_rob))
             g = np.zeros(3 * n_rob)
@@ -593,7 +561,7 @@ def align_fleet(
             for rid in usable:
                 k = 3 * idx[rid]
                 pos = org[rid][:2]
-                moved = apply_se2(corr[rid], np.append(pos, 0.0)[None, :])[0, :2] - pos
+                moved = transform_points(corr[rid], np.append(pos, 0.0)[None, :])[0, :2] - pos
                 yaw = float(np.arctan2(corr[rid][1, 0], corr[rid][0, 0]))
                 arm = pos - centre[:2]
                 jp = np.array([[1.0, 0.0, -arm[1] / radius], [0.0, 1.0, arm[0] / radius], [0.0, 0.0, 1.0 / radius]])
@@ -657,8 +625,3 @@ def _constrained_projector(shape: npt.NDArray[np.float64], weight: float,
     ev, vec = np.linalg.eigh(shape / weight)
     strong = vec[:, ev >= cfg.min_constraint]
     return np.asarray(strong @ strong.T, dtype=np.float64)
-
-
-def apply_se2(transform: npt.NDArray[np.float64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """``transform`` (4, 4) applied to ``points`` (N, 3)."""
-    return points @ transform[:3, :3].T + transform[:3, 3]

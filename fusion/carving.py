@@ -39,6 +39,7 @@ import numpy.typing as npt
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol.atomic import atomic_write
+from triscan.protocol.geometry import transform_points
 
 #: version of the clearance checkpoint layout
 CHECKPOINT_VERSION = 1
@@ -361,7 +362,7 @@ class ClearanceGrid:
         vals = {name: self.cells.values(name) for name in CLEARANCE_FIELDS}
         c[:, 2] = vals["zmin"]
         if T is not None:
-            c = c @ T[:3, :3].T + T[:3, 3]
+            c = transform_points(T, c)
         return c, vals
 
 

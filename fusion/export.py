@@ -32,6 +32,7 @@ import numpy.typing as npt
 
 from triscan.protocol import OBSTACLES_FORMAT
 from triscan.protocol.atomic import atomic_write
+from triscan.protocol.checks import check_points
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)
@@ -181,13 +182,6 @@ class PlyCloud:
     comments: list[str] = field(default_factory=list)
 
 
-def _check_xyz(points: npt.ArrayLike, name: str = "points") -> npt.NDArray[np.float64]:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"expected {name} of shape (N, 3), got {arr.shape}")
-    return arr
-
-
 def write_ply(
     path: str | os.PathLike[str],
     points: npt.ArrayLike,
@@ -230,7 +224,7 @@ def write_ply(
         On a wrong shape or dtype, an unknown robot index, or a bad property name.
     """
     path = Path(path)
-    pts = _check_xyz(points)
+    pts = check_points(points, finite=False)
     n = pts.shape[0]
     if not np.isfinite(pts).all():
         raise ValueError("expected finite points, got NaN or inf")
@@ -676,7 +670,7 @@ def write_topview(
     from matplotlib.patches import Polygon
 
     path = Path(path)
-    pts = _check_xyz(centroids, "centroids")
+    pts = check_points(centroids, "centroids", finite=False)
     if heights is None:
         h = pts[:, 2] - floor_z
     else:

@@ -16,8 +16,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, apply_se2, reference_normals
+from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, reference_normals
 from triscan.fusion.settings import FusionSettings
+from triscan.protocol.geometry import transform_points
 
 #: how far above its base a robot's cameras look from, m (orients the normals of what it saw)
 ORIGIN_HEIGHT_M = 0.04
@@ -148,7 +149,7 @@ def plausible(corr: Correction, centre: npt.NDArray[np.float64], s: FusionSettin
     """
     if not corr.converged:
         return corr
-    moved = apply_se2(corr.transform, centre[None, :])[0] - centre
+    moved = transform_points(corr.transform, centre[None, :])[0] - centre
     shift = float(np.hypot(moved[0], moved[1]))
     why = ""
     if shift > s.align_max_shift_m:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from triscan.protocol.checks import check_points
+
 log = logging.getLogger(__name__)
 
 
@@ -90,7 +92,7 @@ class FloorPlane:
 
     def height_m(self, points_map: ArrayLike) -> NDArray[np.float64]:
         """Signed height above the floor (m), shape (M,), of points shape (M, 3) in ``map``."""
-        p = check_points(points_map)
+        p = check_points(points_map, "points_map")
         return p @ self.normal + self.offset_m
 
     @property
@@ -109,16 +111,6 @@ class FloorPlane:
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         return np.stack([x, y, z], axis=1)
-
-
-def check_points(points: ArrayLike, name: str = "points_map") -> NDArray[np.float64]:
-    """Return points as a float64 array of shape (M, 3), or raise ValueError."""
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (N, 3), got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name}: expected finite coordinates, got NaN or inf")
-    return p
 
 
 def _refit(p: NDArray[np.float64], w: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
@@ -159,7 +151,7 @@ def fit_floor(
         When the input is malformed, or no near-horizontal plane near z = 0 has enough inliers.
     """
     s = settings or FloorSettings()
-    p = check_points(points_map)
+    p = check_points(points_map, "points_map")
     m = len(p)
     if counts is None:
         w = np.ones(m)

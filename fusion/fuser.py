@@ -61,17 +61,12 @@ from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
 from triscan.protocol import Obstacle, Pose, Profile, SweepDone
+from triscan.protocol.geometry import transform_points
 
 log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- maths
-
-
-def apply(T: npt.NDArray[np.float64], P: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """Apply a (4, 4) transform to points (N, 3)."""
-    pts = np.asarray(P, dtype=np.float64)
-    return pts @ T[:3, :3].T + T[:3, 3]
 
 
 def merge_voxels(
@@ -169,7 +164,7 @@ class RobotTrack:
         """The robot's voxels under its correction: centroids (M, 3) m and counts (M,); cached."""
         tag = (self.map_version, self.correction.tobytes())
         if self.placed is None or self.placed[:2] != tag:
-            self.placed = (*tag, apply(self.correction, self.voxmap.centroids()), self.voxmap.counts())
+            self.placed = (*tag, transform_points(self.correction, self.voxmap.centroids()), self.voxmap.counts())
         return self.placed[2], self.placed[3]
 
 
@@ -270,7 +265,7 @@ class Fuser:
                 # service from a checkpoint older than what the robot sent): ask for the gap
                 self._resend.add(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
             T = profile.pose.to_matrix()
-            pts = apply(T, profile.points)
+            pts = transform_points(T, profile.points, "points")
             if len(pts):
                 try:
                     tr.voxmap.insert(pts, 0, profile.intensity)
@@ -280,7 +275,8 @@ class Fuser:
                 if profile.camera_origin_m is not None and self.settings.carve_rays:
                     # the camera ray and the laser ray of every point crossed free space
                     t0 = time.perf_counter()
-                    tr.clearance.carve(apply(T, np.array([profile.camera_origin_m, profile.laser_origin_m])), pts)
+                    origins = np.array([profile.camera_origin_m, profile.laser_origin_m])
+                    tr.clearance.carve(transform_points(T, origins), pts)
                     self.carve_seconds += time.perf_counter() - t0
                 tr.map_version += 1
             tr.profiles += 1
@@ -607,6 +603,10 @@ class Fuser:
         """
         return export_fused(self, out_dir, color_by)
 
+
+#: ``apply(T, points)``: the points transform, documented here; it is
+#: :func:`triscan.protocol.geometry.transform_points`, the one every package uses.
+apply = transform_points
 
 #: AlignResult, FusionSettings, SeqTracker, align_views, plausible and vertical_surfaces moved to
 #: fleet_align, settings and resend; they stay importable from here, where they were documented.

@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.extent import Interval
-from triscan.fusion.floor import FloorPlane, FloorSettings, check_points, fit_floor
+from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
 from triscan.fusion.gateways import Gateway, GatewaySettings, gateways
 from triscan.fusion.heightgrid import GridSettings, HeightGrid, build_grid
 from triscan.fusion.membership import VoxelRobots
@@ -40,6 +40,7 @@ from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_ver
 from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions
 from triscan.fusion.views import ViewSettings, far_side, view_of
 from triscan.protocol import Dimension, Need, Obstacle
+from triscan.protocol.checks import check_points
 
 log = logging.getLogger(__name__)
 
@@ -296,7 +297,7 @@ def summarise_map(
         On malformed input, or when no floor is found.
     """
     s = settings or ObstacleSettings()
-    p = check_points(points_map)
+    p = check_points(points_map, "points_map")
     m = len(p)
     cnt = np.asarray(counts, dtype=np.float64)
     if cnt.shape != (m,):

@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.protocol.atomic import atomic_write
+from triscan.protocol.checks import check_points
 from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger(__name__)
@@ -209,9 +210,7 @@ class VoxelMap:
         ValueError
             On a wrong shape, a robot index out of range, or a point beyond the key range.
         """
-        pts = np.asarray(points_map, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise ValueError(f"expected points_map of shape (N, 3), got {pts.shape}")
+        pts = check_points(points_map, "points_map", finite=False)  # non-finite rows: dropped and counted below
         n = pts.shape[0]
         robots = np.asarray(robot_index)
         if robots.ndim not in (0, 1) or (robots.ndim == 1 and robots.shape[0] != n):

@@ -8,11 +8,12 @@ import pytest
 from triscan.fusion.align import (
     AlignSettings,
     align_fleet,
-    check_transform,
     estimate_correction,
     floor_to_z,
     se2_transform,
 )
+from triscan.protocol.checks import check_transform
+from triscan.protocol.geometry import transform_points
 
 # boxes: centre x, y (m), size x, y, z (m), yaw (rad)
 BOXES = [
@@ -54,10 +55,6 @@ def sample_scene(rng: np.random.Generator, density_per_m2: float, half_m: float 
     return np.concatenate(parts)
 
 
-def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ transform[:3, :3].T + transform[:3, 3]
-
-
 @pytest.fixture(scope="module")
 def scene():
     rng = np.random.default_rng(7)
@@ -75,7 +72,7 @@ def scene():
 def test_odometry_error_is_undone(scene, dx_m, dy_m, dyaw_deg):
     reference, view = scene
     error = se2_transform(dx_m, dy_m, np.radians(dyaw_deg))
-    corr = estimate_correction(apply(error, view), reference, max_dist_m=0.05)
+    corr = estimate_correction(transform_points(error, view), reference, max_dist_m=0.05)
     assert corr.converged, corr.reason
     residual = corr.transform @ error  # identity if the error is fully undone
     assert np.linalg.norm(residual[:3, 3]) < 0.002
@@ -92,14 +89,14 @@ def test_initial_guess_is_composed_and_its_height_kept(scene):
     reference, view = scene
     error = se2_transform(0.012, -0.008, np.radians(1.5))
     guess = se2_transform(-0.010, 0.006, np.radians(-1.0))  # most of the way back
-    corr = estimate_correction(apply(error, view), reference, initial=guess)
+    corr = estimate_correction(transform_points(error, view), reference, initial=guess)
     assert corr.converged, corr.reason
     residual = corr.transform @ error
     assert np.linalg.norm(residual[:3, 3]) < 0.002
     # a height in the initial guess is the floor fit's business: kept as it came
     lifted = guess.copy()
     lifted[2, 3] = 0.004
-    corr_z = estimate_correction(apply(error, view), reference, initial=lifted, max_dist_m=0.05)
+    corr_z = estimate_correction(transform_points(error, view), reference, initial=lifted, max_dist_m=0.05)
     assert corr_z.transform[2, 3] == pytest.approx(0.004)
 
 
@@ -109,8 +106,8 @@ def test_tilted_floor_normal_rotates_about_that_normal(scene):
     tilt[:3, :3] = floor_to_z([0.0, 0.2, 1.0]).T  # map whose floor normal is (0, .2, 1)
     normal = tilt[:3, :3] @ [0.0, 0.0, 1.0]
     error = tilt @ se2_transform(0.01, -0.01, np.radians(1.5)) @ tilt.T
-    ref_t = apply(tilt, reference)
-    corr = estimate_correction(apply(error @ tilt, view), ref_t, floor_normal=normal)
+    ref_t = transform_points(tilt, reference)
+    corr = estimate_correction(transform_points(error @ tilt, view), ref_t, floor_normal=normal)
     assert corr.converged, corr.reason
     residual = corr.transform @ error
     assert np.linalg.norm(residual[:3, 3]) < 0.002
@@ -120,7 +117,7 @@ def test_tilted_floor_normal_rotates_about_that_normal(scene):
 
 def test_refuses_without_overlap(scene):
     reference, view = scene
-    far = apply(se2_transform(3.0, 0.0, 0.0), view)
+    far = transform_points(se2_transform(3.0, 0.0, 0.0), view)
     corr = estimate_correction(far, reference)
     assert not corr.converged
     assert "overlap" in corr.reason
@@ -148,9 +145,9 @@ def test_refuses_floor_only_view():
 
 def test_validation_errors():
     pts = np.zeros((200, 3))
-    with pytest.raises(ValueError, match=r"expected robot_points_map of shape \(N, 3\), got \(3,\)"):
+    with pytest.raises(ValueError, match=r"robot_points_map: expected shape \(N, 3\), got \(3,\)"):
         estimate_correction(np.zeros(3), pts)
-    with pytest.raises(ValueError, match=r"expected initial of shape \(4, 4\), got \(3, 3\)"):
+    with pytest.raises(ValueError, match=r"initial: expected shape \(4, 4\), got \(3, 3\)"):
         estimate_correction(pts, pts, initial=np.eye(3))
     with pytest.raises(ValueError, match=r"orthonormal"):
         estimate_correction(pts, pts, initial=np.diag([2.0, 1, 1, 1]))
@@ -179,7 +176,7 @@ def test_against_voxel_map_centroids(scene):
     vmap = VoxelMap(0.005)
     vmap.insert(reference + rng.normal(0.0, 0.001, reference.shape), 0)
     error = se2_transform(0.03, -0.02, np.radians(3.0))
-    corr = estimate_correction(apply(error, view), vmap.centroids())
+    corr = estimate_correction(transform_points(error, view), vmap.centroids())
     assert corr.converged, corr.reason
     residual = corr.transform @ error
     assert np.linalg.norm(residual[:3, 3]) < 0.002
@@ -211,7 +208,7 @@ UNSURE_COV = np.diag([1e-4, 1e-4, np.radians(1.0) ** 2])
 def test_fleet_undoes_the_unsure_robots_error_against_the_sure_one() -> None:
     rng = np.random.default_rng(1)
     error = se2_transform(0.006, -0.004, np.radians(0.8))
-    views = {"a": corner_view(rng), "b": apply(error, corner_view(rng))}
+    views = {"a": corner_view(rng), "b": transform_points(error, corner_view(rng))}
     origins = {"a": (0.3, 0.3, 0.04), "b": (0.3, 0.3, 0.04)}
     fleet = align_fleet(views, origins, priors={"a": SURE_COV, "b": UNSURE_COV})
     assert fleet.results["b"].converged and fleet.constrained["b"] == ("x", "y", "yaw")
@@ -226,7 +223,7 @@ def test_fleet_corrects_only_what_the_overlap_constrains() -> None:
     rng = np.random.default_rng(2)
     error = se2_transform(0.006, 0.008, 0.0)
     views = {"a": wall_points(rng, 0.0, 0.0, 0.0, 0.4, 0.1, 2000),
-             "b": apply(error, wall_points(rng, 0.0, 0.1, 0.0, 0.3, 0.1, 1000))}
+             "b": transform_points(error, wall_points(rng, 0.0, 0.1, 0.0, 0.3, 0.1, 1000))}
     origins = {"a": (0.3, 0.2, 0.04), "b": (0.3, 0.2, 0.04)}
     fleet = align_fleet(views, origins, priors={"a": SURE_COV, "b": UNSURE_COV})
     t = fleet.corrections["b"][:2, 3]

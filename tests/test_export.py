@@ -99,7 +99,7 @@ def test_ply_colour_by_obstacle_and_empty_cloud(tmp_path):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"points": np.zeros(3)}, r"expected points of shape \(N, 3\), got \(3,\)"),
+        ({"points": np.zeros(3)}, r"points: expected shape \(N, 3\), got \(3,\)"),
         ({"colors": np.zeros((2, 3))}, r"expected colors of shape \(3, 3\), got \(2, 3\)"),
         ({"colors": np.full((3, 3), 300)}, r"expected colors in 0..255"),
         ({"colors": np.full((3, 3), 0.5)}, r"expected uint8 colors"),

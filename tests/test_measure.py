@@ -11,10 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from triscan.agent.kinematics import cam2base, transform_points
+from triscan.agent.kinematics import cam2base
 from triscan.agent.measure import measure_profile
 from triscan.agent.optics import ScannerGeometry, spot_height_eq6
 from triscan.agent.stripe import Stripe
+from triscan.protocol.geometry import transform_points
 
 
 def plane_point(geometry: ScannerGeometry, x: np.ndarray, z: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from triscan.agent.kinematics import RobotBody, base2map, cam2base, invert_transform, transform_points
+from triscan.agent.kinematics import RobotBody, base2map, cam2base, invert_transform
 from triscan.agent.optics import (
     CameraModel,
     LaserPlane,
@@ -24,6 +24,7 @@ from triscan.agent.optics import (
     triangulate,
     visible_range,
 )
+from triscan.protocol.geometry import transform_points
 
 PAPER = ScannerGeometry.default("front")
 

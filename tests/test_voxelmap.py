@@ -149,7 +149,7 @@ def test_seen_by_and_robot_ids():
 @pytest.mark.parametrize(
     ("args", "match"),
     [
-        (([1.0, 2.0, 3.0], 0), r"expected points_map of shape \(N, 3\), got \(3,\)"),
+        (([1.0, 2.0, 3.0], 0), r"points_map: expected shape \(N, 3\), got \(3,\)"),
         ((np.zeros((2, 3)), 64), r"expected robot_index in 0..63, got range \[64, 64\]"),
         ((np.zeros((2, 3)), [0, 1, 2]), r"expected robot_index an int or of shape \(2,\)"),
         ((np.zeros((2, 3)), 0.5), r"expected an integer robot_index"),

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from triscan.agent.calibration import Calibration
-from triscan.agent.kinematics import transform_points
+from triscan.protocol.geometry import transform_points
 from triscan.tools.calibrate import (
     DEFAULT_PLANE_DISTANCES_MM,
     DEFAULT_TWO_DISTANCES_MM,

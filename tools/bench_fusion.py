@@ -453,8 +453,8 @@ def worst_message_cost(repeats: int = 5) -> dict[str, float]:
 
 def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 100_000) -> float:
     """Naive per-point Python ``dict`` accumulation (voxel key -> [sum x, y, z, count]); points/s."""
-    from triscan.fusion.fuser import apply
     from triscan.protocol import decode
+    from triscan.protocol.geometry import transform_points
 
     msgs = [payload for _k, payload in encoded(sweeps) if _k.endswith("/profile")]
     grid: dict[tuple[int, int, int], list[float]] = {}
@@ -463,7 +463,7 @@ def baseline_dict(sweeps: Sequence[SweepOf], voxel_m: float, max_points: int = 1
     for payload in msgs:
         p = decode(payload)
         assert isinstance(p, Profile)
-        for x, y, z in apply(p.pose.to_matrix(), p.points).tolist():
+        for x, y, z in transform_points(p.pose.to_matrix(), p.points).tolist():
             key = (math.floor(x / voxel_m), math.floor(y / voxel_m), math.floor(z / voxel_m))
             acc = grid.get(key)
             if acc is None:
@@ -483,9 +483,9 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     """Open3D ``voxel_down_sample`` of every point received (placed in ``map``): seconds per call, voxels."""
     import open3d as o3d
 
-    from triscan.fusion.fuser import apply
+    from triscan.protocol.geometry import transform_points
 
-    pts = np.concatenate([apply(p.pose.to_matrix(), p.points) for sw in sweeps for p in sw.profiles])
+    pts = np.concatenate([transform_points(p.pose.to_matrix(), p.points) for sw in sweeps for p in sw.profiles])
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     best = math.inf
     for _ in range(3):

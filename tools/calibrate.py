@@ -54,9 +54,10 @@ from triscan.agent.calib_fit import (
     wall_plane_base,
 )
 from triscan.agent.calibration import Calibration, CalibrationFileError, load_calibration, save_calibration
-from triscan.agent.kinematics import RobotBody, base2map, invert_transform, transform_points
+from triscan.agent.kinematics import RobotBody, base2map, invert_transform
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry, triangulate
 from triscan.agent.stripe import StripeConfig, extract_stripe
+from triscan.protocol.geometry import transform_points
 
 log = logging.getLogger("triscan.tools.calibrate")
 
