@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from triscan.agent.calib_fit import cam2base_corrected, plane_to_baseline_tilt
+from triscan.agent.calib_joint import cam2base_corrected
+from triscan.agent.calib_laser import plane_to_baseline_tilt
 from triscan.agent.kinematics import RobotBody, cam2base_level
 from triscan.agent.optics import CameraModel, LaserPlane, Mount, ScannerGeometry, triangulate
 from triscan.protocol.atomic import write_text

@@ -11,27 +11,25 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from triscan.agent.calib_fit import (
-    CalibrationError,
+from triscan.agent.calib_common import CalibrationError
+from triscan.agent.calib_intrinsics import (
     CharucoSpec,
     IntrinsicsFit,
-    JointFitSettings,
-    PlaneFitSettings,
-    SweepSample,
-    TargetView,
     board_object_points,
     board_plane_cam,
-    cam2base_corrected,
     fit_intrinsics,
-    fit_joint,
+    inside_polygon,
+)
+from triscan.agent.calib_joint import JointFitSettings, SweepSample, cam2base_corrected, fit_joint, wall_plane_base
+from triscan.agent.calib_laser import (
+    PlaneFitSettings,
+    TargetView,
     fit_laser_plane,
     fit_plane_ransac,
     fit_two_distance,
-    inside_polygon,
     plane_to_baseline_tilt,
     stripe_image_offset,
     stripe_on_target,
-    wall_plane_base,
 )
 from triscan.agent.kinematics import RobotBody, cam2base, invert_transform
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry, triangulate

@@ -32,26 +32,24 @@ from typing import Any
 import cv2
 import numpy as np
 
-from triscan.agent.calib_fit import (
-    CalibrationError,
+from triscan.agent.calib_common import CalibrationError
+from triscan.agent.calib_intrinsics import (
     CharucoSpec,
     IntrinsicsFit,
-    JointFit,
-    JointFitSettings,
-    PlaneFit,
-    PlaneFitSettings,
-    SweepSample,
-    TargetView,
-    TwoDistanceFit,
     board_plane_cam,
     find_board_in_color,
     fit_intrinsics,
-    fit_joint,
+    inside_polygon,
+)
+from triscan.agent.calib_joint import JointFit, JointFitSettings, SweepSample, fit_joint, wall_plane_base
+from triscan.agent.calib_laser import (
+    PlaneFit,
+    PlaneFitSettings,
+    TargetView,
+    TwoDistanceFit,
     fit_laser_plane,
     fit_two_distance,
-    inside_polygon,
     stripe_image_offset,
-    wall_plane_base,
 )
 from triscan.agent.calibration import Calibration, CalibrationFileError, load_calibration, save_calibration
 from triscan.agent.kinematics import RobotBody, base2map, invert_transform
