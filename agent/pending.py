@@ -149,6 +149,16 @@ class Pending:
             self._bytes -= entry.size
         (self.directory / name).unlink(missing_ok=True)
 
+    def _read(self, name: str) -> tuple[str, bytes] | None:
+        """The (key, payload) of entry ``name``; None (logged) when it cannot be read back."""
+        from triscan.agent.outbox import unpack_entry
+
+        try:
+            return unpack_entry((self.directory / name).read_bytes())
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, name, exc)
+            return None
+
     def ack(self, boot: int, profiles_through: int, sweeps_through: int) -> int:
         """Forget what a FusionAck covers; returns how many entries went."""
         with self._lock:
@@ -164,19 +174,16 @@ class Pending:
     def due(self, now: float, after_s: float, limit: int = 256) -> list[tuple[str, bytes]]:
         """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload);
         their clocks restart (they are about to be offered again)."""
-        from triscan.agent.outbox import unpack_entry
-
         out: list[tuple[str, bytes]] = []
         with self._lock:
             names = sorted((n for n, e in self._entries.items() if now - e.sent_at >= after_s),
                            key=lambda n: (self._entries[n].sent_at, n))[:limit]
             for n in names:
-                try:
-                    out.append(unpack_entry((self.directory / n).read_bytes()))
-                except (OSError, ValueError, UnicodeDecodeError) as exc:
-                    log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, n, exc)
+                entry = self._read(n)
+                if entry is None:
                     self._remove(n)
                     continue
+                out.append(entry)
                 self._entries[n].sent_at = now
             self.stats.reoffered += len(out)
             self._count()
@@ -185,16 +192,13 @@ class Pending:
     def take_all(self) -> list[tuple[str, bytes]]:
         """Every entry, in (boot, Profiles before SweepDones, number) order, removed from here: an
         earlier run's, to be sent again first (they come back here once sent)."""
-        from triscan.agent.outbox import unpack_entry
-
         out: list[tuple[str, bytes]] = []
         with self._lock:
             for n in sorted(self._entries, key=lambda n: (self._entries[n].boot, self._entries[n].kind != "p",
                                                           self._entries[n].number)):
-                try:
-                    out.append(unpack_entry((self.directory / n).read_bytes()))
-                except (OSError, ValueError, UnicodeDecodeError) as exc:
-                    log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, n, exc)
+                entry = self._read(n)
+                if entry is not None:
+                    out.append(entry)
                 self._remove(n)
             self._count()
         return out

@@ -340,10 +340,12 @@ def sim_laser(rig: SimRig, base: Calibration, method: str, distances_m: Sequence
     return laser_step(base, method, distances_m, uvs, settings, source=_sim_source(rig))
 
 
-def sim_joint(rig: SimRig, base: Calibration, walls_m: Sequence[float], step_deg: float,
-              settings: JointFitSettings = JointFitSettings()) -> tuple[JointFit, Calibration]:
-    """Sweep the joint against the wall at each distance and run :func:`joint_step`."""
-    qs, uvs, ws = [], [], []
+def _sim_sweeps(rig: SimRig, walls_m: Sequence[float],
+                step_deg: float) -> tuple[list[float], list[np.ndarray], list[float]]:
+    """The joint swept against the wall at each distance: joint readings (rad), stripe pixels, walls (m)."""
+    qs: list[float] = []
+    uvs: list[np.ndarray] = []
+    ws: list[float] = []
     for w in walls_m:
         for q in rig.sweep_readings_rad(step_deg):
             fp = rig.sweep_pair(w, float(q))
@@ -351,6 +353,13 @@ def sim_joint(rig: SimRig, base: Calibration, walls_m: Sequence[float], step_deg
             uvs.append(stripe_uv(fp.on, fp.off))
             ws.append(w)
         log.info("swept the joint against the wall at %.0f mm: %d steps", w * 1e3, len(qs))
+    return qs, uvs, ws
+
+
+def sim_joint(rig: SimRig, base: Calibration, walls_m: Sequence[float], step_deg: float,
+              settings: JointFitSettings = JointFitSettings()) -> tuple[JointFit, Calibration]:
+    """Sweep the joint against the wall at each distance and run :func:`joint_step`."""
+    qs, uvs, ws = _sim_sweeps(rig, walls_m, step_deg)
     return joint_step(base, qs, uvs, ws, settings, rig.body, source=_sim_source(rig))
 
 
@@ -369,14 +378,7 @@ def sim_laser_and_joint(rig: SimRig, base: Calibration, distances_m: Sequence[fl
         fp = rig.target_pair(d)
         target_uvs.append(stripe_uv(fp.on, fp.off))
         log.info("rendered the target at %.0f mm: stripe in %d columns", d * 1e3, len(target_uvs[-1]))
-    qs, sweep_uvs, ws = [], [], []
-    for w in walls_m:
-        for q in rig.sweep_readings_rad(step_deg):
-            fp = rig.sweep_pair(w, float(q))
-            qs.append(float(q))
-            sweep_uvs.append(stripe_uv(fp.on, fp.off))
-            ws.append(w)
-        log.info("swept the joint against the wall at %.0f mm: %d steps", w * 1e3, len(qs))
+    qs, sweep_uvs, ws = _sim_sweeps(rig, walls_m, step_deg)
     cal = base
     for k in range(max(1, rounds)):
         laser = laser_step(cal, "plane", distances_m, target_uvs, source=_sim_source(rig))
