@@ -278,6 +278,8 @@ def unpack_frame(raw: bytes | bytearray) -> Frame:
     if len(raw) < HEADER_SIZE + CRC_SIZE:
         raise FrameError("short", f"expected at least {HEADER_SIZE + CRC_SIZE} bytes, got {len(raw)}")
     version, msg_type, seq, length = HEADER.unpack_from(raw)
+    if length > MAX_PAYLOAD:  # a frame may say so and still fit in 265 bytes: refused, not a crash
+        raise FrameError("length", f"expected a payload length of at most {MAX_PAYLOAD}, got {length}")
     expected = HEADER_SIZE + length + CRC_SIZE
     if len(raw) != expected:
         kind = "short" if len(raw) < expected else "length"
@@ -381,6 +383,10 @@ class Packetizer:
                 self.stats.bytes_skipped += len(chunk)
                 continue
             if not chunk:
+                continue
+            if len(chunk) > MAX_ENCODED:  # as if it had come byte by byte: an overlong run
+                self.stats.overflows += 1
+                self.stats.bytes_skipped += len(chunk)
                 continue
             frame = self._decode(chunk)
             if frame is not None:

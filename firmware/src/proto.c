@@ -138,8 +138,11 @@ int proto_rx_byte(proto_rx_t *rx, uint8_t byte, proto_frame_t *f)
 {
     proto_stats_t *s = &rx->stats;
     if (byte != 0) {
-        if (rx->overflowing) {
-            s->bytes_skipped++;
+        if (rx->overflowing) { /* counted when the run ends (or every 266 bytes), as pending bytes */
+            if (++rx->len > PROTO_MAX_ENCODED) {
+                s->bytes_skipped += rx->len;
+                rx->len = 0;
+            }
         } else if (rx->len == PROTO_MAX_ENCODED) { /* more than 265 bytes without a delimiter */
             s->overflows++;
             s->bytes_skipped += (uint32_t)rx->len + 1u;
