@@ -490,12 +490,14 @@ int main(int argc, char **argv)
     fcntl(H.out_fd, F_SETFL, fcntl(H.out_fd, F_GETFL) | O_NONBLOCK);
     if (H.in_fd != H.out_fd)
         fcntl(H.in_fd, F_SETFL, fcntl(H.in_fd, F_GETFL) | O_NONBLOCK);
-    H.rng = seed ? seed : 1;
     H.fault_rng = (seed ^ 0xD1B54A32D192ED03ull) | 1;
+    H.rng = seed | 1;
     for (int i = 0; i < 2; i++) { /* a small Box-Muller slip per track, seeded */
         double u1 = uniform(&H.rng) + 1e-12, u2 = uniform(&H.rng);
         H.slip[i] = slip_sigma * sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2);
     }
+    /* boot ids: fresh at every power-on, as the AVR's EEPROM boot counter makes them */
+    H.rng = (seed ^ (uint64_t)mono_ns() ^ ((uint64_t)getpid() << 40)) | 1;
     int64_t now = mono_ns();
     if (H.epoch_ns < 0)
         H.epoch_ns = now;
