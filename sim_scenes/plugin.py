@@ -14,12 +14,21 @@ Tests and benchmarks shape the firmware through ``firmware_settings`` (any
 :class:`~triscan.sim_scenes.mcu_sim.FirmwareSettings`; its pose and seed are replaced by the
 scene's) and ``faults`` (a :class:`~triscan.sim_scenes.mcu_sim.FaultSettings`, or a dict of
 its fields, e.g. ``{"noise_rate": 0.05, "reset_at": {40}}``).
+
+``firmware="c"`` runs the C reference firmware's host build (``firmware/``, see
+:mod:`triscan.sim_scenes.c_firmware`) instead of the Python one: the agent speaks to the C code
+on the pty and the cameras render what its side channel says the lasers and joint do.
+``triscan-agent --sim`` takes it from the environment: ``TRISCAN_SIM_FIRMWARE=c`` (or the path
+of a host build).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import shutil
+import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import replace
@@ -29,6 +38,7 @@ import numpy as np
 
 from triscan.agent.camera import Exposure, Frame
 from triscan.agent.optics import ScannerGeometry
+from triscan.sim_scenes.c_firmware import HostFirmware
 from triscan.sim_scenes.camera import SimCamera
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
 from triscan.sim_scenes.other_lasers import LaserAt, RobotLaser
@@ -37,6 +47,9 @@ from triscan.sim_scenes.scene import load_scene
 from triscan.sim_scenes.world import World
 
 log = logging.getLogger(__name__)
+
+#: environment variable choosing the simulated robots' firmware: "python" (default), "c" or a host build's path
+FIRMWARE_ENV = "TRISCAN_SIM_FIRMWARE"
 
 #: default odometry error at start: 10 mm in x and y, 1 degree in yaw (1 σ)
 DEFAULT_ODOMETRY_ERROR = (0.004, 0.004, math.radians(0.4))
@@ -51,7 +64,7 @@ class FirmwareClockCamera:
     grabbed count towards the exposure latency (the sensor streams on).
     """
 
-    def __init__(self, camera: SimCamera, firmware: SimFirmware, realtime: bool = True) -> None:
+    def __init__(self, camera: SimCamera, firmware: SimFirmware | HostFirmware, realtime: bool = True) -> None:
         self.camera = camera
         self.firmware = firmware
         self.realtime = realtime
@@ -156,12 +169,19 @@ class SimRobot:
         Firmware behaviour (joint speed, boot time, ...); pose and seed come from the scene.
     faults : FaultSettings or dict, optional
         Faults to inject; overrides ``firmware_settings.faults``.
+    firmware : "python" or "c"
+        The simulated firmware (``mcu_sim``) or the C reference firmware's host build.
+    firmware_binary : path, optional
+        The host build for ``firmware="c"`` (default: ``$TRISCAN_FIRMWARE_HOST`` or the repository's).
+    firmware_args : sequence of str
+        More ``triscan-fw-host`` options for ``firmware="c"`` (e.g. ``("--watchdog-ms", "60")``).
     """
 
     def __init__(self, scene: str, robot_id: str, *, seed: int = 0, realtime: bool = True,
                  odometry_error: tuple[float, float, float] = DEFAULT_ODOMETRY_ERROR,
                  firmware_settings: FirmwareSettings | None = None,
-                 faults: FaultSettings | Mapping[str, Any] | None = None) -> None:
+                 faults: FaultSettings | Mapping[str, Any] | None = None, firmware: str = "python",
+                 firmware_binary: str | None = None, firmware_args: tuple[str, ...] = ()) -> None:
         self.scene = load_scene(scene)
         self.robot = self.scene.robot(robot_id)
         rng = np.random.default_rng([seed, 17])
@@ -175,19 +195,31 @@ class SimRobot:
             initial_yaw_rad=math.atan2(math.sin(r.yaw_rad + eyaw), math.cos(r.yaw_rad + eyaw)), seed=seed,
             faults=fault_settings(faults) if faults is not None else base.faults,
         )  # fmt: skip
-        self.firmware = SimFirmware(settings)
-        self._pty = PtyFirmware(self.firmware).start()
+        self._state_dir: str | None = None
+        self._pty: PtyFirmware | None = None
+        self.firmware: SimFirmware | HostFirmware
+        if firmware == "c":
+            self._state_dir = tempfile.mkdtemp(prefix="triscan-mcu-")
+            self.firmware = HostFirmware(self._state_dir, settings, binary=firmware_binary, extra_args=firmware_args)
+            port = self.firmware.port
+        elif firmware == "python":
+            self.firmware = SimFirmware(settings)
+            self._pty = PtyFirmware(self.firmware).start()
+            port = self._pty.port
+        else:
+            raise ValueError(f"firmware: expected 'python' or 'c', got {firmware!r}")
+        self._port = port
         self._world = World(self.scene)
         self._seed = seed
         self._realtime = realtime
         self._cameras: dict[str, FirmwareClockCamera] = {}
         self._other_lasers: list[LaserAt] = []
-        log.info("simulated %s in %s: MCU on %s, odometry off by (%.1f mm, %.1f mm, %.2f deg)", r.id,
-                 self.scene.name, self._pty.port, ex * 1e3, ey * 1e3, math.degrees(eyaw))
+        log.info("simulated %s in %s: %s MCU on %s, odometry off by (%.1f mm, %.1f mm, %.2f deg)", r.id,
+                 self.scene.name, firmware, port, ex * 1e3, ey * 1e3, math.degrees(eyaw))
 
     @property
     def serial_port(self) -> str:
-        return self._pty.port
+        return self._port
 
     @property
     def scanners(self) -> tuple[str, ...]:
@@ -198,7 +230,9 @@ class SimRobot:
 
     @property
     def pty(self) -> PtyFirmware:
-        """The pseudo-terminal serving the firmware (its thread, its overrun count)."""
+        """The pseudo-terminal serving the Python firmware (its thread, its overrun count)."""
+        if self._pty is None:
+            raise RuntimeError("this robot runs the C firmware: see .firmware (a HostFirmware)")
         return self._pty
 
     def renderer(self, scanner: str) -> Renderer:
@@ -229,9 +263,20 @@ class SimRobot:
     def close(self) -> None:
         for cam in self._cameras.values():
             cam.close()
-        self._pty.close()
+        if self._pty is not None:
+            self._pty.close()
+        else:
+            self.firmware.close()
+        if self._state_dir is not None:
+            shutil.rmtree(self._state_dir, ignore_errors=True)
 
 
 def open_sim(scene: str, robot_id: str, **options: object) -> SimRobot:
     """Entry point ``triscan.agent.sim:sim``: the simulated hardware of ``robot_id`` in ``scene``."""
+    choice = os.environ.get(FIRMWARE_ENV, "")
+    if choice and "firmware" not in options:
+        if choice == "c" or choice == "python":
+            options["firmware"] = choice
+        else:  # the path of a host build
+            options["firmware"], options["firmware_binary"] = "c", choice
     return SimRobot(scene, robot_id, **options)  # type: ignore[arg-type]
