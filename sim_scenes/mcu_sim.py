@@ -278,6 +278,9 @@ class FirmwareCounters:
     injected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_FAULT_KINDS, 0))
 
 
+#: payload size of each command with one (the others have none), bytes
+_COMMAND_PAYLOAD_BYTES = {mp.MsgType.SET_LASER: 4, mp.MsgType.SET_JOINT: 4, mp.MsgType.DRIVE: 8}
+
 #: keep this many laser changes and joint moves for the views (older ones are forgotten)
 _HISTORY = 4096
 
@@ -463,7 +466,12 @@ class SimFirmware:
         try:
             command = mp.decode_command(frame)
         except mp.FrameError as exc:
-            code = mp.NackCode.UNKNOWN_TYPE if t not in mp.COMMAND_TYPES else mp.NackCode.BAD_LENGTH
+            if t not in mp.COMMAND_TYPES:
+                code = mp.NackCode.UNKNOWN_TYPE
+            elif len(frame.payload) != _COMMAND_PAYLOAD_BYTES.get(t, 0):
+                code = mp.NackCode.BAD_LENGTH
+            else:  # the right size, values out of range or not finite (scanner 2, a NaN angle)
+                code = mp.NackCode.BAD_VALUE
             log.debug("sim firmware: NACK %s: %s", code.name, exc)
             return mp.encode_nack(seq, t, code), []
         try:

@@ -88,6 +88,23 @@ def test_joint_out_of_range_is_nacked() -> None:
     assert reply == mp.Nack(1, mp.MsgType.SET_JOINT, mp.NackCode.BAD_VALUE)
 
 
+@pytest.mark.parametrize(("frame", "code"), [
+    (mp.Frame(mp.MsgType.SET_JOINT, 1, b"\x00\x00\xc0\x7f"), mp.NackCode.BAD_VALUE),  # NaN
+    (mp.Frame(mp.MsgType.SET_LASER, 1, b"\x02\x01\xff\xff"), mp.NackCode.BAD_VALUE),  # scanner 2
+    (mp.Frame(mp.MsgType.DRIVE, 1, b"\x00\x00\x80\x7f" * 2), mp.NackCode.BAD_VALUE),  # infinite speed
+    (mp.Frame(mp.MsgType.SET_JOINT, 1, b"\x00\x00"), mp.NackCode.BAD_LENGTH),
+    (mp.Frame(mp.MsgType.STOP, 1, b"\x00"), mp.NackCode.BAD_LENGTH),
+    (mp.Frame(0x77, 1, b""), mp.NackCode.UNKNOWN_TYPE),
+])
+def test_nack_codes_follow_the_contract(frame: mp.Frame, code: mp.NackCode) -> None:
+    """docs/mcu-protocol.md: BAD_VALUE is "out of range, not finite", BAD_LENGTH a payload of the
+    wrong size (the C firmware answers the same, tests/test_firmware_link.py)."""
+    fw = SimFirmware(clock=Clock())
+    (out,) = fw.receive(mp.encode_frame(frame), 0)
+    (reply_frame,) = mp.Packetizer().feed(out.data)
+    assert mp.decode_reply(reply_frame) == mp.Nack(1, frame.msg_type, code)
+
+
 def test_laser_changes_at_the_next_frame_boundary() -> None:
     period_s = 1 / 30
     fw = SimFirmware(FirmwareSettings(frame_period_s=period_s, frame_epoch_ns=0), clock=Clock())
