@@ -3,6 +3,7 @@
 #   host: $(BUILD)/host/triscan-fw-host      the firmware on simulated hardware (tests, simulator)
 #   avr:  $(BUILD)/avr/triscan-fw.elf .hex   ATmega328P at 16 MHz; $(BUILD)/avr/size.txt flash and RAM
 #   make avr AVR_DEFS=-DFW_NO_VSYNC          for a UVC webcam (no VSYNC wire)
+#   simavr: $(BUILD)/simavr/triscan-fw-simavr runs the AVR image on simavr over a pty (optional)
 BUILD ?= build
 CC ?= cc
 AVR_CC ?= avr-gcc
@@ -19,7 +20,7 @@ HEADERS = src/fw.h src/proto.h src/hal.h
 HOST_CFLAGS = $(WARN) -O2 -g
 AVR_CFLAGS = $(WARN) -Os -mmcu=$(MCU) -DF_CPU=$(F_CPU) $(AVR_DEFS) -ffunction-sections -fdata-sections
 
-.PHONY: all host avr test clean
+.PHONY: all host avr simavr test clean
 all: host avr
 
 host: $(BUILD)/host/triscan-fw-host $(BUILD)/host/triscan-fw-decode
@@ -52,6 +53,13 @@ $(BUILD)/avr/triscan-fw.hex: $(BUILD)/avr/triscan-fw.elf
 $(BUILD)/avr/size.txt: $(BUILD)/avr/triscan-fw.elf
 	$(AVR_SIZE) -C --mcu=$(MCU) $< > $@
 	@cat $@
+
+simavr: $(BUILD)/simavr/triscan-fw-simavr avr
+
+$(BUILD)/simavr/triscan-fw-simavr: sim/simavr_run.c
+	@pkg-config --exists simavr libelf 2>/dev/null || { echo "make: simavr's library not found (Debian/Ubuntu: sudo apt-get install -y simavr libsimavr-dev libelf-dev pkg-config)" >&2; exit 1; }
+	@mkdir -p $(@D)
+	$(CC) $(WARN) -Wno-pedantic -O2 $$(pkg-config --cflags-only-I simavr | sed 's/-I/-isystem /g') -o $@ $< $$(pkg-config --libs simavr) -lelf
 
 clean:
 	rm -rf $(BUILD)
