@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import select
+import struct
 import threading
 import time
 import tty
@@ -278,6 +279,11 @@ class FirmwareCounters:
     injected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_FAULT_KINDS, 0))
 
 
+def _f32(value: float) -> float:
+    """``value`` rounded to float32, as it travels on the wire."""
+    return float(struct.unpack("<f", struct.pack("<f", value))[0])
+
+
 #: payload size of each command with one (the others have none), bytes
 _COMMAND_PAYLOAD_BYTES = {mp.MsgType.SET_LASER: 4, mp.MsgType.SET_JOINT: 4, mp.MsgType.DRIVE: 8}
 
@@ -508,7 +514,8 @@ class SimFirmware:
             return self._joint_state(now)
         if isinstance(command, mp.Drive):
             o = s.odometry
-            if abs(command.v_m_s) > o.max_v_m_s or abs(command.omega_rad_s) > o.max_omega_rad_s:
+            # the limits as float32, as the command came: DRIVE at exactly 0.2 m/s is not "above 0.2"
+            if abs(command.v_m_s) > _f32(o.max_v_m_s) or abs(command.omega_rad_s) > _f32(o.max_omega_rad_s):
                 raise ValueError(f"expected |v| <= {o.max_v_m_s} m/s and |omega| <= {o.max_omega_rad_s} rad/s")
             self._set_drive(now, command.v_m_s, command.omega_rad_s)
             return None

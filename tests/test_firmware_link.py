@@ -5,6 +5,7 @@ a killed and restarted firmware process (a power cut)."""
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -12,11 +13,13 @@ from pathlib import Path
 import pytest
 import serial
 from firmware_build import host_binary, needs_host_toolchain
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from triscan.agent import mcu_protocol as mp
 from triscan.agent.mcu import CommandRejected, LinkTimeout, McuLink, McuStatus, OdometryPose, SerialMcuLink
 from triscan.sim_scenes.c_firmware import HostFirmware
-from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings
+from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, SimFirmware
 
 pytestmark = needs_host_toolchain
 TIMEOUT_S = 0.05
@@ -251,3 +254,69 @@ def test_pty_speaks_to_plain_pyserial(mcu: Factory) -> None:
         reply = _read_reply(port)
     assert isinstance(reply, mp.Ack) and reply.seq == 0x0102 and isinstance(reply.body, mp.JointState)
     assert reply.body.target_rad == pytest.approx(math.radians(10.0), abs=1e-6) and reply.body.moving
+
+
+# ----------------------------------------------------------------------------- the same verdicts
+
+
+_F32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@st.composite
+def command_frames(draw: st.DrawFn) -> mp.Frame:
+    """Commands of every type with right-sized payloads of good and bad values, wrong sizes, unknown types."""
+    t = draw(st.sampled_from([0x10, 0x20, 0x21, 0x30, 0x31, 0x32, 0x40, 0x00, 0x77, 0x80, 0xFF]))
+    seq = draw(st.integers(0, 0xFFFF))
+    kind = draw(st.sampled_from(["values", "values", "random"]))
+    if kind == "random":
+        payload = draw(st.binary(max_size=12))
+    elif t == 0x10:
+        payload = bytes([draw(st.integers(0, 3)), draw(st.integers(0, 2))]) + draw(
+            st.sampled_from([0, 1000, 4999, 5000, 5001, 0xFFFE, 0xFFFF]) | st.integers(0, 0xFFFF)).to_bytes(2, "little")
+    elif t == 0x20:
+        payload = struct.pack("<f", draw(_F32 | st.floats(-0.625, 0.625, width=32)))
+    elif t == 0x30:
+        payload = struct.pack("<ff", draw(_F32 | st.floats(-0.25, 0.25, width=32) | st.sampled_from([0.2, -0.2, 0.0])),
+                              draw(_F32 | st.floats(-2.5, 2.5, width=32) | st.sampled_from([0.2, -0.2, 2.0, -2.0])))
+    else:
+        payload = b""
+    return mp.Frame(t, seq, payload)
+
+
+def verdict(reply: mp.Reply) -> tuple[object, ...]:
+    if isinstance(reply, mp.Nack):
+        return ("NACK", reply.seq, reply.command_type, int(reply.code))
+    assert isinstance(reply, mp.Ack)
+    return ("ACK", reply.seq, reply.command_type)
+
+
+@pytest.fixture(scope="module")
+def shared_fw(binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[HostFirmware]:
+    with HostFirmware(tmp_path_factory.mktemp("fw-verdicts"), binary=binary) as fw:
+        yield fw
+
+
+_LIMITS = [  # every limit exactly, as float32 carries it, and just past it
+    mp.Frame(0x30, 1, struct.pack("<ff", 0.2, 2.0)), mp.Frame(0x30, 2, struct.pack("<ff", -0.2, -2.0)),
+    mp.Frame(0x30, 3, struct.pack("<ff", 0.2001, 0.0)), mp.Frame(0x30, 4, struct.pack("<ff", 0.0, 2.0001)),
+    mp.Frame(0x20, 5, struct.pack("<f", math.radians(30.0))), mp.Frame(0x20, 6, struct.pack("<f", math.radians(-30.0))),
+    mp.Frame(0x20, 7, struct.pack("<f", math.radians(30.001))),
+    mp.Frame(0x10, 8, bytes([1, 1]) + (5000).to_bytes(2, "little")),
+    mp.Frame(0x10, 9, bytes([1, 1]) + (5001).to_bytes(2, "little")),
+]
+
+
+@settings(max_examples=40, deadline=None)
+@given(frames=st.lists(command_frames(), min_size=1, max_size=6))
+@example(frames=_LIMITS)
+def test_the_c_and_the_python_firmware_accept_and_refuse_the_same_commands(
+        shared_fw: HostFirmware, frames: list[mp.Frame]) -> None:
+    sim = SimFirmware()
+    with serial.Serial(shared_fw.port, 115200, timeout=0.5) as port:
+        for frame in frames:
+            wire = mp.encode_frame(frame)
+            port.write(wire)
+            c_reply = _read_reply(port)
+            (out,) = sim.receive(wire)
+            (py_frame,) = mp.Packetizer().feed(out.data)
+            assert verdict(c_reply) == verdict(mp.decode_reply(py_frame)), frame

@@ -105,6 +105,14 @@ def test_nack_codes_follow_the_contract(frame: mp.Frame, code: mp.NackCode) -> N
     assert mp.decode_reply(reply_frame) == mp.Nack(1, frame.msg_type, code)
 
 
+def test_drive_at_exactly_the_speed_limits_is_accepted() -> None:
+    """0.2 m/s and 2 rad/s travel as float32 a hair above 0.2 and 2: still the limit, not above it."""
+    fw = SimFirmware(clock=Clock())
+    ack(fw, mp.Drive(0.2, -2.0), 1, 0)
+    ((_, reply),) = replies(fw, mp.Drive(0.2001, 0.0), 2, MS)
+    assert reply == mp.Nack(2, mp.MsgType.DRIVE, mp.NackCode.BAD_VALUE)
+
+
 def test_laser_changes_at_the_next_frame_boundary() -> None:
     period_s = 1 / 30
     fw = SimFirmware(FirmwareSettings(frame_period_s=period_s, frame_epoch_ns=0), clock=Clock())
