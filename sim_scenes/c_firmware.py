@@ -17,6 +17,7 @@ boundary is never missed.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import os
@@ -38,6 +39,8 @@ log = logging.getLogger(__name__)
 DEFAULT_BINARY = Path(__file__).resolve().parents[1] / "firmware" / "build" / "host" / "triscan-fw-host"
 #: environment variable naming another host build
 BINARY_ENV = "TRISCAN_FIRMWARE_HOST"
+#: keep this many laser changes, joint moves and track segments (older ones are forgotten)
+_HISTORY = 4096
 #: longest a view waits for the firmware to report a frame boundary, s
 _VIEW_WAIT_S = 0.5
 
@@ -203,9 +206,8 @@ class HostFirmware:
         now = time.monotonic_ns()
         with self._lock:
             self._read()
-            for s, history in self._lasers.items():
-                history.append(LaserChange(now, now, False, self.settings.laser_power_mw))
-                del s
+            for history in self._lasers.values():  # an unpowered driver: dark
+                _append(history, LaserChange(now, now, False, self.settings.laser_power_mw))
             self._add_tracks(now, 0.0, 0.0)
 
     def restart(self, *more_args: str) -> None:
@@ -265,9 +267,9 @@ class HostFirmware:
             self._reported_ns = max(self._reported_ns, t)
         elif kind == "L":
             power_mw = int(w[4]) / 1000.0
-            self._lasers[int(w[2])].append(LaserChange(t, t, w[3] == "1", power_mw))
+            _append(self._lasers[int(w[2])], LaserChange(t, t, w[3] == "1", power_mw))
         elif kind == "J":
-            self._joint.append(_JointMove(t, float(w[2]), float(w[3]), float(w[4])))
+            _append(self._joint, _JointMove(t, float(w[2]), float(w[3]), float(w[4])))
         elif kind == "D":
             left, right = float(w[2]), float(w[3])
             self._add_tracks(t, 0.5 * (left + right), (right - left) / self._wheel_base_m)
@@ -278,7 +280,7 @@ class HostFirmware:
 
     def _add_tracks(self, t: int, v: float, omega: float) -> None:
         x, y, yaw = _integrate(self._tracks[-1], t)
-        self._tracks.append(_Tracks(t, x, y, yaw, v, omega))
+        _append(self._tracks, _Tracks(t, x, y, yaw, v, omega))
 
     def _wait_for(self, t_ns: int) -> None:
         """Read until the firmware has reported the frame boundary at or after ``t_ns``."""
@@ -318,12 +320,9 @@ class HostFirmware:
     def _laser_at(self, scanner: mp.Scanner | str, t_ns: int) -> LaserChange | None:
         self._wait_for(t_ns)
         with self._lock:
-            found = None
-            for change in self._lasers[int(mp.Scanner.parse(scanner))]:
-                if change.effective_ns > t_ns:
-                    break
-                found = change
-            return found
+            history = self._lasers[int(mp.Scanner.parse(scanner))]
+            i = bisect.bisect_right(history, t_ns, key=lambda c: c.effective_ns) - 1
+            return history[i] if i >= 0 else None
 
     def laser_on(self, scanner: mp.Scanner | str, t_ns: int) -> bool:
         """Whether ``scanner``'s laser is lit at ``t_ns``."""
@@ -339,11 +338,8 @@ class HostFirmware:
         """True joint angle at ``t_ns`` (the simulated servo's), rad."""
         self._read()
         with self._lock:
-            move = self._joint[0]
-            for m in self._joint:
-                if m.start_ns > t_ns:
-                    break
-                move = m
+            i = bisect.bisect_right(self._joint, t_ns, key=lambda m: m.start_ns) - 1
+            move = self._joint[max(i, 0)]
         travel = move.speed_rad_s * max(0, t_ns - move.start_ns) * 1e-9
         delta = move.target_rad - move.start_rad
         return move.target_rad if abs(delta) <= travel else move.start_rad + math.copysign(travel, delta)
@@ -352,11 +348,8 @@ class HostFirmware:
         """Where the tracks really took the robot at ``t_ns``: (x m, y m, yaw rad) in ``odom``."""
         self._read()
         with self._lock:
-            seg = self._tracks[0]
-            for s in self._tracks:
-                if s.start_ns > t_ns:
-                    break
-                seg = s
+            i = bisect.bisect_right(self._tracks, t_ns, key=lambda s: s.start_ns) - 1
+            seg = self._tracks[max(i, 0)]
         return _integrate(seg, t_ns)
 
     @property
@@ -376,6 +369,12 @@ class HostFirmware:
         """The firmware's own counters (commands, executed, duplicates, ...)."""
         self._read()
         return self._counts
+
+
+def _append(history: list, item: object) -> None:
+    history.append(item)
+    if len(history) > _HISTORY:
+        del history[: len(history) - _HISTORY]
 
 
 def _integrate(seg: _Tracks, t_ns: int) -> tuple[float, float, float]:

@@ -18,7 +18,7 @@ from waiting import wait_until
 
 from triscan.protocol.session import client_config, open_session
 from triscan.sim_scenes.c_firmware import HostFirmware
-from triscan.sim_scenes.plugin import SimRobot
+from triscan.sim_scenes.plugin import FIRMWARE_ENV, SimRobot, open_sim
 
 pytestmark = needs_host_toolchain
 
@@ -102,3 +102,24 @@ def test_a_hung_c_firmware_mid_sweep_is_restarted_by_its_watchdog(endpoint: str,
         assert math.isfinite(c.profiles[-1].pose.x_m)
     finally:
         rig.close()
+
+
+def test_triscan_agent_sim_takes_the_c_firmware_from_the_environment(binary: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """`TRISCAN_SIM_FIRMWARE=PATH triscan-agent --sim ...` reaches the plug-in as this call does."""
+    monkeypatch.setenv(FIRMWARE_ENV, str(binary))
+    sim = open_sim("paper_table1", ROBOT, seed=3)
+    try:
+        assert isinstance(sim.firmware, HostFirmware) and sim.firmware.binary == binary
+        from triscan.agent.mcu import SerialMcuLink
+
+        with SerialMcuLink(sim.serial_port) as link:
+            assert link.read_odometry().x_m == pytest.approx(sim.odometry_offset[0], abs=1e-6)
+    finally:
+        sim.close()
+    monkeypatch.setenv(FIRMWARE_ENV, "python")
+    sim = open_sim("paper_table1", ROBOT, seed=3)
+    try:
+        assert not isinstance(sim.firmware, HostFirmware)
+    finally:
+        sim.close()
