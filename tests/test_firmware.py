@@ -193,3 +193,19 @@ def test_a_frame_claiming_more_than_255_payload_bytes_is_refused_by_both(build: 
     assert frames == [] and stats[4] == 1  # a length error in C ...
     assert py_decode(wire) == (frames, stats)  # ... and in Python, where it used to raise ValueError
     assert py_decode(wire, bytewise=False) == (frames, stats)
+
+
+def test_bench_firmware_json_reports_the_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from triscan.tools.bench_firmware import main as bench
+
+    assert bench(["--json", "--commands", "10"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for side in ("python", "c_host"):
+        assert res[side]["status_ms_p50"] > 0 and res[side]["commands_per_s"] > 0
+    assert res["c_vs_python_status_p50"] > 0
+    if "avr_flash_bytes" in res:  # with avr-gcc
+        assert 2000 < res["avr_flash_bytes"] < FLASH_BYTES and 300 < res["avr_ram_bytes"] < RAM_BYTES
+    else:
+        assert res["avr"].startswith("not measured")
