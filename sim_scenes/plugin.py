@@ -175,13 +175,16 @@ class SimRobot:
         The host build for ``firmware="c"`` (default: ``$TRISCAN_FIRMWARE_HOST`` or the repository's).
     firmware_args : sequence of str
         More ``triscan-fw-host`` options for ``firmware="c"`` (e.g. ``("--watchdog-ms", "60")``).
+    firmware_state_dir : path, optional
+        Folder for the C firmware's side-channel file; None: a temporary folder, removed at close.
     """
 
     def __init__(self, scene: str, robot_id: str, *, seed: int = 0, realtime: bool = True,
                  odometry_error: tuple[float, float, float] = DEFAULT_ODOMETRY_ERROR,
                  firmware_settings: FirmwareSettings | None = None,
                  faults: FaultSettings | Mapping[str, Any] | None = None, firmware: str = "python",
-                 firmware_binary: str | None = None, firmware_args: tuple[str, ...] = ()) -> None:
+                 firmware_binary: str | None = None, firmware_args: tuple[str, ...] = (),
+                 firmware_state_dir: str | os.PathLike[str] | None = None) -> None:
         self.scene = load_scene(scene)
         self.robot = self.scene.robot(robot_id)
         rng = np.random.default_rng([seed, 17])
@@ -199,8 +202,11 @@ class SimRobot:
         self._pty: PtyFirmware | None = None
         self.firmware: SimFirmware | HostFirmware
         if firmware == "c":
-            self._state_dir = tempfile.mkdtemp(prefix="triscan-mcu-")
-            self.firmware = HostFirmware(self._state_dir, settings, binary=firmware_binary, extra_args=firmware_args)
+            if firmware_state_dir is None:
+                self._state_dir = tempfile.mkdtemp(prefix="triscan-mcu-")  # removed at close
+            state_dir = firmware_state_dir if firmware_state_dir is not None else self._state_dir
+            assert state_dir is not None
+            self.firmware = HostFirmware(state_dir, settings, binary=firmware_binary, extra_args=firmware_args)
             port = self.firmware.port
         elif firmware == "python":
             self.firmware = SimFirmware(settings)

@@ -195,12 +195,12 @@ def test_a_frame_claiming_more_than_255_payload_bytes_is_refused_by_both(build: 
     assert py_decode(wire, bytewise=False) == (frames, stats)
 
 
-def test_bench_firmware_json_reports_the_figures(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_firmware_json_reports_the_figures(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     import json
 
     from triscan.tools.bench_firmware import main as bench
 
-    assert bench(["--json", "--commands", "10"]) == 0
+    assert bench(["--json", "--commands", "10", "--work-dir", str(tmp_path)]) == 0
     res = json.loads(capsys.readouterr().out)
     for side in ("python", "c_host"):
         assert res[side]["status_ms_p50"] > 0 and res[side]["commands_per_s"] > 0

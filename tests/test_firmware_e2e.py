@@ -37,7 +37,7 @@ def client(endpoint: str) -> Iterator[zenoh.Session]:
 @pytest.fixture
 def c_rig(endpoint: str, tmp_path: Path, binary: Path) -> Iterator[Rig]:
     sim = SimRobot("paper_table1", ROBOT, seed=3, firmware="c", firmware_binary=str(binary),
-                   firmware_args=("--watchdog-ms", "60"))
+                   firmware_args=("--watchdog-ms", "60"), firmware_state_dir=tmp_path)
     rig = Rig(endpoint, tmp_path / "spool", sweep="-10:5:5", sim=sim)
     yield rig
     if not rig.session.is_closed():
@@ -87,7 +87,7 @@ def test_the_agent_recovers_when_the_c_firmware_loses_power(c_rig: Rig) -> None:
 def test_a_hung_c_firmware_mid_sweep_is_restarted_by_its_watchdog(endpoint: str, tmp_path: Path, binary: Path,
                                                                    client: zenoh.Session) -> None:
     sim = SimRobot("paper_table1", ROBOT, seed=3, firmware="c", firmware_binary=str(binary),
-                   firmware_args=("--watchdog-ms", "60"), faults={"reset_at": {3, 40}})
+                   firmware_args=("--watchdog-ms", "60"), faults={"reset_at": {3, 40}}, firmware_state_dir=tmp_path)
     rig = Rig(endpoint, tmp_path / "spool", sweep="-10:10:5", sim=sim)
     try:
         c, _ = subscribe(client)
@@ -104,13 +104,14 @@ def test_a_hung_c_firmware_mid_sweep_is_restarted_by_its_watchdog(endpoint: str,
         rig.close()
 
 
-def test_triscan_agent_sim_takes_the_c_firmware_from_the_environment(binary: Path,
+def test_triscan_agent_sim_takes_the_c_firmware_from_the_environment(binary: Path, tmp_path: Path,
                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """`TRISCAN_SIM_FIRMWARE=PATH triscan-agent --sim ...` reaches the plug-in as this call does."""
     monkeypatch.setenv(FIRMWARE_ENV, str(binary))
-    sim = open_sim("paper_table1", ROBOT, seed=3)
+    sim = open_sim("paper_table1", ROBOT, seed=3, firmware_state_dir=tmp_path)
     try:
         assert isinstance(sim.firmware, HostFirmware) and sim.firmware.binary == binary
+        assert sim.firmware.state_path.parent == tmp_path
         from triscan.agent.mcu import SerialMcuLink
 
         with SerialMcuLink(sim.serial_port) as link:

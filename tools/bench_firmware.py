@@ -87,12 +87,13 @@ def main(argv: list[str] | None = None) -> int:
                                      epilog="example: triscan-bench firmware --commands 500")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--commands", type=int, default=300, help="round trips of each kind (default 300)")
-    parser.add_argument("--binary", help="a built triscan-fw-host (default: build firmware/ into a temporary folder)")
+    parser.add_argument("--binary", help="a built triscan-fw-host (default: build firmware/ into the work folder)")
+    parser.add_argument("--work-dir", help="folder for the builds and the side channel (default: a temporary one)")
     args = parser.parse_args(argv)
     if args.commands < 1:
         parser.error(f"--commands: expected at least 1, got {args.commands}")
     result: dict[str, Any] = {"commands": args.commands}
-    with tempfile.TemporaryDirectory(prefix="triscan-bench-fw-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="triscan-bench-fw-", dir=args.work_dir) as tmp:
         build = Path(tmp) / "build"
         binary = Path(args.binary) if args.binary else build / "host" / "triscan-fw-host"
         if not args.binary:
