@@ -168,7 +168,11 @@ class HostFirmware:
         self._boots: list[tuple[int, int, int]] = []  # (t_ns, boot_id, reason)
         self._counts = FirmwareCounts()
         self._proc: subprocess.Popen[bytes] | None = None
-        self._spawn([])
+        try:
+            self._spawn([])
+        except BaseException:
+            self.close()
+            raise
 
     # ----------------------------------------------------------------- process
 
@@ -183,8 +187,10 @@ class HostFirmware:
             self._read()
             if self._proc.poll() is not None:
                 err = self._proc.stderr.read().decode(errors="replace") if self._proc.stderr else ""
-                raise RuntimeError(f"{self.binary} exited with {self._proc.returncode}: {err.strip()}")
+                code, self._proc = self._proc.returncode, None
+                raise RuntimeError(f"{self.binary} exited with {code}: {err.strip()}")
             if time.monotonic() > deadline:
+                self.kill()
                 raise RuntimeError(f"{self.binary} sent no BOOT within 10 s")
             time.sleep(0.005)
         log.info("C firmware (pid %d) serving on %s", self._proc.pid, self.port)

@@ -320,3 +320,10 @@ def test_the_c_and_the_python_firmware_accept_and_refuse_the_same_commands(
             (out,) = sim.receive(wire)
             (py_frame,) = mp.Packetizer().feed(out.data)
             assert verdict(c_reply) == verdict(mp.decode_reply(py_frame)), frame
+
+
+def test_a_bad_option_is_a_clear_error_and_leaves_nothing_running(binary: Path, tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match=r"exited with 2: triscan-fw-host: bad value for --watchdog-ms: 0"):
+        HostFirmware(tmp_path, binary=binary, extra_args=("--watchdog-ms", "0"))
+    with pytest.raises(FileNotFoundError, match="make -C firmware host"):
+        HostFirmware(tmp_path, binary=tmp_path / "no-such-build")
