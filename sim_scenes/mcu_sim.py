@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import select
+import struct
 import threading
 import time
 import tty
@@ -278,6 +279,14 @@ class FirmwareCounters:
     injected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_FAULT_KINDS, 0))
 
 
+def _f32(value: float) -> float:
+    """``value`` rounded to float32, as it travels on the wire."""
+    return float(struct.unpack("<f", struct.pack("<f", value))[0])
+
+
+#: payload size of each command with one (the others have none), bytes
+_COMMAND_PAYLOAD_BYTES = {mp.MsgType.SET_LASER: 4, mp.MsgType.SET_JOINT: 4, mp.MsgType.DRIVE: 8}
+
 #: keep this many laser changes and joint moves for the views (older ones are forgotten)
 _HISTORY = 4096
 
@@ -463,7 +472,12 @@ class SimFirmware:
         try:
             command = mp.decode_command(frame)
         except mp.FrameError as exc:
-            code = mp.NackCode.UNKNOWN_TYPE if t not in mp.COMMAND_TYPES else mp.NackCode.BAD_LENGTH
+            if t not in mp.COMMAND_TYPES:
+                code = mp.NackCode.UNKNOWN_TYPE
+            elif len(frame.payload) != _COMMAND_PAYLOAD_BYTES.get(t, 0):
+                code = mp.NackCode.BAD_LENGTH
+            else:  # the right size, values out of range or not finite (scanner 2, a NaN angle)
+                code = mp.NackCode.BAD_VALUE
             log.debug("sim firmware: NACK %s: %s", code.name, exc)
             return mp.encode_nack(seq, t, code), []
         try:
@@ -500,7 +514,8 @@ class SimFirmware:
             return self._joint_state(now)
         if isinstance(command, mp.Drive):
             o = s.odometry
-            if abs(command.v_m_s) > o.max_v_m_s or abs(command.omega_rad_s) > o.max_omega_rad_s:
+            # the limits as float32, as the command came: DRIVE at exactly 0.2 m/s is not "above 0.2"
+            if abs(command.v_m_s) > _f32(o.max_v_m_s) or abs(command.omega_rad_s) > _f32(o.max_omega_rad_s):
                 raise ValueError(f"expected |v| <= {o.max_v_m_s} m/s and |omega| <= {o.max_omega_rad_s} rad/s")
             self._set_drive(now, command.v_m_s, command.omega_rad_s)
             return None
