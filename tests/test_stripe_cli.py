@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -125,3 +128,19 @@ def test_bench_json_has_the_agreed_keys(capsys):
     assert r["profiles_per_s"] == pytest.approx(1e6 / r["pair_us"])
     if (DATA / "laser_on.png").exists():
         assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
+    else:
+        assert r["real_pair_ms"] is None and "not measured" in r["real_pair_missing"]
+
+
+def test_bench_without_the_real_data_says_it_was_not_measured(tmp_path):
+    """A clone without shared/ beside it: the real-pair keys are there, null, and the text says why."""
+    env = {**os.environ, "TRISCAN_SHARED": str(tmp_path / "no-shared")}
+    args = [sys.executable, "-m", "triscan.tools.bench_stripe", "--pairs", "1", "--time-s", "0.02"]
+    r = json.loads(subprocess.run([*args, "--json"], env=env, capture_output=True, text=True, check=True,
+                                  cwd=tmp_path).stdout)
+    for key in bench_stripe.REAL_PAIR_KEYS:
+        assert key in r and r[key] is None
+    assert str(tmp_path / "no-shared") in r["real_pair_missing"]
+    assert r["realstripe"].startswith("not measured")
+    text = subprocess.run(args, env=env, capture_output=True, text=True, check=True, cwd=tmp_path).stdout
+    assert "real Ciclop pair: not measured" in text and "real frames of other scanners: not measured" in text

@@ -25,7 +25,6 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -36,10 +35,13 @@ import numpy as np  # noqa: E402
 from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe, select_channel  # noqa: E402
 from triscan.sim_scenes.facing import facing_pairs  # noqa: E402
 from triscan.tools.realstripe import REALSTRIPE_DIR  # noqa: E402
+from triscan.tools.shared_data import CICLOP_DIR as _CICLOP  # noqa: E402
 from triscan.tools.stripe_cases import draw_case, render_case, score, sweep_sequence  # noqa: E402
 
 #: the real pair from the Ciclop scanner (vertical line)
-CICLOP_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ciclop" / "laser"
+CICLOP_DIR = _CICLOP / "laser"
+#: the figures of the real pair (None, with ``real_pair_missing`` saying why, where it is absent)
+REAL_PAIR_KEYS = ("real_pair_ms", "real_colour_split_ms", "real_pair_bgr_ms", "real_baseline_ms", "real_found_rows")
 
 
 @dataclass(frozen=True)
@@ -306,8 +308,14 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
         rb_on, rb_off = cv2.transpose(ron), cv2.transpose(roff)
         result["real_baseline_ms"] = timed(lambda: naive_stripe(rb_on, rb_off)) * 1e3
         result["real_found_rows"] = int(np.isfinite(extract_stripe(ron, roff, vcfg).centers).sum())
+    else:  # a clone without shared/ beside it: the keys stay, saying these figures were not measured
+        result.update(dict.fromkeys(REAL_PAIR_KEYS))
+        result["real_pair_missing"] = f"not measured: the real Ciclop pair is not in {CICLOP_DIR} " \
+                                      "(shared/ beside the repository, or $TRISCAN_SHARED)"
     if REALSTRIPE_DIR.is_dir():  # the eight real frames of other scanners, and the ON-only cost
         result["realstripe"] = _realstripe(timed)
+    else:
+        result["realstripe"] = f"not measured: the real frames of other scanners are not in {REALSTRIPE_DIR}"
     result["robust"] = robust(n_cases=max(4, n_pairs))
     tracked = tracking(time_s=time_s)
     result["tracking"] = tracked
@@ -505,7 +513,9 @@ def _print_human(r: dict[str, object]) -> None:
     assert isinstance(methods, dict)
     print("  sub-pixel method at realistic noise: "
           + ", ".join(f"{k} {v:.4f} px" for k, v in methods.items()))
-    if "real_pair_ms" in r:
+    if r.get("real_pair_ms") is None:
+        print(f"  real Ciclop pair: {r.get('real_pair_missing', 'not measured')}")
+    else:
         print(
             f"  real Ciclop pair 960x1280: {r['real_pair_ms']:.2f} ms red channel, "
             f"+{r['real_colour_split_ms']:.2f} ms channel split (BGR in: "
@@ -538,6 +548,8 @@ def _print_human(r: dict[str, object]) -> None:
           f"{fc['single_coverage']:.3f}, tracked {fc['tracked_coverage']:.3f}; false points single "
           f"{fc['single_false_points']:.0f}, tracked {fc['tracked_false_points']:.0f}")
     real = r.get("realstripe")
+    if isinstance(real, str):
+        print(f"  real frames of other scanners: {real}")
     if isinstance(real, dict):
         print(f"  real frames of other scanners (ON only: {real['on_only_frame_us']:.0f} us per 640x480 "
               f"BGR frame, {real['on_only_signal_us']:.0f} us of it the signal); coverage, median, p90 px:")

@@ -11,7 +11,6 @@ asserts the goals on the same cases.
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,17 +18,12 @@ import cv2
 import numpy as np
 
 from triscan.agent.stripe import StripeConfig, extract_stripe
+from triscan.tools.shared_data import REALSTRIPE_DIR
 
 log = logging.getLogger(__name__)
 
 __all__ = ["CASES", "MAX_WIDTH_PX", "REALSTRIPE_DIR", "RealFrame", "Score", "evaluate", "score"]
 
-#: where the frames are: shared/ beside the repository, or $TRISCAN_SHARED
-REALSTRIPE_DIR = (
-    Path(os.environ.get("TRISCAN_SHARED") or Path(__file__).resolve().parents[1].parent / "shared")
-    / "data"
-    / "realstripe"
-)
 #: the stripe width limit a user sets for these cameras (``--max-width-px 40``): their lines
 #: are up to ~20 px half-width (the references' own limit)
 MAX_WIDTH_PX = 40.0
