@@ -55,7 +55,7 @@ from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.outbox import Outbox
 from triscan.agent.pending import Pending
-from triscan.agent.spool import Spool
+from triscan.agent.spool import Spool, default_spool_dir
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
@@ -83,7 +83,9 @@ class AgentSettings:
         Scanners this robot runs ("rear" sweeps with the joint, "front" takes single shots).
     sweep : SweepPlan
     spool_dir : Path
-        Where unsent messages wait (bounded by ``spool_max_bytes``).
+        Where unsent messages wait (bounded by ``spool_max_bytes``), ``SPOOL_DIR/<robot>/``; by
+        default the user's state folder (:func:`~triscan.agent.spool.default_spool_dir`:
+        ``$XDG_STATE_HOME/triscan/spool`` or ``~/.local/state/triscan/spool``), never the current one.
     resend_keep : int
         Profiles kept in memory after they were sent, for the fusion service's ``cmd/resend``.
     reoffer_s : float
@@ -119,7 +121,7 @@ class AgentSettings:
     fleet: str = "default"
     scanners: tuple[str, ...] = ("rear",)
     sweep: SweepPlan = field(default_factory=SweepPlan)
-    spool_dir: Path = Path("spool")
+    spool_dir: Path = field(default_factory=default_spool_dir)
     spool_max_bytes: int = 64 * 1024 * 1024
     resend_keep: int = 1024
     reoffer_s: float = 5.0
@@ -872,7 +874,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", type=Path, metavar="FILE", help="calibration TOML from triscan-calibrate")
     p.add_argument("--sweep", metavar="FROM:TO:STEP", help="sweep plan in degrees (default -30:30:1)")
     p.add_argument("--settle-ms", type=float, default=None, help="joint settling per step in ms (default 50)")
-    p.add_argument("--spool-dir", type=Path, default=None, help="where unsent profiles wait (default ./spool)")
+    p.add_argument("--spool-dir", type=Path, default=None,
+                   help="where unsent profiles wait (default $XDG_STATE_HOME/triscan/spool, "
+                   "else ~/.local/state/triscan/spool)")
     p.add_argument("--spool-max-mb", type=float, default=None, help="spool bound in MB (default 64)")
     p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
     p.add_argument("--wait-subscriber-s", type=float, default=0.0,
@@ -942,7 +946,8 @@ def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str
 
 def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSettings:
     """Merge agent.toml and the flags (flags win)."""
-    agent, stripe = load_agent_config(*split_config(args))
+    path, tables = split_config(args)
+    agent, stripe = load_agent_config(path, tables)
     settle_s = (args.settle_ms if args.settle_ms is not None else agent.get("settle_ms", 50.0)) / 1e3
     sweep_text = args.sweep or agent.get("sweep")
     plan = SweepPlan.parse(sweep_text, settle_s) if sweep_text else replace(SweepPlan(), settle_s=settle_s)
@@ -961,7 +966,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         fleet=keys.check_name(args.fleet or agent.get("fleet", "default"), "fleet"),
         scanners=scanners,
         sweep=plan,
-        spool_dir=Path(args.spool_dir or agent.get("spool_dir", "spool")),
+        spool_dir=_spool_dir(args.spool_dir, agent.get("spool_dir"), path),
         spool_max_bytes=int(spool_mb * 1024 * 1024),
         status_period_s=float(agent.get("status_period_s", 1.0)),
         resend_keep=int(agent.get("resend_keep", 1024)),
@@ -974,6 +979,18 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
                                  "exposure_max_us", "exposure_max_gain") if k in agent},
         exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
     )
+
+
+def _spool_dir(flag: Path | None, configured: object, config_path: Path | None) -> Path:
+    """``--spool-dir``, else ``[agent] spool_dir`` (relative to the agent.toml's folder), else the default."""
+    if flag is not None:
+        return Path(flag)
+    if configured is None:
+        return default_spool_dir()
+    if not isinstance(configured, str) or not configured:
+        raise ValueError(f"{config_path}: [agent] spool_dir: expected a folder path, got {configured!r}")
+    folder = Path(configured).expanduser()
+    return folder if folder.is_absolute() or config_path is None else Path(config_path).parent / folder
 
 
 def _check_bool(name: str, value: object) -> bool:

@@ -26,6 +26,22 @@ log = logging.getLogger(__name__)
 _SUFFIX = ".msg"
 
 
+def default_spool_dir() -> Path:
+    """Where an agent spools when nobody says (``--spool-dir``, ``[agent] spool_dir``): the user's
+    state folder of the XDG base directory specification, never the current directory.
+
+    Returns
+    -------
+    Path
+        ``$XDG_STATE_HOME/triscan/spool`` when ``XDG_STATE_HOME`` is set to an absolute path (the
+        specification ignores a relative one), else ``~/.local/state/triscan/spool``. The systemd
+        unit in ``examples/`` sets ``XDG_STATE_HOME=/var/lib`` (its ``StateDirectory``).
+    """
+    state = os.environ.get("XDG_STATE_HOME", "")
+    base = Path(state) if state and Path(state).is_absolute() else Path.home() / ".local" / "state"
+    return base / "triscan" / "spool"
+
+
 @dataclass
 class SpoolStats:
     """Counters of a spool."""

@@ -592,9 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def settings_from(args: argparse.Namespace) -> FusionSettings:
-    path, _ = split_config(args)
-    return FusionSettings.from_toml(
-        path, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
+    path, tables = split_config(args)  # read once: [zenoh] is taken out, it names the session's file
+    return FusionSettings.from_tables(
+        path, tables, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
         align=False if getattr(args, "no_align", False) else None,
     )
 
@@ -662,7 +662,8 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     try:
         session = open_session(zs)
     except zenoh.ZError as exc:
-        print(f"triscan-fusion: cannot open the Zenoh router on {', '.join(zs.listen)}: {exc}", file=sys.stderr)
+        print(f"triscan-fusion: cannot open the Zenoh router on {', '.join(listen_endpoints(zs))}: {exc}",
+              file=sys.stderr)
         if recorder is not None:
             recorder.close()
         return 2
@@ -676,7 +677,8 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     try:
         service = FusionService(fuser, session, settings, args.state, out, recorder, roster)
         how = f"mTLS as {zs.identity.name}, access control for the roster" if zs.identity else "plain TCP, INSECURE"
-        print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet}; {how})", flush=True)
+        print(f"triscan-fusion: listening on {', '.join(listen_endpoints(zs))} (fleet {settings.fleet}; {how})",
+              flush=True)
         try:
             while not stop.wait(0.2):
                 pass
@@ -692,6 +694,18 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     for what in failed:
         print(f"triscan-fusion: {what}", file=sys.stderr, flush=True)
     return 1 if failed else 0
+
+
+def listen_endpoints(zs: Any) -> tuple[str, ...]:
+    """Where the router listens: the flags' endpoints, else its Zenoh config file's."""
+    if zs.listen or zs.config_path is None:
+        return tuple(zs.listen)
+    import zenoh
+
+    try:
+        return tuple(json.loads(zenoh.Config.from_file(str(zs.config_path)).get_json("listen/endpoints")))
+    except (zenoh.ZError, ValueError, TypeError):
+        return ()
 
 
 def shutdown_export(fuser: Fuser, out: Path, fallback: Path | None) -> list[str]:

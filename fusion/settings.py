@@ -160,6 +160,15 @@ class FusionSettings:
                 data = tomllib.loads(Path(path).read_text())
             except (OSError, tomllib.TOMLDecodeError) as exc:
                 raise ValueError(f"{path}: {exc}") from None
+        return cls.from_tables(path, data, **overrides)
+
+    @classmethod
+    def from_tables(cls, path: Path | None, data: dict[str, Any], **overrides: Any) -> FusionSettings:
+        """The settings of ``fusion.toml``'s tables already read (``path`` names the file in errors).
+
+        The CLIs read the file once with :func:`~triscan.protocol.settings_file.split_config`,
+        which takes the ``[zenoh]`` table out; what remains comes here.
+        """
         bad = set(data) - {"fusion", "obstacles", "crossing"}
         if bad:
             raise ValueError(f"{path}: unknown table(s) {sorted(bad)}: expected [fusion], [obstacles], [crossing]")

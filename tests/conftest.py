@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import procs
 import pytest
@@ -19,6 +21,55 @@ from triscan.protocol.session import local_endpoint, open_session, router_config
 # as many, to look for such cases on purpose before they turn up in CI
 settings.register_profile("thorough", max_examples=2000, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def state_home_in_tmp(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Whatever a test runs without naming its folders (an agent without ``--spool-dir``) writes
+    into a temporary folder, never the checkout nor the user's home (``XDG_STATE_HOME``, inherited
+    by subprocesses)."""
+    old = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("xdg-state"))
+    yield
+    if old is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = old
+
+
+#: what tools write into the checkout by design while tests run (caches), not the tests' output
+_CACHES = ("__pycache__", ".pytest_cache", ".hypothesis", ".mypy_cache", ".ruff_cache", ".venv", ".pkg")
+
+
+def _new_in_checkout(root: Path) -> set[str] | None:
+    """Untracked and ignored entries of the checkout (git collapses new folders), caches apart;
+    None outside a git checkout."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=root, capture_output=True,
+                             text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    # new ignored entries, and new untracked ones except source and docs (written by hand meanwhile)
+    entries = {line[3:] for line in out.stdout.splitlines()
+               if line[:2] == "!!" or (line[:2] == "??" and Path(line[3:]).suffix not in (".py", ".md"))}
+    return {e for e in entries if not any(part in _CACHES or part.endswith(".egg-info")
+                                          for part in Path(e.rstrip("/")).parts)}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def nothing_written_into_the_checkout() -> Iterator[None]:
+    """No test writes outside its temporary folder: the checkout has no new file or folder after
+    the run (caches apart; new ``.py`` and ``.md`` files are taken for work done by hand meanwhile)."""
+    root = Path(__file__).resolve().parents[1]
+    before = _new_in_checkout(root)
+    yield
+    after = _new_in_checkout(root)
+    if before is None or after is None:
+        return
+    new = sorted(after - before)
+    assert not new, f"the tests wrote into the checkout {root} (write into tmp_path instead): {new}"
 
 
 @pytest.fixture(scope="module")

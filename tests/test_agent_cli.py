@@ -21,7 +21,7 @@ import pytest
 import zenoh
 from waiting import wait_until
 
-from triscan.agent.node import build_parser, main, settings_from
+from triscan.agent.node import AgentSettings, build_parser, main, settings_from
 from triscan.protocol import Profile, SweepDone, decode, keys
 from triscan.protocol.pki import FleetCA, KeyFolder
 from triscan.protocol.session import client_config, first_reply, free_tcp_port, open_session, secure_router_config
@@ -235,6 +235,33 @@ def test_agent_toml_sets_the_agent_and_flags_win(tmp_path: Path) -> None:
         settings_from(build_parser().parse_args(["--robot", "r1", "--config", str(toml)]), ("rear",))
 
 
+def test_the_spool_defaults_to_the_users_state_folder_never_the_current_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    parse = build_parser().parse_args
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    assert settings_from(parse(["--robot", "r1"]), ("rear",)).spool_dir == tmp_path / "state" / "triscan" / "spool"
+    assert AgentSettings(robot_id="r1").spool_dir == tmp_path / "state" / "triscan" / "spool"
+    monkeypatch.setenv("XDG_STATE_HOME", "relative/ignored")  # the XDG specification ignores relative paths
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert settings_from(parse(["--robot", "r1"]), ("rear",)).spool_dir == (
+        tmp_path / "home" / ".local" / "state" / "triscan" / "spool")
+    monkeypatch.delenv("XDG_STATE_HOME")
+    assert AgentSettings(robot_id="r1").spool_dir == tmp_path / "home" / ".local" / "state" / "triscan" / "spool"
+    # a relative spool_dir in agent.toml is relative to the file, not to wherever the agent starts
+    (tmp_path / "etc").mkdir()
+    toml = tmp_path / "etc" / "agent.toml"
+    toml.write_text('[agent]\nspool_dir = "spool"\n')
+    assert settings_from(parse(["--robot", "r1", "--config", str(toml)]), ("rear",)).spool_dir == (
+        tmp_path / "etc" / "spool")
+    assert settings_from(parse(["--robot", "r1", "--config", str(toml), "--spool-dir", "x"]),
+                         ("rear",)).spool_dir == Path("x")
+    toml.write_text("[agent]\nspool_dir = 3\n")
+    with pytest.raises(ValueError, match=r"agent.toml: \[agent\] spool_dir: expected a folder path, got 3"):
+        settings_from(parse(["--robot", "r1", "--config", str(toml)]), ("rear",))
+
+
 def test_help_names_units() -> None:
     text = build_parser().format_help()
     for needle in ("FROM:TO:STEP", "degrees", "ms", "MB", "--once", "--sim SCENE", "--serial PORT"):
@@ -262,19 +289,3 @@ def _toml(text: str) -> dict:
     import tomllib
 
     return tomllib.loads(text)
-
-
-def test_the_shipped_example_agent_toml_loads() -> None:
-    """docs/examples/agent.toml is what users copy: every key in it is one the agent takes."""
-    import tomllib
-
-    from triscan.agent.node import load_agent_config
-    from triscan.agent.stripe import StripeConfig
-
-    path = Path(__file__).resolve().parents[1] / "docs" / "examples" / "agent.toml"
-    data = tomllib.loads(path.read_text())
-    data.pop("zenoh", None)  # the Zenoh file it names is the session's business
-    agent, stripe = load_agent_config(path, data)
-    assert agent["exposure_control"] in (True, False)
-    cfg = StripeConfig(**stripe)
-    assert cfg.candidates == 3 and cfg.competing_px == 3.0

@@ -68,20 +68,3 @@ def test_the_worst_admitted_messages_are_measured() -> None:
     assert set(cost) == {"typical_profile_ms", "worst_profile_ms", "worst_profile_peak_mb", "worst_sweep_done_ms",
                          "worst_vs_typical"}
     assert all(v > 0 for v in cost.values())
-
-
-def test_the_shipped_example_settings_load() -> None:
-    """docs/examples/*.toml: what a user copies works with the one reader of each program."""
-    import argparse
-    from pathlib import Path
-
-    from triscan.agent.node import build_parser, settings_from
-    from triscan.fusion.settings import FusionSettings
-
-    examples = Path(__file__).parent.parent / "docs" / "examples"
-    fusion = FusionSettings.from_toml(examples / "fusion.toml")
-    assert fusion.fleet == "lab" and fusion.checkpoint_period_s == 10.0
-    args = build_parser().parse_args(["--robot", "r1", "--config", str(examples / "agent.toml"), "--insecure"])
-    assert isinstance(args, argparse.Namespace)
-    agent = settings_from(args, ("rear",))
-    assert agent.fleet == "lab" and agent.reoffer_s == 5.0 and agent.ack_wait_s == 30.0

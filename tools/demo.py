@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep", default=None, help="sweep plan FROM:TO:STEP in degrees (default the agents' -30:30:1)")
     p.add_argument("--fleet", default="demo", help="fleet name (default demo)")
     p.add_argument("--agent-config", type=Path, default=None, metavar="AGENT.TOML",
-                   help="settings every agent reads (docs/examples/agent.toml), e.g. exposure_control = true")
+                   help="settings every agent reads (examples/agent.toml), e.g. exposure_control = true")
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
     p.add_argument("--insecure", action="store_true", help="plain TCP without keys (default: mutual TLS with a "
                    "throw-away CA in OUT/keys)")
