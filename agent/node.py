@@ -115,6 +115,9 @@ class AgentSettings:
         one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).
     exposure_max_gain : float or None
         Largest analog gain the control may choose (None: 2).
+    unmatched_warn_s : float
+        When no subscriber has matched the Profiles for this long (a wrong fleet name, a wrong
+        address, no fusion service), say so at WARNING with the fleet and endpoint in use, s.
     """
 
     robot_id: str
@@ -137,6 +140,7 @@ class AgentSettings:
     exposure_control: bool = False
     exposure_max_us: float | None = None
     exposure_max_gain: float | None = None
+    unmatched_warn_s: float = 10.0
 
     def exposure_settings(self) -> ExposureSettings:
         """The exposure control's settings with this agent's limits."""
@@ -280,6 +284,8 @@ class Agent:
         mcu: McuLink,
         heads: dict[str, ScanHead],
         body: RobotBody | None = None,
+        *,
+        endpoint: str = "",
     ) -> None:
         import zenoh
 
@@ -339,6 +345,11 @@ class Agent:
         self._zenoh = zenoh
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
+        #: where the session looks for the fleet (for the "nobody listens" warning)
+        self.endpoint = endpoint or "the Zenoh config's endpoints"
+        self.unmatched_warnings = 0
+        self._match_thread = threading.Thread(target=self._match_loop, name="matching", daemon=True)
+        self._match_thread.start()
         log.info("agent %s (fleet %s, boot %x) up: scanners %s", s.robot_id, s.fleet, self.boot_id,
                  ", ".join(heads))
 
@@ -706,6 +717,25 @@ class Agent:
         self.counters.capture_errors += 1
         self.counters.last_errors.append(text[:500])
 
+    def _match_loop(self) -> None:
+        """Warn once per episode when no subscriber has matched the Profiles for ``unmatched_warn_s``."""
+        limit = self.settings.unmatched_warn_s
+        since = time.monotonic()
+        warned = False
+        while not self._stop.wait(min(1.0, limit / 4)):
+            if self._listening():
+                if warned:
+                    log.info("a subscriber matches the Profiles on %s again", self._profile_key)
+                since, warned = time.monotonic(), False
+                continue
+            if not warned and time.monotonic() - since >= limit:
+                warned = True
+                self.unmatched_warnings += 1
+                log.warning("no subscriber has matched the Profiles on %s for %.0f s (fleet %r, Zenoh via %s): "
+                            "is the fusion service running with fleet %r and reachable there? Profiles wait in "
+                            "the spool %s", self._profile_key, limit, self.settings.fleet, self.endpoint,
+                            self.settings.fleet, self.outbox.spool.directory)
+
     def _status_loop(self) -> None:
         while not self._stop.wait(self.settings.status_period_s):
             try:
@@ -847,6 +877,7 @@ class Agent:
             log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
                      self.outbox.spool.directory)
         self._status_thread.join(timeout=2.0)
+        self._match_thread.join(timeout=2.0)
         for entity in (self._token, self._queryable, self._ack_sub, self._service_sub, self._status_pub,
                        *self._pubs.values()):
             try:
@@ -881,8 +912,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
     p.add_argument("--wait-subscriber-s", type=float, default=0.0,
                    help="with --once: wait up to this long for a subscriber before scanning into the spool")
-    p.add_argument("--connect-timeout-s", type=float, default=60.0,
-                   help="keep trying to reach the router this long at start (default 60 s)")
+    p.add_argument("--connect-timeout-s", type=float, default=None,
+                   help="keep trying to reach the router this long at start (default 60 s; with --check 5 s)")
+    p.add_argument("--check", action="store_true",
+                   help="check the camera(s), the MCU, Zenoh and the fusion service, print each result and exit "
+                   "(0: all passed, 1: one failed); nothing moves, no laser goes on")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
     add_zenoh_args(p, default_mode="client", roles=("robot",))
     for action in p._actions:
@@ -894,7 +928,8 @@ def build_parser() -> argparse.ArgumentParser:
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
-               "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain"}
+               "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
+               "unmatched_warn_s"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -913,6 +948,7 @@ AGENT_RANGES: dict[str, tuple[float, float]] = {
     "camera_gain": (0.0, 1000.0),
     "exposure_max_us": (100.0, 1e7),
     "exposure_max_gain": (1.0, 16.0),
+    "unmatched_warn_s": (0.5, 86400.0),
 }
 
 
@@ -973,6 +1009,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         reoffer_s=float(agent.get("reoffer_s", 5.0)),
         ack_wait_s=float(agent.get("ack_wait_s", 30.0)),
         flush_frames=int(agent.get("flush_frames", 1)),
+        unmatched_warn_s=float(agent.get("unmatched_warn_s", 10.0)),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
@@ -1040,6 +1077,137 @@ def _open_with_retry(open_session: Any, args: Any, timeout_s: float, stop: threa
             delay = min(2.0, delay * 2)
 
 
+@dataclass(frozen=True)
+class CheckResult:
+    """One line of ``triscan-agent --check``: what was checked, whether it passed, what was seen."""
+
+    name: str
+    ok: bool
+    detail: str
+
+    def line(self) -> str:
+        return f"{'ok  ' if self.ok else 'FAIL'} {self.name}: {self.detail}"
+
+
+def run_check(args: argparse.Namespace) -> int:
+    """``triscan-agent --check``: the camera(s), the MCU, Zenoh and the fusion service, each reported.
+
+    Every check runs (one failing does not hide the others; what needs a failed one says so), each
+    prints one line as it finishes, and the exit status is 0 only when all passed, else 1. It takes
+    the flags the agent runs with, so the same command line with ``--check`` tests a set-up.
+    """
+    results: list[CheckResult] = []
+
+    def report(name: str, ok: bool, detail: str) -> None:
+        results.append(CheckResult(name, ok, detail))
+        print(results[-1].line(), flush=True)
+
+    timeout_s = 5.0 if args.connect_timeout_s is None else float(args.connect_timeout_s)
+    sim: SimulatedRobot | None = None
+    settings: AgentSettings | None = None
+    zenoh_settings: Any = None
+    port: str | None = None
+    cameras: dict[str, CameraSource] = {}
+    try:
+        from triscan.protocol.session import settings_from_args
+
+        try:
+            keys.check_name(args.robot, "robot id")
+            zenoh_settings = settings_from_args(args)
+            if args.sim:
+                seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
+                sim = load_sim_factory()(args.sim, args.robot, seed=seed)
+                port, carried = sim.serial_port, sim.scanners
+            else:
+                port, carried = args.serial, ("rear",)
+            settings = settings_from(args, carried)
+            report("settings", True, f"robot {settings.robot_id}, fleet {settings.fleet!r}, scanners "
+                   f"{', '.join(settings.scanners)}, spool {settings.spool_dir}")
+        except (ValueError, TriscanError, OSError, KeyError) as exc:
+            report("settings", False, str(exc).strip("\"'"))
+        for scanner in settings.scanners if settings is not None else ():
+            assert settings is not None
+            dev = {"rear": args.camera, "front": args.camera_front}[scanner]
+            name = f"camera {scanner}"
+            try:
+                if sim is not None:
+                    cameras[scanner] = sim.camera(scanner)
+                elif not dev:
+                    raise CameraError("-", f"no device: give --camera{'-front' if scanner == 'front' else ''}")
+                else:
+                    cameras[scanner] = OpenCvCamera(str(dev), settings.camera_width_px, settings.camera_height_px,
+                                                    settings.camera_exposure, settings.camera_gain)
+                frame = cameras[scanner].grab()
+                h, w = frame.image.shape[:2]
+                report(name, True, f"{dev or 'simulated'}: a {w}x{h} frame")
+            except (TriscanError, OSError, ValueError) as exc:
+                report(name, False, str(exc))
+        _check_mcu(port, report)
+        _check_zenoh(zenoh_settings, settings, timeout_s, report)
+    finally:
+        for cam in cameras.values():
+            cam.close()
+        if sim is not None:
+            sim.close()
+    failed = [r.name for r in results if not r.ok]
+    print(f"{len(results) - len(failed)} of {len(results)} checks passed" + (f"; failed: {', '.join(failed)}"
+                                                                             if failed else ""), flush=True)
+    return 1 if failed else 0
+
+
+def _check_mcu(port: str | None, report: Any) -> None:
+    if not port:
+        report("MCU", False, "no serial port: give --serial PORT (or --sim SCENE)")
+        return
+    try:
+        with SerialMcuLink(port) as link:
+            status = link.read_status()
+        report("MCU", True, f"{port}: answers (battery {status.battery_v:.2f} V, up {status.uptime_s:.0f} s, "
+               f"faults {status.faults!r})")
+    except (TriscanError, OSError, ValueError) as exc:
+        report("MCU", False, f"{port}: {exc}")
+
+
+def _check_zenoh(zs: Any, settings: AgentSettings | None, timeout_s: float, report: Any) -> None:
+    if zs is None or settings is None:
+        report("zenoh", False, "not tried: the settings failed")
+        report("fusion service", False, "not tried: the settings failed")
+        return
+    import zenoh
+
+    from triscan.protocol.session import open_session
+
+    where = describe_endpoints(zs)
+    try:
+        session = _open_with_retry(open_session, zs, timeout_s, threading.Event())
+    except (LinkError, zenoh.ZError) as exc:
+        report("zenoh", False, f"no router reachable via {where} within {timeout_s:g} s ({exc})")
+        report("fusion service", False, "not tried: no Zenoh session")
+        return
+    with session:
+        info = session.info
+        routers, peers = list(info.routers_zid()), list(info.peers_zid())
+        if routers or peers:
+            report("zenoh", True, f"via {where}: {len(routers)} router(s), {len(peers)} peer(s)")
+        else:
+            report("zenoh", False, f"a session opened but found no router or peer via {where}")
+        key = keys.fusion_key(settings.fleet, "alive")
+        alive = [r for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
+        if alive:
+            report("fusion service", True, f"fleet {settings.fleet!r} alive ({key})")
+        else:
+            report("fusion service", False, f"no fusion service of fleet {settings.fleet!r} alive via {where} "
+                   f"within {timeout_s:g} s (not started, another fleet name, or its router unreachable)")
+
+
+def describe_endpoints(zs: Any) -> str:
+    """Where the agent's session reaches the fleet, for messages: its connect endpoints, or scouting."""
+    from triscan.protocol.session import configured_endpoints
+
+    found = configured_endpoints(zs, "connect")
+    return ", ".join(found) if found else "multicast scouting (no --connect endpoint)"
+
+
 def join_negative_values(argv: list[str], options: tuple[str, ...] = ("--sweep",)) -> list[str]:
     """``["--sweep", "-30:30:1"]`` → ``["--sweep=-30:30:1"]``: argparse takes a value that starts
     with ``-`` and is no plain number for an option, so ``--sweep -30:30:1`` would fail."""
@@ -1076,6 +1244,8 @@ def main(argv: list[str] | None = None) -> int:
         if agent is not None:
             agent.stop()
 
+    if args.check:
+        return run_check(args)
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
@@ -1113,8 +1283,9 @@ def main(argv: list[str] | None = None) -> int:
             geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}
         heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
         mcu = SerialMcuLink(port)
-        with _open_with_retry(open_session, zenoh_settings, args.connect_timeout_s, stop) as session:
-            agent = Agent(settings, session, mcu, heads)
+        connect_timeout_s = 60.0 if args.connect_timeout_s is None else args.connect_timeout_s
+        with _open_with_retry(open_session, zenoh_settings, connect_timeout_s, stop) as session:
+            agent = Agent(settings, session, mcu, heads, endpoint=describe_endpoints(zenoh_settings))
             try:
                 if stop.is_set():
                     agent.stop()

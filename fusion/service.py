@@ -698,14 +698,9 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
 
 def listen_endpoints(zs: Any) -> tuple[str, ...]:
     """Where the router listens: the flags' endpoints, else its Zenoh config file's."""
-    if zs.listen or zs.config_path is None:
-        return tuple(zs.listen)
-    import zenoh
+    from triscan.protocol.session import configured_endpoints
 
-    try:
-        return tuple(json.loads(zenoh.Config.from_file(str(zs.config_path)).get_json("listen/endpoints")))
-    except (zenoh.ZError, ValueError, TypeError):
-        return ()
+    return configured_endpoints(zs, "listen")
 
 
 def shutdown_export(fuser: Fuser, out: Path, fallback: Path | None) -> list[str]:

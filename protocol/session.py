@@ -243,6 +243,19 @@ def file_sets(config_path: Path | None, key: str) -> bool:
         return False  # an unreadable file is reported when the session opens
 
 
+def configured_endpoints(settings: ZenohSettings, which: Literal["connect", "listen"]) -> tuple[str, ...]:
+    """The endpoints a session made of ``settings`` connects to (or listens on): the flags', else
+    its Zenoh config file's (empty: neither names one; multicast scouting may still find peers)."""
+    flags: tuple[str, ...] = settings.connect if which == "connect" else settings.listen
+    if flags or settings.config_path is None:
+        return flags
+    try:
+        found = json.loads(zenoh.Config.from_file(str(settings.config_path)).get_json(f"{which}/endpoints"))
+    except (zenoh.ZError, ValueError):
+        return ()
+    return tuple(str(e) for e in found) if isinstance(found, list) else ()
+
+
 def _tls_endpoint(endpoint: str, what: str) -> str:
     scheme, sep, rest = endpoint.partition("/")
     if not sep or scheme not in ("tcp", "tls"):
