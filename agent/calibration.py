@@ -37,6 +37,7 @@ from triscan.agent.calib_fit import cam2base_corrected, plane_to_baseline_tilt
 from triscan.agent.kinematics import RobotBody, cam2base_level
 from triscan.agent.optics import CameraModel, LaserPlane, Mount, ScannerGeometry, triangulate
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.filemode import apply_umask
 
 log = logging.getLogger(__name__)
 
@@ -371,6 +372,7 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
+        apply_umask(fd)  # the user's umask, not mkstemp's 0600
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()

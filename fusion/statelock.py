@@ -39,7 +39,7 @@ class StateLock:
         """Take the lock, or raise :class:`StateError` naming its holder."""
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)  # the umask applies
         except OSError as exc:
             raise StateError(f"{self.state_dir}: cannot use as the state folder ({exc.strerror or exc})") from None
         try:

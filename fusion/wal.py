@@ -63,7 +63,8 @@ class WriteAheadLog:
         self._syncer.start()
 
     def _open(self, segment: int) -> int:
-        return os.open(self.directory / f"{segment:08d}{SUFFIX}", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        # 0o666: the kernel applies the user's umask
+        return os.open(self.directory / f"{segment:08d}{SUFFIX}", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
 
     def append(self, key: str, payload: bytes) -> None:
         """Write one record (raises OSError when the disk refuses it: the caller must not apply the message)."""
