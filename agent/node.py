@@ -890,12 +890,15 @@ class Agent:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from triscan.protocol.cli import add_log_level, examples
     from triscan.protocol.session import add_zenoh_args
 
-    p = argparse.ArgumentParser(prog="triscan-agent", description="The triscan robot node.")
+    p = argparse.ArgumentParser(prog="triscan-agent", description="The triscan robot node: captures laser "
+                                "profiles, publishes them on Zenoh, answers commands.")
     p.add_argument("--robot", required=True, help="robot id (a key chunk: letters, digits, - and _)")
     p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
-    p.add_argument("--sim", metavar="SCENE", help="simulated hardware: a scene path or a shipped scene name")
+    p.add_argument("--scene", "--sim", dest="sim", metavar="SCENE",
+                   help="simulated hardware: a scene path or a shipped scene name (--sim: the same)")
     p.add_argument("--seed", type=int, default=None, help="simulator seed (default: from the robot id)")
     p.add_argument("--serial", metavar="PORT", help="the MCU's serial port (device, pty path or pyserial URL)")
     p.add_argument("--camera", metavar="DEV", help="rear camera: device index, path, video file or GStreamer pipeline")
@@ -917,12 +920,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true",
                    help="check the camera(s), the MCU, Zenoh and the fusion service, print each result and exit "
                    "(0: all passed, 1: one failed); nothing moves, no laser goes on")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
+    add_log_level(p)
     add_zenoh_args(p, default_mode="client", roles=("robot",))
     for action in p._actions:
         if "--config" in action.option_strings:
             action.help = "agent settings (agent.toml: [agent], [stripe], [zenoh] tables) or a Zenoh JSON5 file"
-    return p
+    return examples(
+        p,
+        "triscan-agent --robot r1 --config agent.toml --keys keys/r1 --serial /dev/ttyACM0 --camera /dev/video0",
+        "triscan-agent --robot r1 --config agent.toml --keys keys/r1 --serial /dev/ttyACM0 --camera /dev/video0 "
+        "--check",
+        "triscan-agent --robot r1 --scene paper_table1 --insecure --connect tcp/127.0.0.1:7447 --once",
+    )
 
 
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
@@ -1227,8 +1236,9 @@ def join_negative_values(argv: list[str], options: tuple[str, ...] = ("--sweep",
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-agent``."""
     args = build_parser().parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format=f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
+    from triscan.protocol.cli import configure_logging
+
+    configure_logging(args.log_level, f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
     from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
 
     init_zenoh_log()

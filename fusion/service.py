@@ -39,6 +39,7 @@ from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import FusionAck, FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.limits import Limits
 from triscan.protocol.receiver import Receiver
@@ -571,13 +572,25 @@ def _common(p: argparse.ArgumentParser, zenoh_flags: bool = False) -> None:
     p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
     p.add_argument("--voxel-mm", type=float, default=None, help="voxel edge in mm (default 5)")
     p.add_argument("--no-align", action="store_true", help="trust the robots' odometry (no per-robot correction)")
-    p.add_argument("--log-level", default="INFO")
+    add_log_level(p)
+
+
+#: what ``triscan-fusion --help`` says of its subcommands
+SUBCOMMANDS_HELP = """subcommands:
+  serve    run the service (the default: triscan-fusion [serve] ...)
+  export   ask the running service for its export, or export a checkpoint (--state)
+  replay   fuse a recording made with --record
+
+  triscan-fusion SUBCOMMAND --help  for each one's flags"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     from triscan.protocol.session import DEFAULT_ROUTER_ENDPOINT, add_zenoh_args
 
-    p = argparse.ArgumentParser(prog="triscan-fusion", description="The triscan fusion service.")
+    p = argparse.ArgumentParser(
+        prog="triscan-fusion", usage="triscan-fusion [serve|export|replay] [options]",
+        description="The triscan fusion service: the fleet's Zenoh router, the fused map, obstacles and exports.")
+    p.epilog = SUBCOMMANDS_HELP
     _common(p, zenoh_flags=True)
     p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
     p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
@@ -588,7 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
             action.help = ("fusion settings (fusion.toml: [fusion], [obstacles], [crossing], [zenoh]) "
                            "or a Zenoh JSON5 file")
     p.set_defaults(listen_default=DEFAULT_ROUTER_ENDPOINT)
-    return p
+    return examples(p, "triscan-fusion serve --config fusion.toml --keys keys/base --state /var/lib/triscan/state",
+                    "triscan-fusion --insecure --listen tcp/0.0.0.0:7447 --fleet lab --out map/")
 
 
 def settings_from(args: argparse.Namespace) -> FusionSettings:
@@ -740,6 +754,8 @@ def export_cmd(argv: list[str]) -> int:
     p.add_argument("--color-by", choices=["robot", "obstacle"], default="robot")
     p.add_argument("--timeout-s", type=float, default=120.0, help="wait this long for the service (default 120 s)")
     add_zenoh_args(p, default_mode="client", roles=("base", "operator"))
+    examples(p, "triscan-fusion export --out map/ --keys keys/operator --connect tls/192.168.1.10:7447",
+             "triscan-fusion export --state /var/lib/triscan/state --out map/")
     args = p.parse_args(argv)
     _logging(args)
     try:
@@ -805,6 +821,7 @@ def replay_cmd(argv: list[str]) -> int:
     p.add_argument("file", type=Path, help="a recording made with triscan-fusion --record")
     p.add_argument("--out", type=Path, metavar="DIR", help="export the result here")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    examples(p, "triscan-fusion replay triscan-out/profiles.mcap --out replayed/")
     args = p.parse_args(argv)
     _logging(args)
     try:
@@ -858,8 +875,7 @@ def _dimension_text(d: dict[str, Any], key: str, dims: dict[str, Any]) -> str:
 
 
 def _logging(args: argparse.Namespace) -> None:
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s fusion %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level, "%(asctime)s fusion %(levelname)s %(name)s: %(message)s")
 
 
 def main(argv: list[str] | None = None) -> int:

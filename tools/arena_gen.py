@@ -69,6 +69,7 @@ from triscan.agent.kinematics import RobotBody
 from triscan.agent.optics import ScannerGeometry
 from triscan.fusion.crossing import CrossingSettings, cross_gap, cross_step, pass_gateway
 from triscan.fusion.obstacles import ObstacleSettings
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 from triscan.sim_scenes.scene import AMBIENT_LEVELS, ObjectSpec, RobotSpec, Scene
 from triscan.tools.truth import Shape, TrueObstacle, expected_obstacles, object_shape, shape_gap
 
@@ -1186,7 +1187,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="number of robots (default: drawn, 2-4)")
     p.add_argument("--out", type=Path, default=None, metavar="FILE",
                    help="write the scene file (TOML, metres and degrees) here; default: print it to stdout")
+    add_log_level(p, "WARNING")
+    examples(p, "triscan-sim generate --seed 7 --out arena7.toml")
     args = p.parse_args(argv)
+    configure_logging(args.log_level)
     if args.seed < 0:
         p.error(f"--seed: expected an integer >= 0, got {args.seed}")
     if args.robots is not None and args.robots < 1:

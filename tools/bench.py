@@ -29,7 +29,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark named by ``argv[0]`` with the remaining arguments."""
-    return dispatch("triscan-bench", "benchmark", BENCHMARKS, argv)
+    return dispatch("triscan-bench", "benchmark", BENCHMARKS, argv,
+                    ("triscan-bench stripe --json", "triscan-bench --log-level WARNING fusion"))
 
 
 if __name__ == "__main__":

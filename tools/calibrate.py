@@ -57,6 +57,7 @@ from triscan.agent.calibration import Calibration, CalibrationFileError, load_ca
 from triscan.agent.kinematics import RobotBody, base2map, invert_transform, transform_points
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry, triangulate
 from triscan.agent.stripe import StripeConfig, extract_stripe
+from triscan.protocol.cli import examples, log_level
 
 log = logging.getLogger("triscan.tools.calibrate")
 
@@ -494,12 +495,15 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", metavar="IN.toml", help="start from this calibration (e.g. the intrinsics)")
     p.add_argument("--mount", choices=("front", "rear"), default=None,
                    help="scanner mounting when no --calibration or --sim gives it (default rear)")
-    p.add_argument("-q", "--quiet", action="store_true", help="log warnings only")
+    p.add_argument("--log-level", type=log_level, default=None, metavar="LEVEL",
+                   help="logging: DEBUG, INFO, WARNING, ERROR (default INFO)")
+    p.add_argument("-q", "--quiet", action="store_true", help="log warnings only (--log-level WARNING)")
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("simulation")
-    g.add_argument("--sim", metavar="SCENE", help="scene name or file: calibrate a simulated robot")
+    g.add_argument("--scene", "--sim", dest="sim", metavar="SCENE",
+                   help="scene name or file: calibrate a simulated robot (--sim: the same)")
     g.add_argument("--robot", metavar="ID", help="robot id in the scene")
     g.add_argument("--scanner", choices=("front", "rear"), help="scanner of the robot (default: its default)")
     g.add_argument("--seed", type=int, default=0, help="sensor-noise seed (and perturbation seed)")
@@ -520,8 +524,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "Lengths in mm, angles in degrees, pixels in px.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    examples(parser, "triscan-calibrate intrinsics shots/*.jpg --board 11x6 --square-mm 13 --out cal.toml",
+             "triscan-calibrate laser --scene paper_table1 --robot r1")
 
     p = sub.add_parser("intrinsics", help="camera matrix and distortion from chessboard or ChArUco views")
+    examples(p, "triscan-calibrate intrinsics shots/*.jpg --board 11x6 --square-mm 13 --out cal.toml")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="board views (any OpenCV format)")
     kind = p.add_mutually_exclusive_group(required=True)
     kind.add_argument("--board", type=_parse_board, metavar="COLSxROWS",
@@ -535,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
 
     p = sub.add_parser("laser", help="laser plane: two-distance (paper eq. 4) or RANSAC plane over >= 3 distances")
+    examples(p, "triscan-calibrate laser near_on.png near_off.png mid_on.png mid_off.png far_on.png far_off.png "
+             "--distances-mm 150 250 400 --calibration cal.toml --out cal.toml",
+             "triscan-calibrate laser --scene paper_table1 --robot r1")
     p.add_argument("images", nargs="*", metavar="IMAGE", help="laser ON / OFF image pairs, one pair per distance")
     p.add_argument("--method", choices=("two-distance", "plane"), default="plane",
                    help="two-distance: the paper's fit of eq. (4); plane: RANSAC plane (default)")
@@ -551,6 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
 
     p = sub.add_parser("joint", help="bending-joint zero (and hinge offset) from a sweep against a flat wall")
+    examples(p, "triscan-calibrate joint --scene paper_table1 --robot r1 --out cal.toml")
     p.add_argument("images", nargs="*", metavar="IMAGE", help="laser ON / OFF image pairs, one pair per joint angle")
     p.add_argument("--joint-deg", type=float, nargs="+", metavar="DEG", help="encoder reading of each pair, degrees")
     p.add_argument("--vertical", action="store_true", help="the laser line runs vertically in the images")
@@ -565,13 +576,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _setup_logging(quiet: bool) -> None:
+def _setup_logging(level: str) -> None:
     root = logging.getLogger()
     if not any(isinstance(h, _StderrHandler) for h in root.handlers):
         h = _StderrHandler()
         h.setFormatter(logging.Formatter("triscan-calibrate: %(message)s"))
         root.addHandler(h)
-    root.setLevel(logging.WARNING if quiet else logging.INFO)
+    root.setLevel(getattr(logging, level))
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -841,7 +852,7 @@ def _run_joint(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Run ``triscan-calibrate`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     args = build_parser().parse_args(argv)
-    _setup_logging(args.quiet)
+    _setup_logging(args.log_level or ("WARNING" if args.quiet else "INFO"))
     run = {"intrinsics": _run_intrinsics, "laser": _run_laser, "joint": _run_joint}[args.command]
     try:
         return run(args)

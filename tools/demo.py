@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from triscan.protocol.cli import add_log_level, examples
+
 log = logging.getLogger("triscan.demo")
 
 
@@ -121,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     from triscan.protocol.session import free_tcp_port
     from triscan.sim_scenes.scene import SceneError, load_scene
 
-    p = argparse.ArgumentParser(prog="triscan-demo", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="triscan-demo", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("--scene", default="arena", help="a scene path or a shipped scene name (default arena)")
     p.add_argument("--robots", type=int, default=None, help="how many of the scene's robots take part (default all)")
     p.add_argument("--out", type=Path, default=Path("triscan-out"), help="output directory (default ./triscan-out)")
@@ -132,8 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
     p.add_argument("--insecure", action="store_true", help="plain TCP without keys (default: mutual TLS with a "
                    "throw-away CA in OUT/keys)")
+    add_log_level(p)
+    examples(p, "triscan-demo --scene arena --out triscan-out", "triscan-demo --scene corridor --robots 2 --insecure")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s demo: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s demo: %(message)s",
+                        datefmt="%H:%M:%S")
     try:
         scene = load_scene(args.scene)
     except SceneError as exc:

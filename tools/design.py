@@ -25,6 +25,7 @@ from triscan.agent.optics import (
     ScannerGeometry,
     visible_range,
 )
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-mm", type=float, default=10.0, help="resolution curve sampling step in mm (10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw the design curves into a PNG")
-    return p
+    add_log_level(p, "WARNING")
+    return examples(p, "triscan-design --mount rear --baseline-mm 40 --tilt-deg -7 --plot design.png")
 
 
 def geometry_from_args(args: argparse.Namespace) -> ScannerGeometry:
@@ -139,6 +141,7 @@ def plot_design(s: DesignSummary, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-design``."""
     args = build_parser().parse_args(argv)
+    configure_logging(args.log_level)
     try:
         geometry = geometry_from_args(args)
         summary = design_summary(geometry, args.max_distance_mm * 1e-3, args.step_mm * 1e-3)

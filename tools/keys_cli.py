@@ -24,6 +24,7 @@ import os
 import sys
 from pathlib import Path
 
+from triscan.protocol.cli import add_log_level, examples
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.pki import CA_DAYS, IDENTITY_DAYS, WARN_DAYS, FleetCA, Role
 
@@ -41,11 +42,17 @@ def build_parser() -> argparse.ArgumentParser:
                                 "for robots, base stations, viewers and operators (mutual TLS over Zenoh).")
     sub = p.add_subparsers(dest="command", required=True)
 
+    examples_of = {"init": "triscan-keys init --fleet lab", "issue": "triscan-keys issue r1",
+                   "issue-base": "triscan-keys issue-base base --host 192.168.1.10",
+                   "issue-viewer": "triscan-keys issue-viewer laptop",
+                   "issue-operator": "triscan-keys issue-operator ops",
+                   "list": "triscan-keys list --json", "revoke": "triscan-keys revoke r7"}
+
     def cmd(name: str, help_: str) -> argparse.ArgumentParser:
-        c = sub.add_parser(name, help=help_, description=help_)
+        c = examples(sub.add_parser(name, help=help_, description=help_), examples_of[name])
         c.add_argument("--dir", type=Path, default=None, help="the CA folder (default: $TRISCAN_CA, else "
                        "~/.config/triscan/ca)")
-        c.add_argument("--log-level", default="WARNING")
+        add_log_level(c, "WARNING")
         return c
 
     c = cmd("init", "make a new fleet CA")
@@ -66,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true")
     c = cmd("revoke", "revoke an identity")
     c.add_argument("name", metavar="ID")
-    return p
+    return examples(p, "triscan-keys init --fleet lab", "triscan-keys issue r1",
+                    "triscan-keys issue-base base --host 192.168.1.10")
 
 
 def main(argv: list[str] | None = None) -> int:

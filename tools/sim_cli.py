@@ -20,7 +20,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command named by ``argv[0]`` with the remaining arguments."""
-    return dispatch("triscan-sim", "command", SUBCOMMANDS, argv)
+    return dispatch("triscan-sim", "command", SUBCOMMANDS, argv,
+                    ("triscan-sim render --scene paper_table1 --robot r1 --out pair/",
+                     "triscan-sim mcu --scene paper_table1 --robot r1"))
 
 
 if __name__ == "__main__":

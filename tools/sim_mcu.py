@@ -19,6 +19,7 @@ import sys
 import threading
 from types import FrameType
 
+from triscan.protocol.cli import add_log_level, examples
 from triscan.protocol.errors import TriscanError
 from triscan.sim_scenes.mcu_sim import (
     FaultSettings,
@@ -62,8 +63,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fault-delay-s", type=float, default=0.3, help="delay of a delayed reply, s (default 0.3)")
     p.add_argument("--fault-reset", type=_rate, default=0.0, metavar="RATE", help="spontaneous reset, per command")
     p.add_argument("--link", metavar="PATH", help="also make a symlink PATH -> the pty (removed at exit)")
-    p.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
-    return p
+    add_log_level(p, "WARNING")
+    p.add_argument("-v", "--verbose", action="store_true", help="log to stderr (--log-level INFO)")
+    return examples(p, "triscan-sim mcu --scene paper_table1 --robot r1 --fault-noise 0.05 --seed 7")
 
 
 def _initial_pose(args: argparse.Namespace) -> tuple[float, float, float]:
@@ -107,7 +109,8 @@ def settings_from_args(args: argparse.Namespace) -> FirmwareSettings:
 def main(argv: list[str] | None = None) -> int:
     """Serve until SIGINT/SIGTERM; 0 on a clean stop, 2 on bad arguments or scene."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
+    level = "INFO" if args.verbose and args.log_level == "WARNING" else args.log_level
+    logging.basicConfig(level=getattr(logging, level), stream=sys.stderr)
     try:
         settings = settings_from_args(args)
     except (ValueError, TriscanError, ImportError, KeyError) as exc:

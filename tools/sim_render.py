@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 from triscan.sim_scenes.render import Renderer
 from triscan.sim_scenes.scene import SceneError, load_scene
 from triscan.sim_scenes.world import World
@@ -22,7 +23,9 @@ from triscan.sim_scenes.world import World
 
 def add_view_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The flags that pick what is rendered: scene, robot, scanner, joint angle, seed."""
-    p.add_argument("scene", help="a scene file (TOML) or the name of a shipped scene")
+    p.add_argument("scene_arg", nargs="?", default=None, metavar="scene",
+                   help="a scene file (TOML) or the name of a shipped scene (or --scene)")
+    p.add_argument("--scene", default=None, help="the same, as an option (as every triscan command names a scene)")
     p.add_argument("--robot", default=None, help="robot id (default: the scene's first robot)")
     p.add_argument("--scanner", choices=("front", "rear"), default=None, help="default: the robot's scanner")
     p.add_argument("--joint-deg", type=float, default=0.0, help="bending-joint angle, degrees (rear scanner)")
@@ -31,17 +34,28 @@ def add_view_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def build_parser(prog: str = "triscan-sim render") -> argparse.ArgumentParser:
-    p = add_view_args(argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0]))
+    p = add_view_args(argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0].replace("``", "")))
     p.add_argument("--speed-mm-s", type=float, default=0.0, help="robot speed between the ON and OFF frames, mm/s")
     p.add_argument("--out", type=Path, default=Path("."), help="output directory (created)")
     p.add_argument("--bgr", action="store_true", help="write colour (BGR) PNGs instead of the red channel")
     p.add_argument("--mesh", action="store_true", help="also write the scene mesh as scene.ply (ground truth)")
-    return p
+    add_log_level(p, "WARNING")
+    return examples(p, f"{prog} --scene paper_table1 --robot r1 --out pair/")
+
+
+def scene_of(args: argparse.Namespace) -> str:
+    """The scene named by ``--scene`` or the positional argument (one, not two different ones)."""
+    if args.scene and args.scene_arg and args.scene != args.scene_arg:
+        raise ValueError(f"two scenes named: {args.scene_arg!r} and --scene {args.scene!r}")
+    scene = args.scene or args.scene_arg
+    if not scene:
+        raise ValueError("no scene: give --scene NAME (a shipped scene) or a scene file")
+    return str(scene)
 
 
 def open_renderer(args: argparse.Namespace) -> Renderer:
     """Load the scene and build the renderer named by ``args`` (raises SceneError / ValueError)."""
-    scene = load_scene(args.scene)
+    scene = load_scene(scene_of(args))
     if not scene.robots:
         raise SceneError(scene.source, "robots", "the scene has no robot to render")
     robot = args.robot if args.robot is not None else scene.robots[0].id
@@ -54,6 +68,7 @@ def open_renderer(args: argparse.Namespace) -> Renderer:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging(args.log_level)
     try:
         renderer = open_renderer(args)
         joint = math.radians(args.joint_deg) if renderer.scanner == "rear" else 0.0

@@ -16,6 +16,7 @@ from typing import Any
 
 from triscan.agent.measure import measure_profile
 from triscan.agent.stripe import StripeConfig, extract_stripe
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 from triscan.sim_scenes.scene import SceneError
 from triscan.tools.sim_render import add_view_args, open_renderer
 
@@ -25,12 +26,13 @@ STRIPE_CONFIG = StripeConfig()
 
 
 def build_parser(prog: str = "triscan-sim scan") -> argparse.ArgumentParser:
-    p = add_view_args(argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0]))
+    p = add_view_args(argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0].replace("``", "")))
     p.add_argument("--max-width-px", type=float, default=STRIPE_CONFIG.max_width_px,
                    help="widest stripe accepted, px FWHM (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--save", type=Path, default=None, help="also write on.png / off.png here")
-    return p
+    add_log_level(p, "WARNING")
+    return examples(p, f"{prog} --scene paper_table1 --robot r1 --joint-deg -10 --json")
 
 
 def _table(result: dict[str, Any]) -> str:
@@ -52,6 +54,7 @@ def _table(result: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging(args.log_level)
     try:
         renderer = open_renderer(args)
         joint = math.radians(args.joint_deg) if renderer.scanner == "rear" else 0.0

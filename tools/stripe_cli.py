@@ -20,6 +20,7 @@ import numpy as np
 
 from triscan.agent.stripe import CHANNELS, METHODS, Stripe, StripeConfig, extract_stripe
 from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, resolve_modes
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 
 log = logging.getLogger(__name__)
 
@@ -148,8 +149,10 @@ def main(argv: list[str] | None = None) -> int:
         help="smoothing along the line of the contrast signal, px "
         f"(default {StripeConfig.along_sigma_px:g}; 0 = off)",
     )
+    add_log_level(parser, "WARNING")
+    examples(parser, "triscan-stripe on.png off.png --overlay centres.png", "triscan-stripe on.png --json")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level, "%(levelname)s %(name)s: %(message)s")
     try:
         config = StripeConfig(
             channel=args.channel, vertical=args.vertical, method=args.method,
