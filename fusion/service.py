@@ -35,6 +35,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from triscan.fusion.clock import ClockWatch
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
@@ -97,7 +98,8 @@ class FusionEngine:
 
     def __init__(self, fuser: Fuser, recorder: Any | None = None, *, on_summary: SummaryCallback | None = None,
                  align_in_background: bool = True, queue_size: int = 100_000,
-                 admit: Callable[[str], bool] | None = None, wal: Any | None = None) -> None:
+                 admit: Callable[[str], bool] | None = None, wal: Any | None = None,
+                 clock: ClockWatch | None = None) -> None:
         self.fuser = fuser
         self.recorder = recorder
         #: the write-ahead log (:class:`~triscan.fusion.wal.WriteAheadLog`): every accepted message
@@ -108,7 +110,10 @@ class FusionEngine:
         self._current: tuple[str, bytes] = ("", b"")
         self.receiver = Receiver(None, "triscan/**", self._on_message, admit=admit, limits=Limits())
         self.latency = LatencyStats()
-        self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=queue_size)
+        self._queue: queue.Queue[tuple[str, bytes, float, int] | None] = queue.Queue(maxsize=queue_size)
+        #: the robots' clocks against this one, from live Profiles (None: not watched, e.g. a replay)
+        self.clock = clock
+        self._received_ns = 0
         self._pending_arrivals: list[float] = []
         self._lock = threading.Lock()
         self._idle = threading.Condition()
@@ -133,18 +138,20 @@ class FusionEngine:
     def submit(self, key: str, payload: bytes, arrival: float | None = None) -> None:
         """Queue one encoded message received on ``key`` (blocks while the queue is full).
 
-        ``arrival`` is its arrival time on the ``time.monotonic()`` clock (now by default).
+        ``arrival`` is its arrival time on the ``time.monotonic()`` clock (now by default); the
+        wall clock at this call is its receive time for the clock watch.
         """
+        received_ns = time.time_ns()
         with self._idle:
             self._in_flight += 1
-        self._queue.put((key, payload, time.monotonic() if arrival is None else arrival))
+        self._queue.put((key, payload, time.monotonic() if arrival is None else arrival, received_ns))
 
     def _work(self) -> None:
         while True:
             item = self._queue.get()
             if item is None:
                 return
-            key, payload, arrival = item
+            key, payload, arrival, self._received_ns = item
             try:
                 if self.recorder is not None:
                     try:
@@ -175,6 +182,10 @@ class FusionEngine:
             if self.fuser.ingest(msg):
                 with self._lock:
                     self._pending_arrivals.append(self._arrival)
+                if self.clock is not None:  # new Profiles only: a duplicate says nothing of the clock
+                    said = self.clock.observe(msg.robot_id, msg.capture_time_ns, self._received_ns)
+                    if said is not None:
+                        (log.warning if said[0] else log.info)("%s", said[1])
         elif isinstance(msg, SweepDone):
             self.fuser.end_sweep(msg)
             self._align_event.set()
@@ -324,7 +335,8 @@ class FusionService:
             recover(fuser, Path(state_dir))
             wal = WriteAheadLog(Path(state_dir) / WAL_DIR)
         self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary,
-                                   admit=None if roster is None else roster.admits, wal=wal)
+                                   admit=None if roster is None else roster.admits, wal=wal,
+                                   clock=ClockWatch(settings.clock_tolerance_s))
         self._subs = [
             session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
             session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),

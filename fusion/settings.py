@@ -47,6 +47,7 @@ FUSION_RANGES: dict[str, tuple[float, float]] = {
     "checkpoint_period_s": (0.1, 86_400.0),
     "floor_refit_growth": (0.0, 100.0),
     "floor_fit_voxels": (100, 100_000_000),
+    "clock_tolerance_s": (0.001, 86_400.0),
 }
 _INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels"}
 _BOOLS = {"align", "carve_rays"}
@@ -107,6 +108,9 @@ class FusionSettings:
     carve_rays : bool
         Carve free space along every Profile's camera and laser rays (False: hits only, nothing is
         ever known free — every verdict that needs free space stays unknown).
+    clock_tolerance_s : float
+        How far a robot's clock may be from the base station's before the service warns, s
+        (estimated from live Profiles: :mod:`triscan.fusion.clock`; ``docs/fusion.md``, "Clocks").
     obstacles : ObstacleSettings
         Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
     """
@@ -132,6 +136,7 @@ class FusionSettings:
     floor_refit_growth: float = 0.5
     floor_fit_voxels: int = 10_000
     carve_rays: bool = True
+    clock_tolerance_s: float = 0.1
     obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
 
     def __post_init__(self) -> None:
