@@ -11,7 +11,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from shared_data import CICLOP
+from shared_data import CICLOP, needs_ciclop
 
 from triscan.agent.stripe import extract_stripe
 from triscan.tools import bench_stripe, stripe_cli
@@ -38,10 +38,9 @@ def test_json_gives_one_centre_per_column(synthetic_pngs, capsys):
     assert np.sqrt(np.nanmean((c - truth) ** 2)) < 0.06
 
 
+@needs_ciclop
 def test_json_on_the_real_vertical_pair_has_nulls_and_rows(capsys):
     on, off = DATA / "laser_on.png", DATA / "laser_off.png"
-    if not on.exists():
-        pytest.skip("real Ciclop pair not available")
     assert stripe_cli.main([str(on), str(off), "--vertical", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["axis"] == "rows" and out["width"] == 960 and out["height"] == 1280
