@@ -82,8 +82,10 @@ def test_the_extras_split_what_each_part_needs() -> None:
     assert {"opencv-python-headless", "pyserial"} <= agent
     assert {"open3d", "matplotlib", "mcap"} <= names(extras["fusion"])
     assert {"open3d", "trimesh"} <= names(extras["sim"]) and "triscan[agent]" in extras["sim"]
-    assert extras["all"] == ["triscan[agent,fusion,sim]"]
     assert {"dev", "agent", "fusion", "sim", "all"} <= set(extras)
+    # every part's extra (a new one too, e.g. a viewer's) is in `all`; dev stays apart
+    in_all = {x for r in extras["all"] if r.startswith("triscan[") for x in r[len("triscan["):-1].split(",")}
+    assert in_all == set(extras) - {"all", "dev"}, in_all
     assert '".[all,dev]"' in (ROOT / "run").read_text()  # ./run setup installs everything
 
 

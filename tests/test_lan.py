@@ -97,6 +97,34 @@ def test_check_of_missing_hardware_names_the_device_and_the_port(tmp_path: Path,
     assert proc.stdout.splitlines()[-1] == "3 of 5 checks passed; failed: camera rear, MCU"
 
 
+def test_check_of_a_secured_fleet_passes_with_the_robots_key_folder(tmp_path: Path) -> None:
+    """As on a real LAN: mutual TLS, the router's access control from the roster, the fleet from the keys."""
+    from triscan.protocol.pki import FleetCA
+
+    ca = FleetCA.init(tmp_path / "ca", "securelan")
+    ca.issue("base", "base", ("127.0.0.1",))
+    ca.issue("r1")
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "triscan.fusion.service", "serve", "--keys", str(ca.dir / "base"),
+                             "--listen", ep, "--log-level", "WARNING"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdout is not None and "listening on" in proc.stdout.readline()
+        run = subprocess.run([sys.executable, "-m", "triscan.agent.node", "--robot", "r1", "--check",
+                              "--keys", str(ca.dir / "r1"), "--connect", ep, "--scene", "paper_table1",
+                              "--log-level", "ERROR"], capture_output=True, text=True, timeout=90)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "fleet 'securelan'" in run.stdout and "ok   fusion service: fleet 'securelan' alive" in run.stdout
+
+
 # ----------------------------------------------------------------------------- nobody listening
 
 

@@ -105,7 +105,7 @@ class Run:
         for rid in ROBOTS:
             self.agents[rid] = self._spawn(
                 ["triscan.agent.node", "--robot", rid, "--keys", str(self.keys / rid), "--connect", self.endpoint,
-                 "--sim", SCENE, "--once", "--wait-subscriber-s", "30", f"--sweep={self.sweep}",
+                 "--scene", SCENE, "--once", "--wait-subscriber-s", "30", f"--sweep={self.sweep}",
                  "--spool-dir", str(self.root / "spool"), "--log-level", "INFO", *extra], f"agent-{rid}.log")
 
     def spool_drops(self) -> int:
@@ -356,7 +356,7 @@ def agent_kill9_mid_sweep(run: Run) -> Row:
     time.sleep(1.0)
     run.agents["r1"] = run._spawn(
         ["triscan.agent.node", "--robot", "r1", "--keys", str(run.keys / "r1"), "--connect", run.endpoint,
-         "--sim", SCENE, "--once", "--wait-subscriber-s", "30", f"--sweep={run.sweep}",
+         "--scene", SCENE, "--once", "--wait-subscriber-s", "30", f"--sweep={run.sweep}",
          "--spool-dir", str(run.root / "spool"), "--log-level", "INFO"], "agent-r1.log")
     end = time.monotonic()
     run.wait_agents()

@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             monitor = Monitor(endpoint, args.fleet, KeyFolder.load(keydir / "base"))  # the base station's own tool
         for rid in robots:
             own = ["--insecure"] if keydir is None else ["--keys", str(keydir / rid)]
-            cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--sim", args.scene, "--connect", endpoint,
+            cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--scene", args.scene, "--connect", endpoint,
                    "--no-multicast", *own, "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
                    "--spool-dir", str(out / "spool")]
             if args.sweep:
