@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 from typing import Final
 
-__all__ = ["LOG_LEVELS", "HelpFormatter", "add_log_level", "configure_logging", "examples", "log_level",
+__all__ = ["LOG_LEVELS", "HelpFormatter", "add_log_level", "configure_logging", "examples", "log_level", "plain",
            "pop_log_level"]
 
 #: the levels ``--log-level`` takes
@@ -80,3 +81,13 @@ def examples(parser: argparse.ArgumentParser, *lines: str) -> argparse.ArgumentP
     text = "example:\n" if len(lines) == 1 else "examples:\n"
     parser.epilog = (parser.epilog + "\n\n" if parser.epilog else "") + text + "\n".join(f"  {x}" for x in lines)
     return parser
+
+
+_ROLE = re.compile(r":(?:func|class|mod|meth|data|attr|exc):`~?([^`]+)`")
+
+
+def plain(text: str) -> str:
+    """A docstring as plain help text: reST roles become their name (``:func:`~a.b``` → ``b``), inline
+    literals lose their double back-quotes."""
+    text = _ROLE.sub(lambda m: m.group(1).rsplit(".", 1)[-1] if m.group(0).count("~") else m.group(1), text)
+    return text.replace("``", "")

@@ -20,6 +20,8 @@ COMMANDS: list[tuple[str, list[str]]] = [(name, []) for name in SCRIPTS] + [
     ("triscan-sim", ["render"]), ("triscan-sim", ["scan"]), ("triscan-sim", ["mcu"]), ("triscan-sim", ["generate"]),
     ("triscan-calibrate", ["intrinsics"]), ("triscan-calibrate", ["laser"]), ("triscan-calibrate", ["joint"]),
     ("triscan-keys", ["init"]), ("triscan-keys", ["issue"]), ("triscan-keys", ["list"]),
+    *(("triscan-bench", [name]) for name in ("stripe", "render", "accuracy", "protocol", "agent", "fusion", "align",
+                                              "calibration", "obstacles", "faults")),
 ]
 ZENOH_FLAGS = ("--connect", "--listen", "--mode", "--config", "--keys", "--insecure", "--multicast",
                "--shared-memory")
@@ -47,7 +49,9 @@ def test_help_is_plain_text_with_an_example(capsys: pytest.CaptureFixture[str], 
         assert any(x.startswith(f"{program} {sub[0]}") for x in examples), out
     for markup in ("``", ":func:", ":class:", ":mod:", "\x1b["):
         assert markup not in out, f"{program} {' '.join(sub)} --help shows {markup!r}"
-    if (program, sub) not in (("triscan-keys", []), ("triscan-calibrate", [])):  # their subcommands take it
+    # the CA's and calibration's subcommands take it; triscan-bench takes it for every benchmark
+    if (program, sub) not in (("triscan-keys", []), ("triscan-calibrate", [])) and not (
+            program == "triscan-bench" and sub):
         assert "--log-level" in out
 
 

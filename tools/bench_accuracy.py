@@ -37,6 +37,7 @@ import numpy as np
 from triscan.agent.measure import measure_profile
 from triscan.agent.optics import ScannerGeometry, distance_eq4, spot_height_eq6
 from triscan.agent.stripe import Stripe, extract_stripe
+from triscan.protocol.cli import examples, plain
 from triscan.sim_scenes.render import FramePair, Renderer
 from triscan.sim_scenes.scene import Scene, load_scene
 from triscan.sim_scenes.world import World
@@ -314,13 +315,14 @@ def run(repeats: int = 20, step_mm: float = 50.0, floor_repeats: int = 2) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="triscan-bench accuracy", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="triscan-bench accuracy", description=plain(__doc__.splitlines()[0]))
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--plot", type=Path, default=None, help="write the error-vs-distance plot (PNG)")
     ap.add_argument("--repeats", type=int, default=20, help="repeats per item and distance (default 20)")
     ap.add_argument("--step-mm", type=float, default=50.0, help="range sweep step, mm (default 50)")
     ap.add_argument("--floor-repeats", type=int, default=2, help="floor sweeps per light and mode (default 2)")
     ap.add_argument("--quick", action="store_true", help="5 repeats, 100 mm steps, 1 floor sweep (about 20 s)")
+    examples(ap, "triscan-bench accuracy --json")
     args = ap.parse_args(argv)
     if args.quick:
         args.repeats, args.step_mm, args.floor_repeats = 5, 100.0, 1

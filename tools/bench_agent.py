@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from triscan.protocol.cli import examples, plain
+
 FLEET = "bench"
 ROBOT = "r1"
 SCENE = "paper_table1"
@@ -291,12 +293,13 @@ def _print(res: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-bench agent``."""
-    p = argparse.ArgumentParser(prog="triscan-bench agent", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="triscan-bench agent", description=plain(__doc__.splitlines()[0]))
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--seconds", type=float, default=4.0, help="length of the paced measurement, s (default 4)")
     p.add_argument("--shots", type=int, default=60, help="pairs of the unpaced measurement (default 60)")
     p.add_argument("--sweep", default="-10:10:1", help="sweep plan FROM:TO:STEP in degrees (default -10:10:1)")
     p.add_argument("--subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    examples(p, "triscan-bench agent --seconds 5")
     args = p.parse_args(argv)
     if args.subscriber:
         return _subscriber(args.subscriber)

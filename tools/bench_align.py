@@ -23,6 +23,7 @@ import numpy as np
 
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
+from triscan.protocol.cli import examples, plain
 from triscan.tools.bench_fusion import Box, ScanSettings, SyntheticRobot, SyntheticScene, sweep
 
 log = logging.getLogger(__name__)
@@ -97,12 +98,13 @@ def run(robots: list[int], trials: int, sigma_mm: float, sigma_deg: float) -> di
 
 def main(argv: list[str] | None = None) -> int:
     """``triscan-bench align [--robots 2,4,8] [--trials N] [--sigma-mm S] [--sigma-deg A] [--json]``."""
-    p = argparse.ArgumentParser(prog="triscan-bench align", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="triscan-bench align", description=plain(__doc__.splitlines()[0]))
     p.add_argument("--robots", default="2,4,8", help="fleet sizes, comma-separated (default 2,4,8)")
     p.add_argument("--trials", type=int, default=5, help="seeded fleets per size (default 5)")
     p.add_argument("--sigma-mm", type=float, default=4.0, help="odometry error, 1 sigma in x and y (default 4 mm)")
     p.add_argument("--sigma-deg", type=float, default=0.4, help="odometry error, 1 sigma in yaw (default 0.4 deg)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    examples(p, "triscan-bench align --json")
     args = p.parse_args(argv)
     try:
         robots = [int(x) for x in args.robots.split(",") if x.strip()]

@@ -27,6 +27,7 @@ import numpy as np
 
 from triscan.agent.calibration import Calibration
 from triscan.agent.kinematics import transform_points
+from triscan.protocol.cli import examples, plain
 from triscan.tools.calibrate import (
     DEFAULT_PLANE_DISTANCES_MM,
     DEFAULT_TWO_DISTANCES_MM,
@@ -186,13 +187,14 @@ def _print(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``triscan-bench calibration [--json] [--scene S --robot ID --seed N --random-perturbation]``."""
-    ap = argparse.ArgumentParser(prog="triscan-bench calibration", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="triscan-bench calibration", description=plain(__doc__.split("\n")[0]))
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--scene", default="paper_table1", help="scene name or file")
     ap.add_argument("--robot", default="r1", help="robot id")
     ap.add_argument("--seed", type=int, default=0, help="noise (and perturbation) seed")
     ap.add_argument("--random-perturbation", action="store_true", help="draw the perturbation from --seed")
     ap.add_argument("--step-deg", type=float, default=2.0, help="joint calibration sweep step, degrees")
+    examples(ap, "triscan-bench calibration --scene paper_table1")
     args = ap.parse_args(argv)
     r = run(args.scene, args.robot, args.seed, args.random_perturbation, args.step_deg)
     if args.json:

@@ -31,6 +31,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from triscan.protocol.cli import HelpFormatter, examples, plain
+
 FLEET = "faults"
 ROBOTS = ("r1", "r2")
 SCENE = "arena"
@@ -518,12 +520,13 @@ FAULTS: dict[str, Callable[[Run], Row]] = {
 
 def main(argv: list[str] | None = None) -> int:
     """Run the fault matrix; print a table (or a JSON list with ``--json``)."""
-    p = argparse.ArgumentParser(prog="triscan-bench faults", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="triscan-bench faults", description=plain(__doc__),
+                                formatter_class=HelpFormatter)
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.add_argument("--sweep", default="-10:10:1", help="each agent's sweep plan (default -10:10:1: 21 profiles)")
     p.add_argument("--only", action="append", choices=sorted(FAULTS), help="run these rows only (repeatable)")
     p.add_argument("--keep", type=Path, default=None, help="keep each row's folder (logs, state) under DIR")
+    examples(p, "triscan-bench faults --only kill9-mid --json")
     args = p.parse_args(argv)
     rows: list[Row] = []
     names = args.only or list(FAULTS)

@@ -42,6 +42,8 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.protocol import Pose, Profile, SweepDone, encode, keys
+from triscan.protocol.cli import examples
+from triscan.protocol.cli import plain as plain_text
 
 FLEET = "bench"
 
@@ -590,7 +592,7 @@ def _merge_again(fuser: object) -> object:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-bench fusion``."""
-    p = argparse.ArgumentParser(prog="triscan-bench fusion", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="triscan-bench fusion", description=plain_text(__doc__.split("\n\n")[0]))
     p.add_argument("--robots", type=int, default=50, help="robots in the ingest and memory runs (default 50)")
     p.add_argument("--profiles", type=int, default=60, help="profiles per sweep (default 60)")
     p.add_argument("--points", type=int, default=640, help="points per profile (default 640)")
@@ -601,6 +603,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-s", type=float, default=20.0, help="length of the latency run, s (default 20)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    examples(p, "triscan-bench fusion --json")
     args = p.parse_args(argv)
     import logging
 

@@ -62,6 +62,8 @@ from typing import Any
 
 import numpy as np
 
+from triscan.protocol.cli import examples, plain
+
 log = logging.getLogger("triscan.bench.obstacles")
 
 FAMILY = {"obstacle": "raised", "wall": "raised", "step": "raised", "hole": "pit", "trench": "pit",
@@ -302,13 +304,14 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-bench obstacles``."""
-    p = argparse.ArgumentParser(prog="triscan-bench obstacles", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="triscan-bench obstacles", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("--scenes", type=int, default=50, help="generated arenas (default 50)")
     p.add_argument("--seed", type=int, default=1, help="seed of the first arena (default 1)")
     p.add_argument("--scanner", choices=("render", "raycast"), default="render",
                    help="the image pipeline (default) or the ideal ray-cast scanner")
     p.add_argument("--no-baseline", action="store_true", help="skip the fusion without ray carving")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    examples(p, "triscan-bench obstacles --json")
     args = p.parse_args(argv)
     # progress goes to stderr in both modes (--json keeps stdout for the one JSON object)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s obstacles: %(message)s", datefmt="%H:%M:%S")

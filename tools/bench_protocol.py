@@ -43,6 +43,7 @@ import numpy as np
 import zenoh
 
 from triscan.protocol import Profile, decode, encode, keys
+from triscan.protocol.cli import HelpFormatter, examples, plain
 from triscan.protocol.pki import KeyFolder
 from triscan.protocol.samples import random_profile
 from triscan.protocol.session import (
@@ -311,8 +312,8 @@ def tls_figures(points: int, count: int, latency_count: int, latency_rate: float
 
 def main(argv: list[str] | None = None) -> int:
     """Run the protocol benchmark; print figures (or one JSON object with ``--json``)."""
-    parser = argparse.ArgumentParser(prog="triscan-bench protocol", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(prog="triscan-bench protocol", description=plain(__doc__),
+                                     formatter_class=HelpFormatter)  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--points", type=int, default=640, help="points per Profile (default 640)")
     parser.add_argument("--count", type=int, default=20_000,
@@ -327,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--drop", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--keys", help=argparse.SUPPRESS)
     parser.add_argument("--no-tls", action="store_true", help="skip the TLS figures")
+    examples(parser, "triscan-bench protocol --count 5000")
     args = parser.parse_args(argv)
     if args.publish:  # the publisher process of zenoh_figures
         return _publish(args.publish, args.count, args.points, not args.drop, args.latency_rate, args.keys)

@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from triscan.protocol.cli import examples, plain
 from triscan.sim_scenes.render import Renderer
 from triscan.sim_scenes.scene import Scene, load_scene
 from triscan.sim_scenes.world import World
@@ -71,10 +72,11 @@ def run(pairs: int = 60, baseline_pairs: int = 10) -> dict[str, object]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="triscan-bench render", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="triscan-bench render", description=plain(__doc__.splitlines()[0]))
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--pairs", type=int, default=60, help="pairs per measurement (default 60)")
     p.add_argument("--baseline-pairs", type=int, default=10, help="pairs of the naive baseline (default 10)")
+    examples(p, "triscan-bench render --json")
     args = p.parse_args(argv)
     if args.pairs < 1 or args.baseline_pairs < 1:
         print("triscan-bench render: expected --pairs and --baseline-pairs >= 1", file=sys.stderr)

@@ -33,6 +33,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe, select_channel  # noqa: E402
+from triscan.protocol.cli import examples  # noqa: E402
 from triscan.sim_scenes.facing import facing_pairs  # noqa: E402
 from triscan.tools.realstripe import REALSTRIPE_DIR  # noqa: E402
 from triscan.tools.shared_data import CICLOP_DIR as _CICLOP  # noqa: E402
@@ -574,6 +575,7 @@ def main(argv: list[str] | None = None) -> int:
         "--time-s", type=float, default=0.5,
         help="seconds spent on each timing, best of 7 repeats (default 0.5)",
     )
+    examples(parser, "triscan-bench stripe --pairs 4 --json")
     args = parser.parse_args(argv)
     result = run(n_pairs=args.pairs, time_s=args.time_s)
     if args.json:
