@@ -1133,7 +1133,8 @@ def run_check(args: argparse.Namespace) -> int:
             report("settings", True, f"robot {settings.robot_id}, fleet {settings.fleet!r}, scanners "
                    f"{', '.join(settings.scanners)}, spool {settings.spool_dir}")
         except (ValueError, TriscanError, OSError, KeyError) as exc:
-            report("settings", False, str(exc).strip("\"'"))
+            report("settings", False, str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc))
+            report("camera", False, "not tried: the settings failed (which scanners run)")
         for scanner in settings.scanners if settings is not None else ():
             assert settings is not None
             dev = {"rear": args.camera, "front": args.camera_front}[scanner]
@@ -1166,7 +1167,7 @@ def run_check(args: argparse.Namespace) -> int:
 
 def _check_mcu(port: str | None, report: Any) -> None:
     if not port:
-        report("MCU", False, "no serial port: give --serial PORT (or --sim SCENE)")
+        report("MCU", False, "no serial port: give --serial PORT (or --scene SCENE)")
         return
     try:
         with SerialMcuLink(port) as link:
@@ -1178,9 +1179,9 @@ def _check_mcu(port: str | None, report: Any) -> None:
 
 
 def _check_zenoh(zs: Any, settings: AgentSettings | None, timeout_s: float, report: Any) -> None:
-    if zs is None or settings is None:
-        report("zenoh", False, "not tried: the settings failed")
-        report("fusion service", False, "not tried: the settings failed")
+    if zs is None:
+        report("zenoh", False, "not tried: the Zenoh settings failed")
+        report("fusion service", False, "not tried: the Zenoh settings failed")
         return
     import zenoh
 
@@ -1200,6 +1201,9 @@ def _check_zenoh(zs: Any, settings: AgentSettings | None, timeout_s: float, repo
             report("zenoh", True, f"via {where}: {len(routers)} router(s), {len(peers)} peer(s)")
         else:
             report("zenoh", False, f"a session opened but found no router or peer via {where}")
+        if settings is None:
+            report("fusion service", False, "not tried: the settings failed (which fleet)")
+            return
         key = keys.fusion_key(settings.fleet, "alive")
         alive = [r for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
         if alive:

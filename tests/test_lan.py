@@ -88,6 +88,15 @@ def test_check_with_a_wrong_endpoint_fails_and_names_it() -> None:
     assert "ok   MCU" in proc.stdout and "ok   camera rear" in proc.stdout  # the rest still checked
 
 
+def test_check_with_bad_settings_says_so_and_what_it_could_not_try() -> None:
+    nobody = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = check("--scene", "no_such_scene", "--connect", nobody, "--connect-timeout-s", "1")
+    assert proc.returncode == 1
+    assert "FAIL settings: no_such_scene" in proc.stdout and "got 'no_such_scene'" in proc.stdout
+    assert "FAIL camera: not tried: the settings failed" in proc.stdout
+    assert proc.stdout.splitlines()[-1].startswith("0 of 5 checks passed")
+
+
 def test_check_of_missing_hardware_names_the_device_and_the_port(tmp_path: Path, service: str) -> None:
     port, camera = str(tmp_path / "no-tty"), str(tmp_path / "no-camera.avi")
     proc = check("--serial", port, "--camera", camera, "--connect", service, "--fleet", FLEET)
