@@ -55,7 +55,7 @@ from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.outbox import Outbox
 from triscan.agent.pending import Pending
-from triscan.agent.spool import Spool
+from triscan.agent.spool import Spool, default_spool_dir
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
@@ -83,7 +83,9 @@ class AgentSettings:
         Scanners this robot runs ("rear" sweeps with the joint, "front" takes single shots).
     sweep : SweepPlan
     spool_dir : Path
-        Where unsent messages wait (bounded by ``spool_max_bytes``).
+        Where unsent messages wait (bounded by ``spool_max_bytes``), ``SPOOL_DIR/<robot>/``; by
+        default the user's state folder (:func:`~triscan.agent.spool.default_spool_dir`:
+        ``$XDG_STATE_HOME/triscan/spool`` or ``~/.local/state/triscan/spool``), never the current one.
     resend_keep : int
         Profiles kept in memory after they were sent, for the fusion service's ``cmd/resend``.
     reoffer_s : float
@@ -113,13 +115,16 @@ class AgentSettings:
         one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).
     exposure_max_gain : float or None
         Largest analog gain the control may choose (None: 2).
+    unmatched_warn_s : float
+        When no subscriber has matched the Profiles for this long (a wrong fleet name, a wrong
+        address, no fusion service), say so at WARNING with the fleet and endpoint in use, s.
     """
 
     robot_id: str
     fleet: str = "default"
     scanners: tuple[str, ...] = ("rear",)
     sweep: SweepPlan = field(default_factory=SweepPlan)
-    spool_dir: Path = Path("spool")
+    spool_dir: Path = field(default_factory=default_spool_dir)
     spool_max_bytes: int = 64 * 1024 * 1024
     resend_keep: int = 1024
     reoffer_s: float = 5.0
@@ -135,6 +140,7 @@ class AgentSettings:
     exposure_control: bool = False
     exposure_max_us: float | None = None
     exposure_max_gain: float | None = None
+    unmatched_warn_s: float = 10.0
 
     def exposure_settings(self) -> ExposureSettings:
         """The exposure control's settings with this agent's limits."""
@@ -278,6 +284,8 @@ class Agent:
         mcu: McuLink,
         heads: dict[str, ScanHead],
         body: RobotBody | None = None,
+        *,
+        endpoint: str = "",
     ) -> None:
         import zenoh
 
@@ -337,6 +345,11 @@ class Agent:
         self._zenoh = zenoh
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
+        #: where the session looks for the fleet (for the "nobody listens" warning)
+        self.endpoint = endpoint or "the Zenoh config's endpoints"
+        self.unmatched_warnings = 0
+        self._match_thread = threading.Thread(target=self._match_loop, name="matching", daemon=True)
+        self._match_thread.start()
         log.info("agent %s (fleet %s, boot %x) up: scanners %s", s.robot_id, s.fleet, self.boot_id,
                  ", ".join(heads))
 
@@ -704,6 +717,25 @@ class Agent:
         self.counters.capture_errors += 1
         self.counters.last_errors.append(text[:500])
 
+    def _match_loop(self) -> None:
+        """Warn once per episode when no subscriber has matched the Profiles for ``unmatched_warn_s``."""
+        limit = self.settings.unmatched_warn_s
+        since = time.monotonic()
+        warned = False
+        while not self._stop.wait(min(1.0, limit / 4)):
+            if self._listening():
+                if warned:
+                    log.info("a subscriber matches the Profiles on %s again", self._profile_key)
+                since, warned = time.monotonic(), False
+                continue
+            if not warned and time.monotonic() - since >= limit:
+                warned = True
+                self.unmatched_warnings += 1
+                log.warning("no subscriber has matched the Profiles on %s for %.0f s (fleet %r, Zenoh via %s): "
+                            "is the fusion service running with fleet %r and reachable there? Profiles wait in "
+                            "the spool %s", self._profile_key, limit, self.settings.fleet, self.endpoint,
+                            self.settings.fleet, self.outbox.spool.directory)
+
     def _status_loop(self) -> None:
         while not self._stop.wait(self.settings.status_period_s):
             try:
@@ -845,6 +877,7 @@ class Agent:
             log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
                      self.outbox.spool.directory)
         self._status_thread.join(timeout=2.0)
+        self._match_thread.join(timeout=2.0)
         for entity in (self._token, self._queryable, self._ack_sub, self._service_sub, self._status_pub,
                        *self._pubs.values()):
             try:
@@ -857,12 +890,15 @@ class Agent:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from triscan.protocol.cli import add_log_level, examples
     from triscan.protocol.session import add_zenoh_args
 
-    p = argparse.ArgumentParser(prog="triscan-agent", description="The triscan robot node.")
+    p = argparse.ArgumentParser(prog="triscan-agent", description="The triscan robot node: captures laser "
+                                "profiles, publishes them on Zenoh, answers commands.")
     p.add_argument("--robot", required=True, help="robot id (a key chunk: letters, digits, - and _)")
     p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
-    p.add_argument("--sim", metavar="SCENE", help="simulated hardware: a scene path or a shipped scene name")
+    p.add_argument("--scene", "--sim", dest="sim", metavar="SCENE",
+                   help="simulated hardware: a scene path or a shipped scene name (--sim: the same)")
     p.add_argument("--seed", type=int, default=None, help="simulator seed (default: from the robot id)")
     p.add_argument("--serial", metavar="PORT", help="the MCU's serial port (device, pty path or pyserial URL)")
     p.add_argument("--camera", metavar="DEV", help="rear camera: device index, path, video file or GStreamer pipeline")
@@ -872,25 +908,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", type=Path, metavar="FILE", help="calibration TOML from triscan-calibrate")
     p.add_argument("--sweep", metavar="FROM:TO:STEP", help="sweep plan in degrees (default -30:30:1)")
     p.add_argument("--settle-ms", type=float, default=None, help="joint settling per step in ms (default 50)")
-    p.add_argument("--spool-dir", type=Path, default=None, help="where unsent profiles wait (default ./spool)")
+    p.add_argument("--spool-dir", type=Path, default=None,
+                   help="where unsent profiles wait (default $XDG_STATE_HOME/triscan/spool, "
+                   "else ~/.local/state/triscan/spool)")
     p.add_argument("--spool-max-mb", type=float, default=None, help="spool bound in MB (default 64)")
     p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
     p.add_argument("--wait-subscriber-s", type=float, default=0.0,
                    help="with --once: wait up to this long for a subscriber before scanning into the spool")
-    p.add_argument("--connect-timeout-s", type=float, default=60.0,
-                   help="keep trying to reach the router this long at start (default 60 s)")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
+    p.add_argument("--connect-timeout-s", type=float, default=None,
+                   help="keep trying to reach the router this long at start (default 60 s; with --check 5 s)")
+    p.add_argument("--check", action="store_true",
+                   help="check the camera(s), the MCU, Zenoh and the fusion service, print each result and exit "
+                   "(0: all passed, 1: one failed); nothing moves, no laser goes on")
+    add_log_level(p)
     add_zenoh_args(p, default_mode="client", roles=("robot",))
     for action in p._actions:
         if "--config" in action.option_strings:
             action.help = "agent settings (agent.toml: [agent], [stripe], [zenoh] tables) or a Zenoh JSON5 file"
-    return p
+    return examples(
+        p,
+        "triscan-agent --robot r1 --config agent.toml --keys keys/r1 --serial /dev/ttyACM0 --camera /dev/video0",
+        "triscan-agent --robot r1 --config agent.toml --keys keys/r1 --serial /dev/ttyACM0 --camera /dev/video0 "
+        "--check",
+        "triscan-agent --robot r1 --scene paper_table1 --insecure --connect tcp/127.0.0.1:7447 --once",
+    )
 
 
 _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
-               "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain"}
+               "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
+               "unmatched_warn_s"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -909,6 +957,7 @@ AGENT_RANGES: dict[str, tuple[float, float]] = {
     "camera_gain": (0.0, 1000.0),
     "exposure_max_us": (100.0, 1e7),
     "exposure_max_gain": (1.0, 16.0),
+    "unmatched_warn_s": (0.5, 86400.0),
 }
 
 
@@ -942,7 +991,8 @@ def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str
 
 def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSettings:
     """Merge agent.toml and the flags (flags win)."""
-    agent, stripe = load_agent_config(*split_config(args))
+    path, tables = split_config(args)
+    agent, stripe = load_agent_config(path, tables)
     settle_s = (args.settle_ms if args.settle_ms is not None else agent.get("settle_ms", 50.0)) / 1e3
     sweep_text = args.sweep or agent.get("sweep")
     plan = SweepPlan.parse(sweep_text, settle_s) if sweep_text else replace(SweepPlan(), settle_s=settle_s)
@@ -961,19 +1011,32 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         fleet=keys.check_name(args.fleet or agent.get("fleet", "default"), "fleet"),
         scanners=scanners,
         sweep=plan,
-        spool_dir=Path(args.spool_dir or agent.get("spool_dir", "spool")),
+        spool_dir=_spool_dir(args.spool_dir, agent.get("spool_dir"), path),
         spool_max_bytes=int(spool_mb * 1024 * 1024),
         status_period_s=float(agent.get("status_period_s", 1.0)),
         resend_keep=int(agent.get("resend_keep", 1024)),
         reoffer_s=float(agent.get("reoffer_s", 5.0)),
         ack_wait_s=float(agent.get("ack_wait_s", 30.0)),
         flush_frames=int(agent.get("flush_frames", 1)),
+        unmatched_warn_s=float(agent.get("unmatched_warn_s", 10.0)),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
                                  "exposure_max_us", "exposure_max_gain") if k in agent},
         exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
     )
+
+
+def _spool_dir(flag: Path | None, configured: object, config_path: Path | None) -> Path:
+    """``--spool-dir``, else ``[agent] spool_dir`` (relative to the agent.toml's folder), else the default."""
+    if flag is not None:
+        return Path(flag)
+    if configured is None:
+        return default_spool_dir()
+    if not isinstance(configured, str) or not configured:
+        raise ValueError(f"{config_path}: [agent] spool_dir: expected a folder path, got {configured!r}")
+    folder = Path(configured).expanduser()
+    return folder if folder.is_absolute() or config_path is None else Path(config_path).parent / folder
 
 
 def _check_bool(name: str, value: object) -> bool:
@@ -1023,6 +1086,141 @@ def _open_with_retry(open_session: Any, args: Any, timeout_s: float, stop: threa
             delay = min(2.0, delay * 2)
 
 
+@dataclass(frozen=True)
+class CheckResult:
+    """One line of ``triscan-agent --check``: what was checked, whether it passed, what was seen."""
+
+    name: str
+    ok: bool
+    detail: str
+
+    def line(self) -> str:
+        return f"{'ok  ' if self.ok else 'FAIL'} {self.name}: {self.detail}"
+
+
+def run_check(args: argparse.Namespace) -> int:
+    """``triscan-agent --check``: the camera(s), the MCU, Zenoh and the fusion service, each reported.
+
+    Every check runs (one failing does not hide the others; what needs a failed one says so), each
+    prints one line as it finishes, and the exit status is 0 only when all passed, else 1. It takes
+    the flags the agent runs with, so the same command line with ``--check`` tests a set-up.
+    """
+    results: list[CheckResult] = []
+
+    def report(name: str, ok: bool, detail: str) -> None:
+        results.append(CheckResult(name, ok, detail))
+        print(results[-1].line(), flush=True)
+
+    timeout_s = 5.0 if args.connect_timeout_s is None else float(args.connect_timeout_s)
+    sim: SimulatedRobot | None = None
+    settings: AgentSettings | None = None
+    zenoh_settings: Any = None
+    port: str | None = None
+    cameras: dict[str, CameraSource] = {}
+    try:
+        from triscan.protocol.session import settings_from_args
+
+        try:
+            keys.check_name(args.robot, "robot id")
+            zenoh_settings = settings_from_args(args)
+            if args.sim:
+                seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
+                sim = load_sim_factory()(args.sim, args.robot, seed=seed)
+                port, carried = sim.serial_port, sim.scanners
+            else:
+                port, carried = args.serial, ("rear",)
+            settings = settings_from(args, carried)
+            report("settings", True, f"robot {settings.robot_id}, fleet {settings.fleet!r}, scanners "
+                   f"{', '.join(settings.scanners)}, spool {settings.spool_dir}")
+        except (ValueError, TriscanError, OSError, KeyError) as exc:
+            report("settings", False, str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc))
+            report("camera", False, "not tried: the settings failed (which scanners run)")
+        for scanner in settings.scanners if settings is not None else ():
+            assert settings is not None
+            dev = {"rear": args.camera, "front": args.camera_front}[scanner]
+            name = f"camera {scanner}"
+            try:
+                if sim is not None:
+                    cameras[scanner] = sim.camera(scanner)
+                elif not dev:
+                    raise CameraError("-", f"no device: give --camera{'-front' if scanner == 'front' else ''}")
+                else:
+                    cameras[scanner] = OpenCvCamera(str(dev), settings.camera_width_px, settings.camera_height_px,
+                                                    settings.camera_exposure, settings.camera_gain)
+                frame = cameras[scanner].grab()
+                h, w = frame.image.shape[:2]
+                report(name, True, f"{dev or 'simulated'}: a {w}x{h} frame")
+            except (TriscanError, OSError, ValueError) as exc:
+                report(name, False, str(exc))
+        _check_mcu(port, report)
+        _check_zenoh(zenoh_settings, settings, timeout_s, report)
+    finally:
+        for cam in cameras.values():
+            cam.close()
+        if sim is not None:
+            sim.close()
+    failed = [r.name for r in results if not r.ok]
+    print(f"{len(results) - len(failed)} of {len(results)} checks passed" + (f"; failed: {', '.join(failed)}"
+                                                                             if failed else ""), flush=True)
+    return 1 if failed else 0
+
+
+def _check_mcu(port: str | None, report: Any) -> None:
+    if not port:
+        report("MCU", False, "no serial port: give --serial PORT (or --scene SCENE)")
+        return
+    try:
+        with SerialMcuLink(port) as link:
+            status = link.read_status()
+        report("MCU", True, f"{port}: answers (battery {status.battery_v:.2f} V, up {status.uptime_s:.0f} s, "
+               f"faults {status.faults!r})")
+    except (TriscanError, OSError, ValueError) as exc:
+        report("MCU", False, f"{port}: {exc}")
+
+
+def _check_zenoh(zs: Any, settings: AgentSettings | None, timeout_s: float, report: Any) -> None:
+    if zs is None:
+        report("zenoh", False, "not tried: the Zenoh settings failed")
+        report("fusion service", False, "not tried: the Zenoh settings failed")
+        return
+    import zenoh
+
+    from triscan.protocol.session import open_session
+
+    where = describe_endpoints(zs)
+    try:
+        session = _open_with_retry(open_session, zs, timeout_s, threading.Event())
+    except (LinkError, zenoh.ZError) as exc:
+        report("zenoh", False, f"no router reachable via {where} within {timeout_s:g} s ({exc})")
+        report("fusion service", False, "not tried: no Zenoh session")
+        return
+    with session:
+        info = session.info
+        routers, peers = list(info.routers_zid()), list(info.peers_zid())
+        if routers or peers:
+            report("zenoh", True, f"via {where}: {len(routers)} router(s), {len(peers)} peer(s)")
+        else:
+            report("zenoh", False, f"a session opened but found no router or peer via {where}")
+        if settings is None:
+            report("fusion service", False, "not tried: the settings failed (which fleet)")
+            return
+        key = keys.fusion_key(settings.fleet, "alive")
+        alive = [r for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
+        if alive:
+            report("fusion service", True, f"fleet {settings.fleet!r} alive ({key})")
+        else:
+            report("fusion service", False, f"no fusion service of fleet {settings.fleet!r} alive via {where} "
+                   f"within {timeout_s:g} s (not started, another fleet name, or its router unreachable)")
+
+
+def describe_endpoints(zs: Any) -> str:
+    """Where the agent's session reaches the fleet, for messages: its connect endpoints, or scouting."""
+    from triscan.protocol.session import configured_endpoints
+
+    found = configured_endpoints(zs, "connect")
+    return ", ".join(found) if found else "multicast scouting (no --connect endpoint)"
+
+
 def join_negative_values(argv: list[str], options: tuple[str, ...] = ("--sweep",)) -> list[str]:
     """``["--sweep", "-30:30:1"]`` → ``["--sweep=-30:30:1"]``: argparse takes a value that starts
     with ``-`` and is no plain number for an option, so ``--sweep -30:30:1`` would fail."""
@@ -1042,8 +1240,9 @@ def join_negative_values(argv: list[str], options: tuple[str, ...] = ("--sweep",
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-agent``."""
     args = build_parser().parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format=f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
+    from triscan.protocol.cli import configure_logging
+
+    configure_logging(args.log_level, f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
     from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
 
     init_zenoh_log()
@@ -1059,6 +1258,8 @@ def main(argv: list[str] | None = None) -> int:
         if agent is not None:
             agent.stop()
 
+    if args.check:
+        return run_check(args)
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
@@ -1096,8 +1297,9 @@ def main(argv: list[str] | None = None) -> int:
             geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}
         heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
         mcu = SerialMcuLink(port)
-        with _open_with_retry(open_session, zenoh_settings, args.connect_timeout_s, stop) as session:
-            agent = Agent(settings, session, mcu, heads)
+        connect_timeout_s = 60.0 if args.connect_timeout_s is None else args.connect_timeout_s
+        with _open_with_retry(open_session, zenoh_settings, connect_timeout_s, stop) as session:
+            agent = Agent(settings, session, mcu, heads, endpoint=describe_endpoints(zenoh_settings))
             try:
                 if stop.is_set():
                     agent.stop()

@@ -38,10 +38,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from triscan.fusion.clock import ClockWatch
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import FusionAck, FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
+from triscan.protocol.cli import add_log_level, configure_logging, examples
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.limits import Limits
 from triscan.protocol.receiver import Receiver
@@ -102,7 +104,8 @@ class FusionEngine:
 
     def __init__(self, fuser: Fuser, recorder: Any | None = None, *, on_summary: SummaryCallback | None = None,
                  align_in_background: bool = True, queue_size: int = 100_000,
-                 admit: Callable[[str], bool] | None = None, wal: Any | None = None) -> None:
+                 admit: Callable[[str], bool] | None = None, wal: Any | None = None,
+                 clock: ClockWatch | None = None) -> None:
         self.fuser = fuser
         self.recorder = recorder
         #: the write-ahead log (:class:`~triscan.fusion.wal.WriteAheadLog`): every accepted message
@@ -113,7 +116,10 @@ class FusionEngine:
         self._current: tuple[str, bytes] = ("", b"")
         self.receiver = Receiver(None, "triscan/**", self._on_message, admit=admit, limits=Limits())
         self.latency = LatencyStats()
-        self._queue: queue.Queue[tuple[str, bytes, float] | None] = queue.Queue(maxsize=queue_size)
+        self._queue: queue.Queue[tuple[str, bytes, float, int] | None] = queue.Queue(maxsize=queue_size)
+        #: the robots' clocks against this one, from live Profiles (None: not watched, e.g. a replay)
+        self.clock = clock
+        self._received_ns = 0
         self._pending_arrivals: list[float] = []
         self._lock = threading.Lock()
         self._idle = threading.Condition()
@@ -138,18 +144,20 @@ class FusionEngine:
     def submit(self, key: str, payload: bytes, arrival: float | None = None) -> None:
         """Queue one encoded message received on ``key`` (blocks while the queue is full).
 
-        ``arrival`` is its arrival time on the ``time.monotonic()`` clock (now by default).
+        ``arrival`` is its arrival time on the ``time.monotonic()`` clock (now by default); the
+        wall clock at this call is its receive time for the clock watch.
         """
+        received_ns = time.time_ns()
         with self._idle:
             self._in_flight += 1
-        self._queue.put((key, payload, time.monotonic() if arrival is None else arrival))
+        self._queue.put((key, payload, time.monotonic() if arrival is None else arrival, received_ns))
 
     def _work(self) -> None:
         while True:
             item = self._queue.get()
             if item is None:
                 return
-            key, payload, arrival = item
+            key, payload, arrival, self._received_ns = item
             try:
                 if self.recorder is not None:
                     try:
@@ -180,6 +188,10 @@ class FusionEngine:
             if self.fuser.ingest(msg):
                 with self._lock:
                     self._pending_arrivals.append(self._arrival)
+                if self.clock is not None:  # new Profiles only: a duplicate says nothing of the clock
+                    said = self.clock.observe(msg.robot_id, msg.capture_time_ns, self._received_ns)
+                    if said is not None:
+                        (log.warning if said[0] else log.info)("%s", said[1])
         elif isinstance(msg, SweepDone):
             self.fuser.end_sweep(msg)
             self._align_event.set()
@@ -334,7 +346,8 @@ class FusionService:
             recover(fuser, Path(state_dir))
             wal = WriteAheadLog(Path(state_dir) / WAL_DIR)
         self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary,
-                                   admit=None if roster is None else roster.admits, wal=wal)
+                                   admit=None if roster is None else roster.admits, wal=wal,
+                                   clock=ClockWatch(settings.clock_tolerance_s))
         self._subs = [
             session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
             session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
@@ -599,13 +612,25 @@ def _common(p: argparse.ArgumentParser, zenoh_flags: bool = False) -> None:
     p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
     p.add_argument("--voxel-mm", type=float, default=None, help="voxel edge in mm (default 5)")
     p.add_argument("--no-align", action="store_true", help="trust the robots' odometry (no per-robot correction)")
-    p.add_argument("--log-level", default="INFO")
+    add_log_level(p)
+
+
+#: what ``triscan-fusion --help`` says of its subcommands
+SUBCOMMANDS_HELP = """subcommands:
+  serve    run the service (the default: triscan-fusion [serve] ...)
+  export   ask the running service for its export, or export a checkpoint (--state)
+  replay   fuse a recording made with --record
+
+  triscan-fusion SUBCOMMAND --help  for each one's flags"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     from triscan.protocol.session import DEFAULT_ROUTER_ENDPOINT, add_zenoh_args
 
-    p = argparse.ArgumentParser(prog="triscan-fusion", description="The triscan fusion service.")
+    p = argparse.ArgumentParser(
+        prog="triscan-fusion", usage="triscan-fusion [serve|export|replay] [options]",
+        description="The triscan fusion service: the fleet's Zenoh router, the fused map, obstacles and exports.")
+    p.epilog = SUBCOMMANDS_HELP
     _common(p, zenoh_flags=True)
     p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
     p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
@@ -616,13 +641,14 @@ def build_parser() -> argparse.ArgumentParser:
             action.help = ("fusion settings (fusion.toml: [fusion], [obstacles], [crossing], [zenoh]) "
                            "or a Zenoh JSON5 file")
     p.set_defaults(listen_default=DEFAULT_ROUTER_ENDPOINT)
-    return p
+    return examples(p, "triscan-fusion serve --config fusion.toml --keys keys/base --state /var/lib/triscan/state",
+                    "triscan-fusion --insecure --listen tcp/0.0.0.0:7447 --fleet lab --out map/")
 
 
 def settings_from(args: argparse.Namespace) -> FusionSettings:
-    path, _ = split_config(args)
-    return FusionSettings.from_toml(
-        path, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
+    path, tables = split_config(args)  # read once: [zenoh] is taken out, it names the session's file
+    return FusionSettings.from_tables(
+        path, tables, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
         align=False if getattr(args, "no_align", False) else None,
     )
 
@@ -690,7 +716,8 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     try:
         session = open_session(zs)
     except zenoh.ZError as exc:
-        print(f"triscan-fusion: cannot open the Zenoh router on {', '.join(zs.listen)}: {exc}", file=sys.stderr)
+        print(f"triscan-fusion: cannot open the Zenoh router on {', '.join(listen_endpoints(zs))}: {exc}",
+              file=sys.stderr)
         if recorder is not None:
             recorder.close()
         return 2
@@ -704,7 +731,8 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     try:
         service = FusionService(fuser, session, settings, args.state, out, recorder, roster)
         how = f"mTLS as {zs.identity.name}, access control for the roster" if zs.identity else "plain TCP, INSECURE"
-        print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet}; {how})", flush=True)
+        print(f"triscan-fusion: listening on {', '.join(listen_endpoints(zs))} (fleet {settings.fleet}; {how})",
+              flush=True)
         try:
             while not stop.wait(0.2):
                 pass
@@ -720,6 +748,13 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     for what in failed:
         print(f"triscan-fusion: {what}", file=sys.stderr, flush=True)
     return 1 if failed else 0
+
+
+def listen_endpoints(zs: Any) -> tuple[str, ...]:
+    """Where the router listens: the flags' endpoints, else its Zenoh config file's."""
+    from triscan.protocol.session import configured_endpoints
+
+    return configured_endpoints(zs, "listen")
 
 
 def shutdown_export(fuser: Fuser, out: Path, fallback: Path | None) -> list[str]:
@@ -768,6 +803,8 @@ def export_cmd(argv: list[str]) -> int:
     p.add_argument("--rosbag", type=Path, default=None, metavar="DIR",
                    help="write the run as a ROS 2 bag (MCAP storage) into DIR, which must not exist")
     add_zenoh_args(p, default_mode="client", roles=("base", "operator"))
+    examples(p, "triscan-fusion export --out map/ --keys keys/operator --connect tls/192.168.1.10:7447",
+             "triscan-fusion export --state /var/lib/triscan/state --out map/")
     args = p.parse_args(argv)
     _logging(args)
     if args.out is None and args.mcap is None and args.rosbag is None:
@@ -872,6 +909,7 @@ def replay_cmd(argv: list[str]) -> int:
     p.add_argument("file", type=Path, help="a recording made with triscan-fusion --record")
     p.add_argument("--out", type=Path, metavar="DIR", help="export the result here")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    examples(p, "triscan-fusion replay triscan-out/profiles.mcap --out replayed/")
     args = p.parse_args(argv)
     _logging(args)
     try:
@@ -925,8 +963,7 @@ def _dimension_text(d: dict[str, Any], key: str, dims: dict[str, Any]) -> str:
 
 
 def _logging(args: argparse.Namespace) -> None:
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s fusion %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level, "%(asctime)s fusion %(levelname)s %(name)s: %(message)s")
 
 
 def main(argv: list[str] | None = None) -> int:

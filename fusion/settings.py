@@ -47,6 +47,7 @@ FUSION_RANGES: dict[str, tuple[float, float]] = {
     "checkpoint_period_s": (0.1, 86_400.0),
     "floor_refit_growth": (0.0, 100.0),
     "floor_fit_voxels": (100, 100_000_000),
+    "clock_tolerance_s": (0.001, 86_400.0),
 }
 _INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels"}
 _BOOLS = {"align", "carve_rays"}
@@ -107,6 +108,9 @@ class FusionSettings:
     carve_rays : bool
         Carve free space along every Profile's camera and laser rays (False: hits only, nothing is
         ever known free — every verdict that needs free space stays unknown).
+    clock_tolerance_s : float
+        How far a robot's clock may be from the base station's before the service warns, s
+        (estimated from live Profiles: :mod:`triscan.fusion.clock`; ``docs/fusion.md``, "Clocks").
     obstacles : ObstacleSettings
         Segmentation and crossing settings (tables ``[obstacles]``, ``[crossing]``).
     """
@@ -132,6 +136,7 @@ class FusionSettings:
     floor_refit_growth: float = 0.5
     floor_fit_voxels: int = 10_000
     carve_rays: bool = True
+    clock_tolerance_s: float = 0.1
     obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
 
     def __post_init__(self) -> None:
@@ -160,6 +165,15 @@ class FusionSettings:
                 data = tomllib.loads(Path(path).read_text())
             except (OSError, tomllib.TOMLDecodeError) as exc:
                 raise ValueError(f"{path}: {exc}") from None
+        return cls.from_tables(path, data, **overrides)
+
+    @classmethod
+    def from_tables(cls, path: Path | None, data: dict[str, Any], **overrides: Any) -> FusionSettings:
+        """The settings of ``fusion.toml``'s tables already read (``path`` names the file in errors).
+
+        The CLIs read the file once with :func:`~triscan.protocol.settings_file.split_config`,
+        which takes the ``[zenoh]`` table out; what remains comes here.
+        """
         bad = set(data) - {"fusion", "obstacles", "crossing"}
         if bad:
             raise ValueError(f"{path}: unknown table(s) {sorted(bad)}: expected [fusion], [obstacles], [crossing]")

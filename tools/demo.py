@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from triscan.protocol.cli import add_log_level, examples
+
 log = logging.getLogger("triscan.demo")
 
 
@@ -124,19 +126,22 @@ def main(argv: list[str] | None = None) -> int:
     from triscan.protocol.session import free_tcp_port
     from triscan.sim_scenes.scene import SceneError, load_scene
 
-    p = argparse.ArgumentParser(prog="triscan-demo", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="triscan-demo", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("--scene", default="arena", help="a scene path or a shipped scene name (default arena)")
     p.add_argument("--robots", type=int, default=None, help="how many of the scene's robots take part (default all)")
     p.add_argument("--out", type=Path, default=Path("triscan-out"), help="output directory (default ./triscan-out)")
     p.add_argument("--sweep", default=None, help="sweep plan FROM:TO:STEP in degrees (default the agents' -30:30:1)")
     p.add_argument("--fleet", default="demo", help="fleet name (default demo)")
     p.add_argument("--agent-config", type=Path, default=None, metavar="AGENT.TOML",
-                   help="settings every agent reads (docs/examples/agent.toml), e.g. exposure_control = true")
+                   help="settings every agent reads (examples/agent.toml), e.g. exposure_control = true")
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
     p.add_argument("--insecure", action="store_true", help="plain TCP without keys (default: mutual TLS with a "
                    "throw-away CA in OUT/keys)")
+    add_log_level(p)
+    examples(p, "triscan-demo --scene arena --out triscan-out", "triscan-demo --scene corridor --robots 2 --insecure")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s demo: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s demo: %(message)s",
+                        datefmt="%H:%M:%S")
     try:
         scene = load_scene(args.scene)
     except SceneError as exc:
@@ -189,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             monitor = Monitor(endpoint, args.fleet, KeyFolder.load(keydir / "base"))  # the base station's own tool
         for rid in robots:
             own = ["--insecure"] if keydir is None else ["--keys", str(keydir / rid)]
-            cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--sim", args.scene, "--connect", endpoint,
+            cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--scene", args.scene, "--connect", endpoint,
                    "--no-multicast", *own, "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
                    "--spool-dir", str(out / "spool")]
             if args.sweep:
