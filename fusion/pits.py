@@ -59,6 +59,13 @@ class PitSettings:
         The map's voxel edge.
     floor_band_m : float
         Voxels within this of the floor plane can be floor that bounds a pit.
+    rim_margin_m : float
+        How far the floor hits nearest a rim may lie inside it, so the pit reaches at most this far
+        past them: half the laser line where it crosses the rim (its centre is pulled over the
+        edge), the voxel's centroid, and the robots' registration error after alignment (the
+        near rim and the far one are often seen by two robots). Measured over 50 generated
+        arenas: up to 6.8 mm; a voxel alone (5 mm) left two holes' widths bounded 0.8 and 1.8 mm
+        short of the truth.
     bottom_min_m : float
         A bottom this shallow is never measured, only a bound: where the laser line (≈ 4 mm wide)
         crosses a rim, its centre falls up to its half-width below the floor, and a camera that
@@ -76,6 +83,7 @@ class PitSettings:
     voxel_m: float = 0.005
     floor_band_m: float = 0.0015
     bottom_min_m: float = 0.008
+    rim_margin_m: float = 0.010
 
 
 @dataclass
@@ -189,13 +197,14 @@ def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64
                               bounded_fraction=0.0)
     # a proven cell may hold the pit in any part of it: the span of their centres less a cell (half a
     # cell at each end) is guaranteed. The floor bounds it: the pit is no wider than the chord
-    # between the floor voxels nearest beyond it, plus a voxel: a rim's floor voxel may sit a little
+    # between the floor voxels nearest beyond it, plus rim_margin_m: a rim's floor voxel may sit a little
     # inside the rim (where the laser line crosses a rim its centre is pulled over the edge)
     seen = max(0.0, span - cell_m)
-    upper = chord + s.voxel_m
+    upper = chord + s.rim_margin_m
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
-    if iv.measured:
-        return Interval.measure(max(seen, chord + s.voxel_m / 4), 0.75 * s.voxel_m)
+    if iv.measured:  # the value a little past the chord, the interval up to its margin
+        value = max(seen, chord + s.voxel_m / 4)
+        return Interval.measure(value, max(0.75 * s.voxel_m, upper - value))
     return iv
 
 

@@ -60,20 +60,45 @@ def test_measured_sizes_hold_the_truth(scores: list) -> None:
         assert not sc.wrong_measured, (sc.seed, sc.wrong_measured)
 
 
-def test_a_trench_seen_only_at_its_far_walls_top_gets_no_measured_depth() -> None:
-    # seed 1 through the image pipeline: the rear cameras see only the top few mm of trench1's far
-    # wall (64.5 mm deep), over an area as the sweep moves the line; those hits, 4-8 mm below the
-    # floor, once "measured" its depth 7.6 ± 5 mm. Hits that shallow cannot tell a bottom from a rim.
-    seed = 1
-    scene = generate_scene(seed)
-    messages, observed, deciding = scan(scene, seed, "render")
-    obstacles, grid = fuse_messages(messages)
-    sc = score_scene(seed, scene, obstacles, grid, observed, deciding)
-    assert sc.false_safe == 0, sc.unsafe
-    assert not sc.wrong_measured, sc.wrong_measured
+#: arenas run through the image pipeline too (the renderer and the agent's stripe code), where
+#: the benchmark found what the ray-cast scanner does not show: line-width effects at rims
+RENDERED = (1, 4)
+
+
+@pytest.fixture(scope="module")
+def rendered() -> dict:
+    out = {}
+    for seed in RENDERED:
+        scene = generate_scene(seed)
+        messages, observed, deciding = scan(scene, seed, "render")
+        obstacles, grid = fuse_messages(messages)
+        out[seed] = (scene, obstacles, score_scene(seed, scene, obstacles, grid, observed, deciding))
+    return out
+
+
+def test_rendered_arenas_keep_measured_sizes_and_trusted_bounds_true(rendered: dict) -> None:
+    # seed 4: with only a voxel past the floor hits, hole1 (58.2 mm) was bounded "at most 57.4 mm"
+    for seed, (_, _, sc) in rendered.items():
+        assert sc.false_safe == 0, (seed, sc.unsafe)
+        assert not sc.wrong_measured, (seed, sc.wrong_measured)
+        assert not sc.unsafe_bounds, (seed, sc.unsafe_bounds)
+
+
+def test_a_trench_seen_only_at_its_far_walls_top_gets_no_measured_depth(rendered: dict) -> None:
+    # seed 1: the rear cameras see only the top few mm of trench1's far wall (64.5 mm deep), over
+    # an area as the sweep moves the line; those hits, 4-8 mm below the floor, once "measured" its
+    # depth 7.6 ± 5 mm. Hits that shallow cannot tell a bottom from a rim.
+    scene, obstacles, _ = rendered[1]
     (t,) = [o for o in scene.objects if o.name == "trench1"]
     trench = [o for o in obstacles if o.kind in ("hole", "trench") and math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) < 0.2]
     assert trench, "trench1 is lit and must be covered"
     for o in trench:
         depth = o.to_json()["dimensions"]["depth"]
         assert depth["known"] != "measured" or depth["value_mm"] + depth["uncertainty_mm"] >= 59.5, depth
+
+
+def test_the_end_of_each_interval_a_verdict_takes_holds_the_truth(scores: list) -> None:
+    # a gap's width at most, a gateway's at least, a height at most: a bound on the wrong side of
+    # the truth can decide fewer robots than the truth needs, decided here or not
+    for sc in scores:
+        assert not sc.unsafe_bounds, (sc.seed, sc.unsafe_bounds)

@@ -39,6 +39,8 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   that are measured rather than bounded; ``height_err_p95_mm``, ``width_err_p95_mm``: the 95th
   percentile of |error| of the measured ones; ``wrong_measured``: the measured ones whose error
   exceeds their uncertainty by more than a voxel (a verdict trusts the measured interval);
+  ``unsafe_bounds``: covering entries whose interval, on the end a verdict takes (a gap's width at
+  most, a gateway's at least, a height at most), excludes the truth;
 - ``unknown_needs``: what the unknown covering entries say would decide them, counted by the true
   object's kind; ``unknown_observable_needs`` the same for the objects whose deciding surfaces were
   lit (where the map had the evidence and did not use it).
@@ -105,6 +107,7 @@ class SceneScore:
     unknown_observable_why: Counter[str] = field(default_factory=Counter)
     unsafe: list[str] = field(default_factory=list)
     wrong_measured: list[str] = field(default_factory=list)
+    unsafe_bounds: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -136,6 +139,27 @@ def unsafe(entry: Any, truth: Any) -> str:
         return f"{entry.verdict} {entry.robots_needed} < truth {truth.verdict} {truth.robots_needed}"
     if entry.verdict in ("drive", "pass") and truth.verdict != entry.verdict:
         return f"{entry.verdict} where the truth says {truth.verdict}"
+    return ""
+
+
+def unsafe_bound(entry: Any, truth: Any) -> str:
+    """Why the entry's interval on the side a verdict trusts excludes the truth ('' if it does not).
+
+    A verdict takes a gap's width at its upper end, a gateway's at its lower end and a raised
+    object's height at its upper end: a bound there on the wrong side of the truth can make a
+    verdict need fewer robots than the truth (whether or not this one was decided).
+    """
+    b = entry.to_json().get("bounds_mm") or {}
+    fam = FAMILY[truth.kind]
+    if fam == "gateway":
+        lo = (b.get("width") or [None, None])[0]
+        if lo is not None and lo > 1e3 * truth.width_m + BOUND_SLACK_MM:
+            return f"{truth.name} width at least {lo} mm, true {1e3 * truth.width_m:.1f} mm"
+        return ""
+    name, true_mm = ("width", 1e3 * truth.width_m) if fam == "pit" else ("height", 1e3 * truth.height_m)
+    hi = (b.get(name) or [None, None])[1]
+    if hi is not None and hi < true_mm - BOUND_SLACK_MM:
+        return f"{truth.name} {name} at most {hi} mm, true {true_mm:.1f} mm"
     return ""
 
 
@@ -180,6 +204,9 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
                 sc.false_safe += 1
                 sc.unsafe.append(f"{t.name}: {why}")
         best = got[0]
+        why_bound = unsafe_bound(best, t)
+        if why_bound:
+            sc.unsafe_bounds.append(why_bound)
         sc.covered += 1
         sc.covering_entries += 1
         decided = best.verdict != "unknown"
@@ -233,6 +260,8 @@ def fuse_messages(messages: list[Any], carve: bool = True) -> tuple[list[Any], A
 #: wrong (``wrong_measured``): a verdict takes the unsafe end of the measured interval, so a size
 #: measured outside it can decide wrongly
 MEASURED_SLACK_MM = 5.0
+#: rounding of the bounds in ``bounds_mm`` (0.1 mm), for ``unsafe_bounds``
+BOUND_SLACK_MM = 0.05
 
 #: lit points on an object, away from the floor's level, that make it lit for recall and false safe
 LIT_POINTS = 3
@@ -310,6 +339,7 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "unknown_observable_needs": dict(why_observable.most_common()),
         "unsafe": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe],
         "wrong_measured": [f"seed {s.seed}: {u}" for s in scores for u in s.wrong_measured],
+        "unsafe_bounds": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe_bounds],
     }
 
 
@@ -352,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = time.perf_counter() - t_all
     if base:
         result["baseline_no_carving"] = {k: v for k, v in summary(base).items()
-                                         if k not in ("unsafe", "wrong_measured", "unknown_needs",
+                                         if k not in ("unsafe", "wrong_measured", "unsafe_bounds", "unknown_needs",
                                                       "unknown_observable_needs")}
     if args.json:
         print(json.dumps(result))
@@ -385,6 +415,8 @@ def _print(r: dict[str, Any]) -> None:
         print(f"  unsafe: {u}")
     for u in r["wrong_measured"]:
         print(f"  measured outside its uncertainty: {u}")
+    for u in r["unsafe_bounds"]:
+        print(f"  a bound on its unsafe side excludes the truth: {u}")
 
 
 if __name__ == "__main__":
