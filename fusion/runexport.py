@@ -25,7 +25,8 @@ a rosbag2 folder (:class:`RosbagRun`, MCAP storage, CDR, written with ``rosbags`
 
 A *summary* of a replay is taken at each SweepDone (where the live service realigns the robots)
 after the alignment, and at the end if messages came after the last one. From a checkpoint
-(:func:`export_state`) there is one summary and no per-Profile channels (a checkpoint keeps the
+(:func:`export_state`) there is one summary, with each robot's last corrected pose on ``/tf``, and
+no per-Profile channels (a checkpoint keeps the
 map, not the Profiles).
 
 Frames per REP 103: ``map`` (x east/forward, z up), a robot's ``base_link`` under ``<robot>/``.
@@ -288,6 +289,16 @@ class McapRun:
                                rotation=_fox_quat(matrix_quaternion(T[:3, :3])))
         self.rec.write(self._channel(TF_TOPIC, fm.FrameTransform), tf.encode(), log_ns, profile.capture_time_ns)
 
+    def robot_pose(self, robot_id: str, pose: tuple[float, float, float], stamp_ns: int, log_ns: int) -> None:
+        """``map`` → ``<robot>/base_link`` from a corrected pose ``(x_m, y_m, yaw_rad)`` on the floor."""
+        import foxglove.messages as fm
+
+        tf = fm.FrameTransform(timestamp=_fox_time(stamp_ns), parent_frame_id=MAP_FRAME,
+                               child_frame_id=base_frame(robot_id),
+                               translation=fm.Vector3(x=float(pose[0]), y=float(pose[1]), z=0.0),
+                               rotation=_fox_quat(yaw_quaternion(float(pose[2]))))
+        self.rec.write(self._channel(TF_TOPIC, fm.FrameTransform), tf.encode(), log_ns, stamp_ns)
+
     def summary(self, snap: Snapshot, log_ns: int) -> None:
         """The fused cloud (coloured by robot) and the obstacles' labelled boxes."""
         import foxglove.messages as fm
@@ -438,6 +449,17 @@ class RosbagRun:
                 rotation=t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
         self._write(TF_TOPIC, "tf2_msgs/msg/TFMessage", t["tf2_msgs/msg/TFMessage"](transforms=[tf]),
                     profile.capture_time_ns)
+
+    def robot_pose(self, robot_id: str, pose: tuple[float, float, float], stamp_ns: int, log_ns: int) -> None:
+        """``map`` → ``<robot>/base_link`` from a corrected pose ``(x_m, y_m, yaw_rad)`` on the floor."""
+        t = self.ts.types
+        q = yaw_quaternion(float(pose[2]))
+        tf = t["geometry_msgs/msg/TransformStamped"](
+            header=_header(self.ts, stamp_ns), child_frame_id=base_frame(robot_id),
+            transform=t["geometry_msgs/msg/Transform"](
+                translation=t["geometry_msgs/msg/Vector3"](x=float(pose[0]), y=float(pose[1]), z=0.0),
+                rotation=t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+        self._write(TF_TOPIC, "tf2_msgs/msg/TFMessage", t["tf2_msgs/msg/TFMessage"](transforms=[tf]), stamp_ns)
 
     def summary(self, snap: Snapshot, log_ns: int) -> None:
         """Fused and per-robot clouds, obstacle markers and the floor grid."""
@@ -591,15 +613,19 @@ def export_run(recording: Path, settings: FusionSettings, *, mcap: Path | None =
 
 
 def export_state(fuser: Fuser, *, mcap: Path | None = None, rosbag: Path | None = None,
-                 time_ns: int | None = None) -> dict[str, Any]:
-    """Write one summary of a map (a restored checkpoint) as MCAP and/or rosbag2 (see :func:`export_run`)."""
+                 time_ns: int | None = None, align: bool = True) -> dict[str, Any]:
+    """Write one summary of a map (a restored checkpoint, or a running service's) as MCAP and/or
+    rosbag2 (see :func:`export_run`); ``align=False`` when the caller's engine aligned it already."""
     ns = time.time_ns() if time_ns is None else int(time_ns)
     sinks = _open_sinks(fuser.settings.fleet, mcap, rosbag)
     try:
-        if fuser.alignment_stale():
+        if align and fuser.alignment_stale():
             fuser.realign()
         snap = snapshot(fuser, ns)
+        poses, ids = fuser.robot_poses()  # where each robot was last, under its correction
         for s in sinks:
+            for rid, pose in zip(ids, poses, strict=True):
+                s.robot_pose(rid, (float(pose[0]), float(pose[1]), float(pose[2])), ns, ns)
             s.summary(snap, ns)
     finally:
         for s in sinks:

@@ -13,7 +13,8 @@ incoming stream to MCAP (``--record``), and on shutdown exports ``fused.ply``, `
 and ``topview.png`` to ``--out``.
 
 ``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint;
-``triscan-fusion export --recording FILE --mcap FILE --rosbag DIR`` writes a run for Foxglove and ROS 2;
+``triscan-fusion export [--recording FILE | --state DIR] --mcap FILE --rosbag DIR`` writes the map (or a
+recording's whole run) for Foxglove and ROS 2;
 ``triscan-fusion replay FILE [--out DIR]`` runs a recording through the same fusion.
 """
 
@@ -519,14 +520,36 @@ class FusionService:
             if "out" in params:
                 raise ValueError("out= is not accepted: the export returns its files, and triscan-fusion export "
                                  "writes them where it runs (--out)")
+            viewers = {v for v in params.get("viewers", "").split(",") if v}
+            if viewers - {"mcap", "rosbag"}:
+                raise ValueError(f"viewers= takes mcap and/or rosbag, got {params['viewers']!r}")
             self.engine.wait_idle(10.0)
             self.engine.align_now()
             with tempfile.TemporaryDirectory(prefix="triscan-export-") as tmp:
-                data = pack(self.fuser.export(Path(tmp), params.get("color_by", "robot")))
+                paths = dict(self.fuser.export(Path(tmp) / "files", params.get("color_by", "robot")))
+                if viewers:
+                    paths.update(self._viewer_files(Path(tmp), viewers))
+                data = pack(paths)
             query.reply(str(query.key_expr), data)
         except Exception as exc:
             log.exception("export query failed")
             query.reply_err(str(exc))
+
+    def _viewer_files(self, tmp: Path, viewers: set[str]) -> dict[str, Path]:
+        """The map now as a one-summary run MCAP and/or rosbag2, as export files: kind ``mcap``,
+        and ``rosbag/<name>`` for each file of the bag (the archive holds plain names only)."""
+        from triscan.fusion.runexport import export_state
+
+        mcap = tmp / "run.mcap" if "mcap" in viewers else None
+        bag = tmp / "rosbag" if "rosbag" in viewers else None
+        export_state(self.fuser, mcap=mcap, rosbag=bag, align=False)
+        out: dict[str, Path] = {} if mcap is None else {"mcap": mcap}
+        if bag is not None:
+            for f in sorted(bag.iterdir()):
+                flat = tmp / f"rosbag__{f.name}"
+                f.rename(flat)
+                out[f"{ROSBAG_KIND}{f.name}"] = flat
+        return out
 
     def close(self) -> None:
         """Undeclare everything, apply what is queued, stop the engine, align if out of date, checkpoint."""
@@ -788,8 +811,8 @@ def export_cmd(argv: list[str]) -> int:
         prog="triscan-fusion export",
         description="Export fused.ply, obstacles.json, topview.png and the occupancy grid into DIR: from the "
                     "running service (its files, written here), or from a checkpoint with --state. --mcap and "
-                    "--rosbag write the run for Foxglove and ROS 2 from a recording (--recording) or a "
-                    "checkpoint (--state).")
+                    "--rosbag write the map for Foxglove and ROS 2: the running service's now, or a checkpoint's "
+                    "(--state), as one summary; or the whole run of a recording (--recording).")
     _common(p, zenoh_flags=True)
     p.add_argument("--state", type=Path, default=None, metavar="DIR", help="export this checkpoint instead")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write the files here (required "
@@ -804,6 +827,7 @@ def export_cmd(argv: list[str]) -> int:
                    help="write the run as a ROS 2 bag (MCAP storage) into DIR, which must not exist")
     add_zenoh_args(p, default_mode="client", roles=("base", "operator"))
     examples(p, "triscan-fusion export --out map/ --keys keys/operator --connect tls/192.168.1.10:7447",
+             "triscan-fusion export --rosbag bag/ --mcap map.mcap --keys keys/operator --connect tls/192.168.1.10:7447",
              "triscan-fusion export --state /var/lib/triscan/state --out map/")
     args = p.parse_args(argv)
     _logging(args)
@@ -811,8 +835,6 @@ def export_cmd(argv: list[str]) -> int:
         p.error("expected --out DIR, --mcap FILE or --rosbag DIR")
     if args.recording is not None and args.state is not None:
         p.error("--recording and --state are two sources: give one")
-    if (args.mcap or args.rosbag) and args.recording is None and args.state is None:
-        p.error("--mcap and --rosbag need a source: --recording FILE.mcap (the service's --record) or --state DIR")
     if args.recording is not None or (args.state is not None and (args.mcap or args.rosbag)):
         return _export_run_cmd(args)
     try:
@@ -827,7 +849,13 @@ def export_cmd(argv: list[str]) -> int:
                 zs = replace(zs, connect=("tcp/127.0.0.1:7447",))
             from triscan.fusion.bundle import unpack
 
+            if args.rosbag is not None and args.rosbag.exists():
+                raise FileExistsError(f"rosbag folder {args.rosbag} exists (a new bag only): remove it or choose "
+                                      "another")
+            viewers = ",".join(k for k, v in (("mcap", args.mcap), ("rosbag", args.rosbag)) if v is not None)
             selector = f"{export_key(settings.fleet)}?color_by={args.color_by}"
+            if viewers:
+                selector += f";viewers={viewers}"
             with open_session(zs) as session:
                 reply = first_reply(session, selector, args.timeout_s)
             if reply is None:
@@ -836,7 +864,11 @@ def export_cmd(argv: list[str]) -> int:
                                  f"within {args.timeout_s:g} s")
             if reply.ok is None:
                 raise ValueError(f"the service refused: {reply.err.payload.to_bytes().decode(errors='replace')}")
-            paths = {k: str(v) for k, v in unpack(reply.ok.payload.to_bytes(), args.out).items()}
+            with tempfile.TemporaryDirectory(prefix="triscan-export-") as tmp:
+                got = unpack(reply.ok.payload.to_bytes(), Path(args.out) if args.out is not None else Path(tmp))
+                paths = place_viewer_files(got, args.mcap, args.rosbag)
+                if args.out is None:  # only the viewers' files were asked for
+                    paths = {k: v for k, v in paths.items() if k in ("mcap", "rosbag")}
     except (ValueError, TriscanError, OSError) as exc:
         print(f"triscan-fusion export: {exc}", file=sys.stderr)
         return 2
@@ -846,6 +878,31 @@ def export_cmd(argv: list[str]) -> int:
     for kind, path in paths.items():
         print(f"{kind}: {path}")
     return 0
+
+
+#: kind prefix of a rosbag2's files in an export archive (``rosbag/metadata.yaml``, ...)
+ROSBAG_KIND = "rosbag/"
+
+
+def place_viewer_files(got: dict[str, Path], mcap: Path | None, rosbag: Path | None) -> dict[str, str]:
+    """Move an export's viewer files where the user asked: the run MCAP to ``mcap``, the bag's files
+    into the new folder ``rosbag``; kind → path of everything (the bag as one ``rosbag`` entry)."""
+    import shutil
+
+    out: dict[str, str] = {}
+    bag_files = {k[len(ROSBAG_KIND):]: v for k, v in got.items() if k.startswith(ROSBAG_KIND)}
+    for kind, path in got.items():
+        if kind == "mcap" and mcap is not None:
+            Path(mcap).parent.mkdir(parents=True, exist_ok=True)
+            out[kind] = str(shutil.move(path, mcap))
+        elif not kind.startswith(ROSBAG_KIND) and kind != "mcap":
+            out[kind] = str(path)
+    if rosbag is not None and bag_files:
+        Path(rosbag).mkdir(parents=True)
+        for name, path in bag_files.items():
+            shutil.move(path, Path(rosbag) / name)
+        out["rosbag"] = str(rosbag)
+    return out
 
 
 def _export_run_cmd(args: argparse.Namespace) -> int:

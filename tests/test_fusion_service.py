@@ -541,6 +541,39 @@ def test_export_command_asks_the_running_service(
     assert "triscan-fusion export:" in capsys.readouterr().err
 
 
+def test_export_command_writes_the_running_services_map_for_foxglove_and_ros2(
+    live: Live, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``triscan-fusion export --mcap F --rosbag DIR`` against the running service: its map now, as
+    one summary, read back with mcap and rosbags (the bag's files land in DIR, nothing else is written)."""
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    from triscan.fusion.runexport import typestore
+
+    run_mcap, bag = tmp_path / "now" / "run.mcap", tmp_path / "bag"
+    assert main(["export", "--mcap", str(run_mcap), "--rosbag", str(bag), "--connect", live.endpoint,
+                 "--keys", str(KEYS / "base")]) == 0
+    printed = {line.split(":")[0] for line in capsys.readouterr().out.splitlines()}
+    assert printed == {"mcap", "rosbag"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "now"]
+    ts = typestore()
+    with Reader(bag) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        clouds = [ts.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages()
+                  if c.topic == "/triscan/fused_cloud"]
+    assert topics["/map"] == "nav_msgs/msg/OccupancyGrid" and topics["/tf"] == "tf2_msgs/msg/TFMessage"
+    assert len(clouds) == 1 and clouds[0].width == len(live.service.fuser.fused()[0])
+    with open(run_mcap, "rb") as f:
+        schemas = {ch.topic: sc.name for sc, ch, _ in make_reader(f).iter_messages()}
+    assert schemas["/triscan/obstacles"] == "foxglove.SceneUpdate"
+    # the bag folder exists now: a second export is refused before it asks, exit 2
+    assert main(["export", "--rosbag", str(bag), "--connect", live.endpoint, "--keys", str(KEYS / "base")]) == 2
+    assert "exists" in capsys.readouterr().err
+    with pytest.raises(Exception, match="viewers="):
+        live.client.get(f"{export_key(FLEET)}?viewers=png")
+
+
 def test_replay_of_a_damaged_or_foreign_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A file that is no recording is a clear error (exit 2); a truncated one replays what it holds."""
     from triscan.fusion.recording import Recorder

@@ -262,15 +262,25 @@ def test_a_checkpoint_exports_one_summary_and_bad_requests_are_refused(run: dict
     out = tmp_path / "snap.mcap"
     assert main(["export", "--fleet", FLEET, "--state", str(state), "--mcap", str(out)]) == 0
     topics = _read_mcap(out)
-    assert set(topics) == {"/triscan/fused_cloud", "/triscan/obstacles"}
+    assert set(topics) == {"/triscan/fused_cloud", "/triscan/obstacles", "/tf"}
     assert len(topics["/triscan/fused_cloud"]) == 1
+    # each robot where it was last, under its correction
+    poses, ids = run["fuser"].robot_poses()
+    tfs = {m[2].child_frame_id: m[2] for m in topics["/tf"]}
+    assert set(tfs) == {f"{rid}/base_link" for rid in ids}
+    for rid, pose in zip(ids, poses, strict=True):
+        assert tfs[f"{rid}/base_link"].translation.x == pytest.approx(pose[0])
+        assert tfs[f"{rid}/base_link"].translation.y == pytest.approx(pose[1])
     assert len(topics["/triscan/obstacles"][0][2].entities) == len(run["fuser"].obstacles())
-    # a bag folder that exists is not overwritten; a missing source is named
+    # a bag folder that exists is not overwritten; with neither source, the running service is asked,
+    # and none answering is a clear error
     (tmp_path / "bag").mkdir()
     assert main(["export", "--fleet", FLEET, "--state", str(state), "--rosbag", str(tmp_path / "bag")]) == 2
-    with pytest.raises(SystemExit) as ex:
-        main(["export", "--mcap", str(tmp_path / "x.mcap")])
-    assert ex.value.code == 2
+    from triscan.protocol.session import free_tcp_port
+
+    assert main(["export", "--mcap", str(tmp_path / "x.mcap"), "--insecure", "--no-multicast",
+                 "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout-s", "1"]) == 2
+    assert not (tmp_path / "x.mcap").exists()
     assert main(["export", "--recording", str(tmp_path / "nope.mcap"), "--mcap", str(tmp_path / "y.mcap")]) == 2
 
 
