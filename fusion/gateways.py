@@ -11,9 +11,11 @@ over the part where both sides face each other. In each row:
   at most one unseen cell: the free width is then the hit width (the issue's rule: rays through
   the gap at robot height, or floor seen in it).
 
-The width is measured (median hit width over the proven rows ± their spread and a voxel) when
-at least ``min_proven`` of the facing rows are proven open; otherwise it is ``≤`` the narrowest
-hit width. ``open_confirmed`` is true when rays or floor were seen in the middle of the passage.
+The width is measured when at least ``min_proven`` of the facing rows are proven open: the
+narrowest hit width over the facing rows (a robot passes where the passage is narrowest; a row
+whose face was not lit finds its nearest hit deeper in the object, too wide), from that less
+``face_margin_m`` to it plus a voxel; otherwise it is ``≤`` the narrowest hit width.
+``open_confirmed`` is true when rays or floor were seen in the middle of the passage.
 The verdict (:func:`triscan.fusion.rules.gateway_verdict`): ``pass`` only when the measured
 width less its uncertainty lets one robot through and the passage was confirmed open;
 ``impassable`` when even the widest it could be does not; else ``unknown``.
@@ -21,7 +23,6 @@ width less its uncertainty lets one robot through and the passage was confirmed 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,10 @@ class GatewaySettings:
     open_height_m : float
         A ray that passed lower than this (a robot's height) and lower than both sides (less
         ``side_tol_m``) shows the passage open there.
+    face_margin_m : float
+        How much narrower than the narrowest hit width the passage may be: the hits' voxel, and
+        the registration error between the robots that saw the two faces (as
+        :attr:`triscan.fusion.pits.PitSettings.rim_margin_m`).
     """
 
     gateway_min_m: float = 0.050
@@ -62,6 +67,7 @@ class GatewaySettings:
     voxel_m: float = 0.005
     open_height_m: float = 0.100
     side_tol_m: float = 0.005
+    face_margin_m: float = 0.010
 
 
 @dataclass
@@ -165,10 +171,11 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     # at most the narrowest hit width
     pr = proven & facing
     if pr.sum() >= max(2, s.min_proven * facing.sum()):
-        w = width_row[pr]
-        spread = float(np.percentile(w, 75) - np.percentile(w, 25)) / 2
-        width = Interval.measure(float(np.median(w)), math.hypot(s.voxel_m, spread))
-        width = Interval(width.lo, min(width.hi, narrowest + s.voxel_m), True, width.value, width.sigma)
+        # a robot passes where the passage is narrowest; a row whose face was not lit finds its nearest
+        # hit deeper in the object, so its hit width is too wide (a median over the rows measured a
+        # 137 mm gateway 144.5 ± 5 mm). The narrowest facing row, less the faces' margin
+        width = Interval(max(0.0, narrowest - s.face_margin_m), narrowest + s.voxel_m, True, narrowest,
+                         s.face_margin_m)
     else:
         width = Interval.bound(0.0, narrowest + s.voxel_m)
     open_confirmed = bool(mid_clear) and float(np.mean(mid_clear)) >= s.open_fraction
