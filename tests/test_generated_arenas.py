@@ -62,7 +62,7 @@ def test_measured_sizes_hold_the_truth(scores: list) -> None:
 
 #: arenas run through the image pipeline too (the renderer and the agent's stripe code), where
 #: the benchmark found what the ray-cast scanner does not show: line-width effects at rims
-RENDERED = (1, 4)
+RENDERED = (1, 4, 30)
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +77,8 @@ def rendered() -> dict:
 
 
 def test_rendered_arenas_keep_measured_sizes_and_trusted_bounds_true(rendered: dict) -> None:
-    # seed 4: with only a voxel past the floor hits, hole1 (58.2 mm) was bounded "at most 57.4 mm"
+    # seed 4: with only a voxel past the floor hits, hole1 (58.2 mm) was bounded "at most 57.4 mm";
+    # seed 30: the median of the rows measured gateway1 (137 mm) "at least 139.5 mm"
     for seed, (_, _, sc) in rendered.items():
         assert sc.false_safe == 0, (seed, sc.unsafe)
         assert not sc.wrong_measured, (seed, sc.wrong_measured)
