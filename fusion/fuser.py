@@ -464,6 +464,13 @@ class Fuser:
             self.merge_seconds = time.perf_counter() - t0
         return merged
 
+    def last_fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots] | None:
+        """The fused map as last merged (by a summary, an export or :meth:`fused`), without merging again:
+        possibly older than the newest Profiles; None before the first merge. For readers that must not
+        cost the service a merge (the live view)."""
+        with self._lock:
+            return self._merged
+
     def clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The fused free-space evidence: every robot's carved cells under its correction, merged
         (:func:`~triscan.fusion.carving.merge_clearance`); cached."""

@@ -292,10 +292,14 @@ class FusionService:
     roster : RosterWatch, optional
         The fleet's roster (secured service): messages of robots off it are refused and counted
         in ``profiles_rejected``, and no command is sent to them, from the moment it changes.
+    view : LiveView, optional
+        A started live view (:mod:`~triscan.fusion.liveview`): every summary is handed to it
+        (it only stores it; its own thread draws). Closed by the caller.
     """
 
     def __init__(self, fuser: Fuser, session: Any, settings: FusionSettings, state_dir: Path | None = None,
-                 out_dir: Path | None = None, recorder: Any | None = None, roster: Any | None = None) -> None:
+                 out_dir: Path | None = None, recorder: Any | None = None, roster: Any | None = None,
+                 view: Any | None = None) -> None:
         from triscan.protocol.session import data_publisher, watch_alive
 
         self.fuser = fuser
@@ -313,6 +317,7 @@ class FusionService:
         self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
         self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
         self.roster = roster
+        self.view = view
         #: why the last checkpoint failed, or None; and how many failed since start
         self.checkpoint_error: str | None = None
         self.checkpoint_failures = 0
@@ -362,6 +367,8 @@ class FusionService:
             return tuple(sorted(self._alive))
 
     def _publish_summary(self, obstacles: list[Obstacle]) -> None:
+        if self.view is not None:
+            self.view.update(obstacles)  # the map changed: a new frame (stored only; drawn by the view's thread)
         dicts = [o.to_json() for o in obstacles]
         if dicts == self._last_published:
             return
@@ -575,6 +582,7 @@ def _common(p: argparse.ArgumentParser, zenoh_flags: bool = False) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from triscan.fusion.liveview import COLOR_BY, DEFAULT_VIEW_PORT
     from triscan.protocol.session import DEFAULT_ROUTER_ENDPOINT, add_zenoh_args
 
     p = argparse.ArgumentParser(prog="triscan-fusion", description="The triscan fusion service.")
@@ -582,6 +590,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", type=Path, metavar="DIR", help="checkpoint the map here and restore it on restart")
     p.add_argument("--out", type=Path, metavar="DIR", help="export here on shutdown (default: DIR of --state)")
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record the incoming stream (MCAP)")
+    view = p.add_argument_group("live view (needs the 'view' extra: pip install 'triscan[view]')")
+    view.add_argument("--view", type=int, nargs="?", const=DEFAULT_VIEW_PORT, default=None, metavar="PORT",
+                      help=f"serve the live view in a browser at http://127.0.0.1:PORT (default {DEFAULT_VIEW_PORT}; "
+                      "its data relay on PORT+1; 0: free ports)")
+    view.add_argument("--view-bind", default="127.0.0.1", metavar="ADDR",
+                      help="address the view listens on (default 127.0.0.1, this machine only); 0.0.0.0 serves the "
+                      "LAN: the view is outside the fleet's access control, anyone who reaches it sees the map")
+    view.add_argument("--view-relay-port", type=int, default=None, metavar="PORT",
+                      help="port of the view's data relay (default: the page's port + 1)")
+    view.add_argument("--view-color", choices=COLOR_BY, default="robot",
+                      help="colour the points by robot (default) or by height; the other is one click away")
     add_zenoh_args(p, default_mode="router", roles=("base",))
     for action in p._actions:
         if "--config" in action.option_strings:
@@ -659,12 +678,28 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
     from triscan.protocol.session import open_session
 
     out = args.out or args.state
+    view = None
+    if args.view is not None:
+        from triscan.fusion.liveview import LiveView, ViewError, ViewSettings
+
+        try:
+            view = LiveView(fuser, ViewSettings(port=args.view, relay_port=args.view_relay_port, bind=args.view_bind,
+                                                color_by=args.view_color), application_id=f"triscan {settings.fleet}")
+            view.start()
+        except (ViewError, ValueError) as exc:
+            print(f"triscan-fusion: {exc}", file=sys.stderr)
+            if recorder is not None:
+                recorder.close()
+            return 2
+        print(f"triscan-fusion: live view on {view.url} (data relay {view.relay_url})", flush=True)
     try:
         session = open_session(zs)
     except zenoh.ZError as exc:
         print(f"triscan-fusion: cannot open the Zenoh router on {', '.join(zs.listen)}: {exc}", file=sys.stderr)
         if recorder is not None:
             recorder.close()
+        if view is not None:
+            view.close()
         return 2
     stop = threading.Event()
 
@@ -674,7 +709,7 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        service = FusionService(fuser, session, settings, args.state, out, recorder, roster)
+        service = FusionService(fuser, session, settings, args.state, out, recorder, roster, view)
         how = f"mTLS as {zs.identity.name}, access control for the roster" if zs.identity else "plain TCP, INSECURE"
         print(f"triscan-fusion: listening on {', '.join(zs.listen)} (fleet {settings.fleet}; {how})", flush=True)
         try:
@@ -683,6 +718,8 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
         finally:
             service.close()
     finally:
+        if view is not None:
+            view.close()
         session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
