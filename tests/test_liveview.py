@@ -357,3 +357,43 @@ def test_chromium_shows_each_robots_points_and_the_viewer_holds_the_labels(tmp_p
         rc = service.stop()
     assert rc == 0, service.text()
     assert "live view: frame" not in service.text()  # no frame failed to draw
+
+
+@pytest.mark.slow
+@needs_view_extra
+def test_demo_view_prints_the_url_serves_the_page_and_stops_after_its_seconds(tmp_path: Path) -> None:
+    """``triscan-demo --view``: the URL before the robots start, the page and the robots in its data
+    while it serves, then a clean exit once ``--view-seconds`` are over."""
+    import urllib.parse
+    import urllib.request
+
+    out = tmp_path / "demo"
+    log = tmp_path / "demo.log"
+    with log.open("wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "triscan.tools.demo", "--out", str(out), "--robots", "2",
+                                 "--sweep=-10:10:5", "--insecure", "--view", "0", "--view-seconds", "25"],
+                                stdout=fh, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        try:
+            def text() -> str:
+                return log.read_text(errors="replace")
+
+            assert wait_until(lambda: "live view: http" in text() or proc.poll() is not None, 120), text()
+            url = re.search(r"live view: (\S+)", text())
+            assert url, text()
+            page = urllib.request.urlopen(url.group(1), timeout=30).read().decode(errors="replace")
+            assert "re_viewer" in page  # the viewer's own page, from this machine
+            relay = urllib.parse.parse_qs(urllib.parse.urlparse(url.group(1)).query)["url"][0]
+            assert wait_until(lambda: "keeps serving" in text() or proc.poll() is not None, 300), text()
+            rows = _latest_rows(_download(relay, tmp_path / "rrd", 8.0))
+            robots = {k.split("/")[3] for k in rows if k.startswith("/map/robots/") and k.endswith("/base_link")}
+            assert robots == {"r1", "r2"}, sorted(rows)
+            assert any(k.startswith("/map/cloud/by_robot/") and len(v.get("Points3D:positions", [])) > 10
+                       for k, v in rows.items())
+            rc = proc.wait(120)  # --view-seconds bounds it
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                proc.wait(60)
+    assert rc == 0, text()
+    assert (out / "fused.ply").exists() and "done in" in text()
+    assert "without the per-robot correction" in text()  # the replay waited for the closed recording

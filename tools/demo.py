@@ -8,6 +8,10 @@ access control per robot; ``--insecure`` runs plain TCP instead); it shows the s
 progress, lets the fusion service export ``fused.ply``,
 ``obstacles.json`` and ``topview.png`` into ``--out``, prints the obstacle table and the error
 against the scene's truth, and shuts everything down cleanly.
+
+``--view [PORT]`` (the ``view`` extra) has the fusion service serve the live view
+(:mod:`triscan.fusion.liveview`) on ``http://127.0.0.1:PORT``: the demo prints its URL before
+the robots start, and after the export keeps it serving until Ctrl-C or ``--view-seconds``.
 """
 
 from __future__ import annotations
@@ -118,6 +122,7 @@ def make_demo_keys(directory: Path, fleet: str, robots: list[str]) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-demo``."""
+    from triscan.fusion.liveview import DEFAULT_VIEW_PORT
     from triscan.protocol.session import free_tcp_port
     from triscan.sim_scenes.scene import SceneError, load_scene
 
@@ -132,7 +137,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long (default 600 s)")
     p.add_argument("--insecure", action="store_true", help="plain TCP without keys (default: mutual TLS with a "
                    "throw-away CA in OUT/keys)")
+    p.add_argument("--view", type=int, nargs="?", const=DEFAULT_VIEW_PORT, default=None, metavar="PORT",
+                   help=f"watch the scan in a browser: the live view on http://127.0.0.1:PORT (default "
+                   f"{DEFAULT_VIEW_PORT}; 0: a free port; needs the 'view' extra)")
+    p.add_argument("--view-seconds", type=float, default=None, metavar="S",
+                   help="with --view: keep the view serving this long after the export (default: until Ctrl-C)")
     args = p.parse_args(argv)
+    if args.view_seconds is not None and args.view is None:
+        p.error("--view-seconds needs --view")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s demo: %(message)s", datefmt="%H:%M:%S")
     try:
         scene = load_scene(args.scene)
@@ -166,15 +178,23 @@ def main(argv: list[str] | None = None) -> int:
     py = sys.executable
     log.info("scene %s: %d robots (%s); fusion on %s (%s); output in %s", scene.name, len(robots), ", ".join(robots),
              endpoint, "plain TCP, insecure" if keydir is None else f"mutual TLS, keys in {keydir}", out)
+    view = [] if args.view is None else ["--view", str(args.view)]
     fusion = _spawn([py, "-m", "triscan.fusion.service", "--listen", endpoint, "--no-multicast", *security,
-                     "--fleet", args.fleet, "--record", str(out / "profiles.mcap"), "--log-level", "INFO"],
+                     "--fleet", args.fleet, "--record", str(out / "profiles.mcap"), "--log-level", "INFO", *view],
                     logs / "fusion.log")
     agents: dict[str, subprocess.Popen[bytes]] = {}
     monitor: Monitor | None = None
+    reported = False
     try:
         if not _wait_for_line(logs / "fusion.log", "listening on", fusion, 60):
-            print(f"triscan-demo: the fusion service did not start; see {logs / 'fusion.log'}", file=sys.stderr)
+            said = [ln for ln in (logs / "fusion.log").read_text(errors="replace").splitlines()
+                    if ln.startswith("triscan-fusion:") and "INSECURE" not in ln]
+            print(f"triscan-demo: the fusion service did not start{': ' + said[-1] if said else ''}; "
+                  f"see {logs / 'fusion.log'}", file=sys.stderr)
             return 1
+        view_url = _view_url(logs / "fusion.log") if args.view is not None else None
+        if view_url:
+            print(f"live view: {view_url}", flush=True)
         if keydir is None:
             monitor = Monitor(endpoint, args.fleet)
         else:
@@ -212,6 +232,10 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.5)
         files = monitor.export(args.fleet, out)
         log.info("exported: %s", ", ".join(Path(f).name for f in files.values()))
+        if view_url:  # the table while the view serves; the replay of the recording once it is closed
+            report(scene, out, odometry=False)
+            reported = True
+            _keep_serving(view_url, args.view_seconds)
     finally:
         if monitor is not None:
             monitor.close()
@@ -220,9 +244,29 @@ def main(argv: list[str] | None = None) -> int:
         rc = _stop(fusion, 60)
         if rc not in (0, -signal.SIGTERM):
             log.warning("fusion service exited %d; see %s", rc, logs / "fusion.log")
-    report(scene, out)
+    report(scene, out, table=not reported)
     log.info("done in %.0f s: open %s in any point-cloud viewer", time.monotonic() - t0, out / "fused.ply")
     return 0
+
+
+def _view_url(fusion_log: Path) -> str | None:
+    """The live view's URL as the fusion service printed it (None: it printed none)."""
+    for line in fusion_log.read_text(errors="replace").splitlines():
+        if line.startswith("triscan-fusion: live view on "):
+            return line.split("live view on ", 1)[1].split(" ", 1)[0]
+    return None
+
+
+def _keep_serving(url: str, seconds: float | None) -> None:
+    """Wait while the live view serves: ``seconds`` (None: until Ctrl-C)."""
+    how = "Ctrl-C stops it" if seconds is None else f"for {seconds:g} s (Ctrl-C stops it sooner)"
+    log.info("the live view keeps serving on %s, %s", url, how)
+    deadline = None if seconds is None else time.monotonic() + seconds
+    try:
+        while deadline is None or time.monotonic() < deadline:
+            time.sleep(0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic())))
+    except KeyboardInterrupt:
+        log.info("stopping")
 
 
 def _expected_steps(sweep: str | None) -> int:
@@ -231,18 +275,20 @@ def _expected_steps(sweep: str | None) -> int:
     return len(SweepPlan.parse(sweep).angles_rad()) if sweep else len(SweepPlan().angles_rad())
 
 
-def report(scene: Any, out: Path) -> None:
-    """Print the obstacle table and the errors against the scene's truth."""
+def report(scene: Any, out: Path, table: bool = True, odometry: bool = True) -> None:
+    """Print the obstacle table and the errors against the scene's truth (``table``), and the error of
+    the same recording fused on odometry alone (``odometry``: once the service closed the recording)."""
     from triscan.fusion.service import format_obstacles
     from triscan.tools.truth import compare_to_truth, format_comparison
 
-    obstacles = json.loads((out / "obstacles.json").read_text())["obstacles"]
-    print()
-    print(format_obstacles(obstacles))
-    print()
-    print(format_comparison(compare_to_truth(scene, out / "fused.ply", obstacles)))
+    if table:
+        obstacles = json.loads((out / "obstacles.json").read_text())["obstacles"]
+        print()
+        print(format_obstacles(obstacles))
+        print()
+        print(format_comparison(compare_to_truth(scene, out / "fused.ply", obstacles)))
     recording = out / "profiles.mcap"
-    if recording.exists():
+    if odometry and recording.exists():
         print(f"without the per-robot correction (odometry only): {odometry_only_rms_mm(scene, recording):.2f} mm RMS")
 
 
