@@ -4,17 +4,18 @@
 wheel: the page needs no internet) on ``http://127.0.0.1:PORT`` and a Rerun relay on ``PORT + 1``
 that the page streams from. Every summary of the service (:class:`~triscan.fusion.service.FusionEngine`'s
 summary loop) hands its obstacles to :meth:`LiveView.update`, which only stores them; the view's
-own thread, at most every ``period_s``, takes the fused map as the summary left it
-(:meth:`~triscan.fusion.fuser.Fuser.last_fused`: never merged again for the view), the robots'
-poses, and logs them. Frames that arrive while it logs replace each other (only the newest is
-drawn); Profiles are never dropped or delayed for the view.
+own thread, at most every ``period_s``, takes the newest, with the robots' poses, and logs them,
+and at most every ``cloud_period_s`` the fused map as the summary left it too
+(:meth:`~triscan.fusion.fuser.Fuser.last_fused`: never merged again for the view). Frames that
+arrive while it logs replace each other (only the newest is drawn); Profiles are never dropped
+or delayed for the view.
 
 What is logged (``map`` frame, REP 103: x forward, z up; metres):
 
-- ``map/cloud/by_robot/<robot>``: the fused voxels, coloured by the first robot that saw each
-  (:func:`~triscan.fusion.export.palette`, as in ``fused.ply``);
-- ``map/cloud/by_height``: the same voxels coloured by height above the floor
-  (:func:`~triscan.fusion.export.colors_by_height`), hidden unless ``color_by="height"``;
+- ``map/cloud/by_robot/<robot>`` (``color_by="robot"``, the default): the fused voxels, coloured
+  by the first robot that saw each (:func:`~triscan.fusion.export.palette`, as in ``fused.ply``);
+- ``map/cloud/by_height`` (``color_by="height"``): the voxels coloured by height above the floor
+  (:func:`~triscan.fusion.export.colors_by_height`, blue low to red high);
 - ``map/robots/<robot>``: the robot's pose (a transform) and, under it, ``base_link``: an arrow
   along its x axis labelled with its id;
 - ``map/obstacles``: one box per obstacle, coloured by verdict and labelled
@@ -79,9 +80,12 @@ class ViewSettings:
     bind : str
         Address both listen on; 127.0.0.1 (this machine only) by default.
     color_by : str
-        ``"robot"`` or ``"height"``: which colouring is shown first.
+        ``"robot"`` or ``"height"``: how the points are coloured (one is sent: each costs the data
+        of the whole cloud).
     period_s : float
-        The view logs a frame at most this often, s.
+        The view logs the poses and the obstacles at most this often, s.
+    cloud_period_s : float
+        ... and the fused cloud at most this often, s (it is most of the data).
     max_points : int
         At most this many voxels per frame (an even subsample of a larger map).
     memory_limit : str
@@ -93,6 +97,7 @@ class ViewSettings:
     bind: str = "127.0.0.1"
     color_by: str = "robot"
     period_s: float = 0.5
+    cloud_period_s: float = 2.0
     max_points: int = 300_000
     memory_limit: str = "512MiB"
 
@@ -103,8 +108,9 @@ class ViewSettings:
                 raise ValueError(f"view {name}: expected 0..65535, got {value}")
         if self.color_by not in COLOR_BY:
             raise ValueError(f"view color_by: expected one of {COLOR_BY}, got {self.color_by!r}")
-        if not 0.0 < self.period_s <= 60.0:
-            raise ValueError(f"view period_s: expected 0 < period_s <= 60, got {self.period_s}")
+        for name in ("period_s", "cloud_period_s"):
+            if not 0.0 < getattr(self, name) <= 60.0:
+                raise ValueError(f"view {name}: expected 0 < {name} <= 60, got {getattr(self, name)}")
         if self.max_points < 1:
             raise ValueError(f"view max_points: expected >= 1, got {self.max_points}")
         try:
@@ -236,15 +242,21 @@ class LiveView:
         self.frames_logged = 0
         self.frames_dropped = 0
         self.errors = 0
+        #: time the view's thread spent drawing, s: wall clock and its own CPU (the Rerun SDK's threads apart)
+        self.draw_seconds = 0.0
+        self.draw_cpu_seconds = 0.0
         self._rec: Any = None
         self._rr: Any = None
         self._pending: Frame | None = None
+        self._last: Frame | None = None  # the frame drawn last
         self._seq = 0
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self._robots_drawn: set[str] = set()
+        self._cloud_sent: Any = None  # the merge last drawn (the fuser's own tuple: new after each merge)
+        self._cloud_at = -float("inf")
 
     # -- start and stop
 
@@ -297,9 +309,7 @@ class LiveView:
         return self
 
     def _blueprint(self, rrb: Any) -> Any:
-        hidden = "map/cloud/by_height" if self.settings.color_by == "robot" else "map/cloud/by_robot"
-        view = rrb.Spatial3DView(origin="/", name="triscan map",
-                                 overrides={hidden: rrb.EntityBehavior(visible=False)})
+        view = rrb.Spatial3DView(origin="/", name="triscan map")
         return rrb.Blueprint(view, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
                              rrb.TimePanel(state="collapsed", timeline="scan_time"))
 
@@ -335,19 +345,34 @@ class LiveView:
             # at most one frame per period: wait out the period, then take the newest frame
             self._stop.wait(max(0.0, self.settings.period_s - (time.monotonic() - last)))
             with self._cond:
-                while self._pending is None and not self._stop.is_set():
-                    self._cond.wait(1.0)
+                # a new summary, or a cloud newer than the one drawn (the map settled meanwhile: no
+                # summary will come to draw it)
+                while self._pending is None and not self._stop.is_set() and not self._cloud_due():
+                    self._cond.wait(min(1.0, self.settings.cloud_period_s))
                 frame, self._pending = self._pending, None
+                if frame is None and self._last is not None and not self._stop.is_set():
+                    frame = Frame(self._last.obstacles, self._last.seq, time.monotonic())
+                if frame is not None:
+                    self._last = frame
             if frame is None:
                 continue
             last = time.monotonic()
             try:
+                t0, c0 = time.perf_counter(), time.thread_time()
                 self._draw(frame)
+                self.draw_seconds += time.perf_counter() - t0
+                self.draw_cpu_seconds += time.thread_time() - c0
                 self.frames_logged += 1
             except Exception:
                 self.errors += 1
                 if self.errors <= 10 or self.errors % 1000 == 0:
                     log.exception("live view: frame %d not drawn (%d so far)", frame.seq, self.errors)
+
+    def _cloud_due(self) -> bool:
+        """Whether a merge newer than the cloud drawn waits, and the cloud period is over."""
+        merged = self.fuser.last_fused()
+        return (merged is not None and merged is not self._cloud_sent
+                and time.monotonic() - self._cloud_at >= self.settings.cloud_period_s)
 
     def _draw(self, frame: Frame) -> None:
         rr, rec, s = self._rr, self._rec, self.settings
@@ -355,24 +380,14 @@ class LiveView:
             return
         rec.set_time("scan_time", duration=time.monotonic() - self._t0)
         rec.set_time("frame", sequence=self.frames_logged + 1)
-        merged = self.fuser.last_fused()
         floor = self.fuser.floor()
         robot_ids = self.fuser.robot_ids
-        if merged is not None:
-            centroids, _counts, robots = merged
-            pick = subsample(len(centroids), s.max_points)
-            pts = np.asarray(centroids[pick], dtype=np.float32)
-            first = robots.first()[pick]
-            radius = 0.6 * self.fuser.settings.voxel_m
-            colours = palette(len(robot_ids))
-            for i, rid in enumerate(robot_ids):
-                mine = pts[first == i]
-                rec.log(f"map/cloud/by_robot/{rid}", rr.Points3D(mine, colors=colours[i], radii=radius,
-                                                                 point_shading="flat"))
-            rec.log("map/cloud/by_height",
-                    rr.Points3D(pts, colors=height_colors(heights_above_floor(pts.astype(np.float64), floor)),
-                                radii=radius, point_shading="flat"))
-        poses, ids = self.fuser.robot_poses()
+        merged = self.fuser.last_fused()
+        now = time.monotonic()
+        if merged is not None and merged is not self._cloud_sent and now - self._cloud_at >= s.cloud_period_s:
+            self._cloud_sent, self._cloud_at = merged, now
+            self._draw_cloud(merged, robot_ids, floor)
+        poses, ids = self.fuser.robot_poses()  # cheap: one matrix product per robot
         z = floor_z(floor, poses[:, :2]) if len(poses) else np.zeros(0)
         colours = palette(len(robot_ids))
         for (x, y, yaw), zi, rid in zip(poses, z, ids, strict=True):
@@ -391,4 +406,24 @@ class LiveView:
             colors=np.column_stack([boxes.colors, np.full(len(boxes.colors), 110, np.uint8)]),
             rotation_axis_angles=[rr.RotationAxisAngle(axis=(0, 0, 1), radians=float(a)) for a in boxes.yaw_rad],
             show_labels=True, fill_mode="Solid"))
+
+    def _draw_cloud(self, merged: tuple[Any, Any, Any], robot_ids: list[str], floor: FloorPlane | None) -> None:
+        """The fused voxels: per robot in its colour, or all by height (:attr:`ViewSettings.color_by`)."""
+        rr, rec, s = self._rr, self._rec, self.settings
+        centroids, _counts, robots = merged
+        pick = subsample(len(centroids), s.max_points)
+        pts = np.ascontiguousarray(centroids[pick], dtype=np.float32)
+        radius = 0.6 * self.fuser.settings.voxel_m
+        if s.color_by == "height":
+            colours = height_colors(heights_above_floor(pts.astype(np.float64), floor))
+            rec.log("map/cloud/by_height", rr.Points3D(pts, colors=colours, radii=radius, point_shading="flat"))
+            return
+        first = robots.first()[pick]
+        order = np.argsort(first, kind="stable")  # one pass: each robot's points are a slice
+        bounds = np.searchsorted(first[order], np.arange(len(robot_ids) + 1))
+        palette_rgb = palette(len(robot_ids))
+        for i, rid in enumerate(robot_ids):
+            mine = pts[order[bounds[i]:bounds[i + 1]]]
+            rec.log(f"map/cloud/by_robot/{rid}", rr.Points3D(mine, colors=palette_rgb[i], radii=radius,
+                                                             point_shading="flat"))
 

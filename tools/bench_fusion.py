@@ -28,6 +28,7 @@ map; p99 < 200 ms with 8 robots; memory flat. ``--json`` prints one object with 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import resource
@@ -37,6 +38,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -495,9 +497,20 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     return best, len(down.points)
 
 
-def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> dict[str, object]:
+def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False,
+                view_phase_s: float = 4.0) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
-    summary and align threads, as in the service; latencies from arrival to summary."""
+    summary and align threads, as in the service; latencies from arrival to summary.
+
+    With ``view``, the live view runs too, as ``triscan-fusion --view`` runs it (summaries handed to
+    it, its thread logging to its relay on 127.0.0.1), and a viewer streams from the relay all along
+    (the Rerun CLI saving what it gets into a temporary folder: the relay serves it as it serves a
+    browser). The view is on and off in turns of ``view_phase_s``: on, every summary goes to it;
+    off, none does (nothing to draw). Each summary's latencies count for the phase it was made in,
+    so the two share the machine's load and the map's growth; ``p99_view_on_ms`` and
+    ``p99_view_off_ms`` are their p99s. (A frame stored just before a turn ends is drawn in the
+    off phase after it: at most one of some 2 * ``view_phase_s`` frames.)
+    """
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
     from triscan.fusion.settings import FusionSettings
@@ -521,8 +534,23 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> di
     summary_ms: list[float] = []
     merge_ms: list[float] = []
     fuser = Fuser(FusionSettings(fleet=FLEET))
+    live: Any = None
+    viewer: Any = None
+    if view:
+        live, viewer = _start_view(fuser)
 
-    def on_summary(_obstacles: object) -> None:
+    phase: dict[bool, list[float]] = {True: [], False: []}
+    counted = [0]
+    t_phase = time.monotonic()
+
+    def on_summary(obstacles: Any) -> None:
+        if live is not None:
+            on = int((time.monotonic() - t_phase) / view_phase_s) % 2 == 1  # off first: the view's start settles
+            if on:
+                live.update(obstacles)
+            samples = engine.latency.samples
+            phase[on].extend(itertools.islice(samples, counted[0], len(samples)))
+            counted[0] = len(samples)
         summary_ms.append(1e3 * fuser.summary_seconds)
         merge_ms.append(1e3 * fuser.merge_seconds)
 
@@ -541,7 +569,12 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> di
         time.sleep(3 * fuser.settings.summary_period_s + 0.5)  # the last summary
     finally:
         engine.close()
-    return {"p50_ms": engine.latency.percentile_ms(50), "p99_ms": engine.latency.percentile_ms(99),
+        frames = _stop_view(live, viewer)
+    if live is not None:
+        frames.update({f"p99_view_{'on' if k else 'off'}_ms": 1e3 * float(np.percentile(v, 99)) if v else math.nan
+                       for k, v in phase.items()})
+        frames.update({f"samples_view_{'on' if k else 'off'}": len(v) for k, v in phase.items()})
+    return {**frames, "p50_ms": engine.latency.percentile_ms(50), "p99_ms": engine.latency.percentile_ms(99),
             "max_ms": engine.latency.percentile_ms(100), "samples": len(engine.latency.samples),
             "profiles": fuser.counters.profiles, "summaries": len(summary_ms),
             "summary_p50_ms": float(np.median(summary_ms)) if summary_ms else math.nan,
@@ -549,6 +582,60 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> di
             "merge_p50_ms": float(np.median(merge_ms)) if merge_ms else math.nan,
             "voxels": len(fuser.fused()[0]), "alignments": fuser.counters.alignments,
             "feeder_late_ms": 1e3 * late, "fuser": fuser}
+
+
+def _start_view(fuser: Any) -> tuple[Any, Any]:
+    """A started live view on free 127.0.0.1 ports, and a viewer process streaming from its relay."""
+    import os
+    import subprocess
+
+    import rerun_cli
+
+    from triscan.fusion.liveview import LiveView, ViewSettings
+
+    live = LiveView(fuser, ViewSettings(port=0), application_id="triscan bench").start()
+    folder = tempfile.mkdtemp(prefix="triscan-bench-view-")
+    env = dict(os.environ, HOME=folder, XDG_CONFIG_HOME=folder, XDG_DATA_HOME=folder, XDG_CACHE_HOME=folder)
+    cli = Path(rerun_cli.__file__).parent / "rerun"
+    viewer = subprocess.Popen([str(cli), "download", live.relay_url, "-o", folder],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=folder)
+    return live, (viewer, folder)
+
+
+def _stop_view(live: Any, viewer: Any) -> dict[str, object]:
+    """Stop what :func:`_start_view` started; the view's frame counts and what the viewer received."""
+    import shutil
+    import signal
+
+    if live is None:
+        return {}
+    live.close()
+    proc, folder = viewer
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(20)
+    except Exception:
+        proc.kill()
+        proc.wait()
+    received = sum(f.stat().st_size for f in Path(folder).glob("*.rrd"))
+    shutil.rmtree(folder, ignore_errors=True)
+    return {"view_frames": live.frames_logged, "view_frames_dropped": live.frames_dropped,
+            "view_draw_ms": 1e3 * live.draw_seconds / max(1, live.frames_logged),
+            "view_draw_cpu_ms": 1e3 * live.draw_cpu_seconds / max(1, live.frames_logged),
+            "view_errors": live.errors, "viewer_received_mb": received / 1e6}
+
+
+def view_latency(scene: SyntheticScene, rng: np.random.Generator, scan: ScanSettings, robots: int, rate_hz: float,
+                 seconds: float, phase_s: float = 4.0) -> dict[str, object]:
+    """p99 arrival → summary latency with the live view on and off in turns, in one latency run
+    (:func:`latency_run` with ``view``); ``view_latency_ratio`` = on / off (goal <= 1.1)."""
+    sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(robots, rng)]
+    run = latency_run(sweeps, rate_hz, seconds, view=True, view_phase_s=phase_s)
+    on, off = float(run["p99_view_on_ms"]), float(run["p99_view_off_ms"])  # type: ignore[arg-type]
+    keys_out = ("view_frames", "view_frames_dropped", "view_errors", "viewer_received_mb", "samples_view_on",
+                "samples_view_off")
+    return {"view_latency_ratio": on / off, "latency_view_on_p99_ms": on, "latency_view_off_p99_ms": off,
+            "view_feeder_late_ms": run["feeder_late_ms"], **{k: run[k] for k in keys_out}}
 
 
 def summarise_cost(fuser: object) -> dict[str, float]:
@@ -599,6 +686,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-robots", type=int, default=8, help="robots in the latency run (default 8)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="profiles/s per robot in the latency run (default 30)")
     p.add_argument("--latency-s", type=float, default=20.0, help="length of the latency run, s (default 20)")
+    p.add_argument("--view", action="store_true",
+                   help="also a latency run with the live view (the 'view' extra) on and off in turns: "
+                   "view_latency_ratio, p99 on / off (goal <= 1.1)")
+    p.add_argument("--view-phase-s", type=float, default=4.0, help="with --view: length of each turn, s (default 4)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
@@ -632,6 +723,8 @@ def main(argv: list[str] | None = None) -> int:
     lat_sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(args.latency_robots, rng)]
     lat = latency_run(lat_sweeps, args.rate_hz, args.latency_s)
     cost8 = summarise_cost(lat["fuser"])
+    viewed = view_latency(scene, rng, scan, args.latency_robots, args.rate_hz, args.latency_s,
+                          args.view_phase_s) if args.view else {}
 
     rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
     carving: list[float] = ing["carving_share"]  # type: ignore[assignment]
@@ -660,6 +753,7 @@ def main(argv: list[str] | None = None) -> int:
         "rss_growth_after_round_2_mb": rss[-1] - rss[1] if len(rss) > 2 else 0.0,
         "peak_rss_mb": peak_service,
         "peak_rss_mb_with_baselines": peak_rss_mb(),
+        **viewed,
     }
     if args.json:
         print(json.dumps(result))
@@ -682,6 +776,13 @@ def main(argv: list[str] | None = None) -> int:
           f"p99 {lat['p99_ms']:.0f} ms, max {lat['max_ms']:.0f} ms ({lat['samples']} profiles, "
           f"{lat['summaries']} summaries, {lat['voxels']:,} voxels, {lat['alignments']} alignments)")
     print(f"  summary cost in that run: p50 {lat['summary_p50_ms']:.0f} ms, p99 {lat['summary_p99_ms']:.0f} ms")
+    if viewed:
+        print(f"  with the live view on and off in turns of {args.view_phase_s:g} s (a viewer streaming from its "
+              f"relay): p99 {viewed['latency_view_on_p99_ms']:.0f} ms on vs "
+              f"{viewed['latency_view_off_p99_ms']:.0f} ms off: "
+              f"x{viewed['view_latency_ratio']:.2f} (goal <= 1.1); {viewed['view_frames']} frames drawn, "
+              f"{viewed['view_frames_dropped']} replaced by newer ones, the viewer got "
+              f"{viewed['viewer_received_mb']:.0f} MB")
     for name, cost in (("8-robot map", cost8), (f"{args.robots}-robot map", cost50)):
         print(f"  obstacles module on the {name} ({cost['voxels']:,.0f} voxels): "
               f"floor fit {cost['floor_fit_ms']:.0f} ms, segmentation {cost['segment_ms']:.0f} ms "
