@@ -125,6 +125,14 @@ def is_loopback(address: str) -> bool:
     return ipaddress.ip_address(address).is_loopback
 
 
+def bind_warning(bind: str, port: int, relay_port: int) -> str | None:
+    """What the service warns of when the view listens beyond this machine (None on a loopback address)."""
+    if is_loopback(bind):
+        return None
+    return (f"the live view listens on {bind} (ports {port} and {relay_port}): anyone who can reach them sees the "
+            "map; it is outside the fleet's access control")
+
+
 def page_url(host: str, port: int, relay_port: int) -> str:
     """The URL that opens the view: the web viewer at ``host:port``, streaming from the relay at ``host:relay_port``."""
     relay = f"rerun+http://{host}:{relay_port}/relay"
@@ -297,9 +305,9 @@ class LiveView:
         host = "127.0.0.1" if s.bind in ("0.0.0.0", "::") or loopback else s.bind
         self.url = page_url(host, port, relay_port)
         self.relay_url = f"rerun+http://{host}:{relay_port}/relay"
-        if not loopback:
-            log.warning("the live view listens on %s (ports %d and %d): anyone who can reach them sees the map; "
-                        "it is outside the fleet's access control", s.bind, port, relay_port)
+        warning = bind_warning(s.bind, port, relay_port)
+        if warning:
+            log.warning("%s", warning)
         rec.log("map", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._rec = rec
         self._t0 = time.monotonic()

@@ -9,6 +9,8 @@ second, answers ``triscan/<fleet>/fusion/cloud`` (the fused cloud as binary PLY 
 ``triscan/<fleet>/fusion/export`` (the export's files as one zip archive), checkpoints the map to
 ``--state`` and restores it on restart, records the incoming stream to MCAP (``--record``),
 and on shutdown exports ``fused.ply``, ``obstacles.json`` and ``topview.png`` to ``--out``.
+``--view [PORT]`` also serves the live view in a browser (:mod:`~triscan.fusion.liveview`, the
+``view`` extra) on 127.0.0.1 unless ``--view-bind`` says otherwise.
 
 ``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint;
 ``triscan-fusion replay FILE [--out DIR]`` runs a recording through the same fusion.
@@ -600,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--view-relay-port", type=int, default=None, metavar="PORT",
                       help="port of the view's data relay (default: the page's port + 1)")
     view.add_argument("--view-color", choices=COLOR_BY, default="robot",
-                      help="colour the points by robot (default) or by height; the other is one click away")
+                      help="colour the view's points by robot (default) or by height above the floor")
     add_zenoh_args(p, default_mode="router", roles=("base",))
     for action in p._actions:
         if "--config" in action.option_strings:

@@ -33,6 +33,7 @@ from triscan.fusion.liveview import (
     EXTRA_HINT,
     VERDICT_RGB,
     ViewSettings,
+    bind_warning,
     floor_z,
     is_loopback,
     obstacle_boxes,
@@ -110,6 +111,9 @@ def test_settings_are_checked_and_the_url_names_the_relay() -> None:
         with pytest.raises(ValueError, match=where):
             ViewSettings(**bad)
     assert is_loopback("127.0.0.1") and is_loopback("::1") and not is_loopback("0.0.0.0")
+    assert bind_warning("127.0.0.1", 9090, 9091) is None
+    said = bind_warning("0.0.0.0", 9090, 9091)
+    assert said is not None and "0.0.0.0" in said and "9091" in said and "access control" in said
     assert page_url("127.0.0.1", 9090, 9091) == "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9091%2Frelay"
     assert subsample(10, 20) == slice(None)
     idx = subsample(1000, 10)
@@ -413,3 +417,39 @@ def test_the_latency_benchmark_runs_with_the_view_on_and_off_in_turns() -> None:
     assert run["view_frames"] > 0 and run["view_errors"] == 0  # type: ignore[operator]
     assert run["viewer_received_mb"] > 0  # type: ignore[operator]
     assert math.isfinite(float(run["p99_view_on_ms"])) and math.isfinite(float(run["p99_view_off_ms"]))  # type: ignore[arg-type]
+
+
+@needs_view_extra
+def test_color_by_height_sends_one_cloud_blue_low_red_high(tmp_path: Path) -> None:
+    """An in-process view coloured by height: one cloud entity, no per-robot ones, its colours
+    ordered by height above the floor; the last merge is drawn once the map settles, without a
+    new summary."""
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.liveview import LiveView
+    from triscan.fusion.settings import FusionSettings
+
+    rng = np.random.default_rng(5)
+    fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
+    for r in ROBOTS:
+        for p in sweep(SCENE, r, rng, ScanSettings(profiles=20, points=300)).profiles:
+            fuser.ingest(p)
+    view = LiveView(fuser, ViewSettings(port=0, color_by="height", cloud_period_s=0.5)).start()
+    try:
+        view.update([])  # a summary before the merge: obstacles and poses only
+        assert wait_until(lambda: view.frames_logged >= 1, 30)
+        obstacles = fuser.obstacles()  # the merge and the summary, as the service's summary thread makes them
+        assert wait_until(lambda: view.frames_logged >= 2, 30)  # the new merge drawn, no update() needed
+        rows = _latest_rows(_download(view.relay_url, tmp_path / "rrd", 6.0))
+    finally:
+        view.close()
+    assert not any(k.startswith("/map/cloud/by_robot") for k in rows)
+    cloud = rows["/map/cloud/by_height"]
+    pts = np.array(cloud["Points3D:positions"])
+    rgba = np.array(cloud["Points3D:colors"], dtype=np.uint64)
+    red, blue = (rgba >> 24) & 255, (rgba >> 8) & 255
+    assert len(pts) == len(fuser.fused()[0]) and len(rgba) == len(pts)
+    z = pts[:, 2]
+    low, top = z < np.percentile(z, 20), z > np.percentile(z, 99.5)
+    assert blue[low].mean() > 200 > 50 > red[low].mean() and red[top].mean() > 200 > 50 > blue[top].mean()
+    assert np.corrcoef(z, red.astype(float))[0, 1] > 0.9 and np.corrcoef(z, blue.astype(float))[0, 1] < -0.9
+    assert "/map/obstacles" in rows and obstacles is not None
