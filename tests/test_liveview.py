@@ -307,17 +307,18 @@ def test_chromium_shows_each_robots_points_and_the_viewer_holds_the_labels(tmp_p
         assert wait_until(lambda: summaries and summaries[-1].obstacles, 60), service.text()
 
         # what the viewer's data path holds: the relay's stream, as the page gets it
-        def settled() -> dict[str, dict[str, Any]] | None:
+        def settled() -> tuple[dict[str, dict[str, Any]], tuple[Obstacle, ...]] | None:
+            last = summaries[-1].obstacles  # the summary to find, taken before the viewer's data
             rows = _latest_rows(_download(relay, tmp_path / f"rrd-{time.monotonic_ns()}", 8.0))
-            want = [obstacle_label(o) for o in summaries[-1].obstacles]
-            return rows if rows.get("/map/obstacles", {}).get("Boxes3D:labels") == want else None
+            want = [obstacle_label(o) for o in last]
+            return (rows, last) if rows.get("/map/obstacles", {}).get("Boxes3D:labels") == want else None
 
-        rows = None
+        found = None
         deadline = time.monotonic() + 90
-        while rows is None and time.monotonic() < deadline:
-            rows = settled()
-        assert rows is not None, "the view never drew the service's last summary"
-        last = summaries[-1].obstacles
+        while found is None and time.monotonic() < deadline:
+            found = settled()
+        assert found is not None, "the view never drew the service's last summary"
+        rows, last = found
         labels = rows["/map/obstacles"]["Boxes3D:labels"]
         assert len(labels) == len(last) >= 2
         for o, label in zip(last, labels, strict=True):

@@ -498,18 +498,19 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
 
 
 def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False,
-                view_phase_s: float = 4.0) -> dict[str, object]:
+                view_phase_s: float | None = None) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
     summary and align threads, as in the service; latencies from arrival to summary.
 
     With ``view``, the live view runs too, as ``triscan-fusion --view`` runs it (summaries handed to
     it, its thread logging to its relay on 127.0.0.1), and a viewer streams from the relay all along
     (the Rerun CLI saving what it gets into a temporary folder: the relay serves it as it serves a
-    browser). The view is on and off in turns of ``view_phase_s``: on, every summary goes to it;
-    off, none does (nothing to draw). Each summary's latencies count for the phase it was made in,
-    so the two share the machine's load and the map's growth; ``p99_view_on_ms`` and
-    ``p99_view_off_ms`` are their p99s. (A frame stored just before a turn ends is drawn in the
-    off phase after it: at most one of some 2 * ``view_phase_s`` frames.)
+    browser). The view is off and on in turns of ``view_phase_s`` (default ``seconds / 8``), in the
+    order off, on, on, off, off, on, on, off (a trend of the map's growth or of the machine's load
+    falls on both alike): on, every summary goes to it; off, none does (nothing to draw). Each
+    summary's latencies count for the phase it was made in; ``p99_view_on_ms`` and
+    ``p99_view_off_ms`` are their p99s. (A frame stored just before an on turn ends is drawn in the
+    off turn after it: one of some 2 * ``view_phase_s`` frames.)
     """
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
@@ -542,10 +543,11 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
     phase: dict[bool, list[float]] = {True: [], False: []}
     counted = [0]
     t_phase = time.monotonic()
+    turn_s = view_phase_s if view_phase_s is not None else seconds / 8
 
     def on_summary(obstacles: Any) -> None:
         if live is not None:
-            on = int((time.monotonic() - t_phase) / view_phase_s) % 2 == 1  # off first: the view's start settles
+            on = (False, True, True, False)[int((time.monotonic() - t_phase) / turn_s) % 4]
             if on:
                 live.update(obstacles)
             samples = engine.latency.samples
@@ -626,7 +628,7 @@ def _stop_view(live: Any, viewer: Any) -> dict[str, object]:
 
 
 def view_latency(scene: SyntheticScene, rng: np.random.Generator, scan: ScanSettings, robots: int, rate_hz: float,
-                 seconds: float, phase_s: float = 4.0) -> dict[str, object]:
+                 seconds: float, phase_s: float | None = None) -> dict[str, object]:
     """p99 arrival → summary latency with the live view on and off in turns, in one latency run
     (:func:`latency_run` with ``view``); ``view_latency_ratio`` = on / off (goal <= 1.1)."""
     sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(robots, rng)]
@@ -689,7 +691,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--view", action="store_true",
                    help="also a latency run with the live view (the 'view' extra) on and off in turns: "
                    "view_latency_ratio, p99 on / off (goal <= 1.1)")
-    p.add_argument("--view-phase-s", type=float, default=4.0, help="with --view: length of each turn, s (default 4)")
+    p.add_argument("--view-phase-s", type=float, default=None,
+                   help="with --view: length of each turn on or off, s (default: the latency run's length / 8)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
@@ -777,8 +780,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{lat['summaries']} summaries, {lat['voxels']:,} voxels, {lat['alignments']} alignments)")
     print(f"  summary cost in that run: p50 {lat['summary_p50_ms']:.0f} ms, p99 {lat['summary_p99_ms']:.0f} ms")
     if viewed:
-        print(f"  with the live view on and off in turns of {args.view_phase_s:g} s (a viewer streaming from its "
-              f"relay): p99 {viewed['latency_view_on_p99_ms']:.0f} ms on vs "
+        print(f"  with the live view off and on in turns of {args.view_phase_s or args.latency_s / 8:g} s (a viewer "
+              f"streaming from its relay): p99 {viewed['latency_view_on_p99_ms']:.0f} ms on vs "
               f"{viewed['latency_view_off_p99_ms']:.0f} ms off: "
               f"x{viewed['view_latency_ratio']:.2f} (goal <= 1.1); {viewed['view_frames']} frames drawn, "
               f"{viewed['view_frames_dropped']} replaced by newer ones, the viewer got "
