@@ -405,19 +405,19 @@ def test_demo_view_prints_the_url_serves_the_page_and_stops_after_its_seconds(tm
 
 
 @needs_view_extra
-def test_the_latency_benchmark_runs_with_the_view_on_and_off_in_turns() -> None:
-    """``triscan-bench fusion --view``'s run: both phases hold latencies, the view drew frames and a
-    viewer received them (the figures themselves are the benchmark's, not a test's)."""
+def test_the_latency_benchmark_runs_with_the_view() -> None:
+    """``triscan-bench fusion --view``'s runs: with the view, every Profile's latency is counted, the
+    view drew frames and a viewer received them (the figures themselves are the benchmark's)."""
     from triscan.tools.bench_fusion import latency_run
 
     rng = np.random.default_rng(3)
     sweeps = [sweep(SCENE, r, rng, ScanSettings(profiles=20, points=300)) for r in ROBOTS]
-    run = latency_run(sweeps, 20.0, 6.0, view=True, view_phase_s=1.5)
-    assert run["samples_view_on"] > 0 and run["samples_view_off"] > 0  # type: ignore[operator]
-    assert run["samples_view_on"] + run["samples_view_off"] == run["samples"] == 240  # type: ignore[operator]
+    run = latency_run(sweeps, 20.0, 4.0, view=True)
+    assert run["samples"] == run["profiles"] == 160
     assert run["view_frames"] > 0 and run["view_errors"] == 0  # type: ignore[operator]
     assert run["viewer_received_mb"] > 0  # type: ignore[operator]
-    assert math.isfinite(float(run["p99_view_on_ms"])) and math.isfinite(float(run["p99_view_off_ms"]))  # type: ignore[arg-type]
+    assert math.isfinite(float(run["p99_ms"]))  # type: ignore[arg-type]
+    assert "view_frames" not in latency_run(sweeps, 20.0, 1.0)  # without: no view
 
 
 @needs_view_extra

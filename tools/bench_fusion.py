@@ -28,7 +28,6 @@ map; p99 < 200 ms with 8 robots; memory flat. ``--json`` prints one object with 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 import resource
@@ -497,20 +496,14 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     return best, len(down.points)
 
 
-def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False,
-                view_phase_s: float | None = None) -> dict[str, object]:
+def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
     summary and align threads, as in the service; latencies from arrival to summary.
 
     With ``view``, the live view runs too, as ``triscan-fusion --view`` runs it (summaries handed to
     it, its thread logging to its relay on 127.0.0.1), and a viewer streams from the relay all along
     (the Rerun CLI saving what it gets into a temporary folder: the relay serves it as it serves a
-    browser). The view is off and on in turns of ``view_phase_s`` (default ``seconds / 8``), in the
-    order off, on, on, off, off, on, on, off (a trend of the map's growth or of the machine's load
-    falls on both alike): on, every summary goes to it; off, none does (nothing to draw). Each
-    summary's latencies count for the phase it was made in; ``p99_view_on_ms`` and
-    ``p99_view_off_ms`` are their p99s. (A frame stored just before an on turn ends is drawn in the
-    off turn after it: one of some 2 * ``view_phase_s`` frames.)
+    browser).
     """
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
@@ -540,19 +533,9 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
     if view:
         live, viewer = _start_view(fuser)
 
-    phase: dict[bool, list[float]] = {True: [], False: []}
-    counted = [0]
-    t_phase = time.monotonic()
-    turn_s = view_phase_s if view_phase_s is not None else seconds / 8
-
     def on_summary(obstacles: Any) -> None:
         if live is not None:
-            on = (False, True, True, False)[int((time.monotonic() - t_phase) / turn_s) % 4]
-            if on:
-                live.update(obstacles)
-            samples = engine.latency.samples
-            phase[on].extend(itertools.islice(samples, counted[0], len(samples)))
-            counted[0] = len(samples)
+            live.update(obstacles)
         summary_ms.append(1e3 * fuser.summary_seconds)
         merge_ms.append(1e3 * fuser.merge_seconds)
 
@@ -572,10 +555,6 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
     finally:
         engine.close()
         frames = _stop_view(live, viewer)
-    if live is not None:
-        frames.update({f"p99_view_{'on' if k else 'off'}_ms": 1e3 * float(np.percentile(v, 99)) if v else math.nan
-                       for k, v in phase.items()})
-        frames.update({f"samples_view_{'on' if k else 'off'}": len(v) for k, v in phase.items()})
     return {**frames, "p50_ms": engine.latency.percentile_ms(50), "p99_ms": engine.latency.percentile_ms(99),
             "max_ms": engine.latency.percentile_ms(100), "samples": len(engine.latency.samples),
             "profiles": fuser.counters.profiles, "summaries": len(summary_ms),
@@ -628,16 +607,28 @@ def _stop_view(live: Any, viewer: Any) -> dict[str, object]:
 
 
 def view_latency(scene: SyntheticScene, rng: np.random.Generator, scan: ScanSettings, robots: int, rate_hz: float,
-                 seconds: float, phase_s: float | None = None) -> dict[str, object]:
-    """p99 arrival → summary latency with the live view on and off in turns, in one latency run
-    (:func:`latency_run` with ``view``); ``view_latency_ratio`` = on / off (goal <= 1.1)."""
+                 seconds: float, pairs: int = 3) -> dict[str, object]:
+    """p99 arrival → summary latency without and with the live view: ``pairs`` pairs of latency
+    runs of the same Profiles on the same schedule (:func:`latency_run`), without then with, in
+    turns, so the machine's drift falls on both; ``view_latency_ratio`` = the median p99 with / the
+    median without (goal <= 1.1).
+
+    The runs are whole, not the view toggled within one run: a run's p99 is its few worst
+    summaries, those after an alignment, which come on the sweeps' fixed schedule; turns within a
+    run put them all in one kind of turn (measured: p99 ×3.5 "with" a view that drew nothing).
+    """
     sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(robots, rng)]
-    run = latency_run(sweeps, rate_hz, seconds, view=True, view_phase_s=phase_s)
-    on, off = float(run["p99_view_on_ms"]), float(run["p99_view_off_ms"])  # type: ignore[arg-type]
-    keys_out = ("view_frames", "view_frames_dropped", "view_errors", "viewer_received_mb", "samples_view_on",
-                "samples_view_off")
-    return {"view_latency_ratio": on / off, "latency_view_on_p99_ms": on, "latency_view_off_p99_ms": off,
-            "view_feeder_late_ms": run["feeder_late_ms"], **{k: run[k] for k in keys_out}}
+    off: list[float] = []
+    on: list[float] = []
+    last: dict[str, object] = {}
+    for _ in range(pairs):
+        off.append(float(latency_run(sweeps, rate_hz, seconds)["p99_ms"]))  # type: ignore[arg-type]
+        last = latency_run(sweeps, rate_hz, seconds, view=True)
+        on.append(float(last["p99_ms"]))  # type: ignore[arg-type]
+    keys_out = ("view_frames", "view_frames_dropped", "view_errors", "viewer_received_mb", "view_draw_ms",
+                "view_draw_cpu_ms")
+    return {"view_latency_ratio": float(np.median(on) / np.median(off)), "latency_view_p99_ms": on,
+            "latency_no_view_p99_ms": off, **{k: last[k] for k in keys_out}}
 
 
 def summarise_cost(fuser: object) -> dict[str, float]:
@@ -689,10 +680,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=float, default=30.0, help="profiles/s per robot in the latency run (default 30)")
     p.add_argument("--latency-s", type=float, default=20.0, help="length of the latency run, s (default 20)")
     p.add_argument("--view", action="store_true",
-                   help="also a latency run with the live view (the 'view' extra) on and off in turns: "
-                   "view_latency_ratio, p99 on / off (goal <= 1.1)")
-    p.add_argument("--view-phase-s", type=float, default=None,
-                   help="with --view: length of each turn on or off, s (default: the latency run's length / 8)")
+                   help="also latency runs with the live view (the 'view' extra) against without, in turns: "
+                   "view_latency_ratio, p99 with / without (goal <= 1.1)")
+    p.add_argument("--view-pairs", type=int, default=3, help="with --view: pairs of runs without/with (default 3)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
@@ -727,7 +717,7 @@ def main(argv: list[str] | None = None) -> int:
     lat = latency_run(lat_sweeps, args.rate_hz, args.latency_s)
     cost8 = summarise_cost(lat["fuser"])
     viewed = view_latency(scene, rng, scan, args.latency_robots, args.rate_hz, args.latency_s,
-                          args.view_phase_s) if args.view else {}
+                          args.view_pairs) if args.view else {}
 
     rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
     carving: list[float] = ing["carving_share"]  # type: ignore[assignment]
@@ -780,11 +770,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{lat['summaries']} summaries, {lat['voxels']:,} voxels, {lat['alignments']} alignments)")
     print(f"  summary cost in that run: p50 {lat['summary_p50_ms']:.0f} ms, p99 {lat['summary_p99_ms']:.0f} ms")
     if viewed:
-        print(f"  with the live view off and on in turns of {args.view_phase_s or args.latency_s / 8:g} s (a viewer "
-              f"streaming from its relay): p99 {viewed['latency_view_on_p99_ms']:.0f} ms on vs "
-              f"{viewed['latency_view_off_p99_ms']:.0f} ms off: "
-              f"x{viewed['view_latency_ratio']:.2f} (goal <= 1.1); {viewed['view_frames']} frames drawn, "
-              f"{viewed['view_frames_dropped']} replaced by newer ones, the viewer got "
+        with_view: list[float] = viewed["latency_view_p99_ms"]  # type: ignore[assignment]
+        without: list[float] = viewed["latency_no_view_p99_ms"]  # type: ignore[assignment]
+        print(f"  with the live view (a viewer streaming from its relay), the same Profiles in turns: p99 "
+              f"{', '.join(f'{v:.0f}' for v in with_view)} ms vs {', '.join(f'{v:.0f}' for v in without)} ms "
+              f"without: x{viewed['view_latency_ratio']:.2f} (goal <= 1.1); {viewed['view_frames']} frames drawn "
+              f"({viewed['view_draw_ms']:.0f} ms each, {viewed['view_draw_cpu_ms']:.0f} ms of CPU in the view's "
+              f"thread), {viewed['view_frames_dropped']} replaced by newer ones; the viewer got "
               f"{viewed['viewer_received_mb']:.0f} MB")
     for name, cost in (("8-robot map", cost8), (f"{args.robots}-robot map", cost50)):
         print(f"  obstacles module on the {name} ({cost['voxels']:,.0f} voxels): "
