@@ -106,6 +106,8 @@ class ViewSettings:
             value = getattr(self, name)
             if value is not None and not 0 <= value <= 65535:
                 raise ValueError(f"view {name}: expected 0..65535, got {value}")
+        if self.relay_port is None and self.port == 65535:
+            raise ValueError("view port: 65535 leaves no port for the relay (PORT + 1); give relay_port")
         if self.color_by not in COLOR_BY:
             raise ValueError(f"view color_by: expected one of {COLOR_BY}, got {self.color_by!r}")
         for name in ("period_s", "cloud_period_s"):
@@ -123,6 +125,14 @@ class ViewSettings:
 def is_loopback(address: str) -> bool:
     """Whether ``address`` (an IP address) reaches this machine only."""
     return ipaddress.ip_address(address).is_loopback
+
+
+def url_host(bind: str) -> str:
+    """The host part of the URL that reaches a server bound to ``bind`` from this machine: 127.0.0.1
+    for every address (0.0.0.0), ``[addr]`` for an IPv6 one."""
+    if bind in ("0.0.0.0", "::"):
+        return "127.0.0.1"
+    return f"[{bind}]" if ipaddress.ip_address(bind).version == 6 else bind
 
 
 def bind_warning(bind: str, port: int, relay_port: int) -> str | None:
@@ -302,7 +312,7 @@ class LiveView:
         except (RuntimeError, ValueError) as exc:
             rec.disconnect()
             raise ViewError(f"live view: cannot serve the page on {s.bind}:{port}: {exc}") from None
-        host = "127.0.0.1" if s.bind in ("0.0.0.0", "::") or loopback else s.bind
+        host = url_host(s.bind)
         self.url = page_url(host, port, relay_port)
         self.relay_url = f"rerun+http://{host}:{relay_port}/relay"
         warning = bind_warning(s.bind, port, relay_port)

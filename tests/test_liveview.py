@@ -40,6 +40,7 @@ from triscan.fusion.liveview import (
     obstacle_label,
     page_url,
     subsample,
+    url_host,
 )
 from triscan.protocol import FusionStatus, Obstacle, ObstacleSummary, decode, encode, keys
 from triscan.protocol.session import (
@@ -107,11 +108,14 @@ def test_boxes_stand_on_the_floor_and_trenches_go_below_it() -> None:
 
 def test_settings_are_checked_and_the_url_names_the_relay() -> None:
     for bad, where in ((dict(port=70000), "port"), (dict(bind="localhost:1"), "bind"),
-                       (dict(color_by="speed"), "color_by"), (dict(period_s=0), "period_s")):
+                       (dict(color_by="speed"), "color_by"), (dict(period_s=0), "period_s"),
+                       (dict(port=65535), "relay")):
         with pytest.raises(ValueError, match=where):
             ViewSettings(**bad)
     assert is_loopback("127.0.0.1") and is_loopback("::1") and not is_loopback("0.0.0.0")
     assert bind_warning("127.0.0.1", 9090, 9091) is None
+    assert [url_host(a) for a in ("127.0.0.1", "0.0.0.0", "::", "::1", "192.168.1.5")] == \
+        ["127.0.0.1", "127.0.0.1", "127.0.0.1", "[::1]", "192.168.1.5"]
     said = bind_warning("0.0.0.0", 9090, 9091)
     assert said is not None and "0.0.0.0" in said and "9091" in said and "access control" in said
     assert page_url("127.0.0.1", 9090, 9091) == "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9091%2Frelay"
