@@ -623,7 +623,11 @@ def settings_from(args: argparse.Namespace) -> FusionSettings:
 def serve(argv: list[str]) -> int:
     """``triscan-fusion [serve]``: run the service until SIGINT/SIGTERM; 0 on a clean stop, 1 when the final
     checkpoint or the shutdown export failed (stderr says what, and where the files went instead), 2 on bad input."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.view is None and (args.view_bind != "127.0.0.1" or args.view_relay_port is not None
+                              or args.view_color != "robot"):
+        parser.error("--view-bind, --view-relay-port and --view-color need --view")
     _logging(args)
 
     from triscan.protocol.pki import RosterWatch

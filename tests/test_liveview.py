@@ -141,6 +141,14 @@ def test_view_without_the_extra_is_a_clear_error(tmp_path: Path) -> None:
     assert EXTRA_HINT in proc.stderr
 
 
+def test_view_flags_without_view_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    from triscan.fusion.service import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--listen", local_endpoint(), "--no-multicast", "--insecure", "--view-bind", "0.0.0.0"])
+    assert exc.value.code == 2 and "need --view" in capsys.readouterr().err
+
+
 def test_the_service_without_view_does_not_import_the_viewer(tmp_path: Path) -> None:
     code = ("import sys\nfrom triscan.fusion.service import build_parser, FusionService\n"
             "from triscan.fusion.liveview import LiveView\nbuild_parser().parse_args(['--view'])\n"
