@@ -37,6 +37,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -497,9 +498,15 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     return best, len(down.points)
 
 
-def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> dict[str, object]:
+def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
-    summary and align threads, as in the service; latencies from arrival to summary."""
+    summary and align threads, as in the service; latencies from arrival to summary.
+
+    With ``view``, the live view runs too, as ``triscan-fusion --view`` runs it (summaries handed to
+    it, its thread logging to its relay on 127.0.0.1), and a viewer streams from the relay all along
+    (the Rerun CLI saving what it gets into a temporary folder: the relay serves it as it serves a
+    browser).
+    """
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
     from triscan.fusion.settings import FusionSettings
@@ -523,8 +530,14 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> di
     summary_ms: list[float] = []
     merge_ms: list[float] = []
     fuser = Fuser(FusionSettings(fleet=FLEET))
+    live: Any = None
+    viewer: Any = None
+    if view:
+        live, viewer = _start_view(fuser)
 
-    def on_summary(_obstacles: object) -> None:
+    def on_summary(obstacles: Any) -> None:
+        if live is not None:
+            live.update(obstacles)
         summary_ms.append(1e3 * fuser.summary_seconds)
         merge_ms.append(1e3 * fuser.merge_seconds)
 
@@ -543,7 +556,8 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> di
         time.sleep(3 * fuser.settings.summary_period_s + 0.5)  # the last summary
     finally:
         engine.close()
-    return {"p50_ms": engine.latency.percentile_ms(50), "p99_ms": engine.latency.percentile_ms(99),
+        frames = _stop_view(live, viewer)
+    return {**frames, "p50_ms": engine.latency.percentile_ms(50), "p99_ms": engine.latency.percentile_ms(99),
             "max_ms": engine.latency.percentile_ms(100), "samples": len(engine.latency.samples),
             "profiles": fuser.counters.profiles, "summaries": len(summary_ms),
             "summary_p50_ms": float(np.median(summary_ms)) if summary_ms else math.nan,
@@ -551,6 +565,72 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float) -> di
             "merge_p50_ms": float(np.median(merge_ms)) if merge_ms else math.nan,
             "voxels": len(fuser.fused()[0]), "alignments": fuser.counters.alignments,
             "feeder_late_ms": 1e3 * late, "fuser": fuser}
+
+
+def _start_view(fuser: Any) -> tuple[Any, Any]:
+    """A started live view on free 127.0.0.1 ports, and a viewer process streaming from its relay."""
+    import os
+    import subprocess
+
+    import rerun_cli
+
+    from triscan.fusion.liveview import LiveView, ViewSettings
+
+    live = LiveView(fuser, ViewSettings(port=0), application_id="triscan bench").start()
+    folder = tempfile.mkdtemp(prefix="triscan-bench-view-")
+    env = dict(os.environ, HOME=folder, XDG_CONFIG_HOME=folder, XDG_DATA_HOME=folder, XDG_CACHE_HOME=folder)
+    cli = Path(rerun_cli.__file__).parent / "rerun"
+    viewer = subprocess.Popen([str(cli), "download", live.relay_url, "-o", folder],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=folder)
+    return live, (viewer, folder)
+
+
+def _stop_view(live: Any, viewer: Any) -> dict[str, object]:
+    """Stop what :func:`_start_view` started; the view's frame counts and what the viewer received."""
+    import shutil
+    import signal
+
+    if live is None:
+        return {}
+    live.close()
+    proc, folder = viewer
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(20)
+    except Exception:
+        proc.kill()
+        proc.wait()
+    received = sum(f.stat().st_size for f in Path(folder).glob("*.rrd"))
+    shutil.rmtree(folder, ignore_errors=True)
+    return {"view_frames": live.frames_logged, "view_frames_dropped": live.frames_dropped,
+            "view_draw_ms": 1e3 * live.draw_seconds / max(1, live.frames_logged),
+            "view_draw_cpu_ms": 1e3 * live.draw_cpu_seconds / max(1, live.frames_logged),
+            "view_errors": live.errors, "viewer_received_mb": received / 1e6}
+
+
+def view_latency(scene: SyntheticScene, rng: np.random.Generator, scan: ScanSettings, robots: int, rate_hz: float,
+                 seconds: float, pairs: int = 3) -> dict[str, object]:
+    """p99 arrival → summary latency without and with the live view: ``pairs`` pairs of latency
+    runs of the same Profiles on the same schedule (:func:`latency_run`), without then with, in
+    turns, so the machine's drift falls on both; ``view_latency_ratio`` = the median p99 with / the
+    median without (goal <= 1.1).
+
+    The runs are whole, not the view toggled within one run: a run's p99 is its few worst
+    summaries, those after an alignment, which come on the sweeps' fixed schedule; turns within a
+    run put them all in one kind of turn (measured: p99 ×3.5 "with" a view that drew nothing).
+    """
+    sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(robots, rng)]
+    off: list[float] = []
+    on: list[float] = []
+    last: dict[str, object] = {}
+    for _ in range(pairs):
+        off.append(float(latency_run(sweeps, rate_hz, seconds)["p99_ms"]))  # type: ignore[arg-type]
+        last = latency_run(sweeps, rate_hz, seconds, view=True)
+        on.append(float(last["p99_ms"]))  # type: ignore[arg-type]
+    keys_out = ("view_frames", "view_frames_dropped", "view_errors", "viewer_received_mb", "view_draw_ms",
+                "view_draw_cpu_ms")
+    return {"view_latency_ratio": float(np.median(on) / np.median(off)), "latency_view_p99_ms": on,
+            "latency_no_view_p99_ms": off, **{k: last[k] for k in keys_out}}
 
 
 def summarise_cost(fuser: object) -> dict[str, float]:
@@ -601,6 +681,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-robots", type=int, default=8, help="robots in the latency run (default 8)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="profiles/s per robot in the latency run (default 30)")
     p.add_argument("--latency-s", type=float, default=20.0, help="length of the latency run, s (default 20)")
+    p.add_argument("--view", action="store_true",
+                   help="also latency runs with the live view (the 'view' extra) against without, in turns: "
+                   "view_latency_ratio, p99 with / without (goal <= 1.1)")
+    p.add_argument("--view-pairs", type=int, default=3, help="with --view: pairs of runs without/with (default 3)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     examples(p, "triscan-bench fusion --json")
@@ -635,6 +719,8 @@ def main(argv: list[str] | None = None) -> int:
     lat_sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(args.latency_robots, rng)]
     lat = latency_run(lat_sweeps, args.rate_hz, args.latency_s)
     cost8 = summarise_cost(lat["fuser"])
+    viewed = view_latency(scene, rng, scan, args.latency_robots, args.rate_hz, args.latency_s,
+                          args.view_pairs) if args.view else {}
 
     rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
     carving: list[float] = ing["carving_share"]  # type: ignore[assignment]
@@ -663,6 +749,7 @@ def main(argv: list[str] | None = None) -> int:
         "rss_growth_after_round_2_mb": rss[-1] - rss[1] if len(rss) > 2 else 0.0,
         "peak_rss_mb": peak_service,
         "peak_rss_mb_with_baselines": peak_rss_mb(),
+        **viewed,
     }
     if args.json:
         print(json.dumps(result))
@@ -685,6 +772,15 @@ def main(argv: list[str] | None = None) -> int:
           f"p99 {lat['p99_ms']:.0f} ms, max {lat['max_ms']:.0f} ms ({lat['samples']} profiles, "
           f"{lat['summaries']} summaries, {lat['voxels']:,} voxels, {lat['alignments']} alignments)")
     print(f"  summary cost in that run: p50 {lat['summary_p50_ms']:.0f} ms, p99 {lat['summary_p99_ms']:.0f} ms")
+    if viewed:
+        with_view: list[float] = viewed["latency_view_p99_ms"]  # type: ignore[assignment]
+        without: list[float] = viewed["latency_no_view_p99_ms"]  # type: ignore[assignment]
+        print(f"  with the live view (a viewer streaming from its relay), the same Profiles in turns: p99 "
+              f"{', '.join(f'{v:.0f}' for v in with_view)} ms vs {', '.join(f'{v:.0f}' for v in without)} ms "
+              f"without: x{viewed['view_latency_ratio']:.2f} (goal <= 1.1); {viewed['view_frames']} frames drawn "
+              f"({viewed['view_draw_ms']:.0f} ms each, {viewed['view_draw_cpu_ms']:.0f} ms of CPU in the view's "
+              f"thread), {viewed['view_frames_dropped']} replaced by newer ones; the viewer got "
+              f"{viewed['viewer_received_mb']:.0f} MB")
     for name, cost in (("8-robot map", cost8), (f"{args.robots}-robot map", cost50)):
         print(f"  obstacles module on the {name} ({cost['voxels']:,.0f} voxels): "
               f"floor fit {cost['floor_fit_ms']:.0f} ms, segmentation {cost['segment_ms']:.0f} ms "
