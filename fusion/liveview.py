@@ -42,6 +42,7 @@ import numpy.typing as npt
 
 from triscan.fusion.export import colors_by_height, palette
 from triscan.fusion.floor import FloorPlane
+from triscan.fusion.obstacles import obstacle_label
 from triscan.protocol import Obstacle
 
 log = logging.getLogger(__name__)
@@ -150,20 +151,6 @@ def page_url(host: str, port: int, relay_port: int) -> str:
 
 
 # ----------------------------------------------------------------------------- what is drawn (pure)
-
-
-def need_text(o: Obstacle) -> str:
-    """How many robots ``o`` takes, in words: ``2 robots``, ``>=2 robots`` (a bound while unknown), or ``-``."""
-    if o.robots_needed is not None:
-        return f"{o.robots_needed} robot{'s' if o.robots_needed != 1 else ''}"
-    if o.robots_needed_min:
-        return f">={o.robots_needed_min} robots"
-    return "-"
-
-
-def obstacle_label(o: Obstacle) -> str:
-    """The label of an obstacle's box: ``#3 obstacle 60 mm: climb, 2 robots`` (depth for holes and trenches)."""
-    return f"#{o.id} {o.kind} {o.height_mm:.0f} mm: {o.verdict}, {need_text(o)}"
 
 
 def floor_z(floor: FloorPlane | None, xy: npt.ArrayLike) -> npt.NDArray[np.float64]:

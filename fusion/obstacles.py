@@ -417,3 +417,16 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
 
 __all__ = ["KINDS", "ObstacleSettings", "summarise", "summarise_map"]
 
+
+def need_text(o: Obstacle) -> str:
+    """How many robots ``o`` takes, in words: ``2 robots``, ``>=2 robots`` (a bound while unknown), or ``-``."""
+    if o.robots_needed is not None:
+        return f"{o.robots_needed} robot{'s' if o.robots_needed != 1 else ''}"
+    if o.robots_needed_min:
+        return f">={o.robots_needed_min} robots"
+    return "-"
+
+
+def obstacle_label(o: Obstacle) -> str:
+    """The label of an obstacle's box: ``#3 obstacle 60 mm: climb, 2 robots`` (depth for holes and trenches)."""
+    return f"#{o.id} {o.kind} {o.height_mm:.0f} mm: {o.verdict}, {need_text(o)}"

@@ -47,6 +47,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.obstacles import obstacle_label
 from triscan.protocol import DecodeError, Obstacle, Profile, SweepDone, decode
 
 if TYPE_CHECKING:
@@ -94,17 +95,6 @@ def robot_cloud_topic(robot: str) -> str:
 def base_frame(robot: str) -> str:
     """``<robot>/base_link``: the robot's body frame (REP 103, a prefix per robot)."""
     return f"{robot}/base_link"
-
-
-def obstacle_label(ob: Obstacle) -> str:
-    """The label of an obstacle's box: ``step 3: climb, 3 robots`` (``-`` when no count is known)."""
-    if ob.robots_needed is not None:
-        need = f"{ob.robots_needed} robot{'s' if ob.robots_needed != 1 else ''}"
-    elif ob.robots_needed_min:
-        need = f">={ob.robots_needed_min} robots"
-    else:
-        need = "- robots"
-    return f"{ob.kind} {ob.id}: {ob.verdict}, {need}"
 
 
 def yaw_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:

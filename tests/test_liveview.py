@@ -37,11 +37,11 @@ from triscan.fusion.liveview import (
     floor_z,
     is_loopback,
     obstacle_boxes,
-    obstacle_label,
     page_url,
     subsample,
     url_host,
 )
+from triscan.fusion.obstacles import obstacle_label
 from triscan.protocol import FusionStatus, Obstacle, ObstacleSummary, decode, encode, keys
 from triscan.protocol.session import (
     client_config,

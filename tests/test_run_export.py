@@ -20,8 +20,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from triscan.fusion.obstacles import obstacle_label
 from triscan.fusion.recording import Recorder
-from triscan.fusion.runexport import obstacle_label, ros_name
+from triscan.fusion.runexport import ros_name
 from triscan.fusion.service import replay
 from triscan.fusion.settings import FusionSettings
 from triscan.protocol import Profile, SweepDone, encode, keys
