@@ -31,7 +31,7 @@ from pathlib import Path
 from types import TracebackType
 
 from triscan.agent import mcu_protocol as mp
-from triscan.sim_scenes.mcu_sim import FirmwareSettings, LaserChange
+from triscan.sim_scenes.mcu_sim import FirmwareSettings, FrameGrid, LaserChange
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +126,7 @@ def settings_args(settings: FirmwareSettings) -> list[str]:
     return args
 
 
-class HostFirmware:
+class HostFirmware(FrameGrid):
     """``triscan-fw-host`` behind a pseudo-terminal, with the views a simulated camera asks.
 
     Parameters
@@ -301,21 +301,6 @@ class HostFirmware:
     def now_ns(self) -> int:
         """The firmware clock (CLOCK_MONOTONIC, as ``time.monotonic_ns``), ns."""
         return time.monotonic_ns()
-
-    @property
-    def frame_epoch_ns(self) -> int:
-        """One frame boundary of the simulated cameras' VSYNC, ns."""
-        return self._epoch_ns
-
-    @property
-    def frame_period_ns(self) -> int:
-        """Camera frame period, ns."""
-        return self._period_ns
-
-    def next_frame_ns(self, t_ns: int) -> int:
-        """The first frame boundary strictly after ``t_ns``, ns."""
-        k = (t_ns - self._epoch_ns) // self._period_ns + 1
-        return self._epoch_ns + k * self._period_ns
 
     def laser_history(self, scanner: mp.Scanner | str) -> list[LaserChange]:
         """The laser outputs of ``scanner`` the firmware reported, oldest first (boots included)."""

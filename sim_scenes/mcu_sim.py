@@ -301,7 +301,33 @@ def _integrate(seg: _DriveSegment, dt_s: float) -> tuple[float, float, float]:
     return seg.x_m + r * (math.sin(yaw1) - math.sin(yaw)), seg.y_m - r * (math.cos(yaw1) - math.cos(yaw)), yaw1
 
 
-class SimFirmware:
+class FrameGrid:
+    """The cameras' frame boundaries as a firmware sees them (VSYNC): ``epoch + k · period``.
+
+    Both simulated firmwares (this module's and the C host build's, :mod:`.c_firmware`) keep
+    ``_epoch_ns`` and ``_period_ns``; this gives the renderer the same view of either.
+    """
+
+    _epoch_ns: int
+    _period_ns: int
+
+    @property
+    def frame_epoch_ns(self) -> int:
+        """One frame boundary, ns of the firmware clock: frames start at epoch + k · period."""
+        return self._epoch_ns
+
+    @property
+    def frame_period_ns(self) -> int:
+        """Camera frame period, ns."""
+        return self._period_ns
+
+    def next_frame_ns(self, t_ns: int) -> int:
+        """The first frame boundary strictly after ``t_ns``, ns."""
+        k = (t_ns - self._epoch_ns) // self._period_ns + 1
+        return self._epoch_ns + k * self._period_ns
+
+
+class SimFirmware(FrameGrid):
     """The robot's microcontroller, simulated.
 
     Parameters
@@ -357,21 +383,6 @@ class SimFirmware:
     def now_ns(self) -> int:
         """The firmware clock, ns."""
         return self._clock()
-
-    @property
-    def frame_epoch_ns(self) -> int:
-        """One frame boundary, ns of the firmware clock: frames start at epoch + k · period."""
-        return self._epoch_ns
-
-    @property
-    def frame_period_ns(self) -> int:
-        """Camera frame period, ns."""
-        return self._period_ns
-
-    def next_frame_ns(self, t_ns: int) -> int:
-        """The first frame boundary strictly after ``t_ns``, ns."""
-        k = (t_ns - self._epoch_ns) // self._period_ns + 1
-        return self._epoch_ns + k * self._period_ns
 
     def laser_on(self, scanner: mp.Scanner | str, t_ns: int) -> bool:
         """Whether ``scanner``'s laser is on at time ``t_ns``."""
