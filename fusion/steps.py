@@ -24,6 +24,7 @@ Kinds are descriptive: ``step`` when proven wide, ``wall`` when proven long and 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +49,11 @@ class RaisedSettings:
         Parts closer than this with nothing proven between them are one object seen from two sides.
     flat_tol_m : float
         Height tolerance of a top.
+    top_seen_min_m : float
+        A height is measured only where the object was seen at least this far along each side that
+        nothing bounds: over less, the flatness test (half the cells within ``flat_tol_m`` of the
+        top) cannot tell a slope (a 0.25 slope rises 2 · ``flat_tol_m`` over 80 mm), and the rays
+        over the part seen close only that part.
     flat_fraction : float
         A top is flat when at least this fraction of the region's cells reach within ``flat_tol_m``
         of it; a sloped one (a ramp) is climbed along whichever side, so only its shorter is sure.
@@ -70,6 +76,7 @@ class RaisedSettings:
     fragment_gap_m: float = 0.06
     flat_tol_m: float = 0.010
     flat_fraction: float = 0.5
+    top_seen_min_m: float = 0.080
     bracket_m: float = 0.015
     tight_m: float = 0.025
     reach_m: float = 0.5
@@ -148,6 +155,11 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     slack = g.cell_m / 2
     width = _extent(rect, g.ab[dv], bounds, 0, slack, s)
     length = _extent(rect, g.ab[dv], bounds, 1, slack, s)
+    if height.measured and any(not math.isfinite(iv.hi) and iv.lo < s.top_seen_min_m for iv in (width, length)):
+        # the rays over the top seen close the part seen; a part seen shallower than the flatness
+        # test can tell a slope over, where nothing bounds the object, may be a ramp's low end
+        # (seen: a 70.6 mm ramp "measured" 14.9 mm high from its first 18 mm)
+        height = Interval.bound(height.lo)
     short_lo, short_hi = min(width.lo, length.lo), min(width.hi, length.hi)
     long_hi = max(width.hi, length.hi)
     long_lo = max(width.lo, length.lo)

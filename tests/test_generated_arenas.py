@@ -16,7 +16,7 @@ import pytest
 from triscan.tools.arena_gen import generate_scene
 from triscan.tools.bench_obstacles import fuse_messages, scan, score_scene, summary
 
-SEEDS = (1, 2, 3, 4, 5, 6)
+SEEDS = (1, 2, 3, 4, 5, 6, 17, 22)  # 17, 22: ramps seen at their low end (unsafe_bounds before top_seen_min_m)
 
 
 @pytest.fixture(scope="module")
