@@ -37,10 +37,24 @@ class RobotClock:
     window: deque[tuple[int, int]] = field(default_factory=deque)
     #: "ahead", "behind" or None (within the tolerance, or not judged yet)
     state: str | None = None
+    #: the window's entries that can still be its minimum, their (receive − capture) increasing: the
+    #: minimum is the first, in O(1) per Profile (a scan of the window cost O(window) on the ingest path)
+    minima: deque[tuple[int, int]] = field(default_factory=deque)
+
+    def add(self, receive_ns: int, delta_ns: int, since_ns: int) -> None:
+        """Take one arrival and forget those received before ``since_ns``."""
+        self.window.append((receive_ns, delta_ns))
+        while self.minima and self.minima[-1][1] >= delta_ns:
+            self.minima.pop()
+        self.minima.append((receive_ns, delta_ns))
+        while self.window and self.window[0][0] < since_ns:
+            self.window.popleft()
+        while self.minima and self.minima[0][0] < since_ns:
+            self.minima.popleft()
 
     def offset_ns(self) -> int | None:
         """The estimate: the minimum (receive − capture) in the window, ns (None: empty)."""
-        return min(d for _, d in self.window) if self.window else None
+        return self.minima[0][1] if self.minima else None
 
 
 class ClockWatch:
@@ -79,9 +93,7 @@ class ClockWatch:
         clock = self.robots.get(robot)
         if clock is None:
             clock = self.robots[robot] = RobotClock(first_receive_ns=receive_ns)
-        clock.window.append((receive_ns, receive_ns - capture_ns))
-        while clock.window and clock.window[0][0] < receive_ns - self.window_ns:
-            clock.window.popleft()
+        clock.add(receive_ns, receive_ns - capture_ns, receive_ns - self.window_ns)
         if len(clock.window) < self.min_profiles:
             return None
         offset = clock.offset_ns()

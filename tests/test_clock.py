@@ -9,8 +9,10 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from triscan.fusion.clock import ClockWatch
+from triscan.fusion.clock import ClockWatch, RobotClock
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.service import FusionService
 from triscan.fusion.settings import FusionSettings
@@ -108,3 +110,19 @@ def test_the_service_warns_of_a_robot_whose_clock_is_ahead_over_zenoh(caplog: py
                 pub.undeclare()
         finally:
             service.close()
+
+
+@settings(max_examples=200)
+@given(st.lists(st.tuples(st.integers(0, 3_000_000_000), st.integers(-10**9, 10**9)), min_size=1, max_size=60))
+def test_the_windows_minimum_is_the_minimum_of_its_arrivals(arrivals: list[tuple[int, int]]) -> None:
+    # the running minimum (kept in O(1) per Profile) equals a scan of the arrivals in the window
+    clock = RobotClock(first_receive_ns=0)
+    window_ns = 1_000_000_000
+    t = 0
+    seen: list[tuple[int, int]] = []
+    for step, delta in arrivals:
+        t += step
+        clock.add(t, delta, t - window_ns)
+        seen.append((t, delta))
+        assert clock.offset_ns() == min(d for r, d in seen if r >= t - window_ns)
+        assert len(clock.window) == sum(1 for r, _ in seen if r >= t - window_ns)
