@@ -28,7 +28,6 @@ Pure maths: arrays in, arrays out; no file or device I/O.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import math
@@ -407,13 +406,19 @@ def estimate_noise(
     float
         Sigma of the difference (not of one frame), grey levels.
     """
-    sample = diff[::step]
+    return _sample_noise(diff[::step], step, peak_row, exclude_px)
+
+
+def _sample_noise(
+    sample: np.ndarray, step: int, peak_row: np.ndarray | None = None, exclude_px: int = 0
+) -> float:
+    """:func:`estimate_noise` of the rows ``0, step, 2·step, …`` of a difference, given as (n, W)."""
     mask = None
     if peak_row is not None and exclude_px > 0:
         rows = _arange(sample.shape[0], step).astype(np.int16)[:, None]
         far = np.abs(rows - peak_row.astype(np.int16)) > exclude_px
         mask = far.view(np.uint8)
-    top = 256 if diff.dtype == np.uint8 else 4096
+    top = 256 if sample.dtype == np.uint8 else 4096
     hist = cv2.calcHist([sample], [0], mask, [top], [0, top]).ravel()
     cdf = np.cumsum(hist)
     if cdf[-1] <= 0:
@@ -1552,16 +1557,63 @@ def _check_prior(prior: object, n_lines: int) -> np.ndarray | None:
     return a
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """Where profile coordinate ``p`` of line ``l`` lies in a frame's flat pixel array.
+
+    ``flat = p · prof_step + l · line_step``: a horizontal line (one centre per column) has
+    ``(prof_step, line_step) = (W, 1)``, a vertical one ``(1, W)``. The band is gathered from
+    the frames as they come, so a vertical line costs no transposition.
+    """
+
+    n_prof: int
+    n_lines: int
+    prof_step: int
+    line_step: int
+    vertical: bool
+
+    @staticmethod
+    def of(shape: tuple[int, ...], vertical: bool) -> _Layout:
+        h, w = shape[0], shape[1]
+        return _Layout(w, h, 1, w, True) if vertical else _Layout(h, w, w, 1, False)
+
+    def index(self, n_band: int, lines: np.ndarray | None = None) -> np.ndarray:
+        """(n_band, L) intp flat index of rows 0..n_band-1 of ``lines`` (all lines if None)."""
+        if lines is None:
+            return _band_base(n_band, self.n_lines, self.prof_step, self.line_step)
+        return _arange(n_band, self.prof_step)[:, None] + lines * self.line_step
+
+
+@functools.lru_cache(maxsize=16)
+def _band_base(n_band: int, n_lines: int, prof_step: int, line_step: int) -> np.ndarray:
+    """Cached :meth:`_Layout.index` over all lines."""
+    return _frozen(_arange(n_band, prof_step)[:, None] + _arange(n_lines, line_step))
+
+
+def _band_top(pred: np.ndarray, half: int, n_prof: int) -> np.ndarray:
+    """(L,) intp first profile row of a band of ``2·half + 1`` rows centred on ``pred`` (NaN: row 0)."""
+    top = np.fmin(np.fmax(np.rint(pred) - half, 0.0), float(n_prof - 2 * half - 1))  # fmax: NaN -> 0
+    return top.astype(np.intp)
+
+
+def _gather_band(
+    on_flat: np.ndarray, off_flat: np.ndarray, index: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ON band and the ON − OFF band (saturating at 0) at a flat ``index``, (n, L) each."""
+    on_b = on_flat.take(index)
+    return on_b, cv2.subtract(on_b, off_flat.take(index))
+
+
 @dataclass(frozen=True, eq=False)
 class _Fast:
-    """The fast path's answer per column of a band (all (L,), band row coordinates)."""
+    """The fast path's answer per column of a band (all (L,), profile coordinates of the frame)."""
 
-    centers: np.ndarray  # float64 px, NaN where not answered
+    centers: np.ndarray  # float64 px (meaningful where good)
     peak: np.ndarray  # float32 grey levels
-    width_px: np.ndarray  # float32 px
+    width_px: np.ndarray  # float32 px (NaN where the samples are no peak)
     saturated: np.ndarray  # bool
     good: np.ndarray  # bool, answered
-    bright: np.ndarray  # bool, something above the threshold near the prior
+    bright: np.ndarray  # bool, something above the threshold near the prediction
 
 
 @functools.lru_cache(maxsize=16)
@@ -1576,64 +1628,90 @@ def _column_kernel(sigma_px: float) -> np.ndarray:
 
 
 _ONE = _frozen(np.ones((1, 1), dtype=np.float32))
+#: (2, 3) rows of the 3-point log-parabola: half the slope and the curvature
+_FIT = _frozen(np.array([[0.5, 0.0, -0.5], [1.0, -2.0, 1.0]], dtype=np.float32))
+
+
+def _fast_half(config: StripeConfig, band_px: float) -> int:
+    """Half height of the fast path's band, px: the centre's rows, the smoothing and the flanks."""
+    return math.ceil(band_px) + max(1 + config.smooth_radius_px, _contained_reach(config))
+
+
+def _contained_reach(config: StripeConfig) -> int:
+    """How far from the peak a narrow line must have fallen below half its peak, px."""
+    return math.ceil(config.wide_width_px / 2.0) + 2
 
 
 def _fast_peaks(
-    diff: np.ndarray, on_b: np.ndarray, prior: np.ndarray, prior_width: np.ndarray,
+    diff: np.ndarray, on_b: np.ndarray, top: np.ndarray, pred: np.ndarray, width_limit: np.ndarray,
     config: StripeConfig, threshold: float, band_px: float,
 ) -> _Fast:
-    """The line in a band where it is expected, in a few whole-band operations.
+    """The line in a band where it is expected, in a fixed number of whole-band operations.
 
     The band is smoothed along its columns (one separable filter), the smoothed maximum is
-    taken in the rows where the prior allows the centre, and a 3-point log-parabola gives
-    the sub-pixel centre and the width. A column is answered only when its line is narrow
-    (FWHM up to ``wide_width_px``) and not much wider than in the previous pair (two merged
-    lines are wider), unsaturated, falls off within the window, and lies within
-    ``competing_px`` of the prior; everything else (a speck, a glint, a second line, a
-    saturated or wide line, a jump) is left to the full candidate machinery.
+    taken in the rows where the prediction allows the centre, and a 3-point log-parabola
+    gives the sub-pixel centre and the width. A column is answered only when its line is
+    narrow (FWHM from ``min_width_px`` to ``width_limit``), unsaturated, falls off within
+    :func:`_contained_reach`, and lies within ``competing_px`` of the prediction; everything
+    else (a speck, a glint, a second line, a saturated or wide line, a jump) is left to the
+    full candidate machinery.
 
     Parameters
     ----------
     diff, on_b : np.ndarray
-        (n, L) uint8/uint16 band of the difference and of the ON channel, rows along axis 0;
-        the prior lies within ``band_px`` of the middle row and the band reaches at least
-        ``band_px + wide_width_px / 2 + 3`` rows beyond it on each side.
-    prior, prior_width : np.ndarray
-        (L,) float64 expected centre in band rows and the previous width (NaN: unknown), px.
+        (n, L) uint8/uint16 band of the difference and of the ON channel, profiles along
+        axis 0, ``n = 2·_fast_half + 1``; band row 0 is frame row ``top``.
+    top : np.ndarray
+        (L,) intp frame row of each column's band row 0.
+    pred : np.ndarray
+        (L,) float64 predicted centre, frame rows (NaN: unknown, never answered), px.
+    width_limit : np.ndarray
+        (L,) float32 largest FWHM answered here, px (``wide_width_px``, less where the line
+        was narrower in the last pair: two merged lines are wider).
     threshold : float
         Minimum smoothed peak, grey levels.
     band_px : float
         Half height of the rows where the centre may lie, px.
     """
-    n, L = diff.shape
-    cols = _arange(L)
-    sm = cv2.sepFilter2D(diff, cv2.CV_32F, _ONE, _column_kernel(config.smooth_sigma_px),
-                         borderType=cv2.BORDER_REPLICATE)
+    n, n_lines = diff.shape
     mid = (n - 1) // 2
     lo = max(1, mid - math.ceil(band_px))
     hi = min(n - 1, mid + math.ceil(band_px) + 1)
-    at = (cv2.reduceArgMax(sm[lo:hi], 0).ravel() + lo) * L + cols
-    s3 = np.take(sm.ravel(), at + _offsets3(L))
-    peak = s3[1]
-    y = np.log(np.maximum(s3, np.float32(1e-2)))
-    curv = y[0] - 2.0 * y[1] + y[2]
-    peaked = curv < np.float32(-1e-6)
-    c = np.minimum(curv, np.float32(-1e-6))
-    off = np.minimum(np.maximum(np.float32(0.5) * (y[0] - y[2]) / c, -1.5), 1.5)
-    width_px = np.float32(_FWHM_PER_SIGMA) * np.sqrt(
-        np.maximum(np.float32(-1.0) / c - np.float32(config.smooth_sigma_px**2), 0.0)
-    )
-    e = (math.ceil(config.wide_width_px / 2.0) + 2) * L
-    raw = diff.ravel()
-    contained = np.maximum(np.take(raw, at - e), np.take(raw, at + e)) < np.float32(0.5) * np.take(raw, at)
-    saturated = np.take(on_b.ravel(), at) >= config.saturation_level
-    centers = at // L + off
-    bright = peak >= threshold
-    good = bright & peaked & contained & ~saturated
-    good &= (width_px >= config.min_width_px) & (width_px <= config.wide_width_px)
-    good &= np.abs(centers - prior) <= config.competing_px
-    good &= ~(width_px > _MERGED_WIDTH_RATIO * prior_width)
-    return _Fast(np.where(good, centers, np.nan), peak, width_px, saturated, good, bright)
+    sm = cv2.sepFilter2D(diff, cv2.CV_32F, _ONE, _column_kernel(config.smooth_sigma_px),
+                         borderType=cv2.BORDER_REPLICATE)
+    a = cv2.reduceArgMax(sm[lo:hi], 0).ravel()  # (L,) int32, band row - lo
+    at = a * n_lines + _row_start(lo, n_lines)  # flat index of the peak in the band
+    s3 = sm.ravel().take(at + _offsets(n_lines, 1))  # smoothed, rows -1, 0, +1
+    r3 = diff.ravel().take(at + _offsets(n_lines, _contained_reach(config)))  # raw, -e, 0, +e
+    y = cv2.log(np.maximum(s3, np.float32(1e-2)))
+    q = _FIT @ y  # (2, L): half the slope, the curvature (1/px², < 0 at a peak)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centers = (q[0] / q[1] + a) + (top + lo)
+        width_px = np.sqrt(np.float32(-_FWHM_PER_SIGMA**2) / q[1]
+                           - np.float32((_FWHM_PER_SIGMA * config.smooth_sigma_px) ** 2))
+        peak = s3[1]
+        bright = peak >= threshold
+        good = bright & (width_px >= config.min_width_px)  # NaN (no peak) fails every test
+        good &= width_px <= width_limit
+        good &= np.maximum(r3[0], r3[2]) < r3[1] * np.float32(0.5)  # falls off on both sides
+        saturated = on_b.ravel().take(at) >= config.saturation_level
+        good &= ~saturated
+        # a maximum on the rows' edge is no peak of them (a band cut short by the frame's edge)
+        good &= (a - 1).view(np.uint32) < np.uint32(hi - lo - 2)
+        good &= np.abs(centers - pred) <= config.competing_px
+    return _Fast(centers, peak, width_px, saturated, good, bright)
+
+
+@functools.lru_cache(maxsize=16)
+def _row_start(row: int, n_lines: int) -> np.ndarray:
+    """(L,) intp flat index of row ``row`` of an (n, L) array, each column."""
+    return _frozen(_arange(n_lines) + row * n_lines)
+
+
+@functools.lru_cache(maxsize=16)
+def _offsets(n_lines: int, reach: int) -> np.ndarray:
+    """(3, 1) intp flat offsets of the rows ``reach`` above, at and ``reach`` below a pixel of an (n, L) array."""
+    return _frozen(np.array([[-reach * n_lines], [0], [reach * n_lines]], dtype=np.intp))
 
 
 @functools.lru_cache(maxsize=8)
@@ -1642,47 +1720,76 @@ def _dilation_kernel(reach: int) -> np.ndarray:
     return _frozen(np.ones((1, 2 * reach + 1), dtype=np.uint8))
 
 
-@functools.lru_cache(maxsize=16)
-def _offsets3(n_lines: int) -> np.ndarray:
-    """(3, 1) intp flat offsets of the rows above, at and below a pixel of an (n, L) array."""
-    return _frozen(np.array([[-n_lines], [0], [n_lines]], dtype=np.intp))
+def _bright_run(bright: np.ndarray, config: StripeConfig) -> bool:
+    """Whether ``bright`` (L,) bool holds a run of ``min_segment_px`` columns (gaps up to ``max_gap_px``)."""
+    if np.count_nonzero(bright) < config.min_segment_px:
+        return False
+    runs = _label_segments(np.zeros(bright.shape), bright, 0.0, config.max_gap_px, config.min_segment_px)
+    return bool((runs >= 0).any())
 
 
-@functools.lru_cache(maxsize=16)
-def _band_index(n_band: int, n_lines: int) -> np.ndarray:
-    """(n, L) intp flat index of an (n, L) band whose top row is row 0."""
-    return _frozen(_arange(n_band, n_lines)[:, None] + _arange(n_lines))
+def _outside_maxima(profiles: np.ndarray) -> np.ndarray:
+    """(L,) column maxima of (n, L) profiles with single-pixel specks removed.
+
+    The smaller of each two vertical neighbours: a speck is one pixel high, a line more.
+    """
+    return np.minimum(profiles[:-1], profiles[1:]).max(axis=0)
 
 
 def _line_outside(
     diff: np.ndarray, flat: np.ndarray, threshold: float, config: StripeConfig, look: np.ndarray
 ) -> bool:
-    """Whether something line-like lies outside a band: bright over a run of columns.
+    """Whether something line-like lies outside a band, over the whole frame.
 
-    The whole difference with the band's pixels set to 0 and single-pixel specks removed
-    (the smaller of each two vertical neighbours), its maximum per column, and the columns
-    where it reaches the threshold: a run of ``min_segment_px`` of them (a glint is a few
-    columns wide) is a part of the line that moved off the track (a new surface, a jump),
-    or another line.
+    The whole difference with the band's pixels set to 0 and single-pixel specks removed,
+    its maximum per column, and the columns where it reaches the threshold: a run of
+    ``min_segment_px`` of them (a glint is a few columns wide) is a part of the line that
+    moved off the track (a new surface, a jump), or another line.
 
     Parameters
     ----------
     diff : np.ndarray
-        (n, L) the whole difference, profiles along axis 0; its band pixels are set to 0
-        (the caller has read the band).
+        (n, L) the whole difference, profiles along axis 0; its band pixels are set to 0.
     flat : np.ndarray
-        (m, K) intp flat indices of the band's pixels in the K columns where the line was
-        expected (elsewhere the whole column is outside).
+        (m, K) intp flat indices of the band's pixels in ``diff`` in the K columns where the
+        line was expected (elsewhere the whole column is outside).
     look : np.ndarray
         (L,) bool, the columns to look at.
     """
     diff.ravel()[flat] = 0
-    column_max = np.minimum(diff[:-1], diff[1:]).max(axis=0)
-    bright = (column_max >= threshold) & look
-    if np.count_nonzero(bright) < config.min_segment_px:
+    return _bright_run((_outside_maxima(diff) >= threshold) & look, config)
+
+
+def _line_outside_lines(
+    on1: np.ndarray, off1: np.ndarray, layout: _Layout, lines: np.ndarray, top: np.ndarray,
+    n_band: int, threshold: float, config: StripeConfig,
+) -> bool:
+    """:func:`_line_outside` over the whole profiles of a few lines only, read from the frames.
+
+    Parameters
+    ----------
+    on1, off1 : np.ndarray
+        (H, W) the frames' channel, image layout.
+    lines : np.ndarray
+        (K,) intp sorted line indices to look at (where the band gave no answer).
+    top : np.ndarray
+        (K,) intp first profile row of the band left out of each, -1 for none (the line was
+        not expected there: the whole profile counts).
+    n_band : int
+        Rows of the band left out.
+    """
+    if lines.size < config.min_segment_px:
         return False
-    runs = _label_segments(np.zeros(bright.shape), bright, 0.0, config.max_gap_px, config.min_segment_px)
-    return bool((runs >= 0).any())
+    axis = 0 if layout.vertical else 1  # vertical lines: profiles are image rows
+    diff = cv2.subtract(on1.take(lines, axis=axis), off1.take(lines, axis=axis))
+    prof = diff.T if axis == 0 else diff  # (n_prof, K), profiles along axis 0
+    banded = np.flatnonzero(top >= 0)
+    if banded.size:
+        rows = top[banded] + _arange(n_band)[:, None]
+        prof[rows, banded] = 0
+    bright = np.zeros(layout.n_lines, dtype=bool)
+    bright[lines] = _outside_maxima(prof) >= threshold
+    return _bright_run(bright, config)
 
 
 class StripeTracker:
@@ -1692,12 +1799,14 @@ class StripeTracker:
     a band of rows around where the line is expected (its previous centre plus its last
     per-column motion), answered by a fast whole-band path where the line is plainly there and
     by the full candidate machinery, with the prediction as a strict prior, where it is not.
-    The whole frame is searched instead, with the prediction as the prior, when the band
-    cannot hold the whole line: no prediction yet; something line-like outside the band (a
-    part of the line on a new surface, another line); the last prediction missed; the last
-    pair had competing columns; the band found the line in fewer than
-    ``min_found_fraction`` of the columns the last pair did, or lost more than
-    ``max_dropped + min_segment_px`` of them; and every ``full_every`` pairs. Pure maths: it
+    Columns the band gives no answer for — where the line left the band or was not expected —
+    are looked at over their whole profile; the whole frame is searched instead, with the
+    prediction as the prior, when the band cannot hold the whole line: no prediction yet;
+    something line-like in those columns outside the band (a part of the line on a new
+    surface); the last prediction missed; the last pair had competing columns; the band found
+    the line in fewer than ``min_found_fraction`` of the columns the last pair did, or lost
+    more than ``max_dropped + min_segment_px`` of them; and, every ``full_every`` pairs, when
+    the whole frame outside the band (every column) holds something line-like. Pure maths: it
     holds arrays between calls, no I/O.
 
     Parameters
@@ -1710,8 +1819,9 @@ class StripeTracker:
         The band's result is kept when it found the line in at least this fraction of the
         columns the last pair found it in; otherwise the pair is searched in full.
     full_every : int
-        Search every this many pairs in full even when the band would do (0: never), so
-        parts of the line that appear where the band does not reach are found.
+        Every this many pairs the whole frame outside the band is looked at (0: never), and
+        the pair searched in full when it holds a line part, so parts of the line that appear
+        where the band does not reach, even in columns judged lineless, are found.
     max_dropped : int
         Up to this many columns of a band that the fast path cannot answer (a speck or a
         glint on the line) give no point instead of paying for the full candidate search;
@@ -1721,8 +1831,9 @@ class StripeTracker:
     ----------
     pairs, tracked, fallbacks, refreshes, dropped : int
         Pairs extracted, pairs answered from the band, pairs the band could not answer
-        (searched in full although a prediction existed), pairs searched in full by
-        ``full_every``, and band columns given up under ``max_dropped``.
+        (searched in full although a prediction existed), pairs searched in full because the
+        look at the whole frame every ``full_every`` pairs found a line part outside the band,
+        and band columns given up under ``max_dropped``.
     """
 
     def __init__(
@@ -1754,13 +1865,14 @@ class StripeTracker:
         """Forget the line (a new sweep, another scanner, a moved robot)."""
         self._last: np.ndarray | None = None
         self._before: np.ndarray | None = None
+        self._n_last = 0
         self._wide = False
         self._since_full = 0
         self._last_competing = 0
         self._off_track = False
         self._lineless = np.zeros(0, dtype=bool)
         self._near_competing: np.ndarray | None = None
-        self._last_widths = np.zeros(0, dtype=np.float32)
+        self._width_limit = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
         self._noise_age = 0
 
@@ -1776,10 +1888,7 @@ class StripeTracker:
         neighbours' across gaps up to ``max_gap_px + 1`` columns, NaN elsewhere.
         """
         last = self._last
-        if last is None:
-            return None
-        ok = np.isfinite(last)
-        if np.count_nonzero(ok) < self.config.min_segment_px:
+        if last is None or self._n_last < self.config.min_segment_px:
             return None
         pred = last
         if self._before is not None:
@@ -1790,14 +1899,16 @@ class StripeTracker:
                 pred = last + step
             elif n_both:  # constant velocity; a column without a step moves as the others
                 pred = last + np.where(both, step, float(np.mean(step[both])))
-        if ok.all():
+        if self._n_last == last.size:
             return pred
-        idx = np.flatnonzero(ok)
+        idx = np.flatnonzero(np.isfinite(last))
+        ok = np.zeros(last.size, dtype=np.uint8)
+        ok[idx] = 1
         pred = np.interp(_arange(last.size), idx, pred[idx])
         # only short gaps are bridged: across a long one the line may be anywhere (another
         # robot's line, where ours competed, must not be taken for ours)
         reach = self.config.max_gap_px + 1
-        near = cv2.dilate(ok.view(np.uint8)[None, :], _dilation_kernel(reach)).ravel().view(bool)
+        near = cv2.dilate(ok[None, :], _dilation_kernel(reach)).ravel().view(bool)
         return np.where(near, pred, np.nan)
 
     def extract(self, on: np.ndarray, off: np.ndarray | None) -> Stripe:
@@ -1816,15 +1927,17 @@ class StripeTracker:
             pred_full = None
         stripe = None
         self._since_full += 1
-        if pred is not None and self.full_every and self._since_full >= self.full_every:
-            self.refreshes += 1  # the whole frame now and then: parts of the line the band cannot see
-        elif pred is not None and self._last_competing >= config.min_segment_px:
+        if pred is not None and self._last_competing >= config.min_segment_px:
             self.fallbacks += 1  # another line competed: the track has holes only a full search fills
         elif pred is not None and self._off_track:
             self.fallbacks += 1  # the last prediction missed: the line does not move as predicted
         elif pred is not None:
-            stripe = self._band(on, off, pred)
-            expected = int(np.count_nonzero(np.isfinite(self._last))) if self._last is not None else 0
+            # now and then the whole frame outside the band: line parts the band cannot see
+            look_all = bool(self.full_every) and self._since_full >= self.full_every
+            stripe, outside = self._band(on, off, pred, look_all)
+            if look_all:
+                self._since_full = 0
+            expected = self._n_last
             missing = expected - (stripe.n_found if stripe is not None else 0)
             if (
                 stripe is not None
@@ -1833,7 +1946,10 @@ class StripeTracker:
             ):
                 self.tracked += 1
             else:
-                self.fallbacks += 1
+                if outside and look_all:
+                    self.refreshes += 1
+                else:
+                    self.fallbacks += 1
                 stripe = None
         if stripe is None:
             prior = pred if pred is not None else pred_full
@@ -1842,106 +1958,123 @@ class StripeTracker:
             # wide lines (near the camera) need wider bands
             n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
             self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
-        self._before, self._last = self._last, stripe.centers
-        self._last_widths = stripe.width_px
-        self._lineless = (stripe.peak >= stripe.threshold) & ~stripe.valid
+            self._lineless = (stripe.peak >= stripe.threshold) & ~stripe.valid
+            self._off_track = False
+            if pred is not None and stripe.n_found:
+                with np.errstate(invalid="ignore"):
+                    far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
+                self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
+        # a band's answers lie within competing_px of the prediction: never off the track
+        self._before, self._last, self._n_last = self._last, stripe.centers, stripe.n_found
+        # the fast path answers lines up to wide_width_px, and none much wider than here
+        self._width_limit = np.fmin(stripe.width_px * np.float32(_MERGED_WIDTH_RATIO),
+                                    np.float32(config.wide_width_px))
         self._last_competing = stripe.n_competing
-        self._off_track = False
-        if pred is not None and stripe.n_found:
-            with np.errstate(invalid="ignore"):
-                far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
-            self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
         self._near_competing = None
-        if stripe.n_competing:
+        if self._last_competing:
             assert stripe.competing is not None
             self._near_competing = _distance_to(stripe.competing) <= _WIDTH_REACH
         return stripe
 
-    def _band(self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray) -> Stripe | None:
-        """The line searched in the band around ``pred``; None when the band cannot be cut."""
+    def _band(
+        self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray, look_all: bool
+    ) -> tuple[Stripe | None, bool]:
+        """The line searched in the band around ``pred``.
+
+        Returns
+        -------
+        stripe : Stripe or None
+            None when the band cannot be cut or something line-like lies outside it.
+        outside : bool
+            Something line-like lies outside the band.
+        """
         config = self.config
         on, off = _check_frames(on_in, off_in)
         height, width = on.shape[:2]
         on1 = select_channel(on, config.channel)
         off1 = select_channel(off, config.channel)
-        if config.vertical:
-            on1, off1 = cv2.transpose(on1), cv2.transpose(off1)
-        n_prof, n_lines = on1.shape
+        layout = _Layout.of(on1.shape, config.vertical)
+        n_prof, n_lines = layout.n_prof, layout.n_lines
         if pred.shape != (n_lines,):
-            return None
+            return None, False
         reach = _window_reach(config)
         reach_1 = min(reach, _window_reach(config, config.first_pass_width_px))
-        half = math.ceil(self.band_px) + (reach if self._wide else reach_1)
-        n_band = 2 * half + 1
-        if n_band > n_prof // 2:
-            return None
-        lines = _arange(n_lines)
-        known = np.isfinite(pred)
-        top = np.clip(np.rint(np.where(known, pred, 0.0)).astype(np.intp) - half, 0, n_prof - n_band)
-        flat = _band_index(n_band, n_lines) + top * n_lines
-        whole = cv2.subtract(on1, off1)  # once: the band, the noise rows and the outside check read it
-        on_b = np.take(on1.ravel(), flat)
-        diff = np.take(whole.ravel(), flat)
-        prior = pred - top
-
-        def threshold_of(row: np.ndarray) -> tuple[float, float]:
-            if config.threshold is not None:
-                return float(config.threshold), math.nan
-            if self._noise_age < self.noise_every and math.isfinite(self._noise):
-                self._noise_age += 1
-                noise = self._noise
-            else:  # every few pairs (and after every full search): the sparse rows again
-                noise = estimate_noise(whole, row + top, 3 * reach)
-                self._noise, self._noise_age = noise, 0
-            return max(config.min_threshold, config.threshold_sigmas * noise), noise
-
-        threshold, noise = threshold_of(np.rint(np.nan_to_num(prior)).astype(np.intp))
-        # where the line was not expected, only what the last search did not already judge
-        # no line (bright but not line-like, e.g. a lit patch) counts
-        look = known | ~self._lineless if self._lineless.shape == known.shape else np.ones_like(known)
-        if _line_outside(whole, flat if known.all() else flat[:, known], threshold, config, look):
-            return None  # a part of the line (or another line) the band does not hold: search in full
-        fast = _fast_peaks(diff, on_b, prior, self._last_widths, config, threshold, self.band_px)
+        half_out = math.ceil(self.band_px) + (reach if self._wide else reach_1)  # what is "outside"
+        half = _fast_half(config, self.band_px)
+        if 2 * max(half, half_out) + 1 > n_prof // 2:
+            return None, False
+        on_flat, off_flat = on1.ravel(), off1.ravel()
+        top = _band_top(pred, half, n_prof)
+        on_b, diff = _gather_band(on_flat, off_flat, layout.index(2 * half + 1) + top * layout.prof_step)
+        threshold, noise = self._threshold(on1, off1, layout, pred)
+        fast = _fast_peaks(diff, on_b, top, pred, self._width_limit, config, threshold, self.band_px)
+        good = fast.good
         if self._near_competing is not None:  # where a second line was, the full machinery
-            fast = dataclasses.replace(fast, good=fast.good & ~self._near_competing)
-        centers = np.where(fast.good, fast.centers, np.nan)
-        peak, width_px, saturated = fast.peak, fast.width_px, fast.saturated
+            good = good & ~self._near_competing
+        known = np.isfinite(pred)
+        # where the band gave no answer, the line may have left it: look at the whole profile
+        # (only what the last search did not already judge no line, where none was expected)
+        if look_all:
+            whole = cv2.subtract(on1, off1)
+            if config.vertical:
+                whole = cv2.transpose(whole)
+            zero_top = _band_top(pred[known], half_out, n_prof)
+            zero = (_arange(2 * half_out + 1, n_lines)[:, None]
+                    + (zero_top * n_lines + np.flatnonzero(known)))
+            outside = _line_outside(whole, zero, threshold, config, np.ones(n_lines, dtype=bool))
+        else:
+            unanswered = ~good
+            if self._lineless.shape == known.shape:
+                unanswered &= known | ~self._lineless
+            lines = np.flatnonzero(unanswered)
+            outside = False
+            if lines.size >= config.min_segment_px:
+                kl = known[lines]
+                zero_top = np.where(kl, _band_top(np.where(kl, pred[lines], 0.0), half_out, n_prof), -1)
+                outside = _line_outside_lines(
+                    on1, off1, layout, lines, zero_top, 2 * half_out + 1, threshold, config
+                )
+        if outside:
+            return None, True  # a part of the line the band does not hold: search in full
+        centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
         competing = np.zeros(n_lines, dtype=bool)
         # the columns the fast path could not answer: the whole candidate machinery, on them only
-        rest = np.flatnonzero(~fast.good & fast.bright & known)
+        rest = np.flatnonzero(~good & fast.bright & known)
         if rest.size <= self.max_dropped:  # a speck or two in the band: those columns give no point
             self.dropped += int(rest.size)
             rest = rest[:0]
         if rest.size:
-            sat = _OnChannel(on1, False, config.saturation_level)
-            sub = np.ascontiguousarray(diff[:, rest])
+            r_half = half_out
+            r_top = _band_top(pred[rest], r_half, n_prof)
+            _, sub = _gather_band(on_flat, off_flat,
+                                  layout.index(2 * r_half + 1, rest) + r_top * layout.prof_step)
+            sat = _OnChannel(on1, config.vertical, config.saturation_level)
             c2, p2, w2, l2, s2, k2, _, _, _ = _find_line(
-                sub, config, sat, lines[rest], lambda _r: (threshold, noise), prior[rest],
-                config.competing_px, top[rest], band=True, chain=False,
+                sub, config, sat, rest, lambda _r: (threshold, noise), pred[rest] - r_top,
+                config.competing_px, r_top, band=True, chain=False,
             )
+            good = good.copy()
+            good[rest] = l2 >= 0
             centers, peak, width_px, saturated = centers.copy(), peak.copy(), width_px.copy(), saturated.copy()
-            centers[rest] = np.where(l2 >= 0, c2, np.nan)
+            centers[rest] = c2 + r_top
             peak[rest], width_px[rest], saturated[rest], competing[rest] = p2, w2, s2, k2
-        valid = np.isfinite(centers)
         if rest.size:  # the fast answers follow the track already; the others are chained
+            centers = np.where(good, centers, np.nan)
             labels = _label_segments(
-                centers, valid, config.max_jump_px, config.max_gap_px, config.min_segment_px
+                centers, good, config.max_jump_px, config.max_gap_px, config.min_segment_px
             )
             if config.candidates > 1:
                 labels, competing = _settle_competition(
                     centers, width_px, labels, competing, competing, np.zeros_like(competing), config
                 )
             found = labels >= 0
-            centers = np.where(found, centers, np.nan)
         else:
-            found = valid
-            labels = np.where(valid, 0, -1).astype(np.int32)
-        width_px = np.where(found, width_px, np.float32(np.nan))
-        reexamined = int(rest.size)
-        return Stripe(
-            centers=centers + top,
+            found = good
+            labels = np.where(good, np.int32(0), np.int32(-1))
+        stripe = Stripe(
+            centers=np.where(found, centers, np.nan),
             peak=peak,
-            width_px=width_px,
+            width_px=np.where(found, width_px, np.float32(np.nan)),
             labels=labels,
             saturated=saturated,
             axis="rows" if config.vertical else "columns",
@@ -1949,5 +2082,31 @@ class StripeTracker:
             threshold=float(threshold),
             noise_sigma=noise,
             competing=competing,
-            reexamined=reexamined,
+            reexamined=int(rest.size),
         )
+        return stripe, False
+
+    def _threshold(
+        self, on1: np.ndarray, off1: np.ndarray, layout: _Layout, pred: np.ndarray
+    ) -> tuple[float, float]:
+        """The peak threshold and the noise sigma (grey levels), the noise measured every few pairs.
+
+        The noise comes from every :data:`_NOISE_STEP`-th profile row of the difference, the
+        rows near the predicted line left out, as :func:`extract_stripe` measures it.
+        """
+        config = self.config
+        if config.threshold is not None:
+            return float(config.threshold), math.nan
+        if self._noise_age < self.noise_every and math.isfinite(self._noise):
+            self._noise_age += 1
+            noise = self._noise
+        else:  # every few pairs (and after every full search): the sparse rows again
+            if layout.vertical:  # profile rows are image columns
+                on_s = np.ascontiguousarray(on1[:, ::_NOISE_STEP].T)
+                off_s = np.ascontiguousarray(off1[:, ::_NOISE_STEP].T)
+            else:
+                on_s, off_s = on1[::_NOISE_STEP], off1[::_NOISE_STEP]
+            peak_row = np.fmax(np.rint(pred), 0.0).astype(np.intp)  # NaN: row 0
+            noise = _sample_noise(cv2.subtract(on_s, off_s), _NOISE_STEP, peak_row, 3 * _window_reach(config))
+            self._noise, self._noise_age = noise, 0
+        return max(config.min_threshold, config.threshold_sigmas * noise), noise
