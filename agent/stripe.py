@@ -1614,6 +1614,7 @@ class _Fast:
     saturated: np.ndarray  # bool
     good: np.ndarray  # bool, answered
     bright: np.ndarray  # bool, something above the threshold near the prediction
+    crowded: np.ndarray  # bool, a second line-like peak in the band beyond the flanks
 
 
 @functools.lru_cache(maxsize=16)
@@ -1693,13 +1694,27 @@ def _fast_peaks(
         bright = peak >= threshold
         good = bright & (width_px >= config.min_width_px)  # NaN (no peak) fails every test
         good &= width_px <= width_limit
-        good &= np.maximum(r3[0], r3[2]) < r3[1] * np.float32(0.5)  # falls off on both sides
+        half = r3[1] * np.float32(0.5)
+        good &= np.maximum(r3[0], r3[2]) < half  # falls off on both sides
+        # a second peak in the band beyond the flanks (specks, one pixel high, removed): over
+        # a run of columns another line runs beside ours (a glint is a few columns wide)
+        pairs = np.minimum(diff[:-1], diff[1:])
+        outer = (pairs * _far_rows(n, lo, hi, _contained_reach(config)).take(a, axis=1)).max(axis=0)
+        crowded = outer >= np.maximum(half, np.float32(threshold))
         saturated = on_b.ravel().take(at) >= config.saturation_level
         good &= ~saturated
         # a maximum on the rows' edge is no peak of them (a band cut short by the frame's edge)
         good &= (a - 1).view(np.uint32) < np.uint32(hi - lo - 2)
         good &= np.abs(centers - pred) <= config.competing_px
-    return _Fast(centers, peak, width_px, saturated, good, bright)
+    return _Fast(centers, peak, width_px, saturated, good, bright, crowded)
+
+
+@functools.lru_cache(maxsize=16)
+def _far_rows(n: int, lo: int, hi: int, reach: int) -> np.ndarray:
+    """(n - 1, hi - lo) uint8: 1 where rows r and r + 1 both lie more than ``reach`` from row lo + k."""
+    r = _arange(n - 1)[:, None]
+    p = _arange(hi - lo)[None, :] + lo
+    return _frozen(((r > p + reach) | (r + 1 < p - reach)).astype(np.uint8))
 
 
 @functools.lru_cache(maxsize=16)
@@ -2036,6 +2051,8 @@ class StripeTracker:
                 )
         if outside:
             return None, True  # a part of the line the band does not hold: search in full
+        if _bright_run(fast.crowded & known, config):
+            return None, False  # another line beside ours: the full search's competition test
         centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
         competing = np.zeros(n_lines, dtype=bool)
         # the columns the fast path could not answer: the whole candidate machinery, on them only
