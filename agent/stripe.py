@@ -1584,6 +1584,40 @@ class _Layout:
         return _arange(n_band, self.prof_step)[:, None] + lines * self.line_step
 
 
+@dataclass(frozen=True, eq=False)
+class _BandPlan:
+    """What a tracker's band reads in frames of one size.
+
+    Attributes
+    ----------
+    layout : _Layout
+    half : int
+        Half height of the fast path's band, px (:func:`_fast_half`).
+    half_out : int
+        Half height of the band whose pixels do not count as "outside", px: ``band_px`` plus
+        the window of the lines measured (the full window for wide lines).
+    index : np.ndarray
+        (2·half + 1, L) intp flat index of the fast band whose first row is row 0.
+    """
+
+    layout: _Layout
+    half: int
+    half_out: int
+    index: np.ndarray
+
+    @staticmethod
+    def of(shape: tuple[int, ...], config: StripeConfig, band_px: float, wide: bool) -> _BandPlan | None:
+        """The plan, or None when the band would cover more than half the profile."""
+        layout = _Layout.of(shape, config.vertical)
+        reach = _window_reach(config)
+        reach_1 = min(reach, _window_reach(config, config.first_pass_width_px))
+        half_out = math.ceil(band_px) + (reach if wide else reach_1)
+        half = _fast_half(config, band_px)
+        if 2 * max(half, half_out) + 1 > layout.n_prof // 2:
+            return None
+        return _BandPlan(layout, half, half_out, layout.index(2 * half + 1))
+
+
 @functools.lru_cache(maxsize=16)
 def _band_base(n_band: int, n_lines: int, prof_step: int, line_step: int) -> np.ndarray:
     """Cached :meth:`_Layout.index` over all lines."""
@@ -1592,8 +1626,8 @@ def _band_base(n_band: int, n_lines: int, prof_step: int, line_step: int) -> np.
 
 def _band_top(pred: np.ndarray, half: int, n_prof: int) -> np.ndarray:
     """(L,) intp first profile row of a band of ``2·half + 1`` rows centred on ``pred`` (NaN: row 0)."""
-    top = np.fmin(np.fmax(np.rint(pred) - half, 0.0), float(n_prof - 2 * half - 1))  # fmax: NaN -> 0
-    return top.astype(np.intp)
+    centre = np.fmin(np.fmax(pred, float(half)), float(n_prof - 1 - half))  # fmax: NaN -> half
+    return (centre + (0.5 - half)).astype(np.intp)  # rounded (the argument is >= 0.5)
 
 
 def _gather_band(
@@ -1676,36 +1710,42 @@ def _fast_peaks(
     """
     n, n_lines = diff.shape
     mid = (n - 1) // 2
-    lo = max(1, mid - math.ceil(band_px))
-    hi = min(n - 1, mid + math.ceil(band_px) + 1)
+    kb = math.ceil(band_px)
+    lo, hi = max(1, mid - kb), min(n - 1, mid + kb + 1)
+    reach = _contained_reach(config)
     sm = cv2.sepFilter2D(diff, cv2.CV_32F, _ONE, _column_kernel(config.smooth_sigma_px),
                          borderType=cv2.BORDER_REPLICATE)
     a = cv2.reduceArgMax(sm[lo:hi], 0).ravel()  # (L,) int32, band row - lo
     at = a * n_lines + _row_start(lo, n_lines)  # flat index of the peak in the band
-    s3 = sm.ravel().take(at + _offsets(n_lines, 1))  # smoothed, rows -1, 0, +1
-    r3 = diff.ravel().take(at + _offsets(n_lines, _contained_reach(config)))  # raw, -e, 0, +e
-    y = cv2.log(np.maximum(s3, np.float32(1e-2)))
-    q = _FIT @ y  # (2, L): half the slope, the curvature (1/px², < 0 at a peak)
+    idx = at + _offsets(n_lines, reach)
+    s3 = sm.ravel().take(idx[:3])  # smoothed, rows -1, 0, +1
+    r3 = diff.ravel().take(idx[3:])  # raw, rows -e, 0, +e
+    q = _FIT @ cv2.log(np.maximum(s3, np.float32(1e-2)))  # (2, L): half the slope, the curvature
     with np.errstate(invalid="ignore", divide="ignore"):
         centers = (q[0] / q[1] + a) + (top + lo)
+        # FWHM with the smoothing removed; NaN where the samples are no peak (fails every test)
         width_px = np.sqrt(np.float32(-_FWHM_PER_SIGMA**2) / q[1]
                            - np.float32((_FWHM_PER_SIGMA * config.smooth_sigma_px) ** 2))
-        peak = s3[1]
-        bright = peak >= threshold
-        good = bright & (width_px >= config.min_width_px)  # NaN (no peak) fails every test
-        good &= width_px <= width_limit
-        half = r3[1] * np.float32(0.5)
-        good &= np.maximum(r3[0], r3[2]) < half  # falls off on both sides
-        # a second peak in the band beyond the flanks (specks, one pixel high, removed): over
-        # a run of columns another line runs beside ours (a glint is a few columns wide)
-        pairs = np.minimum(diff[:-1], diff[1:])
-        outer = (pairs * _far_rows(n, lo, hi, _contained_reach(config)).take(a, axis=1)).max(axis=0)
-        crowded = outer >= np.maximum(half, np.float32(threshold))
+    peak = s3[1]
+    bright = peak >= threshold
+    good = bright & (width_px >= config.min_width_px)
+    good &= width_px <= width_limit
+    half = r3[1] * np.float32(0.5)
+    good &= np.maximum(r3[0], r3[2]) < half  # falls off on both sides
+    # a maximum on the rows' edge is no peak of them (a band cut short by the frame's edge)
+    good &= (a - 1).view(np.uint32) < np.uint32(hi - lo - 2)
+    good &= np.abs(centers - pred) <= config.competing_px
+    if on_b.max() >= config.saturation_level:
         saturated = on_b.ravel().take(at) >= config.saturation_level
         good &= ~saturated
-        # a maximum on the rows' edge is no peak of them (a band cut short by the frame's edge)
-        good &= (a - 1).view(np.uint32) < np.uint32(hi - lo - 2)
-        good &= np.abs(centers - pred) <= config.competing_px
+    else:
+        saturated = np.zeros(n_lines, dtype=bool)
+    # a second peak in the band beyond our line's flanks (specks, one pixel high, removed by
+    # the smaller of two neighbours): over a run of columns another line runs beside ours (a
+    # glint is a few columns wide)
+    far = _far_rows(n, lo, hi, reach).take(a, axis=1)
+    outer = (np.minimum(diff[:-1], diff[1:]) * far).max(axis=0)
+    crowded = outer >= np.maximum(half, np.float32(threshold))
     return _Fast(centers, peak, width_px, saturated, good, bright, crowded)
 
 
@@ -1725,8 +1765,10 @@ def _row_start(row: int, n_lines: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _offsets(n_lines: int, reach: int) -> np.ndarray:
-    """(3, 1) intp flat offsets of the rows ``reach`` above, at and ``reach`` below a pixel of an (n, L) array."""
-    return _frozen(np.array([[-reach * n_lines], [0], [reach * n_lines]], dtype=np.intp))
+    """(6, 1) intp flat offsets in an (n, L) array of the rows 1 above, at and 1 below a pixel,
+    then ``reach`` above, at and ``reach`` below it."""
+    rows = np.array([-1, 0, 1, -reach, 0, reach], dtype=np.intp)
+    return _frozen((rows * n_lines)[:, None])
 
 
 @functools.lru_cache(maxsize=8)
@@ -1890,6 +1932,8 @@ class StripeTracker:
         self._width_limit = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
         self._noise_age = 0
+        self._plan_key: tuple[int, int, bool] | None = None
+        self._plan_cached: _BandPlan | None = None
 
     def forget_noise(self) -> None:
         """Estimate the noise again at the next pair (the exposure or gain changed)."""
@@ -1913,7 +1957,7 @@ class StripeTracker:
             if n_both == step.size:
                 pred = last + step
             elif n_both:  # constant velocity; a column without a step moves as the others
-                pred = last + np.where(both, step, float(np.mean(step[both])))
+                pred = last + np.where(both, step, float(step[both].sum()) / n_both)
         if self._n_last == last.size:
             return pred
         idx = np.flatnonzero(np.isfinite(last))
@@ -2008,27 +2052,24 @@ class StripeTracker:
         height, width = on.shape[:2]
         on1 = select_channel(on, config.channel)
         off1 = select_channel(off, config.channel)
-        layout = _Layout.of(on1.shape, config.vertical)
+        plan = self._plan(on1.shape)
+        if plan is None or pred.shape != (plan.layout.n_lines,):
+            return None, False
+        layout = plan.layout
         n_prof, n_lines = layout.n_prof, layout.n_lines
-        if pred.shape != (n_lines,):
-            return None, False
-        reach = _window_reach(config)
-        reach_1 = min(reach, _window_reach(config, config.first_pass_width_px))
-        half_out = math.ceil(self.band_px) + (reach if self._wide else reach_1)  # what is "outside"
-        half = _fast_half(config, self.band_px)
-        if 2 * max(half, half_out) + 1 > n_prof // 2:
-            return None, False
         on_flat, off_flat = on1.ravel(), off1.ravel()
-        top = _band_top(pred, half, n_prof)
-        on_b, diff = _gather_band(on_flat, off_flat, layout.index(2 * half + 1) + top * layout.prof_step)
+        top = _band_top(pred, plan.half, n_prof)
+        on_b, diff = _gather_band(on_flat, off_flat, plan.index + top * layout.prof_step)
         threshold, noise = self._threshold(on1, off1, layout, pred)
         fast = _fast_peaks(diff, on_b, top, pred, self._width_limit, config, threshold, self.band_px)
         good = fast.good
         if self._near_competing is not None:  # where a second line was, the full machinery
             good = good & ~self._near_competing
         known = np.isfinite(pred)
+        unanswered = ~good
         # where the band gave no answer, the line may have left it: look at the whole profile
         # (only what the last search did not already judge no line, where none was expected)
+        half_out = plan.half_out
         if look_all:
             whole = cv2.subtract(on1, off1)
             if config.vertical:
@@ -2038,10 +2079,8 @@ class StripeTracker:
                     + (zero_top * n_lines + np.flatnonzero(known)))
             outside = _line_outside(whole, zero, threshold, config, np.ones(n_lines, dtype=bool))
         else:
-            unanswered = ~good
-            if self._lineless.shape == known.shape:
-                unanswered &= known | ~self._lineless
-            lines = np.flatnonzero(unanswered)
+            look = unanswered & (known | ~self._lineless) if self._lineless.shape == known.shape else unanswered
+            lines = np.flatnonzero(look)
             outside = False
             if lines.size >= config.min_segment_px:
                 kl = known[lines]
@@ -2056,7 +2095,7 @@ class StripeTracker:
         centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
         competing = np.zeros(n_lines, dtype=bool)
         # the columns the fast path could not answer: the whole candidate machinery, on them only
-        rest = np.flatnonzero(~good & fast.bright & known)
+        rest = np.flatnonzero(unanswered & fast.bright & known)
         if rest.size <= self.max_dropped:  # a speck or two in the band: those columns give no point
             self.dropped += int(rest.size)
             rest = rest[:0]
@@ -2102,6 +2141,13 @@ class StripeTracker:
             reexamined=int(rest.size),
         )
         return stripe, False
+
+    def _plan(self, shape: tuple[int, ...]) -> _BandPlan | None:
+        """The band's rows and flat index for frames of ``shape`` (cached); None if it cannot be cut."""
+        key = (shape[0], shape[1], self._wide)
+        if self._plan_key != key:
+            self._plan_key, self._plan_cached = key, _BandPlan.of(shape, self.config, self.band_px, self._wide)
+        return self._plan_cached
 
     def _threshold(
         self, on1: np.ndarray, off1: np.ndarray, layout: _Layout, pred: np.ndarray
