@@ -1721,11 +1721,11 @@ def _fast_peaks(
     s3 = sm.ravel().take(idx[:3])  # smoothed, rows -1, 0, +1
     r3 = diff.ravel().take(idx[3:])  # raw, rows -e, 0, +e
     q = _FIT @ cv2.log(np.maximum(s3, np.float32(1e-2)))  # (2, L): half the slope, the curvature
-    with np.errstate(invalid="ignore", divide="ignore"):
-        centers = (q[0] / q[1] + a) + (top + lo)
-        # FWHM with the smoothing removed; NaN where the samples are no peak (fails every test)
-        width_px = np.sqrt(np.float32(-_FWHM_PER_SIGMA**2) / q[1]
-                           - np.float32((_FWHM_PER_SIGMA * config.smooth_sigma_px) ** 2))
+    curv = np.minimum(q[1], np.float32(-1e-6))  # no peak (>= 0): a huge width, which fails
+    centers = (q[0] / curv + a) + (top + lo)
+    # FWHM with the smoothing removed (0 where narrower than the smoothing)
+    width_px = np.sqrt(np.maximum(np.float32(-_FWHM_PER_SIGMA**2) / curv
+                                  - np.float32((_FWHM_PER_SIGMA * config.smooth_sigma_px) ** 2), 0.0))
     peak = s3[1]
     bright = peak >= threshold
     good = bright & (width_px >= config.min_width_px)
