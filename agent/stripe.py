@@ -1710,8 +1710,11 @@ def _fast_peaks(
     """
     n, n_lines = diff.shape
     mid = (n - 1) // 2
-    kb = math.ceil(band_px)
-    lo, hi = max(1, mid - kb), min(n - 1, mid + kb + 1)
+    # the maximum is looked for within competing_px (+1) of the prediction, all an answer may
+    # be: a brighter glint a few pixels off does not hide the line, and a line that moved
+    # farther puts the maximum on the rows' edge (no answer: the candidates search the band)
+    kc = min(math.ceil(config.competing_px) + 1, math.ceil(band_px))
+    lo, hi = max(1, mid - kc), min(n - 1, mid + kc + 1)
     reach = _contained_reach(config)
     sm = cv2.sepFilter2D(diff, cv2.CV_32F, _ONE, _column_kernel(config.smooth_sigma_px),
                          borderType=cv2.BORDER_REPLICATE)
@@ -1847,6 +1850,11 @@ def _line_outside_lines(
     bright = np.zeros(layout.n_lines, dtype=bool)
     bright[lines] = _outside_maxima(prof) >= threshold
     return _bright_run(bright, config)
+
+
+#: every how many pairs the tracker also reads the columns the last full search judged
+#: bright but lineless (a lit patch there would send every pair to the full search)
+_LINELESS_EVERY = 3
 
 
 class StripeTracker:
@@ -2068,7 +2076,8 @@ class StripeTracker:
         known = np.isfinite(pred)
         unanswered = ~good
         # where the band gave no answer, the line may have left it: look at the whole profile
-        # (only what the last search did not already judge no line, where none was expected)
+        # (where none was expected, what the last full search judged bright but lineless only
+        # every _LINELESS_EVERY pairs)
         half_out = plan.half_out
         if look_all:
             whole = cv2.subtract(on1, off1)
@@ -2079,7 +2088,9 @@ class StripeTracker:
                     + (zero_top * n_lines + np.flatnonzero(known)))
             outside = _line_outside(whole, zero, threshold, config, np.ones(n_lines, dtype=bool))
         else:
-            look = unanswered & (known | ~self._lineless) if self._lineless.shape == known.shape else unanswered
+            look = unanswered
+            if self.pairs % _LINELESS_EVERY and self._lineless.shape == known.shape:
+                look = unanswered & (known | ~self._lineless)
             lines = np.flatnonzero(look)
             outside = False
             if lines.size >= config.min_segment_px:
@@ -2090,12 +2101,15 @@ class StripeTracker:
                 )
         if outside:
             return None, True  # a part of the line the band does not hold: search in full
-        if _bright_run(fast.crowded & known, config):
-            return None, False  # another line beside ours: the full search's competition test
-        centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
-        competing = np.zeros(n_lines, dtype=bool)
         # the columns the fast path could not answer: the whole candidate machinery, on them only
         rest = np.flatnonzero(unanswered & fast.bright & known)
+        crowded = fast.crowded & known
+        if rest.size and _bright_run(crowded, config) and (_distance_to(crowded)[rest] <= _WIDTH_REACH).any():
+            # another line runs beside ours and meets it where the band could not answer (a
+            # crossing): the full search's competition test flags where the two are too close
+            return None, False
+        centers, peak, width_px, saturated = fast.centers, fast.peak, fast.width_px, fast.saturated
+        competing = np.zeros(n_lines, dtype=bool)
         if rest.size <= self.max_dropped:  # a speck or two in the band: those columns give no point
             self.dropped += int(rest.size)
             rest = rest[:0]

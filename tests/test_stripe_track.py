@@ -1,0 +1,208 @@
+"""The tracker's band through a sweep: what it answers, and when it must search the whole frame.
+
+Frames are drawn by ``triscan.tools.stripe_cases`` (a Gaussian line integrated over the pixels,
+textured background, sensor noise), edited where a case needs a line part elsewhere, a lit
+patch, a glint or a second line. Each test holds the tracker to the full search's answer or
+to the truth, never to a time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe
+from triscan.tools.stripe_cases import StripeCase, line_image, render_case, sweep_sequence
+
+CLEAN = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0)
+
+
+def _sweep(n: int, seed: int, case: StripeCase = CLEAN, step_px: float = 1.5) -> list:
+    return sweep_sequence(case, np.random.default_rng(seed), n_pairs=n, step_px=step_px)
+
+
+def _to8(a: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(a), 0, 255).astype(np.uint8)
+
+
+def _add_light(on: np.ndarray, light: np.ndarray) -> np.ndarray:
+    return _to8(on.astype(np.float64) + light)
+
+
+def test_band_answers_agree_with_the_truth_as_closely_as_the_full_search():
+    tracker = StripeTracker()
+    err_t: list[np.ndarray] = []
+    err_f: list[np.ndarray] = []
+    for on, off, truth, _ in _sweep(16, 1):
+        s = tracker.extract(on, off)
+        f = extract_stripe(on, off)
+        ok = np.isfinite(truth)
+        assert np.isfinite(s.centers[ok]).mean() > 0.995
+        err_t.append((s.centers - truth)[np.isfinite(s.centers)])
+        err_f.append((f.centers - truth)[np.isfinite(f.centers)])
+        assert s.width_px[s.valid] == pytest.approx(2.3548 * CLEAN.sigma_px, abs=0.6)
+    assert tracker.tracked == 15 and tracker.fallbacks == 0 and tracker.refreshes == 0
+    rms_t = float(np.sqrt(np.mean(np.concatenate(err_t) ** 2)))
+    rms_f = float(np.sqrt(np.mean(np.concatenate(err_f) ** 2)))
+    assert rms_t <= rms_f + 0.005
+
+
+def test_a_line_part_that_leaves_the_band_in_a_few_columns_is_searched_for():
+    # 16 columns of the line move 50 px (a new surface): too few for the band's count of lost
+    # columns to notice (624 of 640 found), but those columns are read whole and hold a line
+    rng = np.random.default_rng(2)
+    seq = sweep_sequence(CLEAN, rng, n_pairs=5, step_px=1.0)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _, _ in seq[:4]:
+        tracker.extract(on, off)
+    assert tracker.fallbacks == 0
+    truth = seq[3][2] + 1.0
+    truth[300:316] += 50.0
+    on, off, _, _ = render_case(CLEAN, rng, truth)
+    s = tracker.extract(on, off)
+    assert tracker.fallbacks == 1
+    assert np.isfinite(s.centers[300:316]).all()
+    assert np.abs(s.centers - truth)[np.isfinite(s.centers)].max() < 0.5
+
+
+def _lineless_frames(line_from: int) -> list:
+    """A sweep whose line ends at column 420; a lit patch (no line: far too wide) in columns
+    480-560 of the first pair, then, from pair ``line_from`` on, a line part there instead."""
+    case = CLEAN
+    rng = np.random.default_rng(3)
+    h, w = case.height, case.width
+    patch = np.zeros((h, w))
+    patch[60:140, 480:560] = 70.0
+    frames = []
+    for k, (_, _, truth, _) in enumerate(sweep_sequence(case, rng, n_pairs=10, step_px=1.0)):
+        truth = truth.copy()
+        truth[420:] = np.nan
+        on, off, _, _ = render_case(case, rng, truth)
+        part = np.full(w, np.nan)
+        part[480:560] = 100.0 + 0.5 * k
+        extra = line_image(h, w, part, case.amplitude, case.sigma_px) if k >= line_from else patch
+        frames.append((_add_light(on, extra), off, part))
+    return frames
+
+
+def test_line_parts_in_columns_judged_lineless_are_found_within_a_few_pairs():
+    # the lit patch's columns are judged lineless; a line part that appears there lies outside
+    # every band and in no column where a line was expected
+    frames = _lineless_frames(line_from=1)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _ in frames[:4]:
+        s = tracker.extract(on, off)
+    part = frames[3][2]
+    ok = np.isfinite(s.centers[480:560])
+    assert ok.mean() > 0.95
+    assert np.abs(s.centers[480:560] - part[480:560])[ok].max() < 0.5
+
+
+def test_a_lasting_lit_patch_costs_a_full_search_only_every_few_pairs():
+    frames = _lineless_frames(line_from=99)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _ in frames:
+        s = tracker.extract(on, off)
+        assert not s.valid[450:].any()
+    assert tracker.fallbacks <= 4 and tracker.tracked >= 5
+
+
+def test_the_whole_frame_is_looked_at_every_full_every_pairs():
+    # another line 60 px off ours in columns where ours is found: no column is unanswered,
+    # so only the look at the whole frame outside the band sees it (and the full search then
+    # decides between the two by the prediction)
+    seq = _sweep(9, 9)
+    found = {}
+    for every in (0, 4):
+        tracker = StripeTracker(full_every=every)
+        for k, (on, off, truth, _) in enumerate(seq):
+            if k >= 5:
+                part = np.full(CLEAN.width, np.nan)
+                part[100:140] = truth[100:140] + 60.0
+                on = _add_light(on, line_image(CLEAN.height, CLEAN.width, part, CLEAN.amplitude, CLEAN.sigma_px))
+            tracker.extract(on, off)
+        found[every] = (tracker.refreshes, tracker.fallbacks)
+    assert found[0] == (0, 0)  # the band answers every column: nothing looks beyond it
+    assert found[4][0] == 1  # the periodic look saw the part outside the band: one full search
+
+
+def test_a_line_running_beside_ours_in_the_band_is_not_taken_for_it():
+    # 9 px below ours, inside the band but beyond its flanks: the band keeps our line (the full
+    # search, whose wide-line window holds both, would centre the two as one line between them)
+    seq = _sweep(6, 4)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _, _ in seq[:5]:
+        tracker.extract(on, off)
+    on, off, truth, _ = seq[5]
+    other = np.full(CLEAN.width, np.nan)
+    other[100:300] = truth[100:300] + 9.0
+    on = _add_light(on, line_image(CLEAN.height, CLEAN.width, other, CLEAN.amplitude, CLEAN.sigma_px))
+    s = tracker.extract(on, off)
+    assert tracker.tracked == 5 and tracker.fallbacks == 0
+    ok = np.isfinite(s.centers)
+    assert np.abs(s.centers - truth)[ok].max() < 0.5  # never the other line, nor between the two
+    assert ok[100:300].mean() > 0.97
+
+
+def test_a_line_crossing_ours_sends_the_pair_to_the_full_search_which_flags_the_crossing():
+    seq = _sweep(6, 8)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _, _ in seq[:5]:
+        tracker.extract(on, off)
+    on, off, truth, _ = seq[5]
+    x = np.arange(CLEAN.width, dtype=np.float64)
+    other = np.where(np.abs(x - 320) < 120, truth[320] + 0.6 * (x - 320), np.nan)
+    on = _add_light(on, line_image(CLEAN.height, CLEAN.width, other, 1.2 * CLEAN.amplitude, CLEAN.sigma_px))
+    pred = tracker.prediction()
+    s = tracker.extract(on, off)
+    assert tracker.fallbacks == 1  # beside ours and meeting it: the competition test decides
+    full = extract_stripe(on, off, prior=pred, prior_tol_px=tracker.band_px)
+    np.testing.assert_array_equal(s.centers, full.centers)
+    close = np.abs(other - truth) <= 3.0
+    assert close.sum() >= 8
+    assert (s.competing | ~s.valid)[close].all()  # too close to part: no point
+    ok = s.valid & ~close
+    assert np.abs(s.centers - truth)[ok].max() < 3.0  # no point on the other line
+    assert ok[np.isfinite(truth)].mean() > 0.8
+
+
+def test_a_glint_beside_the_line_costs_no_column():
+    seq = _sweep(6, 5)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _, _ in seq[:5]:
+        tracker.extract(on, off)
+    on, off, truth, _ = seq[5]
+    glint = np.zeros((CLEAN.height, CLEAN.width))
+    r = round(truth[200]) + 8
+    glint[r : r + 4, 198:202] = 180.0
+    s = tracker.extract(_add_light(on, glint), off)
+    assert tracker.tracked == 5 and tracker.fallbacks == 0
+    assert np.isfinite(s.centers[190:210]).all()
+    assert np.abs(s.centers - truth)[s.valid].max() < 0.5
+
+
+def test_a_line_at_the_frame_edge_is_not_fitted_beyond_the_rows_searched():
+    # the band is cut short by the frame's top: the line's maximum can lie on the edge of the
+    # rows searched, where a 3-point fit would extrapolate
+    case = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=3.0, base_row=12.0)
+    rng = np.random.default_rng(6)
+    seq = sweep_sequence(case, rng, n_pairs=8, step_px=-1.0)
+    tracker = StripeTracker(full_every=0)
+    for on, off, truth, _ in seq:
+        s = tracker.extract(on, off)
+        ok = np.isfinite(s.centers)
+        assert np.abs(s.centers - truth)[ok].max() < 0.3  # (a fit beyond the rows: 0.73 px)
+        assert ok[np.isfinite(truth)].mean() > 0.95
+    assert tracker.tracked >= 2  # then the line leaves the frame: fewer columns, full searches
+
+
+def test_the_band_reads_vertical_lines_without_transposing_and_agrees_with_rows():
+    seq = _sweep(6, 7)
+    across = StripeTracker()
+    along = StripeTracker(StripeConfig(vertical=True))
+    for on, off, _, _ in seq:
+        a = across.extract(on, off)
+        b = along.extract(np.ascontiguousarray(on.T), np.ascontiguousarray(off.T))
+        assert b.axis == "rows"
+        np.testing.assert_allclose(b.centers, a.centers, atol=1e-9, equal_nan=True)
+    assert along.tracked == across.tracked == 5
