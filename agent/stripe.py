@@ -1749,6 +1749,7 @@ def _fast_peaks(
     far = _far_rows(n, lo, hi, reach).take(a, axis=1)
     outer = (np.minimum(diff[:-1], diff[1:]) * far).max(axis=0)
     crowded = outer >= np.maximum(half, np.float32(threshold))
+    crowded &= width_px <= config.wide_width_px  # (a wide line fills the band itself)
     return _Fast(centers, peak, width_px, saturated, good, bright, crowded)
 
 

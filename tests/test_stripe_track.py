@@ -206,3 +206,16 @@ def test_the_band_reads_vertical_lines_without_transposing_and_agrees_with_rows(
         assert b.axis == "rows"
         np.testing.assert_allclose(b.centers, a.centers, atol=1e-9, equal_nan=True)
     assert along.tracked == across.tracked == 5
+
+
+def test_wide_lines_near_the_camera_are_followed_by_the_candidates_in_the_band():
+    # FWHM ~12 px: the fast path answers none (a wide line fills its own band; no second
+    # line is read into it), the candidates measure them in the band
+    case = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=5.0)
+    tracker = StripeTracker(full_every=0)
+    for on, off, truth, _ in _sweep(8, 10, case):
+        s = tracker.extract(on, off)
+        ok = np.isfinite(s.centers)
+        assert ok[np.isfinite(truth)].mean() > 0.98
+        assert np.abs(s.centers - truth)[ok].max() < 0.5
+    assert tracker.tracked == 7
