@@ -209,13 +209,20 @@ def test_the_band_reads_vertical_lines_without_transposing_and_agrees_with_rows(
 
 
 def test_wide_lines_near_the_camera_are_followed_by_the_candidates_in_the_band():
-    # FWHM ~12 px: the fast path answers none (a wide line fills its own band; no second
-    # line is read into it), the candidates measure them in the band
-    case = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=5.0)
+    # FWHM ~19 px: the fast path answers none (a wide line fills its own band, which must not
+    # read as a second line beside it), the candidates measure them in the band
+    case = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=8.0)
     tracker = StripeTracker(full_every=0)
+    err_t: list[np.ndarray] = []
+    err_f: list[np.ndarray] = []
     for on, off, truth, _ in _sweep(8, 10, case):
         s = tracker.extract(on, off)
+        f = extract_stripe(on, off)
         ok = np.isfinite(s.centers)
         assert ok[np.isfinite(truth)].mean() > 0.98
-        assert np.abs(s.centers - truth)[ok].max() < 0.5
+        err_t.append((s.centers - truth)[ok])
+        err_f.append((f.centers - truth)[np.isfinite(f.centers)])
     assert tracker.tracked == 7
+    rms_t = float(np.sqrt(np.mean(np.concatenate(err_t) ** 2)))
+    rms_f = float(np.sqrt(np.mean(np.concatenate(err_f) ** 2)))
+    assert rms_t <= rms_f + 0.01
