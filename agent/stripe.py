@@ -944,6 +944,75 @@ def _measure(
     return _Peaks(centers, peak, width_px, good, saturated, is_peak, raw)
 
 
+#: a narrow line's fit whose centre lies farther than this from the raw maximum is measured
+#: again around the pixel nearest that centre, px
+_RECENTRE_PX = 1.0
+
+
+def _recentre(
+    diff: np.ndarray, row: np.ndarray, first: _Peaks, eligible: np.ndarray, lines: np.ndarray,
+    config: StripeConfig, threshold: float, sat: _OnChannel, row0: np.ndarray | int, rounds: int = 2,
+) -> tuple[np.ndarray, _Peaks]:
+    """Measure again, around the line, the columns whose raw maximum was a speck beside it.
+
+    A speck in a narrow line's flank (one bright pixel 2–4 px from its centre) takes the raw
+    maximum; the three smoothed samples around it then hold the speck and one flank, and the
+    fit's vertex is pulled towards the speck or clipped at 1.5 px (measured on the hard cases:
+    1–2 px errors in 7 of 5100 columns, half their squared error). Where a narrow,
+    unsaturated peak's raw maximum is a spike (twice as bright as both its neighbours) and
+    its centre lies more than :data:`_RECENTRE_PX` from it, the spike is levelled to the
+    brighter of its neighbours and the column measured again (window, fit, width, tests)
+    around the maximum of its window smoothed, and again if the new centre is still off its
+    pixel, up to ``rounds`` times. Only the centre, width and
+    peak of a column already decided as line change (the caller's choice), so the candidates
+    and the competition test see what they saw before.
+
+    Parameters
+    ----------
+    eligible : np.ndarray
+        (L,) bool, the columns whose first candidate was chosen as line.
+
+    Returns
+    -------
+    at : np.ndarray
+        (M,) intp, the columns measured again.
+    again : _Peaks
+        Their new measurement (``again.good``: it passes the line tests).
+    """
+    n_prof = diff.shape[0]
+    mid = (first.raw.shape[0] - 1) // 2
+    with np.errstate(invalid="ignore"):
+        off = eligible & (np.abs(first.centers - row) > _RECENTRE_PX)
+        off &= (first.width_px <= config.wide_width_px) & ~first.saturated
+    off &= first.raw[mid] > np.float32(2.0) * np.maximum(first.raw[mid - 1], first.raw[mid + 1])
+    at = np.flatnonzero(off)
+    again = first
+    if at.size == 0:
+        return at, again
+    raw, new_row = first.raw[:, at], row[at]
+    # the speck itself levelled to the brighter of its neighbours, in a copy of these columns
+    sub = np.ascontiguousarray(diff[:, at])
+    spike = np.clip(row[at], 1, n_prof - 2)
+    j = _arange(at.size)
+    sub[spike, j] = np.maximum(sub[spike - 1, j], sub[spike + 1, j])
+    raw = raw.copy()
+    raw[mid] = np.maximum(raw[mid - 1], raw[mid + 1])
+    for k in range(rounds):
+        if k == 0:  # the smoothed maximum of the window (a speck, smoothed, falls below the line)
+            r_s = min(config.smooth_radius_px, mid - 1)
+            sm = _smoothing_matrix(config.smooth_sigma_px, r_s, raw.shape[0] - 2 * r_s) @ raw
+            new_row = new_row + sm.argmax(axis=0) - (mid - r_s)
+        else:  # still off its pixel: the pixel nearest the centre
+            moved = np.abs(again.centers - new_row) > _RECENTRE_PX
+            if not moved.any():
+                break
+            new_row = np.where(moved, np.rint(again.centers), new_row).astype(np.intp)
+        new_row = np.clip(new_row, 0, n_prof - 1)
+        r0: np.ndarray | int = row0 if isinstance(row0, int) else row0[at]
+        again = _measure(sub, new_row, lines[at], config, threshold, sat, r0)
+    return at, again
+
+
 def _exclusion_px(width_px: np.ndarray, config: StripeConfig) -> np.ndarray:
     """(L,) intp half height around a peak that further candidates must lie beyond, px.
 
@@ -1352,6 +1421,14 @@ def _find_line(
             centers, width_px, labels, competing, two_lines, crowded, config
         )
     found = labels >= 0
+    if config.method != "com":  # the line's columns decided: a speck's pull on their centre undone
+        at, again = _recentre(diff, row, first, found & (choice == 0), lines, config, threshold, sat, row0)
+        if at.size:
+            keep = again.good
+            centers, width_px, peak = centers.copy(), width_px.copy(), peak.copy()
+            centers[at[keep]], width_px[at[keep]], peak[at[keep]] = (
+                again.centers[keep], again.width_px[keep], again.peak[keep]
+            )
     centers = np.where(found, centers, np.nan)
     width_px = np.where(found, width_px, np.float32(np.nan))
     return centers, peak, width_px, labels, saturated, competing, int(cols.size), threshold, noise

@@ -180,3 +180,34 @@ def test_bad_prior_and_settings_are_refused():
     with pytest.raises(ValueError, match="band_px"):
         StripeTracker(band_px=0.0)
     assert replace(StripeConfig(), candidates=1).candidates == 1
+
+
+@pytest.mark.parametrize("dist_px", [3, 4])
+def test_a_speck_in_the_line_flank_does_not_pull_its_centre(dist_px):
+    # one bright pixel 3-4 px from a narrow line's centre takes the column's raw maximum; the
+    # speck is levelled and the centre measured again around the line (before: 2-3 px off,
+    # the fit clipped towards the speck)
+    rng = np.random.default_rng(9)
+    case = StripeCase(noise=3.0, specks_per_column=0.0, glints=0, amplitude=100.0, sigma_px=1.3)
+    on, off, truth, _ = render_case(case, rng)
+    cols = np.arange(7, 640, 13)
+    rows = np.rint(truth[cols]).astype(int) + dist_px * rng.choice([-1, 1], cols.size)
+    on[rows, cols] = np.clip(on[rows, cols].astype(int) + 110, 0, 255).astype(np.uint8)
+    for config in (StripeConfig(), ONE):
+        s = extract_stripe(on, off, config)
+        assert np.isfinite(s.centers[cols]).sum() >= 20
+        assert np.nanmax(np.abs(s.centers - truth)[cols]) < 0.4
+
+
+def test_the_hard_cases_meet_the_rms_goal_at_noise_3():
+    # the benchmark's frames (triscan-bench stripe, robust): eight pairs, specks and glints
+    rng = np.random.default_rng(7)
+    tot: dict[str, float] = {}
+    for _ in range(8):
+        on, off, truth, other = render_case(draw_case(rng, second="none", noise=3.0), rng)
+        s = extract_stripe(on, off)
+        for k, v in score(s.centers, truth, other, s.competing).items():
+            tot[k] = tot.get(k, 0.0) + v
+    assert math.sqrt(tot["sq_err_px2"] / tot["true_points"]) <= 0.06  # issue 14's goal
+    assert tot["found"] / tot["columns"] >= 0.998
+    assert tot["false_points"] == 0
