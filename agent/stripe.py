@@ -2014,6 +2014,7 @@ class StripeTracker:
         self._last_competing = 0
         self._off_track = False
         self._lineless = np.zeros(0, dtype=bool)
+        self._any_lineless = False
         self._near_competing: np.ndarray | None = None
         self._width_limit = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
@@ -2104,6 +2105,7 @@ class StripeTracker:
             n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
             self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
             self._lineless = (stripe.peak >= stripe.threshold) & ~stripe.valid
+            self._any_lineless = bool(self._lineless.any())
             self._off_track = False
             if pred is not None and stripe.n_found:
                 with np.errstate(invalid="ignore"):
@@ -2167,7 +2169,7 @@ class StripeTracker:
             outside = _line_outside(whole, zero, threshold, config, np.ones(n_lines, dtype=bool))
         else:
             look = unanswered
-            if self.pairs % _LINELESS_EVERY and self._lineless.shape == known.shape:
+            if self._any_lineless and self.pairs % _LINELESS_EVERY and self._lineless.shape == known.shape:
                 look = unanswered & (known | ~self._lineless)
             lines = np.flatnonzero(look)
             outside = False
