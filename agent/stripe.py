@@ -1102,7 +1102,7 @@ def _more_candidates(
     """
     sub = np.ascontiguousarray(diff[:, cols])
     masked = sub.copy()
-    rows = _arange(sub.shape[0])[:, None]
+    n_prof = sub.shape[0]
     n = cols.size
     active = _arange(n)  # the columns still looked at, indices into cols
     prev_row, prev_e = first_row, _exclusion_px(first_width, config)
@@ -1118,7 +1118,12 @@ def _more_candidates(
             sub_a = np.ascontiguousarray(sub[:, active])
         else:
             masked_a, sub_a = masked, sub
-        masked_a[np.abs(rows - prev_row[None, :]) <= prev_e[None, :]] = 0
+        # the rows within prev_e of the peak before: a (2E+1, S) index (rows farther than a
+        # column's own e point at its peak row, zeroed anyway)
+        e_max = min(int(prev_e.max()), n_prof)
+        offs = _arange(2 * e_max + 1)[:, None] - e_max
+        near = np.where(np.abs(offs) <= prev_e, offs, 0) + prev_row
+        masked_a[np.clip(near, 0, n_prof - 1), _arange(active.size)] = 0
         r = _coarse_to_fine_argmax(masked_a)
         here = masked_a[r, _arange(active.size)] >= threshold
         if not here.any():
@@ -1761,12 +1766,15 @@ def _fast_peaks(
     """The line in a band where it is expected, in a fixed number of whole-band operations.
 
     The band is smoothed along its columns (one separable filter), the smoothed maximum is
-    taken in the rows where the prediction allows the centre, and a 3-point log-parabola
+    taken within ``competing_px + 1`` rows of the prediction, and a 3-point log-parabola
     gives the sub-pixel centre and the width. A column is answered only when its line is
     narrow (FWHM from ``min_width_px`` to ``width_limit``), unsaturated, falls off within
-    :func:`_contained_reach`, and lies within ``competing_px`` of the prediction; everything
-    else (a speck, a glint, a second line, a saturated or wide line, a jump) is left to the
-    full candidate machinery.
+    :func:`_contained_reach`, its maximum is inside the rows searched, and it lies within
+    ``competing_px`` of the prediction; everything else (a speck, a glint, a second line, a
+    saturated or wide line, a jump) is left to the full candidate machinery. A column is
+    also marked *crowded* when the band beyond its narrow line's flanks holds a second peak
+    (single-pixel specks removed) of half the line's peak: over a run of columns, another
+    line beside ours.
 
     Parameters
     ----------
@@ -1783,7 +1791,7 @@ def _fast_peaks(
     threshold : float
         Minimum smoothed peak, grey levels.
     band_px : float
-        Half height of the rows where the centre may lie, px.
+        Half height of the band's rows where the centre may lie, px (caps the rows searched).
     """
     n, n_lines = diff.shape
     mid = (n - 1) // 2
@@ -1943,14 +1951,17 @@ class StripeTracker:
     per-column motion), answered by a fast whole-band path where the line is plainly there and
     by the full candidate machinery, with the prediction as a strict prior, where it is not.
     Columns the band gives no answer for — where the line left the band or was not expected —
-    are looked at over their whole profile; the whole frame is searched instead, with the
-    prediction as the prior, when the band cannot hold the whole line: no prediction yet;
-    something line-like in those columns outside the band (a part of the line on a new
-    surface); the last prediction missed; the last pair had competing columns; the band found
-    the line in fewer than ``min_found_fraction`` of the columns the last pair did, or lost
-    more than ``max_dropped + min_segment_px`` of them; and, every ``full_every`` pairs, when
-    the whole frame outside the band (every column) holds something line-like. Pure maths: it
-    holds arrays between calls, no I/O.
+    are looked at over their whole profile (those the last full search judged bright but
+    lineless every third pair); the whole frame is searched instead, with the prediction as
+    the prior, when the band cannot hold the whole line: no prediction yet; something
+    line-like in those columns outside the band (a part of the line on a new surface);
+    another line beside ours in the band that meets it where the band gave no answer (a
+    crossing: the full search's competition test flags where the two are too close); the
+    last prediction missed; the last pair had competing columns; the band found the line in
+    fewer than ``min_found_fraction`` of the columns the last pair did, or lost more than
+    ``max_dropped + min_segment_px`` of them; and, every ``full_every`` pairs, when the whole
+    frame outside the band (every column) holds something line-like. Pure maths: it holds
+    arrays between calls, no I/O.
 
     Parameters
     ----------
