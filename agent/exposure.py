@@ -14,9 +14,13 @@ signal scale ``s = exposure_us · gain`` is chosen first, then split into time a
   faded as the sweep reached farther floor; no line at the cap ends it at once), then falls back
   to a full frame at unity gain until a line is found again (what is not there does not cost
   long frames);
-- **out of reach**: a line that still wants more at the cap is given up — a full frame at
-  unity gain, no probing — until a line is found that the cap can serve (farther floor in the
-  same sweep would only be fainter);
+- **out of reach**: a line that still wants more at the cap, or that lost three quarters of
+  its columns there since the last pair, is given up — a full frame at unity gain, no probing
+  — until a line is found that the cap can serve (farther floor in the same sweep would only
+  be fainter);
+- **whole periods**: an exposure a sliver (``period_slack``) past whole frame periods is cut
+  to them, one that takes a further period fills it (within the caps): a frame is stretched
+  to whole periods, so the time is paid in periods;
 - **split**: exposure time up to one frame period (free), then gain up to ``max_gain`` (free in
   time, but it amplifies the noise with the signal), then time up to ``max_us`` (a frame longer
   than the period stretches it: this is what costs sweep time).
@@ -37,7 +41,7 @@ from triscan.agent.camera import NOMINAL_EXPOSURE_US, Exposure
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ExposureController", "ExposureSettings", "PairLevels", "pair_levels", "split_signal"]
+__all__ = ["ExposureController", "ExposureSettings", "PairLevels", "pair_levels", "split_signal", "whole_periods"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,11 @@ class ExposureSettings:
         Fewer found columns than this count as no line.
     black_level_dn : float
         The sensor's black level, grey levels (what does not scale with exposure).
+    period_slack : float
+        An exposure longer than the frame period by less than this fraction of a period over
+        whole periods is cut to them (a frame stretched by a sliver costs a whole period);
+        one that takes a further period is lengthened to fill it, within the caps (the time
+        is spent anyway). 0 keeps the exposure asked for.
     """
 
     frame_period_us: float = NOMINAL_EXPOSURE_US
@@ -84,6 +93,7 @@ class ExposureSettings:
     probe_pairs: int = 3
     min_found: int = 16
     black_level_dn: float = 2.0
+    period_slack: float = 0.15
 
     def __post_init__(self) -> None:
         for name in ("frame_period_us", "min_us", "max_us", "ambient_limit_dn", "line_limit_dn", "faint_margin"):
@@ -103,6 +113,8 @@ class ExposureSettings:
                              f"{self.min_found}")
         if not 0 <= self.black_level_dn < min(self.ambient_limit_dn, self.line_limit_dn):
             raise ValueError(f"exposure black_level_dn: expected 0 .. the limits, got {self.black_level_dn!r}")
+        if not (math.isfinite(self.period_slack) and 0 <= self.period_slack < 1):
+            raise ValueError(f"exposure period_slack: expected 0 <= slack < 1, got {self.period_slack!r}")
 
     @property
     def free_signal(self) -> float:
@@ -133,6 +145,10 @@ class PairLevels:
     line_faint_dn: float
     threshold_dn: float
     found: int
+
+
+#: at the cap, a line found in fewer than this fraction of the last pair's columns is given up
+_SHRUNK_FRACTION = 0.25
 
 
 def _grey(frame: np.ndarray, name: str) -> np.ndarray:
@@ -190,6 +206,31 @@ def pair_levels(
     return PairLevels(ambient, line_on, faint, float(threshold_dn), int(cols.size))
 
 
+def whole_periods(exposure: Exposure, cap_signal: float, settings: ExposureSettings) -> Exposure:
+    """An exposure past the frame period fitted to the whole periods its frame takes.
+
+    A frame longer than the period is stretched to whole periods, so an exposure a sliver
+    (under ``period_slack`` of a period) past ``k`` periods is cut to ``k`` (a few % less
+    signal, a period less per frame); past that, it is lengthened to the ``k + 1`` periods
+    its frame takes anyway, up to ``max_us`` and ``cap_signal / gain``.
+
+    Parameters
+    ----------
+    exposure : Exposure
+        As :func:`split_signal` gives it.
+    cap_signal : float
+        The largest ``exposure_us · gain`` the ambient and the line allow, µs.
+    """
+    period = settings.frame_period_us
+    if exposure.exposure_us <= period or settings.period_slack <= 0:
+        return exposure
+    k = max(1, math.ceil(exposure.exposure_us / period - settings.period_slack))
+    fitted = k * period
+    if fitted > exposure.exposure_us:
+        fitted = max(min(fitted, settings.max_us, cap_signal / exposure.gain), exposure.exposure_us)
+    return Exposure(fitted, exposure.gain)
+
+
 def split_signal(signal: float, settings: ExposureSettings) -> Exposure:
     """Split ``exposure_us · gain`` into time and gain: time to a frame, gain, then longer time."""
     frame = settings.free_signal
@@ -222,12 +263,14 @@ class ExposureController:
         self.misses = 0
         self.conflicts = 0
         self.out_of_reach = False
+        self.last_found = 0
 
     def reset(self, start: Exposure) -> None:
         """Start again from ``start`` (a new sweep)."""
         self.current = start
         self.misses = 0
         self.out_of_reach = False
+        self.last_found = 0
 
     def update(self, levels: PairLevels) -> Exposure:
         """The exposure for the next pair, given what the pair at ``self.current`` showed."""
@@ -245,7 +288,12 @@ class ExposureController:
             if line_cap < 0.5 * want:
                 self.conflicts += 1
             cap = min(cap, line_cap)
-            self.out_of_reach = want > 2.0 * cap and s >= 0.95 * cap  # at the cap, faint part < margin/2
+            at_cap = s >= 0.95 * cap
+            # at the cap, the faint part below half the margin, or three quarters of the line
+            # lost since the last pair (the floor fading as the sweep reaches farther; repeated
+            # shots at the cap vary by up to ~2.5x): farther floor would only be fainter
+            shrunk = levels.found < _SHRUNK_FRACTION * self.last_found
+            self.out_of_reach = at_cap and (want > 2.0 * cap or shrunk)
             target = cfg.free_signal if self.out_of_reach else max(want, cfg.free_signal)
         elif self.out_of_reach or s >= 0.95 * cap:  # no line even at the cap: nothing to probe for
             self.out_of_reach = True
@@ -256,7 +304,8 @@ class ExposureController:
         else:
             target = cfg.free_signal
         target = min(target, cap, s * cfg.max_step)
-        nxt = split_signal(max(target, cfg.min_us), cfg)
+        nxt = whole_periods(split_signal(max(target, cfg.min_us), cfg), min(cap, s * cfg.max_step), cfg)
+        self.last_found = levels.found if found else 0
         log.debug("exposure %.0f us x%.2f -> %.0f us x%.2f (found %d, faint %.1f, threshold %.1f, ambient %.0f)",
                   self.current.exposure_us, self.current.gain, nxt.exposure_us, nxt.gain, levels.found,
                   levels.line_faint_dn, levels.threshold_dn, levels.ambient_dn)

@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from triscan.agent.camera import NOMINAL_EXPOSURE_US, Exposure
-from triscan.agent.exposure import ExposureController, ExposureSettings, PairLevels, pair_levels, split_signal
+from triscan.agent.exposure import (
+    ExposureController,
+    ExposureSettings,
+    PairLevels,
+    pair_levels,
+    split_signal,
+    whole_periods,
+)
 from triscan.sim_scenes.camera import SimCamera
 from triscan.sim_scenes.render import Renderer
 from triscan.sim_scenes.scene import load_scene
@@ -50,6 +57,40 @@ def test_split_signal_uses_time_then_gain_then_longer_time() -> None:
     assert e.gain == 2.0 and e.exposure_us == pytest.approx(1.5 * N)
     assert split_signal(100 * N, cfg) == Exposure(cfg.max_us, 2.0)
     assert split_signal(1.0, cfg).exposure_us == cfg.min_us
+
+
+def test_an_exposure_past_the_frame_period_fills_the_whole_periods_its_frame_takes() -> None:
+    cfg = ExposureSettings()  # period_slack 0.15
+    big = 1e9
+    assert whole_periods(Exposure(0.8 * N, 1.0), big, cfg) == Exposure(0.8 * N, 1.0)  # within one frame
+    assert whole_periods(Exposure(1.05 * N, 2.0), big, cfg) == Exposure(N, 2.0)  # a sliver past: cut
+    assert whole_periods(Exposure(2.1 * N, 2.0), big, cfg) == Exposure(2 * N, 2.0)
+    assert whole_periods(Exposure(1.6 * N, 2.0), big, cfg) == Exposure(2 * N, 2.0)  # paid for anyway: filled
+    assert whole_periods(Exposure(3.5 * N, 2.0), big, cfg) == Exposure(cfg.max_us, 2.0)  # 4 N
+    capped = whole_periods(Exposure(1.6 * N, 2.0), 2 * 1.8 * N, cfg)  # the ambient allows 1.8 N at gain 2
+    assert capped.exposure_us == pytest.approx(1.8 * N) and capped.gain == 2.0
+    kept = ExposureSettings(period_slack=0.0)
+    assert whole_periods(Exposure(1.05 * N, 2.0), big, kept) == Exposure(1.05 * N, 2.0)
+
+
+def test_a_line_that_shrinks_at_the_cap_is_given_up_at_once() -> None:
+    cfg = ExposureSettings()
+    ctl = ExposureController(cfg, Exposure(cfg.max_us, cfg.max_gain))
+    ctl.update(_levels(30.0, 60.0, 14.0, found=620))  # at the cap, the line whole
+    assert not ctl.out_of_reach
+    ctl.current = Exposure(cfg.max_us, cfg.max_gain)
+    # the next step farther: a fifth of it left, its faint part just over the threshold
+    assert ctl.update(_levels(30.0, 45.0, 9.0, found=120)) == Exposure(N) and ctl.out_of_reach
+    ctl.reset(Exposure(cfg.max_us, cfg.max_gain))
+    ctl.update(_levels(30.0, 60.0, 14.0, found=620))
+    ctl.current = Exposure(0.5 * cfg.max_us, cfg.max_gain)  # below the cap: a shrinking line is still followed
+    assert ctl.update(_levels(30.0, 45.0, 9.0, found=120)).relative > 1 and not ctl.out_of_reach
+    # repeated shots of a far wall at the cap vary 90-250 columns: that is no fading line
+    ctl.reset(Exposure(cfg.max_us, cfg.max_gain))
+    for found in (233, 90, 247, 101):
+        ctl.current = Exposure(cfg.max_us, cfg.max_gain)
+        ctl.update(_levels(30.0, 60.0, 14.0, found=found))
+        assert not ctl.out_of_reach
 
 
 def _levels(ambient: float, line_on: float, faint: float, found: int = 600) -> PairLevels:
