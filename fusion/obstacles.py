@@ -216,15 +216,58 @@ def _confidence(voxels: int, robots: int) -> float:
 
 
 def _on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArray[np.bool_]:
-    """Which points (M, 3) lie within ``half_m`` of a robot's centre in its own x and y."""
+    """Which points (M, 3) lie within ``half_m`` of a robot's centre in its own x and y.
+
+    O(M·K): a robot's square, whatever its yaw, lies within ``√2·half_m`` of its centre, so within
+    the floor tiles (edge ``half_m``) its bounding box touches; each point is tested exactly, but
+    only against the K robots (at most a few) whose boxes touch its tile. Testing every point
+    against every robot cost 0.7–1.1 s per summary with 100 robots on 724,000 voxels.
+    """
     q = np.asarray(poses, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != 3 or not np.all(np.isfinite(q)):
         raise ValueError(f"robot_poses: expected finite shape (R, 3) (x_m, y_m, yaw_rad), got {q.shape}")
     out = np.zeros(len(p), dtype=bool)
-    for x, y, yaw in q:
-        dx, dy = p[:, 0] - x, p[:, 1] - y
-        c, s_ = math.cos(yaw), math.sin(yaw)
-        out |= (np.abs(c * dx + s_ * dy) <= half_m) & (np.abs(-s_ * dx + c * dy) <= half_m)
+    if not len(q) or not len(p):
+        return out
+    tile, reach = half_m, math.sqrt(2.0) * half_m
+    lo = q[:, :2].min(axis=0) - reach
+    hi = q[:, :2].max(axis=0) + reach
+    near = np.flatnonzero((p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1]))
+    if not len(near):
+        return out
+    wide = int((hi[1] - lo[1]) / tile) + 2  # tiles per row: keys i * wide + j are unique
+
+    def key(xy: NDArray[np.float64]) -> NDArray[np.int64]:
+        t = np.floor((xy - lo) / tile).astype(np.int64)
+        return t[..., 0] * wide + t[..., 1]
+
+    # the tiles each robot's box touches (at most 4 x 4), as (tile key, robot) pairs
+    steps = np.arange(4)
+    first = np.floor((q[:, :2] - reach - lo) / tile).astype(np.int64)
+    last = np.floor((q[:, :2] + reach - lo) / tile).astype(np.int64)
+    ti = first[:, 0, None, None] + steps[None, :, None]
+    tj = first[:, 1, None, None] + steps[None, None, :]
+    ok = (ti <= last[:, 0, None, None]) & (tj <= last[:, 1, None, None])
+    pair_key = (ti * wide + tj)[ok]
+    pair_robot = np.broadcast_to(np.arange(len(q))[:, None, None], ok.shape)[ok]
+    order = np.argsort(pair_key, kind="stable")
+    pair_key, pair_robot = pair_key[order], pair_robot[order]
+    tiles, start = np.unique(pair_key, return_index=True)
+    rank = np.arange(len(pair_key)) - np.repeat(start, np.diff(np.append(start, len(pair_key))))
+    slots = np.full((len(tiles), int(rank.max()) + 1), -1, dtype=np.int64)
+    slots[np.searchsorted(tiles, pair_key), rank] = pair_robot
+    pk = key(p[near, :2])
+    at = np.minimum(np.searchsorted(tiles, pk), len(tiles) - 1)
+    hit = tiles[at] == pk
+    near, at = near[hit], at[hit]
+    cos, sin = np.cos(q[:, 2]), np.sin(q[:, 2])
+    for k in range(slots.shape[1]):
+        r = slots[at, k]
+        use = r >= 0
+        idx, r = near[use], r[use]
+        dx, dy = p[idx, 0] - q[r, 0], p[idx, 1] - q[r, 1]
+        inside = (np.abs(cos[r] * dx + sin[r] * dy) <= half_m) & (np.abs(-sin[r] * dx + cos[r] * dy) <= half_m)
+        out[idx[inside]] = True
     return out
 
 

@@ -141,16 +141,22 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     top = float(np.percentile(h, 98))
     cells = np.unique(g.ij[vox], axis=0)
     height = _height(g, cells, top, s)
-    # points proven not to be this object at its height: floor hits, rays below its top, pits
-    not_it = (g.state == CellState.FLOOR) | (g.state == CellState.PIT) | (
-        (g.state != CellState.RAISED) & (g.pass_min < top - s.flat_tol_m))
-    own = np.zeros(g.shape, dtype=bool)
-    own[cells[:, 0], cells[:, 1]] = True
-    not_it &= ~own
+    # points proven not to be this object at its height: floor hits, rays below its top, pits;
+    # looked for only within reach of it (a whole-grid mask per region cost O(cells) each)
     lo = g.ab[vox].min(axis=0) - s.reach_m
     hi = g.ab[vox].max(axis=0) + s.reach_m
     bij = _cells_in_box(g, lo, hi)
-    bij = bij[not_it[bij[:, 0], bij[:, 1]]]
+    st = g.state[bij[:, 0], bij[:, 1]]
+    not_it = (st == CellState.FLOOR) | (st == CellState.PIT) | (
+        (st != CellState.RAISED) & (g.pass_min[bij[:, 0], bij[:, 1]] < top - s.flat_tol_m))
+    if len(bij):  # not its own cells
+        i0, j0 = bij[0]
+        own = np.zeros((int(bij[-1, 0] - i0) + 1, int(bij[-1, 1] - j0) + 1), dtype=bool)
+        mine = cells[(cells[:, 0] >= i0) & (cells[:, 0] < i0 + own.shape[0])
+                     & (cells[:, 1] >= j0) & (cells[:, 1] < j0 + own.shape[1])]
+        own[mine[:, 0] - i0, mine[:, 1] - j0] = True
+        not_it &= ~own[bij[:, 0] - i0, bij[:, 1] - j0]
+    bij = bij[not_it]
     bounds = g.centres(bij)
     slack = g.cell_m / 2
     width = _extent(rect, g.ab[dv], bounds, 0, slack, s)

@@ -3,7 +3,7 @@
 Measured in the same run, on a synthetic fleet (:func:`synthetic_fleet`: robots on a floor with
 boxes, each sweeping its laser line over the surfaces in front of it, 640 points per Profile):
 
-- **ingest**: encoded Profiles of ``--robots`` robots (default 50) submitted to a
+- **ingest**: encoded Profiles of ``--robots`` robots (default 100) submitted to a
   :class:`~triscan.fusion.service.FusionEngine` (decode, key check, duplicate check, placement,
   voxel insert: everything the service does per message but Zenoh) as fast as it takes them;
   points/s on one core (the engine runs one ingest thread). Baselines on the same points: a naive
@@ -670,15 +670,28 @@ def _merge_again(fuser: object) -> object:
     return merge_voxels([p[0] for p in parts], [p[1] for p in parts], [r.index for r in robots], fuser.settings.voxel_m)
 
 
+def _counts(text: str) -> tuple[int, ...]:
+    """``8,32,100`` → (8, 32, 100): robot counts, each >= 1."""
+    try:
+        out = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated robot counts e.g. 8,32,100, got {text!r}") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"expected robot counts >= 1, got {text!r}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``triscan-bench fusion``."""
     p = argparse.ArgumentParser(prog="triscan-bench fusion", description=plain_text(__doc__.split("\n\n")[0]))
-    p.add_argument("--robots", type=int, default=50, help="robots in the ingest and memory runs (default 50)")
+    p.add_argument("--robots", type=int, default=100, help="robots in the ingest and memory runs (default 100)")
     p.add_argument("--profiles", type=int, default=60, help="profiles per sweep (default 60)")
     p.add_argument("--points", type=int, default=640, help="points per profile (default 640)")
     p.add_argument("--rounds", type=int, default=8,
                    help="ingest rounds: 1 fills the map, the rest re-scan it (memory; default 8)")
-    p.add_argument("--latency-robots", type=int, default=8, help="robots in the latency run (default 8)")
+    p.add_argument("--latency-robots", type=_counts, default=(8, 32, 100),
+                   help="robots in the latency runs, comma-separated (default 8,32,100); the first is also the "
+                   "fleet of --view and of latency_p50_ms / latency_p99_ms")
     p.add_argument("--rate-hz", type=float, default=30.0, help="profiles/s per robot in the latency run (default 30)")
     p.add_argument("--latency-s", type=float, default=20.0, help="length of the latency run, s (default 20)")
     p.add_argument("--view", action="store_true",
@@ -699,7 +712,8 @@ def main(argv: list[str] | None = None) -> int:
     sweeps = [sweep(scene, r, rng, scan) for r in robots]
     say = (lambda *a: None) if args.json else print
     say(f"fusion benchmark: {args.robots} robots x {args.profiles} profiles x <= {args.points} points, "
-        f"{args.rounds} rounds; latency {args.latency_robots} robots x {args.rate_hz:g} profiles/s for "
+        f"{args.rounds} rounds; latency {', '.join(map(str, args.latency_robots))} robots x {args.rate_hz:g} "
+        f"profiles/s for "
         f"{args.latency_s:g} s")
 
     ing = ingest_rounds(sweeps, args.rounds)
@@ -716,10 +730,15 @@ def main(argv: list[str] | None = None) -> int:
     cost50 = summarise_cost(ing["fuser"])
     worst = worst_message_cost()
 
-    lat_sweeps = [sweep(scene, r, rng, scan) for r in fleet_robots(args.latency_robots, rng)]
-    lat = latency_run(lat_sweeps, args.rate_hz, args.latency_s)
+    by_robots: dict[int, dict[str, object]] = {}
+    for n in args.latency_robots:
+        say(f"latency run: {n} robots x {args.rate_hz:g} profiles/s for {args.latency_s:g} s ...")
+        by_robots[n] = latency_run([sweep(scene, r, rng, scan) for r in fleet_robots(n, rng)], args.rate_hz,
+                                   args.latency_s)
+    first = args.latency_robots[0]
+    lat = by_robots[first]
     cost8 = summarise_cost(lat["fuser"])
-    viewed = view_latency(scene, rng, scan, args.latency_robots, args.rate_hz, args.latency_s,
+    viewed = view_latency(scene, rng, scan, first, args.rate_hz, args.latency_s,
                           args.view_pairs) if args.view else {}
 
     rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
@@ -742,6 +761,15 @@ def main(argv: list[str] | None = None) -> int:
         "latency_voxels": lat["voxels"], "latency_alignments": lat["alignments"],
         "summary_p50_ms": lat["summary_p50_ms"], "summary_p99_ms": lat["summary_p99_ms"],
         "feeder_late_ms": lat["feeder_late_ms"],
+        "latency_robots": first,
+        **{f"latency_{q}_ms_by_robots": {str(n): r[f"{q}_ms"] for n, r in by_robots.items()}
+           for q in ("p50", "p99", "max")},
+        **{f"summary_{q}_ms_by_robots": {str(n): r[f"summary_{q}_ms"] for n, r in by_robots.items()}
+           for q in ("p50", "p99")},
+        "summaries_by_robots": {str(n): r["summaries"] for n, r in by_robots.items()},
+        "voxels_by_robots": {str(n): r["voxels"] for n, r in by_robots.items()},
+        "feeder_late_ms_by_robots": {str(n): r["feeder_late_ms"] for n, r in by_robots.items()},
+        "profiles_by_robots": {str(n): r["profiles"] for n, r in by_robots.items()},
         "obstacles_cost_8_robots": cost8, "obstacles_cost_ingest_map": cost50,
         "worst_message": worst,
         "rss_mb_by_round": rss, "voxels_by_round": ing["voxels"], "map_mb_by_round": ing["map_mb"],
@@ -768,10 +796,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  baseline per-point Python dict: {dict_rate / 1e6:.3f} M points/s  -> engine {rates[0] / dict_rate:.1f}x")
     print(f"  baseline Open3D voxel_down_sample of all {first_points:,} points: {1e3 * o3d_s:.0f} ms per call "
           f"({first_points / o3d_s / 1e6:.2f} M points/s, redone at every summary)")
-    print(f"latency arrival -> summary, {args.latency_robots} robots x {args.rate_hz:g}/s: p50 {lat['p50_ms']:.0f} ms, "
-          f"p99 {lat['p99_ms']:.0f} ms, max {lat['max_ms']:.0f} ms ({lat['samples']} profiles, "
-          f"{lat['summaries']} summaries, {lat['voxels']:,} voxels, {lat['alignments']} alignments)")
-    print(f"  summary cost in that run: p50 {lat['summary_p50_ms']:.0f} ms, p99 {lat['summary_p99_ms']:.0f} ms")
+    goals = {8: 200.0, 32: 200.0, 100: 500.0}
+    for n, r in by_robots.items():
+        goal = f" (goal < {goals[n]:.0f} ms)" if n in goals else ""
+        print(f"latency arrival -> summary, {n} robots x {args.rate_hz:g}/s: p50 {r['p50_ms']:.0f} ms, "
+              f"p99 {r['p99_ms']:.0f} ms{goal}, max {r['max_ms']:.0f} ms ({r['samples']} profiles, "
+              f"{r['summaries']} summaries, {r['voxels']:,} voxels, {r['alignments']} alignments; the feeder "
+              f"fell up to {r['feeder_late_ms']:.0f} ms behind its schedule)")
+        print(f"  summary cost in that run: p50 {r['summary_p50_ms']:.0f} ms, p99 {r['summary_p99_ms']:.0f} ms")
     if viewed:
         with_view: list[float] = viewed["latency_view_p99_ms"]  # type: ignore[assignment]
         without: list[float] = viewed["latency_no_view_p99_ms"]  # type: ignore[assignment]
