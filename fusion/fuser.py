@@ -55,6 +55,7 @@ from triscan.fusion.fleet_align import (
 )
 from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.heightgrid import HeightGrid
+from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.obstacles import summarise_map
 from triscan.fusion.resend import ResendBook, SeqTracker
@@ -220,6 +221,10 @@ class Fuser:
         self.carve_seconds = 0.0  # ingest time spent carving rays, s (all Profiles)
         self._clear_merged: tuple[int, tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]] | None = None
         self._grid: HeightGrid | None = None
+        #: the last summary's region measurements, reused where their evidence did not change
+        #: (:mod:`triscan.fusion.incremental`); None: every summary measures every region
+        self._summary_lock = threading.Lock()
+        self.summary_cache: SummaryCache | None = SummaryCache() if self.settings.incremental_summaries else None
 
     # -- ingest
 
@@ -513,9 +518,11 @@ class Fuser:
                 raise ValueError("no floor: the map is empty")
             poses = self.robot_poses()[0]
             # voxels on the robots' own bodies (robots that see each other) are not obstacles
-            result, self._grid = summarise_map(c, m, n, self.robot_ids, self.settings.obstacles,
-                                               floor=self._floor_for(c, n), robot_poses=poses if len(poses) else None,
-                                               clearance=self.clearance())
+            with self._summary_lock:  # one summary at a time uses the cache
+                result, self._grid = summarise_map(c, m, n, self.robot_ids, self.settings.obstacles,
+                                                   floor=self._floor_for(c, n),
+                                                   robot_poses=poses if len(poses) else None,
+                                                   clearance=self.clearance(), cache=self.summary_cache)
             self.summary_error = ""
         except ValueError as exc:  # e.g. no floor seen yet
             result, self.summary_error = [], str(exc)

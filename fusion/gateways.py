@@ -110,15 +110,18 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             # open where the floor was seen, or a ray passed lower than both sides (and than a robot):
             # nothing as tall as the sides stands there
             low = min(raised[i].height.lo, raised[j].height.lo, s.open_height_m)
-            clear = ground | (unknown & (g.pass_min < low - s.side_tol_m))
-            gw = _measure(g, lab, clear, pts[i], pts[j], i, j, (sj[ib] - si[ia]) / dist, s)
+            gw = _measure(g, lab, ground, unknown, low - s.side_tol_m, pts[i], pts[j], i, j,
+                          (sj[ib] - si[ia]) / dist, s)
             if gw is not None:
                 out.append(gw)
     return out
 
 
-def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa: NDArray[np.float64],
-             pb: NDArray[np.float64], i: int, j: int, d: NDArray[np.float64], s: GatewaySettings) -> Gateway | None:
+def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], unknown: NDArray[np.bool_],
+             below_m: float, pa: NDArray[np.float64], pb: NDArray[np.float64], i: int, j: int,
+             d: NDArray[np.float64], s: GatewaySettings) -> Gateway | None:
+    """One pair's gateway: clear is ``ground``, or ``unknown`` where a ray passed below ``below_m``
+    (looked up only where the rows sample, not over the whole grid for each pair)."""
     t = np.array([-d[1], d[0]])
     ta, da = pa @ t, pa @ d
     tb, db = pb @ t, pb @ d
@@ -151,7 +154,8 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], clear: NDArray[np.bool_], pa
     cij = g.cells_of(ab.reshape(-1, 2))
     inside = g.inside(cij).reshape(len(rows), n_s)
     other = g.lookup(lab, cij, 0).reshape(len(rows), n_s)
-    is_clear = g.lookup(clear, cij, False).reshape(len(rows), n_s)
+    low_ray = g.lookup(g.pass_min, cij, np.inf) < below_m
+    is_clear = (g.lookup(ground, cij, False) | (g.lookup(unknown, cij, False) & low_ray)).reshape(len(rows), n_s)
     blocked[rows] = ((other != 0) & (other != i + 1) & (other != j + 1)).any(axis=1)
     bad = ~(is_clear | (other != 0))
     idx = np.arange(n_s)

@@ -34,6 +34,7 @@ from triscan.fusion.extent import Interval
 from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
 from triscan.fusion.gateways import Gateway, GatewaySettings, gateways
 from triscan.fusion.heightgrid import GridSettings, HeightGrid, build_grid
+from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.pits import Pit, PitSettings, pits
 from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_verdict
@@ -305,6 +306,7 @@ def summarise_map(
     floor: FloorPlane | None = None,
     robot_poses: ArrayLike | None = None,
     clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None = None,
+    cache: SummaryCache | None = None,
 ) -> tuple[list[Obstacle], HeightGrid]:
     """Segment the evidence map into obstacles, measure each and decide what it takes to cross.
 
@@ -326,6 +328,9 @@ def summarise_map(
     clearance : tuple | None
         The fused free-space evidence (:func:`triscan.fusion.carving.merge_clearance`); without
         it nothing is known free (hits alone: every verdict that needs free space is unknown).
+    cache : SummaryCache | None
+        The measurements of the last summary's regions (:mod:`triscan.fusion.incremental`): a
+        region whose inputs did not change is not measured again. The result is the same.
 
     Returns
     -------
@@ -358,7 +363,11 @@ def summarise_map(
     plane = floor if floor is not None else fit_floor(p, cnt, s.floor)
     g = build_grid(p, cnt, plane, s.grid, clearance)
     obs_ab = g.floor_ab(observers_xy) if len(observers_xy) else np.zeros((0, 2))
-    raised = raised_regions(g, s.raised)
+    if cache is not None:
+        cache.begin(s.raised)
+    raised = raised_regions(g, s.raised, cache)
+    if cache is not None:
+        cache.end()
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
     # every pair within gateway_max_m, seen between or not (issue 10): a narrow one is impassable

@@ -50,7 +50,7 @@ FUSION_RANGES: dict[str, tuple[float, float]] = {
     "clock_tolerance_s": (0.001, 86_400.0),
 }
 _INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels"}
-_BOOLS = {"align", "carve_rays"}
+_BOOLS = {"align", "carve_rays", "incremental_summaries"}
 
 #: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
 #: is level.
@@ -108,6 +108,10 @@ class FusionSettings:
     carve_rays : bool
         Carve free space along every Profile's camera and laser rays (False: hits only, nothing is
         ever known free — every verdict that needs free space stays unknown).
+    incremental_summaries : bool
+        Reuse the measurement of a region whose evidence did not change since the last summary
+        (:mod:`triscan.fusion.incremental`; the same summary as a full recompute, cheaper). False:
+        every summary measures every region.
     clock_tolerance_s : float
         How far a robot's clock may be from the base station's before the service warns, s
         (estimated from live Profiles: :mod:`triscan.fusion.clock`; ``docs/fusion.md``, "Clocks").
@@ -136,6 +140,7 @@ class FusionSettings:
     floor_refit_growth: float = 0.5
     floor_fit_voxels: int = 10_000
     carve_rays: bool = True
+    incremental_summaries: bool = True
     clock_tolerance_s: float = 0.1
     obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))
 

@@ -25,13 +25,14 @@ Kinds are descriptive: ``step`` when proven wide, ``wall`` when proven long and 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
+from triscan.fusion.incremental import SummaryCache, digest
 from triscan.fusion.regions import Rect, components, dense, groups, join_parts, rect_of
 
 
@@ -103,8 +104,8 @@ class RaisedRegion:
         return self.rect.centre
 
 
-def raised_regions(g: HeightGrid, s: RaisedSettings) -> list[RaisedRegion]:
-    """Every raised region of the grid, measured."""
+def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None = None) -> list[RaisedRegion]:
+    """Every raised region of the grid, measured (a region whose inputs are in ``cache`` is not measured again)."""
     raised = g.h > g.settings.raised_min_m
     idx = np.flatnonzero(raised)
     if len(idx) < s.min_voxels:
@@ -129,8 +130,25 @@ def raised_regions(g: HeightGrid, s: RaisedSettings) -> list[RaisedRegion]:
     for m in groups(final[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64), nf):
         vox = idx[m]
         if len(vox) >= s.min_voxels:
-            out.append(measure_raised(g, vox, s))
+            out.append(measure_raised(g, vox, s) if cache is None else _measured(g, vox, s, cache))
     return out
+
+
+def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: SummaryCache) -> RaisedRegion:
+    """:func:`measure_raised`, or its result for the same inputs in ``cache`` (:mod:`triscan.fusion.incremental`)."""
+    ab = g.ab[vox]
+    (i0, j0), (i1, j1) = g.cells_of(np.stack([ab.min(axis=0) - s.reach_m, ab.max(axis=0) + s.reach_m]))
+    i0, j0 = max(int(i0), 0), max(int(j0), 0)
+    i1, j1 = min(int(i1), g.shape[0] - 1), min(int(j1), g.shape[1] - 1)
+    win = (slice(i0, i1 + 1), slice(j0, j1 + 1))
+    key = digest(g.origin, np.array([i0, j0, i1, j1]), ab, g.h[vox], g.counts[vox], g.ij[vox],
+                 g.state[win], g.hit_max[win], g.pass_min[win])
+    hit = cache.get(key)
+    if hit is not None:
+        return replace(hit, voxels=vox)
+    region = measure_raised(g, vox, s)
+    cache.put(key, region)
+    return region
 
 
 def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> RaisedRegion:

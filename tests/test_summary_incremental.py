@@ -1,7 +1,10 @@
 """The summary's cost with many robots, and its incremental form: the same answers as a full recompute.
 
 - robot bodies are left out by a tiled test (O(points · robots near each point)), equal to the test
-  of every point against every robot on random fleets, overlapping robots included.
+  of every point against every robot on random fleets, overlapping robots included;
+- a summary reuses the measurement of every region whose evidence did not change
+  (:mod:`triscan.fusion.incremental`) and gives, summary after summary while the Profiles of
+  generated arenas arrive, exactly what a full recompute gives.
 """
 
 from __future__ import annotations
@@ -9,10 +12,17 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from triscan.fusion.fuser import Fuser
 from triscan.fusion.obstacles import _on_robots
+from triscan.fusion.settings import FusionSettings
+from triscan.protocol import Profile, SweepDone
+from triscan.tools.arena_gen import generate_scene
+from triscan.tools.bench_fusion import Box, ScanSettings, SyntheticRobot, SyntheticScene, sweep
+from triscan.tools.fleetscan import raycast_scene
 
 
 def _every_pair(p: np.ndarray, poses: np.ndarray, half_m: float) -> np.ndarray:
@@ -46,3 +56,61 @@ def test_robot_bodies_found_by_tiles_equal_every_pair(seed: int, robots: int, sp
 def test_robot_bodies_with_no_robots_or_points() -> None:
     assert not _on_robots(np.zeros((3, 3)), np.zeros((0, 3)), 0.06).any()
     assert _on_robots(np.zeros((0, 3)), np.zeros((2, 3)), 0.06).shape == (0,)
+
+
+# ---------------------------------------------------------------------------- incremental summaries
+
+def _feed(messages: list, every: int, incremental: bool) -> tuple[list[list[dict]], Fuser]:
+    """The summaries of a Fuser fed ``messages`` one by one, one summary per ``every`` messages and at the end."""
+    f = Fuser(FusionSettings(fleet="bench", incremental_summaries=incremental))
+    out = []
+    for k, msg in enumerate(messages, start=1):
+        if isinstance(msg, Profile):
+            f.ingest(msg)
+        elif isinstance(msg, SweepDone):
+            f.end_sweep(msg)
+        if k % every == 0 or k == len(messages):
+            out.append([o.to_json() for o in f.obstacles()])
+    f.realign()  # the corrections move every robot's voxels: every region is new
+    out.append([o.to_json() for o in f.obstacles()])
+    return out, f
+
+
+@pytest.mark.parametrize("seed", [3, 6, 22])
+def test_incremental_summaries_equal_a_full_recompute_profile_by_profile(seed: int) -> None:
+    # a generated arena swept by its fleet, summarised as the Profiles arrive (the service's loop)
+    # with and without reusing the regions whose evidence did not change; then aligned
+    messages = raycast_scene(generate_scene(seed), seed=seed).messages
+    full, _ = _feed(messages, 15, incremental=False)
+    inc, f = _feed(messages, 15, incremental=True)
+    assert len(full) == len(inc) > 5
+    for k, (a, b) in enumerate(zip(full, inc, strict=True)):
+        assert a == b, f"summary {k} of seed {seed} differs"
+    cache = f.summary_cache
+    assert cache is not None and cache.total_hits > 0 and cache.total_misses > 0
+    assert sum(len(s) for s in inc) > 0
+
+
+def test_a_region_is_measured_again_when_its_evidence_changes() -> None:
+    # two boxes far apart; more points on one: it is measured again, the other reused
+    scene = SyntheticScene((Box(0.45, 0.0, 0.12, 0.12, 0.05, 0.0), Box(-0.45, 0.0, 0.12, 0.12, 0.05, 0.0)))
+    rng = np.random.default_rng(4)
+    scan = ScanSettings(profiles=40)
+    a = sweep(scene, SyntheticRobot("a", 0.15, 0.0, 0.0), rng, scan)
+    b = sweep(scene, SyntheticRobot("b", -0.15, 0.0, math.pi), rng, scan, first_seq=0)
+    f = Fuser(FusionSettings(fleet="bench", align=False))
+    for p in a.profiles + b.profiles:
+        f.ingest(p)
+    first = f.obstacles()
+    cache = f.summary_cache
+    assert cache is not None and cache.misses >= 2 and cache.hits == 0
+    again = sweep(scene, SyntheticRobot("a", 0.15, 0.0, 0.0), rng, scan, first_seq=len(a.profiles))
+    for p in again.profiles[10:30]:  # robot a looks again at its box only (the grid's extent unchanged)
+        f.ingest(p)
+    second = f.obstacles()
+    assert cache.hits >= 1 and cache.misses >= 1
+    full = Fuser(FusionSettings(fleet="bench", align=False, incremental_summaries=False))
+    for p in a.profiles + b.profiles + again.profiles[10:30]:
+        full.ingest(p)
+    assert [o.to_json() for o in second] == [o.to_json() for o in full.obstacles()]
+    assert len(first) >= 2

@@ -11,18 +11,25 @@ boxes, each sweeping its laser line over the surfaces in front of it, 640 points
   ``voxel_down_sample`` of every point received so far (what a service without a voxel map would
   redo for each summary);
 - **latency** from a Profile's arrival (``submit``) to the published summary that includes it,
-  p50/p99, with ``--latency-robots`` robots (default 8) at 30 Profiles/s each, paced in real
-  time, the engine's summary loop running as in the service; the summary's own cost (the
-  obstacle segmentation, :func:`triscan.fusion.obstacles.summarise`) is reported apart;
+  p50/p99, with ``--latency-robots`` robots (default 8, 32 and 100, each a run of its own) at 30
+  Profiles/s each, paced in real time, the engine's summary loop running as in the service; the
+  summary's own cost is reported apart. Each robot count runs twice on the same Profiles:
+  incremental summaries (the service's default: a region whose evidence did not change keeps its
+  measurement, :mod:`triscan.fusion.incremental`) and, as the baseline, a full recompute at every
+  summary. The fleet is the same 3 m × 3 m field of boxes at every count (so 100 robots crowd it:
+  the map grows less than the robots);
 - **memory**: RSS after each round of a long run in which the robots keep re-scanning the same
   scene (flat once the scene is covered: voxels and map bytes do not grow with the points), and
   the peak resident set size (``ru_maxrss``) through that run (``peak_rss_mb``; it includes the
   synthetic scene and its encoded messages) and after the baselines.
 
-Goals (issues 6 and 10): >= 1,000,000 points/s on one core **with** the ray carving of the evidence
-map; p99 < 200 ms with 8 robots; memory flat. ``--json`` prints one object with at least
-``points_per_s``, ``carving_share`` (fraction of the ingest time spent carving),
-``baseline_no_carving_points_per_s``, ``latency_p50_ms``, ``latency_p99_ms`` and ``peak_rss_mb``.
+Goals (issues 6, 10 and 16): >= 1,000,000 points/s on one core **with** the ray carving of the
+evidence map (issue 16: 2,000,000 on both cores, 100 robots); p99 < 200 ms with 8 and 32 robots,
+< 500 ms with 100; memory flat. ``--json`` prints one object with at least ``points_per_s``,
+``carving_share`` (fraction of the ingest time spent carving), ``baseline_no_carving_points_per_s``,
+``latency_p50_ms``, ``latency_p99_ms`` (the first robot count), ``latency_p99_ms_by_robots`` (e.g.
+``{"8": .., "32": .., "100": ..}``), ``full_latency_p99_ms_by_robots`` (the full recompute) and
+``peak_rss_mb``.
 """
 
 from __future__ import annotations
@@ -498,14 +505,16 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     return best, len(down.points)
 
 
-def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False) -> dict[str, object]:
+def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False,
+                incremental: bool = True) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
     summary and align threads, as in the service; latencies from arrival to summary.
 
     With ``view``, the live view runs too, as ``triscan-fusion --view`` runs it (summaries handed to
     it, its thread logging to its relay on 127.0.0.1), and a viewer streams from the relay all along
     (the Rerun CLI saving what it gets into a temporary folder: the relay serves it as it serves a
-    browser).
+    browser). ``incremental``: the service's default, regions whose evidence did not change keep
+    their measurement (:mod:`triscan.fusion.incremental`); False: every summary is a full recompute.
     """
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
@@ -529,7 +538,7 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
     schedule.sort(key=lambda e: e[0])
     summary_ms: list[float] = []
     merge_ms: list[float] = []
-    fuser = Fuser(FusionSettings(fleet=FLEET))
+    fuser = Fuser(FusionSettings(fleet=FLEET, incremental_summaries=incremental))
     live: Any = None
     viewer: Any = None
     if view:
@@ -564,6 +573,8 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
             "summary_p99_ms": float(np.percentile(summary_ms, 99)) if summary_ms else math.nan,
             "merge_p50_ms": float(np.median(merge_ms)) if merge_ms else math.nan,
             "voxels": len(fuser.fused()[0]), "alignments": fuser.counters.alignments,
+            "regions_reused": fuser.summary_cache.total_hits if fuser.summary_cache else 0,
+            "regions_measured": fuser.summary_cache.total_misses if fuser.summary_cache else 0,
             "feeder_late_ms": 1e3 * late, "fuser": fuser}
 
 
@@ -731,10 +742,13 @@ def main(argv: list[str] | None = None) -> int:
     worst = worst_message_cost()
 
     by_robots: dict[int, dict[str, object]] = {}
+    full_by_robots: dict[int, dict[str, object]] = {}
     for n in args.latency_robots:
-        say(f"latency run: {n} robots x {args.rate_hz:g} profiles/s for {args.latency_s:g} s ...")
-        by_robots[n] = latency_run([sweep(scene, r, rng, scan) for r in fleet_robots(n, rng)], args.rate_hz,
-                                   args.latency_s)
+        fleet = [sweep(scene, r, rng, scan) for r in fleet_robots(n, rng)]
+        say(f"latency runs: {n} robots x {args.rate_hz:g} profiles/s for {args.latency_s:g} s, incremental "
+            f"summaries, then full recomputes ...")
+        by_robots[n] = latency_run(fleet, args.rate_hz, args.latency_s)
+        full_by_robots[n] = latency_run(fleet, args.rate_hz, args.latency_s, incremental=False)
     first = args.latency_robots[0]
     lat = by_robots[first]
     cost8 = summarise_cost(lat["fuser"])
@@ -767,6 +781,12 @@ def main(argv: list[str] | None = None) -> int:
         **{f"summary_{q}_ms_by_robots": {str(n): r[f"summary_{q}_ms"] for n, r in by_robots.items()}
            for q in ("p50", "p99")},
         "summaries_by_robots": {str(n): r["summaries"] for n, r in by_robots.items()},
+        **{f"full_latency_{q}_ms_by_robots": {str(n): r[f"{q}_ms"] for n, r in full_by_robots.items()}
+           for q in ("p50", "p99")},
+        "full_summary_p50_ms_by_robots": {str(n): r["summary_p50_ms"] for n, r in full_by_robots.items()},
+        "regions_reused_fraction_by_robots": {
+            str(n): r["regions_reused"] / max(1, r["regions_reused"] + r["regions_measured"])  # type: ignore[operator]
+            for n, r in by_robots.items()},
         "voxels_by_robots": {str(n): r["voxels"] for n, r in by_robots.items()},
         "feeder_late_ms_by_robots": {str(n): r["feeder_late_ms"] for n, r in by_robots.items()},
         "profiles_by_robots": {str(n): r["profiles"] for n, r in by_robots.items()},
@@ -803,7 +823,12 @@ def main(argv: list[str] | None = None) -> int:
               f"p99 {r['p99_ms']:.0f} ms{goal}, max {r['max_ms']:.0f} ms ({r['samples']} profiles, "
               f"{r['summaries']} summaries, {r['voxels']:,} voxels, {r['alignments']} alignments; the feeder "
               f"fell up to {r['feeder_late_ms']:.0f} ms behind its schedule)")
-        print(f"  summary cost in that run: p50 {r['summary_p50_ms']:.0f} ms, p99 {r['summary_p99_ms']:.0f} ms")
+        print(f"  summary cost in that run: p50 {r['summary_p50_ms']:.0f} ms, p99 {r['summary_p99_ms']:.0f} ms; "
+              f"regions reused {result['regions_reused_fraction_by_robots'][str(n)]:.0%}")  # type: ignore[index]
+        fr = full_by_robots[n]
+        print(f"  baseline, every summary a full recompute, the same Profiles: p50 {fr['p50_ms']:.0f} ms, "
+              f"p99 {fr['p99_ms']:.0f} ms (incremental x{r['p99_ms'] / fr['p99_ms']:.2f} of it); summary cost "  # type: ignore[operator]
+              f"p50 {fr['summary_p50_ms']:.0f} ms")
     if viewed:
         with_view: list[float] = viewed["latency_view_p99_ms"]  # type: ignore[assignment]
         without: list[float] = viewed["latency_no_view_p99_ms"]  # type: ignore[assignment]
