@@ -29,9 +29,12 @@ def odometry_covariance(pose_covariance: npt.ArrayLike) -> npt.NDArray[np.float6
 
     The Profile's rows and columns follow :meth:`Pose.as_tuple`: x, y, z, yaw, pitch, roll.
     """
-    c6 = np.asarray(pose_covariance, dtype=np.float64).reshape(6, 6)
-    idx = [0, 1, 3]
-    return c6[np.ix_(idx, idx)].copy()
+    c6 = np.asarray(pose_covariance, dtype=np.float64).reshape(36)
+    return c6[_XY_YAW].reshape(3, 3)  # fancy indexing copies
+
+
+#: the flat indices of rows and columns x, y, yaw (0, 1, 3) of a (6, 6) covariance
+_XY_YAW = np.array([6 * i + j for i in (0, 1, 3) for j in (0, 1, 3)])
 
 
 def raised_points(points: npt.NDArray[np.float64], min_height_m: float) -> npt.NDArray[np.float64]:

@@ -601,7 +601,7 @@ def recover(fuser: Fuser, state_dir: Path) -> int:
     wal_dir = Path(state_dir) / WAL_DIR
     if not wal_dir.is_dir() or not segment_numbers(wal_dir):
         return 0
-    before = fuser.counters.profiles
+    before, dups = fuser.counters.profiles, fuser.counters.duplicates
     engine = FusionEngine(fuser, align_in_background=False)
     n = 0
     try:
@@ -611,9 +611,13 @@ def recover(fuser: Fuser, state_dir: Path) -> int:
         engine.wait_idle(600.0)
     finally:
         engine.close()
+    # a log the last checkpoint already held (killed between writing the checkpoint and dropping the
+    # log) replays as duplicates: no robot sent them twice, so they are not counted as duplicates
+    held = fuser.counters.duplicates - dups
+    fuser.counters.duplicates = dups
     if n:
-        log.warning("recovered %d messages from the write-ahead log in %s (%d profiles new since the checkpoint)",
-                    n, wal_dir, fuser.counters.profiles - before)
+        log.warning("recovered %d messages from the write-ahead log in %s (%d profiles new since the checkpoint, "
+                    "%d already in it)", n, wal_dir, fuser.counters.profiles - before, held)
     return n
 
 

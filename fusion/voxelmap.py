@@ -45,6 +45,10 @@ CHECKPOINT_VERSION = 1
 _Batch = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]
 #: pending voxels below this are never merged early (merging tiny pieces costs more than it saves)
 _MERGE_MIN = 1 << 16
+#: points held back by :meth:`VoxelMap.insert` before they are reduced to voxels in one go: a
+#: 640-point Profile's reduction is mostly fixed cost (sorts, reductions, a search of the sorted
+#: part), so a batch of several costs little more than one (every read reduces what is held first)
+_RAW_BATCH = 8192
 
 
 class CheckpointError(TriscanError):
@@ -152,6 +156,10 @@ class VoxelMap:
         # across batches
         self._pending: list[_Batch] = []
         self._pending_n = 0
+        # raw part: (points (N, 3), robot index or (N,) indices, intensity (N,) | None) per insert,
+        # validated but not yet reduced to voxels
+        self._raw: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self._raw_n = 0
         self.points_inserted = 0
         self.points_rejected = 0
 
@@ -242,14 +250,37 @@ class VoxelMap:
             if n == 0:
                 return 0
 
-        ijk = np.floor(pts / self.voxel_m)
-        lo, hi = ijk.min(), ijk.max()
+        lo, hi = np.floor(pts.min() / self.voxel_m), np.floor(pts.max() / self.voxel_m)
         if lo < -MAX_VOXEL_INDEX or hi > MAX_VOXEL_INDEX:
             lim = MAX_VOXEL_INDEX * self.voxel_m
             raise ValueError(
                 f"expected points within ±{lim:.1f} m of the map origin, "
                 f"got coordinates in [{pts.min():.1f}, {pts.max():.1f}] m"
             )
+        # held until the batch is reduced: copies of what the caller may reuse
+        self._raw.append((pts.copy() if np.may_share_memory(pts, points_map) else pts, robots.copy(),
+                          None if inten is None else inten.copy() if np.may_share_memory(inten, intensity) else inten))
+        self._raw_n += n
+        self.points_inserted += n
+        if self._raw_n >= _RAW_BATCH:
+            self._absorb()
+        return n
+
+    def _absorb(self) -> None:
+        """Reduce the points held back by :meth:`insert` to voxels, in one batch."""
+        if not self._raw:
+            return
+        raw, self._raw, self._raw_n = self._raw, [], 0
+        pts = np.concatenate([r[0] for r in raw]) if len(raw) > 1 else raw[0][0]
+        n = pts.shape[0]
+        if all(r[1].ndim == 0 for r in raw) and len({int(r[1]) for r in raw}) == 1:
+            robots = raw[0][1]
+        else:
+            robots = np.concatenate([np.broadcast_to(r[1], (len(r[0]),)) for r in raw])
+        inten = None
+        if any(r[2] is not None for r in raw):
+            inten = np.concatenate([r[2] if r[2] is not None else np.full(len(r[0]), np.nan) for r in raw])
+        ijk = np.floor(pts / self.voxel_m)
         b = ijk.astype(np.int64) + _KEY_BIAS
         keys = (b[:, 0] << (2 * KEY_BITS)) | (b[:, 1] << KEY_BITS) | b[:, 2]
 
@@ -295,8 +326,7 @@ class VoxelMap:
                     self._icounts[p] += uicounts[hit]
                 new = ~hit
                 if not new.any():
-                    self.points_inserted += n
-                    return n
+                    return
                 ukeys, usums, ucounts, umasks = ukeys[new], usums[new], ucounts[new], umasks[new]
                 if uisums is not None and uicounts is not None:
                     uisums, uicounts = uisums[new], uicounts[new]
@@ -304,11 +334,10 @@ class VoxelMap:
         self._pending_n += ukeys.size
         if self._pending_n > max(_MERGE_MIN, m // 2):
             self._merge()
-        self.points_inserted += n
-        return n
 
     def _merge(self) -> None:
-        """Fold the pending voxels into the sorted arrays."""
+        """Fold the held-back points and the pending voxels into the sorted arrays."""
+        self._absorb()
         if not self._pending:
             return
         with_i = self._isums is not None
@@ -372,6 +401,8 @@ class VoxelMap:
             total += self._isums.nbytes + self._icounts.nbytes
         for p in self._pending:
             total += sum(a.nbytes for a in p if a is not None)
+        for r in self._raw:
+            total += sum(a.nbytes for a in r if a is not None)
         return int(total)
 
     def keys(self) -> npt.NDArray[np.int64]:

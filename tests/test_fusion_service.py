@@ -724,6 +724,33 @@ def test_accepted_means_durable_a_kill_9_before_any_checkpoint_loses_nothing(
     assert list(read_segments(state / "wal")) == []  # the final checkpoint holds everything
 
 
+def test_a_log_the_checkpoint_already_holds_replays_without_counting_duplicates(
+        sweeps: list[SweepOf], tmp_path: Path) -> None:
+    """Killed after writing a checkpoint but before dropping the write-ahead log it holds: the restart
+    replays the log into a map that has it all, and counts none of it as a robot's duplicate."""
+    from triscan.fusion.service import WAL_DIR, FusionEngine, recover
+    from triscan.fusion.wal import WriteAheadLog
+
+    sw = sweeps[0]
+    settings = FusionSettings(fleet=FLEET, align=False)
+    state = tmp_path / "state"
+    wal = WriteAheadLog(state / WAL_DIR)
+    engine = FusionEngine(Fuser(settings), align_in_background=False, wal=wal)
+    rid = sw.robot.robot_id
+    for p in sw.profiles:
+        engine.submit(keys.profile_key(FLEET, rid), encode(p))
+    engine.submit(keys.profile_key(FLEET, rid), encode(sw.profiles[0]))  # a robot's own duplicate
+    assert engine.wait_idle(60)
+    engine.fuser.checkpoint(state)  # the checkpoint written, the log not dropped: the kill's window
+    engine.close()
+    wal.close()
+    restored = Fuser.restore(state, settings)
+    assert restored.counters.duplicates == 1
+    assert recover(restored, state) == len(sw.profiles) + 1  # every message of the log replayed
+    assert restored.counters.profiles == len(sw.profiles)
+    assert restored.counters.duplicates == 1  # the robot's one, not the log's
+
+
 def test_the_checkpoint_keeps_the_resend_bookkeeping_and_the_rejects(sweeps: list[SweepOf], tmp_path: Path) -> None:
     """A sweep whose gap was not filled yet, and the rejects, come back with a restart."""
     from triscan.fusion.service import FusionEngine

@@ -251,3 +251,47 @@ def test_property_matches_reference(batches, voxel):
     for pts, r, _ in data:
         vmap.insert(pts, r)
     assert_matches(vmap, reference_map(data, voxel))
+
+
+def test_points_held_back_for_a_batch_are_reduced_the_same_whenever_read():
+    # inserts are held and reduced in batches (a Profile's reduction is mostly fixed cost); reads in
+    # between, buffers the caller reuses and batches with and without intensities change nothing
+    rng = np.random.default_rng(11)
+    data = []
+    for k in range(40):
+        pts = rng.uniform(-0.3, 0.3, (int(rng.integers(1, 900)), 3))
+        inten = rng.uniform(0, 255, len(pts)) if k % 3 else None
+        data.append((pts, k % 5, inten))
+    held, read = VoxelMap(0.01), VoxelMap(0.01)
+    buf = np.empty((900, 3))
+    for k, (pts, r, inten) in enumerate(data):
+        buf[:len(pts)] = pts
+        held.insert(buf[:len(pts)], r, inten)  # the caller reuses its buffer after each insert
+        read.insert(pts, r, inten)
+        if k % 7 == 0:
+            assert len(read) > 0  # a read reduces what is held
+    buf[:] = 99.0
+    ref = reference_map(data, 0.01)
+    assert_matches(held, ref)
+    assert_matches(read, ref)
+    assert held.points_inserted == read.points_inserted == sum(len(d[0]) for d in data)
+    np.testing.assert_allclose(held.mean_intensity(), read.mean_intensity(), rtol=0, atol=1e-9, equal_nan=True)
+    keys = held.voxel_indices()
+    isum: dict[tuple[int, ...], list[float]] = defaultdict(lambda: [0.0, 0])
+    for pts, _, inten in data:
+        if inten is None:
+            continue
+        for p, v in zip(pts, inten, strict=True):
+            e = isum[tuple(int(c) for c in np.floor(p / 0.01))]
+            e[0] += v
+            e[1] += 1
+    want = np.array([isum[tuple(k)][0] / isum[tuple(k)][1] if isum[tuple(k)][1] else np.nan for k in keys.tolist()])
+    np.testing.assert_allclose(held.mean_intensity(), want, rtol=0, atol=1e-9, equal_nan=True)
+
+
+def test_a_point_out_of_range_is_refused_at_its_insert_and_loses_nothing_held():
+    vmap = VoxelMap(0.005)
+    vmap.insert(np.array([[0.1, 0.1, 0.0], [0.2, 0.1, 0.0]]), 0)
+    with pytest.raises(ValueError, match="within"):
+        vmap.insert(np.array([[1e9, 0.0, 0.0]]), 0)
+    assert len(vmap) == 2 and vmap.points_inserted == 2
