@@ -472,6 +472,11 @@ class Fuser:
         with self._lock:
             return self._merged
 
+    def last_summary(self) -> list[Obstacle]:
+        """The obstacles of the last summary, without summarising again (empty before the first)."""
+        with self._lock:
+            return self._summary
+
     def clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The fused free-space evidence: every robot's carved cells under its correction, merged
         (:func:`~triscan.fusion.carving.merge_clearance`); cached."""

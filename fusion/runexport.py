@@ -391,11 +391,12 @@ def pointcloud2(ts: Any, stamp_ns: int, records: npt.NDArray[Any], frame: str = 
                                                    row_step=step * len(records), data=data, is_dense=True)
 
 
-def fused_cloud_cdr(fuser: Fuser, stamp_ns: int, ts: Any | None = None) -> bytes:
+def fused_cloud_cdr(fuser: Fuser, stamp_ns: int, ts: Any | None = None, fused: Any | None = None) -> bytes:
     """The fused cloud of ``fuser`` as a CDR-serialized ``sensor_msgs/msg/PointCloud2``
-    (:data:`ROS_DISTRO`'s definition, frame ``map``, fields as :func:`fused_records`)."""
+    (:data:`ROS_DISTRO`'s definition, frame ``map``, fields as :func:`fused_records`); ``fused``: the
+    map already merged (:meth:`Fuser.last_fused`), None: merged now."""
     ts = typestore() if ts is None else ts
-    c, n, m = fuser.fused()
+    c, n, m = fuser.fused() if fused is None else fused
     msg = pointcloud2(ts, stamp_ns, fused_records(c, m.first(), n))
     return bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
 

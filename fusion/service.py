@@ -412,13 +412,20 @@ class FusionService:
         version = self.fuser.version
         if version == self._points_version:
             return
+        try:
+            if not self._points_pub.matching_status.matching:
+                return  # nobody listens: no merge, no message (a listener that comes gets the map then)
+        except Exception:  # a closing session
+            return
         self._points_version = version
         try:
             from triscan.fusion.runexport import fused_cloud_cdr, typestore
 
             if self._points_ts is None:
                 self._points_ts = typestore()
-            self._points_pub.put(fused_cloud_cdr(self.fuser, time.time_ns(), self._points_ts))
+            # the map as the last summary merged it (at most a summary period old): no merge of its own
+            self._points_pub.put(fused_cloud_cdr(self.fuser, time.time_ns(), self._points_ts,
+                                                 self.fuser.last_fused()))
         except Exception as exc:  # a closing session; rosbags missing
             log.warning("fused cloud not published on %s: %s", keys.fusion_key(self.settings.fleet, "points"), exc)
 
@@ -429,7 +436,10 @@ class FusionService:
             fleet=self.settings.fleet, time_ns=time.time_ns(), uptime_s=time.monotonic() - self._started,
             robots_alive=self.robots_alive, profiles_accepted=c.profiles,
             profiles_rejected=self.engine.rejected(), profiles_duplicate=c.duplicates, points_received=c.points,
-            voxels=len(self.fuser.fused()[0]), obstacles=len(self.fuser.obstacles()),
+            # as the last summary found them (its loop runs whenever the map changed): a status each
+            # second costs no merge and no summary of its own
+            voxels=len(merged[0]) if (merged := self.fuser.last_fused()) is not None else 0,
+            obstacles=len(self.fuser.last_summary()),
             state_errors=min(0xFFFF_FFFF, self.checkpoint_failures + self.engine.wal_errors),
         )
 
