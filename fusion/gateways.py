@@ -108,9 +108,12 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             if not s.gateway_min_m <= dist <= s.gateway_max_m + 0.02 or dist < 1e-6:
                 continue
             # open where the floor was seen, or a ray passed lower than both sides (and than a robot):
-            # nothing as tall as the sides stands there
+            # nothing as tall as the sides stands there. A ray just under the lower side's highest hit
+            # leaves room for an unseen part of it (a ramp's slope under rays 8-20 mm up, beside a ramp
+            # seen only at its 26 mm top: faces 245 mm apart, its foot 137 mm from the block, generated
+            # arena 17): the ray must pass below half the lower side's height
             low = min(raised[i].height.lo, raised[j].height.lo, s.open_height_m)
-            gw = _measure(g, lab, ground, unknown, low - s.side_tol_m, pts[i], pts[j], i, j,
+            gw = _measure(g, lab, ground, unknown, min(low - s.side_tol_m, low / 2), pts[i], pts[j], i, j,
                           (sj[ib] - si[ia]) / dist, s)
             if gw is not None:
                 out.append(gw)

@@ -229,7 +229,9 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     if len(every) == 0:
         raise ValueError("no floor: expected map points, got none")
     cell = s.cell_m
-    origin = every.min(axis=0) - cell - margin_m
+    # cells on a fixed lattice (edges at multiples of cell_m in floor coordinates): two maps of the same
+    # ground have the same cells, and a map that grows moves the origin by whole cells only
+    origin = (np.floor((every.min(axis=0) - margin_m) / cell) - 1) * cell
     top = every.max(axis=0) + cell + margin_m
     shape = (int((top[0] - origin[0]) / cell) + 2, int((top[1] - origin[1]) / cell) + 2)
     if shape[0] * shape[1] > MAX_CELLS:

@@ -10,10 +10,9 @@ each) is reused when everything it reads is unchanged:
 - its voxels: floor coordinates, heights above the floor and point counts (so a new floor plane, a
   new correction of a robot that saw it, or one more point in it makes it new);
 - the cells within its reach (``reach_m`` around its voxels): their state, highest hit and lowest
-  ray passage, and the grid's origin (the corner of the map's extent: when the map grows past its
-  lowest x or y every region is measured again — a grid on a fixed lattice would avoid that, but
-  moving the cells' edges by a fraction of a cell changed a gateway's bound in a generated arena,
-  see ``docs/fusion.md``);
+  ray passage, and the grid's origin (on a lattice fixed in the floor frame,
+  :func:`triscan.fusion.heightgrid.build_grid`: it moves, by whole cells, only when the map grows
+  past its lowest x or y, and then every region is measured again once);
 - the settings (a cache serves one :class:`~triscan.fusion.steps.RaisedSettings`).
 
 Those inputs are hashed (BLAKE2b, 128 bits) into the key of the entry; the measurement is a pure
