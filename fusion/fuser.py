@@ -57,7 +57,7 @@ from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.heightgrid import HeightGrid
 from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.obstacles import summarise_map
+from triscan.fusion.obstacles import summarise_in_worker, summarise_map
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
@@ -216,6 +216,9 @@ class Fuser:
         self.align_wanted = False
         #: runs :func:`~triscan.fusion.fleet_align.align_views` when set (a one-worker process pool: see there why)
         self.align_executor: Executor | None = None
+        #: runs the obstacle summaries when set (a one-worker process pool: the summary on a core of its
+        #: own, ingest not sharing the interpreter with it; :func:`~triscan.fusion.obstacles.summarise_in_worker`)
+        self.summary_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
         self.carve_seconds = 0.0  # ingest time spent carving rays, s (all Profiles)
@@ -524,10 +527,10 @@ class Fuser:
             poses = self.robot_poses()[0]
             # voxels on the robots' own bodies (robots that see each other) are not obstacles
             with self._summary_lock:  # one summary at a time uses the cache
-                result, self._grid = summarise_map(c, m, n, self.robot_ids, self.settings.obstacles,
-                                                   floor=self._floor_for(c, n),
-                                                   robot_poses=poses if len(poses) else None,
-                                                   clearance=self.clearance(), cache=self.summary_cache)
+                args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
+                        poses if len(poses) else None, self.clearance())
+                done = self._summarise_elsewhere(args)
+                result, self._grid = done if done is not None else summarise_map(*args, cache=self.summary_cache)
             self.summary_error = ""
         except ValueError as exc:  # e.g. no floor seen yet
             result, self.summary_error = [], str(exc)
@@ -537,6 +540,25 @@ class Fuser:
                 self._summary, self._summary_version = result, version
             self.counters.summaries += 1
         return result
+
+    def _summarise_elsewhere(self, args: tuple[Any, ...]) -> tuple[list[Obstacle], HeightGrid] | None:
+        """:func:`summarise_map` in ``summary_executor`` (its own cache there), or None without one.
+
+        A worker that broke (killed, out of memory) is dropped: the summaries run here from then on.
+        """
+        executor = self.summary_executor
+        if executor is None:
+            return None
+        try:
+            result, grid, (hits, misses) = executor.submit(
+                summarise_in_worker, *args, incremental=self.summary_cache is not None).result()
+            if self.summary_cache is not None:  # the worker's cache did the work: count it here
+                self.summary_cache.count(hits, misses)
+            return result, grid
+        except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
+            log.warning("summary worker unavailable (%s); summarising in this process from now on", exc)
+            self.summary_executor = None
+            return None
 
     @property
     def version(self) -> int:

@@ -27,6 +27,7 @@ stands there, not that there is a floor to stand on.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -164,6 +165,12 @@ class HeightGrid:
         v = self.plane.floor2map() @ np.array([d_ab[0], d_ab[1], 0.0])
         return float(math.atan2(v[1], v[0]))
 
+    def cells_only(self) -> HeightGrid:
+        """This grid without the voxels behind it (``ab``, ``h``, ``ij``, ``counts`` empty): what a
+        summary worker sends back (the occupancy grid and the exports read the cells only)."""
+        return dataclasses.replace(self, ab=np.zeros((0, 2)), h=np.zeros(0), ij=np.zeros((0, 2), np.int64),
+                                   counts=np.zeros(0))
+
     def occupancy(self) -> NDArray[np.int8]:
         """(nx, ny) ROS occupancy values: 0 free (floor seen), 100 occupied (raised or pit), -1 unknown.
 
@@ -229,9 +236,12 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     if len(every) == 0:
         raise ValueError("no floor: expected map points, got none")
     cell = s.cell_m
-    # cells on a fixed lattice (edges at multiples of cell_m in floor coordinates): two maps of the same
-    # ground have the same cells, and a map that grows moves the origin by whole cells only
-    origin = (np.floor((every.min(axis=0) - margin_m) / cell) - 1) * cell
+    # the corner of the map's extent. A lattice fixed in the floor frame (edges at multiples of cell_m)
+    # would keep incremental summaries' regions while a map grows and give two maps of the same ground
+    # the same cells, but moving the cells by a fraction of a cell turned the shipped arena's trench
+    # (seen through the image pipeline) into an unknown hole: its rows' far rims are bounded in too few
+    # rows to agree (fusion/extent.py) — open, see docs/fusion.md
+    origin = every.min(axis=0) - cell - margin_m
     top = every.max(axis=0) + cell + margin_m
     shape = (int((top[0] - origin[0]) / cell) + 2, int((top[1] - origin[1]) / cell) + 2)
     if shape[0] * shape[1] > MAX_CELLS:

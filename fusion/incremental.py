@@ -10,9 +10,9 @@ each) is reused when everything it reads is unchanged:
 - its voxels: floor coordinates, heights above the floor and point counts (so a new floor plane, a
   new correction of a robot that saw it, or one more point in it makes it new);
 - the cells within its reach (``reach_m`` around its voxels): their state, highest hit and lowest
-  ray passage, and the grid's origin (on a lattice fixed in the floor frame,
-  :func:`triscan.fusion.heightgrid.build_grid`: it moves, by whole cells, only when the map grows
-  past its lowest x or y, and then every region is measured again once);
+  ray passage, and the grid's origin (the corner of the map's extent: when the map grows past its
+  lowest x or y, every region is measured again once — a lattice fixed in the floor frame would
+  avoid that, see :func:`triscan.fusion.heightgrid.build_grid` for why it is not one yet);
 - the settings (a cache serves one :class:`~triscan.fusion.steps.RaisedSettings`).
 
 Those inputs are hashed (BLAKE2b, 128 bits) into the key of the entry; the measurement is a pure
@@ -99,6 +99,12 @@ class SummaryCache:
         """End the summary: keep only the entries it used or made."""
         self._entries, self._used = self._used, {}
         log.debug("summary reused %d regions, measured %d", self.hits, self.misses)
+
+    def count(self, hits: int, misses: int) -> None:
+        """Count a summary that another cache made (a summary worker's) as this one's last."""
+        self.hits, self.misses = hits, misses
+        self.total_hits += hits
+        self.total_misses += misses
 
     def __len__(self) -> int:
         return len(self._entries)

@@ -101,12 +101,14 @@ class FusionEngine:
     one did, at most every ``align_min_period_s``, its work in a one-worker process pool. With ``on_summary`` a
     summary thread recomputes the obstacle summary whenever the map changed (at most every
     ``summary_period_s``) and hands it to ``on_summary``; it also records the latency from each
-    Profile's arrival to the summary that includes it. The replay, the benchmark and the service
-    share this class.
+    Profile's arrival to the summary that includes it. With ``summaries_in_background`` (the
+    default) the summary's segmentation runs in a one-worker process pool of its own, on the other
+    core (:func:`~triscan.fusion.obstacles.summarise_in_worker`); the merge stays here. The replay,
+    the benchmark and the service share this class.
     """
 
     def __init__(self, fuser: Fuser, recorder: Any | None = None, *, on_summary: SummaryCallback | None = None,
-                 align_in_background: bool = True, queue_size: int = 100_000,
+                 align_in_background: bool = True, summaries_in_background: bool = True, queue_size: int = 100_000,
                  admit: Callable[[str], bool] | None = None, wal: Any | None = None,
                  clock: ClockWatch | None = None) -> None:
         self.fuser = fuser
@@ -139,7 +141,15 @@ class FusionEngine:
                                                    initializer=exit_with_parent, initargs=(os.getpid(),))
             fuser.align_executor = self._align_pool
             self._threads.append(threading.Thread(target=self._align_loop, name="fusion-align", daemon=True))
+        self._summary_pool: ProcessPoolExecutor | None = None
         if on_summary is not None:
+            if summaries_in_background:
+                # the summary on a core of its own: ingest keeps the interpreter (the merged map goes to
+                # the worker each time; its cache of region measurements lives there)
+                self._summary_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                         initializer=exit_with_parent, initargs=(os.getpid(),))
+                fuser.summary_executor = self._summary_pool
+                self._summary_pool.submit(int)  # start the worker now, not at the first summary (~1 s)
             self._threads.append(threading.Thread(target=self._summary_loop, name="fusion-summary", daemon=True))
         for t in self._threads:
             t.start()
@@ -289,6 +299,9 @@ class FusionEngine:
         if self._align_pool is not None:
             self.fuser.align_executor = None
             self._align_pool.shutdown(wait=True, cancel_futures=True)
+        if self._summary_pool is not None:
+            self.fuser.summary_executor = None
+            self._summary_pool.shutdown(wait=True, cancel_futures=True)
         if self.recorder is not None:
             self.recorder.close()
 

@@ -114,3 +114,47 @@ def test_a_region_is_measured_again_when_its_evidence_changes() -> None:
         full.ingest(p)
     assert [o.to_json() for o in second] == [o.to_json() for o in full.obstacles()]
     assert len(first) >= 2
+
+
+# ---------------------------------------------------------------------------- the summary worker
+
+
+def test_summaries_in_a_worker_process_equal_those_made_here_and_survive_its_death() -> None:
+    import multiprocessing
+    import os
+    import signal
+    from concurrent.futures import ProcessPoolExecutor
+
+    messages = raycast_scene(generate_scene(3), seed=3).messages
+    here = Fuser(FusionSettings(fleet="bench"))
+    there = Fuser(FusionSettings(fleet="bench"))
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    there.summary_executor = pool
+    try:
+        half = len(messages) // 2
+        for part in (messages[:half], messages[half:]):
+            for f in (here, there):
+                for msg in part:
+                    if isinstance(msg, Profile):
+                        f.ingest(msg)
+                    elif isinstance(msg, SweepDone):
+                        f.end_sweep(msg)
+            a, b = here.obstacles(), there.obstacles()
+            assert [o.to_json() for o in a] == [o.to_json() for o in b] and len(a) > 0
+            ga, gb = here.grid(), there.grid()
+            assert ga is not None and gb is not None
+            assert np.array_equal(ga.occupancy(), gb.occupancy()) and np.array_equal(ga.origin, gb.origin)
+            assert len(gb.ab) == 0  # the cells come back, the voxels stay in the map
+        assert there.summary_cache is not None and there.summary_cache.total_misses > 0  # counted from the worker
+        # the worker dies (killed, out of memory): the next summary is made here, the same
+        (pid,) = list(pool._processes)  # the one worker of the pool
+        os.kill(pid, signal.SIGKILL)
+        extra = sweep(SyntheticScene((Box(0.3, 0.3, 0.1, 0.1, 0.05, 0.0),)), SyntheticRobot("z", 0.0, 0.3, 0.0),
+                      np.random.default_rng(5), ScanSettings(profiles=20))
+        for f in (here, there):
+            for p in extra.profiles:
+                f.ingest(p)
+        assert [o.to_json() for o in here.obstacles()] == [o.to_json() for o in there.obstacles()]
+        assert there.summary_executor is None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

@@ -562,7 +562,10 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
                 late = max(late, -delay)
             engine.submit(key, payload)
         engine.wait_idle(60.0)
-        time.sleep(3 * fuser.settings.summary_period_s + 0.5)  # the last summary
+        # the last summaries: every Profile applied is in one (a loaded machine may take seconds)
+        give_up = time.monotonic() + 60.0
+        while len(engine.latency.samples) < fuser.counters.profiles and time.monotonic() < give_up:
+            time.sleep(0.05)
     finally:
         engine.close()
         frames = _stop_view(live, viewer)
@@ -573,8 +576,8 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
             "summary_p99_ms": float(np.percentile(summary_ms, 99)) if summary_ms else math.nan,
             "merge_p50_ms": float(np.median(merge_ms)) if merge_ms else math.nan,
             "voxels": len(fuser.fused()[0]), "alignments": fuser.counters.alignments,
-            "regions_reused": fuser.summary_cache.total_hits if fuser.summary_cache else 0,
-            "regions_measured": fuser.summary_cache.total_misses if fuser.summary_cache else 0,
+            "regions_reused": fuser.summary_cache.total_hits if fuser.summary_cache is not None else 0,
+            "regions_measured": fuser.summary_cache.total_misses if fuser.summary_cache is not None else 0,
             "feeder_late_ms": 1e3 * late, "fuser": fuser}
 
 
@@ -824,7 +827,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['summaries']} summaries, {r['voxels']:,} voxels, {r['alignments']} alignments; the feeder "
               f"fell up to {r['feeder_late_ms']:.0f} ms behind its schedule)")
         print(f"  summary cost in that run: p50 {r['summary_p50_ms']:.0f} ms, p99 {r['summary_p99_ms']:.0f} ms; "
-              f"regions reused {result['regions_reused_fraction_by_robots'][str(n)]:.0%}")  # type: ignore[index]
+              f"regions reused {result['regions_reused_fraction_by_robots'][str(n)]:.0%}")
         fr = full_by_robots[n]
         print(f"  baseline, every summary a full recompute, the same Profiles: p50 {fr['p50_ms']:.0f} ms, "
               f"p99 {fr['p99_ms']:.0f} ms (incremental x{r['p99_ms'] / fr['p99_ms']:.2f} of it); summary cost "  # type: ignore[operator]
