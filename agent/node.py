@@ -55,12 +55,14 @@ from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.outbox import Outbox
 from triscan.agent.pending import Pending
+from triscan.agent.routing import RegionRouter
 from triscan.agent.spool import Spool, default_spool_dir
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.settings_file import check_range, split_config
+from triscan.protocol.site import Site, load_site
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +120,10 @@ class AgentSettings:
     unmatched_warn_s : float
         When no subscriber has matched the Profiles for this long (a wrong fleet name, a wrong
         address, no fusion service), say so at WARNING with the fleet and endpoint in use, s.
+    site : Site or None
+        The site's regions (``--site site.toml``, ``[agent] site``; :mod:`triscan.protocol.site`):
+        each Profile's key names the regions whose services need it (:mod:`triscan.agent.routing`).
+        None: one fusion service for the fleet.
     """
 
     robot_id: str
@@ -141,6 +147,7 @@ class AgentSettings:
     exposure_max_us: float | None = None
     exposure_max_gain: float | None = None
     unmatched_warn_s: float = 10.0
+    site: Site | None = None
 
     def exposure_settings(self) -> ExposureSettings:
         """The exposure control's settings with this agent's limits."""
@@ -326,9 +333,12 @@ class Agent:
                 if isinstance(start, Exposure):
                     self._exposure_ctl[name] = ExposureController(settings.exposure_settings(), start)
         s = settings
-        self._profile_key = keys.profile_key(s.fleet, s.robot_id)
-        self._sweep_key = keys.sweep_key(s.fleet, s.robot_id)
-        self._pubs = {
+        #: the keys of the Profiles and SweepDones: with the regions that need them in a site
+        self.router = RegionRouter(s.fleet, s.robot_id, s.site)
+        self._profile_key = self.router.listen_key
+        self._sweep_key = self.router.sweep_key()
+        self._pubs_lock = threading.Lock()
+        self._pubs = {  # a site's region keys get theirs as they are first used (_publisher)
             self._profile_key: data_publisher(session, self._profile_key),
             self._sweep_key: data_publisher(session, self._sweep_key),
         }
@@ -336,7 +346,8 @@ class Agent:
         spool_dir = Path(s.spool_dir) / s.robot_id
         self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes), keep=s.resend_keep,
                              pending=Pending(spool_dir / "unacked", s.spool_max_bytes), reoffer_s=s.reoffer_s)
-        self._ack_sub = session.declare_subscriber(keys.ack_key(s.fleet, s.robot_id), self._on_ack)
+        # the service's acknowledgements, and a site's regional services' (ack/<robot>/<region>)
+        self._ack_sub = session.declare_subscriber(keys.ack_key(s.fleet, s.robot_id) + "/**", self._on_ack)
         self._service_sub = session.liveliness().declare_subscriber(
             keys.fusion_key(s.fleet, "alive"), self._on_service, history=True)
         self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
@@ -368,18 +379,38 @@ class Agent:
 
         try:
             msg = decode(sample.payload.to_bytes())
-            check_message_key(keys.parse_key(str(sample.key_expr)), msg)
+            parts = keys.parse_key(str(sample.key_expr))
+            check_message_key(parts, msg)
             if not isinstance(msg, FusionAck):
                 raise TriscanError(f"expected a FusionAck, got {type(msg).__name__}")
         except TriscanError as exc:
             log.warning("acknowledgement on %s ignored: %s", sample.key_expr, exc)
             return
-        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through)
+        region = parts.regions[0] if parts.regions else None
+        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through, region)
         if gone:
             log.debug("acknowledged: %d messages of boot %x", gone, msg.boot_id)
 
+    def _publisher(self, key: str) -> Any:
+        """The publisher of ``key`` (declared at its first use: a site's keys vary with the regions)."""
+        pub = self._pubs.get(key)
+        if pub is None:
+            from triscan.protocol.session import data_publisher
+
+            with self._pubs_lock:
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self._pubs[key] = data_publisher(self.session, key)
+        return pub
+
     def _put(self, key: str, payload: bytes) -> None:
-        self._pubs[key].put(payload)
+        if self.router.site is not None and len(payload) >= 32 and "/profile/" in key:
+            from triscan.agent.pending import message_ident
+
+            ident = message_ident(key, payload)
+            if ident is not None:
+                self.router.note(key, ident[0], ident[2])
+        self._publisher(key).put(payload)
 
     def _listening(self) -> bool:
         try:
@@ -589,7 +620,7 @@ class Agent:
 
     def publish_profile(self, profile: Profile) -> None:
         """Hand a Profile to the outbox (published now, or spooled while nobody listens)."""
-        self.outbox.send(self._profile_key, encode(profile), tag=profile.seq)
+        self.outbox.send(self.router.profile_key(profile), encode(profile), tag=profile.seq)
         self.counters.profiles += 1
         if self._captured_at:
             self.counters.publish_latency_s.append(time.perf_counter() - self._captured_at)
@@ -803,10 +834,18 @@ class Agent:
             if "boot" in params and int(params["boot"], 0) != self.boot_id:
                 raise ValueError(f"boot: {params['boot']} is not this run's ({self.boot_id:#x}): its profiles are gone")
             seqs = keys.parse_seqs(params.get("seqs", ""))
-            resent, missing = self.outbox.resend(seqs)
+            elsewhere: list[int] = []
+            if "region" in params:  # a regional service: the ones that went only to other regions are not its
+                elsewhere, seqs = self.router.elsewhere(keys.check_name(params["region"], "region"), self.boot_id,
+                                                        seqs)
+            resent, missing = self.outbox.resend(seqs) if seqs else ([], [])
             if resent:
                 log.info("resent %d profiles on request (%d no longer kept)", len(resent), len(missing))
-            return {"boot_id": self.boot_id, "resent": len(resent), "missing": keys.format_seqs(missing)}
+            reply: dict[str, Any] = {"boot_id": self.boot_id, "resent": len(resent),
+                                     "missing": keys.format_seqs(missing)}
+            if "region" in params:
+                reply["elsewhere"] = keys.format_seqs(elsewhere)
+            return reply
         raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status, "
                          "resend")
 
@@ -912,6 +951,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where unsent profiles wait (default $XDG_STATE_HOME/triscan/spool, "
                    "else ~/.local/state/triscan/spool)")
     p.add_argument("--spool-max-mb", type=float, default=None, help="spool bound in MB (default 64)")
+    p.add_argument("--site", type=Path, default=None, metavar="site.toml",
+                   help="the site's regions (one fusion service each, docs/sites.md): each Profile goes to the "
+                   "services whose region it falls in (default: one service for the fleet)")
     p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
     p.add_argument("--wait-subscriber-s", type=float, default=0.0,
                    help="with --once: wait up to this long for a subscriber before scanning into the spool")
@@ -938,7 +980,7 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
                "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
-               "unmatched_warn_s"}
+               "unmatched_warn_s", "site"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -1019,6 +1061,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         ack_wait_s=float(agent.get("ack_wait_s", 30.0)),
         flush_frames=int(agent.get("flush_frames", 1)),
         unmatched_warn_s=float(agent.get("unmatched_warn_s", 10.0)),
+        site=_site(getattr(args, "site", None), agent.get("site"), path),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
@@ -1037,6 +1080,18 @@ def _spool_dir(flag: Path | None, configured: object, config_path: Path | None) 
         raise ValueError(f"{config_path}: [agent] spool_dir: expected a folder path, got {configured!r}")
     folder = Path(configured).expanduser()
     return folder if folder.is_absolute() or config_path is None else Path(config_path).parent / folder
+
+
+def _site(flag: Path | None, configured: object, config_path: Path | None) -> Site | None:
+    """``--site``, else ``[agent] site`` (relative to the agent.toml's folder), read; None without either."""
+    if flag is not None:
+        return load_site(flag)
+    if configured is None:
+        return None
+    if not isinstance(configured, str) or not configured:
+        raise ValueError(f"{config_path}: [agent] site: expected a site file's path, got {configured!r}")
+    file = Path(configured).expanduser()
+    return load_site(file if file.is_absolute() or config_path is None else Path(config_path).parent / file)
 
 
 def _check_bool(name: str, value: object) -> bool:

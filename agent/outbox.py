@@ -192,10 +192,11 @@ class Outbox:
         """Whether a service that acknowledges was seen in this run."""
         return self.acks_seen or self.service_seen
 
-    def on_ack(self, boot_id: int, profiles_through: int, sweeps_through: int) -> int:
-        """A FusionAck arrived: forget what it covers; returns how many messages went."""
+    def on_ack(self, boot_id: int, profiles_through: int, sweeps_through: int, region: str | None = None) -> int:
+        """A FusionAck arrived: forget what it covers (a regional service's: once every region a message
+        went to has acknowledged it); returns how many messages went."""
         self.acks_seen = True
-        return 0 if self.pending is None else self.pending.ack(boot_id, profiles_through, sweeps_through)
+        return 0 if self.pending is None else self.pending.ack(boot_id, profiles_through, sweeps_through, region)
 
     def wait_acked(self, timeout_s: float) -> bool:
         """Wait until nothing is unacknowledged (True) or ``timeout_s`` passes (False); without a

@@ -7,6 +7,11 @@ profiles_through``, every SweepDone with ``sweep_id <= sweeps_through``, durable
 covers. What stays unacknowledged for ``reoffer_s`` is offered again (the service drops
 duplicates); what is still here when the agent stops is offered first at its next start.
 
+In a site of several regions (``docs/sites.md``) a message goes to the regions its key names and
+each regional service acknowledges on ``fusion/ack/<robot>/<region>`` what *it* holds: a message
+is forgotten once every region it went to has acknowledged it (an acknowledgement without a
+region, from one service for the whole fleet, covers every region).
+
 Layout: ``SPOOL_DIR/<robot>/unacked/<boot:016x>-<p|s>-<seq or sweep:016d>.unacked``, each the
 spool's entry format (u16 key length, key, payload), written under a temporary name and renamed
 (no fsync: an entry must survive the agent's process, which the page cache does; the spool, not
@@ -20,7 +25,7 @@ import logging
 import struct
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from triscan.protocol.atomic import write_bytes
@@ -32,9 +37,24 @@ SUFFIX = ".unacked"
 _PROFILE_IDS = struct.Struct("<QQ")
 
 
+def key_regions(key: str) -> frozenset[str]:
+    """The regions a message's key names (empty: none, the whole fleet's service)."""
+    from triscan.protocol import keys
+
+    try:
+        return frozenset(keys.parse_key(key).regions)
+    except keys.KeyExprError:
+        return frozenset()
+
+
 def message_ident(key: str, payload: bytes) -> tuple[int, str, int] | None:
     """``(boot_id, "p", seq)`` of a Profile, ``(boot_id, "s", sweep_id)`` of a SweepDone, else None."""
-    topic = key.rsplit("/", 1)[-1]
+    from triscan.protocol import keys
+
+    try:
+        topic = keys.parse_key(key).topic
+    except keys.KeyExprError:
+        topic = key.rsplit("/", 1)[-1]
     try:
         if topic == "profile" and len(payload) >= 32:
             boot, seq = _PROFILE_IDS.unpack_from(payload, 16)
@@ -57,6 +77,8 @@ class _Entry:
     number: int
     size: int
     sent_at: float
+    #: the regions that have not acknowledged it yet (empty: a message for the whole fleet's service)
+    waiting: set[str] = field(default_factory=set)
 
 
 @dataclass
@@ -134,7 +156,7 @@ class Pending:
                 self.stats.write_errors += 1
                 log.warning("unacked %s: cannot keep %s (%s)", self.directory, name, exc.strerror or exc)
                 return False
-            self._entries[name] = _Entry(*ident, len(entry), now)
+            self._entries[name] = _Entry(*ident, len(entry), now, set(key_regions(key)))
             self._bytes += len(entry)
             while self._bytes > self.max_bytes and len(self._entries) > 1:
                 oldest = min(self._entries, key=lambda n: self._entries[n].sent_at)
@@ -159,12 +181,24 @@ class Pending:
             log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, name, exc)
             return None
 
-    def ack(self, boot: int, profiles_through: int, sweeps_through: int) -> int:
-        """Forget what a FusionAck covers; returns how many entries went."""
+    def ack(self, boot: int, profiles_through: int, sweeps_through: int, region: str | None = None) -> int:
+        """Forget what a FusionAck covers; returns how many entries went.
+
+        ``region``: a regional service's acknowledgement, which covers only that region's share: an
+        entry goes once no region it went to is waiting (None: the whole fleet's service, all of it).
+        """
         with self._lock:
-            gone = [n for n, e in self._entries.items() if e.boot == boot and
-                    ((e.kind == "p" and e.number < profiles_through) or
-                     (e.kind == "s" and 1 <= e.number <= sweeps_through))]
+            covered = [n for n, e in self._entries.items() if e.boot == boot and
+                       ((e.kind == "p" and e.number < profiles_through) or
+                        (e.kind == "s" and 1 <= e.number <= sweeps_through))]
+            gone = []
+            for n in covered:
+                waiting = self._entries[n].waiting
+                if region is not None and waiting:
+                    waiting.discard(region)
+                    if waiting:
+                        continue
+                gone.append(n)
             for n in gone:
                 self._remove(n)
             self.stats.acked += len(gone)

@@ -336,6 +336,16 @@ class Fuser:
             self.counters.resend_requests += len(found.requests)
         return found.requests
 
+    def skip_seqs(self, robot_id: str, boot_id: int, seqs: Sequence[int]) -> int:
+        """Count Profiles ``seqs`` of a robot's boot as seen without their points: in a site, the robot
+        sent them only to other regions (``docs/sites.md``), so they are neither missing nor due an
+        acknowledgement here. Returns how many were new."""
+        with self._lock:
+            tr = self.robots.get(robot_id)
+            if tr is None:
+                return 0
+            return sum(not tr.seqs.seen(boot_id, int(s)) for s in seqs)
+
     def _missing_seqs(self, robot_id: str, boot_id: int, first: int, last: int) -> list[int]:
         tr = self.robots.get(robot_id)
         return tr.seqs.missing(boot_id, first, last) if tr is not None else []

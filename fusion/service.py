@@ -316,11 +316,18 @@ class FusionService:
     view : LiveView, optional
         A started live view (:mod:`~triscan.fusion.liveview`): every summary is handed to it
         (it only stores it; its own thread draws). Closed by the caller.
+    site : Site, optional
+        The site this service is one region of (``docs/sites.md``), with ``region``: it takes only the
+        Profiles whose keys name its region, acknowledges on ``fusion/ack/<robot>/<region>``,
+        publishes and answers under ``fusion/<topic>/<region>``, and asks the robots which of the
+        sequence numbers it did not get went to other regions. None: the service of the whole fleet.
+    region : str, optional
+        Its region's name in ``site``.
     """
 
     def __init__(self, fuser: Fuser, session: Any, settings: FusionSettings, state_dir: Path | None = None,
                  out_dir: Path | None = None, recorder: Any | None = None, roster: Any | None = None,
-                 view: Any | None = None) -> None:
+                 view: Any | None = None, site: Any | None = None, region: str | None = None) -> None:
         from triscan.protocol.session import data_publisher, watch_alive
 
         self.fuser = fuser
@@ -329,17 +336,21 @@ class FusionService:
         self.state_dir = state_dir
         self.out_dir = out_dir
         fleet = settings.fleet
+        if (site is None) != (region is None):
+            raise ValueError("a regional service needs both its site and its region's name (--site and --region)")
+        self.site = site
+        self.region = None if site is None else site.region(region).name
         self._stop = threading.Event()
         self._started = time.monotonic()
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self._summary_seq = 0
         self._last_published: list[dict[str, Any]] | None = None
-        self._obstacles_pub = data_publisher(session, keys.fusion_key(fleet, "obstacles"))
-        self._status_pub = session.declare_publisher(keys.fusion_key(fleet, "status"))
+        self._obstacles_pub = data_publisher(session, self.key("obstacles"))
+        self._status_pub = session.declare_publisher(self.key("status"))
         #: the fused cloud as ROS 2 PointCloud2 (CDR) for zenoh-bridge-ros2dds: key = the ROS topic without
         #: its leading slash (docs/recordings.md)
-        self._points_pub = session.declare_publisher(keys.fusion_key(fleet, "points"))
+        self._points_pub = session.declare_publisher(self.key("points"))
         self._points_version = -1
         self._points_ts: Any = None
         self.roster = roster
@@ -356,16 +367,17 @@ class FusionService:
         self.engine = FusionEngine(fuser, recorder, on_summary=self._publish_summary,
                                    admit=None if roster is None else roster.admits, wal=wal,
                                    clock=ClockWatch(settings.clock_tolerance_s))
+        # robot/*/profile/** (every key, with regions or without), or a region's: robot/*/profile/**/<region>/**
         self._subs = [
-            session.declare_subscriber(keys.all_robots_key(fleet, "profile"), self._on_sample),
-            session.declare_subscriber(keys.all_robots_key(fleet, "sweep"), self._on_sample),
+            session.declare_subscriber(keys.region_subscription(fleet, "profile", self.region), self._on_sample),
+            session.declare_subscriber(keys.region_subscription(fleet, "sweep", self.region), self._on_sample),
         ]
         self._alive_sub = watch_alive(session, fleet, self._on_alive)
         # agents that see it wait for this service's acknowledgements before they let go of their data
         self._token = session.liveliness().declare_token(keys.fusion_key(fleet, "alive"))
         self._queryables = [
-            session.declare_queryable(keys.fusion_key(fleet, "cloud"), self._on_cloud_query),
-            session.declare_queryable(export_key(fleet), self._on_export_query),
+            session.declare_queryable(self.key("cloud"), self._on_cloud_query),
+            session.declare_queryable(self.key("export"), self._on_export_query),
         ]
         self._acked: dict[tuple[str, int], tuple[int, int]] = {}
         self._ack_pubs: dict[str, Any] = {}
@@ -377,7 +389,12 @@ class FusionService:
                                                   daemon=True))
         for t in self._threads:
             t.start()
-        log.info("fusion service for fleet %r up", fleet)
+        log.info("fusion service for fleet %r up%s", fleet, "" if self.region is None else
+                 f" (region {self.region!r} of site {site.name!r}, margin {site.margin_m:g} m)")
+
+    def key(self, topic: str) -> str:
+        """``triscan/<fleet>/fusion/<topic>``, a regional service's with its region after it."""
+        return keys.regional_fusion_key(self.settings.fleet, topic, self.region)
 
     def _on_sample(self, sample: Any) -> None:
         self.engine.submit(str(sample.key_expr), sample.payload.to_bytes())
@@ -461,8 +478,8 @@ class FusionService:
                     self._acked[(robot, boot)] = mark
                     pub = self._ack_pubs.get(robot)
                     if pub is None:
-                        pub = self._ack_pubs[robot] = self.session.declare_publisher(keys.ack_key(self.settings.fleet,
-                                                                                                  robot))
+                        pub = self._ack_pubs[robot] = self.session.declare_publisher(
+                            keys.ack_key(self.settings.fleet, robot, self.region))
                     pub.put(encode(FusionAck(fleet=self.settings.fleet, robot_id=robot, boot_id=boot,
                                              time_ns=time.time_ns(), profiles_through=through,
                                              sweeps_through=sweeps)))
@@ -481,6 +498,8 @@ class FusionService:
     def request_resend(self, robot: str, boot: int, seqs: list[int], timeout_s: float = 5.0) -> dict[str, Any] | None:
         """Ask ``robot`` (``cmd/resend``) to publish ``seqs`` of ``boot`` again; its reply, or None."""
         selector = f"{keys.cmd_key(self.settings.fleet, robot, 'resend')}?boot={boot};seqs={keys.format_seqs(seqs)}"
+        if self.region is not None:  # the robot says which of them went only to other regions
+            selector += f";region={self.region}"
         log.warning("robot %s boot %x: %d profiles missing (seqs %s): asking again",
                     robot, boot, len(seqs), keys.format_seqs(seqs))
         try:
@@ -492,6 +511,9 @@ class FusionService:
                 answer = dict(json.loads(reply.ok.payload.to_bytes()))
                 if answer.get("missing"):
                     log.warning("robot %s no longer holds seqs %s", robot, answer["missing"])
+                if self.region is not None and answer.get("elsewhere"):
+                    away = keys.parse_seqs(str(answer["elsewhere"]))
+                    self.fuser.skip_seqs(robot, boot, [s for s in away if s in set(seqs)])
                 return answer
         except Exception as exc:  # a closing session, a malformed reply
             log.warning("resend request to %s failed: %s", robot, exc)
@@ -514,7 +536,7 @@ class FusionService:
 
     def _on_cloud_query(self, query: Any) -> None:
         try:
-            query.reply(str(query.key_expr), cloud_ply_bytes(self.fuser))
+            query.reply(self.key("cloud"), cloud_ply_bytes(self.fuser))
         except Exception as exc:
             log.exception("cloud query failed")
             query.reply_err(str(exc))
@@ -538,8 +560,12 @@ class FusionService:
                 paths = dict(self.fuser.export(Path(tmp) / "files", params.get("color_by", "robot")))
                 if viewers:
                     paths.update(self._viewer_files(Path(tmp), viewers))
+                if self.site is not None:  # what a site-wide export needs to merge the regions' answers
+                    from triscan.fusion.gather import REGION_KIND, write_region_file
+
+                    paths[REGION_KIND] = write_region_file(Path(tmp) / "files", self.site, self.region)
                 data = pack(paths)
-            query.reply(str(query.key_expr), data)
+            query.reply(self.key("export"), data)  # its own key: a gathering query on export/** sees whose
         except Exception as exc:
             log.exception("export query failed")
             query.reply_err(str(exc))
@@ -679,6 +705,12 @@ def build_parser() -> argparse.ArgumentParser:
                       help="port of the view's data relay (default: the page's port + 1)")
     view.add_argument("--view-color", choices=COLOR_BY, default="robot",
                       help="colour the view's points by robot (default) or by height above the floor")
+    site = p.add_argument_group("several base stations (docs/sites.md)")
+    site.add_argument("--site", type=Path, default=None, metavar="site.toml",
+                      help="the site's regions (tiles or polygons in map, m), one service each: with --region")
+    site.add_argument("--region", default=None, metavar="NAME",
+                      help="the region of --site this service takes: only the Profiles near it reach it; mesh the "
+                      "routers with --connect (default: the whole fleet, no site)")
     add_zenoh_args(p, default_mode="router", roles=("base",))
     for action in p._actions:
         if "--config" in action.option_strings:
@@ -686,7 +718,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "or a Zenoh JSON5 file")
     p.set_defaults(listen_default=DEFAULT_ROUTER_ENDPOINT)
     return examples(p, "triscan-fusion serve --config fusion.toml --keys keys/base --state /var/lib/triscan/state",
-                    "triscan-fusion --insecure --listen tcp/0.0.0.0:7447 --fleet lab --out map/")
+                    "triscan-fusion --insecure --listen tcp/0.0.0.0:7447 --fleet lab --out map/",
+                    "triscan-fusion --keys keys/base2 --site site.toml --region east --state /var/lib/triscan/state "
+                    "--connect tls/192.168.1.10:7447")
 
 
 def settings_from(args: argparse.Namespace) -> FusionSettings:
@@ -705,6 +739,8 @@ def serve(argv: list[str]) -> int:
     if args.view is None and (args.view_bind != "127.0.0.1" or args.view_relay_port is not None
                               or args.view_color != "robot"):
         parser.error("--view-bind, --view-relay-port and --view-color need --view")
+    if (args.site is None) != (args.region is None):
+        parser.error("--site and --region go together: the site's file and this service's region in it")
     _logging(args)
 
     from triscan.protocol.pki import RosterWatch
@@ -715,6 +751,12 @@ def serve(argv: list[str]) -> int:
     try:
         zs = settings_from_args(args)  # the key folder, checked; --fleet from it
         settings = settings_from(args)
+        site = None
+        if args.site is not None:
+            from triscan.protocol.site import load_site
+
+            site = load_site(args.site)
+            site.region(args.region)  # a name the file does not hold: exit 2 naming the ones it does
         roster = None
         if zs.identity is not None:
             roster = RosterWatch(zs.identity.roster_path)
@@ -748,14 +790,14 @@ def serve(argv: list[str]) -> int:
             state_lock.release()
         return 2
     try:
-        return _serve(args, zs, settings, fuser, recorder, roster)
+        return _serve(args, zs, settings, fuser, recorder, roster, site)
     finally:
         if state_lock is not None:
             state_lock.release()
 
 
 def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: Fuser, recorder: Any,
-           roster: Any) -> int:
+           roster: Any, site: Any = None) -> int:
     import zenoh
 
     from triscan.protocol.session import open_session
@@ -793,9 +835,11 @@ def _serve(args: argparse.Namespace, zs: Any, settings: FusionSettings, fuser: F
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        service = FusionService(fuser, session, settings, args.state, out, recorder, roster, view)
+        service = FusionService(fuser, session, settings, args.state, out, recorder, roster, view, site=site,
+                                region=args.region)
         how = f"mTLS as {zs.identity.name}, access control for the roster" if zs.identity else "plain TCP, INSECURE"
-        print(f"triscan-fusion: listening on {', '.join(listen_endpoints(zs))} (fleet {settings.fleet}; {how})",
+        where = "" if site is None else f", region {args.region} of site {site.name}"
+        print(f"triscan-fusion: listening on {', '.join(listen_endpoints(zs))} (fleet {settings.fleet}{where}; {how})",
               flush=True)
         try:
             while not stop.wait(0.2):
@@ -848,7 +892,7 @@ def shutdown_export(fuser: Fuser, out: Path, fallback: Path | None) -> list[str]
 def export_cmd(argv: list[str]) -> int:
     """``triscan-fusion export --out DIR``: ask the running service for its export (over Zenoh) and
     write the files into DIR here, or, with ``--state DIR``, export a checkpoint without any service."""
-    from triscan.protocol.session import add_zenoh_args, file_sets, first_reply, open_session, settings_from_args
+    from triscan.protocol.session import add_zenoh_args, file_sets, open_session, settings_from_args
 
     p = argparse.ArgumentParser(
         prog="triscan-fusion export",
@@ -868,6 +912,9 @@ def export_cmd(argv: list[str]) -> int:
                    help="write the run as MCAP: the triscan messages and Foxglove channels (docs/recordings.md)")
     p.add_argument("--rosbag", type=Path, default=None, metavar="DIR",
                    help="write the run as a ROS 2 bag (MCAP storage) into DIR, which must not exist")
+    p.add_argument("--site", type=Path, default=None, metavar="site.toml",
+                   help="wait for every region of this site to answer (without it: whichever regions a first answer "
+                   "names); each region's files go to DIR/<region>/, the merged obstacles.json to DIR")
     add_zenoh_args(p, default_mode="client", roles=("base", "operator"))
     examples(p, "triscan-fusion export --out map/ --keys keys/operator --connect tls/192.168.1.10:7447",
              "triscan-fusion export --rosbag bag/ --mcap map.mcap --keys keys/operator --connect tls/192.168.1.10:7447",
@@ -896,22 +943,28 @@ def export_cmd(argv: list[str]) -> int:
                 raise FileExistsError(f"rosbag folder {args.rosbag} exists (a new bag only): remove it or choose "
                                       "another")
             viewers = ",".join(k for k, v in (("mcap", args.mcap), ("rosbag", args.rosbag)) if v is not None)
-            selector = f"{export_key(settings.fleet)}?color_by={args.color_by}"
-            if viewers:
-                selector += f";viewers={viewers}"
-            with open_session(zs) as session:
-                reply = first_reply(session, selector, args.timeout_s)
-            if reply is None:
+            params = f"color_by={args.color_by}" + (f";viewers={viewers}" if viewers else "")
+            expect: tuple[str, ...] = ()
+            if args.site is not None:
+                from triscan.protocol.site import load_site
+
+                expect = load_site(args.site).names
+            from triscan.fusion.gather import gather_exports
+
+            with open_session(zs) as session:  # one query every service of the fleet answers
+                answers = gather_exports(session, settings.fleet, params, args.timeout_s, expect)
+            if not answers:
                 where = ", ".join(zs.connect) or "the --config file's endpoints"
                 raise ValueError(f"no fusion service of fleet {settings.fleet!r} answered on {where} "
                                  f"within {args.timeout_s:g} s")
-            if reply.ok is None:
-                raise ValueError(f"the service refused: {reply.err.payload.to_bytes().decode(errors='replace')}")
-            with tempfile.TemporaryDirectory(prefix="triscan-export-") as tmp:
-                got = unpack(reply.ok.payload.to_bytes(), Path(args.out) if args.out is not None else Path(tmp))
-                paths = place_viewer_files(got, args.mcap, args.rosbag)
-                if args.out is None:  # only the viewers' files were asked for
-                    paths = {k: v for k, v in paths.items() if k in ("mcap", "rosbag")}
+            if len(answers) == 1 and answers[0][0].endswith("/fusion/export"):  # the whole fleet's service
+                with tempfile.TemporaryDirectory(prefix="triscan-export-") as tmp:
+                    got = unpack(answers[0][1], Path(args.out) if args.out is not None else Path(tmp))
+                    paths = place_viewer_files(got, args.mcap, args.rosbag)
+                    if args.out is None:  # only the viewers' files were asked for
+                        paths = {k: v for k, v in paths.items() if k in ("mcap", "rosbag")}
+            else:
+                paths = _site_export(answers, settings.fleet, args, expect)
     except (ValueError, TriscanError, OSError) as exc:
         print(f"triscan-fusion export: {exc}", file=sys.stderr)
         return 2
@@ -921,6 +974,30 @@ def export_cmd(argv: list[str]) -> int:
     for kind, path in paths.items():
         print(f"{kind}: {path}")
     return 0
+
+
+def _site_export(answers: list[tuple[str, bytes]], fleet: str, args: argparse.Namespace,
+                 expect: tuple[str, ...]) -> dict[str, str]:
+    """Several services answered: each one's files into ``--out/<region>/``, the merged obstacles.json
+    into ``--out`` (:mod:`~triscan.fusion.gather`); ValueError when a region of the site did not answer."""
+    from triscan.fusion.bundle import unpack
+    from triscan.fusion.gather import RegionPart, missing_regions, write_site_export
+
+    if args.out is None or args.mcap is not None or args.rosbag is not None:
+        raise ValueError("a site's export writes each region's files and the merged obstacles.json into --out DIR; "
+                         "--mcap and --rosbag take one service's map (ask it with its own --connect)")
+    parts = []
+    for key, data in answers:
+        region = "fleet" if key.endswith("/fusion/export") else keys.check_name(key.rsplit("/", 1)[-1], "region")
+        parts.append(RegionPart.from_files(unpack(data, Path(args.out) / region)))
+    missing = sorted(set(missing_regions(parts)) | (set(expect) - {p.name for p in parts}))
+    if missing:
+        raise ValueError(f"no answer from region(s) {', '.join(missing)} within {args.timeout_s:g} s (their "
+                         f"services down, or their routers not meshed with this one); the others are in {args.out}")
+    paths = {k: str(v) for k, v in write_site_export(parts, fleet, Path(args.out)).items()}
+    for part in parts:
+        paths.update({f"{part.name or 'fleet'}/{kind}": str(path) for kind, path in (part.files or {}).items()})
+    return paths
 
 
 #: kind prefix of a rosbag2's files in an export archive (``rosbag/metadata.yaml``, ...)

@@ -13,18 +13,26 @@ What each role may do (``docs/security.md`` has the threat model):
 robot ``<id>``
     put, declare its liveliness token and its queryables, and reply, only under
     ``triscan/<fleet>/robot/<id>/**``; receive queries on its own ``cmd/**``; see the service's
-    subscriptions on ``robot/*/profile|sweep|status`` (so its publishers' matching status turns true);
-    subscribe to and receive its own acknowledgements, ``fusion/ack/<id>``, and see the service's
-    liveliness token ``fusion/alive``.
-base ``<name>`` (a fusion service's identity when it is a *client*: ``triscan-fusion export``, a mesh)
+    subscriptions on ``robot/*/profile|sweep|status`` and the regional ones under
+    ``robot/*/profile/**`` and ``robot/*/sweep/**`` (so its publishers' matching status turns true);
+    subscribe to and receive its own acknowledgements, ``fusion/ack/<id>`` and a regional
+    service's ``fusion/ack/<id>/<region>``, and see the service's liveliness token ``fusion/alive``.
+base ``<name>`` (a fusion service's identity when it is a *client*: ``triscan-fusion export``, and the
+    identity of each router of a mesh as the other routers see it, ``docs/sites.md``)
     read every robot (subscribe, liveliness), query their ``cmd/**``; publish, declare
-    queryables, reply and query under ``triscan/<fleet>/fusion/**``.
+    queryables, reply and query under ``triscan/<fleet>/fusion/**``; forward the robots'
+    Profiles, SweepDones and statuses between routers (put under ``robot/*/profile/**``,
+    ``robot/*/sweep/**``, ``robot/*/status``) and declare the robots' liveliness tokens and command
+    queryables it routes (``robot/**``).
 viewer ``<name>``
     subscribe to and query ``fusion/obstacles``, ``fusion/status``, ``fusion/cloud`` and ``fusion/points``
     (the fused cloud as ROS 2 PointCloud2, for a zenoh-bridge-ros2dds); nothing else
     (``fusion/export`` writes files on the base station: an operator's).
 operator ``<name>``
-    a viewer's rights, ``fusion/export``, and query any robot's ``cmd/**``.
+    a viewer's rights, ``fusion/export`` (a site's regional ``fusion/export/<region>`` too: one query
+    on ``fusion/export/**`` gathers every region), and query any robot's ``cmd/**``.
+
+A viewer also reads a regional service's ``fusion/<topic>/<region>`` of the topics above.
 """
 
 from __future__ import annotations
@@ -51,32 +59,37 @@ def identity_rules(fleet: str, name: str, role: str) -> list[dict[str, Any]]:
     f = f"{ROOT}/{check_name(fleet, 'fleet')}"
     own = f"{f}/robot/{check_name(name, 'identity name')}"
     fusion = f"{f}/fusion"
-    readable = [f"{fusion}/{t}" for t in VIEWER_TOPICS]
+    # a regional service's topics carry its region after the fleet's: fusion/<topic>/<region>
+    readable = [k for t in VIEWER_TOPICS for k in (f"{fusion}/{t}", f"{fusion}/{t}/**")]
     specs: list[tuple[str, tuple[str, ...], list[str]]]
     if role == "robot":
         ack = f"{fusion}/ack/{name}"
         specs = [
             ("ingress", ("put", "liveliness_token", "declare_queryable", "reply"), [f"{own}/**"]),
             ("egress", ("query",), [f"{own}/cmd/**"]),
-            ("ingress", ("declare_subscriber",), [ack]),  # the service's acknowledgements of its data
-            ("egress", ("put",), [ack]),
+            # the service's acknowledgements of its data (a regional service's: ack/<id>/<region>)
+            ("ingress", ("declare_subscriber",), [f"{ack}/**"]),
+            ("egress", ("put",), [f"{ack}/**"]),
             ("ingress", ("declare_liveliness_subscriber", "liveliness_query"), [f"{fusion}/alive"]),
             ("egress", ("liveliness_token",), [f"{fusion}/alive"]),
             ("egress", ("declare_subscriber",),
-             [f"{own}/**", f"{f}/robot/*/profile", f"{f}/robot/*/sweep", f"{f}/robot/*/status"]),
+             [f"{own}/**", f"{f}/robot/*/profile/**", f"{f}/robot/*/sweep/**", f"{f}/robot/*/status"]),
         ]
     elif role == "base":
-        specs = [
-            ("ingress", ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"),
+        # the same rules both ways: a base identity is another router of the mesh (docs/sites.md)
+        # as well as a service's client (triscan-fusion export); each router forwards what its robots
+        # send to the services of the others, and their tokens, command queryables and replies
+        robot_data = [f"{f}/robot/*/profile/**", f"{f}/robot/*/sweep/**", f"{f}/robot/*/status"]
+        both = [
+            (("put",), [*robot_data, f"{fusion}/**"]),
+            (("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"),
              [f"{f}/robot/**", f"{fusion}/**"]),
-            ("egress", ("put", "liveliness_token"), [f"{f}/robot/**", f"{fusion}/**"]),
-            ("ingress", ("query",), [f"{f}/robot/*/cmd/**", f"{fusion}/**"]),
-            ("egress", ("reply",), [f"{f}/robot/*/cmd/**", f"{fusion}/**"]),
-            ("ingress", ("put", "declare_queryable", "reply"), [f"{fusion}/**"]),
-            ("egress", ("query", "declare_subscriber", "declare_queryable"), [f"{fusion}/**"]),
+            (("query", "reply", "declare_queryable"), [f"{f}/robot/*/cmd/**", f"{fusion}/**"]),
         ]
+        specs = [(flow, msgs, kes) for msgs, kes in both for flow in FLOWS]
+        specs.append(("egress", ("put",), [f"{f}/robot/**"]))
     elif role in ("viewer", "operator"):
-        queryable = [*readable, f"{fusion}/export"] if role == "operator" else readable
+        queryable = [*readable, f"{fusion}/export", f"{fusion}/export/**"] if role == "operator" else readable
         specs = [
             ("ingress", ("declare_subscriber",), readable),
             ("egress", ("put",), readable),

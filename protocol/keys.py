@@ -14,6 +14,18 @@ Layout (``ARCHITECTURE.md``)::
     triscan/<fleet>/fusion/ack/<robot>        FusionAck: what the service holds durably of that robot
     triscan/<fleet>/fusion/alive              the service's liveliness token (it acknowledges)
 
+A site of several regions, one fusion service each (``docs/sites.md``), adds the regions after the
+topic — always after the per-robot prefix that access control relies on::
+
+    triscan/<fleet>/robot/<robot>/profile/<region>[/<region>...]   a Profile for these regions' services
+    triscan/<fleet>/robot/<robot>/sweep/<region>[/<region>...]     a SweepDone (every region of the site)
+    triscan/<fleet>/fusion/<topic>/<region>       a regional service's obstacles, status, cloud, points, export
+    triscan/<fleet>/fusion/ack/<robot>/<region>   its FusionAcks
+
+A region's service subscribes to ``robot/*/profile/**/<region>/**`` (:func:`region_subscription`),
+so the routers forward a Profile only to the regions its key names; one service for the whole
+fleet subscribes to ``robot/*/profile/**``, which takes the keys without regions too.
+
 Fleet and robot names are one key chunk each: 1 to 64 characters of ``A-Z a-z 0-9 _ - .``,
 starting with a letter or digit, so no name can smuggle a wildcard (``*``, ``**``), a separator
 (``/``), Zenoh's reserved ``$``, ``?``, ``#``, ``@`` or white space into a key.
@@ -37,6 +49,10 @@ NAME_MAX_LEN: Final = 64
 
 RobotTopic = Literal["profile", "status", "sweep", "alive"]
 FusionTopic = Literal["obstacles", "cloud", "status", "alive", "points"]
+#: robot topics whose keys may carry regions (:func:`region_key`)
+REGION_TOPICS: Final = ("profile", "sweep")
+#: fusion topics a regional service publishes or answers under ``fusion/<topic>/<region>``
+REGION_FUSION_TOPICS: Final = ("obstacles", "cloud", "status", "points", "export")
 
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 
@@ -117,9 +133,41 @@ def fusion_key(fleet: str, topic: FusionTopic) -> str:
     return f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/{topic}"
 
 
-def ack_key(fleet: str, robot: str) -> str:
-    """``triscan/<fleet>/fusion/ack/<robot>``: the service's FusionAcks for one robot."""
-    return f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/ack/{check_name(robot, 'robot')}"
+def ack_key(fleet: str, robot: str, region: str | None = None) -> str:
+    """``triscan/<fleet>/fusion/ack/<robot>[/<region>]``: the service's FusionAcks for one robot (a
+    regional service's with its region: they cover only what was sent to it)."""
+    base = f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/ack/{check_name(robot, 'robot')}"
+    return base if region is None else f"{base}/{check_name(region, 'region')}"
+
+
+def region_key(fleet: str, robot: str, topic: Literal["profile", "sweep"], regions: Iterable[str]) -> str:
+    """``triscan/<fleet>/robot/<robot>/<topic>/<region>/...``: a message for these regions' services.
+
+    The regions are sorted (one key per set) and checked like names; none at all gives the key
+    without regions (:func:`robot_key`), which only a service for the whole fleet takes.
+    """
+    if topic not in REGION_TOPICS:
+        raise KeyExprError(f"topic: expected one of {REGION_TOPICS}, got {topic!r}")
+    names = sorted({check_name(r, "region") for r in regions})
+    base = robot_key(fleet, robot, topic)
+    return base if not names else base + "/" + "/".join(names)
+
+
+def region_subscription(fleet: str, topic: Literal["profile", "sweep"], region: str | None = None) -> str:
+    """What a service subscribes to: ``robot/*/<topic>/**/<region>/**`` for a region's service (the keys
+    naming its region), ``robot/*/<topic>/**`` for the whole fleet's (every key, with or without regions)."""
+    if topic not in REGION_TOPICS:
+        raise KeyExprError(f"topic: expected one of {REGION_TOPICS}, got {topic!r}")
+    base = f"{ROOT}/{check_name(fleet, 'fleet')}/robot/*/{topic}/**"
+    return base if region is None else f"{base}/{check_name(region, 'region')}/**"
+
+
+def regional_fusion_key(fleet: str, topic: str, region: str | None) -> str:
+    """``triscan/<fleet>/fusion/<topic>[/<region>]`` (:data:`REGION_FUSION_TOPICS`); no region: the fleet's key."""
+    if topic not in REGION_FUSION_TOPICS:
+        raise KeyExprError(f"topic: expected one of {REGION_FUSION_TOPICS}, got {topic!r}")
+    base = f"{ROOT}/{check_name(fleet, 'fleet')}/fusion/{topic}"
+    return base if region is None else f"{base}/{check_name(region, 'region')}"
 
 
 def all_robots_key(fleet: str, topic: RobotTopic | None = None) -> str:
@@ -157,6 +205,9 @@ class KeyParts:
         Robot id for robot keys and ``fusion/ack/<robot>``, ``None`` for other fusion keys.
     rest : tuple of str
         The chunks after ``cmd`` (empty for other topics).
+    regions : tuple of str
+        The regions a ``profile``/``sweep`` key names, or the one region of a regional service's
+        ``fusion/<topic>/<region>`` and ``fusion/ack/<robot>/<region>`` (empty: none).
     """
 
     fleet: str
@@ -164,6 +215,7 @@ class KeyParts:
     topic: str
     robot: str | None = None
     rest: tuple[str, ...] = ()
+    regions: tuple[str, ...] = ()
 
 
 def parse_key(key: object) -> KeyParts:
@@ -185,8 +237,12 @@ def parse_key(key: object) -> KeyParts:
         raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot|fusion/...', got {text!r}")
     fleet = check_name(chunks[1], "fleet")
     if chunks[2] == "fusion":
-        if len(chunks) == 5 and chunks[3] == "ack":
-            return KeyParts(fleet=fleet, kind="fusion", topic="ack", robot=check_name(chunks[4], "robot"))
+        if len(chunks) in (5, 6) and chunks[3] == "ack":
+            region = (check_name(chunks[5], "region"),) if len(chunks) == 6 else ()
+            return KeyParts(fleet=fleet, kind="fusion", topic="ack", robot=check_name(chunks[4], "robot"),
+                            regions=region)
+        if len(chunks) == 5 and chunks[3] in REGION_FUSION_TOPICS:
+            return KeyParts(fleet=fleet, kind="fusion", topic=chunks[3], regions=(check_name(chunks[4], "region"),))
         if len(chunks) != 4 or chunks[3] not in FUSION_TOPICS:
             raise KeyExprError(f"key: expected '{ROOT}/<fleet>/fusion/<one of {FUSION_TOPICS}>', got {text!r}")
         return KeyParts(fleet=fleet, kind="fusion", topic=chunks[3])
@@ -198,7 +254,16 @@ def parse_key(key: object) -> KeyParts:
             return KeyParts(fleet=fleet, kind="robot", topic="cmd", robot=robot, rest=rest)
         if topic in ROBOT_TOPICS and len(chunks) == 5:
             return KeyParts(fleet=fleet, kind="robot", topic=topic, robot=robot)
+        if topic in REGION_TOPICS and len(chunks) <= 5 + MAX_KEY_REGIONS:
+            regions = tuple(check_name(c, "region") for c in chunks[5:])
+            if list(regions) != sorted(set(regions)):
+                raise KeyExprError(f"key: expected the regions sorted and each once, got {text!r}")
+            return KeyParts(fleet=fleet, kind="robot", topic=topic, robot=robot, regions=regions)
     raise KeyExprError(f"key: expected '{ROOT}/<fleet>/robot/<robot>/<one of {ROBOT_TOPICS} or cmd/...>', got {text!r}")
+
+
+#: most regions one key names (a site's regions: :data:`triscan.protocol.site.MAX_REGIONS`)
+MAX_KEY_REGIONS = 64
 
 
 #: most sequence numbers one ``seqs`` selector parameter may name (``cmd/resend``; protocol/limits.py)

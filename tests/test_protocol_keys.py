@@ -50,6 +50,11 @@ def test_unknown_topics_are_refused() -> None:
         ("triscan/lab/robot/r1/cmd/sweep/start",
          KeyParts("lab", "robot", "cmd", "r1", ("sweep", "start"))),
         ("triscan/lab/fusion/obstacles", KeyParts("lab", "fusion", "obstacles")),
+        # a site's regions (docs/sites.md): after the per-robot prefix, and after a regional service's topic
+        ("triscan/lab/robot/r1/profile/east/west", KeyParts("lab", "robot", "profile", "r1", regions=("east", "west"))),
+        ("triscan/lab/robot/r1/sweep/a", KeyParts("lab", "robot", "sweep", "r1", regions=("a",))),
+        ("triscan/lab/fusion/export/east", KeyParts("lab", "fusion", "export", regions=("east",))),
+        ("triscan/lab/fusion/ack/r1/east", KeyParts("lab", "fusion", "ack", "r1", regions=("east",))),
     ],
 )  # fmt: skip
 def test_parse(key: str, parts: KeyParts) -> None:
@@ -59,8 +64,10 @@ def test_parse(key: str, parts: KeyParts) -> None:
 @pytest.mark.parametrize(
     "key",
     ["", "triscan", "other/lab/robot/r1/profile", "triscan/lab/robot/r1", "triscan/lab/robot/*/profile",
-     "triscan/lab/robot/r1/profile/x", "triscan/lab/robot/r1/cmd", "triscan/lab/fusion/profile",
-     "triscan/lab/fusion/status/x", "triscan/l*b/fusion/status", "triscan/lab/robots/r1/profile"],
+     "triscan/lab/robot/r1/profile/b/a", "triscan/lab/robot/r1/profile/a/a", "triscan/lab/robot/r1/profile/x/*",
+     "triscan/lab/robot/r1/status/x", "triscan/lab/robot/r1/cmd", "triscan/lab/fusion/profile",
+     "triscan/lab/fusion/status/x/y", "triscan/lab/fusion/alive/x", "triscan/lab/fusion/ack/r1/a/b",
+     "triscan/l*b/fusion/status", "triscan/lab/robots/r1/profile"],
 )  # fmt: skip
 def test_parse_refuses(key: str) -> None:
     with pytest.raises(KeyExprError):
