@@ -13,8 +13,11 @@ boundary is seen by the services on both sides; the entry kept is the one whose 
 inside its own service's region (the owner saw everything around it: every Profile with evidence in
 a region reaches that region's service), and an entry of another service that covers the same
 obstacle (same family — raised, pit or gateway — and centres within half the larger footprint) is
-dropped. Entries no other service reported are kept wherever their centre lies: dropping an
-obstacle is the unsafe mistake. :func:`write_site_export` writes each region's files into
+dropped. An entry no other service reported is kept if its centre lies within its service's
+region and margin — dropping an obstacle is the unsafe mistake — and dropped beyond: there
+another region's service got every Profile that showed it, and knows every robot near it (a
+robot's Profiles reach every region within the margin of where it stands), where this service
+may take a robot it never heard of for an obstacle. :func:`write_site_export` writes each region's files into
 ``DIR/<region>/`` and the merged ``DIR/obstacles.json``.
 """
 
@@ -75,6 +78,8 @@ class RegionPart:
         Every region of its site, as the service knows it (to tell a missing answer).
     files : dict of str to Path
         Its export's files (kind → path), where they were written.
+    margin_m : float
+        How far past its region it took Profiles, m (its site's margin).
     """
 
     name: str
@@ -83,6 +88,7 @@ class RegionPart:
     site: str = ""
     regions: tuple[str, ...] = ()
     files: dict[str, Path] | None = None
+    margin_m: float = math.inf
 
     @classmethod
     def from_files(cls, files: dict[str, Path]) -> RegionPart:
@@ -94,7 +100,8 @@ class RegionPart:
         reg = json.loads(Path(files[REGION_KIND]).read_text())
         name = keys.check_name(reg.get("region"), "region")
         region = Region(name, check_polygon(f"{files[REGION_KIND]} polygon_m", reg.get("polygon_m")))
-        return cls(name, region, obstacles, str(reg.get("site", "")), tuple(reg.get("regions", ())), files)
+        margin = float(reg.get("margin_m", math.inf))
+        return cls(name, region, obstacles, str(reg.get("site", "")), tuple(reg.get("regions", ())), files, margin)
 
 
 def _extent_m(o: Obstacle) -> float:
@@ -133,6 +140,10 @@ def merge_obstacles(parts: Sequence[RegionPart], match_m: float = MATCH_M) -> li
         if twin is not None:
             log.debug("region %s's %s %d at (%.3f, %.3f) is the same as an entry kept at (%.3f, %.3f)",
                       parts[k].name, o.kind, o.id, o.x_m, o.y_m, twin.x_m, twin.y_m)
+            continue
+        if depth < -parts[k].margin_m:
+            log.debug("region %s's %s at (%.3f, %.3f) lies %.0f mm outside it, past its margin: dropped",
+                      parts[k].name, o.kind, o.x_m, o.y_m, -1e3 * depth)
             continue
         if depth < 0:
             log.info("region %s's %s at (%.3f, %.3f) lies %.0f mm outside it and no other service reported it: "
