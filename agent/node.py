@@ -678,9 +678,13 @@ class Agent:
             frames_dropped=self.counters.frames_dropped - dropped0, start_time_ns=start_ns,
             duration_s=time.monotonic() - t0, joint_start_rad=joint_start, joint_end_rad=joint_end,
         )
+        self.publish_sweep_done(done)
+        return done
+
+    def publish_sweep_done(self, done: SweepDone) -> None:
+        """Hand a SweepDone to the outbox (to every region of a site: each accounts for its sequence numbers)."""
         self.outbox.send(self._sweep_key, encode(done))
         self.counters.sweeps += 1
-        return done
 
     def park(self) -> None:
         """Laser off and joint to zero (best effort: errors are logged)."""
