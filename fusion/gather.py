@@ -165,7 +165,8 @@ def gather_exports(session: Any, fleet: str, params: str, timeout_s: float, expe
     """Ask ``triscan/<fleet>/fusion/export/**`` and collect every service's answer: (reply key, archive).
 
     One query reaches every service of the fleet — the whole fleet's on ``fusion/export``, each
-    region's on ``fusion/export/<region>`` — and every reply is kept (no consolidation). A query that
+    region's on ``fusion/export/<region>`` — and every reply is kept (no consolidation); with
+    ``expect`` (a site's regions) the query is ``fusion/export/*``, the regions only. A query that
     no service answered, or that lacks a region of ``expect`` or of a site an answer names, is asked
     again every ``retry_s`` until ``timeout_s``: a service's queryable reaches the other routers a
     moment after it is declared.
@@ -177,9 +178,11 @@ def gather_exports(session: Any, fleet: str, params: str, timeout_s: float, expe
     """
     import zenoh
 
-    selector = f"{keys.ROOT}/{keys.check_name(fleet, 'fleet')}/fusion/export/**" + (f"?{params}" if params else "")
-    deadline = time.monotonic() + timeout_s
     want = set(expect)
+    wildcard = "*" if want else "**"
+    selector = f"{keys.ROOT}/{keys.check_name(fleet, 'fleet')}/fusion/export/{wildcard}" + (f"?{params}" if params
+                                                                                          else "")
+    deadline = time.monotonic() + timeout_s
     best: list[tuple[str, bytes]] = []
     while True:
         got: dict[str, bytes] = {}

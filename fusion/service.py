@@ -988,7 +988,12 @@ def _site_export(answers: list[tuple[str, bytes]], fleet: str, args: argparse.Na
                          "--mcap and --rosbag take one service's map (ask it with its own --connect)")
     parts = []
     for key, data in answers:
-        region = "fleet" if key.endswith("/fusion/export") else keys.check_name(key.rsplit("/", 1)[-1], "region")
+        if key.endswith("/fusion/export"):  # a service for the whole fleet beside regional ones: kept apart
+            unpack(data, Path(args.out) / "fleet")
+            log.warning("a service for the whole fleet answered beside the regions' (its acknowledgements cover "
+                        "every region): its files are in %s, not merged", Path(args.out) / "fleet")
+            continue
+        region = keys.check_name(key.rsplit("/", 1)[-1], "region")
         parts.append(RegionPart.from_files(unpack(data, Path(args.out) / region)))
     missing = sorted(set(missing_regions(parts)) | (set(expect) - {p.name for p in parts}))
     if missing:

@@ -98,7 +98,7 @@ def polygon_gap(p: npt.NDArray[np.float64], q: npt.NDArray[np.float64]) -> float
     return float(min(distance_to_edges(q, p).min(), distance_to_edges(p, q).min()))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Region:
     """One region of a site: a simple polygon in ``map`` (a tile is a 4-corner one).
 
@@ -112,6 +112,13 @@ class Region:
 
     name: str
     polygon_m: npt.NDArray[np.float64]
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Region) and other.name == self.name and np.array_equal(other.polygon_m,
+                                                                                        self.polygon_m)
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.polygon_m.tobytes()))
 
     def contains(self, xy: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """Whether points ``xy`` (N, 2), m, lie inside the region, (N,)."""

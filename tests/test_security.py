@@ -207,7 +207,8 @@ def test_acl_has_one_subject_per_identity_and_no_wildcard(ca: FleetCA) -> None:
     puts = [r for r in robot_rules if "put" in r["messages"] and r["flows"] == ["ingress"]]
     assert puts and all(k == f"triscan/{FLEET}/robot/r1/**" for r in puts for k in r["key_exprs"])
     outgoing = [k for r in robot_rules if "put" in r["messages"] and r["flows"] == ["egress"] for k in r["key_exprs"]]
-    assert outgoing == [f"triscan/{FLEET}/fusion/ack/r1"]  # what reaches r1: its own acknowledgements only
+    # what reaches r1: its own acknowledgements only (fusion/ack/r1, a regional service's fusion/ack/r1/<region>)
+    assert outgoing == [f"triscan/{FLEET}/fusion/ack/r1/**"]
     assert all(r["permission"] == "allow" for r in acl["rules"])
 
 

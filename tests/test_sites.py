@@ -71,6 +71,24 @@ def test_site_file_round_trip_and_tiles_or_polygons(tmp_path: Path) -> None:
     assert site.owner([(-1.0, 0.0), (1.0, 0.0), (9.0, 0.0), (-9.0, 5.0)]) == ["west", "east", "east", "west"]
 
 
+def test_the_example_site_file_loads_and_the_agent_and_service_take_it(tmp_path: Path) -> None:
+    from triscan.agent.node import build_parser as agent_parser
+    from triscan.agent.node import settings_from as agent_settings
+    from triscan.fusion.service import build_parser as fusion_parser
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "site.toml"
+    site = load_site(example)
+    assert site.names == ("west", "middle", "east") and site.margin_m == 0.3
+    args = agent_parser().parse_args(["--robot", "r1", "--site", str(example), "--insecure"])
+    assert agent_settings(args, ("rear",)).site == site
+    cfg = tmp_path / "agent.toml"
+    cfg.write_text(f'[agent]\nsite = "{example}"\n')
+    args = agent_parser().parse_args(["--robot", "r1", "--config", str(cfg), "--insecure"])
+    assert agent_settings(args, ("rear",)).site is not None
+    args = fusion_parser().parse_args(["--site", str(example), "--region", "east"])
+    assert (args.site, args.region) == (example, "east")
+
+
 @pytest.mark.parametrize(("text", "needle"), [
     ("[regions.a]\ntile_m = [0, 0, 1, 1]\n[regions.b]\ntile_m = [0.5, 0, 2, 1]\n", "overlap"),
     ("[regions.a]\ntile_m = [0, 0, 1]\n", "x_min, y_min, x_max, y_max"),

@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "obstacles": ("triscan.tools.bench_obstacles", "verdicts over generated arenas: false safe, decided, errors"),
     "faults": ("triscan.tools.bench_faults", "a fault matrix on the real processes: sent, accepted, lost, leaked"),
     "firmware": ("triscan.tools.bench_firmware", "C firmware vs the Python one: pty round trips; AVR size; simavr"),
+    "sites": ("triscan.tools.bench_sites", "several base stations: bytes each regional service gets, vs no regions"),
 }
 
 
