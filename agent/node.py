@@ -845,11 +845,11 @@ class Agent:
             resent, missing = self.outbox.resend(seqs) if seqs else ([], [])
             if resent:
                 log.info("resent %d profiles on request (%d no longer kept)", len(resent), len(missing))
-            reply: dict[str, Any] = {"boot_id": self.boot_id, "resent": len(resent),
-                                     "missing": keys.format_seqs(missing)}
+            answer: dict[str, Any] = {"boot_id": self.boot_id, "resent": len(resent),
+                                      "missing": keys.format_seqs(missing)}
             if "region" in params:
-                reply["elsewhere"] = keys.format_seqs(elsewhere)
-            return reply
+                answer["elsewhere"] = keys.format_seqs(elsewhere)
+            return answer
         raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status, "
                          "resend")
 

@@ -127,7 +127,8 @@ class RegionRouter:
             runs = self._runs.get(boot_id)
             if runs is None:
                 return [], list(seqs)
-            away, ours = [], []
+            away: list[int] = []
+            ours: list[int] = []
             for s in seqs:
                 r = runs.regions_of(s)
                 (away if r is not None and region not in r else ours).append(s)

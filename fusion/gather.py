@@ -135,19 +135,19 @@ def merge_obstacles(parts: Sequence[RegionPart], match_m: float = MATCH_M) -> li
         cands += [(float(d), k, o) for d, o in zip(depth, part.obstacles, strict=True)]
     cands.sort(key=lambda c: (-c[0], c[1], c[2].id))  # deepest inside its own region first
     kept: list[tuple[int, Obstacle]] = []
-    for depth, k, o in cands:
+    for d, k, o in cands:
         twin = next((ko for kk, ko in kept if kk != k and same_obstacle(o, ko, match_m)), None)
         if twin is not None:
             log.debug("region %s's %s %d at (%.3f, %.3f) is the same as an entry kept at (%.3f, %.3f)",
                       parts[k].name, o.kind, o.id, o.x_m, o.y_m, twin.x_m, twin.y_m)
             continue
-        if depth < -parts[k].margin_m:
+        if d < -parts[k].margin_m:
             log.debug("region %s's %s at (%.3f, %.3f) lies %.0f mm outside it, past its margin: dropped",
-                      parts[k].name, o.kind, o.x_m, o.y_m, -1e3 * depth)
+                      parts[k].name, o.kind, o.x_m, o.y_m, -1e3 * d)
             continue
-        if depth < 0:
+        if d < 0:
             log.info("region %s's %s at (%.3f, %.3f) lies %.0f mm outside it and no other service reported it: "
-                     "kept", parts[k].name, o.kind, o.x_m, o.y_m, -1e3 * depth)
+                     "kept", parts[k].name, o.kind, o.x_m, o.y_m, -1e3 * d)
         kept.append((k, o))
     out = sorted((o for _, o in kept), key=lambda o: (round(o.x_m, 6), round(o.y_m, 6), o.kind))
     return [replace(o, id=i + 1) for i, o in enumerate(out)]
@@ -206,7 +206,7 @@ def site_document(obstacles: Sequence[Obstacle], fleet: str, parts: Sequence[Reg
     """The merged ``obstacles.json`` (format 2) with the site's regions that answered."""
     from triscan.fusion.export import obstacles_document
 
-    doc = obstacles_document(obstacles, fleet)
+    doc = obstacles_document([o.to_json() for o in obstacles], fleet)
     doc["site"] = next((p.site for p in parts if p.site), "")
     doc["regions"] = sorted(p.name for p in parts if p.region is not None)
     return doc

@@ -14,7 +14,12 @@ and ``topview.png`` to ``--out``.
 ``--view [PORT]`` also serves the live view in a browser (:mod:`~triscan.fusion.liveview`, the
 ``view`` extra) on 127.0.0.1 unless ``--view-bind`` says otherwise.
 
-``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint;
+With ``--site site.toml --region NAME`` it is one region's service of a site of several
+(``docs/sites.md``): it subscribes only to the keys naming its region, acknowledges on
+``fusion/ack/<robot>/<region>`` and publishes and answers under ``fusion/<topic>/<region>``.
+
+``triscan-fusion export --out DIR [--state DIR]`` exports a checkpoint (or, over Zenoh, gathers every
+service of the fleet with one query on ``fusion/export/**``: :mod:`~triscan.fusion.gather`);
 ``triscan-fusion export [--recording FILE | --state DIR] --mcap FILE --rosbag DIR`` writes the map (or a
 recording's whole run) for Foxglove and ROS 2;
 ``triscan-fusion replay FILE [--out DIR]`` runs a recording through the same fusion.
@@ -389,7 +394,7 @@ class FusionService:
                                                   daemon=True))
         for t in self._threads:
             t.start()
-        log.info("fusion service for fleet %r up%s", fleet, "" if self.region is None else
+        log.info("fusion service for fleet %r up%s", fleet, "" if site is None else
                  f" (region {self.region!r} of site {site.name!r}, margin {site.margin_m:g} m)")
 
     def key(self, topic: str) -> str:
@@ -560,7 +565,7 @@ class FusionService:
                 paths = dict(self.fuser.export(Path(tmp) / "files", params.get("color_by", "robot")))
                 if viewers:
                     paths.update(self._viewer_files(Path(tmp), viewers))
-                if self.site is not None:  # what a site-wide export needs to merge the regions' answers
+                if self.site is not None and self.region is not None:  # what a site-wide export merges with
                     from triscan.fusion.gather import REGION_KIND, write_region_file
 
                     paths[REGION_KIND] = write_region_file(Path(tmp) / "files", self.site, self.region)

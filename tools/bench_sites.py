@@ -75,7 +75,10 @@ def received(profiles: Sequence[Profile], site: Site, routed: bool, settle_s: fl
     eps = [local_endpoint() for _ in names]
     counts = {n: [0, 0] for n in names}
     lock = threading.Lock()
-    routers, clients, subs, pubs = [], [], [], {}
+    routers: list[Any] = []
+    clients: list[Any] = []
+    subs: list[Any] = []
+    pubs: dict[str, Any] = {}
     try:
         for ep in eps:
             routers.append(open_session(replace(router_config([ep]), connect=tuple(e for e in eps if e != ep))))
