@@ -212,11 +212,52 @@ def site_document(obstacles: Sequence[Obstacle], fleet: str, parts: Sequence[Reg
     return doc
 
 
+def owned_points(parts: Sequence[RegionPart], k: int, points_m: np.ndarray) -> np.ndarray:
+    """Which of part ``k``'s points (N, 3) m are its own: in its region, or nearest to it when in no region, (N,)."""
+    depth = np.stack([p.region.depth_m(points_m[:, :2]) if p.region is not None else np.full(len(points_m), -np.inf)
+                      for p in parts])
+    return np.argmax(depth, axis=0) == k
+
+
+def merge_clouds(parts: Sequence[RegionPart], path: Path) -> Path | None:
+    """The site's ``fused.ply``: each region's voxels inside its own region (the voxels lie on one lattice
+    in ``map``, so the pieces join without overlap), one robot table, coloured by robot. None without clouds."""
+    from triscan.fusion.export import colors_by_label, read_ply, write_ply
+
+    pieces = []
+    for k, part in enumerate(parts):
+        ply = (part.files or {}).get("ply")
+        if part.region is None or ply is None:
+            continue
+        cloud = read_ply(ply)
+        keep = owned_points(parts, k, cloud.points)
+        ids = np.asarray(cloud.robot_ids if cloud.robot_ids else [""], dtype=object)
+        index = cloud.robot_index if cloud.robot_index is not None else np.full(len(cloud.points), -1, np.int32)
+        robots = np.where(index[keep] >= 0, ids[np.clip(index[keep], 0, len(ids) - 1)], "")
+        count = cloud.extras.get("count", np.ones(len(cloud.points)))[keep]
+        pieces.append((cloud.points[keep], robots, count))
+    if not pieces:
+        return None
+    table = sorted({str(r) for _, robots, _ in pieces for r in robots if r})
+    lookup = {r: i for i, r in enumerate(table)}
+    points = np.concatenate([p for p, _, _ in pieces])
+    index = np.concatenate([np.array([lookup.get(str(r), -1) for r in robots], dtype=np.int32)
+                            for _, robots, _ in pieces])
+    counts = np.concatenate([c for _, _, c in pieces]).astype(np.uint32)
+    return write_ply(path, points, colors_by_label(index), index, table, extra={"count": counts},
+                     comments=[f"triscan site map of {len(pieces)} regions, frame map"])
+
+
 def write_site_export(parts: Sequence[RegionPart], fleet: str, out_dir: Path) -> dict[str, Path]:
-    """The merged ``obstacles.json`` in ``out_dir`` (each region's own files are in ``out_dir/<region>/``)."""
+    """The merged ``obstacles.json`` and ``fused.ply`` in ``out_dir`` (each region's own files are in
+    ``out_dir/<region>/``)."""
     merged = merge_obstacles(parts)
     path = Path(out_dir) / "obstacles.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as f:
         f.write((json.dumps(site_document(merged, fleet, parts), indent=2, allow_nan=False) + "\n").encode())
-    return {"obstacles": path}
+    out = {"obstacles": path}
+    cloud = merge_clouds(parts, Path(out_dir) / "fused.ply")
+    if cloud is not None:
+        out["ply"] = cloud
+    return out

@@ -229,10 +229,7 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     if len(every) == 0:
         raise ValueError("no floor: expected map points, got none")
     cell = s.cell_m
-    # cells on a lattice fixed in the floor frame (multiples of the cell), not at the data's corner: two
-    # maps of the same ground — a site's regional services and one service for all (docs/sites.md) —
-    # put their cells in the same places and measure the same sizes
-    origin = np.floor((every.min(axis=0) - cell - margin_m) / cell) * cell
+    origin = every.min(axis=0) - cell - margin_m
     top = every.max(axis=0) + cell + margin_m
     shape = (int((top[0] - origin[0]) / cell) + 2, int((top[1] - origin[1]) / cell) + 2)
     if shape[0] * shape[1] > MAX_CELLS:

@@ -295,7 +295,8 @@ def _obstacle_table(obstacles: list[Obstacle]) -> str:
 
 #: sizes may differ by 5 mm (the issue's tolerance) and the 0.1 mm the JSON rounds to: a service refits its floor
 #: when its map has grown by ``floor_refit_growth`` (fusion.toml), so services on different shares of the
-#: Profiles fit it at different moments, and a size on the edge of a voxel moves by one voxel (5 mm)
+#: Profiles fit it at different moments, and a size on the edge of a voxel moves by one voxel (5 mm); and each
+#: service's height grid starts at its own map's corner (docs/sites.md, "What it measures")
 DIMENSION_TOLERANCE_MM = 5.0 + 0.1
 
 
@@ -324,9 +325,11 @@ def match_entries(merged: list[Obstacle], single: list[Obstacle]) -> list[str]:
     return problems
 
 
-def one_service(messages: list[Profile | SweepDone], tmp_path: Path) -> list[Obstacle]:
-    """One service for the whole fleet (in process, on its own router) fed the same messages: its export's entries."""
+def one_service(messages: list[Profile | SweepDone], tmp_path: Path) -> tuple[list[Obstacle], Any]:
+    """One service for the whole fleet (in process, on its own router) fed the same messages: its export's
+    entries and cloud."""
     from triscan.fusion.bundle import unpack
+    from triscan.fusion.export import read_ply
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionService, export_key
     from triscan.fusion.settings import FusionSettings
@@ -362,7 +365,8 @@ def one_service(messages: list[Profile | SweepDone], tmp_path: Path) -> list[Obs
             for pub in pubs.values():
                 pub.undeclare()
             service.close()
-    return [Obstacle.from_json(e) for e in json.loads(files["obstacles"].read_text())["obstacles"]]
+    return ([Obstacle.from_json(e) for e in json.loads(files["obstacles"].read_text())["obstacles"]],
+            read_ply(files["ply"]))
 
 
 @pytest.fixture
@@ -456,8 +460,13 @@ def test_three_regional_services_meshed_give_one_services_map(arena: Arena, flee
     merged = [Obstacle.from_json(e) for e in doc["obstacles"]]
     for r in REGIONS:
         assert (out / r / "fused.ply").exists() and (out / r / "region.json").exists()
+    from triscan.fusion.export import read_ply
+
+    site_cloud = read_ply(out / "fused.ply")  # each region's voxels in its own region: the whole map, once
+    assert sorted(site_cloud.robot_ids) == list(ROBOTS)
     # one service for the whole fleet on the same Profiles
-    single = one_service(arena.messages, tmp_path)
+    single, single_cloud = one_service(arena.messages, tmp_path)
+    assert abs(len(site_cloud.points) - len(single_cloud.points)) <= 0.01 * len(single_cloud.points)
     problems = match_entries(merged, single)
     tables = f"\nmerged:\n{_obstacle_table(merged)}\nalone:\n{_obstacle_table(single)}"
     assert not problems, "\n".join(problems) + tables
