@@ -325,9 +325,9 @@ def match_entries(merged: list[Obstacle], single: list[Obstacle]) -> list[str]:
     return problems
 
 
-def one_service(messages: list[Profile | SweepDone], tmp_path: Path) -> tuple[list[Obstacle], Any]:
-    """One service for the whole fleet (in process, on its own router) fed the same messages: its export's
-    entries and cloud."""
+def one_service(messages: list[Profile | SweepDone], tmp_path: Path, site: Site) -> tuple[list[Obstacle], Any]:
+    """One service for the whole fleet (in process, on its own router, no site) fed the same messages on the
+    site's keys, which it takes as it takes the keys without regions: its export's entries and cloud."""
     from triscan.fusion.bundle import unpack
     from triscan.fusion.export import read_ply
     from triscan.fusion.fuser import Fuser
@@ -350,8 +350,8 @@ def one_service(messages: list[Profile | SweepDone], tmp_path: Path) -> tuple[li
         try:
             pubs: dict[str, Any] = {}
             for m in messages:
-                rid = m.robot_id
-                key = keys.profile_key(FLEET, rid) if isinstance(m, Profile) else keys.sweep_key(FLEET, rid)
+                router = RegionRouter(FLEET, m.robot_id, site)
+                key = router.profile_key(m) if isinstance(m, Profile) else router.sweep_key()
                 if key not in pubs:
                     pubs[key] = data_publisher(client, key)
                     assert wait_for_subscribers(pubs[key], 10.0)
@@ -465,7 +465,7 @@ def test_three_regional_services_meshed_give_one_services_map(arena: Arena, flee
     site_cloud = read_ply(out / "fused.ply")  # each region's voxels in its own region: the whole map, once
     assert sorted(site_cloud.robot_ids) == list(ROBOTS)
     # one service for the whole fleet on the same Profiles
-    single, single_cloud = one_service(arena.messages, tmp_path)
+    single, single_cloud = one_service(arena.messages, tmp_path, site)
     assert abs(len(site_cloud.points) - len(single_cloud.points)) <= 0.01 * len(single_cloud.points)
     problems = match_entries(merged, single)
     tables = f"\nmerged:\n{_obstacle_table(merged)}\nalone:\n{_obstacle_table(single)}"
