@@ -70,6 +70,23 @@ def message_ident(key: str, payload: bytes) -> tuple[int, str, int] | None:
     return None
 
 
+def _narrowed(entry: tuple[str, bytes], waiting: set[str]) -> tuple[str, bytes]:
+    """The entry with its key naming only the regions still waiting for it (an offer again goes only there)."""
+    from triscan.protocol import keys
+
+    key, payload = entry
+    if not waiting:
+        return entry
+    try:
+        parts = keys.parse_key(key)
+    except keys.KeyExprError:
+        return entry
+    if parts.robot is None or parts.topic not in keys.REGION_TOPICS or set(parts.regions) <= waiting:
+        return entry
+    topic = "profile" if parts.topic == "profile" else "sweep"
+    return keys.region_key(parts.fleet, parts.robot, topic, waiting & set(parts.regions)), payload
+
+
 @dataclass
 class _Entry:
     boot: int
@@ -207,7 +224,8 @@ class Pending:
 
     def due(self, now: float, after_s: float, limit: int = 256) -> list[tuple[str, bytes]]:
         """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload);
-        their clocks restart (they are about to be offered again)."""
+        their clocks restart (they are about to be offered again). A key that names regions names only
+        those that have not acknowledged the entry yet."""
         out: list[tuple[str, bytes]] = []
         with self._lock:
             names = sorted((n for n, e in self._entries.items() if now - e.sent_at >= after_s),
@@ -217,7 +235,7 @@ class Pending:
                 if entry is None:
                     self._remove(n)
                     continue
-                out.append(entry)
+                out.append(_narrowed(entry, self._entries[n].waiting))
                 self._entries[n].sent_at = now
             self.stats.reoffered += len(out)
             self._count()

@@ -164,6 +164,9 @@ def test_a_message_is_forgotten_once_every_region_it_went_to_has_acknowledged_it
         assert pending.add(key, encode(_profile("r1", seq, 0.0, [(0.1, 0.0, 0.0)])))
     assert pending.ack(7, 3, 0, "east") == 1  # seq 1 went to east only
     assert len(pending) == 2
+    # offered again, an entry goes only to the regions still waiting for it
+    assert sorted(k for k, _ in pending.due(time.monotonic() + 10, 1.0)) == [keys.region_key(FLEET, "r1", "profile",
+                                                                                           ["middle"])] * 2
     assert pending.ack(7, 1, 0, "middle") == 1  # seq 0: now both have it
     assert pending.ack(7, 3, 0, "west") == 0  # a region it never went to acknowledges nothing of it
     assert pending.ack(7, 3, 0, None) == 1  # the whole fleet's service holds all of it
