@@ -173,6 +173,28 @@ def test_a_message_is_forgotten_once_every_region_it_went_to_has_acknowledged_it
     assert len(pending) == 0
 
 
+def test_access_control_lets_routers_forward_and_robots_see_regional_subscriptions_but_put_only_their_own() -> None:
+    from triscan.protocol.acl import identity_rules
+
+    def allowed(rules: list[dict[str, Any]], flow: str, message: str) -> set[str]:
+        return {k for r in rules if flow in r["flows"] and message in r["messages"] for k in r["key_exprs"]}
+
+    robot = identity_rules(FLEET, "r1", "robot")
+    assert allowed(robot, "ingress", "put") == {f"triscan/{FLEET}/robot/r1/**"}  # its regional keys are under it
+    assert f"triscan/{FLEET}/robot/*/profile/**" in allowed(robot, "egress", "declare_subscriber")
+    assert allowed(robot, "egress", "put") == {f"triscan/{FLEET}/fusion/ack/r1/**"}  # its acks, every region's
+    base = identity_rules(FLEET, "base-west", "base")
+    for message in ("put", "declare_subscriber", "liveliness_token", "query", "reply", "declare_queryable"):
+        # another router of the mesh: what it may send, it may be sent
+        assert allowed(base, "ingress", message) <= allowed(base, "egress", message), message
+    assert f"triscan/{FLEET}/robot/*/profile/**" in allowed(base, "ingress", "put")
+    assert f"triscan/{FLEET}/robot/*/cmd/**" not in allowed(base, "ingress", "put")  # commands are queries
+    operator = identity_rules(FLEET, "op", "operator")
+    assert f"triscan/{FLEET}/fusion/export/**" in allowed(operator, "ingress", "query")
+    viewer = identity_rules(FLEET, "v", "viewer")
+    assert not any("export" in k for k in allowed(viewer, "ingress", "query"))
+
+
 def _obstacle(i: int, kind: str, x: float, y: float, w: float = 60.0, length: float = 60.0) -> Obstacle:
     return Obstacle(id=i, kind=kind, x_m=x, y_m=y, height_mm=80.0, width_mm=w, length_mm=length, robots_needed=None,
                     feasible=False, rule="r", bridge_robots=None, top_depth_known=None, observed_by=("r1",),
