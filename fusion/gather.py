@@ -18,7 +18,8 @@ region and margin — dropping an obstacle is the unsafe mistake — and dropped
 another region's service got every Profile that showed it, and knows every robot near it (a
 robot's Profiles reach every region within the margin of where it stands), where this service
 may take a robot it never heard of for an obstacle. :func:`write_site_export` writes each region's files into
-``DIR/<region>/`` and the merged ``DIR/obstacles.json``.
+``DIR/<region>/`` and the merged ``DIR/obstacles.json``. :class:`SiteSummary` does the same live, from
+the summaries each regional service publishes on ``fusion/obstacles/<region>``.
 """
 
 from __future__ import annotations
@@ -26,17 +27,19 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from triscan.protocol import Obstacle, keys
+from triscan.protocol import Obstacle, ObstacleSummary, decode, keys
 from triscan.protocol.atomic import atomic_write
-from triscan.protocol.site import Region, check_polygon
+from triscan.protocol.errors import TriscanError
+from triscan.protocol.site import Region, Site, check_polygon
 
 log = logging.getLogger(__name__)
 
@@ -261,3 +264,64 @@ def write_site_export(parts: Sequence[RegionPart], fleet: str, out_dir: Path) ->
     if cloud is not None:
         out["ply"] = cloud
     return out
+
+
+class SiteSummary:
+    """The site's obstacles live: each region's latest ObstacleSummary (``fusion/obstacles/<region>``), merged.
+
+    Parameters
+    ----------
+    site : Site
+        The site's regions (its file: the gatherer needs the polygons to tell whose an entry is).
+    on_change : callable(list of Obstacle), optional
+        Called with the merged list after each region's new summary (from Zenoh's callback thread).
+    """
+
+    def __init__(self, site: Site, on_change: Callable[[list[Obstacle]], None] | None = None) -> None:
+        self.site = site
+        self.on_change = on_change
+        self._latest: dict[str, ObstacleSummary] = {}
+        self._lock = threading.Lock()
+        self.rejected = 0
+
+    def update(self, region: str, summary: ObstacleSummary) -> list[Obstacle]:
+        """Take ``region``'s new summary (an older ``seq`` than the one held is ignored); the merged list."""
+        r = self.site.region(region)
+        with self._lock:
+            held = self._latest.get(r.name)
+            if held is None or summary.seq > held.seq or summary.time_ns > held.time_ns:
+                self._latest[r.name] = summary
+        merged = self.merged()
+        if self.on_change is not None:
+            self.on_change(merged)
+        return merged
+
+    @property
+    def regions(self) -> tuple[str, ...]:
+        """The regions a summary came from, in the site's order."""
+        with self._lock:
+            return tuple(n for n in self.site.names if n in self._latest)
+
+    def merged(self) -> list[Obstacle]:
+        """One entry per obstacle over the regions heard from (:func:`merge_obstacles`)."""
+        with self._lock:
+            parts = [RegionPart(n, self.site.region(n), tuple(self._latest[n].obstacles), self.site.name,
+                                self.site.names, margin_m=self.site.margin_m)
+                     for n in self.site.names if n in self._latest]
+        return merge_obstacles(parts)
+
+    def subscribe(self, session: Any, fleet: str) -> Any:
+        """Subscribe ``session`` to every region's ``fusion/obstacles/<region>``; returns the subscriber."""
+        def on_sample(sample: Any) -> None:
+            try:
+                parts = keys.parse_key(str(sample.key_expr))
+                msg = decode(sample.payload.to_bytes())
+                if not isinstance(msg, ObstacleSummary) or not parts.regions:
+                    raise TriscanError(f"expected a regional ObstacleSummary, got {type(msg).__name__}")
+                self.update(parts.regions[0], msg)
+            except (TriscanError, ValueError) as exc:
+                self.rejected += 1
+                log.warning("site summary: %s ignored: %s", sample.key_expr, exc)
+
+        return session.declare_subscriber(f"{keys.ROOT}/{keys.check_name(fleet, 'fleet')}/fusion/obstacles/*",
+                                          on_sample)

@@ -29,7 +29,7 @@ import pytest
 
 from triscan.agent.pending import Pending
 from triscan.agent.routing import RegionRouter
-from triscan.fusion.gather import RegionPart, merge_obstacles, same_obstacle
+from triscan.fusion.gather import RegionPart, SiteSummary, merge_obstacles, same_obstacle
 from triscan.protocol import Obstacle, Pose, Profile, SweepDone, decode, encode, keys
 from triscan.protocol.site import Site, load_site, site_from_tables, site_to_toml, tiles_along_x
 
@@ -444,6 +444,8 @@ def test_three_regional_services_meshed_give_one_services_map(arena: Arena, flee
     op = open_session(client_config([eps["west"]], identity=KeyFolder.load(fleet / "op")))
     op.declare_subscriber(f"triscan/{FLEET}/fusion/status/*", lambda s: statuses.__setitem__(
         keys.parse_key(str(s.key_expr)).regions[0], decode(s.payload.to_bytes())))
+    live = SiteSummary(site)  # the regions' live summaries (fusion/obstacles/<region>), merged as they come
+    live.subscribe(op, FLEET)
     # robots on every router: each sends to the services its Profiles concern, wherever they are
     robots = [Robot(rid, arena, fleet, site, eps[REGIONS[i % 3]], tmp_path / "spool") for i, rid in enumerate(ROBOTS)]
     try:
@@ -476,13 +478,17 @@ def test_three_regional_services_meshed_give_one_services_map(arena: Arena, flee
         rc = fusion_main(["export", "--keys", str(fleet / "op"), "--connect", eps["east"], "--out", str(out),
                           "--site", str(services["site_file"]), "--timeout-s", "60", "--log-level", "WARNING"])
         assert rc == 0
+        doc = json.loads((out / "obstacles.json").read_text())
+        merged = [Obstacle.from_json(e) for e in doc["obstacles"]]
+        # the live merge comes to the export's once the last summaries are out
+        assert _wait(lambda: live.regions == REGIONS and not match_entries(live.merged(), merged), 30), \
+            match_entries(live.merged(), merged)
+        assert live.rejected == 0
     finally:
         for r in robots:
             r.close()
         op.close()
-    doc = json.loads((out / "obstacles.json").read_text())
     assert doc["regions"] == sorted(REGIONS) and doc["frame_id"] == "map"
-    merged = [Obstacle.from_json(e) for e in doc["obstacles"]]
     for r in REGIONS:
         assert (out / r / "fused.ply").exists() and (out / r / "region.json").exists()
     from triscan.fusion.export import read_ply
