@@ -320,8 +320,7 @@ def _obstacle_table(obstacles: list[Obstacle]) -> str:
 
 #: sizes may differ by 5 mm (the issue's tolerance) and the 0.1 mm the JSON rounds to: a service refits its floor
 #: when its map has grown by ``floor_refit_growth`` (fusion.toml), so services on different shares of the
-#: Profiles fit it at different moments, and a size on the edge of a voxel moves by one voxel (5 mm); and each
-#: service's height grid starts at its own map's corner (docs/sites.md, "What it measures")
+#: Profiles fit it at different moments, and a size on the edge of a voxel moves by one voxel (5 mm)
 DIMENSION_TOLERANCE_MM = 5.0 + 0.1
 
 
