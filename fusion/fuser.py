@@ -55,8 +55,9 @@ from triscan.fusion.fleet_align import (
 )
 from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.heightgrid import HeightGrid
+from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.obstacles import summarise_map
+from triscan.fusion.obstacles import summarise_in_worker, summarise_map
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
@@ -215,11 +216,18 @@ class Fuser:
         self.align_wanted = False
         #: runs :func:`~triscan.fusion.fleet_align.align_views` when set (a one-worker process pool: see there why)
         self.align_executor: Executor | None = None
+        #: runs the obstacle summaries when set (a one-worker process pool: the summary on a core of its
+        #: own, ingest not sharing the interpreter with it; :func:`~triscan.fusion.obstacles.summarise_in_worker`)
+        self.summary_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
         self.carve_seconds = 0.0  # ingest time spent carving rays, s (all Profiles)
         self._clear_merged: tuple[int, tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]] | None = None
         self._grid: HeightGrid | None = None
+        #: the last summary's region measurements, reused where their evidence did not change
+        #: (:mod:`triscan.fusion.incremental`); None: every summary measures every region
+        self._summary_lock = threading.Lock()
+        self.summary_cache: SummaryCache | None = SummaryCache() if self.settings.incremental_summaries else None
 
     # -- ingest
 
@@ -335,6 +343,16 @@ class Fuser:
             self.counters.profiles_lost += found.lost
             self.counters.resend_requests += len(found.requests)
         return found.requests
+
+    def skip_seqs(self, robot_id: str, boot_id: int, seqs: Sequence[int]) -> int:
+        """Count Profiles ``seqs`` of a robot's boot as seen without their points: in a site, the robot
+        sent them only to other regions (``docs/sites.md``), so they are neither missing nor due an
+        acknowledgement here. Returns how many were new."""
+        with self._lock:
+            tr = self.robots.get(robot_id)
+            if tr is None:
+                return 0
+            return sum(not tr.seqs.seen(boot_id, int(s)) for s in seqs)
 
     def _missing_seqs(self, robot_id: str, boot_id: int, first: int, last: int) -> list[int]:
         tr = self.robots.get(robot_id)
@@ -467,6 +485,11 @@ class Fuser:
         with self._lock:
             return self._merged
 
+    def last_summary(self) -> list[Obstacle]:
+        """The obstacles of the last summary, without summarising again (empty before the first)."""
+        with self._lock:
+            return self._summary
+
     def clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The fused free-space evidence: every robot's carved cells under its correction, merged
         (:func:`~triscan.fusion.carving.merge_clearance`); cached."""
@@ -513,9 +536,11 @@ class Fuser:
                 raise ValueError("no floor: the map is empty")
             poses = self.robot_poses()[0]
             # voxels on the robots' own bodies (robots that see each other) are not obstacles
-            result, self._grid = summarise_map(c, m, n, self.robot_ids, self.settings.obstacles,
-                                               floor=self._floor_for(c, n), robot_poses=poses if len(poses) else None,
-                                               clearance=self.clearance())
+            with self._summary_lock:  # one summary at a time uses the cache
+                args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
+                        poses if len(poses) else None, self.clearance())
+                done = self._summarise_elsewhere(args)
+                result, self._grid = done if done is not None else summarise_map(*args, cache=self.summary_cache)
             self.summary_error = ""
         except ValueError as exc:  # e.g. no floor seen yet
             result, self.summary_error = [], str(exc)
@@ -525,6 +550,25 @@ class Fuser:
                 self._summary, self._summary_version = result, version
             self.counters.summaries += 1
         return result
+
+    def _summarise_elsewhere(self, args: tuple[Any, ...]) -> tuple[list[Obstacle], HeightGrid] | None:
+        """:func:`summarise_map` in ``summary_executor`` (its own cache there), or None without one.
+
+        A worker that broke (killed, out of memory) is dropped: the summaries run here from then on.
+        """
+        executor = self.summary_executor
+        if executor is None:
+            return None
+        try:
+            result, grid, (hits, misses) = executor.submit(
+                summarise_in_worker, *args, incremental=self.summary_cache is not None).result()
+            if self.summary_cache is not None:  # the worker's cache did the work: count it here
+                self.summary_cache.count(hits, misses)
+            return result, grid
+        except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
+            log.warning("summary worker unavailable (%s); summarising in this process from now on", exc)
+            self.summary_executor = None
+            return None
 
     @property
     def version(self) -> int:

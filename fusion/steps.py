@@ -25,13 +25,14 @@ Kinds are descriptive: ``step`` when proven wide, ``wall`` when proven long and 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
+from triscan.fusion.incremental import SummaryCache, digest
 from triscan.fusion.regions import Rect, components, dense, groups, join_parts, rect_of
 
 
@@ -103,8 +104,8 @@ class RaisedRegion:
         return self.rect.centre
 
 
-def raised_regions(g: HeightGrid, s: RaisedSettings) -> list[RaisedRegion]:
-    """Every raised region of the grid, measured."""
+def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None = None) -> list[RaisedRegion]:
+    """Every raised region of the grid, measured (a region whose inputs are in ``cache`` is not measured again)."""
     raised = g.h > g.settings.raised_min_m
     idx = np.flatnonzero(raised)
     if len(idx) < s.min_voxels:
@@ -129,8 +130,25 @@ def raised_regions(g: HeightGrid, s: RaisedSettings) -> list[RaisedRegion]:
     for m in groups(final[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64), nf):
         vox = idx[m]
         if len(vox) >= s.min_voxels:
-            out.append(measure_raised(g, vox, s))
+            out.append(measure_raised(g, vox, s) if cache is None else _measured(g, vox, s, cache))
     return out
+
+
+def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: SummaryCache) -> RaisedRegion:
+    """:func:`measure_raised`, or its result for the same inputs in ``cache`` (:mod:`triscan.fusion.incremental`)."""
+    ab = g.ab[vox]
+    (i0, j0), (i1, j1) = g.cells_of(np.stack([ab.min(axis=0) - s.reach_m, ab.max(axis=0) + s.reach_m]))
+    i0, j0 = max(int(i0), 0), max(int(j0), 0)
+    i1, j1 = min(int(i1), g.shape[0] - 1), min(int(j1), g.shape[1] - 1)
+    win = (slice(i0, i1 + 1), slice(j0, j1 + 1))
+    key = digest(g.origin, np.array([i0, j0, i1, j1]), ab, g.h[vox], g.counts[vox], g.ij[vox],
+                 g.state[win], g.hit_max[win], g.pass_min[win])
+    hit = cache.get(key)
+    if hit is not None:
+        return replace(hit, voxels=vox)
+    region = measure_raised(g, vox, s)
+    cache.put(key, region)
+    return region
 
 
 def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> RaisedRegion:
@@ -141,16 +159,22 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     top = float(np.percentile(h, 98))
     cells = np.unique(g.ij[vox], axis=0)
     height = _height(g, cells, top, s)
-    # points proven not to be this object at its height: floor hits, rays below its top, pits
-    not_it = (g.state == CellState.FLOOR) | (g.state == CellState.PIT) | (
-        (g.state != CellState.RAISED) & (g.pass_min < top - s.flat_tol_m))
-    own = np.zeros(g.shape, dtype=bool)
-    own[cells[:, 0], cells[:, 1]] = True
-    not_it &= ~own
+    # points proven not to be this object at its height: floor hits, rays below its top, pits;
+    # looked for only within reach of it (a whole-grid mask per region cost O(cells) each)
     lo = g.ab[vox].min(axis=0) - s.reach_m
     hi = g.ab[vox].max(axis=0) + s.reach_m
     bij = _cells_in_box(g, lo, hi)
-    bij = bij[not_it[bij[:, 0], bij[:, 1]]]
+    st = g.state[bij[:, 0], bij[:, 1]]
+    not_it = (st == CellState.FLOOR) | (st == CellState.PIT) | (
+        (st != CellState.RAISED) & (g.pass_min[bij[:, 0], bij[:, 1]] < top - s.flat_tol_m))
+    if len(bij):  # not its own cells
+        i0, j0 = bij[0]
+        own = np.zeros((int(bij[-1, 0] - i0) + 1, int(bij[-1, 1] - j0) + 1), dtype=bool)
+        mine = cells[(cells[:, 0] >= i0) & (cells[:, 0] < i0 + own.shape[0])
+                     & (cells[:, 1] >= j0) & (cells[:, 1] < j0 + own.shape[1])]
+        own[mine[:, 0] - i0, mine[:, 1] - j0] = True
+        not_it &= ~own[bij[:, 0] - i0, bij[:, 1] - j0]
+    bij = bij[not_it]
     bounds = g.centres(bij)
     slack = g.cell_m / 2
     width = _extent(rect, g.ab[dv], bounds, 0, slack, s)
