@@ -387,7 +387,8 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     Three sweeps of ``n_pairs`` pairs at noise sigma 3: specks and glints only, and with
     another robot's crossing or parallel line in about half of the pairs. Speed is timed
     on the first (the usual sweep), accuracy summed over all three; the tracker's counts of
-    pairs it answered from the band, fell back on, and refreshed in full are reported.
+    pairs it answered from the band, fell back on, and searched in full because the look at the
+    whole frame every ``full_every`` pairs found a line part outside the band are reported.
     """
     rng = np.random.default_rng(seed)
     seqs = {
