@@ -1730,7 +1730,10 @@ class _Fast:
     saturated: np.ndarray  # bool
     good: np.ndarray  # bool, answered
     bright: np.ndarray  # bool, something above the threshold near the prediction
-    crowded: np.ndarray  # bool, a second line-like peak in the band beyond the flanks
+    row: np.ndarray  # int32, band row of the smoothed maximum, minus lo
+    lo: int  # first band row searched
+    hi: int  # one past the last band row searched
+    half_peak: np.ndarray  # float32, half the raw difference at the maximum, grey levels
 
 
 @functools.lru_cache(maxsize=16)
@@ -1771,10 +1774,8 @@ def _fast_peaks(
     narrow (FWHM from ``min_width_px`` to ``width_limit``), unsaturated, falls off within
     :func:`_contained_reach`, its maximum is inside the rows searched, and it lies within
     ``competing_px`` of the prediction; everything else (a speck, a glint, a second line, a
-    saturated or wide line, a jump) is left to the full candidate machinery. A column is
-    also marked *crowded* when the band beyond its narrow line's flanks holds a second peak
-    (single-pixel specks removed) of half the line's peak: over a run of columns, another
-    line beside ours.
+    saturated or wide line, a jump) is left to the full candidate machinery. Where some are,
+    :func:`_crowded` says from the answer which columns hold a second line beside ours.
 
     Parameters
     ----------
@@ -1828,14 +1829,20 @@ def _fast_peaks(
         good &= ~saturated
     else:
         saturated = np.zeros(n_lines, dtype=bool)
-    # a second peak in the band beyond our line's flanks (specks, one pixel high, removed by
-    # the smaller of two neighbours): over a run of columns another line runs beside ours (a
-    # glint is a few columns wide)
-    far = _far_rows(n, lo, hi, reach).take(a, axis=1)
+    return _Fast(centers, peak, width_px, saturated, good, bright, a, lo, hi, half)
+
+
+def _crowded(diff: np.ndarray, fast: _Fast, config: StripeConfig, threshold: float) -> np.ndarray:
+    """(L,) bool, a second peak in the band beyond a narrow line's flanks (see :func:`_fast_peaks`).
+
+    Specks, one pixel high, are removed by the smaller of two vertical neighbours; over a run
+    of columns such a peak is another line beside ours (a glint is a few columns wide).
+    """
+    far = _far_rows(diff.shape[0], fast.lo, fast.hi, _contained_reach(config)).take(fast.row, axis=1)
     outer = (np.minimum(diff[:-1], diff[1:]) * far).max(axis=0)
-    crowded = outer >= np.maximum(half, np.float32(threshold))
-    crowded &= width_px <= config.wide_width_px  # (a wide line fills the band itself)
-    return _Fast(centers, peak, width_px, saturated, good, bright, crowded)
+    crowded = outer >= np.maximum(fast.half_peak, np.float32(threshold))
+    crowded &= fast.width_px <= config.wide_width_px  # (a wide line fills the band itself)
+    return crowded
 
 
 @functools.lru_cache(maxsize=16)
@@ -2194,7 +2201,7 @@ class StripeTracker:
             return None, True  # a part of the line the band does not hold: search in full
         # the columns the fast path could not answer: the whole candidate machinery, on them only
         rest = np.flatnonzero(unanswered & fast.bright & known)
-        crowded = fast.crowded & known
+        crowded = _crowded(diff, fast, config, threshold) & known if rest.size else known[:0]
         if rest.size and _bright_run(crowded, config) and (_distance_to(crowded)[rest] <= _WIDTH_REACH).any():
             # another line runs beside ours and meets it where the band could not answer (a
             # crossing): the full search's competition test flags where the two are too close
