@@ -50,12 +50,11 @@ from triscan.agent.camera import CameraError, CameraSource, Exposure, Frame, Ope
 from triscan.agent.exposure import ExposureController, ExposureSettings, pair_levels
 from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
 from triscan.agent.kinematics import RobotBody, cam2base
+from triscan.agent.link import RobotLink
 from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
 from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
-from triscan.agent.outbox import Outbox
-from triscan.agent.pending import Pending
-from triscan.agent.spool import Spool, default_spool_dir
+from triscan.agent.spool import default_spool_dir
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
@@ -289,7 +288,7 @@ class Agent:
     ) -> None:
         import zenoh
 
-        from triscan.protocol.session import data_publisher, declare_alive
+        from triscan.protocol.session import declare_alive
 
         self.settings = settings
         self.session = session
@@ -326,19 +325,12 @@ class Agent:
                 if isinstance(start, Exposure):
                     self._exposure_ctl[name] = ExposureController(settings.exposure_settings(), start)
         s = settings
-        self._profile_key = keys.profile_key(s.fleet, s.robot_id)
-        self._sweep_key = keys.sweep_key(s.fleet, s.robot_id)
-        self._pubs = {
-            self._profile_key: data_publisher(session, self._profile_key),
-            self._sweep_key: data_publisher(session, self._sweep_key),
-        }
-        self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
         spool_dir = Path(s.spool_dir) / s.robot_id
-        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes), keep=s.resend_keep,
-                             pending=Pending(spool_dir / "unacked", s.spool_max_bytes), reoffer_s=s.reoffer_s)
-        self._ack_sub = session.declare_subscriber(keys.ack_key(s.fleet, s.robot_id), self._on_ack)
-        self._service_sub = session.liveliness().declare_subscriber(
-            keys.fusion_key(s.fleet, "alive"), self._on_service, history=True)
+        self.link = RobotLink(session, s.fleet, s.robot_id, self.boot_id, spool_dir,
+                              spool_max_bytes=s.spool_max_bytes, resend_keep=s.resend_keep, reoffer_s=s.reoffer_s)
+        self.outbox = self.link.outbox
+        self._profile_key = self.link.profile_key
+        self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
         self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
         # the liveliness token last: whoever sees the robot alive can command it at once
         self._token = declare_alive(session, s.fleet, s.robot_id)
@@ -355,37 +347,8 @@ class Agent:
 
     # -- publishing
 
-    def _on_service(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.outbox.service_seen = True
-
-    def _on_ack(self, sample: Any) -> None:
-        """The fusion service's FusionAck: what of ours it holds durably."""
-        from triscan.protocol import FusionAck, decode
-        from triscan.protocol.receiver import check_message_key
-
-        try:
-            msg = decode(sample.payload.to_bytes())
-            check_message_key(keys.parse_key(str(sample.key_expr)), msg)
-            if not isinstance(msg, FusionAck):
-                raise TriscanError(f"expected a FusionAck, got {type(msg).__name__}")
-        except TriscanError as exc:
-            log.warning("acknowledgement on %s ignored: %s", sample.key_expr, exc)
-            return
-        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through)
-        if gone:
-            log.debug("acknowledged: %d messages of boot %x", gone, msg.boot_id)
-
-    def _put(self, key: str, payload: bytes) -> None:
-        self._pubs[key].put(payload)
-
     def _listening(self) -> bool:
-        try:
-            return bool(self._pubs[self._profile_key].matching_status.matching)
-        except Exception:  # session closing
-            return False
+        return self.link.listening()
 
     # -- the MCU, with recovery from firmware resets
 
@@ -589,7 +552,7 @@ class Agent:
 
     def publish_profile(self, profile: Profile) -> None:
         """Hand a Profile to the outbox (published now, or spooled while nobody listens)."""
-        self.outbox.send(self._profile_key, encode(profile), tag=profile.seq)
+        self.link.publish_profile(encode(profile), profile.seq)
         self.counters.profiles += 1
         if self._captured_at:
             self.counters.publish_latency_s.append(time.perf_counter() - self._captured_at)
@@ -647,7 +610,7 @@ class Agent:
             frames_dropped=self.counters.frames_dropped - dropped0, start_time_ns=start_ns,
             duration_s=time.monotonic() - t0, joint_start_rad=joint_start, joint_end_rad=joint_end,
         )
-        self.outbox.send(self._sweep_key, encode(done))
+        self.link.publish_sweep(encode(done))
         self.counters.sweeps += 1
         return done
 
@@ -800,13 +763,7 @@ class Agent:
             reply["resent"] = self.outbox.resent
             return reply
         if command == "resend":
-            if "boot" in params and int(params["boot"], 0) != self.boot_id:
-                raise ValueError(f"boot: {params['boot']} is not this run's ({self.boot_id:#x}): its profiles are gone")
-            seqs = keys.parse_seqs(params.get("seqs", ""))
-            resent, missing = self.outbox.resend(seqs)
-            if resent:
-                log.info("resent %d profiles on request (%d no longer kept)", len(resent), len(missing))
-            return {"boot_id": self.boot_id, "resent": len(resent), "missing": keys.format_seqs(missing)}
+            return self.link.resend_command(params)
         raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status, "
                          "resend")
 
@@ -846,40 +803,16 @@ class Agent:
         self._stop.set()
         self._abort_sweep.set()
 
-    def _wait_delivered(self, timeout_s: float) -> None:
-        """With a service that acknowledges seen in this run: wait up to ``timeout_s`` until the
-        spool is sent and everything acknowledged — through an outage too (the link comes back)."""
-        box = self.outbox
-        pending = box.pending
-        if pending is None or not box.acks_expected:
-            return
-        deadline = time.monotonic() + timeout_s
-        while (len(box.spool) or len(pending)) and time.monotonic() < deadline:
-            if self._listening():
-                box.drain(max(0.0, deadline - time.monotonic()))
-                box.wait_acked(min(1.0, max(0.0, deadline - time.monotonic())))
-            else:
-                time.sleep(0.1)
-        if len(box.spool) or len(pending):
-            log.warning("%d messages unsent and %d not acknowledged after %.0f s: kept for the next run",
-                        len(box.spool), len(pending), timeout_s)
-
     def close(self, drain_s: float = 5.0) -> None:
         """Park, deliver what can be delivered, wait for the service's acknowledgements (up to
         ``ack_wait_s``), keep the rest on disk, undeclare everything."""
         self._stop.set()
         self.park()
-        if len(self.outbox.spool) and self._listening():
-            self.outbox.drain(drain_s)
-        self._wait_delivered(self.settings.ack_wait_s)
-        self.outbox.close()
-        if len(self.outbox.spool):
-            log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
-                     self.outbox.spool.directory)
+        self.link.deliver(drain_s, self.settings.ack_wait_s)
+        self.link.close()
         self._status_thread.join(timeout=2.0)
         self._match_thread.join(timeout=2.0)
-        for entity in (self._token, self._queryable, self._ack_sub, self._service_sub, self._status_pub,
-                       *self._pubs.values()):
+        for entity in (self._token, self._queryable, self._status_pub):
             try:
                 entity.undeclare()
             except Exception as exc:
