@@ -24,6 +24,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "calibration": ("triscan.tools.bench_calibration", "distance errors with nominal vs calibrated vs true parameters"),
     "obstacles": ("triscan.tools.bench_obstacles", "verdicts over generated arenas: false safe, decided, errors"),
     "faults": ("triscan.tools.bench_faults", "a fault matrix on the real processes: sent, accepted, lost, leaked"),
+    "soak": ("triscan.tools.bench_soak", "the running service under a fleet's load for minutes: lost, RSS, latency"),
     "firmware": ("triscan.tools.bench_firmware", "C firmware vs the Python one: pty round trips; AVR size; simavr"),
 }
 
