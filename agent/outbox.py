@@ -13,8 +13,12 @@ and what was put meanwhile reached nobody.
 
 With a :class:`~triscan.agent.pending.Pending` store, every Profile and SweepDone sent is also
 kept on disk until the fusion service acknowledges it durable (:meth:`Outbox.on_ack`); once the
-service is known to acknowledge, what stays unacknowledged for ``reoffer_s`` is offered again,
-and what an earlier run left unacknowledged is sent first.
+service is known to acknowledge, what stays unacknowledged for ``reoffer_s`` is offered again —
+unless acknowledgements of its kind (Profiles, or SweepDones) of its boot advanced in the last
+``reoffer_s``: a service that is behind but catching up holds those messages in its queue, and
+copies of them would only slow it down more (``triscan-bench soak``, 32 robots on 2 loaded cores:
+re-offering everything 5 s old made 84,000 duplicates in 5 minutes while the service took in a
+tenth of the load) — and what an earlier run left unacknowledged is sent first.
 """
 
 from __future__ import annotations
@@ -80,6 +84,10 @@ class Outbox:
         self.acks_seen = False
         self.service_seen = False
         self._last_reoffer = 0.0
+        #: per boot, the highest (profiles_through, sweeps_through) acknowledged; per (boot, kind), when
+        #: an acknowledgement last covered more of that kind ("p" Profiles, "s" SweepDones)
+        self._marks: dict[int, tuple[int, int]] = {}
+        self._advanced: dict[tuple[int, str], float] = {}
         if pending is not None:
             earlier = pending.take_all()
             for key, payload in earlier:  # an earlier run's unacknowledged messages go out first
@@ -169,14 +177,17 @@ class Outbox:
 
     def _reoffer(self) -> None:
         """Offer again what no acknowledgement covered within ``reoffer_s`` (once the service is
-        known to acknowledge, while it listens and nothing waits in the spool)."""
+        known to acknowledge, while it listens and nothing waits in the spool), except the messages
+        of a boot and kind whose acknowledgements advanced within ``reoffer_s`` (the service is
+        catching up on them)."""
         now = time.monotonic()
         if self.pending is None or not self.acks_expected or now - self._last_reoffer < min(1.0, self.reoffer_s):
             return
         self._last_reoffer = now
         if len(self.spool) or not self._listening():
             return
-        due = self.pending.due(now, self.reoffer_s)
+        catching_up = {k for k, t in list(self._advanced.items()) if now - t < self.reoffer_s}
+        due = self.pending.due(now, self.reoffer_s, hold=catching_up)
         if due:
             log.info("%d messages not acknowledged after %.0f s: offered again", len(due), self.reoffer_s)
         for key, payload in due:
@@ -195,6 +206,13 @@ class Outbox:
     def on_ack(self, boot_id: int, profiles_through: int, sweeps_through: int) -> int:
         """A FusionAck arrived: forget what it covers; returns how many messages went."""
         self.acks_seen = True
+        now = time.monotonic()
+        before = self._marks.get(boot_id, (0, 0))
+        if profiles_through > before[0]:
+            self._advanced[(boot_id, "p")] = now
+        if sweeps_through > before[1]:
+            self._advanced[(boot_id, "s")] = now
+        self._marks[boot_id] = (max(before[0], profiles_through), max(before[1], sweeps_through))
         return 0 if self.pending is None else self.pending.ack(boot_id, profiles_through, sweeps_through)
 
     def wait_acked(self, timeout_s: float) -> bool:

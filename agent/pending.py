@@ -5,7 +5,8 @@ SweepDone that goes out is also kept here, and the service's FusionAck
 (``triscan/<fleet>/fusion/ack/<robot>``: every Profile of a boot with ``seq <
 profiles_through``, every SweepDone with ``sweep_id <= sweeps_through``, durable) removes what it
 covers. What stays unacknowledged for ``reoffer_s`` is offered again (the service drops
-duplicates); what is still here when the agent stops is offered first at its next start.
+duplicates; not while the service's acknowledgements of that boot and kind still advance, see
+:mod:`~triscan.agent.outbox`); what is still here when the agent stops is offered first at its next start.
 
 Layout: ``SPOOL_DIR/<robot>/unacked/<boot:016x>-<p|s>-<seq or sweep:016d>.unacked``, each the
 spool's entry format (u16 key length, key, payload), written under a temporary name and renamed
@@ -20,6 +21,7 @@ import logging
 import struct
 import threading
 import time
+from collections.abc import Container
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,12 +173,15 @@ class Pending:
             self._count()
             return len(gone)
 
-    def due(self, now: float, after_s: float, limit: int = 256) -> list[tuple[str, bytes]]:
-        """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload);
-        their clocks restart (they are about to be offered again)."""
+    def due(self, now: float, after_s: float, limit: int = 256,
+            hold: Container[tuple[int, str]] = ()) -> list[tuple[str, bytes]]:
+        """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload),
+        but none of a ``(boot, kind)`` in ``hold`` (kind ``"p"`` Profiles, ``"s"`` SweepDones); their
+        clocks restart (they are about to be offered again)."""
         out: list[tuple[str, bytes]] = []
         with self._lock:
-            names = sorted((n for n, e in self._entries.items() if now - e.sent_at >= after_s),
+            names = sorted((n for n, e in self._entries.items()
+                            if now - e.sent_at >= after_s and (e.boot, e.kind) not in hold),
                            key=lambda n: (self._entries[n].sent_at, n))[:limit]
             for n in names:
                 entry = self._read(n)

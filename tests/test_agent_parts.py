@@ -203,9 +203,11 @@ def test_unacknowledged_messages_stay_on_disk_until_acknowledged(tmp_path: Path)
     assert len(pending) == 6
     assert pending.ack(7, profiles_through=2, sweeps_through=0) == 2  # seqs 0 and 1 of boot 7
     assert pending.due(now=101.0, after_s=5.0) == []
-    due = pending.due(now=106.0, after_s=5.0)
+    held = pending.due(now=106.0, after_s=5.0, hold={(7, "p"), (8, "s")})  # boot 7's Profiles held back
+    assert sorted(message_ident(k, p) for k, p in held) == [(7, "s", 1), (8, "p", 0)]  # type: ignore[type-var]
+    due = pending.due(now=112.0, after_s=5.0)
     assert len(due) == 4 and all(k in (pk, sk) for k, _ in due)
-    assert pending.due(now=107.0, after_s=5.0) == []  # their clocks restarted
+    assert pending.due(now=113.0, after_s=5.0) == []  # their clocks restarted
     assert pending.ack(7, profiles_through=4, sweeps_through=1) == 3
     # what is left survives the process: a new store finds it, and hands it back to be sent first
     again = Pending(tmp_path / "unacked")
@@ -248,6 +250,32 @@ def test_the_outbox_offers_again_what_is_not_acknowledged_and_an_earlier_run_fir
         assert [message_seq(p, boot=True) for _, p in sent] == [2, 3]
     finally:
         box2.close()
+
+
+def test_nothing_is_offered_again_while_the_acknowledgements_of_its_kind_advance(tmp_path: Path) -> None:
+    """A service behind but catching up (its acknowledgements advance) gets no copies of what waits in
+    its queue; a SweepDone it does not acknowledge meanwhile is offered again; so is everything once the
+    acknowledgements stop."""
+    from triscan.agent.pending import Pending
+
+    sent: list[tuple[str, bytes]] = []
+    pk, sk = "triscan/f/robot/r1/profile", "triscan/f/robot/r1/sweep"
+    box = Outbox(lambda k, p: sent.append((k, p)), lambda: True, Spool(tmp_path / "spool"),
+                 pending=Pending(tmp_path / "spool" / "unacked"), reoffer_s=2.0)
+    try:
+        for seq in range(40):
+            box.send(pk, _profile_bytes(1, seq), tag=seq)
+        box.send(sk, _sweep_bytes(1, 1))
+        assert len(sent) == 41
+        for through in range(1, 31):  # one more Profile every 0.1 s for 3 s: all 40 were due after 2 s
+            box.on_ack(1, through, 0)
+            time.sleep(0.1)
+        assert wait_until_(lambda: any(k == sk for k, _ in sent[41:]), 5.0)  # the SweepDone: not covered
+        assert all(k == sk for k, _ in sent[41:])  # no Profile copies while their acknowledgements advanced
+        assert wait_until_(lambda: len({message_seq(p) for k, p in sent[41:] if k == pk}) == 10, 10.0)
+        assert {message_seq(p) for k, p in sent[41:] if k == pk} == set(range(30, 40))  # once they stopped
+    finally:
+        box.close()
 
 
 def message_seq(payload: bytes, boot: bool = False) -> int:
