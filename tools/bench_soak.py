@@ -364,8 +364,10 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
             f"starting {math.ceil(settings.robots / settings.robots_per_process)} load generators")
         soak.start_generators()
         say(f"{settings.robots} robots ready: {settings.rate_hz:g} Profiles/s each for {settings.seconds:g} s")
+        load_before = os.getloadavg()
         soak.go()
         soak.monitor(say)
+        load_after = os.getloadavg()
         status = soak.final_status()
         rss_service_end = read_rss_mb(soak.service.pid)  # type: ignore[union-attr]
         counters = soak.stop_service()
@@ -417,6 +419,9 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
         "rss_mb_children_last": soak.rss_children[-1][1] if soak.rss_children else math.nan,
         "service_cpu_cores": soak.service_cpu_s / send_s if send_s > 0 else math.nan,
         "generators_cpu_cores": sum(x.get("cpu_s", 0.0) for x in loads) / send_s if send_s > 0 else math.nan,
+        "service_rate_hz": received / settings.robots / send_s if send_s > 0 else math.nan,
+        "delivered": all(x["delivered"] for x in loads),
+        "loadavg_before": list(load_before), "loadavg_after": list(load_after),
         "voxels": int(status.voxels), "points_received": int(status.points_received),
         "service_counters": counters, "service_exit": service_exit,
     }
@@ -430,6 +435,11 @@ def report(r: dict[str, Any]) -> str:
         f"  Profiles sent {r['sent']:,}, received by the service {r['received']:,}, lost {r['lost']:,} (goal 0); "
         f"duplicates dropped {r['duplicates']:,} ({r['reoffered']:,} offered again, {r['resent']:,} resent on "
         f"request); puts {r['puts']:,}, unaccounted {r['puts_unaccounted']:,} (goal 0)",
+        *([] if r["delivered"] else [
+            f"  NOT all acknowledged within the wait after the load: {r['not_acked_profiles']:,} Profiles "
+            f"unacknowledged when the robots gave up (in 'lost' unless the service took them later)"]),
+        f"  the service took in {r['service_rate_hz']:.1f} Profiles/s per robot over the sending time; "
+        f"load average before/after {r['loadavg_before'][0]:.1f}/{r['loadavg_after'][0]:.1f} (a shared machine)",
         f"  rate reached {r['rate_hz_reached']:.1f} Profiles/s per robot (schedule {r['rate_hz']:g}; at worst "
         f"{r['late_max_s']:.2f} s behind it, p99 {r['late_p99_s']:.3f} s); service CPU {r['service_cpu_cores']:.2f} "
         f"cores, load generators {r['generators_cpu_cores']:.2f}",

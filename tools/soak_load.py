@@ -157,7 +157,10 @@ class LoadRobot:
                 entity.undeclare()
             except Exception as exc:
                 log.debug("undeclare: %s", exc)
-        self.session.close()
+        try:
+            self.session.close()
+        except Exception as exc:  # zenoh: "close operation timed out" with a router that is far behind
+            log.warning("robot %s: closing its session: %s", self.robot_id, exc)
 
 
 def build_robots(args: argparse.Namespace) -> list[LoadRobot]:
