@@ -298,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
             log.error("expected 'go T0' on stdin, got %r", " ".join(line))
             return 2
         timing = run(robots, float(line[1]), args.rate_hz, args.seconds, args.fleet_size, stop)
+        if stop.is_set():  # told to stop (SIGTERM, the parent gone): no waiting for acknowledgements
+            return 1
         deadline = time.monotonic() + args.ack_wait_s
         delivered = all([r.link.deliver(5.0, max(0.0, deadline - time.monotonic())) for r in robots])
         time.sleep(0.5)  # an acknowledgement on its way to the latency book
