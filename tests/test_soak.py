@@ -43,8 +43,9 @@ def test_a_30_s_soak_of_8_robots_loses_nothing_and_accounts_for_every_put(
     # every put is a first send, or a copy the service counted as a duplicate: none went missing
     assert r["puts"] == r["sent"] + r["sweeps"] + r["duplicates"] and r["puts_unaccounted"] == 0
     assert r["rejected"] == 0 and r["service_exit"] == 0
-    assert r["service_counters"]["profiles"] == r["received"]  # the final checkpoint agrees with the status
-    assert r["service_counters"]["duplicates"] == r["duplicates"]
+    # all acknowledged before the service stopped: its last status already held what its final checkpoint holds
+    assert r["received_live"] == r["received"] and r["duplicates_live"] == r["duplicates"]
+    assert 0 < r["intake_share_during_load"] <= 1.0
     readings = r["rss_readings"]
     assert len(readings) >= 4 and all(v > 50 for _t, v in readings)  # every 5 s, MB of a live service
     assert r["rss_mb_first"] == pytest.approx(readings[0][1], abs=0.1)

@@ -157,6 +157,8 @@ class Soak:
     keys_dir: Path | None = None
     t0: float = 0.0
     service_cpu_s: float = math.nan
+    monitor_s: float = math.nan
+    received_at_load_end: int = -1
     _client: Any = None
     _sub: Any = None
 
@@ -265,6 +267,7 @@ class Soak:
         next_rss, next_say = self.t0 + s.rss_every_s, self.t0 + s.progress_s
         last_n, last_t = 0, self.t0
         cpu0 = cpu_seconds(self.service.pid)
+        last_cpu = cpu0
         while any(g.poll() is None for g in self.generators):
             self.check_service()
             for k, g in enumerate(self.generators):
@@ -272,6 +275,8 @@ class Soak:
                     raise SoakError(f"load generator {k} exited with code {g.returncode}; the end of its log:\n"
                                     f"{self.log_tail(f'load-{k}.log')}")
             now = time.monotonic()
+            if self.received_at_load_end < 0 and now >= self.t0 + s.seconds:
+                self.received_at_load_end = int(self.statuses[-1].profiles_accepted) if self.statuses else 0
             if now >= next_rss:
                 next_rss += s.rss_every_s
                 self.rss.append((now - self.t0, read_rss_mb(self.service.pid)))
@@ -282,18 +287,20 @@ class Soak:
                 st = self.statuses[-1] if self.statuses else None
                 n = int(st.profiles_accepted) if st is not None else 0
                 rate = (n - last_n) / max(1e-9, now - last_t)
-                last_n, last_t = n, now
+                cpu = cpu_seconds(self.service.pid)
+                cores = (cpu - last_cpu) / max(1e-9, now - last_t)
+                last_n, last_t, last_cpu = n, now, cpu
                 say(f"soak {now - self.t0:4.0f}/{s.seconds:g} s: the service holds {n:,} Profiles "
                     f"(+{rate:,.0f}/s of {s.robots * s.rate_hz:,.0f}/s sent), "
                     f"{int(st.profiles_duplicate) if st is not None else 0} duplicates, "
-                    f"RSS {self.rss[-1][1]:.0f} MB, CPU {(cpu_seconds(self.service.pid) - cpu0) / (now - self.t0):.2f} "
-                    f"cores")
+                    f"RSS {self.rss[-1][1]:.0f} MB, service CPU {cores:.2f} cores")
             time.sleep(0.2)
         for k, g in enumerate(self.generators):
             if g.returncode != 0:
                 raise SoakError(f"load generator {k} exited with code {g.returncode}; the end of its log:\n"
                                 f"{self.log_tail(f'load-{k}.log')}")
         self.service_cpu_s = cpu_seconds(self.service.pid) - cpu0
+        self.monitor_s = time.monotonic() - self.t0
         self.check_service()
 
     def final_status(self, timeout_s: float = 10.0) -> Any:
@@ -307,8 +314,9 @@ class Soak:
             time.sleep(0.1)
         raise SoakError(f"no FusionStatus from the service within {timeout_s:.0f} s after the load")
 
-    def stop_service(self, timeout_s: float = 120.0) -> dict[str, int]:
-        """SIGTERM the service (it checkpoints and exports); its final counters (``state.json``)."""
+    def stop_service(self, timeout_s: float = 300.0) -> dict[str, int]:
+        """SIGTERM the service (it applies what it still has queued, checkpoints and exports); its final
+        counters (``state.json``)."""
         assert self.service is not None
         if self.service.poll() is None:
             self.service.send_signal(signal.SIGTERM)
@@ -386,13 +394,16 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
     under_load = [(t, v) for t, v in soak.rss if t >= 0]
     rss_by_min = _by_minute(soak.rss)
     send_s = max(x["send_s"] for x in loads)
-    received = int(status.profiles_accepted)
-    duplicates = int(status.profiles_duplicate)
+    received_live = int(status.profiles_accepted)
+    # what reached the service at all: on SIGTERM it applies its queue before the final checkpoint
+    received = int(counters.get("profiles", received_live))
+    duplicates = int(counters.get("duplicates", status.profiles_duplicate))
     return {
         "robots": settings.robots, "seconds": settings.seconds, "rate_hz": settings.rate_hz,
         "generators": len(loads), "robots_per_process": settings.robots_per_process,
         "secure": settings.secure,
         "sent": sent, "received": received, "duplicates": duplicates, "lost": sent - received,
+        "received_live": received_live, "duplicates_live": int(status.profiles_duplicate),
         "sweeps": sweeps, "puts": puts, "puts_unaccounted": puts - received - sweeps - duplicates,
         "resent": sum(x["resent"] for x in loads), "reoffered": sum(x["reoffered"] for x in loads),
         "spooled": sum(x["spooled"] for x in loads), "spool_dropped": sum(x["spool_dropped"] for x in loads),
@@ -417,9 +428,11 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
         "rss_ratio_last_vs_first_minute": rss_by_min[-1] / rss_by_min[0] if rss_by_min else math.nan,
         "rss_readings": [[round(t, 1), round(v, 1)] for t, v in under_load],
         "rss_mb_children_last": soak.rss_children[-1][1] if soak.rss_children else math.nan,
-        "service_cpu_cores": soak.service_cpu_s / send_s if send_s > 0 else math.nan,
-        "generators_cpu_cores": sum(x.get("cpu_s", 0.0) for x in loads) / send_s if send_s > 0 else math.nan,
-        "service_rate_hz": received / settings.robots / send_s if send_s > 0 else math.nan,
+        "service_cpu_cores": soak.service_cpu_s / soak.monitor_s,
+        "generators_cpu_cores": sum(x["cpu_s"] for x in loads) / soak.monitor_s,
+        "service_rate_hz": max(0, soak.received_at_load_end) / settings.robots / settings.seconds,
+        "intake_share_during_load": max(0, soak.received_at_load_end) / (settings.robots * settings.rate_hz
+                                                                         * settings.seconds),
         "delivered": all(x["delivered"] for x in loads),
         "loadavg_before": list(load_before), "loadavg_after": list(load_after),
         "voxels": int(status.voxels), "points_received": int(status.points_received),
@@ -437,8 +450,10 @@ def report(r: dict[str, Any]) -> str:
         f"request); puts {r['puts']:,}, unaccounted {r['puts_unaccounted']:,} (goal 0)",
         *([] if r["delivered"] else [
             f"  NOT all acknowledged within the wait after the load: {r['not_acked_profiles']:,} Profiles "
-            f"unacknowledged when the robots gave up (in 'lost' unless the service took them later)"]),
-        f"  the service took in {r['service_rate_hz']:.1f} Profiles/s per robot over the sending time; "
+            f"unacknowledged when the robots gave up; the service held {r['received_live']:,} then, "
+            f"{r['received']:,} once it had applied its queue at its stop (latency figures: acknowledged only)"]),
+        f"  the service took in {r['service_rate_hz']:.1f} Profiles/s per robot while the load ran "
+        f"({100 * r['intake_share_during_load']:.0f} % of the schedule's); "
         f"load average before/after {r['loadavg_before'][0]:.1f}/{r['loadavg_after'][0]:.1f} (a shared machine)",
         f"  rate reached {r['rate_hz_reached']:.1f} Profiles/s per robot (schedule {r['rate_hz']:g}; at worst "
         f"{r['late_max_s']:.2f} s behind it, p99 {r['late_p99_s']:.3f} s); service CPU {r['service_cpu_cores']:.2f} "
@@ -469,6 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots-per-process", type=int, default=8, help="robots per load generator process (default 8)")
     p.add_argument("--rss-every-s", type=float, default=5.0, help="read the service's RSS this often, s (default 5)")
     p.add_argument("--progress-s", type=float, default=10.0, help="a progress line this often, s (default 10)")
+    p.add_argument("--ack-wait-s", type=float, default=120.0, help="after the load, how long the robots wait for "
+                   "the service's acknowledgements, s (default 120)")
     p.add_argument("--insecure", action="store_true", help="plain TCP (default: mutual TLS with throw-away keys)")
     p.add_argument("--keep", type=Path, default=None, help="keep the soak's folder (logs, state, results) in DIR")
     p.add_argument("--seed", type=int, default=1)
@@ -485,7 +502,8 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"{name}: expected > 0, got {value}")
     settings = SoakSettings(robots=args.robots, seconds=seconds, rate_hz=args.rate_hz,
                             robots_per_process=args.robots_per_process, rss_every_s=args.rss_every_s,
-                            progress_s=args.progress_s, secure=not args.insecure, seed=args.seed)
+                            progress_s=args.progress_s, secure=not args.insecure, seed=args.seed,
+                            ack_wait_s=args.ack_wait_s)
 
     def on_term(_signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt  # the finally blocks stop the children
