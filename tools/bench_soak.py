@@ -404,6 +404,7 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
         "secure": settings.secure,
         "sent": sent, "received": received, "duplicates": duplicates, "lost": sent - received,
         "received_live": received_live, "duplicates_live": int(status.profiles_duplicate),
+        "sent_by_robot": [n for x in loads for n in x["sent_by_robot"]],
         "sweeps": sweeps, "puts": puts, "puts_unaccounted": puts - received - sweeps - duplicates,
         "resent": sum(x["resent"] for x in loads), "reoffered": sum(x["reoffered"] for x in loads),
         "spooled": sum(x["spooled"] for x in loads), "spool_dropped": sum(x["spool_dropped"] for x in loads),

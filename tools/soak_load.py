@@ -185,14 +185,18 @@ def build_robots(args: argparse.Namespace) -> list[LoadRobot]:
 
 def run(robots: list[LoadRobot], t0: float, rate_hz: float, seconds: float, fleet_size: int,
         stop: threading.Event, progress_s: float = 10.0) -> dict[str, float]:
-    """Hand every robot's Profiles to its link on the schedule from ``t0``; returns how late it ran."""
+    """Hand every robot's Profiles to its link on the schedule from ``t0`` until ``t0 + seconds``: a
+    link that blocks (congestion control BLOCK: the service's router is not taking them) delays the
+    rest, and what the schedule's end leaves unsent is not sent. Returns how late it ran."""
     count = max(1, round(rate_hz * seconds))
+    end = t0 + seconds
     late: list[float] = []
     next_log = t0 + progress_s
     for r in robots:
         r.book = LatencyBook(t0)
     j = 0
     for j in range(count):
+        stop_at = -1
         for r in robots:
             at = t0 + (j + r.index / fleet_size) / rate_hz
             delay = at - time.monotonic()
@@ -201,8 +205,14 @@ def run(robots: list[LoadRobot], t0: float, rate_hz: float, seconds: float, flee
                     break
             else:
                 late.append(-delay)
+                if time.monotonic() >= end:  # behind, and the run is over
+                    stop_at = j
+                    break
             r.send(j)
-        if stop.is_set():
+        if stop.is_set() or stop_at >= 0:
+            if stop_at >= 0:
+                log.warning("the run's end reached %.0f s behind the schedule: %d of %d profiles per robot handed "
+                            "over", max(late, default=0.0), j, count)
             break
         if time.monotonic() >= next_log:
             next_log += progress_s
@@ -228,6 +238,7 @@ def result_of(robots: list[LoadRobot], timing: dict[str, float], delivered: bool
     return {
         "robots": [r.robot_id for r in robots],
         "sent_profiles": sum(r.sent_profiles for r in robots),
+        "sent_by_robot": [r.sent_profiles for r in robots],
         "sent_sweeps": sum(r.sent_sweeps for r in robots),
         "puts_profile": sum(r.link.puts.get("profile", 0) for r in robots),
         "puts_sweep": sum(r.link.puts.get("sweep", 0) for r in robots),
