@@ -533,6 +533,13 @@ class Fuser:
             self.counters.summaries += 1
         return result
 
+    def last_obstacles(self) -> list[Obstacle]:
+        """The obstacle summary as last computed (by the summary thread, an export or :meth:`obstacles`),
+        without computing it again: possibly older than the newest Profiles; empty before the first.
+        For readers that must not cost the service a summary (its status, each second)."""
+        with self._lock:
+            return self._summary
+
     @property
     def version(self) -> int:
         """Increases whenever the fused map changes (a Profile added, a correction changed)."""

@@ -429,7 +429,8 @@ class FusionService:
             fleet=self.settings.fleet, time_ns=time.time_ns(), uptime_s=time.monotonic() - self._started,
             robots_alive=self.robots_alive, profiles_accepted=c.profiles,
             profiles_rejected=self.engine.rejected(), profiles_duplicate=c.duplicates, points_received=c.points,
-            voxels=len(self.fuser.fused()[0]), obstacles=len(self.fuser.obstacles()),
+            # the last summary's count: computing one here, each second, doubled the summaries' cost
+            voxels=len(self.fuser.fused()[0]), obstacles=len(self.fuser.last_obstacles()),
             state_errors=min(0xFFFF_FFFF, self.checkpoint_failures + self.engine.wal_errors),
         )
 

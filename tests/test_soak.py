@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import procs
 import pytest
 
@@ -22,6 +23,37 @@ pytestmark = pytest.mark.slow
 def _ours(root: Path) -> list[int]:
     """Live processes whose command line names ``root`` (the soak's folder)."""
     return [pid for pid in procs.all_pids() - {os.getpid()} if str(root) in procs.cmdline(pid) and procs.alive(pid)]
+
+
+def test_the_status_the_soak_reads_costs_the_service_no_summary() -> None:
+    """FusionStatus each second counts the last summary's obstacles: under a soak's load it computed a
+    whole summary of its own every second, beside the summary thread (py-spy: as busy as that thread)."""
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.service import FusionService
+    from triscan.fusion.settings import FusionSettings
+    from triscan.protocol.session import free_tcp_port, open_session, router_config
+    from triscan.tools.bench_fusion import arena_scene, encoded, fleet_robots, rescan, sweep
+
+    rng = np.random.default_rng(3)
+    sweeps = [sweep(arena_scene(), r, rng) for r in fleet_robots(2, rng)]
+    settings = FusionSettings(fleet="bench", align=False, summary_period_s=60.0)  # no summary thread round
+    with open_session(router_config([f"tcp/127.0.0.1:{free_tcp_port()}"])) as router:
+        service = FusionService(Fuser(settings), router, settings)
+        try:
+            for key, payload in encoded(sweeps):
+                service.engine.submit(key, payload)
+            assert service.engine.wait_idle(30)
+            first = service.fuser.obstacles()  # a summary, as the summary thread makes them
+            summaries = service.fuser.counters.summaries
+            for key, payload in encoded([rescan(sw, 1) for sw in sweeps]):  # the map changes again
+                service.engine.submit(key, payload)
+            assert service.engine.wait_idle(30)
+            st = service.status()
+            assert st.profiles_accepted == 2 * 2 * 60 and st.obstacles == len(first) > 0
+            assert service.fuser.counters.summaries == summaries  # the status computed none
+            assert service.fuser.last_obstacles() is first
+        finally:
+            service.close()
 
 
 def test_a_30_s_soak_of_8_robots_loses_nothing_and_accounts_for_every_put(
