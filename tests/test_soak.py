@@ -78,10 +78,11 @@ def test_a_30_s_soak_of_8_robots_loses_nothing_and_accounts_for_every_put(
     # all acknowledged before the service stopped: its last status already held what its final checkpoint holds
     assert r["received_live"] == r["received"] and r["duplicates_live"] == r["duplicates"]
     assert 0 < r["intake_share_during_load"] <= 1.0
-    readings = r["rss_readings"]
+    readings = [(t, v) for t, v in r["rss_readings"] if t <= 32.5]  # under load; later ones: the robots' wait
     assert len(readings) >= 4 and all(v > 50 for _t, v in readings)  # every 5 s, MB of a live service
     assert r["rss_mb_first"] == pytest.approx(readings[0][1], abs=0.1)
     assert r["rss_mb_last"] == pytest.approx(readings[-1][1], abs=0.1)
+    assert r["rss_mb_after_wait"] == pytest.approx(r["rss_readings"][-1][1], abs=0.1)
     assert len(r["rss_mb_by_minute"]) == 1 and r["rss_ratio_last_vs_first_minute"] == 1.0
     assert r["latency_samples"] == r["sent"]  # every Profile's acknowledgement came back to its robot
     assert 0 < r["latency_p50_ms"] <= r["latency_p99_ms"] <= r["latency_max_ms"]

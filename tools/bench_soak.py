@@ -21,8 +21,9 @@ Reported at the end:
   ``puts - sent - sweeps - duplicates`` (``puts_unaccounted``) counts puts that never arrived
   (goal 0);
 - the service's RSS (``VmRSS`` of ``/proc/PID/status``) every ``--rss-every-s`` (default 5 s):
-  ``rss_mb_first`` (the first reading under load), ``rss_mb_last`` (the last), ``rss_mb_by_minute``
-  (the last reading of each minute), ``rss_mb_idle`` (before the load); goal flat;
+  ``rss_mb_first`` (the first reading under load), ``rss_mb_last`` (the last under load),
+  ``rss_mb_by_minute`` (the last reading of each minute of the load), ``rss_mb_idle`` (before the
+  load), ``rss_mb_after_wait`` (when the robots stopped waiting for acknowledgements); goal flat;
 - **latency**, ms: from a Profile's hand-over to its robot's link (the agent's
   ``publish_profile``) until the arrival, back at that robot, of the service's FusionAck that
   covers it — the service acknowledges a Profile once it is in the map and written to its
@@ -33,8 +34,10 @@ Reported at the end:
 
 The baseline in the same run is the first minute: ``rss_ratio_last_vs_first_minute`` (the last
 minute's RSS over the first's) and ``latency_p99_ratio_last_vs_first_minute`` (the same for p99;
-both 1.0 in a run of one minute or less). A run shorter than its schedule (a generator falling
-behind) says so: ``rate_hz_reached`` is the Profiles handed over per robot per second of sending.
+both 1.0 in a run of one minute or less). The load ends at the run's length: a robot held back by
+the service's back-pressure (congestion control BLOCK) hands over fewer, and ``rate_hz_reached``
+says how many per second; ``service_rate_hz`` is what the service took in per robot and second
+while the load ran (``intake_share_during_load`` of the schedule).
 A progress line goes to stderr every ``--progress-s``; if the service exits, the soak stops
 everything and fails naming its exit code and its log's last lines. No process outlives it:
 children are stopped on every exit path (and get SIGKILL from the kernel if this process dies).
@@ -391,8 +394,9 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
                   for m in range(minutes)]
     lat_all = [v for m in lat_by_min for v in m]
     p99_by_min = [percentile(m, 99) for m in lat_by_min]
-    under_load = [(t, v) for t, v in soak.rss if t >= 0]
-    rss_by_min = _by_minute(soak.rss)
+    # the readings while the load ran (the rest: while the robots waited for their acknowledgements)
+    under_load = [(t, v) for t, v in soak.rss if 0 <= t <= settings.seconds + settings.rss_every_s / 2]
+    rss_by_min = _by_minute(under_load)
     send_s = max(x["send_s"] for x in loads)
     received_live = int(status.profiles_accepted)
     # what reached the service at all: on SIGTERM it applies its queue before the final checkpoint
@@ -427,7 +431,8 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
         "rss_mb_end": rss_service_end,
         "rss_mb_by_minute": rss_by_min,
         "rss_ratio_last_vs_first_minute": rss_by_min[-1] / rss_by_min[0] if rss_by_min else math.nan,
-        "rss_readings": [[round(t, 1), round(v, 1)] for t, v in under_load],
+        "rss_readings": [[round(t, 1), round(v, 1)] for t, v in soak.rss if t >= 0],
+        "rss_mb_after_wait": soak.rss[-1][1] if soak.rss else math.nan,
         "rss_mb_children_last": soak.rss_children[-1][1] if soak.rss_children else math.nan,
         "service_cpu_cores": soak.service_cpu_s / soak.monitor_s,
         "generators_cpu_cores": sum(x["cpu_s"] for x in loads) / soak.monitor_s,
@@ -465,7 +470,7 @@ def report(r: dict[str, Any]) -> str:
         f"minute x{r['latency_p99_ratio_last_vs_first_minute']:.2f}",
         f"  service RSS: idle {r['rss_mb_idle']:.0f} MB, first under load {r['rss_mb_first']:.0f} MB, last "
         f"{r['rss_mb_last']:.0f} MB, max {r['rss_mb_max']:.0f} MB (+ its alignment worker "
-        f"{r['rss_mb_children_last']:.0f} MB)",
+        f"{r['rss_mb_children_last']:.0f} MB); after the robots' wait {r['rss_mb_after_wait']:.0f} MB",
         "  RSS by minute: " + ", ".join(f"{v:.0f}" for v in r["rss_mb_by_minute"]) + " MB; last vs first minute "
         f"x{r['rss_ratio_last_vs_first_minute']:.3f} (goal flat)",
         f"  map: {r['voxels']:,} voxels from {r['points_received']:,} points; service exit {r['service_exit']}",
