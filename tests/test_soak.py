@@ -87,6 +87,7 @@ def test_a_30_s_soak_of_8_robots_loses_nothing_and_accounts_for_every_put(
     assert r["latency_samples"] == r["sent"]  # every Profile's acknowledgement came back to its robot
     assert 0 < r["latency_p50_ms"] <= r["latency_p99_ms"] <= r["latency_max_ms"]
     assert len(r["latency_p99_ms_by_minute"]) == 1 and math.isfinite(r["latency_p99_ms_by_minute"][0])
+    assert len(r["voxels_by_minute"]) == 1 and r["voxels_by_minute"][0] == pytest.approx(r["voxels"], rel=0.1)
     assert "soak" in out.err and "the service holds" in out.err  # the progress lines
     assert not _ours(tmp_path)
 

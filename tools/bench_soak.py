@@ -156,6 +156,7 @@ class Soak:
     rss: list[tuple[float, float]] = field(default_factory=list)  # (s since the load started, MB)
     rss_children: list[tuple[float, float]] = field(default_factory=list)
     statuses: list[Any] = field(default_factory=list)
+    status_times: list[float] = field(default_factory=list)  # s since the load started (-1: before)
     endpoint: str = ""
     keys_dir: Path | None = None
     t0: float = 0.0
@@ -220,8 +221,11 @@ class Soak:
 
             identity = KeyFolder.load(self.keys_dir / "base")
         self._client = open_session(client_config([self.endpoint], identity=identity))
-        self._sub = self._client.declare_subscriber(keys.fusion_key(FLEET, "status"),
-                                                    lambda smp: self.statuses.append(decode(smp.payload.to_bytes())))
+        def on_status(sample: Any) -> None:
+            self.status_times.append(time.monotonic() - self.t0 if self.t0 else -1.0)
+            self.statuses.append(decode(sample.payload.to_bytes()))
+
+        self._sub = self._client.declare_subscriber(keys.fusion_key(FLEET, "status"), on_status)
 
     def check_service(self) -> None:
         """Raise :class:`SoakError` naming the exit code and the log's end if the service exited."""
@@ -441,6 +445,8 @@ def run_soak(settings: SoakSettings, root: Path, say: Any = lambda _text: None) 
                                                                          * settings.seconds),
         "delivered": all(x["delivered"] for x in loads),
         "loadavg_before": list(load_before), "loadavg_after": list(load_after),
+        "voxels_by_minute": _by_minute([(t, float(st.voxels)) for t, st in
+                                        zip(soak.status_times, soak.statuses, strict=False) if t <= settings.seconds]),
         "voxels": int(status.voxels), "points_received": int(status.points_received),
         "service_counters": counters, "service_exit": service_exit,
     }
