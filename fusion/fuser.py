@@ -472,6 +472,11 @@ class Fuser:
         with self._lock:
             return self._merged
 
+    def last_summary(self) -> list[Obstacle]:
+        """The obstacles of the last summary, without summarising again (empty before the first)."""
+        with self._lock:
+            return self._summary
+
     def clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The fused free-space evidence: every robot's carved cells under its correction, merged
         (:func:`~triscan.fusion.carving.merge_clearance`); cached."""
@@ -532,13 +537,6 @@ class Fuser:
                 self._summary, self._summary_version = result, version
             self.counters.summaries += 1
         return result
-
-    def last_obstacles(self) -> list[Obstacle]:
-        """The obstacle summary as last computed (by the summary thread, an export or :meth:`obstacles`),
-        without computing it again: possibly older than the newest Profiles; empty before the first.
-        For readers that must not cost the service a summary (its status, each second)."""
-        with self._lock:
-            return self._summary
 
     @property
     def version(self) -> int:

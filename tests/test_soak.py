@@ -51,7 +51,7 @@ def test_the_status_the_soak_reads_costs_the_service_no_summary() -> None:
             st = service.status()
             assert st.profiles_accepted == 2 * 2 * 60 and st.obstacles == len(first) > 0
             assert service.fuser.counters.summaries == summaries  # the status computed none
-            assert service.fuser.last_obstacles() is first
+            assert service.fuser.last_summary() is first
         finally:
             service.close()
 
