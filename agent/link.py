@@ -11,7 +11,10 @@
 - the service's acknowledgements (``fusion/ack/<robot>``) and liveliness (``fusion/alive``: a
   service that acknowledges is there, worth waiting for);
 - the ``resend`` command's work (:meth:`RobotLink.resend_command`): the service asks for the
-  Profiles of a finished sweep it did not get.
+  Profiles of a finished sweep it did not get;
+- in a site of several regions (:mod:`triscan.protocol.site`), the keys naming the regions whose
+  services need each message (:class:`~triscan.agent.routing.RegionRouter`), and the regional
+  services' acknowledgements (``fusion/ack/<robot>/<region>``).
 
 The link owns none of the robot's hardware and no command queryable; it is closed before its
 session.
@@ -20,16 +23,19 @@ session.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from triscan.agent.outbox import Outbox
-from triscan.agent.pending import Pending
+from triscan.agent.pending import Pending, message_ident
+from triscan.agent.routing import RegionRouter
 from triscan.agent.spool import Spool
-from triscan.protocol import FusionAck, keys
+from triscan.protocol import FusionAck, Profile, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.site import Site
 
 log = logging.getLogger(__name__)
 
@@ -57,43 +63,72 @@ class RobotLink:
         Offer a message again when no acknowledgement covered it this long after it was sent, s.
     on_ack : callable(FusionAck), optional
         Called with every valid acknowledgement after the outbox applied it (a Zenoh thread).
+    site : Site, optional
+        The site's regions: each Profile's key names the regions whose services need it (None: one
+        fusion service for the fleet).
     """
 
     def __init__(self, session: Any, fleet: str, robot_id: str, boot_id: int, spool_dir: Path, *,
                  spool_max_bytes: int = 64 * 1024 * 1024, resend_keep: int = 1024, reoffer_s: float = 5.0,
-                 on_ack: AckCallback | None = None) -> None:
+                 on_ack: AckCallback | None = None, site: Site | None = None) -> None:
         from triscan.protocol.session import data_publisher
 
+        self.session = session
         self.fleet = fleet
         self.robot_id = robot_id
         self.boot_id = int(boot_id)
-        self.profile_key = keys.profile_key(fleet, robot_id)
-        self.sweep_key = keys.sweep_key(fleet, robot_id)
+        #: the keys of the Profiles and SweepDones: with the regions that need them in a site
+        self.router = RegionRouter(fleet, robot_id, site)
+        #: the key whose subscribers decide whether anyone listens (the fleet's, or every region's)
+        self.profile_key = self.router.listen_key
+        self.sweep_key = self.router.sweep_key()
         self._on_ack_hook = on_ack
         #: puts handed to Zenoh, by topic (``profile``, ``sweep``): first sends, offers again and resends
         self.puts: dict[str, int] = {"profile": 0, "sweep": 0}
-        self.pubs = {self.profile_key: data_publisher(session, self.profile_key),
-                     self.sweep_key: data_publisher(session, self.sweep_key)}
+        self._pubs_lock = threading.Lock()
+        self.pubs = {  # a site's region keys get theirs as they are first used (_publisher)
+            self.profile_key: data_publisher(session, self.profile_key),
+            self.sweep_key: data_publisher(session, self.sweep_key),
+        }
         spool_dir = Path(spool_dir)
         self.outbox = Outbox(self._put, self.listening, Spool(spool_dir, spool_max_bytes), keep=resend_keep,
                              pending=Pending(spool_dir / "unacked", spool_max_bytes), reoffer_s=reoffer_s)
-        self._ack_sub = session.declare_subscriber(keys.ack_key(fleet, robot_id), self._on_ack)
+        # the service's acknowledgements, and a site's regional services' (ack/<robot>/<region>)
+        self._ack_sub = session.declare_subscriber(keys.ack_key(fleet, robot_id) + "/**", self._on_ack)
         self._service_sub = session.liveliness().declare_subscriber(keys.fusion_key(fleet, "alive"),
                                                                     self._on_service, history=True)
 
     # -- publishing
 
-    def publish_profile(self, payload: bytes, seq: int) -> None:
-        """Hand an encoded Profile (sequence number ``seq``) to the outbox."""
-        self.outbox.send(self.profile_key, payload, tag=seq)
+    def publish_profile(self, profile: Profile, payload: bytes | None = None) -> None:
+        """Hand a Profile (``payload``: its encoding, if already made) to the outbox, on the key of the
+        regions that need it."""
+        self.outbox.send(self.router.profile_key(profile), encode(profile) if payload is None else payload,
+                         tag=profile.seq)
 
-    def publish_sweep(self, payload: bytes) -> None:
-        """Hand an encoded SweepDone to the outbox."""
-        self.outbox.send(self.sweep_key, payload)
+    def publish_sweep(self, done: SweepDone) -> None:
+        """Hand a SweepDone to the outbox (to every region of a site: each accounts for its sequence numbers)."""
+        self.outbox.send(self.sweep_key, encode(done))
+
+    def _publisher(self, key: str) -> Any:
+        """The publisher of ``key`` (declared at its first use: a site's keys vary with the regions)."""
+        pub = self.pubs.get(key)
+        if pub is None:
+            from triscan.protocol.session import data_publisher
+
+            with self._pubs_lock:
+                pub = self.pubs.get(key)
+                if pub is None:
+                    pub = self.pubs[key] = data_publisher(self.session, key)
+        return pub
 
     def _put(self, key: str, payload: bytes) -> None:
-        self.pubs[key].put(payload)
-        topic = key.rsplit("/", 1)[-1]
+        if self.router.site is not None and len(payload) >= 32 and "/profile/" in key:
+            ident = message_ident(key, payload)
+            if ident is not None:
+                self.router.note(key, ident[0], ident[2])
+        self._publisher(key).put(payload)
+        topic = key.split("/")[4]  # triscan/<fleet>/robot/<robot>/<topic>[/<region>...]
         self.puts[topic] = self.puts.get(topic, 0) + 1
 
     def listening(self) -> bool:
@@ -118,13 +153,15 @@ class RobotLink:
 
         try:
             msg = decode(sample.payload.to_bytes())
-            check_message_key(keys.parse_key(str(sample.key_expr)), msg)
+            parts = keys.parse_key(str(sample.key_expr))
+            check_message_key(parts, msg)
             if not isinstance(msg, FusionAck):
                 raise TriscanError(f"expected a FusionAck, got {type(msg).__name__}")
         except TriscanError as exc:
             log.warning("acknowledgement on %s ignored: %s", sample.key_expr, exc)
             return
-        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through)
+        region = parts.regions[0] if parts.regions else None
+        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through, region)
         if gone:
             log.debug("acknowledged: %d messages of boot %x", gone, msg.boot_id)
         if self._on_ack_hook is not None:
@@ -134,15 +171,22 @@ class RobotLink:
         """The ``cmd/resend`` command: publish again the kept Profiles of ``params["seqs"]``.
 
         Returns the reply (``boot_id``, how many were ``resent``, the seqs ``missing``: no longer
-        kept); raises ``ValueError`` for another boot's request or malformed seqs.
+        kept; with ``params["region"]``, a regional service's request, also those that went only
+        ``elsewhere``); raises ``ValueError`` for another boot's request or malformed seqs.
         """
         if "boot" in params and int(params["boot"], 0) != self.boot_id:
             raise ValueError(f"boot: {params['boot']} is not this run's ({self.boot_id:#x}): its profiles are gone")
         seqs = keys.parse_seqs(params.get("seqs", ""))
-        resent, missing = self.outbox.resend(seqs)
+        elsewhere: list[int] = []
+        if "region" in params:  # a regional service: the ones that went only to other regions are not its
+            elsewhere, seqs = self.router.elsewhere(keys.check_name(params["region"], "region"), self.boot_id, seqs)
+        resent, missing = self.outbox.resend(seqs) if seqs else ([], [])
         if resent:
             log.info("resent %d profiles on request (%d no longer kept)", len(resent), len(missing))
-        return {"boot_id": self.boot_id, "resent": len(resent), "missing": keys.format_seqs(missing)}
+        answer: dict[str, Any] = {"boot_id": self.boot_id, "resent": len(resent), "missing": keys.format_seqs(missing)}
+        if "region" in params:
+            answer["elsewhere"] = keys.format_seqs(elsewhere)
+        return answer
 
     # -- stopping
 
@@ -175,7 +219,7 @@ class RobotLink:
         if len(self.outbox.spool):
             log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
                      self.outbox.spool.directory)
-        for entity in (self._ack_sub, self._service_sub, *self.pubs.values()):
+        for entity in (self._ack_sub, self._service_sub, *list(self.pubs.values())):
             try:
                 entity.undeclare()
             except Exception as exc:

@@ -60,6 +60,7 @@ from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
 from triscan.protocol.settings_file import check_range, split_config
+from triscan.protocol.site import Site, load_site
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +118,10 @@ class AgentSettings:
     unmatched_warn_s : float
         When no subscriber has matched the Profiles for this long (a wrong fleet name, a wrong
         address, no fusion service), say so at WARNING with the fleet and endpoint in use, s.
+    site : Site or None
+        The site's regions (``--site site.toml``, ``[agent] site``; :mod:`triscan.protocol.site`):
+        each Profile's key names the regions whose services need it (:mod:`triscan.agent.routing`).
+        None: one fusion service for the fleet.
     """
 
     robot_id: str
@@ -140,6 +145,7 @@ class AgentSettings:
     exposure_max_us: float | None = None
     exposure_max_gain: float | None = None
     unmatched_warn_s: float = 10.0
+    site: Site | None = None
 
     def exposure_settings(self) -> ExposureSettings:
         """The exposure control's settings with this agent's limits."""
@@ -327,7 +333,9 @@ class Agent:
         s = settings
         spool_dir = Path(s.spool_dir) / s.robot_id
         self.link = RobotLink(session, s.fleet, s.robot_id, self.boot_id, spool_dir,
-                              spool_max_bytes=s.spool_max_bytes, resend_keep=s.resend_keep, reoffer_s=s.reoffer_s)
+                              spool_max_bytes=s.spool_max_bytes, resend_keep=s.resend_keep, reoffer_s=s.reoffer_s,
+                              site=s.site)
+        self.router = self.link.router
         self.outbox = self.link.outbox
         self._profile_key = self.link.profile_key
         self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
@@ -552,7 +560,7 @@ class Agent:
 
     def publish_profile(self, profile: Profile) -> None:
         """Hand a Profile to the outbox (published now, or spooled while nobody listens)."""
-        self.link.publish_profile(encode(profile), profile.seq)
+        self.link.publish_profile(profile)
         self.counters.profiles += 1
         if self._captured_at:
             self.counters.publish_latency_s.append(time.perf_counter() - self._captured_at)
@@ -610,9 +618,13 @@ class Agent:
             frames_dropped=self.counters.frames_dropped - dropped0, start_time_ns=start_ns,
             duration_s=time.monotonic() - t0, joint_start_rad=joint_start, joint_end_rad=joint_end,
         )
-        self.link.publish_sweep(encode(done))
-        self.counters.sweeps += 1
+        self.publish_sweep_done(done)
         return done
+
+    def publish_sweep_done(self, done: SweepDone) -> None:
+        """Hand a SweepDone to the outbox (to every region of a site: each accounts for its sequence numbers)."""
+        self.link.publish_sweep(done)
+        self.counters.sweeps += 1
 
     def park(self) -> None:
         """Laser off and joint to zero (best effort: errors are logged)."""
@@ -845,6 +857,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where unsent profiles wait (default $XDG_STATE_HOME/triscan/spool, "
                    "else ~/.local/state/triscan/spool)")
     p.add_argument("--spool-max-mb", type=float, default=None, help="spool bound in MB (default 64)")
+    p.add_argument("--site", type=Path, default=None, metavar="site.toml",
+                   help="the site's regions (one fusion service each, docs/sites.md): each Profile goes to the "
+                   "services whose region it falls in (default: one service for the fleet)")
     p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
     p.add_argument("--wait-subscriber-s", type=float, default=0.0,
                    help="with --once: wait up to this long for a subscriber before scanning into the spool")
@@ -871,7 +886,7 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
                "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
-               "unmatched_warn_s"}
+               "unmatched_warn_s", "site"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -952,6 +967,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         ack_wait_s=float(agent.get("ack_wait_s", 30.0)),
         flush_frames=int(agent.get("flush_frames", 1)),
         unmatched_warn_s=float(agent.get("unmatched_warn_s", 10.0)),
+        site=_site(getattr(args, "site", None), agent.get("site"), path),
         laser_power_mw=agent.get("laser_power_mw"),
         stripe=StripeConfig(**stripe),
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
@@ -970,6 +986,18 @@ def _spool_dir(flag: Path | None, configured: object, config_path: Path | None) 
         raise ValueError(f"{config_path}: [agent] spool_dir: expected a folder path, got {configured!r}")
     folder = Path(configured).expanduser()
     return folder if folder.is_absolute() or config_path is None else Path(config_path).parent / folder
+
+
+def _site(flag: Path | None, configured: object, config_path: Path | None) -> Site | None:
+    """``--site``, else ``[agent] site`` (relative to the agent.toml's folder), read; None without either."""
+    if flag is not None:
+        return load_site(flag)
+    if configured is None:
+        return None
+    if not isinstance(configured, str) or not configured:
+        raise ValueError(f"{config_path}: [agent] site: expected a site file's path, got {configured!r}")
+    file = Path(configured).expanduser()
+    return load_site(file if file.is_absolute() or config_path is None else Path(config_path).parent / file)
 
 
 def _check_bool(name: str, value: object) -> bool:

@@ -84,10 +84,11 @@ class Outbox:
         self.acks_seen = False
         self.service_seen = False
         self._last_reoffer = 0.0
-        #: per boot, the highest (profiles_through, sweeps_through) acknowledged; per (boot, kind), when
-        #: an acknowledgement last covered more of that kind ("p" Profiles, "s" SweepDones)
-        self._marks: dict[int, tuple[int, int]] = {}
-        self._advanced: dict[tuple[int, str], float] = {}
+        #: per (boot, region), the highest (profiles_through, sweeps_through) acknowledged; per (boot,
+        #: kind, region), when an acknowledgement last covered more of that kind ("p" Profiles, "s"
+        #: SweepDones; region None: the whole fleet's service)
+        self._marks: dict[tuple[int, str | None], tuple[int, int]] = {}
+        self._advanced: dict[tuple[int, str, str | None], float] = {}
         if pending is not None:
             earlier = pending.take_all()
             for key, payload in earlier:  # an earlier run's unacknowledged messages go out first
@@ -203,17 +204,18 @@ class Outbox:
         """Whether a service that acknowledges was seen in this run."""
         return self.acks_seen or self.service_seen
 
-    def on_ack(self, boot_id: int, profiles_through: int, sweeps_through: int) -> int:
-        """A FusionAck arrived: forget what it covers; returns how many messages went."""
+    def on_ack(self, boot_id: int, profiles_through: int, sweeps_through: int, region: str | None = None) -> int:
+        """A FusionAck arrived: forget what it covers (a regional service's: once every region a message
+        went to has acknowledged it); returns how many messages went."""
         self.acks_seen = True
         now = time.monotonic()
-        before = self._marks.get(boot_id, (0, 0))
+        before = self._marks.get((boot_id, region), (0, 0))
         if profiles_through > before[0]:
-            self._advanced[(boot_id, "p")] = now
+            self._advanced[(boot_id, "p", region)] = now
         if sweeps_through > before[1]:
-            self._advanced[(boot_id, "s")] = now
-        self._marks[boot_id] = (max(before[0], profiles_through), max(before[1], sweeps_through))
-        return 0 if self.pending is None else self.pending.ack(boot_id, profiles_through, sweeps_through)
+            self._advanced[(boot_id, "s", region)] = now
+        self._marks[(boot_id, region)] = (max(before[0], profiles_through), max(before[1], sweeps_through))
+        return 0 if self.pending is None else self.pending.ack(boot_id, profiles_through, sweeps_through, region)
 
     def wait_acked(self, timeout_s: float) -> bool:
         """Wait until nothing is unacknowledged (True) or ``timeout_s`` passes (False); without a

@@ -8,6 +8,11 @@ covers. What stays unacknowledged for ``reoffer_s`` is offered again (the servic
 duplicates; not while the service's acknowledgements of that boot and kind still advance, see
 :mod:`~triscan.agent.outbox`); what is still here when the agent stops is offered first at its next start.
 
+In a site of several regions (``docs/sites.md``) a message goes to the regions its key names and
+each regional service acknowledges on ``fusion/ack/<robot>/<region>`` what *it* holds: a message
+is forgotten once every region it went to has acknowledged it (an acknowledgement without a
+region, from one service for the whole fleet, covers every region).
+
 Layout: ``SPOOL_DIR/<robot>/unacked/<boot:016x>-<p|s>-<seq or sweep:016d>.unacked``, each the
 spool's entry format (u16 key length, key, payload), written under a temporary name and renamed
 (no fsync: an entry must survive the agent's process, which the page cache does; the spool, not
@@ -22,7 +27,7 @@ import struct
 import threading
 import time
 from collections.abc import Container
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from triscan.protocol.atomic import write_bytes
@@ -34,9 +39,24 @@ SUFFIX = ".unacked"
 _PROFILE_IDS = struct.Struct("<QQ")
 
 
+def key_regions(key: str) -> frozenset[str]:
+    """The regions a message's key names (empty: none, the whole fleet's service)."""
+    from triscan.protocol import keys
+
+    try:
+        return frozenset(keys.parse_key(key).regions)
+    except keys.KeyExprError:
+        return frozenset()
+
+
 def message_ident(key: str, payload: bytes) -> tuple[int, str, int] | None:
     """``(boot_id, "p", seq)`` of a Profile, ``(boot_id, "s", sweep_id)`` of a SweepDone, else None."""
-    topic = key.rsplit("/", 1)[-1]
+    from triscan.protocol import keys
+
+    try:
+        topic = keys.parse_key(key).topic
+    except keys.KeyExprError:
+        topic = key.rsplit("/", 1)[-1]
     try:
         if topic == "profile" and len(payload) >= 32:
             boot, seq = _PROFILE_IDS.unpack_from(payload, 16)
@@ -52,6 +72,23 @@ def message_ident(key: str, payload: bytes) -> tuple[int, str, int] | None:
     return None
 
 
+def _narrowed(entry: tuple[str, bytes], waiting: set[str]) -> tuple[str, bytes]:
+    """The entry with its key naming only the regions still waiting for it (an offer again goes only there)."""
+    from triscan.protocol import keys
+
+    key, payload = entry
+    if not waiting:
+        return entry
+    try:
+        parts = keys.parse_key(key)
+    except keys.KeyExprError:
+        return entry
+    if parts.robot is None or parts.topic not in keys.REGION_TOPICS or set(parts.regions) <= waiting:
+        return entry
+    topic = "profile" if parts.topic == "profile" else "sweep"
+    return keys.region_key(parts.fleet, parts.robot, topic, waiting & set(parts.regions)), payload
+
+
 @dataclass
 class _Entry:
     boot: int
@@ -59,6 +96,8 @@ class _Entry:
     number: int
     size: int
     sent_at: float
+    #: the regions that have not acknowledged it yet (empty: a message for the whole fleet's service)
+    waiting: set[str] = field(default_factory=set)
 
 
 @dataclass
@@ -136,7 +175,7 @@ class Pending:
                 self.stats.write_errors += 1
                 log.warning("unacked %s: cannot keep %s (%s)", self.directory, name, exc.strerror or exc)
                 return False
-            self._entries[name] = _Entry(*ident, len(entry), now)
+            self._entries[name] = _Entry(*ident, len(entry), now, set(key_regions(key)))
             self._bytes += len(entry)
             while self._bytes > self.max_bytes and len(self._entries) > 1:
                 oldest = min(self._entries, key=lambda n: self._entries[n].sent_at)
@@ -161,12 +200,24 @@ class Pending:
             log.warning("unacked %s: entry %s unreadable (%s): dropped", self.directory, name, exc)
             return None
 
-    def ack(self, boot: int, profiles_through: int, sweeps_through: int) -> int:
-        """Forget what a FusionAck covers; returns how many entries went."""
+    def ack(self, boot: int, profiles_through: int, sweeps_through: int, region: str | None = None) -> int:
+        """Forget what a FusionAck covers; returns how many entries went.
+
+        ``region``: a regional service's acknowledgement, which covers only that region's share: an
+        entry goes once no region it went to is waiting (None: the whole fleet's service, all of it).
+        """
         with self._lock:
-            gone = [n for n, e in self._entries.items() if e.boot == boot and
-                    ((e.kind == "p" and e.number < profiles_through) or
-                     (e.kind == "s" and 1 <= e.number <= sweeps_through))]
+            covered = [n for n, e in self._entries.items() if e.boot == boot and
+                       ((e.kind == "p" and e.number < profiles_through) or
+                        (e.kind == "s" and 1 <= e.number <= sweeps_through))]
+            gone = []
+            for n in covered:
+                waiting = self._entries[n].waiting
+                if region is not None and waiting:
+                    waiting.discard(region)
+                    if waiting:
+                        continue
+                gone.append(n)
             for n in gone:
                 self._remove(n)
             self.stats.acked += len(gone)
@@ -174,25 +225,37 @@ class Pending:
             return len(gone)
 
     def due(self, now: float, after_s: float, limit: int = 256,
-            hold: Container[tuple[int, str]] = ()) -> list[tuple[str, bytes]]:
-        """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload),
-        but none of a ``(boot, kind)`` in ``hold`` (kind ``"p"`` Profiles, ``"s"`` SweepDones); their
-        clocks restart (they are about to be offered again)."""
+            hold: Container[tuple[int, str, str | None]] = ()) -> list[tuple[str, bytes]]:
+        """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload);
+        their clocks restart (they are about to be offered again). A key that names regions names only
+        those that have not acknowledged the entry yet.
+
+        ``hold``: ``(boot, kind, region)`` whose acknowledgements are advancing (kind ``"p"`` Profiles,
+        ``"s"`` SweepDones; region None: the whole fleet's service, which holds every region): an
+        entry of such a boot and kind is not due — for a regional entry, only if every region it
+        waits for is in ``hold``.
+        """
         out: list[tuple[str, bytes]] = []
         with self._lock:
             names = sorted((n for n, e in self._entries.items()
-                            if now - e.sent_at >= after_s and (e.boot, e.kind) not in hold),
+                            if now - e.sent_at >= after_s and not self._held(e, hold)),
                            key=lambda n: (self._entries[n].sent_at, n))[:limit]
             for n in names:
                 entry = self._read(n)
                 if entry is None:
                     self._remove(n)
                     continue
-                out.append(entry)
+                out.append(_narrowed(entry, self._entries[n].waiting))
                 self._entries[n].sent_at = now
             self.stats.reoffered += len(out)
             self._count()
         return out
+
+    @staticmethod
+    def _held(e: _Entry, hold: Container[tuple[int, str, str | None]]) -> bool:
+        if (e.boot, e.kind, None) in hold:
+            return True
+        return bool(e.waiting) and all((e.boot, e.kind, r) in hold for r in e.waiting)
 
     def take_all(self) -> list[tuple[str, bytes]]:
         """Every entry, in (boot, Profiles before SweepDones, number) order, removed from here: an

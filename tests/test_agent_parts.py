@@ -203,7 +203,7 @@ def test_unacknowledged_messages_stay_on_disk_until_acknowledged(tmp_path: Path)
     assert len(pending) == 6
     assert pending.ack(7, profiles_through=2, sweeps_through=0) == 2  # seqs 0 and 1 of boot 7
     assert pending.due(now=101.0, after_s=5.0) == []
-    held = pending.due(now=106.0, after_s=5.0, hold={(7, "p"), (8, "s")})  # boot 7's Profiles held back
+    held = pending.due(now=106.0, after_s=5.0, hold={(7, "p", None), (8, "s", None)})  # boot 7's Profiles held
     assert sorted(message_ident(k, p) for k, p in held) == [(7, "s", 1), (8, "p", 0)]  # type: ignore[type-var]
     due = pending.due(now=112.0, after_s=5.0)
     assert len(due) == 4 and all(k in (pk, sk) for k, _ in due)
@@ -215,6 +215,14 @@ def test_unacknowledged_messages_stay_on_disk_until_acknowledged(tmp_path: Path)
     (key, payload), = again.take_all()
     assert key == pk and message_ident(key, payload) == (8, "p", 0) and len(again) == 0
     assert not list((tmp_path / "unacked").iterdir())
+    # a message for two regions is held back only while both regional services' acknowledgements advance
+    from triscan.protocol import keys
+
+    regional = Pending(tmp_path / "regional")
+    assert regional.add(keys.region_key("f", "r1", "profile", ["a", "b"]), _profile_bytes(9, 0), now=100.0)
+    assert len(regional.due(now=106.0, after_s=5.0, hold={(9, "p", "a")})) == 1  # b is not catching up
+    assert regional.due(now=112.0, after_s=5.0, hold={(9, "p", "a"), (9, "p", "b")}) == []
+    assert regional.due(now=118.0, after_s=5.0, hold={(9, "p", None)}) == []  # the fleet's one service
 
 
 def test_the_outbox_offers_again_what_is_not_acknowledged_and_an_earlier_run_first(tmp_path: Path) -> None:

@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "faults": ("triscan.tools.bench_faults", "a fault matrix on the real processes: sent, accepted, lost, leaked"),
     "soak": ("triscan.tools.bench_soak", "the running service under a fleet's load for minutes: lost, RSS, latency"),
     "firmware": ("triscan.tools.bench_firmware", "C firmware vs the Python one: pty round trips; AVR size; simavr"),
+    "sites": ("triscan.tools.bench_sites", "several base stations: bytes each regional service gets, vs no regions"),
 }
 
 

@@ -134,7 +134,7 @@ class LoadRobot:
         payload = encode(prof)
         assert self.book is not None
         self.book.put(seq, time.monotonic())
-        self.link.publish_profile(payload, seq)
+        self.link.publish_profile(prof, payload)
         self.sent_profiles += 1
         self._sweep_points += prof.n_points
         if k == n - 1:
@@ -147,7 +147,7 @@ class LoadRobot:
                          scanner="rear", first_seq=first, last_seq=last_seq, profiles=last_seq - first + 1,
                          points=self._sweep_points, frames_dropped=0, start_time_ns=self._sweep_start_ns,
                          duration_s=(time.time_ns() - self._sweep_start_ns) * 1e-9)
-        self.link.publish_sweep(encode(done))
+        self.link.publish_sweep(done)
         self.sent_sweeps += 1
 
     def close(self) -> None:
