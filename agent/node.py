@@ -50,13 +50,11 @@ from triscan.agent.camera import CameraError, CameraSource, Exposure, Frame, Ope
 from triscan.agent.exposure import ExposureController, ExposureSettings, pair_levels
 from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
 from triscan.agent.kinematics import RobotBody, cam2base
+from triscan.agent.link import RobotLink
 from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
 from triscan.agent.measure import points_from_stripe
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
-from triscan.agent.outbox import Outbox
-from triscan.agent.pending import Pending
-from triscan.agent.routing import RegionRouter
-from triscan.agent.spool import Spool, default_spool_dir
+from triscan.agent.spool import default_spool_dir
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
@@ -296,7 +294,7 @@ class Agent:
     ) -> None:
         import zenoh
 
-        from triscan.protocol.session import data_publisher, declare_alive
+        from triscan.protocol.session import declare_alive
 
         self.settings = settings
         self.session = session
@@ -333,23 +331,14 @@ class Agent:
                 if isinstance(start, Exposure):
                     self._exposure_ctl[name] = ExposureController(settings.exposure_settings(), start)
         s = settings
-        #: the keys of the Profiles and SweepDones: with the regions that need them in a site
-        self.router = RegionRouter(s.fleet, s.robot_id, s.site)
-        self._profile_key = self.router.listen_key
-        self._sweep_key = self.router.sweep_key()
-        self._pubs_lock = threading.Lock()
-        self._pubs = {  # a site's region keys get theirs as they are first used (_publisher)
-            self._profile_key: data_publisher(session, self._profile_key),
-            self._sweep_key: data_publisher(session, self._sweep_key),
-        }
-        self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
         spool_dir = Path(s.spool_dir) / s.robot_id
-        self.outbox = Outbox(self._put, self._listening, Spool(spool_dir, s.spool_max_bytes), keep=s.resend_keep,
-                             pending=Pending(spool_dir / "unacked", s.spool_max_bytes), reoffer_s=s.reoffer_s)
-        # the service's acknowledgements, and a site's regional services' (ack/<robot>/<region>)
-        self._ack_sub = session.declare_subscriber(keys.ack_key(s.fleet, s.robot_id) + "/**", self._on_ack)
-        self._service_sub = session.liveliness().declare_subscriber(
-            keys.fusion_key(s.fleet, "alive"), self._on_service, history=True)
+        self.link = RobotLink(session, s.fleet, s.robot_id, self.boot_id, spool_dir,
+                              spool_max_bytes=s.spool_max_bytes, resend_keep=s.resend_keep, reoffer_s=s.reoffer_s,
+                              site=s.site)
+        self.router = self.link.router
+        self.outbox = self.link.outbox
+        self._profile_key = self.link.profile_key
+        self._status_pub = session.declare_publisher(keys.status_key(s.fleet, s.robot_id))
         self._queryable = session.declare_queryable(keys.cmd_key(s.fleet, s.robot_id), self._on_query)
         # the liveliness token last: whoever sees the robot alive can command it at once
         self._token = declare_alive(session, s.fleet, s.robot_id)
@@ -366,57 +355,8 @@ class Agent:
 
     # -- publishing
 
-    def _on_service(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.outbox.service_seen = True
-
-    def _on_ack(self, sample: Any) -> None:
-        """The fusion service's FusionAck: what of ours it holds durably."""
-        from triscan.protocol import FusionAck, decode
-        from triscan.protocol.receiver import check_message_key
-
-        try:
-            msg = decode(sample.payload.to_bytes())
-            parts = keys.parse_key(str(sample.key_expr))
-            check_message_key(parts, msg)
-            if not isinstance(msg, FusionAck):
-                raise TriscanError(f"expected a FusionAck, got {type(msg).__name__}")
-        except TriscanError as exc:
-            log.warning("acknowledgement on %s ignored: %s", sample.key_expr, exc)
-            return
-        region = parts.regions[0] if parts.regions else None
-        gone = self.outbox.on_ack(msg.boot_id, msg.profiles_through, msg.sweeps_through, region)
-        if gone:
-            log.debug("acknowledged: %d messages of boot %x", gone, msg.boot_id)
-
-    def _publisher(self, key: str) -> Any:
-        """The publisher of ``key`` (declared at its first use: a site's keys vary with the regions)."""
-        pub = self._pubs.get(key)
-        if pub is None:
-            from triscan.protocol.session import data_publisher
-
-            with self._pubs_lock:
-                pub = self._pubs.get(key)
-                if pub is None:
-                    pub = self._pubs[key] = data_publisher(self.session, key)
-        return pub
-
-    def _put(self, key: str, payload: bytes) -> None:
-        if self.router.site is not None and len(payload) >= 32 and "/profile/" in key:
-            from triscan.agent.pending import message_ident
-
-            ident = message_ident(key, payload)
-            if ident is not None:
-                self.router.note(key, ident[0], ident[2])
-        self._publisher(key).put(payload)
-
     def _listening(self) -> bool:
-        try:
-            return bool(self._pubs[self._profile_key].matching_status.matching)
-        except Exception:  # session closing
-            return False
+        return self.link.listening()
 
     # -- the MCU, with recovery from firmware resets
 
@@ -620,7 +560,7 @@ class Agent:
 
     def publish_profile(self, profile: Profile) -> None:
         """Hand a Profile to the outbox (published now, or spooled while nobody listens)."""
-        self.outbox.send(self.router.profile_key(profile), encode(profile), tag=profile.seq)
+        self.link.publish_profile(profile)
         self.counters.profiles += 1
         if self._captured_at:
             self.counters.publish_latency_s.append(time.perf_counter() - self._captured_at)
@@ -683,7 +623,7 @@ class Agent:
 
     def publish_sweep_done(self, done: SweepDone) -> None:
         """Hand a SweepDone to the outbox (to every region of a site: each accounts for its sequence numbers)."""
-        self.outbox.send(self._sweep_key, encode(done))
+        self.link.publish_sweep(done)
         self.counters.sweeps += 1
 
     def park(self) -> None:
@@ -835,21 +775,7 @@ class Agent:
             reply["resent"] = self.outbox.resent
             return reply
         if command == "resend":
-            if "boot" in params and int(params["boot"], 0) != self.boot_id:
-                raise ValueError(f"boot: {params['boot']} is not this run's ({self.boot_id:#x}): its profiles are gone")
-            seqs = keys.parse_seqs(params.get("seqs", ""))
-            elsewhere: list[int] = []
-            if "region" in params:  # a regional service: the ones that went only to other regions are not its
-                elsewhere, seqs = self.router.elsewhere(keys.check_name(params["region"], "region"), self.boot_id,
-                                                        seqs)
-            resent, missing = self.outbox.resend(seqs) if seqs else ([], [])
-            if resent:
-                log.info("resent %d profiles on request (%d no longer kept)", len(resent), len(missing))
-            answer: dict[str, Any] = {"boot_id": self.boot_id, "resent": len(resent),
-                                      "missing": keys.format_seqs(missing)}
-            if "region" in params:
-                answer["elsewhere"] = keys.format_seqs(elsewhere)
-            return answer
+            return self.link.resend_command(params)
         raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status, "
                          "resend")
 
@@ -889,40 +815,16 @@ class Agent:
         self._stop.set()
         self._abort_sweep.set()
 
-    def _wait_delivered(self, timeout_s: float) -> None:
-        """With a service that acknowledges seen in this run: wait up to ``timeout_s`` until the
-        spool is sent and everything acknowledged — through an outage too (the link comes back)."""
-        box = self.outbox
-        pending = box.pending
-        if pending is None or not box.acks_expected:
-            return
-        deadline = time.monotonic() + timeout_s
-        while (len(box.spool) or len(pending)) and time.monotonic() < deadline:
-            if self._listening():
-                box.drain(max(0.0, deadline - time.monotonic()))
-                box.wait_acked(min(1.0, max(0.0, deadline - time.monotonic())))
-            else:
-                time.sleep(0.1)
-        if len(box.spool) or len(pending):
-            log.warning("%d messages unsent and %d not acknowledged after %.0f s: kept for the next run",
-                        len(box.spool), len(pending), timeout_s)
-
     def close(self, drain_s: float = 5.0) -> None:
         """Park, deliver what can be delivered, wait for the service's acknowledgements (up to
         ``ack_wait_s``), keep the rest on disk, undeclare everything."""
         self._stop.set()
         self.park()
-        if len(self.outbox.spool) and self._listening():
-            self.outbox.drain(drain_s)
-        self._wait_delivered(self.settings.ack_wait_s)
-        self.outbox.close()
-        if len(self.outbox.spool):
-            log.info("%d messages kept in the spool %s for the next run", len(self.outbox.spool),
-                     self.outbox.spool.directory)
+        self.link.deliver(drain_s, self.settings.ack_wait_s)
+        self.link.close()
         self._status_thread.join(timeout=2.0)
         self._match_thread.join(timeout=2.0)
-        for entity in (self._token, self._queryable, self._ack_sub, self._service_sub, self._status_pub,
-                       *self._pubs.values()):
+        for entity in (self._token, self._queryable, self._status_pub):
             try:
                 entity.undeclare()
             except Exception as exc:

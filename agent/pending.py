@@ -5,7 +5,8 @@ SweepDone that goes out is also kept here, and the service's FusionAck
 (``triscan/<fleet>/fusion/ack/<robot>``: every Profile of a boot with ``seq <
 profiles_through``, every SweepDone with ``sweep_id <= sweeps_through``, durable) removes what it
 covers. What stays unacknowledged for ``reoffer_s`` is offered again (the service drops
-duplicates); what is still here when the agent stops is offered first at its next start.
+duplicates; not while the service's acknowledgements of that boot and kind still advance, see
+:mod:`~triscan.agent.outbox`); what is still here when the agent stops is offered first at its next start.
 
 In a site of several regions (``docs/sites.md``) a message goes to the regions its key names and
 each regional service acknowledges on ``fusion/ack/<robot>/<region>`` what *it* holds: a message
@@ -25,6 +26,7 @@ import logging
 import struct
 import threading
 import time
+from collections.abc import Container
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -222,13 +224,21 @@ class Pending:
             self._count()
             return len(gone)
 
-    def due(self, now: float, after_s: float, limit: int = 256) -> list[tuple[str, bytes]]:
+    def due(self, now: float, after_s: float, limit: int = 256,
+            hold: Container[tuple[int, str, str | None]] = ()) -> list[tuple[str, bytes]]:
         """Entries sent more than ``after_s`` ago (oldest first, at most ``limit``), as (key, payload);
         their clocks restart (they are about to be offered again). A key that names regions names only
-        those that have not acknowledged the entry yet."""
+        those that have not acknowledged the entry yet.
+
+        ``hold``: ``(boot, kind, region)`` whose acknowledgements are advancing (kind ``"p"`` Profiles,
+        ``"s"`` SweepDones; region None: the whole fleet's service, which holds every region): an
+        entry of such a boot and kind is not due — for a regional entry, only if every region it
+        waits for is in ``hold``.
+        """
         out: list[tuple[str, bytes]] = []
         with self._lock:
-            names = sorted((n for n, e in self._entries.items() if now - e.sent_at >= after_s),
+            names = sorted((n for n, e in self._entries.items()
+                            if now - e.sent_at >= after_s and not self._held(e, hold)),
                            key=lambda n: (self._entries[n].sent_at, n))[:limit]
             for n in names:
                 entry = self._read(n)
@@ -240,6 +250,12 @@ class Pending:
             self.stats.reoffered += len(out)
             self._count()
         return out
+
+    @staticmethod
+    def _held(e: _Entry, hold: Container[tuple[int, str, str | None]]) -> bool:
+        if (e.boot, e.kind, None) in hold:
+            return True
+        return bool(e.waiting) and all((e.boot, e.kind, r) in hold for r in e.waiting)
 
     def take_all(self) -> list[tuple[str, bytes]]:
         """Every entry, in (boot, Profiles before SweepDones, number) order, removed from here: an
