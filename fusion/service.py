@@ -147,6 +147,7 @@ class FusionEngine:
             fuser.align_executor = self._align_pool
             self._threads.append(threading.Thread(target=self._align_loop, name="fusion-align", daemon=True))
         self._summary_pool: ProcessPoolExecutor | None = None
+        self._summary_ready: Any = None
         if on_summary is not None:
             if summaries_in_background:
                 # the summary on a core of its own: ingest keeps the interpreter (the merged map goes to
@@ -154,7 +155,7 @@ class FusionEngine:
                 self._summary_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                                          initializer=exit_with_parent, initargs=(os.getpid(),))
                 fuser.summary_executor = self._summary_pool
-                self._summary_pool.submit(int)  # start the worker now, not at the first summary (~1 s)
+                self._summary_ready = self._summary_pool.submit(int)  # start it now, not at the first summary
             self._threads.append(threading.Thread(target=self._summary_loop, name="fusion-summary", daemon=True))
         for t in self._threads:
             t.start()
@@ -265,6 +266,17 @@ class FusionEngine:
         """Run the alignment in the caller's thread if it is out of date (replays, exports)."""
         if self.fuser.alignment_stale():
             self.fuser.realign()
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Wait until the summary worker has started (about a second after the engine: it imports the
+        fusion's modules); True at once without one, False on timeout or a worker that failed to start."""
+        if self._summary_ready is None:
+            return True
+        try:
+            self._summary_ready.result(timeout=timeout_s)
+            return True
+        except Exception:  # a timeout, or a worker that could not start (summaries then run here)
+            return False
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Wait until every submitted message has been applied; False on timeout."""

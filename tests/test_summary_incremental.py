@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -158,3 +159,32 @@ def test_summaries_in_a_worker_process_equal_those_made_here_and_survive_its_dea
         assert there.summary_executor is None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def test_an_engine_with_summaries_starts_its_worker_at_once_and_summarises_there() -> None:
+    from triscan.fusion.service import FusionEngine
+    from triscan.protocol import encode, keys
+
+    got: list = []
+    f = Fuser(FusionSettings(fleet="bench", align=False))
+    engine = FusionEngine(f, align_in_background=False, on_summary=got.append)
+    try:
+        assert engine.wait_ready(60.0) and f.summary_executor is not None
+        sw = sweep(SyntheticScene((Box(0.4, 0.0, 0.1, 0.1, 0.05, 0.0),)), SyntheticRobot("a", 0.0, 0.0, 0.0),
+                   np.random.default_rng(2), ScanSettings(profiles=20))
+        for p in sw.profiles:
+            engine.submit(keys.profile_key("bench", "a"), encode(p))
+        assert engine.wait_idle(60.0)
+        for _ in range(600):  # the summary loop's first summaries, made in the worker
+            if f.summary_cache is not None and f.summary_cache.total_misses > 0 and got and got[-1]:
+                break
+            time.sleep(0.05)
+        assert got and got[-1] and f.summary_cache is not None and f.summary_cache.total_misses > 0
+    finally:
+        engine.close()
+    assert f.summary_executor is None
+    plain = FusionEngine(Fuser(FusionSettings(fleet="bench")), align_in_background=False)
+    try:
+        assert plain.wait_ready(0.0)  # no summaries, no worker
+    finally:
+        plain.close()

@@ -551,6 +551,7 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
         merge_ms.append(1e3 * fuser.merge_seconds)
 
     engine = FusionEngine(fuser, on_summary=on_summary)
+    engine.wait_ready(60.0)  # the service runs before its robots do: its summary worker has started
     t0 = time.monotonic()
     late = 0.0
     try:
