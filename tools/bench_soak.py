@@ -173,8 +173,9 @@ class Soak:
     def _spawn(self, argv: list[str], log_name: str, **kw: Any) -> subprocess.Popen[bytes]:
         fh = (self.root / log_name).open("ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([sys.executable, "-m", *argv], stderr=fh, env=env, preexec_fn=_die_with_parent,
-                                **({"stdout": fh} | kw))
+        stdout: Any = kw.pop("stdout", fh)
+        proc: subprocess.Popen[bytes] = subprocess.Popen(
+            [sys.executable, "-m", *argv], stdout=stdout, stderr=fh, env=env, preexec_fn=_die_with_parent, **kw)
         fh.close()
         self.procs.append(proc)
         return proc
