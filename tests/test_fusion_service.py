@@ -230,13 +230,16 @@ def test_status_is_published_with_the_counters(live: Live) -> None:
         return live.statuses[-1] if live.statuses else None
 
     voxels = len(live.service.fuser.fused()[0])
+    obstacles = len(live.service.fuser.obstacles())
+    # the status reports the last summary's voxels and obstacles (it computes none of its own): at most
+    # a summary behind the map
     assert _wait(lambda: (s := latest()) is not None and s.profiles_accepted == live.n_profiles
-                 and s.voxels == voxels, 10), latest()
+                 and s.voxels == voxels and s.obstacles == obstacles, 10), (latest(), voxels, obstacles)
     s = latest()
     assert s is not None
     assert s.fleet == FLEET and s.robots_alive == ("r1",)
     assert s.profiles_duplicate == 5 and s.profiles_rejected == 2
-    assert s.obstacles == len(live.service.fuser.obstacles())
+    assert s.obstacles > 0
 
 
 def test_summary_is_published_when_it_changes(live: Live) -> None:
