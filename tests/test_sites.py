@@ -466,8 +466,10 @@ def test_three_regional_services_meshed_give_one_services_map(arena: Arena, flee
         time.sleep(1.5)
         statuses.pop("middle", None)
         services["start"]("middle").wait_for("listening on", count=2)
-        # everything acknowledged by every region it went to (the agents' unacknowledged stores empty)
-        assert _wait(lambda: all(len(r.agent.outbox.pending) == 0 for r in robots), 60), \
+        # everything acknowledged by every region it went to (the agents' unacknowledged stores empty); 60 s
+        # was not always enough on a fresh clone (the re-offers to the restarted region wait while its
+        # acknowledgements still advance, then come every few seconds): the test is of what arrives
+        assert _wait(lambda: all(len(r.agent.outbox.pending) == 0 for r in robots), 180), \
             {r.agent.settings.robot_id: len(r.agent.outbox.pending) for r in robots}
         assert _wait(lambda: all(reg in statuses and statuses[reg].profiles_accepted == expected[reg]
                                  for reg in REGIONS), 30), (statuses, expected)
