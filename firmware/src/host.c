@@ -563,6 +563,11 @@ int main(int argc, char **argv)
         if (r <= 0)
             continue;
         if (pfd.revents & POLLIN) {
+            /* A VSYNC that passed while this process waited for the CPU comes first, as its interrupt
+             * would on the AVR: a command read after a boundary takes effect at the next one, never at
+             * one already past (under load the boundary was stamped before the command was sent). */
+            if (mono_ns() >= next_frame)
+                continue;
             ssize_t n = read(H.in_fd, buf, sizeof buf);
             if (n > 0) {
                 if (!H.booting_until_ns && !H.hanging) {
