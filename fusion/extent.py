@@ -98,7 +98,8 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
                 bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
                 chord_quantile: float = 0.75, bounded_fraction: float = 0.5,
                 overlap_m: float = 0.0, central_trim: float = 0.15,
-                consistent_m: float = math.inf) -> tuple[float, float]:
+                consistent_m: float = math.inf, cluster_m: float | None = None,
+                min_chord_m: float = 0.0) -> tuple[float, float]:
     """How far the member points extend along ``u``: at least, and at most.
 
     At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
@@ -107,6 +108,15 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     side (within ``reach_m``); the extent is at most the ``chord_quantile`` of those chords (a
     rectangle's chords are all equal, a convex object's shortest at its sides), provided at least
     ``bounded_fraction`` of the rows are bounded on both sides — else unbounded.
+
+    With ``cluster_m``, the upper end is instead the median of the lowest cluster of chords: the
+    chords in ``[c, c + cluster_m]`` for the least chord ``c`` with at least three chords, and at
+    least half of the rows bounded on both sides, in that range. Every chord of a row that crosses
+    the whole object bounds its width from above, however far beyond its rims the floor was seen
+    (rows where it was seen only far beyond give long chords, and no longer spoil the agreement of
+    the others); the median of a cluster of agreeing rows is what a corner cut or a stray bound
+    cannot make. Chords shorter than ``min_chord_m`` (what is already proven of the extent) cannot
+    be a whole crossing and are left out. With every chord in one cluster this is the median rule.
 
     Parameters
     ----------
@@ -133,7 +143,16 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     v = rows.valid
     both = v & np.isfinite(rows.before) & np.isfinite(rows.after)
     at_most = math.inf
-    if v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
+    if cluster_m is not None:
+        chords = np.sort(rows.after[both] - rows.before[both])
+        chords = chords[chords >= min_chord_m]
+        need = max(3, math.ceil(0.5 * int(both.sum())))
+        if len(chords) >= need:
+            tops = np.searchsorted(chords, chords + cluster_m, side="right")
+            ok = np.flatnonzero(tops - np.arange(len(chords)) >= need)
+            if len(ok):
+                at_most = float(np.median(chords[ok[0]:tops[ok[0]]]))
+    elif v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
         # a line that cuts an object's corner has a short chord; chords that agree over several
         # rows come from lines crossing two parallel sides (each at least the width across them)

@@ -147,12 +147,13 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     # the width is the pit's least extent: at least the least extent of what was proven pit over all
     # directions, at most the least upper bound any direction gives. The crossing runs along the
     # direction of that least upper bound (the rectangle's short axis while none is bounded)
+    turns = [_turned(rect, float(t)) for t in np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG))]
+    proven = np.vstack([g.centres(pure), g.ab[vox]])
+    least_lo = min(_proven_span(r, proven, axis, g.cell_m) for r in turns for axis in (0, 1))
     tried: list[tuple[Rect, int, list[Interval]]] = []
-    for turn in np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG)):
-        r = _turned(rect, float(turn))
-        sizes = [_extent(r, g.centres(pure), g.ab[vox], bounds, axis, g.cell_m, s) for axis in (0, 1)]
+    for r in turns:
+        sizes = [_extent(r, proven, bounds, axis, g.cell_m, least_lo, s) for axis in (0, 1)]
         tried += [(r, axis, sizes) for axis in (0, 1)]
-    least_lo = min(sz[axis].lo for _, axis, sz in tried)
     r0, cross, sizes = min(tried, key=lambda t: (_narrow(t[2][t[1]]), t[2][t[1]].lo))
     rect = r0
     best_w = sizes[cross]
@@ -185,21 +186,36 @@ def _narrow(x: Interval) -> float:
     return x.value + x.sigma if x.measured else x.hi if np.isfinite(x.hi) else 1e9 + x.lo
 
 
-def _extent(rect: Rect, cell_ab: NDArray[np.float64], vox_ab: NDArray[np.float64], bound_ab: NDArray[np.float64],
-            axis: int, cell_m: float, s: PitSettings) -> Interval:
-    """Width of the pit along the rectangle's ``axis``: proven span, bounded by the floor seen beyond."""
-    members = np.vstack([cell_ab, vox_ab])
+#: fraction of a pit's proven points trimmed off each end of its span (a stray cell is no extent)
+_SPAN_TRIM = 0.01
+
+
+def _proven_span(rect: Rect, members: NDArray[np.float64], axis: int, cell_m: float) -> float:
+    """What is proven of the pit's extent along ``axis``: a proven cell may hold the pit in any part
+    of it, so the span of their centres less a cell (half a cell at each end), m."""
+    if len(members) == 0:
+        return 0.0
+    u = rect.local(members)[:, axis]
+    lo, hi = (float(x) for x in np.quantile(u, [_SPAN_TRIM, 1.0 - _SPAN_TRIM]))
+    return max(0.0, hi - lo - cell_m)
+
+
+def _extent(rect: Rect, members: NDArray[np.float64], bound_ab: NDArray[np.float64],
+            axis: int, cell_m: float, least_m: float, s: PitSettings) -> Interval:
+    """Width of the pit along the rectangle's ``axis``: proven span, bounded by the floor seen beyond.
+
+    ``least_m`` is the pit's least proven extent over every direction: a row's chord shorter than
+    that cannot have crossed the whole pit (it ran along an end, or a stray floor voxel lies inside).
+    """
     loc = rect.local(members)
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
-    span, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                              trim=0.01, chord_quantile=0.5, consistent_m=s.tight_m, overlap_m=cell_m / 2,
-                              bounded_fraction=0.0)
-    # a proven cell may hold the pit in any part of it: the span of their centres less a cell (half a
-    # cell at each end) is guaranteed. The floor bounds it: the pit is no wider than the chord
-    # between the floor voxels nearest beyond it, plus rim_margin_m: a rim's floor voxel may sit a little
-    # inside the rim (where the laser line crosses a rim its centre is pulled over the edge)
-    seen = max(0.0, span - cell_m)
+    _, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
+                           trim=_SPAN_TRIM, overlap_m=cell_m / 2, cluster_m=s.tight_m, min_chord_m=least_m)
+    # the floor bounds the pit: it is no wider than the chord between the floor voxels nearest
+    # beyond it, plus rim_margin_m: a rim's floor voxel may sit a little inside the rim (where the
+    # laser line crosses a rim its centre is pulled over the edge)
+    seen = _proven_span(rect, members, axis, cell_m)
     upper = chord + s.rim_margin_m
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
     if iv.measured:  # the value a little past the chord, the interval up to its margin
