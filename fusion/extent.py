@@ -110,8 +110,8 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     ``bounded_fraction`` of the rows are bounded on both sides — else unbounded.
 
     With ``cluster_m``, the upper end is instead the median of the lowest cluster of chords: the
-    chords in ``[c, c + cluster_m]`` for the least chord ``c`` with at least three chords, and at
-    least half of the rows bounded on both sides, in that range. Every chord of a row that crosses
+    chords in ``[c, c + cluster_m]`` for the least chord ``c`` with at least three chords, and more
+    than half of the rows bounded on both sides, in that range. Every chord of a row that crosses
     the whole object bounds its width from above, however far beyond its rims the floor was seen
     (rows where it was seen only far beyond give long chords, and no longer spoil the agreement of
     the others); the median of a cluster of agreeing rows is what a corner cut or a stray bound
@@ -146,7 +146,7 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     if cluster_m is not None:
         chords = np.sort(rows.after[both] - rows.before[both])
         chords = chords[chords >= min_chord_m]
-        need = max(3, math.ceil(0.5 * int(both.sum())))
+        need = max(3, int(both.sum()) // 2 + 1)
         if len(chords) >= need:
             tops = np.searchsorted(chords, chords + cluster_m, side="right")
             ok = np.flatnonzero(tops - np.arange(len(chords)) >= need)

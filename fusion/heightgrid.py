@@ -236,12 +236,10 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     if len(every) == 0:
         raise ValueError("no floor: expected map points, got none")
     cell = s.cell_m
-    # the corner of the map's extent. A lattice fixed in the floor frame (edges at multiples of cell_m)
-    # would keep incremental summaries' regions while a map grows and give two maps of the same ground
-    # the same cells, but moving the cells by a fraction of a cell turned the shipped arena's trench
-    # (seen through the image pipeline) into an unknown hole: its rows' far rims are bounded in too few
-    # rows to agree (fusion/extent.py) — open, see docs/fusion.md
-    origin = every.min(axis=0) - cell - margin_m
+    # cells on a lattice fixed in the floor frame (edges at multiples of cell_m): two maps of the same
+    # ground have the same cells, and a map that grows moves the origin by whole cells only (incremental
+    # summaries keep their regions)
+    origin = (np.floor((every.min(axis=0) - margin_m) / cell) - 1) * cell
     top = every.max(axis=0) + cell + margin_m
     shape = (int((top[0] - origin[0]) / cell) + 2, int((top[1] - origin[1]) / cell) + 2)
     if shape[0] * shape[1] > MAX_CELLS:

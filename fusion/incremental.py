@@ -9,10 +9,10 @@ each) is reused when everything it reads is unchanged:
 
 - its voxels: floor coordinates, heights above the floor and point counts (so a new floor plane, a
   new correction of a robot that saw it, or one more point in it makes it new);
-- the cells within its reach (``reach_m`` around its voxels): their state, highest hit and lowest
-  ray passage, and the grid's origin (the corner of the map's extent: when the map grows past its
-  lowest x or y, every region is measured again once — a lattice fixed in the floor frame would
-  avoid that, see :func:`triscan.fusion.heightgrid.build_grid` for why it is not one yet);
+- the cells within its reach (``reach_m`` around its voxels), by their place on the floor frame's
+  lattice: their state, highest hit and lowest ray passage (the grid's cells lie on that lattice,
+  :func:`triscan.fusion.heightgrid.build_grid`, so a map that grows past its lowest x or y moves
+  the grid's corner by whole cells and its regions are still reused);
 - the settings (a cache serves one :class:`~triscan.fusion.steps.RaisedSettings`).
 
 Those inputs are hashed (BLAKE2b, 128 bits) into the key of the entry; the measurement is a pure

@@ -149,11 +149,11 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     # direction of that least upper bound (the rectangle's short axis while none is bounded)
     turns = [_turned(rect, float(t)) for t in np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG))]
     proven = np.vstack([g.centres(pure), g.ab[vox]])
-    least_lo = min(_proven_span(r, proven, axis, g.cell_m) for r in turns for axis in (0, 1))
     tried: list[tuple[Rect, int, list[Interval]]] = []
     for r in turns:
-        sizes = [_extent(r, proven, bounds, axis, g.cell_m, least_lo, s) for axis in (0, 1)]
+        sizes = [_extent(r, proven, bounds, axis, g.cell_m, s) for axis in (0, 1)]
         tried += [(r, axis, sizes) for axis in (0, 1)]
+    least_lo = min(sz[axis].lo for _, axis, sz in tried)
     r0, cross, sizes = min(tried, key=lambda t: (_narrow(t[2][t[1]]), t[2][t[1]].lo))
     rect = r0
     best_w = sizes[cross]
@@ -201,21 +201,23 @@ def _proven_span(rect: Rect, members: NDArray[np.float64], axis: int, cell_m: fl
 
 
 def _extent(rect: Rect, members: NDArray[np.float64], bound_ab: NDArray[np.float64],
-            axis: int, cell_m: float, least_m: float, s: PitSettings) -> Interval:
+            axis: int, cell_m: float, s: PitSettings) -> Interval:
     """Width of the pit along the rectangle's ``axis``: proven span, bounded by the floor seen beyond.
 
-    ``least_m`` is the pit's least proven extent over every direction: a row's chord shorter than
-    that cannot have crossed the whole pit (it ran along an end, or a stray floor voxel lies inside).
+    A row's chord shorter than what is proven of the pit along ``axis`` is left out: it did not
+    cross the whole pit (it ran along an end, or a stray floor voxel lies inside the pit). Along a
+    direction turned from the pit's own, a whole crossing of its central rows can be shorter than
+    its span and is lost too — that direction is then unbounded, which only loses a bound.
     """
     loc = rect.local(members)
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
+    seen = _proven_span(rect, members, axis, cell_m)
     _, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                           trim=_SPAN_TRIM, overlap_m=cell_m / 2, cluster_m=s.tight_m, min_chord_m=least_m)
+                           trim=_SPAN_TRIM, overlap_m=cell_m / 2, cluster_m=s.tight_m, min_chord_m=seen)
     # the floor bounds the pit: it is no wider than the chord between the floor voxels nearest
     # beyond it, plus rim_margin_m: a rim's floor voxel may sit a little inside the rim (where the
     # laser line crosses a rim its centre is pulled over the edge)
-    seen = _proven_span(rect, members, axis, cell_m)
     upper = chord + s.rim_margin_m
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
     if iv.measured:  # the value a little past the chord, the interval up to its margin

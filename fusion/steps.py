@@ -141,11 +141,14 @@ def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: S
     i0, j0 = max(int(i0), 0), max(int(j0), 0)
     i1, j1 = min(int(i1), g.shape[0] - 1), min(int(j1), g.shape[1] - 1)
     win = (slice(i0, i1 + 1), slice(j0, j1 + 1))
-    key = digest(g.origin, np.array([i0, j0, i1, j1]), ab, g.h[vox], g.counts[vox], g.ij[vox],
+    # cells by their place on the floor frame's lattice, not by index from the grid's corner: a map
+    # that grows moves the corner by whole cells, and its regions keep their measurements
+    at = np.round(g.origin / g.cell_m).astype(np.int64)
+    key = digest(np.array([i0, j0, i1, j1]) + np.tile(at, 2), ab, g.h[vox], g.counts[vox], g.ij[vox] + at,
                  g.state[win], g.hit_max[win], g.pass_min[win])
     hit = cache.get(key)
     if hit is not None:
-        return replace(hit, voxels=vox)
+        return replace(hit, voxels=vox, cells=np.unique(g.ij[vox], axis=0))
     region = measure_raised(g, vox, s)
     cache.put(key, region)
     return region

@@ -117,6 +117,36 @@ def test_a_region_is_measured_again_when_its_evidence_changes() -> None:
     assert len(first) >= 2
 
 
+def test_a_map_that_grows_past_its_corner_keeps_its_regions() -> None:
+    # the grid's cells lie on the floor frame's lattice: a robot far off at lower x moves the grid's
+    # corner by whole cells, and the regions whose reach it did not touch are reused (the same as a
+    # full recompute; before the lattice every region was measured again)
+    scene = SyntheticScene((Box(0.45, 0.0, 0.12, 0.12, 0.05, 0.0), Box(-0.45, 0.0, 0.12, 0.12, 0.05, 0.0),
+                            Box(-1.6, 0.0, 0.12, 0.12, 0.05, 0.0)))
+    rng = np.random.default_rng(4)
+    scan = ScanSettings(profiles=40)
+    a = sweep(scene, SyntheticRobot("a", 0.15, 0.0, 0.0), rng, scan)
+    b = sweep(scene, SyntheticRobot("b", -0.15, 0.0, math.pi), rng, scan, first_seq=0)
+    c = sweep(scene, SyntheticRobot("c", -1.3, 0.0, math.pi), rng, scan, first_seq=0)
+    f = Fuser(FusionSettings(fleet="bench", align=False))
+    for p in a.profiles + b.profiles:
+        f.ingest(p)
+    f.obstacles()
+    g0, cache = f.grid(), f.summary_cache
+    assert g0 is not None and cache is not None
+    for p in c.profiles[:8]:  # a few of c's Profiles: the map reaches past its lowest x
+        f.ingest(p)
+    second = f.obstacles()
+    g1 = f.grid()
+    assert g1 is not None and g1.origin[0] < g0.origin[0] - 0.5
+    # the box at +x is reused; the one at -x had its reach clipped by the old corner, so it is new
+    assert cache.hits >= 1, (cache.hits, cache.misses)
+    full = Fuser(FusionSettings(fleet="bench", align=False, incremental_summaries=False))
+    for p in a.profiles + b.profiles + c.profiles[:8]:
+        full.ingest(p)
+    assert [o.to_json() for o in second] == [o.to_json() for o in full.obstacles()]
+
+
 # ---------------------------------------------------------------------------- the summary worker
 
 
