@@ -14,23 +14,28 @@ over the part where both sides face each other. In each row:
 The width is measured when at least ``min_proven`` of the facing rows are proven open: the
 narrowest hit width over the facing rows (a robot passes where the passage is narrowest; a row
 whose face was not lit finds its nearest hit deeper in the object, too wide), from that less
-``face_margin_m`` to it plus a voxel; otherwise it is ``≤`` the narrowest hit width.
+``face_margin_m`` to it plus a voxel; otherwise it is ``≤`` the narrowest hit width and ``≥`` the
+widest strip along the passage clear in every facing row (:func:`_corridor`): a robot going
+through needs such a strip, not each row clear from face to face. Sides that do not face each
+other in rows bound it by the segment between their closest hits (:func:`_closest_only`).
 ``open_confirmed`` is true when rays or floor were seen in the middle of the passage.
-The verdict (:func:`triscan.fusion.rules.gateway_verdict`): ``pass`` only when the measured
-width less its uncertainty lets one robot through and the passage was confirmed open;
+The verdict (:func:`triscan.fusion.rules.gateway_verdict`): ``pass`` only when the width's safe
+end (a measured width less its uncertainty, a bound's lower end) lets one robot through and the
+passage was confirmed open;
 ``impassable`` when even the widest it could be does not; else ``unknown``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.extent import Interval
 from triscan.fusion.heightgrid import CellState, HeightGrid
-from triscan.fusion.regions import closest, dense
+from triscan.fusion.regions import closest, dense, line_cells
 from triscan.fusion.steps import RaisedRegion
 
 
@@ -113,25 +118,81 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             # seen only at its 26 mm top: faces 245 mm apart, its foot 137 mm from the block, generated
             # arena 17): the ray must pass below half the lower side's height
             low = min(raised[i].height.lo, raised[j].height.lo, s.open_height_m)
-            gw = _measure(g, lab, ground, unknown, min(low - s.side_tol_m, low / 2), pts[i], pts[j], i, j,
-                          (sj[ib] - si[ia]) / dist, s)
+            d = (sj[ib] - si[ia]) / dist
+            gw = _measure(g, lab, ground, unknown, min(low - s.side_tol_m, low / 2), pts[i], pts[j], i, j, d, s)
+            if isinstance(gw, str):
+                gw = _closest_only(g, lab, si[ia], sj[ib], dist, i, j, d, s)
             if gw is not None:
                 out.append(gw)
     return out
 
 
+def _corridor(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], unknown: NDArray[np.bool_],
+              below_m: float, face_a: NDArray[np.float64], face_b: NDArray[np.float64], tc: NDArray[np.float64],
+              facing: NDArray[np.bool_], d: NDArray[np.float64], t: NDArray[np.float64]) -> float:
+    """The widest strip along the passage proven clear in every row where the sides face each other, m.
+
+    A robot drives through along the rows' direction ``t``: it needs a strip across ``d`` clear in
+    each row it crosses, not each row clear from face to face. The strip lies between the innermost
+    faces; every one of its samples (half a cell apart) is floor, clear, or unknown under a low ray
+    in every row, and no row between the first and the last facing one may be missing (its sides
+    unseen there). A cell less than the samples' span, for a clear cell may be clear in part only.
+    0 where there is no such strip.
+    """
+    rows = np.flatnonzero(facing)
+    if len(rows) < 2 or len(rows) != int(rows.max() - rows.min()) + 1:
+        return 0.0
+    u0, u1 = float(face_a[rows].max()), float(face_b[rows].min())
+    step = g.cell_m / 2
+    if u1 - u0 < 2 * g.cell_m:
+        return 0.0
+    u = np.linspace(u0, u1, int((u1 - u0) / step) + 1)[1:-1]  # the faces' own samples are the sides
+    ab = u[None, :, None] * d + tc[rows, None, None] * t
+    cij = g.cells_of(ab.reshape(-1, 2))
+    free = g.lookup(lab, cij, 0) == 0
+    low_ray = g.lookup(g.pass_min, cij, np.inf) < below_m
+    clear = (free & g.inside(cij) & (g.lookup(ground, cij, False) | (g.lookup(unknown, cij, False) & low_ray)))
+    along = clear.reshape(len(rows), len(u)).all(axis=0)
+    if not along.any():
+        return 0.0
+    # the longest run of samples clear in every row
+    edges = np.diff(np.concatenate([[0], along.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    run = int((ends - starts).max())
+    return max(0.0, (run - 1) * float(u[1] - u[0] if len(u) > 1 else step) - g.cell_m)
+
+
+#: :func:`_measure`'s answer for a pair whose sides do not face each other in rows
+UNFACED: Final = "unfaced"
+
+
+def _closest_only(g: HeightGrid, lab: NDArray[np.int32], a: NDArray[np.float64], b: NDArray[np.float64],
+                  dist: float, i: int, j: int, d: NDArray[np.float64], s: GatewaySettings) -> Gateway | None:
+    """The gateway of a pair whose sides do not face each other in rows (offset diagonally, or lit
+    too little): any way between the two crosses the segment between their closest hits, so its
+    width is at most that segment and a voxel — unless another raised region stands on the segment
+    (then it is two gaps, each with that region)."""
+    cells = line_cells(g, a, b)
+    on = lab[cells[:, 0], cells[:, 1]]
+    if ((on != 0) & (on != i + 1) & (on != j + 1)).any():
+        return None
+    return Gateway(i, j, (a + b) / 2, d, Interval.bound(0.0, dist + s.voxel_m), 0.0, False, 0, 0)
+
+
 def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], unknown: NDArray[np.bool_],
              below_m: float, pa: NDArray[np.float64], pb: NDArray[np.float64], i: int, j: int,
-             d: NDArray[np.float64], s: GatewaySettings) -> Gateway | None:
-    """One pair's gateway: clear is ``ground``, or ``unknown`` where a ray passed below ``below_m``
-    (looked up only where the rows sample, not over the whole grid for each pair)."""
+             d: NDArray[np.float64], s: GatewaySettings) -> Gateway | str | None:
+    """One pair's gateway; :data:`UNFACED` when its sides do not face each other in rows, None when it
+    is none (something else stands between, a crack, open ground). Clear is ``ground``, or
+    ``unknown`` where a ray passed below ``below_m`` (looked up only where the rows sample, not over
+    the whole grid for each pair)."""
     t = np.array([-d[1], d[0]])
     ta, da = pa @ t, pa @ d
     tb, db = pb @ t, pb @ d
     t0, t1 = max(ta.min(), tb.min()), min(ta.max(), tb.max())
     smaller = min(float(np.ptp(ta)), float(np.ptp(tb)))
     if t1 - t0 < max(g.cell_m, s.facing_fraction * smaller):
-        return None
+        return UNFACED
     nb = max(2, int((t1 - t0) / g.cell_m))
     edges = np.linspace(t0, t1, nb + 1)
     ra = np.clip(np.searchsorted(edges, ta, side="right") - 1, 0, nb - 1)
@@ -143,7 +204,7 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
     np.minimum.at(face_b, rb[inb], db[inb])
     ok = np.isfinite(face_a) & np.isfinite(face_b) & (face_b > face_a)
     if ok.sum() < 2:
-        return None
+        return UNFACED
     width_row = np.where(ok, face_b - face_a, 0.0)
     proven = np.zeros(nb, dtype=bool)
     blocked = np.zeros(nb, dtype=bool)
@@ -184,7 +245,8 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
         width = Interval(max(0.0, narrowest - s.face_margin_m), narrowest + s.voxel_m, True, narrowest,
                          s.face_margin_m)
     else:
-        width = Interval.bound(0.0, narrowest + s.voxel_m)
+        corridor = _corridor(g, lab, ground, unknown, below_m, face_a, face_b, tc, facing, d, t)
+        width = Interval.bound(min(corridor, narrowest), narrowest + s.voxel_m)
     open_confirmed = bool(mid_clear) and float(np.mean(mid_clear)) >= s.open_fraction
     rows = np.flatnonzero(facing)
     kc = rows[len(rows) // 2]

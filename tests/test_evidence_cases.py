@@ -105,6 +105,23 @@ def test_two_blocks_make_a_gateway_measured_between_their_faces(tmp_path: Path, 
         assert block.to_json()["dimensions"]["height"]["known"] == "min"  # never seen from above
 
 
+def test_two_blocks_offset_diagonally_make_a_gateway_bounded_by_their_closest_hits(tmp_path: Path) -> None:
+    # 60 mm blocks 120 mm apart along x and 50 mm along y: their faces share no row, yet a robot
+    # going between them crosses the segment between their nearest corners, 130 mm long
+    gap_m = math.hypot(0.12, 0.05)
+    blocks = [dict(kind="box", x_m=0.0, y_m=0.055, size_m=[0.06, 0.06, 0.08]),
+              dict(kind="box", x_m=0.18, y_m=-0.055, size_m=[0.06, 0.06, 0.08])]
+    scene = scene_toml(tmp_path / "s.toml", blocks, [facing(-0.35, 0.05, (0, 0)), facing(0.45, -0.05, (0.06, 0))])
+    obs, _ = fuse(scene)
+    gws = near(obs, 0.09, 0.0, ("gateway",), 0.03)
+    assert gws, [(o.kind, o.x_m, o.y_m) for o in obs]
+    for gw in gws:
+        lo, hi = gw.to_json()["bounds_mm"]["width"]
+        assert lo == 0 and gap_m * 1e3 <= hi <= gap_m * 1e3 + 10  # at most the closest hits' distance
+        assert gw.verdict in ("unknown", "impassable") and not gw.open_confirmed
+        assert_safe(gw, pass_gateway(gap_m).robots_needed)
+
+
 def test_a_wide_gap_nobody_looked_into_is_an_unknown_gateway_with_a_place_to_look(tmp_path: Path) -> None:
     # two 80 mm blocks 200 mm apart along x, each seen only from outside: the gap lies behind both
     blocks = [dict(kind="box", x_m=s * 0.13, y_m=0.0, size_m=[0.06, 0.06, 0.08]) for s in (1, -1)]

@@ -16,7 +16,9 @@ import pytest
 from triscan.tools.arena_gen import generate_scene
 from triscan.tools.bench_obstacles import fuse_messages, scan, score_scene, summary
 
-SEEDS = (1, 2, 3, 4, 5, 6, 17, 22)  # 17, 22: ramps seen at their low end (unsafe_bounds before top_seen_min_m)
+# 17, 22: ramps seen at their low end (unsafe_bounds before top_seen_min_m); 32, 45: gateways that pass
+# by a strip seen clear in every row though no row was seen clear from face to face
+SEEDS = (1, 2, 3, 4, 5, 6, 17, 22, 32, 45)
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +105,24 @@ def test_the_end_of_each_interval_a_verdict_takes_holds_the_truth(scores: list) 
     # the truth can decide fewer robots than the truth needs, decided here or not
     for sc in scores:
         assert not sc.unsafe_bounds, (sc.seed, sc.unsafe_bounds)
+
+
+@pytest.mark.parametrize("seed", [32, 45])
+def test_a_gateway_passes_by_a_strip_seen_clear_in_every_row(seed: int) -> None:
+    # no row of the gap was seen clear from face to face, but a strip wider than a robot's pass
+    # width was, in every row: the free width is at least that strip, and the truth agrees
+    from triscan.fusion.crossing import pass_gateway
+    from triscan.tools.truth import expected_obstacles
+
+    scene = generate_scene(seed)
+    messages, _, _ = scan(scene, seed, "raycast")
+    obstacles, _ = fuse_messages(messages)
+    by_strip = [o for o in obstacles if o.kind == "gateway" and o.verdict == "pass"
+                and o.to_json()["dimensions"]["width"]["known"] != "measured"]
+    assert by_strip
+    truths = [t for t in expected_obstacles(scene) if t.kind == "gateway"]
+    for o in by_strip:
+        t = min(truths, key=lambda t: math.hypot(t.x_m - o.x_m, t.y_m - o.y_m))
+        lo, hi = o.to_json()["bounds_mm"]["width"]
+        assert lo <= 1e3 * t.width_m <= hi + 0.05
+        assert pass_gateway(lo / 1e3).feasible and t.verdict == "pass"
