@@ -3,8 +3,9 @@
 A pit exists only where the floor was seen missing: cells in state ``PIT`` (a surface hit below
 the floor — its far wall, its bottom — or rays that passed under the floor plane: a ray that goes
 below the floor proves the floor absent where it went). Unobserved ground is never a hole. Parts
-of one pit with only unobserved ground between them (``join_m``) are one pit: a larger pit needs
-more robots, never fewer, and its width is still measured between floors seen.
+of one pit with only unobserved ground between them (``join_m``), or farther apart with only cells
+light crossed low without finding floor (``bridge_m``), are one pit: a larger pit needs more robots,
+never fewer, and its width is still measured between floors seen.
 
 Sizes (:mod:`triscan.fusion.extent`), along the pit rectangle's axes, row by row across:
 
@@ -47,6 +48,10 @@ class PitSettings:
         Fewest proven cells of a pit.
     join_m : float
         Pit parts closer than this with no floor seen between them are one pit.
+    bridge_m : float
+        Pit parts closer than this with nothing but clear or pit cells between them (light crossed
+        low there and found no floor) are one pit: a trench seen from one side is proven in
+        pieces along its length, with the cells between crossed by the rays to its far wall.
     tight_m : float
         A width whose bounds lie within this of each other is measured.
     reach_m : float
@@ -84,6 +89,7 @@ class PitSettings:
     floor_band_m: float = 0.0015
     bottom_min_m: float = 0.008
     rim_margin_m: float = 0.010
+    bridge_m: float = 0.15
 
 
 @dataclass
@@ -110,7 +116,8 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     cells_all = np.argwhere(lab > 0)
     parts = groups(lab[cells_all[:, 0], cells_all[:, 1]].astype(np.int64), n)
     members = [g.centres(cells_all[m]) for m in parts]
-    joined = join_parts(lab, n, members, s.join_m, g.state == CellState.FLOOR, g)
+    joined = join_parts(lab, n, members, s.join_m, g.state == CellState.FLOOR, g,
+                        bridge=g.mask(CellState.CLEAR, CellState.PIT), bridge_m=s.bridge_m)
     final = np.where(lab > 0, joined[lab] + 1, 0).astype(np.int32)
     below = np.flatnonzero(g.h < -g.settings.pit_min_m)
     # floor hits bound a pit. The top of a wall reaches the floor's band too, but it is the wall: it

@@ -123,12 +123,15 @@ def line_cells(g: HeightGrid, p: NDArray[np.float64], q: NDArray[np.float64]) ->
 
 
 def join_parts(lab: NDArray[np.int32], n: int, members: list[NDArray[np.float64]], gap_m: float,
-               proven_other: NDArray[np.bool_], g: HeightGrid) -> NDArray[np.int64]:
-    """Union-find over labels 1..n-1: parts within ``gap_m`` with no ``proven_other`` cell between them.
+               proven_other: NDArray[np.bool_], g: HeightGrid, bridge: NDArray[np.bool_] | None = None,
+               bridge_m: float = 0.0) -> NDArray[np.int64]:
+    """Union-find over labels 1..n-1: parts within ``gap_m`` with no ``proven_other`` cell between them,
+    and parts within ``bridge_m`` with only ``bridge`` cells between them.
 
     ``members[k - 1]`` are part k's floor points (K, 2). Returns the new label (0-based) of each old
     label 0..n-1 (label 0, the background, maps to -1).
     """
+    reach = max(gap_m, bridge_m if bridge is not None else 0.0)
     root = np.arange(n)
 
     def find(k: int) -> int:
@@ -137,21 +140,23 @@ def join_parts(lab: NDArray[np.int32], n: int, members: list[NDArray[np.float64]
             k = int(root[k])
         return k
 
-    if n > 2 and gap_m > 0:
+    if n > 2 and reach > 0:
         boxes = np.array([[*m.min(axis=0), *m.max(axis=0)] for m in members])
         for a in range(1, n):
             sep = np.maximum(0.0, np.maximum(boxes[a - 1, :2] - boxes[a:, 2:], boxes[a:, :2] - boxes[a - 1, 2:]))
-            for off in np.flatnonzero(np.hypot(sep[:, 0], sep[:, 1]) <= gap_m):
+            for off in np.flatnonzero(np.hypot(sep[:, 0], sep[:, 1]) <= reach):
                 b = a + 1 + int(off)
                 if find(a) == find(b):
                     continue
                 ma, mb = members[a - 1], members[b - 1]
                 d, ia, ib = closest(ma, mb)
-                if d > gap_m:
+                if d > reach:
                     continue
                 cells = line_cells(g, ma[ia], mb[ib])
                 own = np.isin(lab[cells[:, 0], cells[:, 1]], (a, b))
-                if not proven_other[cells[~own, 0], cells[~own, 1]].any():
+                between = cells[~own]
+                if (not proven_other[between[:, 0], between[:, 1]].any() if d <= gap_m
+                        else bridge is not None and bool(bridge[between[:, 0], between[:, 1]].all())):
                     ra, rb = find(a), find(b)
                     root[max(ra, rb)] = min(ra, rb)
     final = np.array([find(k) for k in range(n)])
