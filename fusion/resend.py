@@ -158,8 +158,14 @@ class ResendBook:
         for chk in self._checks:
             if (chk.robot_id, chk.boot_id) == (robot_id, boot_id) and chk.first_seq <= new.last_seq + 1 \
                     and new.first_seq <= chk.last_seq + 1:
+                # a range that grows holds sequence numbers never asked about: its requests start again
+                # (a regional service's jump check had used its attempts on one Profile when the
+                # SweepDone came; merged with them, the sweep's other Profiles — most of them gone to
+                # other regions — were declared lost without asking, and its acknowledgements stuck)
+                inside = chk.first_seq <= new.first_seq and new.last_seq <= chk.last_seq
                 new = SweepCheck(robot_id, boot_id, min(chk.first_seq, new.first_seq),
-                                 max(chk.last_seq, new.last_seq), min(chk.since, new.since), chk.attempts)
+                                 max(chk.last_seq, new.last_seq), min(chk.since, new.since),
+                                 chk.attempts if inside else min(chk.attempts, new.attempts))
             else:
                 keep.append(chk)
         keep.append(new)

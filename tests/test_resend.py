@@ -38,6 +38,21 @@ def test_asked_at_most_attempts_times_then_lost() -> None:
     assert last.requests == [] and last.lost == 3 and last.missed == 0 and len(book) == 0
 
 
+def test_a_range_that_grows_is_asked_about_again_before_it_is_lost() -> None:
+    # a jump made one Profile's range, asked for until its attempts ran out; then the sweep's
+    # SweepDone names the whole sweep: its other Profiles are asked about before any is lost
+    book = ResendBook(resend_after_s=1.0, attempts=2)
+    book.add("a", 1, 23, 23, now=0.0)
+    missing = _missing({"a": SeqTracker()})
+    assert [book.due(t, missing).requests for t in (1.0, 2.0)] == [[("a", 1, [23])], [("a", 1, [23])]]
+    book.add("a", 1, 0, 60, now=2.5)
+    out = book.due(3.0, missing)
+    assert out.lost == 0 and out.requests == [("a", 1, list(range(61)))]
+    book.add("a", 1, 10, 20, now=3.5)  # inside what is being asked already: no new attempts
+    assert book.due(4.0, missing).requests == [("a", 1, list(range(61)))]
+    assert book.due(5.0, missing).lost == 61
+
+
 def test_the_book_keeps_at_most_max_checks_ranges() -> None:
     book = ResendBook(resend_after_s=1.0, attempts=1, max_checks=3)
     for k in range(5):
