@@ -98,8 +98,7 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
                 bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
                 chord_quantile: float = 0.75, bounded_fraction: float = 0.5,
                 overlap_m: float = 0.0, central_trim: float = 0.15,
-                consistent_m: float = math.inf, cluster_m: float | None = None,
-                min_chord_m: float = 0.0) -> tuple[float, float]:
+                cluster_m: float | None = None, min_chord_m: float = 0.0) -> tuple[float, float]:
     """How far the member points extend along ``u``: at least, and at most.
 
     At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
@@ -154,11 +153,7 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
                 at_most = float(np.median(chords[ok[0]:tops[ok[0]]]))
     elif v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
-        # a line that cuts an object's corner has a short chord; chords that agree over several
-        # rows come from lines crossing two parallel sides (each at least the width across them)
-        spread = float(np.quantile(chords, 0.9) - np.quantile(chords, 0.1)) if len(chords) > 1 else 0.0
-        if math.isinf(consistent_m) or (len(chords) >= 3 and spread <= consistent_m):
-            at_most = float(np.quantile(chords, chord_quantile))
+        at_most = float(np.quantile(chords, chord_quantile))
     return max(0.0, seen_hi - seen_lo), max(at_most, seen_hi - seen_lo)
 
 

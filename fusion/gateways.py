@@ -127,6 +127,14 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
     return out
 
 
+def _clear(g: HeightGrid, ground: NDArray[np.bool_], unknown: NDArray[np.bool_], below_m: float,
+           cij: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Whether each cell (K, 2) shows nothing a robot would hit: ``ground`` (floor or clear), or
+    ``unknown`` where a ray passed lower than ``below_m``."""
+    low_ray = g.lookup(g.pass_min, cij, np.inf) < below_m
+    return g.lookup(ground, cij, False) | (g.lookup(unknown, cij, False) & low_ray)
+
+
 def _corridor(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], unknown: NDArray[np.bool_],
               below_m: float, face_a: NDArray[np.float64], face_b: NDArray[np.float64], tc: NDArray[np.float64],
               facing: NDArray[np.bool_], d: NDArray[np.float64], t: NDArray[np.float64]) -> float:
@@ -149,9 +157,7 @@ def _corridor(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], 
     u = np.linspace(u0, u1, int((u1 - u0) / step) + 1)[1:-1]  # the faces' own samples are the sides
     ab = u[None, :, None] * d + tc[rows, None, None] * t
     cij = g.cells_of(ab.reshape(-1, 2))
-    free = g.lookup(lab, cij, 0) == 0
-    low_ray = g.lookup(g.pass_min, cij, np.inf) < below_m
-    clear = (free & g.inside(cij) & (g.lookup(ground, cij, False) | (g.lookup(unknown, cij, False) & low_ray)))
+    clear = (g.lookup(lab, cij, 0) == 0) & g.inside(cij) & _clear(g, ground, unknown, below_m, cij)
     along = clear.reshape(len(rows), len(u)).all(axis=0)
     if not along.any():
         return 0.0
@@ -218,8 +224,7 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
     cij = g.cells_of(ab.reshape(-1, 2))
     inside = g.inside(cij).reshape(len(rows), n_s)
     other = g.lookup(lab, cij, 0).reshape(len(rows), n_s)
-    low_ray = g.lookup(g.pass_min, cij, np.inf) < below_m
-    is_clear = (g.lookup(ground, cij, False) | (g.lookup(unknown, cij, False) & low_ray)).reshape(len(rows), n_s)
+    is_clear = _clear(g, ground, unknown, below_m, cij).reshape(len(rows), n_s)
     blocked[rows] = ((other != 0) & (other != i + 1) & (other != j + 1)).any(axis=1)
     bad = ~(is_clear | (other != 0))
     idx = np.arange(n_s)

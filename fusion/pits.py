@@ -197,12 +197,12 @@ def _narrow(x: Interval) -> float:
 _SPAN_TRIM = 0.01
 
 
-def _proven_span(rect: Rect, members: NDArray[np.float64], axis: int, cell_m: float) -> float:
-    """What is proven of the pit's extent along ``axis``: a proven cell may hold the pit in any part
-    of it, so the span of their centres less a cell (half a cell at each end), m."""
-    if len(members) == 0:
+def _proven_span(u: NDArray[np.float64], cell_m: float) -> float:
+    """What is proven of the pit's extent along an axis, from its proven points' coordinates ``u``
+    (K,) on it: a proven cell may hold the pit in any part of it, so the span of their centres less
+    a cell (half a cell at each end), m."""
+    if len(u) == 0:
         return 0.0
-    u = rect.local(members)[:, axis]
     lo, hi = (float(x) for x in np.quantile(u, [_SPAN_TRIM, 1.0 - _SPAN_TRIM]))
     return max(0.0, hi - lo - cell_m)
 
@@ -219,7 +219,7 @@ def _extent(rect: Rect, members: NDArray[np.float64], bound_ab: NDArray[np.float
     loc = rect.local(members)
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
-    seen = _proven_span(rect, members, axis, cell_m)
+    seen = _proven_span(loc[:, axis], cell_m)
     _, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
                            trim=_SPAN_TRIM, overlap_m=cell_m / 2, cluster_m=s.tight_m, min_chord_m=seen)
     # the floor bounds the pit: it is no wider than the chord between the floor voxels nearest
