@@ -16,6 +16,7 @@ from triscan.agent.node import make_heads, ray_origins
 from triscan.agent.optics import ScannerGeometry
 from triscan.agent.stripe import StripeConfig, split_segments
 from triscan.agent.sweep import SweepPlan
+from triscan.fusion.crossing import CrossingSettings
 from triscan.protocol import Profile, SweepDone, decode, encode
 from triscan.sim_scenes.scene import ObjectSpec, RobotSpec, Scene
 from triscan.sim_scenes.world import World
@@ -28,7 +29,7 @@ from triscan.tools.fleetscan import (
     scan_scene,
     surface_classes,
 )
-from triscan.tools.truth import cloud_distance_m, expected_obstacles
+from triscan.tools.truth import PIT_LIT_BELOW_M, cloud_distance_m, expected_obstacles, infeasible_height_m
 
 COARSE = SweepPlan.parse("-30:30:3")
 
@@ -139,6 +140,25 @@ def test_the_raycast_scan_reports_what_it_lit(generated: FleetScan) -> None:
     assert np.percentile(cloud_distance_m(generated.scene, lit.points_map), 99) < 1e-4
 
 
+def test_what_decides_a_pit_and_a_wall_too_high_to_climb() -> None:
+    """A pit's far wall lit 20 mm deep with both rims decides it; a face lit above the highest climb decides alone."""
+    objects = (ObjectSpec("hole", 0.10, -0.3, 0.0, (0.10, 0.20, 0.06), 0.0, "H"),
+               ObjectSpec("box", -0.05, 0.3, 0.0, (0.05, 0.30, 0.25), 0.6, "W"))
+    scan = scan_scene(Scene("decide", 60.0, 0.5, (robot("r2", 0.28, -0.3, 0.0), robot("r1", 0.30, 0.3, 0.0)),
+                            objects), seed=1, sweep=COARSE)
+    true = {t.name: t for t in expected_obstacles(scan.scene)}
+    lit = scan.lit_points()
+    assert lit.points_map[lit.label == "H", 2].min() < -2 * PIT_LIT_BELOW_M
+    assert {"rim+x", "rim-x", "wall-x"} <= observed_surfaces(scan, true["H"], extractable_only=True)
+    assert deciding_observed(scan, true["H"], extractable_only=True)
+    w = true["W"]
+    assert w.face_above_m == pytest.approx(infeasible_height_m(CrossingSettings()))
+    seen = observed_surfaces(scan, w, extractable_only=True)
+    assert "top" not in seen and "face above" in seen  # 250 mm: no camera sees its top
+    assert lit.points_map[lit.label == "W", 2].max() > w.face_above_m
+    assert deciding_observed(scan, w, extractable_only=True)
+
+
 def test_surface_classes_of_the_world(handmade: FleetScan) -> None:
     world = World(handmade.scene)
     classes = surface_classes(world)
@@ -162,7 +182,12 @@ def test_lit_faces_facing_a_robot_and_not_those_turned_away(handmade: FleetScan)
     assert deciding_observed(handmade, a)
     pit = observed_surfaces(handmade, true["H"])
     assert {"rim+x", "rim-x"} <= pit and "wall+x" not in pit  # the near wall is never seen
-    assert deciding_observed(handmade, true["H"])
+    # its side walls were lit only in their top 5 mm, where a pit looks like floor to any scanner
+    lit_h = handmade.lit_points()
+    on_h = lit_h.label == "H"
+    assert on_h.sum() >= 3 and lit_h.points_map[on_h, 2].min() > -PIT_LIT_BELOW_M
+    assert not pit & {"wall+y", "wall-y", "wall-x", "bottom"}
+    assert not deciding_observed(handmade, true["H"])
     ramp = observed_surfaces(handmade, true["R"])
     assert "+x" in ramp and "top" not in ramp  # its slope faces away from r4
     assert not deciding_observed(handmade, true["R"])  # its low end is out of sight

@@ -18,6 +18,7 @@ from triscan.tools.truth import (
     expected_obstacles,
     filled_cells,
     format_comparison,
+    infeasible_height_m,
     object_shape,
     shape_gap,
 )
@@ -134,7 +135,8 @@ def test_gateway_widths(gap_mm: float, verdict: str, width: int | None) -> None:
     assert gw[0].width_m == pytest.approx(g) and gw[0].length_m == pytest.approx(0.06)
     assert (gw[0].verdict, gw[0].crossing.organism_width) == (verdict, width)
     assert gw[0].robots_needed == pass_gateway(g).robots_needed
-    assert gw[0].deciding == (frozenset({"floor", "a:-y", "b:+y"}),)
+    # a pass needs the floor in the gap seen; one too narrow is shown so by its two faces
+    assert gw[0].deciding == (frozenset({"a:-y", "b:+y"} | ({"floor"} if verdict == "pass" else set())),)
     assert (gw[0].x_m, gw[0].y_m) == (pytest.approx(0.0), pytest.approx(0.0))
 
 
@@ -155,20 +157,24 @@ def test_deciding_surfaces() -> None:
     low = one(box("p", 0.30, 0.40, 0.005))
     assert frozenset({"top"}) in low.deciding and all(len(a) == 1 for a in low.deciding)  # height alone
     tall = one(box("w", 0.30, 0.40, 0.25))  # too high for any organism: the height alone
-    assert all(len(a) == 1 for a in tall.deciding) and frozenset({"+x@top"}) in tall.deciding
+    assert set(tall.deciding) == {frozenset({"top"}), frozenset({"face above"})}
+    assert tall.face_above_m == pytest.approx(infeasible_height_m(CrossingSettings()))
+    assert not cross_step(tall.face_above_m + 1e-6).feasible and cross_step(tall.face_above_m - 1e-6).feasible
     step = one(box("p", 0.30, 0.40, 0.05))  # climbed along y: both ends along y and the height
     assert frozenset({"top", "+y", "-y"}) in step.deciding
     assert frozenset({"top", "top@+y", "-y"}) in step.deciding
-    assert frozenset({"-x@top", "+y", "top@-y"}) in step.deciding
     assert all(any(s in alt for s in ("+y", "top@+y")) and any(s in alt for s in ("-y", "top@-y"))
                for alt in step.deciding)
-    block = one(box("b", 0.06, 0.10, 0.08))  # crossed over its 60 mm along x
-    assert frozenset({"+x@top", "+x", "-x"}) in block.deciding
+    # climbable: a face lit up to its top edge bounds the height from below only, and a higher top
+    # would need more robots; the top itself must be seen
+    assert all("top" in alt for alt in step.deciding) and step.face_above_m is None
+    block = one(box("b", 0.06, 0.10, 0.08))  # crossed over its 60 mm along x: too shallow for any organism
+    assert frozenset({"+x@top", "+x", "-x"}) in block.deciding  # so a lower bound on its height decides
     ramp = one(box("r", 0.25, 0.16, 0.02, kind="ramp"))
-    assert set(ramp.deciding) == {frozenset({"top@+x", "top@-x"}), frozenset({"+x@top", "top@-x"})}
+    assert set(ramp.deciding) == {frozenset({"top@+x", "top@-x"})}
     cyl = one(ObjectSpec("cylinder", 0.0, 0.0, 0.0, (0.1, 0.1, 0.05), name="c"))
     assert frozenset({"top", "opposite sides"}) in cyl.deciding
-    assert frozenset({"side@top", "top@+y", "top@-y"}) in cyl.deciding
+    assert frozenset({"side@top", "top@+y", "top@-y"}) in cyl.deciding  # 100 mm deep: too shallow
     pit = one(box("h", 0.30, 0.06, 0.04, kind="hole"))  # crossed along y: both rims, and below the floor
     assert set(pit.deciding) == {frozenset({"rim+y", "rim-y", below})
                                  for below in ("wall+x", "wall-x", "wall+y", "wall-y", "bottom")}

@@ -41,6 +41,8 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   exceeds their uncertainty by more than a voxel (a verdict trusts the measured interval);
   ``unsafe_bounds``: covering entries whose interval, on the end a verdict takes (a gap's width at
   most, a gateway's at least, a height at most), excludes the truth;
+- ``decided_observable_by_family``: for raised objects, pits and gateways, how many were
+  observable and how many of those decided;
 - ``unknown_needs``: what the unknown covering entries say would decide them, counted by the true
   object's kind; ``unknown_observable_needs`` the same for the objects whose deciding surfaces were
   lit (where the map had the evidence and did not use it).
@@ -103,6 +105,8 @@ class SceneScore:
     dims_measured: int = 0
     height_err_mm: list[float] = field(default_factory=list)
     width_err_mm: list[float] = field(default_factory=list)
+    observable_by: Counter[str] = field(default_factory=Counter)
+    observable_decided_by: Counter[str] = field(default_factory=Counter)
     unknown_why: Counter[str] = field(default_factory=Counter)
     unknown_observable_why: Counter[str] = field(default_factory=Counter)
     unsafe: list[str] = field(default_factory=list)
@@ -214,6 +218,8 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
         if deciding(t):
             sc.observable += 1
             sc.observable_decided += decided
+            sc.observable_by[FAMILY[t.kind]] += 1
+            sc.observable_decided_by[FAMILY[t.kind]] += decided
         if decided:
             sc.decided_entries += 1
             sc.decided_correct += (best.verdict, best.robots_needed) == (t.verdict, t.robots_needed)
@@ -265,10 +271,9 @@ BOUND_SLACK_MM = 0.05
 
 #: lit points on an object, away from the floor's level, that make it lit for recall and false safe
 LIT_POINTS = 3
-#: how far from the floor's level a lit point must be to show an object (m): below for pits, above else
-#: (a pit: twice the map's 4 mm, since the laser line, 4 mm wide, is centred half on the floor where it
-#: crosses a rim: a wall lit only at its top few millimetres is measured shallower still)
-LIT_BELOW_M, LIT_ABOVE_M = 0.008, 0.005
+#: how far from the floor's level a lit point must be to show an object (m): below for pits (the depth at
+#: which truth counts a pit's wall seen, :data:`~triscan.tools.truth.PIT_LIT_BELOW_M`), above else
+LIT_ABOVE_M = 0.005
 
 
 def lit_object(result: Any, t: Any) -> bool:
@@ -282,13 +287,15 @@ def lit_object(result: Any, t: Any) -> bool:
     (:meth:`~triscan.tools.fleetscan.LitSurfaces.extractable`: bright enough, inside the image,
     on a segment long enough).
     """
+    from triscan.tools.truth import PIT_LIT_BELOW_M
+
     lit = result.lit_points()
     z = lit.points_map[:, 2]
     bright = lit.extractable()
     for part in t.parts:
         on = (lit.label == part) & bright
         kind = next(o.kind for o in result.scene.objects if o.name == part)
-        away = (z < -LIT_BELOW_M) if kind == "hole" else (z > LIT_ABOVE_M)
+        away = (z < -PIT_LIT_BELOW_M) if kind == "hole" else (z > LIT_ABOVE_M)
         if int((on & away).sum()) < LIT_POINTS:
             return False
     return True
@@ -317,9 +324,13 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
     we = [e for s in scores for e in s.width_err_mm]
     why: Counter[str] = Counter()
     why_observable: Counter[str] = Counter()
+    obs_by: Counter[str] = Counter()
+    obs_decided_by: Counter[str] = Counter()
     for s in scores:
         why.update(s.unknown_why)
         why_observable.update(s.unknown_observable_why)
+        obs_by.update(s.observable_by)
+        obs_decided_by.update(s.observable_decided_by)
 
     def frac(a: str, b: str) -> float | None:
         return tot[a] / tot[b] if tot[b] else None
@@ -330,6 +341,8 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "false_free_cells": tot["false_free_cells"], "free_cells": tot["free_cells"],
         "decided": frac("decided", "covered"),
         "decided_observable": frac("observable_decided", "observable"),
+        "decided_observable_by_family": {fam: {"observable": obs_by[fam], "decided": obs_decided_by[fam]}
+                                         for fam in ("raised", "pit", "gateway")},
         "decided_correct": frac("decided_correct", "decided_entries"),
         "unknown": frac("unknown_entries", "covering_entries"), "measured_fraction": frac("dims_measured", "dims"),
         "height_err_p95_mm": float(np.percentile(he, 95)) if he else None,
@@ -383,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     if base:
         result["baseline_no_carving"] = {k: v for k, v in summary(base).items()
                                          if k not in ("unsafe", "wrong_measured", "unsafe_bounds", "unknown_needs",
-                                                      "unknown_observable_needs")}
+                                                      "unknown_observable_needs", "decided_observable_by_family")}
     if args.json:
         print(json.dumps(result))
         return 0
@@ -406,6 +419,8 @@ def _print(r: dict[str, Any]) -> None:
             ("height_err_p95_mm", ".1f", "<= 5"), ("width_err_p95_mm", ".1f", "<= 8")]
     for name, fmt, goal in rows:
         print(f"{name:<22} {f(r[name], fmt):>13} {f(b.get(name), fmt):>10}  {goal}")
+    print("decided where observable, by family: " + ", ".join(
+        f"{fam} {d['decided']}/{d['observable']}" for fam, d in r["decided_observable_by_family"].items()))
     if r["unknown_needs"]:
         print("still unknown, by what would decide it: " + ", ".join(f"{k} {v}" for k, v in r["unknown_needs"].items()))
     if r["unknown_observable_needs"]:

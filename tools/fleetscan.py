@@ -47,7 +47,7 @@ from triscan.sim_scenes.mcu_sim import JointSettings
 from triscan.sim_scenes.render import FRAME_PERIOD_S, Renderer
 from triscan.sim_scenes.scene import Scene
 from triscan.sim_scenes.world import FLOOR_LABEL, World
-from triscan.tools.truth import TrueObstacle, object_shape
+from triscan.tools.truth import EDGE_BAND_M, PIT_LIT_BELOW_M, TrueObstacle, object_shape
 
 log = logging.getLogger(__name__)
 
@@ -276,10 +276,19 @@ def surface_classes(world: World) -> np.ndarray:
 
 
 def _object_names(obj: Any, pts: np.ndarray, nrm: np.ndarray, surf: np.ndarray, edge_band_m: float,
-                  min_points: int) -> set[str]:
-    """The surface names (truth's vocabulary) of one object's lit points seen at least ``min_points`` times."""
+                  min_points: int, face_above_m: float | None = None) -> set[str]:
+    """The surface names (truth's vocabulary) of one object's lit points seen at least ``min_points`` times.
+
+    A pit's walls and bottom count only where lit deeper than
+    :data:`~triscan.tools.truth.PIT_LIT_BELOW_M`; ``"face above"`` is a face lit above ``face_above_m``.
+    """
+    if obj.kind == "hole":
+        deep = pts[:, 2] < -PIT_LIT_BELOW_M
+        pts, nrm, surf = pts[deep], nrm[deep], surf[deep]
     names: list[str] = [str(x) for x in surf]
     faces = np.isin(surf, ("+x", "-x", "+y", "-y", "side"))
+    if face_above_m is not None:
+        names += ["face above"] * int((faces & (pts[:, 2] > face_above_m)).sum())
     if obj.kind == "cylinder":
         side = surf == "side"
         local = _rotate(obj.yaw_rad, nrm[side, :2])
@@ -306,7 +315,7 @@ def _object_names(obj: Any, pts: np.ndarray, nrm: np.ndarray, surf: np.ndarray, 
 
 
 def observed_surfaces(scan: FleetScan, obstacle: TrueObstacle, *, robots: list[str] | None = None,
-                      min_points: int = 3, min_amplitude_dn: float = 0.0, edge_band_m: float = 0.01,
+                      min_points: int = 3, min_amplitude_dn: float = 0.0, edge_band_m: float = EDGE_BAND_M,
                       rim_band_m: float = 0.025, gap_tolerance_m: float = 0.01,
                       extractable_only: bool = False) -> set[str]:
     """The surfaces of a true obstacle that the scan lit within some camera's view.
@@ -314,7 +323,9 @@ def observed_surfaces(scan: FleetScan, obstacle: TrueObstacle, *, robots: list[s
     Names follow :mod:`triscan.tools.truth`: a raised object's ``"top"``, faces ``"+x"`` …
     (cylinders ``"side"``, ``"side+x"`` … and ``"opposite sides"``), ``"top@+x"`` … (its top within ``edge_band_m`` of
     that edge), ``"+x@top"`` … and ``"side@top"`` (a face within ``edge_band_m`` below the top
-    edge); a pit's ``"bottom"``, ``"wall+x"`` … and ``"rim+x"`` … (floor within
+    edge), ``"face above"`` (a face lit above :attr:`TrueObstacle.face_above_m`); a pit's
+    ``"bottom"``, ``"wall+x"`` … (lit deeper than :data:`~triscan.tools.truth.PIT_LIT_BELOW_M`)
+    and ``"rim+x"`` … (floor within
     ``rim_band_m`` outside that edge, along it); a gateway's ``"floor"`` (floor whose distances to
     the two footprints add up to at most the gap plus ``gap_tolerance_m``: between them) and
     ``"<object>:<surface>"`` of its two objects.
@@ -354,7 +365,7 @@ def observed_surfaces(scan: FleetScan, obstacle: TrueObstacle, *, robots: list[s
         return out
     obj = objects[obstacle.parts[0] if obstacle.parts else obstacle.name]
     m = label == obj.name
-    out = _object_names(obj, pts[m], nrm[m], surf[m], edge_band_m, min_points)
+    out = _object_names(obj, pts[m], nrm[m], surf[m], edge_band_m, min_points, obstacle.face_above_m)
     if obj.kind == "hole":
         floor = label == FLOOR_LABEL
         local = _rotate(obj.yaw_rad, pts[floor, :2] - [obj.x_m, obj.y_m])

@@ -39,23 +39,30 @@ Surfaces are named per obstacle, in the object's own frame (its yaw):
   (normals in opposite 30° sectors: more than a half-turn apart, which one viewpoint never sees);
 - edges (within a band, 10 mm by default, of the edge): ``"top@+x"`` … ``"top@-y"``, the top
   at that edge (the top seen to its edge bounds the depth as well as the face below the edge
-  does); ``"+x@top"`` … ``"-y@top"`` and ``"side@top"``, a face just below the top edge (the
-  laser passing over an object taller than itself lights its face up to the edge, which gives
-  the height where no camera sees the top: a rear camera 30 mm high sees no top above it);
+  does); ``"+x@top"`` … ``"-y@top"`` and ``"side@top"``, a face just below the top edge;
+  ``"face above"``, a face lit higher than any step an organism climbs (a lower bound that
+  decides alone);
 - pits: ``"bottom"``, a wall by the side of the pit it stands on, ``"wall+x"`` … ``"wall-y"``
-  (its outward direction, away from the pit's inside), and the rims ``"rim+x"`` … ``"rim-y"``:
-  the floor within a band (25 mm) outside that edge, along the edge;
+  (its outward direction, away from the pit's inside), lit deeper than
+  :data:`PIT_LIT_BELOW_M` (a wall's top millimetres look like floor to any scanner: where the
+  4 mm line crosses a rim its centre lies half on the floor), and the rims ``"rim+x"`` …
+  ``"rim-y"``: the floor within a band (25 mm) outside that edge, along the edge;
 - gateways: ``"floor"`` (floor inside the gap between the two footprints) and
   ``"<object>:<surface>"`` for the faces of its two objects.
 
 :attr:`TrueObstacle.deciding` lists alternatives: the verdict is decidable when *every* surface
-of *one* alternative was observed. Raised: the height (the top, or a face at its top edge) alone
-when it decides by itself (at most h_solo, or too high for any organism); otherwise the height and
-both ends along the depth axis, each its face or the top at that edge (cylinders: opposite sides
-of the mantle, or the top at two opposite edges). Ramps: their high end (the top there, or the
-``+x`` face at its top edge), and where the depth decides, the top at the low end. Pits: both
+of *one* alternative was observed. Raised: the height — its top seen, or a face lit above
+the highest step any organism climbs (:func:`infeasible_height_m`) — alone when it decides by
+itself (at most h_solo, or too high for any organism); otherwise the top and both ends along the
+depth axis, each its face or the top at that edge (cylinders: opposite sides of the mantle, or
+the top at two opposite edges). A face lit up to its top edge bounds the height from below only
+(no ray of a camera below the top passes over it, and a line may end there for other reasons):
+it stands for the top only where every height above its band gives the true verdict — a top
+too shallow for the organism even the lower bound needs. Ramps: the top at their high end (or
+its ``+x`` face there, as above), and where the depth decides, the top at the low end. Pits: both
 rims across the width and something below the floor (any wall, or the bottom). Gateways: the
-floor in the gap and both facing faces. :mod:`triscan.tools.fleetscan` checks them against what the lasers lit
+floor in the gap and both facing faces (one too narrow to pass: the faces alone, which bound its
+width from above). :mod:`triscan.tools.fleetscan` checks them against what the lasers lit
 (``observed_surfaces``, ``deciding_observed``).
 
 :func:`filled_cells` rasterises the truth for scoring a map: the cells of a grid that lie
@@ -88,6 +95,13 @@ FAMILY = {"obstacle": "raised", "wall": "raised", "step": "raised", "hole": "pit
           "gateway": "gateway"}
 #: the four outward directions of a footprint, in the object's frame
 DIRECTIONS = ("+x", "-x", "+y", "-y")
+#: how far below the floor a pit's wall or bottom must be lit to count as seen, m: twice the map's
+#: 4 mm threshold (where the 4 mm laser line crosses a rim its centre lies half on the floor, so a
+#: wall lit only at its top few millimetres is measured shallower still, and looks like floor)
+PIT_LIT_BELOW_M = 0.008
+#: a face lit this close below its top edge is ``"<face>@top"``, and the top this close to an edge
+#: ``"top@<edge>"``, m
+EDGE_BAND_M = 0.010
 
 _EPS = 1e-9
 
@@ -126,6 +140,9 @@ class TrueObstacle:
         The depth the step rule used (raised only), m.
     depth_axis : str or None
         The object-frame axis (``"x"`` or ``"y"``) of that depth (pits: of the width).
+    face_above_m : float or None
+        Raised objects too high to climb: a face lit above this height (:func:`infeasible_height_m`)
+        is the surface ``"face above"``, m.
     """
 
     name: str
@@ -143,6 +160,7 @@ class TrueObstacle:
     object_kind: str = ""
     depth_m: float | None = None
     depth_axis: str | None = None
+    face_above_m: float | None = None
 
     @property
     def family(self) -> str:
@@ -344,23 +362,45 @@ def gateway_verdict(result: CrossingResult) -> str:
     return "impassable" if result.robots_needed is None else "pass"
 
 
-def _raised_deciding(o: Any, h: float, axis: str, cs: CrossingSettings) -> tuple[frozenset[str], ...]:
-    """Alternatives for a raised object: the height, and where the depth decides, both its ends."""
+def infeasible_height_m(cs: CrossingSettings) -> float:
+    """The least step height no organism climbs, whatever its top depth (m): a face lit above it
+    decides the verdict by its lower bound alone."""
+    lo, hi = 0.0, 2.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cross_step(mid, None, cs).feasible else (lo, mid)
+    return hi
+
+
+def _raised_deciding(o: Any, h: float, axis: str, depth: float, cs: CrossingSettings) -> tuple[frozenset[str], ...]:
+    """Alternatives for a raised object: the height, and where the depth decides, both its ends.
+
+    The height is its top seen; a face lit up to its top edge (within :data:`EDGE_BAND_M`) bounds
+    it from below only, so it decides where every height above that bound gives the true verdict:
+    too high to climb whatever the depth, or a top too shallow for the organism even the lower
+    bound asks for (its robots only grow with the height).
+    """
     no_depth = cross_step(h, None, cs)
     depth_matters = h > cs.solo_step_m and no_depth.feasible
     if o.kind == "ramp":  # rises towards +x: the height is at its high end, the low end on the floor
-        heights: tuple[str, ...] = ("top@+x", "+x@top")
+        heights: tuple[str, ...] = ("top@+x",)
+        below_top: tuple[str, ...] = ("+x@top",)
         ends: list[list[tuple[str, ...]]] = [[("top@-x",)]]
     elif o.kind == "cylinder":
         # a disc has no faces to bound it: its mantle seen from opposite sides, or its top at two
         # opposite edges (from one side a camera sees less than half the mantle)
-        heights = ("top", "side@top")
+        heights, below_top = ("top",), ("side@top",)
         ends = [[("opposite sides",)], [("top@+x",), ("top@-x",)], [("top@+y",), ("top@-y",)]]
     else:
-        heights = ("top", *(f"{d}@top" for d in DIRECTIONS))
+        heights, below_top = ("top",), tuple(f"{d}@top" for d in DIRECTIONS)
         ends = [[(f"+{axis}", f"top@+{axis}"), (f"-{axis}", f"top@-{axis}")]]
     if not depth_matters:
+        if not no_depth.feasible:  # too high to climb: a face lit above the limit shows it
+            heights = (*heights, "face above")
         return tuple(frozenset({hh}) for hh in heights)
+    lower = h - EDGE_BAND_M
+    if lower > cs.solo_step_m and not cross_step(lower, depth, cs).feasible:
+        heights = (*heights, *below_top)
     alts: list[frozenset[str]] = []
     for pair in ends:
         for combo in itertools.product(heights, *pair):
@@ -406,6 +446,7 @@ def expected_obstacles(scene: Any, settings: ObstacleSettings | None = None) -> 
     cs: CrossingSettings = s.crossing
     out: list[TrueObstacle] = []
     raised = []
+    too_high = infeasible_height_m(cs)
     for o in scene.objects:
         sx, sy, sz = o.size_m
         width, length = min(sx, sy), max(sx, sy)
@@ -427,15 +468,17 @@ def expected_obstacles(scene: Any, settings: ObstacleSettings | None = None) -> 
             depth, axis = width, short_axis
         res = cross_step(top, depth, cs)
         out.append(TrueObstacle(o.name, kind, o.x_m, o.y_m, top, width, length, res, step_verdict(res),
-                                res.robots_needed, _raised_deciding(o, top, axis, cs), (o.name,), o.kind,
-                                depth, axis))
+                                res.robots_needed, _raised_deciding(o, top, axis, depth, cs), (o.name,), o.kind,
+                                depth, axis, too_high if top > too_high else None))
         raised.append(o)
     for a, b in itertools.combinations(raised, 2):
         gap, pa, pb = shape_gap(object_shape(a), object_shape(b))
         if 0 < gap <= s.gateway_max_m:
             length, mid = _facing(a, b, pa, pb)
             res = pass_gateway(gap, cs)
-            faces = frozenset({"floor", f"{a.name}:{_facing_face(a, pa, pb)}", f"{b.name}:{_facing_face(b, pb, pa)}"})
+            faces = frozenset({f"{a.name}:{_facing_face(a, pa, pb)}", f"{b.name}:{_facing_face(b, pb, pa)}"})
+            if res.robots_needed is not None:  # a pass needs the way seen open; too narrow, the faces show it
+                faces |= {"floor"}
             out.append(TrueObstacle(
                 f"{a.name}|{b.name}", "gateway", float(mid[0]), float(mid[1]), 0.0, gap,
                 length, res, gateway_verdict(res), res.robots_needed, (faces,),
