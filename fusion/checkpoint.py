@@ -70,6 +70,10 @@ class SavedRobot:
         Covariance of x (m), y (m), yaw (rad) it last reported.
     clearance : ClearanceGrid or None
         Its free-space evidence (None in checkpoints written before the evidence map).
+    sweep_ids : SeqTracker or None
+        The (boot, sweep) pairs seen (None in older checkpoints).
+    stops : list of (float, float, float) or None
+        The poses it stood at, odometry x m, y m, yaw rad (None or empty in older checkpoints).
     """
 
     robot_id: str
@@ -85,6 +89,7 @@ class SavedRobot:
     last_pose_cov: npt.NDArray[np.float64] | None
     clearance: ClearanceGrid | None = None
     sweep_ids: SeqTracker | None = None
+    stops: list[tuple[float, float, float]] | None = None
 
 
 @dataclass
@@ -120,6 +125,7 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
             "last_pose": None if r.last_pose is None else list(r.last_pose.as_tuple()),
             "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
             "clearance_file": None if r.clearance is None else f"robot-{r.robot_id}-{gen:06d}-clear.npz",
+            "stops": [list(p) for p in (r.stops or [])],
         })
     meta["counters"] = dict(state.counters)
     meta["resend"] = list(state.resend)
@@ -169,7 +175,9 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 None if pose is None else Pose(*map(float, pose)),
                 None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
                 None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve),
-                SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None))
+                SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None,
+                # absent from checkpoints older than robots that drive
+                [(float(p[0]), float(p[1]), float(p[2])) for p in r.get("stops", [])]))
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
         state.resend = [list(r) for r in meta.get("resend", [])]
         state.rejects = {str(k): int(v) for k, v in meta.get("rejects", {}).items()}

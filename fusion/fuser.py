@@ -63,6 +63,7 @@ from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
 from triscan.protocol import Obstacle, Pose, Profile, SweepDone
 from triscan.protocol.geometry import transform_points
+from triscan.protocol.messages import pose_matrix
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,12 @@ def merge_voxels(
 # ----------------------------------------------------------------------------- state
 
 
+#: a robot's pose farther than this (m) or turned more (rad) from its last recorded stop is a new stop
+STOP_MOVE_M, STOP_TURN_RAD = 0.010, math.radians(5.0)
+#: stops kept per robot (the body exclusion's cost grows with them)
+MAX_STOPS = 256
+
+
 @dataclass
 class RobotTrack:
     """One robot as the fusion service knows it.
@@ -137,6 +144,21 @@ class RobotTrack:
     #: SweepDones seen, by (boot, sweep_id - 1): duplicates are dropped, and ``upto`` is what an
     #: acknowledgement covers (every sweep 1..upto of the boot)
     sweep_ids: SeqTracker = field(default_factory=SeqTracker)
+    #: the poses it stood at (odometry, x m, y m, yaw rad), oldest first, one per place: hits on its
+    #: body where it no longer stands are not obstacles either (a robot that drove was seen there)
+    stops: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def note_stop(self, pose: Pose) -> None:
+        """Record ``pose`` as a place the robot stood, unless within :data:`STOP_MOVE_M` and
+        :data:`STOP_TURN_RAD` of the last one (at most :data:`MAX_STOPS`: the oldest go first)."""
+        p = (float(pose.x_m), float(pose.y_m), float(pose.yaw_rad))
+        if self.stops:
+            x, y, a = self.stops[-1]
+            turn = abs(math.atan2(math.sin(p[2] - a), math.cos(p[2] - a)))
+            if math.hypot(p[0] - x, p[1] - y) <= STOP_MOVE_M and turn <= STOP_TURN_RAD:
+                return
+        self.stops.append(p)
+        del self.stops[:-MAX_STOPS]
 
     def saved(self) -> SavedRobot:
         """What a checkpoint keeps of this robot; copies, so they can be written outside the Fuser's lock."""
@@ -144,7 +166,7 @@ class RobotTrack:
         return SavedRobot(self.robot_id, self.index, copy.deepcopy(self.voxmap), self.correction.copy(), self.settled,
                           copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
                           None if self.last_pose_cov is None else self.last_pose_cov.copy(),
-                          copy.deepcopy(self.clearance), copy.deepcopy(self.sweep_ids))
+                          copy.deepcopy(self.clearance), copy.deepcopy(self.sweep_ids), list(self.stops))
 
     @classmethod
     def from_saved(cls, saved: SavedRobot, carve: Any = None) -> RobotTrack:
@@ -152,7 +174,10 @@ class RobotTrack:
         return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
                    saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov,
                    clearance=saved.clearance if saved.clearance is not None else ClearanceGrid(carve),
-                   sweep_ids=saved.sweep_ids if saved.sweep_ids is not None else SeqTracker())
+                   sweep_ids=saved.sweep_ids if saved.sweep_ids is not None else SeqTracker(),
+                   stops=list(saved.stops) if saved.stops else (
+                       [(saved.last_pose.x_m, saved.last_pose.y_m, saved.last_pose.yaw_rad)]
+                       if saved.last_pose is not None else []))
 
     def placed_clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The robot's free-space cells under its correction (:meth:`ClearanceGrid.placed`); cached."""
@@ -290,6 +315,7 @@ class Fuser:
             tr.profiles += 1
             tr.points += profile.n_points
             tr.last_pose = profile.pose
+            tr.note_stop(profile.pose)
             tr.last_pose_cov = odometry_covariance(profile.pose_covariance)
             self.counters.profiles += 1
             self.counters.points += profile.n_points
@@ -534,8 +560,8 @@ class Fuser:
         try:
             if not len(c):
                 raise ValueError("no floor: the map is empty")
-            poses = self.robot_poses()[0]
-            # voxels on the robots' own bodies (robots that see each other) are not obstacles
+            poses = self.robot_stops()
+            # voxels on the robots' own bodies (robots that see each other), wherever they stood, are not obstacles
             with self._summary_lock:  # one summary at a time uses the cache
                 args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
                         poses if len(poses) else None, self.clearance())
@@ -638,6 +664,17 @@ class Fuser:
                 T = r.correction @ r.last_pose.to_matrix()
                 rows.append((r.robot_id, (T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0]))))
         return np.array([p for _, p in rows], dtype=np.float64).reshape(-1, 3), [rid for rid, _ in rows]
+
+    def robot_stops(self) -> npt.NDArray[np.float64]:
+        """Every place a robot stood (:attr:`RobotTrack.stops`) in ``map`` under its correction, (S, 3):
+        x_m, y_m, yaw_rad."""
+        with self._lock:
+            rows = []
+            for r in sorted(self.robots.values(), key=lambda r: r.index):
+                for x, y, a in r.stops:
+                    T = r.correction @ pose_matrix(x, y, a)
+                    rows.append((T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])))
+        return np.array(rows, dtype=np.float64).reshape(-1, 3)
 
     def robot_positions(self) -> tuple[npt.NDArray[np.float64], list[str]]:
         """Last known (corrected) robot positions (R, 2) m in ``map`` and their ids."""

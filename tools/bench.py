@@ -27,6 +27,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "soak": ("triscan.tools.bench_soak", "the running service under a fleet's load for minutes: lost, RSS, latency"),
     "firmware": ("triscan.tools.bench_firmware", "C firmware vs the Python one: pty round trips; AVR size; simavr"),
     "sites": ("triscan.tools.bench_sites", "several base stations: bytes each regional service gets, vs no regions"),
+    "explore": ("triscan.tools.bench_explore", "robots that go and look: unknown before and after, falls, distance"),
 }
 
 

@@ -518,9 +518,6 @@ def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
 
     s = settings or RaycastSettings(odometry_sigma_m=odometry_sigma_m, odometry_sigma_rad=odometry_sigma_rad)
     world = World(scene, RobotBody())
-    classes = surface_classes(world)
-    normals = np.asarray(world.mesh.face_normals)
-    labels = np.asarray(world.labels)
     lit = Lit()
     t0 = time.perf_counter()
     msgs = sweep_profiles(scene, s, seed=seed, lit=lit)
@@ -528,16 +525,24 @@ def raycast_scene(scene: Scene, seed: int = 0, odometry_sigma_m: float = 0.004,
     profiles = tuple(m for m in msgs if isinstance(m, Profile))
     sweeps = tuple(m for m in msgs if isinstance(m, SweepDone))
     by_robot: dict[str, list[LitSurfaces]] = {}
-    for rid, pts, tri, joint in zip(lit.robot, lit.points, lit.triangle, lit.joint_rad, strict=True):
-        by_robot.setdefault(rid, []).append(LitSurfaces(
-            pts, normals[tri], labels[world.object_index[tri]], classes[tri], np.full(len(pts), 100.0),
-            np.full(len(pts), joint), np.zeros(len(pts)), np.full(len(pts), np.inf), np.full(len(pts), np.inf)))
+    raycast_lit(world, lit, by_robot)
     true_poses = {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in scene.robots}
     reported = {p.robot_id: (p.pose.x_m, p.pose.y_m, p.pose.yaw_rad) for p in profiles}
     errors = {rid: tuple(float(a - b) for a, b in zip(reported[rid], true_poses[rid], strict=True))
               for rid in reported}
     return FleetScan(scene, profiles, sweeps, true_poses, reported, errors,  # type: ignore[arg-type]
                      {rid: LitSurfaces.concat(parts) for rid, parts in by_robot.items()}, len(profiles), elapsed)
+
+
+def raycast_lit(world: World, lit: Any, by_robot: dict[str, list[LitSurfaces]]) -> None:
+    """Append what the ray-cast scanner lit in ``world`` (a ``raycast.Lit``) to ``by_robot``, per robot."""
+    classes = surface_classes(world)
+    normals = np.asarray(world.mesh.face_normals)
+    labels = np.asarray(world.labels)
+    for rid, pts, tri, joint in zip(lit.robot, lit.points, lit.triangle, lit.joint_rad, strict=True):
+        by_robot.setdefault(rid, []).append(LitSurfaces(
+            pts, normals[tri], labels[world.object_index[tri]], classes[tri], np.full(len(pts), 100.0),
+            np.full(len(pts), joint), np.zeros(len(pts)), np.full(len(pts), np.inf), np.full(len(pts), np.inf)))
 
 
 def fuse_through_wire(messages: Any, settings: Any = None) -> Any:

@@ -1,0 +1,453 @@
+"""Robots that go and look, in process: the planner sends them to the ``needs`` of what is undecided.
+
+A generated arena's fleet sweeps once where the scene put it (the ideal ray-cast scanner,
+:mod:`triscan.sim_scenes.raycast`); the fusion core (:class:`~triscan.fusion.fuser.Fuser`, every
+message through the wire's codec) makes the summary; then, round by round, the planner
+(:mod:`triscan.fusion.planner`) picks for each robot the undecided obstacle whose viewpoint it
+reaches by the shortest way over ground the map proved free, the robot drives there and sweeps the
+joint range the need names, and the fusion takes the new Profiles — until nothing undecided has a
+reachable viewpoint or the rounds run out.
+
+What stands in for the real parts, and what is real:
+
+- **motion** is the simulator's: a robot follows its planned path exactly in its odometry frame,
+  so its true pose drifts from what it reports by a random walk (σ ``drift_m_per_m`` and
+  ``drift_rad_per_m`` per metre driven, on top of the error it started with); it drives at
+  ``speed_m_s`` (the paper's 20 mm/s). The agent's ``cmd/goto`` and the firmware's driving are
+  not used here (issue 15 names them; not built yet);
+- **the ground a robot stands on** at the start, and the strip behind it its rear camera cannot
+  see (``blind_m`` long, ``blind_side_m`` past its sides: the nearest floor line lies 60–90 mm
+  behind its rear face, and the camera's view is narrower than the robot up to some 110 mm
+  behind it), are taken as drivable — where it was placed — except where the light showed
+  something raised, a pit, or near a pit crossed low without finding the floor (its mouth), and
+  two cells round that. A robot with only a
+  rear scanner can never prove the ground its own body is about to cover; this assumption is what
+  lets it back out at all. Everything else it drives over was proven drivable by the map;
+- **falls and bumps** are judged on the truth: a body (its square along each step, its turning
+  circle where it turns) that overlaps an object, a pit or another robot along the true path
+  counts, whatever the map said;
+- each stop's sweep is fused with the robot's one rigid correction (:meth:`Fuser.realign`); a
+  pose graph over the stops is not built yet, so the drift stays in the map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from triscan.fusion.planner import (
+    Move,
+    PlannerSettings,
+    Target,
+    assign,
+    clearance,
+    distance_field,
+    drivable,
+    footprint_mask,
+    geodesic,
+    path_to,
+    step_towards,
+)
+from triscan.protocol import Profile, SweepDone, decode, encode
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExploreSettings:
+    """How the fleet explores. Lengths in metres, angles in radians unless named.
+
+    Attributes
+    ----------
+    rounds : int
+        Rounds of plan, drive and sweep after the first sweep.
+    speed_m_s : float
+        Driving speed (time to decide counts it).
+    drift_m_per_m, drift_rad_per_m : float
+        σ of the odometry error's random walk per metre driven.
+    start_sigma_m, start_sigma_rad : float
+        σ of the error each robot reports from the start.
+    blind_m, blind_side_m : float
+        The strip behind a robot's rear face taken as drivable at the start, and how far it
+        reaches past the robot's sides.
+    joint_step_deg : float
+        Step of a stop's sweep over the need's joint range.
+    sweep_s_per_profile : float
+        Time per Profile of a sweep (the agent's pair timing), s.
+    body_m : float
+        Radius of a robot's body for the truth's fall and bump check (the cube's half-diagonal).
+    candidates : int
+        The undecided obstacles nearest a robot it tries, nearest first.
+    looks : int
+        Sweeps from an obstacle's own viewpoints after which, still undecided, it is left.
+    progress_m : float
+        How much nearer its viewpoint a step towards it must bring a robot.
+    planner : PlannerSettings
+    """
+
+    rounds: int = 30
+    speed_m_s: float = 0.020
+    drift_m_per_m: float = 0.01
+    drift_rad_per_m: float = math.radians(1.0)
+    start_sigma_m: float = 0.004
+    start_sigma_rad: float = math.radians(0.4)
+    blind_m: float = 0.17
+    blind_side_m: float = 0.04
+    joint_step_deg: float = 1.0
+    sweep_s_per_profile: float = 1.0 / 15.0
+    body_m: float = 0.0707
+    candidates: int = 3
+    looks: int = 2
+    progress_m: float = 0.03
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+
+
+@dataclass
+class Leg:
+    """One robot's drive in one round: robot id, the obstacle it went to look at, what for, the path
+    driven (true, map xy (P, 2) m) and its length (m)."""
+
+    round: int
+    robot_id: str
+    obstacle_id: int
+    what: str
+    path_xy: NDArray[np.float64]
+    length_m: float
+
+
+@dataclass
+class ExploreResult:
+    """What an exploration did: the summaries before and after, the fusion core, every leg, the falls
+    and bumps (descriptions), the light (a FleetScan of every sweep, for scoring), simulated times (s)."""
+
+    scene: Any
+    before: list[Any]
+    grid_before: Any
+    fuser: Any
+    after: list[Any] = field(default_factory=list)
+    legs: list[Leg] = field(default_factory=list)
+    falls: list[str] = field(default_factory=list)
+    scan: Any = None
+    rounds_run: int = 0
+    sim_time_s: float = 0.0
+    decided_time_s: float = 0.0
+
+
+def _feed(f: Any, messages: list[Any]) -> None:
+    for msg in messages:
+        got = decode(encode(msg))
+        if isinstance(got, Profile):
+            f.ingest(got)
+        elif isinstance(got, SweepDone):
+            f.end_sweep(got)
+
+
+def _unknown(obstacles: list[Any]) -> int:
+    return sum(1 for o in obstacles if o.verdict == "unknown")
+
+
+def _targets(g: Any, obstacles: list[Any]) -> list[Target]:
+    out = []
+    for o in obstacles:
+        if o.verdict != "unknown":
+            continue
+        for n in o.needs:
+            ab = g.floor_ab(np.array([[n.x_m, n.y_m]]))
+            i, j = (int(v) for v in g.cells_of(ab)[0])
+            out.append(Target(int(o.id), n.what, (i, j), float(n.yaw_rad), (float(n.joint_lo_deg),
+                                                                           float(n.joint_hi_deg))))
+    return out
+
+
+@dataclass(frozen=True)
+class _PlanGrid:
+    """The height grid's lattice over a wider window: cells offset by ``lo`` (2,), ``shape`` cells."""
+
+    g: Any
+    lo: NDArray[np.int64]
+    shape: tuple[int, int]
+
+    @property
+    def cell_m(self) -> float:
+        return float(self.g.cell_m)
+
+    def floor_ab(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(self.g.floor_ab(xy))
+
+    def cells_of(self, ab: NDArray[np.float64]) -> NDArray[np.int64]:
+        return np.asarray(self.g.cells_of(ab)) - self.lo
+
+    def inside(self, ij: NDArray[np.int64]) -> NDArray[np.bool_]:
+        return np.all((ij >= 0) & (ij < np.array(self.shape)), axis=1)
+
+
+def _placed_ground(pose: tuple[float, float, float], s: ExploreSettings, step_m: float) -> NDArray[np.float64]:
+    """Points (K, 2), map m, of the ground a robot was placed on and the blind strip behind it (module
+    docstring), ``step_m`` apart."""
+    x, y, yaw = pose
+    c, si = math.cos(yaw), math.sin(yaw)
+    half, side = 0.05, 0.05 + s.blind_side_m
+    bx, by = np.meshgrid(np.arange(-half - s.blind_m, half + 1e-9, step_m), np.arange(-side, side + 1e-9, step_m))
+    bx, by = bx.ravel(), by.ravel()
+    return np.stack([x + c * bx - si * by, y + si * bx + c * by], axis=1)
+
+
+def _standing(g: Any, placed: NDArray[np.float64], centre_xy: NDArray[np.float64], s: ExploreSettings,
+              doubt: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The cells of the ground the robots were placed on (``placed`` (K, 2) map m) but where the light
+    showed anything but floor (``doubt``: raised, a pit, or crossed low without finding the floor, as a
+    pit's mouth is), and, around the robot's centre (2,) now, the ground under its body (it stands
+    there, free to turn)."""
+    cells = g.cells_of(g.floor_ab(placed))
+    m = np.zeros(g.shape, dtype=bool)
+    ok = g.inside(cells)
+    m[cells[ok, 0], cells[ok, 1]] = True
+    m &= ~doubt
+    centre = g.cells_of(g.floor_ab(centre_xy[None, :]))
+    return m | footprint_mask(g.shape, centre, (s.planner.turn_clearance_m + g.cell_m) / g.cell_m)
+
+
+def _first_contact(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[float, float]],
+                   body_m: float) -> tuple[int, str]:
+    """Along a true path (P, 2): how many of its points a robot reaches before its body touches
+    something (P when nothing), and what (:func:`_collides`)."""
+    what = _collides(scene, path_xy, others_xy, body_m)
+    if not what:
+        return len(path_xy), ""
+    for k in range(1, len(path_xy) + 1):
+        if _collides(scene, path_xy[:k], others_xy, body_m):
+            return k - 1, what
+    return len(path_xy), what
+
+
+def _body_points(path_xy: NDArray[np.float64], body_m: float) -> NDArray[np.float64]:
+    """Points (K, 2) m on a robot's outline along a path (P, 2): its 100 mm square, heading along each
+    step, and its turning circle (radius ``body_m``) at both ends, where it turns on the spot."""
+    side = np.linspace(-0.05, 0.05, 11)
+    outline = np.concatenate([np.stack([side, np.full(11, e)], axis=1) for e in (-0.05, 0.05)]
+                             + [np.stack([np.full(11, e), side], axis=1) for e in (-0.05, 0.05)])
+    out = []
+    for k in range(len(path_xy) - 1):
+        d = path_xy[k + 1] - path_xy[k]
+        h = math.atan2(float(d[1]), float(d[0]))
+        rot = np.array([[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]])
+        out.append(outline @ rot.T + path_xy[k + 1])
+    ring = np.linspace(0.0, 2 * math.pi, 24, endpoint=False)
+    circle = body_m * np.stack([np.cos(ring), np.sin(ring)], axis=1)
+    out += [circle + path_xy[0], circle + path_xy[-1]]
+    return np.concatenate(out)
+
+
+def _collides(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[float, float]], body_m: float) -> str:
+    """What a robot's body touches along its true path ('' for nothing): an object, a pit, another robot.
+    What one robot drives over or across (the truth's ``drive``: a step under h_solo, a gap under
+    L/2 − δ) is no fall."""
+    from triscan.tools.truth import expected_obstacles, object_shape
+
+    pts = _body_points(path_xy, body_m)
+    crossable = {t.name for t in expected_obstacles(scene) if t.verdict == "drive"}
+    for o in scene.objects:
+        if o.name in crossable:
+            continue
+        if float(object_shape(o).signed_distance(pts).min()) < 0.0:
+            return f"{'fell into' if o.kind == 'hole' else 'bumped into'} {o.name}"
+    for ox, oy in others_xy:  # another robot's square lies within its turning circle
+        if float(np.hypot(pts[:, 0] - ox, pts[:, 1] - oy).min()) < body_m:
+            return "bumped into another robot"
+    return ""
+
+
+def _choose(k: int, start: tuple[int, int], dist: NDArray[np.float64], prev: NDArray[np.int64],
+            stop: NDArray[np.bool_], ground: NDArray[np.bool_], hopeful: NDArray[np.bool_], targets: list[Target],
+            plan: _PlanGrid, s: ExploreSettings) -> Move | None:
+    """Robot ``k``'s move this round: to the nearest undecided obstacle's viewpoint it can reach, or
+    else one step towards it (the frontier nearest it by a way that might be drivable, its scanner
+    turned along that way, a full sweep)."""
+    from triscan.sim_scenes.raycast import RaycastSettings
+
+    full = RaycastSettings().joint_deg
+    g = plan.g
+    order = sorted(targets, key=lambda t: math.hypot(t.cell[0] - start[0], t.cell[1] - start[1]))
+    for t in order[:s.candidates]:
+        got = assign([(dist, prev, stop)], [t], g.cell_m, s.planner)
+        if got:
+            return Move(k, got[0].target, got[0].path, got[0].length_m)
+        step = step_towards(dist, stop, start, geodesic(hopeful, t.cell), ground, g.cell_m, s.progress_m)
+        if step is None:
+            continue
+        at, way = step
+        here, there = g.map_xy(g.centres(np.array([at, (at[0] + way[0] * 10, at[1] + way[1] * 10)]) + plan.lo))
+        look = math.atan2(float(there[1] - here[1]), float(there[0] - here[0]))
+        yaw = math.atan2(math.sin(look + math.pi), math.cos(look + math.pi))  # the rear scanner looks that way
+        return Move(k, Target(t.obstacle_id, f"way to {t.what}", at, yaw, (full[0], full[-1])),
+                    path_to(prev, stop.shape, at), float(dist[at]) * g.cell_m)
+    return None
+
+
+def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = ExploreSettings(),
+                  fusion_settings: Any = None) -> ExploreResult:
+    """Sweep, fuse, then plan, drive, sweep and fuse for ``settings.rounds`` rounds (module docstring).
+
+    Parameters
+    ----------
+    scene : Scene
+        The arena (its robots' poses are where they start).
+    seed : int
+        Seeds the scanner's noise and the odometry errors.
+    settings : ExploreSettings
+    fusion_settings : FusionSettings, optional
+        The fusion core's settings (defaults when None).
+    """
+    from triscan.agent.kinematics import RobotBody
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.settings import FusionSettings
+    from triscan.sim_scenes.raycast import Lit, RaycastSettings, robot_sweep
+    from triscan.sim_scenes.world import World
+    from triscan.tools.fleetscan import FleetScan, LitSurfaces, raycast_lit
+
+    s = settings
+    body = RobotBody()
+    rng = np.random.default_rng(seed)
+    f = Fuser(fusion_settings or FusionSettings(fleet="explore"))
+    errors = {r.id: rng.normal(0.0, 1.0, 3) * [s.start_sigma_m, s.start_sigma_m, s.start_sigma_rad]
+              for r in scene.robots}
+    by_robot: dict[str, list[LitSurfaces]] = {}
+    profiles: list[Profile] = []
+    sweeps: list[SweepDone] = []
+
+    def sweep(now: Any, ids: list[str], boot: int, joints: dict[str, tuple[float, ...]]) -> None:
+        world = World(now, body)
+        lit = Lit()
+        msgs: list[Any] = []
+        for spec in now.robots:
+            if spec.id in ids:
+                rs = RaycastSettings(joint_deg=joints[spec.id]) if spec.id in joints else RaycastSettings()
+                msgs += robot_sweep(world, spec, rs, rng, errors[spec.id], body, boot, lit)
+        raycast_lit(world, lit, by_robot)
+        profiles.extend(m for m in msgs if isinstance(m, Profile))
+        sweeps.extend(m for m in msgs if isinstance(m, SweepDone))
+        _feed(f, msgs)
+        f.realign()
+
+    t0 = time.perf_counter()
+    placed = np.concatenate([_placed_ground((r.x_m, r.y_m, r.yaw_rad), s, 0.005) for r in scene.robots])
+    stuck: set[str] = set()  # robots that fell: they move no more
+    # sweeps from an obstacle's own viewpoints, by its id: one that stays undecided after ``looks`` of
+    # them is left (its viewpoint may show nothing new: a top above every camera)
+    looked: dict[int, int] = {}
+    sweep(scene, [r.id for r in scene.robots], 1, {})
+    before = f.obstacles()
+    res = ExploreResult(scene, before, f.grid(), f)
+    sweep_s = len(RaycastSettings().joint_deg) * s.sweep_s_per_profile
+    res.sim_time_s = res.decided_time_s = sweep_s
+    undecided = _unknown(before)
+    now = scene
+    for rnd in range(1, s.rounds + 1):
+        obstacles = f.obstacles()
+        g = f.grid()
+        targets = _targets(g, obstacles)
+        if g is None or not targets:
+            break
+        poses, ids = f.robot_poses()
+        # the plan's grid: the height grid's cells, widened to hold every robot (unknown ground there)
+        rc = g.cells_of(g.floor_ab(poses[:, :2]))
+        pad = math.ceil((s.planner.turn_clearance_m + s.blind_m + 0.1) / g.cell_m)
+        lo = np.minimum(rc.min(axis=0) - pad, 0)
+        hi = np.maximum(rc.max(axis=0) + pad + 1, g.shape)
+        free = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
+        from triscan.fusion.heightgrid import CellState
+
+        window = (slice(-lo[0], -lo[0] + g.shape[0]), slice(-lo[1], -lo[1] + g.shape[1]))
+        free[window] = drivable(g.state == CellState.FLOOR, g.state == CellState.CLEAR,
+                                g.mask(CellState.RAISED, CellState.PIT), g.cell_m, s.planner)
+        plan = _PlanGrid(g, lo, (int(free.shape[0]), int(free.shape[1])))
+        # where a way might lead: nothing seen stands within a robot's half-width of it
+        seen = np.zeros(free.shape, dtype=np.uint8)
+        seen[window] = g.mask(CellState.RAISED, CellState.PIT)
+        # the light showed something there: raised, or a pit (and two cells round it), or it crossed low
+        # near a pit without finding the floor over more than a gap between floor lines (its mouth)
+        pit = np.zeros(free.shape, dtype=np.uint8)
+        pit[window] = g.mask(CellState.PIT)
+        mouth = np.zeros(free.shape, dtype=bool)
+        mouth[window] = g.mask(CellState.CLEAR)
+        mouth &= ~free & (cv2.dilate(pit, np.ones((13, 13), np.uint8)) > 0)
+        doubt = cv2.dilate((seen > 0) | mouth, np.ones((5, 5), np.uint8).astype(np.uint8)) > 0
+        hopeful = clearance(seen == 0, np.zeros(free.shape, dtype=bool), g.cell_m) > s.planner.drive_clearance_m
+        cells = rc - lo
+        targets = [dataclasses.replace(t, cell=(t.cell[0] - int(lo[0]), t.cell[1] - int(lo[1]))) for t in targets]
+        radius_cells = (s.body_m + s.planner.robot_gap_m) / g.cell_m
+        true = {r.id: r for r in now.robots}
+        moved: dict[str, tuple[float, ...]] = {}
+        longest = 0.0
+        taken: set[int] = set()
+        driven = 0.0
+        for k, rid in enumerate(ids):  # one robot after the other: each plans around where the others are now
+            others = footprint_mask(free.shape, np.delete(cells, k, axis=0), radius_cells)
+            room = clearance(free | _standing(plan, placed, poses[k, :2], s, doubt), others, g.cell_m)
+            drive = room > s.planner.drive_clearance_m
+            start = (int(cells[k, 0]), int(cells[k, 1]))
+            drive[start] = True  # where it stands
+            dist, prev = distance_field(drive, start, s.planner.max_path_m / g.cell_m)
+            stop = room > s.planner.turn_clearance_m
+            if rid in stuck:
+                continue
+            mv = _choose(k, start, dist, prev, stop, free, hopeful & ~others,
+                         [t for t in targets if t.obstacle_id not in taken and looked.get(t.obstacle_id, 0) < s.looks],
+                         plan, s)
+            if mv is None:
+                continue
+            if not mv.target.what.startswith("way to "):
+                looked[mv.target.obstacle_id] = looked.get(mv.target.obstacle_id, 0) + 1
+            taken.add(mv.target.obstacle_id)
+            spec = true[rid]
+            belief = g.map_xy(g.centres(mv.path + lo))  # the path as the map places it
+            # the robot follows it in its own frame: the truth is shifted by where it truly stands
+            path_xy = belief - belief[0] + [spec.x_m, spec.y_m]
+            reach, hit = _first_contact(now, path_xy, [(o.x_m, o.y_m) for o in true.values() if o.id != rid],
+                                        s.body_m)
+            if hit:  # it stops where it touched (the firmware's BUMP), or falls and moves no more
+                res.falls.append(f"round {rnd}: {rid} {hit}")
+                log.warning("round %d: %s %s on its way to obstacle %d", rnd, rid, hit, mv.target.obstacle_id)
+                stuck.add(rid)
+                keep = max(1, reach)
+                path_xy, belief = path_xy[:keep], belief[:keep]
+                mv = Move(mv.robot, mv.target, mv.path[:keep], float(np.sum(np.hypot(*np.diff(belief, axis=0).T))))
+            step = mv.length_m
+            errors[rid] = errors[rid] + rng.normal(0.0, 1.0, 3) * [s.drift_m_per_m * step, s.drift_m_per_m * step,
+                                                                   s.drift_rad_per_m * step]
+            yaw = mv.target.yaw_rad - float(poses[k, 2]) + spec.yaw_rad  # the turn, in its frame
+            true[rid] = dataclasses.replace(spec, x_m=float(path_xy[-1, 0]), y_m=float(path_xy[-1, 1]),
+                                            yaw_deg=math.degrees(math.atan2(math.sin(yaw), math.cos(yaw))))
+            j_lo, j_hi = mv.target.joint_deg
+            moved[rid] = tuple(float(a) for a in np.arange(j_lo, j_hi + 1e-9, s.joint_step_deg))
+            cells[k] = mv.path[-1]
+            poses[k] = (belief[-1, 0], belief[-1, 1], mv.target.yaw_rad)
+            res.legs.append(Leg(rnd, rid, mv.target.obstacle_id, mv.target.what, path_xy, mv.length_m))
+            longest = max(longest, mv.length_m / s.speed_m_s + len(moved[rid]) * s.sweep_s_per_profile)
+            driven += mv.length_m
+        if not moved:
+            break
+        res.rounds_run = rnd
+        now = dataclasses.replace(now, robots=tuple(true[r.id] for r in now.robots))
+        sweep(now, list(moved), rnd + 1, moved)
+        res.sim_time_s += longest
+        left = _unknown(f.obstacles())
+        if left < undecided:
+            res.decided_time_s = res.sim_time_s
+        undecided = left
+        log.info("round %d: %d robots drove %.2f m, %d undecided (%.1f s)", rnd, len(moved), driven, left,
+                 time.perf_counter() - t0)
+    res.after = f.obstacles()
+    res.scan = FleetScan(now, tuple(profiles), tuple(sweeps), {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in now.robots},
+                         {}, {k: (float(v[0]), float(v[1]), float(v[2])) for k, v in errors.items()},
+                         {rid: LitSurfaces.concat(parts) for rid, parts in by_robot.items()}, len(profiles),
+                         time.perf_counter() - t0)
+    return res
