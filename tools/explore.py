@@ -308,6 +308,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
     """
     from triscan.agent.kinematics import RobotBody
     from triscan.fusion.fuser import Fuser
+    from triscan.fusion.heightgrid import CellState
     from triscan.fusion.settings import FusionSettings
     from triscan.sim_scenes.raycast import Lit, RaycastSettings, robot_sweep
     from triscan.sim_scenes.world import World
@@ -359,12 +360,12 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         poses, ids = f.robot_poses()
         # the plan's grid: the height grid's cells, widened to hold every robot (unknown ground there)
         rc = g.cells_of(g.floor_ab(poses[:, :2]))
+        tc = np.array([t.cell for t in targets], dtype=np.int64).reshape(-1, 2)
+        every = np.vstack([rc, tc])  # the robots, and the viewpoints they may be sent to
         pad = math.ceil((s.planner.turn_clearance_m + s.blind_m + 0.1) / g.cell_m)
-        lo = np.minimum(rc.min(axis=0) - pad, 0)
-        hi = np.maximum(rc.max(axis=0) + pad + 1, g.shape)
+        lo = np.minimum(every.min(axis=0) - pad, 0)
+        hi = np.maximum(every.max(axis=0) + pad + 1, g.shape)
         free = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
-        from triscan.fusion.heightgrid import CellState
-
         window = (slice(-lo[0], -lo[0] + g.shape[0]), slice(-lo[1], -lo[1] + g.shape[1]))
         free[window] = drivable(g.state == CellState.FLOOR, g.state == CellState.CLEAR,
                                 g.mask(CellState.RAISED, CellState.PIT), g.cell_m, s.planner)
@@ -379,7 +380,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         mouth = np.zeros(free.shape, dtype=bool)
         mouth[window] = g.mask(CellState.CLEAR)
         mouth &= ~free & (cv2.dilate(pit, np.ones((13, 13), np.uint8)) > 0)
-        doubt = cv2.dilate((seen > 0) | mouth, np.ones((5, 5), np.uint8).astype(np.uint8)) > 0
+        doubt = cv2.dilate(((seen > 0) | mouth).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         hopeful = clearance(seen == 0, np.zeros(free.shape, dtype=bool), g.cell_m) > s.planner.drive_clearance_m
         cells = rc - lo
         targets = [dataclasses.replace(t, cell=(t.cell[0] - int(lo[0]), t.cell[1] - int(lo[1]))) for t in targets]

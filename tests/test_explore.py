@@ -1,0 +1,92 @@
+"""Robots that go and look, in process (:mod:`triscan.tools.explore`), and what the fusion keeps of
+robots that drove: real Profiles from the ray-cast scanner, through the wire's codec, into the Fuser."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from triscan.agent.kinematics import RobotBody
+from triscan.fusion.fuser import Fuser
+from triscan.fusion.settings import FusionSettings
+from triscan.protocol import Profile, SweepDone, decode, encode
+from triscan.sim_scenes.raycast import RaycastSettings, robot_sweep
+from triscan.sim_scenes.scene import RobotSpec, Scene
+from triscan.sim_scenes.world import World
+from triscan.tools.arena_gen import generate_scene
+from triscan.tools.bench_obstacles import lit_object, score_scene
+from triscan.tools.explore import ExploreSettings, explore_scene
+from triscan.tools.fleetscan import deciding_observed
+from triscan.tools.truth import expected_obstacles, object_shape
+
+
+def feed(f: Fuser, scene: Scene, ids: list[str], boot: int) -> None:
+    world = World(scene, RobotBody())
+    rng = np.random.default_rng(boot)
+    for spec in scene.robots:
+        if spec.id in ids:
+            for m in robot_sweep(world, spec, RaycastSettings(), rng, np.zeros(3), RobotBody(), boot):
+                got = decode(encode(m))
+                if isinstance(got, Profile):
+                    f.ingest(got)
+                elif isinstance(got, SweepDone):
+                    f.end_sweep(got)
+
+
+def test_a_robot_seen_where_it_no_longer_stands_is_no_obstacle(tmp_path: Path) -> None:
+    # r1's rear scanner looks along -x at r2's front face; then r2 drives 400 mm away and sweeps there
+    r1 = RobotSpec("r1", 0.0, 0.0, 0.0, "rear", ("rear",))
+    r2 = RobotSpec("r2", -0.25, 0.0, 0.0, "rear", ("rear",))
+    scene = Scene("drove", 60.0, 0.5, (r1, r2), ())
+    f = Fuser(FusionSettings(fleet="t", align=False))
+    feed(f, scene, ["r1", "r2"], 1)
+    old = (r2.x_m, r2.y_m)
+    c, _, _ = f.fused()
+    on_old = (np.abs(c[:, 0] - old[0]) < 0.06) & (np.abs(c[:, 1] - old[1]) < 0.06) & (c[:, 2] > 0.02)
+    assert on_old.sum() > 20  # r1 saw r2's body there
+    moved = dataclasses.replace(scene, robots=(r1, dataclasses.replace(r2, y_m=0.4)))
+    feed(f, moved, ["r2"], 2)
+    stops = f.robot_stops()
+    assert len(stops) == 3 and np.allclose(stops[:, :2], [[0.0, 0.0], [-0.25, 0.0], [-0.25, 0.4]], atol=1e-6)
+    assert np.allclose(f.robot_poses()[0][:, :2], [[0.0, 0.0], [-0.25, 0.4]], atol=1e-6)
+    raised = [o for o in f.obstacles() if o.kind not in ("hole", "trench", "gateway")]
+    assert not [o for o in raised if math.hypot(o.x_m - old[0], o.y_m - old[1]) < 0.1], raised
+    # the places a robot stood survive a restart of the service
+    f.checkpoint(tmp_path / "state")
+    back = Fuser.restore(tmp_path / "state", FusionSettings(fleet="t", align=False))
+    assert np.allclose(back.robot_stops(), stops)
+
+
+@pytest.fixture(scope="module")
+def explored() -> tuple[object, object]:
+    scene = generate_scene(16)
+    return scene, explore_scene(scene, seed=16, settings=ExploreSettings(rounds=12))
+
+
+def test_robots_go_and_look_and_decide_more_without_falling(explored: tuple[object, object]) -> None:
+    scene, res = explored
+    assert res.legs and res.falls == []  # type: ignore[attr-defined]
+    scan = res.scan  # type: ignore[attr-defined]
+
+    def observed(t: object) -> bool:
+        return lit_object(scan, t)
+
+    def deciding(t: object) -> bool:
+        return deciding_observed(scan, t, extractable_only=True)
+
+    before = score_scene(16, scene, res.before, res.grid_before, observed, deciding)  # type: ignore[attr-defined]
+    after = score_scene(16, scene, res.after, res.fuser.grid(), observed, deciding)  # type: ignore[attr-defined]
+    assert after.false_safe == 0 and after.false_free_cells == 0
+    assert after.unknown_entries / after.covering_entries < before.unknown_entries / before.covering_entries
+    assert after.decided_correct == after.decided_entries  # every decided verdict is the truth's
+    # every leg's body stays off everything but what one robot drives across, on the truth
+    crossable = {t.name for t in expected_obstacles(scene) if t.verdict == "drive"}
+    for leg in res.legs:  # type: ignore[attr-defined]
+        for o in scene.objects:  # type: ignore[attr-defined]
+            if o.name not in crossable:
+                assert float(object_shape(o).signed_distance(leg.path_xy).min()) > 0.05
+    assert res.sim_time_s >= res.decided_time_s > 0  # type: ignore[attr-defined]
