@@ -129,6 +129,11 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     floorish = floorish[g.n_raised[g.ij[floorish, 0], g.ij[floorish, 1]] == 0]
     column = pack_cells(np.floor(g.ab / s.voxel_m).astype(np.int64))
     floorish = floorish[(g.h[floorish] >= -_NOISE_M / 2) | ~np.isin(column[floorish], column[below])]
+    # where a cell holds hits below the floor (a pit's wall or bottom), where they lie: floor in that cell
+    # bounds a pit only from beyond them (_measure)
+    bkey = pack_cells(g.ij[below])
+    wall_keys, inv = np.unique(bkey, return_inverse=True)
+    wall_at = np.stack([np.bincount(inv, weights=g.ab[below, k]) for k in (0, 1)], axis=1) / np.bincount(inv)[:, None]
     raised = np.flatnonzero(g.h > g.settings.raised_min_m)
     out = []
     for k in range(1, int(final.max()) + 1):
@@ -136,18 +141,52 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
         if len(cells) < s.min_cells:
             continue
         vox = below[final[g.ij[below, 0], g.ij[below, 1]] == k]
-        out.append(_measure(g, cells, vox, floorish, raised, s))
+        out.append(_measure(g, cells, vox, floorish, raised, s, (wall_keys, wall_at)))
     return out
 
 
+def _beyond_walls(g: HeightGrid, floor: NDArray[np.int64],
+                  walls: tuple[NDArray[np.int64], NDArray[np.float64]]) -> NDArray[np.int64]:
+    """The floor voxels ``floor`` that may bound a pit: all but those in a cell of below-floor hits
+    (``walls``: cell keys (W,), their hits' mean (W, 2)) that lie on the pit's side of them — the side
+    of the cell's neighbours that are not floor (light crossed low, a pit, unknown), against the
+    side of its floor neighbours. Registered a few millimetres off (one robot's stops after it
+    drove, or two robots), a far rim's floor lands on the pit's side of its wall, in the wall's cells,
+    and every row's chord then runs from that rim to itself (seen: a 52.7 mm hole "at most 21 mm")."""
+    keys, at = walls
+    if not len(keys) or not len(floor):
+        return floor
+    k = pack_cells(g.ij[floor])
+    pos = np.clip(np.searchsorted(keys, k), 0, len(keys) - 1)
+    in_wall = keys[pos] == k
+    if not in_wall.any():
+        return floor
+    ij = g.ij[floor[in_wall]]
+    out = np.zeros((len(ij), 2))  # from the cell's neighbours that are not floor towards those that are
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di == dj == 0:
+                continue
+            st = g.lookup(g.state, ij + np.array([di, dj]), CellState.UNKNOWN)
+            sign = np.where(st == CellState.FLOOR, 1.0, np.where(st == CellState.RAISED, 0.0, -1.0))
+            out += sign[:, None] * np.array([di, dj], dtype=np.float64)
+    inner = np.einsum("ij,ij->i", g.ab[floor[in_wall]] - at[pos[in_wall]], out) < 0
+    keep = np.ones(len(floor), dtype=bool)
+    keep[np.flatnonzero(in_wall)[inner]] = False
+    return floor[keep]
+
+
 def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], floorish: NDArray[np.int64],
-             raised: NDArray[np.int64], s: PitSettings) -> Pit:
+             raised: NDArray[np.int64], s: PitSettings,
+             walls: tuple[NDArray[np.int64], NDArray[np.float64]] | None = None) -> Pit:
     # a cell that holds floor hits and rays under the floor is a rim: its floor bounds the pit, it is no member
     pure = cells[g.n_floor[cells[:, 0], cells[:, 1]] == 0]
     members = np.vstack([g.centres(cells), g.ab[vox]])
     rect = rect_of(members)
     lo = members.min(axis=0) - s.reach_m
     hi = members.max(axis=0) + s.reach_m
+    if walls is not None:
+        floorish = _beyond_walls(g, floorish, walls)
     near = np.concatenate([floorish, raised])
     near = near[np.all((g.ab[near] >= lo) & (g.ab[near] <= hi), axis=1)]
     bounds = g.ab[near]

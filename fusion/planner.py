@@ -62,6 +62,8 @@ class PlannerSettings:
     drive_gap_m : float
         The widest gap between floor seen that a robot drives over (:func:`drivable`; under
         L/2 − δ = 40 mm, the widest gap one robot crosses).
+    mouth_m : float
+        No gap is driven over this close to a cell proven pit (its mouth, :func:`drivable`).
     """
 
     drive_clearance_m: float = 0.065
@@ -70,6 +72,7 @@ class PlannerSettings:
     snap_m: float = 0.08
     max_path_m: float = 3.0
     drive_gap_m: float = 0.020
+    mouth_m: float = 0.060
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,7 @@ def footprint_mask(shape: tuple[int, int], centres: NDArray[np.int64], radius_ce
 
 
 def drivable(floor: NDArray[np.bool_], clear: NDArray[np.bool_], occupied: NDArray[np.bool_], cell_m: float,
-             s: PlannerSettings) -> NDArray[np.bool_]:
+             s: PlannerSettings, pit: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
     """Ground (nx, ny) a robot may drive on: floor seen, and cells light crossed low without finding
     the floor (``clear``) in gaps between floor seen narrower than ``drive_gap_m`` — a hole that
     fits in such a gap is one a robot drives across (the crossing model's L/2 − δ); never a cell
@@ -113,12 +116,18 @@ def drivable(floor: NDArray[np.bool_], clear: NDArray[np.bool_], occupied: NDArr
     The rear scanner sees the floor as lines, 10–20 mm apart far from the robot, with cells only
     crossed by light between them; a closing (dilate, then erode) by the gap joins them. Unknown
     cells are never joined: a closing fills the corner of the floor seen round an object's corner,
-    and there the object stands.
+    and there the object stands. Nor are cells within ``mouth_m`` of a ``pit`` cell: light crosses a
+    pit's mouth low without finding the floor, and floor registered a few millimetres into it (a
+    robot's stops after it drove) makes gaps there look narrow.
     """
     k = max(1, int(s.drive_gap_m / (2 * cell_m)))  # a closing by k cells fills gaps up to 2k cells wide
     kernel = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
     closed = cv2.erode(cv2.dilate(floor.astype(np.uint8), kernel), kernel) > 0
     near = cv2.dilate(occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    if pit is not None and pit.any():
+        r = max(1, round(s.mouth_m / cell_m))
+        mouth = cv2.dilate(pit.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+        closed &= ~mouth
     return (floor | (closed & clear)) & ~near
 
 

@@ -178,3 +178,34 @@ def test_floor_hits_strayed_into_a_pit_mouth_that_light_only_crossed_are_not_fre
     assert np.all(occ[ij[:, 0], ij[:, 1]] == -1)  # ...but not free
     assert (grid.state == CellState.CLEAR).sum() >= 16 and np.all(occ[grid.state == CellState.CLEAR] == -1)
     assert (occ == 0).sum() > 200  # the floor away from the mouth is still free
+
+
+def test_rim_floor_registered_onto_the_pit_side_of_its_wall_does_not_narrow_the_pit() -> None:
+    # a 70 mm wide pit (x in [-30, 40] mm) seen from -x: floor up to its near rim, light crossing its
+    # mouth just above the floor (clear, not proven pit), its far wall lit from 2 to 20 mm down at
+    # x = 39.5 mm, the floor beyond it; then a robot's later stop, registered 6 mm off, puts its line of
+    # rim floor at x = 33.5 mm: on the pit's side of the wall hits, in their cells. Each row's chord from
+    # that floor to the floor beyond is 8 mm, and made the pit "at most 18 mm" (one robot drives
+    # across): floor in a cell of the pit's own wall hits bounds nothing
+    from triscan.fusion.crossing import cross_gap
+    from triscan.fusion.floor import FloorPlane
+    from triscan.fusion.heightgrid import GridSettings, build_grid
+    from triscan.fusion.pits import PitSettings, pits
+
+    s = GridSettings()
+    ys = np.arange(-0.05, 0.05, 0.0025)
+    xs = np.concatenate([np.arange(-0.15, -0.031, 0.0025), np.arange(0.0415, 0.15, 0.0025)])
+    xx, yy = np.meshgrid(xs, ys, indexing="ij")
+    floor = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    wz, wy = np.meshgrid(np.arange(-0.020, -0.0019, 0.002), ys, indexing="ij")
+    wall = np.column_stack([np.full(wz.size, 0.0395), wy.ravel(), wz.ravel()])
+    stray = np.column_stack([np.full(len(ys), 0.0335), ys, np.zeros(len(ys))])
+    cx, cy = np.meshgrid(np.arange(-0.025, 0.026, 0.005), ys, indexing="ij")
+    crossed = np.column_stack([cx.ravel(), cy.ravel(), np.full(cx.size, -0.001)])
+    fields = {"zmin": crossed[:, 2], "n": np.full(len(crossed), 3.0), "n_below": np.zeros(len(crossed))}
+    plane = FloorPlane(np.array([0.0, 0.0, 1.0]), 0.0, np.ones(len(floor), dtype=bool), 0.0)
+    pts = np.vstack([floor, wall, stray])
+    grid = build_grid(pts, np.ones(len(pts)), plane, s, clearance=(crossed, fields))
+    (pit,) = pits(grid, PitSettings())
+    assert pit.width.hi >= 0.070, pit.width  # never narrower than it is: the strayed floor bounds nothing
+    assert cross_gap(pit.width.hi).robots_needed != 1

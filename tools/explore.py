@@ -368,7 +368,8 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         free = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
         window = (slice(-lo[0], -lo[0] + g.shape[0]), slice(-lo[1], -lo[1] + g.shape[1]))
         free[window] = drivable(g.state == CellState.FLOOR, g.state == CellState.CLEAR,
-                                g.mask(CellState.RAISED, CellState.PIT), g.cell_m, s.planner)
+                                g.mask(CellState.RAISED, CellState.PIT), g.cell_m, s.planner,
+                                pit=g.state == CellState.PIT)
         plan = _PlanGrid(g, lo, (int(free.shape[0]), int(free.shape[1])))
         # where a way might lead: nothing seen stands within a robot's half-width of it
         seen = np.zeros(free.shape, dtype=np.uint8)
