@@ -66,12 +66,16 @@ class GridSettings:
         A hit this deep below the floor proves a pit.
     below_samples : int
         Ray samples below the floor (``n_below`` of the carving) that prove a pit in a cell.
+    free_max_m : float
+        A floor cell is free ground (occupancy 0) only when none of its hits rises above this (the
+        step one robot drives over, h_solo).
     """
 
     cell_m: float = 0.010
     raised_min_m: float = 0.012
     pit_min_m: float = 0.004
     below_samples: int = 2
+    free_max_m: float = 0.006
 
 
 @dataclass
@@ -187,7 +191,10 @@ class HeightGrid:
         occupied = (self.state == CellState.RAISED) | (self.state == CellState.PIT)
         # an edge nobody saw is as uncertain as one that was: unknown neighbours withhold a floor cell too,
         # and so do clear ones (light crossed them, but above a floor nobody saw: the mouth of a pit looks so)
-        edge = self.state != CellState.FLOOR
+        # a floor cell whose hits rise above a step one robot drives over (h_solo) is the foot of something
+        # (a ramp's first millimetres, a low step): no free ground, and an edge to its neighbours
+        low = np.nan_to_num(self.hit_max, nan=np.inf) <= self.settings.free_max_m
+        edge = (self.state != CellState.FLOOR) | ~low
         near = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         floor = (self.state == CellState.FLOOR).astype(np.uint8)
         cross = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)

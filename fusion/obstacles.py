@@ -154,7 +154,8 @@ class ObstacleSettings:
     # the parts' own settings, from the one flat table
     @property
     def grid(self) -> GridSettings:
-        return GridSettings(self.cell_m, self.raised_min_m, self.pit_min_m, self.below_samples)
+        return GridSettings(self.cell_m, self.raised_min_m, self.pit_min_m, self.below_samples,
+                            free_max_m=self.crossing.solo_step_m)
 
     @property
     def raised(self) -> RaisedSettings:

@@ -145,14 +145,21 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     return out
 
 
+#: how far on a pit's side of its wall hits a floor voxel must lie to be out of place, m: the
+#: scatter of a wall's hits and of the floor's voxels across the rim (the image pipeline's noise put
+#: rim floor 1-2 mm on the pit's side of two walls whose pits it then left undecided)
+_INNER_TOL_M = 0.003
+
+
 def _beyond_walls(g: HeightGrid, floor: NDArray[np.int64],
                   walls: tuple[NDArray[np.int64], NDArray[np.float64]]) -> NDArray[np.int64]:
     """The floor voxels ``floor`` that may bound a pit: all but those in a cell of below-floor hits
     (``walls``: cell keys (W,), their hits' mean (W, 2)) that lie on the pit's side of them — the side
     of the cell's neighbours that are not floor (light crossed low, a pit, unknown), against the
-    side of its floor neighbours. Registered a few millimetres off (one robot's stops after it
-    drove, or two robots), a far rim's floor lands on the pit's side of its wall, in the wall's cells,
-    and every row's chord then runs from that rim to itself (seen: a 52.7 mm hole "at most 21 mm")."""
+    side of its floor neighbours — by more than :data:`_INNER_TOL_M`. Registered a few millimetres
+    off (one robot's stops after it drove, or two robots), a far rim's floor lands on the pit's side of
+    its wall, in the wall's cells, and every row's chord then runs from that rim to itself (seen: a
+    52.7 mm hole "at most 21 mm")."""
     keys, at = walls
     if not len(keys) or not len(floor):
         return floor
@@ -170,7 +177,8 @@ def _beyond_walls(g: HeightGrid, floor: NDArray[np.int64],
             st = g.lookup(g.state, ij + np.array([di, dj]), CellState.UNKNOWN)
             sign = np.where(st == CellState.FLOOR, 1.0, np.where(st == CellState.RAISED, 0.0, -1.0))
             out += sign[:, None] * np.array([di, dj], dtype=np.float64)
-    inner = np.einsum("ij,ij->i", g.ab[floor[in_wall]] - at[pos[in_wall]], out) < 0
+    unit = out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+    inner = np.einsum("ij,ij->i", g.ab[floor[in_wall]] - at[pos[in_wall]], unit) < -_INNER_TOL_M
     keep = np.ones(len(floor), dtype=bool)
     keep[np.flatnonzero(in_wall)[inner]] = False
     return floor[keep]

@@ -22,7 +22,8 @@ moves:
   proven drivable nearest the viewpoint by a way that might be drivable (:func:`geodesic`: nothing
   seen stands on it), its scanner turned along that way, and sweeps: the next round
   has more ground (a receding horizon, as nbvplanner's: a rear scanner sees 60–270 mm behind it, so
-  a robot advances by about that much per sweep).
+  a robot advances by about that much per sweep); a robot with no nearer cell in reach turns on the
+  spot to look along the way on (:func:`way_on`) and sweeps, once per place and heading.
 
 Pure: arrays in, arrays out; the caller moves the robots (the simulator, or ``cmd/goto``).
 Lengths in metres, cells ``(i, j)`` of the height grid (floor frame).
@@ -229,7 +230,7 @@ _WAYS = np.stack([np.cos(np.linspace(0, 2 * math.pi, 16, endpoint=False)),
 
 def step_towards(dist: NDArray[np.float64], stop: NDArray[np.bool_], start: tuple[int, int],
                  to_goal: NDArray[np.float64], ground: NDArray[np.bool_], cell_m: float, progress_m: float = 0.03,
-                 ahead_m: tuple[float, float] = (0.06, 0.16)) -> tuple[tuple[int, int], NDArray[np.float64]] | None:
+                 ahead_m: tuple[float, float] = (0.06, 0.12)) -> tuple[tuple[int, int], NDArray[np.float64]] | None:
     """Where to stop next on the way to a goal out of reach, and the way on from there (unit (2,), cells).
 
     ``to_goal`` is the :func:`geodesic` distance to the goal over the cells that might be drivable
@@ -237,9 +238,9 @@ def step_towards(dist: NDArray[np.float64], stop: NDArray[np.bool_], start: tupl
     nearest the goal by it — the frontier of the ground proven drivable, from which the next sweep
     sees farther — at least ``progress_m`` nearer than ``start``. The way on is the direction, of
     16, in which ``to_goal`` falls fastest ``ahead_m[1]`` out; a stop counts only when the ground that
-    way, ``ahead_m`` from it, is drivable already: a rear scanner never sees the strip just behind
-    itself, so a robot that stopped at the very edge of what it saw could not move on after its
-    next sweep. None when no cell gets nearer.
+    way, ``ahead_m`` from its centre (its rear face is 50 mm from it), is drivable already: a rear
+    scanner never sees the strip just behind itself, so a robot that stopped at the very edge of what
+    it saw could not move on after its next sweep. None when no cell gets nearer.
     """
     ok = stop & np.isfinite(dist) & np.isfinite(to_goal)
     here = to_goal[start] if np.isfinite(to_goal[start]) else np.inf
@@ -275,6 +276,19 @@ def step_towards(dist: NDArray[np.float64], stop: NDArray[np.bool_], start: tupl
     ci, cj, way = ci[clear], cj[clear], way[clear]
     k = int(np.lexsort((dist[ci, cj], to_goal[ci, cj]))[0])
     return (int(ci[k]), int(cj[k])), way[k]
+
+
+def way_on(to_goal: NDArray[np.float64], at: tuple[int, int], cell_m: float, reach_m: float = 0.12
+           ) -> NDArray[np.float64] | None:
+    """The direction (unit (2,), cells), of 16, in which ``to_goal`` falls fastest ``reach_m`` from ``at``;
+    None when none of them leads nearer."""
+    here = to_goal[at]
+    best, way = here, None
+    for w in _WAYS:
+        i, j = round(at[0] + w[0] * reach_m / cell_m), round(at[1] + w[1] * reach_m / cell_m)
+        if 0 <= i < to_goal.shape[0] and 0 <= j < to_goal.shape[1] and to_goal[i, j] < best:
+            best, way = to_goal[i, j], w
+    return way
 
 
 def assign(fields: Sequence[tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]],

@@ -106,9 +106,10 @@ def test_a_viewpoint_out_of_reach_is_approached_by_the_frontier_that_leaves_the_
     (i, j), way = got
     assert i > start[0] + 3 and math.isfinite(dist[i, j]) and stop[i, j]
     assert way[0] > 0.9  # on towards the goal
-    # the strip behind it, the way on (60-160 mm), is seen drivable already: it can move on after sweeping
-    assert ground[i + 6:i + 17, j].all()
-    assert i + 16 <= 44
+    # the strip behind it, the way on (60-120 mm from its centre), is seen drivable already: it can move
+    # on after sweeping
+    assert ground[i + 6:i + 13, j].all()
+    assert i + 12 <= 44
     # from a stop that far already, no nearer cell leaves the way on seen: none
     assert step_towards(dist, stop, (i, j), to_goal, ground, CELL) is None
     # a goal nothing leads to (walled in) gives no step
@@ -144,3 +145,15 @@ def test_assignment_sends_the_nearest_robot_and_each_once() -> None:
     stop[:, :] = False
     stop[79, 79] = True
     assert assign([(fields[0][0], fields[0][1], stop)], [near_a], CELL, S) == []
+
+
+def test_the_way_on_points_where_the_goal_gets_nearer() -> None:
+    from triscan.fusion.planner import way_on
+
+    shape = (60, 60)
+    hopeful = np.ones(shape, dtype=bool)
+    hopeful[30, 10:50] = False  # a wall across, open at both ends
+    to_goal = geodesic(hopeful, (50, 30))
+    way = way_on(to_goal, (10, 30), CELL)
+    assert way is not None and way[0] > 0.5  # towards the goal, round the wall
+    assert way_on(to_goal, (50, 30), CELL) is None  # at the goal nothing is nearer

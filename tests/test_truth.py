@@ -187,7 +187,11 @@ def inside_brute(o: ObjectSpec, p: np.ndarray) -> np.ndarray:
     u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
     if o.kind == "cylinder":
         return np.hypot(u, v) <= o.size_m[0] / 2 + 1e-9
-    return (np.abs(u) <= o.size_m[0] / 2 + 1e-9) & (np.abs(v) <= o.size_m[1] / 2 + 1e-9)
+    inside = (np.abs(u) <= o.size_m[0] / 2 + 1e-9) & (np.abs(v) <= o.size_m[1] / 2 + 1e-9)
+    if o.kind == "ramp":  # filled only where its slope rises above h_solo (6 mm): its foot is ground
+        height = (u + o.size_m[0] / 2) / o.size_m[0] * o.size_m[2]
+        inside &= height >= CS.solo_step_m - 1e-9
+    return inside
 
 
 def test_filled_cells_against_brute_force_sampling() -> None:
@@ -216,6 +220,11 @@ def test_filled_cells_against_brute_force_sampling() -> None:
     assert filled_cells(scene_of(a, b), (0.0, 0.0), (10, 5), 0.01).sum() == 25 + 25
     assert filled_cells(scene_of(a, b), (0.045, 0.0), (1, 1), 0.01).sum() == 0
     assert not filled_cells(scene_of(), (0.0, 0.0), (3, 3), 0.01).any()
+    # a ramp 60 mm high over 200 mm: its first 20 mm are no higher than one robot drives over, not filled
+    ramp = box("r", 0.20, 0.10, 0.06, x=0.10, y=0.05, kind="ramp")
+    got = filled_cells(scene_of(ramp), (0.0, 0.0), (20, 10), 0.01)
+    assert not got[:2].any() and got[2:].all()
+    assert filled_cells(scene_of(ramp), (0.0, 0.0), (20, 10), 0.01, drive_over_m=0.0)[:2].all()
 
 
 def test_verdicts_of_fused_obstacles_and_the_comparison_table(tmp_path: Path) -> None:

@@ -112,6 +112,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "s_per_scene": mean("seconds"),
         "falls_list": [f"seed {r['seed']}: {x}" for r in rows for x in r["fall_list"]],
         "unsafe": [f"seed {r['seed']}: {x}" for r in rows for x in r["unsafe"]],
+        "false_free_by_seed": {str(r["seed"]): r["false_free_cells"] for r in rows if r["false_free_cells"]},
     }
 
 
@@ -157,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  fall: {x}")
     for x in out["unsafe"]:
         print(f"  unsafe: {x}")
+    for seed, n in out["false_free_by_seed"].items():
+        print(f"  false free cells: seed {seed}: {n}")
     return 0
 
 

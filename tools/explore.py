@@ -55,6 +55,7 @@ from triscan.fusion.planner import (
     geodesic,
     path_to,
     step_towards,
+    way_on,
 )
 from triscan.protocol import Profile, SweepDone, decode, encode
 
@@ -267,7 +268,7 @@ def _collides(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[fl
 
 def _choose(k: int, start: tuple[int, int], dist: NDArray[np.float64], prev: NDArray[np.int64],
             stop: NDArray[np.bool_], ground: NDArray[np.bool_], hopeful: NDArray[np.bool_], targets: list[Target],
-            plan: _PlanGrid, s: ExploreSettings) -> Move | None:
+            plan: _PlanGrid, s: ExploreSettings, turned: set[tuple[tuple[int, int], int]]) -> Move | None:
     """Robot ``k``'s move this round: to the nearest undecided obstacle's viewpoint it can reach, or
     else one step towards it (the frontier nearest it by a way that might be drivable, its scanner
     turned along that way, a full sweep)."""
@@ -280,10 +281,22 @@ def _choose(k: int, start: tuple[int, int], dist: NDArray[np.float64], prev: NDA
         got = assign([(dist, prev, stop)], [t], g.cell_m, s.planner)
         if got:
             return Move(k, got[0].target, got[0].path, got[0].length_m)
-        step = step_towards(dist, stop, start, geodesic(hopeful, t.cell), ground, g.cell_m, s.progress_m)
+        to_goal = geodesic(hopeful, t.cell)
+        step = step_towards(dist, stop, start, to_goal, ground, g.cell_m, s.progress_m)
         if step is None:
-            continue
-        at, way = step
+            # nothing nearer in reach: turn on the spot to look along the way on, once per place and heading
+            way = way_on(to_goal, start, g.cell_m) if stop[start] else None
+            if way is None:
+                continue
+            heading = round(math.degrees(math.atan2(way[1], way[0])) / 22.5) % 16
+            xy = g.map_xy(g.centres(np.array([start]) + plan.lo))[0]
+            place = (round(float(xy[0]) * 100), round(float(xy[1]) * 100))  # the cell in map, not in this plan
+            if (place, heading) in turned:
+                continue
+            turned.add((place, heading))
+            at = start
+        else:
+            at, way = step
         here, there = g.map_xy(g.centres(np.array([at, (at[0] + way[0] * 10, at[1] + way[1] * 10)]) + plan.lo))
         look = math.atan2(float(there[1] - here[1]), float(there[0] - here[0]))
         yaw = math.atan2(math.sin(look + math.pi), math.cos(look + math.pi))  # the rear scanner looks that way
@@ -320,6 +333,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
     f = Fuser(fusion_settings or FusionSettings(fleet="explore"))
     errors = {r.id: rng.normal(0.0, 1.0, 3) * [s.start_sigma_m, s.start_sigma_m, s.start_sigma_rad]
               for r in scene.robots}
+    var = {r.id: np.array([s.start_sigma_m, s.start_sigma_rad]) ** 2 for r in scene.robots}
     by_robot: dict[str, list[LitSurfaces]] = {}
     profiles: list[Profile] = []
     sweeps: list[SweepDone] = []
@@ -330,7 +344,9 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         msgs: list[Any] = []
         for spec in now.robots:
             if spec.id in ids:
-                rs = RaycastSettings(joint_deg=joints[spec.id]) if spec.id in joints else RaycastSettings()
+                sd = np.sqrt(var[spec.id])  # the odometry's σ so far: the Profiles report it, as the firmware does
+                rs = RaycastSettings(joint_deg=joints.get(spec.id, RaycastSettings().joint_deg),
+                                     odometry_sigma_m=float(sd[0]), odometry_sigma_rad=float(sd[1]))
                 msgs += robot_sweep(world, spec, rs, rng, errors[spec.id], body, boot, lit)
         raycast_lit(world, lit, by_robot)
         profiles.extend(m for m in msgs if isinstance(m, Profile))
@@ -344,6 +360,8 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
     # sweeps from an obstacle's own viewpoints, by its id: one that stays undecided after ``looks`` of
     # them is left (its viewpoint may show nothing new: a top above every camera)
     looked: dict[int, int] = {}
+    # the headings (of 16) a robot turned to on the spot, by where it stood (its map position to the cm)
+    turns: dict[str, set[tuple[tuple[int, int], int]]] = {}
     sweep(scene, [r.id for r in scene.robots], 1, {})
     before = f.obstacles()
     res = ExploreResult(scene, before, f.grid(), f)
@@ -358,6 +376,14 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         if g is None or not targets:
             break
         poses, ids = f.robot_poses()
+        # the map is as uncertain as the least sure robot that made it: each clearance grows by 3 σ of the
+        # position error the robots report (it grows as they drive), beyond the start's
+        sigma = max(math.sqrt(float(tr.last_pose_cov[0, 0])) for tr in f.robots.values()
+                    if tr.last_pose_cov is not None)
+        extra = 3.0 * max(0.0, sigma - s.start_sigma_m)
+        ps = dataclasses.replace(s.planner, drive_clearance_m=s.planner.drive_clearance_m + extra,
+                                 turn_clearance_m=s.planner.turn_clearance_m + extra,
+                                 mouth_m=s.planner.mouth_m + extra)
         # the plan's grid: the height grid's cells, widened to hold every robot (unknown ground there)
         rc = g.cells_of(g.floor_ab(poses[:, :2]))
         tc = np.array([t.cell for t in targets], dtype=np.int64).reshape(-1, 2)
@@ -368,7 +394,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         free = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
         window = (slice(-lo[0], -lo[0] + g.shape[0]), slice(-lo[1], -lo[1] + g.shape[1]))
         free[window] = drivable(g.state == CellState.FLOOR, g.state == CellState.CLEAR,
-                                g.mask(CellState.RAISED, CellState.PIT), g.cell_m, s.planner,
+                                g.mask(CellState.RAISED, CellState.PIT), g.cell_m, ps,
                                 pit=g.state == CellState.PIT)
         plan = _PlanGrid(g, lo, (int(free.shape[0]), int(free.shape[1])))
         # where a way might lead: nothing seen stands within a robot's half-width of it
@@ -394,16 +420,16 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         for k, rid in enumerate(ids):  # one robot after the other: each plans around where the others are now
             others = footprint_mask(free.shape, np.delete(cells, k, axis=0), radius_cells)
             room = clearance(free | _standing(plan, placed, poses[k, :2], s, doubt), others, g.cell_m)
-            drive = room > s.planner.drive_clearance_m
+            drive = room > ps.drive_clearance_m
             start = (int(cells[k, 0]), int(cells[k, 1]))
             drive[start] = True  # where it stands
             dist, prev = distance_field(drive, start, s.planner.max_path_m / g.cell_m)
-            stop = room > s.planner.turn_clearance_m
+            stop = room > ps.turn_clearance_m
             if rid in stuck:
                 continue
             mv = _choose(k, start, dist, prev, stop, free, hopeful & ~others,
                          [t for t in targets if t.obstacle_id not in taken and looked.get(t.obstacle_id, 0) < s.looks],
-                         plan, s)
+                         plan, s, turns.setdefault(rid, set()))
             if mv is None:
                 continue
             if not mv.target.what.startswith("way to "):
@@ -425,6 +451,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
             step = mv.length_m
             errors[rid] = errors[rid] + rng.normal(0.0, 1.0, 3) * [s.drift_m_per_m * step, s.drift_m_per_m * step,
                                                                    s.drift_rad_per_m * step]
+            var[rid] = var[rid] + np.array([s.drift_m_per_m * step, s.drift_rad_per_m * step]) ** 2
             yaw = mv.target.yaw_rad - float(poses[k, 2]) + spec.yaw_rad  # the turn, in its frame
             true[rid] = dataclasses.replace(spec, x_m=float(path_xy[-1, 0]), y_m=float(path_xy[-1, 1]),
                                             yaw_deg=math.degrees(math.atan2(math.sin(yaw), math.cos(yaw))))

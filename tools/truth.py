@@ -73,6 +73,7 @@ All lengths are metres, angles radians unless the name says otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -517,8 +518,13 @@ def _facing(a: Any, b: Any, pa: np.ndarray, pb: np.ndarray) -> tuple[float, np.n
 # ----------------------------------------------------------------------------- the filled grid
 
 
-def filled_cells(scene: Any, origin_xy_m: tuple[float, float], shape: tuple[int, int], cell_m: float) -> np.ndarray:
+def filled_cells(scene: Any, origin_xy_m: tuple[float, float], shape: tuple[int, int], cell_m: float,
+                 drive_over_m: float | None = None) -> np.ndarray:
     """Cells of a 2-D grid that lie entirely inside a raised object's or a pit's footprint.
+
+    A ramp's low end, where its slope is no higher than one robot drives over (``drive_over_m``,
+    h_solo by default), is ground, not filled: its first millimetres are floor to any robot and any
+    scanner.
 
     Cell ``(i, j)`` spans ``origin + [i, i+1)·cell_m`` in x and ``[j, j+1)·cell_m`` in y. A
     footprint is convex (a rotated rectangle, a cylinder's disc), so a cell lies inside it exactly
@@ -547,7 +553,16 @@ def filled_cells(scene: Any, origin_xy_m: tuple[float, float], shape: tuple[int,
         return out
     xs = origin_xy_m[0] + cell_m * np.arange(nx + 1)
     ys = origin_xy_m[1] + cell_m * np.arange(ny + 1)
+    low = CrossingSettings().solo_step_m if drive_over_m is None else drive_over_m
     for o in scene.objects:
+        if o.kind == "ramp":  # rises along its own +x from the floor: its foot is ground
+            top = o.size_m[2] + getattr(o, "z_m", 0.0)
+            trim = o.size_m[0] * min(1.0, low / top) if top > 0 else o.size_m[0]
+            if trim >= o.size_m[0]:
+                continue
+            o = dataclasses.replace(o, x_m=o.x_m + trim / 2 * math.cos(o.yaw_rad),
+                                    y_m=o.y_m + trim / 2 * math.sin(o.yaw_rad),
+                                    size_m=(o.size_m[0] - trim, o.size_m[1], o.size_m[2]))
         sh = object_shape(o)
         # only the corners near the footprint need testing
         lo = sh.corners.min(axis=0) if sh.radius_m is None else sh.center - sh.radius_m
