@@ -418,6 +418,8 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         taken: set[int] = set()
         driven = 0.0
         for k, rid in enumerate(ids):  # one robot after the other: each plans around where the others are now
+            if rid in stuck:
+                continue
             others = footprint_mask(free.shape, np.delete(cells, k, axis=0), radius_cells)
             room = clearance(free | _standing(plan, placed, poses[k, :2], s, doubt), others, g.cell_m)
             drive = room > ps.drive_clearance_m
@@ -425,8 +427,6 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
             drive[start] = True  # where it stands
             dist, prev = distance_field(drive, start, s.planner.max_path_m / g.cell_m)
             stop = room > ps.turn_clearance_m
-            if rid in stuck:
-                continue
             mv = _choose(k, start, dist, prev, stop, free, hopeful & ~others,
                          [t for t in targets if t.obstacle_id not in taken and looked.get(t.obstacle_id, 0) < s.looks],
                          plan, s, turns.setdefault(rid, set()))
