@@ -4,6 +4,7 @@ robots that drove: real Profiles from the ray-cast scanner, through the wire's c
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -90,3 +91,19 @@ def test_robots_go_and_look_and_decide_more_without_falling(explored: tuple[obje
             if o.name not in crossable:
                 assert float(object_shape(o).signed_distance(leg.path_xy).min()) > 0.05
     assert res.sim_time_s >= res.decided_time_s > 0  # type: ignore[attr-defined]
+
+
+def test_the_explore_benchmark_reports_the_issues_keys(capsys: pytest.CaptureFixture[str]) -> None:
+    from triscan.tools.bench import main as bench_main
+
+    assert bench_main(["explore", "--scenes", "1", "--seed", "16", "--rounds", "6", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {"unknown_before", "unknown_after", "false_safe", "false_free_cells", "decided_correct", "falls",
+            "distance_m", "time_to_decide_s", "rms_graph_mm", "rms_per_robot_mm", "rms_odometry_mm"} <= set(doc)
+    assert doc["scenes"] == 1 and doc["falls"] == 0 and doc["false_safe"] == 0
+    assert doc["unknown_after"] < doc["unknown_before"] and doc["distance_m"] > 0
+    assert doc["rms_graph_mm"] is None  # no pose graph yet: said so, not faked
+    assert 0.0 < doc["rms_per_robot_mm"] < 10.0
+    with pytest.raises(SystemExit) as exc:
+        bench_main(["explore", "--scenes", "many"])
+    assert exc.value.code == 2 and "--scenes" in capsys.readouterr().err
