@@ -130,10 +130,11 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     column = pack_cells(np.floor(g.ab / s.voxel_m).astype(np.int64))
     floorish = floorish[(g.h[floorish] >= -_NOISE_M / 2) | ~np.isin(column[floorish], column[below])]
     # where a cell holds hits below the floor (a pit's wall or bottom), where they lie: floor in that cell
-    # bounds a pit only from beyond them (_measure)
+    # bounds a pit only from beyond them (_beyond_walls)
     bkey = pack_cells(g.ij[below])
     wall_keys, inv = np.unique(bkey, return_inverse=True)
     wall_at = np.stack([np.bincount(inv, weights=g.ab[below, k]) for k in (0, 1)], axis=1) / np.bincount(inv)[:, None]
+    floorish = _beyond_walls(g, floorish, (wall_keys, wall_at))
     raised = np.flatnonzero(g.h > g.settings.raised_min_m)
     out = []
     for k in range(1, int(final.max()) + 1):
@@ -141,7 +142,7 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
         if len(cells) < s.min_cells:
             continue
         vox = below[final[g.ij[below, 0], g.ij[below, 1]] == k]
-        out.append(_measure(g, cells, vox, floorish, raised, s, (wall_keys, wall_at)))
+        out.append(_measure(g, cells, vox, floorish, raised, s))
     return out
 
 
@@ -185,16 +186,13 @@ def _beyond_walls(g: HeightGrid, floor: NDArray[np.int64],
 
 
 def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], floorish: NDArray[np.int64],
-             raised: NDArray[np.int64], s: PitSettings,
-             walls: tuple[NDArray[np.int64], NDArray[np.float64]] | None = None) -> Pit:
+             raised: NDArray[np.int64], s: PitSettings) -> Pit:
     # a cell that holds floor hits and rays under the floor is a rim: its floor bounds the pit, it is no member
     pure = cells[g.n_floor[cells[:, 0], cells[:, 1]] == 0]
     members = np.vstack([g.centres(cells), g.ab[vox]])
     rect = rect_of(members)
     lo = members.min(axis=0) - s.reach_m
     hi = members.max(axis=0) + s.reach_m
-    if walls is not None:
-        floorish = _beyond_walls(g, floorish, walls)
     near = np.concatenate([floorish, raised])
     near = near[np.all((g.ab[near] >= lo) & (g.ab[near] <= hi), axis=1)]
     bounds = g.ab[near]

@@ -14,14 +14,13 @@ import pytest
 from triscan.agent.kinematics import RobotBody
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
-from triscan.protocol import Profile, SweepDone, decode, encode
 from triscan.sim_scenes.raycast import RaycastSettings, robot_sweep
 from triscan.sim_scenes.scene import RobotSpec, Scene
 from triscan.sim_scenes.world import World
 from triscan.tools.arena_gen import generate_scene
 from triscan.tools.bench_obstacles import lit_object, score_scene
 from triscan.tools.explore import ExploreSettings, explore_scene
-from triscan.tools.fleetscan import deciding_observed
+from triscan.tools.fleetscan import deciding_observed, feed_through_wire
 from triscan.tools.truth import expected_obstacles, object_shape
 
 
@@ -30,12 +29,7 @@ def feed(f: Fuser, scene: Scene, ids: list[str], boot: int) -> None:
     rng = np.random.default_rng(boot)
     for spec in scene.robots:
         if spec.id in ids:
-            for m in robot_sweep(world, spec, RaycastSettings(), rng, np.zeros(3), RobotBody(), boot):
-                got = decode(encode(m))
-                if isinstance(got, Profile):
-                    f.ingest(got)
-                elif isinstance(got, SweepDone):
-                    f.end_sweep(got)
+            feed_through_wire(f, robot_sweep(world, spec, RaycastSettings(), rng, np.zeros(3), RobotBody(), boot))
 
 
 def test_a_robot_seen_where_it_no_longer_stands_is_no_obstacle(tmp_path: Path) -> None:

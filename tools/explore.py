@@ -57,7 +57,7 @@ from triscan.fusion.planner import (
     step_towards,
     way_on,
 )
-from triscan.protocol import Profile, SweepDone, decode, encode
+from triscan.protocol import Profile, SweepDone
 
 log = logging.getLogger(__name__)
 
@@ -142,15 +142,6 @@ class ExploreResult:
     decided_time_s: float = 0.0
 
 
-def _feed(f: Any, messages: list[Any]) -> None:
-    for msg in messages:
-        got = decode(encode(msg))
-        if isinstance(got, Profile):
-            f.ingest(got)
-        elif isinstance(got, SweepDone):
-            f.end_sweep(got)
-
-
 def _unknown(obstacles: list[Any]) -> int:
     return sum(1 for o in obstacles if o.verdict == "unknown")
 
@@ -201,19 +192,22 @@ def _placed_ground(pose: tuple[float, float, float], s: ExploreSettings, step_m:
     return np.stack([x + c * bx - si * by, y + si * bx + c * by], axis=1)
 
 
-def _standing(g: Any, placed: NDArray[np.float64], centre_xy: NDArray[np.float64], s: ExploreSettings,
-              doubt: NDArray[np.bool_]) -> NDArray[np.bool_]:
+def _placed_cells(g: Any, placed: NDArray[np.float64], doubt: NDArray[np.bool_]) -> NDArray[np.bool_]:
     """The cells of the ground the robots were placed on (``placed`` (K, 2) map m) but where the light
-    showed anything but floor (``doubt``: raised, a pit, or crossed low without finding the floor, as a
-    pit's mouth is), and, around the robot's centre (2,) now, the ground under its body (it stands
-    there, free to turn)."""
+    showed anything but floor (``doubt``: raised, a pit, or crossed low near a pit, as its mouth is)."""
     cells = g.cells_of(g.floor_ab(placed))
     m = np.zeros(g.shape, dtype=bool)
     ok = g.inside(cells)
     m[cells[ok, 0], cells[ok, 1]] = True
-    m &= ~doubt
+    return m & ~doubt
+
+
+def _standing(g: Any, placed: NDArray[np.bool_], centre_xy: NDArray[np.float64], s: ExploreSettings
+              ) -> NDArray[np.bool_]:
+    """``placed`` (:func:`_placed_cells`) and, around the robot's centre (2,) now, the ground under its
+    body (it stands there, free to turn)."""
     centre = g.cells_of(g.floor_ab(centre_xy[None, :]))
-    return m | footprint_mask(g.shape, centre, (s.planner.turn_clearance_m + g.cell_m) / g.cell_m)
+    return placed | footprint_mask(g.shape, centre, (s.planner.turn_clearance_m + g.cell_m) / g.cell_m)
 
 
 def _first_contact(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[float, float]],
@@ -325,7 +319,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
     from triscan.fusion.settings import FusionSettings
     from triscan.sim_scenes.raycast import Lit, RaycastSettings, robot_sweep
     from triscan.sim_scenes.world import World
-    from triscan.tools.fleetscan import FleetScan, LitSurfaces, raycast_lit
+    from triscan.tools.fleetscan import FleetScan, LitSurfaces, feed_through_wire, raycast_lit
 
     s = settings
     body = RobotBody()
@@ -351,7 +345,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         raycast_lit(world, lit, by_robot)
         profiles.extend(m for m in msgs if isinstance(m, Profile))
         sweeps.extend(m for m in msgs if isinstance(m, SweepDone))
-        _feed(f, msgs)
+        feed_through_wire(f, msgs)
         f.realign()
 
     t0 = time.perf_counter()
@@ -408,6 +402,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         mouth[window] = g.mask(CellState.CLEAR)
         mouth &= ~free & (cv2.dilate(pit, np.ones((13, 13), np.uint8)) > 0)
         doubt = cv2.dilate(((seen > 0) | mouth).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        placed_now = _placed_cells(plan, placed, doubt)
         hopeful = clearance(seen == 0, np.zeros(free.shape, dtype=bool), g.cell_m) > s.planner.drive_clearance_m
         cells = rc - lo
         targets = [dataclasses.replace(t, cell=(t.cell[0] - int(lo[0]), t.cell[1] - int(lo[1]))) for t in targets]
@@ -421,7 +416,7 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
             if rid in stuck:
                 continue
             others = footprint_mask(free.shape, np.delete(cells, k, axis=0), radius_cells)
-            room = clearance(free | _standing(plan, placed, poses[k, :2], s, doubt), others, g.cell_m)
+            room = clearance(free | _standing(plan, placed_now, poses[k, :2], s), others, g.cell_m)
             drive = room > ps.drive_clearance_m
             start = (int(cells[k, 0]), int(cells[k, 1]))
             drive[start] = True  # where it stands

@@ -545,23 +545,29 @@ def raycast_lit(world: World, lit: Any, by_robot: dict[str, list[LitSurfaces]]) 
             np.full(len(pts), joint), np.zeros(len(pts)), np.full(len(pts), np.inf), np.full(len(pts), np.inf)))
 
 
-def fuse_through_wire(messages: Any, settings: Any = None) -> Any:
-    """A :class:`~triscan.fusion.fuser.Fuser` fed ``messages`` as the fusion service receives them.
-
-    Each Profile and SweepDone is encoded and decoded (the wire's codec) before the Fuser takes
-    it; the fleet is aligned at the end (:meth:`~triscan.fusion.fuser.Fuser.realign`). ``settings``
-    is a :class:`~triscan.fusion.settings.FusionSettings` (None: the defaults).
-    """
-    from triscan.fusion.fuser import Fuser
-    from triscan.fusion.settings import FusionSettings
+def feed_through_wire(f: Any, messages: Any) -> None:
+    """Give a :class:`~triscan.fusion.fuser.Fuser` ``messages`` as the fusion service receives them:
+    each Profile and SweepDone encoded and decoded (the wire's codec) first."""
     from triscan.protocol import decode, encode
 
-    f = Fuser(settings or FusionSettings())
     for msg in messages:
         got = decode(encode(msg))
         if isinstance(got, Profile):
             f.ingest(got)
         elif isinstance(got, SweepDone):
             f.end_sweep(got)
+
+
+def fuse_through_wire(messages: Any, settings: Any = None) -> Any:
+    """A :class:`~triscan.fusion.fuser.Fuser` fed ``messages`` as the fusion service receives them
+    (:func:`feed_through_wire`); the fleet is aligned at the end
+    (:meth:`~triscan.fusion.fuser.Fuser.realign`). ``settings`` is a
+    :class:`~triscan.fusion.settings.FusionSettings` (None: the defaults).
+    """
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.settings import FusionSettings
+
+    f = Fuser(settings or FusionSettings())
+    feed_through_wire(f, messages)
     f.realign()
     return f
