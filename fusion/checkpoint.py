@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -144,6 +145,16 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
     return state_dir / "state.json"
 
 
+def _stops(rows: Any) -> list[tuple[float, float, float]]:
+    """A robot's stops from ``state.json``: finite (x_m, y_m, yaw_rad) triples, or ValueError."""
+    out = []
+    for p in rows:
+        if not isinstance(p, list) or len(p) != 3 or not all(math.isfinite(float(v)) for v in p):
+            raise ValueError(f"stops: expected [x_m, y_m, yaw_rad] finite numbers, got {p!r}")
+        out.append((float(p[0]), float(p[1]), float(p[2])))
+    return out
+
+
 def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None = None) -> SavedState:
     """The state a checkpoint in ``state_dir`` holds, for a map of ``voxel_m`` (m) voxels.
 
@@ -176,8 +187,7 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
                 None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve),
                 SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None,
-                # absent from checkpoints older than robots that drive
-                [(float(p[0]), float(p[1]), float(p[2])) for p in r.get("stops", [])]))
+                _stops(r.get("stops", []))))  # absent from checkpoints older than robots that drive
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
         state.resend = [list(r) for r in meta.get("resend", [])]
         state.rejects = {str(k): int(v) for k, v in meta.get("rejects", {}).items()}

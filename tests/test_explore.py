@@ -14,6 +14,7 @@ import pytest
 from triscan.agent.kinematics import RobotBody
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.settings import FusionSettings
+from triscan.fusion.voxelmap import CheckpointError
 from triscan.sim_scenes.raycast import RaycastSettings, robot_sweep
 from triscan.sim_scenes.scene import RobotSpec, Scene
 from triscan.sim_scenes.world import World
@@ -54,6 +55,12 @@ def test_a_robot_seen_where_it_no_longer_stands_is_no_obstacle(tmp_path: Path) -
     f.checkpoint(tmp_path / "state")
     back = Fuser.restore(tmp_path / "state", FusionSettings(fleet="t", align=False))
     assert np.allclose(back.robot_stops(), stops)
+    # a damaged list of stops is named, not a crash
+    meta = json.loads((tmp_path / "state" / "state.json").read_text())
+    meta["robots"][0]["stops"] = [[0.1]]
+    (tmp_path / "state" / "state.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="stops"):
+        Fuser.restore(tmp_path / "state", FusionSettings(fleet="t", align=False))
 
 
 @pytest.fixture(scope="module")
