@@ -142,6 +142,10 @@ class Fault(enum.IntFlag):
     LASER_FAULT = 1 << 3
     MOTOR_FAULT = 1 << 4
     WATCHDOG_RESET = 1 << 5
+    #: the body touched something it cannot drive over; the tracks stopped (until the next DRIVE or STOP)
+    BUMP = 1 << 6
+    #: the robot fell (off a drop or into a gap wider than it drives across); its tracks move it no more
+    FALL = 1 << 7
 
 
 class BootReason(enum.IntEnum):

@@ -14,8 +14,18 @@ key (after ``cmd/``)   parameters                                  reply (JSON)
 ``shot``               ``scanner=``                                ``{"queued": true}``
 ``laser``              ``scanner=``, ``power_mw=``                 ``{"power_mw": ...}``
 ``drive``              ``v_m_s=``, ``omega_rad_s=`` (0, 0 = stop)  ``{"ok": true}``
-``status``                                                         the RobotStatus fields
+``goto``               ``x_m=``, ``y_m=`` in odom, ``yaw_rad=`` or  ``{"queued": true, "goal"}``
+                       ``yaw_deg=`` (optional), ``speed_m_s=``
+``stop``                                                           ``{"stopped": true}``
+``status``                                                         the RobotStatus fields, and
+                                                                   ``motion`` (the goto's state)
 =====================  ==========================================  ============================
+
+``goto`` drives to a pose in the agent's ``odom`` frame — the frame of every Profile's pose
+(:mod:`triscan.agent.motion`: turn, drive, turn; it ends ``arrived``, or ``bumped`` / ``fell`` on
+the firmware's BUMP / FALL fault, or ``timeout``); a new goto, ``drive`` or ``stop`` replaces it.
+``stop`` halts the tracks and the sweep at once. Sweeps run while it drives: each Profile carries
+the odometry pose read right after its frame pair.
 
 Nothing scanned is lost: while no subscriber matches the profile key, profiles go to a
 bounded on-disk spool, sent in order once one appears (:mod:`triscan.agent.outbox`).
@@ -52,7 +62,9 @@ from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
 from triscan.agent.kinematics import RobotBody, cam2base
 from triscan.agent.link import RobotLink
 from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
+from triscan.agent.mcu_protocol import Fault
 from triscan.agent.measure import points_from_stripe
+from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
 from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
 from triscan.agent.spool import default_spool_dir
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
@@ -350,6 +362,13 @@ class Agent:
         self.unmatched_warnings = 0
         self._match_thread = threading.Thread(target=self._match_loop, name="matching", daemon=True)
         self._match_thread.start()
+        self._goto = GotoSettings()
+        self._goal: Goal | None = None
+        self._goal_id = 0
+        self._motion: dict[str, Any] = {"state": "idle", "goal": None, "goal_id": 0}
+        self._motion_wake = threading.Event()
+        self._motion_thread = threading.Thread(target=self._motion_loop, name="motion", daemon=True)
+        self._motion_thread.start()
         log.info("agent %s (fleet %s, boot %x) up: scanners %s", s.robot_id, s.fleet, self.boot_id,
                  ", ".join(heads))
 
@@ -761,11 +780,19 @@ class Agent:
             v, w = float(params.get("v_m_s", 0)), float(params.get("omega_rad_s", 0))
             if not (math.isfinite(v) and math.isfinite(w)):
                 raise ValueError(f"drive: expected finite v_m_s and omega_rad_s, got {v}, {w}")
+            self._end_goto("stopped")
             if v == 0 and w == 0:
                 self._mcu_call(self.mcu.stop)
             else:
                 self._mcu_call(self.mcu.drive, v, w)
             return {"ok": True, "v_m_s": v, "omega_rad_s": w}
+        if command == "goto":
+            return self._start_goto(Goal.parse(params), params)
+        if command == "stop":
+            self._abort_sweep.set()
+            self._end_goto("stopped")
+            self._mcu_call(self.mcu.stop)
+            return {"stopped": True}
         if command == "status":
             st = self.status()
             reply = {f.name: getattr(st, f.name) if f.name != "last_errors" else list(st.last_errors)
@@ -773,11 +800,94 @@ class Agent:
             reply["link"] = self.link_counters()
             reply["spooled"] = len(self.outbox.spool)
             reply["resent"] = self.outbox.resent
+            reply["motion"] = self.motion()
             return reply
         if command == "resend":
             return self.link.resend_command(params)
-        raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, status, "
-                         "resend")
+        raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, goto, "
+                         "stop, status, resend")
+
+    # -- driving to a goal (cmd/goto)
+
+    def motion(self) -> dict[str, Any]:
+        """The goto's state: ``state`` (:data:`~triscan.agent.motion.STATES`), ``goal``, ``goal_id``,
+        ``pose`` (odom, when known), ``distance_m`` left, ``reason`` of how it ended."""
+        with self._mcu_lock:
+            return dict(self._motion)
+
+    def _start_goto(self, goal: Goal, params: dict[str, str]) -> dict[str, Any]:
+        speed = self._goto.speed_m_s
+        if "speed_m_s" in params:
+            speed = float(params["speed_m_s"])
+            if not (math.isfinite(speed) and 0 < speed <= 0.2):
+                raise ValueError(f"goto: speed_m_s: expected 0 < speed <= 0.2 m/s, got {params['speed_m_s']}")
+        with self._mcu_lock:
+            self._goal_id += 1
+            self._goal = goal
+            self._goto = replace(self._goto, speed_m_s=speed)
+            self._motion = {"state": "turning", "goal": goal.as_dict(), "goal_id": self._goal_id, "reason": ""}
+        self._motion_wake.set()
+        log.info("goto %d: (%.3f, %.3f) m%s in odom at %.0f mm/s", self._goal_id, goal.x_m, goal.y_m,
+                 "" if goal.yaw_rad is None else f", yaw {math.degrees(goal.yaw_rad):.1f} deg", speed * 1e3)
+        return {"queued": True, "goal": goal.as_dict(), "goal_id": self._goal_id, "frame_id": "odom"}
+
+    def _end_goto(self, state: str, reason: str = "") -> None:
+        with self._mcu_lock:
+            if self._goal is not None:
+                self._goal = None
+                self._motion = {**self._motion, "state": state, "reason": reason}
+
+    def _motion_loop(self) -> None:
+        """Drive to the current goal on odometry, one control step per period, until it ends."""
+        started = 0.0
+        limit = 0.0
+        goal_id = 0
+        while not self._stop.is_set():
+            with self._mcu_lock:
+                goal, gid = self._goal, self._goal_id
+            if goal is None:
+                self._motion_wake.wait(0.2)
+                self._motion_wake.clear()
+                continue
+            try:
+                odo = self._mcu_call(self.mcu.read_odometry)
+                pose = self._pose(odo)
+                if gid != goal_id:  # a new goal: its clock starts now
+                    goal_id, started, limit = gid, time.monotonic(), time_limit_s(pose, goal, self._goto)
+                faults = self._mcu_call(self.mcu.read_status).faults
+                v, w, state = control(pose, goal, self._goto)
+                dist = math.hypot(goal.x_m - pose[0], goal.y_m - pose[1])
+                ended = ""
+                if faults & Fault.FALL:
+                    ended, reason = "fell", "the firmware reports FALL"
+                elif faults & Fault.BUMP:
+                    ended, reason = "bumped", "the firmware reports BUMP"
+                elif state == "arrived":
+                    ended, reason = "arrived", ""
+                elif time.monotonic() - started > limit:
+                    ended, reason = "timeout", f"not there after {limit:.0f} s"
+                with self._mcu_lock:
+                    if self._goal is not goal:
+                        continue  # replaced or stopped meanwhile: the new command rules
+                    self._motion.update(pose=list(pose), distance_m=dist, state=ended or state)
+                    if ended:
+                        self._mcu_call(self.mcu.stop)
+                        self._goal = None
+                        self._motion["reason"] = reason
+                        log.log(logging.INFO if ended == "arrived" else logging.WARNING, "goto %d %s at (%.3f, %.3f)"
+                                " m, %.1f mm from the goal%s", gid, ended, pose[0], pose[1], dist * 1e3,
+                                f": {reason}" if reason else "")
+                        continue
+                    self._mcu_call(self.mcu.drive, v, w)
+            except (LinkError, OSError) as exc:
+                self._error(f"goto {gid} failed: {exc}")
+                self._end_goto("failed", str(exc))
+                try:
+                    self._mcu_call(self.mcu.stop)
+                except (LinkError, OSError):
+                    pass
+                continue
+            self._stop.wait(self._goto.period_s)
 
     def _check_scanner(self, scanner: str) -> None:
         if scanner not in self.heads:
@@ -819,6 +929,13 @@ class Agent:
         """Park, deliver what can be delivered, wait for the service's acknowledgements (up to
         ``ack_wait_s``), keep the rest on disk, undeclare everything."""
         self._stop.set()
+        self._motion_thread.join(timeout=2.0)
+        if self._goal is not None:
+            self._end_goto("stopped", "the agent closed")
+            try:
+                self._mcu_call(self.mcu.stop)
+            except (LinkError, OSError) as exc:
+                log.warning("could not stop the tracks: %s", exc)
         self.park()
         self.link.deliver(drain_s, self.settings.ack_wait_s)
         self.link.close()

@@ -37,6 +37,7 @@ from types import TracebackType
 import numpy as np
 
 from triscan.agent import mcu_protocol as mp
+from triscan.sim_scenes.contact import Contact
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +97,9 @@ class OdometrySettings:
         Integration step, s.
     max_v_m_s, max_omega_rad_s : float
         Largest accepted commands; larger ones are NACKed with ``BAD_VALUE``.
+    accel_m_s2, alpha_rad_s2 : float
+        How fast the tracks change speed after a DRIVE, m/s² and rad/s² (``inf``: at once). STOP,
+        a reset and a bump stop them at once (the brake).
     """
 
     v_noise_frac: float = 0.02
@@ -104,12 +108,14 @@ class OdometrySettings:
     step_s: float = 0.01
     max_v_m_s: float = 0.2
     max_omega_rad_s: float = 2.0
+    accel_m_s2: float = 0.5
+    alpha_rad_s2: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("v_noise_frac", "omega_noise_frac", "omega_noise_rad_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"expected {name} >= 0, got {getattr(self, name)}")
-        for name in ("step_s", "max_v_m_s", "max_omega_rad_s"):
+        for name in ("step_s", "max_v_m_s", "max_omega_rad_s", "accel_m_s2", "alpha_rad_s2"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"expected {name} > 0, got {getattr(self, name)}")
 
@@ -290,6 +296,17 @@ _COMMAND_PAYLOAD_BYTES = {mp.MsgType.SET_LASER: 4, mp.MsgType.SET_JOINT: 4, mp.M
 #: keep this many laser changes and joint moves for the views (older ones are forgotten)
 _HISTORY = 4096
 
+#: keep this many segments of the true motion (one per odometry step while moving: 160 s at 10 ms)
+_MOTION_HISTORY = 16384
+
+
+class _Refused(ValueError):
+    """A command the firmware NACKs with ``code`` (not BAD_VALUE)."""
+
+    def __init__(self, code: mp.NackCode, text: str) -> None:
+        super().__init__(text)
+        self.code = code
+
 
 def _integrate(seg: _DriveSegment, dt_s: float) -> tuple[float, float, float]:
     """Exact unicycle motion of ``seg`` after ``dt_s`` seconds: (x m, y m, yaw rad)."""
@@ -337,6 +354,12 @@ class SimFirmware(FrameGrid):
     clock : callable returning int, optional
         Time source in ns; ``time.monotonic_ns`` by default. The camera simulator must use the
         same clock when it asks the views about a frame time.
+    contact : callable, optional
+        ``contact((x_m, y_m, yaw_rad)) -> Contact | None``: what the body touches at a true pose
+        in ``odom`` (the world's part, :class:`~triscan.sim_scenes.contact.ContactModel`); None: an
+        empty world. A bump stops the tracks where the body touched and raises the BUMP fault
+        (until the next DRIVE or STOP); the robot backs out freely; a fall raises FALL and the
+        tracks move it no more (DRIVE is NACKed ``HARDWARE_FAULT``).
 
     Notes
     -----
@@ -346,7 +369,8 @@ class SimFirmware(FrameGrid):
     so that a lost ACK does not repeat an action.
     """
 
-    def __init__(self, settings: FirmwareSettings | None = None, clock: Callable[[], int] = time.monotonic_ns):
+    def __init__(self, settings: FirmwareSettings | None = None, clock: Callable[[], int] = time.monotonic_ns,
+                 contact: Callable[[tuple[float, float, float]], Contact | None] | None = None):
         self.settings = settings or FirmwareSettings()
         self._clock = clock
         self._lock = threading.RLock()
@@ -364,9 +388,19 @@ class SimFirmware(FrameGrid):
             s: [LaserChange(now, now, False, self.settings.laser_power_mw)] for s in mp.Scanner
         }
         s0 = self.settings
+        #: the true motion: segments of constant track speeds, one per odometry step while moving
         self._drive: list[_DriveSegment] = [
             _DriveSegment(now, s0.initial_x_m, s0.initial_y_m, s0.initial_yaw_rad, 0.0, 0.0)
         ]
+        self._drive_ns: list[int] = [now]
+        self._open = self._drive[-1]  # the last segment, replaced whole (read without the lock)
+        self._motion_ns = now  # the true motion (and odometry) are integrated up to here
+        self._cmd = (0.0, 0.0)  # the tracks' commanded (v m/s, omega rad/s)
+        self._contact = contact
+        self._touching: Contact | None = None  # what the body touches where it stands
+        #: what the robot bumped into (BUMP fault until the next DRIVE or STOP) and fell into (FALL, for good)
+        self.bumped: Contact | None = None
+        self.fallen: Contact | None = None
         self._boot_ns = now
         self._boot_id = 0
         self._boot_faults = mp.Fault.NONE
@@ -374,7 +408,6 @@ class SimFirmware(FrameGrid):
         self._last_reply: bytes | None = None
         self._odom: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._odom_cov = np.zeros((3, 3))
-        self._odom_ns = now
         self._boot(now, mp.BootReason.POWER_ON)
         self._booting_until_ns = now
 
@@ -406,12 +439,33 @@ class SimFirmware(FrameGrid):
     def true_pose(self, t_ns: int) -> tuple[float, float, float]:
         """Where the robot really is at ``t_ns``: (x m, y m, yaw rad) of ``base_link`` in ``odom``.
 
-        Commands are followed exactly; the odometry the firmware reports drifts from this.
+        Commands are followed within the tracks' acceleration and the world's contacts; the
+        odometry the firmware reports drifts from this. A time ahead of the clock extrapolates.
         """
         with self._lock:
-            starts = [seg.start_ns for seg in self._drive]
-            seg = self._drive[max(0, bisect.bisect_right(starts, t_ns) - 1)]
+            self._advance(min(t_ns, self._clock()))
+            seg = self._drive[max(0, bisect.bisect_right(self._drive_ns, t_ns) - 1)]
             return _integrate(seg, max(0, t_ns - seg.start_ns) * 1e-9)
+
+    def pose_now(self, t_ns: int) -> tuple[float, float, float]:
+        """The true pose at ``t_ns`` from the segment of motion open now, without taking the lock
+        (so another robot's contact check can ask while this firmware checks its own): exact for
+        any time since the last odometry step, extrapolated beyond."""
+        seg = self._open
+        return _integrate(seg, max(0, t_ns - seg.start_ns) * 1e-9)
+
+    def tick(self) -> None:
+        """Move the world on to now: the tracks, the odometry, bumps and falls (the firmware's own
+        control loop; :class:`PtyFirmware` calls it while the robot moves, so a bump happens when it
+        does, not when someone next asks)."""
+        with self._lock:
+            self._advance(self._clock())
+
+    @property
+    def moving(self) -> bool:
+        """Whether the tracks turn or are commanded to."""
+        seg = self._open
+        return seg.v_m_s != 0.0 or seg.omega_rad_s != 0.0 or self._cmd != (0.0, 0.0)
 
     @property
     def boot_id(self) -> int:
@@ -493,6 +547,9 @@ class SimFirmware(FrameGrid):
             return mp.encode_nack(seq, t, code), []
         try:
             body = self._run(command, now)
+        except _Refused as exc:
+            log.debug("sim firmware: NACK %s: %s", exc.code.name, exc)
+            return mp.encode_nack(seq, t, exc.code), []
         except ValueError as exc:
             log.debug("sim firmware: NACK BAD_VALUE: %s", exc)
             return mp.encode_nack(seq, t, mp.NackCode.BAD_VALUE), []
@@ -528,20 +585,27 @@ class SimFirmware(FrameGrid):
             # the limits as float32, as the command came: DRIVE at exactly 0.2 m/s is not "above 0.2"
             if abs(command.v_m_s) > _f32(o.max_v_m_s) or abs(command.omega_rad_s) > _f32(o.max_omega_rad_s):
                 raise ValueError(f"expected |v| <= {o.max_v_m_s} m/s and |omega| <= {o.max_omega_rad_s} rad/s")
+            if self.fallen is not None:
+                raise _Refused(mp.NackCode.HARDWARE_FAULT, f"fallen ({self.fallen.describe()}): tracks move nothing")
             self._set_drive(now, command.v_m_s, command.omega_rad_s)
             return None
         if isinstance(command, mp.Stop):
-            self._set_drive(now, 0.0, 0.0)
+            self._set_drive(now, 0.0, 0.0, brake=True)
             return None
         if isinstance(command, mp.ReadOdometry):
-            self._advance_odometry(now)
+            self._advance(now)
             x, y, yaw = self._odom
             cov = tuple(float(c) for c in self._odom_cov.ravel())
             return mp.OdometryPose((now - self._boot_ns) * 1e-9, x, y, yaw, cov)
         if isinstance(command, mp.ReadStatus):
             uptime = (now - self._boot_ns) * 1e-9
             battery = s.battery_v - s.battery_drain_v_s * uptime
+            self._advance(now)
             faults = s.faults.status_faults | self._boot_faults
+            if self.bumped is not None:
+                faults |= mp.Fault.BUMP
+            if self.fallen is not None:
+                faults |= mp.Fault.FALL
             if battery < s.low_battery_v:
                 faults |= mp.Fault.LOW_BATTERY
             return mp.McuStatus(battery, s.temperature_c, faults, uptime)
@@ -582,36 +646,85 @@ class SimFirmware(FrameGrid):
         reading = round(angle / j.encoder_rad) * j.encoder_rad
         return mp.JointState(reading, move.target_rad, moving)
 
-    def _set_drive(self, now: int, v: float, omega: float) -> None:
-        self._advance_odometry(now)
-        seg = self._drive[-1]
-        x, y, yaw = _integrate(seg, max(0, now - seg.start_ns) * 1e-9)
-        self._append(self._drive, _DriveSegment(now, x, y, yaw, v, omega))
+    def _set_drive(self, now: int, v: float, omega: float, brake: bool = False) -> None:
+        """Command the tracks from ``now`` on: they ramp there (or stop at once with ``brake``)."""
+        self._advance(now)
+        if now > self._motion_ns:
+            self._step(now)  # a segment ends exactly at the command
+        last = self._drive[-1]
+        if last.start_ns < now:  # it stood still (no step opened a segment): one starts now
+            last = _DriveSegment(now, *_integrate(last, (now - last.start_ns) * 1e-9), last.v_m_s, last.omega_rad_s)
+            self._append_drive(last)
+        before = self._drive[-2] if len(self._drive) > 1 else last  # the speeds until now
+        self._cmd = (float(v), float(omega))
+        self.bumped = None
+        start = (0.0, 0.0) if brake else (before.v_m_s, before.omega_rad_s)
+        speed = (0.0, 0.0) if self.fallen is not None else self._ramp(start, self._cmd)
+        self._drive[-1] = self._open = _DriveSegment(last.start_ns, last.x_m, last.y_m, last.yaw_rad, *speed)
 
-    def _advance_odometry(self, now: int) -> None:
-        """Integrate the noisy odometry in fixed steps up to ``now``."""
+    def _ramp(self, speed: tuple[float, float], cmd: tuple[float, float]) -> tuple[float, float]:
+        """The track speeds one odometry step after ``speed``, heading for ``cmd`` within the accelerations."""
         o = self.settings.odometry
-        step_ns = round(o.step_s * 1e9)
-        starts = [seg.start_ns for seg in self._drive]
-        while self._odom_ns + step_ns <= now:
-            seg = self._drive[max(0, bisect.bisect_right(starts, self._odom_ns) - 1)]
-            v, w = seg.v_m_s, seg.omega_rad_s
-            x, y, yaw = self._odom
-            if v == 0.0 and w == 0.0:
-                self._odom_ns += step_ns
-                continue
-            dt = o.step_s
-            sv = o.v_noise_frac * abs(v)
-            sw = math.hypot(o.omega_noise_frac * abs(w), o.omega_noise_rad_s)
-            nv, nw = self._rng.standard_normal(2)
-            vm, wm = v + sv * nv, w + sw * nw
-            c, s_ = math.cos(yaw), math.sin(yaw)
-            self._odom = (x + vm * dt * c, y + vm * dt * s_, yaw + wm * dt)
-            jac_x = np.array([[1.0, 0.0, -vm * dt * s_], [0.0, 1.0, vm * dt * c], [0.0, 0.0, 1.0]])
-            jac_u = np.array([[dt * c, 0.0], [dt * s_, 0.0], [0.0, dt]])
-            q = np.diag([sv * sv, sw * sw])
-            self._odom_cov = jac_x @ self._odom_cov @ jac_x.T + jac_u @ q @ jac_u.T
-            self._odom_ns += step_ns
+        dv, dw = o.accel_m_s2 * o.step_s, o.alpha_rad_s2 * o.step_s
+        return (speed[0] + min(max(cmd[0] - speed[0], -dv), dv), speed[1] + min(max(cmd[1] - speed[1], -dw), dw))
+
+    def _advance(self, now: int) -> None:
+        """Integrate the true motion and the noisy odometry in whole steps up to ``now``."""
+        step_ns = round(self.settings.odometry.step_s * 1e9)
+        while self._motion_ns + step_ns <= now:
+            self._step(self._motion_ns + step_ns)
+
+    def _step(self, t_ns: int) -> None:
+        """End the open segment at ``t_ns``: odometry, the body's contacts; open the next segment."""
+        seg = self._drive[-1]
+        dt = (t_ns - self._motion_ns) * 1e-9
+        self._motion_ns = t_ns
+        moving = seg.v_m_s != 0.0 or seg.omega_rad_s != 0.0
+        if not moving and self._cmd == (0.0, 0.0):
+            return  # standing still: the open segment goes on
+        if moving:
+            self._odometry_step(seg.v_m_s, seg.omega_rad_s, dt)
+        pose = _integrate(seg, (t_ns - seg.start_ns) * 1e-9)
+        speed = (seg.v_m_s, seg.omega_rad_s)
+        if moving and self._contact is not None:
+            touch = self._contact(pose)
+            if touch is not None and touch.kind == "fall":
+                log.info("sim firmware: the robot %s", touch.describe())
+                self.fallen, self._touching, speed, self._cmd = touch, touch, (0.0, 0.0), (0.0, 0.0)
+            elif touch is not None and (self._touching is None or touch.what != self._touching.what
+                                        or touch.depth_m > self._touching.depth_m + 1e-9):
+                if self._touching is not None:  # pushing deeper: it does not move
+                    pose = (seg.x_m, seg.y_m, seg.yaw_rad)
+                    touch = self._touching
+                log.info("sim firmware: the robot %s: tracks stopped", touch.describe())
+                self.bumped, self._touching, speed, self._cmd = touch, touch, (0.0, 0.0), (0.0, 0.0)
+            else:
+                self._touching = touch  # clear, or backing out of a contact
+        nxt = (0.0, 0.0) if self.fallen is not None else self._ramp(speed, self._cmd)
+        self._append_drive(_DriveSegment(t_ns, *pose, *nxt))
+
+    def _append_drive(self, seg: _DriveSegment) -> None:
+        self._drive.append(seg)
+        self._open = seg
+        self._drive_ns.append(seg.start_ns)
+        if len(self._drive) > _MOTION_HISTORY:
+            del self._drive[: len(self._drive) - _MOTION_HISTORY]
+            del self._drive_ns[: len(self._drive_ns) - _MOTION_HISTORY]
+
+    def _odometry_step(self, v: float, w: float, dt: float) -> None:
+        """Dead-reckon one step of the tracks at (v, w) for ``dt`` s, with the wheels' noise."""
+        o = self.settings.odometry
+        x, y, yaw = self._odom
+        sv = o.v_noise_frac * abs(v)
+        sw = math.hypot(o.omega_noise_frac * abs(w), o.omega_noise_rad_s)
+        nv, nw = self._rng.standard_normal(2)
+        vm, wm = v + sv * nv, w + sw * nw
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        self._odom = (x + vm * dt * c, y + vm * dt * s_, yaw + wm * dt)
+        jac_x = np.array([[1.0, 0.0, -vm * dt * s_], [0.0, 1.0, vm * dt * c], [0.0, 0.0, 1.0]])
+        jac_u = np.array([[dt * c, 0.0], [dt * s_, 0.0], [0.0, dt]])
+        q = np.diag([sv * sv, sw * sw])
+        self._odom_cov = jac_x @ self._odom_cov @ jac_x.T + jac_u @ q @ jac_u.T
 
     def _boot(self, now: int, reason: mp.BootReason) -> None:
         s = self.settings
@@ -622,7 +735,6 @@ class SimFirmware(FrameGrid):
         self._last_reply = None
         self._odom = (s.initial_x_m, s.initial_y_m, s.initial_yaw_rad)
         self._odom_cov = np.diag(np.square(np.asarray(s.initial_sigma, dtype=np.float64)))
-        self._odom_ns = now
 
     def _reset(self, now: int, reason: mp.BootReason) -> list[Outgoing]:
         """Restart: lasers off and joint held at once, tracks stopped, odometry re-zeroed."""
@@ -633,7 +745,7 @@ class SimFirmware(FrameGrid):
             while len(history) > 1 and history[-1].effective_ns > now:  # pending changes die with it
                 history.pop()
             self._append(history, LaserChange(now, now, False, self.settings.laser_power_mw))
-        self._set_drive(now, 0.0, 0.0)
+        self._set_drive(now, 0.0, 0.0, brake=True)
         done = now + round(self.settings.boot_time_s * 1e9)
         self._booting_until_ns = done
         self._boot(done, reason)
@@ -716,6 +828,9 @@ class PtyFirmware:
             while pending and pending[0][0] <= now:
                 self._write(heapq.heappop(pending)[2])
             timeout = 0.2 if not pending else max(0.0, (pending[0][0] - now) * 1e-9)
+            if fw.moving:  # the control loop runs every odometry step while the tracks turn
+                fw.tick()
+                timeout = min(timeout, fw.settings.odometry.step_s)
             readable, _, _ = select.select([self._master, self._wake_r], [], [], timeout)
             if self._master not in readable:
                 continue

@@ -10,6 +10,15 @@ The robot does not know its pose exactly: the firmware's odometry starts from th
 plus a seeded error (``odometry_error`` = σ of x and y in metres, σ of yaw in radians), which
 the fusion service's per-robot alignment is there to remove.
 
+The robot drives: the firmware moves it on DRIVE (within its tracks' acceleration, odometry
+drifting with wheel slip) and the cameras render from its true pose at every frame
+(:meth:`SimRobot.true_pose`). Its body bumps into what it cannot drive over and falls into pits
+(:mod:`~triscan.sim_scenes.contact`; the firmware's BUMP and FALL faults), and into the other
+robots: those simulated in the same process (:meth:`SimRobot.see_lasers_of`) where they truly
+are, the scene's other robots where the scene put them. Other robots' cubes are rendered where
+the scene put them; their lasers where they truly are (in process). The C firmware drives the
+cameras too but knows no contacts.
+
 Tests and benchmarks shape the firmware through ``firmware_settings`` (any
 :class:`~triscan.sim_scenes.mcu_sim.FirmwareSettings`; its pose and seed are replaced by the
 scene's) and ``faults`` (a :class:`~triscan.sim_scenes.mcu_sim.FaultSettings`, or a dict of
@@ -40,10 +49,12 @@ from triscan.agent.camera import Exposure, Frame
 from triscan.agent.optics import ScannerGeometry
 from triscan.sim_scenes.c_firmware import HostFirmware
 from triscan.sim_scenes.camera import SimCamera
+from triscan.sim_scenes.contact import Contact, ContactModel, body_shape
 from triscan.sim_scenes.mcu_sim import FaultSettings, FirmwareSettings, PtyFirmware, SimFirmware
 from triscan.sim_scenes.other_lasers import LaserAt, RobotLaser
 from triscan.sim_scenes.render import Renderer
 from triscan.sim_scenes.scene import load_scene
+from triscan.sim_scenes.shapes import Shape
 from triscan.sim_scenes.world import World
 
 log = logging.getLogger(__name__)
@@ -131,6 +142,19 @@ class FirmwareClockCamera:
         self.camera.close()
 
 
+def _compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The planar pose ``a ∘ b`` (x_m, y_m, yaw_rad): ``b`` given in ``a``'s frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    yaw = a[2] + b[2]
+    return a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], math.atan2(math.sin(yaw), math.cos(yaw))
+
+
+def _inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The planar pose ``a⁻¹``."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return -c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]
+
+
 def fault_settings(faults: FaultSettings | Mapping[str, Any] | None) -> FaultSettings:
     """A :class:`FaultSettings` from itself, a dict of its fields, or None (no faults).
 
@@ -198,6 +222,12 @@ class SimRobot:
             initial_yaw_rad=math.atan2(math.sin(r.yaw_rad + eyaw), math.cos(r.yaw_rad + eyaw)), seed=seed,
             faults=fault_settings(faults) if faults is not None else base.faults,
         )  # fmt: skip
+        # the firmware integrates the true motion from where it believes it starts (odom); the
+        # world needs it in map: map_T_odom takes the believed start pose to the scene's
+        self._map_T_odom = _compose((r.x_m, r.y_m, r.yaw_rad), _inverse(
+            (settings.initial_x_m, settings.initial_y_m, settings.initial_yaw_rad)))
+        self._peers: list[SimRobot] = []
+        self.contacts = ContactModel(self.scene)
         self._state_dir: str | None = None
         self._pty: PtyFirmware | None = None
         self.firmware: SimFirmware | HostFirmware
@@ -209,7 +239,7 @@ class SimRobot:
             self.firmware = HostFirmware(state_dir, settings, binary=firmware_binary, extra_args=firmware_args)
             port = self.firmware.port
         elif firmware == "python":
-            self.firmware = SimFirmware(settings)
+            self.firmware = SimFirmware(settings, contact=self._contact_at)  # the world's part of its physics
             self._pty = PtyFirmware(self.firmware).start()
             port = self._pty.port
         else:
@@ -246,23 +276,52 @@ class SimRobot:
         return Renderer(self.scene, self.robot.id, scanner, seed=self._seed + (0 if scanner == "rear" else 1),
                         world=self._world)
 
+    def true_pose(self, t_ns: int) -> tuple[float, float, float]:
+        """Where the robot truly is at ``t_ns`` (firmware clock): (x_m, y_m, yaw_rad) of base_link in map."""
+        return _compose(self._map_T_odom, self.firmware.true_pose(t_ns))
+
+    def pose_now(self, t_ns: int) -> tuple[float, float, float]:
+        """:meth:`true_pose` without waiting for the firmware's lock (what other robots' contact checks
+        ask: two robots checking each other at once must not wait for each other)."""
+        fw = self.firmware
+        return _compose(self._map_T_odom, fw.pose_now(t_ns) if isinstance(fw, SimFirmware) else fw.true_pose(t_ns))
+
+    def _others(self, t_ns: int) -> list[tuple[str, Shape]]:
+        """The other robots' bodies at ``t_ns``: the peers in this process where they truly are, the
+        rest of the scene's robots where the scene put them (another process's robot is not known)."""
+        live = {p.robot.id: p for p in self._peers}
+        out = []
+        for spec in self.scene.robots:
+            if spec.id == self.robot.id:
+                continue
+            pose = live[spec.id].pose_now(t_ns) if spec.id in live else (spec.x_m, spec.y_m, spec.yaw_rad)
+            out.append((f"robot:{spec.id}", body_shape(pose, self.contacts.settings.half_side_m)))
+        return out
+
+    def _contact_at(self, odom_pose: tuple[float, float, float]) -> Contact | None:
+        """The firmware's contact hook: what the body touches at a true pose in odom."""
+        pose = _compose(self._map_T_odom, odom_pose)
+        return self.contacts.at_pose(pose, self._others(self.firmware.now_ns()))
+
     def camera(self, scanner: str) -> FirmwareClockCamera:
         if scanner not in self._cameras:
             sim = SimCamera(self.renderer(scanner), self.firmware, t0_ns=self.firmware.now_ns(),
-                            other_lasers=self._other_lasers)
+                            other_lasers=self._other_lasers, pose_fn=self.true_pose)
             self._cameras[scanner] = FirmwareClockCamera(sim, self.firmware, self._realtime)
         return self._cameras[scanner]
 
     def see_lasers_of(self, *robots: SimRobot) -> None:
         """Let this robot's cameras see the lasers of other simulated robots of the same scene in
-        this process: every scanner's laser as that robot's MCU switches it and moves its joint (the
-        MCUs share the process's monotonic clock), at its scene pose."""
+        this process: every scanner's laser as that robot's MCU switches it, moves its joint and
+        drives it (the MCUs share the process's monotonic clock); and let its body bump into theirs
+        where they truly are."""
         for other in robots:
             if other is self:
                 continue
+            self._peers.append(other)
             for scanner in other.scanners:
-                self._other_lasers.append(
-                    RobotLaser.from_world_state(self.scene, other.robot.id, other.firmware, scanner))
+                self._other_lasers.append(RobotLaser.from_world_state(self.scene, other.robot.id, other.firmware,
+                                                                      scanner, pose=other.true_pose))
         for cam in self._cameras.values():
             cam.camera.other_lasers = list(self._other_lasers)
 

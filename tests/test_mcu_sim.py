@@ -147,7 +147,8 @@ def test_repeated_command_is_answered_from_cache_not_run_twice() -> None:
 
 
 def test_odometry_without_noise_follows_the_commands() -> None:
-    quiet = OdometrySettings(v_noise_frac=0.0, omega_noise_frac=0.0, omega_noise_rad_s=0.0)
+    quiet = OdometrySettings(v_noise_frac=0.0, omega_noise_frac=0.0, omega_noise_rad_s=0.0,
+                             accel_m_s2=math.inf, alpha_rad_s2=math.inf)  # tracks at speed at once
     fw = SimFirmware(FirmwareSettings(odometry=quiet, initial_x_m=1.0, initial_y_m=2.0,
                                       initial_yaw_rad=math.pi / 2), clock=Clock())  # fmt: skip
     ack(fw, mp.Drive(0.1, 0.0), 1, 0)
@@ -161,7 +162,8 @@ def test_odometry_without_noise_follows_the_commands() -> None:
 
 
 def test_true_pose_on_an_arc_is_exact() -> None:
-    fw = SimFirmware(clock=Clock())
+    instant = OdometrySettings(accel_m_s2=math.inf, alpha_rad_s2=math.inf)
+    fw = SimFirmware(FirmwareSettings(odometry=instant), clock=Clock())
     ack(fw, mp.Drive(0.1, 0.5), 1, 0)
     x, y, yaw = fw.true_pose(2000 * MS)
     # a circle of radius v/omega = 0.2 m about (0, 0.2), swept by 1 rad (commands travel as float32)

@@ -58,6 +58,8 @@ from triscan.fusion.planner import (
     way_on,
 )
 from triscan.protocol import Profile, SweepDone
+from triscan.sim_scenes.contact import Contact, ContactModel, path_outline
+from triscan.sim_scenes.shapes import Shape
 
 log = logging.getLogger(__name__)
 
@@ -213,51 +215,23 @@ def _standing(g: Any, placed: NDArray[np.bool_], centre_xy: NDArray[np.float64],
 def _first_contact(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[float, float]],
                    body_m: float) -> tuple[int, str]:
     """Along a true path (P, 2): how many of its points a robot reaches before its body touches
-    something (P when nothing), and what (:func:`_collides`)."""
-    what = _collides(scene, path_xy, others_xy, body_m)
-    if not what:
+    something (P when nothing), and what (the simulator's :class:`~triscan.sim_scenes.contact.ContactModel`:
+    objects it cannot drive over or across, and other robots' squares within its turning circle
+    ``body_m``)."""
+    model = ContactModel(scene)
+    others = [(f"robot at ({ox:.3f}, {oy:.3f})", Shape(np.zeros((4, 2)), np.array([ox, oy]), body_m))
+              for ox, oy in others_xy]
+
+    def hit(k: int) -> Contact | None:
+        return model.touches(path_outline(path_xy[:k], model.settings), others)
+
+    first = hit(len(path_xy))
+    if first is None:
         return len(path_xy), ""
     for k in range(1, len(path_xy) + 1):
-        if _collides(scene, path_xy[:k], others_xy, body_m):
-            return k - 1, what
-    return len(path_xy), what
-
-
-def _body_points(path_xy: NDArray[np.float64], body_m: float) -> NDArray[np.float64]:
-    """Points (K, 2) m on a robot's outline along a path (P, 2): its 100 mm square, heading along each
-    step, and its turning circle (radius ``body_m``) at both ends, where it turns on the spot."""
-    side = np.linspace(-0.05, 0.05, 11)
-    outline = np.concatenate([np.stack([side, np.full(11, e)], axis=1) for e in (-0.05, 0.05)]
-                             + [np.stack([np.full(11, e), side], axis=1) for e in (-0.05, 0.05)])
-    out = []
-    for k in range(len(path_xy) - 1):
-        d = path_xy[k + 1] - path_xy[k]
-        h = math.atan2(float(d[1]), float(d[0]))
-        rot = np.array([[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]])
-        out.append(outline @ rot.T + path_xy[k + 1])
-    ring = np.linspace(0.0, 2 * math.pi, 24, endpoint=False)
-    circle = body_m * np.stack([np.cos(ring), np.sin(ring)], axis=1)
-    out += [circle + path_xy[0], circle + path_xy[-1]]
-    return np.concatenate(out)
-
-
-def _collides(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[float, float]], body_m: float) -> str:
-    """What a robot's body touches along its true path ('' for nothing): an object, a pit, another robot.
-    What one robot drives over or across (the truth's ``drive``: a step under h_solo, a gap under
-    L/2 − δ) is no fall."""
-    from triscan.tools.truth import expected_obstacles, object_shape
-
-    pts = _body_points(path_xy, body_m)
-    crossable = {t.name for t in expected_obstacles(scene) if t.verdict == "drive"}
-    for o in scene.objects:
-        if o.name in crossable:
-            continue
-        if float(object_shape(o).signed_distance(pts).min()) < 0.0:
-            return f"{'fell into' if o.kind == 'hole' else 'bumped into'} {o.name}"
-    for ox, oy in others_xy:  # another robot's square lies within its turning circle
-        if float(np.hypot(pts[:, 0] - ox, pts[:, 1] - oy).min()) < body_m:
-            return "bumped into another robot"
-    return ""
+        if (c := hit(k)) is not None:
+            return k - 1, c.describe()
+    return len(path_xy), first.describe()
 
 
 def _choose(k: int, start: tuple[int, int], dist: NDArray[np.float64], prev: NDArray[np.int64],

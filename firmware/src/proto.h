@@ -53,7 +53,9 @@ enum fault_bits {
     FAULT_JOINT_STALL = 1ul << 2,
     FAULT_LASER_FAULT = 1ul << 3,
     FAULT_MOTOR_FAULT = 1ul << 4,
-    FAULT_WATCHDOG_RESET = 1ul << 5
+    FAULT_WATCHDOG_RESET = 1ul << 5,
+    FAULT_BUMP = 1ul << 6, /* the body touched something; tracks stopped (reported by bumper switches) */
+    FAULT_FALL = 1ul << 7  /* the robot fell (a cliff sensor, or the IMU) */
 };
 
 enum boot_reason { BOOT_POWER_ON = 0, BOOT_COMMAND = 1, BOOT_WATCHDOG = 2, BOOT_BROWN_OUT = 3 };
