@@ -134,6 +134,12 @@ class AgentSettings:
         The site's regions (``--site site.toml``, ``[agent] site``; :mod:`triscan.protocol.site`):
         each Profile's key names the regions whose services need it (:mod:`triscan.agent.routing`).
         None: one fusion service for the fleet.
+    off_both_sides : bool
+        While the tracks turn, take a laser-OFF frame before the ON frame as well as after it and
+        subtract their per-pixel maximum: the background moves between the frames, and a pixel lit
+        in the ON frame by an edge sliding past was lit in one of the two OFF frames (for motion in
+        one direction), so the slide leaves no false line (``triscan-bench driving``). One frame
+        more per pair, only while driving.
     """
 
     robot_id: str
@@ -158,6 +164,7 @@ class AgentSettings:
     exposure_max_gain: float | None = None
     unmatched_warn_s: float = 10.0
     site: Site | None = None
+    off_both_sides: bool = True
 
     def exposure_settings(self) -> ExposureSettings:
         """The exposure control's settings with this agent's limits."""
@@ -364,6 +371,7 @@ class Agent:
         self._match_thread.start()
         self._goto = GotoSettings()
         self._goal: Goal | None = None
+        self._driving = False  # a drive command set the tracks moving
         self._goal_id = 0
         self._motion: dict[str, Any] = {"state": "idle", "goal": None, "goal_id": 0}
         self._motion_wake = threading.Event()
@@ -434,6 +442,29 @@ class Agent:
         self._last_pose = pose
         return pose
 
+    def _tracks_turning(self) -> bool:
+        """Whether the agent has the tracks moving (a ``drive`` not stopped, or a goto on its way)."""
+        return self._driving or self._goal is not None
+
+    def _read_odometry(self) -> tuple[int, Any]:
+        """READ_ODOMETRY and when it was read (the middle of the round trip, host monotonic ns)."""
+        t0 = time.monotonic_ns()
+        odo = self._mcu_call(self.mcu.read_odometry)
+        return (t0 + time.monotonic_ns()) // 2, odo
+
+    def _pose_at(self, t_ns: int, before: tuple[int, Any] | None, after: tuple[int, Any]) -> tuple[float, float, float]:
+        """The odom pose at ``t_ns`` (host monotonic): ``after``'s, or, read on both sides of it while
+        driving, the two interpolated to it (a frame pair takes 2–3 frame periods: at 50 mm/s the
+        pose read after it is 3–5 mm past where the ON frame was exposed; docs/agent.md)."""
+        if before is None:
+            return self._pose(after[1])
+        (ta, a), (tb, b) = before, after
+        pa = self._pose(a)
+        pb = self._pose(b)  # the last pose stays the latest (resets rebase on it)
+        f = 1.0 if tb <= ta else min(1.0, max(0.0, (t_ns - ta) / (tb - ta)))
+        return (pa[0] + f * (pb[0] - pa[0]), pa[1] + f * (pb[1] - pa[1]),
+                wrap_angle(pa[2] + f * wrap_angle(pb[2] - pa[2])))
+
     def _move_joint(self, target_rad: float, settle_s: float, timeout_s: float = 2.0) -> float:
         """Move the joint and wait until it settled; returns the encoder reading, rad.
 
@@ -475,15 +506,23 @@ class Agent:
         self.counters.exposure_wait_frames += wait
         return flush + wait
 
-    def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int]:
-        """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON).
+    def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON (wall clock),
+        the ON frame's time on the camera's monotonic clock, ns).
 
         With exposure control the exposure chosen for the pair is set first; a pair whose two
         frames came with different exposures (a camera later than it says) is taken again.
         """
         cam = head.camera
+        both = self.settings.off_both_sides and self._tracks_turning()
         for attempt in range(3):
             flush_on = self._apply_exposure(head)
+            off_before = None
+            if both:  # the laser is off (the last pair switched it off and flushed): one frame of it
+                if self._laser_state.get(head.scanner, False):
+                    self._laser(head.scanner, False)
+                    cam.flush(self.settings.flush_frames)
+                off_before = cam.grab()
             self._laser(head.scanner, True)
             cam.flush(flush_on)
             on = cam.grab()
@@ -494,14 +533,17 @@ class Agent:
             gap = off.index - on.index - 1 - self.settings.flush_frames
             if gap > 0:
                 self.counters.frames_dropped += gap
-            self.counters.frames += 2 + flush_on + self.settings.flush_frames
-            if on.exposure == off.exposure or attempt == 2:
+            self.counters.frames += 2 + flush_on + self.settings.flush_frames + (off_before is not None)
+            same = on.exposure == off.exposure and (off_before is None or off_before.exposure == on.exposure)
+            if same or attempt == 2:
+                if off_before is not None and off_before.image.shape == off.image.shape:
+                    off = replace(off, image=np.maximum(off_before.image, off.image))
                 break
             self.counters.exposure_recaptures += 1
             log.warning("frame pair with two exposures (%s, %s): capturing it again", on.exposure, off.exposure)
         self._pair_exposure[head.scanner] = self._frame_exposure(head, on)
         self._captured_at = time.perf_counter()
-        return on.image, off.image, t_on_ns
+        return on.image, off.image, t_on_ns, on.t_ns
 
     def _frame_exposure(self, head: ScanHead, frame: Frame) -> Exposure | None:
         """What the ON frame was exposed with: the frame's word, else the camera's setting (if controllable)."""
@@ -533,15 +575,17 @@ class Agent:
         t0 = time.perf_counter()
         for attempt in range(3):
             epoch = self._reset_epoch
-            on, off, t_ns = self.capture_pair(head)
-            odo = self._mcu_call(self.mcu.read_odometry)
+            before = self._read_odometry() if self._tracks_turning() else None
+            on, off, t_ns, on_mono_ns = self.capture_pair(head)
+            after = self._read_odometry()
+            odo = after[1]
             if epoch == self._reset_epoch:
                 break
             self.counters.recaptures += 1
             log.warning("the MCU restarted during a frame pair: capturing it again (attempt %d)", attempt + 2)
             if head.scanner == "rear" and self._joint_target_rad is not None:
                 self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
-        x_m, y_m, yaw_rad = self._pose(odo)
+        x_m, y_m, yaw_rad = self._pose_at(on_mono_ns, before, after)
         exposure = self._pair_exposure.get(head.scanner)
         tracker = self._tracker(head.scanner)
         if exposure != self._tracked_exposure.get(head.scanner):  # a new exposure: a new noise level
@@ -781,6 +825,7 @@ class Agent:
             if not (math.isfinite(v) and math.isfinite(w)):
                 raise ValueError(f"drive: expected finite v_m_s and omega_rad_s, got {v}, {w}")
             self._end_goto("stopped")
+            self._driving = not (v == 0 and w == 0)
             if v == 0 and w == 0:
                 self._mcu_call(self.mcu.stop)
             else:
@@ -791,6 +836,7 @@ class Agent:
         if command == "stop":
             self._abort_sweep.set()
             self._end_goto("stopped")
+            self._driving = False
             self._mcu_call(self.mcu.stop)
             return {"stopped": True}
         if command == "status":
@@ -824,6 +870,7 @@ class Agent:
         with self._mcu_lock:
             self._goal_id += 1
             self._goal = goal
+            self._driving = False  # the goto drives now
             self._goto = replace(self._goto, speed_m_s=speed)
             self._motion = {"state": "turning", "goal": goal.as_dict(), "goal_id": self._goal_id, "reason": ""}
         self._motion_wake.set()
@@ -1003,7 +1050,7 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
                "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
-               "unmatched_warn_s", "site"}
+               "unmatched_warn_s", "site", "off_both_sides"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -1090,6 +1137,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
                                  "exposure_max_us", "exposure_max_gain") if k in agent},
         exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
+        off_both_sides=_check_bool("[agent] off_both_sides", agent.get("off_both_sides", True)),
     )
 
 

@@ -391,3 +391,25 @@ def test_goto_into_an_object_ends_bumped_and_stop_halts_a_goto(rig: Rig, client:
     assert rig.pose() == pytest.approx(here, abs=1e-6) and here[0] < 0.25
     ok, r = ask(client, "goto", "x_m=zero;y_m=0")
     assert not ok and "x_m: expected a number" in r["error"]
+
+
+# ----------------------------------------------------------------------------- scanning while driving
+
+
+def test_scanning_while_driving_places_the_points_where_the_on_frame_saw_them(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """At 50 mm/s the pose read after a pair is 3–6 mm past where its ON frame was exposed, and the
+    background slides between the frames; the agent interpolates the pose to the ON frame and
+    subtracts the brighter of an OFF frame on either side (``triscan-bench driving``, its JSON)."""
+    from triscan.tools.bench_driving import main
+
+    assert main(["--speeds", "0,50", "--pairs", "6", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    runs = {(r["speed_mm_s"], r["agent"]): r for r in out["runs"]}
+    assert set(runs) == {(0.0, "before"), (0.0, "now"), (50.0, "before"), (50.0, "now")}
+    still, before, now = runs[0.0, "now"], runs[50.0, "before"], runs[50.0, "now"]
+    assert still["pose_err_p95_mm"] < 0.01 and still["off_surface"] == 0.0 and still["coverage"] > 0.95
+    assert before["pose_err_p50_mm"] > 2.0  # what the agent did before: it would fail this test
+    assert now["pose_err_p95_mm"] < 1.0 and now["point_err_p95_mm"] < 1.5
+    assert now["off_surface"] < 0.005 and now["coverage"] > 0.9
+    assert all(r["pairs"] == 6 for r in out["runs"])

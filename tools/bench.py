@@ -28,6 +28,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "firmware": ("triscan.tools.bench_firmware", "C firmware vs the Python one: pty round trips; AVR size; simavr"),
     "sites": ("triscan.tools.bench_sites", "several base stations: bytes each regional service gets, vs no regions"),
     "explore": ("triscan.tools.bench_explore", "robots that go and look: unknown before and after, falls, distance"),
+    "driving": ("triscan.tools.bench_driving", "scanning while driving: pose and point errors at 0-50 mm/s, coverage"),
 }
 
 

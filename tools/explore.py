@@ -23,9 +23,10 @@ What stands in for the real parts, and what is real:
   two cells round that. A robot with only a
   rear scanner can never prove the ground its own body is about to cover; this assumption is what
   lets it back out at all. Everything else it drives over was proven drivable by the map;
-- **falls and bumps** are judged on the truth: a body (its square along each step, its turning
-  circle where it turns) that overlaps an object, a pit or another robot along the true path
-  counts, whatever the map said;
+- **falls and bumps** are judged on the truth, by the simulator's contact model
+  (:mod:`triscan.sim_scenes.contact`): a body (its square along each step, its turning circle where
+  it turns) that overlaps an object it cannot drive over, a pit it cannot drive across or another
+  robot along the true path counts, whatever the map said;
 - each stop's sweep is fused with the robot's one rigid correction (:meth:`Fuser.realign`); a
   pose graph over the stops is not built yet, so the drift stays in the map.
 """
