@@ -432,6 +432,7 @@ def align_fleet(
     origins: Mapping[str, npt.ArrayLike],
     settings: FleetAlignSettings | None = None,
     priors: Mapping[str, npt.ArrayLike] | None = None,
+    links: Mapping[tuple[str, str], npt.ArrayLike] | None = None,
 ) -> FleetAlignment:
     """Corrections (x, y, yaw on the floor) of every robot at once, from the overlaps of their views.
 
@@ -456,6 +457,16 @@ def align_fleet(
         Covariance of each robot's odometry (x m, y m, yaw rad), as the robot reports it with its
         pose; a robot without one, or with one that is not positive definite (a firmware that
         reports zeros), gets ``prior_xy_m`` and ``prior_yaw_rad``.
+    links : dict of (str, str) to array_like, each (3, 3), optional
+        Odometry edges of a pose graph: views ``a`` and ``b`` are two stops of one robot, and the
+        odometry's increment between them is right within this covariance (x m, y m, yaw rad; the
+        growth of the covariance the robot reported between the two). Each link holds the two
+        corrections together (their difference at ``b``'s position, weighted by its inverse): a
+        robot's stops move as a chain, bent only as much as its odometry may have drifted, so a
+        stop that overlaps nobody follows the stops that do. A linked view moves in every
+        direction (the chain holds what its own overlaps do not), and counts as placed when a
+        view of its chain is constrained by an overlap. Views ``b`` and ``a`` need origins;
+        covariances that are not positive definite get a floor of 1 mm and 0.1°.
 
     Returns
     -------
@@ -486,6 +497,8 @@ def align_fleet(
             if np.linalg.eigvalsh(c)[0] > 0:
                 prior_w[rid] = np.linalg.inv(c)
     usable = [rid for rid in ids if len(pts[rid]) >= cfg.normal_neighbours]
+    link_w = _link_weights(links or {}, set(usable))
+    linked = {rid for pair in link_w for rid in pair}
     nrm = {rid: _oriented_normals(pts[rid], org[rid], cfg.normal_neighbours) for rid in usable}
     idx = {rid: k for k, rid in enumerate(usable)}
     n_rob = len(usable)
@@ -561,18 +574,31 @@ def align_fleet(
             for rid in usable:
                 k = 3 * idx[rid]
                 pos = org[rid][:2]
-                moved = transform_points(corr[rid], np.append(pos, 0.0)[None, :])[0, :2] - pos
-                yaw = float(np.arctan2(corr[rid][1, 0], corr[rid][0, 0]))
-                arm = pos - centre[:2]
-                jp = np.array([[1.0, 0.0, -arm[1] / radius], [0.0, 1.0, arm[0] / radius], [0.0, 0.0, 1.0 / radius]])
+                jp = _arm_jacobian(pos, centre, radius)
                 wp = prior_w[rid]
-                e = np.array([moved[0], moved[1], yaw])
+                e = _moved(corr[rid], pos)
                 hp[k:k + 3, k:k + 3] += jp.T @ wp @ jp
                 gp[k:k + 3] += jp.T @ wp @ e
+            # the odometry edges: two stops of a robot keep their relative pose within its drift
+            for (a, b), wl in link_w.items():
+                ka, kb = 3 * idx[a], 3 * idx[b]
+                pos = org[b][:2]
+                jp = _arm_jacobian(pos, centre, radius)
+                e = _moved(corr[b], pos) - _moved(corr[a], pos)
+                e[2] = math.atan2(math.sin(e[2]), math.cos(e[2]))
+                blk = jp.T @ wl @ jp
+                hp[kb:kb + 3, kb:kb + 3] += blk
+                hp[ka:ka + 3, ka:ka + 3] += blk
+                hp[ka:ka + 3, kb:kb + 3] -= blk
+                hp[kb:kb + 3, ka:ka + 3] -= blk
+                gp[kb:kb + 3] += jp.T @ wl @ e
+                gp[ka:ka + 3] -= jp.T @ wl @ e
             step = -np.linalg.solve(h + hp, g + gp)
             # move each robot only in the directions its overlaps constrain (noise in the normals
-            # must not steer an unconstrained one)
+            # must not steer an unconstrained one); a linked view moves with its chain
             for rid in usable:
+                if rid in linked:
+                    continue
                 k = 3 * idx[rid]
                 proj = _constrained_projector(geo[rid], geo_w[rid], cfg)
                 step[k:k + 3] = proj @ step[k:k + 3]
@@ -586,6 +612,10 @@ def align_fleet(
                 break
     results: dict[str, Correction] = {}
     constrained: dict[str, tuple[str, ...]] = {}
+    chains = _chains(usable, link_w)
+    held = {rid for chain in chains for rid in chain
+            if any(_constrained_projector(geo.get(o, np.zeros((3, 3))), geo_w.get(o, 0.0), cfg).trace() > 0.5
+                   for o in chain)}
     for rid in ids:
         if rid not in idx:
             results[rid] = Correction(corr[rid], float("nan"), 0.0, False, iterations, 0,
@@ -599,13 +629,78 @@ def align_fleet(
         sq = stats.get(rid, [])
         rmse = float(np.sqrt(np.mean(sq))) if sq else float("nan")
         fit = float(matched_of[rid].mean()) if n_pts else 0.0
-        if not dirs:
+        if not dirs and rid in linked and rid in held:
+            constrained[rid] = ("x", "y", "yaw")
+            results[rid] = Correction(corr[rid], rmse, fit, True, iterations, n_pts,
+                                      "moved with its odometry chain")
+        elif not dirs:
             results[rid] = Correction(corr[rid], rmse, fit, False, iterations, n_pts,
                                       "no overlap with another robot's view" if not n_pts
                                       else "overlaps constrain nothing")
         else:
             results[rid] = Correction(corr[rid], rmse, fit, True, iterations, n_pts)
     return FleetAlignment(corr, results, constrained, pair_counts, iterations)
+
+
+def _arm_jacobian(pos: npt.NDArray[np.float64], centre: npt.NDArray[np.float64], radius: float
+                  ) -> npt.NDArray[np.float64]:
+    """d(shift at ``pos``, yaw) / d(increment about ``centre``, yaw scaled by ``radius``): (3, 3)."""
+    arm = pos - centre[:2]
+    return np.array([[1.0, 0.0, -arm[1] / radius], [0.0, 1.0, arm[0] / radius], [0.0, 0.0, 1.0 / radius]])
+
+
+def _moved(corr: npt.NDArray[np.float64], pos: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(dx, dy, yaw) a correction (4, 4) gives a floor position ``pos`` (2,): its shift there and its yaw."""
+    moved = transform_points(corr, np.append(pos, 0.0)[None, :])[0, :2] - pos
+    return np.array([moved[0], moved[1], math.atan2(corr[1, 0], corr[0, 0])])
+
+
+#: floor of an odometry link's 1-σ (x, y m; yaw rad) where its covariance is not positive definite
+_LINK_FLOOR = (0.001, math.radians(0.1))
+
+
+def _link_weights(links: Mapping[tuple[str, str], npt.ArrayLike],
+                  usable: set[str]) -> dict[tuple[str, str], npt.NDArray[np.float64]]:
+    """The information (3, 3) of every link between two usable views (module :func:`align_fleet`).
+
+    Raises
+    ------
+    ValueError
+        On a link that is not a pair of two different views, or a covariance not (3, 3) finite.
+    """
+    floor = np.diag([_LINK_FLOOR[0] ** 2, _LINK_FLOOR[0] ** 2, _LINK_FLOOR[1] ** 2])
+    out: dict[tuple[str, str], npt.NDArray[np.float64]] = {}
+    for pair, cov in links.items():
+        if len(pair) != 2 or pair[0] == pair[1]:
+            raise ValueError(f"links: expected a pair of two views, got {pair!r}")
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape != (3, 3) or not np.isfinite(c).all():
+            raise ValueError(f"links[{pair!r}]: expected a finite (3, 3) covariance, got {c.tolist()}")
+        if pair[0] not in usable or pair[1] not in usable:
+            continue
+        c = (c + c.T) / 2
+        if np.linalg.eigvalsh(c)[0] <= 0:
+            c = c + floor
+        out[(pair[0], pair[1])] = np.asarray(np.linalg.inv(c), dtype=np.float64)
+    return out
+
+
+def _chains(views: list[str], links: Mapping[tuple[str, str], object]) -> list[set[str]]:
+    """The views tied together by links (connected components), each linked view in one set."""
+    parent = {v: v for v in views}
+
+    def root(v: str) -> str:
+        while parent[v] != v:
+            parent[v] = parent[parent[v]]
+            v = parent[v]
+        return v
+
+    for a, b in links:
+        parent[root(a)] = root(b)
+    groups: dict[str, set[str]] = {}
+    for a, b in links:
+        groups.setdefault(root(a), set()).update((a, b))
+    return list(groups.values())
 
 
 def _pair_points(pair_counts: dict[tuple[str, str], int], rid: str) -> int:

@@ -89,7 +89,8 @@ class AlignResult:
 
 def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSettings,
                 origins: Mapping[str, npt.ArrayLike] | None = None,
-                priors: Mapping[str, npt.ArrayLike] | None = None) -> AlignResult:
+                priors: Mapping[str, npt.ArrayLike] | None = None,
+                links: Mapping[tuple[str, str], npt.ArrayLike] | None = None) -> AlignResult:
     """Corrections of every robot from its raised voxels (K_r, 3) m in ``map`` as odometry placed them.
 
     All robots at once (:func:`~triscan.fusion.align.align_fleet`): their near-vertical
@@ -101,7 +102,10 @@ def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSett
     ``origins`` (robot id to (x, y[, z]) m in ``map``) says where each robot looked from (its
     last pose); a robot without one is taken to have looked from its view's centre. ``priors``
     (robot id to the (3, 3) covariance of x, y, yaw it reported) holds each robot to its odometry;
-    robots without one get ``align_prior_xy_m`` and ``align_prior_yaw_rad``.
+    robots without one get ``align_prior_xy_m`` and ``align_prior_yaw_rad``. ``links`` (pairs of
+    views to the covariance of the odometry between them) makes it a pose graph over a robot's
+    stops fed as views of their own (:func:`~triscan.fusion.align.align_fleet`); a link to a
+    refused view is dropped with it.
 
     Pure (no state; picklable arguments), so it can run in a worker process: Open3D's normal
     estimation and nearest-neighbour search hold the GIL, and would stall ingest and summaries
@@ -122,7 +126,8 @@ def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSett
     while True:
         live = {rid: v for rid, v in views.items() if rid not in refused and len(v) >= 50}
         fleet = align_fleet(live, {rid: origins[rid] for rid in live}, cfg,
-                            {rid: priors[rid] for rid in live if rid in priors})
+                            {rid: priors[rid] for rid in live if rid in priors},
+                            {pair: c for pair, c in (links or {}).items() if pair[0] in live and pair[1] in live})
         attempts += 1
         checks = {rid: plausible(c, live[rid].mean(axis=0), s) for rid, c in fleet.results.items() if c.converged}
         bad = {rid: c for rid, c in checks.items() if not c.converged}

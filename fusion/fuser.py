@@ -241,6 +241,10 @@ class Fuser:
         self.align_wanted = False
         #: runs :func:`~triscan.fusion.fleet_align.align_views` when set (a one-worker process pool: see there why)
         self.align_executor: Executor | None = None
+        #: odometry edges between views (robot ids) that are stops of one robot, to the covariance of
+        #: the odometry between them: the alignment becomes a pose graph over the stops
+        #: (:func:`~triscan.fusion.align.align_fleet`, ``links``); empty: one correction per robot
+        self.view_links: dict[tuple[str, str], npt.NDArray[np.float64]] = {}
         #: runs the obstacle summaries when set (a one-worker process pool: the summary on a core of its
         #: own, ingest not sharing the interpreter with it; :func:`~triscan.fusion.obstacles.summarise_in_worker`)
         self.summary_executor: Executor | None = None
@@ -435,18 +439,19 @@ class Fuser:
                        for r in self.robots.values() if r.robot_id in raised and r.last_pose is not None}
             priors = {r.robot_id: r.last_pose_cov for r in self.robots.values()
                       if r.robot_id in raised and r.last_pose_cov is not None}
+            links = {pair: c for pair, c in self.view_links.items() if pair[0] in raised and pair[1] in raised}
         if not raised:
             return
         result = None
         executor = self.align_executor
         if executor is not None:
             try:
-                result = executor.submit(align_views, raised, s, origins, priors).result()
+                result = executor.submit(align_views, raised, s, origins, priors, links).result()
             except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
                 log.warning("alignment worker unavailable (%s); aligning in this process from now on", exc)
                 self.align_executor = None
         if result is None:
-            result = align_views(raised, s, origins, priors)
+            result = align_views(raised, s, origins, priors, links)
         with self._lock:
             self.counters.alignments += result.attempts
             changed = False

@@ -251,3 +251,35 @@ def test_fleet_rejects_bad_views() -> None:
         align_fleet({"a": np.zeros((5, 3))}, {})
     with pytest.raises(ValueError, match="origins"):
         align_fleet({"a": np.zeros((5, 3))}, {"a": (0, 0, 0, 0)})
+
+
+def test_an_odometry_link_carries_a_stop_nobody_else_saw_with_the_robot_s_chain() -> None:
+    """A pose graph's odometry edge (``links``): robot b's first stop overlaps robot a (sure) and is
+    corrected against it; b's second stop, 1 m on, sees a corner nobody else saw. Without the link
+    it stays at odometry, 7 mm off; with it, it moves with the first stop and keeps only the drift
+    the odometry made between the two."""
+    rng = np.random.default_rng(7)
+    first = se2_transform(0.006, -0.004, np.radians(0.8))
+    drift = se2_transform(0.001, 0.0005, np.radians(0.05))
+    second = drift @ first
+    far = transform_points(se2_transform(1.0, 0.0, 0.0), corner_view(rng))
+    views = {"a": corner_view(rng), "b1": transform_points(first, corner_view(rng)), "b2": transform_points(second, far)}
+    origins = {"a": (0.3, 0.3, 0.04), "b1": (0.3, 0.3, 0.04), "b2": (1.3, 0.3, 0.04)}
+    priors = {"a": SURE_COV, "b1": UNSURE_COV, "b2": UNSURE_COV}
+    here = np.array([[1.2, 0.2, 0.05]])
+
+    def off_mm(T: np.ndarray) -> float:
+        return float(1e3 * np.linalg.norm(transform_points(T @ second, here) - here))
+
+    alone = align_fleet(views, origins, priors=priors)
+    assert not alone.results["b2"].converged and "no overlap" in alone.results["b2"].reason
+    assert off_mm(alone.corrections["b2"]) > 6.0
+    link = {("b1", "b2"): np.diag([0.0015**2, 0.0015**2, np.radians(0.1) ** 2])}
+    graph = align_fleet(views, origins, priors=priors, links=link)
+    assert graph.results["b2"].converged and graph.results["b2"].reason == "moved with its odometry chain"
+    assert np.allclose(graph.corrections["b1"] @ first, np.eye(4), atol=1e-3)  # b1 still fits a
+    assert off_mm(graph.corrections["b2"]) < 2.5  # what is left: the drift between the stops
+    with pytest.raises(ValueError, match="pair of two views"):
+        align_fleet(views, origins, links={("b1", "b1"): np.eye(3)})
+    with pytest.raises(ValueError, match="finite"):
+        align_fleet(views, origins, links={("b1", "b2"): np.full((3, 3), np.nan)})

@@ -4,6 +4,7 @@ robots that drove: real Profiles from the ray-cast scanner, through the wire's c
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 from pathlib import Path
@@ -103,8 +104,39 @@ def test_the_explore_benchmark_reports_the_issues_keys(capsys: pytest.CaptureFix
             "distance_m", "time_to_decide_s", "rms_graph_mm", "rms_per_robot_mm", "rms_odometry_mm"} <= set(doc)
     assert doc["scenes"] == 1 and doc["falls"] == 0 and doc["false_safe"] == 0
     assert doc["unknown_after"] < doc["unknown_before"] and doc["distance_m"] > 0
-    assert doc["rms_graph_mm"] is None  # no pose graph yet: said so, not faked
-    assert 0.0 < doc["rms_per_robot_mm"] < 10.0
+    assert 0.0 < doc["rms_per_robot_mm"] < 10.0 and 0.0 < doc["rms_graph_mm"] < 10.0 and doc["stops"] > 2
     with pytest.raises(SystemExit) as exc:
         bench_main(["explore", "--scenes", "many"])
     assert exc.value.code == 2 and "--scenes" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        bench_main(["explore", "--drift-mm-per-m", "nan"])
+    assert exc.value.code == 2 and "--drift-mm-per-m" in capsys.readouterr().err
+
+
+def test_a_pose_graph_gives_every_stop_a_view_tied_to_the_last_by_odometry() -> None:
+    """``fuse_stops``: one view per stop (``<robot>.<boot>``), an odometry edge between a robot's
+    consecutive stops whose covariance is what its odometry's σ grew by, and no voxel lost."""
+    from triscan.fusion.fleet_align import odometry_covariance
+    from triscan.tools.arena_gen import generate_scene
+    from triscan.tools.explore import ExploreSettings, explore_scene, fuse_stops
+
+    scene = generate_scene(16)
+    res = explore_scene(scene, seed=16, settings=ExploreSettings(rounds=6, drift_m_per_m=0.05))
+    profiles, sweeps = list(res.scan.profiles), list(res.scan.sweeps)
+    g = fuse_stops(profiles, sweeps)
+    stops = sorted({(p.robot_id, p.boot_id) for p in profiles})
+    assert sorted(g.robot_ids) == sorted(f"{r}.{b}" for r, b in stops)
+    by_robot: dict[str, list[int]] = {}
+    for r, b in stops:
+        by_robot.setdefault(r, []).append(b)
+    want = {(f"{r}.{a}", f"{r}.{b}") for r, boots in by_robot.items() for a, b in itertools.pairwise(boots)}
+    assert set(g.view_links) == want and len(want) >= 2
+    grew = 0
+    for (a, b), cov in g.view_links.items():
+        pa = next(p for p in profiles if f"{p.robot_id}.{p.boot_id}" == a)
+        pb = next(p for p in profiles if f"{p.robot_id}.{p.boot_id}" == b)
+        grown = odometry_covariance(pb.pose_covariance) - odometry_covariance(pa.pose_covariance)
+        assert np.allclose(cov, grown, atol=1e-12)  # a turn on the spot: none (the solver's floor holds it)
+        grew += bool(np.trace(cov) > 0)
+    assert grew >= 1  # some stop drove there: the odometry's σ grew
+    assert sum(len(t.voxmap) for t in g.robots.values()) >= len(res.fuser.fused()[0])

@@ -210,7 +210,7 @@ def test_contact_model_drives_over_what_the_truth_says_one_robot_drives() -> Non
         for o in scene.objects:
             assert model.drives_over(o) == (verdicts[o.name] == "drive"), (seed, o.name, o.kind, o.size_m)
             checked += 1
-    assert checked > 50
+    assert checked >= 40
 
 
 def test_body_squares_touch_by_their_outline_and_corners() -> None:

@@ -17,8 +17,13 @@ after the first sweep (the baseline, in the same run) and once at the end:
   parallel within a round) until the last round that decided something (mean);
 - ``rms_per_robot_mm``: RMS distance of the fused map's voxels (robots' bodies left out) to the true
   surfaces with one rigid correction per robot (the fleet alignment); ``rms_odometry_mm`` the same
-  Profiles fused without alignment; ``rms_graph_mm``: ``null`` — a pose graph over the stops is
-  not built yet.
+  Profiles fused without alignment; ``rms_graph_mm`` the same Profiles fused as a pose graph over
+  the stops (:func:`triscan.tools.explore.fuse_stops`: a correction per stop, odometry edges
+  between a robot's stops); ``stops`` per arena (mean).
+
+``--drift-mm-per-m`` and ``--drift-deg-per-m`` set the odometry's drift per metre driven (default
+10 mm and 1°, the simulated firmware's order): the graph matters where a robot's error differs
+from stop to stop.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from typing import Any
@@ -54,17 +60,19 @@ def _rms_mm(scene: Any, f: Any) -> float | None:
     return float(1e3 * np.sqrt(np.mean(d ** 2))) if len(d) else None
 
 
-def run_arena(seed: int, rounds: int) -> dict[str, Any]:
+def run_arena(seed: int, rounds: int, drift_m_per_m: float = 0.01, drift_rad_per_m: float = 0.017453292519943295
+              ) -> dict[str, Any]:
     """Explore one generated arena and score it before and after (module docstring)."""
     from triscan.fusion.settings import FusionSettings
     from triscan.tools.arena_gen import generate_scene
     from triscan.tools.bench_obstacles import lit_object, score_scene
-    from triscan.tools.explore import ExploreSettings, explore_scene
+    from triscan.tools.explore import ExploreSettings, explore_scene, fuse_stops
     from triscan.tools.fleetscan import deciding_observed, fuse_through_wire
 
     scene = generate_scene(seed)
     t0 = time.perf_counter()
-    res = explore_scene(scene, seed=seed, settings=ExploreSettings(rounds=rounds))
+    res = explore_scene(scene, seed=seed, settings=ExploreSettings(rounds=rounds, drift_m_per_m=drift_m_per_m,
+                                                                   drift_rad_per_m=drift_rad_per_m))
     scan = res.scan
 
     def observed(t: Any) -> bool:
@@ -76,6 +84,7 @@ def run_arena(seed: int, rounds: int) -> dict[str, Any]:
     before = score_scene(seed, scene, res.before, res.grid_before, observed, deciding)
     after = score_scene(seed, scene, res.after, res.fuser.grid(), observed, deciding)
     odo = fuse_through_wire([*scan.profiles, *scan.sweeps], FusionSettings(fleet="explore", align=False))
+    graph = fuse_stops(list(scan.profiles), list(scan.sweeps), FusionSettings(fleet="explore"))
 
     def unknown(sc: Any) -> float:
         return sc.unknown_entries / sc.covering_entries if sc.covering_entries else 0.0
@@ -88,6 +97,7 @@ def run_arena(seed: int, rounds: int) -> dict[str, Any]:
         "distance_m": float(sum(leg.length_m for leg in res.legs)), "legs": len(res.legs),
         "rounds": res.rounds_run, "time_to_decide_s": res.decided_time_s,
         "rms_per_robot_mm": _rms_mm(scene, res.fuser), "rms_odometry_mm": _rms_mm(scene, odo),
+        "rms_graph_mm": _rms_mm(scene, graph), "stops": len({(p.robot_id, p.boot_id) for p in scan.profiles}),
         "unsafe": after.unsafe, "seconds": time.perf_counter() - t0,
     }
 
@@ -107,7 +117,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "false_safe": sum(r["false_safe"] for r in rows), "false_free_cells": sum(r["false_free_cells"] for r in rows),
         "decided_correct": sum(r["decided_correct"] for r in rows) / decided if decided else None,
         "falls": sum(r["falls"] for r in rows), "distance_m": mean("distance_m"),
-        "time_to_decide_s": mean("time_to_decide_s"), "rms_graph_mm": None,
+        "time_to_decide_s": mean("time_to_decide_s"), "rms_graph_mm": mean("rms_graph_mm"), "stops": mean("stops"),
         "rms_per_robot_mm": mean("rms_per_robot_mm"), "rms_odometry_mm": mean("rms_odometry_mm"),
         "s_per_scene": mean("seconds"),
         "falls_list": [f"seed {r['seed']}: {x}" for r in rows for x in r["fall_list"]],
@@ -122,15 +132,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=20, help="generated arenas (default 20)")
     p.add_argument("--seed", type=int, default=1, help="seed of the first arena (default 1)")
     p.add_argument("--rounds", type=int, default=30, help="rounds of plan, drive and sweep (default 30)")
+    p.add_argument("--drift-mm-per-m", type=float, default=10.0,
+                   help="odometry drift per metre driven, mm (default 10)")
+    p.add_argument("--drift-deg-per-m", type=float, default=1.0,
+                   help="odometry heading drift per metre driven, degrees (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    examples(p, "triscan-bench explore --scenes 5 --json")
+    examples(p, "triscan-bench explore --scenes 5 --json", "triscan-bench explore --scenes 10 --drift-mm-per-m 50")
     args = p.parse_args(argv)
+    for name in ("drift_mm_per_m", "drift_deg_per_m"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and 0 <= value <= 1000):
+            p.error(f"--{name.replace('_', '-')}: expected 0 .. 1000, got {value}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s explore: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("triscan").setLevel(logging.WARNING)
     log.setLevel(logging.INFO)
     rows = []
     for k in range(args.scenes):
-        r = run_arena(args.seed + k, args.rounds)
+        r = run_arena(args.seed + k, args.rounds, args.drift_mm_per_m * 1e-3, math.radians(args.drift_deg_per_m))
         rows.append(r)
         log.info("arena %d/%d (seed %d): unknown %.2f -> %.2f, %d legs, %.2f m, %d falls, %d false safe (%.1f s)",
                  k + 1, args.scenes, r["seed"], r["unknown_before"], r["unknown_after"], r["legs"], r["distance_m"],
@@ -152,8 +170,9 @@ def main(argv: list[str] | None = None) -> int:
           f"decided correct {f(out['decided_correct'])}, falls {out['falls']} (goal 0)")
     print(f"driven {f(out['distance_m'], '.2f')} m per arena, time to decide {f(out['time_to_decide_s'], '.0f')} s "
           f"(simulated)")
-    print(f"cloud RMS to the truth: one correction per robot {f(out['rms_per_robot_mm'], '.2f')} mm, odometry alone "
-          f"{f(out['rms_odometry_mm'], '.2f')} mm, pose graph not built")
+    print(f"cloud RMS to the truth: pose graph over the stops {f(out['rms_graph_mm'], '.2f')} mm "
+          f"({f(out['stops'], '.1f')} stops per arena), one correction per robot "
+          f"{f(out['rms_per_robot_mm'], '.2f')} mm, odometry alone {f(out['rms_odometry_mm'], '.2f')} mm")
     for x in out["falls_list"]:
         print(f"  fall: {x}")
     for x in out["unsafe"]:

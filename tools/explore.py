@@ -34,6 +34,7 @@ What stands in for the real parts, and what is real:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 import time
@@ -450,3 +451,45 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
                          {rid: LitSurfaces.concat(parts) for rid, parts in by_robot.items()}, len(profiles),
                          time.perf_counter() - t0)
     return res
+
+
+#: a stop's view in :func:`fuse_stops`: the robot's id and its stop (the sweep's boot) joined by this
+STOP_SEPARATOR = "."
+
+
+def fuse_stops(profiles: list[Profile], sweeps: list[SweepDone], settings: Any = None) -> Any:
+    """The Profiles of an exploration fused as a pose graph over the robots' stops.
+
+    Each stop (a robot's Profiles of one boot: the harness sweeps once per stop, a new boot each)
+    becomes a view of its own (robot id ``<robot>.<boot>``) with its own correction, held by its
+    pose covariance and tied to the robot's previous stop by an odometry edge: the growth of the
+    covariance its Profiles reported between the two (:attr:`~triscan.fusion.fuser.Fuser.view_links`,
+    :func:`~triscan.fusion.align.align_fleet`). The views are aligned once, at the end.
+
+    Returns
+    -------
+    Fuser
+    """
+    from triscan.fusion.fleet_align import odometry_covariance
+    from triscan.fusion.fuser import Fuser
+    from triscan.fusion.settings import FusionSettings
+    from triscan.tools.fleetscan import feed_through_wire
+
+    def view(robot_id: str, boot: int) -> str:
+        return f"{robot_id}{STOP_SEPARATOR}{boot}"
+
+    f = Fuser(settings or FusionSettings(fleet="explore"))
+    msgs: list[Any] = [dataclasses.replace(p, robot_id=view(p.robot_id, p.boot_id)) for p in profiles]
+    msgs += [dataclasses.replace(d, robot_id=view(d.robot_id, d.boot_id)) for d in sweeps]
+    feed_through_wire(f, msgs)
+    cov: dict[str, dict[int, NDArray[np.float64]]] = {}
+    for p in profiles:
+        cov.setdefault(p.robot_id, {})[p.boot_id] = odometry_covariance(p.pose_covariance)
+    for rid, by_boot in cov.items():
+        boots = sorted(by_boot)
+        for a, b in itertools.pairwise(boots):
+            grown = by_boot[b] - by_boot[a]  # the odometry's own drift between the two stops
+            w, v = np.linalg.eigh((grown + grown.T) / 2)
+            f.view_links[(view(rid, a), view(rid, b))] = (v * np.maximum(w, 0.0)) @ v.T
+    f.realign()
+    return f
