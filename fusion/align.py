@@ -703,6 +703,66 @@ def _chains(views: list[str], links: Mapping[tuple[str, str], object]) -> list[s
     return list(groups.values())
 
 
+def follow_links(corrections: Mapping[str, npt.NDArray[np.float64]], placed: set[str],
+                 links: Mapping[tuple[str, str], npt.ArrayLike], positions: Mapping[str, npt.ArrayLike],
+                 priors: Mapping[str, npt.ArrayLike]) -> dict[str, npt.NDArray[np.float64]]:
+    """Corrections (4, 4) for views no overlap placed but a link ties to a placed one: what the pose
+    graph gives a node with no data of its own.
+
+    Out from the placed views along the links, each such view takes the correction at its position
+    that its odometry prior (identity, ``priors[v]``) and the link to the view it is reached from
+    (that view's correction, the link's covariance) agree on — the information-weighted mean of
+    the two (x, y, yaw at its position). Views reached from none stay out.
+
+    Parameters
+    ----------
+    corrections : dict of str to (4, 4)
+        The solved corrections of the placed views.
+    placed : set of str
+        The views whose corrections count.
+    links : dict of (str, str) to (3, 3)
+        Covariance of the odometry between two views (either order).
+    positions : dict of str to (2,) or (3,)
+        Where each view was seen from, ``map``, m.
+    priors : dict of str to (3, 3)
+        Each view's odometry covariance (x, y, yaw); missing: 10 mm and 1°.
+
+    Returns
+    -------
+    dict of str to (4, 4)
+        The corrections of the views reached (not those in ``placed``).
+    """
+    default = np.diag([0.01**2, 0.01**2, math.radians(1.0) ** 2])
+    floor = np.diag([_LINK_FLOOR[0] ** 2, _LINK_FLOOR[0] ** 2, _LINK_FLOOR[1] ** 2])
+    nbrs: dict[str, list[tuple[str, npt.NDArray[np.float64]]]] = {}
+    for (a, b), cov in links.items():
+        c = np.asarray(cov, dtype=np.float64)
+        c = (c + c.T) / 2
+        if np.linalg.eigvalsh(c)[0] <= 0:
+            c = c + floor
+        nbrs.setdefault(a, []).append((b, c))
+        nbrs.setdefault(b, []).append((a, c))
+    known = {v: np.asarray(corrections[v], dtype=np.float64) for v in placed if v in corrections}
+    out: dict[str, npt.NDArray[np.float64]] = {}
+    frontier = sorted(known)
+    while frontier:
+        a = frontier.pop(0)
+        for b, cov in nbrs.get(a, []):
+            if b in known or b not in positions:
+                continue
+            pos = np.asarray(positions[b], dtype=np.float64).reshape(-1)[:2]
+            prior = np.asarray(priors.get(b, default), dtype=np.float64)
+            if prior.shape != (3, 3) or np.linalg.eigvalsh((prior + prior.T) / 2)[0] <= 0:
+                prior = default
+            wl, wp = np.linalg.inv(cov), np.linalg.inv(prior)
+            e = np.linalg.solve(wp + wl, wl @ _moved(known[a], pos))
+            T = se2_transform(0.0, 0.0, float(e[2]))
+            T[:2, 3] = pos - T[:2, :2] @ pos + e[:2]  # turn about its position, then shift
+            known[b] = out[b] = T
+            frontier.append(b)
+    return out
+
+
 def _pair_points(pair_counts: dict[tuple[str, str], int], rid: str) -> int:
     """Matched points of the pairs ``rid`` is part of."""
     return sum(c for pair, c in pair_counts.items() if rid in pair)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, reference_normals
+from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, follow_links, reference_normals
 from triscan.fusion.settings import FusionSettings
 from triscan.protocol.geometry import transform_points
 
@@ -144,7 +144,16 @@ def align_views(raised: dict[str, npt.NDArray[np.float64]], settings: FusionSett
     for rid, v in views.items():
         results.setdefault(rid, Correction(np.eye(4), float("nan"), 0.0, False,
                                            reason=f"too few vertical surface voxels ({len(v)})"))
-    placed = tuple(sorted(rid for rid, c in results.items() if c.converged and rid not in refused))
+    placed_set = {rid for rid, c in results.items() if c.converged and rid not in refused}
+    if links:  # a stop with too few surfaces of its own moves with its chain (the graph's answer there)
+        live_links = {pair: c for pair, c in links.items() if pair[0] in views and pair[1] in views
+                      and pair[0] not in refused and pair[1] not in refused}
+        for rid, T in follow_links(corrections, placed_set, live_links, origins, priors).items():
+            corrections[rid] = T
+            results[rid] = Correction(T, float("nan"), 0.0, True,
+                                      reason="moved with its odometry chain (too few surfaces of its own)")
+            placed_set.add(rid)
+    placed = tuple(sorted(placed_set))
     return AlignResult(corrections, results, placed, {rid: fleet.constrained.get(rid, ()) for rid in views},
                        {r: len(v) for r, v in views.items()}, attempts)
 

@@ -10,6 +10,7 @@ from triscan.fusion.align import (
     align_fleet,
     estimate_correction,
     floor_to_z,
+    follow_links,
     se2_transform,
 )
 from triscan.protocol.checks import check_transform
@@ -263,7 +264,8 @@ def test_an_odometry_link_carries_a_stop_nobody_else_saw_with_the_robot_s_chain(
     drift = se2_transform(0.001, 0.0005, np.radians(0.05))
     second = drift @ first
     far = transform_points(se2_transform(1.0, 0.0, 0.0), corner_view(rng))
-    views = {"a": corner_view(rng), "b1": transform_points(first, corner_view(rng)), "b2": transform_points(second, far)}
+    views = {"a": corner_view(rng), "b1": transform_points(first, corner_view(rng)),
+             "b2": transform_points(second, far)}
     origins = {"a": (0.3, 0.3, 0.04), "b1": (0.3, 0.3, 0.04), "b2": (1.3, 0.3, 0.04)}
     priors = {"a": SURE_COV, "b1": UNSURE_COV, "b2": UNSURE_COV}
     here = np.array([[1.2, 0.2, 0.05]])
@@ -283,3 +285,21 @@ def test_an_odometry_link_carries_a_stop_nobody_else_saw_with_the_robot_s_chain(
         align_fleet(views, origins, links={("b1", "b1"): np.eye(3)})
     with pytest.raises(ValueError, match="finite"):
         align_fleet(views, origins, links={("b1", "b2"): np.full((3, 3), np.nan)})
+
+
+def test_a_stop_with_no_surfaces_of_its_own_takes_the_graphs_answer_from_its_link() -> None:
+    """``follow_links``: a view no overlap placed, linked to a placed one, gets the information-
+    weighted mean of its prior (identity) and its neighbour's correction at its position."""
+    nb = se2_transform(-0.006, 0.004, np.radians(-0.8))
+    pos = np.array([1.0, 0.5])
+    tight = np.diag([1e-6, 1e-6, np.radians(0.05) ** 2])
+    got = follow_links({"b1": nb}, {"b1"}, {("b1", "b2"): tight}, {"b2": (1.0, 0.5, 0.04)},
+                       {"b2": UNSURE_COV})
+    here = np.append(pos, 0.0)[None, :]
+    # a tight link next to a loose prior: b2 moves (almost) as b1 does where b2 stands
+    assert np.allclose(transform_points(got["b2"], here), transform_points(nb, here), atol=2e-4)
+    loose = follow_links({"b1": nb}, {"b1"}, {("b1", "b2"): UNSURE_COV}, {"b2": pos}, {"b2": UNSURE_COV})
+    # link and prior equally sure: half way
+    half = (transform_points(nb, here) + here) / 2
+    assert np.allclose(transform_points(loose["b2"], here), half, atol=1e-4)
+    assert follow_links({"b1": nb}, {"b1"}, {}, {"b2": pos}, {}) == {}  # nothing links it: it stays out

@@ -15,6 +15,7 @@ import serial
 from firmware_build import host_binary, needs_host_toolchain
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
+from waiting import wait_until
 
 from triscan.agent import mcu_protocol as mp
 from triscan.agent.mcu import CommandRejected, LinkTimeout, McuLink, McuStatus, OdometryPose, SerialMcuLink
@@ -75,7 +76,9 @@ def test_every_command_round_trips(mcu: Factory) -> None:
     assert status.temperature_c == pytest.approx(31.0)
     boot_id = fw.boot_id
     link.reset()
-    assert fw.boot_id != boot_id and link.last_boot is not None and link.last_boot.boot_id == fw.boot_id
+    # the C firmware's side channel (a file the test reads) may lag the BOOT notice on the pty a moment
+    assert wait_until(lambda: fw.boot_id != boot_id, 2.0)
+    assert link.last_boot is not None and link.last_boot.boot_id == fw.boot_id
     assert link.last_boot.reason == mp.BootReason.COMMAND
     assert link.read_status().uptime_s < 1.0
     assert not fw.laser_on("rear", fw.now_ns())  # a reset turns the lasers off

@@ -27,8 +27,10 @@ What stands in for the real parts, and what is real:
   (:mod:`triscan.sim_scenes.contact`): a body (its square along each step, its turning circle where
   it turns) that overlaps an object it cannot drive over, a pit it cannot drive across or another
   robot along the true path counts, whatever the map said;
-- each stop's sweep is fused with the robot's one rigid correction (:meth:`Fuser.realign`); a
-  pose graph over the stops is not built yet, so the drift stays in the map.
+- each stop's sweep is fused with the robot's one rigid correction (:meth:`Fuser.realign`), so the
+  drift between a robot's stops stays in the map the exploration plans on; :func:`fuse_stops` fuses
+  the same Profiles afterwards as a pose graph over the stops (a correction per stop, odometry
+  edges between a robot's stops), for the benchmark's ``rms_graph_mm``.
 """
 
 from __future__ import annotations
