@@ -34,165 +34,51 @@ The MCU link retries every command (:class:`~triscan.agent.mcu.SerialMcuLink`); 
 firmware restarts under it (the link counts the BOOT notice in ``counters.resets``) the node
 re-applies what the firmware forgot — laser powers and states, the joint target — and captures
 the interrupted frame pair again, so a reset costs time, never a wrong or missing profile.
+
+The agent's other parts: its settings and their file (:mod:`triscan.agent.settings`), the scan
+heads and the stripe → Profile arrays (:mod:`triscan.agent.heads`), the pose maths
+(:mod:`triscan.agent.odometry`), the goto controller (:mod:`triscan.agent.motion`) and the
+command line (:mod:`triscan.agent.cli`; ``python -m triscan.agent.node`` runs it too).
+Commands are dispatched from :data:`COMMANDS`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
 import os
 import queue
-import signal
 import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
 
-from triscan.agent.camera import CameraError, CameraSource, Exposure, Frame, OpenCvCamera
-from triscan.agent.exposure import ExposureController, ExposureSettings, pair_levels
-from triscan.agent.hardware import PluginError, SimulatedRobot, load_sim_factory
-from triscan.agent.kinematics import RobotBody, cam2base
+from triscan.agent.camera import CameraError, Exposure, Frame
+from triscan.agent.exposure import ExposureController, pair_levels
+from triscan.agent.heads import ScanHead, profile_arrays, ray_origins
+from triscan.agent.kinematics import RobotBody
 from triscan.agent.link import RobotLink
-from triscan.agent.mcu import LinkError, LinkTimeout, McuLink, SerialMcuLink
+from triscan.agent.mcu import LinkError, LinkTimeout, McuLink
 from triscan.agent.mcu_protocol import Fault
-from triscan.agent.measure import points_from_stripe
 from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
-from triscan.agent.optics import CameraModel, LaserPlane, ScannerGeometry
-from triscan.agent.spool import default_spool_dir
-from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker
+from triscan.agent.odometry import compose, covariance6, interpolate, rebase
+from triscan.agent.settings import AgentSettings
+from triscan.agent.stripe import Stripe, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
-from triscan.protocol.settings_file import check_range, split_config
-from triscan.protocol.site import Site, load_site
 
 log = logging.getLogger(__name__)
 
 #: the joint's settling is awaited in slices this long, so a firmware reset is noticed, s
 _JOINT_WAIT_SLICE_S = 0.25
-
-
-# ----------------------------------------------------------------------------- settings
-
-
-@dataclass(frozen=True)
-class AgentSettings:
-    """What an agent does (``agent.toml`` ``[agent]`` table; CLI flags override it).
-
-    Parameters
-    ----------
-    robot_id, fleet : str
-        Names in the key expressions ``triscan/<fleet>/robot/<robot>/...``.
-    scanners : tuple of str
-        Scanners this robot runs ("rear" sweeps with the joint, "front" takes single shots).
-    sweep : SweepPlan
-    spool_dir : Path
-        Where unsent messages wait (bounded by ``spool_max_bytes``), ``SPOOL_DIR/<robot>/``; by
-        default the user's state folder (:func:`~triscan.agent.spool.default_spool_dir`:
-        ``$XDG_STATE_HOME/triscan/spool`` or ``~/.local/state/triscan/spool``), never the current one.
-    resend_keep : int
-        Profiles kept in memory after they were sent, for the fusion service's ``cmd/resend``.
-    reoffer_s : float
-        A message the fusion service has not acknowledged this long after it was sent is offered
-        again, s (``SPOOL_DIR/<robot>/unacked`` holds them until acknowledged).
-    ack_wait_s : float
-        On stopping, wait this long for the acknowledgement of what was sent (when the service
-        acknowledges), s; what stays unacknowledged is offered first at the next start.
-    status_period_s : float
-        RobotStatus period.
-    flush_frames : int
-        Frames discarded after each laser change (stale frames still show the old state).
-    laser_power_mw : float or None
-        Laser power set at start (None: the MCU's default).
-    camera_width_px, camera_height_px : int or None
-        Frame size asked of a real camera (None: the device's).
-    camera_exposure, camera_gain : float or None
-        Manual exposure and gain in the driver's units; an exposure locks auto exposure off
-        (auto white balance is always switched off where the device allows).
-    exposure_control : bool
-        Choose the exposure pair by pair (:mod:`triscan.agent.exposure`) where the camera has
-        exposure control; False (the default for now: with it on, the arena demo's gateway
-        comes out 127 mm wide instead of 150 mm, not yet understood): the exposure stays as set
-        at start. Profiles carry the exposure either way.
-    exposure_max_us : float or None
-        Longest exposure the control may choose, µs (None: 4 frames at 30 frames/s, 133 333 µs;
-        one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).
-    exposure_max_gain : float or None
-        Largest analog gain the control may choose (None: 2).
-    unmatched_warn_s : float
-        When no subscriber has matched the Profiles for this long (a wrong fleet name, a wrong
-        address, no fusion service), say so at WARNING with the fleet and endpoint in use, s.
-    site : Site or None
-        The site's regions (``--site site.toml``, ``[agent] site``; :mod:`triscan.protocol.site`):
-        each Profile's key names the regions whose services need it (:mod:`triscan.agent.routing`).
-        None: one fusion service for the fleet.
-    off_both_sides : bool
-        While the tracks turn, take a laser-OFF frame before the ON frame as well as after it and
-        subtract their per-pixel maximum: the background moves between the frames, and a pixel lit
-        in the ON frame by an edge sliding past was lit in one of the two OFF frames (for motion in
-        one direction), so the slide leaves no false line (``triscan-bench driving``). One frame
-        more per pair, only while driving.
-    """
-
-    robot_id: str
-    fleet: str = "default"
-    scanners: tuple[str, ...] = ("rear",)
-    sweep: SweepPlan = field(default_factory=SweepPlan)
-    spool_dir: Path = field(default_factory=default_spool_dir)
-    spool_max_bytes: int = 64 * 1024 * 1024
-    resend_keep: int = 1024
-    reoffer_s: float = 5.0
-    ack_wait_s: float = 30.0
-    status_period_s: float = 1.0
-    flush_frames: int = 1
-    laser_power_mw: float | None = None
-    stripe: StripeConfig = field(default_factory=StripeConfig)
-    camera_width_px: int | None = None
-    camera_height_px: int | None = None
-    camera_exposure: float | None = None
-    camera_gain: float | None = None
-    exposure_control: bool = False
-    exposure_max_us: float | None = None
-    exposure_max_gain: float | None = None
-    unmatched_warn_s: float = 10.0
-    site: Site | None = None
-    off_both_sides: bool = True
-
-    def exposure_settings(self) -> ExposureSettings:
-        """The exposure control's settings with this agent's limits."""
-        base = ExposureSettings()
-        return replace(base, max_us=base.max_us if self.exposure_max_us is None else float(self.exposure_max_us),
-                       max_gain=base.max_gain if self.exposure_max_gain is None else float(self.exposure_max_gain))
-
-
-@dataclass
-class ScanHead:
-    """One scanner of the robot: its camera and the model that turns pixels into points."""
-
-    scanner: str
-    camera: CameraSource
-    geometry: ScannerGeometry
-    camera_model: CameraModel
-    plane_cam: LaserPlane
-    joint_offset_rad: float = 0.0
-    calibration_id: str = "nominal"
-    #: the calibration, when one refines this scanner (its hinge offset moves the joint's axis)
-    calibration: Any = None
-
-    def cam2base(self, joint_rad: float, body: RobotBody) -> np.ndarray:
-        """Camera optical frame to base_link (4, 4) at the true joint angle, calibration applied."""
-        if self.calibration is not None:
-            return np.asarray(self.calibration.cam2base(joint_rad + self.joint_offset_rad if self.scanner == "rear"
-                                                        else 0.0, body))
-        return cam2base(self.geometry, joint_rad, body)
 
 
 @dataclass
@@ -220,79 +106,6 @@ class Counters:
     #: OFF frame captured → profile handed to Zenoh (or the spool), s
     publish_latency_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     last_errors: deque[str] = field(default_factory=lambda: deque(maxlen=5))
-
-
-# ----------------------------------------------------------------------------- the pure part
-
-
-def profile_arrays(
-    stripe: Stripe, head: ScanHead, joint_rad: float, body: RobotBody, cam2base: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points in base_link (N, 3) float32, intensity (N,) uint8 and quality (N,) uint8 of a stripe.
-
-    Quality is 255 for a clean sub-pixel centre, lower for saturated peaks (the centre is
-    biased where the sensor clipped) and for widths far from the median. ``cam2base`` (4, 4) is
-    ``head.cam2base(joint_rad, body)`` when the caller has it already.
-    """
-    T = head.cam2base(joint_rad, body) if cam2base is None else cam2base
-    index, _, P_base = points_from_stripe(stripe, head.camera_model, head.plane_cam, T)
-    peak = np.asarray(stripe.peak, dtype=np.float64)[index]
-    intensity = np.clip(np.nan_to_num(peak), 0, 255).astype(np.uint8)
-    quality = np.full(len(index), 255, dtype=np.uint8)
-    quality[np.asarray(stripe.saturated, dtype=bool)[index]] = 128
-    width = np.asarray(stripe.width_px, dtype=np.float64)[index]
-    if len(width) and np.isfinite(width).any():
-        med = float(np.nanmedian(width))
-        odd = np.isfinite(width) & (np.abs(width - med) > max(2.0, 0.75 * med))
-        quality[odd] = np.minimum(quality[odd], 96)
-    return P_base.astype(np.float32), intensity, quality
-
-
-def ray_origins(
-    head: ScanHead, joint_rad: float, body: RobotBody, cam2base: np.ndarray | None = None
-) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """Where a Profile's rays start: the camera's optical centre and the laser's exit, base_link, m.
-
-    Parameters
-    ----------
-    head : ScanHead
-        The scanner (its calibration applies, as for the points).
-    joint_rad : float
-        The true joint angle, radians (0 for the front scanner).
-    body : RobotBody
-    cam2base : numpy.ndarray, shape (4, 4), optional
-        ``head.cam2base(joint_rad, body)`` when the caller has it already (the transform
-        :func:`profile_arrays` places the points with).
-
-    Returns
-    -------
-    camera_origin_m, laser_origin_m : tuple of 3 float
-        The camera origin is the translation of cam2base. The laser origin is the nominal laser
-        exit (``head.geometry.laser_origin_cam``) moved to the closest point of the laser plane
-        the points were triangulated with (``head.plane_cam``; the nominal exit lies on the
-        nominal plane already), then mapped by cam2base; it moves with the joint as the points do.
-    """
-    T = head.cam2base(joint_rad, body) if cam2base is None else np.asarray(cam2base, dtype=np.float64)
-    plane = head.plane_cam
-    o = np.asarray(head.geometry.laser_origin_cam, dtype=np.float64)
-    o = o - (float(plane.normal @ o) - plane.offset_m) * plane.normal
-    c = T[:3, 3]
-    laser = T[:3, :3] @ o + c
-    return (float(c[0]), float(c[1]), float(c[2])), (float(laser[0]), float(laser[1]), float(laser[2]))
-
-
-def covariance6(cov3: tuple[float, ...]) -> np.ndarray:
-    """The 6x6 pose covariance (x, y, z, yaw, pitch, roll) from odometry's 3x3 (x, y, yaw)."""
-    c3 = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
-    c6 = np.zeros((6, 6))
-    idx = [0, 1, 3]
-    c6[np.ix_(idx, idx)] = c3
-    return c6
-
-
-def wrap_angle(a: float) -> float:
-    """Angle in [-π, π]."""
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 # ----------------------------------------------------------------------------- the node
@@ -429,16 +242,11 @@ class Agent:
     def _rebase_odometry(self, odo: Any) -> None:
         """Choose the offset so the first pose after a reset equals the last one before it."""
         assert self._last_pose is not None
-        x0, y0, yaw0 = self._last_pose
-        c, s = math.cos(yaw0 - odo.yaw_rad), math.sin(yaw0 - odo.yaw_rad)
-        self._odom_offset = (x0 - (c * odo.x_m - s * odo.y_m), y0 - (s * odo.x_m + c * odo.y_m),
-                             yaw0 - odo.yaw_rad)
+        self._odom_offset = rebase(self._last_pose, (odo.x_m, odo.y_m, odo.yaw_rad))
 
     def _pose(self, odo: Any) -> tuple[float, float, float]:
         """Odometry in the agent's continuous odom frame (offset ∘ firmware odometry)."""
-        ox, oy, oyaw = self._odom_offset
-        c, s = math.cos(oyaw), math.sin(oyaw)
-        pose = (ox + c * odo.x_m - s * odo.y_m, oy + s * odo.x_m + c * odo.y_m, wrap_angle(oyaw + odo.yaw_rad))
+        pose = compose(self._odom_offset, (odo.x_m, odo.y_m, odo.yaw_rad))
         self._last_pose = pose
         return pose
 
@@ -461,9 +269,7 @@ class Agent:
         (ta, a), (tb, b) = before, after
         pa = self._pose(a)
         pb = self._pose(b)  # the last pose stays the latest (resets rebase on it)
-        f = 1.0 if tb <= ta else min(1.0, max(0.0, (t_ns - ta) / (tb - ta)))
-        return (pa[0] + f * (pb[0] - pa[0]), pa[1] + f * (pb[1] - pa[1]),
-                wrap_angle(pa[2] + f * wrap_angle(pb[2] - pa[2])))
+        return interpolate(pa, pb, 1.0 if tb <= ta else min(1.0, max(0.0, (t_ns - ta) / (tb - ta))))
 
     def _move_joint(self, target_rad: float, settle_s: float, timeout_s: float = 2.0) -> float:
         """Move the joint and wait until it settled; returns the encoder reading, rad.
@@ -794,64 +600,76 @@ class Agent:
             query.reply_err(json.dumps({"error": str(exc)}))
 
     def command(self, command: str, params: dict[str, str]) -> dict[str, Any]:
-        """Execute a command (from a queryable); raises ValueError for bad ones."""
-        if command == "sweep/start":
-            scanner = params.get("scanner", next(iter(self.heads)))
-            self._check_scanner(scanner)
-            plan = SweepPlan.parse(params["sweep"], self.settings.sweep.settle_s) if "sweep" in params else None
-            if plan is not None:
-                plan.angles_rad(self.body)
-            self._jobs.put(("sweep", {"scanner": scanner, "sweep": params.get("sweep", "")}))
-            return {"queued": True, "scanner": scanner, "sweep": str(plan or self.settings.sweep)}
-        if command == "sweep/stop":
-            self._abort_sweep.set()
-            return {"stopping": True}
-        if command == "shot":
-            scanner = params.get("scanner", next(iter(self.heads)))
-            self._check_scanner(scanner)
-            self._jobs.put(("shot", {"scanner": scanner}))
-            return {"queued": True, "scanner": scanner}
-        if command == "laser":
-            scanner = params.get("scanner", next(iter(self.heads)))
-            self._check_scanner(scanner)
-            power = float(params["power_mw"])
-            if not (math.isfinite(power) and 0 <= power <= 5):
-                raise ValueError(f"power_mw: expected 0..5 mW, got {params['power_mw']}")
-            self._laser_power_mw[scanner] = power
-            self._mcu_call(self.mcu.set_laser, scanner, self._laser_state.get(scanner, False), power)
-            return {"scanner": scanner, "power_mw": power}
-        if command == "drive":
-            v, w = float(params.get("v_m_s", 0)), float(params.get("omega_rad_s", 0))
-            if not (math.isfinite(v) and math.isfinite(w)):
-                raise ValueError(f"drive: expected finite v_m_s and omega_rad_s, got {v}, {w}")
-            self._end_goto("stopped")
-            self._driving = not (v == 0 and w == 0)
-            if v == 0 and w == 0:
-                self._mcu_call(self.mcu.stop)
-            else:
-                self._mcu_call(self.mcu.drive, v, w)
-            return {"ok": True, "v_m_s": v, "omega_rad_s": w}
-        if command == "goto":
-            return self._start_goto(Goal.parse(params), params)
-        if command == "stop":
-            self._abort_sweep.set()
-            self._end_goto("stopped")
-            self._driving = False
+        """Execute a command (from a queryable, :data:`COMMANDS`); raises ValueError for bad ones."""
+        handler = COMMANDS.get(command)
+        if handler is None:
+            raise ValueError(f"unknown command {command!r}: expected one of {', '.join(COMMANDS)}")
+        return handler(self, params)
+
+    def _scanner_of(self, params: dict[str, str]) -> str:
+        scanner = params.get("scanner", next(iter(self.heads)))
+        self._check_scanner(scanner)
+        return scanner
+
+    def _cmd_sweep_start(self, params: dict[str, str]) -> dict[str, Any]:
+        scanner = self._scanner_of(params)
+        plan = SweepPlan.parse(params["sweep"], self.settings.sweep.settle_s) if "sweep" in params else None
+        if plan is not None:
+            plan.angles_rad(self.body)
+        self._jobs.put(("sweep", {"scanner": scanner, "sweep": params.get("sweep", "")}))
+        return {"queued": True, "scanner": scanner, "sweep": str(plan or self.settings.sweep)}
+
+    def _cmd_sweep_stop(self, params: dict[str, str]) -> dict[str, Any]:
+        self._abort_sweep.set()
+        return {"stopping": True}
+
+    def _cmd_shot(self, params: dict[str, str]) -> dict[str, Any]:
+        scanner = self._scanner_of(params)
+        self._jobs.put(("shot", {"scanner": scanner}))
+        return {"queued": True, "scanner": scanner}
+
+    def _cmd_laser(self, params: dict[str, str]) -> dict[str, Any]:
+        scanner = self._scanner_of(params)
+        power = float(params["power_mw"])
+        if not (math.isfinite(power) and 0 <= power <= 5):
+            raise ValueError(f"power_mw: expected 0..5 mW, got {params['power_mw']}")
+        self._laser_power_mw[scanner] = power
+        self._mcu_call(self.mcu.set_laser, scanner, self._laser_state.get(scanner, False), power)
+        return {"scanner": scanner, "power_mw": power}
+
+    def _cmd_drive(self, params: dict[str, str]) -> dict[str, Any]:
+        v, w = float(params.get("v_m_s", 0)), float(params.get("omega_rad_s", 0))
+        if not (math.isfinite(v) and math.isfinite(w)):
+            raise ValueError(f"drive: expected finite v_m_s and omega_rad_s, got {v}, {w}")
+        self._end_goto("stopped")
+        self._driving = not (v == 0 and w == 0)
+        if v == 0 and w == 0:
             self._mcu_call(self.mcu.stop)
-            return {"stopped": True}
-        if command == "status":
-            st = self.status()
-            reply = {f.name: getattr(st, f.name) if f.name != "last_errors" else list(st.last_errors)
-                     for f in fields(st)}
-            reply["link"] = self.link_counters()
-            reply["spooled"] = len(self.outbox.spool)
-            reply["resent"] = self.outbox.resent
-            reply["motion"] = self.motion()
-            return reply
-        if command == "resend":
-            return self.link.resend_command(params)
-        raise ValueError(f"unknown command {command!r}: expected sweep/start, sweep/stop, shot, laser, drive, goto, "
-                         "stop, status, resend")
+        else:
+            self._mcu_call(self.mcu.drive, v, w)
+        return {"ok": True, "v_m_s": v, "omega_rad_s": w}
+
+    def _cmd_goto(self, params: dict[str, str]) -> dict[str, Any]:
+        return self._start_goto(Goal.parse(params), params)
+
+    def _cmd_stop(self, params: dict[str, str]) -> dict[str, Any]:
+        self._abort_sweep.set()
+        self._end_goto("stopped")
+        self._driving = False
+        self._mcu_call(self.mcu.stop)
+        return {"stopped": True}
+
+    def _cmd_status(self, params: dict[str, str]) -> dict[str, Any]:
+        st = self.status()
+        reply = {f.name: getattr(st, f.name) if f.name != "last_errors" else list(st.last_errors) for f in fields(st)}
+        reply["link"] = self.link_counters()
+        reply["spooled"] = len(self.outbox.spool)
+        reply["resent"] = self.outbox.resent
+        reply["motion"] = self.motion()
+        return reply
+
+    def _cmd_resend(self, params: dict[str, str]) -> dict[str, Any]:
+        return self.link.resend_command(params)
 
     # -- driving to a goal (cmd/goto)
 
@@ -995,462 +813,21 @@ class Agent:
                 log.debug("undeclare: %s", exc)
 
 
-# ----------------------------------------------------------------------------- CLI
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from triscan.protocol.cli import add_log_level, examples
-    from triscan.protocol.session import add_zenoh_args
-
-    p = argparse.ArgumentParser(prog="triscan-agent", description="The triscan robot node: captures laser "
-                                "profiles, publishes them on Zenoh, answers commands.")
-    p.add_argument("--robot", required=True, help="robot id (a key chunk: letters, digits, - and _)")
-    p.add_argument("--fleet", default=None, help="fleet name (default: 'default')")
-    p.add_argument("--scene", "--sim", dest="sim", metavar="SCENE",
-                   help="simulated hardware: a scene path or a shipped scene name (--sim: the same)")
-    p.add_argument("--seed", type=int, default=None, help="simulator seed (default: from the robot id)")
-    p.add_argument("--serial", metavar="PORT", help="the MCU's serial port (device, pty path or pyserial URL)")
-    p.add_argument("--camera", metavar="DEV", help="rear camera: device index, path, video file or GStreamer pipeline")
-    p.add_argument("--camera-front", metavar="DEV", help="front camera, if the robot runs the front scanner")
-    p.add_argument("--scanner", choices=["rear", "front", "both"], default=None,
-                   help="which scanners to run (default: what the robot carries, else rear)")
-    p.add_argument("--calibration", type=Path, metavar="FILE", help="calibration TOML from triscan-calibrate")
-    p.add_argument("--sweep", metavar="FROM:TO:STEP", help="sweep plan in degrees (default -30:30:1)")
-    p.add_argument("--settle-ms", type=float, default=None, help="joint settling per step in ms (default 50)")
-    p.add_argument("--spool-dir", type=Path, default=None,
-                   help="where unsent profiles wait (default $XDG_STATE_HOME/triscan/spool, "
-                   "else ~/.local/state/triscan/spool)")
-    p.add_argument("--spool-max-mb", type=float, default=None, help="spool bound in MB (default 64)")
-    p.add_argument("--site", type=Path, default=None, metavar="site.toml",
-                   help="the site's regions (one fusion service each, docs/sites.md): each Profile goes to the "
-                   "services whose region it falls in (default: one service for the fleet)")
-    p.add_argument("--once", action="store_true", help="run one sweep with the plan in force, then exit 0")
-    p.add_argument("--wait-subscriber-s", type=float, default=0.0,
-                   help="with --once: wait up to this long for a subscriber before scanning into the spool")
-    p.add_argument("--connect-timeout-s", type=float, default=None,
-                   help="keep trying to reach the router this long at start (default 60 s; with --check 5 s)")
-    p.add_argument("--check", action="store_true",
-                   help="check the camera(s), the MCU, Zenoh and the fusion service, print each result and exit "
-                   "(0: all passed, 1: one failed); nothing moves, no laser goes on")
-    add_log_level(p)
-    add_zenoh_args(p, default_mode="client", roles=("robot",))
-    for action in p._actions:
-        if "--config" in action.option_strings:
-            action.help = "agent settings (agent.toml: [agent], [stripe], [zenoh] tables) or a Zenoh JSON5 file"
-    return examples(
-        p,
-        "triscan-agent --robot r1 --config agent.toml --keys keys/r1 --serial /dev/ttyACM0 --camera /dev/video0",
-        "triscan-agent --robot r1 --config agent.toml --keys keys/r1 --serial /dev/ttyACM0 --camera /dev/video0 "
-        "--check",
-        "triscan-agent --robot r1 --scene paper_table1 --insecure --connect tcp/127.0.0.1:7447 --once",
-    )
-
-
-_AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_max_mb", "status_period_s",
-               "reoffer_s", "ack_wait_s",
-               "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
-               "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
-               "unmatched_warn_s", "site", "off_both_sides"}
-
-
-#: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
-AGENT_RANGES: dict[str, tuple[float, float]] = {
-    "settle_ms": (0.0, 5000.0),
-    "spool_max_mb": (0.01, 1_000_000.0),
-    "status_period_s": (0.05, 3600.0),
-    "resend_keep": (0, 1_000_000),
-    "reoffer_s": (0.5, 3600.0),
-    "ack_wait_s": (0.0, 3600.0),
-    "flush_frames": (0, 100),
-    "laser_power_mw": (0.0, 5.0),
-    "camera_width_px": (16, 8192),
-    "camera_height_px": (16, 8192),
-    "camera_exposure": (-20.0, 100_000.0),
-    "camera_gain": (0.0, 1000.0),
-    "exposure_max_us": (100.0, 1e7),
-    "exposure_max_gain": (1.0, 16.0),
-    "unmatched_warn_s": (0.5, 86400.0),
+#: the command queryables (``cmd/<key>``, the module docstring's table) and their handlers
+COMMANDS: dict[str, Callable[[Agent, dict[str, str]], dict[str, Any]]] = {
+    "sweep/start": Agent._cmd_sweep_start,
+    "sweep/stop": Agent._cmd_sweep_stop,
+    "shot": Agent._cmd_shot,
+    "laser": Agent._cmd_laser,
+    "drive": Agent._cmd_drive,
+    "goto": Agent._cmd_goto,
+    "stop": Agent._cmd_stop,
+    "status": Agent._cmd_status,
+    "resend": Agent._cmd_resend,
 }
 
 
-def load_agent_config(path: Path | None, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The ``[agent]`` and ``[stripe]`` tables of an agent.toml (unknown keys are errors)."""
-    if path is None:
-        return {}, {}
-    unknown_tables = set(data) - {"agent", "stripe"}
-    if unknown_tables:
-        raise ValueError(f"{path}: unknown table(s) {sorted(unknown_tables)}: expected [agent] and [stripe]")
-    agent, stripe = dict(data.get("agent", {})), dict(data.get("stripe", {}))
-    bad = set(agent) - _AGENT_KEYS
-    if bad:
-        raise ValueError(f"{path}: unknown key(s) in [agent]: {sorted(bad)}; expected {sorted(_AGENT_KEYS)}")
-    for key, (lo, hi) in AGENT_RANGES.items():
-        if key in agent:
-            try:
-                check_range(f"[agent] {key}", agent[key], lo, hi)
-            except ValueError as exc:
-                raise ValueError(f"{path}: {exc}") from None
-    if "scanners" in agent and (not isinstance(agent["scanners"], list)
-                                or not set(agent["scanners"]) <= {"rear", "front"} or not agent["scanners"]):
-        raise ValueError(f"{path}: [agent] scanners: expected a non-empty list of 'rear' and 'front', "
-                         f"got {agent['scanners']!r}")
-    stripe_fields = {f.name for f in fields(StripeConfig)}
-    bad = set(stripe) - stripe_fields
-    if bad:
-        raise ValueError(f"{path}: unknown key(s) in [stripe]: {sorted(bad)}; expected {sorted(stripe_fields)}")
-    return agent, stripe
+if __name__ == "__main__":  # python -m triscan.agent.node: the CLI
+    from triscan.agent.cli import main
 
-
-def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSettings:
-    """Merge agent.toml and the flags (flags win)."""
-    path, tables = split_config(args)
-    agent, stripe = load_agent_config(path, tables)
-    settle_s = (args.settle_ms if args.settle_ms is not None else agent.get("settle_ms", 50.0)) / 1e3
-    sweep_text = args.sweep or agent.get("sweep")
-    plan = SweepPlan.parse(sweep_text, settle_s) if sweep_text else replace(SweepPlan(), settle_s=settle_s)
-    if args.scanner == "both":
-        scanners: tuple[str, ...] = ("rear", "front")
-    elif args.scanner:
-        scanners = (args.scanner,)
-    elif "scanners" in agent:
-        scanners = tuple(agent["scanners"])
-    else:
-        scanners = carried
-    spool_mb = args.spool_max_mb if args.spool_max_mb is not None else agent.get("spool_max_mb", 64.0)
-    check_range("--spool-max-mb", spool_mb, *AGENT_RANGES["spool_max_mb"])
-    return AgentSettings(
-        robot_id=keys.check_name(args.robot, "robot id"),
-        fleet=keys.check_name(args.fleet or agent.get("fleet", "default"), "fleet"),
-        scanners=scanners,
-        sweep=plan,
-        spool_dir=_spool_dir(args.spool_dir, agent.get("spool_dir"), path),
-        spool_max_bytes=int(spool_mb * 1024 * 1024),
-        status_period_s=float(agent.get("status_period_s", 1.0)),
-        resend_keep=int(agent.get("resend_keep", 1024)),
-        reoffer_s=float(agent.get("reoffer_s", 5.0)),
-        ack_wait_s=float(agent.get("ack_wait_s", 30.0)),
-        flush_frames=int(agent.get("flush_frames", 1)),
-        unmatched_warn_s=float(agent.get("unmatched_warn_s", 10.0)),
-        site=_site(getattr(args, "site", None), agent.get("site"), path),
-        laser_power_mw=agent.get("laser_power_mw"),
-        stripe=StripeConfig(**stripe),
-        **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
-                                 "exposure_max_us", "exposure_max_gain") if k in agent},
-        exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
-        off_both_sides=_check_bool("[agent] off_both_sides", agent.get("off_both_sides", True)),
-    )
-
-
-def _spool_dir(flag: Path | None, configured: object, config_path: Path | None) -> Path:
-    """``--spool-dir``, else ``[agent] spool_dir`` (relative to the agent.toml's folder), else the default."""
-    if flag is not None:
-        return Path(flag)
-    if configured is None:
-        return default_spool_dir()
-    if not isinstance(configured, str) or not configured:
-        raise ValueError(f"{config_path}: [agent] spool_dir: expected a folder path, got {configured!r}")
-    folder = Path(configured).expanduser()
-    return folder if folder.is_absolute() or config_path is None else Path(config_path).parent / folder
-
-
-def _site(flag: Path | None, configured: object, config_path: Path | None) -> Site | None:
-    """``--site``, else ``[agent] site`` (relative to the agent.toml's folder), read; None without either."""
-    if flag is not None:
-        return load_site(flag)
-    if configured is None:
-        return None
-    if not isinstance(configured, str) or not configured:
-        raise ValueError(f"{config_path}: [agent] site: expected a site file's path, got {configured!r}")
-    file = Path(configured).expanduser()
-    return load_site(file if file.is_absolute() or config_path is None else Path(config_path).parent / file)
-
-
-def _check_bool(name: str, value: object) -> bool:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name}: expected true or false, got {value!r}")
-    return value
-
-
-def make_heads(
-    scanners: tuple[str, ...], cameras: dict[str, CameraSource], geometries: dict[str, ScannerGeometry],
-    calibration_path: Path | None,
-) -> dict[str, ScanHead]:
-    """Scan heads with the nominal model, or the calibrated one for the calibrated scanner."""
-    cal = None
-    if calibration_path is not None:
-        from triscan.agent.calibration import load_calibration
-
-        cal = load_calibration(calibration_path)
-    heads = {}
-    for s in scanners:
-        g = geometries[s]
-        head = ScanHead(s, cameras[s], g, g.camera, g.laser_plane_cam())
-        if cal is not None and getattr(cal, "mount", s) == s:
-            head.camera_model, head.plane_cam = cal.camera, cal.plane_cam
-            head.joint_offset_rad = float(getattr(cal, "joint_offset_rad", 0.0))
-            head.calibration_id = str(cal.id)
-            head.calibration = cal
-        heads[s] = head
-    return heads
-
-
-def _open_with_retry(open_session: Any, args: Any, timeout_s: float, stop: threading.Event) -> Any:
-    """Open the Zenoh session, retrying while the router is not up yet (a client needs one)."""
-    import zenoh
-
-    deadline = time.monotonic() + timeout_s
-    delay = 0.2
-    while True:
-        try:
-            return open_session(args)
-        except zenoh.ZError as exc:
-            if time.monotonic() + delay > deadline or stop.is_set():
-                raise LinkError(f"no Zenoh router reachable for {timeout_s:.0f} s ({exc})",
-                                port=",".join(args.connect) or "zenoh", command="open session") from None
-            log.warning("zenoh router not reachable yet (%s); retrying in %.1f s", exc, delay)
-            time.sleep(delay)
-            delay = min(2.0, delay * 2)
-
-
-@dataclass(frozen=True)
-class CheckResult:
-    """One line of ``triscan-agent --check``: what was checked, whether it passed, what was seen."""
-
-    name: str
-    ok: bool
-    detail: str
-
-    def line(self) -> str:
-        return f"{'ok  ' if self.ok else 'FAIL'} {self.name}: {self.detail}"
-
-
-def run_check(args: argparse.Namespace) -> int:
-    """``triscan-agent --check``: the camera(s), the MCU, Zenoh and the fusion service, each reported.
-
-    Every check runs (one failing does not hide the others; what needs a failed one says so), each
-    prints one line as it finishes, and the exit status is 0 only when all passed, else 1. It takes
-    the flags the agent runs with, so the same command line with ``--check`` tests a set-up.
-    """
-    results: list[CheckResult] = []
-
-    def report(name: str, ok: bool, detail: str) -> None:
-        results.append(CheckResult(name, ok, detail))
-        print(results[-1].line(), flush=True)
-
-    timeout_s = 5.0 if args.connect_timeout_s is None else float(args.connect_timeout_s)
-    sim: SimulatedRobot | None = None
-    settings: AgentSettings | None = None
-    zenoh_settings: Any = None
-    port: str | None = None
-    cameras: dict[str, CameraSource] = {}
-    try:
-        from triscan.protocol.session import settings_from_args
-
-        try:
-            keys.check_name(args.robot, "robot id")
-            zenoh_settings = settings_from_args(args)
-            if args.sim:
-                seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
-                sim = load_sim_factory()(args.sim, args.robot, seed=seed)
-                port, carried = sim.serial_port, sim.scanners
-            else:
-                port, carried = args.serial, ("rear",)
-            settings = settings_from(args, carried)
-            report("settings", True, f"robot {settings.robot_id}, fleet {settings.fleet!r}, scanners "
-                   f"{', '.join(settings.scanners)}, spool {settings.spool_dir}")
-        except (ValueError, TriscanError, OSError, KeyError) as exc:
-            report("settings", False, str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc))
-            report("camera", False, "not tried: the settings failed (which scanners run)")
-        for scanner in settings.scanners if settings is not None else ():
-            assert settings is not None
-            dev = {"rear": args.camera, "front": args.camera_front}[scanner]
-            name = f"camera {scanner}"
-            try:
-                if sim is not None:
-                    cameras[scanner] = sim.camera(scanner)
-                elif not dev:
-                    raise CameraError("-", f"no device: give --camera{'-front' if scanner == 'front' else ''}")
-                else:
-                    cameras[scanner] = OpenCvCamera(str(dev), settings.camera_width_px, settings.camera_height_px,
-                                                    settings.camera_exposure, settings.camera_gain)
-                frame = cameras[scanner].grab()
-                h, w = frame.image.shape[:2]
-                report(name, True, f"{dev or 'simulated'}: a {w}x{h} frame")
-            except (TriscanError, OSError, ValueError) as exc:
-                report(name, False, str(exc))
-        _check_mcu(port, report)
-        _check_zenoh(zenoh_settings, settings, timeout_s, report)
-    finally:
-        for cam in cameras.values():
-            cam.close()
-        if sim is not None:
-            sim.close()
-    failed = [r.name for r in results if not r.ok]
-    print(f"{len(results) - len(failed)} of {len(results)} checks passed" + (f"; failed: {', '.join(failed)}"
-                                                                             if failed else ""), flush=True)
-    return 1 if failed else 0
-
-
-def _check_mcu(port: str | None, report: Any) -> None:
-    if not port:
-        report("MCU", False, "no serial port: give --serial PORT (or --scene SCENE)")
-        return
-    try:
-        with SerialMcuLink(port) as link:
-            status = link.read_status()
-        report("MCU", True, f"{port}: answers (battery {status.battery_v:.2f} V, up {status.uptime_s:.0f} s, "
-               f"faults {status.faults!r})")
-    except (TriscanError, OSError, ValueError) as exc:
-        report("MCU", False, f"{port}: {exc}")
-
-
-def _check_zenoh(zs: Any, settings: AgentSettings | None, timeout_s: float, report: Any) -> None:
-    if zs is None:
-        report("zenoh", False, "not tried: the Zenoh settings failed")
-        report("fusion service", False, "not tried: the Zenoh settings failed")
-        return
-    import zenoh
-
-    from triscan.protocol.session import open_session
-
-    where = describe_endpoints(zs)
-    try:
-        session = _open_with_retry(open_session, zs, timeout_s, threading.Event())
-    except (LinkError, zenoh.ZError) as exc:
-        report("zenoh", False, f"no router reachable via {where} within {timeout_s:g} s ({exc})")
-        report("fusion service", False, "not tried: no Zenoh session")
-        return
-    with session:
-        info = session.info
-        routers, peers = list(info.routers_zid()), list(info.peers_zid())
-        if routers or peers:
-            report("zenoh", True, f"via {where}: {len(routers)} router(s), {len(peers)} peer(s)")
-        else:
-            report("zenoh", False, f"a session opened but found no router or peer via {where}")
-        if settings is None:
-            report("fusion service", False, "not tried: the settings failed (which fleet)")
-            return
-        key = keys.fusion_key(settings.fleet, "alive")
-        alive = [r for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
-        if alive:
-            report("fusion service", True, f"fleet {settings.fleet!r} alive ({key})")
-        else:
-            report("fusion service", False, f"no fusion service of fleet {settings.fleet!r} alive via {where} "
-                   f"within {timeout_s:g} s (not started, another fleet name, or its router unreachable)")
-
-
-def describe_endpoints(zs: Any) -> str:
-    """Where the agent's session reaches the fleet, for messages: its connect endpoints, or scouting."""
-    from triscan.protocol.session import configured_endpoints
-
-    found = configured_endpoints(zs, "connect")
-    return ", ".join(found) if found else "multicast scouting (no --connect endpoint)"
-
-
-def join_negative_values(argv: list[str], options: tuple[str, ...] = ("--sweep",)) -> list[str]:
-    """``["--sweep", "-30:30:1"]`` → ``["--sweep=-30:30:1"]``: argparse takes a value that starts
-    with ``-`` and is no plain number for an option, so ``--sweep -30:30:1`` would fail."""
-    out: list[str] = []
-    i = 0
-    while i < len(argv):
-        nxt = argv[i + 1] if i + 1 < len(argv) else ""
-        if argv[i] in options and nxt[:1] == "-" and nxt[1:2] in set("0123456789."):
-            out.append(f"{argv[i]}={argv[i + 1]}")
-            i += 2
-            continue
-        out.append(argv[i])
-        i += 1
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``triscan-agent``."""
-    args = build_parser().parse_args(join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    from triscan.protocol.cli import configure_logging
-
-    configure_logging(args.log_level, f"%(asctime)s {args.robot} %(levelname)s %(name)s: %(message)s")
-    from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
-
-    init_zenoh_log()
-    sim: SimulatedRobot | None = None
-    mcu: SerialMcuLink | None = None
-    cameras: dict[str, CameraSource] = {}
-    agent: Agent | None = None
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-        if agent is not None:
-            agent.stop()
-
-    if args.check:
-        return run_check(args)
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    try:
-        keys.check_name(args.robot, "robot id")  # before anything starts
-        zenoh_settings = settings_from_args(args)  # the key folder, checked; --fleet from it
-        if zenoh_settings.identity is None and args.insecure:
-            print(f"triscan-agent: {INSECURE_WARNING}", file=sys.stderr)
-        elif zenoh_settings.identity is not None and zenoh_settings.identity.name != args.robot:
-            raise ValueError(f"--robot {args.robot} but {zenoh_settings.identity.dir} holds the certificate of "
-                             f"{zenoh_settings.identity.name}: a robot speaks only as itself")
-        if args.sim:
-            seed = args.seed if args.seed is not None else sum(args.robot.encode()) * 7919
-            try:
-                sim = load_sim_factory()(args.sim, args.robot, seed=seed)
-            except KeyError as exc:  # no such robot in the scene
-                raise ValueError(str(exc).strip("\"'")) from None
-            port, carried = sim.serial_port, sim.scanners
-            settings = settings_from(args, carried)
-            cameras = {s: sim.camera(s) for s in settings.scanners}
-            geometries = {s: sim.geometry(s) for s in settings.scanners}
-        else:
-            if not args.serial or not args.camera:
-                print("triscan-agent: give --sim SCENE, or --serial PORT and --camera DEV", file=sys.stderr)
-                return 2
-            port = args.serial
-            settings = settings_from(args, ("rear",))
-            devs = {"rear": args.camera, "front": args.camera_front}
-            for s in settings.scanners:
-                if not devs[s]:
-                    print(f"triscan-agent: the {s} scanner needs --camera{'-front' if s == 'front' else ''}",
-                          file=sys.stderr)
-                    return 2
-                cameras[s] = OpenCvCamera(str(devs[s]), settings.camera_width_px, settings.camera_height_px,
-                                          settings.camera_exposure, settings.camera_gain)
-            geometries = {s: ScannerGeometry.default(s) for s in settings.scanners}
-        heads = make_heads(settings.scanners, cameras, geometries, args.calibration)
-        mcu = SerialMcuLink(port)
-        connect_timeout_s = 60.0 if args.connect_timeout_s is None else args.connect_timeout_s
-        with _open_with_retry(open_session, zenoh_settings, connect_timeout_s, stop) as session:
-            agent = Agent(settings, session, mcu, heads, endpoint=describe_endpoints(zenoh_settings))
-            try:
-                if stop.is_set():
-                    agent.stop()
-                deadline = time.monotonic() + args.wait_subscriber_s
-                while args.once and not agent._listening() and time.monotonic() < deadline and not stop.is_set():
-                    time.sleep(0.05)
-                rc = agent.run(args.once)
-            finally:
-                agent.close()
-        return rc
-    except (ValueError, TriscanError, OSError) as exc:
-        if stop.is_set() and isinstance(exc, LinkError) and agent is None:
-            log.info("stopped before the router was reached")
-            return 0
-        log.error("%s", exc)
-        print(f"triscan-agent: {exc}", file=sys.stderr)
-        return 1 if isinstance(exc, (LinkError, CameraError, PluginError)) else 2
-    finally:
-        if mcu is not None:
-            mcu.close()
-        for cam in cameras.values():
-            cam.close()
-        if sim is not None:
-            sim.close()
-
-
-if __name__ == "__main__":
     sys.exit(main())

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from triscan.agent.camera import Exposure, Frame
+from triscan.agent.odometry import compose, inverse
 from triscan.agent.optics import ScannerGeometry
 from triscan.sim_scenes.c_firmware import HostFirmware
 from triscan.sim_scenes.camera import SimCamera
@@ -142,19 +143,6 @@ class FirmwareClockCamera:
         self.camera.close()
 
 
-def _compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The planar pose ``a ∘ b`` (x_m, y_m, yaw_rad): ``b`` given in ``a``'s frame."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    yaw = a[2] + b[2]
-    return a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], math.atan2(math.sin(yaw), math.cos(yaw))
-
-
-def _inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The planar pose ``a⁻¹``."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return -c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]
-
-
 def fault_settings(faults: FaultSettings | Mapping[str, Any] | None) -> FaultSettings:
     """A :class:`FaultSettings` from itself, a dict of its fields, or None (no faults).
 
@@ -224,7 +212,7 @@ class SimRobot:
         )  # fmt: skip
         # the firmware integrates the true motion from where it believes it starts (odom); the
         # world needs it in map: map_T_odom takes the believed start pose to the scene's
-        self._map_T_odom = _compose((r.x_m, r.y_m, r.yaw_rad), _inverse(
+        self._map_T_odom = compose((r.x_m, r.y_m, r.yaw_rad), inverse(
             (settings.initial_x_m, settings.initial_y_m, settings.initial_yaw_rad)))
         self._peers: list[SimRobot] = []
         self.contacts = ContactModel(self.scene)
@@ -278,13 +266,13 @@ class SimRobot:
 
     def true_pose(self, t_ns: int) -> tuple[float, float, float]:
         """Where the robot truly is at ``t_ns`` (firmware clock): (x_m, y_m, yaw_rad) of base_link in map."""
-        return _compose(self._map_T_odom, self.firmware.true_pose(t_ns))
+        return compose(self._map_T_odom, self.firmware.true_pose(t_ns))
 
     def pose_now(self, t_ns: int) -> tuple[float, float, float]:
         """:meth:`true_pose` without waiting for the firmware's lock (what other robots' contact checks
         ask: two robots checking each other at once must not wait for each other)."""
         fw = self.firmware
-        return _compose(self._map_T_odom, fw.pose_now(t_ns) if isinstance(fw, SimFirmware) else fw.true_pose(t_ns))
+        return compose(self._map_T_odom, fw.pose_now(t_ns) if isinstance(fw, SimFirmware) else fw.true_pose(t_ns))
 
     def _others(self, t_ns: int) -> list[tuple[str, Shape]]:
         """The other robots' bodies at ``t_ns``: the peers in this process where they truly are, the
@@ -300,7 +288,7 @@ class SimRobot:
 
     def _contact_at(self, odom_pose: tuple[float, float, float]) -> Contact | None:
         """The firmware's contact hook: what the body touches at a true pose in odom."""
-        pose = _compose(self._map_T_odom, odom_pose)
+        pose = compose(self._map_T_odom, odom_pose)
         return self.contacts.at_pose(pose, self._others(self.firmware.now_ns()))
 
     def camera(self, scanner: str) -> FirmwareClockCamera:

@@ -21,7 +21,8 @@ import pytest
 import zenoh
 from waiting import wait_until
 
-from triscan.agent.node import AgentSettings, build_parser, main, settings_from
+from triscan.agent.cli import build_parser, main
+from triscan.agent.settings import AgentSettings, settings_from
 from triscan.protocol import Profile, SweepDone, decode, keys
 from triscan.protocol.pki import FleetCA, KeyFolder
 from triscan.protocol.session import client_config, first_reply, free_tcp_port, open_session, secure_router_config
@@ -277,7 +278,7 @@ def test_help_names_units() -> None:
     ('status_period_s = "fast"', "[agent] status_period_s"),
 ])
 def test_every_agent_setting_has_a_checked_range(tmp_path: Path, line: str, needle: str) -> None:
-    from triscan.agent.node import load_agent_config
+    from triscan.agent.settings import load_agent_config
 
     cfg = tmp_path / "agent.toml"
     with pytest.raises(ValueError) as err:

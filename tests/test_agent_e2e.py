@@ -21,8 +21,10 @@ import pytest
 import zenoh
 from waiting import wait_until
 
+from triscan.agent.heads import make_heads, ray_origins
 from triscan.agent.mcu import SerialMcuLink
-from triscan.agent.node import Agent, AgentSettings, make_heads, ray_origins
+from triscan.agent.node import Agent
+from triscan.agent.settings import AgentSettings
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, RobotStatus, SweepDone, decode, keys
 from triscan.protocol.session import client_config, first_reply, local_endpoint, open_session, router_config

@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from triscan.agent.heads import ScanHead, ray_origins
 from triscan.agent.kinematics import RobotBody, rot_y
-from triscan.agent.node import ScanHead, ray_origins
 from triscan.agent.optics import LaserPlane, ScannerGeometry
 
 

@@ -114,8 +114,8 @@ def test_outbox_resends_the_kept_messages_in_order(tmp_path: Path) -> None:
 def test_calibration_file_refines_the_scan_head(tmp_path: Path) -> None:
     """--calibration: the calibrated camera, laser plane, joint zero and hinge are what the agent uses."""
     from triscan.agent.calibration import Calibration, load_calibration, save_calibration
+    from triscan.agent.heads import make_heads
     from triscan.agent.kinematics import cam2base
-    from triscan.agent.node import make_heads
     from triscan.agent.optics import ScannerGeometry
 
     nominal = ScannerGeometry.default("rear")

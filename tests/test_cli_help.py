@@ -75,7 +75,7 @@ def test_an_invalid_log_level_is_rejected(capsys: pytest.CaptureFixture[str], pr
 
 
 def test_a_log_level_is_taken_in_any_case() -> None:
-    from triscan.agent.node import build_parser
+    from triscan.agent.cli import build_parser
 
     assert build_parser().parse_args(["--robot", "r1", "--log-level", "debug"]).log_level == "DEBUG"
 
@@ -91,7 +91,7 @@ def test_every_command_that_talks_zenoh_has_the_shared_flags(
 
 
 def test_one_way_to_name_a_scene_and_the_old_spellings_still_work() -> None:
-    from triscan.agent.node import build_parser as agent
+    from triscan.agent.cli import build_parser as agent
     from triscan.tools.calibrate import build_parser as calibrate
     from triscan.tools.sim_render import build_parser as render
     from triscan.tools.sim_render import scene_of

@@ -31,14 +31,14 @@ UNITS = sorted((EXAMPLES / "systemd").glob("*.service"))
 
 
 def _agent_args(*extra: str) -> argparse.Namespace:
-    from triscan.agent.node import build_parser
+    from triscan.agent.cli import build_parser
 
     return build_parser().parse_args(["--robot", "r1", "--config", str(EXAMPLES / "agent.toml"), "--insecure",
                                       *extra])
 
 
 def test_the_example_agent_toml_loads_with_the_agents_reader() -> None:
-    from triscan.agent.node import settings_from
+    from triscan.agent.settings import settings_from
     from triscan.agent.spool import default_spool_dir
 
     s = settings_from(_agent_args(), ("rear",))
@@ -93,8 +93,8 @@ def test_there_is_a_unit_for_the_agent_and_one_for_the_base_station() -> None:
 
 @pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
 def test_each_units_commands_exist_and_their_flags_are_accepted(unit: Path) -> None:
-    from triscan.agent.node import build_parser as agent_parser
-    from triscan.agent.node import join_negative_values
+    from triscan.agent.cli import build_parser as agent_parser
+    from triscan.agent.cli import join_negative_values
     from triscan.fusion.service import build_parser as fusion_parser
 
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]

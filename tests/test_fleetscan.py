@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
+from triscan.agent.heads import make_heads, ray_origins
 from triscan.agent.kinematics import RobotBody, base2map
-from triscan.agent.node import make_heads, ray_origins
 from triscan.agent.optics import ScannerGeometry
 from triscan.agent.stripe import StripeConfig, split_segments
 from triscan.agent.sweep import SweepPlan

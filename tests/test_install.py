@@ -39,7 +39,7 @@ _CHECK = textwrap.dedent('''
     for name in names:
         importlib.import_module(name)
     print("imported", len(names), "agent modules")
-    from triscan.agent.node import main
+    from triscan.agent.cli import main
     sys.argv = ["triscan-agent", "--help"]
     try:
         main(["--help"])

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import pytest
 
+from triscan.agent.heads import make_heads
 from triscan.agent.mcu import SerialMcuLink
-from triscan.agent.node import Agent, AgentSettings, make_heads
+from triscan.agent.node import Agent
+from triscan.agent.settings import AgentSettings
 from triscan.protocol import keys
 from triscan.protocol.session import client_config, free_tcp_port, local_endpoint, open_session
 from triscan.sim_scenes.plugin import SimRobot

@@ -18,9 +18,11 @@ import zenoh
 from waiting import wait_until
 
 from triscan.agent import mcu_protocol as mp
+from triscan.agent.heads import make_heads
 from triscan.agent.mcu import CommandRejected, SerialMcuLink
 from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
-from triscan.agent.node import Agent, AgentSettings, make_heads
+from triscan.agent.node import Agent
+from triscan.agent.settings import AgentSettings
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, decode, keys
 from triscan.protocol.session import client_config, first_reply, open_session

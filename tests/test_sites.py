@@ -72,8 +72,8 @@ def test_site_file_round_trip_and_tiles_or_polygons(tmp_path: Path) -> None:
 
 
 def test_the_example_site_file_loads_and_the_agent_and_service_take_it(tmp_path: Path) -> None:
-    from triscan.agent.node import build_parser as agent_parser
-    from triscan.agent.node import settings_from as agent_settings
+    from triscan.agent.cli import build_parser as agent_parser
+    from triscan.agent.settings import settings_from as agent_settings
     from triscan.fusion.service import build_parser as fusion_parser
 
     example = Path(__file__).resolve().parents[1] / "examples" / "site.toml"
@@ -290,7 +290,8 @@ class Robot:
 
     def __init__(self, rid: str, arena: Arena, fleet: Path, site: Site, endpoint: str, spool: Path) -> None:
         from triscan.agent.mcu import SerialMcuLink
-        from triscan.agent.node import Agent, AgentSettings
+        from triscan.agent.node import Agent
+        from triscan.agent.settings import AgentSettings
         from triscan.protocol.pki import KeyFolder
         from triscan.protocol.session import client_config, open_session
         from triscan.sim_scenes.plugin import SimRobot

@@ -123,8 +123,10 @@ def _pct(values: list[float] | np.ndarray, q: float) -> float:
 
 def run(seconds: float = 4.0, shots_n: int = 60, sweep: str = "-10:10:1") -> dict[str, Any]:
     """Measure; returns the figures (see the module docstring)."""
+    from triscan.agent.heads import make_heads
     from triscan.agent.mcu import SerialMcuLink
-    from triscan.agent.node import Agent, AgentSettings, make_heads
+    from triscan.agent.node import Agent
+    from triscan.agent.settings import AgentSettings
     from triscan.agent.stripe import extract_stripe
     from triscan.agent.sweep import SweepPlan
     from triscan.protocol.session import client_config, local_endpoint, open_session

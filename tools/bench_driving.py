@@ -73,8 +73,10 @@ def _placed(profile: Any, pose: tuple[float, float, float]) -> np.ndarray:
 def run_speed(speed_mm_s: float, pairs: int, seed: int, session: Any, spool: Path, now: bool) -> dict[str, Any]:
     """Drive at ``speed_mm_s`` and take ``pairs`` frame pairs (module docstring), as the agent does ``now``
     or as it did before; the figures of that run."""
+    from triscan.agent.heads import make_heads, profile_arrays
     from triscan.agent.mcu import SerialMcuLink
-    from triscan.agent.node import Agent, AgentSettings, make_heads, profile_arrays
+    from triscan.agent.node import Agent
+    from triscan.agent.settings import AgentSettings
     from triscan.agent.stripe import StripeTracker
     from triscan.sim_scenes.mcu_sim import FirmwareSettings, OdometrySettings
     from triscan.sim_scenes.plugin import SimRobot

@@ -38,8 +38,9 @@ from typing import Any
 import numpy as np
 
 from triscan.agent.camera import CameraError, Exposure, Frame
+from triscan.agent.heads import make_heads, profile_arrays, ray_origins
 from triscan.agent.kinematics import RobotBody
-from triscan.agent.node import covariance6, make_heads, profile_arrays, ray_origins, wrap_angle
+from triscan.agent.odometry import covariance6, wrap_angle
 from triscan.agent.stripe import StripeConfig, extract_stripe, split_segments
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, SweepDone
