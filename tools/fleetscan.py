@@ -8,12 +8,12 @@ Zenoh, pseudo-terminals or processes — for benchmarks and tests that need many
   as the simulated camera);
 - the agent's own pure code turns each pair into points:
   :func:`~triscan.agent.stripe.extract_stripe` with the agent's default
-  :class:`~triscan.agent.stripe.StripeConfig`, then :func:`triscan.agent.node.profile_arrays`
-  with the nominal scan head :func:`~triscan.agent.node.make_heads` builds;
+  :class:`~triscan.agent.stripe.StripeConfig`, then :func:`triscan.agent.heads.profile_arrays`
+  with the nominal scan head :func:`~triscan.agent.heads.make_heads` builds;
 - a :class:`~triscan.protocol.Profile` is built as ``Agent.capture_profile`` builds it, with the
   pose the robot would *report*: its true pose plus an odometry error drawn once per robot (σ
   as given, as the simulated firmware draws it at power-on) and that covariance
-  (:func:`~triscan.agent.node.covariance6`); the joint angle is the encoder's reading (0.1°
+  (:func:`~triscan.agent.odometry.covariance6`); the joint angle is the encoder's reading (0.1°
   steps); then a :class:`~triscan.protocol.SweepDone` per sweep.
 
 The service's ingest path is exercised by feeding these Profiles, encoded and decoded
