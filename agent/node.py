@@ -17,6 +17,8 @@ key (after ``cmd/``)   parameters                                  reply (JSON)
 ``goto``               ``x_m=``, ``y_m=`` in odom, ``yaw_rad=`` or  ``{"queued": true, "goal"}``
                        ``yaw_deg=`` (optional), ``speed_m_s=``
 ``stop``                                                           ``{"stopped": true}``
+``laser_slot``         ``slot=``, ``slots=`` (1: none),             ``{"slot", "slots",
+                       ``slot_frames=``                            "slot_frames"}``
 ``status``                                                         the RobotStatus fields, and
                                                                    ``motion`` (the goto's state)
 =====================  ==========================================  ============================
@@ -70,6 +72,7 @@ from triscan.agent.mcu_protocol import Fault
 from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
 from triscan.agent.odometry import compose, covariance6, interpolate, rebase
 from triscan.agent.settings import AgentSettings
+from triscan.agent.slots import SlotPlan
 from triscan.agent.stripe import Stripe, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
@@ -102,6 +105,9 @@ class Counters:
     stripe_tracked: int = 0
     stripe_full: int = 0
     competing_columns: int = 0
+    #: pairs whose ON frame ended too late in the robot's laser slot, and the time spent waiting for slots, s
+    slot_overruns: int = 0
+    slot_wait_s: float = 0.0
     pair_times: deque[float] = field(default_factory=lambda: deque(maxlen=64))
     #: OFF frame captured → profile handed to Zenoh (or the spool), s
     publish_latency_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
@@ -185,6 +191,7 @@ class Agent:
         self._goto = GotoSettings()
         self._goal: Goal | None = None
         self._driving = False  # a drive command set the tracks moving
+        self._slots = SlotPlan(*(settings.laser_slot or (0, 1)), slot_frames=settings.slot_frames)
         self._goal_id = 0
         self._motion: dict[str, Any] = {"state": "idle", "goal": None, "goal_id": 0}
         self._motion_wake = threading.Event()
@@ -249,6 +256,18 @@ class Agent:
         pose = compose(self._odom_offset, (odo.x_m, odo.y_m, odo.yaw_rad))
         self._last_pose = pose
         return pose
+
+    def _wait_for_slot(self) -> tuple[int, int] | None:
+        """With a laser schedule, sleep until this robot's next slot starts; its window (wall clock ns)."""
+        plan = self._slots
+        if not plan.scheduled:
+            return None
+        start = plan.next_start_ns(time.time_ns())
+        wait_s = (start - time.time_ns()) / 1e9
+        if wait_s > 0:
+            self._stop.wait(wait_s)
+        self.counters.slot_wait_s += max(0.0, wait_s)
+        return plan.window_ns(start)
 
     def _tracks_turning(self) -> bool:
         """Whether the agent has the tracks moving (a ``drive`` not stopped, or a goto on its way)."""
@@ -329,11 +348,17 @@ class Agent:
                     self._laser(head.scanner, False)
                     cam.flush(self.settings.flush_frames)
                 off_before = cam.grab()
+            window = self._wait_for_slot()
             self._laser(head.scanner, True)
             cam.flush(flush_on)
             on = cam.grab()
             t_on_ns = time.time_ns()
             self._laser(head.scanner, False)
+            if window is not None and time.time_ns() + self._slots.slot_ns // self._slots.slot_frames > window[1]:
+                self.counters.slot_overruns += 1  # the laser may still light the next robot's slot
+                log.warning("laser slot overrun: the ON frame came %.0f ms late in the slot (slot %d of %d, "
+                            "%d frames)", (time.time_ns() - window[0]) / 1e6, self._slots.slot, self._slots.slots,
+                            self._slots.slot_frames)
             cam.flush(self.settings.flush_frames)
             off = cam.grab()
             gap = off.index - on.index - 1 - self.settings.flush_frames
@@ -668,6 +693,19 @@ class Agent:
         reply["motion"] = self.motion()
         return reply
 
+    def _cmd_laser_slot(self, params: dict[str, str]) -> dict[str, Any]:
+        def number(name: str, default: int) -> int:
+            try:
+                return int(params.get(name, default))
+            except ValueError:
+                raise ValueError(f"laser_slot: {name}: expected an integer, got {params[name]!r}") from None
+
+        plan = SlotPlan(number("slot", 0), number("slots", 1), number("slot_frames", self._slots.slot_frames),
+                        self._slots.frame_period_s)
+        self._slots = plan
+        log.info("laser slot %d of %d (%d frames each)", plan.slot, plan.slots, plan.slot_frames)
+        return {"slot": plan.slot, "slots": plan.slots, "slot_frames": plan.slot_frames}
+
     def _cmd_resend(self, params: dict[str, str]) -> dict[str, Any]:
         return self.link.resend_command(params)
 
@@ -822,6 +860,7 @@ COMMANDS: dict[str, Callable[[Agent, dict[str, str]], dict[str, Any]]] = {
     "drive": Agent._cmd_drive,
     "goto": Agent._cmd_goto,
     "stop": Agent._cmd_stop,
+    "laser_slot": Agent._cmd_laser_slot,
     "status": Agent._cmd_status,
     "resend": Agent._cmd_resend,
 }

@@ -84,6 +84,11 @@ class AgentSettings:
         in the ON frame by an edge sliding past was lit in one of the two OFF frames (for motion in
         one direction), so the slide leaves no false line (``triscan-bench driving``). One frame
         more per pair, only while driving.
+    laser_slot : (int, int) or None
+        ``(slot, slots)``: light the laser only in this robot's time slots (:mod:`triscan.agent.slots`;
+        ``cmd/laser_slot`` changes it); None: whenever it captures.
+    slot_frames : int
+        Camera frames per laser slot (3 … 100).
     """
 
     robot_id: str
@@ -109,6 +114,8 @@ class AgentSettings:
     unmatched_warn_s: float = 10.0
     site: Site | None = None
     off_both_sides: bool = True
+    laser_slot: tuple[int, int] | None = None
+    slot_frames: int = 4
 
     def exposure_settings(self) -> ExposureSettings:
         """The exposure control's settings with this agent's limits."""
@@ -121,7 +128,7 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
                "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
-               "unmatched_warn_s", "site", "off_both_sides"}
+               "unmatched_warn_s", "site", "off_both_sides", "laser_slot", "slot_frames"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -141,6 +148,7 @@ AGENT_RANGES: dict[str, tuple[float, float]] = {
     "exposure_max_us": (100.0, 1e7),
     "exposure_max_gain": (1.0, 16.0),
     "unmatched_warn_s": (0.5, 86400.0),
+    "slot_frames": (3, 100),
 }
 
 
@@ -209,6 +217,8 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
                                  "exposure_max_us", "exposure_max_gain") if k in agent},
         exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
         off_both_sides=_check_bool("[agent] off_both_sides", agent.get("off_both_sides", True)),
+        laser_slot=_laser_slot(agent.get("laser_slot")),
+        slot_frames=int(agent.get("slot_frames", 4)),
     )
 
 
@@ -234,6 +244,16 @@ def _site(flag: Path | None, configured: object, config_path: Path | None) -> Si
         raise ValueError(f"{config_path}: [agent] site: expected a site file's path, got {configured!r}")
     file = Path(configured).expanduser()
     return load_site(file if file.is_absolute() or config_path is None else Path(config_path).parent / file)
+
+
+def _laser_slot(value: object) -> tuple[int, int] | None:
+    """``[agent] laser_slot = [SLOT, SLOTS]`` checked (None when absent)."""
+    if value is None:
+        return None
+    if (not isinstance(value, list) or len(value) != 2 or not all(isinstance(v, int) for v in value)
+            or not 0 <= value[0] < value[1] <= 64):
+        raise ValueError(f"[agent] laser_slot: expected [SLOT, SLOTS] with 0 <= SLOT < SLOTS <= 64, got {value!r}")
+    return int(value[0]), int(value[1])
 
 
 def _check_bool(name: str, value: object) -> bool:

@@ -415,3 +415,41 @@ def test_scanning_while_driving_places_the_points_where_the_on_frame_saw_them(
     assert now["pose_err_p95_mm"] < 1.0 and now["point_err_p95_mm"] < 1.5
     assert now["off_surface"] < 0.005 and now["coverage"] > 0.9
     assert all(r["pairs"] == 6 for r in out["runs"])
+
+
+# ----------------------------------------------------------------------------- laser time slots
+
+
+def test_slots_give_robots_that_may_see_each_other_different_times() -> None:
+    from triscan.agent.slots import SlotPlan, assign_slots
+
+    poses = {"a": (0.0, 0.0, 0.0), "b": (0.5, 0.0, math.pi), "c": (0.2, 0.6, 0.0), "far": (9.0, 9.0, 0.0)}
+    plan = assign_slots(poses, conflict_m=1.0)
+    assert {s for s, _ in plan.values()} == {0, 1, 2} and all(n == 3 for _, n in plan.values())
+    assert len({plan[r][0] for r in ("a", "b", "c")}) == 3  # three within 1 m of each other: three slots
+    assert assign_slots(poses, conflict_m=1.0) == plan  # the same poses, the same plan
+    assert all(n == 1 for _, n in assign_slots({"a": (0, 0, 0), "far": (9, 9, 0)}).values())
+    p0, p1 = SlotPlan(0, 2, 4), SlotPlan(1, 2, 4)
+    for now in (0, 12_345_678, 10**18 + 7):
+        s0, s1 = p0.next_start_ns(now), p1.next_start_ns(now)
+        assert s0 >= now and s1 >= now
+        (a0, a1), (b0, b1) = p0.window_ns(s0), p1.window_ns(s1)
+        assert a1 <= b0 or b1 <= a0  # never the same time
+        assert (s0 // p0.slot_ns) % 2 == 0 and (s1 // p1.slot_ns) % 2 == 1
+    with pytest.raises(ValueError, match="slot_frames"):
+        SlotPlan(0, 2, 2)
+    with pytest.raises(ValueError, match=r"slot: expected 0 \.\. 1"):
+        SlotPlan(2, 2)
+
+
+def test_two_facing_robots_sweeping_at_once_share_the_light_only_without_slots(tmp_path: Path) -> None:
+    """Both robots in one process, each seeing the other's laser as its MCU switches it: started
+    together, their lasers are lit at the same time and the extractor drops the columns where two lines
+    compete; with slots 0 and 1 of 2 the MCUs' laser histories never overlap and no column competes."""
+    from triscan.tools.bench_slots import run_facing
+
+    without = run_facing(False, 4, 0, tmp_path)
+    assert without["overlap_s"] > 0.0
+    slots = run_facing(True, 4, 0, tmp_path)
+    assert slots["overlap_s"] == 0.0 and slots["slot_overruns"] == 0
+    assert slots["competing_columns"] == 0 and slots["false_points"] == 0 and slots["points"] > 2000

@@ -29,6 +29,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "sites": ("triscan.tools.bench_sites", "several base stations: bytes each regional service gets, vs no regions"),
     "explore": ("triscan.tools.bench_explore", "robots that go and look: unknown before and after, falls, distance"),
     "driving": ("triscan.tools.bench_driving", "scanning while driving: pose and point errors at 0-50 mm/s, coverage"),
+    "slots": ("triscan.tools.bench_slots", "two facing robots sweeping at once, without and with laser time slots"),
 }
 
 
