@@ -72,11 +72,11 @@ from triscan.agent.mcu_protocol import Fault
 from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
 from triscan.agent.odometry import compose, covariance6, interpolate, rebase
 from triscan.agent.settings import AgentSettings
-from triscan.agent.slots import SlotPlan
 from triscan.agent.stripe import Stripe, StripeTracker
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
+from triscan.protocol.slots import SlotPlan
 
 log = logging.getLogger(__name__)
 

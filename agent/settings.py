@@ -85,7 +85,7 @@ class AgentSettings:
         one direction), so the slide leaves no false line (``triscan-bench driving``). One frame
         more per pair, only while driving.
     laser_slot : (int, int) or None
-        ``(slot, slots)``: light the laser only in this robot's time slots (:mod:`triscan.agent.slots`;
+        ``(slot, slots)``: light the laser only in this robot's time slots (:mod:`triscan.protocol.slots`;
         ``cmd/laser_slot`` changes it); None: whenever it captures.
     slot_frames : int
         Camera frames per laser slot (3 … 100).

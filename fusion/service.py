@@ -417,6 +417,10 @@ class FusionService:
         if state_dir is not None:
             self._threads.append(threading.Thread(target=self._checkpoint_loop, name="fusion-checkpoint",
                                                   daemon=True))
+        #: the laser slot each robot last accepted (``cmd/laser_slot``)
+        self.slots_sent: dict[str, tuple[int, int]] = {}
+        if settings.laser_slots:
+            self._threads.append(threading.Thread(target=self._slots_loop, name="fusion-slots", daemon=True))
         for t in self._threads:
             t.start()
         log.info("fusion service for fleet %r up%s", fleet, "" if site is None else
@@ -558,6 +562,34 @@ class FusionService:
         except Exception as exc:  # a closing session, a malformed reply
             log.warning("resend request to %s failed: %s", robot, exc)
         return None
+
+    def _slots_loop(self, period_s: float = 1.0) -> None:
+        """Keep the live robots' laser slots (:func:`~triscan.protocol.slots.assign_slots`) up to date."""
+        from triscan.protocol.slots import assign_slots
+
+        while not self._stop.wait(period_s):
+            poses, ids = self.fuser.robot_poses()
+            alive = set(self.robots_alive)
+            here = {rid: (float(p[0]), float(p[1]), float(p[2])) for rid, p in zip(ids, poses, strict=True)
+                    if rid in alive and (self.roster is None or self.roster.admits(rid))}
+            for rid, slot in assign_slots(here, self.settings.laser_conflict_m).items():
+                if self.slots_sent.get(rid) != slot and self.send_laser_slot(rid, *slot):
+                    self.slots_sent[rid] = slot
+
+    def send_laser_slot(self, robot: str, slot: int, slots: int, timeout_s: float = 5.0) -> bool:
+        """Give ``robot`` its laser slot (``cmd/laser_slot``); True when it accepted."""
+        selector = f"{keys.cmd_key(self.settings.fleet, robot, 'laser_slot')}?slot={slot};slots={slots}"
+        try:
+            for reply in self.session.get(selector, timeout=timeout_s):
+                if reply.ok is None:
+                    log.warning("robot %s refused laser slot %d of %d: %s", robot, slot, slots,
+                                reply.err.payload.to_bytes().decode(errors="replace"))
+                    return False
+                log.info("robot %s: laser slot %d of %d", robot, slot, slots)
+                return True
+        except Exception as exc:  # a closing session, a robot gone
+            log.warning("laser slot for %s not sent: %s", robot, exc)
+        return False
 
     def _checkpoint_loop(self) -> None:
         assert self.state_dir is not None
@@ -749,6 +781,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="port of the view's data relay (default: the page's port + 1)")
     view.add_argument("--view-color", choices=COLOR_BY, default="robot",
                       help="colour the view's points by robot (default) or by height above the floor")
+    p.add_argument("--laser-slots", action="store_true", default=None,
+                   help="give the live robots laser time slots so that neighbours never light at once "
+                   "([fusion] laser_slots; docs/agent.md, \"Laser time slots\")")
     site = p.add_argument_group("several base stations (docs/sites.md)")
     site.add_argument("--site", type=Path, default=None, metavar="site.toml",
                       help="the site's regions (tiles or polygons in map, m), one service each: with --region")
@@ -772,6 +807,7 @@ def settings_from(args: argparse.Namespace) -> FusionSettings:
     return FusionSettings.from_tables(
         path, tables, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
         align=False if getattr(args, "no_align", False) else None,
+        laser_slots=True if getattr(args, "laser_slots", None) else None,
     )
 
 

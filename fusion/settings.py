@@ -48,9 +48,10 @@ FUSION_RANGES: dict[str, tuple[float, float]] = {
     "floor_refit_growth": (0.0, 100.0),
     "floor_fit_voxels": (100, 100_000_000),
     "clock_tolerance_s": (0.001, 86_400.0),
+    "laser_conflict_m": (0.0, 100.0),
 }
 _INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels"}
-_BOOLS = {"align", "carve_rays", "incremental_summaries"}
+_BOOLS = {"align", "carve_rays", "incremental_summaries", "laser_slots"}
 
 #: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
 #: is level.
@@ -94,6 +95,13 @@ class FusionSettings:
     resend_after_s : float
         How long after a SweepDone its Profiles are checked for gaps, and between two requests to the
         robot (``cmd/resend``) for the missing ones, s.
+    laser_slots : bool
+        Give the live robots laser time slots (:func:`triscan.protocol.slots.assign_slots` on their
+        corrected poses, sent as ``cmd/laser_slot`` whenever a robot's slot changes): robots whose
+        lines could fall in each other's view never light at once. Off by default (each robot then
+        captures at its own pace; slots cost pairs per second, ``triscan-bench slots``).
+    laser_conflict_m : float
+        Robots closer than this get different slots, m.
     resend_attempts : int
         Requests for a sweep's missing Profiles before they are counted lost.
     summary_period_s : float
@@ -134,6 +142,8 @@ class FusionSettings:
     align_prior_yaw_rad: float = FleetAlignSettings.prior_yaw_rad
     align_min_period_s: float = 5.0
     resend_after_s: float = 1.0
+    laser_slots: bool = False
+    laser_conflict_m: float = 2.0
     resend_attempts: int = 3
     summary_period_s: float = 0.05
     checkpoint_period_s: float = 10.0

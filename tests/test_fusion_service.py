@@ -357,6 +357,44 @@ def test_profiles_lost_on_the_way_are_asked_for_and_arrive(tmp_path: Path) -> No
             service.close()
 
 
+def test_live_robots_near_each_other_are_given_different_laser_slots(tmp_path: Path) -> None:
+    """``laser_slots``: from the robots' corrected poses the service assigns slots
+    (``assign_slots``) and sends each robot its own over ``cmd/laser_slot``, through the secured
+    router; robots near each other get different ones, and a slot is sent again only when it changes."""
+    from triscan.protocol.session import declare_alive
+
+    rng = np.random.default_rng(6)
+    robots = {"r1": SyntheticRobot("r1", 0.0, 0.0, 0.0, boot_id=11), "r7": SyntheticRobot("r7", 0.0, 0.4, 0.0,
+                                                                                          boot_id=17)}
+    sweeps = {rid: sweep(SCENE, r, rng, ScanSettings(profiles=4, points=100)) for rid, r in robots.items()}
+    asked: dict[str, list[tuple[int, int]]] = {rid: [] for rid in robots}
+    ep = local_endpoint()
+    settings = FusionSettings(fleet=FLEET, align=False, laser_slots=True, laser_conflict_m=1.0)
+    with open_session(secure_router(ep)) as router:
+        service = FusionService(Fuser(settings), router, settings)
+        client = Client(ep)
+        try:
+            tokens = []
+            for rid in robots:
+                def on_slot(query: Any, rid: str = rid) -> None:  # the robot's side of cmd/laser_slot
+                    params = dict(query.parameters)
+                    asked[rid].append((int(params["slot"]), int(params["slots"])))
+                    query.reply(query.key_expr, json.dumps({"slot": int(params["slot"])}))
+
+                client.robot(rid).declare_queryable(keys.cmd_key(FLEET, rid, "laser_slot"), on_slot)
+                tokens.append(declare_alive(client.robot(rid), FLEET, rid))
+                client.publish(sweeps[rid])
+            assert _wait(lambda: all(asked.values()), 30.0), asked
+            (a,), (b,) = asked["r1"], asked["r7"]
+            assert a[1] == b[1] == 2 and a[0] != b[0]  # 400 mm apart: two slots, one each
+            assert service.slots_sent == {"r1": a, "r7": b}
+            time.sleep(2.5)  # nothing changed: nothing sent again
+            assert [len(v) for v in asked.values()] == [1, 1]
+        finally:
+            client.close()
+            service.close()
+
+
 # ----------------------------------------------------------------------------- the CLI as a process
 
 

@@ -421,7 +421,7 @@ def test_scanning_while_driving_places_the_points_where_the_on_frame_saw_them(
 
 
 def test_slots_give_robots_that_may_see_each_other_different_times() -> None:
-    from triscan.agent.slots import SlotPlan, assign_slots
+    from triscan.protocol.slots import SlotPlan, assign_slots
 
     poses = {"a": (0.0, 0.0, 0.0), "b": (0.5, 0.0, math.pi), "c": (0.2, 0.6, 0.0), "far": (9.0, 9.0, 0.0)}
     plan = assign_slots(poses, conflict_m=1.0)

@@ -5,7 +5,7 @@ scanner, facing it, boxes between them). Both robots are simulated in this proce
 cameras rendering from their true poses and each seeing the other's laser as its MCU switches it)
 and each runs the agent's own ``capture_profile`` over a sweep of ``--pairs`` joint angles, at the
 same time, in two threads. Each run is done without a schedule (each lights its laser whenever it
-captures) and with one (:mod:`triscan.agent.slots`: slot 0 and 1 of 2, ``slot_frames`` each).
+captures) and with one (:mod:`triscan.protocol.slots`: slot 0 and 1 of 2, ``slot_frames`` each).
 Per run:
 
 - ``overlap_s``: how long both lasers were lit at once (from the MCUs' laser histories), s;
