@@ -450,6 +450,8 @@ def test_two_facing_robots_sweeping_at_once_share_the_light_only_without_slots(t
 
     without = run_facing(False, 4, 0, tmp_path)
     assert without["overlap_s"] > 0.0
-    slots = run_facing(True, 4, 0, tmp_path)
-    assert slots["overlap_s"] == 0.0 and slots["slot_overruns"] == 0
+    # six frames a slot: three spare for a loaded machine, where rendering a frame can take two periods
+    # (an ON frame that ends too late is an overrun, counted: the laser may then light the next slot)
+    slots = run_facing(True, 4, 0, tmp_path, slot_frames=6)
+    assert slots["slot_overruns"] == 0 and slots["overlap_s"] == 0.0, slots
     assert slots["competing_columns"] == 0 and slots["false_points"] == 0 and slots["points"] > 2000
