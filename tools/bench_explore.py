@@ -23,7 +23,7 @@ after the first sweep (the baseline, in the same run) and once at the end:
 
 ``--drift-mm-per-m`` and ``--drift-deg-per-m`` set the odometry's drift per metre driven (default
 10 mm and 1°, the simulated firmware's order): the graph matters where a robot's error differs
-from stop to stop.
+from stop to stop. ``--robots K`` generates arenas of K robots (default: 2–4 drawn).
 """
 
 from __future__ import annotations
@@ -60,8 +60,8 @@ def _rms_mm(scene: Any, f: Any) -> float | None:
     return float(1e3 * np.sqrt(np.mean(d ** 2))) if len(d) else None
 
 
-def run_arena(seed: int, rounds: int, drift_m_per_m: float = 0.01, drift_rad_per_m: float = 0.017453292519943295
-              ) -> dict[str, Any]:
+def run_arena(seed: int, rounds: int, drift_m_per_m: float = 0.01, drift_rad_per_m: float = 0.017453292519943295,
+              robots: int | None = None) -> dict[str, Any]:
     """Explore one generated arena and score it before and after (module docstring)."""
     from triscan.fusion.settings import FusionSettings
     from triscan.tools.arena_gen import generate_scene
@@ -69,7 +69,7 @@ def run_arena(seed: int, rounds: int, drift_m_per_m: float = 0.01, drift_rad_per
     from triscan.tools.explore import ExploreSettings, explore_scene, fuse_stops
     from triscan.tools.fleetscan import deciding_observed, fuse_through_wire
 
-    scene = generate_scene(seed)
+    scene = generate_scene(seed, robots)
     t0 = time.perf_counter()
     res = explore_scene(scene, seed=seed, settings=ExploreSettings(rounds=rounds, drift_m_per_m=drift_m_per_m,
                                                                    drift_rad_per_m=drift_rad_per_m))
@@ -136,9 +136,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="odometry drift per metre driven, mm (default 10)")
     p.add_argument("--drift-deg-per-m", type=float, default=1.0,
                    help="odometry heading drift per metre driven, degrees (default 1)")
+    p.add_argument("--robots", type=int, default=None,
+                   help="robots per arena (default: the generator draws 2-4)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    examples(p, "triscan-bench explore --scenes 5 --json", "triscan-bench explore --scenes 10 --drift-mm-per-m 50")
+    examples(p, "triscan-bench explore --scenes 5 --json", "triscan-bench explore --scenes 10 --drift-mm-per-m 50",
+             "triscan-bench explore --scenes 10 --robots 8")
     args = p.parse_args(argv)
+    if args.robots is not None and not 1 <= args.robots <= 16:
+        p.error(f"--robots: expected 1 .. 16, got {args.robots}")
     for name in ("drift_mm_per_m", "drift_deg_per_m"):
         value = getattr(args, name)
         if not (math.isfinite(value) and 0 <= value <= 1000):
@@ -148,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     log.setLevel(logging.INFO)
     rows = []
     for k in range(args.scenes):
-        r = run_arena(args.seed + k, args.rounds, args.drift_mm_per_m * 1e-3, math.radians(args.drift_deg_per_m))
+        r = run_arena(args.seed + k, args.rounds, args.drift_mm_per_m * 1e-3, math.radians(args.drift_deg_per_m),
+                      args.robots)
         rows.append(r)
         log.info("arena %d/%d (seed %d): unknown %.2f -> %.2f, %d legs, %.2f m, %d falls, %d false safe (%.1f s)",
                  k + 1, args.scenes, r["seed"], r["unknown_before"], r["unknown_after"], r["legs"], r["distance_m"],
