@@ -64,7 +64,7 @@ class PlannerSettings:
         The widest gap between floor seen that a robot drives over (:func:`drivable`; under
         L/2 − δ = 40 mm, the widest gap one robot crosses).
     mouth_m : float
-        No gap is driven over this close to a cell proven pit (its mouth, :func:`drivable`).
+        Nothing is driven on this close to a cell proven pit (its mouth and rim, :func:`drivable`).
     """
 
     drive_clearance_m: float = 0.065
@@ -112,7 +112,10 @@ def drivable(floor: NDArray[np.bool_], clear: NDArray[np.bool_], occupied: NDArr
     """Ground (nx, ny) a robot may drive on: floor seen, and cells light crossed low without finding
     the floor (``clear``) in gaps between floor seen narrower than ``drive_gap_m`` — a hole that
     fits in such a gap is one a robot drives across (the crossing model's L/2 − δ); never a cell
-    nobody saw, nor one beside a cell proven occupied (raised, or a pit).
+    nobody saw, nor one beside a cell proven occupied (raised), nor one within ``mouth_m`` of a pit
+    cell: where light went under the floor, the floor seen beside it may be the rim, registered a
+    cell or two into the pit (robots fell there in arenas of two and four robots, ``triscan-bench
+    explore --robots``), and the pit's near part is seen only as light crossing low.
 
     The rear scanner sees the floor as lines, 10–20 mm apart far from the robot, with cells only
     crossed by light between them; a closing (dilate, then erode) by the gap joins them. Unknown
@@ -129,6 +132,7 @@ def drivable(floor: NDArray[np.bool_], clear: NDArray[np.bool_], occupied: NDArr
         r = max(1, round(s.mouth_m / cell_m))
         mouth = cv2.dilate(pit.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
         closed &= ~mouth
+        near |= mouth
     return (floor | (closed & clear)) & ~near
 
 

@@ -46,13 +46,15 @@ def test_floor_lines_join_across_gaps_a_robot_drives_over_and_nothing_else() -> 
     floor[10:16, :] = False
     got = drivable(floor, ~floor, np.zeros(shape, dtype=bool), CELL, S)
     assert not got[11:15, 5:25].any() and got[20:30, 5:25].all()
-    # nor the gaps near a pit: floor registered a few millimetres into its mouth makes them look narrow
+    # nor anything near a pit: floor registered a few millimetres into its mouth makes gaps look narrow,
+    # and the floor seen beside it may be its rim, a cell or two into it (robots fell there)
     floor = lines(shape, 2)
     pit = np.zeros(shape, dtype=bool)
     pit[20, 15] = True
     got = drivable(floor, ~floor & ~pit, pit, CELL, S, pit=pit)
-    assert not got[15:26:2, 10:21].any() and got[30:38, 5:25].all()
-    assert got[16, 10:21].all() and got[24, 10:21].all()  # the floor lines themselves are still floor
+    r = round(S.mouth_m / CELL)
+    assert not got[20 - r:21 + r, 15 - r:16 + r].any()  # floor lines too, within mouth_m of it
+    assert got[30:38, 5:25].all() and got[20 - r - 2, 5:25].all()  # farther on, the floor is floor again
     # nothing beside a cell seen occupied
     occupied = np.zeros(shape, dtype=bool)
     occupied[30, 15] = True
