@@ -13,8 +13,9 @@ What stands in for the real parts, and what is real:
 - **motion** is the simulator's: a robot follows its planned path exactly in its odometry frame,
   so its true pose drifts from what it reports by a random walk (σ ``drift_m_per_m`` and
   ``drift_rad_per_m`` per metre driven, on top of the error it started with); it drives at
-  ``speed_m_s`` (the paper's 20 mm/s). The agent's ``cmd/goto`` and the firmware's driving are
-  not used here (issue 15 names them; not built yet);
+  ``speed_m_s`` (the paper's 20 mm/s). The agent's ``cmd/goto`` and the simulated firmware's
+  driving exist (:mod:`triscan.agent.motion`, :mod:`triscan.sim_scenes.mcu_sim`) but are not used
+  here: this harness moves the robots itself, in process;
 - **the ground a robot stands on** at the start, and the strip behind it its rear camera cannot
   see (``blind_m`` long, ``blind_side_m`` past its sides: the nearest floor line lies 60–90 mm
   behind its rear face, and the camera's view is narrower than the robot up to some 110 mm
