@@ -866,7 +866,13 @@ COMMANDS: dict[str, Callable[[Agent, dict[str, str]], dict[str, Any]]] = {
 }
 
 
-if __name__ == "__main__":  # python -m triscan.agent.node: the CLI
-    from triscan.agent.cli import main
+def main(argv: list[str] | None = None) -> int:
+    """The ``triscan-agent`` CLI (:func:`triscan.agent.cli.main`), where its entry point used to be:
+    a ``triscan-agent`` script installed before the CLI moved still runs."""
+    from triscan.agent.cli import main as cli_main
 
+    return cli_main(argv)
+
+
+if __name__ == "__main__":  # python -m triscan.agent.node: the CLI
     sys.exit(main())
