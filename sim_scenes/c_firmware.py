@@ -343,22 +343,27 @@ class HostFirmware(FrameGrid):
             seg = self._tracks[max(i, 0)]
         return _integrate(seg, t_ns)
 
+    def _caught_up(self) -> None:
+        """Read until the side channel has reported a frame boundary after now: what the firmware did
+        before this call (a reply the caller already holds, a BOOT notice) is then written."""
+        self._wait_for(time.monotonic_ns())
+
     @property
     def boot_id(self) -> int:
         """Boot id of the firmware's last BOOT notice."""
-        self._read()
+        self._caught_up()
         return self._boots[-1][1]
 
     @property
     def boots(self) -> list[tuple[int, int, int]]:
         """Every BOOT notice so far: (t_ns, boot_id, reason)."""
-        self._read()
+        self._caught_up()
         return list(self._boots)
 
     @property
     def counters(self) -> FirmwareCounts:
         """The firmware's own counters (commands, executed, duplicates, ...)."""
-        self._read()
+        self._caught_up()
         return self._counts
 
 
