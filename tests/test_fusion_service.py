@@ -277,7 +277,8 @@ def test_cloud_query_returns_ply_every_reader_opens(live: Live, tmp_path: Path) 
     assert ply["vertex"].count == len(c)
     assert set(np.unique(ply["vertex"]["robot"])) == {0, 1}
     ours = read_ply(path)
-    assert ours.robot_ids == ["r1", "r2"]
+    # the PLY names the robots in the map's index order (which came first is the liveliness events' order)
+    assert ours.robot_ids == live.service.fuser.robot_ids and sorted(ours.robot_ids) == ["r1", "r2"]
     assert np.allclose(ours.points, c, atol=1e-6)
     assert np.array_equal(ours.extras["count"], n)
 
