@@ -352,11 +352,10 @@ def test_goto_drives_there_and_the_profiles_see_from_where_it_stands(rig: Rig, c
         from triscan.tools.truth import cloud_distance_m
 
         assert all(abs(p.pose.x_m - 0.06) < 0.006 for p in got)
-        pts = []
-        for p in got:
-            T = base2map(p.pose.x_m, p.pose.y_m, p.pose.yaw_rad)
-            P = p.points.astype(np.float64)
-            pts.append(P @ T[:3, :3].T + T[:3, 3])
+        from triscan.protocol.geometry import transform_points
+
+        pts = [transform_points(base2map(p.pose.x_m, p.pose.y_m, p.pose.yaw_rad), p.points.astype(np.float64))
+               for p in got]
         d = cloud_distance_m(rig.sim.scene, np.concatenate(pts))
         assert len(d) > 500 and float(np.median(d)) < 0.002
         raw = np.concatenate([p.points for p in got]).astype(np.float64)

@@ -63,11 +63,11 @@ class TimedCamera:
 
 
 def _placed(profile: Any, pose: tuple[float, float, float]) -> np.ndarray:
+    """The Profile's points (N, 3) in map, placed at ``pose`` (x_m, y_m, yaw_rad)."""
     from triscan.agent.kinematics import base2map
+    from triscan.protocol.geometry import transform_points
 
-    T = base2map(*pose)
-    P = profile.points.astype(np.float64)
-    return np.asarray(P @ T[:3, :3].T + T[:3, 3])
+    return transform_points(base2map(*pose), profile.points.astype(np.float64))
 
 
 def run_speed(speed_mm_s: float, pairs: int, seed: int, session: Any, spool: Path, now: bool) -> dict[str, Any]:

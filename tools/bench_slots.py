@@ -70,6 +70,7 @@ def run_facing(scheduled: bool, pairs: int, seed: int, workdir: Path, slot_frame
     from triscan.agent.mcu import SerialMcuLink
     from triscan.agent.node import Agent
     from triscan.agent.settings import AgentSettings
+    from triscan.protocol.geometry import transform_points
     from triscan.protocol.session import local_endpoint, open_session, router_config
     from triscan.sim_scenes.facing import ROBOT_A, ROBOT_B, facing_scene
     from triscan.sim_scenes.plugin import SimRobot
@@ -129,8 +130,8 @@ def run_facing(scheduled: bool, pairs: int, seed: int, workdir: Path, slot_frame
     for profiles in got.values():
         for p in profiles:
             if p.n_points:
-                T = base2map(p.pose.x_m, p.pose.y_m, p.pose.yaw_rad)
-                pts.append(p.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3])
+                pts.append(transform_points(base2map(p.pose.x_m, p.pose.y_m, p.pose.yaw_rad),
+                                            p.points.astype(np.float64)))
     P = np.concatenate(pts) if pts else np.zeros((0, 3))
     d = cloud_distance_m(scene, P) if len(P) else np.zeros(0)
     out["points"] = len(P)
