@@ -21,6 +21,7 @@ holds a lock around both.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import zipfile
 from pathlib import Path
@@ -220,16 +221,24 @@ class VoxelMap:
         """
         pts = check_points(points_map, "points_map", finite=False)  # non-finite rows: dropped and counted below
         n = pts.shape[0]
-        robots = np.asarray(robot_index)
-        if robots.ndim not in (0, 1) or (robots.ndim == 1 and robots.shape[0] != n):
-            raise ValueError(f"expected robot_index an int or of shape ({n},), got {robots.shape}")
-        if not np.issubdtype(robots.dtype, np.integer):
-            raise ValueError(f"expected an integer robot_index, got dtype {robots.dtype}")
-        if robots.size and (robots.min() < 0 or robots.max() >= self.max_robots):
-            raise ValueError(
-                f"expected robot_index in 0..{self.max_robots - 1}, "
-                f"got range [{robots.min()}, {robots.max()}]"
-            )
+        if isinstance(robot_index, (int, np.integer)) and not isinstance(robot_index, bool):
+            # one robot for all points (the fusion's case, once per Profile): checked without arrays
+            if not 0 <= int(robot_index) < self.max_robots:
+                raise ValueError(
+                    f"expected robot_index in 0..{self.max_robots - 1}, got range [{robot_index}, {robot_index}]"
+                )
+            robots = np.asarray(int(robot_index))
+        else:
+            robots = np.asarray(robot_index)
+            if robots.ndim not in (0, 1) or (robots.ndim == 1 and robots.shape[0] != n):
+                raise ValueError(f"expected robot_index an int or of shape ({n},), got {robots.shape}")
+            if not np.issubdtype(robots.dtype, np.integer):
+                raise ValueError(f"expected an integer robot_index, got dtype {robots.dtype}")
+            if robots.size and (robots.min() < 0 or robots.max() >= self.max_robots):
+                raise ValueError(
+                    f"expected robot_index in 0..{self.max_robots - 1}, "
+                    f"got range [{robots.min()}, {robots.max()}]"
+                )
         inten = None
         if intensity is not None:
             inten = np.asarray(intensity, dtype=np.float64)
@@ -238,8 +247,9 @@ class VoxelMap:
         if n == 0:
             return 0
 
-        good = np.isfinite(pts).all(axis=1)
-        if not good.all():
+        pmin, pmax = float(pts.min()), float(pts.max())
+        if not (math.isfinite(pmin) and math.isfinite(pmax)):  # the extremes are finite only when all are
+            good = np.isfinite(pts).all(axis=1)
             self.points_rejected += int(n - good.sum())
             pts = pts[good]
             if robots.ndim == 1:
@@ -249,13 +259,14 @@ class VoxelMap:
             n = pts.shape[0]
             if n == 0:
                 return 0
+            pmin, pmax = float(pts.min()), float(pts.max())
 
-        lo, hi = np.floor(pts.min() / self.voxel_m), np.floor(pts.max() / self.voxel_m)
+        lo, hi = math.floor(pmin / self.voxel_m), math.floor(pmax / self.voxel_m)
         if lo < -MAX_VOXEL_INDEX or hi > MAX_VOXEL_INDEX:
             lim = MAX_VOXEL_INDEX * self.voxel_m
             raise ValueError(
                 f"expected points within ±{lim:.1f} m of the map origin, "
-                f"got coordinates in [{pts.min():.1f}, {pts.max():.1f}] m"
+                f"got coordinates in [{pmin:.1f}, {pmax:.1f}] m"
             )
         # held until the batch is reduced: copies of what the caller may reuse
         self._raw.append((pts.copy() if np.may_share_memory(pts, points_map) else pts, robots.copy(),
