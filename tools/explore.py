@@ -44,78 +44,24 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from triscan.fusion.planner import (
-    Move,
-    PlannerSettings,
-    Target,
-    assign,
-    clearance,
-    distance_field,
-    drivable,
-    footprint_mask,
-    geodesic,
-    path_to,
-    step_towards,
-    way_on,
+from triscan.fusion.exploration import (
+    Drive,
+    ExploreSettings,
+    ExploreState,
+    placed_ground,
+    plan_round,
+    unknown_count,
 )
 from triscan.protocol import Profile, SweepDone
 from triscan.sim_scenes.contact import Contact, ContactModel, path_outline
 from triscan.sim_scenes.shapes import Shape
 
+__all__ = ["ExploreResult", "ExploreSettings", "Leg", "explore_scene", "fuse_stops"]
+
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ExploreSettings:
-    """How the fleet explores. Lengths in metres, angles in radians unless named.
-
-    Attributes
-    ----------
-    rounds : int
-        Rounds of plan, drive and sweep after the first sweep.
-    speed_m_s : float
-        Driving speed (time to decide counts it).
-    drift_m_per_m, drift_rad_per_m : float
-        σ of the odometry error's random walk per metre driven.
-    start_sigma_m, start_sigma_rad : float
-        σ of the error each robot reports from the start.
-    blind_m, blind_side_m : float
-        The strip behind a robot's rear face taken as drivable at the start, and how far it
-        reaches past the robot's sides.
-    joint_step_deg : float
-        Step of a stop's sweep over the need's joint range.
-    sweep_s_per_profile : float
-        Time per Profile of a sweep (the agent's pair timing), s.
-    body_m : float
-        Radius of a robot's body for the truth's fall and bump check (the cube's half-diagonal).
-    candidates : int
-        The undecided obstacles nearest a robot it tries, nearest first.
-    looks : int
-        Sweeps from an obstacle's own viewpoints after which, still undecided, it is left.
-    progress_m : float
-        How much nearer its viewpoint a step towards it must bring a robot.
-    planner : PlannerSettings
-    """
-
-    rounds: int = 30
-    speed_m_s: float = 0.020
-    drift_m_per_m: float = 0.01
-    drift_rad_per_m: float = math.radians(1.0)
-    start_sigma_m: float = 0.004
-    start_sigma_rad: float = math.radians(0.4)
-    blind_m: float = 0.17
-    blind_side_m: float = 0.04
-    joint_step_deg: float = 1.0
-    sweep_s_per_profile: float = 1.0 / 15.0
-    body_m: float = 0.0707
-    candidates: int = 3
-    looks: int = 2
-    progress_m: float = 0.03
-    planner: PlannerSettings = field(default_factory=PlannerSettings)
 
 
 @dataclass
@@ -149,74 +95,6 @@ class ExploreResult:
     decided_time_s: float = 0.0
 
 
-def _unknown(obstacles: list[Any]) -> int:
-    return sum(1 for o in obstacles if o.verdict == "unknown")
-
-
-def _targets(g: Any, obstacles: list[Any]) -> list[Target]:
-    out = []
-    for o in obstacles:
-        if o.verdict != "unknown":
-            continue
-        for n in o.needs:
-            ab = g.floor_ab(np.array([[n.x_m, n.y_m]]))
-            i, j = (int(v) for v in g.cells_of(ab)[0])
-            out.append(Target(int(o.id), n.what, (i, j), float(n.yaw_rad), (float(n.joint_lo_deg),
-                                                                           float(n.joint_hi_deg))))
-    return out
-
-
-@dataclass(frozen=True)
-class _PlanGrid:
-    """The height grid's lattice over a wider window: cells offset by ``lo`` (2,), ``shape`` cells."""
-
-    g: Any
-    lo: NDArray[np.int64]
-    shape: tuple[int, int]
-
-    @property
-    def cell_m(self) -> float:
-        return float(self.g.cell_m)
-
-    def floor_ab(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.asarray(self.g.floor_ab(xy))
-
-    def cells_of(self, ab: NDArray[np.float64]) -> NDArray[np.int64]:
-        return np.asarray(self.g.cells_of(ab)) - self.lo
-
-    def inside(self, ij: NDArray[np.int64]) -> NDArray[np.bool_]:
-        return np.all((ij >= 0) & (ij < np.array(self.shape)), axis=1)
-
-
-def _placed_ground(pose: tuple[float, float, float], s: ExploreSettings, step_m: float) -> NDArray[np.float64]:
-    """Points (K, 2), map m, of the ground a robot was placed on and the blind strip behind it (module
-    docstring), ``step_m`` apart."""
-    x, y, yaw = pose
-    c, si = math.cos(yaw), math.sin(yaw)
-    half, side = 0.05, 0.05 + s.blind_side_m
-    bx, by = np.meshgrid(np.arange(-half - s.blind_m, half + 1e-9, step_m), np.arange(-side, side + 1e-9, step_m))
-    bx, by = bx.ravel(), by.ravel()
-    return np.stack([x + c * bx - si * by, y + si * bx + c * by], axis=1)
-
-
-def _placed_cells(g: Any, placed: NDArray[np.float64], doubt: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """The cells of the ground the robots were placed on (``placed`` (K, 2) map m) but where the light
-    showed anything but floor (``doubt``: raised, a pit, or crossed low near a pit, as its mouth is)."""
-    cells = g.cells_of(g.floor_ab(placed))
-    m = np.zeros(g.shape, dtype=bool)
-    ok = g.inside(cells)
-    m[cells[ok, 0], cells[ok, 1]] = True
-    return m & ~doubt
-
-
-def _standing(g: Any, placed: NDArray[np.bool_], centre_xy: NDArray[np.float64], s: ExploreSettings
-              ) -> NDArray[np.bool_]:
-    """``placed`` (:func:`_placed_cells`) and, around the robot's centre (2,) now, the ground under its
-    body (it stands there, free to turn)."""
-    centre = g.cells_of(g.floor_ab(centre_xy[None, :]))
-    return placed | footprint_mask(g.shape, centre, (s.planner.turn_clearance_m + g.cell_m) / g.cell_m)
-
-
 def _first_contact(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tuple[float, float]],
                    body_m: float) -> tuple[int, str]:
     """Along a true path (P, 2): how many of its points a robot reaches before its body touches
@@ -239,43 +117,48 @@ def _first_contact(scene: Any, path_xy: NDArray[np.float64], others_xy: list[tup
     return len(path_xy), first.describe()
 
 
-def _choose(k: int, start: tuple[int, int], dist: NDArray[np.float64], prev: NDArray[np.int64],
-            stop: NDArray[np.bool_], ground: NDArray[np.bool_], hopeful: NDArray[np.bool_], targets: list[Target],
-            plan: _PlanGrid, s: ExploreSettings, turned: set[tuple[tuple[int, int], int]]) -> Move | None:
-    """Robot ``k``'s move this round: to the nearest undecided obstacle's viewpoint it can reach, or
-    else one step towards it (the frontier nearest it by a way that might be drivable, its scanner
-    turned along that way, a full sweep)."""
-    from triscan.sim_scenes.raycast import RaycastSettings
+class _SimMotion:
+    """The simulator's motion of one round (:data:`~triscan.fusion.exploration.DriveFn`): a robot follows
+    its path in its own frame (the truth is shifted by where it truly stands), stops where its body
+    touches something (BUMP) or falls, and its odometry error grows with the distance driven."""
 
-    full = RaycastSettings().joint_deg
-    g = plan.g
-    order = sorted(targets, key=lambda t: math.hypot(t.cell[0] - start[0], t.cell[1] - start[1]))
-    for t in order[:s.candidates]:
-        got = assign([(dist, prev, stop)], [t], g.cell_m, s.planner)
-        if got:
-            return Move(k, got[0].target, got[0].path, got[0].length_m)
-        to_goal = geodesic(hopeful, t.cell)
-        step = step_towards(dist, stop, start, to_goal, ground, g.cell_m, s.progress_m)
-        if step is None:
-            # nothing nearer in reach: turn on the spot to look along the way on, once per place and heading
-            way = way_on(to_goal, start, g.cell_m) if stop[start] else None
-            if way is None:
-                continue
-            heading = round(math.degrees(math.atan2(way[1], way[0])) / 22.5) % 16
-            xy = g.map_xy(g.centres(np.array([start]) + plan.lo))[0]
-            place = (round(float(xy[0]) * 100), round(float(xy[1]) * 100))  # the cell in map, not in this plan
-            if (place, heading) in turned:
-                continue
-            turned.add((place, heading))
-            at = start
-        else:
-            at, way = step
-        here, there = g.map_xy(g.centres(np.array([at, (at[0] + way[0] * 10, at[1] + way[1] * 10)]) + plan.lo))
-        look = math.atan2(float(there[1] - here[1]), float(there[0] - here[0]))
-        yaw = math.atan2(math.sin(look + math.pi), math.cos(look + math.pi))  # the rear scanner looks that way
-        return Move(k, Target(t.obstacle_id, f"way to {t.what}", at, yaw, (full[0], full[-1])),
-                    path_to(prev, stop.shape, at), float(dist[at]) * g.cell_m)
-    return None
+    def __init__(self, rnd: int, now: Any, poses: NDArray[np.float64], s: ExploreSettings, state: ExploreState,
+                 res: ExploreResult, errors: dict[str, NDArray[np.float64]], var: dict[str, NDArray[np.float64]],
+                 rng: np.random.Generator) -> None:
+        self.rnd, self.now, self.poses, self.s, self.state, self.res = rnd, now, poses, s, state, res
+        self.errors, self.var, self.rng = errors, var, rng
+        self.true = {r.id: r for r in now.robots}
+        #: the joint angles each robot that moved sweeps, by id
+        self.moved: dict[str, tuple[float, ...]] = {}
+        #: the longest drive and sweep of the round, s
+        self.longest = 0.0
+
+    def __call__(self, k: int, d: Drive) -> Drive:
+        s, rid = self.s, d.robot_id
+        spec = self.true[rid]
+        belief = d.path_xy
+        path_xy = belief - belief[0] + [spec.x_m, spec.y_m]
+        reach, hit = _first_contact(self.now, path_xy, [(o.x_m, o.y_m) for o in self.true.values() if o.id != rid],
+                                    s.body_m)
+        if hit:  # it stops where it touched (the firmware's BUMP), or falls and moves no more
+            self.res.falls.append(f"round {self.rnd}: {rid} {hit}")
+            log.warning("round %d: %s %s on its way to obstacle %d", self.rnd, rid, hit, d.obstacle_id)
+            self.state.stuck.add(rid)
+            keep = max(1, reach)
+            path_xy, belief = path_xy[:keep], belief[:keep]
+            d = dataclasses.replace(d, path_xy=belief, length_m=float(np.sum(np.hypot(*np.diff(belief, axis=0).T))))
+        step = d.length_m
+        self.errors[rid] = self.errors[rid] + self.rng.normal(0.0, 1.0, 3) * [
+            s.drift_m_per_m * step, s.drift_m_per_m * step, s.drift_rad_per_m * step]
+        self.var[rid] = self.var[rid] + np.array([s.drift_m_per_m * step, s.drift_rad_per_m * step]) ** 2
+        yaw = d.yaw_rad - float(self.poses[k, 2]) + spec.yaw_rad  # the turn, in its frame
+        self.true[rid] = dataclasses.replace(spec, x_m=float(path_xy[-1, 0]), y_m=float(path_xy[-1, 1]),
+                                             yaw_deg=math.degrees(math.atan2(math.sin(yaw), math.cos(yaw))))
+        j_lo, j_hi = d.joint_deg
+        self.moved[rid] = tuple(float(a) for a in np.arange(j_lo, j_hi + 1e-9, s.joint_step_deg))
+        self.res.legs.append(Leg(self.rnd, rid, d.obstacle_id, d.what, path_xy, d.length_m))
+        self.longest = max(self.longest, d.length_m / s.speed_m_s + len(self.moved[rid]) * s.sweep_s_per_profile)
+        return d
 
 
 def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = ExploreSettings(),
@@ -294,7 +177,6 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
     """
     from triscan.agent.kinematics import RobotBody
     from triscan.fusion.fuser import Fuser
-    from triscan.fusion.heightgrid import CellState
     from triscan.fusion.settings import FusionSettings
     from triscan.sim_scenes.raycast import Lit, RaycastSettings, robot_sweep
     from triscan.sim_scenes.world import World
@@ -328,126 +210,29 @@ def explore_scene(scene: Any, seed: int = 0, settings: ExploreSettings = Explore
         f.realign()
 
     t0 = time.perf_counter()
-    placed = np.concatenate([_placed_ground((r.x_m, r.y_m, r.yaw_rad), s, 0.005) for r in scene.robots])
-    stuck: set[str] = set()  # robots that fell: they move no more
-    # sweeps from an obstacle's own viewpoints, by its id: one that stays undecided after ``looks`` of
-    # them is left (its viewpoint may show nothing new: a top above every camera)
-    looked: dict[int, int] = {}
-    # the headings (of 16) a robot turned to on the spot, by where it stood (its map position to the cm)
-    turns: dict[str, set[tuple[tuple[int, int], int]]] = {}
+    state = ExploreState(np.concatenate([placed_ground((r.x_m, r.y_m, r.yaw_rad), s) for r in scene.robots]))
     sweep(scene, [r.id for r in scene.robots], 1, {})
     before = f.obstacles()
     res = ExploreResult(scene, before, f.grid(), f)
     sweep_s = len(RaycastSettings().joint_deg) * s.sweep_s_per_profile
     res.sim_time_s = res.decided_time_s = sweep_s
-    undecided = _unknown(before)
+    undecided = unknown_count(before)
     now = scene
     for rnd in range(1, s.rounds + 1):
-        obstacles = f.obstacles()
-        g = f.grid()
-        targets = _targets(g, obstacles)
-        if g is None or not targets:
-            break
-        poses, ids = f.robot_poses()
-        # the map is as uncertain as the least sure robot that made it: each clearance grows by 3 σ of the
-        # position error the robots report (it grows as they drive), beyond the start's
-        sigma = max(math.sqrt(float(tr.last_pose_cov[0, 0])) for tr in f.robots.values()
-                    if tr.last_pose_cov is not None)
-        extra = 3.0 * max(0.0, sigma - s.start_sigma_m)
-        ps = dataclasses.replace(s.planner, drive_clearance_m=s.planner.drive_clearance_m + extra,
-                                 turn_clearance_m=s.planner.turn_clearance_m + extra,
-                                 mouth_m=s.planner.mouth_m + extra)
-        # the plan's grid: the height grid's cells, widened to hold every robot (unknown ground there)
-        rc = g.cells_of(g.floor_ab(poses[:, :2]))
-        tc = np.array([t.cell for t in targets], dtype=np.int64).reshape(-1, 2)
-        every = np.vstack([rc, tc])  # the robots, and the viewpoints they may be sent to
-        pad = math.ceil((s.planner.turn_clearance_m + s.blind_m + 0.1) / g.cell_m)
-        lo = np.minimum(every.min(axis=0) - pad, 0)
-        hi = np.maximum(every.max(axis=0) + pad + 1, g.shape)
-        free = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
-        window = (slice(-lo[0], -lo[0] + g.shape[0]), slice(-lo[1], -lo[1] + g.shape[1]))
-        free[window] = drivable(g.state == CellState.FLOOR, g.state == CellState.CLEAR,
-                                g.mask(CellState.RAISED, CellState.PIT), g.cell_m, ps,
-                                pit=g.state == CellState.PIT)
-        plan = _PlanGrid(g, lo, (int(free.shape[0]), int(free.shape[1])))
-        # where a way might lead: nothing seen stands within a robot's half-width of it
-        seen = np.zeros(free.shape, dtype=np.uint8)
-        seen[window] = g.mask(CellState.RAISED, CellState.PIT)
-        # the light showed something there: raised, or a pit (and two cells round it), or it crossed low
-        # near a pit without finding the floor over more than a gap between floor lines (its mouth)
-        pit = np.zeros(free.shape, dtype=np.uint8)
-        pit[window] = g.mask(CellState.PIT)
-        mouth = np.zeros(free.shape, dtype=bool)
-        mouth[window] = g.mask(CellState.CLEAR)
-        mouth &= ~free & (cv2.dilate(pit, np.ones((13, 13), np.uint8)) > 0)
-        doubt = cv2.dilate(((seen > 0) | mouth).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        placed_now = _placed_cells(plan, placed, doubt)
-        hopeful = clearance(seen == 0, np.zeros(free.shape, dtype=bool), g.cell_m) > s.planner.drive_clearance_m
-        cells = rc - lo
-        targets = [dataclasses.replace(t, cell=(t.cell[0] - int(lo[0]), t.cell[1] - int(lo[1]))) for t in targets]
-        radius_cells = (s.body_m + s.planner.robot_gap_m) / g.cell_m
-        true = {r.id: r for r in now.robots}
-        moved: dict[str, tuple[float, ...]] = {}
-        longest = 0.0
-        taken: set[int] = set()
-        driven = 0.0
-        for k, rid in enumerate(ids):  # one robot after the other: each plans around where the others are now
-            if rid in stuck:
-                continue
-            others = footprint_mask(free.shape, np.delete(cells, k, axis=0), radius_cells)
-            room = clearance(free | _standing(plan, placed_now, poses[k, :2], s), others, g.cell_m)
-            drive = room > ps.drive_clearance_m
-            start = (int(cells[k, 0]), int(cells[k, 1]))
-            drive[start] = True  # where it stands
-            dist, prev = distance_field(drive, start, s.planner.max_path_m / g.cell_m)
-            stop = room > ps.turn_clearance_m
-            mv = _choose(k, start, dist, prev, stop, free, hopeful & ~others,
-                         [t for t in targets if t.obstacle_id not in taken and looked.get(t.obstacle_id, 0) < s.looks],
-                         plan, s, turns.setdefault(rid, set()))
-            if mv is None:
-                continue
-            if not mv.target.what.startswith("way to "):
-                looked[mv.target.obstacle_id] = looked.get(mv.target.obstacle_id, 0) + 1
-            taken.add(mv.target.obstacle_id)
-            spec = true[rid]
-            belief = g.map_xy(g.centres(mv.path + lo))  # the path as the map places it
-            # the robot follows it in its own frame: the truth is shifted by where it truly stands
-            path_xy = belief - belief[0] + [spec.x_m, spec.y_m]
-            reach, hit = _first_contact(now, path_xy, [(o.x_m, o.y_m) for o in true.values() if o.id != rid],
-                                        s.body_m)
-            if hit:  # it stops where it touched (the firmware's BUMP), or falls and moves no more
-                res.falls.append(f"round {rnd}: {rid} {hit}")
-                log.warning("round %d: %s %s on its way to obstacle %d", rnd, rid, hit, mv.target.obstacle_id)
-                stuck.add(rid)
-                keep = max(1, reach)
-                path_xy, belief = path_xy[:keep], belief[:keep]
-                mv = Move(mv.robot, mv.target, mv.path[:keep], float(np.sum(np.hypot(*np.diff(belief, axis=0).T))))
-            step = mv.length_m
-            errors[rid] = errors[rid] + rng.normal(0.0, 1.0, 3) * [s.drift_m_per_m * step, s.drift_m_per_m * step,
-                                                                   s.drift_rad_per_m * step]
-            var[rid] = var[rid] + np.array([s.drift_m_per_m * step, s.drift_rad_per_m * step]) ** 2
-            yaw = mv.target.yaw_rad - float(poses[k, 2]) + spec.yaw_rad  # the turn, in its frame
-            true[rid] = dataclasses.replace(spec, x_m=float(path_xy[-1, 0]), y_m=float(path_xy[-1, 1]),
-                                            yaw_deg=math.degrees(math.atan2(math.sin(yaw), math.cos(yaw))))
-            j_lo, j_hi = mv.target.joint_deg
-            moved[rid] = tuple(float(a) for a in np.arange(j_lo, j_hi + 1e-9, s.joint_step_deg))
-            cells[k] = mv.path[-1]
-            poses[k] = (belief[-1, 0], belief[-1, 1], mv.target.yaw_rad)
-            res.legs.append(Leg(rnd, rid, mv.target.obstacle_id, mv.target.what, path_xy, mv.length_m))
-            longest = max(longest, mv.length_m / s.speed_m_s + len(moved[rid]) * s.sweep_s_per_profile)
-            driven += mv.length_m
-        if not moved:
+        motion = _SimMotion(rnd, now, f.robot_poses()[0], s, state, res, errors, var, rng)
+        driven = plan_round(f, state, s, motion)
+        if not driven:
             break
         res.rounds_run = rnd
-        now = dataclasses.replace(now, robots=tuple(true[r.id] for r in now.robots))
-        sweep(now, list(moved), rnd + 1, moved)
-        res.sim_time_s += longest
-        left = _unknown(f.obstacles())
+        now = dataclasses.replace(now, robots=tuple(motion.true[r.id] for r in now.robots))
+        sweep(now, list(motion.moved), rnd + 1, motion.moved)
+        res.sim_time_s += motion.longest
+        left = unknown_count(f.obstacles())
         if left < undecided:
             res.decided_time_s = res.sim_time_s
         undecided = left
-        log.info("round %d: %d robots drove %.2f m, %d undecided (%.1f s)", rnd, len(moved), driven, left,
-                 time.perf_counter() - t0)
+        log.info("round %d: %d robots drove %.2f m, %d undecided (%.1f s)", rnd, len(motion.moved),
+                 sum(d.length_m for d in driven), left, time.perf_counter() - t0)
     res.after = f.obstacles()
     res.scan = FleetScan(now, tuple(profiles), tuple(sweeps), {r.id: (r.x_m, r.y_m, r.yaw_rad) for r in now.robots},
                          {}, {k: (float(v[0]), float(v[1]), float(v[2])) for k, v in errors.items()},
