@@ -303,7 +303,8 @@ class Fuser:
                 self._resend.add(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
             T = profile.pose.to_matrix()
             R, t = T[:3, :3], T[:3, 3]
-            pts = profile.points.astype(np.float64) @ R.T + t  # a Profile's points are (N, 3) and finite by construction
+            # a Profile's points are (N, 3) and finite by construction
+            pts = profile.points.astype(np.float64) @ R.T + t
             if len(pts):
                 try:
                     tr.voxmap.insert(pts, 0, profile.intensity)

@@ -421,6 +421,17 @@ class FusionService:
         self.slots_sent: dict[str, tuple[int, int]] = {}
         if settings.laser_slots:
             self._threads.append(threading.Thread(target=self._slots_loop, name="fusion-slots", daemon=True))
+        #: the explorer (``--explore``): robots sent to look; None when off
+        self.explorer: Any = None
+        if settings.explore:
+            from triscan.fusion.explorer import Explorer, ExplorerSettings, ZenohRobotLink
+
+            limits = ExplorerSettings(rounds=settings.explore_rounds, budget_m=settings.explore_budget_m,
+                                      speed_m_s=settings.explore_speed_m_s)
+            self.explorer = Explorer(fuser, self.engine, ZenohRobotLink(session, fleet), lambda: self.robots_alive,
+                                     limits)
+            self._queryables.append(session.declare_queryable(self.key("explore"), self._on_explore_query))
+            self._threads.append(threading.Thread(target=self._explore, name="fusion-explore", daemon=True))
         for t in self._threads:
             t.start()
         log.info("fusion service for fleet %r up%s", fleet, "" if site is None else
@@ -562,6 +573,20 @@ class FusionService:
         except Exception as exc:  # a closing session, a malformed reply
             log.warning("resend request to %s failed: %s", robot, exc)
         return None
+
+    def _explore(self) -> None:
+        try:
+            self.explorer.run(self._stop)
+        except Exception:
+            log.exception("exploration failed")
+            self.explorer._set(state="failed")
+
+    def _on_explore_query(self, query: Any) -> None:
+        """``fusion/explore``: the explorer's report (:meth:`~triscan.fusion.explorer.Explorer.report`), JSON."""
+        try:
+            query.reply(self.key("explore"), json.dumps(self.explorer.report()).encode())
+        except Exception as exc:  # a query that went away
+            log.warning("explore query not answered: %s", exc)
 
     def _slots_loop(self, period_s: float = 1.0) -> None:
         """Keep the live robots' laser slots (:func:`~triscan.protocol.slots.assign_slots`) up to date."""
@@ -784,6 +809,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-slots", action="store_true", default=None,
                    help="give the live robots laser time slots so that neighbours never light at once "
                    "([fusion] laser_slots; docs/agent.md, \"Laser time slots\")")
+    p.add_argument("--explore", action="store_true", default=None,
+                   help="send the live robots to look where verdicts are undecided: a first sweep each, then rounds "
+                   "of goto and sweep until every verdict is decided or the budget is spent ([fusion] explore; "
+                   "docs/explore.md)")
+    p.add_argument("--explore-rounds", type=int, default=None, metavar="N",
+                   help="rounds of the exploration at most ([fusion] explore_rounds, default 30)")
+    p.add_argument("--explore-budget-m", type=float, default=None, metavar="M",
+                   help="distance the robots may drive in all ([fusion] explore_budget_m, default 20)")
+    p.add_argument("--explore-speed-m-s", type=float, default=None, metavar="V",
+                   help="driving speed asked of the robots ([fusion] explore_speed_m_s, default 0.02)")
     site = p.add_argument_group("several base stations (docs/sites.md)")
     site.add_argument("--site", type=Path, default=None, metavar="site.toml",
                       help="the site's regions (tiles or polygons in map, m), one service each: with --region")
@@ -808,6 +843,9 @@ def settings_from(args: argparse.Namespace) -> FusionSettings:
         path, tables, fleet=args.fleet, voxel_m=None if args.voxel_mm is None else args.voxel_mm * 1e-3,
         align=False if getattr(args, "no_align", False) else None,
         laser_slots=True if getattr(args, "laser_slots", None) else None,
+        explore=True if getattr(args, "explore", None) else None,
+        explore_rounds=getattr(args, "explore_rounds", None), explore_budget_m=getattr(args, "explore_budget_m", None),
+        explore_speed_m_s=getattr(args, "explore_speed_m_s", None),
     )
 
 

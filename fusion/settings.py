@@ -49,9 +49,12 @@ FUSION_RANGES: dict[str, tuple[float, float]] = {
     "floor_fit_voxels": (100, 100_000_000),
     "clock_tolerance_s": (0.001, 86_400.0),
     "laser_conflict_m": (0.0, 100.0),
+    "explore_rounds": (1, 10_000),
+    "explore_budget_m": (0.0, 100_000.0),
+    "explore_speed_m_s": (0.001, 0.2),
 }
-_INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels"}
-_BOOLS = {"align", "carve_rays", "incremental_summaries", "laser_slots"}
+_INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels", "explore_rounds"}
+_BOOLS = {"align", "carve_rays", "incremental_summaries", "laser_slots", "explore"}
 
 #: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
 #: is level.
@@ -102,6 +105,16 @@ class FusionSettings:
         captures at its own pace; slots cost pairs per second, ``triscan-bench slots``).
     laser_conflict_m : float
         Robots closer than this get different slots, m.
+    explore : bool
+        Send the live robots to look where verdicts are undecided (:mod:`triscan.fusion.explorer`:
+        a first sweep each, then rounds of goto and sweep), until every verdict is decided or the
+        budget is spent. Off by default: robots are then commanded by whoever runs them.
+    explore_rounds : int
+        Rounds of the exploration at most.
+    explore_budget_m : float
+        Distance the robots may drive in all while exploring, m.
+    explore_speed_m_s : float
+        The speed asked of the robots' goto while exploring, m/s.
     resend_attempts : int
         Requests for a sweep's missing Profiles before they are counted lost.
     summary_period_s : float
@@ -144,6 +157,10 @@ class FusionSettings:
     resend_after_s: float = 1.0
     laser_slots: bool = False
     laser_conflict_m: float = 2.0
+    explore: bool = False
+    explore_rounds: int = 30
+    explore_budget_m: float = 20.0
+    explore_speed_m_s: float = 0.02
     resend_attempts: int = 3
     summary_period_s: float = 0.05
     checkpoint_period_s: float = 10.0

@@ -25,8 +25,9 @@ base ``<name>`` (a fusion service's identity when it is a *client*: ``triscan-fu
     ``robot/*/sweep/**``, ``robot/*/status``) and declare the robots' liveliness tokens and command
     queryables it routes (``robot/**``).
 viewer ``<name>``
-    subscribe to and query ``fusion/obstacles``, ``fusion/status``, ``fusion/cloud`` and ``fusion/points``
-    (the fused cloud as ROS 2 PointCloud2, for a zenoh-bridge-ros2dds); nothing else
+    subscribe to and query ``fusion/obstacles``, ``fusion/status``, ``fusion/cloud``, ``fusion/points``
+    (the fused cloud as ROS 2 PointCloud2, for a zenoh-bridge-ros2dds) and ``fusion/explore`` (what
+    the explorer did); nothing else
     (``fusion/export`` writes files on the base station: an operator's).
 operator ``<name>``
     a viewer's rights, ``fusion/export`` (a site's regional ``fusion/export/<region>`` too: one query
@@ -46,7 +47,7 @@ from triscan.protocol.pki import Roster
 MESSAGES: Final = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                    "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 FLOWS: Final = ("ingress", "egress")
-VIEWER_TOPICS: Final = ("obstacles", "status", "cloud", "points")
+VIEWER_TOPICS: Final = ("obstacles", "status", "cloud", "points", "explore")
 
 
 def _rule(rid: str, flow: str, messages: tuple[str, ...], key_exprs: list[str]) -> dict[str, Any]:

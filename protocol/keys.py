@@ -10,6 +10,7 @@ Layout (``ARCHITECTURE.md``)::
     triscan/<fleet>/fusion/obstacles          ObstacleSummary
     triscan/<fleet>/fusion/cloud              fused cloud (queryable)
     triscan/<fleet>/fusion/status             FusionStatus
+    triscan/<fleet>/fusion/explore            what the explorer did, JSON (queryable; --explore)
     triscan/<fleet>/fusion/points             the fused cloud, ROS 2 sensor_msgs/msg/PointCloud2 (CDR)
     triscan/<fleet>/fusion/ack/<robot>        FusionAck: what the service holds durably of that robot
     triscan/<fleet>/fusion/alive              the service's liveliness token (it acknowledges)
@@ -52,7 +53,7 @@ FusionTopic = Literal["obstacles", "cloud", "status", "alive", "points"]
 #: robot topics whose keys may carry regions (:func:`region_key`)
 REGION_TOPICS: Final = ("profile", "sweep")
 #: fusion topics a regional service publishes or answers under ``fusion/<topic>/<region>``
-REGION_FUSION_TOPICS: Final = ("obstacles", "cloud", "status", "points", "export")
+REGION_FUSION_TOPICS: Final = ("obstacles", "cloud", "status", "points", "export", "explore")
 
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 

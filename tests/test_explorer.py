@@ -1,0 +1,147 @@
+"""The fusion service's explorer (``--explore``): live robots sent to look over Zenoh.
+
+The end-to-end test runs the real parts: a fusion service on a Zenoh router on 127.0.0.1, a
+simulated robot's agent (its MCU on a pseudo-terminal, its camera rendering the scene from where
+the simulated firmware truly drove it) as a client of that router. The explorer has it sweep, plans
+a round over the map, sends it ``cmd/goto`` waypoints in its odom frame and a sweep there.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from waiting import wait_until
+
+from triscan.agent.heads import make_heads
+from triscan.agent.mcu import SerialMcuLink
+from triscan.agent.node import Agent
+from triscan.agent.settings import AgentSettings
+from triscan.fusion.explorer import to_map, to_odom, waypoints
+from triscan.fusion.fuser import Fuser
+from triscan.fusion.service import FusionService
+from triscan.fusion.settings import FusionSettings
+from triscan.protocol import keys
+from triscan.protocol.session import client_config, first_reply, local_endpoint, open_session, router_config
+from triscan.sim_scenes.plugin import SimRobot
+
+FLEET = "explore"
+
+
+def test_waypoints_keep_a_path_within_the_tolerance_and_leave_out_the_start() -> None:
+    # an L-shaped path of 10 mm cells with a one-cell wobble on its first leg
+    leg1 = np.column_stack([np.arange(0, 0.2, 0.01), np.zeros(20)])
+    leg1[7, 1] = 0.003
+    leg2 = np.column_stack([np.full(15, 0.2), np.arange(0.0, 0.15, 0.01)])
+    path = np.vstack([leg1, leg2])
+    w = waypoints(path, 0.005)
+    assert len(w) == 2  # the corner and the end; the wobble (3 mm) is within the tolerance
+    assert np.allclose(w[0], (0.2, 0.0), atol=0.011) and np.allclose(w[-1], path[-1])
+    # every path point lies within the tolerance of the straight legs through the start and the corners
+    legs = np.vstack([path[:1], w])
+    for p in path:
+        d = min(_segment_distance(p, a, b) for a, b in itertools.pairwise(legs))
+        assert d <= 0.005 + 1e-6
+    assert len(waypoints(path, 0.0001)) > 2  # a tighter tolerance keeps the wobble
+    assert waypoints(path[:1], 0.005).shape == (0, 2)
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def test_map_goals_go_to_odom_by_the_inverse_of_the_correction_and_back() -> None:
+    from triscan.protocol.messages import pose_matrix
+
+    c = pose_matrix(0.03, -0.02, math.radians(4.0))  # odom -> map
+    x, y, yaw = to_odom(c, 0.5, 0.25, math.radians(30.0))
+    back = c @ pose_matrix(x, y, yaw)
+    assert np.allclose(back[:2, 3], (0.5, 0.25), atol=1e-12)
+    assert math.isclose(math.atan2(back[1, 0], back[0, 0]), math.radians(30.0), abs_tol=1e-12)
+    assert np.allclose(to_map(c, x, y), (0.5, 0.25), atol=1e-12)
+
+
+class Robot:
+    """A simulated robot on a scene and its agent, a client of the service's router."""
+
+    def __init__(self, scene: str, rid: str, endpoint: str, spool: Path) -> None:
+        self.sim = SimRobot(scene, rid, seed=3, odometry_error=(0.0, 0.0, 0.0))
+        self.mcu = SerialMcuLink(self.sim.serial_port)
+        settings = AgentSettings(robot_id=rid, fleet=FLEET, spool_dir=spool, status_period_s=60.0)
+        heads = make_heads(("rear",), {"rear": self.sim.camera("rear")}, {"rear": self.sim.geometry("rear")}, None)
+        self.session = open_session(client_config([endpoint]))
+        self.agent = Agent(settings, self.session, self.mcu, heads)
+        self.runner = threading.Thread(target=self.agent.run, args=(False,))
+        self.runner.start()
+
+    def pose(self) -> tuple[float, float, float]:
+        return self.sim.true_pose(self.sim.firmware.now_ns())
+
+    def close(self) -> None:
+        self.agent.stop()
+        self.runner.join(timeout=10)
+        self.agent.close(drain_s=2.0)
+        self.session.close()
+        self.mcu.close()
+        self.sim.close()
+
+
+@pytest.fixture
+def service_and_robot(tmp_path: Path) -> Iterator[tuple[FusionService, Robot, str]]:
+    ep = local_endpoint()
+    settings = FusionSettings(fleet=FLEET, explore=True, explore_rounds=2, explore_speed_m_s=0.05)
+    with open_session(router_config([ep])) as router:
+        service = FusionService(Fuser(settings), router, settings)
+        robot = Robot("steps", "r1", ep, tmp_path / "spool")
+        try:
+            yield service, robot, ep
+        finally:
+            robot.close()
+            service.close()
+
+
+def test_the_service_sends_a_robot_to_look_and_the_map_decides_what_one_sweep_left_unknown(
+        service_and_robot: tuple[FusionService, Robot, str]) -> None:
+    """``steps``: one robot, a step whose top its first sweep cannot see (unknown). The explorer has it
+    sweep, drive to the step's viewpoint by gotos in its odom frame, sweep there; the step is then
+    decided, the robot truly went where the plan said (the firmware's true pose), fell nowhere, and
+    its Profiles from there are placed on the scene's surfaces."""
+    from triscan.tools.truth import cloud_distance_m
+
+    service, robot, ep = service_and_robot
+    start = robot.pose()
+    explorer = service.explorer
+    assert explorer is not None
+    assert wait_until(lambda: explorer.report()["state"] in ("done", "stopped", "failed"), 400, period_s=1.0), \
+        explorer.report()
+    rep = explorer.report()
+    assert rep["state"] == "done", rep
+    assert rep["unknown_before"] >= 1 and rep["unknown_after"] < rep["unknown_before"], rep
+    legs = rep["legs"]
+    assert legs and all(leg["result"] == "arrived" for leg in legs), legs
+    assert not robot.sim.firmware.fallen and not robot.sim.firmware.bumped
+    x, y, _ = robot.pose()
+    moved = math.hypot(x - start[0], y - start[1])
+    assert moved > 0.05, (start, (x, y))
+    # it stands where the last leg ended, by the map (its correction) and truly (the start error is 0)
+    end = legs[-1]["end_m"]
+    assert math.hypot(x - end[0], y - end[1]) < 0.02, (end, (x, y))
+    # two sweeps or more, the Profiles of every one placed on the scene
+    tr = service.fuser.robots["r1"]
+    assert tr.sweeps >= 2
+    centroids = service.fuser.fused()[0]
+    d = cloud_distance_m(robot.sim.scene, centroids)
+    assert float(np.median(d)) < 0.003
+    # the report over Zenoh, as the demo polls it
+    with open_session(client_config([ep])) as client:
+        reply = first_reply(client, keys.regional_fusion_key(FLEET, "explore", None), 10.0)
+        assert reply is not None and reply.ok is not None
+        assert json.loads(reply.ok.payload.to_bytes())["state"] == "done"
