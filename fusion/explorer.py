@@ -15,7 +15,11 @@
 It ends when a round moves no robot, after ``rounds`` rounds, or when the robots drove
 ``budget_m`` in all. What it did is in :meth:`Explorer.report` (the service answers
 ``triscan/<fleet>/fusion/explore`` with it): its ``state`` (``waiting``, ``sweeping``, ``driving``,
-``done``, ``stopped``), the round, each leg, the undecided count before and after.
+``done``, ``stopped``, ``failed``), ``round`` (the round under way; at the end, the last round
+that drove), each leg (``round``, ``robot_id``, ``obstacle_id``, ``what``, ``length_m``,
+``result``: how its goto ended, ``end_m``: where it ended in map, ``sweep_deg``), ``driven_m``,
+``unknown_before`` and ``unknown_after`` (undecided entries after the first sweeps and now),
+``stuck`` (robots that bumped, fell or stopped answering: they move no more).
 
 The Zenoh side is the small :class:`RobotLink` interface, so that the explorer's logic runs the same
 over a real session and in a test.
@@ -187,8 +191,8 @@ class Explorer:
             self._set(unknown_after=left)
             log.info("explore round %d: %d robots drove %.2f m (%.2f m in all), %d undecided", rnd, len(done),
                      sum(d.length_m for d in done), driven_m, left)
-        self._set(state="stopped" if stop.is_set() else "done",
-                  unknown_after=unknown_count(self.fuser.obstacles()))
+        self._set(state="stopped" if stop.is_set() else "done", unknown_after=unknown_count(self.fuser.obstacles()),
+                  round=max((leg["round"] for leg in self._report["legs"]), default=0))
         log.info("explore %s: %s", self._report["state"], {k: v for k, v in self.report().items() if k != "legs"})
         return self.report()
 

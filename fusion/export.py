@@ -629,6 +629,7 @@ def write_topview(
     title: str = "triscan fused map (top view)",
     dpi: int = 150,
     ground: tuple[npt.ArrayLike, Sequence[float], float] | None = None,
+    tracks: Mapping[str, npt.ArrayLike] | None = None,
 ) -> Path:
     """Draw the map from above as a PNG: height colour-coded, obstacles outlined and labelled.
 
@@ -659,6 +660,9 @@ def write_topview(
     ground : tuple, optional
         ``(occupancy (nx, ny), origin_xy_m, resolution_m)`` as :func:`write_occupancy` takes them:
         ground never seen is shaded grey, floor seen white, occupied cells (raised or pit) pale red.
+    tracks : mapping of str to array_like, shape (S, 2) or (S, 3), optional
+        Each robot's stops in order, m (:meth:`~triscan.fusion.fuser.Fuser.robot_tracks`): a robot
+        that stood in more than one place has its path drawn, stop to stop.
 
     Returns
     -------
@@ -726,13 +730,24 @@ def write_topview(
             _label(ob), (x, y), xytext=(6, 6), textcoords="offset points", fontsize=7,
             color=colour, bbox={"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.75, "lw": 0},
         )
+    drove = False
+    for rid, track in (tracks or {}).items():
+        t = np.asarray(track, dtype=np.float64)
+        if t.ndim != 2 or t.shape[1] not in (2, 3):
+            raise ValueError(f"expected the track of {rid} of shape (S, 2) or (S, 3), got {t.shape}")
+        if len(t) < 2:
+            continue
+        ax.plot(t[:, 0], t[:, 1], "--", color="tab:red", linewidth=1.0, alpha=0.8,
+                label=None if drove else "paths driven (stop to stop)")
+        ax.plot(t[:, 0], t[:, 1], ".", color="tab:red", markersize=3)
+        drove = True
     if robots is not None:
         ax.plot(robots[:, 0], robots[:, 1], "^", color="tab:red", markersize=7, label="robots")
         for i, (rx, ry) in enumerate(robots[:, :2]):
             if i < len(robot_ids):
                 ax.annotate(robot_ids[i], (rx, ry), xytext=(4, -10), textcoords="offset points",
                             fontsize=7, color="tab:red")
-    if robots is not None or ground is not None:
+    if robots is not None or ground is not None or drove:
         ax.legend(loc="upper right", fontsize=8)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")

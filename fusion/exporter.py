@@ -79,7 +79,8 @@ def export_fused(fuser: Fuser, out_dir: Path, color_by: str = "robot") -> dict[s
         ground = (grid.occupancy(), (float(origin[0]), float(origin[1])), grid.cell_m)
         paths["occupancy"], paths["occupancy_yaml"] = write_occupancy(out_dir / "occupancy.pgm", *ground)
     paths["topview"] = write_topview(out_dir / "topview.png", c, None, obstacles, floor_z,
-                                     positions if len(positions) else None, pos_ids, ground=ground)
+                                     positions if len(positions) else None, pos_ids, ground=ground,
+                                     tracks=fuser.robot_tracks())
     log.info("exported %d points, %d obstacles to %s", len(c), len(obstacles), out_dir)
     return paths
 

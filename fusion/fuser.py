@@ -675,13 +675,21 @@ class Fuser:
     def robot_stops(self) -> npt.NDArray[np.float64]:
         """Every place a robot stood (:attr:`RobotTrack.stops`) in ``map`` under its correction, (S, 3):
         x_m, y_m, yaw_rad."""
+        tracks = list(self.robot_tracks().values())
+        return np.concatenate(tracks) if tracks else np.zeros((0, 3))
+
+    def robot_tracks(self) -> dict[str, npt.NDArray[np.float64]]:
+        """Each robot's stops in the order it stood there, in ``map`` under its correction: robot id →
+        (S, 3) x_m, y_m, yaw_rad (the path it drove, stop to stop; robots in index order)."""
         with self._lock:
-            rows = []
+            out = {}
             for r in sorted(self.robots.values(), key=lambda r: r.index):
+                rows = []
                 for x, y, a in r.stops:
                     T = r.correction @ pose_matrix(x, y, a)
                     rows.append((T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])))
-        return np.array(rows, dtype=np.float64).reshape(-1, 3)
+                out[r.robot_id] = np.array(rows, dtype=np.float64).reshape(-1, 3)
+        return out
 
     def robot_positions(self) -> tuple[npt.NDArray[np.float64], list[str]]:
         """Last known (corrected) robot positions (R, 2) m in ``map`` and their ids."""

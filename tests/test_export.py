@@ -263,6 +263,25 @@ def test_topview_png(tmp_path):
         write_topview(tmp_path / "bad.png", cents, None, robot_positions=[1.0, 2.0])
 
 
+def test_topview_draws_the_paths_robots_drove_stop_to_stop(tmp_path):
+    """A robot that stood in several places (``tracks``) has its path drawn in red across the map; one
+    that stood in one place draws nothing more."""
+    import matplotlib.image as mpimg
+
+    floor = np.column_stack([np.random.default_rng(2).uniform(-1, 1, (3000, 2)), np.zeros(3000)])
+    path = np.array([[-0.8, -0.8, 0.0], [-0.8, 0.8, 0.0], [0.8, 0.8, 0.0]])
+    still = write_topview(tmp_path / "still.png", floor, None, tracks={"r1": path[:1]})
+    drove = write_topview(tmp_path / "drove.png", floor, None, tracks={"r1": path, "r2": path[:1, :2]})
+
+    def reddish(p: pathlib.Path) -> int:
+        img = mpimg.imread(p)[..., :3]
+        return int(np.sum((img[..., 0] > 0.7) & (img[..., 1] < 0.35) & (img[..., 2] < 0.35)))
+
+    assert reddish(drove) > reddish(still) + 500  # two legs of 1.6 m each, dashed
+    with pytest.raises(ValueError, match=r"track of r1 of shape \(S, 2\) or \(S, 3\)"):
+        write_topview(tmp_path / "bad.png", floor, None, tracks={"r1": [1.0, 2.0]})
+
+
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     n=st.integers(0, 50),

@@ -76,6 +76,16 @@ class Monitor:
             raise RuntimeError(f"export failed: {reply.err.payload.to_bytes().decode(errors='replace')}")
         return {k: str(v) for k, v in unpack(reply.ok.payload.to_bytes(), out).items()}
 
+    def explore_report(self, fleet: str, timeout_s: float = 10.0) -> dict[str, Any] | None:
+        """The fusion service's explorer report (``fusion/explore``), or None when it did not answer."""
+        from triscan.protocol import keys
+        from triscan.protocol.session import first_reply
+
+        reply = first_reply(self.session, keys.regional_fusion_key(fleet, "explore", None), timeout_s)
+        if reply is None or reply.ok is None:
+            return None
+        return dict(json.loads(reply.ok.payload.to_bytes()))
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
@@ -147,8 +157,16 @@ def main(argv: list[str] | None = None) -> int:
                    f"{DEFAULT_VIEW_PORT}; 0: a free port; needs the 'view' extra)")
     p.add_argument("--view-seconds", type=float, default=None, metavar="S",
                    help="with --view: keep the view serving this long after the export (default: until Ctrl-C)")
+    p.add_argument("--explore", action="store_true",
+                   help="the robots go and look: the fusion service (--explore) has each sweep, then sends them where "
+                   "verdicts are undecided (goto, sweep) until they are decided or the rounds run out")
+    p.add_argument("--explore-rounds", type=int, default=6, metavar="N",
+                   help="with --explore: rounds of the exploration at most (default 6)")
+    p.add_argument("--explore-speed-m-s", type=float, default=0.05, metavar="V",
+                   help="with --explore: the robots' driving speed (default 0.05 m/s)")
     add_log_level(p)
-    examples(p, "triscan-demo --scene arena --out triscan-out", "triscan-demo --scene corridor --robots 2 --insecure")
+    examples(p, "triscan-demo --scene arena --out triscan-out", "triscan-demo --scene corridor --robots 2 --insecure",
+             "triscan-demo --scene steps --explore")
     args = p.parse_args(argv)
     if args.view_seconds is not None and args.view is None:
         p.error("--view-seconds needs --view")
@@ -190,9 +208,11 @@ def main(argv: list[str] | None = None) -> int:
     log.info("scene %s: %d robots (%s); fusion on %s (%s); output in %s", scene.name, len(robots), ", ".join(robots),
              endpoint, "plain TCP, insecure" if keydir is None else f"mutual TLS, keys in {keydir}", out)
     view = [] if args.view is None else ["--view", str(args.view)]
+    explore = [] if not args.explore else ["--explore", "--explore-rounds", str(args.explore_rounds),
+                                           "--explore-speed-m-s", f"{args.explore_speed_m_s:g}"]
     fusion = _spawn([py, "-m", "triscan.fusion.service", "--listen", endpoint, "--no-multicast", *security,
-                     "--fleet", args.fleet, "--record", str(logs / "fusion.mcap"), "--log-level", "INFO", *view],
-                    logs / "fusion.log")
+                     "--fleet", args.fleet, "--record", str(logs / "fusion.mcap"), "--log-level", "INFO", *view,
+                     *explore], logs / "fusion.log")
     agents: dict[str, subprocess.Popen[bytes]] = {}
     monitor: Monitor | None = None
     reported = False
@@ -215,16 +235,21 @@ def main(argv: list[str] | None = None) -> int:
         for rid in robots:
             own = ["--insecure"] if keydir is None else ["--keys", str(keydir / rid)]
             cmd = [py, "-m", "triscan.agent.node", "--robot", rid, "--scene", args.scene, "--connect", endpoint,
-                   "--no-multicast", *own, "--fleet", args.fleet, "--once", "--wait-subscriber-s", "20",
+                   "--no-multicast", *own, "--fleet", args.fleet, "--wait-subscriber-s", "20",
                    "--spool-dir", str(out / "spool")]
+            if not args.explore:  # one sweep and exit; exploring, the agent serves the explorer's commands
+                cmd.append("--once")
             if args.sweep:
                 cmd.append(f"--sweep={args.sweep}")
             if args.agent_config is not None:
                 cmd += ["--config", str(args.agent_config.resolve())]
             agents[rid] = _spawn(cmd, logs / f"agent-{rid}.log")
+        if args.explore:
+            if not _explore(monitor, args.fleet, agents, logs, t0, args.timeout_s):
+                return 1
         steps = _expected_steps(args.sweep)
         last = 0.0
-        while any(a.poll() is None for a in agents.values()):
+        while not args.explore and any(a.poll() is None for a in agents.values()):
             if time.monotonic() - t0 > args.timeout_s:
                 print("triscan-demo: timed out", file=sys.stderr)
                 return 1
@@ -233,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                 parts = [f"{rid} {monitor.profiles.get(rid, 0):3d}/{steps}" for rid in robots]
                 log.info("sweeping: %s", "  ".join(parts))
             time.sleep(0.1)
-        failed = {rid: a.returncode for rid, a in agents.items() if a.returncode != 0}
+        failed = {rid: a.returncode for rid, a in agents.items() if a.poll() is not None and a.returncode != 0}
         if failed:
             for rid, rc in failed.items():
                 print(f"triscan-demo: agent {rid} exited {rc}; see {logs / f'agent-{rid}.log'}", file=sys.stderr)
@@ -266,6 +291,43 @@ def main(argv: list[str] | None = None) -> int:
     log.info("done in %.0f s: open %s in any point-cloud viewer, %s in Foxglove, %s with ROS 2",
              time.monotonic() - t0, out / "fused.ply", out / "run.mcap", out / "rosbag")
     return 0
+
+
+def _explore(monitor: Monitor, fleet: str, agents: dict[str, subprocess.Popen[bytes]], logs: Path, t0: float,
+             timeout_s: float) -> bool:
+    """Follow the fusion service's explorer until it is done; says each leg as it ends. False on a
+    timeout, an agent that exited, or an explorer that failed (stderr says which)."""
+    said = 0
+    last = 0.0
+    while True:
+        if time.monotonic() - t0 > timeout_s:
+            print("triscan-demo: timed out exploring", file=sys.stderr)
+            return False
+        gone = {rid: a.returncode for rid, a in agents.items() if a.poll() is not None}
+        if gone:
+            for rid, rc in gone.items():
+                print(f"triscan-demo: agent {rid} exited {rc}; see {logs / f'agent-{rid}.log'}", file=sys.stderr)
+            return False
+        rep = monitor.explore_report(fleet)
+        if rep is not None:
+            for leg in rep["legs"][said:]:
+                log.info("round %d: %s drove %.2f m to see obstacle %d's %s: %s (at %.3f, %.3f m), then swept %s deg",
+                         leg["round"], leg["robot_id"], leg["length_m"], leg["obstacle_id"], leg["what"],
+                         leg["result"], *leg["end_m"], ":".join(f"{a:g}" for a in leg["sweep_deg"]))
+            said = len(rep["legs"])
+            if rep["state"] in ("done", "stopped", "failed"):
+                if rep["state"] == "failed":
+                    print(f"triscan-demo: the exploration failed; see {logs / 'fusion.log'}", file=sys.stderr)
+                    return False
+                log.info("exploration %s after %d rounds in %.0f s: %.2f m driven, undecided %s -> %s%s", rep["state"],
+                         rep["round"], time.monotonic() - t0, rep["driven_m"], rep["unknown_before"],
+                         rep["unknown_after"], f"; stuck: {', '.join(rep['stuck'])}" if rep["stuck"] else "")
+                return True
+            if time.monotonic() - last > 5.0:
+                last = time.monotonic()
+                log.info("exploring: %s, round %d, profiles %s", rep["state"], rep["round"],
+                         " ".join(f"{rid} {n}" for rid, n in sorted(monitor.profiles.items())))
+        time.sleep(1.0)
 
 
 def write_run(recording: Path, out: Path, fleet: str) -> None:
