@@ -298,6 +298,16 @@ class _Entry:
 _WORKER_CACHE = SummaryCache()
 
 
+def warm_up() -> int:
+    """Load what a first summary would load on the way: Open3D, for the regions' nearest-neighbour search
+    (about a second: the first summary of a new worker would pay it, and every Profile waiting on that
+    summary with it). Returns 0; a summary worker runs it as it starts."""
+    from triscan.fusion.align import NearestNeighbours
+
+    NearestNeighbours(np.zeros((1, 3))).query(np.zeros((1, 3)))
+    return 0
+
+
 def summarise_in_worker(points_map: ArrayLike, robot_mask: Any, counts: ArrayLike, robot_ids: Sequence[str],
                         settings: ObstacleSettings | None, floor: FloorPlane | None, robot_poses: ArrayLike | None,
                         clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None,

@@ -48,6 +48,7 @@ from typing import Any
 
 from triscan.fusion.clock import ClockWatch
 from triscan.fusion.fuser import Fuser
+from triscan.fusion.obstacles import warm_up
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol import FusionAck, FusionStatus, Obstacle, ObstacleSummary, Profile, SweepDone, encode, keys
@@ -155,7 +156,8 @@ class FusionEngine:
                 self._summary_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                                          initializer=exit_with_parent, initargs=(os.getpid(),))
                 fuser.summary_executor = self._summary_pool
-                self._summary_ready = self._summary_pool.submit(int)  # start it now, not at the first summary
+                # start it now, and load what its first summary would load (Open3D), not at the first summary
+                self._summary_ready = self._summary_pool.submit(warm_up)
             self._threads.append(threading.Thread(target=self._summary_loop, name="fusion-summary", daemon=True))
         for t in self._threads:
             t.start()
