@@ -30,6 +30,8 @@ import numpy as np
 from triscan.protocol.errors import DecodeError
 from triscan.protocol.messages import AnyMessage, Profile, SweepDone
 
+_SQRT3: Final = 3.0**0.5
+
 MAX_MESSAGE_BYTES: Final = 256 * 1024
 MAX_PROFILE_POINTS: Final = 4096
 MAX_POINT_RANGE_M: Final = 3.0
@@ -56,7 +58,8 @@ class Limits:
             n = len(msg.points)
             if n > self.profile_points:
                 raise DecodeError("points", f"{n} points is over the limit of {self.profile_points} per Profile")
-            if n:
+            # no point is farther than √3 × its largest coordinate: most Profiles pass on that alone
+            if n and float(np.abs(msg.points).max()) * _SQRT3 > self.point_range_m:
                 r2 = np.einsum("ij,ij->i", msg.points, msg.points, dtype=np.float64)
                 worst = float(np.sqrt(r2.max()))
                 if worst > self.point_range_m:

@@ -275,14 +275,12 @@ def pose_matrix(x_m: float, y_m: float, yaw_rad: float, z_m: float = 0.0, pitch_
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
     cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
     cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    T = np.eye(4)
-    T[:3, :3] = [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
-    T[:3, 3] = [x_m, y_m, z_m]
-    return T
+    return np.array([  # one array from the values (the fusion builds one per Profile)
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, float(x_m)],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, float(y_m)],
+        [-sp, cp * sr, cp * cr, float(z_m)],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
 
 
 def _zero_covariance() -> npt.NDArray[np.float64]:
