@@ -26,9 +26,12 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("demo")
-    proc = subprocess.run([sys.executable, "-m", "triscan.tools.demo", "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "triscan.tools.demo", "--out", str(out), "--explore"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # the Quick start explores: the fusion service had every robot sweep, then found nothing undecided
+    # in reach (on the arena every verdict is decided by the first sweeps) and said so
+    assert "exploration done" in proc.stderr, proc.stderr[-3000:]
     return out, proc.stdout
 
 
