@@ -145,3 +145,19 @@ def test_the_service_sends_a_robot_to_look_and_the_map_decides_what_one_sweep_le
         reply = first_reply(client, keys.regional_fusion_key(FLEET, "explore", None), 10.0)
         assert reply is not None and reply.ok is not None
         assert json.loads(reply.ok.payload.to_bytes())["state"] == "done"
+
+
+def test_explore_settings_come_from_the_flags_and_are_checked() -> None:
+    from triscan.fusion.service import build_parser, settings_from
+
+    s = settings_from(build_parser().parse_args(["--insecure", "--explore", "--explore-rounds", "3",
+                                                 "--explore-budget-m", "2.5", "--explore-speed-m-s", "0.05"]))
+    assert (s.explore, s.explore_rounds, s.explore_budget_m, s.explore_speed_m_s) == (True, 3, 2.5, 0.05)
+    off = settings_from(build_parser().parse_args(["--insecure"]))
+    assert not off.explore and off.explore_rounds == 30
+    with pytest.raises(ValueError, match="explore_rounds"):
+        FusionSettings(explore_rounds=0)
+    with pytest.raises(ValueError, match="explore_speed_m_s"):
+        FusionSettings(explore_speed_m_s=0.5)  # faster than any goto takes
+    with pytest.raises(ValueError, match="explore: expected true or false"):
+        FusionSettings(explore="yes")  # type: ignore[arg-type]
