@@ -19,7 +19,9 @@ It ends when a round moves no robot, after ``rounds`` rounds, or when the robots
 that drove), each leg (``round``, ``robot_id``, ``obstacle_id``, ``what``, ``length_m``,
 ``result``: how its goto ended, ``end_m``: where it ended in map, ``sweep_deg``), ``driven_m``,
 ``unknown_before`` and ``unknown_after`` (undecided entries after the first sweeps and now),
-``stuck`` (robots that bumped, fell or stopped answering: they move no more).
+``decided`` (what was decided when: each entry undecided before a round's sweeps and decided after
+them, ``round``, ``kind``, ``x_m``, ``y_m``, ``verdict``, ``robots_needed``), ``stuck`` (robots that
+bumped, fell or stopped answering: they move no more).
 
 The Zenoh side is the small :class:`RobotLink` interface, so that the explorer's logic runs the same
 over a real session and in a test.
@@ -42,6 +44,10 @@ from numpy.typing import NDArray
 from triscan.fusion.exploration import Drive, ExploreSettings, ExploreState, placed_ground, plan_round, unknown_count
 
 log = logging.getLogger(__name__)
+
+#: an undecided entry and one of the next summary are the same when of one kind and this close, m (entry
+#: ids are the summary's order, not stable from one summary to the next)
+SAME_ENTRY_M = 0.05
 
 #: the goto states that end a goto (``triscan.agent.motion.STATES``); all but ``arrived`` end the
 #: robot's exploration
@@ -94,6 +100,23 @@ def waypoints(path_xy: NDArray[np.float64], tolerance_m: float) -> NDArray[np.fl
     return kept[1:]
 
 
+def newly_decided(before: list[Any], after: list[Any], rnd: int) -> list[dict[str, Any]]:
+    """The entries of ``after`` that decide an entry ``before`` left ``unknown`` (same kind, centres within
+    :data:`SAME_ENTRY_M`), as report rows of round ``rnd``."""
+    out = []
+    for b in before:
+        if b.verdict != "unknown":
+            continue
+        near = [a for a in after if a.kind == b.kind and math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) <= SAME_ENTRY_M]
+        if not near:
+            continue
+        a = min(near, key=lambda a: math.hypot(a.x_m - b.x_m, a.y_m - b.y_m))
+        if a.verdict != "unknown":
+            out.append({"round": rnd, "kind": a.kind, "x_m": round(float(a.x_m), 3), "y_m": round(float(a.y_m), 3),
+                        "verdict": a.verdict, "robots_needed": a.robots_needed})
+    return out
+
+
 def to_odom(correction: NDArray[np.float64], x_m: float, y_m: float, yaw_rad: float) -> tuple[float, float, float]:
     """A map pose (x, y, yaw) in a robot's ``odom`` frame, its correction ``odom → map`` (4, 4) inverted."""
     T = np.linalg.inv(correction)
@@ -133,7 +156,7 @@ class Explorer:
         self._placed: set[str] = set()
         self._lock = threading.Lock()
         self._report: dict[str, Any] = {"state": "waiting", "round": 0, "legs": [], "driven_m": 0.0,
-                                        "unknown_before": None, "unknown_after": None, "stuck": []}
+                                        "unknown_before": None, "unknown_after": None, "decided": [], "stuck": []}
 
     # -- what it did
 
@@ -187,8 +210,16 @@ class Explorer:
             driven_m += sum(d.length_m for d in done)
             self._set(driven_m=round(driven_m, 3))
             self._sweep(moved, stop)
-            left = unknown_count(self.fuser.obstacles())
-            self._set(unknown_after=left)
+            now = self.fuser.obstacles()
+            left = unknown_count(now)
+            decided = newly_decided(obstacles, now, rnd)
+            for row in decided:
+                log.info("explore round %d decided a %s at (%.3f, %.3f) m: %s%s", rnd, row["kind"], row["x_m"],
+                         row["y_m"], row["verdict"], "" if row["robots_needed"] is None else
+                         f", {row['robots_needed']} robots")
+            with self._lock:
+                self._report["decided"].extend(decided)
+                self._report["unknown_after"] = left
             log.info("explore round %d: %d robots drove %.2f m (%.2f m in all), %d undecided", rnd, len(done),
                      sum(d.length_m for d in done), driven_m, left)
         self._set(state="stopped" if stop.is_set() else "done", unknown_after=unknown_count(self.fuser.obstacles()),

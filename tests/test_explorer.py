@@ -23,7 +23,7 @@ from triscan.agent.heads import make_heads
 from triscan.agent.mcu import SerialMcuLink
 from triscan.agent.node import Agent
 from triscan.agent.settings import AgentSettings
-from triscan.fusion.explorer import to_map, to_odom, waypoints
+from triscan.fusion.explorer import newly_decided, to_map, to_odom, waypoints
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.service import FusionService
 from triscan.fusion.settings import FusionSettings
@@ -56,6 +56,20 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     ab = b - a
     t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
     return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def test_what_was_decided_is_matched_by_kind_and_place_not_by_id() -> None:
+    from types import SimpleNamespace as E
+
+    before = [E(id=1, kind="hole", x_m=0.0, y_m=0.0, verdict="unknown", robots_needed=None),
+              E(id=2, kind="step", x_m=0.5, y_m=0.0, verdict="unknown", robots_needed=None),
+              E(id=3, kind="gateway", x_m=1.0, y_m=0.0, verdict="pass", robots_needed=1)]
+    after = [E(id=1, kind="step", x_m=0.0, y_m=0.0, verdict="climb", robots_needed=3),  # another kind there
+             E(id=2, kind="hole", x_m=0.02, y_m=0.01, verdict="bridge", robots_needed=2),  # the hole, renumbered
+             E(id=3, kind="step", x_m=0.6, y_m=0.0, verdict="climb", robots_needed=3),  # 100 mm off: not the step
+             E(id=4, kind="gateway", x_m=1.0, y_m=0.0, verdict="pass", robots_needed=1)]  # decided before already
+    rows = newly_decided(before, after, 4)
+    assert rows == [{"round": 4, "kind": "hole", "x_m": 0.02, "y_m": 0.01, "verdict": "bridge", "robots_needed": 2}]
 
 
 def test_map_goals_go_to_odom_by_the_inverse_of_the_correction_and_back() -> None:
@@ -127,6 +141,9 @@ def test_the_service_sends_a_robot_to_look_and_the_map_decides_what_one_sweep_le
     assert rep["unknown_before"] >= 1 and rep["unknown_after"] < rep["unknown_before"], rep
     legs = rep["legs"]
     assert legs and all(leg["result"] == "arrived" for leg in legs), legs
+    # what was decided when: rows of the rounds that drove, as many as the undecided count fell
+    assert rep["decided"] and {row["round"] for row in rep["decided"]} <= {leg["round"] for leg in legs}, rep
+    assert all(row["verdict"] != "unknown" for row in rep["decided"])
     assert not robot.sim.firmware.fallen and not robot.sim.firmware.bumped
     x, y, _ = robot.pose()
     moved = math.hypot(x - start[0], y - start[1])

@@ -297,7 +297,7 @@ def _explore(monitor: Monitor, fleet: str, agents: dict[str, subprocess.Popen[by
              timeout_s: float) -> bool:
     """Follow the fusion service's explorer until it is done; says each leg as it ends. False on a
     timeout, an agent that exited, or an explorer that failed (stderr says which)."""
-    said = 0
+    said = told = 0
     last = 0.0
     while True:
         if time.monotonic() - t0 > timeout_s:
@@ -315,6 +315,11 @@ def _explore(monitor: Monitor, fleet: str, agents: dict[str, subprocess.Popen[by
                          leg["round"], leg["robot_id"], leg["length_m"], leg["obstacle_id"], leg["what"],
                          leg["result"], *leg["end_m"], ":".join(f"{a:g}" for a in leg["sweep_deg"]))
             said = len(rep["legs"])
+            for row in rep.get("decided", [])[told:]:
+                log.info("round %d decided: a %s at (%.3f, %.3f) m, %s%s", row["round"], row["kind"], row["x_m"],
+                         row["y_m"], row["verdict"], "" if row["robots_needed"] is None else
+                         f", {row['robots_needed']} robots")
+            told = len(rep.get("decided", []))
             if rep["state"] in ("done", "stopped", "failed"):
                 if rep["state"] == "failed":
                     print(f"triscan-demo: the exploration failed; see {logs / 'fusion.log'}", file=sys.stderr)
