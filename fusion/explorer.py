@@ -79,6 +79,10 @@ class ExplorerSettings:
         A path is cut into straight gotos that stay this close to it.
     sweep_timeout_s : float
         Longest wait for a sweep's SweepDone.
+    concurrent : bool
+        Drive robots at once where their paths keep apart (False: one robot after the other).
+    apart_m : float
+        How far, beyond a body, two paths' boxes must keep apart for their robots to drive at once, m.
     """
 
     rounds: int = 30
@@ -87,6 +91,8 @@ class ExplorerSettings:
     settle_s: float = 3.0
     waypoint_tolerance_m: float = 0.005
     sweep_timeout_s: float = 180.0
+    concurrent: bool = True
+    apart_m: float = 0.10
 
 
 def waypoints(path_xy: NDArray[np.float64], tolerance_m: float) -> NDArray[np.float64]:
@@ -196,16 +202,11 @@ class Explorer:
                 log.info("explore: the distance budget (%.1f m) is spent", s.budget_m)
                 break
             self._set(state="driving", round=rnd)
-            moved: dict[str, tuple[float, float]] = {}
-
-            def drive(k: int, d: Drive, rnd: int = rnd, moved: dict[str, tuple[float, float]] = moved) -> Drive | None:
-                got = self._drive(rnd, d, stop)
-                if got is not None:
-                    moved[d.robot_id] = d.joint_deg
-                return got
-
-            done = plan_round(self.fuser, self.state, self.plan, drive, obstacles)
-            if not done or stop.is_set():
+            flights = _Flights(self, rnd, stop)
+            planned = plan_round(self.fuser, self.state, self.plan, flights.drive, obstacles)
+            done = flights.land()
+            moved = {d.robot_id: d.joint_deg for d in done}
+            if not planned or stop.is_set():
                 break
             driven_m += sum(d.length_m for d in done)
             self._set(driven_m=round(driven_m, 3))
@@ -305,8 +306,8 @@ class Explorer:
                  d.length_m, result)
         if result == "arrived":
             return d
-        self.state.stuck.add(d.robot_id)  # a bump, a fall, a robot that stopped answering: it moves no more
-        with self._lock:
+        with self._lock:  # a bump, a fall, a robot that stopped answering: it moves no more
+            self.state.stuck.add(d.robot_id)
             self._report["stuck"] = sorted(self.state.stuck)
         cut = np.array([d.path_xy[0], where])
         return replace(d, path_xy=cut, length_m=float(np.hypot(*(cut[1] - cut[0])))) if result != "failed" else None
@@ -334,6 +335,67 @@ class Explorer:
                 return str(motion["state"]), xy
         self.link.ask(robot, "stop", {}, 5.0)
         return ("stopped" if stop.is_set() else "timeout"), xy
+
+
+def path_region(path_xy: NDArray[np.float64], margin_m: float) -> tuple[float, float, float, float]:
+    """The box (x0, y0, x1, y1), m, of a path (P, 2) grown by ``margin_m``: where a robot driving it may be."""
+    p = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+    lo, hi = p.min(axis=0) - margin_m, p.max(axis=0) + margin_m
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def regions_meet(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> bool:
+    """Whether two boxes (x0, y0, x1, y1) overlap."""
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
+class _Flights:
+    """One round's drives, several at once where they keep apart (``ExplorerSettings.concurrent``).
+
+    :func:`~triscan.fusion.exploration.plan_round` plans each robot around where the robots planned
+    before it will end; :meth:`drive` starts the robot on its way and hands that planned end back at
+    once. A drive whose region (its path's box grown by a body and ``apart_m``) meets the region of a
+    drive already started waits for that one first, and does not start when that one did not arrive
+    (it was planned around where the other robot would have been).
+    """
+
+    def __init__(self, explorer: Explorer, rnd: int, stop: threading.Event) -> None:
+        self.explorer, self.rnd, self.stop = explorer, rnd, stop
+        self.margin_m = explorer.plan.body_m + explorer.settings.apart_m
+        self._flights: list[tuple[tuple[float, float, float, float], threading.Thread, list[Drive | None]]] = []
+
+    def drive(self, k: int, d: Drive) -> Drive | None:
+        region = path_region(d.path_xy, self.margin_m)
+        for other, thread, got in self._flights:
+            if self.explorer.settings.concurrent and not regions_meet(region, other):
+                continue
+            thread.join()
+            if got[0] is not got[1]:  # _drive hands back the planned drive itself only when it arrived
+                log.info("explore round %d: %s waits for the next round (a drive near its way did not arrive)",
+                         self.rnd, d.robot_id)
+                return None
+        result: list[Drive | None] = [None, d]
+        thread = threading.Thread(target=self._fly, args=(d, result), name=f"explore-{d.robot_id}", daemon=True)
+        self._flights.append((region, thread, result))
+        thread.start()
+        return d
+
+    def _fly(self, d: Drive, result: list[Drive | None]) -> None:
+        try:
+            result[0] = self.explorer._drive(self.rnd, d, self.stop)
+        except Exception:
+            log.exception("explore round %d: the drive of %s failed", self.rnd, d.robot_id)
+            with self.explorer._lock:
+                self.explorer.state.stuck.add(d.robot_id)
+
+    def land(self) -> list[Drive]:
+        """Wait for every drive of the round; what each drove (robots that did not move left out)."""
+        out = []
+        for _, thread, got in self._flights:
+            thread.join()
+            if got[0] is not None:
+                out.append(got[0])
+        return out
 
 
 class ZenohRobotLink:

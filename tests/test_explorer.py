@@ -12,8 +12,11 @@ import itertools
 import json
 import math
 import threading
+import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -178,3 +181,78 @@ def test_explore_settings_come_from_the_flags_and_are_checked() -> None:
         FusionSettings(explore_speed_m_s=0.5)  # faster than any goto takes
     with pytest.raises(ValueError, match="explore: expected true or false"):
         FusionSettings(explore="yes")  # type: ignore[arg-type]
+
+
+class FakeFleet:
+    """Robots' side of ``cmd/goto`` and ``cmd/status`` over a real Zenoh session: each goto ends after
+    ``drive_s`` as ``ends[robot]`` says (``arrived``, ``bumped``), at the goal."""
+
+    def __init__(self, session: Any, ends: dict[str, str], drive_s: float = 1.0) -> None:
+        self.ends, self.drive_s = ends, drive_s
+        self.gotos: dict[str, list[float]] = {rid: [] for rid in ends}
+        self._motion: dict[str, dict[str, Any]] = {rid: {} for rid in ends}
+        self._lock = threading.Lock()
+        self._qs = []
+        for rid in ends:
+            self._qs.append(session.declare_queryable(keys.cmd_key(FLEET, rid, "goto"),
+                                                      lambda q, rid=rid: self._goto(q, rid)))
+            self._qs.append(session.declare_queryable(keys.cmd_key(FLEET, rid, "status"),
+                                                      lambda q, rid=rid: self._status(q, rid)))
+
+    def _goto(self, query: Any, rid: str) -> None:
+        p = dict(query.parameters)
+        with self._lock:
+            self.gotos[rid].append(time.monotonic())
+            gid = len(self.gotos[rid])
+            self._motion[rid] = {"goal_id": gid, "state": "driving", "t": time.monotonic(),
+                                 "pose": [float(p["x_m"]), float(p["y_m"]), 0.0]}
+        query.reply(query.key_expr, json.dumps({"queued": True, "goal_id": gid}))
+
+    def _status(self, query: Any, rid: str) -> None:
+        with self._lock:
+            m = dict(self._motion[rid])
+        if m and time.monotonic() - m.pop("t") >= self.drive_s:
+            m["state"] = self.ends[rid]
+        query.reply(query.key_expr, json.dumps({"motion": m}))
+
+
+def test_drives_that_keep_apart_run_at_once_and_one_near_a_bump_waits() -> None:
+    """Two robots whose paths keep apart drive at once (the second goto sent before the first drive
+    ended); a drive whose way comes near a robot that bumped is not started (it was planned around
+    where that robot would have been), and the robot that bumped moves no more."""
+    from triscan.fusion.exploration import Drive
+    from triscan.fusion.explorer import Explorer, ExplorerSettings, ZenohRobotLink, _Flights, path_region, regions_meet
+    from triscan.tools.bench_fusion import ScanSettings, SyntheticRobot, arena_scene, sweep
+
+    assert path_region(np.array([[0.0, 0.0], [0.1, 0.0]]), 0.1) == pytest.approx((-0.1, -0.1, 0.2, 0.1))
+    assert regions_meet(path_region(np.array([[0.0, 0.0], [0.1, 0.0]]), 0.1), (0.19, -1.0, 1.0, 1.0))
+    assert not regions_meet(path_region(np.array([[0.0, 0.0], [0.1, 0.0]]), 0.1), (0.21, -1.0, 1.0, 1.0))
+    fuser = Fuser(FusionSettings(fleet=FLEET, align=False))
+    rng = np.random.default_rng(1)
+    for rid, x in (("r1", 0.0), ("r2", 1.0), ("r3", 0.05)):
+        one = sweep(arena_scene(), SyntheticRobot(rid, x, 0.0, 0.0), rng, ScanSettings(profiles=1, points=20))
+        assert all(fuser.ingest(p) for p in one.profiles)
+    ep = local_endpoint()
+    with open_session(router_config([ep])) as router, open_session(client_config([ep])) as robots:
+        fleet = FakeFleet(robots, {"r1": "arrived", "r2": "arrived", "r3": "bumped"})
+        explorer = Explorer(fuser, None, ZenohRobotLink(router, FLEET), lambda: ("r1", "r2", "r3"),
+                            ExplorerSettings(speed_m_s=0.05))
+        stop = threading.Event()
+        d1 = Drive("r1", 1, "top height", np.array([[0.0, 0.0], [0.1, 0.0]]), 0.0, (0.0, 10.0), 0.1)
+        d2 = Drive("r2", 2, "far edge", np.array([[1.0, 0.0], [1.1, 0.0]]), 0.0, (0.0, 10.0), 0.1)
+        flights = _Flights(explorer, 1, stop)
+        assert flights.drive(0, d1) is d1 and flights.drive(1, d2) is d2  # both under way
+        assert [d.robot_id for d in flights.land()] == ["r1", "r2"]
+        (t1,), (t2,) = fleet.gotos["r1"], fleet.gotos["r2"]
+        assert t2 - t1 < fleet.drive_s  # r2 set off while r1 was still driving
+        # round 2: r3 bumps on its way; r1's way comes within a body of r3's: it waits, and stays put
+        d3 = Drive("r3", 3, "top depth", np.array([[0.05, 0.0], [0.05, 0.1]]), 0.0, (0.0, 10.0), 0.1)
+        flights = _Flights(explorer, 2, stop)
+        assert flights.drive(0, d3) is d3
+        assert flights.drive(1, replace(d1, path_xy=np.array([[0.1, 0.0], [0.2, 0.05]]))) is None
+        landed = flights.land()
+        assert [d.robot_id for d in landed] == ["r3"] and landed[0] is not d3  # cut where it bumped
+        rep = explorer.report()
+        assert rep["stuck"] == ["r3"] and len(fleet.gotos["r1"]) == 1
+        assert [(leg["round"], leg["robot_id"], leg["result"]) for leg in rep["legs"]] == [
+            (1, "r1", "arrived"), (1, "r2", "arrived"), (2, "r3", "bumped")]
