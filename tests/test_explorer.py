@@ -254,5 +254,6 @@ def test_drives_that_keep_apart_run_at_once_and_one_near_a_bump_waits() -> None:
         assert [d.robot_id for d in landed] == ["r3"] and landed[0] is not d3  # cut where it bumped
         rep = explorer.report()
         assert rep["stuck"] == ["r3"] and len(fleet.gotos["r1"]) == 1
-        assert [(leg["round"], leg["robot_id"], leg["result"]) for leg in rep["legs"]] == [
+        # (the legs of one round are listed as they end: r1 and r2 drove at once, either may end first)
+        assert sorted((leg["round"], leg["robot_id"], leg["result"]) for leg in rep["legs"]) == [
             (1, "r1", "arrived"), (1, "r2", "arrived"), (2, "r3", "bumped")]
