@@ -234,7 +234,10 @@ def test_drives_that_keep_apart_run_at_once_and_one_near_a_bump_waits() -> None:
         assert all(fuser.ingest(p) for p in one.profiles)
     ep = local_endpoint()
     with open_session(router_config([ep])) as router, open_session(client_config([ep])) as robots:
-        fleet = FakeFleet(robots, {"r1": "arrived", "r2": "arrived", "r3": "bumped"})
+        fleet = FakeFleet(robots, {"r1": "arrived", "r2": "arrived", "r3": "bumped"}, drive_s=2.0)
+        # a queryable is reachable a moment after it is declared: wait until every robot answers
+        assert all(wait_until(lambda rid=rid: first_reply(router, keys.cmd_key(FLEET, rid, "status"), 1.0)
+                              is not None, 10) for rid in ("r1", "r2", "r3"))
         explorer = Explorer(fuser, None, ZenohRobotLink(router, FLEET), lambda: ("r1", "r2", "r3"),
                             ExplorerSettings(speed_m_s=0.05))
         stop = threading.Event()
