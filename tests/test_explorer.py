@@ -20,19 +20,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sim_agent import SimAgent
 from waiting import wait_until
 
-from triscan.agent.heads import make_heads
-from triscan.agent.mcu import SerialMcuLink
-from triscan.agent.node import Agent
-from triscan.agent.settings import AgentSettings
 from triscan.fusion.explorer import newly_decided, to_map, to_odom, waypoints
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.service import FusionService
 from triscan.fusion.settings import FusionSettings
 from triscan.protocol import keys
 from triscan.protocol.session import client_config, first_reply, local_endpoint, open_session, router_config
-from triscan.sim_scenes.plugin import SimRobot
 
 FLEET = "explore"
 
@@ -86,38 +82,13 @@ def test_map_goals_go_to_odom_by_the_inverse_of_the_correction_and_back() -> Non
     assert np.allclose(to_map(c, x, y), (0.5, 0.25), atol=1e-12)
 
 
-class Robot:
-    """A simulated robot on a scene and its agent, a client of the service's router."""
-
-    def __init__(self, scene: str, rid: str, endpoint: str, spool: Path) -> None:
-        self.sim = SimRobot(scene, rid, seed=3, odometry_error=(0.0, 0.0, 0.0))
-        self.mcu = SerialMcuLink(self.sim.serial_port)
-        settings = AgentSettings(robot_id=rid, fleet=FLEET, spool_dir=spool, status_period_s=60.0)
-        heads = make_heads(("rear",), {"rear": self.sim.camera("rear")}, {"rear": self.sim.geometry("rear")}, None)
-        self.session = open_session(client_config([endpoint]))
-        self.agent = Agent(settings, self.session, self.mcu, heads)
-        self.runner = threading.Thread(target=self.agent.run, args=(False,))
-        self.runner.start()
-
-    def pose(self) -> tuple[float, float, float]:
-        return self.sim.true_pose(self.sim.firmware.now_ns())
-
-    def close(self) -> None:
-        self.agent.stop()
-        self.runner.join(timeout=10)
-        self.agent.close(drain_s=2.0)
-        self.session.close()
-        self.mcu.close()
-        self.sim.close()
-
-
 @pytest.fixture
-def service_and_robot(tmp_path: Path) -> Iterator[tuple[FusionService, Robot, str]]:
+def service_and_robot(tmp_path: Path) -> Iterator[tuple[FusionService, SimAgent, str]]:
     ep = local_endpoint()
     settings = FusionSettings(fleet=FLEET, explore=True, explore_rounds=2, explore_speed_m_s=0.05)
     with open_session(router_config([ep])) as router:
         service = FusionService(Fuser(settings), router, settings)
-        robot = Robot("steps", "r1", ep, tmp_path / "spool")
+        robot = SimAgent("steps", "r1", FLEET, ep, tmp_path / "spool", seed=3)
         try:
             yield service, robot, ep
         finally:
@@ -126,7 +97,7 @@ def service_and_robot(tmp_path: Path) -> Iterator[tuple[FusionService, Robot, st
 
 
 def test_the_service_sends_a_robot_to_look_and_the_map_decides_what_one_sweep_left_unknown(
-        service_and_robot: tuple[FusionService, Robot, str]) -> None:
+        service_and_robot: tuple[FusionService, SimAgent, str]) -> None:
     """``steps``: one robot, a step whose top its first sweep cannot see (unknown). The explorer has it
     sweep, drive to the step's viewpoint by gotos in its odom frame, sweep there; the step is then
     decided, the robot truly went where the plan said (the firmware's true pose), fell nowhere, and

@@ -15,15 +15,12 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from sim_agent import SimAgent
 from waiting import wait_until
 
 from triscan.agent import mcu_protocol as mp
-from triscan.agent.heads import make_heads
 from triscan.agent.mcu import CommandRejected, SerialMcuLink
 from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
-from triscan.agent.node import Agent
-from triscan.agent.settings import AgentSettings
-from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Profile, decode, keys
 from triscan.protocol.session import client_config, first_reply, open_session
 from triscan.sim_scenes.contact import ContactModel, body_shape
@@ -265,30 +262,11 @@ def test_goal_yaw_in_degrees_is_wrapped() -> None:
 # ----------------------------------------------------------------------------- over Zenoh
 
 
-class Rig:
+class Rig(SimAgent):
     """A simulated robot on paper_table1 (no start error), its agent, a client session."""
 
     def __init__(self, endpoint: str, spool: Path) -> None:
-        self.sim = SimRobot("paper_table1", "r1", seed=5, odometry_error=(0.0, 0.0, 0.0))
-        self.mcu = SerialMcuLink(self.sim.serial_port)
-        settings = AgentSettings(robot_id="r1", fleet=FLEET, sweep=SweepPlan.parse("-10:5:5"), spool_dir=spool,
-                                 status_period_s=60.0)
-        heads = make_heads(("rear",), {"rear": self.sim.camera("rear")}, {"rear": self.sim.geometry("rear")}, None)
-        self.session = open_session(client_config([endpoint]))
-        self.agent = Agent(settings, self.session, self.mcu, heads)
-        self.runner = threading.Thread(target=self.agent.run, args=(False,))
-        self.runner.start()
-
-    def pose(self) -> tuple[float, float, float]:
-        return self.sim.true_pose(self.sim.firmware.now_ns())
-
-    def close(self) -> None:
-        self.agent.stop()
-        self.runner.join(timeout=10)
-        self.agent.close(drain_s=2.0)
-        self.session.close()
-        self.mcu.close()
-        self.sim.close()
+        super().__init__("paper_table1", "r1", FLEET, endpoint, spool, seed=5, sweep="-10:5:5")
 
 
 @pytest.fixture
