@@ -7,7 +7,17 @@ Every Profile (wire version 2) says where its rays started (``camera_origin_m``,
 floor cell, the **lowest height any ray passed at** (so whatever stands there is lower than that),
 how many ray samples passed, and how many passed **below the floor plane** — a ray that goes under
 the floor proves the floor absent where it went (a pit). Columns without a stripe carry no ray
-and prove nothing: a missing line may be dark, grazing, shadowed or out of range.
+and prove nothing by themselves: a missing line may be dark, grazing, shadowed or out of range.
+
+One absence is counted apart, as weak evidence (``n_gap``, :func:`floor_gaps`): a **gap in a laser
+line's floor**. Every point of a Profile lies in its laser plane, so the laser ray through a point,
+continued down to the floor plane, ends on the line where that plane meets the floor. Where the
+floor points of one Profile leave a gap along that line — floor lit on both sides, in the same
+frame, at the same range, and nothing raised in front of the gap — the laser crossed the floor plane
+in between and the camera saw no floor there: typically the floor is missing (a hole whose near part
+the camera cannot see into), but a dark patch or a shadow from the camera gives the same. The
+summary uses it only where being wrong needs more robots, never fewer: to extend a pit that rays
+already proved towards the floor seen around it (:mod:`triscan.fusion.pits`).
 
 Two choices keep this conservative and cheap:
 
@@ -19,8 +29,8 @@ Two choices keep this conservative and cheap:
   sampling can only under-state free space, never over-state it. Points are decimated to one ray
   per ``ray_spacing_m`` (neighbouring columns 1 mm apart cross the same cells).
 
-Per cell the evidence is 12 bytes (``zmin`` float32, ``n`` and ``n_below`` uint32) plus the
-8-byte key; memory follows the cells rays crossed, not the points received
+Per cell the evidence is 16 bytes (``zmin`` float32, ``n``, ``n_below`` and ``n_gap`` uint32) plus
+the 8-byte key; memory follows the cells rays crossed, not the points received
 (:class:`~triscan.fusion.sparsecells.SparseCells`). Heights are ``map`` z (on a robot's map the
 floor is level at z = 0; the summary measures them from the fitted floor plane).
 """
@@ -41,14 +51,15 @@ from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol.atomic import atomic_write
 from triscan.protocol.geometry import transform_points
 
-#: version of the clearance checkpoint layout
-CHECKPOINT_VERSION = 1
+#: version of the clearance checkpoint layout (2: ``n_gap``; version 1 files are read with none)
+CHECKPOINT_VERSION = 2
 
 #: the per-cell fields of the clearance evidence
 CLEARANCE_FIELDS = {
     "zmin": Field(np.float32, "min", math.inf),
     "n": Field(np.uint32, "sum"),
     "n_below": Field(np.uint32, "sum"),
+    "n_gap": Field(np.uint32, "sum"),
 }
 
 
@@ -70,6 +81,16 @@ class CarveSettings:
         A sample lower than ``-below_floor_m`` (map z) counts as below the floor.
     max_ray_m : float
         Rays longer than this are not carved (a wrong range would carve through real surfaces).
+    floor_band_m : float
+        Points within this of the floor plane are floor for :func:`floor_gaps`; higher ones stand
+        in front of the floor, lower ones let the light through.
+    gap_min_m : float
+        Shorter gaps in a line's floor are not counted (an extractor drops a few columns with a
+        speck or a glint: up to 12, a few millimetres of floor).
+    gap_margin_m : float
+        A gap's samples keep this far from the floor points that bound it.
+    gap_step_m : float
+        Spacing of a gap's samples along the line.
     """
 
     cell_m: float = 0.010
@@ -79,13 +100,17 @@ class CarveSettings:
     margin_fraction: float = 0.01
     below_floor_m: float = 0.002
     max_ray_m: float = 1.5
+    floor_band_m: float = 0.003
+    gap_min_m: float = 0.015
+    gap_margin_m: float = 0.003
+    gap_step_m: float = 0.0025
 
     def __post_init__(self) -> None:
-        for name in ("cell_m", "step_m", "ray_spacing_m", "max_ray_m"):
+        for name in ("cell_m", "step_m", "ray_spacing_m", "max_ray_m", "floor_band_m", "gap_min_m", "gap_step_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
-        for name in ("margin_m", "margin_fraction", "below_floor_m"):
+        for name in ("margin_m", "margin_fraction", "below_floor_m", "gap_margin_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
@@ -194,7 +219,79 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     below = np.searchsorted(packed, (uc << _Z_BITS) | below_q) - run
     cij = np.stack([uc // spany + lo[0], uc % spany + lo[1]], axis=1)
     return pack_cells(cij), {"zmin": zmin.astype(np.float32), "n": counts.astype(np.uint32),
-                             "n_below": below.astype(np.uint32)}
+                             "n_below": below.astype(np.uint32), "n_gap": np.zeros(len(uc), np.uint32)}
+
+
+def floor_gaps(lasers: npt.NDArray[np.float64], points: list[npt.NDArray[np.float64]],
+               s: CarveSettings) -> npt.NDArray[np.float64]:
+    """Samples (S, 2) m (x, y on the floor plane z = 0) of the gaps in a batch of laser lines' floor.
+
+    ``lasers`` (B, 3) are the Profiles' laser exits and ``points[i]`` (N_i, 3) Profile i's points,
+    all in one frame whose floor is the plane z = 0 (a robot's ``odom``). Each point's laser ray,
+    continued from the point down to the floor plane, ends on the line where the Profile's laser
+    plane meets the floor (a point below the floor marks where its ray crossed it). Along that line,
+    between two consecutive floor points (within ``floor_band_m`` of the plane) farther apart than
+    ``gap_min_m``, with no point above the band whose ray ends between them (something standing in
+    front of the floor, which hides it), samples every ``gap_step_m`` keep ``gap_margin_m`` from the
+    two. Points at or above the laser, and rays longer than ``max_ray_m``, take no part. The whole
+    batch in a few array operations (see the module docstring for what a gap proves).
+    """
+    counts = np.array([len(p) for p in points])
+    if len(points) == 0 or counts.sum() == 0:
+        return np.zeros((0, 2))
+    pts = np.concatenate(points)
+    pid = np.repeat(np.arange(len(points)), counts)
+    o = np.asarray(lasers, dtype=np.float64)[pid]
+    drop = o[:, 2] - pts[:, 2]  # how far each ray descends from the laser to its point
+    ok = (drop > 1e-6) & (o[:, 2] > s.floor_band_m)
+    d = pts - o
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    ok &= length <= s.max_ray_m
+    if not ok.any():
+        return np.zeros((0, 2))
+    pts, pid, o, d, drop = pts[ok], pid[ok], o[ok], d[ok], drop[ok]
+    z = pts[:, 2]
+    end = o[:, :2] + d[:, :2] * (o[:, 2] / drop)[:, None]  # the ray's crossing of z = 0
+    floor = np.abs(z) <= s.floor_band_m
+    # below the floor lets the light through: only floor and what stands in front of it bound a gap
+    keep = z >= -s.floor_band_m
+    end, pid, floor = end[keep], pid[keep], floor[keep]
+    if len(end) < 2:
+        return np.zeros((0, 2))
+    # the line's direction per Profile: from its first to its last floor crossing (all lie on one line)
+    first = np.searchsorted(pid, np.arange(len(points)))
+    last = np.searchsorted(pid, np.arange(len(points)), side="right") - 1
+    has = last > first
+    direction = np.zeros((len(points), 2))
+    direction[has] = end[last[has]] - end[first[has]]
+    norm = np.linalg.norm(direction, axis=1)
+    direction /= np.maximum(norm, 1e-12)[:, None]
+    along = np.einsum("ij,ij->i", end, direction[pid])
+    order = np.lexsort((along, pid))
+    end, pid, floor, along = end[order], pid[order], floor[order], along[order]
+    gap = np.flatnonzero((pid[1:] == pid[:-1]) & floor[1:] & floor[:-1] & (np.diff(along) > s.gap_min_m)
+                         & (norm[pid[:-1]] > 0))
+    if len(gap) == 0:
+        return np.zeros((0, 2))
+    a, b = end[gap], end[gap + 1]
+    span = along[gap + 1] - along[gap] - 2 * s.gap_margin_m
+    n = np.maximum(np.floor(span / s.gap_step_m).astype(np.int64) + 1, 0)
+    seg = np.repeat(np.arange(len(gap)), n)
+    if len(seg) == 0:
+        return np.zeros((0, 2))
+    k = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
+    dist = s.gap_margin_m + k * s.gap_step_m  # from the gap's first floor point
+    t = dist / (along[gap + 1] - along[gap])[seg]
+    return a[seg] + (b - a)[seg] * t[:, None]
+
+
+def gap_cells(samples: npt.NDArray[np.float64], s: CarveSettings
+              ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
+    """Cell keys (C,) and fields of the floor-gap samples (S, 2) m: ``n_gap`` counts, nothing passed."""
+    ij = np.floor(samples / s.cell_m).astype(np.int64)
+    keys, n = np.unique(pack_cells(ij), return_counts=True)
+    return keys, {"zmin": np.full(len(keys), np.inf, np.float32), "n": np.zeros(len(keys), np.uint32),
+                  "n_below": np.zeros(len(keys), np.uint32), "n_gap": n.astype(np.uint32)}
 
 
 def batch_rays(origins: list[npt.NDArray[np.float64]], points: list[npt.NDArray[np.float64]],
@@ -261,13 +358,18 @@ class ClearanceGrid:
         self.settings = settings or CarveSettings()
         self.cells = SparseCells(CLEARANCE_FIELDS)
         self.batch_rays = int(batch_rays)
-        self._queue: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = []
+        self._queue: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], int | None]] = []
         self._queued = 0
         self.rays = 0
         self.samples = 0
+        self.gap_samples = 0
 
-    def carve(self, origins_map: npt.ArrayLike, points_map: npt.NDArray[np.float64]) -> int:
+    def carve(self, origins_map: npt.ArrayLike, points_map: npt.NDArray[np.float64],
+              laser: int | None = None) -> int:
         """Queue the rays from each origin (O, 3) m to the points (N, 3) m of one Profile (in line order).
+
+        ``laser``: which origin is the laser's exit; its line's floor gaps are counted too
+        (:func:`floor_gaps`; the frame's floor must be the plane z = 0). None: no gaps.
 
         Returns
         -------
@@ -278,7 +380,9 @@ class ClearanceGrid:
         o = np.asarray(origins_map, dtype=np.float64).reshape(-1, 3)
         if len(pts) == 0 or len(o) == 0:
             return 0
-        self._queue.append((o, pts))
+        if laser is not None and not -len(o) <= laser < len(o):
+            raise ValueError(f"laser: expected an index of the {len(o)} origins, got {laser}")
+        self._queue.append((o, pts, laser))
         self._queued += len(pts) * len(o) // 8  # about one ray per eight points survives decimation
         if self._queued >= self.batch_rays:
             self.flush()
@@ -290,7 +394,7 @@ class ClearanceGrid:
             return
         queue, self._queue, self._queued = self._queue, [], 0
         by_origins: dict[int, list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]]] = {}
-        for o, pts in queue:
+        for o, pts, _ in queue:
             by_origins.setdefault(len(o), []).append((o, pts))
         for group in by_origins.values():
             starts, ends, begins = batch_rays([g[0] for g in group], [g[1] for g in group], self.settings)
@@ -299,6 +403,12 @@ class ClearanceGrid:
             if len(keys):
                 self.cells.insert(keys, vals)
                 self.samples += int(vals["n"].sum())
+        lit = [(o[laser], pts) for o, pts, laser in queue if laser is not None]
+        if lit:
+            gaps = floor_gaps(np.array([g[0] for g in lit]), [g[1] for g in lit], self.settings)
+            if len(gaps):
+                self.cells.insert(*gap_cells(gaps, self.settings))
+                self.gap_samples += len(gaps)
 
     def __len__(self) -> int:
         self.flush()
@@ -307,7 +417,7 @@ class ClearanceGrid:
     @property
     def nbytes(self) -> int:
         """Bytes held (queued rays included)."""
-        return self.cells.nbytes + sum(o.nbytes + p.nbytes for o, p in self._queue)
+        return self.cells.nbytes + sum(o.nbytes + p.nbytes for o, p, _ in self._queue)
 
     def to_npz(self, path: str | os.PathLike[str]) -> Path:
         """Write the cells to a checkpoint file atomically (uncompressed ``.npz``)."""
@@ -331,9 +441,12 @@ class ClearanceGrid:
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-            if int(data["version"]) != CHECKPOINT_VERSION:
-                raise CheckpointError(path, f"expected clearance version {CHECKPOINT_VERSION}, "
-                                            f"got {int(data['version'])}")
+            version = int(data["version"])
+            if version not in (1, CHECKPOINT_VERSION):
+                raise CheckpointError(path, f"expected clearance version 1 to {CHECKPOINT_VERSION}, "
+                                            f"got {version}")
+            if version == 1:  # before floor gaps were counted: none
+                data["n_gap"] = np.zeros(len(data["keys"]), np.uint32)
             if abs(float(data["cell_m"]) - grid.settings.cell_m) > 1e-12:
                 raise CheckpointError(path, f"cell size {float(data['cell_m'])} m differs from "
                                             f"{grid.settings.cell_m} m")
@@ -352,7 +465,8 @@ class ClearanceGrid:
         """The cells under the transform ``T`` (4, 4): centres (M, 3) m (x, y, zmin) and the fields.
 
         ``T`` is a robot's correction (``odom_map2map``); its rotation is applied to the cell
-        centres, whose re-binning into the fused grid moves evidence by at most half a cell.
+        centres, whose re-binning into the fused grid moves evidence by at most half a cell. A cell
+        no ray passed (only floor gaps) keeps z = +inf: it is placed as if at the floor.
         """
         self.flush()
         keys = self.cells.keys()
@@ -360,9 +474,11 @@ class ClearanceGrid:
         c = np.empty((len(keys), 3))
         c[:, :2] = (ij + 0.5) * self.settings.cell_m
         vals = {name: self.cells.values(name) for name in CLEARANCE_FIELDS}
-        c[:, 2] = vals["zmin"]
+        passed = np.isfinite(vals["zmin"])
+        c[:, 2] = np.where(passed, vals["zmin"], 0.0)
         if T is not None:
             c = transform_points(T, c)
+        c[~passed, 2] = np.inf
         return c, vals
 
 
@@ -370,8 +486,8 @@ def merge_clearance(parts: list[tuple[npt.NDArray[np.float64], dict[str, npt.NDA
                     cell_m: float) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
     """Merge placed clearance cells of several robots (:meth:`ClearanceGrid.placed`) on ``cell_m`` cells.
 
-    Returns cell centres (M, 3) (x, y, lowest zmin) and the merged fields (min of ``zmin``, sums of
-    the counts), in key order.
+    Returns cell centres (M, 3) (x, y, lowest zmin: +inf where no ray passed) and the merged fields
+    (min of ``zmin``, sums of the counts), in key order.
     """
     parts = [p for p in parts if len(p[0])]
     if not parts:

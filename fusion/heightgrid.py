@@ -96,6 +96,9 @@ class HeightGrid:
         (nx, ny) lowest ray passage above the floor, m; +inf where no ray passed.
     n_pass, n_pass_below : NDArray[np.int32]
         (nx, ny) ray samples, and those below the floor.
+    n_gap : NDArray[np.int32]
+        (nx, ny) samples of gaps in a laser line's floor (:func:`triscan.fusion.carving.floor_gaps`):
+        weak evidence that the floor is missing, used only to extend a proven pit.
     state : NDArray[np.uint8]
         (nx, ny) :class:`CellState`.
     ab : NDArray[np.float64]
@@ -120,6 +123,7 @@ class HeightGrid:
     pass_min: NDArray[np.float32]
     n_pass: NDArray[np.int32]
     n_pass_below: NDArray[np.int32]
+    n_gap: NDArray[np.int32]
     state: NDArray[np.uint8]
     ab: NDArray[np.float64]
     h: NDArray[np.float64]
@@ -221,7 +225,8 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     s : GridSettings
     clearance : tuple, optional
         Fused clearance cells (:func:`~triscan.fusion.carving.merge_clearance`): centres (C, 3) m
-        (x, y, lowest passage z) and their fields ``zmin``, ``n``, ``n_below``.
+        (x, y, lowest passage z, +inf where none passed) and their fields ``zmin``, ``n``, ``n_below``
+        and, optionally, ``n_gap``.
     margin_m : float
         Extra border around the voxels' extent, m.
 
@@ -237,8 +242,11 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     cab = np.zeros((0, 2))
     ch = np.zeros(0)
     if clearance is not None and len(clearance[0]):
-        cab = np.dot(clearance[0], rab)
-        ch = clearance[0] @ plane.normal + plane.offset_m
+        passed = np.isfinite(clearance[0][:, 2])  # a cell of floor gaps alone: no ray passed
+        c = clearance[0].copy()
+        c[~passed, 2] = 0.0
+        cab = np.dot(c, rab)
+        ch = np.where(passed, c @ plane.normal + plane.offset_m, np.inf)
     every = np.vstack([ab, cab]) if len(cab) else ab
     if len(every) == 0:
         raise ValueError("no floor: expected map points, got none")
@@ -269,12 +277,15 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     pass_min = np.full(size, np.inf, dtype=np.float32)
     n_pass = np.zeros(size, dtype=np.int32)
     n_pass_below = np.zeros(size, dtype=np.int32)
+    n_gap = np.zeros(size, dtype=np.int32)
     if clearance is not None and len(cab):
         cij = np.floor((cab - origin) / cell).astype(np.int64)
         cflat = cij[:, 0] * shape[1] + cij[:, 1]
         np.minimum.at(pass_min, cflat, ch.astype(np.float32))
         n_pass = np.bincount(cflat, weights=clearance[1]["n"], minlength=size).astype(np.int32)
         n_pass_below = np.bincount(cflat, weights=clearance[1]["n_below"], minlength=size).astype(np.int32)
+        if "n_gap" in clearance[1]:  # (fields written before floor gaps were counted have none)
+            n_gap = np.bincount(cflat, weights=clearance[1]["n_gap"], minlength=size).astype(np.int32)
     state = np.zeros(size, dtype=np.uint8)
     is_raised = n_raised > 0
     is_pit = ~is_raised & ((n_below > 0) | (n_pass_below >= s.below_samples))
@@ -291,6 +302,6 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     return HeightGrid(
         origin=origin, cell_m=cell, shape=shape, hit_max=grid(hit_max), hit_min=grid(hit_min),
         n_floor=grid(n_floor), n_raised=grid(n_raised), n_below=grid(n_below), pass_min=grid(pass_min),
-        n_pass=grid(n_pass), n_pass_below=grid(n_pass_below), state=grid(state), ab=ab, h=h, ij=ij,
+        n_pass=grid(n_pass), n_pass_below=grid(n_pass_below), n_gap=grid(n_gap), state=grid(state), ab=ab, h=h, ij=ij,
         counts=np.asarray(counts, dtype=np.float64), plane=plane, settings=s,
     )

@@ -9,7 +9,11 @@ never fewer, and its width is still measured between floors seen.
 
 Sizes (:mod:`triscan.fusion.extent`), along the pit rectangle's axes, row by row across:
 
-- lower bound: the span of the cells and below-floor voxels proven to be pit;
+- lower bound: the span of the cells and below-floor voxels proven to be pit, extended by the
+  cells where a laser line's floor had a gap (:func:`triscan.fusion.carving.floor_gaps`) that join
+  the pit without a floor hit: weak evidence (a dark patch or a shadow gives it too), so it only
+  raises the lower end — a wider pit needs more robots, never fewer — and never makes a size
+  measured;
 - upper bound: between the floor voxels seen nearest before and after that span (a pit cannot
   extend under floor that was hit), or a raised surface that bounds it;
 - measured when the two agree within ``tight_m``: the rims were seen where the pit was proven to
@@ -52,6 +56,8 @@ class PitSettings:
         Pit parts closer than this with nothing but clear or pit cells between them (light crossed
         low there and found no floor) are one pit: a trench seen from one side is proven in
         pieces along its length, with the cells between crossed by the rays to its far wall.
+    gap_samples : int
+        Fewest floor-gap samples that make a cell without floor hits extend a pit's lower bound.
     tight_m : float
         A width whose bounds lie within this of each other is measured.
     reach_m : float
@@ -90,6 +96,7 @@ class PitSettings:
     bottom_min_m: float = 0.008
     rim_margin_m: float = 0.010
     bridge_m: float = 0.15
+    gap_samples: int = 2
 
 
 @dataclass
@@ -136,13 +143,17 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     wall_at = np.stack([np.bincount(inv, weights=g.ab[below, k]) for k in (0, 1)], axis=1) / np.bincount(inv)[:, None]
     floorish = _beyond_walls(g, floorish, (wall_keys, wall_at))
     raised = np.flatnonzero(g.h > g.settings.raised_min_m)
+    # cells of floor gaps without a floor hit, joined to a pit through each other: its weak extension
+    weak = (g.n_gap >= s.gap_samples) & (g.n_floor == 0) & g.mask(CellState.CLEAR, CellState.UNKNOWN)
+    _, wlab = components(((final > 0) | weak).astype(np.uint8))
     out = []
     for k in range(1, int(final.max()) + 1):
         cells = np.argwhere(final == k)
         if len(cells) < s.min_cells:
             continue
         vox = below[final[g.ij[below, 0], g.ij[below, 1]] == k]
-        out.append(_measure(g, cells, vox, floorish, raised, s))
+        joined_weak = weak & np.isin(wlab, np.unique(wlab[cells[:, 0], cells[:, 1]]))
+        out.append(_measure(g, cells, vox, floorish, raised, s, np.argwhere(joined_weak)))
     return out
 
 
@@ -186,7 +197,8 @@ def _beyond_walls(g: HeightGrid, floor: NDArray[np.int64],
 
 
 def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], floorish: NDArray[np.int64],
-             raised: NDArray[np.int64], s: PitSettings) -> Pit:
+             raised: NDArray[np.int64], s: PitSettings, weak: NDArray[np.int64] | None = None) -> Pit:
+    """One pit's rectangle, sizes and kind; ``weak`` (W, 2): the cells of floor gaps joined to it."""
     # a cell that holds floor hits and rays under the floor is a rim: its floor bounds the pit, it is no member
     pure = cells[g.n_floor[cells[:, 0], cells[:, 1]] == 0]
     members = np.vstack([g.centres(cells), g.ab[vox]])
@@ -201,11 +213,16 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     # direction of that least upper bound (the rectangle's short axis while none is bounded)
     turns = [_turned(rect, float(t)) for t in np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG))]
     proven = np.vstack([g.centres(pure), g.ab[vox]])
+    extended = proven if weak is None or not len(weak) else np.vstack([proven, g.centres(weak)])
     tried: list[tuple[Rect, int, list[Interval]]] = []
+    strong_lo: list[float] = []
     for r in turns:
-        sizes = [_extent(r, proven, bounds, axis, g.cell_m, s) for axis in (0, 1)]
+        found = [_extent(r, proven, bounds, axis, g.cell_m, s, extended) for axis in (0, 1)]
+        sizes = [f[0] for f in found]
         tried += [(r, axis, sizes) for axis in (0, 1)]
-    least_lo = min(sz[axis].lo for _, axis, sz in tried)
+        strong_lo += [f[1] for f in found]
+    least_lo = min(strong_lo)
+    least_weak = min(sz[axis].lo for _, axis, sz in tried)
     r0, cross, sizes = min(tried, key=lambda t: (_narrow(t[2][t[1]]), t[2][t[1]].lo))
     rect = r0
     best_w = sizes[cross]
@@ -213,6 +230,8 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
         width = best_w
     else:
         width = tighten(least_lo, best_w.hi, s.tight_m, s.voxel_m)
+        if not width.measured and least_weak > width.lo:  # the floor gaps extend the lower end only
+            width = Interval.bound(least_weak, best_w.hi)
     length = sizes[1 - cross]
     u = rect.u if cross == 0 else rect.v
     kind = "trench" if length.lo >= s.trench_aspect * width.hi else "hole"
@@ -253,8 +272,13 @@ def _proven_span(u: NDArray[np.float64], cell_m: float) -> float:
 
 
 def _extent(rect: Rect, members: NDArray[np.float64], bound_ab: NDArray[np.float64],
-            axis: int, cell_m: float, s: PitSettings) -> Interval:
-    """Width of the pit along the rectangle's ``axis``: proven span, bounded by the floor seen beyond.
+            axis: int, cell_m: float, s: PitSettings, extended: NDArray[np.float64] | None = None
+            ) -> tuple[Interval, float]:
+    """Width of the pit along the rectangle's ``axis``: proven span, bounded by the floor seen beyond,
+    and the proven span alone (m).
+
+    ``extended`` (E, 2): the members and the floor-gap cells joined to the pit; their span raises
+    the lower end of a width that is not measured (never makes one measured).
 
     A row's chord shorter than what is proven of the pit along ``axis`` is left out: it did not
     cross the whole pit (it ran along an end, or a stray floor voxel lies inside the pit). Along a
@@ -274,8 +298,12 @@ def _extent(rect: Rect, members: NDArray[np.float64], bound_ab: NDArray[np.float
     iv = tighten(seen, upper, s.tight_m, s.voxel_m)
     if iv.measured:  # the value a little past the chord, the interval up to its margin
         value = max(seen, chord + s.voxel_m / 4)
-        return Interval.measure(value, max(0.75 * s.voxel_m, upper - value))
-    return iv
+        return Interval.measure(value, max(0.75 * s.voxel_m, upper - value)), seen
+    if extended is not None and len(extended) > len(members):
+        weak = _proven_span(rect.local(extended)[:, axis], cell_m)
+        if weak > iv.lo:
+            return Interval.bound(weak, upper), seen
+    return iv, seen
 
 
 def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: PitSettings) -> Interval:

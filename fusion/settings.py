@@ -54,7 +54,7 @@ FUSION_RANGES: dict[str, tuple[float, float]] = {
     "explore_speed_m_s": (0.001, 0.2),
 }
 _INTS = {"max_robots", "align_min_overlap", "resend_attempts", "floor_fit_voxels", "explore_rounds"}
-_BOOLS = {"align", "carve_rays", "incremental_summaries", "laser_slots", "explore"}
+_BOOLS = {"align", "carve_rays", "floor_gaps", "incremental_summaries", "laser_slots", "explore"}
 
 #: Obstacle settings for a map scanned by robots (``[obstacles]`` keys override them): the floor
 #: is level.
@@ -129,6 +129,10 @@ class FusionSettings:
     carve_rays : bool
         Carve free space along every Profile's camera and laser rays (False: hits only, nothing is
         ever known free — every verdict that needs free space stays unknown).
+    floor_gaps : bool
+        Count the gaps in each laser line's floor (:func:`triscan.fusion.carving.floor_gaps`): weak
+        evidence of a missing floor that extends a pit the rays proved, raising only the lower end
+        of its width (False: pits rest on the rays alone). Needs ``carve_rays``.
     incremental_summaries : bool
         Reuse the measurement of a region whose evidence did not change since the last summary
         (:mod:`triscan.fusion.incremental`; the same summary as a full recompute, cheaper). False:
@@ -167,6 +171,7 @@ class FusionSettings:
     floor_refit_growth: float = 0.5
     floor_fit_voxels: int = 10_000
     carve_rays: bool = True
+    floor_gaps: bool = True
     incremental_summaries: bool = True
     clock_tolerance_s: float = 0.1
     obstacles: ObstacleSettings = field(default_factory=lambda: ObstacleSettings(**ROBOT_MAP_OBSTACLES))

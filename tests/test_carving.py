@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from triscan.fusion.carving import (
     CarveSettings,
     ClearanceGrid,
     carve_cells,
+    floor_gaps,
     merge_clearance,
     ray_ends,
 )
@@ -75,7 +77,8 @@ def test_carve_cells_equal_the_plain_sampling() -> None:
     smp = reference_samples(starts, ends, s)
     ref = SparseCells(CLEARANCE_FIELDS)
     ref.insert(pack_cells(np.floor(smp[:, :2] / s.cell_m).astype(np.int64)),
-               {"zmin": smp[:, 2], "n": np.ones(len(smp)), "n_below": smp[:, 2] < -s.below_floor_m})
+               {"zmin": smp[:, 2], "n": np.ones(len(smp)), "n_below": smp[:, 2] < -s.below_floor_m,
+                "n_gap": np.zeros(len(smp))})
     assert np.array_equal(keys, ref.keys())
     assert np.array_equal(vals["n"], ref.values("n"))
     # heights are rounded up to 0.5 mm (float32 arithmetic may land a hair below)
@@ -147,3 +150,92 @@ def test_merge_places_each_robot_under_its_correction() -> None:
     ys = np.unique(np.round(c[:, 1], 3))
     assert ys.tolist() == [0.005, 0.105]
     assert v["n"].sum() == 2 * g.placed()[1]["n"].sum()
+
+
+# ----------------------------------------------------------------------------- floor gaps
+
+LASER = np.array([0.0, 0.0, 0.07])
+
+
+def laser_line(ys: np.ndarray, x: float = -0.15, z: float = 0.0) -> np.ndarray:
+    """Points (N, 3) on the laser rays from LASER to the floor line at ``x``: at height ``z`` on each ray."""
+    floor = np.column_stack([np.full(len(ys), x), ys, np.zeros(len(ys))])
+    t = (LASER[2] - z) / LASER[2]  # the ray's fraction from the laser where it is at height z
+    return LASER + (floor - LASER) * t
+
+
+def test_a_gap_in_a_line_s_floor_is_sampled_between_the_floor_either_side() -> None:
+    s = CarveSettings()
+    ys = np.arange(-0.08, 0.08, 0.0005)
+    hole = (ys > -0.02) & (ys < 0.03)
+    gaps = floor_gaps(LASER[None], [laser_line(ys[~hole])], s)
+    assert len(gaps) > 0
+    assert np.allclose(gaps[:, 0], -0.15)  # on the line where the laser plane meets the floor
+    a, b = ys[~hole & (ys < 0)].max(), ys[~hole & (ys > 0)].min()  # the floor either side
+    assert abs(gaps[:, 1].min() - (a + s.gap_margin_m)) < 1e-9 and gaps[:, 1].max() <= b - s.gap_margin_m + 1e-9
+    assert np.diff(np.sort(gaps[:, 1])).max() <= s.gap_step_m + 1e-9
+    # where the light went on below the floor, the floor is not there either: the same gap
+    below = np.vstack([laser_line(ys[~hole]), laser_line(ys[hole], z=-0.03)])
+    assert np.allclose(np.sort(floor_gaps(LASER[None], [below], s)[:, 1]), np.sort(gaps[:, 1]))
+
+
+def test_something_standing_in_front_of_the_floor_is_no_gap() -> None:
+    s = CarveSettings()
+    ys = np.arange(-0.08, 0.08, 0.0005)
+    hole = (ys > -0.02) & (ys < 0.03)
+    front = (ys > 0.0) & (ys < 0.01)  # a post in the laser's way hides part of the gap's floor
+    pts = np.vstack([laser_line(ys[~hole]), laser_line(ys[front], z=0.02)])
+    assert len(floor_gaps(LASER[None], [laser_line(ys[~hole])], s))
+    assert len(floor_gaps(LASER[None], [pts], s)) == 0  # a gap is bounded by floor on both sides
+    # a gap shorter than gap_min_m (an extractor's dropped columns) is none; a line without floor has none
+    short = (ys > 0.0) & (ys < s.gap_min_m - 0.002)
+    assert len(floor_gaps(LASER[None], [laser_line(ys[~short])], s)) == 0
+    assert len(floor_gaps(LASER[None], [laser_line(ys, z=-0.02)], s)) == 0
+    assert len(floor_gaps(LASER[None], [laser_line(ys, z=0.03)], s)) == 0
+
+
+def test_floor_gaps_of_a_batch_are_those_of_each_profile() -> None:
+    s = CarveSettings()
+    rng = np.random.default_rng(4)
+    lasers, lines, each = [], [], []
+    for k in range(6):
+        ys = np.sort(rng.uniform(-0.1, 0.1, 300))
+        ys = ys[(ys < -0.03 + 0.01 * k) | (ys > 0.02 + 0.005 * k)]
+        laser = LASER + [0.01 * k, 0.0, 0.0]
+        floor = np.column_stack([np.full(len(ys), -0.1 - 0.02 * k), ys, np.zeros(len(ys))])
+        pts = floor + rng.normal(0.0, 0.0005, floor.shape) * [0, 0, 1]
+        lasers.append(laser)
+        lines.append(pts)
+        each.append(floor_gaps(laser[None], [pts], s))
+    batch = floor_gaps(np.array(lasers), lines, s)
+    assert len(batch) == sum(len(e) for e in each) > 0
+    assert np.allclose(np.sort(batch, axis=0), np.sort(np.vstack(each), axis=0))
+
+
+def test_gap_cells_are_kept_placed_merged_and_checkpointed(tmp_path: Path) -> None:
+    s = CarveSettings()
+    g = ClearanceGrid(s)
+    ys = np.arange(-0.08, 0.08, 0.0005)
+    pts = laser_line(ys[(ys < -0.02) | (ys > 0.03)])
+    camera = np.array([0.0, 0.02, 0.03])
+    g.carve(np.array([camera, LASER]), pts, laser=1)
+    c, v = g.placed()
+    assert g.gap_samples > 0 and v["n_gap"].sum() == g.gap_samples
+    only_gaps = v["n"] == 0
+    assert only_gaps.any() and np.isinf(c[only_gaps, 2]).all() and np.isfinite(c[~only_gaps, 2]).all()
+    turn = np.eye(4)
+    turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    ct, _ = g.placed(turn)
+    assert np.isinf(ct[only_gaps, 2]).all() and np.isfinite(ct[:, :2]).all()
+    merged, mv = merge_clearance([g.placed(), g.placed(turn)], s.cell_m)
+    assert mv["n_gap"].sum() == 2 * g.gap_samples and np.isfinite(merged[:, :2]).all()
+    back = ClearanceGrid.from_npz(g.to_npz(tmp_path / "c.npz"), s)
+    assert all(np.array_equal(back.placed()[1][k], v[k]) for k in v)
+    # a checkpoint of version 1 (before the gaps) is read with none
+    arrays = {k: val for k, val in g.cells.arrays().items() if k != "n_gap"}
+    np.savez(tmp_path / "v1.npz", version=np.array(1), cell_m=np.array(s.cell_m), rays=np.array(1),
+             samples=np.array(1), **arrays)
+    old = ClearanceGrid.from_npz(tmp_path / "v1.npz", s)
+    assert old.placed()[1]["n_gap"].sum() == 0 and len(old) == len(g)
+    with pytest.raises(ValueError, match="laser"):
+        g.carve(np.array([camera, LASER]), pts, laser=2)

@@ -209,3 +209,28 @@ def test_rim_floor_registered_onto_the_pit_side_of_its_wall_does_not_narrow_the_
     (pit,) = pits(grid, PitSettings())
     assert pit.width.hi >= 0.070, pit.width  # never narrower than it is: the strayed floor bounds nothing
     assert cross_gap(pit.width.hi).robots_needed != 1
+
+
+def test_the_floor_missing_from_a_laser_line_extends_a_hole_towards_its_near_rim(tmp_path: Path) -> None:
+    # a hole 70 mm across (y) and 60 mm along (x), 50 mm deep, 200 mm in front of one robot: the rays
+    # prove only its far part (the camera, 30 mm up, cannot see into the rest), but each laser line
+    # that crosses it has floor on both sides and none between: its near part is missing too (weak
+    # evidence, which may only raise the lower end of the width)
+    from triscan.fusion.settings import FusionSettings
+
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="hole", x_m=0.0, y_m=0.0, size_m=[0.07, 0.06, 0.05])],
+                       [facing(-0.20, 0.0, (0, 0))])
+    seen = {}
+    for gaps in (False, True):
+        obs, f = fuse(scene, FusionSettings(fleet="t", floor_gaps=gaps))
+        (pit,) = near(obs, 0.0, 0.0, ("hole", "trench"), 0.05)
+        seen[gaps] = pit
+        assert_safe(pit, cross_gap(0.06).robots_needed)
+        grid = f.grid()
+        assert grid is not None and (grid.n_gap.sum() > 0) == gaps
+    lo_rays, hi = seen[False].to_json()["bounds_mm"]["width"]
+    lo_gaps, hi_gaps = seen[True].to_json()["bounds_mm"]["width"]
+    assert hi_gaps == hi and lo_rays < 20.0 < 40.0 < lo_gaps <= 60.0  # never past the truth
+    assert seen[True].to_json()["dimensions"]["width"]["known"] == "min"  # a bound, never measured from gaps
+    assert (seen[False].verdict, seen[True].verdict) == ("unknown", "bridge")
+    assert seen[True].robots_needed == cross_gap(0.06).robots_needed
