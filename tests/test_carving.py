@@ -201,7 +201,7 @@ def test_floor_gaps_of_a_batch_are_those_of_each_profile() -> None:
     for k in range(6):
         ys = np.sort(rng.uniform(-0.1, 0.1, 300))
         ys = ys[(ys < -0.03 + 0.01 * k) | (ys > 0.02 + 0.005 * k)]
-        laser = LASER + [0.01 * k, 0.0, 0.0]
+        laser = LASER + np.array([0.01 * k, 0.0, 0.0])
         floor = np.column_stack([np.full(len(ys), -0.1 - 0.02 * k), ys, np.zeros(len(ys))])
         pts = floor + rng.normal(0.0, 0.0005, floor.shape) * [0, 0, 1]
         lasers.append(laser)
