@@ -10,11 +10,11 @@ the floor proves the floor absent where it went (a pit). Columns without a strip
 and prove nothing by themselves: a missing line may be dark, grazing, shadowed or out of range.
 
 One absence is counted apart, as weak evidence (``n_gap``, :func:`floor_gaps`): a **gap in a laser
-line's floor**. Every point of a Profile lies in its laser plane, so the laser ray through a point,
-continued down to the floor plane, ends on the line where that plane meets the floor. Where the
-floor points of one Profile leave a gap along that line — floor lit on both sides, in the same
-frame, at the same range, and nothing raised in front of the gap — the laser crossed the floor plane
-in between and the camera saw no floor there: typically the floor is missing (a hole whose near part
+line's floor**. Every point of a Profile lies in its laser plane, so its floor points lie on the
+line where that plane meets the floor. Where the floor points of one Profile leave a gap along that
+line — floor lit on both sides, in the same frame, at about the same range, and nothing above the
+floor in the columns between — the laser crossed the floor plane in between and the camera saw no
+floor there: typically the floor is missing (a hole whose near part
 the camera cannot see into), but a dark patch or a shadow from the camera gives the same. The
 summary uses it only where being wrong needs more robots, never fewer: to extend a pit that rays
 already proved towards the floor seen around it (:mod:`triscan.fusion.pits`).
@@ -88,7 +88,12 @@ class CarveSettings:
         Shorter gaps in a line's floor are not counted (an extractor drops a few columns with a
         speck or a glint: up to 12, a few millimetres of floor).
     gap_margin_m : float
-        A gap's samples keep this far from the floor points that bound it.
+        A gap's samples keep this far from the floor points that bound it (the floor points skipped
+        by ``gap_stride`` lie closer: 640 columns across the view are under a millimetre apart
+        within 0.6 m).
+    gap_stride : int
+        Every this many points of a line are looked at for gaps (a gap is centimetres; the cost
+        is per point looked at).
     gap_step_m : float
         Spacing of a gap's samples along the line.
     """
@@ -102,14 +107,17 @@ class CarveSettings:
     max_ray_m: float = 1.5
     floor_band_m: float = 0.003
     gap_min_m: float = 0.015
-    gap_margin_m: float = 0.003
+    gap_margin_m: float = 0.005
     gap_step_m: float = 0.0025
+    gap_stride: int = 4
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "step_m", "ray_spacing_m", "max_ray_m", "floor_band_m", "gap_min_m", "gap_step_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+        if not (isinstance(self.gap_stride, int) and self.gap_stride >= 1):
+            raise ValueError(f"gap_stride: expected an integer >= 1, got {self.gap_stride!r}")
         for name in ("margin_m", "margin_fraction", "below_floor_m", "gap_margin_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -222,66 +230,45 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
                              "n_below": below.astype(np.uint32), "n_gap": np.zeros(len(uc), np.uint32)}
 
 
-def floor_gaps(lasers: npt.NDArray[np.float64], points: list[npt.NDArray[np.float64]],
-               s: CarveSettings) -> npt.NDArray[np.float64]:
+def floor_gaps(points: list[npt.NDArray[np.float64]], s: CarveSettings) -> npt.NDArray[np.float64]:
     """Samples (S, 2) m (x, y on the floor plane z = 0) of the gaps in a batch of laser lines' floor.
 
-    ``lasers`` (B, 3) are the Profiles' laser exits and ``points[i]`` (N_i, 3) Profile i's points,
-    all in one frame whose floor is the plane z = 0 (a robot's ``odom``). Each point's laser ray,
-    continued from the point down to the floor plane, ends on the line where the Profile's laser
-    plane meets the floor (a point below the floor marks where its ray crossed it). Along that line,
-    between two consecutive floor points (within ``floor_band_m`` of the plane) farther apart than
-    ``gap_min_m``, with no point above the band whose ray ends between them (something standing in
-    front of the floor, which hides it), samples every ``gap_step_m`` keep ``gap_margin_m`` from the
-    two. Points at or above the laser, and rays longer than ``max_ray_m``, take no part. The whole
-    batch in a few array operations (see the module docstring for what a gap proves).
+    ``points[i]`` (N_i, 3) are Profile i's points in line order (the camera's columns), in a frame
+    whose floor is the plane z = 0 (a robot's ``odom``). A Profile's floor points (within
+    ``floor_band_m`` of the plane) all lie on the line where its laser plane meets the floor; two
+    consecutive ones farther apart than ``gap_min_m``, with only points below the floor between
+    them (the light went on through the floor plane) or none, bound a gap of that line. Anything
+    above the floor between them (it stands in front of the floor, or its laser shadow is the gap)
+    leaves no gap. Samples every ``gap_step_m`` keep ``gap_margin_m`` from the two floor points. Every
+    ``gap_stride``-th point of a line is looked at. The whole batch in a few array operations (see
+    the module docstring for what a gap proves).
     """
-    counts = np.array([len(p) for p in points])
-    if len(points) == 0 or counts.sum() == 0:
+    if s.gap_stride > 1:  # neighbouring columns lie a millimetre apart: gaps of centimetres survive
+        points = [p[:: s.gap_stride] for p in points]
+    counts = np.array([len(p) for p in points], dtype=np.int64)
+    if len(points) == 0 or counts.sum() < 2:
         return np.zeros((0, 2))
     pts = np.concatenate(points)
-    pid = np.repeat(np.arange(len(points)), counts)
-    o = np.asarray(lasers, dtype=np.float64)[pid]
-    drop = o[:, 2] - pts[:, 2]  # how far each ray descends from the laser to its point
-    ok = (drop > 1e-6) & (o[:, 2] > s.floor_band_m)
-    d = pts - o
-    length = np.sqrt(np.einsum("ij,ij->i", d, d))
-    ok &= length <= s.max_ray_m
-    if not ok.any():
-        return np.zeros((0, 2))
-    pts, pid, o, d, drop = pts[ok], pid[ok], o[ok], d[ok], drop[ok]
     z = pts[:, 2]
-    end = o[:, :2] + d[:, :2] * (o[:, 2] / drop)[:, None]  # the ray's crossing of z = 0
-    floor = np.abs(z) <= s.floor_band_m
-    # below the floor lets the light through: only floor and what stands in front of it bound a gap
-    keep = z >= -s.floor_band_m
-    end, pid, floor = end[keep], pid[keep], floor[keep]
-    if len(end) < 2:
+    keep = np.flatnonzero(z >= -s.floor_band_m)  # below the floor lets the light through
+    if len(keep) < 2:
         return np.zeros((0, 2))
-    # the line's direction per Profile: from its first to its last floor crossing (all lie on one line)
-    first = np.searchsorted(pid, np.arange(len(points)))
-    last = np.searchsorted(pid, np.arange(len(points)), side="right") - 1
-    has = last > first
-    direction = np.zeros((len(points), 2))
-    direction[has] = end[last[has]] - end[first[has]]
-    norm = np.linalg.norm(direction, axis=1)
-    direction /= np.maximum(norm, 1e-12)[:, None]
-    along = np.einsum("ij,ij->i", end, direction[pid])
-    order = np.lexsort((along, pid))
-    end, pid, floor, along = end[order], pid[order], floor[order], along[order]
-    gap = np.flatnonzero((pid[1:] == pid[:-1]) & floor[1:] & floor[:-1] & (np.diff(along) > s.gap_min_m)
-                         & (norm[pid[:-1]] > 0))
-    if len(gap) == 0:
+    floor = z[keep] <= s.floor_band_m
+    step = np.diff(pts[keep, :2], axis=0)
+    wide = floor[1:] & floor[:-1] & (np.einsum("ij,ij->i", step, step) > s.gap_min_m**2)
+    pair = np.flatnonzero(wide)
+    if len(pair):  # both ends on the same line
+        ends = np.cumsum(counts)
+        line = np.searchsorted(ends, keep[pair], side="right")
+        pair = pair[line == np.searchsorted(ends, keep[pair + 1], side="right")]
+    if len(pair) == 0:
         return np.zeros((0, 2))
-    a, b = end[gap], end[gap + 1]
-    span = along[gap + 1] - along[gap] - 2 * s.gap_margin_m
-    n = np.maximum(np.floor(span / s.gap_step_m).astype(np.int64) + 1, 0)
-    seg = np.repeat(np.arange(len(gap)), n)
-    if len(seg) == 0:
-        return np.zeros((0, 2))
+    a, b = pts[keep[pair], :2], pts[keep[pair + 1], :2]
+    length = np.sqrt(np.einsum("ij,ij->i", b - a, b - a))
+    n = np.maximum(np.floor((length - 2 * s.gap_margin_m) / s.gap_step_m).astype(np.int64) + 1, 0)
+    seg = np.repeat(np.arange(len(a)), n)
     k = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
-    dist = s.gap_margin_m + k * s.gap_step_m  # from the gap's first floor point
-    t = dist / (along[gap + 1] - along[gap])[seg]
+    t = (s.gap_margin_m + k * s.gap_step_m) / length[seg]  # from the gap's first floor point
     return a[seg] + (b - a)[seg] * t[:, None]
 
 
@@ -358,18 +345,17 @@ class ClearanceGrid:
         self.settings = settings or CarveSettings()
         self.cells = SparseCells(CLEARANCE_FIELDS)
         self.batch_rays = int(batch_rays)
-        self._queue: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], int | None]] = []
+        self._queue: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], bool]] = []
         self._queued = 0
         self.rays = 0
         self.samples = 0
         self.gap_samples = 0
 
-    def carve(self, origins_map: npt.ArrayLike, points_map: npt.NDArray[np.float64],
-              laser: int | None = None) -> int:
+    def carve(self, origins_map: npt.ArrayLike, points_map: npt.NDArray[np.float64], gaps: bool = False) -> int:
         """Queue the rays from each origin (O, 3) m to the points (N, 3) m of one Profile (in line order).
 
-        ``laser``: which origin is the laser's exit; its line's floor gaps are counted too
-        (:func:`floor_gaps`; the frame's floor must be the plane z = 0). None: no gaps.
+        ``gaps``: count the gaps in the line's floor too (:func:`floor_gaps`; the frame's floor must
+        be the plane z = 0).
 
         Returns
         -------
@@ -380,9 +366,7 @@ class ClearanceGrid:
         o = np.asarray(origins_map, dtype=np.float64).reshape(-1, 3)
         if len(pts) == 0 or len(o) == 0:
             return 0
-        if laser is not None and not -len(o) <= laser < len(o):
-            raise ValueError(f"laser: expected an index of the {len(o)} origins, got {laser}")
-        self._queue.append((o, pts, laser))
+        self._queue.append((o, pts, bool(gaps)))
         self._queued += len(pts) * len(o) // 8  # about one ray per eight points survives decimation
         if self._queued >= self.batch_rays:
             self.flush()
@@ -403,9 +387,9 @@ class ClearanceGrid:
             if len(keys):
                 self.cells.insert(keys, vals)
                 self.samples += int(vals["n"].sum())
-        lit = [(o[laser], pts) for o, pts, laser in queue if laser is not None]
-        if lit:
-            gaps = floor_gaps(np.array([g[0] for g in lit]), [g[1] for g in lit], self.settings)
+        lines = [pts for _, pts, gaps in queue if gaps]
+        if lines:
+            gaps = floor_gaps(lines, self.settings)
             if len(gaps):
                 self.cells.insert(*gap_cells(gaps, self.settings))
                 self.gap_samples += len(gaps)

@@ -315,7 +315,7 @@ class Fuser:
                     # the camera ray and the laser ray of every point crossed free space
                     t0 = time.perf_counter()
                     origins = np.array([profile.camera_origin_m, profile.laser_origin_m])
-                    tr.clearance.carve(origins @ R.T + t, pts, laser=1 if self.settings.floor_gaps else None)
+                    tr.clearance.carve(origins @ R.T + t, pts, gaps=self.settings.floor_gaps)
                     self.carve_seconds += time.perf_counter() - t0
                 tr.map_version += 1
             tr.profiles += 1

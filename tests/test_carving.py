@@ -157,59 +157,60 @@ def test_merge_places_each_robot_under_its_correction() -> None:
 LASER = np.array([0.0, 0.0, 0.07])
 
 
-def laser_line(ys: np.ndarray, x: float = -0.15, z: float = 0.0) -> np.ndarray:
-    """Points (N, 3) on the laser rays from LASER to the floor line at ``x``: at height ``z`` on each ray."""
+def laser_line(ys: np.ndarray, z: np.ndarray | float = 0.0, x: float = -0.15) -> np.ndarray:
+    """Points (N, 3), in line order, on the laser rays from LASER to the floor line at ``x``, at heights ``z``."""
     floor = np.column_stack([np.full(len(ys), x), ys, np.zeros(len(ys))])
-    t = (LASER[2] - z) / LASER[2]  # the ray's fraction from the laser where it is at height z
-    return LASER + (floor - LASER) * t
+    t = (LASER[2] - np.broadcast_to(z, ys.shape)) / LASER[2]  # where each ray is at its height
+    return LASER + (floor - LASER) * t[:, None]
 
 
 def test_a_gap_in_a_line_s_floor_is_sampled_between_the_floor_either_side() -> None:
     s = CarveSettings()
     ys = np.arange(-0.08, 0.08, 0.0005)
     hole = (ys > -0.02) & (ys < 0.03)
-    gaps = floor_gaps(LASER[None], [laser_line(ys[~hole])], s)
+    gaps = floor_gaps([laser_line(ys[~hole])], s)
     assert len(gaps) > 0
     assert np.allclose(gaps[:, 0], -0.15)  # on the line where the laser plane meets the floor
     a, b = ys[~hole & (ys < 0)].max(), ys[~hole & (ys > 0)].min()  # the floor either side
-    assert abs(gaps[:, 1].min() - (a + s.gap_margin_m)) < 1e-9 and gaps[:, 1].max() <= b - s.gap_margin_m + 1e-9
+    skipped = (s.gap_stride - 1) * 0.0005  # floor points between those looked at
+    assert a + s.gap_margin_m - skipped - 1e-9 <= gaps[:, 1].min() <= a + s.gap_margin_m + 1e-9
+    assert b - s.gap_margin_m - s.gap_step_m - 1e-9 <= gaps[:, 1].max() <= b - s.gap_margin_m + skipped + 1e-9
+    assert a < gaps[:, 1].min() and gaps[:, 1].max() < b  # never on the floor seen
     assert np.diff(np.sort(gaps[:, 1])).max() <= s.gap_step_m + 1e-9
     # where the light went on below the floor, the floor is not there either: the same gap
-    below = np.vstack([laser_line(ys[~hole]), laser_line(ys[hole], z=-0.03)])
-    assert np.allclose(np.sort(floor_gaps(LASER[None], [below], s)[:, 1]), np.sort(gaps[:, 1]))
+    below = laser_line(ys, np.where(hole, -0.03, 0.0))
+    assert np.allclose(np.sort(floor_gaps([below], s)[:, 1]), np.sort(gaps[:, 1]))
 
 
-def test_something_standing_in_front_of_the_floor_is_no_gap() -> None:
+def test_something_above_the_floor_between_is_no_gap() -> None:
     s = CarveSettings()
     ys = np.arange(-0.08, 0.08, 0.0005)
     hole = (ys > -0.02) & (ys < 0.03)
-    front = (ys > 0.0) & (ys < 0.01)  # a post in the laser's way hides part of the gap's floor
-    pts = np.vstack([laser_line(ys[~hole]), laser_line(ys[front], z=0.02)])
-    assert len(floor_gaps(LASER[None], [laser_line(ys[~hole])], s))
-    assert len(floor_gaps(LASER[None], [pts], s)) == 0  # a gap is bounded by floor on both sides
+    front = (ys > 0.0) & (ys < 0.01)  # a post in the laser's way: the gap may be its shadow
+    keep = ~hole | front
+    assert len(floor_gaps([laser_line(ys[~hole])], s))
+    assert len(floor_gaps([laser_line(ys[keep], np.where(front, 0.02, 0.0)[keep])], s)) == 0
     # a gap shorter than gap_min_m (an extractor's dropped columns) is none; a line without floor has none
-    short = (ys > 0.0) & (ys < s.gap_min_m - 0.002)
-    assert len(floor_gaps(LASER[None], [laser_line(ys[~short])], s)) == 0
-    assert len(floor_gaps(LASER[None], [laser_line(ys, z=-0.02)], s)) == 0
-    assert len(floor_gaps(LASER[None], [laser_line(ys, z=0.03)], s)) == 0
+    short = (ys > 0.0) & (ys < s.gap_min_m - 0.005)  # (less the floor points gap_stride skips)
+    assert len(floor_gaps([laser_line(ys[~short])], s)) == 0
+    assert len(floor_gaps([laser_line(ys, -0.02)], s)) == 0
+    assert len(floor_gaps([laser_line(ys, 0.03)], s)) == 0
+    assert len(floor_gaps([], s)) == 0
 
 
 def test_floor_gaps_of_a_batch_are_those_of_each_profile() -> None:
     s = CarveSettings()
     rng = np.random.default_rng(4)
-    lasers, lines, each = [], [], []
+    lines, each = [], []
     for k in range(6):
         ys = np.sort(rng.uniform(-0.1, 0.1, 300))
         ys = ys[(ys < -0.03 + 0.01 * k) | (ys > 0.02 + 0.005 * k)]
-        laser = LASER + np.array([0.01 * k, 0.0, 0.0])
-        floor = np.column_stack([np.full(len(ys), -0.1 - 0.02 * k), ys, np.zeros(len(ys))])
-        pts = floor + rng.normal(0.0, 0.0005, floor.shape) * [0, 0, 1]
-        lasers.append(laser)
+        pts = np.column_stack([np.full(len(ys), -0.1 - 0.02 * k), ys, rng.normal(0.0, 0.0005, len(ys))])
         lines.append(pts)
-        each.append(floor_gaps(laser[None], [pts], s))
-    batch = floor_gaps(np.array(lasers), lines, s)
+        each.append(floor_gaps([pts], s))
+    batch = floor_gaps(lines, s)
     assert len(batch) == sum(len(e) for e in each) > 0
-    assert np.allclose(np.sort(batch, axis=0), np.sort(np.vstack(each), axis=0))
+    assert np.allclose(batch, np.vstack(each))  # no gap joins the end of one line to the start of the next
 
 
 def test_gap_cells_are_kept_placed_merged_and_checkpointed(tmp_path: Path) -> None:
@@ -218,7 +219,7 @@ def test_gap_cells_are_kept_placed_merged_and_checkpointed(tmp_path: Path) -> No
     ys = np.arange(-0.08, 0.08, 0.0005)
     pts = laser_line(ys[(ys < -0.02) | (ys > 0.03)])
     camera = np.array([0.0, 0.02, 0.03])
-    g.carve(np.array([camera, LASER]), pts, laser=1)
+    g.carve(np.array([camera, LASER]), pts, gaps=True)
     c, v = g.placed()
     assert g.gap_samples > 0 and v["n_gap"].sum() == g.gap_samples
     only_gaps = v["n"] == 0
@@ -237,5 +238,6 @@ def test_gap_cells_are_kept_placed_merged_and_checkpointed(tmp_path: Path) -> No
              samples=np.array(1), **arrays)
     old = ClearanceGrid.from_npz(tmp_path / "v1.npz", s)
     assert old.placed()[1]["n_gap"].sum() == 0 and len(old) == len(g)
-    with pytest.raises(ValueError, match="laser"):
-        g.carve(np.array([camera, LASER]), pts, laser=2)
+    plain = ClearanceGrid(s)
+    plain.carve(np.array([camera, LASER]), pts)  # gaps are asked for, not assumed
+    assert plain.placed()[1]["n_gap"].sum() == 0
