@@ -11,13 +11,15 @@ over the part where both sides face each other. In each row:
   at most one unseen cell: the free width is then the hit width (the issue's rule: rays through
   the gap at robot height, or floor seen in it).
 
-The width is measured when at least ``min_proven`` of the facing rows are proven open: the
-narrowest hit width over the facing rows (a robot passes where the passage is narrowest; a row
-whose face was not lit finds its nearest hit deeper in the object, too wide), from that less
-``face_margin_m`` to it plus a voxel; otherwise it is ``≤`` the narrowest hit width and ``≥`` the
-widest strip along the passage clear in every facing row (:func:`_corridor`): a robot going
-through needs such a strip, not each row clear from face to face. Sides that do not face each
-other in rows bound it by the segment between their closest hits (:func:`_closest_only`).
+The width is measured when at least ``min_proven`` of the facing rows are proven open and the
+sides were seen to end where the rows end (a side lit over part of its length may narrow the
+passage past them: :func:`_ends_seen`): the narrowest hit width over the facing rows (a robot
+passes where the passage is narrowest; a row whose face was not lit finds its nearest hit deeper
+in the object, too wide), from that less ``face_margin_m`` to it plus a voxel; otherwise it is
+``≤`` the narrowest hit width and ``≥`` the widest strip along the passage clear in every facing
+row (:func:`_corridor`): a robot going through needs such a strip, not each row clear from face
+to face. Sides that do not face each other in rows bound it by the segment between their closest
+hits (:func:`_closest_only`).
 ``open_confirmed`` is true when rays or floor were seen in the middle of the passage.
 The verdict (:func:`triscan.fusion.rules.gateway_verdict`): ``pass`` only when the width's safe
 end (a measured width less its uncertainty, a bound's lower end) lets one robot through and the
@@ -62,6 +64,9 @@ class GatewaySettings:
         How much narrower than the narrowest hit width the passage may be: the hits' voxel, and
         the registration error between the robots that saw the two faces (as
         :attr:`triscan.fusion.pits.PitSettings.rim_margin_m`).
+    end_spread_m : float
+        A width is measured only where the sides whose hits end the facing part were seen to end
+        there: their hits at that end spread this far across the gap (:func:`_ends_seen`).
     """
 
     gateway_min_m: float = 0.050
@@ -73,6 +78,7 @@ class GatewaySettings:
     open_height_m: float = 0.100
     side_tol_m: float = 0.005
     face_margin_m: float = 0.010
+    end_spread_m: float = 0.020
 
 
 @dataclass
@@ -185,6 +191,28 @@ def _closest_only(g: HeightGrid, lab: NDArray[np.int32], a: NDArray[np.float64],
     return Gateway(i, j, (a + b) / 2, d, Interval.bound(0.0, dist + s.voxel_m), 0.0, False, 0, 0)
 
 
+def _ends_seen(ta: NDArray[np.float64], da: NDArray[np.float64], tb: NDArray[np.float64], db: NDArray[np.float64],
+               t0: float, t1: float, cell_m: float, spread_m: float) -> bool:
+    """Whether the facing part ``[t0, t1]`` ends where a side was seen to end.
+
+    The facing part ends where one side's hits end along the passage. If they end because the side
+    was lit over part of its length only, the side goes on unseen and can narrow the passage past
+    the rows: two rotated boxes are closest at a corner, and a corner nobody lit made a 159 mm
+    gateway "measured" 182 ± 10 mm (ray-cast arena 19). A side seen to end shows it by its hits
+    within a cell of that end spreading across the gap's direction by ``spread_m`` or more (its
+    end face, or its top to that edge), where a face lit up to an arbitrary point shows a line.
+    """
+    for end, pick in ((t0, np.min), (t1, np.max)):
+        for t_side, d_side in ((ta, da), (tb, db)):
+            t_end = float(pick(t_side))
+            if abs(t_end - end) > cell_m:
+                continue  # this side goes on past the end: the other one ends there
+            at_end = np.abs(t_side - t_end) <= cell_m
+            if float(np.ptp(d_side[at_end])) < spread_m:
+                return False
+    return True
+
+
 def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], unknown: NDArray[np.bool_],
              below_m: float, pa: NDArray[np.float64], pb: NDArray[np.float64], i: int, j: int,
              d: NDArray[np.float64], s: GatewaySettings) -> Gateway | str | None:
@@ -243,7 +271,8 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
     # a passage nobody looked into is still a gateway (every pair within gateway_max_m): its width is
     # at most the narrowest hit width
     pr = proven & facing
-    if pr.sum() >= max(2, s.min_proven * facing.sum()):
+    if pr.sum() >= max(2, s.min_proven * facing.sum()) and _ends_seen(ta, da, tb, db, t0, t1, g.cell_m,
+                                                                     s.end_spread_m):
         # a robot passes where the passage is narrowest; a row whose face was not lit finds its nearest
         # hit deeper in the object, so its hit width is too wide (a median over the rows measured a
         # 137 mm gateway 144.5 ± 5 mm). The narrowest facing row, less the faces' margin

@@ -234,3 +234,27 @@ def test_the_floor_missing_from_a_laser_line_extends_a_hole_towards_its_near_rim
     assert seen[True].to_json()["dimensions"]["width"]["known"] == "min"  # a bound, never measured from gaps
     assert (seen[False].verdict, seen[True].verdict) == ("unknown", "bridge")
     assert seen[True].robots_needed == cross_gap(0.06).robots_needed
+
+
+def test_a_gateway_width_is_measured_only_where_its_sides_were_seen_to_end() -> None:
+    # the passage runs along t; side a is a face at d = 0 from t = -0.05 to 0.1 m, side b a face at
+    # d = 0.15 m. The facing part ends where b's hits end: a measured width needs b's end seen
+    # (its end face: hits spreading away from the gap there), not a face lit up to some point
+    from triscan.fusion.gateways import _ends_seen
+
+    t_a = np.linspace(-0.05, 0.1, 61)
+    d_a = np.zeros_like(t_a)
+    t_b = np.linspace(0.0, 0.06, 25)
+    d_b = np.full_like(t_b, 0.15)
+    cell = 0.01
+    assert not _ends_seen(t_a, d_a, t_b, d_b, 0.0, 0.06, cell, 0.02)  # b may go on, and narrow the way
+    end_face = np.linspace(0.15, 0.20, 11)  # b's end face at t = 0.06, lit, and its start at t = 0
+    t_b2 = np.concatenate([t_b, np.full(11, 0.06), np.zeros(11)])
+    d_b2 = np.concatenate([d_b, end_face, end_face])
+    assert _ends_seen(t_a, d_a, t_b2, d_b2, 0.0, 0.06, cell, 0.02)
+    # where both sides end (a from t = 0 too), both ends must have been seen
+    t_a2, d_a2 = t_a[t_a >= 0], d_a[t_a >= 0]
+    assert not _ends_seen(t_a2, d_a2, t_b2, d_b2, 0.0, 0.06, cell, 0.02)
+    t_a3 = np.concatenate([t_a2, np.zeros(11)])
+    d_a3 = np.concatenate([d_a2, 0.15 - end_face])
+    assert _ends_seen(t_a3, d_a3, t_b2, d_b2, 0.0, 0.06, cell, 0.02)

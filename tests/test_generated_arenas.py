@@ -17,8 +17,10 @@ from triscan.tools.arena_gen import generate_scene
 from triscan.tools.bench_obstacles import fuse_messages, scan, score_scene, summary
 
 # 17, 22: ramps seen at their low end (unsafe_bounds before top_seen_min_m); 32, 45: gateways that pass
-# by a strip seen clear in every row though no row was seen clear from face to face
-SEEDS = (1, 2, 3, 4, 5, 6, 17, 22, 32, 45)
+# by a strip seen clear in every row though no row was seen clear from face to face; 19: a gateway
+# between two rotated boxes "measured" 182 mm over the 35 mm its sides were seen facing, 159 mm at a
+# corner nobody lit (unsafe_bounds before a measured width needed the passage seen clear past its rows)
+SEEDS = (1, 2, 3, 4, 5, 6, 17, 19, 22, 32, 45)
 
 
 @pytest.fixture(scope="module")
