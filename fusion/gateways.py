@@ -11,15 +11,16 @@ over the part where both sides face each other. In each row:
   at most one unseen cell: the free width is then the hit width (the issue's rule: rays through
   the gap at robot height, or floor seen in it).
 
-The width is measured when at least ``min_proven`` of the facing rows are proven open and the
-sides were seen to end where the rows end (a side lit over part of its length may narrow the
-passage past them: :func:`_ends_seen`): the narrowest hit width over the facing rows (a robot
-passes where the passage is narrowest; a row whose face was not lit finds its nearest hit deeper
-in the object, too wide), from that less ``face_margin_m`` to it plus a voxel; otherwise it is
-``≤`` the narrowest hit width and ``≥`` the widest strip along the passage clear in every facing
-row (:func:`_corridor`): a robot going through needs such a strip, not each row clear from face
-to face. Sides that do not face each other in rows bound it by the segment between their closest
-hits (:func:`_closest_only`).
+The width is measured when at least ``min_proven`` of the facing rows are proven open and no
+row past them can be narrower — the rows see parallel faces or a minimum between rising rows
+(:func:`_narrowest_seen`), or the sides were seen to end where the rows end (:func:`_ends_seen`):
+a side lit over part of its length may narrow the passage past them. The measured width is the
+narrowest hit width over the facing rows (a robot passes where the passage is narrowest; a row
+whose face was not lit finds its nearest hit deeper in the object, too wide), from that less
+``face_margin_m`` to it plus a voxel. Otherwise it is ``≤`` the narrowest hit width and ``≥`` the
+widest strip along the passage clear in every facing row (:func:`_corridor`): a robot going
+through needs such a strip, not each row clear from face to face. Sides that do not face each
+other in rows bound it by the segment between their closest hits (:func:`_closest_only`).
 ``open_confirmed`` is true when rays or floor were seen in the middle of the passage.
 The verdict (:func:`triscan.fusion.rules.gateway_verdict`): ``pass`` only when the width's safe
 end (a measured width less its uncertainty, a bound's lower end) lets one robot through and the
@@ -65,8 +66,11 @@ class GatewaySettings:
         the registration error between the robots that saw the two faces (as
         :attr:`triscan.fusion.pits.PitSettings.rim_margin_m`).
     end_spread_m : float
-        A width is measured only where the sides whose hits end the facing part were seen to end
-        there: their hits at that end spread this far across the gap (:func:`_ends_seen`).
+        A width is measured only where the facing rows hold the narrowest (:func:`_narrowest_seen`)
+        or the sides whose hits end the facing part were seen to end there: their hits at that end
+        spread this far across the gap (:func:`_ends_seen`).
+    flat_m : float
+        Facing rows whose widths lie within this of each other see parallel faces.
     """
 
     gateway_min_m: float = 0.050
@@ -79,6 +83,7 @@ class GatewaySettings:
     side_tol_m: float = 0.005
     face_margin_m: float = 0.010
     end_spread_m: float = 0.020
+    flat_m: float = 0.005
 
 
 @dataclass
@@ -191,6 +196,24 @@ def _closest_only(g: HeightGrid, lab: NDArray[np.int32], a: NDArray[np.float64],
     return Gateway(i, j, (a + b) / 2, d, Interval.bound(0.0, dist + s.voxel_m), 0.0, False, 0, 0)
 
 
+def _narrowest_seen(widths: NDArray[np.float64], flat_m: float) -> bool:
+    """Whether the facing rows' widths (R,) m, in order along the passage, hold the passage's narrowest.
+
+    Between two convex objects the free width along the passage is a convex function: where the
+    rows see it flat (within ``flat_m``: parallel faces) or at a minimum with at least two rows
+    rising on each side, no row past them is narrower (a convex function's local minimum is its
+    least, and one flat over an interval rises outside it). A minimum at an end of the rows, or with
+    one row beside it, may go on falling where the sides were not seen.
+    """
+    if len(widths) < 2:
+        return False
+    if float(np.ptp(widths)) <= flat_m:
+        return True
+    k = int(np.argmin(widths))
+    left, right = widths[: k + 1][::-1], widths[k:]
+    return len(left) >= 3 and len(right) >= 3 and bool((np.diff(left) > 0).all() and (np.diff(right) > 0).all())
+
+
 def _ends_seen(ta: NDArray[np.float64], da: NDArray[np.float64], tb: NDArray[np.float64], db: NDArray[np.float64],
                t0: float, t1: float, cell_m: float, spread_m: float) -> bool:
     """Whether the facing part ``[t0, t1]`` ends where a side was seen to end.
@@ -271,8 +294,9 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
     # a passage nobody looked into is still a gateway (every pair within gateway_max_m): its width is
     # at most the narrowest hit width
     pr = proven & facing
-    if pr.sum() >= max(2, s.min_proven * facing.sum()) and _ends_seen(ta, da, tb, db, t0, t1, g.cell_m,
-                                                                     s.end_spread_m):
+    if pr.sum() >= max(2, s.min_proven * facing.sum()) and (
+            _narrowest_seen(width_row[facing], s.flat_m)
+            or _ends_seen(ta, da, tb, db, t0, t1, g.cell_m, s.end_spread_m)):
         # a robot passes where the passage is narrowest; a row whose face was not lit finds its nearest
         # hit deeper in the object, so its hit width is too wide (a median over the rows measured a
         # 137 mm gateway 144.5 ± 5 mm). The narrowest facing row, less the faces' margin

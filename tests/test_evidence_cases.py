@@ -258,3 +258,16 @@ def test_a_gateway_width_is_measured_only_where_its_sides_were_seen_to_end() -> 
     t_a3 = np.concatenate([t_a2, np.zeros(11)])
     d_a3 = np.concatenate([d_a2, 0.15 - end_face])
     assert _ends_seen(t_a3, d_a3, t_b2, d_b2, 0.0, 0.06, cell, 0.02)
+
+
+def test_the_facing_rows_hold_a_gateway_s_narrowest_only_flat_or_between_rising_rows() -> None:
+    # between convex objects the free width along the passage is convex: flat rows (parallel faces)
+    # or a minimum with two rising rows on each side hold its least; a minimum at an end, or with a
+    # single row beside it (generated arena 19: 191, 182, 230 mm; 159 mm past the rows), may not
+    from triscan.fusion.gateways import _narrowest_seen
+
+    assert _narrowest_seen(np.array([0.2290, 0.2289, 0.2291, 0.2290]), 0.005)
+    assert _narrowest_seen(np.array([0.226, 0.212, 0.199, 0.200, 0.212, 0.224]), 0.005)
+    assert not _narrowest_seen(np.array([0.191, 0.182, 0.230]), 0.005)
+    assert not _narrowest_seen(np.array([0.150, 0.160, 0.170, 0.180]), 0.005)  # falling past the first row
+    assert not _narrowest_seen(np.array([0.15]), 0.005)
