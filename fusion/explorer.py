@@ -106,6 +106,13 @@ def waypoints(path_xy: NDArray[np.float64], tolerance_m: float) -> NDArray[np.fl
     return kept[1:]
 
 
+def decided_text(row: dict[str, Any]) -> str:
+    """One row of the report's ``decided`` (:func:`newly_decided`) as a line people read."""
+    robots = "" if row["robots_needed"] is None else f", {row['robots_needed']} robots"
+    return (f"round {row['round']} decided a {row['kind']} at ({row['x_m']:.3f}, {row['y_m']:.3f}) m: "
+            f"{row['verdict']}{robots}")
+
+
 def newly_decided(before: list[Any], after: list[Any], rnd: int) -> list[dict[str, Any]]:
     """The entries of ``after`` that decide an entry ``before`` left ``unknown`` (same kind, centres within
     :data:`SAME_ENTRY_M`), as report rows of round ``rnd``."""
@@ -215,9 +222,7 @@ class Explorer:
             left = unknown_count(now)
             decided = newly_decided(obstacles, now, rnd)
             for row in decided:
-                log.info("explore round %d decided a %s at (%.3f, %.3f) m: %s%s", rnd, row["kind"], row["x_m"],
-                         row["y_m"], row["verdict"], "" if row["robots_needed"] is None else
-                         f", {row['robots_needed']} robots")
+                log.info("explore %s", decided_text(row))
             with self._lock:
                 self._report["decided"].extend(decided)
                 self._report["unknown_after"] = left

@@ -146,14 +146,16 @@ def pits(g: HeightGrid, s: PitSettings) -> list[Pit]:
     # cells of floor gaps without a floor hit, joined to a pit through each other: its weak extension
     weak = (g.n_gap >= s.gap_samples) & (g.n_floor == 0) & g.mask(CellState.CLEAR, CellState.UNKNOWN)
     _, wlab = components(((final > 0) | weak).astype(np.uint8))
+    wij = np.argwhere(weak)
+    wl = wlab[wij[:, 0], wij[:, 1]]
     out = []
     for k in range(1, int(final.max()) + 1):
         cells = np.argwhere(final == k)
         if len(cells) < s.min_cells:
             continue
         vox = below[final[g.ij[below, 0], g.ij[below, 1]] == k]
-        joined_weak = weak & np.isin(wlab, np.unique(wlab[cells[:, 0], cells[:, 1]]))
-        out.append(_measure(g, cells, vox, floorish, raised, s, np.argwhere(joined_weak)))
+        joined = wij[np.isin(wl, wlab[cells[:, 0], cells[:, 1]])]  # the weak cells of its components
+        out.append(_measure(g, cells, vox, floorish, raised, s, joined))
     return out
 
 

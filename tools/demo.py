@@ -297,6 +297,8 @@ def _explore(monitor: Monitor, fleet: str, agents: dict[str, subprocess.Popen[by
              timeout_s: float) -> bool:
     """Follow the fusion service's explorer until it is done; says each leg as it ends. False on a
     timeout, an agent that exited, or an explorer that failed (stderr says which)."""
+    from triscan.fusion.explorer import decided_text
+
     said = told = 0
     last = 0.0
     while True:
@@ -316,9 +318,7 @@ def _explore(monitor: Monitor, fleet: str, agents: dict[str, subprocess.Popen[by
                          leg["result"], *leg["end_m"], ":".join(f"{a:g}" for a in leg["sweep_deg"]))
             said = len(rep["legs"])
             for row in rep.get("decided", [])[told:]:
-                log.info("round %d decided: a %s at (%.3f, %.3f) m, %s%s", row["round"], row["kind"], row["x_m"],
-                         row["y_m"], row["verdict"], "" if row["robots_needed"] is None else
-                         f", {row['robots_needed']} robots")
+                log.info("%s", decided_text(row))
             told = len(rep.get("decided", []))
             if rep["state"] in ("done", "stopped", "failed"):
                 if rep["state"] == "failed":
