@@ -57,7 +57,8 @@ class RaisedSettings:
         over the part seen close only that part.
     flat_fraction : float
         A top is flat when at least this fraction of the region's cells reach within ``flat_tol_m``
-        of it; a sloped one (a ramp) is climbed along whichever side, so only its shorter is sure.
+        of it; a sloped one (a ramp) is climbed along whichever side it rises, so its top depth is
+        at least its shorter side and at most its longer.
     bracket_m : float
         A ray passing at most this far above a top cell's highest hit brackets the top there.
     tight_m : float
@@ -193,7 +194,10 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     cmax = g.hit_max[cells[:, 0], cells[:, 1]]
     flat = float(np.mean(cmax >= top - s.flat_tol_m)) >= s.flat_fraction
     if not flat:  # a sloped top (a ramp) may rise along either side: the shorter is all it surely has,
-        top_depth = Interval.bound(short_lo, short_hi)  # and it may rise higher where nobody saw it
+        # the longer all it may have (an upper end at the shorter side's made a ramp that rises along its
+        # 334 mm side "impassable, top depth at most 210 mm", true climb 5: explored arena 7), and it may
+        # rise higher where nobody saw it
+        top_depth = Interval.bound(short_lo, long_hi)
         height = Interval.bound(height.lo)
     elif short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
         top_depth = length if length.lo >= width.lo else width

@@ -88,6 +88,25 @@ def test_a_face_never_seen_from_above_keeps_its_top_unknown(tmp_path: Path) -> N
     assert math.cos(need.yaw_rad) > 0.9  # the rear camera (its -x) turned back towards it
 
 
+def test_a_ramp_is_never_called_impassable_from_the_side_it_may_not_rise_along(tmp_path: Path) -> None:
+    # 114 mm high, rising along its 334 mm side (+x): climbed with 5 robots over a top that deep. Seen
+    # from its low end and both sides, its sloped top gives no hint which side it rises along, so its
+    # top depth may be the long side's: "impassable, top depth at most 200 mm" (the short side's) was
+    # a decision the evidence did not make
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="ramp", x_m=0.0, y_m=0.0, size_m=[0.334, 0.17, 0.114])],
+                       [facing(-0.35, 0.0, (0, 0)), facing(0.0, 0.32, (0, 0)), facing(0.0, -0.32, (0, 0))])
+    obs, _ = fuse(scene)
+    truth = cross_step(0.114, 0.334).robots_needed
+    assert truth == 5
+    parts = near(obs, 0.0, 0.0, ("step", "obstacle", "wall"), 0.2)
+    assert parts
+    for o in parts:
+        assert o.verdict != "impassable", o.rule
+        assert_safe(o, truth)
+        b = o.to_json()["bounds_mm"]
+        assert b["top_depth"][1] is None or b["top_depth"][1] >= b["length"][0], b
+
+
 @pytest.mark.parametrize(("gap_m", "expect"), [(0.110, "impassable"), (0.150, "pass")])
 def test_two_blocks_make_a_gateway_measured_between_their_faces(tmp_path: Path, gap_m: float, expect: str) -> None:
     y = gap_m / 2 + 0.03

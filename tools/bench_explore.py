@@ -10,7 +10,8 @@ after the first sweep (the baseline, in the same run) and once at the end:
 - ``unknown_before``, ``unknown_after``: the fraction of covering entries left ``unknown``, mean
   over the arenas; ``unknown_before_ge_0_3`` / ``unknown_after_ge_0_3`` the same over the arenas
   where it was at least 0.3 before (the issue's goal: ≤ 0.05 after);
-- ``false_safe``, ``false_free_cells`` (summed; must stay 0), ``decided_correct`` (pooled, after);
+- ``false_safe``, ``false_free_cells`` (summed; must stay 0), ``decided_correct`` (pooled, after),
+  ``wrong_decided`` (the decided entries whose verdict or robots differ from the truth's, after);
 - ``falls``: times a robot's body touched an object, a pit it cannot drive across or another
   robot on the truth, whatever the map said (must be 0); ``distance_m`` driven per arena (mean),
   ``time_to_decide_s``: simulated time (driving at 20 mm/s, sweeping at 15 Profiles/s, robots in
@@ -98,7 +99,7 @@ def run_arena(seed: int, rounds: int, drift_m_per_m: float = 0.01, drift_rad_per
         "rounds": res.rounds_run, "time_to_decide_s": res.decided_time_s,
         "rms_per_robot_mm": _rms_mm(scene, res.fuser), "rms_odometry_mm": _rms_mm(scene, odo),
         "rms_graph_mm": _rms_mm(scene, graph), "stops": len({(p.robot_id, p.boot_id) for p in scan.profiles}),
-        "unsafe": after.unsafe, "seconds": time.perf_counter() - t0,
+        "unsafe": after.unsafe, "wrong_decided": after.wrong_decided, "seconds": time.perf_counter() - t0,
     }
 
 
@@ -122,6 +123,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "s_per_scene": mean("seconds"),
         "falls_list": [f"seed {r['seed']}: {x}" for r in rows for x in r["fall_list"]],
         "unsafe": [f"seed {r['seed']}: {x}" for r in rows for x in r["unsafe"]],
+        "wrong_decided": [f"seed {r['seed']}: {x}" for r in rows for x in r["wrong_decided"]],
         "false_free_by_seed": {str(r["seed"]): r["false_free_cells"] for r in rows if r["false_free_cells"]},
     }
 
@@ -183,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  fall: {x}")
     for x in out["unsafe"]:
         print(f"  unsafe: {x}")
+    for x in out["wrong_decided"]:
+        print(f"  decided, not the truth's verdict: {x}")
     for seed, n in out["false_free_by_seed"].items():
         print(f"  false free cells: seed {seed}: {n}")
     return 0

@@ -40,7 +40,9 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   percentile of |error| of the measured ones; ``wrong_measured``: the measured ones whose error
   exceeds their uncertainty by more than a voxel (a verdict trusts the measured interval);
   ``unsafe_bounds``: covering entries whose interval, on the end a verdict takes (a gap's width at
-  most, a gateway's at least, a height at most), excludes the truth;
+  most, a gateway's at least, a height at most), excludes the truth; ``wrong_decided``: the decided
+  covering entries whose verdict or robots differ from the truth's (the safe ones ask for more
+  robots or say impassable; the unsafe ones are in ``unsafe`` too);
 - ``decided_observable_by_family``: for raised objects, pits and gateways, how many were
   observable and how many of those decided;
 - ``unknown_needs``: what the unknown covering entries say would decide them, counted by the true
@@ -112,6 +114,7 @@ class SceneScore:
     unsafe: list[str] = field(default_factory=list)
     wrong_measured: list[str] = field(default_factory=list)
     unsafe_bounds: list[str] = field(default_factory=list)
+    wrong_decided: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -222,7 +225,11 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
             sc.observable_decided_by[FAMILY[t.kind]] += decided
         if decided:
             sc.decided_entries += 1
-            sc.decided_correct += (best.verdict, best.robots_needed) == (t.verdict, t.robots_needed)
+            right = (best.verdict, best.robots_needed) == (t.verdict, t.robots_needed)
+            sc.decided_correct += right
+            if not right:
+                sc.wrong_decided.append(f"{t.name} ({t.kind}): {best.verdict} {best.robots_needed}, "
+                                        f"true {t.verdict} {t.robots_needed}")
         else:
             sc.unknown_entries += 1
             for n in best.needs:
@@ -353,6 +360,7 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "unsafe": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe],
         "wrong_measured": [f"seed {s.seed}: {u}" for s in scores for u in s.wrong_measured],
         "unsafe_bounds": [f"seed {s.seed}: {u}" for s in scores for u in s.unsafe_bounds],
+        "wrong_decided": [f"seed {s.seed}: {u}" for s in scores for u in s.wrong_decided],
     }
 
 
@@ -395,8 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = time.perf_counter() - t_all
     if base:
         result["baseline_no_carving"] = {k: v for k, v in summary(base).items()
-                                         if k not in ("unsafe", "wrong_measured", "unsafe_bounds", "unknown_needs",
-                                                      "unknown_observable_needs", "decided_observable_by_family")}
+                                         if k not in ("unsafe", "wrong_measured", "unsafe_bounds", "wrong_decided",
+                                                      "unknown_needs", "unknown_observable_needs",
+                                                      "decided_observable_by_family")}
     if args.json:
         print(json.dumps(result))
         return 0
@@ -432,6 +441,8 @@ def _print(r: dict[str, Any]) -> None:
         print(f"  measured outside its uncertainty: {u}")
     for u in r["unsafe_bounds"]:
         print(f"  a bound on its unsafe side excludes the truth: {u}")
+    for u in r["wrong_decided"]:
+        print(f"  decided, not the truth's verdict: {u}")
 
 
 if __name__ == "__main__":
