@@ -181,7 +181,7 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     bij = bij[not_it]
     bounds = g.centres(bij)
     slack = g.cell_m / 2
-    width = _extent(rect, g.ab[dv], bounds, 0, slack, s)
+    width = _extent(rect, g.ab[dv], bounds, 0, slack, s, _least_span(rect, g.ab[dv]))
     length = _extent(rect, g.ab[dv], bounds, 1, slack, s)
     if height.measured and any(not math.isfinite(iv.hi) and iv.lo < s.top_seen_min_m for iv in (width, length)):
         # the rays over the top seen close the part seen; a part seen shallower than the flatness
@@ -195,9 +195,11 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     flat = float(np.mean(cmax >= top - s.flat_tol_m)) >= s.flat_fraction
     if not flat:  # a sloped top (a ramp) may rise along either side: the shorter is all it surely has,
         # the longer all it may have (an upper end at the shorter side's made a ramp that rises along its
-        # 334 mm side "impassable, top depth at most 210 mm", true climb 5: explored arena 7), and it may
-        # rise higher where nobody saw it
-        top_depth = Interval.bound(short_lo, long_hi)
+        # 334 mm side "impassable, top depth at most 210 mm", true climb 5: explored arena 7) — unless its
+        # slope was seen rising along the shorter side — and it may rise higher where nobody saw it
+        rise = _rise_axis(g, cells, rect, s)
+        along_short = rise is not None and (width, length)[rise].hi <= (width, length)[1 - rise].hi
+        top_depth = Interval.bound(short_lo, short_hi if along_short else long_hi)
         height = Interval.bound(height.lo)
     elif short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
         top_depth = length if length.lo >= width.lo else width
@@ -212,6 +214,40 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     else:
         kind = "obstacle"
     return RaisedRegion(vox, cells, rect, height, width, length, top_depth, kind)
+
+
+#: a sloped top's rise is read from its cells' highest hits when a plane fits them this well (R²), over
+#: at least this many cells, its gradient within this angle of one of the rectangle's axes (degrees)
+_RISE_R2 = 0.9
+_RISE_MIN_CELLS = 40
+_RISE_AXIS_DEG = 10.0
+
+
+def _rise_axis(g: HeightGrid, cells: NDArray[np.int64], rect: Rect, s: RaisedSettings) -> int | None:
+    """The rectangle's axis (0: u, 1: v) a sloped top rises along, from a plane fitted to its cells'
+    (K, 2) highest hits; None when the fit does not tell (too few cells, no plane, no clear axis).
+
+    Used only to keep a ramp's top depth to its shorter side when the slope was seen to rise along
+    that side: a wrong answer there asks for more robots, never fewer.
+    """
+    if len(cells) < _RISE_MIN_CELLS:
+        return None
+    z = g.hit_max[cells[:, 0], cells[:, 1]].astype(np.float64)
+    loc = rect.local(g.centres(cells))
+    a = np.column_stack([loc, np.ones(len(loc))])
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+    spread = float(np.sum((z - z.mean()) ** 2))
+    if spread <= 0 or 1.0 - float(np.sum((z - a @ coef) ** 2)) / spread < _RISE_R2:
+        return None
+    slope = math.hypot(coef[0], coef[1])
+    if slope * float(np.ptp(loc, axis=0).max()) < 2 * s.flat_tol_m:
+        return None  # no rise across it to speak of
+    ang = math.degrees(math.atan2(abs(coef[1]), abs(coef[0])))  # 0: along u
+    if ang <= _RISE_AXIS_DEG:
+        return 0
+    if ang >= 90.0 - _RISE_AXIS_DEG:
+        return 1
+    return None
 
 
 def _cells_in_box(g: HeightGrid, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
@@ -240,10 +276,36 @@ def _height(g: HeightGrid, cells: NDArray[np.int64], top: float, s: RaisedSettin
 
 
 def _extent(rect: Rect, member_ab: NDArray[np.float64], bound_ab: NDArray[np.float64], axis: int,
-            slack: float, s: RaisedSettings) -> Interval:
-    """Extent of the members along the rectangle's ``axis`` (0: u, 1: v), bounded by ``bound_ab`` (B, 2)."""
+            slack: float, s: RaisedSettings, least_m: float = math.inf) -> Interval:
+    """Extent of the members along the rectangle's ``axis`` (0: u, 1: v), bounded by ``bound_ab`` (B, 2);
+    its lower end at most ``least_m`` (:func:`_least_span`)."""
     loc = rect.local(member_ab)
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
     seen, upper = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], 0.010, s.reach_m)
-    return tighten(seen, upper + 2 * slack, s.tight_m, s.voxel_m)
+    return tighten(min(seen, least_m), upper + 2 * slack, s.tight_m, s.voxel_m)
+
+
+#: directions tried for a region's least extent: its rectangle's short axis turned by up to this much,
+#: in steps of this (as :mod:`triscan.fusion.pits` turns a pit's)
+_TURN_DEG = 30.0
+_TURN_STEP_DEG = 2.5
+#: fraction of the points trimmed off each end of a span (as :func:`~triscan.fusion.extent.axis_extent`)
+_SPAN_TRIM = 0.005
+
+
+def _least_span(rect: Rect, member_ab: NDArray[np.float64]) -> float:
+    """The least extent of the members (K, 2) over directions near the rectangle's short axis, m.
+
+    The width is the object's short side, and no direction gives a solid a smaller extent than that,
+    so the least extent of what was seen of it is a lower end of its width. Along the rectangle's own
+    axis the extent is larger where that axis is turned from the object's: a ramp seen from two
+    sides, its minimum-area rectangle turned a few degrees, had its 146.9 mm width "measured" 158 ± 5
+    mm (ray-cast arena 46).
+    """
+    if len(member_ab) < 2:
+        return math.inf
+    phi = np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG))
+    dirs = np.cos(phi)[:, None] * rect.u + np.sin(phi)[:, None] * rect.v  # (A, 2)
+    lo, hi = np.quantile(member_ab @ dirs.T, [_SPAN_TRIM, 1.0 - _SPAN_TRIM], axis=0)
+    return float((hi - lo).min())

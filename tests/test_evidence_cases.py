@@ -107,6 +107,19 @@ def test_a_ramp_is_never_called_impassable_from_the_side_it_may_not_rise_along(t
         assert b["top_depth"][1] is None or b["top_depth"][1] >= b["length"][0], b
 
 
+def test_a_ramp_seen_rising_along_its_short_side_keeps_its_top_depth_to_that_side(tmp_path: Path) -> None:
+    # the same ramp turned: it rises along its 170 mm side, too shallow a top for the 5 robots its
+    # 114 mm need (n_b·L = 300 mm). Seen from both ends, the hits on its slope rise along that side
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="ramp", x_m=0.0, y_m=0.0, size_m=[0.17, 0.334, 0.114])],
+                       [facing(-0.35, 0.0, (0, 0)), facing(0.35, 0.0, (0, 0))])
+    obs, _ = fuse(scene)
+    assert cross_step(0.114, 0.17).feasible is False
+    (ramp,) = near(obs, 0.0, 0.0, ("step", "obstacle", "wall"), 0.05)
+    b = ramp.to_json()["bounds_mm"]
+    assert b["top_depth"][1] is not None and 170 <= b["top_depth"][1] < 300, b
+    assert ramp.verdict == "impassable", ramp.rule
+
+
 @pytest.mark.parametrize(("gap_m", "expect"), [(0.110, "impassable"), (0.150, "pass")])
 def test_two_blocks_make_a_gateway_measured_between_their_faces(tmp_path: Path, gap_m: float, expect: str) -> None:
     y = gap_m / 2 + 0.03
@@ -290,3 +303,20 @@ def test_the_facing_rows_hold_a_gateway_s_narrowest_only_flat_or_between_rising_
     assert not _narrowest_seen(np.array([0.191, 0.182, 0.230]), 0.005)
     assert not _narrowest_seen(np.array([0.150, 0.160, 0.170, 0.180]), 0.005)  # falling past the first row
     assert not _narrowest_seen(np.array([0.15]), 0.005)
+
+
+def test_a_raised_width_s_lower_end_is_its_least_extent_not_its_extent_along_a_turned_rectangle() -> None:
+    from triscan.fusion.regions import Rect
+    from triscan.fusion.steps import _least_span
+
+    # a 146.9 x 177.2 mm top, seen whole, and a rectangle turned 3.5 degrees from it (a ramp seen from
+    # two sides): along the rectangle's short axis the points span ~157 mm, more than the object is wide
+    rng = np.random.default_rng(0)
+    pts = (rng.random((4000, 2)) - 0.5) * [0.1469, 0.1772]
+    t = math.radians(3.5)
+    u = np.array([math.cos(t), math.sin(t)])
+    rect = Rect(np.zeros(2), u, np.array([-u[1], u[0]]), np.array([0.08, 0.09]))
+    along_u = float(np.ptp(pts @ u))
+    assert along_u > 0.155
+    least = _least_span(rect, pts)
+    assert 0.140 <= least <= 0.1469 + 1e-9
