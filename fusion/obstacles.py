@@ -38,7 +38,7 @@ from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.pits import Pit, PitSettings, pits
 from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_verdict
-from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions
+from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions, registered
 from triscan.fusion.views import ViewSettings, far_side, view_of
 from triscan.protocol import Dimension, Need, Obstacle
 from triscan.protocol.checks import check_points
@@ -400,6 +400,7 @@ def summarise_map(
     raised = raised_regions(g, s.raised, cache)
     if cache is not None:
         cache.end()
+    raised = [registered(r, s.raised) if len(who.of(r.voxels)) > 1 else r for r in raised]
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
     # every pair within gateway_max_m, seen between or not (issue 10): a narrow one is impassable

@@ -73,6 +73,38 @@ def rect_of(ab: NDArray[np.float64], trim: float = 0.0) -> Rect:
     return Rect(c0 + mid[0] * e1 + mid[1] * e2, e1, e2, (hi - lo) / 2)
 
 
+#: headings tried by :func:`edge_heading` (degrees), the closeness floor (m), the points it looks at
+_EDGE_STEP_DEG = 1.0
+_EDGE_D0_M = 0.01
+_EDGE_MAX_POINTS = 2000
+
+
+def edge_heading(ab: NDArray[np.float64]) -> float:
+    """The heading (rad, in [0, π/2)) of the rectangle whose sides the points (K, 2) lie closest to.
+
+    The closeness criterion of Zhang et al. (2017, "Efficient L-shape fitting for vehicle detection
+    using laser scanners", IEEE IV): each heading is scored by Σ 1 / max(d, d0) over the points, d a
+    point's distance to the nearest side of the heading's bounding rectangle (d0 = 10 mm); the best
+    of 1° steps is kept. A scanner sees an object's faces, and two sides of a box seen at its corner
+    make an L, whose minimum-area rectangle is ambiguous: a right triangle's hull has the same least
+    area along a leg as along the hypotenuse.
+    """
+    p = ab[:: max(1, len(ab) // _EDGE_MAX_POINTS)] - ab.mean(axis=0)
+    t = np.radians(np.arange(0.0, 90.0, _EDGE_STEP_DEG))
+    c1 = p @ np.stack([np.cos(t), np.sin(t)])  # (K, T)
+    c2 = p @ np.stack([-np.sin(t), np.cos(t)])
+    d1 = np.minimum(c1.max(axis=0) - c1, c1 - c1.min(axis=0))
+    d2 = np.minimum(c2.max(axis=0) - c2, c2 - c2.min(axis=0))
+    score = (1.0 / np.maximum(np.minimum(d1, d2), _EDGE_D0_M)).sum(axis=0)
+    return float(t[int(np.argmax(score))])
+
+
+def heading_off(rect: Rect, heading_rad: float) -> float:
+    """How far (rad, in [0, π/4]) a rectangle's axes lie from a heading's, modulo a quarter turn."""
+    t = math.atan2(float(rect.u[1]), float(rect.u[0]))
+    return abs((heading_rad - t + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+
+
 def components(img: NDArray[np.uint8]) -> tuple[int, NDArray[np.int32]]:
     """8-connected components of a 0/1 image: (count incl. background 0, labels)."""
     n, lab = cv2.connectedComponents(img, connectivity=8, ltype=cv2.CV_32S)

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.incremental import SummaryCache, digest
-from triscan.fusion.regions import Rect, components, dense, groups, join_parts, rect_of
+from triscan.fusion.regions import Rect, components, dense, edge_heading, groups, heading_off, join_parts, rect_of
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,11 @@ class RaisedSettings:
         A region proven this many times longer than wide, and at least ``step_min_side_m`` long, is a wall.
     voxel_m : float
         The map's voxel edge (uncertainty floor of a measured size).
+    registration_m : float
+        How much farther apart than they are two robots may place two faces of one object: the
+        registration error between them after alignment, or without it (their views do not overlap)
+        their odometry's (:func:`registered`). Measured over 50 generated arenas: up to 8.6 mm (as
+        :attr:`triscan.fusion.pits.PitSettings.rim_margin_m`).
     """
 
     min_voxels: int = 8
@@ -85,6 +90,7 @@ class RaisedSettings:
     step_min_side_m: float = 0.150
     wall_aspect: float = 4.0
     voxel_m: float = 0.005
+    registration_m: float = 0.010
 
 
 @dataclass
@@ -181,8 +187,18 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     bij = bij[not_it]
     bounds = g.centres(bij)
     slack = g.cell_m / 2
-    width = _extent(rect, g.ab[dv], bounds, 0, slack, s, _least_span(rect, g.ab[dv]))
+    least, diameter = _spans(g.ab[dv])
+    width = _extent(rect, g.ab[dv], bounds, 0, slack, s, least)
     length = _extent(rect, g.ab[dv], bounds, 1, slack, s)
+    # the long side from the diameter and the short side's upper end (_spans); both sides' intervals
+    # hold the short side, so it is at most the lesser of their upper ends
+    short_max = min(width.hi, length.hi)
+    long_least = max(diameter / math.sqrt(2.0),
+                     math.sqrt(max(diameter**2 - short_max**2, 0.0)) if math.isfinite(short_max) else 0.0)
+    # along the rectangle's long axis the members' extent is a lower end of the long side only where that
+    # axis is the object's: where the sides the voxels hug turn from it (an L), the diameter's bound
+    if long_least < length.lo and heading_off(rect, edge_heading(g.ab[dv])) > math.radians(_HEADING_TOL_DEG):
+        length = tighten(long_least, length.hi, s.tight_m, s.voxel_m)
     if height.measured and any(not math.isfinite(iv.hi) and iv.lo < s.top_seen_min_m for iv in (width, length)):
         # the rays over the top seen close the part seen; a part seen shallower than the flatness
         # test can tell a slope over, where nothing bounds the object, may be a ramp's low end
@@ -202,9 +218,9 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
         top_depth = Interval.bound(short_lo, short_hi if along_short else long_hi)
         height = Interval.bound(height.lo)
     elif short_lo >= s.step_min_side_m:  # proven wide: climbed along its longer side
-        top_depth = length if length.lo >= width.lo else width
+        top_depth = _longer(width, length)
     elif short_hi < s.step_min_side_m:  # proven narrow: crossed over its shorter side
-        top_depth = width if width.hi <= length.hi else length
+        top_depth = _shorter(width, length)
     else:
         top_depth = Interval.bound(short_lo, long_hi)
     if short_lo >= s.step_min_side_m and flat:
@@ -250,6 +266,21 @@ def _rise_axis(g: HeightGrid, cells: NDArray[np.int64], rect: Rect, s: RaisedSet
     return None
 
 
+def registered(r: RaisedRegion, s: RaisedSettings) -> RaisedRegion:
+    """A region seen by several robots, its extents' lower ends less ``registration_m``.
+
+    Each robot's hits lie where its own pose puts them: two faces of one object seen by two robots
+    lie as far apart as the object is, give or take the registration error between the robots. The
+    span between them is then no lower end of the object's side until that error is taken off (a
+    43.2 mm block seen from both sides spanned 51.6 mm; ray-cast arena 30): a top depth too deep lets
+    fewer robots climb. Upper ends are left: a side measured short asks for more robots, never fewer.
+    """
+    def less(iv: Interval) -> Interval:
+        return tighten(max(0.0, iv.lo - s.registration_m), iv.hi, s.tight_m, s.voxel_m)
+
+    return replace(r, width=less(r.width), length=less(r.length), top_depth=less(r.top_depth))
+
+
 def _cells_in_box(g: HeightGrid, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
     (i0, j0), (i1, j1) = g.cells_of(np.stack([lo, hi]))
     i0, j0 = max(int(i0), 0), max(int(j0), 0)
@@ -275,10 +306,29 @@ def _height(g: HeightGrid, cells: NDArray[np.int64], top: float, s: RaisedSettin
     return Interval.bound(top)
 
 
+def _shorter(a: Interval, b: Interval) -> Interval:
+    """The shorter of two sides known as ``a`` and ``b``: ``[min(lo), min(hi)]``; one side's own interval
+    only where it is the shorter at both ends. (The side with the lower upper end alone is no answer: a
+    block whose width was bounded only below, 58 mm, and whose length was measured 140 mm had its top
+    depth "measured" 140 mm; true 69.5, ray-cast arena 28.)"""
+    for x, y in ((a, b), (b, a)):
+        if x.lo <= y.lo and x.hi <= y.hi:
+            return x
+    return Interval.bound(min(a.lo, b.lo), min(a.hi, b.hi))
+
+
+def _longer(a: Interval, b: Interval) -> Interval:
+    """The longer of two sides known as ``a`` and ``b``: ``[max(lo), max(hi)]`` (as :func:`_shorter`)."""
+    for x, y in ((a, b), (b, a)):
+        if x.lo >= y.lo and x.hi >= y.hi:
+            return x
+    return Interval.bound(max(a.lo, b.lo), max(a.hi, b.hi))
+
+
 def _extent(rect: Rect, member_ab: NDArray[np.float64], bound_ab: NDArray[np.float64], axis: int,
             slack: float, s: RaisedSettings, least_m: float = math.inf) -> Interval:
     """Extent of the members along the rectangle's ``axis`` (0: u, 1: v), bounded by ``bound_ab`` (B, 2);
-    its lower end at most ``least_m`` (:func:`_least_span`)."""
+    its lower end at most ``least_m`` (:func:`_spans`)."""
     loc = rect.local(member_ab)
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
@@ -286,26 +336,31 @@ def _extent(rect: Rect, member_ab: NDArray[np.float64], bound_ab: NDArray[np.flo
     return tighten(min(seen, least_m), upper + 2 * slack, s.tight_m, s.voxel_m)
 
 
-#: directions tried for a region's least extent: its rectangle's short axis turned by up to this much,
-#: in steps of this (as :mod:`triscan.fusion.pits` turns a pit's)
-_TURN_DEG = 30.0
-_TURN_STEP_DEG = 2.5
+#: a rectangle whose axes lie farther than this (degrees) from the sides its voxels hug
+#: (:func:`~triscan.fusion.regions.edge_heading`) may be turned from the object's
+_HEADING_TOL_DEG = 10.0
+#: directions over which a region's extents are taken (:func:`_spans`), degrees apart
+_SPAN_STEP_DEG = 2.5
 #: fraction of the points trimmed off each end of a span (as :func:`~triscan.fusion.extent.axis_extent`)
 _SPAN_TRIM = 0.005
 
 
-def _least_span(rect: Rect, member_ab: NDArray[np.float64]) -> float:
-    """The least extent of the members (K, 2) over directions near the rectangle's short axis, m.
+def _spans(member_ab: NDArray[np.float64]) -> tuple[float, float]:
+    """The least and the greatest extent of the members (K, 2) over all directions, m.
 
-    The width is the object's short side, and no direction gives a solid a smaller extent than that,
-    so the least extent of what was seen of it is a lower end of its width. Along the rectangle's own
-    axis the extent is larger where that axis is turned from the object's: a ramp seen from two
-    sides, its minimum-area rectangle turned a few degrees, had its 146.9 mm width "measured" 158 ± 5
-    mm (ray-cast arena 46).
+    What was seen of a solid spans no more than the solid does in any direction. A rectangle's least
+    extent is its short side, so the least extent of the seen points is a lower end of the short
+    side, whatever the rectangle fitted to them; the greatest, D, is at most the diagonal, so the
+    long side is at least ``sqrt(D² - short²)`` and ``D / sqrt(2)``. Along a fitted rectangle's own
+    axes the extents are no such bounds where it is turned from the object: a ramp seen from two
+    sides, its minimum-area rectangle turned a few degrees, had its 146.9 mm width "measured"
+    158 ± 5 mm (ray-cast arena 46); a platform seen on two faces, an L whose minimum-area
+    rectangle is as small along its hypotenuse as along its sides, turned 38°, had its 294.4 mm
+    depth "at least 321.7 mm" (arena 13), where n_b·L = 300 mm decides the climb.
     """
     if len(member_ab) < 2:
-        return math.inf
-    phi = np.radians(np.arange(-_TURN_DEG, _TURN_DEG + 1e-9, _TURN_STEP_DEG))
-    dirs = np.cos(phi)[:, None] * rect.u + np.sin(phi)[:, None] * rect.v  # (A, 2)
-    lo, hi = np.quantile(member_ab @ dirs.T, [_SPAN_TRIM, 1.0 - _SPAN_TRIM], axis=0)
-    return float((hi - lo).min())
+        return math.inf, math.inf
+    phi = np.radians(np.arange(0.0, 180.0, _SPAN_STEP_DEG))
+    lo, hi = np.quantile(member_ab @ np.stack([np.cos(phi), np.sin(phi)]), [_SPAN_TRIM, 1.0 - _SPAN_TRIM], axis=0)
+    ext = hi - lo
+    return float(ext.min()), float(ext.max())

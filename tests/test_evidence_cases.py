@@ -306,8 +306,7 @@ def test_the_facing_rows_hold_a_gateway_s_narrowest_only_flat_or_between_rising_
 
 
 def test_a_raised_width_s_lower_end_is_its_least_extent_not_its_extent_along_a_turned_rectangle() -> None:
-    from triscan.fusion.regions import Rect
-    from triscan.fusion.steps import _least_span
+    from triscan.fusion.steps import _spans
 
     # a 146.9 x 177.2 mm top, seen whole, and a rectangle turned 3.5 degrees from it (a ramp seen from
     # two sides): along the rectangle's short axis the points span ~157 mm, more than the object is wide
@@ -315,8 +314,34 @@ def test_a_raised_width_s_lower_end_is_its_least_extent_not_its_extent_along_a_t
     pts = (rng.random((4000, 2)) - 0.5) * [0.1469, 0.1772]
     t = math.radians(3.5)
     u = np.array([math.cos(t), math.sin(t)])
-    rect = Rect(np.zeros(2), u, np.array([-u[1], u[0]]), np.array([0.08, 0.09]))
-    along_u = float(np.ptp(pts @ u))
-    assert along_u > 0.155
-    least = _least_span(rect, pts)
+    assert float(np.ptp(pts @ u)) > 0.155
+    least, diameter = _spans(pts)
     assert 0.140 <= least <= 0.1469 + 1e-9
+    assert 0.1772 <= diameter <= math.hypot(0.1469, 0.1772) + 1e-9
+    # the long side from the diameter and an upper end of the short side 5 mm past it: never past it
+    assert math.sqrt(diameter**2 - 0.152**2) <= 0.1772
+    # an L: two faces of a 235 x 294 mm platform, whatever rectangle is fitted to it
+    s = np.linspace(0.0, 1.0, 400)[:, None]
+    l_shape = np.vstack([s * [0.235, 0.0], s * [0.0, 0.294]])
+    least, diameter = _spans(l_shape)
+    assert least <= 0.235 + 1e-9
+    assert diameter <= math.hypot(0.235, 0.294) + 1e-9
+    assert max(diameter / math.sqrt(2), math.sqrt(max(diameter**2 - 0.240**2, 0.0))) <= 0.294
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 20.0])
+def test_a_platform_seen_at_its_corner_is_never_deeper_than_it_is(tmp_path: Path, yaw_deg: float) -> None:
+    # 235 x 294 mm, 121 mm high: seen at a corner its two faces make an L, whose minimum-area rectangle
+    # lies along the L's hypotenuse as readily as along its sides; along that turned axis the faces
+    # spanned "341-351 mm" and the top depth was as deep: past n_b*L = 300 mm, which decides the climb
+    scene = scene_toml(tmp_path / "s.toml",
+                       [dict(kind="box", x_m=0.0, y_m=0.0, yaw_deg=yaw_deg, size_m=[0.235, 0.294, 0.121])],
+                       [facing(0.45, -0.45, (0, 0))])
+    obs, _ = fuse(scene)
+    parts = near(obs, 0.0, 0.0, ("step", "obstacle", "wall"), 0.3)
+    assert parts
+    for o in parts:
+        b = o.to_json()["bounds_mm"]
+        assert b["top_depth"][0] <= 294.0, b
+        assert min(b["width"][0], b["length"][0]) <= 235.0 and max(b["width"][0], b["length"][0]) <= 294.0, b
+        assert_safe(o, cross_step(0.121, 0.294).robots_needed)

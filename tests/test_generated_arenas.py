@@ -19,8 +19,12 @@ from triscan.tools.bench_obstacles import fuse_messages, scan, score_scene, summ
 # 17, 22: ramps seen at their low end (unsafe_bounds before top_seen_min_m); 32, 45: gateways that pass
 # by a strip seen clear in every row though no row was seen clear from face to face; 19: a gateway
 # between two rotated boxes "measured" 182 mm over the 35 mm its sides were seen facing, 159 mm at a
-# corner nobody lit (unsafe_bounds before a measured width needed the passage seen clear past its rows)
-SEEDS = (1, 2, 3, 4, 5, 6, 17, 19, 22, 32, 45)
+# corner nobody lit (unsafe_bounds before a measured width needed the passage seen clear past its rows);
+# 2, 13: platforms seen on two faces, their rectangles turned along the L's hypotenuse, "at least"
+# 413 and 322 mm deep, true 305 and 294; 6, 30: blocks seen from both sides by two robots, 9 mm wider
+# than they are by the robots' registration (top depths on the wrong side before their lower ends
+# were taken without the turn and the registration)
+SEEDS = (1, 2, 3, 4, 5, 6, 13, 17, 19, 22, 30, 32, 45)
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +107,7 @@ def test_a_trench_seen_only_at_its_far_walls_top_gets_no_measured_depth(rendered
 
 
 def test_the_end_of_each_interval_a_verdict_takes_holds_the_truth(scores: list) -> None:
-    # a gap's width at most, a gateway's at least, a height at most: a bound on the wrong side of
+    # a gap's width at most, a gateway's at least, a height at most, a top depth at least: a bound on the wrong side of
     # the truth can decide fewer robots than the truth needs, decided here or not
     for sc in scores:
         assert not sc.unsafe_bounds, (sc.seed, sc.unsafe_bounds)

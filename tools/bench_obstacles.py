@@ -152,9 +152,11 @@ def unsafe(entry: Any, truth: Any) -> str:
 def unsafe_bound(entry: Any, truth: Any) -> str:
     """Why the entry's interval on the side a verdict trusts excludes the truth ('' if it does not).
 
-    A verdict takes a gap's width at its upper end, a gateway's at its lower end and a raised
-    object's height at its upper end: a bound there on the wrong side of the truth can make a
-    verdict need fewer robots than the truth (whether or not this one was decided).
+    A verdict takes a gap's width at its upper end, a gateway's at its lower end, a raised
+    object's height at its upper end and its top depth at its lower end (a deeper top lets fewer
+    robots climb, or makes a climb of one too shallow to stand on): a bound there on the wrong side
+    of the truth can make a verdict need fewer robots than the truth (whether or not this one was
+    decided).
     """
     b = entry.to_json().get("bounds_mm") or {}
     fam = FAMILY[truth.kind]
@@ -163,6 +165,10 @@ def unsafe_bound(entry: Any, truth: Any) -> str:
         if lo is not None and lo > 1e3 * truth.width_m + BOUND_SLACK_MM:
             return f"{truth.name} width at least {lo} mm, true {1e3 * truth.width_m:.1f} mm"
         return ""
+    if fam == "raised" and truth.depth_m is not None:
+        lo = (b.get("top_depth") or [None, None])[0]
+        if lo is not None and lo > 1e3 * truth.depth_m + BOUND_SLACK_MM:
+            return f"{truth.name} top depth at least {lo} mm, true {1e3 * truth.depth_m:.1f} mm"
     name, true_mm = ("width", 1e3 * truth.width_m) if fam == "pit" else ("height", 1e3 * truth.height_m)
     hi = (b.get(name) or [None, None])[1]
     if hi is not None and hi < true_mm - BOUND_SLACK_MM:
