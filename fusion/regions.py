@@ -76,7 +76,7 @@ def rect_of(ab: NDArray[np.float64], trim: float = 0.0) -> Rect:
 #: headings tried by :func:`edge_heading` (degrees), the closeness floor (m), the points it looks at
 _EDGE_STEP_DEG = 1.0
 _EDGE_D0_M = 0.01
-_EDGE_MAX_POINTS = 2000
+_EDGE_MAX_POINTS = 1000
 
 
 def edge_heading(ab: NDArray[np.float64]) -> float:

@@ -343,6 +343,8 @@ _HEADING_TOL_DEG = 10.0
 _SPAN_STEP_DEG = 2.5
 #: fraction of the points trimmed off each end of a span (as :func:`~triscan.fusion.extent.axis_extent`)
 _SPAN_TRIM = 0.005
+#: at most about this many of a region's voxels are looked at for its spans
+_SPAN_MAX_POINTS = 1500
 
 
 def _spans(member_ab: NDArray[np.float64]) -> tuple[float, float]:
@@ -361,6 +363,7 @@ def _spans(member_ab: NDArray[np.float64]) -> tuple[float, float]:
     if len(member_ab) < 2:
         return math.inf, math.inf
     phi = np.radians(np.arange(0.0, 180.0, _SPAN_STEP_DEG))
-    lo, hi = np.quantile(member_ab @ np.stack([np.cos(phi), np.sin(phi)]), [_SPAN_TRIM, 1.0 - _SPAN_TRIM], axis=0)
+    pts = member_ab[:: max(1, len(member_ab) // _SPAN_MAX_POINTS)]  # a region's voxels are dense: a subset spans it
+    lo, hi = np.quantile(pts @ np.stack([np.cos(phi), np.sin(phi)]), [_SPAN_TRIM, 1.0 - _SPAN_TRIM], axis=0)
     ext = hi - lo
     return float(ext.min()), float(ext.max())
