@@ -11,7 +11,9 @@ after the first sweep (the baseline, in the same run) and once at the end:
   over the arenas; ``unknown_before_ge_0_3`` / ``unknown_after_ge_0_3`` the same over the arenas
   where it was at least 0.3 before (the issue's goal: ≤ 0.05 after);
 - ``false_safe``, ``false_free_cells`` (summed; must stay 0), ``decided_correct`` (pooled, after),
-  ``wrong_decided`` (the decided entries whose verdict or robots differ from the truth's, after);
+  ``wrong_decided`` (the decided entries whose verdict or robots differ from the truth's, after),
+  ``unsafe_bounds`` (the end of an interval a verdict takes that excludes the truth, after, as
+  ``triscan-bench obstacles`` says);
 - ``falls``: times a robot's body touched an object, a pit it cannot drive across or another
   robot on the truth, whatever the map said (must be 0); ``distance_m`` driven per arena (mean),
   ``time_to_decide_s``: simulated time (driving at 20 mm/s, sweeping at 15 Profiles/s, robots in
@@ -99,7 +101,8 @@ def run_arena(seed: int, rounds: int, drift_m_per_m: float = 0.01, drift_rad_per
         "rounds": res.rounds_run, "time_to_decide_s": res.decided_time_s,
         "rms_per_robot_mm": _rms_mm(scene, res.fuser), "rms_odometry_mm": _rms_mm(scene, odo),
         "rms_graph_mm": _rms_mm(scene, graph), "stops": len({(p.robot_id, p.boot_id) for p in scan.profiles}),
-        "unsafe": after.unsafe, "wrong_decided": after.wrong_decided, "seconds": time.perf_counter() - t0,
+        "unsafe": after.unsafe, "wrong_decided": after.wrong_decided, "unsafe_bounds": after.unsafe_bounds,
+        "seconds": time.perf_counter() - t0,
     }
 
 
@@ -124,6 +127,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "falls_list": [f"seed {r['seed']}: {x}" for r in rows for x in r["fall_list"]],
         "unsafe": [f"seed {r['seed']}: {x}" for r in rows for x in r["unsafe"]],
         "wrong_decided": [f"seed {r['seed']}: {x}" for r in rows for x in r["wrong_decided"]],
+        "unsafe_bounds": [f"seed {r['seed']}: {x}" for r in rows for x in r["unsafe_bounds"]],
         "false_free_by_seed": {str(r["seed"]): r["false_free_cells"] for r in rows if r["false_free_cells"]},
     }
 
@@ -187,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  unsafe: {x}")
     for x in out["wrong_decided"]:
         print(f"  decided, not the truth's verdict: {x}")
+    for x in out["unsafe_bounds"]:
+        print(f"  a bound on its unsafe side excludes the truth: {x}")
     for seed, n in out["false_free_by_seed"].items():
         print(f"  false free cells: seed {seed}: {n}")
     return 0

@@ -40,9 +40,9 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   percentile of |error| of the measured ones; ``wrong_measured``: the measured ones whose error
   exceeds their uncertainty by more than a voxel (a verdict trusts the measured interval);
   ``unsafe_bounds``: covering entries whose interval, on the end a verdict takes (a gap's width at
-  most, a gateway's at least, a height at most, a top depth at least), excludes the truth; ``wrong_decided``: the decided
-  covering entries whose verdict or robots differ from the truth's (the safe ones ask for more
-  robots or say impassable; the unsafe ones are in ``unsafe`` too);
+  most, a gateway's at least, a height at most, a top depth at least), excludes the truth;
+  ``wrong_decided``: the decided covering entries whose verdict or robots differ from the truth's
+  (the safe ones ask for more robots or say impassable; the unsafe ones are in ``unsafe`` too);
 - ``decided_observable_by_family``: for raised objects, pits and gateways, how many were
   observable and how many of those decided;
 - ``unknown_needs``: what the unknown covering entries say would decide them, counted by the true
