@@ -38,7 +38,7 @@ from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.pits import Pit, PitSettings, pits
 from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_verdict
-from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions, registered
+from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions
 from triscan.fusion.views import ViewSettings, far_side, view_of
 from triscan.protocol import Dimension, Need, Obstacle
 from triscan.protocol.checks import check_points
@@ -397,10 +397,10 @@ def summarise_map(
     obs_ab = g.floor_ab(observers_xy) if len(observers_xy) else np.zeros((0, 2))
     if cache is not None:
         cache.begin(s.raised)
-    raised = raised_regions(g, s.raised, cache)
+    # a region several robots saw spans their registration error too (steps._registered)
+    raised = raised_regions(g, s.raised, cache, several=lambda vox: len(who.of(vox)) > 1)
     if cache is not None:
         cache.end()
-    raised = [registered(r, s.raised) if len(who.of(r.voxels)) > 1 else r for r in raised]
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
     # every pair within gateway_max_m, seen between or not (issue 10): a narrow one is impassable

@@ -25,6 +25,7 @@ Kinds are descriptive: ``step`` when proven wide, ``wall`` when proven long and 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -74,7 +75,7 @@ class RaisedSettings:
     registration_m : float
         How much farther apart than they are two robots may place two faces of one object: the
         registration error between them after alignment, or without it (their views do not overlap)
-        their odometry's (:func:`registered`). Measured over 50 generated arenas: up to 8.6 mm (as
+        their odometry's (:func:`_registered`). Measured over 50 generated arenas: up to 8.6 mm (as
         :attr:`triscan.fusion.pits.PitSettings.rim_margin_m`).
     """
 
@@ -111,8 +112,10 @@ class RaisedRegion:
         return self.rect.centre
 
 
-def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None = None) -> list[RaisedRegion]:
-    """Every raised region of the grid, measured (a region whose inputs are in ``cache`` is not measured again)."""
+def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None = None,
+                   several: Callable[[NDArray[np.int64]], bool] | None = None) -> list[RaisedRegion]:
+    """Every raised region of the grid, measured (a region whose inputs are in ``cache`` is not measured again);
+    ``several(vox)``: whether more than one robot saw voxels ``vox`` (:func:`measure_raised`)."""
     raised = g.h > g.settings.raised_min_m
     idx = np.flatnonzero(raised)
     if len(idx) < s.min_voxels:
@@ -137,11 +140,13 @@ def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None 
     for m in groups(final[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64), nf):
         vox = idx[m]
         if len(vox) >= s.min_voxels:
-            out.append(measure_raised(g, vox, s) if cache is None else _measured(g, vox, s, cache))
+            many = several is not None and several(vox)
+            out.append(measure_raised(g, vox, s, many) if cache is None else _measured(g, vox, s, cache, many))
     return out
 
 
-def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: SummaryCache) -> RaisedRegion:
+def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: SummaryCache,
+              several: bool = False) -> RaisedRegion:
     """:func:`measure_raised`, or its result for the same inputs in ``cache`` (:mod:`triscan.fusion.incremental`)."""
     ab = g.ab[vox]
     (i0, j0), (i1, j1) = g.cells_of(np.stack([ab.min(axis=0) - s.reach_m, ab.max(axis=0) + s.reach_m]))
@@ -152,17 +157,18 @@ def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: S
     # that grows moves the corner by whole cells, and its regions keep their measurements
     at = np.round(g.origin / g.cell_m).astype(np.int64)
     key = digest(np.array([i0, j0, i1, j1]) + np.tile(at, 2), ab, g.h[vox], g.counts[vox], g.ij[vox] + at,
-                 g.state[win], g.hit_max[win], g.pass_min[win])
+                 g.state[win], g.hit_max[win], g.pass_min[win], np.array([several]))
     hit = cache.get(key)
     if hit is not None:
         return replace(hit, voxels=vox, cells=np.unique(g.ij[vox], axis=0))
-    region = measure_raised(g, vox, s)
+    region = measure_raised(g, vox, s, several)
     cache.put(key, region)
     return region
 
 
-def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> RaisedRegion:
-    """Measure one raised region from its voxels ``vox`` (indices into the grid's voxels)."""
+def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, several: bool = False) -> RaisedRegion:
+    """Measure one raised region from its voxels ``vox`` (indices into the grid's voxels); ``several``: more
+    than one robot saw them, so its sides' lower ends are less ``registration_m`` (:func:`_registered`)."""
     dv = dense(vox, g.counts)
     rect = rect_of(g.ab[dv], trim=0.005)
     h = g.h[vox]
@@ -199,6 +205,8 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings) -> 
     # axis is the object's: where the sides the voxels hug turn from it (an L), the diameter's bound
     if long_least < length.lo and heading_off(rect, edge_heading(g.ab[dv])) > math.radians(_HEADING_TOL_DEG):
         length = tighten(long_least, length.hi, s.tight_m, s.voxel_m)
+    if several:  # before the kind and the top depth are chosen from them
+        width, length = _registered(width, s), _registered(length, s)
     if height.measured and any(not math.isfinite(iv.hi) and iv.lo < s.top_seen_min_m for iv in (width, length)):
         # the rays over the top seen close the part seen; a part seen shallower than the flatness
         # test can tell a slope over, where nothing bounds the object, may be a ramp's low end
@@ -266,19 +274,17 @@ def _rise_axis(g: HeightGrid, cells: NDArray[np.int64], rect: Rect, s: RaisedSet
     return None
 
 
-def registered(r: RaisedRegion, s: RaisedSettings) -> RaisedRegion:
-    """A region seen by several robots, its extents' lower ends less ``registration_m``.
+def _registered(iv: Interval, s: RaisedSettings) -> Interval:
+    """A side of a region several robots saw: its lower end less ``registration_m``.
 
     Each robot's hits lie where its own pose puts them: two faces of one object seen by two robots
     lie as far apart as the object is, give or take the registration error between the robots. The
     span between them is then no lower end of the object's side until that error is taken off (a
     43.2 mm block seen from both sides spanned 51.6 mm; ray-cast arena 30): a top depth too deep lets
-    fewer robots climb. Upper ends are left: a side measured short asks for more robots, never fewer.
+    fewer robots climb, and a side too wide makes a step of a block. Upper ends are left: a side
+    measured short asks for more robots, never fewer.
     """
-    def less(iv: Interval) -> Interval:
-        return tighten(max(0.0, iv.lo - s.registration_m), iv.hi, s.tight_m, s.voxel_m)
-
-    return replace(r, width=less(r.width), length=less(r.length), top_depth=less(r.top_depth))
+    return tighten(max(0.0, iv.lo - s.registration_m), iv.hi, s.tight_m, s.voxel_m)
 
 
 def _cells_in_box(g: HeightGrid, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
