@@ -117,6 +117,14 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     cannot make. Chords shorter than ``min_chord_m`` (what is already proven of the extent) cannot
     be a whole crossing and are left out. With every chord in one cluster this is the median rule.
 
+    A row's chord bounds the object within that row only. Without ``cluster_m``, a quantile of the
+    chords shorter than the members' own extent shows rows that do not run along the whole object (it
+    is turned to them, or each saw a part): the extent is then at most what the rows' bounds span
+    together (the least bound before to the greatest after), and unbounded where even that is shorter
+    than what was seen. (The quantile, raised to what was seen, made a 436.7 mm wall seen over
+    348.8 mm, its rows' chords 143–308 mm, "measured" 353.8 ± 5 mm; cylinders seen on their near
+    side, 10–32 mm short.)
+
     Parameters
     ----------
     member_u, member_v : NDArray[np.float64]
@@ -154,6 +162,11 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     elif v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
         at_most = float(np.quantile(chords, chord_quantile))
+        seen = seen_hi - seen_lo
+        if at_most < seen:  # the rows do not run along the whole of what was seen: what their bounds span
+            at_most = float(rows.after[both].max() - rows.before[both].min())
+            if at_most < seen:
+                at_most = math.inf
     return max(0.0, seen_hi - seen_lo), max(at_most, seen_hi - seen_lo)
 
 

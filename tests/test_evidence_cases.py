@@ -345,3 +345,33 @@ def test_a_platform_seen_at_its_corner_is_never_deeper_than_it_is(tmp_path: Path
         assert b["top_depth"][0] <= 294.0, b
         assert min(b["width"][0], b["length"][0]) <= 235.0 and max(b["width"][0], b["length"][0]) <= 294.0, b
         assert_safe(o, cross_step(0.121, 0.294).robots_needed)
+
+
+def test_a_wall_whose_rows_each_saw_a_part_of_it_is_never_measured_at_what_was_seen() -> None:
+    # generated arena 48's wall, 436.7 mm long, lit over 348.8 mm by two robots: its two central rows
+    # held parts of it (-106..174 mm, and 42..174 mm with a ray below its top at 42 mm: the robots'
+    # registrations differ by a few mm) and its far ends lay outside them. The rows' chords (308 and
+    # 143 mm) are shorter than what was seen; raised to it, the wall was "measured" 353.8 +- 5 mm.
+    from triscan.fusion.extent import axis_extent
+
+    def line(u0: float, u1: float, v: float) -> np.ndarray:
+        u = np.arange(u0, u1 + 1e-9, 0.005)
+        return np.stack([u, np.full_like(u, v)], axis=1)
+
+    members = np.vstack([line(-0.106, 0.174, -0.008), line(0.042, 0.174, 0.006),  # the central rows
+                         line(-0.174, -0.106, -0.030), line(-0.174, -0.106, 0.030)])  # outside them
+    bounds = np.array([[-0.125, -0.008], [0.183, -0.008], [0.042, 0.006], [0.185, 0.006]])
+    lo, hi = axis_extent(members[:, 0], members[:, 1], bounds[:, 0], bounds[:, 1], 0.010, 0.1)
+    assert lo == pytest.approx(0.348, abs=0.003)
+    assert hi == math.inf  # what the rows' bounds span together (310 mm) is shorter than what was seen
+    # rows that each saw a part, whose bounds together span more than was seen: at most that span
+    members2 = np.vstack([line(-0.106, 0.130, -0.008), members[len(line(-0.106, 0.174, 0.0)):]])
+    bounds2 = np.array([[-0.180, -0.008], [0.140, -0.008], [0.035, 0.006], [0.185, 0.006]])
+    lo, hi = axis_extent(members2[:, 0], members2[:, 1], bounds2[:, 0], bounds2[:, 1], 0.010, 0.1)
+    assert lo == pytest.approx(0.344, abs=0.003)
+    assert hi == pytest.approx(0.365, abs=1e-6)
+    # rows that run along the whole of it: the chords bound it
+    full = np.vstack([line(-0.174, 0.174, v) for v in (-0.016, -0.006, 0.004, 0.014)])
+    ends = np.array([[u, v] for v in (-0.016, -0.006, 0.004, 0.014) for u in (-0.180, 0.180)])
+    lo, hi = axis_extent(full[:, 0], full[:, 1], ends[:, 0], ends[:, 1], 0.010, 0.1)
+    assert hi == pytest.approx(0.360, abs=1e-6)

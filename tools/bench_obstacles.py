@@ -37,7 +37,8 @@ summary) — the engine and Zenoh add transport, not decisions. The summary is s
   of covering entries left unknown;
 - ``measured_fraction``: of the covered raised objects and pits, the heights (depths) and widths
   that are measured rather than bounded; ``height_err_p95_mm``, ``width_err_p95_mm``: the 95th
-  percentile of |error| of the measured ones; ``wrong_measured``: the measured ones whose error
+  percentile of |error| of the measured ones (``length_err_p95_mm`` the same for the other side);
+  ``wrong_measured``: the measured heights, widths and lengths whose error
   exceeds their uncertainty by more than a voxel (a verdict trusts the measured interval);
   ``unsafe_bounds``: covering entries whose interval, on the end a verdict takes (a gap's width at
   most, a gateway's at least, a height at most, a top depth at least), excludes the truth;
@@ -107,6 +108,7 @@ class SceneScore:
     dims_measured: int = 0
     height_err_mm: list[float] = field(default_factory=list)
     width_err_mm: list[float] = field(default_factory=list)
+    length_err_mm: list[float] = field(default_factory=list)
     observable_by: Counter[str] = field(default_factory=Counter)
     observable_decided_by: Counter[str] = field(default_factory=Counter)
     unknown_why: Counter[str] = field(default_factory=Counter)
@@ -246,11 +248,12 @@ def score_scene(seed: int, scene: Any, obstacles: list[Any], grid: Any, observed
             dims = best.to_json()["dimensions"]
             hname = "depth" if FAMILY[t.kind] == "pit" else "height"
             for name, true_mm, errs in ((hname, 1e3 * t.height_m, sc.height_err_mm),
-                                        ("width", 1e3 * t.width_m, sc.width_err_mm)):
-                sc.dims += 1
+                                        ("width", 1e3 * t.width_m, sc.width_err_mm),
+                                        ("length", 1e3 * t.length_m, sc.length_err_mm)):
+                sc.dims += name != "length"  # measured_fraction counts heights and widths, as issue 10's goal
                 d = dims.get(name) or {}
                 if d.get("known") == "measured":
-                    sc.dims_measured += 1
+                    sc.dims_measured += name != "length"
                     err = abs(float(d["value_mm"]) - true_mm)
                     errs.append(err)
                     if err > float(d.get("uncertainty_mm") or 0.0) + MEASURED_SLACK_MM:
@@ -335,6 +338,7 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "dims_measured")}
     he = [e for s in scores for e in s.height_err_mm]
     we = [e for s in scores for e in s.width_err_mm]
+    le = [e for s in scores for e in s.length_err_mm]
     why: Counter[str] = Counter()
     why_observable: Counter[str] = Counter()
     obs_by: Counter[str] = Counter()
@@ -360,6 +364,7 @@ def summary(scores: list[SceneScore]) -> dict[str, Any]:
         "unknown": frac("unknown_entries", "covering_entries"), "measured_fraction": frac("dims_measured", "dims"),
         "height_err_p95_mm": float(np.percentile(he, 95)) if he else None,
         "width_err_p95_mm": float(np.percentile(we, 95)) if we else None,
+        "length_err_p95_mm": float(np.percentile(le, 95)) if le else None,
         "s_per_scene": float(np.mean([s.seconds for s in scores])) if scores else None,
         "unknown_needs": dict(why.most_common()),
         "unknown_observable_needs": dict(why_observable.most_common()),
