@@ -331,7 +331,12 @@ def plan_round(f: Any, state: ExploreState, s: ExploreSettings, drive: DriveFn,
         start = (int(cells[k, 0]), int(cells[k, 1]))
         ok[start] = True  # where it stands
         dist, prev = distance_field(ok, start, s.planner.max_path_m / g.cell_m)
-        stop = room > ps.turn_clearance_m
+        # it may turn where it stands, and drive off over the ground under it; but a place to stop and
+        # turn needs the ground round it proven, not the disc round where it stands now: with that disc,
+        # each stop a few millimetres on from the last was room enough, and a robot crept 10 mm a round
+        # towards ground nobody saw until it fell into a hole there (explored arena 33, round 6)
+        stop = clearance(free | placed_now, others, g.cell_m) > ps.turn_clearance_m
+        stop[start] = bool(room[start] > ps.turn_clearance_m)
         open_targets = [t for t in targets
                         if t.obstacle_id not in taken and state.looked.get(t.obstacle_id, 0) < s.looks]
         mv = _choose(k, start, dist, prev, stop, free, hopeful & ~others, open_targets, plan, s,

@@ -95,6 +95,16 @@ def test_robots_go_and_look_and_decide_more_without_falling(explored: tuple[obje
     assert res.sim_time_s >= res.decided_time_s > 0  # type: ignore[attr-defined]
 
 
+def test_a_robot_never_creeps_towards_ground_nobody_saw_by_the_room_it_stands_in() -> None:
+    # generated arena 33: a robot facing a hole's corner with unknown ground between them was sent
+    # 10 mm on each round, every stop within the disc round where it stood (counted as ground to turn
+    # on), until its corner went over the hole at round 6
+    scene = generate_scene(33)
+    res = explore_scene(scene, seed=33, settings=ExploreSettings(rounds=8))
+    assert res.falls == []
+    assert res.legs
+
+
 def test_the_explore_benchmark_reports_the_issues_keys(capsys: pytest.CaptureFixture[str]) -> None:
     from triscan.tools.bench import main as bench_main
 
