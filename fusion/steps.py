@@ -338,8 +338,17 @@ def _extent(rect: Rect, member_ab: NDArray[np.float64], bound_ab: NDArray[np.flo
     loc = rect.local(member_ab)
     bl = rect.local(bound_ab) if len(bound_ab) else np.zeros((0, 2))
     other = 1 - axis
-    seen, upper = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], 0.010, s.reach_m)
+    seen, upper = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], 0.010, s.reach_m,
+                              bounded_fraction=_BOUNDED_FRACTION)
     return tighten(min(seen, least_m), upper + 2 * slack, s.tight_m, s.voxel_m)
+
+
+#: the fraction of a raised region's rows that must be bounded on both sides for its extent to have an
+#: upper end: a row left open may hold the object's widest part (a cylinder seen at its front, of whose
+#: two rows only the narrower was bounded, was "measured" 84.2 +- 6.4 mm across, true 99.6: ray-cast
+#: arena 50; with half, 11 upper ends of 50 arenas lay below the truth, with three quarters 8, and no
+#: decision where observable was lost)
+_BOUNDED_FRACTION = 0.75
 
 
 #: a rectangle whose axes lie farther than this (degrees) from the sides its voxels hug

@@ -375,3 +375,29 @@ def test_a_wall_whose_rows_each_saw_a_part_of_it_is_never_measured_at_what_was_s
     ends = np.array([[u, v] for v in (-0.016, -0.006, 0.004, 0.014) for u in (-0.180, 0.180)])
     lo, hi = axis_extent(full[:, 0], full[:, 1], ends[:, 0], ends[:, 1], 0.010, 0.1)
     assert hi == pytest.approx(0.360, abs=1e-6)
+
+
+def test_a_cylinder_seen_at_its_front_has_no_upper_end_across_from_the_row_that_was_bounded() -> None:
+    # a 100 mm cylinder seen over its front 20 mm: two rows across it, the front one (a 44 mm chord)
+    # bounded by the floor beside it, the deeper one (80 mm) in the cylinder's own shadow. The bounded row
+    # says nothing of the rows behind, where it is wider (ray-cast arena 50: "measured" 84.2 +- 6.4 mm
+    # across, true 99.6)
+    from triscan.fusion.obstacles import ObstacleSettings
+    from triscan.fusion.regions import rect_of
+    from triscan.fusion.steps import _extent
+
+    r = 0.05
+    y = np.arange(-0.0495, -0.0295, 0.001)
+    x = np.sqrt(r**2 - y**2)
+    members = np.vstack([np.column_stack([x, y]), np.column_stack([-x, y])])
+    members = np.vstack([members] + [np.column_stack([np.linspace(-xi, xi, 20), np.full(20, yi)])
+                                     for xi, yi in zip(x[::4], y[::4], strict=True)])
+    # the floor beside the front row, outside the cylinder (61 mm from its axis), as far apart as the
+    # cylinder was seen wide
+    bounds = np.array([[sx * 0.042, yy] for yy in (-0.045, -0.042) for sx in (-1.0, 1.0)])
+    rect = rect_of(members, trim=0.005)
+    s = ObstacleSettings().raised
+    axis = 0 if abs(float(rect.u[0])) > abs(float(rect.v[0])) else 1  # the rectangle's axis along x
+    across = _extent(rect, members, bounds, axis, 0.0025, s)
+    assert across.hi >= 2 * r  # unbounded, or no less than the cylinder is wide
+    assert not across.measured
