@@ -570,8 +570,12 @@ class Fuser:
             poses = self.robot_stops()
             # voxels on the robots' own bodies (robots that see each other), wherever they stood, are not obstacles
             with self._summary_lock:  # one summary at a time uses the cache
+                # robots placed by matching their views to the others' (not by odometry alone, nor unaligned)
+                aligned = tuple(r.robot_id for r in self.robots.values()
+                                if r.settled and r.last_alignment is not None and r.last_alignment.converged
+                                and r.last_alignment.correspondences > 0)
                 args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
-                        poses if len(poses) else None, self.clearance())
+                        poses if len(poses) else None, self.clearance(), aligned)
                 done = self._summarise_elsewhere(args)
                 result, self._grid = done if done is not None else summarise_map(*args, cache=self.summary_cache)
             self.summary_error = ""

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -311,6 +311,7 @@ def warm_up() -> int:
 def summarise_in_worker(points_map: ArrayLike, robot_mask: Any, counts: ArrayLike, robot_ids: Sequence[str],
                         settings: ObstacleSettings | None, floor: FloorPlane | None, robot_poses: ArrayLike | None,
                         clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None,
+                        aligned: Collection[str] = (),
                         incremental: bool = True) -> tuple[list[Obstacle], HeightGrid, tuple[int, int]]:
     """:func:`summarise_map` (the same arguments) in a summary worker process, with its cache.
 
@@ -320,7 +321,7 @@ def summarise_in_worker(points_map: ArrayLike, robot_mask: Any, counts: ArrayLik
     """
     cache = _WORKER_CACHE if incremental else None
     result, grid = summarise_map(points_map, robot_mask, counts, robot_ids, settings, floor, robot_poses, clearance,
-                                 cache=cache)
+                                 aligned, cache=cache)
     return result, grid.cells_only(), (cache.hits, cache.misses) if cache is not None else (0, 0)
 
 
@@ -338,6 +339,7 @@ def summarise_map(
     floor: FloorPlane | None = None,
     robot_poses: ArrayLike | None = None,
     clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None = None,
+    aligned: Collection[str] = (),
     cache: SummaryCache | None = None,
 ) -> tuple[list[Obstacle], HeightGrid]:
     """Segment the evidence map into obstacles, measure each and decide what it takes to cross.
@@ -360,6 +362,10 @@ def summarise_map(
     clearance : tuple | None
         The fused free-space evidence (:func:`triscan.fusion.carving.merge_clearance`); without
         it nothing is known free (hits alone: every verdict that needs free space is unknown).
+    aligned : Collection[str]
+        Ids of the robots whose corrections come from matching their views to the others'
+        (:mod:`triscan.fusion.fleet_align`): a region only such robots saw spans their registration
+        error, ``aligned_registration_m``, else ``registration_m`` (:class:`~triscan.fusion.steps.RaisedSettings`).
     cache : SummaryCache | None
         The measurements of the last summary's regions (:mod:`triscan.fusion.incremental`): a
         region whose inputs did not change is not measured again. The result is the same.
@@ -398,7 +404,15 @@ def summarise_map(
     if cache is not None:
         cache.begin(s.raised)
     # a region several robots saw spans their registration error too (steps._registered)
-    raised = raised_regions(g, s.raised, cache, several=lambda vox: len(who.of(vox)) > 1)
+    settled = frozenset(aligned)
+
+    def registration(vox: NDArray[np.int64]) -> float:
+        ids = who.of(vox)
+        if len(ids) <= 1:
+            return 0.0
+        return s.raised.aligned_registration_m if settled.issuperset(ids) else s.raised.registration_m
+
+    raised = raised_regions(g, s.raised, cache, registration=registration)
     if cache is not None:
         cache.end()
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]

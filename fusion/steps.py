@@ -77,6 +77,12 @@ class RaisedSettings:
         registration error between them after alignment, or without it (their views do not overlap)
         their odometry's (:func:`_registered`). Measured over 50 generated arenas: up to 8.6 mm (as
         :attr:`triscan.fusion.pits.PitSettings.rim_margin_m`).
+    aligned_registration_m : float
+        The same where every robot that saw the region was aligned to the others (its correction
+        from matching its views, :mod:`triscan.fusion.fleet_align`): the ray-cast arenas keep every
+        trusted bound with 5 mm and lose one with none; the shipped arena, aligned to a cloud 1.1 mm
+        RMS from the truth, lost its step's climb to the 10 mm (158.8 mm seen, "at least 148.8",
+        under the 150 mm an organism needs to climb along it; true 160).
     """
 
     min_voxels: int = 8
@@ -92,6 +98,7 @@ class RaisedSettings:
     wall_aspect: float = 4.0
     voxel_m: float = 0.005
     registration_m: float = 0.010
+    aligned_registration_m: float = 0.005
 
 
 @dataclass
@@ -113,9 +120,10 @@ class RaisedRegion:
 
 
 def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None = None,
-                   several: Callable[[NDArray[np.int64]], bool] | None = None) -> list[RaisedRegion]:
+                   registration: Callable[[NDArray[np.int64]], float] | None = None) -> list[RaisedRegion]:
     """Every raised region of the grid, measured (a region whose inputs are in ``cache`` is not measured again);
-    ``several(vox)``: whether more than one robot saw voxels ``vox`` (:func:`measure_raised`)."""
+    ``registration(vox)``: how much farther apart the robots that saw voxels ``vox`` may have placed them than
+    they are, m (0 for one robot; :func:`measure_raised`)."""
     raised = g.h > g.settings.raised_min_m
     idx = np.flatnonzero(raised)
     if len(idx) < s.min_voxels:
@@ -140,13 +148,13 @@ def raised_regions(g: HeightGrid, s: RaisedSettings, cache: SummaryCache | None 
     for m in groups(final[g.ij[idx, 0], g.ij[idx, 1]].astype(np.int64), nf):
         vox = idx[m]
         if len(vox) >= s.min_voxels:
-            many = several is not None and several(vox)
-            out.append(measure_raised(g, vox, s, many) if cache is None else _measured(g, vox, s, cache, many))
+            margin = 0.0 if registration is None else float(registration(vox))
+            out.append(measure_raised(g, vox, s, margin) if cache is None else _measured(g, vox, s, cache, margin))
     return out
 
 
 def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: SummaryCache,
-              several: bool = False) -> RaisedRegion:
+              registration_m: float = 0.0) -> RaisedRegion:
     """:func:`measure_raised`, or its result for the same inputs in ``cache`` (:mod:`triscan.fusion.incremental`)."""
     ab = g.ab[vox]
     (i0, j0), (i1, j1) = g.cells_of(np.stack([ab.min(axis=0) - s.reach_m, ab.max(axis=0) + s.reach_m]))
@@ -157,18 +165,19 @@ def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: S
     # that grows moves the corner by whole cells, and its regions keep their measurements
     at = np.round(g.origin / g.cell_m).astype(np.int64)
     key = digest(np.array([i0, j0, i1, j1]) + np.tile(at, 2), ab, g.h[vox], g.counts[vox], g.ij[vox] + at,
-                 g.state[win], g.hit_max[win], g.pass_min[win], np.array([several]))
+                 g.state[win], g.hit_max[win], g.pass_min[win], np.array([registration_m]))
     hit = cache.get(key)
     if hit is not None:
         return replace(hit, voxels=vox, cells=np.unique(g.ij[vox], axis=0))
-    region = measure_raised(g, vox, s, several)
+    region = measure_raised(g, vox, s, registration_m)
     cache.put(key, region)
     return region
 
 
-def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, several: bool = False) -> RaisedRegion:
-    """Measure one raised region from its voxels ``vox`` (indices into the grid's voxels); ``several``: more
-    than one robot saw them, so its sides' lower ends are less ``registration_m`` (:func:`_registered`)."""
+def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
+                   registration_m: float = 0.0) -> RaisedRegion:
+    """Measure one raised region from its voxels ``vox`` (indices into the grid's voxels); its sides' lower ends
+    less ``registration_m`` (m: the registration error of the robots that saw it, :func:`_registered`)."""
     dv = dense(vox, g.counts)
     rect = rect_of(g.ab[dv], trim=0.005)
     h = g.h[vox]
@@ -205,8 +214,8 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, sev
     # axis is the object's: where the sides the voxels hug turn from it (an L), the diameter's bound
     if long_least < length.lo and heading_off(rect, edge_heading(g.ab[dv])) > math.radians(_HEADING_TOL_DEG):
         length = tighten(long_least, length.hi, s.tight_m, s.voxel_m)
-    if several:  # before the kind and the top depth are chosen from them
-        width, length = _registered(width, s), _registered(length, s)
+    if registration_m > 0:  # before the kind and the top depth are chosen from them
+        width, length = _registered(width, registration_m, s), _registered(length, registration_m, s)
     if height.measured and any(not math.isfinite(iv.hi) and iv.lo < s.top_seen_min_m for iv in (width, length)):
         # the rays over the top seen close the part seen; a part seen shallower than the flatness
         # test can tell a slope over, where nothing bounds the object, may be a ramp's low end
@@ -274,8 +283,8 @@ def _rise_axis(g: HeightGrid, cells: NDArray[np.int64], rect: Rect, s: RaisedSet
     return None
 
 
-def _registered(iv: Interval, s: RaisedSettings) -> Interval:
-    """A side of a region several robots saw: its lower end less ``registration_m``.
+def _registered(iv: Interval, margin_m: float, s: RaisedSettings) -> Interval:
+    """A side of a region several robots saw: its lower end less ``margin_m`` (their registration error).
 
     Each robot's hits lie where its own pose puts them: two faces of one object seen by two robots
     lie as far apart as the object is, give or take the registration error between the robots. The
@@ -284,7 +293,7 @@ def _registered(iv: Interval, s: RaisedSettings) -> Interval:
     fewer robots climb, and a side too wide makes a step of a block. Upper ends are left: a side
     measured short asks for more robots, never fewer.
     """
-    return tighten(max(0.0, iv.lo - s.registration_m), iv.hi, s.tight_m, s.voxel_m)
+    return tighten(max(0.0, iv.lo - margin_m), iv.hi, s.tight_m, s.voxel_m)
 
 
 def _cells_in_box(g: HeightGrid, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:

@@ -401,3 +401,27 @@ def test_a_cylinder_seen_at_its_front_has_no_upper_end_across_from_the_row_that_
     across = _extent(rect, members, bounds, axis, 0.0025, s)
     assert across.hi >= 2 * r  # unbounded, or no less than the cylinder is wide
     assert not across.measured
+
+
+def test_a_region_only_robots_aligned_to_each_other_saw_loses_their_smaller_registration_error(
+        tmp_path: Path) -> None:
+    # two robots see one block's face; its sides' lower ends lose the registration error between them:
+    # 10 mm when their views were not matched to each other, 5 mm when both were aligned by matching
+    # (the shipped arena, aligned to 1.1 mm RMS, lost its step's climb to the 10 mm)
+    from triscan.fusion.obstacles import summarise_map
+
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="box", x_m=0.0, y_m=0.0, size_m=[0.045, 0.12, 0.05])],
+                       [facing(-0.22, -0.08, (0, 0)), facing(-0.22, 0.08, (0, 0))])
+    _, f = fuse(scene)
+    c, n, m = f.fused()
+    args = (c, m, n, f.robot_ids, f.settings.obstacles, None, f.robot_stops(), f.clearance())
+
+    def length_lo(aligned: tuple[str, ...]) -> float:
+        (block,) = [o for o in summarise_map(*args, aligned)[0] if o.kind != "gateway"]
+        assert block.observed_by == ("r1", "r2")
+        return float(block.to_json()["bounds_mm"]["length"][0])
+
+    plain, aligned, one = length_lo(()), length_lo(("r1", "r2")), length_lo(("r1",))
+    assert aligned - plain == pytest.approx(5.0, abs=0.05)
+    assert one == plain  # one robot not aligned: the larger error
+    assert aligned <= 120.0  # never longer than the block
