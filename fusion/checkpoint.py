@@ -75,6 +75,8 @@ class SavedRobot:
         The (boot, sweep) pairs seen (None in older checkpoints).
     stops : list of (float, float, float) or None
         The poses it stood at, odometry x m, y m, yaw rad (None or empty in older checkpoints).
+    first_pose_cov : numpy.ndarray, (3, 3), or None
+        Covariance its first Profile reported (None in older checkpoints).
     """
 
     robot_id: str
@@ -91,6 +93,7 @@ class SavedRobot:
     clearance: ClearanceGrid | None = None
     sweep_ids: SeqTracker | None = None
     stops: list[tuple[float, float, float]] | None = None
+    first_pose_cov: npt.NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -127,6 +130,7 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
             "last_pose_cov": None if r.last_pose_cov is None else r.last_pose_cov.ravel().tolist(),
             "clearance_file": None if r.clearance is None else f"robot-{r.robot_id}-{gen:06d}-clear.npz",
             "stops": [list(p) for p in (r.stops or [])],
+            "first_pose_cov": None if r.first_pose_cov is None else r.first_pose_cov.ravel().tolist(),
         })
     meta["counters"] = dict(state.counters)
     meta["resend"] = list(state.resend)
@@ -143,6 +147,11 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
             old.unlink(missing_ok=True)
     log.debug("checkpoint %d: %d robots to %s", gen, len(state.robots), state_dir)
     return state_dir / "state.json"
+
+
+def _cov(value: Any) -> npt.NDArray[np.float64] | None:
+    """A (3, 3) covariance from a checkpoint's flat list, or None."""
+    return None if value is None else np.asarray(value, dtype=np.float64).reshape(3, 3)
 
 
 def _stops(rows: Any) -> list[tuple[float, float, float]]:
@@ -187,7 +196,8 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
                 None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve),
                 SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None,
-                _stops(r.get("stops", []))))  # absent from checkpoints older than robots that drive
+                _stops(r.get("stops", [])),  # absent from checkpoints older than robots that drive
+                _cov(r.get("first_pose_cov"))))  # absent from checkpoints older than the drift margin
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
         state.resend = [list(r) for r in meta.get("resend", [])]
         state.rejects = {str(k): int(v) for k, v in meta.get("rejects", {}).items()}

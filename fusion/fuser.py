@@ -136,6 +136,9 @@ class RobotTrack:
     sweeps: int = 0
     last_pose: Pose | None = None
     last_pose_cov: npt.NDArray[np.float64] | None = None  # (3, 3): x m, y m, yaw rad
+    #: the covariance its first Profile reported (where it was placed); None after a restart (then its
+    #: drift is taken as all of its last covariance: the larger margin)
+    first_pose_cov: npt.NDArray[np.float64] | None = None
     alive: bool = False
     map_version: int = 0
     placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts)
@@ -166,7 +169,8 @@ class RobotTrack:
         return SavedRobot(self.robot_id, self.index, copy.deepcopy(self.voxmap), self.correction.copy(), self.settled,
                           copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
                           None if self.last_pose_cov is None else self.last_pose_cov.copy(),
-                          copy.deepcopy(self.clearance), copy.deepcopy(self.sweep_ids), list(self.stops))
+                          copy.deepcopy(self.clearance), copy.deepcopy(self.sweep_ids), list(self.stops),
+                          None if self.first_pose_cov is None else self.first_pose_cov.copy())
 
     @classmethod
     def from_saved(cls, saved: SavedRobot, carve: Any = None) -> RobotTrack:
@@ -177,7 +181,8 @@ class RobotTrack:
                    sweep_ids=saved.sweep_ids if saved.sweep_ids is not None else SeqTracker(),
                    stops=list(saved.stops) if saved.stops else (
                        [(saved.last_pose.x_m, saved.last_pose.y_m, saved.last_pose.yaw_rad)]
-                       if saved.last_pose is not None else []))
+                       if saved.last_pose is not None else []),
+                   first_pose_cov=saved.first_pose_cov)
 
     def placed_clearance(self) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
         """The robot's free-space cells under its correction (:meth:`ClearanceGrid.placed`); cached."""
@@ -323,6 +328,8 @@ class Fuser:
             tr.last_pose = profile.pose
             tr.note_stop(profile.pose)
             tr.last_pose_cov = odometry_covariance(profile.pose_covariance)
+            if tr.first_pose_cov is None and tr.profiles == 1:
+                tr.first_pose_cov = tr.last_pose_cov
             self.counters.profiles += 1
             self.counters.points += profile.n_points
             self._version += 1
@@ -575,7 +582,7 @@ class Fuser:
                                 if r.settled and r.last_alignment is not None and r.last_alignment.converged
                                 and r.last_alignment.correspondences > 0)
                 args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
-                        poses if len(poses) else None, self.clearance(), aligned)
+                        poses if len(poses) else None, self.clearance(), aligned, self.drift_m())
                 done = self._summarise_elsewhere(args)
                 result, self._grid = done if done is not None else summarise_map(*args, cache=self.summary_cache)
             self.summary_error = ""
@@ -587,6 +594,25 @@ class Fuser:
                 self._summary, self._summary_version = result, version
             self.counters.summaries += 1
         return result
+
+    def drift_m(self) -> dict[str, float]:
+        """How far each robot's odometry may have drifted since it was placed, by id, m (1 σ).
+
+        The growth of the position variance its Profiles report (the larger of x and y) between its
+        first Profile and its last: its points of one stop and of another may lie this far apart
+        more than the object's. 0 for a robot that never moved (its covariance did not grow).
+        """
+        out: dict[str, float] = {}
+        with self._lock:
+            for r in self.robots.values():
+                last = r.last_pose_cov
+                if last is None:
+                    continue
+                first = r.first_pose_cov
+                var = max(float(last[0, 0]), float(last[1, 1]))
+                var0 = 0.0 if first is None else max(float(first[0, 0]), float(first[1, 1]))
+                out[r.robot_id] = math.sqrt(max(var - var0, 0.0))
+        return out
 
     def _summarise_elsewhere(self, args: tuple[Any, ...]) -> tuple[list[Obstacle], HeightGrid] | None:
         """:func:`summarise_map` in ``summary_executor`` (its own cache there), or None without one.

@@ -71,6 +71,10 @@ class GatewaySettings:
         spread this far across the gap (:func:`_ends_seen`).
     flat_m : float
         Facing rows whose widths lie within this of each other see parallel faces.
+    drift_m : float
+        How much farther apart than they are the robots' odometry drift may have placed two hits
+        (:data:`triscan.fusion.obstacles.DRIFT_SIGMAS` times the largest drift; 0 while no robot
+        drove): a width's lower end is that much less, measured or bound.
     """
 
     gateway_min_m: float = 0.050
@@ -84,6 +88,7 @@ class GatewaySettings:
     face_margin_m: float = 0.010
     end_spread_m: float = 0.020
     flat_m: float = 0.005
+    drift_m: float = 0.0
 
 
 @dataclass
@@ -300,11 +305,11 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
         # a robot passes where the passage is narrowest; a row whose face was not lit finds its nearest
         # hit deeper in the object, so its hit width is too wide (a median over the rows measured a
         # 137 mm gateway 144.5 ± 5 mm). The narrowest facing row, less the faces' margin
-        width = Interval(max(0.0, narrowest - s.face_margin_m), narrowest + s.voxel_m, True, narrowest,
-                         s.face_margin_m)
+        margin = s.face_margin_m + s.drift_m
+        width = Interval(max(0.0, narrowest - margin), narrowest + s.voxel_m, True, narrowest, margin)
     else:
         corridor = _corridor(g, lab, ground, unknown, below_m, face_a, face_b, tc, facing, d, t)
-        width = Interval.bound(min(corridor, narrowest), narrowest + s.voxel_m)
+        width = Interval.bound(max(0.0, min(corridor, narrowest) - s.drift_m), narrowest + s.voxel_m)
     open_confirmed = bool(mid_clear) and float(np.mean(mid_clear)) >= s.open_fraction
     rows = np.flatnonzero(facing)
     kc = rows[len(rows) // 2]

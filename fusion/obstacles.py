@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Collection, Sequence
-from dataclasses import dataclass, field, fields
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -311,7 +311,7 @@ def warm_up() -> int:
 def summarise_in_worker(points_map: ArrayLike, robot_mask: Any, counts: ArrayLike, robot_ids: Sequence[str],
                         settings: ObstacleSettings | None, floor: FloorPlane | None, robot_poses: ArrayLike | None,
                         clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None,
-                        aligned: Collection[str] = (),
+                        aligned: Collection[str] = (), drift: Mapping[str, float] | None = None,
                         incremental: bool = True) -> tuple[list[Obstacle], HeightGrid, tuple[int, int]]:
     """:func:`summarise_map` (the same arguments) in a summary worker process, with its cache.
 
@@ -321,13 +321,18 @@ def summarise_in_worker(points_map: ArrayLike, robot_mask: Any, counts: ArrayLik
     """
     cache = _WORKER_CACHE if incremental else None
     result, grid = summarise_map(points_map, robot_mask, counts, robot_ids, settings, floor, robot_poses, clearance,
-                                 aligned, cache=cache)
+                                 aligned, drift, cache=cache)
     return result, grid.cells_only(), (cache.hits, cache.misses) if cache is not None else (0, 0)
 
 
 def summarise(*args: Any, **kwargs: Any) -> list[Obstacle]:
     """The obstacles of :func:`summarise_map` (same arguments), without the height grid."""
     return summarise_map(*args, **kwargs)[0]
+
+
+#: how many standard deviations of a robot's odometry drift its hits of two stops may lie apart more than
+#: they are (as the explorer's clearances grow: :func:`~triscan.fusion.exploration.plan_round`)
+DRIFT_SIGMAS = 3.0
 
 
 def summarise_map(
@@ -340,6 +345,7 @@ def summarise_map(
     robot_poses: ArrayLike | None = None,
     clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None = None,
     aligned: Collection[str] = (),
+    drift: Mapping[str, float] | None = None,
     cache: SummaryCache | None = None,
 ) -> tuple[list[Obstacle], HeightGrid]:
     """Segment the evidence map into obstacles, measure each and decide what it takes to cross.
@@ -366,6 +372,12 @@ def summarise_map(
         Ids of the robots whose corrections come from matching their views to the others'
         (:mod:`triscan.fusion.fleet_align`): a region only such robots saw spans their registration
         error, ``aligned_registration_m``, else ``registration_m`` (:class:`~triscan.fusion.steps.RaisedSettings`).
+    drift : Mapping[str, float] | None
+        How far each robot's odometry drifted since it was placed, by id, m (1 σ:
+        :meth:`~triscan.fusion.fuser.Fuser.drift_m`). A robot that drove placed the hits of one stop
+        and of another that much apart more than they are: the sides' lower ends of what it saw, and
+        the pits' upper ends and the gateways' lower ends, lose :data:`DRIFT_SIGMAS` times the largest
+        such drift more.
     cache : SummaryCache | None
         The measurements of the last summary's regions (:mod:`triscan.fusion.incremental`): a
         region whose inputs did not change is not measured again. The result is the same.
@@ -405,22 +417,28 @@ def summarise_map(
         cache.begin(s.raised)
     # a region several robots saw spans their registration error too (steps._registered)
     settled = frozenset(aligned)
+    drifted = {rid: DRIFT_SIGMAS * d for rid, d in (drift or {}).items() if d > 0}
 
     def registration(vox: NDArray[np.int64]) -> float:
         ids = who.of(vox)
+        moved = max((drifted.get(rid, 0.0) for rid in ids), default=0.0)
         if len(ids) <= 1:
-            return 0.0
-        return s.raised.aligned_registration_m if settled.issuperset(ids) else s.raised.registration_m
+            return moved
+        return moved + (s.raised.aligned_registration_m if settled.issuperset(ids) else s.raised.registration_m)
 
     raised = raised_regions(g, s.raised, cache, registration=registration)
     if cache is not None:
         cache.end()
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
-    entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, s.pit)]
+    pit_s = s.pit
+    if drifted:  # a rim's floor seen from one stop may lie inside the pit another placed
+        pit_s = replace(pit_s, rim_margin_m=pit_s.rim_margin_m + max(drifted.values()))
+    entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, pit_s)]
     # every pair within gateway_max_m, seen between or not (issue 10): a narrow one is impassable
     # without more evidence (two parts of one object whose top nobody saw get one too, and it sends
     # no robot through a solid), a wide one unknown with the floor in the gap to look at
-    entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, s.gateway)]
+    gw_s = replace(s.gateway, drift_m=max(drifted.values())) if drifted else s.gateway
+    entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, gw_s)]
     return _records(g, entries, who, cnt), g
 
 

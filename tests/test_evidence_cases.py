@@ -425,3 +425,24 @@ def test_a_region_only_robots_aligned_to_each_other_saw_loses_their_smaller_regi
     assert aligned - plain == pytest.approx(5.0, abs=0.05)
     assert one == plain  # one robot not aligned: the larger error
     assert aligned <= 120.0  # never longer than the block
+
+
+def test_a_robot_that_drove_widens_the_registration_margin_by_its_drift(tmp_path: Path) -> None:
+    # the same block; a robot whose odometry drifted 4 mm (1 sigma) since it was placed may have put the
+    # hits of two stops 12 mm (3 sigma) farther apart than they are: the sides' lower ends lose that more
+    from triscan.fusion.obstacles import DRIFT_SIGMAS, summarise_map
+
+    scene = scene_toml(tmp_path / "s.toml", [dict(kind="box", x_m=0.0, y_m=0.0, size_m=[0.045, 0.12, 0.05])],
+                       [facing(-0.22, -0.08, (0, 0)), facing(-0.22, 0.08, (0, 0))])
+    _, f = fuse(scene)
+    assert f.drift_m() == {"r1": 0.0, "r2": 0.0}  # placed, never moved
+    c, n, m = f.fused()
+    args = (c, m, n, f.robot_ids, f.settings.obstacles, None, f.robot_stops(), f.clearance(), ())
+
+    def block(drift: dict[str, float]) -> dict[str, list[float | None]]:
+        (b,) = [o for o in summarise_map(*args, drift)[0] if o.kind != "gateway"]
+        return b.to_json()["bounds_mm"]
+
+    still, drove = block({}), block({"r1": 0.004})
+    assert still["length"][0] - drove["length"][0] == pytest.approx(1e3 * DRIFT_SIGMAS * 0.004, abs=0.05)
+    assert drove["length"][1] == still["length"][1]  # upper ends are left: short asks for more robots

@@ -150,3 +150,15 @@ def test_a_pose_graph_gives_every_stop_a_view_tied_to_the_last_by_odometry() -> 
         grew += bool(np.trace(cov) > 0)
     assert grew >= 1  # some stop drove there: the odometry's σ grew
     assert sum(len(t.voxmap) for t in g.robots.values()) >= len(res.fuser.fused()[0])
+
+
+def test_trusted_bounds_after_driving_hold_the_truth_though_the_odometry_drifted() -> None:
+    # generated arena 26: a robot's stops, placed by its drifting odometry (sigma 6.4 mm at the end),
+    # spread a 307.7 mm platform's hits over 322 mm; its top depth was "at least 312.2 mm"
+    scene = generate_scene(26)
+    res = explore_scene(scene, seed=26)
+    scan = res.scan
+    sc = score_scene(26, scene, res.after, res.fuser.grid(), lambda t: lit_object(scan, t),
+                     lambda t: deciding_observed(scan, t, extractable_only=True))
+    assert sc.unsafe_bounds == [] and sc.false_safe == 0
+    assert max(res.fuser.drift_m().values()) > 0.002  # the robots did drive and drift
