@@ -74,7 +74,7 @@ class GatewaySettings:
     drift_m : float
         How much farther apart than they are the robots' odometry drift may have placed two hits
         (:data:`triscan.fusion.obstacles.DRIFT_SIGMAS` times the largest drift; 0 while no robot
-        drove): a width's lower end is that much less, measured or bound.
+        drove): a width's lower end is that much less, and a width it widens is a bound, not measured.
     """
 
     gateway_min_m: float = 0.050
@@ -305,8 +305,12 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
         # a robot passes where the passage is narrowest; a row whose face was not lit finds its nearest
         # hit deeper in the object, so its hit width is too wide (a median over the rows measured a
         # 137 mm gateway 144.5 ± 5 mm). The narrowest facing row, less the faces' margin
-        margin = s.face_margin_m + s.drift_m
-        width = Interval(max(0.0, narrowest - margin), narrowest + s.voxel_m, True, narrowest, margin)
+        if s.drift_m > 0:  # the drift is no uncertainty of a measurement: a verdict at its end would
+            # call impassable what may pass (3 gateways of 50 explored arenas); a bound leaves them unknown
+            width = Interval.bound(narrowest - s.face_margin_m - s.drift_m, narrowest + s.voxel_m)
+        else:
+            width = Interval(max(0.0, narrowest - s.face_margin_m), narrowest + s.voxel_m, True, narrowest,
+                             s.face_margin_m)
     else:
         corridor = _corridor(g, lab, ground, unknown, below_m, face_a, face_b, tc, facing, d, t)
         width = Interval.bound(max(0.0, min(corridor, narrowest) - s.drift_m), narrowest + s.voxel_m)

@@ -161,4 +161,6 @@ def test_trusted_bounds_after_driving_hold_the_truth_though_the_odometry_drifted
     sc = score_scene(26, scene, res.after, res.fuser.grid(), lambda t: lit_object(scan, t),
                      lambda t: deciding_observed(scan, t, extractable_only=True))
     assert sc.unsafe_bounds == [] and sc.false_safe == 0
+    # the gateway beside its ramp, widened by the drift, is a bound (unknown), not "impassable" at its end
+    assert sc.wrong_decided == [] and sc.decided_correct == sc.decided_entries
     assert max(res.fuser.drift_m().values()) > 0.002  # the robots did drive and drift
