@@ -56,6 +56,11 @@ def test_a_robot_seen_where_it_no_longer_stands_is_no_obstacle(tmp_path: Path) -
     f.checkpoint(tmp_path / "state")
     back = Fuser.restore(tmp_path / "state", FusionSettings(fleet="t", align=False))
     assert np.allclose(back.robot_stops(), stops)
+    # and the covariance each first reported, from which a robot's drift is counted
+    for rid, r in f.robots.items():
+        assert r.first_pose_cov is not None
+        assert np.array_equal(back.robots[rid].first_pose_cov, r.first_pose_cov)
+    assert back.drift_m() == f.drift_m()
     # a damaged list of stops is named, not a crash
     meta = json.loads((tmp_path / "state" / "state.json").read_text())
     meta["robots"][0]["stops"] = [[0.1]]
