@@ -193,7 +193,7 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 np.asarray(r["correction"], dtype=np.float64).reshape(4, 4), bool(r["settled"]),
                 SeqTracker.from_json(r["seqs"]), int(r["profiles"]), int(r["points"]), int(r["sweeps"]),
                 None if pose is None else Pose(*map(float, pose)),
-                None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
+                _cov(cov),
                 None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve),
                 SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None,
                 _stops(r.get("stops", [])),  # absent from checkpoints older than robots that drive

@@ -149,6 +149,7 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     rows = row_extents(member_u, member_v, bound_u, bound_v, v0, v1, row_m, reach_m, overlap_m)
     v = rows.valid
     both = v & np.isfinite(rows.before) & np.isfinite(rows.after)
+    seen = seen_hi - seen_lo
     at_most = math.inf
     if cluster_m is not None:
         chords = np.sort(rows.after[both] - rows.before[both])
@@ -162,12 +163,11 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     elif v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
         at_most = float(np.quantile(chords, chord_quantile))
-        seen = seen_hi - seen_lo
         if at_most < seen:  # the rows do not run along the whole of what was seen: what their bounds span
             at_most = float(rows.after[both].max() - rows.before[both].min())
             if at_most < seen:
                 at_most = math.inf
-    return max(0.0, seen_hi - seen_lo), max(at_most, seen_hi - seen_lo)
+    return max(0.0, seen), max(at_most, seen)
 
 
 @dataclass(frozen=True)

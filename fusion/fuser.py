@@ -577,12 +577,8 @@ class Fuser:
             poses = self.robot_stops()
             # voxels on the robots' own bodies (robots that see each other), wherever they stood, are not obstacles
             with self._summary_lock:  # one summary at a time uses the cache
-                # robots placed by matching their views to the others' (not by odometry alone, nor unaligned)
-                aligned = tuple(r.robot_id for r in self.robots.values()
-                                if r.settled and r.last_alignment is not None and r.last_alignment.converged
-                                and r.last_alignment.correspondences > 0)
                 args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
-                        poses if len(poses) else None, self.clearance(), aligned, self.drift_m())
+                        poses if len(poses) else None, self.clearance(), self.aligned_ids(), self.drift_m())
                 done = self._summarise_elsewhere(args)
                 result, self._grid = done if done is not None else summarise_map(*args, cache=self.summary_cache)
             self.summary_error = ""
@@ -594,6 +590,14 @@ class Fuser:
                 self._summary, self._summary_version = result, version
             self.counters.summaries += 1
         return result
+
+    def aligned_ids(self) -> tuple[str, ...]:
+        """Ids of the robots placed by matching their views to the others' (a converged correction with
+        matched points), not by odometry alone nor left unaligned."""
+        with self._lock:
+            return tuple(r.robot_id for r in self.robots.values()
+                         if r.settled and r.last_alignment is not None and r.last_alignment.converged
+                         and r.last_alignment.correspondences > 0)
 
     def drift_m(self) -> dict[str, float]:
         """How far each robot's odometry may have drifted since it was placed, by id, m (1 σ).

@@ -418,6 +418,7 @@ def summarise_map(
     # a region several robots saw spans their registration error too (steps._registered)
     settled = frozenset(aligned)
     drifted = {rid: DRIFT_SIGMAS * d for rid, d in (drift or {}).items() if d > 0}
+    drift_all = max(drifted.values(), default=0.0)  # pits and gateways: the largest
 
     def registration(vox: NDArray[np.int64]) -> float:
         ids = who.of(vox)
@@ -430,14 +431,13 @@ def summarise_map(
     if cache is not None:
         cache.end()
     entries = [_raised_entry(g, r, s, obs_ab) for r in raised]
-    pit_s = s.pit
-    if drifted:  # a rim's floor seen from one stop may lie inside the pit another placed
-        pit_s = replace(pit_s, rim_margin_m=pit_s.rim_margin_m + max(drifted.values()))
+    # a rim's floor seen from one stop may lie inside the pit another placed
+    pit_s = replace(s.pit, rim_margin_m=s.pit.rim_margin_m + drift_all) if drift_all else s.pit
     entries += [_pit_entry(g, pit, s, obs_ab) for pit in pits(g, pit_s)]
     # every pair within gateway_max_m, seen between or not (issue 10): a narrow one is impassable
     # without more evidence (two parts of one object whose top nobody saw get one too, and it sends
     # no robot through a solid), a wide one unknown with the floor in the gap to look at
-    gw_s = replace(s.gateway, drift_m=max(drifted.values())) if drifted else s.gateway
+    gw_s = replace(s.gateway, drift_m=drift_all) if drift_all else s.gateway
     entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, gw_s)]
     return _records(g, entries, who, cnt), g
 
