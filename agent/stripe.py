@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from triscan.agent.stripe_band import band_fast, predict
 from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, line_signal, resolve_modes
 
 log = logging.getLogger(__name__)
@@ -1659,10 +1660,8 @@ class _Layout:
         h, w = shape[0], shape[1]
         return _Layout(w, h, 1, w, True) if vertical else _Layout(h, w, w, 1, False)
 
-    def index(self, n_band: int, lines: np.ndarray | None = None) -> np.ndarray:
-        """(n_band, L) intp flat index of rows 0..n_band-1 of ``lines`` (all lines if None)."""
-        if lines is None:
-            return _band_base(n_band, self.n_lines, self.prof_step, self.line_step)
+    def index(self, n_band: int, lines: np.ndarray) -> np.ndarray:
+        """(n_band, K) intp flat index of rows 0..n_band-1 of ``lines`` (K,)."""
         return _arange(n_band, self.prof_step)[:, None] + lines * self.line_step
 
 
@@ -1678,14 +1677,11 @@ class _BandPlan:
     half_out : int
         Half height of the band whose pixels do not count as "outside", px: ``band_px`` plus
         the window of the lines measured (the full window for wide lines).
-    index : np.ndarray
-        (2·half + 1, L) intp flat index of the fast band whose first row is row 0.
     """
 
     layout: _Layout
     half: int
     half_out: int
-    index: np.ndarray
 
     @staticmethod
     def of(shape: tuple[int, ...], config: StripeConfig, band_px: float, wide: bool) -> _BandPlan | None:
@@ -1697,13 +1693,7 @@ class _BandPlan:
         half = _fast_half(config, band_px)
         if 2 * max(half, half_out) + 1 > layout.n_prof // 2:
             return None
-        return _BandPlan(layout, half, half_out, layout.index(2 * half + 1))
-
-
-@functools.lru_cache(maxsize=16)
-def _band_base(n_band: int, n_lines: int, prof_step: int, line_step: int) -> np.ndarray:
-    """Cached :meth:`_Layout.index` over all lines."""
-    return _frozen(_arange(n_band, prof_step)[:, None] + _arange(n_lines, line_step))
+        return _BandPlan(layout, half, half_out)
 
 
 def _band_top(pred: np.ndarray, half: int, n_prof: int) -> np.ndarray:
@@ -1726,30 +1716,22 @@ class _Fast:
 
     centers: np.ndarray  # float64 px (meaningful where good)
     peak: np.ndarray  # float32 grey levels
-    width_px: np.ndarray  # float32 px (NaN where the samples are no peak)
+    width_px: np.ndarray  # float32 px
     saturated: np.ndarray  # bool
     good: np.ndarray  # bool, answered
     bright: np.ndarray  # bool, something above the threshold near the prediction
-    row: np.ndarray  # int32, band row of the smoothed maximum, minus lo
-    lo: int  # first band row searched
-    hi: int  # one past the last band row searched
-    half_peak: np.ndarray  # float32, half the raw difference at the maximum, grey levels
+    crowded: np.ndarray  # bool, a second peak in the band beyond a narrow line's flanks
 
 
 @functools.lru_cache(maxsize=16)
 def _column_kernel(sigma_px: float) -> np.ndarray:
-    """(2r+1, 1) float32 unit-sum Gaussian kernel, r = 3 sigma (one sample if sigma is 0)."""
+    """(2r+1,) float32 unit-sum Gaussian kernel, r = 3 sigma (one sample if sigma is 0)."""
     if sigma_px <= 0:
-        return _frozen(np.ones((1, 1), dtype=np.float32))
+        return _frozen(np.ones(1, dtype=np.float32))
     r = math.ceil(3.0 * sigma_px)
     x = np.arange(-r, r + 1, dtype=np.float64)
     k = np.exp(-0.5 * (x / sigma_px) ** 2)
-    return _frozen((k / k.sum()).astype(np.float32)[:, None])
-
-
-_ONE = _frozen(np.ones((1, 1), dtype=np.float32))
-#: (2, 3) rows of the 3-point log-parabola: half the slope and the curvature
-_FIT = _frozen(np.array([[0.5, 0.0, -0.5], [1.0, -2.0, 1.0]], dtype=np.float32))
+    return _frozen((k / k.sum()).astype(np.float32))
 
 
 def _fast_half(config: StripeConfig, band_px: float) -> int:
@@ -1763,27 +1745,27 @@ def _contained_reach(config: StripeConfig) -> int:
 
 
 def _fast_peaks(
-    diff: np.ndarray, on_b: np.ndarray, top: np.ndarray, pred: np.ndarray, width_limit: np.ndarray,
+    on1: np.ndarray, off1: np.ndarray, plan: _BandPlan, pred: np.ndarray, width_limit: np.ndarray,
     config: StripeConfig, threshold: float, band_px: float,
 ) -> _Fast:
-    """The line in a band where it is expected, in a fixed number of whole-band operations.
+    """The line in a band where it is expected, one compiled pass per column (:mod:`.stripe_band`).
 
-    The band is smoothed along its columns (one separable filter), the smoothed maximum is
-    taken within ``competing_px + 1`` rows of the prediction, and a 3-point log-parabola
-    gives the sub-pixel centre and the width. A column is answered only when its line is
-    narrow (FWHM from ``min_width_px`` to ``width_limit``), unsaturated, falls off within
-    :func:`_contained_reach`, its maximum is inside the rows searched, and it lies within
-    ``competing_px`` of the prediction; everything else (a speck, a glint, a second line, a
-    saturated or wide line, a jump) is left to the full candidate machinery. Where some are,
-    :func:`_crowded` says from the answer which columns hold a second line beside ours.
+    The band of ``2·plan.half + 1`` rows around the prediction is read from the frames and
+    smoothed along its columns, the smoothed maximum is taken within ``competing_px + 1``
+    rows of the prediction, and a 3-point log-parabola gives the sub-pixel centre and the
+    width. A column is answered only when its line is narrow (FWHM from ``min_width_px`` to
+    ``width_limit``), unsaturated, falls off within :func:`_contained_reach`, its maximum is
+    inside the rows searched, and it lies within ``competing_px`` of the prediction;
+    everything else (a speck, a glint, a second line, a saturated or wide line, a jump) is
+    left to the full candidate machinery. A column is *crowded* when the band beyond its
+    narrow line's flanks holds a second peak (specks, one pixel high, removed by the smaller
+    of two vertical neighbours) of half the line's peak: over a run of columns, another line
+    beside ours (a glint is a few columns wide).
 
     Parameters
     ----------
-    diff, on_b : np.ndarray
-        (n, L) uint8/uint16 band of the difference and of the ON channel, profiles along
-        axis 0, ``n = 2·_fast_half + 1``; band row 0 is frame row ``top``.
-    top : np.ndarray
-        (L,) intp frame row of each column's band row 0.
+    on1, off1 : np.ndarray
+        (H, W) the frames' channel (C-contiguous), image layout.
     pred : np.ndarray
         (L,) float64 predicted centre, frame rows (NaN: unknown, never answered), px.
     width_limit : np.ndarray
@@ -1794,77 +1776,20 @@ def _fast_peaks(
     band_px : float
         Half height of the band's rows where the centre may lie, px (caps the rows searched).
     """
-    n, n_lines = diff.shape
-    mid = (n - 1) // 2
+    n = 2 * plan.half + 1
+    mid = plan.half
     # the maximum is looked for within competing_px (+1) of the prediction, all an answer may
     # be: a brighter glint a few pixels off does not hide the line, and a line that moved
     # farther puts the maximum on the rows' edge (no answer: the candidates search the band)
     kc = min(math.ceil(config.competing_px) + 1, math.ceil(band_px))
     lo, hi = max(1, mid - kc), min(n - 1, mid + kc + 1)
-    reach = _contained_reach(config)
-    sm = cv2.sepFilter2D(diff, cv2.CV_32F, _ONE, _column_kernel(config.smooth_sigma_px),
-                         borderType=cv2.BORDER_REPLICATE)
-    a = cv2.reduceArgMax(sm[lo:hi], 0).ravel()  # (L,) int32, band row - lo
-    at = a * n_lines + _row_start(lo, n_lines)  # flat index of the peak in the band
-    idx = at + _offsets(n_lines, reach)
-    s3 = sm.ravel().take(idx[:3])  # smoothed, rows -1, 0, +1
-    r3 = diff.ravel().take(idx[3:])  # raw, rows -e, 0, +e
-    q = _FIT @ cv2.log(np.maximum(s3, np.float32(1e-2)))  # (2, L): half the slope, the curvature
-    curv = np.minimum(q[1], np.float32(-1e-6))  # no peak (>= 0): a huge width, which fails
-    centers = (q[0] / curv + a) + (top + lo)
-    # FWHM with the smoothing removed (0 where narrower than the smoothing)
-    width_px = np.sqrt(np.maximum(np.float32(-_FWHM_PER_SIGMA**2) / curv
-                                  - np.float32((_FWHM_PER_SIGMA * config.smooth_sigma_px) ** 2), 0.0))
-    peak = s3[1]
-    bright = peak >= threshold
-    good = bright & (width_px >= config.min_width_px)
-    good &= width_px <= width_limit
-    half = r3[1] * np.float32(0.5)
-    good &= np.maximum(r3[0], r3[2]) < half  # falls off on both sides
-    # a maximum on the rows' edge is no peak of them (a band cut short by the frame's edge)
-    good &= (a - 1).view(np.uint32) < np.uint32(hi - lo - 2)
-    good &= np.abs(centers - pred) <= config.competing_px
-    if on_b.max() >= config.saturation_level:
-        saturated = on_b.ravel().take(at) >= config.saturation_level
-        good &= ~saturated
-    else:
-        saturated = np.zeros(n_lines, dtype=bool)
-    return _Fast(centers, peak, width_px, saturated, good, bright, a, lo, hi, half)
-
-
-def _crowded(diff: np.ndarray, fast: _Fast, config: StripeConfig, threshold: float) -> np.ndarray:
-    """(L,) bool, a second peak in the band beyond a narrow line's flanks (see :func:`_fast_peaks`).
-
-    Specks, one pixel high, are removed by the smaller of two vertical neighbours; over a run
-    of columns such a peak is another line beside ours (a glint is a few columns wide).
-    """
-    far = _far_rows(diff.shape[0], fast.lo, fast.hi, _contained_reach(config)).take(fast.row, axis=1)
-    outer = (np.minimum(diff[:-1], diff[1:]) * far).max(axis=0)
-    crowded = outer >= np.maximum(fast.half_peak, np.float32(threshold))
-    crowded &= fast.width_px <= config.wide_width_px  # (a wide line fills the band itself)
-    return crowded
-
-
-@functools.lru_cache(maxsize=16)
-def _far_rows(n: int, lo: int, hi: int, reach: int) -> np.ndarray:
-    """(n - 1, hi - lo) uint8: 1 where rows r and r + 1 both lie more than ``reach`` from row lo + k."""
-    r = _arange(n - 1)[:, None]
-    p = _arange(hi - lo)[None, :] + lo
-    return _frozen(((r > p + reach) | (r + 1 < p - reach)).astype(np.uint8))
-
-
-@functools.lru_cache(maxsize=16)
-def _row_start(row: int, n_lines: int) -> np.ndarray:
-    """(L,) intp flat index of row ``row`` of an (n, L) array, each column."""
-    return _frozen(_arange(n_lines) + row * n_lines)
-
-
-@functools.lru_cache(maxsize=16)
-def _offsets(n_lines: int, reach: int) -> np.ndarray:
-    """(6, 1) intp flat offsets in an (n, L) array of the rows 1 above, at and 1 below a pixel,
-    then ``reach`` above, at and ``reach`` below it."""
-    rows = np.array([-1, 0, 1, -reach, 0, reach], dtype=np.intp)
-    return _frozen((rows * n_lines)[:, None])
+    layout = plan.layout
+    return _Fast(*band_fast(
+        on1.ravel(), off1.ravel(), layout.prof_step, layout.line_step, layout.n_prof, pred,
+        width_limit, _column_kernel(config.smooth_sigma_px), plan.half, lo, hi,
+        _contained_reach(config), float(threshold), config.min_width_px, config.wide_width_px,
+        config.competing_px, config.smooth_sigma_px, config.saturation_level, _FWHM_PER_SIGMA,
+    ))
 
 
 @functools.lru_cache(maxsize=8)
@@ -2054,26 +1979,11 @@ class StripeTracker:
         last = self._last
         if last is None or self._n_last < self.config.min_segment_px:
             return None
-        pred = last
-        if self._before is not None:
-            step = last - self._before
-            both = np.isfinite(step)
-            n_both = int(np.count_nonzero(both))
-            if n_both == step.size:
-                pred = last + step
-            elif n_both:  # constant velocity; a column without a step moves as the others
-                pred = last + np.where(both, step, float(step[both].sum()) / n_both)
-        if self._n_last == last.size:
-            return pred
-        idx = np.flatnonzero(np.isfinite(last))
-        ok = np.zeros(last.size, dtype=np.uint8)
-        ok[idx] = 1
-        pred = np.interp(_arange(last.size), idx, pred[idx])
+        before = self._before
         # only short gaps are bridged: across a long one the line may be anywhere (another
         # robot's line, where ours competed, must not be taken for ours)
-        reach = self.config.max_gap_px + 1
-        near = cv2.dilate(ok[None, :], _dilation_kernel(reach)).ravel().view(bool)
-        return np.where(near, pred, np.nan)
+        return predict(last, last if before is None else before, before is not None,
+                       self.config.max_gap_px + 1)
 
     def extract(self, on: np.ndarray, off: np.ndarray | None) -> Stripe:
         """The line of one pair of the sweep (see :func:`extract_stripe` for the frames).
@@ -2164,10 +2074,8 @@ class StripeTracker:
         layout = plan.layout
         n_prof, n_lines = layout.n_prof, layout.n_lines
         on_flat, off_flat = on1.ravel(), off1.ravel()
-        top = _band_top(pred, plan.half, n_prof)
-        on_b, diff = _gather_band(on_flat, off_flat, plan.index + top * layout.prof_step)
         threshold, noise = self._threshold(on1, off1, layout, pred)
-        fast = _fast_peaks(diff, on_b, top, pred, self._width_limit, config, threshold, self.band_px)
+        fast = _fast_peaks(on1, off1, plan, pred, self._width_limit, config, threshold, self.band_px)
         good = fast.good
         if self._near_competing is not None:  # where a second line was, the full machinery
             good = good & ~self._near_competing
@@ -2201,7 +2109,7 @@ class StripeTracker:
             return None, True  # a part of the line the band does not hold: search in full
         # the columns the fast path could not answer: the whole candidate machinery, on them only
         rest = np.flatnonzero(unanswered & fast.bright & known)
-        crowded = _crowded(diff, fast, config, threshold) & known if rest.size else known[:0]
+        crowded = fast.crowded & known if rest.size else known[:0]
         if rest.size and _bright_run(crowded, config) and (_distance_to(crowded)[rest] <= _WIDTH_REACH).any():
             # another line runs beside ours and meets it where the band could not answer (a
             # crossing): the full search's competition test flags where the two are too close

@@ -1,0 +1,210 @@
+"""The tracker's band, compiled: one pass per column over the rows where the line is expected.
+
+:class:`triscan.agent.stripe.StripeTracker` answers most columns of a sweep's pairs from a
+band of rows around the predicted line. In numpy that pass is some 60 whole-array calls on
+640-element rows, each costing more in its call than in its arithmetic; here it is one
+loop per column, compiled by Numba (``cache=True``: compiled once per machine, loaded from
+the cache afterwards). Pure maths: arrays in, arrays out.
+
+The functions mirror, column by column, what the numpy code they replace computed (the
+prediction of :meth:`StripeTracker.prediction`, the band's gather, the fast path and the
+crowded test); ``tests/test_stripe_band.py`` compares them with plain numpy written apart.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def predict(last: np.ndarray, before: np.ndarray, has_before: bool, reach: int) -> np.ndarray:
+    """(L,) float64 where the line is expected next, px, NaN where unknown.
+
+    The last centres moved on by their last per-column step (the mean step of the columns
+    that have one where a column has none); columns without a centre take the linear
+    interpolation of their neighbours' predictions, only within ``reach`` columns of a
+    column with one (across a long gap the line may be anywhere); beyond the first and last
+    such column the end value is held (as ``np.interp``).
+
+    Parameters
+    ----------
+    last, before : np.ndarray
+        (L,) float64 centres of the last pair and of the one before it, px (NaN: none).
+    has_before : bool
+        Whether ``before`` holds a pair (else the prediction is ``last`` itself).
+    reach : int
+        Columns a known column's prediction reaches across a gap.
+    """
+    n = last.size
+    pred = np.empty(n)
+    n_step = 0
+    step_sum = 0.0
+    if has_before:
+        for i in range(n):
+            s = last[i] - before[i]
+            if not math.isnan(s):
+                n_step += 1
+                step_sum += s
+    mean_step = step_sum / n_step if n_step else 0.0
+    n_known = 0
+    for i in range(n):
+        v = last[i]
+        if math.isnan(v):
+            pred[i] = math.nan
+            continue
+        n_known += 1
+        if has_before and n_step:
+            s = v - before[i]
+            pred[i] = v + (s if not math.isnan(s) else mean_step)
+        else:
+            pred[i] = v
+    if n_known == n or n_known == 0:
+        return pred
+    # gaps: interpolate between the known neighbours, held beyond the ends, within reach only
+    prev = -1
+    for i in range(n):
+        if math.isnan(last[i]):
+            continue
+        if prev < 0:
+            for j in range(i):
+                pred[j] = pred[i] if i - j <= reach else math.nan
+        else:
+            gap = i - prev
+            for j in range(prev + 1, i):
+                if j - prev <= reach or i - j <= reach:
+                    t = (j - prev) / gap
+                    pred[j] = pred[prev] + t * (pred[i] - pred[prev])
+        prev = i
+    for j in range(prev + 1, n):
+        pred[j] = pred[prev] if j - prev <= reach else math.nan
+    return pred
+
+
+@njit(cache=True, nogil=True)
+def band_fast(
+    on: np.ndarray, off: np.ndarray, prof_step: int, line_step: int, n_prof: int,
+    pred: np.ndarray, width_limit: np.ndarray, kernel: np.ndarray,
+    half: int, lo: int, hi: int, reach: int,
+    threshold: float, min_width_px: float, wide_width_px: float, competing_px: float,
+    smooth_sigma_px: float, saturation_level: int, fwhm_per_sigma: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The fast path of every column of a band around ``pred``.
+
+    Per column: the band of ``2·half + 1`` rows centred on the prediction (row 0 where it
+    is NaN; clipped to the frame), its ON − OFF difference saturating at 0, smoothed along
+    the rows with ``kernel`` (the band's end rows repeated), the smoothed maximum within
+    band rows ``lo .. hi - 1``, the 3-point log-parabola centre and the FWHM with the
+    smoothing removed. A column is *good* (answered) when it is *bright* (smoothed peak ≥ ``threshold``), its FWHM
+    lies in ``[min_width_px, width_limit]``, the raw difference ``reach`` rows either side is
+    below half the peak's, the maximum is not on the searched rows' edge, the centre lies
+    within ``competing_px`` of the prediction and the ON pixel there is not *saturated*;
+    *crowded* when a narrow line's band holds, beyond its flanks, a second peak (two
+    vertically adjacent pixels) of at least half its peak and the threshold.
+
+    Parameters
+    ----------
+    on, off : np.ndarray
+        The frames' channel, flat (H·W,), uint8 or uint16.
+    prof_step, line_step : int
+        Flat index steps along a profile and between lines (``(W, 1)`` for a horizontal
+        line, ``(1, W)`` for a vertical one).
+    n_prof : int
+        Length of a profile, px.
+    pred : np.ndarray
+        (L,) float64 predicted centre, px (NaN: unknown, never good).
+    width_limit : np.ndarray
+        (L,) float32 largest FWHM answered, px.
+    kernel : np.ndarray
+        (2r+1,) float32 unit-sum smoothing kernel.
+    half, lo, hi : int
+        The band's half height, and its rows searched for the maximum (``lo .. hi - 1``,
+        ``1 <= lo``, ``hi <= 2·half``), px.
+    reach : int
+        How far from the maximum a narrow line has fallen below half its peak, px.
+
+    Returns
+    -------
+    centers : np.ndarray
+        (L,) float64 centre, profile px (meaningful where good).
+    peak, width_px : np.ndarray
+        (L,) float32 smoothed peak (grey levels) and FWHM (px, 0 where narrower than the
+        smoothing).
+    saturated, good, bright, crowded : np.ndarray
+        (L,) bool.
+    """
+    n = 2 * half + 1
+    n_lines = pred.size
+    kr = (kernel.size - 1) // 2
+    f2 = np.float32(fwhm_per_sigma * fwhm_per_sigma)
+    smooth2 = np.float32((fwhm_per_sigma * smooth_sigma_px) ** 2)
+    c_hi = float(n_prof - 1 - half)
+    base = np.empty(n_lines, dtype=np.int64)
+    for col in range(n_lines):
+        p = pred[col]
+        centre = float(half) if math.isnan(p) else min(max(p, float(half)), c_hi)
+        base[col] = int(centre + (0.5 - half)) * prof_step + col * line_step
+    # every step row by row over all lines: neighbouring lines' pixels lie side by side
+    diff = np.empty((n, n_lines), dtype=on.dtype)
+    for r in range(n):
+        off_r = r * prof_step
+        for col in range(n_lines):
+            k = base[col] + off_r
+            v_on, v_off = on[k], off[k]
+            diff[r, col] = v_on - v_off if v_on > v_off else 0
+    # smoothed only where the maximum and its neighbours may lie
+    sm = np.zeros((n, n_lines), dtype=np.float32)
+    for r in range(lo - 1, hi + 1):
+        for j in range(kernel.size):
+            rr = min(max(r + j - kr, 0), n - 1)
+            w = kernel[j]
+            for col in range(n_lines):
+                sm[r, col] += w * np.float32(diff[rr, col])
+    best = sm[lo].copy()
+    at = np.full(n_lines, lo, dtype=np.int64)
+    for r in range(lo + 1, hi):
+        for col in range(n_lines):
+            if sm[r, col] > best[col]:
+                best[col] = sm[r, col]
+                at[col] = r
+    centers = np.empty(n_lines)
+    widths = np.empty(n_lines, dtype=np.float32)
+    half_peak = np.empty(n_lines, dtype=np.float32)
+    saturated = np.empty(n_lines, dtype=np.bool_)
+    good = np.zeros(n_lines, dtype=np.bool_)
+    bright = np.empty(n_lines, dtype=np.bool_)
+    for col in range(n_lines):
+        a = at[col]
+        lm = np.float32(math.log(max(sm[a - 1, col], np.float32(1e-2))))
+        l0 = np.float32(math.log(max(best[col], np.float32(1e-2))))
+        lp = np.float32(math.log(max(sm[a + 1, col], np.float32(1e-2))))
+        q0 = np.float32(0.5) * lm - np.float32(0.5) * lp
+        curv = min(lm - np.float32(2.0) * l0 + lp, np.float32(-1e-6))
+        c = float(q0 / curv) + (a + (base[col] - col * line_step) // prof_step)
+        w2 = -f2 / curv - smooth2
+        width = np.float32(math.sqrt(w2)) if w2 > 0 else np.float32(0.0)
+        hp = np.float32(diff[a, col]) * np.float32(0.5)
+        sat = on[base[col] + a * prof_step] >= saturation_level
+        centers[col], widths[col], half_peak[col], saturated[col] = c, width, hp, sat
+        bright[col] = best[col] >= threshold
+        good[col] = (
+            bright[col]
+            and width >= min_width_px
+            and width <= width_limit[col]
+            and max(diff[a - reach, col], diff[a + reach, col]) < hp
+            and lo + 1 <= a <= hi - 2
+            and abs(c - pred[col]) <= competing_px
+            and not sat
+        )
+    # a second peak (two vertically adjacent pixels) beyond a narrow line's flanks
+    crowded = np.zeros(n_lines, dtype=np.bool_)
+    for r in range(n - 1):
+        for col in range(n_lines):
+            a = at[col]
+            if (r > a + reach or r + 1 < a - reach) and widths[col] <= wide_width_px:
+                m = min(diff[r, col], diff[r + 1, col])
+                if m >= half_peak[col] and m >= threshold:
+                    crowded[col] = True
+    return centers, best, widths, saturated, good, bright, crowded

@@ -1,0 +1,128 @@
+"""The tracker's compiled band (``triscan.agent.stripe_band``) against plain numpy written here.
+
+The references below follow the documented rules column by column in the plainest numpy
+(``np.convolve`` on an edge-padded profile, ``np.interp`` across gaps), apart from the
+compiled loops; the frames are drawn by ``triscan.tools.stripe_cases`` with specks, glints and
+a second line, so every rule (bright, narrow, contained, on the edge, off the prediction,
+saturated, crowded) is met and missed somewhere.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from triscan.agent.stripe import StripeConfig
+from triscan.agent.stripe_band import band_fast, predict
+from triscan.tools.stripe_cases import StripeCase, render_case
+
+FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+
+
+def _kernel(sigma: float) -> np.ndarray:
+    r = math.ceil(3.0 * sigma)
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    return (k / k.sum()).astype(np.float32)
+
+
+def _reference(on, off, pred, width_limit, cfg, threshold, half, lo, hi, reach, vertical):
+    """Per column, the band's answer as the docstring of ``band_fast`` states it."""
+    if vertical:
+        on, off = on.T, off.T
+    n_prof, n_lines = on.shape
+    kernel = _kernel(cfg.smooth_sigma_px)
+    kr = (kernel.size - 1) // 2
+    n = 2 * half + 1
+    out = {k: [] for k in ("c", "peak", "w", "sat", "good", "bright", "crowded")}
+    for col in range(n_lines):
+        p = pred[col]
+        centre = half if np.isnan(p) else min(max(p, half), n_prof - 1 - half)
+        top = math.floor(centre - half + 0.5)
+        d = np.clip(on[top:top + n, col].astype(int) - off[top:top + n, col].astype(int), 0, None)
+        sm = np.convolve(np.pad(d.astype(np.float64), kr, mode="edge"), kernel[::-1], mode="valid")
+        a = lo + int(np.argmax(sm[lo:hi]))
+        ls = np.log(np.maximum(sm[a - 1:a + 2], 1e-2))
+        curv = min(ls[0] - 2 * ls[1] + ls[2], -1e-6)
+        c = 0.5 * (ls[0] - ls[2]) / curv + a + top
+        w = math.sqrt(max(-FWHM_PER_SIGMA**2 / curv - (FWHM_PER_SIGMA * cfg.smooth_sigma_px) ** 2, 0.0))
+        hp = d[a] / 2
+        sat = on[top + a, col] >= cfg.saturation_level
+        bright = sm[a] >= threshold
+        good = (bright and cfg.min_width_px <= w <= width_limit[col] and max(d[a - reach], d[a + reach]) < hp
+                and lo + 1 <= a <= hi - 2 and abs(c - p) <= cfg.competing_px and not sat)
+        pairs = np.minimum(d[:-1], d[1:])
+        far = np.array([r > a + reach or r + 1 < a - reach for r in range(n - 1)])
+        crowded = w <= cfg.wide_width_px and bool((pairs[far] >= max(hp, threshold)).any())
+        for k, v in zip(out, (c, sm[a], w, sat, good, bright, crowded), strict=True):
+            out[k].append(v)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("vertical", [False, True])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_band_fast_answers_each_column_as_the_plain_rules_do(seed, vertical):
+    rng = np.random.default_rng(seed)
+    case = StripeCase(noise=3.0, specks_per_column=0.08, glints=4, curve_px=25.0, second="crossing")
+    on, off, truth, _ = render_case(case, rng)
+    on[200:204, 100:140] = 255  # a saturated patch, part of it on the line
+    if vertical:
+        on, off, n_lines = np.ascontiguousarray(on.T), np.ascontiguousarray(off.T), on.shape[1]
+    else:
+        n_lines = on.shape[1]
+    pred = truth + rng.normal(0.0, 1.5, n_lines)  # a prediction a step off, and some far off
+    pred[rng.random(n_lines) < 0.05] += 6.0
+    pred[50:60] = np.nan
+    width_limit = np.full(n_lines, 6.0, dtype=np.float32)
+    width_limit[rng.random(n_lines) < 0.2] = 2.0
+    cfg = StripeConfig()
+    half, lo, hi, reach, threshold = 14, 10, 19, 5, 12.0
+    h, w = on.shape
+    prof_step, line_step, n_prof = (1, w, w) if vertical else (w, 1, h)
+    got = band_fast(on.ravel(), off.ravel(), prof_step, line_step, n_prof, pred, width_limit,
+                    _kernel(cfg.smooth_sigma_px), half, lo, hi, reach, threshold, cfg.min_width_px,
+                    cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
+                    FWHM_PER_SIGMA)
+    ref = _reference(on, off, pred, width_limit, cfg, threshold, half, lo, hi, reach, vertical)
+    centers, peak, width_px, saturated, good, bright, crowded = got
+    for name, mine, theirs in (("saturated", saturated, ref["sat"]), ("good", good, ref["good"]),
+                               ("bright", bright, ref["bright"]), ("crowded", crowded, ref["crowded"])):
+        assert np.array_equal(mine, theirs), (name, np.flatnonzero(mine != theirs))
+    assert peak == pytest.approx(ref["peak"], rel=1e-5, abs=1e-4)
+    assert centers[good] == pytest.approx(ref["c"][good], abs=1e-3)
+    assert width_px[good] == pytest.approx(ref["w"][good], abs=1e-3)
+    # every rule is met and missed somewhere: the case is not one the rules all pass
+    for flags in (good, bright, saturated, crowded):
+        assert 0 < np.count_nonzero(flags) < n_lines
+    assert np.nanmedian(np.abs(centers[good] - truth[good])) < 0.2
+
+
+def _reference_predict(last, before, reach):
+    pred = last.copy()
+    if before is not None:
+        step = last - before
+        both = np.isfinite(step)
+        if both.any():
+            pred = last + np.where(both, step, step[both].mean())
+    known = np.flatnonzero(np.isfinite(last))
+    full = np.interp(np.arange(last.size), known, pred[known])
+    dist = np.abs(np.arange(last.size)[:, None] - known[None, :]).min(axis=1)
+    return np.where(dist <= reach, full, np.nan)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_prediction_moves_each_column_on_and_bridges_short_gaps_only(seed):
+    rng = np.random.default_rng(seed)
+    last = 200.0 + np.cumsum(rng.normal(0, 0.5, 640))
+    before = last - rng.normal(2.0, 0.3, 640)
+    last[rng.random(640) < 0.1] = np.nan
+    last[300:340] = np.nan  # a long gap: unknown in its middle
+    last[:3] = np.nan  # the ends are held within reach
+    before[rng.random(640) < 0.1] = np.nan
+    for b in (before, None):
+        got = predict(last, last if b is None else b, b is not None, 4)
+        ref = _reference_predict(last, b, 4)
+        assert np.array_equal(np.isnan(got), np.isnan(ref))
+        assert got[np.isfinite(got)] == pytest.approx(ref[np.isfinite(ref)], abs=1e-9)
+    assert np.isnan(got[310:330]).all() and np.isfinite(got[:3]).all()
