@@ -30,6 +30,19 @@ from triscan.protocol.errors import TriscanError
 
 log = logging.getLogger("triscan.agent.node")
 
+#: OpenCV worker threads of the agent's process: its calls work on one frame or a band of
+#: rows at a time, where a second thread costs more CPU than it saves (the tracker's sweep:
+#: 98 us of CPU and of wall time per pair on one thread, 160 us of CPU and 105 us of wall on
+#: two; docs/stripe.md). A robot's cores are the camera's, Zenoh's and the MCU link's too.
+OPENCV_THREADS = 1
+
+
+def configure_process() -> None:
+    """What the agent sets for its whole process (as logging, only entry points call it)."""
+    import cv2
+
+    cv2.setNumThreads(OPENCV_THREADS)
+
 
 # ----------------------------------------------------------------------------- CLI
 
@@ -260,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     from triscan.protocol.session import INSECURE_WARNING, init_zenoh_log, open_session, settings_from_args
 
     init_zenoh_log()
+    configure_process()
     sim: SimulatedRobot | None = None
     mcu: SerialMcuLink | None = None
     cameras: dict[str, CameraSource] = {}

@@ -1714,13 +1714,15 @@ def _gather_band(
 class _Fast:
     """The fast path's answer per column of a band (all (L,), profile coordinates of the frame)."""
 
-    centers: np.ndarray  # float64 px (meaningful where good)
+    centers: np.ndarray  # float64 px (NaN where not good)
     peak: np.ndarray  # float32 grey levels
-    width_px: np.ndarray  # float32 px
+    width_px: np.ndarray  # float32 px (NaN where not good)
     saturated: np.ndarray  # bool
     good: np.ndarray  # bool, answered
     bright: np.ndarray  # bool, something above the threshold near the prediction
     crowded: np.ndarray  # bool, a second peak in the band beyond a narrow line's flanks
+    rest: np.ndarray  # bool, bright and expected but not answered
+    labels: np.ndarray  # int32, 0 where good, -1 elsewhere
 
 
 @functools.lru_cache(maxsize=16)
@@ -1746,7 +1748,7 @@ def _contained_reach(config: StripeConfig) -> int:
 
 def _fast_peaks(
     on1: np.ndarray, off1: np.ndarray, plan: _BandPlan, pred: np.ndarray, width_limit: np.ndarray,
-    config: StripeConfig, threshold: float, band_px: float,
+    exclude: np.ndarray, config: StripeConfig, threshold: float, band_px: float,
 ) -> _Fast:
     """The line in a band where it is expected, one compiled pass per column (:mod:`.stripe_band`).
 
@@ -1771,6 +1773,8 @@ def _fast_peaks(
     width_limit : np.ndarray
         (L,) float32 largest FWHM answered here, px (``wide_width_px``, less where the line
         was narrower in the last pair: two merged lines are wider).
+    exclude : np.ndarray
+        (L,) bool, columns never answered here (near where another line competed).
     threshold : float
         Minimum smoothed peak, grey levels.
     band_px : float
@@ -1786,16 +1790,16 @@ def _fast_peaks(
     layout = plan.layout
     return _Fast(*band_fast(
         on1.ravel(), off1.ravel(), layout.prof_step, layout.line_step, layout.n_prof, pred,
-        width_limit, _column_kernel(config.smooth_sigma_px), plan.half, lo, hi,
+        width_limit, exclude, _column_kernel(config.smooth_sigma_px), plan.half, lo, hi,
         _contained_reach(config), float(threshold), config.min_width_px, config.wide_width_px,
         config.competing_px, config.smooth_sigma_px, config.saturation_level, _FWHM_PER_SIGMA,
     ))
 
 
 @functools.lru_cache(maxsize=8)
-def _dilation_kernel(reach: int) -> np.ndarray:
-    """(1, 2·reach + 1) uint8 ones: a column within ``reach`` of a set one is set."""
-    return _frozen(np.ones((1, 2 * reach + 1), dtype=np.uint8))
+def _no_lines(n_lines: int) -> np.ndarray:
+    """(L,) bool, all False (read only)."""
+    return _frozen(np.zeros(n_lines, dtype=bool))
 
 
 def _bright_run(bright: np.ndarray, config: StripeConfig) -> bool:
@@ -2075,10 +2079,10 @@ class StripeTracker:
         n_prof, n_lines = layout.n_prof, layout.n_lines
         on_flat, off_flat = on1.ravel(), off1.ravel()
         threshold, noise = self._threshold(on1, off1, layout, pred)
-        fast = _fast_peaks(on1, off1, plan, pred, self._width_limit, config, threshold, self.band_px)
+        # where a second line was, the full machinery
+        exclude = self._near_competing if self._near_competing is not None else _no_lines(n_lines)
+        fast = _fast_peaks(on1, off1, plan, pred, self._width_limit, exclude, config, threshold, self.band_px)
         good = fast.good
-        if self._near_competing is not None:  # where a second line was, the full machinery
-            good = good & ~self._near_competing
         known = np.isfinite(pred)
         unanswered = ~good
         # where the band gave no answer, the line may have left it: look at the whole profile
@@ -2108,7 +2112,7 @@ class StripeTracker:
         if outside:
             return None, True  # a part of the line the band does not hold: search in full
         # the columns the fast path could not answer: the whole candidate machinery, on them only
-        rest = np.flatnonzero(unanswered & fast.bright & known)
+        rest = np.flatnonzero(fast.rest)
         crowded = fast.crowded & known if rest.size else known[:0]
         if rest.size and _bright_run(crowded, config) and (_distance_to(crowded)[rest] <= _WIDTH_REACH).any():
             # another line runs beside ours and meets it where the band could not answer (a
@@ -2144,13 +2148,13 @@ class StripeTracker:
                     centers, width_px, labels, competing, competing, np.zeros_like(competing), config
                 )
             found = labels >= 0
-        else:
-            found = good
-            labels = np.where(good, np.int32(0), np.int32(-1))
+            centers, width_px = np.where(found, centers, np.nan), np.where(found, width_px, np.float32(np.nan))
+        else:  # the fast answers alone: NaN where not answered already
+            labels = fast.labels
         stripe = Stripe(
-            centers=np.where(found, centers, np.nan),
+            centers=centers,
             peak=peak,
-            width_px=np.where(found, width_px, np.float32(np.nan)),
+            width_px=width_px,
             labels=labels,
             saturated=saturated,
             axis="rows" if config.vertical else "columns",

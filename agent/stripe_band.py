@@ -86,11 +86,11 @@ def predict(last: np.ndarray, before: np.ndarray, has_before: bool, reach: int) 
 @njit(cache=True, nogil=True)
 def band_fast(
     on: np.ndarray, off: np.ndarray, prof_step: int, line_step: int, n_prof: int,
-    pred: np.ndarray, width_limit: np.ndarray, kernel: np.ndarray,
+    pred: np.ndarray, width_limit: np.ndarray, exclude: np.ndarray, kernel: np.ndarray,
     half: int, lo: int, hi: int, reach: int,
     threshold: float, min_width_px: float, wide_width_px: float, competing_px: float,
     smooth_sigma_px: float, saturation_level: int, fwhm_per_sigma: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, ...]:
     """The fast path of every column of a band around ``pred``.
 
     Per column: the band of ``2·half + 1`` rows centred on the prediction (row 0 where it
@@ -100,7 +100,8 @@ def band_fast(
     smoothing removed. A column is *good* (answered) when it is *bright* (smoothed peak ≥ ``threshold``), its FWHM
     lies in ``[min_width_px, width_limit]``, the raw difference ``reach`` rows either side is
     below half the peak's, the maximum is not on the searched rows' edge, the centre lies
-    within ``competing_px`` of the prediction and the ON pixel there is not *saturated*;
+    within ``competing_px`` of the prediction, the ON pixel there is not *saturated* and the
+    column is not excluded; the *rest* are the bright columns with a prediction that are not good;
     *crowded* when a narrow line's band holds, beyond its flanks, a second peak (two
     vertically adjacent pixels) of at least half its peak and the threshold.
 
@@ -117,6 +118,8 @@ def band_fast(
         (L,) float64 predicted centre, px (NaN: unknown, never good).
     width_limit : np.ndarray
         (L,) float32 largest FWHM answered, px.
+    exclude : np.ndarray
+        (L,) bool, columns never answered here (near where another line competed).
     kernel : np.ndarray
         (2r+1,) float32 unit-sum smoothing kernel.
     half, lo, hi : int
@@ -128,12 +131,14 @@ def band_fast(
     Returns
     -------
     centers : np.ndarray
-        (L,) float64 centre, profile px (meaningful where good).
+        (L,) float64 centre, profile px (NaN where not good).
     peak, width_px : np.ndarray
         (L,) float32 smoothed peak (grey levels) and FWHM (px, 0 where narrower than the
-        smoothing).
-    saturated, good, bright, crowded : np.ndarray
+        smoothing; NaN where not good).
+    saturated, good, bright, crowded, rest : np.ndarray
         (L,) bool.
+    labels : np.ndarray
+        (L,) int32, 0 where good, -1 elsewhere (the good columns as one segment).
     """
     n = 2 * half + 1
     n_lines = pred.size
@@ -177,11 +182,12 @@ def band_fast(
     bright = np.empty(n_lines, dtype=np.bool_)
     for col in range(n_lines):
         a = at[col]
-        lm = np.float32(math.log(max(sm[a - 1, col], np.float32(1e-2))))
-        l0 = np.float32(math.log(max(best[col], np.float32(1e-2))))
-        lp = np.float32(math.log(max(sm[a + 1, col], np.float32(1e-2))))
-        q0 = np.float32(0.5) * lm - np.float32(0.5) * lp
-        curv = min(lm - np.float32(2.0) * l0 + lp, np.float32(-1e-6))
+        # the log-parabola through the three samples (two logarithms of ratios)
+        sm_m = max(sm[a - 1, col], np.float32(1e-2))
+        sm_0 = max(best[col], np.float32(1e-2))
+        sm_p = max(sm[a + 1, col], np.float32(1e-2))
+        q0 = np.float32(0.5 * math.log(sm_m / sm_p))
+        curv = min(np.float32(math.log((sm_m / sm_0) * (sm_p / sm_0))), np.float32(-1e-6))
         c = float(q0 / curv) + (a + (base[col] - col * line_step) // prof_step)
         w2 = -f2 / curv - smooth2
         width = np.float32(math.sqrt(w2)) if w2 > 0 else np.float32(0.0)
@@ -197,14 +203,26 @@ def band_fast(
             and lo + 1 <= a <= hi - 2
             and abs(c - pred[col]) <= competing_px
             and not sat
+            and not exclude[col]
         )
     # a second peak (two vertically adjacent pixels) beyond a narrow line's flanks
+    need = np.empty(n_lines, dtype=np.float32)
+    for col in range(n_lines):  # (a wide line fills the band itself: never crowded)
+        need[col] = max(half_peak[col], np.float32(threshold)) if widths[col] <= wide_width_px else np.inf
     crowded = np.zeros(n_lines, dtype=np.bool_)
     for r in range(n - 1):
         for col in range(n_lines):
             a = at[col]
-            if (r > a + reach or r + 1 < a - reach) and widths[col] <= wide_width_px:
-                m = min(diff[r, col], diff[r + 1, col])
-                if m >= half_peak[col] and m >= threshold:
-                    crowded[col] = True
-    return centers, best, widths, saturated, good, bright, crowded
+            far = (r > a + reach) | (r + 1 < a - reach)
+            m = np.float32(min(diff[r, col], diff[r + 1, col]))
+            crowded[col] |= far & (m >= need[col])
+    rest = np.empty(n_lines, dtype=np.bool_)
+    labels = np.empty(n_lines, dtype=np.int32)
+    for col in range(n_lines):
+        g = good[col]
+        rest[col] = bright[col] and not g and not math.isnan(pred[col])
+        labels[col] = 0 if g else -1
+        if not g:
+            centers[col] = math.nan
+            widths[col] = np.nan
+    return centers, best, widths, saturated, good, bright, crowded, rest, labels

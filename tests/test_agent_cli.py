@@ -290,3 +290,12 @@ def _toml(text: str) -> dict:
     import tomllib
 
     return tomllib.loads(text)
+
+
+def test_the_agent_process_runs_opencv_on_one_thread() -> None:
+    # its OpenCV calls are small (a frame, a band of rows): a second thread costs more CPU
+    # than it saves (docs/stripe.md); the entry point sets it, the library leaves it alone
+    code = ("import cv2; cv2.setNumThreads(2); import triscan.agent.stripe; assert cv2.getNumThreads() == 2; "
+            "from triscan.agent.cli import configure_process; configure_process(); print(cv2.getNumThreads())")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert proc.stdout.strip() == "1"

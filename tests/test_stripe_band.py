@@ -27,7 +27,7 @@ def _kernel(sigma: float) -> np.ndarray:
     return (k / k.sum()).astype(np.float32)
 
 
-def _reference(on, off, pred, width_limit, cfg, threshold, half, lo, hi, reach, vertical):
+def _reference(on, off, pred, width_limit, exclude, cfg, threshold, half, lo, hi, reach, vertical):
     """Per column, the band's answer as the docstring of ``band_fast`` states it."""
     if vertical:
         on, off = on.T, off.T
@@ -51,7 +51,7 @@ def _reference(on, off, pred, width_limit, cfg, threshold, half, lo, hi, reach, 
         sat = on[top + a, col] >= cfg.saturation_level
         bright = sm[a] >= threshold
         good = (bright and cfg.min_width_px <= w <= width_limit[col] and max(d[a - reach], d[a + reach]) < hp
-                and lo + 1 <= a <= hi - 2 and abs(c - p) <= cfg.competing_px and not sat)
+                and lo + 1 <= a <= hi - 2 and abs(c - p) <= cfg.competing_px and not sat and not exclude[col])
         pairs = np.minimum(d[:-1], d[1:])
         far = np.array([r > a + reach or r + 1 < a - reach for r in range(n - 1)])
         crowded = w <= cfg.wide_width_px and bool((pairs[far] >= max(hp, threshold)).any())
@@ -76,22 +76,28 @@ def test_band_fast_answers_each_column_as_the_plain_rules_do(seed, vertical):
     pred[50:60] = np.nan
     width_limit = np.full(n_lines, 6.0, dtype=np.float32)
     width_limit[rng.random(n_lines) < 0.2] = 2.0
+    exclude = np.zeros(n_lines, dtype=bool)
+    exclude[400:420] = True
     cfg = StripeConfig()
     half, lo, hi, reach, threshold = 14, 10, 19, 5, 12.0
     h, w = on.shape
     prof_step, line_step, n_prof = (1, w, w) if vertical else (w, 1, h)
-    got = band_fast(on.ravel(), off.ravel(), prof_step, line_step, n_prof, pred, width_limit,
+    got = band_fast(on.ravel(), off.ravel(), prof_step, line_step, n_prof, pred, width_limit, exclude,
                     _kernel(cfg.smooth_sigma_px), half, lo, hi, reach, threshold, cfg.min_width_px,
                     cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
                     FWHM_PER_SIGMA)
-    ref = _reference(on, off, pred, width_limit, cfg, threshold, half, lo, hi, reach, vertical)
-    centers, peak, width_px, saturated, good, bright, crowded = got
+    ref = _reference(on, off, pred, width_limit, exclude, cfg, threshold, half, lo, hi, reach, vertical)
+    centers, peak, width_px, saturated, good, bright, crowded, rest, labels = got
     for name, mine, theirs in (("saturated", saturated, ref["sat"]), ("good", good, ref["good"]),
                                ("bright", bright, ref["bright"]), ("crowded", crowded, ref["crowded"])):
         assert np.array_equal(mine, theirs), (name, np.flatnonzero(mine != theirs))
     assert peak == pytest.approx(ref["peak"], rel=1e-5, abs=1e-4)
     assert centers[good] == pytest.approx(ref["c"][good], abs=1e-3)
     assert width_px[good] == pytest.approx(ref["w"][good], abs=1e-3)
+    assert np.isnan(centers[~good]).all() and np.isnan(width_px[~good]).all()
+    assert np.array_equal(labels, np.where(good, 0, -1))
+    assert np.array_equal(rest, ref["bright"] & ~ref["good"] & np.isfinite(pred))
+    assert not good[exclude].any() and bright[exclude].any()
     # every rule is met and missed somewhere: the case is not one the rules all pass
     for flags in (good, bright, saturated, crowded):
         assert 0 < np.count_nonzero(flags) < n_lines

@@ -309,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
         print("triscan-bench agent: expected --seconds > 0 and --shots >= 1", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING)
+    from triscan.agent.cli import configure_process
+
+    configure_process()  # the node's process as triscan-agent sets it up
     res = run(args.seconds, args.shots, args.sweep)
     if args.json:
         print(json.dumps(res))
