@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.align import Correction
 from triscan.fusion.carving import CarveSettings, ClearanceGrid
 from triscan.fusion.resend import SeqTracker
 from triscan.fusion.voxelmap import CheckpointError, VoxelMap
@@ -77,6 +78,10 @@ class SavedRobot:
         The poses it stood at, odometry x m, y m, yaw rad (None or empty in older checkpoints).
     first_pose_cov : numpy.ndarray, (3, 3), or None
         Covariance its first Profile reported (None in older checkpoints).
+    last_alignment : Correction or None
+        Its last alignment's result (its transform is ``correction``); None before one, and in
+        older checkpoints (then a restored robot counts as not aligned by matching until the
+        next alignment: the wider registration margin).
     """
 
     robot_id: str
@@ -94,6 +99,7 @@ class SavedRobot:
     sweep_ids: SeqTracker | None = None
     stops: list[tuple[float, float, float]] | None = None
     first_pose_cov: npt.NDArray[np.float64] | None = None
+    last_alignment: Correction | None = None
 
 
 @dataclass
@@ -131,6 +137,7 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
             "clearance_file": None if r.clearance is None else f"robot-{r.robot_id}-{gen:06d}-clear.npz",
             "stops": [list(p) for p in (r.stops or [])],
             "first_pose_cov": None if r.first_pose_cov is None else r.first_pose_cov.ravel().tolist(),
+            "last_alignment": _alignment_json(r.last_alignment),
         })
     meta["counters"] = dict(state.counters)
     meta["resend"] = list(state.resend)
@@ -152,6 +159,23 @@ def write_checkpoint(state_dir: Path, state: SavedState) -> Path:
 def _cov(value: Any) -> npt.NDArray[np.float64] | None:
     """A (3, 3) covariance from a checkpoint's flat list, or None."""
     return None if value is None else np.asarray(value, dtype=np.float64).reshape(3, 3)
+
+
+def _alignment_json(c: Correction | None) -> dict[str, Any] | None:
+    """A :class:`Correction` for ``state.json``, without its transform (the robot's ``correction``)."""
+    if c is None:
+        return None
+    return {"rmse_m": c.rmse_m, "fitness": c.fitness, "converged": c.converged, "iterations": c.iterations,
+            "correspondences": c.correspondences, "reason": c.reason}
+
+
+def _alignment(value: Any, correction: Any) -> Correction | None:
+    """The :class:`Correction` a checkpoint kept, or None (ValueError/KeyError/TypeError if damaged)."""
+    if value is None:
+        return None
+    return Correction(np.asarray(correction, dtype=np.float64).reshape(4, 4), float(value["rmse_m"]),
+                      float(value["fitness"]), bool(value["converged"]), int(value["iterations"]),
+                      int(value["correspondences"]), str(value["reason"]))
 
 
 def _stops(rows: Any) -> list[tuple[float, float, float]]:
@@ -197,7 +221,8 @@ def read_checkpoint(state_dir: Path, voxel_m: float, carve: CarveSettings | None
                 None if clear is None else ClearanceGrid.from_npz(Path(state_dir) / str(clear), carve),
                 SeqTracker.from_json(r["sweep_ids"]) if "sweep_ids" in r else None,
                 _stops(r.get("stops", [])),  # absent from checkpoints older than robots that drive
-                _cov(r.get("first_pose_cov"))))  # absent from checkpoints older than the drift margin
+                _cov(r.get("first_pose_cov")),  # absent from checkpoints older than the drift margin
+                _alignment(r.get("last_alignment"), r["correction"])))  # absent before the aligned margin
         state.counters = {str(k): int(v) for k, v in meta.get("counters", {}).items()}
         state.resend = [list(r) for r in meta.get("resend", [])]
         state.rejects = {str(k): int(v) for k, v in meta.get("rejects", {}).items()}

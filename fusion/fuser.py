@@ -170,12 +170,14 @@ class RobotTrack:
                           copy.deepcopy(self.seqs), self.profiles, self.points, self.sweeps, self.last_pose,
                           None if self.last_pose_cov is None else self.last_pose_cov.copy(),
                           copy.deepcopy(self.clearance), copy.deepcopy(self.sweep_ids), list(self.stops),
-                          None if self.first_pose_cov is None else self.first_pose_cov.copy())
+                          None if self.first_pose_cov is None else self.first_pose_cov.copy(),
+                          self.last_alignment)
 
     @classmethod
     def from_saved(cls, saved: SavedRobot, carve: Any = None) -> RobotTrack:
-        """The track of a robot a checkpoint kept (not aligned since, not alive until it says so)."""
-        return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled, None, saved.seqs,
+        """The track of a robot a checkpoint kept (its last alignment as it was; not alive until it says so)."""
+        return cls(saved.robot_id, saved.index, saved.voxmap, saved.correction, saved.settled,
+                   saved.last_alignment, saved.seqs,
                    saved.profiles, saved.points, saved.sweeps, saved.last_pose, saved.last_pose_cov,
                    clearance=saved.clearance if saved.clearance is not None else ClearanceGrid(carve),
                    sweep_ids=saved.sweep_ids if saved.sweep_ids is not None else SeqTracker(),

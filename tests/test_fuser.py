@@ -189,6 +189,14 @@ def test_checkpoint_roundtrip_keeps_voxels_corrections_and_seqs(sweeps: list[Swe
     assert not g.ingest(sweeps[1].profiles[3])
     assert g.counters.duplicates == 1
     assert g.robot_positions()[1] == ["a", "b"]
+    # robots aligned by matching stay so after a restart (their registration margin is the smaller one)
+    assert f.aligned_ids() and g.aligned_ids() == f.aligned_ids()
+    for rid, r in f.robots.items():
+        a, b = r.last_alignment, g.robots[rid].last_alignment
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert (b.converged, b.correspondences, b.reason) == (a.converged, a.correspondences, a.reason)
+            assert b.rmse_m == a.rmse_m and np.array_equal(b.transform, r.correction)
 
 
 def test_restore_errors_name_the_file(tmp_path: Path) -> None:
