@@ -28,6 +28,7 @@ Pure maths: arrays in, arrays out; no file or device I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -1498,6 +1499,35 @@ _MERGED_WIDTH_RATIO = 1.3
 _WIDTH_REACH = 12
 
 
+def _wider_than_before(stripe: Stripe, last_width: np.ndarray, config: StripeConfig) -> Stripe:
+    """A tracked full search's answer without the columns whose line is much wider than in the last pair.
+
+    Two lines closer than their widths (another robot's line converging on ours) make one peak
+    wider than either, centred between them; where they stay that close over a long run, the
+    widths along the line (:func:`_merged`) hold no narrower reference, but the last pair's width
+    in the same column does (a line's width changes little from one joint step to the next).
+    Such columns give no point and are flagged competing.
+
+    Parameters
+    ----------
+    last_width : np.ndarray
+        (L,) float32 FWHM of the last pair per column, px (NaN where it found no line).
+    """
+    with np.errstate(invalid="ignore"):
+        wide = stripe.valid & (stripe.width_px > np.float32(_MERGED_WIDTH_RATIO) * last_width)
+    if not wide.any():
+        return stripe
+    keep = stripe.valid & ~wide
+    labels = _label_segments(stripe.centers, keep, config.max_jump_px, config.max_gap_px, config.min_segment_px)
+    found = labels >= 0
+    assert stripe.competing is not None
+    return dataclasses.replace(
+        stripe, centers=np.where(found, stripe.centers, np.nan),
+        width_px=np.where(found, stripe.width_px, np.float32(np.nan)), labels=labels,
+        competing=stripe.competing | wide,
+    )
+
+
 def _distance_to(mask: np.ndarray) -> np.ndarray:
     """(L,) intp distance in columns to the nearest ``mask`` column (L + 1 if there is none)."""
     idx = np.flatnonzero(mask)
@@ -1964,6 +1994,7 @@ class StripeTracker:
         self._any_lineless = False
         self._near_competing: np.ndarray | None = None
         self._width_limit = np.zeros(0, dtype=np.float32)
+        self._last_width = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
         self._noise_age = 0
         self._plan_key: tuple[int, int, bool] | None = None
@@ -2032,6 +2063,8 @@ class StripeTracker:
         if stripe is None:
             prior = pred if pred is not None else pred_full
             stripe = extract_stripe(on, off, config, prior=prior, prior_tol_px=self.band_px)
+            if prior is not None and self._last_width.shape == stripe.width_px.shape:
+                stripe = _wider_than_before(stripe, self._last_width, config)
             self._noise, self._noise_age, self._since_full = stripe.noise_sigma, 0, 0
             # wide lines (near the camera) need wider bands
             n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
@@ -2046,6 +2079,7 @@ class StripeTracker:
         # a band's answers lie within competing_px of the prediction: never off the track
         self._before, self._last, self._n_last = self._last, stripe.centers, stripe.n_found
         # the fast path answers lines up to wide_width_px, and none much wider than here
+        self._last_width = stripe.width_px
         self._width_limit = np.fmin(stripe.width_px * np.float32(_MERGED_WIDTH_RATIO),
                                     np.float32(config.wide_width_px))
         self._last_competing = stripe.n_competing

@@ -166,6 +166,27 @@ def test_a_line_crossing_ours_sends_the_pair_to_the_full_search_which_flags_the_
     assert ok[np.isfinite(truth)].mean() > 0.8
 
 
+def test_a_line_that_stays_too_close_to_ours_to_part_gives_no_point_not_one_between():
+    # another robot's line 4.5 px from ours over 200 columns (and crossing it at one end): the
+    # two merge into one wide peak between them, along the whole run, so the widths along the
+    # line hold no narrower reference; the last pair's width in each column does
+    seq = _sweep(6, 9)
+    tracker = StripeTracker(full_every=0)
+    for on, off, _, _ in seq[:5]:
+        tracker.extract(on, off)
+    on, off, truth, _ = seq[5]
+    x = np.arange(CLEAN.width, dtype=np.float64)
+    other = np.where((x >= 150) & (x < 350), truth + 4.5, np.nan)
+    other[330:350] = truth[330:350] + np.linspace(4.5, -6.0, 20)  # and crosses it
+    on = _add_light(on, line_image(CLEAN.height, CLEAN.width, other, CLEAN.amplitude, CLEAN.sigma_px))
+    s = tracker.extract(on, off)
+    assert tracker.fallbacks == 1  # the band's widths say two lines: the full search, then the widths
+    ok = s.valid
+    assert np.abs(s.centers - truth)[ok].max() < 3.0  # no point between the two lines, nor on the other
+    assert not ok[160:320].any() and s.competing[160:320].mean() > 0.5  # too close to part: no point
+    assert ok[np.isfinite(truth) & ~np.isfinite(other)].mean() > 0.95  # the rest of the line is kept
+
+
 def test_a_glint_beside_the_line_costs_no_column():
     seq = _sweep(6, 5)
     tracker = StripeTracker(full_every=0)
