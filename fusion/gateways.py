@@ -30,6 +30,7 @@ passage was confirmed open;
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
 
@@ -75,6 +76,9 @@ class GatewaySettings:
         How much farther apart than they are the robots' odometry drift may have placed two hits
         (:data:`triscan.fusion.obstacles.DRIFT_SIGMAS` times the largest drift; 0 while no robot
         drove): a width's lower end is that much less, and a width it widens is a bound, not measured.
+        The width from the two faces alone (the narrowest facing row) is widened only by the drift
+        of the robots that saw those faces (``face_drift`` of :func:`gateways`); the width of a
+        corridor proven clear rests on other robots' rays too, and keeps ``drift_m``.
     """
 
     gateway_min_m: float = 0.050
@@ -106,8 +110,17 @@ class Gateway:
     rows: int
 
 
-def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> list[Gateway]:
-    """Gateways between every pair of raised regions close enough."""
+def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings,
+             face_drift: Callable[[int, int], float] | None = None) -> list[Gateway]:
+    """Gateways between every pair of raised regions close enough.
+
+    Parameters
+    ----------
+    face_drift : callable, optional
+        ``face_drift(i, j)``: how much farther apart than they are the odometry drift of the robots
+        that saw regions ``i`` and ``j`` may have placed their hits, m (at most ``s.drift_m``);
+        None: ``s.drift_m`` for every pair.
+    """
     if len(raised) < 2:
         return []
     lab = np.zeros(g.shape, dtype=np.int32)
@@ -135,7 +148,9 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings) -> l
             # arena 17): the ray must pass below half the lower side's height
             low = min(raised[i].height.lo, raised[j].height.lo, s.open_height_m)
             d = (sj[ib] - si[ia]) / dist
-            gw = _measure(g, lab, ground, unknown, min(low - s.side_tol_m, low / 2), pts[i], pts[j], i, j, d, s)
+            faces = s.drift_m if face_drift is None else min(face_drift(i, j), s.drift_m)
+            gw = _measure(g, lab, ground, unknown, min(low - s.side_tol_m, low / 2), pts[i], pts[j], i, j, d, s,
+                          faces)
             if isinstance(gw, str):
                 gw = _closest_only(g, lab, si[ia], sj[ib], dist, i, j, d, s)
             if gw is not None:
@@ -243,11 +258,12 @@ def _ends_seen(ta: NDArray[np.float64], da: NDArray[np.float64], tb: NDArray[np.
 
 def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], unknown: NDArray[np.bool_],
              below_m: float, pa: NDArray[np.float64], pb: NDArray[np.float64], i: int, j: int,
-             d: NDArray[np.float64], s: GatewaySettings) -> Gateway | str | None:
+             d: NDArray[np.float64], s: GatewaySettings, face_drift_m: float) -> Gateway | str | None:
     """One pair's gateway; :data:`UNFACED` when its sides do not face each other in rows, None when it
     is none (something else stands between, a crack, open ground). Clear is ``ground``, or
     ``unknown`` where a ray passed below ``below_m`` (looked up only where the rows sample, not over
-    the whole grid for each pair)."""
+    the whole grid for each pair). ``face_drift_m``: the drift margin of the robots that saw the two
+    faces, m (the measured width's; a corridor's is ``s.drift_m``)."""
     t = np.array([-d[1], d[0]])
     ta, da = pa @ t, pa @ d
     tb, db = pb @ t, pb @ d
@@ -305,9 +321,9 @@ def _measure(g: HeightGrid, lab: NDArray[np.int32], ground: NDArray[np.bool_], u
         # a robot passes where the passage is narrowest; a row whose face was not lit finds its nearest
         # hit deeper in the object, so its hit width is too wide (a median over the rows measured a
         # 137 mm gateway 144.5 ± 5 mm). The narrowest facing row, less the faces' margin
-        if s.drift_m > 0:  # the drift is no uncertainty of a measurement: a verdict at its end would
+        if face_drift_m > 0:  # the drift is no uncertainty of a measurement: a verdict at its end would
             # call impassable what may pass (3 gateways of 50 explored arenas); a bound leaves them unknown
-            width = Interval.bound(narrowest - s.face_margin_m - s.drift_m, narrowest + s.voxel_m)
+            width = Interval.bound(narrowest - s.face_margin_m - face_drift_m, narrowest + s.voxel_m)
         else:
             width = Interval(max(0.0, narrowest - s.face_margin_m), narrowest + s.voxel_m, True, narrowest,
                              s.face_margin_m)

@@ -438,7 +438,12 @@ def summarise_map(
     # without more evidence (two parts of one object whose top nobody saw get one too, and it sends
     # no robot through a solid), a wide one unknown with the floor in the gap to look at
     gw_s = replace(s.gateway, drift_m=drift_all) if drift_all else s.gateway
-    entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, gw_s)]
+
+    def face_drift(i: int, j: int) -> float:  # a width between two faces: the drift of who saw them
+        ids = who.of(np.concatenate([raised[i].voxels, raised[j].voxels]))
+        return max((drifted.get(rid, 0.0) for rid in ids), default=0.0)
+
+    entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, gw_s, face_drift)]
     return _records(g, entries, who, cnt), g
 
 

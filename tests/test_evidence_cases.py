@@ -446,3 +446,36 @@ def test_a_robot_that_drove_widens_the_registration_margin_by_its_drift(tmp_path
     still, drove = block({}), block({"r1": 0.004})
     assert still["length"][0] - drove["length"][0] == pytest.approx(1e3 * DRIFT_SIGMAS * 0.004, abs=0.05)
     assert drove["length"][1] == still["length"][1]  # upper ends are left: short asks for more robots
+
+
+def test_a_gateway_measured_between_faces_is_widened_only_by_the_drift_of_who_saw_them(tmp_path: Path) -> None:
+    # two blocks 150 mm apart, seen by r1 and r2, which never moved; r3 looks at a box far away and drove.
+    # The width between the two faces rests on r1's and r2's poses: r3's drift does not make it a bound
+    # (before, the largest drift of any robot did: a passable gateway left unknown)
+    from triscan.fusion.obstacles import DRIFT_SIGMAS, summarise_map
+
+    gap_m = 0.150
+    y = gap_m / 2 + 0.03
+    blocks = [dict(kind="box", x_m=0.0, y_m=s * y, size_m=[0.06, 0.06, 0.08]) for s in (1, -1)]
+    blocks.append(dict(kind="box", x_m=0.0, y_m=0.9, size_m=[0.06, 0.06, 0.08]))
+    robots = [facing(-0.35, 0.05, (0, 0)), facing(0.35, -0.05, (0, 0)), facing(-0.3, 0.9, (0.0, 0.9))]
+    scene = scene_toml(tmp_path / "s.toml", blocks, robots)
+    _, f = fuse(scene)
+    c, n, m = f.fused()
+    args = (c, m, n, f.robot_ids, f.settings.obstacles, None, f.robot_stops(), f.clearance(), ())
+
+    def gateway(drift: dict[str, float]) -> Obstacle:
+        obs = summarise_map(*args, drift)[0]
+        (gw,) = near(obs, 0.0, 0.0, ("gateway",), 0.03)
+        assert gw.observed_by == ("r1", "r2")
+        assert not near(obs, 0.0, 0.9, ("gateway",), 0.3)  # r3's box stands alone
+        return gw
+
+    still, elsewhere, own = gateway({}), gateway({"r3": 0.004}), gateway({"r1": 0.004})
+    assert still.verdict == "pass" and still.to_json()["dimensions"]["width"]["known"] == "measured"
+    assert elsewhere.to_json() == still.to_json()  # the drift of a robot that saw neither face
+    # a robot that saw a face and drove: the width is a bound (still wide enough here), 3 sigma lower
+    assert own.to_json()["dimensions"]["width"]["known"] == "min"
+    lo_still, lo_own = still.to_json()["bounds_mm"]["width"][0], own.to_json()["bounds_mm"]["width"][0]
+    assert lo_still - lo_own == pytest.approx(1e3 * DRIFT_SIGMAS * 0.004, abs=0.05)
+    assert_safe(own, pass_gateway(gap_m).robots_needed)
