@@ -57,7 +57,7 @@ from triscan.fusion.floor import FloorPlane, fit_floor
 from triscan.fusion.heightgrid import HeightGrid
 from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.obstacles import summarise_in_worker, summarise_map
+from triscan.fusion.obstacles import DRIFT_SIGMAS, summarise_in_worker, summarise_map
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
 from triscan.fusion.voxelmap import VoxelMap, pack_keys
@@ -595,11 +595,15 @@ class Fuser:
 
     def aligned_ids(self) -> tuple[str, ...]:
         """Ids of the robots placed by matching their views to the others' (a converged correction with
-        matched points), not by odometry alone nor left unaligned."""
+        matched points) to within the smaller registration margin: ``DRIFT_SIGMAS`` times the RMS
+        distance of the matched points at most ``aligned_registration_m``. Not those placed by odometry
+        alone, left unaligned, or matched loosely (generated arena 30: two robots matched 9.5 % and
+        18 % of their points at 3.5 mm RMS, and their views of a box lay 12 mm wider than it)."""
+        tol = self.settings.obstacles.raised.aligned_registration_m / DRIFT_SIGMAS
         with self._lock:
             return tuple(r.robot_id for r in self.robots.values()
                          if r.settled and r.last_alignment is not None and r.last_alignment.converged
-                         and r.last_alignment.correspondences > 0)
+                         and r.last_alignment.correspondences > 0 and r.last_alignment.rmse_m <= tol)
 
     def drift_m(self) -> dict[str, float]:
         """How far each robot's odometry may have drifted since it was placed, by id, m (1 σ).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import replace
@@ -191,6 +192,16 @@ def test_checkpoint_roundtrip_keeps_voxels_corrections_and_seqs(sweeps: list[Swe
     assert g.robot_positions()[1] == ["a", "b"]
     # robots aligned by matching stay so after a restart (their registration margin is the smaller one)
     assert f.aligned_ids() and g.aligned_ids() == f.aligned_ids()
+    # and only those matched closely: 3 x their matched points' RMS within the 5 mm margin
+    from triscan.fusion.obstacles import DRIFT_SIGMAS
+
+    tol = f.settings.obstacles.raised.aligned_registration_m / DRIFT_SIGMAS
+    for rid in f.aligned_ids():
+        a = f.robots[rid].last_alignment
+        assert a is not None and a.rmse_m <= tol
+        f.robots[rid].last_alignment = dataclasses.replace(a, rmse_m=tol * 1.01)
+        assert rid not in f.aligned_ids()
+        f.robots[rid].last_alignment = a
     for rid, r in f.robots.items():
         a, b = r.last_alignment, g.robots[rid].last_alignment
         assert (a is None) == (b is None)
