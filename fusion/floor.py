@@ -197,7 +197,55 @@ def fit_floor(
     # more points per voxel than the far floor, and a dense step top would outvote the floor.
     score = (dist <= s.inlier_m).sum(axis=0)
     best = int(np.argmax(score))
-    normal, offset = n[best], float(d[best])
+    return _settle(p, w, n[best], float(d[best]), s)
+
+
+def refine_floor(
+    points_map: ArrayLike,
+    counts: ArrayLike | None,
+    previous: FloorPlane,
+    settings: FloorSettings | None = None,
+) -> FloorPlane:
+    """The floor plane refitted from ``previous`` (the map's points moved a little: new corrections).
+
+    The least-squares refits of :func:`fit_floor` started from the last plane instead of the best of
+    its random candidates, with the same checks; about 20× cheaper than the search. Where the floor
+    moved farther than ``inlier_m`` — its inliers fall below ``_KEPT_INLIERS`` of the share of the
+    points the previous plane held — or the plane fails the checks, it raises: call
+    :func:`fit_floor` then.
+
+    Parameters
+    ----------
+    points_map, counts, settings
+        As :func:`fit_floor`.
+    previous : FloorPlane
+        The plane of the map before its points moved.
+
+    Raises
+    ------
+    ValueError
+        When the input is malformed, or the refitted plane fails :func:`fit_floor`'s checks.
+    """
+    s = settings or FloorSettings()
+    p = check_points(points_map, "points_map")
+    w = np.ones(len(p)) if counts is None else np.asarray(counts, dtype=np.float64)
+    if w.shape != (len(p),):
+        raise ValueError(f"counts: expected shape ({len(p)},), got {w.shape}")
+    plane = _settle(p, w, np.asarray(previous.normal, dtype=np.float64), float(previous.offset_m), s)
+    share, before = float(plane.inliers.mean()), float(previous.inliers.mean()) if previous.inliers.size else 0.0
+    if share < _KEPT_INLIERS * before:
+        raise ValueError(f"floor moved: {share:.1%} of the points on the refitted plane, {before:.1%} before")
+    return plane
+
+
+#: a refitted floor (:func:`refine_floor`) must hold at least this share of the points' fraction its
+#: previous plane held, else the floor is searched for again
+_KEPT_INLIERS = 0.9
+
+
+def _settle(p: NDArray[np.float64], w: NDArray[np.float64], normal: NDArray[np.float64], offset: float,
+            s: FloorSettings) -> FloorPlane:
+    """Refine a candidate floor plane on its inliers (twice) and check it (:func:`fit_floor`)."""
     for _ in range(2):
         inl = np.abs(p @ normal + offset) <= s.inlier_m
         if inl.sum() < 3:

@@ -53,7 +53,7 @@ from triscan.fusion.fleet_align import (
     raised_points,
     vertical_surfaces,
 )
-from triscan.fusion.floor import FloorPlane, fit_floor
+from triscan.fusion.floor import FloorPlane, fit_floor, refine_floor
 from triscan.fusion.heightgrid import HeightGrid
 from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
@@ -558,10 +558,19 @@ class Fuser:
         """The cached floor plane, refitted when the map grew or shrank enough or corrections changed."""
         cv, voxels = self._floor_key
         g = self.settings.floor_refit_growth
-        if (self._floor is None or cv != self._corrections_version
-                or not (1 - g) * voxels <= len(c) <= (1 + g) * voxels):
+        grown = not (1 - g) * voxels <= len(c) <= (1 + g) * voxels
+        if self._floor is None or cv != self._corrections_version or grown:
             step = max(1, len(c) // self.settings.floor_fit_voxels)
-            self._floor = fit_floor(c[::step], n[::step], self.settings.obstacles.floor)
+            s = self.settings.obstacles.floor
+            previous = self._floor
+            self._floor = None
+            if previous is not None and not grown:  # new corrections moved the points a little
+                try:
+                    self._floor = refine_floor(c[::step], n[::step], previous, s)
+                except ValueError:  # the floor moved farther: search again
+                    self._floor = None
+            if self._floor is None:
+                self._floor = fit_floor(c[::step], n[::step], s)
             self._floor_key = (self._corrections_version, len(c))
         return self._floor
 
