@@ -132,6 +132,12 @@ def band_fast(
     -------
     centers : np.ndarray
         (L,) float64 centre, profile px (NaN where not good).
+
+    Raises
+    ------
+    ValueError
+        When the arguments would read outside the frames or the arrays (compiled code checks no
+        index itself).
     peak, width_px : np.ndarray
         (L,) float32 smoothed peak (grey levels) and FWHM (px, 0 where narrower than the
         smoothing; NaN where not good).
@@ -142,6 +148,13 @@ def band_fast(
     """
     n = 2 * half + 1
     n_lines = pred.size
+    # compiled code does not check its indices: the arguments must keep every read inside the frame
+    if not (half >= 0 and 1 <= lo < hi <= n - 1 and lo >= reach and hi - 1 + reach <= n - 1):
+        raise ValueError("band_fast: expected 1 <= lo < hi <= 2*half and reach <= lo, hi - 1 + reach <= 2*half")
+    if not (n_prof >= n and on.size == off.size and width_limit.size == n_lines and exclude.size == n_lines
+            and kernel.size % 2 == 1 and n_lines > 0
+            and (n_prof - 1) * prof_step + (n_lines - 1) * line_step < on.size):
+        raise ValueError("band_fast: expected frames holding n_prof x L pixels and (L,) arrays of one size")
     kr = (kernel.size - 1) // 2
     f2 = np.float32(fwhm_per_sigma * fwhm_per_sigma)
     smooth2 = np.float32((fwhm_per_sigma * smooth_sigma_px) ** 2)

@@ -132,3 +132,21 @@ def test_the_prediction_moves_each_column_on_and_bridges_short_gaps_only(seed):
         assert np.array_equal(np.isnan(got), np.isnan(ref))
         assert got[np.isfinite(got)] == pytest.approx(ref[np.isfinite(ref)], abs=1e-9)
     assert np.isnan(got[310:330]).all() and np.isfinite(got[:3]).all()
+
+
+def test_band_fast_refuses_arguments_that_would_read_outside_the_frame():
+    on = np.zeros((48, 32), dtype=np.uint8)
+    pred = np.full(32, 20.0)
+    ones = np.ones(32, dtype=np.float32)
+    no = np.zeros(32, dtype=bool)
+    kernel = _kernel(1.5)
+    ok = (on.ravel(), on.ravel(), 32, 1, 48, pred, ones, no, kernel, 14, 10, 19, 5, 12.0, 1.5, 6.0, 3.0, 1.5, 255,
+          FWHM_PER_SIGMA)
+    band_fast(*ok)  # a band that fits
+    for i, bad in ((4, 60), (9, 30), (11, 29), (12, 12), (5, np.full(33, 20.0)), (7, np.zeros(3, dtype=bool))):
+        args = list(ok)
+        args[i] = bad
+        with pytest.raises(ValueError, match="band_fast"):
+            band_fast(*args)
+    with pytest.raises(ValueError, match="band_fast"):
+        band_fast(on.ravel()[:100], *ok[1:])
