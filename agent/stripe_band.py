@@ -39,6 +39,8 @@ def predict(last: np.ndarray, before: np.ndarray, has_before: bool, reach: int) 
         Columns a known column's prediction reaches across a gap.
     """
     n = last.size
+    if before.size != n or reach < 0:
+        raise ValueError("predict: expected last and before of one size and reach >= 0")
     pred = np.empty(n)
     n_step = 0
     step_sum = 0.0

@@ -132,6 +132,8 @@ def test_the_prediction_moves_each_column_on_and_bridges_short_gaps_only(seed):
         assert np.array_equal(np.isnan(got), np.isnan(ref))
         assert got[np.isfinite(got)] == pytest.approx(ref[np.isfinite(ref)], abs=1e-9)
     assert np.isnan(got[310:330]).all() and np.isfinite(got[:3]).all()
+    with pytest.raises(ValueError, match="predict"):
+        predict(last, before[:-1], True, 4)
 
 
 def test_band_fast_refuses_arguments_that_would_read_outside_the_frame():
