@@ -127,18 +127,32 @@ def test_receiver_counts_and_logs_rejects_and_carries_on(endpoint: str, caplog: 
         impostor = data_publisher(a, keys.profile_key(fleet, "r2"))
         status = data_publisher(a, keys.status_key(fleet, "r1"))
         assert all(wait_for_subscribers(p) for p in (pub, impostor, status))
+        # matched is not yet routed: puts right after matching vanished (1 run in 6 on an idle machine,
+        # none of 5 arriving), so each publisher first puts a valid message until one has arrived
+        warm = {pub: dataclasses.replace(good, boot_id=0xBEEF), impostor: random_profile(
+            np.random.default_rng(1), 8, robot_id="r2"), status: example_messages()["robot_status"]}
+        for p, msg in warm.items():
+            before = rx.stats().accepted
+            deadline = time.monotonic() + 20.0
+            while rx.stats().accepted == before and time.monotonic() < deadline:
+                p.put(encode(dataclasses.replace(msg, robot_id="r1") if p is status else msg))
+                _wait(lambda b=before: rx.stats().accepted > b, 0.2)
+            assert rx.stats().accepted > before, f"no warm-up message arrived on {p.key_expr}"
+        time.sleep(0.2)  # the warm-ups' repeats arrive
+        base = rx.stats()
+        accepted.clear()
         pub.put(b"garbage, not a message")
         impostor.put(encode(good))  # r1's profile under r2's key
         status.put(encode(good))  # a Profile where a RobotStatus belongs
         good_bytes = encode(good)
         pub.put(good_bytes[:-1])
         pub.put(good_bytes)
-        assert _wait(lambda: rx.stats().accepted + rx.stats().rejected >= 5, 20.0)
+        assert _wait(lambda: rx.stats().accepted + rx.stats().rejected >= base.accepted + 5, 20.0)
         stats = rx.stats()
         for p in (pub, impostor, status):
             p.undeclare()
-    assert stats.accepted == 1 and accepted == [good]
-    assert stats.rejected == 4
+    assert stats.accepted - base.accepted == 1 and accepted == [good]
+    assert stats.rejected == 4 and base.rejected == 0
     assert stats.by_field == {"magic": 1, "robot_id": 1, "type": 1, "length": 1}
     text = caplog.text
     assert f"triscan/{fleet}/robot/r2/profile" in text and "expected 'r2'" in text
