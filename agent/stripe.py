@@ -1993,7 +1993,6 @@ class StripeTracker:
         self._lineless = np.zeros(0, dtype=bool)
         self._any_lineless = False
         self._near_competing: np.ndarray | None = None
-        self._width_limit = np.zeros(0, dtype=np.float32)
         self._last_width = np.zeros(0, dtype=np.float32)
         self._noise = math.nan
         self._noise_age = 0
@@ -2078,10 +2077,7 @@ class StripeTracker:
                 self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
         # a band's answers lie within competing_px of the prediction: never off the track
         self._before, self._last, self._n_last = self._last, stripe.centers, stripe.n_found
-        # the fast path answers lines up to wide_width_px, and none much wider than here
         self._last_width = stripe.width_px
-        self._width_limit = np.fmin(stripe.width_px * np.float32(_MERGED_WIDTH_RATIO),
-                                    np.float32(config.wide_width_px))
         self._last_competing = stripe.n_competing
         self._near_competing = None
         if self._last_competing:
@@ -2115,7 +2111,9 @@ class StripeTracker:
         threshold, noise = self._threshold(on1, off1, layout, pred)
         # where a second line was, the full machinery
         exclude = self._near_competing if self._near_competing is not None else _no_lines(n_lines)
-        fast = _fast_peaks(on1, off1, plan, pred, self._width_limit, exclude, config, threshold, self.band_px)
+        # the fast path answers lines up to wide_width_px, and none much wider than in the last pair
+        width_limit = np.fmin(self._last_width * np.float32(_MERGED_WIDTH_RATIO), np.float32(config.wide_width_px))
+        fast = _fast_peaks(on1, off1, plan, pred, width_limit, exclude, config, threshold, self.band_px)
         good = fast.good
         known = np.isfinite(pred)
         unanswered = ~good

@@ -562,15 +562,13 @@ class Fuser:
         if self._floor is None or cv != self._corrections_version or grown:
             step = max(1, len(c) // self.settings.floor_fit_voxels)
             s = self.settings.obstacles.floor
-            previous = self._floor
-            self._floor = None
-            if previous is not None and not grown:  # new corrections moved the points a little
+            plane = None
+            if self._floor is not None and not grown:  # new corrections moved the points a little
                 try:
-                    self._floor = refine_floor(c[::step], n[::step], previous, s)
+                    plane = refine_floor(c[::step], n[::step], self._floor, s)
                 except ValueError:  # the floor moved farther: search again
-                    self._floor = None
-            if self._floor is None:
-                self._floor = fit_floor(c[::step], n[::step], s)
+                    pass
+            self._floor = plane if plane is not None else fit_floor(c[::step], n[::step], s)
             self._floor_key = (self._corrections_version, len(c))
         return self._floor
 

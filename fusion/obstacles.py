@@ -375,9 +375,10 @@ def summarise_map(
     drift : Mapping[str, float] | None
         How far each robot's odometry drifted since it was placed, by id, m (1 σ:
         :meth:`~triscan.fusion.fuser.Fuser.drift_m`). A robot that drove placed the hits of one stop
-        and of another that much apart more than they are: the sides' lower ends of what it saw, and
-        the pits' upper ends and the gateways' lower ends, lose :data:`DRIFT_SIGMAS` times the largest
-        such drift more.
+        and of another that much apart more than they are: the sides' lower ends of what it saw, and a
+        gateway's width measured between two faces, lose :data:`DRIFT_SIGMAS` times the largest drift
+        of the robots that saw them; the pits' upper ends and a gateway corridor's lower end the
+        largest drift of all robots.
     cache : SummaryCache | None
         The measurements of the last summary's regions (:mod:`triscan.fusion.incremental`): a
         region whose inputs did not change is not measured again. The result is the same.
@@ -420,12 +421,14 @@ def summarise_map(
     drifted = {rid: DRIFT_SIGMAS * d for rid, d in (drift or {}).items() if d > 0}
     drift_all = max(drifted.values(), default=0.0)  # pits and gateways: the largest
 
+    def moved(ids: Sequence[str]) -> float:  # the largest drift margin of the robots that saw something
+        return max((drifted.get(rid, 0.0) for rid in ids), default=0.0)
+
     def registration(vox: NDArray[np.int64]) -> float:
         ids = who.of(vox)
-        moved = max((drifted.get(rid, 0.0) for rid in ids), default=0.0)
         if len(ids) <= 1:
-            return moved
-        return moved + (s.raised.aligned_registration_m if settled.issuperset(ids) else s.raised.registration_m)
+            return moved(ids)
+        return moved(ids) + (s.raised.aligned_registration_m if settled.issuperset(ids) else s.raised.registration_m)
 
     raised = raised_regions(g, s.raised, cache, registration=registration)
     if cache is not None:
@@ -440,8 +443,7 @@ def summarise_map(
     gw_s = replace(s.gateway, drift_m=drift_all) if drift_all else s.gateway
 
     def face_drift(i: int, j: int) -> float:  # a width between two faces: the drift of who saw them
-        ids = who.of(np.concatenate([raised[i].voxels, raised[j].voxels]))
-        return max((drifted.get(rid, 0.0) for rid in ids), default=0.0)
+        return moved(who.of(np.concatenate([raised[i].voxels, raised[j].voxels])))
 
     entries += [_gateway_entry(g, gw, raised, s, obs_ab) for gw in gateways(g, raised, gw_s, face_drift)]
     return _records(g, entries, who, cnt), g

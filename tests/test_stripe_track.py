@@ -126,17 +126,28 @@ def test_the_whole_frame_is_looked_at_every_full_every_pairs():
     assert found[4][0] == 1  # the periodic look saw the part outside the band: one full search
 
 
-def test_a_line_running_beside_ours_in_the_band_is_not_taken_for_it():
-    # 9 px below ours, inside the band but beyond its flanks: the band keeps our line (the full
-    # search, whose wide-line window holds both, would centre the two as one line between them)
-    seq = _sweep(6, 4)
+def _tracked_five(seed: int) -> tuple[StripeTracker, np.ndarray, np.ndarray, np.ndarray]:
+    """A tracker that followed the first 5 pairs of a clean sweep, and the 6th pair with its truth."""
+    seq = _sweep(6, seed)
     tracker = StripeTracker(full_every=0)
     for on, off, _, _ in seq[:5]:
         tracker.extract(on, off)
     on, off, truth, _ = seq[5]
+    return tracker, on, off, truth
+
+
+def _with_line(on: np.ndarray, centers: np.ndarray, amplitude: float = CLEAN.amplitude) -> np.ndarray:
+    """``on`` with another laser line at ``centers`` (NaN: absent) added."""
+    return _add_light(on, line_image(CLEAN.height, CLEAN.width, centers, amplitude, CLEAN.sigma_px))
+
+
+def test_a_line_running_beside_ours_in_the_band_is_not_taken_for_it():
+    # 9 px below ours, inside the band but beyond its flanks: the band keeps our line (the full
+    # search, whose wide-line window holds both, would centre the two as one line between them)
+    tracker, on, off, truth = _tracked_five(4)
     other = np.full(CLEAN.width, np.nan)
     other[100:300] = truth[100:300] + 9.0
-    on = _add_light(on, line_image(CLEAN.height, CLEAN.width, other, CLEAN.amplitude, CLEAN.sigma_px))
+    on = _with_line(on, other)
     s = tracker.extract(on, off)
     assert tracker.tracked == 5 and tracker.fallbacks == 0
     ok = np.isfinite(s.centers)
@@ -145,14 +156,10 @@ def test_a_line_running_beside_ours_in_the_band_is_not_taken_for_it():
 
 
 def test_a_line_crossing_ours_sends_the_pair_to_the_full_search_which_flags_the_crossing():
-    seq = _sweep(6, 8)
-    tracker = StripeTracker(full_every=0)
-    for on, off, _, _ in seq[:5]:
-        tracker.extract(on, off)
-    on, off, truth, _ = seq[5]
+    tracker, on, off, truth = _tracked_five(8)
     x = np.arange(CLEAN.width, dtype=np.float64)
     other = np.where(np.abs(x - 320) < 120, truth[320] + 0.6 * (x - 320), np.nan)
-    on = _add_light(on, line_image(CLEAN.height, CLEAN.width, other, 1.2 * CLEAN.amplitude, CLEAN.sigma_px))
+    on = _with_line(on, other, 1.2 * CLEAN.amplitude)
     pred = tracker.prediction()
     s = tracker.extract(on, off)
     assert tracker.fallbacks == 1  # beside ours and meeting it: the competition test decides
@@ -170,15 +177,11 @@ def test_a_line_that_stays_too_close_to_ours_to_part_gives_no_point_not_one_betw
     # another robot's line 4.5 px from ours over 200 columns (and crossing it at one end): the
     # two merge into one wide peak between them, along the whole run, so the widths along the
     # line hold no narrower reference; the last pair's width in each column does
-    seq = _sweep(6, 9)
-    tracker = StripeTracker(full_every=0)
-    for on, off, _, _ in seq[:5]:
-        tracker.extract(on, off)
-    on, off, truth, _ = seq[5]
+    tracker, on, off, truth = _tracked_five(9)
     x = np.arange(CLEAN.width, dtype=np.float64)
     other = np.where((x >= 150) & (x < 350), truth + 4.5, np.nan)
     other[330:350] = truth[330:350] + np.linspace(4.5, -6.0, 20)  # and crosses it
-    on = _add_light(on, line_image(CLEAN.height, CLEAN.width, other, CLEAN.amplitude, CLEAN.sigma_px))
+    on = _with_line(on, other)
     s = tracker.extract(on, off)
     assert tracker.fallbacks == 1  # the band's widths say two lines: the full search, then the widths
     ok = s.valid
@@ -188,11 +191,7 @@ def test_a_line_that_stays_too_close_to_ours_to_part_gives_no_point_not_one_betw
 
 
 def test_a_glint_beside_the_line_costs_no_column():
-    seq = _sweep(6, 5)
-    tracker = StripeTracker(full_every=0)
-    for on, off, _, _ in seq[:5]:
-        tracker.extract(on, off)
-    on, off, truth, _ = seq[5]
+    tracker, on, off, truth = _tracked_five(5)
     glint = np.zeros((CLEAN.height, CLEAN.width))
     r = round(truth[200]) + 8
     glint[r : r + 4, 198:202] = 180.0
