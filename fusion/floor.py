@@ -268,3 +268,50 @@ def _settle(p: NDArray[np.float64], w: NDArray[np.float64], normal: NDArray[np.f
     rms = float(np.sqrt(np.mean((p[inl] @ normal + offset) ** 2)))
     log.debug("floor: normal %s offset %.4f m, %d inliers, rms %.4f m", normal, offset, n_in, rms)
     return FloorPlane(normal=normal, offset_m=offset, inliers=inl, rms_m=rms)
+
+
+@dataclass(frozen=True)
+class FloorFit:
+    """A map's floor plane and what it was fitted to: a summary keeps it until the map changes enough.
+
+    Attributes
+    ----------
+    plane : FloorPlane | None
+        The plane (None: none fitted yet).
+    corrections_version : int
+        The version of the robots' corrections the fit saw (-1: none).
+    voxels : int
+        How many voxels the map had then.
+    """
+
+    plane: FloorPlane | None = None
+    corrections_version: int = -1
+    voxels: int = 0
+
+
+def floor_of_map(points_map: NDArray[np.float64], counts: NDArray, last: FloorFit, corrections_version: int,
+                 settings: FloorSettings, refit_growth: float, fit_voxels: int) -> FloorFit:
+    """The floor of a fused map (voxel centroids (M, 3) m, counts (M,)): ``last`` while the
+    corrections are those it saw and the map is within ``refit_growth`` (a fraction) of its size then;
+    refitted from ``last``'s plane (:func:`refine_floor`) after new corrections moved the points a
+    little; searched for again (:func:`fit_floor`) when the map grew or shrank more, or the refit
+    fails. Fitted to an even subsample of at most about ``fit_voxels`` voxels.
+
+    Raises
+    ------
+    ValueError
+        When no floor is found (:func:`fit_floor`).
+    """
+    m = len(points_map)
+    grown = not (1 - refit_growth) * last.voxels <= m <= (1 + refit_growth) * last.voxels
+    if last.plane is not None and last.corrections_version == corrections_version and not grown:
+        return last
+    step = max(1, m // fit_voxels)
+    c, n = points_map[::step], counts[::step]
+    plane = None
+    if last.plane is not None and not grown:  # new corrections moved the points a little
+        try:
+            plane = refine_floor(c, n, last.plane, settings)
+        except ValueError:  # the floor moved farther: search again
+            pass
+    return FloorFit(plane if plane is not None else fit_floor(c, n, settings), corrections_version, m)

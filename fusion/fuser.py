@@ -53,58 +53,28 @@ from triscan.fusion.fleet_align import (
     raised_points,
     vertical_surfaces,
 )
-from triscan.fusion.floor import FloorPlane, fit_floor, refine_floor
+from triscan.fusion.floor import FloorFit, FloorPlane
 from triscan.fusion.heightgrid import HeightGrid
 from triscan.fusion.incremental import SummaryCache
-from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.obstacles import DRIFT_SIGMAS, summarise_in_worker, summarise_map
+from triscan.fusion.merge import Merged, merge_voxels
+from triscan.fusion.obstacles import DRIFT_SIGMAS
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
-from triscan.fusion.voxelmap import VoxelMap, pack_keys
+from triscan.fusion.sharedarrays import SharedBlock
+from triscan.fusion.summaryworker import (
+    SummaryContext,
+    SummaryResult,
+    merged_bytes,
+    merged_from,
+    summarise_shared,
+    summary_of,
+)
+from triscan.fusion.voxelmap import VoxelMap
 from triscan.protocol import Obstacle, Pose, Profile, SweepDone
 from triscan.protocol.geometry import transform_points
 from triscan.protocol.messages import pose_matrix
 
 log = logging.getLogger(__name__)
-
-
-# ----------------------------------------------------------------------------- maths
-
-
-def merge_voxels(
-    centroids: Sequence[npt.NDArray[np.float64]],
-    counts: Sequence[npt.NDArray[np.uint32]],
-    robots: Sequence[int],
-    voxel_m: float,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]:
-    """Merge robots' voxel sets (centroids (M_i, 3) m, counts (M_i,), robot index) into one voxel grid.
-
-    Set ``i`` was seen by robot index ``robots[i]``. Centroids are count-weighted means, counts
-    add, and each voxel's robots are those of the sets that had it. Returns centroids (M, 3) m,
-    counts (M,) and the robots of each voxel (:class:`~triscan.fusion.membership.VoxelRobots`),
-    in key order. One stable sort of all rows (the sets taken in robot order, so each voxel's
-    rows come out by robot) and ``reduceat``, no ``ufunc.at``.
-    """
-    if not len(centroids) == len(counts) == len(robots):
-        raise ValueError(f"expected as many counts and robots as centroid sets ({len(centroids)}), "
-                         f"got {len(counts)} and {len(robots)}")
-    parts = [i for i in sorted(range(len(robots)), key=lambda i: robots[i]) if len(centroids[i])]
-    if not parts:
-        return np.empty((0, 3)), np.empty(0, np.uint32), VoxelRobots.empty()
-    c = np.concatenate([centroids[i] for i in parts])
-    n = np.concatenate([counts[i] for i in parts]).astype(np.float64)
-    row_robot = np.repeat(np.array([robots[i] for i in parts], dtype=np.int32), [len(centroids[i]) for i in parts])
-    voxel_keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
-    order = np.argsort(voxel_keys, kind="stable")
-    sk = voxel_keys[order]
-    first = np.empty(len(sk), dtype=bool)
-    first[0] = True
-    np.not_equal(sk[1:], sk[:-1], out=first[1:])
-    starts = np.flatnonzero(first)
-    n_sorted = n[order]
-    sums = np.add.reduceat(c[order] * n_sorted[:, None], starts, axis=0)
-    tot = np.add.reduceat(n_sorted, starts)
-    return sums / tot[:, None], tot.astype(np.uint32), VoxelRobots.from_sorted_rows(starts, row_robot[order])
 
 
 # ----------------------------------------------------------------------------- state
@@ -238,11 +208,10 @@ class Fuser:
         self._version = 0
         self._corrections_version = 0
         self._merged_version = -1
-        self._merged: tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots] | None = None
+        self._merged: Merged | None = None
         self._summary_version = -1
         self._summary: list[Obstacle] = []
-        self._floor: FloorPlane | None = None
-        self._floor_key: tuple[int, int] = (-1, 0)  # (corrections version, voxels) of the fit
+        self._floor = FloorFit()  # the last summary's floor and what it was fitted to
         self._generation = 0
         self.summary_error: str = ""
         self.align_wanted = False
@@ -257,12 +226,18 @@ class Fuser:
         self.summary_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s
+        #: of ``summary_seconds``, the part a summary worker's hand-over took (the arrays through shared
+        #: memory, the rest pickled both ways, the wait for the worker's core), s
+        self.handover_seconds = 0.0
         self.carve_seconds = 0.0  # ingest time spent carving rays, s (all Profiles)
         self._clear_merged: tuple[int, tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]] | None = None
         self._grid: HeightGrid | None = None
         #: the last summary's region measurements, reused where their evidence did not change
         #: (:mod:`triscan.fusion.incremental`); None: every summary measures every region
         self._summary_lock = threading.Lock()
+        #: the summary worker's shared blocks: the robots' voxels to it, the merged map back
+        self._rows_block = SharedBlock()
+        self._merged_block = SharedBlock()
         self.summary_cache: SummaryCache | None = SummaryCache() if self.settings.incremental_summaries else None
 
     # -- ingest
@@ -495,7 +470,7 @@ class Fuser:
         with self._lock:
             return [r.robot_id for r in sorted(self.robots.values(), key=lambda r: r.index)]
 
-    def fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]:
+    def fused(self) -> Merged:
         """The fused map: voxel centroids (M, 3) m in ``map``, counts (M,), the robots that saw each voxel; cached.
 
         Only robots whose map or correction changed since the last call are re-placed; the
@@ -520,7 +495,7 @@ class Fuser:
             self.merge_seconds = time.perf_counter() - t0
         return merged
 
-    def last_fused(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots] | None:
+    def last_fused(self) -> Merged | None:
         """The fused map as last merged (by a summary, an export or :meth:`fused`), without merging again:
         possibly older than the newest Profiles; None before the first merge. For readers that must not
         cost the service a merge (the live view)."""
@@ -548,57 +523,57 @@ class Fuser:
 
     def floor(self) -> FloorPlane | None:
         """The floor plane the last summary used (None before one was found)."""
-        return self._floor
+        return self._floor.plane
 
     def grid(self) -> HeightGrid | None:
         """The height grid of the last summary (cell states, the floor occupancy), None before one."""
         return self._grid
 
-    def _floor_for(self, c: npt.NDArray[np.float64], n: npt.NDArray[np.uint32]) -> FloorPlane:
-        """The cached floor plane, refitted when the map grew or shrank enough or corrections changed."""
-        cv, voxels = self._floor_key
-        g = self.settings.floor_refit_growth
-        grown = not (1 - g) * voxels <= len(c) <= (1 + g) * voxels
-        if self._floor is None or cv != self._corrections_version or grown:
-            step = max(1, len(c) // self.settings.floor_fit_voxels)
-            s = self.settings.obstacles.floor
-            plane = None
-            if self._floor is not None and not grown:  # new corrections moved the points a little
-                try:
-                    plane = refine_floor(c[::step], n[::step], self._floor, s)
-                except ValueError:  # the floor moved farther: search again
-                    pass
-            self._floor = plane if plane is not None else fit_floor(c[::step], n[::step], s)
-            self._floor_key = (self._corrections_version, len(c))
-        return self._floor
-
     def obstacles(self) -> list[Obstacle]:
-        """The obstacle summary of the fused map (recomputed only when the map changed)."""
+        """The obstacle summary of the fused map (recomputed only when the map changed).
+
+        Made in ``summary_executor`` when set (:mod:`~triscan.fusion.summaryworker`: the merge too,
+        the arrays through shared memory), else here; the same answer either way.
+        """
         with self._lock:
             if self._summary_version == self._version:
                 return self._summary
-            version = self._version
-        c, n, m = self.fused()
-        t0 = time.perf_counter()
-        try:
-            if not len(c):
-                raise ValueError("no floor: the map is empty")
-            poses = self.robot_stops()
-            # voxels on the robots' own bodies (robots that see each other), wherever they stood, are not obstacles
-            with self._summary_lock:  # one summary at a time uses the cache
-                args = (c, m, n, self.robot_ids, self.settings.obstacles, self._floor_for(c, n),
-                        poses if len(poses) else None, self.clearance(), self.aligned_ids(), self.drift_m())
-                done = self._summarise_elsewhere(args)
-                result, self._grid = done if done is not None else summarise_map(*args, cache=self.summary_cache)
-            self.summary_error = ""
-        except ValueError as exc:  # e.g. no floor seen yet
-            result, self.summary_error = [], str(exc)
+        with self._summary_lock:  # one summary at a time uses the cache and the shared blocks
+            t0 = time.perf_counter()
+            done = self._summarise_elsewhere() if self.summary_executor is not None else None
+            if done is None:
+                with self._lock:
+                    version = self._version
+                merged = self.fused()
+                t0 = time.perf_counter()  # the summary's time, without the merge's
+                done = summary_of(merged, self.clearance(), self._summary_context(), self.summary_cache)
+            else:
+                version, done = done
+            self._floor = done.floor
+            if done.grid is not None:
+                self._grid = done.grid
+        self.summary_error = done.error
         with self._lock:
-            self.summary_seconds = time.perf_counter() - t0
+            self.summary_seconds = time.perf_counter() - t0 - done.merge_s
+            self.handover_seconds = max(0.0, self.summary_seconds - done.summary_s) if done.merged else 0.0
             if version >= self._summary_version:
-                self._summary, self._summary_version = result, version
+                self._summary, self._summary_version = done.obstacles, version
             self.counters.summaries += 1
-        return result
+        return done.obstacles
+
+    def close_summary_blocks(self) -> None:
+        """Unlink the shared blocks of the summary worker (made again if a worker is set later)."""
+        with self._summary_lock:
+            self._rows_block.close()
+            self._merged_block.close()
+
+    def _summary_context(self) -> SummaryContext:
+        poses = self.robot_stops()
+        with self._lock:
+            return SummaryContext(tuple(self.robot_ids), self.settings.obstacles, self._floor,
+                                  self._corrections_version, self.settings.floor_refit_growth,
+                                  self.settings.floor_fit_voxels, poses if len(poses) else None, self.aligned_ids(),
+                                  self.drift_m(), self.settings.voxel_m)
 
     def aligned_ids(self) -> tuple[str, ...]:
         """Ids of the robots placed by matching their views to the others' (a converged correction with
@@ -631,24 +606,48 @@ class Fuser:
                 out[r.robot_id] = math.sqrt(max(var - var0, 0.0))
         return out
 
-    def _summarise_elsewhere(self, args: tuple[Any, ...]) -> tuple[list[Obstacle], HeightGrid] | None:
-        """:func:`summarise_map` in ``summary_executor`` (its own cache there), or None without one.
+    def _summarise_elsewhere(self) -> tuple[int, SummaryResult] | None:
+        """The summary made in ``summary_executor`` (:func:`~triscan.fusion.summaryworker.summarise_shared`,
+        its own cache there), and the map version it summarised; None without a worker.
 
-        A worker that broke (killed, out of memory) is dropped: the summaries run here from then on.
+        The robots' placed voxels and the free-space cells go to it through a shared block, the
+        merged map comes back through another (kept as :meth:`last_fused`). A worker that broke
+        (killed, out of memory) is dropped: the summaries run here from then on.
         """
         executor = self.summary_executor
         if executor is None:
             return None
+        clearance = self.clearance()
+        with self._lock:
+            tracks = sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
+            placed = [r.placed_voxels() for r in tracks]
+            version = self._version
+        ctx = self._summary_context()
+        cells, fields = clearance
+        rows = self._rows_block.write_parts(
+            {"c": [p[0] for p in placed], "n": [p[1] for p in placed]}, {"c": np.float64, "n": np.uint32},
+            {"lengths": np.array([len(p[0]) for p in placed], np.int64),
+             "robots": np.array([r.index for r in tracks], np.int64), "clear_cells": cells,
+             **{f"clear_{k}": v for k, v in fields.items()}})
+        out = self._merged_block.reserve(merged_bytes(sum(len(p[0]) for p in placed)))
         try:
-            result, grid, (hits, misses) = executor.submit(
-                summarise_in_worker, *args, incremental=self.summary_cache is not None).result()
-            if self.summary_cache is not None:  # the worker's cache did the work: count it here
-                self.summary_cache.count(hits, misses)
-            return result, grid
+            done: SummaryResult = executor.submit(summarise_shared, rows, out, ctx,
+                                                  incremental=self.summary_cache is not None).result()
         except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
             log.warning("summary worker unavailable (%s); summarising in this process from now on", exc)
             self.summary_executor = None
+            self._rows_block.close()
+            self._merged_block.close()
             return None
+        if self.summary_cache is not None:  # the worker's cache did the work: count it here
+            self.summary_cache.count(done.hits, done.misses)
+        assert done.merged is not None
+        merged = merged_from(self._merged_block.read(done.merged))
+        with self._lock:
+            if version >= self._merged_version:
+                self._merged, self._merged_version = merged, version
+            self.merge_seconds = done.merge_s
+        return version, done
 
     @property
     def version(self) -> int:
@@ -703,6 +702,9 @@ class Fuser:
         fuser.restored_rejects = dict(state.rejects)
         fuser._swept = any(r.sweeps for r in fuser.robots.values())
         fuser._version = 1
+        # merged once now: the status, the live view and the published cloud read the last merge, and a
+        # summary worker's first merge comes back only with its first summary (a second or more later)
+        fuser.fused()
         log.info("restored %d robots (%d profiles) from %s", len(fuser.robots), fuser.counters.profiles, state_dir)
         return fuser
 

@@ -294,10 +294,6 @@ class _Entry:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-#: the measurements of a summary worker's last summary (:func:`summarise_in_worker`; one per process)
-_WORKER_CACHE = SummaryCache()
-
-
 def warm_up() -> int:
     """Load what a first summary would load on the way: Open3D, for the regions' nearest-neighbour search
     (about a second: the first summary of a new worker would pay it, and every Profile waiting on that
@@ -306,23 +302,6 @@ def warm_up() -> int:
 
     NearestNeighbours(np.zeros((1, 3))).query(np.zeros((1, 3)))
     return 0
-
-
-def summarise_in_worker(points_map: ArrayLike, robot_mask: Any, counts: ArrayLike, robot_ids: Sequence[str],
-                        settings: ObstacleSettings | None, floor: FloorPlane | None, robot_poses: ArrayLike | None,
-                        clearance: tuple[NDArray[np.float64], dict[str, NDArray]] | None,
-                        aligned: Collection[str] = (), drift: Mapping[str, float] | None = None,
-                        incremental: bool = True) -> tuple[list[Obstacle], HeightGrid, tuple[int, int]]:
-    """:func:`summarise_map` (the same arguments) in a summary worker process, with its cache.
-
-    The grid comes back with its cells only (:meth:`HeightGrid.cells_only`): the voxels behind it
-    stay in the caller's map, and the exports read only the cells. Last: the regions the cache
-    reused and measured in this summary (``incremental`` False: no cache, every region measured).
-    """
-    cache = _WORKER_CACHE if incremental else None
-    result, grid = summarise_map(points_map, robot_mask, counts, robot_ids, settings, floor, robot_poses, clearance,
-                                 aligned, drift, cache=cache)
-    return result, grid.cells_only(), (cache.hits, cache.misses) if cache is not None else (0, 0)
 
 
 def summarise(*args: Any, **kwargs: Any) -> list[Obstacle]:
@@ -539,7 +518,7 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
     return out
 
 
-__all__ = ["KINDS", "ObstacleSettings", "summarise", "summarise_in_worker", "summarise_map"]
+__all__ = ["KINDS", "ObstacleSettings", "summarise", "summarise_map"]
 
 
 def need_text(o: Obstacle) -> str:

@@ -108,8 +108,9 @@ class FusionEngine:
     summary thread recomputes the obstacle summary whenever the map changed (at most every
     ``summary_period_s``) and hands it to ``on_summary``; it also records the latency from each
     Profile's arrival to the summary that includes it. With ``summaries_in_background`` (the
-    default) the summary's segmentation runs in a one-worker process pool of its own, on the other
-    core (:func:`~triscan.fusion.obstacles.summarise_in_worker`); the merge stays here. The replay,
+    default) the summary — the merge of the robots' maps, the floor and the segmentation — runs in a
+    one-worker process pool of its own, on the other core, its arrays through shared memory
+    (:mod:`~triscan.fusion.summaryworker`). The replay,
     the benchmark and the service share this class.
     """
 
@@ -321,6 +322,7 @@ class FusionEngine:
         if self._summary_pool is not None:
             self.fuser.summary_executor = None
             self._summary_pool.shutdown(wait=True, cancel_futures=True)
+            self.fuser.close_summary_blocks()
         if self.recorder is not None:
             self.recorder.close()
 

@@ -176,6 +176,11 @@ def test_summaries_in_a_worker_process_equal_those_made_here_and_survive_its_dea
             assert ga is not None and gb is not None
             assert np.array_equal(ga.occupancy(), gb.occupancy()) and np.array_equal(ga.origin, gb.origin)
             assert len(gb.ab) == 0  # the cells come back, the voxels stay in the map
+            # the worker merged the map (through shared memory): the same as merged here
+            merged, mine = there.last_fused(), here.fused()
+            assert merged is not None and there.merge_seconds > 0
+            assert np.array_equal(merged[0], mine[0]) and np.array_equal(merged[1], mine[1])
+            assert np.array_equal(merged[2].offsets, mine[2].offsets) and np.array_equal(merged[2].robot, mine[2].robot)
         assert there.summary_cache is not None and there.summary_cache.total_misses > 0  # counted from the worker
         # the worker dies (killed, out of memory): the next summary is made here, the same
         (pid,) = list(pool._processes)  # the one worker of the pool

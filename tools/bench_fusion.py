@@ -538,6 +538,7 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
     schedule.sort(key=lambda e: e[0])
     summary_ms: list[float] = []
     merge_ms: list[float] = []
+    handover_ms: list[float] = []
     fuser = Fuser(FusionSettings(fleet=FLEET, incremental_summaries=incremental))
     live: Any = None
     viewer: Any = None
@@ -549,6 +550,7 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
             live.update(obstacles)
         summary_ms.append(1e3 * fuser.summary_seconds)
         merge_ms.append(1e3 * fuser.merge_seconds)
+        handover_ms.append(1e3 * fuser.handover_seconds)
 
     engine = FusionEngine(fuser, on_summary=on_summary)
     engine.wait_ready(60.0)  # the service runs before its robots do: its summary worker has started
@@ -576,6 +578,7 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
             "summary_p50_ms": float(np.median(summary_ms)) if summary_ms else math.nan,
             "summary_p99_ms": float(np.percentile(summary_ms, 99)) if summary_ms else math.nan,
             "merge_p50_ms": float(np.median(merge_ms)) if merge_ms else math.nan,
+            "handover_p50_ms": float(np.median(handover_ms)) if handover_ms else math.nan,
             "voxels": len(fuser.fused()[0]), "alignments": fuser.counters.alignments,
             "regions_reused": fuser.summary_cache.total_hits if fuser.summary_cache is not None else 0,
             "regions_measured": fuser.summary_cache.total_misses if fuser.summary_cache is not None else 0,
