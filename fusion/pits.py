@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.regions import Rect, components, groups, join_parts, rect_of
-from triscan.fusion.sparsecells import pack_cells
+from triscan.fusion.sparsecells import pack_cells, unique_cells
 
 #: noise of a floor voxel's centroid across a rim, m
 _NOISE_M = 0.001
@@ -321,7 +321,7 @@ def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: Pit
     at_bottom = flat & (g.h[vox] <= -deepest + s.bottom_tol_m)
     bottom = g.ab[vox[at_bottom]]
     # a bottom seen covers a good part of the pit: a wall's lowest hits make a line along it
-    spread = len(np.unique(cij[at_bottom], axis=0)) >= 0.25 * len(np.unique(cij, axis=0))
+    spread = len(unique_cells(cij[at_bottom])) >= 0.25 * len(unique_cells(cij))
     if deepest >= s.bottom_min_m and len(bottom) >= 4 and spread:
         v = np.array([-u[1], u[0]])
         if min(float(np.ptp(bottom @ u)), float(np.ptp(bottom @ v))) >= 2 * g.cell_m:

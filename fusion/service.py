@@ -81,8 +81,16 @@ SummaryCallback = Callable[[list[Obstacle]], None]
 ROS_CLOUD_PERIOD_S = 1.0
 
 
-def exit_with_parent(parent_pid: int, period_s: float = 0.5) -> None:
+#: how much lower the alignment worker's scheduling priority is than the service's and the summary worker's
+#: (``nice``): an alignment at 100 robots is seconds of one core's time, a correction of drift that can wait
+ALIGN_NICE = 19
+
+
+def exit_with_parent(parent_pid: int, period_s: float = 0.5, nice: int = 0) -> None:
     """In a worker process: exit as soon as ``parent_pid`` is gone (a kill -9 of the service).
+
+    ``nice``: lower the worker's scheduling priority by this much (``os.nice``; where there is none,
+    nothing): ingest, which accepts data, goes first when the cores are all busy.
 
     A spawned pool worker holds both ends of its task pipe, so it never sees the parent's end
     close and would live on, re-parented to PID 1 (≈ 300 MB with Open3D loaded); a daemon
@@ -95,6 +103,11 @@ def exit_with_parent(parent_pid: int, period_s: float = 0.5) -> None:
         os._exit(0)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+    if nice and hasattr(os, "nice"):
+        try:
+            os.nice(nice)
+        except OSError as exc:
+            log.warning("worker priority not lowered: %s", exc)
 
 
 class FusionEngine:
@@ -144,8 +157,10 @@ class FusionEngine:
         self._align_pool: ProcessPoolExecutor | None = None
         if align_in_background:
             # Open3D holds the GIL: alignment in a thread would stall ingest and summaries for seconds
+            # at a lower priority than ingest and the summaries: at 100 robots it took a core for seconds
             self._align_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                                   initializer=exit_with_parent, initargs=(os.getpid(),))
+                                                   initializer=exit_with_parent,
+                                                   initargs=(os.getpid(), 0.5, ALIGN_NICE))
             fuser.align_executor = self._align_pool
             self._threads.append(threading.Thread(target=self._align_loop, name="fusion-align", daemon=True))
         self._summary_pool: ProcessPoolExecutor | None = None

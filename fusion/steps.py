@@ -35,6 +35,7 @@ from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.incremental import SummaryCache, digest
 from triscan.fusion.regions import Rect, components, dense, edge_heading, groups, heading_off, join_parts, rect_of
+from triscan.fusion.sparsecells import unique_cells
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: S
                  g.state[win], g.hit_max[win], g.pass_min[win], np.array([registration_m]))
     hit = cache.get(key)
     if hit is not None:
-        return replace(hit, voxels=vox, cells=np.unique(g.ij[vox], axis=0))
+        return replace(hit, voxels=vox, cells=unique_cells(g.ij[vox]))
     region = measure_raised(g, vox, s, registration_m)
     cache.put(key, region)
     return region
@@ -182,7 +183,7 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
     rect = rect_of(g.ab[dv], trim=0.005)
     h = g.h[vox]
     top = float(np.percentile(h, 98))
-    cells = np.unique(g.ij[vox], axis=0)
+    cells = unique_cells(g.ij[vox])
     height = _height(g, cells, top, s)
     # points proven not to be this object at its height: floor hits, rays below its top, pits;
     # looked for only within reach of it (a whole-grid mask per region cost O(cells) each)

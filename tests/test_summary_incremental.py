@@ -223,3 +223,20 @@ def test_an_engine_with_summaries_starts_its_worker_at_once_and_summarises_there
         assert plain.wait_ready(0.0)  # no summaries, no worker
     finally:
         plain.close()
+
+
+def test_the_alignment_worker_runs_below_ingest_and_the_summaries() -> None:
+    """At 100 robots an alignment took a core for seconds, and the summaries behind it fell behind:
+    its worker is niced (ALIGN_NICE), the summary worker is not."""
+    import os
+
+    from triscan.fusion.service import ALIGN_NICE, FusionEngine
+
+    mine = os.nice(0)
+    engine = FusionEngine(Fuser(FusionSettings(fleet="bench")), on_summary=lambda _: None)
+    try:
+        assert engine._align_pool is not None and engine._summary_pool is not None
+        assert engine._align_pool.submit(os.nice, 0).result(60) == min(19, mine + ALIGN_NICE)
+        assert engine._summary_pool.submit(os.nice, 0).result(60) == mine
+    finally:
+        engine.close()
