@@ -60,7 +60,7 @@ from triscan.fusion.merge import Merged, merge_voxels
 from triscan.fusion.obstacles import DRIFT_SIGMAS
 from triscan.fusion.resend import ResendBook, SeqTracker
 from triscan.fusion.settings import FusionSettings
-from triscan.fusion.sharedarrays import SharedBlock
+from triscan.fusion.sharedarrays import Layout, SharedBlock
 from triscan.fusion.summaryworker import (
     SummaryContext,
     SummaryResult,
@@ -612,7 +612,8 @@ class Fuser:
 
         The robots' placed voxels and the free-space cells go to it through a shared block, the
         merged map comes back through another (kept as :meth:`last_fused`). A worker that broke
-        (killed, out of memory) is dropped: the summaries run here from then on.
+        (killed, out of memory), or shared memory too small for the blocks (a container's /dev/shm),
+        and the summaries run here from then on.
         """
         executor = self.summary_executor
         if executor is None:
@@ -624,16 +625,11 @@ class Fuser:
             version = self._version
         ctx = self._summary_context()
         cells, fields = clearance
-        rows = self._rows_block.write_parts(
-            {"c": [p[0] for p in placed], "n": [p[1] for p in placed]}, {"c": np.float64, "n": np.uint32},
-            {"lengths": np.array([len(p[0]) for p in placed], np.int64),
-             "robots": np.array([r.index for r in tracks], np.int64), "clear_cells": cells,
-             **{f"clear_{k}": v for k, v in fields.items()}})
-        out = self._merged_block.reserve(merged_bytes(sum(len(p[0]) for p in placed)))
         try:
+            rows, out = self._hand_over(placed, [r.index for r in tracks], cells, fields)
             done: SummaryResult = executor.submit(summarise_shared, rows, out, ctx,
                                                   incremental=self.summary_cache is not None).result()
-        except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError
+        except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError; OSError: no shared memory
             log.warning("summary worker unavailable (%s); summarising in this process from now on", exc)
             self.summary_executor = None
             self._rows_block.close()
@@ -648,6 +644,22 @@ class Fuser:
                 self._merged, self._merged_version = merged, version
             self.merge_seconds = done.merge_s
         return version, done
+
+    def _hand_over(self, placed: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]], indices: list[int],
+                   cells: npt.NDArray[np.float64], fields: dict[str, npt.NDArray]) -> tuple[Layout, str]:
+        """Copy the robots' placed voxels (their robot indices ``indices``) and the free-space cells into
+        the rows block, and reserve the merged map's; returns the rows' layout and the merged block's name.
+
+        Raises
+        ------
+        OSError
+            When there is no shared memory for them.
+        """
+        rows = self._rows_block.write_parts(
+            {"c": [p[0] for p in placed], "n": [p[1] for p in placed]}, {"c": np.float64, "n": np.uint32},
+            {"lengths": np.array([len(p[0]) for p in placed], np.int64), "robots": np.array(indices, np.int64),
+             "clear_cells": cells, **{f"clear_{k}": v for k, v in fields.items()}})
+        return rows, self._merged_block.reserve(merged_bytes(sum(len(p[0]) for p in placed)))
 
     @property
     def version(self) -> int:

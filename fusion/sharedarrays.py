@@ -10,18 +10,26 @@ A :class:`SharedBlock` is one block the creating process owns: it is reused from
 the next and replaced by a larger one when it is too small (its name changes then: a
 :class:`Layout` names the block it describes). Another process reads it with :func:`read_views`
 and writes into it with :func:`write_arrays`; it never unlinks it. The block is unlinked by
-:meth:`SharedBlock.close`, or by the standard library's resource tracker when the processes end.
+:meth:`SharedBlock.close`, or by the standard library's resource tracker when the processes end. A
+block's pages are allocated when it is made: shared memory too small for it (a container's 64 MB
+/dev/shm) is an ``OSError`` there, which the summary answers by summarising in its own process.
+Blocks are named ``triscan_<creator's pid>_<random>``: those of a process that is gone (killed with
+its resource tracker) are removed by the next one that makes a block (:func:`remove_stale`).
 
 Not thread-safe: one hand-over at a time uses a block.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
+import secrets
 import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass
 from multiprocessing import shared_memory
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -158,9 +166,16 @@ class SharedBlock:
         if self._shm is None or self._shm.size < nbytes:
             size = max(int(nbytes), int(1.5 * self.size), 1 << 20)
             self.close()
-            self._shm = shared_memory.SharedMemory(create=True, size=size)
-            self._release = weakref.finalize(self, _unlink, self._shm)
-            log.debug("shared block %s: %.1f MB", self._shm.name, size / 1e6)
+            _remove_stale_once()
+            shm = shared_memory.SharedMemory(name=_new_name(), create=True, size=size)
+            try:
+                _allocate(shm)
+            except OSError:
+                _unlink(shm)
+                raise
+            self._shm = shm
+            self._release = weakref.finalize(self, _unlink, shm)
+            log.debug("shared block %s: %.1f MB", shm.name, size / 1e6)
         return self._shm.name
 
     def write(self, arrays: Mapping[str, npt.ArrayLike]) -> Layout:
@@ -210,6 +225,78 @@ class SharedBlock:
         release, self._release, self._shm = self._release, None, None
         if release is not None:
             release()
+
+
+#: the names of this project's blocks: ``triscan_<pid of the creator>_<random>``
+PREFIX = "triscan_"
+#: where POSIX shared memory blocks appear as files (Linux)
+SHM_DIR = Path("/dev/shm")
+_swept = False
+
+
+def _new_name() -> str:
+    return f"{PREFIX}{os.getpid()}_{secrets.token_hex(6)}"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's: alive
+        return True
+    return True
+
+
+def remove_stale(folder: Path = SHM_DIR) -> list[str]:
+    """Unlink the blocks of this project whose creator is gone; returns their names.
+
+    A service killed with its resource tracker (``kill -9`` of its process group, an out-of-memory
+    kill of its control group) leaves its blocks in ``/dev/shm`` until the machine restarts: about
+    70 MB at 100 robots. The next process that makes a block removes them. A block whose creator's
+    process id is in use again is left (it may be that process's).
+    """
+    out: list[str] = []
+    try:
+        names = [p.name for p in folder.iterdir() if p.name.startswith(PREFIX)]
+    except OSError:  # no such folder (not Linux), or not readable
+        return out
+    for name in names:
+        pid = name[len(PREFIX):].split("_", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        try:
+            (folder / name).unlink()
+            out.append(name)
+        except OSError:
+            continue
+    if out:
+        log.warning("removed %d shared memory block(s) left by processes that are gone: %s", len(out),
+                    ", ".join(out))
+    return out
+
+
+def _remove_stale_once() -> None:
+    global _swept
+    if not _swept:
+        _swept = True
+        remove_stale()
+
+
+def _allocate(shm: shared_memory.SharedMemory) -> None:
+    """Give the block its pages now: a block larger than the shared memory left (a container's
+    /dev/shm is 64 MB by default; at 100 robots the summary's two blocks take about 70 MB) is then an
+    ``OSError`` here, not a SIGBUS at the first write past the space there is."""
+    fd = getattr(shm, "_fd", -1)  # POSIX: the block's file descriptor (Windows: none, nothing to do)
+    if fd < 0 or not hasattr(os, "posix_fallocate"):
+        return
+    try:
+        os.posix_fallocate(fd, 0, shm.size)
+    except OSError as exc:
+        if exc.errno in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: as it is
+            return
+        raise OSError(exc.errno, f"shared memory: {shm.size / 1e6:.1f} MB not available "
+                      f"({exc.strerror}; on Linux /dev/shm holds it: its size is the limit)") from None
 
 
 def _unlink(shm: shared_memory.SharedMemory) -> None:

@@ -62,3 +62,51 @@ def test_a_block_too_small_or_of_another_layout_is_a_clear_error(pool: Any) -> N
     finally:
         small.close()
     assert nbytes_of({"a": (np.float64, (3,)), "b": (np.int32, (5,))}) == 64 + 20  # the second starts aligned
+
+
+def test_a_block_larger_than_the_shared_memory_left_is_an_oserror_not_a_crash() -> None:
+    """Its pages are allocated when it is made: without that, a write past the space there is
+    (a container's 64 MB /dev/shm) kills the process with SIGBUS."""
+    import os
+    import shutil
+
+    if not os.path.isdir("/dev/shm") or not hasattr(os, "posix_fallocate"):
+        pytest.skip("no /dev/shm here (not Linux): the block's pages are not allocated ahead")
+    # more than /dev/shm's whole size: refused before a page is taken (a size between what is free and
+    # the whole would take the free pages first, then give them back)
+    too_big = shutil.disk_usage("/dev/shm").total + (1 << 30)
+    block = SharedBlock()
+    with pytest.raises(OSError, match="MB not available"):
+        block.reserve(too_big)
+    assert block.name == "" and block.size == 0  # nothing made, nothing left behind
+    block.reserve(1 << 20)  # and it still works for what fits
+    assert block.size >= 1 << 20
+    block.close()
+
+
+def test_blocks_left_by_a_process_that_is_gone_are_removed_and_a_live_ones_kept(tmp_path: Any) -> None:
+    """A service killed with its resource tracker leaves its blocks in /dev/shm; the next process that
+    makes a block removes those whose creator is gone (real blocks, a real process that exited)."""
+    import os
+    import subprocess
+    from multiprocessing import resource_tracker, shared_memory
+
+    from triscan.fusion import sharedarrays
+
+    if not sharedarrays.SHM_DIR.is_dir():
+        pytest.skip("no /dev/shm here (not Linux): blocks are not files to look for")
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    made = []
+    for pid in (gone.pid, os.getppid()):  # one of a process that is gone, one of a live one
+        shm = shared_memory.SharedMemory(name=f"{sharedarrays.PREFIX}{pid}_test{len(made)}", create=True, size=4096)
+        resource_tracker.unregister(shm._name, "shared_memory")  # as if its tracker had died with it
+        shm.close()
+        made.append(shm.name)
+    try:
+        removed = sharedarrays.remove_stale()
+        assert made[0] in removed and not (sharedarrays.SHM_DIR / made[0]).exists()
+        assert made[1] not in removed and (sharedarrays.SHM_DIR / made[1]).exists()
+    finally:
+        for name in made:
+            (sharedarrays.SHM_DIR / name).unlink(missing_ok=True)
