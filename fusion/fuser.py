@@ -222,7 +222,7 @@ class Fuser:
         #: (:func:`~triscan.fusion.align.align_fleet`, ``links``); empty: one correction per robot
         self.view_links: dict[tuple[str, str], npt.NDArray[np.float64]] = {}
         #: runs the obstacle summaries when set (a one-worker process pool: the summary on a core of its
-        #: own, ingest not sharing the interpreter with it; :func:`~triscan.fusion.obstacles.summarise_in_worker`)
+        #: own, ingest not sharing the interpreter with it; :mod:`~triscan.fusion.summaryworker`)
         self.summary_executor: Executor | None = None
         self.summary_seconds = 0.0  # cost of the last obstacle segmentation, s
         self.merge_seconds = 0.0  # cost of the last merge of the robots' maps, s

@@ -167,8 +167,9 @@ class FusionEngine:
         self._summary_ready: Any = None
         if on_summary is not None:
             if summaries_in_background:
-                # the summary on a core of its own: ingest keeps the interpreter (the merged map goes to
-                # the worker each time; its cache of region measurements lives there)
+                # the summary on a core of its own: ingest keeps the interpreter (the robots' voxels go to
+                # the worker through shared memory, which merges them; its cache of region measurements
+                # lives there)
                 self._summary_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                                          initializer=exit_with_parent, initargs=(os.getpid(),))
                 fuser.summary_executor = self._summary_pool
