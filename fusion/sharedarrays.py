@@ -100,10 +100,14 @@ class _Attached:
         shm = self._open.pop(name, None)
         if shm is None:
             shm = shared_memory.SharedMemory(name=name)
-            while len(self._open) >= self.KEEP:
-                old = self._open.pop(next(iter(self._open)))
+            # let go of blocks their creator replaced (unlinked: their memory is freed once nobody maps
+            # them), and of the oldest beyond KEEP
+            gone = [k for k in self._open if SHM_DIR.is_dir() and not (SHM_DIR / k.lstrip("/")).exists()]
+            while len(self._open) - len(gone) >= self.KEEP:
+                gone.append(next(k for k in self._open if k not in gone))
+            for k in gone:
                 try:
-                    old.close()
+                    self._open.pop(k).close()
                 except BufferError:  # a view is still alive; the mapping goes with it
                     pass
         self._open[name] = shm  # the most recent last

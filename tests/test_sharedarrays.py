@@ -18,6 +18,13 @@ def _double_into(rows: Layout, out: str) -> tuple[Layout, float]:
     return write_arrays(out, {k: 2 * v for k, v in a.items()}), float(sum(float(v.sum()) for v in a.values()))
 
 
+def _attached() -> list[str]:
+    """In the other process: the blocks it holds open."""
+    from triscan.fusion import sharedarrays
+
+    return [k.lstrip("/") for k in sharedarrays._ATTACHED._open]
+
+
 @pytest.fixture(scope="module")
 def pool() -> Any:
     with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as ex:
@@ -44,6 +51,9 @@ def test_arrays_go_to_another_process_and_back_and_a_grown_block_is_a_new_one(po
             assert np.array_equal(got["flags"], 2 * flags)
             assert checksum == pytest.approx(float(c.sum()) + float(n.sum()) + float(flags.sum()))
         assert names[0] == names[1] != names[2]  # reused while it fits, replaced when it does not
+        # the other process let go of the replaced block (unlinked: freed once nobody maps it)
+        held = pool.submit(_attached).result()
+        assert names[2] in held and names[0] not in held
     finally:
         rows.close()
         out.close()
