@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.carve_kernel import first_in_cubes, reduce_samples
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol.atomic import atomic_write
@@ -173,17 +174,19 @@ _LOCAL_MAX = 1 << (62 - _Z_BITS)
 
 
 def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
-                s: CarveSettings, begins: npt.NDArray[np.float64] | None = None
+                s: CarveSettings, begins: npt.NDArray[np.float64] | None = None, dense: bool = True
                 ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
     """Per-cell evidence of the rays from ``starts`` (R, 3) to ``ends`` (R, 3), all in metres.
 
     The rays are sampled as :func:`ray_samples` says. Returns cell keys (C,) (:func:`pack_cells`
     of ``floor(xy / cell_m)``) and per cell ``zmin`` (lowest sample, rounded up to 0.5 mm, so
     never below a sample's true height), ``n`` (samples) and ``n_below`` (samples below
-    ``-below_floor_m``). One ``np.sort`` of int64 values that hold the cell (relative to the
-    batch's corner) in the high bits and the quantised height in the low bits: each cell's run
-    starts with its lowest sample. ``begins`` (R,) m: where each ray starts to be carved
-    (:func:`fan_begins`; from the origin when None).
+    ``-below_floor_m``). ``begins`` (R,) m: where each ray starts to be carved (from the origin
+    when None). With ``dense`` (and a batch of at most ``_DENSE_MAX_CELLS`` cells), one compiled
+    pass of the samples into per-cell counters (:func:`~triscan.fusion.carve_kernel.reduce_samples`);
+    else one ``np.sort`` of int64 values that hold the cell (relative to the batch's corner) in the
+    high bits and the quantised height in the low bits: each cell's run starts with its lowest
+    sample. Both give the same cells and values.
     """
     o = np.asarray(starts, dtype=np.float64)
     d = np.asarray(ends, dtype=np.float64) - o
@@ -207,6 +210,11 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     scale = np.array([1.0 / s.cell_m, 1.0 / s.cell_m, 1.0 / _Z_QUANTUM_M])
     unit = (d * (scale * s.step_m / length[:, None])).astype(np.float32)  # per step, in cells and z quanta
     base = ((o * scale) - [lo[0], lo[1], -_Z_BIAS]).astype(np.float32)
+    below_q = math.ceil(-s.below_floor_m / _Z_QUANTUM_M) + _Z_BIAS  # samples with zq < this are below
+    if dense and spanx * spany <= _DENSE_MAX_CELLS:  # one compiled pass into per-cell counters
+        ok, uc, zq, counts, below = reduce_samples(base, unit, first, n, spanx, spany, _Z_MASK, below_q)
+        if ok:
+            return _cells_out(uc, zq, counts, below, lo, spany)
     # samples first+1 .. n of each ray: the grid is as wide as the longest carved part
     k = first[:, None].astype(np.float32) + np.arange(1, int((n - first).max()) + 1, dtype=np.float32)[None, :]
     valid = k <= n[:, None]
@@ -221,13 +229,25 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     np.not_equal(cell[1:], cell[:-1], out=first[1:])
     run = np.flatnonzero(first)
     uc = cell[run]
-    zmin = ((packed[run] & _Z_MASK) - _Z_BIAS) * _Z_QUANTUM_M
     counts = np.diff(np.append(run, len(packed)))
-    below_q = math.ceil(-s.below_floor_m / _Z_QUANTUM_M) + _Z_BIAS  # samples with zq < this are below
     below = np.searchsorted(packed, (uc << _Z_BITS) | below_q) - run
+    return _cells_out(uc, packed[run] & _Z_MASK, counts, below, lo, spany)
+
+
+def _cells_out(uc: npt.NDArray[np.int64], zq: npt.NDArray[np.int64], counts: npt.NDArray[np.int64],
+               below: npt.NDArray[np.int64], lo: npt.NDArray[np.int64], spany: int
+               ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
+    """:func:`carve_cells`' answer from the local cells (C,) ascending, their lowest height quanta and counts."""
+    zmin = (zq - _Z_BIAS) * _Z_QUANTUM_M
     cij = np.stack([uc // spany + lo[0], uc % spany + lo[1]], axis=1)
     return pack_cells(cij), {"zmin": zmin.astype(np.float32), "n": counts.astype(np.uint32),
                              "n_below": below.astype(np.uint32), "n_gap": np.zeros(len(uc), np.uint32)}
+
+
+#: batches whose cells are at most this many are reduced by :func:`~triscan.fusion.carve_kernel.reduce_samples`
+#: (24 bytes of counters per cell: 96 MB at most; a robot's batch spans tens of thousands); larger ones by
+#: one sort of the packed samples
+_DENSE_MAX_CELLS = 4_000_000
 
 
 def floor_gaps(points: list[npt.NDArray[np.float64]], s: CarveSettings) -> npt.NDArray[np.float64]:
@@ -297,16 +317,10 @@ def batch_rays(origins: list[npt.NDArray[np.float64]], points: list[npt.NDArray[
     origin. At any distance the rays carved there are about a cell apart, so the fan covers the same
     cells with about a third of the samples.
     """
-    counts = np.array([len(p) for p in points])
+    counts = np.array([len(p) for p in points], dtype=np.int64)
     pts = np.concatenate(points)
-    pid = np.repeat(np.arange(len(points)), counts)
-    q = np.floor(pts / s.ray_spacing_m).astype(np.int64)
-    q -= q.min(axis=0)
-    span = q.max(axis=0) + 1
-    key = ((pid * span[0] + q[:, 0]) * span[1] + q[:, 1]) * span[2] + q[:, 2]
-    _, first = np.unique(key, return_index=True)
-    first.sort()  # by Profile, then in line order
-    ends, rpid = pts[first], pid[first]
+    first = first_in_cubes(pts, counts, float(s.ray_spacing_m))  # by Profile, then in line order
+    ends, rpid = pts[first], np.repeat(np.arange(len(points)), counts)[first]
     n_rays = np.bincount(rpid, minlength=len(points))
     start = np.cumsum(n_rays) - n_rays
     j = np.arange(len(ends)) - start[rpid]  # rank of each ray in its Profile's line

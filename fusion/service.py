@@ -46,6 +46,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from triscan.fusion import carve_kernel
 from triscan.fusion.clock import ClockWatch
 from triscan.fusion.fuser import Fuser
 from triscan.fusion.obstacles import warm_up
@@ -153,6 +154,8 @@ class FusionEngine:
         self._align_event = threading.Event()
         self._closing = threading.Event()
         self._on_summary = on_summary
+        if fuser.settings.carve_rays:
+            carve_kernel.warm_up()  # compiled or loaded now, not at the first Profile
         self._threads = [threading.Thread(target=self._work, name="fusion-ingest", daemon=True)]
         self._align_pool: ProcessPoolExecutor | None = None
         if align_in_background:

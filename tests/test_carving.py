@@ -14,12 +14,14 @@ from triscan.fusion.carving import (
     CLEARANCE_FIELDS,
     CarveSettings,
     ClearanceGrid,
+    batch_rays,
     carve_cells,
     floor_gaps,
     merge_clearance,
     ray_ends,
 )
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
+from triscan.tools.bench_fusion import Box, ScanSettings, SyntheticRobot, SyntheticScene, sweep
 
 
 def reference_samples(starts: np.ndarray, ends: np.ndarray, s: CarveSettings) -> np.ndarray:
@@ -85,6 +87,54 @@ def test_carve_cells_equal_the_plain_sampling() -> None:
     dz = vals["zmin"] - ref.values("zmin")
     assert dz.min() > -3e-4 and dz.max() < 6e-4
     assert np.abs(vals["n_below"].astype(int) - ref.values("n_below")).max() <= 1
+
+
+def test_the_compiled_pass_equals_the_sort_cell_for_cell() -> None:
+    """carve_cells' compiled reduction (carve_kernel) against its sort of the packed samples: the same
+    cells, lowest heights, counts and counts below the floor, on random rays (short, long, steep,
+    level, from and below the floor, thinned fans' begins) and on a simulated robot's Profiles."""
+    s = CarveSettings()
+    rng = np.random.default_rng(7)
+    cases = []
+    for n, reach, z0 in ((400, 0.3, 0.05), (3000, 1.0, 0.02), (50, 0.05, 0.0), (1, 0.4, 0.07)):
+        starts = rng.uniform(-2, 2, (n, 3))
+        starts[:, 2] = rng.uniform(z0, z0 + 0.08, n)
+        ends = starts + rng.normal(0, reach, (n, 3))
+        ends[:, 2] = rng.uniform(-0.08, 0.15, n)
+        begins = np.where(rng.random(n) < 0.5, rng.uniform(0, 0.3, n), 0.0)
+        cases += [(starts, ends, None), (starts, ends, begins)]
+    sw = sweep(SyntheticScene((Box(0.4, 0.1, 0.12, 0.1, 0.06, 0.3),)), SyntheticRobot("a", 0.0, 0.0, 0.2),
+               np.random.default_rng(3), ScanSettings(profiles=12))
+    for p in sw.profiles:
+        T = p.pose.to_matrix()
+        pts = p.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        o = np.array([p.camera_origin_m, p.laser_origin_m]) @ T[:3, :3].T + T[:3, 3]
+        cases.append(batch_rays([o], [pts], s))
+    for starts, ends, begins in cases:
+        k1, v1 = carve_cells(starts, ends, s, begins)
+        k2, v2 = carve_cells(starts, ends, s, begins, dense=False)
+        assert len(k1) > 0 and np.array_equal(k1, k2)
+        for name in CLEARANCE_FIELDS:
+            assert v1[name].dtype == v2[name].dtype and np.array_equal(v1[name], v2[name]), name
+
+
+def test_a_batch_keeps_each_profile_s_first_point_per_cube_as_ray_ends_does() -> None:
+    """The compiled decimation of a batch (carve_kernel.first_in_cubes) against ray_ends (np.unique)
+    Profile by Profile: random lines, lines that come back into a cube they left, negative
+    coordinates, a Profile of one point and an empty one."""
+    from triscan.fusion.carve_kernel import first_in_cubes
+
+    rng = np.random.default_rng(11)
+    profiles = []
+    for n in (640, 1, 0, 300, 57):
+        t = np.linspace(0, 1, n)
+        line = np.stack([np.cos(6 * t) * 0.3 - 0.5, np.sin(9 * t) * 0.2, 0.01 * rng.standard_normal(n)], axis=1)
+        profiles.append(line + rng.normal(0, 0.004, (n, 3)))
+    counts = np.array([len(p) for p in profiles], dtype=np.int64)
+    got = first_in_cubes(np.concatenate(profiles), counts, 0.01)
+    offsets = np.cumsum(counts) - counts
+    want = np.concatenate([ray_ends(p, 0.01) + o for p, o in zip(profiles, offsets, strict=True)])
+    assert np.array_equal(got, want)
 
 
 def test_rays_stop_short_of_their_point_and_never_carve_below_a_floor_hit() -> None:

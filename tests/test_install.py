@@ -80,7 +80,7 @@ def test_the_extras_split_what_each_part_needs() -> None:
     agent = names(extras["agent"]) | base
     assert not agent & {"open3d", "trimesh", "matplotlib", "mcap"}
     assert {"opencv-python-headless", "pyserial", "numba"} <= agent  # numba: the tracked band (agent/stripe_band.py)
-    assert {"open3d", "matplotlib", "mcap"} <= names(extras["fusion"])
+    assert {"open3d", "matplotlib", "mcap", "numba"} <= names(extras["fusion"])  # numba: the carving's kernels
     assert {"open3d", "trimesh"} <= names(extras["sim"]) and "triscan[agent]" in extras["sim"]
     assert {"dev", "agent", "fusion", "sim", "all"} <= set(extras)
     # every part's extra (a new one too, e.g. a viewer's) is in `all`; dev stays apart

@@ -1,0 +1,141 @@
+"""The ray samples' reduction to cells, compiled: one pass over the samples instead of a sort of them.
+
+:func:`triscan.fusion.carving.carve_cells` samples each ray every ``step_m`` and keeps, per 2-D cell,
+the lowest sample, how many samples passed and how many passed below the floor. In numpy that is a
+grid of every ray's samples, five whole-array passes over it and one sort of the packed samples
+(half of ingest's time at 100 robots: ``docs/evidence-map.md``). Here it is one loop over the samples
+into dense per-cell counters over the batch's cells (a robot's batch of rays spans at most a few
+metres: tens of thousands of cells), compiled by Numba (``cache=True``, ``nogil=True``: ingest's
+carving does not hold the interpreter). The arithmetic is the numpy version's, in float32, sample
+for sample, so the cells and their values are equal (``tests/test_carving.py`` compares them).
+Pure maths: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def reduce_samples(base: np.ndarray, unit: np.ndarray, first: np.ndarray, last: np.ndarray, spanx: int,
+                   spany: int, z_mask: int, below_q: int
+                   ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-cell lowest quantised height, samples and samples below the floor of the rays' samples.
+
+    Sample ``k`` (``first[i] < k <= last[i]``) of ray ``i`` lies at ``base[i] + unit[i] * k`` (float32,
+    in cells along x and y from the batch's corner and in height quanta): its cell is the floor of x
+    and y, its height quantum the ceiling of z, clipped to ``[0, z_mask]``.
+
+    Parameters
+    ----------
+    base, unit : np.ndarray
+        (R, 3) float32 each ray's origin and step, cells / quanta.
+    first, last : np.ndarray
+        (R,) int64 the samples of each ray are ``first + 1 .. last``.
+    spanx, spany : int
+        The batch's cells along x and y.
+    z_mask : int
+        The largest height quantum.
+    below_q : int
+        Samples whose quantum is below this passed below the floor.
+
+    Returns
+    -------
+    ok : bool
+        False when a sample fell outside the batch's cells (rounding at an edge): then nothing else
+        is meaningful, and the caller reduces the samples its own way.
+    cells : np.ndarray
+        (C,) int64 local cells ``x * spany + y`` that samples fell in, ascending.
+    zmin, count, below : np.ndarray
+        (C,) int64 each cell's lowest height quantum, samples, and samples below the floor.
+    """
+    size = spanx * spany
+    zmin = np.full(size, z_mask + 1, np.int64)
+    count = np.zeros(size, np.int64)
+    below = np.zeros(size, np.int64)
+    for i in range(base.shape[0]):
+        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
+        ux, uy, uz = unit[i, 0], unit[i, 1], unit[i, 2]
+        for kk in range(first[i] + 1, last[i] + 1):
+            k = np.float32(kk)
+            fx = math.floor(bx + ux * k)
+            fy = math.floor(by + uy * k)
+            if fx < 0 or fx >= spanx or fy < 0 or fy >= spany:
+                e = np.zeros(0, np.int64)
+                return False, e, e, e, e
+            fz = math.ceil(bz + uz * k)
+            q = 0 if fz < 0 else (z_mask if fz > z_mask else fz)
+            c = fx * spany + fy
+            count[c] += 1
+            if q < zmin[c]:
+                zmin[c] = q
+            if q < below_q:
+                below[c] += 1
+    m = 0
+    for c in range(size):
+        if count[c] > 0:
+            m += 1
+    cells = np.empty(m, np.int64)
+    zo = np.empty(m, np.int64)
+    co = np.empty(m, np.int64)
+    bo = np.empty(m, np.int64)
+    j = 0
+    for c in range(size):
+        if count[c] > 0:
+            cells[j] = c
+            zo[j] = zmin[c]
+            co[j] = count[c]
+            bo[j] = below[c]
+            j += 1
+    return True, cells, zo, co, bo
+
+
+@njit(cache=True, nogil=True)
+def first_in_cubes(points: np.ndarray, counts: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Indices (R,) ascending of the first point of each Profile in each cube of ``spacing_m`` it reaches.
+
+    ``points`` (N, 3) float64 m are the batch's Profiles one after the other, ``counts`` (B,) int64 how
+    many each has. A point is kept when no earlier point of its Profile lies in its cube
+    (``floor(p / spacing_m)`` per axis): what ``np.unique`` of the Profile-and-cube keys with
+    ``return_index`` gives, sorted — one open-addressing table per Profile instead of a sort of all.
+    """
+    n = points.shape[0]
+    q = np.empty((n, 3), np.int64)
+    for i in range(n):
+        for a in range(3):
+            q[i, a] = math.floor(points[i, a] / spacing_m)
+    out = np.empty(n, np.int64)
+    m = 0
+    start = 0
+    for b in range(counts.shape[0]):
+        c = counts[b]
+        size = 16
+        while size < 2 * c:
+            size *= 2
+        used = np.zeros(size, np.bool_)
+        kx = np.empty(size, np.int64)
+        ky = np.empty(size, np.int64)
+        kz = np.empty(size, np.int64)
+        for i in range(start, start + c):
+            x, y, z = q[i, 0], q[i, 1], q[i, 2]
+            h = ((x * 73856093) ^ (y * 19349663) ^ (z * 83492791)) & (size - 1)
+            while used[h] and not (kx[h] == x and ky[h] == y and kz[h] == z):
+                h = (h + 1) & (size - 1)
+            if not used[h]:
+                used[h] = True
+                kx[h], ky[h], kz[h] = x, y, z
+                out[m] = i
+                m += 1
+        start += c
+    return out[:m]
+
+
+def warm_up() -> None:
+    """Compile (the first time on a machine, seconds) or load (from Numba's cache) both kernels now,
+    not at the first Profile: a service calls it as it starts."""
+    first_in_cubes(np.zeros((2, 3)), np.array([2], np.int64), 0.01)
+    reduce_samples(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.zeros(1, np.int64),
+                   np.ones(1, np.int64), 1, 1, 1, 0)
