@@ -480,20 +480,20 @@ class Fuser:
             if self._merged is not None and self._merged_version == self._version:
                 return self._merged
             t0 = time.perf_counter()
-            cs, ns, rs = [], [], []
-            for r in self.robots.values():
-                if len(r.voxmap):
-                    c, n = r.placed_voxels()
-                    cs.append(c)
-                    ns.append(n)
-                    rs.append(r.index)
-            version = self._version
-        merged = merge_voxels(cs, ns, rs, self.settings.voxel_m)
+            indices, placed, version = self._placed()
+        merged = merge_voxels([p[0] for p in placed], [p[1] for p in placed], indices, self.settings.voxel_m)
         with self._lock:
             if version >= self._merged_version:
                 self._merged, self._merged_version = merged, version
             self.merge_seconds = time.perf_counter() - t0
         return merged
+
+    def _placed(self) -> tuple[list[int], list[tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]], int]:
+        """The robots that have voxels, in index order: their indices, their voxels under their corrections
+        (:meth:`RobotTrack.placed_voxels`, cached) and the map version they are of."""
+        with self._lock:
+            tracks = sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
+            return [r.index for r in tracks], [r.placed_voxels() for r in tracks], self._version
 
     def last_fused(self) -> Merged | None:
         """The fused map as last merged (by a summary, an export or :meth:`fused`), without merging again:
@@ -564,8 +564,11 @@ class Fuser:
     def close_summary_blocks(self) -> None:
         """Unlink the shared blocks of the summary worker (made again if a worker is set later)."""
         with self._summary_lock:
-            self._rows_block.close()
-            self._merged_block.close()
+            self._close_blocks()
+
+    def _close_blocks(self) -> None:
+        self._rows_block.close()
+        self._merged_block.close()
 
     def _summary_context(self) -> SummaryContext:
         poses = self.robot_stops()
@@ -618,22 +621,17 @@ class Fuser:
         executor = self.summary_executor
         if executor is None:
             return None
-        clearance = self.clearance()
-        with self._lock:
-            tracks = sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
-            placed = [r.placed_voxels() for r in tracks]
-            version = self._version
+        cells, fields = self.clearance()
+        indices, placed, version = self._placed()
         ctx = self._summary_context()
-        cells, fields = clearance
         try:
-            rows, out = self._hand_over(placed, [r.index for r in tracks], cells, fields)
+            rows, out = self._hand_over(placed, indices, cells, fields)
             done: SummaryResult = executor.submit(summarise_shared, rows, out, ctx,
                                                   incremental=self.summary_cache is not None).result()
         except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError; OSError: no shared memory
             log.warning("summary worker unavailable (%s); summarising in this process from now on", exc)
             self.summary_executor = None
-            self._rows_block.close()
-            self._merged_block.close()
+            self._close_blocks()
             return None
         if self.summary_cache is not None:  # the worker's cache did the work: count it here
             self.summary_cache.count(done.hits, done.misses)

@@ -182,17 +182,6 @@ class SharedBlock:
             log.debug("shared block %s: %.1f MB", shm.name, size / 1e6)
         return self._shm.name
 
-    def write(self, arrays: Mapping[str, npt.ArrayLike]) -> Layout:
-        """Copy ``arrays`` into the block (grown to fit); returns their layout."""
-        arrs = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
-        shapes = {k: (a.dtype, a.shape) for k, a in arrs.items()}
-        self.reserve(nbytes_of(shapes))
-        assert self._shm is not None
-        layout = plan(self._shm.name, shapes)
-        for name, view in _views(self._shm.buf, layout).items():
-            view[...] = arrs[name]
-        return layout
-
     def write_parts(self, parts: Mapping[str, list[npt.NDArray]], dtypes: Mapping[str, npt.DTypeLike],
                     extra: Mapping[str, npt.ArrayLike] | None = None) -> Layout:
         """Write each list of arrays in ``parts`` as one array (their concatenation along axis 0, cast
