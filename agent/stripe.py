@@ -1060,6 +1060,14 @@ def _doubtful(
     outer = np.where(offs > e, raw, np.float32(0.0)).max(axis=0)
     # (narrow lines only: a wide line fills its window, and a real one is lumpy with speckle)
     crowded = (outer >= np.maximum(bar, np.float32(0.5) * raw[reach_1])) & (first.width_px <= config.wide_width_px)
+    # two narrow lines 4-8 px apart: one window, one "wide" line measured between them
+    # (asked where the line was measured wide, and of a saturated line, flat-topped, where it is
+    # narrow: a wide one glows lumpy around its core)
+    wide = ~(first.width_px <= config.wide_width_px)
+    merged = np.flatnonzero((first.peak >= threshold) & ~crowded & np.where(
+        first.saturated, first.width_px <= 2 * config.wide_width_px, wide))
+    if merged.size:
+        crowded[merged] |= _two_peaked(raw[:, merged], reach_1, threshold, config)
     doubt |= crowded
     nb = fine_blocks.shape[0]
     if nb > 1:  # (a band passes no blocks: nothing outside it is looked for)
@@ -1070,6 +1078,45 @@ def _doubtful(
             clear[np.minimum(b_lo + k, b_hi), cols] = 0
         doubt |= clear.max(axis=0) >= bar
     return doubt, crowded
+
+
+def _two_peaked(raw: np.ndarray, reach: int, threshold: float, config: StripeConfig) -> np.ndarray:
+    """(L,) bool, the window holds a second narrow line beside the first, a clear dip between.
+
+    Two narrow lines a few pixels apart share the first-pass window: measured as one line, their
+    peak is wider than ``wide_width_px`` (the area takes both), so the width test of the crowded
+    columns does not see them, and the centre lands between the two (a crossing's branches, 4-7 px
+    apart, took the other line for ours). The raw profile tells: going out from the peak it falls
+    by at least the threshold (and a fifth of each peak) and rises again to a local maximum of
+    half the peak that is a line (a neighbour half as bright: no lone speck), while on the other
+    side the first peak falls to half within ``wide_width_px / 2`` + 1 px (its own core is narrow:
+    a wide real line, lumpy with speckle, is no two lines).
+
+    Parameters
+    ----------
+    raw : np.ndarray
+        (2·reach+1, L) float32, the first-pass windows, the peak at row ``reach``.
+    """
+    n_lines = raw.shape[1]
+    out = np.zeros(n_lines, dtype=bool)
+    if reach < 3:
+        return out
+    top = raw[reach]
+    bar = np.maximum(np.float32(threshold), np.float32(0.5) * top)
+    core = math.floor(config.wide_width_px / 2) + 1
+    thr = np.float32(threshold)
+    for side in (1, -1):
+        v = raw[reach + 1 :] if side > 0 else raw[reach - 1 :: -1]  # (R, L) outward from the peak
+        far = raw[reach - side * np.arange(1, core + 1)]  # (core, L) the other side's first core px
+        narrow = (far < np.float32(0.5) * top).any(axis=0)
+        dip = np.minimum.accumulate(v, axis=0)[:-2]  # min strictly between the peak and offset j + 2
+        mid = v[1:-1]
+        is_max = (mid >= v[:-2]) & (mid >= v[2:])
+        liney = np.maximum(v[:-2], v[2:]) >= np.float32(0.5) * mid
+        deep = mid - dip >= np.maximum(thr, np.float32(0.2) * mid)
+        deep &= top - dip >= np.maximum(thr, np.float32(0.2) * top)
+        out |= narrow & (is_max & liney & deep & (mid >= bar)).any(axis=0)
+    return out
 
 
 def _more_candidates(
@@ -1152,7 +1199,7 @@ def _more_candidates(
 
 def _reference(
     centers: np.ndarray, reliable: np.ndarray, at: np.ndarray, config: StripeConfig
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the line is expected in columns ``at`` from its reliable neighbours.
 
     Parameters
@@ -1172,6 +1219,9 @@ def _reference(
     tol : np.ndarray
         (M,) float64, how far from ``ref`` the line may lie, px (``max_jump_px`` per column
         to the nearest neighbour).
+    both : np.ndarray
+        (M,) bool, ``ref`` interpolates reliable neighbours on both sides (else it extends
+        one side's, or is NaN).
     """
     ref = np.full(at.size, np.nan)
     tol = np.full(at.size, np.nan)
@@ -1180,7 +1230,7 @@ def _reference(
     )
     idx = np.flatnonzero(labels >= 0)
     if idx.size == 0:
-        return ref, tol
+        return ref, tol, np.zeros(at.size, dtype=bool)
     c = centers[idx]
     left = np.searchsorted(idx, at, side="right") - 1
     right = np.searchsorted(idx, at, side="left")
@@ -1197,7 +1247,7 @@ def _reference(
     ref = np.where(both, c[li] + w * (c[ri] - c[li]), np.where(ok_l, c[li], np.where(ok_r, c[ri], np.nan)))
     d = np.minimum(np.where(ok_l, dl, reach + 1), np.where(ok_r, dr, reach + 1))
     tol = np.where(ok_l | ok_r, config.max_jump_px * np.maximum(d, 1), np.nan)
-    return ref, tol
+    return ref, tol, both
 
 
 def _choose(
@@ -1257,16 +1307,39 @@ def _choose(
     if multi.size:
         at = cols[multi]
         two_lines[at] = True
+        # a second LINE (two line-like candidates over a run of columns, not a glint's few): where
+        # it forks from ours, the branches leave one side's neighbours alike, so only neighbours
+        # on both sides of the run, or a prior, tell them apart (a crossing's other branch, 4-7 px
+        # from ours, was taken for it from one side)
+        run = _label_segments(
+            np.zeros(n_lines), two_lines, 0.0, config.max_gap_px, config.min_segment_px
+        ) >= 0
         ref = np.full(multi.size, np.nan)
         tol = np.full(multi.size, np.nan)
         if prior is not None:
             ref = prior[at].astype(np.float64)
             tol = np.where(np.isfinite(ref), prior_tol_px, np.nan)
         need = ~np.isfinite(ref)
+        reliable = first.good & ~doubtful
+        one_sided = np.zeros(multi.size, dtype=bool)
         if need.any():
-            reliable = first.good & ~doubtful
-            r2, t2 = _reference(first.centers, reliable, at[need], config)
+            r2, t2, both = _reference(first.centers, reliable, at[need], config)
             ref[need], tol[need] = r2, t2
+            one_sided[need] = run[at[need]] & ~both
+        single = np.flatnonzero((n_ok == 1) & run[cols])
+        if single.size:  # one candidate inside such a run: either line, unless both sides say ours
+            s_at = cols[single]
+            s_ref = prior[s_at].astype(np.float64) if prior is not None else np.full(single.size, np.nan)
+            s_tol = np.where(np.isfinite(s_ref), prior_tol_px, np.nan)
+            s_need = ~np.isfinite(s_ref)
+            if s_need.any():
+                r2, t2, both = _reference(first.centers, reliable, s_at[s_need], config)
+                s_ref[s_need], s_tol[s_need] = np.where(both, r2, np.nan), t2
+            s_c = c[sub_choice[single], single]
+            with np.errstate(invalid="ignore"):
+                lost = ~(np.abs(s_c - s_ref) <= np.minimum(s_tol, config.competing_px))
+            sub_choice[single[lost]] = -1
+            competing[s_at[lost]] = True
         cm = c[:, multi]
         dist = np.where(np.isfinite(cm), np.abs(cm - ref[None, :]), np.inf)
         order = np.argsort(dist, axis=0)
@@ -1279,6 +1352,7 @@ def _choose(
             & (d_near <= tol)
             & (d_second - d_near > config.competing_px)
             & (gap > config.competing_px)
+            & (~one_sided | (d_second > tol))  # one side's neighbours: the runner-up out of reach
         )
         sub_choice[multi] = np.where(decided, near, -1)
         competing[at[~decided]] = True
@@ -1467,7 +1541,7 @@ def _settle_competition(
     # neighbours draw: the brighter of two lines there may be the other one
     odd = np.flatnonzero(crowded & found)
     if odd.size:
-        ref, _ = _reference(centers, found & ~crowded, odd, config)
+        ref, _, _ = _reference(centers, found & ~crowded, odd, config)
         with np.errstate(invalid="ignore"):
             flagged[odd[np.abs(centers[odd] - ref) > config.competing_px]] = True
     # a second LINE: two line-like candidates over a run of columns (a glint or a speck is

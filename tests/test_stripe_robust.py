@@ -65,10 +65,42 @@ def test_a_second_line_gives_almost_no_false_point(kind):
         tot = _totals(kind, StripeConfig(), seed, n=5)
         before = _totals(kind, ONE, seed, n=5)
         assert before["false_points"] > 50  # the brightest peak per column takes the other line
-        # a parallel line never; where two lines diverge from a crossing, a short run of the
-        # brighter one can pass for ours when no clear neighbour says otherwise (measured:
-        # 9 columns in 10 frames; docs/stripe.md)
-        assert tot["false_points"] <= (0 if kind == "parallel" else 0.005 * tot["columns"])
+        assert tot["false_points"] == 0
+
+
+def test_the_other_branch_past_a_crossing_is_not_taken_for_ours():
+    """The bench's crossing pairs (seed 7): 12 false points before, 4-8 px off, where the two lines
+    fork from a crossing and only one side's neighbours were there to choose by."""
+    rng = np.random.default_rng(7)
+    tot: dict[str, float] = {}
+    for _ in range(8):
+        on, off, truth, other = render_case(draw_case(rng, second="crossing", noise=3.0), rng)
+        s = extract_stripe(on, off)
+        for k, v in score(s.centers, truth, other, s.competing).items():
+            tot[k] = tot.get(k, 0.0) + v
+    assert tot["false_points"] == 0
+    assert tot["found"] / tot["columns"] > 0.55  # the rest competes: unknown, not a guess
+
+
+def _profile(rows: np.ndarray, centres: tuple[float, ...], sigma_px: float, amplitude: float) -> np.ndarray:
+    return sum(amplitude * np.exp(-0.5 * ((rows - c) / sigma_px) ** 2) for c in centres)
+
+
+def test_two_narrow_lines_in_one_window_are_crowded_a_wide_line_is_not():
+    from triscan.agent.stripe import _two_peaked
+
+    cfg = StripeConfig()
+    rows = np.arange(-10, 11, dtype=np.float64)
+    two = _profile(rows, (0.0, 5.0), 1.2, 150.0)  # a crossing's branches 5 px apart
+    near = _profile(rows, (0.0, 4.0), 1.2, 150.0)  # 4 px: a shallow dip still
+    wide = _profile(rows, (0.0,), 5.0, 150.0) * (1 + 0.15 * np.cos(rows * 1.9))  # lumpy, 12 px FWHM
+    one = _profile(rows, (0.0,), 1.5, 150.0)
+    raw = np.stack([two, near, wide, one], axis=1).astype(np.float32)
+    assert _two_peaked(raw, 10, 20.0, cfg).tolist() == [True, True, False, False]
+    # a lone bright pixel beside the line is a speck, not a line
+    speck = one.copy()
+    speck[16] += 120.0
+    assert not _two_peaked(speck[:, None].astype(np.float32), 10, 20.0, cfg)[0]
 
 
 def test_parallel_lines_without_a_prior_compete():
