@@ -1499,7 +1499,7 @@ def _find_line(
             )
     if config.candidates > 1:
         labels, competing = _settle_competition(
-            centers, width_px, labels, competing, two_lines, crowded, config
+            centers, width_px, labels, competing, two_lines, crowded, config, _spread(cands, cols, diff.shape[1])
         )
     found = labels >= 0
     if config.method != "com":  # the line's columns decided: a speck's pull on their centre undone
@@ -1517,7 +1517,7 @@ def _find_line(
 
 def _settle_competition(
     centers: np.ndarray, width_px: np.ndarray, labels: np.ndarray, competing: np.ndarray,
-    two_lines: np.ndarray, crowded: np.ndarray, config: StripeConfig,
+    two_lines: np.ndarray, crowded: np.ndarray, config: StripeConfig, spread: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Columns where two lines are too close to part give no point; labels and flags after.
 
@@ -1527,6 +1527,17 @@ def _settle_competition(
     between such evidence — where the two lines cross — are flagged too. Two candidates
     over fewer than ``min_segment_px`` columns are a glint, and a crowded or wide column
     far from a second line is a real line's lumps (speckle, glow): neither is evidence.
+
+    With ``spread``, a crossing however shallow: where the second line comes within the
+    first-pass window of ours on both sides of a stretch, and is nowhere seen apart from ours
+    in it, it runs merged with ours through the stretch (or vanished there, which one pair
+    cannot tell from that): the stretch is flagged.
+
+    Parameters
+    ----------
+    spread : np.ndarray, optional
+        (L,) float64 least distance between two line-like candidates of a column, px (NaN
+        where fewer than two).
 
     Returns
     -------
@@ -1559,12 +1570,52 @@ def _settle_competition(
         joined = np.isin(runs, np.unique(runs[strong])) & (runs >= 0)
         decided = two_lines & ~competing  # two lines far enough apart, one chosen: kept
         flagged |= (joined | _between(joined, _WIDTH_REACH)) & found & ~decided
+        if spread is not None:
+            with np.errstate(invalid="ignore"):
+                near = spread <= _window_reach(config, config.first_pass_width_px)
+            close = joined & (crowded | (two_lines & near))
+            apart = _label_segments(  # the lines seen apart over a run of columns (a glint is a few)
+                np.zeros(labels.shape), two_lines & ~near, 0.0, config.max_gap_px, config.min_segment_px
+            ) >= 0
+            flagged |= _bridged(close, apart) & found & ~decided
     if not flagged.any():
         return labels, competing
     labels = _label_segments(
         centers, found & ~flagged, config.max_jump_px, config.max_gap_px, config.min_segment_px
     )
     return labels, competing | flagged
+
+
+def _bridged(ends: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """(L,) bool, columns strictly between two consecutive ``ends`` columns with no ``breaks`` column between."""
+    idx = np.flatnonzero(ends)
+    out = np.zeros(ends.shape, dtype=bool)
+    if idx.size < 2:
+        return out
+    cb = np.concatenate([[0], np.cumsum(breaks)])
+    a, b = idx[:-1], idx[1:]
+    ok = (b - a > 1) & (cb[b] - cb[a + 1] == 0)
+    if ok.any():
+        mark = np.zeros(ends.size + 1, dtype=np.int32)
+        np.add.at(mark, a[ok] + 1, 1)
+        np.add.at(mark, b[ok], -1)
+        out = np.cumsum(mark[:-1]) > 0
+    return out
+
+
+def _spread(cands: list[_Peaks], cols: np.ndarray, n_lines: int) -> np.ndarray:
+    """(L,) float64 least distance between two line-like candidates of each column, px (NaN: fewer)."""
+    out = np.full(n_lines, np.nan)
+    if len(cands) < 2 or cols.size == 0:
+        return out
+    c = np.stack([np.where(cands[0].good[cols], cands[0].centers[cols], np.nan)]
+                 + [np.where(pk.good, pk.centers, np.nan) for pk in cands[1:]])
+    c = np.sort(c, axis=0)  # NaN last
+    with np.errstate(invalid="ignore"):
+        gaps = np.diff(c, axis=0)
+    gaps = np.where(np.isfinite(gaps), gaps, np.inf).min(axis=0)
+    out[cols] = np.where(np.isfinite(gaps), gaps, np.nan)
+    return out
 
 
 #: a column whose line is this much wider than along its segment holds two merged lines

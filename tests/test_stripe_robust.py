@@ -120,7 +120,18 @@ def test_parallel_lines_without_a_prior_compete():
 def test_lines_within_three_pixels_are_flagged_not_measured():
     tot = _totals("crossing", StripeConfig(), 31, n=8)
     assert tot["close_columns"] > 20
-    assert tot["close_flagged"] >= 0.6 * tot["close_columns"]
+    # a crossing seen on both sides: the stretch between is flagged however shallow (60 % before)
+    assert tot["close_flagged"] == tot["close_columns"]
+
+
+def test_bridged_stretches_end_at_a_break():
+    from triscan.agent.stripe import _bridged
+
+    ends = np.zeros(20, dtype=bool)
+    ends[[2, 8, 15]] = True
+    breaks = np.zeros(20, dtype=bool)
+    breaks[11] = True  # the lines seen apart between 8 and 15: no bridge there
+    assert np.flatnonzero(_bridged(ends, breaks)).tolist() == [3, 4, 5, 6, 7]
 
 
 @pytest.mark.parametrize("kind", ["none", "crossing", "parallel"])
