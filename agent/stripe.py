@@ -908,7 +908,13 @@ def _measure(
         smooth3, config.method, raw, reach_1, config.window_px // 2
     )
     width_px = _curvature_width(curvature, config.smooth_sigma_px)
-    contained = np.maximum(raw[0], raw[-1]) < np.float32(0.5) * raw[reach_1]
+    half = np.float32(0.5) * raw[reach_1]
+    contained = np.maximum(raw[0], raw[-1]) < half
+    # a narrow line falls to half within its core on both sides, whatever lies at the window's
+    # edge (another line 8-12 px away, a glint): measured as itself, not with its neighbour
+    core = min(math.floor(config.wide_width_px / 2) + 1, reach_1)
+    fell_lo = raw[reach_1 - core : reach_1].min(axis=0) < half
+    contained |= fell_lo & (raw[reach_1 + 1 : reach_1 + core + 1].min(axis=0) < half)
     saturated = sat.saturated(row + row0, lines)
     # the 3-point curvature is too noisy for wide lines: measure those by their area, and
     # centre them by their mass above 20 % of the peak
@@ -1130,6 +1136,9 @@ def _more_candidates(
     sat: _OnChannel,
     lines: np.ndarray,
     row0: np.ndarray | int,
+    prior: np.ndarray | None = None,
+    prior_tol_px: float = math.inf,
+    first_center: np.ndarray | None = None,
 ) -> list[_Peaks]:
     """Candidates 2..K of the doubtful columns: the brightest peaks clear of those before.
 
@@ -1141,7 +1150,11 @@ def _more_candidates(
         (S,) intp, the doubtful columns of ``diff``.
     first_row, first_width, first_good : np.ndarray
         (S,) the first candidate's integer row, width (px) and whether it is a line; a
-        third candidate is looked for only where the first two did not give exactly one.
+        third candidate is looked for only where the first two did not give exactly one, or
+        where the one they gave lies off the prior.
+    prior : np.ndarray, optional
+        (S,) float64 expected centre of the line in the columns (NaN: unknown), px, within
+        ``prior_tol_px``; ``first_center`` (S,) the first candidate's centre, px.
 
     Returns
     -------
@@ -1156,10 +1169,16 @@ def _more_candidates(
     active = _arange(n)  # the columns still looked at, indices into cols
     prev_row, prev_e = first_row, _exclusion_px(first_width, config)
     n_good = first_good.astype(np.intp)
+    # a line on the prior found: a lone line elsewhere (another robot's, with a glint above ours)
+    # still asks for the next candidate
+    off_prior = np.zeros(n, dtype=bool)
+    if prior is not None and first_center is not None:
+        with np.errstate(invalid="ignore"):
+            off_prior = np.isfinite(prior) & ~(first_good & (np.abs(first_center - prior) <= prior_tol_px))
     out: list[_Peaks] = []
     for k in range(config.candidates - 1):
-        if k > 0:  # a further peak only where the ones so far did not give exactly one line
-            keep = n_good[active] != 1
+        if k > 0:  # a further peak only where the ones so far did not give exactly one line (on the prior)
+            keep = (n_good[active] != 1) | off_prior[active]
             active, prev_row, prev_e = active[keep], prev_row[keep], prev_e[keep]
             if active.size == 0:
                 break
@@ -1191,6 +1210,9 @@ def _more_candidates(
         full.good[active], full.saturated[active], full.is_peak[active] = good, pk.saturated, pk.is_peak
         out.append(full)
         n_good[active] += good
+        if prior is not None:
+            with np.errstate(invalid="ignore"):
+                off_prior[active] &= ~(good & (np.abs(pk.centers - prior[active]) <= prior_tol_px))
         if k > 0:  # the masks so far, for the next round
             masked[:, active] = masked_a
         prev_row, prev_e = r, _exclusion_px(pk.width_px, config)
@@ -1467,7 +1489,7 @@ def _find_line(
         if cols.size:
             cands += _more_candidates(
                 diff, cols, row[cols], first.width_px[cols], first.good[cols], config, threshold, sat,
-                lines, row0,
+                lines, row0, None if prior is None else prior[cols], prior_tol_px, first.centers[cols],
             )
     choice, competing, two_lines = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)
     centers, peak, width_px, saturated = _chosen(cands, cols, choice)
@@ -1489,7 +1511,7 @@ def _find_line(
             extra = np.flatnonzero(again)
             more = _more_candidates(
                 diff, extra, row[extra], first.width_px[extra], first.good[extra], config, threshold,
-                sat, lines, row0,
+                sat, lines, row0, None if prior is None else prior[extra], prior_tol_px, first.centers[extra],
             )
             cols, cands = _merge_candidates(cands, cols, more, extra)
             choice, competing, two_lines = _choose(cands, cols, diff.shape[1], config, prior, prior_tol_px, band)

@@ -161,10 +161,16 @@ def test_a_line_crossing_ours_sends_the_pair_to_the_full_search_which_flags_the_
     other = np.where(np.abs(x - 320) < 120, truth[320] + 0.6 * (x - 320), np.nan)
     on = _with_line(on, other, 1.2 * CLEAN.amplitude)
     pred = tracker.prediction()
+    last_width = tracker._last_width.copy()
     s = tracker.extract(on, off)
     assert tracker.fallbacks == 1  # beside ours and meeting it: the competition test decides
     full = extract_stripe(on, off, prior=pred, prior_tol_px=tracker.band_px)
-    np.testing.assert_array_equal(s.centers, full.centers)
+    # the full search's answer, but where the line is 1.3x wider than in the last pair (two
+    # lines 5 px apart, each measured as itself, yet near enough to pull): no point, competing
+    differ = ~((s.centers == full.centers) | (np.isnan(s.centers) & np.isnan(full.centers)))
+    assert differ.sum() <= 8
+    assert s.competing[differ].all() and np.isnan(s.centers[differ]).all()
+    assert (full.width_px[differ] > 1.3 * last_width[differ]).all()
     close = np.abs(other - truth) <= 3.0
     assert close.sum() >= 8
     assert (s.competing | ~s.valid)[close].all()  # too close to part: no point
