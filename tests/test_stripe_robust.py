@@ -15,7 +15,7 @@ import pytest
 
 from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe
 from triscan.sim_scenes.facing import facing_pairs
-from triscan.tools.stripe_cases import StripeCase, draw_case, render_case, score, sweep_sequence
+from triscan.tools.stripe_cases import StripeCase, draw_case, line_image, render_case, score, sweep_sequence
 
 ONE = StripeConfig(candidates=1)  # the brightest peak per column only: what the extractor was
 
@@ -254,3 +254,18 @@ def test_the_hard_cases_meet_the_rms_goal_at_noise_3():
     assert math.sqrt(tot["sq_err_px2"] / tot["true_points"]) <= 0.06  # issue 14's goal
     assert tot["found"] / tot["columns"] >= 0.998
     assert tot["false_points"] == 0
+
+
+def test_a_narrow_line_with_another_10_px_away_is_measured_as_itself():
+    """Two narrow lines 10 px apart share the first-pass window's edge: each was measured again in
+    the wide window, whose area and centre of mass took both (two candidates at one place, between
+    them: no column found); each falls to half within its core, so each is itself."""
+    rng = np.random.default_rng(5)
+    case = StripeCase(noise=3.0, specks_per_column=0.0, glints=0, amplitude=110.0, sigma_px=1.3, curve_px=20.0)
+    on, off, truth, _ = render_case(case, rng)
+    light = line_image(case.height, case.width, truth + 10.0, 110.0, 1.3)
+    on = np.clip(on.astype(np.float64) + light, 0, 255).astype(np.uint8)
+    p = extract_stripe(on, off, prior=truth + 0.3, prior_tol_px=4.0)
+    ok = np.isfinite(p.centers)
+    assert ok.mean() > 0.97
+    assert np.abs(p.centers - truth)[ok].max() < 0.4
