@@ -125,6 +125,10 @@ def test_bench_json_has_the_agreed_keys(capsys):
         assert isinstance(r[key], float) and r[key] > 0
     assert r["rms_px"] < 0.1 and r["rms_px"] < r["baseline_rms_px"]
     assert r["profiles_per_s"] == pytest.approx(1e6 / r["pair_us"])
+    for name in ("robust", "robust_wide"):  # the hard cases: the headline's pairs, and ten other seeds'
+        assert set(r[name]) == {"none", "crossing", "parallel"}
+        for row in r[name].values():
+            assert row["after"]["false_points"] < row["before"]["false_points"] or row["before"]["false_points"] == 0
     if (DATA / "laser_on.png").exists():
         assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
     else:

@@ -10,7 +10,10 @@ asked for through the environment before numpy loads):
   realistic noise level (and a few harder conditions);
 - the real Ciclop pair (960x1280 BGR, vertical line): extraction time, with the colour
   channel extraction timed apart;
-- the paper's pipeline (``tools/paper_pipeline.py``) on the same pairs, for reference.
+- the paper's pipeline (``tools/paper_pipeline.py``) on the same pairs, for reference;
+- the hard cases of issue 14 (``robust``: specks, glints, a crossing or parallel line; one
+  candidate per column against the default), again over ten other seeds (``robust_wide``), the
+  sweep tracker (``tracking``) and the simulator's facing robots (``facing``).
 
 The synthetic renderer :func:`render_pair` is also used by the tests.
 """
@@ -23,7 +26,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -318,6 +321,8 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
     else:
         result["realstripe"] = f"not measured: the real frames of other scanners are not in {REALSTRIPE_DIR}"
     result["robust"] = robust(n_cases=max(4, n_pairs))
+    # the same over ten other seeds: rules fitted to the headline's eight pairs would show here
+    result["robust_wide"] = robust(n_cases=max(4, n_pairs), seeds=WIDE_SEEDS)
     tracked = tracking(time_s=time_s)
     result["tracking"] = tracked
     result["tracked_profiles_per_s"] = tracked["tracked_profiles_per_s"]
@@ -349,7 +354,12 @@ def _figures(tot: dict[str, float], competing: float, pairs: int) -> dict[str, f
     }
 
 
-def robust(n_cases: int = 8, seed: int = 7) -> dict[str, dict[str, dict[str, float]]]:
+#: seeds of the wider set of hard cases (``robust_wide``): none of the headline's, nor the tests'
+WIDE_SEEDS = tuple(range(100, 110))
+
+
+def robust(n_cases: int = 8, seed: int = 7, seeds: Sequence[int] | None = None
+           ) -> dict[str, dict[str, dict[str, float]]]:
     """Specks, glints and a second line (``tools/stripe_cases.py``), before and after.
 
     "before" is one candidate per column (``candidates=1``: the brightest peak, what the
@@ -366,8 +376,10 @@ def robust(n_cases: int = 8, seed: int = 7) -> dict[str, dict[str, dict[str, flo
     """
     out: dict[str, dict[str, dict[str, float]]] = {}
     for kind in ("none", "crossing", "parallel"):
-        rng = np.random.default_rng(seed)
-        frames = [render_case(draw_case(rng, second=kind, noise=ROBUST_NOISE), rng) for _ in range(n_cases)]
+        frames = []
+        for one in (seed,) if seeds is None else seeds:
+            rng = np.random.default_rng(one)
+            frames += [render_case(draw_case(rng, second=kind, noise=ROBUST_NOISE), rng) for _ in range(n_cases)]
         row: dict[str, dict[str, float]] = {}
         for label, cfg in (("before", StripeConfig(candidates=1)), ("after", StripeConfig())):
             tot: dict[str, float] = {}
@@ -534,6 +546,13 @@ def _print_human(r: dict[str, object]) -> None:
               f"{a['rms_px']:.3f} px   false points {b['false_points']:.0f} -> {a['false_points']:.0f}   "
               f"competing {a['competing_per_pair']:.0f}/pair   lines within 3 px: "
               f"{a['close_flagged']:.0f}/{a['close_columns']:.0f} columns without a point")
+    wide = r["robust_wide"]
+    assert isinstance(wide, dict)
+    head = f"  the same over seeds {WIDE_SEEDS[0]}-{WIDE_SEEDS[-1]} ({len(WIDE_SEEDS)} x the pairs per kind): "
+    print(head + "; ".join(
+        f"{kind} false points {row['before']['false_points']:.0f} -> {row['after']['false_points']:.0f}, coverage "
+        f"{row['after']['coverage']:.3f}, RMS {row['after']['rms_px']:.3f} px, within 3 px "
+        f"{row['after']['close_flagged']:.0f}/{row['after']['close_columns']:.0f}" for kind, row in wide.items()))
     tr = r["tracking"]
     assert isinstance(tr, dict)
     print(f"  sweep tracking: {tr['tracked_profiles_per_s']:.0f} profiles/s tracked, "
