@@ -912,7 +912,7 @@ def _measure(
     contained = np.maximum(raw[0], raw[-1]) < half
     # a narrow line falls to half within its core on both sides, whatever lies at the window's
     # edge (another line 8-12 px away, a glint): measured as itself, not with its neighbour
-    core = min(math.floor(config.wide_width_px / 2) + 1, reach_1)
+    core = min(_core_px(config), reach_1)
     fell_lo = raw[reach_1 - core : reach_1].min(axis=0) < half
     contained |= fell_lo & (raw[reach_1 + 1 : reach_1 + core + 1].min(axis=0) < half)
     saturated = sat.saturated(row + row0, lines)
@@ -1021,6 +1021,11 @@ def _recentre(
     return at, again
 
 
+def _core_px(config: StripeConfig) -> int:
+    """Rows from its peak within which a narrow line (FWHM up to ``wide_width_px``) falls to half, px."""
+    return math.floor(config.wide_width_px / 2) + 1
+
+
 def _exclusion_px(width_px: np.ndarray, config: StripeConfig) -> np.ndarray:
     """(L,) intp half height around a peak that further candidates must lie beyond, px.
 
@@ -1109,7 +1114,7 @@ def _two_peaked(raw: np.ndarray, reach: int, threshold: float, config: StripeCon
         return out
     top = raw[reach]
     bar = np.maximum(np.float32(threshold), np.float32(0.5) * top)
-    core = math.floor(config.wide_width_px / 2) + 1
+    core = _core_px(config)
     thr = np.float32(threshold)
     for side in (1, -1):
         v = raw[reach + 1 :] if side > 0 else raw[reach - 1 :: -1]  # (R, L) outward from the peak
@@ -1272,6 +1277,28 @@ def _reference(
     return ref, tol, both
 
 
+def _expected(
+    at: np.ndarray, prior: np.ndarray | None, prior_tol_px: float, centers: np.ndarray, reliable: np.ndarray,
+    config: StripeConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the line is expected in columns ``at``: the prior where known, else :func:`_reference`.
+
+    Returns
+    -------
+    ref, tol : np.ndarray
+        (M,) float64 expected centre and how far from it the line may lie, px (NaN: unknown).
+    both : np.ndarray
+        (M,) bool, ``ref`` is the prior or interpolates reliable neighbours on both sides.
+    """
+    ref = np.full(at.size, np.nan) if prior is None else prior[at].astype(np.float64)
+    tol = np.where(np.isfinite(ref), prior_tol_px, np.nan)
+    both = np.isfinite(ref)
+    need = ~both
+    if need.any():
+        ref[need], tol[need], both[need] = _reference(centers, reliable, at[need], config)
+    return ref, tol, both
+
+
 def _choose(
     cands: list[_Peaks],
     cols: np.ndarray,
@@ -1336,27 +1363,14 @@ def _choose(
         run = _label_segments(
             np.zeros(n_lines), two_lines, 0.0, config.max_gap_px, config.min_segment_px
         ) >= 0
-        ref = np.full(multi.size, np.nan)
-        tol = np.full(multi.size, np.nan)
-        if prior is not None:
-            ref = prior[at].astype(np.float64)
-            tol = np.where(np.isfinite(ref), prior_tol_px, np.nan)
-        need = ~np.isfinite(ref)
         reliable = first.good & ~doubtful
-        one_sided = np.zeros(multi.size, dtype=bool)
-        if need.any():
-            r2, t2, both = _reference(first.centers, reliable, at[need], config)
-            ref[need], tol[need] = r2, t2
-            one_sided[need] = run[at[need]] & ~both
+        ref, tol, both = _expected(at, prior, prior_tol_px, first.centers, reliable, config)
+        one_sided = run[at] & ~both
         single = np.flatnonzero((n_ok == 1) & run[cols])
         if single.size:  # one candidate inside such a run: either line, unless both sides say ours
             s_at = cols[single]
-            s_ref = prior[s_at].astype(np.float64) if prior is not None else np.full(single.size, np.nan)
-            s_tol = np.where(np.isfinite(s_ref), prior_tol_px, np.nan)
-            s_need = ~np.isfinite(s_ref)
-            if s_need.any():
-                r2, t2, both = _reference(first.centers, reliable, s_at[s_need], config)
-                s_ref[s_need], s_tol[s_need] = np.where(both, r2, np.nan), t2
+            s_ref, s_tol, s_both = _expected(s_at, prior, prior_tol_px, first.centers, reliable, config)
+            s_ref = np.where(s_both, s_ref, np.nan)
             s_c = c[sub_choice[single], single]
             with np.errstate(invalid="ignore"):
                 lost = ~(np.abs(s_c - s_ref) <= np.minimum(s_tol, config.competing_px))

@@ -20,11 +20,11 @@ from triscan.tools.stripe_cases import StripeCase, draw_case, line_image, render
 ONE = StripeConfig(candidates=1)  # the brightest peak per column only: what the extractor was
 
 
-def _totals(kind: str, config: StripeConfig, seed: int, n: int = 6) -> dict[str, float]:
+def _totals(kind: str, config: StripeConfig, seed: int, n: int = 6, **fixed: float) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     tot: dict[str, float] = {}
     for _ in range(n):
-        on, off, truth, other = render_case(draw_case(rng, second=kind), rng)
+        on, off, truth, other = render_case(draw_case(rng, second=kind, **fixed), rng)
         s = extract_stripe(on, off, config)
         for k, v in score(s.centers, truth, other, s.competing).items():
             tot[k] = tot.get(k, 0.0) + v
@@ -71,13 +71,7 @@ def test_a_second_line_gives_almost_no_false_point(kind):
 def test_the_other_branch_past_a_crossing_is_not_taken_for_ours():
     """The bench's crossing pairs (seed 7): 12 false points before, 4-8 px off, where the two lines
     fork from a crossing and only one side's neighbours were there to choose by."""
-    rng = np.random.default_rng(7)
-    tot: dict[str, float] = {}
-    for _ in range(8):
-        on, off, truth, other = render_case(draw_case(rng, second="crossing", noise=3.0), rng)
-        s = extract_stripe(on, off)
-        for k, v in score(s.centers, truth, other, s.competing).items():
-            tot[k] = tot.get(k, 0.0) + v
+    tot = _totals("crossing", StripeConfig(), 7, n=8, noise=3.0)
     assert tot["false_points"] == 0
     assert tot["found"] / tot["columns"] > 0.55  # the rest competes: unknown, not a guess
 
@@ -244,13 +238,7 @@ def test_a_speck_in_the_line_flank_does_not_pull_its_centre(dist_px):
 
 def test_the_hard_cases_meet_the_rms_goal_at_noise_3():
     # the benchmark's frames (triscan-bench stripe, robust): eight pairs, specks and glints
-    rng = np.random.default_rng(7)
-    tot: dict[str, float] = {}
-    for _ in range(8):
-        on, off, truth, other = render_case(draw_case(rng, second="none", noise=3.0), rng)
-        s = extract_stripe(on, off)
-        for k, v in score(s.centers, truth, other, s.competing).items():
-            tot[k] = tot.get(k, 0.0) + v
+    tot = _totals("none", StripeConfig(), 7, n=8, noise=3.0)
     assert math.sqrt(tot["sq_err_px2"] / tot["true_points"]) <= 0.06  # issue 14's goal
     assert tot["found"] / tot["columns"] >= 0.998
     assert tot["false_points"] == 0
