@@ -379,9 +379,16 @@ def test_a_revoked_robot_is_refused_at_once_and_reaches_nobody_after_the_restart
             r3.put(keys.profile_key(FLEET, "r3"), encode(profile("r3", 2)))
             pub1 = data_publisher(r1, keys.profile_key(FLEET, "r1"))
             assert wait_for_subscribers(pub1, 10)
-            pub1.put(encode(profile("r1", 0)))
-            assert _wait(lambda: keys.profile_key(FLEET, "r1") in heard and keys.profile_key(FLEET, "r1") in s.seen,
-                         10)
+            # wait_for_subscribers can be met by the service's subscriber before base_client's has reached the
+            # router: put until both have heard r1 (what arrives is tested, not what was sent)
+            def r1_heard() -> bool:
+                return keys.profile_key(FLEET, "r1") in heard and keys.profile_key(FLEET, "r1") in s.seen
+
+            for seq in range(50):
+                pub1.put(encode(profile("r1", seq)))
+                if _wait(r1_heard, 0.2):
+                    break
+            assert r1_heard()
             time.sleep(0.3)
             assert keys.profile_key(FLEET, "r3") not in heard + s.seen
             assert s.service.request_resend("r3", 7, [0], timeout_s=1.0) is None and asked == []
