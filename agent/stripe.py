@@ -1535,7 +1535,8 @@ def _find_line(
             )
     if config.candidates > 1:
         labels, competing = _settle_competition(
-            centers, width_px, labels, competing, two_lines, crowded, config, _spread(cands, cols, diff.shape[1])
+            centers, width_px, labels, competing, two_lines, crowded, config, _spread(cands, cols, diff.shape[1]),
+            prior,
         )
     found = labels >= 0
     if config.method != "com":  # the line's columns decided: a speck's pull on their centre undone
@@ -1554,6 +1555,7 @@ def _find_line(
 def _settle_competition(
     centers: np.ndarray, width_px: np.ndarray, labels: np.ndarray, competing: np.ndarray,
     two_lines: np.ndarray, crowded: np.ndarray, config: StripeConfig, spread: np.ndarray | None = None,
+    prior: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Columns where two lines are too close to part give no point; labels and flags after.
 
@@ -1574,6 +1576,10 @@ def _settle_competition(
     spread : np.ndarray, optional
         (L,) float64 least distance between two line-like candidates of a column, px (NaN
         where fewer than two).
+    prior : np.ndarray, optional
+        (L,) float64 expected centre (NaN: unknown), px: a column between two-line columns that
+        shows one line keeps it only where it lies within ``competing_px`` of where ours is
+        expected (this, else reliable neighbours on both sides).
 
     Returns
     -------
@@ -1605,7 +1611,20 @@ def _settle_competition(
         )
         joined = np.isin(runs, np.unique(runs[strong])) & (runs >= 0)
         decided = two_lines & ~competing  # two lines far enough apart, one chosen: kept
-        flagged |= (joined | _between(joined, _WIDTH_REACH)) & found & ~decided
+        # the columns between such evidence are filled, not those between decided columns: there
+        # the second line runs apart from ours, and a column where a speck took its candidate's
+        # place (so it shows one line) is no sign of the two merging
+        merging = joined & ~decided
+        flagged |= (merging | _between(merging, _WIDTH_REACH)) & found & ~decided
+        # ... where it showed one line there, that line is ours only where ours is expected (the prior, or
+        # neighbours on both sides): else it may be the other one, ours unseen in the column
+        aside = (joined | _between(joined, _WIDTH_REACH)) & found & ~decided & ~flagged
+        if aside.any():
+            at = np.flatnonzero(aside)
+            ref, _, both = _expected(at, prior, math.inf, centers, found & ~aside & ~flagged, config)
+            with np.errstate(invalid="ignore"):
+                agree = both & (np.abs(centers[at] - ref) <= config.competing_px)
+            flagged[at[~agree]] = True
         if spread is not None:
             with np.errstate(invalid="ignore"):
                 near = spread <= _window_reach(config, config.first_pass_width_px)
@@ -2338,7 +2357,7 @@ class StripeTracker:
             )
             if config.candidates > 1:
                 labels, competing = _settle_competition(
-                    centers, width_px, labels, competing, competing, np.zeros_like(competing), config
+                    centers, width_px, labels, competing, competing, np.zeros_like(competing), config, prior=pred
                 )
             found = labels >= 0
             centers, width_px = np.where(found, centers, np.nan), np.where(found, width_px, np.float32(np.nan))

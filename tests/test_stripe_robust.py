@@ -111,6 +111,27 @@ def test_parallel_lines_without_a_prior_compete():
     assert np.abs(p.centers - truth)[np.isfinite(p.centers)].max() < 1.0
 
 
+def test_a_speck_beside_a_line_running_apart_from_ours_costs_no_column():
+    # a second line 40 px off, and in every tenth column a speck brighter than both: there the speck and
+    # our line are the column's candidates, the other line none, so the column shows one line between
+    # columns that show two. With a prior it is ours (before, every such column was flagged competing)
+    rng = np.random.default_rng(12)
+    case = StripeCase(noise=3.0, specks_per_column=0.0, glints=0, amplitude=110.0, second="parallel")
+    on, off, truth, other = render_case(case, rng)
+    cols = np.arange(5, 640, 10)
+    cols = cols[np.isfinite(other[cols])]
+    away = np.where(other[cols] > truth[cols], -1, 1) * rng.uniform(30, 120, cols.size)
+    on[np.clip((truth[cols] + away).astype(int), 0, 479), cols] = 255
+    p = extract_stripe(on, off, prior=truth + 0.5, prior_tol_px=6.0)
+    assert np.isfinite(p.centers[cols]).mean() > 0.95
+    assert np.abs(p.centers - truth)[np.isfinite(p.centers)].max() < 1.0
+    # a prior on the OTHER line: where it runs, ours is never given for it (a speck column included)
+    q = extract_stripe(on, off, prior=other + 0.5, prior_tol_px=6.0)
+    both = np.isfinite(other)
+    assert not (np.abs(q.centers - truth) < 3.0)[both].any()
+    assert np.isfinite(q.centers[cols]).mean() > 0.95
+
+
 def test_lines_within_three_pixels_are_flagged_not_measured():
     tot = _totals("crossing", StripeConfig(), 31, n=8)
     assert tot["close_columns"] > 20
