@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 
 from triscan.agent.stripe_band import band_fast, predict
+from triscan.agent.stripe_pairs import fit_two_lines, parted
 from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, line_signal, resolve_modes
 
 log = logging.getLogger(__name__)
@@ -1538,6 +1539,10 @@ def _find_line(
             centers, width_px, labels, competing, two_lines, crowded, config, _spread(cands, cols, diff.shape[1]),
             prior,
         )
+    if prior is not None and config.candidates > 1 and competing.any():
+        centers, width_px, peak, labels, competing = _part_close(
+            diff, centers, width_px, peak, labels, competing, saturated, prior, config, threshold, noise
+        )
     found = labels >= 0
     if config.method != "com":  # the line's columns decided: a speck's pull on their centre undone
         at, again = _recentre(diff, row, first, found & (choice == 0), lines, config, threshold, sat, row0)
@@ -1639,6 +1644,61 @@ def _settle_competition(
         centers, found & ~flagged, config.max_jump_px, config.max_gap_px, config.min_segment_px
     )
     return labels, competing | flagged
+
+
+#: a competing column's profile is fitted over this many rows either side of the prior, px
+_PART_HALF_PX = 10
+
+
+def _part_close(
+    diff: np.ndarray, centers: np.ndarray, width_px: np.ndarray, peak: np.ndarray, labels: np.ndarray,
+    competing: np.ndarray, saturated: np.ndarray, prior: np.ndarray, config: StripeConfig, threshold: float,
+    noise: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Competing columns where a two-line fit parts our line from the other one (:mod:`~triscan.agent.stripe_pairs`).
+
+    Only with a prior (a sweep's tracker: where our line was, moved by its last step), and only
+    unsaturated columns; our line's width in the fit is its mean over the found columns within
+    ``_WIDTH_REACH`` (over all found columns where none is that near). A column is given our
+    line's fitted centre where :func:`~triscan.agent.stripe_pairs.parted` accepts the fit (ours
+    near the prior, the other more than ``competing_px`` + 1 px away inside the fitted rows, both
+    above the threshold, the residual at the noise level); the rest stay competing.
+
+    Returns
+    -------
+    centers, width_px, peak, labels, competing
+        As given, with the parted columns found (labels chained again) and no longer competing.
+    """
+    found = labels >= 0
+    n_prof, n_lines = diff.shape
+    k = 2 * _PART_HALF_PX + 1
+    at = np.flatnonzero(competing & np.isfinite(prior) & ~saturated)
+    if at.size == 0 or not found.any() or n_prof < k:
+        return centers, width_px, peak, labels, competing
+    # our width: the mean over the found columns within _WIDTH_REACH
+    w = np.concatenate([[0.0], np.cumsum(np.where(found, np.nan_to_num(width_px), 0.0))])
+    c = np.concatenate([[0], np.cumsum(found)])
+    lo, hi = np.maximum(at - _WIDTH_REACH, 0), np.minimum(at + _WIDTH_REACH + 1, n_lines)
+    n_near = c[hi] - c[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):  # inside a long close stretch: the whole line's
+        fwhm = np.where(n_near > 0, (w[hi] - w[lo]) / n_near, w[-1] / c[-1])
+    top = np.clip(np.round(prior[at]).astype(np.intp) - _PART_HALF_PX, 0, n_prof - k)
+    rows = top[:, None] + _arange(k)[None, :]
+    start = prior[at] - top
+    fit = fit_two_lines(diff[rows, at[:, None]].astype(np.float64), start, fwhm / _FWHM_PER_SIGMA)
+    level = noise if math.isfinite(noise) and noise > 0 else threshold / config.threshold_sigmas
+    ok = parted(fit, start, k, config.competing_px, threshold, level)
+    if not ok.any():
+        return centers, width_px, peak, labels, competing
+    cols = at[ok]
+    centers, width_px, peak, competing = centers.copy(), width_px.copy(), peak.copy(), competing.copy()
+    centers[cols] = top[ok] + fit.ours[ok]
+    width_px[cols] = fwhm[ok]
+    peak[cols] = fit.ours_amplitude[ok]
+    competing[cols] = False
+    found[cols] = True
+    labels = _label_segments(centers, found, config.max_jump_px, config.max_gap_px, config.min_segment_px)
+    return centers, width_px, peak, labels, competing
 
 
 def _bridged(ends: np.ndarray, breaks: np.ndarray) -> np.ndarray:
