@@ -73,6 +73,7 @@ from triscan.agent.motion import Goal, GotoSettings, control, time_limit_s
 from triscan.agent.odometry import compose, covariance6, interpolate, rebase
 from triscan.agent.settings import AgentSettings
 from triscan.agent.stripe import Stripe, StripeTracker
+from triscan.agent.stripe_lookback import LookBack
 from triscan.agent.sweep import SweepPlan
 from triscan.protocol import Pose, Profile, RobotStatus, SweepDone, encode, keys
 from triscan.protocol.errors import TriscanError
@@ -101,10 +102,14 @@ class Counters:
     exposure_wait_frames: int = 0
     exposure_recaptures: int = 0
     #: pairs whose line was found in the band around the tracked line, pairs searched in full
-    #: although a track existed, and columns where two lines competed (no point there)
+    #: although a track existed, and columns of the published Profiles where two lines competed
+    #: (no point there); sweeps' first pairs held back because their line competed with another,
+    #: and the columns of theirs the pair after them decided (agent/stripe_lookback.py)
     stripe_tracked: int = 0
     stripe_full: int = 0
     competing_columns: int = 0
+    stripe_held: int = 0
+    stripe_decided_later: int = 0
     #: pairs whose ON frame ended too late in the robot's laser slot, and the time spent waiting for slots, s
     slot_overruns: int = 0
     slot_wait_s: float = 0.0
@@ -112,6 +117,22 @@ class Counters:
     #: OFF frame captured → profile handed to Zenoh (or the spool), s
     publish_latency_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     last_errors: deque[str] = field(default_factory=lambda: deque(maxlen=5))
+
+
+@dataclass(frozen=True)
+class _Capture:
+    """A frame pair and what its Profile needs besides the line: pose, joint, exposure, times."""
+
+    head: ScanHead
+    on: np.ndarray
+    off: np.ndarray
+    t_ns: int
+    joint_rad: float
+    sweep_id: int
+    pose: Pose
+    pose_covariance: Any
+    exposure: Exposure | None
+    started: float  # time.perf_counter() when the pair's capture began
 
 
 # ----------------------------------------------------------------------------- the node
@@ -403,6 +424,18 @@ class Agent:
         A pair during which the MCU restarted (its lasers went off) is captured again, after
         the state was re-applied.
         """
+        cap = self._capture(head, joint_rad, sweep_id)
+        stripe = self._tracker(head.scanner).extract(cap.on, cap.off)
+        self._extracted(cap, stripe)
+        return self._profile_of(cap, stripe)
+
+    def _extracted(self, cap: _Capture, stripe: Stripe) -> None:
+        """A pair's line is found: its exposure tells the next pair's, its time the frame rate."""
+        self._feed_exposure(cap.head, cap.on, cap.off, stripe)
+        self.counters.pair_times.append(time.perf_counter() - cap.started)
+
+    def _capture(self, head: ScanHead, joint_rad: float, sweep_id: int) -> _Capture:
+        """A frame pair and what its Profile needs besides the line (:meth:`capture_profile`)."""
         t0 = time.perf_counter()
         for attempt in range(3):
             epoch = self._reset_epoch
@@ -418,14 +451,17 @@ class Agent:
                 self._move_joint(self._joint_target_rad, self.settings.sweep.settle_s)
         x_m, y_m, yaw_rad = self._pose_at(on_mono_ns, before, after)
         exposure = self._pair_exposure.get(head.scanner)
-        tracker = self._tracker(head.scanner)
         if exposure != self._tracked_exposure.get(head.scanner):  # a new exposure: a new noise level
-            tracker.forget_noise()
+            self._tracker(head.scanner).forget_noise()
             self._tracked_exposure[head.scanner] = exposure
-        stripe = tracker.extract(on, off)
-        self.counters.competing_columns += stripe.n_competing
-        self._feed_exposure(head, on, off, stripe)
         joint_rad = self.body.clip_joint(joint_rad)  # a reading at the stop may be a hair past it
+        return _Capture(head, on, off, t_ns, joint_rad, sweep_id, Pose(x_m=x_m, y_m=y_m, yaw_rad=yaw_rad),
+                        covariance6(odo.covariance), exposure, t0)
+
+    def _profile_of(self, cap: _Capture, stripe: Stripe) -> Profile:
+        """The Profile of a captured pair with its line; takes the next sequence number."""
+        head, joint_rad = cap.head, cap.joint_rad
+        self.counters.competing_columns += stripe.n_competing
         T = head.cam2base(joint_rad, self.body)
         points, intensity, quality = profile_arrays(stripe, head, joint_rad, self.body, T)
         camera_origin, laser_origin = ray_origins(head, joint_rad, self.body, T)
@@ -433,23 +469,22 @@ class Agent:
             robot_id=self.settings.robot_id,
             boot_id=self.boot_id,
             seq=self._seq,
-            sweep_id=sweep_id,
-            capture_time_ns=t_ns,
+            sweep_id=cap.sweep_id,
+            capture_time_ns=cap.t_ns,
             joint_rad=joint_rad,
             scanner=head.scanner,
             points=points,
             intensity=intensity,
             quality=quality,
-            pose=Pose(x_m=x_m, y_m=y_m, yaw_rad=yaw_rad),
-            pose_covariance=covariance6(odo.covariance),
+            pose=cap.pose,
+            pose_covariance=cap.pose_covariance,
             calibration_id=head.calibration_id,
             camera_origin_m=camera_origin,
             laser_origin_m=laser_origin,
-            exposure_us=None if exposure is None else exposure.exposure_us,
-            gain=None if exposure is None else exposure.gain,
+            exposure_us=None if cap.exposure is None else cap.exposure.exposure_us,
+            gain=None if cap.exposure is None else cap.exposure.gain,
         )
         self._seq += 1
-        self.counters.pair_times.append(time.perf_counter() - t0)
         return profile
 
     def publish_profile(self, profile: Profile) -> None:
@@ -474,6 +509,16 @@ class Agent:
         tracker = self._tracker(scanner)
         tracker.reset()  # the line of the last sweep says nothing of this one's first pair
         tracked0, fallbacks0 = tracker.tracked, tracker.fallbacks + tracker.refreshes
+        # a first pair whose line competed with another robot's waits for the next pair to decide it
+        lookback: LookBack[_Capture] = LookBack(tracker)
+
+        def publish(ready: list[tuple[Stripe, _Capture]]) -> None:
+            nonlocal n, n_points
+            for stripe, cap in ready:
+                profile = self._profile_of(cap, stripe)
+                self.publish_profile(profile)
+                n += 1
+                n_points += profile.n_points
         ctl = self._exposure_ctl.get(scanner)
         if ctl is not None and scanner == "rear":  # a sweep starts near: a full frame at unity gain
             ctl.reset(Exposure(ctl.settings.free_signal, 1.0))
@@ -493,17 +538,21 @@ class Agent:
                 joint_start = joint
             joint_end = joint
             try:
-                profile = self.capture_profile(head, float(np.clip(joint, self.body.joint_min_rad,
-                                                                    self.body.joint_max_rad)), sweep_id)
+                cap = self._capture(head, float(np.clip(joint, self.body.joint_min_rad, self.body.joint_max_rad)),
+                                    sweep_id)
             except CameraError as exc:
+                publish(lookback.flush())  # what was captured before is published, not lost
                 self._error(f"capture failed at step {i}: {exc}")
                 raise
-            self.publish_profile(profile)
-            n += 1
-            n_points += profile.n_points
+            stripe, ready = lookback.push(cap.on, cap.off, cap)
+            self._extracted(cap, stripe)
+            publish(ready)
             if (i + 1) % 10 == 0 or i + 1 == len(angles):
                 log.info("sweep %d: %d/%d profiles (%d points)", sweep_id, i + 1, len(angles), n_points)
+        publish(lookback.flush())
         self.counters.stripe_tracked += tracker.tracked - tracked0
+        self.counters.stripe_held += lookback.held_pairs
+        self.counters.stripe_decided_later += lookback.decided_columns
         self.counters.stripe_full += tracker.fallbacks + tracker.refreshes - fallbacks0
         done = SweepDone(
             robot_id=self.settings.robot_id, boot_id=self.boot_id, sweep_id=sweep_id,

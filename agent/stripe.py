@@ -2194,6 +2194,9 @@ class StripeTracker:
         (searched in full although a prediction existed), pairs searched in full because the
         look at the whole frame every ``full_every`` pairs found a line part outside the band,
         and band columns given up under ``max_dropped``.
+    unprimed : int
+        Columns of the last pair that competed when it had no track to go by (a sweep's first
+        pair: :class:`~triscan.agent.stripe_lookback.LookBack` has the next pair decide them).
     """
 
     def __init__(
@@ -2223,6 +2226,7 @@ class StripeTracker:
 
     def reset(self) -> None:
         """Forget the line (a new sweep, another scanner, a moved robot)."""
+        self.unprimed = 0
         self._last: np.ndarray | None = None
         self._before: np.ndarray | None = None
         self._n_last = 0
@@ -2315,6 +2319,9 @@ class StripeTracker:
                 with np.errstate(invalid="ignore"):
                     far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
                 self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
+        # competing columns of a pair searched with no track at all (a sweep's first): a later pair's
+        # line may tell which is ours (stripe_lookback)
+        self.unprimed = stripe.n_competing if pred is None and pred_full is None else 0
         # a band's answers lie within competing_px of the prediction: never off the track
         self._before, self._last, self._n_last = self._last, stripe.centers, stripe.n_found
         self._last_width = stripe.width_px

@@ -35,7 +35,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe, select_channel  # noqa: E402
+from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker, extract_stripe, select_channel  # noqa: E402
+from triscan.agent.stripe_lookback import LookBack  # noqa: E402
 from triscan.protocol.cli import examples  # noqa: E402
 from triscan.sim_scenes.facing import facing_pairs  # noqa: E402
 from triscan.tools.realstripe import REALSTRIPE_DIR  # noqa: E402
@@ -400,7 +401,9 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     another robot's crossing or parallel line in about half of the pairs. Speed is timed
     on the first (the usual sweep), accuracy summed over all three; the tracker's counts of
     pairs it answered from the band, fell back on, and searched in full because the look at the
-    whole frame every ``full_every`` pairs found a line part outside the band are reported.
+    whole frame every ``full_every`` pairs found a line part outside the band are reported. The
+    pairs go through :class:`~triscan.agent.stripe_lookback.LookBack` as in the agent's sweeps
+    (``held``: pairs held for a later one to decide, ``decided_later``: the columns it decided).
     """
     rng = np.random.default_rng(seed)
     seqs = {
@@ -410,10 +413,12 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     clean = seqs["none"]
     tracker = StripeTracker()
 
-    def run_tracker() -> None:
+    def run_tracker() -> None:  # as the agent sweeps: through the look-back (agent/stripe_lookback.py)
         tracker.reset()
+        look: LookBack[None] = LookBack(tracker)
         for on, off, _, _ in clean:
-            tracker.extract(on, off)
+            look.push(on, off, None)
+        look.flush()
 
     def run_full() -> None:
         for on, off, _, _ in clean:
@@ -429,20 +434,24 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     per_kind: dict[str, dict[str, object]] = {}
     for kind, seq in seqs.items():
         tr = StripeTracker()
+        look: LookBack[int] = LookBack(tr)
         tot_t: dict[str, float] = {}
         tot_f: dict[str, float] = {}
         comp_t = comp_f = 0.0
-        for on, off, truth, other in seq:
-            st = tr.extract(on, off)
+        done: list[tuple[Stripe, int]] = []
+        for i, (on, off, truth, other) in enumerate(seq):
+            done += look.push(on, off, i)[1]
             sf = extract_stripe(on, off)
-            _add(tot_t, score(st.centers, truth, other, st.competing))
             _add(tot_f, score(sf.centers, truth, other, sf.competing))
-            comp_t += st.n_competing
             comp_f += sf.n_competing
+        for st, i in done + look.flush():
+            _add(tot_t, score(st.centers, seq[i][2], seq[i][3], st.competing))
+            comp_t += st.n_competing
         per_kind[kind] = {
             "tracked": _figures(tot_t, comp_t, len(seq)),
             "full": _figures(tot_f, comp_f, len(seq)),
             "pairs": tr.pairs, "band": tr.tracked, "fallbacks": tr.fallbacks, "refreshes": tr.refreshes,
+            "held": look.held_pairs, "decided_later": look.decided_columns,
         }
     none_t = per_kind["none"]["tracked"]
     assert isinstance(none_t, dict)
@@ -459,16 +468,21 @@ def facing(seed: int = 0) -> dict[str, float]:
     """The simulator's two facing robots: false points and coverage of robot A's line.
 
     Summed over the pairs where B's line survives A's subtraction (B on in A's ON frame and
-    off in its OFF frame), single pairs against the tracker through the sweep.
+    off in its OFF frame), single pairs against the tracker through the sweep (and the
+    look-back, as the agent sweeps).
     """
     fp = facing_pairs(seed=seed)
-    tracker = StripeTracker()
+    look: LookBack[int] = LookBack(StripeTracker())
+    final: dict[int, Stripe] = {}
+    for i, pair in enumerate(fp.pairs):
+        final.update((j, st) for st, j in look.push(pair.on, pair.off, i)[1])
+    final.update((j, st) for st, j in look.flush())
     out = {"pairs_with_other_line": 0.0, "single_false_points": 0.0, "tracked_false_points": 0.0,
            "single_coverage": 0.0, "tracked_coverage": 0.0}
     cols = 0.0
     for i, pair in enumerate(fp.pairs):
         single = extract_stripe(pair.on, pair.off)
-        tracked = tracker.extract(pair.on, pair.off)
+        tracked = final[i]
         on_on, on_off = fp.b_on[i]
         if not (on_on and not on_off):
             continue
@@ -561,7 +575,8 @@ def _print_human(r: dict[str, object]) -> None:
     for kind, row in tr["kinds"].items():
         t, f = row["tracked"], row["full"]
         print(f"    {kind:<9} band {row['band']}/{row['pairs']} pairs, fallbacks {row['fallbacks']}, "
-              f"refreshes {row['refreshes']}; coverage {t['coverage']:.3f} (full {f['coverage']:.3f}), "
+              f"refreshes {row['refreshes']}, held {row['held']} ({row['decided_later']} columns decided by a "
+              f"later pair); coverage {t['coverage']:.3f} (full {f['coverage']:.3f}), "
               f"false {t['false_points']:.0f} (full {f['false_points']:.0f}), RMS {t['rms_px']:.3f} px")
     fc = r["facing"]
     assert isinstance(fc, dict)

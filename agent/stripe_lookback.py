@@ -1,0 +1,167 @@
+"""A pair whose line competed where nothing said which line is ours, decided by the next pair.
+
+A sweep's first pair has no prior: where another robot's line runs beside ours, the two compete
+and the columns give no point (a single pair cannot tell them apart, :mod:`triscan.agent.stripe`).
+The next pair often can — the other robot's laser blinks on its own clock, so it is gone from
+about half of our pairs, and where it is still there the tracker may have decided it already —
+and the line moves only a joint step between the two. :class:`LookBack` therefore holds such a
+pair (its frames and the caller's data for it) until the next pair is extracted, then searches the
+held pair again with the next pair's centres as the prior (within the tracker's band) and gives
+it the line in the columns that competed; every other column stays as it was. The held pair is
+handed back first, so the order of the pairs is kept; the cost is one pair of delay, only for such
+pairs.
+
+Pure maths: it holds arrays between calls, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Generic, TypeVar
+
+import numpy as np
+
+from triscan.agent.stripe import Stripe, StripeTracker, _label_segments, extract_stripe
+
+__all__ = ["LookBack", "revisit"]
+
+T = TypeVar("T")
+
+
+def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe, tracker: StripeTracker) -> Stripe:
+    """The held pair's stripe with its competing columns searched again, the later pair's line as the prior.
+
+    Parameters
+    ----------
+    on, off : np.ndarray
+        The held pair's frames (as for :func:`~triscan.agent.stripe.extract_stripe`).
+    held : Stripe
+        What the tracker gave for them.
+    later : Stripe
+        The next pair's stripe: where its line is, ours was a joint step before (within the
+        tracker's ``band_px``).
+    tracker : StripeTracker
+        Its ``config`` and ``band_px`` are used; its state is not touched.
+
+    Returns
+    -------
+    Stripe
+        ``held`` with the columns that competed there and are decided now given the line
+        (chained again); the others unchanged.
+    """
+    assert held.competing is not None
+    if not held.n_competing or not np.isfinite(later.centers).any():
+        return held
+    again = extract_stripe(on, off, tracker.config, prior=later.centers, prior_tol_px=tracker.band_px)
+    assert again.competing is not None
+    take = held.competing & (again.labels >= 0)
+    if not take.any():
+        return held
+    config = tracker.config
+    centers, width_px, peak = held.centers.copy(), held.width_px.copy(), held.peak.copy()
+    centers[take], width_px[take], peak[take] = again.centers[take], again.width_px[take], again.peak[take]
+    found = (held.labels >= 0) | take
+    labels = _label_segments(centers, found, config.max_jump_px, config.max_gap_px, config.min_segment_px)
+    found = labels >= 0
+    return replace(
+        held, centers=np.where(found, centers, np.nan), width_px=np.where(found, width_px, np.float32(np.nan)),
+        peak=peak, labels=labels, saturated=np.where(take, again.saturated, held.saturated),
+        competing=held.competing & ~found,
+    )
+
+
+@dataclass
+class _Held(Generic[T]):
+    on: np.ndarray
+    off: np.ndarray | None
+    stripe: Stripe
+    item: T
+
+
+class LookBack(Generic[T]):
+    """The pairs of a sweep through a tracker, pairs held back where a later one can decide their columns.
+
+    A pair searched with no track (a sweep's first) whose line competed in at least
+    ``min_columns`` columns is held. So is each pair after it that competes in those columns
+    too (the other robot's line still there, our track broken where it competed); the first
+    pair that does not decides them, back to front: the held pair before it is searched again
+    with its line as the prior, the one before with that result, and so on. At most
+    ``max_held`` pairs wait: the oldest goes on as it is when one more would be held, and a
+    sweep that ends hands the held pairs on as they are.
+
+    Parameters
+    ----------
+    tracker : StripeTracker
+        Extracts every pair (the caller resets it at each sweep, as before).
+    min_columns : int, optional
+        A pair is held when at least this many of its columns competed with no track, or, after
+        a held pair, competed where that one did (default: the tracker's ``min_segment_px``).
+    max_held : int
+        At most this many pairs are held at once (each is a pair of delay: 6 at the default sweep's
+        ~0.18 s a pair is ~1.1 s; the other robot's line, on our ON frame in half of our pairs, is
+        in 7 pairs running once in 128 sweeps).
+
+    Attributes
+    ----------
+    held_pairs, decided_columns : int
+        Pairs held back so far, and the columns of theirs a later pair decided.
+    """
+
+    def __init__(self, tracker: StripeTracker, min_columns: int | None = None, max_held: int = 6) -> None:
+        self.tracker = tracker
+        self.min_columns = tracker.config.min_segment_px if min_columns is None else int(min_columns)
+        self.max_held = max(1, int(max_held))
+        self._held: list[_Held[T]] = []
+        self.held_pairs = 0
+        self.decided_columns = 0
+
+    def push(self, on: np.ndarray, off: np.ndarray | None, item: T) -> tuple[Stripe, list[tuple[Stripe, T]]]:
+        """Extract one pair of the sweep.
+
+        Returns
+        -------
+        stripe : Stripe
+            This pair's stripe as the tracker gave it (for what must act on it at once, such as the
+            exposure of the next pair).
+        ready : list of (Stripe, item)
+            The pairs whose stripes are final now, in the order they were pushed: the held ones
+            (decided by this pair) and this one, unless this one is held in turn.
+        """
+        stripe = self.tracker.extract(on, off)
+        ready: list[tuple[Stripe, T]] = []
+        if self._held:
+            assert stripe.competing is not None and self._held[-1].stripe.competing is not None
+            still = int(np.count_nonzero(self._held[-1].stripe.competing & stripe.competing))
+            if still >= self.min_columns:
+                if len(self._held) == self.max_held:  # the oldest waited long enough: on as it is
+                    h = self._held.pop(0)
+                    ready.append((h.stripe, h.item))
+                self._hold(on, off, stripe, item)
+                return stripe, ready
+            ready = self._decide(stripe)
+        if self.tracker.unprimed >= self.min_columns:
+            self._hold(on, off, stripe, item)
+        else:
+            ready.append((stripe, item))
+        return stripe, ready
+
+    def flush(self) -> list[tuple[Stripe, T]]:
+        """The held pairs as they are (the sweep ended, or stopped, before a later pair decided them)."""
+        out = [(h.stripe, h.item) for h in self._held]
+        self._held = []
+        return out
+
+    def _hold(self, on: np.ndarray, off: np.ndarray | None, stripe: Stripe, item: T) -> None:
+        self._held.append(_Held(on, off, stripe, item))
+        self.held_pairs += 1
+
+    def _decide(self, later: Stripe) -> list[tuple[Stripe, T]]:
+        """The held pairs decided back to front from ``later``, handed on in their order."""
+        out: list[tuple[Stripe, T]] = []
+        for h in reversed(self._held):
+            final = revisit(h.on, h.off, h.stripe, later, self.tracker)
+            self.decided_columns += h.stripe.n_competing - final.n_competing
+            out.append((final, h.item))
+            later = final
+        self._held = []
+        return out[::-1]

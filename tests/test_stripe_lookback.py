@@ -1,0 +1,81 @@
+"""A sweep's first pair whose line competed with another robot's, decided by a later pair (stripe_lookback)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from triscan.agent.stripe import StripeTracker
+from triscan.agent.stripe_lookback import LookBack
+from triscan.tools.stripe_cases import draw_case, score, sweep_sequence
+
+
+def _sweep(seed: int, kind: str = "parallel", n: int = 12) -> list[tuple[np.ndarray, ...]]:
+    """A sweep of ``n`` pairs at noise 3; with a second line, the first seed from ``seed`` on whose
+    first pair shows it (as in a sweep that begins while a neighbour's line is in view)."""
+    while True:
+        rng = np.random.default_rng(seed)
+        seq = sweep_sequence(draw_case(rng, second=kind, noise=3.0), rng, n_pairs=n)
+        if kind == "none" or np.isfinite(seq[0][3]).any():
+            return seq
+        seed += 1000
+
+
+@pytest.mark.parametrize("seed", [7, 11, 40])
+def test_the_first_pair_of_a_parallel_sweep_is_decided_by_the_next(seed):
+    pairs = _sweep(seed)
+    plain = StripeTracker()
+    first = plain.extract(pairs[0][0], pairs[0][1])
+    lines = np.isfinite(pairs[0][3])
+    assert lines.any() and first.competing[lines].mean() > 0.5  # alone, the two lines compete
+    tracker = StripeTracker()
+    look: LookBack[int] = LookBack(tracker)
+    out: list[tuple[object, int]] = []
+    for i, (on, off, _, _) in enumerate(pairs):
+        stripe, ready = look.push(on, off, i)
+        assert stripe is not None
+        out += ready
+    out += look.flush()
+    assert [i for _, i in out] == list(range(len(pairs)))  # every pair, in order
+    assert 1 <= look.held_pairs <= 6 and look.decided_columns > 0.5 * int(lines.sum())
+    tot: dict[str, float] = {}
+    for stripe, i in out:
+        sc = score(stripe.centers, pairs[i][2], pairs[i][3], stripe.competing)
+        assert sc["false_points"] == 0, i
+        for k, v in sc.items():
+            tot[k] = tot.get(k, 0.0) + v
+    s0 = out[0][0]
+    assert np.isfinite(s0.centers[lines]).mean() > 0.9
+    assert np.nanmax(np.abs(s0.centers - pairs[0][2])) < 1.0
+    assert tot["found"] / tot["columns"] > 0.98
+
+
+def test_a_pair_with_a_track_or_no_other_line_is_not_held():
+    pairs = _sweep(3, kind="none", n=6)
+    look: LookBack[int] = LookBack(StripeTracker())
+    for i, (on, off, _, _) in enumerate(pairs):
+        stripe, ready = look.push(on, off, i)
+        assert [j for _, j in ready] == [i] and ready[0][0] is stripe
+    assert look.held_pairs == 0 and look.flush() == []
+
+
+def test_a_sweep_that_ends_on_a_held_pair_gives_it_as_it_was():
+    pairs = _sweep(7)
+    look: LookBack[str] = LookBack(StripeTracker())
+    stripe, ready = look.push(pairs[0][0], pairs[0][1], "first")
+    assert ready == [] and look.held_pairs == 1
+    rest = look.flush()
+    assert len(rest) == 1 and rest[0][0] is stripe and rest[0][1] == "first"
+    assert look.flush() == []
+
+
+def test_at_most_max_held_pairs_wait_the_oldest_goes_on_as_it_is():
+    pairs = _sweep(7)  # the other line in its first five pairs
+    look: LookBack[int] = LookBack(StripeTracker(), max_held=2)
+    order: list[int] = []
+    for i, (on, off, _, _) in enumerate(pairs):
+        _, ready = look.push(on, off, i)
+        order += [j for _, j in ready]
+        assert len(look._held) <= 2
+    order += [j for _, j in look.flush()]
+    assert order == list(range(len(pairs)))
