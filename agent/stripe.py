@@ -1667,7 +1667,8 @@ def _part_close(
     Returns
     -------
     centers, width_px, peak, labels, competing
-        As given, with the parted columns found (labels chained again) and no longer competing.
+        As given, with the parted columns found (labels chained again: a run holding a parted
+        column is kept however short) and no longer competing.
     """
     found = labels >= 0
     n_prof, n_lines = diff.shape
@@ -1695,9 +1696,18 @@ def _part_close(
     centers[cols] = top[ok] + fit.ours[ok]
     width_px[cols] = fwhm[ok]
     peak[cols] = fit.ours_amplitude[ok]
-    competing[cols] = False
     found[cols] = True
-    labels = _label_segments(centers, found, config.max_jump_px, config.max_gap_px, config.min_segment_px)
+    # chained as before, except that a run holding a parted column is kept however short: between
+    # columns whose lines lie within 3 px (no point), a run 4-9 px apart is often a few columns long,
+    # and the fit near the prior is the evidence the segment length stands for elsewhere
+    short = _label_segments(centers, found, config.max_jump_px, config.max_gap_px, 1)
+    size = np.bincount(short[short >= 0], minlength=1)
+    has = np.zeros(size.size, dtype=bool)
+    has[short[cols][short[cols] >= 0]] = True
+    keep = (size >= config.min_segment_px) | has
+    kept = (short >= 0) & keep[np.maximum(short, 0)]
+    labels = np.where(kept, (np.cumsum(keep) - 1)[np.maximum(short, 0)], -1).astype(np.int32)
+    competing[cols[labels[cols] >= 0]] = False
     return centers, width_px, peak, labels, competing
 
 

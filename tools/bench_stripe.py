@@ -211,6 +211,31 @@ def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.5, repeat: int
     return best
 
 
+def _best_times_in_turns_s(fns: Sequence[Callable[[], object]], min_total_s: float = 0.5,
+                           repeat: int = 7) -> list[float]:
+    """:func:`_best_time_s` of several functions, their repeats taken in turns (A B C A B C ...).
+
+    A ratio of two such times then compares runs from the same stretches of the machine's
+    speed, which drifts on a shared machine between one function's repeats and the next's.
+    """
+    clock = time.process_time
+    numbers = []
+    for fn in fns:
+        fn()
+        t0 = time.perf_counter()
+        fn()
+        one = max(time.perf_counter() - t0, 1e-6)
+        numbers.append(max(1, int(min_total_s / repeat / one)))
+    best = [math.inf] * len(fns)
+    for _ in range(repeat):
+        for i, (fn, number) in enumerate(zip(fns, numbers, strict=True)):
+            t0 = clock()
+            for _ in range(number):
+                fn()
+            best[i] = min(best[i], (clock() - t0) / number)
+    return best
+
+
 #: accuracy conditions: name -> spec; "realistic" is the headline figure
 CONDITIONS: dict[str, SyntheticStripe] = {
     "realistic": SyntheticStripe(),
@@ -428,9 +453,10 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
         for on, off, _, _ in clean:
             naive_stripe(on, off)
 
-    t_tracked = _best_time_s(run_tracker, time_s) / n_pairs
-    t_full = _best_time_s(run_full, time_s) / n_pairs
-    t_naive = _best_time_s(run_naive, time_s) / n_pairs
+    # in turns: the speed-up is a ratio, and the machine's speed drifts (x2.5-3.9 in runs of one day
+    # when each was timed apart)
+    t_tracked, t_full, t_naive = (t / n_pairs for t in _best_times_in_turns_s((run_tracker, run_full, run_naive),
+                                                                               time_s))
     per_kind: dict[str, dict[str, object]] = {}
     for kind, seq in seqs.items():
         tr = StripeTracker()
