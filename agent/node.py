@@ -103,8 +103,8 @@ class Counters:
     exposure_recaptures: int = 0
     #: pairs whose line was found in the band around the tracked line, pairs searched in full
     #: although a track existed, and columns of the published Profiles where two lines competed
-    #: (no point there); sweeps' first pairs held back because their line competed with another,
-    #: and the columns of theirs the pair after them decided (agent/stripe_lookback.py)
+    #: (no point there); pairs held back because their line competed with another where the track
+    #: had no prior, and the columns of theirs a later pair decided (agent/stripe_lookback.py)
     stripe_tracked: int = 0
     stripe_full: int = 0
     competing_columns: int = 0
@@ -509,7 +509,7 @@ class Agent:
         tracker = self._tracker(scanner)
         tracker.reset()  # the line of the last sweep says nothing of this one's first pair
         tracked0, fallbacks0 = tracker.tracked, tracker.fallbacks + tracker.refreshes
-        # a first pair whose line competed with another robot's waits for the next pair to decide it
+        # a pair whose line competed with another robot's where the track had no prior waits for a later one
         lookback: LookBack[_Capture] = LookBack(tracker)
 
         def publish(ready: list[tuple[Stripe, _Capture]]) -> None:

@@ -2230,8 +2230,9 @@ class StripeTracker:
         look at the whole frame every ``full_every`` pairs found a line part outside the band,
         and band columns given up under ``max_dropped``.
     unprimed : int
-        Columns of the last pair that competed when it had no track to go by (a sweep's first
-        pair: :class:`~triscan.agent.stripe_lookback.LookBack` has the next pair decide them).
+        Columns of the last pair that competed where it had no prior (all of a sweep's first
+        pair's; mid-sweep, columns where the pair before competed):
+        :class:`~triscan.agent.stripe_lookback.LookBack` has a later pair decide them.
     """
 
     def __init__(
@@ -2354,9 +2355,11 @@ class StripeTracker:
                 with np.errstate(invalid="ignore"):
                     far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
                 self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
-        # competing columns of a pair searched with no track at all (a sweep's first): a later pair's
-        # line may tell which is ours (stripe_lookback)
-        self.unprimed = stripe.n_competing if pred is None and pred_full is None else 0
+        # competing columns that had no prior: a later pair's line may tell which is ours (stripe_lookback)
+        known = pred if pred is not None else pred_full
+        assert stripe.competing is not None
+        unknown = stripe.competing if known is None else stripe.competing & ~np.isfinite(known)
+        self.unprimed = int(np.count_nonzero(unknown))
         # a band's answers lie within competing_px of the prediction: never off the track
         self._before, self._last, self._n_last = self._last, stripe.centers, stripe.n_found
         self._last_width = stripe.width_px

@@ -1,15 +1,16 @@
-"""A pair whose line competed where nothing said which line is ours, decided by the next pair.
+"""A pair whose line competed where nothing said which line is ours, decided by a later pair.
 
 A sweep's first pair has no prior: where another robot's line runs beside ours, the two compete
-and the columns give no point (a single pair cannot tell them apart, :mod:`triscan.agent.stripe`).
-The next pair often can — the other robot's laser blinks on its own clock, so it is gone from
-about half of our pairs, and where it is still there the tracker may have decided it already —
-and the line moves only a joint step between the two. :class:`LookBack` therefore holds such a
-pair (its frames and the caller's data for it) until the next pair is extracted, then searches the
-held pair again with the next pair's centres as the prior (within the tracker's band) and gives
-it the line in the columns that competed; every other column stays as it was. The held pair is
-handed back first, so the order of the pairs is kept; the cost is one pair of delay, only for such
-pairs.
+and the columns give no point (a single pair cannot tell them apart, :mod:`triscan.agent.stripe`);
+mid-sweep, the columns where the last pair competed have no prediction either. A later pair often
+can tell — the other robot's laser blinks on its own clock, so it is gone from about half of our
+pairs — and the line moves only a joint step from one pair to the next. :class:`LookBack`
+therefore holds such a pair (its frames and the caller's data for it) until a later pair's line
+is there, then searches the held pair again with that line as the prior (within the tracker's
+band) and gives it the line in the columns that competed, unless the answer is much wider than
+the later line there (two lines merged); every other column stays as it was. Held pairs are
+handed back first, so the order of the pairs is kept; the cost is a few pairs of delay, only for
+such pairs.
 
 Pure maths: it holds arrays between calls, no I/O.
 """
@@ -21,7 +22,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from triscan.agent.stripe import Stripe, StripeTracker, _label_segments, extract_stripe
+from triscan.agent.stripe import Stripe, StripeTracker, _label_segments, _wider_than_before, extract_stripe
 
 __all__ = ["LookBack", "revisit"]
 
@@ -47,14 +48,16 @@ def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe,
     -------
     Stripe
         ``held`` with the columns that competed there and are decided now given the line
-        (chained again); the others unchanged.
+        (chained again), except where the later pair has no width to compare with or the new
+        answer is 1.3× wider than it (two lines merged); the others unchanged.
     """
     assert held.competing is not None
     if not held.n_competing or not np.isfinite(later.centers).any():
         return held
     again = extract_stripe(on, off, tracker.config, prior=later.centers, prior_tol_px=tracker.band_px)
+    again = _wider_than_before(again, later.width_px, tracker.config)
     assert again.competing is not None
-    take = held.competing & (again.labels >= 0)
+    take = held.competing & (again.labels >= 0) & np.isfinite(later.width_px)
     if not take.any():
         return held
     config = tracker.config
@@ -81,8 +84,9 @@ class _Held(Generic[T]):
 class LookBack(Generic[T]):
     """The pairs of a sweep through a tracker, pairs held back where a later one can decide their columns.
 
-    A pair searched with no track (a sweep's first) whose line competed in at least
-    ``min_columns`` columns is held. So is each pair after it that competes in those columns
+    A pair whose line competed, in at least ``min_columns`` columns, where the tracker had no
+    prior (:attr:`StripeTracker.unprimed`: a sweep's first pair, or columns where the last pair
+    competed) is held. So is each pair after it that competes in those columns
     too (the other robot's line still there, our track broken where it competed); the first
     pair that does not decides them, back to front: the held pair before it is searched again
     with its line as the prior, the one before with that result, and so on. At most
