@@ -79,3 +79,27 @@ def test_at_most_max_held_pairs_wait_the_oldest_goes_on_as_it_is():
         assert len(look._held) <= 2
     order += [j for _, j in look.flush()]
     assert order == list(range(len(pairs)))
+
+
+def test_mid_sweep_pairs_of_a_crossing_are_decided_later_without_merged_points():
+    # crossing sweeps: a pair competing where the pair before it competed has no prior there either
+    gained = held = 0
+    for seed in (11, 12):
+        rng = np.random.default_rng(seed)
+        seq = sweep_sequence(draw_case(rng, second="crossing", noise=3.0), rng, n_pairs=24)
+        plain, tracker = StripeTracker(), StripeTracker()
+        look: LookBack[int] = LookBack(tracker)
+        before = [plain.extract(on, off) for on, off, _, _ in seq]
+        out: list[tuple[object, int]] = []
+        for i, (on, off, _, _) in enumerate(seq):
+            out += look.push(on, off, i)[1]
+        out += look.flush()
+        assert [i for _, i in out] == list(range(len(seq)))
+        held += look.held_pairs
+        for stripe, i in out:
+            _, _, truth, other = seq[i]
+            a = score(stripe.centers, truth, other, stripe.competing)
+            b = score(before[i].centers, truth, other, before[i].competing)
+            assert a["false_points"] <= b["false_points"] and a["close_flagged"] == b["close_flagged"], (seed, i)
+            gained += int(a["found"] - b["found"])
+    assert held > 4 and gained > 800  # 697 and 622 columns more than the tracker alone
