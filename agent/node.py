@@ -524,32 +524,33 @@ class Agent:
             ctl.reset(Exposure(ctl.settings.free_signal, 1.0))
         log.info("sweep %d on %s: %s (%d steps)", sweep_id, scanner,
                  plan if scanner == "rear" else "single shot", len(angles))
-        for i, q in enumerate(angles):
-            if self._stop.is_set() or self._abort_sweep.is_set():
-                log.info("sweep %d stopped after %d of %d steps", sweep_id, i, len(angles))
-                break
-            if scanner == "rear":
-                measured = self._move_joint(float(q) + head.joint_offset_rad, plan.settle_s)
-                joint = measured - head.joint_offset_rad
-                self._joint_rad = joint
-            else:
-                joint = 0.0
-            if i == 0:
-                joint_start = joint
-            joint_end = joint
-            try:
-                cap = self._capture(head, float(np.clip(joint, self.body.joint_min_rad, self.body.joint_max_rad)),
-                                    sweep_id)
-            except CameraError as exc:
-                publish(lookback.flush())  # what was captured before is published, not lost
-                self._error(f"capture failed at step {i}: {exc}")
-                raise
-            stripe, ready = lookback.push(cap.on, cap.off, cap)
-            self._extracted(cap, stripe)
-            publish(ready)
-            if (i + 1) % 10 == 0 or i + 1 == len(angles):
-                log.info("sweep %d: %d/%d profiles (%d points)", sweep_id, i + 1, len(angles), n_points)
-        publish(lookback.flush())
+        try:
+            for i, q in enumerate(angles):
+                if self._stop.is_set() or self._abort_sweep.is_set():
+                    log.info("sweep %d stopped after %d of %d steps", sweep_id, i, len(angles))
+                    break
+                if scanner == "rear":
+                    measured = self._move_joint(float(q) + head.joint_offset_rad, plan.settle_s)
+                    joint = measured - head.joint_offset_rad
+                    self._joint_rad = joint
+                else:
+                    joint = 0.0
+                if i == 0:
+                    joint_start = joint
+                joint_end = joint
+                try:
+                    cap = self._capture(head, float(np.clip(joint, self.body.joint_min_rad,
+                                                            self.body.joint_max_rad)), sweep_id)
+                except CameraError as exc:
+                    self._error(f"capture failed at step {i}: {exc}")
+                    raise
+                stripe, ready = lookback.push(cap.on, cap.off, cap)
+                self._extracted(cap, stripe)
+                publish(ready)
+                if (i + 1) % 10 == 0 or i + 1 == len(angles):
+                    log.info("sweep %d: %d/%d profiles (%d points)", sweep_id, i + 1, len(angles), n_points)
+        finally:  # pairs still held are published as they are, whatever ended the sweep: nothing captured is lost
+            publish(lookback.flush())
         self.counters.stripe_tracked += tracker.tracked - tracked0
         self.counters.stripe_held += lookback.held_pairs
         self.counters.stripe_decided_later += lookback.decided_columns
