@@ -1661,28 +1661,6 @@ def _near_width(width_px: np.ndarray, found: np.ndarray, at: np.ndarray) -> np.n
         return np.where(n_near > 0, (w[hi] - w[lo]) / np.maximum(n_near, 1), w[-1] / c[-1] if c[-1] else np.nan)
 
 
-def _part_top(prior: np.ndarray, n_prof: int) -> np.ndarray:
-    """(M,) intp first row of the ``2·_PART_HALF_PX + 1`` rows fitted around each prior."""
-    return np.clip(np.round(prior).astype(np.intp) - _PART_HALF_PX, 0, n_prof - (2 * _PART_HALF_PX + 1))
-
-
-def _parted_centres(
-    profiles: np.ndarray, top: np.ndarray, prior: np.ndarray, fwhm: np.ndarray, config: StripeConfig,
-    threshold: float, noise: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which of M columns a two-line fit parts (:mod:`~triscan.agent.stripe_pairs`), our centre and peak there.
-
-    ``profiles`` (2·_PART_HALF_PX + 1, M) the line signal from rows ``top`` (M,); ``prior`` (M,)
-    and the returned centres in the same row coordinates as ``top``, px; ``fwhm`` (M,) our line's
-    width, px.
-    """
-    start = prior - top
-    fit = fit_two_lines(profiles.T.astype(np.float64), start, fwhm / _FWHM_PER_SIGMA)
-    level = noise if math.isfinite(noise) and noise > 0 else threshold / config.threshold_sigmas
-    ok = parted(fit, start, profiles.shape[0], config.competing_px, threshold, level) & np.isfinite(fwhm)
-    return ok, top + fit.ours, fit.ours_amplitude
-
-
 def _part_close(
     diff: np.ndarray, centers: np.ndarray, width_px: np.ndarray, peak: np.ndarray, labels: np.ndarray,
     competing: np.ndarray, saturated: np.ndarray, prior: np.ndarray, config: StripeConfig, threshold: float,
@@ -1710,17 +1688,19 @@ def _part_close(
     if at.size == 0 or not found.any() or n_prof < k:
         return centers, width_px, peak, labels, competing
     fwhm = _near_width(width_px, found, at)
-    top = _part_top(prior[at], n_prof)
-    ok, ours, amplitude = _parted_centres(
-        diff[top[None, :] + _arange(k)[:, None], at[None, :]], top, prior[at], fwhm, config, threshold, noise
-    )
+    top = np.clip(np.round(prior[at]).astype(np.intp) - _PART_HALF_PX, 0, n_prof - k)
+    start = prior[at] - top
+    fit = fit_two_lines(diff[top[None, :] + _arange(k)[:, None], at[None, :]].T.astype(np.float64), start,
+                        fwhm / _FWHM_PER_SIGMA)
+    level = noise if math.isfinite(noise) and noise > 0 else threshold / config.threshold_sigmas
+    ok = parted(fit, start, k, config.competing_px, threshold, level)
     if not ok.any():
         return centers, width_px, peak, labels, competing
     cols = at[ok]
     centers, width_px, peak, competing = centers.copy(), width_px.copy(), peak.copy(), competing.copy()
-    centers[cols] = ours[ok]
+    centers[cols] = top[ok] + fit.ours[ok]
     width_px[cols] = fwhm[ok]
-    peak[cols] = amplitude[ok]
+    peak[cols] = fit.ours_amplitude[ok]
     found[cols] = True
     # chained as before, except that a run holding a parted column is kept however short: between
     # columns whose lines lie within 3 px (no point), a run 4-9 px apart is often a few columns long,

@@ -56,7 +56,6 @@ def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe,
         return held
     again = extract_stripe(on, off, tracker.config, prior=later.centers, prior_tol_px=tracker.band_px)
     again = _wider_than_before(again, later.width_px, tracker.config)
-    assert again.competing is not None
     take = held.competing & (again.labels >= 0) & np.isfinite(later.width_px)
     if not take.any():
         return held

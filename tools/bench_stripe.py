@@ -196,24 +196,14 @@ def _best_time_s(fn: Callable[[], object], min_total_s: float = 0.5, repeat: int
     the time other processes held the core. The best repeat is the least disturbed one; each
     repeat runs enough calls to last about ``min_total_s / repeat``.
     """
-    clock = time.process_time
-    fn()
-    t0 = time.perf_counter()
-    fn()
-    one = max(time.perf_counter() - t0, 1e-6)
-    number = max(1, int(min_total_s / repeat / one))
-    best = math.inf
-    for _ in range(repeat):
-        t0 = clock()
-        for _ in range(number):
-            fn()
-        best = min(best, (clock() - t0) / number)
-    return best
+    return _best_times_in_turns_s((fn,), min_total_s, repeat)[0]
 
 
 def _best_times_in_turns_s(fns: Sequence[Callable[[], object]], min_total_s: float = 0.5,
                            repeat: int = 7) -> list[float]:
     """:func:`_best_time_s` of several functions, their repeats taken in turns (A B C A B C ...).
+
+    Each is called twice first (warm-up, and the length of one call).
 
     A ratio of two such times then compares runs from the same stretches of the machine's
     speed, which drifts on a shared machine between one function's repeats and the next's.
