@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.protocol.checks import check_points, check_transform
 from triscan.protocol.geometry import transform_points
 
@@ -509,7 +510,7 @@ def align_fleet(
     radius = radius or 1.0
     # state: each robot's SE(2) correction about the origin of map, as (4, 4)
     corr = {rid: np.eye(4) for rid in ids}
-    boxes = {r: (pts[r].min(axis=0)[:2], pts[r].max(axis=0)[:2]) for r in usable}
+    boxes = {r: (col_min(pts[r][:, :2]), col_max(pts[r][:, :2])) for r in usable}
     iterations = 0
     pair_counts: dict[tuple[str, str], int] = {}
     geo: dict[str, npt.NDArray[np.float64]] = {}  # per robot: Σ t·J Jᵀ of its matches (Tukey weights t)

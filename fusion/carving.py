@@ -47,6 +47,7 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.fusion.carve_kernel import first_in_cubes, reduce_samples
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
 from triscan.fusion.voxelmap import CheckpointError
 from triscan.protocol.atomic import atomic_write
@@ -134,8 +135,8 @@ def ray_ends(points: npt.NDArray[np.float64], spacing_m: float) -> npt.NDArray[n
     if len(points) <= 2:
         return np.arange(len(points), dtype=np.int64)
     q = np.floor(points / spacing_m).astype(np.int64)
-    q -= q.min(axis=0)
-    span = q.max(axis=0) + 1
+    q -= col_min(q)
+    span = col_max(q) + 1
     key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
     _, first = np.unique(key, return_index=True)
     return np.sort(first)
@@ -202,8 +203,8 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
         return empty
     o, d, length, n, first = o[keep], d[keep], length[keep], n[keep], first[keep]
     # cell bounds of the batch from the rays' ends (the samples lie between them)
-    lo = np.floor(np.minimum(o[:, :2], o[:, :2] + d[:, :2]).min(axis=0) / s.cell_m).astype(np.int64)
-    hi = np.floor(np.maximum(o[:, :2], o[:, :2] + d[:, :2]).max(axis=0) / s.cell_m).astype(np.int64)
+    lo = np.floor(col_min(np.minimum(o[:, :2], o[:, :2] + d[:, :2])) / s.cell_m).astype(np.int64)
+    hi = np.floor(col_max(np.maximum(o[:, :2], o[:, :2] + d[:, :2])) / s.cell_m).astype(np.int64)
     spanx, spany = (hi - lo + 1).tolist()
     if spanx * spany >= _LOCAL_MAX:
         raise ValueError(f"rays span {spanx} x {spany} cells: expected less than {_LOCAL_MAX} (check max_ray_m)")

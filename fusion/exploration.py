@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.heightgrid import CellState
 from triscan.fusion.planner import (
     Move,
@@ -296,8 +297,8 @@ def plan_round(f: Any, state: ExploreState, s: ExploreSettings, drive: DriveFn,
     tc = np.array([t.cell for t in targets], dtype=np.int64).reshape(-1, 2)
     every = np.vstack([rc, tc])  # the robots, and the viewpoints they may be sent to
     pad = math.ceil((s.planner.turn_clearance_m + s.blind_m + 0.1) / g.cell_m)
-    lo = np.minimum(every.min(axis=0) - pad, 0)
-    hi = np.maximum(every.max(axis=0) + pad + 1, g.shape)
+    lo = np.minimum(col_min(every) - pad, 0)
+    hi = np.maximum(col_max(every) + pad + 1, g.shape)
     free = np.zeros(tuple(int(v) for v in hi - lo), dtype=bool)
     window = (slice(-lo[0], -lo[0] + g.shape[0]), slice(-lo[1], -lo[1] + g.shape[1]))
     free[window] = drivable(g.state == CellState.FLOOR, g.state == CellState.CLEAR,

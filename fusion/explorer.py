@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.exploration import Drive, ExploreSettings, ExploreState, placed_ground, plan_round, unknown_count
 
 log = logging.getLogger(__name__)
@@ -345,7 +346,7 @@ class Explorer:
 def path_region(path_xy: NDArray[np.float64], margin_m: float) -> tuple[float, float, float, float]:
     """The box (x0, y0, x1, y1), m, of a path (P, 2) grown by ``margin_m``: where a robot driving it may be."""
     p = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
-    lo, hi = p.min(axis=0) - margin_m, p.max(axis=0) + margin_m
+    lo, hi = col_min(p) - margin_m, col_max(p) + margin_m
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 

@@ -37,6 +37,7 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.extent import Interval
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.regions import closest, dense, line_cells
@@ -129,7 +130,7 @@ def gateways(g: HeightGrid, raised: list[RaisedRegion], s: GatewaySettings,
     ground = g.mask(CellState.FLOOR, CellState.CLEAR)
     unknown = g.state == CellState.UNKNOWN
     pts = [g.ab[dense(r.voxels, g.counts)] for r in raised]
-    boxes = [(p.min(axis=0), p.max(axis=0)) for p in pts]
+    boxes = [(col_min(p), col_max(p)) for p in pts]
     out = []
     for i in range(len(raised)):
         for j in range(i + 1, len(raised)):

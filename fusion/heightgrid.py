@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.floor import FloorPlane
 
 #: most cells of one grid (40 m x 40 m at 10 mm)
@@ -254,8 +255,8 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     # cells on a lattice fixed in the floor frame (edges at multiples of cell_m): two maps of the same
     # ground have the same cells, and a map that grows moves the origin by whole cells only (incremental
     # summaries keep their regions)
-    origin = (np.floor((every.min(axis=0) - margin_m) / cell) - 1) * cell
-    top = every.max(axis=0) + cell + margin_m
+    origin = (np.floor((col_min(every) - margin_m) / cell) - 1) * cell
+    top = col_max(every) + cell + margin_m
     shape = (int((top[0] - origin[0]) / cell) + 2, int((top[1] - origin[1]) / cell) + 2)
     if shape[0] * shape[1] > MAX_CELLS:
         raise ValueError(f"map too large for cell_m {cell} m: expected at most {MAX_CELLS} cells, "

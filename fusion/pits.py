@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.regions import Rect, components, groups, join_parts, rect_of
@@ -205,8 +206,8 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     pure = cells[g.n_floor[cells[:, 0], cells[:, 1]] == 0]
     members = np.vstack([g.centres(cells), g.ab[vox]])
     rect = rect_of(members)
-    lo = members.min(axis=0) - s.reach_m
-    hi = members.max(axis=0) + s.reach_m
+    lo = col_min(members) - s.reach_m
+    hi = col_max(members) + s.reach_m
     near = np.concatenate([floorish, raised])
     near = near[np.all((g.ab[near] >= lo) & (g.ab[near] <= hi), axis=1)]
     bounds = g.ab[near]
@@ -239,7 +240,7 @@ def _measure(g: HeightGrid, cells: NDArray[np.int64], vox: NDArray[np.int64], fl
     kind = "trench" if length.lo >= s.trench_aspect * width.hi else "hole"
     depth = _depth(g, vox, u, s)
     loc = rect.local(members)
-    mid = (loc.min(axis=0) + loc.max(axis=0)) / 2
+    mid = (col_min(loc) + col_max(loc)) / 2
     centre = rect.centre + mid[0] * rect.u + mid[1] * rect.v
     return Pit(kind, cells, vox, rect, width, length, depth, u, centre)
 

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.align import NearestNeighbours
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.heightgrid import HeightGrid
 
 #: point pairs above which a closest pair is found through a nearest-neighbour index
@@ -173,7 +174,7 @@ def join_parts(lab: NDArray[np.int32], n: int, members: list[NDArray[np.float64]
         return k
 
     if n > 2 and reach > 0:
-        boxes = np.array([[*m.min(axis=0), *m.max(axis=0)] for m in members])
+        boxes = np.array([[*col_min(m), *col_max(m)] for m in members])
         for a in range(1, n):
             sep = np.maximum(0.0, np.maximum(boxes[a - 1, :2] - boxes[a:, 2:], boxes[a:, :2] - boxes[a - 1, 2:]))
             for off in np.flatnonzero(np.hypot(sep[:, 0], sep[:, 1]) <= reach):

@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.incremental import SummaryCache, digest
@@ -158,7 +159,7 @@ def _measured(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings, cache: S
               registration_m: float = 0.0) -> RaisedRegion:
     """:func:`measure_raised`, or its result for the same inputs in ``cache`` (:mod:`triscan.fusion.incremental`)."""
     ab = g.ab[vox]
-    (i0, j0), (i1, j1) = g.cells_of(np.stack([ab.min(axis=0) - s.reach_m, ab.max(axis=0) + s.reach_m]))
+    (i0, j0), (i1, j1) = g.cells_of(np.stack([col_min(ab) - s.reach_m, col_max(ab) + s.reach_m]))
     i0, j0 = max(int(i0), 0), max(int(j0), 0)
     i1, j1 = min(int(i1), g.shape[0] - 1), min(int(j1), g.shape[1] - 1)
     win = (slice(i0, i1 + 1), slice(j0, j1 + 1))
@@ -187,8 +188,8 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
     height = _height(g, cells, top, s)
     # points proven not to be this object at its height: floor hits, rays below its top, pits;
     # looked for only within reach of it (a whole-grid mask per region cost O(cells) each)
-    lo = g.ab[vox].min(axis=0) - s.reach_m
-    hi = g.ab[vox].max(axis=0) + s.reach_m
+    lo = col_min(g.ab[vox]) - s.reach_m
+    hi = col_max(g.ab[vox]) + s.reach_m
     bij = _cells_in_box(g, lo, hi)
     st = g.state[bij[:, 0], bij[:, 1]]
     not_it = (st == CellState.FLOOR) | (st == CellState.PIT) | (
