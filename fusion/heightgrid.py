@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.floor import FloorPlane
+from triscan.fusion.grid_kernel import cell_evidence
 
 #: most cells of one grid (40 m x 40 m at 10 mm)
 MAX_CELLS = 16_000_000
@@ -261,20 +262,9 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     if shape[0] * shape[1] > MAX_CELLS:
         raise ValueError(f"map too large for cell_m {cell} m: expected at most {MAX_CELLS} cells, "
                          f"got {shape[0]}x{shape[1]}")
-    ij = np.floor((ab - origin) / cell).astype(np.int64)
-    flat = ij[:, 0] * shape[1] + ij[:, 1]
     size = shape[0] * shape[1]
-    hit_max = np.full(size, -np.inf, dtype=np.float32)
-    hit_min = np.full(size, np.inf, dtype=np.float32)
-    np.maximum.at(hit_max, flat, h.astype(np.float32))
-    np.minimum.at(hit_min, flat, h.astype(np.float32))
-    hit_max[~np.isfinite(hit_max)] = np.nan
-    hit_min[~np.isfinite(hit_min)] = np.nan
-    raised = h > s.raised_min_m
-    below = h < -s.pit_min_m
-    n_raised = np.bincount(flat[raised], minlength=size).astype(np.int32)
-    n_below = np.bincount(flat[below], minlength=size).astype(np.int32)
-    n_floor = np.bincount(flat[~raised & ~below], minlength=size).astype(np.int32)
+    ij, _, hit_max, hit_min, n_raised, n_below, n_floor = cell_evidence(
+        np.ascontiguousarray(ab), np.ascontiguousarray(h), origin, cell, shape[1], size, s.raised_min_m, s.pit_min_m)
     pass_min = np.full(size, np.inf, dtype=np.float32)
     n_pass = np.zeros(size, dtype=np.int32)
     n_pass_below = np.zeros(size, dtype=np.int32)

@@ -33,6 +33,7 @@ from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.extent import Interval
 from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
 from triscan.fusion.gateways import Gateway, GatewaySettings, gateways
+from triscan.fusion.grid_kernel import on_robot_tiles
 from triscan.fusion.heightgrid import GridSettings, HeightGrid, build_grid
 from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
@@ -235,14 +236,7 @@ def _on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArr
     tile, reach = half_m, math.sqrt(2.0) * half_m
     lo = q[:, :2].min(axis=0) - reach
     hi = q[:, :2].max(axis=0) + reach
-    near = np.flatnonzero((p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1]))
-    if not len(near):
-        return out
     wide = int((hi[1] - lo[1]) / tile) + 2  # tiles per row: keys i * wide + j are unique
-
-    def key(xy: NDArray[np.float64]) -> NDArray[np.int64]:
-        t = np.floor((xy - lo) / tile).astype(np.int64)
-        return t[..., 0] * wide + t[..., 1]
 
     # the tiles each robot's box touches (at most 4 x 4), as (tile key, robot) pairs
     steps = np.arange(4)
@@ -259,19 +253,10 @@ def _on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArr
     rank = np.arange(len(pair_key)) - np.repeat(start, np.diff(np.append(start, len(pair_key))))
     slots = np.full((len(tiles), int(rank.max()) + 1), -1, dtype=np.int64)
     slots[np.searchsorted(tiles, pair_key), rank] = pair_robot
-    pk = key(p[near, :2])
-    at = np.minimum(np.searchsorted(tiles, pk), len(tiles) - 1)
-    hit = tiles[at] == pk
-    near, at = near[hit], at[hit]
-    cos, sin = np.cos(q[:, 2]), np.sin(q[:, 2])
-    for k in range(slots.shape[1]):
-        r = slots[at, k]
-        use = r >= 0
-        idx, r = near[use], r[use]
-        dx, dy = p[idx, 0] - q[r, 0], p[idx, 1] - q[r, 1]
-        inside = (np.abs(cos[r] * dx + sin[r] * dy) <= half_m) & (np.abs(-sin[r] * dx + cos[r] * dy) <= half_m)
-        out[idx[inside]] = True
-    return out
+    # each point against the robots whose boxes touch its tile (compiled: one loop over the points)
+    qx, qy = np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1])
+    return on_robot_tiles(np.ascontiguousarray(p, dtype=np.float64), lo, hi, tile, wide, tiles, slots, qx, qy,
+                          np.cos(q[:, 2]), np.sin(q[:, 2]), half_m)
 
 
 # ---------------------------------------------------------------------------- the summary

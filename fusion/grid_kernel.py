@@ -1,0 +1,143 @@
+"""The summary's passes over every voxel, compiled: the height grid's cells and the robots' bodies.
+
+A summary touches every voxel of the fused map a few times: which lie on a robot's body
+(:func:`triscan.fusion.obstacles._on_robots`), which cell each falls in and what each cell then
+holds (:func:`triscan.fusion.heightgrid.build_grid`). In numpy those are whole-array passes over
+(M, 2) arrays, and numpy (2.4 here) runs arrays two columns wide element by element — a broadcast
+subtraction of 346,000 × 2 floats took 2.2 ms against 0.3 ms per column, ``np.maximum.at`` is a
+loop of its own — so the two steps cost 21 and 20 ms of a 157 ms summary at 32 robots. Here each is
+one loop over the voxels, compiled by Numba (``cache=True``, ``nogil=True``), with the numpy
+version's arithmetic operation for operation, so the results are equal bit for bit
+(``tests/test_grid_kernel.py`` compares them with numpy written apart). Pure maths: arrays in,
+arrays out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def cell_evidence(ab: np.ndarray, h: np.ndarray, origin: np.ndarray, cell_m: float, ny: int, size: int,
+                  raised_min_m: float, pit_min_m: float) -> tuple[np.ndarray, ...]:
+    """Each voxel's cell and each cell's hits.
+
+    Parameters
+    ----------
+    ab : np.ndarray
+        (M, 2) float64 voxel floor coordinates, m.
+    h : np.ndarray
+        (M,) float64 voxel heights above the floor, m.
+    origin : np.ndarray
+        (2,) float64 floor coordinates of cell (0, 0)'s corner, m.
+    cell_m : float
+    ny, size : int
+        Cells per row of the grid, and cells in all; every voxel must fall inside.
+    raised_min_m, pit_min_m : float
+        A voxel higher than ``raised_min_m`` is raised, lower than ``-pit_min_m`` below the floor;
+        the others lie on it.
+
+    Returns
+    -------
+    ij : np.ndarray
+        (M, 2) int64 each voxel's cell, ``floor((ab - origin) / cell_m)``.
+    flat : np.ndarray
+        (M,) int64 ``i * ny + j``.
+    hit_max, hit_min : np.ndarray
+        (size,) float32 the highest and lowest ``float32(h)`` per cell, NaN where no voxel.
+    n_raised, n_below, n_floor : np.ndarray
+        (size,) int32 voxels per cell above, below and on the floor.
+
+    Raises
+    ------
+    ValueError
+        When a voxel falls outside the grid (compiled code checks no index itself).
+    """
+    m = ab.shape[0]
+    ij = np.empty((m, 2), np.int64)
+    flat = np.empty(m, np.int64)
+    hit_max = np.full(size, -np.inf, np.float32)
+    hit_min = np.full(size, np.inf, np.float32)
+    n_raised = np.zeros(size, np.int32)
+    n_below = np.zeros(size, np.int32)
+    n_floor = np.zeros(size, np.int32)
+    for k in range(m):
+        i = np.int64(math.floor((ab[k, 0] - origin[0]) / cell_m))
+        j = np.int64(math.floor((ab[k, 1] - origin[1]) / cell_m))
+        c = i * ny + j
+        if i < 0 or j < 0 or j >= ny or c >= size:
+            raise ValueError("cell_evidence: a voxel falls outside the grid")
+        ij[k, 0] = i
+        ij[k, 1] = j
+        flat[k] = c
+        v = np.float32(h[k])
+        if v > hit_max[c]:
+            hit_max[c] = v
+        if v < hit_min[c]:
+            hit_min[c] = v
+        if h[k] > raised_min_m:
+            n_raised[c] += 1
+        elif h[k] < -pit_min_m:
+            n_below[c] += 1
+        else:
+            n_floor[c] += 1
+    for c in range(size):
+        if not math.isfinite(hit_max[c]):
+            hit_max[c] = np.nan
+        if not math.isfinite(hit_min[c]):
+            hit_min[c] = np.nan
+    return ij, flat, hit_max, hit_min, n_raised, n_below, n_floor
+
+
+@njit(cache=True, nogil=True)
+def on_robot_tiles(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, tile_m: float, wide: int, tiles: np.ndarray,
+                   slots: np.ndarray, qx: np.ndarray, qy: np.ndarray, cos: np.ndarray, sin: np.ndarray,
+                   half_m: float) -> np.ndarray:
+    """Which points lie within ``half_m`` of a robot's centre in its own x and y.
+
+    Parameters
+    ----------
+    p : np.ndarray
+        (M, >= 2) float64 points, m (x and y are read).
+    lo, hi : np.ndarray
+        (2,) float64 the box the robots' squares lie in; points outside it are on none, m.
+    tile_m : float
+        Edge of the tiles the box is cut into, from ``lo``; tile ``(ti, tj)`` has key ``ti * wide + tj``.
+    tiles : np.ndarray
+        (T,) int64 ascending keys of the tiles some robot's square may touch.
+    slots : np.ndarray
+        (T, S) int64 the robots (indices into ``qx`` ...) whose squares may touch each tile, -1 past the last.
+    qx, qy, cos, sin : np.ndarray
+        (R,) float64 each robot's centre, m, and the cosine and sine of its yaw.
+    half_m : float
+
+    Returns
+    -------
+    np.ndarray
+        (M,) bool.
+    """
+    m = p.shape[0]
+    out = np.zeros(m, np.bool_)
+    n_tiles = tiles.shape[0]
+    for k in range(m):
+        x = p[k, 0]
+        y = p[k, 1]
+        if not (x >= lo[0] and x <= hi[0] and y >= lo[1] and y <= hi[1]):
+            continue
+        key = np.int64(math.floor((x - lo[0]) / tile_m)) * wide + np.int64(math.floor((y - lo[1]) / tile_m))
+        at = np.searchsorted(tiles, key)
+        if at >= n_tiles or tiles[at] != key:
+            continue
+        for s in range(slots.shape[1]):
+            r = slots[at, s]
+            if r < 0:
+                break
+            dx = x - qx[r]
+            dy = y - qy[r]
+            if abs(cos[r] * dx + sin[r] * dy) <= half_m and abs(-sin[r] * dx + cos[r] * dy) <= half_m:
+                out[k] = True
+                break
+    return out

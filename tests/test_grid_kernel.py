@@ -1,0 +1,61 @@
+"""The summary's compiled passes (fusion/grid_kernel.py) against numpy written apart: equal bit for bit."""
+
+import math
+
+import numpy as np
+import pytest
+
+from triscan.fusion.grid_kernel import cell_evidence
+from triscan.fusion.obstacles import _on_robots
+
+
+def _numpy_cells(ab, h, origin, cell, ny, size, raised_min, pit_min):
+    ij = np.floor((ab - origin) / cell).astype(np.int64)
+    flat = ij[:, 0] * ny + ij[:, 1]
+    hit_max = np.full(size, -np.inf, dtype=np.float32)
+    hit_min = np.full(size, np.inf, dtype=np.float32)
+    np.maximum.at(hit_max, flat, h.astype(np.float32))
+    np.minimum.at(hit_min, flat, h.astype(np.float32))
+    hit_max[~np.isfinite(hit_max)] = np.nan
+    hit_min[~np.isfinite(hit_min)] = np.nan
+    raised, below = h > raised_min, h < -pit_min
+    counts = [np.bincount(flat[m], minlength=size).astype(np.int32) for m in (raised, below, ~raised & ~below)]
+    return (ij, flat, hit_max, hit_min, *counts)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cell_evidence_equals_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    m, cell = 5000, 0.01
+    ab = rng.uniform(-0.7, 0.9, size=(m, 2))
+    ab[:10] = np.round(ab[:10] / cell) * cell  # on cell edges
+    h = np.concatenate([rng.normal(0, 0.003, m // 2), rng.uniform(-0.1, 0.2, m - m // 2)])
+    origin = (np.floor(ab.min(axis=0) / cell) - 1) * cell
+    ny = int((ab[:, 1].max() - origin[1]) / cell) + 2
+    nx = int((ab[:, 0].max() - origin[0]) / cell) + 2
+    got = cell_evidence(ab, h, origin, cell, ny, nx * ny, 0.005, 0.004)
+    ref = _numpy_cells(ab, h, origin, cell, ny, nx * ny, 0.005, 0.004)
+    for a, b in zip(got, ref, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    assert got[4].sum() + got[5].sum() + got[6].sum() == m
+
+
+def test_cell_evidence_refuses_a_voxel_outside_the_grid() -> None:
+    ab = np.array([[0.0, 0.0], [0.5, 0.5]])
+    with pytest.raises(ValueError, match="outside the grid"):
+        cell_evidence(ab, np.zeros(2), np.zeros(2), 0.01, 10, 100, 0.005, 0.004)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_on_robots_equals_every_point_against_every_robot(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    poses = np.column_stack([rng.uniform(-1, 1, 12), rng.uniform(-1, 1, 12), rng.uniform(-math.pi, math.pi, 12)])
+    p = np.column_stack([rng.uniform(-1.2, 1.2, 20000), rng.uniform(-1.2, 1.2, 20000), rng.uniform(0, 0.1, 20000)])
+    p[:12, :2] = poses[:, :2] + 0.0549  # near the edges of the squares
+    half = 0.055
+    dx = p[:, None, 0] - poses[None, :, 0]
+    dy = p[:, None, 1] - poses[None, :, 1]
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    brute = ((np.abs(c * dx + s * dy) <= half) & (np.abs(-s * dx + c * dy) <= half)).any(axis=1)
+    got = _on_robots(p, poses, half)
+    assert 0 < got.sum() < len(p) and np.array_equal(got, brute)
