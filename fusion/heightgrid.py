@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.floor import FloorPlane
-from triscan.fusion.grid_kernel import cell_evidence
+from triscan.fusion.summary_kernel import cell_evidence
 
 #: most cells of one grid (40 m x 40 m at 10 mm)
 MAX_CELLS = 16_000_000

@@ -33,13 +33,13 @@ from triscan.fusion.crossing import CrossingSettings
 from triscan.fusion.extent import Interval
 from triscan.fusion.floor import FloorPlane, FloorSettings, fit_floor
 from triscan.fusion.gateways import Gateway, GatewaySettings, gateways
-from triscan.fusion.grid_kernel import on_robot_tiles
 from triscan.fusion.heightgrid import GridSettings, HeightGrid, build_grid
 from triscan.fusion.incremental import SummaryCache
 from triscan.fusion.membership import VoxelRobots
 from triscan.fusion.pits import Pit, PitSettings, pits
 from triscan.fusion.rules import Verdict, gap_verdict, gateway_verdict, step_verdict
 from triscan.fusion.steps import RaisedRegion, RaisedSettings, raised_regions
+from triscan.fusion.summary_kernel import on_robot_tiles
 from triscan.fusion.views import ViewSettings, far_side, view_of
 from triscan.protocol import Dimension, Need, Obstacle
 from triscan.protocol.checks import check_points
@@ -280,12 +280,17 @@ class _Entry:
 
 
 def warm_up() -> int:
-    """Load what a first summary would load on the way: Open3D, for the regions' nearest-neighbour search
-    (about a second: the first summary of a new worker would pay it, and every Profile waiting on that
+    """Load what a first summary would load on the way: Open3D, for the regions' nearest-neighbour search,
+    and the compiled loops (:mod:`~triscan.fusion.summary_kernel`; about a second each, compiled the first
+    time on a machine: the first summary of a new worker would pay it, and every Profile waiting on that
     summary with it). Returns 0; a summary worker runs it as it starts."""
     from triscan.fusion.align import NearestNeighbours
+    from triscan.fusion.summary_kernel import cell_evidence, closeness
 
     NearestNeighbours(np.zeros((1, 3))).query(np.zeros((1, 3)))
+    cell_evidence(np.zeros((1, 2)), np.zeros(1), np.full(2, -1.0), 1.0, 3, 9, 0.005, 0.004)
+    _on_robots(np.zeros((1, 3)), np.zeros((1, 3)), 0.05)
+    closeness(np.zeros((1, 2)), np.zeros((1, 2)), 0.01)
     return 0
 
 

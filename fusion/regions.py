@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from triscan.fusion.align import NearestNeighbours
 from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.heightgrid import HeightGrid
+from triscan.fusion.summary_kernel import closeness
 
 #: point pairs above which a closest pair is found through a nearest-neighbour index
 _BRUTE_PAIRS = 250_000
@@ -94,9 +95,7 @@ def edge_heading(ab: NDArray[np.float64]) -> float:
     t = np.radians(np.arange(0.0, 90.0, _EDGE_STEP_DEG))
     c1 = p @ np.stack([np.cos(t), np.sin(t)])  # (K, T)
     c2 = p @ np.stack([-np.sin(t), np.cos(t)])
-    d1 = np.minimum(c1.max(axis=0) - c1, c1 - c1.min(axis=0))
-    d2 = np.minimum(c2.max(axis=0) - c2, c2 - c2.min(axis=0))
-    score = (1.0 / np.maximum(np.minimum(d1, d2), _EDGE_D0_M)).sum(axis=0)
+    score = closeness(c1, c2, _EDGE_D0_M)
     return float(t[int(np.argmax(score))])
 
 

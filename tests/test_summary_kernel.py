@@ -1,12 +1,12 @@
-"""The summary's compiled passes (fusion/grid_kernel.py) against numpy written apart: equal bit for bit."""
+"""The summary's compiled passes (fusion/summary_kernel.py) against numpy written apart: equal bit for bit."""
 
 import math
 
 import numpy as np
 import pytest
 
-from triscan.fusion.grid_kernel import cell_evidence
 from triscan.fusion.obstacles import _on_robots
+from triscan.fusion.summary_kernel import cell_evidence, closeness
 
 
 def _numpy_cells(ab, h, origin, cell, ny, size, raised_min, pit_min):
@@ -59,3 +59,16 @@ def test_on_robots_equals_every_point_against_every_robot(seed: int) -> None:
     brute = ((np.abs(c * dx + s * dy) <= half) & (np.abs(-s * dx + c * dy) <= half)).any(axis=1)
     got = _on_robots(p, poses, half)
     assert 0 < got.sum() < len(p) and np.array_equal(got, brute)
+
+
+@pytest.mark.parametrize("k", [1, 62, 1000])
+def test_closeness_equals_numpy(k: int) -> None:
+    rng = np.random.default_rng(k)
+    p = rng.normal(size=(k, 2)) * 0.1
+    t = np.radians(np.arange(0.0, 90.0, 1.0))
+    c1 = p @ np.stack([np.cos(t), np.sin(t)])
+    c2 = p @ np.stack([-np.sin(t), np.cos(t)])
+    d1 = np.minimum(c1.max(axis=0) - c1, c1 - c1.min(axis=0))
+    d2 = np.minimum(c2.max(axis=0) - c2, c2 - c2.min(axis=0))
+    ref = (1.0 / np.maximum(np.minimum(d1, d2), 0.01)).sum(axis=0)
+    assert np.array_equal(closeness(c1, c2, 0.01), ref)

@@ -1,15 +1,17 @@
-"""The summary's passes over every voxel, compiled: the height grid's cells and the robots' bodies.
+"""The summary's inner loops, compiled: the passes over every voxel, and a region's shape.
 
 A summary touches every voxel of the fused map a few times: which lie on a robot's body
 (:func:`triscan.fusion.obstacles._on_robots`), which cell each falls in and what each cell then
 holds (:func:`triscan.fusion.heightgrid.build_grid`). In numpy those are whole-array passes over
 (M, 2) arrays, and numpy (2.4 here) runs arrays two columns wide element by element — a broadcast
 subtraction of 346,000 × 2 floats took 2.2 ms against 0.3 ms per column, ``np.maximum.at`` is a
-loop of its own — so the two steps cost 21 and 20 ms of a 157 ms summary at 32 robots. Here each is
-one loop over the voxels, compiled by Numba (``cache=True``, ``nogil=True``), with the numpy
-version's arithmetic operation for operation, so the results are equal bit for bit
-(``tests/test_grid_kernel.py`` compares them with numpy written apart). Pure maths: arrays in,
-arrays out.
+loop of its own — so the two steps cost 21 and 20 ms of a 157 ms summary at 32 robots. Each
+raised region's shape then scores 90 headings over up to 1,000 of its points
+(:func:`triscan.fusion.regions.edge_heading`): five (K, 90) temporaries in numpy, one pass here.
+Each is one loop, compiled by Numba (``cache=True``, ``nogil=True``), with the numpy version's
+arithmetic operation for operation and its order of summation, so the results are equal bit for
+bit (``tests/test_summary_kernel.py`` compares them with numpy written apart). Pure maths: arrays
+in, arrays out.
 """
 
 from __future__ import annotations
@@ -141,3 +143,43 @@ def on_robot_tiles(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, tile_m: float,
                 out[k] = True
                 break
     return out
+
+
+@njit(cache=True, nogil=True)
+def closeness(c1: np.ndarray, c2: np.ndarray, d0: float) -> np.ndarray:
+    """Zhang et al.'s closeness score of each heading (:func:`triscan.fusion.regions.edge_heading`).
+
+    Parameters
+    ----------
+    c1, c2 : np.ndarray
+        (K, T) float64 the K points' coordinates along and across each of T headings, m.
+    d0 : float
+        The closeness floor, m.
+
+    Returns
+    -------
+    np.ndarray
+        (T,) float64 per heading, the sum over the points (in their order) of ``1 / max(d, d0)``,
+        ``d`` a point's distance to the nearest side of that heading's bounding rectangle.
+    """
+    k, t = c1.shape
+    lo1 = c1[0].copy()
+    hi1 = c1[0].copy()
+    lo2 = c2[0].copy()
+    hi2 = c2[0].copy()
+    for i in range(1, k):
+        for j in range(t):
+            v = c1[i, j]
+            lo1[j] = min(lo1[j], v)
+            hi1[j] = max(hi1[j], v)
+            w = c2[i, j]
+            lo2[j] = min(lo2[j], w)
+            hi2[j] = max(hi2[j], w)
+    score = np.zeros(t)
+    for i in range(k):
+        for j in range(t):
+            a = c1[i, j]
+            b = c2[i, j]
+            d = min(min(hi1[j] - a, a - lo1[j]), min(hi2[j] - b, b - lo2[j]))
+            score[j] += 1.0 / max(d, d0)
+    return score
