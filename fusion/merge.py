@@ -1,7 +1,8 @@
 """The fused map from the robots' own maps: their voxels, placed by their corrections, merged into one grid.
 
 One stable sort of all rows (the robots taken in index order, so each voxel's rows come out by
-robot) and ``reduceat``, no ``ufunc.at``. The service merges at each summary, in its summary
+robot) and one compiled pass over them (:func:`~triscan.fusion.summary_kernel.merge_sorted`: the
+sums numpy's ``reduceat`` gave, bit for bit, a third of its time). The service merges at each summary, in its summary
 worker (:mod:`triscan.fusion.summaryworker`) or, without one, in its own process
 (:meth:`triscan.fusion.fuser.Fuser.fused`): both call :func:`merge_rows`.
 """
@@ -14,7 +15,8 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.fusion.membership import VoxelRobots
-from triscan.fusion.voxelmap import pack_keys
+from triscan.fusion.summary_kernel import merge_sorted, voxel_keys
+from triscan.fusion.voxelmap import KEY_BITS, MAX_VOXEL_INDEX, pack_keys
 
 Merged = tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32], VoxelRobots]
 
@@ -45,18 +47,14 @@ def merge_rows(c: npt.NDArray[np.float64], n: npt.ArrayLike, row_robot: npt.Arra
     if not len(c):
         return np.empty((0, 3)), np.empty(0, np.uint32), VoxelRobots.empty()
     nf = np.asarray(n, dtype=np.float64)
-    voxel_keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
-    order = np.argsort(voxel_keys, kind="stable")
-    sk = voxel_keys[order]
-    first = np.empty(len(sk), dtype=bool)
-    first[0] = True
-    np.not_equal(sk[1:], sk[:-1], out=first[1:])
-    starts = np.flatnonzero(first)
-    n_sorted = nf[order]
-    sums = np.add.reduceat(c[order] * n_sorted[:, None], starts, axis=0)
-    tot = np.add.reduceat(n_sorted, starts)
+    cf = np.ascontiguousarray(c, dtype=np.float64)
+    keys, ok = voxel_keys(cf, voxel_m, MAX_VOXEL_INDEX + 1, KEY_BITS, MAX_VOXEL_INDEX)
+    if not ok:
+        pack_keys(np.floor(cf / voxel_m).astype(np.int64))  # raises, naming the range
+    order = np.argsort(keys, kind="stable")
+    starts, centroids, tot = merge_sorted(cf, nf, order, keys[order])
     robot = np.asarray(row_robot, dtype=np.int32)[order]
-    return sums / tot[:, None], tot.astype(np.uint32), VoxelRobots.from_sorted_rows(starts, robot)
+    return centroids, tot.astype(np.uint32), VoxelRobots.from_sorted_rows(starts, robot)
 
 
 def merge_voxels(

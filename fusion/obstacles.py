@@ -285,9 +285,11 @@ def warm_up() -> int:
     time on a machine: the first summary of a new worker would pay it, and every Profile waiting on that
     summary with it). Returns 0; a summary worker runs it as it starts."""
     from triscan.fusion.align import NearestNeighbours
+    from triscan.fusion.merge import merge_rows
     from triscan.fusion.summary_kernel import cell_evidence, closeness
 
     NearestNeighbours(np.zeros((1, 3))).query(np.zeros((1, 3)))
+    merge_rows(np.zeros((1, 3)), np.ones(1, np.uint32), np.zeros(1, np.int32), 0.005)
     cell_evidence(np.zeros((1, 2)), np.zeros(1), np.full(2, -1.0), 1.0, 3, 9, 0.005, 0.004)
     _on_robots(np.zeros((1, 3)), np.zeros((1, 3)), 0.05)
     closeness(np.zeros((1, 2)), np.zeros((1, 2)), 0.01)

@@ -1,6 +1,9 @@
-"""The summary's inner loops, compiled: the passes over every voxel, and a region's shape.
+"""The summary's inner loops, compiled: the merge, the passes over every voxel, and a region's shape.
 
-A summary touches every voxel of the fused map a few times: which lie on a robot's body
+A summary first merges every robot's voxels into one map (:func:`triscan.fusion.merge.merge_rows`:
+their keys, one sort, each voxel's count-weighted centroid — 46 ms at 32 robots in numpy, whose
+``add.reduceat`` over (N, 3) rows and key packing ran narrow arrays element by element), then
+touches every voxel of the fused map a few times: which lie on a robot's body
 (:func:`triscan.fusion.obstacles._on_robots`), which cell each falls in and what each cell then
 holds (:func:`triscan.fusion.heightgrid.build_grid`). In numpy those are whole-array passes over
 (M, 2) arrays, and numpy (2.4 here) runs arrays two columns wide element by element — a broadcast
@@ -183,3 +186,126 @@ def closeness(c1: np.ndarray, c2: np.ndarray, d0: float) -> np.ndarray:
             d = min(min(hi1[j] - a, a - lo1[j]), min(hi2[j] - b, b - lo2[j]))
             score[j] += 1.0 / max(d, d0)
     return score
+
+
+@njit(cache=True, nogil=True)
+def voxel_keys(c: np.ndarray, voxel_m: float, bias: int, bits: int, max_index: int) -> tuple[np.ndarray, bool]:
+    """Packed keys (N,) int64 of the voxels of edge ``voxel_m`` that points (N, 3) m fall in, as
+    :func:`triscan.fusion.voxelmap.pack_keys` of ``floor(c / voxel_m)``; False (and keys to ignore)
+    when an index lies beyond ``max_index`` (the caller raises ``pack_keys``' error)."""
+    n = c.shape[0]
+    out = np.empty(n, np.int64)
+    for r in range(n):
+        k = np.int64(0)
+        for a in range(3):
+            i = np.int64(math.floor(c[r, a] / voxel_m))
+            if i < -max_index or i > max_index:
+                return out, False
+            k = (k << bits) | (i + bias)
+        out[r] = k
+    return out, True
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum(x: np.ndarray, n: int) -> float:
+    """numpy's pairwise summation of ``x[:n]`` (its ``add`` reduction: 8 accumulators up to 128
+    elements, halves above), so that a sum here equals numpy's bit for bit."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += x[i]
+        return res
+    if n <= 128:
+        r = x[:8].copy()
+        i = 8
+        while i < n - (n % 8):
+            for j in range(8):
+                r[j] += x[i + j]
+            i += 8
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        while i < n:
+            res += x[i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pairwise_sum(x[:n2], n2) + _pairwise_sum(x[n2:], n - n2)
+
+
+@njit(cache=True, nogil=True)
+def merge_sorted(c: np.ndarray, n: np.ndarray, order: np.ndarray, sorted_keys: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each voxel's first row, count-weighted centroid and count, from rows sorted by voxel key.
+
+    What ``np.add.reduceat`` of ``c[order] * n[order]`` and of ``n[order]`` at the voxels' first
+    rows gives, divided: each sum is the voxel's first row plus numpy's pairwise sum of the others.
+
+    Parameters
+    ----------
+    c : np.ndarray
+        (N, 3) float64 the rows' centroids, m.
+    n : np.ndarray
+        (N,) float64 their counts.
+    order : np.ndarray
+        (N,) int64 the rows in key order; ``sorted_keys`` (N,) their keys in that order (N >= 1).
+
+    Returns
+    -------
+    starts : np.ndarray
+        (M,) int64 each voxel's first position in ``order``.
+    centroids : np.ndarray
+        (M, 3) float64, m.
+    counts : np.ndarray
+        (M,) float64.
+    """
+    m = order.shape[0]
+    g = 1
+    for r in range(1, m):
+        if sorted_keys[r] != sorted_keys[r - 1]:
+            g += 1
+    starts = np.empty(g + 1, np.int64)
+    starts[0] = 0
+    j = 1
+    for r in range(1, m):
+        if sorted_keys[r] != sorted_keys[r - 1]:
+            starts[j] = r
+            j += 1
+    starts[g] = m
+    cent = np.empty((g, 3))
+    tot = np.empty(g)
+    buf = np.empty((4, 64))
+    for s in range(g):
+        lo = starts[s]
+        k = starts[s + 1] - lo - 1  # the rows after the first
+        o = order[lo]
+        t0 = n[o]
+        x0, y0, z0 = c[o, 0] * t0, c[o, 1] * t0, c[o, 2] * t0
+        if k < 8:  # numpy's pairwise sum of fewer than 8 is the plain sum from 0
+            rt = rx = ry = rz = 0.0
+            for i in range(lo + 1, lo + 1 + k):
+                oi = order[i]
+                w = n[oi]
+                rt += w
+                rx += c[oi, 0] * w
+                ry += c[oi, 1] * w
+                rz += c[oi, 2] * w
+        else:
+            if buf.shape[1] < k:
+                buf = np.empty((4, 2 * k))
+            for i in range(k):
+                oi = order[lo + 1 + i]
+                w = n[oi]
+                buf[0, i] = w
+                buf[1, i] = c[oi, 0] * w
+                buf[2, i] = c[oi, 1] * w
+                buf[3, i] = c[oi, 2] * w
+            rt = _pairwise_sum(buf[0], k)
+            rx = _pairwise_sum(buf[1], k)
+            ry = _pairwise_sum(buf[2], k)
+            rz = _pairwise_sum(buf[3], k)
+        t = t0 + rt
+        tot[s] = t
+        cent[s, 0] = (x0 + rx) / t
+        cent[s, 1] = (y0 + ry) / t
+        cent[s, 2] = (z0 + rz) / t
+    return starts[:g], cent, tot

@@ -41,4 +41,7 @@ def transform_points(A2B: npt.ArrayLike, P_A: npt.ArrayLike, name: str = "P_A") 
     if T.shape != (4, 4):
         raise ValueError(f"A2B: expected shape (4, 4), got {T.shape}")
     P = check_points(P_A, name, finite=False)
-    return P @ T[:3, :3].T + T[:3, 3]
+    out = P @ T[:3, :3].T
+    for k in range(3):  # per column: numpy 2.4 broadcasts a (3,) row over (N, 3) element by element (4x slower)
+        out[:, k] += T[k, 3]
+    return out

@@ -5,8 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from triscan.fusion.merge import merge_rows
 from triscan.fusion.obstacles import _on_robots
 from triscan.fusion.summary_kernel import cell_evidence, closeness
+from triscan.fusion.voxelmap import pack_keys
 
 
 def _numpy_cells(ab, h, origin, cell, ny, size, raised_min, pit_min):
@@ -72,3 +74,37 @@ def test_closeness_equals_numpy(k: int) -> None:
     d2 = np.minimum(c2.max(axis=0) - c2, c2 - c2.min(axis=0))
     ref = (1.0 / np.maximum(np.minimum(d1, d2), 0.01)).sum(axis=0)
     assert np.array_equal(closeness(c1, c2, 0.01), ref)
+
+
+def _numpy_merge(c, n, robot, voxel_m):
+    keys = pack_keys(np.floor(c / voxel_m).astype(np.int64))
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    first = np.r_[True, sk[1:] != sk[:-1]]
+    starts = np.flatnonzero(first)
+    ns = n.astype(np.float64)[order]
+    sums = np.add.reduceat(c[order] * ns[:, None], starts, axis=0)
+    tot = np.add.reduceat(ns, starts)
+    return sums / tot[:, None], tot.astype(np.uint32)
+
+
+@pytest.mark.parametrize("rows_per_voxel", [1, 7, 8, 9, 40, 129, 700])
+def test_merge_rows_equals_numpy_reduceat(rows_per_voxel: int) -> None:
+    """Voxels of 1 to 700 rows: numpy's pairwise sums (8 accumulators, halves above 128) reproduced."""
+    rng = np.random.default_rng(rows_per_voxel)
+    m = 6000
+    c = rng.normal(size=(m, 3)) * 0.05 + 0.5
+    c[: m // 3] = 0.5012 + rng.normal(size=(m // 3, 3)) * 1e-4  # one crowded voxel
+    k = rows_per_voxel * 5
+    c[m // 3: m // 3 + k] = np.repeat(rng.normal(size=(5, 3)) * 0.1, rows_per_voxel, axis=0) + 1e-4
+    n = rng.integers(1, 60, m).astype(np.uint32)
+    robot = np.sort(rng.integers(0, 6, m)).astype(np.int32)
+    got_c, got_n, _ = merge_rows(c, n, robot, 0.005)
+    ref_c, ref_n = _numpy_merge(c, n, robot, 0.005)
+    assert np.array_equal(got_c, ref_c) and np.array_equal(got_n, ref_n)
+
+
+def test_merge_rows_refuses_points_beyond_the_key_range() -> None:
+    c = np.array([[0.0, 0.0, 0.0], [1e9, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="voxel indices within"):
+        merge_rows(c, np.ones(2, np.uint32), np.zeros(2, np.int32), 0.005)
