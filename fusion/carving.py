@@ -467,18 +467,29 @@ class ClearanceGrid:
         centres, whose re-binning into the fused grid moves evidence by at most half a cell. A cell
         no ray passed (only floor gaps) keeps z = +inf: it is placed as if at the floor.
         """
+        keys, vals = self.raw()
+        return place_cells(keys, vals, self.settings.cell_m, T)
+
+    def raw(self) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]]:
+        """The cells as the robot's odometry placed them: keys (M,) (:func:`pack_cells`) and the fields (copies)."""
         self.flush()
-        keys = self.cells.keys()
-        ij = unpack_cells(keys)
-        c = np.empty((len(keys), 3))
-        c[:, :2] = (ij + 0.5) * self.settings.cell_m
-        vals = {name: self.cells.values(name) for name in CLEARANCE_FIELDS}
-        passed = np.isfinite(vals["zmin"])
-        c[:, 2] = np.where(passed, vals["zmin"], 0.0)
-        if T is not None:
-            c = transform_points(T, c)
-        c[~passed, 2] = np.inf
-        return c, vals
+        return self.cells.keys(), {name: self.cells.values(name) for name in CLEARANCE_FIELDS}
+
+
+def place_cells(keys: npt.NDArray[np.int64], vals: dict[str, npt.NDArray], cell_m: float,
+                T: npt.NDArray[np.float64] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
+    """Cells (keys (M,) of ``cell_m`` cells and their fields) under the transform ``T`` (4, 4): centres
+    (M, 3) m (x, y, zmin) and the fields (:meth:`ClearanceGrid.placed`)."""
+    ij = unpack_cells(keys)
+    c = np.empty((len(keys), 3))
+    for k in range(2):  # per column: numpy 2.4 runs (M, 2) arrays element by element
+        c[:, k] = (ij[:, k] + 0.5) * cell_m
+    passed = np.isfinite(vals["zmin"])
+    c[:, 2] = np.where(passed, vals["zmin"], 0.0)
+    if T is not None:
+        c = transform_points(T, c)
+    c[~passed, 2] = np.inf
+    return c, vals
 
 
 def merge_clearance(parts: list[tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]],
@@ -493,12 +504,16 @@ def merge_clearance(parts: list[tuple[npt.NDArray[np.float64], dict[str, npt.NDA
         return np.zeros((0, 3)), {name: np.zeros(0, f.dtype) for name, f in CLEARANCE_FIELDS.items()}
     c = np.concatenate([p[0] for p in parts])
     vals = {name: np.concatenate([p[1][name] for p in parts]) for name in CLEARANCE_FIELDS}
-    ij = np.floor(c[:, :2] / cell_m).astype(np.int64)
+    ij = np.empty((len(c), 2), np.int64)
+    for k in range(2):  # per column (see place_cells)
+        ij[:, k] = np.floor(c[:, k] / cell_m)
     table = SparseCells(CLEARANCE_FIELDS)
     table.insert(pack_cells(ij), {**vals, "zmin": c[:, 2]})
     keys = table.keys()
     out = np.empty((len(keys), 3))
-    out[:, :2] = (unpack_cells(keys) + 0.5) * cell_m
+    ij = unpack_cells(keys)
+    for k in range(2):
+        out[:, k] = (ij[:, k] + 0.5) * cell_m
     merged = {name: table.values(name) for name in CLEARANCE_FIELDS}
     out[:, 2] = merged["zmin"]
     return out, merged

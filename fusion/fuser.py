@@ -112,6 +112,7 @@ class RobotTrack:
     alive: bool = False
     map_version: int = 0
     placed: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, centroids, counts)
+    raw: tuple[Any, ...] | None = None  # cache: (map_version, centroids, counts) before the correction
     clearance: ClearanceGrid = field(default_factory=ClearanceGrid)
     placed_clear: tuple[Any, ...] | None = None  # cache: (map_version, correction bytes, cells, fields)
     #: SweepDones seen, by (boot, sweep_id - 1): duplicates are dropped, and ``upto`` is what an
@@ -167,8 +168,15 @@ class RobotTrack:
         """The robot's voxels under its correction: centroids (M, 3) m and counts (M,); cached."""
         tag = (self.map_version, self.correction.tobytes())
         if self.placed is None or self.placed[:2] != tag:
-            self.placed = (*tag, transform_points(self.correction, self.voxmap.centroids()), self.voxmap.counts())
+            c, n = self.raw_voxels()
+            self.placed = (*tag, transform_points(self.correction, c), n)
         return self.placed[2], self.placed[3]
+
+    def raw_voxels(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]:
+        """The robot's voxels as its odometry placed them: centroids (M, 3) m and counts (M,); cached."""
+        if self.raw is None or self.raw[0] != self.map_version:
+            self.raw = (self.map_version, self.voxmap.centroids(), self.voxmap.counts())
+        return self.raw[1], self.raw[2]
 
 
 @dataclass
@@ -184,6 +192,12 @@ class FusionCounters:
     resend_requests: int = 0
     profiles_missed: int = 0  # missing from a finished sweep when first checked
     profiles_lost: int = 0  # still missing after every resend request
+
+
+def _with(raw: tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]], T: npt.NDArray[np.float64]
+          ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray], npt.NDArray[np.float64]]:
+    """A robot's free-space cells (keys, fields) and its correction, as :meth:`Fuser._hand_over` takes them."""
+    return raw[0], raw[1], T
 
 
 class Fuser:
@@ -576,7 +590,7 @@ class Fuser:
             return SummaryContext(tuple(self.robot_ids), self.settings.obstacles, self._floor,
                                   self._corrections_version, self.settings.floor_refit_growth,
                                   self.settings.floor_fit_voxels, poses if len(poses) else None, self.aligned_ids(),
-                                  self.drift_m(), self.settings.voxel_m)
+                                  self.drift_m(), self.settings.voxel_m, self.settings.carve.cell_m)
 
     def aligned_ids(self) -> tuple[str, ...]:
         """Ids of the robots placed by matching their views to the others' (a converged correction with
@@ -621,11 +635,16 @@ class Fuser:
         executor = self.summary_executor
         if executor is None:
             return None
-        cells, fields = self.clearance()
-        indices, placed, version = self._placed()
+        with self._lock:  # the robots' own evidence: the worker places it by their corrections
+            tracks = sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
+            indices = [r.index for r in tracks]
+            raw = [r.raw_voxels() for r in tracks]
+            corrections = [r.correction.copy() for r in tracks]
+            clear = [_with(r.clearance.raw(), r.correction.copy()) for r in self.robots.values()]
+            version = self._version
         ctx = self._summary_context()
         try:
-            rows, out = self._hand_over(placed, indices, cells, fields)
+            rows, out = self._hand_over(raw, indices, corrections, clear)
             done: SummaryResult = executor.submit(summarise_shared, rows, out, ctx,
                                                   incremental=self.summary_cache is not None).result()
         except (RuntimeError, OSError) as exc:  # BrokenProcessPool is a RuntimeError; OSError: no shared memory
@@ -643,10 +662,17 @@ class Fuser:
             self.merge_seconds = done.merge_s
         return version, done
 
-    def _hand_over(self, placed: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]], indices: list[int],
-                   cells: npt.NDArray[np.float64], fields: dict[str, npt.NDArray]) -> tuple[Layout, str]:
-        """Copy the robots' placed voxels (their robot indices ``indices``) and the free-space cells into
-        the rows block, and reserve the merged map's; returns the rows' layout and the merged block's name.
+    def _hand_over(self, raw: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.uint32]]], indices: list[int],
+                   corrections: list[npt.NDArray[np.float64]],
+                   clear: list[tuple[npt.NDArray[np.int64], dict[str, npt.NDArray], npt.NDArray[np.float64]]],
+                   ) -> tuple[Layout, str]:
+        """Copy the robots' voxels (their robot indices ``indices``, their ``corrections``) and their
+        free-space cells (keys, fields, correction) into the rows block as their odometry placed them,
+        and reserve the merged map's; returns the rows' layout and the merged block's name.
+
+        The worker places and merges them (:func:`~triscan.fusion.summaryworker.summarise_shared`):
+        in this process, which ingests, the placing and the merge of the cells cost 90 ms a summary at
+        32 robots, three times what they cost alone.
 
         Raises
         ------
@@ -654,10 +680,15 @@ class Fuser:
             When there is no shared memory for them.
         """
         rows = self._rows_block.write_parts(
-            {"c": [p[0] for p in placed], "n": [p[1] for p in placed]}, {"c": np.float64, "n": np.uint32},
-            {"lengths": np.array([len(p[0]) for p in placed], np.int64), "robots": np.array(indices, np.int64),
-             "clear_cells": cells, **{f"clear_{k}": v for k, v in fields.items()}})
-        return rows, self._merged_block.reserve(merged_bytes(sum(len(p[0]) for p in placed)))
+            {"c": [p[0] for p in raw], "n": [p[1] for p in raw], "clear_keys": [q[0] for q in clear],
+             **{f"clear_{k}": [q[1][k] for q in clear] for k in CLEARANCE_FIELDS}},
+            {"c": np.float64, "n": np.uint32, "clear_keys": np.int64,
+             **{f"clear_{k}": f.dtype for k, f in CLEARANCE_FIELDS.items()}},
+            {"lengths": np.array([len(p[0]) for p in raw], np.int64), "robots": np.array(indices, np.int64),
+             "corrections": np.array(corrections, np.float64).reshape(-1, 4, 4),
+             "clear_lengths": np.array([len(q[0]) for q in clear], np.int64),
+             "clear_corrections": np.array([q[2] for q in clear], np.float64).reshape(-1, 4, 4)})
+        return rows, self._merged_block.reserve(merged_bytes(sum(len(p[0]) for p in raw)))
 
     @property
     def version(self) -> int:

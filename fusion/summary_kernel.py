@@ -89,11 +89,11 @@ def cell_evidence(ab: np.ndarray, h: np.ndarray, origin: np.ndarray, cell_m: flo
             n_below[c] += 1
         else:
             n_floor[c] += 1
-    for c in range(size):
-        if not math.isfinite(hit_max[c]):
-            hit_max[c] = np.nan
-        if not math.isfinite(hit_min[c]):
-            hit_min[c] = np.nan
+    for q in range(size):
+        if not math.isfinite(hit_max[q]):
+            hit_max[q] = np.nan
+        if not math.isfinite(hit_min[q]):
+            hit_min[q] = np.nan
     return ij, flat, hit_max, hit_min, n_raised, n_below, n_floor
 
 

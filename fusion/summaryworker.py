@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from triscan.fusion.carving import CLEARANCE_FIELDS
+from triscan.fusion.carving import CLEARANCE_FIELDS, merge_clearance, place_cells
 from triscan.fusion.floor import FloorFit, floor_of_map
 from triscan.fusion.heightgrid import HeightGrid
 from triscan.fusion.incremental import SummaryCache
@@ -33,6 +33,7 @@ from triscan.fusion.merge import Merged, merge_rows
 from triscan.fusion.obstacles import ObstacleSettings, summarise_map
 from triscan.fusion.sharedarrays import Layout, nbytes_of, read_views, write_arrays
 from triscan.protocol import Obstacle
+from triscan.protocol.geometry import transform_points
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,8 @@ class SummaryContext:
         Each robot's odometry drift, m (:meth:`Fuser.drift_m`).
     voxel_m : float
         The fused map's voxel edge, m (the worker's merge).
+    carve_cell_m : float
+        The free-space cells' edge, m (the worker's merge of the robots' cells).
     """
 
     robot_ids: tuple[str, ...]
@@ -74,6 +77,7 @@ class SummaryContext:
     aligned: tuple[str, ...]
     drift: Mapping[str, float]
     voxel_m: float
+    carve_cell_m: float
 
 
 @dataclass
@@ -140,24 +144,43 @@ _WORKER_CACHE = SummaryCache()
 
 
 def summarise_shared(rows: Layout, out_block: str, ctx: SummaryContext, incremental: bool = True) -> SummaryResult:
-    """A summary in the worker process: the map's arrays read from shared memory (``rows``: the robots'
-    placed voxels ``c``, ``n``, each robot's row count ``lengths`` and index ``robots``, the free-space
-    cells ``clear_cells`` and ``clear_<field>``), the merged map written to ``out_block``.
+    """A summary in the worker process: the map's arrays read from shared memory, the merged map written
+    to ``out_block``.
 
+    ``rows`` holds the robots' voxels as their odometry placed them (``c``, ``n``; each robot's row
+    count ``lengths``, index ``robots`` and correction ``corrections``) and their free-space cells
+    (``clear_keys``, ``clear_<field>``; ``clear_lengths``, ``clear_corrections``): placed here as
+    :meth:`RobotTrack.placed_voxels <triscan.fusion.fuser.RobotTrack.placed_voxels>` and
+    :meth:`ClearanceGrid.placed <triscan.fusion.carving.ClearanceGrid.placed>` place them, then merged.
     The grid comes back with its cells only (:meth:`HeightGrid.cells_only`).
     """
     a = read_views(rows)
     t0 = time.perf_counter()
     robot = np.repeat(a["robots"].astype(np.int32), a["lengths"])
-    merged = merge_rows(a["c"], a["n"], robot, ctx.voxel_m)
+    merged = merge_rows(_placed_rows(a["c"], a["lengths"], a["corrections"]), a["n"], robot, ctx.voxel_m)
     merge_s = time.perf_counter() - t0
     c, n, m = merged
     layout = write_arrays(out_block, {"c": c, "n": n, "offsets": m.offsets, "robot": m.robot})
-    clearance = (a["clear_cells"], {k: a[f"clear_{k}"] for k in CLEARANCE_FIELDS})
+    bounds = np.concatenate([[0], np.cumsum(a["clear_lengths"])])
+    parts = [place_cells(a["clear_keys"][s:e], {k: a[f"clear_{k}"][s:e] for k in CLEARANCE_FIELDS}, ctx.carve_cell_m, T)
+             for s, e, T in zip(bounds[:-1], bounds[1:], a["clear_corrections"], strict=True)]
+    clearance = merge_clearance(parts, ctx.carve_cell_m) if parts else (
+        np.zeros((0, 3)), {k: np.zeros(0, f.dtype) for k, f in CLEARANCE_FIELDS.items()})
     out = summary_of(merged, clearance, ctx, _WORKER_CACHE if incremental else None)
     if out.grid is not None:
         out.grid = out.grid.cells_only()
     out.merged, out.merge_s = layout, merge_s
+    return out
+
+
+def _placed_rows(c: NDArray[np.float64], lengths: NDArray[np.int64],
+                 corrections: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each robot's rows (``lengths`` of ``c`` (N, 3) in turn) under its correction (R, 4, 4), m."""
+    out = np.empty_like(c)
+    start = 0
+    for k, T in zip(lengths.tolist(), corrections, strict=True):
+        out[start:start + k] = transform_points(T, c[start:start + k])
+        start += k
     return out
 
 

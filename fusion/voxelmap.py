@@ -430,7 +430,10 @@ class VoxelMap:
     def centroids(self) -> npt.NDArray[np.float64]:
         """Mean of the points in each voxel, shape (M, 3), m, ``map`` frame."""
         self._merge()
-        return self._sums / self._counts[:, None]
+        out = np.empty_like(self._sums)
+        for k in range(3):  # per column: numpy 2.4 broadcasts (M, 1) over (M, 3) element by element
+            np.divide(self._sums[:, k], self._counts, out=out[:, k])
+        return out
 
     def counts(self) -> npt.NDArray[np.uint32]:
         """Points accumulated per voxel, shape (M,), uint32."""
