@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from triscan.fusion.columns import quantiles
+
 
 @dataclass(frozen=True)
 class Interval:
@@ -139,10 +141,10 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     """
     if len(member_u) == 0:
         return 0.0, math.inf
-    seen_lo, seen_hi = (float(x) for x in np.quantile(member_u, [trim, 1.0 - trim]))
+    seen_lo, seen_hi = (float(x) for x in quantiles(member_u, [trim, 1.0 - trim]))
     # rows over the central part only: at an object's sides a row runs along its boundary, where
     # the points that bound it (a pit's side-wall tops, the floor beside a face) lie inside its chord
-    v0, v1 = (float(x) for x in np.quantile(member_v, [central_trim, 1.0 - central_trim]))
+    v0, v1 = (float(x) for x in quantiles(member_v, [central_trim, 1.0 - central_trim]))
     if v1 - v0 < row_m:
         mid = (v0 + v1) / 2
         v0, v1 = mid - row_m / 2, mid + row_m / 2
@@ -162,7 +164,7 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
                 at_most = float(np.median(chords[ok[0]:tops[ok[0]]]))
     elif v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
-        at_most = float(np.quantile(chords, chord_quantile))
+        at_most = float(quantiles(chords, [chord_quantile])[0])
         if at_most < seen:  # the rows do not run along the whole of what was seen: what their bounds span
             at_most = float(rows.after[both].max() - rows.before[both].min())
             if at_most < seen:

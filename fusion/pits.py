@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from triscan.fusion.columns import col_max, col_min
+from triscan.fusion.columns import col_max, col_min, quantiles
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.regions import Rect, components, groups, join_parts, rect_of
@@ -270,7 +270,7 @@ def _proven_span(u: NDArray[np.float64], cell_m: float) -> float:
     a cell (half a cell at each end), m."""
     if len(u) == 0:
         return 0.0
-    lo, hi = (float(x) for x in np.quantile(u, [_SPAN_TRIM, 1.0 - _SPAN_TRIM]))
+    lo, hi = (float(x) for x in quantiles(u, [_SPAN_TRIM, 1.0 - _SPAN_TRIM]))
     return max(0.0, hi - lo - cell_m)
 
 
@@ -315,7 +315,7 @@ def _depth(g: HeightGrid, vox: NDArray[np.int64], u: NDArray[np.float64], s: Pit
     at least ``bottom_min_m`` deep (shallower hits may be a rim's)."""
     if len(vox) == 0:  # proven by rays alone: deeper than the lowest ray went
         return Interval.bound(g.settings.pit_min_m)
-    deepest = float(-np.percentile(g.h[vox], 2))
+    deepest = float(-quantiles(g.h[vox], [0.02])[0])
     # a bottom cell holds only hits near the deepest level (a wall's cell holds its whole height)
     cij = g.ij[vox]
     flat = g.hit_max[cij[:, 0], cij[:, 1]] <= -deepest + s.bottom_tol_m

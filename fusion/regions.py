@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.align import NearestNeighbours
-from triscan.fusion.columns import col_max, col_min
+from triscan.fusion.columns import col_max, col_min, quantiles
 from triscan.fusion.heightgrid import HeightGrid
 from triscan.fusion.summary_kernel import closeness
 
@@ -64,7 +64,7 @@ def rect_of(ab: NDArray[np.float64], trim: float = 0.0) -> Rect:
     e2 = np.array([-math.sin(t), math.cos(t)])
     c0 = ab.mean(axis=0)
     p = np.stack([(ab - c0) @ e1, (ab - c0) @ e2], axis=1)
-    lo, hi = np.quantile(p, [trim, 1.0 - trim], axis=0)
+    lo, hi = np.stack([quantiles(p[:, 0], [trim, 1.0 - trim]), quantiles(p[:, 1], [trim, 1.0 - trim])], axis=1)
     if hi[0] - lo[0] > hi[1] - lo[1]:
         e1, e2 = e2, -e1
         lo, hi = np.array([lo[1], -hi[0]]), np.array([hi[1], -lo[0]])

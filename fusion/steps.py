@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from triscan.fusion.columns import col_max, col_min
+from triscan.fusion.columns import col_max, col_min, quantiles
 from triscan.fusion.extent import Interval, axis_extent, tighten
 from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.incremental import SummaryCache, digest
@@ -183,7 +183,7 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
     dv = dense(vox, g.counts)
     rect = rect_of(g.ab[dv], trim=0.005)
     h = g.h[vox]
-    top = float(np.percentile(h, 98))
+    top = float(quantiles(h, [0.98])[0])
     cells = unique_cells(g.ij[vox])
     height = _height(g, cells, top, s)
     # points proven not to be this object at its height: floor hits, rays below its top, pits;

@@ -20,3 +20,24 @@ def test_nan_propagates_and_empty_refused_as_numpy() -> None:
     assert np.isnan(col_min(a)[0]) and col_min(a)[1] == 0.5 and np.isnan(col_max(a)[0])
     with pytest.raises(ValueError):
         col_min(np.zeros((0, 2)))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.int64, np.uint8])
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 317, 1500])
+def test_quantiles_equal_numpy(dtype: type, n: int) -> None:
+    from triscan.fusion.columns import quantiles
+
+    rng = np.random.default_rng(n)
+    x = (np.abs(rng.normal(size=n)) * 100).astype(dtype)
+    for qs in ([0.005, 0.995], [0.15, 0.85], [0.5], [0.75], [0.98], [0.0, 1.0], [0.02]):
+        ref = np.quantile(x, qs)
+        got = quantiles(x, qs)
+        assert got.dtype == ref.dtype and np.array_equal(got, ref), (qs, got, ref)
+
+
+def test_quantiles_of_nan_and_of_nothing() -> None:
+    from triscan.fusion.columns import quantiles
+
+    assert np.isnan(quantiles(np.array([1.0, np.nan, 2.0]), [0.5])).all()
+    with pytest.raises(ValueError):
+        quantiles(np.zeros(0), [0.5])
