@@ -37,6 +37,7 @@ from triscan.fusion.heightgrid import CellState, HeightGrid
 from triscan.fusion.incremental import SummaryCache, digest
 from triscan.fusion.regions import Rect, components, dense, edge_heading, groups, heading_off, join_parts, rect_of
 from triscan.fusion.sparsecells import unique_cells
+from triscan.fusion.summary_kernel import trimmed_span
 
 
 @dataclass(frozen=True)
@@ -390,6 +391,7 @@ def _spans(member_ab: NDArray[np.float64]) -> tuple[float, float]:
         return math.inf, math.inf
     phi = np.radians(np.arange(0.0, 180.0, _SPAN_STEP_DEG))
     pts = member_ab[:: max(1, len(member_ab) // _SPAN_MAX_POINTS)]  # a region's voxels are dense: a subset spans it
-    lo, hi = np.quantile(pts @ np.stack([np.cos(phi), np.sin(phi)]), [_SPAN_TRIM, 1.0 - _SPAN_TRIM], axis=0)
+    # np.quantile(..., [_SPAN_TRIM, 1 - _SPAN_TRIM], axis=0) of the projections, its numbers (compiled)
+    lo, hi = trimmed_span(np.ascontiguousarray(pts @ np.stack([np.cos(phi), np.sin(phi)])), _SPAN_TRIM)
     ext = hi - lo
     return float(ext.min()), float(ext.max())

@@ -10,7 +10,9 @@ holds (:func:`triscan.fusion.heightgrid.build_grid`). In numpy those are whole-a
 subtraction of 346,000 × 2 floats took 2.2 ms against 0.3 ms per column, ``np.maximum.at`` is a
 loop of its own — so the two steps cost 21 and 20 ms of a 157 ms summary at 32 robots. Each
 raised region's shape then scores 90 headings over up to 1,000 of its points
-(:func:`triscan.fusion.regions.edge_heading`): five (K, 90) temporaries in numpy, one pass here.
+(:func:`triscan.fusion.regions.edge_heading`): five (K, 90) temporaries in numpy, one pass here;
+and its extent along 72 directions (:func:`triscan.fusion.steps._spans`): trimmed quantiles of a
+(K, 72) array, a partition of every column in numpy, the few least and greatest values here.
 Each is one loop, compiled by Numba (``cache=True``, ``nogil=True``), with the numpy version's
 arithmetic operation for operation and its order of summation, so the results are equal bit for
 bit (``tests/test_summary_kernel.py`` compares them with numpy written apart). Pure maths: arrays
@@ -309,3 +311,56 @@ def merge_sorted(c: np.ndarray, n: np.ndarray, order: np.ndarray, sorted_keys: n
         cent[s, 1] = (y0 + ry) / t
         cent[s, 2] = (z0 + rz) / t
     return starts[:g], cent, tot
+
+
+@njit(cache=True, nogil=True)
+def _lerp(lo: float, hi: float, t: float) -> float:
+    """numpy's ``_lerp`` (its quantiles' interpolation): from the upper end when ``t`` is at least a half."""
+    d = hi - lo
+    return hi - d * (1.0 - t) if t >= 0.5 else lo + d * t
+
+
+@njit(cache=True, nogil=True)
+def trimmed_span(p: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """``np.quantile(p, [trim, 1 - trim], axis=0)`` of finite (K, T) float64 ``p``, K >= 2, for small
+    ``trim``: the two order statistics either side of each virtual index are found among the column's
+    ``r + 2`` least and greatest values (``r`` the lower index), kept sorted as the column is read,
+    instead of partitioning it. Returns the lower and the upper quantile, (T,) each."""
+    k, t = p.shape
+    v_lo = (k - 1) * trim
+    v_hi = (k - 1) * (1.0 - trim)
+    i_lo = math.floor(v_lo)
+    i_hi = math.floor(v_hi)
+    g_lo = v_lo - i_lo
+    g_hi = v_hi - i_hi
+    m = i_lo + 2  # the least values needed: ranks 0 .. i_lo + 1
+    m2 = k - i_hi + 1  # the greatest: ranks i_hi - 1 .. k - 1 (one spare)
+    least = np.empty(m)
+    most = np.empty(m2)
+    lo_out = np.empty(t)
+    hi_out = np.empty(t)
+    for j in range(t):
+        n_l = 0
+        n_m = 0
+        for i in range(k):
+            x = p[i, j]
+            if n_l < m or x < least[n_l - 1]:  # insertion into the ascending least values
+                a = n_l if n_l < m else m - 1
+                while a > 0 and least[a - 1] > x:
+                    least[a] = least[a - 1]
+                    a -= 1
+                least[a] = x
+                if n_l < m:
+                    n_l += 1
+            if n_m < m2 or x > most[n_m - 1]:  # insertion into the descending greatest values
+                a = n_m if n_m < m2 else m2 - 1
+                while a > 0 and most[a - 1] < x:
+                    most[a] = most[a - 1]
+                    a -= 1
+                most[a] = x
+                if n_m < m2:
+                    n_m += 1
+        lo_out[j] = _lerp(least[i_lo], least[min(i_lo + 1, k - 1)], g_lo)
+        # rank r from the top is most[k - 1 - r]
+        hi_out[j] = _lerp(most[k - 1 - i_hi], most[k - 1 - min(i_hi + 1, k - 1)], g_hi)
+    return lo_out, hi_out

@@ -108,3 +108,16 @@ def test_merge_rows_refuses_points_beyond_the_key_range() -> None:
     c = np.array([[0.0, 0.0, 0.0], [1e9, 0.0, 0.0]])
     with pytest.raises(ValueError, match="voxel indices within"):
         merge_rows(c, np.ones(2, np.uint32), np.zeros(2, np.int32), 0.005)
+
+
+@pytest.mark.parametrize("k", [2, 3, 9, 317, 1500, 2999])
+def test_trimmed_span_equals_numpy_quantile(k: int) -> None:
+    from triscan.fusion.summary_kernel import trimmed_span
+
+    rng = np.random.default_rng(k)
+    for pts in (rng.normal(size=(k, 2)), np.round(rng.normal(size=(k, 2)), 1)):  # ties too
+        phi = np.radians(np.arange(0.0, 180.0, 2.5))
+        p = pts @ np.stack([np.cos(phi), np.sin(phi)])
+        lo, hi = trimmed_span(p, 0.005)
+        ref = np.quantile(p, [0.005, 0.995], axis=0)
+        assert np.array_equal(lo, ref[0]) and np.array_equal(hi, ref[1])
