@@ -364,3 +364,32 @@ def trimmed_span(p: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
         # rank r from the top is most[k - 1 - r]
         hi_out[j] = _lerp(most[k - 1 - i_hi], most[k - 1 - min(i_hi + 1, k - 1)], g_hi)
     return lo_out, hi_out
+
+
+@njit(cache=True, nogil=True)
+def sum_sorted(x: np.ndarray, order: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """``np.add.reduceat(x[order], starts, axis=0)`` of (N, k) float64 ``x``, bit for bit: per group of
+    rows (``starts`` ascending, ``starts[0] == 0``), its first row plus numpy's pairwise sum of the others.
+    (G, k) float64. Saves the (N, k) gather and numpy's row-by-row reduction of narrow arrays."""
+    n, k = x.shape
+    g = starts.shape[0]
+    out = np.empty((g, k))
+    buf = np.empty(64)
+    for s in range(g):
+        lo = starts[s]
+        hi = starts[s + 1] if s + 1 < g else n
+        rest = hi - lo - 1
+        o = order[lo]
+        for a in range(k):
+            if rest < 8:  # numpy's pairwise sum of fewer than 8 is the plain sum from 0
+                r = 0.0
+                for i in range(lo + 1, hi):
+                    r += x[order[i], a]
+            else:
+                if buf.shape[0] < rest:
+                    buf = np.empty(2 * rest)
+                for i in range(rest):
+                    buf[i] = x[order[lo + 1 + i], a]
+                r = _pairwise_sum(buf, rest)
+            out[s, a] = x[o, a] + r
+    return out

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from triscan.fusion.summary_kernel import sum_sorted
 from triscan.protocol.atomic import atomic_write
 from triscan.protocol.checks import check_points
 from triscan.protocol.errors import TriscanError
@@ -303,7 +304,7 @@ class VoxelMap:
         np.not_equal(sk[1:], sk[:-1], out=first[1:])
         starts = np.flatnonzero(first)
         ukeys = sk[starts]
-        usums = np.add.reduceat(pts[order], starts, axis=0)
+        usums = sum_sorted(np.ascontiguousarray(pts, dtype=np.float64), order, starts)  # reduceat's sums, compiled
         ucounts = np.diff(np.append(starts, n)).astype(np.uint32)
         if robots.ndim == 0:
             umasks = np.full(ukeys.size, np.uint64(1) << np.uint64(int(robots)), dtype=np.uint64)
@@ -313,8 +314,7 @@ class VoxelMap:
         uisums = uicounts = None
         if inten is not None:
             finite = np.isfinite(inten)
-            ivals = np.where(finite, inten, 0.0)[order]
-            uisums = np.add.reduceat(ivals, starts)
+            uisums = sum_sorted(np.where(finite, inten, 0.0)[:, None], order, starts)[:, 0]
             uicounts = np.add.reduceat(finite[order].astype(np.uint32), starts)
             if self._isums is None:
                 self._isums = np.zeros(self._keys.size, dtype=np.float64)

@@ -121,3 +121,17 @@ def test_trimmed_span_equals_numpy_quantile(k: int) -> None:
         lo, hi = trimmed_span(p, 0.005)
         ref = np.quantile(p, [0.005, 0.995], axis=0)
         assert np.array_equal(lo, ref[0]) and np.array_equal(hi, ref[1])
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_sum_sorted_equals_numpy_reduceat(k: int) -> None:
+    from triscan.fusion.summary_kernel import sum_sorted
+
+    rng = np.random.default_rng(k)
+    groups = np.concatenate([np.full(s, i) for i, s in enumerate([1, 2, 7, 8, 9, 129, 700, 3, 1])])
+    x = rng.normal(size=(len(groups), k)) * 10
+    order = rng.permutation(len(groups))
+    keys = groups[np.argsort(order)]  # rows of each group scattered, gathered by order
+    order = np.argsort(keys, kind="stable")
+    starts = np.flatnonzero(np.r_[True, keys[order][1:] != keys[order][:-1]])
+    assert np.array_equal(sum_sorted(x, order, starts), np.add.reduceat(x[order], starts, axis=0))
