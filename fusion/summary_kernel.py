@@ -13,10 +13,12 @@ raised region's shape then scores 90 headings over up to 1,000 of its points
 (:func:`triscan.fusion.regions.edge_heading`): five (K, 90) temporaries in numpy, one pass here;
 and its extent along 72 directions (:func:`triscan.fusion.steps._spans`): trimmed quantiles of a
 (K, 72) array, a partition of every column in numpy, the few least and greatest values here.
-Each is one loop, compiled by Numba (``cache=True``, ``nogil=True``), with the numpy version's
-arithmetic operation for operation and its order of summation, so the results are equal bit for
-bit (``tests/test_summary_kernel.py`` compares them with numpy written apart). Pure maths: arrays
-in, arrays out.
+Ingest reduces each batch of a robot's points to voxels with the same sums
+(:meth:`triscan.fusion.voxelmap.VoxelMap.insert`: :func:`sum_sorted`). Each is one loop, compiled
+by Numba (``cache=True``, ``nogil=True``), with the numpy version's arithmetic operation for
+operation and its order of summation (numpy's pairwise sums reproduced), so the results are equal
+bit for bit (``tests/test_summary_kernel.py`` compares them with numpy written apart). Pure maths:
+arrays in, arrays out.
 """
 
 from __future__ import annotations
