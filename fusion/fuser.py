@@ -298,8 +298,9 @@ class Fuser:
                 # service from a checkpoint older than what the robot sent): ask for the gap
                 self._resend.add(profile.robot_id, profile.boot_id, top + 1, profile.seq - 1)
             T = profile.pose.to_matrix()
+            R, t = T[:3, :3], T[:3, 3]
             # a Profile's points are (N, 3) and finite by construction
-            pts = transform_points(T, profile.points.astype(np.float64))  # its per-column add: same numbers
+            pts = profile.points.astype(np.float64) @ R.T + t
             if len(pts):
                 try:
                     tr.voxmap.insert(pts, 0, profile.intensity)
@@ -310,7 +311,7 @@ class Fuser:
                     # the camera ray and the laser ray of every point crossed free space
                     t0 = time.perf_counter()
                     origins = np.array([profile.camera_origin_m, profile.laser_origin_m])
-                    tr.clearance.carve(transform_points(T, origins), pts, gaps=self.settings.floor_gaps)
+                    tr.clearance.carve(origins @ R.T + t, pts, gaps=self.settings.floor_gaps)
                     self.carve_seconds += time.perf_counter() - t0
                 tr.map_version += 1
             tr.profiles += 1

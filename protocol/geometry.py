@@ -41,7 +41,14 @@ def transform_points(A2B: npt.ArrayLike, P_A: npt.ArrayLike, name: str = "P_A") 
     if T.shape != (4, 4):
         raise ValueError(f"A2B: expected shape (4, 4), got {T.shape}")
     P = check_points(P_A, name, finite=False)
+    if len(P) < _PER_COLUMN_ROWS:
+        return P @ T[:3, :3].T + T[:3, 3]
     out = P @ T[:3, :3].T
-    for k in range(3):  # per column: numpy 2.4 broadcasts a (3,) row over (N, 3) element by element (4x slower)
-        out[:, k] += T[k, 3]
+    for k in range(3):  # the same sums, per column: numpy 2.4 broadcasts a (3,) row over (N, 3)
+        out[:, k] += T[k, 3]  # element by element, 4x slower on 424,000 points (15 vs 3.6 ms)
     return out
+
+
+#: from this many points on, :func:`transform_points` adds the translation column by column (below,
+#: the three calls cost more than the broadcast)
+_PER_COLUMN_ROWS = 4096
