@@ -99,7 +99,7 @@ class SummaryResult:
         Where a worker wrote the merged map (centroids ``c``, counts ``n``, membership ``offsets`` and
         ``robot``); None for a summary made in the caller's process.
     merge_s, summary_s : float
-        The merge's and the rest's time, s.
+        The merge's time (a worker's: the placing and merge of the voxels and the cells) and the rest's, s.
     """
 
     obstacles: list[Obstacle]
@@ -158,7 +158,6 @@ def summarise_shared(rows: Layout, out_block: str, ctx: SummaryContext, incremen
     t0 = time.perf_counter()
     robot = np.repeat(a["robots"].astype(np.int32), a["lengths"])
     merged = merge_rows(_placed_rows(a["c"], a["lengths"], a["corrections"]), a["n"], robot, ctx.voxel_m)
-    merge_s = time.perf_counter() - t0
     c, n, m = merged
     layout = write_arrays(out_block, {"c": c, "n": n, "offsets": m.offsets, "robot": m.robot})
     bounds = np.concatenate([[0], np.cumsum(a["clear_lengths"])])
@@ -166,6 +165,7 @@ def summarise_shared(rows: Layout, out_block: str, ctx: SummaryContext, incremen
              for s, e, T in zip(bounds[:-1], bounds[1:], a["clear_corrections"], strict=True)]
     clearance = merge_clearance(parts, ctx.carve_cell_m) if parts else (
         np.zeros((0, 3)), {k: np.zeros(0, f.dtype) for k, f in CLEARANCE_FIELDS.items()})
+    merge_s = time.perf_counter() - t0  # the voxels' and the cells' placing and merge
     out = summary_of(merged, clearance, ctx, _WORKER_CACHE if incremental else None)
     if out.grid is not None:
         out.grid = out.grid.cells_only()
