@@ -134,8 +134,94 @@ def first_in_cubes(points: np.ndarray, counts: np.ndarray, spacing_m: float) -> 
 
 
 def warm_up() -> None:
-    """Compile (the first time on a machine, seconds) or load (from Numba's cache) both kernels now,
+    """Compile (the first time on a machine, seconds) or load (from Numba's cache) the kernels now,
     not at the first Profile: a service calls it as it starts."""
     first_in_cubes(np.zeros((2, 3)), np.array([2], np.int64), 0.01)
+    prepare_rays(np.zeros((1, 3)), np.ones((1, 3)), np.zeros(1), True, 0.9, 0.01, 3.0, 0.01, 0.01, 0.0005, 2)
     reduce_samples(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.zeros(1, np.int64),
                    np.ones(1, np.int64), 1, 1, 1, 0)
+
+
+@njit(cache=True, nogil=True)
+def prepare_rays(o: np.ndarray, ends: np.ndarray, begins: np.ndarray, has_begins: bool, keep_fraction: float,
+                 margin_m: float, max_ray_m: float, step_m: float, cell_m: float, z_quantum_m: float, z_bias: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rays of a batch ready for :func:`reduce_samples`: what :func:`triscan.fusion.carving.carve_cells`
+    computed in numpy before its reduction, operation for operation (the same float64 arithmetic, the
+    same float32 rounding), in one pass instead of a dozen (R, 3) temporaries.
+
+    Parameters
+    ----------
+    o, ends : np.ndarray
+        (R, 3) float64 each ray's start and end, m.
+    begins : np.ndarray
+        (R,) float64 where each ray starts to be carved, m (read only when ``has_begins``).
+    keep_fraction, margin_m, max_ray_m, step_m, cell_m : float
+        ``1 - margin_fraction`` and :class:`~triscan.fusion.carving.CarveSettings`' others.
+    z_quantum_m : float
+    z_bias : int
+
+    Returns
+    -------
+    base, unit : np.ndarray
+        (K, 3) float32 the K carved rays' origins and steps in cells from the batch's corner and in
+        height quanta.
+    first, last : np.ndarray
+        (K,) int64 the samples ``first + 1 .. last`` of each.
+    lo, hi : np.ndarray
+        (2,) int64 the batch's cells along x and y (K == 0: nothing to carve, the rest meaningless).
+    """
+    r = o.shape[0]
+    dx = np.empty((r, 3))
+    n = np.empty(r, np.int64)
+    f = np.empty(r, np.int64)
+    keep = np.zeros(r, np.bool_)
+    length = np.empty(r)
+    k = 0
+    for i in range(r):
+        for a in range(3):
+            dx[i, a] = ends[i, a] - o[i, a]
+        ln = math.sqrt(dx[i, 0] * dx[i, 0] + dx[i, 1] * dx[i, 1] + dx[i, 2] * dx[i, 2])
+        length[i] = ln
+        usable = ln * keep_fraction - margin_m
+        if ln > max_ray_m or not math.isfinite(ln):
+            usable = 0.0
+        n[i] = np.int64(math.floor(usable / step_m))
+        f[i] = max(0, math.ceil(begins[i] / step_m) - 1) if has_begins else 0
+        if n[i] > f[i]:
+            keep[i] = True
+            k += 1
+    lo = np.zeros(2, np.int64)
+    hi = np.zeros(2, np.int64)
+    base = np.empty((k, 3), np.float32)
+    unit = np.empty((k, 3), np.float32)
+    first = np.empty(k, np.int64)
+    last = np.empty(k, np.int64)
+    if k == 0:
+        return base, unit, first, last, lo, hi
+    mn = np.full(2, np.inf)
+    mx = np.full(2, -np.inf)
+    for i in range(r):
+        if keep[i]:
+            for a in range(2):
+                e = o[i, a] + dx[i, a]
+                mn[a] = min(mn[a], min(o[i, a], e))
+                mx[a] = max(mx[a], max(o[i, a], e))
+    for a in range(2):
+        lo[a] = np.int64(math.floor(mn[a] / cell_m))
+        hi[a] = np.int64(math.floor(mx[a] / cell_m))
+    s0 = 1.0 / cell_m
+    s2 = 1.0 / z_quantum_m
+    step_scale = (s0 * step_m, s0 * step_m, s2 * step_m)
+    scale = (s0, s0, s2)
+    shift = (float(lo[0]), float(lo[1]), float(-z_bias))
+    j = 0
+    for i in range(r):
+        if keep[i]:
+            for a in range(3):
+                unit[j, a] = np.float32(dx[i, a] * (step_scale[a] / length[i]))
+                base[j, a] = np.float32(o[i, a] * scale[a] - shift[a])
+            first[j] = f[i]
+            last[j] = n[i]
+            j += 1
+    return base, unit, first, last, lo, hi

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.carve_kernel import first_in_cubes, reduce_samples
+from triscan.fusion.carve_kernel import first_in_cubes, prepare_rays, reduce_samples
 from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
 from triscan.fusion.voxelmap import CheckpointError
@@ -189,28 +189,17 @@ def carve_cells(starts: npt.NDArray[np.float64], ends: npt.NDArray[np.float64],
     high bits and the quantised height in the low bits: each cell's run starts with its lowest
     sample. Both give the same cells and values.
     """
-    o = np.asarray(starts, dtype=np.float64)
-    d = np.asarray(ends, dtype=np.float64) - o
-    length = np.sqrt(np.einsum("ij,ij->i", d, d))
-    usable = length * (1.0 - s.margin_fraction) - s.margin_m
-    usable[(length > s.max_ray_m) | ~np.isfinite(length)] = 0.0
-    n = np.floor(usable / s.step_m).astype(np.int64)
-    first = np.zeros(len(n), dtype=np.int64) if begins is None else np.maximum(
-        0, np.ceil(np.asarray(begins) / s.step_m).astype(np.int64) - 1)
-    keep = n > first
-    empty = np.zeros(0, dtype=np.int64), {n: np.zeros(0, f.dtype) for n, f in CLEARANCE_FIELDS.items()}
-    if not keep.any():
-        return empty
-    o, d, length, n, first = o[keep], d[keep], length[keep], n[keep], first[keep]
-    # cell bounds of the batch from the rays' ends (the samples lie between them)
-    lo = np.floor(col_min(np.minimum(o[:, :2], o[:, :2] + d[:, :2])) / s.cell_m).astype(np.int64)
-    hi = np.floor(col_max(np.maximum(o[:, :2], o[:, :2] + d[:, :2])) / s.cell_m).astype(np.int64)
+    o = np.ascontiguousarray(starts, dtype=np.float64)
+    e = np.ascontiguousarray(ends, dtype=np.float64)
+    b = np.zeros(len(o)) if begins is None else np.ascontiguousarray(begins, dtype=np.float64)
+    # length, samples, the batch's cells, each ray's origin and step: compiled, numpy's arithmetic
+    base, unit, first, n, lo, hi = prepare_rays(o, e, b, begins is not None, 1.0 - s.margin_fraction, s.margin_m,
+                                                s.max_ray_m, s.step_m, s.cell_m, _Z_QUANTUM_M, _Z_BIAS)
+    if not len(n):
+        return np.zeros(0, dtype=np.int64), {k: np.zeros(0, f.dtype) for k, f in CLEARANCE_FIELDS.items()}
     spanx, spany = (hi - lo + 1).tolist()
     if spanx * spany >= _LOCAL_MAX:
         raise ValueError(f"rays span {spanx} x {spany} cells: expected less than {_LOCAL_MAX} (check max_ray_m)")
-    scale = np.array([1.0 / s.cell_m, 1.0 / s.cell_m, 1.0 / _Z_QUANTUM_M])
-    unit = (d * (scale * s.step_m / length[:, None])).astype(np.float32)  # per step, in cells and z quanta
-    base = ((o * scale) - [lo[0], lo[1], -_Z_BIAS]).astype(np.float32)
     below_q = math.ceil(-s.below_floor_m / _Z_QUANTUM_M) + _Z_BIAS  # samples with zq < this are below
     if dense and spanx * spany <= _DENSE_MAX_CELLS:  # one compiled pass into per-cell counters
         ok, uc, zq, counts, below = reduce_samples(base, unit, first, n, spanx, spany, _Z_MASK, below_q)

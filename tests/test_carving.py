@@ -291,3 +291,38 @@ def test_gap_cells_are_kept_placed_merged_and_checkpointed(tmp_path: Path) -> No
     plain = ClearanceGrid(s)
     plain.carve(np.array([camera, LASER]), pts)  # gaps are asked for, not assumed
     assert plain.placed()[1]["n_gap"].sum() == 0
+
+
+@pytest.mark.parametrize("with_begins", [False, True])
+def test_prepare_rays_equals_the_numpy_arithmetic(with_begins: bool) -> None:
+    """carve_cells' preparation of a batch (carve_kernel.prepare_rays) against the numpy it replaced."""
+    from triscan.fusion.carve_kernel import prepare_rays
+    from triscan.fusion.carving import _Z_BIAS, _Z_QUANTUM_M
+
+    rng = np.random.default_rng(7)
+    s = CarveSettings()
+    o = rng.normal(size=(500, 3)) * 0.05 + [0.0, 0.0, 0.03]
+    e = rng.uniform(-1.5, 1.5, size=(500, 3)) * [1, 1, 0.05]
+    e[:5] = o[:5]  # zero-length rays
+    e[5] = [np.nan, 0.0, 0.0]
+    e[6] = o[6] + [4.0, 0.0, 0.0]  # beyond max_ray_m
+    begins = rng.uniform(0, 0.5, 500) if with_begins else None
+    d = e - o
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    usable = length * (1.0 - s.margin_fraction) - s.margin_m
+    usable[(length > s.max_ray_m) | ~np.isfinite(length)] = 0.0
+    n = np.floor(usable / s.step_m).astype(np.int64)
+    first = (np.zeros(len(n), np.int64) if begins is None
+             else np.maximum(0, np.ceil(begins / s.step_m).astype(np.int64) - 1))
+    keep = n > first
+    o2, d2, length2, n2, first2 = o[keep], d[keep], length[keep], n[keep], first[keep]
+    lo = np.floor(np.minimum(o2[:, :2], o2[:, :2] + d2[:, :2]).min(axis=0) / s.cell_m).astype(np.int64)
+    hi = np.floor(np.maximum(o2[:, :2], o2[:, :2] + d2[:, :2]).max(axis=0) / s.cell_m).astype(np.int64)
+    scale = np.array([1.0 / s.cell_m, 1.0 / s.cell_m, 1.0 / _Z_QUANTUM_M])
+    unit = (d2 * (scale * s.step_m / length2[:, None])).astype(np.float32)
+    base = ((o2 * scale) - [lo[0], lo[1], -_Z_BIAS]).astype(np.float32)
+    got = prepare_rays(o, e, np.zeros(500) if begins is None else begins, begins is not None, 1.0 - s.margin_fraction,
+                       s.margin_m, s.max_ray_m, s.step_m, s.cell_m, _Z_QUANTUM_M, _Z_BIAS)
+    assert 0 < keep.sum() < len(keep) - 6
+    for a, b in zip(got, (base, unit, first2, n2, lo, hi), strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
