@@ -138,6 +138,8 @@ def warm_up() -> None:
     not at the first Profile: a service calls it as it starts."""
     first_in_cubes(np.zeros((2, 3)), np.array([2], np.int64), 0.01)
     prepare_rays(np.zeros((1, 3)), np.ones((1, 3)), np.zeros(1), True, 0.9, 0.01, 3.0, 0.01, 0.01, 0.0005, 2)
+    fan_rays(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+             np.zeros((1, 1, 3)), np.zeros((1, 1)), 0.01)
     reduce_samples(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.zeros(1, np.int64),
                    np.ones(1, np.int64), 1, 1, 1, 0)
 
@@ -225,3 +227,47 @@ def prepare_rays(o: np.ndarray, ends: np.ndarray, begins: np.ndarray, has_begins
             last[j] = n[i]
             j += 1
     return base, unit, first, last, lo, hi
+
+
+@njit(cache=True, nogil=True)
+def fan_rays(pts: np.ndarray, first: np.ndarray, rpid: np.ndarray, start: np.ndarray, origins: np.ndarray,
+             alpha: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rays of a batch of Profiles' fans: what :func:`triscan.fusion.carving.batch_rays` built from
+    its per-Profile angles, value for value, in one pass.
+
+    Parameters
+    ----------
+    pts : np.ndarray
+        (N, 3) float64 the batch's points, m; ``first`` (R,) int64 the ray ends among them, ``rpid``
+        (R,) int64 the Profile of each, ``start`` (B,) int64 each Profile's first ray.
+    origins : np.ndarray
+        (B, O, 3) float64 each Profile's ray origins, m.
+    alpha : np.ndarray
+        (B, O) float64 each fan's mean angle between neighbouring rays, rad (0: carve whole).
+    cell_m : float
+
+    Returns
+    -------
+    starts, ends : np.ndarray
+        (O·R, 3) float64, origin by origin, m.
+    begins : np.ndarray
+        (O·R,) float64 where each ray starts to be carved, m: ray ``j`` of its fan from
+        ``cell_m / (α·m)``, ``m`` the largest power of two dividing ``j`` (ray 0 from 2³⁰).
+    """
+    r = first.shape[0]
+    n_o = origins.shape[1]
+    starts = np.empty((n_o * r, 3))
+    ends = np.empty((n_o * r, 3))
+    begins = np.empty(n_o * r)
+    for k in range(n_o):
+        for i in range(r):
+            p = rpid[i]
+            j = i - start[p]
+            m = float(1 << 30) if j == 0 else float(j & -j)
+            q = k * r + i
+            for a in range(3):
+                starts[q, a] = origins[p, k, a]
+                ends[q, a] = pts[first[i], a]
+            al = alpha[p, k]
+            begins[q] = cell_m / (max(al, 1e-12) * m) if al > 1e-9 else 0.0
+    return starts, ends, begins

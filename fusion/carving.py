@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from triscan.fusion.carve_kernel import first_in_cubes, prepare_rays, reduce_samples
+from triscan.fusion.carve_kernel import fan_rays, first_in_cubes, prepare_rays, reduce_samples
 from triscan.fusion.columns import col_max, col_min
 from triscan.fusion.sparsecells import Field, SparseCells, pack_cells, unpack_cells
 from triscan.fusion.voxelmap import CheckpointError
@@ -310,25 +310,20 @@ def batch_rays(origins: list[npt.NDArray[np.float64]], points: list[npt.NDArray[
     counts = np.array([len(p) for p in points], dtype=np.int64)
     pts = np.concatenate(points)
     first = first_in_cubes(pts, counts, float(s.ray_spacing_m))  # by Profile, then in line order
-    ends, rpid = pts[first], np.repeat(np.arange(len(points)), counts)[first]
+    rpid = np.repeat(np.arange(len(points)), counts)[first]
     n_rays = np.bincount(rpid, minlength=len(points))
     start = np.cumsum(n_rays) - n_rays
-    j = np.arange(len(ends)) - start[rpid]  # rank of each ray in its Profile's line
-    m = np.where(j == 0, 1 << 30, j & -j).astype(np.float64)  # the largest power of two dividing j
-    o_all = np.stack(origins)  # (B, O, 3)
-    last = start + np.maximum(n_rays - 1, 0)
-    out_s, out_b = [], []
-    for k in range(o_all.shape[1]):
-        o = o_all[:, k, :]  # (B, 3)
-        a, b = ends[start] - o, ends[last] - o
+    o_all = np.ascontiguousarray(np.stack(origins), dtype=np.float64)  # (B, O, 3)
+    head, tail = pts[first[start]], pts[first[start + np.maximum(n_rays - 1, 0)]]  # each fan's first and last ray
+    alpha = np.empty(o_all.shape[:2])
+    for k in range(o_all.shape[1]):  # per Profile (B values): numpy's arccos, as ever
+        o = o_all[:, k, :]
+        a, b = head - o, tail - o
         cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
-        alpha = np.arccos(np.clip(cos, -1.0, 1.0)) / np.maximum(n_rays - 1, 1)
-        alpha[n_rays < 3] = 0.0  # too few rays to thin: carve them whole
-        with np.errstate(divide="ignore"):
-            begin = np.where(alpha[rpid] > 1e-9, s.cell_m / (np.maximum(alpha[rpid], 1e-12) * m), 0.0)
-        out_s.append(o[rpid])
-        out_b.append(begin)
-    return np.concatenate(out_s), np.tile(ends, (o_all.shape[1], 1)), np.concatenate(out_b)
+        alpha[:, k] = np.arccos(np.clip(cos, -1.0, 1.0)) / np.maximum(n_rays - 1, 1)
+    alpha[n_rays < 3] = 0.0  # too few rays to thin: carve them whole
+    # per ray (O x R of them): compiled, the same values
+    return fan_rays(pts, first, rpid, start, o_all, alpha, float(s.cell_m))
 
 
 class ClearanceGrid:

@@ -326,3 +326,41 @@ def test_prepare_rays_equals_the_numpy_arithmetic(with_begins: bool) -> None:
     assert 0 < keep.sum() < len(keep) - 6
     for a, b in zip(got, (base, unit, first2, n2, lo, hi), strict=True):
         assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+def test_batch_rays_equals_the_numpy_it_replaced() -> None:
+    """batch_rays' per-ray part (carve_kernel.fan_rays) against the numpy of before, written here."""
+    from triscan.fusion.carve_kernel import first_in_cubes
+    from triscan.fusion.carving import batch_rays
+
+    rng = np.random.default_rng(3)
+    s = CarveSettings()
+    points = [np.column_stack([np.linspace(-0.3, 0.3, n), 0.4 + rng.normal(0, 0.01, n), rng.normal(0, 0.02, n)])
+              for n in (640, 3, 1, 200, 640)]
+    origins = [np.array([[0.0, 0.0, 0.03], [0.02, 0.0, 0.05]]) + rng.normal(0, 0.01, (2, 3)) for _ in points]
+    counts = np.array([len(p) for p in points], dtype=np.int64)
+    pts = np.concatenate(points)
+    first = first_in_cubes(pts, counts, float(s.ray_spacing_m))
+    ends, rpid = pts[first], np.repeat(np.arange(len(points)), counts)[first]
+    n_rays = np.bincount(rpid, minlength=len(points))
+    start = np.cumsum(n_rays) - n_rays
+    j = np.arange(len(ends)) - start[rpid]
+    m = np.where(j == 0, 1 << 30, j & -j).astype(np.float64)
+    o_all = np.stack(origins)
+    last = start + np.maximum(n_rays - 1, 0)
+    out_s, out_b = [], []
+    for k in range(o_all.shape[1]):
+        o = o_all[:, k, :]
+        a, b = ends[start] - o, ends[last] - o
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+        alpha = np.arccos(np.clip(cos, -1.0, 1.0)) / np.maximum(n_rays - 1, 1)
+        alpha[n_rays < 3] = 0.0
+        with np.errstate(divide="ignore"):
+            begin = np.where(alpha[rpid] > 1e-9, s.cell_m / (np.maximum(alpha[rpid], 1e-12) * m), 0.0)
+        out_s.append(o[rpid])
+        out_b.append(begin)
+    ref = (np.concatenate(out_s), np.tile(ends, (o_all.shape[1], 1)), np.concatenate(out_b))
+    got = batch_rays(origins, points, s)
+    assert (got[2] > 0).any() and (got[2] == 0).any()
+    for a_, b_ in zip(got, ref, strict=True):
+        assert a_.dtype == b_.dtype and np.array_equal(a_, b_)
