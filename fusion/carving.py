@@ -464,16 +464,22 @@ def place_cells(keys: npt.NDArray[np.int64], vals: dict[str, npt.NDArray], cell_
                 T: npt.NDArray[np.float64] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]:
     """Cells (keys (M,) of ``cell_m`` cells and their fields) under the transform ``T`` (4, 4): centres
     (M, 3) m (x, y, zmin) and the fields (:meth:`ClearanceGrid.placed`)."""
-    ij = unpack_cells(keys)
     c = np.empty((len(keys), 3))
-    for k in range(2):  # per column: numpy 2.4 runs (M, 2) arrays element by element
-        c[:, k] = (ij[:, k] + 0.5) * cell_m
+    _cell_centres(keys, cell_m, c)
     passed = np.isfinite(vals["zmin"])
     c[:, 2] = np.where(passed, vals["zmin"], 0.0)
     if T is not None:
         c = transform_points(T, c)
     c[~passed, 2] = np.inf
     return c, vals
+
+
+def _cell_centres(keys: npt.NDArray[np.int64], cell_m: float, out: npt.NDArray[np.float64]) -> None:
+    """Write the x, y centres of cells ``keys`` (M,) of ``cell_m`` into ``out[:, :2]`` (M, >= 2), m; per
+    column (numpy 2.4 runs (M, 2) arrays element by element)."""
+    ij = unpack_cells(keys)
+    for k in range(2):
+        out[:, k] = (ij[:, k] + 0.5) * cell_m
 
 
 def merge_clearance(parts: list[tuple[npt.NDArray[np.float64], dict[str, npt.NDArray]]],
@@ -495,9 +501,7 @@ def merge_clearance(parts: list[tuple[npt.NDArray[np.float64], dict[str, npt.NDA
     table.insert(pack_cells(ij), {**vals, "zmin": c[:, 2]})
     keys = table.keys()
     out = np.empty((len(keys), 3))
-    ij = unpack_cells(keys)
-    for k in range(2):
-        out[:, k] = (ij[:, k] + 0.5) * cell_m
+    _cell_centres(keys, cell_m, out)
     merged = {name: table.values(name) for name in CLEARANCE_FIELDS}
     out[:, 2] = merged["zmin"]
     return out, merged

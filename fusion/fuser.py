@@ -194,12 +194,6 @@ class FusionCounters:
     profiles_lost: int = 0  # still missing after every resend request
 
 
-def _with(raw: tuple[npt.NDArray[np.int64], dict[str, npt.NDArray]], T: npt.NDArray[np.float64]
-          ) -> tuple[npt.NDArray[np.int64], dict[str, npt.NDArray], npt.NDArray[np.float64]]:
-    """A robot's free-space cells (keys, fields) and its correction, as :meth:`Fuser._hand_over` takes them."""
-    return raw[0], raw[1], T
-
-
 class Fuser:
     """Accumulates Profiles from many robots into one map and summarises its obstacles.
 
@@ -506,8 +500,12 @@ class Fuser:
         """The robots that have voxels, in index order: their indices, their voxels under their corrections
         (:meth:`RobotTrack.placed_voxels`, cached) and the map version they are of."""
         with self._lock:
-            tracks = sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
+            tracks = self._voxel_tracks()
             return [r.index for r in tracks], [r.placed_voxels() for r in tracks], self._version
+
+    def _voxel_tracks(self) -> list[RobotTrack]:
+        """The robots that have voxels, in index order (the caller holds the lock)."""
+        return sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
 
     def last_fused(self) -> Merged | None:
         """The fused map as last merged (by a summary, an export or :meth:`fused`), without merging again:
@@ -529,8 +527,7 @@ class Fuser:
                 return self._clear_merged[1]
             parts = [r.placed_clearance() for r in self.robots.values()]
             version = self._version
-        merged = merge_clearance(parts, self.settings.carve.cell_m) if parts else (
-            np.zeros((0, 3)), {k: np.zeros(0, f.dtype) for k, f in CLEARANCE_FIELDS.items()})
+        merged = merge_clearance(parts, self.settings.carve.cell_m)  # none: no cells
         with self._lock:
             self._clear_merged = (version, merged)
         return merged
@@ -636,11 +633,14 @@ class Fuser:
         if executor is None:
             return None
         with self._lock:  # the robots' own evidence: the worker places it by their corrections
-            tracks = sorted((r for r in self.robots.values() if len(r.voxmap)), key=lambda r: r.index)
+            tracks = self._voxel_tracks()
             indices = [r.index for r in tracks]
             raw = [r.raw_voxels() for r in tracks]
             corrections = [r.correction.copy() for r in tracks]
-            clear = [_with(r.clearance.raw(), r.correction.copy()) for r in self.robots.values()]
+            clear = []
+            for r in self.robots.values():
+                keys, fields = r.clearance.raw()
+                clear.append((keys, fields, r.correction.copy()))
             version = self._version
         ctx = self._summary_context()
         try:

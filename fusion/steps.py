@@ -182,7 +182,8 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
     """Measure one raised region from its voxels ``vox`` (indices into the grid's voxels); its sides' lower ends
     less ``registration_m`` (m: the registration error of the robots that saw it, :func:`_registered`)."""
     dv = dense(vox, g.counts)
-    rect = rect_of(g.ab[dv], trim=0.005)
+    member_ab = g.ab[dv]  # the dense members' floor coordinates (K, 2), m
+    rect = rect_of(member_ab, trim=0.005)
     h = g.h[vox]
     top = float(quantiles(h, [0.98])[0])
     cells = unique_cells(g.ij[vox])
@@ -205,9 +206,9 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
     bij = bij[not_it]
     bounds = g.centres(bij)
     slack = g.cell_m / 2
-    least, diameter = _spans(g.ab[dv])
-    width = _extent(rect, g.ab[dv], bounds, 0, slack, s, least)
-    length = _extent(rect, g.ab[dv], bounds, 1, slack, s)
+    least, diameter = _spans(member_ab)
+    width = _extent(rect, member_ab, bounds, 0, slack, s, least)
+    length = _extent(rect, member_ab, bounds, 1, slack, s)
     # the long side from the diameter and the short side's upper end (_spans); both sides' intervals
     # hold the short side, so it is at most the lesser of their upper ends
     short_max = min(width.hi, length.hi)
@@ -215,7 +216,7 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
                      math.sqrt(max(diameter**2 - short_max**2, 0.0)) if math.isfinite(short_max) else 0.0)
     # along the rectangle's long axis the members' extent is a lower end of the long side only where that
     # axis is the object's: where the sides the voxels hug turn from it (an L), the diameter's bound
-    if long_least < length.lo and heading_off(rect, edge_heading(g.ab[dv])) > math.radians(_HEADING_TOL_DEG):
+    if long_least < length.lo and heading_off(rect, edge_heading(member_ab)) > math.radians(_HEADING_TOL_DEG):
         length = tighten(long_least, length.hi, s.tight_m, s.voxel_m)
     if registration_m > 0:  # before the kind and the top depth are chosen from them
         width, length = _registered(width, registration_m, s), _registered(length, registration_m, s)

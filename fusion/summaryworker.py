@@ -163,8 +163,7 @@ def summarise_shared(rows: Layout, out_block: str, ctx: SummaryContext, incremen
     bounds = np.concatenate([[0], np.cumsum(a["clear_lengths"])])
     parts = [place_cells(a["clear_keys"][s:e], {k: a[f"clear_{k}"][s:e] for k in CLEARANCE_FIELDS}, ctx.carve_cell_m, T)
              for s, e, T in zip(bounds[:-1], bounds[1:], a["clear_corrections"], strict=True)]
-    clearance = merge_clearance(parts, ctx.carve_cell_m) if parts else (
-        np.zeros((0, 3)), {k: np.zeros(0, f.dtype) for k, f in CLEARANCE_FIELDS.items()})
+    clearance = merge_clearance(parts, ctx.carve_cell_m)
     merge_s = time.perf_counter() - t0  # the voxels' and the cells' placing and merge
     out = summary_of(merged, clearance, ctx, _WORKER_CACHE if incremental else None)
     if out.grid is not None:
