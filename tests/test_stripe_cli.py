@@ -129,6 +129,11 @@ def test_bench_json_has_the_agreed_keys(capsys):
         assert set(r[name]) == {"none", "crossing", "parallel"}
         for row in r[name].values():
             assert row["after"]["false_points"] < row["before"]["false_points"] or row["before"]["false_points"] == 0
+    # the tracker also timed on a sweep of the agent's default length, against the baseline in turns
+    tr = r["tracking"]
+    assert tr["default_sweep_pairs"] == 61
+    assert r["tracked_speedup_default_sweep"] == pytest.approx(
+        tr["default_sweep_tracked_profiles_per_s"] / tr["default_sweep_baseline_profiles_per_s"])
     if (DATA / "laser_on.png").exists():
         assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
     else:

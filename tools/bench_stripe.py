@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 
 from triscan.agent.stripe import Stripe, StripeConfig, StripeTracker, extract_stripe, select_channel  # noqa: E402
 from triscan.agent.stripe_lookback import LookBack  # noqa: E402
+from triscan.agent.sweep import SweepPlan  # noqa: E402
 from triscan.protocol.cli import examples  # noqa: E402
 from triscan.sim_scenes.facing import facing_pairs  # noqa: E402
 from triscan.tools.realstripe import REALSTRIPE_DIR  # noqa: E402
@@ -346,6 +347,7 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
     result["tracked_speedup"] = float(tracked["tracked_profiles_per_s"]) / float(  # type: ignore[arg-type]
         tracked["baseline_profiles_per_s"]  # type: ignore[arg-type]
     )
+    result["tracked_speedup_default_sweep"] = tracked["default_sweep_speedup"]
     result["facing"] = facing()
     return result
 
@@ -414,24 +416,31 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
 
     Three sweeps of ``n_pairs`` pairs at noise sigma 3: specks and glints only, and with
     another robot's crossing or parallel line in about half of the pairs. Speed is timed
-    on the first (the usual sweep), accuracy summed over all three; the tracker's counts of
+    on the first (the usual sweep), accuracy summed over all three; the speed also on a sweep
+    of the agent's default length (:class:`~triscan.agent.sweep.SweepPlan`: −30° … +30° in 1°
+    steps, 61 pairs), tracker and baseline in turns — a sweep's first pair is searched in full
+    whatever its length, so the tracker's rate grows with it; the tracker's counts of
     pairs it answered from the band, fell back on, and searched in full because the look at the
     whole frame every ``full_every`` pairs found a line part outside the band are reported. The
     pairs go through :class:`~triscan.agent.stripe_lookback.LookBack` as in the agent's sweeps
     (``held``: pairs held for a later one to decide, ``decided_later``: the columns it decided).
     """
     rng = np.random.default_rng(seed)
-    seqs = {
-        kind: sweep_sequence(draw_case(rng, second=kind, noise=ROBUST_NOISE), rng, n_pairs=n_pairs)
-        for kind in ("none", "crossing", "parallel")
-    }
+    cases, seqs = {}, {}
+    for kind in ("none", "crossing", "parallel"):
+        cases[kind] = draw_case(rng, second=kind, noise=ROBUST_NOISE)
+        seqs[kind] = sweep_sequence(cases[kind], rng, n_pairs=n_pairs)
     clean = seqs["none"]
+    # the first sweep's case (its line's width, brightness, specks) on a new curve, drawn after the
+    # three above so that theirs stay the pairs they were
+    default_pairs = len(SweepPlan().angles_rad())
+    long_sweep = sweep_sequence(cases["none"], rng, n_pairs=default_pairs)
     tracker = StripeTracker()
 
-    def run_tracker() -> None:  # as the agent sweeps: through the look-back (agent/stripe_lookback.py)
-        tracker.reset()
+    def run_tracker(pairs: Sequence[tuple[np.ndarray, ...]] = clean) -> None:
+        tracker.reset()  # as the agent sweeps: through the look-back (agent/stripe_lookback.py)
         look: LookBack[None] = LookBack(tracker)
-        for on, off, _, _ in clean:
+        for on, off, _, _ in pairs:
             look.push(on, off, None)
         look.flush()
 
@@ -447,6 +456,13 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     # when each was timed apart)
     t_tracked, t_full, t_naive = (t / n_pairs for t in _best_times_in_turns_s((run_tracker, run_full, run_naive),
                                                                                time_s))
+
+    def run_naive_long() -> None:
+        for on, off, _, _ in long_sweep:
+            naive_stripe(on, off)
+
+    t_long, t_naive_long = (t / default_pairs for t in _best_times_in_turns_s(
+        (lambda: run_tracker(long_sweep), run_naive_long), time_s))
     per_kind: dict[str, dict[str, object]] = {}
     for kind, seq in seqs.items():
         tr = StripeTracker()
@@ -476,6 +492,10 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
         "full_profiles_per_s": 1.0 / t_full,
         "baseline_profiles_per_s": 1.0 / t_naive,
         "tracked_rms_px": none_t["rms_px"],
+        "default_sweep_pairs": default_pairs,
+        "default_sweep_tracked_profiles_per_s": 1.0 / t_long,
+        "default_sweep_baseline_profiles_per_s": 1.0 / t_naive_long,
+        "default_sweep_speedup": t_naive_long / t_long,
         "kinds": per_kind,
     }
 
@@ -587,7 +607,10 @@ def _print_human(r: dict[str, object]) -> None:
     assert isinstance(tr, dict)
     print(f"  sweep tracking: {tr['tracked_profiles_per_s']:.0f} profiles/s tracked, "
           f"{tr['full_profiles_per_s']:.0f} full frame, {tr['baseline_profiles_per_s']:.0f} baseline "
-          f"(x{r['tracked_speedup']:.2f} of the baseline); RMS {tr['tracked_rms_px']:.4f} px")
+          f"(x{r['tracked_speedup']:.2f} of the baseline); RMS {tr['tracked_rms_px']:.4f} px; on a sweep of the "
+          f"agent's default {tr['default_sweep_pairs']} pairs {tr['default_sweep_tracked_profiles_per_s']:.0f} "
+          f"against {tr['default_sweep_baseline_profiles_per_s']:.0f} profiles/s "
+          f"(x{r['tracked_speedup_default_sweep']:.2f})")
     for kind, row in tr["kinds"].items():
         t, f = row["tracked"], row["full"]
         print(f"    {kind:<9} band {row['band']}/{row['pairs']} pairs, fallbacks {row['fallbacks']}, "
