@@ -2081,6 +2081,10 @@ def _fast_peaks(
     ))
 
 
+#: no column (read only)
+_NO_INDEX = _frozen(np.zeros(0, dtype=np.intp))
+
+
 @functools.lru_cache(maxsize=8)
 def _no_lines(n_lines: int) -> np.ndarray:
     """(L,) bool, all False (read only)."""
@@ -2398,9 +2402,10 @@ class StripeTracker:
             look = unanswered
             if self._any_lineless and self.pairs % _LINELESS_EVERY and self._lineless.shape == known.shape:
                 look = unanswered & (known | ~self._lineless)
-            lines = np.flatnonzero(look)
             outside = False
-            if lines.size >= config.min_segment_px:
+            # counted first: most band pairs answer nearly every column (flatnonzero ~3x a count)
+            if np.count_nonzero(look) >= config.min_segment_px:
+                lines = np.flatnonzero(look)
                 kl = known[lines]
                 zero_top = np.where(kl, _band_top(np.where(kl, pred[lines], 0.0), half_out, n_prof), -1)
                 outside = _line_outside_lines(
@@ -2409,7 +2414,7 @@ class StripeTracker:
         if outside:
             return None, True  # a part of the line the band does not hold: search in full
         # the columns the fast path could not answer: the whole candidate machinery, on them only
-        rest = np.flatnonzero(fast.rest)
+        rest = np.flatnonzero(fast.rest) if np.count_nonzero(fast.rest) else _NO_INDEX
         crowded = fast.crowded & known if rest.size else known[:0]
         if rest.size and _bright_run(crowded, config) and (_distance_to(crowded)[rest] <= _WIDTH_REACH).any():
             # another line runs beside ours and meets it where the band could not answer (a

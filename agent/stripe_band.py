@@ -200,26 +200,26 @@ def band_fast(
     good = np.zeros(n_lines, dtype=np.bool_)
     bright = np.empty(n_lines, dtype=np.bool_)
     for col in range(n_lines):
-        a = at[col]
+        a = np.uint64(at[col])  # unsigned, as the flat indices above
         # the log-parabola through the three samples (two logarithms of ratios)
-        sm_m = max(sm[a - 1, col], np.float32(1e-2))
+        sm_m = max(sm[a - np.uint64(1), col], np.float32(1e-2))
         sm_0 = max(best[col], np.float32(1e-2))
-        sm_p = max(sm[a + 1, col], np.float32(1e-2))
+        sm_p = max(sm[a + np.uint64(1), col], np.float32(1e-2))
         q0 = np.float32(0.5 * math.log(sm_m / sm_p))
         curv = min(np.float32(math.log((sm_m / sm_0) * (sm_p / sm_0))), np.float32(-1e-6))
-        c = float(q0 / curv) + (a + top[col])
+        c = float(q0 / curv) + (at[col] + top[col])
         w2 = -f2 / curv - smooth2
         width = np.float32(math.sqrt(w2)) if w2 > 0 else np.float32(0.0)
         hp = np.float32(diff[a, col]) * np.float32(0.5)
-        sat = on[base[col] + np.uint64(a * prof_step)] >= saturation_level
+        sat = on[base[col] + a * np.uint64(prof_step)] >= saturation_level
         centers[col], widths[col], half_peak[col], saturated[col] = c, width, hp, sat
         bright[col] = best[col] >= threshold
         good[col] = (
             bright[col]
             and width >= min_width_px
             and width <= width_limit[col]
-            and max(diff[a - reach, col], diff[a + reach, col]) < hp
-            and lo + 1 <= a <= hi - 2
+            and max(diff[at[col] - reach, col], diff[at[col] + reach, col]) < hp
+            and lo + 1 <= at[col] <= hi - 2
             and abs(c - pred[col]) <= competing_px
             and not sat
             and not exclude[col]
