@@ -23,6 +23,11 @@ boxes, each sweeping its laser line over the surfaces in front of it, 640 points
   the peak resident set size (``ru_maxrss``) through that run (``peak_rss_mb``; it includes the
   synthetic scene and its encoded messages) and after the baselines.
 
+Every re-scan, in the ingest rounds and the latency runs, is a new sweep of the same surfaces
+(new points, new noise: :func:`resweep`), as a camera gives them; ``--same-points`` sends each
+robot's first sweep again instead (:func:`rescan`, the benchmark before 2026-12-25), which moves
+no centroid and adds no voxel.
+
 Goals (issues 6, 10 and 16): >= 1,000,000 points/s on one core **with** the ray carving of the
 evidence map (issue 16: 2,000,000 on both cores, 100 robots); p99 < 200 ms with 8 and 32 robots,
 < 500 ms with 100; memory flat. ``--json`` prints one object with at least ``points_per_s``,
@@ -323,8 +328,13 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+#: how a robot's sweep is taken again ``k`` sweeps later (``k`` = 0: the sweep itself)
+Again = Callable[[SweepOf, int], SweepOf]
+
+
 def rescan(sw: SweepOf, k: int) -> SweepOf:
-    """The same sweep taken again ``k`` sweeps later: new sequence numbers and sweep id, same surfaces."""
+    """The same sweep sent again ``k`` sweeps later: new sequence numbers and sweep id, the same
+    points (:func:`resweep` takes it again, as a camera would)."""
     from dataclasses import replace
 
     n = len(sw.profiles)
@@ -333,6 +343,23 @@ def rescan(sw: SweepOf, k: int) -> SweepOf:
         out.done = replace(sw.done, sweep_id=sw.done.sweep_id + k, first_seq=sw.done.first_seq + k * n,
                            last_seq=sw.done.last_seq + k * n)
     return out
+
+
+def resweep(scene: SyntheticScene, scan: ScanSettings, rng: np.random.Generator) -> Again:
+    """Sweeps taken again as a camera takes them: the same robot, pose and surfaces, new points (the
+    surfaces sampled again) and new noise, new sequence numbers and sweep id; ``k`` = 0 the sweep
+    itself. A camera never sends the same points twice: re-sent ones (:func:`rescan`) leave every
+    voxel's centroid where it was and add no voxel, which no live map sees (measured 2026-12-25:
+    over 20 such rounds of 32 robots the map still grew from 346,204 to 395,893 voxels)."""
+
+    def again(sw: SweepOf, k: int) -> SweepOf:
+        if k == 0:
+            return sw
+        first = sw.profiles[0]
+        return sweep(scene, sw.robot, rng, scan, first_seq=first.seq + k * len(sw.profiles),
+                     sweep_id=first.sweep_id + k, time_ns=first.capture_time_ns)
+
+    return again
 
 
 def _one_core() -> set[int] | None:
@@ -354,12 +381,12 @@ def _restore_cores(before: set[int] | None) -> None:
 
 
 def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True,
-                  wal_dir: Path | None = None) -> dict[str, object]:
+                  wal_dir: Path | None = None, again: Again = rescan) -> dict[str, object]:
     """Ingest the sweeps ``rounds`` times through one engine (round 1 fills a new map, later rounds
-    re-scan it): points/s per round on one core, voxels, map bytes and RSS after each, and the share
-    of the ingest time spent carving the rays (``carve`` False: hits only, the baseline). With
-    ``wal_dir``, every accepted message is written to a write-ahead log there first, as the
-    service does with ``--state``."""
+    re-scan it, each sweep taken ``again``): points/s per round on one core, voxels, map bytes and
+    RSS after each, and the share of the ingest time spent carving the rays (``carve`` False: hits
+    only, the baseline). With ``wal_dir``, every accepted message is written to a write-ahead log
+    there first, as the service does with ``--state``."""
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
     from triscan.fusion.settings import FusionSettings
@@ -371,7 +398,7 @@ def ingest_rounds(sweeps: Sequence[SweepOf], rounds: int, carve: bool = True,
     rates, voxels, map_mb, rss, carving = [], [], [], [], []
     try:
         for k in range(rounds):
-            msgs = encoded([rescan(sw, k) for sw in sweeps])
+            msgs = encoded([again(sw, k) for sw in sweeps])
             points = fuser.counters.points
             before = _one_core()
             carved = fuser.carve_seconds
@@ -505,8 +532,33 @@ def baseline_open3d(sweeps: Sequence[SweepOf], voxel_m: float) -> tuple[float, i
     return best, len(down.points)
 
 
+def latency_schedule(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float,
+                     again: Again = rescan) -> list[tuple[float, str, bytes]]:
+    """Every robot's Profiles (its sweep, then the sweep taken ``again`` and again) at ``rate_hz``
+    each for ``seconds``, the robots spread over one period, with each sweep's SweepDone: (time
+    from the start s, key, payload), in time order."""
+    per_robot = max(1, int(rate_hz * seconds))
+    n_sweep = len(sweeps[0].profiles)
+    schedule: list[tuple[float, str, bytes]] = []
+    for i, sw in enumerate(sweeps):
+        offset = i / (rate_hz * len(sweeps))  # robots spread over one period
+        rid = sw.robot.robot_id
+        for k in range(math.ceil(per_robot / n_sweep)):
+            taken = again(sw, k)
+            for m, prof in enumerate(taken.profiles):
+                j = k * n_sweep + m
+                if j >= per_robot:
+                    break
+                schedule.append((offset + j / rate_hz, keys.profile_key(FLEET, rid), encode(prof)))
+                if m == n_sweep - 1 and taken.done is not None:
+                    schedule.append((offset + j / rate_hz + 1e-4, keys.sweep_key(FLEET, rid), encode(taken.done)))
+    schedule.sort(key=lambda e: e[0])
+    return schedule
+
+
 def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view: bool = False,
-                incremental: bool = True) -> dict[str, object]:
+                incremental: bool = True, schedule: list[tuple[float, str, bytes]] | None = None,
+                ) -> dict[str, object]:
     """Profiles of every robot at ``rate_hz`` each, paced in real time, through an engine with its
     summary and align threads, as in the service; latencies from arrival to summary.
 
@@ -515,27 +567,14 @@ def latency_run(sweeps: Sequence[SweepOf], rate_hz: float, seconds: float, view:
     (the Rerun CLI saving what it gets into a temporary folder: the relay serves it as it serves a
     browser). ``incremental``: the service's default, regions whose evidence did not change keep
     their measurement (:mod:`triscan.fusion.incremental`); False: every summary is a full recompute.
+    ``schedule``: the messages to send (:func:`latency_schedule`; by default of ``sweeps`` sent again).
     """
     from triscan.fusion.fuser import Fuser
     from triscan.fusion.service import FusionEngine
     from triscan.fusion.settings import FusionSettings
 
-    per_robot = max(1, int(rate_hz * seconds))
-    n_sweep = len(sweeps[0].profiles)
-    schedule: list[tuple[float, str, bytes]] = []
-    for i, sw in enumerate(sweeps):
-        offset = i / (rate_hz * len(sweeps))  # robots spread over one period
-        rid = sw.robot.robot_id
-        for k in range(math.ceil(per_robot / n_sweep)):
-            again = rescan(sw, k)
-            for m, prof in enumerate(again.profiles):
-                j = k * n_sweep + m
-                if j >= per_robot:
-                    break
-                schedule.append((offset + j / rate_hz, keys.profile_key(FLEET, rid), encode(prof)))
-                if m == n_sweep - 1 and again.done is not None:
-                    schedule.append((offset + j / rate_hz + 1e-4, keys.sweep_key(FLEET, rid), encode(again.done)))
-    schedule.sort(key=lambda e: e[0])
+    if schedule is None:
+        schedule = latency_schedule(sweeps, rate_hz, seconds)
     summary_ms: list[float] = []
     merge_ms: list[float] = []
     handover_ms: list[float] = []
@@ -716,6 +755,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="also latency runs with the live view (the 'view' extra) against without, in turns: "
                    "view_latency_ratio, p99 with / without (goal <= 1.1)")
     p.add_argument("--view-pairs", type=int, default=3, help="with --view: pairs of runs without/with (default 3)")
+    p.add_argument("--same-points", action="store_true",
+                   help="re-scans send each robot's first sweep again, the same points (the benchmark before "
+                   "2026-12-25; default: each re-scan a new sweep of the same surfaces, new points and noise, "
+                   "as a camera gives them)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     examples(p, "triscan-bench fusion --json")
@@ -728,13 +771,15 @@ def main(argv: list[str] | None = None) -> int:
     scan = ScanSettings(profiles=args.profiles, points=args.points)
     robots = fleet_robots(args.robots, rng)
     sweeps = [sweep(scene, r, rng, scan) for r in robots]
+    # re-scans from a generator of their own: the fleets drawn below stay those of the same seed
+    again = rescan if args.same_points else resweep(scene, scan, np.random.default_rng(args.seed + 1_000_003))
     say = (lambda *a: None) if args.json else print
     say(f"fusion benchmark: {args.robots} robots x {args.profiles} profiles x <= {args.points} points, "
         f"{args.rounds} rounds; latency {', '.join(map(str, args.latency_robots))} robots x {args.rate_hz:g} "
         f"profiles/s for "
-        f"{args.latency_s:g} s")
+        f"{args.latency_s:g} s; re-scans {'send the same points again' if args.same_points else 'are new sweeps'}")
 
-    ing = ingest_rounds(sweeps, args.rounds)
+    ing = ingest_rounds(sweeps, args.rounds, again=again)
     peak_service = peak_rss_mb()  # the scene, its messages and the engine: before the baselines' own memory
     hits_only = ingest_rounds(sweeps, 1, carve=False)["rates"][0]  # type: ignore[index]
     with tempfile.TemporaryDirectory(prefix="triscan-bench-wal-") as tmp:
@@ -754,8 +799,10 @@ def main(argv: list[str] | None = None) -> int:
         fleet = [sweep(scene, r, rng, scan) for r in fleet_robots(n, rng)]
         say(f"latency runs: {n} robots x {args.rate_hz:g} profiles/s for {args.latency_s:g} s, incremental "
             f"summaries, then full recomputes ...")
-        by_robots[n] = latency_run(fleet, args.rate_hz, args.latency_s)
-        full_by_robots[n] = latency_run(fleet, args.rate_hz, args.latency_s, incremental=False)
+        schedule = latency_schedule(fleet, args.rate_hz, args.latency_s, again)  # the same messages for both
+        by_robots[n] = latency_run(fleet, args.rate_hz, args.latency_s, schedule=schedule)
+        full_by_robots[n] = latency_run(fleet, args.rate_hz, args.latency_s, incremental=False, schedule=schedule)
+        del schedule
     first = args.latency_robots[0]
     lat = by_robots[first]
     cost8 = summarise_cost(lat["fuser"])
@@ -765,6 +812,7 @@ def main(argv: list[str] | None = None) -> int:
     rss: list[float] = ing["rss_mb"]  # type: ignore[assignment]
     carving: list[float] = ing["carving_share"]  # type: ignore[assignment]
     result = {
+        "rescans": "same points" if args.same_points else "new sweeps",
         "points_per_s": rates[0],
         "carving_share": carving[0],
         "carving_share_covered": float(np.median(carving[1:])) if len(carving) > 1 else carving[0],
