@@ -19,7 +19,8 @@ boxes, each sweeping its laser line over the surfaces in front of it, 640 points
   summary. The fleet is the same 3 m × 3 m field of boxes at every count (so 100 robots crowd it:
   the map grows less than the robots);
 - **memory**: RSS after each round of a long run in which the robots keep re-scanning the same
-  scene (flat once the scene is covered: voxels and map bytes do not grow with the points), and
+  scene (voxels and map bytes grow with the voxels reached, not with the points: once the scene is
+  covered, only the new sweeps' noise tail adds a few), and
   the peak resident set size (``ru_maxrss``) through that run (``peak_rss_mb``; it includes the
   synthetic scene and its encoded messages) and after the baselines.
 
