@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from triscan.fusion.columns import quantiles
+from triscan.fusion.summary_kernel import row_extents_of
 
 
 @dataclass(frozen=True)
@@ -211,26 +212,10 @@ def row_extents(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         near or its far side.
     """
     n_rows = max(1, math.ceil((v_hi - v_lo) / row_m))
-    span_lo = np.full(n_rows, np.inf)
-    span_hi = np.full(n_rows, -np.inf)
-    rm = np.floor((member_v - v_lo) / row_m).astype(np.int64)
-    ok = (rm >= 0) & (rm < n_rows)
-    np.minimum.at(span_lo, rm[ok], member_u[ok])
-    np.maximum.at(span_hi, rm[ok], member_u[ok])
-    has = np.isfinite(span_lo)
-    span_lo[~has] = np.nan
-    span_hi[~has] = np.nan
-    before = np.full(n_rows, -np.inf)
-    after = np.full(n_rows, np.inf)
-    rb = np.floor((bound_v - v_lo) / row_m).astype(np.int64)
-    okb = (rb >= 0) & (rb < n_rows)
-    rb, bu = rb[okb], bound_u[okb]
-    if len(rb):
-        lo_r, hi_r = span_lo[rb], span_hi[rb]
-        valid = np.isfinite(lo_r)
-        ov = np.where(hi_r - lo_r >= 4 * overlap_m, overlap_m, 0.0)
-        left = valid & (bu < lo_r + ov) & (bu >= lo_r - reach_m) & (bu <= (lo_r + hi_r) / 2)
-        right = valid & (bu > hi_r - ov) & (bu <= hi_r + reach_m) & (bu >= (lo_r + hi_r) / 2)
-        np.maximum.at(before, rb[left], bu[left])
-        np.minimum.at(after, rb[right], bu[right])
+    # compiled (summary_kernel): numpy's minimum.at / maximum.at here ran element by element, 5 ms of a
+    # summary at 32 robots; the same values
+    span_lo, span_hi, before, after = row_extents_of(
+        np.ascontiguousarray(member_u, dtype=np.float64), np.ascontiguousarray(member_v, dtype=np.float64),
+        np.ascontiguousarray(bound_u, dtype=np.float64), np.ascontiguousarray(bound_v, dtype=np.float64),
+        float(v_lo), float(row_m), n_rows, float(reach_m), float(overlap_m))
     return Rows(span_lo, span_hi, before, after)

@@ -101,16 +101,22 @@ class FloorPlane:
         return float(math.acos(min(1.0, abs(float(self.normal[2])))))
 
     def floor2map(self) -> NDArray[np.float64]:
-        """Rotation, shape (3, 3), from a floor-aligned frame (z along the normal) to ``map``.
+        """Rotation, shape (3, 3), from a floor-aligned frame (z along the normal) to ``map`` (read only).
 
         The floor frame's x axis is the map's x projected on the floor, so for a level floor
         it is the identity.
         """
+        cached = self.__dict__.get("_floor2map")
+        if cached is not None:  # a summary asks for it at every obstacle and gateway (~70 times)
+            return cached
         z = self.normal
         x = np.array([1.0, 0.0, 0.0]) - z[0] * z
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
-        return np.stack([x, y, z], axis=1)
+        r = np.stack([x, y, z], axis=1)
+        r.setflags(write=False)
+        object.__setattr__(self, "_floor2map", r)  # frozen: the plane's own rotation, kept (read only)
+        return r
 
 
 def _refit(p: NDArray[np.float64], w: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:

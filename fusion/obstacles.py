@@ -286,7 +286,7 @@ def warm_up() -> int:
     summary with it). Returns 0; a summary worker runs it as it starts."""
     from triscan.fusion.align import NearestNeighbours
     from triscan.fusion.merge import merge_rows
-    from triscan.fusion.summary_kernel import cell_evidence, closeness, trimmed_span
+    from triscan.fusion.summary_kernel import cell_evidence, closeness, row_extents_of, trimmed_span
 
     NearestNeighbours(np.zeros((1, 3))).query(np.zeros((1, 3)))
     merge_rows(np.zeros((1, 3)), np.ones(1, np.uint32), np.zeros(1, np.int32), 0.005)
@@ -294,6 +294,7 @@ def warm_up() -> int:
     _on_robots(np.zeros((1, 3)), np.zeros((1, 3)), 0.05)
     closeness(np.zeros((1, 2)), np.zeros((1, 2)), 0.01)
     trimmed_span(np.zeros((2, 2)), 0.005)
+    row_extents_of(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), 0.0, 0.01, 1, 0.1, 0.0)
     return 0
 
 

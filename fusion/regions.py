@@ -40,7 +40,9 @@ class Rect:
 
     def local(self, ab: NDArray[np.float64]) -> NDArray[np.float64]:
         """Floor points (K, 2) → rectangle coordinates (K, 2) (along u, along v)."""
-        d = ab - self.centre
+        # per column: numpy broadcasts a row over a two-wide array element by element (docs/fusion.md,
+        # "Narrow arrays"); the same differences
+        d = np.column_stack([ab[:, 0] - self.centre[0], ab[:, 1] - self.centre[1]])
         return np.stack([d @ self.u, d @ self.v], axis=1)
 
     def corners(self) -> NDArray[np.float64]:

@@ -395,3 +395,44 @@ def sum_sorted(x: np.ndarray, order: np.ndarray, starts: np.ndarray) -> np.ndarr
                 r = _pairwise_sum(buf, rest)
             out[s, a] = x[o, a] + r
     return out
+
+
+@njit(cache=True, nogil=True)
+def row_extents_of(member_u: np.ndarray, member_v: np.ndarray, bound_u: np.ndarray, bound_v: np.ndarray,
+                   v_lo: float, row_m: float, n_rows: int, reach_m: float,
+                   overlap_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`triscan.fusion.extent.row_extents`' four arrays (``n_rows`` rows), in one pass over
+    the members and one over the bounds: the ``np.minimum.at`` / ``np.maximum.at`` of numpy's
+    version (a loop of their own, element by element) taken in the same order, so the same values."""
+    span_lo = np.full(n_rows, np.inf)
+    span_hi = np.full(n_rows, -np.inf)
+    for i in range(member_u.shape[0]):
+        q = math.floor((member_v[i] - v_lo) / row_m)
+        if q >= 0 and q < n_rows:  # NaN and inf fail both, as their int64 casts fail numpy's test
+            r = int(q)
+            x = member_u[i]
+            if x < span_lo[r] or x != x:  # np.minimum: NaN wins
+                span_lo[r] = x
+            if x > span_hi[r] or x != x:
+                span_hi[r] = x
+    for r in range(n_rows):
+        if not math.isfinite(span_lo[r]):
+            span_lo[r] = math.nan
+            span_hi[r] = math.nan
+    before = np.full(n_rows, -np.inf)
+    after = np.full(n_rows, np.inf)
+    for j in range(bound_u.shape[0]):
+        q = math.floor((bound_v[j] - v_lo) / row_m)
+        if not (q >= 0 and q < n_rows):
+            continue
+        r = int(q)
+        lo_r, hi_r, bu = span_lo[r], span_hi[r], bound_u[j]
+        if not math.isfinite(lo_r):
+            continue
+        ov = overlap_m if hi_r - lo_r >= 4 * overlap_m else 0.0
+        half = (lo_r + hi_r) / 2
+        if bu < lo_r + ov and bu >= lo_r - reach_m and bu <= half and (bu > before[r] or bu != bu):
+            before[r] = bu
+        if bu > hi_r - ov and bu <= hi_r + reach_m and bu >= half and (bu < after[r] or bu != bu):
+            after[r] = bu
+    return span_lo, span_hi, before, after

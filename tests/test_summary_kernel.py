@@ -135,3 +135,53 @@ def test_sum_sorted_equals_numpy_reduceat(k: int) -> None:
     order = np.argsort(keys, kind="stable")
     starts = np.flatnonzero(np.r_[True, keys[order][1:] != keys[order][:-1]])
     assert np.array_equal(sum_sorted(x, order, starts), np.add.reduceat(x[order], starts, axis=0))
+
+
+def _numpy_row_extents(member_u, member_v, bound_u, bound_v, v_lo, v_hi, row_m, reach_m, overlap_m):
+    """fusion.extent.row_extents as it was in numpy (ufunc.at), before it was compiled."""
+    n_rows = max(1, math.ceil((v_hi - v_lo) / row_m))
+    span_lo, span_hi = np.full(n_rows, np.inf), np.full(n_rows, -np.inf)
+    rm = np.floor((member_v - v_lo) / row_m).astype(np.int64)
+    ok = (rm >= 0) & (rm < n_rows)
+    np.minimum.at(span_lo, rm[ok], member_u[ok])
+    np.maximum.at(span_hi, rm[ok], member_u[ok])
+    has = np.isfinite(span_lo)
+    span_lo[~has] = np.nan
+    span_hi[~has] = np.nan
+    before, after = np.full(n_rows, -np.inf), np.full(n_rows, np.inf)
+    rb = np.floor((bound_v - v_lo) / row_m).astype(np.int64)
+    okb = (rb >= 0) & (rb < n_rows)
+    rb, bu = rb[okb], bound_u[okb]
+    if len(rb):
+        lo_r, hi_r = span_lo[rb], span_hi[rb]
+        valid = np.isfinite(lo_r)
+        ov = np.where(hi_r - lo_r >= 4 * overlap_m, overlap_m, 0.0)
+        left = valid & (bu < lo_r + ov) & (bu >= lo_r - reach_m) & (bu <= (lo_r + hi_r) / 2)
+        right = valid & (bu > hi_r - ov) & (bu <= hi_r + reach_m) & (bu >= (lo_r + hi_r) / 2)
+        np.maximum.at(before, rb[left], bu[left])
+        np.minimum.at(after, rb[right], bu[right])
+    return span_lo, span_hi, before, after
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_row_extents_equal_numpy(seed: int) -> None:
+    from triscan.fusion.extent import row_extents
+
+    rng = np.random.default_rng(seed)
+    n, b = int(rng.integers(1, 3000)), int(rng.integers(0, 800))
+    mu, mv = rng.normal(0.0, 0.05, n), rng.uniform(-0.06, 0.06, n)
+    mv[: n // 10] = np.round(mv[: n // 10] / 0.01) * 0.01  # on row edges
+    bu, bv = rng.uniform(-0.25, 0.25, b), rng.uniform(-0.08, 0.08, b)  # some beyond the rows and the reach
+    overlap = float(rng.choice([0.0, 0.002, 0.03]))
+    got = row_extents(mu, mv, bu, bv, -0.05, 0.05, 0.01, 0.1, overlap)
+    ref = _numpy_row_extents(mu, mv, bu, bv, -0.05, 0.05, 0.01, 0.1, overlap)
+    for a, r in zip((got.span_lo, got.span_hi, got.before, got.after), ref, strict=True):
+        assert np.array_equal(a, r, equal_nan=True)
+    assert (np.isfinite(got.before).any() and np.isfinite(got.after).any()) or b < 20
+    # members in the lower rows only: the others hold none (NaN) and no bound counts there
+    low = mv < 0
+    half = row_extents(mu[low], mv[low], bu, bv, -0.05, 0.05, 0.01, 0.1, overlap)
+    ref = _numpy_row_extents(mu[low], mv[low], bu, bv, -0.05, 0.05, 0.01, 0.1, overlap)
+    for a, r in zip((half.span_lo, half.span_hi, half.before, half.after), ref, strict=True):
+        assert np.array_equal(a, r, equal_nan=True)
+    assert np.isnan(half.span_lo[6:]).all() and np.isinf(half.before[6:]).all()
