@@ -141,7 +141,9 @@ class HeightGrid:
 
     def centres(self, ij: NDArray[np.int64]) -> NDArray[np.float64]:
         """Floor coordinates (K, 2) m of cell centres (K, 2)."""
-        return self.origin + (ij + 0.5) * self.cell_m
+        # per column: numpy broadcasts rows over two-wide arrays element by element (the same values)
+        return np.column_stack([self.origin[0] + (ij[:, 0] + 0.5) * self.cell_m,
+                                self.origin[1] + (ij[:, 1] + 0.5) * self.cell_m])
 
     def inside(self, ij: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Which cells (K, 2) lie in the grid."""
@@ -249,15 +251,17 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
         c[~passed, 2] = 0.0
         cab = np.dot(c, rab)
         ch = np.where(passed, c @ plane.normal + plane.offset_m, np.inf)
-    every = np.vstack([ab, cab]) if len(cab) else ab
-    if len(every) == 0:
+    if len(ab) + len(cab) == 0:
         raise ValueError("no floor: expected map points, got none")
     cell = s.cell_m
     # cells on a lattice fixed in the floor frame (edges at multiples of cell_m): two maps of the same
     # ground have the same cells, and a map that grows moves the origin by whole cells only (incremental
-    # summaries keep their regions)
-    origin = (np.floor((col_min(every) - margin_m) / cell) - 1) * cell
-    top = col_max(every) + cell + margin_m
+    # summaries keep their regions); the extent of hits and cells together, each part's own (no stacked copy)
+    parts = [a for a in (ab, cab) if len(a)]
+    lo_all = np.min(np.stack([col_min(a) for a in parts]), axis=0)
+    hi_all = np.max(np.stack([col_max(a) for a in parts]), axis=0)
+    origin = (np.floor((lo_all - margin_m) / cell) - 1) * cell
+    top = hi_all + cell + margin_m
     shape = (int((top[0] - origin[0]) / cell) + 2, int((top[1] - origin[1]) / cell) + 2)
     if shape[0] * shape[1] > MAX_CELLS:
         raise ValueError(f"map too large for cell_m {cell} m: expected at most {MAX_CELLS} cells, "
@@ -270,8 +274,9 @@ def build_grid(points_map: NDArray[np.float64], counts: NDArray[np.float64], pla
     n_pass_below = np.zeros(size, dtype=np.int32)
     n_gap = np.zeros(size, dtype=np.int32)
     if clearance is not None and len(cab):
-        cij = np.floor((cab - origin) / cell).astype(np.int64)
-        cflat = cij[:, 0] * shape[1] + cij[:, 1]
+        # per column (a row broadcast over a two-wide array runs element by element): the same cells
+        cflat = (np.floor((cab[:, 0] - origin[0]) / cell).astype(np.int64) * shape[1]
+                 + np.floor((cab[:, 1] - origin[1]) / cell).astype(np.int64))
         np.minimum.at(pass_min, cflat, ch.astype(np.float32))
         n_pass = np.bincount(cflat, weights=clearance[1]["n"], minlength=size).astype(np.int32)
         n_pass_below = np.bincount(cflat, weights=clearance[1]["n_below"], minlength=size).astype(np.int32)

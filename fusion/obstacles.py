@@ -380,7 +380,7 @@ def summarise_map(
         poses = np.asarray(robot_poses, dtype=np.float64)
         keep = ~_on_robots(p, poses, s.crossing.cube_m / 2 + s.robot_margin_m)
         who.select(keep)
-        p, cnt = p[keep], cnt[keep]
+        p, cnt = np.compress(keep, p, axis=0), cnt[keep]  # compress: a boolean index of (M, 3) rows took 4x
         observers_xy = poses[:, :2] if len(poses) else observers_xy
     if len(p) == 0:
         raise ValueError("no floor: expected map points, got none")

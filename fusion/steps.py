@@ -190,8 +190,9 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
     height = _height(g, cells, top, s)
     # points proven not to be this object at its height: floor hits, rays below its top, pits;
     # looked for only within reach of it (a whole-grid mask per region cost O(cells) each)
-    lo = col_min(g.ab[vox]) - s.reach_m
-    hi = col_max(g.ab[vox]) + s.reach_m
+    ab_vox = g.ab[vox]
+    lo = col_min(ab_vox) - s.reach_m
+    hi = col_max(ab_vox) + s.reach_m
     bij = _cells_in_box(g, lo, hi)
     st = g.state[bij[:, 0], bij[:, 1]]
     not_it = (st == CellState.FLOOR) | (st == CellState.PIT) | (
@@ -203,7 +204,7 @@ def measure_raised(g: HeightGrid, vox: NDArray[np.int64], s: RaisedSettings,
                      & (cells[:, 1] >= j0) & (cells[:, 1] < j0 + own.shape[1])]
         own[mine[:, 0] - i0, mine[:, 1] - j0] = True
         not_it &= ~own[bij[:, 0] - i0, bij[:, 1] - j0]
-    bij = bij[not_it]
+    bij = np.compress(not_it, bij, axis=0)  # (a boolean index of (K, 2) rows takes 4x as long)
     bounds = g.centres(bij)
     slack = g.cell_m / 2
     least, diameter = _spans(member_ab)
