@@ -134,6 +134,9 @@ def test_bench_json_has_the_agreed_keys(capsys):
     assert tr["default_sweep_pairs"] == 61
     assert r["tracked_speedup_default_sweep"] == pytest.approx(
         tr["default_sweep_tracked_profiles_per_s"] / tr["default_sweep_baseline_profiles_per_s"])
+    # and on the sweeps of other drawn lines, each against the baseline on the same sweep
+    assert len(tr["other_case_speedups"]) == len(tr["other_case_seeds"]) == 5
+    assert r["tracked_speedup_other_cases_min"] == min(tr["other_case_speedups"]) > 0
     if (DATA / "laser_on.png").exists():
         assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
     else:

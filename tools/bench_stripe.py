@@ -348,6 +348,7 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
         tracked["baseline_profiles_per_s"]  # type: ignore[arg-type]
     )
     result["tracked_speedup_default_sweep"] = tracked["default_sweep_speedup"]
+    result["tracked_speedup_other_cases_min"] = min(tracked["other_case_speedups"])  # type: ignore[call-overload]
     result["facing"] = facing()
     return result
 
@@ -411,6 +412,10 @@ def robust(n_cases: int = 8, seed: int = 7, seeds: Sequence[int] | None = None
     return out
 
 
+#: seeds of the other lines whose sweeps the tracker's speed-up is also timed on (``tracking``)
+OTHER_TRACKING_SEEDS = (21, 22, 23, 24, 25)
+
+
 def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str, object]:
     """Sweep sequences: the tracker against the full-frame search and the naive baseline.
 
@@ -419,7 +424,8 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     on the first (the usual sweep), accuracy summed over all three; the speed also on a sweep
     of the agent's default length (:class:`~triscan.agent.sweep.SweepPlan`: −30° … +30° in 1°
     steps, 61 pairs), tracker and baseline in turns — a sweep's first pair is searched in full
-    whatever its length, so the tracker's rate grows with it; the tracker's counts of
+    whatever its length, so the tracker's rate grows with it; and the speed-up on sweeps of five
+    other drawn lines (``other_case_speedups``, seeds :data:`OTHER_TRACKING_SEEDS`); the tracker's counts of
     pairs it answered from the band, fell back on, and searched in full because the look at the
     whole frame every ``full_every`` pairs found a line part outside the band are reported. The
     pairs go through :class:`~triscan.agent.stripe_lookback.LookBack` as in the agent's sweeps
@@ -463,6 +469,22 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
 
     t_long, t_naive_long = (t / default_pairs for t in _best_times_in_turns_s(
         (lambda: run_tracker(long_sweep), run_naive_long), time_s))
+    # the same speed-up on sweeps of other drawn lines (widths, brightness, specks, curves): one
+    # case's ratio is no figure of the tracker (a wider line's band costs more, its ratio was x2.0)
+    other_speedups = []
+    for case_seed in OTHER_TRACKING_SEEDS:
+        crng = np.random.default_rng(case_seed)
+        other = sweep_sequence(draw_case(crng, second="none", noise=ROBUST_NOISE), crng, n_pairs=n_pairs)
+
+        def run_tracker_other(pairs: Sequence[tuple[np.ndarray, ...]] = other) -> None:
+            run_tracker(pairs)
+
+        def run_naive_other(pairs: Sequence[tuple[np.ndarray, ...]] = other) -> None:
+            for on, off, _, _ in pairs:
+                naive_stripe(on, off)
+
+        t_o, t_n = _best_times_in_turns_s((run_tracker_other, run_naive_other), time_s)
+        other_speedups.append(t_n / t_o)
     per_kind: dict[str, dict[str, object]] = {}
     for kind, seq in seqs.items():
         tr = StripeTracker()
@@ -496,6 +518,8 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
         "default_sweep_tracked_profiles_per_s": 1.0 / t_long,
         "default_sweep_baseline_profiles_per_s": 1.0 / t_naive_long,
         "default_sweep_speedup": t_naive_long / t_long,
+        "other_case_seeds": list(OTHER_TRACKING_SEEDS),
+        "other_case_speedups": other_speedups,
         "kinds": per_kind,
     }
 
@@ -610,7 +634,8 @@ def _print_human(r: dict[str, object]) -> None:
           f"(x{r['tracked_speedup']:.2f} of the baseline); RMS {tr['tracked_rms_px']:.4f} px; on a sweep of the "
           f"agent's default {tr['default_sweep_pairs']} pairs {tr['default_sweep_tracked_profiles_per_s']:.0f} "
           f"against {tr['default_sweep_baseline_profiles_per_s']:.0f} profiles/s "
-          f"(x{r['tracked_speedup_default_sweep']:.2f})")
+          f"(x{r['tracked_speedup_default_sweep']:.2f}); on {len(tr['other_case_speedups'])} other lines' sweeps "
+          f"x{', x'.join(f'{v:.2f}' for v in tr['other_case_speedups'])}")
     for kind, row in tr["kinds"].items():
         t, f = row["tracked"], row["full"]
         print(f"    {kind:<9} band {row['band']}/{row['pairs']} pairs, fallbacks {row['fallbacks']}, "
