@@ -388,6 +388,8 @@ def test_live_robots_near_each_other_are_given_different_laser_slots(tmp_path: P
             assert _wait(lambda: all(asked.values()), 30.0), asked
             (a,), (b,) = asked["r1"], asked["r7"]
             assert a[1] == b[1] == 2 and a[0] != b[0]  # 400 mm apart: two slots, one each
+            # the service records a slot once the robot's reply is back: a moment after the robot saw it
+            assert _wait(lambda: len(service.slots_sent) == 2, 10.0), service.slots_sent
             assert service.slots_sent == {"r1": a, "r7": b}
             time.sleep(2.5)  # nothing changed: nothing sent again
             assert [len(v) for v in asked.values()] == [1, 1]
