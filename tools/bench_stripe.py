@@ -28,6 +28,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -454,8 +455,8 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
         for on, off, _, _ in clean:
             extract_stripe(on, off)
 
-    def run_naive() -> None:
-        for on, off, _, _ in clean:
+    def run_naive(pairs: Sequence[tuple[np.ndarray, ...]] = clean) -> None:
+        for on, off, _, _ in pairs:
             naive_stripe(on, off)
 
     # in turns: the speed-up is a ratio, and the machine's speed drifts (x2.5-3.9 in runs of one day
@@ -463,27 +464,15 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     t_tracked, t_full, t_naive = (t / n_pairs for t in _best_times_in_turns_s((run_tracker, run_full, run_naive),
                                                                                time_s))
 
-    def run_naive_long() -> None:
-        for on, off, _, _ in long_sweep:
-            naive_stripe(on, off)
-
     t_long, t_naive_long = (t / default_pairs for t in _best_times_in_turns_s(
-        (lambda: run_tracker(long_sweep), run_naive_long), time_s))
+        (partial(run_tracker, long_sweep), partial(run_naive, long_sweep)), time_s))
     # the same speed-up on sweeps of other drawn lines (widths, brightness, specks, curves): one
     # case's ratio is no figure of the tracker (a wider line's band costs more, its ratio was x2.0)
     other_speedups = []
     for case_seed in OTHER_TRACKING_SEEDS:
         crng = np.random.default_rng(case_seed)
         other = sweep_sequence(draw_case(crng, second="none", noise=ROBUST_NOISE), crng, n_pairs=n_pairs)
-
-        def run_tracker_other(pairs: Sequence[tuple[np.ndarray, ...]] = other) -> None:
-            run_tracker(pairs)
-
-        def run_naive_other(pairs: Sequence[tuple[np.ndarray, ...]] = other) -> None:
-            for on, off, _, _ in pairs:
-                naive_stripe(on, off)
-
-        t_o, t_n = _best_times_in_turns_s((run_tracker_other, run_naive_other), time_s)
+        t_o, t_n = _best_times_in_turns_s((partial(run_tracker, other), partial(run_naive, other)), time_s)
         other_speedups.append(t_n / t_o)
     per_kind: dict[str, dict[str, object]] = {}
     for kind, seq in seqs.items():
