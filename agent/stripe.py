@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from triscan.agent.stripe_band import band_fast, predict
+from triscan.agent.stripe_band import band_fast, predict, seed_agree, seed_rows
 from triscan.agent.stripe_pairs import fit_two_lines, parted
 from triscan.agent.stripe_signal import BACKGROUNDS, SIGNALS, line_signal, resolve_modes
 
@@ -2205,6 +2205,9 @@ class StripeTracker:
         Up to this many columns of a band that the fast path cannot answer (a speck or a
         glint on the line) give no point instead of paying for the full candidate search;
         more go through it.
+    seed_first : bool
+        Answer a sweep's first pair (no prediction yet) from a band around a cheap guess
+        when that guess holds the whole line (:meth:`_seeded`); else it is searched in full.
 
     Attributes
     ----------
@@ -2213,6 +2216,9 @@ class StripeTracker:
         (searched in full although a prediction existed), pairs searched in full because the
         look at the whole frame every ``full_every`` pairs found a line part outside the band,
         and band columns given up under ``max_dropped``.
+    seeded, seed_misses : int
+        First pairs answered from the band around the guess, and first pairs whose guess
+        did not hold the line (searched in full).
     unprimed : int
         Columns of the last pair that competed where it had no prior (all of a sweep's first
         pair's; mid-sweep, columns where the pair before competed):
@@ -2226,6 +2232,7 @@ class StripeTracker:
         min_found_fraction: float = 0.9,
         full_every: int = 12,
         max_dropped: int = 12,
+        seed_first: bool = True,
     ) -> None:
         self.config = StripeConfig() if config is None else config
         _check_number("band_px", band_px, low=1.0, high=256.0)
@@ -2237,6 +2244,9 @@ class StripeTracker:
         _check_int("full_every", full_every, low=0)
         self.full_every = int(full_every)
         self.min_found_fraction = float(min_found_fraction)
+        self.seed_first = bool(seed_first)
+        self.seeded = 0
+        self.seed_misses = 0
         self.pairs = 0
         self.tracked = 0
         self.fallbacks = 0
@@ -2299,7 +2309,9 @@ class StripeTracker:
             pred_full = None
         stripe = None
         self._since_full += 1
-        if pred is not None and self._last_competing >= config.min_segment_px:
+        if pred is None and pred_full is None and self.seed_first and self._last is None:
+            stripe = self._seeded(on, off)  # a sweep's first pair
+        elif pred is not None and self._last_competing >= config.min_segment_px:
             self.fallbacks += 1  # another line competed: the track has holes only a full search fills
         elif pred is not None and self._off_track:
             self.fallbacks += 1  # the last prediction missed: the line does not move as predicted
@@ -2354,10 +2366,68 @@ class StripeTracker:
             self._near_competing = _distance_to(stripe.competing) <= _WIDTH_REACH
         return stripe
 
+    def _seeded(self, on_in: np.ndarray, off_in: np.ndarray | None) -> Stripe | None:
+        """A sweep's first pair from the band around a cheap guess; None: search it in full.
+
+        The guess is each column's strongest ridge of the whole difference
+        (:func:`~triscan.agent.stripe_band.seed_rows`: a speck scores its own value, a line
+        three times its peak), kept where it scores twice the threshold and agrees with most
+        of its ``min_segment_px - 1`` neighbours on each side to half the band
+        (:func:`~triscan.agent.stripe_band.seed_agree`: a glint is a few columns wide), gaps
+        up to ``2·min_segment_px`` bridged (a glint brighter than the line, near the frame's
+        edge, leaves the line's last columns without agreeing neighbours). The band around it
+        is searched as a tracked pair is, with the look at the whole frame outside it, and kept
+        only where the track's own tests pass and no second line runs beside it in the band
+        (``strict``): anything line-like the guess left out — a part of the line on another
+        surface, a second robot's line, a steep stretch — sends the pair to the full search,
+        which alone tells lines apart.
+        """
+        config = self.config
+        on, off = _check_frames(on_in, off_in)
+        on1 = select_channel(on, config.channel)
+        off1 = select_channel(off, config.channel)
+        plan = self._plan(on1.shape)
+        if plan is None:
+            return None
+        layout = plan.layout
+        diff = cv2.subtract(on1, off1)
+        rows, score = seed_rows(cv2.transpose(diff) if config.vertical else diff)
+        threshold, _ = self._threshold(on1, off1, layout, rows.astype(np.float64))
+        seg = config.min_segment_px
+        guess = seed_agree(rows, score >= 2.0 * threshold, seg - 1, 0.5 * self.band_px, seg)
+        n_guess = int(np.count_nonzero(np.isfinite(guess)))
+        stripe = None
+        if n_guess >= seg:
+            # gaps bridged farther than a track's: a band put where the line is not finds
+            # nothing there, and the look outside it sends the pair to the full search
+            guess = predict(guess, guess, False, 2 * seg)
+            self._last_width = np.full(layout.n_lines, np.inf, dtype=np.float32)  # any width the fast path takes
+            stripe, _ = self._band(on, off, guess, look_all=True, strict=True)
+            if stripe is not None and (
+                stripe.n_found < self.min_found_fraction * n_guess
+                or n_guess - stripe.n_found > self.max_dropped + seg
+            ):
+                stripe = None
+        if stripe is None:
+            self.seed_misses += 1
+            return None
+        self.seeded += 1
+        self._since_full = 0  # the whole frame was looked at
+        n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
+        self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
+        self._lineless = np.zeros(layout.n_lines, dtype=bool)
+        self._any_lineless = False
+        self._off_track = False
+        return stripe
+
     def _band(
-        self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray, look_all: bool
+        self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray, look_all: bool,
+        strict: bool = False,
     ) -> tuple[Stripe | None, bool]:
         """The line searched in the band around ``pred``.
+
+        ``strict``: also None where a second line runs beside it in the band over
+        ``min_segment_px`` columns, answered or not (a guess has not told the two apart).
 
         Returns
         -------
@@ -2385,6 +2455,8 @@ class StripeTracker:
         fast = _fast_peaks(on1, off1, plan, pred, width_limit, exclude, config, threshold, self.band_px)
         good = fast.good
         known = np.isfinite(pred)
+        if strict and _bright_run(fast.crowded & known, config):
+            return None, False
         unanswered = ~good
         # where the band gave no answer, the line may have left it: look at the whole profile
         # (where none was expected, what the last full search judged bright but lineless only

@@ -8,7 +8,8 @@ the cache afterwards). Pure maths: arrays in, arrays out.
 
 The functions mirror, column by column, what the numpy code they replace computed (the
 prediction of :meth:`StripeTracker.prediction`, the band's gather, the fast path and the
-crowded test); ``tests/test_stripe_band.py`` compares them with plain numpy written apart.
+crowded test) or add to it (the guess a sweep's first pair is banded around: :func:`seed_rows`,
+:func:`seed_agree`); ``tests/test_stripe_band.py`` compares them with plain numpy written apart.
 """
 
 from __future__ import annotations
@@ -245,3 +246,79 @@ def band_fast(
             centers[col] = math.nan
             widths[col] = np.nan
     return centers, best, widths, saturated, good, bright, crowded, rest, labels
+
+
+@njit(cache=True, nogil=True)
+def seed_rows(diff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per line, the profile row of the strongest ridge of a whole difference, and its score.
+
+    The score of row ``p`` is ``d[p] + 2·min(d[p-1], d[p+1])`` (rows 1 … n−2): a laser line,
+    some pixels high, scores about three times its peak, a one-pixel speck only its own value.
+    One pass over the rows, every line at once (the first greatest row wins).
+
+    Parameters
+    ----------
+    diff : np.ndarray
+        (n, L) uint8 ON − OFF difference saturating at 0, profiles along axis 0
+        (C-contiguous).
+
+    Returns
+    -------
+    rows : np.ndarray
+        (L,) int64 row of the greatest score (0 where every score is 0).
+    score : np.ndarray
+        (L,) int64 that score, grey levels.
+    """
+    n, n_lines = diff.shape
+    best = np.zeros(n_lines, dtype=np.uint16)
+    arg = np.zeros(n_lines, dtype=np.uint16)
+    if n < 3 or n > 65535:
+        raise ValueError("seed_rows: expected 3 to 65535 profile rows")
+    for p in range(1, n - 1):
+        above, here, below = diff[p - 1], diff[p], diff[p + 1]
+        row = np.uint16(p)
+        for i in range(n_lines):  # branch-free: compiled to vector selects
+            a = np.uint16(above[i])
+            c = np.uint16(below[i])
+            s = np.uint16(here[i]) + np.uint16(2) * (a if a < c else c)
+            more = s > best[i]
+            best[i] = s if more else best[i]
+            arg[i] = row if more else arg[i]
+    return arg.astype(np.int64), best.astype(np.int64)
+
+
+@njit(cache=True, nogil=True)
+def seed_agree(rows: np.ndarray, ok: np.ndarray, reach: int, tol_px: float, min_agree: int) -> np.ndarray:
+    """(L,) float64 the rows of the lines whose neighbours agree with them, NaN elsewhere.
+
+    A line keeps its row when ``ok`` and at least ``min_agree`` lines within ``reach`` of it
+    (itself included) are ``ok`` with a row within ``tol_px`` of its own: a line is continuous
+    over many columns, a glint over a few, a speck over one.
+
+    Parameters
+    ----------
+    rows : np.ndarray
+        (L,) int64 rows (:func:`seed_rows`).
+    ok : np.ndarray
+        (L,) bool, the lines whose score is a line's.
+    reach : int
+        Lines on each side looked at.
+    tol_px : float
+        Largest row difference that agrees, px.
+    min_agree : int
+        Agreeing lines needed, the line itself included.
+    """
+    n = rows.size
+    if ok.size != n or reach < 0:
+        raise ValueError("seed_agree: expected rows and ok of one size and reach >= 0")
+    out = np.full(n, np.nan)
+    for i in range(n):
+        if not ok[i]:
+            continue
+        agree = 0
+        for j in range(max(0, i - reach), min(n, i + reach + 1)):
+            if ok[j] and abs(rows[j] - rows[i]) <= tol_px:
+                agree += 1
+        if agree >= min_agree:
+            out[i] = rows[i]
+    return out

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from triscan.agent.stripe import StripeConfig
-from triscan.agent.stripe_band import band_fast, predict
+from triscan.agent.stripe_band import band_fast, predict, seed_agree, seed_rows
 from triscan.tools.stripe_cases import StripeCase, render_case
 
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
@@ -152,3 +152,58 @@ def test_band_fast_refuses_arguments_that_would_read_outside_the_frame():
             band_fast(*args)
     with pytest.raises(ValueError, match="band_fast"):
         band_fast(on.ravel()[:100], *ok[1:])
+
+
+def _reference_seed_rows(diff):
+    d = diff.astype(np.int64)
+    score = d[1:-1] + 2 * np.minimum(d[:-2], d[2:])  # rows 1 .. n-2
+    best = score.max(axis=0)
+    return np.where(best > 0, score.argmax(axis=0) + 1, 0), best
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_seed_takes_each_columns_strongest_ridge_as_plain_numpy_does(seed):
+    rng = np.random.default_rng(seed)
+    diff = rng.integers(0, 30, (60, 47)).astype(np.uint8)
+    diff[rng.integers(0, 60, 40), rng.integers(0, 47, 40)] = 255  # specks, some at the edges
+    diff[:, :3] = 0  # columns with no ridge at all: row 0, score 0
+    rows, score = seed_rows(diff)
+    ref_rows, ref_score = _reference_seed_rows(diff)
+    assert np.array_equal(rows, ref_rows) and np.array_equal(score, ref_score)
+    assert (rows[:3] == 0).all() and (score[:3] == 0).all()
+    with pytest.raises(ValueError, match="seed_rows"):
+        seed_rows(np.zeros((2, 5), dtype=np.uint8))
+
+
+def test_the_seed_scores_a_dim_line_above_a_bright_speck():
+    # a speck of +150 (the brightest) against a line of peak 80 and sigma 1 px
+    diff = np.zeros((40, 6), dtype=np.uint8)
+    profile = 80.0 * np.exp(-0.5 * (np.arange(40) - 25.0) ** 2)
+    diff[:] = np.clip(np.rint(profile), 0, 255).astype(np.uint8)[:, None]
+    diff[8, :] = 150
+    rows, _ = seed_rows(diff)
+    assert (rows == 25).all()
+
+
+def _reference_seed_agree(rows, ok, reach, tol, min_agree):
+    idx = np.arange(rows.size)
+    near = np.abs(idx[:, None] - idx[None, :]) <= reach
+    agree = near & ok[None, :] & (np.abs(rows[:, None] - rows[None, :]) <= tol)
+    keep = ok & (agree.sum(axis=1) >= min_agree)
+    return np.where(keep, rows.astype(np.float64), np.nan)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_seed_keeps_rows_most_of_their_neighbours_agree_with_as_plain_numpy_does(seed):
+    rng = np.random.default_rng(seed)
+    rows = (200 + np.cumsum(rng.integers(-1, 2, 300))).astype(np.int64)
+    rows[rng.random(300) < 0.08] += 90  # specks and glints: far off the line
+    rows[100:106] = 20  # a glint six columns wide agrees with itself only
+    ok = rng.random(300) > 0.1
+    got = seed_agree(rows, ok, 7, 4.0, 8)
+    ref = _reference_seed_agree(rows, ok, 7, 4.0, 8)
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+    assert np.array_equal(got[np.isfinite(got)], ref[np.isfinite(ref)])
+    assert np.isnan(got[100:106]).all() and np.isfinite(got).mean() > 0.6
+    with pytest.raises(ValueError, match="seed_agree"):
+        seed_agree(rows, ok[:-1], 7, 4.0, 8)

@@ -8,11 +8,13 @@ to the truth, never to a time.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from triscan.agent.stripe import StripeConfig, StripeTracker, extract_stripe
-from triscan.tools.stripe_cases import StripeCase, line_image, render_case, sweep_sequence
+from triscan.tools.stripe_cases import StripeCase, draw_case, line_image, render_case, score, sweep_sequence
 
 CLEAN = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0)
 
@@ -252,3 +254,70 @@ def test_wide_lines_near_the_camera_are_followed_by_the_candidates_in_the_band()
     rms_t = float(np.sqrt(np.mean(np.concatenate(err_t) ** 2)))
     rms_f = float(np.sqrt(np.mean(np.concatenate(err_f) ** 2)))
     assert rms_t <= rms_f + 0.01
+
+
+def _first_pair(seed: int, second: str = "none") -> tuple:
+    rng = np.random.default_rng(seed)
+    return render_case(draw_case(rng, second=second, noise=3.0), rng)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_sweeps_first_pair_is_answered_around_a_guess_as_well_as_in_full(seed):
+    # generated cases: specks, glints, curves, widths and brightness drawn over the ranges
+    on, off, truth, other = _first_pair(100 + seed)
+    tracker = StripeTracker()
+    s = tracker.extract(on, off)
+    f = extract_stripe(on, off)
+    assert (tracker.seeded, tracker.seed_misses) == (1, 0)
+    got, full = score(s.centers, truth, other, s.competing), score(f.centers, truth, other, f.competing)
+    assert got["false_points"] == 0
+    assert got["found"] >= full["found"] - 0.005 * full["columns"]
+    rms = math.sqrt(got["sq_err_px2"] / got["true_points"])
+    assert rms <= math.sqrt(full["sq_err_px2"] / full["true_points"]) + 0.01
+
+
+@pytest.mark.parametrize("second", ["crossing", "parallel"])
+@pytest.mark.parametrize("seed", range(3))
+def test_a_first_pair_with_a_second_line_is_searched_in_full(second, seed):
+    # the guess cannot tell two lines apart: only the full search's competition may
+    on, off, _, other = _first_pair(200 + seed, second)
+    assert np.isfinite(other).sum() > 100
+    tracker = StripeTracker()
+    s = tracker.extract(on, off)
+    f = extract_stripe(on, off)
+    assert (tracker.seeded, tracker.seed_misses) == (0, 1)
+    assert np.array_equal(s.centers, f.centers, equal_nan=True)
+    assert np.array_equal(s.competing, f.competing)
+
+
+def test_lines_that_jump_rise_steeply_or_wave_are_answered_as_well_as_in_full():
+    # cases the seed was not drawn for: two surfaces, a steep ramp its neighbours do not agree
+    # on (bridged), a line waving faster than the band can follow (searched in full)
+    rng = np.random.default_rng(7)
+    base = 240.0 + 15.0 * np.sin(np.linspace(0, 3, 640))
+    jumped = base.copy()
+    jumped[320:] -= 60.0
+    steep = base.copy()
+    steep[300:340] += 3.0 * np.arange(40)
+    steep[340:] += 120.0
+    waving = base.copy()
+    waving[200:440] += 25.0 * np.sin(np.arange(240) * 2 * np.pi / 24.0)
+    seeded = []
+    for centers in (jumped, steep, waving):
+        on, off, truth, other = render_case(CLEAN, rng, centers=centers)
+        tracker = StripeTracker()
+        s = tracker.extract(on, off)
+        seeded.append(tracker.seeded)
+        got = score(s.centers, truth, other, s.competing)
+        full = score(extract_stripe(on, off).centers, truth, other)
+        assert got["false_points"] == 0
+        assert got["found"] >= full["found"] - 0.005 * full["columns"]
+    assert seeded == [1, 1, 0]
+
+
+def test_without_the_seed_the_first_pair_is_the_full_search():
+    on, off, _, _ = _first_pair(101)
+    tracker = StripeTracker(seed_first=False)
+    s = tracker.extract(on, off)
+    assert (tracker.seeded, tracker.seed_misses) == (0, 0)
+    assert np.array_equal(s.centers, extract_stripe(on, off).centers, equal_nan=True)

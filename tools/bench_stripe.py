@@ -424,9 +424,11 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     another robot's crossing or parallel line in about half of the pairs. Speed is timed
     on the first (the usual sweep), accuracy summed over all three; the speed also on a sweep
     of the agent's default length (:class:`~triscan.agent.sweep.SweepPlan`: −30° … +30° in 1°
-    steps, 61 pairs), tracker and baseline in turns — a sweep's first pair is searched in full
-    whatever its length, so the tracker's rate grows with it; and the speed-up on sweeps of five
-    other drawn lines (``other_case_speedups``, seeds :data:`OTHER_TRACKING_SEEDS`); the tracker's counts of
+    steps, 61 pairs), tracker and baseline in turns — a sweep's first pair has no prediction
+    (answered from a band around a cheap guess where that guess holds the whole line, else
+    searched in full: ``first_seeded``), so the tracker's rate grows with the sweep's length;
+    and the speed-up on sweeps of five other drawn lines (``other_case_speedups``, seeds
+    :data:`OTHER_TRACKING_SEEDS`, ``other_case_first_seeded``); the tracker's counts of
     pairs it answered from the band, fell back on, and searched in full because the look at the
     whole frame every ``full_every`` pairs found a line part outside the band are reported. The
     pairs go through :class:`~triscan.agent.stripe_lookback.LookBack` as in the agent's sweeps
@@ -468,12 +470,17 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
         (partial(run_tracker, long_sweep), partial(run_naive, long_sweep)), time_s))
     # the same speed-up on sweeps of other drawn lines (widths, brightness, specks, curves): one
     # case's ratio is no figure of the tracker (a wider line's band costs more, its ratio was x2.0)
-    other_speedups = []
+    other_speedups: list[float] = []
+    other_seeded: list[bool] = []  # whether each sweep's first pair was answered from the seed's band
     for case_seed in OTHER_TRACKING_SEEDS:
         crng = np.random.default_rng(case_seed)
         other = sweep_sequence(draw_case(crng, second="none", noise=ROBUST_NOISE), crng, n_pairs=n_pairs)
         t_o, t_n = _best_times_in_turns_s((partial(run_tracker, other), partial(run_naive, other)), time_s)
         other_speedups.append(t_n / t_o)
+        tracker.reset()
+        seeds_before = tracker.seeded
+        tracker.extract(other[0][0], other[0][1])
+        other_seeded.append(tracker.seeded > seeds_before)
     per_kind: dict[str, dict[str, object]] = {}
     for kind, seq in seqs.items():
         tr = StripeTracker()
@@ -494,6 +501,7 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
             "tracked": _figures(tot_t, comp_t, len(seq)),
             "full": _figures(tot_f, comp_f, len(seq)),
             "pairs": tr.pairs, "band": tr.tracked, "fallbacks": tr.fallbacks, "refreshes": tr.refreshes,
+            "first_seeded": bool(tr.seeded),
             "held": look.held_pairs, "decided_later": look.decided_columns,
         }
     none_t = per_kind["none"]["tracked"]
@@ -509,6 +517,7 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
         "default_sweep_speedup": t_naive_long / t_long,
         "other_case_seeds": list(OTHER_TRACKING_SEEDS),
         "other_case_speedups": other_speedups,
+        "other_case_first_seeded": other_seeded,
         "kinds": per_kind,
     }
 
@@ -627,7 +636,8 @@ def _print_human(r: dict[str, object]) -> None:
           f"x{', x'.join(f'{v:.2f}' for v in tr['other_case_speedups'])}")
     for kind, row in tr["kinds"].items():
         t, f = row["tracked"], row["full"]
-        print(f"    {kind:<9} band {row['band']}/{row['pairs']} pairs, fallbacks {row['fallbacks']}, "
+        first = "seeded" if row["first_seeded"] else "in full"
+        print(f"    {kind:<9} band {row['band']}/{row['pairs']} pairs (first {first}), fallbacks {row['fallbacks']}, "
               f"refreshes {row['refreshes']}, held {row['held']} ({row['decided_later']} columns decided by a "
               f"later pair); coverage {t['coverage']:.3f} (full {f['coverage']:.3f}), "
               f"false {t['false_points']:.0f} (full {f['false_points']:.0f}), RMS {t['rms_px']:.3f} px")
