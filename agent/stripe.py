@@ -2412,11 +2412,12 @@ class StripeTracker:
             self.seed_misses += 1
             return None
         self.seeded += 1
+        # bright but lineless, as a full search judges it: a ridge there, no line kept
+        self._lineless = (score >= 2.0 * threshold) & ~stripe.valid
+        self._any_lineless = bool(self._lineless.any())
         self._since_full = 0  # the whole frame was looked at
         n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
         self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
-        self._lineless = np.zeros(layout.n_lines, dtype=bool)
-        self._any_lineless = False
         self._off_track = False
         return stripe
 
