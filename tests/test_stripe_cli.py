@@ -137,6 +137,16 @@ def test_bench_json_has_the_agreed_keys(capsys):
     # and on the sweeps of other drawn lines, each against the baseline on the same sweep
     assert len(tr["other_case_speedups"]) == len(tr["other_case_seeds"]) == 5
     assert r["tracked_speedup_other_cases_min"] == min(tr["other_case_speedups"]) > 0
+    # and on the simulator's own sweeps (rendered frames, the agent's 61 pairs), every pair accounted for
+    sims = r["sim_sweeps"]
+    assert set(sims) == set(bench_stripe.SIM_SWEEP_SCENES)
+    for row in sims.values():
+        assert row["pairs"] == 61 and row["seeded"] == 1  # each sweep's first pair, from the guess
+        ways = row["band"] + row["seeded"] + row["fallbacks"] + row["refreshes"] + row["no_prediction"]
+        assert ways == row["pairs"] and row["band"] > 0
+        assert row["speedup"] == pytest.approx(row["tracked_profiles_per_s"] / row["baseline_profiles_per_s"])
+        assert 1.0 < row["line_fwhm_px_median"] < 48.0
+    assert r["tracked_speedup_sim_sweeps_min"] == min(row["speedup"] for row in sims.values())
     if (DATA / "laser_on.png").exists():
         assert r["real_pair_ms"] > 0 and r["real_found_rows"] > 700
     else:

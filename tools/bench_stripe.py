@@ -350,6 +350,8 @@ def run(n_pairs: int = 8, time_s: float = 0.5) -> dict[str, object]:
     )
     result["tracked_speedup_default_sweep"] = tracked["default_sweep_speedup"]
     result["tracked_speedup_other_cases_min"] = min(tracked["other_case_speedups"])  # type: ignore[call-overload]
+    result["sim_sweeps"] = sims = sim_sweeps(time_s=time_s)
+    result["tracked_speedup_sim_sweeps_min"] = min(float(v["speedup"]) for v in sims.values())  # type: ignore[index]
     result["facing"] = facing()
     return result
 
@@ -522,6 +524,65 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     }
 
 
+#: shipped scenes whose first robot's rear sweep the tracker is also timed on (rendered frames:
+#: the lines there are as wide as the 4 mm laser makes them, not the drawn cases' 2-5 px)
+SIM_SWEEP_SCENES = ("arena", "corridor", "floor_hole")
+
+
+def sim_sweeps(time_s: float = 0.5, scenes: Sequence[str] = SIM_SWEEP_SCENES) -> dict[str, object]:
+    """The tracker against the naive baseline on the simulator's own sweeps.
+
+    Each scene's first robot sweeps its rear scanner over the agent's default plan
+    (:class:`~triscan.agent.sweep.SweepPlan`, 61 pairs; frames rendered by
+    :class:`~triscan.sim_scenes.render.Renderer`, seed 1), tracker (through the look-back, as
+    the agent sweeps) and baseline timed in turns. Per scene: both rates and their ratio, and
+    how the tracker answered the pairs — from the band, seeded, falling back, or with no
+    prediction (the line absent or too short in the pair before: a full search) — and the
+    median FWHM of the line's columns (the band's fast path answers lines up to
+    ``wide_width_px``; wider ones go through the candidate search column by column).
+    """
+    from triscan.sim_scenes.render import Renderer
+    from triscan.sim_scenes.scene import load_scene
+
+    angles = SweepPlan().angles_rad()
+    out: dict[str, object] = {}
+    for name in scenes:
+        scene = load_scene(name)
+        renderer = Renderer(scene, scene.robots[0].id, "rear", seed=1)
+        pairs: list[tuple[np.ndarray, ...]] = [(p.on, p.off) for p in (renderer.render_pair(float(a)) for a in angles)]
+        tracker = StripeTracker()
+
+        def run_tracker(pairs: Sequence[tuple[np.ndarray, ...]] = pairs, tracker: StripeTracker = tracker) -> None:
+            tracker.reset()
+            look: LookBack[None] = LookBack(tracker)
+            for on, off in pairs:
+                look.push(on, off, None)
+            look.flush()
+
+        def run_naive(pairs: Sequence[tuple[np.ndarray, ...]] = pairs) -> None:
+            for on, off in pairs:
+                naive_stripe(on, off)
+
+        t_t, t_n = (t / len(pairs) for t in _best_times_in_turns_s((run_tracker, run_naive), time_s))
+        counted = StripeTracker()
+        widths = []
+        for on, off in pairs:
+            st = counted.extract(on, off)
+            widths.append(st.width_px[st.valid])
+        answered = counted.tracked + counted.fallbacks + counted.refreshes + counted.seeded + counted.seed_misses
+        all_widths = np.concatenate(widths) if widths else np.zeros(0)
+        out[name] = {
+            "pairs": len(pairs),
+            "tracked_profiles_per_s": 1.0 / t_t,
+            "baseline_profiles_per_s": 1.0 / t_n,
+            "speedup": t_n / t_t,
+            "band": counted.tracked, "seeded": counted.seeded, "fallbacks": counted.fallbacks,
+            "refreshes": counted.refreshes, "no_prediction": counted.pairs - answered,
+            "line_fwhm_px_median": float(np.median(all_widths)) if all_widths.size else math.nan,
+        }
+    return out
+
+
 def facing(seed: int = 0) -> dict[str, float]:
     """The simulator's two facing robots: false points and coverage of robot A's line.
 
@@ -641,6 +702,14 @@ def _print_human(r: dict[str, object]) -> None:
               f"refreshes {row['refreshes']}, held {row['held']} ({row['decided_later']} columns decided by a "
               f"later pair); coverage {t['coverage']:.3f} (full {f['coverage']:.3f}), "
               f"false {t['false_points']:.0f} (full {f['false_points']:.0f}), RMS {t['rms_px']:.3f} px")
+    sims = r["sim_sweeps"]
+    assert isinstance(sims, dict)
+    for name, row in sims.items():
+        print(f"    simulator sweep {name:<10} tracked {row['tracked_profiles_per_s']:6.0f} profiles/s, baseline "
+              f"{row['baseline_profiles_per_s']:6.0f} (x{row['speedup']:.2f}); {row['pairs']} pairs: "
+              f"band {row['band']}, seeded {row['seeded']}, fallbacks {row['fallbacks']}, "
+              f"refreshes {row['refreshes']}, no prediction {row['no_prediction']}; "
+              f"line FWHM {row['line_fwhm_px_median']:.1f} px (median)")
     fc = r["facing"]
     assert isinstance(fc, dict)
     print(f"  facing robots ({fc['pairs_with_other_line']:.0f} pairs with B's line): coverage single "
