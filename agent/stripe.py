@@ -2163,6 +2163,10 @@ def _line_outside_lines(
     return _bright_run(bright, config)
 
 
+#: a pair whose difference stays below this fraction of the threshold everywhere holds no line (the
+#: margin covers the tracker's noise estimate differing from a full search's, which leaves other rows out)
+_EMPTY_FRACTION = 0.8
+
 #: every how many pairs the tracker also reads the columns the last full search judged
 #: bright but lineless (a lit patch there would send every pair to the full search)
 _LINELESS_EVERY = 3
@@ -2206,8 +2210,10 @@ class StripeTracker:
         glint on the line) give no point instead of paying for the full candidate search;
         more go through it.
     seed_first : bool
-        Answer a sweep's first pair (no prediction yet) from a band around a cheap guess
-        when that guess holds the whole line (:meth:`_seeded`); else it is searched in full.
+        Answer a pair with no prediction (a sweep's first, or the line lost in the pair
+        before) from a band around a cheap guess when that guess holds the whole line, and
+        a pair whose difference nowhere nears the threshold as empty (:meth:`_seeded`);
+        else it is searched in full.
 
     Attributes
     ----------
@@ -2216,9 +2222,11 @@ class StripeTracker:
         (searched in full although a prediction existed), pairs searched in full because the
         look at the whole frame every ``full_every`` pairs found a line part outside the band,
         and band columns given up under ``max_dropped``.
-    seeded, seed_misses : int
-        First pairs answered from the band around the guess, and first pairs whose guess
-        did not hold the line (searched in full).
+    seeded, seed_misses, empty : int
+        Pairs with no prediction (a sweep's first, or the line lost in the pair before)
+        answered from the band around the guess, those whose guess did not hold the line
+        (searched in full), and those found to hold no line at all (no pixel of the
+        difference reaches :data:`_EMPTY_FRACTION` of the threshold).
     unprimed : int
         Columns of the last pair that competed where it had no prior (all of a sweep's first
         pair's; mid-sweep, columns where the pair before competed):
@@ -2247,6 +2255,7 @@ class StripeTracker:
         self.seed_first = bool(seed_first)
         self.seeded = 0
         self.seed_misses = 0
+        self.empty = 0
         self.pairs = 0
         self.tracked = 0
         self.fallbacks = 0
@@ -2309,8 +2318,8 @@ class StripeTracker:
             pred_full = None
         stripe = None
         self._since_full += 1
-        if pred is None and pred_full is None and self.seed_first and self._last is None:
-            stripe = self._seeded(on, off)  # a sweep's first pair
+        if pred is None and pred_full is None and self.seed_first:
+            stripe = self._seeded(on, off)  # a sweep's first pair, or the line was lost
         elif pred is not None and self._last_competing >= config.min_segment_px:
             self.fallbacks += 1  # another line competed: the track has holes only a full search fills
         elif pred is not None and self._off_track:
@@ -2367,7 +2376,10 @@ class StripeTracker:
         return stripe
 
     def _seeded(self, on_in: np.ndarray, off_in: np.ndarray | None) -> Stripe | None:
-        """A sweep's first pair from the band around a cheap guess; None: search it in full.
+        """A pair with no prediction from the band around a cheap guess, or empty; None: search it in full.
+
+        No pixel of the difference at :data:`_EMPTY_FRACTION` of the threshold: no line
+        (:meth:`_empty`).
 
         The guess is each column's strongest ridge of the whole difference
         (:func:`~triscan.agent.stripe_band.seed_rows`: a speck scores its own value, a line
@@ -2391,8 +2403,10 @@ class StripeTracker:
             return None
         layout = plan.layout
         diff = cv2.subtract(on1, off1)
-        rows, score = seed_rows(cv2.transpose(diff) if config.vertical else diff)
-        threshold, _ = self._threshold(on1, off1, layout, rows.astype(np.float64))
+        rows, score, top = seed_rows(cv2.transpose(diff) if config.vertical else diff)
+        threshold, noise = self._threshold(on1, off1, layout, rows.astype(np.float64))
+        if int(top.max()) < _EMPTY_FRACTION * threshold:
+            return self._empty(on1, layout, rows, top, threshold, noise)
         seg = config.min_segment_px
         guess = seed_agree(rows, score >= 2.0 * threshold, seg - 1, 0.5 * self.band_px, seg)
         n_guess = int(np.count_nonzero(np.isfinite(guess)))
@@ -2420,6 +2434,38 @@ class StripeTracker:
         self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
         self._off_track = False
         return stripe
+
+    def _empty(
+        self, on1: np.ndarray, layout: _Layout, rows: np.ndarray, top: np.ndarray, threshold: float, noise: float
+    ) -> Stripe:
+        """A pair with no line anywhere: no pixel of its difference reaches the threshold's margin.
+
+        A smoothing with a unit-sum kernel of positive weights never exceeds the greatest
+        difference it averages, so no column's smoothed peak can reach the threshold a full
+        search applies: it would find no line either. ``peak`` holds that greatest difference
+        (a bound from above of the smoothed peak), ``saturated`` the ON frame at the seed's row.
+        """
+        config = self.config
+        n = layout.n_lines
+        lines = _arange(n)
+        self.empty += 1
+        self._since_full = 0  # the whole frame was looked at
+        self._wide = False
+        self._lineless = np.zeros(n, dtype=bool)
+        self._any_lineless = False
+        self._off_track = False
+        return Stripe(
+            centers=np.full(n, np.nan),
+            peak=top.astype(np.float32),
+            width_px=np.full(n, np.nan, dtype=np.float32),
+            labels=np.full(n, -1, dtype=np.int32),
+            saturated=_OnChannel(on1, config.vertical, config.saturation_level).saturated(rows, lines),
+            axis="rows" if config.vertical else "columns",
+            image_size=(on1.shape[1], on1.shape[0]),
+            threshold=float(threshold),
+            noise_sigma=noise,
+            competing=np.zeros(n, dtype=bool),
+        )
 
     def _band(
         self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray, look_all: bool,

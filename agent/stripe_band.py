@@ -249,8 +249,8 @@ def band_fast(
 
 
 @njit(cache=True, nogil=True)
-def seed_rows(diff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per line, the profile row of the strongest ridge of a whole difference, and its score.
+def seed_rows(diff: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per line, the profile row of the strongest ridge of a whole difference, its score, and the maximum.
 
     The score of row ``p`` is ``d[p] + 2·min(d[p-1], d[p+1])`` (rows 1 … n−2): a laser line,
     some pixels high, scores about three times its peak, a one-pixel speck only its own value.
@@ -268,23 +268,31 @@ def seed_rows(diff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         (L,) int64 row of the greatest score (0 where every score is 0).
     score : np.ndarray
         (L,) int64 that score, grey levels.
+    maximum : np.ndarray
+        (L,) int64 the greatest difference anywhere in the line (every row), grey levels: a
+        bound from above of any smoothing of it with a unit-sum kernel of positive weights.
     """
     n, n_lines = diff.shape
     best = np.zeros(n_lines, dtype=np.uint16)
     arg = np.zeros(n_lines, dtype=np.uint16)
     if n < 3 or n > 65535:
         raise ValueError("seed_rows: expected 3 to 65535 profile rows")
+    top = np.empty(n_lines, dtype=np.uint16)
+    for i in range(n_lines):
+        top[i] = max(diff[0, i], diff[n - 1, i])
     for p in range(1, n - 1):
         above, here, below = diff[p - 1], diff[p], diff[p + 1]
         row = np.uint16(p)
         for i in range(n_lines):  # branch-free: compiled to vector selects
             a = np.uint16(above[i])
             c = np.uint16(below[i])
-            s = np.uint16(here[i]) + np.uint16(2) * (a if a < c else c)
+            h = np.uint16(here[i])
+            s = h + np.uint16(2) * (a if a < c else c)
+            top[i] = h if h > top[i] else top[i]
             more = s > best[i]
             best[i] = s if more else best[i]
             arg[i] = row if more else arg[i]
-    return arg.astype(np.int64), best.astype(np.int64)
+    return arg.astype(np.int64), best.astype(np.int64), top.astype(np.int64)
 
 
 @njit(cache=True, nogil=True)

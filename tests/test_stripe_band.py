@@ -158,7 +158,7 @@ def _reference_seed_rows(diff):
     d = diff.astype(np.int64)
     score = d[1:-1] + 2 * np.minimum(d[:-2], d[2:])  # rows 1 .. n-2
     best = score.max(axis=0)
-    return np.where(best > 0, score.argmax(axis=0) + 1, 0), best
+    return np.where(best > 0, score.argmax(axis=0) + 1, 0), best, d.max(axis=0)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -167,10 +167,11 @@ def test_the_seed_takes_each_columns_strongest_ridge_as_plain_numpy_does(seed):
     diff = rng.integers(0, 30, (60, 47)).astype(np.uint8)
     diff[rng.integers(0, 60, 40), rng.integers(0, 47, 40)] = 255  # specks, some at the edges
     diff[:, :3] = 0  # columns with no ridge at all: row 0, score 0
-    rows, score = seed_rows(diff)
-    ref_rows, ref_score = _reference_seed_rows(diff)
-    assert np.array_equal(rows, ref_rows) and np.array_equal(score, ref_score)
-    assert (rows[:3] == 0).all() and (score[:3] == 0).all()
+    diff[-1, 5] = 254  # the maximum counts the first and last rows too
+    rows, score, top = seed_rows(diff)
+    ref_rows, ref_score, ref_top = _reference_seed_rows(diff)
+    assert np.array_equal(rows, ref_rows) and np.array_equal(score, ref_score) and np.array_equal(top, ref_top)
+    assert (rows[:3] == 0).all() and (score[:3] == 0).all() and top[5] >= 254
     with pytest.raises(ValueError, match="seed_rows"):
         seed_rows(np.zeros((2, 5), dtype=np.uint8))
 
@@ -181,7 +182,7 @@ def test_the_seed_scores_a_dim_line_above_a_bright_speck():
     profile = 80.0 * np.exp(-0.5 * (np.arange(40) - 25.0) ** 2)
     diff[:] = np.clip(np.rint(profile), 0, 255).astype(np.uint8)[:, None]
     diff[8, :] = 150
-    rows, _ = seed_rows(diff)
+    rows, _, _ = seed_rows(diff)
     assert (rows == 25).all()
 
 

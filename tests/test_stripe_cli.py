@@ -141,9 +141,9 @@ def test_bench_json_has_the_agreed_keys(capsys):
     sims = r["sim_sweeps"]
     assert set(sims) == set(bench_stripe.SIM_SWEEP_SCENES)
     for row in sims.values():
-        assert row["pairs"] == 61 and row["seeded"] == 1  # each sweep's first pair, from the guess
-        ways = row["band"] + row["seeded"] + row["fallbacks"] + row["refreshes"] + row["no_prediction"]
-        assert ways == row["pairs"] and row["band"] > 0
+        assert row["pairs"] == 61 and row["seeded"] >= 1  # at least each sweep's first pair, from the guess
+        assert row["band"] + row["fallbacks"] + row["refreshes"] + row["no_prediction"] == row["pairs"]
+        assert row["seeded"] + row["empty"] + row["seed_misses"] == row["no_prediction"] and row["band"] > 0
         assert row["speedup"] == pytest.approx(row["tracked_profiles_per_s"] / row["baseline_profiles_per_s"])
         assert 1.0 < row["line_fwhm_px_median"] < 48.0
     assert r["tracked_speedup_sim_sweeps_min"] == min(row["speedup"] for row in sims.values())

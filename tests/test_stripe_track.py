@@ -321,3 +321,48 @@ def test_without_the_seed_the_first_pair_is_the_full_search():
     s = tracker.extract(on, off)
     assert (tracker.seeded, tracker.seed_misses) == (0, 0)
     assert np.array_equal(s.centers, extract_stripe(on, off).centers, equal_nan=True)
+
+
+def test_a_pair_with_no_line_is_found_empty_only_where_a_full_search_finds_none():
+    rng = np.random.default_rng(11)
+    no_line = np.full(640, np.nan)
+    quiet = StripeCase(noise=0.5, specks_per_column=0.0, glints=0)  # a camera's difference, laser out of view
+    for case, empty in ((quiet, 1), (StripeCase(noise=3.0, specks_per_column=0.05, glints=2), 0)):
+        on, off, _, _ = render_case(case, rng, centers=no_line)
+        tracker = StripeTracker()
+        s = tracker.extract(on, off)
+        f = extract_stripe(on, off)
+        assert tracker.empty == empty and s.n_found == f.n_found == 0
+        if empty:  # every column's peak bounds the smoothed one from above, below the threshold
+            assert (s.peak < s.threshold).all() and (f.peak <= s.peak + 1e-3).all()
+            assert not s.competing.any() and s.labels.max() == -1
+
+
+def test_a_dim_line_is_never_taken_for_an_empty_pair():
+    # a line whose peak lies just over the threshold: its pixels reach the empty margin
+    rng = np.random.default_rng(12)
+    for amplitude in (10.0, 12.0, 16.0):
+        case = StripeCase(noise=0.5, specks_per_column=0.0, glints=0, amplitude=amplitude, sigma_px=1.5)
+        on, off, truth, other = render_case(case, rng)
+        tracker = StripeTracker()
+        s = tracker.extract(on, off)
+        f = extract_stripe(on, off)
+        assert tracker.empty == 0
+        assert score(s.centers, truth, other)["found"] >= score(f.centers, truth, other)["found"] - 3
+
+
+def test_a_line_that_leaves_the_view_and_comes_back_is_followed_as_in_full():
+    # pairs 3-5 hold no line (the laser points past the view), then it returns elsewhere
+    rng = np.random.default_rng(13)
+    quiet = StripeCase(noise=0.5, specks_per_column=0.0, glints=0, curve_px=20.0)
+    base = 200.0 + 10.0 * np.sin(np.linspace(0, 4, 640))
+    rows = [base + 1.5 * i for i in range(3)] + [np.full(640, np.nan)] * 3 + [base + 90.0 + 1.5 * i for i in range(3)]
+    seeded, full = StripeTracker(), StripeTracker(seed_first=False)
+    for centers in rows:
+        on, off, truth, other = render_case(quiet, rng, centers=centers)
+        s, f = seeded.extract(on, off), full.extract(on, off)
+        got, ref = score(s.centers, truth, other), score(f.centers, truth, other)
+        assert got["false_points"] == ref["false_points"] == 0
+        assert got["found"] >= ref["found"] - 0.005 * max(ref["columns"], 1)
+    # the first pair without the line still had a prediction (a fallback); the two after it none
+    assert seeded.fallbacks == 1 and seeded.empty == 2 and seeded.seeded == 2  # the first pair, the return

@@ -536,8 +536,9 @@ def sim_sweeps(time_s: float = 0.5, scenes: Sequence[str] = SIM_SWEEP_SCENES) ->
     (:class:`~triscan.agent.sweep.SweepPlan`, 61 pairs; frames rendered by
     :class:`~triscan.sim_scenes.render.Renderer`, seed 1), tracker (through the look-back, as
     the agent sweeps) and baseline timed in turns. Per scene: both rates and their ratio, and
-    how the tracker answered the pairs — from the band, seeded, falling back, or with no
-    prediction (the line absent or too short in the pair before: a full search) — and the
+    how the tracker answered the pairs — from the band, falling back, or with no prediction
+    (the first pair, or the line absent or too short in the pair before), and of those how many
+    were seeded, found empty, or searched in full (``seed_misses``) — and the
     median FWHM of the line's columns (the band's fast path answers lines up to
     ``wide_width_px``; wider ones go through the candidate search column by column).
     """
@@ -569,15 +570,16 @@ def sim_sweeps(time_s: float = 0.5, scenes: Sequence[str] = SIM_SWEEP_SCENES) ->
         for on, off in pairs:
             st = counted.extract(on, off)
             widths.append(st.width_px[st.valid])
-        answered = counted.tracked + counted.fallbacks + counted.refreshes + counted.seeded + counted.seed_misses
+        predicted = counted.tracked + counted.fallbacks + counted.refreshes
         all_widths = np.concatenate(widths) if widths else np.zeros(0)
         out[name] = {
             "pairs": len(pairs),
             "tracked_profiles_per_s": 1.0 / t_t,
             "baseline_profiles_per_s": 1.0 / t_n,
             "speedup": t_n / t_t,
-            "band": counted.tracked, "seeded": counted.seeded, "fallbacks": counted.fallbacks,
-            "refreshes": counted.refreshes, "no_prediction": counted.pairs - answered,
+            "band": counted.tracked, "fallbacks": counted.fallbacks, "refreshes": counted.refreshes,
+            "no_prediction": counted.pairs - predicted, "seeded": counted.seeded, "empty": counted.empty,
+            "seed_misses": counted.seed_misses,
             "line_fwhm_px_median": float(np.median(all_widths)) if all_widths.size else math.nan,
         }
     return out
@@ -707,8 +709,9 @@ def _print_human(r: dict[str, object]) -> None:
     for name, row in sims.items():
         print(f"    simulator sweep {name:<10} tracked {row['tracked_profiles_per_s']:6.0f} profiles/s, baseline "
               f"{row['baseline_profiles_per_s']:6.0f} (x{row['speedup']:.2f}); {row['pairs']} pairs: "
-              f"band {row['band']}, seeded {row['seeded']}, fallbacks {row['fallbacks']}, "
-              f"refreshes {row['refreshes']}, no prediction {row['no_prediction']}; "
+              f"band {row['band']}, fallbacks {row['fallbacks']}, refreshes {row['refreshes']}, "
+              f"no prediction {row['no_prediction']} (seeded {row['seeded']}, empty {row['empty']}, "
+              f"in full {row['seed_misses']}); "
               f"line FWHM {row['line_fwhm_px_median']:.1f} px (median)")
     fc = r["facing"]
     assert isinstance(fc, dict)
