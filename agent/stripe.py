@@ -2034,6 +2034,7 @@ def _contained_reach(config: StripeConfig) -> int:
 def _fast_peaks(
     on1: np.ndarray, off1: np.ndarray, plan: _BandPlan, pred: np.ndarray, width_limit: np.ndarray,
     exclude: np.ndarray, config: StripeConfig, threshold: float, band_px: float,
+    wide_limit: np.ndarray | None = None,
 ) -> _Fast:
     """The line in a band where it is expected, one compiled pass per column (:mod:`.stripe_band`).
 
@@ -2041,10 +2042,14 @@ def _fast_peaks(
     smoothed along its columns, the smoothed maximum is taken within ``competing_px + 1``
     rows of the prediction, and a 3-point log-parabola gives the sub-pixel centre and the
     width. A column is answered only when its line is narrow (FWHM from ``min_width_px`` to
-    ``width_limit``), unsaturated, falls off within :func:`_contained_reach`, its maximum is
-    inside the rows searched, and it lies within ``competing_px`` of the prediction;
-    everything else (a speck, a glint, a second line, a saturated or wide line, a jump) is
-    left to the full candidate machinery. A column is *crowded* when the band beyond its
+    ``wide_width_px`` and ``width_limit``), unsaturated, falls off within
+    :func:`_contained_reach`, its maximum is inside the rows searched, and it lies within
+    ``competing_px`` of the prediction — or, wider than ``wide_width_px`` (near the camera,
+    the 4 mm line is ~7 px wide), measured as the full search measures it (area width,
+    centre of mass above 20 % of the peak, in its first window) where the line falls below
+    half its maximum inside that window, up to ``wide_limit``; everything else (a speck,
+    a glint, a second line, a saturated line, a jump) is left to the full candidate
+    machinery. A column is *crowded* when the band beyond its
     narrow line's flanks holds a second peak (specks, one pixel high, removed by the smaller
     of two vertical neighbours) of half the line's peak: over a run of columns, another line
     beside ours (a glint is a few columns wide).
@@ -2060,6 +2065,9 @@ def _fast_peaks(
         was narrower in the last pair: two merged lines are wider).
     exclude : np.ndarray
         (L,) bool, columns never answered here (near where another line competed).
+    wide_limit : np.ndarray, optional
+        (L,) float32 largest FWHM of a wide line answered here, px (0: none; only where the
+        last pair measured the line wide).
     threshold : float
         Minimum smoothed peak, grey levels.
     band_px : float
@@ -2072,12 +2080,17 @@ def _fast_peaks(
     # farther puts the maximum on the rows' edge (no answer: the candidates search the band)
     kc = min(math.ceil(config.competing_px) + 1, math.ceil(band_px))
     lo, hi = max(1, mid - kc), min(n - 1, mid + kc + 1)
+    # wide lines in the full search's first window, where the band holds it around every row searched
+    wide_reach = _window_reach(config, config.first_pass_width_px)
+    if lo + 1 - wide_reach < 0 or hi - 2 + wide_reach > n - 1:
+        wide_reach = 0
     layout = plan.layout
     return _Fast(*band_fast(
         on1.ravel(), off1.ravel(), layout.prof_step, layout.line_step, layout.n_prof, pred,
         width_limit, exclude, _column_kernel(config.smooth_sigma_px), plan.half, lo, hi,
         _contained_reach(config), float(threshold), config.min_width_px, config.wide_width_px,
-        config.competing_px, config.smooth_sigma_px, config.saturation_level, _FWHM_PER_SIGMA,
+        config.competing_px, config.smooth_sigma_px, config.saturation_level, _FWHM_PER_SIGMA, wide_reach,
+        wide_limit,
     ))
 
 
@@ -2089,6 +2102,15 @@ _NO_INDEX = _frozen(np.zeros(0, dtype=np.intp))
 def _no_lines(n_lines: int) -> np.ndarray:
     """(L,) bool, all False (read only)."""
     return _frozen(np.zeros(n_lines, dtype=bool))
+
+
+def _filled(width_px: np.ndarray) -> np.ndarray:
+    """(L,) float32 widths with NaN columns taken from their nearest neighbours' (linear between); all NaN stays."""
+    ok = np.isfinite(width_px)
+    if ok.all() or not ok.any():
+        return width_px
+    idx = np.arange(width_px.size)
+    return np.interp(idx, idx[ok], width_px[ok]).astype(np.float32)
 
 
 def _bright_run(bright: np.ndarray, config: StripeConfig) -> bool:
@@ -2227,6 +2249,9 @@ class StripeTracker:
         answered from the band around the guess, those whose guess did not hold the line
         (searched in full), and those found to hold no line at all (no pixel of the
         difference reaches :data:`_EMPTY_FRACTION` of the threshold).
+    rescued : int
+        Pairs the band could not answer (counted in ``fallbacks``) answered by the guess's band
+        or found empty instead of a full search.
     unprimed : int
         Columns of the last pair that competed where it had no prior (all of a sweep's first
         pair's; mid-sweep, columns where the pair before competed):
@@ -2256,6 +2281,7 @@ class StripeTracker:
         self.seeded = 0
         self.seed_misses = 0
         self.empty = 0
+        self.rescued = 0
         self.pairs = 0
         self.tracked = 0
         self.fallbacks = 0
@@ -2318,8 +2344,12 @@ class StripeTracker:
             pred_full = None
         stripe = None
         self._since_full += 1
+        stepped = self._before is not None  # the prediction moved the line on by its last step
         if pred is None and pred_full is None and self.seed_first:
-            stripe = self._seeded(on, off)  # a sweep's first pair, or the line was lost
+            stripe, how = self._seeded(on, off)  # a sweep's first pair, or the line was lost
+            self.seeded += how == "seeded"
+            self.empty += how == "empty"
+            self.seed_misses += how == "miss"
         elif pred is not None and self._last_competing >= config.min_segment_px:
             self.fallbacks += 1  # another line competed: the track has holes only a full search fills
         elif pred is not None and self._off_track:
@@ -2344,6 +2374,14 @@ class StripeTracker:
                 else:
                     self.fallbacks += 1
                 stripe = None
+        if stripe is None and pred is not None and self.seed_first:
+            # the band could not answer: the guess may hold the whole line on its own (a line that
+            # moved farther than the band, left part of the view, or jumped onto another surface)
+            stripe, how = self._seeded(on, off)
+            if stripe is not None:
+                self.rescued += 1
+                if self._last_width.shape == stripe.width_px.shape:
+                    stripe = _wider_than_before(stripe, self._last_width, config)
         if stripe is None:
             prior = pred if pred is not None else pred_full
             stripe = extract_stripe(on, off, config, prior=prior, prior_tol_px=self.band_px)
@@ -2359,7 +2397,8 @@ class StripeTracker:
             if pred is not None and stripe.n_found:
                 with np.errstate(invalid="ignore"):
                     far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
-                self._off_track = far > 0.02 * stripe.n_found + config.min_segment_px
+                # (a prediction without a step yet, the sweep's second pair, misses a line that moves)
+                self._off_track = stepped and far > 0.02 * stripe.n_found + config.min_segment_px
         # competing columns that had no prior: a later pair's line may tell which is ours (stripe_lookback)
         known = pred if pred is not None else pred_full
         assert stripe.competing is not None
@@ -2375,7 +2414,7 @@ class StripeTracker:
             self._near_competing = _distance_to(stripe.competing) <= _WIDTH_REACH
         return stripe
 
-    def _seeded(self, on_in: np.ndarray, off_in: np.ndarray | None) -> Stripe | None:
+    def _seeded(self, on_in: np.ndarray, off_in: np.ndarray | None) -> tuple[Stripe | None, str]:
         """A pair with no prediction from the band around a cheap guess, or empty; None: search it in full.
 
         No pixel of the difference at :data:`_EMPTY_FRACTION` of the threshold: no line
@@ -2400,13 +2439,13 @@ class StripeTracker:
         off1 = select_channel(off, config.channel)
         plan = self._plan(on1.shape)
         if plan is None:
-            return None
+            return None, "miss"
         layout = plan.layout
         diff = cv2.subtract(on1, off1)
         rows, score, top = seed_rows(cv2.transpose(diff) if config.vertical else diff)
         threshold, noise = self._threshold(on1, off1, layout, rows.astype(np.float64))
         if int(top.max()) < _EMPTY_FRACTION * threshold:
-            return self._empty(on1, layout, rows, top, threshold, noise)
+            return self._empty(on1, layout, rows, top, threshold, noise), "empty"
         seg = config.min_segment_px
         guess = seed_agree(rows, score >= 2.0 * threshold, seg - 1, 0.5 * self.band_px, seg)
         n_guess = int(np.count_nonzero(np.isfinite(guess)))
@@ -2415,17 +2454,20 @@ class StripeTracker:
             # gaps bridged farther than a track's: a band put where the line is not finds
             # nothing there, and the look outside it sends the pair to the full search
             guess = predict(guess, guess, False, 2 * seg)
-            self._last_width = np.full(layout.n_lines, np.inf, dtype=np.float32)  # any width the fast path takes
+            last_width = self._last_width
+            if last_width.shape != (layout.n_lines,):
+                # no last pair: any narrow width the fast path takes, no wide one (a fit widened by a
+                # speck beside a narrow line would be taken for a wide line: the full search must see it)
+                self._last_width = np.full(layout.n_lines, np.nan, dtype=np.float32)
             stripe, _ = self._band(on, off, guess, look_all=True, strict=True)
+            self._last_width = last_width
             if stripe is not None and (
                 stripe.n_found < self.min_found_fraction * n_guess
                 or n_guess - stripe.n_found > self.max_dropped + seg
             ):
                 stripe = None
         if stripe is None:
-            self.seed_misses += 1
-            return None
-        self.seeded += 1
+            return None, "miss"
         # bright but lineless, as a full search judges it: a ridge there, no line kept
         self._lineless = (score >= 2.0 * threshold) & ~stripe.valid
         self._any_lineless = bool(self._lineless.any())
@@ -2433,7 +2475,7 @@ class StripeTracker:
         n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
         self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
         self._off_track = False
-        return stripe
+        return stripe, "seeded"
 
     def _empty(
         self, on1: np.ndarray, layout: _Layout, rows: np.ndarray, top: np.ndarray, threshold: float, noise: float
@@ -2448,7 +2490,6 @@ class StripeTracker:
         config = self.config
         n = layout.n_lines
         lines = _arange(n)
-        self.empty += 1
         self._since_full = 0  # the whole frame was looked at
         self._wide = False
         self._lineless = np.zeros(n, dtype=bool)
@@ -2498,8 +2539,18 @@ class StripeTracker:
         # where a second line was, the full machinery
         exclude = self._near_competing if self._near_competing is not None else _no_lines(n_lines)
         # the fast path answers lines up to wide_width_px, and none much wider than in the last pair
-        width_limit = np.fmin(self._last_width * np.float32(_MERGED_WIDTH_RATIO), np.float32(config.wide_width_px))
-        fast = _fast_peaks(on1, off1, plan, pred, width_limit, exclude, config, threshold, self.band_px)
+        # (two lines merged); wide ones up to the full search's first window where the last pair
+        # measured them wide
+        grown = self._last_width * np.float32(_MERGED_WIDTH_RATIO)
+        width_limit = np.fmin(grown, np.float32(config.wide_width_px))
+        # a column without a last width (a point dropped) takes its neighbours': a line's width
+        # changes slowly along it, and without one a wide column would never be answered again
+        near = _filled(self._last_width)
+        with np.errstate(invalid="ignore"):
+            wide_grown = np.fmin(near * np.float32(_MERGED_WIDTH_RATIO), np.float32(config.first_pass_width_px))
+            wide_limit = np.where(near > config.wide_width_px, wide_grown, np.float32(0.0))
+        fast = _fast_peaks(on1, off1, plan, pred, width_limit, exclude, config, threshold, self.band_px,
+                           wide_limit.astype(np.float32))
         good = fast.good
         known = np.isfinite(pred)
         if strict and _bright_run(fast.crowded & known, config):

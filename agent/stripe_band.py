@@ -92,7 +92,8 @@ def band_fast(
     pred: np.ndarray, width_limit: np.ndarray, exclude: np.ndarray, kernel: np.ndarray,
     half: int, lo: int, hi: int, reach: int,
     threshold: float, min_width_px: float, wide_width_px: float, competing_px: float,
-    smooth_sigma_px: float, saturation_level: int, fwhm_per_sigma: float,
+    smooth_sigma_px: float, saturation_level: int, fwhm_per_sigma: float, wide_reach: int = 0,
+    wide_limit: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
     """The fast path of every column of a band around ``pred``.
 
@@ -104,7 +105,16 @@ def band_fast(
     lies in ``[min_width_px, width_limit]``, the raw difference ``reach`` rows either side is
     below half the peak's, the maximum is not on the searched rows' edge, the centre lies
     within ``competing_px`` of the prediction, the ON pixel there is not *saturated* and the
-    column is not excluded; the *rest* are the bright columns with a prediction that are not good;
+    column is not excluded. A line whose fit is wider than ``wide_width_px`` is measured as
+    the full search measures it (:func:`triscan.agent.stripe._measure`), around the band's raw
+    maximum: its width from the area above 10 % of that maximum (``1.1801·area / max``), its
+    centre the mass above 20 % of the smoothed peak there, over ``wide_reach`` rows either
+    side (the full search's first window); it is good when that maximum lies inside the rows
+    searched and is the band's, the difference ``wide_reach`` rows either side is below half
+    of it (the line contained in the window, as the full search tests it), the width lies in
+    ``[min_width_px, wide_limit]`` and the centre within ``competing_px`` of the prediction,
+    unsaturated and not excluded (``wide_reach`` 0 or ``wide_limit`` 0: never). The *rest* are the bright
+    columns with a prediction that are not good;
     *crowded* when a narrow line's band holds, beyond its flanks, a second peak (two
     vertically adjacent pixels) of at least half its peak and the threshold.
 
@@ -130,6 +140,13 @@ def band_fast(
         ``1 <= lo``, ``hi <= 2·half``), px.
     reach : int
         How far from the maximum a narrow line has fallen below half its peak, px.
+    wide_reach : int
+        Half window of a wide line's area and centre of mass, px (``lo - 1 >= wide_reach``,
+        ``hi - 2 + wide_reach <= 2·half``; 0: wide lines are left to the rest).
+    wide_limit : np.ndarray, optional
+        (L,) float32 largest width of a wide line answered, px (0: none; where the last pair
+        measured the line wide: a narrow line's fit is wide only beside a speck or a second
+        line, which the full search must see).
 
     Returns
     -------
@@ -154,11 +171,17 @@ def band_fast(
     # compiled code does not check its indices: the arguments must keep every read inside the frame
     if not (half >= 0 and 1 <= lo < hi <= n - 1 and lo >= reach and hi - 1 + reach <= n - 1):
         raise ValueError("band_fast: expected 1 <= lo < hi <= 2*half and reach <= lo, hi - 1 + reach <= 2*half")
+    if not (wide_reach >= 0 and lo + 1 - wide_reach >= 0 and hi - 2 + wide_reach <= n - 1):
+        raise ValueError("band_fast: expected 0 <= wide_reach <= lo + 1 and hi - 2 + wide_reach <= 2*half")
     if not (n_prof >= n and on.size == off.size and width_limit.size == n_lines and exclude.size == n_lines
             and kernel.size % 2 == 1 and n_lines > 0
             and (n_prof - 1) * prof_step + (n_lines - 1) * line_step < on.size):
         raise ValueError("band_fast: expected frames holding n_prof x L pixels and (L,) arrays of one size")
     kr = (kernel.size - 1) // 2
+    if wide_limit is None:
+        wide_limit = np.zeros(n_lines, dtype=np.float32)
+    if wide_limit.size != n_lines:
+        raise ValueError("band_fast: expected wide_limit of L values")
     f2 = np.float32(fwhm_per_sigma * fwhm_per_sigma)
     smooth2 = np.float32((fwhm_per_sigma * smooth_sigma_px) ** 2)
     c_hi = float(n_prof - 1 - half)
@@ -215,16 +238,50 @@ def band_fast(
         sat = on[base[col] + a * np.uint64(prof_step)] >= saturation_level
         centers[col], widths[col], half_peak[col], saturated[col] = c, width, hp, sat
         bright[col] = best[col] >= threshold
-        good[col] = (
-            bright[col]
-            and width >= min_width_px
-            and width <= width_limit[col]
-            and max(diff[at[col] - reach, col], diff[at[col] + reach, col]) < hp
-            and lo + 1 <= at[col] <= hi - 2
-            and abs(c - pred[col]) <= competing_px
-            and not sat
-            and not exclude[col]
-        )
+        if width <= wide_width_px or wide_reach == 0:
+            good[col] = (
+                bright[col]
+                and width >= min_width_px
+                and width <= width_limit[col]
+                and max(diff[at[col] - reach, col], diff[at[col] + reach, col]) < hp
+                and lo + 1 <= at[col] <= hi - 2
+                and abs(c - pred[col]) <= competing_px
+                and not sat
+                and not exclude[col]
+            )
+        elif bright[col] and wide_limit[col] > 0 and not exclude[col] and not math.isnan(pred[col]):
+            # a wide line: the full search's area width and thresholded centre of mass
+            ra = 0
+            raw_max = diff[0, col]
+            for r in range(1, n):  # the band's first raw maximum, as the full search takes it
+                if diff[r, col] > raw_max:
+                    raw_max = diff[r, col]
+                    ra = r
+            if lo + 1 <= ra <= hi - 2 and raw_max > 0:
+                t10 = np.float32(0.1) * np.float32(raw_max)
+                half_max = np.float32(0.5) * np.float32(raw_max)
+                sat_w = on[base[col] + np.uint64(ra) * np.uint64(prof_step)] >= saturation_level
+                edge = max(np.float32(diff[ra - wide_reach, col]), np.float32(diff[ra + wide_reach, col]))
+                if edge < half_max and not sat_w:
+                    s_peak = np.float32(0.0)
+                    for j in range(kernel.size):
+                        s_peak += kernel[j] * np.float32(diff[min(max(ra + j - kr, 0), n - 1), col])
+                    t20 = np.float32(0.2) * s_peak
+                    area = np.float32(0.0)
+                    mass = np.float32(0.0)
+                    moment = np.float32(0.0)
+                    for r in range(ra - wide_reach, ra + wide_reach + 1):
+                        v = np.float32(diff[r, col])
+                        if v > t10:
+                            area += v - t10
+                        if v > t20:
+                            mass += v - t20
+                            moment += (v - t20) * np.float32(r - ra)
+                    w_area = np.float32(1.1801) * area / np.float32(raw_max)
+                    c_w = float(ra + top[col]) + (float(moment / mass) if mass > 0 else 0.0)
+                    if min_width_px <= w_area <= wide_limit[col] and abs(c_w - pred[col]) <= competing_px:
+                        good[col] = True
+                        centers[col], widths[col], saturated[col] = c_w, w_area, sat_w
     # a second peak (two vertically adjacent pixels) beyond a narrow line's flanks
     need = np.empty(n_lines, dtype=np.float32)
     for col in range(n_lines):  # (a wide line fills the band itself: never crowded)

@@ -208,3 +208,37 @@ def test_the_seed_keeps_rows_most_of_their_neighbours_agree_with_as_plain_numpy_
     assert np.isnan(got[100:106]).all() and np.isfinite(got).mean() > 0.6
     with pytest.raises(ValueError, match="seed_agree"):
         seed_agree(rows, ok[:-1], 7, 4.0, 8)
+
+
+@pytest.mark.parametrize(("sigma_px", "answered"), [(2.8, 0.98), (3.5, 0.98), (4.5, 0.98)])
+def test_band_fast_measures_a_wide_line_as_the_full_search_does(sigma_px, answered):
+    # FWHM 6.6-10.6 px (the 4 mm line near the camera is ~7): the full search's area width and
+    # centre of mass, from the band, where the last pair measured it wide; left to the rest
+    # where not, and where the line does not fall to half its maximum inside the 10-row window
+    from triscan.agent.stripe import extract_stripe
+
+    rng = np.random.default_rng(int(sigma_px * 10))
+    case = StripeCase(noise=2.0, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=sigma_px, amplitude=120.0)
+    on, off, truth, _ = render_case(case, rng)
+    on[int(truth[300]) - 10:int(truth[300]) - 8, 300] = 255  # bright at the window's edge: not contained
+    full = extract_stripe(on, off)
+    n_lines = on.shape[1]
+    cfg = StripeConfig()
+    half, lo, hi, reach, threshold = 14, 10, 19, 5, 12.0
+    pred = truth + rng.normal(0.0, 1.0, n_lines)
+    args = (on.ravel(), off.ravel(), on.shape[1], 1, on.shape[0], pred, np.full(n_lines, 6.0, dtype=np.float32),
+            np.zeros(n_lines, dtype=bool), _kernel(cfg.smooth_sigma_px), half, lo, hi, reach, threshold,
+            cfg.min_width_px, cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
+            FWHM_PER_SIGMA, 10)
+    wide_limit = np.full(n_lines, 16.0, dtype=np.float32)
+    wide_limit[:40] = 0.0  # the last pair measured these narrow
+    centers, _, width_px, _, good, _, _, rest, _ = band_fast(*args, wide_limit)
+    assert good[40:].mean() > answered and not good[:40].any() and rest[:40].all()
+    assert not good[300]
+    both = good & full.valid
+    assert np.abs(centers[both] - full.centers[both]).max() < 0.02
+    assert np.abs(width_px[both] - full.width_px[both]).max() < 0.05
+    assert np.median(np.abs(centers[good] - truth[good])) < 0.1
+    assert not band_fast(*args)[4].any()  # no wide_limit: no wide answers
+    with pytest.raises(ValueError, match="wide_reach"):
+        band_fast(*args[:-1], 12, wide_limit)

@@ -366,3 +366,50 @@ def test_a_line_that_leaves_the_view_and_comes_back_is_followed_as_in_full():
         assert got["found"] >= ref["found"] - 0.005 * max(ref["columns"], 1)
     # the first pair without the line still had a prediction (a fallback); the two after it none
     assert seeded.fallbacks == 1 and seeded.empty == 2 and seeded.seeded == 2  # the first pair, the return
+
+
+def test_a_sweep_of_wide_lines_is_answered_from_the_band_as_well_as_in_full():
+    # the 4 mm line near the camera is ~7 px wide: past the narrow fit, measured as the full search does
+    wide = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=3.0, amplitude=120.0)
+    tracker = StripeTracker()
+    err_t, err_f = [], []
+    for i, (on, off, truth, _) in enumerate(_sweep(8, 21, wide)):
+        s = tracker.extract(on, off)
+        f = extract_stripe(on, off)
+        if i >= 2:  # the last pair measured the line wide: no column left to the candidates
+            assert s.reexamined == 0
+        err_t.append((s.centers - truth)[s.valid])
+        err_f.append((f.centers - truth)[f.valid])
+        assert s.n_found >= f.n_found - 3
+    assert tracker.tracked == 7 and tracker.fallbacks == 0
+    rms_t = float(np.sqrt(np.mean(np.concatenate(err_t) ** 2)))
+    rms_f = float(np.sqrt(np.mean(np.concatenate(err_f) ** 2)))
+    assert rms_t <= rms_f + 0.005
+
+
+def test_a_line_that_moves_past_the_band_is_answered_from_the_guess_not_a_full_search():
+    # a 30 px jump between two joint steps (a nearer surface over the whole view): the band finds
+    # nothing, the guess holds the whole line; the pair after it is tracked again
+    rng = np.random.default_rng(14)
+    base = 220.0 + 12.0 * np.sin(np.linspace(0, 3, 640))
+    rows = [base + 1.5 * i for i in range(4)] + [base + 36.0 + 1.5 * i for i in range(3)]
+    tracker = StripeTracker()
+    for centers in rows:
+        on, off, truth, other = render_case(CLEAN, rng, centers=centers)
+        s = tracker.extract(on, off)
+        got = score(s.centers, truth, other)
+        assert got["false_points"] == 0 and got["found"] >= 0.99 * got["columns"]
+    # the pair after the jump predicts another (the step it knows): rescued too, then tracked
+    assert (tracker.fallbacks, tracker.rescued) == (2, 2) and tracker.tracked == 4
+
+
+def test_the_sweeps_second_pair_missed_without_a_step_does_not_force_a_third_full_search():
+    # the line moves 11 px a pair from the start: the second pair's prediction (no step known yet)
+    # misses it; the third pair's has the step and the band answers it
+    rng = np.random.default_rng(15)
+    base = 150.0 + 10.0 * np.sin(np.linspace(0, 3, 640))
+    tracker = StripeTracker(seed_first=False)
+    for i in range(5):
+        on, off, _, _ = render_case(CLEAN, rng, centers=base + 11.0 * i)
+        tracker.extract(on, off)
+    assert tracker.fallbacks == 1 and tracker.tracked == 3

@@ -538,7 +538,8 @@ def sim_sweeps(time_s: float = 0.5, scenes: Sequence[str] = SIM_SWEEP_SCENES) ->
     the agent sweeps) and baseline timed in turns. Per scene: both rates and their ratio, and
     how the tracker answered the pairs — from the band, falling back, or with no prediction
     (the first pair, or the line absent or too short in the pair before), and of those how many
-    were seeded, found empty, or searched in full (``seed_misses``) — and the
+    were seeded, found empty, or searched in full (``seed_misses``); ``rescued``: fallbacks the
+    guess's band answered instead of a full search — and the
     median FWHM of the line's columns (the band's fast path answers lines up to
     ``wide_width_px``; wider ones go through the candidate search column by column).
     """
@@ -579,7 +580,7 @@ def sim_sweeps(time_s: float = 0.5, scenes: Sequence[str] = SIM_SWEEP_SCENES) ->
             "speedup": t_n / t_t,
             "band": counted.tracked, "fallbacks": counted.fallbacks, "refreshes": counted.refreshes,
             "no_prediction": counted.pairs - predicted, "seeded": counted.seeded, "empty": counted.empty,
-            "seed_misses": counted.seed_misses,
+            "seed_misses": counted.seed_misses, "rescued": counted.rescued,
             "line_fwhm_px_median": float(np.median(all_widths)) if all_widths.size else math.nan,
         }
     return out
@@ -711,7 +712,7 @@ def _print_human(r: dict[str, object]) -> None:
               f"{row['baseline_profiles_per_s']:6.0f} (x{row['speedup']:.2f}); {row['pairs']} pairs: "
               f"band {row['band']}, fallbacks {row['fallbacks']}, refreshes {row['refreshes']}, "
               f"no prediction {row['no_prediction']} (seeded {row['seeded']}, empty {row['empty']}, "
-              f"in full {row['seed_misses']}); "
+              f"in full {row['seed_misses']}), fallbacks rescued by the guess {row['rescued']}; "
               f"line FWHM {row['line_fwhm_px_median']:.1f} px (median)")
     fc = r["facing"]
     assert isinstance(fc, dict)
