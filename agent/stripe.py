@@ -2337,7 +2337,8 @@ class StripeTracker:
         config = self.config
         self.pairs += 1
         pred = self.prediction()
-        if resolve_modes(config.signal, config.background, off) != ("difference", "none"):
+        banded = resolve_modes(config.signal, config.background, off) == ("difference", "none")
+        if not banded:
             pred_full = pred
             pred = None
         else:
@@ -2345,7 +2346,7 @@ class StripeTracker:
         stripe = None
         self._since_full += 1
         stepped = self._before is not None  # the prediction moved the line on by its last step
-        if pred is None and pred_full is None and self.seed_first:
+        if pred is None and banded and self.seed_first:
             stripe, how = self._seeded(on, off)  # a sweep's first pair, or the line was lost
             self.seeded += how == "seeded"
             self.empty += how == "empty"

@@ -413,3 +413,14 @@ def test_the_sweeps_second_pair_missed_without_a_step_does_not_force_a_third_ful
         on, off, _, _ = render_case(CLEAN, rng, centers=base + 11.0 * i)
         tracker.extract(on, off)
     assert tracker.fallbacks == 1 and tracker.tracked == 3
+
+
+def test_on_only_frames_are_never_seeded_nor_banded():
+    # without an OFF frame the line comes from the ON frame's colour contrast: the full search's alone
+    on, _, _, _ = _first_pair(101)
+    bgr = np.dstack([np.zeros_like(on), np.zeros_like(on), on])  # a red line on black: BGR
+    tracker = StripeTracker()
+    s = tracker.extract(bgr, None)
+    assert np.array_equal(s.centers, extract_stripe(bgr, None).centers, equal_nan=True) and s.n_found > 600
+    tracker.extract(bgr, None)
+    assert (tracker.seeded, tracker.empty, tracker.seed_misses, tracker.tracked) == (0, 0, 0, 0)
