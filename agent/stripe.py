@@ -1962,11 +1962,15 @@ class _BandPlan:
     half_out : int
         Half height of the band whose pixels do not count as "outside", px: ``band_px`` plus
         the window of the lines measured (the full window for wide lines).
+    wide : bool
+        Planned for lines wider than ``first_pass_width_px``: the fast path's band holds the
+        full search's full window around every row it searches.
     """
 
     layout: _Layout
     half: int
     half_out: int
+    wide: bool = False
 
     @staticmethod
     def of(shape: tuple[int, ...], config: StripeConfig, band_px: float, wide: bool) -> _BandPlan | None:
@@ -1976,9 +1980,11 @@ class _BandPlan:
         reach_1 = min(reach, _window_reach(config, config.first_pass_width_px))
         half_out = math.ceil(band_px) + (reach if wide else reach_1)
         half = _fast_half(config, band_px)
+        if wide:  # the full window around every row the maximum is looked for in (_fast_peaks)
+            half = max(half, min(math.ceil(config.competing_px) + 1, math.ceil(band_px)) - 1 + reach)
         if 2 * max(half, half_out) + 1 > layout.n_prof // 2:
             return None
-        return _BandPlan(layout, half, half_out)
+        return _BandPlan(layout, half, half_out, wide)
 
 
 def _band_top(pred: np.ndarray, half: int, n_prof: int) -> np.ndarray:
@@ -2080,17 +2086,21 @@ def _fast_peaks(
     # farther puts the maximum on the rows' edge (no answer: the candidates search the band)
     kc = min(math.ceil(config.competing_px) + 1, math.ceil(band_px))
     lo, hi = max(1, mid - kc), min(n - 1, mid + kc + 1)
-    # wide lines in the full search's first window, where the band holds it around every row searched
+    # wide lines in the full search's first window (and its full one where the plan is for wide
+    # lines), where the band holds it around every row searched
     wide_reach = _window_reach(config, config.first_pass_width_px)
+    wide_reach_2 = _window_reach(config) if plan.wide else 0
     if lo + 1 - wide_reach < 0 or hi - 2 + wide_reach > n - 1:
         wide_reach = 0
+    if lo + 1 - wide_reach_2 < 0 or hi - 2 + wide_reach_2 > n - 1 or wide_reach_2 <= wide_reach:
+        wide_reach_2 = 0
     layout = plan.layout
     return _Fast(*band_fast(
         on1.ravel(), off1.ravel(), layout.prof_step, layout.line_step, layout.n_prof, pred,
         width_limit, exclude, _column_kernel(config.smooth_sigma_px), plan.half, lo, hi,
         _contained_reach(config), float(threshold), config.min_width_px, config.wide_width_px,
         config.competing_px, config.smooth_sigma_px, config.saturation_level, _FWHM_PER_SIGMA, wide_reach,
-        wide_limit,
+        wide_limit, wide_reach_2,
     ))
 
 
@@ -2548,7 +2558,8 @@ class StripeTracker:
         # changes slowly along it, and without one a wide column would never be answered again
         near = _filled(self._last_width)
         with np.errstate(invalid="ignore"):
-            wide_grown = np.fmin(near * np.float32(_MERGED_WIDTH_RATIO), np.float32(config.first_pass_width_px))
+            cap = config.max_width_px if plan.wide else config.first_pass_width_px
+            wide_grown = np.fmin(near * np.float32(_MERGED_WIDTH_RATIO), np.float32(cap))
             wide_limit = np.where(near > config.wide_width_px, wide_grown, np.float32(0.0))
         fast = _fast_peaks(on1, off1, plan, pred, width_limit, exclude, config, threshold, self.band_px,
                            wide_limit.astype(np.float32))

@@ -93,7 +93,7 @@ def band_fast(
     half: int, lo: int, hi: int, reach: int,
     threshold: float, min_width_px: float, wide_width_px: float, competing_px: float,
     smooth_sigma_px: float, saturation_level: int, fwhm_per_sigma: float, wide_reach: int = 0,
-    wide_limit: np.ndarray | None = None,
+    wide_limit: np.ndarray | None = None, wide_reach_2: int = 0,
 ) -> tuple[np.ndarray, ...]:
     """The fast path of every column of a band around ``pred``.
 
@@ -109,9 +109,10 @@ def band_fast(
     the full search measures it (:func:`triscan.agent.stripe._measure`), around the band's raw
     maximum: its width from the area above 10 % of that maximum (``1.1801·area / max``), its
     centre the mass above 20 % of the smoothed peak there, over ``wide_reach`` rows either
-    side (the full search's first window); it is good when that maximum lies inside the rows
-    searched and is the band's, the difference ``wide_reach`` rows either side is below half
-    of it (the line contained in the window, as the full search tests it), the width lies in
+    side (the full search's first window, else ``wide_reach_2`` rows: its full window, where the
+    line is not contained in the first); it is good when that window lies inside the band, the
+    difference at its ends is below half the maximum (the line contained in it, as the full
+    search tests it), the width lies in
     ``[min_width_px, wide_limit]`` and the centre within ``competing_px`` of the prediction,
     unsaturated and not excluded (``wide_reach`` 0 or ``wide_limit`` 0: never). The *rest* are the bright
     columns with a prediction that are not good;
@@ -147,6 +148,9 @@ def band_fast(
         (L,) float32 largest width of a wide line answered, px (0: none; where the last pair
         measured the line wide: a narrow line's fit is wide only beside a speck or a second
         line, which the full search must see).
+    wide_reach_2 : int
+        The full search's full window, px, for a wide line not contained in ``wide_reach``
+        (0: none; the same bounds as ``wide_reach``).
 
     Returns
     -------
@@ -171,8 +175,9 @@ def band_fast(
     # compiled code does not check its indices: the arguments must keep every read inside the frame
     if not (half >= 0 and 1 <= lo < hi <= n - 1 and lo >= reach and hi - 1 + reach <= n - 1):
         raise ValueError("band_fast: expected 1 <= lo < hi <= 2*half and reach <= lo, hi - 1 + reach <= 2*half")
-    if not (wide_reach >= 0 and lo + 1 - wide_reach >= 0 and hi - 2 + wide_reach <= n - 1):
-        raise ValueError("band_fast: expected 0 <= wide_reach <= lo + 1 and hi - 2 + wide_reach <= 2*half")
+    for reach_w in (wide_reach, wide_reach_2):
+        if not (reach_w >= 0 and lo + 1 - reach_w >= 0 and hi - 2 + reach_w <= n - 1):
+            raise ValueError("band_fast: expected 0 <= wide_reach(_2) <= lo + 1 and hi - 2 + wide_reach(_2) <= 2*half")
     if not (n_prof >= n and on.size == off.size and width_limit.size == n_lines and exclude.size == n_lines
             and kernel.size % 2 == 1 and n_lines > 0
             and (n_prof - 1) * prof_step + (n_lines - 1) * line_step < on.size):
@@ -257,28 +262,42 @@ def band_fast(
                 if diff[r, col] > raw_max:
                     raw_max = diff[r, col]
                     ra = r
-            if lo + 1 <= ra <= hi - 2 and raw_max > 0:
+            if raw_max > 0:
                 t10 = np.float32(0.1) * np.float32(raw_max)
                 half_max = np.float32(0.5) * np.float32(raw_max)
                 sat_w = on[base[col] + np.uint64(ra) * np.uint64(prof_step)] >= saturation_level
-                edge = max(np.float32(diff[ra - wide_reach, col]), np.float32(diff[ra + wide_reach, col]))
-                if edge < half_max and not sat_w:
+                # the full search's first window, else its full one (a line not contained in the first),
+                # around the raw maximum — or around the smoothed one, where a wide line's flat top put
+                # the raw maximum too near the band's edge for the window (a contained line's area and
+                # mass do not depend on where the window lies around it)
+                w_reach = 0
+                wc = ra
+                for reach_w in (wide_reach, wide_reach_2):
+                    if reach_w == 0:
+                        continue
+                    wc = ra if reach_w <= ra <= n - 1 - reach_w else at[col]
+                    if reach_w <= wc <= n - 1 - reach_w:  # the window inside the band
+                        edge = max(np.float32(diff[wc - reach_w, col]), np.float32(diff[wc + reach_w, col]))
+                        if edge < half_max:
+                            w_reach = reach_w
+                            break
+                if w_reach > 0 and not sat_w:
                     s_peak = np.float32(0.0)
                     for j in range(kernel.size):
-                        s_peak += kernel[j] * np.float32(diff[min(max(ra + j - kr, 0), n - 1), col])
+                        s_peak += kernel[j] * np.float32(diff[min(max(wc + j - kr, 0), n - 1), col])
                     t20 = np.float32(0.2) * s_peak
                     area = np.float32(0.0)
                     mass = np.float32(0.0)
                     moment = np.float32(0.0)
-                    for r in range(ra - wide_reach, ra + wide_reach + 1):
+                    for r in range(wc - w_reach, wc + w_reach + 1):
                         v = np.float32(diff[r, col])
                         if v > t10:
                             area += v - t10
                         if v > t20:
                             mass += v - t20
-                            moment += (v - t20) * np.float32(r - ra)
+                            moment += (v - t20) * np.float32(r - wc)
                     w_area = np.float32(1.1801) * area / np.float32(raw_max)
-                    c_w = float(ra + top[col]) + (float(moment / mass) if mass > 0 else 0.0)
+                    c_w = float(wc + top[col]) + (float(moment / mass) if mass > 0 else 0.0)
                     if min_width_px <= w_area <= wide_limit[col] and abs(c_w - pred[col]) <= competing_px:
                         good[col] = True
                         centers[col], widths[col], saturated[col] = c_w, w_area, sat_w

@@ -242,3 +242,29 @@ def test_band_fast_measures_a_wide_line_as_the_full_search_does(sigma_px, answer
     assert not band_fast(*args)[4].any()  # no wide_limit: no wide answers
     with pytest.raises(ValueError, match="wide_reach"):
         band_fast(*args[:-1], 12, wide_limit)
+
+
+def test_band_fast_measures_a_line_wider_than_the_first_window_in_the_full_one():
+    # FWHM ~24 px (a face close to the camera): not contained in the full search's first window
+    # (10 rows: above half its maximum there), measured in its full one (26) where the band is
+    # planned for wide lines
+    from triscan.agent.stripe import extract_stripe
+
+    rng = np.random.default_rng(8)
+    case = StripeCase(noise=2.0, specks_per_column=0.0, glints=0, curve_px=15.0, sigma_px=10.0, amplitude=120.0)
+    on, off, truth, _ = render_case(case, rng)
+    full = extract_stripe(on, off)
+    n_lines = on.shape[1]
+    cfg = StripeConfig()
+    half, lo, hi, reach, threshold = 29, 25, 34, 5, 12.0
+    pred = truth + rng.normal(0.0, 1.0, n_lines)
+    args = (on.ravel(), off.ravel(), on.shape[1], 1, on.shape[0], pred, np.full(n_lines, 6.0, dtype=np.float32),
+            np.zeros(n_lines, dtype=bool), _kernel(cfg.smooth_sigma_px), half, lo, hi, reach, threshold,
+            cfg.min_width_px, cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
+            FWHM_PER_SIGMA, 10, np.full(n_lines, 48.0, dtype=np.float32))
+    centers, _, width_px, _, good, _, _, _, _ = band_fast(*args, 26)
+    assert good.mean() > 0.95  # (the raw maximum of so wide a top strays past the rows searched in a few)
+    both = good & full.valid
+    assert np.abs(centers[both] - full.centers[both]).max() < 0.02
+    assert np.abs(width_px[both] - full.width_px[both]).max() < 0.05
+    assert band_fast(*args)[4].mean() < 0.05  # the first window alone holds almost none of it

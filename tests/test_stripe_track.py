@@ -368,16 +368,18 @@ def test_a_line_that_leaves_the_view_and_comes_back_is_followed_as_in_full():
     assert seeded.fallbacks == 1 and seeded.empty == 2 and seeded.seeded == 2  # the first pair, the return
 
 
-def test_a_sweep_of_wide_lines_is_answered_from_the_band_as_well_as_in_full():
-    # the 4 mm line near the camera is ~7 px wide: past the narrow fit, measured as the full search does
-    wide = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=3.0, amplitude=120.0)
+@pytest.mark.parametrize("sigma_px", [3.0, 10.0])
+def test_a_sweep_of_wide_lines_is_answered_from_the_band_as_well_as_in_full(sigma_px):
+    # the 4 mm line near the camera is ~7 px wide, on a face close to it ~24: past the narrow fit
+    # (and past the full search's first window), measured as the full search does
+    wide = StripeCase(noise=2.5, specks_per_column=0.0, glints=0, curve_px=20.0, sigma_px=sigma_px, amplitude=120.0)
     tracker = StripeTracker()
     err_t, err_f = [], []
     for i, (on, off, truth, _) in enumerate(_sweep(8, 21, wide)):
         s = tracker.extract(on, off)
         f = extract_stripe(on, off)
-        if i >= 2:  # the last pair measured the line wide: no column left to the candidates
-            assert s.reexamined == 0
+        if i >= 2:  # the last pair measured the line wide: (almost) no column left to the candidates
+            assert s.reexamined <= 0.05 * s.n_found
         err_t.append((s.centers - truth)[s.valid])
         err_f.append((f.centers - truth)[f.valid])
         assert s.n_found >= f.n_found - 3
