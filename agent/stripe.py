@@ -2114,6 +2114,12 @@ def _no_lines(n_lines: int) -> np.ndarray:
     return _frozen(np.zeros(n_lines, dtype=bool))
 
 
+@functools.lru_cache(maxsize=8)
+def _no_width(n_lines: int) -> np.ndarray:
+    """(L,) float32, all 0: no wide line answered (read only)."""
+    return _frozen(np.zeros(n_lines, dtype=np.float32))
+
+
 def _filled(width_px: np.ndarray) -> np.ndarray:
     """(L,) float32 widths with NaN columns taken from their nearest neighbours' (linear between); all NaN stays."""
     ok = np.isfinite(width_px)
@@ -2313,6 +2319,7 @@ class StripeTracker:
         self._any_lineless = False
         self._near_competing: np.ndarray | None = None
         self._last_width = np.zeros(0, dtype=np.float32)
+        self._any_wide_last = False
         self._noise = math.nan
         self._noise_age = 0
         self._plan_key: tuple[int, int, bool] | None = None
@@ -2418,6 +2425,7 @@ class StripeTracker:
         # a band's answers lie within competing_px of the prediction: never off the track
         self._before, self._last, self._n_last = self._last, stripe.centers, stripe.n_found
         self._last_width = stripe.width_px
+        self._any_wide_last = bool(np.count_nonzero(stripe.width_px > config.wide_width_px))
         self._last_competing = stripe.n_competing
         self._near_competing = None
         if self._last_competing:
@@ -2552,17 +2560,18 @@ class StripeTracker:
         # the fast path answers lines up to wide_width_px, and none much wider than in the last pair
         # (two lines merged); wide ones up to the full search's first window where the last pair
         # measured them wide
-        grown = self._last_width * np.float32(_MERGED_WIDTH_RATIO)
-        width_limit = np.fmin(grown, np.float32(config.wide_width_px))
-        # a column without a last width (a point dropped) takes its neighbours': a line's width
-        # changes slowly along it, and without one a wide column would never be answered again
-        near = _filled(self._last_width)
-        with np.errstate(invalid="ignore"):
-            cap = config.max_width_px if plan.wide else config.first_pass_width_px
-            wide_grown = np.fmin(near * np.float32(_MERGED_WIDTH_RATIO), np.float32(cap))
-            wide_limit = np.where(near > config.wide_width_px, wide_grown, np.float32(0.0))
+        width_limit = np.fmin(self._last_width * np.float32(_MERGED_WIDTH_RATIO), np.float32(config.wide_width_px))
+        wide_limit = _no_width(layout.n_lines)
+        if self._any_wide_last:
+            # a column without a last width (a point dropped) takes its neighbours': a line's width
+            # changes slowly along it, and without one a wide column would never be answered again
+            near = _filled(self._last_width)
+            with np.errstate(invalid="ignore"):
+                cap = config.max_width_px if plan.wide else config.first_pass_width_px
+                wide_grown = np.fmin(near * np.float32(_MERGED_WIDTH_RATIO), np.float32(cap))
+                wide_limit = np.where(near > config.wide_width_px, wide_grown, np.float32(0.0)).astype(np.float32)
         fast = _fast_peaks(on1, off1, plan, pred, width_limit, exclude, config, threshold, self.band_px,
-                           wide_limit.astype(np.float32))
+                           wide_limit)
         good = fast.good
         known = np.isfinite(pred)
         if strict and _bright_run(fast.crowded & known, config):
