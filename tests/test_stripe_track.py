@@ -426,3 +426,35 @@ def test_on_only_frames_are_never_seeded_nor_banded():
     assert np.array_equal(s.centers, extract_stripe(bgr, None).centers, equal_nan=True) and s.n_found > 600
     tracker.extract(bgr, None)
     assert (tracker.seeded, tracker.empty, tracker.seed_misses, tracker.tracked) == (0, 0, 0, 0)
+
+
+@pytest.mark.parametrize("scene_name", ["arena", "corridor"])
+def test_a_rendered_sweep_is_tracked_without_a_false_point_and_as_accurately_as_in_full(scene_name):
+    # the simulator's frames: the 4 mm line 7-20 px wide near the camera, pairs without a line,
+    # the line meeting a wall — what the drawn cases do not hold; the agent's 1 degree steps
+    from triscan.sim_scenes.render import Renderer
+    from triscan.sim_scenes.scene import load_scene
+
+    scene = load_scene(scene_name)
+    renderer = Renderer(scene, scene.robots[0].id, "rear", seed=1)
+    tracker = StripeTracker()
+    err_t, err_f, found_t, found_f = [], [], 0, 0
+    for joint_deg in range(-30, 16):
+        pair = renderer.render_pair(math.radians(joint_deg))
+        truth = pair.truth.rows_px
+        s = tracker.extract(pair.on, pair.off)
+        f = extract_stripe(pair.on, pair.off)
+        for st, errs in ((s, err_t), (f, err_f)):
+            e = np.abs(st.centers - truth)[st.valid]
+            assert not (e > 3.0).any()  # no false point
+            errs.append(e)
+        found_t += s.n_found
+        found_f += f.n_found
+    assert tracker.tracked > 10 and tracker.empty + tracker.rescued > 0  # the band, the guess, empty pairs
+    # the tracker's merged-lines rule (a column 1.3x wider than in the last pair gives no point)
+    # costs columns a single pair keeps where the line jumps onto a nearer surface or meets a wall
+    # (docs/stripe.md): 2-4 % of the sweep's
+    assert found_t >= 0.95 * found_f
+    rms_t = float(np.sqrt(np.mean(np.concatenate(err_t) ** 2)))
+    rms_f = float(np.sqrt(np.mean(np.concatenate(err_f) ** 2)))
+    assert rms_t <= rms_f + 0.01
