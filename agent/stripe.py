@@ -2405,13 +2405,8 @@ class StripeTracker:
             stripe = extract_stripe(on, off, config, prior=prior, prior_tol_px=self.band_px)
             if prior is not None and self._last_width.shape == stripe.width_px.shape:
                 stripe = _wider_than_before(stripe, self._last_width, config)
-            self._noise, self._noise_age, self._since_full = stripe.noise_sigma, 0, 0
-            # wide lines (near the camera) need wider bands
-            n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
-            self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
-            self._lineless = (stripe.peak >= stripe.threshold) & ~stripe.valid
-            self._any_lineless = bool(self._lineless.any())
-            self._off_track = False
+            self._noise, self._noise_age = stripe.noise_sigma, 0
+            self._looked_whole(stripe, (stripe.peak >= stripe.threshold) & ~stripe.valid)
             if pred is not None and stripe.n_found:
                 with np.errstate(invalid="ignore"):
                     far = int(np.count_nonzero(np.abs(stripe.centers - pred) > self.band_px))
@@ -2488,13 +2483,21 @@ class StripeTracker:
         if stripe is None:
             return None, "miss"
         # bright but lineless, as a full search judges it: a ridge there, no line kept
-        self._lineless = (score >= 2.0 * threshold) & ~stripe.valid
-        self._any_lineless = bool(self._lineless.any())
-        self._since_full = 0  # the whole frame was looked at
-        n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > config.first_pass_width_px))
-        self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
-        self._off_track = False
+        self._looked_whole(stripe, (score >= 2.0 * threshold) & ~stripe.valid)
         return stripe, "seeded"
+
+    def _looked_whole(self, stripe: Stripe, lineless: np.ndarray) -> None:
+        """What the track keeps from a pair whose whole frame was looked at (full search, guess, empty).
+
+        ``lineless`` (L,) bool: the columns judged bright but lineless.
+        """
+        self._since_full = 0
+        # wide lines (near the camera) need wider bands
+        n_wide = int(np.count_nonzero(np.nan_to_num(stripe.width_px) > self.config.first_pass_width_px))
+        self._wide = n_wide > 0.05 * max(stripe.n_found, 1)
+        self._lineless = lineless
+        self._any_lineless = bool(lineless.any())
+        self._off_track = False
 
     def _empty(
         self, on1: np.ndarray, layout: _Layout, rows: np.ndarray, top: np.ndarray, threshold: float, noise: float
@@ -2509,12 +2512,7 @@ class StripeTracker:
         config = self.config
         n = layout.n_lines
         lines = _arange(n)
-        self._since_full = 0  # the whole frame was looked at
-        self._wide = False
-        self._lineless = np.zeros(n, dtype=bool)
-        self._any_lineless = False
-        self._off_track = False
-        return Stripe(
+        stripe = Stripe(
             centers=np.full(n, np.nan),
             peak=top.astype(np.float32),
             width_px=np.full(n, np.nan, dtype=np.float32),
@@ -2526,6 +2524,8 @@ class StripeTracker:
             noise_sigma=noise,
             competing=np.zeros(n, dtype=bool),
         )
+        self._looked_whole(stripe, np.zeros(n, dtype=bool))  # no column reaches the threshold
+        return stripe
 
     def _band(
         self, on_in: np.ndarray, off_in: np.ndarray | None, pred: np.ndarray, look_all: bool,

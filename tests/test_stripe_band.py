@@ -210,6 +210,17 @@ def test_the_seed_keeps_rows_most_of_their_neighbours_agree_with_as_plain_numpy_
         seed_agree(rows, ok[:-1], 7, 4.0, 8)
 
 
+def _wide_args(on, off, pred, half):
+    """``band_fast``'s arguments up to ``wide_reach`` (10: the full search's first window) for a
+    horizontal line, the rows searched the 9 around the band's middle row ``half``."""
+    cfg = StripeConfig()
+    n_lines = on.shape[1]
+    return (on.ravel(), off.ravel(), on.shape[1], 1, on.shape[0], pred, np.full(n_lines, 6.0, dtype=np.float32),
+            np.zeros(n_lines, dtype=bool), _kernel(cfg.smooth_sigma_px), half, half - 4, half + 5, 5, 12.0,
+            cfg.min_width_px, cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
+            FWHM_PER_SIGMA, 10)
+
+
 @pytest.mark.parametrize(("sigma_px", "answered"), [(2.8, 0.98), (3.5, 0.98), (4.5, 0.98)])
 def test_band_fast_measures_a_wide_line_as_the_full_search_does(sigma_px, answered):
     # FWHM 6.6-10.6 px (the 4 mm line near the camera is ~7): the full search's area width and
@@ -223,13 +234,7 @@ def test_band_fast_measures_a_wide_line_as_the_full_search_does(sigma_px, answer
     on[int(truth[300]) - 10:int(truth[300]) - 8, 300] = 255  # bright at the window's edge: not contained
     full = extract_stripe(on, off)
     n_lines = on.shape[1]
-    cfg = StripeConfig()
-    half, lo, hi, reach, threshold = 14, 10, 19, 5, 12.0
-    pred = truth + rng.normal(0.0, 1.0, n_lines)
-    args = (on.ravel(), off.ravel(), on.shape[1], 1, on.shape[0], pred, np.full(n_lines, 6.0, dtype=np.float32),
-            np.zeros(n_lines, dtype=bool), _kernel(cfg.smooth_sigma_px), half, lo, hi, reach, threshold,
-            cfg.min_width_px, cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
-            FWHM_PER_SIGMA, 10)
+    args = _wide_args(on, off, truth + rng.normal(0.0, 1.0, n_lines), half=14)
     wide_limit = np.full(n_lines, 16.0, dtype=np.float32)
     wide_limit[:40] = 0.0  # the last pair measured these narrow
     centers, _, width_px, _, good, _, _, rest, _ = band_fast(*args, wide_limit)
@@ -255,13 +260,8 @@ def test_band_fast_measures_a_line_wider_than_the_first_window_in_the_full_one()
     on, off, truth, _ = render_case(case, rng)
     full = extract_stripe(on, off)
     n_lines = on.shape[1]
-    cfg = StripeConfig()
-    half, lo, hi, reach, threshold = 29, 25, 34, 5, 12.0
-    pred = truth + rng.normal(0.0, 1.0, n_lines)
-    args = (on.ravel(), off.ravel(), on.shape[1], 1, on.shape[0], pred, np.full(n_lines, 6.0, dtype=np.float32),
-            np.zeros(n_lines, dtype=bool), _kernel(cfg.smooth_sigma_px), half, lo, hi, reach, threshold,
-            cfg.min_width_px, cfg.wide_width_px, cfg.competing_px, cfg.smooth_sigma_px, cfg.saturation_level,
-            FWHM_PER_SIGMA, 10, np.full(n_lines, 48.0, dtype=np.float32))
+    wide_limit = np.full(n_lines, 48.0, dtype=np.float32)
+    args = (*_wide_args(on, off, truth + rng.normal(0.0, 1.0, n_lines), half=29), wide_limit)
     centers, _, width_px, _, good, _, _, _, _ = band_fast(*args, 26)
     assert good.mean() > 0.95  # (the raw maximum of so wide a top strays past the rows searched in a few)
     both = good & full.valid

@@ -419,6 +419,21 @@ def robust(n_cases: int = 8, seed: int = 7, seeds: Sequence[int] | None = None
 OTHER_TRACKING_SEEDS = (21, 22, 23, 24, 25)
 
 
+def _track_sweep(tracker: StripeTracker, pairs: Sequence[tuple[np.ndarray, ...]]) -> None:
+    """One sweep's pairs (ON, OFF first in each) through the tracker, as the agent sweeps: the look-back too."""
+    tracker.reset()
+    look: LookBack[None] = LookBack(tracker)
+    for on, off, *_ in pairs:
+        look.push(on, off, None)
+    look.flush()
+
+
+def _naive_sweep(pairs: Sequence[tuple[np.ndarray, ...]]) -> None:
+    """One sweep's pairs through the naive baseline."""
+    for on, off, *_ in pairs:
+        naive_stripe(on, off)
+
+
 def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str, object]:
     """Sweep sequences: the tracker against the full-frame search and the naive baseline.
 
@@ -447,29 +462,19 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     default_pairs = len(SweepPlan().angles_rad())
     long_sweep = sweep_sequence(cases["none"], rng, n_pairs=default_pairs)
     tracker = StripeTracker()
-
-    def run_tracker(pairs: Sequence[tuple[np.ndarray, ...]] = clean) -> None:
-        tracker.reset()  # as the agent sweeps: through the look-back (agent/stripe_lookback.py)
-        look: LookBack[None] = LookBack(tracker)
-        for on, off, _, _ in pairs:
-            look.push(on, off, None)
-        look.flush()
+    run_tracker = partial(_track_sweep, tracker)
 
     def run_full() -> None:
         for on, off, _, _ in clean:
             extract_stripe(on, off)
 
-    def run_naive(pairs: Sequence[tuple[np.ndarray, ...]] = clean) -> None:
-        for on, off, _, _ in pairs:
-            naive_stripe(on, off)
-
     # in turns: the speed-up is a ratio, and the machine's speed drifts (x2.5-3.9 in runs of one day
     # when each was timed apart)
-    t_tracked, t_full, t_naive = (t / n_pairs for t in _best_times_in_turns_s((run_tracker, run_full, run_naive),
-                                                                               time_s))
+    t_tracked, t_full, t_naive = (t / n_pairs for t in _best_times_in_turns_s(
+        (partial(run_tracker, clean), run_full, partial(_naive_sweep, clean)), time_s))
 
     t_long, t_naive_long = (t / default_pairs for t in _best_times_in_turns_s(
-        (partial(run_tracker, long_sweep), partial(run_naive, long_sweep)), time_s))
+        (partial(run_tracker, long_sweep), partial(_naive_sweep, long_sweep)), time_s))
     # the same speed-up on sweeps of other drawn lines (widths, brightness, specks, curves): one
     # case's ratio is no figure of the tracker (a wider line's band costs more, its ratio was x2.0)
     other_speedups: list[float] = []
@@ -477,7 +482,7 @@ def tracking(time_s: float = 0.5, seed: int = 3, n_pairs: int = 24) -> dict[str,
     for case_seed in OTHER_TRACKING_SEEDS:
         crng = np.random.default_rng(case_seed)
         other = sweep_sequence(draw_case(crng, second="none", noise=ROBUST_NOISE), crng, n_pairs=n_pairs)
-        t_o, t_n = _best_times_in_turns_s((partial(run_tracker, other), partial(run_naive, other)), time_s)
+        t_o, t_n = _best_times_in_turns_s((partial(run_tracker, other), partial(_naive_sweep, other)), time_s)
         other_speedups.append(t_n / t_o)
         tracker.reset()
         seeds_before = tracker.seeded
@@ -552,20 +557,8 @@ def sim_sweeps(time_s: float = 0.5, scenes: Sequence[str] = SIM_SWEEP_SCENES) ->
         scene = load_scene(name)
         renderer = Renderer(scene, scene.robots[0].id, "rear", seed=1)
         pairs: list[tuple[np.ndarray, ...]] = [(p.on, p.off) for p in (renderer.render_pair(float(a)) for a in angles)]
-        tracker = StripeTracker()
-
-        def run_tracker(pairs: Sequence[tuple[np.ndarray, ...]] = pairs, tracker: StripeTracker = tracker) -> None:
-            tracker.reset()
-            look: LookBack[None] = LookBack(tracker)
-            for on, off in pairs:
-                look.push(on, off, None)
-            look.flush()
-
-        def run_naive(pairs: Sequence[tuple[np.ndarray, ...]] = pairs) -> None:
-            for on, off in pairs:
-                naive_stripe(on, off)
-
-        t_t, t_n = (t / len(pairs) for t in _best_times_in_turns_s((run_tracker, run_naive), time_s))
+        t_t, t_n = (t / len(pairs) for t in _best_times_in_turns_s(
+            (partial(_track_sweep, StripeTracker(), pairs), partial(_naive_sweep, pairs)), time_s))
         counted = StripeTracker()
         widths = []
         for on, off in pairs:
