@@ -178,9 +178,10 @@ class OpenCvCamera:
             raise ValueError(f"exposure_latency_frames: expected >= 0, got {exposure_latency_frames}")
         self._exposure_unit_us = float(exposure_unit_us)
         self._latency = int(exposure_latency_frames)
-        self._exposure: Exposure | None = None
-        self._exposure_from = 0  # the first frame index with self._exposure
-        self._previous: Exposure | None = None
+        self._exposure: Exposure | None = None  # the last asked
+        self._in_force: Exposure | None = None  # the exposure of the frames read now
+        #: (first frame index, exposure) of settings asked and not yet in force, oldest first
+        self._pending: list[tuple[int, Exposure]] = []
 
         self._cv2 = cv2
         self.source = source
@@ -246,13 +247,15 @@ class OpenCvCamera:
         got_us = float(cap.get(cv2.CAP_PROP_EXPOSURE)) * self._exposure_unit_us
         got_gain = float(cap.get(cv2.CAP_PROP_GAIN)) / self.GAIN_UNITS
         applied = Exposure(got_us if got_us > 0 else exposure.exposure_us, got_gain if got_gain > 0 else exposure.gain)
-        self._previous = self._exposure
         self._exposure = applied
-        self._exposure_from = self._index + 1 + self._latency
+        self._pending.append((self._index + 1 + self._latency, applied))
         return applied
 
     def _frame_exposure(self, index: int) -> Exposure | None:
-        return self._exposure if index >= self._exposure_from else self._previous
+        """The exposure of frame ``index`` (frames are read in order: settings come into force)."""
+        while self._pending and self._pending[0][0] <= index:
+            self._in_force = self._pending.pop(0)[1]
+        return self._in_force
 
     def grab(self) -> Frame:
         if self._first is not None:

@@ -62,7 +62,8 @@ from typing import Any
 
 import numpy as np
 
-from triscan.agent.camera import CameraError, Exposure, Frame
+from triscan.agent.camera import NOMINAL_EXPOSURE_US, CameraError, Exposure, Frame
+from triscan.agent.capture import capture_pair as capture_frames
 from triscan.agent.exposure import ExposureController, pair_levels
 from triscan.agent.heads import ScanHead, profile_arrays, ray_origins
 from triscan.agent.kinematics import RobotBody
@@ -181,6 +182,7 @@ class Agent:
         self._captured_at = 0.0
         #: per scanner: the exposure control (cameras with exposure control only), the last pair's exposure
         self._exposure_ctl: dict[str, ExposureController] = {}
+        self._pair_asked: dict[str, Exposure] = {}  # per scanner: the exposure the last pair asked
         self._trackers: dict[str, StripeTracker] = {}
         self._tracked_exposure: dict[str, object] = {}
         self._pair_exposure: dict[str, Exposure | None] = {}
@@ -189,6 +191,7 @@ class Agent:
                 start = getattr(head.camera, "exposure", None)
                 if isinstance(start, Exposure):
                     self._exposure_ctl[name] = ExposureController(settings.exposure_settings(), start)
+                    self._pair_asked[name] = start
         s = settings
         spool_dir = Path(s.spool_dir) / s.robot_id
         self.link = RobotLink(session, s.fleet, s.robot_id, self.boot_id, spool_dir,
@@ -339,53 +342,54 @@ class Agent:
         else:
             self._mcu_call(self.mcu.set_laser, scanner, on, power)
 
-    def _apply_exposure(self, head: ScanHead) -> int:
-        """Set the exposure the control chose for this pair; returns the frames to flush after laser ON."""
-        flush = self.settings.flush_frames
+    def _asked_exposure(self, head: ScanHead) -> Exposure | None:
+        """The exposure the control chose for the next pair (None: no control on this scanner)."""
         ctl = self._exposure_ctl.get(head.scanner)
-        cam = head.camera
-        if ctl is None or cam.exposure == ctl.current:
-            return flush
-        ctl.current = cam.set_exposure(ctl.current)
-        self.counters.exposure_changes += 1
-        wait = max(0, cam.exposure_latency_frames - flush)  # the flush after laser ON hides the latency
-        self.counters.exposure_wait_frames += wait
-        return flush + wait
+        return None if ctl is None else ctl.current
 
     def capture_pair(self, head: ScanHead) -> tuple[np.ndarray, np.ndarray, int, int]:
         """Grab a laser-ON and a laser-OFF frame; returns (on, off, capture time ns of ON (wall clock),
         the ON frame's time on the camera's monotonic clock, ns).
 
-        With exposure control the exposure chosen for the pair is set first; a pair whose two
-        frames came with different exposures (a camera later than it says) is taken again.
+        With exposure control the exposure chosen for the pair is asked first, and the flushed
+        frames are asked short (:mod:`triscan.agent.capture`); a pair whose frames came with
+        different exposures (a camera later than it says) is taken again.
         """
         cam = head.camera
         both = self.settings.off_both_sides and self._tracks_turning()
-        for attempt in range(3):
-            flush_on = self._apply_exposure(head)
-            off_before = None
-            if both:  # the laser is off (the last pair switched it off and flushed): one frame of it
-                if self._laser_state.get(head.scanner, False):
-                    self._laser(head.scanner, False)
-                    cam.flush(self.settings.flush_frames)
-                off_before = cam.grab()
+        window: tuple[int, int] | None = None
+
+        def slot() -> None:
+            nonlocal window
             window = self._wait_for_slot()
-            self._laser(head.scanner, True)
-            cam.flush(flush_on)
-            on = cam.grab()
-            t_on_ns = time.time_ns()
-            self._laser(head.scanner, False)
-            if window is not None and time.time_ns() + self._slots.slot_ns // self._slots.slot_frames > window[1]:
+
+        ctl = self._exposure_ctl.get(head.scanner)
+        for attempt in range(3):
+            asked = self._asked_exposure(head)
+            if ctl is not None and asked != self._pair_asked.get(head.scanner):
+                self.counters.exposure_changes += 1
+            pair = capture_frames(cam, lambda on: self._laser(head.scanner, on),
+                                  flush_frames=self.settings.flush_frames, exposure=asked,
+                                  short_flush=self.settings.exposure_short_flush,
+                                  frame_period_us=ctl.settings.frame_period_us if ctl is not None else
+                                  NOMINAL_EXPOSURE_US,
+                                  off_before=both, laser_on=self._laser_state.get(head.scanner, False),
+                                  before_on=slot)
+            if ctl is not None and pair.exposure is not None:
+                ctl.current = pair.exposure
+                self._pair_asked[head.scanner] = pair.exposure
+            on, off, off_before = pair.on, pair.off, pair.off_before
+            t_on_ns = pair.on_ns
+            if window is not None and pair.laser_off_ns + self._slots.slot_ns // self._slots.slot_frames > window[1]:
                 self.counters.slot_overruns += 1  # the laser may still light the next robot's slot
                 log.warning("laser slot overrun: the ON frame came %.0f ms late in the slot (slot %d of %d, "
-                            "%d frames)", (time.time_ns() - window[0]) / 1e6, self._slots.slot, self._slots.slots,
-                            self._slots.slot_frames)
-            cam.flush(self.settings.flush_frames)
-            off = cam.grab()
+                            "%d frames)", (pair.laser_off_ns - window[0]) / 1e6, self._slots.slot,
+                            self._slots.slots, self._slots.slot_frames)
+            self.counters.exposure_wait_frames += pair.wait_frames
             gap = off.index - on.index - 1 - self.settings.flush_frames
             if gap > 0:
                 self.counters.frames_dropped += gap
-            self.counters.frames += 2 + flush_on + self.settings.flush_frames + (off_before is not None)
+            self.counters.frames += pair.frames
             same = on.exposure == off.exposure and (off_before is None or off_before.exposure == on.exposure)
             if same or attempt == 2:
                 if off_before is not None and off_before.image.shape == off.image.shape:

@@ -71,6 +71,12 @@ class AgentSettings:
         one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).
     exposure_max_gain : float or None
         Largest analog gain the control may choose (None: 2).
+    exposure_short_flush : bool
+        With exposure control, ask the frames flushed after a laser switch at most one frame
+        period while the pair's exposure is longer (:mod:`triscan.agent.capture`: they would
+        stretch to its periods too); True by default. Off for a camera whose exposure latency
+        is not known (a short frame read as a kept one is caught only if the camera reports
+        each frame's exposure).
     unmatched_warn_s : float
         When no subscriber has matched the Profiles for this long (a wrong fleet name, a wrong
         address, no fusion service), say so at WARNING with the fleet and endpoint in use, s.
@@ -111,6 +117,7 @@ class AgentSettings:
     exposure_control: bool = False
     exposure_max_us: float | None = None
     exposure_max_gain: float | None = None
+    exposure_short_flush: bool = True
     unmatched_warn_s: float = 10.0
     site: Site | None = None
     off_both_sides: bool = True
@@ -128,7 +135,7 @@ _AGENT_KEYS = {"fleet", "scanners", "sweep", "settle_ms", "spool_dir", "spool_ma
                "reoffer_s", "ack_wait_s",
                "flush_frames", "laser_power_mw", "camera_width_px", "camera_height_px", "camera_exposure",
                "camera_gain", "resend_keep", "exposure_control", "exposure_max_us", "exposure_max_gain",
-               "unmatched_warn_s", "site", "off_both_sides", "laser_slot", "slot_frames"}
+               "exposure_short_flush", "unmatched_warn_s", "site", "off_both_sides", "laser_slot", "slot_frames"}
 
 
 #: the range of every number in ``[agent]`` (inclusive); out of it is an error naming file, key and range
@@ -216,6 +223,7 @@ def settings_from(args: argparse.Namespace, carried: tuple[str, ...]) -> AgentSe
         **{k: agent[k] for k in ("camera_width_px", "camera_height_px", "camera_exposure", "camera_gain",
                                  "exposure_max_us", "exposure_max_gain") if k in agent},
         exposure_control=_check_bool("[agent] exposure_control", agent.get("exposure_control", False)),
+        exposure_short_flush=_check_bool("[agent] exposure_short_flush", agent.get("exposure_short_flush", True)),
         off_both_sides=_check_bool("[agent] off_both_sides", agent.get("off_both_sides", True)),
         laser_slot=_laser_slot(agent.get("laser_slot")),
         slot_frames=int(agent.get("slot_frames", 4)),

@@ -461,6 +461,25 @@ def test_profiles_carry_the_exposure_the_control_chose(rig_factory: Callable[...
     assert cam.exposure is not None and rig.agent._pair_exposure["rear"] is not None
 
 
+def test_a_long_exposure_pair_flushes_one_period_frames(rig_factory: Callable[..., Rig], client: zenoh.Session) -> None:
+    """The rear sweep towards farther floor of paper_table1: the control lengthens the exposure past a
+    frame period; the agent's flushed frames are asked one period and the kept ones come with the
+    pair's exposure (on the firmware's clock, frames passing while the agent works included)."""
+    from triscan.agent.camera import NOMINAL_EXPOSURE_US
+
+    c, _ = subscribe(client)
+    rig = rig_factory(sweep="15:30:5", agent_options={"exposure_control": True})
+    assert wait_until(rig.agent._listening, 5)
+    rig.agent.run_sweep("rear")
+    assert wait_until(lambda: len(c.profiles) == 4 and len(c.sweeps) == 1)
+    long = [p for p in c.profiles if p.exposure_us is not None and p.exposure_us > NOMINAL_EXPOSURE_US * 1.01]
+    assert long, [(p.exposure_us, p.gain) for p in c.profiles]
+    assert rig.agent.counters.exposure_recaptures == 0 and rig.agent.counters.exposure_wait_frames == 0
+    assert rig.agent.counters.frames == 4 * len(c.profiles)
+    cam = rig.sim.camera("rear").camera
+    assert cam.exposure is not None and cam.exposure.exposure_us <= NOMINAL_EXPOSURE_US  # the next flush: short
+
+
 def test_without_exposure_control_profiles_keep_the_start_exposure(rig_factory: Callable[..., Rig],
                                                                     client: zenoh.Session) -> None:
     from triscan.agent.camera import NOMINAL_EXPOSURE_US

@@ -180,6 +180,10 @@ def test_the_floor_is_found_farther_with_exposure_control() -> None:
     assert r_control >= 400 and r_control > r_fixed + 100
     assert fixed["frame_periods"] == 4 * 61  # 61 steps of 4 one-period frames
     assert control["frame_periods"] > fixed["frame_periods"]  # long exposures cost time (reported)
+    # the flushed frames at the pairs' exposure (before short flushes): the same pairs, more time
+    long_flush = floor_sweep("office", True, seed=5, short_flush=False)
+    assert long_flush["steps"] == control["steps"]
+    assert long_flush["frame_periods"] - control["frame_periods"] >= 10
     exposures = [s["exposure_us"] * s["gain"] for s in control["steps"]]
     near = exposures[:5]
     assert max(near) <= N * 1.5 and max(exposures) > 2 * N

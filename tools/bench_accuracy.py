@@ -303,6 +303,9 @@ def run(repeats: int = 20, step_mm: float = 50.0, floor_repeats: int = 2) -> dic
         "sweep_frame_periods": office["sweep_frame_periods"], "fixed_sweep_frame_periods":
             office_fixed["sweep_frame_periods"],
         "sweep_s": office["sweep_s"], "fixed_sweep_s": office_fixed["sweep_s"],
+        "long_flush_sweep_frame_periods": floor["office_control_long_flush"]["sweep_frame_periods"],
+        "long_flush_sweep_s": floor["office_control_long_flush"]["sweep_s"],
+        "long_flush_floor_range_mm": floor["office_control_long_flush"]["floor_range_mm"],
         "sweep_sunlight_s": sun["sweep_s"], "fixed_sweep_sunlight_s": sun_fixed["sweep_s"],
         "exposure_wait_frames": office["exposure_wait_frames"] + sun["exposure_wait_frames"],
         "floor": floor, "floor_repeats": floor_repeats,
@@ -354,7 +357,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{res['floor_range_sunlight_mm']} mm (fixed -> control)")
     print(f"sweep -30:30:1 (office): {res['fixed_sweep_frame_periods']} -> {res['sweep_frame_periods']} frame periods, "
           f"{res['fixed_sweep_s']} -> {res['sweep_s']} s with 50 ms settling per step; "
-          f"{res['exposure_wait_frames']} frames waited for exposure changes")
+          f"{res['exposure_wait_frames']} frames waited for exposure changes; flushed frames at the pair's "
+          f"exposure (before): {res['long_flush_sweep_frame_periods']} frame periods, {res['long_flush_sweep_s']} s, "
+          f"floor {res['long_flush_floor_range_mm']} mm")
     if args.plot is not None:
         print(f"plot: {args.plot}")
     return 0

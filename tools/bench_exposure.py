@@ -3,14 +3,16 @@ exposure against exposure control (:mod:`triscan.agent.exposure`), in the same r
 
 - **floor range**: a generated scene (a 3 × 3 m grey floor, reflectivity 0.5, nothing on it;
   office light and sunlight), the rear scanner swept over the agent's default plan −30…+30° in
-  1° steps through a :class:`~triscan.sim_scenes.camera.SimCamera` in the agent's order (exposure
-  set, laser ON, flush, ON, laser OFF, flush, OFF; a change of exposure waits out the camera's
-  latency). A step's floor columns are the columns whose true line lies on the floor; a column is
-  found when the extractor's centre is within 2 px of the true row. The floor range is the
-  farthest distance (camera to the floor line, horizontally, the centre column) reached without
-  a gap from the nearest step where ≥ 90 % of the floor columns are found, in the mean over the
-  repeats. The sweep's duration counts frame periods (a long exposure stretches its frames) and
-  the settling of every step.
+  1° steps through a :class:`~triscan.sim_scenes.camera.SimCamera`, each pair taken by the
+  agent's own :func:`~triscan.agent.capture.capture_pair` (exposure asked, laser ON, flush, ON,
+  laser OFF, flush, OFF; a change of exposure waits out the camera's latency; the flushed frames
+  of a long exposure asked one period, and, as the baseline of before, not). A step's floor
+  columns are the columns whose true line lies on the floor; a column is found when the
+  extractor's centre is within 2 px of the true row. The floor range is the farthest distance
+  (camera to the floor line, horizontally, the centre column) reached without a gap from the
+  nearest step where ≥ 90 % of the floor columns are found, in the mean over the repeats. The
+  sweep's duration counts frame periods (a long exposure stretches its frames) and the
+  settling of every step.
 - **white range**: ``range_wall`` (front scanner, white wall) at 100…1500 mm, ``range_mm``'s
   definition (within 2 % in ≥ 95 % of the repeats); with control the front scanner's shots run
   the controller from shot to shot (``settle_pairs`` shots to settle at each distance, counted).
@@ -25,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from triscan.agent.camera import NOMINAL_EXPOSURE_US, Exposure
+from triscan.agent.capture import capture_pair
 from triscan.agent.exposure import ExposureController, ExposureSettings, pair_levels
 from triscan.agent.stripe import StripeConfig, extract_stripe
 from triscan.sim_scenes.camera import SimCamera
@@ -35,7 +38,7 @@ from triscan.sim_scenes.world import FLOOR_LABEL, World
 #: the agent's default sweep plan (SweepPlan): -30 .. +30 deg in 1 deg steps, 50 ms settling
 SWEEP_DEG = (-30.0, 30.0, 1.0)
 SETTLE_S = 0.050
-FLUSH_FRAMES = 1
+FLUSH_FRAMES = 1  # the agent's default flush_frames
 FOUND_PX = 2.0
 FLOOR_NEED = 0.9
 
@@ -64,8 +67,12 @@ class _BenchWorld:
 
 
 def floor_sweep(ambient: str, control: bool, seed: int, settings: ExposureSettings | None = None,
-                world: World | None = None) -> dict[str, Any]:
-    """One sweep of the rear scanner over the bare floor: per step distance and coverage, and the time."""
+                world: World | None = None, short_flush: bool = True) -> dict[str, Any]:
+    """One sweep of the rear scanner over the bare floor: per step distance and coverage, and the time.
+
+    Each pair is taken as the agent takes it (:func:`triscan.agent.capture.capture_pair`); with
+    ``short_flush`` (the agent's default) the flushed frames of a long-exposure pair are one period.
+    """
     scene = floor_scene(ambient)
     renderer = Renderer(scene, "r1", seed=seed, world=world)
     state = _BenchWorld()
@@ -73,27 +80,33 @@ def floor_sweep(ambient: str, control: bool, seed: int, settings: ExposureSettin
     cfg = StripeConfig()
     ctl = ExposureController(settings or ExposureSettings(), cam.exposure) if control else None
     lo, hi, step = SWEEP_DEG
+
+    def laser(on: bool) -> None:
+        state.on = on
+
     angles = np.radians(np.arange(lo, hi + 1e-9, step))
     rows: list[dict[str, Any]] = []
     waits = 0
     for q in angles:
         state.joint = float(q)
-        flush_on = FLUSH_FRAMES
-        if ctl is not None and cam.exposure != ctl.current:
-            cam.set_exposure(ctl.current)
-            flush_on = max(FLUSH_FRAMES, cam.exposure_latency_frames)
-            waits += flush_on - FLUSH_FRAMES
-        state.on = True
-        cam.flush(flush_on)
-        on = cam.grab()
-        truth = cam.last_truth
-        state.on = False
-        cam.flush(FLUSH_FRAMES)
-        off = cam.grab()
+        truth = None
+
+        def keep_truth() -> None:  # the ON frame's truth, read after it is grabbed
+            nonlocal truth
+            truth = cam.last_truth
+
+        pair = capture_pair(cam, laser, flush_frames=FLUSH_FRAMES, exposure=ctl.current if ctl else None,
+                            short_flush=short_flush, frame_period_us=ctl.settings.frame_period_us if ctl else
+                            NOMINAL_EXPOSURE_US, after_on=keep_truth)
+        if ctl is not None and pair.exposure is not None:
+            ctl.current = pair.exposure
+        waits += pair.wait_frames
+        on, off = pair.on, pair.off
         stripe = extract_stripe(on.image, off.image, cfg)
         if ctl is not None:
             ctl.update(pair_levels(on.image, off.image, stripe.centers, stripe.peak, stripe.threshold))
         assert truth is not None and on.exposure is not None
+        assert on.exposure == off.exposure, "a pair with two exposures"
         floor = truth.valid & (truth.object_id == truth.labels.index(FLOOR_LABEL))
         n = int(floor.sum())
         row: dict[str, Any] = {"joint_deg": round(math.degrees(q), 3), "floor_columns": n,
@@ -128,13 +141,18 @@ def floor_range_mm(steps: list[list[dict[str, Any]]], need: float = FLOOR_NEED) 
 
 
 def floor_ranges(repeats: int = 2, settings: ExposureSettings | None = None) -> dict[str, Any]:
-    """Floor range and sweep duration, fixed exposure vs control, office light and sunlight."""
+    """Floor range and sweep duration, fixed exposure vs control, office light and sunlight.
+
+    Keys ``<ambient>_fixed``, ``<ambient>_control`` (the agent's capture, short flushed frames)
+    and ``<ambient>_control_long_flush`` (the flushed frames at the pair's exposure, as before
+    2026-12-25: the baseline of the short flush, in the same run).
+    """
     out: dict[str, Any] = {}
     for ambient in ("office", "sunlight"):
         world = World(floor_scene(ambient))
-        for control in (False, True):
-            sweeps = [floor_sweep(ambient, control, seed, settings, world) for seed in range(repeats)]
-            key = f"{ambient}_{'control' if control else 'fixed'}"
+        for key, control, short in ((f"{ambient}_fixed", False, True), (f"{ambient}_control", True, True),
+                                    (f"{ambient}_control_long_flush", True, False)):
+            sweeps = [floor_sweep(ambient, control, seed, settings, world, short) for seed in range(repeats)]
             out[key] = {
                 "floor_range_mm": floor_range_mm([s["steps"] for s in sweeps]),
                 "sweep_frame_periods": sweeps[0]["frame_periods"],
