@@ -63,9 +63,11 @@ class AgentSettings:
         (auto white balance is always switched off where the device allows).
     exposure_control : bool
         Choose the exposure pair by pair (:mod:`triscan.agent.exposure`) where the camera has
-        exposure control; False (the default for now: with it on, the arena demo's gateway
-        comes out 127 mm wide instead of 150 mm, not yet understood): the exposure stays as set
-        at start. Profiles carry the exposure either way.
+        exposure control; False (the default for now: the far points it brings in, other
+        robots' bodies 0.9 m off among them, carry the scanner's range error at that distance
+        and weigh like near points in the fused cloud — 3.26 mm RMS on the arena demo against
+        0.95 mm; a per-point weight from range is the missing part, docs/optics.md): the
+        exposure stays as set at start. Profiles carry the exposure either way.
     exposure_max_us : float or None
         Longest exposure the control may choose, µs (None: 4 frames at 30 frames/s, 133 333 µs;
         one frame, 33 333 µs, keeps every frame one period and the sweep as long as without).

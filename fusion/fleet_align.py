@@ -1,10 +1,11 @@
 """The glue between the Fuser and the fleet alignment: which voxels take part, and which corrections to keep.
 
-:func:`align_views` takes every robot's raised voxels as its odometry placed them, keeps those on
-near-vertical surfaces (:func:`vertical_surfaces`), solves the whole fleet at once
-(:func:`triscan.fusion.align.align_fleet`) and refuses corrections larger than odometry errs or
-fitting poorly (:func:`plausible`), solving again without the worst refused robot. It is pure:
-the :class:`~triscan.fusion.fuser.Fuser` runs it in a worker process (see there why).
+:func:`align_views` takes every robot's raised voxels as its odometry placed them (the fuser drops
+those on robots' bodies first, :func:`off_robot_bodies`), keeps those on near-vertical surfaces
+(:func:`vertical_surfaces`), solves the whole fleet at once (:func:`triscan.fusion.align.align_fleet`)
+and refuses corrections larger than odometry errs or fitting poorly (:func:`plausible`), solving
+again without the worst refused robot. It is pure: the :class:`~triscan.fusion.fuser.Fuser` runs
+it in a worker process (see there why).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from triscan.fusion.align import Correction, FleetAlignSettings, align_fleet, follow_links, reference_normals
+from triscan.fusion.obstacles import ObstacleSettings, on_robots
 from triscan.fusion.settings import FusionSettings
 from triscan.protocol.geometry import transform_points
 
@@ -44,6 +46,23 @@ def raised_points(points: npt.NDArray[np.float64], min_height_m: float) -> npt.N
     walls are often the only surfaces a robot looking along it sees across its view.
     """
     return points[np.abs(points[:, 2]) >= min_height_m]
+
+
+def off_robot_bodies(raised: Mapping[str, npt.NDArray[np.float64]], bodies: npt.ArrayLike,
+                     settings: ObstacleSettings) -> dict[str, npt.NDArray[np.float64]]:
+    """Each robot's points (K, 3) without those on a robot's body where one stood (``bodies``: (S, 3)
+    x_m, y_m, yaw_rad), within the cube's half edge plus ``robot_margin_m``, as the summaries drop them.
+
+    A robot seen by another is in that robot's view only: nobody else's view has a surface there
+    to match it to, so it pulls the alignment towards whatever lies nearest (on the arena with
+    exposure control the far robots' bodies, 0.9 m off, made the per-robot correction worse than
+    odometry, and narrowed the gateway between them 145 → 126 mm).
+    """
+    q = np.asarray(bodies, dtype=np.float64).reshape(-1, 3)
+    if not len(q):
+        return dict(raised)
+    half = settings.crossing.cube_m / 2 + settings.robot_margin_m
+    return {rid: pts[~on_robots(pts, q, half)] for rid, pts in raised.items()}
 
 
 def vertical_surfaces(points: npt.NDArray[np.float64], neighbours: int = 12,

@@ -49,6 +49,7 @@ from triscan.fusion.fleet_align import (
     AlignResult,
     align_views,
     odometry_covariance,
+    off_robot_bodies,
     plausible,
     raised_points,
     vertical_surfaces,
@@ -409,6 +410,14 @@ class Fuser:
         with self._align_lock:
             self._realign()
 
+    def _bodies_odom(self) -> npt.NDArray[np.float64]:
+        """Every place a robot stood and its last pose, as its odometry has them (S, 3): x_m, y_m,
+        yaw_rad (the frame the alignment's views are in). Caller holds the lock."""
+        rows = [stop for r in self.robots.values() for stop in r.stops]
+        rows += [(r.last_pose.x_m, r.last_pose.y_m, r.last_pose.yaw_rad) for r in self.robots.values()
+                 if r.last_pose is not None]
+        return np.array(rows, dtype=np.float64).reshape(-1, 3)
+
     def alignment_stale(self) -> bool:
         """Whether a sweep ended, or a map changed after a sweep ended, since the last alignment."""
         with self._lock:
@@ -428,6 +437,7 @@ class Fuser:
                 return
             raised = {r.robot_id: raised_points(r.voxmap.centroids(), s.align_min_height_m)
                       for r in self.robots.values() if len(r.voxmap)}
+            raised = off_robot_bodies(raised, self._bodies_odom(), s.obstacles)
             # each robot looked from about its last pose, its camera a few cm up
             origins = {r.robot_id: (r.last_pose.x_m, r.last_pose.y_m, r.last_pose.z_m + ORIGIN_HEIGHT_M)
                        for r in self.robots.values() if r.robot_id in raised and r.last_pose is not None}

@@ -219,7 +219,7 @@ def _confidence(voxels: int, robots: int) -> float:
     return float((1.0 - math.exp(-voxels / 50.0)) * (0.6 + 0.4 * min(1.0, robots / 2.0)))
 
 
-def _on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArray[np.bool_]:
+def on_robots(p: NDArray[np.float64], poses: ArrayLike, half_m: float) -> NDArray[np.bool_]:
     """Which points (M, 3) lie within ``half_m`` of a robot's centre in its own x and y.
 
     O(M·K): a robot's square, whatever its yaw, lies within ``√2·half_m`` of its centre, so within
@@ -291,7 +291,7 @@ def warm_up() -> int:
     NearestNeighbours(np.zeros((1, 3))).query(np.zeros((1, 3)))
     merge_rows(np.zeros((1, 3)), np.ones(1, np.uint32), np.zeros(1, np.int32), 0.005)
     cell_evidence(np.zeros((1, 2)), np.zeros(1), np.full(2, -1.0), 1.0, 3, 9, 0.005, 0.004)
-    _on_robots(np.zeros((1, 3)), np.zeros((1, 3)), 0.05)
+    on_robots(np.zeros((1, 3)), np.zeros((1, 3)), 0.05)
     closeness(np.zeros((1, 2)), np.zeros((1, 2)), 0.01)
     trimmed_span(np.zeros((2, 2)), 0.005)
     row_extents_of(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), 0.0, 0.01, 1, 0.1, 0.0)
@@ -378,7 +378,7 @@ def summarise_map(
     observers_xy = np.zeros((0, 2))
     if robot_poses is not None:
         poses = np.asarray(robot_poses, dtype=np.float64)
-        keep = ~_on_robots(p, poses, s.crossing.cube_m / 2 + s.robot_margin_m)
+        keep = ~on_robots(p, poses, s.crossing.cube_m / 2 + s.robot_margin_m)
         who.select(keep)
         p, cnt = np.compress(keep, p, axis=0), cnt[keep]  # compress: a boolean index of (M, 3) rows took 4x
         observers_xy = poses[:, :2] if len(poses) else observers_xy
@@ -512,7 +512,7 @@ def _records(g: HeightGrid, entries: list[_Entry], who: _Observers, cnt: NDArray
     return out
 
 
-__all__ = ["KINDS", "ObstacleSettings", "summarise", "summarise_map"]
+__all__ = ["KINDS", "ObstacleSettings", "on_robots", "summarise", "summarise_map"]
 
 
 def need_text(o: Obstacle) -> str:

@@ -4,7 +4,7 @@ A summary first merges every robot's voxels into one map (:func:`triscan.fusion.
 their keys, one sort, each voxel's count-weighted centroid — 46 ms at 32 robots in numpy, whose
 ``add.reduceat`` over (N, 3) rows and key packing ran narrow arrays element by element), then
 touches every voxel of the fused map a few times: which lie on a robot's body
-(:func:`triscan.fusion.obstacles._on_robots`), which cell each falls in and what each cell then
+(:func:`triscan.fusion.obstacles.on_robots`), which cell each falls in and what each cell then
 holds (:func:`triscan.fusion.heightgrid.build_grid`). In numpy those are whole-array passes over
 (M, 2) arrays, and numpy (2.4 here) runs arrays two columns wide element by element — a broadcast
 subtraction of 346,000 × 2 floats took 2.2 ms against 0.3 ms per column, ``np.maximum.at`` is a

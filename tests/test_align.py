@@ -303,3 +303,22 @@ def test_a_stop_with_no_surfaces_of_its_own_takes_the_graphs_answer_from_its_lin
     half = (transform_points(nb, here) + here) / 2
     assert np.allclose(transform_points(loose["b2"], here), half, atol=1e-4)
     assert follow_links({"b1": nb}, {"b1"}, {}, {"b2": pos}, {}) == {}  # nothing links it: it stays out
+
+
+def test_robot_bodies_are_left_out_of_the_views() -> None:
+    """A point within the cube's half edge plus the margin of a place a robot stood (in its own x
+    and y, yaw included) leaves every view; the rest stay, in order."""
+    from triscan.fusion.fleet_align import off_robot_bodies
+    from triscan.fusion.obstacles import ObstacleSettings
+
+    s = ObstacleSettings()
+    half = s.crossing.cube_m / 2 + s.robot_margin_m
+    bodies = np.array([[0.5, 0.0, np.radians(45.0)], [-0.4, 0.3, 0.0]])
+    # along the first robot's diagonal its square reaches half * sqrt(2): inside; along x, beyond half: out
+    inside = np.array([[0.5 + 0.99 * half, 0.0, 0.03], [-0.4 + 0.9 * half, 0.3 - 0.9 * half, 0.05]])
+    outside = np.array([[0.5 + 1.01 * half * np.sqrt(2), 0.0, 0.03], [-0.4 + 1.05 * half, 0.3, 0.05],
+                        [0.0, 0.0, 0.04]])
+    views = {"a": np.concatenate([outside[:2], inside, outside[2:]]), "b": outside.copy()}
+    got = off_robot_bodies(views, bodies, s)
+    assert np.array_equal(got["a"], outside) and np.array_equal(got["b"], outside)
+    assert off_robot_bodies(views, np.zeros((0, 3)), s)["a"] is views["a"]

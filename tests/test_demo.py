@@ -112,6 +112,29 @@ def test_arena_obstacles_against_the_truth(demo: tuple[Path, str]) -> None:
     assert rms < 0.7 * odometry, (rms, odometry)
 
 
+def test_with_exposure_control_the_arena_keeps_its_verdicts(tmp_path: Path) -> None:
+    """Exposure control on: long exposures let each robot see the far robots' bodies, 0.9 m across
+    the arena, in nobody else's view; kept in the alignment they pulled it (the gateway measured
+    126 mm, "impassable", the trench unknown). The robots' bodies stay out of it now."""
+    config = tmp_path / "agent.toml"
+    config.write_text("[agent]\nexposure_control = true\n")
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "triscan.tools.demo", "--out", str(out), "--agent-config",
+                           str(config)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    scene = load_scene("arena")
+    obstacles = json.loads((out / "obstacles.json").read_text())["obstacles"]
+    gn, gs = (next(o for o in scene.objects if o.name == n) for n in ("gate_n", "gate_s"))
+    gw = _near(obstacles, "gateway", (gn.x_m + gs.x_m) / 2, (gn.y_m + gs.y_m) / 2, 0.04)
+    assert gw["width_mm"] == pytest.approx(scene.truth["gateway_width_mm"], abs=10) and gw["verdict"] == "pass"
+    comparison = compare_to_truth(scene, out / "fused.ply", obstacles)
+    assert {r["truth"] for r in comparison.rows} >= {"gate_n", "gate_s", "step", "trench"}
+    for row in comparison.rows:
+        assert (row["verdict"], row["robots_needed"]) == (row["true_verdict"], row["true_robots_needed"]), row
+    profiles = [p for p in obstacles if p["kind"] == "trench"]
+    assert profiles and profiles[0]["width_mm"] == pytest.approx(scene.truth["trench_mm"][0], abs=10)
+
+
 def test_the_demo_ran_secured(demo: tuple[Path, str]) -> None:
     """Mutual TLS with access control per robot: its throw-away CA, and every link on tls/."""
     from triscan.protocol.pki import KeyFolder

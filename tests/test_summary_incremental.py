@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from triscan.fusion.fuser import Fuser
-from triscan.fusion.obstacles import _on_robots
+from triscan.fusion.obstacles import on_robots
 from triscan.fusion.settings import FusionSettings
 from triscan.protocol import Profile, SweepDone
 from triscan.tools.arena_gen import generate_scene
@@ -49,14 +49,14 @@ def test_robot_bodies_found_by_tiles_equal_every_pair(seed: int, robots: int, sp
     edge = np.column_stack([poses[k, 0] + c * local[:, 0] - s * local[:, 1],
                             poses[k, 1] + s * local[:, 0] + c * local[:, 1], np.zeros(3000)])
     p = np.vstack([pts, edge])
-    got = _on_robots(p, poses, half)
+    got = on_robots(p, poses, half)
     assert np.array_equal(got, _every_pair(p, poses, half))
     assert got[len(pts):].any()
 
 
 def test_robot_bodies_with_no_robots_or_points() -> None:
-    assert not _on_robots(np.zeros((3, 3)), np.zeros((0, 3)), 0.06).any()
-    assert _on_robots(np.zeros((0, 3)), np.zeros((2, 3)), 0.06).shape == (0,)
+    assert not on_robots(np.zeros((3, 3)), np.zeros((0, 3)), 0.06).any()
+    assert on_robots(np.zeros((0, 3)), np.zeros((2, 3)), 0.06).shape == (0,)
 
 
 # ---------------------------------------------------------------------------- incremental summaries

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from triscan.fusion.merge import merge_rows
-from triscan.fusion.obstacles import _on_robots
+from triscan.fusion.obstacles import on_robots
 from triscan.fusion.summary_kernel import cell_evidence, closeness
 from triscan.fusion.voxelmap import pack_keys
 
@@ -59,7 +59,7 @@ def test_on_robots_equals_every_point_against_every_robot(seed: int) -> None:
     dy = p[:, None, 1] - poses[None, :, 1]
     c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
     brute = ((np.abs(c * dx + s * dy) <= half) & (np.abs(-s * dx + c * dy) <= half)).any(axis=1)
-    got = _on_robots(p, poses, half)
+    got = on_robots(p, poses, half)
     assert 0 < got.sum() < len(p) and np.array_equal(got, brute)
 
 

@@ -51,14 +51,14 @@ def _rms_mm(scene: Any, f: Any) -> float | None:
     arena's true surfaces (its robots removed: they moved)."""
     import dataclasses
 
-    from triscan.fusion.obstacles import _on_robots
+    from triscan.fusion.obstacles import on_robots
     from triscan.tools.truth import cloud_distance_m
 
     c, _, _ = f.fused()
     if not len(c):
         return None
     stops = f.robot_stops()
-    keep = ~_on_robots(c, stops, 0.05 + 0.01) if len(stops) else np.ones(len(c), dtype=bool)
+    keep = ~on_robots(c, stops, 0.05 + 0.01) if len(stops) else np.ones(len(c), dtype=bool)
     d = cloud_distance_m(dataclasses.replace(scene, robots=()), c[keep])
     return float(1e3 * np.sqrt(np.mean(d ** 2))) if len(d) else None
 
