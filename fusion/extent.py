@@ -101,7 +101,8 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
                 bound_v: NDArray[np.float64], row_m: float, reach_m: float, trim: float = 0.005,
                 chord_quantile: float = 0.75, bounded_fraction: float = 0.5,
                 overlap_m: float = 0.0, central_trim: float = 0.15,
-                cluster_m: float | None = None, min_chord_m: float = 0.0) -> tuple[float, float]:
+                cluster_m: float | None = None, min_chord_m: float = 0.0,
+                agree_m: float | None = None) -> tuple[float, float]:
     """How far the member points extend along ``u``: at least, and at most.
 
     At least: the members' extent along ``u`` (their ``trim`` and ``1 - trim`` quantiles) — the
@@ -119,6 +120,13 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
     the others); the median of a cluster of agreeing rows is what a corner cut or a stray bound
     cannot make. Chords shorter than ``min_chord_m`` (what is already proven of the extent) cannot
     be a whole crossing and are left out. With every chord in one cluster this is the median rule.
+    With ``agree_m`` the lowest cluster is first looked for within ``agree_m`` (rows parallel to the
+    object's sides cross it alike): its median; where no such cluster holds enough rows, the
+    lowest within ``cluster_m`` gives its **longest** chord instead of its median. Rows at a slant
+    to the object's sides cross it short near its corners, and three of them may lie within
+    ``cluster_m`` (generated arena 45's 46.1 mm hole, rows 25° off its sides: 22.5, 23.3, 45.5, 48.1
+    and 53.1 mm; the median of the first three, 23.3, bounded it "at most 37.7 mm" with the rim's
+    margin, decided "drive" with exposure control on): now 45.5, 48.1 and 53.1 agree and give 48.1.
 
     A row's chord bounds the object within that row only. Without ``cluster_m``, a quantile of the
     chords shorter than the members' own extent shows rows that do not run along the whole object (it
@@ -159,10 +167,13 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
         chords = chords[chords >= min_chord_m]
         need = max(3, int(both.sum()) // 2 + 1)
         if len(chords) >= need:
-            tops = np.searchsorted(chords, chords + cluster_m, side="right")
-            ok = np.flatnonzero(tops - np.arange(len(chords)) >= need)
-            if len(ok):
-                at_most = float(np.median(chords[ok[0]:tops[ok[0]]]))
+            agreeing = _lowest_cluster(chords, agree_m, need) if agree_m is not None else None
+            if agreeing is not None:
+                at_most = float(np.median(agreeing))
+            else:
+                cluster = _lowest_cluster(chords, cluster_m, need)
+                if cluster is not None:
+                    at_most = float(np.median(cluster) if agree_m is None else cluster[-1])
     elif v.any() and both.sum() >= max(1, bounded_fraction * v.sum()):
         chords = rows.after[both] - rows.before[both]
         at_most = float(quantiles(chords, [chord_quantile])[0])
@@ -171,6 +182,14 @@ def axis_extent(member_u: NDArray[np.float64], member_v: NDArray[np.float64], bo
             if at_most < seen:
                 at_most = math.inf
     return max(0.0, seen), max(at_most, seen)
+
+
+def _lowest_cluster(chords: NDArray[np.float64], width_m: float, need: int) -> NDArray[np.float64] | None:
+    """The chords (sorted, (K,)) in ``[c, c + width_m]`` for the least ``c`` with at least ``need``
+    of them; None where no such range holds that many."""
+    tops = np.searchsorted(chords, chords + width_m, side="right")
+    ok = np.flatnonzero(tops - np.arange(len(chords)) >= need)
+    return chords[ok[0]:tops[ok[0]]] if len(ok) else None
 
 
 @dataclass(frozen=True)

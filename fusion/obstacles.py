@@ -168,7 +168,8 @@ class ObstacleSettings:
     @property
     def pit(self) -> PitSettings:
         return PitSettings(min_cells=1, join_m=self.pit_join_m, tight_m=self.tight_m, reach_m=self.reach_m,
-                           trench_aspect=self.trench_aspect, bottom_tol_m=0.005, voxel_m=self.voxel_m)
+                           trench_aspect=self.trench_aspect, bottom_tol_m=0.005, voxel_m=self.voxel_m,
+                           agree_m=3 * self.voxel_m)
 
     @property
     def gateway(self) -> GatewaySettings:

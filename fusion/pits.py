@@ -78,6 +78,13 @@ class PitSettings:
         near rim and the far one are often seen by two robots). Measured over 50 generated
         arenas: up to 6.8 mm; a voxel alone (5 mm) left two holes' widths bounded 0.8 and 1.8 mm
         short of the truth.
+    agree_m : float
+        Rows' chords within this of each other agree (rows parallel to the pit's sides): the
+        median of the lowest such cluster bounds the width; where none holds enough rows, the
+        longest chord of the lowest cluster within ``tight_m`` does (rows at a slant cross the
+        pit short near its corners: :func:`~triscan.fusion.extent.axis_extent`). Three voxels
+        (two left 0.684 of 20 explored arenas' verdicts unknown, against 0.654: real pits' rows
+        spread more than that; docs/crossing.md).
     bottom_min_m : float
         A bottom this shallow is never measured, only a bound: where the laser line (≈ 4 mm wide)
         crosses a rim, its centre falls up to its half-width below the floor, and a camera that
@@ -96,6 +103,7 @@ class PitSettings:
     floor_band_m: float = 0.0015
     bottom_min_m: float = 0.008
     rim_margin_m: float = 0.010
+    agree_m: float = 0.015
     bridge_m: float = 0.15
     gap_samples: int = 2
 
@@ -293,7 +301,8 @@ def _extent(rect: Rect, members: NDArray[np.float64], bound_ab: NDArray[np.float
     other = 1 - axis
     seen = _proven_span(loc[:, axis], cell_m)
     _, chord = axis_extent(loc[:, axis], loc[:, other], bl[:, axis], bl[:, other], cell_m, s.reach_m,
-                           trim=_SPAN_TRIM, overlap_m=cell_m / 2, cluster_m=s.tight_m, min_chord_m=seen)
+                           trim=_SPAN_TRIM, overlap_m=cell_m / 2, cluster_m=s.tight_m, min_chord_m=seen,
+                           agree_m=s.agree_m)
     # the floor bounds the pit: it is no wider than the chord between the floor voxels nearest
     # beyond it, plus rim_margin_m: a rim's floor voxel may sit a little inside the rim (where the
     # laser line crosses a rim its centre is pulled over the edge)

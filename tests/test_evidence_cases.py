@@ -479,3 +479,65 @@ def test_a_gateway_measured_between_faces_is_widened_only_by_the_drift_of_who_sa
     lo_still, lo_own = still.to_json()["bounds_mm"]["width"][0], own.to_json()["bounds_mm"]["width"][0]
     assert lo_still - lo_own == pytest.approx(1e3 * DRIFT_SIGMAS * 0.004, abs=0.05)
     assert_safe(own, pass_gateway(gap_m).robots_needed)
+
+
+def test_rows_cut_short_by_a_corner_never_bound_a_pit_below_a_whole_crossing() -> None:
+    """Rows at a slant to a pit's sides cross it short near its corners. Five rows as generated
+    arena 45's 46.1 mm hole gave them 25 degrees off its sides (22.5, 23.3, 45.5, 48.1, 53.1 mm):
+    three lie within the cluster's 25 mm, and their median, 23.3 mm, bounded the hole "at most
+    37.7 mm" with the rim's margin — decided "drive". A cluster spread wider than ``agree_m`` is
+    bounded by its longest chord, a row's whole crossing; rows that agree keep their median."""
+    from triscan.fusion.extent import axis_extent
+    from triscan.fusion.obstacles import ObstacleSettings
+
+    agree = ObstacleSettings().pit.agree_m
+    assert agree == pytest.approx(0.015)
+
+    def upper(chords_m: list[float], agree_m: float | None) -> float:
+        chords = np.array(chords_m)
+        rows_v = (np.arange(len(chords)) + 0.5) * 0.01  # the middle of each 10 mm row
+        # one proven point per row, its chord around it; and the rows' ends, so that the rows are those
+        member_v = np.concatenate([[0.0], rows_v, [len(chords) * 0.01]])
+        member_u = np.zeros(len(member_v))
+        bound_u = np.concatenate([-chords / 2, chords / 2])
+        _, at_most = axis_extent(member_u, member_v, bound_u, np.concatenate([rows_v, rows_v]), 0.01, 0.5,
+                                 trim=0.0, overlap_m=0.005, cluster_m=0.025, min_chord_m=0.0177, central_trim=0.0,
+                                 agree_m=agree_m)
+        return at_most
+
+    slanted = [0.0225, 0.0233, 0.0455, 0.0481, 0.0531]
+    assert upper(slanted, None) == pytest.approx(0.0233)  # the median rule of before
+    assert upper(slanted, agree) == pytest.approx(0.0481)  # 45.5, 48.1 and 53.1 agree within 15 mm
+    assert upper(slanted, agree) + 0.010 >= 0.0461
+    # no three within 15 mm: the longest chord of the lowest three within 25 mm, not their median
+    spread = [0.0225, 0.0233, 0.0455, 0.0610, 0.0800]
+    assert upper(spread, None) == pytest.approx(0.0233) and upper(spread, agree) == pytest.approx(0.0455)
+    parallel = [0.0451, 0.0460, 0.0468, 0.0472, 0.0620]  # rows along the sides, one seeing floor farther off
+    assert upper(parallel, agree) == pytest.approx(0.0464)  # the median of the four that agree
+
+
+@pytest.mark.slow
+def test_generated_arena_45_with_exposure_control_never_drives_across_its_hole() -> None:
+    """The image pipeline with the agent's exposure control (``triscan-bench obstacles
+    --exposure-control``): the hole, 46.1 x 48.7 mm turned 36.7 degrees, seen by one robot 0.2 m
+    off and its far rim's floor by another 0.48 m off, is never one robot's drive (truth: a bridge
+    of 2)."""
+    from triscan.fusion.settings import FusionSettings
+    from triscan.tools import fleetscan
+    from triscan.tools.arena_gen import generate_scene
+
+    scene = generate_scene(45)
+    hole = next(o for o in scene.objects if o.name == "hole1")
+    result = fleetscan.scan_scene(scene, seed=45, exposure_control=True)
+    assert any(p.exposure_us is not None and p.exposure_us > 40_000 for p in result.profiles)
+    f = fleetscan.fuse_through_wire(result.messages, FusionSettings(fleet="bench"))
+    pits = [o for o in f.obstacles() if o.kind in ("hole", "trench")
+            and math.hypot(o.x_m - hole.x_m, o.y_m - hole.y_m) < 0.05]
+    assert pits, "the hole was seen"
+    truth = cross_gap(min(hole.size_m[:2])).robots_needed
+    for ob in pits:
+        assert ob.verdict != "drive", ob.rule
+        assert_safe(ob, truth)
+        width = next(d for d in ob.dimensions if d.name == "width")
+        if width.known in ("max", "measured"):
+            assert width.value_mm + width.uncertainty_mm >= min(hole.size_m[:2]) * 1e3 - 0.1, ob.rule

@@ -4,7 +4,8 @@ Each arena comes from ``triscan-sim generate`` (:func:`triscan.tools.arena_gen.g
 ``--seed`` … ``--seed + scenes - 1``). Its fleet sweeps it — by default through the image pipeline
 (:func:`triscan.tools.fleetscan.scan_scene`: the simulator renders each ON/OFF pair, the agent's own
 stripe extraction and triangulation make the Profiles, each robot reporting its pose with a seeded
-odometry error), or with ``--scanner raycast`` the ideal ray-cast scanner
+odometry error; ``--exposure-control``: each pair's exposure chosen as the agent's
+``exposure_control = true`` does), or with ``--scanner raycast`` the ideal ray-cast scanner
 (:mod:`triscan.sim_scenes.raycast`, ten times faster). The fusion runs **in process**: every
 message is encoded and decoded (the wire) and fed to the service's core,
 :class:`~triscan.fusion.fuser.Fuser` (ingest, ray carving, end of sweep, the fleet alignment, the
@@ -317,14 +318,14 @@ def lit_object(result: Any, t: Any) -> bool:
     return True
 
 
-def scan(scene: Any, seed: int, scanner: str) -> tuple[list[Any], Any, Any]:
+def scan(scene: Any, seed: int, scanner: str, exposure_control: bool = False) -> tuple[list[Any], Any, Any]:
     """The fleet's messages, and ``observed(t)``/``deciding(t)`` from what the lasers lit."""
     from triscan.tools import fleetscan
 
     if scanner == "raycast":
         result = fleetscan.raycast_scene(scene, seed=seed)
     else:
-        result = fleetscan.scan_scene(scene, seed=seed)
+        result = fleetscan.scan_scene(scene, seed=seed, exposure_control=exposure_control)
     return (result.messages, lambda t: lit_object(result, t),
             lambda t: fleetscan.deciding_observed(result, t, extractable_only=True))
 
@@ -383,6 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scanner", choices=("render", "raycast"), default="render",
                    help="the image pipeline (default) or the ideal ray-cast scanner")
     p.add_argument("--no-baseline", action="store_true", help="skip the fusion without ray carving")
+    p.add_argument("--exposure-control", action="store_true",
+                   help="the image pipeline with the agent's exposure control (exposure_control = true)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     examples(p, "triscan-bench obstacles --json")
     args = p.parse_args(argv)
@@ -398,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
         seed = args.seed + k
         t0 = time.perf_counter()
         scene = generate_scene(seed)
-        messages, observed, deciding = scan(scene, seed, args.scanner)
+        messages, observed, deciding = scan(scene, seed, args.scanner, args.exposure_control)
         obstacles, grid = fuse_messages(messages)
         sc = score_scene(seed, scene, obstacles, grid, observed, deciding)
         sc.seconds = time.perf_counter() - t0
@@ -411,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
                  sc.covered, sc.seconds)
     result = summary(scores)
     result["scanner"] = args.scanner
+    result["exposure_control"] = bool(args.exposure_control)
     result["seconds"] = time.perf_counter() - t_all
     if base:
         result["baseline_no_carving"] = {k: v for k, v in summary(base).items()

@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from triscan.agent.camera import CameraError, Exposure, Frame
+from triscan.agent.camera import NOMINAL_EXPOSURE_US, CameraError, Exposure, Frame
+from triscan.agent.exposure import ExposureController, ExposureSettings, pair_levels
 from triscan.agent.heads import make_heads, profile_arrays, ray_origins
 from triscan.agent.kinematics import RobotBody
 from triscan.agent.odometry import covariance6, wrap_angle
@@ -399,7 +400,7 @@ def _robot_seed(seed: int, k: int, what: int) -> int:
 def scan_scene(
     scene: Scene, seed: int = 0, sweep: SweepPlan = SweepPlan(), odometry_sigma_m: float = 0.004,
     odometry_sigma_rad: float = math.radians(0.4), robots: list[str] | None = None, *,
-    stripe: StripeConfig = StripeConfig(), start_time_ns: int = DEFAULT_START_NS,
+    stripe: StripeConfig = StripeConfig(), start_time_ns: int = DEFAULT_START_NS, exposure_control: bool = False,
 ) -> FleetScan:
     """Sweep every robot's rear scanner (module docstring) and collect Profiles, SweepDones and light.
 
@@ -420,6 +421,11 @@ def scan_scene(
         The extractor's settings (the agent's default).
     start_time_ns : int
         Epoch of the simulated clock (capture times advance by the agent's pair timing).
+    exposure_control : bool
+        Choose each pair's exposure as the agent does with ``exposure_control = true``
+        (:class:`~triscan.agent.exposure.ExposureController`, fed back pair by pair); each Profile
+        carries it, a frame longer than the period takes its whole periods (the flushed frames
+        one, as the agent asks them) and the lit light's amplitude is scaled with it.
 
     Returns
     -------
@@ -460,19 +466,30 @@ def scan_scene(
         start_ns, first_seq, n_points = t_ns, 0, 0
         parts: list[LitSurfaces] = []
         measured = 0.0
+        ctl = ExposureController(ExposureSettings(), Exposure(renderer.sensor.exposure * NOMINAL_EXPOSURE_US,
+                                                              renderer.sensor.gain)) if exposure_control else None
         for seq, q in enumerate(angles):
             q = float(q)
+            e = ctl.current if ctl is not None else None
+            periods = 1 if e is None else max(1, math.ceil(e.exposure_us / NOMINAL_EXPOSURE_US - 1e-9))
             # the agent's timing: move and settle, then ON (one frame flushed) and OFF (one flushed)
             move_s = abs(q - measured) / joint.speed_rad_s + sweep.settle_s if scanner == "rear" else 0.0
-            t_ns += round((move_s + 2 * FRAME_PERIOD_S) * 1e9)
+            t_ns += round((move_s + FRAME_PERIOD_S) * 1e9)
             capture_ns = t_ns
-            t_ns += round(2 * FRAME_PERIOD_S * 1e9)
-            pair = renderer.render_pair(q if scanner == "rear" else 0.0)
+            t_ns += round((2 * periods + 1) * FRAME_PERIOD_S * 1e9)
+            if e is None:
+                pair = renderer.render_pair(q if scanner == "rear" else 0.0)
+            else:
+                pair = renderer.render_pair(q if scanner == "rear" else 0.0,
+                                            exposure=e.exposure_us / NOMINAL_EXPOSURE_US, gain=e.gain)
             pairs += 1
             # what the encoder reads (0.1 deg steps), as the agent records it
             measured = (round(q / joint.encoder_rad) * joint.encoder_rad) if scanner == "rear" else 0.0
             measured = float(np.clip(measured, body.joint_min_rad, body.joint_max_rad))
             st = extract_stripe(pair.on, pair.off, stripe)
+            if ctl is not None:
+                ctl.update(pair_levels(pair.on, pair.off, st.centers, st.peak, st.threshold,
+                                       ctl.settings.ambient_quantile))
             c2b = head.cam2base(measured, body)
             points, intensity, quality = profile_arrays(st, head, measured, body, c2b)
             camera_origin, laser_origin = ray_origins(head, measured, body, c2b)
@@ -481,13 +498,16 @@ def scan_scene(
                 joint_rad=measured, scanner=scanner, points=points, intensity=intensity, quality=quality,
                 pose=Pose(x_m=pose[0], y_m=pose[1], yaw_rad=pose[2]), pose_covariance=cov,
                 calibration_id=head.calibration_id, camera_origin_m=camera_origin, laser_origin_m=laser_origin,
+                exposure_us=None if e is None else e.exposure_us, gain=None if e is None else e.gain,
             ))
             n_points += len(points)
             tr = pair.truth
             v = np.flatnonzero(tr.valid & (tr.triangle >= 0))
             tri = tr.triangle[v]
+            # the light as this pair's exposure imaged it (the amplitudes are at the sensor's own)
+            scale = 1.0 if e is None else e.relative / (renderer.sensor.exposure * renderer.sensor.gain)
             parts.append(LitSurfaces(tr.points_map[v].astype(np.float64), normals[tri], labels[tr.object_id[v]],
-                                     classes[tri], tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q),
+                                     classes[tri], scale * tr.amplitude_dn[v].astype(np.float64), np.full(len(v), q),
                                      np.full(len(v), float(st.threshold)),
                                      np.minimum(tr.rows_px[v], pair.on.shape[0] - 1 - tr.rows_px[v]),
                                      segment_columns(tr.rows_px, tr.amplitude_dn >= st.threshold, stripe)[v]))
