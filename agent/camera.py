@@ -65,6 +65,11 @@ class Exposure:
         """Signal scale against :data:`NOMINAL_EXPOSURE_US` at gain 1 (exposure × gain, a factor)."""
         return self.exposure_us / NOMINAL_EXPOSURE_US * self.gain
 
+    def frame_periods(self, frame_period_us: float = NOMINAL_EXPOSURE_US) -> int:
+        """Whole frame periods a frame of this exposure takes (1 up to the period: a longer
+        exposure stretches the frame); a part-per-million past whole periods is rounding."""
+        return max(1, math.ceil(self.exposure_us / frame_period_us - 1e-6))
+
 
 @dataclass(frozen=True, eq=False)
 class Frame:

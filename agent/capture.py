@@ -21,7 +21,6 @@ laser behind a callable. The agent (:mod:`triscan.agent.node`) and the exposure 
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -33,6 +32,12 @@ __all__ = ["PairFrames", "capture_pair", "exposure_writes", "flush_exposure", "p
 #: what a step of a pair is: a frame kept ("off0", "on", "off"), a frame flushed, a laser switch
 Kind = str
 KEPT = frozenset({"off0", "on", "off"})
+SWITCHES = frozenset({"laser_on", "laser_off"})
+
+
+def _frames(kinds: Sequence[Kind]) -> list[Kind]:
+    """The frames of a pair's steps (the laser switches left out), in order."""
+    return [k for k in kinds if k not in SWITCHES]
 
 
 @dataclass(frozen=True)
@@ -118,7 +123,7 @@ def exposure_writes(kinds: Sequence[Kind], latency: int, kept: Exposure, flushed
         Before frame ``i``, the exposure wanted at frame ``i + latency`` (the frames after the
         pair, the next pair's flush, are wanted ``flushed``).
     """
-    frames = [k for k in kinds if k not in ("laser_on", "laser_off")]
+    frames = _frames(kinds)
     want = [kept if k in KEPT else flushed for k in frames] + [flushed] * max(0, latency)
     out: list[Exposure | None] = []
     asked = last_asked
@@ -137,14 +142,12 @@ def _short_pays(exposure: Exposure, frame_period_us: float, flush_frames: int, l
     ``2 · flush`` frames of ``p`` periods each (a camera with a latency of 3 frames and a
     2-period exposure gains nothing).
     """
-    periods = math.ceil(exposure.exposure_us / frame_period_us - 1e-9)
-    return max(flush_frames, latency) + flush_frames < 2 * flush_frames * periods
+    return max(flush_frames, latency) + flush_frames < 2 * flush_frames * exposure.frame_periods(frame_period_us)
 
 
 def _first_kept(kinds: Sequence[Kind]) -> int:
     """Index (counting frames only) of the first kept frame."""
-    frames = [k for k in kinds if k not in ("laser_on", "laser_off")]
-    return next(i for i, k in enumerate(frames) if k in KEPT)
+    return next(i for i, k in enumerate(_frames(kinds)) if k in KEPT)
 
 
 def capture_pair(cam: CameraSource, laser: Callable[[bool], None], *, flush_frames: int = 1,

@@ -411,11 +411,10 @@ class Fuser:
             self._realign()
 
     def _bodies_odom(self) -> npt.NDArray[np.float64]:
-        """Every place a robot stood and its last pose, as its odometry has them (S, 3): x_m, y_m,
-        yaw_rad (the frame the alignment's views are in). Caller holds the lock."""
+        """Every place a robot stood (:attr:`RobotTrack.stops`, its last pose among them) as its
+        odometry has them, (S, 3) x_m, y_m, yaw_rad: the frame the alignment's views are in
+        (:meth:`robot_stops` gives them under the corrections). Caller holds the lock."""
         rows = [stop for r in self.robots.values() for stop in r.stops]
-        rows += [(r.last_pose.x_m, r.last_pose.y_m, r.last_pose.yaw_rad) for r in self.robots.values()
-                 if r.last_pose is not None]
         return np.array(rows, dtype=np.float64).reshape(-1, 3)
 
     def alignment_stale(self) -> bool:

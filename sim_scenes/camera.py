@@ -17,7 +17,6 @@ it was taken with.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
@@ -139,7 +138,7 @@ class SimCamera:
 
     def frame_periods_of(self, exposure: Exposure) -> int:
         """Whole frame periods a frame of ``exposure`` takes (1 up to the frame period)."""
-        return max(1, math.ceil(exposure.exposure_us * 1e3 / self.period_ns - 1e-6))  # ns rounding of the period
+        return exposure.frame_periods(self.period_ns / 1e3)
 
     def pass_frames(self, n: int) -> None:
         """``n`` frames went by unseen (a camera on a wall clock calls this for frames it skipped)."""

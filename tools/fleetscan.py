@@ -471,7 +471,7 @@ def scan_scene(
         for seq, q in enumerate(angles):
             q = float(q)
             e = ctl.current if ctl is not None else None
-            periods = 1 if e is None else max(1, math.ceil(e.exposure_us / NOMINAL_EXPOSURE_US - 1e-9))
+            periods = 1 if e is None else e.frame_periods()
             # the agent's timing: move and settle, then ON (one frame flushed) and OFF (one flushed)
             move_s = abs(q - measured) / joint.speed_rad_s + sweep.settle_s if scanner == "rear" else 0.0
             t_ns += round((move_s + FRAME_PERIOD_S) * 1e9)
