@@ -1470,11 +1470,19 @@ def _find_line(
     row0: np.ndarray | int = 0,
     band: bool = False,
     chain: bool = True,
+    prior_width_px: np.ndarray | None = None,
+    part: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, float, float]:
     """The line in a difference image with profiles along axis 0: candidates, choice, chaining.
 
     Parameters
     ----------
+    prior_width_px : np.ndarray, optional
+        (L,) FWHM of the line where it was expected (the last pair's), px: a chosen line much
+        wider than it holds two lines merged (:func:`_too_wide`) and competes — before the
+        two-line fit, which may part them.
+    part : bool
+        Give competing columns with a prior to the two-line fit (:func:`_part_close`).
     band : bool
         ``diff`` is a band of rows around the expected line (:class:`StripeTracker`):
         nothing outside it is looked for.
@@ -1539,7 +1547,14 @@ def _find_line(
             centers, width_px, labels, competing, two_lines, crowded, config, _spread(cands, cols, diff.shape[1]),
             prior,
         )
-    if prior is not None and config.candidates > 1 and competing.any():
+    if prior_width_px is not None and chain:
+        wide = _too_wide(width_px, labels >= 0, prior_width_px)
+        if wide.any():
+            competing = competing | wide
+            labels = _label_segments(
+                centers, (labels >= 0) & ~wide, config.max_jump_px, config.max_gap_px, config.min_segment_px
+            )
+    if part and prior is not None and config.candidates > 1 and competing.any():
         centers, width_px, peak, labels, competing = _part_close(
             diff, centers, width_px, peak, labels, competing, saturated, prior, config, threshold, noise
         )
@@ -1672,7 +1687,7 @@ def _part_close(
     unsaturated columns; our line's width in the fit is its mean over the found columns within
     ``_WIDTH_REACH`` (over all found columns where none is that near). A column is given our
     line's fitted centre where :func:`~triscan.agent.stripe_pairs.parted` accepts the fit (ours
-    near the prior, the other more than ``competing_px`` + 1 px away inside the fitted rows, both
+    near the prior, the other more than ``competing_px`` away inside the fitted rows, both
     above the threshold, the residual at the noise level); the rest stay competing.
 
     Returns
@@ -1754,6 +1769,13 @@ _MERGED_WIDTH_RATIO = 1.3
 _WIDTH_REACH = 12
 
 
+def _too_wide(width_px: np.ndarray, found: np.ndarray, last_width: np.ndarray) -> np.ndarray:
+    """(L,) bool found columns whose line is more than :data:`_MERGED_WIDTH_RATIO` times as wide
+    as ``last_width`` (px; NaN: no comparison) — two lines merged in one peak."""
+    with np.errstate(invalid="ignore"):
+        return found & (width_px > np.float32(_MERGED_WIDTH_RATIO) * last_width)
+
+
 def _wider_than_before(stripe: Stripe, last_width: np.ndarray, config: StripeConfig) -> Stripe:
     """A tracked full search's answer without the columns whose line is much wider than in the last pair.
 
@@ -1768,8 +1790,7 @@ def _wider_than_before(stripe: Stripe, last_width: np.ndarray, config: StripeCon
     last_width : np.ndarray
         (L,) float32 FWHM of the last pair per column, px (NaN where it found no line).
     """
-    with np.errstate(invalid="ignore"):
-        wide = stripe.valid & (stripe.width_px > np.float32(_MERGED_WIDTH_RATIO) * last_width)
+    wide = _too_wide(stripe.width_px, stripe.valid, last_width)
     if not wide.any():
         return stripe
     keep = stripe.valid & ~wide
@@ -1841,6 +1862,8 @@ def extract_stripe(
     config: StripeConfig | None = None,
     prior: np.ndarray | None = None,
     prior_tol_px: float = 6.0,
+    prior_width_px: np.ndarray | None = None,
+    part_close: bool = True,
 ) -> Stripe:
     """Find the laser line in a laser-ON / laser-OFF frame pair.
 
@@ -1859,6 +1882,15 @@ def extract_stripe(
         only to choose among competing peaks of a column.
     prior_tol_px : float
         How far from ``prior`` the line may lie, px.
+    prior_width_px : np.ndarray, optional
+        (W,) FWHM of the line where it was expected (the previous frame's), px, NaN where
+        unknown: a column whose line is 1.3× wider holds two lines merged, competes, and is
+        given to the two-line fit (with ``prior``) that may part them.
+    part_close : bool
+        Fit two lines to the competing columns that have a prior, and keep ours where the fit
+        parts them (:mod:`~triscan.agent.stripe_pairs`). The fit takes the line nearer the
+        prior for ours: give False where the prior may be a joint step off (a sweep's second
+        pair, predicted without a step), as another line a few pixels away may then be nearer.
 
     Returns
     -------
@@ -1884,6 +1916,7 @@ def extract_stripe(
         diff = cv2.transpose(diff)
     n_lines = diff.shape[1]
     prior = _check_prior(prior, n_lines)
+    prior_width = _check_prior(prior_width_px, n_lines)
     reach = _window_reach(config)
 
     def threshold_of(row: np.ndarray) -> tuple[float, float]:
@@ -1894,7 +1927,8 @@ def extract_stripe(
 
     sat = _OnChannel(on1, config.vertical, config.saturation_level)
     centers, peak, width_px, labels, saturated, competing, reexamined, threshold, noise = _find_line(
-        diff, config, sat, _arange(n_lines), threshold_of, prior, prior_tol_px
+        diff, config, sat, _arange(n_lines), threshold_of, prior, prior_tol_px, prior_width_px=prior_width,
+        part=part_close,
     )
     if log.isEnabledFor(logging.DEBUG):
         log.debug(
@@ -2402,9 +2436,11 @@ class StripeTracker:
                     stripe = _wider_than_before(stripe, self._last_width, config)
         if stripe is None:
             prior = pred if pred is not None else pred_full
-            stripe = extract_stripe(on, off, config, prior=prior, prior_tol_px=self.band_px)
-            if prior is not None and self._last_width.shape == stripe.width_px.shape:
-                stripe = _wider_than_before(stripe, self._last_width, config)
+            last_width = self._last_width if prior is not None and self._last_width.shape == prior.shape else None
+            # a prediction without a step (the sweep's second pair) may be a joint step off: it
+            # chooses among candidates, but does not tell two lines a few pixels apart
+            stripe = extract_stripe(on, off, config, prior=prior, prior_tol_px=self.band_px,
+                                    prior_width_px=last_width, part_close=stepped)
             self._noise, self._noise_age = stripe.noise_sigma, 0
             self._looked_whole(stripe, (stripe.peak >= stripe.threshold) & ~stripe.valid)
             if pred is not None and stripe.n_found:

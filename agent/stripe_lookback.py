@@ -6,8 +6,8 @@ mid-sweep, the columns where the last pair competed have no prediction either. A
 can tell — the other robot's laser blinks on its own clock, so it is gone from about half of our
 pairs — and the line moves only a joint step from one pair to the next. :class:`LookBack`
 therefore holds such a pair (its frames and the caller's data for it) until a later pair's line
-is there, then searches the held pair again with that line as the prior (within the tracker's
-band) and gives it the line in the columns that competed, unless the answer is much wider than
+is there, then searches the held pair again with that line, moved back by the step measured where
+both hold the line, as the prior (within the tracker's band) and gives it the line in the columns that competed, unless the answer is much wider than
 the later line there (two lines merged); every other column stays as it was. Held pairs are
 handed back first, so the order of the pairs is kept; the cost is a few pairs of delay, only for
 such pairs.
@@ -22,11 +22,52 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from triscan.agent.stripe import Stripe, StripeTracker, _label_segments, _wider_than_before, extract_stripe
+from triscan.agent.stripe import Stripe, StripeTracker, _label_segments, extract_stripe
 
-__all__ = ["LookBack", "revisit"]
+__all__ = ["LookBack", "back_prior", "revisit"]
 
 T = TypeVar("T")
+
+
+#: the per-column step between two pairs is smoothed by a running median over this many columns
+#: where both hold the line (a column beside another robot's line may hold a centre pulled by it)
+STEP_MEDIAN_COLUMNS = 9
+
+
+def back_prior(held: np.ndarray, later: np.ndarray, window: int = STEP_MEDIAN_COLUMNS) -> np.ndarray:
+    """(L,) float64 where the held pair's line is expected: the later pair's line moved back by its step.
+
+    The line moves a joint step from one pair to the next, by an amount that differs per column
+    (nearer surfaces move more) and changes smoothly along the line. Where both pairs hold the
+    line, that step is ``later - held``; its running median over ``window`` such columns is
+    interpolated across the others (held beyond the ends, as ``np.interp``), and the later line
+    is moved back by it. Where no column holds both, the later line as it is (within the
+    tracker's band of the held one: the sweep's step is smaller than the band).
+
+    Parameters
+    ----------
+    held, later : np.ndarray
+        (L,) float centres of the held pair and of the later pair, px (NaN: none).
+    window : int
+        Columns of the running median (odd; at least 1).
+
+    Returns
+    -------
+    np.ndarray
+        (L,) float64 prior for the held pair, px, NaN where the later pair has no line.
+    """
+    held = np.asarray(held, dtype=np.float64)
+    later = np.asarray(later, dtype=np.float64)
+    step = later - held
+    cols = np.flatnonzero(np.isfinite(step))
+    if cols.size == 0:
+        return later.copy()
+    steps = step[cols]
+    half = max(0, int(window) // 2)
+    if half and cols.size > 2:
+        padded = np.pad(steps, half, mode="edge")
+        steps = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
+    return later - np.interp(np.arange(later.size), cols, steps)
 
 
 def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe, tracker: StripeTracker) -> Stripe:
@@ -39,8 +80,9 @@ def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe,
     held : Stripe
         What the tracker gave for them.
     later : Stripe
-        The next pair's stripe: where its line is, ours was a joint step before (within the
-        tracker's ``band_px``).
+        The next pair's stripe: where its line is, ours was a joint step before — the prior is
+        that line moved back by the step measured where both pairs hold the line
+        (:func:`back_prior`), searched within the tracker's ``band_px``.
     tracker : StripeTracker
         Its ``config`` and ``band_px`` are used; its state is not touched.
 
@@ -54,8 +96,9 @@ def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe,
     assert held.competing is not None
     if not held.n_competing or not np.isfinite(later.centers).any():
         return held
-    again = extract_stripe(on, off, tracker.config, prior=later.centers, prior_tol_px=tracker.band_px)
-    again = _wider_than_before(again, later.width_px, tracker.config)
+    prior = back_prior(held.centers, later.centers)
+    again = extract_stripe(on, off, tracker.config, prior=prior, prior_tol_px=tracker.band_px,
+                           prior_width_px=later.width_px)
     take = held.competing & (again.labels >= 0) & np.isfinite(later.width_px)
     if not take.any():
         return held

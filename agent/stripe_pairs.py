@@ -9,7 +9,10 @@ fitted with two Gaussian lines — ours of the width its neighbours have, near t
 of any width in a range — over a constant background, by damped Gauss-Newton steps
 (Levenberg-Marquardt), all columns at once. The caller accepts a fit only where it parts the two
 by more than the competing distance, ours near the prior, both above the threshold, and the fit
-explains the profile to the noise level.
+explains the profile to the noise level. The fit takes the line nearer the prior for ours, so the
+prior must be good to a pixel or so: the tracker's prediction moved on by the line's last step, or
+a later pair's line moved back by its step (:func:`triscan.agent.stripe_lookback.back_prior`), never
+a line a joint step away.
 
 Pure maths: arrays in, arrays out.
 """
@@ -25,9 +28,16 @@ __all__ = ["TwoLines", "fit_two_lines", "parted"]
 #: the other line's Gaussian sigma is kept within this range, px
 SIGMA_RANGE_PX = (0.6, 4.0)
 #: a fit parts the two lines when ours lies within PRIOR_PX of the prior, the other farther than the
-#: competing distance plus MARGIN_PX from ours, and the residual within RMS_NOISE times the noise
+#: competing distance plus MARGIN_PX plus SEPARATION_SIGMAS standard errors of the separation (the
+#: fit's covariance) from ours, and the residual within RMS_NOISE times the noise. The covariance
+#: alone is too sure (0.06 px where our width, fixed at its neighbours', is off by up to 15 %: lines
+#: 3.0 px apart fit at up to 3.2 px); MARGIN_PX is that model error. It was 1 px, and no covariance
+#: term, while a look-back's prior was the later pair's line itself, a joint step off, and a sweep's
+#: second pair was parted around a prior without a step: the fit then took the other line for ours
+#: (docs/stripe.md, "Two lines 3-9 px apart")
 PRIOR_PX = 1.5
-MARGIN_PX = 1.0
+MARGIN_PX = 0.2
+SEPARATION_SIGMAS = 3.0
 RMS_NOISE = 2.0
 
 
@@ -45,6 +55,9 @@ class TwoLines:
         The other line's Gaussian sigma, px.
     rms : np.ndarray
         Root mean square residual of the fit, grey levels.
+    separation_sigma : np.ndarray
+        Standard error of ``other - ours`` from the fit's covariance (the residual's variance
+        times the inverse of the normal matrix at the result), px; inf where singular.
     converged : np.ndarray
         (M,) bool, the last step moved both centres by less than 0.02 px and the result is finite.
     """
@@ -56,6 +69,7 @@ class TwoLines:
     other_sigma: np.ndarray
     rms: np.ndarray
     converged: np.ndarray
+    separation_sigma: np.ndarray
 
 
 def _gauss(x: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -128,10 +142,31 @@ def fit_two_lines(
         b, a1, c1 = np.where(better, nb, b), np.where(better, na1, a1), np.where(better, nc1, c1)
         a2, c2, s2 = np.where(better, na2, a2), np.where(better, nc2, c2), np.where(better, ns2, s2)
         lam = np.where(better, lam * 0.3, lam * 10.0)
-    r = y - (b[:, None] + a1[:, None] * _gauss(x, c1, s1) + a2[:, None] * _gauss(x, c2, s2))
+    g1, g2 = _gauss(x, c1, s1), _gauss(x, c2, s2)
+    r = y - (b[:, None] + a1[:, None] * g1 + a2[:, None] * g2)
     rms = np.sqrt((r**2).mean(axis=1))
     ok = np.isfinite(c1) & np.isfinite(c2) & np.isfinite(rms) & (moved < 0.02)
-    return TwoLines(c1, c2, a1, a2, s2, rms, ok)
+    return TwoLines(c1, c2, a1, a2, s2, rms, ok, _separation_sigma(x, g1, g2, a1, a2, c1, c2, s1, s2, r))
+
+
+def _separation_sigma(x: np.ndarray, g1: np.ndarray, g2: np.ndarray, a1: np.ndarray, a2: np.ndarray,
+                      c1: np.ndarray, c2: np.ndarray, s1: np.ndarray, s2: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(M,) standard error of ``c2 - c1``, px: the residual variance (K - 6 degrees of freedom) times
+    the inverse normal matrix of the six parameters at the result; inf where it is singular."""
+    d1, d2 = (x - c1[:, None]) / s1[:, None] ** 2, (x - c2[:, None]) / s2[:, None] ** 2
+    jac = np.stack([np.ones_like(g1), g1, a1[:, None] * g1 * d1, g2, a2[:, None] * g2 * d2,
+                    a2[:, None] * g2 * d2 * (x - c2[:, None]) / s2[:, None]], axis=2)
+    jtj = np.einsum("mki,mkj->mij", jac, jac)
+    dof = max(1, r.shape[1] - 6)
+    var = (r**2).sum(axis=1) / dof
+    out = np.full(r.shape[0], np.inf)
+    det = np.linalg.det(jtj)
+    good = np.isfinite(det) & (np.abs(det) > 0)
+    if good.any():
+        inv = np.linalg.pinv(jtj[good])
+        v = var[good] * (inv[:, 2, 2] + inv[:, 4, 4] - 2.0 * inv[:, 2, 4])
+        out[good] = np.sqrt(np.maximum(v, 0.0))
+    return out
 
 
 def parted(fit: TwoLines, start: np.ndarray, n_rows: int, competing_px: float, threshold: float,
@@ -139,7 +174,8 @@ def parted(fit: TwoLines, start: np.ndarray, n_rows: int, competing_px: float, t
     """Which fits part the two lines: (M,) bool.
 
     Converged; ours within :data:`PRIOR_PX` of ``start``; the other more than ``competing_px`` +
-    :data:`MARGIN_PX` from ours and inside the ``n_rows`` fitted; both peaks at least
+    :data:`MARGIN_PX` + :data:`SEPARATION_SIGMAS` × ``separation_sigma`` from ours and inside the
+    ``n_rows`` fitted; both peaks at least
     ``threshold`` (grey levels); the residual at most :data:`RMS_NOISE` × ``noise`` (the line
     signal's noise sigma, grey levels).
     """
@@ -147,7 +183,7 @@ def parted(fit: TwoLines, start: np.ndarray, n_rows: int, competing_px: float, t
         return (
             fit.converged
             & (np.abs(fit.ours - start) <= PRIOR_PX)
-            & (np.abs(fit.other - fit.ours) > competing_px + MARGIN_PX)
+            & (np.abs(fit.other - fit.ours) - SEPARATION_SIGMAS * fit.separation_sigma > competing_px + MARGIN_PX)
             & (fit.other >= 0) & (fit.other <= n_rows - 1)
             & (fit.ours_amplitude >= threshold) & (fit.other_amplitude >= threshold)
             & (fit.rms <= RMS_NOISE * noise)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from triscan.agent.stripe import StripeTracker
-from triscan.agent.stripe_lookback import LookBack
+from triscan.agent.stripe_lookback import LookBack, back_prior
 from triscan.tools.stripe_cases import draw_case, score, sweep_sequence
 
 
@@ -103,3 +103,38 @@ def test_mid_sweep_pairs_of_a_crossing_are_decided_later_without_merged_points()
             assert a["false_points"] <= b["false_points"] and a["close_flagged"] == b["close_flagged"], (seed, i)
             gained += int(a["found"] - b["found"])
     assert held > 4 and gained > 800  # 697 and 622 columns more than the tracker alone
+
+
+def test_the_held_pairs_prior_is_the_later_line_moved_back_by_its_step():
+    # the step differs per column (nearer surfaces move more) and is measured where both hold the line
+    x = np.arange(640, dtype=np.float64)
+    held = 200.0 + 0.05 * x
+    step = 2.0 * (1.0 + 0.4 * np.sin(2 * np.pi * x / 640))
+    later = held + step
+    seen = held.copy()
+    seen[300:360] = np.nan  # where the held pair's line competed
+    seen[::37] += 2.5  # a few centres pulled by a speck: the running median keeps them out
+    prior = back_prior(seen, later)
+    assert np.abs(prior - held)[300:360].max() < 0.05
+    assert np.abs(prior - held).max() < 0.2
+    assert np.array_equal(back_prior(np.full(640, np.nan), later), later)  # nothing in common: as it is
+
+
+def test_crossing_sweeps_lose_few_columns_and_give_no_false_point():
+    # the held pairs' prior moved back by the step, the width test before the two-line fit and its
+    # acceptance by the fit's covariance: 0.973 of these sweeps' columns before them, 0.981 now
+    # (seeds 11 and 12); one false point before and after (a first pair's column)
+    tot: dict[str, float] = {}
+    for seed in (11, 12):
+        rng = np.random.default_rng(seed)
+        seq = sweep_sequence(draw_case(rng, second="crossing", noise=3.0), rng, n_pairs=24)
+        look: LookBack[int] = LookBack(StripeTracker())
+        out: list[tuple[object, int]] = []
+        for i, (on, off, _, _) in enumerate(seq):
+            out += look.push(on, off, i)[1]
+        out += look.flush()
+        for stripe, i in out:
+            for k, v in score(stripe.centers, seq[i][2], seq[i][3], stripe.competing).items():
+                tot[k] = tot.get(k, 0.0) + v
+    assert tot["false_points"] <= 1
+    assert tot["found"] / tot["columns"] > 0.978

@@ -34,6 +34,8 @@ def test_the_fit_parts_two_lines_and_centres_ours(sep_px):
     assert np.sqrt(np.mean(err**2)) < 0.12 and np.abs(err).max() < 0.6
     assert np.median(np.abs(f.other - c2)[f.converged]) < 0.3
     assert np.median(f.rms) < 6.0  # the noise, sqrt(2) x 3
+    # the separation's standard error from the fit's covariance: small where the lines stand apart
+    assert np.median(f.separation_sigma[f.converged]) < 0.15
 
 
 def test_lines_closer_than_the_competing_distance_are_not_parted():

@@ -168,11 +168,14 @@ def test_a_line_crossing_ours_sends_the_pair_to_the_full_search_which_flags_the_
     assert tracker.fallbacks == 1  # beside ours and meeting it: the competition test decides
     full = extract_stripe(on, off, prior=pred, prior_tol_px=tracker.band_px)
     # the full search's answer, but where the line is 1.3x wider than in the last pair (two
-    # lines 5 px apart, each measured as itself, yet near enough to pull): no point, competing
+    # lines 3-6 px apart, measured as one that the other pulls): those columns compete and go to
+    # the two-line fit, which parts them around the prediction, else no point
     differ = ~((s.centers == full.centers) | (np.isnan(s.centers) & np.isnan(full.centers)))
-    assert differ.sum() <= 8
-    assert s.competing[differ].all() and np.isnan(s.centers[differ]).all()
-    assert (full.width_px[differ] > 1.3 * last_width[differ]).all()
+    assert 3 <= differ.sum() <= 12
+    assert (full.width_px[differ] > 1.3 * last_width[differ]).any()
+    parted = differ & s.valid
+    assert (s.competing | parted)[differ].all() and parted.sum() >= 0.5 * differ.sum()
+    assert np.abs(s.centers - truth)[parted].max() < 0.3
     close = np.abs(other - truth) <= 3.0
     assert close.sum() >= 8
     assert (s.competing | ~s.valid)[close].all()  # too close to part: no point
@@ -181,10 +184,11 @@ def test_a_line_crossing_ours_sends_the_pair_to_the_full_search_which_flags_the_
     assert ok[np.isfinite(truth)].mean() > 0.8
 
 
-def test_a_line_that_stays_too_close_to_ours_to_part_gives_no_point_not_one_between():
+def test_a_line_that_stays_4_px_from_ours_is_parted_or_gives_no_point_never_one_between():
     # another robot's line 4.5 px from ours over 200 columns (and crossing it at one end): the
     # two merge into one wide peak between them, along the whole run, so the widths along the
-    # line hold no narrower reference; the last pair's width in each column does
+    # line hold no narrower reference; the last pair's width in each column does, and the
+    # two-line fit parts them where the prediction says which is ours
     tracker, on, off, truth = _tracked_five(9)
     x = np.arange(CLEAN.width, dtype=np.float64)
     other = np.where((x >= 150) & (x < 350), truth + 4.5, np.nan)
@@ -194,7 +198,8 @@ def test_a_line_that_stays_too_close_to_ours_to_part_gives_no_point_not_one_betw
     assert tracker.fallbacks == 1  # the band's widths say two lines: the full search, then the widths
     ok = s.valid
     assert np.abs(s.centers - truth)[ok].max() < 3.0  # no point between the two lines, nor on the other
-    assert not ok[160:320].any() and s.competing[160:320].mean() > 0.5  # too close to part: no point
+    assert ok[160:320].mean() > 0.4  # parted where the fit is sure (0 of those columns before it)
+    assert np.abs(s.centers - truth)[160:320][ok[160:320]].max() < 0.3  # ours, not between the two
     assert ok[np.isfinite(truth) & ~np.isfinite(other)].mean() > 0.95  # the rest of the line is kept
 
 
