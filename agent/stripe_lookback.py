@@ -30,7 +30,7 @@ T = TypeVar("T")
 
 
 #: the per-column step between two pairs is smoothed by a running median over this many columns
-#: where both hold the line (a column beside another robot's line may hold a centre pulled by it)
+#: (those of them where both hold the line) (a column beside another robot's line may hold a centre pulled by it)
 STEP_MEDIAN_COLUMNS = 9
 
 
@@ -39,8 +39,8 @@ def back_prior(held: np.ndarray, later: np.ndarray, window: int = STEP_MEDIAN_CO
 
     The line moves a joint step from one pair to the next, by an amount that differs per column
     (nearer surfaces move more) and changes smoothly along the line. Where both pairs hold the
-    line, that step is ``later - held``; its running median over ``window`` such columns is
-    interpolated across the others (held beyond the ends, as ``np.interp``), and the later line
+    line, that step is ``later - held``; its running median over the columns within ``window // 2``
+    that hold both is interpolated across the others (held beyond the ends, as ``np.interp``), and the later line
     is moved back by it. Where no column holds both, the later line as it is (within the
     tracker's band of the held one: the sweep's step is smaller than the band).
 
@@ -49,7 +49,7 @@ def back_prior(held: np.ndarray, later: np.ndarray, window: int = STEP_MEDIAN_CO
     held, later : np.ndarray
         (L,) float centres of the held pair and of the later pair, px (NaN: none).
     window : int
-        Columns of the running median (odd; at least 1).
+        Columns of the running median (odd; 1: none).
 
     Returns
     -------
@@ -62,11 +62,12 @@ def back_prior(held: np.ndarray, later: np.ndarray, window: int = STEP_MEDIAN_CO
     cols = np.flatnonzero(np.isfinite(step))
     if cols.size == 0:
         return later.copy()
-    steps = step[cols]
     half = max(0, int(window) // 2)
-    if half and cols.size > 2:
-        padded = np.pad(steps, half, mode="edge")
-        steps = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
+    if half:  # over the columns within ``half`` that hold both (never across a gap to its far side)
+        near = np.lib.stride_tricks.sliding_window_view(np.pad(step, half, constant_values=np.nan), 2 * half + 1)
+        steps = np.nanmedian(near[cols], axis=1)
+    else:
+        steps = step[cols]
     return later - np.interp(np.arange(later.size), cols, steps)
 
 
