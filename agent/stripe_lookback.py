@@ -7,8 +7,9 @@ can tell — the other robot's laser blinks on its own clock, so it is gone from
 pairs — and the line moves only a joint step from one pair to the next. :class:`LookBack`
 therefore holds such a pair (its frames and the caller's data for it) until a later pair's line
 is there, then searches the held pair again with that line, moved back by the step measured where
-both hold the line, as the prior (within the tracker's band) and gives it the line in the columns that competed, unless the answer is much wider than
-the later line there (two lines merged); every other column stays as it was. Held pairs are
+both hold the line, as the prior (within the tracker's band), and gives it the line in the columns
+that competed (a line much wider than the later one there, two lines merged, goes to the two-line
+fit or gives no point); every other column stays as it was. Held pairs are
 handed back first, so the order of the pairs is kept; the cost is a few pairs of delay, only for
 such pairs.
 
@@ -92,7 +93,8 @@ def revisit(on: np.ndarray, off: np.ndarray | None, held: Stripe, later: Stripe,
     Stripe
         ``held`` with the columns that competed there and are decided now given the line
         (chained again), except where the later pair has no width to compare with or the new
-        answer is 1.3× wider than it (two lines merged); the others unchanged.
+        answer is 1.3× wider than it and the two-line fit does not part it (two lines merged);
+        the others unchanged.
     """
     assert held.competing is not None
     if not held.n_competing or not np.isfinite(later.centers).any():
