@@ -1554,7 +1554,7 @@ def _find_line(
             labels = _label_segments(
                 centers, (labels >= 0) & ~wide, config.max_jump_px, config.max_gap_px, config.min_segment_px
             )
-    if part and prior is not None and config.candidates > 1 and competing.any():
+    if part and prior is not None and config.candidates > 1:
         centers, width_px, peak, labels, competing = _part_close(
             diff, centers, width_px, peak, labels, competing, saturated, prior, config, threshold, noise
         )
@@ -1683,6 +1683,9 @@ def _part_close(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Competing columns where a two-line fit parts our line from the other one (:mod:`~triscan.agent.stripe_pairs`).
 
+    Also the columns that gave no point although their profile peaks above the threshold (another
+    line 5-12 px away, or a speck, spoils the single line's shape tests there: within the crossing
+    sweeps' lines, gaps of 1-9 such columns were the most lost columns once the rest was parted).
     Only with a prior (a sweep's tracker: where our line was, moved by its last step), and only
     unsaturated columns; our line's width in the fit is its mean over the found columns within
     ``_WIDTH_REACH`` (over all found columns where none is that near). A column is given our
@@ -1699,7 +1702,8 @@ def _part_close(
     found = labels >= 0
     n_prof = diff.shape[0]
     k = 2 * _PART_HALF_PX + 1
-    at = np.flatnonzero(competing & np.isfinite(prior) & ~saturated)
+    gap = ~found & ~competing & (peak >= threshold)  # bright, yet no line measured: a shoulder, a speck
+    at = np.flatnonzero((competing | gap) & np.isfinite(prior) & ~saturated)
     if at.size == 0 or not found.any() or n_prof < k:
         return centers, width_px, peak, labels, competing
     fwhm = _near_width(width_px, found, at)

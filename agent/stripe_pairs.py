@@ -142,6 +142,8 @@ def fit_two_lines(
         b, a1, c1 = np.where(better, nb, b), np.where(better, na1, a1), np.where(better, nc1, c1)
         a2, c2, s2 = np.where(better, na2, a2), np.where(better, nc2, c2), np.where(better, ns2, s2)
         lam = np.where(better, lam * 0.3, lam * 10.0)
+        if (moved < 0.02).all():  # every column converged: the later steps would move nothing that counts
+            break
     g1, g2 = _gauss(x, c1, s1), _gauss(x, c2, s2)
     r = y - (b[:, None] + a1[:, None] * g1 + a2[:, None] * g2)
     rms = np.sqrt((r**2).mean(axis=1))
@@ -163,7 +165,7 @@ def _separation_sigma(x: np.ndarray, g1: np.ndarray, g2: np.ndarray, a1: np.ndar
     det = np.linalg.det(jtj)
     good = np.isfinite(det) & (np.abs(det) > 0)
     if good.any():
-        inv = np.linalg.pinv(jtj[good])
+        inv = np.linalg.inv(jtj[good])
         v = var[good] * (inv[:, 2, 2] + inv[:, 4, 4] - 2.0 * inv[:, 2, 4])
         out[good] = np.sqrt(np.maximum(v, 0.0))
     return out

@@ -122,8 +122,9 @@ def test_the_held_pairs_prior_is_the_later_line_moved_back_by_its_step():
 
 def test_crossing_sweeps_lose_few_columns_and_give_no_false_point():
     # the held pairs' prior moved back by the step, the width test before the two-line fit and its
-    # acceptance by the fit's covariance: 0.973 of these sweeps' columns before them, 0.981 now
-    # (seeds 11 and 12); one false point before and after (a first pair's column)
+    # acceptance by the fit's covariance: 0.973 of these sweeps' columns before them, 0.981 with
+    # them, 0.984 with bright columns inside the line that gave no point fitted too (seeds 11 and
+    # 12); one false point before and after (a first pair's column)
     tot: dict[str, float] = {}
     for seed in (11, 12):
         rng = np.random.default_rng(seed)
@@ -137,4 +138,4 @@ def test_crossing_sweeps_lose_few_columns_and_give_no_false_point():
             for k, v in score(stripe.centers, seq[i][2], seq[i][3], stripe.competing).items():
                 tot[k] = tot.get(k, 0.0) + v
     assert tot["false_points"] <= 1
-    assert tot["found"] / tot["columns"] > 0.978
+    assert tot["found"] / tot["columns"] > 0.983
