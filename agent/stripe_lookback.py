@@ -30,8 +30,8 @@ __all__ = ["LookBack", "back_prior", "revisit"]
 T = TypeVar("T")
 
 
-#: the per-column step between two pairs is smoothed by a running median over this many columns
-#: (those of them where both hold the line) (a column beside another robot's line may hold a centre pulled by it)
+#: the per-column step between two pairs is smoothed by a running median over this many columns,
+#: those of them where both hold the line (a column beside another line may hold a pulled centre)
 STEP_MEDIAN_COLUMNS = 9
 
 
@@ -40,10 +40,11 @@ def back_prior(held: np.ndarray, later: np.ndarray, window: int = STEP_MEDIAN_CO
 
     The line moves a joint step from one pair to the next, by an amount that differs per column
     (nearer surfaces move more) and changes smoothly along the line. Where both pairs hold the
-    line, that step is ``later - held``; its running median over the columns within ``window // 2``
-    that hold both is interpolated across the others (held beyond the ends, as ``np.interp``), and the later line
-    is moved back by it. Where no column holds both, the later line as it is (within the
-    tracker's band of the held one: the sweep's step is smaller than the band).
+    line, that step is ``later - held``; its running median over the columns within
+    ``window // 2`` that hold both is interpolated across the others (held beyond the ends, as
+    ``np.interp``), and the later line is moved back by it. Where no column holds both, the
+    later line as it is (within the tracker's band of the held one: the sweep's step is smaller
+    than the band).
 
     Parameters
     ----------

@@ -55,11 +55,11 @@ class TwoLines:
         The other line's Gaussian sigma, px.
     rms : np.ndarray
         Root mean square residual of the fit, grey levels.
+    converged : np.ndarray
+        (M,) bool, the last step moved both centres by less than 0.02 px and the result is finite.
     separation_sigma : np.ndarray
         Standard error of ``other - ours`` from the fit's covariance (the residual's variance
         times the inverse of the normal matrix at the result), px; inf where singular.
-    converged : np.ndarray
-        (M,) bool, the last step moved both centres by less than 0.02 px and the result is finite.
     """
 
     ours: np.ndarray
