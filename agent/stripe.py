@@ -1920,7 +1920,7 @@ def extract_stripe(
         diff = cv2.transpose(diff)
     n_lines = diff.shape[1]
     prior = _check_prior(prior, n_lines)
-    prior_width = _check_prior(prior_width_px, n_lines)
+    prior_width = _check_prior(prior_width_px, n_lines, "prior_width_px")
     reach = _window_reach(config)
 
     def threshold_of(row: np.ndarray) -> tuple[float, float]:
@@ -1954,12 +1954,12 @@ def extract_stripe(
     )
 
 
-def _check_prior(prior: object, n_lines: int) -> np.ndarray | None:
+def _check_prior(prior: object, n_lines: int, name: str = "prior") -> np.ndarray | None:
     if prior is None:
         return None
     a = np.asarray(prior, dtype=np.float64)
     if a.shape != (n_lines,):
-        raise ValueError(f"expected prior of shape ({n_lines},), got {a.shape}")
+        raise ValueError(f"expected {name} of shape ({n_lines},), got {a.shape}")
     return a
 
 

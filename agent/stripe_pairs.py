@@ -121,9 +121,7 @@ def fit_two_lines(
     for _ in range(iterations):
         g1, g2 = _gauss(x, c1, s1), _gauss(x, c2, s2)
         r = y - (b[:, None] + a1[:, None] * g1 + a2[:, None] * g2)
-        d1, d2 = (x - c1[:, None]) / s1[:, None] ** 2, (x - c2[:, None]) / s2[:, None] ** 2
-        jac = np.stack([np.ones_like(g1), g1, a1[:, None] * g1 * d1, g2, a2[:, None] * g2 * d2,
-                        a2[:, None] * g2 * d2 * (x - c2[:, None]) / s2[:, None]], axis=2)  # (M, K, 6)
+        jac = _jacobian(x, g1, g2, a1, a2, c1, c2, s1, s2)
         jtj = np.einsum("mki,mkj->mij", jac, jac)
         jtr = np.einsum("mki,mk->mi", jac, r)
         damp = jtj + lam[:, None, None] * np.eye(6)[None] * (np.einsum("mii->mi", jtj)[:, :, None] + 1e-9)
@@ -151,13 +149,20 @@ def fit_two_lines(
     return TwoLines(c1, c2, a1, a2, s2, rms, ok, _separation_sigma(x, g1, g2, a1, a2, c1, c2, s1, s2, r))
 
 
+def _jacobian(x: np.ndarray, g1: np.ndarray, g2: np.ndarray, a1: np.ndarray, a2: np.ndarray,
+              c1: np.ndarray, c2: np.ndarray, s1: np.ndarray, s2: np.ndarray) -> np.ndarray:
+    """(M, K, 6) derivatives of the model (background, ours' amplitude and centre, the other's
+    amplitude, centre and sigma) at each of the K rows; ``g1``, ``g2`` the two unit Gaussians there."""
+    d1, d2 = (x - c1[:, None]) / s1[:, None] ** 2, (x - c2[:, None]) / s2[:, None] ** 2
+    return np.stack([np.ones_like(g1), g1, a1[:, None] * g1 * d1, g2, a2[:, None] * g2 * d2,
+                     a2[:, None] * g2 * d2 * (x - c2[:, None]) / s2[:, None]], axis=2)
+
+
 def _separation_sigma(x: np.ndarray, g1: np.ndarray, g2: np.ndarray, a1: np.ndarray, a2: np.ndarray,
                       c1: np.ndarray, c2: np.ndarray, s1: np.ndarray, s2: np.ndarray, r: np.ndarray) -> np.ndarray:
     """(M,) standard error of ``c2 - c1``, px: the residual variance (K - 6 degrees of freedom) times
     the inverse normal matrix of the six parameters at the result; inf where it is singular."""
-    d1, d2 = (x - c1[:, None]) / s1[:, None] ** 2, (x - c2[:, None]) / s2[:, None] ** 2
-    jac = np.stack([np.ones_like(g1), g1, a1[:, None] * g1 * d1, g2, a2[:, None] * g2 * d2,
-                    a2[:, None] * g2 * d2 * (x - c2[:, None]) / s2[:, None]], axis=2)
+    jac = _jacobian(x, g1, g2, a1, a2, c1, c2, s1, s2)
     jtj = np.einsum("mki,mkj->mij", jac, jac)
     dof = max(1, r.shape[1] - 6)
     var = (r**2).sum(axis=1) / dof
